@@ -1,0 +1,68 @@
+cmake_minimum_required(VERSION 3.22)
+# C is enabled because PCL's CMake config on Debian pulls in VTK::mpi, which needs it.
+project(semmap VERSION 0.1.0 LANGUAGES C CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type" FORCE)
+endif()
+
+option(SEMMAP_BUILD_TESTS "Build the GoogleTest suites" ON)
+option(SEMMAP_BUILD_BENCH "Build the benchmarks in bench/" ON)
+set(SEMMAP_SANITIZE "" CACHE STRING "Sanitizers to build with: empty, address (ASan+UBSan) or thread")
+
+find_program(CCACHE_PROGRAM ccache)
+if(CCACHE_PROGRAM)
+  set(CMAKE_C_COMPILER_LAUNCHER ${CCACHE_PROGRAM})
+  set(CMAKE_CXX_COMPILER_LAUNCHER ${CCACHE_PROGRAM})
+endif()
+
+if(SEMMAP_SANITIZE STREQUAL "address")
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  add_link_options(-fsanitize=address,undefined)
+elseif(SEMMAP_SANITIZE STREQUAL "thread")
+  add_compile_options(-fsanitize=thread -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=thread)
+elseif(NOT SEMMAP_SANITIZE STREQUAL "")
+  message(FATAL_ERROR "SEMMAP_SANITIZE must be empty, address or thread")
+endif()
+
+# Every dependency comes from Debian 12's packages (scripts/install-deps installs them).
+find_package(Threads REQUIRED)
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(octomap 1.9 REQUIRED)
+find_package(PCL 1.13 REQUIRED COMPONENTS common io)
+find_package(ZLIB REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(spdlog REQUIRED)
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(ompl REQUIRED)
+find_package(RocksDB CONFIG REQUIRED)
+
+# liboctomap's exported target does not carry its include directory.
+add_library(semmap_octomap INTERFACE)
+target_include_directories(semmap_octomap SYSTEM INTERFACE ${OCTOMAP_INCLUDE_DIRS})
+target_link_libraries(semmap_octomap INTERFACE ${OCTOMAP_LIBRARIES})
+
+set(SEMMAP_WARNINGS -Wall -Wextra -Wno-unused-parameter)
+
+add_subdirectory(mapstore)
+add_subdirectory(clients)
+
+if(SEMMAP_BUILD_TESTS)
+  find_package(GTest REQUIRED)
+  enable_testing()
+  include(GoogleTest)
+  include(cmake/SemmapTest.cmake)
+  add_subdirectory(tests)
+endif()
+
+if(SEMMAP_BUILD_BENCH)
+  find_package(benchmark REQUIRED)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,1 @@
+# The semmap CLI is added here once its sources exist.

@@ -1,0 +1,13 @@
+# semmap_add_test(NAME SOURCES... LIBS ...): one GoogleTest binary, its tests discovered by CTest.
+# Tests find the shared data folder through SEMMAP_DATA_DIR (default: ../shared/data beside the
+# checkout) and skip with a message when it is absent.
+function(semmap_add_test name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;LIBS" ${ARGN})
+  add_executable(${name} ${ARG_SOURCES})
+  target_link_libraries(${name} PRIVATE ${ARG_LIBS} GTest::gtest GTest::gtest_main Threads::Threads)
+  target_compile_options(${name} PRIVATE ${SEMMAP_WARNINGS})
+  target_compile_definitions(${name} PRIVATE
+    SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+    SEMMAP_BINARY_DIR="${PROJECT_BINARY_DIR}")
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+endfunction()

@@ -1,0 +1,15 @@
+# semmap_mapstore: label schemas, the semantic octree, scan integration, readers, files, export.
+add_library(semmap_mapstore
+  src/status.cpp
+  src/scan.cpp
+  src/label_schema.cpp
+  src/readers.cpp
+  src/readers_pcl.cpp
+  src/demo_scene.cpp
+)
+target_include_directories(semmap_mapstore PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_link_libraries(semmap_mapstore
+  PUBLIC Eigen3::Eigen semmap_octomap
+  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} Threads::Threads)
+target_compile_options(semmap_mapstore PRIVATE ${SEMMAP_WARNINGS})
+# PCL headers are slow to compile: only src/readers_pcl.cpp includes them.

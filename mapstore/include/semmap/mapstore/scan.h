@@ -1,0 +1,58 @@
+// A registered scan: what a reader produces and what the map integrates.
+#pragma once
+
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <Eigen/Geometry>
+
+namespace semmap {
+
+/// Marks a point that carries no label in `Scan::raw_labels` / `Scan::labels`.
+inline constexpr int32_t kNoRawLabel = -1;
+inline constexpr uint16_t kNoLabel = 0xFFFF;
+
+/// One registered scan.
+///
+/// Frames: when `T_world_sensor` is set, `points` are in the sensor frame and the sensor origin
+/// is the pose's translation. Otherwise `points` are world points; `origin_world` is the sensor
+/// origin when known (rays are cast from it) and empty for a cloud without one (an airborne tile,
+/// a merged cloud), which is integrated endpoints-only.
+///
+/// Labels, all optional and one entry per point when present:
+/// - `raw_labels`: the dataset's own codes (Oakland 1xxx codes, SemanticKITTI ids, ...), mapped to
+///   class ids through a `LabelSchema` before integration; kNoRawLabel for none.
+/// - `labels`: class ids of the map's schema (kNoLabel for none).
+/// - `label_probs`: a class distribution per point, `num_classes` floats per point, row-major.
+/// Coordinates are doubles so that UTM-sized world coordinates keep millimetres.
+struct Scan {
+  std::vector<Eigen::Vector3d> points;
+  std::optional<Eigen::Isometry3d> T_world_sensor;
+  std::optional<Eigen::Vector3d> origin_world;
+
+  std::vector<int32_t> raw_labels;
+  std::vector<uint16_t> labels;
+  std::vector<float> label_probs;
+  int num_classes = 0;
+
+  /// Optional per-point extras that readers fill when the file has them.
+  std::vector<float> intensity;
+  std::vector<uint8_t> rgb;  // 3 bytes per point
+
+  double timestamp_s = 0.0;
+  std::string source;           // file name or client scan id, for messages
+  uint64_t dropped_nonfinite = 0;  // points a reader dropped because a coordinate was NaN/Inf
+
+  size_t size() const { return points.size(); }
+  bool has_origin() const { return T_world_sensor.has_value() || origin_world.has_value(); }
+  /// The sensor origin in the world frame, if known.
+  std::optional<Eigen::Vector3d> SensorOrigin() const;
+  /// Point i in the world frame.
+  Eigen::Vector3d WorldPoint(size_t i) const {
+    return T_world_sensor ? Eigen::Vector3d(*T_world_sensor * points[i]) : points[i];
+  }
+};
+
+}  // namespace semmap

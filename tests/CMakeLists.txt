@@ -1,0 +1,7 @@
+semmap_add_test(mapstore_test
+  SOURCES
+    mapstore/status_test.cpp
+    mapstore/label_schema_test.cpp
+    mapstore/readers_test.cpp
+    mapstore/demo_scene_test.cpp
+  LIBS semmap_mapstore)
