@@ -3,6 +3,10 @@ add_library(semmap_mapstore
   src/status.cpp
   src/scan.cpp
   src/label_schema.cpp
+  src/map_options.cpp
+  src/label_codec.cpp
+  src/scan_batch.cpp
+  src/semantic_map.cpp
   src/readers.cpp
   src/readers_pcl.cpp
   src/demo_scene.cpp

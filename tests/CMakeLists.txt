@@ -4,4 +4,5 @@ semmap_add_test(mapstore_test
     mapstore/label_schema_test.cpp
     mapstore/readers_test.cpp
     mapstore/demo_scene_test.cpp
+    mapstore/semantic_map_test.cpp
   LIBS semmap_mapstore)

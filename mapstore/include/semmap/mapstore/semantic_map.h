@@ -1,0 +1,175 @@
+// SemanticMap: occupancy plus a class distribution for every voxel, at every resolution, with
+// no bound on its extent.
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <Eigen/Geometry>
+
+#include "semmap/mapstore/keys.h"
+#include "semmap/mapstore/map_options.h"
+#include "semmap/mapstore/scan.h"
+#include "semmap/mapstore/status.h"
+
+namespace octomap {
+class OcTree;
+class ColorOcTree;
+}  // namespace octomap
+
+namespace semmap {
+
+enum class VoxelState { kUnknown = 0, kFree = 1, kOccupied = 2 };
+const char* VoxelStateName(VoxelState s);  // "unknown", "free", "occupied"
+
+/// What the map knows about one voxel (a leaf, or an inner node when read at a coarser depth).
+struct VoxelInfo {
+  VoxelState state = VoxelState::kUnknown;
+  double occupancy = 0.5;        ///< P(occupied); 0.5 when unknown
+  float log_odds = 0.0f;
+  int depth = 0;                 ///< depth of the node that answered (16 = finest)
+  Eigen::Vector3d center_m = Eigen::Vector3d::Zero();
+  double size_m = 0.0;           ///< edge length of that node
+  /// Class probabilities, one per schema class, summing to 1; empty if no label was observed.
+  std::vector<float> probs;
+  int argmax = -1;               ///< most likely class, -1 without labels
+  double entropy = 0.0;          ///< of `probs` in nats; 0 without labels
+  bool has_labels() const { return !probs.empty(); }
+};
+
+/// Options of one Integrate call.
+struct IntegrateOptions {
+  /// Cast rays from the sensor origin (when the scan has one). False: endpoints only.
+  bool raycast = true;
+};
+
+/// What one Integrate call did.
+struct IntegrationStats {
+  uint64_t points_in = 0;
+  uint64_t points_used = 0;           ///< endpoints within range that updated a voxel
+  uint64_t dropped_nonfinite = 0;     ///< NaN/Inf coordinates (plus those the reader dropped)
+  uint64_t dropped_unlabelled = 0;    ///< label given but kNoLabel / unmapped code: occupancy only
+  uint64_t max_range_rays = 0;        ///< rays cut at max range (endpoint not marked)
+  uint64_t free_updates = 0;          ///< distinct voxels updated as free
+  uint64_t occupied_updates = 0;      ///< distinct voxels updated as occupied
+  uint64_t labelled_voxels = 0;       ///< of those, voxels whose labels were fused
+  std::vector<TileKey> tiles_touched;
+};
+
+/// A box query: voxels whose centres lie in [min_m, max_m], read at `depth`, filtered.
+struct BoxQuery {
+  Eigen::Vector3d min_m = Eigen::Vector3d::Zero();
+  Eigen::Vector3d max_m = Eigen::Vector3d::Zero();
+  int depth = kTreeDepth;
+  /// Only voxels in one of these states (default: occupied and free).
+  bool want_free = true;
+  bool want_occupied = true;
+  /// Only voxels whose probability for `class_id` is at least `min_class_prob` (any class when
+  /// class_id < 0; then `min_class_prob` applies to the argmax class).
+  int class_id = -1;
+  double min_class_prob = 0.0;
+};
+
+/// Memory the map uses, by OctoMap's own accounting plus label storage on the heap.
+struct MemoryUsage {
+  size_t num_nodes = 0;
+  size_t num_leaves = 0;
+  size_t bytes = 0;
+};
+
+/// One node of a tile's octree, as `TraverseTile` presents it (pre-order, children in OctoMap's
+/// child index order).
+struct TileNodeView {
+  int depth = 0;             ///< 0 = the tile's root, 16 = finest
+  LocalKey key;              ///< OctoMap key of the node (as OctoMap's iterators report it)
+  uint8_t child_mask = 0;    ///< bit i set when child i exists
+  float log_odds = 0.0f;
+  const float* probs = nullptr;  ///< schema-sized distribution, nullptr without labels
+};
+
+/// The semantic octree map.
+///
+/// Thread safety: const methods may run concurrently with each other; anything that modifies
+/// the map (Integrate, Clear, SetTileData) needs exclusive access. The server provides the lock.
+class SemanticMap {
+ public:
+  virtual ~SemanticMap();
+
+  /// A new, empty map. Fails with INVALID_ARGUMENT when the options are invalid.
+  static StatusOr<std::unique_ptr<SemanticMap>> Create(const MapOptions& options);
+
+  const MapOptions& options() const { return options_; }
+  double resolution() const { return options_.resolution_m; }
+  const LabelSchema& schema() const { return options_.schema; }
+
+  /// Integrates one registered scan: rays from the sensor origin mark free space up to the
+  /// endpoint (or max range), endpoints are marked occupied once per scan and voxel, and every
+  /// labelled endpoint's class distribution is fused into its voxel (all points of a voxel count,
+  /// Lang et al. eq. 2). A scan without a sensor origin is integrated endpoints-only. Points with
+  /// NaN/Inf coordinates are dropped and counted. Labels come from `scan.label_probs`, else
+  /// `scan.labels`, else `scan.raw_labels` mapped through the schema.
+  /// Errors (nothing is changed): INVALID_ARGUMENT for label arrays of the wrong size, a class id
+  /// beyond the schema or a distribution that is negative or NaN; OUT_OF_RANGE for a point or
+  /// origin beyond +-kMaxGlobalIndex voxels.
+  StatusOr<IntegrationStats> Integrate(const Scan& scan, const IntegrateOptions& opts = {});
+
+  /// The voxel containing `p_world`, read at `depth` (16 = finest; coarser depths answer with
+  /// the inner node's summary). OUT_OF_RANGE for a point beyond the supported extent,
+  /// INVALID_ARGUMENT for a depth outside 0..16.
+  StatusOr<VoxelInfo> Query(const Eigen::Vector3d& p_world, int depth = kTreeDepth) const;
+
+  /// Calls `fn` for every known voxel of the box that passes the filters, tile by tile; `fn`
+  /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth.
+  Status ForEachVoxel(const BoxQuery& query,
+                      const std::function<bool(const VoxelInfo&)>& fn) const;
+
+  /// The tiles that hold data, in ascending TileKey order.
+  std::vector<TileKey> Tiles() const;
+  size_t NumTiles() const;
+  /// Pre-order traversal of one tile's octree. NOT_FOUND for an absent tile.
+  Status TraverseTile(const TileKey& tile,
+                      const std::function<void(const TileNodeView&)>& fn) const;
+  /// The tile as OctoMap's own OcTree (occupancy only) / ColorOcTree (argmax class colour;
+  /// unlabelled occupied voxels grey), same structure and log-odds, tile-local coordinates
+  /// (world = TileOrigin(tile) + octree coordinates).
+  StatusOr<std::unique_ptr<octomap::OcTree>> TileToOcTree(const TileKey& tile) const;
+  StatusOr<std::unique_ptr<octomap::ColorOcTree>> TileToColorOcTree(const TileKey& tile) const;
+
+  /// A tile's octree as bytes (the payload of map files and of the store), and back. The
+  /// encoding is in docs/formats.md. SetTileData validates everything and leaves the map
+  /// unchanged on error (DATA_LOSS naming the offset).
+  StatusOr<std::string> TileData(const TileKey& tile) const;
+  Status SetTileData(const TileKey& tile, const std::string& bytes);
+
+  MemoryUsage Memory() const;
+  /// Removes everything.
+  void Clear();
+
+  /// True when both maps hold the same tiles with the same structure, log-odds and labels.
+  bool SameContent(const SemanticMap& other) const;
+
+ protected:
+  explicit SemanticMap(MapOptions options) : options_(std::move(options)) {}
+
+ private:
+  // Implemented per payload layout in semantic_map.cpp.
+  virtual StatusOr<IntegrationStats> DoIntegrate(const Scan& scan, const IntegrateOptions& o) = 0;
+  virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
+  virtual Status DoForEachVoxel(const BoxQuery& q,
+                                const std::function<bool(const VoxelInfo&)>& fn) const = 0;
+  virtual std::vector<TileKey> DoTiles() const = 0;
+  virtual Status DoTraverseTile(const TileKey& tile,
+                                const std::function<void(const TileNodeView&)>& fn) const = 0;
+  virtual StatusOr<std::string> DoTileData(const TileKey& tile) const = 0;
+  virtual Status DoSetTileData(const TileKey& tile, const std::string& bytes) = 0;
+  virtual MemoryUsage DoMemory() const = 0;
+  virtual void DoClear() = 0;
+
+  MapOptions options_;
+};
+
+}  // namespace semmap
