@@ -5,6 +5,7 @@ function(semmap_add_test name)
   cmake_parse_arguments(ARG "" "" "SOURCES;LIBS" ${ARGN})
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE ${ARG_LIBS} GTest::gtest GTest::gtest_main Threads::Threads)
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests)
   target_compile_options(${name} PRIVATE ${SEMMAP_WARNINGS})
   target_compile_definitions(${name} PRIVATE
     SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}"

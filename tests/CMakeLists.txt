@@ -5,4 +5,5 @@ semmap_add_test(mapstore_test
     mapstore/readers_test.cpp
     mapstore/demo_scene_test.cpp
     mapstore/semantic_map_test.cpp
+    mapstore/real_data_map_test.cpp
   LIBS semmap_mapstore)

@@ -1,1 +1,633 @@
-// (being written)
+#include "semmap/mapstore/label_schema.h"
+
+#include <algorithm>
+#include <cerrno>
+#include <charconv>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <set>
+#include <sstream>
+#include <utility>
+
+#include <nlohmann/json.hpp>
+
+namespace semmap {
+namespace {
+
+using Json = nlohmann::ordered_json;
+
+// The version ToJson writes and the newest FromJson accepts.
+constexpr int kSchemaJsonVersion = 1;
+
+bool IsValidClassName(const std::string& name) {
+  if (name.empty()) return false;
+  return std::all_of(name.begin(), name.end(), [](char c) {
+    return (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9') || c == '_' || c == '-';
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Built-in tables.
+
+// One class of a built-in table: name, colour, ASPRS code (-1 for none), raw codes.
+struct BuiltinClass {
+  const char* name;
+  std::array<uint8_t, 3> rgb;
+  int asprs;
+  std::vector<int32_t> codes;
+};
+
+std::vector<int32_t> Range(int32_t lo, int32_t hi) {
+  std::vector<int32_t> v;
+  for (int32_t c = lo; c <= hi; ++c) v.push_back(c);
+  return v;
+}
+
+std::vector<int32_t> Concat(std::initializer_list<std::vector<int32_t>> parts) {
+  std::vector<int32_t> v;
+  for (const auto& p : parts) v.insert(v.end(), p.begin(), p.end());
+  return v;
+}
+
+StatusOr<LabelSchema> BuildFromTable(const std::string& name,
+                                     const std::vector<BuiltinClass>& table) {
+  std::vector<LabelClass> classes;
+  std::unordered_map<int32_t, uint16_t> codes;
+  for (size_t i = 0; i < table.size(); ++i) {
+    LabelClass c;
+    c.id = static_cast<uint16_t>(i);
+    c.name = table[i].name;
+    c.rgb = table[i].rgb;
+    if (table[i].asprs >= 0) c.asprs_code = table[i].asprs;
+    classes.push_back(std::move(c));
+    for (int32_t code : table[i].codes) {
+      if (!codes.emplace(code, static_cast<uint16_t>(i)).second) {
+        return Status::Internal("built-in schema '" + name + "' maps raw code " +
+                                std::to_string(code) + " twice");
+      }
+    }
+  }
+  return LabelSchema::Create(name, std::move(classes), std::move(codes));
+}
+
+// The CVPR09 five classes; codes exactly as in shared/data/oakland3d/CLASSES.md. Codes the table
+// lists as ignored (1000-1003, 1005, 1207, 1500, 1501, 1600, 1601, 9999) are absent on purpose,
+// so MapRawCode returns nullopt for them.
+// ASPRS: wire -> 14 (wire conductor), ground -> 2, vegetation -> 5 (high vegetation: most of it is
+// foliage and branches), facade -> 6 (building). pole_trunk has no code: 15 means transmission
+// tower, which utility poles, lamps, signs and tree trunks are not, and a user code (64+) would
+// mean nothing to other LAS tools, so an exporter writes its "no ASPRS code" default instead.
+std::vector<BuiltinClass> Oakland5Table() {
+  return {
+      {"wire", {255, 200, 0}, 14, {1100, 1101, 1102, 1105}},
+      {"pole_trunk", {139, 69, 19}, -1, Concat({{1103, 1104}, Range(1106, 1119), {1302, 1303}})},
+      {"ground", {160, 160, 160}, 2, Range(1200, 1206)},
+      {"vegetation", {34, 139, 34}, 5, {1004, 1300, 1301, 1304, 1305, 1306}},
+      {"facade", {70, 130, 180}, 6, Range(1400, 1413)},
+  };
+}
+
+// Terrain-aware Oakland classes (CLASSES.md, second table). ASPRS: road -> 11 (road surface),
+// walkway / curb / other_ground -> 2 (ground), grass -> 3 (low vegetation), vegetation -> 5,
+// structure -> 6 (building); pole_wire mixes wires (14) and poles (no code) and vehicle has no
+// ASPRS class, so both have none.
+std::vector<BuiltinClass> OaklandTerrainTable() {
+  return {
+      {"road", {128, 64, 128}, 11, {1203}},
+      {"walkway", {244, 35, 232}, 2, {1206}},
+      {"grass", {152, 251, 152}, 3, {1301}},
+      {"curb", {220, 220, 0}, 2, {1205}},
+      {"other_ground", {145, 125, 95}, 2, {1200, 1201, 1202, 1204}},
+      {"vegetation", {107, 142, 35}, 5, {1004, 1300, 1304, 1305, 1306}},
+      {"structure", {70, 70, 70}, 6, Range(1400, 1413)},
+      {"pole_wire", {153, 153, 190}, -1, Concat({Range(1100, 1119), {1302, 1303}})},
+      {"vehicle", {0, 0, 142}, -1, {1501}},
+  };
+}
+
+// The 19 SemanticKITTI training classes in train-id order. Colours are semantic-kitti.yaml's
+// color_map entries of each class's learning_map_inv raw id, converted from the yaml's BGR to RGB.
+// ASPRS: road/parking -> 11 (road surface), sidewalk/other-ground/terrain -> 2 (ground),
+// building -> 6, vegetation -> 5 (high vegetation); the rest have no ASPRS class.
+// `raw_ids` are the original SemanticKITTI ids (lower 16 bits of a .label value) folded onto the
+// class exactly as semantic-kitti.yaml's learning_map does; the ids learning_map sends to
+// "unlabeled" (0, 1, 52, 99) are absent.
+struct KittiClass {
+  const char* name;
+  std::array<uint8_t, 3> rgb;
+  int asprs;
+  std::vector<int32_t> raw_ids;
+};
+
+std::vector<KittiClass> KittiClasses() {
+  return {
+      {"car", {100, 150, 245}, -1, {10, 252}},
+      {"bicycle", {100, 230, 245}, -1, {11}},
+      {"motorcycle", {30, 60, 150}, -1, {15}},
+      {"truck", {80, 30, 180}, -1, {18, 258}},
+      {"other-vehicle", {0, 0, 255}, -1, {13, 16, 20, 256, 257, 259}},
+      {"person", {255, 30, 30}, -1, {30, 254}},
+      {"bicyclist", {255, 40, 200}, -1, {31, 253}},
+      {"motorcyclist", {150, 30, 90}, -1, {32, 255}},
+      {"road", {255, 0, 255}, 11, {40, 60}},
+      {"parking", {255, 150, 255}, 11, {44}},
+      {"sidewalk", {75, 0, 75}, 2, {48}},
+      {"other-ground", {175, 0, 75}, 2, {49}},
+      {"building", {255, 200, 0}, 6, {50}},
+      {"fence", {255, 120, 50}, -1, {51}},
+      {"vegetation", {0, 175, 0}, 5, {70}},
+      {"trunk", {135, 60, 0}, -1, {71}},
+      {"terrain", {150, 240, 80}, 2, {72}},
+      {"pole", {255, 240, 150}, -1, {80}},
+      {"traffic-sign", {255, 0, 0}, -1, {81}},
+  };
+}
+
+// "semantickitti": raw code = train id 0..18 (what shared/data/semantickitti-seq00-near-gt holds).
+std::vector<BuiltinClass> SemanticKittiTable() {
+  std::vector<BuiltinClass> t;
+  const auto classes = KittiClasses();
+  for (size_t i = 0; i < classes.size(); ++i) {
+    t.push_back({classes[i].name, classes[i].rgb, classes[i].asprs, {static_cast<int32_t>(i)}});
+  }
+  return t;
+}
+
+// "semantickitti-raw": raw code = original SemanticKITTI id. It cannot share a table with the
+// identity codes: ids 10, 11, 15 and 18 are both raw ids and train ids of other classes.
+std::vector<BuiltinClass> SemanticKittiRawTable() {
+  std::vector<BuiltinClass> t;
+  for (const auto& c : KittiClasses()) t.push_back({c.name, c.rgb, c.asprs, c.raw_ids});
+  return t;
+}
+
+// Ground / non-ground: raw 0 = ground and 1 = non-ground (what ReadIsprsGroundPair writes) plus
+// ASPRS 2 = ground; ASPRS 1 (unclassified) coincides with raw 1 and means non-ground here.
+std::vector<BuiltinClass> GroundTable() {
+  return {
+      {"ground", {160, 120, 60}, 2, {0, 2}},
+      {"non_ground", {40, 160, 220}, 1, {1}},
+  };
+}
+
+// ---------------------------------------------------------------------------------------------
+// JSON.
+
+// The line (1-based) of byte `offset` in `text`, for parse errors.
+size_t LineOfOffset(const std::string& text, size_t offset) {
+  offset = std::min(offset, text.size());
+  return 1 + static_cast<size_t>(std::count(text.begin(), text.begin() + offset, '\n'));
+}
+
+// The line of the first occurrence of `"key"` at or after the line of `from_line`, so that
+// semantic errors in JSON can still point at a line. Best effort: nlohmann keeps no positions.
+size_t FindKeyLine(const std::string& text, const std::string& needle, size_t from_offset,
+                   size_t* found_offset) {
+  size_t at = text.find(needle, from_offset);
+  if (at == std::string::npos) {
+    *found_offset = from_offset;
+    return LineOfOffset(text, from_offset);
+  }
+  *found_offset = at;
+  return LineOfOffset(text, at);
+}
+
+Status JsonError(const std::string& where, size_t line, const std::string& what) {
+  return Status::InvalidArgument(where + ":" + std::to_string(line) + ": " + what);
+}
+
+StatusOr<int64_t> JsonInt(const Json& v, const std::string& field) {
+  if (!v.is_number_integer()) {
+    return Status::InvalidArgument("field '" + field + "' must be an integer (got " +
+                                   std::string(v.type_name()) + ")");
+  }
+  return v.get<int64_t>();
+}
+
+// Parses JSON `text`; `where` names the source (a file path or "<json>") in messages.
+StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& where) {
+  Json doc;
+  try {
+    doc = Json::parse(text);
+  } catch (const nlohmann::json::parse_error& e) {
+    return JsonError(where, LineOfOffset(text, e.byte == 0 ? 0 : e.byte - 1),
+                     std::string("malformed JSON: ") + e.what());
+  }
+  if (!doc.is_object()) return JsonError(where, 1, "top level must be an object");
+
+  size_t cursor = 0;
+  size_t line = 1;
+  std::string name;
+  const Json* classes_json = nullptr;
+  for (const auto& [key, value] : doc.items()) {
+    line = FindKeyLine(text, "\"" + key + "\"", 0, &cursor);
+    if (key == "name") {
+      if (!value.is_string()) return JsonError(where, line, "field 'name' must be a string");
+      name = value.get<std::string>();
+    } else if (key == "version") {
+      auto v = JsonInt(value, "version");
+      if (!v.ok()) return JsonError(where, line, v.status().message());
+      if (*v < 1 || *v > kSchemaJsonVersion) {
+        return JsonError(where, line,
+                         "field 'version' is " + std::to_string(*v) + "; this build reads 1.." +
+                             std::to_string(kSchemaJsonVersion));
+      }
+    } else if (key == "classes") {
+      if (!value.is_array()) return JsonError(where, line, "field 'classes' must be an array");
+      classes_json = &value;
+    } else {
+      return JsonError(where, line, "unknown field '" + key + "'");
+    }
+  }
+  if (name.empty()) return JsonError(where, 1, "missing or empty field 'name'");
+  if (classes_json == nullptr) return JsonError(where, 1, "missing field 'classes'");
+
+  std::vector<LabelClass> classes;
+  std::unordered_map<int32_t, uint16_t> codes;
+  size_t classes_at = 0;
+  FindKeyLine(text, "\"classes\"", 0, &classes_at);
+  size_t class_cursor = classes_at;
+  for (size_t i = 0; i < classes_json->size(); ++i) {
+    const Json& cj = (*classes_json)[i];
+    const std::string field = "classes[" + std::to_string(i) + "]";
+    // Each class object starts at a '{' after the previous one.
+    size_t brace = text.find('{', class_cursor + 1);
+    if (brace != std::string::npos) class_cursor = brace;
+    const size_t class_line = LineOfOffset(text, class_cursor);
+    if (!cj.is_object()) return JsonError(where, class_line, field + " must be an object");
+    LabelClass c;
+    c.id = static_cast<uint16_t>(i);
+    bool have_name = false;
+    for (const auto& [key, value] : cj.items()) {
+      size_t key_at = 0;
+      const size_t key_line = FindKeyLine(text, "\"" + key + "\"", class_cursor, &key_at);
+      const std::string f = field + "." + key;
+      if (key == "name") {
+        if (!value.is_string()) return JsonError(where, key_line, f + " must be a string");
+        c.name = value.get<std::string>();
+        have_name = true;
+      } else if (key == "id") {
+        auto v = JsonInt(value, f);
+        if (!v.ok()) return JsonError(where, key_line, v.status().message());
+        if (*v != static_cast<int64_t>(i)) {
+          return JsonError(where, key_line,
+                           f + " is " + std::to_string(*v) + " but class ids must be dense 0..N-1 "
+                           "in order (expected " + std::to_string(i) + ")");
+        }
+      } else if (key == "color") {
+        if (!value.is_array() || value.size() != 3) {
+          return JsonError(where, key_line, f + " must be an array of 3 integers [r, g, b]");
+        }
+        for (size_t k = 0; k < 3; ++k) {
+          auto v = JsonInt(value[k], f);
+          if (!v.ok()) return JsonError(where, key_line, v.status().message());
+          if (*v < 0 || *v > 255) {
+            return JsonError(where, key_line,
+                             f + " component " + std::to_string(*v) + " is outside 0..255");
+          }
+          c.rgb[k] = static_cast<uint8_t>(*v);
+        }
+      } else if (key == "asprs") {
+        if (value.is_null()) continue;
+        auto v = JsonInt(value, f);
+        if (!v.ok()) return JsonError(where, key_line, v.status().message());
+        if (*v < 0 || *v > 255) {
+          return JsonError(where, key_line, f + " " + std::to_string(*v) + " is outside 0..255");
+        }
+        c.asprs_code = static_cast<int>(*v);
+      } else if (key == "codes") {
+        if (!value.is_array()) return JsonError(where, key_line, f + " must be an array");
+        for (const Json& code : value) {
+          auto v = JsonInt(code, f);
+          if (!v.ok()) return JsonError(where, key_line, v.status().message());
+          if (*v < INT32_MIN || *v > INT32_MAX) {
+            return JsonError(where, key_line, f + " value " + std::to_string(*v) +
+                                                  " does not fit a 32-bit code");
+          }
+          const auto code32 = static_cast<int32_t>(*v);
+          auto [it, inserted] = codes.emplace(code32, c.id);
+          if (!inserted) {
+            return JsonError(where, key_line,
+                             f + ": raw code " + std::to_string(code32) +
+                                 " is already mapped to class " + std::to_string(it->second));
+          }
+        }
+      } else {
+        return JsonError(where, key_line, "unknown field '" + f + "'");
+      }
+    }
+    if (!have_name) return JsonError(where, class_line, field + " has no 'name'");
+    if (!IsValidClassName(c.name)) {
+      return JsonError(where, class_line, field + ".name '" + c.name + "' must match [a-z0-9_-]+");
+    }
+    for (const LabelClass& earlier : classes) {
+      if (earlier.name == c.name) {
+        return JsonError(where, class_line,
+                         field + ": duplicate class name '" + c.name + "' (also classes[" +
+                             std::to_string(earlier.id) + "])");
+      }
+    }
+    classes.push_back(std::move(c));
+  }
+  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes));
+  if (!schema.ok()) return Status::InvalidArgument(where + ": " + schema.status().message());
+  return schema;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Text.
+
+std::vector<std::string> SplitWhitespace(const std::string& line) {
+  std::vector<std::string> out;
+  std::istringstream in(line);
+  std::string tok;
+  while (in >> tok) out.push_back(tok);
+  return out;
+}
+
+bool ParseInt64(const std::string& s, int64_t* out) {
+  const char* begin = s.data();
+  const char* end = s.data() + s.size();
+  if (begin != end && *begin == '+') ++begin;
+  auto [ptr, ec] = std::from_chars(begin, end, *out);
+  return ec == std::errc() && ptr == end && begin != end;
+}
+
+StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& where,
+                                const std::string& default_name) {
+  std::string name;
+  std::vector<LabelClass> classes;
+  std::unordered_map<int32_t, uint16_t> codes;
+  std::map<std::string, size_t> name_lines;
+  std::istringstream in(text);
+  std::string raw_line;
+  size_t line_no = 0;
+  auto error = [&](const std::string& what) {
+    return Status::InvalidArgument(where + ":" + std::to_string(line_no) + ": " + what);
+  };
+  while (std::getline(in, raw_line)) {
+    ++line_no;
+    const size_t hash = raw_line.find('#');
+    const std::string line = hash == std::string::npos ? raw_line : raw_line.substr(0, hash);
+    std::vector<std::string> tok = SplitWhitespace(line);
+    if (tok.empty()) continue;
+    if (tok[0] == "name:") {
+      if (tok.size() != 2) return error("'name:' takes exactly one schema name");
+      if (!name.empty()) return error("second 'name:' line");
+      name = tok[1];
+      continue;
+    }
+    if (tok.size() < 4) {
+      return error("expected 'name r g b [asprs=N] [codes=a,b,c]', got " +
+                   std::to_string(tok.size()) + " field(s)");
+    }
+    LabelClass c;
+    c.id = static_cast<uint16_t>(classes.size());
+    c.name = tok[0];
+    if (!IsValidClassName(c.name)) {
+      return error("class name '" + c.name + "' must match [a-z0-9_-]+");
+    }
+    if (auto [it, inserted] = name_lines.emplace(c.name, line_no); !inserted) {
+      return error("duplicate class name '" + c.name + "' (first on line " +
+                   std::to_string(it->second) + ")");
+    }
+    static constexpr const char* kComponent[3] = {"r", "g", "b"};
+    for (int k = 0; k < 3; ++k) {
+      int64_t v = 0;
+      if (!ParseInt64(tok[1 + k], &v)) {
+        return error(std::string("colour component ") + kComponent[k] + " '" + tok[1 + k] +
+                     "' of class '" + c.name + "' is not an integer");
+      }
+      if (v < 0 || v > 255) {
+        return error(std::string("colour component ") + kComponent[k] + " = " +
+                     std::to_string(v) + " of class '" + c.name + "' is outside 0..255");
+      }
+      c.rgb[k] = static_cast<uint8_t>(v);
+    }
+    for (size_t t = 4; t < tok.size(); ++t) {
+      const size_t eq = tok[t].find('=');
+      const std::string key = eq == std::string::npos ? tok[t] : tok[t].substr(0, eq);
+      const std::string value = eq == std::string::npos ? "" : tok[t].substr(eq + 1);
+      if (key == "asprs" && eq != std::string::npos) {
+        int64_t v = 0;
+        if (!ParseInt64(value, &v) || v < 0 || v > 255) {
+          return error("field asprs='" + value + "' of class '" + c.name +
+                       "' must be an integer in 0..255");
+        }
+        c.asprs_code = static_cast<int>(v);
+      } else if (key == "codes" && eq != std::string::npos) {
+        size_t start = 0;
+        while (start <= value.size()) {
+          size_t comma = value.find(',', start);
+          if (comma == std::string::npos) comma = value.size();
+          const std::string item = value.substr(start, comma - start);
+          int64_t v = 0;
+          if (!ParseInt64(item, &v) || v < INT32_MIN || v > INT32_MAX) {
+            return error("field codes: '" + item + "' of class '" + c.name +
+                         "' is not a 32-bit integer");
+          }
+          auto [it, inserted] = codes.emplace(static_cast<int32_t>(v), c.id);
+          if (!inserted) {
+            return error("field codes: raw code " + std::to_string(v) +
+                         " is already mapped to class " + classes[it->second].name);
+          }
+          start = comma + 1;
+        }
+      } else {
+        return error("unknown field '" + tok[t] + "' of class '" + c.name +
+                     "' (expected asprs=N or codes=a,b,c)");
+      }
+    }
+    classes.push_back(std::move(c));
+  }
+  if (classes.empty()) return Status::InvalidArgument(where + ": no classes (empty schema)");
+  if (name.empty()) name = default_name;
+  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes));
+  if (!schema.ok()) return Status::InvalidArgument(where + ": " + schema.status().message());
+  return schema;
+}
+
+}  // namespace
+
+StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelClass> classes,
+                                          std::unordered_map<int32_t, uint16_t> raw_codes) {
+  if (name.empty()) return Status::InvalidArgument("schema name must not be empty");
+  if (classes.empty()) {
+    return Status::InvalidArgument("schema '" + name + "' has no classes (need 1.." +
+                                   std::to_string(kMaxClasses) + ")");
+  }
+  if (classes.size() > kMaxClasses) {
+    return Status::InvalidArgument("schema '" + name + "' has " + std::to_string(classes.size()) +
+                                   " classes (at most " + std::to_string(kMaxClasses) + ")");
+  }
+  std::set<std::string> names;
+  for (size_t i = 0; i < classes.size(); ++i) {
+    const LabelClass& c = classes[i];
+    if (c.id != i) {
+      return Status::InvalidArgument("schema '" + name + "': class '" + c.name + "' has id " +
+                                     std::to_string(c.id) + " but ids must be dense 0..N-1 in " +
+                                     "order (expected " + std::to_string(i) + ")");
+    }
+    if (!IsValidClassName(c.name)) {
+      return Status::InvalidArgument("schema '" + name + "': class " + std::to_string(i) +
+                                     " name '" + c.name + "' must match [a-z0-9_-]+");
+    }
+    if (!names.insert(c.name).second) {
+      return Status::InvalidArgument("schema '" + name + "': duplicate class name '" + c.name +
+                                     "'");
+    }
+    if (c.asprs_code && (*c.asprs_code < 0 || *c.asprs_code > 255)) {
+      return Status::InvalidArgument("schema '" + name + "': class '" + c.name + "' asprs code " +
+                                     std::to_string(*c.asprs_code) + " is outside 0..255");
+    }
+  }
+  for (const auto& [code, id] : raw_codes) {
+    if (id >= classes.size()) {
+      return Status::InvalidArgument("schema '" + name + "': raw code " + std::to_string(code) +
+                                     " maps to class " + std::to_string(id) + " but there are " +
+                                     std::to_string(classes.size()) + " classes");
+    }
+  }
+  LabelSchema s;
+  s.name_ = std::move(name);
+  s.classes_ = std::move(classes);
+  s.raw_codes_ = std::move(raw_codes);
+  return s;
+}
+
+std::vector<std::string> LabelSchema::BuiltinNames() {
+  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground"};
+}
+
+StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
+  if (name == "oakland5") return BuildFromTable(name, Oakland5Table());
+  if (name == "oakland-terrain") return BuildFromTable(name, OaklandTerrainTable());
+  if (name == "semantickitti") return BuildFromTable(name, SemanticKittiTable());
+  if (name == "semantickitti-raw") return BuildFromTable(name, SemanticKittiRawTable());
+  if (name == "ground") return BuildFromTable(name, GroundTable());
+  std::string known;
+  for (const auto& n : BuiltinNames()) known += (known.empty() ? "" : ", ") + n;
+  return Status::NotFound("no built-in label schema '" + name + "' (built-ins: " + known + ")");
+}
+
+StatusOr<LabelSchema> LabelSchema::LoadFile(const std::string& path) {
+  std::error_code ec;
+  if (!std::filesystem::is_regular_file(path, ec)) {
+    return Status::NotFound("label schema file " + path + " does not exist");
+  }
+  std::ifstream in(path, std::ios::binary);
+  if (!in) {
+    return Status::IoError("cannot open label schema file " + path + ": " + std::strerror(errno));
+  }
+  std::ostringstream buf;
+  buf << in.rdbuf();
+  if (in.bad()) return Status::IoError("cannot read label schema file " + path);
+  const std::string text = buf.str();
+
+  // JSON if the first non-blank character opens an object; the text format cannot start so.
+  const size_t first = text.find_first_not_of(" \t\r\n");
+  if (first == std::string::npos) {
+    return Status::InvalidArgument(path + ": empty label schema file (no classes)");
+  }
+  if (text[first] == '{') return ParseJson(text, path);
+  return ParseText(text, path, std::filesystem::path(path).stem().string());
+}
+
+StatusOr<LabelSchema> LabelSchema::FromNameOrFile(const std::string& name_or_path) {
+  const auto names = BuiltinNames();
+  if (std::find(names.begin(), names.end(), name_or_path) != names.end()) {
+    return Builtin(name_or_path);
+  }
+  std::error_code ec;
+  if (std::filesystem::exists(name_or_path, ec)) return LoadFile(name_or_path);
+  std::string known;
+  for (const auto& n : names) known += (known.empty() ? "" : ", ") + n;
+  return Status::NotFound("'" + name_or_path + "' is neither a built-in label schema (" + known +
+                          ") nor an existing file");
+}
+
+std::string LabelSchema::ToJson() const {
+  // Codes per class, sorted, so that the text is deterministic (raw_codes_ is unordered).
+  std::vector<std::vector<int32_t>> codes(classes_.size());
+  for (const auto& [code, id] : raw_codes_) codes[id].push_back(code);
+  Json doc;
+  doc["version"] = kSchemaJsonVersion;
+  doc["name"] = name_;
+  Json classes = Json::array();
+  for (const LabelClass& c : classes_) {
+    Json cj;
+    cj["id"] = c.id;
+    cj["name"] = c.name;
+    cj["color"] = {c.rgb[0], c.rgb[1], c.rgb[2]};
+    if (c.asprs_code) cj["asprs"] = *c.asprs_code;
+    std::vector<int32_t>& mine = codes[c.id];
+    std::sort(mine.begin(), mine.end());
+    if (!mine.empty()) cj["codes"] = mine;
+    classes.push_back(std::move(cj));
+  }
+  doc["classes"] = std::move(classes);
+  return doc.dump(2) + "\n";
+}
+
+StatusOr<LabelSchema> LabelSchema::FromJson(const std::string& json_text) {
+  return ParseJson(json_text, "<json>");
+}
+
+std::string LabelSchema::ToText() const {
+  std::vector<std::vector<int32_t>> codes(classes_.size());
+  for (const auto& [code, id] : raw_codes_) codes[id].push_back(code);
+  std::ostringstream out;
+  out << "# semmap label schema: name r g b [asprs=N] [codes=a,b,c]\n";
+  out << "name: " << name_ << "\n";
+  for (const LabelClass& c : classes_) {
+    out << c.name << ' ' << int{c.rgb[0]} << ' ' << int{c.rgb[1]} << ' ' << int{c.rgb[2]};
+    if (c.asprs_code) out << " asprs=" << *c.asprs_code;
+    std::vector<int32_t>& mine = codes[c.id];
+    std::sort(mine.begin(), mine.end());
+    for (size_t i = 0; i < mine.size(); ++i) out << (i == 0 ? " codes=" : ",") << mine[i];
+    out << "\n";
+  }
+  return out.str();
+}
+
+StatusOr<LabelSchema> LabelSchema::FromText(const std::string& text,
+                                            const std::string& default_name) {
+  return ParseText(text, "<text>", default_name);
+}
+
+std::optional<uint16_t> LabelSchema::FindByName(const std::string& name) const {
+  for (const LabelClass& c : classes_) {
+    if (c.name == name) return c.id;
+  }
+  return std::nullopt;
+}
+
+std::optional<uint16_t> LabelSchema::MapRawCode(int32_t code) const {
+  if (raw_codes_.empty()) {
+    if (code >= 0 && static_cast<size_t>(code) < classes_.size()) {
+      return static_cast<uint16_t>(code);
+    }
+    return std::nullopt;
+  }
+  auto it = raw_codes_.find(code);
+  if (it == raw_codes_.end()) return std::nullopt;
+  return it->second;
+}
+
+bool LabelSchema::operator==(const LabelSchema& o) const {
+  if (name_ != o.name_ || classes_.size() != o.classes_.size() || raw_codes_ != o.raw_codes_) {
+    return false;
+  }
+  for (size_t i = 0; i < classes_.size(); ++i) {
+    const LabelClass& a = classes_[i];
+    const LabelClass& b = o.classes_[i];
+    if (a.id != b.id || a.name != b.name || a.rgb != b.rgb || a.asprs_code != b.asprs_code) {
+      return false;
+    }
+  }
+  return true;
+}
+
+}  // namespace semmap

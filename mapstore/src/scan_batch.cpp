@@ -4,6 +4,7 @@
 #include <cmath>
 #include <limits>
 #include <string>
+#include <thread>
 
 namespace semmap::internal {
 namespace {
@@ -40,6 +41,15 @@ class BlockSet {
   }
 
   std::vector<Block>& blocks() { return blocks_; }
+
+  /// Adds every voxel of `other`.
+  void Merge(const BlockSet& other) {
+    for (const Block& ob : other.blocks_) {
+      Block& b = blocks_[FindOrAdd(ob.bx, ob.by, ob.bz)];
+      for (int w = 0; w < 8; ++w) b.bits[w] |= ob.bits[w];
+    }
+    last_ = -1;
+  }
 
   static unsigned InBlockIndex(int64_t gx, int64_t gy, int64_t gz) {
     const unsigned x = gx & 7, y = gy & 7, z = gz & 7;
@@ -269,49 +279,74 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
     return std::fabs(p.x()) < octomap_half_extent && std::fabs(p.y()) < octomap_half_extent &&
            std::fabs(p.z()) < octomap_half_extent;
   };
-  BlockSet free_set;
-  std::vector<Endpoint> endpoints;
-  endpoints.reserve(n);
-  for (size_t i = 0; i < n; ++i) {
-    if (!valid[i]) continue;
-    const Eigen::Vector3d& p = world[i];
-    bool endpoint = true;
-    Eigen::Vector3d ray_end = p;
-    if (raycast) {
-      const double limit = max_range > 0 ? std::min(max_range, ray_cap) : ray_cap;
-      if (in_octomap_range(*origin) && in_octomap_range(p)) {
-        // OctoMap's insertPointCloud arithmetic: float distance, float direction.
-        const Eigen::Vector3f of = origin->cast<float>(), pf = p.cast<float>();
-        if ((pf - of).norm() > limit) {
-          endpoint = false;
-          ray_end = (of + (pf - of).normalized() * static_cast<float>(limit)).cast<double>();
-        }
-        if (endpoint || in_octomap_range(ray_end)) {
-          CastRay<float>(*origin, ray_end, res, inv_res, &free_set);
+  // Rays are cast by up to opts.threads workers, each over its own slice of the points into its
+  // own block set; the sets are merged (OR) afterwards, so the result does not depend on the
+  // number of threads.
+  const size_t workers = std::max<size_t>(1, std::min<size_t>(opts.threads, n / 4096 + 1));
+  std::vector<BlockSet> free_sets(workers);
+  std::vector<std::vector<Endpoint>> worker_endpoints(workers);
+  std::vector<uint64_t> worker_max_range(workers, 0);
+  auto cast_slice = [&](size_t w) {
+    BlockSet& free_set = free_sets[w];
+    std::vector<Endpoint>& endpoints = worker_endpoints[w];
+    endpoints.reserve(n / workers + 1);
+    const size_t begin = n * w / workers, end = n * (w + 1) / workers;
+    for (size_t i = begin; i < end; ++i) {
+      if (!valid[i]) continue;
+      const Eigen::Vector3d& p = world[i];
+      bool endpoint = true;
+      Eigen::Vector3d ray_end = p;
+      if (raycast) {
+        const double limit = max_range > 0 ? std::min(max_range, ray_cap) : ray_cap;
+        if (in_octomap_range(*origin) && in_octomap_range(p)) {
+          // OctoMap's insertPointCloud arithmetic: float distance, float direction.
+          const Eigen::Vector3f of = origin->cast<float>(), pf = p.cast<float>();
+          if ((pf - of).norm() > limit) {
+            endpoint = false;
+            ray_end = (of + (pf - of).normalized() * static_cast<float>(limit)).cast<double>();
+          }
+          if (endpoint || in_octomap_range(ray_end)) {
+            CastRay<float>(*origin, ray_end, res, inv_res, &free_set);
+          } else {
+            CastRay<double>(*origin, ray_end, res, inv_res, &free_set);
+          }
         } else {
+          const double dist = (p - *origin).norm();
+          if (dist > limit) {
+            endpoint = false;
+            ray_end = *origin + (p - *origin) * (limit / dist);
+          }
           CastRay<double>(*origin, ray_end, res, inv_res, &free_set);
         }
-      } else {
-        const double dist = (p - *origin).norm();
-        if (dist > limit) {
-          endpoint = false;
-          ray_end = *origin + (p - *origin) * (limit / dist);
-        }
-        CastRay<double>(*origin, ray_end, res, inv_res, &free_set);
+        if (!endpoint) ++worker_max_range[w];
+      } else if (max_range > 0 && origin && (p - *origin).norm() > max_range) {
+        endpoint = false;
+        ++worker_max_range[w];
       }
-      if (!endpoint) ++stats->max_range_rays;
-    } else if (max_range > 0 && origin && (p - *origin).norm() > max_range) {
-      endpoint = false;
-      ++stats->max_range_rays;
+      if (endpoint) {
+        // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
+        const GlobalKey g = in_octomap_range(p) ? KeyOf(p.cast<float>().cast<double>(), inv_res)
+                                                : KeyOf(p, inv_res);
+        const TileKey t = TileOf(g);
+        endpoints.push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
+      }
     }
-    if (endpoint) {
-      // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
-      const GlobalKey g =
-          in_octomap_range(p) ? KeyOf(p.cast<float>().cast<double>(), inv_res) : KeyOf(p, inv_res);
-      const TileKey t = TileOf(g);
-      endpoints.push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
-    }
+  };
+  if (workers == 1) {
+    cast_slice(0);
+  } else {
+    std::vector<std::thread> threads;
+    for (size_t w = 1; w < workers; ++w) threads.emplace_back(cast_slice, w);
+    cast_slice(0);
+    for (auto& t : threads) t.join();
   }
+  BlockSet& free_set = free_sets[0];
+  for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
+  std::vector<Endpoint> endpoints = std::move(worker_endpoints[0]);
+  for (size_t w = 1; w < workers; ++w) {
+    endpoints.insert(endpoints.end(), worker_endpoints[w].begin(), worker_endpoints[w].end());
+  }
+  for (uint64_t m : worker_max_range) stats->max_range_rays += m;
   stats->points_used = endpoints.size();
 
   // ---- occupied voxels: sort endpoints, group, accumulate label observations
@@ -388,12 +423,32 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
 
   const float hit = octomap::logodds(options.prob_hit);
   const float miss = octomap::logodds(options.prob_miss);
+  // One TileBatch per tile, in ascending order, each reserved once: these lists hold millions of
+  // entries for a LIDAR sweep, and growing them by doubling costs more (page faults and copies)
+  // than filling them.
   batch->tiles.clear();
-  size_t oc = 0;  // cursor into occupied
+  {
+    size_t i = 0, o = 0;
+    while (i < refs.size() || o < occupied.size()) {
+      const TileKey t =
+          (o >= occupied.size() || (i < refs.size() && refs[i].tile < occupied[o].tile))
+              ? refs[i].tile
+              : occupied[o].tile;
+      size_t count = 0;
+      for (; i < refs.size() && refs[i].tile == t; ++i) {
+        for (uint64_t w : blocks[refs[i].index].bits) count += __builtin_popcountll(w);
+      }
+      for (; o < occupied.size() && occupied[o].tile == t; ++o) ++count;
+      batch->tiles.push_back({t, {}});
+      batch->tiles.back().updates.reserve(count);
+    }
+  }
+  size_t cur = 0;  // tiles are filled in ascending order
   auto tile_batch = [&](const TileKey& t) -> TileBatch& {
-    if (batch->tiles.empty() || batch->tiles.back().tile != t) batch->tiles.push_back({t, {}});
-    return batch->tiles.back();
+    while (batch->tiles[cur].tile != t) ++cur;
+    return batch->tiles[cur];
   };
+  size_t oc = 0;  // cursor into occupied
   auto flush_occupied_before = [&](const TileKey& t, uint64_t m) {
     while (oc < occupied.size() &&
            TileMortonLess(occupied[oc].tile, occupied[oc].morton, t, m)) {

@@ -101,6 +101,19 @@ TEST(SemanticMapTest, OccupancyMatchesOctoMapInsertPointCloudExactly) {
   }
 }
 
+TEST(SemanticMapTest, ResultDoesNotDependOnTheNumberOfRayThreads) {
+  auto one = NewMap(Options());
+  auto two = NewMap(Options());
+  IntegrateOptions parallel;
+  parallel.threads = 2;
+  for (int s = 0; s < 2; ++s) {
+    Scan scan = RandomScan(20 + s, Eigen::Vector3d(0.2 * s, 0, 0), 20000);
+    ASSERT_TRUE(one->Integrate(scan).ok());
+    ASSERT_TRUE(two->Integrate(scan, parallel).ok());
+  }
+  EXPECT_TRUE(one->SameContent(*two));
+}
+
 TEST(SemanticMapTest, ExportedOcTreeEqualsOctoMapsOwnTree) {
   auto map = NewMap(Options());
   octomap::OcTree ref(0.1);

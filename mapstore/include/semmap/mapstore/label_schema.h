@@ -34,7 +34,10 @@ class LabelSchema {
   static StatusOr<LabelSchema> Create(std::string name, std::vector<LabelClass> classes,
                                       std::unordered_map<int32_t, uint16_t> raw_codes = {});
 
-  /// A built-in schema by name: "oakland5", "oakland-terrain", "semantickitti", "ground".
+  /// A built-in schema by name: "oakland5", "oakland-terrain", "semantickitti" (raw codes = the
+  /// 0..18 train ids), "semantickitti-raw" (raw codes = original SemanticKITTI ids, the lower 16
+  /// bits of a .label value), "ground" (raw 0 / ASPRS 2 = ground, 1 = non_ground). NOT_FOUND for
+  /// any other name.
   static StatusOr<LabelSchema> Builtin(const std::string& name);
   static std::vector<std::string> BuiltinNames();
 
@@ -48,6 +51,14 @@ class LabelSchema {
   /// The JSON text LoadFile reads; also what map files and exports embed.
   std::string ToJson() const;
   static StatusOr<LabelSchema> FromJson(const std::string& json_text);
+
+  /// The text form LoadFile reads: an optional `name: <schema name>` line (without one, LoadFile
+  /// names the schema after the file's stem), then one class a line in id order. Round-trips
+  /// exactly through FromText / LoadFile.
+  std::string ToText() const;
+  /// Parses the text form; `default_name` is used when there is no `name:` line.
+  static StatusOr<LabelSchema> FromText(const std::string& text,
+                                        const std::string& default_name);
 
   const std::string& name() const { return name_; }
   size_t size() const { return classes_.size(); }

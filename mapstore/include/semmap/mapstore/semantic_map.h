@@ -45,6 +45,9 @@ struct VoxelInfo {
 struct IntegrateOptions {
   /// Cast rays from the sensor origin (when the scan has one). False: endpoints only.
   bool raycast = true;
+  /// Threads that cast rays (the tree update itself is sequential). The result is the same for
+  /// any number.
+  int threads = 1;
 };
 
 /// What one Integrate call did.
