@@ -26,6 +26,28 @@ MapOptions Options(PayloadLayout layout = PayloadLayout::kTopK, int k = 4) {
   return o;
 }
 
+// Every behaviour test runs on every payload layout: full, and top-K with K = 2, 4, 8.
+struct Layout {
+  PayloadLayout layout;
+  int k;
+};
+
+class SemanticMapLayoutTest : public ::testing::TestWithParam<Layout> {
+ protected:
+  MapOptions LayoutOptions() const { return Options(GetParam().layout, GetParam().k); }
+};
+
+INSTANTIATE_TEST_SUITE_P(Layouts, SemanticMapLayoutTest,
+                         ::testing::Values(Layout{PayloadLayout::kFull, 0},
+                                           Layout{PayloadLayout::kTopK, 2},
+                                           Layout{PayloadLayout::kTopK, 4},
+                                           Layout{PayloadLayout::kTopK, 8}),
+                         [](const ::testing::TestParamInfo<Layout>& info) {
+                           return info.param.layout == PayloadLayout::kFull
+                                      ? std::string("Full")
+                                      : "Top" + std::to_string(info.param.k);
+                         });
+
 std::unique_ptr<SemanticMap> NewMap(const MapOptions& o) {
   auto m = SemanticMap::Create(o);
   EXPECT_TRUE(m.ok()) << m.status().ToString();
@@ -79,9 +101,9 @@ TEST(SemanticMapTest, RejectsInvalidOptions) {
   EXPECT_NE(s.status().message().find("top_k"), std::string::npos);
 }
 
-TEST(SemanticMapTest, OccupancyMatchesOctoMapInsertPointCloudExactly) {
-  for (PayloadLayout layout : {PayloadLayout::kTopK, PayloadLayout::kFull}) {
-    auto map = NewMap(Options(layout));
+TEST_P(SemanticMapLayoutTest, OccupancyMatchesOctoMapInsertPointCloudExactly) {
+  {
+    auto map = NewMap(LayoutOptions());
     octomap::OcTree ref(0.1);
     for (int s = 0; s < 3; ++s) {
       const Eigen::Vector3d origin(0.3 * s, -0.2 * s, 0.05 * s);
@@ -101,9 +123,9 @@ TEST(SemanticMapTest, OccupancyMatchesOctoMapInsertPointCloudExactly) {
   }
 }
 
-TEST(SemanticMapTest, ResultDoesNotDependOnTheNumberOfRayThreads) {
-  auto one = NewMap(Options());
-  auto two = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, ResultDoesNotDependOnTheNumberOfRayThreads) {
+  auto one = NewMap(LayoutOptions());
+  auto two = NewMap(LayoutOptions());
   IntegrateOptions parallel;
   parallel.threads = 2;
   for (int s = 0; s < 2; ++s) {
@@ -114,8 +136,8 @@ TEST(SemanticMapTest, ResultDoesNotDependOnTheNumberOfRayThreads) {
   EXPECT_TRUE(one->SameContent(*two));
 }
 
-TEST(SemanticMapTest, ExportedOcTreeEqualsOctoMapsOwnTree) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, ExportedOcTreeEqualsOctoMapsOwnTree) {
+  auto map = NewMap(LayoutOptions());
   octomap::OcTree ref(0.1);
   Scan scan = RandomScan(7, Eigen::Vector3d(1, 2, 0.5));
   ASSERT_TRUE(map->Integrate(scan).ok());
@@ -127,9 +149,9 @@ TEST(SemanticMapTest, ExportedOcTreeEqualsOctoMapsOwnTree) {
   EXPECT_TRUE(**tree == ref);
 }
 
-TEST(SemanticMapTest, LabelsFuseByBayesRuleAtEndpoints) {
-  for (PayloadLayout layout : {PayloadLayout::kTopK, PayloadLayout::kFull}) {
-    auto map = NewMap(Options(layout));
+TEST_P(SemanticMapLayoutTest, LabelsFuseByBayesRuleAtEndpoints) {
+  {
+    auto map = NewMap(LayoutOptions());
     Scan s;
     s.points = {{1.05, 1.05, 1.05}, {1.06, 1.04, 1.05}, {1.07, 1.03, 1.02}};
     s.labels = {1, 1, 2};
@@ -147,8 +169,8 @@ TEST(SemanticMapTest, LabelsFuseByBayesRuleAtEndpoints) {
   }
 }
 
-TEST(SemanticMapTest, InnerNodesSummarizeChildrenByProduct) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, InnerNodesSummarizeChildrenByProduct) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   // Two neighbouring voxels with the same parent at depth 15.
   s.points = {{0.05, 0.05, 0.05}, {0.15, 0.05, 0.05}};
@@ -165,8 +187,8 @@ TEST(SemanticMapTest, InnerNodesSummarizeChildrenByProduct) {
   EXPECT_EQ(parent->state, VoxelState::kOccupied);
 }
 
-TEST(SemanticMapTest, UnknownWhereNothingWasObserved) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, UnknownWhereNothingWasObserved) {
+  auto map = NewMap(LayoutOptions());
   auto info = map->Query({100, 100, 100});
   ASSERT_TRUE(info.ok());
   EXPECT_EQ(info->state, VoxelState::kUnknown);
@@ -174,8 +196,8 @@ TEST(SemanticMapTest, UnknownWhereNothingWasObserved) {
   EXPECT_EQ(info->argmax, -1);
 }
 
-TEST(SemanticMapTest, CoordinatesBeyondOneOctoMapKeyRangeWork) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, CoordinatesBeyondOneOctoMapKeyRangeWork) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   // 500 km east: far beyond OctoMap's +-3276.8 m at 0.1 m.
   s.points = {{500000.05, 4000000.05, 20.05}, {-500000.05, 10.05, 0.05}};
@@ -191,8 +213,8 @@ TEST(SemanticMapTest, CoordinatesBeyondOneOctoMapKeyRangeWork) {
   EXPECT_NEAR(a->center_m.y(), 4000000.05, 1e-6);
 }
 
-TEST(SemanticMapTest, RayCrossingATileBorderMarksBothTiles) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, RayCrossingATileBorderMarksBothTiles) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   const double border = 3276.8;  // 2^15 voxels of 0.1 m
   s.origin_world = Eigen::Vector3d(border - 2.0, 0.05, 0.05);
@@ -208,8 +230,8 @@ TEST(SemanticMapTest, RayCrossingATileBorderMarksBothTiles) {
   EXPECT_EQ(end->state, VoxelState::kOccupied);
 }
 
-TEST(SemanticMapTest, BadLabelsAreRejectedAndNothingChanges) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, BadLabelsAreRejectedAndNothingChanges) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   s.points = {{1, 1, 1}, {2, 2, 2}};
   s.labels = {0, 7};
@@ -226,8 +248,8 @@ TEST(SemanticMapTest, BadLabelsAreRejectedAndNothingChanges) {
   EXPECT_EQ(map->NumTiles(), 0u);
 }
 
-TEST(SemanticMapTest, NonFinitePointsAreDroppedAndCounted) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, NonFinitePointsAreDroppedAndCounted) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   s.origin_world = Eigen::Vector3d(0, 0, 0);
   s.points = {{1, 1, 1}, {std::nan(""), 0, 0}, {0, INFINITY, 0}};
@@ -237,8 +259,8 @@ TEST(SemanticMapTest, NonFinitePointsAreDroppedAndCounted) {
   EXPECT_EQ(r->occupied_updates, 1u);
 }
 
-TEST(SemanticMapTest, PointBeyondSupportedExtentIsOutOfRange) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, PointBeyondSupportedExtentIsOutOfRange) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   s.points = {{1, 1, 1}, {1e9, 0, 0}};
   auto r = map->Integrate(s);
@@ -247,8 +269,8 @@ TEST(SemanticMapTest, PointBeyondSupportedExtentIsOutOfRange) {
   EXPECT_EQ(map->NumTiles(), 0u);
 }
 
-TEST(SemanticMapTest, MaxRangeCutsRaysAndSkipsTheirEndpoints) {
-  MapOptions o = Options();
+TEST_P(SemanticMapLayoutTest, MaxRangeCutsRaysAndSkipsTheirEndpoints) {
+  MapOptions o = LayoutOptions();
   o.max_range_m = 5.0;
   auto map = NewMap(o);
   Scan s;
@@ -263,8 +285,8 @@ TEST(SemanticMapTest, MaxRangeCutsRaysAndSkipsTheirEndpoints) {
   EXPECT_EQ(map->Query({3.05, 0.05, 0.05})->state, VoxelState::kOccupied);
 }
 
-TEST(SemanticMapTest, CloudWithoutOriginIsIntegratedEndpointsOnly) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, CloudWithoutOriginIsIntegratedEndpointsOnly) {
+  auto map = NewMap(LayoutOptions());
   Scan s;
   s.points = {{5.05, 5.05, 0.05}};
   auto r = map->Integrate(s);
@@ -274,8 +296,8 @@ TEST(SemanticMapTest, CloudWithoutOriginIsIntegratedEndpointsOnly) {
   EXPECT_EQ(map->Query({5.05, 5.05, 0.05})->state, VoxelState::kOccupied);
 }
 
-TEST(SemanticMapTest, BoxIterationFiltersByClassProbabilityAndState) {
-  auto map = NewMap(Options());
+TEST_P(SemanticMapLayoutTest, BoxIterationFiltersByClassProbabilityAndState) {
+  auto map = NewMap(LayoutOptions());
   Scan s = RandomScan(3, Eigen::Vector3d::Zero());
   ASSERT_TRUE(map->Integrate(s).ok());
   BoxQuery q;
@@ -297,16 +319,16 @@ TEST(SemanticMapTest, BoxIterationFiltersByClassProbabilityAndState) {
             StatusCode::kInvalidArgument);
 }
 
-TEST(SemanticMapTest, TileDataRoundTripsAndCorruptionIsRejected) {
-  for (PayloadLayout layout : {PayloadLayout::kTopK, PayloadLayout::kFull}) {
-    auto map = NewMap(Options(layout));
+TEST_P(SemanticMapLayoutTest, TileDataRoundTripsAndCorruptionIsRejected) {
+  {
+    auto map = NewMap(LayoutOptions());
     ASSERT_TRUE(map->Integrate(RandomScan(5, Eigen::Vector3d(0.5, 0.5, 0.5))).ok());
     auto bytes = map->TileData(TileKey{0, 0, 0});
     ASSERT_TRUE(bytes.ok());
-    auto copy = NewMap(Options(layout));
+    auto copy = NewMap(LayoutOptions());
     ASSERT_TRUE(copy->SetTileData(TileKey{0, 0, 0}, *bytes).ok());
     EXPECT_TRUE(copy->SameContent(*map));
-    auto bad = NewMap(Options(layout));
+    auto bad = NewMap(LayoutOptions());
     std::string truncated = bytes->substr(0, bytes->size() / 2);
     EXPECT_EQ(bad->SetTileData(TileKey{0, 0, 0}, truncated).code(), StatusCode::kDataLoss);
     EXPECT_EQ(bad->NumTiles(), 0u);
@@ -339,6 +361,173 @@ TEST(SemanticMapTest, TopKWithEnoughSlotsEqualsFullLayout) {
                     return true;
                   }).ok());
   EXPECT_GT(compared, 1000u);
+}
+
+}  // namespace
+}  // namespace semmap
+
+namespace semmap {
+namespace {
+
+// One labelled point at p, scan after scan.
+Scan OnePoint(const Eigen::Vector3d& p, uint16_t label) {
+  Scan s;
+  s.points = {p};
+  s.labels = {label};
+  return s;
+}
+
+TEST_P(SemanticMapLayoutTest, MaxConfidenceKeepsTheMostConfidentObservation) {
+  MapOptions o = LayoutOptions();
+  o.fusion = FusionRule::kMaxConfidence;
+  auto map = NewMap(o);
+  const Eigen::Vector3d p(0.55, 0.55, 0.55);
+  Scan s;
+  s.points = {p};
+  s.num_classes = 3;
+  s.label_probs = {0.2f, 0.7f, 0.1f};
+  ASSERT_TRUE(map->Integrate(s).ok());
+  s.label_probs = {0.6f, 0.3f, 0.1f};  // less confident: ignored
+  ASSERT_TRUE(map->Integrate(s).ok());
+  auto v = map->Query(p);
+  ASSERT_TRUE(v.ok());
+  EXPECT_EQ(v->argmax, 1);
+  EXPECT_NEAR(v->probs[1], 0.7, 5e-3);
+  s.label_probs = {0.05f, 0.05f, 0.9f};  // more confident: replaces
+  ASSERT_TRUE(map->Integrate(s).ok());
+  v = map->Query(p);
+  EXPECT_EQ(v->argmax, 2);
+  EXPECT_NEAR(v->probs[2], 0.9, 5e-3);
+}
+
+TEST_P(SemanticMapLayoutTest, CountingIsAHistogramOfObservedClasses) {
+  MapOptions o = LayoutOptions();
+  o.fusion = FusionRule::kCounting;
+  auto map = NewMap(o);
+  const Eigen::Vector3d p(0.55, 0.55, 0.55);
+  for (uint16_t label : {0, 0, 0, 1}) ASSERT_TRUE(map->Integrate(OnePoint(p, label)).ok());
+  auto v = map->Query(p);
+  ASSERT_TRUE(v.ok());
+  EXPECT_EQ(v->argmax, 0);
+  EXPECT_NEAR(v->probs[0], 0.75, 1e-6);
+  EXPECT_NEAR(v->probs[1], 0.25, 1e-6);
+  EXPECT_NEAR(v->probs[2], 0.0, 1e-6);
+}
+
+TEST_P(SemanticMapLayoutTest, ClampedLabelsCanChangeTheirMind) {
+  auto map = NewMap(LayoutOptions());
+  const Eigen::Vector3d p(0.55, 0.55, 0.55);
+  for (int i = 0; i < 50; ++i) ASSERT_TRUE(map->Integrate(OnePoint(p, 0)).ok());
+  EXPECT_EQ(map->Query(p)->argmax, 0);
+  // Without clamping, 50 observations of `a` would need 50 of `b` to be overturned.
+  int scans = 0;
+  while (map->Query(p)->argmax != 1 && scans < 50) {
+    ASSERT_TRUE(map->Integrate(OnePoint(p, 1)).ok());
+    ++scans;
+  }
+  EXPECT_EQ(map->Query(p)->argmax, 1);
+  EXPECT_LE(scans, 5);
+}
+
+TEST_P(SemanticMapLayoutTest, MeanInnerOccupancyAveragesChildrenLogOdds) {
+  MapOptions o = LayoutOptions();
+  o.inner_occupancy = InnerOccupancyRule::kMean;
+  auto map = NewMap(o);
+  Scan s;
+  s.origin_world = Eigen::Vector3d(0.05, 0.05, 0.05);
+  s.points = {{0.15, 0.05, 0.05}};  // origin voxel free, endpoint occupied, same depth-15 parent
+  ASSERT_TRUE(map->Integrate(s).ok());
+  auto free_v = map->Query({0.05, 0.05, 0.05});
+  auto occ_v = map->Query({0.15, 0.05, 0.05});
+  auto parent = map->Query({0.05, 0.05, 0.05}, 15);
+  ASSERT_TRUE(free_v.ok() && occ_v.ok() && parent.ok());
+  EXPECT_EQ(free_v->state, VoxelState::kFree);
+  EXPECT_EQ(occ_v->state, VoxelState::kOccupied);
+  EXPECT_NEAR(parent->log_odds, (free_v->log_odds + occ_v->log_odds) / 2, 1e-5);
+  // With the default max rule the parent is as occupied as its most occupied child.
+  auto max_map = NewMap(LayoutOptions());
+  ASSERT_TRUE(max_map->Integrate(s).ok());
+  EXPECT_NEAR(max_map->Query({0.05, 0.05, 0.05}, 15)->log_odds, occ_v->log_odds, 1e-6);
+}
+
+TEST_P(SemanticMapLayoutTest, MaxInnerLabelsTakeTheLargestChildProbability) {
+  MapOptions o = LayoutOptions();
+  o.inner_labels = InnerLabelRule::kMax;
+  auto map = NewMap(o);
+  Scan s;
+  s.points = {{0.05, 0.05, 0.05}, {0.15, 0.05, 0.05}};
+  s.num_classes = 3;
+  s.label_probs = {0.8f, 0.1f, 0.1f, 0.1f, 0.1f, 0.8f};
+  ASSERT_TRUE(map->Integrate(s).ok());
+  auto parent = map->Query({0.05, 0.05, 0.05}, 15);
+  ASSERT_TRUE(parent.ok());
+  ASSERT_TRUE(parent->has_labels());
+  // max per class = (0.8, 0.1, 0.8), renormalized.
+  EXPECT_NEAR(parent->probs[0], 0.8 / 1.7, 5e-3);
+  EXPECT_NEAR(parent->probs[2], 0.8 / 1.7, 5e-3);
+  EXPECT_NEAR(parent->probs[1], 0.1 / 1.7, 5e-3);
+}
+
+TEST_P(SemanticMapLayoutTest, CoarseQueriesAnswerWithLargerNodes) {
+  auto map = NewMap(LayoutOptions());
+  ASSERT_TRUE(map->Integrate(RandomScan(9, Eigen::Vector3d::Zero())).ok());
+  for (int depth = 16; depth >= 8; depth -= 2) {
+    auto v = map->Query({0.05, 0.05, 0.05}, depth);  // the origin's voxel: always observed
+    ASSERT_TRUE(v.ok());
+    EXPECT_LE(v->depth, depth);
+    EXPECT_NEAR(v->size_m, 0.1 * (1 << (16 - v->depth)), 1e-9);
+    EXPECT_NE(v->state, VoxelState::kUnknown);
+  }
+  EXPECT_EQ(map->Query({0, 0, 0}, 17).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(map->Query({0, 0, 0}, -1).status().code(), StatusCode::kInvalidArgument);
+}
+
+TEST_P(SemanticMapLayoutTest, BoxQueryCrossesTileBorders) {
+  auto map = NewMap(LayoutOptions());
+  const double border = 3276.8;
+  Scan s;
+  s.points = {{border - 0.05, 0.05, 0.05}, {border + 0.05, 0.05, 0.05}};
+  s.labels = {0, 1};
+  ASSERT_TRUE(map->Integrate(s).ok());
+  ASSERT_EQ(map->NumTiles(), 2u);
+  BoxQuery q;
+  q.min_m = Eigen::Vector3d(border - 1, -1, -1);
+  q.max_m = Eigen::Vector3d(border + 1, 1, 1);
+  std::vector<int> classes;
+  ASSERT_TRUE(map->ForEachVoxel(q, [&](const VoxelInfo& v) {
+                   classes.push_back(v.argmax);
+                   return true;
+                 }).ok());
+  ASSERT_EQ(classes.size(), 2u);
+  EXPECT_EQ(classes[0] + classes[1], 1);
+}
+
+TEST(SemanticMapTest, TopKKeepsTheLikeliestClassesOfALargeSchema) {
+  std::vector<LabelClass> classes;
+  for (uint16_t i = 0; i < 20; ++i) classes.push_back({i, "c" + std::to_string(i), {1, 2, 3}, {}});
+  MapOptions o;
+  o.schema = *LabelSchema::Create("twenty", classes);
+  o.layout = PayloadLayout::kTopK;
+  o.top_k = 2;
+  auto map = NewMap(o);
+  const Eigen::Vector3d p(0.55, 0.55, 0.55);
+  Scan s;
+  s.points = {p};
+  s.num_classes = 20;
+  s.label_probs.assign(20, 0.19f / 18);
+  s.label_probs[7] = 0.5f;
+  s.label_probs[13] = 0.31f;
+  ASSERT_TRUE(map->Integrate(s).ok());
+  auto v = map->Query(p);
+  ASSERT_TRUE(v.ok());
+  EXPECT_EQ(v->argmax, 7);
+  EXPECT_NEAR(v->probs[7], 0.5, 5e-3);
+  EXPECT_NEAR(v->probs[13], 0.31, 5e-3);
+  // The other 18 classes share the remaining mass evenly.
+  EXPECT_NEAR(v->probs[0], 0.19 / 18, 1e-3);
+  double sum = 0;
+  for (float x : v->probs) sum += x;
+  EXPECT_NEAR(sum, 1.0, 1e-4);
 }
 
 }  // namespace
