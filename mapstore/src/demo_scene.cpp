@@ -309,21 +309,9 @@ Status LidarOptions::Validate() const {
 const LabelSchema& DemoScene::Schema() {
   // Heap-allocated and never destroyed: no static destructor ordering to worry about.
   static const LabelSchema* const schema = [] {
-    // Colours and ASPRS codes follow the built-in "oakland-terrain" schema where classes match.
-    std::vector<LabelClass> classes = {
-        {demo_class::kRoad, "road", {128, 64, 128}, 11},
-        {demo_class::kWalkway, "walkway", {244, 35, 232}, 2},
-        {demo_class::kGrass, "grass", {152, 251, 152}, 3},
-        {demo_class::kCurb, "curb", {220, 220, 0}, 2},
-        {demo_class::kFacade, "facade", {70, 70, 70}, 6},
-        {demo_class::kPole, "pole", {153, 153, 153}, std::nullopt},
-        {demo_class::kWire, "wire", {255, 200, 0}, 14},
-        {demo_class::kVegetation, "vegetation", {107, 142, 35}, 5},
-        {demo_class::kVehicle, "vehicle", {0, 0, 142}, std::nullopt},
-    };
-    StatusOr<LabelSchema> s = LabelSchema::Create("demo", std::move(classes));
+    StatusOr<LabelSchema> s = LabelSchema::Builtin("demo");
     if (!s.ok()) {
-      // The class list above is fixed, so this is a bug, not an input error.
+      // The built-in class list is fixed, so this is a bug, not an input error.
       std::fprintf(stderr, "semmap: the demo schema does not validate: %s\n",
                    s.status().ToString().c_str());
       std::abort();

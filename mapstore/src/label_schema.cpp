@@ -498,7 +498,7 @@ StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelCla
 }
 
 std::vector<std::string> LabelSchema::BuiltinNames() {
-  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground"};
+  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground", "demo"};
 }
 
 StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
@@ -507,6 +507,19 @@ StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
   if (name == "semantickitti") return BuildFromTable(name, SemanticKittiTable());
   if (name == "semantickitti-raw") return BuildFromTable(name, SemanticKittiRawTable());
   if (name == "ground") return BuildFromTable(name, GroundTable());
+  if (name == "demo") {
+    // The generated street scene's classes (DemoScene, demo_scene.h); the order is the demo_class
+    // ids. Colours and ASPRS codes follow "oakland-terrain" where classes match.
+    return Create("demo", {{0, "road", {128, 64, 128}, 11},
+                           {1, "walkway", {244, 35, 232}, 2},
+                           {2, "grass", {152, 251, 152}, 3},
+                           {3, "curb", {220, 220, 0}, 2},
+                           {4, "facade", {70, 70, 70}, 6},
+                           {5, "pole", {153, 153, 153}, std::nullopt},
+                           {6, "wire", {255, 200, 0}, 14},
+                           {7, "vegetation", {107, 142, 35}, 5},
+                           {8, "vehicle", {0, 0, 142}, std::nullopt}});
+  }
   std::string known;
   for (const auto& n : BuiltinNames()) known += (known.empty() ? "" : ", ") + n;
   return Status::NotFound("no built-in label schema '" + name + "' (built-ins: " + known + ")");

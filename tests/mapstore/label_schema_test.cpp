@@ -35,7 +35,8 @@ TEST(LabelSchemaTest, EveryBuiltinLoadsWithItsDocumentedSize) {
                                                   {"oakland-terrain", 9},
                                                   {"semantickitti", 19},
                                                   {"semantickitti-raw", 19},
-                                                  {"ground", 2}};
+                                                  {"ground", 2},
+                                                  {"demo", 9}};
   const auto names = LabelSchema::BuiltinNames();
   EXPECT_EQ(std::set<std::string>(names.begin(), names.end()).size(), expected.size());
   for (const std::string& name : names) {
@@ -45,7 +46,8 @@ TEST(LabelSchemaTest, EveryBuiltinLoadsWithItsDocumentedSize) {
     ASSERT_TRUE(s.ok()) << s.status().ToString();
     EXPECT_EQ(s->name(), name);
     EXPECT_EQ(s->size(), expected.at(name));
-    EXPECT_TRUE(s->has_raw_codes());
+    // The demo scene's labels are already class ids; every dataset schema has a code table.
+    EXPECT_EQ(s->has_raw_codes(), name != "demo");
     for (size_t i = 0; i < s->size(); ++i) EXPECT_EQ(s->at(static_cast<uint16_t>(i)).id, i);
   }
 }
