@@ -7,6 +7,9 @@ add_library(semmap_mapstore
   src/label_codec.cpp
   src/scan_batch.cpp
   src/semantic_map.cpp
+  src/file_env.cpp
+  src/map_file.cpp
+  src/export.cpp
   src/readers.cpp
   src/readers_pcl.cpp
   src/demo_scene.cpp

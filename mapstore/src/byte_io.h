@@ -18,12 +18,12 @@ class ByteWriter {
   void U64(uint64_t v) { Le(v, 8); }
   void I32(int32_t v) { Le(static_cast<uint32_t>(v), 4); }
   void F32(float v) {
-    uint32_t u;
+    uint32_t u = 0;
     std::memcpy(&u, &v, 4);
     Le(u, 4);
   }
   void F64(double v) {
-    uint64_t u;
+    uint64_t u = 0;
     std::memcpy(&u, &v, 8);
     Le(u, 8);
   }
@@ -55,19 +55,19 @@ class ByteReader {
   Status U32(uint32_t* v) { return Le(v, 4); }
   Status U64(uint64_t* v) { return Le(v, 8); }
   Status I32(int32_t* v) {
-    uint32_t u;
+    uint32_t u = 0;
     SEMMAP_RETURN_IF_ERROR(Le(&u, 4));
     *v = static_cast<int32_t>(u);
     return Status::Ok();
   }
   Status F32(float* v) {
-    uint32_t u;
+    uint32_t u = 0;
     SEMMAP_RETURN_IF_ERROR(Le(&u, 4));
     std::memcpy(v, &u, 4);
     return Status::Ok();
   }
   Status F64(double* v) {
-    uint64_t u;
+    uint64_t u = 0;
     SEMMAP_RETURN_IF_ERROR(Le(&u, 8));
     std::memcpy(v, &u, 8);
     return Status::Ok();

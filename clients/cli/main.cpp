@@ -1,0 +1,21 @@
+// semmap: the command-line interface of the semantic map server.
+#include <CLI/CLI.hpp>
+
+#include "commands.h"
+
+int main(int argc, char** argv) {
+  CLI::App app{"semmap: semantic 3-D octree maps for robots"};
+  app.require_subcommand(1);
+  int exit_code = 0;
+  semmap::cli::AddMapCommands(app, &exit_code);
+  semmap::cli::AddQueryCommand(app, &exit_code);
+  semmap::cli::AddExportCommand(app, &exit_code);
+  semmap::cli::AddDemoCommand(app, &exit_code);
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    const int rc = app.exit(e);
+    return rc == 0 ? 0 : 2;  // usage errors exit 2
+  }
+  return exit_code;
+}

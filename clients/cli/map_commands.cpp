@@ -1,0 +1,344 @@
+// Offline commands on map files: map build, map info, query, export.
+#include <algorithm>
+#include <iostream>
+#include <map>
+#include <memory>
+
+#include "cli_util.h"
+#include "commands.h"
+#include "semmap/mapstore/export.h"
+#include "semmap/mapstore/map_file.h"
+#include "semmap/mapstore/readers.h"
+#include "semmap/mapstore/semantic_map.h"
+
+namespace semmap::cli {
+namespace {
+
+struct BuildArgs {
+  std::string out;
+  double resolution = 0.1;
+  std::string labels = "ground";
+  double max_range = -1;
+  std::string poses, calib, format = "auto", origin, pose;
+  std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max", inner_labels = "product";
+  int top_k = 4;
+  bool no_raycast = false, json = false;
+  std::vector<std::string> scans;
+};
+
+int RunBuild(const BuildArgs& a) {
+  MapOptions o;
+  o.resolution_m = a.resolution;
+  o.max_range_m = a.max_range;
+  o.top_k = a.top_k;
+  {
+    auto schema = ResolveSchema(a.labels);
+    if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+    o.schema = *schema;
+    auto f = ParseFusionRule(a.fusion);
+    if (!f.ok()) return Fail(f.status().WithContext("--fusion"));
+    o.fusion = *f;
+    auto l = ParsePayloadLayout(a.layout);
+    if (!l.ok()) return Fail(l.status().WithContext("--layout"));
+    o.layout = *l;
+    auto io = ParseInnerOccupancyRule(a.inner_occupancy);
+    if (!io.ok()) return Fail(io.status().WithContext("--inner-occupancy"));
+    o.inner_occupancy = *io;
+    auto il = ParseInnerLabelRule(a.inner_labels);
+    if (!il.ok()) return Fail(il.status().WithContext("--inner-labels"));
+    o.inner_labels = *il;
+  }
+  auto map_or = SemanticMap::Create(o);
+  if (!map_or.ok()) return Fail(map_or.status());
+  auto& map = *map_or;
+
+  ReadOptions ro;
+  {
+    auto f = ScanFormatFromName(a.format);
+    if (!f.ok()) return Fail(f.status().WithContext("--format"));
+    ro.format = *f;
+  }
+  if (a.poses.empty() != a.calib.empty()) {
+    return Fail(Status::InvalidArgument("--poses and --calib go together"));
+  }
+  std::optional<KittiCalib> calib;
+  std::vector<Eigen::Isometry3d> poses;
+  if (!a.poses.empty()) {
+    auto c = ReadKittiCalib(a.calib);
+    if (!c.ok()) return Fail(c.status());
+    calib = *c;
+    auto p = ReadKittiPoses(a.poses);
+    if (!p.ok()) return Fail(p.status());
+    poses = std::move(*p);
+  }
+  std::optional<Eigen::Vector3d> origin;
+  std::optional<Eigen::Isometry3d> pose;
+  if (!a.origin.empty()) {
+    auto v = ParseVector3(a.origin, "--origin");
+    if (!v.ok()) return Fail(v.status());
+    origin = *v;
+  }
+  if (!a.pose.empty()) {
+    auto p = ParsePose(a.pose, "--pose");
+    if (!p.ok()) return Fail(p.status());
+    pose = *p;
+  }
+  if ((origin || pose) && a.scans.size() != 1) {
+    return Fail(Status::InvalidArgument("--origin and --pose give one scan's origin or pose: "
+                                        "pass exactly one SCAN"));
+  }
+
+  IntegrateOptions io;
+  io.raycast = !a.no_raycast;
+  IntegrationStats total;
+  Progress progress("integrating");
+  nlohmann::json per_scan = nlohmann::json::array();
+  for (size_t i = 0; i < a.scans.size(); ++i) {
+    const std::string& path = a.scans[i];
+    progress.Update(i, a.scans.size(), path);
+    StatusOr<Scan> scan = calib && (ro.format == ScanFormat::kKittiBin ||
+                                    (ro.format == ScanFormat::kAuto &&
+                                     GuessScanFormat(path) == ScanFormat::kKittiBin))
+                              ? ReadKittiSequenceScan(path, *calib, poses, ro)
+                              : ReadScan(path, ro);
+    if (!scan.ok()) return Fail(scan.status());
+    if (pose) {
+      scan->T_world_sensor = *pose;
+    } else if (origin) {
+      scan->origin_world = *origin;
+    }
+    auto st = map->Integrate(*scan, io);
+    if (!st.ok()) return Fail(st.status().WithContext(path));
+    total.points_in += st->points_in;
+    total.points_used += st->points_used;
+    total.dropped_nonfinite += st->dropped_nonfinite;
+    total.dropped_unlabelled += st->dropped_unlabelled;
+    total.max_range_rays += st->max_range_rays;
+    total.free_updates += st->free_updates;
+    total.occupied_updates += st->occupied_updates;
+    total.labelled_voxels += st->labelled_voxels;
+    nlohmann::json js = StatsToJson(*st);
+    js["file"] = path;
+    js["raycast"] = io.raycast && scan->has_origin();
+    per_scan.push_back(js);
+  }
+  progress.Done();
+  Status s = SaveMap(*map, a.out);
+  if (!s.ok()) return Fail(s);
+  const MemoryUsage mem = map->Memory();
+  if (a.json) {
+    nlohmann::json j = StatsToJson(total);
+    j["map"] = a.out;
+    j["scans"] = per_scan;
+    j["tiles"] = map->NumTiles();
+    j["nodes"] = mem.num_nodes;
+    j["memory_bytes"] = mem.bytes;
+    std::cout << j.dump(2) << "\n";
+  } else {
+    std::cout << "wrote " << a.out << ": " << a.scans.size() << " scans, " << total.points_used
+              << " points used (" << total.dropped_nonfinite << " non-finite dropped), "
+              << total.occupied_updates << " occupied and " << total.free_updates
+              << " free voxel updates, " << map->NumTiles() << " tile(s), " << mem.num_nodes
+              << " nodes, " << mem.bytes / 1024 << " KiB\n";
+  }
+  return 0;
+}
+
+// Per-class counts and the occupied extent of a map.
+nlohmann::json Summarize(const SemanticMap& map) {
+  size_t occupied = 0, free = 0, labelled = 0;
+  std::vector<size_t> per_class(map.schema().size(), 0);
+  Eigen::AlignedBox3d box;
+  const double tile_m = static_cast<double>(kTileVoxels) * map.resolution();
+  for (const TileKey& t : map.Tiles()) {
+    BoxQuery q;
+    q.min_m = TileOrigin(t, map.resolution()) - Eigen::Vector3d::Constant(tile_m / 2);
+    q.max_m = q.min_m + Eigen::Vector3d::Constant(tile_m - map.resolution() / 2);
+    (void)map.ForEachVoxel(q, [&](const VoxelInfo& v) {
+      if (v.state == VoxelState::kOccupied) {
+        ++occupied;
+        box.extend(v.center_m);
+        if (v.has_labels()) {
+          ++labelled;
+          ++per_class[v.argmax];
+        }
+      } else {
+        ++free;
+      }
+      return true;
+    });
+  }
+  nlohmann::json classes = nlohmann::json::object();
+  for (size_t i = 0; i < per_class.size(); ++i) classes[map.schema().at(i).name] = per_class[i];
+  nlohmann::json j = {{"occupied_leaves", occupied},
+                      {"free_leaves", free},
+                      {"labelled_leaves", labelled},
+                      {"leaves_by_argmax", classes}};
+  if (!box.isEmpty()) {
+    j["occupied_bounds"] = {{"min", {box.min().x(), box.min().y(), box.min().z()}},
+                            {"max", {box.max().x(), box.max().y(), box.max().z()}}};
+  }
+  return j;
+}
+
+int RunInfo(const std::string& path, bool json) {
+  auto map = LoadMapFile(path);
+  if (!map.ok()) return Fail(map.status());
+  const SemanticMap& m = **map;
+  const MapOptions& o = m.options();
+  const MemoryUsage mem = m.Memory();
+  nlohmann::json tiles = nlohmann::json::array();
+  for (const TileKey& t : m.Tiles()) tiles.push_back({t.x, t.y, t.z});
+  nlohmann::json j = {{"file", path},
+                      {"resolution", o.resolution_m},
+                      {"schema", SchemaToJson(o.schema)},
+                      {"fusion", FusionRuleName(o.fusion)},
+                      {"layout", PayloadLayoutName(o.layout)},
+                      {"top_k", o.layout == PayloadLayout::kTopK ? o.top_k : 0},
+                      {"inner_occupancy", InnerOccupancyRuleName(o.inner_occupancy)},
+                      {"inner_labels", InnerLabelRuleName(o.inner_labels)},
+                      {"max_range", o.max_range_m},
+                      {"tiles", tiles},
+                      {"nodes", mem.num_nodes},
+                      {"leaves", mem.num_leaves},
+                      {"memory_bytes", mem.bytes}};
+  j.update(Summarize(m));
+  if (json) {
+    std::cout << j.dump(2) << "\n";
+    return 0;
+  }
+  std::cout << path << "\n"
+            << "  resolution   " << o.resolution_m << " m\n"
+            << "  schema       " << o.schema.name() << " (" << o.schema.size() << " classes)\n"
+            << "  fusion       " << FusionRuleName(o.fusion) << ", layout "
+            << PayloadLayoutName(o.layout);
+  if (o.layout == PayloadLayout::kTopK) std::cout << " K=" << o.top_k;
+  std::cout << "\n  tiles        " << tiles.size() << "\n"
+            << "  nodes        " << mem.num_nodes << " (" << mem.num_leaves << " leaves, "
+            << mem.bytes / 1024 << " KiB)\n"
+            << "  occupied     " << j["occupied_leaves"] << " leaves, " << j["labelled_leaves"]
+            << " labelled\n";
+  for (auto& [name, count] : j["leaves_by_argmax"].items()) {
+    std::cout << "    " << name << ": " << count << "\n";
+  }
+  if (j.contains("occupied_bounds")) {
+    std::cout << "  bounds       " << j["occupied_bounds"]["min"].dump() << " .. "
+              << j["occupied_bounds"]["max"].dump() << "\n";
+  }
+  return 0;
+}
+
+int RunQuery(const std::string& path, const std::string& point, int depth, bool json) {
+  auto p = ParseVector3(point, "--point");
+  if (!p.ok()) return Fail(p.status());
+  auto map = LoadMapFile(path);
+  if (!map.ok()) return Fail(map.status());
+  auto v = (*map)->Query(*p, depth);
+  if (!v.ok()) return Fail(v.status());
+  nlohmann::json j = VoxelToJson(*v, (*map)->schema());
+  if (json) {
+    std::cout << j.dump(2) << "\n";
+    return 0;
+  }
+  std::cout << "state " << j["state"].get<std::string>() << ", occupancy " << v->occupancy
+            << ", depth " << v->depth << " (" << v->size_m << " m voxel)\n";
+  if (v->has_labels()) {
+    std::cout << "argmax " << j["argmax"].get<std::string>() << ", entropy " << v->entropy
+              << " nats\n";
+    for (const auto& l : j["labels"]) {
+      std::cout << "  " << l["class"].get<std::string>() << " " << l["prob"].get<double>() << "\n";
+    }
+  }
+  return 0;
+}
+
+int RunExport(const std::string& path, const std::string& format, const std::string& out,
+              int depth, bool ascii, bool all) {
+  auto f = ParseExportFormat(format);
+  if (!f.ok()) return Fail(f.status().WithContext("--format"));
+  auto map = LoadMapFile(path);
+  if (!map.ok()) return Fail(map.status());
+  ExportOptions eo;
+  eo.depth = depth;
+  eo.binary = !ascii;
+  eo.occupied_only = !all;
+  auto r = ExportMap(**map, *f, out, eo);
+  if (!r.ok()) return Fail(r.status());
+  for (size_t i = 0; i < r->files.size(); ++i) std::cout << "wrote " << r->files[i] << "\n";
+  if (!r->note.empty()) std::cout << r->note << "\n";
+  return 0;
+}
+
+}  // namespace
+
+void AddMapCommands(CLI::App& app, int* exit_code) {
+  CLI::App* map = app.add_subcommand("map", "Build and inspect map files offline");
+  map->require_subcommand(1);
+
+  auto a = std::make_shared<BuildArgs>();
+  CLI::App* build = map->add_subcommand("build", "Build a map file from registered scans");
+  build->add_option("--out", a->out, "Map file to write (.smap)")->required();
+  build->add_option("--resolution", a->resolution, "Voxel edge length in metres");
+  build->add_option("--labels", a->labels,
+                    "Label schema: oakland5, oakland-terrain, semantickitti, semantickitti-raw, "
+                    "ground, demo, or a schema file");
+  build->add_option("--max-range", a->max_range, "Cut rays at this range in metres (<=0: none)");
+  build->add_option("--poses", a->poses, "KITTI poses file (frame index = scan file name)");
+  build->add_option("--calib", a->calib, "KITTI calib.txt (Tr: velodyne to camera 0)");
+  build->add_option("--format", a->format, "Scan format: auto, pcd, ply, oakland, kitti, xyz, 3dtk");
+  build->add_option("--origin", a->origin, "Sensor origin X,Y,Z of the single scan (world frame)");
+  build->add_option("--pose", a->pose, "Sensor pose x,y,z,qx,qy,qz,qw of the single scan");
+  build->add_flag("--no-raycast", a->no_raycast, "Integrate endpoints only");
+  build->add_option("--fusion", a->fusion, "Label fusion: bayesian, max, counting");
+  build->add_option("--layout", a->layout, "Voxel label layout: topk, full");
+  build->add_option("--top-k", a->top_k, "Classes kept per voxel with --layout topk: 2, 4, 8");
+  build->add_option("--inner-occupancy", a->inner_occupancy, "Inner nodes: max, mean");
+  build->add_option("--inner-labels", a->inner_labels, "Inner nodes: product, max");
+  build->add_flag("--json", a->json, "Print the summary as JSON");
+  build->add_option("SCAN", a->scans, "Scan files")->required();
+  build->callback([a, exit_code] { *exit_code = RunBuild(*a); });
+
+  auto info_path = std::make_shared<std::string>();
+  auto info_json = std::make_shared<bool>(false);
+  CLI::App* info = map->add_subcommand("info", "Describe a map file");
+  info->add_option("MAP", *info_path, "Map file")->required();
+  info->add_flag("--json", *info_json, "Print JSON");
+  info->callback([=] { *exit_code = RunInfo(*info_path, *info_json); });
+}
+
+void AddQueryCommand(CLI::App& app, int* exit_code) {
+  struct Args {
+    std::string map, point;
+    int depth = kTreeDepth;
+    bool json = false;
+  };
+  auto a = std::make_shared<Args>();
+  CLI::App* q = app.add_subcommand("query", "What the map knows at a point");
+  q->add_option("MAP", a->map, "Map file")->required();
+  q->add_option("--point", a->point, "X,Y,Z in metres (world frame)")->required();
+  q->add_option("--depth", a->depth, "Tree depth to answer at (16 = finest)");
+  q->add_flag("--json", a->json, "Print JSON");
+  q->callback([a, exit_code] { *exit_code = RunQuery(a->map, a->point, a->depth, a->json); });
+}
+
+void AddExportCommand(CLI::App& app, int* exit_code) {
+  struct Args {
+    std::string map, format, out;
+    int depth = kTreeDepth;
+    bool ascii = false, all = false;
+  };
+  auto a = std::make_shared<Args>();
+  CLI::App* e = app.add_subcommand("export", "Export a map file for other tools");
+  e->add_option("MAP", a->map, "Map file")->required();
+  e->add_option("--format", a->format, "bt, color-ot, ply, pcd")->required();
+  e->add_option("--out", a->out, "Output file")->required();
+  e->add_option("--depth", a->depth, "Tree depth 0..16 (16 = finest): bt/color-ot cut the tree there, "
+                 "ply/pcd write voxels of that depth");
+  e->add_flag("--ascii", a->ascii, "ply/pcd: write ASCII instead of binary");
+  e->add_flag("--all", a->all, "ply/pcd: free voxels too");
+  e->callback([a, exit_code] {
+    *exit_code = RunExport(a->map, a->format, a->out, a->depth, a->ascii, a->all);
+  });
+}
+
+}  // namespace semmap::cli
