@@ -51,7 +51,9 @@ target_link_libraries(semmap_octomap INTERFACE ${OCTOMAP_LIBRARIES})
 
 set(SEMMAP_WARNINGS -Wall -Wextra -Wno-unused-parameter)
 
+add_subdirectory(proto)
 add_subdirectory(mapstore)
+add_subdirectory(server)
 add_subdirectory(clients)
 
 if(SEMMAP_BUILD_TESTS)

@@ -13,10 +13,14 @@ add_library(semmap_mapstore
   src/readers.cpp
   src/readers_pcl.cpp
   src/demo_scene.cpp
+  src/store.cpp
+  src/rocksdb_store.cpp
+  src/memory_store.cpp
 )
 target_include_directories(semmap_mapstore PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(semmap_mapstore
   PUBLIC Eigen3::Eigen semmap_octomap
-  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} Threads::Threads)
+  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} Threads::Threads
+          RocksDB::rocksdb)
 target_compile_options(semmap_mapstore PRIVATE ${SEMMAP_WARNINGS})
 # PCL headers are slow to compile: only src/readers_pcl.cpp includes them.

@@ -1,0 +1,305 @@
+// MapStore: the durable home of semmap's maps: per map its metadata, the journal of acknowledged
+// scans and the tiles of the fused octree.
+//
+// One narrow interface (DESIGN "Storage") with an embedded RocksDB backend (rocksdb_store.h), an
+// in-memory backend with fault injection for tests of the layers above (below), and later a
+// shared PostgreSQL backend. Every backend passes tests/mapstore/store_conformance.h.
+//
+// The journal is what makes an acknowledgement a promise (DESIGN "Data flow of one scan"):
+// AppendScan returns OK only once the scan is durable, the server acknowledges only then, and
+// CommitTiles makes the fused tiles and the "integrated" marks of the scans they contain durable
+// in one atomic step. After a crash the server loads the tiles and replays PendingScans(): no
+// acknowledged scan is lost and none is fused twice.
+//
+// The record encodings the backends share (scan, state, map and tile records) are declared at
+// the end of this header and documented in docs/formats.md ("Store layout (RocksDB)").
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "semmap/mapstore/keys.h"
+#include "semmap/mapstore/map_options.h"
+#include "semmap/mapstore/scan.h"
+#include "semmap/mapstore/status.h"
+
+namespace semmap {
+
+// --- Limits, checked identically by every backend ---------------------------------------------
+
+/// Map names: 1 to 128 characters from `A-Z a-z 0-9 _ . -` (they appear in keys, file names and
+/// URLs, so no separators or spaces).
+inline constexpr size_t kMaxMapNameLength = 128;
+/// Client scan ids: 1 to 256 printable ASCII characters (0x20 to 0x7E).
+inline constexpr size_t kMaxClientScanIdLength = 256;
+/// The longest failure reason a ScanState keeps.
+inline constexpr size_t kMaxScanStateReasonLength = 4096;
+/// The largest encoded scan record or tile (1 GiB, about 40 million points with labels):
+/// larger ones are RESOURCE_EXHAUSTED.
+inline constexpr size_t kMaxStoreRecordBytes = size_t{1} << 30;
+
+/// INVALID_ARGUMENT (naming the rule and the first bad character) unless `name` is a valid map
+/// name.
+Status ValidateMapName(std::string_view name);
+/// INVALID_ARGUMENT unless `id` is a valid client scan id.
+Status ValidateClientScanId(std::string_view id);
+
+// --- Domain types ------------------------------------------------------------------------------
+
+/// A map as the store knows it.
+struct StoredMapInfo {
+  std::string name;
+  MapOptions options;
+  /// When CreateMap stored it (Unix time, milliseconds).
+  int64_t created_unix_ms = 0;
+  /// Unique per CreateMap within one store and never reused: a map deleted and created again
+  /// under the same name has a new generation, so a cached copy of the old one can tell.
+  uint64_t generation = 0;
+  /// The highest sequence number AppendScan assigned (0: the journal is empty).
+  uint64_t last_seq = 0;
+  /// The highest sequence number a CommitTiles marked integrated (0: none yet).
+  uint64_t applied_seq = 0;
+  /// The number of CommitTiles calls that changed the map: a cheap "tiles changed" token.
+  uint64_t tiles_version = 0;
+};
+
+/// Where a journal entry is in the pipeline.
+enum class ScanStatus : uint8_t {
+  kQueued = 0,      ///< journaled, not yet integrated (PendingScans lists it)
+  kIntegrated = 1,  ///< fused into the tiles
+  kFailed = 2,      ///< given up on; `reason` says why
+};
+const char* ScanStatusName(ScanStatus s);  // "queued", "integrated", "failed"
+
+/// The state of one journal entry.
+struct ScanState {
+  ScanStatus status = ScanStatus::kQueued;
+  /// Why the scan failed: required (non-empty) for kFailed, at most kMaxScanStateReasonLength.
+  std::string reason;
+  uint64_t points_used = 0;     ///< endpoints that updated the map
+  uint64_t points_dropped = 0;  ///< points filtered out (NaN/Inf, range, unlabelled)
+
+  bool operator==(const ScanState& o) const = default;
+};
+/// INVALID_ARGUMENT for a kFailed state without a reason or a reason that is too long.
+Status ValidateScanState(const ScanState& state);
+
+/// What AppendScan did.
+struct AppendResult {
+  uint64_t seq = 0;        ///< the scan's sequence number in its map's journal
+  bool duplicate = false;  ///< the client scan id was already journaled: `seq` is the original
+};
+
+/// One journal entry.
+struct JournalEntry {
+  std::string map;
+  uint64_t seq = 0;
+  std::string client_scan_id;
+  int64_t appended_unix_ms = 0;  ///< when AppendScan journaled it
+  Scan scan;
+  ScanState state;
+};
+
+/// A journal entry's new state, committed together with tiles.
+struct ScanStateUpdate {
+  uint64_t seq = 0;
+  ScanState state;  ///< kIntegrated or kFailed
+};
+
+/// A tile to write: its key and its octree as SemanticMap::TileData returns it.
+struct TileWrite {
+  TileKey key;
+  std::string data;  ///< non-empty
+};
+
+/// A stored tile.
+struct StoredTile {
+  TileKey key;
+  std::string data;
+  /// The map's applied_seq when this tile was last written: with in-order integration the tile
+  /// contains every integrated scan up to this sequence number.
+  uint64_t applied_seq = 0;
+};
+
+/// What a backend can do, so callers never need a dynamic_cast.
+struct StoreCapabilities {
+  /// Several servers may use the store at the same time (PostgreSQL). False: one process owns
+  /// it exclusively (RocksDB locks its directory).
+  bool shared = false;
+  /// The data outlives the store object and the process (false for the memory store).
+  bool durable = false;
+};
+
+// --- The interface -------------------------------------------------------------------------------
+
+/// The store of a map server: maps by name, each with its metadata, journal and tiles.
+///
+/// Errors, the same in every backend and in every method that takes them:
+/// - INVALID_ARGUMENT for a malformed map name, client scan id, state or tile (checked first);
+/// - NOT_FOUND for a map, sequence number or tile that does not exist (the message names it);
+/// - DATA_LOSS for a stored record that fails to decode (bad checksum, unknown version,
+///   truncated), the message naming the record;
+/// - IO_ERROR when the backend's storage fails; then nothing was changed, unless the method says
+///   otherwise.
+///
+/// Every method that changes the store returns OK only after the change is durable (a synced
+/// write for RocksDB, a committed transaction for PostgreSQL) and is atomic: after an error or a
+/// crash either all of it or none of it is there.
+///
+/// Thread safety: every method may be called from any number of threads at once. Calls on
+/// different maps do not wait for each other beyond what the storage itself serializes; the
+/// writes to one map are linearizable, and a reader never sees part of a write.
+class MapStore {
+ public:
+  virtual ~MapStore();
+
+  /// Stores a new map with an empty journal and no tiles, and returns it as GetMap would (the
+  /// store fills in created_unix_ms and generation). ALREADY_EXISTS when a map of that name
+  /// exists; INVALID_ARGUMENT for a bad name or options that fail MapOptions::Validate.
+  virtual StatusOr<StoredMapInfo> CreateMap(const std::string& name, const MapOptions& options) = 0;
+  /// The map's metadata and journal progress.
+  virtual StatusOr<StoredMapInfo> GetMap(const std::string& name) = 0;
+  /// Every map, in ascending name order (byte-wise).
+  virtual StatusOr<std::vector<StoredMapInfo>> ListMaps() = 0;
+  /// Removes the map, its journal and its tiles in one atomic step. Calls on the map that are
+  /// in flight finish before it or fail with NOT_FOUND after it. A map created later under the
+  /// same name starts empty, at sequence number 1.
+  virtual Status DeleteMap(const std::string& name) = 0;
+
+  /// Journals a scan under the next sequence number of the map (1, 2, 3, ... without gaps, in
+  /// the order the appends commit, also for concurrent callers) in state kQueued, durably,
+  /// before returning OK. When `client_scan_id` is already journaled it writes nothing and
+  /// returns the original sequence number with `duplicate = true` (the stored scan is not
+  /// compared with `scan`). The store keeps the scan as given; validating it is the caller's
+  /// job. RESOURCE_EXHAUSTED for a scan whose record exceeds kMaxStoreRecordBytes.
+  virtual StatusOr<AppendResult> AppendScan(const std::string& map,
+                                            const std::string& client_scan_id,
+                                            const Scan& scan) = 0;
+  /// The journal entry `seq`, with its scan and current state.
+  virtual StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) = 0;
+  /// The state of entry `seq` alone (cheap: it does not read the scan).
+  virtual StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) = 0;
+  /// The sequence number of `client_scan_id`, or nullopt when it was never journaled.
+  virtual StatusOr<std::optional<uint64_t>> FindScanId(const std::string& map,
+                                                       const std::string& client_scan_id) = 0;
+  /// The sequence numbers of the entries in state kQueued, ascending: what a restarted server
+  /// replays.
+  virtual StatusOr<std::vector<uint64_t>> PendingScans(const std::string& map) = 0;
+  /// Sets the state of entry `seq` (any transition; setting kQueued again re-queues it).
+  virtual Status SetScanState(const std::string& map, uint64_t seq, const ScanState& state) = 0;
+
+  /// Writes `tiles` (replacing stored tiles of the same keys) and the new states of the journal
+  /// entries they integrate in one atomic, durable step, so that after a crash the tiles contain
+  /// exactly the scans marked integrated. Raises applied_seq to the highest sequence number
+  /// marked kIntegrated and increments tiles_version (unless both lists are empty: then nothing
+  /// is written). Nothing is written on any error: INVALID_ARGUMENT for a duplicate tile key or
+  /// sequence number, an empty tile or a state other than kIntegrated / kFailed; NOT_FOUND for a
+  /// sequence number that is not in the journal; RESOURCE_EXHAUSTED for a tile larger than
+  /// kMaxStoreRecordBytes.
+  virtual Status CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
+                             const std::vector<ScanStateUpdate>& journal_updates) = 0;
+  /// Every tile of the map, in ascending TileKey order, as of one moment (all of a CommitTiles or
+  /// none of it).
+  virtual StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) = 0;
+  /// One tile, for paging tiles in. NOT_FOUND when the map has no such tile.
+  virtual StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) = 0;
+
+  /// What this backend can do. The default: neither shared nor durable.
+  virtual StoreCapabilities capabilities() const;
+};
+
+// --- The in-memory backend ---------------------------------------------------------------------
+
+/// Options of NewMemoryStore.
+struct MemoryStoreOptions {
+  /// Simulates a full disk: a write that would make the stored bytes (scan records and tiles)
+  /// exceed this fails with RESOURCE_EXHAUSTED and changes nothing. 0: no limit.
+  uint64_t max_bytes = 0;
+};
+
+/// A MapStore in memory, for unit tests of the layers above (the ingest pipeline, the server):
+/// the same contract as the durable backends except that the data lives only as long as the
+/// object. Records are kept encoded, exactly as a durable backend stores them, so what GetScan
+/// returns has been through the shared codec.
+///
+/// Fault injection: every store method keeps its all-or-nothing contract under every fault. Since
+/// every acknowledged write is already durable, there is no unsynced data to drop; what can go
+/// wrong between a server and its store is that a write fails, or that it succeeds but its reply
+/// is lost (a timeout), which FailNthWrite models. A "crash" of the layer above is simulated by
+/// destroying that layer and building a new one over the same store.
+///
+/// Thread-safe (one mutex; AppendScan calls are serialized, so sequence numbers are trivially
+/// gap-free).
+class MemoryStore : public MapStore {
+ public:
+  /// How an injected fault fails a write.
+  enum class WriteFault {
+    kBefore,  ///< nothing is written; the call returns IO_ERROR (a failed disk)
+    kAfter,   ///< the write is applied in full, then the call returns IO_ERROR (a lost reply)
+  };
+
+  /// The `n`-th write from now (1 = the next) fails as `fault`. A write is a call of CreateMap,
+  /// DeleteMap, AppendScan (not a duplicate), SetScanState or a non-empty CommitTiles that passed
+  /// its validation and is about to change the store. n <= 0 disarms. One-shot.
+  virtual void FailNthWrite(int n, WriteFault fault = WriteFault::kBefore) = 0;
+  /// While set, every write fails with IO_ERROR and changes nothing (a dead disk).
+  virtual void FailAllWrites(bool fail) = 0;
+  /// Flips a byte of the stored record of entry `seq`, so that GetScan reports DATA_LOSS (the
+  /// state stays readable). NOT_FOUND for an unknown map or entry.
+  virtual Status CorruptScanRecord(const std::string& map, uint64_t seq) = 0;
+  /// Writes attempted so far (as FailNthWrite counts them), including failed ones.
+  virtual int write_calls() const = 0;
+  /// Bytes stored now (scan records and tiles), as max_bytes counts them.
+  virtual uint64_t stored_bytes() const = 0;
+};
+
+/// A new, empty in-memory store.
+std::unique_ptr<MemoryStore> NewMemoryStore(const MemoryStoreOptions& options = {});
+
+// --- Record encodings shared by the backends (docs/formats.md) --------------------------------
+//
+// Every record starts with a type byte and a version byte and ends with the crc32 (zlib) of all
+// bytes before it; integers and floats are little-endian. The decoders return DATA_LOSS for a
+// wrong type, an unknown version, a checksum mismatch, a truncated record or trailing bytes;
+// callers prefix the record's name with Status::WithContext.
+
+/// The journal record of a scan. INVALID_ARGUMENT for a bad client scan id, RESOURCE_EXHAUSTED
+/// when the record would exceed kMaxStoreRecordBytes.
+StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_t appended_unix_ms,
+                                       const Scan& scan);
+struct ScanRecord {
+  std::string client_scan_id;
+  int64_t appended_unix_ms = 0;
+  Scan scan;
+};
+StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes);
+
+std::string EncodeScanStateRecord(const ScanState& state);
+StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes);
+
+/// The immutable part of a map: name, options (with the schema), created_unix_ms, generation.
+/// The journal progress fields of `info` are not part of it.
+std::string EncodeMapRecord(const StoredMapInfo& info);
+/// Decodes and validates the options (a record with invalid options is DATA_LOSS too).
+StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes);
+
+/// A map's mutable journal progress: applied_seq and tiles_version.
+std::string EncodeProgressRecord(uint64_t applied_seq, uint64_t tiles_version);
+Status DecodeProgressRecord(std::string_view bytes, uint64_t* applied_seq, uint64_t* tiles_version);
+
+/// A tile: its applied_seq and data (the key is the record's name, not part of it).
+std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data);
+Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::string* data);
+
+/// The client-scan-id index entry: the scan's sequence number.
+std::string EncodeSeqRecord(uint64_t seq);
+StatusOr<uint64_t> DecodeSeqRecord(std::string_view bytes);
+
+/// The current time as the store records it (Unix time, milliseconds).
+int64_t StoreNowUnixMs();
+
+}  // namespace semmap

@@ -1,0 +1,378 @@
+// The in-memory MapStore: the contract of store.h, one mutex, records kept encoded, and fault
+// injection for the tests of the layers above.
+#include <map>
+#include <memory>
+#include <mutex>
+#include <set>
+#include <unordered_map>
+
+#include "semmap/mapstore/store.h"
+
+namespace semmap {
+namespace {
+
+std::string Quote(const std::string& s) { return "'" + s + "'"; }
+
+std::string TileName(const TileKey& k) {
+  return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+}
+
+class MemoryStoreImpl final : public MemoryStore {
+ public:
+  explicit MemoryStoreImpl(const MemoryStoreOptions& options) : options_(options) {}
+
+  StatusOr<StoredMapInfo> CreateMap(const std::string& name, const MapOptions& options) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(name));
+    Status valid = options.Validate();
+    if (!valid.ok()) return valid.WithContext("map " + Quote(name));
+    std::lock_guard<std::mutex> lock(mu_);
+    if (maps_.count(name) != 0) return Status::AlreadyExists("map " + Quote(name) + " exists");
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(0, &fail_after));
+    Map& m = maps_[name];
+    m.info.name = name;
+    m.info.options = options;
+    m.info.created_unix_ms = StoreNowUnixMs();
+    m.info.generation = ++generation_;
+    if (fail_after) return InjectedAfter();
+    return m.info;
+  }
+
+  StatusOr<StoredMapInfo> GetMap(const std::string& name) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(name));
+    return m->info;
+  }
+
+  StatusOr<std::vector<StoredMapInfo>> ListMaps() override {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::vector<StoredMapInfo> out;
+    out.reserve(maps_.size());
+    for (const auto& [name, m] : maps_) out.push_back(m.info);
+    return out;
+  }
+
+  Status DeleteMap(const std::string& name) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(name));
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(-static_cast<int64_t>(m->bytes), &fail_after));
+    bytes_ -= m->bytes;
+    maps_.erase(name);
+    return fail_after ? InjectedAfter() : Status::Ok();
+  }
+
+  StatusOr<AppendResult> AppendScan(const std::string& map, const std::string& client_scan_id,
+                                    const Scan& scan) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
+    {
+      // Cheap answers first: an unknown map or a retried scan need no encoding.
+      std::lock_guard<std::mutex> lock(mu_);
+      SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+      auto it = m->ids.find(client_scan_id);
+      if (it != m->ids.end()) return AppendResult{it->second, true};
+    }
+    // Encoded without the lock: a big scan does not stall the other callers.
+    SEMMAP_ASSIGN_OR_RETURN(std::string record,
+                            EncodeScanRecord(client_scan_id, StoreNowUnixMs(), scan));
+    const std::string state = EncodeScanStateRecord(ScanState{});
+    std::lock_guard<std::mutex> lock(mu_);
+    // Looked up again: the map may have been deleted, or the id journaled, meanwhile.
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    auto it = m->ids.find(client_scan_id);
+    if (it != m->ids.end()) return AppendResult{it->second, true};
+    const uint64_t added = record.size() + state.size();
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(static_cast<int64_t>(added), &fail_after));
+    const uint64_t seq = ++m->info.last_seq;
+    m->records[seq] = std::make_shared<const std::string>(std::move(record));
+    m->states[seq] = state;
+    m->queued.insert(seq);
+    m->ids.emplace(client_scan_id, seq);
+    AddBytesLocked(m, static_cast<int64_t>(added));
+    if (fail_after) return InjectedAfter();
+    return AppendResult{seq, false};
+  }
+
+  StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) override {
+    std::shared_ptr<const std::string> record;
+    ScanState state;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+      auto it = m->records.find(seq);
+      if (it == m->records.end()) return NoScan(map, seq);
+      record = it->second;
+      SEMMAP_ASSIGN_OR_RETURN(state, StateLocked(*m, seq));
+    }
+    // Decoded without the lock; the record is immutable and kept alive by `record`.
+    StatusOr<ScanRecord> rec = DecodeScanRecord(*record);
+    if (!rec.ok()) return rec.status().WithContext(RecordName(map, seq));
+    JournalEntry e;
+    e.map = map;
+    e.seq = seq;
+    e.client_scan_id = std::move(rec->client_scan_id);
+    e.appended_unix_ms = rec->appended_unix_ms;
+    e.scan = std::move(rec->scan);
+    e.state = std::move(state);
+    return e;
+  }
+
+  StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    if (m->states.count(seq) == 0) return NoScan(map, seq);
+    return StateLocked(*m, seq);
+  }
+
+  StatusOr<std::optional<uint64_t>> FindScanId(const std::string& map,
+                                               const std::string& client_scan_id) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    auto it = m->ids.find(client_scan_id);
+    if (it == m->ids.end()) return std::optional<uint64_t>();
+    return std::optional<uint64_t>(it->second);
+  }
+
+  StatusOr<std::vector<uint64_t>> PendingScans(const std::string& map) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    return std::vector<uint64_t>(m->queued.begin(), m->queued.end());
+  }
+
+  Status SetScanState(const std::string& map, uint64_t seq, const ScanState& state) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    SEMMAP_RETURN_IF_ERROR(ValidateScanState(state));
+    std::string record = EncodeScanStateRecord(state);
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    auto it = m->states.find(seq);
+    if (it == m->states.end()) return NoScan(map, seq);
+    const int64_t delta =
+        static_cast<int64_t>(record.size()) - static_cast<int64_t>(it->second.size());
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(delta, &fail_after));
+    ApplyStateLocked(m, seq, state.status, std::move(record));
+    AddBytesLocked(m, delta);
+    return fail_after ? InjectedAfter() : Status::Ok();
+  }
+
+  Status CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
+                     const std::vector<ScanStateUpdate>& journal_updates) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    std::set<TileKey> keys;
+    for (const TileWrite& t : tiles) {
+      if (!keys.insert(t.key).second) {
+        return Status::InvalidArgument("tile " + TileName(t.key) + " appears twice in one commit");
+      }
+      if (t.data.empty()) return Status::InvalidArgument("tile " + TileName(t.key) + " is empty");
+      if (t.data.size() > kMaxStoreRecordBytes) {
+        return Status::ResourceExhausted(
+            "tile " + TileName(t.key) + " has " + std::to_string(t.data.size()) +
+            " bytes; the store's limit is " + std::to_string(kMaxStoreRecordBytes));
+      }
+    }
+    std::set<uint64_t> seqs;
+    std::vector<std::string> records;
+    uint64_t max_integrated = 0;
+    for (const ScanStateUpdate& u : journal_updates) {
+      if (!seqs.insert(u.seq).second) {
+        return Status::InvalidArgument("scan " + std::to_string(u.seq) +
+                                       " appears twice in one commit");
+      }
+      if (u.state.status != ScanStatus::kIntegrated && u.state.status != ScanStatus::kFailed) {
+        return Status::InvalidArgument("a tile commit marks scans integrated or failed, not " +
+                                       std::string(ScanStatusName(u.state.status)) + " (scan " +
+                                       std::to_string(u.seq) + ")");
+      }
+      SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
+      if (u.state.status == ScanStatus::kIntegrated)
+        max_integrated = std::max(max_integrated, u.seq);
+      records.push_back(EncodeScanStateRecord(u.state));
+    }
+
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    if (tiles.empty() && journal_updates.empty()) return Status::Ok();
+    int64_t delta = 0;
+    for (size_t i = 0; i < journal_updates.size(); ++i) {
+      auto it = m->states.find(journal_updates[i].seq);
+      if (it == m->states.end()) return NoScan(map, journal_updates[i].seq);
+      delta += static_cast<int64_t>(records[i].size()) - static_cast<int64_t>(it->second.size());
+    }
+    for (const TileWrite& t : tiles) {
+      delta += static_cast<int64_t>(t.data.size());
+      auto it = m->tiles.find(t.key);
+      if (it != m->tiles.end()) delta -= static_cast<int64_t>(it->second.data.size());
+    }
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(delta, &fail_after));
+    m->info.applied_seq = std::max(m->info.applied_seq, max_integrated);
+    ++m->info.tiles_version;
+    for (const TileWrite& t : tiles) {
+      StoredTile& stored = m->tiles[t.key];
+      stored.key = t.key;
+      stored.data = t.data;
+      stored.applied_seq = m->info.applied_seq;
+    }
+    for (size_t i = 0; i < journal_updates.size(); ++i) {
+      ApplyStateLocked(m, journal_updates[i].seq, journal_updates[i].state.status,
+                       std::move(records[i]));
+    }
+    AddBytesLocked(m, delta);
+    return fail_after ? InjectedAfter() : Status::Ok();
+  }
+
+  StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    std::vector<StoredTile> out;
+    out.reserve(m->tiles.size());
+    for (const auto& [key, tile] : m->tiles) out.push_back(tile);
+    return out;
+  }
+
+  StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    auto it = m->tiles.find(key);
+    if (it == m->tiles.end()) {
+      return Status::NotFound("map " + Quote(map) + " has no tile " + TileName(key));
+    }
+    return it->second;
+  }
+
+  StoreCapabilities capabilities() const override {
+    return StoreCapabilities{.shared = false, .durable = false};
+  }
+
+  // --- Fault injection ---
+
+  void FailNthWrite(int n, WriteFault fault) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    fail_at_ = n > 0 ? write_calls_ + n : 0;
+    fault_ = fault;
+  }
+
+  void FailAllWrites(bool fail) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    fail_all_ = fail;
+  }
+
+  Status CorruptScanRecord(const std::string& map, uint64_t seq) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    auto it = m->records.find(seq);
+    if (it == m->records.end()) return NoScan(map, seq);
+    std::string bad = *it->second;
+    bad[bad.size() / 2] = static_cast<char>(bad[bad.size() / 2] ^ 0x5A);
+    it->second = std::make_shared<const std::string>(std::move(bad));
+    return Status::Ok();
+  }
+
+  int write_calls() const override {
+    std::lock_guard<std::mutex> lock(mu_);
+    return write_calls_;
+  }
+
+  uint64_t stored_bytes() const override {
+    std::lock_guard<std::mutex> lock(mu_);
+    return bytes_;
+  }
+
+ private:
+  struct Map {
+    StoredMapInfo info;  // last_seq, applied_seq and tiles_version kept current
+    std::map<uint64_t, std::shared_ptr<const std::string>> records;  // seq -> scan record
+    std::map<uint64_t, std::string> states;                          // seq -> state record
+    std::set<uint64_t> queued;
+    std::unordered_map<std::string, uint64_t> ids;
+    std::map<TileKey, StoredTile> tiles;
+    uint64_t bytes = 0;  // records, states and tile data, as max_bytes counts them
+  };
+
+  static std::string RecordName(const std::string& map, uint64_t seq) {
+    return "record j/" + map + "/" + std::to_string(seq);
+  }
+  static Status NoScan(const std::string& map, uint64_t seq) {
+    return Status::NotFound("map " + Quote(map) + " has no scan with sequence number " +
+                            std::to_string(seq));
+  }
+  static Status InjectedAfter() {
+    return Status::IoError("injected fault: the write was applied but its reply was lost");
+  }
+
+  StatusOr<Map*> FindLocked(const std::string& name) {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(name));
+    auto it = maps_.find(name);
+    if (it == maps_.end()) return Status::NotFound("map " + Quote(name) + " does not exist");
+    return &it->second;
+  }
+
+  StatusOr<ScanState> StateLocked(const Map& m, uint64_t seq) const {
+    StatusOr<ScanState> st = DecodeScanStateRecord(m.states.at(seq));
+    if (!st.ok())
+      return st.status().WithContext("record s/" + m.info.name + "/" + std::to_string(seq));
+    return st;
+  }
+
+  void ApplyStateLocked(Map* m, uint64_t seq, ScanStatus status, std::string record) {
+    m->states[seq] = std::move(record);
+    if (status == ScanStatus::kQueued) {
+      m->queued.insert(seq);
+    } else {
+      m->queued.erase(seq);
+    }
+  }
+
+  // Called by every write once it passed its checks, just before it changes anything: counts it
+  // and applies the injected faults and the size limit (`delta_bytes` is what the write adds;
+  // the caller accounts for it with AddBytesLocked). `*fail_after` asks the caller to apply
+  // the write and then report IO_ERROR.
+  Status BeginWriteLocked(int64_t delta_bytes, bool* fail_after) {
+    *fail_after = false;
+    ++write_calls_;
+    if (fail_all_) return Status::IoError("injected fault: every write fails");
+    if (fail_at_ != 0 && write_calls_ == fail_at_) {
+      fail_at_ = 0;
+      if (fault_ == WriteFault::kBefore) {
+        return Status::IoError("injected fault: write " + std::to_string(write_calls_) +
+                               " failed and changed nothing");
+      }
+      *fail_after = true;
+    }
+    if (options_.max_bytes != 0 && delta_bytes > 0 &&
+        bytes_ + static_cast<uint64_t>(delta_bytes) > options_.max_bytes) {
+      *fail_after = false;
+      return Status::ResourceExhausted("memory store is full: " + std::to_string(bytes_) + " + " +
+                                       std::to_string(delta_bytes) + " bytes exceed max_bytes " +
+                                       std::to_string(options_.max_bytes));
+    }
+    return Status::Ok();
+  }
+
+  void AddBytesLocked(Map* m, int64_t delta) {
+    m->bytes = static_cast<uint64_t>(static_cast<int64_t>(m->bytes) + delta);
+    bytes_ = static_cast<uint64_t>(static_cast<int64_t>(bytes_) + delta);
+  }
+
+  const MemoryStoreOptions options_;
+  mutable std::mutex mu_;
+  std::map<std::string, Map> maps_;  // guarded by mu_
+  uint64_t generation_ = 0;          // guarded by mu_
+  uint64_t bytes_ = 0;               // guarded by mu_
+  int write_calls_ = 0;              // guarded by mu_
+  int fail_at_ = 0;                  // guarded by mu_; the write_calls_ value that fails, 0: none
+  WriteFault fault_ = WriteFault::kBefore;  // guarded by mu_
+  bool fail_all_ = false;                   // guarded by mu_
+};
+
+}  // namespace
+
+std::unique_ptr<MemoryStore> NewMemoryStore(const MemoryStoreOptions& options) {
+  return std::make_unique<MemoryStoreImpl>(options);
+}
+
+}  // namespace semmap

@@ -1,0 +1,576 @@
+// What every MapStore backend shares: name rules, and the record encodings of docs/formats.md
+// ("Store layout (RocksDB)"), which the RocksDB and memory backends store verbatim.
+#include "semmap/mapstore/store.h"
+
+#include <zlib.h>
+
+#include <bit>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <type_traits>
+
+#include "byte_io.h"
+
+namespace semmap {
+
+MapStore::~MapStore() = default;
+
+StoreCapabilities MapStore::capabilities() const { return StoreCapabilities{}; }
+
+const char* ScanStatusName(ScanStatus s) {
+  switch (s) {
+    case ScanStatus::kQueued:
+      return "queued";
+    case ScanStatus::kIntegrated:
+      return "integrated";
+    case ScanStatus::kFailed:
+      return "failed";
+  }
+  return "?";
+}
+
+int64_t StoreNowUnixMs() {
+  return std::chrono::duration_cast<std::chrono::milliseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+namespace {
+
+using internal::ByteReader;
+
+// How a name appears in a message: quoted, shortened, control bytes escaped.
+std::string Printable(std::string_view s) {
+  constexpr size_t kShown = 48;
+  std::string out = "'";
+  for (size_t i = 0; i < s.size() && i < kShown; ++i) {
+    const unsigned char c = static_cast<unsigned char>(s[i]);
+    if (c >= 0x20 && c < 0x7F) {
+      out.push_back(static_cast<char>(c));
+    } else {
+      char buf[8];
+      std::snprintf(buf, sizeof(buf), "\\x%02x", c);
+      out += buf;
+    }
+  }
+  if (s.size() > kShown) out += "...";
+  return out + "'";
+}
+
+std::string CharAt(std::string_view s, size_t i) {
+  return Printable(s.substr(i, 1)) + " at position " + std::to_string(i);
+}
+
+bool MapNameChar(char c) {
+  return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' ||
+         c == '.' || c == '-';
+}
+
+uint32_t Crc32(std::string_view bytes) {
+  return static_cast<uint32_t>(
+      crc32_z(0L, reinterpret_cast<const Bytef*>(bytes.data()), bytes.size()));
+}
+
+// Record type bytes (docs/formats.md).
+constexpr uint8_t kScanRecordType = 'J';
+constexpr uint8_t kStateRecordType = 'S';
+constexpr uint8_t kMapRecordType = 'M';
+constexpr uint8_t kProgressRecordType = 'P';
+constexpr uint8_t kTileRecordType = 'T';
+constexpr uint8_t kSeqRecordType = 'I';
+constexpr uint8_t kRecordVersion = 1;
+constexpr size_t kRecordOverhead = 2 + 4;  // type, version ... crc32
+
+// Appends little-endian values to a string whose final size is known up front.
+class RecordWriter {
+ public:
+  RecordWriter(uint8_t type, size_t body_bytes) {
+    out_.reserve(kRecordOverhead + body_bytes);
+    U8(type);
+    U8(kRecordVersion);
+  }
+  void U8(uint8_t v) { out_.push_back(static_cast<char>(v)); }
+  void U32(uint32_t v) { Le(v, 4); }
+  void U64(uint64_t v) { Le(v, 8); }
+  void I32(int32_t v) { Le(static_cast<uint32_t>(v), 4); }
+  void F64(double v) { Le(std::bit_cast<uint64_t>(v), 8); }
+  void Str(std::string_view s) {
+    U32(static_cast<uint32_t>(s.size()));
+    out_.append(s.data(), s.size());
+  }
+  /// A u64 element count followed by the elements, each little-endian.
+  template <typename T>
+  void Array(const T* data, size_t n) {
+    static_assert(std::is_arithmetic_v<T>);
+    U64(n);
+    if constexpr (std::endian::native == std::endian::little) {
+      if (n > 0) out_.append(reinterpret_cast<const char*>(data), n * sizeof(T));
+    } else {
+      for (size_t i = 0; i < n; ++i) {
+        if constexpr (std::is_floating_point_v<T>) {
+          using U = std::conditional_t<sizeof(T) == 8, uint64_t, uint32_t>;
+          Le(std::bit_cast<U>(data[i]), sizeof(T));
+        } else {
+          Le(static_cast<std::make_unsigned_t<T>>(data[i]), sizeof(T));
+        }
+      }
+    }
+  }
+  /// Appends the checksum and returns the record.
+  std::string Finish() && {
+    const uint32_t crc = Crc32(out_);
+    U32(crc);
+    return std::move(out_);
+  }
+
+ private:
+  void Le(uint64_t v, size_t n) {
+    for (size_t i = 0; i < n; ++i) out_.push_back(static_cast<char>((v >> (8 * i)) & 0xFF));
+  }
+  std::string out_;
+};
+
+const char* RecordName(uint8_t type) {
+  switch (type) {
+    case kScanRecordType:
+      return "scan record";
+    case kStateRecordType:
+      return "scan state record";
+    case kMapRecordType:
+      return "map record";
+    case kProgressRecordType:
+      return "progress record";
+    case kTileRecordType:
+      return "tile record";
+    case kSeqRecordType:
+      return "scan id index record";
+  }
+  return "record";
+}
+
+// Checks the frame of a record (length, checksum, type, version) and returns its body.
+StatusOr<std::string_view> OpenRecord(std::string_view bytes, uint8_t type) {
+  const std::string what = RecordName(type);
+  if (bytes.size() < kRecordOverhead) {
+    return Status::DataLoss(what + " truncated: " + std::to_string(bytes.size()) +
+                            " bytes, at least " + std::to_string(kRecordOverhead) + " expected");
+  }
+  ByteReader crc_reader(bytes.substr(bytes.size() - 4));
+  uint32_t stored = 0;
+  SEMMAP_RETURN_IF_ERROR(crc_reader.U32(&stored));
+  const uint32_t computed = Crc32(bytes.substr(0, bytes.size() - 4));
+  if (stored != computed) {
+    char buf[64];
+    std::snprintf(buf, sizeof(buf), " (stored 0x%08x, computed 0x%08x)", stored, computed);
+    return Status::DataLoss(what + " checksum mismatch over " + std::to_string(bytes.size()) +
+                            " bytes" + buf);
+  }
+  const uint8_t got_type = static_cast<uint8_t>(bytes[0]);
+  const uint8_t got_version = static_cast<uint8_t>(bytes[1]);
+  if (got_type != type) {
+    return Status::DataLoss("not a " + what + ": type byte " + std::to_string(got_type) +
+                            ", expected " + std::to_string(type) + " ('" +
+                            std::string(1, static_cast<char>(type)) + "')");
+  }
+  if (got_version != kRecordVersion) {
+    return Status::DataLoss(what + " version " + std::to_string(got_version) +
+                            " is not supported (this semmap reads version " +
+                            std::to_string(kRecordVersion) + ")");
+  }
+  return bytes.substr(2, bytes.size() - kRecordOverhead);
+}
+
+Status ExpectEnd(const ByteReader& r, uint8_t type) {
+  if (r.AtEnd()) return Status::Ok();
+  return Status::DataLoss(std::string(RecordName(type)) + " has " + std::to_string(r.remaining()) +
+                          " bytes after its last field");
+}
+
+// Reads a u64 count and then `count` little-endian elements into `out`. The count is checked
+// against the bytes left before anything is allocated, so a corrupt count cannot ask for
+// terabytes.
+template <typename T>
+Status ReadArray(ByteReader* r, const char* field, std::vector<T>* out) {
+  static_assert(std::is_arithmetic_v<T>);
+  uint64_t n = 0;
+  SEMMAP_RETURN_IF_ERROR(r->U64(&n));
+  if (n > r->remaining() / sizeof(T)) {
+    return r->Corrupt(std::string(field) + ": " + std::to_string(n) + " elements of " +
+                      std::to_string(sizeof(T)) + " bytes do not fit the " +
+                      std::to_string(r->remaining()) + " bytes left");
+  }
+  std::string_view bytes;
+  SEMMAP_RETURN_IF_ERROR(r->Bytes(static_cast<size_t>(n) * sizeof(T), &bytes));
+  out->resize(static_cast<size_t>(n));
+  if constexpr (std::endian::native == std::endian::little) {
+    if (n > 0) std::memcpy(out->data(), bytes.data(), bytes.size());
+  } else {
+    for (size_t i = 0; i < n; ++i) {
+      uint64_t v = 0;
+      for (size_t b = 0; b < sizeof(T); ++b) {
+        v |= uint64_t{static_cast<uint8_t>(bytes[i * sizeof(T) + b])} << (8 * b);
+      }
+      if constexpr (std::is_floating_point_v<T>) {
+        using U = std::conditional_t<sizeof(T) == 8, uint64_t, uint32_t>;
+        (*out)[i] = std::bit_cast<T>(static_cast<U>(v));
+      } else {
+        (*out)[i] = static_cast<T>(v);
+      }
+    }
+  }
+  return Status::Ok();
+}
+
+// The points: a u64 count of coordinates (3 per point) and the x, y, z doubles, decoded straight
+// into the points (2 million points are 48 MB: no intermediate copy).
+Status ReadPoints(ByteReader* r, std::vector<Eigen::Vector3d>* points) {
+  uint64_t n = 0;
+  SEMMAP_RETURN_IF_ERROR(r->U64(&n));
+  if (n % 3 != 0) {
+    return r->Corrupt("points: " + std::to_string(n) + " coordinates is not a multiple of 3");
+  }
+  if (n > r->remaining() / sizeof(double)) {
+    return r->Corrupt("points: " + std::to_string(n) + " coordinates do not fit the " +
+                      std::to_string(r->remaining()) + " bytes left");
+  }
+  std::string_view bytes;
+  SEMMAP_RETURN_IF_ERROR(r->Bytes(static_cast<size_t>(n) * sizeof(double), &bytes));
+  points->resize(static_cast<size_t>(n / 3));
+  if constexpr (std::endian::native == std::endian::little) {
+    if (n > 0) std::memcpy(points->front().data(), bytes.data(), bytes.size());
+  } else {
+    for (size_t i = 0; i < n; ++i) {
+      uint64_t v = 0;
+      for (size_t b = 0; b < 8; ++b)
+        v |= uint64_t{static_cast<uint8_t>(bytes[i * 8 + b])} << (8 * b);
+      (*points)[i / 3][static_cast<int>(i % 3)] = std::bit_cast<double>(v);
+    }
+  }
+  return Status::Ok();
+}
+
+// Enum codes of the map record, the same as the .smap header's. Spelled out so that reordering
+// an enum cannot change the format.
+uint8_t FusionCode(FusionRule r) {
+  switch (r) {
+    case FusionRule::kBayesian:
+      return 0;
+    case FusionRule::kMaxConfidence:
+      return 1;
+    case FusionRule::kCounting:
+      return 2;
+  }
+  return 0xFF;
+}
+std::optional<FusionRule> FusionFromCode(uint8_t c) {
+  switch (c) {
+    case 0:
+      return FusionRule::kBayesian;
+    case 1:
+      return FusionRule::kMaxConfidence;
+    case 2:
+      return FusionRule::kCounting;
+  }
+  return std::nullopt;
+}
+
+constexpr uint8_t kPoseBit = 1;
+constexpr uint8_t kOriginBit = 2;
+static_assert(sizeof(Eigen::Vector3d) == 3 * sizeof(double),
+              "points are encoded as one contiguous array of doubles");
+
+}  // namespace
+
+Status ValidateMapName(std::string_view name) {
+  const std::string rule = "map name must be 1 to " + std::to_string(kMaxMapNameLength) +
+                           " characters from A-Z a-z 0-9 _ . -";
+  if (name.empty()) return Status::InvalidArgument(rule + " (got an empty name)");
+  if (name.size() > kMaxMapNameLength) {
+    return Status::InvalidArgument(rule + " (got " + std::to_string(name.size()) +
+                                   " characters: " + Printable(name) + ")");
+  }
+  for (size_t i = 0; i < name.size(); ++i) {
+    if (!MapNameChar(name[i])) {
+      return Status::InvalidArgument(rule + " (got " + Printable(name) + ": " + CharAt(name, i) +
+                                     ")");
+    }
+  }
+  return Status::Ok();
+}
+
+Status ValidateClientScanId(std::string_view id) {
+  const std::string rule = "client scan id must be 1 to " + std::to_string(kMaxClientScanIdLength) +
+                           " printable ASCII characters (0x20 to 0x7e)";
+  if (id.empty()) return Status::InvalidArgument(rule + " (got an empty id)");
+  if (id.size() > kMaxClientScanIdLength) {
+    return Status::InvalidArgument(rule + " (got " + std::to_string(id.size()) +
+                                   " characters: " + Printable(id) + ")");
+  }
+  for (size_t i = 0; i < id.size(); ++i) {
+    const unsigned char c = static_cast<unsigned char>(id[i]);
+    if (c < 0x20 || c > 0x7E) {
+      return Status::InvalidArgument(rule + " (got " + Printable(id) + ": " + CharAt(id, i) + ")");
+    }
+  }
+  return Status::Ok();
+}
+
+Status ValidateScanState(const ScanState& state) {
+  if (state.status != ScanStatus::kQueued && state.status != ScanStatus::kIntegrated &&
+      state.status != ScanStatus::kFailed) {
+    return Status::InvalidArgument("scan status " + std::to_string(static_cast<int>(state.status)) +
+                                   " is not one of queued, integrated, failed");
+  }
+  if (state.status == ScanStatus::kFailed && state.reason.empty()) {
+    return Status::InvalidArgument("a failed scan state needs a reason");
+  }
+  if (state.reason.size() > kMaxScanStateReasonLength) {
+    return Status::InvalidArgument("scan state reason has " + std::to_string(state.reason.size()) +
+                                   " bytes; the limit is " +
+                                   std::to_string(kMaxScanStateReasonLength));
+  }
+  return Status::Ok();
+}
+
+// --- Scan record -------------------------------------------------------------------------------
+
+StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_t appended_unix_ms,
+                                       const Scan& scan) {
+  // The decoder accepts exactly the ids the stores accept.
+  SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
+  // The exact size first: a too-large scan is refused before anything is allocated.
+  const size_t n = scan.points.size();
+  uint64_t body = 4 + client_scan_id.size() + 8 + 8 + 8 + 4 + scan.source.size() + 1;
+  if (scan.T_world_sensor) body += 12 * 8;
+  if (scan.origin_world) body += 3 * 8;
+  body += 8 + uint64_t{n} * 24;
+  body += 8 + uint64_t{scan.raw_labels.size()} * 4;
+  body += 8 + uint64_t{scan.labels.size()} * 2;
+  body += 4 + 8 + uint64_t{scan.label_probs.size()} * 4;
+  body += 8 + uint64_t{scan.intensity.size()} * 4;
+  body += 8 + uint64_t{scan.rgb.size()};
+  if (body + kRecordOverhead > kMaxStoreRecordBytes) {
+    return Status::ResourceExhausted("scan of " + std::to_string(n) + " points needs a record of " +
+                                     std::to_string(body + kRecordOverhead) +
+                                     " bytes; the store's limit is " +
+                                     std::to_string(kMaxStoreRecordBytes));
+  }
+
+  RecordWriter w(kScanRecordType, static_cast<size_t>(body));
+  w.Str(client_scan_id);
+  w.U64(static_cast<uint64_t>(appended_unix_ms));
+  w.F64(scan.timestamp_s);
+  w.U64(scan.dropped_nonfinite);
+  w.Str(scan.source);
+  w.U8((scan.T_world_sensor ? kPoseBit : 0) | (scan.origin_world ? kOriginBit : 0));
+  if (scan.T_world_sensor) {
+    const Eigen::Matrix4d& m = scan.T_world_sensor->matrix();
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 4; ++c) w.F64(m(r, c));
+    }
+  }
+  if (scan.origin_world) {
+    for (int i = 0; i < 3; ++i) w.F64((*scan.origin_world)[i]);
+  }
+  w.Array(n > 0 ? scan.points[0].data() : static_cast<const double*>(nullptr), 3 * n);
+  w.Array(scan.raw_labels.data(), scan.raw_labels.size());
+  w.Array(scan.labels.data(), scan.labels.size());
+  w.I32(static_cast<int32_t>(scan.num_classes));
+  w.Array(scan.label_probs.data(), scan.label_probs.size());
+  w.Array(scan.intensity.data(), scan.intensity.size());
+  w.Array(scan.rgb.data(), scan.rgb.size());
+  return std::move(w).Finish();
+}
+
+StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kScanRecordType));
+  ByteReader r(body);
+  ScanRecord rec;
+  Scan& s = rec.scan;
+  uint64_t appended = 0;
+  uint8_t flags = 0;
+  SEMMAP_RETURN_IF_ERROR(r.Str(&rec.client_scan_id, kMaxClientScanIdLength));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&appended));
+  rec.appended_unix_ms = static_cast<int64_t>(appended);
+  SEMMAP_RETURN_IF_ERROR(r.F64(&s.timestamp_s));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&s.dropped_nonfinite));
+  SEMMAP_RETURN_IF_ERROR(r.Str(&s.source, kMaxStoreRecordBytes));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&flags));
+  if ((flags & ~(kPoseBit | kOriginBit)) != 0) {
+    return r.Corrupt("scan record: unknown pose flags " + std::to_string(flags));
+  }
+  if (flags & kPoseBit) {
+    Eigen::Matrix4d m = Eigen::Matrix4d::Identity();
+    for (int row = 0; row < 3; ++row) {
+      for (int c = 0; c < 4; ++c) SEMMAP_RETURN_IF_ERROR(r.F64(&m(row, c)));
+    }
+    Eigen::Isometry3d T;
+    T.matrix() = m;
+    s.T_world_sensor = T;
+  }
+  if (flags & kOriginBit) {
+    Eigen::Vector3d o;
+    for (int i = 0; i < 3; ++i) SEMMAP_RETURN_IF_ERROR(r.F64(&o[i]));
+    s.origin_world = o;
+  }
+  SEMMAP_RETURN_IF_ERROR(ReadPoints(&r, &s.points));
+  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "raw labels", &s.raw_labels));
+  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "labels", &s.labels));
+  int32_t num_classes = 0;
+  SEMMAP_RETURN_IF_ERROR(r.I32(&num_classes));
+  s.num_classes = num_classes;
+  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "label probabilities", &s.label_probs));
+  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "intensity", &s.intensity));
+  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "rgb", &s.rgb));
+  SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kScanRecordType));
+  return rec;
+}
+
+// --- Small records -----------------------------------------------------------------------------
+
+std::string EncodeScanStateRecord(const ScanState& state) {
+  RecordWriter w(kStateRecordType, 1 + 8 + 8 + 4 + state.reason.size());
+  w.U8(static_cast<uint8_t>(state.status));
+  w.U64(state.points_used);
+  w.U64(state.points_dropped);
+  w.Str(state.reason);
+  return std::move(w).Finish();
+}
+
+StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kStateRecordType));
+  ByteReader r(body);
+  ScanState st;
+  uint8_t code = 0;
+  SEMMAP_RETURN_IF_ERROR(r.U8(&code));
+  if (code > static_cast<uint8_t>(ScanStatus::kFailed)) {
+    return Status::DataLoss("scan state record: unknown status code " + std::to_string(code));
+  }
+  st.status = static_cast<ScanStatus>(code);
+  SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_used));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_dropped));
+  SEMMAP_RETURN_IF_ERROR(r.Str(&st.reason, kMaxScanStateReasonLength));
+  SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kStateRecordType));
+  return st;
+}
+
+std::string EncodeMapRecord(const StoredMapInfo& info) {
+  const MapOptions& o = info.options;
+  const std::string schema = o.schema.ToJson();
+  RecordWriter w(kMapRecordType,
+                 4 + info.name.size() + 16 + 8 + 4 + 4 + 4 * 8 + 8 * 8 + 4 + schema.size());
+  w.Str(info.name);
+  w.U64(static_cast<uint64_t>(info.created_unix_ms));
+  w.U64(info.generation);
+  w.F64(o.resolution_m);
+  w.U8(FusionCode(o.fusion));
+  w.U8(o.layout == PayloadLayout::kFull ? 0 : 1);
+  w.I32(o.top_k);
+  w.U8(o.inner_occupancy == InnerOccupancyRule::kMax ? 0 : 1);
+  w.U8(o.inner_labels == InnerLabelRule::kProduct ? 0 : 1);
+  for (double d : {o.prob_hit, o.prob_miss, o.clamp_min, o.clamp_max, o.occupancy_threshold,
+                   o.max_range_m, o.hard_label_confidence, o.label_min_prob}) {
+    w.F64(d);
+  }
+  w.Str(schema);
+  return std::move(w).Finish();
+}
+
+StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kMapRecordType));
+  ByteReader r(body);
+  StoredMapInfo info;
+  MapOptions& o = info.options;
+  uint64_t created = 0;
+  uint8_t fusion = 0, layout = 0, inner_occ = 0, inner_labels = 0;
+  int32_t top_k = 0;
+  SEMMAP_RETURN_IF_ERROR(r.Str(&info.name, kMaxMapNameLength));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&created));
+  info.created_unix_ms = static_cast<int64_t>(created);
+  SEMMAP_RETURN_IF_ERROR(r.U64(&info.generation));
+  SEMMAP_RETURN_IF_ERROR(r.F64(&o.resolution_m));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&fusion));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&layout));
+  SEMMAP_RETURN_IF_ERROR(r.I32(&top_k));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&inner_occ));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&inner_labels));
+  for (double* d : {&o.prob_hit, &o.prob_miss, &o.clamp_min, &o.clamp_max, &o.occupancy_threshold,
+                    &o.max_range_m, &o.hard_label_confidence, &o.label_min_prob}) {
+    SEMMAP_RETURN_IF_ERROR(r.F64(d));
+  }
+  std::string schema_json;
+  SEMMAP_RETURN_IF_ERROR(r.Str(&schema_json, kMaxStoreRecordBytes));
+  SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kMapRecordType));
+
+  auto f = FusionFromCode(fusion);
+  if (!f) return Status::DataLoss("map record: unknown fusion rule code " + std::to_string(fusion));
+  if (layout > 1 || inner_occ > 1 || inner_labels > 1) {
+    return Status::DataLoss("map record: unknown layout / inner rule code (" +
+                            std::to_string(layout) + ", " + std::to_string(inner_occ) + ", " +
+                            std::to_string(inner_labels) + ")");
+  }
+  o.fusion = *f;
+  o.layout = layout == 0 ? PayloadLayout::kFull : PayloadLayout::kTopK;
+  o.top_k = top_k;
+  o.inner_occupancy = inner_occ == 0 ? InnerOccupancyRule::kMax : InnerOccupancyRule::kMean;
+  o.inner_labels = inner_labels == 0 ? InnerLabelRule::kProduct : InnerLabelRule::kMax;
+  StatusOr<LabelSchema> schema = LabelSchema::FromJson(schema_json);
+  if (!schema.ok())
+    return Status::DataLoss("map record: label schema: " + schema.status().message());
+  o.schema = std::move(schema).value();
+  Status valid = o.Validate();
+  if (!valid.ok()) return Status::DataLoss("map record: " + valid.message());
+  Status name_ok = ValidateMapName(info.name);
+  if (!name_ok.ok()) return Status::DataLoss("map record: " + name_ok.message());
+  return info;
+}
+
+std::string EncodeProgressRecord(uint64_t applied_seq, uint64_t tiles_version) {
+  RecordWriter w(kProgressRecordType, 16);
+  w.U64(applied_seq);
+  w.U64(tiles_version);
+  return std::move(w).Finish();
+}
+
+Status DecodeProgressRecord(std::string_view bytes, uint64_t* applied_seq,
+                            uint64_t* tiles_version) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kProgressRecordType));
+  ByteReader r(body);
+  SEMMAP_RETURN_IF_ERROR(r.U64(applied_seq));
+  SEMMAP_RETURN_IF_ERROR(r.U64(tiles_version));
+  return ExpectEnd(r, kProgressRecordType);
+}
+
+std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data) {
+  RecordWriter w(kTileRecordType, 8 + 4 + data.size());
+  w.U64(applied_seq);
+  w.Str(data);
+  return std::move(w).Finish();
+}
+
+Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::string* data) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kTileRecordType));
+  ByteReader r(body);
+  SEMMAP_RETURN_IF_ERROR(r.U64(applied_seq));
+  SEMMAP_RETURN_IF_ERROR(r.Str(data, kMaxStoreRecordBytes));
+  return ExpectEnd(r, kTileRecordType);
+}
+
+std::string EncodeSeqRecord(uint64_t seq) {
+  RecordWriter w(kSeqRecordType, 8);
+  w.U64(seq);
+  return std::move(w).Finish();
+}
+
+StatusOr<uint64_t> DecodeSeqRecord(std::string_view bytes) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kSeqRecordType));
+  ByteReader r(body);
+  uint64_t seq = 0;
+  SEMMAP_RETURN_IF_ERROR(r.U64(&seq));
+  SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kSeqRecordType));
+  if (seq == 0) return Status::DataLoss("scan id index record holds sequence number 0");
+  return seq;
+}
+
+}  // namespace semmap

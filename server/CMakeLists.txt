@@ -1,0 +1,20 @@
+# semmap_server: the gRPC service, the ingest pipeline and the embedded store; semmapd: its main.
+add_library(semmap_server
+  src/grpc_status.cpp
+  src/convert.cpp
+  src/map_registry.cpp
+  src/map_service.cpp
+  src/server.cpp
+  src/server_flags.cpp
+)
+target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                          PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(semmap_server
+  PUBLIC semmap_mapstore CLI11::CLI11
+  PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
+          Threads::Threads)
+target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
+
+add_executable(semmapd src/semmapd_main.cpp)
+target_include_directories(semmapd PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(semmapd PRIVATE semmap_server spdlog::spdlog)

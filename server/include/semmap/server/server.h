@@ -1,0 +1,62 @@
+// semmapd: the semantic map server. Embeddable: `semmap serve`, the demo and the tests run it
+// in-process; `semmapd` is a thin main around it.
+#pragma once
+
+#include <memory>
+#include <string>
+
+#include "semmap/mapstore/status.h"
+
+namespace semmap::server {
+
+struct ServerOptions {
+  /// HOST:PORT to listen on; port 0 picks a free one (see Server::port()).
+  std::string listen = "127.0.0.1:50051";
+  /// Where the embedded store (RocksDB) keeps everything. Required.
+  std::string data_dir;
+  /// Threads that integrate scans (each map's scans are integrated in journal order, one at a
+  /// time; different maps in parallel).
+  int workers = 2;
+  /// Scans acknowledged but not yet integrated, over all maps. When full, IngestScan fails fast
+  /// with RESOURCE_EXHAUSTED and a retry hint.
+  int queue_capacity = 32;
+  /// A checkpoint (dirty tiles + journal states, one atomic write) after this many integrated
+  /// scans of a map, or this long after its first uncheckpointed scan, and at shutdown.
+  int checkpoint_every_scans = 16;
+  double checkpoint_interval_s = 5.0;
+  /// How long in-flight calls get to finish on shutdown before they are cancelled.
+  double shutdown_grace_s = 5.0;
+  /// gRPC's receive limit, set explicitly (a point block of the maximum size fits).
+  int max_receive_message_bytes = 32 << 20;
+  /// Points per IngestScan block / scan.
+  int max_points_per_block = 1 << 18;
+  int max_points_per_scan = 4'000'000;
+  /// Voxels per QueryRegion page at most.
+  int max_region_page = 100'000;
+
+  Status Validate() const;
+};
+
+/// A running server: the gRPC MapService, health checking and reflection on `listen`, the store
+/// in `data_dir`, the ingest workers. Thread-safe.
+class Server {
+ public:
+  virtual ~Server();
+  /// Opens the store, loads every map (tiles, then a replay of journaled scans that were not
+  /// integrated) and starts serving. FAILED_PRECONDITION when the data directory is in use by
+  /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound.
+  static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
+
+  /// The bound port.
+  virtual int port() const = 0;
+  /// Stops accepting calls, reports NOT_SERVING, lets in-flight calls finish within the grace
+  /// period (then cancels them), finishes the scan being integrated, checkpoints, closes the
+  /// store. Idempotent.
+  virtual void Shutdown() = 0;
+  /// Blocks until Shutdown has completed.
+  virtual void Wait() = 0;
+  /// Blocks until every acknowledged scan has been integrated (for tests and the demo).
+  virtual void WaitIdle() = 0;
+};
+
+}  // namespace semmap::server

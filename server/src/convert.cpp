@@ -1,0 +1,295 @@
+#include "convert.h"
+
+#include <cmath>
+
+namespace semmap::server {
+namespace {
+
+bool Finite3(double x, double y, double z) {
+  return std::isfinite(x) && std::isfinite(y) && std::isfinite(z);
+}
+
+}  // namespace
+
+StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text) {
+  if (text.empty()) return Status::InvalidArgument("config.label_schema is required");
+  const size_t first = text.find_first_not_of(" \t\r\n");
+  if (first != std::string::npos && text[first] == '{') {
+    auto s = LabelSchema::FromJson(text);
+    if (!s.ok()) return s.status().WithContext("config.label_schema");
+    return s;
+  }
+  auto s = LabelSchema::Builtin(text);
+  if (!s.ok()) return s.status().WithContext("config.label_schema");
+  return s;
+}
+
+StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
+  MapOptions o;
+  if (!std::isfinite(c.resolution_m()) || c.resolution_m() <= 0) {
+    return Status::InvalidArgument("config.resolution_m must be a finite value > 0 (got " +
+                                   std::to_string(c.resolution_m()) + ")");
+  }
+  o.resolution_m = c.resolution_m();
+  SEMMAP_ASSIGN_OR_RETURN(o.schema, SchemaFromConfigString(c.label_schema()));
+  switch (c.fusion()) {
+    case v1::FUSION_RULE_UNSPECIFIED:
+    case v1::FUSION_RULE_BAYESIAN: o.fusion = FusionRule::kBayesian; break;
+    case v1::FUSION_RULE_MAX_CONFIDENCE: o.fusion = FusionRule::kMaxConfidence; break;
+    case v1::FUSION_RULE_COUNTING: o.fusion = FusionRule::kCounting; break;
+    default: return Status::InvalidArgument("config.fusion: unknown value");
+  }
+  switch (c.layout()) {
+    case v1::PAYLOAD_LAYOUT_UNSPECIFIED:
+    case v1::PAYLOAD_LAYOUT_TOP_K: o.layout = PayloadLayout::kTopK; break;
+    case v1::PAYLOAD_LAYOUT_FULL: o.layout = PayloadLayout::kFull; break;
+    default: return Status::InvalidArgument("config.layout: unknown value");
+  }
+  o.top_k = c.top_k() == 0 ? 4 : static_cast<int>(c.top_k());
+  o.max_range_m = c.max_range_m() > 0 ? c.max_range_m() : -1.0;
+  switch (c.inner_occupancy()) {
+    case v1::INNER_OCCUPANCY_RULE_UNSPECIFIED:
+    case v1::INNER_OCCUPANCY_RULE_MAX: o.inner_occupancy = InnerOccupancyRule::kMax; break;
+    case v1::INNER_OCCUPANCY_RULE_MEAN: o.inner_occupancy = InnerOccupancyRule::kMean; break;
+    default: return Status::InvalidArgument("config.inner_occupancy: unknown value");
+  }
+  switch (c.inner_labels()) {
+    case v1::INNER_LABEL_RULE_UNSPECIFIED:
+    case v1::INNER_LABEL_RULE_PRODUCT: o.inner_labels = InnerLabelRule::kProduct; break;
+    case v1::INNER_LABEL_RULE_MAX: o.inner_labels = InnerLabelRule::kMax; break;
+    default: return Status::InvalidArgument("config.inner_labels: unknown value");
+  }
+  Status s = o.Validate();
+  if (!s.ok()) return s.WithContext("config");
+  return o;
+}
+
+void MapOptionsToProto(const MapOptions& o, v1::MapConfig* c) {
+  c->set_resolution_m(o.resolution_m);
+  auto builtin = LabelSchema::Builtin(o.schema.name());
+  c->set_label_schema(builtin.ok() && *builtin == o.schema ? o.schema.name() : o.schema.ToJson());
+  c->set_fusion(o.fusion == FusionRule::kBayesian        ? v1::FUSION_RULE_BAYESIAN
+                : o.fusion == FusionRule::kMaxConfidence ? v1::FUSION_RULE_MAX_CONFIDENCE
+                                                         : v1::FUSION_RULE_COUNTING);
+  c->set_layout(o.layout == PayloadLayout::kTopK ? v1::PAYLOAD_LAYOUT_TOP_K
+                                                 : v1::PAYLOAD_LAYOUT_FULL);
+  c->set_top_k(o.layout == PayloadLayout::kTopK ? o.top_k : 0);
+  c->set_max_range_m(o.max_range_m > 0 ? o.max_range_m : 0.0);
+  c->set_inner_occupancy(o.inner_occupancy == InnerOccupancyRule::kMax
+                             ? v1::INNER_OCCUPANCY_RULE_MAX
+                             : v1::INNER_OCCUPANCY_RULE_MEAN);
+  c->set_inner_labels(o.inner_labels == InnerLabelRule::kProduct ? v1::INNER_LABEL_RULE_PRODUCT
+                                                                 : v1::INNER_LABEL_RULE_MAX);
+}
+
+void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out) {
+  out->set_name(schema.name());
+  for (const LabelClass& c : schema.classes()) {
+    v1::LabelClass* pc = out->add_classes();
+    pc->set_id(c.id);
+    pc->set_name(c.name);
+    pc->set_rgb((uint32_t{c.rgb[0]} << 16) | (uint32_t{c.rgb[1]} << 8) | c.rgb[2]);
+    if (c.asprs_code) pc->set_asprs_code(*c.asprs_code);
+  }
+}
+
+v1::VoxelState VoxelStateToProto(VoxelState s) {
+  switch (s) {
+    case VoxelState::kFree: return v1::VOXEL_STATE_FREE;
+    case VoxelState::kOccupied: return v1::VOXEL_STATE_OCCUPIED;
+    case VoxelState::kUnknown: break;
+  }
+  return v1::VOXEL_STATE_UNKNOWN;
+}
+
+// ---- ScanAssembler -------------------------------------------------------------------------
+
+Status ScanAssembler::AddHeader(const v1::ScanHeader& h) {
+  if (has_header_) return Status::InvalidArgument("the scan header was sent twice");
+  has_header_ = true;
+  map_ = h.map();
+  SEMMAP_RETURN_IF_ERROR(ValidateMapName(map_).WithContext("header.map"));
+  client_scan_id_ = h.client_scan_id();
+  if (client_scan_id_.empty() || client_scan_id_.size() > limits_.max_client_scan_id) {
+    return Status::InvalidArgument("header.client_scan_id must have 1 to " +
+                                   std::to_string(limits_.max_client_scan_id) + " characters");
+  }
+  const double bound_m = static_cast<double>(kMaxGlobalIndex) * options_.resolution_m;
+  if (h.has_t_world_sensor() && h.has_sensor_origin()) {
+    return Status::InvalidArgument(
+        "header: give T_world_sensor (points in the sensor frame) or sensor_origin (points in the "
+        "world frame), not both");
+  }
+  if (h.has_t_world_sensor()) {
+    const v1::Pose& p = h.t_world_sensor();
+    const double qn = std::sqrt(p.qx() * p.qx() + p.qy() * p.qy() + p.qz() * p.qz() +
+                                p.qw() * p.qw());
+    if (!std::isfinite(qn)) {
+      return Status::InvalidArgument("header.T_world_sensor quaternion is NaN or Inf");
+    }
+    if (std::fabs(qn - 1.0) > 1e-3) {
+      return Status::InvalidArgument("header.T_world_sensor quaternion has norm " +
+                                     std::to_string(qn) + "; it must be 1 within 1e-3");
+    }
+    const v1::Vec3& t = p.translation();
+    if (!Finite3(t.x(), t.y(), t.z())) {
+      return Status::InvalidArgument("header.T_world_sensor translation is NaN or Inf");
+    }
+    if (std::fabs(t.x()) >= bound_m || std::fabs(t.y()) >= bound_m || std::fabs(t.z()) >= bound_m) {
+      return Status::OutOfRange("header.T_world_sensor translation is beyond the supported extent "
+                                "of +-" + std::to_string(bound_m) + " m per axis");
+    }
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
+    T.translation() = Eigen::Vector3d(t.x(), t.y(), t.z());
+    scan_.T_world_sensor = T;
+  } else if (h.has_sensor_origin()) {
+    const v1::Vec3& o = h.sensor_origin();
+    if (!Finite3(o.x(), o.y(), o.z())) {
+      return Status::InvalidArgument("header.sensor_origin is NaN or Inf");
+    }
+    if (std::fabs(o.x()) >= bound_m || std::fabs(o.y()) >= bound_m || std::fabs(o.z()) >= bound_m) {
+      return Status::OutOfRange("header.sensor_origin is beyond the supported extent of +-" +
+                                std::to_string(bound_m) + " m per axis");
+    }
+    scan_.origin_world = Eigen::Vector3d(o.x(), o.y(), o.z());
+  }
+  if (!std::isfinite(h.timestamp_s())) {
+    return Status::InvalidArgument("header.timestamp_s is NaN or Inf");
+  }
+  scan_.timestamp_s = h.timestamp_s();
+  if (!v1::LabelKind_IsValid(h.labels())) {
+    return Status::InvalidArgument("header.labels: unknown label kind");
+  }
+  kind_ = h.labels();
+  if (kind_ == v1::LABEL_KIND_PROBABILITIES) scan_.num_classes = static_cast<int>(options_.schema.size());
+  announced_ = h.num_points();
+  if (announced_ > limits_.max_points_per_scan) {
+    return Status::InvalidArgument("header.num_points " + std::to_string(announced_) +
+                                   " exceeds the limit of " +
+                                   std::to_string(limits_.max_points_per_scan) + " points per scan");
+  }
+  scan_.source = client_scan_id_;
+  return Status::Ok();
+}
+
+Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
+  if (!has_header_) return Status::InvalidArgument("a point block came before the scan header");
+  const bool f32 = b.xyz_size() > 0, f64 = b.xyz_f64_size() > 0;
+  if (f32 && f64) return Status::InvalidArgument("points: a block has both xyz and xyz_f64");
+  const size_t values = f32 ? b.xyz_size() : b.xyz_f64_size();
+  if (values % 3 != 0) {
+    return Status::InvalidArgument("points.xyz holds " + std::to_string(values) +
+                                   " values, not a multiple of 3");
+  }
+  const size_t n = values / 3;
+  if (n > limits_.max_points_per_block) {
+    return Status::InvalidArgument("a point block holds " + std::to_string(n) +
+                                   " points; the limit is " +
+                                   std::to_string(limits_.max_points_per_block) + " per block");
+  }
+  if (received_ + n > limits_.max_points_per_scan) {
+    return Status::InvalidArgument("the scan exceeds the limit of " +
+                                   std::to_string(limits_.max_points_per_scan) + " points");
+  }
+  const size_t nc = options_.schema.size();
+  auto expect = [&](size_t got, size_t want, const char* field) -> Status {
+    if (got == want) return Status::Ok();
+    return Status::InvalidArgument(std::string("points.") + field + " holds " +
+                                   std::to_string(got) + " values for " + std::to_string(n) +
+                                   " points (expected " + std::to_string(want) + ")");
+  };
+  switch (kind_) {
+    case v1::LABEL_KIND_CLASS_IDS:
+      SEMMAP_RETURN_IF_ERROR(expect(b.class_ids_size(), n, "class_ids"));
+      for (uint32_t id : b.class_ids()) {
+        if (id != kNoLabel && id >= nc) {
+          return Status::InvalidArgument("points.class_ids: unknown label id " + std::to_string(id) +
+                                         " (schema '" + options_.schema.name() + "' has ids 0.." +
+                                         std::to_string(nc - 1) + ", 65535 = none)");
+        }
+      }
+      break;
+    case v1::LABEL_KIND_PROBABILITIES:
+      SEMMAP_RETURN_IF_ERROR(expect(b.probabilities_size(), n * nc, "probabilities"));
+      for (size_t i = 0; i < n; ++i) {
+        double sum = 0;
+        for (size_t k = 0; k < nc; ++k) {
+          const float v = b.probabilities(static_cast<int>(i * nc + k));
+          if (!std::isfinite(v) || v < 0) {
+            return Status::InvalidArgument("points.probabilities of point " +
+                                           std::to_string(received_ + i) +
+                                           " has a negative or non-finite value");
+          }
+          sum += v;
+        }
+        if (sum <= 0) {
+          return Status::InvalidArgument("points.probabilities of point " +
+                                         std::to_string(received_ + i) + " sum to 0");
+        }
+      }
+      break;
+    case v1::LABEL_KIND_RAW_CODES:
+      SEMMAP_RETURN_IF_ERROR(expect(b.raw_codes_size(), n, "raw_codes"));
+      break;
+    default:
+      break;
+  }
+  if (b.intensity_size() > 0) SEMMAP_RETURN_IF_ERROR(expect(b.intensity_size(), n, "intensity"));
+  if (!b.rgb().empty()) SEMMAP_RETURN_IF_ERROR(expect(b.rgb().size(), 3 * n, "rgb"));
+
+  for (size_t i = 0; i < n; ++i) {
+    const double x = f32 ? b.xyz(3 * i) : b.xyz_f64(3 * i);
+    const double y = f32 ? b.xyz(3 * i + 1) : b.xyz_f64(3 * i + 1);
+    const double z = f32 ? b.xyz(3 * i + 2) : b.xyz_f64(3 * i + 2);
+    if (!Finite3(x, y, z)) {
+      ++scan_.dropped_nonfinite;
+      continue;
+    }
+    scan_.points.emplace_back(x, y, z);
+    switch (kind_) {
+      case v1::LABEL_KIND_CLASS_IDS:
+        scan_.labels.push_back(static_cast<uint16_t>(b.class_ids(static_cast<int>(i))));
+        break;
+      case v1::LABEL_KIND_PROBABILITIES:
+        for (size_t k = 0; k < nc; ++k) {
+          scan_.label_probs.push_back(b.probabilities(static_cast<int>(i * nc + k)));
+        }
+        break;
+      case v1::LABEL_KIND_RAW_CODES:
+        scan_.raw_labels.push_back(b.raw_codes(static_cast<int>(i)));
+        break;
+      default:
+        break;
+    }
+    if (b.intensity_size() > 0) scan_.intensity.push_back(b.intensity(static_cast<int>(i)));
+    if (!b.rgb().empty()) {
+      for (int c = 0; c < 3; ++c) scan_.rgb.push_back(static_cast<uint8_t>(b.rgb()[3 * i + c]));
+    }
+  }
+  received_ += n;
+  return Status::Ok();
+}
+
+StatusOr<Scan> ScanAssembler::Finish() {
+  if (!has_header_) return Status::InvalidArgument("the scan header is missing");
+  if (received_ == 0) return Status::InvalidArgument("empty scan: no point blocks were sent");
+  if (announced_ != 0 && announced_ != received_) {
+    return Status::InvalidArgument("header.num_points announced " + std::to_string(announced_) +
+                                   " points but " + std::to_string(received_) + " arrived");
+  }
+  // Every world point within the supported extent, checked before the scan is journaled.
+  const double bound_m = static_cast<double>(kMaxGlobalIndex) * options_.resolution_m;
+  for (size_t i = 0; i < scan_.points.size(); ++i) {
+    const Eigen::Vector3d p = scan_.WorldPoint(i);
+    if (std::fabs(p.x()) >= bound_m || std::fabs(p.y()) >= bound_m || std::fabs(p.z()) >= bound_m) {
+      return Status::OutOfRange("point " + std::to_string(i) +
+                                " is beyond the supported extent of +-" + std::to_string(bound_m) +
+                                " m per axis at resolution " +
+                                std::to_string(options_.resolution_m) + " m");
+    }
+  }
+  return std::move(scan_);
+}
+
+}  // namespace semmap::server

@@ -1,0 +1,68 @@
+// Conversions between the public API's protobuf messages and semmap's domain types, with the
+// validation that makes bad input a precise status before anything is stored. The only place
+// besides the service handlers where protobuf types appear.
+#pragma once
+
+#include <cstdint>
+#include <string>
+
+#include "semmap/mapstore/map_options.h"
+#include "semmap/mapstore/scan.h"
+#include "semmap/mapstore/semantic_map.h"
+#include "semmap/mapstore/status.h"
+#include "semmap/mapstore/store.h"
+#include "semmap/v1/map_service.pb.h"
+
+namespace semmap::server {
+
+namespace v1 = ::semmap::v1;
+
+/// Limits of one IngestScan call.
+struct IngestLimits {
+  size_t max_points_per_block = 1 << 18;   // 262,144 points (3 MiB of float xyz)
+  size_t max_points_per_scan = 4'000'000;
+  size_t max_client_scan_id = 256;
+};
+
+/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
+StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
+void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
+void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out);
+
+/// Builds a Scan from an IngestScan stream: one header, then point blocks. Each call validates
+/// what it is given against the map's options and the limits; points with NaN/Inf coordinates
+/// are dropped and counted (with their labels). Not thread-safe (one per call).
+class ScanAssembler {
+ public:
+  ScanAssembler(const MapOptions& options, const IngestLimits& limits)
+      : options_(options), limits_(limits) {}
+
+  /// The header must come first and only once.
+  Status AddHeader(const v1::ScanHeader& header);
+  Status AddBlock(const v1::PointBlock& block);
+  /// Checks the whole scan (not empty, count as announced, every point within the supported
+  /// extent) and hands it over.
+  StatusOr<Scan> Finish();
+
+  bool has_header() const { return has_header_; }
+  const std::string& map() const { return map_; }
+  const std::string& client_scan_id() const { return client_scan_id_; }
+  uint64_t points_received() const { return received_; }
+
+ private:
+  const MapOptions& options_;
+  IngestLimits limits_;
+  bool has_header_ = false;
+  std::string map_, client_scan_id_;
+  v1::LabelKind kind_ = v1::LABEL_KIND_NONE;
+  uint64_t announced_ = 0;
+  uint64_t received_ = 0;
+  Scan scan_;
+};
+
+/// The domain Status of a LabelSchema's JSON/built-in name given in a MapConfig.
+StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text);
+
+v1::VoxelState VoxelStateToProto(VoxelState s);
+
+}  // namespace semmap::server

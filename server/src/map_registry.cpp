@@ -1,0 +1,316 @@
+#include "map_registry.h"
+
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+
+namespace semmap::server {
+namespace {
+
+int64_t NowUnixMs() {
+  return std::chrono::duration_cast<std::chrono::milliseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+}  // namespace
+
+StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store,
+                                                         const RegistryOptions& o) {
+  std::unique_ptr<MapRegistry> r(new MapRegistry(store, o));
+  SEMMAP_ASSIGN_OR_RETURN(auto infos, store->ListMaps());
+  for (const StoredMapInfo& info : infos) {
+    auto entry = std::make_shared<MapEntry>();
+    entry->name = info.name;
+    entry->options = info.options;
+    entry->created_unix_ms = info.created_unix_ms;
+    SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
+    SEMMAP_ASSIGN_OR_RETURN(auto tiles, store->LoadTiles(info.name));
+    for (const StoredTile& t : tiles) {
+      SEMMAP_RETURN_IF_ERROR(
+          entry->map->SetTileData(t.key, t.data).WithContext("map '" + info.name + "'"));
+    }
+    SEMMAP_ASSIGN_OR_RETURN(auto pending, store->PendingScans(info.name));
+    entry->acked_seq = info.last_seq;
+    // Everything up to the first pending scan is in the tiles (integrated or failed).
+    entry->integrated_seq = pending.empty() ? info.last_seq : pending.front() - 1;
+    for (uint64_t seq : pending) entry->queue.push_back({seq, nullptr});
+    spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, tiles.size(),
+                 pending.size());
+    r->queued_ += static_cast<int>(pending.size());
+    if (!entry->queue.empty()) r->ready_.push_back(entry);
+    r->maps_[info.name] = entry;
+  }
+  for (int i = 0; i < std::max(1, o.workers); ++i) {
+    r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
+  }
+  return r;
+}
+
+MapRegistry::~MapRegistry() { Stop(); }
+
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::CreateMap(const std::string& name,
+                                                           const MapOptions& o) {
+  SEMMAP_ASSIGN_OR_RETURN(auto map, SemanticMap::Create(o));
+  std::lock_guard<std::mutex> lock(mu_);
+  if (maps_.count(name)) return Status::AlreadyExists("map '" + name + "' already exists");
+  SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, store_->CreateMap(name, o));
+  auto entry = std::make_shared<MapEntry>();
+  entry->name = name;
+  entry->options = o;
+  entry->created_unix_ms = info.created_unix_ms;
+  entry->map = std::move(map);
+  maps_[name] = entry;
+  return entry;
+}
+
+Status MapRegistry::DeleteMap(const std::string& name) {
+  std::shared_ptr<MapEntry> entry;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = maps_.find(name);
+    if (it == maps_.end()) return Status::NotFound("no map '" + name + "'");
+    entry = it->second;
+    maps_.erase(it);
+  }
+  {
+    // Wait for a worker that holds the map; after `deleted` no worker takes it again.
+    std::unique_lock<std::mutex> state(entry->state_mu);
+    entry->deleted = true;
+    entry->changed.wait(state, [&] { return !entry->busy; });
+  }
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::lock_guard<std::mutex> state(entry->state_mu);
+    queued_ -= static_cast<int>(entry->queue.size());
+    entry->queue.clear();
+    idle_cv_.notify_all();
+  }
+  entry->changed.notify_all();
+  return store_->DeleteMap(name);
+}
+
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Get(const std::string& name) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = maps_.find(name);
+  if (it == maps_.end()) return Status::NotFound("no map '" + name + "'");
+  return it->second;
+}
+
+std::vector<std::shared_ptr<MapEntry>> MapRegistry::List() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<std::shared_ptr<MapEntry>> out;
+  for (const auto& [name, e] : maps_) out.push_back(e);
+  return out;
+}
+
+int MapRegistry::queued() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return queued_;
+}
+
+StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entry,
+                                           const std::string& client_scan_id, Scan scan) {
+  std::lock_guard<std::mutex> ingest(entry->ingest_mu);
+  // A duplicate is acknowledged even when the queue is full: it costs nothing.
+  SEMMAP_ASSIGN_OR_RETURN(auto existing, store_->FindScanId(entry->name, client_scan_id));
+  if (existing) return AppendResult{*existing, true};
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_) return Status::Cancelled("the server is shutting down");
+    if (queued_ >= options_.queue_capacity) {
+      return Status::ResourceExhausted(
+          "the ingest queue is full (" + std::to_string(queued_) + " of " +
+          std::to_string(options_.queue_capacity) +
+          " scans waiting to be integrated); retry after about 500 ms");
+    }
+    ++queued_;  // reserve the slot before the (slow, synced) journal write
+  }
+  auto shared = std::make_shared<const Scan>(std::move(scan));
+  StatusOr<AppendResult> r = store_->AppendScan(entry->name, client_scan_id, *shared);
+  std::lock_guard<std::mutex> lock(mu_);
+  if (!r.ok() || r->duplicate) {
+    --queued_;
+    idle_cv_.notify_all();
+    return r;
+  }
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    if (entry->deleted) {
+      --queued_;
+      idle_cv_.notify_all();
+      return Status::NotFound("map '" + entry->name + "' was deleted");
+    }
+    entry->acked_seq = r->seq;
+    entry->queue.push_back({r->seq, shared});
+    if (!entry->busy && entry->queue.size() == 1) ready_.push_back(entry);
+  }
+  work_cv_.notify_one();
+  return r;
+}
+
+StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& entry,
+                                             uint64_t seq) {
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    auto it = entry->recent_states.find(seq);
+    if (it != entry->recent_states.end()) return it->second;
+  }
+  return store_->GetScanState(entry->name, seq);
+}
+
+void MapRegistry::WorkerLoop() {
+  const auto interval = std::chrono::duration<double>(options_.checkpoint_interval_s);
+  while (true) {
+    std::shared_ptr<MapEntry> entry;
+    MapEntry::Pending item;
+    bool checkpoint_only = false;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      const bool work =
+          work_cv_.wait_for(lock, interval, [&] { return stopping_ || !ready_.empty(); });
+      if (stopping_) return;
+      if (!work) {
+        // Idle: checkpoint a map whose integrated scans have waited long enough.
+        for (const auto& [name, e] : maps_) {
+          std::lock_guard<std::mutex> s(e->state_mu);
+          if (!e->busy && !e->deleted && !e->uncheckpointed.empty() &&
+              std::chrono::steady_clock::now() - e->first_uncheckpointed >= interval) {
+            e->busy = true;
+            entry = e;
+            checkpoint_only = true;
+            break;
+          }
+        }
+        if (!entry) continue;
+      } else {
+        entry = ready_.front();
+        ready_.pop_front();
+        std::lock_guard<std::mutex> s(entry->state_mu);
+        if (entry->deleted || entry->queue.empty()) continue;
+        item = entry->queue.front();
+        entry->queue.pop_front();
+        entry->busy = true;
+      }
+    }
+    if (checkpoint_only) {
+      Status s = Checkpoint(entry);
+      if (!s.ok()) spdlog::error("map '{}': checkpoint failed: {}", entry->name, s.ToString());
+    } else {
+      IntegrateOne(entry, item);
+    }
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!checkpoint_only) --queued_;
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      entry->busy = false;
+      if (!entry->deleted && !entry->queue.empty()) ready_.push_back(entry);
+      work_cv_.notify_one();
+      idle_cv_.notify_all();
+    }
+    entry->changed.notify_all();
+  }
+}
+
+void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item) {
+  std::shared_ptr<const Scan> scan = item.scan;
+  ScanState state;
+  if (!scan) {
+    auto j = store_->GetScan(entry->name, item.seq);
+    if (j.ok()) {
+      scan = std::make_shared<const Scan>(std::move(j->scan));
+    } else {
+      state.status = ScanStatus::kFailed;
+      state.reason = "journal entry unreadable: " + j.status().ToString();
+    }
+  }
+  IntegrationStats stats;
+  if (scan) {
+    std::unique_lock<std::shared_mutex> lock(entry->map_mu);
+    auto r = entry->map->Integrate(*scan);
+    if (r.ok()) {
+      stats = std::move(*r);
+      state.status = ScanStatus::kIntegrated;
+      state.points_used = stats.points_used;
+      state.points_dropped = stats.dropped_nonfinite + stats.dropped_unlabelled;
+    } else {
+      state.status = ScanStatus::kFailed;
+      state.reason = r.status().ToString();
+    }
+  }
+  if (state.status == ScanStatus::kFailed) {
+    spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);
+  }
+  bool checkpoint = false;
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    entry->integrated_seq = item.seq;
+    if (state.status == ScanStatus::kFailed) ++entry->failed;
+    for (const TileKey& t : stats.tiles_touched) entry->dirty_tiles.insert(t);
+    if (entry->uncheckpointed.empty()) entry->first_uncheckpointed = std::chrono::steady_clock::now();
+    entry->uncheckpointed.push_back({item.seq, state});
+    entry->recent_states[item.seq] = state;
+    entry->recent_changes.push_back({item.seq, state, stats.tiles_touched});
+    if (entry->recent_changes.size() > MapEntry::kMaxRecentChanges) entry->recent_changes.pop_front();
+    const double age = std::chrono::duration<double>(std::chrono::steady_clock::now() -
+                                                     entry->first_uncheckpointed)
+                           .count();
+    checkpoint = static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
+                 age >= options_.checkpoint_interval_s;
+  }
+  if (checkpoint) {
+    Status s = Checkpoint(entry);
+    if (!s.ok()) spdlog::error("map '{}': checkpoint failed: {}", entry->name, s.ToString());
+  }
+}
+
+Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
+  std::vector<ScanStateUpdate> updates;
+  std::set<TileKey> dirty;
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    if (entry->deleted || entry->uncheckpointed.empty()) return Status::Ok();
+    updates = entry->uncheckpointed;
+    dirty = entry->dirty_tiles;
+  }
+  std::vector<TileWrite> tiles;
+  {
+    std::shared_lock<std::shared_mutex> lock(entry->map_mu);
+    for (const TileKey& t : dirty) {
+      auto data = entry->map->TileData(t);
+      if (!data.ok()) return data.status();
+      tiles.push_back({t, std::move(*data)});
+    }
+  }
+  SEMMAP_RETURN_IF_ERROR(store_->CommitTiles(entry->name, tiles, updates));
+  std::lock_guard<std::mutex> s(entry->state_mu);
+  // Only what this checkpoint wrote is done. The caller holds the map (`busy`), so no scan was
+  // integrated in between.
+  entry->uncheckpointed.clear();
+  entry->dirty_tiles.clear();
+  for (const ScanStateUpdate& u : updates) entry->recent_states.erase(u.seq);
+  return Status::Ok();
+}
+
+void MapRegistry::WaitIdle() {
+  std::unique_lock<std::mutex> lock(mu_);
+  idle_cv_.wait(lock, [&] { return queued_ == 0 || stopping_; });
+}
+
+void MapRegistry::Stop() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_ && workers_.empty()) return;
+    stopping_ = true;
+  }
+  work_cv_.notify_all();
+  idle_cv_.notify_all();
+  for (auto& t : workers_) t.join();
+  workers_.clear();
+  for (const auto& entry : List()) {
+    Status s = Checkpoint(entry);
+    if (!s.ok()) spdlog::error("map '{}': final checkpoint failed: {}", entry->name, s.ToString());
+  }
+}
+
+}  // namespace semmap::server

@@ -1,0 +1,124 @@
+// The server's maps in memory, their journals in the store, and the ingest pipeline between them.
+//
+// Life of a scan: Ingest() journals it with a synced write (MapStore::AppendScan) and queues it;
+// only then is it acknowledged. A worker integrates each map's scans in journal order. Every
+// `checkpoint_every_scans` scans (or `checkpoint_interval_s`) the map's dirty tiles and the
+// journal states of the scans they contain are written in one atomic step
+// (MapStore::CommitTiles). After a crash, Open() loads the tiles and replays the journaled scans
+// that no checkpoint covers; integration is deterministic, so the map is the same as if nothing
+// had happened.
+#pragma once
+
+#include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <set>
+#include <shared_mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "semmap/mapstore/semantic_map.h"
+#include "semmap/mapstore/store.h"
+
+namespace semmap::server {
+
+/// One map. `map` is guarded by `map_mu` (shared for readers, exclusive while a scan is applied);
+/// everything else by `state_mu`.
+struct MapEntry {
+  std::string name;
+  MapOptions options;
+  int64_t created_unix_ms = 0;
+
+  mutable std::shared_mutex map_mu;
+  std::unique_ptr<SemanticMap> map;
+
+  mutable std::mutex state_mu;
+  std::condition_variable changed;   // signalled when a scan is integrated or fails
+  uint64_t acked_seq = 0;            // highest journaled sequence number
+  uint64_t integrated_seq = 0;       // highest sequence number applied to `map` (or failed)
+  uint64_t failed = 0;
+  struct Pending {
+    uint64_t seq;
+    std::shared_ptr<const Scan> scan;  // null: read it from the journal when its turn comes
+  };
+  std::deque<Pending> queue;
+  bool busy = false;                 // a worker holds this map
+  bool deleted = false;
+  // Integrated since the last checkpoint.
+  std::set<TileKey> dirty_tiles;
+  std::vector<ScanStateUpdate> uncheckpointed;
+  std::map<uint64_t, ScanState> recent_states;  // states newer than the store's
+  // The last integrated scans and the tiles they changed, for WatchMap (bounded).
+  struct Change {
+    uint64_t seq;
+    ScanState state;
+    std::vector<TileKey> tiles;
+  };
+  std::deque<Change> recent_changes;
+  static constexpr size_t kMaxRecentChanges = 1024;
+  std::chrono::steady_clock::time_point first_uncheckpointed{};
+
+  std::mutex ingest_mu;  // orders AppendScan + enqueue, so the queue is in journal order
+};
+
+struct RegistryOptions {
+  int workers = 2;
+  int queue_capacity = 32;
+  int checkpoint_every_scans = 16;
+  double checkpoint_interval_s = 5.0;
+};
+
+class MapRegistry {
+ public:
+  /// Loads every map of `store` (which must outlive the registry) and queues the replay of its
+  /// uncheckpointed scans; starts the workers.
+  static StatusOr<std::unique_ptr<MapRegistry>> Open(MapStore* store, const RegistryOptions& o);
+  ~MapRegistry();
+
+  StatusOr<std::shared_ptr<MapEntry>> CreateMap(const std::string& name, const MapOptions& o);
+  Status DeleteMap(const std::string& name);
+  StatusOr<std::shared_ptr<MapEntry>> Get(const std::string& name) const;
+  std::vector<std::shared_ptr<MapEntry>> List() const;
+
+  /// Journals `scan` durably and queues it. RESOURCE_EXHAUSTED (nothing journaled) when the
+  /// queue is full; a duplicate client scan id returns the original sequence number.
+  StatusOr<AppendResult> Ingest(const std::shared_ptr<MapEntry>& entry,
+                                const std::string& client_scan_id, Scan scan);
+
+  /// The state of a scan: the in-memory one when it is newer than the store's.
+  StatusOr<ScanState> ScanStateOf(const std::shared_ptr<MapEntry>& entry, uint64_t seq);
+  MapStore* store() const { return store_; }
+
+  /// Blocks until no map has queued scans.
+  void WaitIdle();
+  /// Finishes the scans being integrated (queued ones stay journaled), checkpoints every map and
+  /// stops the workers. Idempotent.
+  void Stop();
+
+  /// Scans queued over all maps (for the retry hint).
+  int queued() const;
+
+ private:
+  MapRegistry(MapStore* store, const RegistryOptions& o) : store_(store), options_(o) {}
+  void WorkerLoop();
+  void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
+  Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
+
+  MapStore* store_;  // not owned
+  RegistryOptions options_;
+
+  mutable std::mutex mu_;  // maps_, ready_, queued_, stopping_
+  std::map<std::string, std::shared_ptr<MapEntry>> maps_;
+  std::deque<std::shared_ptr<MapEntry>> ready_;  // maps with queued scans and no worker
+  std::condition_variable work_cv_;
+  std::condition_variable idle_cv_;
+  int queued_ = 0;
+  bool stopping_ = false;
+  std::vector<std::thread> workers_;
+};
+
+}  // namespace semmap::server

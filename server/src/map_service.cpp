@@ -1,0 +1,372 @@
+#include "map_service.h"
+
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <random>
+
+#include "grpc_status.h"
+#include "semmap/mapstore/export.h"
+#include "semmap/mapstore/map_file.h"
+
+namespace semmap::server {
+namespace {
+
+grpc::Status Invalid(const std::string& m) {
+  return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, m);
+}
+
+int DepthOf(uint32_t d) { return d == 0 ? kTreeDepth : static_cast<int>(d); }
+
+}  // namespace
+
+grpc::Status MapServiceImpl::Refuse() const {
+  return grpc::Status(grpc::StatusCode::UNAVAILABLE, "the server is shutting down");
+}
+
+void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
+  out->set_name(e.name);
+  MapOptionsToProto(e.options, out->mutable_config());
+  SchemaToProto(e.options.schema, out->mutable_schema());
+  out->set_created_unix_s(static_cast<double>(e.created_unix_ms) / 1000.0);
+  {
+    std::lock_guard<std::mutex> s(e.state_mu);
+    out->set_scans_acknowledged(e.acked_seq);
+    out->set_scans_integrated(e.integrated_seq);
+    out->set_scans_failed(e.failed);
+  }
+  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  const MemoryUsage m = e.map->Memory();
+  out->set_tiles(static_cast<uint32_t>(e.map->NumTiles()));
+  out->set_nodes(m.num_nodes);
+  out->set_memory_bytes(m.bytes);
+}
+
+grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMapRequest* req,
+                                       v1::MapInfo* resp) {
+  if (shutting_down_) return Refuse();
+  Status s = ValidateMapName(req->name());
+  if (!s.ok()) return ToGrpcStatus(s.WithContext("name"));
+  if (!req->has_config()) return Invalid("config is required");
+  auto options = MapOptionsFromProto(req->config());
+  if (!options.ok()) return ToGrpcStatus(options.status());
+  auto entry = registry_->CreateMap(req->name(), *options);
+  if (!entry.ok()) return ToGrpcStatus(entry.status());
+  spdlog::info("created map '{}' ({} m, schema {})", req->name(), options->resolution_m,
+               options->schema.name());
+  FillInfo(**entry, resp);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::GetMap(grpc::ServerContext*, const v1::GetMapRequest* req,
+                                    v1::MapInfo* resp) {
+  auto entry = registry_->Get(req->name());
+  if (!entry.ok()) return ToGrpcStatus(entry.status());
+  FillInfo(**entry, resp);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext*, const v1::ListMapsRequest*,
+                                      v1::ListMapsResponse* resp) {
+  for (const auto& e : registry_->List()) FillInfo(*e, resp->add_maps());
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext*, const v1::DeleteMapRequest* req,
+                                       v1::DeleteMapResponse*) {
+  if (shutting_down_) return Refuse();
+  Status s = registry_->DeleteMap(req->name());
+  if (s.ok()) spdlog::info("deleted map '{}'", req->name());
+  return ToGrpcStatus(s);
+}
+
+grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
+                                        grpc::ServerReader<v1::IngestScanChunk>* reader,
+                                        v1::IngestScanResponse* resp) {
+  if (shutting_down_) return Refuse();
+  v1::IngestScanChunk chunk;
+  if (!reader->Read(&chunk)) return Invalid("empty stream: the scan header is missing");
+  if (!chunk.has_header()) return Invalid("the first message must be the scan header");
+  auto entry = registry_->Get(chunk.header().map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("header.map"));
+  ScanAssembler assembler((*entry)->options, limits_.ingest);
+  Status s = assembler.AddHeader(chunk.header());
+  if (!s.ok()) return ToGrpcStatus(s);
+  while (reader->Read(&chunk)) {
+    if (ctx->IsCancelled()) {
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the client cancelled the scan");
+    }
+    if (chunk.has_header()) return ToGrpcStatus(assembler.AddHeader(chunk.header()));
+    s = assembler.AddBlock(chunk.points());
+    if (!s.ok()) return ToGrpcStatus(s);
+  }
+  // The stream ended: either the client finished it (WritesDone) or it went away. A client that
+  // disconnects mid-stream leaves nothing behind.
+  if (ctx->IsCancelled()) {
+    return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away mid-scan");
+  }
+  auto scan = assembler.Finish();
+  if (!scan.ok()) return ToGrpcStatus(scan.status());
+  if (ctx->IsCancelled() || std::chrono::system_clock::now() > ctx->deadline()) {
+    return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
+                        "the call's deadline passed before the scan was journaled");
+  }
+  auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
+  if (!r.ok()) {
+    if (r.status().code() == StatusCode::kResourceExhausted) {
+      ctx->AddTrailingMetadata("retry-after-ms", "500");
+    }
+    return ToGrpcStatus(r.status());
+  }
+  resp->set_seq(r->seq);
+  resp->set_duplicate(r->duplicate);
+  resp->set_points_received(assembler.points_received());
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
+                                           const v1::GetScanStatusRequest* req,
+                                           v1::ScanStatus* resp) {
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  uint64_t seq = 0;
+  if (req->which_case() == v1::GetScanStatusRequest::kSeq) {
+    seq = req->seq();
+  } else if (req->which_case() == v1::GetScanStatusRequest::kClientScanId) {
+    auto found = registry_->store()->FindScanId(req->map(), req->client_scan_id());
+    if (!found.ok()) return ToGrpcStatus(found.status());
+    if (!*found) {
+      return grpc::Status(grpc::StatusCode::NOT_FOUND,
+                          "no scan '" + req->client_scan_id() + "' in map '" + req->map() + "'");
+    }
+    seq = **found;
+  } else {
+    return Invalid("give seq or client_scan_id");
+  }
+  auto state = registry_->ScanStateOf(*entry, seq);
+  if (!state.ok()) return ToGrpcStatus(state.status());
+  resp->set_seq(seq);
+  resp->set_client_scan_id(req->client_scan_id());
+  switch (state->status) {
+    case ScanStatus::kQueued: resp->set_state(v1::ScanStatus::STATE_QUEUED); break;
+    case ScanStatus::kIntegrated: resp->set_state(v1::ScanStatus::STATE_INTEGRATED); break;
+    case ScanStatus::kFailed:
+      resp->set_state(v1::ScanStatus::STATE_FAILED);
+      resp->set_failure_reason(state->reason);
+      break;
+  }
+  resp->set_points_used(state->points_used);
+  resp->set_points_dropped_nonfinite(state->points_dropped);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
+                                         const v1::QueryPointsRequest* req,
+                                         v1::QueryPointsResponse* resp) {
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  if (req->xyz_size() % 3 != 0) return Invalid("xyz must hold x,y,z triples");
+  if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
+  const size_t n = req->xyz_size() / 3;
+  if (n > 1'000'000) return Invalid("at most 1,000,000 points per QueryPoints call");
+  const int depth = DepthOf(req->depth());
+  const int top = req->top_labels() == 0 ? 3 : static_cast<int>(req->top_labels());
+  if (top > 32) return Invalid("top_labels must be at most 32");
+  resp->set_top_labels(top);
+  const MapEntry& e = **entry;
+  {
+    std::lock_guard<std::mutex> s(e.state_mu);
+    resp->set_integrated_seq(e.integrated_seq);
+  }
+  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  for (size_t i = 0; i < n; ++i) {
+    if ((i & 1023) == 0 && ctx->IsCancelled()) {
+      return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    }
+    const Eigen::Vector3d p(req->xyz(3 * i), req->xyz(3 * i + 1), req->xyz(3 * i + 2));
+    auto v = e.map->Query(p, depth);
+    if (!v.ok()) return ToGrpcStatus(v.status().WithContext("point " + std::to_string(i)));
+    resp->add_state(VoxelStateToProto(v->state));
+    resp->add_occupancy(static_cast<float>(v->occupancy));
+    resp->add_argmax(v->argmax);
+    resp->add_entropy(static_cast<float>(v->entropy));
+    resp->add_depth(v->depth);
+    std::vector<int> order(v->probs.size());
+    for (size_t k = 0; k < order.size(); ++k) order[k] = static_cast<int>(k);
+    const int kept = std::min<int>(top, static_cast<int>(order.size()));
+    std::partial_sort(order.begin(), order.begin() + kept, order.end(),
+                      [&](int a, int b) { return v->probs[a] > v->probs[b]; });
+    for (int k = 0; k < top; ++k) {
+      resp->add_label_ids(k < kept ? order[k] : -1);
+      resp->add_label_probs(k < kept ? v->probs[order[k]] : 0.0f);
+    }
+  }
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
+                                         const v1::QueryRegionRequest* req,
+                                         grpc::ServerWriter<v1::QueryRegionPage>* writer) {
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
+  const int page = req->page_size() == 0 ? 10'000 : static_cast<int>(req->page_size());
+  if (page > limits_.max_region_page) {
+    return Invalid("page_size " + std::to_string(page) + " exceeds the limit of " +
+                   std::to_string(limits_.max_region_page));
+  }
+  BoxQuery q;
+  q.min_m = Eigen::Vector3d(req->min().x(), req->min().y(), req->min().z());
+  q.max_m = Eigen::Vector3d(req->max().x(), req->max().y(), req->max().z());
+  if ((q.max_m - q.min_m).minCoeff() <= 0) {
+    return Invalid("the box is empty or inverted: max must exceed min on every axis");
+  }
+  q.depth = DepthOf(req->depth());
+  q.want_free = !req->exclude_free();
+  q.want_occupied = !req->exclude_occupied();
+  q.class_id = req->has_class_id() ? req->class_id() : -1;
+  q.min_class_prob = req->min_class_prob();
+  const MapEntry& e = **entry;
+  uint64_t seq;
+  {
+    std::lock_guard<std::mutex> s(e.state_mu);
+    seq = e.integrated_seq;
+  }
+  // One consistent snapshot: pages are built under one shared lock and sent as they fill.
+  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  v1::QueryRegionPage p;
+  bool broken = false;
+  int in_page = 0;
+  auto flush = [&](bool last) {
+    p.set_last(last);
+    p.set_integrated_seq(seq);
+    if (!writer->Write(p)) broken = true;
+    p.Clear();
+    in_page = 0;
+  };
+  Status s = e.map->ForEachVoxel(q, [&](const VoxelInfo& v) {
+    if (ctx->IsCancelled() || shutting_down_) {
+      broken = true;
+      return false;
+    }
+    p.add_center(v.center_m.x());
+    p.add_center(v.center_m.y());
+    p.add_center(v.center_m.z());
+    p.add_size(static_cast<float>(v.size_m));
+    p.add_state(VoxelStateToProto(v.state));
+    p.add_occupancy(static_cast<float>(v.occupancy));
+    p.add_argmax(v.argmax);
+    p.add_argmax_prob(v.argmax >= 0 ? v.probs[v.argmax] : 0.0f);
+    if (++in_page == page) flush(false);
+    return !broken;
+  });
+  if (!s.ok()) return ToGrpcStatus(s);
+  if (broken) return grpc::Status(grpc::StatusCode::CANCELLED, "the region query was cancelled");
+  flush(true);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::ExportMapRequest* req,
+                                       grpc::ServerWriter<v1::ExportChunk>* writer) {
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  // Written to a private temporary folder, then streamed; the folder is removed afterwards.
+  std::error_code ec;
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("semmap-export-" + std::to_string(std::random_device{}()));
+  std::filesystem::create_directories(dir, ec);
+  if (ec) return grpc::Status(grpc::StatusCode::INTERNAL, "cannot create a temporary folder");
+  struct Cleanup {
+    std::filesystem::path d;
+    ~Cleanup() {
+      std::error_code e;
+      std::filesystem::remove_all(d, e);
+    }
+  } cleanup{dir};
+  std::vector<std::string> files;
+  {
+    std::shared_lock<std::shared_mutex> lock((*entry)->map_mu);
+    const SemanticMap& map = *(*entry)->map;
+    const std::string base = (dir / req->map()).string();
+    if (req->format() == v1::EXPORT_FORMAT_SMAP) {
+      Status s = SaveMap(map, base + ".smap");
+      if (!s.ok()) return ToGrpcStatus(s);
+      files.push_back(base + ".smap");
+    } else {
+      ExportFormat f;
+      switch (req->format()) {
+        case v1::EXPORT_FORMAT_BT: f = ExportFormat::kBt; break;
+        case v1::EXPORT_FORMAT_COLOR_OT: f = ExportFormat::kColorOt; break;
+        case v1::EXPORT_FORMAT_PLY: f = ExportFormat::kPly; break;
+        case v1::EXPORT_FORMAT_PCD: f = ExportFormat::kPcd; break;
+        default: return Invalid("format must be one of BT, COLOR_OT, PLY, PCD, SMAP");
+      }
+      static const char* kExt[] = {".bt", ".ot", ".ply", ".pcd"};
+      ExportOptions eo;
+      eo.depth = DepthOf(req->depth());
+      auto r = semmap::ExportMap(map, f, base + kExt[static_cast<int>(f)], eo);
+      if (!r.ok()) return ToGrpcStatus(r.status());
+      files = r->files;
+      if (!r->sidecar.empty()) files.push_back(r->sidecar);
+    }
+  }
+  constexpr size_t kChunk = 1 << 20;
+  std::string buf(kChunk, '\0');
+  for (const std::string& path : files) {
+    std::ifstream in(path, std::ios::binary);
+    if (!in) return grpc::Status(grpc::StatusCode::INTERNAL, "cannot read the exported file");
+    uint64_t offset = 0;
+    while (true) {
+      if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+      in.read(buf.data(), kChunk);
+      const std::streamsize got = in.gcount();
+      v1::ExportChunk c;
+      c.set_file_name(std::filesystem::path(path).filename().string());
+      c.set_offset(offset);
+      c.set_data(buf.data(), static_cast<size_t>(got));
+      c.set_last_of_file(!in);
+      offset += static_cast<uint64_t>(got);
+      if (!writer->Write(c)) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
+      if (!in) break;
+    }
+  }
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchMapRequest* req,
+                                      grpc::ServerWriter<v1::MapEvent>* writer) {
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  MapEntry& e = **entry;
+  uint64_t next = req->after_seq() + 1;
+  while (!ctx->IsCancelled() && !shutting_down_) {
+    std::vector<MapEntry::Change> out;
+    {
+      std::unique_lock<std::mutex> s(e.state_mu);
+      e.changed.wait_for(s, std::chrono::milliseconds(200),
+                         [&] { return e.integrated_seq >= next || e.deleted; });
+      if (e.deleted) return grpc::Status(grpc::StatusCode::NOT_FOUND, "the map was deleted");
+      for (const auto& c : e.recent_changes) {
+        if (c.seq >= next) out.push_back(c);
+      }
+    }
+    for (const auto& c : out) {
+      v1::MapEvent ev;
+      ev.set_seq(c.seq);
+      ev.set_state(c.state.status == ScanStatus::kIntegrated ? v1::ScanStatus::STATE_INTEGRATED
+                                                            : v1::ScanStatus::STATE_FAILED);
+      for (const TileKey& t : c.tiles) {
+        ev.add_changed_tiles(t.x);
+        ev.add_changed_tiles(t.y);
+        ev.add_changed_tiles(t.z);
+      }
+      if (!writer->Write(ev)) return grpc::Status::OK;
+      next = c.seq + 1;
+    }
+  }
+  return grpc::Status::OK;
+}
+
+}  // namespace semmap::server

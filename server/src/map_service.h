@@ -1,0 +1,55 @@
+// The gRPC MapService: one handler per RPC, each converting, validating, and calling the
+// registry. Thread-safe (gRPC calls handlers from its own threads).
+#pragma once
+
+#include <atomic>
+
+#include "convert.h"
+#include "map_registry.h"
+#include "semmap/v1/map_service.grpc.pb.h"
+
+namespace semmap::server {
+
+struct ServiceLimits {
+  IngestLimits ingest;
+  int max_region_page = 100'000;
+};
+
+class MapServiceImpl final : public v1::MapService::Service {
+ public:
+  /// `registry` must outlive the service.
+  MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits)
+      : registry_(registry), limits_(limits) {}
+
+  /// After this, new calls fail with UNAVAILABLE and streaming handlers stop at their next step.
+  void BeginShutdown() { shutting_down_ = true; }
+
+  grpc::Status CreateMap(grpc::ServerContext*, const v1::CreateMapRequest*, v1::MapInfo*) override;
+  grpc::Status GetMap(grpc::ServerContext*, const v1::GetMapRequest*, v1::MapInfo*) override;
+  grpc::Status ListMaps(grpc::ServerContext*, const v1::ListMapsRequest*,
+                        v1::ListMapsResponse*) override;
+  grpc::Status DeleteMap(grpc::ServerContext*, const v1::DeleteMapRequest*,
+                         v1::DeleteMapResponse*) override;
+  grpc::Status IngestScan(grpc::ServerContext*, grpc::ServerReader<v1::IngestScanChunk>*,
+                          v1::IngestScanResponse*) override;
+  grpc::Status GetScanStatus(grpc::ServerContext*, const v1::GetScanStatusRequest*,
+                             v1::ScanStatus*) override;
+  grpc::Status QueryPoints(grpc::ServerContext*, const v1::QueryPointsRequest*,
+                           v1::QueryPointsResponse*) override;
+  grpc::Status QueryRegion(grpc::ServerContext*, const v1::QueryRegionRequest*,
+                           grpc::ServerWriter<v1::QueryRegionPage>*) override;
+  grpc::Status ExportMap(grpc::ServerContext*, const v1::ExportMapRequest*,
+                         grpc::ServerWriter<v1::ExportChunk>*) override;
+  grpc::Status WatchMap(grpc::ServerContext*, const v1::WatchMapRequest*,
+                        grpc::ServerWriter<v1::MapEvent>*) override;
+
+ private:
+  void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
+  grpc::Status Refuse() const;
+
+  MapRegistry* registry_;  // not owned
+  ServiceLimits limits_;
+  std::atomic<bool> shutting_down_{false};
+};
+
+}  // namespace semmap::server

@@ -1,0 +1,130 @@
+#include "semmap/server/server.h"
+
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/server.h>
+#include <grpcpp/server_builder.h>
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+#include <mutex>
+
+#include "map_registry.h"
+#include "map_service.h"
+#include "semmap/mapstore/rocksdb_store.h"
+
+namespace semmap::server {
+
+Status ServerOptions::Validate() const {
+  if (data_dir.empty()) return Status::InvalidArgument("--data-dir is required");
+  if (listen.empty() || listen.find(':') == std::string::npos) {
+    return Status::InvalidArgument("--listen must be HOST:PORT (got '" + listen + "')");
+  }
+  if (workers < 1 || workers > 64) return Status::InvalidArgument("workers must be 1..64");
+  if (queue_capacity < 1) return Status::InvalidArgument("queue_capacity must be >= 1");
+  if (checkpoint_every_scans < 1) {
+    return Status::InvalidArgument("checkpoint_every_scans must be >= 1");
+  }
+  if (!(checkpoint_interval_s > 0)) return Status::InvalidArgument("checkpoint_interval_s must be > 0");
+  if (!(shutdown_grace_s >= 0)) return Status::InvalidArgument("shutdown_grace_s must be >= 0");
+  if (max_receive_message_bytes < (1 << 20)) {
+    return Status::InvalidArgument("max_receive_message_bytes must be >= 1 MiB");
+  }
+  if (max_points_per_block < 1 || max_points_per_scan < max_points_per_block) {
+    return Status::InvalidArgument("need 1 <= max_points_per_block <= max_points_per_scan");
+  }
+  // A full block of float xyz plus labels must fit one message.
+  if (static_cast<int64_t>(max_points_per_block) * 40 > max_receive_message_bytes) {
+    return Status::InvalidArgument("max_points_per_block x 40 bytes exceeds max_receive_message_bytes");
+  }
+  return Status::Ok();
+}
+
+Server::~Server() = default;
+
+namespace {
+
+class ServerImpl final : public Server {
+ public:
+  ~ServerImpl() override { Shutdown(); }
+
+  static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& o) {
+    SEMMAP_RETURN_IF_ERROR(o.Validate());
+    auto self = std::make_unique<ServerImpl>();
+    self->options_ = o;
+    auto store = OpenRocksDbStore(o.data_dir);
+    if (!store.ok()) return store.status().WithContext("data dir " + o.data_dir);
+    self->store_ = std::move(*store);
+    RegistryOptions ro;
+    ro.workers = o.workers;
+    ro.queue_capacity = o.queue_capacity;
+    ro.checkpoint_every_scans = o.checkpoint_every_scans;
+    ro.checkpoint_interval_s = o.checkpoint_interval_s;
+    SEMMAP_ASSIGN_OR_RETURN(self->registry_, MapRegistry::Open(self->store_.get(), ro));
+    ServiceLimits limits;
+    limits.ingest.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
+    limits.ingest.max_points_per_scan = static_cast<size_t>(o.max_points_per_scan);
+    limits.max_region_page = o.max_region_page;
+    self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), limits);
+
+    grpc::EnableDefaultHealthCheckService(true);
+    grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+    grpc::ServerBuilder builder;
+    builder.AddListeningPort(o.listen, grpc::InsecureServerCredentials(), &self->port_);
+    builder.SetMaxReceiveMessageSize(o.max_receive_message_bytes);
+    builder.RegisterService(self->service_.get());
+    self->grpc_ = builder.BuildAndStart();
+    if (!self->grpc_ || self->port_ == 0) {
+      return Status::IoError("cannot listen on " + o.listen);
+    }
+    self->grpc_->GetHealthCheckService()->SetServingStatus(true);
+    spdlog::info("semmapd serving on port {} (data in {})", self->port_, o.data_dir);
+    return std::unique_ptr<Server>(std::move(self));
+  }
+
+  int port() const override { return port_; }
+
+  void Shutdown() override {
+    std::lock_guard<std::mutex> lock(shutdown_mu_);
+    if (done_) return;
+    spdlog::info("shutting down: {} s grace for in-flight calls", options_.shutdown_grace_s);
+    grpc_->GetHealthCheckService()->SetServingStatus(false);
+    service_->BeginShutdown();
+    const auto deadline = std::chrono::system_clock::now() +
+                          std::chrono::milliseconds(
+                              static_cast<int64_t>(options_.shutdown_grace_s * 1000));
+    grpc_->Shutdown(deadline);
+    registry_->Stop();
+    registry_.reset();
+    store_.reset();
+    done_ = true;
+    done_cv_.notify_all();
+    spdlog::info("shut down cleanly");
+  }
+
+  void Wait() override {
+    std::unique_lock<std::mutex> lock(shutdown_mu_);
+    done_cv_.wait(lock, [&] { return done_; });
+  }
+
+  void WaitIdle() override { registry_->WaitIdle(); }
+
+ private:
+  ServerOptions options_;
+  std::unique_ptr<MapStore> store_;
+  std::unique_ptr<MapRegistry> registry_;
+  std::unique_ptr<MapServiceImpl> service_;
+  std::unique_ptr<grpc::Server> grpc_;
+  int port_ = 0;
+  std::mutex shutdown_mu_;
+  std::condition_variable done_cv_;
+  bool done_ = false;
+};
+
+}  // namespace
+
+StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& options) {
+  return ServerImpl::Start(options);
+}
+
+}  // namespace semmap::server

@@ -1,0 +1,62 @@
+#include "server_flags.h"
+
+#include <pthread.h>
+#include <spdlog/spdlog.h>
+
+#include <csignal>
+#include <fstream>
+#include <iostream>
+
+namespace semmap::server {
+
+void AddServerFlags(CLI::App& app, ServerOptions* o) {
+  app.set_config("--config", "", "TOML config file: the flags' long names as keys (data-dir = \"...\")");
+  app.config_formatter(std::make_shared<CLI::ConfigTOML>());
+  app.add_option("--listen", o->listen, "HOST:PORT to serve on (port 0: any free port)")
+      ->capture_default_str();
+  app.add_option("--data-dir", o->data_dir, "Folder of the embedded store")->required();
+  app.add_option("--workers", o->workers, "Scan integration threads")->capture_default_str();
+  app.add_option("--queue-capacity", o->queue_capacity,
+                 "Scans waiting for integration before IngestScan answers RESOURCE_EXHAUSTED")
+      ->capture_default_str();
+  app.add_option("--checkpoint-every-scans", o->checkpoint_every_scans,
+                 "Persist a map's tiles after this many scans")
+      ->capture_default_str();
+  app.add_option("--checkpoint-interval-s", o->checkpoint_interval_s,
+                 "... or this long after its first unpersisted scan")
+      ->capture_default_str();
+  app.add_option("--shutdown-grace-s", o->shutdown_grace_s,
+                 "Time in-flight calls get on SIGTERM")
+      ->capture_default_str();
+  app.add_option("--max-receive-message-bytes", o->max_receive_message_bytes,
+                 "gRPC receive limit")
+      ->capture_default_str();
+  app.add_option("--max-points-per-block", o->max_points_per_block, "IngestScan block limit")
+      ->capture_default_str();
+  app.add_option("--max-points-per-scan", o->max_points_per_scan, "IngestScan scan limit")
+      ->capture_default_str();
+  app.add_option("--max-region-page", o->max_region_page, "QueryRegion page size limit")
+      ->capture_default_str();
+}
+
+int RunServerUntilSignal(const ServerOptions& options) {
+  // Block the signals in every thread (gRPC's and ours inherit the mask), then wait for one here.
+  sigset_t set;
+  sigemptyset(&set);
+  sigaddset(&set, SIGINT);
+  sigaddset(&set, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &set, nullptr);
+  auto server = Server::Start(options);
+  if (!server.ok()) {
+    spdlog::error("cannot start: {}", server.status().ToString());
+    return 1;
+  }
+  std::cout << "listening on port " << (*server)->port() << std::endl;
+  int sig = 0;
+  sigwait(&set, &sig);
+  spdlog::info("received signal {}", sig);
+  (*server)->Shutdown();
+  return 0;
+}
+
+}  // namespace semmap::server

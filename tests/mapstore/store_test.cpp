@@ -1,0 +1,661 @@
+// The store conformance suite for the RocksDB and memory backends, plus what only one backend
+// has: RocksDB's persistence, locking, corruption and crash behaviour, the memory store's fault
+// injection, and the shared record codec.
+#include <fcntl.h>
+#include <rocksdb/db.h>
+#include <signal.h>
+#include <sys/types.h>
+#include <unistd.h>
+#include <zlib.h>
+
+#include <cerrno>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+
+#include "mapstore/store_conformance.h"
+#include "semmap/mapstore/rocksdb_store.h"
+
+namespace semmap::testing_util {
+namespace {
+
+// A fresh path under the test temporary directory (not created).
+std::string NewTempPath(const std::string& tag) {
+  static std::atomic<int> counter{0};
+  const std::filesystem::path p =
+      std::filesystem::path(::testing::TempDir()) /
+      ("semmap_store_" + tag + "_" + std::to_string(::getpid()) + "_" + std::to_string(counter++));
+  std::filesystem::remove_all(p);
+  return p.string();
+}
+
+// Removes a directory tree when it goes out of scope.
+struct ScopedDir {
+  explicit ScopedDir(std::string p) : path(std::move(p)) {}
+  ~ScopedDir() {
+    std::error_code ec;
+    std::filesystem::remove_all(path, ec);
+  }
+  std::string path;
+};
+
+class RocksDbBackend : public StoreBackend {
+ public:
+  StatusOr<std::unique_ptr<MapStore>> NewStore() override { return OpenRocksDbStore(dir_.path); }
+  StatusOr<std::unique_ptr<MapStore>> Reopen() override {
+    RocksDbStoreOptions o;
+    o.create_if_missing = false;
+    return OpenRocksDbStore(dir_.path, o);
+  }
+
+ private:
+  ScopedDir dir_{NewTempPath("conformance")};
+};
+
+class MemoryBackend : public StoreBackend {
+ public:
+  StatusOr<std::unique_ptr<MapStore>> NewStore() override {
+    return std::unique_ptr<MapStore>(NewMemoryStore());
+  }
+};
+
+INSTANTIATE_TEST_SUITE_P(
+    Backends, StoreConformanceTest,
+    ::testing::Values(
+        StoreBackendParam{"rocksdb", [] { return std::make_unique<RocksDbBackend>(); }},
+        StoreBackendParam{"memory", [] { return std::make_unique<MemoryBackend>(); }}),
+    StoreBackendParamName);
+
+// Key bytes as docs/formats.md defines them, for the tests that reach into the database.
+std::string JournalKeyBytes(char kind, const std::string& map, uint64_t seq) {
+  std::string k = std::string(1, kind) + "/" + map + "/";
+  for (int i = 7; i >= 0; --i) k.push_back(static_cast<char>((seq >> (8 * i)) & 0xFF));
+  return k;
+}
+
+// Opens the store's database directly (the store must be closed) and runs `fn` on it.
+void WithRawDb(const std::string& dir, const std::function<void(rocksdb::DB*)>& fn) {
+  rocksdb::Options o;
+  o.create_if_missing = true;
+  rocksdb::DB* raw = nullptr;
+  rocksdb::Status s = rocksdb::DB::Open(o, dir, &raw);
+  ASSERT_TRUE(s.ok()) << s.ToString();
+  std::unique_ptr<rocksdb::DB> db(raw);
+  fn(db.get());
+  ASSERT_TRUE(db->Close().ok());
+}
+
+// Recomputes a record's trailing crc32 after a test edited it on purpose.
+uint32_t Crc(std::string_view b) {
+  return static_cast<uint32_t>(crc32_z(0L, reinterpret_cast<const Bytef*>(b.data()), b.size()));
+}
+
+void Reseal(std::string* record) {
+  const uint32_t crc = Crc(std::string_view(*record).substr(0, record->size() - 4));
+  for (int i = 0; i < 4; ++i)
+    (*record)[record->size() - 4 + i] = static_cast<char>((crc >> (8 * i)) & 0xFF);
+}
+
+std::unique_ptr<MapStore> OpenOrFail(const std::string& dir) {
+  auto s = OpenRocksDbStore(dir);
+  EXPECT_TRUE(s.ok()) << s.status().ToString();
+  return s.ok() ? std::move(s).value() : nullptr;
+}
+
+// --- RocksDB -------------------------------------------------------------------------------------
+
+TEST(RocksDbStoreTest, SecondOpenOfAnOpenDirectoryFailsAndLeavesTheStoreIntact) {
+  ScopedDir dir(NewTempPath("lock"));
+  std::unique_ptr<MapStore> first = OpenOrFail(dir.path);
+  ASSERT_NE(first, nullptr);
+  ASSERT_TRUE(first->CreateMap("m", StoreTestOptions()).ok());
+  for (int i = 1; i <= 3; ++i) {
+    ASSERT_TRUE(first->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).ok());
+  }
+  const auto log_size = [&] {
+    std::error_code ec;
+    return std::filesystem::file_size(std::filesystem::path(dir.path) / "LOG", ec);
+  };
+  const auto log_before = log_size();
+
+  for (int attempt = 0; attempt < 2; ++attempt) {
+    auto second = OpenRocksDbStore(dir.path);
+    ASSERT_FALSE(second.ok());
+    EXPECT_EQ(second.status().code(), StatusCode::kFailedPrecondition)
+        << second.status().ToString();
+    EXPECT_NE(second.status().message().find(dir.path), std::string::npos)
+        << second.status().ToString();
+    EXPECT_NE(second.status().message().find("in use"), std::string::npos)
+        << second.status().ToString();
+  }
+  // The refused opens did not touch RocksDB's files (RocksDB would have rotated its LOG).
+  EXPECT_GE(log_size(), log_before);
+  for (const auto& entry : std::filesystem::directory_iterator(dir.path)) {
+    EXPECT_EQ(entry.path().filename().string().rfind("LOG.old", 0), std::string::npos)
+        << "a refused open rotated the running store's log: " << entry.path();
+  }
+
+  // The first store goes on as if nothing happened.
+  auto fourth = first->AppendScan("m", "s4", SmallTestScan(4));
+  ASSERT_TRUE(fourth.ok()) << fourth.status().ToString();
+  EXPECT_EQ(fourth->seq, 4u);
+  first.reset();
+
+  std::unique_ptr<MapStore> reopened = OpenOrFail(dir.path);
+  ASSERT_NE(reopened, nullptr);
+  auto info = reopened->GetMap("m");
+  ASSERT_TRUE(info.ok()) << info.status().ToString();
+  EXPECT_EQ(info->last_seq, 4u);
+  for (uint64_t i = 1; i <= 4; ++i) {
+    auto e = reopened->GetScan("m", i);
+    ASSERT_TRUE(e.ok()) << e.status().ToString();
+    ExpectSameScan(SmallTestScan(i), e->scan);
+  }
+}
+
+TEST(RocksDbStoreTest, GenerationsAreNeverReusedAcrossReopenEvenAfterDelete) {
+  ScopedDir dir(NewTempPath("generation"));
+  uint64_t g_b = 0;
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("a", StoreTestOptions()).ok());
+    auto b = store->CreateMap("b", StoreTestOptions());
+    ASSERT_TRUE(b.ok());
+    g_b = b->generation;
+    ASSERT_TRUE(store->AppendScan("b", "x", SmallTestScan(1)).ok());
+    // The newest map is deleted: its generation survives only in the store's counter.
+    ASSERT_TRUE(store->DeleteMap("b").ok());
+  }
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  auto b = store->CreateMap("b", StoreTestOptions());
+  ASSERT_TRUE(b.ok()) << b.status().ToString();
+  EXPECT_GT(b->generation, g_b);
+  EXPECT_EQ(b->last_seq, 0u);
+  auto r = store->AppendScan("b", "x", SmallTestScan(2));
+  ASSERT_TRUE(r.ok());
+  EXPECT_EQ(r->seq, 1u);
+  EXPECT_FALSE(r->duplicate);
+}
+
+TEST(RocksDbStoreTest, CorruptRecordsReadAsDataLossNamingTheKey) {
+  ScopedDir dir(NewTempPath("corrupt"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    for (int i = 1; i <= 4; ++i) {
+      ASSERT_TRUE(store->AppendScan("m", "s" + std::to_string(i), FullTestScan(i, 30)).ok());
+    }
+    ASSERT_TRUE(store->CommitTiles("m", {{TileKey{0, 0, 0}, TestTileBytes("t")}}, {}).ok());
+  }
+  WithRawDb(dir.path, [](rocksdb::DB* db) {
+    rocksdb::WriteOptions wo;
+    std::string v;
+    // Scan 2 truncated, scan 3's state from a future version, the tile's last byte flipped.
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), JournalKeyBytes('j', "m", 2), &v).ok());
+    ASSERT_TRUE(db->Put(wo, JournalKeyBytes('j', "m", 2), v.substr(0, v.size() - 10)).ok());
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), JournalKeyBytes('s', "m", 3), &v).ok());
+    v[1] = 9;
+    Reseal(&v);
+    ASSERT_TRUE(db->Put(wo, JournalKeyBytes('s', "m", 3), v).ok());
+    const std::string tile_key =
+        std::string("t/m/") + std::string("\x80\0\0\0\x80\0\0\0\x80\0\0\0", 12);
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), tile_key, &v).ok());
+    v.back() = static_cast<char>(v.back() ^ 1);
+    ASSERT_TRUE(db->Put(wo, tile_key, v).ok());
+  });
+
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  Status s2 = store->GetScan("m", 2).status();
+  EXPECT_EQ(s2.code(), StatusCode::kDataLoss) << s2.ToString();
+  EXPECT_NE(s2.message().find("j/m/2"), std::string::npos) << s2.ToString();
+  Status s3 = store->GetScanState("m", 3).status();
+  EXPECT_EQ(s3.code(), StatusCode::kDataLoss) << s3.ToString();
+  EXPECT_NE(s3.message().find("s/m/3"), std::string::npos) << s3.ToString();
+  EXPECT_NE(s3.message().find("version 9"), std::string::npos) << s3.ToString();
+  Status t = store->LoadTiles("m").status();
+  EXPECT_EQ(t.code(), StatusCode::kDataLoss) << t.ToString();
+  EXPECT_NE(t.message().find("t/m/(0, 0, 0)"), std::string::npos) << t.ToString();
+  // The intact records around them still read.
+  auto s1 = store->GetScan("m", 1);
+  ASSERT_TRUE(s1.ok()) << s1.status().ToString();
+  ExpectSameScan(FullTestScan(1, 30), s1->scan);
+  auto s4 = store->GetScan("m", 4);
+  ASSERT_TRUE(s4.ok()) << s4.status().ToString();
+}
+
+TEST(RocksDbStoreTest, CorruptMapRecordFailsTheOpenNamingTheKey) {
+  ScopedDir dir(NewTempPath("corrupt_map"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("lab", StoreTestOptions()).ok());
+  }
+  WithRawDb(dir.path, [](rocksdb::DB* db) {
+    std::string v;
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), "m/lab", &v).ok());
+    v[v.size() / 2] = static_cast<char>(v[v.size() / 2] ^ 0x10);
+    ASSERT_TRUE(db->Put(rocksdb::WriteOptions(), "m/lab", v).ok());
+  });
+  auto store = OpenRocksDbStore(dir.path);
+  ASSERT_FALSE(store.ok());
+  EXPECT_EQ(store.status().code(), StatusCode::kDataLoss) << store.status().ToString();
+  EXPECT_NE(store.status().message().find("m/lab"), std::string::npos) << store.status().ToString();
+  EXPECT_NE(store.status().message().find("checksum"), std::string::npos)
+      << store.status().ToString();
+}
+
+TEST(RocksDbStoreTest, OpenRefusesDatabasesThatAreNotASemmapStore) {
+  ScopedDir other(NewTempPath("foreign"));
+  WithRawDb(other.path, [](rocksdb::DB* db) {
+    ASSERT_TRUE(db->Put(rocksdb::WriteOptions(), "hello", "world").ok());
+  });
+  auto s = OpenRocksDbStore(other.path);
+  ASSERT_FALSE(s.ok());
+  EXPECT_EQ(s.status().code(), StatusCode::kFailedPrecondition) << s.status().ToString();
+  EXPECT_NE(s.status().message().find("not a semmap store"), std::string::npos)
+      << s.status().ToString();
+
+  ScopedDir newer(NewTempPath("newer"));
+  WithRawDb(newer.path, [](rocksdb::DB* db) {
+    ASSERT_TRUE(db->Put(rocksdb::WriteOptions(), "format", "semmap-store/9").ok());
+  });
+  s = OpenRocksDbStore(newer.path);
+  ASSERT_FALSE(s.ok());
+  EXPECT_EQ(s.status().code(), StatusCode::kFailedPrecondition) << s.status().ToString();
+  EXPECT_NE(s.status().message().find("semmap-store/9"), std::string::npos)
+      << s.status().ToString();
+}
+
+TEST(RocksDbStoreTest, OpenWithoutCreateIfMissingReportsAMissingStore) {
+  ScopedDir dir(NewTempPath("missing"));
+  RocksDbStoreOptions o;
+  o.create_if_missing = false;
+  auto s = OpenRocksDbStore(dir.path, o);
+  EXPECT_EQ(s.status().code(), StatusCode::kNotFound) << s.status().ToString();
+  EXPECT_FALSE(std::filesystem::exists(dir.path)) << "nothing was created";
+  std::filesystem::create_directories(dir.path);
+  s = OpenRocksDbStore(dir.path, o);
+  EXPECT_EQ(s.status().code(), StatusCode::kNotFound) << s.status().ToString();
+  EXPECT_TRUE(std::filesystem::is_empty(dir.path)) << "nothing was created in an empty directory";
+}
+
+TEST(RocksDbStoreTest, CapabilitiesSayDurableAndNotShared) {
+  ScopedDir dir(NewTempPath("caps"));
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  EXPECT_TRUE(store->capabilities().durable);
+  EXPECT_FALSE(store->capabilities().shared);
+  EXPECT_FALSE(NewMemoryStore()->capabilities().durable);
+}
+
+// --- RocksDB: a crash in the middle of appends ---------------------------------------------------
+//
+// A child process appends scans from two threads and reports every acknowledged one through a
+// pipe; the parent SIGKILLs it at a random moment while appends are in flight, then reopens the
+// store and checks that every acknowledged scan is there, intact, and that the journal has no
+// gaps. The child is a re-executed copy of this test binary (GoogleTest's "threadsafe" death
+// test style), so it starts clean instead of as a fork of a process with RocksDB threads;
+// SEMMAP_STORE_CRASH_CHILD tells the re-executed test body that it is the child.
+
+constexpr char kCrashChildEnv[] = "SEMMAP_STORE_CRASH_CHILD";
+constexpr int kCrashThreads = 2;
+constexpr int kCrashMaxPerThread = 1500;  // the child gives up (and fails the test) after this
+constexpr size_t kAcksBeforeKill = 12;
+
+// The scan a crash-test client id stands for ("w<thread>-<i>").
+Scan CrashScan(const std::string& id) {
+  uint64_t h = 1469598103934665603ull;  // FNV-1a: stable across processes
+  for (char c : id) h = (h ^ static_cast<uint8_t>(c)) * 1099511628211ull;
+  return FullTestScan(h % 100000, 40);
+}
+
+[[noreturn]] void CrashChild(const std::string& dir, int report_fd) {
+  auto opened = OpenRocksDbStore(dir);
+  if (!opened.ok()) {
+    std::fprintf(stderr, "child: %s\n", opened.status().ToString().c_str());
+    std::_Exit(3);
+  }
+  std::unique_ptr<MapStore> store = std::move(opened).value();
+  if (!store->CreateMap("crash", StoreTestOptions()).ok()) std::_Exit(4);
+  const std::string hello = "pid " + std::to_string(::getpid()) + "\n";
+  if (::write(report_fd, hello.data(), hello.size()) != static_cast<ssize_t>(hello.size())) {
+    std::_Exit(5);
+  }
+  std::vector<std::thread> threads;
+  for (int t = 0; t < kCrashThreads; ++t) {
+    threads.emplace_back([&, t] {
+      for (int i = 0; i < kCrashMaxPerThread; ++i) {
+        const std::string id = "w" + std::to_string(t) + "-" + std::to_string(i);
+        auto r = store->AppendScan("crash", id, CrashScan(id));
+        if (!r.ok() || r->duplicate) std::_Exit(6);
+        // One write per line: lines from the two threads never interleave.
+        const std::string line = "ack " + std::to_string(r->seq) + " " + id + "\n";
+        if (::write(report_fd, line.data(), line.size()) != static_cast<ssize_t>(line.size())) {
+          std::_Exit(7);
+        }
+      }
+    });
+  }
+  for (auto& th : threads) th.join();
+  std::_Exit(8);  // never killed: the parent did not do its part
+}
+
+// The one death-test site: in the parent it spawns the child and waits for its death; in the
+// child it runs CrashChild.
+void RunCrashChild(const std::string& dir, int report_fd) {
+  EXPECT_EXIT(CrashChild(dir, report_fd), ::testing::KilledBySignal(SIGKILL), "");
+}
+
+TEST(RocksDbStoreDeathTest, EveryAcknowledgedScanSurvivesASigkillMidAppend) {
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  // GoogleTest finds the statement to run in the child by its file and line, so parent and
+  // child share the one EXPECT_EXIT below.
+  if (const char* child = std::getenv(kCrashChildEnv)) {
+    // The re-executed child: "<write fd> <dir>"; it runs the EXPECT_EXIT statement and dies.
+    char* rest = nullptr;
+    const int fd = static_cast<int>(std::strtol(child, &rest, 10));
+    RunCrashChild(std::string(rest + 1), fd);
+    return;
+  }
+
+  ScopedDir dir(NewTempPath("crash"));
+  int fds[2];
+  ASSERT_EQ(::pipe(fds), 0);  // no O_CLOEXEC: the child inherits the write end
+  ::fcntl(fds[0], F_SETFD, FD_CLOEXEC);
+  const std::string env = std::to_string(fds[1]) + " " + dir.path;
+  ::setenv(kCrashChildEnv, env.c_str(), 1);
+
+  // Reads the child's reports, tries a second open while the child holds the store, and kills
+  // the child at a random moment after the first acknowledgements.
+  std::vector<std::pair<uint64_t, std::string>> acks;
+  Status second_open = Status::Ok();
+  bool killed = false;
+  // Plain read(2), not stdio: EXPECT_EXIT flushes every stdio stream, which would wait for a
+  // FILE that this thread holds locked while it blocks reading.
+  std::thread killer([&] {
+    std::mt19937 rng(std::random_device{}());
+    pid_t child = -1;
+    std::string buffer;
+    char chunk[4096];
+    ssize_t n = 0;
+    while ((n = ::read(fds[0], chunk, sizeof(chunk))) > 0 || (n < 0 && errno == EINTR)) {
+      if (n < 0) continue;
+      buffer.append(chunk, static_cast<size_t>(n));
+      size_t eol = 0;
+      while ((eol = buffer.find('\n')) != std::string::npos) {
+        const std::string line = buffer.substr(0, eol);
+        buffer.erase(0, eol + 1);
+        char id[256];
+        unsigned long long seq = 0;
+        long pid = 0;
+        if (std::sscanf(line.c_str(), "pid %ld", &pid) == 1) {
+          child = static_cast<pid_t>(pid);
+        } else if (std::sscanf(line.c_str(), "ack %llu %255s", &seq, id) == 2) {
+          acks.emplace_back(seq, id);
+        }
+      }
+      if (!killed && child > 0 && acks.size() >= kAcksBeforeKill) {
+        // Another process opening the directory while the child has it open.
+        second_open = OpenRocksDbStore(dir.path).status();
+        std::this_thread::sleep_for(std::chrono::microseconds(rng() % 15000));
+        ::kill(child, SIGKILL);
+        killed = true;
+      }
+    }
+    ::close(fds[0]);
+  });
+
+  RunCrashChild(dir.path, fds[1]);
+  ::unsetenv(kCrashChildEnv);
+  ::close(fds[1]);  // the reader sees end-of-file once the child is gone too
+  killer.join();
+  ASSERT_TRUE(killed) << "the child stopped before it was killed";
+  EXPECT_EQ(second_open.code(), StatusCode::kFailedPrecondition) << second_open.ToString();
+  ASSERT_GE(acks.size(), kAcksBeforeKill);
+
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  auto info = store->GetMap("crash");
+  ASSERT_TRUE(info.ok()) << info.status().ToString();
+  uint64_t max_acked = 0;
+  for (const auto& [seq, id] : acks) {
+    SCOPED_TRACE("acknowledged " + id);
+    max_acked = std::max<uint64_t>(max_acked, seq);
+    auto e = store->GetScan("crash", seq);
+    ASSERT_TRUE(e.ok()) << e.status().ToString();
+    EXPECT_EQ(e->client_scan_id, id);
+    ExpectSameScan(CrashScan(id), e->scan);
+  }
+  // Scans in flight at the kill may or may not be there, but the journal is gap-free and every
+  // entry in it is intact.
+  EXPECT_GE(info->last_seq, max_acked);
+  std::vector<uint64_t> all;
+  for (uint64_t seq = 1; seq <= info->last_seq; ++seq) {
+    auto e = store->GetScan("crash", seq);
+    ASSERT_TRUE(e.ok()) << "seq " << seq << ": " << e.status().ToString();
+    ExpectSameScan(CrashScan(e->client_scan_id), e->scan);
+    auto found = store->FindScanId("crash", e->client_scan_id);
+    ASSERT_TRUE(found.ok());
+    EXPECT_EQ(*found, std::optional<uint64_t>(seq));
+    all.push_back(seq);
+  }
+  auto pending = store->PendingScans("crash");
+  ASSERT_TRUE(pending.ok());
+  EXPECT_EQ(*pending, all) << "every journaled scan is still to be integrated";
+  // Clients retrying after the crash are recognized; new scans continue the numbering.
+  for (const auto& [seq, id] : acks) {
+    auto r = store->AppendScan("crash", id, CrashScan(id));
+    ASSERT_TRUE(r.ok());
+    EXPECT_EQ(r->seq, seq);
+    EXPECT_TRUE(r->duplicate);
+  }
+  auto next = store->AppendScan("crash", "after-restart", SmallTestScan(1));
+  ASSERT_TRUE(next.ok());
+  EXPECT_EQ(next->seq, info->last_seq + 1);
+}
+
+// --- Memory store: fault injection ---------------------------------------------------------------
+
+TEST(MemoryStoreTest, FailedWriteChangesNothingAndTheNextAppendGetsTheSameNumber) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  ASSERT_TRUE(store->AppendScan("m", "a", SmallTestScan(1)).ok());
+  store->FailNthWrite(1);
+  Status s = store->AppendScan("m", "b", SmallTestScan(2)).status();
+  EXPECT_EQ(s.code(), StatusCode::kIoError) << s.ToString();
+  auto found = store->FindScanId("m", "b");
+  ASSERT_TRUE(found.ok());
+  EXPECT_EQ(*found, std::nullopt);
+  EXPECT_EQ(store->GetMap("m")->last_seq, 1u);
+  auto retry = store->AppendScan("m", "b", SmallTestScan(2));
+  ASSERT_TRUE(retry.ok()) << retry.status().ToString();
+  EXPECT_EQ(retry->seq, 2u) << "the failed append used up no number";
+  EXPECT_FALSE(retry->duplicate);
+}
+
+TEST(MemoryStoreTest, AppliedWriteWithALostReplyIsRecognizedWhenTheClientRetries) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  store->FailNthWrite(1, MemoryStore::WriteFault::kAfter);
+  EXPECT_EQ(store->AppendScan("m", "a", SmallTestScan(1)).status().code(), StatusCode::kIoError);
+  auto retry = store->AppendScan("m", "a", SmallTestScan(1));
+  ASSERT_TRUE(retry.ok()) << retry.status().ToString();
+  EXPECT_EQ(retry->seq, 1u);
+  EXPECT_TRUE(retry->duplicate) << "the write had been applied";
+  EXPECT_EQ(store->GetMap("m")->last_seq, 1u);
+}
+
+TEST(MemoryStoreTest, FailedTileCommitLeavesTilesAndJournalUnchanged) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  ASSERT_TRUE(store->AppendScan("m", "a", SmallTestScan(1)).ok());
+  ASSERT_TRUE(store->AppendScan("m", "b", SmallTestScan(2)).ok());
+  const int before = store->write_calls();
+  store->FailNthWrite(1);
+  Status s = store->CommitTiles("m", {{TileKey{0, 0, 0}, "t0"}, {TileKey{1, 0, 0}, "t1"}},
+                                {{1, IntegratedState(3)}, {2, IntegratedState(4)}});
+  EXPECT_EQ(s.code(), StatusCode::kIoError) << s.ToString();
+  EXPECT_EQ(store->write_calls(), before + 1);
+  EXPECT_TRUE(store->LoadTiles("m")->empty());
+  EXPECT_EQ(*store->PendingScans("m"), (std::vector<uint64_t>{1, 2}));
+  EXPECT_EQ(store->GetMap("m")->tiles_version, 0u);
+  EXPECT_EQ(store->GetScanState("m", 1)->status, ScanStatus::kQueued);
+}
+
+TEST(MemoryStoreTest, OnlyWritesThatPassValidationCountTowardsTheNthFault) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());  // write 1
+  store->FailNthWrite(2);
+  // Neither a rejected call nor a duplicate is a write.
+  EXPECT_EQ(store->AppendScan("nope", "a", SmallTestScan(1)).status().code(),
+            StatusCode::kNotFound);
+  EXPECT_EQ(store->SetScanState("m", 7, IntegratedState(1)).code(), StatusCode::kNotFound);
+  ASSERT_TRUE(store->AppendScan("m", "a", SmallTestScan(1)).ok());  // write 2: the 1st since
+  ASSERT_TRUE(store->AppendScan("m", "a", SmallTestScan(1))->duplicate);
+  EXPECT_EQ(store->AppendScan("m", "b", SmallTestScan(2)).status().code(),
+            StatusCode::kIoError);  // write 3: the 2nd since
+  EXPECT_TRUE(store->AppendScan("m", "b", SmallTestScan(2)).ok()) << "the fault is one-shot";
+  EXPECT_EQ(store->write_calls(), 4);
+}
+
+TEST(MemoryStoreTest, FailAllWritesRejectsEveryWriteAndReadsStillWork) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  ASSERT_TRUE(store->AppendScan("m", "a", SmallTestScan(1)).ok());
+  store->FailAllWrites(true);
+  EXPECT_EQ(store->CreateMap("n", StoreTestOptions()).status().code(), StatusCode::kIoError);
+  EXPECT_EQ(store->AppendScan("m", "b", SmallTestScan(2)).status().code(), StatusCode::kIoError);
+  EXPECT_EQ(store->SetScanState("m", 1, IntegratedState(1)).code(), StatusCode::kIoError);
+  EXPECT_EQ(store->CommitTiles("m", {{TileKey{}, "t"}}, {}).code(), StatusCode::kIoError);
+  EXPECT_EQ(store->DeleteMap("m").code(), StatusCode::kIoError);
+  auto e = store->GetScan("m", 1);
+  ASSERT_TRUE(e.ok()) << e.status().ToString();
+  EXPECT_EQ(store->ListMaps()->size(), 1u);
+  store->FailAllWrites(false);
+  EXPECT_EQ(store->AppendScan("m", "b", SmallTestScan(2))->seq, 2u);
+}
+
+TEST(MemoryStoreTest, FullStoreRejectsWritesWithResourceExhausted) {
+  MemoryStoreOptions o;
+  o.max_bytes = 4000;
+  auto store = NewMemoryStore(o);
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  ASSERT_TRUE(store->AppendScan("m", "small", SmallTestScan(1, 4)).ok());
+  const uint64_t used = store->stored_bytes();
+  EXPECT_GT(used, 0u);
+  Status s = store->AppendScan("m", "big", SmallTestScan(2, 1000)).status();
+  EXPECT_EQ(s.code(), StatusCode::kResourceExhausted) << s.ToString();
+  EXPECT_EQ(store->stored_bytes(), used);
+  EXPECT_EQ(store->GetMap("m")->last_seq, 1u);
+  // Deleting makes room again.
+  ASSERT_TRUE(store->DeleteMap("m").ok());
+  EXPECT_EQ(store->stored_bytes(), 0u);
+}
+
+TEST(MemoryStoreTest, CorruptedScanRecordReadsAsDataLossNamingTheRecord) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  ASSERT_TRUE(store->AppendScan("m", "a", FullTestScan(1, 10)).ok());
+  ASSERT_TRUE(store->AppendScan("m", "b", FullTestScan(2, 10)).ok());
+  ASSERT_TRUE(store->CorruptScanRecord("m", 2).ok());
+  Status s = store->GetScan("m", 2).status();
+  EXPECT_EQ(s.code(), StatusCode::kDataLoss) << s.ToString();
+  EXPECT_NE(s.message().find("j/m/2"), std::string::npos) << s.ToString();
+  EXPECT_TRUE(store->GetScanState("m", 2).ok()) << "the state is a record of its own";
+  EXPECT_TRUE(store->GetScan("m", 1).ok());
+  EXPECT_EQ(store->CorruptScanRecord("m", 3).code(), StatusCode::kNotFound);
+}
+
+// --- The shared record codec ---------------------------------------------------------------------
+
+TEST(StoreRecordTest, EveryTruncationOfAScanRecordIsDataLoss) {
+  auto record = EncodeScanRecord("id-1", 1234, FullTestScan(3, 3));
+  ASSERT_TRUE(record.ok());
+  for (size_t n = 0; n < record->size(); ++n) {
+    auto d = DecodeScanRecord(std::string_view(*record).substr(0, n));
+    ASSERT_FALSE(d.ok()) << "length " << n;
+    EXPECT_EQ(d.status().code(), StatusCode::kDataLoss) << n << ": " << d.status().ToString();
+  }
+  auto whole = DecodeScanRecord(*record);
+  ASSERT_TRUE(whole.ok()) << whole.status().ToString();
+  EXPECT_EQ(whole->client_scan_id, "id-1");
+  EXPECT_EQ(whole->appended_unix_ms, 1234);
+  ExpectSameScan(FullTestScan(3, 3), whole->scan);
+}
+
+TEST(StoreRecordTest, EveryFlippedBitOfAScanRecordIsDataLoss) {
+  auto record = EncodeScanRecord("id-1", 1234, FullTestScan(4, 2));
+  ASSERT_TRUE(record.ok());
+  for (size_t i = 0; i < record->size(); ++i) {
+    std::string bad = *record;
+    bad[i] = static_cast<char>(bad[i] ^ (1 << (i % 8)));
+    auto d = DecodeScanRecord(bad);
+    ASSERT_FALSE(d.ok()) << "byte " << i;
+    EXPECT_EQ(d.status().code(), StatusCode::kDataLoss) << i;
+  }
+}
+
+TEST(StoreRecordTest, ResealedButMalformedRecordsAreDataLossNamingTheProblem) {
+  // A valid checksum over bad content: what a buggy writer or a newer semmap leaves.
+  std::string newer = EncodeScanStateRecord(IntegratedState(1));
+  newer[1] = 2;
+  Reseal(&newer);
+  Status s = DecodeScanStateRecord(newer).status();
+  EXPECT_EQ(s.code(), StatusCode::kDataLoss);
+  EXPECT_NE(s.message().find("version 2"), std::string::npos) << s.ToString();
+
+  Status wrong_type = DecodeScanStateRecord(EncodeTileRecord(1, "x")).status();
+  EXPECT_EQ(wrong_type.code(), StatusCode::kDataLoss);
+  EXPECT_NE(wrong_type.message().find("not a scan state record"), std::string::npos)
+      << wrong_type.ToString();
+
+  std::string bad_status = EncodeScanStateRecord(IntegratedState(1));
+  bad_status[2] = 7;
+  Reseal(&bad_status);
+  EXPECT_NE(DecodeScanStateRecord(bad_status).status().message().find("status code 7"),
+            std::string::npos);
+
+  // A points count that claims more than the record holds is refused before allocating.
+  auto scan = EncodeScanRecord("id", 1, Scan{});
+  ASSERT_TRUE(scan.ok());
+  std::string huge = *scan;
+  const size_t count_at = 2 + 4 + 2 + 8 + 8 + 8 + 4 + 0 + 1;  // after id "id", times, source, flags
+  const uint64_t claimed = uint64_t{3} << 40;  // 3 x 2^40 coordinates: a multiple of 3
+  for (int i = 0; i < 8; ++i) huge[count_at + i] = static_cast<char>((claimed >> (8 * i)) & 0xFF);
+  Reseal(&huge);
+  Status h = DecodeScanRecord(huge).status();
+  EXPECT_EQ(h.code(), StatusCode::kDataLoss);
+  EXPECT_NE(h.message().find("do not fit"), std::string::npos) << h.ToString();
+
+  StoredMapInfo info;
+  info.name = "m";
+  info.options = StoreTestOptions();
+  info.options.resolution_m = -1.0;
+  Status invalid = DecodeMapRecord(EncodeMapRecord(info)).status();
+  EXPECT_EQ(invalid.code(), StatusCode::kDataLoss);
+  EXPECT_NE(invalid.message().find("resolution"), std::string::npos) << invalid.ToString();
+}
+
+TEST(StoreRecordTest, MapRecordRoundTripsTheOptionsAndIdentity) {
+  StoredMapInfo info;
+  info.name = "site-7.level_2";
+  info.options = StoreTestOptions(0.03);
+  info.options.layout = PayloadLayout::kFull;
+  info.options.top_k = 3;  // not checked for the full layout, but kept
+  info.created_unix_ms = 1712345678901;
+  info.generation = 42;
+  auto back = DecodeMapRecord(EncodeMapRecord(info));
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(back->name, info.name);
+  EXPECT_EQ(back->created_unix_ms, info.created_unix_ms);
+  EXPECT_EQ(back->generation, 42u);
+  ExpectSameOptions(info.options, back->options);
+}
+
+}  // namespace
+}  // namespace semmap::testing_util
