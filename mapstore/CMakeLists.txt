@@ -9,6 +9,7 @@ add_library(semmap_mapstore
   src/semantic_map.cpp
   src/file_env.cpp
   src/map_file.cpp
+  src/options_codec.cpp
   src/export.cpp
   src/readers.cpp
   src/readers_pcl.cpp

@@ -79,7 +79,7 @@ class ByteReader {
     return Status::Ok();
   }
   Status Str(std::string* s, size_t max_len) {
-    uint32_t n;
+    uint32_t n = 0;
     SEMMAP_RETURN_IF_ERROR(U32(&n));
     if (n > max_len) return Corrupt("string of " + std::to_string(n) + " bytes exceeds " + std::to_string(max_len));
     std::string_view v;

@@ -6,15 +6,20 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
-#include <optional>
 
 #include "byte_io.h"
+#include "options_codec.h"
 
 namespace semmap {
 namespace {
 
 using internal::ByteReader;
 using internal::ByteWriter;
+using internal::EncodedMapOptions;
+using internal::EncodeMapOptions;
+using internal::ReadMapOptions;
+using internal::ResolveMapOptions;
+using internal::TopKWidth;
 
 constexpr size_t kMagicSize = 8;
 constexpr size_t kPreambleSize = 20;    // magic, version, flags, header length
@@ -41,99 +46,18 @@ std::string KeyString(const TileKey& k) {
   return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
 }
 
-// Enum codes of the file format. Spelled out (not static_cast) so that reordering an enum
-// cannot silently change the format.
-uint8_t FusionCode(FusionRule r) {
-  switch (r) {
-    case FusionRule::kBayesian:
-      return 0;
-    case FusionRule::kMaxConfidence:
-      return 1;
-    case FusionRule::kCounting:
-      return 2;
-  }
-  return 0xFF;
-}
-std::optional<FusionRule> FusionFromCode(uint8_t c) {
-  switch (c) {
-    case 0:
-      return FusionRule::kBayesian;
-    case 1:
-      return FusionRule::kMaxConfidence;
-    case 2:
-      return FusionRule::kCounting;
-  }
-  return std::nullopt;
-}
-uint8_t LayoutCode(PayloadLayout l) { return l == PayloadLayout::kFull ? 0 : 1; }
-std::optional<PayloadLayout> LayoutFromCode(uint8_t c) {
-  if (c == 0) return PayloadLayout::kFull;
-  if (c == 1) return PayloadLayout::kTopK;
-  return std::nullopt;
-}
-uint8_t InnerOccCode(InnerOccupancyRule r) { return r == InnerOccupancyRule::kMax ? 0 : 1; }
-std::optional<InnerOccupancyRule> InnerOccFromCode(uint8_t c) {
-  if (c == 0) return InnerOccupancyRule::kMax;
-  if (c == 1) return InnerOccupancyRule::kMean;
-  return std::nullopt;
-}
-uint8_t InnerLabelCode(InnerLabelRule r) { return r == InnerLabelRule::kProduct ? 0 : 1; }
-std::optional<InnerLabelRule> InnerLabelFromCode(uint8_t c) {
-  if (c == 0) return InnerLabelRule::kProduct;
-  if (c == 1) return InnerLabelRule::kMax;
-  return std::nullopt;
-}
-
 // Parses the header payload (everything between the preamble and the header checksum). `r`
 // reads from the start of the file and is positioned at the payload; offsets in its messages
 // are file offsets.
 Status ParseHeaderPayload(ByteReader* r, size_t payload_end, MapFileInfo* info) {
-  MapOptions& o = info->options;
-  uint8_t fusion = 0, layout = 0, top_k = 0, inner_occ = 0, inner_labels = 0;
-  SEMMAP_RETURN_IF_ERROR(r->F64(&o.resolution_m));
-  SEMMAP_RETURN_IF_ERROR(r->U8(&fusion));
-  SEMMAP_RETURN_IF_ERROR(r->U8(&layout));
-  SEMMAP_RETURN_IF_ERROR(r->U8(&top_k));
-  SEMMAP_RETURN_IF_ERROR(r->U8(&inner_occ));
-  SEMMAP_RETURN_IF_ERROR(r->U8(&inner_labels));
-  for (double* d : {&o.prob_hit, &o.prob_miss, &o.clamp_min, &o.clamp_max, &o.occupancy_threshold,
-                    &o.max_range_m, &o.hard_label_confidence, &o.label_min_prob}) {
-    SEMMAP_RETURN_IF_ERROR(r->F64(d));
-  }
-  std::string schema_json;
-  SEMMAP_RETURN_IF_ERROR(r->Str(&schema_json, kMaxSchemaJson));
+  EncodedMapOptions encoded;
+  SEMMAP_RETURN_IF_ERROR(ReadMapOptions(r, TopKWidth::kU8, kMaxSchemaJson, &encoded));
   SEMMAP_RETURN_IF_ERROR(r->Str(&info->creator, kMaxCreator));
   if (r->offset() != payload_end) {
     return r->Corrupt("header section has " + std::to_string(payload_end - r->offset()) +
                       " bytes after its last field");
   }
-
-  auto f = FusionFromCode(fusion);
-  if (!f) return Status::DataLoss("unknown fusion rule code " + std::to_string(fusion));
-  auto l = LayoutFromCode(layout);
-  if (!l) return Status::DataLoss("unknown payload layout code " + std::to_string(layout));
-  auto io = InnerOccFromCode(inner_occ);
-  if (!io) {
-    return Status::DataLoss("unknown inner occupancy rule code " + std::to_string(inner_occ));
-  }
-  auto il = InnerLabelFromCode(inner_labels);
-  if (!il) {
-    return Status::DataLoss("unknown inner label rule code " + std::to_string(inner_labels));
-  }
-  o.fusion = *f;
-  o.layout = *l;
-  o.top_k = top_k;
-  o.inner_occupancy = *io;
-  o.inner_labels = *il;
-
-  StatusOr<LabelSchema> schema = LabelSchema::FromJson(schema_json);
-  if (!schema.ok()) return Status::DataLoss("label schema: " + schema.status().message());
-  o.schema = std::move(schema).value();
-  // The values, not only the checksum: a file written with a bad value by a buggy writer has a
-  // valid checksum.
-  Status valid = o.Validate();
-  if (!valid.ok()) return Status::DataLoss(valid.message());
-  return Status::Ok();
+  return ResolveMapOptions(&encoded, &info->options);
 }
 
 // Parses the preamble, header and tile index of a file of `file_size` bytes whose first
@@ -296,17 +220,7 @@ StatusOr<std::string> EncodeMapFile(const SemanticMap& map, const std::string& c
                                    " bytes");
   }
   ByteWriter header;
-  header.F64(o.resolution_m);
-  header.U8(FusionCode(o.fusion));
-  header.U8(LayoutCode(o.layout));
-  header.U8(static_cast<uint8_t>(o.top_k));
-  header.U8(InnerOccCode(o.inner_occupancy));
-  header.U8(InnerLabelCode(o.inner_labels));
-  for (double d : {o.prob_hit, o.prob_miss, o.clamp_min, o.clamp_max, o.occupancy_threshold,
-                   o.max_range_m, o.hard_label_confidence, o.label_min_prob}) {
-    header.F64(d);
-  }
-  header.Str(schema_json);
+  EncodeMapOptions(o, schema_json, TopKWidth::kU8, &header);
   header.Str(creator);
 
   ByteWriter w;

@@ -11,6 +11,7 @@
 #include <type_traits>
 
 #include "byte_io.h"
+#include "options_codec.h"
 
 namespace semmap {
 
@@ -39,6 +40,11 @@ int64_t StoreNowUnixMs() {
 namespace {
 
 using internal::ByteReader;
+using internal::EncodedMapOptions;
+using internal::EncodeMapOptions;
+using internal::ReadMapOptions;
+using internal::ResolveMapOptions;
+using internal::TopKWidth;
 
 // How a name appears in a message: quoted, shortened, control bytes escaped.
 std::string Printable(std::string_view s) {
@@ -95,9 +101,10 @@ class RecordWriter {
   void U64(uint64_t v) { Le(v, 8); }
   void I32(int32_t v) { Le(static_cast<uint32_t>(v), 4); }
   void F64(double v) { Le(std::bit_cast<uint64_t>(v), 8); }
+  void Bytes(std::string_view b) { out_.append(b.data(), b.size()); }
   void Str(std::string_view s) {
     U32(static_cast<uint32_t>(s.size()));
-    out_.append(s.data(), s.size());
+    Bytes(s);
   }
   /// A u64 element count followed by the elements, each little-endian.
   template <typename T>
@@ -248,31 +255,6 @@ Status ReadPoints(ByteReader* r, std::vector<Eigen::Vector3d>* points) {
     }
   }
   return Status::Ok();
-}
-
-// Enum codes of the map record, the same as the .smap header's. Spelled out so that reordering
-// an enum cannot change the format.
-uint8_t FusionCode(FusionRule r) {
-  switch (r) {
-    case FusionRule::kBayesian:
-      return 0;
-    case FusionRule::kMaxConfidence:
-      return 1;
-    case FusionRule::kCounting:
-      return 2;
-  }
-  return 0xFF;
-}
-std::optional<FusionRule> FusionFromCode(uint8_t c) {
-  switch (c) {
-    case 0:
-      return FusionRule::kBayesian;
-    case 1:
-      return FusionRule::kMaxConfidence;
-    case 2:
-      return FusionRule::kCounting;
-  }
-  return std::nullopt;
 }
 
 constexpr uint8_t kPoseBit = 1;
@@ -456,24 +438,13 @@ StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
 }
 
 std::string EncodeMapRecord(const StoredMapInfo& info) {
-  const MapOptions& o = info.options;
-  const std::string schema = o.schema.ToJson();
-  RecordWriter w(kMapRecordType,
-                 4 + info.name.size() + 16 + 8 + 4 + 4 + 4 * 8 + 8 * 8 + 4 + schema.size());
+  internal::ByteWriter options;
+  EncodeMapOptions(info.options, info.options.schema.ToJson(), TopKWidth::kI32, &options);
+  RecordWriter w(kMapRecordType, 4 + info.name.size() + 16 + options.size());
   w.Str(info.name);
   w.U64(static_cast<uint64_t>(info.created_unix_ms));
   w.U64(info.generation);
-  w.F64(o.resolution_m);
-  w.U8(FusionCode(o.fusion));
-  w.U8(o.layout == PayloadLayout::kFull ? 0 : 1);
-  w.I32(o.top_k);
-  w.U8(o.inner_occupancy == InnerOccupancyRule::kMax ? 0 : 1);
-  w.U8(o.inner_labels == InnerLabelRule::kProduct ? 0 : 1);
-  for (double d : {o.prob_hit, o.prob_miss, o.clamp_min, o.clamp_max, o.occupancy_threshold,
-                   o.max_range_m, o.hard_label_confidence, o.label_min_prob}) {
-    w.F64(d);
-  }
-  w.Str(schema);
+  w.Bytes(options.data());
   return std::move(w).Finish();
 }
 
@@ -481,46 +452,15 @@ StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes) {
   SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kMapRecordType));
   ByteReader r(body);
   StoredMapInfo info;
-  MapOptions& o = info.options;
   uint64_t created = 0;
-  uint8_t fusion = 0, layout = 0, inner_occ = 0, inner_labels = 0;
-  int32_t top_k = 0;
   SEMMAP_RETURN_IF_ERROR(r.Str(&info.name, kMaxMapNameLength));
   SEMMAP_RETURN_IF_ERROR(r.U64(&created));
   info.created_unix_ms = static_cast<int64_t>(created);
   SEMMAP_RETURN_IF_ERROR(r.U64(&info.generation));
-  SEMMAP_RETURN_IF_ERROR(r.F64(&o.resolution_m));
-  SEMMAP_RETURN_IF_ERROR(r.U8(&fusion));
-  SEMMAP_RETURN_IF_ERROR(r.U8(&layout));
-  SEMMAP_RETURN_IF_ERROR(r.I32(&top_k));
-  SEMMAP_RETURN_IF_ERROR(r.U8(&inner_occ));
-  SEMMAP_RETURN_IF_ERROR(r.U8(&inner_labels));
-  for (double* d : {&o.prob_hit, &o.prob_miss, &o.clamp_min, &o.clamp_max, &o.occupancy_threshold,
-                    &o.max_range_m, &o.hard_label_confidence, &o.label_min_prob}) {
-    SEMMAP_RETURN_IF_ERROR(r.F64(d));
-  }
-  std::string schema_json;
-  SEMMAP_RETURN_IF_ERROR(r.Str(&schema_json, kMaxStoreRecordBytes));
+  EncodedMapOptions encoded;
+  SEMMAP_RETURN_IF_ERROR(ReadMapOptions(&r, TopKWidth::kI32, kMaxStoreRecordBytes, &encoded));
   SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kMapRecordType));
-
-  auto f = FusionFromCode(fusion);
-  if (!f) return Status::DataLoss("map record: unknown fusion rule code " + std::to_string(fusion));
-  if (layout > 1 || inner_occ > 1 || inner_labels > 1) {
-    return Status::DataLoss("map record: unknown layout / inner rule code (" +
-                            std::to_string(layout) + ", " + std::to_string(inner_occ) + ", " +
-                            std::to_string(inner_labels) + ")");
-  }
-  o.fusion = *f;
-  o.layout = layout == 0 ? PayloadLayout::kFull : PayloadLayout::kTopK;
-  o.top_k = top_k;
-  o.inner_occupancy = inner_occ == 0 ? InnerOccupancyRule::kMax : InnerOccupancyRule::kMean;
-  o.inner_labels = inner_labels == 0 ? InnerLabelRule::kProduct : InnerLabelRule::kMax;
-  StatusOr<LabelSchema> schema = LabelSchema::FromJson(schema_json);
-  if (!schema.ok())
-    return Status::DataLoss("map record: label schema: " + schema.status().message());
-  o.schema = std::move(schema).value();
-  Status valid = o.Validate();
-  if (!valid.ok()) return Status::DataLoss("map record: " + valid.message());
+  SEMMAP_RETURN_IF_ERROR(ResolveMapOptions(&encoded, &info.options).WithContext("map record"));
   Status name_ok = ValidateMapName(info.name);
   if (!name_ok.ok()) return Status::DataLoss("map record: " + name_ok.message());
   return info;
