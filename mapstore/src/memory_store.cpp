@@ -13,9 +13,7 @@ namespace {
 
 std::string Quote(const std::string& s) { return "'" + s + "'"; }
 
-std::string TileName(const TileKey& k) {
-  return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
-}
+std::string TileName(const TileKey& k) { return TileKeyName(k); }
 
 class MemoryStoreImpl final : public MemoryStore {
  public:
@@ -162,18 +160,7 @@ class MemoryStoreImpl final : public MemoryStore {
   Status CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                      const std::vector<ScanStateUpdate>& journal_updates) override {
     SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-    std::set<TileKey> keys;
-    for (const TileWrite& t : tiles) {
-      if (!keys.insert(t.key).second) {
-        return Status::InvalidArgument("tile " + TileName(t.key) + " appears twice in one commit");
-      }
-      if (t.data.empty()) return Status::InvalidArgument("tile " + TileName(t.key) + " is empty");
-      if (t.data.size() > kMaxStoreRecordBytes) {
-        return Status::ResourceExhausted(
-            "tile " + TileName(t.key) + " has " + std::to_string(t.data.size()) +
-            " bytes; the store's limit is " + std::to_string(kMaxStoreRecordBytes));
-      }
-    }
+    SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
     std::set<uint64_t> seqs;
     std::vector<std::string> records;
     uint64_t max_integrated = 0;

@@ -54,9 +54,7 @@ constexpr size_t kMaxGroupBytes = size_t{64} << 20;
 
 std::string Quote(const std::string& s) { return "'" + s + "'"; }
 
-std::string TileName(const TileKey& k) {
-  return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
-}
+std::string TileName(const TileKey& k) { return TileKeyName(k); }
 
 void PutBe64(std::string* out, uint64_t v) {
   for (int i = 7; i >= 0; --i) out->push_back(static_cast<char>((v >> (8 * i)) & 0xFF));
@@ -665,18 +663,7 @@ Status RocksDbStore::SetScanState(const std::string& map, uint64_t seq, const Sc
 Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                                  const std::vector<ScanStateUpdate>& journal_updates) {
   SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-  std::set<TileKey> keys;
-  for (const TileWrite& t : tiles) {
-    if (!keys.insert(t.key).second) {
-      return Status::InvalidArgument("tile " + TileName(t.key) + " appears twice in one commit");
-    }
-    if (t.data.empty()) return Status::InvalidArgument("tile " + TileName(t.key) + " is empty");
-    if (t.data.size() > kMaxStoreRecordBytes) {
-      return Status::ResourceExhausted(
-          "tile " + TileName(t.key) + " has " + std::to_string(t.data.size()) +
-          " bytes; the store's limit is " + std::to_string(kMaxStoreRecordBytes));
-    }
-  }
+  SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
   std::set<uint64_t> seqs;
   uint64_t max_integrated = 0;
   for (const ScanStateUpdate& u : journal_updates) {

@@ -8,6 +8,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstring>
+#include <set>
 #include <type_traits>
 
 #include "byte_io.h"
@@ -293,6 +294,26 @@ Status ValidateClientScanId(std::string_view id) {
     const unsigned char c = static_cast<unsigned char>(id[i]);
     if (c < 0x20 || c > 0x7E) {
       return Status::InvalidArgument(rule + " (got " + Printable(id) + ": " + CharAt(id, i) + ")");
+    }
+  }
+  return Status::Ok();
+}
+
+std::string TileKeyName(const TileKey& k) {
+  return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+}
+
+Status ValidateTileWrites(const std::vector<TileWrite>& tiles) {
+  std::set<TileKey> keys;
+  for (const TileWrite& t : tiles) {
+    if (!keys.insert(t.key).second) {
+      return Status::InvalidArgument("tile " + TileKeyName(t.key) + " appears twice in one commit");
+    }
+    if (t.data.empty()) return Status::InvalidArgument("tile " + TileKeyName(t.key) + " is empty");
+    if (t.data.size() > kMaxStoreRecordBytes) {
+      return Status::ResourceExhausted(
+          "tile " + TileKeyName(t.key) + " has " + std::to_string(t.data.size()) +
+          " bytes; the store's limit is " + std::to_string(kMaxStoreRecordBytes));
     }
   }
   return Status::Ok();

@@ -116,6 +116,12 @@ struct TileWrite {
   std::string data;  ///< non-empty
 };
 
+/// "(x, y, z)", for messages.
+std::string TileKeyName(const TileKey& key);
+/// The checks every backend's CommitTiles makes on its tiles: INVALID_ARGUMENT for a key given
+/// twice or an empty tile, RESOURCE_EXHAUSTED for a tile over kMaxStoreRecordBytes.
+Status ValidateTileWrites(const std::vector<TileWrite>& tiles);
+
 /// A stored tile.
 struct StoredTile {
   TileKey key;
