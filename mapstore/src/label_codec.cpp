@@ -36,7 +36,8 @@ void LabelCodec::NormalizeLog(float* values) const {
   float mx = -std::numeric_limits<float>::infinity();
   for (int k = 0; k < n_; ++k) mx = std::max(mx, values[k]);
   double sum = 0;
-  for (int k = 0; k < n_; ++k) sum += std::exp(static_cast<double>(values[k] - mx));
+  RepeatingExp exp;
+  for (int k = 0; k < n_; ++k) sum += exp(static_cast<double>(values[k] - mx));
   const float lse = mx + static_cast<float>(std::log(sum));
   for (int k = 0; k < n_; ++k) values[k] = std::max(values[k] - lse, min_log_);
 }

@@ -7,12 +7,31 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <string>
 #include <vector>
 
 #include "semmap/mapstore/map_options.h"
 
 namespace semmap::internal {
+
+/// std::exp over a run of arguments in which the same value often comes again right away: after a
+/// hard label, every class but one has the same log-probability, and clamped classes share the
+/// floor. A repeat reuses the previous result, which is the same number.
+class RepeatingExp {
+ public:
+  double operator()(double x) {
+    if (!(x == last_x_)) {  // NaN never equals: the first call computes
+      last_x_ = x;
+      last_ = std::exp(x);
+    }
+    return last_;
+  }
+
+ private:
+  double last_x_ = std::numeric_limits<double>::quiet_NaN();
+  double last_ = 0;
+};
 
 /// Per-map label arithmetic. Immutable; shared by all tiles of a map.
 class LabelCodec {
@@ -135,7 +154,8 @@ struct TopKPayload {
       rest = static_cast<uint16_t>(std::lround(total_rest * scale));
     } else {
       double rest_mass = 0;
-      for (int i = used; i < n; ++i) rest_mass += std::exp(static_cast<double>(values[order[i]]));
+      RepeatingExp exp;
+      for (int i = used; i < n; ++i) rest_mass += exp(static_cast<double>(values[order[i]]));
       for (int i = 0; i < used; ++i) {
         id[i] = static_cast<uint8_t>(order[i]);
         q[i] = Quantize(values[order[i]]);

@@ -2,42 +2,51 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <string>
 #include <thread>
+#include <unordered_map>
 
 namespace semmap::internal {
 namespace {
 
 // A set of voxels in 8x8x8 blocks: each block a 512-bit mask indexed by the Morton code of the
 // voxel inside the block, so that set bits read in order are in Morton order. Blocks never
-// straddle tiles (tile borders are multiples of 8 voxels).
+// straddle tiles (tile borders are multiples of 8 voxels). Block coordinates fit in int32: global
+// keys are bounded by kMaxGlobalIndex = 2^30.
+//
+// The table is open addressing with linear probing; a slot holds the block's coordinates, so a
+// lookup touches one cache line. Its hash takes the high bits of a multiplicative hash (the low
+// bits of a product depend only on the low bits of the coordinates, which cluster along rays).
 class BlockSet {
  public:
   struct Block {
-    int64_t bx, by, bz;  // block coordinates = global key >> 3
+    int32_t bx, by, bz;  // block coordinates = global key >> 3
     uint64_t bits[8];
   };
 
-  BlockSet() { Rehash(1 << 12); }
+  BlockSet() { Rehash(12); }
 
-  void Insert(int64_t gx, int64_t gy, int64_t gz) {
-    const int64_t bx = gx >> 3, by = gy >> 3, bz = gz >> 3;
-    if (bx != last_bx_ || by != last_by_ || bz != last_bz_ || last_ < 0) {
-      last_ = FindOrAdd(bx, by, bz);
-      last_bx_ = bx;
-      last_by_ = by;
-      last_bz_ = bz;
-    }
-    const unsigned idx = InBlockIndex(gx, gy, gz);
-    blocks_[last_].bits[idx >> 6] |= uint64_t{1} << (idx & 63);
+  /// Empties the set, keeping its memory.
+  void Clear() {
+    blocks_.clear();
+    std::fill(slots_.begin(), slots_.end(), Slot{kNone, kNone, kNone, -1});
+  }
+  size_t CapacityBytes() const {
+    return blocks_.capacity() * sizeof(Block) + slots_.capacity() * sizeof(Slot);
   }
 
-  void Erase(int64_t gx, int64_t gy, int64_t gz) {
-    const int32_t b = Find(gx >> 3, gy >> 3, gz >> 3);
-    if (b < 0) return;
-    const unsigned idx = InBlockIndex(gx, gy, gz);
-    blocks_[b].bits[idx >> 6] &= ~(uint64_t{1} << (idx & 63));
+  /// The bit mask of block (bx, by, bz), added empty if absent. Valid until the next call (the
+  /// block storage may grow).
+  uint64_t* Bits(int64_t bx, int64_t by, int64_t bz) {
+    const int32_t x = static_cast<int32_t>(bx), y = static_cast<int32_t>(by),
+                  z = static_cast<int32_t>(bz);
+    for (uint64_t s = Hash(x, y, z) >> shift_;; s = (s + 1) & mask_) {
+      const Slot& slot = slots_[s];
+      if (slot.bx == x && slot.by == y && slot.bz == z) return blocks_[slot.index].bits;
+      if (slot.index < 0) return Add(x, y, z, s);
+    }
   }
 
   std::vector<Block>& blocks() { return blocks_; }
@@ -45,71 +54,91 @@ class BlockSet {
   /// Adds every voxel of `other`.
   void Merge(const BlockSet& other) {
     for (const Block& ob : other.blocks_) {
-      Block& b = blocks_[FindOrAdd(ob.bx, ob.by, ob.bz)];
-      for (int w = 0; w < 8; ++w) b.bits[w] |= ob.bits[w];
+      uint64_t* bits = Bits(ob.bx, ob.by, ob.bz);
+      for (int w = 0; w < 8; ++w) bits[w] |= ob.bits[w];
     }
-    last_ = -1;
   }
 
+  /// Bits 0..2 of a coordinate spread to bits 0, 3, 6: a voxel's bit in its block is the OR of
+  /// its three axes' spread values, shifted by the axis.
+  static constexpr unsigned kSpread3[8] = {0, 1, 8, 9, 64, 65, 72, 73};
   static unsigned InBlockIndex(int64_t gx, int64_t gy, int64_t gz) {
-    const unsigned x = gx & 7, y = gy & 7, z = gz & 7;
-    return static_cast<unsigned>(Spread16(x) | (Spread16(y) << 1) | (Spread16(z) << 2));
+    return kSpread3[gx & 7] | (kSpread3[gy & 7] << 1) | (kSpread3[gz & 7] << 2);
   }
 
  private:
-  static uint64_t Hash(int64_t x, int64_t y, int64_t z) {
-    uint64_t h = static_cast<uint64_t>(x) * 0x9E3779B97F4A7C15ull;
-    h ^= static_cast<uint64_t>(y) * 0xC2B2AE3D27D4EB4Full;
-    h ^= static_cast<uint64_t>(z) * 0x165667B19E3779F9ull;
-    return h ^ (h >> 29);
+  struct Slot {
+    int32_t bx, by, bz;
+    int32_t index;  // into blocks_; -1: empty
+  };
+  // Coordinates of empty slots: no block has them (|block coordinate| <= 2^27).
+  static constexpr int32_t kNone = std::numeric_limits<int32_t>::min();
+
+  static uint64_t Hash(int32_t x, int32_t y, int32_t z) {
+    const uint64_t xy =
+        uint64_t{static_cast<uint32_t>(x)} | (uint64_t{static_cast<uint32_t>(y)} << 32);
+    return (xy * 0x9E3779B97F4A7C15ull) ^
+           (uint64_t{static_cast<uint32_t>(z)} * 0xC2B2AE3D27D4EB4Full);
   }
-  int32_t Find(int64_t bx, int64_t by, int64_t bz) const {
-    for (uint64_t s = Hash(bx, by, bz) & mask_;; s = (s + 1) & mask_) {
-      const int32_t b = slots_[s];
-      if (b < 0) return -1;
-      const Block& blk = blocks_[b];
-      if (blk.bx == bx && blk.by == by && blk.bz == bz) return b;
-    }
+  // Out of line: a new block is the rare case of a lookup, and keeping it out of the ray loop
+  // keeps that loop small.
+  [[gnu::noinline]] uint64_t* Add(int32_t x, int32_t y, int32_t z, uint64_t slot) {
+    const int32_t index = static_cast<int32_t>(blocks_.size());
+    blocks_.push_back(Block{x, y, z, {0, 0, 0, 0, 0, 0, 0, 0}});
+    slots_[slot] = Slot{x, y, z, index};
+    if (blocks_.size() * 2 > slots_.size()) Rehash(log2_slots_ + 1);
+    return blocks_[index].bits;
   }
-  int32_t FindOrAdd(int64_t bx, int64_t by, int64_t bz) {
-    for (uint64_t s = Hash(bx, by, bz) & mask_;; s = (s + 1) & mask_) {
-      const int32_t b = slots_[s];
-      if (b < 0) {
-        const int32_t nb = static_cast<int32_t>(blocks_.size());
-        blocks_.push_back(Block{bx, by, bz, {0, 0, 0, 0, 0, 0, 0, 0}});
-        slots_[s] = nb;
-        if (blocks_.size() * 2 > slots_.size()) Rehash(slots_.size() * 2);
-        return nb;
-      }
-      const Block& blk = blocks_[b];
-      if (blk.bx == bx && blk.by == by && blk.bz == bz) return b;
-    }
-  }
-  void Rehash(size_t capacity) {
-    slots_.assign(capacity, -1);
-    mask_ = capacity - 1;
+  void Rehash(int log2_slots) {
+    log2_slots_ = log2_slots;
+    slots_.assign(size_t{1} << log2_slots, Slot{kNone, kNone, kNone, -1});
+    mask_ = (uint64_t{1} << log2_slots) - 1;
+    shift_ = 64 - log2_slots;
     for (size_t i = 0; i < blocks_.size(); ++i) {
-      const Block& blk = blocks_[i];
-      uint64_t s = Hash(blk.bx, blk.by, blk.bz) & mask_;
-      while (slots_[s] >= 0) s = (s + 1) & mask_;
-      slots_[s] = static_cast<int32_t>(i);
+      const Block& b = blocks_[i];
+      uint64_t s = Hash(b.bx, b.by, b.bz) >> shift_;
+      while (slots_[s].index >= 0) s = (s + 1) & mask_;
+      slots_[s] = Slot{b.bx, b.by, b.bz, static_cast<int32_t>(i)};
     }
   }
 
   std::vector<Block> blocks_;
-  std::vector<int32_t> slots_;
+  std::vector<Slot> slots_;
   uint64_t mask_ = 0;
-  int32_t last_ = -1;
-  int64_t last_bx_ = 0, last_by_ = 0, last_bz_ = 0;
+  int shift_ = 0;
+  int log2_slots_ = 0;
 };
+
+// octomath::Vector3::norm(), which OctoMap's insertPointCloud and computeRayKeys use: the float
+// squares summed left to right, the root taken in double. Eigen's float norm() sums in another
+// order and differs in the last bit for about one direction in eight, which moves a voxel on
+// about one ray in 30,000.
+double OctoMapNorm(const Eigen::Vector3f& v) {
+  const float squared = v.x() * v.x() + v.y() * v.y() + v.z() * v.z();
+  return std::sqrt(static_cast<double>(squared));
+}
+double RayLength(const Eigen::Vector3f& v) { return OctoMapNorm(v); }
+double RayLength(const Eigen::Vector3d& v) { return v.norm(); }
 
 // OctoMap's computeRayKeys (Amanatides & Woo 3-D DDA): the origin voxel and every voxel up to
 // (not including) the end voxel are free. Instantiated with float for rays inside OctoMap's own
 // key range, where it reproduces OctoMap's arithmetic (float points, float direction, double
 // tMax) bit for bit, and with double elsewhere, where float would lose whole voxels.
+//
+// The loop takes OctoMap's decisions with OctoMap's numbers (same tMax sums, same tie-breaking),
+// but does less per step, since a LIDAR scan takes tens of millions of steps:
+//  - OctoMap compares the key with the end key after every step. Each axis moves monotonically,
+//    so the end key can only be reached after exactly sum_i |key_end_i - key_i| steps (if every
+//    axis moves towards it): one countdown replaces the three compares.
+//  - Both end tests can only fire in the last few steps of a ray; the steps before provably
+//    need neither (see safe_steps) and run without them.
+//  - The voxel's bit in its 8^3 block is kept incrementally (one axis changes per step), and the
+//    block is looked up only when the ray crosses into another block.
+// Out of line: inlined into its caller, its loop's register allocation (and speed) varied with
+// unrelated changes there.
 template <typename Real>
-void CastRay(const Eigen::Vector3d& origin_d, const Eigen::Vector3d& end_d, double res,
-             double inv_res, BlockSet* set) {
+[[gnu::noinline]] void CastRay(const Eigen::Vector3d& origin_d, const Eigen::Vector3d& end_d,
+                               double res, double inv_res, BlockSet* set) {
   using Vec = Eigen::Matrix<Real, 3, 1>;
   const Vec origin = origin_d.cast<Real>();
   const Vec end = end_d.cast<Real>();
@@ -119,10 +148,9 @@ void CastRay(const Eigen::Vector3d& origin_d, const Eigen::Vector3d& end_d, doub
     key_end[i] = CoordToIndex(static_cast<double>(end[i]), inv_res);
   }
   if (key[0] == key_end[0] && key[1] == key_end[1] && key[2] == key_end[2]) return;
-  set->Insert(key[0], key[1], key[2]);
 
   Vec dir = end - origin;
-  const Real length = dir.norm();
+  const Real length = static_cast<Real>(RayLength(dir));
   dir /= length;
   int step[3];
   double t_max[3], t_delta[3];
@@ -138,18 +166,98 @@ void CastRay(const Eigen::Vector3d& origin_d, const Eigen::Vector3d& end_d, doub
       t_delta[i] = std::numeric_limits<double>::max();
     }
   }
-  while (true) {
-    int dim;
-    if (t_max[0] < t_max[1]) {
-      dim = t_max[0] < t_max[2] ? 0 : 2;
-    } else {
-      dim = t_max[1] < t_max[2] ? 1 : 2;
+
+  // Steps until the key can equal the end key; -1: never (some axis moves away from it or not
+  // at all). Counting down past 0 never reaches 0 again.
+  int64_t countdown = 0;
+  for (int i = 0; i < 3; ++i) {
+    const int64_t d = (key_end[i] - key[i]) * step[i];
+    if (d < 0 || (step[i] == 0 && key_end[i] != key[i])) {
+      countdown = -1;
+      break;
     }
-    key[dim] += step[dim];
-    t_max[dim] += t_delta[dim];
-    if (key[0] == key_end[0] && key[1] == key_end[1] && key[2] == key_end[2]) break;
-    if (std::min(std::min(t_max[0], t_max[1]), t_max[2]) > length) break;
-    set->Insert(key[0], key[1], key[2]);
+    countdown += d;
+  }
+
+  // The loop state lives in scalars rather than arrays indexed by the axis, so that it stays in
+  // registers (the array version is about twice as slow).
+  const double len = static_cast<double>(length);
+  double t0 = t_max[0], t1 = t_max[1], t2 = t_max[2];
+  const double d0 = t_delta[0], d1 = t_delta[1], d2 = t_delta[2];
+  int64_t k0 = key[0], k1 = key[1], k2 = key[2];
+  const int64_t s0 = step[0], s1 = step[1], s2 = step[2];
+  // In-block coordinate at which a step along an axis has entered a new block.
+  const int64_t e0 = s0 > 0 ? 0 : 7, e1 = s1 > 0 ? 0 : 7, e2 = s2 > 0 ? 0 : 7;
+  // The axes' parts of the voxel's bit index in its block.
+  unsigned i0 = BlockSet::kSpread3[k0 & 7], i1 = BlockSet::kSpread3[k1 & 7] << 1,
+           i2 = BlockSet::kSpread3[k2 & 7] << 2;
+  uint64_t* bits = set->Bits(k0 >> 3, k1 >> 3, k2 >> 3);
+  auto mark = [&] {
+    const unsigned idx = i0 | i1 | i2;
+    bits[idx >> 6] |= uint64_t{1} << (idx & 63);
+  };
+  mark();  // the origin voxel
+  bool new_block = false;
+  // One DDA step: OctoMap's choice of axis, in its order of comparisons (ties go to the later
+  // axis).
+  auto step_once = [&] {
+    const bool x_before_y = t0 < t1;
+    if ((x_before_y ? t0 : t1) < t2) {
+      if (x_before_y) {
+        k0 += s0;
+        t0 += d0;
+        i0 = BlockSet::kSpread3[k0 & 7];
+        new_block |= (k0 & 7) == e0;
+      } else {
+        k1 += s1;
+        t1 += d1;
+        i1 = BlockSet::kSpread3[k1 & 7] << 1;
+        new_block |= (k1 & 7) == e1;
+      }
+    } else {
+      k2 += s2;
+      t2 += d2;
+      i2 = BlockSet::kSpread3[k2 & 7] << 2;
+      new_block |= (k2 & 7) == e2;
+    }
+  };
+  auto mark_next = [&] {
+    if (new_block) {
+      bits = set->Bits(k0 >> 3, k1 >> 3, k2 >> 3);
+      new_block = false;
+    }
+    mark();
+  };
+  // The steps in which neither end test can fire. The end key comes at step `countdown` at the
+  // earliest. min(tMax) > length needs every moving axis i past length, i.e. more than L_i steps
+  // along it, if L_i steps provably keep tMax_i <= length: tMax_i after n steps is a double sum
+  // of n + 1 terms, within a relative (n + 1) 2^-53 of tMax0_i + n tDelta_i, and n < 2^20 (rays
+  // are at most kMaxRayVoxels = 2^18 voxels long), so
+  // L_i = floor((length (1 - 2^-20) - tMax0_i) / tDelta_i) - 2 is safe with a wide margin. In
+  // fewer than sum_i (L_i + 1) steps some axis has taken at most L_i. Checked against OctoMap's
+  // computeRayKeys on 1.6 million random rays (short, long, axis-aligned, from voxel corners).
+  int64_t safe_steps = -1;
+  {
+    const double t[3] = {t0, t1, t2}, d[3] = {d0, d1, d2};
+    for (int i = 0; i < 3; ++i) {
+      if (step[i] == 0) continue;
+      const double q = (len * (1.0 - 1.0 / (1 << 20)) - t[i]) / d[i];
+      if (q >= 3) safe_steps += static_cast<int64_t>(std::min(q, 1e12)) - 2;  // L_i, not L_i + 1
+    }
+    if (countdown > 0) safe_steps = std::min(safe_steps, countdown - 1);
+  }
+  if (safe_steps > 0) {
+    countdown -= safe_steps;
+    for (int64_t n = 0; n < safe_steps; ++n) {
+      step_once();
+      mark_next();
+    }
+  }
+  while (true) {
+    step_once();
+    if (--countdown == 0 && k0 == key_end[0] && k1 == key_end[1] && k2 == key_end[2]) break;
+    if (std::min(std::min(t0, t1), t2) > len) break;
+    mark_next();
   }
 }
 
@@ -159,10 +267,20 @@ struct Endpoint {
   uint32_t point;
 };
 
-bool TileMortonLess(const TileKey& ta, uint64_t ma, const TileKey& tb, uint64_t mb) {
-  if (ta != tb) return ta < tb;
-  return ma < mb;
-}
+// An endpoint with its tile's rank among the scan's tiles in TileKey order, so that (rank, Morton)
+// orders like (TileKey, Morton).
+struct SortedEndpoint {
+  uint64_t morton;
+  uint32_t rank;
+  uint32_t point;
+};
+
+// A block of free voxels, by its tile's rank and its first voxel's Morton code.
+struct BlockRef {
+  uint64_t morton;
+  uint32_t rank;
+  uint32_t index;  // in the block set
+};
 
 bool Finite(const Eigen::Vector3d& p) { return std::isfinite(p.x()) && std::isfinite(p.y()) && std::isfinite(p.z()); }
 
@@ -179,8 +297,69 @@ GlobalKey KeyOf(const Eigen::Vector3d& p, double inv_res) {
 
 }  // namespace
 
+struct ScanScratch::Buffers {
+  std::vector<Eigen::Vector3d> world;
+  std::vector<uint8_t> valid;
+  std::vector<BlockSet> free_sets;                      // per ray worker
+  std::vector<std::vector<Endpoint>> worker_endpoints;  // per ray worker
+  std::vector<TileKey> tiles;
+  std::vector<SortedEndpoint> sorted;
+  std::vector<BlockRef> refs;
+
+  size_t CapacityBytes() const {
+    size_t bytes = internal::CapacityBytes(world) + internal::CapacityBytes(valid) +
+                   internal::CapacityBytes(tiles) + internal::CapacityBytes(sorted) +
+                   internal::CapacityBytes(refs);
+    for (const BlockSet& s : free_sets) bytes += s.CapacityBytes();
+    for (const auto& e : worker_endpoints) bytes += internal::CapacityBytes(e);
+    return bytes;
+  }
+};
+
+ScanScratch::ScanScratch() : buffers_(std::make_unique<Buffers>()) {}
+ScanScratch::~ScanScratch() = default;
+
+size_t ScanScratch::CapacityBytes() const {
+  return buffers_->CapacityBytes() + internal::CapacityBytes(batch_.tiles) +
+         internal::CapacityBytes(batch_.blocks) + internal::CapacityBytes(batch_.observations);
+}
+
+namespace {
+struct ScratchPool {
+  ScratchPool() { idle.reserve(ScanScratch::kIdle); }  // ~Lease never allocates
+  std::mutex mutex;
+  std::vector<std::unique_ptr<ScanScratch>> idle;
+};
+// Never destroyed, so that leases ending during static destruction still find it.
+ScratchPool& Pool() {
+  static ScratchPool* pool = new ScratchPool();
+  return *pool;
+}
+}  // namespace
+
+ScanScratch::Lease::Lease() {
+  {
+    ScratchPool& pool = Pool();
+    std::lock_guard<std::mutex> lock(pool.mutex);
+    if (!pool.idle.empty()) {
+      scratch_ = std::move(pool.idle.back());
+      pool.idle.pop_back();
+      return;
+    }
+  }
+  scratch_ = std::make_unique<ScanScratch>();
+}
+
+ScanScratch::Lease::~Lease() {
+  if (scratch_->CapacityBytes() > kKeepBytes) return;  // freed: too big to keep around
+  ScratchPool& pool = Pool();
+  std::lock_guard<std::mutex> lock(pool.mutex);
+  if (pool.idle.size() < kIdle) pool.idle.push_back(std::move(scratch_));
+}
+
 Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const Scan& scan,
-                      const IntegrateOptions& opts, ScanBatch* batch, IntegrationStats* stats) {
+                      const IntegrateOptions& opts, ScanScratch* scratch, IntegrationStats* stats) {
+  ScanBatch* batch = &scratch->batch();
   const size_t n = scan.points.size();
   const int nc = codec.num_classes();
   const double res = options.resolution_m;
@@ -255,8 +434,11 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   stats->dropped_nonfinite = scan.dropped_nonfinite;
 
   // ---- world points, range check (OUT_OF_RANGE before anything is integrated)
-  std::vector<Eigen::Vector3d> world(n);
-  std::vector<uint8_t> valid(n, 0);
+  ScanScratch::Buffers& buf = scratch->buffers();
+  std::vector<Eigen::Vector3d>& world = buf.world;
+  std::vector<uint8_t>& valid = buf.valid;
+  world.resize(n);
+  valid.assign(n, 0);
   for (size_t i = 0; i < n; ++i) {
     if (!Finite(scan.points[i])) {
       ++stats->dropped_nonfinite;
@@ -283,12 +465,16 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   // own block set; the sets are merged (OR) afterwards, so the result does not depend on the
   // number of threads.
   const size_t workers = std::max<size_t>(1, std::min<size_t>(opts.threads, n / 4096 + 1));
-  std::vector<BlockSet> free_sets(workers);
-  std::vector<std::vector<Endpoint>> worker_endpoints(workers);
+  std::vector<BlockSet>& free_sets = buf.free_sets;
+  std::vector<std::vector<Endpoint>>& worker_endpoints = buf.worker_endpoints;
+  if (free_sets.size() < workers) free_sets.resize(workers);
+  if (worker_endpoints.size() < workers) worker_endpoints.resize(workers);
   std::vector<uint64_t> worker_max_range(workers, 0);
   auto cast_slice = [&](size_t w) {
     BlockSet& free_set = free_sets[w];
     std::vector<Endpoint>& endpoints = worker_endpoints[w];
+    free_set.Clear();
+    endpoints.clear();
     endpoints.reserve(n / workers + 1);
     const size_t begin = n * w / workers, end = n * (w + 1) / workers;
     for (size_t i = begin; i < end; ++i) {
@@ -301,9 +487,11 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
         if (in_octomap_range(*origin) && in_octomap_range(p)) {
           // OctoMap's insertPointCloud arithmetic: float distance, float direction.
           const Eigen::Vector3f of = origin->cast<float>(), pf = p.cast<float>();
-          if ((pf - of).norm() > limit) {
+          const double dist = OctoMapNorm(pf - of);
+          if (dist > limit) {
             endpoint = false;
-            ray_end = (of + (pf - of).normalized() * static_cast<float>(limit)).cast<double>();
+            const Eigen::Vector3f dir = (pf - of) / static_cast<float>(dist);
+            ray_end = (of + dir * static_cast<float>(limit)).cast<double>();
           }
           if (endpoint || in_octomap_range(ray_end)) {
             CastRay<float>(*origin, ray_end, res, inv_res, &free_set);
@@ -342,138 +530,152 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   }
   BlockSet& free_set = free_sets[0];
   for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
-  std::vector<Endpoint> endpoints = std::move(worker_endpoints[0]);
+  std::vector<Endpoint>& endpoints = worker_endpoints[0];
   for (size_t w = 1; w < workers; ++w) {
     endpoints.insert(endpoints.end(), worker_endpoints[w].begin(), worker_endpoints[w].end());
   }
   for (uint64_t m : worker_max_range) stats->max_range_rays += m;
   stats->points_used = endpoints.size();
 
-  // ---- occupied voxels: sort endpoints, group, accumulate label observations
-  std::sort(endpoints.begin(), endpoints.end(), [](const Endpoint& a, const Endpoint& b) {
-    return TileMortonLess(a.tile, a.morton, b.tile, b.morton);
-  });
-  struct Occupied {
-    TileKey tile;
-    uint64_t morton;
-    int32_t obs;
-  };
-  std::vector<Occupied> occupied;
-  batch->observations.clear();
-  for (size_t b = 0; b < endpoints.size();) {
-    size_t e = b + 1;
-    while (e < endpoints.size() && endpoints[e].tile == endpoints[b].tile &&
-           endpoints[e].morton == endpoints[b].morton) {
-      ++e;
-    }
-    int32_t obs = -1;
-    for (size_t j = b; j < e; ++j) {
-      const uint32_t i = endpoints[j].point;
-      int cls = -1;
-      const float* probs = nullptr;
-      if (source == Source::kProbs) {
-        probs = &scan.label_probs[static_cast<size_t>(i) * nc];
-      } else if (source == Source::kIds) {
-        if (scan.labels[i] != kNoLabel) cls = scan.labels[i];
-      } else if (source == Source::kRaw) {
-        if (auto c = options.schema.MapRawCode(scan.raw_labels[i])) cls = *c;
-      }
-      if (probs == nullptr && cls < 0) {
-        if (source != Source::kNone) ++stats->dropped_unlabelled;
-        continue;
-      }
-      if (obs < 0) {
-        obs = static_cast<int32_t>(batch->observations.size() / nc);
-        batch->observations.resize(batch->observations.size() + nc, 0.0f);
-      }
-      float* acc = &batch->observations[static_cast<size_t>(obs) * nc];
-      if (probs) {
-        codec.AccumulateProbs(probs, acc);
-      } else {
-        codec.AccumulateHard(static_cast<uint16_t>(cls), acc);
-      }
-    }
-    occupied.push_back(Occupied{endpoints[b].tile, endpoints[b].morton, obs});
-    if (obs >= 0) ++stats->labelled_voxels;
-    if (raycast) {
-      const GlobalKey g = GlobalOf(endpoints[b].tile, FromMorton(endpoints[b].morton));
-      free_set.Erase(g.x, g.y, g.z);  // occupied wins over free, as in OctoMap
-    }
-    b = e;
-  }
-  stats->occupied_updates = occupied.size();
-
-  // ---- free voxels: blocks in (tile, Morton) order, bits in Morton order
-  struct BlockRef {
-    TileKey tile;
-    uint64_t morton;  // Morton code of the block's first voxel
-    uint32_t index;
-  };
-  std::vector<BlockRef> refs;
+  // ---- tiles: ranks in TileKey order, so that (rank, Morton) orders like (TileKey, Morton)
   auto& blocks = free_set.blocks();
+  std::vector<TileKey>& tiles = buf.tiles;
+  tiles.clear();
+  {
+    std::unordered_map<TileKey, uint32_t, TileKeyHash> seen;
+    auto note = [&](const TileKey& t) {
+      if (tiles.empty() || tiles.back() != t) {
+        if (seen.emplace(t, 0).second) tiles.push_back(t);
+      }
+    };
+    for (const Endpoint& e : endpoints) note(e.tile);
+    for (const auto& b : blocks) {
+      note(TileOf(GlobalKey{int64_t{b.bx} * 8, int64_t{b.by} * 8, int64_t{b.bz} * 8}));
+    }
+  }
+  std::sort(tiles.begin(), tiles.end());
+  auto rank_of = [&tiles, last = size_t{0}](const TileKey& t) mutable {
+    if (tiles[last] != t) last = std::lower_bound(tiles.begin(), tiles.end(), t) - tiles.begin();
+    return static_cast<uint32_t>(last);
+  };
+
+  // ---- occupied voxels: sort the endpoints
+  // The points of one voxel fuse their labels in the order this sort leaves them (float sums),
+  // so the sort must stay std::sort over the points in scan order with this ordering.
+  std::vector<SortedEndpoint>& sorted = buf.sorted;
+  sorted.resize(endpoints.size());
+  for (size_t i = 0; i < endpoints.size(); ++i) {
+    sorted[i] = SortedEndpoint{endpoints[i].morton, rank_of(endpoints[i].tile), endpoints[i].point};
+  }
+  std::sort(sorted.begin(), sorted.end(), [](const SortedEndpoint& a, const SortedEndpoint& b) {
+    return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
+  });
+
+  // ---- free voxels: blocks in (tile, Morton) order
+  std::vector<BlockRef>& refs = buf.refs;
+  refs.clear();
   refs.reserve(blocks.size());
   for (uint32_t i = 0; i < blocks.size(); ++i) {
-    const GlobalKey g{blocks[i].bx * 8, blocks[i].by * 8, blocks[i].bz * 8};
+    const GlobalKey g{int64_t{blocks[i].bx} * 8, int64_t{blocks[i].by} * 8,
+                      int64_t{blocks[i].bz} * 8};
     const TileKey t = TileOf(g);
-    refs.push_back(BlockRef{t, Morton(LocalOf(g, t)), i});
+    refs.push_back(BlockRef{Morton(LocalOf(g, t)), rank_of(t), i});
   }
   std::sort(refs.begin(), refs.end(), [](const BlockRef& a, const BlockRef& b) {
-    return TileMortonLess(a.tile, a.morton, b.tile, b.morton);
+    return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
   });
 
-  const float hit = octomap::logodds(options.prob_hit);
-  const float miss = octomap::logodds(options.prob_miss);
-  // One TileBatch per tile, in ascending order, each reserved once: these lists hold millions of
-  // entries for a LIDAR sweep, and growing them by doubling costs more (page faults and copies)
-  // than filling them.
+  // ---- one BlockUpdate per block with free or occupied voxels: merge the free blocks with the
+  // blocks of the occupied voxels, accumulating each occupied voxel's label observation.
   batch->tiles.clear();
+  batch->blocks.clear();
+  batch->observations.clear();
   {
-    size_t i = 0, o = 0;
-    while (i < refs.size() || o < occupied.size()) {
-      const TileKey t =
-          (o >= occupied.size() || (i < refs.size() && refs[i].tile < occupied[o].tile))
-              ? refs[i].tile
-              : occupied[o].tile;
-      size_t count = 0;
-      for (; i < refs.size() && refs[i].tile == t; ++i) {
-        for (uint64_t w : blocks[refs[i].index].bits) count += __builtin_popcountll(w);
-      }
-      for (; o < occupied.size() && occupied[o].tile == t; ++o) ++count;
-      batch->tiles.push_back({t, {}});
-      batch->tiles.back().updates.reserve(count);
+    // Reserved once: growing these by doubling copies them (blocks are 200 bytes).
+    size_t occupied_blocks = 0, occupied_voxels = 0;
+    for (size_t j = 0; j < sorted.size(); ++j) {
+      const bool new_tile = j == 0 || sorted[j].rank != sorted[j - 1].rank;
+      if (new_tile || sorted[j].morton != sorted[j - 1].morton) ++occupied_voxels;
+      if (new_tile || (sorted[j].morton ^ sorted[j - 1].morton) > 511) ++occupied_blocks;
     }
+    batch->blocks.reserve(refs.size() + occupied_blocks);
+    if (source != Source::kNone) batch->observations.reserve(occupied_voxels * nc);
   }
-  size_t cur = 0;  // tiles are filled in ascending order
-  auto tile_batch = [&](const TileKey& t) -> TileBatch& {
-    while (batch->tiles[cur].tile != t) ++cur;
-    return batch->tiles[cur];
-  };
-  size_t oc = 0;  // cursor into occupied
-  auto flush_occupied_before = [&](const TileKey& t, uint64_t m) {
-    while (oc < occupied.size() &&
-           TileMortonLess(occupied[oc].tile, occupied[oc].morton, t, m)) {
-      tile_batch(occupied[oc].tile).updates.push_back({occupied[oc].morton, hit, occupied[oc].obs});
-      ++oc;
+  constexpr uint64_t kInBlock = 511;  // Morton bits of a voxel inside its block
+  size_t fi = 0, ei = 0;
+  while (fi < refs.size() || ei < sorted.size()) {
+    uint32_t rank;
+    uint64_t morton;
+    if (ei >= sorted.size() ||
+        (fi < refs.size() &&
+         (refs[fi].rank != sorted[ei].rank ? refs[fi].rank < sorted[ei].rank
+                                           : refs[fi].morton <= (sorted[ei].morton & ~kInBlock)))) {
+      rank = refs[fi].rank;
+      morton = refs[fi].morton;
+    } else {
+      rank = sorted[ei].rank;
+      morton = sorted[ei].morton & ~kInBlock;
     }
-  };
-  for (const BlockRef& r : refs) {
-    const auto& blk = blocks[r.index];
+    if (batch->tiles.empty() || batch->tiles.back().tile != tiles[rank]) {
+      if (!batch->tiles.empty()) batch->tiles.back().end = batch->blocks.size();
+      batch->tiles.push_back(TileBatch{tiles[rank], batch->blocks.size(), 0});
+    }
+    BlockUpdate& u = batch->blocks.emplace_back();
+    std::memset(&u, 0, sizeof(u));
+    u.morton = morton;
+    u.obs = -1;
+    if (fi < refs.size() && refs[fi].rank == rank && refs[fi].morton == morton) {
+      std::copy(blocks[refs[fi].index].bits, blocks[refs[fi].index].bits + 8, u.free);
+      ++fi;
+    }
+    while (ei < sorted.size() && sorted[ei].rank == rank &&
+           (sorted[ei].morton & ~kInBlock) == morton) {
+      const uint64_t voxel = sorted[ei].morton;
+      size_t e = ei + 1;
+      while (e < sorted.size() && sorted[e].rank == rank && sorted[e].morton == voxel) ++e;
+      int32_t obs = -1;
+      for (size_t j = ei; j < e; ++j) {
+        const uint32_t i = sorted[j].point;
+        int cls = -1;
+        const float* probs = nullptr;
+        if (source == Source::kProbs) {
+          probs = &scan.label_probs[static_cast<size_t>(i) * nc];
+        } else if (source == Source::kIds) {
+          if (scan.labels[i] != kNoLabel) cls = scan.labels[i];
+        } else if (source == Source::kRaw) {
+          if (auto c = options.schema.MapRawCode(scan.raw_labels[i])) cls = *c;
+        }
+        if (probs == nullptr && cls < 0) {
+          if (source != Source::kNone) ++stats->dropped_unlabelled;
+          continue;
+        }
+        if (obs < 0) {
+          obs = static_cast<int32_t>(batch->observations.size() / nc);
+          batch->observations.resize(batch->observations.size() + nc, 0.0f);
+        }
+        float* acc = &batch->observations[static_cast<size_t>(obs) * nc];
+        if (probs) {
+          codec.AccumulateProbs(probs, acc);
+        } else {
+          codec.AccumulateHard(static_cast<uint16_t>(cls), acc);
+        }
+      }
+      const unsigned bit = static_cast<unsigned>(voxel & kInBlock);
+      u.hit[bit / 64] |= uint64_t{1} << (bit % 64);
+      ++stats->occupied_updates;
+      if (obs >= 0) {
+        u.labelled[bit / 64] |= uint64_t{1} << (bit % 64);
+        if (u.obs < 0) u.obs = obs;
+        ++stats->labelled_voxels;
+      }
+      ei = e;
+    }
     for (int w = 0; w < 8; ++w) {
-      uint64_t bits = blk.bits[w];
-      while (bits) {
-        const int bit = __builtin_ctzll(bits);
-        bits &= bits - 1;
-        const uint64_t m = r.morton | static_cast<uint64_t>(w * 64 + bit);
-        flush_occupied_before(r.tile, m);
-        tile_batch(r.tile).updates.push_back({m, miss, -1});
-        ++stats->free_updates;
-      }
+      u.free[w] &= ~u.hit[w];  // occupied wins over free, as in OctoMap
+      stats->free_updates += static_cast<uint64_t>(__builtin_popcountll(u.free[w]));
     }
   }
-  flush_occupied_before(TileKey{std::numeric_limits<int32_t>::max(),
-                                std::numeric_limits<int32_t>::max(),
-                                std::numeric_limits<int32_t>::max()},
-                        std::numeric_limits<uint64_t>::max());
+  if (!batch->tiles.empty()) batch->tiles.back().end = batch->blocks.size();
   for (const TileBatch& tb : batch->tiles) stats->tiles_touched.push_back(tb.tile);
   return Status::Ok();
 }

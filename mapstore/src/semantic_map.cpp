@@ -60,12 +60,13 @@ class MapImpl final : public SemanticMap {
  private:
   StatusOr<IntegrationStats> DoIntegrate(const Scan& scan, const IntegrateOptions& o) override {
     IntegrationStats stats;
-    ScanBatch batch;
-    SEMMAP_RETURN_IF_ERROR(BuildScanBatch(options(), codec_, scan, o, &batch, &stats));
+    ScanScratch::Lease scratch;
+    SEMMAP_RETURN_IF_ERROR(BuildScanBatch(options(), codec_, scan, o, scratch.get(), &stats));
+    const ScanBatch& batch = scratch->batch();
     ctx_.observations = batch.observations.data();
     for (const TileBatch& tb : batch.tiles) {
       Tile& tile = GetOrCreateTile(tb.tile);
-      tile.ApplyBatch(tb.updates.data(), tb.updates.data() + tb.updates.size(), ctx_);
+      tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
     }
     ctx_.observations = nullptr;
     return stats;
@@ -327,7 +328,7 @@ class MapImpl final : public SemanticMap {
     ++*count;
     for (unsigned c = 0; c < 8; ++c) {
       if (!(mask & (1u << c))) continue;
-      Node* child = tile->createNodeChild(node, c);
+      Node* child = tile->CreateChild(node, c);
       SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, child, depth + 1, count));
     }
     return Status::Ok();

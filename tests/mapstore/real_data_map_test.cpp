@@ -60,6 +60,31 @@ TEST(RealDataMapTest, KittiFrameWithoutLabelsIsOctoMapsTreeExactly) {
   EXPECT_TRUE(**tree == ref) << "same structure and log-odds, node for node";
 }
 
+TEST(RealDataMapTest, ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly) {
+  SEMMAP_REQUIRE_DATA(kFrame20);
+  octomap::OcTree ref(0.1);
+  auto map = SemanticMap::Create(KittiOptions());
+  ASSERT_TRUE(map.ok());
+  for (const char* rel : {kFrame20, "semantickitti-seq00-near-gt/000030.bin",
+                          "semantickitti-seq00-near-gt/004413.bin"}) {
+    Scan scan = ReadKittiFrame(rel);
+    scan.raw_labels.clear();
+    octomap::Pointcloud pc;
+    for (size_t i = 0; i < scan.size(); ++i) {
+      const Eigen::Vector3d p = scan.WorldPoint(i);
+      pc.push_back(static_cast<float>(p.x()), static_cast<float>(p.y()),
+                   static_cast<float>(p.z()));
+    }
+    const Eigen::Vector3d o = *scan.SensorOrigin();
+    ref.insertPointCloud(pc, octomap::point3d(o.x(), o.y(), o.z()), 30.0);
+    ASSERT_TRUE((*map)->Integrate(scan).ok());
+  }
+  auto tree = (*map)->TileToOcTree(TileKey{0, 0, 0});
+  ASSERT_TRUE(tree.ok());
+  EXPECT_EQ((*tree)->size(), ref.size());
+  EXPECT_TRUE(**tree == ref) << "ray lengths must round exactly as OctoMap's do";
+}
+
 TEST(RealDataMapTest, KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel) {
   SEMMAP_REQUIRE_DATA(kFrame20);
   Scan scan = ReadKittiFrame(kFrame20);
