@@ -54,6 +54,8 @@ set(SEMMAP_WARNINGS -Wall -Wextra -Wno-unused-parameter)
 add_subdirectory(proto)
 add_subdirectory(mapstore)
 add_subdirectory(server)
+add_subdirectory(classifier)
+add_subdirectory(planning)
 add_subdirectory(clients)
 
 if(SEMMAP_BUILD_TESTS)

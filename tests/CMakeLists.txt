@@ -11,12 +11,7 @@ semmap_add_test(mapstore_test
     mapstore/store_test.cpp
   LIBS semmap_mapstore ${PCL_LIBRARIES})
 
-semmap_add_test(cli_test
-  SOURCES clients/cli_test.cpp
-  LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json)
-add_dependencies(cli_test semmap)
-target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
-
-semmap_add_test(server_test
-  SOURCES server/server_test.cpp
-  LIBS semmap_server semmap_proto)
+add_subdirectory(clients)
+add_subdirectory(server)
+add_subdirectory(classifier)
+add_subdirectory(planning)

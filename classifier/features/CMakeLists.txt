@@ -1,0 +1,1 @@
+# semmap_features: per-point features and neighbourhood graphs.

@@ -1,0 +1,1 @@
+# semmap_inference: unary models, CRF/MRF inference backends and their training.

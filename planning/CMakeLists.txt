@@ -1,0 +1,1 @@
+# semmap_planning: traversable regions and OMPL path planning constrained by class.

@@ -1,0 +1,2 @@
+add_subdirectory(features)
+add_subdirectory(inference)

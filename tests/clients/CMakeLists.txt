@@ -1,0 +1,6 @@
+# Tests of the semmap CLI, run as a real process.
+semmap_add_test(cli_test
+  SOURCES cli_test.cpp
+  LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json)
+add_dependencies(cli_test semmap)
+target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
