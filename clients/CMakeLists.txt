@@ -7,3 +7,4 @@ add_executable(semmap
 )
 target_link_libraries(semmap PRIVATE semmap_mapstore CLI11::CLI11 nlohmann_json::nlohmann_json)
 target_compile_options(semmap PRIVATE ${SEMMAP_WARNINGS})
+add_subdirectory(python)

@@ -1,0 +1,41 @@
+# The Python client: the package's sources stay in this folder; the build generates the protobuf
+# and gRPC modules (semmap/v1/map_service_pb2.py, map_service_pb2_grpc.py) into
+# <build>/clients/python/gen. Using the client means both folders on PYTHONPATH:
+#   PYTHONPATH=<source>/clients/python:<build>/clients/python/gen /usr/bin/python3 ...
+# Debian's interpreter, because Debian's python3-grpcio, python3-protobuf and python3-numpy are
+# what the client is written and tested against.
+find_program(SEMMAP_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
+find_program(GRPC_PYTHON_PLUGIN grpc_python_plugin)
+set(SEMMAP_PYTHON_OK OFF)
+if(SEMMAP_PYTHON3 AND GRPC_PYTHON_PLUGIN)
+  execute_process(COMMAND ${SEMMAP_PYTHON3} -c "import grpc, numpy, google.protobuf"
+                  RESULT_VARIABLE semmap_python_import ERROR_QUIET OUTPUT_QUIET)
+  if(semmap_python_import EQUAL 0)
+    set(SEMMAP_PYTHON_OK ON)
+  endif()
+endif()
+if(NOT SEMMAP_PYTHON_OK)
+  message(WARNING "Python client disabled: it needs /usr/bin/python3 with Debian's python3-grpcio, "
+                  "python3-protobuf, python3-numpy and grpc_python_plugin (protobuf-compiler-grpc)")
+  return()
+endif()
+
+set(gen_dir ${CMAKE_CURRENT_BINARY_DIR}/gen)
+set(proto_dir ${PROJECT_SOURCE_DIR}/proto)
+set(proto ${proto_dir}/semmap/v1/map_service.proto)
+set(outs ${gen_dir}/semmap/v1/map_service_pb2.py
+         ${gen_dir}/semmap/v1/map_service_pb2_grpc.py)
+file(MAKE_DIRECTORY ${gen_dir})
+add_custom_command(
+  OUTPUT ${outs}
+  COMMAND protobuf::protoc
+    --proto_path=${proto_dir}
+    --python_out=${gen_dir}
+    --grpc_python_out=${gen_dir}
+    --plugin=protoc-gen-grpc_python=${GRPC_PYTHON_PLUGIN}
+    ${proto}
+  DEPENDS ${proto}
+  COMMENT "protoc (Python) semmap/v1/map_service.proto")
+# tests/python registers its tests when this target exists.
+add_custom_target(semmap_python ALL DEPENDS ${outs})
+

@@ -1,0 +1,80 @@
+"""Exceptions raised by the semmap client."""
+
+from typing import Optional
+
+import grpc
+
+
+class SemmapError(Exception):
+    """A call failed on the server or on the way to it.
+
+    Attributes:
+      code: the ``grpc.StatusCode`` (e.g. ``grpc.StatusCode.NOT_FOUND``).
+      details: the server's message; it names the field and the limit.
+      method: the RPC that failed (``"CreateMap"``, ...).
+      retry_after_ms: the server's ``retry-after-ms`` trailing metadata, when it sent one.
+    """
+
+    def __init__(self, code: grpc.StatusCode, details: str, method: str,
+                 retry_after_ms: Optional[int] = None):
+        self.code = code
+        self.details = details
+        self.method = method
+        self.retry_after_ms = retry_after_ms
+        super().__init__(f"{method}: {code.name}: {details}")
+
+
+class InvalidArgumentError(SemmapError):
+    """INVALID_ARGUMENT: malformed input."""
+
+
+class OutOfRangeError(SemmapError):
+    """OUT_OF_RANGE: a point, origin or pose beyond the supported extent."""
+
+
+class NotFoundError(SemmapError):
+    """NOT_FOUND: unknown map, scan or label schema."""
+
+
+class AlreadyExistsError(SemmapError):
+    """ALREADY_EXISTS: CreateMap of an existing name."""
+
+
+class ResourceExhaustedError(SemmapError):
+    """RESOURCE_EXHAUSTED: the ingest queue stayed full through every retry."""
+
+
+class UnavailableError(SemmapError):
+    """UNAVAILABLE: the server is shutting down, unreachable, or its disk failed."""
+
+
+_BY_CODE = {
+    grpc.StatusCode.INVALID_ARGUMENT: InvalidArgumentError,
+    grpc.StatusCode.OUT_OF_RANGE: OutOfRangeError,
+    grpc.StatusCode.NOT_FOUND: NotFoundError,
+    grpc.StatusCode.ALREADY_EXISTS: AlreadyExistsError,
+    grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhaustedError,
+    grpc.StatusCode.UNAVAILABLE: UnavailableError,
+}
+
+
+def retry_after_ms(error: grpc.RpcError) -> Optional[int]:
+    """The ``retry-after-ms`` trailing metadata of a failed call, if any."""
+    trailing = getattr(error, "trailing_metadata", None)
+    if trailing is None:
+        return None
+    for key, value in trailing() or ():
+        if key == "retry-after-ms":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
+def from_rpc_error(error: grpc.RpcError, method: str) -> SemmapError:
+    """The SemmapError (subclass by status code) for a failed gRPC call."""
+    code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN
+    details = (error.details() if hasattr(error, "details") else None) or str(error)
+    cls = _BY_CODE.get(code, SemmapError)
+    return cls(code, details, method, retry_after_ms(error))
