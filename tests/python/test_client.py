@@ -3,6 +3,8 @@
 import json
 import os
 import tempfile
+import threading
+import time
 import unittest
 
 import grpc
@@ -314,6 +316,8 @@ class IngestQueryTest(ClientTestBase):
                 side = json.load(f)
             self.assertEqual(side["format"], "semmap-export-origins")
             self.assertAlmostEqual(side["resolution"], RES)
+            self.assertEqual(side["file"], "street.bt")
+            self.assertEqual([t["file"] for t in side["tiles"]], ["street.bt"])
             self.assertFalse([n for n in os.listdir(d) if n.endswith(".part")])
 
             ply = self.client.export(self.map, "ply", os.path.join(d, "voxels.ply"))
@@ -341,18 +345,40 @@ class IngestQueryTest(ClientTestBase):
             self.assertEqual(smap, [os.path.join(sub, self.map + ".smap")])
             self.assertGreater(os.path.getsize(smap[0]), 0)
 
+    def test_export_of_a_map_beyond_one_tile(self):
+        # A tile spans 65536 voxels per axis (13107.2 m at 0.2 m): two clusters, two tiles.
+        rng = np.random.default_rng(5)
+        a = rng.uniform(100, 101, size=(200, 3))
+        b = a + [13107.2, 0, 0]
+        for i, cloud in enumerate((a, b)):
+            ack = self.client.ingest(self.map, cloud, scan_id=f"cluster/{i}")  # endpoints only
+        self.client.wait_integrated(self.map, ack.seq)
+        self.assertEqual(self.client.get_map(self.map).tiles, 2)
+        with tempfile.TemporaryDirectory() as d:
+            files = self.client.export(self.map, "bt", os.path.join(d, "far.bt"))
+            names = [os.path.basename(f) for f in files]
+            self.assertEqual(len(names), 3, names)
+            self.assertTrue(all(n.startswith("far.tile_") and n.endswith(".bt")
+                                for n in names[:2]), names)
+            self.assertEqual(names[2], "far.bt.origin.json")
+            with open(files[2]) as f:
+                side = json.load(f)
+            # The sidecar names the files as they were written here.
+            self.assertEqual([t["file"] for t in side["tiles"]], names[:2])
+            self.assertNotIn("file", side)  # only single-tile exports have it
+            self.assertEqual(sorted(os.listdir(d)), sorted(names))
+
     def test_watch_replays_integrated_scans(self):
         points, labels = street_scene()
         seqs = [self.client.ingest(self.map, points[i::2], origin=SENSOR, labels=labels[i::2],
                                    scan_id=f"half/{i}").seq for i in range(2)]
         self.client.wait_integrated(self.map, seqs[-1])
         events = []
-        stream = self.client.watch(self.map, after_seq=0, timeout_s=20)
-        for ev in stream:
-            events.append(ev)
-            if len(events) == 2:
-                break
-        stream.close()
+        with self.client.watch(self.map, after_seq=0, timeout_s=20) as stream:
+            for ev in stream:
+                events.append(ev)
+                if len(events) == 2:
+                    break
         self.assertEqual([e.seq for e in events], seqs)
         for e in events:
             self.assertEqual(e.state, semmap.pb.ScanStatus.STATE_INTEGRATED)
@@ -362,6 +388,27 @@ class IngestQueryTest(ClientTestBase):
         # A watch that sees nothing new ends at its deadline without an error.
         self.assertEqual(list(self.client.watch(self.map, after_seq=seqs[-1], timeout_s=0.5)),
                          [])
+        # A live watch gets the next scan as it is integrated, and cancel() from another thread
+        # ends it.
+        live = self.client.watch(self.map, after_seq=seqs[-1], timeout_s=60)
+        got = []
+
+        def consume():
+            got.extend(live)
+
+        t = threading.Thread(target=consume)
+        t.start()
+        third = self.client.ingest(self.map, points[:500], origin=SENSOR, scan_id="third").seq
+        self.client.wait_integrated(self.map, third)
+        deadline = time.monotonic() + 20
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        live.cancel()
+        t.join(10)
+        self.assertFalse(t.is_alive())
+        self.assertEqual([e.seq for e in got], [third])
+        with self.assertRaises(semmap.NotFoundError):
+            next(iter(self.client.watch("nope")))
 
     def test_kitti_frame_from_the_shared_data(self):
         bin_path = data_path("semantickitti-seq00-near-gt/000020.bin")

@@ -200,6 +200,19 @@ def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     return pb.Pose(translation=_vec3(M[:3, 3], field), qx=q[0], qy=q[1], qz=q[2], qw=q[3])
 
 
+def _rename_in_sidecar(path: str, renamed: dict) -> None:
+    """Points an export's ``.origin.json`` sidecar at the files' local names."""
+    with open(path, encoding="utf-8") as f:
+        side = json.load(f)
+    if "file" in side:
+        side["file"] = renamed.get(side["file"], side["file"])
+    for tile in side.get("tiles", []):
+        tile["file"] = renamed.get(tile["file"], tile["file"])
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(side, f, indent=2)
+        f.write("\n")
+
+
 class Client:
     """A connection to one semmapd.
 
@@ -524,7 +537,8 @@ class Client:
         first, the ``.origin.json`` sidecar of .bt/.ot) go beside it, named after it the way the
         server names them after the map (``out/street.bt.origin.json``). When ``path`` is an
         existing folder, the server's names are used inside it. Each file is written to
-        ``<name>.part`` and renamed once complete.
+        ``<name>.part`` and renamed once complete; the sidecar (docs/formats.md), which the
+        server sends last, names the local files.
         """
         if isinstance(format, str):
             key = format.lower().lstrip(".")
@@ -545,6 +559,7 @@ class Client:
         call = self._stub.ExportMap(pb.ExportMapRequest(map=map, format=fmt, depth=depth),
                                     timeout=self.timeout_s if timeout_s is None else timeout_s)
         written: List[str] = []
+        renamed = {}  # server file name -> local file name
         current = None  # (server name, local path, file object, next offset)
         try:
             for c in call:
@@ -570,6 +585,9 @@ class Client:
                 current[3] += len(c.data)
                 if c.last_of_file:
                     current[2].close()
+                    renamed[name] = os.path.basename(current[1])
+                    if name.endswith(".origin.json") and any(k != v for k, v in renamed.items()):
+                        _rename_in_sidecar(current[1] + ".part", renamed)
                     os.replace(current[1] + ".part", current[1])
                     written.append(current[1])
                     current = None
@@ -585,20 +603,43 @@ class Client:
         return written
 
     def watch(self, map: str, after_seq: int = 0,
-              timeout_s: Optional[float] = None) -> Iterator[MapEvent]:
-        """Yields a MapEvent per integrated scan after ``after_seq`` (replayed from the recent
-        ones first), then as they happen, until the generator is closed (which cancels the call)
-        or ``timeout_s`` passes (DEADLINE_EXCEEDED ends the generator quietly)."""
+              timeout_s: Optional[float] = None) -> "MapWatch":
+        """The map's change feed: a MapEvent per integrated (or failed) scan after
+        ``after_seq`` (the most recent 1024 are replayed first), then as they happen.
+
+        Iterate the returned MapWatch; it ends when ``cancel()`` is called (from any thread),
+        when ``timeout_s`` passes, or when the server shuts down. Use it as a context manager to
+        cancel on exit.
+        """
         call = self._stub.WatchMap(pb.WatchMapRequest(map=map, after_seq=after_seq),
                                    timeout=timeout_s)
+        return MapWatch(call)
+
+
+class MapWatch:
+    """An iterator over WatchMap's events; ``cancel()`` ends it (thread-safe)."""
+
+    def __init__(self, call):
+        self._call = call
+
+    def __iter__(self) -> "MapWatch":
+        return self
+
+    def __next__(self) -> MapEvent:
         try:
-            for ev in call:
-                tiles = _array(ev.changed_tiles, np.int32).reshape(-1, 3)
-                yield MapEvent(seq=ev.seq, client_scan_id=ev.client_scan_id, state=ev.state,
-                               changed_tiles=tiles)
+            ev = next(self._call)
         except grpc.RpcError as e:
             if e.code() in (grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED):
-                return
+                raise StopIteration from None
             raise from_rpc_error(e, "WatchMap") from None
-        finally:
-            call.cancel()
+        return MapEvent(seq=ev.seq, client_scan_id=ev.client_scan_id, state=ev.state,
+                        changed_tiles=_array(ev.changed_tiles, np.int32).reshape(-1, 3))
+
+    def cancel(self) -> None:
+        self._call.cancel()
+
+    def __enter__(self) -> "MapWatch":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cancel()
