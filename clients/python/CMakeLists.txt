@@ -39,3 +39,16 @@ add_custom_command(
 # tests/python registers its tests when this target exists.
 add_custom_target(semmap_python ALL DEPENDS ${outs})
 
+
+# `cmake --install build --component python` puts the package and its generated modules into one
+# site folder of Debian's python3 (for the default prefix /usr/local:
+# /usr/local/lib/python3.X/dist-packages, which that interpreter searches).
+execute_process(
+  COMMAND ${SEMMAP_PYTHON3} -c
+    "import sys; print(f'lib/python3.{sys.version_info.minor}/dist-packages')"
+  OUTPUT_VARIABLE semmap_python_site OUTPUT_STRIP_TRAILING_WHITESPACE)
+set(SEMMAP_PYTHON_INSTALL_DIR ${semmap_python_site} CACHE STRING
+    "Where `cmake --install --component python` puts the semmap package (relative to the prefix)")
+install(FILES semmap/__init__.py semmap/_wire.py semmap/client.py semmap/errors.py
+        DESTINATION ${SEMMAP_PYTHON_INSTALL_DIR}/semmap COMPONENT python)
+install(FILES ${outs} DESTINATION ${SEMMAP_PYTHON_INSTALL_DIR}/semmap/v1 COMPONENT python)

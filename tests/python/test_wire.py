@@ -36,6 +36,15 @@ class WireTest(unittest.TestCase):
         self.assertEqual(got, expected)
         self.assertEqual(got.SerializeToString(), expected.SerializeToString())
 
+    def test_one_byte_and_multi_byte_varints(self):
+        for top in (1, 127, 128, 300, 65535, 1 << 21, (1 << 32) - 1):
+            ids = np.arange(0, top + 1, max(1, top // 997), dtype=np.uint64)
+            ids[-1] = top
+            expected = pb.PointBlock(class_ids=ids.tolist())
+            got = pb.PointBlock()
+            got.MergeFromString(_wire.packed_uint32(3, ids))
+            self.assertEqual(got.SerializeToString(), expected.SerializeToString(), top)
+
     def test_double_field_and_empty_arrays(self):
         xyz = np.array([1e7 + 0.001, -2.5, np.pi])
         req = pb.QueryPointsRequest(map="m", depth=12)

@@ -31,9 +31,12 @@ def _varints(values: np.ndarray) -> bytes:
     v = np.ascontiguousarray(values, dtype=np.uint64)
     if v.size == 0:
         return b""
+    top = int(v.max())
+    if top < 0x80:  # the common case of class ids: one byte each
+        return v.astype(np.uint8).tobytes()
     # Bytes per value: 1 plus one for every 7 bits beyond the first 7.
     nbytes = np.ones(v.shape, dtype=np.int64)
-    for k in range(1, 10):
+    for k in range(1, (top.bit_length() + 6) // 7):
         nbytes += v >= np.uint64(1 << (7 * k))
     starts = np.zeros(v.shape, dtype=np.int64)
     np.cumsum(nbytes[:-1], out=starts[1:])
