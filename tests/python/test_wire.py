@@ -5,7 +5,7 @@ import unittest
 import numpy as np
 
 import semmap
-from semmap import _wire
+from semmap import _wire, client
 from semmap.v1 import map_service_pb2 as pb
 
 
@@ -53,6 +53,55 @@ class WireTest(unittest.TestCase):
         self.assertEqual(req.depth, 12)
         self.assertEqual(_wire.packed_float(1, np.zeros(0)), b"")
         self.assertEqual(_wire.packed_uint32(3, np.zeros(0, dtype=np.uint32)), b"")
+
+    def test_query_answers_decode_like_protobuf(self):
+        rng = np.random.default_rng(11)
+        n, top = 500, 3
+        resp = pb.QueryPointsResponse(
+            state=rng.integers(0, 3, n).tolist(), occupancy=rng.random(n).tolist(),
+            argmax=rng.integers(-1, 300, n).tolist(), entropy=rng.random(n).tolist(),
+            depth=rng.integers(1, 17, n).tolist(),
+            label_ids=rng.integers(-1, 40000, n * top).tolist(),
+            label_probs=rng.random(n * top).tolist(), top_labels=top,
+            integrated_seq=(1 << 40) + 3)
+        raw = resp.SerializeToString()
+        # The same message with `state` unpacked (valid protobuf, not what the server writes)
+        # goes through the fallback parser.
+        unpacked = pb.QueryPointsResponse()
+        unpacked.CopyFrom(resp)
+        del unpacked.state[:]
+        unpacked_raw = b"".join(_wire._varint(1 << 3) + _wire._varint(v) for v in resp.state)
+        unpacked_raw += unpacked.SerializeToString()
+        for blob in (raw, unpacked_raw):
+            r = client._points_result(blob, n)
+            np.testing.assert_array_equal(r.state, list(resp.state))
+            np.testing.assert_array_equal(r.argmax, list(resp.argmax))
+            np.testing.assert_array_equal(r.depth, list(resp.depth))
+            np.testing.assert_array_equal(r.label_ids.ravel(), list(resp.label_ids))
+            np.testing.assert_array_equal(r.occupancy, np.float32(list(resp.occupancy)))
+            np.testing.assert_array_equal(r.entropy, np.float32(list(resp.entropy)))
+            np.testing.assert_array_equal(r.label_probs.ravel(), np.float32(list(resp.label_probs)))
+            self.assertEqual(r.label_ids.shape, (n, top))
+            self.assertEqual(r.integrated_seq, (1 << 40) + 3)
+        with self.assertRaises(semmap.SemmapError):
+            client._points_result(raw, n + 1)  # answers for fewer points than asked
+
+        m = 300
+        page = pb.QueryRegionPage(
+            center=rng.normal(size=3 * m).tolist(), size=rng.random(m).tolist(),
+            state=rng.integers(0, 3, m).tolist(), occupancy=rng.random(m).tolist(),
+            argmax=rng.integers(-1, 20, m).tolist(), argmax_prob=rng.random(m).tolist(),
+            last=True, integrated_seq=9)
+        p = client._region_page(page.SerializeToString())
+        np.testing.assert_array_equal(p.center.ravel(), list(page.center))
+        np.testing.assert_array_equal(p.argmax, list(page.argmax))
+        np.testing.assert_array_equal(p.state, list(page.state))
+        np.testing.assert_array_equal(p.size, np.float32(list(page.size)))
+        self.assertTrue(p.last)
+        self.assertEqual(p.integrated_seq, 9)
+        empty = client._region_page(pb.QueryRegionPage(last=True).SerializeToString())
+        self.assertEqual(len(empty), 0)
+        self.assertEqual(empty.center.shape, (0, 3))
 
     def test_quaternion_from_rotation(self):
         rng = np.random.default_rng(3)

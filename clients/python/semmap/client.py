@@ -200,6 +200,58 @@ def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     return pb.Pose(translation=_vec3(M[:3, 3], field), qx=q[0], qy=q[1], qz=q[2], qw=q[3])
 
 
+_POINTS_FIELDS = {1: "uint", 2: "<f4", 3: "int32", 4: "<f4", 5: "uint", 6: "int32", 7: "<f4"}
+_REGION_FIELDS = {1: "<f8", 2: "<f4", 3: "uint", 4: "<f4", 5: "int32", 6: "<f4"}
+
+
+def _points_result(raw: bytes, n: int) -> PointsResult:
+    """A QueryPointsResponse's bytes as numpy arrays."""
+    try:
+        f = _wire.decode(raw, _POINTS_FIELDS, (8, 9))
+        top = int(f[8])
+        arrays = [f[1], f[2], f[3], f[4], f[5], f[6], f[7]]
+    except _wire.WireError:  # not the packed encoding the server writes: the generic parser
+        r = pb.QueryPointsResponse.FromString(raw)
+        top = r.top_labels
+        arrays = [_array(x, np.int64) for x in (r.state, r.argmax, r.depth, r.label_ids)]
+        arrays = [arrays[0], _array(r.occupancy, np.float32), arrays[1],
+                  _array(r.entropy, np.float32), arrays[2], arrays[3],
+                  _array(r.label_probs, np.float32)]
+        f = {9: r.integrated_seq}
+    state, occupancy, argmax, entropy, depth, label_ids, label_probs = arrays
+    for name, a, want in (("state", state, n), ("occupancy", occupancy, n), ("argmax", argmax, n),
+                          ("entropy", entropy, n), ("depth", depth, n),
+                          ("label_ids", label_ids, n * top), ("label_probs", label_probs, n * top)):
+        if len(a) != want:
+            raise SemmapError(grpc.StatusCode.DATA_LOSS,
+                              f"QueryPoints answered {len(a)} {name} values for {n} points",
+                              "QueryPoints")
+    return PointsResult(
+        state=state.astype(np.uint8), occupancy=occupancy.astype(np.float32),
+        argmax=argmax.astype(np.int32), entropy=entropy.astype(np.float32),
+        depth=depth.astype(np.uint8), label_ids=label_ids.astype(np.int32).reshape(n, top),
+        label_probs=label_probs.astype(np.float32).reshape(n, top), integrated_seq=int(f[9]))
+
+
+def _region_page(raw: bytes) -> RegionPage:
+    """A QueryRegionPage's bytes as numpy arrays."""
+    try:
+        f = _wire.decode(raw, _REGION_FIELDS, (7, 8))
+    except _wire.WireError:
+        p = pb.QueryRegionPage.FromString(raw)
+        f = {1: _array(p.center, np.float64), 2: _array(p.size, np.float32),
+             3: _array(p.state, np.int64), 4: _array(p.occupancy, np.float32),
+             5: _array(p.argmax, np.int32), 6: _array(p.argmax_prob, np.float32),
+             7: p.last, 8: p.integrated_seq}
+    m = len(f[3])
+    if len(f[1]) != 3 * m or any(len(f[k]) != m for k in (2, 4, 5, 6)):
+        raise SemmapError(grpc.StatusCode.DATA_LOSS, "a QueryRegion page has arrays of "
+                          "different lengths", "QueryRegion")
+    return RegionPage(center=f[1].reshape(m, 3), size=f[2], state=f[3].astype(np.uint8),
+                      occupancy=f[4], argmax=f[5].astype(np.int32), argmax_prob=f[6],
+                      last=bool(f[7]), integrated_seq=int(f[8]))
+
+
 def _rename_in_sidecar(path: str, renamed: dict) -> None:
     """Points an export's ``.origin.json`` sidecar at the files' local names."""
     with open(path, encoding="utf-8") as f:
@@ -235,6 +287,13 @@ class Client:
             address, options=[("grpc.max_receive_message_length", 512 << 20),
                               ("grpc.max_send_message_length", 512 << 20)])
         self._stub = pb_grpc.MapServiceStub(self._channel)
+        # The bulk answers arrive as bytes and are decoded into numpy arrays (_wire.decode).
+        self._query_points_raw = self._channel.unary_unary(
+            "/semmap.v1.MapService/QueryPoints",
+            request_serializer=pb.QueryPointsRequest.SerializeToString)
+        self._query_region_raw = self._channel.unary_stream(
+            "/semmap.v1.MapService/QueryRegion",
+            request_serializer=pb.QueryRegionRequest.SerializeToString)
 
     def close(self) -> None:
         if self._own_channel:
@@ -467,17 +526,11 @@ class Client:
             part = q[lo:lo + batch]
             req = pb.QueryPointsRequest(map=map, depth=depth, top_labels=top_labels)
             req.MergeFromString(_wire.packed_double(2, part.reshape(-1)))
-            r = self._call("QueryPoints", req)
-            m = len(part)
-            parts.append(PointsResult(
-                state=_array(r.state, np.uint8, m), occupancy=_array(r.occupancy, np.float32, m),
-                argmax=_array(r.argmax, np.int32, m), entropy=_array(r.entropy, np.float32, m),
-                depth=_array(r.depth, np.uint8, m),
-                label_ids=_array(r.label_ids, np.int32, m * r.top_labels).reshape(
-                    m, r.top_labels),
-                label_probs=_array(r.label_probs, np.float32, m * r.top_labels).reshape(
-                    m, r.top_labels),
-                integrated_seq=r.integrated_seq))
+            try:
+                raw = self._query_points_raw(req, timeout=self.timeout_s)
+            except grpc.RpcError as e:
+                raise from_rpc_error(e, "QueryPoints") from None
+            parts.append(_points_result(raw, len(part)))
         if len(parts) == 1:
             return parts[0]
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
@@ -505,18 +558,11 @@ class Client:
                                     page_size=int(page_size))
         if class_id is not None:
             req.class_id = int(class_id)
-        call = self._stub.QueryRegion(req, timeout=self.timeout_s if timeout_s is None
+        call = self._query_region_raw(req, timeout=self.timeout_s if timeout_s is None
                                       else timeout_s)
         try:
-            for p in call:
-                m = len(p.state)
-                yield RegionPage(
-                    center=_array(p.center, np.float64, 3 * m).reshape(m, 3),
-                    size=_array(p.size, np.float32, m), state=_array(p.state, np.uint8, m),
-                    occupancy=_array(p.occupancy, np.float32, m),
-                    argmax=_array(p.argmax, np.int32, m),
-                    argmax_prob=_array(p.argmax_prob, np.float32, m), last=p.last,
-                    integrated_seq=p.integrated_seq)
+            for raw in call:
+                yield _region_page(raw)
         except grpc.RpcError as e:
             raise from_rpc_error(e, "QueryRegion") from None
         finally:
