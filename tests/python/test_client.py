@@ -146,6 +146,15 @@ class MapsTest(ClientTestBase):
         # Nothing of the rejected scans was journaled.
         self.assertEqual(self.client.get_map(self.map).scans_acknowledged, 0)
 
+    def test_no_server(self):
+        with semmap.Client("127.0.0.1:1", timeout_s=2) as c:
+            with self.assertRaises(semmap.UnavailableError):
+                c.wait_ready(timeout_s=0.5)
+            with self.assertRaises(semmap.SemmapError) as e:
+                c.list_maps()
+            self.assertIn(e.exception.code, (grpc.StatusCode.UNAVAILABLE,
+                                             grpc.StatusCode.DEADLINE_EXCEEDED))
+
     def test_client_side_checks_name_the_argument(self):
         with self.assertRaisesRegex(ValueError, r"points must have shape \(N, 3\)"):
             self.client.ingest(self.map, np.zeros((5, 2)), origin=(0, 0, 0))
@@ -198,6 +207,9 @@ class IngestQueryTest(ClientTestBase):
         unknown = self.client.query_points(self.map, [[9.5, 0, 1.5], [50, 50, 50]])
         np.testing.assert_array_equal(unknown.state, [semmap.UNKNOWN, semmap.UNKNOWN])
 
+        empty = self.client.query_points(self.map, np.zeros((0, 3)))
+        self.assertEqual(len(empty), 0)
+        self.assertEqual(empty.label_ids.shape, (0, 3))
         # A coarser depth answers from a bigger node.
         coarse = self.client.query_points(self.map, points[:10], depth=12)
         self.assertTrue(np.all(coarse.depth <= 12))

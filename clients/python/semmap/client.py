@@ -16,7 +16,7 @@ import grpc
 import numpy as np
 
 from semmap import _wire
-from semmap.errors import SemmapError, from_rpc_error, retry_after_ms
+from semmap.errors import SemmapError, UnavailableError, from_rpc_error, retry_after_ms
 
 try:
     from semmap.v1 import map_service_pb2 as pb
@@ -306,11 +306,11 @@ class Client:
         self.close()
 
     def wait_ready(self, timeout_s: float = 10.0) -> None:
-        """Blocks until the channel is connected; raises SemmapError (UNAVAILABLE) otherwise."""
+        """Blocks until the channel is connected; raises UnavailableError otherwise."""
         try:
             grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
-            raise SemmapError(grpc.StatusCode.UNAVAILABLE,
+            raise UnavailableError(grpc.StatusCode.UNAVAILABLE,
                               f"no server at {self.address} after {timeout_s} s",
                               "connect") from None
 
