@@ -1,6 +1,7 @@
-# The Python client's unittest suites. test_client and test_lifecycle start the real semmapd on
-# a free loopback port with a temporary data folder; test_wire needs no server. The shared data
-# folder is $SEMMAP_DATA_DIR or ../shared/data beside the checkout, as for the C++ tests.
+# The Python client's unittest suites. test_client, test_kitti and test_lifecycle start the real
+# semmapd on a free loopback port with a temporary data folder; test_wire needs no server. The
+# shared data folder is $SEMMAP_DATA_DIR or ../shared/data beside the checkout, as for the C++
+# tests.
 if(NOT TARGET semmap_python)
   return()  # clients/python said why (Debian's python3 modules or grpc_python_plugin missing)
 endif()
@@ -13,12 +14,19 @@ set(semmap_python_env
     PYTHONDONTWRITEBYTECODE=1
     SEMMAPD=$<TARGET_FILE:semmapd>
     SEMMAP_SOURCE_DIR=${PROJECT_SOURCE_DIR})
-foreach(suite test_wire test_client test_lifecycle)
+# test_kitti and test_lifecycle take minutes in the sanitizer build (KITTI frames, dozens of
+# dense scans), so they are labelled slow; the server code they run is covered there by the C++
+# suites.
+foreach(suite test_wire test_client test_kitti test_lifecycle)
+  set(labels python)
+  if(suite STREQUAL "test_kitti" OR suite STREQUAL "test_lifecycle")
+    list(APPEND labels slow)
+  endif()
   add_test(NAME python.${suite}
            COMMAND ${SEMMAP_PYTHON3} -m unittest -v ${suite}
            WORKING_DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR})
   set_tests_properties(python.${suite} PROPERTIES
     TIMEOUT 600
-    LABELS python
+    LABELS "${labels}"
     ENVIRONMENT "${semmap_python_env}")
 endforeach()

@@ -1,8 +1,5 @@
 """The Python client against a real semmapd on loopback (started once for this module)."""
 
-import contextlib
-import importlib.util
-import io
 import json
 import os
 import tempfile
@@ -15,57 +12,12 @@ import numpy as np
 
 import semmap
 from scene import FACADE, POLE, ROAD, SENSOR, street_scene
-from server_process import ServerProcess
 
-RES = 0.2
-_server = None
+import harness
+from harness import RES, ClientTestBase
 
-
-def setUpModule():
-    global _server
-    _server = ServerProcess("--workers", "2").start()
-
-
-def tearDownModule():
-    try:
-        code = _server.stop()
-        if code != 0:
-            raise AssertionError(f"semmapd exited with {code} on SIGTERM:\n{_server.log()}")
-    finally:
-        _server.cleanup()
-
-
-def data_path(rel):
-    """A file of the shared data folder, or None when absent: $SEMMAP_DATA_DIR, else
-    ../shared/data beside the checkout ($SEMMAP_SOURCE_DIR), as for the C++ tests."""
-    root = os.environ.get("SEMMAP_DATA_DIR") or os.path.join(
-        os.environ.get("SEMMAP_SOURCE_DIR", ""), "..", "shared", "data")
-    path = os.path.join(root, rel)
-    return path if root and os.path.exists(path) else None
-
-
-class ClientTestBase(unittest.TestCase):
-    def setUp(self):
-        self.client = semmap.Client(_server.address, timeout_s=60)
-        self.client.wait_ready()
-        self.map = self.id().split(".")[-1].replace("test_", "m_")
-        self.client.create_map(self.map, resolution_m=RES, label_schema="demo")
-
-    def tearDown(self):
-        try:
-            self.client.delete_map(self.map)
-        except semmap.NotFoundError:
-            pass
-        self.client.close()
-
-    def ingest_street(self, scan_id="street/0001"):
-        points, labels = street_scene()
-        ack = self.client.ingest(self.map, points, origin=SENSOR, labels=labels, scan_id=scan_id,
-                                 block_size=1000)
-        status = self.client.wait_integrated(self.map, ack.seq)
-        self.assertEqual(status.state, semmap.pb.ScanStatus.STATE_INTEGRATED,
-                         status.failure_reason)
-        return points, labels, ack
+# One server for the module (unittest calls these by name).
+setUpModule, tearDownModule = harness.setUpModule, harness.tearDownModule
 
 
 class MapsTest(ClientTestBase):
@@ -424,76 +376,6 @@ class IngestQueryTest(ClientTestBase):
         self.assertEqual([e.seq for e in got], [third])
         with self.assertRaises(semmap.NotFoundError):
             next(iter(self.client.watch("nope")))
-
-    def test_kitti_frame_from_the_shared_data(self):
-        bin_path = data_path("semantickitti-seq00-near-gt/000020.bin")
-        label_path = data_path("semantickitti-seq00-near-gt/000020.label")
-        if not bin_path or not label_path:
-            self.skipTest("shared data absent: semantickitti-seq00-near-gt/000020.{bin,label}")
-        scan = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
-        # These labels are SemanticKITTI's 19 train ids minus 1: the "semantickitti" class ids.
-        labels = (np.fromfile(label_path, dtype=np.uint32) & 0xFFFF).astype(np.int64)
-        self.assertEqual(len(scan), len(labels))
-        self.client.create_map("kitti", 0.2, "semantickitti")
-        try:
-            ack = self.client.ingest("kitti", scan[:, :3], T_world_sensor=np.eye(4),
-                                     labels=labels, intensity=scan[:, 3], scan_id="00/000020")
-            self.assertEqual(ack.points_received, len(scan))
-            status = self.client.wait_integrated("kitti", ack.seq)
-            self.assertEqual(status.state, semmap.pb.ScanStatus.STATE_INTEGRATED,
-                             status.failure_reason)
-            self.assertEqual(status.points_used, len(scan))
-            near = np.linalg.norm(scan[:, :3], axis=1) < 20
-            r = self.client.query_points("kitti", scan[near, :3])
-            self.assertGreater(np.mean(r.state == semmap.OCCUPIED), 0.99)
-            # Voxels on class borders hold the majority class; most points keep theirs.
-            agree = np.mean(r.argmax == labels[near])
-            self.assertGreater(agree, 0.9)
-        finally:
-            self.client.delete_map("kitti")
-
-    def test_kitti_example_places_frames_in_one_world(self):
-        scans = data_path("semantickitti-seq00-near-gt")
-        poses = data_path("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt")
-        calib = data_path("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt")
-        if not (scans and poses and calib):
-            self.skipTest("shared data absent: semantickitti-seq00-near-gt, kitti-seq00-poses-calib")
-        example = load_example("kitti_map")
-        out = io.StringIO()
-        with tempfile.TemporaryDirectory() as d, contextlib.redirect_stdout(out):
-            rc = example.main(["--server", _server.address, "--scans", scans, "--poses", poses,
-                               "--calib", calib, "--frames", "20", "--map", "kitti-example",
-                               "--out", d])
-            exported = sorted(os.listdir(d))
-        try:
-            self.assertEqual(rc, 0, out.getvalue())
-            self.assertIn("frame 20: 124553 points, seq 1", out.getvalue())
-            self.assertEqual(exported, ["kitti-example.ot", "kitti-example.ot.origin.json",
-                                        "kitti-example.ply"])
-            # Frame 30 (9 m further on) placed with its pose lands on frame 20's surfaces far
-            # more often than left in the sensor frame.
-            Tr = example.read_velo_to_cam(calib)
-            T30 = np.linalg.inv(Tr) @ example.read_poses(poses)[30] @ Tr
-            scan = np.fromfile(os.path.join(scans, "000030.bin"), dtype=np.float32)
-            xyz = scan.reshape(-1, 4)[:, :3].astype(np.float64)
-            near = xyz[np.linalg.norm(xyz, axis=1) < 15]
-            posed = self.client.query_points("kitti-example", near @ T30[:3, :3].T + T30[:3, 3])
-            unposed = self.client.query_points("kitti-example", near)
-            hit_posed = np.mean(posed.state == semmap.OCCUPIED)
-            hit_unposed = np.mean(unposed.state == semmap.OCCUPIED)
-            self.assertGreater(hit_posed, 0.3)
-            self.assertGreater(hit_posed, 3 * hit_unposed)
-        finally:
-            self.client.delete_map("kitti-example")
-
-
-def load_example(name):
-    """clients/python/examples/<name>.py as a module."""
-    path = os.path.join(os.path.dirname(semmap.__file__), "..", "examples", name + ".py")
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 if __name__ == "__main__":
