@@ -1,7 +1,7 @@
 """Packed repeated fields encoded straight from numpy arrays.
 
 Filling a repeated field element by element costs about a microsecond a value in Python; a
-2-million-point scan would spend seconds there. These helpers write the protobuf wire format of
+2-million-point scan would spend seconds there. These functions write the protobuf wire format of
 one packed field (tag, length, payload) with numpy, and the caller merges the bytes into a
 message with ``MergeFromString``, which parses them in C. Little-endian byte order is the wire
 format's, so fixed-width payloads are ``astype('<f4')`` / ``astype('<f8')`` bytes; varint fields
