@@ -50,7 +50,8 @@ class KittiTest(ClientTestBase):
         poses = data_path("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt")
         calib = data_path("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt")
         if not (scans and poses and calib):
-            self.skipTest("shared data absent: semantickitti-seq00-near-gt, kitti-seq00-poses-calib")
+            self.skipTest("shared data absent: semantickitti-seq00-near-gt, "
+                          "kitti-seq00-poses-calib")
         example = load_example("kitti_map")
         out = io.StringIO()
         with tempfile.TemporaryDirectory() as d, contextlib.redirect_stdout(out):

@@ -29,7 +29,8 @@ from semmap.v1 import map_service_pb2 as pb  # noqa: E402
 
 __all__ = [
     "AlreadyExistsError", "Client", "FREE", "IngestResult", "InvalidArgumentError",
-    "MAX_BLOCK_POINTS", "MapEvent", "MapWatch", "NO_LABEL", "NotFoundError", "OCCUPIED", "OutOfRangeError",
+    "MAX_BLOCK_POINTS", "MapEvent", "MapWatch", "NO_LABEL", "NotFoundError", "OCCUPIED",
+    "OutOfRangeError",
     "PointsResult", "RegionPage", "ResourceExhaustedError", "SemmapError", "UNKNOWN",
     "UnavailableError", "pb", "quaternion_from_rotation",
 ]
