@@ -6,3 +6,4 @@ target_link_libraries(semmap_classifier_types INTERFACE Eigen3::Eigen)
 
 add_subdirectory(features)
 add_subdirectory(inference)
+add_subdirectory(eval)
