@@ -3,3 +3,22 @@ add_executable(integration_bench integration_bench.cpp bench_data.cpp)
 target_link_libraries(integration_bench PRIVATE semmap_mapstore benchmark::benchmark)
 target_compile_definitions(integration_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(integration_bench PRIVATE ${SEMMAP_WARNINGS})
+
+# The classification peer: CGAL's Classification package (header-only libcgal-dev). The ETHZ
+# random forest and the graph cut (Boost.Graph's Boykov-Kolmogorov max-flow) need only Boost's
+# headers; TBB, when found, makes CGAL's Parallel_if_available_tag parallel.
+find_package(CGAL 5.5 QUIET)
+if(CGAL_FOUND)
+  find_package(TBB QUIET)
+  add_executable(cgal_classify cgal_classify.cpp)
+  target_link_libraries(cgal_classify PRIVATE CGAL::CGAL semmap_metrics semmap_mapstore
+    CLI11::CLI11 nlohmann_json::nlohmann_json)
+  if(TBB_FOUND)
+    include(CGAL_TBB_support)
+    target_link_libraries(cgal_classify PRIVATE CGAL::TBB_support)
+  endif()
+  target_compile_definitions(cgal_classify PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  target_compile_options(cgal_classify PRIVATE ${SEMMAP_WARNINGS})
+else()
+  message(STATUS "CGAL not found: bench/cgal_classify is not built")
+endif()
