@@ -52,7 +52,12 @@ using Kernel = CGAL::Simple_cartesian<double>;
 using Point = Kernel::Point_3;
 using PointSet = CGAL::Point_set_3<Point>;
 using PointMap = PointSet::Point_map;
-using FeatureGenerator = cls::Point_set_feature_generator<Kernel, PointSet, PointMap>;
+// Sequential: with TBB, CGAL sums the scale-0 "mean range" (which sets the voxel size of every
+// scale) in parallel, so its rounding, the grids and hence the features change from run to run,
+// and so did the trained forest (overall accuracy of part3_aj moved by 0.05 between two runs).
+// The features of each scale are still computed in parallel (Feature_set parallel additions).
+using FeatureGenerator =
+    cls::Point_set_feature_generator<Kernel, PointSet, PointMap, CGAL::Sequential_tag>;
 using Forest = cls::ETHZ::Random_forest_classifier;
 using Concurrency = CGAL::Parallel_if_available_tag;
 using semmap::classifier::ComputeMetrics;
@@ -101,8 +106,7 @@ std::string DefaultDataDir() {
   if (const char* env = std::getenv("SEMMAP_DATA_DIR"); env && *env) {
     return (std::filesystem::path(env) / "oakland3d").string();
   }
-  return (std::filesystem::path(SEMMAP_SOURCE_DIR).parent_path() / "shared" / "data" /
-          "oakland3d")
+  return (std::filesystem::path(SEMMAP_SOURCE_DIR).parent_path() / "shared" / "data" / "oakland3d")
       .string();
 }
 
@@ -203,8 +207,7 @@ semmap::StatusOr<Prediction> Predict(const LabelledCloud& cloud, const Forest& t
   for (auto& m : out.confusion) m = ConfusionMatrix(n);
   out.points = static_cast<int>(cloud.points.size());
   if (cloud.points.size() < 20) {
-    return semmap::Status::InvalidArgument(cloud.name + ": " +
-                                           std::to_string(cloud.points.size()) +
+    return semmap::Status::InvalidArgument(cloud.name + ": " + std::to_string(cloud.points.size()) +
                                            " points is too few to classify (need >= 20)");
   }
   PointSet pts = MakePointSet(cloud);
@@ -237,8 +240,7 @@ semmap::StatusOr<Prediction> Predict(const LabelledCloud& cloud, const Forest& t
     } else if (m == 1) {
       cls::classify_with_local_smoothing<Concurrency>(
           pts, pts.point_map(), labels, forest,
-          generator.neighborhood().sphere_neighbor_query(generator.radius_neighbors(0)),
-          predicted);
+          generator.neighborhood().sphere_neighbor_query(generator.radius_neighbors(0)), predicted);
     } else {
       cls::classify_with_graphcut<Concurrency>(
           pts, pts.point_map(), labels, forest,
@@ -323,34 +325,39 @@ int Run(const Options& opt) {
   for (const auto& n : names) labels.add(n.c_str());
   Forest forest(labels, train_features);
   t0 = std::chrono::steady_clock::now();
-  forest.train(train.labels, true, static_cast<size_t>(opt.trees),
-               static_cast<size_t>(opt.max_depth));
+  // Sequential, like the feature generator (see FeatureGenerator), so that every run trains the
+  // same forest (CGAL seeds tree i with 1 + i).
+  forest.train<CGAL::Sequential_tag>(train.labels, true, static_cast<size_t>(opt.trees),
+                                     static_cast<size_t>(opt.max_depth));
   const double train_s = Seconds(t0);
   std::cerr << "features " << Fmt(train_feature_s, 1) << " s (" << train_features.size()
-            << " features, voxel " << voxel_size << " m), training " << Fmt(train_s, 1)
-            << " s\n";
+            << " features, voxel " << voxel_size << " m), training " << Fmt(train_s, 1) << " s\n";
 
   json out;
   out["peer"] = "CGAL " CGAL_VERSION_STR " Classification (ETHZ random forest)";
   out["schema"] = schema.name();
   out["classes"] = names;
-  out["setup"] = {
-      {"train_file", train.name},
-      {"test_files", json::array()},
-      {"scales", opt.scales},
-      {"voxel_size", voxel_size},
-      {"scale_voxel_sizes", json::array()},
-      {"smoothing_radius", train_gen.radius_neighbors(0)},
-      {"num_features", train_features.size()},
-      {"trees", opt.trees},
-      {"max_depth", opt.max_depth},
-      {"graphcut", {{"k", opt.graphcut_k},
+  out["setup"] = {{"train_file", train.name},
+                  {"test_files", json::array()},
+                  {"scales", opt.scales},
+                  {"voxel_size", voxel_size},
+                  {"scale_voxel_sizes", json::array()},
+                  {"smoothing_radius", train_gen.radius_neighbors(0)},
+                  {"num_features", train_features.size()},
+                  {"trees", opt.trees},
+                  {"max_depth", opt.max_depth},
+                  {"graphcut",
+                   {{"k", opt.graphcut_k},
                     {"strength", opt.graphcut_strength},
                     {"subdivisions", opt.graphcut_subdivisions}}},
-      {"threads", parallel ? opt.threads : 1},
-      {"seed", opt.seed}};
+                  {"threads", parallel ? opt.threads : 1},
+                  {"seed", opt.seed}};
   for (int s = 0; s < opt.scales; ++s) {
     out["setup"]["scale_voxel_sizes"].push_back(train_gen.grid_resolution(s));
+  }
+  out["setup"]["features"] = json::array();
+  for (size_t i = 0; i < train_features.size(); ++i) {
+    out["setup"]["features"].push_back(train_features[i]->name());
   }
   size_t train_labelled = train.points.size() - train.ignored;
   out["training"] = {{"points", train.points.size()},
@@ -369,9 +376,8 @@ int Run(const Options& opt) {
     out["setup"]["test_files"].push_back(c.value().name);
     tests.push_back(std::move(c).value());
   }
-  ConfusionMatrix pooled[kNumMethods] = {ConfusionMatrix(names.size()),
-                                         ConfusionMatrix(names.size()),
-                                         ConfusionMatrix(names.size())};
+  ConfusionMatrix pooled[kNumMethods] = {
+      ConfusionMatrix(names.size()), ConfusionMatrix(names.size()), ConfusionMatrix(names.size())};
   double pooled_feature_s = 0, pooled_predict_s[kNumMethods] = {0, 0, 0};
   size_t pooled_points = 0;
   std::vector<Prediction> per_file;
@@ -459,14 +465,13 @@ int Run(const Options& opt) {
 
   // ---- markdown ----
   auto num = [](const json& v) { return v.is_number() ? v.get<double>() : NAN; };
-  std::cout << "## CGAL Classification on " << schema.name() << " (train " << train.name
-            << ")\n\n"
+  std::cout << "## CGAL Classification on " << schema.name() << " (train " << train.name << ")\n\n"
             << "Training: " << train.points.size() << " points (" << train_labelled
             << " labelled), " << train_features.size() << " features at " << opt.scales
             << " scales (smallest voxel " << Fmt(voxel_size, 3) << " m); features "
             << Fmt(train_feature_s, 1) << " s, forest training " << Fmt(train_s, 1) << " s ("
-            << opt.trees << " trees, depth " << opt.max_depth << ", "
-            << (parallel ? opt.threads : 1) << " threads).\n";
+            << opt.trees << " trees, depth " << opt.max_depth << ", sequential); prediction with "
+            << (parallel ? opt.threads : 1) << " threads.\n";
   for (int m = 0; m < kNumMethods; ++m) {
     const json& r = out["results"][kMethods[m]];
     std::cout << "\n### " << kMethods[m] << "\n\n| file | points | OA | macro F1 | mean IoU |";
@@ -516,13 +521,14 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--train", opt.train, "training file (name in --data-dir or a path)")
       ->capture_default_str();
-  app.add_option("--test", opt.test, "test files (never the training file)")
-      ->capture_default_str();
+  app.add_option("--test", opt.test, "test files (never the training file)")->capture_default_str();
   app.add_option("--schema", opt.schema, "label schema (built-in name or file)")
       ->capture_default_str();
-  app.add_option("--scales", opt.scales, "feature scales")->check(CLI::Range(1, 10))
+  app.add_option("--scales", opt.scales, "feature scales")
+      ->check(CLI::Range(1, 10))
       ->capture_default_str();
-  app.add_option("--trees", opt.trees, "random-forest trees")->check(CLI::Range(1, 1000))
+  app.add_option("--trees", opt.trees, "random-forest trees")
+      ->check(CLI::Range(1, 1000))
       ->capture_default_str();
   app.add_option("--max-depth", opt.max_depth, "random-forest tree depth")
       ->check(CLI::Range(1, 64))
@@ -537,7 +543,8 @@ int main(int argc, char** argv) {
                  "graph-cut minimum number of subdivisions")
       ->check(CLI::Range(1, 10000))
       ->capture_default_str();
-  app.add_option("--threads", opt.threads, "TBB threads")->check(CLI::Range(1, 256))
+  app.add_option("--threads", opt.threads, "TBB threads")
+      ->check(CLI::Range(1, 256))
       ->capture_default_str();
   app.add_flag("--json", opt.json_only, "print JSON instead of markdown");
   app.add_option("--json-out", opt.json_out, "also write the JSON to this file");
