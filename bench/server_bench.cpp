@@ -1,0 +1,789 @@
+// The map server under load: a real semmap::server::Server on 127.0.0.1, called through the
+// generated gRPC stub, against the same work done in-process.
+//
+// Phases (each writes one JSON object per line to --out; bench/run_server_bench makes the table):
+//   ingest    the same N scans (with labels) streamed through IngestScan one after the other,
+//             then WaitIdle (end to end: journaled with a synced write, integrated, and the
+//             checkpoint the server takes every 16 scans), against SemanticMap::Integrate of the
+//             same scans in-process; plus the time to acknowledgement of every scan.
+//   query     QueryPoints calls of 1, 100 and 10,000 points drawn from the scans' hit points, on
+//             the map of those N scans; and SemanticMap::Query of the same points in-process.
+//   latency   single-point QueryPoints one call after the other, idle and while another thread
+//             keeps streaming scans into the same map: p50/p90/p99/max.
+//   restart   a data directory with a map of >= 50 scans (built by a child process of this
+//             binary), then Server::Start on a fresh copy of it until a query is answered:
+//             "checkpointed" (clean shutdown, everything in tiles) and "replay" (the child is
+//             SIGKILLed after the last scans were journaled and integrated but not checkpointed,
+//             so Start replays them from the journal).
+//
+// Flags (all --name=value): --sequence=kitti|generated (default kitti when the shared data is
+// present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
+// --resolution=0.1, --work_dir=DIR (default $TMPDIR or /tmp; an fsync-honest file system),
+// --phases=ingest,query,latency,restart, --out=FILE (default stdout).
+#include <grpcpp/grpcpp.h>
+#include <signal.h>
+#include <spawn.h>
+#include <spdlog/spdlog.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <random>
+#include <sstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "bench_data.h"
+#include "semmap/mapstore/demo_scene.h"
+#include "semmap/mapstore/semantic_map.h"
+#include "semmap/server/server.h"
+#include "semmap/v1/map_service.grpc.pb.h"
+
+extern char** environ;
+
+namespace semmap::bench {
+namespace {
+
+namespace fs = std::filesystem;
+namespace v1 = ::semmap::v1;
+using Clock = std::chrono::steady_clock;
+using server::ServerOptions;
+
+constexpr double kMaxRangeM = 30.0;
+constexpr size_t kBlockPoints = 65536;
+constexpr const char* kMapName = "bench";
+
+double Seconds(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return 0.0;
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+// Nearest-rank percentile, q in [0, 1].
+double Percentile(std::vector<double> v, double q) {
+  if (v.empty()) return 0.0;
+  std::sort(v.begin(), v.end());
+  size_t k = static_cast<size_t>(std::ceil(q * static_cast<double>(v.size())));
+  k = std::clamp<size_t>(k, 1, v.size());
+  return v[k - 1];
+}
+
+std::string LoadAvg() {
+  std::ifstream f("/proc/loadavg");
+  std::string a, b, c;
+  f >> a >> b >> c;
+  return a + " " + b + " " + c;
+}
+
+struct Flags {
+  std::string sequence;
+  int scans = 16;
+  int reps = 5;
+  int restart_scans = 50;
+  int replay_scans = 10;
+  int latency_calls = 3000;
+  double resolution = 0.1;
+  std::string work_dir;
+  std::string phases = "ingest,query,latency,restart";
+  std::string out;
+  // Internal: build a restart data directory in a child process.
+  std::string child_build;
+  int child_checkpoint_every = 16;
+  bool child_kill = false;
+
+  bool Has(const std::string& phase) const {
+    return ("," + phases + ",").find("," + phase + ",") != std::string::npos;
+  }
+};
+
+StatusOr<Flags> ParseFlags(int argc, char** argv) {
+  Flags f;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    const size_t eq = a.find('=');
+    if (a.rfind("--", 0) != 0 || eq == std::string::npos) {
+      return Status::InvalidArgument("flags are --name=value (got '" + a + "')");
+    }
+    const std::string k = a.substr(2, eq - 2), v = a.substr(eq + 1);
+    try {
+      if (k == "sequence") f.sequence = v;
+      else if (k == "scans") f.scans = std::stoi(v);
+      else if (k == "reps") f.reps = std::stoi(v);
+      else if (k == "restart_scans") f.restart_scans = std::stoi(v);
+      else if (k == "replay_scans") f.replay_scans = std::stoi(v);
+      else if (k == "latency_calls") f.latency_calls = std::stoi(v);
+      else if (k == "resolution") f.resolution = std::stod(v);
+      else if (k == "work_dir") f.work_dir = v;
+      else if (k == "phases") f.phases = v;
+      else if (k == "out") f.out = v;
+      else if (k == "child_build") f.child_build = v;
+      else if (k == "child_checkpoint_every") f.child_checkpoint_every = std::stoi(v);
+      else if (k == "child_kill") f.child_kill = v == "1";
+      else return Status::InvalidArgument("unknown flag --" + k);
+    } catch (const std::exception&) {
+      return Status::InvalidArgument("--" + k + ": not a number: '" + v + "'");
+    }
+  }
+  if (f.sequence.empty()) f.sequence = DataDir().empty() ? "generated" : "kitti";
+  if (f.scans < 1 || f.reps < 1 || f.latency_calls < 1) {
+    return Status::InvalidArgument("--scans, --reps and --latency_calls must be >= 1");
+  }
+  if (f.restart_scans < 2 || f.replay_scans < 1 || f.replay_scans * 2 > f.restart_scans) {
+    return Status::InvalidArgument(
+        "need --restart_scans >= 2 and 1 <= --replay_scans <= restart_scans / 2");
+  }
+  if (!(f.resolution > 0)) return Status::InvalidArgument("--resolution must be > 0");
+  if (f.work_dir.empty()) {
+    const char* t = std::getenv("TMPDIR");
+    f.work_dir = t ? t : "/tmp";
+  }
+  return f;
+}
+
+// ---- data -----------------------------------------------------------------------------------
+
+struct Data {
+  std::string name;
+  std::string schema;
+  std::vector<Scan> distinct;  // the frames as loaded
+  int distinct_frames = 0;
+};
+
+// Scans as the wire carries them: float xyz, the pose through a normalized quaternion. The
+// in-process side integrates exactly these, so both sides do the same work.
+Scan AsOnTheWire(const Scan& s) {
+  Scan w = s;
+  for (Eigen::Vector3d& p : w.points) p = p.cast<float>().cast<double>();
+  if (w.T_world_sensor) {
+    const Eigen::Quaterniond q(w.T_world_sensor->linear());
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.linear() = q.normalized().toRotationMatrix();
+    T.translation() = w.T_world_sensor->translation();
+    w.T_world_sensor = T;
+  }
+  return w;
+}
+
+StatusOr<Data> LoadData(const std::string& name, int wanted) {
+  Data d;
+  d.name = name;
+  if (name == "kitti") {
+    SEMMAP_ASSIGN_OR_RETURN(BenchSequence seq, LoadSequence("kitti"));
+    d.schema = seq.schema;
+    for (const Scan& s : seq.scans) d.distinct.push_back(AsOnTheWire(s));
+  } else if (name == "generated") {
+    SEMMAP_ASSIGN_OR_RETURN(DemoScene scene, DemoScene::Generate(DemoSceneOptions{}));
+    LidarOptions lidar;
+    lidar.beams = 64;
+    lidar.fov_down_deg = -24.8;
+    lidar.fov_up_deg = 2.0;
+    lidar.azimuth_step_deg = 0.18;  // HDL-64E-like, as integration_bench
+    // A drive of `wanted` poses 1.2 m apart along the street (60 m for 50 scans).
+    SEMMAP_ASSIGN_OR_RETURN(auto scans, scene.ScanAlong(wanted, 1.2, lidar));
+    for (const Scan& s : scans) d.distinct.push_back(AsOnTheWire(s));
+    d.schema = "demo";
+  } else {
+    return Status::InvalidArgument("--sequence must be kitti or generated (got '" + name + "')");
+  }
+  d.distinct_frames = static_cast<int>(d.distinct.size());
+  return d;
+}
+
+// Scan i of a run: the distinct frames in turn (KITTI has 3 labelled frames; a longer run passes
+// over them again, as a robot that stands still would).
+const Scan& ScanAt(const Data& d, int i) { return d.distinct[static_cast<size_t>(i) % d.distinct.size()]; }
+
+StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
+  MapOptions o;
+  o.resolution_m = res;
+  if (d.schema == "demo") {
+    o.schema = DemoScene::Schema();
+  } else {
+    SEMMAP_ASSIGN_OR_RETURN(o.schema, LabelSchema::Builtin(d.schema));
+  }
+  o.max_range_m = kMaxRangeM;
+  return o;
+}
+
+// Hit points within range of the first `n` scans, world frame, shuffled with a fixed seed.
+std::vector<Eigen::Vector3d> QueryPool(const Data& d, int n, size_t count) {
+  std::vector<Eigen::Vector3d> pool;
+  for (int i = 0; i < std::min(n, d.distinct_frames); ++i) {
+    const Scan& s = ScanAt(d, i);
+    const Eigen::Vector3d o = s.SensorOrigin().value_or(Eigen::Vector3d::Zero());
+    for (size_t k = 0; k < s.size(); ++k) {
+      const Eigen::Vector3d p = s.WorldPoint(k);
+      if ((p - o).norm() < kMaxRangeM) pool.push_back(p);
+    }
+  }
+  std::mt19937_64 rng(7);
+  std::shuffle(pool.begin(), pool.end(), rng);
+  if (pool.size() > count) pool.resize(count);
+  return pool;
+}
+
+// ---- the client -----------------------------------------------------------------------------
+
+class Client {
+ public:
+  explicit Client(int port) {
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(64 << 20);
+    channel_ = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port),
+                                         grpc::InsecureChannelCredentials(), args);
+    stub_ = v1::MapService::NewStub(channel_);
+  }
+
+  Status CreateMap(const std::string& name, const Data& d, double res) {
+    v1::CreateMapRequest req;
+    req.set_name(name);
+    req.mutable_config()->set_resolution_m(res);
+    req.mutable_config()->set_label_schema(d.schema);
+    req.mutable_config()->set_max_range_m(kMaxRangeM);
+    v1::MapInfo info;
+    grpc::ClientContext ctx;
+    return Check(stub_->CreateMap(&ctx, req, &info), "CreateMap");
+  }
+
+  StatusOr<v1::MapInfo> GetMap(const std::string& name) {
+    v1::GetMapRequest req;
+    req.set_name(name);
+    v1::MapInfo info;
+    grpc::ClientContext ctx;
+    SEMMAP_RETURN_IF_ERROR(Check(stub_->GetMap(&ctx, req, &info), "GetMap"));
+    return info;
+  }
+
+  // One IngestScan call; retries (after the server's hint) while the queue is full. `ack_s` is
+  // the time from opening the stream to the acknowledgement of the successful call.
+  Status Ingest(const std::string& map, const std::string& id, const Scan& scan, double* ack_s,
+                int* retries = nullptr) {
+    while (true) {
+      const auto t0 = Clock::now();
+      grpc::ClientContext ctx;
+      v1::IngestScanResponse resp;
+      auto writer = stub_->IngestScan(&ctx, &resp);
+      v1::IngestScanChunk chunk;
+      v1::ScanHeader* h = chunk.mutable_header();
+      h->set_map(map);
+      h->set_client_scan_id(id);
+      const bool world = !scan.T_world_sensor.has_value();
+      if (scan.T_world_sensor) {
+        const Eigen::Quaterniond q(scan.T_world_sensor->linear());
+        v1::Pose* p = h->mutable_t_world_sensor();
+        p->mutable_translation()->set_x(scan.T_world_sensor->translation().x());
+        p->mutable_translation()->set_y(scan.T_world_sensor->translation().y());
+        p->mutable_translation()->set_z(scan.T_world_sensor->translation().z());
+        p->set_qx(q.x());
+        p->set_qy(q.y());
+        p->set_qz(q.z());
+        p->set_qw(q.w());
+      } else if (scan.origin_world) {
+        h->mutable_sensor_origin()->set_x(scan.origin_world->x());
+        h->mutable_sensor_origin()->set_y(scan.origin_world->y());
+        h->mutable_sensor_origin()->set_z(scan.origin_world->z());
+      }
+      const bool raw = !scan.raw_labels.empty() && scan.labels.empty();
+      h->set_labels(!scan.labels.empty() ? v1::LABEL_KIND_CLASS_IDS
+                    : raw                ? v1::LABEL_KIND_RAW_CODES
+                                         : v1::LABEL_KIND_NONE);
+      h->set_num_points(scan.size());
+      writer->Write(chunk);
+      for (size_t b = 0; b < scan.size(); b += kBlockPoints) {
+        const size_t e = std::min(scan.size(), b + kBlockPoints);
+        v1::IngestScanChunk pc;
+        v1::PointBlock* pb = pc.mutable_points();
+        if (world) {
+          pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
+        } else {
+          pb->mutable_xyz()->Reserve(static_cast<int>(3 * (e - b)));
+        }
+        for (size_t i = b; i < e; ++i) {
+          const Eigen::Vector3d& p = scan.points[i];
+          if (world) {
+            pb->add_xyz_f64(p.x());
+            pb->add_xyz_f64(p.y());
+            pb->add_xyz_f64(p.z());
+          } else {
+            pb->add_xyz(static_cast<float>(p.x()));
+            pb->add_xyz(static_cast<float>(p.y()));
+            pb->add_xyz(static_cast<float>(p.z()));
+          }
+          if (!scan.labels.empty()) pb->add_class_ids(scan.labels[i]);
+          if (raw) pb->add_raw_codes(scan.raw_labels[i]);
+        }
+        if (!writer->Write(pc)) break;
+      }
+      writer->WritesDone();
+      grpc::Status st = writer->Finish();
+      if (st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
+        int wait_ms = 500;
+        const auto& md = ctx.GetServerTrailingMetadata();
+        auto it = md.find("retry-after-ms");
+        if (it != md.end()) wait_ms = std::stoi(std::string(it->second.data(), it->second.size()));
+        if (retries) ++*retries;
+        std::this_thread::sleep_for(std::chrono::milliseconds(wait_ms));
+        continue;
+      }
+      if (ack_s) *ack_s = Seconds(t0, Clock::now());
+      return Check(st, "IngestScan " + id);
+    }
+  }
+
+  Status Query(const std::string& map, const std::vector<Eigen::Vector3d>& pts, size_t begin,
+               size_t n, v1::QueryPointsResponse* resp) {
+    v1::QueryPointsRequest req;
+    req.set_map(map);
+    req.mutable_xyz()->Reserve(static_cast<int>(3 * n));
+    for (size_t i = 0; i < n; ++i) {
+      const Eigen::Vector3d& p = pts[(begin + i) % pts.size()];
+      req.add_xyz(p.x());
+      req.add_xyz(p.y());
+      req.add_xyz(p.z());
+    }
+    grpc::ClientContext ctx;
+    SEMMAP_RETURN_IF_ERROR(Check(stub_->QueryPoints(&ctx, req, resp), "QueryPoints"));
+    if (static_cast<size_t>(resp->state_size()) != n) {
+      return Status::Internal("QueryPoints answered " + std::to_string(resp->state_size()) +
+                              " points for " + std::to_string(n));
+    }
+    return Status::Ok();
+  }
+
+ private:
+  static Status Check(const grpc::Status& s, const std::string& what) {
+    if (s.ok()) return Status::Ok();
+    return Status::Internal(what + ": gRPC " + std::to_string(s.error_code()) + " " +
+                            s.error_message());
+  }
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::MapService::Stub> stub_;
+};
+
+// ---- helpers --------------------------------------------------------------------------------
+
+class Output {
+ public:
+  explicit Output(const std::string& path) {
+    if (!path.empty()) file_.open(path, std::ios::app);
+  }
+  void Row(const std::string& json) {
+    std::ostream& o = file_.is_open() ? static_cast<std::ostream&>(file_) : std::cout;
+    o << json << "\n";
+    o.flush();
+    std::cerr << json << "\n";
+  }
+
+ private:
+  std::ofstream file_;
+};
+
+std::string Num(double v) {
+  char buf[64];
+  std::snprintf(buf, sizeof(buf), "%.6g", v);
+  return buf;
+}
+
+struct Json {
+  std::ostringstream s;
+  bool first = true;
+  Json& Add(const std::string& k, double v) { return Raw(k, Num(v)); }
+  Json& Add(const std::string& k, const std::string& v) { return Raw(k, "\"" + v + "\""); }
+  Json& Raw(const std::string& k, const std::string& v) {
+    s << (first ? "{" : ", ") << "\"" << k << "\": " << v;
+    first = false;
+    return *this;
+  }
+  std::string Str() const { return s.str() + "}"; }
+};
+
+ServerOptions BaseServerOptions(const std::string& data_dir) {
+  ServerOptions o;
+  o.listen = "127.0.0.1:0";
+  o.data_dir = data_dir;
+  return o;
+}
+
+class TempDir {
+ public:
+  TempDir(const std::string& root, const std::string& tag) {
+    path_ = fs::path(root) / ("semmap-server-bench-" + std::to_string(getpid()) + "-" + tag);
+    fs::remove_all(path_);
+    fs::create_directories(path_);
+  }
+  ~TempDir() {
+    std::error_code ec;
+    fs::remove_all(path_, ec);
+  }
+  std::string str() const { return path_.string(); }
+  fs::path path() const { return path_; }
+
+ private:
+  fs::path path_;
+};
+
+#define BENCH_CHECK(expr)                                                   \
+  do {                                                                      \
+    ::semmap::Status _s = (expr);                                           \
+    if (!_s.ok()) {                                                         \
+      std::cerr << "server_bench: " << #expr << ": " << _s.ToString() << "\n"; \
+      std::exit(1);                                                         \
+    }                                                                       \
+  } while (0)
+
+template <typename T>
+T BenchValue(StatusOr<T> v, const char* what) {
+  if (!v.ok()) {
+    std::cerr << "server_bench: " << what << ": " << v.status().ToString() << "\n";
+    std::exit(1);
+  }
+  return std::move(*v);
+}
+
+// A server on a fresh data directory with the map of the first `n` scans of `d`.
+struct LiveServer {
+  std::unique_ptr<TempDir> dir;
+  std::unique_ptr<server::Server> server;
+  std::unique_ptr<Client> client;
+};
+
+LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, int n) {
+  LiveServer s;
+  s.dir = std::make_unique<TempDir>(f.work_dir, tag);
+  s.server = BenchValue(server::Server::Start(BaseServerOptions(s.dir->str())), "Server::Start");
+  s.client = std::make_unique<Client>(s.server->port());
+  BENCH_CHECK(s.client->CreateMap(kMapName, d, f.resolution));
+  for (int i = 0; i < n; ++i) {
+    BENCH_CHECK(s.client->Ingest(kMapName, "scan-" + std::to_string(i), ScanAt(d, i), nullptr));
+  }
+  s.server->WaitIdle();
+  return s;
+}
+
+// ---- phases ---------------------------------------------------------------------------------
+
+void IngestPhase(const Flags& f, const Data& d, Output* out) {
+  const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
+  std::vector<double> grpc_s, local_s, acks;
+  uint64_t grpc_nodes = 0, local_nodes = 0;
+  size_t points = 0;
+  for (int i = 0; i < f.scans; ++i) points += ScanAt(d, i).size();
+  const std::string load0 = LoadAvg();
+  for (int rep = 0; rep < f.reps; ++rep) {
+    {
+      TempDir dir(f.work_dir, "ingest");
+      auto server = BenchValue(server::Server::Start(BaseServerOptions(dir.str())), "Start");
+      Client c(server->port());
+      BENCH_CHECK(c.CreateMap(kMapName, d, f.resolution));
+      const auto t0 = Clock::now();
+      for (int i = 0; i < f.scans; ++i) {
+        double ack = 0;
+        BENCH_CHECK(c.Ingest(kMapName, "scan-" + std::to_string(i), ScanAt(d, i), &ack));
+        acks.push_back(ack);
+      }
+      server->WaitIdle();
+      grpc_s.push_back(Seconds(t0, Clock::now()));
+      auto info = BenchValue(c.GetMap(kMapName), "GetMap");
+      if (info.scans_integrated() != static_cast<uint64_t>(f.scans) || info.scans_failed() != 0) {
+        std::cerr << "server_bench: " << info.scans_integrated() << " scans integrated, "
+                  << info.scans_failed() << " failed, of " << f.scans << "\n";
+        std::exit(1);
+      }
+      grpc_nodes = info.nodes();
+      server->Shutdown();
+    }
+    {
+      auto map = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
+      const auto t0 = Clock::now();
+      for (int i = 0; i < f.scans; ++i) {
+        BenchValue(map->Integrate(ScanAt(d, i)), "Integrate");
+      }
+      local_s.push_back(Seconds(t0, Clock::now()));
+      local_nodes = map->Memory().num_nodes;
+    }
+  }
+  Json j;
+  j.Add("phase", "ingest").Add("sequence", d.name).Add("resolution", f.resolution);
+  j.Add("scans", f.scans).Add("distinct_frames", d.distinct_frames).Add("points", points);
+  j.Add("reps", f.reps);
+  j.Add("grpc_s", Median(grpc_s)).Add("inprocess_s", Median(local_s));
+  j.Add("ratio", Median(grpc_s) / Median(local_s));
+  j.Add("ack_p50_s", Percentile(acks, 0.5)).Add("ack_p90_s", Percentile(acks, 0.9));
+  j.Add("ack_max_s", Percentile(acks, 1.0));
+  j.Add("grpc_nodes", static_cast<double>(grpc_nodes));
+  j.Add("inprocess_nodes", static_cast<double>(local_nodes));
+  j.Add("load_before", load0).Add("load_after", LoadAvg());
+  out->Row(j.Str());
+}
+
+void QueryPhase(const Flags& f, const Data& d, Output* out) {
+  LiveServer s = StartWithMap(f, d, "query", f.scans);
+  const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
+  // The same map in-process, for the reference rate.
+  const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
+  auto local = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
+  for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(ScanAt(d, i)), "Integrate");
+  const std::string load0 = LoadAvg();
+  for (size_t batch : {size_t{1}, size_t{100}, size_t{10'000}}) {
+    // About 1 M points or 3000 calls per repetition, whichever is fewer calls.
+    const size_t calls = std::max<size_t>(10, std::min<size_t>(3000, 1'000'000 / batch));
+    std::vector<double> calls_per_s, local_pts_per_s;
+    size_t occupied = 0, answered = 0;
+    size_t cursor = 0;
+    for (int rep = 0; rep < f.reps; ++rep) {
+      v1::QueryPointsResponse resp;
+      const auto t0 = Clock::now();
+      for (size_t c = 0; c < calls; ++c) {
+        resp.Clear();
+        BENCH_CHECK(s.client->Query(kMapName, pool, cursor, batch, &resp));
+        cursor += batch;
+        for (int k = 0; k < resp.state_size(); ++k) {
+          occupied += resp.state(k) == v1::VOXEL_STATE_OCCUPIED;
+        }
+        answered += static_cast<size_t>(resp.state_size());
+      }
+      calls_per_s.push_back(static_cast<double>(calls) / Seconds(t0, Clock::now()));
+      // In-process: SemanticMap::Query of the same number of points.
+      const size_t n = calls * batch;
+      size_t sink = 0;
+      const auto t1 = Clock::now();
+      for (size_t i = 0; i < n; ++i) {
+        auto v = local->Query(pool[i % pool.size()]);
+        sink += v.ok() && v->state == VoxelState::kOccupied;
+      }
+      local_pts_per_s.push_back(static_cast<double>(n) / Seconds(t1, Clock::now()));
+      if (sink == 0) std::cerr << "server_bench: no occupied voxel in-process\n";
+    }
+    const double cps = Median(calls_per_s);
+    Json j;
+    j.Add("phase", "query").Add("sequence", d.name).Add("resolution", f.resolution);
+    j.Add("scans", f.scans).Add("batch", static_cast<double>(batch));
+    j.Add("calls", static_cast<double>(calls)).Add("reps", f.reps);
+    j.Add("calls_per_s", cps).Add("points_per_s", cps * static_cast<double>(batch));
+    j.Add("call_ms", 1000.0 / cps);
+    j.Add("inprocess_points_per_s", Median(local_pts_per_s));
+    j.Add("occupied_fraction", static_cast<double>(occupied) / static_cast<double>(answered));
+    j.Add("load_before", load0).Add("load_after", LoadAvg());
+    out->Row(j.Str());
+  }
+  s.server->Shutdown();
+}
+
+void LatencyPhase(const Flags& f, const Data& d, Output* out) {
+  LiveServer s = StartWithMap(f, d, "latency", f.scans);
+  const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
+  auto measure = [&](const std::atomic<bool>* stop_early, double max_s) {
+    std::vector<double> lat;
+    lat.reserve(static_cast<size_t>(f.latency_calls));
+    v1::QueryPointsResponse resp;
+    const auto start = Clock::now();
+    for (int c = 0; c < f.latency_calls; ++c) {
+      resp.Clear();
+      const auto t0 = Clock::now();
+      BENCH_CHECK(s.client->Query(kMapName, pool, static_cast<size_t>(c), 1, &resp));
+      const auto t1 = Clock::now();
+      lat.push_back(Seconds(t0, t1));
+      if ((stop_early && stop_early->load()) || Seconds(start, t1) > max_s) break;
+    }
+    return lat;
+  };
+  for (const bool ingest : {false, true}) {
+    const std::string load0 = LoadAvg();
+    std::atomic<bool> stop{false}, failed{false};
+    std::atomic<int> ingested{0}, retries{0};
+    std::thread writer;
+    // The ingest load: a second client streams scans back to back (retrying while the queue is
+    // full) until the latency calls are done.
+    Client ingest_client(s.server->port());
+    if (ingest) {
+      writer = std::thread([&] {
+        int i = f.scans;
+        while (!stop.load()) {
+          int r = 0;
+          Status st = ingest_client.Ingest(kMapName, "load-" + std::to_string(i), ScanAt(d, i),
+                                           nullptr, &r);
+          retries += r;
+          if (!st.ok()) {
+            std::cerr << "server_bench: ingest load: " << st.ToString() << "\n";
+            failed = true;
+            return;
+          }
+          ++ingested;
+          ++i;
+        }
+      });
+      // Let the queue fill and the worker start integrating before measuring.
+      while (ingested.load() < 2 && !failed.load()) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(5));
+      }
+    }
+    const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
+    const auto t0 = Clock::now();
+    std::vector<double> lat = measure(&failed, 180.0);
+    const double wall = Seconds(t0, Clock::now());
+    const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
+    stop = true;
+    if (writer.joinable()) writer.join();
+    s.server->WaitIdle();
+    Json j;
+    j.Add("phase", "latency").Add("sequence", d.name).Add("resolution", f.resolution);
+    j.Add("mode", ingest ? "ingest" : "idle").Add("calls", static_cast<double>(lat.size()));
+    j.Add("p50_ms", 1000 * Percentile(lat, 0.5)).Add("p90_ms", 1000 * Percentile(lat, 0.9));
+    j.Add("p99_ms", 1000 * Percentile(lat, 0.99)).Add("max_ms", 1000 * Percentile(lat, 1.0));
+    j.Add("wall_s", wall);
+    j.Add("scans_integrated_during",
+          static_cast<double>(after.scans_integrated() - before.scans_integrated()));
+    j.Add("queue_full_retries", retries.load());
+    j.Add("load_before", load0).Add("load_after", LoadAvg());
+    out->Row(j.Str());
+  }
+  s.server->Shutdown();
+}
+
+// Child mode: builds a restart data directory with `restart_scans` scans and either shuts down
+// cleanly (final checkpoint) or, after every scan was acknowledged and integrated, SIGKILLs
+// itself, leaving the scans since the last checkpoint only in the journal.
+int ChildBuild(const Flags& f) {
+  spdlog::set_level(spdlog::level::warn);
+  const Data d = BenchValue(LoadData(f.sequence, f.restart_scans), "data");
+  ServerOptions o = BaseServerOptions(f.child_build);
+  o.checkpoint_every_scans = f.child_checkpoint_every;
+  o.checkpoint_interval_s = 1e6;  // only the scan count triggers a checkpoint
+  o.queue_capacity = f.restart_scans;
+  auto server = BenchValue(server::Server::Start(o), "Server::Start");
+  Client c(server->port());
+  BENCH_CHECK(c.CreateMap(kMapName, d, f.resolution));
+  for (int i = 0; i < f.restart_scans; ++i) {
+    BENCH_CHECK(c.Ingest(kMapName, "scan-" + std::to_string(i), ScanAt(d, i), nullptr));
+  }
+  server->WaitIdle();
+  if (f.child_kill) {
+    std::cout.flush();
+    kill(getpid(), SIGKILL);
+  }
+  server->Shutdown();
+  return 0;
+}
+
+Status RunChild(const Flags& f, const std::string& dir, int checkpoint_every, bool kill_it) {
+  std::vector<std::string> args = {"/proc/self/exe",
+                                   "--child_build=" + dir,
+                                   "--sequence=" + f.sequence,
+                                   "--restart_scans=" + std::to_string(f.restart_scans),
+                                   "--replay_scans=" + std::to_string(f.replay_scans),
+                                   "--resolution=" + Num(f.resolution),
+                                   "--child_checkpoint_every=" + std::to_string(checkpoint_every),
+                                   std::string("--child_kill=") + (kill_it ? "1" : "0")};
+  std::vector<char*> argv;
+  for (std::string& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  std::string exe = fs::read_symlink("/proc/self/exe").string();
+  pid_t pid = 0;
+  if (posix_spawn(&pid, exe.c_str(), nullptr, nullptr, argv.data(), environ) != 0) {
+    return Status::Internal("cannot spawn " + exe);
+  }
+  int status = 0;
+  waitpid(pid, &status, 0);
+  const bool ok = kill_it ? (WIFSIGNALED(status) && WTERMSIG(status) == SIGKILL)
+                          : (WIFEXITED(status) && WEXITSTATUS(status) == 0);
+  if (!ok) return Status::Internal("the restart builder exited with status " + std::to_string(status));
+  return Status::Ok();
+}
+
+uint64_t DirBytes(const fs::path& p) {
+  uint64_t n = 0;
+  for (const auto& e : fs::recursive_directory_iterator(p)) {
+    if (e.is_regular_file()) n += e.file_size();
+  }
+  return n;
+}
+
+void RestartPhase(const Flags& f, const Data& d, Output* out) {
+  const Data rd = d.name == "generated" && d.distinct_frames < f.restart_scans
+                      ? BenchValue(LoadData("generated", f.restart_scans), "data")
+                      : d;
+  const int n = f.restart_scans;
+  for (const bool replay : {false, true}) {
+    TempDir built(f.work_dir, replay ? "restart-replay" : "restart-clean");
+    const std::string data = (built.path() / "data").string();
+    // Checkpointed: the default every 16 scans, then the final one at shutdown. Replay: one
+    // checkpoint after n - replay_scans scans, then a kill.
+    const int every = replay ? n - f.replay_scans : 16;
+    BENCH_CHECK(RunChild(f, data, every, replay));
+    const uint64_t bytes = DirBytes(data);
+    std::vector<double> start_s, serve_s, caught_up_s;
+    uint64_t tiles = 0, memory = 0, nodes = 0;
+    const std::string load0 = LoadAvg();
+    for (int rep = 0; rep < f.reps; ++rep) {
+      const fs::path copy = built.path() / ("copy-" + std::to_string(rep));
+      fs::copy(data, copy, fs::copy_options::recursive);
+      const auto t0 = Clock::now();
+      auto server = BenchValue(server::Server::Start(BaseServerOptions(copy.string())), "Start");
+      const auto t1 = Clock::now();
+      Client c(server->port());
+      const std::vector<Eigen::Vector3d> one = {ScanAt(rd, 0).WorldPoint(0)};
+      v1::QueryPointsResponse resp;
+      BENCH_CHECK(c.Query(kMapName, one, 0, 1, &resp));
+      const auto t2 = Clock::now();
+      server->WaitIdle();
+      const auto t3 = Clock::now();
+      auto info = BenchValue(c.GetMap(kMapName), "GetMap");
+      if (info.scans_integrated() != static_cast<uint64_t>(n) || info.scans_failed() != 0) {
+        std::cerr << "server_bench: restart: " << info.scans_integrated() << " of " << n
+                  << " scans integrated\n";
+        std::exit(1);
+      }
+      tiles = info.tiles();
+      memory = info.memory_bytes();
+      nodes = info.nodes();
+      start_s.push_back(Seconds(t0, t1));
+      serve_s.push_back(Seconds(t0, t2));
+      caught_up_s.push_back(Seconds(t0, t3));
+      server->Shutdown();
+      server.reset();
+      fs::remove_all(copy);
+    }
+    Json j;
+    j.Add("phase", "restart").Add("sequence", d.name).Add("resolution", f.resolution);
+    j.Add("mode", replay ? "replay" : "checkpointed").Add("scans", n);
+    j.Add("replayed", replay ? f.replay_scans : 0).Add("reps", f.reps);
+    j.Add("start_s", Median(start_s)).Add("first_query_s", Median(serve_s));
+    j.Add("caught_up_s", Median(caught_up_s));
+    j.Add("tiles", static_cast<double>(tiles)).Add("nodes", static_cast<double>(nodes));
+    j.Add("memory_mib", static_cast<double>(memory) / (1 << 20));
+    j.Add("data_dir_mib", static_cast<double>(bytes) / (1 << 20));
+    j.Add("load_before", load0).Add("load_after", LoadAvg());
+    out->Row(j.Str());
+  }
+}
+
+}  // namespace
+}  // namespace semmap::bench
+
+int main(int argc, char** argv) {
+  using namespace semmap::bench;
+  const Flags f = BenchValue(ParseFlags(argc, argv), "flags");
+  if (!f.child_build.empty()) return ChildBuild(f);
+  spdlog::set_level(spdlog::level::warn);
+  const Data d = BenchValue(LoadData(f.sequence, std::max(f.scans, 3)), "data");
+  Output out(f.out);
+  if (f.Has("ingest")) IngestPhase(f, d, &out);
+  if (f.Has("query")) QueryPhase(f, d, &out);
+  if (f.Has("latency")) LatencyPhase(f, d, &out);
+  if (f.Has("restart")) RestartPhase(f, d, &out);
+  return 0;
+}
