@@ -44,6 +44,7 @@
 
 #include "bench_data.h"
 #include "semmap/mapstore/demo_scene.h"
+#include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/server/server.h"
 #include "semmap/v1/map_service.grpc.pb.h"
@@ -725,7 +726,7 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
     const int every = replay ? n - f.replay_scans : 16;
     BENCH_CHECK(RunChild(f, data, every, replay));
     const uint64_t bytes = DirBytes(data);
-    std::vector<double> start_s, serve_s, caught_up_s;
+    std::vector<double> start_s, serve_s, caught_up_s, open_s, load_s, decode_s;
     uint64_t tiles = 0, memory = 0, nodes = 0;
     const std::string load0 = LoadAvg();
     for (int rep = 0; rep < f.reps; ++rep) {
@@ -756,6 +757,24 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
       server->Shutdown();
       server.reset();
       fs::remove_all(copy);
+      // Where Start's time goes, on another fresh copy: opening the store (RocksDB recovers its
+      // write-ahead log), reading the tiles, decoding them into the map.
+      fs::copy(data, copy, fs::copy_options::recursive);
+      {
+        const auto a = Clock::now();
+        auto store = BenchValue(OpenRocksDbStore(copy.string()), "OpenRocksDbStore");
+        const auto b = Clock::now();
+        auto infos = BenchValue(store->ListMaps(), "ListMaps");
+        auto loaded = BenchValue(store->LoadTiles(kMapName), "LoadTiles");
+        const auto c2 = Clock::now();
+        auto map = BenchValue(SemanticMap::Create(infos.at(0).options), "SemanticMap::Create");
+        for (const StoredTile& t : loaded) BENCH_CHECK(map->SetTileData(t.key, t.data));
+        const auto e = Clock::now();
+        open_s.push_back(Seconds(a, b));
+        load_s.push_back(Seconds(b, c2));
+        decode_s.push_back(Seconds(c2, e));
+      }
+      fs::remove_all(copy);
     }
     Json j;
     j.Add("phase", "restart").Add("sequence", d.name).Add("resolution", f.resolution);
@@ -763,6 +782,8 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
     j.Add("replayed", replay ? f.replay_scans : 0).Add("reps", f.reps);
     j.Add("start_s", Median(start_s)).Add("first_query_s", Median(serve_s));
     j.Add("caught_up_s", Median(caught_up_s));
+    j.Add("store_open_s", Median(open_s)).Add("load_tiles_s", Median(load_s));
+    j.Add("decode_tiles_s", Median(decode_s));
     j.Add("tiles", static_cast<double>(tiles)).Add("nodes", static_cast<double>(nodes));
     j.Add("memory_mib", static_cast<double>(memory) / (1 << 20));
     j.Add("data_dir_mib", static_cast<double>(bytes) / (1 << 20));

@@ -39,12 +39,13 @@ def main(paths):
                   f"{r['load_before'].split()[0]} |")
         print()
     if by("restart"):
-        print("| sequence | restart | scans (replayed) | tiles | map MiB | data dir MiB | Start s | first query s | caught up s | load |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("| sequence | restart | scans (replayed) | tiles | map MiB | data dir MiB | Start s | first query s | caught up s | store open s | read tiles s | decode tiles s | load |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in by("restart"):
             print(f"| {r['sequence']} | {r['mode']} | {r['scans']} ({r['replayed']}) | {r['tiles']:.0f} | "
                   f"{r['memory_mib']:.1f} | {r['data_dir_mib']:.1f} | {r['start_s']:.3f} | "
-                  f"{r['first_query_s']:.3f} | {r['caught_up_s']:.3f} | {r['load_before'].split()[0]} |")
+                  f"{r['first_query_s']:.3f} | {r['caught_up_s']:.3f} | {r['store_open_s']:.3f} | "
+                  f"{r['load_tiles_s']:.3f} | {r['decode_tiles_s']:.3f} | {r['load_before'].split()[0]} |")
 
 
 if __name__ == "__main__":
