@@ -587,18 +587,30 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
 void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   LiveServer s = StartWithMap(f, d, "latency", f.scans);
   const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
-  auto measure = [&](const std::atomic<bool>* stop_early, double max_s) {
+  // Single-point calls one after the other: at least --latency_calls of them and, while
+  // ingesting, until at least kMinScans scans were integrated during the calls (so that the
+  // window holds many integrations, not just the start of the load), at most max_s.
+  constexpr uint64_t kMinScans = 8;
+  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, double max_s) {
     std::vector<double> lat;
     lat.reserve(static_cast<size_t>(f.latency_calls));
     v1::QueryPointsResponse resp;
+    const uint64_t first = BenchValue(s.client->GetMap(kMapName), "GetMap").scans_integrated();
     const auto start = Clock::now();
-    for (int c = 0; c < f.latency_calls; ++c) {
+    for (size_t c = 0;; ++c) {
       resp.Clear();
       const auto t0 = Clock::now();
-      BENCH_CHECK(s.client->Query(kMapName, pool, static_cast<size_t>(c), 1, &resp));
+      BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
       const auto t1 = Clock::now();
       lat.push_back(Seconds(t0, t1));
       if ((stop_early && stop_early->load()) || Seconds(start, t1) > max_s) break;
+      if (lat.size() >= static_cast<size_t>(f.latency_calls)) {
+        if (!ingest) break;
+        if (c % 100 == 0 &&
+            resp.integrated_seq() >= first + kMinScans) {
+          break;
+        }
+      }
     }
     return lat;
   };
@@ -634,7 +646,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     }
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
     const auto t0 = Clock::now();
-    std::vector<double> lat = measure(&failed, 180.0);
+    std::vector<double> lat = measure(&failed, ingest, 180.0);
     const double wall = Seconds(t0, Clock::now());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
     stop = true;
