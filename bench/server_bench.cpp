@@ -587,34 +587,44 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
 void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   LiveServer s = StartWithMap(f, d, "latency", f.scans);
   const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
-  // Single-point calls one after the other: at least --latency_calls of them and, while
-  // ingesting, until at least kMinScans scans were integrated during the calls (so that the
-  // window holds many integrations, not just the start of the load), at most max_s.
+  // Single-point calls: at least `calls` of them and, while ingesting, until at least kMinScans
+  // scans were integrated during the calls (so that the window holds many integrations, not
+  // just the start of the load), at most max_s. Back to back, or paced: call i is due at
+  // start + i * period and is sent at once when the previous one came back late.
   constexpr uint64_t kMinScans = 8;
-  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, double max_s) {
+  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, size_t calls,
+                     double period_s, double max_s) {
     std::vector<double> lat;
-    lat.reserve(static_cast<size_t>(f.latency_calls));
+    lat.reserve(calls);
     v1::QueryPointsResponse resp;
     const uint64_t first = BenchValue(s.client->GetMap(kMapName), "GetMap").scans_integrated();
     const auto start = Clock::now();
     for (size_t c = 0;; ++c) {
+      if (period_s > 0) {
+        std::this_thread::sleep_until(
+            start + std::chrono::duration_cast<Clock::duration>(
+                        std::chrono::duration<double>(period_s * static_cast<double>(c))));
+      }
       resp.Clear();
       const auto t0 = Clock::now();
       BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
       const auto t1 = Clock::now();
       lat.push_back(Seconds(t0, t1));
       if ((stop_early && stop_early->load()) || Seconds(start, t1) > max_s) break;
-      if (lat.size() >= static_cast<size_t>(f.latency_calls)) {
-        if (!ingest) break;
-        if (c % 100 == 0 &&
-            resp.integrated_seq() >= first + kMinScans) {
-          break;
-        }
-      }
+      if (lat.size() >= calls && (!ingest || resp.integrated_seq() >= first + kMinScans)) break;
     }
     return lat;
   };
-  for (const bool ingest : {false, true}) {
+  struct Mode {
+    const char* name;
+    bool ingest;
+    double period_s;
+  };
+  for (const Mode mode : {Mode{"idle", false, 0.0}, Mode{"ingest", true, 0.0},
+                          Mode{"idle_paced", false, 0.01}, Mode{"ingest_paced", true, 0.01}}) {
+    const bool ingest = mode.ingest;
+    const size_t calls = mode.period_s > 0 ? static_cast<size_t>(std::max(1, f.latency_calls / 3))
+                                           : static_cast<size_t>(f.latency_calls);
     const std::string load0 = LoadAvg();
     std::atomic<bool> stop{false}, failed{false};
     std::atomic<int> ingested{0}, retries{0};
@@ -646,7 +656,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     }
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
     const auto t0 = Clock::now();
-    std::vector<double> lat = measure(&failed, ingest, 180.0);
+    std::vector<double> lat = measure(&failed, ingest, calls, mode.period_s, 180.0);
     const double wall = Seconds(t0, Clock::now());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
     stop = true;
@@ -654,9 +664,12 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     s.server->WaitIdle();
     Json j;
     j.Add("phase", "latency").Add("sequence", d.name).Add("resolution", f.resolution);
-    j.Add("mode", ingest ? "ingest" : "idle").Add("calls", static_cast<double>(lat.size()));
+    j.Add("mode", mode.name).Add("period_ms", 1000 * mode.period_s);
+    j.Add("calls", static_cast<double>(lat.size()));
     j.Add("p50_ms", 1000 * Percentile(lat, 0.5)).Add("p90_ms", 1000 * Percentile(lat, 0.9));
     j.Add("p99_ms", 1000 * Percentile(lat, 0.99)).Add("max_ms", 1000 * Percentile(lat, 1.0));
+    const auto slow = std::count_if(lat.begin(), lat.end(), [](double v) { return v > 0.05; });
+    j.Add("over_50ms", static_cast<double>(slow) / static_cast<double>(lat.size()));
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",
           static_cast<double>(after.scans_integrated() - before.scans_integrated()));
@@ -704,7 +717,7 @@ Status RunChild(const Flags& f, const std::string& dir, int checkpoint_every, bo
   std::vector<char*> argv;
   for (std::string& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
-  std::string exe = fs::read_symlink("/proc/self/exe").string();
+  const std::string exe = "/proc/self/exe";
   pid_t pid = 0;
   if (posix_spawn(&pid, exe.c_str(), nullptr, nullptr, argv.data(), environ) != 0) {
     return Status::Internal("cannot spawn " + exe);

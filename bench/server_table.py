@@ -30,12 +30,14 @@ def main(paths):
                   f"{100 * r['occupied_fraction']:.0f} % | {r['load_before'].split()[0]} |")
         print()
     if by("latency"):
-        print("| sequence | single-point QueryPoints | calls | p50 ms | p90 ms | p99 ms | max ms | scans integrated meanwhile | load |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| sequence | single-point QueryPoints | calls | p50 ms | p90 ms | p99 ms | max ms | calls > 50 ms | scans integrated meanwhile | load |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for r in by("latency"):
-            mode = "while ingesting" if r["mode"] == "ingest" else "idle"
+            mode = {"idle": "idle, back to back", "ingest": "while ingesting, back to back",
+                    "idle_paced": "idle, every 10 ms",
+                    "ingest_paced": "while ingesting, every 10 ms"}.get(r["mode"], r["mode"])
             print(f"| {r['sequence']} | {mode} | {r['calls']:.0f} | {r['p50_ms']:.3f} | {r['p90_ms']:.3f} | "
-                  f"{r['p99_ms']:.3f} | {r['max_ms']:.1f} | {r['scans_integrated_during']:.0f} in {r['wall_s']:.1f} s | "
+                  f"{r['p99_ms']:.3f} | {r['max_ms']:.1f} | {100 * r.get('over_50ms', 0):.1f} % | {r['scans_integrated_during']:.0f} in {r['wall_s']:.1f} s | "
                   f"{r['load_before'].split()[0]} |")
         print()
     if by("restart"):
