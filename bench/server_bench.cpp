@@ -592,24 +592,27 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   // just the start of the load), at most max_s. Back to back, or paced: call i is due at
   // start + i * period and is sent at once when the previous one came back late.
   constexpr uint64_t kMinScans = 8;
+  std::vector<double> due_lat;
   auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, size_t calls,
                      double period_s, double max_s) {
     std::vector<double> lat;
     lat.reserve(calls);
+    due_lat.clear();
     v1::QueryPointsResponse resp;
     const uint64_t first = BenchValue(s.client->GetMap(kMapName), "GetMap").scans_integrated();
     const auto start = Clock::now();
     for (size_t c = 0;; ++c) {
-      if (period_s > 0) {
-        std::this_thread::sleep_until(
-            start + std::chrono::duration_cast<Clock::duration>(
-                        std::chrono::duration<double>(period_s * static_cast<double>(c))));
-      }
+      const auto due = start + std::chrono::duration_cast<Clock::duration>(
+                                   std::chrono::duration<double>(period_s * static_cast<double>(c)));
+      if (period_s > 0) std::this_thread::sleep_until(due);
       resp.Clear();
       const auto t0 = Clock::now();
       BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
       const auto t1 = Clock::now();
       lat.push_back(Seconds(t0, t1));
+      // From when the call was due: what a client at a fixed rate sees (a stalled call delays
+      // the ones after it).
+      if (period_s > 0) due_lat.push_back(Seconds(due, t1));
       if ((stop_early && stop_early->load()) || Seconds(start, t1) > max_s) break;
       if (lat.size() >= calls && (!ingest || resp.integrated_seq() >= first + kMinScans)) break;
     }
@@ -670,6 +673,13 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     j.Add("p99_ms", 1000 * Percentile(lat, 0.99)).Add("max_ms", 1000 * Percentile(lat, 1.0));
     const auto slow = std::count_if(lat.begin(), lat.end(), [](double v) { return v > 0.05; });
     j.Add("over_50ms", static_cast<double>(slow) / static_cast<double>(lat.size()));
+    if (!due_lat.empty()) {
+      j.Add("due_p50_ms", 1000 * Percentile(due_lat, 0.5));
+      j.Add("due_p99_ms", 1000 * Percentile(due_lat, 0.99));
+      const auto late = std::count_if(due_lat.begin(), due_lat.end(),
+                                      [](double v) { return v > 0.05; });
+      j.Add("due_over_50ms", static_cast<double>(late) / static_cast<double>(due_lat.size()));
+    }
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",
           static_cast<double>(after.scans_integrated() - before.scans_integrated()));

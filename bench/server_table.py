@@ -39,7 +39,17 @@ def main(paths):
             print(f"| {r['sequence']} | {mode} | {r['calls']:.0f} | {r['p50_ms']:.3f} | {r['p90_ms']:.3f} | "
                   f"{r['p99_ms']:.3f} | {r['max_ms']:.1f} | {100 * r.get('over_50ms', 0):.1f} % | {r['scans_integrated_during']:.0f} in {r['wall_s']:.1f} s | "
                   f"{r['load_before'].split()[0]} |")
-        print()
+        paced = [r for r in by("latency") if "due_p50_ms" in r]
+        if paced:
+            print("Paced calls measured from when they were due (a call stalled behind an integration delays the ones after it):")
+            print()
+            print("| sequence | single-point QueryPoints every 10 ms | calls | p50 ms | p99 ms | calls > 50 ms late |")
+            print("|---|---|---|---|---|---|")
+            for r in paced:
+                mode = "while ingesting" if r["mode"].startswith("ingest") else "idle"
+                print(f"| {r['sequence']} | {mode} | {r['calls']:.0f} | {r['due_p50_ms']:.3f} | "
+                      f"{r['due_p99_ms']:.1f} | {100 * r['due_over_50ms']:.1f} % |")
+            print()
     if by("restart"):
         print("| sequence | restart | scans (replayed) | tiles | map MiB | data dir MiB | Start s | first query s | caught up s | store open s | read tiles s | decode tiles s | load |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
