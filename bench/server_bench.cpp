@@ -121,20 +121,34 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
     }
     const std::string k = a.substr(2, eq - 2), v = a.substr(eq + 1);
     try {
-      if (k == "sequence") f.sequence = v;
-      else if (k == "scans") f.scans = std::stoi(v);
-      else if (k == "reps") f.reps = std::stoi(v);
-      else if (k == "restart_scans") f.restart_scans = std::stoi(v);
-      else if (k == "replay_scans") f.replay_scans = std::stoi(v);
-      else if (k == "latency_calls") f.latency_calls = std::stoi(v);
-      else if (k == "resolution") f.resolution = std::stod(v);
-      else if (k == "work_dir") f.work_dir = v;
-      else if (k == "phases") f.phases = v;
-      else if (k == "out") f.out = v;
-      else if (k == "child_build") f.child_build = v;
-      else if (k == "child_checkpoint_every") f.child_checkpoint_every = std::stoi(v);
-      else if (k == "child_kill") f.child_kill = v == "1";
-      else return Status::InvalidArgument("unknown flag --" + k);
+      if (k == "sequence")
+        f.sequence = v;
+      else if (k == "scans")
+        f.scans = std::stoi(v);
+      else if (k == "reps")
+        f.reps = std::stoi(v);
+      else if (k == "restart_scans")
+        f.restart_scans = std::stoi(v);
+      else if (k == "replay_scans")
+        f.replay_scans = std::stoi(v);
+      else if (k == "latency_calls")
+        f.latency_calls = std::stoi(v);
+      else if (k == "resolution")
+        f.resolution = std::stod(v);
+      else if (k == "work_dir")
+        f.work_dir = v;
+      else if (k == "phases")
+        f.phases = v;
+      else if (k == "out")
+        f.out = v;
+      else if (k == "child_build")
+        f.child_build = v;
+      else if (k == "child_checkpoint_every")
+        f.child_checkpoint_every = std::stoi(v);
+      else if (k == "child_kill")
+        f.child_kill = v == "1";
+      else
+        return Status::InvalidArgument("unknown flag --" + k);
     } catch (const std::exception&) {
       return Status::InvalidArgument("--" + k + ": not a number: '" + v + "'");
     }
@@ -206,7 +220,9 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
 
 // Scan i of a run: the distinct frames in turn (KITTI has 3 labelled frames; a longer run passes
 // over them again, as a robot that stands still would).
-const Scan& ScanAt(const Data& d, int i) { return d.distinct[static_cast<size_t>(i) % d.distinct.size()]; }
+const Scan& ScanAt(const Data& d, int i) {
+  return d.distinct[static_cast<size_t>(i) % d.distinct.size()];
+}
 
 StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
   MapOptions o;
@@ -437,13 +453,13 @@ class TempDir {
   fs::path path_;
 };
 
-#define BENCH_CHECK(expr)                                                   \
-  do {                                                                      \
-    ::semmap::Status _s = (expr);                                           \
-    if (!_s.ok()) {                                                         \
+#define BENCH_CHECK(expr)                                                      \
+  do {                                                                         \
+    ::semmap::Status _s = (expr);                                              \
+    if (!_s.ok()) {                                                            \
       std::cerr << "server_bench: " << #expr << ": " << _s.ToString() << "\n"; \
-      std::exit(1);                                                         \
-    }                                                                       \
+      std::exit(1);                                                            \
+    }                                                                          \
   } while (0)
 
 template <typename T>
@@ -602,8 +618,9 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     const uint64_t first = BenchValue(s.client->GetMap(kMapName), "GetMap").scans_integrated();
     const auto start = Clock::now();
     for (size_t c = 0;; ++c) {
-      const auto due = start + std::chrono::duration_cast<Clock::duration>(
-                                   std::chrono::duration<double>(period_s * static_cast<double>(c)));
+      const auto due =
+          start + std::chrono::duration_cast<Clock::duration>(
+                      std::chrono::duration<double>(period_s * static_cast<double>(c)));
       if (period_s > 0) std::this_thread::sleep_until(due);
       resp.Clear();
       const auto t0 = Clock::now();
@@ -676,8 +693,8 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     if (!due_lat.empty()) {
       j.Add("due_p50_ms", 1000 * Percentile(due_lat, 0.5));
       j.Add("due_p99_ms", 1000 * Percentile(due_lat, 0.99));
-      const auto late = std::count_if(due_lat.begin(), due_lat.end(),
-                                      [](double v) { return v > 0.05; });
+      const auto late =
+          std::count_if(due_lat.begin(), due_lat.end(), [](double v) { return v > 0.05; });
       j.Add("due_over_50ms", static_cast<double>(late) / static_cast<double>(due_lat.size()));
     }
     j.Add("wall_s", wall);
@@ -736,7 +753,8 @@ Status RunChild(const Flags& f, const std::string& dir, int checkpoint_every, bo
   waitpid(pid, &status, 0);
   const bool ok = kill_it ? (WIFSIGNALED(status) && WTERMSIG(status) == SIGKILL)
                           : (WIFEXITED(status) && WEXITSTATUS(status) == 0);
-  if (!ok) return Status::Internal("the restart builder exited with status " + std::to_string(status));
+  if (!ok)
+    return Status::Internal("the restart builder exited with status " + std::to_string(status));
   return Status::Ok();
 }
 

@@ -39,6 +39,7 @@ def main(paths):
             print(f"| {r['sequence']} | {mode} | {r['calls']:.0f} | {r['p50_ms']:.3f} | {r['p90_ms']:.3f} | "
                   f"{r['p99_ms']:.3f} | {r['max_ms']:.1f} | {100 * r.get('over_50ms', 0):.1f} % | {r['scans_integrated_during']:.0f} in {r['wall_s']:.1f} s | "
                   f"{r['load_before'].split()[0]} |")
+        print()
         paced = [r for r in by("latency") if "due_p50_ms" in r]
         if paced:
             print("Paced calls measured from when they were due (a call stalled behind an integration delays the ones after it):")
