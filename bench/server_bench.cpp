@@ -174,12 +174,31 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
 struct Data {
   std::string name;
   std::string schema;
-  std::vector<Scan> distinct;  // the frames as loaded
+  std::vector<Scan> distinct;  // the frames as the client sends them
+  std::vector<Scan> local;     // the same as the server rebuilds them, for the in-process side
   int distinct_frames = 0;
 };
 
-// Scans as the wire carries them: float xyz, the pose through a normalized quaternion. The
-// in-process side integrates exactly these, so both sides do the same work.
+// The pose through a normalized quaternion, computed as the client sends it and the server
+// rebuilds it.
+Eigen::Isometry3d ThroughQuaternion(const Eigen::Isometry3d& T_in) {
+  const Eigen::Quaterniond q(T_in.linear());
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = Eigen::Quaterniond(q.w(), q.x(), q.y(), q.z()).normalized().toRotationMatrix();
+  T.translation() = T_in.translation();
+  return T;
+}
+
+// The scan as the server rebuilds it from what the client sends: the in-process side
+// integrates exactly this, so both sides do the same work.
+Scan AsTheServerSees(const Scan& wire) {
+  Scan s = wire;
+  if (s.T_world_sensor) s.T_world_sensor = ThroughQuaternion(*s.T_world_sensor);
+  return s;
+}
+
+// Scans as the wire carries them: float xyz (exact on the wire) and a pose already through a
+// normalized quaternion.
 Scan AsOnTheWire(const Scan& s) {
   Scan w = s;
   for (Eigen::Vector3d& p : w.points) p = p.cast<float>().cast<double>();
@@ -215,6 +234,7 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
     return Status::InvalidArgument("--sequence must be kitti or generated (got '" + name + "')");
   }
   d.distinct_frames = static_cast<int>(d.distinct.size());
+  for (const Scan& s : d.distinct) d.local.push_back(AsTheServerSees(s));
   return d;
 }
 
@@ -222,6 +242,9 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
 // over them again, as a robot that stands still would).
 const Scan& ScanAt(const Data& d, int i) {
   return d.distinct[static_cast<size_t>(i) % d.distinct.size()];
+}
+const Scan& LocalAt(const Data& d, int i) {
+  return d.local[static_cast<size_t>(i) % d.local.size()];
 }
 
 StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
@@ -319,6 +342,7 @@ class Client {
                     : raw                ? v1::LABEL_KIND_RAW_CODES
                                          : v1::LABEL_KIND_NONE);
       h->set_num_points(scan.size());
+      h->set_timestamp_s(scan.timestamp_s);
       writer->Write(chunk);
       for (size_t b = 0; b < scan.size(); b += kBlockPoints) {
         const size_t e = std::min(scan.size(), b + kBlockPoints);
@@ -527,7 +551,7 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
       auto map = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
       const auto t0 = Clock::now();
       for (int i = 0; i < f.scans; ++i) {
-        BenchValue(map->Integrate(ScanAt(d, i)), "Integrate");
+        BenchValue(map->Integrate(LocalAt(d, i)), "Integrate");
       }
       local_s.push_back(Seconds(t0, Clock::now()));
       local_nodes = map->Memory().num_nodes;
@@ -553,7 +577,7 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
   // The same map in-process, for the reference rate.
   const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
   auto local = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
-  for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(ScanAt(d, i)), "Integrate");
+  for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(LocalAt(d, i)), "Integrate");
   const std::string load0 = LoadAvg();
   for (size_t batch : {size_t{1}, size_t{100}, size_t{10'000}}) {
     // About 1 M points or 3000 calls per repetition, whichever is fewer calls.
