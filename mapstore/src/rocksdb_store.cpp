@@ -133,7 +133,14 @@ class RocksDbStore final : public MapStore {
                                                   const RocksDbStoreOptions& options);
 
   ~RocksDbStore() override {
-    if (db_) db_->Close().PermitUncheckedError();
+    if (db_) {
+      // Persist the memtables so the next Open does not replay the write-ahead log (the synced
+      // WAL already holds everything: this only makes a clean restart fast).
+      rocksdb::FlushOptions flush;
+      flush.wait = true;
+      db_->Flush(flush).PermitUncheckedError();
+      db_->Close().PermitUncheckedError();
+    }
     db_.reset();
     if (lock_fd_ >= 0) ::close(lock_fd_);  // releases the flock
   }

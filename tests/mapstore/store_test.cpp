@@ -180,6 +180,35 @@ TEST(RocksDbStoreTest, GenerationsAreNeverReusedAcrossReopenEvenAfterDelete) {
   EXPECT_FALSE(r->duplicate);
 }
 
+// The write-ahead log bytes (RocksDB's NNNNNN.log files; LOG is its info log) in `dir`.
+uint64_t WalBytes(const std::string& dir) {
+  uint64_t bytes = 0;
+  for (const auto& e : std::filesystem::directory_iterator(dir)) {
+    const std::string name = e.path().filename().string();
+    if (e.path().extension() == ".log" && name != "LOG") bytes += e.file_size();
+  }
+  return bytes;
+}
+
+TEST(RocksDbStoreTest, CleanCloseFlushesSoReopenHasNoLogToReplay) {
+  ScopedDir dir(NewTempPath("flush"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    for (int i = 0; i < 20; ++i) {
+      ASSERT_TRUE(store->AppendScan("m", "scan" + std::to_string(i), SmallTestScan(i)).ok());
+    }
+    EXPECT_GT(WalBytes(dir.path), 0u);  // the synced appends are in the log while open
+  }
+  EXPECT_EQ(WalBytes(dir.path), 0u);
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  auto info = store->GetMap("m");
+  ASSERT_TRUE(info.ok()) << info.status().ToString();
+  EXPECT_EQ(info->last_seq, 20u);
+}
+
 TEST(RocksDbStoreTest, CorruptRecordsReadAsDataLossNamingTheKey) {
   ScopedDir dir(NewTempPath("corrupt"));
   {
