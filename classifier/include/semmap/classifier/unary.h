@@ -1,0 +1,60 @@
+// Unary models: per-node class distributions from node features alone. The random forest
+// (OpenCV's cv::ml::RTrees) and multinomial logistic regression (L-BFGS via LBFGSpp) are the
+// baselines every paper reports, and the vertex/unary potentials of the CRF/MRF backends.
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "semmap/classifier/types.h"
+#include "semmap/mapstore/status.h"
+
+namespace semmap::classifier {
+
+/// A trained map from node features (N x D) to class distributions (N x C). Train() and Load()
+/// mutate; Predict() and Save() are const and safe to call concurrently. Deterministic; uses
+/// at most two threads.
+class UnaryModel {
+ public:
+  virtual ~UnaryModel() = default;
+  /// Trains on rows of `features` with labels in [0, num_classes) (-1 rows are skipped).
+  virtual Status Train(const Matrix& features, const std::vector<int>& labels,
+                       int num_classes) = 0;
+  /// N x C, each row normalized and finite.
+  virtual StatusOr<Matrix> Predict(const Matrix& features) const = 0;
+  virtual StatusOr<std::string> Save() const = 0;
+  virtual Status Load(const std::string& bytes) = 0;
+  virtual int num_classes() const = 0;
+  virtual int num_features() const = 0;
+};
+
+struct RandomForestParams {
+  int num_trees = 50;         ///< [1, 1000]
+  int max_depth = 16;         ///< [1, 64]
+  int min_sample_count = 5;   ///< [1, ...): a node with fewer samples is a leaf
+  int active_var_count = 0;   ///< features tried per split; 0 = sqrt(D)
+  bool class_weighted = true;  ///< inverse-frequency class priors (rare classes not swallowed)
+  float class_weight_power = 1.0f;  ///< weights ~ (1/frequency)^power
+  /// Vote fractions are floored at this value and renormalized, so log-potentials are finite.
+  float probability_floor = 1e-3f;
+  int max_training_samples = 200000;  ///< larger sets are subsampled evenly (deterministic)
+};
+
+struct LogisticParams {
+  float l2 = 1e-3f;                ///< weight of 0.5 * ||W||^2 (bias excluded)
+  int max_iterations = 200;        ///< L-BFGS iterations
+  float tolerance = 1e-5f;         ///< L-BFGS relative gradient tolerance
+  bool class_weighted = true;      ///< inverse-frequency weights per sample
+  float class_weight_power = 1.0f;
+};
+
+/// cv::ml::RTrees with inverse-frequency class priors; the distribution is the fraction of
+/// tree votes (Support Surfaces III-B, Wolf et al. III-C), floored and renormalized.
+std::unique_ptr<UnaryModel> MakeRandomForest(const RandomForestParams& params = {});
+
+/// Softmax regression on standardized features, minimizing the class-weighted mean negative
+/// log-likelihood plus L2 with L-BFGS.
+std::unique_ptr<UnaryModel> MakeLogistic(const LogisticParams& params = {});
+
+}  // namespace semmap::classifier

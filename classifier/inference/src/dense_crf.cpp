@@ -1,0 +1,453 @@
+#include "semmap/classifier/dense_crf.h"
+
+#include <algorithm>
+#include <cmath>
+#include <memory>
+
+#include <LBFGS.h>
+
+#include "bytes.h"
+#include "parallel.h"
+#include "permutohedral.h"
+#include "semmap/classifier/unary_backend.h"
+
+namespace semmap::classifier {
+namespace {
+
+// One Gaussian kernel k(f_i, f_j) = exp(-|f_i - f_j|^2 / 2) over pre-scaled features, with the
+// symmetric normalization D^-1/2 K D^-1/2 (D = K 1) of Kraehenbuehl and Koltun's 2013 code, so
+// the operator stays symmetric and does not grow with point density.
+class Kernel {
+ public:
+  Kernel(Matrix features, bool exact) : f_(std::move(features)), exact_(exact) {
+    if (!exact_) lattice_ = std::make_unique<internal::PermutohedralLattice>(f_);
+    Matrix ones = Matrix::Ones(f_.rows(), 1), k1;
+    Raw(ones, &k1);
+    norm_.resize(f_.rows());
+    for (Eigen::Index i = 0; i < f_.rows(); ++i) norm_[i] = 1.0f / std::sqrt(k1(i, 0) + 1e-20f);
+  }
+  void Apply(const Matrix& in, Matrix* out) const {
+    Matrix scaled = in;
+    for (Eigen::Index i = 0; i < in.rows(); ++i) scaled.row(i) *= norm_[i];
+    Raw(scaled, out);
+    for (Eigen::Index i = 0; i < in.rows(); ++i) out->row(i) *= norm_[i];
+  }
+
+ private:
+  void Raw(const Matrix& in, Matrix* out) const {
+    if (!exact_) {
+      lattice_->Filter(in, out);
+      return;
+    }
+    const Eigen::Index n = f_.rows();
+    out->setZero(n, in.cols());
+    for (Eigen::Index i = 0; i < n; ++i)
+      for (Eigen::Index j = 0; j < n; ++j) {
+        if (i == j) continue;
+        const float k = std::exp(-0.5f * (f_.row(i) - f_.row(j)).squaredNorm());
+        out->row(i) += k * in.row(j);
+      }
+  }
+  Matrix f_;
+  bool exact_;
+  std::unique_ptr<internal::PermutohedralLattice> lattice_;
+  std::vector<float> norm_;
+};
+
+struct Kernels {
+  std::unique_ptr<Kernel> smooth, app;
+};
+
+Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
+  Matrix out(a.rows(), a.cols() + b.cols());
+  out.leftCols(a.cols()) = a / sa;
+  if (b.cols() > 0) out.rightCols(b.cols()) = b / sb;
+  return out;
+}
+
+Kernels BuildKernels(const NodeGeometry& g, const DenseCrfModel& m, bool exact) {
+  Kernels k;
+  const Matrix none(g.positions.rows(), 0);
+  k.smooth = std::make_unique<Kernel>(
+      Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
+      exact);
+  k.app = std::make_unique<Kernel>(
+      Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact);
+  return k;
+}
+
+Matrix Potts(const Matrix& x) {  // P(x)_a = sum_{b != a} x_b
+  Matrix out = (-x).colwise() + x.rowwise().sum();
+  return out;
+}
+
+void SoftmaxRows(Matrix* a) {
+  for (Eigen::Index i = 0; i < a->rows(); ++i) {
+    auto r = a->row(i);
+    const float mx = r.maxCoeff();
+    r = (r.array() - mx).exp().matrix();
+    r /= r.sum();
+  }
+}
+
+Status CheckModel(const DenseCrfModel& m, int c) {
+  for (float v : {m.theta_p_smooth_m, m.theta_n, m.theta_p_app_m, m.theta_c})
+    if (!(v > 0) || !std::isfinite(v))
+      return Status::InvalidArgument("crf.dense: kernel bandwidths (theta_*) must be > 0");
+  if (!std::isfinite(m.w_smooth) || !std::isfinite(m.w_app))
+    return Status::InvalidArgument("crf.dense: kernel weights must be finite");
+  if (m.app_compat.size() != 0 && (m.app_compat.rows() != c || m.app_compat.cols() != c))
+    return Status::InvalidArgument("crf.dense: app_compat must be " + std::to_string(c) + " x " +
+                                   std::to_string(c));
+  return Status::Ok();
+}
+
+Matrix CompatOrPotts(const DenseCrfModel& m, int c) {
+  if (m.app_compat.size() != 0) return m.app_compat;
+  Matrix p = Matrix::Ones(c, c);
+  p.diagonal().setZero();
+  return p;
+}
+
+// F(Q) given A = K_smooth Q and B = K_app Q.
+double FreeEnergy(const Matrix& u, const Matrix& q, const Matrix& a, const Matrix& b, float w1,
+                  float w2, const Matrix& mu2) {
+  const Matrix pa = Potts(a);
+  const Matrix bm = b * mu2;  // mu2 symmetric
+  double f = 0;
+  for (Eigen::Index i = 0; i < q.rows(); ++i)
+    for (Eigen::Index c = 0; c < q.cols(); ++c) {
+      const double qi = q(i, c);
+      f += qi * u(i, c) + 0.5 * qi * (w1 * pa(i, c) + w2 * bm(i, c));
+      if (qi > 0) f += qi * std::log(qi);
+    }
+  return f;
+}
+
+}  // namespace
+
+StatusOr<Matrix> DenseMeanField(const Matrix& unary, const NodeGeometry& geometry,
+                                const DenseCrfModel& model, const MeanFieldParams& params,
+                                MeanFieldStats* stats) {
+  const int n = static_cast<int>(unary.rows());
+  const int c = static_cast<int>(unary.cols());
+  if (c < 1) return Status::InvalidArgument("crf.dense: unary must have at least 1 column");
+  if (!unary.allFinite()) return Status::InvalidArgument("crf.dense: unary contains NaN or Inf");
+  if (geometry.positions.rows() != n || geometry.positions.cols() != 3)
+    return Status::InvalidArgument("crf.dense: geometry.positions must be " + std::to_string(n) +
+                                   " x 3");
+  for (const Matrix* m : {&geometry.normals, &geometry.colors})
+    if (m->size() != 0 && (m->rows() != n || m->cols() != 3))
+      return Status::InvalidArgument("crf.dense: geometry.normals/colors must be empty or " +
+                                     std::to_string(n) + " x 3");
+  if (params.iterations < 0 || params.iterations > 100)
+    return Status::InvalidArgument("crf.dense: iterations must be in [0, 100]");
+  SEMMAP_RETURN_IF_ERROR(CheckModel(model, c));
+  const Matrix mu2 = CompatOrPotts(model, c);
+  const float w1 = model.w_smooth, w2 = model.w_app;
+  Matrix q = -unary;
+  SoftmaxRows(&q);
+  if (n == 0 || params.iterations == 0) return q;
+  const Kernels k = BuildKernels(geometry, model, params.exact_kernels);
+  Matrix a, b;
+  k.smooth->Apply(q, &a);
+  k.app->Apply(q, &b);
+  const bool track = params.enforce_descent || params.record_free_energy;
+  double f = track ? FreeEnergy(unary, q, a, b, w1, w2, mu2) : 0.0;
+  if (stats) {
+    stats->free_energy.clear();
+    stats->accepted_iterations = 0;
+    if (params.record_free_energy) stats->free_energy.push_back(f);
+  }
+  for (int t = 0; t < params.iterations; ++t) {
+    Matrix m = -unary - w1 * Potts(a) - w2 * (b * mu2);
+    SoftmaxRows(&m);
+    const bool last = t + 1 == params.iterations;
+    if (!params.enforce_descent) {
+      q = std::move(m);
+      if (!last || params.record_free_energy) {
+        k.smooth->Apply(q, &a);
+        k.app->Apply(q, &b);
+      }
+      if (params.record_free_energy) {
+        f = FreeEnergy(unary, q, a, b, w1, w2, mu2);
+        if (stats) stats->free_energy.push_back(f);
+      }
+      if (stats) ++stats->accepted_iterations;
+      continue;
+    }
+    // Damped step Q + s (M - Q): the kernels are linear, so K of the step is the same mix of
+    // K Q and K M and only M needs filtering.
+    Matrix am, bm;
+    k.smooth->Apply(m, &am);
+    k.app->Apply(m, &bm);
+    bool accepted = false;
+    for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {
+      Matrix qs = q + s * (m - q), as = a + s * (am - a), bs = b + s * (bm - b);
+      const double fs = FreeEnergy(unary, qs, as, bs, w1, w2, mu2);
+      if (fs <= f) {
+        q = std::move(qs);
+        a = std::move(as);
+        b = std::move(bs);
+        f = fs;
+        accepted = true;
+        break;
+      }
+    }
+    if (!accepted) break;  // no descent step left: a (numerical) fixed point
+    if (stats) {
+      ++stats->accepted_iterations;
+      if (params.record_free_energy) stats->free_energy.push_back(f);
+    }
+  }
+  // Renormalize against rounding in the mixed steps.
+  for (Eigen::Index i = 0; i < q.rows(); ++i) q.row(i) /= q.row(i).sum();
+  return q;
+}
+
+namespace {
+
+constexpr float kMinProbability = 1e-6f;
+
+Matrix UnaryEnergy(const Matrix& p) {
+  return -(p.array().max(kMinProbability)).log().matrix();
+}
+
+class DenseCrf : public Backend {
+ public:
+  explicit DenseCrf(const DenseCrfParams& p) : p_(p), forest_(MakeRandomForest(p.forest)) {}
+  std::string name() const override { return "crf.dense"; }
+  BackendCapabilities capabilities() const override {
+    BackendCapabilities c;
+    c.needs_positions = true;
+    c.needs_normals = false;
+    c.uses_colors = true;
+    return c;
+  }
+  int num_classes() const override { return forest_->num_classes(); }
+
+  Status Train(const std::vector<Scene>& scenes, int num_classes) override {
+    if (scenes.empty()) return Status::InvalidArgument("crf.dense: no training scenes");
+    const int d = static_cast<int>(scenes[0].features.cols());
+    for (size_t s = 0; s < scenes.size(); ++s)
+      SEMMAP_RETURN_IF_ERROR(ValidateScene(scenes[s], capabilities(), d, 0, num_classes, true)
+                                 .WithContext("crf.dense: training scene " + std::to_string(s)));
+    SEMMAP_RETURN_IF_ERROR(CheckModel(p_.model, num_classes));
+    Matrix x;
+    std::vector<int> y;
+    StackScenes(scenes, &x, &y);
+    const int stride = std::max(1, p_.forest_stride);
+    std::vector<bool> held_out(y.size(), false);
+    if (p_.learn && stride > 1) {
+      // Learn the CRF on unaries the forest has not seen (else they are overconfident and the
+      // pairwise weights learn to do nothing); refit the forest on everything afterwards.
+      std::vector<int> forest_y = y;
+      int k = 0;
+      for (size_t i = 0; i < y.size(); ++i)
+        if (y[i] >= 0 && (k++ % stride) != 0) {
+          forest_y[i] = -1;
+          held_out[i] = true;
+        }
+      SEMMAP_RETURN_IF_ERROR(forest_->Train(x, forest_y, num_classes));
+    } else {
+      SEMMAP_RETURN_IF_ERROR(forest_->Train(x, y, num_classes));
+      std::fill(held_out.begin(), held_out.end(), true);
+    }
+    model_ = p_.model;
+    if (model_.app_compat.size() == 0) model_.app_compat = CompatOrPotts(model_, num_classes);
+    if (p_.learn) SEMMAP_RETURN_IF_ERROR(Learn(scenes, y, held_out, num_classes));
+    if (p_.learn && stride > 1) SEMMAP_RETURN_IF_ERROR(forest_->Train(x, y, num_classes));
+    trained_ = true;
+    return Status::Ok();
+  }
+
+  StatusOr<Inference> Infer(const Scene& scene) const override {
+    if (!trained_) return Status::FailedPrecondition("crf.dense: not trained");
+    SEMMAP_RETURN_IF_ERROR(
+        ValidateScene(scene, capabilities(), forest_->num_features(), 0, num_classes(), false));
+    SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(scene.features));
+    Inference out;
+    SEMMAP_ASSIGN_OR_RETURN(out.probabilities,
+                            DenseMeanField(UnaryEnergy(p), scene.geometry, model_, p_.mean_field));
+    out.labels = RowArgmax(out.probabilities);
+    return out;
+  }
+
+  StatusOr<std::string> Save() const override {
+    if (!trained_) return Status::FailedPrecondition("crf.dense: not trained");
+    SEMMAP_ASSIGN_OR_RETURN(std::string forest, forest_->Save());
+    internal::ByteWriter w("SMDC", 1);
+    w.Str(forest);
+    for (float v : {model_.theta_p_smooth_m, model_.theta_n, model_.theta_p_app_m,
+                    model_.theta_c, model_.w_smooth, model_.w_app})
+      w.F32(v);
+    w.Mat(model_.app_compat);
+    w.I32(p_.mean_field.iterations);
+    w.I32(p_.mean_field.enforce_descent ? 1 : 0);
+    return w.Take();
+  }
+
+  Status Load(const std::string& bytes) override {
+    internal::ByteReader r(bytes, "crf.dense");
+    uint32_t version;
+    SEMMAP_RETURN_IF_ERROR(r.Header("SMDC", 1, &version));
+    std::string forest;
+    DenseCrfModel m;
+    int32_t iters = 0, descent = 0;
+    SEMMAP_RETURN_IF_ERROR(r.Str(&forest));
+    for (float* v : {&m.theta_p_smooth_m, &m.theta_n, &m.theta_p_app_m, &m.theta_c,
+                     &m.w_smooth, &m.w_app})
+      SEMMAP_RETURN_IF_ERROR(r.F32(v));
+    SEMMAP_RETURN_IF_ERROR(r.Mat(&m.app_compat));
+    SEMMAP_RETURN_IF_ERROR(r.I32(&iters));
+    SEMMAP_RETURN_IF_ERROR(r.I32(&descent));
+    SEMMAP_RETURN_IF_ERROR(r.Done());
+    auto f = MakeRandomForest(p_.forest);
+    SEMMAP_RETURN_IF_ERROR(f->Load(forest));
+    if (!CheckModel(m, f->num_classes()).ok() || iters < 0 || iters > 100)
+      return Status::DataLoss("crf.dense: bad model parameters in the model bytes");
+    forest_ = std::move(f);
+    model_ = m;
+    p_.mean_field.iterations = iters;
+    p_.mean_field.enforce_descent = descent != 0;
+    trained_ = true;
+    return Status::Ok();
+  }
+
+ private:
+  struct LearnScene {
+    Matrix unary;
+    Kernels kernels;
+    std::vector<int> labels;
+    std::vector<float> weight;
+  };
+
+  // Kraehenbuehl and Koltun (2013): minimize L = -sum_i w_i log Q^T_i(y_i) over the plain
+  // (undamped) mean-field iterations, gradients by back-propagation through them.
+  Status Learn(const std::vector<Scene>& scenes, const std::vector<int>& y,
+               const std::vector<bool>& held_out, int c) {
+    std::vector<float> cw(c, 1.0f);
+    if (p_.class_weighted) cw = InverseFrequencyWeights(y, c);
+    std::vector<LearnScene> ls;
+    double total_w = 0;
+    size_t offset = 0;
+    for (const auto& s : scenes) {
+      LearnScene l;
+      SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(s.features));
+      l.unary = UnaryEnergy(p);
+      l.kernels = BuildKernels(s.geometry, model_, p_.mean_field.exact_kernels);
+      l.labels = s.labels;
+      l.weight.assign(s.labels.size(), 0.0f);
+      for (size_t i = 0; i < s.labels.size(); ++i)
+        if (s.labels[i] >= 0 && held_out[offset + i]) {
+          l.weight[i] = cw[s.labels[i]];
+          total_w += l.weight[i];
+        }
+      offset += s.labels.size();
+      ls.push_back(std::move(l));
+    }
+    if (total_w <= 0) return Status::InvalidArgument("crf.dense: no labelled nodes to learn from");
+    const int t_count = std::max(1, p_.mean_field.iterations);
+    const int pairs = c * (c + 1) / 2;
+    auto unpack = [&](const Eigen::VectorXd& th, float* w1, float* w2, Matrix* mu) {
+      *w1 = static_cast<float>(th[0]);
+      *w2 = static_cast<float>(th[1]);
+      mu->resize(c, c);
+      int k = 2;
+      for (int a = 0; a < c; ++a)
+        for (int b = a; b < c; ++b) (*mu)(a, b) = (*mu)(b, a) = static_cast<float>(th[k++]);
+    };
+    auto objective = [&](const Eigen::VectorXd& th, Eigen::VectorXd& grad) -> double {
+      float w1, w2;
+      Matrix mu;
+      unpack(th, &w1, &w2, &mu);
+      grad.setZero();
+      double loss = 0, g1 = 0, g2 = 0;
+      Matrix gmu = Matrix::Zero(c, c);
+      for (const auto& l : ls) {
+        std::vector<Matrix> q(t_count + 1), a(t_count), b(t_count);
+        q[0] = -l.unary;
+        SoftmaxRows(&q[0]);
+        for (int t = 0; t < t_count; ++t) {
+          l.kernels.smooth->Apply(q[t], &a[t]);
+          l.kernels.app->Apply(q[t], &b[t]);
+          q[t + 1] = -l.unary - w1 * Potts(a[t]) - w2 * (b[t] * mu);
+          SoftmaxRows(&q[t + 1]);
+        }
+        const Eigen::Index n = l.unary.rows();
+        Matrix g = Matrix::Zero(n, c);  // dL/d(logits of q[t+1])
+        for (Eigen::Index i = 0; i < n; ++i) {
+          if (l.weight[i] == 0) continue;
+          const int yi = l.labels[i];
+          loss -= l.weight[i] * std::log(std::max(q[t_count](i, yi), 1e-30f));
+          g.row(i) = l.weight[i] * q[t_count].row(i);
+          g(i, yi) -= l.weight[i];
+        }
+        for (int t = t_count - 1; t >= 0; --t) {
+          g1 -= (g.array() * Potts(a[t]).array()).sum();
+          const Matrix bmu = b[t] * mu;
+          g2 -= (g.array() * bmu.array()).sum();
+          gmu.noalias() -= w2 * (g.transpose() * b[t]);
+          if (t == 0) break;
+          Matrix h1, h2;
+          l.kernels.smooth->Apply(Potts(g), &h1);
+          l.kernels.app->Apply(g * mu, &h2);
+          const Matrix h = -w1 * h1 - w2 * h2;  // dL/dQ^t
+          const Eigen::VectorXf dot = (h.array() * q[t].array()).rowwise().sum();
+          g = (q[t].array() * (h.colwise() - dot).array()).matrix();
+        }
+      }
+      double value = loss / total_w;
+      grad[0] = g1 / total_w;
+      grad[1] = g2 / total_w;
+      int k = 2;
+      for (int aa = 0; aa < c; ++aa)
+        for (int bb = aa; bb < c; ++bb) {
+          grad[k] = (aa == bb ? gmu(aa, aa) : gmu(aa, bb) + gmu(bb, aa)) / total_w;
+          ++k;
+        }
+      const double l2 = p_.learn_l2;
+      for (int i = 0; i < th.size(); ++i) {
+        value += 0.5 * l2 * th[i] * th[i];
+        grad[i] += l2 * th[i];
+      }
+      return value;
+    };
+    Eigen::VectorXd th(2 + pairs);
+    th[0] = model_.w_smooth;
+    th[1] = model_.w_app;
+    {
+      int k = 2;
+      for (int a = 0; a < c; ++a)
+        for (int b = a; b < c; ++b) th[k++] = model_.app_compat(a, b);
+    }
+    LBFGSpp::LBFGSParam<double> param;
+    param.max_iterations = std::max(1, p_.learn_iterations);
+    param.epsilon = 1e-5;
+    param.epsilon_rel = 1e-5;
+    param.max_linesearch = 30;
+    LBFGSpp::LBFGSSolver<double> solver(param);
+    double fx = 0;
+    try {
+      solver.minimize(objective, th, fx);
+    } catch (const std::exception&) {
+      // Line search could not improve; th is the best point reached.
+    }
+    if (!th.allFinite()) return Status::Internal("crf.dense: parameter learning diverged");
+    unpack(th, &model_.w_smooth, &model_.w_app, &model_.app_compat);
+    return Status::Ok();
+  }
+
+  DenseCrfParams p_;
+  std::unique_ptr<UnaryModel> forest_;
+  DenseCrfModel model_;
+  bool trained_ = false;
+};
+
+}  // namespace
+
+std::unique_ptr<Backend> MakeDenseCrf(const DenseCrfParams& params) {
+  return std::make_unique<DenseCrf>(params);
+}
+
+}  // namespace semmap::classifier

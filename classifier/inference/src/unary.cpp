@@ -1,0 +1,381 @@
+#include "semmap/classifier/unary.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+
+#include <LBFGS.h>
+#include <opencv2/core.hpp>
+#include <opencv2/ml.hpp>
+
+#include "bytes.h"
+#include "parallel.h"
+#include "semmap/classifier/backend.h"
+
+namespace semmap::classifier {
+namespace {
+
+using internal::ByteReader;
+using internal::ByteWriter;
+
+Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels,
+                          int num_classes, const char* what) {
+  if (num_classes < 2 || num_classes > 1000)
+    return Status::InvalidArgument(std::string(what) + ": num_classes must be in [2, 1000] (got " +
+                                   std::to_string(num_classes) + ")");
+  if (features.cols() < 1)
+    return Status::InvalidArgument(std::string(what) + ": features must have at least 1 column");
+  if (static_cast<size_t>(features.rows()) != labels.size())
+    return Status::InvalidArgument(std::string(what) + ": labels has " +
+                                   std::to_string(labels.size()) + " entries, features has " +
+                                   std::to_string(features.rows()) + " rows");
+  if (!features.allFinite())
+    return Status::InvalidArgument(std::string(what) + ": features contain NaN or Inf");
+  int labelled = 0;
+  for (size_t i = 0; i < labels.size(); ++i) {
+    if (labels[i] < -1 || labels[i] >= num_classes)
+      return Status::InvalidArgument(std::string(what) + ": labels[" + std::to_string(i) + "] = " +
+                                     std::to_string(labels[i]) + " is outside [-1, " +
+                                     std::to_string(num_classes) + ")");
+    labelled += labels[i] >= 0;
+  }
+  if (labelled == 0) return Status::InvalidArgument(std::string(what) + ": no labelled rows");
+  return Status::Ok();
+}
+
+Status CheckPredictInput(const Matrix& features, int num_features, const char* what) {
+  if (num_features == 0) return Status::FailedPrecondition(std::string(what) + ": not trained");
+  if (features.cols() != num_features)
+    return Status::InvalidArgument(std::string(what) + ": features have " +
+                                   std::to_string(features.cols()) + " columns, the model " +
+                                   std::to_string(num_features));
+  if (!features.allFinite())
+    return Status::InvalidArgument(std::string(what) + ": features contain NaN or Inf");
+  return Status::Ok();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Random forest (cv::ml::RTrees).
+
+class RandomForest : public UnaryModel {
+ public:
+  explicit RandomForest(const RandomForestParams& p) : p_(p) {}
+
+  Status Train(const Matrix& features, const std::vector<int>& labels, int num_classes) override {
+    SEMMAP_RETURN_IF_ERROR(CheckTrainingInput(features, labels, num_classes, "unary.rf"));
+    if (p_.num_trees < 1 || p_.num_trees > 1000)
+      return Status::InvalidArgument("unary.rf: num_trees must be in [1, 1000]");
+    if (p_.max_depth < 1 || p_.max_depth > 64)
+      return Status::InvalidArgument("unary.rf: max_depth must be in [1, 64]");
+    std::vector<int> rows;
+    for (int i = 0; i < static_cast<int>(labels.size()); ++i)
+      if (labels[i] >= 0) rows.push_back(i);
+    if (p_.max_training_samples > 0 && static_cast<int>(rows.size()) > p_.max_training_samples) {
+      // Even, deterministic subsampling keeps class proportions on average.
+      std::vector<int> kept;
+      const double step = static_cast<double>(rows.size()) / p_.max_training_samples;
+      for (int k = 0; k < p_.max_training_samples; ++k) kept.push_back(rows[static_cast<size_t>(k * step)]);
+      rows.swap(kept);
+    }
+    const int d = static_cast<int>(features.cols());
+    cv::Mat samples(static_cast<int>(rows.size()), d, CV_32F);
+    cv::Mat responses(static_cast<int>(rows.size()), 1, CV_32S);
+    std::vector<int> row_labels;
+    for (int r = 0; r < static_cast<int>(rows.size()); ++r) {
+      std::copy_n(features.row(rows[r]).data(), d, samples.ptr<float>(r));
+      responses.at<int>(r) = labels[rows[r]];
+      row_labels.push_back(labels[rows[r]]);
+    }
+    auto model = cv::ml::RTrees::create();
+    model->setMaxDepth(p_.max_depth);
+    model->setMinSampleCount(std::max(1, p_.min_sample_count));
+    model->setRegressionAccuracy(0);
+    model->setUseSurrogates(false);
+    model->setMaxCategories(std::max(2, num_classes));
+    model->setCVFolds(0);
+    model->setCalculateVarImportance(false);
+    model->setActiveVarCount(p_.active_var_count);
+    model->setTermCriteria(
+        cv::TermCriteria(cv::TermCriteria::MAX_ITER, p_.num_trees, 0.0));
+    if (p_.class_weighted) {
+      // OpenCV's priors are indexed by the sorted classes present in the data.
+      const std::vector<float> w =
+          InverseFrequencyWeights(row_labels, num_classes, p_.class_weight_power);
+      std::vector<float> present;
+      for (int c = 0; c < num_classes; ++c)
+        if (w[c] > 0) present.push_back(w[c]);
+      model->setPriors(cv::Mat(present, true).reshape(1, 1));
+    }
+    auto data = cv::ml::TrainData::create(samples, cv::ml::ROW_SAMPLE, responses);
+    try {
+      if (!model->train(data)) return Status::Internal("unary.rf: OpenCV RTrees training failed");
+    } catch (const cv::Exception& e) {
+      return Status::Internal(std::string("unary.rf: OpenCV RTrees training failed: ") + e.what());
+    }
+    model_ = model;
+    num_classes_ = num_classes;
+    num_features_ = d;
+    return Status::Ok();
+  }
+
+  StatusOr<Matrix> Predict(const Matrix& features) const override {
+    SEMMAP_RETURN_IF_ERROR(CheckPredictInput(features, num_features_, "unary.rf"));
+    const int n = static_cast<int>(features.rows());
+    const int d = num_features_;
+    Matrix out = Matrix::Zero(n, num_classes_);
+    // Samples are wrapped, not copied: Matrix is row-major float, like CV_32F ROW_SAMPLE.
+    const cv::Mat all(n, d, CV_32F, const_cast<float*>(features.data()));
+    const float floor = std::max(0.0f, p_.probability_floor);
+    internal::ParallelFor(
+        n,
+        [&](long long begin, long long end, int) {
+          // Chunks bound the vote matrix's memory.
+          for (long long b = begin; b < end; b += 8192) {
+            const int e = static_cast<int>(std::min<long long>(end, b + 8192));
+            cv::Mat votes;
+            model_->getVotes(all.rowRange(static_cast<int>(b), e), votes, 0);
+            for (int r = 0; r < e - b; ++r) {
+              float* row = out.row(b + r).data();
+              float total = 0;
+              for (int k = 0; k < votes.cols; ++k) {
+                const int cls = votes.at<int>(0, k);
+                const float v = static_cast<float>(votes.at<int>(r + 1, k));
+                if (cls >= 0 && cls < num_classes_) row[cls] += v;
+                total += v;
+              }
+              float sum = 0;
+              for (int c = 0; c < num_classes_; ++c) {
+                row[c] = std::max(total > 0 ? row[c] / total : 1.0f / num_classes_, floor);
+                sum += row[c];
+              }
+              for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
+            }
+          }
+        },
+        4096);
+    return out;
+  }
+
+  StatusOr<std::string> Save() const override {
+    if (!model_) return Status::FailedPrecondition("unary.rf: not trained");
+    cv::FileStorage fs(".yml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
+    fs << "rtrees" << "{";
+    model_->write(fs);
+    fs << "}";
+    ByteWriter w("SMRF", 1);
+    w.I32(num_classes_);
+    w.I32(num_features_);
+    w.F32(p_.probability_floor);
+    w.Str(fs.releaseAndGetString());
+    return w.Take();
+  }
+
+  Status Load(const std::string& bytes) override {
+    ByteReader r(bytes, "unary.rf");
+    uint32_t version;
+    SEMMAP_RETURN_IF_ERROR(r.Header("SMRF", 1, &version));
+    int32_t c = 0, d = 0;
+    float floor = 0;
+    std::string yml;
+    SEMMAP_RETURN_IF_ERROR(r.I32(&c));
+    SEMMAP_RETURN_IF_ERROR(r.I32(&d));
+    SEMMAP_RETURN_IF_ERROR(r.F32(&floor));
+    SEMMAP_RETURN_IF_ERROR(r.Str(&yml));
+    SEMMAP_RETURN_IF_ERROR(r.Done());
+    if (c < 2 || d < 1) return Status::DataLoss("unary.rf: bad class or feature count");
+    auto model = cv::ml::RTrees::create();
+    try {
+      cv::FileStorage fs(yml, cv::FileStorage::READ | cv::FileStorage::MEMORY);
+      model->read(fs["rtrees"]);
+    } catch (const cv::Exception& e) {
+      return Status::DataLoss(std::string("unary.rf: unreadable forest: ") + e.what());
+    }
+    if (!model->isTrained() || model->getVarCount() != d)
+      return Status::DataLoss("unary.rf: the stored forest is empty or has the wrong width");
+    model_ = model;
+    num_classes_ = c;
+    num_features_ = d;
+    p_.probability_floor = floor;
+    return Status::Ok();
+  }
+
+  int num_classes() const override { return num_classes_; }
+  int num_features() const override { return num_features_; }
+
+ private:
+  RandomForestParams p_;
+  cv::Ptr<cv::ml::RTrees> model_;
+  int num_classes_ = 0;
+  int num_features_ = 0;
+};
+
+// ---------------------------------------------------------------------------------------------
+// Multinomial logistic regression.
+
+class Logistic : public UnaryModel {
+ public:
+  explicit Logistic(const LogisticParams& p) : p_(p) {}
+
+  Status Train(const Matrix& features, const std::vector<int>& labels, int num_classes) override {
+    SEMMAP_RETURN_IF_ERROR(CheckTrainingInput(features, labels, num_classes, "unary.logistic"));
+    if (!(p_.l2 >= 0)) return Status::InvalidArgument("unary.logistic: l2 must be >= 0");
+    const int d = static_cast<int>(features.cols());
+    const int c = num_classes;
+    std::vector<int> rows;
+    for (int i = 0; i < static_cast<int>(labels.size()); ++i)
+      if (labels[i] >= 0) rows.push_back(i);
+    mean_ = Eigen::VectorXf::Zero(d);
+    scale_ = Eigen::VectorXf::Ones(d);
+    for (int i : rows) mean_ += features.row(i).transpose();
+    mean_ /= static_cast<float>(rows.size());
+    Eigen::VectorXf var = Eigen::VectorXf::Zero(d);
+    for (int i : rows) var += (features.row(i).transpose() - mean_).cwiseAbs2();
+    for (int k = 0; k < d; ++k) {
+      const float sd = std::sqrt(var[k] / rows.size());
+      scale_[k] = sd > 1e-6f ? 1.0f / sd : 1.0f;
+    }
+    std::vector<int> row_labels;
+    for (int i : rows) row_labels.push_back(labels[i]);
+    std::vector<float> cw(c, 1.0f);
+    if (p_.class_weighted) cw = InverseFrequencyWeights(row_labels, c, p_.class_weight_power);
+    Eigen::MatrixXd x(rows.size(), d + 1);
+    for (size_t r = 0; r < rows.size(); ++r) {
+      for (int k = 0; k < d; ++k)
+        x(r, k) = (features(rows[r], k) - mean_[k]) * scale_[k];
+      x(r, d) = 1.0;
+    }
+    double total_w = 0;
+    for (int y : row_labels) total_w += cw[y];
+    const double l2 = p_.l2;
+    auto objective = [&](const Eigen::VectorXd& theta, Eigen::VectorXd& grad) -> double {
+      // theta is C x (D+1), row-major by class.
+      Eigen::Map<const Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>> w(
+          theta.data(), c, d + 1);
+      Eigen::MatrixXd g[2] = {Eigen::MatrixXd::Zero(c, d + 1), Eigen::MatrixXd::Zero(c, d + 1)};
+      double f[2] = {0, 0};
+      internal::ParallelFor(
+          static_cast<long long>(rows.size()),
+          [&](long long b, long long e, int part) {
+            Eigen::VectorXd z(c);
+            for (long long r = b; r < e; ++r) {
+              z.noalias() = w * x.row(r).transpose();
+              const double m = z.maxCoeff();
+              const double lse = m + std::log((z.array() - m).exp().sum());
+              const int y = row_labels[r];
+              const double wt = cw[y];
+              f[part] += wt * (lse - z[y]);
+              Eigen::VectorXd p = (z.array() - lse).exp();
+              p[y] -= 1.0;
+              g[part].noalias() += wt * p * x.row(r);
+            }
+          },
+          4096);
+      Eigen::MatrixXd gm = (g[0] + g[1]) / total_w;
+      double fx = (f[0] + f[1]) / total_w;
+      for (int a = 0; a < c; ++a)
+        for (int k = 0; k < d; ++k) {
+          fx += 0.5 * l2 * w(a, k) * w(a, k);
+          gm(a, k) += l2 * w(a, k);
+        }
+      Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(
+          grad.data(), c, d + 1) = gm;
+      return fx;
+    };
+    LBFGSpp::LBFGSParam<double> param;
+    param.max_iterations = std::max(1, p_.max_iterations);
+    param.epsilon = p_.tolerance;
+    param.epsilon_rel = p_.tolerance;
+    param.max_linesearch = 40;
+    LBFGSpp::LBFGSSolver<double> solver(param);
+    Eigen::VectorXd theta = Eigen::VectorXd::Zero(c * (d + 1));
+    double fx = 0;
+    try {
+      solver.minimize(objective, theta, fx);
+    } catch (const std::exception& e) {
+      // LBFGSpp throws when the line search cannot make progress; the last iterate is still a
+      // descent point, so it is kept.
+    }
+    weights_ = Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(
+                   theta.data(), c, d + 1)
+                   .cast<float>();
+    num_classes_ = c;
+    num_features_ = d;
+    return Status::Ok();
+  }
+
+  StatusOr<Matrix> Predict(const Matrix& features) const override {
+    SEMMAP_RETURN_IF_ERROR(CheckPredictInput(features, num_features_, "unary.logistic"));
+    const int n = static_cast<int>(features.rows());
+    const int d = num_features_;
+    Matrix out(n, num_classes_);
+    internal::ParallelFor(n, [&](long long b, long long e, int) {
+      Eigen::VectorXf x(d + 1), z(num_classes_);
+      for (long long i = b; i < e; ++i) {
+        x.head(d) = (features.row(i).transpose() - mean_).cwiseProduct(scale_);
+        x[d] = 1;
+        z.noalias() = weights_ * x;
+        const float m = z.maxCoeff();
+        z = (z.array() - m).exp();
+        out.row(i) = z.transpose() / z.sum();
+      }
+    });
+    return out;
+  }
+
+  StatusOr<std::string> Save() const override {
+    if (num_features_ == 0) return Status::FailedPrecondition("unary.logistic: not trained");
+    ByteWriter w("SMLR", 1);
+    w.I32(num_classes_);
+    w.I32(num_features_);
+    w.Floats(std::vector<float>(mean_.data(), mean_.data() + mean_.size()));
+    w.Floats(std::vector<float>(scale_.data(), scale_.data() + scale_.size()));
+    w.Mat(weights_);
+    return w.Take();
+  }
+
+  Status Load(const std::string& bytes) override {
+    ByteReader r(bytes, "unary.logistic");
+    uint32_t version;
+    SEMMAP_RETURN_IF_ERROR(r.Header("SMLR", 1, &version));
+    int32_t c = 0, d = 0;
+    std::vector<float> mean, scale;
+    Matrix w;
+    SEMMAP_RETURN_IF_ERROR(r.I32(&c));
+    SEMMAP_RETURN_IF_ERROR(r.I32(&d));
+    SEMMAP_RETURN_IF_ERROR(r.Floats(&mean));
+    SEMMAP_RETURN_IF_ERROR(r.Floats(&scale));
+    SEMMAP_RETURN_IF_ERROR(r.Mat(&w));
+    SEMMAP_RETURN_IF_ERROR(r.Done());
+    if (c < 2 || d < 1 || static_cast<int>(mean.size()) != d ||
+        static_cast<int>(scale.size()) != d || w.rows() != c || w.cols() != d + 1)
+      return Status::DataLoss("unary.logistic: inconsistent sizes in the model bytes");
+    num_classes_ = c;
+    num_features_ = d;
+    mean_ = Eigen::Map<Eigen::VectorXf>(mean.data(), d);
+    scale_ = Eigen::Map<Eigen::VectorXf>(scale.data(), d);
+    weights_ = w;
+    return Status::Ok();
+  }
+
+  int num_classes() const override { return num_classes_; }
+  int num_features() const override { return num_features_; }
+
+ private:
+  LogisticParams p_;
+  Eigen::VectorXf mean_, scale_;
+  Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic> weights_;
+  int num_classes_ = 0;
+  int num_features_ = 0;
+};
+
+}  // namespace
+
+std::unique_ptr<UnaryModel> MakeRandomForest(const RandomForestParams& params) {
+  return std::make_unique<RandomForest>(params);
+}
+
+std::unique_ptr<UnaryModel> MakeLogistic(const LogisticParams& params) {
+  return std::make_unique<Logistic>(params);
+}
+
+}  // namespace semmap::classifier

@@ -1,0 +1,271 @@
+// Training, serialization, registry and input validation of the inference backends and unary
+// models.
+#include <algorithm>
+#include <cmath>
+
+#include <gtest/gtest.h>
+
+#include "semmap/classifier/backend.h"
+#include "semmap/classifier/dense_crf.h"
+#include "semmap/classifier/mrf_greedy.h"
+#include "semmap/classifier/pairwise_crf.h"
+#include "semmap/classifier/unary.h"
+#include "semmap/classifier/unary_backend.h"
+#include "synthetic.h"
+
+namespace semmap::classifier {
+namespace {
+
+using testing::Accuracy;
+using testing::GridScene;
+
+std::vector<Scene> TrainingGrids(float noise, int count = 3, int size = 24) {
+  std::vector<Scene> out;
+  for (int s = 0; s < count; ++s) out.push_back(GridScene(size, size, 3, noise, 1000 + s));
+  return out;
+}
+
+std::unique_ptr<Backend> Make(const std::string& name) {
+  auto b = MakeBackend(name);
+  EXPECT_TRUE(b.ok()) << b.status().ToString();
+  return std::move(b).value();
+}
+
+TEST(Registry, KnowsTheFiveBuiltinBackends) {
+  const auto names = BuiltinBackends().Names();
+  for (const char* n : {"crf.lbp", "crf.dense", "mrf.greedy", "unary.rf", "unary.logistic"}) {
+    EXPECT_NE(std::find(names.begin(), names.end(), n), names.end()) << n;
+    auto b = MakeBackend(n);
+    ASSERT_TRUE(b.ok());
+    EXPECT_EQ((*b)->name(), n);
+  }
+}
+
+TEST(Registry, UnknownNameIsNotFoundAndListsTheKnownOnes) {
+  auto b = MakeBackend("crf.magic");
+  ASSERT_FALSE(b.ok());
+  EXPECT_EQ(b.status().code(), StatusCode::kNotFound);
+  EXPECT_NE(b.status().message().find("crf.magic"), std::string::npos);
+  for (const char* n : {"crf.lbp", "crf.dense", "mrf.greedy", "unary.rf", "unary.logistic"})
+    EXPECT_NE(b.status().message().find(n), std::string::npos) << n;
+}
+
+TEST(Registry, DuplicateRegistrationIsRejected) {
+  BackendRegistry r;
+  RegisterBuiltinBackends(r);
+  const Status s = r.Register("crf.lbp", "again", [] { return MakePairwiseCrf(); });
+  EXPECT_EQ(s.code(), StatusCode::kAlreadyExists);
+}
+
+class TrainedBackend : public ::testing::TestWithParam<std::string> {};
+
+TEST_P(TrainedBackend, SeparableDataIsLearnedAlmostPerfectly) {
+  auto b = Make(GetParam());
+  ASSERT_TRUE(b->Train(TrainingGrids(0.15f, 2, 20), 3).ok());
+  const Scene test = GridScene(20, 20, 3, 0.15f, 77);
+  auto r = b->Infer(test);
+  ASSERT_TRUE(r.ok()) << r.status().ToString();
+  EXPECT_GT(Accuracy(r->labels, test.labels), 0.97);
+}
+
+TEST_P(TrainedBackend, SaveAndLoadGiveTheSameResults) {
+  auto b = Make(GetParam());
+  ASSERT_TRUE(b->Train(TrainingGrids(0.6f, 2, 16), 3).ok());
+  const Scene test = GridScene(16, 16, 3, 0.6f, 78);
+  auto bytes = b->Save();
+  ASSERT_TRUE(bytes.ok()) << bytes.status().ToString();
+  auto loaded = Make(GetParam());
+  ASSERT_TRUE(loaded->Load(*bytes).ok());
+  EXPECT_EQ(loaded->num_classes(), 3);
+  auto r1 = b->Infer(test);
+  auto r2 = loaded->Infer(test);
+  ASSERT_TRUE(r1.ok() && r2.ok());
+  EXPECT_EQ(r1->labels, r2->labels);
+  EXPECT_LT((r1->probabilities - r2->probabilities).cwiseAbs().maxCoeff(), 1e-5f);
+  // Corrupt bytes are DATA_LOSS, never a crash.
+  EXPECT_EQ(loaded->Load(bytes->substr(0, bytes->size() / 2)).code(), StatusCode::kDataLoss);
+  EXPECT_EQ(loaded->Load("nonsense").code(), StatusCode::kDataLoss);
+}
+
+TEST_P(TrainedBackend, InferenceIsDeterministic) {
+  auto b1 = Make(GetParam());
+  auto b2 = Make(GetParam());
+  const auto train = TrainingGrids(0.6f, 2, 16);
+  ASSERT_TRUE(b1->Train(train, 3).ok());
+  ASSERT_TRUE(b2->Train(train, 3).ok());
+  const Scene test = GridScene(16, 16, 3, 0.6f, 79);
+  auto r1 = b1->Infer(test);
+  auto r2 = b2->Infer(test);
+  ASSERT_TRUE(r1.ok() && r2.ok());
+  EXPECT_EQ(r1->labels, r2->labels);
+  EXPECT_EQ((r1->probabilities - r2->probabilities).cwiseAbs().maxCoeff(), 0.0f);
+}
+
+TEST_P(TrainedBackend, UntrainedOrMismatchedInputIsAClearError) {
+  auto b = Make(GetParam());
+  const Scene test = GridScene(8, 8, 3, 0.5f, 80);
+  auto r = b->Infer(test);
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kFailedPrecondition);
+  EXPECT_FALSE(b->Save().ok());
+  ASSERT_TRUE(b->Train(TrainingGrids(0.5f, 1, 12), 3).ok());
+  Scene wide = test;
+  wide.features = Matrix::Zero(64, 5);
+  r = b->Infer(wide);
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(r.status().message().find("features"), std::string::npos) << r.status().ToString();
+  Scene nan = test;
+  nan.features(3, 1) = std::nanf("");
+  EXPECT_EQ(b->Infer(nan).status().code(), StatusCode::kInvalidArgument);
+  // Training labels outside [-1, C) are rejected with the offending index.
+  auto bad = TrainingGrids(0.5f, 1, 12);
+  bad[0].labels[5] = 7;
+  const Status s = Make(GetParam())->Train(bad, 3);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("labels[5]"), std::string::npos) << s.ToString();
+}
+
+INSTANTIATE_TEST_SUITE_P(Builtin, TrainedBackend,
+                         ::testing::Values("crf.lbp", "crf.dense", "mrf.greedy", "unary.rf",
+                                           "unary.logistic"),
+                         [](const auto& info) {
+                           std::string s = info.param;
+                           std::replace(s.begin(), s.end(), '.', '_');
+                           return s;
+                         });
+
+TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
+  const auto train = TrainingGrids(0.85f, 3, 24);
+  const Scene test = GridScene(30, 30, 3, 0.85f, 555);
+  auto accuracy = [&](std::unique_ptr<Backend> b) {
+    const Status s = b->Train(train, 3);
+    EXPECT_TRUE(s.ok()) << b->name() << ": " << s.ToString();
+    auto r = b->Infer(test);
+    EXPECT_TRUE(r.ok()) << b->name();
+    return r.ok() ? Accuracy(r->labels, test.labels) : 0.0;
+  };
+  const double logistic = accuracy(Make("unary.logistic"));
+  const double rf = accuracy(Make("unary.rf"));
+  const double best_unary = std::max(logistic, rf);
+  EXPECT_LT(best_unary, 0.85) << "the unary problem should be hard";
+  PairwiseCrfParams sgd;
+  sgd.training = CrfTraining::kSgdLbp;
+  PairwiseCrfParams assoc;
+  assoc.form = PairwiseForm::kAssociative;
+  const double lbp_pl = accuracy(MakePairwiseCrf());
+  const double lbp_assoc = accuracy(MakePairwiseCrf(assoc));
+  const double lbp_sgd = accuracy(MakePairwiseCrf(sgd));
+  const double dense = accuracy(Make("crf.dense"));
+  const double greedy = accuracy(Make("mrf.greedy"));
+  std::printf("accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-sgd %.3f dense %.3f greedy %.3f\n",
+              logistic, rf, lbp_pl, lbp_assoc, lbp_sgd, dense, greedy);
+  EXPECT_GT(lbp_pl, logistic + 0.05);
+  EXPECT_GT(lbp_assoc, logistic + 0.05);
+  EXPECT_GT(lbp_sgd, logistic + 0.05);
+  EXPECT_GT(dense, rf + 0.05);
+  EXPECT_GT(greedy, rf + 0.03);
+}
+
+TEST(PairwiseCrf, MaxProductInferenceReturnsAMapLabelling) {
+  PairwiseCrfParams p;
+  p.lbp.mode = LbpMode::kMaxProduct;
+  auto b = MakePairwiseCrf(p);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
+  const Scene test = GridScene(20, 20, 3, 0.85f, 556);
+  auto r = b->Infer(test);
+  ASSERT_TRUE(r.ok());
+  EXPECT_GT(Accuracy(r->labels, test.labels), 0.8);
+}
+
+TEST(DenseCrf, LearnsAStrongerSmoothnessWeightOnNoisyData) {
+  DenseCrfParams p;
+  p.model.w_smooth = 0.1f;
+  p.model.w_app = 0.1f;
+  p.forest_stride = 2;
+  auto b = MakeDenseCrf(p);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
+  auto bytes = b->Save();
+  ASSERT_TRUE(bytes.ok());
+  // Compare against the same model without learning: learning must help on held-out data.
+  DenseCrfParams fixed = p;
+  fixed.learn = false;
+  auto unlearned = MakeDenseCrf(fixed);
+  ASSERT_TRUE(unlearned->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
+  const Scene test = GridScene(24, 24, 3, 0.85f, 557);
+  auto rl = b->Infer(test);
+  auto ru = unlearned->Infer(test);
+  ASSERT_TRUE(rl.ok() && ru.ok());
+  EXPECT_GT(Accuracy(rl->labels, test.labels), Accuracy(ru->labels, test.labels) + 0.03);
+}
+
+// Two overlapping Gaussian classes, one rare (4 %): class weighting must raise its recall.
+void ImbalancedData(Matrix* x, std::vector<int>* y, unsigned seed) {
+  const int n = 4000;
+  const Matrix noise = testing::RandomMatrix(n, 2, 1.0f, seed);
+  x->resize(n, 2);
+  y->resize(n);
+  for (int i = 0; i < n; ++i) {
+    const int l = (i % 25 == 0) ? 1 : 0;
+    (*y)[i] = l;
+    x->row(i) = noise.row(i);
+    (*x)(i, 0) += l ? 1.5f : 0.0f;
+  }
+}
+
+double RareRecall(UnaryModel& m, const Matrix& x, const std::vector<int>& y) {
+  auto p = m.Predict(x);
+  EXPECT_TRUE(p.ok());
+  const auto labels = RowArgmax(*p);
+  int hit = 0, total = 0;
+  for (size_t i = 0; i < y.size(); ++i)
+    if (y[i] == 1) {
+      ++total;
+      hit += labels[i] == 1;
+    }
+  return static_cast<double>(hit) / total;
+}
+
+TEST(UnaryModels, ClassWeightsKeepRareClassesFromBeingSwallowed) {
+  Matrix x, xt;
+  std::vector<int> y, yt;
+  ImbalancedData(&x, &y, 1);
+  ImbalancedData(&xt, &yt, 2);
+  for (bool rf : {true, false}) {
+    RandomForestParams rp;
+    LogisticParams lp;
+    rp.class_weighted = lp.class_weighted = true;
+    auto weighted = rf ? MakeRandomForest(rp) : MakeLogistic(lp);
+    rp.class_weighted = lp.class_weighted = false;
+    auto plain = rf ? MakeRandomForest(rp) : MakeLogistic(lp);
+    ASSERT_TRUE(weighted->Train(x, y, 2).ok());
+    ASSERT_TRUE(plain->Train(x, y, 2).ok());
+    const double rw = RareRecall(*weighted, xt, yt), rplain = RareRecall(*plain, xt, yt);
+    EXPECT_GT(rw, rplain + 0.2) << (rf ? "forest" : "logistic");
+    EXPECT_GT(rw, 0.5) << (rf ? "forest" : "logistic");
+  }
+}
+
+TEST(UnaryModels, IgnoredLabelsAreSkippedAndBadInputRejected) {
+  Matrix x(4, 1);
+  x << 0, 1, 2, 3;
+  auto m = MakeLogistic();
+  EXPECT_EQ(m->Train(x, {-1, -1, -1, -1}, 2).code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(m->Train(x, {0, 1}, 2).code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(m->Train(x, {0, 1, 0, 1}, 1).code(), StatusCode::kInvalidArgument);
+  ASSERT_TRUE(m->Train(x, {0, -1, 1, 1}, 2).ok());
+  EXPECT_EQ(m->Predict(Matrix::Zero(2, 3)).status().code(), StatusCode::kInvalidArgument);
+}
+
+TEST(ClassWeights, InverseFrequencyNormalizedToUnitMean) {
+  std::vector<int> labels(100, 0);
+  for (int i = 0; i < 10; ++i) labels[i] = 1;
+  labels[50] = -1;
+  const auto w = InverseFrequencyWeights(labels, 3);
+  EXPECT_EQ(w[2], 0.0f);
+  EXPECT_NEAR(w[1] / w[0], 89.0 / 10.0, 1e-4);
+  EXPECT_NEAR(89 * w[0] + 10 * w[1], 99.0, 1e-3);
+}
+
+}  // namespace
+}  // namespace semmap::classifier
