@@ -107,11 +107,25 @@ class RandomForest : public UnaryModel {
       model->setPriors(cv::Mat(present, true).reshape(1, 1));
     }
     auto data = cv::ml::TrainData::create(samples, cv::ml::ROW_SAMPLE, responses);
+    // RTrees draws its bootstrap samples and split variables from the calling thread's
+    // cv::theRNG(); a fixed seed makes training deterministic. The caller's state is restored.
+    const uint64_t saved_state = cv::theRNG().state;
+    cv::theRNG().state = 0x5e3a9ull;
+    bool ok = false;
+    std::string error;
     try {
-      if (!model->train(data)) return Status::Internal("unary.rf: OpenCV RTrees training failed");
+      ok = model->train(data);
     } catch (const cv::Exception& e) {
-      return Status::Internal(std::string("unary.rf: OpenCV RTrees training failed: ") + e.what());
+      error = e.what();
     }
+    cv::theRNG().state = saved_state;
+    if (!ok) return Status::Internal("unary.rf: OpenCV RTrees training failed " + error);
+    // OpenCV's leaves hold one label, so the class priors only change mixed leaves; the vote
+    // fractions are reweighted by the class weights as well (Wolf et al. reweight the leaf
+    // distributions the same way).
+    vote_weights_.assign(num_classes, 1.0f);
+    if (p_.class_weighted)
+      vote_weights_ = InverseFrequencyWeights(row_labels, num_classes, p_.class_weight_power);
     model_ = model;
     num_classes_ = num_classes;
     num_features_ = d;
@@ -145,7 +159,17 @@ class RandomForest : public UnaryModel {
               }
               float sum = 0;
               for (int c = 0; c < num_classes_; ++c) {
-                row[c] = std::max(total > 0 ? row[c] / total : 1.0f / num_classes_, floor);
+                row[c] = vote_weights_[c] * (total > 0 ? row[c] / total : 1.0f / num_classes_);
+                sum += row[c];
+              }
+              if (sum <= 0) {  // only absent classes voted: fall back to uniform
+                for (int c = 0; c < num_classes_; ++c) row[c] = 1.0f;
+                sum = static_cast<float>(num_classes_);
+              }
+              for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
+              sum = 0;
+              for (int c = 0; c < num_classes_; ++c) {
+                row[c] = std::max(row[c], floor);
                 sum += row[c];
               }
               for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
@@ -166,6 +190,7 @@ class RandomForest : public UnaryModel {
     w.I32(num_classes_);
     w.I32(num_features_);
     w.F32(p_.probability_floor);
+    w.Floats(vote_weights_);
     w.Str(fs.releaseAndGetString());
     return w.Take();
   }
@@ -179,10 +204,13 @@ class RandomForest : public UnaryModel {
     std::string yml;
     SEMMAP_RETURN_IF_ERROR(r.I32(&c));
     SEMMAP_RETURN_IF_ERROR(r.I32(&d));
+    std::vector<float> vote_weights;
     SEMMAP_RETURN_IF_ERROR(r.F32(&floor));
+    SEMMAP_RETURN_IF_ERROR(r.Floats(&vote_weights));
     SEMMAP_RETURN_IF_ERROR(r.Str(&yml));
     SEMMAP_RETURN_IF_ERROR(r.Done());
-    if (c < 2 || d < 1) return Status::DataLoss("unary.rf: bad class or feature count");
+    if (c < 2 || d < 1 || static_cast<int>(vote_weights.size()) != c)
+      return Status::DataLoss("unary.rf: bad class or feature count");
     auto model = cv::ml::RTrees::create();
     try {
       cv::FileStorage fs(yml, cv::FileStorage::READ | cv::FileStorage::MEMORY);
@@ -196,6 +224,7 @@ class RandomForest : public UnaryModel {
     num_classes_ = c;
     num_features_ = d;
     p_.probability_floor = floor;
+    vote_weights_ = std::move(vote_weights);
     return Status::Ok();
   }
 
@@ -205,6 +234,7 @@ class RandomForest : public UnaryModel {
  private:
   RandomForestParams p_;
   cv::Ptr<cv::ml::RTrees> model_;
+  std::vector<float> vote_weights_;  // per class; absent classes 0
   int num_classes_ = 0;
   int num_features_ = 0;
 };

@@ -1,4 +1,9 @@
-# Tests of semmap_inference: the backend conformance suite and training/serialization tests.
+# Tests of semmap_inference: the backend conformance suite, training/serialization/validation
+# tests, and the (slower) accuracy comparison of pairwise models against the unaries.
 semmap_add_test(classifier_inference_test
   SOURCES conformance_test.cpp backends_test.cpp
   LIBS semmap_inference)
+semmap_add_test(classifier_inference_accuracy_test
+  SOURCES accuracy_test.cpp
+  LIBS semmap_inference
+  LABELS slow)

@@ -2,6 +2,7 @@
 // models.
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
 
 #include <gtest/gtest.h>
 
@@ -134,70 +135,6 @@ INSTANTIATE_TEST_SUITE_P(Builtin, TrainedBackend,
                            std::replace(s.begin(), s.end(), '.', '_');
                            return s;
                          });
-
-TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
-  const auto train = TrainingGrids(0.85f, 3, 24);
-  const Scene test = GridScene(30, 30, 3, 0.85f, 555);
-  auto accuracy = [&](std::unique_ptr<Backend> b) {
-    const Status s = b->Train(train, 3);
-    EXPECT_TRUE(s.ok()) << b->name() << ": " << s.ToString();
-    auto r = b->Infer(test);
-    EXPECT_TRUE(r.ok()) << b->name();
-    return r.ok() ? Accuracy(r->labels, test.labels) : 0.0;
-  };
-  const double logistic = accuracy(Make("unary.logistic"));
-  const double rf = accuracy(Make("unary.rf"));
-  const double best_unary = std::max(logistic, rf);
-  EXPECT_LT(best_unary, 0.85) << "the unary problem should be hard";
-  PairwiseCrfParams sgd;
-  sgd.training = CrfTraining::kSgdLbp;
-  PairwiseCrfParams assoc;
-  assoc.form = PairwiseForm::kAssociative;
-  const double lbp_pl = accuracy(MakePairwiseCrf());
-  const double lbp_assoc = accuracy(MakePairwiseCrf(assoc));
-  const double lbp_sgd = accuracy(MakePairwiseCrf(sgd));
-  const double dense = accuracy(Make("crf.dense"));
-  const double greedy = accuracy(Make("mrf.greedy"));
-  std::printf("accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-sgd %.3f dense %.3f greedy %.3f\n",
-              logistic, rf, lbp_pl, lbp_assoc, lbp_sgd, dense, greedy);
-  EXPECT_GT(lbp_pl, logistic + 0.05);
-  EXPECT_GT(lbp_assoc, logistic + 0.05);
-  EXPECT_GT(lbp_sgd, logistic + 0.05);
-  EXPECT_GT(dense, rf + 0.05);
-  EXPECT_GT(greedy, rf + 0.03);
-}
-
-TEST(PairwiseCrf, MaxProductInferenceReturnsAMapLabelling) {
-  PairwiseCrfParams p;
-  p.lbp.mode = LbpMode::kMaxProduct;
-  auto b = MakePairwiseCrf(p);
-  ASSERT_TRUE(b->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
-  const Scene test = GridScene(20, 20, 3, 0.85f, 556);
-  auto r = b->Infer(test);
-  ASSERT_TRUE(r.ok());
-  EXPECT_GT(Accuracy(r->labels, test.labels), 0.8);
-}
-
-TEST(DenseCrf, LearnsAStrongerSmoothnessWeightOnNoisyData) {
-  DenseCrfParams p;
-  p.model.w_smooth = 0.1f;
-  p.model.w_app = 0.1f;
-  p.forest_stride = 2;
-  auto b = MakeDenseCrf(p);
-  ASSERT_TRUE(b->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
-  auto bytes = b->Save();
-  ASSERT_TRUE(bytes.ok());
-  // Compare against the same model without learning: learning must help on held-out data.
-  DenseCrfParams fixed = p;
-  fixed.learn = false;
-  auto unlearned = MakeDenseCrf(fixed);
-  ASSERT_TRUE(unlearned->Train(TrainingGrids(0.85f, 2, 20), 3).ok());
-  const Scene test = GridScene(24, 24, 3, 0.85f, 557);
-  auto rl = b->Infer(test);
-  auto ru = unlearned->Infer(test);
-  ASSERT_TRUE(rl.ok() && ru.ok());
-  EXPECT_GT(Accuracy(rl->labels, test.labels), Accuracy(ru->labels, test.labels) + 0.03);
-}
 
 // Two overlapping Gaussian classes, one rare (4 %): class weighting must raise its recall.
 void ImbalancedData(Matrix* x, std::vector<int>* y, unsigned seed) {

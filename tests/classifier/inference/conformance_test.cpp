@@ -3,6 +3,7 @@
 // ascent of the greedy MRF, and normalized finite distributions from every registered backend.
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
 
 #include <gtest/gtest.h>
 
@@ -182,8 +183,13 @@ TEST(MeanFieldConformance, FreeEnergyNeverIncreasesOnTheLattice) {
 TEST(MeanFieldConformance, LatticeFilteringApproximatesExactKernels) {
   // Two well-separated clusters: smoothing with the lattice should agree with the exact
   // Gaussian sums to within the lattice's approximation error.
-  const int n = 400, c = 3;
+  // Dense enough that each point has many neighbours within the kernel (the lattice's own
+  // response, which the exact sums exclude, is then a small part of the total).
+  const int n = 600, c = 3;
   NodeGeometry g = RandomGeometry(n, 7);
+  g.normals.setZero();
+  g.normals.col(2).setOnes();
+  g.colors.setConstant(0.5f);
   for (int i = 0; i < n; ++i) g.positions(i, 0) += i < n / 2 ? -2.0f : 2.0f;
   DenseCrfModel m;
   m.theta_p_smooth_m = 0.3f;
@@ -201,7 +207,8 @@ TEST(MeanFieldConformance, LatticeFilteringApproximatesExactKernels) {
   auto ql = DenseMeanField(unary, g, m, lattice);
   ASSERT_TRUE(qe.ok() && ql.ok());
   const double mean_diff = (*qe - *ql).cwiseAbs().mean();
-  EXPECT_LT(mean_diff, 0.08);
+  std::printf("lattice vs exact: mean |dQ| %.4f\n", mean_diff);
+  EXPECT_LT(mean_diff, 0.05);
   // And smoothing did something: both moved away from the unary softmax.
   Matrix q0 = -unary;
   for (int i = 0; i < n; ++i) {
