@@ -39,7 +39,8 @@ std::vector<Eigen::Vector4f> ReadKittiBin(const std::string& path) {
   std::vector<Eigen::Vector4f> out;
   std::ifstream in(path, std::ios::binary);
   float rec[4];
-  while (in.read(reinterpret_cast<char*>(rec), sizeof(rec))) out.emplace_back(rec[0], rec[1], rec[2], rec[3]);
+  while (in.read(reinterpret_cast<char*>(rec), sizeof(rec)))
+    out.emplace_back(rec[0], rec[1], rec[2], rec[3]);
   return out;
 }
 
@@ -56,8 +57,8 @@ std::vector<Eigen::Vector4f> GeneratedSweep(int n, unsigned seed) {
       float r = el < 0 ? 1.73f / std::tan(-el) : 30.0f;
       const float wall = 8.0f + 4.0f * std::sin(3 * az);
       r = std::min(r, wall);
-      out.emplace_back(r * std::cos(az) * std::cos(el) + nd(rng), r * std::sin(az) * std::cos(el) + nd(rng),
-                       r * std::sin(el) + nd(rng), 0.3f);
+      out.emplace_back(r * std::cos(az) * std::cos(el) + nd(rng),
+                       r * std::sin(az) * std::cos(el) + nd(rng), r * std::sin(el) + nd(rng), 0.3f);
     }
   }
   return out;
@@ -106,7 +107,8 @@ std::vector<std::vector<int>> Knn(const Eigen::Matrix<float, Eigen::Dynamic, 3>&
     std::fill(idx.begin(), idx.end(), -1);
     tree.query(q, k + 1, idx.data(), dist.data());
     for (size_t j = 0; j < idx.size(); ++j)
-      if (idx[j] >= 0 && idx[j] != i && static_cast<int>(out[i].size()) < k) out[i].push_back(static_cast<int>(idx[j]));
+      if (idx[j] >= 0 && idx[j] != i && static_cast<int>(out[i].size()) < k)
+        out[i].push_back(static_cast<int>(idx[j]));
   }
   return out;
 }
@@ -176,17 +178,27 @@ void BM_DenseMeanField300k(benchmark::State& state) {
   p.iterations = 5;
   p.enforce_descent = state.range(0) != 0;
   const DenseCrfModel m = BenchModel();
+  MeanFieldStats stats;
   for (auto _ : state) {
-    auto q = DenseMeanField(in.unary, in.geometry, m, p);
+    auto q = DenseMeanField(in.unary, in.geometry, m, p, &stats);
     if (!q.ok()) state.SkipWithError(q.status().ToString().c_str());
     benchmark::DoNotOptimize(q);
   }
+  state.counters["build_ms"] = 1e3 * stats.build_s;
+  state.counters["iterate_ms"] = 1e3 * stats.iterate_s;
+  state.counters["lattice_vertices"] = static_cast<double>(stats.lattice_vertices);
   state.SetLabel(in.source + (p.enforce_descent ? " descent-checked" : " plain K&K updates") +
                  ", incl. lattice build");
   state.counters["points"] = static_cast<double>(in.unary.rows());
 }
-BENCHMARK(BM_DenseMeanField300k)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->Iterations(1)
-    ->Repetitions(5)->ReportAggregatesOnly(true)->UseRealTime();
+BENCHMARK(BM_DenseMeanField300k)
+    ->Arg(0)
+    ->Arg(1)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(1)
+    ->Repetitions(5)
+    ->ReportAggregatesOnly(true)
+    ->UseRealTime();
 
 struct LbpInput {
   Matrix unary;
@@ -247,8 +259,14 @@ void BM_ResidualLbp125kKnn6(benchmark::State& state) {
   state.counters["edges"] = static_cast<double>(in.graph.edges.size());
   state.counters["msg_updates"] = static_cast<double>(updates);
 }
-BENCHMARK(BM_ResidualLbp125kKnn6)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->Iterations(1)
-    ->Repetitions(5)->ReportAggregatesOnly(true)->UseRealTime();
+BENCHMARK(BM_ResidualLbp125kKnn6)
+    ->Arg(0)
+    ->Arg(1)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(1)
+    ->Repetitions(5)
+    ->ReportAggregatesOnly(true)
+    ->UseRealTime();
 
 void BM_RandomForestPredict125kx60(benchmark::State& state) {
   static const auto* setup = [] {
@@ -283,8 +301,12 @@ void BM_RandomForestPredict125kx60(benchmark::State& state) {
   }
   state.SetLabel("50 trees, depth <= 16, 13 classes");
 }
-BENCHMARK(BM_RandomForestPredict125kx60)->Unit(benchmark::kMillisecond)->Iterations(1)
-    ->Repetitions(5)->ReportAggregatesOnly(true)->UseRealTime();
+BENCHMARK(BM_RandomForestPredict125kx60)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(1)
+    ->Repetitions(5)
+    ->ReportAggregatesOnly(true)
+    ->UseRealTime();
 
 }  // namespace
 }  // namespace semmap::classifier

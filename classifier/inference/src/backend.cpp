@@ -12,7 +12,8 @@ namespace semmap::classifier {
 
 Status BackendRegistry::Register(std::string name, std::string description, Factory factory) {
   for (const auto& e : entries_)
-    if (e.name == name) return Status::AlreadyExists("backend '" + name + "' is already registered");
+    if (e.name == name)
+      return Status::AlreadyExists("backend '" + name + "' is already registered");
   if (!factory) return Status::InvalidArgument("backend '" + name + "': empty factory");
   entries_.push_back({std::move(name), std::move(description), std::move(factory)});
   return Status::Ok();
@@ -23,8 +24,8 @@ StatusOr<std::unique_ptr<Backend>> BackendRegistry::Make(const std::string& name
     if (e.name == name) return e.factory();
   std::string known;
   for (const auto& e : entries_) known += (known.empty() ? "" : ", ") + e.name;
-  return Status::NotFound("unknown inference backend '" + name + "'; known backends: " +
-                          (known.empty() ? "(none)" : known));
+  return Status::NotFound("unknown inference backend '" + name +
+                          "'; known backends: " + (known.empty() ? "(none)" : known));
 }
 
 std::vector<std::string> BackendRegistry::Names() const {
@@ -68,8 +69,9 @@ StatusOr<std::unique_ptr<Backend>> MakeBackend(const std::string& name) {
 namespace {
 Status CheckGeometry(const Matrix& m, int n, const char* field, bool required) {
   if (m.size() == 0) {
-    if (required) return Status::InvalidArgument(std::string("scene.geometry.") + field +
-                                                 " is required by this backend (N x 3)");
+    if (required)
+      return Status::InvalidArgument(std::string("scene.geometry.") + field +
+                                     " is required by this backend (N x 3)");
     return Status::Ok();
   }
   if (m.rows() != n || m.cols() != 3)
@@ -77,8 +79,7 @@ Status CheckGeometry(const Matrix& m, int n, const char* field, bool required) {
                                    std::to_string(n) + " x 3 (got " + std::to_string(m.rows()) +
                                    " x " + std::to_string(m.cols()) + ")");
   if (!m.allFinite())
-    return Status::InvalidArgument(std::string("scene.geometry.") + field +
-                                   " contains NaN or Inf");
+    return Status::InvalidArgument(std::string("scene.geometry.") + field + " contains NaN or Inf");
   return Status::Ok();
 }
 }  // namespace
@@ -96,8 +97,8 @@ Status ValidateScene(const Scene& scene, const BackendCapabilities& caps, int nu
     if (g.num_nodes != n)
       return Status::InvalidArgument("scene.graph.num_nodes is " + std::to_string(g.num_nodes) +
                                      ", scene.features has " + std::to_string(n) + " rows");
-    if (static_cast<int>(g.offsets.size()) != n + 1 ||
-        g.adjacent.size() != 2 * g.edges.size() || g.edge_of.size() != g.adjacent.size())
+    if (static_cast<int>(g.offsets.size()) != n + 1 || g.adjacent.size() != 2 * g.edges.size() ||
+        g.edge_of.size() != g.adjacent.size())
       return Status::InvalidArgument(
           "scene.graph adjacency is missing or stale (call Graph::BuildAdjacency())");
     for (size_t e = 0; e < g.edges.size(); ++e) {
@@ -119,8 +120,8 @@ Status ValidateScene(const Scene& scene, const BackendCapabilities& caps, int nu
           " (got " + std::to_string(ef.rows()) + " x " + std::to_string(ef.cols()) + ")");
     if (!ef.allFinite()) return Status::InvalidArgument("scene.edge_features contains NaN or Inf");
   }
-  SEMMAP_RETURN_IF_ERROR(CheckGeometry(scene.geometry.positions, n, "positions",
-                                       caps.needs_positions));
+  SEMMAP_RETURN_IF_ERROR(
+      CheckGeometry(scene.geometry.positions, n, "positions", caps.needs_positions));
   SEMMAP_RETURN_IF_ERROR(CheckGeometry(scene.geometry.normals, n, "normals", caps.needs_normals));
   SEMMAP_RETURN_IF_ERROR(CheckGeometry(scene.geometry.colors, n, "colors", false));
   if (require_labels) {
@@ -129,9 +130,9 @@ Status ValidateScene(const Scene& scene, const BackendCapabilities& caps, int nu
                                      " entries, scene.features " + std::to_string(n) + " rows");
     for (int i = 0; i < n; ++i)
       if (scene.labels[i] < -1 || scene.labels[i] >= num_classes)
-        return Status::InvalidArgument("scene.labels[" + std::to_string(i) + "] = " +
-                                       std::to_string(scene.labels[i]) + " is outside [-1, " +
-                                       std::to_string(num_classes) + ")");
+        return Status::InvalidArgument("scene.labels[" + std::to_string(i) +
+                                       "] = " + std::to_string(scene.labels[i]) +
+                                       " is outside [-1, " + std::to_string(num_classes) + ")");
   }
   return Status::Ok();
 }
@@ -168,8 +169,8 @@ std::vector<float> InverseFrequencyWeights(const std::vector<int>& labels, int n
   const double norm = total / weighted;  // label-weighted mean of w becomes 1
   for (int c = 0; c < num_classes; ++c) {
     if (count[c] == 0) continue;
-    w[c] = static_cast<float>(std::clamp(raw[c] * norm, 1.0 / max_ratio,
-                                         static_cast<double>(max_ratio)));
+    w[c] = static_cast<float>(
+        std::clamp(raw[c] * norm, 1.0 / max_ratio, static_cast<double>(max_ratio)));
   }
   return w;
 }

@@ -63,7 +63,8 @@ class ByteReader {
   Status U32(uint32_t* v) {
     if (pos_ + 4 > b_.size()) return Truncated();
     *v = 0;
-    for (int i = 0; i < 4; ++i) *v |= static_cast<uint32_t>(static_cast<uint8_t>(b_[pos_ + i])) << (8 * i);
+    for (int i = 0; i < 4; ++i)
+      *v |= static_cast<uint32_t>(static_cast<uint8_t>(b_[pos_ + i])) << (8 * i);
     pos_ += 4;
     return Status::Ok();
   }

@@ -1,7 +1,9 @@
 #include "semmap/classifier/dense_crf.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <cstdint>
 #include <memory>
 
 #include <LBFGS.h>
@@ -20,12 +22,36 @@ namespace {
 class Kernel {
  public:
   Kernel(Matrix features, bool exact) : f_(std::move(features)), exact_(exact) {
-    if (!exact_) lattice_ = std::make_unique<internal::PermutohedralLattice>(f_);
+    if (!exact_) {
+      // The lattice is built over the points in Morton order of their (kernel-scaled)
+      // positions, so that vertices that blur into each other sit close in memory.
+      const Eigen::Index n = f_.rows();
+      std::vector<std::pair<uint64_t, int>> order(n);
+      Eigen::Vector3f lo = f_.leftCols(3).colwise().minCoeff().transpose();
+      for (Eigen::Index i = 0; i < n; ++i) {
+        uint64_t code = 0;
+        uint32_t q[3];
+        for (int a = 0; a < 3; ++a)
+          q[a] = static_cast<uint32_t>(std::min(2097151.0f, std::max(0.0f, f_(i, a) - lo[a])));
+        for (int bit = 20; bit >= 0; --bit)
+          for (int a = 0; a < 3; ++a) code = (code << 1) | ((q[a] >> bit) & 1u);
+        order[i] = {code, static_cast<int>(i)};
+      }
+      std::sort(order.begin(), order.end());
+      perm_.resize(n);
+      Matrix sorted(n, f_.cols());
+      for (Eigen::Index i = 0; i < n; ++i) {
+        perm_[i] = order[i].second;
+        sorted.row(i) = f_.row(perm_[i]);
+      }
+      lattice_ = std::make_unique<internal::PermutohedralLattice>(sorted);
+    }
     Matrix ones = Matrix::Ones(f_.rows(), 1), k1;
     Raw(ones, &k1);
     norm_.resize(f_.rows());
     for (Eigen::Index i = 0; i < f_.rows(); ++i) norm_[i] = 1.0f / std::sqrt(k1(i, 0) + 1e-20f);
   }
+  long long vertices() const { return lattice_ ? lattice_->num_vertices() : 0; }
   void Apply(const Matrix& in, Matrix* out) const {
     Matrix scaled = in;
     for (Eigen::Index i = 0; i < in.rows(); ++i) scaled.row(i) *= norm_[i];
@@ -36,7 +62,12 @@ class Kernel {
  private:
   void Raw(const Matrix& in, Matrix* out) const {
     if (!exact_) {
-      lattice_->Filter(in, out);
+      const Eigen::Index n = in.rows();
+      Matrix sorted(n, in.cols()), filtered;
+      for (Eigen::Index i = 0; i < n; ++i) sorted.row(i) = in.row(perm_[i]);
+      lattice_->Filter(sorted, &filtered);
+      out->resize(n, in.cols());
+      for (Eigen::Index i = 0; i < n; ++i) out->row(perm_[i]) = filtered.row(i);
       return;
     }
     const Eigen::Index n = f_.rows();
@@ -51,6 +82,7 @@ class Kernel {
   Matrix f_;
   bool exact_;
   std::unique_ptr<internal::PermutohedralLattice> lattice_;
+  std::vector<int> perm_;  // lattice order -> point
   std::vector<float> norm_;
 };
 
@@ -148,7 +180,13 @@ StatusOr<Matrix> DenseMeanField(const Matrix& unary, const NodeGeometry& geometr
   Matrix q = -unary;
   SoftmaxRows(&q);
   if (n == 0 || params.iterations == 0) return q;
+  const auto t0 = std::chrono::steady_clock::now();
   const Kernels k = BuildKernels(geometry, model, params.exact_kernels);
+  const auto t1 = std::chrono::steady_clock::now();
+  if (stats) {
+    stats->build_s = std::chrono::duration<double>(t1 - t0).count();
+    stats->lattice_vertices = k.smooth->vertices() + k.app->vertices();
+  }
   Matrix a, b;
   k.smooth->Apply(q, &a);
   k.app->Apply(q, &b);
@@ -200,6 +238,8 @@ StatusOr<Matrix> DenseMeanField(const Matrix& unary, const NodeGeometry& geometr
       if (params.record_free_energy) stats->free_energy.push_back(f);
     }
   }
+  if (stats)
+    stats->iterate_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
   // Renormalize against rounding in the mixed steps.
   for (Eigen::Index i = 0; i < q.rows(); ++i) q.row(i) /= q.row(i).sum();
   return q;
@@ -209,9 +249,7 @@ namespace {
 
 constexpr float kMinProbability = 1e-6f;
 
-Matrix UnaryEnergy(const Matrix& p) {
-  return -(p.array().max(kMinProbability)).log().matrix();
-}
+Matrix UnaryEnergy(const Matrix& p) { return -(p.array().max(kMinProbability)).log().matrix(); }
 
 class DenseCrf : public Backend {
  public:
@@ -278,8 +316,8 @@ class DenseCrf : public Backend {
     SEMMAP_ASSIGN_OR_RETURN(std::string forest, forest_->Save());
     internal::ByteWriter w("SMDC", 1);
     w.Str(forest);
-    for (float v : {model_.theta_p_smooth_m, model_.theta_n, model_.theta_p_app_m,
-                    model_.theta_c, model_.w_smooth, model_.w_app})
+    for (float v : {model_.theta_p_smooth_m, model_.theta_n, model_.theta_p_app_m, model_.theta_c,
+                    model_.w_smooth, model_.w_app})
       w.F32(v);
     w.Mat(model_.app_compat);
     w.I32(p_.mean_field.iterations);
@@ -295,8 +333,8 @@ class DenseCrf : public Backend {
     DenseCrfModel m;
     int32_t iters = 0, descent = 0;
     SEMMAP_RETURN_IF_ERROR(r.Str(&forest));
-    for (float* v : {&m.theta_p_smooth_m, &m.theta_n, &m.theta_p_app_m, &m.theta_c,
-                     &m.w_smooth, &m.w_app})
+    for (float* v :
+         {&m.theta_p_smooth_m, &m.theta_n, &m.theta_p_app_m, &m.theta_c, &m.w_smooth, &m.w_app})
       SEMMAP_RETURN_IF_ERROR(r.F32(v));
     SEMMAP_RETURN_IF_ERROR(r.Mat(&m.app_compat));
     SEMMAP_RETURN_IF_ERROR(r.I32(&iters));

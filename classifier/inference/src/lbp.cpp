@@ -36,9 +36,7 @@ class ResidualHeap {
   float key(int id) const { return key_[id]; }
 
  private:
-  bool Before(int a, int b) const {
-    return key_[a] > key_[b] || (key_[a] == key_[b] && a < b);
-  }
+  bool Before(int a, int b) const { return key_[a] > key_[b] || (key_[a] == key_[b] && a < b); }
   void Swap(int i, int j) {
     std::swap(heap_[i], heap_[j]);
     pos_[heap_[i]] = i;
@@ -85,8 +83,7 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
   if (!(params.damping >= 0 && params.damping < 1))
     return Status::InvalidArgument("lbp: damping must be in [0, 1)");
   if (!(params.tolerance >= 0)) return Status::InvalidArgument("lbp: tolerance must be >= 0");
-  if (params.max_iterations < 0)
-    return Status::InvalidArgument("lbp: max_iterations must be >= 0");
+  if (params.max_iterations < 0) return Status::InvalidArgument("lbp: max_iterations must be >= 0");
   const bool max_product = params.mode == LbpMode::kMaxProduct;
   const int e_count = static_cast<int>(graph.edges.size());
   const int m_count = 2 * e_count;

@@ -100,10 +100,11 @@ class MrfGreedy : public MrfGreedyBackend {
     shape_ = positions ? (normals ? 5 : 3) : 0;
     max_degree_ = 1;
     for (const auto& s : scenes)
-      for (int v = 0; v < s.graph.num_nodes; ++v) max_degree_ = std::max(max_degree_, s.graph.degree(v));
+      for (int v = 0; v < s.graph.num_nodes; ++v)
+        max_degree_ = std::max(max_degree_, s.graph.degree(v));
     // Histogram counts.
-    std::vector<double> frac(static_cast<size_t>(c_) * c_ * b_, 0.0), deg(static_cast<size_t>(c_) * b_, 0.0),
-        shp(static_cast<size_t>(shape_) * c_ * b_, 0.0);
+    std::vector<double> frac(static_cast<size_t>(c_) * c_ * b_, 0.0),
+        deg(static_cast<size_t>(c_) * b_, 0.0), shp(static_cast<size_t>(shape_) * c_ * b_, 0.0);
     std::vector<double> frac_total(c_, 0.0), total(c_, 0.0);
     std::vector<int> cnt(c_);
     for (const auto& s : scenes) {
@@ -122,11 +123,13 @@ class MrfGreedy : public MrfGreedyBackend {
         }
         if (labelled > 0) {
           for (int c = 0; c < c_; ++c)
-            frac[(static_cast<size_t>(c) * c_ + l) * b_ + Bin(static_cast<double>(cnt[c]) / labelled)] += 1;
+            frac[(static_cast<size_t>(c) * c_ + l) * b_ +
+                 Bin(static_cast<double>(cnt[c]) / labelled)] += 1;
           frac_total[l] += 1;
         }
         deg[static_cast<size_t>(l) * b_ + DegreeBin(s.graph.degree(v))] += 1;
-        for (int q = 0; q < shape_; ++q) shp[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))] += 1;
+        for (int q = 0; q < shape_; ++q)
+          shp[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))] += 1;
         total[l] += 1;
       }
     }
@@ -139,7 +142,8 @@ class MrfGreedy : public MrfGreedyBackend {
         for (int l = 0; l < c_; ++l)
           for (int k = 0; k < b_; ++k) {
             const size_t i = (static_cast<size_t>(f) * c_ + l) * b_ + k;
-            out[i] = static_cast<float>(std::log((counts[i] + alpha) / (n_per_label[l] + alpha * b_)));
+            out[i] =
+                static_cast<float>(std::log((counts[i] + alpha) / (n_per_label[l] + alpha * b_)));
           }
       return out;
     };
@@ -153,7 +157,8 @@ class MrfGreedy : public MrfGreedyBackend {
     return InferWithTrace(scene, nullptr);
   }
 
-  StatusOr<double> LogLikelihood(const Scene& scene, const std::vector<int>& labels) const override {
+  StatusOr<double> LogLikelihood(const Scene& scene,
+                                 const std::vector<int>& labels) const override {
     SEMMAP_ASSIGN_OR_RETURN(Prepared pr, Prepare(scene));
     if (labels.size() != static_cast<size_t>(scene.graph.num_nodes))
       return Status::InvalidArgument("mrf.greedy: labels must have one entry per node");
@@ -177,7 +182,8 @@ class MrfGreedy : public MrfGreedyBackend {
     // Neighbour label counts, kept up to date as labels move.
     std::vector<int> cnt(static_cast<size_t>(n) * c_, 0);
     for (int v = 0; v < n; ++v)
-      for (int k = g.offsets[v]; k < g.offsets[v + 1]; ++k) ++cnt[static_cast<size_t>(v) * c_ + l[g.adjacent[k]]];
+      for (int k = g.offsets[v]; k < g.offsets[v + 1]; ++k)
+        ++cnt[static_cast<size_t>(v) * c_ + l[g.adjacent[k]]];
     double ll = 0;
     if (trace) {
       trace->clear();
@@ -188,7 +194,8 @@ class MrfGreedy : public MrfGreedyBackend {
     std::vector<char> queued(n, 1);
     for (int v = 0; v < n; ++v) queue.push_back(v);
     std::vector<double> delta(c_);
-    const long long max_pops = static_cast<long long>(std::max(1, p_.max_pops_per_node)) * std::max(1, n);
+    const long long max_pops =
+        static_cast<long long>(std::max(1, p_.max_pops_per_node)) * std::max(1, n);
     long long pops = 0;
     while (!queue.empty() && pops < max_pops) {
       const int v = queue.front();
@@ -224,7 +231,8 @@ class MrfGreedy : public MrfGreedyBackend {
       const double mx = *std::max_element(delta.begin(), delta.end());
       double sum = 0;
       for (int c = 0; c < c_; ++c) sum += std::exp(delta[c] - mx);
-      for (int c = 0; c < c_; ++c) out.probabilities(v, c) = static_cast<float>(std::exp(delta[c] - mx) / sum);
+      for (int c = 0; c < c_; ++c)
+        out.probabilities(v, c) = static_cast<float>(std::exp(delta[c] - mx) / sum);
     }
     out.labels = std::move(l);
     return out;
@@ -290,12 +298,14 @@ class MrfGreedy : public MrfGreedyBackend {
     return std::clamp(static_cast<int>(static_cast<double>(d) * b_ / (max_degree_ + 1)), 0, b_ - 1);
   }
   float FracLp(int c, int l, int count, int degree) const {
-    return frac_lp_[(static_cast<size_t>(c) * c_ + l) * b_ + Bin(static_cast<double>(count) / degree)];
+    return frac_lp_[(static_cast<size_t>(c) * c_ + l) * b_ +
+                    Bin(static_cast<double>(count) / degree)];
   }
 
   StatusOr<Prepared> Prepare(const Scene& scene) const {
     if (c_ == 0) return Status::FailedPrecondition("mrf.greedy: not trained");
-    SEMMAP_RETURN_IF_ERROR(ValidateScene(scene, capabilities(), forest_->num_features(), 0, c_, false));
+    SEMMAP_RETURN_IF_ERROR(
+        ValidateScene(scene, capabilities(), forest_->num_features(), 0, c_, false));
     Prepared pr;
     SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(scene.features));
     pr.vertex = p.array().log().matrix();  // the forest floors its probabilities
@@ -305,7 +315,8 @@ class MrfGreedy : public MrfGreedyBackend {
     for (int v = 0; v < n; ++v)
       for (int l = 0; l < c_; ++l) {
         float t = deg_lp_[static_cast<size_t>(l) * b_ + DegreeBin(scene.graph.degree(v))];
-        for (int q = 0; q < shape_; ++q) t += shape_lp_[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))];
+        for (int q = 0; q < shape_; ++q)
+          t += shape_lp_[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))];
         pr.node(v, l) = t;
       }
     return pr;

@@ -41,7 +41,8 @@ LinearEdgeLogPotentials::LinearEdgeLogPotentials(const CrfModel* m, const Matrix
     : m_(m), design_(edge_design), pair_values_(m->num_pairs()) {
   v_.resize(m->num_pairs(), m->f + 1);
   for (int p = 0; p < m->num_pairs(); ++p)
-    for (int k = 0; k <= m->f; ++k) v_(p, k) = static_cast<float>(m->w[m->v_offset() + p * (m->f + 1) + k]);
+    for (int k = 0; k <= m->f; ++k)
+      v_(p, k) = static_cast<float>(m->w[m->v_offset() + p * (m->f + 1) + k]);
 }
 
 void LinearEdgeLogPotentials::Fill(int edge, float* out) const {
@@ -127,13 +128,14 @@ class PairwiseCrf : public Backend {
     Standardize(edges, f, &m.edge_mean, &m.edge_scale);
     m.w.assign(m.size(), 0.0);
     std::vector<float> cw(num_classes, 1.0f);
-    if (p_.class_weighted) cw = InverseFrequencyWeights(all_labels, num_classes, p_.class_weight_power);
+    if (p_.class_weighted)
+      cw = InverseFrequencyWeights(all_labels, num_classes, p_.class_weight_power);
     std::vector<Prepared> prep(scenes.size());
     for (size_t s = 0; s < scenes.size(); ++s) {
       prep[s].scene = &scenes[s];
       prep[s].node_design = internal::NodeDesign(m, scenes[s].features);
-      prep[s].edge_design =
-          internal::EdgeDesign(m, scenes[s].edge_features, static_cast<int>(scenes[s].graph.edges.size()));
+      prep[s].edge_design = internal::EdgeDesign(m, scenes[s].edge_features,
+                                                 static_cast<int>(scenes[s].graph.edges.size()));
       prep[s].weight.resize(scenes[s].labels.size());
       for (size_t i = 0; i < scenes[s].labels.size(); ++i)
         prep[s].weight[i] = scenes[s].labels[i] >= 0 ? cw[scenes[s].labels[i]] : 0.0f;
@@ -149,8 +151,8 @@ class PairwiseCrf : public Backend {
     if (m_.c == 0) return Status::FailedPrecondition("crf.lbp: not trained");
     SEMMAP_RETURN_IF_ERROR(ValidateScene(scene, capabilities(), m_.d, m_.f, m_.c, false));
     const Matrix nd = internal::NodeDesign(m_, scene.features);
-    const Matrix ed = internal::EdgeDesign(m_, scene.edge_features,
-                                           static_cast<int>(scene.graph.edges.size()));
+    const Matrix ed =
+        internal::EdgeDesign(m_, scene.edge_features, static_cast<int>(scene.graph.edges.size()));
     const Matrix unary = internal::NodeLogPotentials(m_, nd);
     internal::LinearEdgeLogPotentials pair(&m_, &ed);
     SEMMAP_ASSIGN_OR_RETURN(LbpResult r, RunLbp(unary, scene.graph, pair, p_.lbp));
@@ -167,7 +169,9 @@ class PairwiseCrf : public Backend {
     w.I32(m_.d);
     w.I32(m_.f);
     w.I32(static_cast<int>(m_.form));
-    auto vec = [](const Eigen::VectorXf& v) { return std::vector<float>(v.data(), v.data() + v.size()); };
+    auto vec = [](const Eigen::VectorXf& v) {
+      return std::vector<float>(v.data(), v.data() + v.size());
+    };
     w.Floats(vec(m_.node_mean));
     w.Floats(vec(m_.node_scale));
     w.Floats(vec(m_.edge_mean));
@@ -248,49 +252,53 @@ class PairwiseCrf : public Backend {
       for (const auto& p : prep) {
         const Scene& s = *p.scene;
         const Graph& gr = s.graph;
-        internal::ParallelFor(gr.num_nodes, [&](long long b, long long e, int part) {
-          Eigen::VectorXd score(c), pv(m->num_pairs());
-          double* gp = g[part].data();
-          for (long long i = b; i < e; ++i) {
-            const int y = s.labels[i];
-            if (y < 0) continue;
-            const double wt = p.weight[i];
-            for (int a = 0; a < c; ++a) {
-              double z = 0;
-              for (int k = 0; k <= d; ++k) z += x[a * (d + 1) + k] * p.node_design(i, k);
-              score[a] = z;
-            }
-            for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
-              const int j = gr.adjacent[k];
-              const int yj = s.labels[j];
-              if (yj < 0) continue;
-              const int edge = gr.edge_of[k];
-              for (int a = 0; a < c; ++a) {
-                const int pr = m->pair(a, yj);
-                if (pr < 0) continue;
-                double z = 0;
-                const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
-                for (int q = 0; q <= f; ++q) z += x[off + q] * p.edge_design(edge, q);
-                score[a] += z;
+        internal::ParallelFor(
+            gr.num_nodes,
+            [&](long long b, long long e, int part) {
+              Eigen::VectorXd score(c), pv(m->num_pairs());
+              double* gp = g[part].data();
+              for (long long i = b; i < e; ++i) {
+                const int y = s.labels[i];
+                if (y < 0) continue;
+                const double wt = p.weight[i];
+                for (int a = 0; a < c; ++a) {
+                  double z = 0;
+                  for (int k = 0; k <= d; ++k) z += x[a * (d + 1) + k] * p.node_design(i, k);
+                  score[a] = z;
+                }
+                for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
+                  const int j = gr.adjacent[k];
+                  const int yj = s.labels[j];
+                  if (yj < 0) continue;
+                  const int edge = gr.edge_of[k];
+                  for (int a = 0; a < c; ++a) {
+                    const int pr = m->pair(a, yj);
+                    if (pr < 0) continue;
+                    double z = 0;
+                    const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
+                    for (int q = 0; q <= f; ++q) z += x[off + q] * p.edge_design(edge, q);
+                    score[a] += z;
+                  }
+                }
+                const double mx = score.maxCoeff();
+                const double lse = mx + std::log((score.array() - mx).exp().sum());
+                fx[part] += wt * (lse - score[y]);
+                for (int a = 0; a < c; ++a) {
+                  const double ga = wt * (std::exp(score[a] - lse) - (a == y ? 1.0 : 0.0));
+                  for (int k = 0; k <= d; ++k) gp[a * (d + 1) + k] += ga * p.node_design(i, k);
+                  for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
+                    const int yj = s.labels[gr.adjacent[k]];
+                    if (yj < 0) continue;
+                    const int pr = m->pair(a, yj);
+                    if (pr < 0) continue;
+                    const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
+                    for (int q = 0; q <= f; ++q)
+                      gp[off + q] += ga * p.edge_design(gr.edge_of[k], q);
+                  }
+                }
               }
-            }
-            const double mx = score.maxCoeff();
-            const double lse = mx + std::log((score.array() - mx).exp().sum());
-            fx[part] += wt * (lse - score[y]);
-            for (int a = 0; a < c; ++a) {
-              const double ga = wt * (std::exp(score[a] - lse) - (a == y ? 1.0 : 0.0));
-              for (int k = 0; k <= d; ++k) gp[a * (d + 1) + k] += ga * p.node_design(i, k);
-              for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
-                const int yj = s.labels[gr.adjacent[k]];
-                if (yj < 0) continue;
-                const int pr = m->pair(a, yj);
-                if (pr < 0) continue;
-                const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
-                for (int q = 0; q <= f; ++q) gp[off + q] += ga * p.edge_design(gr.edge_of[k], q);
-              }
-            }
-          }
-        }, 1024);
+            },
+            1024);
       }
       grad = (g[0] + g[1]) / total_w;
       double value = (fx[0] + fx[1]) / total_w;
@@ -378,7 +386,8 @@ class PairwiseCrf : public Backend {
       }
     }
     for (double v : m->w)
-      if (!std::isfinite(v)) return Status::Internal("crf.lbp: SGD training diverged (lower sgd_eta0)");
+      if (!std::isfinite(v))
+        return Status::Internal("crf.lbp: SGD training diverged (lower sgd_eta0)");
     return Status::Ok();
   }
 

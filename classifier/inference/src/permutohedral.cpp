@@ -1,5 +1,6 @@
 #include "permutohedral.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
@@ -8,58 +9,63 @@
 namespace semmap::classifier::internal {
 namespace {
 
-// Open-addressing hash from a d-int key to a vertex id.
+// Open-addressing hash from a d-int key to a vertex id. Keys live inside the slots so a probe
+// touches one cache line, which dominates the build time for sparse clouds.
 class KeyTable {
  public:
-  KeyTable(int d, size_t expected) : d_(d) {
-    size_t cap = 16;
-    while (cap < 2 * expected) cap <<= 1;
-    table_.assign(cap, -1);
-    mask_ = cap - 1;
-  }
-  int FindOrInsert(const int* key, bool insert) {
+  // Starts small and doubles at half load: a sparse cloud has far fewer vertices than the
+  // (d+1) N bound, and a table sized for the bound costs more in page faults than the build.
+  explicit KeyTable(int d) : d_(d), stride_(d + 1) { Resize(1 << 16); }
+  int FindOrInsert(const int* key) {
     size_t h = Hash(key) & mask_;
     for (;;) {
-      const int id = table_[h];
-      if (id < 0) {
-        if (!insert) return -1;
-        const int nid = static_cast<int>(keys_.size() / d_);
+      int* slot = &slots_[h * stride_];
+      if (slot[d_] < 0) {
+        std::copy_n(key, d_, slot);
+        const int id = size_++;
+        slot[d_] = id;
         keys_.insert(keys_.end(), key, key + d_);
-        table_[h] = nid;
-        return nid;
+        if (2 * static_cast<size_t>(size_) > mask_ + 1) Resize(2 * (mask_ + 1));
+        return id;
       }
-      const int* k = &keys_[static_cast<size_t>(id) * d_];
-      bool same = true;
-      for (int i = 0; i < d_ && same; ++i) same = k[i] == key[i];
-      if (same) return id;
+      if (std::equal(key, key + d_, slot)) return slot[d_];
       h = (h + 1) & mask_;
     }
   }
   int Find(const int* key) const {
     size_t h = Hash(key) & mask_;
     for (;;) {
-      const int id = table_[h];
-      if (id < 0) return -1;
-      const int* k = &keys_[static_cast<size_t>(id) * d_];
-      bool same = true;
-      for (int i = 0; i < d_ && same; ++i) same = k[i] == key[i];
-      if (same) return id;
+      const int* slot = &slots_[h * stride_];
+      if (slot[d_] < 0) return -1;
+      if (std::equal(key, key + d_, slot)) return slot[d_];
       h = (h + 1) & mask_;
     }
   }
   const int* key(int id) const { return &keys_[static_cast<size_t>(id) * d_]; }
-  int size() const { return static_cast<int>(keys_.size() / d_); }
+  int size() const { return size_; }
 
  private:
+  void Resize(size_t cap) {
+    slots_.assign(cap * stride_, -1);
+    mask_ = cap - 1;
+    for (int id = 0; id < size_; ++id) {
+      const int* key = &keys_[static_cast<size_t>(id) * d_];
+      size_t h = Hash(key) & mask_;
+      while (slots_[h * stride_ + d_] >= 0) h = (h + 1) & mask_;
+      std::copy_n(key, d_, &slots_[h * stride_]);
+      slots_[h * stride_ + d_] = id;
+    }
+  }
   size_t Hash(const int* key) const {
     uint64_t h = 0;
-    for (int i = 0; i < d_; ++i) h = (h + static_cast<uint32_t>(key[i])) * 2531011ull;
-    return static_cast<size_t>(h ^ (h >> 29));
+    for (int i = 0; i < d_; ++i) h = (h + static_cast<uint32_t>(key[i])) * 0x9E3779B97F4A7C15ull;
+    return static_cast<size_t>(h ^ (h >> 32));
   }
-  int d_;
+  int d_, stride_;
+  int size_ = 0;
   size_t mask_;
-  std::vector<int> table_;
-  std::vector<int> keys_;
+  std::vector<int> slots_;  // cap x (d keys, id); id -1 = empty
+  std::vector<int> keys_;   // by id
 };
 
 }  // namespace
@@ -97,8 +103,10 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
       std::fill(rank.begin(), rank.end(), 0);
       for (int i = 0; i < d; ++i)
         for (int j = i + 1; j <= d; ++j) {
-          if (elevated[i] - greedy[i] < elevated[j] - greedy[j]) ++rank[i];
-          else ++rank[j];
+          if (elevated[i] - greedy[i] < elevated[j] - greedy[j])
+            ++rank[i];
+          else
+            ++rank[j];
         }
       if (sum > 0) {
         for (int i = 0; i <= d; ++i) {
@@ -133,10 +141,10 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
       }
     }
   });
-  KeyTable table(d, static_cast<size_t>(n_) * d1 / 2 + 16);
+  KeyTable table(d);
   point_vertex_.resize(static_cast<size_t>(n_) * d1);
   for (size_t k = 0; k < point_vertex_.size(); ++k)
-    point_vertex_[k] = table.FindOrInsert(&keys[k * d], true);
+    point_vertex_[k] = table.FindOrInsert(&keys[k * d]);
   m_ = table.size();
   // Transpose for the gathered splat.
   vertex_begin_.assign(m_ + 1, 0);
@@ -150,24 +158,27 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   }
   // Blur neighbours along each of the d+1 directions.
   neighbours_.assign(static_cast<size_t>(m_) * d1 * 2, -1);
-  ParallelFor(m_, [&](long long b, long long e, int) {
-    std::vector<int> n1(d), n2(d);
-    for (long long v = b; v < e; ++v) {
-      const int* key = table.key(static_cast<int>(v));
-      for (int j = 0; j <= d; ++j) {
-        for (int k = 0; k < d; ++k) {
-          n1[k] = key[k] - 1;
-          n2[k] = key[k] + 1;
+  ParallelFor(
+      m_,
+      [&](long long b, long long e, int) {
+        std::vector<int> n1(d), n2(d);
+        for (long long v = b; v < e; ++v) {
+          const int* key = table.key(static_cast<int>(v));
+          for (int j = 0; j <= d; ++j) {
+            for (int k = 0; k < d; ++k) {
+              n1[k] = key[k] - 1;
+              n2[k] = key[k] + 1;
+            }
+            if (j < d) {
+              n1[j] = key[j] + d;
+              n2[j] = key[j] - d;
+            }
+            neighbours_[(static_cast<size_t>(v) * d1 + j) * 2] = table.Find(n1.data());
+            neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1] = table.Find(n2.data());
+          }
         }
-        if (j < d) {
-          n1[j] = key[j] + d;
-          n2[j] = key[j] - d;
-        }
-        neighbours_[(static_cast<size_t>(v) * d1 + j) * 2] = table.Find(n1.data());
-        neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1] = table.Find(n2.data());
-      }
-    }
-  }, 1024);
+      },
+      1024);
 }
 
 void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
@@ -175,55 +186,64 @@ void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
   const int d1 = d_ + 1;
   Matrix a(m_, c), b(m_, c);
   // Splat (gathered per vertex, so both threads write disjoint rows).
-  ParallelFor(m_, [&](long long s, long long e, int) {
-    for (long long v = s; v < e; ++v) {
-      float* row = a.row(v).data();
-      std::fill(row, row + c, 0.0f);
-      for (int k = vertex_begin_[v]; k < vertex_begin_[v + 1]; ++k) {
-        const int entry = vertex_entries_[k];
-        const float w = point_weight_[entry];
-        const float* src = in.row(entry / d1).data();
-        for (int q = 0; q < c; ++q) row[q] += w * src[q];
-      }
-    }
-  }, 1024);
+  ParallelFor(
+      m_,
+      [&](long long s, long long e, int) {
+        for (long long v = s; v < e; ++v) {
+          float* row = a.row(v).data();
+          std::fill(row, row + c, 0.0f);
+          for (int k = vertex_begin_[v]; k < vertex_begin_[v + 1]; ++k) {
+            const int entry = vertex_entries_[k];
+            const float w = point_weight_[entry];
+            const float* src = in.row(entry / d1).data();
+            for (int q = 0; q < c; ++q) row[q] += w * src[q];
+          }
+        }
+      },
+      1024);
   // Blur along each direction, ping-ponging between a and b.
   Matrix* src = &a;
   Matrix* dst = &b;
   for (int j = 0; j < d1; ++j) {
-    ParallelFor(m_, [&](long long s, long long e, int) {
-      for (long long v = s; v < e; ++v) {
-        const int n1 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2];
-        const int n2 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1];
-        const float* x = src->row(v).data();
-        float* y = dst->row(v).data();
-        for (int q = 0; q < c; ++q) y[q] = 0.5f * x[q];
-        if (n1 >= 0) {
-          const float* x1 = src->row(n1).data();
-          for (int q = 0; q < c; ++q) y[q] += 0.25f * x1[q];
-        }
-        if (n2 >= 0) {
-          const float* x2 = src->row(n2).data();
-          for (int q = 0; q < c; ++q) y[q] += 0.25f * x2[q];
-        }
-      }
-    }, 1024);
+    ParallelFor(
+        m_,
+        [&](long long s, long long e, int) {
+          for (long long v = s; v < e; ++v) {
+            const int n1 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2];
+            const int n2 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1];
+            const float* x = src->row(v).data();
+            float* y = dst->row(v).data();
+            for (int q = 0; q < c; ++q) y[q] = 0.5f * x[q];
+            if (n1 >= 0) {
+              const float* x1 = src->row(n1).data();
+              for (int q = 0; q < c; ++q) y[q] += 0.25f * x1[q];
+            }
+            if (n2 >= 0) {
+              const float* x2 = src->row(n2).data();
+              for (int q = 0; q < c; ++q) y[q] += 0.25f * x2[q];
+            }
+          }
+        },
+        1024);
     std::swap(src, dst);
   }
   // Slice.
   out->resize(n_, c);
-  ParallelFor(n_, [&](long long s, long long e, int) {
-    for (long long p = s; p < e; ++p) {
-      float* y = out->row(p).data();
-      std::fill(y, y + c, 0.0f);
-      for (int r = 0; r < d1; ++r) {
-        const size_t k = static_cast<size_t>(p) * d1 + r;
-        const float w = point_weight_[k];
-        const float* x = src->row(point_vertex_[k]).data();
-        for (int q = 0; q < c; ++q) y[q] += w * x[q];
-      }
-    }
-  }, 1024);
+  ParallelFor(
+      n_,
+      [&](long long s, long long e, int) {
+        for (long long p = s; p < e; ++p) {
+          float* y = out->row(p).data();
+          std::fill(y, y + c, 0.0f);
+          for (int r = 0; r < d1; ++r) {
+            const size_t k = static_cast<size_t>(p) * d1 + r;
+            const float w = point_weight_[k];
+            const float* x = src->row(point_vertex_[k]).data();
+            for (int q = 0; q < c; ++q) y[q] += w * x[q];
+          }
+        }
+      },
+      1024);
 }
 
 }  // namespace semmap::classifier::internal

@@ -23,11 +23,11 @@ class PermutohedralLattice {
 
  private:
   int n_ = 0, d_ = 0, m_ = 0;
-  std::vector<int> point_vertex_;     // N x (d+1) vertex ids
-  std::vector<float> point_weight_;   // N x (d+1) barycentric weights
-  std::vector<int> vertex_begin_;     // CSR vertex -> (point, slot) for the gathered splat
-  std::vector<int> vertex_entries_;   // point * (d+1) + slot
-  std::vector<int> neighbours_;       // M x (d+1) x 2, -1 when absent
+  std::vector<int> point_vertex_;    // N x (d+1) vertex ids
+  std::vector<float> point_weight_;  // N x (d+1) barycentric weights
+  std::vector<int> vertex_begin_;    // CSR vertex -> (point, slot) for the gathered splat
+  std::vector<int> vertex_entries_;  // point * (d+1) + slot
+  std::vector<int> neighbours_;      // M x (d+1) x 2, -1 when absent
 };
 
 }  // namespace semmap::classifier::internal

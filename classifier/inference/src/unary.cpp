@@ -18,8 +18,8 @@ namespace {
 using internal::ByteReader;
 using internal::ByteWriter;
 
-Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels,
-                          int num_classes, const char* what) {
+Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels, int num_classes,
+                          const char* what) {
   if (num_classes < 2 || num_classes > 1000)
     return Status::InvalidArgument(std::string(what) + ": num_classes must be in [2, 1000] (got " +
                                    std::to_string(num_classes) + ")");
@@ -34,8 +34,8 @@ Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels
   int labelled = 0;
   for (size_t i = 0; i < labels.size(); ++i) {
     if (labels[i] < -1 || labels[i] >= num_classes)
-      return Status::InvalidArgument(std::string(what) + ": labels[" + std::to_string(i) + "] = " +
-                                     std::to_string(labels[i]) + " is outside [-1, " +
+      return Status::InvalidArgument(std::string(what) + ": labels[" + std::to_string(i) +
+                                     "] = " + std::to_string(labels[i]) + " is outside [-1, " +
                                      std::to_string(num_classes) + ")");
     labelled += labels[i] >= 0;
   }
@@ -74,7 +74,8 @@ class RandomForest : public UnaryModel {
       // Even, deterministic subsampling keeps class proportions on average.
       std::vector<int> kept;
       const double step = static_cast<double>(rows.size()) / p_.max_training_samples;
-      for (int k = 0; k < p_.max_training_samples; ++k) kept.push_back(rows[static_cast<size_t>(k * step)]);
+      for (int k = 0; k < p_.max_training_samples; ++k)
+        kept.push_back(rows[static_cast<size_t>(k * step)]);
       rows.swap(kept);
     }
     const int d = static_cast<int>(features.cols());
@@ -95,8 +96,7 @@ class RandomForest : public UnaryModel {
     model->setCVFolds(0);
     model->setCalculateVarImportance(false);
     model->setActiveVarCount(p_.active_var_count);
-    model->setTermCriteria(
-        cv::TermCriteria(cv::TermCriteria::MAX_ITER, p_.num_trees, 0.0));
+    model->setTermCriteria(cv::TermCriteria(cv::TermCriteria::MAX_ITER, p_.num_trees, 0.0));
     if (p_.class_weighted) {
       // OpenCV's priors are indexed by the sorted classes present in the data.
       const std::vector<float> w =
@@ -183,7 +183,8 @@ class RandomForest : public UnaryModel {
   StatusOr<std::string> Save() const override {
     if (!model_) return Status::FailedPrecondition("unary.rf: not trained");
     cv::FileStorage fs(".yml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
-    fs << "rtrees" << "{";
+    fs << "rtrees"
+       << "{";
     model_->write(fs);
     fs << "}";
     ByteWriter w("SMRF", 1);
@@ -270,8 +271,7 @@ class Logistic : public UnaryModel {
     if (p_.class_weighted) cw = InverseFrequencyWeights(row_labels, c, p_.class_weight_power);
     Eigen::MatrixXd x(rows.size(), d + 1);
     for (size_t r = 0; r < rows.size(); ++r) {
-      for (int k = 0; k < d; ++k)
-        x(r, k) = (features(rows[r], k) - mean_[k]) * scale_[k];
+      for (int k = 0; k < d; ++k) x(r, k) = (features(rows[r], k) - mean_[k]) * scale_[k];
       x(r, d) = 1.0;
     }
     double total_w = 0;

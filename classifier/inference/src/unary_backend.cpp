@@ -30,10 +30,10 @@ class UnaryBackend : public Backend {
   Status Train(const std::vector<Scene>& scenes, int num_classes) override {
     if (scenes.empty()) return Status::InvalidArgument(name_ + ": no training scenes");
     for (size_t s = 0; s < scenes.size(); ++s)
-      SEMMAP_RETURN_IF_ERROR(
-          ValidateScene(scenes[s], capabilities(), static_cast<int>(scenes[0].features.cols()), 0,
-                        num_classes, true)
-              .WithContext(name_ + ": training scene " + std::to_string(s)));
+      SEMMAP_RETURN_IF_ERROR(ValidateScene(scenes[s], capabilities(),
+                                           static_cast<int>(scenes[0].features.cols()), 0,
+                                           num_classes, true)
+                                 .WithContext(name_ + ": training scene " + std::to_string(s)));
     Matrix x;
     std::vector<int> y;
     StackScenes(scenes, &x, &y);

@@ -51,8 +51,10 @@ TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
   const double lbp_sgd = accuracy(MakePairwiseCrf(sgd));
   const double dense = accuracy(Make("crf.dense"));
   const double greedy = accuracy(Make("mrf.greedy"));
-  std::printf("accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-sgd %.3f dense %.3f greedy %.3f\n",
-              logistic, rf, lbp_pl, lbp_assoc, lbp_sgd, dense, greedy);
+  std::printf(
+      "accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-sgd %.3f dense %.3f greedy "
+      "%.3f\n",
+      logistic, rf, lbp_pl, lbp_assoc, lbp_sgd, dense, greedy);
   EXPECT_GT(lbp_pl, logistic + 0.05);
   EXPECT_GT(lbp_assoc, logistic + 0.05);
   EXPECT_GT(lbp_sgd, logistic + 0.05);

@@ -50,7 +50,8 @@ TEST(LbpConformance, MaxProductMapEqualsEnumerationOnTrees) {
   for (unsigned seed = 10; seed < 20; ++seed) {
     const Graph g = seed % 2 ? testing::Tree8() : testing::Chain(8);
     const Matrix unary = testing::RandomMatrix(8, 3, 1.0f, seed);
-    const Matrix tables = testing::RandomMatrix(static_cast<int>(g.edges.size()), 9, 1.5f, seed + 100);
+    const Matrix tables =
+        testing::RandomMatrix(static_cast<int>(g.edges.size()), 9, 1.5f, seed + 100);
     const auto exact = Enumerate(unary, g, tables);
     TableEdgeLogPotentials pair(&tables);
     auto r = RunLbp(unary, g, pair, {LbpMode::kMaxProduct, 0.0f, 1e-7f, 100});

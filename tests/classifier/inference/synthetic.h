@@ -108,7 +108,8 @@ inline Scene GridScene(int w, int h, int num_classes, float noise, unsigned seed
   std::vector<int> site_label;
   for (int k = 0; k < num_seeds; ++k) {
     sites.emplace_back(uni(rng) * w, uni(rng) * h);
-    site_label.push_back(k < num_classes ? k : static_cast<int>(uni(rng) * num_classes) % num_classes);
+    site_label.push_back(k < num_classes ? k
+                                         : static_cast<int>(uni(rng) * num_classes) % num_classes);
   }
   const int n = w * h;
   Scene s;
@@ -131,7 +132,8 @@ inline Scene GridScene(int w, int h, int num_classes, float noise, unsigned seed
       }
       const int l = site_label[best];
       s.labels[i] = l;
-      for (int c = 0; c < num_classes; ++c) s.features(i, c) = (c == l ? 1.0f : 0.0f) + noise * nd(rng);
+      for (int c = 0; c < num_classes; ++c)
+        s.features(i, c) = (c == l ? 1.0f : 0.0f) + noise * nd(rng);
       s.geometry.positions.row(i) << 0.1f * xx, 0.1f * yy, 0.0f;
       s.geometry.normals.row(i) << 0.0f, 0.0f, 1.0f;
       s.geometry.colors.row(i) << 0.5f + 0.01f * nd(rng), 0.5f, 0.5f;
@@ -146,7 +148,8 @@ inline Scene GridScene(int w, int h, int num_classes, float noise, unsigned seed
   s.graph = MakeGraph(n, edges);
   s.edge_features.resize(static_cast<Eigen::Index>(edges.size()), num_classes);
   for (size_t e = 0; e < edges.size(); ++e)
-    s.edge_features.row(e) = (s.features.row(edges[e].first) - s.features.row(edges[e].second)).cwiseAbs();
+    s.edge_features.row(e) =
+        (s.features.row(edges[e].first) - s.features.row(edges[e].second)).cwiseAbs();
   return s;
 }
 

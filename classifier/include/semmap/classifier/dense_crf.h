@@ -37,6 +37,9 @@ struct MeanFieldStats {
   /// F(Q^t) = sum_i Q_i . psi_i + 1/2 sum_ij Q_i^T psi_ij Q_j - H(Q), t = 0 .. iterations.
   std::vector<double> free_energy;
   int accepted_iterations = 0;
+  double build_s = 0;              ///< wall time building the two kernels' lattices
+  double iterate_s = 0;            ///< wall time of the iterations
+  long long lattice_vertices = 0;  ///< vertices of both lattices (0 with exact kernels)
 };
 
 /// Mean-field inference for given unary energies (N x C, psi_i = -log p). `geometry` needs

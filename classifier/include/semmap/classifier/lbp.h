@@ -33,7 +33,7 @@ enum class LbpMode { kSumProduct, kMaxProduct };
 
 struct LbpParams {
   LbpMode mode = LbpMode::kSumProduct;
-  float damping = 0.0f;    ///< [0, 1): new = (1 - damping) * computed + damping * old (log domain)
+  float damping = 0.0f;     ///< [0, 1): new = (1 - damping) * computed + damping * old (log domain)
   float tolerance = 1e-4f;  ///< stop when every pending residual is below this (max-norm, log)
   /// Limit on message updates, in units of the number of directed messages (sweeps).
   int max_iterations = 50;

@@ -14,19 +14,20 @@ namespace semmap::classifier {
 
 struct MrfGreedyParams {
   RandomForestParams forest;
-  int bins = 10;             ///< b, histogram bins per neighbourhood feature, [2, 256]
-  bool use_shape = true;     ///< covariance / normal features when geometry is present
+  int bins = 10;          ///< b, histogram bins per neighbourhood feature, [2, 256]
+  bool use_shape = true;  ///< covariance / normal features when geometry is present
   /// Queue pops allowed, in units of the node count (the paper's loop has no bound; this one
   /// only guards against cycles of equal-likelihood moves, which strict improvement excludes).
   int max_pops_per_node = 50;
-  int max_trace = 100000;    ///< likelihood samples kept by InferWithTrace
+  int max_trace = 100000;  ///< likelihood samples kept by InferWithTrace
 };
 
 /// The mrf.greedy backend with its likelihood exposed for tests and diagnostics.
 class MrfGreedyBackend : public Backend {
  public:
   /// log P(l) + log Z of eq. 1 for `labels` on `scene` (vertex + neighbourhood terms).
-  virtual StatusOr<double> LogLikelihood(const Scene& scene, const std::vector<int>& labels) const = 0;
+  virtual StatusOr<double> LogLikelihood(const Scene& scene,
+                                         const std::vector<int>& labels) const = 0;
   /// Infer() that also returns the log-likelihood after the initialization and after every
   /// accepted move (at most max_trace values).
   virtual StatusOr<Inference> InferWithTrace(const Scene& scene,

@@ -34,8 +34,8 @@ struct PairwiseCrfParams {
   int lbfgs_iterations = 200;
   // SGD (eq. 5-6): w_{j+1} = w_j - eta_j / b * sum of b example gradients, eta_j = eta_0/(1+j/p).
   float sgd_eta0 = 0.5f;
-  int sgd_batch = 1;     ///< b, examples (scenes) per step
-  int sgd_epochs = 30;   ///< passes over the p examples
+  int sgd_batch = 1;    ///< b, examples (scenes) per step
+  int sgd_epochs = 30;  ///< passes over the p examples
   LbpParams training_lbp{LbpMode::kSumProduct, 0.0f, 1e-3f, 20};
   /// Inference; kMaxProduct returns the MAP labelling with normalized max-marginals.
   LbpParams lbp{};

@@ -19,8 +19,7 @@ class UnaryModel {
  public:
   virtual ~UnaryModel() = default;
   /// Trains on rows of `features` with labels in [0, num_classes) (-1 rows are skipped).
-  virtual Status Train(const Matrix& features, const std::vector<int>& labels,
-                       int num_classes) = 0;
+  virtual Status Train(const Matrix& features, const std::vector<int>& labels, int num_classes) = 0;
   /// N x C, each row normalized and finite.
   virtual StatusOr<Matrix> Predict(const Matrix& features) const = 0;
   virtual StatusOr<std::string> Save() const = 0;
@@ -30,11 +29,11 @@ class UnaryModel {
 };
 
 struct RandomForestParams {
-  int num_trees = 50;         ///< [1, 1000]
-  int max_depth = 16;         ///< [1, 64]
-  int min_sample_count = 5;   ///< [1, ...): a node with fewer samples is a leaf
-  int active_var_count = 0;   ///< features tried per split; 0 = sqrt(D)
-  bool class_weighted = true;  ///< inverse-frequency class priors (rare classes not swallowed)
+  int num_trees = 50;               ///< [1, 1000]
+  int max_depth = 16;               ///< [1, 64]
+  int min_sample_count = 5;         ///< [1, ...): a node with fewer samples is a leaf
+  int active_var_count = 0;         ///< features tried per split; 0 = sqrt(D)
+  bool class_weighted = true;       ///< inverse-frequency class priors (rare classes not swallowed)
   float class_weight_power = 1.0f;  ///< weights ~ (1/frequency)^power
   /// Vote fractions are floored at this value and renormalized, so log-potentials are finite.
   float probability_floor = 1e-3f;
@@ -42,10 +41,10 @@ struct RandomForestParams {
 };
 
 struct LogisticParams {
-  float l2 = 1e-3f;                ///< weight of 0.5 * ||W||^2 (bias excluded)
-  int max_iterations = 200;        ///< L-BFGS iterations
-  float tolerance = 1e-5f;         ///< L-BFGS relative gradient tolerance
-  bool class_weighted = true;      ///< inverse-frequency weights per sample
+  float l2 = 1e-3f;            ///< weight of 0.5 * ||W||^2 (bias excluded)
+  int max_iterations = 200;    ///< L-BFGS iterations
+  float tolerance = 1e-5f;     ///< L-BFGS relative gradient tolerance
+  bool class_weighted = true;  ///< inverse-frequency weights per sample
   float class_weight_power = 1.0f;
 };
 
