@@ -93,6 +93,18 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
   Matrix incoming = Matrix::Zero(n, c);  // sum of committed messages into each node
   std::vector<float> table(static_cast<size_t>(c) * c), h(c), out(c), ex(c);
   const float damping = params.damping;
+  const bool shared = pairwise.shared();
+  std::vector<float> shared_exp;  // exp(table - max) of a shared table, both orientations
+  if (shared) {
+    pairwise.Fill(0, table.data());
+    const float tm = *std::max_element(table.begin(), table.end());
+    shared_exp.resize(2 * static_cast<size_t>(c) * c);
+    for (int a = 0; a < c; ++a)
+      for (int b = 0; b < c; ++b) {
+        shared_exp[a * c + b] = std::exp(table[a * c + b] - tm);
+        shared_exp[static_cast<size_t>(c) * c + a * c + b] = std::exp(table[b * c + a] - tm);
+      }
+  }
 
   auto compute = [&](int m) {
     const int e = m >> 1;
@@ -100,7 +112,7 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
     const int from = forward ? graph.edges[e].first : graph.edges[e].second;
     const float* back = &msg[static_cast<size_t>(m ^ 1) * c];
     for (int a = 0; a < c; ++a) h[a] = unary(from, a) + incoming(from, a) - back[a];
-    pairwise.Fill(e, table.data());
+    if (!shared || max_product) pairwise.Fill(shared ? 0 : e, table.data());
     // table[a * c + b] is (first = a, second = b); from's label indexes the first axis when
     // forward.
     if (max_product) {
@@ -110,6 +122,18 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
           const float t = forward ? table[a * c + b] : table[b * c + a];
           out[b] = std::max(out[b], h[a] + t);
         }
+    } else if (shared) {
+      // out[b] = sum_a exp(h[a]) exp(theta(a, b)) with the cached exponentials.
+      const float hm = *std::max_element(h.begin(), h.end());
+      const float* ex_table = &shared_exp[forward ? 0 : static_cast<size_t>(c) * c];
+      for (int b = 0; b < c; ++b) out[b] = 0;
+      for (int a = 0; a < c; ++a) {
+        const float ea = std::exp(h[a] - hm);
+        if (ea == 0) continue;
+        const float* row = ex_table + a * c;
+        for (int b = 0; b < c; ++b) out[b] += ea * row[b];
+      }
+      for (int b = 0; b < c; ++b) out[b] = std::log(std::max(out[b], 1e-30f));
     } else {
       const float hm = *std::max_element(h.begin(), h.end());
       float tm = -std::numeric_limits<float>::infinity();

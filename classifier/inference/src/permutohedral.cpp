@@ -184,7 +184,10 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
 void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
   const int c = static_cast<int>(in.cols());
   const int d1 = d_ + 1;
-  Matrix a(m_, c), b(m_, c);
+  a_.resize(m_, c);
+  b_.resize(m_, c);
+  Matrix& a = a_;
+  Matrix& b = b_;
   // Splat (gathered per vertex, so both threads write disjoint rows).
   ParallelFor(
       m_,

@@ -16,6 +16,7 @@ class PermutohedralLattice {
   explicit PermutohedralLattice(const Matrix& features);
 
   /// out = K in for N x C values (out may not alias in). Uses two threads, deterministic.
+  /// Not safe to call concurrently on one lattice (it reuses its vertex buffers).
   void Filter(const Matrix& in, Matrix* out) const;
 
   int num_points() const { return n_; }
@@ -28,6 +29,7 @@ class PermutohedralLattice {
   std::vector<int> vertex_begin_;    // CSR vertex -> (point, slot) for the gathered splat
   std::vector<int> vertex_entries_;  // point * (d+1) + slot
   std::vector<int> neighbours_;      // M x (d+1) x 2, -1 when absent
+  mutable Matrix a_, b_;             // vertex value buffers reused across calls
 };
 
 }  // namespace semmap::classifier::internal

@@ -16,6 +16,9 @@ class EdgeLogPotentials {
  public:
   virtual ~EdgeLogPotentials() = default;
   virtual void Fill(int edge, float* out) const = 0;
+  /// True when every edge has the same table (then Fill(0) is read once and its exponentials
+  /// are cached).
+  virtual bool shared() const { return false; }
 };
 
 /// Explicit tables: E x (C*C) rows, or one row shared by every edge.
@@ -24,6 +27,7 @@ class TableEdgeLogPotentials : public EdgeLogPotentials {
   /// `tables` must outlive this object.
   explicit TableEdgeLogPotentials(const Matrix* tables) : tables_(tables) {}
   void Fill(int edge, float* out) const override;
+  bool shared() const override { return tables_->rows() == 1; }
 
  private:
   const Matrix* tables_;
