@@ -30,3 +30,10 @@ target_link_libraries(server_bench PRIVATE semmap_server semmap_proto semmap_map
                                            spdlog::spdlog)
 target_compile_definitions(server_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(server_bench PRIVATE ${SEMMAP_WARNINGS})
+
+# Inference backends: dense-CRF mean field, residual LBP and random-forest prediction at
+# realistic sizes (KITTI frames from the shared data when present).
+add_executable(classifier_inference_bench classifier_inference_bench.cpp)
+target_link_libraries(classifier_inference_bench PRIVATE semmap_inference benchmark::benchmark)
+target_compile_definitions(classifier_inference_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(classifier_inference_bench PRIVATE ${SEMMAP_WARNINGS})
