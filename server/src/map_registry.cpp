@@ -34,6 +34,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store,
     entry->acked_seq = info.last_seq;
     // Everything up to the first pending scan is in the tiles (integrated or failed).
     entry->integrated_seq = pending.empty() ? info.last_seq : pending.front() - 1;
+    entry->map_seq = entry->integrated_seq;
     for (uint64_t seq : pending) entry->queue.push_back({seq, nullptr});
     spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, tiles.size(),
                  pending.size());
@@ -225,18 +226,21 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     }
   }
   IntegrationStats stats;
-  if (scan) {
+  {
     std::unique_lock<std::shared_mutex> lock(entry->map_mu);
-    auto r = entry->map->Integrate(*scan);
-    if (r.ok()) {
-      stats = std::move(*r);
-      state.status = ScanStatus::kIntegrated;
-      state.points_used = stats.points_used;
-      state.points_dropped = stats.dropped_nonfinite + stats.dropped_unlabelled;
-    } else {
-      state.status = ScanStatus::kFailed;
-      state.reason = r.status().ToString();
+    if (scan) {
+      auto r = entry->map->Integrate(*scan);
+      if (r.ok()) {
+        stats = std::move(*r);
+        state.status = ScanStatus::kIntegrated;
+        state.points_used = stats.points_used;
+        state.points_dropped = stats.dropped_nonfinite + stats.dropped_unlabelled;
+      } else {
+        state.status = ScanStatus::kFailed;
+        state.reason = r.status().ToString();
+      }
     }
+    entry->map_seq = item.seq;
   }
   if (state.status == ScanStatus::kFailed) {
     spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);

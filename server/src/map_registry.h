@@ -26,8 +26,9 @@
 
 namespace semmap::server {
 
-/// One map. `map` is guarded by `map_mu` (shared for readers, exclusive while a scan is applied);
-/// everything else by `state_mu`.
+/// One map. `map` and `map_seq` are guarded by `map_mu` (shared for readers, exclusive while a
+/// scan is applied); everything else by `state_mu`. Lock order: `map_mu` before `state_mu`
+/// (nothing holds `state_mu` while it waits for `map_mu`).
 struct MapEntry {
   std::string name;
   MapOptions options;
@@ -35,6 +36,9 @@ struct MapEntry {
 
   mutable std::shared_mutex map_mu;
   std::unique_ptr<SemanticMap> map;
+  // The highest sequence number applied to `map` (or failed): what a reader holding `map_mu`
+  // sees, exactly. `integrated_seq` follows it after the lock is released.
+  uint64_t map_seq = 0;
 
   mutable std::mutex state_mu;
   std::condition_variable changed;   // signalled when a scan is integrated or fails

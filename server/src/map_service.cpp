@@ -22,6 +22,21 @@ int DepthOf(uint32_t d) { return d == 0 ? kTreeDepth : static_cast<int>(d); }
 
 }  // namespace
 
+MapServiceImpl::CallScope::CallScope(MapServiceImpl* s) : s_(s) {
+  std::lock_guard<std::mutex> lock(s_->calls_mu_);
+  ++s_->calls_;
+}
+
+MapServiceImpl::CallScope::~CallScope() {
+  std::lock_guard<std::mutex> lock(s_->calls_mu_);
+  if (--s_->calls_ == 0) s_->calls_cv_.notify_all();
+}
+
+bool MapServiceImpl::WaitForCalls(std::chrono::system_clock::time_point deadline) {
+  std::unique_lock<std::mutex> lock(calls_mu_);
+  return calls_cv_.wait_until(lock, deadline, [&] { return calls_ == 0; });
+}
+
 grpc::Status MapServiceImpl::Refuse() const {
   return grpc::Status(grpc::StatusCode::UNAVAILABLE, "the server is shutting down");
 }
@@ -46,6 +61,7 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
 
 grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMapRequest* req,
                                        v1::MapInfo* resp) {
+  const CallScope scope(this);
   if (shutting_down_) return Refuse();
   Status s = ValidateMapName(req->name());
   if (!s.ok()) return ToGrpcStatus(s.WithContext("name"));
@@ -62,6 +78,8 @@ grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMap
 
 grpc::Status MapServiceImpl::GetMap(grpc::ServerContext*, const v1::GetMapRequest* req,
                                     v1::MapInfo* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->name());
   if (!entry.ok()) return ToGrpcStatus(entry.status());
   FillInfo(**entry, resp);
@@ -70,12 +88,15 @@ grpc::Status MapServiceImpl::GetMap(grpc::ServerContext*, const v1::GetMapReques
 
 grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext*, const v1::ListMapsRequest*,
                                       v1::ListMapsResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   for (const auto& e : registry_->List()) FillInfo(*e, resp->add_maps());
   return grpc::Status::OK;
 }
 
 grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext*, const v1::DeleteMapRequest* req,
                                        v1::DeleteMapResponse*) {
+  const CallScope scope(this);
   if (shutting_down_) return Refuse();
   Status s = registry_->DeleteMap(req->name());
   if (s.ok()) spdlog::info("deleted map '{}'", req->name());
@@ -85,6 +106,7 @@ grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext*, const v1::DeleteMap
 grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
                                         grpc::ServerReader<v1::IngestScanChunk>* reader,
                                         v1::IngestScanResponse* resp) {
+  const CallScope scope(this);
   if (shutting_down_) return Refuse();
   v1::IngestScanChunk chunk;
   if (!reader->Read(&chunk)) return Invalid("empty stream: the scan header is missing");
@@ -129,6 +151,8 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
                                            const v1::GetScanStatusRequest* req,
                                            v1::ScanStatus* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   uint64_t seq = 0;
@@ -165,6 +189,8 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
 grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
                                          const v1::QueryPointsRequest* req,
                                          v1::QueryPointsResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->xyz_size() % 3 != 0) return Invalid("xyz must hold x,y,z triples");
@@ -176,11 +202,8 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   if (top > 32) return Invalid("top_labels must be at most 32");
   resp->set_top_labels(top);
   const MapEntry& e = **entry;
-  {
-    std::lock_guard<std::mutex> s(e.state_mu);
-    resp->set_integrated_seq(e.integrated_seq);
-  }
   std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   for (size_t i = 0; i < n; ++i) {
     if ((i & 1023) == 0 && ctx->IsCancelled()) {
       return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
@@ -209,6 +232,8 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
                                          const v1::QueryRegionRequest* req,
                                          grpc::ServerWriter<v1::QueryRegionPage>* writer) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
@@ -229,13 +254,9 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   q.class_id = req->has_class_id() ? req->class_id() : -1;
   q.min_class_prob = req->min_class_prob();
   const MapEntry& e = **entry;
-  uint64_t seq;
-  {
-    std::lock_guard<std::mutex> s(e.state_mu);
-    seq = e.integrated_seq;
-  }
   // One consistent snapshot: pages are built under one shared lock and sent as they fill.
   std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  const uint64_t seq = e.map_seq;
   v1::QueryRegionPage p;
   bool broken = false;
   int in_page = 0;
@@ -270,6 +291,8 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
 
 grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::ExportMapRequest* req,
                                        grpc::ServerWriter<v1::ExportChunk>* writer) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   // Written to a private temporary folder, then streamed; the folder is removed afterwards.
@@ -337,6 +360,8 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
 
 grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchMapRequest* req,
                                       grpc::ServerWriter<v1::MapEvent>* writer) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   MapEntry& e = **entry;

@@ -3,6 +3,9 @@
 #pragma once
 
 #include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <mutex>
 
 #include "convert.h"
 #include "map_registry.h"
@@ -23,6 +26,8 @@ class MapServiceImpl final : public v1::MapService::Service {
 
   /// After this, new calls fail with UNAVAILABLE and streaming handlers stop at their next step.
   void BeginShutdown() { shutting_down_ = true; }
+  /// Waits until no handler runs or `deadline` passes; true when none runs.
+  bool WaitForCalls(std::chrono::system_clock::time_point deadline);
 
   grpc::Status CreateMap(grpc::ServerContext*, const v1::CreateMapRequest*, v1::MapInfo*) override;
   grpc::Status GetMap(grpc::ServerContext*, const v1::GetMapRequest*, v1::MapInfo*) override;
@@ -44,12 +49,25 @@ class MapServiceImpl final : public v1::MapService::Service {
                         grpc::ServerWriter<v1::MapEvent>*) override;
 
  private:
+  // Counts a handler in flight for its lifetime.
+  class CallScope {
+   public:
+    explicit CallScope(MapServiceImpl* s);
+    ~CallScope();
+
+   private:
+    MapServiceImpl* s_;
+  };
+
   void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
   grpc::Status Refuse() const;
 
   MapRegistry* registry_;  // not owned
   ServiceLimits limits_;
   std::atomic<bool> shutting_down_{false};
+  std::mutex calls_mu_;
+  std::condition_variable calls_cv_;
+  int calls_ = 0;  // handlers running
 };
 
 }  // namespace semmap::server

@@ -88,11 +88,18 @@ class ServerImpl final : public Server {
     std::lock_guard<std::mutex> lock(shutdown_mu_);
     if (done_) return;
     spdlog::info("shutting down: {} s grace for in-flight calls", options_.shutdown_grace_s);
-    grpc_->GetHealthCheckService()->SetServingStatus(false);
+    // Refuse new calls first, so that a client that has seen NOT_SERVING is refused too.
     service_->BeginShutdown();
+    grpc_->GetHealthCheckService()->SetServingStatus(false);
     const auto deadline = std::chrono::system_clock::now() +
                           std::chrono::milliseconds(
                               static_cast<int64_t>(options_.shutdown_grace_s * 1000));
+    // In-flight calls get the grace period to finish while new ones are refused with
+    // UNAVAILABLE by the handlers (a precise status, where gRPC's own shutdown would cancel
+    // them); then gRPC stops listening and cancels whatever still runs.
+    if (!service_->WaitForCalls(deadline)) {
+      spdlog::warn("grace period over: cancelling the calls still in flight");
+    }
     grpc_->Shutdown(deadline);
     registry_->Stop();
     registry_.reset();

@@ -2,3 +2,12 @@
 semmap_add_test(server_test
   SOURCES server_test.cpp
   LIBS semmap_server semmap_proto)
+
+# The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
+# restarts over real scans (a minute or two in release).
+semmap_add_test(crash_test
+  SOURCES crash_test.cpp
+  LIBS semmap_mapstore semmap_proto
+  LABELS slow)
+target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
+add_dependencies(crash_test semmapd)

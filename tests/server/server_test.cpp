@@ -3,19 +3,104 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
-#include <filesystem>
-#include <random>
+#include <netinet/in.h>
+#include <poll.h>
+#include <sys/socket.h>
+#include <unistd.h>
 
-#include "semmap/mapstore/demo_scene.h"
-#include "semmap/mapstore/map_file.h"
-#include "semmap/mapstore/semantic_map.h"
+#include <atomic>
+#include <filesystem>
+#include <mutex>
+#include <random>
+#include <set>
+#include <thread>
+
 #include "semmap/server/server.h"
-#include "semmap/v1/map_service.grpc.pb.h"
+#include "server_testing.h"
 
 namespace semmap::server {
 namespace {
 
 namespace v1 = ::semmap::v1;
+
+using namespace std::chrono_literals;
+
+// A TCP proxy on loopback that forwards one connection to the server and can cut it: what the
+// server sees when a client's host or network goes away mid-call (no RST_STREAM, no GOAWAY, the
+// connection just ends).
+class CuttableProxy {
+ public:
+  explicit CuttableProxy(int server_port) : server_port_(server_port) {
+    listen_fd_ = ::socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    a.sin_port = 0;
+    EXPECT_EQ(::bind(listen_fd_, reinterpret_cast<sockaddr*>(&a), sizeof a), 0);
+    EXPECT_EQ(::listen(listen_fd_, 1), 0);
+    socklen_t len = sizeof a;
+    ::getsockname(listen_fd_, reinterpret_cast<sockaddr*>(&a), &len);
+    port_ = ntohs(a.sin_port);
+    thread_ = std::thread([this] { Run(); });
+  }
+  ~CuttableProxy() {
+    Cut();
+    thread_.join();
+    ::close(listen_fd_);
+  }
+  int port() const { return port_; }
+  // Bytes forwarded from the client to the server so far.
+  size_t forwarded() const { return forwarded_; }
+  // Closes both ends of the forwarded connection.
+  void Cut() { cut_ = true; }
+
+ private:
+  void Run() {
+    pollfd lp{listen_fd_, POLLIN, 0};
+    while (!cut_ && ::poll(&lp, 1, 20) == 0) {
+    }
+    if (cut_) return;
+    const int client = ::accept(listen_fd_, nullptr, nullptr);
+    const int server = ::socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    a.sin_port = htons(static_cast<uint16_t>(server_port_));
+    if (::connect(server, reinterpret_cast<sockaddr*>(&a), sizeof a) != 0) cut_ = true;
+    char buf[1 << 16];
+    while (!cut_) {
+      pollfd fds[2] = {{client, POLLIN, 0}, {server, POLLIN, 0}};
+      if (::poll(fds, 2, 20) <= 0) continue;
+      for (int i = 0; i < 2; ++i) {
+        if (!(fds[i].revents & (POLLIN | POLLHUP | POLLERR))) continue;
+        const ssize_t n = ::read(fds[i].fd, buf, sizeof buf);
+        if (n <= 0) {
+          cut_ = true;
+          break;
+        }
+        if (i == 0) forwarded_ += static_cast<size_t>(n);
+        for (ssize_t off = 0; off < n;) {
+          const ssize_t w = ::write(fds[1 - i].fd, buf + off, static_cast<size_t>(n - off));
+          if (w <= 0) break;
+          off += w;
+        }
+      }
+    }
+    // An abortive close (RST), like a host that vanished.
+    linger l{1, 0};
+    ::setsockopt(server, SOL_SOCKET, SO_LINGER, &l, sizeof l);
+    ::setsockopt(client, SOL_SOCKET, SO_LINGER, &l, sizeof l);
+    ::close(server);
+    ::close(client);
+  }
+
+  int server_port_;
+  int listen_fd_ = -1;
+  int port_ = 0;
+  std::atomic<bool> cut_{false};
+  std::atomic<size_t> forwarded_{0};
+  std::thread thread_;
+};
 
 class ServerTest : public ::testing::Test {
  protected:
@@ -65,43 +150,7 @@ class ServerTest : public ::testing::Test {
   grpc::Status Ingest(const std::string& map, const std::string& id, const Scan& scan,
                       v1::IngestScanResponse* resp, size_t block = 4096,
                       const std::function<void(v1::ScanHeader*)>& edit = nullptr) {
-    grpc::ClientContext ctx;
-    auto writer = stub_->IngestScan(&ctx, resp);
-    v1::IngestScanChunk chunk;
-    v1::ScanHeader* h = chunk.mutable_header();
-    h->set_map(map);
-    h->set_client_scan_id(id);
-    if (scan.T_world_sensor) {
-      const Eigen::Quaterniond q(scan.T_world_sensor->linear());
-      v1::Pose* p = h->mutable_t_world_sensor();
-      p->mutable_translation()->set_x(scan.T_world_sensor->translation().x());
-      p->mutable_translation()->set_y(scan.T_world_sensor->translation().y());
-      p->mutable_translation()->set_z(scan.T_world_sensor->translation().z());
-      p->set_qx(q.x());
-      p->set_qy(q.y());
-      p->set_qz(q.z());
-      p->set_qw(q.w());
-    } else if (scan.origin_world) {
-      h->mutable_sensor_origin()->set_x(scan.origin_world->x());
-      h->mutable_sensor_origin()->set_y(scan.origin_world->y());
-      h->mutable_sensor_origin()->set_z(scan.origin_world->z());
-    }
-    h->set_labels(scan.labels.empty() ? v1::LABEL_KIND_NONE : v1::LABEL_KIND_CLASS_IDS);
-    if (edit) edit(h);
-    writer->Write(chunk);
-    for (size_t b = 0; b < scan.size(); b += block) {
-      v1::IngestScanChunk pc;
-      v1::PointBlock* pb = pc.mutable_points();
-      for (size_t i = b; i < std::min(scan.size(), b + block); ++i) {
-        pb->add_xyz(static_cast<float>(scan.points[i].x()));
-        pb->add_xyz(static_cast<float>(scan.points[i].y()));
-        pb->add_xyz(static_cast<float>(scan.points[i].z()));
-        if (!scan.labels.empty()) pb->add_class_ids(scan.labels[i]);
-      }
-      if (!writer->Write(pc)) break;
-    }
-    writer->WritesDone();
-    return writer->Finish();
+    return test_client::SendScan(stub_.get(), map, id, scan, resp, block, edit);
   }
 
   v1::QueryPointsResponse Query(const std::string& map, const std::vector<Eigen::Vector3d>& pts) {
@@ -119,25 +168,24 @@ class ServerTest : public ::testing::Test {
   }
 
   std::unique_ptr<SemanticMap> DownloadMap(const std::string& map) {
-    v1::ExportMapRequest req;
-    req.set_map(map);
-    req.set_format(v1::EXPORT_FORMAT_SMAP);
-    grpc::ClientContext ctx;
-    auto reader = stub_->ExportMap(&ctx, req);
-    std::string bytes;
-    v1::ExportChunk c;
-    while (reader->Read(&c)) bytes += c.data();
-    EXPECT_TRUE(reader->Finish().ok());
-    auto m = DecodeMapFile(bytes);
-    EXPECT_TRUE(m.ok()) << m.status().ToString();
-    return m.ok() ? std::move(*m) : nullptr;
+    return test_client::DownloadMap(stub_.get(), map);
   }
 
-  static std::vector<Scan> DemoScans(int n) {
-    auto scene = DemoScene::Generate(DemoSceneOptions{});
-    LidarOptions lidar;
-    lidar.azimuth_step_deg = 1.0;  // small scans keep the test quick
-    return std::move(*scene->ScanAlong(n, 8.0, lidar));
+  static std::vector<Scan> DemoScans(int n) { return test_client::DemoScans(n); }
+
+  grpc::Status GetMap(const std::string& name, v1::MapInfo* info) {
+    grpc::ClientContext ctx;
+    v1::GetMapRequest req;
+    req.set_name(name);
+    return stub_->GetMap(&ctx, req, info);
+  }
+
+  grpc::Status ScanStatusOf(const std::string& map, const std::string& id, v1::ScanStatus* out) {
+    grpc::ClientContext ctx;
+    v1::GetScanStatusRequest req;
+    req.set_map(map);
+    req.set_client_scan_id(id);
+    return stub_->GetScanStatus(&ctx, req, out);
   }
 
   std::filesystem::path dir_;
@@ -273,9 +321,8 @@ TEST_F(ServerTest, BadScansGetAPreciseStatusAndLeaveNothingBehind) {
   EXPECT_NE(st.error_message().find("quaternion"), std::string::npos);
   st = code([](v1::ScanHeader* h) { h->mutable_t_world_sensor()->set_qx(std::nan("")); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
-  st = code([](v1::ScanHeader* h) {
-    h->mutable_t_world_sensor()->mutable_translation()->set_x(1e12);
-  });
+  st = code(
+      [](v1::ScanHeader* h) { h->mutable_t_world_sensor()->mutable_translation()->set_x(1e12); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::OUT_OF_RANGE);
   EXPECT_NE(st.error_message().find("supported extent"), std::string::npos);
   st = code([](v1::ScanHeader* h) { h->set_map("nope"); });
@@ -361,6 +408,239 @@ TEST_F(ServerTest, RegionQueriesArePagedAndValidated) {
   while (r2->Read(&page)) {
   }
   EXPECT_EQ(r2->Finish().error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServerTest, CallPastItsDeadlineIsDeadlineExceededAndTheServerKeepsServing) {
+  ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
+  const Scan scan = DemoScans(1)[0];
+  {
+    // The client stalls mid-scan past its deadline: the server's handler is cancelled at the
+    // deadline and journals nothing.
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + 300ms);
+    v1::IngestScanResponse resp;
+    auto writer = stub_->IngestScan(&ctx, &resp);
+    ASSERT_TRUE(writer->Write(test_client::HeaderChunk("street", "slow", scan)));
+    ASSERT_TRUE(writer->Write(test_client::BlockChunk(scan, 0, 1000)));
+    std::this_thread::sleep_for(800ms);
+    writer->Write(test_client::BlockChunk(scan, 1000, scan.size()));
+    writer->WritesDone();
+    EXPECT_EQ(writer->Finish().error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+  }
+  {
+    // A query whose deadline has already passed.
+    v1::QueryPointsRequest req;
+    req.set_map("street");
+    for (int i = 0; i < 3; ++i) req.add_xyz(1.0);
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() - 1s);
+    v1::QueryPointsResponse resp;
+    EXPECT_EQ(stub_->QueryPoints(&ctx, req, &resp).error_code(),
+              grpc::StatusCode::DEADLINE_EXCEEDED);
+  }
+  v1::ScanStatus status;
+  EXPECT_EQ(ScanStatusOf("street", "slow", &status).error_code(), grpc::StatusCode::NOT_FOUND);
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap("street", &info).ok());
+  EXPECT_EQ(info.scans_acknowledged(), 0u);
+  // The server keeps serving: the same scan id is new, and gets sequence number 1.
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("street", "slow", scan, &resp).ok());
+  EXPECT_EQ(resp.seq(), 1u);
+  EXPECT_FALSE(resp.duplicate());
+}
+
+// Checks that an interrupted scan `id` left nothing: not journaled, the map as `before`, and
+// the server still takes the same scan id as a new scan with the next sequence number.
+void ExpectNothingHalfIntegrated(v1::MapService::Stub* stub, Server* server, const std::string& id,
+                                 const Scan& scan, const SemanticMap& before) {
+  v1::ScanStatus status;
+  grpc::ClientContext sctx;
+  v1::GetScanStatusRequest sreq;
+  sreq.set_map("street");
+  sreq.set_client_scan_id(id);
+  EXPECT_EQ(stub->GetScanStatus(&sctx, sreq, &status).error_code(), grpc::StatusCode::NOT_FOUND)
+      << "the interrupted scan was journaled";
+  server->WaitIdle();
+  v1::MapInfo info;
+  grpc::ClientContext ictx;
+  v1::GetMapRequest ireq;
+  ireq.set_name("street");
+  ASSERT_TRUE(stub->GetMap(&ictx, ireq, &info).ok());
+  EXPECT_EQ(info.scans_acknowledged(), 1u);
+  EXPECT_EQ(info.scans_integrated(), 1u);
+  auto now = test_client::DownloadMap(stub, "street");
+  ASSERT_NE(now, nullptr);
+  EXPECT_TRUE(now->SameContent(before)) << "the map changed";
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(test_client::SendScan(stub, "street", id, scan, &resp).ok());
+  EXPECT_EQ(resp.seq(), 2u);
+  EXPECT_FALSE(resp.duplicate());
+}
+
+TEST_F(ServerTest, ClientCancellingMidStreamLeavesNothingHalfIntegrated) {
+  ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
+  const std::vector<Scan> scans = DemoScans(2);
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("street", "first", scans[0], &resp).ok());
+  server_->WaitIdle();
+  auto before = DownloadMap("street");
+  ASSERT_NE(before, nullptr);
+  {
+    grpc::ClientContext ctx;
+    v1::IngestScanResponse r;
+    auto writer = stub_->IngestScan(&ctx, &r);
+    ASSERT_TRUE(writer->Write(test_client::HeaderChunk("street", "cut", scans[1])));
+    ASSERT_TRUE(writer->Write(test_client::BlockChunk(scans[1], 0, scans[1].size() / 2)));
+    // The blocks reach the server before the cancellation does: a call on the same channel
+    // after them has been answered.
+    v1::MapInfo info;
+    ASSERT_TRUE(GetMap("street", &info).ok());
+    ctx.TryCancel();
+    EXPECT_EQ(writer->Finish().error_code(), grpc::StatusCode::CANCELLED);
+  }
+  ExpectNothingHalfIntegrated(stub_.get(), server_.get(), "cut", scans[1], *before);
+}
+
+TEST_F(ServerTest, ClientDisconnectingMidStreamLeavesNothingHalfIntegrated) {
+  ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
+  const std::vector<Scan> scans = DemoScans(2);
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("street", "first", scans[0], &resp).ok());
+  server_->WaitIdle();
+  auto before = DownloadMap("street");
+  ASSERT_NE(before, nullptr);
+  {
+    CuttableProxy proxy(server_->port());
+    auto channel = grpc::CreateChannel("127.0.0.1:" + std::to_string(proxy.port()),
+                                       grpc::InsecureChannelCredentials());
+    auto stub = v1::MapService::NewStub(channel);
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + 30s);
+    v1::IngestScanResponse r;
+    auto writer = stub->IngestScan(&ctx, &r);
+    const Scan& s = scans[1];
+    ASSERT_TRUE(writer->Write(test_client::HeaderChunk("street", "cut", s)));
+    ASSERT_TRUE(writer->Write(test_client::BlockChunk(s, 0, s.size() / 2)));
+    // Cut once the half scan (12 bytes a point) has gone through the proxy.
+    const size_t half_bytes = s.size() / 2 * 12;
+    for (int i = 0; i < 1000 && proxy.forwarded() < half_bytes; ++i) {
+      std::this_thread::sleep_for(5ms);
+    }
+    ASSERT_GE(proxy.forwarded(), half_bytes);
+    proxy.Cut();
+    EXPECT_FALSE(writer->Finish().ok());
+  }
+  ExpectNothingHalfIntegrated(stub_.get(), server_.get(), "cut", scans[1], *before);
+}
+
+// Scan k of the consistency test: a 10 x 20 layer of voxels of its own at height 0.2 k, a
+// common 10 x 20 patch every scan hits, and a noisy wall that makes integration take a while;
+// world points seen from (0, 0, 1). Layer and patch have class k % 9.
+Scan LayeredScan(int k, std::vector<Eigen::Vector3d>* probes) {
+  Scan s;
+  s.origin_world = Eigen::Vector3d(0, 0, 1);
+  auto add = [&](const Eigen::Vector3d& p, uint16_t cls, bool probe) {
+    s.points.push_back(p);
+    s.labels.push_back(cls);
+    if (probe && probes != nullptr) probes->push_back(p);
+  };
+  const uint16_t cls = static_cast<uint16_t>(k % 9);
+  for (int i = 0; i < 10; ++i) {
+    for (int j = 0; j < 20; ++j) {
+      add({3.05 + 0.1 * i, -0.95 + 0.1 * j, 0.05 + 0.2 * k}, cls, true);
+      add({6.05 + 0.1 * i, -0.95 + 0.1 * j, 2.05}, cls, k == 0);
+    }
+  }
+  std::mt19937 rng(static_cast<uint32_t>(k));
+  std::uniform_real_distribution<double> u(-8.0, 8.0), n(-0.3, 0.3);
+  for (int i = 0; i < 20000; ++i) add({12.0 + n(rng), u(rng), 1.0 + u(rng) / 2}, 4, false);
+  return s;
+}
+
+TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
+  constexpr int kScans = 24;
+  ASSERT_TRUE(CreateMap("layers", 0.1, "demo").ok());
+  std::vector<Scan> scans;
+  std::vector<Eigen::Vector3d> probes;
+  for (int k = 0; k < kScans; ++k) scans.push_back(LayeredScan(k, &probes));
+  // What a query of the probes must answer after exactly j scans, from the map built offline.
+  struct Answer {
+    std::vector<int> state, argmax;
+    std::vector<float> occupancy;
+  };
+  std::vector<Answer> expected;
+  MapOptions o;
+  o.resolution_m = 0.1;
+  o.schema = DemoScene::Schema();
+  o.max_range_m = 20.0;
+  auto offline = SemanticMap::Create(o);
+  ASSERT_TRUE(offline.ok());
+  for (int j = 0; j <= kScans; ++j) {
+    if (j > 0) ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
+    Answer a;
+    for (const auto& p : probes) {
+      auto v = (*offline)->Query(p);
+      ASSERT_TRUE(v.ok());
+      a.state.push_back(static_cast<int>(v->state));  // the proto enum has the same values
+      a.argmax.push_back(v->argmax);
+      a.occupancy.push_back(static_cast<float>(v->occupancy));
+    }
+    expected.push_back(std::move(a));
+  }
+  v1::QueryPointsRequest req;
+  req.set_map("layers");
+  for (const auto& p : probes) {
+    req.add_xyz(p.x());
+    req.add_xyz(p.y());
+    req.add_xyz(p.z());
+  }
+  std::atomic<bool> done{false};
+  std::atomic<int> queries{0}, inconsistent{0};
+  std::set<uint64_t> seen;
+  std::mutex seen_mu;
+  auto reader = [&] {
+    while (!done) {
+      v1::QueryPointsResponse r;
+      grpc::ClientContext ctx;
+      ASSERT_TRUE(stub_->QueryPoints(&ctx, req, &r).ok());
+      const uint64_t j = r.integrated_seq();
+      ASSERT_LE(j, static_cast<uint64_t>(kScans));
+      const Answer& a = expected[j];
+      bool same = r.state_size() == static_cast<int>(probes.size());
+      for (int i = 0; same && i < r.state_size(); ++i) {
+        same = static_cast<int>(r.state(i)) == a.state[i] && r.argmax(i) == a.argmax[i] &&
+               r.occupancy(i) == a.occupancy[i];
+      }
+      if (!same) ++inconsistent;
+      ++queries;
+      std::lock_guard<std::mutex> lock(seen_mu);
+      seen.insert(j);
+    }
+  };
+  std::thread r1(reader), r2(reader);
+  for (int k = 0; k < kScans; ++k) {
+    v1::IngestScanResponse resp;
+    while (true) {
+      const grpc::Status st = Ingest("layers", "k" + std::to_string(k), scans[k], &resp, 8192);
+      if (st.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) {
+        ASSERT_TRUE(st.ok()) << st.error_message();
+        break;
+      }
+      std::this_thread::sleep_for(20ms);
+    }
+  }
+  server_->WaitIdle();
+  std::this_thread::sleep_for(50ms);
+  done = true;
+  r1.join();
+  r2.join();
+  EXPECT_EQ(inconsistent, 0) << "of " << queries
+                             << " queries, some saw a scan half-fused or an "
+                                "integrated_seq that does not match the map they read";
+  EXPECT_TRUE(seen.count(kScans)) << "the last queries see every scan";
+  std::cout << queries << " queries during ingest saw " << seen.size() << " distinct map states"
+            << std::endl;
 }
 
 }  // namespace
