@@ -282,8 +282,12 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
   const uint32_t seed = static_cast<uint32_t>(EnvInt("SEMMAP_CRASH_SEED", 0)) != 0
                             ? static_cast<uint32_t>(EnvInt("SEMMAP_CRASH_SEED", 0))
                             : std::random_device{}();
-  const ScanSequence seq = test_client::RealOrDemoScans(num_scans);
+  ScanSequence seq = test_client::RealOrDemoScans(num_scans);
   ASSERT_EQ(seq.scans.size(), static_cast<size_t>(num_scans));
+  // Coarse voxels keep integration, checkpoints and replays cheap: what is tested here is
+  // crash recovery, and it is the same code at any resolution.
+  seq.resolution_m = 0.4;
+  seq.max_range_m = 25.0;
   std::cout << "crash test: seed " << seed << " (SEMMAP_CRASH_SEED=" << seed << " repeats it), "
             << num_scans << " scans of " << seq.source << ", at least " << min_kills << " SIGKILLs"
             << std::endl;
@@ -292,7 +296,7 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
   const std::string data = (dir_ / "data").string();
   // Checkpoints often, so that kills land before, during and after them.
   const std::vector<std::string> flags = {
-      "--checkpoint-every-scans", "3", "--checkpoint-interval-s", "0.3", "--queue-capacity", "8"};
+      "--checkpoint-every-scans", "3", "--checkpoint-interval-s", "0.3", "--queue-capacity", "16"};
   const std::string map = "drive";
   size_t acked = 0;  // scans 0..acked-1 are acknowledged (one client, in order)
   int kills = 0, duplicates = 0, lives = 0, busy = 0;
