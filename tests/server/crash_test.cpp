@@ -299,7 +299,7 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
       "--checkpoint-every-scans", "3", "--checkpoint-interval-s", "0.3", "--queue-capacity", "16"};
   const std::string map = "drive";
   size_t acked = 0;  // scans 0..acked-1 are acknowledged (one client, in order)
-  int kills = 0, duplicates = 0, lives = 0, busy = 0;
+  int kills = 0, resent = 0, lives = 0, busy = 0;
   std::unique_ptr<SemanticMap> offline;
   size_t offline_count = 0;
   std::ostringstream timeline;
@@ -370,7 +370,7 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
         ASSERT_EQ(resp.seq(), acked + 1) << "scan " << ScanId(acked) << ", life " << lives;
         if (resp.duplicate()) {
           ASSERT_EQ(acked, acked_before) << "only the first scan of a life can be a duplicate";
-          ++duplicates;
+          ++resent;
         }
         ++acked;
         continue;
@@ -423,8 +423,10 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
   server.Signal(SIGTERM);
   const int status = server.Wait();
   EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0) << Tail(server.log());
-  std::cout << "crash test: " << kills << " SIGKILLs over " << lives << " lives, " << duplicates
-            << " acknowledgements lost in a crash and re-sent as duplicates, " << busy
+  std::cout << "crash test: " << kills << " SIGKILLs over " << lives << " lives, " << resent
+            << " acknowledgements lost in a crash (the scan re-sent and acknowledged with its "
+               "original number), "
+            << busy
             << " RESOURCE_EXHAUSTED retries; delay:scans acknowledged per life:" << timeline.str()
             << std::endl;
   EXPECT_GE(kills, min_kills);

@@ -1,4 +1,4 @@
-// Helpers the server tests share: sending a scan through IngestScan as header + point blocks,
+// What the server tests share: sending a scan through IngestScan as header + point blocks,
 // the scan as the server reconstructs it from the wire, downloading a map, comparing maps voxel
 // by voxel, and the scans themselves (KITTI frames from the shared data folder, or the demo
 // scene's LIDAR when it is absent).
