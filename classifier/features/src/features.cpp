@@ -1,0 +1,452 @@
+// Per-point features: eigenvalue features, normals and heights at several kNN scales, HOR
+// (Lang et al.), FPFH (PCL, in pcl_features.cpp) and colour statistics.
+#include "semmap/classifier/features.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <numeric>
+
+#include "geometry.h"
+#include "kdtree.h"
+#include "pcl_features.h"
+
+namespace semmap::classifier {
+namespace {
+
+constexpr int kEigenColumns = 8;
+constexpr int kHeightColumns = 2;
+constexpr int kColorColumns = 12;
+constexpr double kPi = 3.14159265358979323846;
+
+std::string Fmt(const char* fmt, double v) {
+  char buf[64];
+  std::snprintf(buf, sizeof(buf), fmt, v);
+  return buf;
+}
+
+std::string Num(int v) { return std::to_string(v); }
+
+/// The 3 x bins plane normals of HOR: rotation of e_x about z, e_y about x and e_z about y by
+/// angles i * pi / bins.
+std::vector<Eigen::Vector3f> HorNormals(int bins) {
+  std::vector<Eigen::Vector3f> n;
+  n.reserve(3 * bins);
+  for (int axis = 0; axis < 3; ++axis) {
+    for (int i = 0; i < bins; ++i) {
+      const double t = i * kPi / bins;
+      const float c = static_cast<float>(std::cos(t)), s = static_cast<float>(std::sin(t));
+      if (axis == 0)
+        n.emplace_back(c, s, 0.0f);  // R_z e_x
+      else if (axis == 1)
+        n.emplace_back(0.0f, c, s);  // R_x e_y
+      else
+        n.emplace_back(s, 0.0f, c);  // R_y e_z
+    }
+  }
+  return n;
+}
+
+/// Column layout of one config.
+struct Layout {
+  int eigen = -1, normals = -1, height = -1, above_sensor = -1, hor = -1, fpfh = -1, color = -1;
+  int total = 0;
+};
+
+Layout MakeLayout(const FeatureConfig& c) {
+  Layout l;
+  const int scales = static_cast<int>(c.knn_scales.size());
+  auto take = [&l](int n) {
+    const int at = l.total;
+    l.total += n;
+    return at;
+  };
+  if (c.eigen) l.eigen = take(kEigenColumns * scales);
+  if (c.normals) l.normals = take(3);
+  if (c.height) l.height = take(kHeightColumns * scales);
+  if (c.height_above_sensor) l.above_sensor = take(1);
+  if (c.hor) l.hor = take(3 * c.hor_bins);
+  if (c.fpfh) l.fpfh = take(internal::kFpfhBins);
+  if (c.color) l.color = take(kColorColumns);
+  return l;
+}
+
+void AddMeanStd(const Eigen::Vector3d& s1, const Eigen::Vector3d& s2, int n, float* mean,
+                float* stddev) {
+  for (int d = 0; d < 3; ++d) {
+    const double m = s1[d] / n;
+    mean[d] = static_cast<float>(m);
+    stddev[d] = static_cast<float>(std::sqrt(std::max(0.0, s2[d] / n - m * m)));
+  }
+}
+
+}  // namespace
+
+Status ValidateFeatureConfig(const FeatureConfig& c) {
+  if (c.knn_scales.empty() && (c.eigen || c.normals || c.height || c.color || c.fpfh)) {
+    return Status::InvalidArgument("FeatureConfig.knn_scales must not be empty");
+  }
+  for (size_t i = 0; i < c.knn_scales.size(); ++i) {
+    const int k = c.knn_scales[i];
+    if (k < 3 || k > 256) {
+      return Status::InvalidArgument("FeatureConfig.knn_scales[" + Num(static_cast<int>(i)) +
+                                     "] must be in [3, 256] (got " + Num(k) + ")");
+    }
+    if (i > 0 && k <= c.knn_scales[i - 1]) {
+      return Status::InvalidArgument("FeatureConfig.knn_scales must be strictly ascending");
+    }
+  }
+  if (c.hor && !(c.hor_radius_m > 0.0f && std::isfinite(c.hor_radius_m))) {
+    return Status::InvalidArgument("FeatureConfig.hor_radius_m must be > 0 (got " +
+                                   Fmt("%g", c.hor_radius_m) + ")");
+  }
+  if (c.hor && (c.hor_bins < 1 || c.hor_bins > 90)) {
+    return Status::InvalidArgument("FeatureConfig.hor_bins must be in [1, 90] (got " +
+                                   Num(c.hor_bins) + ")");
+  }
+  if (c.hor_max_neighbors < 0) {
+    return Status::InvalidArgument("FeatureConfig.hor_max_neighbors must be >= 0 (got " +
+                                   Num(c.hor_max_neighbors) + ")");
+  }
+  if (c.fpfh && !(c.fpfh_radius_m > 0.0f && std::isfinite(c.fpfh_radius_m))) {
+    return Status::InvalidArgument("FeatureConfig.fpfh_radius_m must be > 0 (got " +
+                                   Fmt("%g", c.fpfh_radius_m) + ")");
+  }
+  if (c.threads < 1) {
+    return Status::InvalidArgument("FeatureConfig.threads must be >= 1 (got " + Num(c.threads) +
+                                   ")");
+  }
+  return Status::Ok();
+}
+
+Status ValidateCloud(const Cloud& cloud) {
+  if (cloud.points.empty()) return Status::InvalidArgument("cloud is empty (0 points)");
+  if (cloud.points.size() > 0x7fffffffu) {
+    return Status::InvalidArgument("cloud has more than 2^31-1 points");
+  }
+  for (size_t i = 0; i < cloud.points.size(); ++i) {
+    if (!cloud.points[i].allFinite()) {
+      return Status::InvalidArgument("cloud.points[" + std::to_string(i) +
+                                     "] has a non-finite coordinate");
+    }
+  }
+  if (!cloud.colors.empty()) {
+    if (cloud.colors.size() != cloud.points.size()) {
+      return Status::InvalidArgument("cloud.colors has " + std::to_string(cloud.colors.size()) +
+                                     " entries for " + std::to_string(cloud.points.size()) +
+                                     " points");
+    }
+    for (size_t i = 0; i < cloud.colors.size(); ++i) {
+      if (!cloud.colors[i].allFinite()) {
+        return Status::InvalidArgument("cloud.colors[" + std::to_string(i) + "] is not finite");
+      }
+    }
+  }
+  if (cloud.sensor_origin && !cloud.sensor_origin->allFinite()) {
+    return Status::InvalidArgument("cloud.sensor_origin is not finite");
+  }
+  return Status::Ok();
+}
+
+std::vector<std::string> FeatureNames(const FeatureConfig& c) {
+  std::vector<std::string> names;
+  static const char* kEigen[kEigenColumns] = {"linearity",         "planarity",  "scatter",
+                                              "omnivariance",      "anisotropy", "eigenentropy",
+                                              "surface_variation", "verticality"};
+  if (c.eigen) {
+    for (int k : c.knn_scales) {
+      for (const char* e : kEigen) names.push_back(std::string(e) + "_k" + Num(k));
+    }
+  }
+  if (c.normals) {
+    for (const char* n : {"normal_x", "normal_y", "normal_z"}) names.push_back(n);
+  }
+  if (c.height) {
+    for (int k : c.knn_scales) {
+      names.push_back("height_above_lowest_k" + Num(k));
+      names.push_back("height_below_highest_k" + Num(k));
+    }
+  }
+  if (c.height_above_sensor) names.push_back("height_above_sensor");
+  if (c.hor) {
+    for (const char* axis : {"z", "x", "y"}) {
+      for (int i = 0; i < c.hor_bins; ++i) {
+        char buf[32];
+        std::snprintf(buf, sizeof(buf), "hor_%s_%02d", axis, i);
+        names.push_back(buf);
+      }
+    }
+  }
+  if (c.fpfh) {
+    for (int i = 0; i < internal::kFpfhBins; ++i) names.push_back("fpfh_" + Num(i));
+  }
+  if (c.color) {
+    for (const char* n :
+         {"hsv_h_mean", "hsv_s_mean", "hsv_v_mean", "hsv_h_std", "hsv_s_std", "hsv_v_std",
+          "lab_l_mean", "lab_a_mean", "lab_b_mean", "lab_l_std", "lab_a_std", "lab_b_std"}) {
+      names.push_back(n);
+    }
+  }
+  return names;
+}
+
+Eigen::Vector3f RgbToHsv(const Eigen::Vector3f& rgb) {
+  const Eigen::Vector3f c = rgb.cwiseMax(0.0f).cwiseMin(1.0f);
+  const float mx = c.maxCoeff(), mn = c.minCoeff(), d = mx - mn;
+  float h = 0.0f;
+  if (d > 0.0f) {
+    if (mx == c.x()) {
+      h = std::fmod((c.y() - c.z()) / d + 6.0f, 6.0f);
+    } else if (mx == c.y()) {
+      h = (c.z() - c.x()) / d + 2.0f;
+    } else {
+      h = (c.x() - c.y()) / d + 4.0f;
+    }
+    h /= 6.0f;
+    if (h >= 1.0f) h -= 1.0f;
+  }
+  return {h, mx > 0.0f ? d / mx : 0.0f, mx};
+}
+
+Eigen::Vector3f RgbToLab(const Eigen::Vector3f& rgb) {
+  auto lin = [](float u) {
+    u = std::clamp(u, 0.0f, 1.0f);
+    return u <= 0.04045f ? u / 12.92f : std::pow((u + 0.055f) / 1.055f, 2.4f);
+  };
+  const Eigen::Vector3f l(lin(rgb.x()), lin(rgb.y()), lin(rgb.z()));
+  // sRGB -> XYZ (D65), normalised by the D65 white point.
+  const float x = (0.4124564f * l.x() + 0.3575761f * l.y() + 0.1804375f * l.z()) / 0.95047f;
+  const float y = (0.2126729f * l.x() + 0.7151522f * l.y() + 0.0721750f * l.z());
+  const float z = (0.0193339f * l.x() + 0.1191920f * l.y() + 0.9503041f * l.z()) / 1.08883f;
+  auto f = [](float t) {
+    constexpr float e = 216.0f / 24389.0f, k = 24389.0f / 27.0f;
+    return t > e ? std::cbrt(t) : (k * t + 16.0f) / 116.0f;
+  };
+  const float fx = f(x), fy = f(y), fz = f(z);
+  return {116.0f * fy - 16.0f, 500.0f * (fx - fy), 200.0f * (fy - fz)};
+}
+
+StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
+                                   const FeatureConfig& config,
+                                   const std::vector<float>& hor_radii_m) {
+  SEMMAP_RETURN_IF_ERROR(ValidateCloud(cloud));
+  SEMMAP_RETURN_IF_ERROR(ValidateFeatureConfig(config));
+  if (config.color && !cloud.has_colors()) {
+    return Status::InvalidArgument("FeatureConfig.color is set but the cloud has no colours");
+  }
+  if (config.height_above_sensor && !cloud.sensor_origin) {
+    return Status::InvalidArgument(
+        "FeatureConfig.height_above_sensor is set but cloud.sensor_origin is empty");
+  }
+  if (!hor_radii_m.empty() && hor_radii_m.size() != queries.size()) {
+    return Status::InvalidArgument("hor_radii_m has " + std::to_string(hor_radii_m.size()) +
+                                   " entries for " + std::to_string(queries.size()) + " queries");
+  }
+  for (size_t i = 0; i < queries.size(); ++i) {
+    if (!queries[i].allFinite()) {
+      return Status::InvalidArgument("queries[" + std::to_string(i) + "] is not finite");
+    }
+    if (!hor_radii_m.empty() && !(hor_radii_m[i] > 0.0f && std::isfinite(hor_radii_m[i]))) {
+      return Status::InvalidArgument("hor_radii_m[" + std::to_string(i) + "] must be > 0");
+    }
+  }
+
+  const Layout layout = MakeLayout(config);
+  Matrix out = Matrix::Zero(static_cast<Eigen::Index>(queries.size()), layout.total);
+  if (queries.empty() || layout.total == 0) return out;
+
+  const internal::KdTree tree(cloud.points);
+  const int kmax = config.knn_scales.empty() ? 0 : config.knn_scales.back();
+  const bool need_knn =
+      config.eigen || config.normals || config.height || config.color || config.fpfh;
+  const std::vector<Eigen::Vector3f> hor_normals = HorNormals(config.hor_bins);
+  // Normals of the smallest scale at the queries, for FPFH (also written as columns).
+  std::vector<Eigen::Vector3f> query_normals(config.fpfh ? queries.size() : 0);
+  const int bins = config.hor_bins;
+
+  internal::ParallelFor(queries.size(), config.threads, [&](size_t begin, size_t end, int) {
+    std::vector<uint32_t> idx(std::max(kmax, 1));
+    std::vector<float> d2(std::max(kmax, 1));
+    std::vector<std::pair<uint32_t, float>> ball;
+    std::vector<double> hor(3 * bins);
+    for (size_t q = begin; q < end; ++q) {
+      const Eigen::Vector3f& p = queries[q];
+      float* row = out.row(static_cast<Eigen::Index>(q)).data();
+      if (need_knn) {
+        const size_t found = tree.Knn(p, kmax, idx.data(), d2.data());
+        internal::Moments m;
+        m.ref = p.cast<double>();
+        float zmin = p.z(), zmax = p.z();
+        size_t next = 0;
+        for (size_t s = 0; s < config.knn_scales.size(); ++s) {
+          const size_t k = std::min<size_t>(config.knn_scales[s], found);
+          for (; next < k; ++next) {
+            const Eigen::Vector3f& x = cloud.points[idx[next]];
+            m.Add(x);
+            zmin = std::min(zmin, x.z());
+            zmax = std::max(zmax, x.z());
+          }
+          if (layout.height >= 0) {
+            row[layout.height + kHeightColumns * s] = p.z() - zmin;
+            row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
+          }
+          if (layout.eigen < 0 && !(s == 0 && (layout.normals >= 0 || config.fpfh))) continue;
+          const internal::Pca pca = internal::ComputePca(m.Covariance());
+          if (s == 0) {
+            const Eigen::Vector3f n = internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
+            if (layout.normals >= 0) {
+              row[layout.normals] = n.x();
+              row[layout.normals + 1] = n.y();
+              row[layout.normals + 2] = n.z();
+            }
+            if (config.fpfh) query_normals[q] = n;
+          }
+          if (layout.eigen < 0) continue;
+          float* e = row + layout.eigen + kEigenColumns * s;
+          const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
+          const double sum = l0 + l1 + l2;
+          if (l2 <= 1e-12 || sum <= 0.0) continue;  // all neighbours coincide: zeros
+          const double e0 = l0 / sum, e1 = l1 / sum, e2 = l2 / sum;
+          auto xlogx = [](double v) { return v > 0.0 ? v * std::log(v) : 0.0; };
+          e[0] = static_cast<float>((l2 - l1) / l2);
+          e[1] = static_cast<float>((l1 - l0) / l2);
+          e[2] = static_cast<float>(l0 / l2);
+          e[3] = static_cast<float>(std::cbrt(e0 * e1 * e2));
+          e[4] = static_cast<float>((l2 - l0) / l2);
+          e[5] = static_cast<float>(-(xlogx(e0) + xlogx(e1) + xlogx(e2)));
+          e[6] = static_cast<float>(e0);
+          e[7] = 1.0f - std::abs(pca.normal.z());
+        }
+        if (layout.color >= 0) {
+          const size_t k = std::min<size_t>(config.knn_scales.front(), found);
+          Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
+          for (size_t j = 0; j < k; ++j) {
+            const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
+            const Eigen::Vector3d lab = RgbToLab(cloud.colors[idx[j]]).cast<double>();
+            hs1 += hsv;
+            hs2 += hsv.cwiseProduct(hsv);
+            ls1 += lab;
+            ls2 += lab.cwiseProduct(lab);
+          }
+          const int n = static_cast<int>(std::max<size_t>(k, 1));
+          AddMeanStd(hs1, hs2, n, row + layout.color, row + layout.color + 3);
+          AddMeanStd(ls1, ls2, n, row + layout.color + 6, row + layout.color + 9);
+        }
+      }
+      if (layout.above_sensor >= 0) row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
+      if (layout.hor >= 0) {
+        const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
+        tree.Radius(p, r, &ball, /*sorted=*/false);
+        // nanoflann's unsorted order depends only on the tree, so it is deterministic; sorting
+        // by index makes the stride subsample independent of the tree layout as well.
+        std::sort(ball.begin(), ball.end(),
+                  [](const auto& a, const auto& b) { return a.first < b.first; });
+        const size_t n = ball.size();
+        const size_t cap = config.hor_max_neighbors > 0 ? config.hor_max_neighbors : n;
+        const size_t step = n > cap ? (n + cap - 1) / cap : 1;
+        std::fill(hor.begin(), hor.end(), 0.0);
+        size_t used = 0;
+        for (size_t j = 0; j < n; j += step, ++used) {
+          const Eigen::Vector3f d = cloud.points[ball[j].first] - p;
+          for (int b = 0; b < 3 * bins; ++b) hor[b] += std::abs(d.dot(hor_normals[b]));
+        }
+        float* h = row + layout.hor;
+        if (used > 0) {
+          for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor[b] / (used * r));
+        }
+      }
+    }
+  });
+
+  if (config.fpfh) {
+    Matrix fpfh;
+    SEMMAP_RETURN_IF_ERROR(internal::ComputeFpfh(cloud, queries, query_normals,
+                                                 config.knn_scales.front(), config.fpfh_radius_m,
+                                                 config.threads, &fpfh));
+    out.middleCols(layout.fpfh, internal::kFpfhBins) = fpfh;
+  }
+  return out;
+}
+
+StatusOr<Matrix> ComputeFeatures(const Cloud& cloud, const FeatureConfig& config) {
+  return ComputeFeaturesAt(cloud, cloud.points, config);
+}
+
+StatusOr<Matrix> AggregateMean(const Matrix& point_features, const NodeMap& nodes) {
+  if (static_cast<size_t>(point_features.rows()) != nodes.node_of_point.size()) {
+    return Status::InvalidArgument("point_features has " + std::to_string(point_features.rows()) +
+                                   " rows for " + std::to_string(nodes.node_of_point.size()) +
+                                   " points in the NodeMap");
+  }
+  Eigen::MatrixXd sum = Eigen::MatrixXd::Zero(nodes.num_nodes, point_features.cols());
+  std::vector<int> count(nodes.num_nodes, 0);
+  for (size_t i = 0; i < nodes.node_of_point.size(); ++i) {
+    const int n = nodes.node_of_point[i];
+    if (n < 0 || n >= nodes.num_nodes) {
+      return Status::InvalidArgument("NodeMap.node_of_point[" + std::to_string(i) +
+                                     "] = " + std::to_string(n) + " is outside [0, num_nodes)");
+    }
+    sum.row(n) += point_features.row(static_cast<Eigen::Index>(i)).cast<double>();
+    ++count[n];
+  }
+  Matrix out(nodes.num_nodes, point_features.cols());
+  for (int n = 0; n < nodes.num_nodes; ++n) {
+    out.row(n) = (sum.row(n) / std::max(count[n], 1)).cast<float>();
+  }
+  return out;
+}
+
+// ---- cumulative binning -------------------------------------------------------------------
+
+StatusOr<CumulativeBinner> CumulativeBinner::Fit(const Matrix& training, int bins,
+                                                 bool group_pairs) {
+  if (bins < 2) {
+    return Status::InvalidArgument("CumulativeBinner bins must be >= 2 (got " + Num(bins) + ")");
+  }
+  if (group_pairs && bins % 2 != 0) {
+    return Status::InvalidArgument("CumulativeBinner bins must be even with group_pairs (got " +
+                                   Num(bins) + ")");
+  }
+  if (training.rows() == 0) return Status::InvalidArgument("CumulativeBinner: no training rows");
+  CumulativeBinner b;
+  b.group_pairs_ = group_pairs;
+  b.thresholds_.resize(training.cols(), bins);
+  std::vector<float> col(training.rows());
+  for (Eigen::Index c = 0; c < training.cols(); ++c) {
+    for (Eigen::Index r = 0; r < training.rows(); ++r) col[r] = training(r, c);
+    std::sort(col.begin(), col.end());
+    for (int j = 0; j < bins; ++j) {
+      const size_t at = static_cast<size_t>((j + 1) * (col.size() - 1) / (bins + 1.0) + 0.5);
+      b.thresholds_(c, j) = col[std::min(at, col.size() - 1)];
+    }
+  }
+  return b;
+}
+
+int CumulativeBinner::output_columns() const {
+  const int bins = static_cast<int>(thresholds_.cols());
+  return static_cast<int>(thresholds_.rows()) * (group_pairs_ ? bins / 2 : bins);
+}
+
+StatusOr<Matrix> CumulativeBinner::Transform(const Matrix& features) const {
+  if (features.cols() != thresholds_.rows()) {
+    return Status::InvalidArgument("CumulativeBinner: features have " +
+                                   std::to_string(features.cols()) + " columns, fitted on " +
+                                   std::to_string(thresholds_.rows()));
+  }
+  const int bins = static_cast<int>(thresholds_.cols());
+  const int per = group_pairs_ ? bins / 2 : bins;
+  Matrix out = Matrix::Zero(features.rows(), output_columns());
+  for (Eigen::Index r = 0; r < features.rows(); ++r) {
+    for (Eigen::Index c = 0; c < features.cols(); ++c) {
+      for (int j = 0; j < bins; ++j) {
+        if (features(r, c) > thresholds_(c, j)) {
+          out(r, c * per + (group_pairs_ ? j / 2 : j)) += 1.0f;
+        }
+      }
+    }
+  }
+  return out;
+}
+
+}  // namespace semmap::classifier

@@ -1,0 +1,420 @@
+// Point graphs (kNN, radius), Lang et al.'s adaptive voxel graph, label mapping and edge
+// features. Supervoxels and region growing (PCL) are in pcl_segmentation.cpp.
+#include "semmap/classifier/graphs.h"
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <numeric>
+#include <unordered_map>
+
+#include "geometry.h"
+#include "graph_util.h"
+#include "kdtree.h"
+#include "semmap/classifier/features.h"
+
+namespace semmap::classifier {
+namespace internal {
+
+void FinalizeEdges(std::vector<std::pair<int, int>>* edges) {
+  for (auto& [a, b] : *edges) {
+    if (a > b) std::swap(a, b);
+  }
+  edges->erase(std::remove_if(edges->begin(), edges->end(),
+                              [](const auto& e) { return e.first == e.second; }),
+               edges->end());
+  std::sort(edges->begin(), edges->end());
+  edges->erase(std::unique(edges->begin(), edges->end()), edges->end());
+}
+
+NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree& tree,
+                          int normal_k, int threads, bool point_nodes) {
+  NodeGeometry g;
+  const int n = nodes.num_nodes;
+  g.positions.assign(n, Eigen::Vector3f::Zero());
+  g.normals.assign(n, Eigen::Vector3f::UnitZ());
+  g.point_counts.assign(n, 0);
+  g.extents_m.assign(n, 0.0f);
+  if (point_nodes) {
+    g.positions = cloud.points;
+    std::fill(g.point_counts.begin(), g.point_counts.end(), 1);
+    g.normals =
+        EstimateNormals(cloud.points, tree, cloud.points, normal_k, cloud.sensor_origin, threads);
+    if (cloud.has_colors()) g.colors = cloud.colors;
+    return g;
+  }
+  std::vector<Moments> m(n);
+  std::vector<Eigen::Vector3d> color_sum(cloud.has_colors() ? n : 0, Eigen::Vector3d::Zero());
+  std::vector<bool> seeded(n, false);
+  for (size_t i = 0; i < cloud.size(); ++i) {
+    const int node = nodes.node_of_point[i];
+    if (!seeded[node]) {
+      m[node].ref = cloud.points[i].cast<double>();
+      seeded[node] = true;
+    }
+    m[node].Add(cloud.points[i]);
+    if (!color_sum.empty()) color_sum[node] += cloud.colors[i].cast<double>();
+  }
+  std::vector<Eigen::Vector3f> sparse;  // nodes with < 3 points: normal from the kNN of the cloud
+  std::vector<int> sparse_ids;
+  for (int i = 0; i < n; ++i) {
+    g.point_counts[i] = m[i].n;
+    g.positions[i] = m[i].Mean().cast<float>();
+    if (m[i].n >= 3) {
+      const Pca pca = ComputePca(m[i].Covariance());
+      g.normals[i] = OrientNormal(pca.normal, g.positions[i], cloud.sensor_origin);
+    } else {
+      sparse.push_back(g.positions[i]);
+      sparse_ids.push_back(i);
+    }
+  }
+  if (!sparse.empty()) {
+    const auto nn =
+        EstimateNormals(cloud.points, tree, sparse, normal_k, cloud.sensor_origin, threads);
+    for (size_t j = 0; j < sparse.size(); ++j) g.normals[sparse_ids[j]] = nn[j];
+  }
+  if (!color_sum.empty()) {
+    g.colors.resize(n);
+    for (int i = 0; i < n; ++i) {
+      g.colors[i] = (color_sum[i] / std::max(m[i].n, 1)).cast<float>();
+    }
+  }
+  return g;
+}
+
+std::vector<std::pair<int, int>> KnnEdges(const std::vector<Eigen::Vector3f>& pts,
+                                          const KdTree& tree, int k, int threads) {
+  std::vector<std::vector<std::pair<int, int>>> per_thread(std::max(1, threads));
+  ParallelFor(pts.size(), threads, [&](size_t begin, size_t end, int t) {
+    std::vector<uint32_t> idx(k + 1);
+    std::vector<float> d2(k + 1);
+    auto& out = per_thread[t];
+    for (size_t i = begin; i < end; ++i) {
+      const size_t found = tree.Knn(pts[i], k + 1, idx.data(), d2.data());
+      int taken = 0;
+      for (size_t j = 0; j < found && taken < k; ++j) {
+        if (idx[j] == i) continue;
+        out.emplace_back(static_cast<int>(i), static_cast<int>(idx[j]));
+        ++taken;
+      }
+    }
+  });
+  std::vector<std::pair<int, int>> edges;
+  for (auto& v : per_thread) edges.insert(edges.end(), v.begin(), v.end());
+  FinalizeEdges(&edges);
+  return edges;
+}
+
+}  // namespace internal
+
+namespace {
+
+Status CheckThreads(int threads, const char* field) {
+  if (threads < 1) {
+    return Status::InvalidArgument(std::string(field) + " must be >= 1 (got " +
+                                   std::to_string(threads) + ")");
+  }
+  return Status::Ok();
+}
+
+Status CheckK(int k, const char* field) {
+  if (k <= 0 || k > 256) {
+    return Status::InvalidArgument(std::string(field) + " must be in [1, 256] (got " +
+                                   std::to_string(k) + ")");
+  }
+  return Status::Ok();
+}
+
+NodeMap IdentityMap(size_t n) {
+  NodeMap m;
+  m.num_nodes = static_cast<int>(n);
+  m.node_of_point.resize(n);
+  std::iota(m.node_of_point.begin(), m.node_of_point.end(), 0);
+  return m;
+}
+
+}  // namespace
+
+StatusOr<NodeGraph> BuildKnnGraph(const Cloud& cloud, int k, int normal_k, int threads) {
+  SEMMAP_RETURN_IF_ERROR(ValidateCloud(cloud));
+  SEMMAP_RETURN_IF_ERROR(CheckK(k, "k"));
+  SEMMAP_RETURN_IF_ERROR(CheckK(normal_k, "normal_k"));
+  SEMMAP_RETURN_IF_ERROR(CheckThreads(threads, "threads"));
+  const internal::KdTree tree(cloud.points);
+  NodeGraph g;
+  g.nodes = IdentityMap(cloud.size());
+  g.graph.num_nodes = g.nodes.num_nodes;
+  g.graph.edges = internal::KnnEdges(cloud.points, tree, k, threads);
+  g.graph.BuildAdjacency();
+  g.geometry = internal::MakeGeometry(cloud, g.nodes, tree, normal_k, threads, true);
+  return g;
+}
+
+StatusOr<NodeGraph> BuildRadiusGraph(const Cloud& cloud, float radius_m, int max_neighbors,
+                                     int normal_k, int threads) {
+  SEMMAP_RETURN_IF_ERROR(ValidateCloud(cloud));
+  if (!(radius_m > 0.0f) || !std::isfinite(radius_m)) {
+    return Status::InvalidArgument("radius_m must be > 0 (got " + std::to_string(radius_m) + ")");
+  }
+  if (max_neighbors < 0) {
+    return Status::InvalidArgument("max_neighbors must be >= 0 (got " +
+                                   std::to_string(max_neighbors) + ")");
+  }
+  SEMMAP_RETURN_IF_ERROR(CheckK(normal_k, "normal_k"));
+  SEMMAP_RETURN_IF_ERROR(CheckThreads(threads, "threads"));
+  const internal::KdTree tree(cloud.points);
+  std::vector<std::vector<std::pair<int, int>>> per_thread(threads);
+  internal::ParallelFor(cloud.size(), threads, [&](size_t begin, size_t end, int t) {
+    std::vector<std::pair<uint32_t, float>> ball;
+    auto& out = per_thread[t];
+    for (size_t i = begin; i < end; ++i) {
+      tree.Radius(cloud.points[i], radius_m, &ball, /*sorted=*/max_neighbors > 0);
+      int taken = 0;
+      for (const auto& [j, d2] : ball) {
+        if (j == i) continue;
+        if (max_neighbors > 0 && taken >= max_neighbors) break;
+        // Without a cap the relation is symmetric: keep each pair once, from its smaller end.
+        if (max_neighbors == 0 && j < i) continue;
+        out.emplace_back(static_cast<int>(i), static_cast<int>(j));
+        ++taken;
+      }
+    }
+  });
+  NodeGraph g;
+  g.nodes = IdentityMap(cloud.size());
+  g.graph.num_nodes = g.nodes.num_nodes;
+  for (auto& v : per_thread) g.graph.edges.insert(g.graph.edges.end(), v.begin(), v.end());
+  internal::FinalizeEdges(&g.graph.edges);
+  g.graph.BuildAdjacency();
+  g.geometry = internal::MakeGeometry(cloud, g.nodes, tree, normal_k, threads, true);
+  return g;
+}
+
+StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& config) {
+  SEMMAP_RETURN_IF_ERROR(ValidateCloud(cloud));
+  if (!(config.voxel_size_m > 0.0f) || !std::isfinite(config.voxel_size_m)) {
+    return Status::InvalidArgument("VoxelGraphConfig.voxel_size_m must be > 0 (got " +
+                                   std::to_string(config.voxel_size_m) + ")");
+  }
+  if (!(config.merge_ratio > 0.0f) || !std::isfinite(config.merge_ratio)) {
+    return Status::InvalidArgument("VoxelGraphConfig.merge_ratio must be > 0 (got " +
+                                   std::to_string(config.merge_ratio) + ")");
+  }
+  SEMMAP_RETURN_IF_ERROR(CheckK(config.k, "VoxelGraphConfig.k"));
+  SEMMAP_RETURN_IF_ERROR(CheckK(config.normal_k, "VoxelGraphConfig.normal_k"));
+  SEMMAP_RETURN_IF_ERROR(CheckThreads(config.threads, "VoxelGraphConfig.threads"));
+
+  // 1. Voxel keys relative to the cloud's minimum corner, 21 bits per axis.
+  Eigen::Vector3f lo = cloud.points.front();
+  for (const auto& p : cloud.points) lo = lo.cwiseMin(p);
+  const double inv = 1.0 / config.voxel_size_m;
+  const size_t n = cloud.size();
+  std::vector<std::pair<uint64_t, int>> keyed(n);
+  for (size_t i = 0; i < n; ++i) {
+    const Eigen::Vector3d c = ((cloud.points[i] - lo).cast<double>() * inv).array().floor();
+    if ((c.array() >= double(1 << 21)).any()) {
+      return Status::InvalidArgument("VoxelGraphConfig.voxel_size_m " +
+                                     std::to_string(config.voxel_size_m) +
+                                     " gives more than 2^21 voxels along an axis");
+    }
+    keyed[i] = {(uint64_t(c.x()) << 42) | (uint64_t(c.y()) << 21) | uint64_t(c.z()),
+                static_cast<int>(i)};
+  }
+  std::sort(keyed.begin(), keyed.end());
+  std::vector<uint64_t> voxel_key;
+  std::vector<int> voxel_of_point(n);
+  for (size_t j = 0; j < n; ++j) {
+    if (j == 0 || keyed[j].first != keyed[j - 1].first) voxel_key.push_back(keyed[j].first);
+    voxel_of_point[keyed[j].second] = static_cast<int>(voxel_key.size()) - 1;
+  }
+  const int nv = static_cast<int>(voxel_key.size());
+  std::vector<Eigen::Vector3d> sum(nv, Eigen::Vector3d::Zero());
+  std::vector<int> count(nv, 0);
+  for (size_t i = 0; i < n; ++i) {
+    sum[voxel_of_point[i]] += (cloud.points[i] - lo).cast<double>();
+    ++count[voxel_of_point[i]];
+  }
+  auto coords = [](uint64_t key) {
+    return Eigen::Vector3i(int((key >> 42) & 0x1fffff), int((key >> 21) & 0x1fffff),
+                           int(key & 0x1fffff));
+  };
+  auto centre = [&](int v) {  // geometric voxel centre, relative to lo
+    return Eigen::Vector3d((coords(voxel_key[v]).cast<double>().array() + 0.5) *
+                           config.voxel_size_m);
+  };
+
+  // 2. Merge step: neighbouring voxels whose centres of mass are closer than their geometric
+  // centres. Greedy by ratio, each voxel joins at most one other (no chains through a surface).
+  std::vector<int> group(nv);
+  std::iota(group.begin(), group.end(), 0);
+  if (config.merge) {
+    std::unordered_map<uint64_t, int> index;
+    index.reserve(nv * 2);
+    for (int v = 0; v < nv; ++v) index.emplace(voxel_key[v], v);
+    struct Candidate {
+      double ratio;
+      int a, b;
+    };
+    std::vector<Candidate> cand;
+    for (int v = 0; v < nv; ++v) {
+      const Eigen::Vector3i c = coords(voxel_key[v]);
+      const Eigen::Vector3d ma = sum[v] / count[v];
+      for (int dx = -1; dx <= 1; ++dx) {
+        for (int dy = -1; dy <= 1; ++dy) {
+          for (int dz = -1; dz <= 1; ++dz) {
+            const Eigen::Vector3i o = c + Eigen::Vector3i(dx, dy, dz);
+            if ((o.array() < 0).any() || (dx == 0 && dy == 0 && dz == 0)) continue;
+            const uint64_t key =
+                (uint64_t(o.x()) << 42) | (uint64_t(o.y()) << 21) | uint64_t(o.z());
+            auto it = index.find(key);
+            if (it == index.end() || it->second < v) continue;  // each pair once
+            const int w = it->second;
+            const double dm = (ma - sum[w] / count[w]).norm();
+            const double dg = (centre(v) - centre(w)).norm();
+            const double ratio = dm / dg;
+            if (ratio < config.merge_ratio) cand.push_back({ratio, v, w});
+          }
+        }
+      }
+    }
+    std::sort(cand.begin(), cand.end(), [](const Candidate& x, const Candidate& y) {
+      return std::tie(x.ratio, x.a, x.b) < std::tie(y.ratio, y.a, y.b);
+    });
+    std::vector<bool> merged(nv, false);
+    for (const Candidate& c : cand) {
+      if (merged[c.a] || merged[c.b]) continue;
+      merged[c.a] = merged[c.b] = true;
+      group[c.b] = c.a;
+    }
+  }
+  // 3. Nodes in voxel-key order of their first voxel.
+  std::vector<int> node_of_voxel(nv, -1);
+  int nodes = 0;
+  for (int v = 0; v < nv; ++v) {
+    if (group[v] == v) node_of_voxel[v] = nodes++;
+  }
+  for (int v = 0; v < nv; ++v) node_of_voxel[v] = node_of_voxel[group[v]];
+
+  NodeGraph g;
+  g.nodes.num_nodes = nodes;
+  g.nodes.node_of_point.resize(n);
+  for (size_t i = 0; i < n; ++i) g.nodes.node_of_point[i] = node_of_voxel[voxel_of_point[i]];
+  const internal::KdTree tree(cloud.points);
+  g.geometry = internal::MakeGeometry(cloud, g.nodes, tree, config.normal_k, config.threads, false);
+  // Extent: the ball around the node's centre of mass that encloses its voxel(s).
+  const double half_diag = 0.5 * std::sqrt(3.0) * config.voxel_size_m;
+  for (int v = 0; v < nv; ++v) {
+    const int node = node_of_voxel[v];
+    const Eigen::Vector3d c = centre(v) + lo.cast<double>();
+    const double r = (c - g.geometry.positions[node].cast<double>()).norm() + half_diag;
+    g.geometry.extents_m[node] = std::max(g.geometry.extents_m[node], static_cast<float>(r));
+  }
+  // 4. Each node connected to its k nearest nodes.
+  g.graph.num_nodes = nodes;
+  const internal::KdTree node_tree(g.geometry.positions);
+  g.graph.edges = internal::KnnEdges(g.geometry.positions, node_tree, config.k, config.threads);
+  g.graph.BuildAdjacency();
+  return g;
+}
+
+StatusOr<std::vector<int>> MapLabelsToPoints(const NodeMap& nodes,
+                                             const std::vector<int>& node_labels) {
+  if (node_labels.size() != static_cast<size_t>(nodes.num_nodes)) {
+    return Status::InvalidArgument("node_labels has " + std::to_string(node_labels.size()) +
+                                   " entries for " + std::to_string(nodes.num_nodes) + " nodes");
+  }
+  std::vector<int> out(nodes.node_of_point.size());
+  for (size_t i = 0; i < out.size(); ++i) {
+    const int n = nodes.node_of_point[i];
+    if (n < 0 || n >= nodes.num_nodes) {
+      return Status::InvalidArgument("NodeMap.node_of_point[" + std::to_string(i) +
+                                     "] is outside [0, num_nodes)");
+    }
+    out[i] = node_labels[n];
+  }
+  return out;
+}
+
+StatusOr<Matrix> MapRowsToPoints(const NodeMap& nodes, const Matrix& node_rows) {
+  if (node_rows.rows() != nodes.num_nodes) {
+    return Status::InvalidArgument("node_rows has " + std::to_string(node_rows.rows()) +
+                                   " rows for " + std::to_string(nodes.num_nodes) + " nodes");
+  }
+  Matrix out(static_cast<Eigen::Index>(nodes.node_of_point.size()), node_rows.cols());
+  for (size_t i = 0; i < nodes.node_of_point.size(); ++i) {
+    const int n = nodes.node_of_point[i];
+    if (n < 0 || n >= nodes.num_nodes) {
+      return Status::InvalidArgument("NodeMap.node_of_point[" + std::to_string(i) +
+                                     "] is outside [0, num_nodes)");
+    }
+    out.row(static_cast<Eigen::Index>(i)) = node_rows.row(n);
+  }
+  return out;
+}
+
+std::vector<std::string> EdgeFeatureNames(const EdgeFeatureConfig& config,
+                                          const std::vector<std::string>& node_names) {
+  std::vector<std::string> names;
+  if (config.geometry) {
+    for (const char* n : {"edge_distance", "edge_horizontal_distance", "edge_vertical_distance",
+                          "edge_normal_angle", "edge_normal_z_difference"}) {
+      names.push_back(n);
+    }
+  }
+  if (config.feature_difference) {
+    for (const auto& n : node_names) names.push_back("absdiff_" + n);
+  }
+  if (config.feature_concat) {
+    for (const auto& n : node_names) names.push_back("first_" + n);
+    for (const auto& n : node_names) names.push_back("second_" + n);
+  }
+  return names;
+}
+
+StatusOr<Matrix> ComputeEdgeFeatures(const Graph& graph, const NodeGeometry& geometry,
+                                     const Matrix& node_features, const EdgeFeatureConfig& config) {
+  const bool need_features = config.feature_difference || config.feature_concat;
+  if (need_features && node_features.rows() != graph.num_nodes) {
+    return Status::InvalidArgument("node_features has " + std::to_string(node_features.rows()) +
+                                   " rows for " + std::to_string(graph.num_nodes) + " nodes");
+  }
+  if (config.geometry && (geometry.positions.size() != static_cast<size_t>(graph.num_nodes) ||
+                          geometry.normals.size() != static_cast<size_t>(graph.num_nodes))) {
+    return Status::InvalidArgument("NodeGeometry has " + std::to_string(geometry.positions.size()) +
+                                   " positions / " + std::to_string(geometry.normals.size()) +
+                                   " normals for " + std::to_string(graph.num_nodes) + " nodes");
+  }
+  const Eigen::Index f = need_features ? node_features.cols() : 0;
+  const Eigen::Index cols = (config.geometry ? 5 : 0) + (config.feature_difference ? f : 0) +
+                            (config.feature_concat ? 2 * f : 0);
+  Matrix out(static_cast<Eigen::Index>(graph.edges.size()), cols);
+  for (size_t e = 0; e < graph.edges.size(); ++e) {
+    const auto [a, b] = graph.edges[e];
+    if (a < 0 || b < 0 || a >= graph.num_nodes || b >= graph.num_nodes) {
+      return Status::InvalidArgument("Graph.edges[" + std::to_string(e) +
+                                     "] names a node outside [0, num_nodes)");
+    }
+    const auto r = static_cast<Eigen::Index>(e);
+    Eigen::Index c = 0;
+    if (config.geometry) {
+      const Eigen::Vector3f d = geometry.positions[b] - geometry.positions[a];
+      const float dot = std::min(1.0f, std::abs(geometry.normals[a].dot(geometry.normals[b])));
+      out(r, c++) = d.norm();
+      out(r, c++) = d.head<2>().norm();
+      out(r, c++) = std::abs(d.z());
+      out(r, c++) = std::acos(dot);
+      out(r, c++) = std::abs(geometry.normals[a].z() - geometry.normals[b].z());
+    }
+    if (config.feature_difference) {
+      out.block(r, c, 1, f) = (node_features.row(a) - node_features.row(b)).cwiseAbs();
+      c += f;
+    }
+    if (config.feature_concat) {
+      out.block(r, c, 1, f) = node_features.row(a);
+      out.block(r, c + f, 1, f) = node_features.row(b);
+    }
+  }
+  return out;
+}
+
+}  // namespace semmap::classifier
