@@ -3,6 +3,7 @@
 find_package(PCL 1.13 REQUIRED COMPONENTS common search kdtree octree features segmentation surface)
 
 add_library(semmap_features
+  src/cloud_from_scan.cpp
   src/geometry.cpp
   src/features.cpp
   src/segment_features.cpp

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <memory>
 #include <numeric>
 
 #include "geometry.h"
@@ -103,6 +104,10 @@ Status ValidateFeatureConfig(const FeatureConfig& c) {
   if (c.hor && (c.hor_bins < 1 || c.hor_bins > 90)) {
     return Status::InvalidArgument("FeatureConfig.hor_bins must be in [1, 90] (got " +
                                    Num(c.hor_bins) + ")");
+  }
+  if (c.hor && !(c.hor_support_voxel_m >= 0.0f && std::isfinite(c.hor_support_voxel_m))) {
+    return Status::InvalidArgument("FeatureConfig.hor_support_voxel_m must be >= 0 (got " +
+                                   Fmt("%g", c.hor_support_voxel_m) + ")");
   }
   if (c.hor_max_neighbors < 0) {
     return Status::InvalidArgument("FeatureConfig.hor_max_neighbors must be >= 0 (got " +
@@ -260,6 +265,15 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   const bool need_knn =
       config.eigen || config.normals || config.height || config.color || config.fpfh;
   const std::vector<Eigen::Vector3f> hor_normals = HorNormals(config.hor_bins);
+  // HOR support: voxel centroids (or the points themselves) in their own tree.
+  std::vector<Eigen::Vector3f> hor_support;
+  std::unique_ptr<internal::KdTree> hor_tree;
+  if (config.hor && config.hor_support_voxel_m > 0.0f) {
+    hor_support = internal::VoxelCentroids(cloud.points, config.hor_support_voxel_m);
+    hor_tree = std::make_unique<internal::KdTree>(hor_support);
+  }
+  const std::vector<Eigen::Vector3f>& hor_points = hor_tree ? hor_support : cloud.points;
+  const internal::KdTree& hor_search = hor_tree ? *hor_tree : tree;
   // Normals of the smallest scale at the queries, for FPFH (also written as columns).
   std::vector<Eigen::Vector3f> query_normals(config.fpfh ? queries.size() : 0);
   const int bins = config.hor_bins;
@@ -336,7 +350,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
       if (layout.above_sensor >= 0) row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
       if (layout.hor >= 0) {
         const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
-        tree.Radius(p, r, &ball, /*sorted=*/false);
+        hor_search.Radius(p, r, &ball, /*sorted=*/false);
         // nanoflann's unsorted order depends only on the tree, so it is deterministic; sorting
         // by index makes the stride subsample independent of the tree layout as well.
         std::sort(ball.begin(), ball.end(),
@@ -347,7 +361,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
         std::fill(hor.begin(), hor.end(), 0.0);
         size_t used = 0;
         for (size_t j = 0; j < n; j += step, ++used) {
-          const Eigen::Vector3f d = cloud.points[ball[j].first] - p;
+          const Eigen::Vector3f d = hor_points[ball[j].first] - p;
           for (int b = 0; b < 3 * bins; ++b) hor[b] += std::abs(d.dot(hor_normals[b]));
         }
         float* h = row + layout.hor;

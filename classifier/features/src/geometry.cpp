@@ -51,4 +51,34 @@ std::vector<Eigen::Vector3f> EstimateNormals(const std::vector<Eigen::Vector3f>&
   return normals;
 }
 
+std::vector<Eigen::Vector3f> VoxelCentroids(const std::vector<Eigen::Vector3f>& points,
+                                            float leaf_m) {
+  std::vector<Eigen::Vector3f> out;
+  if (points.empty()) return out;
+  Eigen::Vector3f lo = points.front();
+  for (const auto& p : points) lo = lo.cwiseMin(p);
+  const double inv = 1.0 / leaf_m;
+  std::vector<std::pair<uint64_t, uint32_t>> keyed(points.size());
+  for (size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector3d c = ((points[i] - lo).cast<double>() * inv).array().floor();
+    // 21 bits per axis; cells beyond wrap, which only merges far-apart cells' keys.
+    const uint64_t x = uint64_t(c.x()) & 0x1fffff, y = uint64_t(c.y()) & 0x1fffff,
+                   z = uint64_t(c.z()) & 0x1fffff;
+    keyed[i] = {(x << 42) | (y << 21) | z, static_cast<uint32_t>(i)};
+  }
+  std::sort(keyed.begin(), keyed.end());
+  Eigen::Vector3d sum = Eigen::Vector3d::Zero();
+  int n = 0;
+  for (size_t j = 0; j < keyed.size(); ++j) {
+    sum += (points[keyed[j].second] - lo).cast<double>();
+    ++n;
+    if (j + 1 == keyed.size() || keyed[j + 1].first != keyed[j].first) {
+      out.push_back((sum / n).cast<float>() + lo);
+      sum.setZero();
+      n = 0;
+    }
+  }
+  return out;
+}
+
 }  // namespace semmap::classifier::internal

@@ -52,4 +52,8 @@ std::vector<Eigen::Vector3f> EstimateNormals(const std::vector<Eigen::Vector3f>&
                                              const std::optional<Eigen::Vector3f>& origin,
                                              int threads, std::vector<float>* curvature = nullptr);
 
+/// The centroids of the occupied cells of a voxel grid with leaf `leaf_m`, in cell order.
+std::vector<Eigen::Vector3f> VoxelCentroids(const std::vector<Eigen::Vector3f>& points,
+                                            float leaf_m);
+
 }  // namespace semmap::classifier::internal

@@ -113,11 +113,27 @@ double ConvexHullVolume(const std::vector<Eigen::Vector3f>& points) {
   pcl::ConvexHull<pcl::PointXYZ> hull;
   hull.setInputCloud(ToPcl(centred));
   hull.setDimension(3);
-  hull.setComputeAreaVolume(true);
+  // Not setComputeAreaVolume(): PCL then makes qhull print a summary to stderr for every hull.
+  // The volume is the sum of the tetrahedra from an interior point to the (triangulated) facets.
   pcl::PointCloud<pcl::PointXYZ> vertices;
-  hull.reconstruct(vertices);
-  if (vertices.empty()) return 0.0;
-  return hull.getTotalVolume();
+  std::vector<pcl::Vertices> facets;
+  hull.reconstruct(vertices, facets);
+  if (vertices.empty() || facets.empty()) return 0.0;
+  Eigen::Vector3d inside = Eigen::Vector3d::Zero();
+  for (const auto& v : vertices) inside += v.getVector3fMap().cast<double>();
+  inside /= static_cast<double>(vertices.size());
+  double volume = 0.0;
+  for (const auto& f : facets) {
+    const auto& id = f.vertices;
+    if (id.size() < 3) continue;
+    const Eigen::Vector3d a = vertices[id[0]].getVector3fMap().cast<double>() - inside;
+    for (size_t j = 1; j + 1 < id.size(); ++j) {
+      const Eigen::Vector3d b = vertices[id[j]].getVector3fMap().cast<double>() - inside;
+      const Eigen::Vector3d c = vertices[id[j + 1]].getVector3fMap().cast<double>() - inside;
+      volume += std::abs(a.dot(b.cross(c))) / 6.0;
+    }
+  }
+  return volume;
 }
 
 }  // namespace semmap::classifier::internal

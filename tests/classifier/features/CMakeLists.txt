@@ -1,1 +1,7 @@
 # Tests of semmap_features.
+semmap_add_test(classifier_features_test
+  SOURCES
+    features_test.cpp
+    graphs_test.cpp
+  LIBS semmap_features semmap_mapstore)
+target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})

@@ -38,8 +38,12 @@ struct FeatureConfig {
   bool hor = false;
   float hor_radius_m = 2.5f;  ///< Lang et al.'s radius
   int hor_bins = 15;          ///< Lang et al.'s bins per axis
-  /// At most this many neighbours (an even stride through the radius neighbourhood) enter one
-  /// histogram; bounds the cost in dense regions. 0 = all.
+  /// The residuals are taken over the centroids of a voxel grid of this leaf size instead of the
+  /// raw points (0 = raw points): this bounds the cost of a 2.5 m ball in dense scans and makes
+  /// the histogram independent of the scan density.
+  float hor_support_voxel_m = 0.2f;
+  /// At most this many support points (an even stride through the ball, by index) enter one
+  /// histogram. 0 = all.
   int hor_max_neighbors = 256;
 
   /// FPFH (PCL, 33 values) with normals of the smallest scale.
