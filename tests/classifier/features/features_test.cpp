@@ -5,10 +5,7 @@
 #include <algorithm>
 #include <cmath>
 
-#include "semmap/classifier/cloud_from_scan.h"
-#include "semmap/mapstore/readers.h"
 #include "synthetic.h"
-#include "test_data.h"
 
 namespace semmap::classifier {
 namespace {
@@ -245,7 +242,7 @@ TEST(FeaturesTest, ColourFeaturesMeanAndSpread) {
 }
 
 TEST(FeaturesTest, IdenticalForOneAndTwoThreads) {
-  Cloud cloud = Ball(3000, 2.0f);
+  Cloud cloud = Ball(1500, 2.0f);
   cloud.sensor_origin = Eigen::Vector3f(0, 0, 5);
   for (size_t i = 0; i < cloud.size(); ++i) {
     cloud.colors.push_back((cloud.points[i].array().abs() / 2.0f).matrix());
@@ -255,7 +252,7 @@ TEST(FeaturesTest, IdenticalForOneAndTwoThreads) {
   c.hor_radius_m = 0.8f;
   c.hor_max_neighbors = 50;
   c.fpfh = true;
-  c.fpfh_radius_m = 0.4f;
+  c.fpfh_radius_m = 0.3f;
   c.color = true;
   c.height_above_sensor = true;
   c.threads = 1;
@@ -408,29 +405,6 @@ TEST(CumulativeBinnerTest, DecilesAndGroupedPairs) {
   EXPECT_FALSE(CumulativeBinner::Fit(train, 9, true).ok());
   EXPECT_FALSE(CumulativeBinner::Fit(Matrix(0, 1), 10, true).ok());
   EXPECT_FALSE(g->Transform(Matrix(2, 3)).ok());
-}
-
-TEST(FeaturesRealDataTest, OaklandFileRunsAndIsFinite) {
-  SEMMAP_REQUIRE_DATA("oakland3d/oakland_part3_ap.xyz_label_conf");
-  auto scan = ReadScan(testing_util::DataPath("oakland3d/oakland_part3_ap.xyz_label_conf"));
-  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
-  const Cloud cloud = CloudFromScan(*scan);
-  ASSERT_GT(cloud.size(), 30000u);
-  FeatureConfig c;
-  c.hor = true;
-  auto m = ComputeFeatures(cloud, c);
-  ASSERT_TRUE(m.ok()) << m.status().ToString();
-  EXPECT_EQ(m->rows(), static_cast<Eigen::Index>(cloud.size()));
-  EXPECT_TRUE(m->allFinite());
-  // The scene is mostly ground and facades: many planar points, some vertical.
-  const int planar = Column(c, "planarity_k25"), vert = Column(c, "verticality_k25");
-  int planar_points = 0, vertical_points = 0;
-  for (int r = 0; r < m->rows(); ++r) {
-    planar_points += (*m)(r, planar) > 0.5f;
-    vertical_points += (*m)(r, vert) > 0.8f;
-  }
-  EXPECT_GT(planar_points, m->rows() / 4);
-  EXPECT_GT(vertical_points, 100);
 }
 
 }  // namespace

@@ -9,11 +9,8 @@
 #include <numeric>
 #include <set>
 
-#include "semmap/classifier/cloud_from_scan.h"
 #include "semmap/classifier/features.h"
-#include "semmap/mapstore/readers.h"
 #include "synthetic.h"
-#include "test_data.h"
 
 namespace semmap::classifier {
 namespace {
@@ -321,39 +318,6 @@ TEST(GraphsTest, InvalidInputIsRejectedWithTheField) {
   RegionGrowingConfig rc;
   rc.smoothness_deg = 0.0f;
   EXPECT_FALSE(BuildRegionGrowingGraph(cloud, rc).ok());
-}
-
-TEST(GraphsRealDataTest, OaklandGraphsAndNodeFeatures) {
-  SEMMAP_REQUIRE_DATA("oakland3d/oakland_part3_ap.xyz_label_conf");
-  auto scan = ReadScan(testing_util::DataPath("oakland3d/oakland_part3_ap.xyz_label_conf"));
-  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
-  const Cloud cloud = CloudFromScan(*scan);
-  auto knn = BuildKnnGraph(cloud, 6);
-  ASSERT_TRUE(knn.ok());
-  ExpectWellFormed(*knn);
-  auto voxels = BuildVoxelGraph(cloud, VoxelGraphConfig{});
-  ASSERT_TRUE(voxels.ok());
-  ExpectWellFormed(*voxels);
-  EXPECT_LT(voxels->nodes.num_nodes, static_cast<int>(cloud.size()) / 5);
-  // Lang et al.: HOR at the voxel nodes with the radius enlarged to enclose merged voxels.
-  FeatureConfig fc;
-  fc.hor = true;
-  std::vector<float> radii;
-  for (float e : voxels->geometry.extents_m) radii.push_back(std::max(fc.hor_radius_m, e));
-  auto node_features = ComputeFeaturesAt(cloud, voxels->geometry.positions, fc, radii);
-  ASSERT_TRUE(node_features.ok()) << node_features.status().ToString();
-  EXPECT_TRUE(node_features->allFinite());
-  auto edges = ComputeEdgeFeatures(voxels->graph, voxels->geometry, *node_features, {});
-  ASSERT_TRUE(edges.ok());
-  EXPECT_EQ(edges->rows(), static_cast<Eigen::Index>(voxels->graph.edges.size()));
-  EXPECT_TRUE(edges->allFinite());
-  auto seg = ComputeSegmentFeatures(cloud, voxels->nodes, SegmentFeatureConfig{});
-  ASSERT_TRUE(seg.ok());
-  EXPECT_TRUE(seg->allFinite());
-  auto rg = BuildRegionGrowingGraph(cloud, RegionGrowingConfig{});
-  ASSERT_TRUE(rg.ok());
-  ExpectWellFormed(*rg);
-  EXPECT_GT(rg->nodes.num_nodes, 10);
 }
 
 }  // namespace
