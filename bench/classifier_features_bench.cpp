@@ -50,8 +50,7 @@ StatusOr<Scene> LoadKitti() {
 StatusOr<Scene> LoadOakland() {
   const std::string dir = bench::DataDir();
   if (dir.empty()) return Status::NotFound("shared data folder not found");
-  SEMMAP_ASSIGN_OR_RETURN(Scan scan,
-                          ReadScan(dir + "/oakland3d/oakland_part3_ak.xyz_label_conf"));
+  SEMMAP_ASSIGN_OR_RETURN(Scan scan, ReadScan(dir + "/oakland3d/oakland_part3_ak.xyz_label_conf"));
   return Scene{"oakland", CloudFromScan(scan)};
 }
 
