@@ -234,7 +234,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
         stats = std::move(*r);
         state.status = ScanStatus::kIntegrated;
         state.points_used = stats.points_used;
-        state.points_dropped = stats.dropped_nonfinite + stats.dropped_unlabelled;
+        // Points without a usable label still update occupancy: only non-finite ones are dropped.
+        state.points_dropped = stats.dropped_nonfinite;
       } else {
         state.status = ScanStatus::kFailed;
         state.reason = r.status().ToString();

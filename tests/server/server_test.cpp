@@ -366,7 +366,7 @@ TEST_F(ServerTest, NonFinitePointsAreDroppedAndCounted) {
   v1::ScanStatus status;
   ASSERT_TRUE(stub_->GetScanStatus(&ctx, req, &status).ok());
   EXPECT_EQ(status.state(), v1::ScanStatus::STATE_INTEGRATED);
-  EXPECT_GE(status.points_dropped_nonfinite(), 2u);
+  EXPECT_EQ(status.points_dropped_nonfinite(), 2u);  // exactly the two non-finite points
 }
 
 TEST_F(ServerTest, RegionQueriesArePagedAndValidated) {

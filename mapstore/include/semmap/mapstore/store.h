@@ -81,7 +81,7 @@ struct ScanState {
   /// Why the scan failed: required (non-empty) for kFailed, at most kMaxScanStateReasonLength.
   std::string reason;
   uint64_t points_used = 0;     ///< endpoints that updated the map
-  uint64_t points_dropped = 0;  ///< points filtered out (NaN/Inf, range, unlabelled)
+  uint64_t points_dropped = 0;  ///< points dropped as non-finite (NaN/Inf coordinates)
 
   bool operator==(const ScanState& o) const = default;
 };
