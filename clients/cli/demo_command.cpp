@@ -1,14 +1,23 @@
 // semmap demo: the whole pipeline on a generated scene, end to end, with a printed summary.
-// Today: generate a labelled scene, scan it with a simulated LIDAR, build the semantic map, save
-// and reload it, query it, and export it. The server, classifier and planning stages join here as
-// they are built.
+// Generate a labelled scene and scan it with a simulated LIDAR; start a semmapd in this process,
+// create a map, ingest the scans through gRPC, wait until they are integrated, query and export
+// the map through the API, and check the exported map file equals one built offline from the same
+// scans. The classifier and planning stages join here as they are built.
 #include <chrono>
 #include <filesystem>
 #include <iomanip>
 #include <iostream>
 
+#include <spdlog/spdlog.h>
+
+#include <sstream>
+#include <thread>
+
 #include "cli_util.h"
 #include "commands.h"
+#include "online.h"
+#include "semmap/server/server.h"
+#include "server_client.h"
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
@@ -23,40 +32,53 @@ struct DemoArgs {
   double spacing = 7.0;
   double max_range = 20.0;
   double resolution = 0.1;
+  bool json = false;
 };
 
 double Seconds(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
-// The occupied voxel nearest to the vertical line through (x, y), within 0.5 m of it and between
-// z_lo and z_hi (a LIDAR's rings leave gaps on the ground between them).
-std::optional<VoxelInfo> SurfaceVoxel(const SemanticMap& map, double x, double y, double z_lo,
-                                      double z_hi) {
-  BoxQuery q;
-  q.min_m = Eigen::Vector3d(x - 0.5, y - 0.5, z_lo);
-  q.max_m = Eigen::Vector3d(x + 0.5, y + 0.5, z_hi);
-  q.want_free = false;
-  std::optional<VoxelInfo> best;
-  double best_d = 1e9;
-  (void)map.ForEachVoxel(q, [&](const VoxelInfo& v) {
-    const double d = std::hypot(v.center_m.x() - x, v.center_m.y() - y);
-    if (v.has_labels() && d < best_d) {
-      best_d = d;
-      best = v;
+// A labelled occupied voxel from a QueryRegion page.
+struct RegionVoxel {
+  Eigen::Vector3d center;
+  double size = 0;
+  int argmax = -1;
+  float prob = 0;
+};
+
+// The labelled occupied voxels of a box, through QueryRegion.
+grpc::Status LabelledVoxels(ServerClient& client, const std::string& map,
+                            const Eigen::Vector3d& lo, const Eigen::Vector3d& hi,
+                            std::vector<RegionVoxel>* out) {
+  v1::QueryRegionRequest q;
+  q.set_map(map);
+  q.mutable_min()->set_x(lo.x());
+  q.mutable_min()->set_y(lo.y());
+  q.mutable_min()->set_z(lo.z());
+  q.mutable_max()->set_x(hi.x());
+  q.mutable_max()->set_y(hi.y());
+  q.mutable_max()->set_z(hi.z());
+  q.set_exclude_free(true);
+  q.set_page_size(50000);
+  return client.QueryRegion(q, [out](const v1::QueryRegionPage& p) {
+    for (int i = 0; i < p.size_size(); ++i) {
+      if (p.argmax(i) < 0) continue;
+      out->push_back({Eigen::Vector3d(p.center(3 * i), p.center(3 * i + 1), p.center(3 * i + 2)),
+                      p.size(i), p.argmax(i), p.argmax_prob(i)});
     }
     return true;
   });
-  return best;
 }
 
 // Does `cls` occur in the scene's solids at any of 27 points spread over the voxel?
-bool ClassInVoxel(const DemoScene& scene, const VoxelInfo& v, uint16_t cls) {
-  const double h = v.size_m / 2;
+bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double size,
+                  uint16_t cls) {
+  const double h = size / 2;
   for (int i = -1; i <= 1; ++i) {
     for (int j = -1; j <= 1; ++j) {
       for (int k = -1; k <= 1; ++k) {
-        auto c = scene.SolidClassAt(v.center_m + Eigen::Vector3d(i * h, j * h, k * h));
+        auto c = scene.SolidClassAt(center + Eigen::Vector3d(i * h, j * h, k * h));
         if (c && *c == cls) return true;
       }
     }
@@ -65,20 +87,27 @@ bool ClassInVoxel(const DemoScene& scene, const VoxelInfo& v, uint16_t cls) {
 }
 
 int RunDemo(const DemoArgs& a) {
-  // The map first: a bad resolution or range must fail before anything is printed or created.
+  // The map options first: a bad resolution or range must fail before anything is printed or
+  // created. The same options build the offline map the server's map is compared with.
   MapOptions mo;
   mo.resolution_m = a.resolution;
   mo.schema = DemoScene::Schema();
   mo.max_range_m = a.max_range;
   auto map_or = SemanticMap::Create(mo);
   if (!map_or.ok()) return Fail(map_or.status());
-  SemanticMap& map = **map_or;
-  std::error_code ec;
-  std::filesystem::create_directories(a.out, ec);
-  if (ec) return Fail(Status::IoError("cannot create " + a.out + ": " + ec.message()));
+  SemanticMap& offline = **map_or;
   const auto t_all = std::chrono::steady_clock::now();
+  nlohmann::json summary;
+  auto say = [&a](const std::string& line) {
+    if (!a.json) std::cout << line << "\n";
+  };
+  auto fmt = [](double v, int digits) {
+    std::ostringstream o;
+    o << std::fixed << std::setprecision(digits) << v;
+    return o.str();
+  };
 
-  // 1. Scene and scans.
+  // 1. Scene and scans (pure computation: bad --scans / --spacing fail here, before any output).
   DemoSceneOptions so;
   so.seed = a.seed;
   auto scene = DemoScene::Generate(so);
@@ -89,43 +118,103 @@ int RunDemo(const DemoArgs& a) {
   if (!scans.ok()) return Fail(scans.status());
   size_t points = 0;
   for (const Scan& s : *scans) points += s.size();
-  std::cout << "[scene] " << so.length_m << " x " << so.width_m << " m street, "
-            << scans->size() << " LIDAR sweeps (" << lidar.beams << " beams), " << points
-            << " labelled points, simulated in " << std::fixed << std::setprecision(2)
-            << Seconds(t0) << " s\n";
+  std::error_code ec;
+  std::filesystem::create_directories(a.out, ec);
+  if (ec) return Fail(Status::IoError("cannot create " + a.out + ": " + ec.message()));
+  say("[scene] " + fmt(so.length_m, 0) + " x " + fmt(so.width_m, 0) + " m street, " +
+      std::to_string(scans->size()) + " LIDAR sweeps (" + std::to_string(lidar.beams) +
+      " beams), " + std::to_string(points) + " labelled points, simulated in " +
+      fmt(Seconds(t0), 2) + " s");
+  summary["scene"] = {{"length_m", so.length_m}, {"width_m", so.width_m},
+                      {"sweeps", scans->size()}, {"points", points}, {"seed", a.seed}};
 
-  // 2. Map.
+  // 2. The embedded server.
+  spdlog::set_level(spdlog::level::warn);
+  server::ServerOptions srv;
+  srv.listen = "127.0.0.1:0";
+  srv.data_dir = a.out + "/server-data";
+  auto server = server::Server::Start(srv);
+  if (!server.ok()) return Fail(server.status().WithContext("cannot start the embedded server"));
+  const std::string address = "127.0.0.1:" + std::to_string((*server)->port());
+  ServerClient client(address);
+  const std::string name = "demo";
+  {
+    v1::MapInfo old;
+    if (client.GetMap(name, &old).ok()) {
+      grpc::Status s = client.DeleteMap(name);  // the previous run's map
+      if (!s.ok()) return FailRpc(s, address);
+    }
+    v1::CreateMapRequest req;
+    req.set_name(name);
+    req.mutable_config()->set_resolution_m(a.resolution);
+    req.mutable_config()->set_label_schema("demo");
+    req.mutable_config()->set_max_range_m(a.max_range);
+    v1::MapInfo info;
+    grpc::Status s = client.CreateMap(req, &info);
+    if (!s.ok()) return FailRpc(s, address);
+  }
+  say("[server] semmapd embedded on " + address + ", data in " + srv.data_dir + "; map '" + name +
+      "' created (" + fmt(a.resolution, 2) + " m, schema demo)");
+  summary["server"] = {{"address", address}, {"data_dir", srv.data_dir}, {"map", name}};
+
+  // 3. Ingest through IngestScan.
   t0 = std::chrono::steady_clock::now();
-  uint64_t occupied_updates = 0, free_updates = 0;
-  for (const Scan& s : *scans) {
-    auto st = map.Integrate(s);
-    if (!st.ok()) return Fail(st.status());
-    occupied_updates += st->occupied_updates;
-    free_updates += st->free_updates;
+  std::vector<uint64_t> seqs;
+  int retries = 0;
+  for (size_t i = 0; i < scans->size(); ++i) {
+    char file[32];
+    std::snprintf(file, sizeof file, "sweep_%03zu", i);
+    ScanUpload up;
+    up.scan = &(*scans)[i];
+    up.map = name;
+    up.client_scan_id = ClientScanIdFor(file, (*scans)[i], false);
+    v1::IngestScanResponse resp;
+    int r = 0;
+    grpc::Status s = client.IngestScan(up, 300, &resp, &r);
+    if (!s.ok()) return FailRpc(s, address);
+    retries += r;
+    seqs.push_back(resp.seq());
+  }
+  const double t_ingest = Seconds(t0);
+  say("[ingest] " + std::to_string(seqs.size()) + " scans acknowledged (journaled) in " +
+      fmt(t_ingest, 2) + " s" + (retries > 0 ? ", " + std::to_string(retries) + " retries" : ""));
+
+  // 4. Wait until integrated, through GetScanStatus.
+  uint64_t used = 0;
+  for (uint64_t seq : seqs) {
+    while (true) {
+      v1::ScanStatus st;
+      grpc::Status s = client.GetScanStatus(name, seq, &st);
+      if (!s.ok()) return FailRpc(s, address);
+      if (st.state() == v1::ScanStatus::STATE_FAILED) {
+        return Fail(Status::Internal("scan " + std::to_string(seq) +
+                                     " failed to integrate: " + st.failure_reason()));
+      }
+      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) {
+        used += st.points_used();
+        break;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
   }
   const double t_int = Seconds(t0);
-  const MemoryUsage mem = map.Memory();
-  std::cout << "[map] " << a.resolution << " m voxels, " << free_updates << " free and "
-            << occupied_updates << " occupied updates in " << t_int << " s ("
-            << std::setprecision(0) << points / t_int << " points/s), " << mem.num_nodes
-            << " nodes, " << std::setprecision(1) << mem.bytes / 1048576.0 << " MiB\n";
-
-  // 3. Save and reload.
-  const std::string map_path = a.out + "/demo.smap";
-  Status s = SaveMap(map, map_path);
-  if (!s.ok()) return Fail(s);
-  auto loaded = LoadMap(map_path);
-  if (!loaded.ok()) return Fail(loaded.status());
-  if (!(*loaded)->SameContent(map)) {
-    return Fail(Status::Internal("the reloaded map differs from the one saved"));
+  v1::MapInfo info;
+  {
+    grpc::Status s = client.GetMap(name, &info);
+    if (!s.ok()) return FailRpc(s, address);
   }
-  std::cout << "[file] " << map_path << " (" << std::filesystem::file_size(map_path) / 1024
-            << " KiB), reloaded identical\n";
+  say("[map] " + std::to_string(info.scans_integrated()) + " scans integrated " +
+      fmt(t_int, 2) + " s after the first was sent (" + fmt(points / std::max(t_int, 1e-9), 0) +
+      " points/s), " + std::to_string(used) + " points used, " + std::to_string(info.nodes()) +
+      " nodes, " + fmt(info.memory_bytes() / 1048576.0, 1) + " MiB");
+  summary["map"] = {{"scans_integrated", info.scans_integrated()}, {"points_used", used},
+                    {"nodes", info.nodes()}, {"memory_bytes", info.memory_bytes()},
+                    {"seconds", t_int}};
 
-  // 4. Queries.
+  // 5. Queries through the API.
   const auto& layout = scene->layout();
-  const LabelSchema& schema = map.schema();
-  auto name = [&schema](int id) { return id >= 0 ? schema.at(id).name : std::string("none"); };
+  const LabelSchema& schema = DemoScene::Schema();
+  auto cname = [&schema](int id) { return id >= 0 ? schema.at(id).name : std::string("none"); };
   struct Probe {
     std::string what;
     double x, y;
@@ -138,67 +227,132 @@ int RunDemo(const DemoArgs& a) {
       {"lawn", layout.length_m * 0.45, -(layout.walkway_outer_m + layout.lawn_outer_m) / 2, -0.2,
        0.5},
   };
-  std::cout << "[query] surface voxels (argmax, P, entropy) vs the scene's ground truth:\n";
+  say("[query] surface voxels (argmax, P) from QueryRegion vs the scene's ground truth:");
+  nlohmann::json jprobes = nlohmann::json::array();
   for (const Probe& p : probes) {
-    auto v = SurfaceVoxel(map, p.x, p.y, p.z_lo, p.z_hi);
-    auto truth = scene->SurfaceClassAt(p.x, p.y);
-    std::cout << "  " << std::left << std::setw(12) << p.what << std::right << " ("
-              << std::setprecision(1) << p.x << ", " << p.y << "): ";
-    if (!v) {
-      std::cout << "not observed\n";
-      continue;
+    // The labelled occupied voxel nearest to the vertical line through (x, y): a LIDAR's rings
+    // leave gaps on the ground between them.
+    std::vector<RegionVoxel> vs;
+    grpc::Status s = LabelledVoxels(client, name, Eigen::Vector3d(p.x - 0.5, p.y - 0.5, p.z_lo),
+                                    Eigen::Vector3d(p.x + 0.5, p.y + 0.5, p.z_hi), &vs);
+    if (!s.ok()) return FailRpc(s, address);
+    const RegionVoxel* best = nullptr;
+    double best_d = 1e9;
+    for (const RegionVoxel& v : vs) {
+      const double d = std::hypot(v.center.x() - p.x, v.center.y() - p.y);
+      if (d < best_d) {
+        best_d = d;
+        best = &v;
+      }
     }
-    std::cout << name(v->argmax) << " " << std::setprecision(3)
-              << (v->argmax >= 0 ? v->probs[v->argmax] : 0.0) << ", H=" << v->entropy
-              << "  truth " << (truth ? name(truth->cls) : "?") << "\n";
+    auto truth = scene->SurfaceClassAt(p.x, p.y);
+    std::ostringstream line;
+    line << "  " << std::left << std::setw(12) << p.what << std::right << " (" << std::fixed
+         << std::setprecision(1) << p.x << ", " << p.y << "): ";
+    nlohmann::json jp = {{"what", p.what}, {"x", p.x}, {"y", p.y},
+                         {"truth", truth ? cname(truth->cls) : "?"}};
+    if (best == nullptr) {
+      line << "not observed";
+      jp["argmax"] = nullptr;
+    } else {
+      line << cname(best->argmax) << " " << std::setprecision(3) << best->prob << "  truth "
+           << (truth ? cname(truth->cls) : "?");
+      jp["argmax"] = cname(best->argmax);
+      jp["prob"] = best->prob;
+    }
+    say(line.str());
+    jprobes.push_back(jp);
   }
-  auto air = map.Query(Eigen::Vector3d(layout.length_m * 0.5, 0.0, 1.0));
-  if (air.ok()) {
-    std::cout << "  air above road at 1 m: " << VoxelStateName(air->state) << " (P(occ)="
-              << std::setprecision(3) << air->occupancy << ")\n";
+  {
+    v1::QueryPointsRequest q;
+    q.set_map(name);
+    q.add_xyz(layout.length_m * 0.5);
+    q.add_xyz(0.0);
+    q.add_xyz(1.0);
+    v1::QueryPointsResponse r;
+    grpc::Status s = client.QueryPoints(q, &r);
+    if (!s.ok()) return FailRpc(s, address);
+    const char* state = r.state(0) == v1::VOXEL_STATE_FREE       ? "free"
+                        : r.state(0) == v1::VOXEL_STATE_OCCUPIED ? "occupied"
+                                                                 : "unknown";
+    say("  air above road at 1 m (QueryPoints): " + std::string(state) + " (P(occ)=" +
+        fmt(r.occupancy(0), 3) + ")");
+    summary["air_above_road"] = {{"state", state}, {"occupancy", r.occupancy(0)}};
   }
+  summary["probes"] = jprobes;
 
   // Every labelled occupied voxel against the scene's solids.
-  size_t labelled = 0, consistent = 0;
-  std::vector<size_t> per_class(schema.size(), 0), per_class_ok(schema.size(), 0);
-  BoxQuery all;
-  const auto bounds = scene->Bounds();
-  all.min_m = bounds.min() - Eigen::Vector3d::Constant(1.0);
-  all.max_m = bounds.max() + Eigen::Vector3d::Constant(1.0);
-  all.want_free = false;
-  (void)map.ForEachVoxel(all, [&](const VoxelInfo& v) {
-    if (!v.has_labels()) return true;
-    ++labelled;
+  std::vector<RegionVoxel> all;
+  {
+    const auto bounds = scene->Bounds();
+    grpc::Status s = LabelledVoxels(client, name, bounds.min() - Eigen::Vector3d::Constant(1.0),
+                                    bounds.max() + Eigen::Vector3d::Constant(1.0), &all);
+    if (!s.ok()) return FailRpc(s, address);
+  }
+  size_t consistent = 0;
+  std::vector<size_t> per_class(schema.size(), 0);
+  for (const RegionVoxel& v : all) {
     ++per_class[v.argmax];
-    if (ClassInVoxel(*scene, v, static_cast<uint16_t>(v.argmax))) {
-      ++consistent;
-      ++per_class_ok[v.argmax];
+    if (ClassInVoxel(*scene, v.center, v.size, static_cast<uint16_t>(v.argmax))) ++consistent;
+  }
+  const double pct = 100.0 * consistent / std::max<size_t>(all.size(), 1);
+  {
+    std::ostringstream line;
+    line << "  " << all.size() << " labelled occupied voxels; argmax class present in the voxel's "
+         << "scene geometry for " << std::fixed << std::setprecision(1) << pct << " %\n   ";
+    nlohmann::json jc = nlohmann::json::object();
+    for (size_t c = 0; c < schema.size(); ++c) {
+      line << " " << schema.at(c).name << " " << per_class[c];
+      jc[schema.at(c).name] = per_class[c];
     }
-    return true;
-  });
-  std::cout << "  " << labelled << " labelled occupied voxels; argmax class present in the voxel's "
-            << "scene geometry for " << std::setprecision(1) << 100.0 * consistent / std::max<size_t>(labelled, 1)
-            << " %\n   ";
-  for (size_t c = 0; c < schema.size(); ++c) {
-    std::cout << " " << schema.at(c).name << " " << per_class[c];
+    say(line.str());
+    summary["labelled_voxels"] = all.size();
+    summary["consistent_percent"] = pct;
+    summary["voxels_by_argmax"] = jc;
   }
-  std::cout << "\n";
 
-  // 5. Exports.
-  struct Out {
-    ExportFormat f;
-    std::string file;
-  };
-  for (const Out& o : {Out{ExportFormat::kBt, "demo.bt"}, Out{ExportFormat::kColorOt, "demo.ot"},
-                       Out{ExportFormat::kPly, "demo.ply"}, Out{ExportFormat::kPcd, "demo.pcd"}}) {
-    auto r = ExportMap(map, o.f, a.out + "/" + o.file);
-    if (!r.ok()) return Fail(r.status());
-    std::cout << "[export] ";
-    for (const auto& f : r->files) std::cout << f << " ";
-    std::cout << "(" << r->voxels << " voxels)\n";
+  // 6. Exports through ExportMap.
+  nlohmann::json jfiles = nlohmann::json::array();
+  for (const auto& [format, file] : std::vector<std::pair<std::string, std::string>>{
+           {"bt", "demo.bt"}, {"color-ot", "demo.ot"}, {"ply", "demo.ply"}, {"pcd", "demo.pcd"},
+           {"smap", "demo.smap"}}) {
+    ExportOutcome o = ExportFromServer(client, name, format, a.out + "/" + file, kTreeDepth);
+    if (!o.local.ok()) return Fail(o.local);
+    if (!o.rpc.ok()) return FailRpc(o.rpc, address);
+    std::string line = "[export] " + format + ":";
+    for (const auto& f : o.files) {
+      line += " " + f;
+      jfiles.push_back(f);
+    }
+    say(line + " (" + std::to_string(o.bytes / 1024) + " KiB)");
   }
-  std::cout << "[done] in " << std::setprecision(1) << Seconds(t_all) << " s; open " << a.out
-            << "/demo.ot in octovis to see the classes\n";
+  summary["files"] = jfiles;
+
+  // 7. The exported map file against a map built offline from the same scans.
+  for (const Scan& s : *scans) {
+    auto st = offline.Integrate(s);
+    if (!st.ok()) return Fail(st.status());
+  }
+  const std::string map_path = a.out + "/demo.smap";
+  auto loaded = LoadMap(map_path);
+  if (!loaded.ok()) return Fail(loaded.status());
+  const bool same = (*loaded)->SameContent(offline);
+  if (!same) {
+    return Fail(Status::Internal("the server's map (" + map_path +
+                                 ") differs from the one built offline from the same scans"));
+  }
+  say("[file] " + map_path + " (" + std::to_string(std::filesystem::file_size(map_path) / 1024) +
+      " KiB) loads and is identical to the map built offline from the same scans");
+  summary["identical_to_offline"] = same;
+
+  (*server)->Shutdown();
+  summary["seconds"] = Seconds(t_all);
+  if (a.json) {
+    std::cout << summary.dump(2) << "\n";
+  } else {
+    say("[done] in " + fmt(Seconds(t_all), 1) + " s; open " + a.out +
+        "/demo.ot in octovis to see the classes");
+  }
   return 0;
 }
 
@@ -213,6 +367,7 @@ void AddDemoCommand(CLI::App& app, int* exit_code) {
   d->add_option("--spacing", a->spacing, "Metres between sweeps");
   d->add_option("--resolution", a->resolution, "Voxel edge length in metres");
   d->add_option("--max-range", a->max_range, "Cut rays at this range in metres");
+  d->add_flag("--json", a->json, "Print the summary as one JSON object instead of lines");
   d->callback([a, exit_code] { *exit_code = RunDemo(*a); });
 }
 

@@ -11,6 +11,10 @@ int main(int argc, char** argv) {
   semmap::cli::AddQueryCommand(app, &exit_code);
   semmap::cli::AddExportCommand(app, &exit_code);
   semmap::cli::AddDemoCommand(app, &exit_code);
+  semmap::cli::AddServeCommand(app, &exit_code);
+  semmap::cli::AddMapsCommands(app, &exit_code);
+  semmap::cli::AddIngestCommand(app, &exit_code);
+  semmap::cli::AddStatusCommand(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

@@ -6,6 +6,8 @@
 
 #include "cli_util.h"
 #include "commands.h"
+#include "online.h"
+#include "scan_input.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
@@ -19,11 +21,10 @@ struct BuildArgs {
   double resolution = 0.1;
   std::string labels = "ground";
   double max_range = -1;
-  std::string poses, calib, format = "auto", origin, pose;
   std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max", inner_labels = "product";
   int top_k = 4;
   bool no_raycast = false, json = false;
-  std::vector<std::string> scans;
+  ScanInputArgs input;
 };
 
 int RunBuild(const BuildArgs& a) {
@@ -52,61 +53,19 @@ int RunBuild(const BuildArgs& a) {
   if (!map_or.ok()) return Fail(map_or.status());
   auto& map = *map_or;
 
-  ReadOptions ro;
-  {
-    auto f = ScanFormatFromName(a.format);
-    if (!f.ok()) return Fail(f.status().WithContext("--format"));
-    ro.format = *f;
-  }
-  if (a.poses.empty() != a.calib.empty()) {
-    return Fail(Status::InvalidArgument("--poses and --calib go together"));
-  }
-  std::optional<KittiCalib> calib;
-  std::vector<Eigen::Isometry3d> poses;
-  if (!a.poses.empty()) {
-    auto c = ReadKittiCalib(a.calib);
-    if (!c.ok()) return Fail(c.status());
-    calib = *c;
-    auto p = ReadKittiPoses(a.poses);
-    if (!p.ok()) return Fail(p.status());
-    poses = std::move(*p);
-  }
-  std::optional<Eigen::Vector3d> origin;
-  std::optional<Eigen::Isometry3d> pose;
-  if (!a.origin.empty()) {
-    auto v = ParseVector3(a.origin, "--origin");
-    if (!v.ok()) return Fail(v.status());
-    origin = *v;
-  }
-  if (!a.pose.empty()) {
-    auto p = ParsePose(a.pose, "--pose");
-    if (!p.ok()) return Fail(p.status());
-    pose = *p;
-  }
-  if ((origin || pose) && a.scans.size() != 1) {
-    return Fail(Status::InvalidArgument("--origin and --pose give one scan's origin or pose: "
-                                        "pass exactly one SCAN"));
-  }
+  auto input = ScanInput::Open(a.input);
+  if (!input.ok()) return Fail(input.status());
 
   IntegrateOptions io;
   io.raycast = !a.no_raycast;
   IntegrationStats total;
   Progress progress("integrating");
   nlohmann::json per_scan = nlohmann::json::array();
-  for (size_t i = 0; i < a.scans.size(); ++i) {
-    const std::string& path = a.scans[i];
-    progress.Update(i, a.scans.size(), path);
-    StatusOr<Scan> scan = calib && (ro.format == ScanFormat::kKittiBin ||
-                                    (ro.format == ScanFormat::kAuto &&
-                                     GuessScanFormat(path) == ScanFormat::kKittiBin))
-                              ? ReadKittiSequenceScan(path, *calib, poses, ro)
-                              : ReadScan(path, ro);
+  for (size_t i = 0; i < input->size(); ++i) {
+    const std::string& path = input->path(i);
+    progress.Update(i, input->size(), path);
+    StatusOr<Scan> scan = input->Read(i);
     if (!scan.ok()) return Fail(scan.status());
-    if (pose) {
-      scan->T_world_sensor = *pose;
-    } else if (origin) {
-      scan->origin_world = *origin;
-    }
     auto st = map->Integrate(*scan, io);
     if (!st.ok()) return Fail(st.status().WithContext(path));
     total.points_in += st->points_in;
@@ -135,7 +94,7 @@ int RunBuild(const BuildArgs& a) {
     j["memory_bytes"] = mem.bytes;
     std::cout << j.dump(2) << "\n";
   } else {
-    std::cout << "wrote " << a.out << ": " << a.scans.size() << " scans, " << total.points_used
+    std::cout << "wrote " << a.out << ": " << input->size() << " scans, " << total.points_used
               << " points used (" << total.dropped_nonfinite << " non-finite dropped), "
               << total.occupied_updates << " occupied and " << total.free_updates
               << " free voxel updates, " << map->NumTiles() << " tile(s), " << mem.num_nodes
@@ -253,7 +212,7 @@ int RunQuery(const std::string& path, const std::string& point, int depth, bool 
 }
 
 int RunExport(const std::string& path, const std::string& format, const std::string& out,
-              int depth, bool ascii, bool all) {
+              int depth, bool ascii, bool all, bool json) {
   auto f = ParseExportFormat(format);
   if (!f.ok()) return Fail(f.status().WithContext("--format"));
   auto map = LoadMapFile(path);
@@ -264,6 +223,13 @@ int RunExport(const std::string& path, const std::string& format, const std::str
   eo.occupied_only = !all;
   auto r = ExportMap(**map, *f, out, eo);
   if (!r.ok()) return Fail(r.status());
+  if (json) {
+    nlohmann::json files = r->files;
+    if (!r->sidecar.empty()) files.push_back(r->sidecar);
+    std::cout << nlohmann::json{{"files", files}, {"voxels", r->voxels}, {"note", r->note}}.dump(2)
+              << "\n";
+    return 0;
+  }
   for (size_t i = 0; i < r->files.size(); ++i) std::cout << "wrote " << r->files[i] << "\n";
   if (!r->note.empty()) std::cout << r->note << "\n";
   return 0;
@@ -283,11 +249,6 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
                     "Label schema: oakland5, oakland-terrain, semantickitti, semantickitti-raw, "
                     "ground, demo, or a schema file");
   build->add_option("--max-range", a->max_range, "Cut rays at this range in metres (<=0: none)");
-  build->add_option("--poses", a->poses, "KITTI poses file (frame index = scan file name)");
-  build->add_option("--calib", a->calib, "KITTI calib.txt (Tr: velodyne to camera 0)");
-  build->add_option("--format", a->format, "Scan format: auto, pcd, ply, oakland, kitti, xyz, 3dtk");
-  build->add_option("--origin", a->origin, "Sensor origin X,Y,Z of the single scan (world frame)");
-  build->add_option("--pose", a->pose, "Sensor pose x,y,z,qx,qy,qz,qw of the single scan");
   build->add_flag("--no-raycast", a->no_raycast, "Integrate endpoints only");
   build->add_option("--fusion", a->fusion, "Label fusion: bayesian, max, counting");
   build->add_option("--layout", a->layout, "Voxel label layout: topk, full");
@@ -295,7 +256,7 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
   build->add_option("--inner-occupancy", a->inner_occupancy, "Inner nodes: max, mean");
   build->add_option("--inner-labels", a->inner_labels, "Inner nodes: product, max");
   build->add_flag("--json", a->json, "Print the summary as JSON");
-  build->add_option("SCAN", a->scans, "Scan files")->required();
+  AddScanInputOptions(build, &a->input);
   build->callback([a, exit_code] { *exit_code = RunBuild(*a); });
 
   auto info_path = std::make_shared<std::string>();
@@ -306,38 +267,83 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
   info->callback([=] { *exit_code = RunInfo(*info_path, *info_json); });
 }
 
+// `query` and `export` read a map file (MAP), or with --server / --map ask a server.
+// Returns an error message when the combination is wrong, "" otherwise; `online` says which.
+std::string Dispatch(const std::string& file, const std::string& server, const std::string& map,
+                     bool* online) {
+  *online = !server.empty() || !map.empty();
+  if (*online && !file.empty()) {
+    return "give a map file (offline) or --server/--map (online), not both";
+  }
+  if (*online && map.empty()) return "--server needs --map NAME";
+  if (!*online && file.empty()) return "MAP (a map file) or --map NAME (on a server) is required";
+  return "";
+}
+
 void AddQueryCommand(CLI::App& app, int* exit_code) {
   struct Args {
-    std::string map, point;
+    std::string map, point, server, server_map;
     int depth = kTreeDepth;
     bool json = false;
   };
   auto a = std::make_shared<Args>();
   CLI::App* q = app.add_subcommand("query", "What the map knows at a point");
-  q->add_option("MAP", a->map, "Map file")->required();
+  q->add_option("MAP", a->map, "Map file");
+  q->add_option("--server", a->server,
+                "Ask this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or 127.0.0.1:50051)");
+  q->add_option("--map", a->server_map, "Map name on the server");
   q->add_option("--point", a->point, "X,Y,Z in metres (world frame)")->required();
   q->add_option("--depth", a->depth, "Tree depth to answer at (16 = finest)");
   q->add_flag("--json", a->json, "Print JSON");
-  q->callback([a, exit_code] { *exit_code = RunQuery(a->map, a->point, a->depth, a->json); });
+  q->callback([a, exit_code] {
+    bool online = false;
+    const std::string err = Dispatch(a->map, a->server, a->server_map, &online);
+    if (!err.empty()) {
+      *exit_code = Fail(Status::InvalidArgument(err));
+    } else if (online) {
+      *exit_code = RunOnlineQuery(a->server.empty() ? DefaultServerAddress() : a->server,
+                                  a->server_map, a->point, a->depth, a->json);
+    } else {
+      *exit_code = RunQuery(a->map, a->point, a->depth, a->json);
+    }
+  });
 }
 
 void AddExportCommand(CLI::App& app, int* exit_code) {
   struct Args {
-    std::string map, format, out;
+    std::string map, format, out, server, server_map;
     int depth = kTreeDepth;
-    bool ascii = false, all = false;
+    bool ascii = false, all = false, json = false;
   };
   auto a = std::make_shared<Args>();
-  CLI::App* e = app.add_subcommand("export", "Export a map file for other tools");
-  e->add_option("MAP", a->map, "Map file")->required();
-  e->add_option("--format", a->format, "bt, color-ot, ply, pcd")->required();
+  CLI::App* e = app.add_subcommand("export", "Export a map for other tools");
+  e->add_option("MAP", a->map, "Map file");
+  e->add_option("--server", a->server,
+                "Export from this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or "
+                "127.0.0.1:50051)");
+  e->add_option("--map", a->server_map, "Map name on the server");
+  e->add_option("--format", a->format, "bt, color-ot, ply, pcd (and smap with --server)")
+      ->required();
   e->add_option("--out", a->out, "Output file")->required();
   e->add_option("--depth", a->depth, "Tree depth 0..16 (16 = finest): bt/color-ot cut the tree there, "
                  "ply/pcd write voxels of that depth");
-  e->add_flag("--ascii", a->ascii, "ply/pcd: write ASCII instead of binary");
-  e->add_flag("--all", a->all, "ply/pcd: free voxels too");
+  e->add_flag("--ascii", a->ascii, "ply/pcd: write ASCII instead of binary (offline only)");
+  e->add_flag("--all", a->all, "ply/pcd: free voxels too (offline only)");
+  e->add_flag("--json", a->json, "Print the files written as JSON");
   e->callback([a, exit_code] {
-    *exit_code = RunExport(a->map, a->format, a->out, a->depth, a->ascii, a->all);
+    bool online = false;
+    std::string err = Dispatch(a->map, a->server, a->server_map, &online);
+    if (err.empty() && online && (a->ascii || a->all)) {
+      err = "--ascii and --all are for map files; a server exports binary, occupied voxels only";
+    }
+    if (!err.empty()) {
+      *exit_code = Fail(Status::InvalidArgument(err));
+    } else if (online) {
+      *exit_code = RunOnlineExport(a->server.empty() ? DefaultServerAddress() : a->server,
+                                   a->server_map, a->format, a->out, a->depth, a->json);
+    } else {
+      *exit_code = RunExport(a->map, a->format, a->out, a->depth, a->ascii, a->all, a->json);
+    }
   });
 }
 

@@ -1,0 +1,44 @@
+// Reading the SCAN... arguments of `map build` and `ingest`: the format, KITTI poses and calib,
+// a single scan's --origin or --pose, through the mapstore readers.
+#pragma once
+
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <Eigen/Geometry>
+
+#include "semmap/mapstore/readers.h"
+#include "semmap/mapstore/scan.h"
+#include "semmap/mapstore/status.h"
+
+namespace semmap::cli {
+
+struct ScanInputArgs {
+  std::string poses, calib, format = "auto", origin, pose;
+  std::vector<std::string> scans;
+};
+
+/// Registers --poses, --calib, --format, --origin, --pose and the SCAN... positional.
+void AddScanInputOptions(CLI::App* cmd, ScanInputArgs* a);
+
+class ScanInput {
+ public:
+  /// Validates the arguments and reads the poses and calib files (errors name the flag).
+  static StatusOr<ScanInput> Open(const ScanInputArgs& a);
+  size_t size() const { return scans_.size(); }
+  const std::string& path(size_t i) const { return scans_[i]; }
+  /// Reads scan i with the pose it gets from --poses/--calib, --pose or --origin.
+  StatusOr<Scan> Read(size_t i) const;
+
+ private:
+  std::vector<std::string> scans_;
+  ReadOptions ro_;
+  std::optional<KittiCalib> calib_;
+  std::vector<Eigen::Isometry3d> poses_;
+  std::optional<Eigen::Vector3d> origin_;
+  std::optional<Eigen::Isometry3d> pose_;
+};
+
+}  // namespace semmap::cli

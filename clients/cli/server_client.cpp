@@ -1,0 +1,410 @@
+#include "server_client.h"
+
+#include <grpcpp/generic/generic_stub.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdlib>
+#include <filesystem>
+#include <iostream>
+#include <regex>
+#include <thread>
+
+namespace semmap::cli {
+
+int ExitCodeForGrpc(grpc::StatusCode code) {
+  switch (code) {
+    case grpc::StatusCode::OK:
+      return 0;
+    case grpc::StatusCode::INVALID_ARGUMENT:
+    case grpc::StatusCode::ALREADY_EXISTS:
+    case grpc::StatusCode::FAILED_PRECONDITION:
+      return 2;
+    case grpc::StatusCode::NOT_FOUND:
+      return 3;
+    case grpc::StatusCode::DATA_LOSS:
+      return 4;
+    case grpc::StatusCode::OUT_OF_RANGE:
+      return 5;
+    case grpc::StatusCode::UNAVAILABLE:
+    case grpc::StatusCode::DEADLINE_EXCEEDED:
+      return 7;
+    default:
+      return 1;
+  }
+}
+
+const char* GrpcCodeName(grpc::StatusCode code) {
+  switch (code) {
+    case grpc::StatusCode::OK:
+      return "OK";
+    case grpc::StatusCode::CANCELLED:
+      return "CANCELLED";
+    case grpc::StatusCode::UNKNOWN:
+      return "UNKNOWN";
+    case grpc::StatusCode::INVALID_ARGUMENT:
+      return "INVALID_ARGUMENT";
+    case grpc::StatusCode::DEADLINE_EXCEEDED:
+      return "DEADLINE_EXCEEDED";
+    case grpc::StatusCode::NOT_FOUND:
+      return "NOT_FOUND";
+    case grpc::StatusCode::ALREADY_EXISTS:
+      return "ALREADY_EXISTS";
+    case grpc::StatusCode::PERMISSION_DENIED:
+      return "PERMISSION_DENIED";
+    case grpc::StatusCode::RESOURCE_EXHAUSTED:
+      return "RESOURCE_EXHAUSTED";
+    case grpc::StatusCode::FAILED_PRECONDITION:
+      return "FAILED_PRECONDITION";
+    case grpc::StatusCode::ABORTED:
+      return "ABORTED";
+    case grpc::StatusCode::OUT_OF_RANGE:
+      return "OUT_OF_RANGE";
+    case grpc::StatusCode::UNIMPLEMENTED:
+      return "UNIMPLEMENTED";
+    case grpc::StatusCode::INTERNAL:
+      return "INTERNAL";
+    case grpc::StatusCode::UNAVAILABLE:
+      return "UNAVAILABLE";
+    case grpc::StatusCode::DATA_LOSS:
+      return "DATA_LOSS";
+    case grpc::StatusCode::UNAUTHENTICATED:
+      return "UNAUTHENTICATED";
+    default:
+      return "UNKNOWN";
+  }
+}
+
+int FailRpc(const grpc::Status& s, const std::string& server) {
+  std::string text = s.error_message();
+  if (s.error_code() == grpc::StatusCode::UNAVAILABLE) {
+    text = "cannot reach the server at " + server + ": " + text;
+  } else if (s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) {
+    text = "the server at " + server + " did not answer in time: " + text;
+  }
+  std::cerr << "semmap: " << GrpcCodeName(s.error_code()) << ": " << text << "\n";
+  return ExitCodeForGrpc(s.error_code());
+}
+
+std::string DefaultServerAddress() {
+  const char* env = std::getenv("SEMMAP_SERVER");
+  return env != nullptr && *env != '\0' ? env : "127.0.0.1:50051";
+}
+
+namespace {
+
+class Fnv1a {
+ public:
+  void Add(const void* data, size_t n) {
+    const auto* p = static_cast<const unsigned char*>(data);
+    for (size_t i = 0; i < n; ++i) {
+      h_ ^= p[i];
+      h_ *= 0x100000001b3ULL;
+    }
+  }
+  template <typename T>
+  void AddVector(const std::vector<T>& v) {
+    const uint64_t n = v.size();
+    Add(&n, sizeof n);
+    if (!v.empty()) Add(v.data(), v.size() * sizeof(T));
+  }
+  uint64_t value() const { return h_; }
+
+ private:
+  uint64_t h_ = 0xcbf29ce484222325ULL;
+};
+
+v1::LabelKind KindOf(const Scan& s) {
+  if (!s.labels.empty()) return v1::LABEL_KIND_CLASS_IDS;
+  if (!s.label_probs.empty()) return v1::LABEL_KIND_PROBABILITIES;
+  if (!s.raw_labels.empty()) return v1::LABEL_KIND_RAW_CODES;
+  return v1::LABEL_KIND_NONE;
+}
+
+}  // namespace
+
+std::string ClientScanIdFor(const std::string& path, const Scan& scan, bool no_raycast) {
+  Fnv1a h;
+  for (const Eigen::Vector3d& p : scan.points) h.Add(p.data(), 3 * sizeof(double));
+  h.AddVector(scan.labels);
+  h.AddVector(scan.label_probs);
+  h.AddVector(scan.raw_labels);
+  const uint8_t frame = scan.T_world_sensor ? 1 : scan.origin_world ? 2 : 0;
+  h.Add(&frame, 1);
+  if (scan.T_world_sensor) h.Add(scan.T_world_sensor->matrix().data(), 16 * sizeof(double));
+  if (scan.origin_world) h.Add(scan.origin_world->data(), 3 * sizeof(double));
+  const uint8_t rc = no_raycast ? 1 : 0;
+  h.Add(&rc, 1);
+  std::string name = std::filesystem::path(path).filename().string();
+  if (name.size() > 200) name = name.substr(0, 200);
+  char hex[17];
+  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(h.value()));
+  return name + "@" + hex;
+}
+
+ServerClient::ServerClient(std::string address, double timeout_s, double stream_timeout_s)
+    : address_(std::move(address)), timeout_s_(timeout_s), stream_timeout_s_(stream_timeout_s) {
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(256 << 20);  // a QueryPoints answer for a million points fits
+  channel_ = grpc::CreateCustomChannel(address_, grpc::InsecureChannelCredentials(), args);
+  stub_ = v1::MapService::NewStub(channel_);
+}
+
+void ServerClient::SetDeadline(grpc::ClientContext* ctx, double seconds) const {
+  ctx->set_deadline(std::chrono::system_clock::now() +
+                    std::chrono::milliseconds(static_cast<int64_t>(seconds * 1000)));
+}
+
+grpc::Status ServerClient::Health(std::string* serving_status) {
+  // grpc.health.v1.Health/Check through the generic stub: the request is an empty
+  // HealthCheckRequest (service "" = the whole server), the answer field 1 a ServingStatus enum.
+  grpc::GenericStub generic(channel_);
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  grpc::CompletionQueue cq;
+  grpc::Slice empty(std::string{});
+  grpc::ByteBuffer request(&empty, 1);
+  auto call = generic.PrepareUnaryCall(&ctx, "/grpc.health.v1.Health/Check", request, &cq);
+  call->StartCall();
+  grpc::ByteBuffer reply;
+  grpc::Status status;
+  call->Finish(&reply, &status, reinterpret_cast<void*>(1));
+  void* tag = nullptr;
+  bool ok = false;
+  cq.Next(&tag, &ok);
+  cq.Shutdown();
+  while (cq.Next(&tag, &ok)) {
+  }
+  if (!status.ok()) return status;
+  std::vector<grpc::Slice> slices;
+  std::string bytes;
+  if (reply.Dump(&slices).ok()) {
+    for (const auto& s : slices) bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
+  }
+  int value = 0;  // UNKNOWN when the field is absent
+  if (bytes.size() >= 2 && static_cast<unsigned char>(bytes[0]) == 0x08) {
+    value = static_cast<unsigned char>(bytes[1]) & 0x7f;
+  }
+  static const char* kNames[] = {"UNKNOWN", "SERVING", "NOT_SERVING", "SERVICE_UNKNOWN"};
+  *serving_status = value >= 0 && value <= 3 ? kNames[value] : "UNKNOWN";
+  return grpc::Status::OK;
+}
+
+grpc::Status ServerClient::CreateMap(const v1::CreateMapRequest& request, v1::MapInfo* info) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  return stub_->CreateMap(&ctx, request, info);
+}
+
+grpc::Status ServerClient::GetMap(const std::string& name, v1::MapInfo* info) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  v1::GetMapRequest req;
+  req.set_name(name);
+  return stub_->GetMap(&ctx, req, info);
+}
+
+grpc::Status ServerClient::ListMaps(v1::ListMapsResponse* maps) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  return stub_->ListMaps(&ctx, v1::ListMapsRequest(), maps);
+}
+
+grpc::Status ServerClient::DeleteMap(const std::string& name) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  v1::DeleteMapRequest req;
+  req.set_name(name);
+  v1::DeleteMapResponse resp;
+  return stub_->DeleteMap(&ctx, req, &resp);
+}
+
+grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanResponse* response,
+                                          int* retry_after_ms) {
+  *retry_after_ms = -1;
+  const Scan& scan = *u.scan;
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, stream_timeout_s_);
+  auto writer = stub_->IngestScan(&ctx, response);
+  const v1::LabelKind kind = KindOf(scan);
+  const size_t n = scan.size();
+  bool open = true;
+  {
+    v1::IngestScanChunk chunk;
+    v1::ScanHeader* h = chunk.mutable_header();
+    h->set_map(u.map);
+    h->set_client_scan_id(u.client_scan_id);
+    if (scan.T_world_sensor) {
+      const Eigen::Isometry3d& T = *scan.T_world_sensor;
+      const Eigen::Quaterniond q(T.linear());
+      v1::Pose* p = h->mutable_t_world_sensor();
+      p->mutable_translation()->set_x(T.translation().x());
+      p->mutable_translation()->set_y(T.translation().y());
+      p->mutable_translation()->set_z(T.translation().z());
+      p->set_qx(q.x());
+      p->set_qy(q.y());
+      p->set_qz(q.z());
+      p->set_qw(q.w());
+    } else if (scan.origin_world) {
+      h->mutable_sensor_origin()->set_x(scan.origin_world->x());
+      h->mutable_sensor_origin()->set_y(scan.origin_world->y());
+      h->mutable_sensor_origin()->set_z(scan.origin_world->z());
+    }
+    h->set_timestamp_s(scan.timestamp_s);
+    h->set_labels(kind);
+    h->set_num_points(n);
+    h->set_no_raycast(u.no_raycast);
+    open = writer->Write(chunk);
+  }
+  // Points travel as floats when that loses nothing (a LIDAR's float32 readings), else as doubles
+  // (computed or UTM-sized coordinates): the server then integrates exactly the points read.
+  bool f32 = true;
+  for (size_t i = 0; f32 && i < n; ++i) {
+    for (int k = 0; k < 3; ++k) {
+      const double v = scan.points[i][k];
+      if (static_cast<double>(static_cast<float>(v)) != v) f32 = false;
+    }
+  }
+  const size_t nc = static_cast<size_t>(std::max(scan.num_classes, 0));
+  const size_t bp = std::max<size_t>(u.block_points, 1);
+  for (size_t b = 0; open && b < n; b += bp) {
+    const size_t e = std::min(n, b + bp);
+    v1::IngestScanChunk chunk;
+    v1::PointBlock* pb = chunk.mutable_points();
+    if (f32) {
+      pb->mutable_xyz()->Reserve(static_cast<int>(3 * (e - b)));
+      for (size_t i = b; i < e; ++i) {
+        for (int k = 0; k < 3; ++k) pb->add_xyz(static_cast<float>(scan.points[i][k]));
+      }
+    } else {
+      pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
+      for (size_t i = b; i < e; ++i) {
+        for (int k = 0; k < 3; ++k) pb->add_xyz_f64(scan.points[i][k]);
+      }
+    }
+    switch (kind) {
+      case v1::LABEL_KIND_CLASS_IDS:
+        for (size_t i = b; i < e; ++i) pb->add_class_ids(scan.labels[i]);
+        break;
+      case v1::LABEL_KIND_PROBABILITIES:
+        for (size_t i = b * nc; i < e * nc; ++i) pb->add_probabilities(scan.label_probs[i]);
+        break;
+      case v1::LABEL_KIND_RAW_CODES:
+        for (size_t i = b; i < e; ++i) pb->add_raw_codes(scan.raw_labels[i]);
+        break;
+      default:
+        break;
+    }
+    if (scan.intensity.size() == n) {
+      for (size_t i = b; i < e; ++i) pb->add_intensity(scan.intensity[i]);
+    }
+    if (scan.rgb.size() == 3 * n) {
+      pb->set_rgb(reinterpret_cast<const char*>(scan.rgb.data() + 3 * b), 3 * (e - b));
+    }
+    open = writer->Write(chunk);
+  }
+  if (open) writer->WritesDone();
+  grpc::Status status = writer->Finish();
+  if (status.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
+    const auto& md = ctx.GetServerTrailingMetadata();
+    auto it = md.find("retry-after-ms");
+    if (it != md.end()) {
+      const std::string v(it->second.data(), it->second.size());
+      char* end = nullptr;
+      const long ms = std::strtol(v.c_str(), &end, 10);
+      if (end != v.c_str() && ms >= 0) *retry_after_ms = static_cast<int>(std::min(ms, 600000L));
+    }
+  }
+  return status;
+}
+
+grpc::Status ServerClient::IngestScan(ScanUpload upload, double retry_for_s,
+                                      v1::IngestScanResponse* response, int* retries,
+                                      const std::function<void(int)>& on_wait) {
+  *retries = 0;
+  const auto give_up = std::chrono::steady_clock::now() +
+                       std::chrono::milliseconds(static_cast<int64_t>(retry_for_s * 1000));
+  bool resized = false;
+  static const std::regex kBlockLimit("the limit is ([0-9]+) per block");
+  while (true) {
+    int retry_after_ms = -1;
+    response->Clear();
+    grpc::Status s = IngestScanOnce(upload, response, &retry_after_ms);
+    if (s.error_code() == grpc::StatusCode::INVALID_ARGUMENT && !resized) {
+      std::smatch m;
+      const std::string msg = s.error_message();
+      if (std::regex_search(msg, m, kBlockLimit)) {
+        const size_t limit = std::stoull(m[1]);
+        if (limit > 0 && limit < upload.block_points) {
+          upload.block_points = limit;
+          resized = true;
+          ++*retries;
+          continue;
+        }
+      }
+    }
+    if (s.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) return s;
+    const int wait_ms = std::clamp(retry_after_ms < 0 ? 500 : retry_after_ms, 10, 10000);
+    if (std::chrono::steady_clock::now() + std::chrono::milliseconds(wait_ms) > give_up) {
+      return grpc::Status(s.error_code(), s.error_message() + " (gave up after " +
+                                              std::to_string(*retries) + " retries)");
+    }
+    if (on_wait) on_wait(wait_ms);
+    std::this_thread::sleep_for(std::chrono::milliseconds(wait_ms));
+    ++*retries;
+  }
+}
+
+grpc::Status ServerClient::GetScanStatus(const std::string& map, uint64_t seq,
+                                         v1::ScanStatus* status) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  v1::GetScanStatusRequest req;
+  req.set_map(map);
+  req.set_seq(seq);
+  return stub_->GetScanStatus(&ctx, req, status);
+}
+
+grpc::Status ServerClient::QueryPoints(const v1::QueryPointsRequest& request,
+                                       v1::QueryPointsResponse* out) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  return stub_->QueryPoints(&ctx, request, out);
+}
+
+grpc::Status ServerClient::QueryRegion(
+    const v1::QueryRegionRequest& request,
+    const std::function<bool(const v1::QueryRegionPage&)>& on_page) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, stream_timeout_s_);
+  auto reader = stub_->QueryRegion(&ctx, request);
+  v1::QueryRegionPage page;
+  bool stopped = false;
+  while (reader->Read(&page)) {
+    if (!on_page(page)) {
+      stopped = true;
+      ctx.TryCancel();
+      break;
+    }
+  }
+  grpc::Status s = reader->Finish();
+  return stopped ? grpc::Status::OK : s;
+}
+
+grpc::Status ServerClient::ExportMap(const v1::ExportMapRequest& request,
+                                     const std::function<bool(const v1::ExportChunk&)>& on_chunk) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, stream_timeout_s_);
+  auto reader = stub_->ExportMap(&ctx, request);
+  v1::ExportChunk chunk;
+  while (reader->Read(&chunk)) {
+    if (!on_chunk(chunk)) {
+      ctx.TryCancel();
+      reader->Finish();
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the export was abandoned");
+    }
+  }
+  return reader->Finish();
+}
+
+}  // namespace semmap::cli
