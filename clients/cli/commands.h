@@ -6,14 +6,16 @@
 
 namespace semmap::cli {
 
-void AddMapCommands(CLI::App& app, int* exit_code);     // map build, map info
-void AddQueryCommand(CLI::App& app, int* exit_code);    // query (a map file, or --map online)
-void AddExportCommand(CLI::App& app, int* exit_code);   // export (a map file, or --map online)
-void AddDemoCommand(CLI::App& app, int* exit_code);     // demo
+void AddMapCommands(CLI::App& app, int* exit_code);    // map build, map info
+void AddQueryCommand(CLI::App& app, int* exit_code);   // query (a map file, or --map online)
+void AddExportCommand(CLI::App& app, int* exit_code);  // export (a map file, or --map online)
+void AddDemoCommand(CLI::App& app, int* exit_code);    // demo
 // Online (over gRPC to a semmapd); `query` and `export` above also have online forms.
-void AddServeCommand(CLI::App& app, int* exit_code);    // serve
-void AddMapsCommands(CLI::App& app, int* exit_code);    // maps create, list, info, delete
-void AddIngestCommand(CLI::App& app, int* exit_code);   // ingest
-void AddStatusCommand(CLI::App& app, int* exit_code);   // status
+void AddServeCommand(CLI::App& app, int* exit_code);  // serve (listed; ServeMain runs it)
+/// `semmap serve ARGS...`: argv[0] is "serve". Returns the exit code.
+int ServeMain(int argc, char** argv);
+void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, info, delete
+void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
+void AddStatusCommand(CLI::App& app, int* exit_code);  // status
 
 }  // namespace semmap::cli

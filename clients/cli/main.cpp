@@ -3,7 +3,12 @@
 
 #include "commands.h"
 
+#include <cstring>
+
 int main(int argc, char** argv) {
+  if (argc > 1 && std::strcmp(argv[1], "serve") == 0) {
+    return semmap::cli::ServeMain(argc - 1, argv + 1);
+  }
   CLI::App app{"semmap: semantic 3-D octree maps for robots"};
   app.require_subcommand(1);
   int exit_code = 0;

@@ -363,7 +363,6 @@ int RunIngest(const IngestArgs& a) {
       if (a.wait) {
         j["state"] = StateName(r.status.state());
         j["points_used"] = r.status.points_used();
-        j["points_dropped_nonfinite"] = r.status.points_dropped_nonfinite();
         if (r.status.state() == v1::ScanStatus::STATE_FAILED) {
           j["failure_reason"] = r.status.failure_reason();
         }
@@ -731,12 +730,29 @@ int RunOnlineExport(const std::string& server, const std::string& map, const std
 }
 
 void AddServeCommand(CLI::App& app, int* exit_code) {
-  auto options = std::make_shared<server::ServerOptions>();
-  auto json = std::make_shared<bool>(false);
-  CLI::App* s = app.add_subcommand("serve", "Run the map server (semmapd) in this process");
-  server::AddServerFlags(*s, options.get());
-  s->add_flag("--json", *json, "Print {\"port\": N, ...} instead of 'listening on port N'");
-  s->callback([=] { *exit_code = RunServe(*options, *json); });
+  // Listed here for `semmap --help`; main() hands `semmap serve ...` to ServeMain, because
+  // CLI11 reads a --config file only for the top-level app.
+  CLI::App* s = app.add_subcommand("serve",
+                                   "Run the map server (semmapd) in this process; "
+                                   "`semmap serve --help` lists its flags");
+  s->allow_extras();
+  s->callback([exit_code] { *exit_code = 2; });
+}
+
+int ServeMain(int argc, char** argv) {
+  CLI::App app{"semmap serve: the semmap map server (semmapd) in this process"};
+  app.name("semmap serve");
+  server::ServerOptions options;
+  server::AddServerFlags(app, &options);
+  bool json = false;
+  app.add_flag("--json", json, "Print {\"port\": N, ...} instead of 'listening on port N'");
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    const int rc = app.exit(e);
+    return rc == 0 ? 0 : 2;
+  }
+  return RunServe(options, json);
 }
 
 void AddMapsCommands(CLI::App& app, int* exit_code) {
