@@ -170,7 +170,7 @@ int RunDemo(const DemoArgs& a) {
     up.client_scan_id = ClientScanIdFor(file, (*scans)[i], false);
     v1::IngestScanResponse resp;
     int r = 0;
-    grpc::Status s = client.IngestScan(up, 300, &resp, &r);
+    grpc::Status s = client.IngestScan(&up, 300, &resp, &r);
     if (!s.ok()) return FailRpc(s, address);
     retries += r;
     seqs.push_back(resp.seq());

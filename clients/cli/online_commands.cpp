@@ -243,6 +243,7 @@ struct IngestedScan {
   uint64_t seq = 0, points_sent = 0, points_received = 0, dropped_nonfinite_read = 0;
   bool duplicate = false;
   int retries = 0;
+  size_t block_points = 0;
   v1::ScanStatus status;  // with --wait
 };
 
@@ -293,7 +294,7 @@ int RunIngest(const IngestArgs& a) {
     up.block_points = a.block_points;
     progress(counter + path + ": sending " + std::to_string(scan->size()) + " points");
     v1::IngestScanResponse resp;
-    grpc::Status s = client.IngestScan(up, a.retry_for_s, &resp, &r.retries, [&](int ms) {
+    grpc::Status s = client.IngestScan(&up, a.retry_for_s, &resp, &r.retries, [&](int ms) {
       progress(counter + path + ": the server's queue is full, retrying in " + std::to_string(ms) +
                " ms");
     });
@@ -301,6 +302,7 @@ int RunIngest(const IngestArgs& a) {
       progress("");
       return FailRpc(grpc::Status(s.error_code(), path + ": " + s.error_message()), a.server);
     }
+    r.block_points = up.block_points;
     r.seq = resp.seq();
     r.duplicate = resp.duplicate();
     r.points_received = resp.points_received();
@@ -359,7 +361,8 @@ int RunIngest(const IngestArgs& a) {
                           {"points_sent", r.points_sent},
                           {"points_received", r.points_received},
                           {"dropped_nonfinite_read", r.dropped_nonfinite_read},
-                          {"retries", r.retries}};
+                          {"retries", r.retries},
+                          {"block_points", r.block_points}};
       if (a.wait) {
         j["state"] = StateName(r.status.state());
         j["points_used"] = r.status.points_used();

@@ -318,7 +318,7 @@ grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanRes
   return status;
 }
 
-grpc::Status ServerClient::IngestScan(ScanUpload upload, double retry_for_s,
+grpc::Status ServerClient::IngestScan(ScanUpload* upload, double retry_for_s,
                                       v1::IngestScanResponse* response, int* retries,
                                       const std::function<void(int)>& on_wait) {
   *retries = 0;
@@ -329,16 +329,15 @@ grpc::Status ServerClient::IngestScan(ScanUpload upload, double retry_for_s,
   while (true) {
     int retry_after_ms = -1;
     response->Clear();
-    grpc::Status s = IngestScanOnce(upload, response, &retry_after_ms);
+    grpc::Status s = IngestScanOnce(*upload, response, &retry_after_ms);
     if (s.error_code() == grpc::StatusCode::INVALID_ARGUMENT && !resized) {
       std::smatch m;
       const std::string msg = s.error_message();
       if (std::regex_search(msg, m, kBlockLimit)) {
         const size_t limit = std::stoull(m[1]);
-        if (limit > 0 && limit < upload.block_points) {
-          upload.block_points = limit;
+        if (limit > 0 && limit < upload->block_points) {
+          upload->block_points = limit;
           resized = true;
-          ++*retries;
           continue;
         }
       }

@@ -66,9 +66,10 @@ class ServerClient {
 
   /// IngestScanOnce with retries: RESOURCE_EXHAUSTED is retried after the server's hint (500 ms
   /// when absent, at most 10 s a wait) until `retry_for_s` has passed; a block over the server's
-  /// limit (INVALID_ARGUMENT naming "the limit is N per block") is re-sent once in blocks of N.
-  /// `*retries` counts the retried calls. `on_wait(ms)` is called before each wait (may be null).
-  grpc::Status IngestScan(ScanUpload upload, double retry_for_s, v1::IngestScanResponse* response,
+  /// limit (INVALID_ARGUMENT naming "the limit is N per block") is re-sent once in blocks of N
+  /// (`upload->block_points` is then N). `*retries` counts the RESOURCE_EXHAUSTED retries.
+  /// `on_wait(ms)` is called before each wait (may be null).
+  grpc::Status IngestScan(ScanUpload* upload, double retry_for_s, v1::IngestScanResponse* response,
                           int* retries, const std::function<void(int)>& on_wait = nullptr);
 
   grpc::Status GetScanStatus(const std::string& map, uint64_t seq, v1::ScanStatus* status);

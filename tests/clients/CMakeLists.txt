@@ -4,3 +4,10 @@ semmap_add_test(cli_test
   LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json)
 add_dependencies(cli_test semmap)
 target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
+
+# The online commands against a real `semmap serve` process on loopback.
+semmap_add_test(cli_server_test
+  SOURCES cli_server_test.cpp
+  LIBS semmap_mapstore nlohmann_json::nlohmann_json)
+add_dependencies(cli_server_test semmap)
+target_compile_definitions(cli_server_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")

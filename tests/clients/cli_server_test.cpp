@@ -1,0 +1,540 @@
+// End-to-end tests of the `semmap` CLI's online commands: each test starts a real
+// `semmap serve` process on a free loopback port with a temporary data folder and drives the
+// commands through the real binary (SEMMAP_CLI), checking exit codes, stdout/stderr and JSON.
+#include <fcntl.h>
+#include <netinet/in.h>
+#include <signal.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <regex>
+#include <set>
+#include <sstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/map_file.h"
+#include "semmap/mapstore/readers.h"
+#include "test_data.h"
+
+#ifndef SEMMAP_CLI
+#error "SEMMAP_CLI must be the path of the semmap binary"
+#endif
+
+namespace {
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+struct RunResult {
+  int exit_code = -1;
+  std::string out, err;
+};
+
+std::string ReadAll(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+// Starts `SEMMAP_CLI args...` with stdout/stderr to files; returns the pid.
+pid_t Spawn(const std::vector<std::string>& args, const std::string& cwd,
+            const std::string& out_path, const std::string& err_path) {
+  std::vector<std::string> argv_s = {SEMMAP_CLI};
+  argv_s.insert(argv_s.end(), args.begin(), args.end());
+  std::vector<char*> argv;
+  for (auto& a : argv_s) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  const pid_t pid = fork();
+  if (pid == 0) {
+    const int out = open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    const int err = open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (out < 0 || err < 0 || chdir(cwd.c_str()) != 0 || dup2(out, STDOUT_FILENO) < 0 ||
+        dup2(err, STDERR_FILENO) < 0) {
+      _exit(126);
+    }
+    execv(argv[0], argv.data());
+    _exit(127);
+  }
+  return pid;
+}
+
+int WaitExit(pid_t pid) {
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0) {
+    if (errno != EINTR) return -1;
+  }
+  if (WIFEXITED(status)) return WEXITSTATUS(status);
+  if (WIFSIGNALED(status)) return 128 + WTERMSIG(status);
+  return -1;
+}
+
+// A loopback port nothing listens on (bound, then released).
+int ClosedPort() {
+  const int fd = socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  a.sin_port = 0;
+  bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof a);
+  socklen_t len = sizeof a;
+  getsockname(fd, reinterpret_cast<sockaddr*>(&a), &len);
+  const int port = ntohs(a.sin_port);
+  close(fd);
+  return port;
+}
+
+// A world-frame text scan (x y z label, "ground" schema raw codes 0 / 1): a floor at z = 0.05
+// (ground) and a wall at x = 4.05 (non_ground), `step` apart, shifted by `dx`.
+std::string FloorAndWall(double step = 0.1, double dx = 0) {
+  std::ostringstream s;
+  const int n = static_cast<int>(4.0 / step);
+  for (int i = 0; i < n; ++i) {
+    for (int j = -n / 4; j < n / 4; ++j) {
+      s << 0.05 + step * i + dx << " " << 0.05 + step * j << " 0.05 0\n";
+    }
+  }
+  for (int j = -n / 4; j < n / 4; ++j) {
+    for (int k = 1; k < n / 2; ++k)
+      s << 4.05 + dx << " " << 0.05 + step * j << " " << 0.05 + step * k << " 1\n";
+  }
+  return s.str();
+}
+
+class CliServerTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    std::string tmpl = (fs::temp_directory_path() / "semmap_cli_server_test_XXXXXX").string();
+    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
+    dir_ = tmpl;
+  }
+  void TearDown() override {
+    StopServer();
+    std::error_code ec;
+    fs::remove_all(dir_, ec);
+  }
+
+  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
+
+  // `semmap serve --listen 127.0.0.1:0 --data-dir DIR/data --json extra...`; waits for the port.
+  void StartServer(const std::vector<std::string>& extra = {}) {
+    std::error_code ec;
+    fs::remove(Path(".serve.out"), ec);  // the previous server's line must not be read
+    std::vector<std::string> args = {"serve",      "--listen",   "127.0.0.1:0",
+                                     "--data-dir", Path("data"), "--json"};
+    args.insert(args.end(), extra.begin(), extra.end());
+    server_pid_ = Spawn(args, dir_, Path(".serve.out"), Path(".serve.err"));
+    ASSERT_GT(server_pid_, 0);
+    const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+    while (std::chrono::steady_clock::now() < until) {
+      const std::string out = ReadAll(Path(".serve.out"));
+      if (out.find('\n') != std::string::npos) {
+        const json j = json::parse(out.substr(0, out.find('\n')), nullptr, false);
+        ASSERT_FALSE(j.is_discarded()) << out;
+        port_ = j["port"].get<int>();
+        ASSERT_GT(port_, 0);
+        server_ = "127.0.0.1:" + std::to_string(port_);
+        return;
+      }
+      int status = 0;
+      if (waitpid(server_pid_, &status, WNOHANG) == server_pid_) {
+        server_pid_ = -1;
+        FAIL() << "semmap serve exited early: " << ReadAll(Path(".serve.err"));
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
+    FAIL() << "semmap serve did not report its port: " << ReadAll(Path(".serve.err"));
+  }
+
+  // SIGTERM, then the exit code (0 after a graceful shutdown).
+  int StopServer() {
+    if (server_pid_ <= 0) return -1;
+    kill(server_pid_, SIGTERM);
+    const int rc = WaitExit(server_pid_);
+    server_pid_ = -1;
+    return rc;
+  }
+
+  RunResult Run(const std::vector<std::string>& args) {
+    const pid_t pid = Spawn(args, dir_, Path(".stdout"), Path(".stderr"));
+    RunResult r;
+    r.exit_code = WaitExit(pid);
+    r.out = ReadAll(Path(".stdout"));
+    r.err = ReadAll(Path(".stderr"));
+    return r;
+  }
+
+  static std::string Cmd(const std::vector<std::string>& args) {
+    std::string c = "semmap";
+    for (const auto& a : args) c += " " + a;
+    return c;
+  }
+
+  json RunJson(const std::vector<std::string>& args) {
+    const RunResult r = Run(args);
+    EXPECT_EQ(r.exit_code, 0) << Cmd(args) << "\nstderr: " << r.err;
+    json j = json::parse(r.out, nullptr, false);
+    EXPECT_FALSE(j.is_discarded()) << Cmd(args) << " printed no JSON:\n" << r.out;
+    return j;
+  }
+
+  RunResult ExpectFailure(const std::vector<std::string>& args, int code,
+                          const std::string& grpc_code) {
+    RunResult r = Run(args);
+    EXPECT_EQ(r.exit_code, code) << Cmd(args) << "\nstderr: " << r.err;
+    EXPECT_EQ(r.out, "") << Cmd(args) << " wrote to stdout on error";
+    EXPECT_NE(r.err.find("semmap: " + grpc_code + ": "), std::string::npos)
+        << Cmd(args) << "\nstderr: " << r.err;
+    return r;
+  }
+
+  void CreateGroundMap(const std::string& name, const std::string& res = "0.2") {
+    const json j = RunJson({"maps", "create", "--server", server_, name, "--resolution", res,
+                            "--labels", "ground", "--json"});
+    ASSERT_EQ(j["name"], name);
+  }
+
+  void WriteFile(const std::string& name, const std::string& text) {
+    std::ofstream(Path(name)) << text;
+  }
+
+  std::string dir_, server_;
+  int port_ = 0;
+  pid_t server_pid_ = -1;
+};
+
+TEST_F(CliServerTest, ServeReportsItsPortAndStopsCleanlyOnSigterm) {
+  StartServer();
+  const json s = RunJson({"status", "--server", server_, "--json"});
+  EXPECT_EQ(s["health"], "SERVING");
+  EXPECT_EQ(s["maps"].size(), 0u);
+  EXPECT_EQ(s["scans_queued"], 0);
+  EXPECT_EQ(StopServer(), 0) << ReadAll(Path(".serve.err"));
+  // The data folder is in use by nobody now: a second server opens it.
+  StartServer();
+  EXPECT_EQ(RunJson({"status", "--server", server_, "--json"})["health"], "SERVING");
+}
+
+TEST_F(CliServerTest, MapsCreateListInfoDeleteAndTheirErrors) {
+  StartServer();
+  const json c =
+      RunJson({"maps", "create", "--server", server_, "street", "--resolution", "0.25", "--labels",
+               "semantickitti", "--max-range", "30", "--fusion", "counting", "--json"});
+  EXPECT_EQ(c["name"], "street");
+  EXPECT_DOUBLE_EQ(c["resolution"].get<double>(), 0.25);
+  EXPECT_DOUBLE_EQ(c["max_range"].get<double>(), 30.0);
+  EXPECT_EQ(c["fusion"], "counting");
+  EXPECT_EQ(c["schema"]["name"], "semantickitti");
+  EXPECT_EQ(c["scans_acknowledged"], 0);
+  for (const char* key :
+       {"layout", "top_k", "inner_occupancy", "inner_labels", "scans_integrated", "scans_failed",
+        "scans_queued", "tiles", "nodes", "memory_bytes", "created_unix_s"}) {
+    EXPECT_TRUE(c.contains(key)) << key;
+  }
+  CreateGroundMap("room");
+  const json l = RunJson({"maps", "list", "--server", server_, "--json"});
+  ASSERT_EQ(l["maps"].size(), 2u);
+  std::set<std::string> names;
+  for (const auto& m : l["maps"]) names.insert(m["name"].get<std::string>());
+  EXPECT_EQ(names, (std::set<std::string>{"street", "room"}));
+  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["schema"]["name"],
+            "ground");
+
+  // Errors: an existing map, a bad resolution, an unknown schema, an unknown map.
+  RunResult r = ExpectFailure(
+      {"maps", "create", "--server", server_, "room", "--resolution", "0.2", "--labels", "ground"},
+      2, "ALREADY_EXISTS");
+  EXPECT_NE(r.err.find("room"), std::string::npos) << r.err;
+  r = ExpectFailure(
+      {"maps", "create", "--server", server_, "bad", "--resolution", "0", "--labels", "ground"}, 2,
+      "INVALID_ARGUMENT");
+  EXPECT_NE(r.err.find("resolution"), std::string::npos) << r.err;
+  ExpectFailure(
+      {"maps", "create", "--server", server_, "bad", "--resolution", "nan", "--labels", "ground"},
+      2, "INVALID_ARGUMENT");
+  r = Run({"maps", "create", "--server", server_, "bad", "--resolution", "0.1", "--labels",
+           "no_such_schema"});
+  EXPECT_EQ(r.exit_code, 2) << r.err;
+  EXPECT_NE(r.err.find("--labels"), std::string::npos) << r.err;
+  ExpectFailure({"maps", "info", "--server", server_, "nope"}, 3, "NOT_FOUND");
+  ExpectFailure({"maps", "delete", "--server", server_, "nope"}, 3, "NOT_FOUND");
+
+  EXPECT_EQ(RunJson({"maps", "delete", "--server", server_, "street", "--json"})["deleted"],
+            "street");
+  EXPECT_EQ(RunJson({"maps", "list", "--server", server_, "--json"})["maps"].size(), 1u);
+  ExpectFailure({"maps", "info", "--server", server_, "street"}, 3, "NOT_FOUND");
+  // Text output names the map.
+  r = Run({"maps", "list", "--server", server_});
+  EXPECT_EQ(r.exit_code, 0);
+  EXPECT_NE(r.out.find("room"), std::string::npos) << r.out;
+}
+
+TEST_F(CliServerTest, EveryOnlineCommandExitsSevenWhenTheServerIsUnreachable) {
+  WriteFile("scan.xyz", FloorAndWall());
+  const std::string dead = "127.0.0.1:" + std::to_string(ClosedPort());
+  const std::vector<std::vector<std::string>> cmds = {
+      {"status", "--server", dead},
+      {"maps", "list", "--server", dead},
+      {"maps", "info", "--server", dead, "m"},
+      {"maps", "delete", "--server", dead, "m"},
+      {"maps", "create", "--server", dead, "m", "--resolution", "0.2", "--labels", "ground"},
+      {"ingest", "--server", dead, "--map", "m", Path("scan.xyz")},
+      {"query", "--server", dead, "--map", "m", "--point", "1,2,3", "--json"},
+      {"export", "--server", dead, "--map", "m", "--format", "bt", "--out", Path("m.bt")},
+  };
+  for (const auto& c : cmds) {
+    const RunResult r = ExpectFailure(c, 7, "UNAVAILABLE");
+    EXPECT_NE(r.err.find(dead), std::string::npos) << r.err;
+  }
+  EXPECT_FALSE(fs::exists(Path("m.bt")));
+}
+
+TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent) {
+  StartServer();
+  CreateGroundMap("room");
+  WriteFile("scan.xyz", FloorAndWall());
+  const std::vector<std::string> ingest = {"ingest", "--server", server_,   "--map",
+                                           "room",   "--origin", "0,0,1.5", Path("scan.xyz"),
+                                           "--wait", "--json"};
+  const json first = RunJson(ingest);
+  ASSERT_EQ(first["scans"].size(), 1u);
+  const json& s0 = first["scans"][0];
+  EXPECT_EQ(s0["seq"], 1);
+  EXPECT_EQ(s0["duplicate"], false);
+  EXPECT_EQ(s0["state"], "integrated");
+  EXPECT_GT(s0["points_used"].get<int64_t>(), 0);
+  EXPECT_EQ(s0["points_received"], s0["points_sent"]);
+  EXPECT_EQ(first["acknowledged"], 1);
+  EXPECT_EQ(first["integrated"], 1);
+  const std::string id = s0["client_scan_id"];
+  EXPECT_EQ(id.rfind("scan.xyz@", 0), 0u) << id;
+
+  // Again: the same scan id, acknowledged with the original sequence number, not fused again.
+  const json again = RunJson(ingest);
+  EXPECT_EQ(again["scans"][0]["client_scan_id"], id);
+  EXPECT_EQ(again["scans"][0]["seq"], 1);
+  EXPECT_EQ(again["scans"][0]["duplicate"], true);
+  EXPECT_EQ(again["duplicates"], 1);
+  const json info = RunJson({"maps", "info", "--server", server_, "room", "--json"});
+  EXPECT_EQ(info["scans_acknowledged"], 1);
+  EXPECT_EQ(info["scans_integrated"], 1);
+  // The same file under another origin is another scan.
+  const json moved = RunJson({"ingest", "--server", server_, "--map", "room", "--origin", "0,0,1.4",
+                              Path("scan.xyz"), "--json"});
+  EXPECT_NE(moved["scans"][0]["client_scan_id"], id);
+  EXPECT_EQ(moved["scans"][0]["seq"], 2);
+  RunJson({"maps", "delete", "--server", server_, "room", "--json"});
+  CreateGroundMap("room");
+  RunJson(ingest);
+
+  // Queries: the floor is occupied ground, between origin and floor is free, below is unknown.
+  const json floor =
+      RunJson({"query", "--server", server_, "--map", "room", "--point", "2.1,0.1,0.1", "--json"});
+  EXPECT_EQ(floor["state"], "occupied");
+  EXPECT_EQ(floor["argmax"], "ground");
+  EXPECT_EQ(floor["depth"], 16);
+  EXPECT_DOUBLE_EQ(floor["size"].get<double>(), 0.2);
+  EXPECT_EQ(floor["integrated_seq"], 1);
+  ASSERT_FALSE(floor["labels"].empty());
+  EXPECT_EQ(floor["labels"][0]["class"], "ground");
+  const json wall =
+      RunJson({"query", "--server", server_, "--map", "room", "--point", "4.1,0.1,1.1", "--json"});
+  EXPECT_EQ(wall["argmax"], "non_ground");
+  EXPECT_EQ(RunJson({"query", "--server", server_, "--map", "room", "--point", "1.1,0.1,0.9",
+                     "--json"})["state"],
+            "free");
+  EXPECT_EQ(RunJson({"query", "--server", server_, "--map", "room", "--point", "1.1,0.1,-1.1",
+                     "--json"})["state"],
+            "unknown");
+
+  // Exports: the .smap equals the map `map build` makes from the same scan; bt has its sidecar.
+  const json ex = RunJson({"export", "--server", server_, "--map", "room", "--format", "smap",
+                           "--out", Path("server.smap"), "--json"});
+  EXPECT_EQ(ex["files"].size(), 1u);
+  ASSERT_EQ(Run({"map", "build", "--out", Path("offline.smap"), "--resolution", "0.2", "--labels",
+                 "ground", "--origin", "0,0,1.5", Path("scan.xyz")})
+                .exit_code,
+            0);
+  auto a = semmap::LoadMap(Path("server.smap"));
+  auto b = semmap::LoadMap(Path("offline.smap"));
+  ASSERT_TRUE(a.ok()) << a.status().ToString();
+  ASSERT_TRUE(b.ok()) << b.status().ToString();
+  EXPECT_TRUE((*a)->SameContent(**b));
+  const RunResult bt = Run(
+      {"export", "--server", server_, "--map", "room", "--format", "bt", "--out", Path("room.bt")});
+  ASSERT_EQ(bt.exit_code, 0) << bt.err;
+  EXPECT_NE(bt.out.find("wrote " + Path("room.bt")), std::string::npos) << bt.out;
+  ASSERT_TRUE(fs::exists(Path("room.bt")));
+  EXPECT_GT(fs::file_size(Path("room.bt")), 0u);
+  const json sidecar = json::parse(std::ifstream(Path("room.bt.origin.json")));
+  EXPECT_EQ(sidecar["format"], "semmap-export-origins");
+  EXPECT_EQ(sidecar["tiles"][0]["file"], "room.bt");
+  EXPECT_FALSE(fs::exists(Path("room.bt.part")));
+  const json ply = RunJson({"export", "--server", server_, "--map", "room", "--format", "ply",
+                            "--out", Path("room.ply"), "--json"});
+  EXPECT_GT(ply["bytes"].get<int64_t>(), 0);
+  // Status: per-map scan counts.
+  const json st = RunJson({"status", "--server", server_, "--json"});
+  ASSERT_EQ(st["maps"].size(), 1u);
+  EXPECT_EQ(st["maps"][0]["name"], "room");
+  EXPECT_EQ(st["maps"][0]["scans_integrated"], 1);
+}
+
+TEST_F(CliServerTest, UnknownMapAndBadArgumentsFailWithTheRightCode) {
+  StartServer();
+  WriteFile("scan.xyz", FloorAndWall());
+  ExpectFailure({"ingest", "--server", server_, "--map", "nope", Path("scan.xyz")}, 3, "NOT_FOUND");
+  ExpectFailure({"query", "--server", server_, "--map", "nope", "--point", "1,2,3"}, 3,
+                "NOT_FOUND");
+  ExpectFailure(
+      {"export", "--server", server_, "--map", "nope", "--format", "bt", "--out", Path("x.bt")}, 3,
+      "NOT_FOUND");
+  EXPECT_FALSE(fs::exists(Path("x.bt")));
+  CreateGroundMap("room");
+  // A missing scan file: the reader's NOT_FOUND (exit 3) naming the path; nothing journaled.
+  RunResult r = Run({"ingest", "--server", server_, "--map", "room", Path("missing.xyz")});
+  EXPECT_EQ(r.exit_code, 3);
+  EXPECT_NE(r.err.find("missing.xyz"), std::string::npos) << r.err;
+  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["scans_acknowledged"],
+            0);
+  // Query and export: a file and --map together, or --server without --map, are usage errors.
+  EXPECT_EQ(Run({"query", Path("m.smap"), "--map", "room", "--point", "1,2,3"}).exit_code, 2);
+  EXPECT_EQ(Run({"query", "--server", server_, "--point", "1,2,3"}).exit_code, 2);
+  EXPECT_EQ(Run({"export", "--server", server_, "--map", "room", "--format", "ply", "--ascii",
+                 "--out", Path("x.ply")})
+                .exit_code,
+            2);
+  EXPECT_EQ(Run({"query", "--server", server_, "--map", "room", "--point", "1,2"}).exit_code, 2);
+  EXPECT_EQ(Run({"export", "--server", server_, "--map", "room", "--format", "obj", "--out",
+                 Path("x.obj")})
+                .exit_code,
+            2);
+}
+
+TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServersLimit) {
+  // One worker, one waiting scan at most, blocks of at most 5000 points; four clients at once send
+  // 40,000-point scans with rays at 5 cm, so the queue is full while the worker integrates.
+  StartServer({"--workers", "1", "--queue-capacity", "1", "--max-points-per-block", "5000"});
+  CreateGroundMap("room", "0.05");
+  std::vector<pid_t> pids;
+  for (int i = 0; i < 4; ++i) {
+    const std::string name = "scan" + std::to_string(i);
+    WriteFile(name + ".xyz", FloorAndWall(0.02, 0.001 * i));
+    pids.push_back(Spawn({"ingest", "--server", server_, "--map", "room", "--origin", "0,0,1.5",
+                          Path(name + ".xyz"), "--wait", "--json"},
+                         dir_, Path(name + ".out"), Path(name + ".err")));
+  }
+  int64_t retries = 0;
+  std::set<int64_t> seqs;
+  for (int i = 0; i < 4; ++i) {
+    const std::string name = "scan" + std::to_string(i);
+    ASSERT_EQ(WaitExit(pids[i]), 0) << ReadAll(Path(name + ".err"));
+    const json j = json::parse(ReadAll(Path(name + ".out")), nullptr, false);
+    ASSERT_FALSE(j.is_discarded());
+    const json& s = j["scans"][0];
+    EXPECT_EQ(s["state"], "integrated") << s.dump();
+    EXPECT_EQ(s["points_received"], s["points_sent"]);
+    EXPECT_GT(s["points_sent"].get<int64_t>(), 5000);  // more than one block
+    EXPECT_EQ(s["block_points"], 5000);                // the server's limit, from its answer
+    retries += s["retries"].get<int64_t>();
+    seqs.insert(s["seq"].get<int64_t>());
+  }
+  EXPECT_EQ(seqs, (std::set<int64_t>{1, 2, 3, 4}));
+  EXPECT_GT(retries, 0);
+  const json info = RunJson({"maps", "info", "--server", server_, "room", "--json"});
+  EXPECT_EQ(info["scans_integrated"], 4);
+}
+
+TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
+  SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
+  SEMMAP_REQUIRE_DATA("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  const std::string poses =
+      semmap::testing_util::DataPath("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  const std::string calib =
+      semmap::testing_util::DataPath("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt");
+  const std::string f20 = semmap::testing_util::DataPath("semantickitti-seq00-near-gt/000020.bin");
+  const std::string f30 = semmap::testing_util::DataPath("semantickitti-seq00-near-gt/000030.bin");
+  StartServer();
+  ASSERT_EQ(Run({"maps", "create", "--server", server_, "kitti", "--resolution", "0.2", "--labels",
+                 "semantickitti", "--max-range", "30"})
+                .exit_code,
+            0);
+  const std::vector<std::string> ingest = {"ingest",  "--server", server_,   "--map", "kitti",
+                                           "--poses", poses,      "--calib", calib,   f20,
+                                           f30,       "--wait",   "--json"};
+  const json j = RunJson(ingest);
+  ASSERT_EQ(j["scans"].size(), 2u);
+  for (const auto& s : j["scans"]) {
+    EXPECT_EQ(s["state"], "integrated");
+    EXPECT_GT(s["points_used"].get<int64_t>(), 100000);  // a KITTI sweep is ~120k points
+  }
+  EXPECT_EQ(j["scans"][0]["seq"], 1);
+  EXPECT_EQ(j["scans"][1]["seq"], 2);
+  const json again = RunJson(ingest);
+  EXPECT_EQ(again["duplicates"], 2);
+  EXPECT_EQ(again["scans"][1]["seq"], 2);
+
+  ASSERT_EQ(Run({"export", "--server", server_, "--map", "kitti", "--format", "smap", "--out",
+                 Path("server.smap")})
+                .exit_code,
+            0);
+  ASSERT_EQ(
+      Run({"map", "build", "--out", Path("offline.smap"), "--resolution", "0.2", "--labels",
+           "semantickitti", "--max-range", "30", "--poses", poses, "--calib", calib, f20, f30})
+          .exit_code,
+      0);
+  auto a = semmap::LoadMap(Path("server.smap"));
+  auto b = semmap::LoadMap(Path("offline.smap"));
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_TRUE((*a)->SameContent(**b));
+  // Online queries answer as the offline map does, at road points of frame 20.
+  auto calib_r = semmap::ReadKittiCalib(calib);
+  auto poses_r = semmap::ReadKittiPoses(poses);
+  ASSERT_TRUE(calib_r.ok() && poses_r.ok());
+  auto scan = semmap::ReadKittiSequenceScan(f20, *calib_r, *poses_r);
+  ASSERT_TRUE(scan.ok());
+  ASSERT_EQ(scan->raw_labels.size(), scan->size());
+  auto schema = semmap::LabelSchema::Builtin("semantickitti");
+  ASSERT_TRUE(schema.ok());
+  const auto road = schema->FindByName("road");
+  ASSERT_TRUE(road.has_value());
+  int road_hits = 0, compared = 0;
+  for (size_t i = 0; i < scan->size() && compared < 8; i += 7) {
+    const Eigen::Vector3d& ps = scan->points[i];  // sensor frame: x forward, z up
+    if (schema->MapRawCode(scan->raw_labels[i]) != road || ps.x() < 4 || ps.x() > 12 ||
+        std::fabs(ps.y()) > 3) {
+      continue;
+    }
+    const Eigen::Vector3d w = scan->WorldPoint(i);
+    std::ostringstream pt;
+    pt.precision(10);
+    pt << w.x() << "," << w.y() << "," << w.z();
+    json on =
+        RunJson({"query", "--server", server_, "--map", "kitti", "--point", pt.str(), "--json"});
+    const json off = RunJson({"query", Path("offline.smap"), "--point", pt.str(), "--json"});
+    EXPECT_EQ(on["integrated_seq"], 2);
+    on.erase("integrated_seq");
+    for (const char* key : {"state", "argmax", "depth", "center", "size"}) {
+      EXPECT_EQ(on[key], off[key]) << key << " at " << pt.str();
+    }
+    EXPECT_NEAR(on["occupancy"].get<double>(), off["occupancy"].get<double>(), 1e-6);
+    if (on["state"] == "occupied" && on["argmax"] == "road") ++road_hits;
+    ++compared;
+  }
+  EXPECT_EQ(compared, 8);
+  EXPECT_GT(road_hits, 0);
+}
+
+}  // namespace
