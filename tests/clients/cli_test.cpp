@@ -491,15 +491,23 @@ TEST_F(CliTest, DemoRunsThePipelineAndItsLabelsMatchTheScene) {
   const RunResult r =
       Run({"demo", "--out", out, "--scans", "3", "--spacing", "10", "--resolution", "0.2"});
   ASSERT_EQ(r.exit_code, 0) << r.err;
-  for (const char* tag : {"[scene]", "[map]", "[file]", "[query]", "[export]", "[done]"}) {
+  for (const char* tag :
+       {"[scene]", "[server]", "[ingest]", "[map]", "[query]", "[export]", "[file]", "[done]"}) {
     EXPECT_NE(("\n" + r.out).find(std::string("\n") + tag + " "), std::string::npos)
         << "no line starting " << tag << " in:\n"
         << r.out;
   }
   EXPECT_EQ(r.out.rfind("[scene] ", 0), 0u) << r.out;
   EXPECT_NE(r.out.find("3 LIDAR sweeps"), std::string::npos) << r.out;
-  EXPECT_NE(r.out.find("reloaded identical"), std::string::npos) << r.out;
-  for (const char* file : {"demo.smap", "demo.bt", "demo.ot", "demo.ply", "demo.pcd"}) {
+  // The map came through the embedded server (ExportMap) and equals the one built offline.
+  EXPECT_NE(r.out.find("identical to the map built offline from the same scans"),
+            std::string::npos)
+      << r.out;
+  EXPECT_NE(r.out.find("[ingest] 3 scans acknowledged"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("[map] 3 scans integrated"), std::string::npos) << r.out;
+  EXPECT_TRUE(fs::is_directory(out + "/server-data"));
+  for (const char* file : {"demo.smap", "demo.bt", "demo.ot", "demo.ply", "demo.pcd",
+                           "demo.bt.origin.json", "demo.ot.origin.json"}) {
     ASSERT_TRUE(fs::exists(out + "/" + file)) << file;
     EXPECT_GT(fs::file_size(out + "/" + file), 0u) << file;
   }
