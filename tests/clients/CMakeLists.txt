@@ -6,8 +6,10 @@ add_dependencies(cli_test semmap)
 target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
 
 # The online commands against a real `semmap serve` process on loopback.
+# About 45 s in a release build (server starts, KITTI frames): slow.
 semmap_add_test(cli_server_test
   SOURCES cli_server_test.cpp
-  LIBS semmap_mapstore nlohmann_json::nlohmann_json)
+  LIBS semmap_mapstore nlohmann_json::nlohmann_json
+  LABELS slow)
 add_dependencies(cli_server_test semmap)
 target_compile_definitions(cli_server_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
