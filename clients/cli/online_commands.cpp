@@ -345,9 +345,9 @@ int RunIngest(const IngestArgs& a) {
     }
   }
   progress("");
-  size_t duplicates = 0, points = 0, retries = 0;
+  size_t already_ingested = 0, points = 0, retries = 0;
   for (const auto& r : done) {
-    duplicates += r.duplicate ? 1 : 0;
+    already_ingested += r.duplicate ? 1 : 0;
     points += r.points_received;
     retries += static_cast<size_t>(r.retries);
   }
@@ -376,7 +376,7 @@ int RunIngest(const IngestArgs& a) {
                         {"server", a.server},
                         {"scans", scans},
                         {"acknowledged", done.size()},
-                        {"duplicates", duplicates},
+                        {"already_ingested", already_ingested},
                         {"points_received", points},
                         {"retries", retries}};
     if (a.wait) {
@@ -401,7 +401,7 @@ int RunIngest(const IngestArgs& a) {
       std::cout << "\n";
     }
     std::cout << done.size() << " scans acknowledged by " << a.server << " (map '" << a.map << "', "
-              << duplicates << " already there)";
+              << already_ingested << " already there)";
     if (a.wait) std::cout << ", " << done.size() - failed << " integrated, " << failed << " failed";
     std::cout << "\n";
   }

@@ -326,7 +326,7 @@ TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent
   EXPECT_EQ(again["scans"][0]["client_scan_id"], id);
   EXPECT_EQ(again["scans"][0]["seq"], 1);
   EXPECT_EQ(again["scans"][0]["duplicate"], true);
-  EXPECT_EQ(again["duplicates"], 1);
+  EXPECT_EQ(again["already_ingested"], 1);
   const json info = RunJson({"maps", "info", "--server", server_, "room", "--json"});
   EXPECT_EQ(info["scans_acknowledged"], 1);
   EXPECT_EQ(info["scans_integrated"], 1);
@@ -483,7 +483,7 @@ TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
   EXPECT_EQ(j["scans"][0]["seq"], 1);
   EXPECT_EQ(j["scans"][1]["seq"], 2);
   const json again = RunJson(ingest);
-  EXPECT_EQ(again["duplicates"], 2);
+  EXPECT_EQ(again["already_ingested"], 2);
   EXPECT_EQ(again["scans"][1]["seq"], 2);
 
   ASSERT_EQ(Run({"export", "--server", server_, "--map", "kitti", "--format", "smap", "--out",
