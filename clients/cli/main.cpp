@@ -3,7 +3,12 @@
 
 #include "commands.h"
 
+#include <cstring>
+
 int main(int argc, char** argv) {
+  if (argc > 1 && std::strcmp(argv[1], "serve") == 0) {
+    return semmap::cli::ServeMain(argc - 1, argv + 1);
+  }
   CLI::App app{"semmap: semantic 3-D octree maps for robots"};
   app.require_subcommand(1);
   int exit_code = 0;
@@ -11,6 +16,10 @@ int main(int argc, char** argv) {
   semmap::cli::AddQueryCommand(app, &exit_code);
   semmap::cli::AddExportCommand(app, &exit_code);
   semmap::cli::AddDemoCommand(app, &exit_code);
+  semmap::cli::AddServeCommand(app, &exit_code);
+  semmap::cli::AddMapsCommands(app, &exit_code);
+  semmap::cli::AddIngestCommand(app, &exit_code);
+  semmap::cli::AddStatusCommand(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
