@@ -23,6 +23,11 @@ endif()
 if(SEMMAP_SANITIZE STREQUAL "address")
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
+  # Under ASan, Eigen switches to its own aligned malloc (Memory.h: !__SANITIZE_ADDRESS__), while
+  # Debian's prebuilt PCL frees Eigen buffers with plain free(): objects crossing into PCL then
+  # hit a bad free. glibc's and ASan's malloc are 16-byte aligned on x86-64, which is all Eigen
+  # needs without AVX flags, so every target keeps plain malloc in this build.
+  add_compile_definitions(EIGEN_MALLOC_ALREADY_ALIGNED=1)
 elseif(SEMMAP_SANITIZE STREQUAL "thread")
   add_compile_options(-fsanitize=thread -fno-omit-frame-pointer)
   add_link_options(-fsanitize=thread)

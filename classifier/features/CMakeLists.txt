@@ -16,10 +16,3 @@ target_link_libraries(semmap_features
   PUBLIC semmap_classifier_types semmap_mapstore
   PRIVATE ${PCL_LIBRARIES} Threads::Threads)
 target_compile_options(semmap_features PRIVATE ${SEMMAP_WARNINGS})
-# Under ASan, Eigen switches to its own aligned malloc (Memory.h: !__SANITIZE_ADDRESS__), while
-# Debian's prebuilt PCL frees Eigen buffers with plain free(): objects crossing into PCL (FPFH)
-# then hit a bad free. glibc's and ASan's malloc are 16-byte aligned on x86-64, which is all
-# Eigen needs without AVX flags, so keep plain malloc in sanitizer builds too.
-if(SEMMAP_SANITIZE STREQUAL "address")
-  target_compile_definitions(semmap_features PUBLIC EIGEN_MALLOC_ALREADY_ALIGNED=1)
-endif()
