@@ -1,5 +1,6 @@
 #include "convert.h"
 
+#include <algorithm>
 #include <cmath>
 
 namespace semmap::server {
@@ -110,6 +111,7 @@ Status ScanAssembler::AddHeader(const v1::ScanHeader& h) {
   map_ = h.map();
   SEMMAP_RETURN_IF_ERROR(ValidateMapName(map_).WithContext("header.map"));
   client_scan_id_ = h.client_scan_id();
+  no_raycast_ = h.no_raycast();
   if (client_scan_id_.empty() || client_scan_id_.size() > limits_.max_client_scan_id) {
     return Status::InvalidArgument("header.client_scan_id must have 1 to " +
                                    std::to_string(limits_.max_client_scan_id) + " characters");
@@ -287,6 +289,45 @@ StatusOr<Scan> ScanAssembler::Finish() {
                                 " is beyond the supported extent of +-" + std::to_string(bound_m) +
                                 " m per axis at resolution " +
                                 std::to_string(options_.resolution_m) + " m");
+    }
+  }
+  if (no_raycast_ && scan_.has_origin()) {
+    // Endpoints only: the scan is journaled in the world frame without an origin, so every
+    // integration of it (now, or a replay after a crash) skips the rays, as the client asked.
+    // Without the origin the map can no longer apply its max range, so it is applied here, as
+    // an endpoints-only integration with an origin does (points farther away are not marked).
+    const Eigen::Vector3d origin = *scan_.SensorOrigin();
+    const double max_range = options_.max_range_m;
+    const size_t n = scan_.points.size();
+    const int c = scan_.num_classes;
+    size_t kept = 0;
+    for (size_t i = 0; i < n; ++i) {
+      const Eigen::Vector3d p = scan_.WorldPoint(i);
+      if (max_range > 0 && (p - origin).norm() > max_range) continue;
+      scan_.points[kept] = p;
+      if (!scan_.raw_labels.empty()) scan_.raw_labels[kept] = scan_.raw_labels[i];
+      if (!scan_.labels.empty()) scan_.labels[kept] = scan_.labels[i];
+      if (!scan_.intensity.empty()) scan_.intensity[kept] = scan_.intensity[i];
+      if (!scan_.label_probs.empty()) {
+        std::copy_n(scan_.label_probs.begin() + i * c, c, scan_.label_probs.begin() + kept * c);
+      }
+      if (!scan_.rgb.empty()) {
+        std::copy_n(scan_.rgb.begin() + i * 3, 3, scan_.rgb.begin() + kept * 3);
+      }
+      ++kept;
+    }
+    scan_.points.resize(kept);
+    if (!scan_.raw_labels.empty()) scan_.raw_labels.resize(kept);
+    if (!scan_.labels.empty()) scan_.labels.resize(kept);
+    if (!scan_.intensity.empty()) scan_.intensity.resize(kept);
+    if (!scan_.label_probs.empty()) scan_.label_probs.resize(kept * c);
+    if (!scan_.rgb.empty()) scan_.rgb.resize(kept * 3);
+    scan_.T_world_sensor.reset();
+    scan_.origin_world.reset();
+    if (kept == 0) {
+      return Status::InvalidArgument("no point of the scan is within max_range_m " +
+                                     std::to_string(max_range) +
+                                     " of the sensor origin (header.no_raycast)");
     }
   }
   return std::move(scan_);

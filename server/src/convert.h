@@ -58,6 +58,7 @@ class ScanAssembler {
   uint64_t announced_ = 0;
   uint64_t received_ = 0;
   Scan scan_;
+  bool no_raycast_ = false;  ///< header.no_raycast: the scan is journaled without its origin
 };
 
 /// The domain Status of a LabelSchema's JSON/built-in name given in a MapConfig.

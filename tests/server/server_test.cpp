@@ -351,6 +351,34 @@ TEST_F(ServerTest, BadScansGetAPreciseStatusAndLeaveNothingBehind) {
   EXPECT_EQ(resp.seq(), 1u);
 }
 
+TEST_F(ServerTest, NoRaycastIntegratesEndpointsOnly) {
+  ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
+  const Scan scan = DemoScans(1)[0];
+  ASSERT_TRUE(scan.has_origin());
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("street", "endpoints", scan, &resp, 4096, [](v1::ScanHeader* h) {
+                h->set_no_raycast(true);
+              }).ok());
+  server_->WaitIdle();
+  MapOptions o;
+  o.resolution_m = 0.2;
+  o.schema = DemoScene::Schema();
+  o.max_range_m = 20.0;
+  auto with_rays = SemanticMap::Create(o);
+  auto endpoints = SemanticMap::Create(o);
+  ASSERT_TRUE(with_rays.ok() && endpoints.ok());
+  Scan s = scan;
+  for (auto& p : s.points) p = p.cast<float>().cast<double>();  // the wire carries floats
+  ASSERT_TRUE((*with_rays)->Integrate(s).ok());
+  IntegrateOptions no_rays;
+  no_rays.raycast = false;
+  ASSERT_TRUE((*endpoints)->Integrate(s, no_rays).ok());
+  auto served = DownloadMap("street");
+  ASSERT_NE(served, nullptr);
+  EXPECT_TRUE(served->SameContent(**endpoints));
+  EXPECT_FALSE(served->SameContent(**with_rays));
+}
+
 TEST_F(ServerTest, NonFinitePointsAreDroppedAndCounted) {
   ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
   Scan scan = DemoScans(1)[0];
