@@ -23,3 +23,12 @@ if(CGAL_FOUND)
 else()
   message(STATUS "CGAL not found: bench/cgal_classify is not built")
 endif()
+
+# Per-stage cost of the classifier's features and graphs on a KITTI frame and an Oakland file.
+add_executable(classifier_features_bench classifier_features_bench.cpp bench_data.cpp)
+target_link_libraries(classifier_features_bench PRIVATE semmap_features semmap_mapstore
+                      benchmark::benchmark)
+target_include_directories(classifier_features_bench PRIVATE
+                           ${PROJECT_SOURCE_DIR}/classifier/features/src)
+target_compile_definitions(classifier_features_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(classifier_features_bench PRIVATE ${SEMMAP_WARNINGS})
