@@ -113,7 +113,7 @@ std::vector<std::vector<int>> Knn(const Eigen::Matrix<float, Eigen::Dynamic, 3>&
 
 struct DenseInput {
   Matrix unary;
-  NodeGeometry geometry;
+  SceneGeometry geometry;
   std::string source;
 };
 

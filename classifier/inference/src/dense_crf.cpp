@@ -65,7 +65,7 @@ Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
   return out;
 }
 
-Kernels BuildKernels(const NodeGeometry& g, const DenseCrfModel& m, bool exact) {
+Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, bool exact) {
   Kernels k;
   const Matrix none(g.positions.rows(), 0);
   k.smooth = std::make_unique<Kernel>(
@@ -126,7 +126,7 @@ double FreeEnergy(const Matrix& u, const Matrix& q, const Matrix& a, const Matri
 
 }  // namespace
 
-StatusOr<Matrix> DenseMeanField(const Matrix& unary, const NodeGeometry& geometry,
+StatusOr<Matrix> DenseMeanField(const Matrix& unary, const SceneGeometry& geometry,
                                 const DenseCrfModel& model, const MeanFieldParams& params,
                                 MeanFieldStats* stats) {
   const int n = static_cast<int>(unary.rows());

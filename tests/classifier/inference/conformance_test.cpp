@@ -86,7 +86,7 @@ TEST(LbpConformance, RejectsMismatchedUnary) {
 
 // The free energy of the exact (all pairs i != j) normalized-kernel model, computed here
 // independently of the library.
-double ReferenceFreeEnergy(const Matrix& u, const NodeGeometry& g, const DenseCrfModel& m,
+double ReferenceFreeEnergy(const Matrix& u, const SceneGeometry& g, const DenseCrfModel& m,
                            const Matrix& q) {
   const int n = static_cast<int>(u.rows()), c = static_cast<int>(u.cols());
   auto kernel = [&](bool smooth) {
@@ -124,8 +124,8 @@ double ReferenceFreeEnergy(const Matrix& u, const NodeGeometry& g, const DenseCr
   return f;
 }
 
-NodeGeometry RandomGeometry(int n, unsigned seed) {
-  NodeGeometry g;
+SceneGeometry RandomGeometry(int n, unsigned seed) {
+  SceneGeometry g;
   g.positions = testing::RandomMatrix(n, 3, 0.3f, seed);
   g.normals = testing::RandomMatrix(n, 3, 1.0f, seed + 1);
   for (int i = 0; i < n; ++i) g.normals.row(i).normalize();
@@ -136,7 +136,7 @@ NodeGeometry RandomGeometry(int n, unsigned seed) {
 TEST(MeanFieldConformance, FreeEnergyNeverIncreasesWithExactKernels) {
   for (unsigned seed = 1; seed <= 5; ++seed) {
     const int n = 8, c = 3;
-    const NodeGeometry g = RandomGeometry(n, seed);
+    const SceneGeometry g = RandomGeometry(n, seed);
     DenseCrfModel m;
     m.w_smooth = 4.0f;  // strong enough that undamped updates can oscillate
     m.w_app = 2.0f;
@@ -161,7 +161,7 @@ TEST(MeanFieldConformance, FreeEnergyNeverIncreasesWithExactKernels) {
 
 TEST(MeanFieldConformance, FreeEnergyNeverIncreasesOnTheLattice) {
   const int n = 3000, c = 4;
-  const NodeGeometry g = RandomGeometry(n, 42);
+  const SceneGeometry g = RandomGeometry(n, 42);
   DenseCrfModel m;
   m.theta_p_smooth_m = 0.1f;
   m.theta_p_app_m = 0.5f;
@@ -186,7 +186,7 @@ TEST(MeanFieldConformance, LatticeFilteringApproximatesExactKernels) {
   // Dense enough that each point has many neighbours within the kernel (the lattice's own
   // response, which the exact sums exclude, is then a small part of the total).
   const int n = 600, c = 3;
-  NodeGeometry g = RandomGeometry(n, 7);
+  SceneGeometry g = RandomGeometry(n, 7);
   g.normals.setZero();
   g.normals.col(2).setOnes();
   g.colors.setConstant(0.5f);

@@ -15,7 +15,7 @@ namespace semmap::classifier {
 
 /// Per-node geometry for the backends that use it (the dense CRF's kernels, the greedy MRF's
 /// neighbourhood shape). Each matrix is N x 3 or empty.
-struct NodeGeometry {
+struct SceneGeometry {
   Matrix positions;  ///< metres, any common frame
   Matrix normals;    ///< unit surface normals
   Matrix colors;     ///< appearance (e.g. CIELAB or RGB); empty when the cloud has none
@@ -27,7 +27,7 @@ struct Scene {
   Matrix features;       ///< N x D node features
   Graph graph;           ///< over the N nodes; BuildAdjacency() must have been called
   Matrix edge_features;  ///< E x F, or empty (F = 0) when the backend does not need it
-  NodeGeometry geometry;
+  SceneGeometry geometry;
   std::vector<int> labels;  ///< N labels in [0, C) for training, -1 = ignored; empty otherwise
 };
 

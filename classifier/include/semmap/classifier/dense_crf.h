@@ -44,7 +44,7 @@ struct MeanFieldStats {
 /// colours the appearance kernel uses position only. Returns Q (N x C, rows normalized).
 /// With the lattice the kernel sums include i = j (the filter's own response); documented in
 /// docs/classifier.md.
-StatusOr<Matrix> DenseMeanField(const Matrix& unary_energy, const NodeGeometry& geometry,
+StatusOr<Matrix> DenseMeanField(const Matrix& unary_energy, const SceneGeometry& geometry,
                                 const DenseCrfModel& model, const MeanFieldParams& params,
                                 MeanFieldStats* stats = nullptr);
 
