@@ -10,5 +10,6 @@ void AddMapCommands(CLI::App& app, int* exit_code);     // map build, map info
 void AddQueryCommand(CLI::App& app, int* exit_code);    // query
 void AddExportCommand(CLI::App& app, int* exit_code);   // export
 void AddDemoCommand(CLI::App& app, int* exit_code);     // demo
+void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
 
 }  // namespace semmap::cli

@@ -11,6 +11,7 @@ int main(int argc, char** argv) {
   semmap::cli::AddQueryCommand(app, &exit_code);
   semmap::cli::AddExportCommand(app, &exit_code);
   semmap::cli::AddDemoCommand(app, &exit_code);
+  semmap::cli::AddClassifyCommands(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

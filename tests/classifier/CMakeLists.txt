@@ -1,3 +1,4 @@
 add_subdirectory(features)
 add_subdirectory(inference)
 add_subdirectory(eval)
+add_subdirectory(pipeline)

@@ -4,3 +4,10 @@ semmap_add_test(cli_test
   LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json)
 add_dependencies(cli_test semmap)
 target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
+# End-to-end tests of `semmap train / classify / eval` on generated labelled data.
+semmap_add_test(classify_cli_test
+  SOURCES classify_cli_test.cpp
+  LIBS semmap_mapstore nlohmann_json::nlohmann_json
+  LABELS slow)
+add_dependencies(classify_cli_test semmap)
+target_compile_definitions(classify_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")

@@ -1,0 +1,180 @@
+// The classification pipeline: labelled or unlabelled `Scan`s in, per-point classes and
+// probabilities out. A `Classifier` turns a scan into a Cloud, computes the configured node
+// features and graph, builds the `Scene` its backend needs (the backend's capabilities say
+// which parts), runs Train or Infer, and maps the node distributions back to every original
+// point. `ClassifierConfig` holds everything but the learned weights; DefaultClassifierConfig
+// gives per-backend defaults following the papers (docs/classifier.md, "Pipeline").
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "semmap/classifier/backend.h"
+#include "semmap/classifier/features.h"
+#include "semmap/classifier/graphs.h"
+#include "semmap/classifier/metrics.h"
+#include "semmap/classifier/types.h"
+#include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/scan.h"
+#include "semmap/mapstore/status.h"
+
+namespace semmap::classifier {
+
+/// What the graph nodes are and how they are connected.
+enum class GraphKind {
+  kNone,           ///< nodes = points, no edges (unary backends, the dense CRF)
+  kKnn,            ///< nodes = points, symmetric kNN graph (Lang et al.: k = 6)
+  kRadius,         ///< nodes = points, radius graph (Support Surfaces)
+  kVoxel,          ///< nodes = (merged) voxels, kNN between them (Lang et al.'s adaptive grid)
+  kSupervoxel,     ///< nodes = VCCS supervoxels (Wolf et al.)
+  kRegionGrowing,  ///< nodes = region-growing segments (Recognizing Point Clouds)
+};
+
+/// "none", "knn", "radius", "voxel", "supervoxel", "segments".
+const char* GraphKindName(GraphKind kind);
+/// INVALID_ARGUMENT listing the known names otherwise.
+StatusOr<GraphKind> GraphKindFromName(const std::string& name);
+
+struct GraphConfig {
+  GraphKind kind = GraphKind::kNone;
+  int knn_k = 6;
+  float radius_m = 0.5f;
+  int radius_max_neighbors = 8;
+  int normal_k = 10;
+  VoxelGraphConfig voxel;
+  SupervoxelConfig supervoxel;
+  RegionGrowingConfig region;
+};
+
+/// Parameters of the backend beyond its learned weights. Only the fields of the configured
+/// backend are used.
+struct BackendOptions {
+  // Random forest (unary.rf, and the unaries of crf.dense and mrf.greedy).
+  int forest_trees = 50;
+  int forest_depth = 16;
+  int forest_min_samples = 5;
+  /// Inverse-frequency class weights ~ (1 / frequency)^power; 1 makes a class of 0.5 % weigh as
+  /// much as one of 60 %, which floods the prediction with the rare classes.
+  float forest_class_weight_power = 0.5f;
+  // unary.logistic
+  float logistic_l2 = 1e-3f;
+  // crf.lbp
+  std::string crf_form = "associative";  ///< "associative" (Lang eq. 4) or "full" (RPC eq. 1)
+  std::string crf_training = "pl";       ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
+  float crf_l2 = 1e-3f;
+  int lbp_iterations = 50;
+  // crf.dense
+  int mean_field_iterations = 5;
+  bool dense_learn = true;
+  int dense_forest_stride = 2;
+  // mrf.greedy
+  int mrf_bins = 10;
+};
+
+struct ClassifierConfig {
+  std::string backend = "unary.rf";
+  /// Point features; for voxel nodes they are evaluated at the node centroids (with the HOR
+  /// radius enlarged to enclose the voxel), for segment nodes averaged over the segment.
+  FeatureConfig features;
+  /// Segment-level features, appended for supervoxel and region-growing nodes.
+  SegmentFeatureConfig segment;
+  GraphConfig graph;
+  /// Edge features, for backends that need them (crf.lbp).
+  EdgeFeatureConfig edges;
+  BackendOptions options;
+  /// Height above the local ground, one extra node-feature column "elevation": z minus the
+  /// lowest z in the 3 x 3 cells (of this size, metres) of a horizontal grid around the node.
+  /// 0 turns it off. (The relative height features of FeatureConfig do not see how far a point
+  /// is above the ground; CGAL's `Elevation` feature plays the same role.)
+  float elevation_cell_m = 5.0f;
+  int threads = 2;
+};
+
+/// Per-backend defaults (see docs/classifier.md): unary.* and crf.dense on points with the
+/// multi-scale features plus HOR; crf.lbp on Lang et al.'s kNN-6 graph; mrf.greedy on a radius
+/// graph (Support Surfaces). NOT_FOUND for an unknown backend name.
+StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend);
+
+/// Range checks of every field (the message names the field).
+Status ValidateClassifierConfig(const ClassifierConfig& config);
+
+/// JSON text of a config (every field), and back. FromJson starts from
+/// DefaultClassifierConfig(backend) and overrides the fields present.
+std::string ClassifierConfigToJson(const ClassifierConfig& config);
+StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& json_text);
+
+/// The backend of `config` with its options applied.
+StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig& config);
+
+/// Per-point class ids of a labelled scan: raw_labels mapped through `schema` (unmapped codes
+/// are -1, ignored), else `labels` (kNoLabel -> -1). INVALID_ARGUMENT when the scan has no labels
+/// or an id is outside the schema.
+StatusOr<std::vector<int>> PointLabels(const Scan& scan, const LabelSchema& schema);
+
+/// A scene built from a scan, with what is needed to map node results back to points.
+struct PreparedScan {
+  Scene scene;
+  NodeMap nodes;
+  std::vector<int> point_labels;  ///< empty unless built for training or scoring
+};
+
+/// Per-point result of Classify().
+struct PointClassification {
+  std::vector<int> labels;        ///< class id per original point
+  std::vector<float> confidence;  ///< probability of that class
+  Matrix probabilities;           ///< points x classes
+};
+
+/// A configured, trainable classifier over one label schema. Classify() is const and may run
+/// concurrently once trained or loaded.
+class Classifier {
+ public:
+  static StatusOr<Classifier> Create(ClassifierConfig config, LabelSchema schema);
+
+  /// Builds the scene of one scan (features, graph, geometry as the backend needs).
+  /// `with_labels` also fills scene.labels (majority label of each node's points) and
+  /// point_labels.
+  StatusOr<PreparedScan> Prepare(const Scan& scan, bool with_labels) const;
+
+  /// Trains on labelled scans (ignored codes are not trained on).
+  Status Train(const std::vector<Scan>& scans);
+  Status TrainPrepared(const std::vector<PreparedScan>& scans);
+
+  StatusOr<PointClassification> Classify(const Scan& scan) const;
+  StatusOr<PointClassification> ClassifyPrepared(const PreparedScan& prepared) const;
+
+  /// Classifies a labelled scan and tallies its labelled points into `confusion` (class count
+  /// of the schema). `point_mask`, when non-empty, selects the scored points.
+  Status Evaluate(const Scan& scan, ConfusionMatrix* confusion,
+                  const std::vector<bool>& point_mask = {}) const;
+
+  /// Model files (format in docs/classifier.md, "Model file").
+  Status Save(const std::string& path) const;
+  StatusOr<std::string> SaveToBytes() const;
+  /// DATA_LOSS for a corrupt or truncated file, FAILED_PRECONDITION for another format version,
+  /// INVALID_ARGUMENT for an unknown backend; the message names the file and the check.
+  static StatusOr<Classifier> Load(const std::string& path);
+  static StatusOr<Classifier> LoadFromBytes(const std::string& bytes,
+                                            const std::string& source = "model");
+
+  const ClassifierConfig& config() const { return config_; }
+  const LabelSchema& schema() const { return schema_; }
+  const Backend& backend() const { return *backend_; }
+  bool trained() const { return trained_; }
+  /// Column names of the node features.
+  std::vector<std::string> FeatureNamesForNodes() const;
+
+ private:
+  Classifier() = default;
+  ClassifierConfig config_;
+  LabelSchema schema_;
+  std::shared_ptr<Backend> backend_;
+  bool trained_ = false;
+};
+
+/// FAILED_PRECONDITION unless `schema` has the same classes (names, in order) as the model's;
+/// the message lists both.
+Status CheckSameClasses(const LabelSchema& model_schema, const LabelSchema& schema);
+
+}  // namespace semmap::classifier

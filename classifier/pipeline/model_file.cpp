@@ -1,0 +1,217 @@
+// ClassifierConfig <-> JSON and the model file (classifier/proto/model.proto).
+#include <cstdint>
+#include <fstream>
+#include <map>
+#include <sstream>
+
+#include <nlohmann/json.hpp>
+
+#include "model.pb.h"
+#include "semmap/classifier/pipeline.h"
+
+namespace semmap::classifier {
+
+// nlohmann/json (de)serializers of the config structs; missing keys keep their defaults.
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(FeatureConfig, knn_scales, eigen, normals, height,
+                                                height_above_sensor, hor, hor_radius_m, hor_bins,
+                                                hor_support_voxel_m, hor_max_neighbors, fpfh,
+                                                fpfh_radius_m, color, threads)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SegmentFeatureConfig, spectral, convex_hull, pfh,
+                                                pfh_max_points, shape, color, normal_k, threads)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VoxelGraphConfig, voxel_size_m, k, merge,
+                                                merge_ratio, normal_k, threads)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SupervoxelConfig, voxel_resolution_m,
+                                                seed_resolution_m, color_importance,
+                                                spatial_importance, normal_importance, normal_k,
+                                                threads)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RegionGrowingConfig, normal_k, neighbors,
+                                                smoothness_deg, curvature_threshold,
+                                                min_segment_size, context_range_m, keep_fraction,
+                                                threads)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(EdgeFeatureConfig, geometry, feature_difference,
+                                                feature_concat)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(BackendOptions, forest_trees, forest_depth,
+                                                forest_min_samples, forest_class_weight_power,
+                                                logistic_l2, crf_form, crf_training, crf_l2,
+                                                lbp_iterations, mean_field_iterations, dense_learn,
+                                                dense_forest_stride, mrf_bins)
+
+namespace {
+
+constexpr uint32_t kMagic = 0x4C444D53;  // "SMDL"
+constexpr uint32_t kFormatVersion = 1;
+
+uint64_t Fnv1a64(const std::string& bytes) {
+  uint64_t h = 1469598103934665603ull;
+  for (unsigned char c : bytes) {
+    h ^= c;
+    h *= 1099511628211ull;
+  }
+  return h;
+}
+
+nlohmann::json GraphToJson(const GraphConfig& g) {
+  return {{"kind", GraphKindName(g.kind)}, {"knn_k", g.knn_k},
+          {"radius_m", g.radius_m},        {"radius_max_neighbors", g.radius_max_neighbors},
+          {"normal_k", g.normal_k},        {"voxel", g.voxel},
+          {"supervoxel", g.supervoxel},    {"region", g.region}};
+}
+
+Status GraphFromJson(const nlohmann::json& j, GraphConfig* g) {
+  if (j.contains("kind")) {
+    SEMMAP_ASSIGN_OR_RETURN(g->kind, GraphKindFromName(j.at("kind").get<std::string>()));
+  }
+  g->knn_k = j.value("knn_k", g->knn_k);
+  g->radius_m = j.value("radius_m", g->radius_m);
+  g->radius_max_neighbors = j.value("radius_max_neighbors", g->radius_max_neighbors);
+  g->normal_k = j.value("normal_k", g->normal_k);
+  if (j.contains("voxel")) g->voxel = j.at("voxel").get<VoxelGraphConfig>();
+  if (j.contains("supervoxel")) g->supervoxel = j.at("supervoxel").get<SupervoxelConfig>();
+  if (j.contains("region")) g->region = j.at("region").get<RegionGrowingConfig>();
+  return Status::Ok();
+}
+
+}  // namespace
+
+std::string ClassifierConfigToJson(const ClassifierConfig& c) {
+  const nlohmann::json j = {{"backend", c.backend},
+                            {"features", c.features},
+                            {"segment", c.segment},
+                            {"graph", GraphToJson(c.graph)},
+                            {"edges", c.edges},
+                            {"options", c.options},
+                            {"elevation_cell_m", c.elevation_cell_m},
+                            {"threads", c.threads}};
+  return j.dump(2);
+}
+
+StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& text) {
+  try {
+    const nlohmann::json j = nlohmann::json::parse(text);
+    if (!j.is_object() || !j.contains("backend") || !j.at("backend").is_string())
+      return Status::InvalidArgument("classifier config: a JSON object with a \"backend\" string");
+    SEMMAP_ASSIGN_OR_RETURN(ClassifierConfig c,
+                            DefaultClassifierConfig(j.at("backend").get<std::string>()));
+    if (j.contains("features")) c.features = j.at("features").get<FeatureConfig>();
+    if (j.contains("segment")) c.segment = j.at("segment").get<SegmentFeatureConfig>();
+    if (j.contains("graph")) SEMMAP_RETURN_IF_ERROR(GraphFromJson(j.at("graph"), &c.graph));
+    if (j.contains("edges")) c.edges = j.at("edges").get<EdgeFeatureConfig>();
+    if (j.contains("options")) c.options = j.at("options").get<BackendOptions>();
+    c.elevation_cell_m = j.value("elevation_cell_m", c.elevation_cell_m);
+    c.threads = j.value("threads", c.threads);
+    SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(c));
+    return c;
+  } catch (const nlohmann::json::exception& e) {
+    return Status::InvalidArgument(std::string("classifier config: ") + e.what());
+  }
+}
+
+StatusOr<std::string> Classifier::SaveToBytes() const {
+  if (!trained_)
+    return Status::FailedPrecondition("the classifier is not trained; nothing to save");
+  modelfile::ModelPayload payload;
+  auto* schema = payload.mutable_schema();
+  schema->set_name(schema_.name());
+  std::vector<std::vector<int32_t>> codes(schema_.size());
+  for (const auto& [code, id] : schema_.raw_codes()) codes[id].push_back(code);
+  for (size_t i = 0; i < schema_.size(); ++i) {
+    auto* cls = schema->add_classes();
+    cls->set_name(schema_.classes()[i].name);
+    std::sort(codes[i].begin(), codes[i].end());
+    for (int32_t code : codes[i]) cls->add_raw_codes(code);
+  }
+  schema->set_json(schema_.ToJson());
+  payload.set_backend(backend_->name());
+  payload.set_config_json(ClassifierConfigToJson(config_));
+  for (const auto& n : FeatureNamesForNodes()) payload.add_feature_names(n);
+  SEMMAP_ASSIGN_OR_RETURN(std::string weights, backend_->Save());
+  payload.set_backend_bytes(std::move(weights));
+  payload.set_created_by("semmap classifier");
+  modelfile::ModelFile file;
+  file.set_magic(kMagic);
+  file.set_format_version(kFormatVersion);
+  std::string bytes;
+  if (!payload.SerializeToString(&bytes))
+    return Status::Internal("model payload: serialization failed");
+  file.set_checksum(Fnv1a64(bytes));
+  file.set_payload(std::move(bytes));
+  std::string out;
+  if (!file.SerializeToString(&out)) return Status::Internal("model file: serialization failed");
+  return out;
+}
+
+Status Classifier::Save(const std::string& path) const {
+  SEMMAP_ASSIGN_OR_RETURN(std::string bytes, SaveToBytes());
+  const std::string tmp = path + ".tmp";
+  {
+    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
+    if (!out) return Status::IoError("cannot write model file " + tmp);
+    out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+    if (!out) return Status::IoError("write failed: " + tmp);
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0)
+    return Status::IoError("cannot rename " + tmp + " to " + path);
+  return Status::Ok();
+}
+
+StatusOr<Classifier> Classifier::Load(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return Status::NotFound("model file not found: " + path);
+  std::stringstream ss;
+  ss << in.rdbuf();
+  return LoadFromBytes(ss.str(), path);
+}
+
+StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes,
+                                               const std::string& source) {
+  modelfile::ModelFile file;
+  if (bytes.empty()) return Status::DataLoss(source + ": empty model file");
+  if (!file.ParseFromString(bytes))
+    return Status::DataLoss(source + ": not a semmap model file, or corrupt or truncated");
+  if (file.magic() != kMagic)
+    return Status::DataLoss(source + ": not a semmap model file (bad magic)");
+  if (file.format_version() != kFormatVersion)
+    return Status::FailedPrecondition(
+        source + ": model format version " + std::to_string(file.format_version()) +
+        " is not supported (this build reads version " + std::to_string(kFormatVersion) + ")");
+  if (Fnv1a64(file.payload()) != file.checksum())
+    return Status::DataLoss(source +
+                            ": checksum mismatch (the model file is corrupt or truncated)");
+  modelfile::ModelPayload payload;
+  if (!payload.ParseFromString(file.payload()))
+    return Status::DataLoss(source + ": the model payload does not parse");
+  auto schema = LabelSchema::FromJson(payload.schema().json());
+  if (!schema.ok()) return schema.status().WithContext(source + ": model schema");
+  // The names and codes fields must agree with the embedded schema.
+  bool consistent = payload.schema().name() == schema->name() &&
+                    static_cast<size_t>(payload.schema().classes_size()) == schema->size();
+  for (size_t i = 0; consistent && i < schema->size(); ++i) {
+    const auto& cls = payload.schema().classes(static_cast<int>(i));
+    consistent = cls.name() == schema->classes()[i].name;
+    for (int32_t code : cls.raw_codes())
+      consistent = consistent && schema->MapRawCode(code) == static_cast<uint16_t>(i);
+  }
+  if (!consistent)
+    return Status::DataLoss(source + ": the schema's class list disagrees with its JSON");
+  auto config = ClassifierConfigFromJson(payload.config_json());
+  if (!config.ok()) return config.status().WithContext(source + ": model config");
+  if (config->backend != payload.backend())
+    return Status::DataLoss(source + ": backend '" + payload.backend() +
+                            "' differs from the config's '" + config->backend + "'");
+  auto made = Create(std::move(config).value(), std::move(schema).value());
+  if (!made.ok()) return made.status().WithContext(source);
+  Classifier c = std::move(made).value();
+  if (c.backend_->name() != payload.backend())
+    return Status::InvalidArgument(source + ": backend '" + payload.backend() + "' is built as '" +
+                                   c.backend_->name() + "'");
+  Status st = c.backend_->Load(payload.backend_bytes());
+  if (!st.ok()) return st.WithContext(source + ": backend " + payload.backend() + " weights");
+  if (c.backend_->num_classes() != static_cast<int>(c.schema_.size()))
+    return Status::DataLoss(source + ": the weights are for " +
+                            std::to_string(c.backend_->num_classes()) +
+                            " classes, the schema has " + std::to_string(c.schema_.size()));
+  c.trained_ = true;
+  return c;
+}
+
+}  // namespace semmap::classifier

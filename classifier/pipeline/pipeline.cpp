@@ -1,0 +1,502 @@
+#include "semmap/classifier/pipeline.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <unordered_map>
+#include <utility>
+
+#include "semmap/classifier/cloud_from_scan.h"
+#include "semmap/classifier/dense_crf.h"
+#include "semmap/classifier/mrf_greedy.h"
+#include "semmap/classifier/pairwise_crf.h"
+#include "semmap/classifier/unary_backend.h"
+
+namespace semmap::classifier {
+namespace {
+
+constexpr struct {
+  GraphKind kind;
+  const char* name;
+} kGraphNames[] = {{GraphKind::kNone, "none"},
+                   {GraphKind::kKnn, "knn"},
+                   {GraphKind::kRadius, "radius"},
+                   {GraphKind::kVoxel, "voxel"},
+                   {GraphKind::kSupervoxel, "supervoxel"},
+                   {GraphKind::kRegionGrowing, "segments"}};
+
+bool IsSegmentGraph(GraphKind k) {
+  return k == GraphKind::kSupervoxel || k == GraphKind::kRegionGrowing;
+}
+
+Matrix ToMatrix(const std::vector<Eigen::Vector3f>& v) {
+  Matrix m(static_cast<Eigen::Index>(v.size()), 3);
+  for (size_t i = 0; i < v.size(); ++i) m.row(static_cast<Eigen::Index>(i)) = v[i].transpose();
+  return m;
+}
+
+Matrix HStack(const Matrix& a, const Matrix& b) {
+  Matrix out(a.rows(), a.cols() + b.cols());
+  out << a, b;
+  return out;
+}
+
+// A node graph whose nodes are the points themselves, without edges.
+NodeGraph PointNodes(const Cloud& cloud) {
+  NodeGraph g;
+  const int n = static_cast<int>(cloud.size());
+  g.graph.num_nodes = n;
+  g.graph.BuildAdjacency();
+  g.nodes.num_nodes = n;
+  g.nodes.node_of_point.resize(n);
+  for (int i = 0; i < n; ++i) g.nodes.node_of_point[i] = i;
+  g.geometry.positions = cloud.points;
+  if (cloud.has_colors()) g.geometry.colors = cloud.colors;
+  g.geometry.point_counts.assign(n, 1);
+  g.geometry.extents_m.assign(n, 0.0f);
+  return g;
+}
+
+// z minus the lowest z of the 3 x 3 grid cells around each query (cell = `cell` metres).
+Matrix Elevation(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries, float cell) {
+  std::unordered_map<int64_t, float> lowest;
+  auto key = [cell](float x, float y, int dx, int dy) {
+    const int64_t i = static_cast<int64_t>(std::floor(x / cell)) + dx;
+    const int64_t j = static_cast<int64_t>(std::floor(y / cell)) + dy;
+    return i * 4194304 + j;
+  };
+  for (const auto& p : cloud.points) {
+    auto [it, inserted] = lowest.try_emplace(key(p.x(), p.y(), 0, 0), p.z());
+    if (!inserted) it->second = std::min(it->second, p.z());
+  }
+  Matrix out(static_cast<Eigen::Index>(queries.size()), 1);
+  for (size_t q = 0; q < queries.size(); ++q) {
+    const auto& p = queries[q];
+    float low = p.z();
+    for (int dx = -1; dx <= 1; ++dx)
+      for (int dy = -1; dy <= 1; ++dy) {
+        const auto it = lowest.find(key(p.x(), p.y(), dx, dy));
+        if (it != lowest.end()) low = std::min(low, it->second);
+      }
+    out(static_cast<Eigen::Index>(q), 0) = p.z() - low;
+  }
+  return out;
+}
+
+}  // namespace
+
+const char* GraphKindName(GraphKind kind) {
+  for (const auto& e : kGraphNames)
+    if (e.kind == kind) return e.name;
+  return "?";
+}
+
+StatusOr<GraphKind> GraphKindFromName(const std::string& name) {
+  std::string known;
+  for (const auto& e : kGraphNames) {
+    if (name == e.name) return e.kind;
+    known += (known.empty() ? "" : ", ") + std::string(e.name);
+  }
+  return Status::InvalidArgument("unknown graph kind '" + name + "'; known: " + known);
+}
+
+StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
+  // The name must be a registered backend.
+  SEMMAP_ASSIGN_OR_RETURN(auto probe, MakeBackend(backend));
+  (void)probe;
+  ClassifierConfig c;
+  c.backend = backend;
+  // Multi-scale eigen / height / normal features plus Lang et al.'s HOR (2.5 m, 15 bins).
+  c.features.knn_scales = {10, 25, 50};
+  c.features.hor = true;
+  c.edges.geometry = true;
+  c.edges.feature_difference = true;
+  if (backend == "crf.lbp") {
+    // Lang et al.: Markov blanket of the 6 nearest neighbours, associative (Kronecker) edge
+    // potentials on |f_i - f_j| and the geometry, pseudo-likelihood training.
+    c.graph.kind = GraphKind::kKnn;
+    c.graph.knn_k = 6;
+    c.options.crf_form = "associative";
+    c.options.crf_training = "pl";
+  } else if (backend == "mrf.greedy") {
+    // Support Surfaces: a radius graph (their R); neighbourhood label fractions, degree and shape.
+    c.graph.kind = GraphKind::kRadius;
+    c.graph.radius_m = 0.5f;
+    c.graph.radius_max_neighbors = 8;
+  } else {
+    // unary.rf, unary.logistic and crf.dense work on the points (the dense CRF connects all).
+    c.graph.kind = GraphKind::kNone;
+  }
+  c.threads = 2;
+  return c;
+}
+
+Status ValidateClassifierConfig(const ClassifierConfig& c) {
+  SEMMAP_RETURN_IF_ERROR(MakeBackend(c.backend).status());
+  SEMMAP_RETURN_IF_ERROR(ValidateFeatureConfig(c.features).WithContext("features"));
+  const GraphConfig& g = c.graph;
+  if (g.knn_k < 1 || g.knn_k > 64)
+    return Status::InvalidArgument("graph.knn_k must be in [1, 64] (got " +
+                                   std::to_string(g.knn_k) + ")");
+  if (!(g.radius_m > 0.0f) || g.radius_m > 100.0f)
+    return Status::InvalidArgument("graph.radius_m must be in (0, 100] (got " +
+                                   std::to_string(g.radius_m) + ")");
+  if (g.radius_max_neighbors < 0)
+    return Status::InvalidArgument("graph.radius_max_neighbors must be >= 0");
+  if (g.normal_k < 3 || g.normal_k > 256)
+    return Status::InvalidArgument("graph.normal_k must be in [3, 256]");
+  if (!(g.voxel.voxel_size_m > 0.0f))
+    return Status::InvalidArgument("graph.voxel.voxel_size_m must be > 0");
+  if (!(g.supervoxel.voxel_resolution_m > 0.0f) ||
+      !(g.supervoxel.seed_resolution_m > g.supervoxel.voxel_resolution_m))
+    return Status::InvalidArgument(
+        "graph.supervoxel needs 0 < voxel_resolution_m < seed_resolution_m");
+  const BackendOptions& o = c.options;
+  if (o.forest_trees < 1 || o.forest_trees > 1000)
+    return Status::InvalidArgument("options.forest_trees must be in [1, 1000] (got " +
+                                   std::to_string(o.forest_trees) + ")");
+  if (o.forest_depth < 1 || o.forest_depth > 64)
+    return Status::InvalidArgument("options.forest_depth must be in [1, 64]");
+  if (o.forest_min_samples < 1)
+    return Status::InvalidArgument("options.forest_min_samples must be >= 1");
+  if (o.crf_form != "associative" && o.crf_form != "full")
+    return Status::InvalidArgument("options.crf_form must be 'associative' or 'full' (got '" +
+                                   o.crf_form + "')");
+  if (o.crf_training != "pl" && o.crf_training != "sgd")
+    return Status::InvalidArgument("options.crf_training must be 'pl' or 'sgd' (got '" +
+                                   o.crf_training + "')");
+  if (o.lbp_iterations < 1 || o.lbp_iterations > 1000)
+    return Status::InvalidArgument("options.lbp_iterations must be in [1, 1000]");
+  if (o.mean_field_iterations < 0 || o.mean_field_iterations > 100)
+    return Status::InvalidArgument("options.mean_field_iterations must be in [0, 100]");
+  if (o.dense_forest_stride < 1)
+    return Status::InvalidArgument("options.dense_forest_stride must be >= 1");
+  if (o.mrf_bins < 2 || o.mrf_bins > 256)
+    return Status::InvalidArgument("options.mrf_bins must be in [2, 256]");
+  if (!(o.forest_class_weight_power >= 0.0f) || o.forest_class_weight_power > 4.0f)
+    return Status::InvalidArgument("options.forest_class_weight_power must be in [0, 4]");
+  if (!(c.elevation_cell_m >= 0.0f) || c.elevation_cell_m > 1000.0f)
+    return Status::InvalidArgument("elevation_cell_m must be in [0, 1000] (0 = off)");
+  if (c.threads < 1 || c.threads > 64) return Status::InvalidArgument("threads must be in [1, 64]");
+  return Status::Ok();
+}
+
+StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig& c) {
+  SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(c));
+  const BackendOptions& o = c.options;
+  RandomForestParams forest;
+  forest.num_trees = o.forest_trees;
+  forest.max_depth = o.forest_depth;
+  forest.min_sample_count = o.forest_min_samples;
+  forest.class_weight_power = o.forest_class_weight_power;
+  if (c.backend == "unary.rf") return MakeUnaryRandomForestBackend(forest);
+  if (c.backend == "unary.logistic") {
+    LogisticParams p;
+    p.l2 = o.logistic_l2;
+    return MakeUnaryLogisticBackend(p);
+  }
+  if (c.backend == "crf.lbp") {
+    PairwiseCrfParams p;
+    p.form = o.crf_form == "full" ? PairwiseForm::kFull : PairwiseForm::kAssociative;
+    p.training = o.crf_training == "sgd" ? CrfTraining::kSgdLbp : CrfTraining::kPseudoLikelihood;
+    p.l2 = o.crf_l2;
+    p.lbp.max_iterations = o.lbp_iterations;
+    return MakePairwiseCrf(p);
+  }
+  if (c.backend == "crf.dense") {
+    DenseCrfParams p;
+    p.forest = forest;
+    p.mean_field.iterations = o.mean_field_iterations;
+    p.learn = o.dense_learn;
+    p.forest_stride = o.dense_forest_stride;
+    return MakeDenseCrf(p);
+  }
+  if (c.backend == "mrf.greedy") {
+    MrfGreedyParams p;
+    p.forest = forest;
+    p.bins = o.mrf_bins;
+    return std::unique_ptr<Backend>(MakeMrfGreedy(p));
+  }
+  // A backend registered by someone else: its defaults.
+  return MakeBackend(c.backend);
+}
+
+StatusOr<std::vector<int>> PointLabels(const Scan& scan, const LabelSchema& schema) {
+  const size_t n = scan.size();
+  std::vector<int> out(n, -1);
+  if (scan.raw_labels.size() == n && n > 0) {
+    for (size_t i = 0; i < n; ++i) {
+      if (scan.raw_labels[i] == kNoRawLabel) continue;
+      const auto id = schema.MapRawCode(scan.raw_labels[i]);
+      if (id) out[i] = *id;
+    }
+    return out;
+  }
+  if (scan.labels.size() == n && n > 0) {
+    for (size_t i = 0; i < n; ++i) {
+      if (scan.labels[i] == kNoLabel) continue;
+      if (scan.labels[i] >= schema.size())
+        return Status::InvalidArgument(scan.source + ": label " + std::to_string(scan.labels[i]) +
+                                       " of point " + std::to_string(i) + " is outside schema '" +
+                                       schema.name() + "' (" + std::to_string(schema.size()) +
+                                       " classes)");
+      out[i] = scan.labels[i];
+    }
+    return out;
+  }
+  return Status::InvalidArgument(scan.source + ": the scan has no labels (raw codes or class ids)");
+}
+
+Status CheckSameClasses(const LabelSchema& model_schema, const LabelSchema& schema) {
+  bool same = model_schema.size() == schema.size();
+  for (size_t i = 0; same && i < schema.size(); ++i)
+    same = model_schema.classes()[i].name == schema.classes()[i].name;
+  if (same) return Status::Ok();
+  auto list = [](const LabelSchema& s) {
+    std::string t = "'" + s.name() + "' [";
+    for (size_t i = 0; i < s.size(); ++i) t += (i ? ", " : "") + s.classes()[i].name;
+    return t + "]";
+  };
+  return Status::FailedPrecondition("label schema mismatch: the model was trained on " +
+                                    list(model_schema) + ", the data uses " + list(schema));
+}
+
+StatusOr<Classifier> Classifier::Create(ClassifierConfig config, LabelSchema schema) {
+  if (schema.size() < 2)
+    return Status::InvalidArgument("label schema '" + schema.name() +
+                                   "' needs at least 2 classes to train a classifier");
+  SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> backend, MakeConfiguredBackend(config));
+  Classifier c;
+  c.config_ = std::move(config);
+  c.schema_ = std::move(schema);
+  c.backend_ = std::move(backend);
+  return c;
+}
+
+std::vector<std::string> Classifier::FeatureNamesForNodes() const {
+  std::vector<std::string> names = FeatureNames(config_.features);
+  if (config_.elevation_cell_m > 0) names.push_back("elevation");
+  if (IsSegmentGraph(config_.graph.kind)) {
+    for (auto& n : names) n = "mean_" + n;
+    for (auto& n : SegmentFeatureNames(config_.segment)) names.push_back(n);
+  }
+  return names;
+}
+
+StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) const {
+  if (scan.size() == 0) return Status::InvalidArgument(scan.source + ": the scan has no points");
+  const BackendCapabilities caps = backend_->capabilities();
+  // Subtract a rounded point of the scan so that UTM-sized coordinates keep float precision.
+  const Eigen::Vector3d offset = (scan.WorldPoint(0) / 100.0).array().floor().matrix() * 100.0;
+  Cloud cloud = CloudFromScan(scan, offset);
+  if (config_.features.color && !cloud.has_colors())
+    return Status::InvalidArgument(scan.source +
+                                   ": features.color is on but the scan has no colours");
+  const GraphConfig& gc = config_.graph;
+  const int threads = config_.threads;
+  const auto ctx = [&](const char* what) { return scan.source + ": " + what; };
+
+  StatusOr<NodeGraph> built = Status::Internal("no graph");
+  switch (gc.kind) {
+    case GraphKind::kNone:
+      built = PointNodes(cloud);
+      break;
+    case GraphKind::kKnn:
+      built = BuildKnnGraph(cloud, gc.knn_k, gc.normal_k, threads);
+      break;
+    case GraphKind::kRadius:
+      built = BuildRadiusGraph(cloud, gc.radius_m, gc.radius_max_neighbors, gc.normal_k, threads);
+      break;
+    case GraphKind::kVoxel: {
+      VoxelGraphConfig v = gc.voxel;
+      v.threads = threads;
+      built = BuildVoxelGraph(cloud, v);
+      break;
+    }
+    case GraphKind::kSupervoxel: {
+      SupervoxelConfig s = gc.supervoxel;
+      s.threads = threads;
+      built = BuildSupervoxelGraph(cloud, s);
+      break;
+    }
+    case GraphKind::kRegionGrowing: {
+      RegionGrowingConfig r = gc.region;
+      r.threads = threads;
+      built = BuildRegionGrowingGraph(cloud, r);
+      break;
+    }
+  }
+  if (!built.ok()) return built.status().WithContext(ctx("graph"));
+  NodeGraph ng = std::move(built).value();
+
+  FeatureConfig fc = config_.features;
+  fc.threads = threads;
+  Matrix features;
+  if (gc.kind == GraphKind::kVoxel) {
+    // Lang et al.: features at the voxel centroids, the HOR radius enlarged to enclose the voxel.
+    std::vector<float> radii(ng.geometry.positions.size(), fc.hor_radius_m);
+    for (size_t i = 0; i < radii.size() && i < ng.geometry.extents_m.size(); ++i)
+      radii[i] = std::max(fc.hor_radius_m, ng.geometry.extents_m[i]);
+    auto f = ComputeFeaturesAt(cloud, ng.geometry.positions, fc, radii);
+    if (!f.ok()) return f.status().WithContext(ctx("features"));
+    features = std::move(f).value();
+    if (config_.elevation_cell_m > 0)
+      features =
+          HStack(features, Elevation(cloud, ng.geometry.positions, config_.elevation_cell_m));
+  } else {
+    auto f = ComputeFeatures(cloud, fc);
+    if (!f.ok()) return f.status().WithContext(ctx("features"));
+    features = std::move(f).value();
+    if (config_.elevation_cell_m > 0)
+      features = HStack(features, Elevation(cloud, cloud.points, config_.elevation_cell_m));
+    if (IsSegmentGraph(gc.kind)) {
+      SEMMAP_ASSIGN_OR_RETURN(Matrix mean, AggregateMean(features, ng.nodes));
+      SegmentFeatureConfig sc = config_.segment;
+      sc.threads = threads;
+      auto seg = ComputeSegmentFeatures(cloud, ng.nodes, sc);
+      if (!seg.ok()) return seg.status().WithContext(ctx("segment features"));
+      features = HStack(mean, *seg);
+    }
+  }
+
+  PreparedScan out;
+  Scene& scene = out.scene;
+  scene.features = std::move(features);
+  scene.graph = std::move(ng.graph);
+  if (scene.graph.offsets.empty()) scene.graph.BuildAdjacency();
+  if (caps.needs_positions || caps.needs_normals || caps.needs_edge_features)
+    scene.geometry.positions = ToMatrix(ng.geometry.positions);
+  if (caps.needs_normals || caps.needs_edge_features) {
+    if (ng.geometry.normals.size() == ng.geometry.positions.size()) {
+      scene.geometry.normals = ToMatrix(ng.geometry.normals);
+    } else {
+      // Point nodes without a graph: the normals of the smallest feature scale.
+      const auto names = FeatureNames(fc);
+      const auto it = std::find(names.begin(), names.end(), "normal_x");
+      if (it == names.end())
+        return Status::InvalidArgument(
+            "backend " + config_.backend +
+            " needs normals: turn features.normals on or use a graph that computes them");
+      scene.geometry.normals = scene.features.middleCols(it - names.begin(), 3);
+      ng.geometry.normals.resize(ng.geometry.positions.size());
+      for (size_t i = 0; i < ng.geometry.normals.size(); ++i)
+        ng.geometry.normals[i] =
+            scene.geometry.normals.row(static_cast<Eigen::Index>(i)).transpose();
+    }
+  }
+  if (caps.uses_colors && ng.geometry.colors.size() == ng.geometry.positions.size() &&
+      !ng.geometry.colors.empty())
+    scene.geometry.colors = ToMatrix(ng.geometry.colors);
+  if (caps.needs_edge_features) {
+    auto ef = ComputeEdgeFeatures(scene.graph, ng.geometry, scene.features, config_.edges);
+    if (!ef.ok()) return ef.status().WithContext(ctx("edge features"));
+    scene.edge_features = std::move(ef).value();
+  }
+  out.nodes = std::move(ng.nodes);
+
+  if (with_labels) {
+    SEMMAP_ASSIGN_OR_RETURN(out.point_labels, PointLabels(scan, schema_));
+    // Majority label of each node's labelled points; nodes without any are ignored (-1).
+    const int c = static_cast<int>(schema_.size());
+    const int n = out.nodes.num_nodes;
+    std::vector<int> counts(static_cast<size_t>(n) * c, 0);
+    for (size_t i = 0; i < out.point_labels.size(); ++i)
+      if (out.point_labels[i] >= 0)
+        ++counts[static_cast<size_t>(out.nodes.node_of_point[i]) * c + out.point_labels[i]];
+    scene.labels.assign(n, -1);
+    for (int v = 0; v < n; ++v) {
+      int best = -1, best_count = 0;
+      for (int l = 0; l < c; ++l)
+        if (counts[static_cast<size_t>(v) * c + l] > best_count) {
+          best = l;
+          best_count = counts[static_cast<size_t>(v) * c + l];
+        }
+      scene.labels[v] = best;
+    }
+  }
+  return out;
+}
+
+Status Classifier::Train(const std::vector<Scan>& scans) {
+  if (scans.empty()) return Status::InvalidArgument("no training scans");
+  std::vector<PreparedScan> prepared;
+  prepared.reserve(scans.size());
+  for (const Scan& s : scans) {
+    SEMMAP_ASSIGN_OR_RETURN(PreparedScan p, Prepare(s, true));
+    prepared.push_back(std::move(p));
+  }
+  return TrainPrepared(prepared);
+}
+
+Status Classifier::TrainPrepared(const std::vector<PreparedScan>& prepared) {
+  if (prepared.empty()) return Status::InvalidArgument("no training scans");
+  std::vector<Scene> scenes;
+  scenes.reserve(prepared.size());
+  size_t labelled = 0;
+  std::vector<bool> seen(schema_.size(), false);
+  for (const PreparedScan& p : prepared) {
+    if (p.scene.labels.empty())
+      return Status::InvalidArgument("a training scan was prepared without labels");
+    for (int y : p.scene.labels)
+      if (y >= 0) {
+        ++labelled;
+        seen[y] = true;
+      }
+    scenes.push_back(p.scene);
+  }
+  if (labelled == 0)
+    return Status::InvalidArgument("the training scans have no point with a class of schema '" +
+                                   schema_.name() + "' (all codes ignored?)");
+  if (std::count(seen.begin(), seen.end(), true) < 2)
+    return Status::InvalidArgument("the training scans contain fewer than 2 classes of schema '" +
+                                   schema_.name() + "'");
+  SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> fresh, MakeConfiguredBackend(config_));
+  SEMMAP_RETURN_IF_ERROR(fresh->Train(scenes, static_cast<int>(schema_.size())));
+  backend_ = std::move(fresh);
+  trained_ = true;
+  return Status::Ok();
+}
+
+StatusOr<PointClassification> Classifier::Classify(const Scan& scan) const {
+  if (!trained_) return Status::FailedPrecondition("the classifier is not trained");
+  SEMMAP_ASSIGN_OR_RETURN(PreparedScan p, Prepare(scan, false));
+  return ClassifyPrepared(p);
+}
+
+StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p) const {
+  if (!trained_) return Status::FailedPrecondition("the classifier is not trained");
+  SEMMAP_ASSIGN_OR_RETURN(Inference inf, backend_->Infer(p.scene));
+  PointClassification out;
+  SEMMAP_ASSIGN_OR_RETURN(out.probabilities, MapRowsToPoints(p.nodes, inf.probabilities));
+  SEMMAP_ASSIGN_OR_RETURN(out.labels, MapLabelsToPoints(p.nodes, inf.labels));
+  out.confidence.resize(out.labels.size());
+  for (size_t i = 0; i < out.labels.size(); ++i)
+    out.confidence[i] = out.probabilities(static_cast<Eigen::Index>(i), out.labels[i]);
+  return out;
+}
+
+Status Classifier::Evaluate(const Scan& scan, ConfusionMatrix* confusion,
+                            const std::vector<bool>& point_mask) const {
+  if (confusion->num_classes() != static_cast<int>(schema_.size()))
+    return Status::InvalidArgument("confusion matrix has " +
+                                   std::to_string(confusion->num_classes()) +
+                                   " classes, the schema " + std::to_string(schema_.size()));
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<int> truth, PointLabels(scan, schema_));
+  if (!point_mask.empty() && point_mask.size() != truth.size())
+    return Status::InvalidArgument("point mask has " + std::to_string(point_mask.size()) +
+                                   " entries, the scan " + std::to_string(truth.size()) +
+                                   " points");
+  SEMMAP_ASSIGN_OR_RETURN(PointClassification r, Classify(scan));
+  if (!point_mask.empty())
+    for (size_t i = 0; i < truth.size(); ++i)
+      if (!point_mask[i]) truth[i] = -1;
+  // Unselected points are not tallied as ignored either.
+  ConfusionMatrix local(confusion->num_classes());
+  for (size_t i = 0; i < truth.size(); ++i) {
+    if (!point_mask.empty() && !point_mask[i]) continue;
+    SEMMAP_RETURN_IF_ERROR(local.Add(truth[i], r.labels[i]));
+  }
+  return confusion->Merge(local);
+}
+
+}  // namespace semmap::classifier

@@ -1,0 +1,389 @@
+// Classifier commands: train, classify, eval (docs/cli.md).
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <random>
+#include <sstream>
+
+#include "cli_util.h"
+#include "commands.h"
+#include "semmap/classifier/metrics.h"
+#include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/readers.h"
+
+namespace semmap::cli {
+namespace {
+
+namespace cls = semmap::classifier;
+
+double Seconds(std::chrono::steady_clock::time_point since) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - since).count();
+}
+
+// Reads one labelled (or unlabelled) file. With the "ground" schema, an ISPRS tile `x.pcd` with
+// its `x-ground.pcd` beside it is read as a ground / non-ground pair.
+StatusOr<Scan> ReadDataFile(const std::string& path, const std::string& format,
+                            const LabelSchema* schema) {
+  ReadOptions ro;
+  SEMMAP_ASSIGN_OR_RETURN(ro.format, ScanFormatFromName(format));
+  if (schema != nullptr && schema->name() == "ground" && path.size() > 4 &&
+      path.ends_with(".pcd") && !path.ends_with("-ground.pcd")) {
+    const std::string ground = path.substr(0, path.size() - 4) + "-ground.pcd";
+    if (std::filesystem::exists(ground)) return ReadIsprsGroundPair(path, ground);
+  }
+  return ReadScan(path, ro);
+}
+
+Status CheckLabelled(const Scan& scan, const LabelSchema& schema) {
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<int> y, cls::PointLabels(scan, schema));
+  for (int v : y)
+    if (v >= 0) return Status::Ok();
+  return Status::InvalidArgument(scan.source + ": no point has a class of schema '" +
+                                 schema.name() + "' (every code is ignored)");
+}
+
+// Keeps a seeded random fraction of the points (and their labels and extras).
+Scan Subsample(const Scan& in, double fraction, uint64_t seed) {
+  if (fraction >= 1.0) return in;
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<double> u(0.0, 1.0);
+  Scan out;
+  out.T_world_sensor = in.T_world_sensor;
+  out.origin_world = in.origin_world;
+  out.source = in.source;
+  out.num_classes = in.num_classes;
+  for (size_t i = 0; i < in.size(); ++i) {
+    if (u(rng) >= fraction) continue;
+    out.points.push_back(in.points[i]);
+    if (in.raw_labels.size() == in.size()) out.raw_labels.push_back(in.raw_labels[i]);
+    if (in.labels.size() == in.size()) out.labels.push_back(in.labels[i]);
+    if (in.intensity.size() == in.size()) out.intensity.push_back(in.intensity[i]);
+    if (in.rgb.size() == 3 * in.size())
+      out.rgb.insert(out.rgb.end(), in.rgb.begin() + 3 * i, in.rgb.begin() + 3 * i + 3);
+  }
+  return out;
+}
+
+nlohmann::json MetricsJson(const cls::ConfusionMatrix& m, const LabelSchema& schema) {
+  std::vector<std::string> names;
+  for (const auto& c : schema.classes()) names.push_back(c.name);
+  auto text = cls::MetricsToJson(cls::ComputeMetrics(m), m, names);
+  return text.ok() ? nlohmann::json::parse(*text) : nlohmann::json();
+}
+
+std::string Fmt(double v) {
+  if (std::isnan(v)) return "-";
+  char b[32];
+  std::snprintf(b, sizeof(b), "%.4f", v);
+  return b;
+}
+
+void PrintMetrics(const cls::ConfusionMatrix& m, const LabelSchema& schema, std::ostream& os) {
+  const cls::Metrics r = cls::ComputeMetrics(m);
+  os << "points scored " << r.points << ", ignored " << r.ignored << "\n";
+  os << "overall accuracy " << Fmt(r.overall_accuracy) << "\n";
+  os << "macro precision " << Fmt(r.macro_precision) << "  recall " << Fmt(r.macro_recall)
+     << "  F1 " << Fmt(r.macro_f1) << "  mean IoU " << Fmt(r.mean_iou) << "\n";
+  os << "micro precision " << Fmt(r.micro_precision) << "  recall " << Fmt(r.micro_recall)
+     << "  F1 " << Fmt(r.micro_f1) << "\n";
+  os << "class                precision  recall     F1         IoU        support\n";
+  for (size_t c = 0; c < schema.size(); ++c) {
+    const auto& k = r.per_class[c];
+    char line[256];
+    std::snprintf(line, sizeof(line), "%-20s %-10s %-10s %-10s %-10s %llu\n",
+                  schema.classes()[c].name.c_str(), Fmt(k.present ? k.precision : NAN).c_str(),
+                  Fmt(k.present ? k.recall : NAN).c_str(), Fmt(k.present ? k.f1 : NAN).c_str(),
+                  Fmt(k.present ? k.iou : NAN).c_str(), static_cast<unsigned long long>(k.support));
+    os << line;
+  }
+  os << "confusion (rows = truth, columns = predicted):\n";
+  for (size_t t = 0; t < schema.size(); ++t) {
+    os << "  " << schema.classes()[t].name << ":";
+    for (size_t p = 0; p < schema.size(); ++p)
+      os << " " << m.at(static_cast<int>(t), static_cast<int>(p));
+    os << "\n";
+  }
+}
+
+// ---- train -------------------------------------------------------------------------------
+
+struct TrainArgs {
+  std::string backend, labels, out, graph, config_file, format = "auto";
+  std::vector<std::string> validate, files;
+  int trees = -1;
+  double voxel = -1;
+  bool json = false;
+};
+
+int RunTrain(const TrainArgs& a) {
+  auto schema = ResolveSchema(a.labels);
+  if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+  StatusOr<cls::ClassifierConfig> config = Status::Internal("unset");
+  if (!a.config_file.empty()) {
+    std::ifstream in(a.config_file);
+    if (!in) return Fail(Status::NotFound("--config: cannot open " + a.config_file));
+    std::stringstream ss;
+    ss << in.rdbuf();
+    config = cls::ClassifierConfigFromJson(ss.str());
+    if (!config.ok()) return Fail(config.status().WithContext("--config " + a.config_file));
+    if (!a.backend.empty() && a.backend != config->backend)
+      return Fail(Status::InvalidArgument("--backend " + a.backend + " differs from the config's " +
+                                          config->backend));
+  } else {
+    if (a.backend.empty())
+      return Fail(Status::InvalidArgument("--backend is required (or --config FILE)"));
+    config = cls::DefaultClassifierConfig(a.backend);
+    if (!config.ok()) return Fail(config.status().WithContext("--backend"));
+  }
+  if (!a.graph.empty()) {
+    auto g = cls::GraphKindFromName(a.graph);
+    if (!g.ok()) return Fail(g.status().WithContext("--graph"));
+    config->graph.kind = *g;
+  }
+  if (a.trees > 0) config->options.forest_trees = a.trees;
+  if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
+  auto classifier = cls::Classifier::Create(*config, *schema);
+  if (!classifier.ok()) return Fail(classifier.status());
+
+  const auto t0 = std::chrono::steady_clock::now();
+  std::vector<cls::PreparedScan> prepared;
+  uint64_t points = 0;
+  for (const auto& f : a.files) {
+    auto scan = ReadDataFile(f, a.format, &*schema);
+    if (!scan.ok()) return Fail(scan.status());
+    if (Status st = CheckLabelled(*scan, *schema); !st.ok()) return Fail(st);
+    auto p = classifier->Prepare(*scan, true);
+    if (!p.ok()) return Fail(p.status());
+    points += scan->size();
+    prepared.push_back(std::move(p).value());
+  }
+  const double prepare_s = Seconds(t0);
+  const auto t1 = std::chrono::steady_clock::now();
+  if (Status st = classifier->TrainPrepared(prepared); !st.ok()) return Fail(st);
+  const double train_s = Seconds(t1);
+  prepared.clear();
+  if (Status st = classifier->Save(a.out); !st.ok()) return Fail(st);
+
+  nlohmann::json j = {{"model", a.out},
+                      {"backend", config->backend},
+                      {"graph", cls::GraphKindName(config->graph.kind)},
+                      {"schema", schema->name()},
+                      {"training_files", a.files},
+                      {"training_points", points},
+                      {"prepare_s", prepare_s},
+                      {"train_s", train_s}};
+  if (!a.validate.empty()) {
+    cls::ConfusionMatrix m(static_cast<int>(schema->size()));
+    for (const auto& f : a.validate) {
+      auto scan = ReadDataFile(f, a.format, &*schema);
+      if (!scan.ok()) return Fail(scan.status().WithContext("--validate"));
+      if (Status st = classifier->Evaluate(*scan, &m); !st.ok()) return Fail(st);
+    }
+    j["validation_files"] = a.validate;
+    j["validation"] = MetricsJson(m, *schema);
+    if (!a.json) {
+      std::cout << "validation on " << a.validate.size() << " file(s):\n";
+      PrintMetrics(m, *schema, std::cout);
+    }
+  }
+  if (a.json) {
+    std::cout << j.dump(2) << "\n";
+  } else {
+    std::cout << "trained " << config->backend << " (graph "
+              << cls::GraphKindName(config->graph.kind) << ") on " << points << " points of "
+              << a.files.size() << " file(s) in " << Fmt(prepare_s + train_s)
+              << " s; model written to " << a.out << "\n";
+  }
+  return 0;
+}
+
+// ---- classify ----------------------------------------------------------------------------
+
+struct ClassifyArgs {
+  std::string model, out, file, format = "auto";
+  bool json = false;
+};
+
+Status WriteClassified(const std::string& path, const Scan& scan,
+                       const cls::PointClassification& r) {
+  const bool ply = path.ends_with(".ply");
+  if (!ply && !path.ends_with(".pcd"))
+    return Status::InvalidArgument("--out must end in .ply or .pcd (got " + path + ")");
+  std::ofstream out(path, std::ios::trunc);
+  if (!out) return Status::IoError("cannot write " + path);
+  const size_t n = scan.size();
+  if (ply) {
+    out << "ply\nformat ascii 1.0\ncomment semmap classify\nelement vertex " << n
+        << "\nproperty double x\nproperty double y\nproperty double z\n"
+        << "property int label\nproperty float confidence\nend_header\n";
+  } else {
+    out << "# .PCD v0.7 - semmap classify\nVERSION 0.7\nFIELDS x y z label confidence\n"
+        << "SIZE 8 8 8 4 4\nTYPE F F F I F\nCOUNT 1 1 1 1 1\nWIDTH " << n
+        << "\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS " << n << "\nDATA ascii\n";
+  }
+  char line[160];
+  for (size_t i = 0; i < n; ++i) {
+    const Eigen::Vector3d p = scan.WorldPoint(i);
+    std::snprintf(line, sizeof(line), "%.4f %.4f %.4f %d %.5f\n", p.x(), p.y(), p.z(), r.labels[i],
+                  r.confidence[i]);
+    out << line;
+  }
+  if (!out) return Status::IoError("write failed: " + path);
+  return Status::Ok();
+}
+
+int RunClassify(const ClassifyArgs& a) {
+  auto classifier = cls::Classifier::Load(a.model);
+  if (!classifier.ok()) return Fail(classifier.status().WithContext("--model"));
+  auto scan = ReadDataFile(a.file, a.format, nullptr);
+  if (!scan.ok()) return Fail(scan.status());
+  const auto t0 = std::chrono::steady_clock::now();
+  auto r = classifier->Classify(*scan);
+  if (!r.ok()) return Fail(r.status());
+  const double s = Seconds(t0);
+  if (Status st = WriteClassified(a.out, *scan, *r); !st.ok()) return Fail(st.WithContext("--out"));
+  const LabelSchema& schema = classifier->schema();
+  std::vector<uint64_t> counts(schema.size(), 0);
+  for (int l : r->labels) ++counts[l];
+  if (a.json) {
+    nlohmann::json per;
+    for (size_t c = 0; c < schema.size(); ++c) per[schema.classes()[c].name] = counts[c];
+    std::cout << nlohmann::json{{"file", a.file},
+                                {"out", a.out},
+                                {"points", scan->size()},
+                                {"backend", classifier->config().backend},
+                                {"schema", schema.name()},
+                                {"classify_s", s},
+                                {"classes", per}}
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << "classified " << scan->size() << " points with " << classifier->config().backend
+              << " in " << Fmt(s) << " s -> " << a.out << "\n";
+    for (size_t c = 0; c < schema.size(); ++c)
+      std::cout << "  " << schema.classes()[c].name << ": " << counts[c] << "\n";
+  }
+  return 0;
+}
+
+// ---- eval --------------------------------------------------------------------------------
+
+struct EvalArgs {
+  std::string model, labels, format = "auto";
+  std::vector<std::string> files;
+  double subsample = 1.0;
+  uint64_t seed = 1;
+  bool json = false, per_file = false;
+};
+
+int RunEval(const EvalArgs& a) {
+  if (!(a.subsample > 0.0 && a.subsample <= 1.0))
+    return Fail(Status::InvalidArgument("--subsample must be in (0, 1] (got " +
+                                        std::to_string(a.subsample) + ")"));
+  auto classifier = cls::Classifier::Load(a.model);
+  if (!classifier.ok()) return Fail(classifier.status().WithContext("--model"));
+  auto schema = ResolveSchema(a.labels);
+  if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+  if (Status st = cls::CheckSameClasses(classifier->schema(), *schema); !st.ok())
+    return Fail(st.WithContext("--labels"));
+  const int c = static_cast<int>(schema->size());
+  cls::ConfusionMatrix pooled(c);
+  nlohmann::json files = nlohmann::json::array();
+  std::ostringstream report;  // printed only when every file succeeded
+  double total_s = 0;
+  // Scored against the schema given on the command line: its code table decides what is ignored.
+  for (size_t k = 0; k < a.files.size(); ++k) {
+    const auto& f = a.files[k];
+    auto read = ReadDataFile(f, a.format, &*schema);
+    if (!read.ok()) return Fail(read.status());
+    const Scan scan = Subsample(*read, a.subsample, a.seed + k);
+    if (scan.size() == 0)
+      return Fail(Status::InvalidArgument(f + ": no point left after --subsample"));
+    auto truth = cls::PointLabels(scan, *schema);
+    if (!truth.ok()) return Fail(truth.status());
+    const auto t0 = std::chrono::steady_clock::now();
+    auto r = classifier->Classify(scan);
+    if (!r.ok()) return Fail(r.status());
+    const double s = Seconds(t0);
+    total_s += s;
+    cls::ConfusionMatrix m(c);
+    if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
+    if (Status st = pooled.Merge(m); !st.ok()) return Fail(st);
+    nlohmann::json fj = MetricsJson(m, *schema);
+    fj["file"] = f;
+    fj["classify_s"] = s;
+    files.push_back(std::move(fj));
+    if (!a.json && a.per_file) {
+      report << "== " << f << " (" << Fmt(s) << " s)\n";
+      PrintMetrics(m, *schema, report);
+    }
+  }
+  if (a.json) {
+    nlohmann::json j = MetricsJson(pooled, *schema);
+    j["backend"] = classifier->config().backend;
+    j["graph"] = cls::GraphKindName(classifier->config().graph.kind);
+    j["model"] = a.model;
+    j["subsample"] = a.subsample;
+    j["classify_s"] = total_s;
+    j["files"] = std::move(files);
+    std::cout << j.dump(2) << "\n";
+  } else {
+    std::cout << report.str();
+    std::cout << "== pooled over " << a.files.size() << " file(s), backend "
+              << classifier->config().backend << " (" << Fmt(total_s) << " s)\n";
+    PrintMetrics(pooled, *schema, std::cout);
+  }
+  return 0;
+}
+
+}  // namespace
+
+void AddClassifyCommands(CLI::App& app, int* exit_code) {
+  {
+    auto a = std::make_shared<TrainArgs>();
+    CLI::App* t = app.add_subcommand("train", "Train a point classifier on labelled files");
+    t->add_option("--backend", a->backend,
+                  "crf.lbp, crf.dense, mrf.greedy, unary.rf or unary.logistic");
+    t->add_option("--labels", a->labels, "Label schema (built-in name or file)")->required();
+    t->add_option("--out", a->out, "Model file to write")->required();
+    t->add_option("--validate", a->validate, "Labelled files scored after training");
+    t->add_option("--graph", a->graph,
+                  "Override the graph: none, knn, radius, voxel, "
+                  "supervoxel, segments");
+    t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
+    t->add_option("--trees", a->trees, "Random-forest trees");
+    t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
+    t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
+    t->add_flag("--json", a->json, "Print JSON");
+    t->add_option("files", a->files, "Labelled training files")->required();
+    t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
+  }
+  {
+    auto a = std::make_shared<ClassifyArgs>();
+    CLI::App* c = app.add_subcommand("classify", "Classify every point of a file");
+    c->add_option("--model", a->model, "Model file")->required();
+    c->add_option("--out", a->out, "Output .ply or .pcd (x y z label confidence)")->required();
+    c->add_option("--format", a->format, "Input format");
+    c->add_flag("--json", a->json, "Print JSON");
+    c->add_option("file", a->file, "Point-cloud file")->required();
+    c->callback([a, exit_code] { *exit_code = RunClassify(*a); });
+  }
+  {
+    auto a = std::make_shared<EvalArgs>();
+    CLI::App* e = app.add_subcommand("eval", "Score a model on labelled files");
+    e->add_option("--model", a->model, "Model file")->required();
+    e->add_option("--labels", a->labels, "Label schema of the files")->required();
+    e->add_option("--subsample", a->subsample,
+                  "Classify and score a seeded random fraction of each file's points");
+    e->add_option("--seed", a->seed, "Seed of --subsample");
+    e->add_option("--format", a->format, "Input format");
+    e->add_flag("--per-file", a->per_file, "Also print each file's figures");
+    e->add_flag("--json", a->json, "Print JSON (pooled figures plus a `files` array)");
+    e->add_option("files", a->files, "Labelled files")->required();
+    e->callback([a, exit_code] { *exit_code = RunEval(*a); });
+  }
+}
+
+}  // namespace semmap::cli

@@ -1,0 +1,306 @@
+// The classification pipeline and its model file, on labelled points of the generated demo
+// scene (mapstore's DemoScene): a second scene with another seed is the test set.
+#include "semmap/classifier/pipeline.h"
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "semmap/mapstore/demo_scene.h"
+
+namespace semmap::classifier {
+namespace {
+
+// Dense labelled surface samples of a small demo street (world frame, `labels` = demo ids).
+Scan DemoPoints(uint64_t seed, double spacing_m = 0.35) {
+  DemoSceneOptions o;
+  o.seed = seed;
+  o.length_m = 30.0;
+  o.num_poles = 3;
+  auto scene = DemoScene::Generate(o);
+  EXPECT_TRUE(scene.ok()) << scene.status().ToString();
+  auto scan = scene->SampleSurfaces(spacing_m, seed);
+  EXPECT_TRUE(scan.ok()) << scan.status().ToString();
+  scan->source = "demo:" + std::to_string(seed);
+  return std::move(scan).value();
+}
+
+const Scan& TrainScan() {
+  static const Scan* s = new Scan(DemoPoints(1));
+  return *s;
+}
+const Scan& TestScan() {
+  static const Scan* s = new Scan(DemoPoints(2));
+  return *s;
+}
+
+ClassifierConfig SmallConfig(const std::string& backend) {
+  auto c = DefaultClassifierConfig(backend);
+  EXPECT_TRUE(c.ok()) << c.status().ToString();
+  c->features.knn_scales = {10, 20};
+  c->features.hor = false;
+  c->options.forest_trees = 10;
+  c->options.forest_depth = 10;
+  return *c;
+}
+
+double Accuracy(const std::vector<int>& truth, const std::vector<int>& pred) {
+  size_t ok = 0, n = 0;
+  for (size_t i = 0; i < truth.size(); ++i)
+    if (truth[i] >= 0) {
+      ++n;
+      ok += truth[i] == pred[i];
+    }
+  return n ? static_cast<double>(ok) / n : 0.0;
+}
+
+Classifier TrainedRf() {
+  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  EXPECT_TRUE(c.ok()) << c.status().ToString();
+  const Status st = c->Train({TrainScan()});
+  EXPECT_TRUE(st.ok()) << st.ToString();
+  return std::move(c).value();
+}
+
+TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
+  auto lbp = DefaultClassifierConfig("crf.lbp");
+  ASSERT_TRUE(lbp.ok());
+  EXPECT_EQ(lbp->graph.kind, GraphKind::kKnn);
+  EXPECT_EQ(lbp->graph.knn_k, 6);
+  EXPECT_TRUE(lbp->features.hor);
+  auto mrf = DefaultClassifierConfig("mrf.greedy");
+  ASSERT_TRUE(mrf.ok());
+  EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);
+  auto rf = DefaultClassifierConfig("unary.rf");
+  ASSERT_TRUE(rf.ok());
+  EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
+  auto bad = DefaultClassifierConfig("crf.nope");
+  ASSERT_FALSE(bad.ok());
+  EXPECT_EQ(bad.status().code(), StatusCode::kNotFound);
+  EXPECT_NE(bad.status().message().find("crf.lbp"), std::string::npos);
+}
+
+TEST(ClassifierConfigTest, JsonRoundTripForEveryBackend) {
+  for (const std::string name :
+       {"crf.lbp", "crf.dense", "mrf.greedy", "unary.rf", "unary.logistic"}) {
+    auto c = DefaultClassifierConfig(name);
+    ASSERT_TRUE(c.ok()) << name;
+    c->graph.kind = GraphKind::kVoxel;
+    c->graph.voxel.voxel_size_m = 0.3f;
+    c->features.knn_scales = {8, 16};
+    c->options.forest_trees = 7;
+    const std::string json = ClassifierConfigToJson(*c);
+    auto back = ClassifierConfigFromJson(json);
+    ASSERT_TRUE(back.ok()) << back.status().ToString();
+    EXPECT_EQ(ClassifierConfigToJson(*back), json) << name;
+    EXPECT_EQ(back->graph.kind, GraphKind::kVoxel);
+    EXPECT_FLOAT_EQ(back->graph.voxel.voxel_size_m, 0.3f);
+    EXPECT_EQ(back->options.forest_trees, 7);
+  }
+}
+
+TEST(ClassifierConfigTest, BadValuesNameTheField) {
+  ClassifierConfig c = SmallConfig("crf.lbp");
+  c.options.crf_form = "diagonal";
+  Status st = ValidateClassifierConfig(c);
+  ASSERT_FALSE(st.ok());
+  EXPECT_NE(st.message().find("options.crf_form"), std::string::npos) << st.message();
+  c = SmallConfig("unary.rf");
+  c.options.forest_trees = 0;
+  st = ValidateClassifierConfig(c);
+  EXPECT_NE(st.message().find("options.forest_trees"), std::string::npos) << st.message();
+  auto g = GraphKindFromName("grid");
+  ASSERT_FALSE(g.ok());
+  EXPECT_NE(g.status().message().find("supervoxel"), std::string::npos);
+  auto j = ClassifierConfigFromJson("{\"features\": {}}");
+  EXPECT_FALSE(j.ok());
+  j = ClassifierConfigFromJson("not json");
+  EXPECT_FALSE(j.ok());
+}
+
+TEST(PointLabelsTest, RawCodesThroughTheSchemaUnmappedIgnored) {
+  auto schema = LabelSchema::Builtin("oakland5");
+  ASSERT_TRUE(schema.ok());
+  Scan s;
+  s.points.assign(4, Eigen::Vector3d::Zero());
+  s.raw_labels = {1200, 1400, 1501, kNoRawLabel};  // ground, facade, vehicle (ignored), none
+  auto y = PointLabels(s, *schema);
+  ASSERT_TRUE(y.ok());
+  EXPECT_EQ((*y)[0], *schema->FindByName("ground"));
+  EXPECT_EQ((*y)[1], *schema->FindByName("facade"));
+  EXPECT_EQ((*y)[2], -1);
+  EXPECT_EQ((*y)[3], -1);
+  s.raw_labels.clear();
+  EXPECT_FALSE(PointLabels(s, *schema).ok());
+}
+
+TEST(PipelineTest, UnaryForestLearnsTheDemoStreet) {
+  Classifier c = TrainedRf();
+  ASSERT_TRUE(c.trained());
+  auto r = c.Classify(TestScan());
+  ASSERT_TRUE(r.ok()) << r.status().ToString();
+  ASSERT_EQ(r->labels.size(), TestScan().size());
+  ASSERT_EQ(r->probabilities.rows(), static_cast<Eigen::Index>(TestScan().size()));
+  for (size_t i = 0; i < r->labels.size(); i += 97) {
+    EXPECT_NEAR(r->probabilities.row(static_cast<Eigen::Index>(i)).sum(), 1.0f, 1e-4f);
+    EXPECT_FLOAT_EQ(r->confidence[i], r->probabilities(static_cast<Eigen::Index>(i), r->labels[i]));
+  }
+  auto truth = PointLabels(TestScan(), c.schema());
+  ASSERT_TRUE(truth.ok());
+  EXPECT_GT(Accuracy(*truth, r->labels), 0.8);
+  ConfusionMatrix m(static_cast<int>(c.schema().size()));
+  ASSERT_TRUE(c.Evaluate(TestScan(), &m).ok());
+  EXPECT_EQ(m.scored(), TestScan().size());
+}
+
+TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
+  // crf.lbp on the kNN graph and mrf.greedy on the radius graph, and crf.lbp on voxel nodes:
+  // every original point gets a label.
+  struct Case {
+    std::string backend;
+    GraphKind graph;
+  };
+  const Scan small = DemoPoints(3, 0.6);
+  for (const Case& k : {Case{"crf.lbp", GraphKind::kKnn}, Case{"mrf.greedy", GraphKind::kRadius},
+                        Case{"crf.lbp", GraphKind::kVoxel}}) {
+    ClassifierConfig cfg = SmallConfig(k.backend);
+    cfg.graph.kind = k.graph;
+    cfg.graph.voxel.voxel_size_m = 1.0f;
+    cfg.graph.radius_m = 1.0f;
+    auto c = Classifier::Create(cfg, DemoScene::Schema());
+    ASSERT_TRUE(c.ok()) << c.status().ToString();
+    auto prepared = c->Prepare(small, true);
+    ASSERT_TRUE(prepared.ok()) << prepared.status().ToString();
+    if (k.graph == GraphKind::kVoxel)
+      EXPECT_LT(prepared->nodes.num_nodes, static_cast<int>(small.size()));
+    EXPECT_FALSE(prepared->scene.graph.edges.empty());
+    ASSERT_TRUE(c->TrainPrepared({*prepared}).ok()) << k.backend;
+    auto r = c->ClassifyPrepared(*prepared);
+    ASSERT_TRUE(r.ok()) << r.status().ToString();
+    EXPECT_EQ(r->labels.size(), small.size());
+    auto truth = PointLabels(small, c->schema());
+    EXPECT_GT(Accuracy(*truth, r->labels), 0.6) << k.backend << " " << GraphKindName(k.graph);
+  }
+}
+
+TEST(PipelineTest, UntrainedAndUnlabelledInputsFailClearly) {
+  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  ASSERT_TRUE(c.ok());
+  auto r = c->Classify(TestScan());
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kFailedPrecondition);
+  Scan unlabelled = TestScan();
+  unlabelled.labels.clear();
+  Status st = c->Train({unlabelled});
+  ASSERT_FALSE(st.ok());
+  EXPECT_NE(st.message().find("no labels"), std::string::npos) << st.message();
+  Scan all_ignored = TestScan();
+  std::fill(all_ignored.labels.begin(), all_ignored.labels.end(), kNoLabel);
+  st = c->Train({all_ignored});
+  ASSERT_FALSE(st.ok());
+  EXPECT_NE(st.message().find("ignored"), std::string::npos) << st.message();
+  EXPECT_FALSE(c->Save("/nonexistent/x.model").ok());
+}
+
+// ---- model file ------------------------------------------------------------------------------
+
+TEST(ModelFileTest, RoundTripGivesIdenticalResults) {
+  Classifier c = TrainedRf();
+  const std::string path =
+      (std::filesystem::temp_directory_path() / ("semmap_model_" + std::to_string(getpid())))
+          .string();
+  ASSERT_TRUE(c.Save(path).ok());
+  auto loaded = Classifier::Load(path);
+  std::filesystem::remove(path);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  EXPECT_EQ(loaded->config().backend, "unary.rf");
+  EXPECT_EQ(ClassifierConfigToJson(loaded->config()), ClassifierConfigToJson(c.config()));
+  EXPECT_TRUE(loaded->schema() == c.schema());
+  auto a = c.Classify(TestScan());
+  auto b = loaded->Classify(TestScan());
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a->labels, b->labels);
+  EXPECT_TRUE(a->probabilities.isApprox(b->probabilities, 0.0f) ||
+              a->probabilities == b->probabilities);
+}
+
+TEST(ModelFileTest, GraphBackendRoundTrip) {
+  const Scan small = DemoPoints(3, 0.6);
+  ClassifierConfig cfg = SmallConfig("crf.lbp");
+  auto c = Classifier::Create(cfg, DemoScene::Schema());
+  ASSERT_TRUE(c.ok());
+  ASSERT_TRUE(c->Train({small}).ok());
+  auto bytes = c->SaveToBytes();
+  ASSERT_TRUE(bytes.ok());
+  auto loaded = Classifier::LoadFromBytes(*bytes);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  EXPECT_EQ(loaded->config().graph.kind, GraphKind::kKnn);
+  auto a = c->Classify(small);
+  auto b = loaded->Classify(small);
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a->labels, b->labels);
+}
+
+TEST(ModelFileTest, WrongSchemaIsRejected) {
+  Classifier c = TrainedRf();
+  auto oakland = LabelSchema::Builtin("oakland5");
+  ASSERT_TRUE(oakland.ok());
+  const Status st = CheckSameClasses(c.schema(), *oakland);
+  ASSERT_FALSE(st.ok());
+  EXPECT_EQ(st.code(), StatusCode::kFailedPrecondition);
+  EXPECT_NE(st.message().find("oakland5"), std::string::npos) << st.message();
+  EXPECT_NE(st.message().find("demo"), std::string::npos) << st.message();
+  EXPECT_TRUE(CheckSameClasses(c.schema(), DemoScene::Schema()).ok());
+}
+
+TEST(ModelFileTest, WrongVersionBadMagicCorruptAndTruncatedFilesFail) {
+  Classifier c = TrainedRf();
+  auto bytes = c.SaveToBytes();
+  ASSERT_TRUE(bytes.ok());
+  ASSERT_TRUE(Classifier::LoadFromBytes(*bytes).ok());
+  // Layout (proto wire format): 0x0D + fixed32 magic, 0x10 + varint version, payload, checksum.
+  ASSERT_EQ(static_cast<unsigned char>((*bytes)[0]), 0x0D);
+  ASSERT_EQ(static_cast<unsigned char>((*bytes)[5]), 0x10);
+  ASSERT_EQ(static_cast<unsigned char>((*bytes)[6]), 0x01);
+
+  std::string version = *bytes;
+  version[6] = 0x02;
+  auto r = Classifier::LoadFromBytes(version, "m.model");
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kFailedPrecondition);
+  EXPECT_NE(r.status().message().find("version 2"), std::string::npos) << r.status().message();
+
+  std::string magic = *bytes;
+  magic[1] ^= 0x5A;
+  r = Classifier::LoadFromBytes(magic, "m.model");
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kDataLoss);
+  EXPECT_NE(r.status().message().find("magic"), std::string::npos) << r.status().message();
+
+  std::string corrupt = *bytes;
+  corrupt[corrupt.size() / 2] ^= 0x01;
+  r = Classifier::LoadFromBytes(corrupt, "m.model");
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kDataLoss);
+  EXPECT_NE(r.status().message().find("m.model"), std::string::npos);
+
+  for (size_t keep :
+       {bytes->size() - 1, bytes->size() - 9, bytes->size() / 2, size_t{10}, size_t{0}}) {
+    r = Classifier::LoadFromBytes(bytes->substr(0, keep), "m.model");
+    ASSERT_FALSE(r.ok()) << keep;
+    EXPECT_EQ(r.status().code(), StatusCode::kDataLoss) << keep << ": " << r.status().ToString();
+  }
+
+  r = Classifier::LoadFromBytes("plain text, not a model", "m.model");
+  EXPECT_FALSE(r.ok());
+  r = Classifier::Load("/nonexistent/semmap.model");
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), StatusCode::kNotFound);
+}
+
+}  // namespace
+}  // namespace semmap::classifier

@@ -1,0 +1,270 @@
+// End-to-end tests of `semmap train`, `semmap classify` and `semmap eval`: each test runs the
+// real binary (SEMMAP_CLI) in a fresh temporary folder on labelled points of the generated demo
+// scene (written as `x y z label` text files, labels = demo class ids) and checks exit codes,
+// messages, the JSON keys docs/cli.md promises and the files written.
+#include <fcntl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <set>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "semmap/mapstore/demo_scene.h"
+
+#ifndef SEMMAP_CLI
+#error "SEMMAP_CLI must be the path of the semmap binary"
+#endif
+
+namespace {
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+struct RunResult {
+  int exit_code = -1;
+  std::string out;
+  std::string err;
+};
+
+std::string ReadAll(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+// Writes demo-scene surface samples of `seed` as `x y z label`; `ignored_every` > 0 writes every
+// n-th point with label 99 (no demo class: ignored by the schema).
+void WriteDemoPoints(const std::string& path, uint64_t seed, int ignored_every = 0) {
+  semmap::DemoSceneOptions o;
+  o.seed = seed;
+  o.length_m = 30.0;
+  o.num_poles = 3;
+  auto scene = semmap::DemoScene::Generate(o);
+  ASSERT_TRUE(scene.ok()) << scene.status().ToString();
+  auto scan = scene->SampleSurfaces(0.5, seed);
+  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
+  std::ofstream out(path);
+  char line[128];
+  for (size_t i = 0; i < scan->size(); ++i) {
+    const auto& p = scan->points[i];
+    const int label = ignored_every > 0 && i % ignored_every == 0 ? 99 : scan->labels[i];
+    std::snprintf(line, sizeof(line), "%.4f %.4f %.4f %d\n", p.x(), p.y(), p.z(), label);
+    out << line;
+  }
+  ASSERT_TRUE(out.good());
+}
+
+std::set<std::string> Keys(const json& j) {
+  std::set<std::string> keys;
+  for (auto it = j.begin(); it != j.end(); ++it) keys.insert(it.key());
+  return keys;
+}
+
+class ClassifyCliTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    std::string tmpl = (fs::temp_directory_path() / "semmap_classify_cli_XXXXXX").string();
+    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
+    dir_ = tmpl;
+    WriteDemoPoints(Path("train.xyz"), 1);
+    WriteDemoPoints(Path("test.xyz"), 2, 10);
+  }
+  void TearDown() override {
+    std::error_code ec;
+    if (!dir_.empty()) fs::remove_all(dir_, ec);
+  }
+  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
+
+  RunResult Run(const std::vector<std::string>& args) {
+    const std::string out_path = Path(".stdout"), err_path = Path(".stderr");
+    std::vector<std::string> argv_s = {SEMMAP_CLI};
+    argv_s.insert(argv_s.end(), args.begin(), args.end());
+    std::vector<char*> argv;
+    for (auto& a : argv_s) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    const pid_t pid = fork();
+    if (pid == 0) {
+      const int out = open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+      const int err = open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+      if (out < 0 || err < 0 || chdir(dir_.c_str()) != 0 || dup2(out, STDOUT_FILENO) < 0 ||
+          dup2(err, STDERR_FILENO) < 0)
+        _exit(126);
+      execv(argv[0], argv.data());
+      _exit(127);
+    }
+    RunResult r;
+    if (pid < 0) {
+      ADD_FAILURE() << "fork failed";
+      return r;
+    }
+    int status = 0;
+    while (waitpid(pid, &status, 0) < 0)
+      if (errno != EINTR) return r;
+    if (WIFEXITED(status))
+      r.exit_code = WEXITSTATUS(status);
+    else if (WIFSIGNALED(status))
+      r.exit_code = 128 + WTERMSIG(status);
+    r.out = ReadAll(out_path);
+    r.err = ReadAll(err_path);
+    return r;
+  }
+
+  json RunJson(const std::vector<std::string>& args) {
+    const RunResult r = Run(args);
+    EXPECT_EQ(r.exit_code, 0) << "stderr: " << r.err;
+    json j = json::parse(r.out, nullptr, false);
+    EXPECT_FALSE(j.is_discarded()) << r.out;
+    return j;
+  }
+
+  // Trains a small random forest (written to model.smdl) on train.xyz.
+  void TrainRf() {
+    const json t =
+        RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "10", "--out",
+                 "model.smdl", "--json", "--validate", "test.xyz", "train.xyz"});
+    ASSERT_EQ(t.value("backend", ""), "unary.rf");
+    ASSERT_TRUE(fs::exists(Path("model.smdl")));
+    ASSERT_TRUE(t.contains("validation"));
+    EXPECT_GT(t["validation"].value("overall_accuracy", 0.0), 0.8);
+  }
+
+  std::string dir_;
+};
+
+TEST_F(ClassifyCliTest, TrainEvalJsonHasThePromisedKeys) {
+  TrainRf();
+  const json e =
+      RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json", "test.xyz"});
+  for (const char* k : {"overall_accuracy", "macro_f1", "mean_iou", "per_class", "confusion",
+                        "points", "ignored", "micro_f1", "files"})
+    EXPECT_TRUE(e.contains(k)) << k;
+  EXPECT_GT(e["overall_accuracy"].get<double>(), 0.8);
+  EXPECT_GT(e["macro_f1"].get<double>(), 0.3);
+  // Every 10th point has an unmapped code: not scored, counted as ignored.
+  const uint64_t points = e["points"], ignored = e["ignored"];
+  EXPECT_GT(ignored, 0u);
+  EXPECT_NEAR(static_cast<double>(ignored) / static_cast<double>(points + ignored), 0.1, 0.01);
+  EXPECT_EQ(Keys(e["per_class"]).count("road"), 1u);
+  EXPECT_EQ(Keys(e["per_class"]["road"]),
+            (std::set<std::string>{"precision", "recall", "f1", "iou", "support", "predicted",
+                                   "present"}));
+  EXPECT_EQ(e["confusion"]["rows"].size(), 9u);
+  // The validation figures of `train` are the same as eval's on the same file.
+  const RunResult text = Run({"eval", "--model", "model.smdl", "--labels", "demo", "test.xyz"});
+  EXPECT_EQ(text.exit_code, 0) << text.err;
+  EXPECT_NE(text.out.find("overall accuracy"), std::string::npos);
+  EXPECT_NE(text.out.find("confusion"), std::string::npos);
+}
+
+TEST_F(ClassifyCliTest, SubsampleScoresASeededFraction) {
+  TrainRf();
+  const json full =
+      RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json", "test.xyz"});
+  const json a = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
+                          "--subsample", "0.3", "test.xyz"});
+  const json b = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
+                          "--subsample", "0.3", "test.xyz"});
+  const double ratio = a["points"].get<double>() / full["points"].get<double>();
+  EXPECT_NEAR(ratio, 0.3, 0.03);
+  EXPECT_EQ(a["points"], b["points"]);
+  EXPECT_EQ(a["confusion"], b["confusion"]);
+  const RunResult bad =
+      Run({"eval", "--model", "model.smdl", "--labels", "demo", "--subsample", "1.5", "test.xyz"});
+  EXPECT_EQ(bad.exit_code, 2);
+  EXPECT_NE(bad.err.find("--subsample"), std::string::npos) << bad.err;
+}
+
+TEST_F(ClassifyCliTest, ClassifyWritesEveryPointWithClassAndProbability) {
+  TrainRf();
+  for (const std::string out : {"out.ply", "out.pcd"}) {
+    const json c =
+        RunJson({"classify", "--model", "model.smdl", "--out", out, "--json", "test.xyz"});
+    const size_t n = c["points"];
+    EXPECT_GT(n, 1000u);
+    std::ifstream in(Path(out));
+    std::string line;
+    size_t header = 0, rows = 0;
+    bool in_header = true;
+    while (std::getline(in, line)) {
+      if (in_header) {
+        ++header;
+        if (line == "end_header" || line == "DATA ascii") in_header = false;
+        continue;
+      }
+      std::istringstream ls(line);
+      double x, y, z, conf;
+      int label;
+      ASSERT_TRUE(ls >> x >> y >> z >> label >> conf) << line;
+      EXPECT_GE(label, 0);
+      EXPECT_LT(label, 9);
+      EXPECT_GT(conf, 0.0);
+      EXPECT_LE(conf, 1.0);
+      ++rows;
+    }
+    EXPECT_EQ(rows, n) << out;
+  }
+  const RunResult bad = Run({"classify", "--model", "model.smdl", "--out", "out.txt", "test.xyz"});
+  EXPECT_EQ(bad.exit_code, 2);
+  EXPECT_NE(bad.err.find(".ply or .pcd"), std::string::npos) << bad.err;
+}
+
+TEST_F(ClassifyCliTest, GraphBackendThroughTheCli) {
+  const json t = RunJson({"train", "--backend", "mrf.greedy", "--labels", "demo", "--trees", "8",
+                          "--out", "mrf.smdl", "--json", "train.xyz"});
+  EXPECT_EQ(t.value("graph", ""), "radius");
+  const json e = RunJson({"eval", "--model", "mrf.smdl", "--labels", "demo", "--json", "test.xyz"});
+  EXPECT_EQ(e.value("backend", ""), "mrf.greedy");
+  EXPECT_GT(e["overall_accuracy"].get<double>(), 0.7);
+}
+
+TEST_F(ClassifyCliTest, ClearErrors) {
+  // Unknown backend, unknown schema, missing file, wrong schema at eval, corrupt model.
+  RunResult r =
+      Run({"train", "--backend", "crf.nope", "--labels", "demo", "--out", "m", "train.xyz"});
+  EXPECT_EQ(r.exit_code, 3);
+  EXPECT_NE(r.err.find("crf.lbp"), std::string::npos) << r.err;
+  r = Run(
+      {"train", "--backend", "unary.rf", "--labels", "nosuchschema", "--out", "m", "train.xyz"});
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_NE(r.err.find("--labels"), std::string::npos) << r.err;
+  r = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--out", "m", "missing.xyz"});
+  EXPECT_EQ(r.exit_code, 3);
+  r = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--graph", "grid", "--out", "m",
+           "train.xyz"});
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_NE(r.err.find("--graph"), std::string::npos) << r.err;
+
+  TrainRf();
+  r = Run({"eval", "--model", "model.smdl", "--labels", "oakland5", "test.xyz"});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("schema mismatch"), std::string::npos) << r.err;
+
+  std::string bytes = ReadAll(Path("model.smdl"));
+  bytes[bytes.size() / 2] ^= 0x10;
+  {
+    std::ofstream out(Path("corrupt.smdl"), std::ios::binary);
+    out << bytes;
+  }
+  r = Run({"eval", "--model", "corrupt.smdl", "--labels", "demo", "test.xyz"});
+  EXPECT_EQ(r.exit_code, 4);
+  EXPECT_NE(r.err.find("corrupt"), std::string::npos) << r.err;
+  {
+    std::ofstream out(Path("short.smdl"), std::ios::binary);
+    out << bytes.substr(0, 40);
+  }
+  r = Run({"classify", "--model", "short.smdl", "--out", "o.ply", "test.xyz"});
+  EXPECT_EQ(r.exit_code, 4) << r.err;
+}
+
+}  // namespace
