@@ -54,9 +54,10 @@ struct BackendOptions {
   int forest_trees = 50;
   int forest_depth = 16;
   int forest_min_samples = 5;
-  /// Inverse-frequency class weights ~ (1 / frequency)^power; 1 makes a class of 0.5 % weigh as
-  /// much as one of 60 %, which floods the prediction with the rare classes.
-  float forest_class_weight_power = 0.5f;
+  /// Inverse-frequency class weights ~ (1 / frequency)^power. 0 (unweighted, as CGAL's forest)
+  /// scored best on Oakland; 1 makes a class of 0.5 % weigh as much as one of 60 % and floods
+  /// the prediction with the rare classes (docs/results.md).
+  float forest_class_weight_power = 0.0f;
   // unary.logistic
   float logistic_l2 = 1e-3f;
   // crf.lbp
