@@ -17,5 +17,6 @@ int ServeMain(int argc, char** argv);
 void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, info, delete
 void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);  // status
+void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
 
 }  // namespace semmap::cli
