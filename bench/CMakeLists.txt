@@ -10,7 +10,9 @@ target_compile_options(integration_bench PRIVATE ${SEMMAP_WARNINGS})
 find_package(CGAL 5.5 QUIET)
 if(CGAL_FOUND)
   find_package(TBB QUIET)
-  add_executable(cgal_classify cgal_classify.cpp)
+  # Not part of the default build (one translation unit of CGAL templates takes minutes):
+  # bench/run_cgal_bench builds it.
+  add_executable(cgal_classify EXCLUDE_FROM_ALL cgal_classify.cpp)
   target_link_libraries(cgal_classify PRIVATE CGAL::CGAL semmap_metrics semmap_mapstore
     CLI11::CLI11 nlohmann_json::nlohmann_json)
   if(TBB_FOUND)
