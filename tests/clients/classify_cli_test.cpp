@@ -19,29 +19,16 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "clients/cli_testing.h"
 #include "semmap/mapstore/demo_scene.h"
-
-#ifndef SEMMAP_CLI
-#error "SEMMAP_CLI must be the path of the semmap binary"
-#endif
 
 namespace {
 
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-struct RunResult {
-  int exit_code = -1;
-  std::string out;
-  std::string err;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
+using semmap::cli_testing::ReadAll;
+using semmap::cli_testing::RunResult;
 
 // Writes demo-scene surface samples of `seed` as `x y z label`; `ignored_every` > 0 writes every
 // n-th point with label 99 (no demo class: ignored by the schema).
@@ -87,37 +74,7 @@ class ClassifyCliTest : public ::testing::Test {
   std::string Path(const std::string& name) const { return dir_ + "/" + name; }
 
   RunResult Run(const std::vector<std::string>& args) {
-    const std::string out_path = Path(".stdout"), err_path = Path(".stderr");
-    std::vector<std::string> argv_s = {SEMMAP_CLI};
-    argv_s.insert(argv_s.end(), args.begin(), args.end());
-    std::vector<char*> argv;
-    for (auto& a : argv_s) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    const pid_t pid = fork();
-    if (pid == 0) {
-      const int out = open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-      const int err = open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-      if (out < 0 || err < 0 || chdir(dir_.c_str()) != 0 || dup2(out, STDOUT_FILENO) < 0 ||
-          dup2(err, STDERR_FILENO) < 0)
-        _exit(126);
-      execv(argv[0], argv.data());
-      _exit(127);
-    }
-    RunResult r;
-    if (pid < 0) {
-      ADD_FAILURE() << "fork failed";
-      return r;
-    }
-    int status = 0;
-    while (waitpid(pid, &status, 0) < 0)
-      if (errno != EINTR) return r;
-    if (WIFEXITED(status))
-      r.exit_code = WEXITSTATUS(status);
-    else if (WIFSIGNALED(status))
-      r.exit_code = 128 + WTERMSIG(status);
-    r.out = ReadAll(out_path);
-    r.err = ReadAll(err_path);
-    return r;
+    return semmap::cli_testing::RunCli(args, dir_);
   }
 
   json RunJson(const std::vector<std::string>& args) {

@@ -26,60 +26,18 @@
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
+#include "clients/cli_testing.h"
 #include "test_data.h"
-
-#ifndef SEMMAP_CLI
-#error "SEMMAP_CLI must be the path of the semmap binary"
-#endif
 
 namespace {
 
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-struct RunResult {
-  int exit_code = -1;
-  std::string out, err;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
-
-// Starts `SEMMAP_CLI args...` with stdout/stderr to files; returns the pid.
-pid_t Spawn(const std::vector<std::string>& args, const std::string& cwd,
-            const std::string& out_path, const std::string& err_path) {
-  std::vector<std::string> argv_s = {SEMMAP_CLI};
-  argv_s.insert(argv_s.end(), args.begin(), args.end());
-  std::vector<char*> argv;
-  for (auto& a : argv_s) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  const pid_t pid = fork();
-  if (pid == 0) {
-    const int out = open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    const int err = open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    if (out < 0 || err < 0 || chdir(cwd.c_str()) != 0 || dup2(out, STDOUT_FILENO) < 0 ||
-        dup2(err, STDERR_FILENO) < 0) {
-      _exit(126);
-    }
-    execv(argv[0], argv.data());
-    _exit(127);
-  }
-  return pid;
-}
-
-int WaitExit(pid_t pid) {
-  int status = 0;
-  while (waitpid(pid, &status, 0) < 0) {
-    if (errno != EINTR) return -1;
-  }
-  if (WIFEXITED(status)) return WEXITSTATUS(status);
-  if (WIFSIGNALED(status)) return 128 + WTERMSIG(status);
-  return -1;
-}
+using semmap::cli_testing::ReadAll;
+using semmap::cli_testing::RunResult;
+using semmap::cli_testing::Spawn;
+using semmap::cli_testing::WaitExit;
 
 // A loopback port nothing listens on (bound, then released).
 int ClosedPort() {
@@ -168,12 +126,7 @@ class CliServerTest : public ::testing::Test {
   }
 
   RunResult Run(const std::vector<std::string>& args) {
-    const pid_t pid = Spawn(args, dir_, Path(".stdout"), Path(".stderr"));
-    RunResult r;
-    r.exit_code = WaitExit(pid);
-    r.out = ReadAll(Path(".stdout"));
-    r.err = ReadAll(Path(".stderr"));
-    return r;
+    return semmap::cli_testing::RunCli(args, dir_);
   }
 
   static std::string Cmd(const std::vector<std::string>& args) {

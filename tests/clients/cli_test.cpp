@@ -24,29 +24,16 @@
 
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/readers.h"
+#include "clients/cli_testing.h"
 #include "test_data.h"
-
-#ifndef SEMMAP_CLI
-#error "SEMMAP_CLI must be the path of the semmap binary"
-#endif
 
 namespace {
 
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-struct RunResult {
-  int exit_code = -1;  // the exit status, or 128 + signal when the process was killed
-  std::string out;
-  std::string err;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
+using semmap::cli_testing::ReadAll;
+using semmap::cli_testing::RunResult;
 
 void WriteAll(const std::string& path, const std::string& bytes) {
   std::ofstream out(path, std::ios::binary | std::ios::trunc);
@@ -108,44 +95,7 @@ class CliTest : public ::testing::Test {
   // Runs `semmap args...` with the test's folder as working directory; stdout and stderr go to
   // files there (so neither pipe can fill up and block the child) and are read back.
   RunResult Run(const std::vector<std::string>& args) {
-    const std::string out_path = Path(".stdout"), err_path = Path(".stderr");
-    std::vector<std::string> argv_s = {SEMMAP_CLI};
-    argv_s.insert(argv_s.end(), args.begin(), args.end());
-    std::vector<char*> argv;
-    for (auto& a : argv_s) argv.push_back(a.data());
-    argv.push_back(nullptr);
-
-    const pid_t pid = fork();
-    if (pid == 0) {
-      const int out = open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-      const int err = open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-      if (out < 0 || err < 0 || chdir(dir_.c_str()) != 0 || dup2(out, STDOUT_FILENO) < 0 ||
-          dup2(err, STDERR_FILENO) < 0) {
-        _exit(126);
-      }
-      execv(argv[0], argv.data());
-      _exit(127);
-    }
-    RunResult r;
-    if (pid < 0) {
-      ADD_FAILURE() << "fork failed";
-      return r;
-    }
-    int status = 0;
-    while (waitpid(pid, &status, 0) < 0) {
-      if (errno != EINTR) {
-        ADD_FAILURE() << "waitpid failed";
-        return r;
-      }
-    }
-    if (WIFEXITED(status)) {
-      r.exit_code = WEXITSTATUS(status);
-    } else if (WIFSIGNALED(status)) {
-      r.exit_code = 128 + WTERMSIG(status);
-    }
-    r.out = ReadAll(out_path);
-    r.err = ReadAll(err_path);
-    return r;
+    return semmap::cli_testing::RunCli(args, dir_);
   }
 
   // Runs a command that must succeed and print one JSON document on stdout.
