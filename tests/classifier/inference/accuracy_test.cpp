@@ -15,18 +15,8 @@ namespace {
 
 using testing::Accuracy;
 using testing::GridScene;
-
-std::vector<Scene> TrainingGrids(float noise, int count, int size) {
-  std::vector<Scene> out;
-  for (int s = 0; s < count; ++s) out.push_back(GridScene(size, size, 3, noise, 1000 + s));
-  return out;
-}
-
-std::unique_ptr<Backend> Make(const std::string& name) {
-  auto b = MakeBackend(name);
-  EXPECT_TRUE(b.ok()) << b.status().ToString();
-  return std::move(b).value();
-}
+using testing::Make;
+using testing::TrainingGrids;
 
 TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
   const auto train = TrainingGrids(0.85f, 3, 24);

@@ -19,18 +19,8 @@ namespace {
 
 using testing::Accuracy;
 using testing::GridScene;
-
-std::vector<Scene> TrainingGrids(float noise, int count = 3, int size = 24) {
-  std::vector<Scene> out;
-  for (int s = 0; s < count; ++s) out.push_back(GridScene(size, size, 3, noise, 1000 + s));
-  return out;
-}
-
-std::unique_ptr<Backend> Make(const std::string& name) {
-  auto b = MakeBackend(name);
-  EXPECT_TRUE(b.ok()) << b.status().ToString();
-  return std::move(b).value();
-}
+using testing::Make;
+using testing::TrainingGrids;
 
 TEST(Registry, KnowsTheFiveBuiltinBackends) {
   const auto names = BuiltinBackends().Names();

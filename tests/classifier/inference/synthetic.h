@@ -3,9 +3,13 @@
 #pragma once
 
 #include <cmath>
+#include <memory>
+#include <string>
 #include <random>
 #include <utility>
 #include <vector>
+
+#include <gtest/gtest.h>
 
 #include "semmap/classifier/backend.h"
 
@@ -161,6 +165,20 @@ inline double Accuracy(const std::vector<int>& predicted, const std::vector<int>
     ok += predicted[i] == truth[i];
   }
   return total ? static_cast<double>(ok) / total : 0.0;
+}
+
+/// `count` noisy grid scenes of size x size nodes and 3 labels for training (seeds 1000, 1001, ...).
+inline std::vector<Scene> TrainingGrids(float noise, int count = 3, int size = 24) {
+  std::vector<Scene> out;
+  for (int s = 0; s < count; ++s) out.push_back(GridScene(size, size, 3, noise, 1000 + s));
+  return out;
+}
+
+/// A built-in backend by name; a failure is reported to the running test.
+inline std::unique_ptr<Backend> Make(const std::string& name) {
+  auto b = MakeBackend(name);
+  EXPECT_TRUE(b.ok()) << b.status().ToString();
+  return std::move(b).value();
 }
 
 }  // namespace semmap::classifier::testing
