@@ -1,1 +1,3 @@
-# Tests of semmap_planning.
+# Tests of the planning libraries.
+add_subdirectory(traversable)
+add_subdirectory(planner)

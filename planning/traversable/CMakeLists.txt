@@ -1,0 +1,1 @@
+# traversable: filled in by its own change.
