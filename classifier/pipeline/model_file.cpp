@@ -30,11 +30,11 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RegionGrowingConfig, normal_k, n
                                                 threads)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(EdgeFeatureConfig, geometry, feature_difference,
                                                 feature_concat)
-NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(BackendOptions, forest_trees, forest_depth,
-                                                forest_min_samples, forest_class_weight_power,
-                                                logistic_l2, crf_form, crf_training, crf_l2,
-                                                lbp_iterations, mean_field_iterations, dense_learn,
-                                                dense_forest_stride, mrf_bins)
+NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(
+    BackendOptions, forest_trees, forest_depth, forest_min_samples, forest_class_weight_power,
+    logistic_l2, crf_form, crf_training, crf_l2, lbp_iterations, mean_field_iterations, dense_learn,
+    dense_forest_stride, mrf_bins, forest_samples_per_class, learn_class_weight_power, crf_unary,
+    crf_pairwise_scale, lbp_mode, mrf_neighbourhood_weight)
 
 namespace {
 
@@ -81,6 +81,9 @@ std::string ClassifierConfigToJson(const ClassifierConfig& c) {
                             {"edges", c.edges},
                             {"options", c.options},
                             {"elevation_cell_m", c.elevation_cell_m},
+                            {"coarse_voxels_m", c.coarse_voxels_m},
+                            {"coarse_knn_scales", c.coarse_knn_scales},
+                            {"column_cells_m", c.column_cells_m},
                             {"threads", c.threads}};
   return j.dump(2);
 }
@@ -98,6 +101,10 @@ StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& text) {
     if (j.contains("edges")) c.edges = j.at("edges").get<EdgeFeatureConfig>();
     if (j.contains("options")) c.options = j.at("options").get<BackendOptions>();
     c.elevation_cell_m = j.value("elevation_cell_m", c.elevation_cell_m);
+    // Absent in configs written before these features existed: off, as they were trained.
+    c.coarse_voxels_m = j.value("coarse_voxels_m", std::vector<float>{});
+    c.coarse_knn_scales = j.value("coarse_knn_scales", c.coarse_knn_scales);
+    c.column_cells_m = j.value("column_cells_m", std::vector<float>{});
     c.threads = j.value("threads", c.threads);
     SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(c));
     return c;
@@ -154,16 +161,16 @@ Status Classifier::Save(const std::string& path) const {
   return Status::Ok();
 }
 
-StatusOr<Classifier> Classifier::Load(const std::string& path) {
+StatusOr<Classifier> Classifier::Load(const std::string& path, const ConfigAdjust& adjust) {
   std::ifstream in(path, std::ios::binary);
   if (!in) return Status::NotFound("model file not found: " + path);
   std::stringstream ss;
   ss << in.rdbuf();
-  return LoadFromBytes(ss.str(), path);
+  return LoadFromBytes(ss.str(), path, adjust);
 }
 
-StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes,
-                                               const std::string& source) {
+StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const std::string& source,
+                                               const ConfigAdjust& adjust) {
   modelfile::ModelFile file;
   if (bytes.empty()) return Status::DataLoss(source + ": empty model file");
   if (!file.ParseFromString(bytes))
@@ -195,6 +202,13 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes,
     return Status::DataLoss(source + ": the schema's class list disagrees with its JSON");
   auto config = ClassifierConfigFromJson(payload.config_json());
   if (!config.ok()) return config.status().WithContext(source + ": model config");
+  if (adjust) {
+    const std::string backend = config->backend;
+    SEMMAP_RETURN_IF_ERROR(adjust(&*config).WithContext(source + ": config override"));
+    SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(*config).WithContext(source));
+    if (config->backend != backend)
+      return Status::InvalidArgument(source + ": a config override cannot change the backend");
+  }
   if (config->backend != payload.backend())
     return Status::DataLoss(source + ": backend '" + payload.backend() +
                             "' differs from the config's '" + config->backend + "'");

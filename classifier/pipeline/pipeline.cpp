@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
 #include <unordered_map>
 #include <utility>
 
@@ -83,6 +84,98 @@ Matrix Elevation(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries
   return out;
 }
 
+// The centroids of a voxel grid of `voxel` metres over the cloud (in first-seen order).
+Cloud VoxelCentroids(const Cloud& cloud, float voxel) {
+  std::unordered_map<int64_t, int> index;
+  std::vector<Eigen::Vector3d> sum;
+  std::vector<int> count;
+  auto cell = [voxel](float v) { return static_cast<int64_t>(std::floor(v / voxel)); };
+  for (const auto& p : cloud.points) {
+    const int64_t key = (cell(p.x()) & 0x1fffff) | ((cell(p.y()) & 0x1fffff) << 21) |
+                        ((cell(p.z()) & 0x1fffff) << 42);
+    auto [it, inserted] = index.try_emplace(key, static_cast<int>(sum.size()));
+    if (inserted) {
+      sum.push_back(Eigen::Vector3d::Zero());
+      count.push_back(0);
+    }
+    sum[it->second] += p.cast<double>();
+    ++count[it->second];
+  }
+  Cloud out;
+  out.points.reserve(sum.size());
+  for (size_t i = 0; i < sum.size(); ++i) out.points.push_back((sum[i] / count[i]).cast<float>());
+  return out;
+}
+
+FeatureConfig CoarseFeatureConfig(const ClassifierConfig& c) {
+  FeatureConfig f;
+  f.knn_scales = c.coarse_knn_scales;
+  f.eigen = true;
+  f.normals = false;
+  f.height = true;
+  f.hor = false;
+  f.fpfh = false;
+  f.color = false;
+  f.threads = c.threads;
+  return f;
+}
+
+// Per query: z - lowest z, highest z - z and the vertical range of its cell, for each cell size.
+Matrix ColumnFeatures(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
+                      const std::vector<float>& cells) {
+  Matrix out(static_cast<Eigen::Index>(queries.size()),
+             3 * static_cast<Eigen::Index>(cells.size()));
+  for (size_t s = 0; s < cells.size(); ++s) {
+    const float cell = cells[s];
+    auto key = [cell](float x, float y) {
+      return static_cast<int64_t>(std::floor(x / cell)) * 4194304 +
+             static_cast<int64_t>(std::floor(y / cell));
+    };
+    std::unordered_map<int64_t, std::pair<float, float>> range;
+    for (const auto& p : cloud.points) {
+      auto [it, inserted] = range.try_emplace(key(p.x(), p.y()), p.z(), p.z());
+      if (!inserted) {
+        it->second.first = std::min(it->second.first, p.z());
+        it->second.second = std::max(it->second.second, p.z());
+      }
+    }
+    for (size_t q = 0; q < queries.size(); ++q) {
+      const auto& p = queries[q];
+      float lo = p.z(), hi = p.z();
+      const auto it = range.find(key(p.x(), p.y()));
+      if (it != range.end()) {
+        lo = std::min(lo, it->second.first);
+        hi = std::max(hi, it->second.second);
+      }
+      const auto r = static_cast<Eigen::Index>(q), c = static_cast<Eigen::Index>(3 * s);
+      out(r, c) = p.z() - lo;
+      out(r, c + 1) = hi - p.z();
+      out(r, c + 2) = hi - lo;
+    }
+  }
+  return out;
+}
+
+// The coarse-scale and column features of ClassifierConfig at `queries`.
+StatusOr<Matrix> ExtraFeatures(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
+                               const ClassifierConfig& c) {
+  Matrix out(static_cast<Eigen::Index>(queries.size()), 0);
+  for (float v : c.coarse_voxels_m) {
+    const Cloud coarse = VoxelCentroids(cloud, v);
+    FeatureConfig f = CoarseFeatureConfig(c);
+    // Too few centroids for the largest scale: use what there is.
+    for (int& k : f.knn_scales) k = std::min<int>(k, static_cast<int>(coarse.size()));
+    if (f.knn_scales.empty() || f.knn_scales.front() < 3)
+      return Status::InvalidArgument("coarse_voxels_m " + std::to_string(v) +
+                                     ": fewer than 3 voxels in the cloud");
+    SEMMAP_ASSIGN_OR_RETURN(Matrix m, ComputeFeaturesAt(coarse, queries, f));
+    out = HStack(out, m);
+  }
+  if (!c.column_cells_m.empty())
+    out = HStack(out, ColumnFeatures(cloud, queries, c.column_cells_m));
+  return out;
+}
+
 }  // namespace
 
 const char* GraphKindName(GraphKind kind) {
@@ -100,6 +193,10 @@ StatusOr<GraphKind> GraphKindFromName(const std::string& name) {
   return Status::InvalidArgument("unknown graph kind '" + name + "'; known: " + known);
 }
 
+// Inference parameters chosen on part3_am (docs/results.md, "Tuning on part3_am").
+constexpr float kCrfPairwiseScale = 0.25f;
+constexpr float kMrfNeighbourhoodWeight = 0.0625f;
+
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   // The name must be a registered backend.
   SEMMAP_ASSIGN_OR_RETURN(auto probe, MakeBackend(backend));
@@ -111,18 +208,29 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   c.features.hor = true;
   c.edges.geometry = true;
   c.edges.feature_difference = true;
+  // Every value below that is not from a paper was chosen on the validation file part3_am
+  // (trained on part3_an), never on the test files (docs/results.md, "Tuning on part3_am").
+  // Forests: unweighted votes, class-balanced sampling of at most 4000 rows per class.
+  c.options.forest_class_weight_power = 0.0f;
+  c.options.forest_samples_per_class = 4000;
+  // Class weights of the other learners: unweighted (crf.dense, crf.lbp), (1/f)^0.5 (logistic).
+  c.options.learn_class_weight_power = backend == "unary.logistic" ? 0.5f : 0.0f;
   if (backend == "crf.lbp") {
     // Lang et al.: Markov blanket of the 6 nearest neighbours, associative (Kronecker) edge
-    // potentials on |f_i - f_j| and the geometry, pseudo-likelihood training.
+    // potentials on |f_i - f_j| and the geometry, pseudo-likelihood training; node potentials
+    // on the forest's log-probabilities and the edge scale chosen on part3_am.
     c.graph.kind = GraphKind::kKnn;
     c.graph.knn_k = 6;
     c.options.crf_form = "associative";
     c.options.crf_training = "pl";
+    c.options.crf_unary = "forest";
+    c.options.crf_pairwise_scale = kCrfPairwiseScale;
   } else if (backend == "mrf.greedy") {
     // Support Surfaces: a radius graph (their R); neighbourhood label fractions, degree and shape.
     c.graph.kind = GraphKind::kRadius;
     c.graph.radius_m = 0.5f;
     c.graph.radius_max_neighbors = 8;
+    c.options.mrf_neighbourhood_weight = kMrfNeighbourhoodWeight;
   } else {
     // unary.rf, unary.logistic and crf.dense work on the points (the dense CRF connects all).
     c.graph.kind = GraphKind::kNone;
@@ -175,8 +283,33 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
     return Status::InvalidArgument("options.mrf_bins must be in [2, 256]");
   if (!(o.forest_class_weight_power >= 0.0f) || o.forest_class_weight_power > 4.0f)
     return Status::InvalidArgument("options.forest_class_weight_power must be in [0, 4]");
+  if (o.forest_samples_per_class < 0)
+    return Status::InvalidArgument("options.forest_samples_per_class must be >= 0 (0 = all)");
+  if (!(o.learn_class_weight_power >= 0.0f) || o.learn_class_weight_power > 4.0f)
+    return Status::InvalidArgument("options.learn_class_weight_power must be in [0, 4]");
+  if (o.crf_unary != "features" && o.crf_unary != "forest" && o.crf_unary != "forest_fixed")
+    return Status::InvalidArgument(
+        "options.crf_unary must be 'features', 'forest' or 'forest_fixed' (got '" + o.crf_unary +
+        "')");
+  if (!(o.crf_pairwise_scale >= 0.0f) || o.crf_pairwise_scale > 100.0f)
+    return Status::InvalidArgument("options.crf_pairwise_scale must be in [0, 100]");
+  if (o.lbp_mode != "sum" && o.lbp_mode != "max")
+    return Status::InvalidArgument("options.lbp_mode must be 'sum' or 'max' (got '" + o.lbp_mode +
+                                   "')");
+  if (!(o.mrf_neighbourhood_weight >= 0.0f) || o.mrf_neighbourhood_weight > 10.0f)
+    return Status::InvalidArgument("options.mrf_neighbourhood_weight must be in [0, 10]");
   if (!(c.elevation_cell_m >= 0.0f) || c.elevation_cell_m > 1000.0f)
     return Status::InvalidArgument("elevation_cell_m must be in [0, 1000] (0 = off)");
+  for (float v : c.coarse_voxels_m)
+    if (!(v > 0.0f) || v > 100.0f)
+      return Status::InvalidArgument("coarse_voxels_m entries must be in (0, 100] metres");
+  if (!c.coarse_voxels_m.empty()) {
+    FeatureConfig f = CoarseFeatureConfig(c);
+    SEMMAP_RETURN_IF_ERROR(ValidateFeatureConfig(f).WithContext("coarse_knn_scales"));
+  }
+  for (float s : c.column_cells_m)
+    if (!(s > 0.0f) || s > 1000.0f)
+      return Status::InvalidArgument("column_cells_m entries must be in (0, 1000] metres");
   if (c.threads < 1 || c.threads > 64) return Status::InvalidArgument("threads must be in [1, 64]");
   return Status::Ok();
 }
@@ -189,10 +322,12 @@ StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig&
   forest.max_depth = o.forest_depth;
   forest.min_sample_count = o.forest_min_samples;
   forest.class_weight_power = o.forest_class_weight_power;
+  forest.max_samples_per_class = o.forest_samples_per_class;
   if (c.backend == "unary.rf") return MakeUnaryRandomForestBackend(forest);
   if (c.backend == "unary.logistic") {
     LogisticParams p;
     p.l2 = o.logistic_l2;
+    p.class_weight_power = o.learn_class_weight_power;
     return MakeUnaryLogisticBackend(p);
   }
   if (c.backend == "crf.lbp") {
@@ -200,7 +335,13 @@ StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig&
     p.form = o.crf_form == "full" ? PairwiseForm::kFull : PairwiseForm::kAssociative;
     p.training = o.crf_training == "sgd" ? CrfTraining::kSgdLbp : CrfTraining::kPseudoLikelihood;
     p.l2 = o.crf_l2;
+    p.class_weight_power = o.learn_class_weight_power;
     p.lbp.max_iterations = o.lbp_iterations;
+    p.lbp.mode = o.lbp_mode == "max" ? LbpMode::kMaxProduct : LbpMode::kSumProduct;
+    p.unary = o.crf_unary == "features" ? CrfUnary::kFeatures : CrfUnary::kForest;
+    p.unit_unary = o.crf_unary == "forest_fixed";
+    p.forest = forest;
+    p.pairwise_scale = o.crf_pairwise_scale;
     return MakePairwiseCrf(p);
   }
   if (c.backend == "crf.dense") {
@@ -209,12 +350,14 @@ StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig&
     p.mean_field.iterations = o.mean_field_iterations;
     p.learn = o.dense_learn;
     p.forest_stride = o.dense_forest_stride;
+    p.class_weight_power = o.learn_class_weight_power;
     return MakeDenseCrf(p);
   }
   if (c.backend == "mrf.greedy") {
     MrfGreedyParams p;
     p.forest = forest;
     p.bins = o.mrf_bins;
+    p.neighbourhood_weight = o.mrf_neighbourhood_weight;
     return std::unique_ptr<Backend>(MakeMrfGreedy(p));
   }
   // A backend registered by someone else: its defaults.
@@ -276,6 +419,17 @@ StatusOr<Classifier> Classifier::Create(ClassifierConfig config, LabelSchema sch
 std::vector<std::string> Classifier::FeatureNamesForNodes() const {
   std::vector<std::string> names = FeatureNames(config_.features);
   if (config_.elevation_cell_m > 0) names.push_back("elevation");
+  for (float v : config_.coarse_voxels_m) {
+    char prefix[32];
+    std::snprintf(prefix, sizeof(prefix), "vox%.2fm_", v);
+    for (const auto& n : FeatureNames(CoarseFeatureConfig(config_))) names.push_back(prefix + n);
+  }
+  for (float s : config_.column_cells_m) {
+    char suffix[32];
+    std::snprintf(suffix, sizeof(suffix), "_%.2fm", s);
+    for (const char* n : {"column_below", "column_above", "column_range"})
+      names.push_back(n + std::string(suffix));
+  }
   if (IsSegmentGraph(config_.graph.kind)) {
     for (auto& n : names) n = "mean_" + n;
     for (auto& n : SegmentFeatureNames(config_.segment)) names.push_back(n);
@@ -343,12 +497,18 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
     if (config_.elevation_cell_m > 0)
       features =
           HStack(features, Elevation(cloud, ng.geometry.positions, config_.elevation_cell_m));
+    auto extra = ExtraFeatures(cloud, ng.geometry.positions, config_);
+    if (!extra.ok()) return extra.status().WithContext(ctx("features"));
+    features = HStack(features, *extra);
   } else {
     auto f = ComputeFeatures(cloud, fc);
     if (!f.ok()) return f.status().WithContext(ctx("features"));
     features = std::move(f).value();
     if (config_.elevation_cell_m > 0)
       features = HStack(features, Elevation(cloud, cloud.points, config_.elevation_cell_m));
+    auto extra = ExtraFeatures(cloud, cloud.points, config_);
+    if (!extra.ok()) return extra.status().WithContext(ctx("features"));
+    features = HStack(features, *extra);
     if (IsSegmentGraph(gc.kind)) {
       SEMMAP_ASSIGN_OR_RETURN(Matrix mean, AggregateMean(features, ng.nodes));
       SegmentFeatureConfig sc = config_.segment;

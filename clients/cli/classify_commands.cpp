@@ -1,11 +1,15 @@
 // Classifier commands: train, classify, eval (docs/cli.md).
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <random>
 #include <sstream>
+
+#include <unistd.h>
 
 #include "cli_util.h"
 #include "commands.h"
@@ -107,11 +111,167 @@ void PrintMetrics(const cls::ConfusionMatrix& m, const LabelSchema& schema, std:
   }
 }
 
+// ---- prepared-scene cache (--cache DIR) -----------------------------------------------------
+//
+// Features and graphs dominate the cost of a training or scoring run and do not depend on the
+// backend's options; `--cache DIR` stores each file's PreparedScan under a key made of the file
+// (path, size, modification time), the config without `options` and `threads`, the parts of
+// the scene the backend needs, and the subsample. Raw native-endian bytes: a cache is local.
+
+uint64_t Fnv(const std::string& s) {
+  uint64_t h = 1469598103934665603ull;
+  for (unsigned char ch : s) h = (h ^ ch) * 1099511628211ull;
+  return h;
+}
+
+std::string CacheKey(const cls::Classifier& c, const std::string& file, bool with_labels,
+                     const std::string& extra) {
+  nlohmann::json j = nlohmann::json::parse(cls::ClassifierConfigToJson(c.config()));
+  j.erase("options");
+  j.erase("threads");
+  j.erase("backend");
+  const cls::BackendCapabilities caps = c.backend().capabilities();
+  j["caps"] = {caps.needs_graph, caps.needs_edge_features, caps.needs_positions, caps.needs_normals,
+               caps.uses_colors};
+  std::error_code ec;
+  const auto abs = std::filesystem::absolute(file, ec).string();
+  j["file"] = abs;
+  j["size"] = static_cast<uint64_t>(std::filesystem::file_size(file, ec));
+  j["mtime"] =
+      static_cast<int64_t>(std::filesystem::last_write_time(file, ec).time_since_epoch().count());
+  j["labels"] = with_labels;
+  j["schema"] = c.schema().ToJson();
+  j["extra"] = extra;
+  char hex[20];
+  std::snprintf(hex, sizeof(hex), "%016llx", static_cast<unsigned long long>(Fnv(j.dump())));
+  return std::filesystem::path(file).filename().string() + "." + hex + ".prep";
+}
+
+template <typename T>
+void PutVec(std::ostream& o, const std::vector<T>& v) {
+  const uint64_t n = v.size();
+  o.write(reinterpret_cast<const char*>(&n), 8);
+  o.write(reinterpret_cast<const char*>(v.data()), static_cast<std::streamsize>(n * sizeof(T)));
+}
+template <typename T>
+bool GetVec(std::istream& in, std::vector<T>* v) {
+  uint64_t n = 0;
+  if (!in.read(reinterpret_cast<char*>(&n), 8) || n > (1ull << 34)) return false;
+  v->resize(n);
+  return static_cast<bool>(
+      in.read(reinterpret_cast<char*>(v->data()), static_cast<std::streamsize>(n * sizeof(T))));
+}
+void PutMat(std::ostream& o, const cls::Matrix& m) {
+  const int64_t rc[2] = {m.rows(), m.cols()};
+  o.write(reinterpret_cast<const char*>(rc), 16);
+  o.write(reinterpret_cast<const char*>(m.data()),
+          static_cast<std::streamsize>(m.size() * sizeof(float)));
+}
+bool GetMat(std::istream& in, cls::Matrix* m) {
+  int64_t rc[2];
+  if (!in.read(reinterpret_cast<char*>(rc), 16) || rc[0] < 0 || rc[1] < 0) return false;
+  m->resize(rc[0], rc[1]);
+  return static_cast<bool>(in.read(reinterpret_cast<char*>(m->data()),
+                                   static_cast<std::streamsize>(m->size() * sizeof(float))));
+}
+
+constexpr char kCacheMagic[8] = {'S', 'M', 'P', 'R', 'E', 'P', '0', '1'};
+
+void WritePrepared(const std::string& path, const cls::PreparedScan& p) {
+  // A name of its own per process, so that runs sharing a cache do not clash.
+  const std::string tmp = path + "." + std::to_string(::getpid()) + ".tmp";
+  {
+    std::ofstream o(tmp, std::ios::binary | std::ios::trunc);
+    if (!o) return;  // a cache that cannot be written is only slower
+    o.write(kCacheMagic, 8);
+    PutMat(o, p.scene.features);
+    const int32_t nn = p.scene.graph.num_nodes;
+    o.write(reinterpret_cast<const char*>(&nn), 4);
+    PutVec(o, p.scene.graph.edges);
+    PutMat(o, p.scene.edge_features);
+    PutMat(o, p.scene.geometry.positions);
+    PutMat(o, p.scene.geometry.normals);
+    PutMat(o, p.scene.geometry.colors);
+    PutVec(o, p.scene.labels);
+    const int32_t nodes = p.nodes.num_nodes;
+    o.write(reinterpret_cast<const char*>(&nodes), 4);
+    PutVec(o, p.nodes.node_of_point);
+    PutVec(o, p.point_labels);
+    if (!o) return;
+  }
+  std::error_code ec;
+  std::filesystem::rename(tmp, path, ec);
+  if (ec) std::filesystem::remove(tmp, ec);
+}
+
+bool ReadPrepared(const std::string& path, cls::PreparedScan* p) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return false;
+  char magic[8];
+  if (!in.read(magic, 8) || std::memcmp(magic, kCacheMagic, 8) != 0) return false;
+  int32_t nn = 0, nodes = 0;
+  bool ok = GetMat(in, &p->scene.features) && in.read(reinterpret_cast<char*>(&nn), 4) &&
+            GetVec(in, &p->scene.graph.edges) && GetMat(in, &p->scene.edge_features) &&
+            GetMat(in, &p->scene.geometry.positions) && GetMat(in, &p->scene.geometry.normals) &&
+            GetMat(in, &p->scene.geometry.colors) && GetVec(in, &p->scene.labels) &&
+            in.read(reinterpret_cast<char*>(&nodes), 4) && GetVec(in, &p->nodes.node_of_point) &&
+            GetVec(in, &p->point_labels);
+  if (!ok) return false;
+  p->scene.graph.num_nodes = nn;
+  p->scene.graph.BuildAdjacency();
+  p->nodes.num_nodes = nodes;
+  return true;
+}
+
+// Prepare() through the cache when `cache_dir` is set.
+StatusOr<cls::PreparedScan> PrepareCached(const cls::Classifier& c, const Scan& scan,
+                                          const std::string& file, bool with_labels,
+                                          const std::string& cache_dir,
+                                          const std::string& extra = "") {
+  std::string path;
+  if (!cache_dir.empty()) {
+    std::error_code ec;
+    std::filesystem::create_directories(cache_dir, ec);
+    path = (std::filesystem::path(cache_dir) / CacheKey(c, file, with_labels, extra)).string();
+    cls::PreparedScan p;
+    if (ReadPrepared(path, &p) && p.nodes.node_of_point.size() == scan.size()) return p;
+  }
+  SEMMAP_ASSIGN_OR_RETURN(cls::PreparedScan p, c.Prepare(scan, with_labels));
+  if (!path.empty()) WritePrepared(path, p);
+  return p;
+}
+
+// --set a.b.c=JSON on top of a config (every other field keeps its value).
+Status ApplySets(const std::vector<std::string>& sets, cls::ClassifierConfig* config) {
+  nlohmann::json j = nlohmann::json::parse(cls::ClassifierConfigToJson(*config));
+  for (const auto& kv : sets) {
+    const size_t eq = kv.find('=');
+    if (eq == std::string::npos || eq == 0)
+      return Status::InvalidArgument("--set expects KEY=JSON (got '" + kv + "')");
+    nlohmann::json value;
+    try {
+      value = nlohmann::json::parse(kv.substr(eq + 1));
+    } catch (const nlohmann::json::exception&) {
+      value = kv.substr(eq + 1);  // a bare word is a string
+    }
+    std::string path = kv.substr(0, eq);
+    std::replace(path.begin(), path.end(), '.', '/');
+    const nlohmann::json::json_pointer ptr("/" + path);
+    if (!j.contains(ptr))
+      return Status::InvalidArgument("--set: the config has no field '" + kv.substr(0, eq) + "'");
+    j[ptr] = value;
+  }
+  auto parsed = cls::ClassifierConfigFromJson(j.dump());
+  if (!parsed.ok()) return parsed.status().WithContext("--set");
+  *config = std::move(parsed).value();
+  return Status::Ok();
+}
+
 // ---- train -------------------------------------------------------------------------------
 
 struct TrainArgs {
-  std::string backend, labels, out, graph, config_file, format = "auto";
-  std::vector<std::string> validate, files;
+  std::string backend, labels, out, graph, config_file, format = "auto", cache;
+  std::vector<std::string> validate, files, set;
   int trees = -1;
   double voxel = -1;
   bool json = false;
@@ -142,6 +302,9 @@ int RunTrain(const TrainArgs& a) {
     if (!g.ok()) return Fail(g.status().WithContext("--graph"));
     config->graph.kind = *g;
   }
+  if (!a.set.empty()) {
+    if (Status st = ApplySets(a.set, &*config); !st.ok()) return Fail(st);
+  }
   if (a.trees > 0) config->options.forest_trees = a.trees;
   if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
   auto classifier = cls::Classifier::Create(*config, *schema);
@@ -154,7 +317,7 @@ int RunTrain(const TrainArgs& a) {
     auto scan = ReadDataFile(f, a.format, &*schema);
     if (!scan.ok()) return Fail(scan.status());
     if (Status st = CheckLabelled(*scan, *schema); !st.ok()) return Fail(st);
-    auto p = classifier->Prepare(*scan, true);
+    auto p = PrepareCached(*classifier, *scan, f, true, a.cache);
     if (!p.ok()) return Fail(p.status());
     points += scan->size();
     prepared.push_back(std::move(p).value());
@@ -179,7 +342,13 @@ int RunTrain(const TrainArgs& a) {
     for (const auto& f : a.validate) {
       auto scan = ReadDataFile(f, a.format, &*schema);
       if (!scan.ok()) return Fail(scan.status().WithContext("--validate"));
-      if (Status st = classifier->Evaluate(*scan, &m); !st.ok()) return Fail(st);
+      auto truth = cls::PointLabels(*scan, *schema);
+      if (!truth.ok()) return Fail(truth.status().WithContext("--validate"));
+      auto p = PrepareCached(*classifier, *scan, f, false, a.cache);
+      if (!p.ok()) return Fail(p.status().WithContext("--validate"));
+      auto r = classifier->ClassifyPrepared(*p);
+      if (!r.ok()) return Fail(r.status().WithContext("--validate"));
+      if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
     }
     j["validation_files"] = a.validate;
     j["validation"] = MetricsJson(m, *schema);
@@ -271,8 +440,8 @@ int RunClassify(const ClassifyArgs& a) {
 // ---- eval --------------------------------------------------------------------------------
 
 struct EvalArgs {
-  std::string model, labels, format = "auto";
-  std::vector<std::string> files;
+  std::string model, labels, format = "auto", cache;
+  std::vector<std::string> files, set;
   double subsample = 1.0;
   uint64_t seed = 1;
   bool json = false, per_file = false;
@@ -282,7 +451,9 @@ int RunEval(const EvalArgs& a) {
   if (!(a.subsample > 0.0 && a.subsample <= 1.0))
     return Fail(Status::InvalidArgument("--subsample must be in (0, 1] (got " +
                                         std::to_string(a.subsample) + ")"));
-  auto classifier = cls::Classifier::Load(a.model);
+  cls::Classifier::ConfigAdjust adjust = nullptr;
+  if (!a.set.empty()) adjust = [&a](cls::ClassifierConfig* c) { return ApplySets(a.set, c); };
+  auto classifier = cls::Classifier::Load(a.model, adjust);
   if (!classifier.ok()) return Fail(classifier.status().WithContext("--model"));
   auto schema = ResolveSchema(a.labels);
   if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
@@ -304,7 +475,12 @@ int RunEval(const EvalArgs& a) {
     auto truth = cls::PointLabels(scan, *schema);
     if (!truth.ok()) return Fail(truth.status());
     const auto t0 = std::chrono::steady_clock::now();
-    auto r = classifier->Classify(scan);
+    char extra[64];
+    std::snprintf(extra, sizeof(extra), "subsample %.17g seed %llu", a.subsample,
+                  static_cast<unsigned long long>(a.seed + k));
+    auto p = PrepareCached(*classifier, scan, f, false, a.cache, extra);
+    if (!p.ok()) return Fail(p.status());
+    auto r = classifier->ClassifyPrepared(*p);
     if (!r.ok()) return Fail(r.status());
     const double s = Seconds(t0);
     total_s += s;
@@ -357,6 +533,13 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
     t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
     t->add_flag("--json", a->json, "Print JSON");
+    t->add_option("--set", a->set,
+                  "Override one config field, KEY=JSON with a dotted key (e.g. "
+                  "options.forest_class_weight_power=0.5); repeatable")
+        ->allow_extra_args(false);
+    t->add_option("--cache", a->cache,
+                  "Directory caching each file's features and graph (reused when only the "
+                  "backend options change)");
     t->add_option("files", a->files, "Labelled training files")->required();
     t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
   }
@@ -381,6 +564,11 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     e->add_option("--format", a->format, "Input format");
     e->add_flag("--per-file", a->per_file, "Also print each file's figures");
     e->add_flag("--json", a->json, "Print JSON (pooled figures plus a `files` array)");
+    e->add_option("--cache", a->cache, "Directory caching each file's features and graph");
+    e->add_option("--set", a->set,
+                  "Override an inference parameter of the model's config, KEY=JSON (e.g. "
+                  "options.crf_pairwise_scale=0.5); repeatable")
+        ->allow_extra_args(false);
     e->add_option("files", a->files, "Labelled files")->required();
     e->callback([a, exit_code] { *exit_code = RunEval(*a); });
   }

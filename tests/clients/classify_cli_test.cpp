@@ -124,6 +124,46 @@ TEST_F(ClassifyCliTest, TrainEvalJsonHasThePromisedKeys) {
   EXPECT_NE(text.out.find("confusion"), std::string::npos);
 }
 
+// --cache stores each file's prepared scene and gives the same figures when reused; --set
+// overrides config fields at training (a model option) and at scoring (an inference
+// parameter), and an unknown key is a usage error naming it.
+TEST_F(ClassifyCliTest, CacheReusesPreparedScenesAndSetOverridesTheConfig) {
+  const json t1 = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "8",
+                           "--cache", "cache", "--set", "options.forest_samples_per_class=200",
+                           "--out", "m1.smdl", "--json", "--validate", "test.xyz", "train.xyz"});
+  ASSERT_TRUE(t1.contains("validation"));
+  size_t cached = 0;
+  for (const auto& e : fs::directory_iterator(Path("cache")))
+    cached += e.path().extension() == ".prep";
+  EXPECT_EQ(cached, 2u);  // train.xyz (with labels) and test.xyz (without)
+  const json t2 = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "8",
+                           "--cache", "cache", "--set", "options.forest_samples_per_class=200",
+                           "--out", "m2.smdl", "--json", "--validate", "test.xyz", "train.xyz"});
+  EXPECT_EQ(t1["validation"]["confusion"], t2["validation"]["confusion"]);
+  EXPECT_LT(t2.value("prepare_s", 1e9), t1.value("prepare_s", 0.0) + 1.0);
+  // The option reached the model's config.
+  const json e = RunJson(
+      {"eval", "--model", "m1.smdl", "--labels", "demo", "--cache", "cache", "--json", "test.xyz"});
+  EXPECT_EQ(e["confusion"], t1["validation"]["confusion"]);
+  const RunResult greedy = Run({"train", "--backend", "mrf.greedy", "--labels", "demo", "--trees",
+                                "6", "--out", "g.smdl", "train.xyz"});
+  ASSERT_EQ(greedy.exit_code, 0) << greedy.err;
+  // --set takes one value: the files after it are still files.
+  const json g1 = RunJson({"eval", "--model", "g.smdl", "--labels", "demo", "--json", "--set",
+                           "options.mrf_neighbourhood_weight=0", "test.xyz", "train.xyz"});
+  const json g2 = RunJson({"eval", "--model", "g.smdl", "--labels", "demo", "--json", "--set",
+                           "options.mrf_neighbourhood_weight=3", "test.xyz", "train.xyz"});
+  EXPECT_EQ(g1["files"].size(), 2u);
+  EXPECT_NE(g1["confusion"], g2["confusion"]) << "the inference parameter should matter";
+  RunResult bad = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--set",
+                       "options.no_such_field=1", "--out", "m3.smdl", "train.xyz"});
+  EXPECT_EQ(bad.exit_code, 2);
+  EXPECT_NE(bad.err.find("no_such_field"), std::string::npos) << bad.err;
+  bad = Run(
+      {"eval", "--model", "m1.smdl", "--labels", "demo", "--set", "backend=crf.dense", "test.xyz"});
+  EXPECT_EQ(bad.exit_code, 2) << bad.err;
+}
+
 TEST_F(ClassifyCliTest, SubsampleScoresASeededFraction) {
   TrainRf();
   const json full =

@@ -365,7 +365,7 @@ class DenseCrf : public Backend {
   Status Learn(const std::vector<Scene>& scenes, const std::vector<int>& y,
                const std::vector<bool>& held_out, int c) {
     std::vector<float> cw(c, 1.0f);
-    if (p_.class_weighted) cw = InverseFrequencyWeights(y, c);
+    if (p_.class_weighted) cw = InverseFrequencyWeights(y, c, p_.class_weight_power);
     std::vector<LearnScene> ls;
     double total_w = 0;
     size_t offset = 0;

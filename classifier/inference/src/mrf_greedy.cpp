@@ -70,8 +70,10 @@ class MrfGreedy : public MrfGreedyBackend {
   BackendCapabilities capabilities() const override {
     BackendCapabilities c;
     c.needs_graph = true;
-    c.needs_positions = shape_ > 0;
-    c.needs_normals = shape_ > 3;
+    // Before training the shape features are wanted whenever use_shape is on (the scenes must
+    // carry positions and normals for them); afterwards the trained model says.
+    c.needs_positions = c_ == 0 ? p_.use_shape : shape_ > 0;
+    c.needs_normals = c_ == 0 ? p_.use_shape : shape_ > 3;
     return c;
   }
   int num_classes() const override { return c_; }
@@ -150,6 +152,9 @@ class MrfGreedy : public MrfGreedyBackend {
     frac_lp_ = to_log(frac, frac_total, c_);
     deg_lp_ = to_log(deg, total, 1);
     shape_lp_ = to_log(shp, total, shape_);
+    if (!(p_.neighbourhood_weight >= 0.0f))
+      return Status::InvalidArgument("mrf.greedy: neighbourhood_weight must be >= 0");
+    Rescale();
     return Status::Ok();
   }
 
@@ -284,6 +289,7 @@ class MrfGreedy : public MrfGreedyBackend {
     frac_lp_ = std::move(fl);
     deg_lp_ = std::move(dl);
     shape_lp_ = std::move(sl);
+    Rescale();
     return Status::Ok();
   }
 
@@ -293,13 +299,24 @@ class MrfGreedy : public MrfGreedyBackend {
     Matrix node;    // label-count-independent neighbourhood terms per (node, label): degree, shape
   };
 
+  // The tables used by inference: the learned log-probabilities times the neighbourhood weight
+  // (a parameter, not a learned value, so the stored tables stay unscaled).
+  void Rescale() {
+    const float w = p_.neighbourhood_weight;
+    frac_w_ = frac_lp_;
+    deg_w_ = deg_lp_;
+    shape_w_ = shape_lp_;
+    for (auto* table : {&frac_w_, &deg_w_, &shape_w_})
+      for (float& v : *table) v *= w;
+  }
+
   int Bin(double x) const { return std::clamp(static_cast<int>(x * b_), 0, b_ - 1); }
   int DegreeBin(int d) const {
     return std::clamp(static_cast<int>(static_cast<double>(d) * b_ / (max_degree_ + 1)), 0, b_ - 1);
   }
   float FracLp(int c, int l, int count, int degree) const {
-    return frac_lp_[(static_cast<size_t>(c) * c_ + l) * b_ +
-                    Bin(static_cast<double>(count) / degree)];
+    return frac_w_[(static_cast<size_t>(c) * c_ + l) * b_ +
+                   Bin(static_cast<double>(count) / degree)];
   }
 
   StatusOr<Prepared> Prepare(const Scene& scene) const {
@@ -314,9 +331,9 @@ class MrfGreedy : public MrfGreedyBackend {
     const Matrix sf = shape_ > 0 ? ShapeFeatures(scene, shape_ > 3) : Matrix();
     for (int v = 0; v < n; ++v)
       for (int l = 0; l < c_; ++l) {
-        float t = deg_lp_[static_cast<size_t>(l) * b_ + DegreeBin(scene.graph.degree(v))];
+        float t = deg_w_[static_cast<size_t>(l) * b_ + DegreeBin(scene.graph.degree(v))];
         for (int q = 0; q < shape_; ++q)
-          t += shape_lp_[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))];
+          t += shape_w_[(static_cast<size_t>(q) * c_ + l) * b_ + Bin(sf(v, q))];
         pr.node(v, l) = t;
       }
     return pr;
@@ -370,6 +387,7 @@ class MrfGreedy : public MrfGreedyBackend {
   std::unique_ptr<UnaryModel> forest_;
   int c_ = 0, b_ = 10, max_degree_ = 1, shape_ = 0;
   std::vector<float> frac_lp_, deg_lp_, shape_lp_;
+  std::vector<float> frac_w_, deg_w_, shape_w_;  // scaled by neighbourhood_weight
 };
 
 }  // namespace

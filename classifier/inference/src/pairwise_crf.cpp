@@ -8,6 +8,7 @@
 #include "bytes.h"
 #include "crf_model.h"
 #include "parallel.h"
+#include "semmap/classifier/unary_backend.h"
 
 namespace semmap::classifier {
 namespace internal {
@@ -124,37 +125,93 @@ class PairwiseCrf : public Backend {
       if (f > 0) edges.push_back(&s.edge_features);
       all_labels.insert(all_labels.end(), s.labels.begin(), s.labels.end());
     }
-    Standardize(nodes, d, &m.node_mean, &m.node_scale);
+    // Forest unaries: the node "features" of the log-linear model are the log-probabilities of
+    // a forest that did not see the centre nodes of the training objective.
+    std::vector<Matrix> forest_x;
+    std::vector<bool> centre(all_labels.size(), true);
+    std::unique_ptr<UnaryModel> forest;
+    if (p_.unary == CrfUnary::kForest) {
+      Matrix x;
+      std::vector<int> y;
+      StackScenes(scenes, &x, &y);
+      const int stride = std::max(1, p_.forest_stride);
+      std::vector<int> forest_y = y;
+      if (stride > 1) {
+        int k = 0;
+        for (size_t i = 0; i < y.size(); ++i)
+          if (y[i] >= 0) {
+            if (k++ % stride == 0)
+              centre[i] = false;  // trains the forest, not a centre of the objective
+            else
+              forest_y[i] = -1;
+          }
+      }
+      forest = MakeRandomForest(p_.forest);
+      SEMMAP_RETURN_IF_ERROR(forest->Train(x, forest_y, num_classes).WithContext("crf.lbp"));
+      for (const auto& s : scenes) {
+        SEMMAP_ASSIGN_OR_RETURN(Matrix pr, forest->Predict(s.features));
+        forest_x.push_back(pr.array().log().matrix());
+      }
+      if (stride > 1)
+        SEMMAP_RETURN_IF_ERROR(forest->Train(x, y, num_classes).WithContext("crf.lbp"));
+      nodes.clear();
+      for (const auto& fx : forest_x) nodes.push_back(&fx);
+      m.d = num_classes;
+    }
+    const int node_cols = m.d;
+    Standardize(nodes, node_cols, &m.node_mean, &m.node_scale);
+    const bool unit_unary = forest && p_.unit_unary;
+    if (unit_unary) {
+      // Node potential = log p_RF(y_i | x_i) itself: no standardization, U fixed to identity.
+      m.node_mean.setZero();
+      m.node_scale.setOnes();
+    }
     Standardize(edges, f, &m.edge_mean, &m.edge_scale);
     m.w.assign(m.size(), 0.0);
+    if (unit_unary)
+      for (int a = 0; a < num_classes; ++a) m.w[static_cast<size_t>(a) * (m.d + 1) + a] = 1.0;
     std::vector<float> cw(num_classes, 1.0f);
     if (p_.class_weighted)
       cw = InverseFrequencyWeights(all_labels, num_classes, p_.class_weight_power);
     std::vector<Prepared> prep(scenes.size());
+    size_t offset = 0;
     for (size_t s = 0; s < scenes.size(); ++s) {
       prep[s].scene = &scenes[s];
-      prep[s].node_design = internal::NodeDesign(m, scenes[s].features);
+      prep[s].node_design = internal::NodeDesign(m, forest ? forest_x[s] : scenes[s].features);
       prep[s].edge_design = internal::EdgeDesign(m, scenes[s].edge_features,
                                                  static_cast<int>(scenes[s].graph.edges.size()));
       prep[s].weight.resize(scenes[s].labels.size());
       for (size_t i = 0; i < scenes[s].labels.size(); ++i)
-        prep[s].weight[i] = scenes[s].labels[i] >= 0 ? cw[scenes[s].labels[i]] : 0.0f;
+        prep[s].weight[i] =
+            scenes[s].labels[i] >= 0 && centre[offset + i] ? cw[scenes[s].labels[i]] : 0.0f;
+      offset += scenes[s].labels.size();
     }
     Status st = p_.training == CrfTraining::kPseudoLikelihood ? TrainPseudoLikelihood(prep, &m)
                                                               : TrainSgd(prep, &m);
     if (!st.ok()) return st;
     m_ = std::move(m);
+    raw_features_ = d;
+    forest_ = std::move(forest);
     return Status::Ok();
   }
 
   StatusOr<Inference> Infer(const Scene& scene) const override {
     if (m_.c == 0) return Status::FailedPrecondition("crf.lbp: not trained");
-    SEMMAP_RETURN_IF_ERROR(ValidateScene(scene, capabilities(), m_.d, m_.f, m_.c, false));
-    const Matrix nd = internal::NodeDesign(m_, scene.features);
+    SEMMAP_RETURN_IF_ERROR(ValidateScene(scene, capabilities(), raw_features_, m_.f, m_.c, false));
+    Matrix nd;
+    if (forest_) {
+      SEMMAP_ASSIGN_OR_RETURN(Matrix pr, forest_->Predict(scene.features));
+      nd = internal::NodeDesign(m_, pr.array().log().matrix());
+    } else {
+      nd = internal::NodeDesign(m_, scene.features);
+    }
     const Matrix ed =
         internal::EdgeDesign(m_, scene.edge_features, static_cast<int>(scene.graph.edges.size()));
     const Matrix unary = internal::NodeLogPotentials(m_, nd);
-    internal::LinearEdgeLogPotentials pair(&m_, &ed);
+    // The inference scale of the edge potentials (a parameter, not a learned weight).
+    CrfModel scaled = m_;
+    for (size_t k = scaled.v_offset(); k < scaled.size(); ++k) scaled.w[k] *= p_.pairwise_scale;
+    internal::LinearEdgeLogPotentials pair(&scaled, &ed);
     SEMMAP_ASSIGN_OR_RETURN(LbpResult r, RunLbp(unary, scene.graph, pair, p_.lbp));
     Inference out;
     out.probabilities = std::move(r.beliefs);
@@ -164,7 +221,7 @@ class PairwiseCrf : public Backend {
 
   StatusOr<std::string> Save() const override {
     if (m_.c == 0) return Status::FailedPrecondition("crf.lbp: not trained");
-    internal::ByteWriter w("SMCL", 1);
+    internal::ByteWriter w("SMCL", 2);
     w.I32(m_.c);
     w.I32(m_.d);
     w.I32(m_.f);
@@ -182,13 +239,21 @@ class PairwiseCrf : public Backend {
     w.F32(p_.lbp.damping);
     w.F32(p_.lbp.tolerance);
     w.I32(p_.lbp.max_iterations);
+    // Version 2: the unary kind, the raw feature count and the forest (empty for kFeatures).
+    w.I32(forest_ ? 1 : 0);
+    w.I32(raw_features_);
+    std::string forest;
+    if (forest_) {
+      SEMMAP_ASSIGN_OR_RETURN(forest, forest_->Save());
+    }
+    w.Str(forest);
     return w.Take();
   }
 
   Status Load(const std::string& bytes) override {
     internal::ByteReader r(bytes, "crf.lbp");
     uint32_t version;
-    SEMMAP_RETURN_IF_ERROR(r.Header("SMCL", 1, &version));
+    SEMMAP_RETURN_IF_ERROR(r.Header("SMCL", 2, &version));
     CrfModel m;
     int32_t form = 0, mode = 0, iters = 0;
     std::vector<float> nm, ns, em, es, wf;
@@ -206,7 +271,23 @@ class PairwiseCrf : public Backend {
     SEMMAP_RETURN_IF_ERROR(r.F32(&lbp.damping));
     SEMMAP_RETURN_IF_ERROR(r.F32(&lbp.tolerance));
     SEMMAP_RETURN_IF_ERROR(r.I32(&iters));
+    int32_t unary_kind = 0, raw = 0;
+    std::string forest_bytes;
+    if (version >= 2) {
+      SEMMAP_RETURN_IF_ERROR(r.I32(&unary_kind));
+      SEMMAP_RETURN_IF_ERROR(r.I32(&raw));
+      SEMMAP_RETURN_IF_ERROR(r.Str(&forest_bytes));
+    }
     SEMMAP_RETURN_IF_ERROR(r.Done());
+    std::unique_ptr<UnaryModel> forest;
+    if (unary_kind == 1) {
+      forest = MakeRandomForest(p_.forest);
+      SEMMAP_RETURN_IF_ERROR(forest->Load(forest_bytes));
+      if (forest->num_classes() != m.c || forest->num_features() != raw)
+        return Status::DataLoss("crf.lbp: the forest does not match the model's sizes");
+    } else if (unary_kind != 0) {
+      return Status::DataLoss("crf.lbp: bad unary kind in the model bytes");
+    }
     if (form < 0 || form > 1 || mode < 0 || mode > 1 || m.c < 2 || m.d < 1 || m.f < 0)
       return Status::DataLoss("crf.lbp: bad header fields in the model bytes");
     m.form = static_cast<PairwiseForm>(form);
@@ -220,7 +301,10 @@ class PairwiseCrf : public Backend {
     m.edge_mean = Eigen::Map<Eigen::VectorXf>(em.data(), m.f);
     m.edge_scale = Eigen::Map<Eigen::VectorXf>(es.data(), m.f);
     m.w.assign(wf.begin(), wf.end());
+    raw_features_ = forest ? raw : m.d;
+    if (forest && m.d != m.c) return Status::DataLoss("crf.lbp: forest unaries need D = C");
     m_ = std::move(m);
+    forest_ = std::move(forest);
     p_.lbp = lbp;
     return Status::Ok();
   }
@@ -246,6 +330,7 @@ class PairwiseCrf : public Backend {
       for (float w : p.weight) total_w += w;
     if (total_w <= 0) return Status::InvalidArgument("crf.lbp: no labelled training nodes");
     const int c = m->c, d = m->d, f = m->f;
+    const bool fixed_unary = p_.unary == CrfUnary::kForest && p_.unit_unary;
     auto objective = [&](const Eigen::VectorXd& x, Eigen::VectorXd& grad) -> double {
       std::vector<Eigen::VectorXd> g(internal::kThreads, Eigen::VectorXd::Zero(x.size()));
       std::vector<double> fx(internal::kThreads, 0.0);
@@ -303,6 +388,8 @@ class PairwiseCrf : public Backend {
       grad = (g[0] + g[1]) / total_w;
       double value = (fx[0] + fx[1]) / total_w;
       value += Regularize(*m, x.data(), grad.data());
+      // Fixed node weights: their gradient is zero, so L-BFGS never moves them.
+      if (fixed_unary) grad.head(m->v_offset()).setZero();
       return value;
     };
     LBFGSpp::LBFGSParam<double> param;
@@ -312,6 +399,8 @@ class PairwiseCrf : public Backend {
     param.max_linesearch = 40;
     LBFGSpp::LBFGSSolver<double> solver(param);
     Eigen::VectorXd x = Eigen::VectorXd::Zero(m->size());
+    if (fixed_unary)
+      for (size_t k = 0; k < m->v_offset(); ++k) x[k] = m->w[k];
     double fx = 0;
     try {
       solver.minimize(objective, x, fx);
@@ -393,6 +482,8 @@ class PairwiseCrf : public Backend {
 
   PairwiseCrfParams p_;
   CrfModel m_;
+  int raw_features_ = 0;                // columns of scene.features
+  std::unique_ptr<UnaryModel> forest_;  // kForest
 };
 
 }  // namespace

@@ -70,6 +70,23 @@ class RandomForest : public UnaryModel {
     std::vector<int> rows;
     for (int i = 0; i < static_cast<int>(labels.size()); ++i)
       if (labels[i] >= 0) rows.push_back(i);
+    if (p_.max_samples_per_class > 0) {
+      // Class-balanced sampling: an even stride through each class's rows.
+      std::vector<std::vector<int>> by_class(num_classes);
+      for (int i : rows) by_class[labels[i]].push_back(i);
+      std::vector<int> kept;
+      for (const auto& rc : by_class) {
+        const int cap = p_.max_samples_per_class;
+        if (static_cast<int>(rc.size()) <= cap) {
+          kept.insert(kept.end(), rc.begin(), rc.end());
+          continue;
+        }
+        const double step = static_cast<double>(rc.size()) / cap;
+        for (int k = 0; k < cap; ++k) kept.push_back(rc[static_cast<size_t>(k * step)]);
+      }
+      std::sort(kept.begin(), kept.end());
+      rows.swap(kept);
+    }
     if (p_.max_training_samples > 0 && static_cast<int>(rows.size()) > p_.max_training_samples) {
       // Even, deterministic subsampling keeps class proportions on average.
       std::vector<int> kept;

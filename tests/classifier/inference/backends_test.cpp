@@ -184,6 +184,99 @@ TEST(UnaryModels, IgnoredLabelsAreSkippedAndBadInputRejected) {
   EXPECT_EQ(m->Predict(Matrix::Zero(2, 3)).status().code(), StatusCode::kInvalidArgument);
 }
 
+// Regression: mrf.greedy reported needs_positions / needs_normals from its trained shape count,
+// which is 0 before training, so the pipeline never built positions for the training scenes and
+// the neighbourhood-shape features were silently never learned.
+TEST(MrfGreedy, AsksForGeometryBeforeTrainingSoTheShapeFeaturesAreLearned) {
+  MrfGreedyParams p;
+  p.use_shape = true;
+  auto b = MakeMrfGreedy(p);
+  EXPECT_TRUE(b->capabilities().needs_positions);
+  EXPECT_TRUE(b->capabilities().needs_normals);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.6f, 2, 12), 3).ok());
+  EXPECT_TRUE(b->capabilities().needs_positions);  // the grids carry positions and normals
+  p.use_shape = false;
+  auto plain = MakeMrfGreedy(p);
+  EXPECT_FALSE(plain->capabilities().needs_positions);
+  // Trained without geometry, the model does not ask for it afterwards.
+  auto no_geometry = TrainingGrids(0.6f, 2, 12);
+  for (auto& s : no_geometry) s.geometry = {};
+  auto b2 = MakeMrfGreedy();
+  ASSERT_TRUE(b2->Train(no_geometry, 3).ok());
+  EXPECT_FALSE(b2->capabilities().needs_positions);
+}
+
+// The neighbourhood weight is an inference parameter: 0 leaves the forest's labelling.
+TEST(MrfGreedy, ZeroNeighbourhoodWeightGivesTheForestLabels) {
+  MrfGreedyParams p;
+  p.neighbourhood_weight = 0.0f;
+  auto b = MakeMrfGreedy(p);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.8f, 2, 14), 3).ok());
+  auto forest = MakeRandomForest(p.forest);
+  Matrix x;
+  std::vector<int> y;
+  StackScenes(TrainingGrids(0.8f, 2, 14), &x, &y);
+  ASSERT_TRUE(forest->Train(x, y, 3).ok());
+  const Scene test = GridScene(14, 14, 3, 0.8f, 91);
+  auto r = b->Infer(test);
+  auto pf = forest->Predict(test.features);
+  ASSERT_TRUE(r.ok() && pf.ok());
+  EXPECT_EQ(r->labels, RowArgmax(*pf));
+}
+
+// Class-balanced sampling caps the dominant class: the rare class's recall rises without any
+// class weights.
+TEST(UnaryModels, ClassBalancedSamplingRaisesRareRecall) {
+  Matrix x, xt;
+  std::vector<int> y, yt;
+  ImbalancedData(&x, &y, 1);
+  ImbalancedData(&xt, &yt, 2);
+  RandomForestParams rp;
+  rp.class_weighted = false;
+  auto plain = MakeRandomForest(rp);
+  rp.max_samples_per_class = 160;  // the rare class has 160 rows
+  auto balanced = MakeRandomForest(rp);
+  ASSERT_TRUE(plain->Train(x, y, 2).ok());
+  ASSERT_TRUE(balanced->Train(x, y, 2).ok());
+  const double rb = RareRecall(*balanced, xt, yt), rp0 = RareRecall(*plain, xt, yt);
+  EXPECT_GT(rb, rp0 + 0.2);
+  EXPECT_GT(rb, 0.5);
+}
+
+// crf.lbp with forest unaries round-trips through Save/Load; the pairwise scale is an
+// inference parameter (not saved), and at 0 the edges have no influence at all.
+TEST(PairwiseCrf, ForestUnariesRoundTripAndScaleZeroIgnoresTheEdges) {
+  PairwiseCrfParams p;
+  p.form = PairwiseForm::kAssociative;
+  p.unary = CrfUnary::kForest;
+  auto b = MakePairwiseCrf(p);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.9f, 2, 16), 3).ok());
+  const Scene test = GridScene(16, 16, 3, 0.9f, 93);
+  auto r = b->Infer(test);
+  ASSERT_TRUE(r.ok()) << r.status().ToString();
+  auto bytes = b->Save();
+  ASSERT_TRUE(bytes.ok());
+  auto loaded = MakePairwiseCrf(p);
+  ASSERT_TRUE(loaded->Load(*bytes).ok());
+  auto r2 = loaded->Infer(test);
+  ASSERT_TRUE(r2.ok());
+  EXPECT_EQ(r->labels, r2->labels);
+  EXPECT_TRUE(r->probabilities.isApprox(r2->probabilities));
+  p.pairwise_scale = 0.0f;
+  auto node_only = MakePairwiseCrf(p);
+  ASSERT_TRUE(node_only->Load(*bytes).ok());
+  auto r0 = node_only->Infer(test);
+  ASSERT_TRUE(r0.ok());
+  EXPECT_NE(r0->labels, r->labels) << "the learned edges should change some labels";
+  // The same scene with every edge feature replaced: no effect at scale 0.
+  Scene other = test;
+  other.edge_features.setConstant(3.0f);
+  auto r0b = node_only->Infer(other);
+  ASSERT_TRUE(r0b.ok());
+  EXPECT_EQ(r0->labels, r0b->labels);
+  EXPECT_TRUE(r0->probabilities.isApprox(r0b->probabilities, 1e-5f));
+}
+
 TEST(ClassWeights, InverseFrequencyNormalizedToUnitMean) {
   std::vector<int> labels(100, 0);
   for (int i = 0; i < 10; ++i) labels[i] = 1;

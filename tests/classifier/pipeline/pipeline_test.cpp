@@ -2,6 +2,7 @@
 // scene (mapstore's DemoScene): a second scene with another seed is the test set.
 #include "semmap/classifier/pipeline.h"
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -9,6 +10,7 @@
 #include <vector>
 
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "semmap/mapstore/demo_scene.h"
 
@@ -120,6 +122,38 @@ TEST(ClassifierConfigTest, BadValuesNameTheField) {
   EXPECT_FALSE(j.ok());
   j = ClassifierConfigFromJson("not json");
   EXPECT_FALSE(j.ok());
+}
+
+TEST(ClassifierConfigTest, CoarseAndColumnFeaturesAddNamedColumns) {
+  ClassifierConfig c = SmallConfig("unary.rf");
+  const size_t base = Classifier::Create(c, DemoScene::Schema())->FeatureNamesForNodes().size();
+  c.coarse_voxels_m = {0.5f, 1.5f};
+  c.coarse_knn_scales = {10, 20};
+  c.column_cells_m = {1.0f};
+  auto cl = Classifier::Create(c, DemoScene::Schema());
+  ASSERT_TRUE(cl.ok()) << cl.status().ToString();
+  const auto names = cl->FeatureNamesForNodes();
+  // 2 voxel sizes x 2 scales x (8 eigen + 2 height) + 3 column values.
+  EXPECT_EQ(names.size(), base + 2 * 2 * 10 + 3);
+  EXPECT_NE(std::find(names.begin(), names.end(), "column_range_1.00m"), names.end());
+  auto p = cl->Prepare(TrainScan(), true);
+  ASSERT_TRUE(p.ok()) << p.status().ToString();
+  EXPECT_EQ(static_cast<size_t>(p->scene.features.cols()), names.size());
+  EXPECT_TRUE(p->scene.features.allFinite());
+  // A config written before these fields existed loads with them off.
+  nlohmann::json j = nlohmann::json::parse(ClassifierConfigToJson(c));
+  j.erase("coarse_voxels_m");
+  j.erase("column_cells_m");
+  auto back = ClassifierConfigFromJson(j.dump());
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_TRUE(back->coarse_voxels_m.empty());
+  EXPECT_TRUE(back->column_cells_m.empty());
+  c.column_cells_m = {-1.0f};
+  const Status st = ValidateClassifierConfig(c);
+  EXPECT_NE(st.message().find("column_cells_m"), std::string::npos) << st.message();
+  c = SmallConfig("crf.lbp");
+  c.options.crf_unary = "svm";
+  EXPECT_NE(ValidateClassifierConfig(c).message().find("options.crf_unary"), std::string::npos);
 }
 
 TEST(PointLabelsTest, RawCodesThroughTheSchemaUnmappedIgnored) {

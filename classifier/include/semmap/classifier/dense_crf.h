@@ -62,6 +62,7 @@ struct DenseCrfParams {
   int learn_iterations = 25;
   float learn_l2 = 1e-3f;
   bool class_weighted = true;
+  float class_weight_power = 1.0f;  ///< weights ~ (1 / frequency)^power in the learning loss
   /// The forest's training split: every k-th labelled node trains the forest (and the CRF is
   /// learned on the forest's outputs over all nodes). 1 = all nodes for both.
   int forest_stride = 1;

@@ -16,6 +16,10 @@ struct MrfGreedyParams {
   RandomForestParams forest;
   int bins = 10;          ///< b, histogram bins per neighbourhood feature, [2, 256]
   bool use_shape = true;  ///< covariance / normal features when geometry is present
+  /// Exponent of the neighbourhood potentials phi_N (their log-probabilities are multiplied by
+  /// it; 1 = the paper's product). The Naive-Bayes factors count one neighbourhood many times
+  /// (C label fractions, degree, shape), so values < 1 keep them from outvoting the forest.
+  float neighbourhood_weight = 1.0f;
   /// Queue pops allowed, in units of the node count (the paper's loop has no bound; this one
   /// only guards against cycles of equal-likelihood moves, which strict improvement excludes).
   int max_pops_per_node = 50;

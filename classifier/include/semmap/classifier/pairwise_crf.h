@@ -8,6 +8,7 @@
 
 #include "semmap/classifier/backend.h"
 #include "semmap/classifier/lbp.h"
+#include "semmap/classifier/unary.h"
 
 namespace semmap::classifier {
 
@@ -25,6 +26,14 @@ enum class CrfTraining {
   kSgdLbp,            ///< Recognizing Point Clouds eq. 4-9: CLL, mini-batch SGD, LBP marginals
 };
 
+/// What the log-linear node potentials U_y . phi_i are computed on.
+enum class CrfUnary {
+  kFeatures,  ///< phi_i = [standardized node features, 1] (Lang et al., RPC)
+  /// phi_i = [log p_RF(c | x_i) for every class c, 1]: a random forest's log-probabilities, the
+  /// forest trained first (its CRF weights learned on nodes it did not see).
+  kForest,
+};
+
 struct PairwiseCrfParams {
   PairwiseForm form = PairwiseForm::kFull;
   CrfTraining training = CrfTraining::kPseudoLikelihood;
@@ -39,6 +48,18 @@ struct PairwiseCrfParams {
   LbpParams training_lbp{LbpMode::kSumProduct, 0.0f, 1e-3f, 20};
   /// Inference; kMaxProduct returns the MAP labelling with normalized max-marginals.
   LbpParams lbp{};
+  CrfUnary unary = CrfUnary::kFeatures;
+  RandomForestParams forest;  ///< kForest only
+  /// kForest: the forest is first trained on every forest_stride-th labelled node and the CRF
+  /// weights are learned with the other nodes as centres; the forest is then refit on all.
+  int forest_stride = 2;
+  /// kForest: the node potential is log p_RF(y_i | x_i) itself (U fixed to the identity, not
+  /// learned); only the edge weights are learned. With pairwise_scale 0 the labelling is then
+  /// exactly the forest's.
+  bool unit_unary = false;
+  /// The edge log-potentials are multiplied by this at inference (1 = as learned). Not part of
+  /// the saved weights: it is a parameter of the inference (chosen on validation data).
+  float pairwise_scale = 1.0f;
 };
 
 std::unique_ptr<Backend> MakePairwiseCrf(const PairwiseCrfParams& params = {});

@@ -6,6 +6,7 @@
 // gives per-backend defaults following the papers (docs/classifier.md, "Pipeline").
 #pragma once
 
+#include <functional>
 #include <memory>
 #include <string>
 #include <vector>
@@ -58,6 +59,12 @@ struct BackendOptions {
   /// scored best on Oakland; 1 makes a class of 0.5 % weigh as much as one of 60 % and floods
   /// the prediction with the rare classes (docs/results.md).
   float forest_class_weight_power = 0.0f;
+  /// Class-balanced sampling of the forest's training rows: at most this many per class
+  /// (0 = all rows).
+  int forest_samples_per_class = 0;
+  /// Inverse-frequency class-weight power of the other learners: unary.logistic's loss, crf.lbp's
+  /// pseudo-likelihood / SGD, crf.dense's kernel learning. 1 = 1/frequency.
+  float learn_class_weight_power = 1.0f;
   // unary.logistic
   float logistic_l2 = 1e-3f;
   // crf.lbp
@@ -65,12 +72,21 @@ struct BackendOptions {
   std::string crf_training = "pl";       ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
   float crf_l2 = 1e-3f;
   int lbp_iterations = 50;
+  /// Node potentials of crf.lbp: "features" (log-linear in the node features, Lang eq. 4) or
+  /// "forest" (log-linear in the log-probabilities of a random forest trained as unary.rf) or
+  /// "forest_fixed" (the forest's log-probability itself, only the edge weights learned).
+  std::string crf_unary = "features";
+  /// Multiplies the learned edge potentials at inference (1 = as learned).
+  float crf_pairwise_scale = 1.0f;
+  /// "sum" (marginals) or "max" (MAP labelling) product LBP at inference.
+  std::string lbp_mode = "sum";
   // crf.dense
   int mean_field_iterations = 5;
   bool dense_learn = true;
   int dense_forest_stride = 2;
   // mrf.greedy
   int mrf_bins = 10;
+  float mrf_neighbourhood_weight = 1.0f;  ///< exponent of the neighbourhood potentials
 };
 
 struct ClassifierConfig {
@@ -89,6 +105,15 @@ struct ClassifierConfig {
   /// 0 turns it off. (The relative height features of FeatureConfig do not see how far a point
   /// is above the ground; CGAL's `Elevation` feature plays the same role.)
   float elevation_cell_m = 5.0f;
+  /// Coarse scales (CGAL-like multi-scale features at 1-5 m): for each voxel size v (metres),
+  /// the eigen and height features of `coarse_knn_scales` nearest centroids of a v-metre voxel
+  /// grid of the cloud, evaluated at every node. Empty = off.
+  std::vector<float> coarse_voxels_m;
+  std::vector<int> coarse_knn_scales = {10, 25};
+  /// Vertical column features: for each cell size s (metres) of a horizontal grid, z minus the
+  /// lowest and the highest z minus z in the node's cell, and the cell's vertical range (CGAL's
+  /// height below / height above / vertical range). Empty = off.
+  std::vector<float> column_cells_m;
   int threads = 2;
 };
 
@@ -155,9 +180,15 @@ class Classifier {
   StatusOr<std::string> SaveToBytes() const;
   /// DATA_LOSS for a corrupt or truncated file, FAILED_PRECONDITION for another format version,
   /// INVALID_ARGUMENT for an unknown backend; the message names the file and the check.
-  static StatusOr<Classifier> Load(const std::string& path);
+  ///
+  /// `adjust`, when given, may change the stored config before the backend is built and its
+  /// weights loaded: inference parameters that are not part of the weights (e.g.
+  /// options.crf_pairwise_scale, options.mrf_neighbourhood_weight) then take the new values.
+  using ConfigAdjust = std::function<Status(ClassifierConfig*)>;
+  static StatusOr<Classifier> Load(const std::string& path, const ConfigAdjust& adjust = nullptr);
   static StatusOr<Classifier> LoadFromBytes(const std::string& bytes,
-                                            const std::string& source = "model");
+                                            const std::string& source = "model",
+                                            const ConfigAdjust& adjust = nullptr);
 
   const ClassifierConfig& config() const { return config_; }
   const LabelSchema& schema() const { return schema_; }

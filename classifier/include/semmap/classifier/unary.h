@@ -38,6 +38,10 @@ struct RandomForestParams {
   /// Vote fractions are floored at this value and renormalized, so log-potentials are finite.
   float probability_floor = 1e-3f;
   int max_training_samples = 200000;  ///< larger sets are subsampled evenly (deterministic)
+  /// Class-balanced sampling: a class with more labelled rows than this is subsampled evenly
+  /// (deterministic) to this many before training; 0 = every row. Caps the dominant classes
+  /// (ground) so that thin ones are not swallowed, without weighting the votes.
+  int max_samples_per_class = 0;
 };
 
 struct LogisticParams {
