@@ -194,7 +194,7 @@ StatusOr<GraphKind> GraphKindFromName(const std::string& name) {
 }
 
 // Inference parameters chosen on part3_am (docs/results.md, "Tuning on part3_am").
-constexpr float kCrfPairwiseScale = 0.25f;
+constexpr float kCrfPairwiseScale = 0.5f;
 constexpr float kMrfNeighbourhoodWeight = 0.0625f;
 
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
@@ -223,7 +223,7 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
     c.graph.knn_k = 6;
     c.options.crf_form = "associative";
     c.options.crf_training = "pl";
-    c.options.crf_unary = "forest";
+    c.options.crf_unary = "forest_fixed";
     c.options.crf_pairwise_scale = kCrfPairwiseScale;
   } else if (backend == "mrf.greedy") {
     // Support Surfaces: a radius graph (their R); neighbourhood label fractions, degree and shape.

@@ -39,8 +39,10 @@ TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
   const double lbp_pl = accuracy(MakePairwiseCrf());
   const double lbp_assoc = accuracy(MakePairwiseCrf(assoc));
   const double lbp_sgd = accuracy(MakePairwiseCrf(sgd));
-  PairwiseCrfParams forest = assoc;
+  PairwiseCrfParams forest = assoc;  // the pipeline's crf.lbp: forest unaries, edges scaled
   forest.unary = CrfUnary::kForest;
+  forest.unit_unary = true;
+  forest.pairwise_scale = 0.5f;
   const double lbp_forest = accuracy(MakePairwiseCrf(forest));
   const double dense = accuracy(Make("crf.dense"));
   const double greedy = accuracy(Make("mrf.greedy"));

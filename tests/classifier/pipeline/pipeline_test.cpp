@@ -74,9 +74,15 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   EXPECT_EQ(lbp->graph.kind, GraphKind::kKnn);
   EXPECT_EQ(lbp->graph.knn_k, 6);
   EXPECT_TRUE(lbp->features.hor);
+  // Chosen on the validation file part3_am (docs/results.md): forest unaries, scaled edges.
+  EXPECT_EQ(lbp->options.crf_unary, "forest_fixed");
+  EXPECT_GT(lbp->options.crf_pairwise_scale, 0.0f);
+  EXPECT_LT(lbp->options.crf_pairwise_scale, 1.0f);
   auto mrf = DefaultClassifierConfig("mrf.greedy");
   ASSERT_TRUE(mrf.ok());
   EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);
+  EXPECT_GT(mrf->options.forest_samples_per_class, 0);
+  EXPECT_LT(mrf->options.mrf_neighbourhood_weight, 1.0f);
   auto rf = DefaultClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
