@@ -16,6 +16,7 @@ add_custom_command(
 add_library(semmap_classifier
   pipeline.cpp
   model_file.cpp
+  augment.cpp
   ${SEMMAP_MODEL_PROTO_OUT}/model.pb.cc
 )
 target_include_directories(semmap_classifier SYSTEM PRIVATE ${SEMMAP_MODEL_PROTO_OUT})
@@ -23,5 +24,5 @@ target_link_libraries(semmap_classifier
   PUBLIC semmap_features semmap_inference semmap_metrics semmap_mapstore
   PRIVATE protobuf::libprotobuf nlohmann_json::nlohmann_json)
 # Warnings only for the hand-written sources (the generated code is not ours).
-set_source_files_properties(pipeline.cpp model_file.cpp PROPERTIES COMPILE_OPTIONS
+set_source_files_properties(pipeline.cpp model_file.cpp augment.cpp PROPERTIES COMPILE_OPTIONS
   "${SEMMAP_WARNINGS}")

@@ -9,6 +9,7 @@
 
 #include "cli_util.h"
 #include "commands.h"
+#include "semmap/classifier/augment.h"
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/readers.h"
@@ -23,17 +24,32 @@ double Seconds(std::chrono::steady_clock::time_point since) {
 }
 
 // Reads one labelled (or unlabelled) file. With the "ground" schema, an ISPRS tile `x.pcd` with
-// its `x-ground.pcd` beside it is read as a ground / non-ground pair.
+// its `x-ground.pcd` beside it is read as a ground / non-ground pair. `pose` (--pose), when
+// given, moves the file's points (and its sensor origin) into the frame the features see.
 StatusOr<Scan> ReadDataFile(const std::string& path, const std::string& format,
-                            const LabelSchema* schema) {
+                            const LabelSchema* schema, const std::string& pose = "") {
   ReadOptions ro;
   SEMMAP_ASSIGN_OR_RETURN(ro.format, ScanFormatFromName(format));
-  if (schema != nullptr && schema->name() == "ground" && path.size() > 4 &&
-      path.ends_with(".pcd") && !path.ends_with("-ground.pcd")) {
-    const std::string ground = path.substr(0, path.size() - 4) + "-ground.pcd";
-    if (std::filesystem::exists(ground)) return ReadIsprsGroundPair(path, ground);
+  std::optional<Eigen::Isometry3d> T;
+  if (!pose.empty()) {
+    auto p = ParsePose(pose, "--pose");
+    if (!p.ok()) return p.status();
+    T = *p;
   }
-  return ReadScan(path, ro);
+  StatusOr<Scan> scan = Status::Internal("unset");
+  if (schema != nullptr && schema->name() == "ground" && path.size() > 4 &&
+      path.ends_with(".pcd") && !path.ends_with("-ground.pcd") &&
+      std::filesystem::exists(path.substr(0, path.size() - 4) + "-ground.pcd")) {
+    scan = ReadIsprsGroundPair(path, path.substr(0, path.size() - 4) + "-ground.pcd");
+  } else {
+    scan = ReadScan(path, ro);
+  }
+  if (!scan.ok() || !T) return scan;
+  // p -> T p about the frame's origin: TransformScan(c + L (p - c)) with c = 0, then the shift.
+  Scan moved = cls::TransformScan(*scan, T->linear(), Eigen::Vector3d::Zero(), "");
+  for (auto& p : moved.points) p += T->translation();
+  if (moved.origin_world) *moved.origin_world += T->translation();
+  return moved;
 }
 
 Status CheckLabelled(const Scan& scan, const LabelSchema& schema) {
@@ -110,14 +126,23 @@ void PrintMetrics(const cls::ConfusionMatrix& m, const LabelSchema& schema, std:
 // ---- train -------------------------------------------------------------------------------
 
 struct TrainArgs {
-  std::string backend, labels, out, graph, config_file, format = "auto";
+  std::string backend, labels, out, graph, config_file, format = "auto", pose;
   std::vector<std::string> validate, files;
   int trees = -1;
+  int threads = -1;
   double voxel = -1;
+  double subsample = 1.0;
+  uint64_t seed = 1;
+  cls::AugmentOptions augment;
   bool json = false;
 };
 
 int RunTrain(const TrainArgs& a) {
+  if (!(a.subsample > 0.0 && a.subsample <= 1.0))
+    return Fail(Status::InvalidArgument("--subsample must be in (0, 1] (got " +
+                                        std::to_string(a.subsample) + ")"));
+  if (Status st = cls::ValidateAugmentOptions(a.augment); !st.ok())
+    return Fail(st.WithContext("--augment-rotations"));
   auto schema = ResolveSchema(a.labels);
   if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
   StatusOr<cls::ClassifierConfig> config = Status::Internal("unset");
@@ -144,25 +169,33 @@ int RunTrain(const TrainArgs& a) {
   }
   if (a.trees > 0) config->options.forest_trees = a.trees;
   if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
+  if (a.threads > 0) config->threads = a.threads;
   auto classifier = cls::Classifier::Create(*config, *schema);
   if (!classifier.ok()) return Fail(classifier.status());
 
   const auto t0 = std::chrono::steady_clock::now();
   std::vector<cls::PreparedScan> prepared;
   uint64_t points = 0;
-  for (const auto& f : a.files) {
-    auto scan = ReadDataFile(f, a.format, &*schema);
-    if (!scan.ok()) return Fail(scan.status());
-    if (Status st = CheckLabelled(*scan, *schema); !st.ok()) return Fail(st);
-    auto p = classifier->Prepare(*scan, true);
-    if (!p.ok()) return Fail(p.status());
-    points += scan->size();
-    prepared.push_back(std::move(p).value());
+  for (size_t k = 0; k < a.files.size(); ++k) {
+    auto read = ReadDataFile(a.files[k], a.format, &*schema, a.pose);
+    if (!read.ok()) return Fail(read.status());
+    const Scan scan = Subsample(*read, a.subsample, a.seed + k);
+    if (Status st = CheckLabelled(scan, *schema); !st.ok()) return Fail(st);
+    // The file itself, then its rotated and mirrored copies (--augment-*), each its own scene.
+    auto copies = cls::AugmentScan(scan, a.augment, k);
+    if (!copies.ok()) return Fail(copies.status());
+    for (const Scan& copy : *copies) {
+      auto p = classifier->Prepare(copy, true);
+      if (!p.ok()) return Fail(p.status());
+      points += copy.size();
+      prepared.push_back(std::move(p).value());
+    }
   }
   const double prepare_s = Seconds(t0);
   const auto t1 = std::chrono::steady_clock::now();
   if (Status st = classifier->TrainPrepared(prepared); !st.ok()) return Fail(st);
   const double train_s = Seconds(t1);
+  const size_t training_scans = prepared.size();
   prepared.clear();
   if (Status st = classifier->Save(a.out); !st.ok()) return Fail(st);
 
@@ -172,12 +205,18 @@ int RunTrain(const TrainArgs& a) {
                       {"schema", schema->name()},
                       {"training_files", a.files},
                       {"training_points", points},
+                      {"training_scans", training_scans},
+                      {"subsample", a.subsample},
+                      {"augment",
+                       {{"rotations", a.augment.rotations},
+                        {"mirror", a.augment.mirror},
+                        {"seed", a.augment.seed}}},
                       {"prepare_s", prepare_s},
                       {"train_s", train_s}};
   if (!a.validate.empty()) {
     cls::ConfusionMatrix m(static_cast<int>(schema->size()));
     for (const auto& f : a.validate) {
-      auto scan = ReadDataFile(f, a.format, &*schema);
+      auto scan = ReadDataFile(f, a.format, &*schema, a.pose);
       if (!scan.ok()) return Fail(scan.status().WithContext("--validate"));
       if (Status st = classifier->Evaluate(*scan, &m); !st.ok()) return Fail(st);
     }
@@ -202,7 +241,7 @@ int RunTrain(const TrainArgs& a) {
 // ---- classify ----------------------------------------------------------------------------
 
 struct ClassifyArgs {
-  std::string model, out, file, format = "auto";
+  std::string model, out, file, format = "auto", pose;
   bool json = false;
 };
 
@@ -237,7 +276,7 @@ Status WriteClassified(const std::string& path, const Scan& scan,
 int RunClassify(const ClassifyArgs& a) {
   auto classifier = cls::Classifier::Load(a.model);
   if (!classifier.ok()) return Fail(classifier.status().WithContext("--model"));
-  auto scan = ReadDataFile(a.file, a.format, nullptr);
+  auto scan = ReadDataFile(a.file, a.format, nullptr, a.pose);
   if (!scan.ok()) return Fail(scan.status());
   const auto t0 = std::chrono::steady_clock::now();
   auto r = classifier->Classify(*scan);
@@ -271,7 +310,7 @@ int RunClassify(const ClassifyArgs& a) {
 // ---- eval --------------------------------------------------------------------------------
 
 struct EvalArgs {
-  std::string model, labels, format = "auto";
+  std::string model, labels, format = "auto", pose;
   std::vector<std::string> files;
   double subsample = 1.0;
   uint64_t seed = 1;
@@ -296,7 +335,7 @@ int RunEval(const EvalArgs& a) {
   // Scored against the schema given on the command line: its code table decides what is ignored.
   for (size_t k = 0; k < a.files.size(); ++k) {
     const auto& f = a.files[k];
-    auto read = ReadDataFile(f, a.format, &*schema);
+    auto read = ReadDataFile(f, a.format, &*schema, a.pose);
     if (!read.ok()) return Fail(read.status());
     const Scan scan = Subsample(*read, a.subsample, a.seed + k);
     if (scan.size() == 0)
@@ -356,6 +395,16 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     t->add_option("--trees", a->trees, "Random-forest trees");
     t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
     t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
+    t->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
+    t->add_option("--subsample", a->subsample,
+                  "Train on a seeded random fraction of each file's points");
+    t->add_option("--seed", a->seed, "Seed of --subsample");
+    t->add_option("--augment-rotations", a->augment.rotations,
+                  "Also train on N copies of each file rotated about the vertical axis");
+    t->add_flag("--augment-mirror", a->augment.mirror,
+                "Also train on the mirror image of each file (and of each rotated copy)");
+    t->add_option("--augment-seed", a->augment.seed, "Seed of the rotation angles");
+    t->add_option("--threads", a->threads, "Threads of features and training (default 2)");
     t->add_flag("--json", a->json, "Print JSON");
     t->add_option("files", a->files, "Labelled training files")->required();
     t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
@@ -366,6 +415,7 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     c->add_option("--model", a->model, "Model file")->required();
     c->add_option("--out", a->out, "Output .ply or .pcd (x y z label confidence)")->required();
     c->add_option("--format", a->format, "Input format");
+    c->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to the file's points");
     c->add_flag("--json", a->json, "Print JSON");
     c->add_option("file", a->file, "Point-cloud file")->required();
     c->callback([a, exit_code] { *exit_code = RunClassify(*a); });
@@ -379,6 +429,7 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
                   "Classify and score a seeded random fraction of each file's points");
     e->add_option("--seed", a->seed, "Seed of --subsample");
     e->add_option("--format", a->format, "Input format");
+    e->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
     e->add_flag("--per-file", a->per_file, "Also print each file's figures");
     e->add_flag("--json", a->json, "Print JSON (pooled figures plus a `files` array)");
     e->add_option("files", a->files, "Labelled files")->required();

@@ -172,6 +172,15 @@ std::vector<BuiltinClass> GroundTable() {
   };
 }
 
+// Table top (shared/data/pcl-mosd, the mOSD labels): 1-9 = parts of the supporting table,
+// 10-999 = objects (20-29 the first object, 30-39 the second, ...); 0 marks the NaN points.
+std::vector<BuiltinClass> TableTable() {
+  return {
+      {"table", {150, 110, 70}, -1, Range(1, 9)},
+      {"object", {230, 60, 60}, -1, Range(10, 999)},
+  };
+}
+
 // ---------------------------------------------------------------------------------------------
 // JSON.
 
@@ -498,7 +507,7 @@ StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelCla
 }
 
 std::vector<std::string> LabelSchema::BuiltinNames() {
-  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground", "demo"};
+  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground", "demo", "table"};
 }
 
 StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
@@ -507,6 +516,7 @@ StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
   if (name == "semantickitti") return BuildFromTable(name, SemanticKittiTable());
   if (name == "semantickitti-raw") return BuildFromTable(name, SemanticKittiRawTable());
   if (name == "ground") return BuildFromTable(name, GroundTable());
+  if (name == "table") return BuildFromTable(name, TableTable());
   if (name == "demo") {
     // The generated street scene's classes (DemoScene, demo_scene.h); the order is the demo_class
     // ids. Colours and ASPRS codes follow "oakland-terrain" where classes match.

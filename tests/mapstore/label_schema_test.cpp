@@ -36,7 +36,8 @@ TEST(LabelSchemaTest, EveryBuiltinLoadsWithItsDocumentedSize) {
                                                   {"semantickitti", 19},
                                                   {"semantickitti-raw", 19},
                                                   {"ground", 2},
-                                                  {"demo", 9}};
+                                                  {"demo", 9},
+                                                  {"table", 2}};
   const auto names = LabelSchema::BuiltinNames();
   EXPECT_EQ(std::set<std::string>(names.begin(), names.end()).size(), expected.size());
   for (const std::string& name : names) {
@@ -150,6 +151,15 @@ TEST(LabelSchemaTest, GroundSchemaAcceptsBinaryAndAsprsGroundCodes) {
   EXPECT_EQ(g.at(*g.FindByName("ground")).asprs_code, std::optional<int>(2));
   EXPECT_EQ(g.at(*g.FindByName("non_ground")).asprs_code, std::optional<int>(1));
   EXPECT_FALSE(g.MapRawCode(6).has_value());
+}
+
+TEST(LabelSchemaTest, TableSchemaSplitsMosdCodesIntoTableAndObjects) {
+  const LabelSchema t = BuiltinOrDie("table");
+  for (int32_t code : {1, 9}) EXPECT_EQ(t.at(*t.MapRawCode(code)).name, "table") << code;
+  for (int32_t code : {10, 20, 30, 41, 61, 999})
+    EXPECT_EQ(t.at(*t.MapRawCode(code)).name, "object") << code;
+  EXPECT_FALSE(t.MapRawCode(0).has_value());  // the NaN points
+  EXPECT_FALSE(t.MapRawCode(1000).has_value());
 }
 
 TEST(LabelSchemaTest, SchemaWithoutCodeTableMapsCodesBelowSizeByIdentity) {

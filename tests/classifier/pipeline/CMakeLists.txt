@@ -4,3 +4,8 @@ semmap_add_test(classifier_pipeline_test
   SOURCES pipeline_test.cpp
   LIBS semmap_classifier
   LABELS slow)
+
+# Training augmentation (rotations about the vertical axis, mirroring): fast, no training.
+semmap_add_test(classifier_augment_test
+  SOURCES augment_test.cpp
+  LIBS semmap_classifier)
