@@ -21,3 +21,12 @@ semmap_add_test(classify_cli_test
   LABELS slow)
 add_dependencies(classify_cli_test semmap)
 target_compile_definitions(classify_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
+
+# train / eval on each labelled dataset of the shared data (skips when absent) and the
+# augmentation flags; trains small forests on subsamples, but several of them: slow.
+semmap_add_test(classify_data_cli_test
+  SOURCES classify_data_cli_test.cpp
+  LIBS semmap_mapstore nlohmann_json::nlohmann_json
+  LABELS slow)
+add_dependencies(classify_data_cli_test semmap)
+target_compile_definitions(classify_data_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
