@@ -1,5 +1,13 @@
-# Tests of semmap_traversable: generated voxel scenes with known answers, exports, real data.
+# Tests of semmap_traversable: generated voxel scenes with known answers and the exports.
 semmap_add_test(traversable_test
   SOURCES
     traversable_test.cpp
+    traversable_export_test.cpp
   LIBS semmap_traversable semmap_mapstore)
+
+# Real data (the Oakland part3 files, 614 k points): reading and integrating them dominates, so
+# the binary stays out of the sanitizer run.
+semmap_add_test(traversable_oakland_test
+  SOURCES oakland_traversable_test.cpp
+  LIBS semmap_traversable semmap_mapstore
+  LABELS slow)
