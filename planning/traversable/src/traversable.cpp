@@ -338,6 +338,59 @@ class TraversableBuilder {
     return i == ColumnMap::kAbsent ? nullptr : &cols_[i];
   }
 
+ public:
+  // The grid's column index; cells must be in column order, ascending height.
+  static void BuildIndex(TraversableGrid* g, int n_step) {
+    const std::vector<TraversableCell>& cells = g->cells_;
+    auto index = std::make_shared<TraversableGrid::ColumnIndex>();
+    index->step_voxels = n_step;
+    if (!cells.empty()) {
+      int64_t x_lo = cells.front().key.x, x_hi = cells.back().key.x;
+      int64_t y_lo = cells.front().key.y, y_hi = y_lo;
+      for (const TraversableCell& c : cells) {
+        y_lo = std::min(y_lo, c.key.y);
+        y_hi = std::max(y_hi, c.key.y);
+      }
+      index->first.Reset(x_lo, y_lo, x_hi, y_hi, cells.size());
+      for (size_t i = cells.size(); i-- > 0;) {
+        index->first.Set(cells[i].key.x, cells[i].key.y, static_cast<uint32_t>(i));
+      }
+    }
+    g->index_ = index;
+  }
+
+  // Counts from the cells, their components and the seed.
+  static void ComputeStats(TraversableGrid* g) {
+    const std::vector<TraversableCell>& cells = g->cells_;
+    const LabelSchema& schema = g->schema_;
+    const double res_ = g->resolution_m_;
+    const bool has_seed = g->request_.seed_m.has_value();
+    TraversableStats& st = g->stats_;
+    st.surface_cells = cells.size();
+    st.traversable_per_class.assign(schema.size(), 0);
+    const int32_t seed_comp = g->seed_component();
+    if (has_seed) st.seed_component_per_class.assign(schema.size(), 0);
+    for (const TraversableCell& c : cells) {
+      if (c.flags & kCellWrongClass) ++st.wrong_class;
+      if (c.flags & kCellNoClearance) ++st.no_clearance;
+      if (c.flags & kCellFootprint) ++st.footprint;
+      if (c.flags & kCellTooSteep) ++st.too_steep;
+      if (c.flags & kCellStepTooHigh) ++st.step_too_high;
+      if (c.flags & kCellUnknownClearance) ++st.unknown_clearance;
+      if (!c.traversable()) continue;
+      ++st.traversable_cells;
+      ++st.traversable_per_class[c.class_id];
+      if (seed_comp >= 0 && c.component == seed_comp) {
+        ++st.seed_component_cells;
+        ++st.seed_component_per_class[c.class_id];
+      }
+    }
+    st.traversable_area_m2 = static_cast<double>(st.traversable_cells) * res_ * res_;
+    st.seed_component_area_m2 = static_cast<double>(st.seed_component_cells) * res_ * res_;
+    st.num_components = g->component_sizes_.size();
+  }
+
+ private:
   const SemanticMap& map_;
   const TraversableRequest& req_;
   const std::function<bool()>& cancelled_;
@@ -761,22 +814,7 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
     }
   }
 
-  // The grid's column index (cells are already in column order, ascending height).
-  auto index = std::make_shared<TraversableGrid::ColumnIndex>();
-  index->step_voxels = n_step;
-  if (!cells.empty()) {
-    int64_t x_lo = cells.front().key.x, x_hi = cells.back().key.x;
-    int64_t y_lo = cells.front().key.y, y_hi = y_lo;
-    for (const TraversableCell& c : cells) {
-      y_lo = std::min(y_lo, c.key.y);
-      y_hi = std::max(y_hi, c.key.y);
-    }
-    index->first.Reset(x_lo, y_lo, x_hi, y_hi, cells.size());
-    for (size_t i = cells.size(); i-- > 0;) {
-      index->first.Set(cells[i].key.x, cells[i].key.y, static_cast<uint32_t>(i));
-    }
-  }
-  grid.index_ = index;
+  BuildIndex(&grid, n_step);
   // Free the read region before the component search.
   occ_ = {};
   occ_z_ = {};
@@ -832,30 +870,69 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
     }
   }
 
-  TraversableStats& st = grid.stats_;
-  st.surface_cells = cells.size();
-  st.traversable_per_class.assign(schema.size(), 0);
-  const int32_t seed_comp = grid.seed_component();
-  if (req_.seed_m) st.seed_component_per_class.assign(schema.size(), 0);
-  for (const TraversableCell& c : cells) {
-    if (c.flags & kCellWrongClass) ++st.wrong_class;
-    if (c.flags & kCellNoClearance) ++st.no_clearance;
-    if (c.flags & kCellFootprint) ++st.footprint;
-    if (c.flags & kCellTooSteep) ++st.too_steep;
-    if (c.flags & kCellStepTooHigh) ++st.step_too_high;
-    if (c.flags & kCellUnknownClearance) ++st.unknown_clearance;
-    if (!c.traversable()) continue;
-    ++st.traversable_cells;
-    ++st.traversable_per_class[c.class_id];
-    if (seed_comp >= 0 && c.component == seed_comp) {
-      ++st.seed_component_cells;
-      ++st.seed_component_per_class[c.class_id];
-    }
-  }
-  st.traversable_area_m2 = static_cast<double>(st.traversable_cells) * res_ * res_;
-  st.seed_component_area_m2 = static_cast<double>(st.seed_component_cells) * res_ * res_;
-  st.num_components = grid.component_sizes_.size();
+  ComputeStats(&grid);
   return grid;
+}
+
+StatusOr<TraversableGrid> TraversableGrid::FromCells(double resolution_m, const LabelSchema& schema,
+                                                     const TraversableRequest& request,
+                                                     std::vector<TraversableCell> cells,
+                                                     const std::optional<GlobalKey>& seed_key) {
+  if (!(resolution_m > 0) || !std::isfinite(resolution_m)) {
+    return Status::InvalidArgument("resolution must be > 0 (got " + Num(resolution_m) + ")");
+  }
+  TraversableGrid g;
+  g.resolution_m_ = resolution_m;
+  g.schema_ = schema;
+  g.request_ = request;
+  for (const std::string& n : request.classes) {
+    const auto id = schema.FindByName(n);
+    if (!id) return Status::InvalidArgument("classes: no class '" + n + "' in the schema");
+    g.class_ids_.push_back(*id);
+  }
+  std::sort(g.class_ids_.begin(), g.class_ids_.end());
+  std::sort(cells.begin(), cells.end(), [](const TraversableCell& a, const TraversableCell& b) {
+    if (a.key.x != b.key.x) return a.key.x < b.key.x;
+    if (a.key.y != b.key.y) return a.key.y < b.key.y;
+    return a.key.z < b.key.z;
+  });
+  int32_t max_comp = -1;
+  for (size_t i = 0; i < cells.size(); ++i) {
+    const TraversableCell& c = cells[i];
+    if (i > 0 && c.key == cells[i - 1].key) {
+      return Status::InvalidArgument("cells: two cells with the key (" + std::to_string(c.key.x) +
+                                     ", " + std::to_string(c.key.y) + ", " +
+                                     std::to_string(c.key.z) + ")");
+    }
+    if (c.class_id != kNoLabel && c.class_id >= schema.size()) {
+      return Status::InvalidArgument("cells: class id " + std::to_string(c.class_id) +
+                                     " is beyond the schema's " + std::to_string(schema.size()) +
+                                     " classes");
+    }
+    if (c.traversable() && c.class_id == kNoLabel) {
+      return Status::InvalidArgument("cells: a traversable cell needs a class id");
+    }
+    if (c.traversable() != (c.component >= 0)) {
+      return Status::InvalidArgument(
+          "cells: a component number is required on traversable cells and only on them");
+    }
+    max_comp = std::max(max_comp, c.component);
+  }
+  g.component_sizes_.assign(static_cast<size_t>(max_comp + 1), 0);
+  for (const TraversableCell& c : cells) {
+    if (c.component >= 0) ++g.component_sizes_[static_cast<size_t>(c.component)];
+  }
+  for (size_t n : g.component_sizes_) {
+    if (n == 0) return Status::InvalidArgument("cells: component numbers must be 0..N-1");
+  }
+  g.cells_ = std::move(cells);
+  TraversableBuilder::BuildIndex(&g, StepVoxels(request.max_step_m, resolution_m));
+  if (seed_key) {
+    g.seed_cell_ = g.Find(*seed_key);
+    if (g.seed_cell_ == kNoCell) return Status::InvalidArgument("seed_key is not one of the cells");
+  }
+  TraversableBuilder::ComputeStats(&g);
+  return g;
 }
 
 StatusOr<TraversableGrid> ExtractTraversable(const SemanticMap& map,

@@ -426,5 +426,35 @@ TEST(TraversableTest, EmptyMapGivesAnEmptyGrid) {
   EXPECT_EQ(g.SurfaceBelow(Eigen::Vector3d(0, 0, 0)), kNoCell);
 }
 
+TEST(TraversableTest, FromCellsRebuildsTheSameGrid) {
+  auto map = WallWithDoor();
+  TraversableRequest r = FreeRequest();
+  r.robot_radius_m = 0.6;
+  r.seed_m = Eigen::Vector3d(1.0, 0.0, 0.5);
+  TraversableGrid g = Extract(*map, r);
+  std::vector<TraversableCell> cells(g.cells().rbegin(), g.cells().rend());  // any order
+  auto h = TraversableGrid::FromCells(g.resolution(), g.schema(), g.request(), cells,
+                                      g.cell(g.seed_cell()).key);
+  ASSERT_TRUE(h.ok()) << h.status().ToString();
+  ASSERT_EQ(h->size(), g.size());
+  EXPECT_EQ(h->num_components(), g.num_components());
+  EXPECT_EQ(h->seed_cell(), g.seed_cell());
+  EXPECT_EQ(h->stats().traversable_cells, g.stats().traversable_cells);
+  EXPECT_EQ(h->stats().seed_component_cells, g.stats().seed_component_cells);
+  EXPECT_EQ(h->stats().traversable_per_class, g.stats().traversable_per_class);
+  std::vector<CellIndex> a, b;
+  for (CellIndex i = 0; i < g.size(); i += 7) {
+    EXPECT_EQ(h->cell(i).key, g.cell(i).key);
+    g.Neighbours(i, &a);
+    h->Neighbours(i, &b);
+    EXPECT_EQ(a, b);
+  }
+  cells.push_back(cells.front());
+  EXPECT_EQ(TraversableGrid::FromCells(g.resolution(), g.schema(), g.request(), cells, {})
+                .status()
+                .code(),
+            StatusCode::kInvalidArgument);
+}
+
 }  // namespace
 }  // namespace semmap::planning
