@@ -10,6 +10,7 @@
 #include "grpc_status.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
+#include "traversable_rpc.h"
 
 namespace semmap::server {
 namespace {
@@ -392,6 +393,15 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
     }
   }
   return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
+                                                const v1::ExtractTraversableRequest* req,
+                                                grpc::ServerWriter<v1::TraversablePage>* writer) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  return ServeExtractTraversable(registry_, limits_.max_region_page,
+                                 [this] { return shutting_down_.load(); }, ctx, req, writer);
 }
 
 }  // namespace semmap::server

@@ -47,6 +47,8 @@ class MapServiceImpl final : public v1::MapService::Service {
                          grpc::ServerWriter<v1::ExportChunk>*) override;
   grpc::Status WatchMap(grpc::ServerContext*, const v1::WatchMapRequest*,
                         grpc::ServerWriter<v1::MapEvent>*) override;
+  grpc::Status ExtractTraversable(grpc::ServerContext*, const v1::ExtractTraversableRequest*,
+                                  grpc::ServerWriter<v1::TraversablePage>*) override;
 
  private:
   // Counts a handler in flight for its lifetime.

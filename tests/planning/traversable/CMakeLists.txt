@@ -11,3 +11,8 @@ semmap_add_test(traversable_oakland_test
   SOURCES oakland_traversable_test.cpp
   LIBS semmap_traversable semmap_mapstore
   LABELS slow)
+
+# ExtractTraversable through a real server on loopback.
+semmap_add_test(traversable_server_test
+  SOURCES traversable_server_test.cpp
+  LIBS semmap_traversable semmap_server semmap_proto)

@@ -49,6 +49,16 @@ class VoxelSceneBuilder {
     });
   }
 
+  /// The labelled voxel centres as one scan without a sensor origin (free rays not included).
+  Scan ToScan() const {
+    Scan s;
+    for (const auto& p : points_) {
+      s.points.push_back(p.first);
+      s.labels.push_back(p.second);
+    }
+    return s;
+  }
+
   std::unique_ptr<SemanticMap> Build() const {
     MapOptions o;
     o.resolution_m = res_;

@@ -1,0 +1,212 @@
+#include "traversable_rpc.h"
+
+#include <algorithm>
+#include <cmath>
+#include <mutex>
+#include <shared_mutex>
+#include <sstream>
+#include <string>
+
+#include "grpc_status.h"
+
+namespace semmap::server {
+
+namespace {
+
+std::string Num(double v) {
+  std::ostringstream s;
+  s << v;
+  return s.str();
+}
+
+Eigen::Vector3d V(const v1::Vec3& v) { return Eigen::Vector3d(v.x(), v.y(), v.z()); }
+
+}  // namespace
+
+StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
+    const v1::ExtractTraversableRequest& req) {
+  planning::TraversableRequest r;
+  if (req.has_min() != req.has_max()) {
+    return Status::InvalidArgument("min and max must both be set (or neither, for the whole map)");
+  }
+  if (req.has_min()) {
+    const Eigen::Vector3d lo = V(req.min()), hi = V(req.max());
+    if (!lo.allFinite() || !hi.allFinite()) {
+      return Status::InvalidArgument("min and max must be finite");
+    }
+    for (int i = 0; i < 3; ++i) {
+      if (lo[i] > hi[i]) {
+        const char* axis = i == 0 ? "x" : (i == 1 ? "y" : "z");
+        return Status::InvalidArgument(std::string("the box is inverted: min.") + axis + " " +
+                                       Num(lo[i]) + " > max." + axis + " " + Num(hi[i]));
+      }
+    }
+    r.box_m = Eigen::AlignedBox3d(lo, hi);
+  }
+  r.classes.assign(req.classes().begin(), req.classes().end());
+  if (req.has_min_class_prob()) {
+    if (!(req.min_class_prob() >= 0 && req.min_class_prob() <= 1)) {
+      return Status::InvalidArgument("min_class_prob must be in [0, 1] (got " +
+                                     Num(req.min_class_prob()) + ")");
+    }
+    r.min_class_prob = req.min_class_prob();
+  }
+  if (req.has_robot_height()) {
+    if (!(req.robot_height() > 0) || !std::isfinite(req.robot_height())) {
+      return Status::InvalidArgument("robot_height must be > 0 metres (got " +
+                                     Num(req.robot_height()) + ")");
+    }
+    r.robot_height_m = req.robot_height();
+  }
+  if (req.has_robot_radius()) {
+    if (!(req.robot_radius() >= 0) || !std::isfinite(req.robot_radius())) {
+      return Status::InvalidArgument("robot_radius must be >= 0 metres (got " +
+                                     Num(req.robot_radius()) + ")");
+    }
+    r.robot_radius_m = req.robot_radius();
+  }
+  if (req.has_max_slope()) {
+    if (!(req.max_slope() > 0 && req.max_slope() < M_PI / 2)) {
+      return Status::InvalidArgument("max_slope must be in (0, pi/2) radians (got " +
+                                     Num(req.max_slope()) + ")");
+    }
+    r.max_slope_deg = req.max_slope() * 180.0 / M_PI;
+  }
+  if (req.has_max_step()) {
+    if (!(req.max_step() >= 0) || !std::isfinite(req.max_step())) {
+      return Status::InvalidArgument("max_step must be >= 0 metres (got " + Num(req.max_step()) +
+                                     ")");
+    }
+    r.max_step_m = req.max_step();
+  }
+  if (r.max_step_m >= r.robot_height_m) {
+    return Status::InvalidArgument("max_step must be < robot_height (got " + Num(r.max_step_m) +
+                                   " >= " + Num(r.robot_height_m) + ")");
+  }
+  switch (req.unknown()) {
+    case v1::UNKNOWN_SPACE_UNSPECIFIED:
+    case v1::UNKNOWN_SPACE_BLOCKED:
+      r.unknown = planning::UnknownSpace::kBlocked;
+      break;
+    case v1::UNKNOWN_SPACE_FREE:
+      r.unknown = planning::UnknownSpace::kFree;
+      break;
+    default:
+      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
+  }
+  if (req.has_seed()) {
+    if (!V(req.seed()).allFinite()) return Status::InvalidArgument("seed must be finite");
+    if (r.box_m && !r.box_m->contains(V(req.seed()))) {
+      return Status::InvalidArgument("seed (" + Num(req.seed().x()) + ", " + Num(req.seed().y()) +
+                                     ", " + Num(req.seed().z()) + ") lies outside the box");
+    }
+    r.seed_m = V(req.seed());
+  }
+  if (req.slope_window_cells() > 5) {
+    return Status::InvalidArgument("slope_window_cells must be 1..5 (0 = 2; got " +
+                                   std::to_string(req.slope_window_cells()) + ")");
+  }
+  if (req.slope_window_cells() != 0)
+    r.slope_window_cells = static_cast<int>(req.slope_window_cells());
+  return r;
+}
+
+grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
+                                     const std::function<bool()>& stop, grpc::ServerContext* ctx,
+                                     const v1::ExtractTraversableRequest* req,
+                                     grpc::ServerWriter<v1::TraversablePage>* writer) {
+  auto entry = registry->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  const int page =
+      req->page_size() == 0 ? std::min(10'000, max_page) : static_cast<int>(req->page_size());
+  if (page > max_page) {
+    return grpc::Status(
+        grpc::StatusCode::INVALID_ARGUMENT,
+        "page_size " + std::to_string(page) + " exceeds the limit of " + std::to_string(max_page));
+  }
+  auto request = TraversableRequestFromProto(*req);
+  if (!request.ok()) return ToGrpcStatus(request.status());
+  const MapEntry& e = **entry;
+  auto cancelled = [&] { return ctx->IsCancelled() || stop(); };
+
+  // One consistent state of the map: the extraction runs under the shared lock (ingest waits
+  // for it, readers do not); the pages are written after it is released.
+  uint64_t seq = 0;
+  StatusOr<planning::TraversableGrid> grid = Status::Internal("not extracted");
+  {
+    std::shared_lock<std::shared_mutex> lock(e.map_mu);
+    seq = e.map_seq;
+    grid = planning::ExtractTraversable(*e.map, *request, cancelled);
+  }
+  if (!grid.ok()) return ToGrpcStatus(grid.status());
+  const planning::TraversableGrid& g = *grid;
+  const planning::TraversableStats& st = g.stats();
+
+  v1::TraversablePage p;
+  v1::TraversableSummary* sum = p.mutable_summary();
+  sum->set_resolution(g.resolution());
+  for (const std::string& c : g.request().classes) sum->add_classes(c);
+  sum->set_surface_cells(st.surface_cells);
+  sum->set_traversable_cells(st.traversable_cells);
+  sum->set_traversable_area(st.traversable_area_m2);
+  for (size_t n : st.traversable_per_class) sum->add_traversable_per_class(n);
+  sum->set_num_components(g.num_components());
+  for (size_t c = 0; c < g.num_components(); ++c) {
+    sum->add_component_sizes(g.component_size(static_cast<int32_t>(c)));
+  }
+  if (g.seed_cell() != planning::kNoCell) {
+    const GlobalKey& k = g.cell(g.seed_cell()).key;
+    sum->add_seed_key(k.x);
+    sum->add_seed_key(k.y);
+    sum->add_seed_key(k.z);
+  }
+  sum->set_seed_component(g.seed_component());
+  sum->set_seed_component_cells(st.seed_component_cells);
+  sum->set_seed_component_area(st.seed_component_area_m2);
+  for (size_t n : st.seed_component_per_class) sum->add_seed_component_per_class(n);
+  sum->set_wrong_class(st.wrong_class);
+  sum->set_no_clearance(st.no_clearance);
+  sum->set_footprint(st.footprint);
+  sum->set_too_steep(st.too_steep);
+  sum->set_step_too_high(st.step_too_high);
+  sum->set_unknown_clearance(st.unknown_clearance);
+  const bool only = req->traversable_only();
+  sum->set_cells_sent(only ? st.traversable_cells : st.surface_cells);
+
+  int in_page = 0;
+  auto flush = [&](bool last) {
+    p.set_last(last);
+    p.set_integrated_seq(seq);
+    const bool ok = writer->Write(p);
+    p.Clear();
+    in_page = 0;
+    return ok;
+  };
+  for (planning::CellIndex i = 0; i < g.size(); ++i) {
+    const planning::TraversableCell& c = g.cell(i);
+    if (only && !c.traversable()) continue;
+    if (cancelled()) {
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the traversable extraction was cancelled");
+    }
+    p.add_key(c.key.x);
+    p.add_key(c.key.y);
+    p.add_key(c.key.z);
+    const Eigen::Vector3d pos = g.Position(i);
+    p.add_position(pos.x());
+    p.add_position(pos.y());
+    p.add_position(pos.z());
+    p.add_class_id(c.class_id == kNoLabel ? -1 : static_cast<int32_t>(c.class_id));
+    p.add_class_prob(c.class_prob);
+    p.add_traversable_prob(c.traversable_prob);
+    p.add_slope(static_cast<float>(c.slope_deg * M_PI / 180.0));
+    p.add_flags(c.flags);
+    p.add_component(c.component);
+    if (++in_page == page && !flush(false)) {
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away");
+    }
+  }
+  if (!flush(true)) return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away");
+  return grpc::Status::OK;
+}
+
+}  // namespace semmap::server
