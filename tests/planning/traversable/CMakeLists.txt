@@ -16,3 +16,10 @@ semmap_add_test(traversable_oakland_test
 semmap_add_test(traversable_server_test
   SOURCES traversable_server_test.cpp
   LIBS semmap_traversable semmap_server semmap_proto)
+
+# `semmap traversable` end to end, offline and against a real `semmap serve`.
+semmap_add_test(traversable_cli_test
+  SOURCES traversable_cli_test.cpp
+  LIBS semmap_traversable semmap_mapstore nlohmann_json::nlohmann_json)
+add_dependencies(traversable_cli_test semmap)
+target_compile_definitions(traversable_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")

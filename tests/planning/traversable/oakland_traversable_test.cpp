@@ -88,6 +88,20 @@ TEST(OaklandTraversableTest, TraversableAreaAgreesWithTheLabelledGroundPoints) {
       ground_points, ground_cols.size(), ground_cols.size() * 0.01, g->stats().surface_cells,
       g->stats().traversable_cells, g->stats().traversable_area_m2, g->num_components(),
       100 * largest_share, 100 * recall, 100 * precision);
+  // Why the ground-class cells that are not traversable fail (a cell can fail several checks).
+  size_t not_trav = 0, footprint = 0, clearance = 0, steep = 0, step = 0;
+  for (const TraversableCell& c : g->cells()) {
+    if (c.traversable() || (c.flags & kCellWrongClass)) continue;
+    ++not_trav;
+    footprint += (c.flags & kCellFootprint) != 0;
+    clearance += (c.flags & kCellNoClearance) != 0;
+    steep += (c.flags & kCellTooSteep) != 0;
+    step += (c.flags & kCellStepTooHigh) != 0;
+  }
+  std::printf(
+      "ground-class cells not traversable: %zu (footprint %zu, own column %zu, too steep %zu, "
+      "step %zu)\n",
+      not_trav, footprint, clearance, steep, step);
   // Bounds from the run documented in docs/planning.md, with a margin.
   EXPECT_GT(recall, 0.85);
   EXPECT_GT(precision, 0.99);
