@@ -191,8 +191,9 @@ class TraversableGrid {
   /// `request` as request() reports it (classes resolved to names), the cells with their flags
   /// and components in any order, `seed_key` the seed's surface voxel when there was one.
   /// Component sizes and stats are recomputed from the cells. INVALID_ARGUMENT for a resolution
-  /// <= 0, a class name not in `schema`, duplicate cells, a class id beyond the schema, component
-  /// numbers that are not 0..N-1 on traversable cells only, or a seed key that is not a cell.
+  /// <= 0, a class name not in `schema`, two cells with one key, a class id beyond the schema,
+  /// component numbers that are not 0..N-1 on traversable cells only, or a seed key that is not
+  /// a cell.
   static StatusOr<TraversableGrid> FromCells(double resolution_m, const LabelSchema& schema,
                                              const TraversableRequest& request,
                                              std::vector<TraversableCell> cells,
