@@ -108,7 +108,9 @@ TEST(OaklandTraversableTest, TraversableAreaAgreesWithTheLabelledGroundPoints) {
   EXPECT_GT(largest_share, 0.5);
   // Every traversable cell has a ground class.
   for (const TraversableCell& c : g->cells()) {
-    if (c.traversable()) ASSERT_TRUE(is_ground[c.class_id]);
+    if (c.traversable()) {
+      ASSERT_TRUE(is_ground[c.class_id]);
+    }
   }
 }
 

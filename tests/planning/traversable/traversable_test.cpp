@@ -114,7 +114,9 @@ TEST(TraversableTest, WallWithOneDoorConnectsBothSidesOnlyForANarrowRobot) {
     const CellIndex i = At(g, 2.95, y, 0.5);
     ASSERT_NE(i, kNoCell);
     EXPECT_EQ(g.cell(i).traversable(), std::abs(y) < 0.2) << "y " << y;
-    if (std::abs(y) > 0.2) EXPECT_TRUE(g.cell(i).flags & kCellFootprint);
+    if (std::abs(y) > 0.2) {
+      EXPECT_TRUE(g.cell(i).flags & kCellFootprint);
+    }
   }
   // The wall's top is a surface of the wrong class.
   const CellIndex top = At(g, 3.05, 1.0, 3.0);
@@ -138,7 +140,9 @@ TEST(TraversableTest, WallWithOneDoorConnectsBothSidesOnlyForANarrowRobot) {
   EXPECT_EQ(g.num_components(), 2u);
   ASSERT_GE(g.seed_component(), 0);
   for (CellIndex i = 0; i < g.size(); ++i) {
-    if (g.cell(i).component == g.seed_component()) EXPECT_LT(g.Position(i).x(), 3.0);
+    if (g.cell(i).component == g.seed_component()) {
+      EXPECT_LT(g.Position(i).x(), 3.0);
+    }
   }
   EXPECT_EQ(g.stats().seed_component_cells, g.component_size(g.seed_component()));
 }
@@ -274,9 +278,15 @@ TEST(TraversableTest, RobotRadiusKeepsItsDistanceFromAWallButIgnoresLowObstacles
       // The column next to the wall is a step up the wall whatever the radius.
       EXPECT_EQ(g.cell(i).traversable(), dist > std::max(radius, 0.1) + 1e-6)
           << "radius " << radius << " x " << x;
-      if (dist < 0.1 + 1e-6) EXPECT_TRUE(g.cell(i).flags & kCellStepTooHigh);
-      if (dist <= radius + 1e-6) EXPECT_TRUE(g.cell(i).flags & kCellFootprint);
-      if (dist > radius + 1e-6) EXPECT_FALSE(g.cell(i).flags & kCellFootprint);
+      if (dist < 0.1 + 1e-6) {
+        EXPECT_TRUE(g.cell(i).flags & kCellStepTooHigh);
+      }
+      if (dist <= radius + 1e-6) {
+        EXPECT_TRUE(g.cell(i).flags & kCellFootprint);
+      }
+      if (dist > radius + 1e-6) {
+        EXPECT_FALSE(g.cell(i).flags & kCellFootprint);
+      }
     }
     // The curb is a step, not an obstacle: the cells beside it keep their footprint.
     EXPECT_FALSE(g.cell(At(g, 0.45, 1.05, 0.5)).flags & kCellFootprint);
@@ -348,7 +358,9 @@ TEST(TraversableTest, SeedSnapsDownAndItsComponentIsReported) {
   EXPECT_GT(g.stats().seed_component_cells, 0u);
   EXPECT_EQ(g.stats().seed_component_per_class[dc::kWalkway], g.stats().seed_component_cells);
   for (const TraversableCell& c : g.cells()) {
-    if (c.component == g.seed_component()) EXPECT_NEAR(c.height_m, 3.1, 1e-9);
+    if (c.component == g.seed_component()) {
+      EXPECT_NEAR(c.height_m, 3.1, 1e-9);
+    }
   }
   // Nothing below the seed.
   r.seed_m = Eigen::Vector3d(5.05, 2.05, 4.0);
