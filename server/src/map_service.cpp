@@ -8,6 +8,7 @@
 #include <random>
 
 #include "grpc_status.h"
+#include "plan_service.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 
@@ -392,6 +393,15 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
     }
   }
   return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPathRequest* req,
+                                      v1::PlanPathResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
 }
 
 }  // namespace semmap::server

@@ -47,6 +47,8 @@ class MapServiceImpl final : public v1::MapService::Service {
                          grpc::ServerWriter<v1::ExportChunk>*) override;
   grpc::Status WatchMap(grpc::ServerContext*, const v1::WatchMapRequest*,
                         grpc::ServerWriter<v1::MapEvent>*) override;
+  grpc::Status PlanPath(grpc::ServerContext*, const v1::PlanPathRequest*,
+                        v1::PlanPathResponse*) override;
 
  private:
   // Counts a handler in flight for its lifetime.

@@ -1,0 +1,272 @@
+// The ground robot's world: the traversable surface (semmap_traversable) plus the class rules.
+//
+// A state is the centre of a surface voxel. A cell is valid when the traversable extraction
+// passed it (class, clearance, footprint, slope, step) and no surface cell of a forbidden class
+// lies within robot_radius + forbidden_clearance of it (horizontally, at a height the robot
+// could reach: within robot_height of the cell). A motion is valid when the surface walk of
+// TraversableGrid::Segment reaches its end and every cell it crosses is valid.
+#include <algorithm>
+#include <cmath>
+#include <deque>
+
+#include "semmap/planning/traversable.h"
+#include "world.h"
+
+namespace semmap::planning {
+namespace {
+
+class GroundWorld final : public PlanningSnapshot::World {
+ public:
+  GroundWorld(double res, ClassRules rules, TraversableGrid grid, const PlanRequest& req)
+      : World(res, std::move(rules)), grid_(std::move(grid)) {
+    max_dz_ = std::max({req.robot_height_m, 2.0 * req.max_step_m + res, 4.0 * res});
+    snap_tolerance_m_ = std::max(req.max_step_m, res);
+  }
+
+  RobotMode mode() const override { return RobotMode::kGround; }
+  Eigen::AlignedBox3d Bounds() const override { return bounds_; }
+
+  Eigen::Vector3d Centre(CellIndex i) const {
+    const GlobalKey& k = grid_.cell(i).key;
+    return Eigen::Vector3d(IndexToCoord(k.x, resolution_m_), IndexToCoord(k.y, resolution_m_),
+                           IndexToCoord(k.z, resolution_m_));
+  }
+
+  // The cell whose surface voxel contains p (states are voxel centres), or kNoCell.
+  CellIndex CellAt(const Eigen::Vector3d& p) const {
+    if (!p.allFinite()) return kNoCell;
+    const double inv = 1.0 / resolution_m_;
+    return grid_.Find(GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv),
+                                CoordToIndex(p.z(), inv)});
+  }
+
+  std::optional<Eigen::Vector3d> Anchor(const Eigen::Vector3d& p, std::string* why) const override {
+    const CellIndex c = grid_.SurfaceBelow(p, snap_tolerance_m_);
+    if (c == kNoCell) {
+      if (why) *why = "there is no surface below it in the planning box";
+      return std::nullopt;
+    }
+    return Centre(c);
+  }
+
+  bool IsValid(const Eigen::Vector3d& p, std::string* why) const override {
+    const CellIndex c = CellAt(p);
+    if (c == kNoCell) {
+      if (why) *why = "it is not on a surface cell";
+      return false;
+    }
+    if (valid_[c]) return true;
+    if (why) *why = WhyNot(c);
+    return false;
+  }
+
+  std::string WhyNot(CellIndex c) const {
+    const TraversableCell& cell = grid_.cell(c);
+    const auto class_name = [&](uint16_t id) -> std::string {
+      return id < grid_.schema().size() ? grid_.schema().at(id).name : std::string("unlabelled");
+    };
+    if (cell.flags & kCellWrongClass) {
+      return "its surface is " + class_name(cell.class_id) +
+             (forbidden_cell_[c] ? ", a forbidden class" : ", not a traversable class") +
+             " (or less probable than min_class_prob)";
+    }
+    if (cell.flags != 0) {
+      std::string s = "its surface cell is blocked:";
+      if (cell.flags & kCellNoClearance) s += " no clearance for the robot's height;";
+      if (cell.flags & kCellFootprint) s += " an obstacle within the robot's radius;";
+      if (cell.flags & kCellTooSteep) s += " steeper than max_slope;";
+      if (cell.flags & kCellStepTooHigh) s += " a step higher than max_step next to it;";
+      if (cell.flags & kCellUnknownClearance) s += " unknown space around it (unknown: blocked);";
+      s.pop_back();
+      return s;
+    }
+    return "it is within robot_radius + forbidden_clearance of a forbidden class";
+  }
+
+  bool CheckMotion(const Eigen::Vector3d& a, const Eigen::Vector3d& b,
+                   uint64_t* checks) const override {
+    const CellIndex ca = CellAt(a), cb = CellAt(b);
+    ++*checks;
+    if (ca == kNoCell || cb == kNoCell || !valid_[ca] || !valid_[cb]) return false;
+    if (ca == cb) return true;
+    std::vector<CellIndex> cells;
+    const bool reached = grid_.Segment(ca, cb, &cells, /*traversable_only=*/true);
+    *checks += cells.size();
+    if (!reached) return false;
+    for (CellIndex c : cells) {
+      if (!valid_[c]) return false;
+    }
+    return true;
+  }
+
+  Eigen::Vector3d Project(const Eigen::Vector3d& p) const override {
+    const CellIndex c =
+        grid_.Nearest(Eigen::Vector3d(p.x(), p.y(), p.z() + 0.5 * resolution_m_), max_dz_);
+    return c == kNoCell ? p : Centre(c);
+  }
+
+  double MotionCost(const Eigen::Vector3d& a, const Eigen::Vector3d& b) const override {
+    const double len = (b - a).norm();
+    if (!rules_.has_costs) return len;
+    // Midpoint rule over steps of at most half a voxel; each sample costs as the surface cell of
+    // its column nearest in height.
+    const int steps = std::max(1, static_cast<int>(std::ceil(len / (0.5 * resolution_m_))));
+    double sum = 0.0;
+    for (int k = 0; k < steps; ++k) {
+      const Eigen::Vector3d p = a + (b - a) * ((k + 0.5) / steps);
+      const CellIndex c =
+          grid_.Nearest(Eigen::Vector3d(p.x(), p.y(), p.z() + 0.5 * resolution_m_), max_dz_);
+      sum += rules_.CostOf(c == kNoCell ? -1 : ClassOf(c));
+    }
+    return sum * len / steps;
+  }
+
+  int ClassOf(CellIndex c) const {
+    const TraversableCell& cell = grid_.cell(c);
+    return cell.class_id == kNoLabel ? -1 : static_cast<int>(cell.class_id);
+  }
+
+  std::vector<int> SegmentClasses(const Eigen::Vector3d& a,
+                                  const Eigen::Vector3d& b) const override {
+    std::vector<int> out;
+    const CellIndex ca = CellAt(a), cb = CellAt(b);
+    if (ca == kNoCell || cb == kNoCell) return out;
+    std::vector<CellIndex> cells;
+    grid_.Segment(ca, cb, &cells, /*traversable_only=*/false);
+    for (CellIndex c : cells) {
+      const int k = ClassOf(c);
+      if (std::find(out.begin(), out.end(), k) == out.end()) out.push_back(k);
+    }
+    return out;
+  }
+
+  bool Connected(const Eigen::Vector3d& a, const Eigen::Vector3d& b) const override {
+    const CellIndex ca = CellAt(a), cb = CellAt(b);
+    return ca != kNoCell && cb != kNoCell && component_[ca] >= 0 &&
+           component_[ca] == component_[cb];
+  }
+
+  const std::vector<Eigen::Vector3d>& SampleSet() const override { return samples_; }
+
+  // Filled by MakeGroundWorld.
+  TraversableGrid grid_;
+  std::vector<uint8_t> valid_;
+  std::vector<uint8_t> forbidden_cell_;
+  std::vector<int32_t> component_;
+  std::vector<Eigen::Vector3d> samples_;
+  Eigen::AlignedBox3d bounds_;
+  double max_dz_ = 0.0;
+  double snap_tolerance_m_ = 0.0;
+};
+
+}  // namespace
+
+StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const SemanticMap& map,
+                                                                   const PlanRequest& req,
+                                                                   ClassRules rules) {
+  const LabelSchema& schema = map.schema();
+  const double res = map.resolution();
+  TraversableRequest tr;
+  if (req.bounds_m) {
+    tr.box_m = *req.bounds_m;
+  } else {
+    Eigen::AlignedBox3d box;
+    box.extend(req.start_m);
+    box.extend(req.goal_m);
+    box.min().array() -= req.margin_m;
+    box.max().array() += req.margin_m;
+    tr.box_m = box;
+  }
+  if (req.ignore_classes) {
+    for (const auto& c : schema.classes()) tr.classes.push_back(c.name);
+    tr.min_class_prob = 0.0;
+  } else {
+    tr.classes = req.traversable_classes;
+    tr.min_class_prob = req.min_class_prob;
+  }
+  tr.robot_height_m = req.robot_height_m;
+  tr.robot_radius_m = req.robot_radius_m;
+  tr.max_slope_deg = req.max_slope_deg;
+  tr.max_step_m = req.max_step_m;
+  tr.unknown = req.unknown;
+  SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid, ExtractTraversable(map, tr));
+
+  auto world = std::make_unique<GroundWorld>(res, std::move(rules), std::move(grid), req);
+  const TraversableGrid& g = world->grid_;
+  const ClassRules& r = world->rules();
+  const size_t n = g.size();
+  world->valid_.assign(n, 0);
+  world->forbidden_cell_.assign(n, 0);
+  std::vector<CellIndex> forbidden;
+  for (CellIndex i = 0; i < n; ++i) {
+    const TraversableCell& c = g.cell(i);
+    world->valid_[i] = c.traversable() ? 1 : 0;
+    if (!c.traversable() && c.class_id != kNoLabel && c.class_id < r.forbidden.size() &&
+        r.forbidden[c.class_id] && c.class_prob >= req.min_class_prob) {
+      world->forbidden_cell_[i] = 1;
+      forbidden.push_back(i);
+    }
+  }
+  // Keep clear of forbidden cells: every cell whose centre is within robot_radius +
+  // forbidden_clearance (horizontally) of a forbidden cell's column, at a height within the
+  // robot's reach, is not valid.
+  const double keep_m = req.robot_radius_m + req.forbidden_clearance_m;
+  const int reach = static_cast<int>(std::floor(keep_m / res + 1e-9));
+  const double keep2 = (keep_m / res) * (keep_m / res) + 1e-9;
+  const double reach_dz = req.robot_height_m + req.max_step_m;
+  for (CellIndex f : forbidden) {
+    const GlobalKey& fk = g.cell(f).key;
+    const double fh = g.cell(f).height_m;
+    for (int dy = -reach; dy <= reach; ++dy) {
+      for (int dx = -reach; dx <= reach; ++dx) {
+        if (dx * dx + dy * dy > keep2) continue;
+        const auto [first, last] = g.Column(fk.x + dx, fk.y + dy);
+        for (CellIndex c = first; c < last; ++c) {
+          if (std::abs(g.cell(c).height_m - fh) <= reach_dz) world->valid_[c] = 0;
+        }
+      }
+    }
+  }
+  // Components of the valid cells under the grid's one-step neighbour relation.
+  world->component_.assign(n, -1);
+  int32_t next = 0;
+  std::vector<CellIndex> nb;
+  for (CellIndex s = 0; s < n; ++s) {
+    if (!world->valid_[s] || world->component_[s] >= 0) continue;
+    std::deque<CellIndex> queue{s};
+    world->component_[s] = next;
+    while (!queue.empty()) {
+      const CellIndex c = queue.front();
+      queue.pop_front();
+      g.Neighbours(c, &nb, /*traversable_only=*/true);
+      for (CellIndex m : nb) {
+        if (!world->valid_[m] || world->component_[m] >= 0) continue;
+        world->component_[m] = next;
+        queue.push_back(m);
+      }
+    }
+    ++next;
+  }
+  // Samples: the valid cells connected to the start (all valid cells when the start is not on
+  // one, so that a query whose start is invalid still has a sampler).
+  int32_t start_component = -1;
+  if (auto a = world->Anchor(req.start_m, nullptr)) {
+    const CellIndex c = world->CellAt(*a);
+    if (c != kNoCell) start_component = world->component_[c];
+  }
+  Eigen::AlignedBox3d bounds;
+  for (CellIndex i = 0; i < n; ++i) {
+    const Eigen::Vector3d p = world->Centre(i);
+    bounds.extend(p);
+    if (world->valid_[i] && (start_component < 0 || world->component_[i] == start_component)) {
+      world->samples_.push_back(p);
+    }
+  }
+  if (bounds.isEmpty()) bounds = Eigen::AlignedBox3d(req.start_m, req.start_m);
+  bounds.min().array() -= res;
+  bounds.max().array() += res;
+  world->bounds_ = bounds;
+  return std::unique_ptr<PlanningSnapshot::World>(std::move(world));
+}
+
+}  // namespace semmap::planning
