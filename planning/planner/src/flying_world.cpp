@@ -304,10 +304,41 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
       }
     }
   }
-  // The class below: scanning each column upwards, the class of the last occupied voxel.
+  // The class below: scanning each column upwards, the class of the last occupied voxel; a
+  // column that has none inside the box starts with the highest occupied voxel of the
+  // kBelowSearchM below it (the ground under a box that starts above it).
+  constexpr double kBelowSearchM = 20.0;
+  std::vector<int64_t> top_z(static_cast<size_t>(nx) * ny, std::numeric_limits<int64_t>::min());
+  std::vector<uint8_t> top_cls(static_cast<size_t>(nx) * ny, kNoClass);
+  BoxQuery under;
+  under.min_m = Eigen::Vector3d(box.min().x(), box.min().y(), box.min().z() - kBelowSearchM);
+  under.max_m = Eigen::Vector3d(box.max().x(), box.max().y(), lo.z * res - 0.5 * res);
+  under.want_free = false;
+  s = map.ForEachVoxel(under, [&](const VoxelInfo& v) {
+    const int64_t span = static_cast<int64_t>(std::llround(v.size_m * inv));
+    const Eigen::Vector3d corner = v.center_m - Eigen::Vector3d::Constant(0.5 * v.size_m);
+    const int64_t gx = CoordToIndex(corner.x() + 0.5 * res, inv);
+    const int64_t gy = CoordToIndex(corner.y() + 0.5 * res, inv);
+    const int64_t gz = std::min(CoordToIndex(corner.z() + 0.5 * res, inv) + span - 1, lo.z - 1);
+    uint8_t c = kNoClass;
+    if (v.argmax >= 0 && v.probs[v.argmax] >= req.min_class_prob && !req.ignore_classes) {
+      c = static_cast<uint8_t>(v.argmax);
+    }
+    for (int64_t y = std::max(gy, lo.y); y < std::min(gy + span, hi.y + 1); ++y) {
+      for (int64_t x = std::max(gx, lo.x); x < std::min(gx + span, hi.x + 1); ++x) {
+        const size_t col = (x - lo.x) + nx * (y - lo.y);
+        if (gz > top_z[col]) {
+          top_z[col] = gz;
+          top_cls[col] = c;
+        }
+      }
+    }
+    return true;
+  });
+  if (!s.ok()) return s;
   for (int64_t y = 0; y < ny; ++y) {
     for (int64_t x = 0; x < nx; ++x) {
-      uint8_t last = kNoClass;
+      uint8_t last = top_cls[x + nx * y];
       for (int64_t z = 0; z < nz; ++z) {
         const size_t i = x + nx * (y + ny * z);
         if (state[i] == 2) last = cls[i];

@@ -103,6 +103,17 @@ TEST_F(PlannerTest, ForbiddingGrassMakesThePathLongerAndKeepsEveryStateOffGrass)
   for (const auto& p : Interpolate(r)) {
     ASSERT_TRUE(OnWalkway(p.x(), p.y())) << p.transpose();
     EXPECT_EQ(ClassAt(*map, p), demo_class::kWalkway) << p.transpose();
+    // The voxel centre the state stands in keeps 0.3 m from every grass voxel centre.
+    const double cx = (std::floor(p.x() / kRes) + 0.5) * kRes;
+    const double cy = (std::floor(p.y() / kRes) + 0.5) * kRes;
+    for (int dy = -3; dy <= 3; ++dy) {
+      for (int dx = -3; dx <= 3; ++dx) {
+        if (dx * dx + dy * dy > 9) continue;
+        const double gx = cx + dx * kRes, gy = cy + dy * kRes;
+        if (gx < 0 || gx > 10 || gy < -3 || gy > 3) continue;
+        ASSERT_TRUE(OnWalkway(gx, gy)) << "grass at " << gx << "," << gy << " near " << p.transpose();
+      }
+    }
   }
   for (const auto& s : r.segments) {
     for (int c : s.classes) EXPECT_EQ(c, demo_class::kWalkway);
@@ -158,7 +169,8 @@ TEST_F(PlannerTest, GroundRobotPassesTheWallThroughItsDoor) {
     }
   }
   EXPECT_TRUE(crossed);
-  EXPECT_GT(r.length_m, 4.0 + 2.0 * 2.9);  // up to the door and back down
+  // Up to the door and back down: about 2 * sqrt(2^2 + 3.5^2) against 4 m straight.
+  EXPECT_GT(r.length_m, 7.5);
 }
 
 TEST_F(PlannerTest, FlyingRobotBelowTheWallTopAlsoUsesTheDoor) {
@@ -188,6 +200,7 @@ TEST_F(PlannerTest, StepHigherThanTheLimitBlocksAGroundRobotButNotAFlyingOne) {
   // A higher step limit lets it climb.
   PlanRequest climb = Ground({1.0, 0.0, 1.0}, {7.0, 0.0, 1.0});
   climb.max_step_m = 0.45;
+  climb.max_slope_deg = 89.0;  // the plane fitted across the step's edge is steep
   const PlanResult c = MustPlan(*map, climb);
   EXPECT_EQ(c.status, PlanStatus::kExact) << c.reason;
   EXPECT_NEAR(c.waypoints.back().z(), 0.45, 1e-9);
