@@ -48,3 +48,10 @@ target_include_directories(classifier_features_bench PRIVATE
                            ${PROJECT_SOURCE_DIR}/classifier/features/src)
 target_compile_definitions(classifier_features_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(classifier_features_bench PRIVATE ${SEMMAP_WARNINGS})
+
+# Path planning on the Oakland map, class-aware against plain collision checking
+# (bench/run_planner_bench).
+add_executable(planner_bench planner_bench.cpp bench_data.cpp)
+target_link_libraries(planner_bench PRIVATE semmap_planner semmap_traversable semmap_mapstore)
+target_compile_definitions(planner_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(planner_bench PRIVATE ${SEMMAP_WARNINGS})

@@ -18,5 +18,6 @@ void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, inf
 void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);  // status
 void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
+void AddPlanCommand(CLI::App& app, int* exit_code);       // plan (a map file, or --map online)
 
 }  // namespace semmap::cli

@@ -2,9 +2,11 @@
 // Generate a labelled scene and scan it with a simulated LIDAR; start a semmapd in this process,
 // create a map, ingest the scans through gRPC, wait until they are integrated, query and export
 // the map through the API, and check the exported map file equals one built offline from the same
-// scans. The classifier and planning stages join here as they are built.
+// scans; extract the traversable region and plan a path through the API that avoids a forbidden
+// class. The classifier stage joins here when it is built.
 #include <chrono>
 #include <filesystem>
+#include <fstream>
 #include <iomanip>
 #include <iostream>
 
@@ -21,6 +23,10 @@
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
+#include "plan_output.h"
+#include "plan_service.h"
+#include "semmap/planning/planner.h"
+#include "semmap/planning/traversable.h"
 
 namespace semmap::cli {
 namespace {
@@ -344,6 +350,146 @@ int RunDemo(const DemoArgs& a) {
   say("[file] " + map_path + " (" + std::to_string(std::filesystem::file_size(map_path) / 1024) +
       " KiB) loads and is identical to the map built offline from the same scans");
   summary["identical_to_offline"] = same;
+
+  // 8. The traversable region of the scene and a path through the API that avoids a forbidden
+  // class. At the map's resolution the simulated LIDAR's rings leave the ground full of gaps, and
+  // a ground robot cannot cross a column the map has never seen, so planning uses a second map:
+  // a dense labelled survey of the scene's surfaces (DemoScene::SampleSurfaces, no sensor origin:
+  // endpoints only, unknown space counts as free), ingested through IngestScan like any scan.
+  const std::string survey_name = "demo-survey";
+  std::unique_ptr<SemanticMap> survey_map;
+  {
+    t0 = std::chrono::steady_clock::now();
+    auto survey = scene->SampleSurfaces(0.6 * a.resolution, a.seed);
+    if (!survey.ok()) return Fail(survey.status());
+    v1::MapInfo old;
+    if (client.GetMap(survey_name, &old).ok()) {
+      grpc::Status s = client.DeleteMap(survey_name);
+      if (!s.ok()) return FailRpc(s, address);
+    }
+    v1::CreateMapRequest req;
+    req.set_name(survey_name);
+    req.mutable_config()->set_resolution_m(a.resolution);
+    req.mutable_config()->set_label_schema("demo");
+    v1::MapInfo sinfo;
+    grpc::Status s = client.CreateMap(req, &sinfo);
+    if (!s.ok()) return FailRpc(s, address);
+    ScanUpload up;
+    up.scan = &*survey;
+    up.map = survey_name;
+    up.client_scan_id = ClientScanIdFor("survey", *survey, false);
+    v1::IngestScanResponse resp;
+    int r = 0;
+    s = client.IngestScan(&up, 300, &resp, &r);
+    if (!s.ok()) return FailRpc(s, address);
+    while (true) {
+      v1::ScanStatus st;
+      s = client.GetScanStatus(survey_name, resp.seq(), &st);
+      if (!s.ok()) return FailRpc(s, address);
+      if (st.state() == v1::ScanStatus::STATE_FAILED) {
+        return Fail(Status::Internal("the survey failed to integrate: " + st.failure_reason()));
+      }
+      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) break;
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
+    // The same survey offline, for the traversable extraction below.
+    MapOptions so2 = mo;
+    so2.max_range_m = -1;
+    auto m = SemanticMap::Create(so2);
+    if (!m.ok()) return Fail(m.status());
+    survey_map = std::move(*m);
+    auto st = survey_map->Integrate(*survey);
+    if (!st.ok()) return Fail(st.status());
+    say("[survey] map '" + survey_name + "': " + std::to_string(survey->size()) +
+        " labelled surface points (no sensor origin) ingested and integrated in " +
+        fmt(Seconds(t0), 2) + " s");
+    summary["survey"] = {{"map", survey_name}, {"points", survey->size()}};
+  }
+  {
+    t0 = std::chrono::steady_clock::now();
+    planning::TraversableRequest tr;
+    tr.box_m = scene->Bounds();
+    tr.unknown = planning::UnknownSpace::kFree;
+    auto grid = planning::ExtractTraversable(*survey_map, tr);
+    if (!grid.ok()) return Fail(grid.status().WithContext("traversable"));
+    const auto& st = grid->stats();
+    nlohmann::json jt = {{"surface_cells", st.surface_cells},
+                         {"traversable_cells", st.traversable_cells},
+                         {"traversable_area_m2", st.traversable_area_m2},
+                         {"components", st.num_components},
+                         {"seconds", Seconds(t0)}};
+    nlohmann::json tfiles = nlohmann::json::array();
+    auto cells = planning::WriteCellsPly(*grid, a.out + "/traversable.ply");
+    if (!cells.ok()) return Fail(cells.status());
+    tfiles.push_back(a.out + "/traversable.ply");
+    auto occ = planning::ToOccupancyGrid(*grid, /*seed_component_only=*/false);
+    if (!occ.ok()) return Fail(occ.status());
+    std::string yaml;
+    Status ws = planning::WriteOccupancyGrid(*occ, a.out + "/traversable.pgm", &yaml);
+    if (!ws.ok()) return Fail(ws);
+    tfiles.push_back(a.out + "/traversable.pgm");
+    tfiles.push_back(yaml);
+    jt["files"] = tfiles;
+    std::ostringstream line;
+    line << "[traversable] " << st.traversable_cells << " of " << st.surface_cells
+         << " surface cells traversable (" << fmt(st.traversable_area_m2, 0) << " m2, "
+         << st.num_components << " components) in " << fmt(Seconds(t0), 2) << " s:";
+    for (const auto& f : tfiles) line << " " << f.get<std::string>();
+    say(line.str());
+    summary["traversable"] = jt;
+  }
+  {
+    // Along the -y walkway, forbidding the lawn beside it; start and goal given 1 m above the
+    // surface, snapped down onto it.
+    const double y = -(layout.curb_outer_m + layout.walkway_outer_m) / 2;
+    planning::PlanRequest pr;
+    pr.start_m = Eigen::Vector3d(layout.length_m * 0.3, y, 1.0);
+    pr.goal_m = Eigen::Vector3d(layout.length_m * 0.7, y, 1.0);
+    pr.mode = planning::RobotMode::kGround;
+    pr.traversable_classes = {"walkway"};
+    pr.forbidden_classes = {"grass", "road"};
+    pr.unknown = planning::UnknownSpace::kFree;
+    pr.robot_radius_m = 0.3;
+    pr.time_limit_s = 2.0;
+    v1::PlanPathRequest q;
+    q.set_map(survey_name);
+    server::PlanRequestToProto(pr, &q);
+    auto stub = v1::MapService::NewStub(
+        grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    v1::PlanPathResponse resp;
+    t0 = std::chrono::steady_clock::now();
+    grpc::Status s = stub->PlanPath(&ctx, q, &resp);
+    if (!s.ok()) return FailRpc(s, address);
+    const planning::PlanResult r = server::PlanResultFromProto(resp);
+    std::vector<std::string> names;
+    for (const auto& c : schema.classes()) names.push_back(c.name);
+    // Each waypoint against the scene's ground truth.
+    size_t on_walkway = 0;
+    for (const auto& p : r.waypoints) {
+      auto truth = scene->SurfaceClassAt(p.x(), p.y());
+      if (truth && truth->cls == demo_class::kWalkway) ++on_walkway;
+    }
+    const std::string path_file = a.out + "/path.json";
+    nlohmann::json jp = PlanResultToJson(r, names);
+    {
+      std::ofstream f(path_file);
+      f << jp.dump(2) << "\n";
+      if (!f) return Fail(Status::IoError("cannot write " + path_file));
+    }
+    say("[plan] PlanPath on '" + survey_name + "' (ground, walkway only, grass and road forbidden): " +
+        PlanSummary(r, names) + "; " + std::to_string(on_walkway) + "/" +
+        std::to_string(r.waypoints.size()) + " waypoints on the scene's walkway; " + path_file);
+    summary["plan"] = {{"status", jp["status"]},     {"length", r.length_m},
+                       {"cost", r.cost},             {"waypoints", r.waypoints.size()},
+                       {"on_walkway", on_walkway},   {"classes", jp["classes"]},
+                       {"forbidden", {"grass", "road"}}, {"file", path_file}};
+    summary["files"].push_back(path_file);
+    if (r.status != planning::PlanStatus::kExact) {
+      return Fail(Status::Internal("the demo's path was not found: " + r.reason));
+    }
+  }
 
   (*server)->Shutdown();
   summary["seconds"] = Seconds(t_all);

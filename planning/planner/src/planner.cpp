@@ -274,6 +274,9 @@ namespace {
 
 using World = PlanningSnapshot::World;
 
+// The longest motion a ground robot's tree planners try in one extension, in voxels.
+constexpr double kGroundRangeVoxels = 25.0;
+
 Eigen::Vector3d ToVec(const ob::State* s) {
   const auto* v = s->as<ob::RealVectorStateSpace::StateType>();
   return Eigen::Vector3d(v->values[0], v->values[1], v->values[2]);
@@ -609,6 +612,12 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
 
   ob::PlannerPtr planner = FindPlanner(req.planner)->make(si);
   planner->setProblemDefinition(pdef);
+  if (world.mode() == RobotMode::kGround && planner->params().hasParam("range")) {
+    // A long straight motion over a real surface almost always crosses a column the map never
+    // saw (or a step), and RRT-type planners drop a motion that fails as a whole; short
+    // extensions let the trees follow the surface. OMPL's default is 20 % of the box's extent.
+    planner->params().setParam("range", std::to_string(kGroundRangeVoxels * world.resolution()));
+  }
   planner->setup();
   std::atomic<bool> was_cancelled{false};
   ob::PlannerTerminationCondition ptc = ob::plannerOrTerminationCondition(

@@ -50,6 +50,9 @@ class SceneBuilder {
     }
   }
 
+  /// The scan that Build() integrates (world points, class ids, no origin).
+  const Scan& scan() const { return scan_; }
+
   std::unique_ptr<SemanticMap> Build() {
     IntegrateOptions io;
     io.raycast = false;
@@ -75,11 +78,15 @@ inline bool OnWalkway(double x, double y) {
   return false;
 }
 
-inline std::unique_ptr<SemanticMap> WalkwayScene() {
-  SceneBuilder b;
-  b.Ground(0.0, 10.0, -3.0, 3.0, [](double x, double y) {
+inline void AddWalkwayScene(SceneBuilder* b) {
+  b->Ground(0.0, 10.0, -3.0, 3.0, [](double x, double y) {
     return OnWalkway(x, y) ? demo_class::kWalkway : demo_class::kGrass;
   });
+}
+
+inline std::unique_ptr<SemanticMap> WalkwayScene() {
+  SceneBuilder b;
+  AddWalkwayScene(&b);
   return b.Build();
 }
 

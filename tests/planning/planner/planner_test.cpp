@@ -4,6 +4,7 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <thread>
 
@@ -265,8 +266,13 @@ TEST_F(PlannerTest, StartOrGoalInsideAnObstacleIsAnInvalidStatusNotAnError) {
   // And around it when both are clear.
   r = MustPlan(*map, Ground({1.0, 0.0, 1.0}, {6.0, 0.0, 1.0}));
   EXPECT_EQ(r.status, PlanStatus::kExact) << r.reason;
+  // Clearance is measured between voxel centres: the voxel a state stands in keeps the robot's
+  // radius from every pillar voxel.
   for (const auto& p : Interpolate(r)) {
-    EXPECT_FALSE(p.x() > 2.8 && p.x() < 4.2 && std::abs(p.y()) < 0.7) << p.transpose();
+    const double cx = (std::floor(p.x() / kRes) + 0.5) * kRes;
+    const double cy = (std::floor(p.y() / kRes) + 0.5) * kRes;
+    const double nx = std::clamp(cx, 3.05, 3.95), ny = std::clamp(cy, -0.45, 0.45);
+    EXPECT_GE(std::hypot(cx - nx, cy - ny), 0.2 - 1e-6) << p.transpose();
   }
 }
 
