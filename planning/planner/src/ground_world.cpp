@@ -7,7 +7,6 @@
 // TraversableGrid::Segment reaches its end and every cell it crosses is valid.
 #include <algorithm>
 #include <cmath>
-#include <deque>
 
 #include "semmap/planning/traversable.h"
 #include "world.h"
@@ -21,6 +20,8 @@ class GroundWorld final : public PlanningSnapshot::World {
       : World(res, std::move(rules)), grid_(std::move(grid)) {
     max_dz_ = std::max({req.robot_height_m, 2.0 * req.max_step_m + res, 4.0 * res});
     snap_tolerance_m_ = std::max(req.max_step_m, res);
+    max_step_m_ = req.max_step_m;
+    if (req.unknown == UnknownSpace::kFree) hole_limit_m_ = std::max(req.robot_radius_m, res);
   }
 
   RobotMode mode() const override { return RobotMode::kGround; }
@@ -89,6 +90,7 @@ class GroundWorld final : public PlanningSnapshot::World {
     ++*checks;
     if (ca == kNoCell || cb == kNoCell || !valid_[ca] || !valid_[cb]) return false;
     if (ca == cb) return true;
+    if (hole_limit_m_ > 0.0) return WalkOverHoles(ca, cb, checks);
     std::vector<CellIndex> cells;
     const bool reached = grid_.Segment(ca, cb, &cells, /*traversable_only=*/true);
     *checks += cells.size();
@@ -97,6 +99,59 @@ class GroundWorld final : public PlanningSnapshot::World {
       if (!valid_[c]) return false;
     }
     return true;
+  }
+
+  // With unknown space free: the segment's columns every half voxel, each time the cell nearest
+  // in height to the last one within max_step (which must be valid); a run of columns the map
+  // never saw (no surface cell at all) is crossed when it is at most hole_limit_m_ long.
+  bool WalkOverHoles(CellIndex ca, CellIndex cb, uint64_t* checks) const {
+    const Eigen::Vector3d a = Centre(ca), b = Centre(cb);
+    const double len = (b - a).head<2>().norm();
+    const int steps = std::max(1, static_cast<int>(std::ceil(len / (0.5 * resolution_m_))));
+    double last_h = grid_.cell(ca).height_m;
+    double hole = 0.0;
+    std::pair<int64_t, int64_t> prev_col = grid_.ColumnOf(a.x(), a.y());
+    for (int k = 1; k <= steps; ++k) {
+      const Eigen::Vector3d p = a + (b - a) * (static_cast<double>(k) / steps);
+      const auto col = grid_.ColumnOf(p.x(), p.y());
+      if (col == prev_col) continue;
+      if (col.first != prev_col.first && col.second != prev_col.second) {
+        // Through a corner: the robot touches both side columns; an observed one must hold a
+        // valid cell within a step.
+        for (const auto& side : {std::make_pair(prev_col.first, col.second),
+                                 std::make_pair(col.first, prev_col.second)}) {
+          ++*checks;
+          const auto [f, l] = grid_.Column(side.first, side.second);
+          if (f == l) continue;
+          bool ok = false;
+          for (CellIndex c = f; c < l && !ok; ++c) {
+            ok = valid_[c] && std::abs(grid_.cell(c).height_m - last_h) <= max_step_m_ + 1e-9;
+          }
+          if (!ok) return false;
+        }
+      }
+      prev_col = col;
+      ++*checks;
+      const auto [first, last] = grid_.Column(col.first, col.second);
+      if (first == last) {
+        hole += resolution_m_;  // one more column without a surface
+        if (hole > hole_limit_m_ + 1e-9) return false;
+        continue;
+      }
+      CellIndex best = kNoCell;
+      double best_dh = 0.0;
+      for (CellIndex c = first; c < last; ++c) {
+        const double dh = std::abs(grid_.cell(c).height_m - last_h);
+        if (best == kNoCell || dh < best_dh) {
+          best = c;
+          best_dh = dh;
+        }
+      }
+      if (best_dh > max_step_m_ + 1e-9 || !valid_[best]) return false;
+      last_h = grid_.cell(best).height_m;
+      hole = 0.0;
+    }
+    return std::abs(last_h - grid_.cell(cb).height_m) <= 1e-9;
   }
 
   Eigen::Vector3d Project(const Eigen::Vector3d& p) const override {
@@ -157,6 +212,8 @@ class GroundWorld final : public PlanningSnapshot::World {
   Eigen::AlignedBox3d bounds_;
   double max_dz_ = 0.0;
   double snap_tolerance_m_ = 0.0;
+  double max_step_m_ = 0.0;
+  double hole_limit_m_ = 0.0;  // unknown free: longest unobserved run a motion may cross
 };
 
 }  // namespace
@@ -227,25 +284,58 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
       }
     }
   }
-  // Components of the valid cells under the grid's one-step neighbour relation.
-  world->component_.assign(n, -1);
-  int32_t next = 0;
+  // Components of the valid cells under the grid's one-step neighbour relation and, when motions
+  // may cross unobserved columns, between a valid cell next to an empty column and every valid
+  // cell within the hole limit (plus a column) whose height is within max_step of it: a
+  // superset of what motions can connect, so "not connected" proves infeasibility.
+  std::vector<CellIndex> parent(n);
+  for (CellIndex i = 0; i < n; ++i) parent[i] = i;
+  auto find = [&](CellIndex x) {
+    while (parent[x] != x) {
+      parent[x] = parent[parent[x]];
+      x = parent[x];
+    }
+    return x;
+  };
+  auto unite = [&](CellIndex a, CellIndex b) {
+    a = find(a);
+    b = find(b);
+    if (a != b) parent[std::max(a, b)] = std::min(a, b);
+  };
   std::vector<CellIndex> nb;
-  for (CellIndex s = 0; s < n; ++s) {
-    if (!world->valid_[s] || world->component_[s] >= 0) continue;
-    std::deque<CellIndex> queue{s};
-    world->component_[s] = next;
-    while (!queue.empty()) {
-      const CellIndex c = queue.front();
-      queue.pop_front();
-      g.Neighbours(c, &nb, /*traversable_only=*/true);
-      for (CellIndex m : nb) {
-        if (!world->valid_[m] || world->component_[m] >= 0) continue;
-        world->component_[m] = next;
-        queue.push_back(m);
+  const int bridge =
+      world->hole_limit_m_ > 0 ? static_cast<int>(std::ceil(world->hole_limit_m_ / res)) + 1 : 0;
+  for (CellIndex c = 0; c < n; ++c) {
+    if (!world->valid_[c]) continue;
+    g.Neighbours(c, &nb, /*traversable_only=*/true);
+    for (CellIndex m : nb) {
+      if (world->valid_[m]) unite(c, m);
+    }
+    if (bridge == 0) continue;
+    const GlobalKey& k = g.cell(c).key;
+    bool next_to_hole = false;
+    for (int dy = -1; dy <= 1 && !next_to_hole; ++dy) {
+      for (int dx = -1; dx <= 1 && !next_to_hole; ++dx) {
+        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        next_to_hole = first == last;
       }
     }
-    ++next;
+    if (!next_to_hole) continue;
+    for (int dy = -bridge; dy <= bridge; ++dy) {
+      for (int dx = -bridge; dx <= bridge; ++dx) {
+        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        for (CellIndex m = first; m < last; ++m) {
+          if (world->valid_[m] &&
+              std::abs(g.cell(m).height_m - g.cell(c).height_m) <= req.max_step_m + 1e-9) {
+            unite(c, m);
+          }
+        }
+      }
+    }
+  }
+  world->component_.assign(n, -1);
+  for (CellIndex c = 0; c < n; ++c) {
+    if (world->valid_[c]) world->component_[c] = static_cast<int32_t>(find(c));
   }
   // Samples: the valid cells connected to the start (all valid cells when the start is not on
   // one, so that a query whose start is invalid still has a sampler).

@@ -645,8 +645,8 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
   auto* path = pdef->getSolutionPath()->as<og::PathGeometric>();
   std::vector<Eigen::Vector3d> pts = ToPoints(*path);
   const double raw_cost = PathCost(world, pts);
-  if (result.solutions.empty() || raw_cost < result.solutions.back().second - 1e-9) {
-    result.solutions.emplace_back(result.solve_s, raw_cost);
+  if (exact && (result.solutions.empty() || raw_cost < result.solutions.back().second - 1e-9)) {
+    result.solutions.emplace_back(result.solve_s, raw_cost);  // planners without the callback
   }
   uint64_t checks = 0;
   if (req.simplify && pts.size() > 2) {

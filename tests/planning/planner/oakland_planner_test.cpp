@@ -125,10 +125,12 @@ TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
   // Cell by cell: every state along the path, every 5 cm, stands on an occupied road or
   // other_ground voxel of the map, and no grass or vegetation voxel at the robot's level lies
   // within its radius plus the clearance.
-  size_t states = 0;
+  size_t states = 0, unobserved_states = 0;
+  double unobserved_m = 0.0;
   for (size_t i = 1; i < r->waypoints.size(); ++i) {
     const Eigen::Vector3d a = r->waypoints[i - 1], b = r->waypoints[i];
     const int n = std::max(1, static_cast<int>(std::ceil((b - a).norm() / 0.05)));
+    const double step = (b - a).norm() / n;
     for (int k = 0; k <= n; ++k) {
       const Eigen::Vector3d p = a + (b - a) * (static_cast<double>(k) / n);
       ++states;
@@ -140,7 +142,15 @@ TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
         ASSERT_TRUE(v.ok());
         if (v->state == VoxelState::kOccupied) surface = *v;
       }
-      ASSERT_TRUE(surface.has_value()) << "no surface under " << p.transpose();
+      if (!surface) {
+        // A column the map never saw: with unknown space free the robot may cross such a run
+        // for at most its radius (plus the sampling step here).
+        unobserved_m += step;
+        ASSERT_LE(unobserved_m, req.robot_radius_m + kRes + 0.05) << "at " << p.transpose();
+        ++unobserved_states;
+        continue;
+      }
+      unobserved_m = 0.0;
       ASSERT_TRUE(surface->argmax == road || surface->argmax == other_ground)
           << "class " << surface->argmax << " at " << p.transpose();
       BoxQuery q;
@@ -163,6 +173,8 @@ TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
     }
   }
   EXPECT_GT(states, 100u);
+  EXPECT_LT(unobserved_states, states / 4);
+  std::printf("%zu states checked, %zu over unobserved columns\n", states, unobserved_states);
   for (const auto& s : r->segments) {
     for (int c : s.classes) EXPECT_TRUE(c == road || c == other_ground) << c;
   }

@@ -125,8 +125,8 @@ struct PlanResult {
   Eigen::Vector3d start_m = Eigen::Vector3d::Zero();
   Eigen::Vector3d goal_m = Eigen::Vector3d::Zero();
   std::string planner;
-  /// Each improvement of the best solution during the solve: seconds since the solve began and
-  /// the solution's cost (before simplification). Empty without a solution.
+  /// Each improvement of the best exact solution during the solve: seconds since the solve
+  /// began and the solution's cost (before simplification). Empty without an exact solution.
   std::vector<std::pair<double, double>> solutions;
   uint64_t validity_checks = 0;  // state validity checks (motion checks count their states)
   double prepare_s = 0.0;        // snapshot of the map (the part that reads it)
