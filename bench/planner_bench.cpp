@@ -5,10 +5,10 @@
 // unknown space counts as free; the files hold no walkway or grass points, their ground is paved
 // road and load-bearing ground, class other_ground). The query: a ground robot (1 m tall, 0.3 m
 // radius, 20 deg, 0.1 m step) between the two ends of the largest region of road and
-// other_ground (40 m apart, clear of anything else for 1 m), allowed on road, other_ground, curb, walkway and
-// grass, with vegetation forbidden (0.2 m clearance) and road costing 2 per metre (prefer the
-// load-bearing ground beside it). The baseline: the same start and goal with `ignore_classes`
-// (every surface cell the geometric checks pass is usable, every class costs 1).
+// other_ground (40 m apart, clear of anything else for 1 m), allowed on road, other_ground, curb,
+// walkway and grass, with vegetation forbidden (0.2 m clearance) and road costing 2 per metre
+// (prefer the load-bearing ground beside it). The baseline: the same start and goal with
+// `ignore_classes` (every surface cell the geometric checks pass is usable, every class costs 1).
 //
 // Per planner and repetition it records: the time to the first solution, the best cost found in
 // the time limit (10 s), the time until the cost came within 5 % of the best cost any planner

@@ -89,8 +89,8 @@ StatusOr<PlanRequest> RequestFromArgs(const PlanArgs& a) {
   r.margin_m = a.margin;
   if (!a.bounds.empty()) {
     SEMMAP_ASSIGN_OR_RETURN(auto b, ParseNumbers(a.bounds, 6, "--bounds (x0,y0,z0,x1,y1,z1)"));
-    r.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(b[0], b[1], b[2]),
-                                     Eigen::Vector3d(b[3], b[4], b[5]));
+    r.bounds_m =
+        Eigen::AlignedBox3d(Eigen::Vector3d(b[0], b[1], b[2]), Eigen::Vector3d(b[3], b[4], b[5]));
   }
   return r;
 }
@@ -147,9 +147,9 @@ int RunOnline(const PlanArgs& a) {
   if (!s.ok()) return FailRpc(s, server);
   std::vector<std::string> names;
   for (const auto& c : info.schema().classes()) names.push_back(c.name());
-  return Print(server::PlanResultFromProto(resp), names, a.json,
-               {{"map", a.server_map}, {"server", server},
-                {"integrated_seq", resp.integrated_seq()}});
+  return Print(
+      server::PlanResultFromProto(resp), names, a.json,
+      {{"map", a.server_map}, {"server", server}, {"integrated_seq", resp.integrated_seq()}});
 }
 
 }  // namespace

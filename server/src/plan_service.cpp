@@ -30,14 +30,25 @@ StatusOr<PlanRequest> PlanRequestFromProto(const v1::PlanPathRequest& q) {
   if (!q.has_start()) return Status::InvalidArgument("start is required");
   if (!q.has_goal()) return Status::InvalidArgument("goal is required");
   switch (q.mode()) {
-    case v1::PlanPathRequest::MODE_GROUND: r.mode = planning::RobotMode::kGround; break;
-    case v1::PlanPathRequest::MODE_FLYING: r.mode = planning::RobotMode::kFlying; break;
-    default: return Status::InvalidArgument("mode must be MODE_GROUND or MODE_FLYING");
+    case v1::PlanPathRequest::MODE_GROUND:
+      r.mode = planning::RobotMode::kGround;
+      break;
+    case v1::PlanPathRequest::MODE_FLYING:
+      r.mode = planning::RobotMode::kFlying;
+      break;
+    default:
+      return Status::InvalidArgument("mode must be MODE_GROUND or MODE_FLYING");
   }
   switch (q.unknown()) {
-    case v1::PlanPathRequest::UNKNOWN_BLOCKED: r.unknown = planning::UnknownSpace::kBlocked; break;
-    case v1::PlanPathRequest::UNKNOWN_FREE: r.unknown = planning::UnknownSpace::kFree; break;
-    default: return Status::InvalidArgument("unknown must be UNKNOWN_BLOCKED or UNKNOWN_FREE");
+    case v1::UNKNOWN_SPACE_UNSPECIFIED:
+    case v1::UNKNOWN_SPACE_BLOCKED:
+      r.unknown = planning::UnknownSpace::kBlocked;
+      break;
+    case v1::UNKNOWN_SPACE_FREE:
+      r.unknown = planning::UnknownSpace::kFree;
+      break;
+    default:
+      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
   }
   r.traversable_classes.assign(q.traversable_classes().begin(), q.traversable_classes().end());
   r.forbidden_classes.assign(q.forbidden_classes().begin(), q.forbidden_classes().end());
@@ -67,8 +78,8 @@ void PlanRequestToProto(const PlanRequest& r, v1::PlanPathRequest* q) {
   ToVec3(r.goal_m, q->mutable_goal());
   q->set_mode(r.mode == planning::RobotMode::kFlying ? v1::PlanPathRequest::MODE_FLYING
                                                      : v1::PlanPathRequest::MODE_GROUND);
-  q->set_unknown(r.unknown == planning::UnknownSpace::kFree ? v1::PlanPathRequest::UNKNOWN_FREE
-                                                            : v1::PlanPathRequest::UNKNOWN_BLOCKED);
+  q->set_unknown(r.unknown == planning::UnknownSpace::kFree ? v1::UNKNOWN_SPACE_FREE
+                                                            : v1::UNKNOWN_SPACE_BLOCKED);
   for (const auto& c : r.traversable_classes) q->add_traversable_classes(c);
   for (const auto& c : r.forbidden_classes) q->add_forbidden_classes(c);
   q->set_forbidden_clearance_m(r.forbidden_clearance_m);
@@ -91,19 +102,35 @@ void PlanRequestToProto(const PlanRequest& r, v1::PlanPathRequest* q) {
 
 void PlanResultToProto(const PlanResult& r, v1::PlanPathResponse* out) {
   switch (r.status) {
-    case PlanStatus::kExact: out->set_status(v1::PlanPathResponse::STATUS_EXACT); break;
-    case PlanStatus::kApproximate: out->set_status(v1::PlanPathResponse::STATUS_APPROXIMATE); break;
-    case PlanStatus::kTimeout: out->set_status(v1::PlanPathResponse::STATUS_TIMEOUT); break;
-    case PlanStatus::kInfeasible: out->set_status(v1::PlanPathResponse::STATUS_INFEASIBLE); break;
+    case PlanStatus::kExact:
+      out->set_status(v1::PlanPathResponse::STATUS_EXACT);
+      break;
+    case PlanStatus::kApproximate:
+      out->set_status(v1::PlanPathResponse::STATUS_APPROXIMATE);
+      break;
+    case PlanStatus::kTimeout:
+      out->set_status(v1::PlanPathResponse::STATUS_TIMEOUT);
+      break;
+    case PlanStatus::kInfeasible:
+      out->set_status(v1::PlanPathResponse::STATUS_INFEASIBLE);
+      break;
   }
   switch (r.failure) {
-    case PlanFailure::kStartInvalid: out->set_failure(v1::PlanPathResponse::FAILURE_START_INVALID); break;
-    case PlanFailure::kGoalInvalid: out->set_failure(v1::PlanPathResponse::FAILURE_GOAL_INVALID); break;
-    case PlanFailure::kDisconnected: out->set_failure(v1::PlanPathResponse::FAILURE_DISCONNECTED); break;
+    case PlanFailure::kStartInvalid:
+      out->set_failure(v1::PlanPathResponse::FAILURE_START_INVALID);
+      break;
+    case PlanFailure::kGoalInvalid:
+      out->set_failure(v1::PlanPathResponse::FAILURE_GOAL_INVALID);
+      break;
+    case PlanFailure::kDisconnected:
+      out->set_failure(v1::PlanPathResponse::FAILURE_DISCONNECTED);
+      break;
     case PlanFailure::kNoPathWithinLimit:
       out->set_failure(v1::PlanPathResponse::FAILURE_NO_PATH_WITHIN_LIMIT);
       break;
-    default: out->set_failure(v1::PlanPathResponse::FAILURE_NONE); break;
+    default:
+      out->set_failure(v1::PlanPathResponse::FAILURE_NONE);
+      break;
   }
   out->set_explanation(r.reason);
   for (const auto& p : r.waypoints) {
@@ -136,19 +163,35 @@ void PlanResultToProto(const PlanResult& r, v1::PlanPathResponse* out) {
 PlanResult PlanResultFromProto(const v1::PlanPathResponse& p) {
   PlanResult r;
   switch (p.status()) {
-    case v1::PlanPathResponse::STATUS_EXACT: r.status = PlanStatus::kExact; break;
-    case v1::PlanPathResponse::STATUS_APPROXIMATE: r.status = PlanStatus::kApproximate; break;
-    case v1::PlanPathResponse::STATUS_INFEASIBLE: r.status = PlanStatus::kInfeasible; break;
-    default: r.status = PlanStatus::kTimeout; break;
+    case v1::PlanPathResponse::STATUS_EXACT:
+      r.status = PlanStatus::kExact;
+      break;
+    case v1::PlanPathResponse::STATUS_APPROXIMATE:
+      r.status = PlanStatus::kApproximate;
+      break;
+    case v1::PlanPathResponse::STATUS_INFEASIBLE:
+      r.status = PlanStatus::kInfeasible;
+      break;
+    default:
+      r.status = PlanStatus::kTimeout;
+      break;
   }
   switch (p.failure()) {
-    case v1::PlanPathResponse::FAILURE_START_INVALID: r.failure = PlanFailure::kStartInvalid; break;
-    case v1::PlanPathResponse::FAILURE_GOAL_INVALID: r.failure = PlanFailure::kGoalInvalid; break;
-    case v1::PlanPathResponse::FAILURE_DISCONNECTED: r.failure = PlanFailure::kDisconnected; break;
+    case v1::PlanPathResponse::FAILURE_START_INVALID:
+      r.failure = PlanFailure::kStartInvalid;
+      break;
+    case v1::PlanPathResponse::FAILURE_GOAL_INVALID:
+      r.failure = PlanFailure::kGoalInvalid;
+      break;
+    case v1::PlanPathResponse::FAILURE_DISCONNECTED:
+      r.failure = PlanFailure::kDisconnected;
+      break;
     case v1::PlanPathResponse::FAILURE_NO_PATH_WITHIN_LIMIT:
       r.failure = PlanFailure::kNoPathWithinLimit;
       break;
-    default: r.failure = PlanFailure::kNone; break;
+    default:
+      r.failure = PlanFailure::kNone;
+      break;
   }
   r.reason = p.explanation();
   for (int i = 0; i + 2 < p.waypoints_size(); i += 3) {
@@ -162,7 +205,8 @@ PlanResult PlanResultFromProto(const v1::PlanPathResponse& p) {
     s.length_m = p.segment_length_m(i);
     s.cost = i < p.segment_cost_size() ? p.segment_cost(i) : 0.0;
     const int n = i < p.segment_class_count_size() ? static_cast<int>(p.segment_class_count(i)) : 0;
-    for (int j = 0; j < n && k < p.segment_classes_size(); ++j) s.classes.push_back(p.segment_classes(k++));
+    for (int j = 0; j < n && k < p.segment_classes_size(); ++j)
+      s.classes.push_back(p.segment_classes(k++));
     r.segments.push_back(std::move(s));
   }
   r.goal_distance_m = p.goal_distance_m();

@@ -57,8 +57,9 @@ class FlyingWorld final : public PlanningSnapshot::World {
       if (f & kForbidden) {
         *why = "it is within the robot radius plus the forbidden clearance of a forbidden class";
       } else {
-        *why = "it is within the robot radius of an occupied voxel (or of unknown space, which "
-               "counts as blocked)";
+        *why =
+            "it is within the robot radius of an occupied voxel (or of unknown space, which "
+            "counts as blocked)";
       }
     }
     return false;

@@ -37,8 +37,8 @@ class GroundWorld final : public PlanningSnapshot::World {
   CellIndex CellAt(const Eigen::Vector3d& p) const {
     if (!p.allFinite()) return kNoCell;
     const double inv = 1.0 / resolution_m_;
-    return grid_.Find(GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv),
-                                CoordToIndex(p.z(), inv)});
+    return grid_.Find(
+        GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)});
   }
 
   std::optional<Eigen::Vector3d> Anchor(const Eigen::Vector3d& p, std::string* why) const override {

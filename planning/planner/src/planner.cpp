@@ -43,22 +43,32 @@ StatusOr<RobotMode> ParseRobotMode(const std::string& name) {
 
 const char* PlanStatusName(PlanStatus s) {
   switch (s) {
-    case PlanStatus::kExact: return "exact";
-    case PlanStatus::kApproximate: return "approximate";
-    case PlanStatus::kTimeout: return "timeout";
-    case PlanStatus::kInfeasible: return "infeasible";
+    case PlanStatus::kExact:
+      return "exact";
+    case PlanStatus::kApproximate:
+      return "approximate";
+    case PlanStatus::kTimeout:
+      return "timeout";
+    case PlanStatus::kInfeasible:
+      return "infeasible";
   }
   return "?";
 }
 
 const char* PlanFailureName(PlanFailure f) {
   switch (f) {
-    case PlanFailure::kNone: return "";
-    case PlanFailure::kStartInvalid: return "start_invalid";
-    case PlanFailure::kGoalInvalid: return "goal_invalid";
-    case PlanFailure::kDisconnected: return "disconnected";
-    case PlanFailure::kNoPathWithinLimit: return "no_path_within_limit";
-    case PlanFailure::kCancelled: return "cancelled";
+    case PlanFailure::kNone:
+      return "";
+    case PlanFailure::kStartInvalid:
+      return "start_invalid";
+    case PlanFailure::kGoalInvalid:
+      return "goal_invalid";
+    case PlanFailure::kDisconnected:
+      return "disconnected";
+    case PlanFailure::kNoPathWithinLimit:
+      return "no_path_within_limit";
+    case PlanFailure::kCancelled:
+      return "cancelled";
   }
   return "?";
 }
@@ -75,23 +85,25 @@ struct PlannerEntry {
 };
 
 void RegisterBuiltinPlanners(std::vector<PlannerEntry>* r) {
-  r->push_back({{"rrtconnect", "RRT-Connect: bidirectional RRT, stops at the first path (feasibility)",
-                 false},
-                [](const ob::SpaceInformationPtr& si) {
-                  return std::make_shared<og::RRTConnect>(si);
-                }});
-  r->push_back({{"rrtstar", "RRT*: asymptotically optimal RRT, refines until the time limit", true},
-                [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::RRTstar>(si); }});
-  r->push_back({{"prmstar", "PRM*: asymptotically optimal roadmap, grows until the time limit", true},
-                [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::PRMstar>(si); }});
-  r->push_back({{"informedrrtstar",
-                 "Informed RRT*: RRT* that samples only where a better path can be, after the first",
-                 true},
-                [](const ob::SpaceInformationPtr& si) {
-                  return std::make_shared<og::InformedRRTstar>(si);
-                }});
-  r->push_back({{"bitstar", "BIT*: batch informed trees, ordered search over sampled batches", true},
-                [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::BITstar>(si); }});
+  r->push_back(
+      {{"rrtconnect", "RRT-Connect: bidirectional RRT, stops at the first path (feasibility)",
+        false},
+       [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::RRTConnect>(si); }});
+  r->push_back(
+      {{"rrtstar", "RRT*: asymptotically optimal RRT, refines until the time limit", true},
+       [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::RRTstar>(si); }});
+  r->push_back(
+      {{"prmstar", "PRM*: asymptotically optimal roadmap, grows until the time limit", true},
+       [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::PRMstar>(si); }});
+  r->push_back(
+      {{"informedrrtstar",
+        "Informed RRT*: RRT* that samples only where a better path can be, after the first", true},
+       [](const ob::SpaceInformationPtr& si) {
+         return std::make_shared<og::InformedRRTstar>(si);
+       }});
+  r->push_back(
+      {{"bitstar", "BIT*: batch informed trees, ordered search over sampled batches", true},
+       [](const ob::SpaceInformationPtr& si) { return std::make_shared<og::BITstar>(si); }});
 }
 
 const std::vector<PlannerEntry>& Registry() {
@@ -150,8 +162,8 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
   if (!finite3(r.start_m)) return Status::InvalidArgument("start must be 3 finite numbers");
   if (!finite3(r.goal_m)) return Status::InvalidArgument("goal must be 3 finite numbers");
   if (!FindPlanner(r.planner)) {
-    return Status::InvalidArgument("planner '" + r.planner + "' is unknown; known: " +
-                                   PlannerNames());
+    return Status::InvalidArgument("planner '" + r.planner +
+                                   "' is unknown; known: " + PlannerNames());
   }
   if (!(r.time_limit_s > 0) || !(r.time_limit_s <= kMaxTimeLimitS)) {
     return Status::InvalidArgument("time_limit must be in (0, " + Num(kMaxTimeLimitS) +
@@ -193,8 +205,8 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
   auto check_names = [&](const std::vector<std::string>& names, const char* field) -> Status {
     for (const auto& n : names) {
       if (!schema.FindByName(n)) {
-        return Status::InvalidArgument(std::string(field) + ": class '" + n + "' is not in schema '" +
-                                schema.name() + "'");
+        return Status::InvalidArgument(std::string(field) + ": class '" + n +
+                                       "' is not in schema '" + schema.name() + "'");
       }
     }
     return Status::Ok();
@@ -203,7 +215,8 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
   SEMMAP_RETURN_IF_ERROR(check_names(r.forbidden_classes, "forbid"));
   for (const auto& [name, w] : r.class_costs) {
     if (!schema.FindByName(name)) {
-      return Status::InvalidArgument("cost: class '" + name + "' is not in schema '" + schema.name() + "'");
+      return Status::InvalidArgument("cost: class '" + name + "' is not in schema '" +
+                                     schema.name() + "'");
     }
     if (!(w >= 0.001 && w <= kMaxClassCost)) {
       return Status::InvalidArgument("cost of '" + name + "' must be in [0.001, " +
@@ -218,8 +231,9 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
     }
   }
   if (r.mode == RobotMode::kGround && r.traversable_classes.empty() && !r.ignore_classes) {
-    return Status::InvalidArgument("traversable: a ground robot needs at least one traversable "
-                                   "class");
+    return Status::InvalidArgument(
+        "traversable: a ground robot needs at least one traversable "
+        "class");
   }
   return Status::Ok();
 }
@@ -263,8 +277,7 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const Sema
   } else {
     SEMMAP_ASSIGN_OR_RETURN(world, MakeGroundWorld(map, request, std::move(rules)));
   }
-  const double s =
-      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return std::unique_ptr<PlanningSnapshot>(new PlanningSnapshot(request, std::move(world), s));
 }
 
@@ -332,7 +345,10 @@ class WorldMotionValidator final : public ob::MotionValidator {
     uint64_t n = 0;
     const bool ok = world_->CheckMotion(ToVec(s1), ToVec(s2), &n);
     counters_->checks.fetch_add(n, std::memory_order_relaxed);
-    if (ok) ++valid_; else ++invalid_;
+    if (ok)
+      ++valid_;
+    else
+      ++invalid_;
     return ok;
   }
 
@@ -341,8 +357,8 @@ class WorldMotionValidator final : public ob::MotionValidator {
     if (checkMotion(s1, s2)) return true;
     // Walk along in steps of half a voxel to the last prefix that is still valid.
     const Eigen::Vector3d a = ToVec(s1), b = ToVec(s2);
-    const int steps = std::max(
-        1, static_cast<int>(std::ceil((b - a).norm() / (0.5 * world_->resolution()))));
+    const int steps =
+        std::max(1, static_cast<int>(std::ceil((b - a).norm() / (0.5 * world_->resolution()))));
     ob::State* probe = si_->allocState();
     double good = 0.0;
     for (int k = 1; k <= steps; ++k) {
@@ -369,7 +385,8 @@ class WorldMotionValidator final : public ob::MotionValidator {
 // Samples the world's sample set (ground: the valid surface cells) uniformly.
 class SampleSetSampler final : public ob::StateSampler {
  public:
-  SampleSetSampler(const ob::StateSpace* space, const World* w) : ob::StateSampler(space), world_(w) {}
+  SampleSetSampler(const ob::StateSpace* space, const World* w)
+      : ob::StateSampler(space), world_(w) {}
   void sampleUniform(ob::State* s) override {
     const auto& set = world_->SampleSet();
     FromVec(set[rng_.uniformInt(0, static_cast<int>(set.size()) - 1)], s);
@@ -621,8 +638,7 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
   planner->setup();
   std::atomic<bool> was_cancelled{false};
   ob::PlannerTerminationCondition ptc = ob::plannerOrTerminationCondition(
-      ob::timedPlannerTerminationCondition(req.time_limit_s),
-      ob::PlannerTerminationCondition([&] {
+      ob::timedPlannerTerminationCondition(req.time_limit_s), ob::PlannerTerminationCondition([&] {
         if (cancelled && cancelled()) {
           was_cancelled = true;
           return true;

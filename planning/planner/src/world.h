@@ -18,10 +18,10 @@ namespace semmap::planning {
 struct ClassRules {
   std::vector<bool> traversable;  // per class id
   std::vector<bool> forbidden;
-  std::vector<double> cost;       // per class id; 1 when unlisted
-  double unknown_cost = 1.0;      // a cell without a known class
-  double min_cost = 1.0;          // over everything a path can cross (admissible heuristic)
-  bool has_costs = false;         // some class costs != 1
+  std::vector<double> cost;   // per class id; 1 when unlisted
+  double unknown_cost = 1.0;  // a cell without a known class
+  double min_cost = 1.0;      // over everything a path can cross (admissible heuristic)
+  bool has_costs = false;     // some class costs != 1
   double CostOf(int cls) const { return cls < 0 ? unknown_cost : cost[cls]; }
 };
 
@@ -39,7 +39,8 @@ class PlanningSnapshot::World {
 
   /// Where a requested start or goal is planned from: ground snaps it down to the centre of its
   /// surface cell; flying keeps it. Empty (with `why`) when there is no such place.
-  virtual std::optional<Eigen::Vector3d> Anchor(const Eigen::Vector3d& p, std::string* why) const = 0;
+  virtual std::optional<Eigen::Vector3d> Anchor(const Eigen::Vector3d& p,
+                                                std::string* why) const = 0;
   /// True when the robot may be at `p`; `why` (optional) gets the reason when it may not.
   virtual bool IsValid(const Eigen::Vector3d& p, std::string* why = nullptr) const = 0;
   /// True when the straight motion a -> b is valid (both ends included). `*checks` counts the

@@ -115,10 +115,11 @@ TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
                                      box.max() + Eigen::Vector3d(2, 2, 3));
   auto r = PlanPath(map, req);
   ASSERT_TRUE(r.ok()) << r.status().ToString();
-  std::printf("oakland ground path: %s (%s), %zu waypoints, %.1f m (%.1f m apart), cost %.1f, "
-              "%.3f s to prepare, %.3f s to solve, %llu validity checks\n",
-              PlanStatusName(r->status), r->reason.c_str(), r->waypoints.size(), r->length_m, span, r->cost,
-              r->prepare_s, r->solve_s, static_cast<unsigned long long>(r->validity_checks));
+  std::printf(
+      "oakland ground path: %s (%s), %zu waypoints, %.1f m (%.1f m apart), cost %.1f, "
+      "%.3f s to prepare, %.3f s to solve, %llu validity checks\n",
+      PlanStatusName(r->status), r->reason.c_str(), r->waypoints.size(), r->length_m, span, r->cost,
+      r->prepare_s, r->solve_s, static_cast<unsigned long long>(r->validity_checks));
   ASSERT_EQ(r->status, PlanStatus::kExact) << r->reason;
   EXPECT_GE(r->length_m, span * 0.99 - 0.2);
 

@@ -78,7 +78,7 @@ class PlanServerTest : public ::testing::Test {
     q.mutable_goal()->set_z(1.0);
     q.add_traversable_classes("walkway");
     q.add_forbidden_classes("grass");
-    q.set_unknown(v1::PlanPathRequest::UNKNOWN_FREE);
+    q.set_unknown(v1::UNKNOWN_SPACE_FREE);
     q.set_robot_radius_m(0.2);
     q.set_time_limit_s(1.0);
     return q;

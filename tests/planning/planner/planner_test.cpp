@@ -112,7 +112,8 @@ TEST_F(PlannerTest, ForbiddingGrassMakesThePathLongerAndKeepsEveryStateOffGrass)
         if (dx * dx + dy * dy > 9) continue;
         const double gx = cx + dx * kRes, gy = cy + dy * kRes;
         if (gx < 0 || gx > 10 || gy < -3 || gy > 3) continue;
-        ASSERT_TRUE(OnWalkway(gx, gy)) << "grass at " << gx << "," << gy << " near " << p.transpose();
+        ASSERT_TRUE(OnWalkway(gx, gy))
+            << "grass at " << gx << "," << gy << " near " << p.transpose();
       }
     }
   }
@@ -177,7 +178,8 @@ TEST_F(PlannerTest, GroundRobotPassesTheWallThroughItsDoor) {
 TEST_F(PlannerTest, FlyingRobotBelowTheWallTopAlsoUsesTheDoor) {
   auto map = WallScene();
   PlanRequest req = Flying({2.0, -2.0, 1.0}, {6.0, -2.0, 1.0});
-  req.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(0.0, -3.0, 0.3), Eigen::Vector3d(8.0, 3.0, 1.9));
+  req.bounds_m =
+      Eigen::AlignedBox3d(Eigen::Vector3d(0.0, -3.0, 0.3), Eigen::Vector3d(8.0, 3.0, 1.9));
   const PlanResult r = MustPlan(*map, req);
   ASSERT_EQ(r.status, PlanStatus::kExact) << r.reason;
   for (const auto& p : Interpolate(r)) {
@@ -230,7 +232,8 @@ TEST_F(PlannerTest, ApproximateOrTimeoutWhenTheGoalIsNotProvablyUnreachable) {
   // Flying with a tiny time limit in a long corridor box: either found or honestly not.
   auto map = WallScene();
   PlanRequest req = Flying({0.5, -2.5, 1.0}, {7.5, 2.5, 1.0});
-  req.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(0.0, -3.0, 0.3), Eigen::Vector3d(8.0, 3.0, 1.9));
+  req.bounds_m =
+      Eigen::AlignedBox3d(Eigen::Vector3d(0.0, -3.0, 0.3), Eigen::Vector3d(8.0, 3.0, 1.9));
   req.planner = "rrtstar";
   req.time_limit_s = 0.001;
   const PlanResult r = MustPlan(*map, req);
@@ -328,7 +331,8 @@ TEST_F(PlannerTest, BadRequestsAreErrorsNamingTheField) {
   expect_invalid(r, "traversable");
   r = ok;
   r.mode = RobotMode::kFlying;
-  r.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(-1e4, -1e4, -1e3), Eigen::Vector3d(1e4, 1e4, 1e3));
+  r.bounds_m =
+      Eigen::AlignedBox3d(Eigen::Vector3d(-1e4, -1e4, -1e3), Eigen::Vector3d(1e4, 1e4, 1e3));
   expect_invalid(r, "bounds");
 }
 

@@ -95,11 +95,11 @@ const char* PlanStatusName(PlanStatus s);  // "exact", "approximate", "timeout",
 
 enum class PlanFailure {
   kNone = 0,
-  kStartInvalid,      // the start is in collision, off the traversable surface, forbidden, ...
+  kStartInvalid,  // the start is in collision, off the traversable surface, forbidden, ...
   kGoalInvalid,
-  kDisconnected,      // start and goal are valid but in different connected regions
-  kNoPathWithinLimit, // the planner found no (exact) path before the time limit
-  kCancelled,         // the caller cancelled
+  kDisconnected,       // start and goal are valid but in different connected regions
+  kNoPathWithinLimit,  // the planner found no (exact) path before the time limit
+  kCancelled,          // the caller cancelled
 };
 const char* PlanFailureName(PlanFailure f);  // "", "start_invalid", "goal_invalid", ...
 
@@ -115,7 +115,7 @@ struct PathSegment {
 struct PlanResult {
   PlanStatus status = PlanStatus::kTimeout;
   PlanFailure failure = PlanFailure::kNone;
-  std::string reason;  // a sentence for people; empty for kExact
+  std::string reason;                      // a sentence for people; empty for kExact
   std::vector<Eigen::Vector3d> waypoints;  // start first; empty when there is no path
   std::vector<PathSegment> segments;       // waypoints.size() - 1 of them
   double length_m = 0.0;
