@@ -669,6 +669,8 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
     const auto ts = std::chrono::steady_clock::now();
     og::PathGeometric simplified(*path);
     og::PathSimplifier simplifier(si, pdef->getGoal(), objective);
+    // Vertex reduction ignores the objective; the cost guard below keeps it honest.
+    simplifier.reduceVertices(simplified);
     simplifier.shortcutPath(simplified);
     std::vector<Eigen::Vector3d> spts = ToPoints(simplified);
     // Kept only when it is valid end to end (every state and motion re-checked here, not
