@@ -19,5 +19,6 @@ void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);  // status
 void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
 void AddTraversableCommand(CLI::App& app, int* exit_code);  // traversable (offline and online)
+void AddPlanCommand(CLI::App& app, int* exit_code);       // plan (a map file, or --map online)
 
 }  // namespace semmap::cli

@@ -8,6 +8,7 @@
 #include <random>
 
 #include "grpc_status.h"
+#include "plan_service.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "traversable_rpc.h"
@@ -402,6 +403,15 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
   if (shutting_down_) return Refuse();
   return ServeExtractTraversable(registry_, limits_.max_region_page,
                                  [this] { return shutting_down_.load(); }, ctx, req, writer);
+}
+
+grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPathRequest* req,
+                                      v1::PlanPathResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  auto entry = registry_->Get(req->map());
+  if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
 }
 
 }  // namespace semmap::server

@@ -49,6 +49,8 @@ class MapServiceImpl final : public v1::MapService::Service {
                         grpc::ServerWriter<v1::MapEvent>*) override;
   grpc::Status ExtractTraversable(grpc::ServerContext*, const v1::ExtractTraversableRequest*,
                                   grpc::ServerWriter<v1::TraversablePage>*) override;
+  grpc::Status PlanPath(grpc::ServerContext*, const v1::PlanPathRequest*,
+                        v1::PlanPathResponse*) override;
 
  private:
   // Counts a handler in flight for its lifetime.
