@@ -48,3 +48,12 @@ target_include_directories(classifier_features_bench PRIVATE
                            ${PROJECT_SOURCE_DIR}/classifier/features/src)
 target_compile_definitions(classifier_features_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(classifier_features_bench PRIVATE ${SEMMAP_WARNINGS})
+# The lattice benchmarks compare the fast permutohedral lattice with the first implementation.
+target_include_directories(classifier_inference_bench PRIVATE
+                           ${PROJECT_SOURCE_DIR}/classifier/inference/src)
+
+# The whole classification of one scan per stage and backend (bench/run_classifier_pipeline_bench).
+add_executable(classifier_pipeline_bench classifier_pipeline_bench.cpp bench_data.cpp)
+target_link_libraries(classifier_pipeline_bench PRIVATE semmap_classifier semmap_mapstore)
+target_compile_definitions(classifier_pipeline_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(classifier_pipeline_bench PRIVATE ${SEMMAP_WARNINGS})

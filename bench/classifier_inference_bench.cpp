@@ -18,6 +18,8 @@
 #include <Eigen/Eigenvalues>
 #include <nanoflann.hpp>
 
+#include "dense_crf_internal.h"
+#include "permutohedral.h"
 #include "semmap/classifier/dense_crf.h"
 #include "semmap/classifier/lbp.h"
 #include "semmap/classifier/unary.h"
@@ -177,28 +179,114 @@ void BM_DenseMeanField300k(benchmark::State& state) {
   MeanFieldParams p;
   p.iterations = 5;
   p.enforce_descent = state.range(0) != 0;
+  const bool fast = state.range(1) != 0;
   const DenseCrfModel m = BenchModel();
   MeanFieldStats stats;
   for (auto _ : state) {
-    auto q = DenseMeanField(in.unary, in.geometry, m, p, &stats);
+    auto q = fast ? DenseMeanField(in.unary, in.geometry, m, p, &stats)
+                  : internal::ReferenceDenseMeanField(in.unary, in.geometry, m, p, &stats);
     if (!q.ok()) state.SkipWithError(q.status().ToString().c_str());
     benchmark::DoNotOptimize(q);
   }
   state.counters["build_ms"] = 1e3 * stats.build_s;
   state.counters["iterate_ms"] = 1e3 * stats.iterate_s;
   state.counters["lattice_vertices"] = static_cast<double>(stats.lattice_vertices);
-  state.SetLabel(in.source + (p.enforce_descent ? " descent-checked" : " plain K&K updates") +
+  state.SetLabel(in.source + (fast ? " fast" : " reference") +
+                 (p.enforce_descent ? " descent-checked" : " plain K&K updates") +
                  ", incl. lattice build");
   state.counters["points"] = static_cast<double>(in.unary.rows());
 }
+// Args: descent-checked (1) or plain updates (0); fast (1) or the first implementation (0).
 BENCHMARK(BM_DenseMeanField300k)
-    ->Arg(0)
-    ->Arg(1)
+    ->Args({0, 1})
+    ->Args({0, 0})
+    ->Args({1, 1})
+    ->Args({1, 0})
     ->Unit(benchmark::kMillisecond)
     ->Iterations(1)
     ->Repetitions(5)
     ->ReportAggregatesOnly(true)
-    ->UseRealTime();
+    ->UseRealTime()
+    ->MeasureProcessCPUTime();
+
+// The lattice alone, fast implementation against the first one (the peer), on the features of
+// the appearance kernel of the 300k-point input (positions / 3 m, colours / 0.2: 6 dimensions).
+// Arg 0: 1 = fast, 0 = reference. "build" includes the Morton order; "filter" is one filtering
+// of 13 channels.
+Matrix LatticeFeatures(bool smooth) {
+  const DenseInput& in = Dense300k();
+  const DenseCrfModel m = BenchModel();
+  Matrix f(in.unary.rows(), 6);
+  f.leftCols(3) = in.geometry.positions / (smooth ? m.theta_p_smooth_m : m.theta_p_app_m);
+  f.rightCols(3) = smooth ? Matrix(in.geometry.normals / m.theta_n)
+                          : Matrix(in.geometry.colors / m.theta_c);
+  return f;
+}
+
+Matrix Sorted(const Matrix& x, const std::vector<int>& order) {
+  Matrix out(x.rows(), x.cols());
+  for (Eigen::Index i = 0; i < x.rows(); ++i) out.row(i) = x.row(order[i]);
+  return out;
+}
+
+void BM_LatticeBuild300k(benchmark::State& state) {
+  const bool fast = state.range(0) != 0;
+  const Matrix f = LatticeFeatures(state.range(1) != 0);
+  long long vertices = 0;
+  for (auto _ : state) {
+    if (fast) {
+      internal::PermutohedralLattice l(f);
+      vertices = l.num_vertices();
+    } else {
+      const Matrix sorted = Sorted(f, internal::MortonOrder(f));
+      internal::ReferencePermutohedralLattice l(sorted);
+      vertices = l.num_vertices();
+    }
+  }
+  state.counters["vertices"] = static_cast<double>(vertices);
+  state.SetLabel(std::string(fast ? "fast" : "reference") +
+                 (state.range(1) ? ", smoothness kernel" : ", appearance kernel"));
+}
+BENCHMARK(BM_LatticeBuild300k)
+    ->Args({1, 1})
+    ->Args({0, 1})
+    ->Args({1, 0})
+    ->Args({0, 0})
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(1)
+    ->Repetitions(5)
+    ->ReportAggregatesOnly(true)
+    ->UseRealTime()
+    ->MeasureProcessCPUTime();
+
+void BM_LatticeFilter300k13(benchmark::State& state) {
+  const bool fast = state.range(0) != 0;
+  const Matrix f = LatticeFeatures(false);
+  const Matrix& values = Dense300k().unary;
+  Matrix out;
+  if (fast) {
+    internal::PermutohedralLattice l(f);
+    l.Filter(values, &out);  // first touch of the buffers, as the first mean-field filtering
+    for (auto _ : state) l.Filter(values, &out);
+  } else {
+    const std::vector<int> order = internal::MortonOrder(f);
+    internal::ReferencePermutohedralLattice l(Sorted(f, order));
+    const Matrix sorted = Sorted(values, order);
+    l.Filter(sorted, &out);
+    for (auto _ : state) l.Filter(sorted, &out);
+  }
+  benchmark::DoNotOptimize(out.data());
+  state.SetLabel(fast ? "fast, 2 channel halves" : "reference, points pre-sorted");
+}
+BENCHMARK(BM_LatticeFilter300k13)
+    ->Arg(1)
+    ->Arg(0)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(3)
+    ->Repetitions(5)
+    ->ReportAggregatesOnly(true)
+    ->UseRealTime()
+    ->MeasureProcessCPUTime();
 
 struct LbpInput {
   Matrix unary;
@@ -266,7 +354,8 @@ BENCHMARK(BM_ResidualLbp125kKnn6)
     ->Iterations(1)
     ->Repetitions(5)
     ->ReportAggregatesOnly(true)
-    ->UseRealTime();
+    ->UseRealTime()
+    ->MeasureProcessCPUTime();
 
 void BM_RandomForestPredict125kx60(benchmark::State& state) {
   static const auto* setup = [] {
@@ -306,7 +395,8 @@ BENCHMARK(BM_RandomForestPredict125kx60)
     ->Iterations(1)
     ->Repetitions(5)
     ->ReportAggregatesOnly(true)
-    ->UseRealTime();
+    ->UseRealTime()
+    ->MeasureProcessCPUTime();
 
 }  // namespace
 }  // namespace semmap::classifier

@@ -13,6 +13,7 @@ add_library(semmap_inference
   src/lbp.cpp
   src/pairwise_crf.cpp
   src/permutohedral.cpp
+  src/permutohedral_reference.cpp
   src/dense_crf.cpp
   src/mrf_greedy.cpp
 )

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <ctime>
 #include <unordered_map>
 #include <utility>
 
@@ -284,6 +285,43 @@ std::vector<std::string> Classifier::FeatureNamesForNodes() const {
 }
 
 StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) const {
+  return Prepare(scan, with_labels, nullptr);
+}
+
+namespace {
+
+// Wall and process CPU clocks for PrepareTimes.
+class StageClock {
+ public:
+  StageClock() { Read(&wall_, &cpu_); }
+  // Adds the time since the last mark to `stage` (if any) and restarts.
+  void Mark(StageTime* stage) {
+    double wall, cpu;
+    Read(&wall, &cpu);
+    if (stage) {
+      stage->wall_s += wall - wall_;
+      stage->cpu_s += cpu - cpu_;
+    }
+    wall_ = wall;
+    cpu_ = cpu;
+  }
+
+ private:
+  static void Read(double* wall, double* cpu) {
+    timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    *wall = t.tv_sec + 1e-9 * t.tv_nsec;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+    *cpu = t.tv_sec + 1e-9 * t.tv_nsec;
+  }
+  double wall_ = 0, cpu_ = 0;
+};
+
+}  // namespace
+
+StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels,
+                                           PrepareTimes* times) const {
+  StageClock clock;
   if (scan.size() == 0) return Status::InvalidArgument(scan.source + ": the scan has no points");
   const BackendCapabilities caps = backend_->capabilities();
   // Subtract a rounded point of the scan so that UTM-sized coordinates keep float precision.
@@ -295,6 +333,7 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
   const GraphConfig& gc = config_.graph;
   const int threads = config_.threads;
   const auto ctx = [&](const char* what) { return scan.source + ": " + what; };
+  clock.Mark(times ? &times->cloud : nullptr);
 
   StatusOr<NodeGraph> built = Status::Internal("no graph");
   switch (gc.kind) {
@@ -328,6 +367,7 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
   }
   if (!built.ok()) return built.status().WithContext(ctx("graph"));
   NodeGraph ng = std::move(built).value();
+  clock.Mark(times ? &times->graph : nullptr);
 
   FeatureConfig fc = config_.features;
   fc.threads = threads;
@@ -359,6 +399,7 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
     }
   }
 
+  clock.Mark(times ? &times->features : nullptr);
   PreparedScan out;
   Scene& scene = out.scene;
   scene.features = std::move(features);
@@ -414,6 +455,7 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
       scene.labels[v] = best;
     }
   }
+  clock.Mark(times ? &times->scene : nullptr);
   return out;
 }
 

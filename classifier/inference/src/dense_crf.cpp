@@ -5,11 +5,13 @@
 #include <cmath>
 #include <cstdint>
 #include <memory>
+#include <thread>
 
 #include <LBFGS.h>
 
 #include "bytes.h"
 #include "parallel.h"
+#include "dense_crf_internal.h"
 #include "permutohedral.h"
 #include "semmap/classifier/unary_backend.h"
 
@@ -19,40 +21,38 @@ namespace {
 // One Gaussian kernel k(f_i, f_j) = exp(-|f_i - f_j|^2 / 2) over pre-scaled features, with the
 // symmetric normalization D^-1/2 K D^-1/2 (D = K 1) of Kraehenbuehl and Koltun's 2013 code, so
 // the operator stays symmetric and does not grow with point density.
+// How a kernel's sums are computed: the fast lattice, the first lattice implementation (the
+// reference of tests and benchmarks), or exactly over all pairs i != j.
+enum class KernelImpl { kLattice, kReferenceLattice, kExact };
+
 class Kernel {
  public:
-  Kernel(Matrix features, bool exact) : f_(std::move(features)), exact_(exact) {
-    if (!exact_) {
-      // The lattice is built over the points in Morton order of their (kernel-scaled)
-      // positions, so that vertices that blur into each other sit close in memory.
-      const Eigen::Index n = f_.rows();
-      std::vector<std::pair<uint64_t, int>> order(n);
-      Eigen::Vector3f lo = f_.leftCols(3).colwise().minCoeff().transpose();
-      for (Eigen::Index i = 0; i < n; ++i) {
-        uint64_t code = 0;
-        uint32_t q[3];
-        for (int a = 0; a < 3; ++a)
-          q[a] = static_cast<uint32_t>(std::min(2097151.0f, std::max(0.0f, f_(i, a) - lo[a])));
-        for (int bit = 20; bit >= 0; --bit)
-          for (int a = 0; a < 3; ++a) code = (code << 1) | ((q[a] >> bit) & 1u);
-        order[i] = {code, static_cast<int>(i)};
-      }
-      std::sort(order.begin(), order.end());
-      perm_.resize(n);
-      Matrix sorted(n, f_.cols());
-      for (Eigen::Index i = 0; i < n; ++i) {
-        perm_[i] = order[i].second;
-        sorted.row(i) = f_.row(perm_[i]);
-      }
-      lattice_ = std::make_unique<internal::PermutohedralLattice>(sorted);
+  Kernel(Matrix features, KernelImpl impl) : f_(std::move(features)), impl_(impl) {
+    // The lattice orders the points along a Morton curve of their (kernel-scaled) positions,
+    // so that vertices that blur into each other sit close in memory.
+    if (impl_ == KernelImpl::kLattice) {
+      lattice_ = std::make_unique<internal::PermutohedralLattice>(f_);
+    } else if (impl_ == KernelImpl::kReferenceLattice) {
+      perm_ = internal::MortonOrder(f_);
+      Matrix sorted(f_.rows(), f_.cols());
+      for (Eigen::Index i = 0; i < f_.rows(); ++i) sorted.row(i) = f_.row(perm_[i]);
+      reference_ = std::make_unique<internal::ReferencePermutohedralLattice>(sorted);
     }
     Matrix ones = Matrix::Ones(f_.rows(), 1), k1;
     Raw(ones, &k1);
     norm_.resize(f_.rows());
     for (Eigen::Index i = 0; i < f_.rows(); ++i) norm_[i] = 1.0f / std::sqrt(k1(i, 0) + 1e-20f);
+    // The fast lattice applies D^-1/2 on its way in and out (no scaled copies per call).
+    if (lattice_) lattice_->SetPointScale(norm_);
   }
-  long long vertices() const { return lattice_ ? lattice_->num_vertices() : 0; }
+  long long vertices() const {
+    return lattice_ ? lattice_->num_vertices() : reference_ ? reference_->num_vertices() : 0;
+  }
   void Apply(const Matrix& in, Matrix* out) const {
+    if (lattice_) {
+      lattice_->Filter(in, out);
+      return;
+    }
     Matrix scaled = in;
     for (Eigen::Index i = 0; i < in.rows(); ++i) scaled.row(i) *= norm_[i];
     Raw(scaled, out);
@@ -60,12 +60,17 @@ class Kernel {
   }
 
  private:
+  // K in without the normalization (the fast lattice: before SetPointScale).
   void Raw(const Matrix& in, Matrix* out) const {
-    if (!exact_) {
+    if (lattice_) {
+      lattice_->Filter(in, out);
+      return;
+    }
+    if (reference_) {
       const Eigen::Index n = in.rows();
       Matrix sorted(n, in.cols()), filtered;
       for (Eigen::Index i = 0; i < n; ++i) sorted.row(i) = in.row(perm_[i]);
-      lattice_->Filter(sorted, &filtered);
+      reference_->Filter(sorted, &filtered);
       out->resize(n, in.cols());
       for (Eigen::Index i = 0; i < n; ++i) out->row(perm_[i]) = filtered.row(i);
       return;
@@ -80,9 +85,10 @@ class Kernel {
       }
   }
   Matrix f_;
-  bool exact_;
+  KernelImpl impl_;
   std::unique_ptr<internal::PermutohedralLattice> lattice_;
-  std::vector<int> perm_;  // lattice order -> point
+  std::unique_ptr<internal::ReferencePermutohedralLattice> reference_;
+  std::vector<int> perm_;  // reference: lattice order -> point
   std::vector<float> norm_;
 };
 
@@ -97,15 +103,24 @@ Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
   return out;
 }
 
-Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, bool exact) {
+Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl exact) {
   Kernels k;
   const Matrix none(g.positions.rows(), 0);
+  // The two lattices are built concurrently, one per thread.
+  std::thread worker([&] {
+    k.app = std::make_unique<Kernel>(
+        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c),
+        exact);
+  });
   k.smooth = std::make_unique<Kernel>(
       Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
       exact);
-  k.app = std::make_unique<Kernel>(
-      Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact);
+  worker.join();
   return k;
+}
+
+Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, bool exact) {
+  return BuildKernels(g, m, exact ? KernelImpl::kExact : KernelImpl::kLattice);
 }
 
 Matrix Potts(const Matrix& x) {  // P(x)_a = sum_{b != a} x_b
@@ -158,9 +173,200 @@ double FreeEnergy(const Matrix& u, const Matrix& q, const Matrix& a, const Matri
 
 }  // namespace
 
-StatusOr<Matrix> DenseMeanField(const Matrix& unary, const SceneGeometry& geometry,
-                                const DenseCrfModel& model, const MeanFieldParams& params,
-                                MeanFieldStats* stats) {
+namespace {
+
+// The first mean-field loop (whole-matrix Eigen expressions), the reference of the fast one.
+void ReferenceLoop(const Matrix& unary, const Kernels& k, const MeanFieldParams& params, float w1,
+                   float w2, const Matrix& mu2, Matrix* q_out, MeanFieldStats* stats) {
+  Matrix& q = *q_out;
+  Matrix a, b;
+  k.smooth->Apply(q, &a);
+  k.app->Apply(q, &b);
+  const bool track = params.enforce_descent || params.record_free_energy;
+  double f = track ? FreeEnergy(unary, q, a, b, w1, w2, mu2) : 0.0;
+  if (stats && params.record_free_energy) stats->free_energy.push_back(f);
+  for (int t = 0; t < params.iterations; ++t) {
+    Matrix m = -unary - w1 * Potts(a) - w2 * (b * mu2);
+    SoftmaxRows(&m);
+    const bool last = t + 1 == params.iterations;
+    if (!params.enforce_descent) {
+      q = std::move(m);
+      if (!last || params.record_free_energy) {
+        k.smooth->Apply(q, &a);
+        k.app->Apply(q, &b);
+      }
+      if (params.record_free_energy) {
+        f = FreeEnergy(unary, q, a, b, w1, w2, mu2);
+        if (stats) stats->free_energy.push_back(f);
+      }
+      if (stats) ++stats->accepted_iterations;
+      continue;
+    }
+    Matrix am, bm;
+    k.smooth->Apply(m, &am);
+    k.app->Apply(m, &bm);
+    bool accepted = false;
+    for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {
+      Matrix qs = q + s * (m - q), as = a + s * (am - a), bs = b + s * (bm - b);
+      const double fs = FreeEnergy(unary, qs, as, bs, w1, w2, mu2);
+      if (fs <= f) {
+        q = std::move(qs);
+        a = std::move(as);
+        b = std::move(bs);
+        f = fs;
+        accepted = true;
+        break;
+      }
+    }
+    if (!accepted) break;
+    if (stats) {
+      ++stats->accepted_iterations;
+      if (params.record_free_energy) stats->free_energy.push_back(f);
+    }
+  }
+}
+
+// Sum of fn(begin, end) over the two fixed halves of [0, n), combined in order.
+template <typename Fn>
+double ParallelSum(Eigen::Index n, Fn&& fn) {
+  double part[internal::kThreads] = {};
+  internal::ParallelFor(n, [&](long long b, long long e, int t) { part[t] = fn(b, e); });
+  double sum = 0;
+  for (double p : part) sum += p;
+  return sum;
+}
+
+// The mean-field loop without whole-matrix temporaries: every buffer is allocated once, each
+// row-wise step is one fused pass over two fixed halves of the rows, b mu2 is carried along with
+// b (linear in the step), and the free energy of a trial step Q + s (M - Q) is summed row by row
+// without materializing the step. Same updates and acceptance rule as ReferenceLoop; results
+// agree to float rounding (MeanFieldFast.* tests).
+class FastLoop {
+ public:
+  FastLoop(const Matrix& unary, const Kernels& k, float w1, float w2, const Matrix& mu2)
+      : u_(unary), k_(k), w1_(w1), w2_(w2), mu2_(mu2) {}
+
+  void Run(const MeanFieldParams& params, Matrix* q_out, MeanFieldStats* stats) {
+    Matrix& q = *q_out;
+    const Eigen::Index n = q.rows(), c = q.cols();
+    k_.smooth->Apply(q, &a_);
+    k_.app->Apply(q, &b_);
+    bmu_.resize(n, c);
+    bmmu_.resize(n, c);
+    m_.resize(n, c);
+    Product(b_, &bmu_);
+    const bool track = params.enforce_descent || params.record_free_energy;
+    double f = track ? Energy(0.0f, q, q, a_, a_, bmu_, bmu_) : 0.0;
+    if (stats && params.record_free_energy) stats->free_energy.push_back(f);
+    for (int t = 0; t < params.iterations; ++t) {
+      Update(q);
+      const bool last = t + 1 == params.iterations;
+      if (!params.enforce_descent) {
+        q.swap(m_);
+        if (!last || params.record_free_energy) {
+          k_.smooth->Apply(q, &a_);
+          k_.app->Apply(q, &b_);
+          Product(b_, &bmu_);
+        }
+        if (params.record_free_energy) {
+          f = Energy(0.0f, q, q, a_, a_, bmu_, bmu_);
+          if (stats) stats->free_energy.push_back(f);
+        }
+        if (stats) ++stats->accepted_iterations;
+        continue;
+      }
+      // Damped step Q + s (M - Q): the kernels are linear, so K of the step is the same mix of
+      // K Q and K M and only M needs filtering.
+      k_.smooth->Apply(m_, &am_);
+      k_.app->Apply(m_, &bm_);
+      Product(bm_, &bmmu_);
+      bool accepted = false;
+      for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {
+        const double fs = Energy(s, q, m_, a_, am_, bmu_, bmmu_);
+        if (fs <= f) {
+          if (s == 1.0f) {
+            q.swap(m_);
+            a_.swap(am_);
+            b_.swap(bm_);
+            bmu_.swap(bmmu_);
+          } else {
+            Mix(s, &q, m_);
+            Mix(s, &a_, am_);
+            Mix(s, &b_, bm_);
+            Mix(s, &bmu_, bmmu_);
+          }
+          f = fs;
+          accepted = true;
+          break;
+        }
+      }
+      if (!accepted) break;  // no descent step left: a (numerical) fixed point
+      if (stats) {
+        ++stats->accepted_iterations;
+        if (params.record_free_energy) stats->free_energy.push_back(f);
+      }
+    }
+  }
+
+ private:
+  // out = x mu2, in the two halves.
+  void Product(const Matrix& x, Matrix* out) const {
+    internal::ParallelFor(x.rows(), [&](long long b, long long e, int) {
+      out->middleRows(b, e - b).noalias() = x.middleRows(b, e - b) * mu2_;
+    });
+  }
+  // *x += s (y - *x).
+  static void Mix(float s, Matrix* x, const Matrix& y) {
+    internal::ParallelFor(x->rows(), [&](long long b, long long e, int) {
+      x->middleRows(b, e - b) += s * (y.middleRows(b, e - b) - x->middleRows(b, e - b));
+    });
+  }
+  // m_ = softmax(-u - w1 Potts(a) - w2 b mu2) row by row.
+  void Update(const Matrix& q) {
+    (void)q;
+    internal::ParallelFor(u_.rows(), [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i) {
+        const auto a = a_.row(i).array();
+        auto r = m_.row(i).array();
+        r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmu_.row(i).array();
+        const float mx = r.maxCoeff();
+        r = (r - mx).exp();
+        r /= r.sum();
+      }
+    });
+  }
+  // F(Q + s (M - Q)) with K Q = (a, b), K M = (am, bm), b mu2 = bmu, bm mu2 = bmmu.
+  double Energy(float s, const Matrix& q, const Matrix& m, const Matrix& a, const Matrix& am,
+                const Matrix& bmu, const Matrix& bmmu) const {
+    return ParallelSum(q.rows(), [&](Eigen::Index b, Eigen::Index e) {
+      const Eigen::Index c = q.cols();
+      Eigen::ArrayXf qs(c), as(c), bs(c), lg(c);
+      double f = 0;
+      for (Eigen::Index i = b; i < e; ++i) {
+        qs = q.row(i).array() + s * (m.row(i).array() - q.row(i).array());
+        as = a.row(i).array() + s * (am.row(i).array() - a.row(i).array());
+        bs = bmu.row(i).array() + s * (bmmu.row(i).array() - bmu.row(i).array());
+        lg = (qs > 0.0f).select(qs.log(), 0.0f);
+        const Eigen::ArrayXf pair = w1_ * (as.sum() - as) + w2_ * bs;
+        f += (qs.cast<double>() *
+              (u_.row(i).array().transpose().cast<double>() + 0.5 * pair.cast<double>() +
+               lg.cast<double>()))
+                 .sum();
+      }
+      return f;
+    });
+  }
+
+  const Matrix& u_;
+  const Kernels& k_;
+  const float w1_, w2_;
+  const Matrix& mu2_;
+  Matrix a_, b_, am_, bm_, bmu_, bmmu_, m_;
+};
+
+StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
+                           const DenseCrfModel& model, const MeanFieldParams& params,
+                           MeanFieldStats* stats, bool reference) {
   const int n = static_cast<int>(unary.rows());
   const int c = static_cast<int>(unary.cols());
   if (c < 1) return Status::InvalidArgument("crf.dense: unary must have at least 1 column");
@@ -181,69 +387,46 @@ StatusOr<Matrix> DenseMeanField(const Matrix& unary, const SceneGeometry& geomet
   SoftmaxRows(&q);
   if (n == 0 || params.iterations == 0) return q;
   const auto t0 = std::chrono::steady_clock::now();
-  const Kernels k = BuildKernels(geometry, model, params.exact_kernels);
+  const KernelImpl impl = params.exact_kernels ? KernelImpl::kExact
+                          : reference          ? KernelImpl::kReferenceLattice
+                                               : KernelImpl::kLattice;
+  const Kernels k = BuildKernels(geometry, model, impl);
   const auto t1 = std::chrono::steady_clock::now();
   if (stats) {
     stats->build_s = std::chrono::duration<double>(t1 - t0).count();
     stats->lattice_vertices = k.smooth->vertices() + k.app->vertices();
-  }
-  Matrix a, b;
-  k.smooth->Apply(q, &a);
-  k.app->Apply(q, &b);
-  const bool track = params.enforce_descent || params.record_free_energy;
-  double f = track ? FreeEnergy(unary, q, a, b, w1, w2, mu2) : 0.0;
-  if (stats) {
     stats->free_energy.clear();
     stats->accepted_iterations = 0;
-    if (params.record_free_energy) stats->free_energy.push_back(f);
   }
-  for (int t = 0; t < params.iterations; ++t) {
-    Matrix m = -unary - w1 * Potts(a) - w2 * (b * mu2);
-    SoftmaxRows(&m);
-    const bool last = t + 1 == params.iterations;
-    if (!params.enforce_descent) {
-      q = std::move(m);
-      if (!last || params.record_free_energy) {
-        k.smooth->Apply(q, &a);
-        k.app->Apply(q, &b);
-      }
-      if (params.record_free_energy) {
-        f = FreeEnergy(unary, q, a, b, w1, w2, mu2);
-        if (stats) stats->free_energy.push_back(f);
-      }
-      if (stats) ++stats->accepted_iterations;
-      continue;
-    }
-    // Damped step Q + s (M - Q): the kernels are linear, so K of the step is the same mix of
-    // K Q and K M and only M needs filtering.
-    Matrix am, bm;
-    k.smooth->Apply(m, &am);
-    k.app->Apply(m, &bm);
-    bool accepted = false;
-    for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {
-      Matrix qs = q + s * (m - q), as = a + s * (am - a), bs = b + s * (bm - b);
-      const double fs = FreeEnergy(unary, qs, as, bs, w1, w2, mu2);
-      if (fs <= f) {
-        q = std::move(qs);
-        a = std::move(as);
-        b = std::move(bs);
-        f = fs;
-        accepted = true;
-        break;
-      }
-    }
-    if (!accepted) break;  // no descent step left: a (numerical) fixed point
-    if (stats) {
-      ++stats->accepted_iterations;
-      if (params.record_free_energy) stats->free_energy.push_back(f);
-    }
+  if (reference) {
+    ReferenceLoop(unary, k, params, w1, w2, mu2, &q, stats);
+  } else {
+    FastLoop(unary, k, w1, w2, mu2).Run(params, &q, stats);
   }
   if (stats)
     stats->iterate_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
   // Renormalize against rounding in the mixed steps.
-  for (Eigen::Index i = 0; i < q.rows(); ++i) q.row(i) /= q.row(i).sum();
+  internal::ParallelFor(n, [&](long long b, long long e, int) {
+    for (long long i = b; i < e; ++i) q.row(i) /= q.row(i).sum();
+  });
   return q;
 }
+
+}  // namespace
+
+StatusOr<Matrix> DenseMeanField(const Matrix& unary, const SceneGeometry& geometry,
+                                const DenseCrfModel& model, const MeanFieldParams& params,
+                                MeanFieldStats* stats) {
+  return MeanField(unary, geometry, model, params, stats, false);
+}
+
+namespace internal {
+StatusOr<Matrix> ReferenceDenseMeanField(const Matrix& unary, const SceneGeometry& geometry,
+                                         const DenseCrfModel& model, const MeanFieldParams& params,
+                                         MeanFieldStats* stats) {
+  return MeanField(unary, geometry, model, params, stats, true);
+}
+}  // namespace internal
 
 namespace {
 

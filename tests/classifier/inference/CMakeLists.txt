@@ -7,3 +7,10 @@ semmap_add_test(classifier_inference_accuracy_test
   SOURCES accuracy_test.cpp
   LIBS semmap_inference
   LABELS slow)
+
+# The fast permutohedral lattice against the first implementation and the brute-force filter.
+semmap_add_test(classifier_permutohedral_test
+  SOURCES permutohedral_test.cpp
+  LIBS semmap_inference)
+target_include_directories(classifier_permutohedral_test PRIVATE
+  ${PROJECT_SOURCE_DIR}/classifier/inference/src)

@@ -120,6 +120,20 @@ struct PreparedScan {
   std::vector<int> point_labels;  ///< empty unless built for training or scoring
 };
 
+/// Wall and process CPU seconds (all threads) of one stage; see Classifier::Prepare.
+struct StageTime {
+  double wall_s = 0;
+  double cpu_s = 0;
+};
+
+/// The stages of Classifier::Prepare, timed separately (bench/classifier_pipeline_bench).
+struct PrepareTimes {
+  StageTime cloud;     ///< scan to cloud
+  StageTime graph;     ///< graph and nodes (kNone: the identity node map)
+  StageTime features;  ///< node features (and segment features, elevation)
+  StageTime scene;     ///< geometry, edge features and labels of the scene
+};
+
 /// Per-point result of Classify().
 struct PointClassification {
   std::vector<int> labels;        ///< class id per original point
@@ -137,6 +151,8 @@ class Classifier {
   /// `with_labels` also fills scene.labels (majority label of each node's points) and
   /// point_labels.
   StatusOr<PreparedScan> Prepare(const Scan& scan, bool with_labels) const;
+  /// The same, filling `times` (may be null) with the time of each stage.
+  StatusOr<PreparedScan> Prepare(const Scan& scan, bool with_labels, PrepareTimes* times) const;
 
   /// Trains on labelled scans (ignored codes are not trained on).
   Status Train(const std::vector<Scan>& scans);

@@ -1,0 +1,263 @@
+// Per-stage cost of the whole classification of one scan, for every backend: a 125k-point KITTI
+// Velodyne frame (SemanticKITTI seq 00 frame 20; the model is trained on frame 30) and a
+// 100k-point Oakland 3-D file (part3_am; trained on part3_an).
+//
+// Stages (Classifier::Prepare's PrepareTimes plus the backend and the mapping back):
+//   cloud     scan to cloud
+//   graph     graph and nodes of the backend's default graph
+//   features  node features (multi-scale eigen/height/normals, HOR, elevation)
+//   scene     geometry, edge features of the scene
+//   unary     the random forest alone on the same scene (a unary.rf model trained with the same
+//             forest parameters on the same training scene): the unary part of crf.dense and
+//             mrf.greedy, and all of unary.rf
+//   infer     Backend::Infer (unary + inference)
+//   map       node distributions and labels back to the points
+//   total     cloud + graph + features + scene + infer + map
+// Each run classifies the scan once; every stage reports the median of the runs (default 5),
+// wall and process CPU time (all threads), and the ratio of the total to unary.rf's total in the
+// same run. The load average is printed before and after: on a shared machine CPU time is the
+// figure to read. Overall accuracy on the test scan is printed too (a check that the model is
+// real, not an accuracy benchmark).
+//
+// Usage: classifier_pipeline_bench [--runs N] [--datasets kitti,oakland]
+//          [--backends unary.rf,crf.dense,...] [--variants default,voxel]
+// The "voxel" variant switches the backend to Lang et al.'s voxel nodes (1 m adaptive voxels,
+// features at the voxel centroids, labels mapped back to the points).
+#include <algorithm>
+#include <cstdio>
+#include <cstring>
+#include <ctime>
+#include <fstream>
+#include <map>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "bench_data.h"
+#include "semmap/classifier/graphs.h"
+#include "semmap/classifier/metrics.h"
+#include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/readers.h"
+
+namespace semmap::classifier {
+namespace {
+
+struct Dataset {
+  std::string name, schema, train, test;
+};
+
+std::vector<std::string> Split(const std::string& s) {
+  std::vector<std::string> out;
+  std::stringstream in(s);
+  std::string item;
+  while (std::getline(in, item, ','))
+    if (!item.empty()) out.push_back(item);
+  return out;
+}
+
+std::string LoadAverage() {
+  std::ifstream f("/proc/loadavg");
+  std::string a, b, c;
+  f >> a >> b >> c;
+  return a + " " + b + " " + c;
+}
+
+StageTime Now() {
+  timespec t;
+  StageTime s;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  s.wall_s = t.tv_sec + 1e-9 * t.tv_nsec;
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+  s.cpu_s = t.tv_sec + 1e-9 * t.tv_nsec;
+  return s;
+}
+
+StageTime Since(const StageTime& t0) {
+  const StageTime t1 = Now();
+  return {t1.wall_s - t0.wall_s, t1.cpu_s - t0.cpu_s};
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+const char* kStages[] = {"cloud", "graph", "features", "scene", "unary", "infer", "map", "total"};
+
+struct Result {
+  std::map<std::string, std::vector<StageTime>> runs;  // stage -> per run
+  double accuracy = 0;
+  int nodes = 0;
+  double train_s = 0;
+  StageTime Median(const std::string& stage) const {
+    std::vector<double> w, c;
+    auto it = runs.find(stage);
+    if (it == runs.end()) return {};
+    for (const auto& t : it->second) {
+      w.push_back(t.wall_s);
+      c.push_back(t.cpu_s);
+    }
+    return {classifier::Median(w), classifier::Median(c)};
+  }
+};
+
+int Run(int argc, char** argv) {
+  int runs = 5;
+  std::vector<std::string> datasets = {"kitti", "oakland"};
+  std::vector<std::string> backends = {"unary.rf", "unary.logistic", "mrf.greedy", "crf.dense",
+                                       "crf.lbp"};
+  std::vector<std::string> variants = {"default"};
+  for (int i = 1; i + 1 < argc; i += 2) {
+    const std::string k = argv[i], v = argv[i + 1];
+    if (k == "--runs") {
+      runs = std::max(1, std::atoi(v.c_str()));
+    } else if (k == "--datasets") {
+      datasets = Split(v);
+    } else if (k == "--backends") {
+      backends = Split(v);
+    } else if (k == "--variants") {
+      variants = Split(v);
+    } else {
+      std::fprintf(stderr, "unknown flag %s\n", k.c_str());
+      return 2;
+    }
+  }
+  const std::string dir = bench::DataDir();
+  if (dir.empty()) {
+    std::fprintf(stderr, "skipping: shared data folder not found\n");
+    return 0;
+  }
+  const std::map<std::string, Dataset> known = {
+      {"kitti",
+       {"kitti", "semantickitti", dir + "/semantickitti-seq00-near-gt/000030.bin",
+        dir + "/semantickitti-seq00-near-gt/000020.bin"}},
+      {"oakland",
+       {"oakland", "oakland5", dir + "/oakland3d/oakland_part3_an.xyz_label_conf",
+        dir + "/oakland3d/oakland_part3_am.xyz_label_conf"}},
+  };
+  std::printf("load average before: %s\n", LoadAverage().c_str());
+  std::printf("%-8s %-22s %-9s %10s %10s %8s\n", "data", "backend", "stage", "wall_ms", "cpu_ms",
+              "cpu/rf");
+  for (const std::string& dname : datasets) {
+    const auto dit = known.find(dname);
+    if (dit == known.end()) {
+      std::fprintf(stderr, "unknown dataset %s\n", dname.c_str());
+      return 2;
+    }
+    const Dataset& d = dit->second;
+    auto schema = LabelSchema::Builtin(d.schema);
+    auto train = ReadScan(d.train);
+    auto test = ReadScan(d.test);
+    if (!schema.ok() || !train.ok() || !test.ok()) {
+      std::fprintf(stderr, "skipping %s: %s %s\n", dname.c_str(), train.status().ToString().c_str(),
+                   test.status().ToString().c_str());
+      continue;
+    }
+    std::fprintf(stderr, "%s: train %zu points, test %zu points\n", dname.c_str(), train->size(),
+                 test->size());
+    std::map<std::string, StageTime> rf_stage;  // unary.rf medians, for the ratios
+    for (const std::string& variant : variants) {
+      for (const std::string& backend : backends) {
+        auto config = DefaultClassifierConfig(backend);
+        if (!config.ok()) {
+          std::fprintf(stderr, "%s\n", config.status().ToString().c_str());
+          return 1;
+        }
+        if (variant == "voxel") config->graph.kind = GraphKind::kVoxel;
+        const std::string label = backend + (variant == "default" ? "" : "@" + variant);
+        auto clf = Classifier::Create(*config, *schema);
+        if (!clf.ok()) {
+          std::fprintf(stderr, "%s: %s\n", label.c_str(), clf.status().ToString().c_str());
+          continue;
+        }
+        Result res;
+        const StageTime t_train = Now();
+        auto prepared_train = clf->Prepare(*train, true);
+        Status st = prepared_train.ok() ? clf->TrainPrepared({*prepared_train})
+                                        : prepared_train.status();
+        // The unary peer on the same scenes: a forest with the same parameters.
+        ClassifierConfig rf_config = *config;
+        rf_config.backend = "unary.rf";
+        auto rf = Classifier::Create(rf_config, *schema);
+        const bool time_unary = backend != "unary.logistic" && backend != "crf.lbp";
+        if (st.ok() && time_unary) st = rf.ok() ? rf->TrainPrepared({*prepared_train}) : rf.status();
+        res.train_s = Since(t_train).wall_s;
+        if (!st.ok()) {
+          std::fprintf(stderr, "%s: training failed: %s\n", label.c_str(), st.ToString().c_str());
+          continue;
+        }
+        std::fprintf(stderr, "%s %s: trained in %.1f s (wall)\n", dname.c_str(), label.c_str(),
+                     res.train_s);
+        for (int r = 0; r < runs; ++r) {
+          PrepareTimes pt;
+          const StageTime t0 = Now();
+          auto p = clf->Prepare(*test, false, &pt);
+          if (!p.ok()) {
+            std::fprintf(stderr, "%s\n", p.status().ToString().c_str());
+            return 1;
+          }
+          const StageTime t1 = Now();
+          auto inf = clf->backend().Infer(p->scene);
+          if (!inf.ok()) {
+            std::fprintf(stderr, "%s\n", inf.status().ToString().c_str());
+            return 1;
+          }
+          const StageTime infer = Since(t1);
+          const StageTime t2 = Now();
+          auto rows = MapRowsToPoints(p->nodes, inf->probabilities);
+          auto labels = MapLabelsToPoints(p->nodes, inf->labels);
+          if (!rows.ok() || !labels.ok()) return 1;
+          const StageTime map = Since(t2);
+          const StageTime total = Since(t0);
+          if (time_unary) {
+            const StageTime t3 = Now();
+            auto u = rf->backend().Infer(p->scene);
+            if (!u.ok()) return 1;
+            res.runs["unary"].push_back(Since(t3));
+          }
+          res.runs["cloud"].push_back(pt.cloud);
+          res.runs["graph"].push_back(pt.graph);
+          res.runs["features"].push_back(pt.features);
+          res.runs["scene"].push_back(pt.scene);
+          res.runs["infer"].push_back(infer);
+          res.runs["map"].push_back(map);
+          res.runs["total"].push_back(total);
+          if (r == 0) {
+            res.nodes = p->nodes.num_nodes;
+            auto truth = PointLabels(*test, *schema);
+            if (truth.ok()) {
+              ConfusionMatrix cm(static_cast<int>(schema->size()));
+              (void)cm.AddAll(*truth, *labels);
+              res.accuracy = ComputeMetrics(cm).overall_accuracy;
+            }
+          }
+        }
+        if (backend == "unary.rf" && variant == "default")
+          for (const char* s : kStages) rf_stage[s] = res.Median(s);
+        for (const char* s : kStages) {
+          if (!res.runs.count(s)) continue;
+          const StageTime m = res.Median(s);
+          const auto rf_it = rf_stage.find(s);
+          char ratio[32] = "-";
+          if (rf_it != rf_stage.end() && rf_it->second.cpu_s > 0 && std::string(s) == "total")
+            std::snprintf(ratio, sizeof(ratio), "%.2f", m.cpu_s / rf_it->second.cpu_s);
+          std::printf("%-8s %-22s %-9s %10.1f %10.1f %8s\n", dname.c_str(), label.c_str(), s,
+                      1e3 * m.wall_s, 1e3 * m.cpu_s, ratio);
+        }
+        std::printf("%-8s %-22s nodes %d, overall accuracy %.3f, training %.1f s wall\n",
+                    dname.c_str(), label.c_str(), res.nodes, res.accuracy, res.train_s);
+        std::fflush(stdout);
+      }
+    }
+  }
+  std::printf("load average after: %s\n", LoadAverage().c_str());
+  return 0;
+}
+
+}  // namespace
+}  // namespace semmap::classifier
+
+int main(int argc, char** argv) { return semmap::classifier::Run(argc, argv); }

@@ -1,0 +1,202 @@
+// The fast permutohedral lattice against its references: the first implementation (exact
+// agreement, the fast path only changes how the same sums are computed) and the brute-force
+// Gaussian filter (the lattice approximates it).
+#include "permutohedral.h"
+
+#include "dense_crf_internal.h"
+#include "semmap/classifier/dense_crf.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <random>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "synthetic.h"
+
+namespace semmap::classifier {
+namespace {
+
+using internal::MortonOrder;
+using internal::PermutohedralLattice;
+using internal::ReferencePermutohedralLattice;
+
+// Clustered points (dense blobs plus sparse ones) so that the lattice has both shared and
+// isolated vertices, and blur neighbours that no point's simplex connects.
+Matrix ClusteredFeatures(int n, int d, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> nd(0.0f, 1.0f);
+  std::uniform_real_distribution<float> ud(-20.0f, 20.0f);
+  Matrix f(n, d);
+  std::vector<float> centre(d);
+  for (int i = 0; i < n; ++i) {
+    if (i % 200 == 0)
+      for (int k = 0; k < d; ++k) centre[k] = ud(rng);
+    const float spread = i % 7 == 0 ? 5.0f : 0.7f;
+    for (int k = 0; k < d; ++k) f(i, k) = centre[k] + spread * nd(rng);
+  }
+  return f;
+}
+
+// The reference operator on the Morton-ordered points, in the original row order, with the
+// point scale applied as the dense CRF did before it was folded into the lattice.
+Matrix ReferenceFilter(const Matrix& features, const Matrix& in, const std::vector<float>& scale) {
+  const std::vector<int> order = MortonOrder(features);
+  const Eigen::Index n = features.rows();
+  Matrix sorted_f(n, features.cols()), sorted_in(n, in.cols()), out_sorted, out(n, in.cols());
+  for (Eigen::Index i = 0; i < n; ++i) {
+    sorted_f.row(i) = features.row(order[i]);
+    sorted_in.row(i) = in.row(order[i]);
+    if (!scale.empty()) sorted_in.row(i) *= scale[order[i]];
+  }
+  ReferencePermutohedralLattice ref(sorted_f);
+  ref.Filter(sorted_in, &out_sorted);
+  for (Eigen::Index i = 0; i < n; ++i) {
+    out.row(order[i]) = out_sorted.row(i);
+    if (!scale.empty()) out.row(order[i]) *= scale[order[i]];
+  }
+  return out;
+}
+
+TEST(PermutohedralFast, MortonOrderIsAStablePermutation) {
+  Matrix f = ClusteredFeatures(3000, 3, 1);
+  f.row(10) = f.row(20);  // a tie keeps the row order
+  const std::vector<int> order = MortonOrder(f);
+  std::vector<int> sorted = order;
+  std::sort(sorted.begin(), sorted.end());
+  std::vector<int> iota(f.rows());
+  std::iota(iota.begin(), iota.end(), 0);
+  EXPECT_EQ(sorted, iota);
+  const auto pos10 = std::find(order.begin(), order.end(), 10);
+  const auto pos20 = std::find(order.begin(), order.end(), 20);
+  EXPECT_LT(pos10, pos20);
+}
+
+TEST(PermutohedralFast, EqualsTheReferenceImplementation) {
+  for (int d : {1, 3, 6}) {
+    for (int c : {1, 3, 5, 13, 40}) {
+      const int n = 4000;
+      const Matrix f = ClusteredFeatures(n, d, 10 + d);
+      const Matrix in = testing::RandomMatrix(n, c, 1.0f, 20 + c);
+      PermutohedralLattice fast(f);
+      Matrix out;
+      fast.Filter(in, &out);
+      const Matrix ref = ReferenceFilter(f, in, {});
+      ASSERT_EQ(out.rows(), n);
+      ASSERT_EQ(out.cols(), c);
+      const float scale = ref.cwiseAbs().maxCoeff();
+      EXPECT_LE((out - ref).cwiseAbs().maxCoeff(), 1e-6f * scale) << "d " << d << " c " << c;
+      ReferencePermutohedralLattice vertices_of(f);
+      EXPECT_EQ(fast.num_vertices(), vertices_of.num_vertices());
+    }
+  }
+}
+
+TEST(PermutohedralFast, PointScaleEqualsScaledReference) {
+  const int n = 3000, d = 6, c = 13;
+  const Matrix f = ClusteredFeatures(n, d, 5);
+  const Matrix in = testing::RandomMatrix(n, c, 1.0f, 6);
+  std::vector<float> scale(n);
+  for (int i = 0; i < n; ++i) scale[i] = 0.5f + 0.001f * (i % 997);
+  PermutohedralLattice fast(f);
+  fast.SetPointScale(scale);
+  Matrix out, again;
+  fast.Filter(in, &out);
+  fast.Filter(in, &again);  // buffers are reused: same result
+  const Matrix ref = ReferenceFilter(f, in, scale);
+  const float mx = ref.cwiseAbs().maxCoeff();
+  EXPECT_LE((out - ref).cwiseAbs().maxCoeff(), 1e-5f * mx);
+  EXPECT_EQ(out, again);
+}
+
+// Normalized filtering (K v / K 1) with the lattice against the exact Gaussian sums over all
+// pairs: the lattice's kernel is an approximation of the Gaussian (Adams et al.).
+TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
+  for (int d : {2, 3, 5}) {
+    const int n = 1500;
+    std::mt19937 rng(30 + d);
+    std::uniform_real_distribution<float> ud(0.0f, 6.0f);
+    Matrix f(n, d), v(n, 2);
+    for (int i = 0; i < n; ++i) {
+      for (int k = 0; k < d; ++k) f(i, k) = ud(rng);
+      v(i, 0) = std::sin(f(i, 0)) + 0.5f * std::cos(0.7f * f(i, d - 1));  // smooth signal
+      v(i, 1) = 1.0f;
+    }
+    PermutohedralLattice lattice(f);
+    Matrix kv;
+    lattice.Filter(v, &kv);
+    double err = 0, spread = 0;
+    for (int i = 0; i < n; ++i) {
+      double num = 0, den = 0;
+      for (int j = 0; j < n; ++j) {
+        const double w = std::exp(-0.5 * (f.row(i) - f.row(j)).squaredNorm());
+        num += w * v(j, 0);
+        den += w;
+      }
+      const double exact = num / den;
+      const double approx = kv(i, 0) / kv(i, 1);
+      err += std::abs(approx - exact);
+      spread += std::abs(exact - v.col(0).mean());
+    }
+    err /= n;
+    spread /= n;
+    std::printf("d %d: mean |lattice - exact| %.4f, mean |exact - mean| %.4f\n", d, err, spread);
+    EXPECT_LT(err, 0.2 * spread) << "d " << d;
+  }
+}
+
+
+// The fast mean-field loop and lattice against the first implementation of both, on a scene
+// with 13 labels: same accepted iterations, the same marginals to float rounding.
+TEST(MeanFieldFast, EqualsTheReferenceImplementation) {
+  const int n = 4000, c = 13;
+  SceneGeometry g;
+  g.positions = ClusteredFeatures(n, 3, 41) * 0.3f;
+  g.normals = testing::RandomMatrix(n, 3, 1.0f, 42);
+  for (int i = 0; i < n; ++i) g.normals.row(i).normalize();
+  g.colors = testing::RandomMatrix(n, 3, 0.2f, 43);
+  DenseCrfModel m;
+  m.theta_p_smooth_m = 0.3f;
+  m.theta_p_app_m = 1.0f;
+  m.w_smooth = 4.0f;
+  m.w_app = 2.0f;
+  m.app_compat = Matrix::Ones(c, c) - Matrix::Identity(c, c);
+  m.app_compat(2, 3) = m.app_compat(3, 2) = -0.5f;
+  const Matrix unary = testing::RandomMatrix(n, c, 1.5f, 44).cwiseAbs();
+  for (bool descent : {true, false}) {
+    for (bool no_colours : {false, true}) {
+      SceneGeometry gi = g;
+      if (no_colours) gi.colors.resize(0, 0);
+      MeanFieldParams p;
+      p.iterations = 5;
+      p.enforce_descent = descent;
+      p.record_free_energy = true;
+      MeanFieldStats fast_stats, ref_stats;
+      auto fast = DenseMeanField(unary, gi, m, p, &fast_stats);
+      auto ref = internal::ReferenceDenseMeanField(unary, gi, m, p, &ref_stats);
+      ASSERT_TRUE(fast.ok() && ref.ok());
+      const std::string what = std::string(descent ? "descent" : "plain") +
+                               (no_colours ? ", positions-only appearance" : "");
+      EXPECT_EQ(fast_stats.accepted_iterations, ref_stats.accepted_iterations) << what;
+      EXPECT_EQ(fast_stats.lattice_vertices, ref_stats.lattice_vertices) << what;
+      EXPECT_LE((*fast - *ref).cwiseAbs().maxCoeff(), 1e-4f) << what;
+      ASSERT_EQ(fast_stats.free_energy.size(), ref_stats.free_energy.size()) << what;
+      for (size_t t = 0; t < ref_stats.free_energy.size(); ++t)
+        EXPECT_NEAR(fast_stats.free_energy[t], ref_stats.free_energy[t],
+                    1e-5 * std::abs(ref_stats.free_energy[t]))
+            << what << " t " << t;
+      // And the result is not the unary softmax: the pairwise terms did something.
+      Matrix q0 = -unary;
+      for (int i = 0; i < n; ++i) {
+        q0.row(i) = (q0.row(i).array() - q0.row(i).maxCoeff()).exp().matrix();
+        q0.row(i) /= q0.row(i).sum();
+      }
+      EXPECT_GT((*fast - q0).cwiseAbs().mean(), 1e-3) << what;
+    }
+  }
+}
+
+}  // namespace
+}  // namespace semmap::classifier
