@@ -7,9 +7,9 @@
 //   graph     graph and nodes of the backend's default graph
 //   features  node features (multi-scale eigen/height/normals, HOR, elevation)
 //   scene     geometry, edge features of the scene
-//   unary     the random forest alone on the same scene (a unary.rf model trained with the same
-//             forest parameters on the same training scene): the unary part of crf.dense and
-//             mrf.greedy, and all of unary.rf
+//   unary     the random forest alone on the same scene (the unary.rf model of the same run:
+//             same forest parameters and training scan, same feature columns): the unary part
+//             of crf.dense and mrf.greedy, and all of unary.rf (list unary.rf first)
 //   infer     Backend::Infer (unary + inference)
 //   map       node distributions and labels back to the points
 //   total     cloud + graph + features + scene + infer + map
@@ -159,6 +159,7 @@ int Run(int argc, char** argv) {
     std::fprintf(stderr, "%s: train %zu points, test %zu points\n", dname.c_str(), train->size(),
                  test->size());
     std::map<std::string, StageTime> rf_stage;  // unary.rf medians, for the ratios
+    std::map<std::string, Classifier> unary_models;  // trained unary.rf per variant
     for (const std::string& variant : variants) {
       for (const std::string& backend : backends) {
         auto config = DefaultClassifierConfig(backend);
@@ -178,13 +179,14 @@ int Run(int argc, char** argv) {
         auto prepared_train = clf->Prepare(*train, true);
         Status st = prepared_train.ok() ? clf->TrainPrepared({*prepared_train})
                                         : prepared_train.status();
-        // The unary peer on the same scenes: a forest with the same parameters.
-        ClassifierConfig rf_config = *config;
-        rf_config.backend = "unary.rf";
-        auto rf = Classifier::Create(rf_config, *schema);
-        const bool time_unary = backend != "unary.logistic" && backend != "crf.lbp";
-        if (st.ok() && time_unary) st = rf.ok() ? rf->TrainPrepared({*prepared_train}) : rf.status();
         res.train_s = Since(t_train).wall_s;
+        // The unary peer on the same scenes: the unary.rf model of this variant (same forest
+        // parameters and feature columns; point nodes for every default graph).
+        if (st.ok() && backend == "unary.rf") unary_models.insert_or_assign(variant, *clf);
+        const auto rf_it = unary_models.find(variant);
+        const bool time_unary = backend != "unary.logistic" && backend != "crf.lbp" &&
+                                rf_it != unary_models.end();
+        const Classifier* rf = time_unary ? &rf_it->second : nullptr;
         if (!st.ok()) {
           std::fprintf(stderr, "%s: training failed: %s\n", label.c_str(), st.ToString().c_str());
           continue;

@@ -28,7 +28,7 @@ class VertexTable {
     while (cap < 2 * expected) cap *= 2;
     slots_.assign(cap, Slot{0, -1});
     mask_ = cap - 1;
-    keys_.reserve(expected * d);
+    keys_.reserve(expected * d);  // more vertices than points: one reallocation
   }
   uint64_t Hash(const int* key) const {
     uint64_t h = 0x84222325cbf29ce4ull;
@@ -195,15 +195,13 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
   point_vertex_.resize(static_cast<size_t>(n_) * d1);
   point_weight_.resize(static_cast<size_t>(n_) * d1);
-  VertexTable table(d, static_cast<size_t>(n_) / 2);
+  VertexTable table(d, static_cast<size_t>(n_));
   // Blur neighbours, by direction; -1 = not known yet. Consecutive vertices of a point's simplex
   // are neighbours (vertex r+1 = vertex r - (d+1 e_j - 1) for the coordinate j of rank d - r),
   // which settles most of them without a hash lookup.
-  std::vector<int> known;  // M x (d+1) x 2, grown with the vertices
-  known.reserve(static_cast<size_t>(n_) * d1 * 2);
-  auto set_neighbour = [&](int v, int j, int side, int w) {
-    known[(static_cast<size_t>(v) * d1 + j) * 2 + side] = w;
-  };
+  // Per entry (point, r): the direction j of the simplex edge from vertex r to vertex r+1 (mod
+  // d+1), filled in below once the vertex count is known.
+  std::vector<uint8_t> edge_dir(static_cast<size_t>(n_) * d1);
   std::array<float, kMaxDim + 1> elevated{};
   std::array<float, kMaxDim + 2> bary{};
   std::array<int, kMaxDim + 1> greedy{}, rank{}, dir{};
@@ -281,8 +279,6 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     for (int r = 0; r <= d; ++r) {
       if (ids[r] < 0) {
         ids[r] = table.FindOrInsert(&keys[r * d], hashes[r]);
-        if (static_cast<size_t>(ids[r] + 1) * d1 * 2 > known.size())
-          known.resize(known.size() + d1 * 2, -1);
       }
       const size_t k = static_cast<size_t>(p) * d1 + r;
       point_vertex_[k] = ids[r];
@@ -294,18 +290,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     // Direction of each simplex edge: dir[r] = j with rank[j] = d - r (j = d is the implicit
     // last coordinate).
     for (int i = 0; i <= d; ++i) dir[d - rank[i]] = i;
-    for (int r = 0; r < d; ++r) {
-      // vertex r+1 = vertex r - u_j: n2 of r along j is r+1, n1 of r+1 along j is r.
-      const int j = dir[r];
-      set_neighbour(ids[r], j, 1, ids[r + 1]);
-      set_neighbour(ids[r + 1], j, 0, ids[r]);
-    }
-    {
-      // vertex 0 = vertex d - u_j with rank[j] = 0.
-      const int j = dir[d];
-      set_neighbour(ids[d], j, 1, ids[0]);
-      set_neighbour(ids[0], j, 0, ids[d]);
-    }
+    for (int r = 0; r <= d; ++r) edge_dir[static_cast<size_t>(p) * d1 + r] = static_cast<uint8_t>(dir[r]);
   }
   m_ = table.size();
   // Transpose (vertex -> entries in ascending entry order) for the gathered splat.
@@ -324,37 +309,56 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   }
   // The remaining blur neighbours key +- (d+1 e_j - 1) by hash lookup; compact the table from
   // its per-point capacity to M vertices per direction, absent neighbours -> m_ (a zero row).
-  blur_.resize(static_cast<size_t>(d1) * m_ * 2);
-  // Per vertex: the keys of its unknown neighbours, their hashes prefetched, then the probes.
-  std::vector<int> nk(static_cast<size_t>(2 * d1) * d);
-  std::array<uint64_t, 2 * (kMaxDim + 1)> nh{};
-  std::array<int, 2 * (kMaxDim + 1)> slot_of{};
-  for (int v = 0; v < m_; ++v) {
-    const int* kv = table.key(v);
-    const int* kn = &known[static_cast<size_t>(v) * d1 * 2];
-    int pending = 0;
-    for (int js = 0; js < 2 * d1; ++js) {
-      const int j = js / 2, side = js % 2;
-      int w = kn[js];
-      if (w < 0) {
-        // side 0: key + u_j, side 1: key - u_j.
-        const int sign = side == 0 ? 1 : -1;
-        int* key = &nk[static_cast<size_t>(pending) * d];
-        for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
-        if (j < d) key[j] = kv[j] + sign * d;
-        nh[pending] = table.Hash(key);
-        table.Prefetch(nh[pending]);
-        slot_of[pending++] = js;
-        continue;
+  // Simplex edges: vertex r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j:
+  // side 1 (key - u_j) of r is r+1, side 0 (key + u_j) of r+1 is r.
+  blur_.assign(static_cast<size_t>(d1) * m_ * 2, -1);
+  for (int p = 0; p < n_; ++p) {
+    const int* ids = &point_vertex_[static_cast<size_t>(p) * d1];
+    const uint8_t* dirs = &edge_dir[static_cast<size_t>(p) * d1];
+    for (int r = 0; r <= d; ++r) {
+      const int from = ids[r], to = ids[r < d ? r + 1 : 0];
+      const size_t j = dirs[r];
+      blur_[(j * m_ + from) * 2 + 1] = to;
+      blur_[(j * m_ + to) * 2] = from;
+    }
+  }
+  // Per vertex: the keys of its unknown neighbours, their hashes prefetched, then the probes
+  // (read-only table; the two halves of the vertices on two threads).
+  auto lookups = [&](int v_begin, int v_end) {
+    std::vector<int> nk(static_cast<size_t>(2 * d1) * d);
+    std::array<uint64_t, 2 * (kMaxDim + 1)> nh{};
+    std::array<int, 2 * (kMaxDim + 1)> slot_of{};
+    for (int v = v_begin; v < v_end; ++v) {
+      const int* kv = table.key(v);
+      int pending = 0;
+      for (int js = 0; js < 2 * d1; ++js) {
+        const int j = js / 2, side = js % 2;
+        const int w = blur_[(static_cast<size_t>(j) * m_ + v) * 2 + side];
+        if (w < 0) {
+          // side 0: key + u_j, side 1: key - u_j.
+          const int sign = side == 0 ? 1 : -1;
+          int* key = &nk[static_cast<size_t>(pending) * d];
+          for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
+          if (j < d) key[j] = kv[j] + sign * d;
+          nh[pending] = table.Hash(key);
+          table.Prefetch(nh[pending]);
+          slot_of[pending++] = js;
+        }
       }
-      blur_[(static_cast<size_t>(j) * m_ + v) * 2 + side] = w;
+      for (int t = 0; t < pending; ++t) {
+        const int js = slot_of[t];
+        int w = table.Find(&nk[static_cast<size_t>(t) * d], nh[t]);
+        if (w < 0) w = m_;
+        blur_[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] = w;
+      }
     }
-    for (int t = 0; t < pending; ++t) {
-      const int js = slot_of[t];
-      int w = table.Find(&nk[static_cast<size_t>(t) * d], nh[t]);
-      if (w < 0) w = m_;
-      blur_[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] = w;
-    }
+  };
+  if (m_ >= 4096) {
+    std::thread worker(lookups, m_ / 2, m_);
+    lookups(0, m_ / 2);
+    worker.join();
+  } else {
+    lookups(0, m_);
   }
 }
 
