@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <memory>
 #include <numeric>
@@ -46,6 +47,47 @@ std::vector<Eigen::Vector3f> HorNormals(int bins) {
     }
   }
   return n;
+}
+
+/// The HOR plane normals as three coordinate arrays (one packet-friendly row per coordinate).
+struct HorBasis {
+  explicit HorBasis(const std::vector<Eigen::Vector3f>& normals)
+      : x(normals.size()), y(normals.size()), z(normals.size()) {
+    for (size_t b = 0; b < normals.size(); ++b) {
+      x[b] = normals[b].x();
+      y[b] = normals[b].y();
+      z[b] = normals[b].z();
+    }
+  }
+  Eigen::ArrayXf x, y, z;
+};
+
+/// Sums |<s - p, n_b>| over the HOR support points `ball` (unsorted, from the tree) into `sum`
+/// and returns how many points entered. With more than `max_neighbors` (> 0) points an even
+/// stride through the ball sorted by point index is taken, so that the subsample does not depend
+/// on the tree layout; below the cap every point enters and no sort is needed.
+size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::Vector3f& p,
+                     int max_neighbors, const HorBasis& basis,
+                     std::vector<std::pair<uint32_t, float>>* ball, std::vector<uint32_t>* ids,
+                     Eigen::ArrayXd* sum) {
+  sum->setZero();
+  const size_t n = ball->size();
+  const size_t cap = max_neighbors > 0 ? static_cast<size_t>(max_neighbors) : n;
+  auto add = [&](uint32_t j) {
+    const Eigen::Vector3f d = support[j] - p;
+    *sum += ((d.x() * basis.x + d.y() * basis.y) + d.z() * basis.z).abs().cast<double>();
+  };
+  if (n <= cap) {
+    for (const auto& e : *ball) add(e.first);
+    return n;
+  }
+  ids->resize(n);
+  for (size_t j = 0; j < n; ++j) (*ids)[j] = (*ball)[j].first;
+  std::sort(ids->begin(), ids->end());
+  const size_t step = (n + cap - 1) / cap;
+  size_t used = 0;
+  for (size_t j = 0; j < n; j += step, ++used) add((*ids)[j]);
+  return used;
 }
 
 /// Column layout of one config.
@@ -264,7 +306,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   const int kmax = config.knn_scales.empty() ? 0 : config.knn_scales.back();
   const bool need_knn =
       config.eigen || config.normals || config.height || config.color || config.fpfh;
-  const std::vector<Eigen::Vector3f> hor_normals = HorNormals(config.hor_bins);
+  const HorBasis hor_basis(HorNormals(config.hor_bins));
   // HOR support: voxel centroids (or the points themselves) in their own tree.
   std::vector<Eigen::Vector3f> hor_support;
   std::unique_ptr<internal::KdTree> hor_tree;
@@ -282,7 +324,8 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
     std::vector<uint32_t> idx(std::max(kmax, 1));
     std::vector<float> d2(std::max(kmax, 1));
     std::vector<std::pair<uint32_t, float>> ball;
-    std::vector<double> hor(3 * bins);
+    Eigen::ArrayXd hor_sum(3 * bins);
+    std::vector<uint32_t> ball_ids;
     for (size_t q = begin; q < end; ++q) {
       const Eigen::Vector3f& p = queries[q];
       float* row = out.row(static_cast<Eigen::Index>(q)).data();
@@ -351,22 +394,11 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
       if (layout.hor >= 0) {
         const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
         hor_search.Radius(p, r, &ball, /*sorted=*/false);
-        // nanoflann's unsorted order depends only on the tree, so it is deterministic; sorting
-        // by index makes the stride subsample independent of the tree layout as well.
-        std::sort(ball.begin(), ball.end(),
-                  [](const auto& a, const auto& b) { return a.first < b.first; });
-        const size_t n = ball.size();
-        const size_t cap = config.hor_max_neighbors > 0 ? config.hor_max_neighbors : n;
-        const size_t step = n > cap ? (n + cap - 1) / cap : 1;
-        std::fill(hor.begin(), hor.end(), 0.0);
-        size_t used = 0;
-        for (size_t j = 0; j < n; j += step, ++used) {
-          const Eigen::Vector3f d = hor_points[ball[j].first] - p;
-          for (int b = 0; b < 3 * bins; ++b) hor[b] += std::abs(d.dot(hor_normals[b]));
-        }
+        const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis,
+                                          &ball, &ball_ids, &hor_sum);
         float* h = row + layout.hor;
         if (used > 0) {
-          for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor[b] / (used * r));
+          for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));
         }
       }
     }

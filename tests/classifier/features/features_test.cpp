@@ -266,6 +266,49 @@ TEST(FeaturesTest, IdenticalForOneAndTwoThreads) {
   EXPECT_TRUE((*one).cwiseEqual(*three).all());
 }
 
+TEST(FeaturesTest, HorEqualsItsDefinitionByBruteForce) {
+  // HOR over the raw points (no support grid): bin i of axis a is the mean |<p_j - p, q_ai>| over
+  // the points within the radius (all of them, or an even stride through them by index when
+  // capped), divided by the radius; q_ai rotates e_x about z, e_y about x, e_z about y.
+  const Cloud cloud = RandomBox(1500, 3.0f, 17);
+  for (int cap : {0, 20}) {
+    FeatureConfig c;
+    c.eigen = c.normals = c.height = false;
+    c.hor = true;
+    c.hor_radius_m = 0.9f;
+    c.hor_support_voxel_m = 0.0f;
+    c.hor_max_neighbors = cap;
+    auto m = ComputeFeatures(cloud, c);
+    ASSERT_TRUE(m.ok());
+    const int bins = c.hor_bins;
+    const double pi = 3.14159265358979323846;
+    double worst = 0;
+    for (size_t q = 0; q < cloud.size(); q += 37) {
+      std::vector<int> ball;
+      for (size_t j = 0; j < cloud.size(); ++j)
+        if ((cloud.points[j] - cloud.points[q]).squaredNorm() < c.hor_radius_m * c.hor_radius_m)
+          ball.push_back(static_cast<int>(j));
+      const size_t n = ball.size();
+      const size_t limit = cap > 0 ? cap : n;
+      const size_t step = n > limit ? (n + limit - 1) / limit : 1;
+      for (int axis = 0; axis < 3; ++axis)
+        for (int i = 0; i < bins; ++i) {
+          const double t = i * pi / bins, co = std::cos(t), si = std::sin(t);
+          const Eigen::Vector3d normal = axis == 0   ? Eigen::Vector3d(co, si, 0)
+                                         : axis == 1 ? Eigen::Vector3d(0, co, si)
+                                                     : Eigen::Vector3d(si, 0, co);
+          double sum = 0;
+          size_t used = 0;
+          for (size_t j = 0; j < n; j += step, ++used)
+            sum += std::abs((cloud.points[ball[j]] - cloud.points[q]).cast<double>().dot(normal));
+          const double expected = sum / (used * c.hor_radius_m);
+          worst = std::max(worst, std::abs(expected - (*m)(q, axis * bins + i)));
+        }
+    }
+    EXPECT_LT(worst, 2e-6) << "cap " << cap;
+  }
+}
+
 TEST(FeaturesTest, InvalidInputIsRejectedWithTheField) {
   FeatureConfig c;
   auto empty = ComputeFeatures(Cloud{}, c);
