@@ -157,6 +157,23 @@ TEST(PipelineTest, UnaryForestLearnsTheDemoStreet) {
   EXPECT_EQ(m.scored(), TestScan().size());
 }
 
+TEST(PipelineTest, PrepareTimesEveryStageWithoutChangingTheScene) {
+  Classifier c = TrainedRf();
+  PrepareTimes t;
+  auto timed = c.Prepare(TestScan(), true, &t);
+  auto plain = c.Prepare(TestScan(), true);
+  ASSERT_TRUE(timed.ok() && plain.ok());
+  EXPECT_TRUE(timed->scene.features.cwiseEqual(plain->scene.features).all());
+  EXPECT_EQ(timed->scene.labels, plain->scene.labels);
+  for (const StageTime* s : {&t.cloud, &t.graph, &t.features, &t.scene}) {
+    EXPECT_GE(s->wall_s, 0.0);
+    EXPECT_GE(s->cpu_s, 0.0);
+  }
+  // The feature stage (kNN queries over every point) is not free.
+  EXPECT_GT(t.features.wall_s, 0.0);
+  EXPECT_GT(t.features.cpu_s, 0.0);
+}
+
 TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
   // crf.lbp on the kNN graph and mrf.greedy on the radius graph, and crf.lbp on voxel nodes:
   // every original point gets a label.
