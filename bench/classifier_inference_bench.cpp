@@ -218,8 +218,8 @@ Matrix LatticeFeatures(bool smooth) {
   const DenseCrfModel m = BenchModel();
   Matrix f(in.unary.rows(), 6);
   f.leftCols(3) = in.geometry.positions / (smooth ? m.theta_p_smooth_m : m.theta_p_app_m);
-  f.rightCols(3) = smooth ? Matrix(in.geometry.normals / m.theta_n)
-                          : Matrix(in.geometry.colors / m.theta_c);
+  f.rightCols(3) =
+      smooth ? Matrix(in.geometry.normals / m.theta_n) : Matrix(in.geometry.colors / m.theta_c);
   return f;
 }
 

@@ -158,7 +158,7 @@ int Run(int argc, char** argv) {
     }
     std::fprintf(stderr, "%s: train %zu points, test %zu points\n", dname.c_str(), train->size(),
                  test->size());
-    std::map<std::string, StageTime> rf_stage;  // unary.rf medians, for the ratios
+    std::map<std::string, StageTime> rf_stage;       // unary.rf medians, for the ratios
     std::map<std::string, Classifier> unary_models;  // trained unary.rf per variant
     for (const std::string& variant : variants) {
       for (const std::string& backend : backends) {
@@ -177,15 +177,15 @@ int Run(int argc, char** argv) {
         Result res;
         const StageTime t_train = Now();
         auto prepared_train = clf->Prepare(*train, true);
-        Status st = prepared_train.ok() ? clf->TrainPrepared({*prepared_train})
-                                        : prepared_train.status();
+        Status st =
+            prepared_train.ok() ? clf->TrainPrepared({*prepared_train}) : prepared_train.status();
         res.train_s = Since(t_train).wall_s;
         // The unary peer on the same scenes: the unary.rf model of this variant (same forest
         // parameters and feature columns; point nodes for every default graph).
         if (st.ok() && backend == "unary.rf") unary_models.insert_or_assign(variant, *clf);
         const auto rf_it = unary_models.find(variant);
-        const bool time_unary = backend != "unary.logistic" && backend != "crf.lbp" &&
-                                rf_it != unary_models.end();
+        const bool time_unary =
+            backend != "unary.logistic" && backend != "crf.lbp" && rf_it != unary_models.end();
         const Classifier* rf = time_unary ? &rf_it->second : nullptr;
         if (!st.ok()) {
           std::fprintf(stderr, "%s: training failed: %s\n", label.c_str(), st.ToString().c_str());

@@ -394,8 +394,8 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
       if (layout.hor >= 0) {
         const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
         hor_search.Radius(p, r, &ball, /*sorted=*/false);
-        const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis,
-                                          &ball, &ball_ids, &hor_sum);
+        const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis, &ball,
+                                          &ball_ids, &hor_sum);
         float* h = row + layout.hor;
         if (used > 0) {
           for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));

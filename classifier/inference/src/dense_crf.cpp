@@ -10,8 +10,8 @@
 #include <LBFGS.h>
 
 #include "bytes.h"
-#include "parallel.h"
 #include "dense_crf_internal.h"
+#include "parallel.h"
 #include "permutohedral.h"
 #include "semmap/classifier/unary_backend.h"
 
@@ -109,8 +109,7 @@ Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl 
   // The two lattices are built concurrently, one per thread.
   std::thread worker([&] {
     k.app = std::make_unique<Kernel>(
-        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c),
-        exact);
+        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact);
   });
   k.smooth = std::make_unique<Kernel>(
       Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
@@ -348,9 +347,8 @@ class FastLoop {
         bs = bmu.row(i).array() + s * (bmmu.row(i).array() - bmu.row(i).array());
         lg = (qs > 0.0f).select(qs.log(), 0.0f);
         const Eigen::ArrayXf pair = w1_ * (as.sum() - as) + w2_ * bs;
-        f += (qs.cast<double>() *
-              (u_.row(i).array().transpose().cast<double>() + 0.5 * pair.cast<double>() +
-               lg.cast<double>()))
+        f += (qs.cast<double>() * (u_.row(i).array().transpose().cast<double>() +
+                                   0.5 * pair.cast<double>() + lg.cast<double>()))
                  .sum();
       }
       return f;

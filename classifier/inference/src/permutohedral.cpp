@@ -48,8 +48,7 @@ class VertexTable {
         if (2 * static_cast<size_t>(size_) > mask_ + 1) Grow();
         return size_ - 1;
       }
-      if (s.tag == tag && SameKey(key, &keys_[static_cast<size_t>(s.id) * d_], d_))
-        return s.id;
+      if (s.tag == tag && SameKey(key, &keys_[static_cast<size_t>(s.id) * d_], d_)) return s.id;
     }
   }
   int Find(const int* key) const { return Find(key, Hash(key)); }
@@ -58,8 +57,7 @@ class VertexTable {
     for (size_t i = h & mask_;; i = (i + 1) & mask_) {
       const Slot& s = slots_[i];
       if (s.id < 0) return -1;
-      if (s.tag == tag && SameKey(key, &keys_[static_cast<size_t>(s.id) * d_], d_))
-        return s.id;
+      if (s.tag == tag && SameKey(key, &keys_[static_cast<size_t>(s.id) * d_], d_)) return s.id;
     }
   }
   const int* key(int id) const { return &keys_[static_cast<size_t>(id) * d_]; }
@@ -290,7 +288,8 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     // Direction of each simplex edge: dir[r] = j with rank[j] = d - r (j = d is the implicit
     // last coordinate).
     for (int i = 0; i <= d; ++i) dir[d - rank[i]] = i;
-    for (int r = 0; r <= d; ++r) edge_dir[static_cast<size_t>(p) * d1 + r] = static_cast<uint8_t>(dir[r]);
+    for (int r = 0; r <= d; ++r)
+      edge_dir[static_cast<size_t>(p) * d1 + r] = static_cast<uint8_t>(dir[r]);
   }
   m_ = table.size();
   // Transpose (vertex -> entries in ascending entry order) for the gathered splat.

@@ -147,7 +147,6 @@ TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
   }
 }
 
-
 // The fast mean-field loop and lattice against the first implementation of both, on a scene
 // with 13 labels: same accepted iterations, the same marginals to float rounding.
 TEST(MeanFieldFast, EqualsTheReferenceImplementation) {
