@@ -6,11 +6,14 @@ add_library(semmap_server
   src/map_service.cpp
   src/server.cpp
   src/server_flags.cpp
+  src/model_store.cpp
+  src/classify_service.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(semmap_server
   PUBLIC semmap_mapstore CLI11::CLI11
+  PRIVATE semmap_classifier
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads)
 target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})

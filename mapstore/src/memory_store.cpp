@@ -235,6 +235,49 @@ class MemoryStoreImpl final : public MemoryStore {
     return StoreCapabilities{.shared = false, .durable = false};
   }
 
+  Status WriteObjects(const std::vector<ObjectWrite>& writes) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateObjectWrites(writes));
+    if (writes.empty()) return Status::Ok();
+    std::lock_guard<std::mutex> lock(mu_);
+    int64_t delta = 0;
+    for (const ObjectWrite& w : writes) {
+      auto it = objects_.find({w.kind, w.name});
+      if (it != objects_.end()) delta -= static_cast<int64_t>(it->second.size());
+      if (w.value) delta += static_cast<int64_t>(w.value->size());
+    }
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(delta, &fail_after));
+    for (const ObjectWrite& w : writes) {
+      if (w.value) {
+        objects_[{w.kind, w.name}] = *w.value;
+      } else {
+        objects_.erase({w.kind, w.name});
+      }
+    }
+    bytes_ = static_cast<uint64_t>(static_cast<int64_t>(bytes_) + delta);
+    return fail_after ? InjectedAfter() : Status::Ok();
+  }
+
+  StatusOr<std::optional<std::string>> GetObject(const std::string& kind,
+                                                 const std::string& name) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, name));
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = objects_.find({kind, name});
+    if (it == objects_.end()) return std::optional<std::string>();
+    return std::optional<std::string>(it->second);
+  }
+
+  StatusOr<std::vector<std::string>> ListObjects(const std::string& kind) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, "x"));
+    std::lock_guard<std::mutex> lock(mu_);
+    std::vector<std::string> out;
+    for (auto it = objects_.lower_bound({kind, ""}); it != objects_.end() && it->first.first == kind;
+         ++it) {
+      out.push_back(it->first.second);
+    }
+    return out;
+  }
+
   // --- Fault injection ---
 
   void FailNthWrite(int n, WriteFault fault) override {
@@ -348,6 +391,7 @@ class MemoryStoreImpl final : public MemoryStore {
   const MemoryStoreOptions options_;
   mutable std::mutex mu_;
   std::map<std::string, Map> maps_;  // guarded by mu_
+  std::map<std::pair<std::string, std::string>, std::string> objects_;  // guarded by mu_
   uint64_t generation_ = 0;          // guarded by mu_
   uint64_t bytes_ = 0;               // guarded by mu_
   int write_calls_ = 0;              // guarded by mu_

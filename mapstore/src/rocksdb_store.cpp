@@ -70,6 +70,10 @@ uint64_t GetBe(std::string_view b) {
 
 std::string MapKey(const std::string& map) { return "m/" + map; }
 std::string ProgressKey(const std::string& map) { return "p/" + map; }
+// Objects (MapStore::WriteObjects): kinds are lowercase letters, names map names, neither has '/'.
+std::string ObjectKey(const std::string& kind, const std::string& name) {
+  return "o/" + kind + "/" + name;
+}
 // "<kind>/<map>/": the keys of one map's journal ('j'), states ('s'), queue ('q'), client id
 // index ('i') or tiles ('t'). Map names cannot contain '/', so one map's prefix is never a
 // prefix of another's.
@@ -161,6 +165,10 @@ class RocksDbStore final : public MapStore {
                      const std::vector<ScanStateUpdate>& journal_updates) override;
   StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) override;
   StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) override;
+  Status WriteObjects(const std::vector<ObjectWrite>& writes) override;
+  StatusOr<std::optional<std::string>> GetObject(const std::string& kind,
+                                                 const std::string& name) override;
+  StatusOr<std::vector<std::string>> ListObjects(const std::string& kind) override;
   StoreCapabilities capabilities() const override {
     return StoreCapabilities{.shared = false, .durable = true};
   }
@@ -756,6 +764,48 @@ StatusOr<StoredTile> RocksDbStore::GetTile(const std::string& map, const TileKey
   Status s = DecodeTileRecord(v.ToStringView(), &t.applied_seq, &t.data);
   if (!s.ok()) return s.WithContext("record t/" + map + "/" + TileName(key));
   return t;
+}
+
+// --- Objects -----------------------------------------------------------------------------------
+
+Status RocksDbStore::WriteObjects(const std::vector<ObjectWrite>& writes) {
+  SEMMAP_RETURN_IF_ERROR(ValidateObjectWrites(writes));
+  if (writes.empty()) return Status::Ok();
+  rocksdb::WriteBatch batch;
+  for (const ObjectWrite& w : writes) {
+    const std::string key = ObjectKey(w.kind, w.name);
+    if (w.value) {
+      batch.Put(key, *w.value);
+    } else {
+      batch.Delete(key);
+    }
+  }
+  return Write(&batch, "writing " + std::to_string(writes.size()) + " object(s)");
+}
+
+StatusOr<std::optional<std::string>> RocksDbStore::GetObject(const std::string& kind,
+                                                             const std::string& name) {
+  SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, name));
+  rocksdb::PinnableSlice v;
+  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(rocksdb::ReadOptions(), ObjectKey(kind, name), &v));
+  if (!found) return std::optional<std::string>();
+  return std::optional<std::string>(v.ToString());
+}
+
+StatusOr<std::vector<std::string>> RocksDbStore::ListObjects(const std::string& kind) {
+  SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, "x"));
+  const std::string prefix = "o/" + kind + "/";
+  const std::string end = PrefixEnd(prefix);
+  rocksdb::Slice upper(end);
+  rocksdb::ReadOptions ro;
+  ro.iterate_upper_bound = &upper;
+  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro));
+  std::vector<std::string> out;
+  for (it->Seek(prefix); it->Valid(); it->Next()) {
+    out.push_back(it->key().ToString().substr(prefix.size()));
+  }
+  SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "listing the objects of kind " + kind));
+  return out;
 }
 
 }  // namespace

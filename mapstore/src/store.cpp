@@ -4,6 +4,7 @@
 
 #include <zlib.h>
 
+#include <algorithm>
 #include <bit>
 #include <chrono>
 #include <cstdio>
@@ -19,6 +20,44 @@ namespace semmap {
 MapStore::~MapStore() = default;
 
 StoreCapabilities MapStore::capabilities() const { return StoreCapabilities{}; }
+
+Status MapStore::WriteObjects(const std::vector<ObjectWrite>&) {
+  return Status::Unimplemented("this store backend keeps no objects");
+}
+StatusOr<std::optional<std::string>> MapStore::GetObject(const std::string&, const std::string&) {
+  return Status::Unimplemented("this store backend keeps no objects");
+}
+StatusOr<std::vector<std::string>> MapStore::ListObjects(const std::string&) {
+  return Status::Unimplemented("this store backend keeps no objects");
+}
+
+Status ValidateObjectKey(std::string_view kind, std::string_view name) {
+  if (kind.empty() || kind.size() > 16 ||
+      !std::all_of(kind.begin(), kind.end(), [](char c) { return c >= 'a' && c <= 'z'; })) {
+    return Status::InvalidArgument("object kind '" + std::string(kind.substr(0, 32)) +
+                                   "' must be 1 to 16 lowercase letters");
+  }
+  Status s = ValidateMapName(name);
+  if (!s.ok()) return s.WithContext("object name");
+  return Status::Ok();
+}
+
+Status ValidateObjectWrites(const std::vector<ObjectWrite>& writes) {
+  std::set<std::pair<std::string, std::string>> seen;
+  for (const ObjectWrite& w : writes) {
+    SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(w.kind, w.name));
+    if (!seen.insert({w.kind, w.name}).second) {
+      return Status::InvalidArgument("object " + w.kind + "/" + w.name + " is written twice");
+    }
+    if (w.value && w.value->size() > kMaxStoreRecordBytes) {
+      return Status::ResourceExhausted("object " + w.kind + "/" + w.name + " has " +
+                                       std::to_string(w.value->size()) +
+                                       " bytes; the limit is " +
+                                       std::to_string(kMaxStoreRecordBytes));
+    }
+  }
+  return Status::Ok();
+}
 
 const char* ScanStatusName(ScanStatus s) {
   switch (s) {

@@ -4,6 +4,8 @@
 
 #include <chrono>
 
+#include "classify_service.h"
+
 namespace semmap::server {
 namespace {
 
@@ -15,15 +17,20 @@ int64_t NowUnixMs() {
 
 }  // namespace
 
-StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store,
+StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelStore* models,
                                                          const RegistryOptions& o) {
-  std::unique_ptr<MapRegistry> r(new MapRegistry(store, o));
+  std::unique_ptr<MapRegistry> r(new MapRegistry(store, models, o));
   SEMMAP_ASSIGN_OR_RETURN(auto infos, store->ListMaps());
+  SEMMAP_ASSIGN_OR_RETURN(auto bindings, models->Bindings());
   for (const StoredMapInfo& info : infos) {
     auto entry = std::make_shared<MapEntry>();
     entry->name = info.name;
     entry->options = info.options;
     entry->created_unix_ms = info.created_unix_ms;
+    if (auto b = bindings.find(info.name); b != bindings.end()) {
+      entry->model = b->second;
+      bindings.erase(b);
+    }
     SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
     SEMMAP_ASSIGN_OR_RETURN(auto tiles, store->LoadTiles(info.name));
     for (const StoredTile& t : tiles) {
@@ -42,6 +49,12 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store,
     if (!entry->queue.empty()) r->ready_.push_back(entry);
     r->maps_[info.name] = entry;
   }
+  // Bindings of maps that do not exist: a crash between writing a binding and creating its map,
+  // or between deleting a map and its binding.
+  for (const auto& [map, model] : bindings) {
+    Status s = models->Unbind(map);
+    if (!s.ok()) spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
+  }
   for (int i = 0; i < std::max(1, o.workers); ++i) {
     r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
   }
@@ -51,14 +64,38 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store,
 MapRegistry::~MapRegistry() { Stop(); }
 
 StatusOr<std::shared_ptr<MapEntry>> MapRegistry::CreateMap(const std::string& name,
-                                                           const MapOptions& o) {
+                                                           const MapOptions& o,
+                                                           const std::string& model) {
   SEMMAP_ASSIGN_OR_RETURN(auto map, SemanticMap::Create(o));
+  if (!model.empty()) {
+    // Loaded (and cached) outside the registry lock: parsing a large model takes a while.
+    auto loaded = models_->Load(model);
+    if (!loaded.ok()) return loaded.status().WithContext("config.model");
+    Status same = classifier::CheckSameClasses((*loaded)->schema(), o.schema);
+    if (!same.ok()) {
+      return same.WithContext("config.model '" + model + "' and config.label_schema '" +
+                              o.schema.name() + "'");
+    }
+  }
   std::lock_guard<std::mutex> lock(mu_);
   if (maps_.count(name)) return Status::AlreadyExists("map '" + name + "' already exists");
-  SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, store_->CreateMap(name, o));
+  // The binding first: a crash before the map is created leaves a stale binding (removed at the
+  // next start), never a map that lost its model. DeleteModel holds mu_ too, so the model cannot
+  // go away between this check and the binding.
+  if (!model.empty()) {
+    SEMMAP_RETURN_IF_ERROR(models_->Info(model).status().WithContext("config.model"));
+  }
+  SEMMAP_RETURN_IF_ERROR(model.empty() ? models_->Unbind(name) : models_->Bind(name, model));
+  auto created = store_->CreateMap(name, o);
+  if (!created.ok()) {
+    if (!model.empty()) (void)models_->Unbind(name);
+    return created.status();
+  }
+  const StoredMapInfo& info = *created;
   auto entry = std::make_shared<MapEntry>();
   entry->name = name;
   entry->options = o;
+  entry->model = model;
   entry->created_unix_ms = info.created_unix_ms;
   entry->map = std::move(map);
   maps_[name] = entry;
@@ -88,7 +125,38 @@ Status MapRegistry::DeleteMap(const std::string& name) {
     idle_cv_.notify_all();
   }
   entry->changed.notify_all();
-  return store_->DeleteMap(name);
+  SEMMAP_RETURN_IF_ERROR(store_->DeleteMap(name));
+  if (!entry->model.empty()) {
+    // A failure leaves a stale binding, removed at the next start.
+    Status s = models_->Unbind(name);
+    if (!s.ok()) spdlog::warn("map '{}': cannot remove its model binding: {}", name, s.ToString());
+  }
+  return Status::Ok();
+}
+
+Status MapRegistry::DeleteModel(const std::string& name) {
+  std::lock_guard<std::mutex> lock(mu_);
+  // The stored bindings, not only the maps in memory: a map being deleted keeps its binding
+  // until its own deletion is durable.
+  SEMMAP_ASSIGN_OR_RETURN(auto bindings, models_->Bindings());
+  std::string users;
+  for (const auto& [map, model] : bindings) {
+    if (model == name) users += (users.empty() ? "'" : ", '") + map + "'";
+  }
+  if (!users.empty()) {
+    return Status::FailedPrecondition("model '" + name + "' is in use by map(s) " + users +
+                                      "; delete those maps first");
+  }
+  return models_->Delete(name);
+}
+
+std::vector<std::string> MapRegistry::MapsUsingModel(const std::string& model) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<std::string> out;
+  for (const auto& [name, e] : maps_) {
+    if (e->model == model) out.push_back(name);
+  }
+  return out;
 }
 
 StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Get(const std::string& name) const {
@@ -223,6 +291,23 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     } else {
       state.status = ScanStatus::kFailed;
       state.reason = "journal entry unreadable: " + j.status().ToString();
+    }
+  }
+  // Classification of a scan that came without labels, before the map is locked (queries go on
+  // meanwhile). The journal holds the scan as sent; its labels are computed again on a replay,
+  // from the same journaled points with the same (immutable) model, so they are the same.
+  if (scan && !entry->model.empty() && NeedsClassification(*scan)) {
+    auto labelled = LabelWithModel(models_, entry->model, *scan);
+    if (labelled.ok()) {
+      scan = std::make_shared<const Scan>(std::move(*labelled));
+    } else {
+      scan = nullptr;
+      state.status = ScanStatus::kFailed;
+      state.reason = "classification with model '" + entry->model +
+                     "' failed: " + labelled.status().ToString();
+      if (state.reason.size() > kMaxScanStateReasonLength) {
+        state.reason.resize(kMaxScanStateReasonLength);
+      }
     }
   }
   IntegrationStats stats;

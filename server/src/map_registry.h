@@ -21,6 +21,7 @@
 #include <thread>
 #include <vector>
 
+#include "model_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/store.h"
 
@@ -33,6 +34,9 @@ struct MapEntry {
   std::string name;
   MapOptions options;
   int64_t created_unix_ms = 0;
+  /// The classifier model that labels the map's unlabelled scans (empty: none). Fixed when the
+  /// map is created; the model cannot change or go away while the map exists.
+  std::string model;
 
   mutable std::shared_mutex map_mu;
   std::unique_ptr<SemanticMap> map;
@@ -78,12 +82,22 @@ struct RegistryOptions {
 
 class MapRegistry {
  public:
-  /// Loads every map of `store` (which must outlive the registry) and queues the replay of its
-  /// uncheckpointed scans; starts the workers.
-  static StatusOr<std::unique_ptr<MapRegistry>> Open(MapStore* store, const RegistryOptions& o);
+  /// Loads every map of `store` (which must outlive the registry, as must `models`, the models
+  /// kept in the same store) and queues the replay of its uncheckpointed scans; starts the
+  /// workers.
+  static StatusOr<std::unique_ptr<MapRegistry>> Open(MapStore* store, ModelStore* models,
+                                                     const RegistryOptions& o);
   ~MapRegistry();
 
-  StatusOr<std::shared_ptr<MapEntry>> CreateMap(const std::string& name, const MapOptions& o);
+  /// `model` (may be empty) must exist and predict the classes of `o.schema`: NOT_FOUND and
+  /// FAILED_PRECONDITION (listing both class lists) otherwise.
+  StatusOr<std::shared_ptr<MapEntry>> CreateMap(const std::string& name, const MapOptions& o,
+                                                const std::string& model = "");
+  /// FAILED_PRECONDITION naming the maps that use the model.
+  Status DeleteModel(const std::string& name);
+  /// Maps whose model is `model`, by name.
+  std::vector<std::string> MapsUsingModel(const std::string& model) const;
+  ModelStore* models() const { return models_; }
   Status DeleteMap(const std::string& name);
   StatusOr<std::shared_ptr<MapEntry>> Get(const std::string& name) const;
   std::vector<std::shared_ptr<MapEntry>> List() const;
@@ -107,12 +121,14 @@ class MapRegistry {
   int queued() const;
 
  private:
-  MapRegistry(MapStore* store, const RegistryOptions& o) : store_(store), options_(o) {}
+  MapRegistry(MapStore* store, ModelStore* models, const RegistryOptions& o)
+      : store_(store), models_(models), options_(o) {}
   void WorkerLoop();
   void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
 
   MapStore* store_;  // not owned
+  ModelStore* models_;  // not owned
   RegistryOptions options_;
 
   mutable std::mutex mu_;  // maps_, ready_, queued_, stopping_

@@ -46,6 +46,15 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
   MapOptionsToProto(e.options, out->mutable_config());
   SchemaToProto(e.options.schema, out->mutable_schema());
   out->set_created_unix_s(static_cast<double>(e.created_unix_ms) / 1000.0);
+  if (!e.model.empty()) {
+    out->mutable_config()->set_model(e.model);
+    auto m = registry_->models()->Info(e.model);
+    if (m.ok()) {
+      FillModelInfo(*m, out->mutable_model());
+    } else {
+      out->mutable_model()->set_name(e.model);
+    }
+  }
   {
     std::lock_guard<std::mutex> s(e.state_mu);
     out->set_scans_acknowledged(e.acked_seq);
@@ -68,10 +77,11 @@ grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMap
   if (!req->has_config()) return Invalid("config is required");
   auto options = MapOptionsFromProto(req->config());
   if (!options.ok()) return ToGrpcStatus(options.status());
-  auto entry = registry_->CreateMap(req->name(), *options);
+  auto entry = registry_->CreateMap(req->name(), *options, req->config().model());
   if (!entry.ok()) return ToGrpcStatus(entry.status());
-  spdlog::info("created map '{}' ({} m, schema {})", req->name(), options->resolution_m,
-               options->schema.name());
+  spdlog::info("created map '{}' ({} m, schema {}{})", req->name(), options->resolution_m,
+               options->schema.name(),
+               req->config().model().empty() ? "" : ", model " + req->config().model());
   FillInfo(**entry, resp);
   return grpc::Status::OK;
 }
@@ -135,6 +145,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
     return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
                         "the call's deadline passed before the scan was journaled");
   }
+  const bool classify = !(*entry)->model.empty() && NeedsClassification(*scan);
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
     if (r.status().code() == StatusCode::kResourceExhausted) {
@@ -145,6 +156,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   resp->set_seq(r->seq);
   resp->set_duplicate(r->duplicate);
   resp->set_points_received(assembler.points_received());
+  if (classify) resp->set_classified_by((*entry)->model);
   return grpc::Status::OK;
 }
 
@@ -183,6 +195,13 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
   }
   resp->set_points_used(state->points_used);
   resp->set_points_dropped_nonfinite(state->points_dropped);
+  if (!(*entry)->model.empty()) {
+    // Whether the scan came without labels is in its journal entry (the state record does not
+    // repeat it).
+    auto journaled = registry_->store()->GetScan(req->map(), seq);
+    if (!journaled.ok()) return ToGrpcStatus(journaled.status());
+    if (NeedsClassification(journaled->scan)) resp->set_classified_by((*entry)->model);
+  }
   return grpc::Status::OK;
 }
 
@@ -392,6 +411,65 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
     }
   }
   return grpc::Status::OK;
+}
+
+void MapServiceImpl::FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) const {
+  out->set_name(m.name);
+  out->set_backend(m.backend);
+  out->set_graph(m.graph);
+  SchemaToProto(m.schema, out->mutable_schema());
+  out->set_size_bytes(m.size_bytes);
+  out->set_created_unix_s(static_cast<double>(m.created_unix_ms) / 1000.0);
+  for (const std::string& map : registry_->MapsUsingModel(m.name)) out->add_used_by_maps(map);
+}
+
+grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
+                                         grpc::ServerReader<v1::UploadModelChunk>* reader,
+                                         v1::ModelInfo* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  ModelSummary stored;
+  grpc::Status s = ReceiveModel(registry_->models(), limits_.classify, ctx, reader, &stored);
+  if (!s.ok()) return s;
+  FillModelInfo(stored, resp);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::ListModels(grpc::ServerContext*, const v1::ListModelsRequest*,
+                                        v1::ListModelsResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  auto models = registry_->models()->List();
+  if (!models.ok()) return ToGrpcStatus(models.status());
+  for (const ModelSummary& m : *models) FillModelInfo(m, resp->add_models());
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::GetModel(grpc::ServerContext*, const v1::GetModelRequest* req,
+                                      v1::ModelInfo* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  auto m = registry_->models()->Info(req->name());
+  if (!m.ok()) return ToGrpcStatus(m.status());
+  FillModelInfo(*m, resp);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::DeleteModel(grpc::ServerContext*, const v1::DeleteModelRequest* req,
+                                         v1::DeleteModelResponse*) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  Status s = registry_->DeleteModel(req->name());
+  if (s.ok()) spdlog::info("deleted model '{}'", req->name());
+  return ToGrpcStatus(s);
+}
+
+grpc::Status MapServiceImpl::ClassifyScan(
+    grpc::ServerContext* ctx,
+    grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, ctx, stream);
 }
 
 }  // namespace semmap::server

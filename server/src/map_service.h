@@ -7,6 +7,7 @@
 #include <condition_variable>
 #include <mutex>
 
+#include "classify_service.h"
 #include "convert.h"
 #include "map_registry.h"
 #include "semmap/v1/map_service.grpc.pb.h"
@@ -16,13 +17,14 @@ namespace semmap::server {
 struct ServiceLimits {
   IngestLimits ingest;
   int max_region_page = 100'000;
+  ClassifyLimits classify;
 };
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:
   /// `registry` must outlive the service.
   MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits)
-      : registry_(registry), limits_(limits) {}
+      : registry_(registry), limits_(limits), classify_slots_(limits.classify.max_concurrent) {}
 
   /// After this, new calls fail with UNAVAILABLE and streaming handlers stop at their next step.
   void BeginShutdown() { shutting_down_ = true; }
@@ -47,6 +49,17 @@ class MapServiceImpl final : public v1::MapService::Service {
                          grpc::ServerWriter<v1::ExportChunk>*) override;
   grpc::Status WatchMap(grpc::ServerContext*, const v1::WatchMapRequest*,
                         grpc::ServerWriter<v1::MapEvent>*) override;
+  grpc::Status UploadModel(grpc::ServerContext*, grpc::ServerReader<v1::UploadModelChunk>*,
+                           v1::ModelInfo*) override;
+  grpc::Status ListModels(grpc::ServerContext*, const v1::ListModelsRequest*,
+                          v1::ListModelsResponse*) override;
+  grpc::Status GetModel(grpc::ServerContext*, const v1::GetModelRequest*,
+                        v1::ModelInfo*) override;
+  grpc::Status DeleteModel(grpc::ServerContext*, const v1::DeleteModelRequest*,
+                           v1::DeleteModelResponse*) override;
+  grpc::Status ClassifyScan(
+      grpc::ServerContext*,
+      grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>*) override;
 
  private:
   // Counts a handler in flight for its lifetime.
@@ -60,6 +73,7 @@ class MapServiceImpl final : public v1::MapService::Service {
   };
 
   void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
+  void FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) const;
   grpc::Status Refuse() const;
 
   MapRegistry* registry_;  // not owned
@@ -68,6 +82,7 @@ class MapServiceImpl final : public v1::MapService::Service {
   std::mutex calls_mu_;
   std::condition_variable calls_cv_;
   int calls_ = 0;  // handlers running
+  ClassifySlots classify_slots_;
 };
 
 }  // namespace semmap::server

@@ -37,6 +37,11 @@ Status ServerOptions::Validate() const {
   if (static_cast<int64_t>(max_points_per_block) * 40 > max_receive_message_bytes) {
     return Status::InvalidArgument("max_points_per_block x 40 bytes exceeds max_receive_message_bytes");
   }
+  if (max_classify_points < 1) return Status::InvalidArgument("max_classify_points must be >= 1");
+  if (max_concurrent_classify < 1) {
+    return Status::InvalidArgument("max_concurrent_classify must be >= 1");
+  }
+  if (max_model_bytes < 1) return Status::InvalidArgument("max_model_bytes must be >= 1");
   return Status::Ok();
 }
 
@@ -60,11 +65,17 @@ class ServerImpl final : public Server {
     ro.queue_capacity = o.queue_capacity;
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
-    SEMMAP_ASSIGN_OR_RETURN(self->registry_, MapRegistry::Open(self->store_.get(), ro));
+    self->models_ = std::make_unique<ModelStore>(self->store_.get());
+    SEMMAP_ASSIGN_OR_RETURN(self->registry_,
+                            MapRegistry::Open(self->store_.get(), self->models_.get(), ro));
     ServiceLimits limits;
     limits.ingest.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
     limits.ingest.max_points_per_scan = static_cast<size_t>(o.max_points_per_scan);
     limits.max_region_page = o.max_region_page;
+    limits.classify.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
+    limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
+    limits.classify.max_concurrent = o.max_concurrent_classify;
+    limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
     self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), limits);
 
     grpc::EnableDefaultHealthCheckService(true);
@@ -103,6 +114,7 @@ class ServerImpl final : public Server {
     grpc_->Shutdown(deadline);
     registry_->Stop();
     registry_.reset();
+    models_.reset();
     store_.reset();
     done_ = true;
     done_cv_.notify_all();
@@ -119,6 +131,7 @@ class ServerImpl final : public Server {
  private:
   ServerOptions options_;
   std::unique_ptr<MapStore> store_;
+  std::unique_ptr<ModelStore> models_;
   std::unique_ptr<MapRegistry> registry_;
   std::unique_ptr<MapServiceImpl> service_;
   std::unique_ptr<grpc::Server> grpc_;

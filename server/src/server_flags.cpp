@@ -37,6 +37,13 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
       ->capture_default_str();
   app.add_option("--max-region-page", o->max_region_page, "QueryRegion page size limit")
       ->capture_default_str();
+  app.add_option("--max-classify-points", o->max_classify_points, "ClassifyScan points per call")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-classify", o->max_concurrent_classify,
+                 "ClassifyScan calls classifying at once")
+      ->capture_default_str();
+  app.add_option("--max-model-bytes", o->max_model_bytes, "UploadModel file size limit")
+      ->capture_default_str();
 }
 
 int RunServerUntilSignal(const ServerOptions& options) {

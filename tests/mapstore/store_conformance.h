@@ -988,4 +988,56 @@ TEST_P(StoreConformanceTest, DurableStoreKeepsEverythingAcrossReopen) {
   EXPECT_EQ(fresh.last_seq, 0u);
 }
 
+// --- Objects -------------------------------------------------------------------------------------
+
+TEST_P(StoreConformanceTest, ObjectsRoundTripListInOrderAndDeleteAtomically) {
+  STORE_ASSIGN_OR_FAIL(std::vector<std::string> none, store().ListObjects("model"));
+  EXPECT_TRUE(none.empty());
+  STORE_ASSIGN_OR_FAIL(std::optional<std::string> absent, store().GetObject("model", "rf"));
+  EXPECT_FALSE(absent.has_value());
+  std::string binary(300'000, '\0');
+  for (size_t i = 0; i < binary.size(); ++i) binary[i] = static_cast<char>(i * 7919 % 251);
+  ASSERT_TRUE(store()
+                  .WriteObjects({{"model", "rf", binary},
+                                 {"model", "Alpha", std::string("a")},
+                                 {"binding", "rf", std::string("x")}})
+                  .ok());
+  STORE_ASSIGN_OR_FAIL(std::vector<std::string> models, store().ListObjects("model"));
+  EXPECT_EQ(models, (std::vector<std::string>{"Alpha", "rf"}));
+  STORE_ASSIGN_OR_FAIL(std::optional<std::string> rf, store().GetObject("model", "rf"));
+  ASSERT_TRUE(rf.has_value());
+  EXPECT_EQ(*rf, binary);
+  // Kinds are separate namespaces; replacing and deleting in one step.
+  ASSERT_TRUE(store()
+                  .WriteObjects({{"model", "rf", std::nullopt},
+                                 {"binding", "rf", std::string("y")},
+                                 {"model", "never-there", std::nullopt}})
+                  .ok());
+  STORE_ASSIGN_OR_FAIL(models, store().ListObjects("model"));
+  EXPECT_EQ(models, (std::vector<std::string>{"Alpha"}));
+  STORE_ASSIGN_OR_FAIL(std::optional<std::string> b, store().GetObject("binding", "rf"));
+  ASSERT_TRUE(b.has_value());
+  EXPECT_EQ(*b, "y");
+  // A rejected write changes nothing.
+  Status twice = store().WriteObjects({{"model", "z", std::string("1")},
+                                        {"model", "z", std::string("2")}});
+  EXPECT_EQ(twice.code(), StatusCode::kInvalidArgument) << twice.ToString();
+  Status bad_kind = store().WriteObjects({{"Model", "z", std::string("1")}});
+  EXPECT_EQ(bad_kind.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(bad_kind.message().find("lowercase"), std::string::npos) << bad_kind.ToString();
+  Status bad_name = store().WriteObjects({{"model", "a/b", std::string("1")}});
+  EXPECT_EQ(bad_name.code(), StatusCode::kInvalidArgument);
+  STORE_ASSIGN_OR_FAIL(models, store().ListObjects("model"));
+  EXPECT_EQ(models, (std::vector<std::string>{"Alpha"}));
+  // Objects are not maps.
+  STORE_ASSIGN_OR_FAIL(std::vector<StoredMapInfo> maps, store().ListMaps());
+  EXPECT_TRUE(maps.empty());
+  if (store().capabilities().durable) {
+    Reopen();
+    STORE_ASSIGN_OR_FAIL(std::optional<std::string> alpha, store().GetObject("model", "Alpha"));
+    ASSERT_TRUE(alpha.has_value());
+    EXPECT_EQ(*alpha, "a");
+  }
+}
+
 }  // namespace semmap::testing_util

@@ -131,6 +131,20 @@ struct StoredTile {
   uint64_t applied_seq = 0;
 };
 
+/// One change of WriteObjects: `value` stores (or replaces) the object, nullopt deletes it.
+struct ObjectWrite {
+  std::string kind;
+  std::string name;
+  std::optional<std::string> value;
+};
+
+/// INVALID_ARGUMENT unless `kind` is 1 to 16 lowercase letters and `name` a valid map name (the
+/// same rule: both appear in keys).
+Status ValidateObjectKey(std::string_view kind, std::string_view name);
+/// The checks every backend's WriteObjects makes: every key valid, no object twice, no value
+/// over kMaxStoreRecordBytes.
+Status ValidateObjectWrites(const std::vector<ObjectWrite>& writes);
+
 /// What a backend can do, so callers never need a dynamic_cast.
 struct StoreCapabilities {
   /// Several servers may use the store at the same time (PostgreSQL). False: one process owns
@@ -216,6 +230,19 @@ class MapStore {
 
   /// What this backend can do. The default: neither shared nor durable.
   virtual StoreCapabilities capabilities() const;
+
+  /// Named objects beside the maps, for what the layers above keep durably (the server's
+  /// classifier models and which map uses which): opaque values keyed by (kind, name), at most
+  /// kMaxStoreRecordBytes each. Applies `writes` in one atomic, durable step (deleting an absent
+  /// object is no error). INVALID_ARGUMENT for a bad kind or name (ValidateObjectKey) or the same
+  /// object twice, RESOURCE_EXHAUSTED for a value over the limit; nothing is written on any
+  /// error. The default implementations return UNIMPLEMENTED.
+  virtual Status WriteObjects(const std::vector<ObjectWrite>& writes);
+  /// The object's value, or nullopt when there is none.
+  virtual StatusOr<std::optional<std::string>> GetObject(const std::string& kind,
+                                                         const std::string& name);
+  /// The names of every object of `kind`, ascending (byte-wise).
+  virtual StatusOr<std::vector<std::string>> ListObjects(const std::string& kind);
 };
 
 // --- The in-memory backend ---------------------------------------------------------------------

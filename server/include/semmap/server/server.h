@@ -2,6 +2,7 @@
 // in-process; `semmapd` is a thin main around it.
 #pragma once
 
+#include <cstdint>
 #include <memory>
 #include <string>
 
@@ -33,6 +34,11 @@ struct ServerOptions {
   int max_points_per_scan = 4'000'000;
   /// Voxels per QueryRegion page at most.
   int max_region_page = 100'000;
+  /// Points of one ClassifyScan call; ClassifyScan calls classifying at once (more are
+  /// RESOURCE_EXHAUSTED with a retry hint); bytes of one uploaded model file.
+  int max_classify_points = 2'000'000;
+  int max_concurrent_classify = 2;
+  int64_t max_model_bytes = int64_t{256} << 20;
 
   Status Validate() const;
 };

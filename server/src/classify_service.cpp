@@ -1,0 +1,279 @@
+#include "classify_service.h"
+
+#include <spdlog/spdlog.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "convert.h"
+#include "grpc_status.h"
+#include "semmap/mapstore/label_schema.h"
+
+namespace semmap::server {
+namespace {
+
+grpc::Status Invalid(const std::string& m) {
+  return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, m);
+}
+
+// Releases a ClassifySlots slot on scope exit.
+struct SlotGuard {
+  ClassifySlots* slots;
+  ~SlotGuard() { slots->Release(); }
+};
+
+}  // namespace
+
+bool NeedsClassification(const Scan& scan) {
+  return scan.labels.empty() && scan.raw_labels.empty() && scan.label_probs.empty();
+}
+
+StatusOr<Scan> LabelScan(const classifier::Classifier& model, const Scan& scan) {
+  SEMMAP_ASSIGN_OR_RETURN(classifier::PointClassification c, model.Classify(scan));
+  const size_t n = scan.size();
+  const auto nc = static_cast<size_t>(model.schema().size());
+  if (static_cast<size_t>(c.probabilities.rows()) != n ||
+      static_cast<size_t>(c.probabilities.cols()) != nc) {
+    return Status::Internal("the classifier returned " + std::to_string(c.probabilities.rows()) +
+                            " x " + std::to_string(c.probabilities.cols()) + " probabilities for " +
+                            std::to_string(n) + " points and " + std::to_string(nc) + " classes");
+  }
+  Scan out = scan;
+  out.num_classes = static_cast<int>(nc);
+  out.label_probs.assign(c.probabilities.data(), c.probabilities.data() + n * nc);
+  // A point the classifier could not place at all (every probability 0) carries no label, as a
+  // client's all-zero distribution would be refused: it becomes uniform, so it changes nothing.
+  for (size_t i = 0; i < n; ++i) {
+    float* row = out.label_probs.data() + i * nc;
+    float sum = 0.0f;
+    for (size_t k = 0; k < nc; ++k) {
+      if (!std::isfinite(row[k]) || row[k] < 0.0f) row[k] = 0.0f;
+      sum += row[k];
+    }
+    if (!(sum > 0.0f)) std::fill(row, row + nc, 1.0f / static_cast<float>(nc));
+  }
+  return out;
+}
+
+StatusOr<Scan> LabelWithModel(ModelStore* models, const std::string& model, const Scan& scan) {
+  SEMMAP_ASSIGN_OR_RETURN(auto loaded, models->Load(model));
+  return LabelScan(*loaded, scan);
+}
+
+bool ClassifySlots::TryAcquire() {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (in_use_ >= capacity_) return false;
+  ++in_use_;
+  return true;
+}
+
+void ClassifySlots::Release() {
+  std::lock_guard<std::mutex> lock(mu_);
+  --in_use_;
+}
+
+grpc::Status ServeClassifyScan(
+    ModelStore* models, const ClassifyLimits& limits, ClassifySlots* slots,
+    grpc::ServerContext* ctx,
+    grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
+  v1::ClassifyScanChunk chunk;
+  if (!stream->Read(&chunk)) return Invalid("empty stream: the ClassifyScan header is missing");
+  if (!chunk.has_header()) return Invalid("the first message must be the ClassifyScan header");
+  const v1::ClassifyScanHeader header = chunk.header();
+  if (header.model().empty()) return Invalid("header.model is required");
+  if (header.num_points() > limits.max_points_per_call) {
+    return Invalid("header.num_points " + std::to_string(header.num_points()) +
+                   " exceeds the limit of " + std::to_string(limits.max_points_per_call) +
+                   " points per ClassifyScan call (--max-classify-points); split the scan");
+  }
+  auto model = models->Load(header.model());
+  if (!model.ok()) return ToGrpcStatus(model.status().WithContext("header.model"));
+
+  Scan scan;
+  if (header.has_t_world_sensor()) {
+    const v1::Pose& p = header.t_world_sensor();
+    const double qn =
+        std::sqrt(p.qx() * p.qx() + p.qy() * p.qy() + p.qz() * p.qz() + p.qw() * p.qw());
+    if (!std::isfinite(qn) || std::fabs(qn - 1.0) > 1e-3) {
+      return Invalid("header.T_world_sensor quaternion has norm " + std::to_string(qn) +
+                     "; it must be 1 within 1e-3");
+    }
+    const v1::Vec3& t = p.translation();
+    if (!std::isfinite(t.x()) || !std::isfinite(t.y()) || !std::isfinite(t.z())) {
+      return Invalid("header.T_world_sensor translation is NaN or Inf");
+    }
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
+    T.translation() = Eigen::Vector3d(t.x(), t.y(), t.z());
+    scan.T_world_sensor = T;
+  }
+  scan.source = "ClassifyScan";
+  // Which input points were kept (finite): results go back in input order.
+  std::vector<uint8_t> kept;
+  bool has_intensity = false, has_rgb = false, first_block = true;
+  while (stream->Read(&chunk)) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    if (chunk.has_header()) return Invalid("the ClassifyScan header was sent twice");
+    const v1::PointBlock& b = chunk.points();
+    const bool f32 = b.xyz_size() > 0, f64 = b.xyz_f64_size() > 0;
+    if (f32 && f64) return Invalid("points: a block has both xyz and xyz_f64");
+    const size_t values = f32 ? b.xyz_size() : b.xyz_f64_size();
+    if (values % 3 != 0) {
+      return Invalid("points.xyz holds " + std::to_string(values) + " values, not a multiple of 3");
+    }
+    const size_t n = values / 3;
+    if (n > limits.max_points_per_block) {
+      return Invalid("a point block holds " + std::to_string(n) + " points; the limit is " +
+                     std::to_string(limits.max_points_per_block) + " per block");
+    }
+    if (kept.size() + n > limits.max_points_per_call) {
+      return Invalid("the scan exceeds the limit of " + std::to_string(limits.max_points_per_call) +
+                     " points per ClassifyScan call (--max-classify-points); split the scan");
+    }
+    if (b.class_ids_size() > 0 || b.probabilities_size() > 0 || b.raw_codes_size() > 0) {
+      return Invalid("points: ClassifyScan takes no labels (class_ids, probabilities, raw_codes)");
+    }
+    // Intensity and colour must be present in every block or in none (the features use them
+    // for the whole scan).
+    const bool bi = b.intensity_size() > 0, bc = !b.rgb().empty();
+    if (first_block) {
+      has_intensity = bi;
+      has_rgb = bc;
+      first_block = false;
+    } else if (bi != has_intensity || bc != has_rgb) {
+      return Invalid("points: intensity and rgb must be in every block or in none");
+    }
+    if (bi && static_cast<size_t>(b.intensity_size()) != n) {
+      return Invalid("points.intensity holds " + std::to_string(b.intensity_size()) +
+                     " values for " + std::to_string(n) + " points");
+    }
+    if (bc && b.rgb().size() != 3 * n) {
+      return Invalid("points.rgb holds " + std::to_string(b.rgb().size()) + " bytes for " +
+                     std::to_string(n) + " points (3 a point)");
+    }
+    for (size_t i = 0; i < n; ++i) {
+      const double x = f32 ? b.xyz(3 * i) : b.xyz_f64(3 * i);
+      const double y = f32 ? b.xyz(3 * i + 1) : b.xyz_f64(3 * i + 1);
+      const double z = f32 ? b.xyz(3 * i + 2) : b.xyz_f64(3 * i + 2);
+      const bool finite = std::isfinite(x) && std::isfinite(y) && std::isfinite(z);
+      kept.push_back(finite ? 1 : 0);
+      if (!finite) continue;
+      scan.points.emplace_back(x, y, z);
+      if (bi) scan.intensity.push_back(b.intensity(static_cast<int>(i)));
+      if (bc) {
+        for (int c = 0; c < 3; ++c) scan.rgb.push_back(static_cast<uint8_t>(b.rgb()[3 * i + c]));
+      }
+    }
+  }
+  if (ctx->IsCancelled()) {
+    return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away mid-scan");
+  }
+  if (kept.empty()) return Invalid("empty scan: no point blocks were sent");
+  if (header.num_points() != 0 && header.num_points() != kept.size()) {
+    return Invalid("header.num_points announced " + std::to_string(header.num_points()) +
+                   " points but " + std::to_string(kept.size()) + " arrived");
+  }
+  if (scan.points.empty()) return Invalid("every point of the scan has NaN/Inf coordinates");
+
+  if (!slots->TryAcquire()) {
+    ctx->AddTrailingMetadata("retry-after-ms", "500");
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "the server is classifying " + std::to_string(slots->capacity()) +
+                            " scans already (--max-concurrent-classify); retry after about "
+                            "500 ms");
+  }
+  classifier::PointClassification result;
+  {
+    const SlotGuard guard{slots};
+    auto c = (*model)->Classify(scan);
+    if (!c.ok()) return ToGrpcStatus(c.status().WithContext("model '" + header.model() + "'"));
+    result = std::move(*c);
+  }
+
+  const auto nc = static_cast<size_t>((*model)->schema().size());
+  const bool probs = header.want_probabilities();
+  // Pages of about 1 MiB, well below any client's default 4 MiB receive limit.
+  const size_t bytes_per_point = 8 + (probs ? 4 * nc : 0);
+  const size_t page = std::clamp<size_t>((size_t{1} << 20) / bytes_per_point, 1, 65'536);
+  size_t next_kept = 0;  // index into the classification
+  for (size_t begin = 0; begin < kept.size(); begin += page) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    const size_t end = std::min(kept.size(), begin + page);
+    v1::ClassifyScanPage p;
+    p.set_first_point(begin);
+    p.set_num_classes(static_cast<uint32_t>(nc));
+    p.set_points_total(kept.size());
+    if (begin == 0) SchemaToProto((*model)->schema(), p.mutable_schema());
+    p.mutable_class_ids()->Reserve(static_cast<int>(end - begin));
+    p.mutable_confidence()->Reserve(static_cast<int>(end - begin));
+    if (probs) p.mutable_probabilities()->Reserve(static_cast<int>((end - begin) * nc));
+    for (size_t i = begin; i < end; ++i) {
+      if (kept[i]) {
+        const int label = result.labels[next_kept];
+        p.add_class_ids(label >= 0 ? static_cast<uint32_t>(label) : kNoLabel);
+        p.add_confidence(label >= 0 ? result.confidence[next_kept] : 0.0f);
+        if (probs) {
+          const float* row = result.probabilities.data() + next_kept * nc;
+          for (size_t k = 0; k < nc; ++k) p.add_probabilities(row[k]);
+        }
+        ++next_kept;
+      } else {
+        p.add_class_ids(kNoLabel);
+        p.add_confidence(0.0f);
+        if (probs) {
+          for (size_t k = 0; k < nc; ++k) p.add_probabilities(0.0f);
+        }
+      }
+    }
+    p.set_last(end == kept.size());
+    if (!stream->Write(p)) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
+  }
+  return grpc::Status::OK;
+}
+
+grpc::Status ReceiveModel(ModelStore* models, const ClassifyLimits& limits,
+                          grpc::ServerContext* ctx,
+                          grpc::ServerReader<v1::UploadModelChunk>* reader, ModelSummary* summary) {
+  v1::UploadModelChunk chunk;
+  if (!reader->Read(&chunk)) return Invalid("empty stream: the UploadModel header is missing");
+  if (!chunk.has_header()) return Invalid("the first message must be the UploadModel header");
+  const v1::UploadModelHeader header = chunk.header();
+  Status name_ok = ValidateMapName(header.name());
+  if (!name_ok.ok()) return Invalid("header.name: " + name_ok.message());
+  if (header.size_bytes() > limits.max_model_bytes) {
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "header.size_bytes " + std::to_string(header.size_bytes()) +
+                            " exceeds the limit of " + std::to_string(limits.max_model_bytes) +
+                            " bytes per model (--max-model-bytes)");
+  }
+  std::string bytes;
+  if (header.size_bytes() > 0) bytes.reserve(header.size_bytes());
+  while (reader->Read(&chunk)) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    if (chunk.has_header()) return Invalid("the UploadModel header was sent twice");
+    if (bytes.size() + chunk.data().size() > limits.max_model_bytes) {
+      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                          "the model exceeds the limit of " +
+                              std::to_string(limits.max_model_bytes) +
+                              " bytes per model (--max-model-bytes)");
+    }
+    bytes += chunk.data();
+  }
+  if (ctx->IsCancelled()) {
+    return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away mid-upload");
+  }
+  if (bytes.empty()) return Invalid("empty model: no data chunks were sent");
+  if (header.size_bytes() != 0 && header.size_bytes() != bytes.size()) {
+    return Invalid("header.size_bytes announced " + std::to_string(header.size_bytes()) +
+                   " bytes but " + std::to_string(bytes.size()) + " arrived");
+  }
+  auto stored = models->Upload(header.name(), bytes);
+  if (!stored.ok()) return ToGrpcStatus(stored.status());
+  spdlog::info("stored model '{}' ({}, {} classes, {} bytes)", stored->name, stored->backend,
+               stored->schema.size(), stored->size_bytes);
+  *summary = std::move(*stored);
+  return grpc::Status::OK;
+}
+
+}  // namespace semmap::server
