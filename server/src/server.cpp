@@ -98,6 +98,12 @@ class ServerImpl final : public Server {
   void Shutdown() override {
     std::lock_guard<std::mutex> lock(shutdown_mu_);
     if (done_) return;
+    if (!grpc_) {  // Start failed part way: nothing serves yet
+      if (registry_) registry_->Stop();
+      done_ = true;
+      done_cv_.notify_all();
+      return;
+    }
     spdlog::info("shutting down: {} s grace for in-flight calls", options_.shutdown_grace_s);
     // Refuse new calls first, so that a client that has seen NOT_SERVING is refused too.
     service_->BeginShutdown();

@@ -11,3 +11,11 @@ semmap_add_test(crash_test
   LABELS slow)
 target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(crash_test semmapd)
+
+# Classifier models in the server (in-process server, and the real semmapd for the SIGKILL
+# replay); a small random forest trained in the test.
+semmap_add_test(classify_server_test
+  SOURCES classify_server_test.cpp
+  LIBS semmap_server semmap_classifier semmap_proto)
+target_compile_definitions(classify_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
+add_dependencies(classify_server_test semmapd)
