@@ -9,6 +9,7 @@ add_executable(semmap
   cli/server_client.cpp
   cli/online_commands.cpp
   cli/classify_commands.cpp
+  cli/model_commands.cpp
 )
 # server_flags.h (the semmapd flags `semmap serve` shares) lives beside the server's sources.
 target_include_directories(semmap PRIVATE ${PROJECT_SOURCE_DIR}/server/src)

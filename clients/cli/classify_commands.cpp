@@ -12,6 +12,7 @@
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/readers.h"
+#include "server_client.h"
 
 namespace semmap::cli {
 namespace {
@@ -203,6 +204,7 @@ int RunTrain(const TrainArgs& a) {
 
 struct ClassifyArgs {
   std::string model, out, file, format = "auto";
+  std::string server;  // set: --model names a model of that server (ClassifyScan)
   bool json = false;
 };
 
@@ -234,7 +236,54 @@ Status WriteClassified(const std::string& path, const Scan& scan,
   return Status::Ok();
 }
 
+// `semmap classify --server`: the server's model classifies, nothing is fused.
+int RunClassifyOnServer(const ClassifyArgs& a) {
+  auto scan = ReadDataFile(a.file, a.format, nullptr);
+  if (!scan.ok()) return Fail(scan.status());
+  ServerClient client(a.server);
+  v1::ModelInfo model;
+  grpc::Status st = client.GetModel(a.model, &model);
+  if (!st.ok()) return FailRpc(st, a.server);
+  const auto t0 = std::chrono::steady_clock::now();
+  ServerClient::Classification c;
+  st = client.ClassifyScan(a.model, *scan, false, &c);
+  if (!st.ok()) return FailRpc(st, a.server);
+  const double s = Seconds(t0);
+  cls::PointClassification r;
+  std::vector<uint64_t> counts(static_cast<size_t>(model.schema().classes_size()), 0);
+  for (size_t i = 0; i < c.class_ids.size(); ++i) {
+    const bool known = c.class_ids[i] < counts.size();
+    r.labels.push_back(known ? static_cast<int>(c.class_ids[i]) : -1);
+    r.confidence.push_back(c.confidence[i]);
+    if (known) ++counts[c.class_ids[i]];
+  }
+  if (Status w = WriteClassified(a.out, *scan, r); !w.ok()) return Fail(w.WithContext("--out"));
+  if (a.json) {
+    nlohmann::json per;
+    for (size_t k = 0; k < counts.size(); ++k) per[model.schema().classes(k).name()] = counts[k];
+    std::cout << nlohmann::json{{"file", a.file},
+                                {"out", a.out},
+                                {"points", scan->size()},
+                                {"server", a.server},
+                                {"model", a.model},
+                                {"backend", model.backend()},
+                                {"schema", model.schema().name()},
+                                {"classify_s", s},
+                                {"classes", per}}
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << "classified " << scan->size() << " points with model '" << a.model << "' ("
+              << model.backend() << ") on " << a.server << " in " << Fmt(s) << " s -> " << a.out
+              << "\n";
+    for (size_t k = 0; k < counts.size(); ++k)
+      std::cout << "  " << model.schema().classes(k).name() << ": " << counts[k] << "\n";
+  }
+  return 0;
+}
+
 int RunClassify(const ClassifyArgs& a) {
+  if (!a.server.empty()) return RunClassifyOnServer(a);
   auto classifier = cls::Classifier::Load(a.model);
   if (!classifier.ok()) return Fail(classifier.status().WithContext("--model"));
   auto scan = ReadDataFile(a.file, a.format, nullptr);
@@ -363,7 +412,10 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
   {
     auto a = std::make_shared<ClassifyArgs>();
     CLI::App* c = app.add_subcommand("classify", "Classify every point of a file");
-    c->add_option("--model", a->model, "Model file")->required();
+    c->add_option("--model", a->model, "Model file (with --server: a model of the server)")
+        ->required();
+    c->add_option("--server", a->server,
+                  "Classify on this semmapd (HOST:PORT) with its model --model; fuses nothing");
     c->add_option("--out", a->out, "Output .ply or .pcd (x y z label confidence)")->required();
     c->add_option("--format", a->format, "Input format");
     c->add_flag("--json", a->json, "Print JSON");

@@ -18,5 +18,6 @@ void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, inf
 void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);  // status
 void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
+void AddModelsCommands(CLI::App& app, int* exit_code);    // models upload, list, info, delete
 
 }  // namespace semmap::cli

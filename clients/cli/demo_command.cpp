@@ -4,6 +4,7 @@
 // the map through the API, and check the exported map file equals one built offline from the same
 // scans. The classifier and planning stages join here as they are built.
 #include <chrono>
+#include <functional>
 #include <filesystem>
 #include <iomanip>
 #include <iostream>
@@ -21,6 +22,7 @@
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
+#include "semmap/classifier/pipeline.h"
 
 namespace semmap::cli {
 namespace {
@@ -84,6 +86,201 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
     }
   }
   return false;
+}
+
+// The classifier in the server: a model trained on another generated street (another seed, so
+// another layout) is uploaded, a map names it, and the demo street's scans are ingested WITHOUT
+// labels: the server classifies them before fusion. The fused labels are scored against the map
+// "demo" fused from the same scans with their ground-truth labels, voxel by voxel, and against
+// the scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
+// Returns 0 or the exit code of a failure.
+int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
+                       const DemoScene& scene, const std::vector<Scan>& scans,
+                       const std::function<void(const std::string&)>& say, nlohmann::json* out) {
+  auto fmt = [](double v, int digits) {
+    std::ostringstream o;
+    o << std::fixed << std::setprecision(digits) << v;
+    return o.str();
+  };
+  const LabelSchema& schema = DemoScene::Schema();
+  // 1. Train on another street: 4 sweeps of the scene with seed + 1000.
+  auto t0 = std::chrono::steady_clock::now();
+  DemoSceneOptions train_options;
+  train_options.seed = a.seed + 1000;
+  auto train_scene = DemoScene::Generate(train_options);
+  if (!train_scene.ok()) return Fail(train_scene.status());
+  LidarOptions lidar;
+  lidar.azimuth_step_deg = 1.0;
+  auto train_scans = train_scene->ScanAlong(4, 15.0, lidar);
+  if (!train_scans.ok()) return Fail(train_scans.status());
+  auto config = classifier::DefaultClassifierConfig("unary.rf");
+  if (!config.ok()) return Fail(config.status());
+  config->options.forest_trees = 20;
+  auto model = classifier::Classifier::Create(*config, schema);
+  if (!model.ok()) return Fail(model.status());
+  if (Status s = model->Train(*train_scans); !s.ok()) return Fail(s);
+  auto bytes = model->SaveToBytes();
+  if (!bytes.ok()) return Fail(bytes.status());
+  size_t train_points = 0;
+  for (const Scan& s : *train_scans) train_points += s.size();
+  say("[classifier] unary.rf (" + std::to_string(config->options.forest_trees) +
+      " trees) trained on another street (seed " + std::to_string(train_options.seed) + ", " +
+      std::to_string(train_points) + " labelled points) in " + fmt(Seconds(t0), 1) + " s");
+
+  // 2. Upload it and create a map naming it (the previous run's map and model go first).
+  const std::string map = "demo-classified", model_name = "demo-rf";
+  {
+    v1::MapInfo old;
+    if (client.GetMap(map, &old).ok()) {
+      if (grpc::Status s = client.DeleteMap(map); !s.ok()) return FailRpc(s, address);
+    }
+    v1::ModelInfo old_model;
+    if (client.GetModel(model_name, &old_model).ok()) {
+      if (grpc::Status s = client.DeleteModel(model_name); !s.ok()) return FailRpc(s, address);
+    }
+  }
+  v1::ModelInfo uploaded;
+  if (grpc::Status s = client.UploadModel(model_name, *bytes, &uploaded); !s.ok()) {
+    return FailRpc(s, address);
+  }
+  {
+    v1::CreateMapRequest req;
+    req.set_name(map);
+    req.mutable_config()->set_resolution_m(a.resolution);
+    req.mutable_config()->set_label_schema("demo");
+    req.mutable_config()->set_max_range_m(a.max_range);
+    req.mutable_config()->set_model(model_name);
+    v1::MapInfo info;
+    if (grpc::Status s = client.CreateMap(req, &info); !s.ok()) return FailRpc(s, address);
+  }
+  say("[classifier] model '" + model_name + "' uploaded (" +
+      std::to_string(uploaded.size_bytes() / 1024) + " KiB); map '" + map + "' names it");
+
+  // 3. The demo street's sweeps without labels: classified by the server, then fused.
+  t0 = std::chrono::steady_clock::now();
+  std::vector<uint64_t> seqs;
+  for (size_t i = 0; i < scans.size(); ++i) {
+    Scan unlabelled = scans[i];
+    unlabelled.labels.clear();
+    char file[32];
+    std::snprintf(file, sizeof file, "sweep_%03zu", i);
+    ScanUpload up;
+    up.scan = &unlabelled;
+    up.map = map;
+    up.client_scan_id = ClientScanIdFor(file, unlabelled, false);
+    v1::IngestScanResponse resp;
+    int retries = 0;
+    if (grpc::Status s = client.IngestScan(&up, 300, &resp, &retries); !s.ok()) {
+      return FailRpc(s, address);
+    }
+    if (resp.classified_by() != model_name) {
+      return Fail(Status::Internal("scan " + std::to_string(resp.seq()) +
+                                   " was not classified by the map's model"));
+    }
+    seqs.push_back(resp.seq());
+  }
+  for (uint64_t seq : seqs) {
+    while (true) {
+      v1::ScanStatus st;
+      if (grpc::Status s = client.GetScanStatus(map, seq, &st); !s.ok()) {
+        return FailRpc(s, address);
+      }
+      if (st.state() == v1::ScanStatus::STATE_FAILED) {
+        return Fail(Status::Internal("scan " + std::to_string(seq) +
+                                     " failed: " + st.failure_reason()));
+      }
+      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) break;
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
+  }
+  const double t_fused = Seconds(t0);
+  say("[classifier] " + std::to_string(seqs.size()) +
+      " unlabelled sweeps classified and fused in " + fmt(t_fused, 1) + " s");
+
+  // 4. Scores. Voxels: the labelled occupied voxels of the classified map against the same
+  // voxels of the ground-truth map "demo" (QueryPoints at their centres) and against the scene.
+  std::vector<RegionVoxel> voxels;
+  {
+    const auto bounds = scene.Bounds();
+    grpc::Status s = LabelledVoxels(client, map, bounds.min() - Eigen::Vector3d::Constant(1.0),
+                                    bounds.max() + Eigen::Vector3d::Constant(1.0), &voxels);
+    if (!s.ok()) return FailRpc(s, address);
+  }
+  size_t compared = 0, agree = 0, consistent = 0;
+  std::vector<size_t> truth_count(schema.size(), 0), truth_hit(schema.size(), 0);
+  constexpr size_t kBatch = 50'000;
+  for (size_t b = 0; b < voxels.size(); b += kBatch) {
+    const size_t e = std::min(voxels.size(), b + kBatch);
+    v1::QueryPointsRequest q;
+    q.set_map("demo");
+    q.set_top_labels(1);
+    for (size_t i = b; i < e; ++i) {
+      for (int k = 0; k < 3; ++k) q.add_xyz(voxels[i].center[k]);
+    }
+    v1::QueryPointsResponse r;
+    if (grpc::Status s = client.QueryPoints(q, &r); !s.ok()) return FailRpc(s, address);
+    for (size_t i = b; i < e; ++i) {
+      const int truth = r.argmax(static_cast<int>(i - b));
+      if (ClassInVoxel(scene, voxels[i].center, voxels[i].size,
+                       static_cast<uint16_t>(voxels[i].argmax))) {
+        ++consistent;
+      }
+      if (truth < 0) continue;
+      ++compared;
+      ++truth_count[truth];
+      if (truth == voxels[i].argmax) {
+        ++agree;
+        ++truth_hit[truth];
+      }
+    }
+  }
+  const double voxel_acc = 100.0 * agree / std::max<size_t>(compared, 1);
+  const double consistent_pct = 100.0 * consistent / std::max<size_t>(voxels.size(), 1);
+  say("[classifier] fused map: " + std::to_string(voxels.size()) +
+      " labelled occupied voxels; argmax = the ground-truth map's for " + fmt(voxel_acc, 1) +
+      " % of " + std::to_string(compared) + "; present in the scene geometry for " +
+      fmt(consistent_pct, 1) + " %");
+  {
+    std::string line = "   per class (voxel recall):";
+    nlohmann::json per = nlohmann::json::object();
+    for (size_t c = 0; c < schema.size(); ++c) {
+      if (truth_count[c] == 0) continue;
+      const double rc = 100.0 * truth_hit[c] / truth_count[c];
+      line += " " + schema.at(c).name + " " + fmt(rc, 0);
+      per[schema.at(c).name] = {{"voxels", truth_count[c]}, {"recall_percent", rc}};
+    }
+    say(line);
+    (*out)["per_class"] = per;
+  }
+
+  // Points: ClassifyScan on the middle sweep against its labels (nothing fused).
+  const Scan& probe = scans[scans.size() / 2];
+  ServerClient::Classification c;
+  t0 = std::chrono::steady_clock::now();
+  if (grpc::Status s = client.ClassifyScan(model_name, probe, false, &c); !s.ok()) {
+    return FailRpc(s, address);
+  }
+  const double t_classify = Seconds(t0);
+  size_t right = 0;
+  for (size_t i = 0; i < probe.size(); ++i) right += c.class_ids[i] == probe.labels[i];
+  const double point_acc = 100.0 * right / std::max<size_t>(probe.size(), 1);
+  say("[classifier] ClassifyScan of sweep " + std::to_string(scans.size() / 2) + " (" +
+      std::to_string(probe.size()) + " points, " + fmt(t_classify, 2) +
+      " s): point accuracy " + fmt(point_acc, 1) + " %");
+  (*out)["model"] = {{"name", model_name},
+                     {"backend", uploaded.backend()},
+                     {"trees", config->options.forest_trees},
+                     {"train_seed", train_options.seed},
+                     {"train_points", train_points},
+                     {"bytes", uploaded.size_bytes()}};
+  (*out)["map"] = map;
+  (*out)["fused_seconds"] = t_fused;
+  (*out)["labelled_voxels"] = voxels.size();
+  (*out)["voxels_compared"] = compared;
+  (*out)["voxel_accuracy_percent"] = voxel_acc;
+  (*out)["consistent_percent"] = consistent_pct;
+  (*out)["point_accuracy_percent"] = point_acc;
+  return 0;
 }
 
 int RunDemo(const DemoArgs& a) {
@@ -344,6 +541,14 @@ int RunDemo(const DemoArgs& a) {
   say("[file] " + map_path + " (" + std::to_string(std::filesystem::file_size(map_path) / 1024) +
       " KiB) loads and is identical to the map built offline from the same scans");
   summary["identical_to_offline"] = same;
+
+  // 8. The classifier in the server.
+  {
+    nlohmann::json jc;
+    const int rc = RunClassifierStage(a, client, address, *scene, *scans, say, &jc);
+    if (rc != 0) return rc;
+    summary["classifier"] = jc;
+  }
 
   (*server)->Shutdown();
   summary["seconds"] = Seconds(t_all);

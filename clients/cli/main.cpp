@@ -21,6 +21,7 @@ int main(int argc, char** argv) {
   semmap::cli::AddIngestCommand(app, &exit_code);
   semmap::cli::AddStatusCommand(app, &exit_code);
   semmap::cli::AddClassifyCommands(app, &exit_code);
+  semmap::cli::AddModelsCommands(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

@@ -113,7 +113,7 @@ int RunServe(const server::ServerOptions& options, bool json) {
 // ---- maps -----------------------------------------------------------------------------------
 
 struct CreateArgs {
-  std::string server, name, labels;
+  std::string server, name, labels, model;
   double resolution = 0;
   double max_range = -1;
   std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max",
@@ -128,6 +128,11 @@ void PrintMapText(const v1::MapInfo& m) {
             << "  schema       " << m.schema().name() << " (" << m.schema().classes_size()
             << " classes)\n"
             << "  fusion       " << FusionName(m.config().fusion()) << "\n"
+            << "  model        "
+            << (m.config().model().empty()
+                    ? std::string("none (unlabelled scans update occupancy only)")
+                    : m.config().model() + " (" + m.model().backend() + ")")
+            << "\n"
             << "  scans        " << m.scans_acknowledged() << " acknowledged, "
             << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
             << Queued(m) << " queued\n"
@@ -141,6 +146,7 @@ int RunCreate(const CreateArgs& a) {
   v1::MapConfig* c = req.mutable_config();
   c->set_resolution_m(a.resolution);
   c->set_max_range_m(a.max_range);
+  c->set_model(a.model);
   // A built-in name travels as the name; a schema file travels as its JSON.
   auto schema = ResolveSchema(a.labels);
   if (!schema.ok()) return FailLocal(schema.status().WithContext("--labels"));
@@ -172,7 +178,9 @@ int RunCreate(const CreateArgs& a) {
     std::cout << MapInfoToJson(info).dump(2) << "\n";
   } else {
     std::cout << "created map '" << info.name() << "' (" << info.config().resolution_m()
-              << " m, schema " << info.schema().name() << ")\n";
+              << " m, schema " << info.schema().name()
+              << (info.config().model().empty() ? "" : ", model " + info.config().model())
+              << ")\n";
   }
   return 0;
 }
@@ -242,6 +250,7 @@ struct IngestedScan {
   std::string file, id;
   uint64_t seq = 0, points_sent = 0, points_received = 0, dropped_nonfinite_read = 0;
   bool duplicate = false;
+  std::string classified_by;  // the map's model labels the scan before fusion
   int retries = 0;
   size_t block_points = 0;
   v1::ScanStatus status;  // with --wait
@@ -305,6 +314,7 @@ int RunIngest(const IngestArgs& a) {
     r.block_points = up.block_points;
     r.seq = resp.seq();
     r.duplicate = resp.duplicate();
+    r.classified_by = resp.classified_by();
     r.points_received = resp.points_received();
     done.push_back(std::move(r));
   }
@@ -358,6 +368,7 @@ int RunIngest(const IngestArgs& a) {
                           {"client_scan_id", r.id},
                           {"seq", r.seq},
                           {"duplicate", r.duplicate},
+                          {"classified_by", r.classified_by},
                           {"points_sent", r.points_sent},
                           {"points_received", r.points_received},
                           {"dropped_nonfinite_read", r.dropped_nonfinite_read},
@@ -389,6 +400,7 @@ int RunIngest(const IngestArgs& a) {
       std::cout << r.file << ": seq " << r.seq;
       if (r.duplicate) std::cout << " (already ingested, not fused again)";
       std::cout << ", " << r.points_received << " points";
+      if (!r.classified_by.empty()) std::cout << ", classified by model " << r.classified_by;
       if (r.retries > 0) std::cout << ", " << r.retries << " retries";
       if (a.wait) {
         std::cout << ", " << StateName(r.status.state());
@@ -476,6 +488,8 @@ nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
                                                   ? InnerLabelRule::kMax
                                                   : InnerLabelRule::kProduct)},
           {"max_range", c.max_range_m()},
+          {"model", c.model()},
+          {"model_backend", m.model().backend()},
           {"scans_acknowledged", m.scans_acknowledged()},
           {"scans_integrated", m.scans_integrated()},
           {"scans_failed", m.scans_failed()},
@@ -778,6 +792,9 @@ void AddMapsCommands(CLI::App& app, int* exit_code) {
   create->add_option("--top-k", c->top_k, "Classes kept per voxel with --layout topk: 2, 4, 8");
   create->add_option("--inner-occupancy", c->inner_occupancy, "Inner nodes: max, mean");
   create->add_option("--inner-labels", c->inner_labels, "Inner nodes: product, max");
+  create->add_option("--model", c->model,
+                     "Classifier model of the server (semmap models upload) that labels the "
+                     "scans sent without labels");
   create->add_flag("--json", c->json, "Print the new map's info as JSON");
   create->callback([c, exit_code] { *exit_code = RunCreate(*c); });
 

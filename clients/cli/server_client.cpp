@@ -406,4 +406,110 @@ grpc::Status ServerClient::ExportMap(const v1::ExportMapRequest& request,
   return reader->Finish();
 }
 
+grpc::Status ServerClient::UploadModel(const std::string& name, const std::string& bytes,
+                                       v1::ModelInfo* info) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, stream_timeout_s_);
+  auto writer = stub_->UploadModel(&ctx, info);
+  v1::UploadModelChunk header;
+  header.mutable_header()->set_name(name);
+  header.mutable_header()->set_size_bytes(bytes.size());
+  bool open = writer->Write(header);
+  constexpr size_t kChunk = 1 << 20;
+  for (size_t off = 0; open && off < bytes.size(); off += kChunk) {
+    v1::UploadModelChunk c;
+    c.set_data(bytes.data() + off, std::min(kChunk, bytes.size() - off));
+    open = writer->Write(c);
+  }
+  if (open) writer->WritesDone();
+  return writer->Finish();
+}
+
+grpc::Status ServerClient::ListModels(v1::ListModelsResponse* models) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  return stub_->ListModels(&ctx, v1::ListModelsRequest(), models);
+}
+
+grpc::Status ServerClient::GetModel(const std::string& name, v1::ModelInfo* info) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  v1::GetModelRequest req;
+  req.set_name(name);
+  return stub_->GetModel(&ctx, req, info);
+}
+
+grpc::Status ServerClient::DeleteModel(const std::string& name) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, timeout_s_);
+  v1::DeleteModelRequest req;
+  req.set_name(name);
+  v1::DeleteModelResponse resp;
+  return stub_->DeleteModel(&ctx, req, &resp);
+}
+
+grpc::Status ServerClient::ClassifyScan(const std::string& model, const Scan& scan,
+                                        bool want_probabilities, Classification* out,
+                                        size_t block_points) {
+  *out = Classification();
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx, stream_timeout_s_);
+  auto stream = stub_->ClassifyScan(&ctx);
+  const size_t n = scan.size();
+  v1::ClassifyScanChunk header;
+  v1::ClassifyScanHeader* h = header.mutable_header();
+  h->set_model(model);
+  h->set_num_points(n);
+  h->set_want_probabilities(want_probabilities);
+  if (scan.T_world_sensor) {
+    const Eigen::Isometry3d& T = *scan.T_world_sensor;
+    const Eigen::Quaterniond q(T.linear());
+    v1::Pose* p = h->mutable_t_world_sensor();
+    p->mutable_translation()->set_x(T.translation().x());
+    p->mutable_translation()->set_y(T.translation().y());
+    p->mutable_translation()->set_z(T.translation().z());
+    p->set_qx(q.x());
+    p->set_qy(q.y());
+    p->set_qz(q.z());
+    p->set_qw(q.w());
+  }
+  bool open = stream->Write(header);
+  const size_t bp = std::max<size_t>(block_points, 1);
+  for (size_t b = 0; open && b < n; b += bp) {
+    const size_t e = std::min(n, b + bp);
+    v1::ClassifyScanChunk chunk;
+    v1::PointBlock* pb = chunk.mutable_points();
+    // Doubles: the server classifies exactly the points read.
+    pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
+    for (size_t i = b; i < e; ++i) {
+      for (int k = 0; k < 3; ++k) pb->add_xyz_f64(scan.points[i][k]);
+    }
+    if (scan.intensity.size() == n) {
+      for (size_t i = b; i < e; ++i) pb->add_intensity(scan.intensity[i]);
+    }
+    if (scan.rgb.size() == 3 * n) {
+      pb->set_rgb(reinterpret_cast<const char*>(scan.rgb.data() + 3 * b), 3 * (e - b));
+    }
+    open = stream->Write(chunk);
+  }
+  if (open) stream->WritesDone();
+  v1::ClassifyScanPage page;
+  while (stream->Read(&page)) {
+    if (page.has_schema()) out->schema = page.schema();
+    out->num_classes = page.num_classes();
+    out->class_ids.insert(out->class_ids.end(), page.class_ids().begin(), page.class_ids().end());
+    out->confidence.insert(out->confidence.end(), page.confidence().begin(),
+                           page.confidence().end());
+    out->probabilities.insert(out->probabilities.end(), page.probabilities().begin(),
+                              page.probabilities().end());
+  }
+  grpc::Status s = stream->Finish();
+  if (s.ok() && out->class_ids.size() != n) {
+    return grpc::Status(grpc::StatusCode::INTERNAL,
+                        "ClassifyScan answered " + std::to_string(out->class_ids.size()) +
+                            " points of " + std::to_string(n));
+  }
+  return s;
+}
+
 }  // namespace semmap::cli

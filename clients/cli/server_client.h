@@ -7,6 +7,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include <grpcpp/grpcpp.h>
 
@@ -80,6 +81,26 @@ class ServerClient {
   /// Streams the export's chunks; `on_chunk` returns false to stop (the call is then cancelled).
   grpc::Status ExportMap(const v1::ExportMapRequest& request,
                          const std::function<bool(const v1::ExportChunk&)>& on_chunk);
+
+  /// Classifier models: `bytes` is a model file as `semmap train` writes it, streamed in chunks
+  /// of 1 MiB.
+  grpc::Status UploadModel(const std::string& name, const std::string& bytes,
+                           v1::ModelInfo* info);
+  grpc::Status ListModels(v1::ListModelsResponse* models);
+  grpc::Status GetModel(const std::string& name, v1::ModelInfo* info);
+  grpc::Status DeleteModel(const std::string& name);
+
+  /// ClassifyScan: per point of `scan` (in order) its class id (65535: none) and confidence,
+  /// and with `want_probabilities` every class's probability (points x num_classes).
+  struct Classification {
+    std::vector<uint32_t> class_ids;
+    std::vector<float> confidence;
+    std::vector<float> probabilities;
+    uint32_t num_classes = 0;
+    v1::LabelSchema schema;
+  };
+  grpc::Status ClassifyScan(const std::string& model, const Scan& scan, bool want_probabilities,
+                            Classification* out, size_t block_points = 65536);
 
  private:
   void SetDeadline(grpc::ClientContext* ctx, double seconds) const;

@@ -13,11 +13,12 @@ set(semmap_python_env
     PYTHONPATH=${semmap_python_path}
     PYTHONDONTWRITEBYTECODE=1
     SEMMAPD=$<TARGET_FILE:semmapd>
+    SEMMAP_CLI=$<TARGET_FILE:semmap>
     SEMMAP_SOURCE_DIR=${PROJECT_SOURCE_DIR})
 # test_kitti and test_lifecycle take minutes in the sanitizer build (KITTI frames, dozens of
 # dense scans), so they are labelled slow; the server code they run is covered there by the C++
 # suites.
-foreach(suite test_wire test_client test_kitti test_lifecycle)
+foreach(suite test_wire test_client test_kitti test_lifecycle test_models)
   set(labels python)
   if(suite STREQUAL "test_kitti" OR suite STREQUAL "test_lifecycle")
     list(APPEND labels slow)

@@ -19,7 +19,7 @@ import pkgutil
 __path__ = pkgutil.extend_path(__path__, __name__)
 
 from semmap.client import (FREE, MAX_BLOCK_POINTS, NO_LABEL, OCCUPIED, UNKNOWN,  # noqa: E402
-                           Client, IngestResult, MapEvent, MapWatch, PointsResult,
+                           ClassifyResult, Client, IngestResult, MapEvent, MapWatch, PointsResult,
                            RegionPage,
                            quaternion_from_rotation)
 from semmap.errors import (AlreadyExistsError, InvalidArgumentError, NotFoundError,  # noqa: E402
@@ -28,7 +28,7 @@ from semmap.errors import (AlreadyExistsError, InvalidArgumentError, NotFoundErr
 from semmap.v1 import map_service_pb2 as pb  # noqa: E402
 
 __all__ = [
-    "AlreadyExistsError", "Client", "FREE", "IngestResult", "InvalidArgumentError",
+    "AlreadyExistsError", "ClassifyResult", "Client", "FREE", "IngestResult", "InvalidArgumentError",
     "MAX_BLOCK_POINTS", "MapEvent", "MapWatch", "NO_LABEL", "NotFoundError", "OCCUPIED",
     "OutOfRangeError",
     "PointsResult", "RegionPage", "ResourceExhaustedError", "SemmapError", "UNKNOWN",

@@ -64,6 +64,22 @@ class IngestResult:
     duplicate: bool  # the scan id was acknowledged before; seq is the original one
     points_received: int
     attempts: int  # 1 + the RESOURCE_EXHAUSTED retries it took
+    # The model that labels the scan before it is fused (sent without labels to a map with a
+    # model); empty when the scan is fused as sent.
+    classified_by: str = ""
+
+
+@dataclasses.dataclass
+class ClassifyResult:
+    """ClassifyScan's answer, one row per point sent (in order)."""
+
+    labels: np.ndarray  # (N,) int32 class id, -1 for a point with NaN/Inf coordinates
+    confidence: np.ndarray  # (N,) float32 probability of that class (0 for those)
+    probabilities: Optional[np.ndarray]  # (N, C) float32 with probabilities=True, else None
+    schema: "pb.LabelSchema"  # the model's classes
+
+    def __len__(self) -> int:
+        return len(self.labels)
 
 
 @dataclasses.dataclass
@@ -294,6 +310,9 @@ class Client:
         self._query_region_raw = self._channel.unary_stream(
             "/semmap.v1.MapService/QueryRegion",
             request_serializer=pb.QueryRegionRequest.SerializeToString)
+        self._classify_raw = self._channel.stream_stream(
+            "/semmap.v1.MapService/ClassifyScan",
+            request_serializer=pb.ClassifyScanChunk.SerializeToString)
 
     def close(self) -> None:
         if self._own_channel:
@@ -326,12 +345,14 @@ class Client:
     def create_map(self, name: str, resolution_m: float, label_schema: Union[str, dict] = "demo",
                    *, fusion="bayesian", layout="top_k", top_k: int = 0,
                    max_range_m: float = 0.0, inner_occupancy="max",
-                   inner_labels="product") -> "pb.MapInfo":
+                   inner_labels="product", model: str = "") -> "pb.MapInfo":
         """Creates a map; returns its MapInfo.
 
         ``label_schema`` is a built-in name (``demo``, ``semantickitti``, ``oakland5``, ...) or a
         schema as a dict / JSON string (docs/formats.md). Enumerations take their lower-case
-        names (``fusion="max_confidence"``) or the proto's values.
+        names (``fusion="max_confidence"``) or the proto's values. ``model`` names a model of the
+        server (``upload_model``) whose classes are the schema's: scans sent without labels are
+        classified with it before they are fused.
         """
         if isinstance(label_schema, dict):
             label_schema = json.dumps(label_schema)
@@ -340,7 +361,7 @@ class Client:
             fusion=_enum(fusion, _FUSION, "fusion"), layout=_enum(layout, _LAYOUT, "layout"),
             top_k=int(top_k), max_range_m=float(max_range_m),
             inner_occupancy=_enum(inner_occupancy, _INNER_OCCUPANCY, "inner_occupancy"),
-            inner_labels=_enum(inner_labels, _INNER_LABELS, "inner_labels"))
+            inner_labels=_enum(inner_labels, _INNER_LABELS, "inner_labels"), model=model)
         return self._call("CreateMap", pb.CreateMapRequest(name=name, config=config))
 
     def get_map(self, name: str) -> "pb.MapInfo":
@@ -465,7 +486,8 @@ class Client:
                 resp = self._stub.IngestScan(
                     chunks(), timeout=self.timeout_s if timeout_s is None else timeout_s)
                 return IngestResult(seq=resp.seq, duplicate=resp.duplicate,
-                                    points_received=resp.points_received, attempts=attempt)
+                                    points_received=resp.points_received, attempts=attempt,
+                                    classified_by=resp.classified_by)
             except grpc.RpcError as e:
                 if (e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or attempt > max_retries):
                     raise from_rpc_error(e, "IngestScan") from None
@@ -647,6 +669,121 @@ class Client:
         if not written:
             raise SemmapError(grpc.StatusCode.DATA_LOSS, "the export sent no files", "ExportMap")
         return written
+
+    # ---- classifier models ---------------------------------------------------------------
+
+    def upload_model(self, name: str, model: Union[bytes, str, os.PathLike],
+                     chunk_bytes: int = 1 << 20,
+                     timeout_s: Optional[float] = None) -> "pb.ModelInfo":
+        """Uploads a model file as ``semmap train`` writes it (its bytes, or its path); returns
+        its ModelInfo. The server checks that it loads: a corrupt file is InvalidArgumentError,
+        another format version a SemmapError with code FAILED_PRECONDITION, a name in use
+        AlreadyExistsError (names are immutable)."""
+        if isinstance(model, (bytes, bytearray, memoryview)):
+            data = bytes(model)
+        else:
+            with open(model, "rb") as f:
+                data = f.read()
+        if chunk_bytes < 1:
+            raise ValueError("chunk_bytes must be >= 1")
+
+        def chunks():
+            yield pb.UploadModelChunk(
+                header=pb.UploadModelHeader(name=name, size_bytes=len(data)))
+            for lo in range(0, len(data), chunk_bytes):
+                yield pb.UploadModelChunk(data=data[lo:lo + chunk_bytes])
+
+        try:
+            return self._stub.UploadModel(
+                chunks(), timeout=self.timeout_s if timeout_s is None else timeout_s)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e, "UploadModel") from None
+
+    def list_models(self) -> List["pb.ModelInfo"]:
+        """Every model of the server: name, backend, schema (classes), size, creation time and
+        the maps that use it."""
+        return list(self._call("ListModels", pb.ListModelsRequest()).models)
+
+    def get_model(self, name: str) -> "pb.ModelInfo":
+        return self._call("GetModel", pb.GetModelRequest(name=name))
+
+    def delete_model(self, name: str) -> None:
+        """Deletes a model; FAILED_PRECONDITION (naming the maps) while a map uses it."""
+        self._call("DeleteModel", pb.DeleteModelRequest(name=name))
+
+    def classify_scan(self, model: str, points: np.ndarray, *, T_world_sensor=None,
+                      intensity: Optional[np.ndarray] = None, rgb: Optional[np.ndarray] = None,
+                      probabilities: bool = False, block_size: int = 65536,
+                      timeout_s: Optional[float] = None) -> ClassifyResult:
+        """Classifies the points of one scan with a model of the server; nothing is fused.
+
+        ``points`` (N, 3) are in the world frame, or in the sensor frame with ``T_world_sensor``
+        (the features use heights: give the frame the model was trained in). They travel as
+        doubles, so the server classifies exactly these coordinates. Returns per point the class
+        id and its probability, and with ``probabilities=True`` every class's probability.
+        """
+        xyz = _points3(points, "points", np.float64)
+        n = xyz.shape[0]
+        if n == 0:
+            raise ValueError("points is empty")
+        if not 1 <= block_size <= MAX_BLOCK_POINTS:
+            raise ValueError(f"block_size must be 1..{MAX_BLOCK_POINTS} (got {block_size})")
+        if intensity is not None:
+            intensity = np.asarray(intensity, dtype=np.float32)
+            if intensity.shape != (n,):
+                raise ValueError(f"intensity must have shape ({n},), got {intensity.shape}")
+        if rgb is not None:
+            rgb = np.asarray(rgb)
+            if rgb.shape != (n, 3):
+                raise ValueError(f"rgb must have shape ({n}, 3), got {rgb.shape}")
+            rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+        header = pb.ClassifyScanHeader(model=model, num_points=n,
+                                       want_probabilities=probabilities)
+        if T_world_sensor is not None:
+            header.T_world_sensor.CopyFrom(_pose(T_world_sensor))
+
+        def chunks():
+            yield pb.ClassifyScanChunk(header=header)
+            for lo in range(0, n, block_size):
+                hi = min(n, lo + block_size)
+                data = _wire.packed_double(2, xyz[lo:hi].reshape(-1))
+                if intensity is not None:
+                    data += _wire.packed_float(6, intensity[lo:hi])
+                if rgb is not None:
+                    data += _wire.length_delimited(7, rgb[lo:hi].tobytes())
+                chunk = pb.ClassifyScanChunk()
+                chunk.MergeFromString(_wire.length_delimited(2, data))
+                yield chunk
+
+        ids, conf, probs = [], [], []
+        schema, classes = None, 0
+        try:
+            for raw in self._classify_raw(chunks(),
+                                          timeout=self.timeout_s if timeout_s is None
+                                          else timeout_s):
+                if schema is None:
+                    schema = pb.ClassifyScanPage.FromString(raw).schema
+                f = _wire.decode(raw, {2: "uint", 3: "<f4", 4: "<f4"}, (1, 5, 6, 8))
+                if int(f[1]) != sum(len(a) for a in ids):
+                    raise SemmapError(grpc.StatusCode.DATA_LOSS, "ClassifyScan pages out of "
+                                      "order", "ClassifyScan")
+                classes = int(f[5])
+                ids.append(f[2])
+                conf.append(f[3])
+                probs.append(f[4])
+        except grpc.RpcError as e:
+            raise from_rpc_error(e, "ClassifyScan") from None
+        labels = np.concatenate(ids) if ids else np.zeros(0, dtype=np.uint64)
+        if len(labels) != n:
+            raise SemmapError(grpc.StatusCode.DATA_LOSS,
+                              f"ClassifyScan answered {len(labels)} points of {n}",
+                              "ClassifyScan")
+        labels = np.where(labels == NO_LABEL, -1, labels.astype(np.int64)).astype(np.int32)
+        p = None
+        if probabilities:
+            p = np.concatenate(probs).astype(np.float32).reshape(n, classes)
+        return ClassifyResult(labels=labels, confidence=np.concatenate(conf).astype(np.float32),
+                              probabilities=p, schema=schema)
 
     def watch(self, map: str, after_seq: int = 0,
               timeout_s: Optional[float] = None) -> "MapWatch":
