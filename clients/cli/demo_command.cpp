@@ -90,12 +90,13 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
 
 // The classifier in the server: a model trained on another generated street (another seed, so
 // another layout) is uploaded, a map names it, and the demo street's scans are ingested WITHOUT
-// labels: the server classifies them before fusion. The fused labels are scored against the map
-// "demo" fused from the same scans with their ground-truth labels, voxel by voxel, and against
-// the scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
+// labels (the same drive with a sparser LIDAR, 1 degree between columns, to keep the demo quick):
+// the server classifies them before fusion. The fused labels are scored against the map "demo"
+// fused from the dense sweeps with their ground-truth labels, voxel by voxel, and against the
+// scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
 // Returns 0 or the exit code of a failure.
 int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
-                       const DemoScene& scene, const std::vector<Scan>& scans,
+                       const DemoScene& scene,
                        const std::function<void(const std::string&)>& say, nlohmann::json* out) {
   auto fmt = [](double v, int digits) {
     std::ostringstream o;
@@ -103,7 +104,11 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
     return o.str();
   };
   const LabelSchema& schema = DemoScene::Schema();
-  // 1. Train on another street: 4 sweeps of the scene with seed + 1000.
+  if (a.scans == 0) {
+    say("[classifier] skipped: no sweeps (--scans 0)");
+    return 0;
+  }
+  // 1. Train on another street: 3 sweeps of the scene with seed + 1000.
   auto t0 = std::chrono::steady_clock::now();
   DemoSceneOptions train_options;
   train_options.seed = a.seed + 1000;
@@ -111,11 +116,14 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   if (!train_scene.ok()) return Fail(train_scene.status());
   LidarOptions lidar;
   lidar.azimuth_step_deg = 1.0;
-  auto train_scans = train_scene->ScanAlong(4, 15.0, lidar);
+  auto train_scans = train_scene->ScanAlong(3, 20.0, lidar);
   if (!train_scans.ok()) return Fail(train_scans.status());
+  auto sweeps = scene.ScanAlong(a.scans, a.spacing, lidar);
+  if (!sweeps.ok()) return Fail(sweeps.status());
+  const std::vector<Scan>& scans = *sweeps;
   auto config = classifier::DefaultClassifierConfig("unary.rf");
   if (!config.ok()) return Fail(config.status());
-  config->options.forest_trees = 20;
+  config->options.forest_trees = 10;
   auto model = classifier::Classifier::Create(*config, schema);
   if (!model.ok()) return Fail(model.status());
   if (Status s = model->Train(*train_scans); !s.ok()) return Fail(s);
@@ -194,8 +202,11 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
     }
   }
   const double t_fused = Seconds(t0);
-  say("[classifier] " + std::to_string(seqs.size()) +
-      " unlabelled sweeps classified and fused in " + fmt(t_fused, 1) + " s");
+  size_t sent_points = 0;
+  for (const Scan& s : scans) sent_points += s.size();
+  say("[classifier] " + std::to_string(seqs.size()) + " unlabelled sweeps (" +
+      std::to_string(sent_points) + " points) classified by the server and fused in " +
+      fmt(t_fused, 1) + " s");
 
   // 4. Scores. Voxels: the labelled occupied voxels of the classified map against the same
   // voxels of the ground-truth map "demo" (QueryPoints at their centres) and against the scene.
@@ -545,7 +556,7 @@ int RunDemo(const DemoArgs& a) {
   // 8. The classifier in the server.
   {
     nlohmann::json jc;
-    const int rc = RunClassifierStage(a, client, address, *scene, *scans, say, &jc);
+    const int rc = RunClassifierStage(a, client, address, *scene, say, &jc);
     if (rc != 0) return rc;
     summary["classifier"] = jc;
   }
