@@ -490,4 +490,66 @@ TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
   EXPECT_GT(road_hits, 0);
 }
 
+TEST_F(CliServerTest, ModelsUploadListInfoDeleteMapsWithAModelAndClassifyOnTheServer) {
+  // A model trained offline on the floor-and-wall scan ("ground" schema).
+  WriteFile("train.xyz", FloorAndWall());
+  const json t = RunJson({"train", "--backend", "unary.rf", "--trees", "3", "--labels", "ground",
+                          "--out", Path("fw.smodel"), "--json", Path("train.xyz")});
+  ASSERT_EQ(t["backend"], "unary.rf");
+  StartServer();
+  const json up = RunJson({"models", "upload", "--server", server_, "fw", Path("fw.smodel"),
+                           "--json"});
+  EXPECT_EQ(up["name"], "fw");
+  EXPECT_EQ(up["backend"], "unary.rf");
+  EXPECT_EQ(up["schema"], "ground");
+  EXPECT_EQ(up["size_bytes"].get<uint64_t>(), fs::file_size(Path("fw.smodel")));
+  ExpectFailure({"models", "upload", "--server", server_, "fw", Path("fw.smodel")}, 2,
+                "ALREADY_EXISTS");
+  WriteFile("junk.smodel", "not a model");
+  ExpectFailure({"models", "upload", "--server", server_, "junk", Path("junk.smodel")}, 2,
+                "INVALID_ARGUMENT");
+  const json l = RunJson({"models", "list", "--server", server_, "--json"});
+  ASSERT_EQ(l["models"].size(), 1u);
+  EXPECT_EQ(l["models"][0]["classes"].size(), 2u);
+  ExpectFailure({"models", "info", "--server", server_, "nope"}, 3, "NOT_FOUND");
+
+  // A map naming it; a schema mismatch is refused.
+  ExpectFailure({"maps", "create", "--server", server_, "bad", "--resolution", "0.2", "--labels",
+                 "demo", "--model", "fw"},
+                2, "FAILED_PRECONDITION");
+  const json m = RunJson({"maps", "create", "--server", server_, "room", "--resolution", "0.2",
+                          "--labels", "ground", "--model", "fw", "--json"});
+  EXPECT_EQ(m["model"], "fw");
+  EXPECT_EQ(m["model_backend"], "unary.rf");
+  // Unlabelled points (x y z) are classified by the server before fusion.
+  std::istringstream in(FloorAndWall(0.1, 0.33));
+  std::ostringstream unlabelled;
+  for (std::string line; std::getline(in, line);) {
+    unlabelled << line.substr(0, line.rfind(' ')) << "\n";
+  }
+  WriteFile("scan.xyz", unlabelled.str());
+  const json ing = RunJson({"ingest", "--server", server_, "--map", "room", "--origin", "2,0,1.5",
+                            "--wait", "--json", Path("scan.xyz")});
+  ASSERT_EQ(ing["scans"].size(), 1u);
+  EXPECT_EQ(ing["scans"][0]["classified_by"], "fw");
+  EXPECT_EQ(ing["scans"][0]["state"], "integrated");
+  ExpectFailure({"models", "delete", "--server", server_, "fw"}, 2, "FAILED_PRECONDITION");
+
+  // classify --server writes what classify with the model file writes offline.
+  const json online = RunJson({"classify", "--server", server_, "--model", "fw", "--out",
+                               Path("online.ply"), "--json", Path("scan.xyz")});
+  EXPECT_EQ(online["model"], "fw");
+  const json offline = RunJson({"classify", "--model", Path("fw.smodel"), "--out",
+                                Path("offline.ply"), "--json", Path("scan.xyz")});
+  EXPECT_EQ(online["classes"], offline["classes"]);
+  EXPECT_EQ(ReadAll(Path("online.ply")), ReadAll(Path("offline.ply")));
+  ExpectFailure({"classify", "--server", server_, "--model", "nope", "--out", Path("x.ply"),
+                 Path("scan.xyz")},
+                3, "NOT_FOUND");
+
+  RunJson({"maps", "delete", "--server", server_, "room", "--json"});
+  EXPECT_EQ(RunJson({"models", "delete", "--server", server_, "fw", "--json"})["deleted"], "fw");
+  EXPECT_EQ(RunJson({"models", "list", "--server", server_, "--json"})["models"].size(), 0u);
+}
+
 }  // namespace
