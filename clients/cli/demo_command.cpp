@@ -4,8 +4,8 @@
 // the map through the API, and check the exported map file equals one built offline from the same
 // scans. The classifier and planning stages join here as they are built.
 #include <chrono>
-#include <functional>
 #include <filesystem>
+#include <functional>
 #include <iomanip>
 #include <iostream>
 
@@ -96,8 +96,8 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
 // scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
 // Returns 0 or the exit code of a failure.
 int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
-                       const DemoScene& scene,
-                       const std::function<void(const std::string&)>& say, nlohmann::json* out) {
+                       const DemoScene& scene, const std::function<void(const std::string&)>& say,
+                       nlohmann::json* out) {
   auto fmt = [](double v, int digits) {
     std::ostringstream o;
     o << std::fixed << std::setprecision(digits) << v;
@@ -194,8 +194,8 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
         return FailRpc(s, address);
       }
       if (st.state() == v1::ScanStatus::STATE_FAILED) {
-        return Fail(Status::Internal("scan " + std::to_string(seq) +
-                                     " failed: " + st.failure_reason()));
+        return Fail(
+            Status::Internal("scan " + std::to_string(seq) + " failed: " + st.failure_reason()));
       }
       if (st.state() == v1::ScanStatus::STATE_INTEGRATED) break;
       std::this_thread::sleep_for(std::chrono::milliseconds(20));
@@ -276,8 +276,8 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   for (size_t i = 0; i < probe.size(); ++i) right += c.class_ids[i] == probe.labels[i];
   const double point_acc = 100.0 * right / std::max<size_t>(probe.size(), 1);
   say("[classifier] ClassifyScan of sweep " + std::to_string(scans.size() / 2) + " (" +
-      std::to_string(probe.size()) + " points, " + fmt(t_classify, 2) +
-      " s): point accuracy " + fmt(point_acc, 1) + " %");
+      std::to_string(probe.size()) + " points, " + fmt(t_classify, 2) + " s): point accuracy " +
+      fmt(point_acc, 1) + " %");
   (*out)["model"] = {{"name", model_name},
                      {"backend", uploaded.backend()},
                      {"trees", config->options.forest_trees},

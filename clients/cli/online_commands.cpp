@@ -179,8 +179,7 @@ int RunCreate(const CreateArgs& a) {
   } else {
     std::cout << "created map '" << info.name() << "' (" << info.config().resolution_m()
               << " m, schema " << info.schema().name()
-              << (info.config().model().empty() ? "" : ", model " + info.config().model())
-              << ")\n";
+              << (info.config().model().empty() ? "" : ", model " + info.config().model()) << ")\n";
   }
   return 0;
 }

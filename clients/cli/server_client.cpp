@@ -505,9 +505,9 @@ grpc::Status ServerClient::ClassifyScan(const std::string& model, const Scan& sc
   }
   grpc::Status s = stream->Finish();
   if (s.ok() && out->class_ids.size() != n) {
-    return grpc::Status(grpc::StatusCode::INTERNAL,
-                        "ClassifyScan answered " + std::to_string(out->class_ids.size()) +
-                            " points of " + std::to_string(n));
+    return grpc::Status(grpc::StatusCode::INTERNAL, "ClassifyScan answered " +
+                                                        std::to_string(out->class_ids.size()) +
+                                                        " points of " + std::to_string(n));
   }
   return s;
 }

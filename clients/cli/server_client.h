@@ -84,8 +84,7 @@ class ServerClient {
 
   /// Classifier models: `bytes` is a model file as `semmap train` writes it, streamed in chunks
   /// of 1 MiB.
-  grpc::Status UploadModel(const std::string& name, const std::string& bytes,
-                           v1::ModelInfo* info);
+  grpc::Status UploadModel(const std::string& name, const std::string& bytes, v1::ModelInfo* info);
   grpc::Status ListModels(v1::ListModelsResponse* models);
   grpc::Status GetModel(const std::string& name, v1::ModelInfo* info);
   grpc::Status DeleteModel(const std::string& name);

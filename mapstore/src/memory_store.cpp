@@ -271,8 +271,8 @@ class MemoryStoreImpl final : public MemoryStore {
     SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, "x"));
     std::lock_guard<std::mutex> lock(mu_);
     std::vector<std::string> out;
-    for (auto it = objects_.lower_bound({kind, ""}); it != objects_.end() && it->first.first == kind;
-         ++it) {
+    for (auto it = objects_.lower_bound({kind, ""});
+         it != objects_.end() && it->first.first == kind; ++it) {
       out.push_back(it->first.second);
     }
     return out;

@@ -51,8 +51,7 @@ Status ValidateObjectWrites(const std::vector<ObjectWrite>& writes) {
     }
     if (w.value && w.value->size() > kMaxStoreRecordBytes) {
       return Status::ResourceExhausted("object " + w.kind + "/" + w.name + " has " +
-                                       std::to_string(w.value->size()) +
-                                       " bytes; the limit is " +
+                                       std::to_string(w.value->size()) + " bytes; the limit is " +
                                        std::to_string(kMaxStoreRecordBytes));
     }
   }

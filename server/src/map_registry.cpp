@@ -53,7 +53,8 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
   // or between deleting a map and its binding.
   for (const auto& [map, model] : bindings) {
     Status s = models->Unbind(map);
-    if (!s.ok()) spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
+    if (!s.ok())
+      spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
   }
   for (int i = 0; i < std::max(1, o.workers); ++i) {
     r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });

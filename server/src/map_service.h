@@ -53,8 +53,7 @@ class MapServiceImpl final : public v1::MapService::Service {
                            v1::ModelInfo*) override;
   grpc::Status ListModels(grpc::ServerContext*, const v1::ListModelsRequest*,
                           v1::ListModelsResponse*) override;
-  grpc::Status GetModel(grpc::ServerContext*, const v1::GetModelRequest*,
-                        v1::ModelInfo*) override;
+  grpc::Status GetModel(grpc::ServerContext*, const v1::GetModelRequest*, v1::ModelInfo*) override;
   grpc::Status DeleteModel(grpc::ServerContext*, const v1::DeleteModelRequest*,
                            v1::DeleteModelResponse*) override;
   grpc::Status ClassifyScan(

@@ -497,8 +497,8 @@ TEST_F(CliServerTest, ModelsUploadListInfoDeleteMapsWithAModelAndClassifyOnTheSe
                           "--out", Path("fw.smodel"), "--json", Path("train.xyz")});
   ASSERT_EQ(t["backend"], "unary.rf");
   StartServer();
-  const json up = RunJson({"models", "upload", "--server", server_, "fw", Path("fw.smodel"),
-                           "--json"});
+  const json up =
+      RunJson({"models", "upload", "--server", server_, "fw", Path("fw.smodel"), "--json"});
   EXPECT_EQ(up["name"], "fw");
   EXPECT_EQ(up["backend"], "unary.rf");
   EXPECT_EQ(up["schema"], "ground");

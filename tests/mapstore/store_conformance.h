@@ -1019,8 +1019,8 @@ TEST_P(StoreConformanceTest, ObjectsRoundTripListInOrderAndDeleteAtomically) {
   ASSERT_TRUE(b.has_value());
   EXPECT_EQ(*b, "y");
   // A rejected write changes nothing.
-  Status twice = store().WriteObjects({{"model", "z", std::string("1")},
-                                        {"model", "z", std::string("2")}});
+  Status twice =
+      store().WriteObjects({{"model", "z", std::string("1")}, {"model", "z", std::string("2")}});
   EXPECT_EQ(twice.code(), StatusCode::kInvalidArgument) << twice.ToString();
   Status bad_kind = store().WriteObjects({{"Model", "z", std::string("1")}});
   EXPECT_EQ(bad_kind.code(), StatusCode::kInvalidArgument);

@@ -38,8 +38,8 @@ using test_client::DownloadMap;
 using test_client::MapDifference;
 using test_client::OfflineMap;
 using test_client::ScanSequence;
-using test_client::SendScan;
 using test_client::Semmapd;
+using test_client::SendScan;
 using test_client::Tail;
 namespace v1 = ::semmap::v1;
 
