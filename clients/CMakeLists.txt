@@ -11,6 +11,7 @@ add_executable(semmap
   cli/classify_commands.cpp
   cli/traversable_command.cpp
   cli/plan_command.cpp
+  cli/model_commands.cpp
 )
 # server_flags.h (the semmapd flags `semmap serve` shares) lives beside the server's sources.
 target_include_directories(semmap PRIVATE ${PROJECT_SOURCE_DIR}/server/src)

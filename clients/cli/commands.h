@@ -20,5 +20,6 @@ void AddStatusCommand(CLI::App& app, int* exit_code);  // status
 void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
 void AddTraversableCommand(CLI::App& app, int* exit_code);  // traversable (offline and online)
 void AddPlanCommand(CLI::App& app, int* exit_code);       // plan (a map file, or --map online)
+void AddModelsCommands(CLI::App& app, int* exit_code);    // models upload, list, info, delete
 
 }  // namespace semmap::cli

@@ -23,6 +23,7 @@ int main(int argc, char** argv) {
   semmap::cli::AddClassifyCommands(app, &exit_code);
   semmap::cli::AddTraversableCommand(app, &exit_code);
   semmap::cli::AddPlanCommand(app, &exit_code);
+  semmap::cli::AddModelsCommands(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
