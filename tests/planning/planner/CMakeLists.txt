@@ -14,3 +14,10 @@ semmap_add_test(planner_oakland_test
   SOURCES oakland_planner_test.cpp
   LIBS semmap_planner semmap_mapstore
   LABELS slow)
+
+# `semmap plan` end to end, offline and against a real `semmap serve`.
+semmap_add_test(plan_cli_test
+  SOURCES plan_cli_test.cpp
+  LIBS nlohmann_json::nlohmann_json)
+add_dependencies(plan_cli_test semmap)
+target_compile_definitions(plan_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
