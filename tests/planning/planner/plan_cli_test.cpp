@@ -110,7 +110,9 @@ void ExpectThroughTheDoor(const json& j) {
   for (const json& w : j["waypoints"]) {
     const double x = w[0], y = w[1], z = w[2];
     EXPECT_LT(z, 0.2) << "a ground robot's waypoints are surface voxel centres";
-    if (x > 2.9 - 0.2 && x < 3.1 + 0.2) EXPECT_LT(std::abs(y), 0.5) << w.dump();
+    if (x > 2.9 - 0.2 && x < 3.1 + 0.2) {
+      EXPECT_LT(std::abs(y), 0.5) << w.dump();
+    }
   }
   // Straight through the wall would be 4 m; via the door at least 2 * hypot(2, 1.2).
   EXPECT_GT(j["length"].get<double>(), 4.5);
