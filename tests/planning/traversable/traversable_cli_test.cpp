@@ -16,6 +16,7 @@
 #include <nlohmann/json.hpp>
 
 #include "clients/cli_testing.h"
+#include "planning/planning_cli_testing.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/traversable.h"
 
@@ -27,42 +28,8 @@ using cli_testing::ReadAll;
 using cli_testing::RunResult;
 using nlohmann::json;
 
-// A text scan (x y z class, "demo" schema ids): a 6 m x 4 m road at z = 0.05 with a 2 m wall
-// across it at x = 3 and a 1 m door in the middle.
-std::string WallScene() {
-  std::ostringstream s;
-  for (int i = 0; i < 60; ++i) {
-    for (int j = -20; j < 20; ++j) s << 0.05 + 0.1 * i << " " << 0.05 + 0.1 * j << " 0.05 0\n";
-  }
-  for (int i = 29; i <= 30; ++i) {
-    for (int j = -20; j < 20; ++j) {
-      if (j >= -5 && j < 5) continue;
-      for (int k = 1; k <= 20; ++k) {
-        s << 0.05 + 0.1 * i << " " << 0.05 + 0.1 * j << " " << 0.05 + 0.1 * k << " 4\n";
-      }
-    }
-  }
-  return s.str();
-}
-
-class TraversableCliTest : public ::testing::Test {
+class TraversableCliTest : public planning_testing::WallSceneCliTest {
  protected:
-  void SetUp() override {
-    std::string tmpl = (fs::temp_directory_path() / "semmap_trav_cli_XXXXXX").string();
-    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
-    dir_ = tmpl;
-    std::ofstream(Path("scene.xyz")) << WallScene();
-  }
-  void TearDown() override {
-    if (server_pid_ > 0) {
-      kill(server_pid_, SIGTERM);
-      cli_testing::WaitExit(server_pid_);
-    }
-    std::error_code ec;
-    fs::remove_all(dir_, ec);
-  }
-  std::string Path(const std::string& n) const { return dir_ + "/" + n; }
-  RunResult Run(const std::vector<std::string>& args) { return cli_testing::RunCli(args, dir_); }
   json RunJson(const std::vector<std::string>& args) {
     const RunResult r = Run(args);
     EXPECT_EQ(r.exit_code, 0) << r.err;
@@ -70,32 +37,6 @@ class TraversableCliTest : public ::testing::Test {
     EXPECT_FALSE(j.is_discarded()) << r.out;
     return j;
   }
-  void BuildMap() {
-    const RunResult r = Run({"map", "build", "--out", "m.smap", "--resolution", "0.1", "--labels",
-                             "demo", "--format", "xyz", "scene.xyz"});
-    ASSERT_EQ(r.exit_code, 0) << r.err;
-  }
-  void StartServer() {
-    server_pid_ = cli_testing::Spawn(
-        {"serve", "--listen", "127.0.0.1:0", "--data-dir", Path("data"), "--json"}, dir_,
-        Path(".serve.out"), Path(".serve.err"));
-    ASSERT_GT(server_pid_, 0);
-    const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(30);
-    while (std::chrono::steady_clock::now() < until) {
-      const std::string out = ReadAll(Path(".serve.out"));
-      if (out.find('\n') != std::string::npos) {
-        const json j = json::parse(out.substr(0, out.find('\n')), nullptr, false);
-        ASSERT_FALSE(j.is_discarded()) << out;
-        server_ = "127.0.0.1:" + std::to_string(j["port"].get<int>());
-        return;
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    }
-    FAIL() << "semmap serve did not report its port: " << ReadAll(Path(".serve.err"));
-  }
-
-  std::string dir_, server_;
-  pid_t server_pid_ = -1;
 };
 
 const std::vector<std::string> kRobot = {"--unknown",   "free", "--robot-radius", "0.3",
