@@ -93,6 +93,18 @@ std::string DefaultServerAddress() {
 
 namespace {
 
+// T_world_sensor into the wire's translation + unit quaternion.
+void SetPose(const Eigen::Isometry3d& T, v1::Pose* p) {
+  const Eigen::Quaterniond q(T.linear());
+  p->mutable_translation()->set_x(T.translation().x());
+  p->mutable_translation()->set_y(T.translation().y());
+  p->mutable_translation()->set_z(T.translation().z());
+  p->set_qx(q.x());
+  p->set_qy(q.y());
+  p->set_qz(q.z());
+  p->set_qw(q.w());
+}
+
 class Fnv1a {
  public:
   void Add(const void* data, size_t n) {
@@ -235,16 +247,7 @@ grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanRes
     h->set_map(u.map);
     h->set_client_scan_id(u.client_scan_id);
     if (scan.T_world_sensor) {
-      const Eigen::Isometry3d& T = *scan.T_world_sensor;
-      const Eigen::Quaterniond q(T.linear());
-      v1::Pose* p = h->mutable_t_world_sensor();
-      p->mutable_translation()->set_x(T.translation().x());
-      p->mutable_translation()->set_y(T.translation().y());
-      p->mutable_translation()->set_z(T.translation().z());
-      p->set_qx(q.x());
-      p->set_qy(q.y());
-      p->set_qz(q.z());
-      p->set_qw(q.w());
+      SetPose(*scan.T_world_sensor, h->mutable_t_world_sensor());
     } else if (scan.origin_world) {
       h->mutable_sensor_origin()->set_x(scan.origin_world->x());
       h->mutable_sensor_origin()->set_y(scan.origin_world->y());
@@ -461,18 +464,7 @@ grpc::Status ServerClient::ClassifyScan(const std::string& model, const Scan& sc
   h->set_model(model);
   h->set_num_points(n);
   h->set_want_probabilities(want_probabilities);
-  if (scan.T_world_sensor) {
-    const Eigen::Isometry3d& T = *scan.T_world_sensor;
-    const Eigen::Quaterniond q(T.linear());
-    v1::Pose* p = h->mutable_t_world_sensor();
-    p->mutable_translation()->set_x(T.translation().x());
-    p->mutable_translation()->set_y(T.translation().y());
-    p->mutable_translation()->set_z(T.translation().z());
-    p->set_qx(q.x());
-    p->set_qy(q.y());
-    p->set_qz(q.z());
-    p->set_qw(q.w());
-  }
+  if (scan.T_world_sensor) SetPose(*scan.T_world_sensor, h->mutable_t_world_sensor());
   bool open = stream->Write(header);
   const size_t bp = std::max<size_t>(block_points, 1);
   for (size_t b = 0; open && b < n; b += bp) {
