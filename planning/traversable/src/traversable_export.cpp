@@ -167,6 +167,25 @@ Status WriteOccupancyGrid(const OccupancyGrid2D& occ, const std::string& pgm_pat
   return Status::Ok();
 }
 
+namespace {
+
+// The fields the PLY and PCD cell files share, binary little-endian: x y z (float64), class
+// (int32), traversable, flags (uint8), slope (float32), component (int32).
+void AppendCellFields(const TraversableGrid& grid, CellIndex i, std::string* out) {
+  const TraversableCell& c = grid.cell(i);
+  const Eigen::Vector3d p = grid.Position(i);
+  PutF64(p.x(), out);
+  PutF64(p.y(), out);
+  PutF64(p.z(), out);
+  PutI32(ClassField(c.class_id), out);
+  out->push_back(c.traversable() ? 1 : 0);
+  out->push_back(static_cast<char>(c.flags));
+  PutF32(c.slope_deg, out);
+  PutI32(c.component, out);
+}
+
+}  // namespace
+
 StatusOr<size_t> WriteCellsPly(const TraversableGrid& grid, const std::string& path,
                                bool traversable_only, FileEnv* env) {
   const std::vector<CellIndex> sel = Selected(grid, traversable_only);
@@ -186,15 +205,7 @@ StatusOr<size_t> WriteCellsPly(const TraversableGrid& grid, const std::string& p
   out += "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n";
   for (CellIndex i : sel) {
     const TraversableCell& c = grid.cell(i);
-    const Eigen::Vector3d p = grid.Position(i);
-    PutF64(p.x(), &out);
-    PutF64(p.y(), &out);
-    PutF64(p.z(), &out);
-    PutI32(ClassField(c.class_id), &out);
-    out.push_back(c.traversable() ? 1 : 0);
-    out.push_back(static_cast<char>(c.flags));
-    PutF32(c.slope_deg, &out);
-    PutI32(c.component, &out);
+    AppendCellFields(grid, i, &out);
     for (uint8_t v : ClassRgb(schema, c.class_id)) out.push_back(static_cast<char>(v));
   }
   SEMMAP_RETURN_IF_ERROR(env->WriteFileAtomic(path, out));
@@ -218,15 +229,7 @@ StatusOr<size_t> WriteCellsPcd(const TraversableGrid& grid, const std::string& p
   out += "POINTS " + std::to_string(sel.size()) + "\nDATA binary\n";
   for (CellIndex i : sel) {
     const TraversableCell& c = grid.cell(i);
-    const Eigen::Vector3d p = grid.Position(i);
-    PutF64(p.x(), &out);
-    PutF64(p.y(), &out);
-    PutF64(p.z(), &out);
-    PutI32(ClassField(c.class_id), &out);
-    out.push_back(c.traversable() ? 1 : 0);
-    out.push_back(static_cast<char>(c.flags));
-    PutF32(c.slope_deg, &out);
-    PutI32(c.component, &out);
+    AppendCellFields(grid, i, &out);
     // PCL's packed colour: 0x00RRGGBB in the bytes of a float.
     const auto rgb = ClassRgb(schema, c.class_id);
     PutLe((uint32_t{rgb[0]} << 16) | (uint32_t{rgb[1]} << 8) | rgb[2], 4, &out);
