@@ -19,6 +19,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
 #include "semmap/mapstore/demo_scene.h"
 
@@ -58,31 +59,13 @@ std::set<std::string> Keys(const json& j) {
   return keys;
 }
 
-class ClassifyCliTest : public ::testing::Test {
+class ClassifyCliTest : public semmap::cli_testing::CliDirTest {
  protected:
+  ClassifyCliTest() : CliDirTest("semmap_classify_cli") {}
   void SetUp() override {
-    std::string tmpl = (fs::temp_directory_path() / "semmap_classify_cli_XXXXXX").string();
-    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
-    dir_ = tmpl;
+    CliDirTest::SetUp();
     WriteDemoPoints(Path("train.xyz"), 1);
     WriteDemoPoints(Path("test.xyz"), 2, 10);
-  }
-  void TearDown() override {
-    std::error_code ec;
-    if (!dir_.empty()) fs::remove_all(dir_, ec);
-  }
-  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
-
-  RunResult Run(const std::vector<std::string>& args) {
-    return semmap::cli_testing::RunCli(args, dir_);
-  }
-
-  json RunJson(const std::vector<std::string>& args) {
-    const RunResult r = Run(args);
-    EXPECT_EQ(r.exit_code, 0) << "stderr: " << r.err;
-    json j = json::parse(r.out, nullptr, false);
-    EXPECT_FALSE(j.is_discarded()) << r.out;
-    return j;
   }
 
   // Trains a small random forest (written to model.smdl) on train.xyz.

@@ -14,6 +14,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/readers.h"
@@ -27,28 +28,9 @@ using semmap::cli_testing::ReadAll;
 using semmap::cli_testing::RunResult;
 using semmap::testing_util::DataPath;
 
-class ClassifyDataCliTest : public ::testing::Test {
+class ClassifyDataCliTest : public semmap::cli_testing::CliDirTest {
  protected:
-  void SetUp() override {
-    std::string tmpl = (fs::temp_directory_path() / "semmap_classify_data_XXXXXX").string();
-    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
-    dir_ = tmpl;
-  }
-  void TearDown() override {
-    std::error_code ec;
-    if (!dir_.empty()) fs::remove_all(dir_, ec);
-  }
-  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
-  RunResult Run(const std::vector<std::string>& args) {
-    return semmap::cli_testing::RunCli(args, dir_);
-  }
-  json RunJson(const std::vector<std::string>& args) {
-    const RunResult r = Run(args);
-    EXPECT_EQ(r.exit_code, 0) << "stderr: " << r.err;
-    json j = json::parse(r.out, nullptr, false);
-    EXPECT_FALSE(j.is_discarded()) << r.out;
-    return j;
-  }
+  ClassifyDataCliTest() : CliDirTest("semmap_classify_data") {}
   // A small forest on a subsample of `train`, then eval on a subsample of `test`.
   json TrainAndEval(const std::string& labels, const std::string& train, const std::string& test,
                     double train_fraction, double test_fraction,

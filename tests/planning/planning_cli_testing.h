@@ -17,6 +17,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
 
 namespace semmap::planning_testing {
@@ -40,13 +41,11 @@ inline std::string WallScene() {
 }
 
 // A temporary folder holding scene.xyz (WallScene), the CLI run there, and an optional server.
-class WallSceneCliTest : public ::testing::Test {
+class WallSceneCliTest : public cli_testing::CliDirTest {
  protected:
+  WallSceneCliTest() : CliDirTest("semmap_planning_cli") {}
   void SetUp() override {
-    std::string tmpl =
-        (std::filesystem::temp_directory_path() / "semmap_planning_cli_XXXXXX").string();
-    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
-    dir_ = tmpl;
+    CliDirTest::SetUp();
     std::ofstream(Path("scene.xyz")) << WallScene();
   }
   void TearDown() override {
@@ -54,12 +53,7 @@ class WallSceneCliTest : public ::testing::Test {
       kill(server_pid_, SIGTERM);
       cli_testing::WaitExit(server_pid_);
     }
-    std::error_code ec;
-    std::filesystem::remove_all(dir_, ec);
-  }
-  std::string Path(const std::string& n) const { return dir_ + "/" + n; }
-  cli_testing::RunResult Run(const std::vector<std::string>& args) {
-    return cli_testing::RunCli(args, dir_);
+    CliDirTest::TearDown();
   }
   // m.smap from scene.xyz at 0.1 m with the demo schema.
   void BuildMap() {
@@ -88,7 +82,7 @@ class WallSceneCliTest : public ::testing::Test {
     FAIL() << "semmap serve did not report its port: " << cli_testing::ReadAll(Path(".serve.err"));
   }
 
-  std::string dir_, server_;
+  std::string server_;
   pid_t server_pid_ = -1;
 };
 

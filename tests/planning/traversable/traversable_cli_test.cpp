@@ -28,16 +28,7 @@ using cli_testing::ReadAll;
 using cli_testing::RunResult;
 using nlohmann::json;
 
-class TraversableCliTest : public planning_testing::WallSceneCliTest {
- protected:
-  json RunJson(const std::vector<std::string>& args) {
-    const RunResult r = Run(args);
-    EXPECT_EQ(r.exit_code, 0) << r.err;
-    json j = json::parse(r.out, nullptr, false);
-    EXPECT_FALSE(j.is_discarded()) << r.out;
-    return j;
-  }
-};
+class TraversableCliTest : public planning_testing::WallSceneCliTest {};
 
 const std::vector<std::string> kRobot = {"--unknown",   "free", "--robot-radius", "0.3",
                                          "--max-slope", "30",   "--seed",         "1,0,0.5"};
