@@ -15,7 +15,8 @@ namespace semmap::classifier {
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(FeatureConfig, knn_scales, eigen, normals, height,
                                                 height_above_sensor, hor, hor_radius_m, hor_bins,
                                                 hor_support_voxel_m, hor_max_neighbors, fpfh,
-                                                fpfh_radius_m, color, threads)
+                                                fpfh_radius_m, color, threads,
+                                                principal_verticality, extent, knn_support_voxel_m)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SegmentFeatureConfig, spectral, convex_hull, pfh,
                                                 pfh_max_points, shape, color, normal_k, threads)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VoxelGraphConfig, voxel_size_m, k, merge,

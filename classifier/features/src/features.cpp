@@ -18,6 +18,7 @@ namespace {
 
 constexpr int kEigenColumns = 8;
 constexpr int kHeightColumns = 2;
+constexpr int kExtentColumns = 2;
 constexpr int kColorColumns = 12;
 constexpr double kPi = 3.14159265358979323846;
 
@@ -92,7 +93,8 @@ size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::V
 
 /// Column layout of one config.
 struct Layout {
-  int eigen = -1, normals = -1, height = -1, above_sensor = -1, hor = -1, fpfh = -1, color = -1;
+  int eigen = -1, normals = -1, height = -1, principal = -1, extent = -1, above_sensor = -1,
+      hor = -1, fpfh = -1, color = -1;
   int total = 0;
 };
 
@@ -107,6 +109,8 @@ Layout MakeLayout(const FeatureConfig& c) {
   if (c.eigen) l.eigen = take(kEigenColumns * scales);
   if (c.normals) l.normals = take(3);
   if (c.height) l.height = take(kHeightColumns * scales);
+  if (c.principal_verticality) l.principal = take(scales);
+  if (c.extent) l.extent = take(kExtentColumns * scales);
   if (c.height_above_sensor) l.above_sensor = take(1);
   if (c.hor) l.hor = take(3 * c.hor_bins);
   if (c.fpfh) l.fpfh = take(internal::kFpfhBins);
@@ -126,7 +130,8 @@ void AddMeanStd(const Eigen::Vector3d& s1, const Eigen::Vector3d& s2, int n, flo
 }  // namespace
 
 Status ValidateFeatureConfig(const FeatureConfig& c) {
-  if (c.knn_scales.empty() && (c.eigen || c.normals || c.height || c.color || c.fpfh)) {
+  if (c.knn_scales.empty() && (c.eigen || c.normals || c.height || c.principal_verticality ||
+                               c.extent || c.color || c.fpfh)) {
     return Status::InvalidArgument("FeatureConfig.knn_scales must not be empty");
   }
   for (size_t i = 0; i < c.knn_scales.size(); ++i) {
@@ -154,6 +159,10 @@ Status ValidateFeatureConfig(const FeatureConfig& c) {
   if (c.hor_max_neighbors < 0) {
     return Status::InvalidArgument("FeatureConfig.hor_max_neighbors must be >= 0 (got " +
                                    Num(c.hor_max_neighbors) + ")");
+  }
+  if (!(c.knn_support_voxel_m >= 0.0f && std::isfinite(c.knn_support_voxel_m))) {
+    return Status::InvalidArgument("FeatureConfig.knn_support_voxel_m must be >= 0 (got " +
+                                   Fmt("%g", c.knn_support_voxel_m) + ")");
   }
   if (c.fpfh && !(c.fpfh_radius_m > 0.0f && std::isfinite(c.fpfh_radius_m))) {
     return Status::InvalidArgument("FeatureConfig.fpfh_radius_m must be > 0 (got " +
@@ -212,6 +221,15 @@ std::vector<std::string> FeatureNames(const FeatureConfig& c) {
     for (int k : c.knn_scales) {
       names.push_back("height_above_lowest_k" + Num(k));
       names.push_back("height_below_highest_k" + Num(k));
+    }
+  }
+  if (c.principal_verticality) {
+    for (int k : c.knn_scales) names.push_back("principal_verticality_k" + Num(k));
+  }
+  if (c.extent) {
+    for (int k : c.knn_scales) {
+      names.push_back("extent_k" + Num(k));
+      names.push_back("knn_radius_k" + Num(k));
     }
   }
   if (c.height_above_sensor) names.push_back("height_above_sensor");
@@ -303,9 +321,19 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   if (queries.empty() || layout.total == 0) return out;
 
   const internal::KdTree tree(cloud.points);
+  // kNN support: voxel centroids (or the points themselves) in their own tree.
+  std::vector<Eigen::Vector3f> knn_support;
+  std::unique_ptr<internal::KdTree> knn_tree;
+  if (config.knn_support_voxel_m > 0.0f) {
+    knn_support = internal::VoxelCentroids(cloud.points, config.knn_support_voxel_m);
+    knn_tree = std::make_unique<internal::KdTree>(knn_support);
+  }
+  const std::vector<Eigen::Vector3f>& knn_points = knn_tree ? knn_support : cloud.points;
+  const internal::KdTree& knn_search = knn_tree ? *knn_tree : tree;
   const int kmax = config.knn_scales.empty() ? 0 : config.knn_scales.back();
-  const bool need_knn =
-      config.eigen || config.normals || config.height || config.color || config.fpfh;
+  const bool need_knn = config.eigen || config.normals || config.height ||
+                        config.principal_verticality || config.extent || config.color ||
+                        config.fpfh;
   const HorBasis hor_basis(HorNormals(config.hor_bins));
   // HOR support: voxel centroids (or the points themselves) in their own tree.
   std::vector<Eigen::Vector3f> hor_support;
@@ -330,7 +358,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
       const Eigen::Vector3f& p = queries[q];
       float* row = out.row(static_cast<Eigen::Index>(q)).data();
       if (need_knn) {
-        const size_t found = tree.Knn(p, kmax, idx.data(), d2.data());
+        const size_t found = knn_search.Knn(p, kmax, idx.data(), d2.data());
         internal::Moments m;
         m.ref = p.cast<double>();
         float zmin = p.z(), zmax = p.z();
@@ -338,7 +366,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
         for (size_t s = 0; s < config.knn_scales.size(); ++s) {
           const size_t k = std::min<size_t>(config.knn_scales[s], found);
           for (; next < k; ++next) {
-            const Eigen::Vector3f& x = cloud.points[idx[next]];
+            const Eigen::Vector3f& x = knn_points[idx[next]];
             m.Add(x);
             zmin = std::min(zmin, x.z());
             zmax = std::max(zmax, x.z());
@@ -347,8 +375,16 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
             row[layout.height + kHeightColumns * s] = p.z() - zmin;
             row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
           }
-          if (layout.eigen < 0 && !(s == 0 && (layout.normals >= 0 || config.fpfh))) continue;
+          if (layout.eigen < 0 && layout.principal < 0 && layout.extent < 0 &&
+              !(s == 0 && (layout.normals >= 0 || config.fpfh)))
+            continue;
           const internal::Pca pca = internal::ComputePca(m.Covariance());
+          if (layout.principal >= 0) row[layout.principal + s] = std::abs(pca.direction.z());
+          if (layout.extent >= 0 && k > 0) {
+            float* x = row + layout.extent + kExtentColumns * s;
+            x[0] = static_cast<float>(std::sqrt(std::max(0.0, pca.values[2])));
+            x[1] = std::sqrt(d2[k - 1]);
+          }
           if (s == 0) {
             const Eigen::Vector3f n = internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
             if (layout.normals >= 0) {
@@ -375,7 +411,8 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
           e[7] = 1.0f - std::abs(pca.normal.z());
         }
         if (layout.color >= 0) {
-          const size_t k = std::min<size_t>(config.knn_scales.front(), found);
+          size_t k = std::min<size_t>(config.knn_scales.front(), found);
+          if (knn_tree) k = tree.Knn(p, config.knn_scales.front(), idx.data(), d2.data());
           Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
           for (size_t j = 0; j < k; ++j) {
             const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();

@@ -132,6 +132,68 @@ TEST(FeaturesTest, HeightsAboveLowestAndSensor) {
   EXPECT_NEAR((*m)(100, Column(c, "height_above_sensor")), -0.5f, 1e-5f);
 }
 
+TEST(FeaturesTest, PrincipalAxisVerticalityOfPoleAndWire) {
+  // A horizontal wire along x, and a vertical pole (the same line turned to z).
+  const Cloud wire = Line(400, 20.0f, 0.002f);
+  Cloud pole;
+  for (const auto& p : wire.points) pole.points.emplace_back(p.y(), p.z(), p.x());
+  FeatureConfig c = EigenOnly();
+  c.principal_verticality = true;
+  auto w = ComputeFeatures(wire, c);
+  auto v = ComputeFeatures(pole, c);
+  ASSERT_TRUE(w.ok() && v.ok());
+  for (int k : c.knn_scales) {
+    const int col = Column(c, "principal_verticality_k" + std::to_string(k));
+    EXPECT_LT(MeanOf(*w, col, 50, 350), 0.01f) << k;
+    EXPECT_GT(MeanOf(*v, col, 50, 350), 0.99f) << k;
+    // The eigenvalue ratios are the same for both: only the new column tells them apart.
+    const int lin = Column(c, "linearity_k" + std::to_string(k));
+    EXPECT_NEAR(MeanOf(*w, lin, 50, 350), MeanOf(*v, lin, 50, 350), 1e-3f) << k;
+  }
+}
+
+TEST(FeaturesTest, ExtentIsTheMetricSizeOfTheNeighbourhood) {
+  // Points 5 cm apart on a line: the 11 nearest of an interior point span +-25 cm.
+  Cloud cloud;
+  for (int i = 0; i < 200; ++i) cloud.points.emplace_back(0.05f * i, 0.0f, 0.0f);
+  FeatureConfig c;
+  c.knn_scales = {11};
+  c.eigen = c.normals = c.height = false;
+  c.extent = true;
+  auto m = ComputeFeatures(cloud, c);
+  ASSERT_TRUE(m.ok()) << m.status().ToString();
+  ASSERT_EQ(m->cols(), 2);
+  // Population variance of {-5..5} x 5 cm is 10 x 25 cm^2: sqrt = 0.158 m.
+  EXPECT_NEAR((*m)(100, Column(c, "extent_k11")), std::sqrt(10.0f) * 0.05f, 1e-4f);
+  EXPECT_NEAR((*m)(100, Column(c, "knn_radius_k11")), 0.25f, 1e-4f);
+}
+
+TEST(FeaturesTest, VoxelSupportSpansScanLines) {
+  // A wall scanned in horizontal lines 20 cm apart with points 1 cm apart along each line: the
+  // 10 nearest raw points lie on one line (linear), the 10 nearest 10 cm voxel centroids span
+  // several lines (planar).
+  Cloud wall;
+  for (int line = 0; line < 20; ++line) {
+    for (int i = 0; i < 400; ++i) wall.points.emplace_back(0.01f * i, 0.0f, 0.2f * line);
+  }
+  FeatureConfig c = EigenOnly();
+  c.knn_scales = {10};
+  c.principal_verticality = true;
+  auto raw = ComputeFeatures(wall, c);
+  c.knn_support_voxel_m = 0.1f;
+  auto voxel = ComputeFeatures(wall, c);
+  ASSERT_TRUE(raw.ok() && voxel.ok());
+  const int interior = 10 * 400 + 200;
+  EXPECT_GT((*raw)(interior, Column(c, "linearity_k10")), 0.95f);
+  EXPECT_LT((*voxel)(interior, Column(c, "linearity_k10")), 0.6f);
+  EXPECT_GT((*voxel)(interior, Column(c, "planarity_k10")), 0.4f);
+  EXPECT_GT((*voxel)(interior, Column(c, "verticality_k10")), 0.95f);  // a vertical wall
+  c.knn_support_voxel_m = -1.0f;
+  auto bad = ComputeFeatures(wall, c);
+  ASSERT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("knn_support_voxel_m"), std::string::npos);
+}
+
 /// min / max of one HOR axis histogram at the query nearest `q`.
 float HorContrast(const Cloud& cloud, const Eigen::Vector3f& q, const char* axis) {
   FeatureConfig c;
@@ -255,6 +317,9 @@ TEST(FeaturesTest, IdenticalForOneAndTwoThreads) {
   c.fpfh_radius_m = 0.3f;
   c.color = true;
   c.height_above_sensor = true;
+  c.principal_verticality = true;
+  c.extent = true;
+  c.knn_support_voxel_m = 0.05f;
   c.threads = 1;
   auto one = ComputeFeatures(cloud, c);
   c.threads = 2;

@@ -22,6 +22,13 @@ struct FeatureConfig {
   /// Neighbourhood scales as k nearest neighbours (the point itself included), ascending, each
   /// in [3, 256]. One kNN query with the largest k serves every scale.
   std::vector<int> knn_scales = {10, 25, 50};
+  /// The kNN neighbourhoods (eigen, normals, heights, principal axis, extent) are taken over the
+  /// centroids of a voxel grid of this leaf size instead of the raw points (0 = raw points).
+  /// Scanners sample along a scan line far more densely than across lines, so on a distant
+  /// facade the 10 nearest raw points are one line segment a few centimetres long, as linear as
+  /// a wire; over voxel centroids the neighbourhood spans several lines. The colour statistics
+  /// and FPFH's histograms always use the raw points.
+  float knn_support_voxel_m = 0.0f;
 
   /// Per scale: linearity, planarity, scatter, omnivariance, anisotropy, eigenentropy, surface
   /// variation, verticality (eigenvalues normalised by their sum / by the largest).
@@ -31,6 +38,14 @@ struct FeatureConfig {
   bool normals = true;
   /// Per scale: height above the lowest and below the highest neighbour.
   bool height = true;
+  /// Per scale: the verticality of the principal axis, |e_max . z| (1 for a pole, 0 for a wire
+  /// or a scan line across a facade; the eigenvalue ratios do not say which way a line runs).
+  bool principal_verticality = false;
+  /// Per scale: the metric size of the neighbourhood, which the normalised eigenvalue features
+  /// do not carry: the spread along the principal axis (sqrt of the largest eigenvalue, metres)
+  /// and the distance to the k-th neighbour. They depend on the sampling density (the range to
+  /// the sensor), so they are off by default.
+  bool extent = false;
   /// One column: z minus the sensor origin's z. Requires Cloud::sensor_origin.
   bool height_above_sensor = false;
 
