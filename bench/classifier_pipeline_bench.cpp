@@ -22,9 +22,11 @@
 // Usage: classifier_pipeline_bench [--runs N] [--datasets kitti,oakland]
 //          [--backends unary.rf,crf.dense,...] [--variants default,voxel]
 // The "voxel" variant switches the backend to Lang et al.'s voxel nodes (1 m adaptive voxels,
-// features at the voxel centroids, labels mapped back to the points).
+// features at the voxel centroids, labels mapped back to the points); "voxelS" uses voxels of
+// S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size.
 #include <algorithm>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <ctime>
 #include <fstream>
@@ -167,7 +169,17 @@ int Run(int argc, char** argv) {
           std::fprintf(stderr, "%s\n", config.status().ToString().c_str());
           return 1;
         }
-        if (variant == "voxel") config->graph.kind = GraphKind::kVoxel;
+        if (variant.rfind("voxel", 0) == 0) {
+          config->graph.kind = GraphKind::kVoxel;
+          if (variant.size() > 5) {
+            const float size = std::strtof(variant.c_str() + 5, nullptr);
+            if (!(size > 0.0f)) {
+              std::fprintf(stderr, "bad variant %s (voxelS, S in metres)\n", variant.c_str());
+              return 2;
+            }
+            config->graph.voxel.voxel_size_m = size;
+          }
+        }
         const std::string label = backend + (variant == "default" ? "" : "@" + variant);
         auto clf = Classifier::Create(*config, *schema);
         if (!clf.ok()) {

@@ -207,6 +207,12 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   // Multi-scale eigen / height / normal features plus Lang et al.'s HOR (2.5 m, 15 bins).
   c.features.knn_scales = {10, 25, 50};
   c.features.hor = true;
+  // The principal axis's verticality and kNN neighbourhoods over 0.1 m voxel centroids: on far
+  // facades the nearest raw points are one scan line, as linear as a wire (docs/results.md,
+  // "Round 2"); 0.1 m is the smallest leaf that removes those neighbourhoods on part3_am's
+  // facades without thinning its wires.
+  c.features.principal_verticality = true;
+  c.features.knn_support_voxel_m = 0.1f;
   c.edges.geometry = true;
   c.edges.feature_difference = true;
   // Every value below that is not from a paper was chosen on the validation file part3_am
