@@ -3,6 +3,7 @@
 #include <shared_mutex>
 
 #include "grpc_status.h"
+#include "traversable_rpc.h"
 
 namespace semmap::server {
 
@@ -39,17 +40,7 @@ StatusOr<PlanRequest> PlanRequestFromProto(const v1::PlanPathRequest& q) {
     default:
       return Status::InvalidArgument("mode must be MODE_GROUND or MODE_FLYING");
   }
-  switch (q.unknown()) {
-    case v1::UNKNOWN_SPACE_UNSPECIFIED:
-    case v1::UNKNOWN_SPACE_BLOCKED:
-      r.unknown = planning::UnknownSpace::kBlocked;
-      break;
-    case v1::UNKNOWN_SPACE_FREE:
-      r.unknown = planning::UnknownSpace::kFree;
-      break;
-    default:
-      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
-  }
+  SEMMAP_ASSIGN_OR_RETURN(r.unknown, UnknownSpaceFromProto(q.unknown()));
   r.traversable_classes.assign(q.traversable_classes().begin(), q.traversable_classes().end());
   r.forbidden_classes.assign(q.forbidden_classes().begin(), q.forbidden_classes().end());
   r.forbidden_clearance_m = q.forbidden_clearance_m();

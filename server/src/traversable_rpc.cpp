@@ -23,6 +23,18 @@ Eigen::Vector3d V(const v1::Vec3& v) { return Eigen::Vector3d(v.x(), v.y(), v.z(
 
 }  // namespace
 
+StatusOr<planning::UnknownSpace> UnknownSpaceFromProto(v1::UnknownSpace unknown) {
+  switch (unknown) {
+    case v1::UNKNOWN_SPACE_UNSPECIFIED:
+    case v1::UNKNOWN_SPACE_BLOCKED:
+      return planning::UnknownSpace::kBlocked;
+    case v1::UNKNOWN_SPACE_FREE:
+      return planning::UnknownSpace::kFree;
+    default:
+      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
+  }
+}
+
 StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     const v1::ExtractTraversableRequest& req) {
   planning::TraversableRequest r;
@@ -83,17 +95,7 @@ StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     return Status::InvalidArgument("max_step must be < robot_height (got " + Num(r.max_step_m) +
                                    " >= " + Num(r.robot_height_m) + ")");
   }
-  switch (req.unknown()) {
-    case v1::UNKNOWN_SPACE_UNSPECIFIED:
-    case v1::UNKNOWN_SPACE_BLOCKED:
-      r.unknown = planning::UnknownSpace::kBlocked;
-      break;
-    case v1::UNKNOWN_SPACE_FREE:
-      r.unknown = planning::UnknownSpace::kFree;
-      break;
-    default:
-      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
-  }
+  SEMMAP_ASSIGN_OR_RETURN(r.unknown, UnknownSpaceFromProto(req.unknown()));
   if (req.has_seed()) {
     if (!V(req.seed()).allFinite()) return Status::InvalidArgument("seed must be finite");
     if (r.box_m && !r.box_m->contains(V(req.seed()))) {

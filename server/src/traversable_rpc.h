@@ -12,6 +12,9 @@
 
 namespace semmap::server {
 
+/// The API's unknown-space policy (unspecified = blocked); INVALID_ARGUMENT for another value.
+StatusOr<planning::UnknownSpace> UnknownSpaceFromProto(v1::UnknownSpace unknown);
+
 /// ExtractTraversableRequest -> TraversableRequest; INVALID_ARGUMENT naming the proto field and
 /// its limit (angles in radians on the wire).
 StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
