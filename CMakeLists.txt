@@ -12,6 +12,12 @@ endif()
 
 option(SEMMAP_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(SEMMAP_BUILD_BENCH "Build the benchmarks in bench/" ON)
+# OFF: the test binaries labelled slow are left out of the default build and of CTest (the
+# sanitizer run of scripts/test never runs them, so it does not build them either).
+option(SEMMAP_BUILD_SLOW_TESTS "Build the test binaries labelled slow" ON)
+# GNU ld takes half a minute to link each gRPC/PCL test binary with its debug info; lld a second
+# or two. Used when the compiler accepts -fuse-ld=lld (Debian's lld package).
+option(SEMMAP_USE_LLD "Link with lld when it is available" ON)
 set(SEMMAP_SANITIZE "" CACHE STRING "Sanitizers to build with: empty, address (ASan+UBSan) or thread")
 
 find_program(CCACHE_PROGRAM ccache)
@@ -20,8 +26,21 @@ if(CCACHE_PROGRAM)
   set(CMAKE_CXX_COMPILER_LAUNCHER ${CCACHE_PROGRAM})
 endif()
 
+if(SEMMAP_USE_LLD)
+  include(CheckLinkerFlag)
+  check_linker_flag(CXX -fuse-ld=lld SEMMAP_HAVE_LLD)
+  if(SEMMAP_HAVE_LLD)
+    add_link_options(-fuse-ld=lld)
+  endif()
+endif()
+
 if(SEMMAP_SANITIZE STREQUAL "address")
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  # A Debug build at -O0 runs the Eigen-heavy tests several times slower than at -O1, the level
+  # ASan recommends; -fno-optimize-sibling-calls keeps every frame in the reports' stack traces.
+  set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
+      "Extra flags of sanitizer Debug builds (empty: a plain -O0 Debug build)")
+  add_compile_options("$<$<CONFIG:Debug>:${SEMMAP_SANITIZE_DEBUG_FLAGS}>")
   add_link_options(-fsanitize=address,undefined)
   # Under ASan, Eigen switches to its own aligned malloc (Memory.h: !__SANITIZE_ADDRESS__), while
   # Debian's prebuilt PCL frees Eigen buffers with plain free(): objects crossing into PCL then

@@ -22,6 +22,9 @@ foreach(suite test_wire test_client test_kitti test_lifecycle test_models)
   set(labels python)
   if(suite STREQUAL "test_kitti" OR suite STREQUAL "test_lifecycle")
     list(APPEND labels slow)
+    if(NOT SEMMAP_BUILD_SLOW_TESTS)
+      continue()
+    endif()
   endif()
   add_test(NAME python.${suite}
            COMMAND ${SEMMAP_PYTHON3} -m unittest -v ${suite}
