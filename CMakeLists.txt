@@ -36,11 +36,6 @@ endif()
 
 if(SEMMAP_SANITIZE STREQUAL "address")
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
-  # A Debug build at -O0 runs the Eigen-heavy tests several times slower than at -O1, the level
-  # ASan recommends; -fno-optimize-sibling-calls keeps every frame in the reports' stack traces.
-  set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
-      "Extra flags of sanitizer Debug builds (empty: a plain -O0 Debug build)")
-  add_compile_options("$<$<CONFIG:Debug>:${SEMMAP_SANITIZE_DEBUG_FLAGS}>")
   add_link_options(-fsanitize=address,undefined)
   # Under ASan, Eigen switches to its own aligned malloc (Memory.h: !__SANITIZE_ADDRESS__), while
   # Debian's prebuilt PCL frees Eigen buffers with plain free(): objects crossing into PCL then
@@ -93,4 +88,26 @@ endif()
 if(SEMMAP_BUILD_BENCH)
   find_package(benchmark REQUIRED)
   add_subdirectory(bench)
+endif()
+
+# Sanitizer Debug builds: the targets whose tests spend their time in Eigen arithmetic are
+# compiled with SEMMAP_SANITIZE_DEBUG_FLAGS (ASan's recommended -O1; -fno-optimize-sibling-calls
+# keeps every frame in the reports' stack traces). At -O0 classifier_permutohedral_test needs 10
+# times the CPU time it needs at -O1; but -O1 doubles the compile time of a file, which a CI run
+# from a cold compiler cache pays in full, so the rest (gRPC, protobuf, most tests) stays at -O0.
+# Set SEMMAP_SANITIZE_OPTIMIZED to a list of targets (empty: none).
+set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
+    "Extra compile flags of the SEMMAP_SANITIZE_OPTIMIZED targets in sanitizer Debug builds")
+set(SEMMAP_SANITIZE_OPTIMIZED
+    "semmap_inference;semmap_features;semmap_classifier;classifier_permutohedral_test"
+    CACHE STRING "Targets built with SEMMAP_SANITIZE_DEBUG_FLAGS in sanitizer Debug builds")
+if(NOT SEMMAP_SANITIZE STREQUAL "" AND CMAKE_BUILD_TYPE STREQUAL "Debug")
+  foreach(target IN LISTS SEMMAP_SANITIZE_OPTIMIZED)
+    if(TARGET ${target})
+      get_target_property(type ${target} TYPE)
+      if(NOT type STREQUAL "INTERFACE_LIBRARY" AND NOT type STREQUAL "UTILITY")
+        target_compile_options(${target} PRIVATE ${SEMMAP_SANITIZE_DEBUG_FLAGS})
+      endif()
+    endif()
+  endforeach()
 endif()

@@ -9,7 +9,9 @@ semmap_add_test(mapstore_test
     mapstore/export_test.cpp
     mapstore/real_data_map_test.cpp
     mapstore/store_test.cpp
-  LIBS semmap_mapstore ${PCL_LIBRARIES})
+  LIBS semmap_mapstore ${PCL_LIBRARIES}
+  COSTS RealDataMapTest.ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly=56
+        RealDataMapTest.KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel=17)
 
 add_subdirectory(clients)
 add_subdirectory(server)

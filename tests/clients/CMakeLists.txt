@@ -1,7 +1,8 @@
 # Tests of the semmap CLI, run as a real process.
 semmap_add_test(cli_test
   SOURCES cli_test.cpp
-  LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json)
+  LIBS semmap_mapstore semmap_octomap nlohmann_json::nlohmann_json
+  COSTS CliTest.DemoRunsThePipelineAndItsLabelsMatchTheScene=60)
 add_dependencies(cli_test semmap)
 target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
 
@@ -10,7 +11,11 @@ target_compile_definitions(cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
 semmap_add_test(cli_server_test
   SOURCES cli_server_test.cpp
   LIBS semmap_mapstore nlohmann_json::nlohmann_json
-  LABELS slow)
+  LABELS slow
+  COSTS CliServerTest.KittiFramesThroughTheServerEqualTheOfflineMap=41
+        CliServerTest.IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent=35
+        CliServerTest.MapsCreateListInfoDeleteAndTheirErrors=31
+        CliServerTest.ModelsUploadListInfoDeleteMapsWithAModelAndClassifyOnTheServer=25)
 add_dependencies(cli_server_test semmap)
 target_compile_definitions(cli_server_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
 
@@ -27,6 +32,7 @@ target_compile_definitions(classify_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:s
 semmap_add_test(classify_data_cli_test
   SOURCES classify_data_cli_test.cpp
   LIBS semmap_mapstore nlohmann_json::nlohmann_json
-  LABELS slow)
+  LABELS slow
+  COSTS ClassifyDataCliTest.AugmentationIsSeededAndCountsEveryCopy=71)
 add_dependencies(classify_data_cli_test semmap)
 target_compile_definitions(classify_data_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")

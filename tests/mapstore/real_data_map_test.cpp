@@ -1,5 +1,7 @@
 // The semantic map on real data: agreement with OctoMap on a KITTI frame, UTM-sized coordinates
 // on the ISPRS tiles. Skips when the shared data folder is absent.
+#include <vector>
+
 #include <gtest/gtest.h>
 #include <octomap/OcTree.h>
 
@@ -60,13 +62,20 @@ TEST(RealDataMapTest, KittiFrameWithoutLabelsIsOctoMapsTreeExactly) {
   EXPECT_TRUE(**tree == ref) << "same structure and log-odds, node for node";
 }
 
+// Frame 004413 revisits the start of the sequence: its rays cross voxels the first frames set.
+// The sanitizer builds integrate frames 20 and 004413 only (three frames take minutes there).
 TEST(RealDataMapTest, ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly) {
   SEMMAP_REQUIRE_DATA(kFrame20);
   octomap::OcTree ref(0.1);
   auto map = SemanticMap::Create(KittiOptions());
   ASSERT_TRUE(map.ok());
-  for (const char* rel : {kFrame20, "semantickitti-seq00-near-gt/000030.bin",
-                          "semantickitti-seq00-near-gt/004413.bin"}) {
+#ifdef SEMMAP_SANITIZED
+  const std::vector<const char*> frames = {kFrame20, "semantickitti-seq00-near-gt/004413.bin"};
+#else
+  const std::vector<const char*> frames = {kFrame20, "semantickitti-seq00-near-gt/000030.bin",
+                                           "semantickitti-seq00-near-gt/004413.bin"};
+#endif
+  for (const char* rel : frames) {
     Scan scan = ReadKittiFrame(rel);
     scan.raw_labels.clear();
     octomap::Pointcloud pc;

@@ -8,7 +8,9 @@ semmap_add_test(server_test
 semmap_add_test(crash_test
   SOURCES crash_test.cpp
   LIBS semmap_mapstore semmap_proto
-  LABELS slow)
+  LABELS slow
+  COSTS CrashTest.SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice=190
+        CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26)
 target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(crash_test semmapd)
 
