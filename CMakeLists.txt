@@ -12,12 +12,26 @@ endif()
 
 option(SEMMAP_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(SEMMAP_BUILD_BENCH "Build the benchmarks in bench/" ON)
+# OFF: the test binaries labelled slow are left out of the default build and of CTest (the
+# sanitizer run of scripts/test never runs them, so it does not build them either).
+option(SEMMAP_BUILD_SLOW_TESTS "Build the test binaries labelled slow" ON)
+# GNU ld takes half a minute to link each gRPC/PCL test binary with its debug info; lld a second
+# or two. Used when the compiler accepts -fuse-ld=lld (Debian's lld package).
+option(SEMMAP_USE_LLD "Link with lld when it is available" ON)
 set(SEMMAP_SANITIZE "" CACHE STRING "Sanitizers to build with: empty, address (ASan+UBSan) or thread")
 
 find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)
   set(CMAKE_C_COMPILER_LAUNCHER ${CCACHE_PROGRAM})
   set(CMAKE_CXX_COMPILER_LAUNCHER ${CCACHE_PROGRAM})
+endif()
+
+if(SEMMAP_USE_LLD)
+  include(CheckLinkerFlag)
+  check_linker_flag(CXX -fuse-ld=lld SEMMAP_HAVE_LLD)
+  if(SEMMAP_HAVE_LLD)
+    add_link_options(-fuse-ld=lld)
+  endif()
 endif()
 
 if(SEMMAP_SANITIZE STREQUAL "address")
@@ -74,4 +88,26 @@ endif()
 if(SEMMAP_BUILD_BENCH)
   find_package(benchmark REQUIRED)
   add_subdirectory(bench)
+endif()
+
+# Sanitizer Debug builds: the targets whose tests spend their time in Eigen arithmetic are
+# compiled with SEMMAP_SANITIZE_DEBUG_FLAGS (ASan's recommended -O1; -fno-optimize-sibling-calls
+# keeps every frame in the reports' stack traces). At -O0 classifier_permutohedral_test needs 10
+# times the CPU time it needs at -O1; but -O1 doubles the compile time of a file, which a CI run
+# from a cold compiler cache pays in full, so the rest (gRPC, protobuf, most tests) stays at -O0.
+# Set SEMMAP_SANITIZE_OPTIMIZED to a list of targets (empty: none).
+set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
+    "Extra compile flags of the SEMMAP_SANITIZE_OPTIMIZED targets in sanitizer Debug builds")
+set(SEMMAP_SANITIZE_OPTIMIZED
+    "semmap_inference;semmap_features;semmap_classifier;classifier_permutohedral_test"
+    CACHE STRING "Targets built with SEMMAP_SANITIZE_DEBUG_FLAGS in sanitizer Debug builds")
+if(NOT SEMMAP_SANITIZE STREQUAL "" AND CMAKE_BUILD_TYPE STREQUAL "Debug")
+  foreach(target IN LISTS SEMMAP_SANITIZE_OPTIMIZED)
+    if(TARGET ${target})
+      get_target_property(type ${target} TYPE)
+      if(NOT type STREQUAL "INTERFACE_LIBRARY" AND NOT type STREQUAL "UTILITY")
+        target_compile_options(${target} PRIVATE ${SEMMAP_SANITIZE_DEBUG_FLAGS})
+      endif()
+    endif()
+  endforeach()
 endif()
