@@ -12,6 +12,7 @@ add_library(semmap_inference
   src/unary_backend.cpp
   src/lbp.cpp
   src/pairwise_crf.cpp
+  src/large_array.cpp
   src/permutohedral.cpp
   src/permutohedral_reference.cpp
   src/dense_crf.cpp

@@ -11,6 +11,7 @@
 
 #include "bytes.h"
 #include "dense_crf_internal.h"
+#include "large_array.h"
 #include "parallel.h"
 #include "permutohedral.h"
 #include "semmap/classifier/unary_backend.h"
@@ -47,6 +48,16 @@ class Kernel {
   }
   long long vertices() const {
     return lattice_ ? lattice_->num_vertices() : reference_ ? reference_->num_vertices() : 0;
+  }
+  // The same into in.rows() x in.cols() row-major floats at `out`.
+  void Apply(const Matrix& in, float* out) const {
+    if (lattice_) {
+      lattice_->Filter(in, out);
+      return;
+    }
+    Matrix r;
+    Apply(in, &r);
+    std::copy_n(r.data(), r.size(), out);
   }
   void Apply(const Matrix& in, Matrix* out) const {
     if (lattice_) {
@@ -106,15 +117,25 @@ Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
 Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl exact) {
   Kernels k;
   const Matrix none(g.positions.rows(), 0);
-  // The two lattices are built concurrently, one per thread.
-  std::thread worker([&] {
+  auto smooth = [&] {
+    k.smooth = std::make_unique<Kernel>(
+        Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
+        exact);
+  };
+  auto app = [&] {
     k.app = std::make_unique<Kernel>(
         Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact);
-  });
-  k.smooth = std::make_unique<Kernel>(
-      Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
-      exact);
-  worker.join();
+  };
+  if (exact == KernelImpl::kLattice) {
+    // One after the other: the fast lattice builds on both threads itself.
+    smooth();
+    app();
+  } else {
+    // The two kernels concurrently, one per thread.
+    std::thread worker(app);
+    smooth();
+    worker.join();
+  }
   return k;
 }
 
@@ -235,11 +256,12 @@ double ParallelSum(Eigen::Index n, Fn&& fn) {
   return sum;
 }
 
-// The mean-field loop without whole-matrix temporaries: every buffer is allocated once, each
-// row-wise step is one fused pass over two fixed halves of the rows, b mu2 is carried along with
-// b (linear in the step), and the free energy of a trial step Q + s (M - Q) is summed row by row
-// without materializing the step. Same updates and acceptance rule as ReferenceLoop; results
-// agree to float rounding (MeanFieldFast.* tests).
+// The mean-field loop without whole-matrix temporaries: every buffer is allocated once (the
+// kernel outputs uninitialized, see large_array.h), each row-wise step is one fused pass over two
+// fixed halves of the rows, b mu2 is carried along with b (linear in the step), and the free
+// energy of a trial step Q + s (M - Q) is summed row by row without materializing the step. Same
+// updates and acceptance rule as ReferenceLoop; results agree to float rounding (MeanFieldFast.*
+// tests).
 class FastLoop {
  public:
   FastLoop(const Matrix& unary, const Kernels& k, float w1, float w2, const Matrix& mu2)
@@ -247,28 +269,31 @@ class FastLoop {
 
   void Run(const MeanFieldParams& params, Matrix* q_out, MeanFieldStats* stats) {
     Matrix& q = *q_out;
-    const Eigen::Index n = q.rows(), c = q.cols();
-    k_.smooth->Apply(q, &a_);
-    k_.app->Apply(q, &b_);
-    bmu_.resize(n, c);
-    bmmu_.resize(n, c);
-    m_.resize(n, c);
+    n_ = q.rows();
+    c_ = q.cols();
+    const size_t size = static_cast<size_t>(n_) * c_;
+    for (LargeArray* b : {&a_, &b_, &bmu_}) b->Reset(size);
+    if (params.enforce_descent)
+      for (LargeArray* b : {&am_, &bm_, &bmmu_}) b->Reset(size);
+    m_.resize(n_, c_);
+    k_.smooth->Apply(q, a_.data());
+    k_.app->Apply(q, b_.data());
     Product(b_, &bmu_);
     const bool track = params.enforce_descent || params.record_free_energy;
-    double f = track ? Energy(0.0f, q, q, a_, a_, bmu_, bmu_) : 0.0;
+    double f = track ? Energy(0.0f, q, q, Map(a_), Map(a_), Map(bmu_), Map(bmu_)) : 0.0;
     if (stats && params.record_free_energy) stats->free_energy.push_back(f);
     for (int t = 0; t < params.iterations; ++t) {
-      Update(q);
+      Update();
       const bool last = t + 1 == params.iterations;
       if (!params.enforce_descent) {
         q.swap(m_);
         if (!last || params.record_free_energy) {
-          k_.smooth->Apply(q, &a_);
-          k_.app->Apply(q, &b_);
+          k_.smooth->Apply(q, a_.data());
+          k_.app->Apply(q, b_.data());
           Product(b_, &bmu_);
         }
         if (params.record_free_energy) {
-          f = Energy(0.0f, q, q, a_, a_, bmu_, bmu_);
+          f = Energy(0.0f, q, q, Map(a_), Map(a_), Map(bmu_), Map(bmu_));
           if (stats) stats->free_energy.push_back(f);
         }
         if (stats) ++stats->accepted_iterations;
@@ -276,23 +301,23 @@ class FastLoop {
       }
       // Damped step Q + s (M - Q): the kernels are linear, so K of the step is the same mix of
       // K Q and K M and only M needs filtering.
-      k_.smooth->Apply(m_, &am_);
-      k_.app->Apply(m_, &bm_);
+      k_.smooth->Apply(m_, am_.data());
+      k_.app->Apply(m_, bm_.data());
       Product(bm_, &bmmu_);
       bool accepted = false;
       for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {
-        const double fs = Energy(s, q, m_, a_, am_, bmu_, bmmu_);
+        const double fs = Energy(s, q, m_, Map(a_), Map(am_), Map(bmu_), Map(bmmu_));
         if (fs <= f) {
           if (s == 1.0f) {
             q.swap(m_);
-            a_.swap(am_);
-            b_.swap(bm_);
-            bmu_.swap(bmmu_);
+            std::swap(a_, am_);
+            std::swap(b_, bm_);
+            std::swap(bmu_, bmmu_);
           } else {
-            Mix(s, &q, m_);
-            Mix(s, &a_, am_);
-            Mix(s, &b_, bm_);
-            Mix(s, &bmu_, bmmu_);
+            MixRows(s, q.data(), m_.data());
+            MixRows(s, a_.data(), am_.data());
+            MixRows(s, b_.data(), bm_.data());
+            MixRows(s, bmu_.data(), bmmu_.data());
           }
           f = fs;
           accepted = true;
@@ -308,26 +333,37 @@ class FastLoop {
   }
 
  private:
+  using LargeArray = internal::LargeArray<float>;
+  using MapM = Eigen::Map<Matrix>;
+  using CMapM = Eigen::Map<const Matrix>;
+  using CRef = Eigen::Ref<const Matrix>;
+  CMapM Map(const LargeArray& b) const { return CMapM(b.data(), n_, c_); }
+  MapM MutableMap(LargeArray& b) const { return MapM(b.data(), n_, c_); }
+
   // out = x mu2, in the two halves.
-  void Product(const Matrix& x, Matrix* out) const {
-    internal::ParallelFor(x.rows(), [&](long long b, long long e, int) {
-      out->middleRows(b, e - b).noalias() = x.middleRows(b, e - b) * mu2_;
+  void Product(const LargeArray& x, LargeArray* out) const {
+    const CMapM xm = Map(x);
+    MapM om = MutableMap(*out);
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      om.middleRows(b, e - b).noalias() = xm.middleRows(b, e - b) * mu2_;
     });
   }
-  // *x += s (y - *x).
-  static void Mix(float s, Matrix* x, const Matrix& y) {
-    internal::ParallelFor(x->rows(), [&](long long b, long long e, int) {
-      x->middleRows(b, e - b) += s * (y.middleRows(b, e - b) - x->middleRows(b, e - b));
+  // x += s (y - x) over n x c floats.
+  void MixRows(float s, float* x, const float* y) const {
+    MapM xm(x, n_, c_);
+    const CMapM ym(y, n_, c_);
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      xm.middleRows(b, e - b) += s * (ym.middleRows(b, e - b) - xm.middleRows(b, e - b));
     });
   }
   // m_ = softmax(-u - w1 Potts(a) - w2 b mu2) row by row.
-  void Update(const Matrix& q) {
-    (void)q;
+  void Update() {
+    const CMapM am = Map(a_), bmum = Map(bmu_);
     internal::ParallelFor(u_.rows(), [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
-        const auto a = a_.row(i).array();
+        const auto a = am.row(i).array();
         auto r = m_.row(i).array();
-        r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmu_.row(i).array();
+        r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmum.row(i).array();
         const float mx = r.maxCoeff();
         r = (r - mx).exp();
         r /= r.sum();
@@ -335,8 +371,8 @@ class FastLoop {
     });
   }
   // F(Q + s (M - Q)) with K Q = (a, b), K M = (am, bm), b mu2 = bmu, bm mu2 = bmmu.
-  double Energy(float s, const Matrix& q, const Matrix& m, const Matrix& a, const Matrix& am,
-                const Matrix& bmu, const Matrix& bmmu) const {
+  double Energy(float s, const CRef& q, const CRef& m, const CRef& a, const CRef& am,
+                const CRef& bmu, const CRef& bmmu) const {
     return ParallelSum(q.rows(), [&](Eigen::Index b, Eigen::Index e) {
       const Eigen::Index c = q.cols();
       Eigen::ArrayXf qs(c), as(c), bs(c), lg(c);
@@ -359,7 +395,9 @@ class FastLoop {
   const Kernels& k_;
   const float w1_, w2_;
   const Matrix& mu2_;
-  Matrix a_, b_, am_, bm_, bmu_, bmmu_, m_;
+  Eigen::Index n_ = 0, c_ = 0;
+  LargeArray a_, b_, am_, bm_, bmu_, bmmu_;  // n x c row-major each
+  Matrix m_;
 };
 
 StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,

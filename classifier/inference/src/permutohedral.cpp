@@ -8,6 +8,8 @@
 
 #include <Eigen/Core>
 
+#include "parallel.h"
+
 namespace semmap::classifier::internal {
 namespace {
 
@@ -19,31 +21,35 @@ inline bool SameKey(const int* a, const int* b, int d) {
   return true;
 }
 
-// Open-addressing hash from a d-int key to a vertex id: slots hold a 32-bit tag of the hash and
-// the id (8 bytes, so a probe rarely leaves one cache line), keys are stored once per vertex.
+inline uint64_t HashKey(const int* key, int d) {
+  uint64_t h = 0x84222325cbf29ce4ull;
+  for (int i = 0; i < d; ++i) h = (h ^ static_cast<uint32_t>(key[i])) * 0x9E3779B97F4A7C15ull;
+  return h ^ (h >> 31);
+}
+
+// The half of the vertices a key belongs to (the top bit of its hash): each half has its own
+// table, filled by its own thread.
+inline int HalfOf(uint64_t h) { return static_cast<int>(h >> 63); }
+
+// Open-addressing hash from a d-int key (with its HashKey) to a vertex id: slots hold a 32-bit
+// tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys are stored
+// once per vertex in an array sized for the worst case (untouched pages cost nothing).
 class VertexTable {
  public:
-  VertexTable(int d, size_t expected) : d_(d) {
+  VertexTable(int d, size_t expected, size_t max_vertices) : d_(d) {
     size_t cap = 1024;
     while (cap < 2 * expected) cap *= 2;
-    slots_.assign(cap, Slot{0, -1});
-    mask_ = cap - 1;
-    keys_.reserve(expected * d);  // more vertices than points: one reallocation
-  }
-  uint64_t Hash(const int* key) const {
-    uint64_t h = 0x84222325cbf29ce4ull;
-    for (int i = 0; i < d_; ++i) h = (h ^ static_cast<uint32_t>(key[i])) * 0x9E3779B97F4A7C15ull;
-    return h ^ (h >> 31);
+    Allocate(cap);
+    keys_.Reset(std::max<size_t>(max_vertices, 1) * d);
   }
   void Prefetch(uint64_t h) const { __builtin_prefetch(&slots_[h & mask_]); }
-  int FindOrInsert(const int* key) { return FindOrInsert(key, Hash(key)); }
   int FindOrInsert(const int* key, uint64_t h) {
     const uint32_t tag = static_cast<uint32_t>(h >> 32);
     for (size_t i = h & mask_;; i = (i + 1) & mask_) {
       Slot& s = slots_[i];
       if (s.id < 0) {
         s = Slot{tag, size_};
-        keys_.insert(keys_.end(), key, key + d_);
+        std::copy_n(key, d_, &keys_[static_cast<size_t>(size_) * d_]);
         ++size_;
         if (2 * static_cast<size_t>(size_) > mask_ + 1) Grow();
         return size_ - 1;
@@ -51,7 +57,6 @@ class VertexTable {
       if (s.tag == tag && SameKey(key, &keys_[static_cast<size_t>(s.id) * d_], d_)) return s.id;
     }
   }
-  int Find(const int* key) const { return Find(key, Hash(key)); }
   int Find(const int* key, uint64_t h) const {
     const uint32_t tag = static_cast<uint32_t>(h >> 32);
     for (size_t i = h & mask_;; i = (i + 1) & mask_) {
@@ -68,12 +73,15 @@ class VertexTable {
     uint32_t tag;
     int32_t id;
   };
-  void Grow() {
-    const size_t cap = 2 * (mask_ + 1);
-    slots_.assign(cap, Slot{0, -1});
+  void Allocate(size_t cap) {
+    slots_.Reset(cap);
+    std::fill_n(slots_.data(), cap, Slot{0, -1});
     mask_ = cap - 1;
+  }
+  void Grow() {
+    Allocate(2 * (mask_ + 1));
     for (int id = 0; id < size_; ++id) {
-      const uint64_t h = Hash(key(id));
+      const uint64_t h = HashKey(key(id), d_);
       size_t i = h & mask_;
       while (slots_[i].id >= 0) i = (i + 1) & mask_;
       slots_[i] = Slot{static_cast<uint32_t>(h >> 32), id};
@@ -82,65 +90,148 @@ class VertexTable {
   int d_;
   int size_ = 0;
   size_t mask_ = 0;
-  std::vector<Slot> slots_;
-  std::vector<int> keys_;  // by id, d each
+  LargeArray<Slot> slots_;
+  LargeArray<int> keys_;  // by id, d each
 };
 
 using Packet = Eigen::Array4f;
 using PacketMap = Eigen::Map<Packet>;
 using ConstPacketMap = Eigen::Map<const Packet>;
 
-// The three value passes over one channel block of kP packets (kP = 0: `p` packets at run time).
+// Splat and blur of one channel block of kP packets (kP = 0: `p` packets at run time) into `a`
+// ((m + 1) x 4p floats). Splat: the points' values (channels [c0, c0 + cw) of the rows of `in`
+// in lattice order, times the point scale) are added into their simplex vertices in point order,
+// which is the reference's summation order per vertex. Blur: in place along the chains of each
+// direction (see `chains_`), y = x + x_side0 / 2 + x_side1 / 2 with the old neighbour values;
+// the reference's [1 2 1] / 4 is this times 1/2, and scaling by a power of two commutes with
+// float rounding, so the result is the reference's exactly times 2^(d+1) (Slice takes it out).
 template <int kP>
-void SplatBlurSlice(int n, int m, int d1, int p_runtime, const int* vertex_begin,
-                    const int* splat_point, const float* splat_weight, const int* blur,
-                    const int* point_vertex, const float* point_weight, float* pts, float* a,
-                    float* b) {
+void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, const int* order,
+               const float* point_scale, const int* point_vertex, const float* point_weight,
+               const int* chains, const size_t* chain_begin, int m, float* a) {
   const int p = kP > 0 ? kP : p_runtime;
   const int s = 4 * p;
-  // Splat, gathered per vertex in entry order (the reference's summation order).
+  std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
+  std::array<float, 4 * (kP > 0 ? kP : 1)> fixed{};
+  std::vector<float> dynamic(kP > 0 ? 0 : s, 0.0f);
+  float* x = kP > 0 ? fixed.data() : dynamic.data();
+  constexpr int kPointsAhead = 8;
+  for (int i = 0; i < n; ++i) {
+    if (i + 2 * kPointsAhead < n)
+      __builtin_prefetch(in.row(order[i + 2 * kPointsAhead]).data() + c0);
+    if (i + kPointsAhead < n) {
+      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+      for (int r = 0; r < d1; ++r) __builtin_prefetch(a + static_cast<size_t>(pa[r]) * s);
+    }
+    const float* src = in.row(order[i]).data() + c0;
+    if (point_scale) {
+      const float w = point_scale[i];
+      for (int q = 0; q < cw; ++q) x[q] = src[q] * w;
+    } else {
+      for (int q = 0; q < cw; ++q) x[q] = src[q];
+    }
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    for (int r = 0; r < d1; ++r) {
+      const float w = pw[r];
+      float* y = a + static_cast<size_t>(pv[r]) * s;
+      for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) += w * ConstPacketMap(x + 4 * q);
+    }
+  }
+  constexpr int kFixed = kP > 0 ? kP : 1;
+  std::array<Packet, kFixed> f_prev, f_cur, f_next;
+  std::vector<Packet> d_prev(kP > 0 ? 0 : p), d_cur(kP > 0 ? 0 : p), d_next(kP > 0 ? 0 : p);
+  Packet* prev = kP > 0 ? f_prev.data() : d_prev.data();
+  Packet* cur = kP > 0 ? f_cur.data() : d_cur.data();
+  Packet* next = kP > 0 ? f_next.data() : d_next.data();
+  constexpr int kAhead = 24;
+  for (int j = 0; j < d1; ++j) {
+    const int* c = chains + chain_begin[j];
+    const int* end = chains + chain_begin[j + 1];
+    while (c < end) {
+      const int len = *c++;
+      // The rows a few chains ahead (a length read as an id only wastes a prefetch).
+      for (int t = 0; t <= len; ++t)
+        if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
+      for (int q = 0; q < p; ++q) {
+        prev[q].setZero();
+        cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
+      }
+      for (int t = 0; t < len; ++t) {
+        if (t + 1 < len) {
+          const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
+          for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
+        } else {
+          for (int q = 0; q < p; ++q) next[q].setZero();
+        }
+        float* y = a + static_cast<size_t>(c[t]) * s;
+        for (int q = 0; q < p; ++q) {
+          Packet r = cur[q] + 0.5f * prev[q];
+          r += 0.5f * next[q];
+          PacketMap(y + 4 * q) = r;
+          prev[q] = cur[q];
+          cur[q] = next[q];
+        }
+      }
+      c += len;
+    }
+  }
+}
+
+// Slice of points [begin, end) from the blurred vertex values `v` (4 p floats per vertex) into
+// channels [c0, c0 + cw) of the rows of `out`, times the point scale and `post`.
+template <int kP>
+void Slice(long long begin, long long end, int c0, int cw, int d1, int p_runtime, const int* order,
+           const float* point_scale, float post, const int* point_vertex, const float* point_weight,
+           const float* v, float* out, int out_stride) {
+  const int p = kP > 0 ? kP : p_runtime;
+  const int s = 4 * p;
   std::array<Packet, (kP > 0 ? kP : 1)> fixed;
   std::vector<Packet> dynamic(kP > 0 ? 0 : p);
   Packet* acc = kP > 0 ? fixed.data() : dynamic.data();
-  for (int v = 0; v < m; ++v) {
+  std::array<float, 4 * (kP > 0 ? kP : 1)> fixed_y{};
+  std::vector<float> dynamic_y(kP > 0 ? 0 : s);
+  float* y = kP > 0 ? fixed_y.data() : dynamic_y.data();
+  constexpr int kPointsAhead = 8;
+  for (long long i = begin; i < end; ++i) {
+    if (i + kPointsAhead < end) {
+      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+      for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
+      __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
+    }
     for (int q = 0; q < p; ++q) acc[q].setZero();
-    for (int k = vertex_begin[v]; k < vertex_begin[v + 1]; ++k) {
-      const float w = splat_weight[k];
-      const float* x = pts + static_cast<size_t>(splat_point[k]) * s;
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    for (int r = 0; r < d1; ++r) {
+      const float w = pw[r];
+      const float* x = v + static_cast<size_t>(pv[r]) * s;
       for (int q = 0; q < p; ++q) acc[q] += w * ConstPacketMap(x + 4 * q);
     }
-    float* y = a + static_cast<size_t>(v) * s;
     for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) = acc[q];
+    float* dst = out + static_cast<size_t>(order[i]) * out_stride + c0;
+    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
+    for (int q = 0; q < cw; ++q) dst[q] = y[q] * w;
   }
-  // Blur along each direction, ping-ponging between a and b; row m is zero (absent neighbour).
-  float* src = a;
-  float* dst = b;
-  for (int j = 0; j < d1; ++j) {
-    const int* nb = blur + static_cast<size_t>(j) * m * 2;
-    for (int v = 0; v < m; ++v) {
-      const float* x = src + static_cast<size_t>(v) * s;
-      const float* x1 = src + static_cast<size_t>(nb[2 * v]) * s;
-      const float* x2 = src + static_cast<size_t>(nb[2 * v + 1]) * s;
-      float* y = dst + static_cast<size_t>(v) * s;
-      for (int q = 0; q < p; ++q) {
-        Packet r = 0.5f * ConstPacketMap(x + 4 * q);
-        r += 0.25f * ConstPacketMap(x1 + 4 * q);
-        r += 0.25f * ConstPacketMap(x2 + 4 * q);
-        PacketMap(y + 4 * q) = r;
-      }
-    }
-    std::swap(src, dst);
-  }
-  // Slice into the point buffer.
-  for (int i = 0; i < n; ++i) {
-    float* y = pts + static_cast<size_t>(i) * s;
-    for (int q = 0; q < p; ++q) PacketMap(y + 4 * q).setZero();
-    for (int r = 0; r < d1; ++r) {
-      const size_t k = static_cast<size_t>(i) * d1 + r;
-      const float w = point_weight[k];
-      const float* x = src + static_cast<size_t>(point_vertex[k]) * s;
-      for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) += w * ConstPacketMap(x + 4 * q);
-    }
+}
+
+// Calls fn(std::integral_constant<int, kP>()) for the packet count p (1..4 unrolled, else 0).
+template <typename Fn>
+void WithPackets(int p, Fn&& fn) {
+  switch (p) {
+    case 1:
+      fn(std::integral_constant<int, 1>());
+      break;
+    case 2:
+      fn(std::integral_constant<int, 2>());
+      break;
+    case 3:
+      fn(std::integral_constant<int, 3>());
+      break;
+    case 4:
+      fn(std::integral_constant<int, 4>());
+      break;
+    default:
+      fn(std::integral_constant<int, 0>());
   }
 }
 
@@ -187,168 +278,203 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   n_ = static_cast<int>(features.rows());
   d_ = static_cast<int>(features.cols());
   const int d = d_, d1 = d + 1;
+  const size_t n = static_cast<size_t>(n_), entries = n * d1;
   order_ = MortonOrder(features);
   std::array<float, kMaxDim> scale{};
   const float inv_std = std::sqrt(2.0f / 3.0f) * d1;
   for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
-  point_vertex_.resize(static_cast<size_t>(n_) * d1);
-  point_weight_.resize(static_cast<size_t>(n_) * d1);
-  VertexTable table(d, static_cast<size_t>(n_));
-  // Blur neighbours, by direction; -1 = not known yet. Consecutive vertices of a point's simplex
-  // are neighbours (vertex r+1 = vertex r - (d+1 e_j - 1) for the coordinate j of rank d - r),
-  // which settles most of them without a hash lookup.
-  // Per entry (point, r): the direction j of the simplex edge from vertex r to vertex r+1 (mod
-  // d+1), filled in below once the vertex count is known.
-  std::vector<uint8_t> edge_dir(static_cast<size_t>(n_) * d1);
-  std::array<float, kMaxDim + 1> elevated{};
-  std::array<float, kMaxDim + 2> bary{};
-  std::array<int, kMaxDim + 1> greedy{}, rank{}, dir{};
-  std::array<int, (kMaxDim + 1) * kMaxDim> keys{};
-  // The previous point's simplex: in Morton order most vertices repeat.
-  std::array<int, (kMaxDim + 1) * kMaxDim> prev_keys{};
-  std::array<int, kMaxDim + 1> prev_ids{};
-  bool have_prev = false;
-  for (int p = 0; p < n_; ++p) {
-    // The enclosing simplex (Adams et al.; the same arithmetic as the reference).
-    const float* f = features.row(order_[p]).data();
-    float sm = 0;
-    for (int j = d; j > 0; --j) {
-      const float cf = f[j - 1] * scale[j - 1];
-      elevated[j] = sm - j * cf;
-      sm += cf;
-    }
-    elevated[0] = sm;
-    int sum = 0;
-    for (int i = 0; i <= d; ++i) {
-      const float v = elevated[i] / d1;
-      const float up = std::ceil(v) * d1, down = std::floor(v) * d1;
-      greedy[i] = static_cast<int>(up - elevated[i] < elevated[i] - down ? up : down);
-      sum += greedy[i] / d1;
-    }
-    std::fill(rank.begin(), rank.begin() + d1, 0);
-    for (int i = 0; i < d; ++i)
-      for (int j = i + 1; j <= d; ++j) {
-        if (elevated[i] - greedy[i] < elevated[j] - greedy[j])
-          ++rank[i];
-        else
-          ++rank[j];
-      }
-    if (sum > 0) {
-      for (int i = 0; i <= d; ++i) {
-        if (rank[i] >= d1 - sum) {
-          greedy[i] -= d1;
-          rank[i] += sum - d1;
-        } else {
-          rank[i] += sum;
+  point_vertex_.Reset(entries);
+  point_weight_.Reset(entries);
+  // 1. Per point (in parallel): the enclosing simplex (Adams et al.; the same arithmetic as the
+  // reference), kept as the remainder-0 point `greedy` and the ranks (vertex r's key is
+  // greedy + r, minus d+1 where rank > d - r), the barycentric weights, the hash of every vertex
+  // key, and the lattice direction of every simplex edge r -> r+1 (mod d+1).
+  LargeArray<int> greedy(n * d);
+  LargeArray<uint8_t> rank_of(entries), edge_dir(entries);
+  LargeArray<uint64_t> hash(entries);
+  auto key_of = [&](size_t p, int r, int* key) {
+    const int* g = &greedy[p * d];
+    const uint8_t* rk = &rank_of[p * d1];
+    for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
+  };
+  ParallelFor(
+      n_,
+      [&](long long begin, long long end, int) {
+        std::array<float, kMaxDim + 1> elevated{};
+        std::array<float, kMaxDim + 2> bary{};
+        std::array<int, kMaxDim + 1> gr{}, rank{}, dir{}, key{};
+        for (long long p = begin; p < end; ++p) {
+          const float* f = features.row(order_[p]).data();
+          float sm = 0;
+          for (int j = d; j > 0; --j) {
+            const float cf = f[j - 1] * scale[j - 1];
+            elevated[j] = sm - j * cf;
+            sm += cf;
+          }
+          elevated[0] = sm;
+          int sum = 0;
+          for (int i = 0; i <= d; ++i) {
+            const float v = elevated[i] / d1;
+            const float up = std::ceil(v) * d1, down = std::floor(v) * d1;
+            gr[i] = static_cast<int>(up - elevated[i] < elevated[i] - down ? up : down);
+            sum += gr[i] / d1;
+          }
+          std::fill(rank.begin(), rank.begin() + d1, 0);
+          for (int i = 0; i < d; ++i)
+            for (int j = i + 1; j <= d; ++j) {
+              if (elevated[i] - gr[i] < elevated[j] - gr[j])
+                ++rank[i];
+              else
+                ++rank[j];
+            }
+          if (sum > 0) {
+            for (int i = 0; i <= d; ++i) {
+              if (rank[i] >= d1 - sum) {
+                gr[i] -= d1;
+                rank[i] += sum - d1;
+              } else {
+                rank[i] += sum;
+              }
+            }
+          } else if (sum < 0) {
+            for (int i = 0; i <= d; ++i) {
+              if (rank[i] < -sum) {
+                gr[i] += d1;
+                rank[i] += d1 + sum;
+              } else {
+                rank[i] += sum;
+              }
+            }
+          }
+          std::fill(bary.begin(), bary.begin() + d + 2, 0.0f);
+          for (int i = 0; i <= d; ++i) {
+            const float delta = (elevated[i] - gr[i]) / d1;
+            bary[d - rank[i]] += delta;
+            bary[d + 1 - rank[i]] -= delta;
+          }
+          bary[0] += 1.0f + bary[d + 1];
+          const size_t k0 = static_cast<size_t>(p) * d1;
+          std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
+          for (int i = 0; i <= d; ++i) {
+            rank_of[k0 + i] = static_cast<uint8_t>(rank[i]);
+            // Edge r -> r+1 is along the coordinate j of rank d - r (j = d: the implicit last).
+            dir[d - rank[i]] = i;
+          }
+          for (int r = 0; r <= d; ++r) {
+            for (int i = 0; i < d; ++i) key[i] = gr[i] + (rank[i] <= d - r ? r : r - d1);
+            hash[k0 + r] = HashKey(key.data(), d);
+            point_weight_[k0 + r] = bary[r];
+            edge_dir[k0 + r] = static_cast<uint8_t>(dir[r]);
+          }
         }
-      }
-    } else if (sum < 0) {
-      for (int i = 0; i <= d; ++i) {
-        if (rank[i] < -sum) {
-          greedy[i] += d1;
-          rank[i] += d1 + sum;
-        } else {
-          rank[i] += sum;
+      },
+      4096);
+  // 2. Vertex ids: each half of the keys (by hash) gets its own table and thread; within a half,
+  // ids follow the first occurrence in point order. A key that repeats one of the previous
+  // point's (most do, in Morton order) takes its id without a probe.
+  const size_t expected = n / 2 + 1;
+  VertexTable tables[2] = {VertexTable(d, expected, entries), VertexTable(d, expected, entries)};
+  auto assign = [&](int half) {
+    VertexTable& table = tables[half];
+    std::array<int, kMaxDim> key{}, other{};
+    constexpr size_t kAhead = 32;
+    for (size_t p = 0; p < n; ++p) {
+      const size_t k0 = p * d1;
+      for (int r = 0; r <= d; ++r) {
+        const size_t k = k0 + r;
+        if (k + kAhead < entries && HalfOf(hash[k + kAhead]) == half)
+          table.Prefetch(hash[k + kAhead]);
+        const uint64_t h = hash[k];
+        if (HalfOf(h) != half) continue;
+        key_of(p, r, key.data());
+        int id = -1;
+        if (p > 0) {
+          for (int t = 0; t <= d; ++t) {
+            if (hash[k0 - d1 + t] != h) continue;
+            key_of(p - 1, t, other.data());
+            if (SameKey(key.data(), other.data(), d)) {
+              id = point_vertex_[k0 - d1 + t];
+              break;
+            }
+          }
         }
+        if (id < 0) id = table.FindOrInsert(key.data(), h);
+        point_vertex_[k] = id;  // local to the half until the renumbering below
       }
     }
-    std::fill(bary.begin(), bary.begin() + d + 2, 0.0f);
-    for (int i = 0; i <= d; ++i) {
-      const float delta = (elevated[i] - greedy[i]) / d1;
-      bary[d - rank[i]] += delta;
-      bary[d + 1 - rank[i]] -= delta;
-    }
-    bary[0] += 1.0f + bary[d + 1];
-    std::array<int, kMaxDim + 1> ids;
-    std::array<uint64_t, kMaxDim + 1> hashes;
-    for (int r = 0; r <= d; ++r) {
-      int* kr = &keys[r * d];
-      for (int i = 0; i < d; ++i) kr[i] = greedy[i] + (rank[i] <= d - r ? r : r - d1);
-      ids[r] = -1;
-      if (have_prev) {
-        for (int t = 0; t <= d && ids[r] < 0; ++t)
-          if (SameKey(kr, &prev_keys[t * d], d)) ids[r] = prev_ids[t];
-      }
-      if (ids[r] < 0) {
-        hashes[r] = table.Hash(kr);
-        table.Prefetch(hashes[r]);
-      }
-    }
-    for (int r = 0; r <= d; ++r) {
-      if (ids[r] < 0) {
-        ids[r] = table.FindOrInsert(&keys[r * d], hashes[r]);
-      }
-      const size_t k = static_cast<size_t>(p) * d1 + r;
-      point_vertex_[k] = ids[r];
-      point_weight_[k] = bary[r];
-    }
-    std::copy_n(keys.begin(), d1 * d, prev_keys.begin());
-    std::copy_n(ids.begin(), d1, prev_ids.begin());
-    have_prev = true;
-    // Direction of each simplex edge: dir[r] = j with rank[j] = d - r (j = d is the implicit
-    // last coordinate).
-    for (int i = 0; i <= d; ++i) dir[d - rank[i]] = i;
-    for (int r = 0; r <= d; ++r)
-      edge_dir[static_cast<size_t>(p) * d1 + r] = static_cast<uint8_t>(dir[r]);
-  }
-  m_ = table.size();
-  // Transpose (vertex -> entries in ascending entry order) for the gathered splat.
-  vertex_begin_.assign(m_ + 1, 0);
-  for (int v : point_vertex_) ++vertex_begin_[v + 1];
-  for (int v = 0; v < m_; ++v) vertex_begin_[v + 1] += vertex_begin_[v];
-  splat_point_.resize(point_vertex_.size());
-  splat_weight_.resize(point_vertex_.size());
+  };
   {
-    std::vector<int> fill(vertex_begin_.begin(), vertex_begin_.end() - 1);
-    for (size_t k = 0; k < point_vertex_.size(); ++k) {
-      const int at = fill[point_vertex_[k]]++;
-      splat_point_[at] = static_cast<int>(k / d1);
-      splat_weight_[at] = point_weight_[k];
-    }
+    std::thread worker(assign, 1);
+    assign(0);
+    worker.join();
   }
-  // The remaining blur neighbours key +- (d+1 e_j - 1) by hash lookup; compact the table from
-  // its per-point capacity to M vertices per direction, absent neighbours -> m_ (a zero row).
-  // Simplex edges: vertex r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j:
-  // side 1 (key - u_j) of r is r+1, side 0 (key + u_j) of r+1 is r.
-  blur_.assign(static_cast<size_t>(d1) * m_ * 2, -1);
-  for (int p = 0; p < n_; ++p) {
-    const int* ids = &point_vertex_[static_cast<size_t>(p) * d1];
-    const uint8_t* dirs = &edge_dir[static_cast<size_t>(p) * d1];
-    for (int r = 0; r <= d; ++r) {
-      const int from = ids[r], to = ids[r < d ? r + 1 : 0];
-      const size_t j = dirs[r];
-      blur_[(j * m_ + from) * 2 + 1] = to;
-      blur_[(j * m_ + to) * 2] = from;
+  const int m0 = tables[0].size();
+  m_ = m0 + tables[1].size();
+  // 3. Global ids (half 1 after half 0), the blur table initialized to "unknown", and the
+  // neighbours that simplex edges give: vertex r+1 = vertex r - u_j (j = edge_dir), and
+  // vertex 0 = vertex d - u_j, so side 1 (key - u_j) of r is r+1 and side 0 (key + u_j) of r+1
+  // is r. Each thread writes the rows of its half of the vertices only.
+  LargeArray<int> nbr(static_cast<size_t>(d1) * m_ * 2);
+  ParallelFor(
+      static_cast<long long>(entries),
+      [&](long long begin, long long end, int) {
+        for (long long k = begin; k < end; ++k)
+          if (HalfOf(hash[k])) point_vertex_[k] += m0;
+        const size_t b0 = nbr.size() * begin / entries, b1 = nbr.size() * end / entries;
+        std::fill(nbr.data() + b0, nbr.data() + b1, -1);
+      },
+      4096);
+  auto edges = [&](int half) {
+    auto mine = [&](int v) { return (v >= m0) == (half == 1); };
+    for (size_t p = 0; p < n; ++p) {
+      const int* ids = &point_vertex_[p * d1];
+      const uint8_t* dirs = &edge_dir[p * d1];
+      for (int r = 0; r <= d; ++r) {
+        const int from = ids[r], to = ids[r < d ? r + 1 : 0];
+        const size_t j = dirs[r];
+        if (mine(from)) nbr[(j * m_ + from) * 2 + 1] = to;
+        if (mine(to)) nbr[(j * m_ + to) * 2] = from;
+      }
     }
+  };
+  if (n_ >= 4096) {
+    std::thread worker(edges, 1);
+    edges(0);
+    worker.join();
+  } else {
+    edges(0);
+    edges(1);
   }
-  // Per vertex: the keys of its unknown neighbours, their hashes prefetched, then the probes
-  // (read-only table; the two halves of the vertices on two threads).
+  // 4. The remaining blur neighbours key +- (d+1 e_j - 1) by hash lookup (read-only tables; the
+  // two halves of the vertices on two threads), absent ones -> m_ (a zero row).
+  auto vertex_key = [&](int v) { return v < m0 ? tables[0].key(v) : tables[1].key(v - m0); };
   auto lookups = [&](int v_begin, int v_end) {
     std::vector<int> nk(static_cast<size_t>(2 * d1) * d);
     std::array<uint64_t, 2 * (kMaxDim + 1)> nh{};
     std::array<int, 2 * (kMaxDim + 1)> slot_of{};
     for (int v = v_begin; v < v_end; ++v) {
-      const int* kv = table.key(v);
+      const int* kv = vertex_key(v);
       int pending = 0;
       for (int js = 0; js < 2 * d1; ++js) {
         const int j = js / 2, side = js % 2;
-        const int w = blur_[(static_cast<size_t>(j) * m_ + v) * 2 + side];
+        const int w = nbr[(static_cast<size_t>(j) * m_ + v) * 2 + side];
         if (w < 0) {
           // side 0: key + u_j, side 1: key - u_j.
           const int sign = side == 0 ? 1 : -1;
           int* key = &nk[static_cast<size_t>(pending) * d];
           for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
           if (j < d) key[j] = kv[j] + sign * d;
-          nh[pending] = table.Hash(key);
-          table.Prefetch(nh[pending]);
+          nh[pending] = HashKey(key, d);
+          tables[HalfOf(nh[pending])].Prefetch(nh[pending]);
           slot_of[pending++] = js;
         }
       }
       for (int t = 0; t < pending; ++t) {
         const int js = slot_of[t];
-        int w = table.Find(&nk[static_cast<size_t>(t) * d], nh[t]);
-        if (w < 0) w = m_;
-        blur_[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] = w;
+        const int half = HalfOf(nh[t]);
+        int w = tables[half].Find(&nk[static_cast<size_t>(t) * d], nh[t]);
+        w = w < 0 ? m_ : w + (half ? m0 : 0);
+        nbr[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] = w;
       }
     }
   };
@@ -359,6 +485,34 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   } else {
     lookups(0, m_);
   }
+  // 5. The chains: per direction, the lattice lines of two or more vertices, each from its vertex
+  // without a side-0 neighbour along side 1 (directions split over the two threads).
+  std::vector<std::vector<int>> chains(d1);
+  auto walk = [&](int j_begin, int j_end) {
+    for (int j = j_begin; j < j_end; ++j) {
+      const int* nb = nbr.data() + static_cast<size_t>(j) * m_ * 2;
+      std::vector<int>& out = chains[j];
+      for (int v = 0; v < m_; ++v) {
+        if (nb[2 * v] != m_ || nb[2 * v + 1] == m_) continue;
+        const size_t at = out.size();
+        out.push_back(0);
+        for (int w = v; w != m_; w = nb[2 * w + 1]) out.push_back(w);
+        out[at] = static_cast<int>(out.size() - at - 1);
+      }
+    }
+  };
+  if (m_ >= 4096) {
+    std::thread worker(walk, d1 / 2, d1);
+    walk(0, d1 / 2);
+    worker.join();
+  } else {
+    walk(0, d1);
+  }
+  chain_begin_.assign(d1 + 1, 0);
+  for (int j = 0; j < d1; ++j) chain_begin_[j + 1] = chain_begin_[j] + chains[j].size();
+  chains_.Reset(std::max<size_t>(chain_begin_[d1], 1));
+  for (int j = 0; j < d1; ++j)
+    std::copy(chains[j].begin(), chains[j].end(), &chains_[chain_begin_[j]]);
 }
 
 void PermutohedralLattice::SetPointScale(const std::vector<float>& scale) {
@@ -366,83 +520,58 @@ void PermutohedralLattice::SetPointScale(const std::vector<float>& scale) {
   for (int p = 0; p < n_; ++p) scale_[p] = scale[order_[p]];
 }
 
-void PermutohedralLattice::FilterChannels(const Matrix& in, int c0, int cw, int part,
-                                          Matrix* out) const {
-  (void)out;
+const float* PermutohedralLattice::SplatBlurChannels(const Matrix& in, int c0, int cw,
+                                                     int part) const {
   const int p = (cw + 3) / 4, s = 4 * p, d1 = d_ + 1;
-  Buffers& buf = buffers_[part];
-  buf.points.resize(static_cast<size_t>(n_) * s);
-  buf.a.resize(static_cast<size_t>(m_ + 1) * s);
-  buf.b.resize(static_cast<size_t>(m_ + 1) * s);
-  std::fill_n(buf.a.data() + static_cast<size_t>(m_) * s, s, 0.0f);
-  std::fill_n(buf.b.data() + static_cast<size_t>(m_) * s, s, 0.0f);
-  // Gather into the lattice order, times the point scale.
-  float* pts = buf.points.data();
-  for (int i = 0; i < n_; ++i) {
-    const float* src = in.row(order_[i]).data() + c0;
-    float* dst = pts + static_cast<size_t>(i) * s;
-    if (scale_.empty()) {
-      for (int q = 0; q < cw; ++q) dst[q] = src[q];
-    } else {
-      const float w = scale_[i];
-      for (int q = 0; q < cw; ++q) dst[q] = src[q] * w;
-    }
-    for (int q = cw; q < s; ++q) dst[q] = 0.0f;
-  }
-  auto run = [&](auto kp) {
-    SplatBlurSlice<decltype(kp)::value>(n_, m_, d1, p, vertex_begin_.data(), splat_point_.data(),
-                                        splat_weight_.data(), blur_.data(), point_vertex_.data(),
-                                        point_weight_.data(), pts, buf.a.data(), buf.b.data());
-  };
-  switch (p) {
-    case 1:
-      run(std::integral_constant<int, 1>());
-      break;
-    case 2:
-      run(std::integral_constant<int, 2>());
-      break;
-    case 3:
-      run(std::integral_constant<int, 3>());
-      break;
-    case 4:
-      run(std::integral_constant<int, 4>());
-      break;
-    default:
-      run(std::integral_constant<int, 0>());
-  }
+  LargeArray<float>& a = buffers_[part];
+  a.Reserve(static_cast<size_t>(m_ + 1) * s);
+  WithPackets(p, [&](auto kp) {
+    SplatBlur<decltype(kp)::value>(in, c0, cw, n_, d1, p, order_.data(),
+                                   scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
+                                   point_weight_.data(), chains_.data(), chain_begin_.data(), m_,
+                                   a.data());
+  });
+  return a.data();
 }
 
 void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
+  out->resize(n_, in.cols());
+  Filter(in, out->data());
+}
+
+void PermutohedralLattice::Filter(const Matrix& in, float* out) const {
   const int c = static_cast<int>(in.cols());
-  out->resize(n_, c);
   if (n_ == 0 || c == 0) return;
-  // Two channel blocks of whole packets when there are more than 4 channels.
+  // Two channel blocks of whole packets when there are more than 4 channels, splatted and
+  // blurred on one thread each; then both threads slice half of the points each.
   const int packets = (c + 3) / 4;
   const int c_first = packets > 1 ? std::min(c, 4 * ((packets + 1) / 2)) : c;
+  const float* blurred[2] = {nullptr, nullptr};
   if (c_first < c) {
-    std::thread worker([&] { FilterChannels(in, c_first, c - c_first, 1, out); });
-    FilterChannels(in, 0, c_first, 0, out);
+    std::thread worker([&] { blurred[1] = SplatBlurChannels(in, c_first, c - c_first, 1); });
+    blurred[0] = SplatBlurChannels(in, 0, c_first, 0);
     worker.join();
   } else {
-    FilterChannels(in, 0, c, 0, out);
+    blurred[0] = SplatBlurChannels(in, 0, c, 0);
   }
-  // Scatter back to the row order of `in`, times the point scale.
-  auto scatter = [&](int part, int cb, int cw) {
-    const int s = 4 * ((cw + 3) / 4);
-    const float* pts = buffers_[part].points.data();
-    for (int i = 0; i < n_; ++i) {
-      float* dst = out->row(order_[i]).data() + cb;
-      const float* src = pts + static_cast<size_t>(i) * s;
-      if (scale_.empty()) {
-        for (int q = 0; q < cw; ++q) dst[q] = src[q];
-      } else {
-        const float w = scale_[i];
-        for (int q = 0; q < cw; ++q) dst[q] = src[q] * w;
-      }
-    }
-  };
-  scatter(0, 0, c_first);
-  if (c_first < c) scatter(1, c_first, c - c_first);
+  const int d1 = d_ + 1;
+  const float* point_scale = scale_.empty() ? nullptr : scale_.data();
+  const float post = std::ldexp(1.0f, -d1);  // the blur's 2^-(d+1), see SplatBlur
+  ParallelFor(
+      n_,
+      [&](long long begin, long long end, int) {
+        for (int part = 0; part < 2; ++part) {
+          const int cb = part == 0 ? 0 : c_first, cw = part == 0 ? c_first : c - c_first;
+          if (cw == 0) continue;
+          const int p = (cw + 3) / 4;
+          WithPackets(p, [&](auto kp) {
+            Slice<decltype(kp)::value>(begin, end, cb, cw, d1, p, order_.data(), point_scale, post,
+                                       point_vertex_.data(), point_weight_.data(), blurred[part],
+                                       out, c);
+          });
+        }
+      },
+      4096);
 }
 
 }  // namespace semmap::classifier::internal

@@ -6,6 +6,7 @@
 
 #include <vector>
 
+#include "large_array.h"
 #include "semmap/classifier/types.h"
 
 namespace semmap::classifier::internal {
@@ -17,18 +18,21 @@ std::vector<int> MortonOrder(const Matrix& features);
 
 /// The lattice used by the dense CRF. Everything that does not depend on the filtered values
 /// (the Morton order of the points, the simplex vertices and barycentric weights of every point,
-/// the vertex -> point transpose for the splat, the blur neighbours along the d+1 directions) is
-/// computed once by the constructor; Filter() then only streams values through flat arrays:
-/// gather into the lattice order (times the optional point scale), gathered splat, d+1 blur
-/// passes, slice, scatter back (times the scale). Values are kept in packets of 4 floats, and
-/// the channels are split into two halves that the two threads filter independently (no
-/// synchronization between the phases). Its output equals ReferencePermutohedralLattice on the
+/// the blur chains along the d+1 directions) is computed once by the constructor, on two
+/// threads: the simplices of the two halves of the points, then the vertex ids of the two halves
+/// of the keys (split by hash, one table each), then the blur neighbours. Filter() then only
+/// streams values through flat arrays: splat straight from the rows of `in` (times the optional
+/// point scale) into the vertices in point order, blur in place along the chains (no second
+/// buffer, vertices without neighbours along a direction untouched), slice straight into the
+/// rows of `out` (times the scale). Values are kept in packets of 4 floats; the channels are
+/// split into two halves that the two threads splat and blur independently, then each thread
+/// slices half of the points. Its output equals ReferencePermutohedralLattice on the
 /// Morton-ordered points exactly up to the rounding of the folded point scale
 /// (`PermutohedralFast.*` tests).
 class PermutohedralLattice {
  public:
   /// `features` is N x d (already divided by the kernel's standard deviations), d in [1, 16].
-  /// Single-threaded (the dense CRF builds its two kernels' lattices concurrently).
+  /// Uses two threads.
   explicit PermutohedralLattice(const Matrix& features);
 
   /// Filter() then computes out = S K S in with S = diag(scale) (one entry per point, in the
@@ -39,27 +43,28 @@ class PermutohedralLattice {
   /// threads when C > 4; deterministic. Not safe to call concurrently on one lattice (it reuses
   /// its buffers).
   void Filter(const Matrix& in, Matrix* out) const;
+  /// The same into N x C row-major floats at `out`.
+  void Filter(const Matrix& in, float* out) const;
 
   int num_points() const { return n_; }
   int num_vertices() const { return m_; }
 
  private:
-  // Filters channels [c0, c0 + cw) of `in` into `out` with the buffers of `part`.
-  void FilterChannels(const Matrix& in, int c0, int cw, int part, Matrix* out) const;
+  // Splats and blurs channels [c0, c0 + cw) of `in` with the buffers of `part`; returns the
+  // blurred vertex values (4 ceil(cw / 4) floats per vertex).
+  const float* SplatBlurChannels(const Matrix& in, int c0, int cw, int part) const;
 
   int n_ = 0, d_ = 0, m_ = 0;
-  std::vector<int> order_;           // lattice position -> row of `features`
-  std::vector<float> scale_;         // by lattice position; empty = 1
-  std::vector<int> point_vertex_;    // N x (d+1) vertex ids, by lattice position
-  std::vector<float> point_weight_;  // N x (d+1) barycentric weights
-  std::vector<int> vertex_begin_;    // CSR vertex -> entries, for the gathered splat
-  std::vector<int> splat_point_;     // per entry: lattice position of the point
-  std::vector<float> splat_weight_;  // per entry: its weight
-  std::vector<int> blur_;            // (d+1) x M x 2 neighbour ids; m_ (a zero row) when absent
-  struct Buffers {
-    std::vector<float> points, a, b;
-  };
-  mutable Buffers buffers_[2];
+  std::vector<int> order_;          // lattice position -> row of `features`
+  std::vector<float> scale_;        // by lattice position; empty = 1
+  LargeArray<int> point_vertex_;    // N x (d+1) vertex ids, by lattice position
+  LargeArray<float> point_weight_;  // N x (d+1) barycentric weights
+  // Per direction j (from chain_begin_[j]), the lattice lines along j with two or more vertices:
+  // a length, then the vertex ids in order of decreasing key along u_j. A vertex on no chain of
+  // direction j has no blur neighbour along j.
+  LargeArray<int> chains_;
+  std::vector<size_t> chain_begin_;       // d+2 offsets into chains_
+  mutable LargeArray<float> buffers_[2];  // per channel block: (M + 1) x 4 packets
 };
 
 /// The first implementation (a growing hash table, a neighbour table per vertex, one
