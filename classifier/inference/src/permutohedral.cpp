@@ -4,6 +4,7 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <ctime>
 #include <thread>
 
 #include <Eigen/Core>
@@ -21,9 +22,12 @@ inline bool SameKey(const int* a, const int* b, int d) {
   return true;
 }
 
+constexpr uint64_t kHashSeed = 0x84222325cbf29ce4ull;
+constexpr uint64_t kHashMultiplier = 0x9E3779B97F4A7C15ull;
+
 inline uint64_t HashKey(const int* key, int d) {
-  uint64_t h = 0x84222325cbf29ce4ull;
-  for (int i = 0; i < d; ++i) h = (h ^ static_cast<uint32_t>(key[i])) * 0x9E3779B97F4A7C15ull;
+  uint64_t h = kHashSeed;
+  for (int i = 0; i < d; ++i) h = (h ^ static_cast<uint32_t>(key[i])) * kHashMultiplier;
   return h ^ (h >> 31);
 }
 
@@ -32,15 +36,15 @@ inline uint64_t HashKey(const int* key, int d) {
 inline int HalfOf(uint64_t h) { return static_cast<int>(h >> 63); }
 
 // Open-addressing hash from a d-int key (with its HashKey) to a vertex id: slots hold a 32-bit
-// tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys are stored
-// once per vertex in an array sized for the worst case (untouched pages cost nothing).
+// tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys and hashes
+// are stored once per vertex.
 class VertexTable {
  public:
-  VertexTable(int d, size_t expected, size_t max_vertices) : d_(d) {
+  VertexTable(int d, size_t expected) : d_(d) {
     size_t cap = 1024;
     while (cap < 2 * expected) cap *= 2;
     Allocate(cap);
-    keys_.Reset(std::max<size_t>(max_vertices, 1) * d);
+    Store(2 * expected);
   }
   void Prefetch(uint64_t h) const { __builtin_prefetch(&slots_[h & mask_]); }
   int FindOrInsert(const int* key, uint64_t h) {
@@ -48,8 +52,10 @@ class VertexTable {
     for (size_t i = h & mask_;; i = (i + 1) & mask_) {
       Slot& s = slots_[i];
       if (s.id < 0) {
+        if (static_cast<size_t>(size_) == hashes_.size()) Store(2 * hashes_.size());
         s = Slot{tag, size_};
         std::copy_n(key, d_, &keys_[static_cast<size_t>(size_) * d_]);
+        hashes_[size_] = h;
         ++size_;
         if (2 * static_cast<size_t>(size_) > mask_ + 1) Grow();
         return size_ - 1;
@@ -66,6 +72,7 @@ class VertexTable {
     }
   }
   const int* key(int id) const { return &keys_[static_cast<size_t>(id) * d_]; }
+  uint64_t hash(int id) const { return hashes_[id]; }
   int size() const { return size_; }
 
  private:
@@ -73,6 +80,16 @@ class VertexTable {
     uint32_t tag;
     int32_t id;
   };
+  // Room for `vertices` keys and hashes, keeping the stored ones.
+  void Store(size_t vertices) {
+    vertices = std::max<size_t>(vertices, 1);
+    LargeArray<int> keys(vertices * d_);
+    LargeArray<uint64_t> hashes(vertices);
+    std::copy_n(keys_.data(), static_cast<size_t>(size_) * d_, keys.data());
+    std::copy_n(hashes_.data(), size_, hashes.data());
+    keys_ = std::move(keys);
+    hashes_ = std::move(hashes);
+  }
   void Allocate(size_t cap) {
     slots_.Reset(cap);
     std::fill_n(slots_.data(), cap, Slot{0, -1});
@@ -81,7 +98,7 @@ class VertexTable {
   void Grow() {
     Allocate(2 * (mask_ + 1));
     for (int id = 0; id < size_; ++id) {
-      const uint64_t h = HashKey(key(id), d_);
+      const uint64_t h = hashes_[id];
       size_t i = h & mask_;
       while (slots_[i].id >= 0) i = (i + 1) & mask_;
       slots_[i] = Slot{static_cast<uint32_t>(h >> 32), id};
@@ -91,7 +108,8 @@ class VertexTable {
   int size_ = 0;
   size_t mask_ = 0;
   LargeArray<Slot> slots_;
-  LargeArray<int> keys_;  // by id, d each
+  LargeArray<int> keys_;         // by id, d each
+  LargeArray<uint64_t> hashes_;  // by id
 };
 
 using Packet = Eigen::Array4f;
@@ -302,8 +320,9 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
       [&](long long begin, long long end, int) {
         std::array<float, kMaxDim + 1> elevated{};
         std::array<float, kMaxDim + 2> bary{};
-        std::array<int, kMaxDim + 1> gr{}, rank{}, dir{}, key{};
+        std::array<int, kMaxDim + 1> gr{}, rank{}, dir{};
         for (long long p = begin; p < end; ++p) {
+          if (p + 16 < end) __builtin_prefetch(features.row(order_[p + 16]).data());
           const float* f = features.row(order_[p]).data();
           float sm = 0;
           for (int j = d; j > 0; --j) {
@@ -315,17 +334,19 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
           int sum = 0;
           for (int i = 0; i <= d; ++i) {
             const float v = elevated[i] / d1;
-            const float up = std::ceil(v) * d1, down = std::floor(v) * d1;
-            gr[i] = static_cast<int>(up - elevated[i] < elevated[i] - down ? up : down);
-            sum += gr[i] / d1;
+            const float cv = std::ceil(v), fv = std::floor(v);
+            const float up = cv * d1, down = fv * d1;
+            const bool round_up = up - elevated[i] < elevated[i] - down;
+            gr[i] = static_cast<int>(round_up ? up : down);
+            // gr / d1 without an integer division (exact while |v| * (d+1) < 2^24).
+            sum += std::abs(v) < 1e6f ? static_cast<int>(round_up ? cv : fv) : gr[i] / d1;
           }
           std::fill(rank.begin(), rank.begin() + d1, 0);
           for (int i = 0; i < d; ++i)
             for (int j = i + 1; j <= d; ++j) {
-              if (elevated[i] - gr[i] < elevated[j] - gr[j])
-                ++rank[i];
-              else
-                ++rank[j];
+              const int lt = elevated[i] - gr[i] < elevated[j] - gr[j];
+              rank[i] += lt;
+              rank[j] += 1 - lt;
             }
           if (sum > 0) {
             for (int i = 0; i <= d; ++i) {
@@ -360,9 +381,16 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
             // Edge r -> r+1 is along the coordinate j of rank d - r (j = d: the implicit last).
             dir[d - rank[i]] = i;
           }
+          // HashKey of the d+1 vertex keys, interleaved so the multiply chains overlap.
+          std::array<uint64_t, kMaxDim + 1> h;
+          std::fill_n(h.begin(), d1, kHashSeed);
+          for (int i = 0; i < d; ++i)
+            for (int r = 0; r <= d; ++r) {
+              const int key_i = gr[i] + (rank[i] <= d - r ? r : r - d1);
+              h[r] = (h[r] ^ static_cast<uint32_t>(key_i)) * kHashMultiplier;
+            }
           for (int r = 0; r <= d; ++r) {
-            for (int i = 0; i < d; ++i) key[i] = gr[i] + (rank[i] <= d - r ? r : r - d1);
-            hash[k0 + r] = HashKey(key.data(), d);
+            hash[k0 + r] = h[r] ^ (h[r] >> 31);
             point_weight_[k0 + r] = bary[r];
             edge_dir[k0 + r] = static_cast<uint8_t>(dir[r]);
           }
@@ -373,7 +401,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   // ids follow the first occurrence in point order. A key that repeats one of the previous
   // point's (most do, in Morton order) takes its id without a probe.
   const size_t expected = n / 2 + 1;
-  VertexTable tables[2] = {VertexTable(d, expected, entries), VertexTable(d, expected, entries)};
+  VertexTable tables[2] = {VertexTable(d, expected), VertexTable(d, expected)};
   auto assign = [&](int half) {
     VertexTable& table = tables[half];
     std::array<int, kMaxDim> key{}, other{};
@@ -448,33 +476,72 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   // 4. The remaining blur neighbours key +- (d+1 e_j - 1) by hash lookup (read-only tables; the
   // two halves of the vertices on two threads), absent ones -> m_ (a zero row).
   auto vertex_key = [&](int v) { return v < m0 ? tables[0].key(v) : tables[1].key(v - m0); };
+  // A presence bitmap of the vertex hashes (32 bits per vertex, so about 3% false positives):
+  // in a sparse lattice most neighbour keys are absent, and a bit answers that without a probe
+  // of the (larger) tables.
+  int bits_log = 12;
+  while ((size_t{1} << bits_log) < 32 * static_cast<size_t>(m_)) ++bits_log;
+  const uint64_t bit_mask = (uint64_t{1} << bits_log) - 1;
+  auto bit_of = [&](uint64_t h) { return (h >> 20) & bit_mask; };
+  LargeArray<uint64_t> present((bit_mask >> 6) + 1);
+  std::fill_n(present.data(), present.size(), uint64_t{0});
+  for (const VertexTable& table : tables)
+    for (int id = 0; id < table.size(); ++id) {
+      const uint64_t b = bit_of(table.hash(id));
+      present[b >> 6] |= uint64_t{1} << (b & 63);
+    }
+  // In blocks of vertices, so that the prefetches of the bitmap words and then of the table
+  // slots have a block's worth of work to hide behind.
   auto lookups = [&](int v_begin, int v_end) {
-    std::vector<int> nk(static_cast<size_t>(2 * d1) * d);
-    std::array<uint64_t, 2 * (kMaxDim + 1)> nh{};
-    std::array<int, 2 * (kMaxDim + 1)> slot_of{};
-    for (int v = v_begin; v < v_end; ++v) {
-      const int* kv = vertex_key(v);
+    constexpr int kBlock = 8, kMax = kBlock * 2 * (kMaxDim + 1);
+    std::array<int, kMaxDim> key{};
+    std::array<uint64_t, kMax> nh{};
+    std::array<int, kMax> vertex_of{}, slot_of{}, probe{};
+    for (int v0 = v_begin; v0 < v_end; v0 += kBlock) {
+      const int v1 = std::min(v_end, v0 + kBlock);
       int pending = 0;
-      for (int js = 0; js < 2 * d1; ++js) {
-        const int j = js / 2, side = js % 2;
-        const int w = nbr[(static_cast<size_t>(j) * m_ + v) * 2 + side];
-        if (w < 0) {
-          // side 0: key + u_j, side 1: key - u_j.
-          const int sign = side == 0 ? 1 : -1;
-          int* key = &nk[static_cast<size_t>(pending) * d];
-          for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
-          if (j < d) key[j] = kv[j] + sign * d;
-          nh[pending] = HashKey(key, d);
-          tables[HalfOf(nh[pending])].Prefetch(nh[pending]);
-          slot_of[pending++] = js;
+      for (int v = v0; v < v1; ++v) {
+        const int* kv = vertex_key(v);
+        const int first = pending;
+        for (int js = 0; js < 2 * d1; ++js)
+          if (nbr[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] < 0) {
+            vertex_of[pending] = v;
+            slot_of[pending++] = js;
+          }
+        // HashKey of the neighbour keys (side 0: key + u_j, side 1: key - u_j), interleaved.
+        std::fill(nh.begin() + first, nh.begin() + pending, kHashSeed);
+        for (int i = 0; i < d; ++i)
+          for (int t = first; t < pending; ++t) {
+            const int j = slot_of[t] / 2, sign = slot_of[t] % 2 == 0 ? 1 : -1;
+            const int key_i = kv[i] - sign + (i == j ? sign * d1 : 0);
+            nh[t] = (nh[t] ^ static_cast<uint32_t>(key_i)) * kHashMultiplier;
+          }
+        for (int t = first; t < pending; ++t) {
+          nh[t] ^= nh[t] >> 31;
+          __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
         }
       }
+      int probes = 0;
       for (int t = 0; t < pending; ++t) {
-        const int js = slot_of[t];
+        const uint64_t b = bit_of(nh[t]);
+        if (present[b >> 6] >> (b & 63) & 1) {
+          tables[HalfOf(nh[t])].Prefetch(nh[t]);
+          probe[probes++] = t;
+        } else {
+          const int js = slot_of[t];
+          nbr[(static_cast<size_t>(js / 2) * m_ + vertex_of[t]) * 2 + js % 2] = m_;
+        }
+      }
+      for (int u = 0; u < probes; ++u) {
+        const int t = probe[u], js = slot_of[t], v = vertex_of[t];
+        const int* kv = vertex_key(v);
+        const int j = js / 2, sign = js % 2 == 0 ? 1 : -1;
+        for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
+        if (j < d) key[j] = kv[j] + sign * d;
         const int half = HalfOf(nh[t]);
-        int w = tables[half].Find(&nk[static_cast<size_t>(t) * d], nh[t]);
+        int w = tables[half].Find(key.data(), nh[t]);
         w = w < 0 ? m_ : w + (half ? m0 : 0);
-        nbr[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] = w;
+        nbr[(static_cast<size_t>(j) * m_ + v) * 2 + js % 2] = w;
       }
     }
   };
