@@ -4,7 +4,6 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
-#include <ctime>
 #include <thread>
 
 #include <Eigen/Core>
@@ -264,15 +263,26 @@ std::vector<int> MortonOrder(const Matrix& features) {
   if (n == 0 || dims == 0) return order;
   Eigen::Vector3f lo = Eigen::Vector3f::Zero();
   for (int a = 0; a < dims; ++a) lo[a] = features.col(a).minCoeff();
-  for (Eigen::Index i = 0; i < n; ++i) {
-    uint32_t q[3] = {0, 0, 0};
-    for (int a = 0; a < dims; ++a)
-      q[a] = static_cast<uint32_t>(std::min(2097151.0f, std::max(0.0f, features(i, a) - lo[a])));
-    uint64_t c = 0;
-    for (int bit = 20; bit >= 0; --bit)
-      for (int a = 0; a < 3; ++a) c = (c << 1) | ((q[a] >> bit) & 1u);
-    code[i] = c;
-  }
+  // Bit b of coordinate a goes to bit 3 b + 2 - a of the code.
+  auto spread = [](uint64_t x) {  // bits 0..20 of x to bits 0, 3, 6, ...
+    x &= 0x1fffff;
+    x = (x | x << 32) & 0x1f00000000ffffull;
+    x = (x | x << 16) & 0x1f0000ff0000ffull;
+    x = (x | x << 8) & 0x100f00f00f00f00full;
+    x = (x | x << 4) & 0x10c30c30c30c30c3ull;
+    x = (x | x << 2) & 0x1249249249249249ull;
+    return x;
+  };
+  ParallelFor(n, [&](long long begin, long long end, int) {
+    for (long long i = begin; i < end; ++i) {
+      uint64_t c = 0;
+      for (int a = 0; a < dims; ++a) {
+        const float v = std::min(2097151.0f, std::max(0.0f, features(i, a) - lo[a]));
+        c |= spread(static_cast<uint32_t>(v)) << (2 - a);
+      }
+      code[i] = c;
+    }
+  });
   // Stable LSD radix sort by code (ties keep the row order, as sorting (code, row) pairs).
   std::vector<uint64_t> code2(n);
   std::vector<int> order2(n);
