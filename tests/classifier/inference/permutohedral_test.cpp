@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <numeric>
 #include <random>
 #include <vector>
@@ -72,6 +73,33 @@ TEST(PermutohedralFast, MortonOrderIsAStablePermutation) {
   const auto pos10 = std::find(order.begin(), order.end(), 10);
   const auto pos20 = std::find(order.begin(), order.end(), 20);
   EXPECT_LT(pos10, pos20);
+}
+
+// The order sorts the points by their Z-order code, computed here bit by bit: bits 20..0 of the
+// three unit-cell coordinates (from the minimum), interleaved most significant first.
+TEST(PermutohedralFast, MortonOrderSortsByInterleavedBits) {
+  for (int d : {1, 2, 3, 6}) {
+    const Matrix f = ClusteredFeatures(5000, d, 60 + d);
+    const int dims = std::min(3, d);
+    std::vector<uint64_t> code(f.rows());
+    float lo[3] = {0, 0, 0};
+    for (int a = 0; a < dims; ++a) lo[a] = f.col(a).minCoeff();
+    for (Eigen::Index i = 0; i < f.rows(); ++i) {
+      uint32_t q[3] = {0, 0, 0};
+      for (int a = 0; a < dims; ++a)
+        q[a] = static_cast<uint32_t>(std::min(2097151.0f, std::max(0.0f, f(i, a) - lo[a])));
+      uint64_t c = 0;
+      for (int bit = 20; bit >= 0; --bit)
+        for (int a = 0; a < 3; ++a) c = (c << 1) | ((q[a] >> bit) & 1u);
+      code[i] = c;
+    }
+    const std::vector<int> order = MortonOrder(f);
+    ASSERT_EQ(order.size(), code.size());
+    for (size_t k = 1; k < order.size(); ++k) {
+      const uint64_t a = code[order[k - 1]], b = code[order[k]];
+      ASSERT_TRUE(a < b || (a == b && order[k - 1] < order[k])) << "d " << d << " at " << k;
+    }
+  }
 }
 
 TEST(PermutohedralFast, EqualsTheReferenceImplementation) {
