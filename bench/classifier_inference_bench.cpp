@@ -209,10 +209,11 @@ BENCHMARK(BM_DenseMeanField300k)
     ->UseRealTime()
     ->MeasureProcessCPUTime();
 
-// The lattice alone, fast implementation against the first one (the peer), on the features of
-// the appearance kernel of the 300k-point input (positions / 3 m, colours / 0.2: 6 dimensions).
-// Arg 0: 1 = fast, 0 = reference. "build" includes the Morton order; "filter" is one filtering
-// of 13 channels.
+// The lattice alone, fast implementation against the first one (the peer), on the 6-d features
+// of the 300k-point input's appearance kernel (positions / 3 m, colours / 0.2) or smoothness
+// kernel (positions / 0.5 m, normals / 0.5). Arg 0: 1 = fast, 0 = reference; arg 1: 1 =
+// smoothness kernel. "build" includes the Morton order; "filter" is one filtering of 13
+// channels.
 Matrix LatticeFeatures(bool smooth) {
   const DenseInput& in = Dense300k();
   const DenseCrfModel m = BenchModel();
@@ -261,7 +262,8 @@ BENCHMARK(BM_LatticeBuild300k)
 
 void BM_LatticeFilter300k13(benchmark::State& state) {
   const bool fast = state.range(0) != 0;
-  const Matrix f = LatticeFeatures(false);
+  const bool smooth = state.range(1) != 0;
+  const Matrix f = LatticeFeatures(smooth);
   const Matrix& values = Dense300k().unary;
   Matrix out;
   if (fast) {
@@ -276,11 +278,15 @@ void BM_LatticeFilter300k13(benchmark::State& state) {
     for (auto _ : state) l.Filter(sorted, &out);
   }
   benchmark::DoNotOptimize(out.data());
-  state.SetLabel(fast ? "fast, 2 channel halves" : "reference, points pre-sorted");
+  state.SetLabel(std::string(fast ? "fast, 2 channel halves" : "reference, points pre-sorted") +
+                 (smooth ? ", smoothness kernel" : ", appearance kernel"));
 }
+// Args: fast (1) or reference (0); smoothness (1) or appearance (0) kernel.
 BENCHMARK(BM_LatticeFilter300k13)
-    ->Arg(1)
-    ->Arg(0)
+    ->Args({1, 0})
+    ->Args({0, 0})
+    ->Args({1, 1})
+    ->Args({0, 1})
     ->Unit(benchmark::kMillisecond)
     ->Iterations(3)
     ->Repetitions(5)
