@@ -420,7 +420,18 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
   const Matrix mu2 = CompatOrPotts(model, c);
   const float w1 = model.w_smooth, w2 = model.w_app;
   Matrix q = -unary;
-  SoftmaxRows(&q);
+  if (reference) {
+    SoftmaxRows(&q);
+  } else {
+    internal::ParallelFor(n, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i) {
+        auto r = q.row(i);
+        const float mx = r.maxCoeff();
+        r = (r.array() - mx).exp().matrix();
+        r /= r.sum();
+      }
+    });
+  }
   if (n == 0 || params.iterations == 0) return q;
   const auto t0 = std::chrono::steady_clock::now();
   const KernelImpl impl = params.exact_kernels ? KernelImpl::kExact
