@@ -411,8 +411,9 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
           e[7] = 1.0f - std::abs(pca.normal.z());
         }
         if (layout.color >= 0) {
-          size_t k = std::min<size_t>(config.knn_scales.front(), found);
-          if (knn_tree) k = tree.Knn(p, config.knn_scales.front(), idx.data(), d2.data());
+          // Over the raw points: with a voxel support, idx holds support indices.
+          const size_t k = knn_tree ? tree.Knn(p, config.knn_scales.front(), idx.data(), d2.data())
+                                    : std::min<size_t>(config.knn_scales.front(), found);
           Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
           for (size_t j = 0; j < k; ++j) {
             const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
