@@ -377,10 +377,28 @@ TEST_F(CliServerTest, UnknownMapAndBadArgumentsFailWithTheRightCode) {
 }
 
 TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServersLimit) {
-  // One worker, one waiting scan at most, blocks of at most 5000 points; four clients at once send
-  // 40,000-point scans with rays at 5 cm, so the queue is full while the worker integrates.
+  // One worker, one scan in the queue at most (a scan holds its slot until it is integrated, and
+  // the queue is shared by all maps), blocks of at most 5000 points. A first scan of 6,000 rays of
+  // 20 m at 5 cm, into a map of its own, takes the worker about a second to integrate; the four
+  // clients started after its acknowledgement find the queue full whatever the machine's speed,
+  // and retry after the server's hint.
   StartServer({"--workers", "1", "--queue-capacity", "1", "--max-points-per-block", "5000"});
   CreateGroundMap("room", "0.05");
+  CreateGroundMap("slow", "0.05");
+  {
+    std::ostringstream slow;
+    const int n = 6000;
+    for (int i = 0; i < n; ++i) {  // a Fibonacci sphere of radius 20 m around the sensor
+      const double z = 1.0 - 2.0 * (i + 0.5) / n, r = std::sqrt(1.0 - z * z);
+      const double phi = 2.399963229728653 * i;
+      slow << 20 * r * std::cos(phi) << " " << 20 * r * std::sin(phi) << " " << 1.5 + 20 * z
+           << " 0\n";
+    }
+    WriteFile("slow.xyz", slow.str());
+    const json ack = RunJson({"ingest", "--server", server_, "--map", "slow", "--origin",
+                              "0,0,1.5", Path("slow.xyz"), "--json"});
+    ASSERT_EQ(ack["scans"][0]["seq"], 1);
+  }
   std::vector<pid_t> pids;
   for (int i = 0; i < 4; ++i) {
     const std::string name = "scan" + std::to_string(i);
@@ -404,10 +422,12 @@ TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServers
     retries += s["retries"].get<int64_t>();
     seqs.insert(s["seq"].get<int64_t>());
   }
-  EXPECT_EQ(seqs, (std::set<int64_t>{1, 2, 3, 4}));
-  EXPECT_GT(retries, 0);
+  EXPECT_EQ(seqs, (std::set<int64_t>{1, 2, 3, 4}));  // sequence numbers are per map
+  EXPECT_GT(retries, 0);  // the first client at least was refused while the slow scan integrated
   const json info = RunJson({"maps", "info", "--server", server_, "room", "--json"});
   EXPECT_EQ(info["scans_integrated"], 4);
+  // The slow map's two million voxels would make the shutdown checkpoint take seconds.
+  EXPECT_EQ(Run({"maps", "delete", "--server", server_, "slow"}).exit_code, 0);
 }
 
 TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
