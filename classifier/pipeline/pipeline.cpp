@@ -195,7 +195,6 @@ StatusOr<GraphKind> GraphKindFromName(const std::string& name) {
 }
 
 // Inference parameters chosen on part3_am (docs/results.md, "Tuning on part3_am").
-constexpr float kCrfPairwiseScale = 0.5f;
 constexpr float kMrfNeighbourhoodWeight = 0.0625f;
 
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
@@ -223,15 +222,16 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   // Class weights of the other learners: unweighted (crf.dense, crf.lbp), (1/f)^0.5 (logistic).
   c.options.learn_class_weight_power = backend == "unary.logistic" ? 0.5f : 0.0f;
   if (backend == "crf.lbp") {
-    // Lang et al.: Markov blanket of the 6 nearest neighbours, associative (Kronecker) edge
-    // potentials on |f_i - f_j| and the geometry, pseudo-likelihood training; node potentials
-    // on the forest's log-probabilities and the edge scale chosen on part3_am.
+    // Lang et al.: Markov blanket of the 6 nearest neighbours, Kronecker-delta edge potentials
+    // on |f_i - f_j| and the geometry, pseudo-likelihood training. Chosen on part3_am: node
+    // potentials on the forest's log-probabilities, and one equal-label weight vector for all
+    // labels (Potts) instead of one per label, used as learned (docs/results.md, "Round 3").
     c.graph.kind = GraphKind::kKnn;
     c.graph.knn_k = 6;
-    c.options.crf_form = "associative";
+    c.options.crf_form = "potts";
     c.options.crf_training = "pl";
     c.options.crf_unary = "forest_fixed";
-    c.options.crf_pairwise_scale = kCrfPairwiseScale;
+    c.options.crf_pairwise_scale = 1.0f;
   } else if (backend == "mrf.greedy") {
     // Support Surfaces: a radius graph (their R); neighbourhood label fractions, degree and shape.
     c.graph.kind = GraphKind::kRadius;
@@ -274,9 +274,9 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
     return Status::InvalidArgument("options.forest_depth must be in [1, 64]");
   if (o.forest_min_samples < 1)
     return Status::InvalidArgument("options.forest_min_samples must be >= 1");
-  if (o.crf_form != "associative" && o.crf_form != "full")
-    return Status::InvalidArgument("options.crf_form must be 'associative' or 'full' (got '" +
-                                   o.crf_form + "')");
+  if (o.crf_form != "associative" && o.crf_form != "full" && o.crf_form != "potts")
+    return Status::InvalidArgument(
+        "options.crf_form must be 'associative', 'potts' or 'full' (got '" + o.crf_form + "')");
   if (o.crf_training != "pl" && o.crf_training != "sgd")
     return Status::InvalidArgument("options.crf_training must be 'pl' or 'sgd' (got '" +
                                    o.crf_training + "')");
@@ -339,7 +339,9 @@ StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig&
   }
   if (c.backend == "crf.lbp") {
     PairwiseCrfParams p;
-    p.form = o.crf_form == "full" ? PairwiseForm::kFull : PairwiseForm::kAssociative;
+    p.form = o.crf_form == "full"    ? PairwiseForm::kFull
+             : o.crf_form == "potts" ? PairwiseForm::kPotts
+                                     : PairwiseForm::kAssociative;
     p.training = o.crf_training == "sgd" ? CrfTraining::kSgdLbp : CrfTraining::kPseudoLikelihood;
     p.l2 = o.crf_l2;
     p.class_weight_power = o.learn_class_weight_power;

@@ -1,7 +1,7 @@
 // The log-linear pairwise model shared by crf.lbp's inference and its two trainers: standardized
 // node features phi = [x, 1], edge features psi = [e, 1], node weights U (C x (D+1)) and edge
-// weights V (pairs x (F+1)), where the pairs are the unordered label pairs (full form) or the C
-// equal-label pairs (associative form).
+// weights V (pairs x (F+1)), where the pairs are the unordered label pairs (full form), the C
+// equal-label pairs (associative form) or one pair row for every equal-label pair (Potts form).
 #pragma once
 
 #include <vector>
@@ -18,10 +18,13 @@ struct CrfModel {
   Eigen::VectorXf node_mean, node_scale, edge_mean, edge_scale;
   std::vector<double> w;  ///< U row-major, then V row-major
 
-  int num_pairs() const { return form == PairwiseForm::kFull ? c * (c + 1) / 2 : c; }
+  int num_pairs() const {
+    return form == PairwiseForm::kFull ? c * (c + 1) / 2 : form == PairwiseForm::kPotts ? 1 : c;
+  }
   /// Pair parameter row of labels (a, b), or -1 when the form has none.
   int pair(int a, int b) const {
     if (form == PairwiseForm::kAssociative) return a == b ? a : -1;
+    if (form == PairwiseForm::kPotts) return a == b ? 0 : -1;
     if (a > b) std::swap(a, b);
     return a * c - a * (a - 1) / 2 + (b - a);
   }

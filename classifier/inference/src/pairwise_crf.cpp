@@ -288,7 +288,7 @@ class PairwiseCrf : public Backend {
     } else if (unary_kind != 0) {
       return Status::DataLoss("crf.lbp: bad unary kind in the model bytes");
     }
-    if (form < 0 || form > 1 || mode < 0 || mode > 1 || m.c < 2 || m.d < 1 || m.f < 0)
+    if (form < 0 || form > 2 || mode < 0 || mode > 1 || m.c < 2 || m.d < 1 || m.f < 0)
       return Status::DataLoss("crf.lbp: bad header fields in the model bytes");
     m.form = static_cast<PairwiseForm>(form);
     lbp.mode = static_cast<LbpMode>(mode);

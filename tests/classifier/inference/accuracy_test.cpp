@@ -39,19 +39,22 @@ TEST(PairwiseModels, BeatTheUnaryOnANoisyCoherentGrid) {
   const double lbp_pl = accuracy(MakePairwiseCrf());
   const double lbp_assoc = accuracy(MakePairwiseCrf(assoc));
   const double lbp_sgd = accuracy(MakePairwiseCrf(sgd));
-  PairwiseCrfParams forest = assoc;  // the pipeline's crf.lbp: forest unaries, edges scaled
+  PairwiseCrfParams potts;
+  potts.form = PairwiseForm::kPotts;
+  const double lbp_potts = accuracy(MakePairwiseCrf(potts));
+  PairwiseCrfParams forest = potts;  // the pipeline's crf.lbp: forest unaries, Potts edges
   forest.unary = CrfUnary::kForest;
   forest.unit_unary = true;
-  forest.pairwise_scale = 0.5f;
   const double lbp_forest = accuracy(MakePairwiseCrf(forest));
   const double dense = accuracy(Make("crf.dense"));
   const double greedy = accuracy(Make("mrf.greedy"));
   std::printf(
-      "accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-sgd %.3f lbp-forest %.3f "
-      "dense %.3f greedy %.3f\n",
-      logistic, rf, lbp_pl, lbp_assoc, lbp_sgd, lbp_forest, dense, greedy);
+      "accuracy: logistic %.3f rf %.3f | lbp-pl %.3f lbp-assoc %.3f lbp-potts %.3f lbp-sgd %.3f "
+      "lbp-forest %.3f dense %.3f greedy %.3f\n",
+      logistic, rf, lbp_pl, lbp_assoc, lbp_potts, lbp_sgd, lbp_forest, dense, greedy);
   EXPECT_GT(lbp_pl, logistic + 0.05);
   EXPECT_GT(lbp_assoc, logistic + 0.05);
+  EXPECT_GT(lbp_potts, logistic + 0.05);
   EXPECT_GT(lbp_sgd, logistic + 0.05);
   EXPECT_GT(lbp_forest, rf + 0.05);
   EXPECT_GT(dense, rf + 0.05);

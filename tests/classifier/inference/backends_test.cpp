@@ -277,6 +277,45 @@ TEST(PairwiseCrf, ForestUnariesRoundTripAndScaleZeroIgnoresTheEdges) {
   EXPECT_TRUE(r0->probabilities.isApprox(r0b->probabilities, 1e-5f));
 }
 
+// The Potts form has one equal-label weight vector for every label: on a region whose nodes all
+// look the same, the edges only reinforce the unaries' ranking, so every node takes the label
+// the node potentials alone give it (per-label bonuses could pull the region to another label).
+TEST(PairwiseCrf, PottsEdgesLeaveAHomogeneousRegionToTheUnaries) {
+  PairwiseCrfParams p;
+  p.form = PairwiseForm::kPotts;
+  p.unary = CrfUnary::kForest;
+  p.unit_unary = true;
+  auto b = MakePairwiseCrf(p);
+  ASSERT_TRUE(b->Train(TrainingGrids(0.9f, 2, 16), 3).ok());
+  const Scene grid = GridScene(16, 16, 3, 0.9f, 93);
+  auto bytes = b->Save();
+  ASSERT_TRUE(bytes.ok());
+  auto loaded = MakePairwiseCrf(p);
+  ASSERT_TRUE(loaded->Load(*bytes).ok());
+  auto r = b->Infer(grid), r2 = loaded->Infer(grid);
+  ASSERT_TRUE(r.ok() && r2.ok());
+  EXPECT_EQ(r->labels, r2->labels);
+  p.pairwise_scale = 0.0f;
+  auto node_only = MakePairwiseCrf(p);
+  ASSERT_TRUE(node_only->Load(*bytes).ok());
+  auto r0 = node_only->Infer(grid);
+  ASSERT_TRUE(r0.ok());
+  EXPECT_GT(Accuracy(r->labels, grid.labels), Accuracy(r0->labels, grid.labels) + 0.05);
+  for (const Eigen::RowVector3f& row : {Eigen::RowVector3f(0.45f, 0.55f, 0.3f),
+                                       Eigen::RowVector3f(0.2f, 0.3f, 0.5f)}) {
+    Scene same = grid;
+    for (Eigen::Index i = 0; i < same.features.rows(); ++i) same.features.row(i) = row;
+    const Eigen::RowVectorXf e0 = same.edge_features.row(0);
+    for (Eigen::Index e = 0; e < same.edge_features.rows(); ++e) same.edge_features.row(e) = e0;
+    auto crf = b->Infer(same), unary = node_only->Infer(same);
+    ASSERT_TRUE(crf.ok() && unary.ok());
+    for (size_t i = 0; i < crf->labels.size(); ++i)
+      ASSERT_EQ(crf->labels[i], unary->labels[i]) << "node " << i;
+    // The edges sharpen the distribution towards that label.
+    EXPECT_GT(crf->probabilities.row(0).maxCoeff(), unary->probabilities.row(0).maxCoeff());
+  }
+}
+
 TEST(ClassWeights, InverseFrequencyNormalizedToUnitMean) {
   std::vector<int> labels(100, 0);
   for (int i = 0; i < 10; ++i) labels[i] = 1;

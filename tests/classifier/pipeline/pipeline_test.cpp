@@ -74,10 +74,11 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   EXPECT_EQ(lbp->graph.kind, GraphKind::kKnn);
   EXPECT_EQ(lbp->graph.knn_k, 6);
   EXPECT_TRUE(lbp->features.hor);
-  // Chosen on the validation file part3_am (docs/results.md): forest unaries, scaled edges.
+  // Chosen on the validation file part3_am (docs/results.md): forest unaries, Potts edges as
+  // learned.
   EXPECT_EQ(lbp->options.crf_unary, "forest_fixed");
-  EXPECT_GT(lbp->options.crf_pairwise_scale, 0.0f);
-  EXPECT_LT(lbp->options.crf_pairwise_scale, 1.0f);
+  EXPECT_EQ(lbp->options.crf_form, "potts");
+  EXPECT_EQ(lbp->options.crf_pairwise_scale, 1.0f);
   auto mrf = DefaultClassifierConfig("mrf.greedy");
   ASSERT_TRUE(mrf.ok());
   EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);

@@ -19,6 +19,10 @@ enum class PairwiseForm {
   /// theta_ij(a, b) = [a == b] v_a . [psi_ij, 1]: the Kronecker-delta interaction potential of
   /// Lang et al. eq. 4.
   kAssociative,
+  /// theta_ij(a, b) = [a == b] v . [psi_ij, 1] with one v for every label: a contrast-sensitive
+  /// Potts potential. The bonus for agreeing neighbours does not depend on the label, so inside
+  /// a region the unaries alone decide which label it takes.
+  kPotts,
 };
 
 enum class CrfTraining {

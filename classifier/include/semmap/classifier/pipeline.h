@@ -68,7 +68,9 @@ struct BackendOptions {
   // unary.logistic
   float logistic_l2 = 1e-3f;
   // crf.lbp
-  std::string crf_form = "associative";  ///< "associative" (Lang eq. 4) or "full" (RPC eq. 1)
+  /// "associative" (Lang eq. 4), "potts" (one equal-label weight vector for all labels) or
+  /// "full" (RPC eq. 1).
+  std::string crf_form = "associative";
   std::string crf_training = "pl";       ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
   float crf_l2 = 1e-3f;
   int lbp_iterations = 50;
