@@ -35,7 +35,7 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(
     BackendOptions, forest_trees, forest_depth, forest_min_samples, forest_class_weight_power,
     logistic_l2, crf_form, crf_training, crf_l2, lbp_iterations, mean_field_iterations, dense_learn,
     dense_forest_stride, mrf_bins, forest_samples_per_class, learn_class_weight_power, crf_unary,
-    crf_pairwise_scale, lbp_mode, mrf_neighbourhood_weight)
+    crf_pairwise_scale, lbp_mode, mrf_neighbourhood_weight, dense_normals)
 
 namespace {
 

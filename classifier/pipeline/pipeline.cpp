@@ -241,6 +241,9 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   } else {
     // unary.rf, unary.logistic and crf.dense work on the points (the dense CRF connects all).
     c.graph.kind = GraphKind::kNone;
+    // Wolf et al.'s smoothness kernel over position and normal (on part3_am as good as position
+    // only: 0.8175 against 0.817 macro F1, docs/results.md "Round 3").
+    if (backend == "crf.dense") c.options.dense_normals = true;
   }
   c.threads = 2;
   return c;
@@ -359,6 +362,7 @@ StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig&
     p.mean_field.iterations = o.mean_field_iterations;
     p.learn = o.dense_learn;
     p.forest_stride = o.dense_forest_stride;
+    p.smoothness_normals = o.dense_normals;
     p.class_weight_power = o.learn_class_weight_power;
     return MakeDenseCrf(p);
   }

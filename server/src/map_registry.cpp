@@ -7,15 +7,6 @@
 #include "classify_service.h"
 
 namespace semmap::server {
-namespace {
-
-int64_t NowUnixMs() {
-  return std::chrono::duration_cast<std::chrono::milliseconds>(
-             std::chrono::system_clock::now().time_since_epoch())
-      .count();
-}
-
-}  // namespace
 
 StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelStore* models,
                                                          const RegistryOptions& o) {

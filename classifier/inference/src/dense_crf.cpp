@@ -488,7 +488,7 @@ class DenseCrf : public Backend {
   BackendCapabilities capabilities() const override {
     BackendCapabilities c;
     c.needs_positions = true;
-    c.needs_normals = false;
+    c.needs_normals = p_.smoothness_normals;
     c.uses_colors = true;
     return c;
   }
@@ -529,6 +529,12 @@ class DenseCrf : public Backend {
     return Status::Ok();
   }
 
+  // The geometry the kernels see: without the normals unless the smoothness kernel uses them.
+  SceneGeometry KernelGeometry(const SceneGeometry& g) const {
+    if (p_.smoothness_normals) return g;
+    return SceneGeometry{g.positions, Matrix(), g.colors};
+  }
+
   StatusOr<Inference> Infer(const Scene& scene) const override {
     if (!trained_) return Status::FailedPrecondition("crf.dense: not trained");
     SEMMAP_RETURN_IF_ERROR(
@@ -536,7 +542,8 @@ class DenseCrf : public Backend {
     SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(scene.features));
     Inference out;
     SEMMAP_ASSIGN_OR_RETURN(out.probabilities,
-                            DenseMeanField(UnaryEnergy(p), scene.geometry, model_, p_.mean_field));
+                            DenseMeanField(UnaryEnergy(p), KernelGeometry(scene.geometry), model_,
+                                           p_.mean_field));
     out.labels = RowArgmax(out.probabilities);
     return out;
   }
@@ -603,7 +610,7 @@ class DenseCrf : public Backend {
       LearnScene l;
       SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(s.features));
       l.unary = UnaryEnergy(p);
-      l.kernels = BuildKernels(s.geometry, model_, p_.mean_field.exact_kernels);
+      l.kernels = BuildKernels(KernelGeometry(s.geometry), model_, p_.mean_field.exact_kernels);
       l.labels = s.labels;
       l.weight.assign(s.labels.size(), 0.0f);
       for (size_t i = 0; i < s.labels.size(); ++i)

@@ -316,6 +316,40 @@ TEST(PairwiseCrf, PottsEdgesLeaveAHomogeneousRegionToTheUnaries) {
   }
 }
 
+// crf.dense's smoothness kernel over position and normal (Wolf et al.) or position only: with
+// normals, a change of normal weakens the smoothing across it; without, the scene's normals do
+// not matter at all.
+TEST(DenseCrf, SmoothnessNormalsAreUsedExactlyWhenAskedFor) {
+  DenseCrfParams p;
+  p.learn = false;
+  p.model.w_smooth = 5.0f;
+  auto with = MakeDenseCrf(p);
+  EXPECT_TRUE(with->capabilities().needs_normals);
+  ASSERT_TRUE(with->Train(TrainingGrids(0.9f, 1, 16), 3).ok());
+  auto bytes = with->Save();
+  ASSERT_TRUE(bytes.ok());
+  p.smoothness_normals = false;
+  auto without = MakeDenseCrf(p);
+  EXPECT_FALSE(without->capabilities().needs_normals);
+  ASSERT_TRUE(without->Load(*bytes).ok());
+  const Scene flat = GridScene(16, 16, 3, 0.9f, 77);  // every normal (0, 0, 1)
+  Scene folded = flat;                                // the right half faces +x
+  for (Eigen::Index i = 0; i < folded.geometry.positions.rows(); ++i)
+    if (folded.geometry.positions(i, 0) >= 0.8f) folded.geometry.normals.row(i) << 1, 0, 0;
+  Scene bare = flat;
+  bare.geometry.normals.resize(0, 0);
+  auto wf = with->Infer(flat), wd = with->Infer(folded);
+  ASSERT_TRUE(wf.ok() && wd.ok());
+  EXPECT_GT((wf->probabilities - wd->probabilities).cwiseAbs().maxCoeff(), 1e-3f);
+  const auto missing = with->Infer(bare);
+  ASSERT_FALSE(missing.ok());
+  EXPECT_NE(missing.status().message().find("normals"), std::string::npos);
+  auto of = without->Infer(flat), od = without->Infer(folded), ob = without->Infer(bare);
+  ASSERT_TRUE(of.ok() && od.ok() && ob.ok());
+  EXPECT_EQ(of->probabilities, od->probabilities);
+  EXPECT_EQ(of->probabilities, ob->probabilities);
+}
+
 TEST(ClassWeights, InverseFrequencyNormalizedToUnitMean) {
   std::vector<int> labels(100, 0);
   for (int i = 0; i < 10; ++i) labels[i] = 1;

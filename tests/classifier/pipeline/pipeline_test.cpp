@@ -84,6 +84,9 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);
   EXPECT_GT(mrf->options.forest_samples_per_class, 0);
   EXPECT_LT(mrf->options.mrf_neighbourhood_weight, 1.0f);
+  auto dense = DefaultClassifierConfig("crf.dense");
+  ASSERT_TRUE(dense.ok());
+  EXPECT_TRUE(dense->options.dense_normals);  // smoothness over position and normal
   auto rf = DefaultClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
@@ -233,8 +236,9 @@ TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
     ASSERT_TRUE(c.ok()) << c.status().ToString();
     auto prepared = c->Prepare(small, true);
     ASSERT_TRUE(prepared.ok()) << prepared.status().ToString();
-    if (k.graph == GraphKind::kVoxel)
+    if (k.graph == GraphKind::kVoxel) {
       EXPECT_LT(prepared->nodes.num_nodes, static_cast<int>(small.size()));
+    }
     EXPECT_FALSE(prepared->scene.graph.edges.empty());
     ASSERT_TRUE(c->TrainPrepared({*prepared}).ok()) << k.backend;
     auto r = c->ClassifyPrepared(*prepared);

@@ -66,6 +66,9 @@ struct DenseCrfParams {
   /// The forest's training split: every k-th labelled node trains the forest (and the CRF is
   /// learned on the forest's outputs over all nodes). 1 = all nodes for both.
   int forest_stride = 1;
+  /// The smoothness kernel over position and normal (Wolf et al. eq. 6; the backend then needs
+  /// normals); false: over position only, whatever the scene's geometry holds.
+  bool smoothness_normals = true;
 };
 
 std::unique_ptr<Backend> MakeDenseCrf(const DenseCrfParams& params = {});

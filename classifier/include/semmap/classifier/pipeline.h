@@ -86,6 +86,9 @@ struct BackendOptions {
   int mean_field_iterations = 5;
   bool dense_learn = true;
   int dense_forest_stride = 2;
+  /// The smoothness kernel over position and the nodes' normals (Wolf et al.); false: position
+  /// only (models saved before the option existed).
+  bool dense_normals = false;
   // mrf.greedy
   int mrf_bins = 10;
   float mrf_neighbourhood_weight = 1.0f;  ///< exponent of the neighbourhood potentials
