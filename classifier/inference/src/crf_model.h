@@ -45,6 +45,9 @@ class LinearEdgeLogPotentials : public EdgeLogPotentials {
   /// Both must outlive this object.
   LinearEdgeLogPotentials(const CrfModel* m, const Matrix* edge_design);
   void Fill(int edge, float* out) const override;
+  /// Associative and Potts forms have no parameters for unequal labels.
+  bool diagonal() const override { return m_->form != PairwiseForm::kFull; }
+  void FillDiagonal(int edge, int num_labels, float* out) const override;
 
  private:
   const CrfModel* m_;

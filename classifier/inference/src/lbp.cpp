@@ -7,6 +7,12 @@
 
 namespace semmap::classifier {
 
+void EdgeLogPotentials::FillDiagonal(int edge, int num_labels, float* out) const {
+  std::vector<float> table(static_cast<size_t>(num_labels) * num_labels);
+  Fill(edge, table.data());
+  for (int a = 0; a < num_labels; ++a) out[a] = table[static_cast<size_t>(a) * num_labels + a];
+}
+
 void TableEdgeLogPotentials::Fill(int edge, float* out) const {
   const int row = tables_->rows() == 1 ? 0 : edge;
   std::copy_n(tables_->row(row).data(), tables_->cols(), out);
@@ -93,7 +99,9 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
   Matrix incoming = Matrix::Zero(n, c);  // sum of committed messages into each node
   std::vector<float> table(static_cast<size_t>(c) * c), h(c), out(c), ex(c);
   const float damping = params.damping;
-  const bool shared = pairwise.shared();
+  const bool diagonal = pairwise.diagonal();
+  std::vector<float> prefix(c + 1), suffix(c + 1);
+  const bool shared = pairwise.shared() && !diagonal;
   std::vector<float> shared_exp;  // exp(table - max) of a shared table, both orientations
   if (shared) {
     pairwise.Fill(0, table.data());
@@ -112,10 +120,31 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
     const int from = forward ? graph.edges[e].first : graph.edges[e].second;
     const float* back = &msg[static_cast<size_t>(m ^ 1) * c];
     for (int a = 0; a < c; ++a) h[a] = unary(from, a) + incoming(from, a) - back[a];
-    if (!shared || max_product) pairwise.Fill(shared ? 0 : e, table.data());
-    // table[a * c + b] is (first = a, second = b); from's label indexes the first axis when
-    // forward.
-    if (max_product) {
+    if (diagonal) {
+      // theta(a, b) = [a == b] d_b: out[b] = log(sum_{a != b} e^h[a] + e^(h[b] + d_b)) (sum-
+      // product) or max(max_{a != b} h[a], h[b] + d_b) (max-product), the sums over a != b from
+      // prefix and suffix sums (no cancellation), everything shifted by the largest term.
+      pairwise.FillDiagonal(e, c, ex.data());
+      if (max_product) {
+        prefix[0] = suffix[c] = -std::numeric_limits<float>::infinity();
+        for (int a = 0; a < c; ++a) prefix[a + 1] = std::max(prefix[a], h[a]);
+        for (int a = c - 1; a >= 0; --a) suffix[a] = std::max(suffix[a + 1], h[a]);
+        for (int b = 0; b < c; ++b)
+          out[b] = std::max(std::max(prefix[b], suffix[b + 1]), h[b] + ex[b]);
+      } else {
+        float top = -std::numeric_limits<float>::infinity();
+        for (int a = 0; a < c; ++a) top = std::max(top, std::max(h[a], h[a] + ex[a]));
+        prefix[0] = suffix[c] = 0;
+        for (int a = 0; a < c; ++a) prefix[a + 1] = prefix[a] + std::exp(h[a] - top);
+        for (int a = c - 1; a >= 0; --a) suffix[a] = suffix[a + 1] + std::exp(h[a] - top);
+        for (int b = 0; b < c; ++b)
+          out[b] = std::log(std::max(prefix[b] + suffix[b + 1] + std::exp(h[b] + ex[b] - top),
+                                     1e-30f));
+      }
+    } else if (max_product) {
+      // table[a * c + b] is (first = a, second = b); from's label indexes the first axis when
+      // forward.
+      pairwise.Fill(shared ? 0 : e, table.data());
       for (int b = 0; b < c; ++b) out[b] = -std::numeric_limits<float>::infinity();
       for (int a = 0; a < c; ++a)
         for (int b = 0; b < c; ++b) {
@@ -135,6 +164,7 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
       }
       for (int b = 0; b < c; ++b) out[b] = std::log(std::max(out[b], 1e-30f));
     } else {
+      pairwise.Fill(e, table.data());
       const float hm = *std::max_element(h.begin(), h.end());
       float tm = -std::numeric_limits<float>::infinity();
       for (float t : table) tm = std::max(tm, t);

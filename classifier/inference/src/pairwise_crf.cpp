@@ -57,6 +57,12 @@ void LinearEdgeLogPotentials::Fill(int edge, float* out) const {
     }
 }
 
+void LinearEdgeLogPotentials::FillDiagonal(int edge, int num_labels, float* out) const {
+  Eigen::Map<Eigen::VectorXf> pv(pair_values_.data(), m_->num_pairs());
+  pv.noalias() = v_ * design_->row(edge).transpose();
+  for (int a = 0; a < num_labels; ++a) out[a] = pair_values_[m_->pair(a, a)];
+}
+
 }  // namespace internal
 
 namespace {

@@ -75,6 +75,51 @@ TEST(LbpConformance, SumProductIsCloseOnASmallLoop) {
   EXPECT_GT(MaxAbsDiff(r->beliefs, exact.marginals), 0.0f);  // a loop is not a tree
 }
 
+// Tables that are zero off the diagonal (associative / Potts), announced as such: RunLbp's O(C)
+// messages. Exact on a tree, and the same beliefs as the generic O(C^2) messages on a loop.
+class DiagonalTables : public TableEdgeLogPotentials {
+ public:
+  using TableEdgeLogPotentials::TableEdgeLogPotentials;
+  bool diagonal() const override { return true; }
+};
+
+Matrix DiagonalOnly(int edges, int c, unsigned seed) {
+  const Matrix d = testing::RandomMatrix(edges, c, 1.5f, seed);
+  Matrix tables = Matrix::Zero(edges, c * c);
+  for (int e = 0; e < edges; ++e)
+    for (int a = 0; a < c; ++a) tables(e, a * c + a) = d(e, a) + 0.5f;
+  return tables;
+}
+
+TEST(LbpConformance, DiagonalTablesTakeTheLinearMessagesWithTheSameResults) {
+  for (unsigned seed = 30; seed < 36; ++seed) {
+    const Graph tree = seed % 2 ? testing::Tree8() : testing::Chain(8);
+    const Matrix unary = testing::RandomMatrix(8, 4, 1.0f, seed);
+    const Matrix tables = DiagonalOnly(static_cast<int>(tree.edges.size()), 4, seed + 50);
+    const auto exact = Enumerate(unary, tree, tables);
+    DiagonalTables fast(&tables);
+    auto sum = RunLbp(unary, tree, fast, {LbpMode::kSumProduct, 0.0f, 1e-7f, 100});
+    auto max = RunLbp(unary, tree, fast, {LbpMode::kMaxProduct, 0.0f, 1e-7f, 100});
+    ASSERT_TRUE(sum.ok() && max.ok());
+    EXPECT_LT(MaxAbsDiff(sum->beliefs, exact.marginals), 1e-4f) << "seed " << seed;
+    EXPECT_EQ(max->labels, exact.map) << "seed " << seed;
+  }
+  const Graph loop = testing::Cycle(6);
+  const Matrix unary = testing::RandomMatrix(6, 5, 1.0f, 40);
+  const Matrix tables = DiagonalOnly(6, 5, 41);
+  DiagonalTables fast(&tables);
+  TableEdgeLogPotentials generic(&tables);
+  for (LbpMode mode : {LbpMode::kSumProduct, LbpMode::kMaxProduct}) {
+    for (float damping : {0.0f, 0.3f}) {
+      auto a = RunLbp(unary, loop, fast, {mode, damping, 1e-6f, 200});
+      auto b = RunLbp(unary, loop, generic, {mode, damping, 1e-6f, 200});
+      ASSERT_TRUE(a.ok() && b.ok());
+      EXPECT_LT(MaxAbsDiff(a->beliefs, b->beliefs), 1e-4f);
+      EXPECT_EQ(a->labels, b->labels);
+    }
+  }
+}
+
 TEST(LbpConformance, RejectsMismatchedUnary) {
   const Graph g = testing::Chain(4);
   const Matrix tables = Matrix::Zero(1, 9);

@@ -19,6 +19,12 @@ class EdgeLogPotentials {
   /// True when every edge has the same table (then Fill(0) is read once and its exponentials
   /// are cached).
   virtual bool shared() const { return false; }
+  /// True when every table is zero off its diagonal (theta_e(a, b) = 0 for a != b, as in
+  /// associative and Potts models): RunLbp then reads only FillDiagonal() and a message costs
+  /// O(C) instead of O(C^2).
+  virtual bool diagonal() const { return false; }
+  /// out[a] = theta_e(a, a) for the C labels (by default from Fill()).
+  virtual void FillDiagonal(int edge, int num_labels, float* out) const;
 };
 
 /// Explicit tables: E x (C*C) rows, or one row shared by every edge.
