@@ -356,17 +356,24 @@ class FastLoop {
       xm.middleRows(b, e - b) += s * (ym.middleRows(b, e - b) - xm.middleRows(b, e - b));
     });
   }
-  // m_ = softmax(-u - w1 Potts(a) - w2 b mu2) row by row.
+  // m_ = softmax(-u - w1 Potts(a) - w2 b mu2) row by row. In blocks of rows: the shifted
+  // logits of a block, then one exp over the block's contiguous floats (whole packets, where a
+  // 13-wide row would end in a scalar exp), then the rows' normalization.
   void Update() {
     const CMapM am = Map(a_), bmum = Map(bmu_);
     internal::ParallelFor(u_.rows(), [&](long long b, long long e, int) {
-      for (long long i = b; i < e; ++i) {
-        const auto a = am.row(i).array();
-        auto r = m_.row(i).array();
-        r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmum.row(i).array();
-        const float mx = r.maxCoeff();
-        r = (r - mx).exp();
-        r /= r.sum();
+      constexpr long long kRows = 128;
+      for (long long b0 = b; b0 < e; b0 += kRows) {
+        const long long e0 = std::min(e, b0 + kRows);
+        for (long long i = b0; i < e0; ++i) {
+          const auto a = am.row(i).array();
+          auto r = m_.row(i).array();
+          r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmum.row(i).array();
+          r -= r.maxCoeff();
+        }
+        auto block = Eigen::Map<Eigen::ArrayXf>(m_.row(b0).data(), (e0 - b0) * c_);
+        block = block.exp();
+        for (long long i = b0; i < e0; ++i) m_.row(i) /= m_.row(i).sum();
       }
     });
   }

@@ -18,7 +18,7 @@ constexpr size_t kHugePage = size_t{2} << 20;
 // Freed mappings kept for reuse, up to kRetainBytes in all: a dense CRF call allocates the same
 // few hundred MB each time, and reusing them saves the page faults and the kernel's zeroing of
 // fresh pages (a fifth of the CPU time of a 300k-point call otherwise).
-constexpr size_t kRetainBytes = size_t{256} << 20;
+constexpr size_t kRetainBytes = size_t{512} << 20;
 
 struct Retained {
   void* p;

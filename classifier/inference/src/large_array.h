@@ -3,8 +3,8 @@
 // first, and 4 KiB pages cost one page fault per 4 KiB on first touch; here arrays of 2 MiB and
 // more are mapped 2 MiB-aligned and advised for transparent huge pages (Linux), so first touch
 // faults once per 2 MiB when the kernel has huge pages to give, and nothing is written twice.
-// Freed mappings are retained for reuse (up to 256 MiB per process), so repeated calls stop
-// faulting altogether.
+// Freed mappings are retained for reuse (up to 512 MiB per process: with 256 MiB a 300k-point
+// dense CRF call still faulted part of its arrays in every time), so repeated calls stop faulting.
 #pragma once
 
 #include <cstddef>

@@ -4,6 +4,7 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <stdexcept>
 #include <thread>
 
 #include <Eigen/Core>
@@ -46,6 +47,12 @@ class VertexTable {
     Store(2 * expected);
   }
   void Prefetch(uint64_t h) const { __builtin_prefetch(&slots_[h & mask_]); }
+  // The stored key of the vertex in h's first slot (after Prefetch(h) has brought the slot in):
+  // the key comparison of a later probe then finds it in cache too.
+  void PrefetchKey(uint64_t h) const {
+    const Slot& s = slots_[h & mask_];
+    if (s.id >= 0) __builtin_prefetch(&keys_[static_cast<size_t>(s.id) * d_]);
+  }
   int FindOrInsert(const int* key, uint64_t h) {
     const uint32_t tag = static_cast<uint32_t>(h >> 32);
     for (size_t i = h & mask_;; i = (i + 1) & mask_) {
@@ -320,14 +327,24 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   LargeArray<int> greedy(n * d);
   LargeArray<uint8_t> rank_of(entries), edge_dir(entries);
   LargeArray<uint64_t> hash(entries);
+  // The entries of each half of the keys, bucketed per part of the points as they are hashed:
+  // part q's region of `bucket` (entries [q n/2 (d+1), ...) for two parts) holds its half-0
+  // entries from the front and its half-1 entries from the back, both in point order read
+  // outwards from its `split`, so step 2 visits only its own half without a branch per entry.
+  if (entries >= (size_t{1} << 32))
+    throw std::length_error("PermutohedralLattice: more than 2^32 point-vertex entries");
+  LargeArray<uint32_t> bucket(entries);
+  size_t region[3] = {0, entries, entries}, split[2] = {0, entries};
   auto key_of = [&](size_t p, int r, int* key) {
     const int* g = &greedy[p * d];
     const uint8_t* rk = &rank_of[p * d1];
     for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
   };
+  if (n_ >= 4096) region[1] = static_cast<size_t>(n_ / 2) * d1;  // ParallelFor's two parts
   ParallelFor(
       n_,
-      [&](long long begin, long long end, int) {
+      [&](long long begin, long long end, int part) {
+        size_t lo = region[part], hi = region[part + 1];
         std::array<float, kMaxDim + 1> elevated{};
         std::array<float, kMaxDim + 2> bary{};
         std::array<int, kMaxDim + 1> gr{}, rank{}, dir{};
@@ -403,8 +420,13 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
             hash[k0 + r] = h[r] ^ (h[r] >> 31);
             point_weight_[k0 + r] = bary[r];
             edge_dir[k0 + r] = static_cast<uint8_t>(dir[r]);
+            const size_t upper = static_cast<size_t>(HalfOf(hash[k0 + r]));
+            bucket[upper ? hi - 1 : lo] = static_cast<uint32_t>(k0 + r);
+            lo += 1 - upper;
+            hi -= upper;
           }
         }
+        split[part] = lo;
       },
       4096);
   // 2. Vertex ids: each half of the keys (by hash) gets its own table and thread; within a half,
@@ -412,18 +434,28 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   // point's (most do, in Morton order) takes its id without a probe.
   const size_t expected = n / 2 + 1;
   VertexTable tables[2] = {VertexTable(d, expected), VertexTable(d, expected)};
+  // p = k / (d+1) by the high half of a 128-bit multiply (exact for k < 2^64 / (d+1)).
+  const uint64_t magic = ~uint64_t{0} / d1 + 1;
   auto assign = [&](int half) {
     VertexTable& table = tables[half];
     std::array<int, kMaxDim> key{}, other{};
     constexpr size_t kAhead = 32;
-    for (size_t p = 0; p < n; ++p) {
-      const size_t k0 = p * d1;
-      for (int r = 0; r <= d; ++r) {
-        const size_t k = k0 + r;
-        if (k + kAhead < entries && HalfOf(hash[k + kAhead]) == half)
-          table.Prefetch(hash[k + kAhead]);
+    // This half's entries in point order: per part, from the split outwards.
+    for (int part = 0; part < 2; ++part) {
+      const size_t count =
+          half == 0 ? split[part] - region[part] : region[part + 1] - split[part];
+      if (count == 0) continue;
+      auto entry = [&](size_t i) -> size_t {
+        return half == 0 ? bucket[region[part] + i] : bucket[region[part + 1] - 1 - i];
+      };
+      for (size_t i = 0; i < count; ++i) {
+        if (i + kAhead < count) table.Prefetch(hash[entry(i + kAhead)]);
+        if (i + kAhead / 2 < count) table.PrefetchKey(hash[entry(i + kAhead / 2)]);
+        const size_t k = entry(i);
+        const size_t p = static_cast<size_t>((static_cast<unsigned __int128>(k) * magic) >> 64);
+        const int r = static_cast<int>(k - p * d1);
+        const size_t k0 = p * d1;
         const uint64_t h = hash[k];
-        if (HalfOf(h) != half) continue;
         key_of(p, r, key.data());
         int id = -1;
         if (p > 0) {
@@ -448,18 +480,22 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   }
   const int m0 = tables[0].size();
   m_ = m0 + tables[1].size();
-  // 3. Global ids (half 1 after half 0), the blur table initialized to "unknown", and the
-  // neighbours that simplex edges give: vertex r+1 = vertex r - u_j (j = edge_dir), and
-  // vertex 0 = vertex d - u_j, so side 1 (key - u_j) of r is r+1 and side 0 (key + u_j) of r+1
-  // is r. Each thread writes the rows of its half of the vertices only.
-  LargeArray<int> nbr(static_cast<size_t>(d1) * m_ * 2);
+  // 3. Global ids (half 1 after half 0), and the blur links that simplex edges give: vertex
+  // r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j, so the successor
+  // (key - u_j) of r along j is r+1 and r+1 has a predecessor (key + u_j). Only successors are
+  // stored (-1 unknown, m_ none); predecessors are flags. Each thread writes the rows of its half
+  // of the vertices only. A point whose simplex is the previous point's (common in Morton order)
+  // adds nothing new.
+  LargeArray<int> next(static_cast<size_t>(d1) * m_);
+  LargeArray<uint8_t> has_prev(static_cast<size_t>(d1) * m_);
   ParallelFor(
       static_cast<long long>(entries),
       [&](long long begin, long long end, int) {
         for (long long k = begin; k < end; ++k)
           if (HalfOf(hash[k])) point_vertex_[k] += m0;
-        const size_t b0 = nbr.size() * begin / entries, b1 = nbr.size() * end / entries;
-        std::fill(nbr.data() + b0, nbr.data() + b1, -1);
+        const size_t b0 = next.size() * begin / entries, b1 = next.size() * end / entries;
+        std::fill(next.data() + b0, next.data() + b1, -1);
+        std::fill(has_prev.data() + b0, has_prev.data() + b1, uint8_t{0});
       },
       4096);
   auto edges = [&](int half) {
@@ -467,11 +503,13 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     for (size_t p = 0; p < n; ++p) {
       const int* ids = &point_vertex_[p * d1];
       const uint8_t* dirs = &edge_dir[p * d1];
+      if (p > 0 && std::equal(ids, ids + d1, ids - d1) && std::equal(dirs, dirs + d1, dirs - d1))
+        continue;
       for (int r = 0; r <= d; ++r) {
         const int from = ids[r], to = ids[r < d ? r + 1 : 0];
         const size_t j = dirs[r];
-        if (mine(from)) nbr[(j * m_ + from) * 2 + 1] = to;
-        if (mine(to)) nbr[(j * m_ + to) * 2] = from;
+        if (mine(from)) next[j * m_ + from] = to;
+        if (mine(to)) has_prev[j * m_ + to] = 1;
       }
     }
   };
@@ -483,8 +521,8 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     edges(0);
     edges(1);
   }
-  // 4. The remaining blur neighbours key +- (d+1 e_j - 1) by hash lookup (read-only tables; the
-  // two halves of the vertices on two threads), absent ones -> m_ (a zero row).
+  // 4. The remaining successors key - u_j = key + 1 - (d+1) e_j by hash lookup (read-only
+  // tables; the two halves of the vertices on two threads), absent ones -> m_.
   auto vertex_key = [&](int v) { return v < m0 ? tables[0].key(v) : tables[1].key(v - m0); };
   // A presence bitmap of the vertex hashes (32 bits per vertex, so about 3% false positives):
   // in a sparse lattice most neighbour keys are absent, and a bit answers that without a probe
@@ -503,27 +541,26 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   // In blocks of vertices, so that the prefetches of the bitmap words and then of the table
   // slots have a block's worth of work to hide behind.
   auto lookups = [&](int v_begin, int v_end) {
-    constexpr int kBlock = 8, kMax = kBlock * 2 * (kMaxDim + 1);
+    constexpr int kBlock = 16, kMax = kBlock * (kMaxDim + 1);
     std::array<int, kMaxDim> key{};
     std::array<uint64_t, kMax> nh{};
-    std::array<int, kMax> vertex_of{}, slot_of{}, probe{};
+    std::array<int, kMax> vertex_of{}, dir_of{}, probe{};
     for (int v0 = v_begin; v0 < v_end; v0 += kBlock) {
       const int v1 = std::min(v_end, v0 + kBlock);
       int pending = 0;
       for (int v = v0; v < v1; ++v) {
         const int* kv = vertex_key(v);
         const int first = pending;
-        for (int js = 0; js < 2 * d1; ++js)
-          if (nbr[(static_cast<size_t>(js / 2) * m_ + v) * 2 + js % 2] < 0) {
+        for (int j = 0; j < d1; ++j)
+          if (next[static_cast<size_t>(j) * m_ + v] < 0) {
             vertex_of[pending] = v;
-            slot_of[pending++] = js;
+            dir_of[pending++] = j;
           }
-        // HashKey of the neighbour keys (side 0: key + u_j, side 1: key - u_j), interleaved.
+        // HashKey of the successor keys, interleaved.
         std::fill(nh.begin() + first, nh.begin() + pending, kHashSeed);
         for (int i = 0; i < d; ++i)
           for (int t = first; t < pending; ++t) {
-            const int j = slot_of[t] / 2, sign = slot_of[t] % 2 == 0 ? 1 : -1;
-            const int key_i = kv[i] - sign + (i == j ? sign * d1 : 0);
+            const int key_i = kv[i] + 1 - (i == dir_of[t] ? d1 : 0);
             nh[t] = (nh[t] ^ static_cast<uint32_t>(key_i)) * kHashMultiplier;
           }
         for (int t = first; t < pending; ++t) {
@@ -538,20 +575,19 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
           tables[HalfOf(nh[t])].Prefetch(nh[t]);
           probe[probes++] = t;
         } else {
-          const int js = slot_of[t];
-          nbr[(static_cast<size_t>(js / 2) * m_ + vertex_of[t]) * 2 + js % 2] = m_;
+          next[static_cast<size_t>(dir_of[t]) * m_ + vertex_of[t]] = m_;
         }
       }
+      for (int u = 0; u < probes; ++u) tables[HalfOf(nh[probe[u]])].PrefetchKey(nh[probe[u]]);
       for (int u = 0; u < probes; ++u) {
-        const int t = probe[u], js = slot_of[t], v = vertex_of[t];
+        const int t = probe[u], j = dir_of[t], v = vertex_of[t];
         const int* kv = vertex_key(v);
-        const int j = js / 2, sign = js % 2 == 0 ? 1 : -1;
-        for (int i = 0; i < d; ++i) key[i] = kv[i] - sign;
-        if (j < d) key[j] = kv[j] + sign * d;
+        for (int i = 0; i < d; ++i) key[i] = kv[i] + 1;
+        if (j < d) key[j] = kv[j] - d;
         const int half = HalfOf(nh[t]);
         int w = tables[half].Find(key.data(), nh[t]);
         w = w < 0 ? m_ : w + (half ? m0 : 0);
-        nbr[(static_cast<size_t>(j) * m_ + v) * 2 + js % 2] = w;
+        next[static_cast<size_t>(j) * m_ + v] = w;
       }
     }
   };
@@ -563,17 +599,21 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     lookups(0, m_);
   }
   // 5. The chains: per direction, the lattice lines of two or more vertices, each from its vertex
-  // without a side-0 neighbour along side 1 (directions split over the two threads).
+  // without a predecessor along the successors (directions split over the two threads). The
+  // predecessor flags the simplex edges did not set come from the successors found by lookup.
   std::vector<std::vector<int>> chains(d1);
   auto walk = [&](int j_begin, int j_end) {
     for (int j = j_begin; j < j_end; ++j) {
-      const int* nb = nbr.data() + static_cast<size_t>(j) * m_ * 2;
+      const int* nx = next.data() + static_cast<size_t>(j) * m_;
+      uint8_t* hp = has_prev.data() + static_cast<size_t>(j) * m_;
+      for (int v = 0; v < m_; ++v)
+        if (nx[v] != m_) hp[nx[v]] = 1;
       std::vector<int>& out = chains[j];
       for (int v = 0; v < m_; ++v) {
-        if (nb[2 * v] != m_ || nb[2 * v + 1] == m_) continue;
+        if (hp[v] || nx[v] == m_) continue;
         const size_t at = out.size();
         out.push_back(0);
-        for (int w = v; w != m_; w = nb[2 * w + 1]) out.push_back(w);
+        for (int w = v; w != m_; w = nx[w]) out.push_back(w);
         out[at] = static_cast<int>(out.size() - at - 1);
       }
     }

@@ -105,7 +105,8 @@ TEST(PermutohedralFast, MortonOrderSortsByInterleavedBits) {
 TEST(PermutohedralFast, EqualsTheReferenceImplementation) {
   for (int d : {1, 3, 6}) {
     for (int c : {1, 3, 5, 13, 40}) {
-      const int n = 4000;
+      // Below and above the size (4096 points) from which the build runs on two threads.
+      const int n = c == 13 ? 9000 : 4000;
       const Matrix f = ClusteredFeatures(n, d, 10 + d);
       const Matrix in = testing::RandomMatrix(n, c, 1.0f, 20 + c);
       PermutohedralLattice fast(f);
