@@ -22,20 +22,48 @@ inline bool SameKey(const int* a, const int* b, int d) {
   return true;
 }
 
-constexpr uint64_t kHashSeed = 0x84222325cbf29ce4ull;
-constexpr uint64_t kHashMultiplier = 0x9E3779B97F4A7C15ull;
+// A key's hash is Mix(Linear(key)): Linear is a sum of the coordinates times fixed odd
+// constants (mod 2^64), so the hash of a neighbouring key (key + 1 - (d+1) e_j, the next vertex
+// of a simplex or a blur neighbour) follows from the key's own Linear with one addition, and
+// Mix (the 64-bit finalizer of MurmurHash3, a bijection) spreads it over all bits. Keys are
+// always compared in full; the hash only places them.
+constexpr uint64_t kLinear[kMaxDim] = {
+    0x2cb0f69f4abea221ull, 0x9417034723148989ull, 0xdd555950609dfe03ull, 0xdbafb150deb12801ull,
+    0x7e789b2e6c442cb7ull, 0xf41e5636c7e4f8c5ull, 0x0959d150f8fba7e5ull, 0xa97316f13cdb9eebull,
+    0x74cd8258f9520069ull, 0x55c74a62e116868bull, 0xd2f4c799a2023cbdull, 0xdf98cb79a37b51b9ull,
+    0x396f5885524f3905ull, 0xaf1d56386ca3b277ull, 0xa9ffbe6b5104e85bull, 0x6bd0c51b9fd533b3ull};
 
-inline uint64_t HashKey(const int* key, int d) {
-  uint64_t h = kHashSeed;
-  for (int i = 0; i < d; ++i) h = (h ^ static_cast<uint32_t>(key[i])) * kHashMultiplier;
-  return h ^ (h >> 31);
+inline uint64_t Linear(const int* key, int d) {
+  uint64_t s = 0;
+  for (int i = 0; i < d; ++i) s += static_cast<uint64_t>(static_cast<int64_t>(key[i])) * kLinear[i];
+  return s;
 }
+
+inline uint64_t Mix(uint64_t x) {
+  x ^= x >> 33;
+  x *= 0xff51afd7ed558ccdull;
+  x ^= x >> 33;
+  x *= 0xc4ceb9fe1a85ec53ull;
+  return x ^ (x >> 33);
+}
+
+// Linear(key + 1 - (d+1) e_j) - Linear(key) for direction j (j = d: the implicit coordinate,
+// which keys do not store).
+struct LinearSteps {
+  explicit LinearSteps(int d) {
+    uint64_t all = 0;
+    for (int i = 0; i < d; ++i) all += kLinear[i];
+    for (int j = 0; j <= d; ++j)
+      step[j] = all - (j < d ? static_cast<uint64_t>(d + 1) * kLinear[j] : 0);
+  }
+  std::array<uint64_t, kMaxDim + 1> step{};
+};
 
 // The half of the vertices a key belongs to (the top bit of its hash): each half has its own
 // table, filled by its own thread.
 inline int HalfOf(uint64_t h) { return static_cast<int>(h >> 63); }
 
-// Open-addressing hash from a d-int key (with its HashKey) to a vertex id: slots hold a 32-bit
+// Open-addressing hash from a d-int key (with its Mix(Linear) hash) to a vertex id: slots hold a 32-bit
 // tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys and hashes
 // are stored once per vertex.
 class VertexTable {
@@ -340,6 +368,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     const uint8_t* rk = &rank_of[p * d1];
     for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
   };
+  const LinearSteps steps(d);
   if (n_ >= 4096) region[1] = static_cast<size_t>(n_ / 2) * d1;  // ParallelFor's two parts
   ParallelFor(
       n_,
@@ -408,16 +437,15 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
             // Edge r -> r+1 is along the coordinate j of rank d - r (j = d: the implicit last).
             dir[d - rank[i]] = i;
           }
-          // HashKey of the d+1 vertex keys, interleaved so the multiply chains overlap.
+          // Vertex r+1 = vertex r + 1 - (d+1) e_dir[r]: each hash from the previous Linear.
           std::array<uint64_t, kMaxDim + 1> h;
-          std::fill_n(h.begin(), d1, kHashSeed);
-          for (int i = 0; i < d; ++i)
-            for (int r = 0; r <= d; ++r) {
-              const int key_i = gr[i] + (rank[i] <= d - r ? r : r - d1);
-              h[r] = (h[r] ^ static_cast<uint32_t>(key_i)) * kHashMultiplier;
-            }
+          uint64_t lin = Linear(gr.data(), d);
           for (int r = 0; r <= d; ++r) {
-            hash[k0 + r] = h[r] ^ (h[r] >> 31);
+            h[r] = Mix(lin);
+            lin += steps.step[dir[r]];
+          }
+          for (int r = 0; r <= d; ++r) {
+            hash[k0 + r] = h[r];
             point_weight_[k0 + r] = bary[r];
             edge_dir[k0 + r] = static_cast<uint8_t>(dir[r]);
             const size_t upper = static_cast<size_t>(HalfOf(hash[k0 + r]));
@@ -556,17 +584,10 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
             vertex_of[pending] = v;
             dir_of[pending++] = j;
           }
-        // HashKey of the successor keys, interleaved.
-        std::fill(nh.begin() + first, nh.begin() + pending, kHashSeed);
-        for (int i = 0; i < d; ++i)
-          for (int t = first; t < pending; ++t) {
-            const int key_i = kv[i] + 1 - (i == dir_of[t] ? d1 : 0);
-            nh[t] = (nh[t] ^ static_cast<uint32_t>(key_i)) * kHashMultiplier;
-          }
-        for (int t = first; t < pending; ++t) {
-          nh[t] ^= nh[t] >> 31;
-          __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
-        }
+        // The successor keys' hashes, from the vertex key's Linear.
+        const uint64_t lin = Linear(kv, d);
+        for (int t = first; t < pending; ++t) nh[t] = Mix(lin + steps.step[dir_of[t]]);
+        for (int t = first; t < pending; ++t) __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
       }
       int probes = 0;
       for (int t = 0; t < pending; ++t) {
