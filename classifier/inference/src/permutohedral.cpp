@@ -167,7 +167,7 @@ void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, c
   std::array<float, 4 * (kP > 0 ? kP : 1)> fixed{};
   std::vector<float> dynamic(kP > 0 ? 0 : s, 0.0f);
   float* x = kP > 0 ? fixed.data() : dynamic.data();
-  constexpr int kPointsAhead = 8;
+  constexpr int kPointsAhead = 16;
   for (int i = 0; i < n; ++i) {
     if (i + 2 * kPointsAhead < n)
       __builtin_prefetch(in.row(order[i + 2 * kPointsAhead]).data() + c0);
@@ -196,13 +196,14 @@ void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, c
   Packet* prev = kP > 0 ? f_prev.data() : d_prev.data();
   Packet* cur = kP > 0 ? f_cur.data() : d_cur.data();
   Packet* next = kP > 0 ? f_next.data() : d_next.data();
-  constexpr int kAhead = 24;
+  constexpr int kAhead = 128;
   for (int j = 0; j < d1; ++j) {
     const int* c = chains + chain_begin[j];
     const int* end = chains + chain_begin[j + 1];
     while (c < end) {
       const int len = *c++;
-      // The rows a few chains ahead (a length read as an id only wastes a prefetch).
+      // The rows about 50 chains ahead, some 130 vertex visits: 24 entries ahead left the
+      // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
       for (int t = 0; t <= len; ++t)
         if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
       for (int q = 0; q < p; ++q) {
@@ -244,7 +245,7 @@ void Slice(long long begin, long long end, int c0, int cw, int d1, int p_runtime
   std::array<float, 4 * (kP > 0 ? kP : 1)> fixed_y{};
   std::vector<float> dynamic_y(kP > 0 ? 0 : s);
   float* y = kP > 0 ? fixed_y.data() : dynamic_y.data();
-  constexpr int kPointsAhead = 8;
+  constexpr int kPointsAhead = 16;
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
