@@ -548,9 +548,9 @@ class DenseCrf : public Backend {
         ValidateScene(scene, capabilities(), forest_->num_features(), 0, num_classes(), false));
     SEMMAP_ASSIGN_OR_RETURN(Matrix p, forest_->Predict(scene.features));
     Inference out;
-    SEMMAP_ASSIGN_OR_RETURN(out.probabilities,
-                            DenseMeanField(UnaryEnergy(p), KernelGeometry(scene.geometry), model_,
-                                           p_.mean_field));
+    SEMMAP_ASSIGN_OR_RETURN(
+        out.probabilities,
+        DenseMeanField(UnaryEnergy(p), KernelGeometry(scene.geometry), model_, p_.mean_field));
     out.labels = RowArgmax(out.probabilities);
     return out;
   }

@@ -138,8 +138,8 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
         for (int a = 0; a < c; ++a) prefix[a + 1] = prefix[a] + std::exp(h[a] - top);
         for (int a = c - 1; a >= 0; --a) suffix[a] = suffix[a + 1] + std::exp(h[a] - top);
         for (int b = 0; b < c; ++b)
-          out[b] = std::log(std::max(prefix[b] + suffix[b + 1] + std::exp(h[b] + ex[b] - top),
-                                     1e-30f));
+          out[b] =
+              std::log(std::max(prefix[b] + suffix[b + 1] + std::exp(h[b] + ex[b] - top), 1e-30f));
       }
     } else if (max_product) {
       // table[a * c + b] is (first = a, second = b); from's label indexes the first axis when

@@ -63,9 +63,9 @@ struct LinearSteps {
 // table, filled by its own thread.
 inline int HalfOf(uint64_t h) { return static_cast<int>(h >> 63); }
 
-// Open-addressing hash from a d-int key (with its Mix(Linear) hash) to a vertex id: slots hold a 32-bit
-// tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys and hashes
-// are stored once per vertex.
+// Open-addressing hash from a d-int key (with its Mix(Linear) hash) to a vertex id: slots hold a
+// 32-bit tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys and
+// hashes are stored once per vertex.
 class VertexTable {
  public:
   VertexTable(int d, size_t expected) : d_(d) {
@@ -471,8 +471,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     constexpr size_t kAhead = 32;
     // This half's entries in point order: per part, from the split outwards.
     for (int part = 0; part < 2; ++part) {
-      const size_t count =
-          half == 0 ? split[part] - region[part] : region[part + 1] - split[part];
+      const size_t count = half == 0 ? split[part] - region[part] : region[part + 1] - split[part];
       if (count == 0) continue;
       auto entry = [&](size_t i) -> size_t {
         return half == 0 ? bucket[region[part] + i] : bucket[region[part + 1] - 1 - i];
