@@ -54,6 +54,9 @@ class LinearEdgeLogPotentials : public EdgeLogPotentials {
   const Matrix* design_;
   Matrix v_;  // pairs x (F+1), float copy of V
   mutable std::vector<float> pair_values_;
+  // Diagonal forms: edges x pairs values, filled by the first FillDiagonal (not thread-safe,
+  // like pair_values_).
+  mutable std::vector<float> diagonal_values_;
 };
 
 }  // namespace semmap::classifier::internal

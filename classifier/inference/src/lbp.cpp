@@ -20,57 +20,70 @@ void TableEdgeLogPotentials::Fill(int edge, float* out) const {
 
 namespace {
 
-// A binary max-heap over message indices with decrease/increase-key; ties go to the lower
-// index so that the schedule is deterministic.
+// A 4-ary max-heap over message indices with decrease/increase-key; ties go to the lower index
+// so that the schedule is deterministic (the order is total, so the sequence of tops does not
+// depend on the heap's layout). Nodes hold their key next to the index: a comparison reads the
+// heap array only, and a node's four children share half a cache line.
 class ResidualHeap {
  public:
-  explicit ResidualHeap(int n) : key_(n, 0.0f), pos_(n, -1) {}
+  explicit ResidualHeap(int n) : pos_(n, -1) { heap_.reserve(n); }
   void Set(int id, float key) {
-    key_[id] = key;
-    if (pos_[id] < 0) {
-      pos_[id] = static_cast<int>(heap_.size());
-      heap_.push_back(id);
-      Up(pos_[id]);
-    } else {
-      Up(pos_[id]);
-      Down(pos_[id]);
+    int i = pos_[id];
+    if (i < 0) {
+      i = static_cast<int>(heap_.size());
+      heap_.push_back(Node{key, id});
+      Up(i);
+      return;
     }
+    heap_[i].key = key;
+    if (!Up(i)) Down(i);
   }
   bool empty() const { return heap_.empty(); }
-  int top() const { return heap_[0]; }
-  float top_key() const { return key_[heap_[0]]; }
-  float key(int id) const { return key_[id]; }
+  int top() const { return heap_[0].id; }
+  float top_key() const { return heap_[0].key; }
 
  private:
-  bool Before(int a, int b) const { return key_[a] > key_[b] || (key_[a] == key_[b] && a < b); }
-  void Swap(int i, int j) {
-    std::swap(heap_[i], heap_[j]);
-    pos_[heap_[i]] = i;
-    pos_[heap_[j]] = j;
+  struct Node {
+    float key;
+    int id;
+  };
+  static bool Before(const Node& a, const Node& b) {
+    return a.key > b.key || (a.key == b.key && a.id < b.id);
   }
-  void Up(int i) {
+  // Moves node i towards the root while it goes before its parent; true when it moved.
+  bool Up(int i) {
+    const Node x = heap_[i];
+    const int start = i;
     while (i > 0) {
-      const int p = (i - 1) / 2;
-      if (!Before(heap_[i], heap_[p])) break;
-      Swap(i, p);
+      const int p = (i - 1) / 4;
+      if (!Before(x, heap_[p])) break;
+      heap_[i] = heap_[p];
+      pos_[heap_[i].id] = i;
       i = p;
     }
+    heap_[i] = x;
+    pos_[x.id] = i;
+    return i != start;
   }
   void Down(int i) {
     const int n = static_cast<int>(heap_.size());
+    const Node x = heap_[i];
     for (;;) {
-      int best = i;
-      const int l = 2 * i + 1, r = l + 1;
-      if (l < n && Before(heap_[l], heap_[best])) best = l;
-      if (r < n && Before(heap_[r], heap_[best])) best = r;
-      if (best == i) break;
-      Swap(i, best);
+      const int first = 4 * i + 1;
+      if (first >= n) break;
+      int best = first;
+      for (int k = first + 1; k < std::min(n, first + 4); ++k)
+        if (Before(heap_[k], heap_[best])) best = k;
+      if (!Before(heap_[best], x)) break;
+      heap_[i] = heap_[best];
+      pos_[heap_[i].id] = i;
       i = best;
     }
+    heap_[i] = x;
+    pos_[x.id] = i;
   }
-  std::vector<float> key_;
-  std::vector<int> pos_;
-  std::vector<int> heap_;
+  std::vector<int> pos_;  // by message: its place in heap_, -1 before its first Set
+  std::vector<Node> heap_;
 };
 
 }  // namespace
@@ -100,7 +113,7 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
   std::vector<float> table(static_cast<size_t>(c) * c), h(c), out(c), ex(c);
   const float damping = params.damping;
   const bool diagonal = pairwise.diagonal();
-  std::vector<float> prefix(c + 1), suffix(c + 1);
+  std::vector<float> prefix(c + 1), suffix(c + 1), eh(c);
   const bool shared = pairwise.shared() && !diagonal;
   std::vector<float> shared_exp;  // exp(table - max) of a shared table, both orientations
   if (shared) {
@@ -135,8 +148,9 @@ StatusOr<LbpResult> RunLbp(const Matrix& unary, const Graph& graph,
         float top = -std::numeric_limits<float>::infinity();
         for (int a = 0; a < c; ++a) top = std::max(top, std::max(h[a], h[a] + ex[a]));
         prefix[0] = suffix[c] = 0;
-        for (int a = 0; a < c; ++a) prefix[a + 1] = prefix[a] + std::exp(h[a] - top);
-        for (int a = c - 1; a >= 0; --a) suffix[a] = suffix[a + 1] + std::exp(h[a] - top);
+        for (int a = 0; a < c; ++a) eh[a] = std::exp(h[a] - top);
+        for (int a = 0; a < c; ++a) prefix[a + 1] = prefix[a] + eh[a];
+        for (int a = c - 1; a >= 0; --a) suffix[a] = suffix[a + 1] + eh[a];
         for (int b = 0; b < c; ++b)
           out[b] =
               std::log(std::max(prefix[b] + suffix[b + 1] + std::exp(h[b] + ex[b] - top), 1e-30f));

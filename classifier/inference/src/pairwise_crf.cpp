@@ -58,9 +58,19 @@ void LinearEdgeLogPotentials::Fill(int edge, float* out) const {
 }
 
 void LinearEdgeLogPotentials::FillDiagonal(int edge, int num_labels, float* out) const {
-  Eigen::Map<Eigen::VectorXf> pv(pair_values_.data(), m_->num_pairs());
-  pv.noalias() = v_ * design_->row(edge).transpose();
-  for (int a = 0; a < num_labels; ++a) out[a] = pair_values_[m_->pair(a, a)];
+  const int pairs = m_->num_pairs();
+  if (diagonal_values_.empty()) {
+    // Once per object: every edge's pair values, each computed as Fill computes it (so the
+    // values are the same to the bit), instead of once per message.
+    const Eigen::Index edges = design_->rows();
+    diagonal_values_.resize(static_cast<size_t>(edges) * pairs);
+    for (Eigen::Index e = 0; e < edges; ++e) {
+      Eigen::Map<Eigen::VectorXf> pv(&diagonal_values_[static_cast<size_t>(e) * pairs], pairs);
+      pv.noalias() = v_ * design_->row(e).transpose();
+    }
+  }
+  const float* values = &diagonal_values_[static_cast<size_t>(edge) * pairs];
+  for (int a = 0; a < num_labels; ++a) out[a] = values[m_->pair(a, a)];
 }
 
 }  // namespace internal
