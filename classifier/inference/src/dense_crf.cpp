@@ -28,7 +28,10 @@ enum class KernelImpl { kLattice, kReferenceLattice, kExact };
 
 class Kernel {
  public:
-  Kernel(Matrix features, KernelImpl impl) : f_(std::move(features)), impl_(impl) {
+  // `normalize` false: Normalize() must be called before Apply (BuildKernels normalizes the
+  // two fast lattices side by side).
+  Kernel(Matrix features, KernelImpl impl, bool normalize = true)
+      : f_(std::move(features)), impl_(impl) {
     // The lattice orders the points along a Morton curve of their (kernel-scaled) positions,
     // so that vertices that blur into each other sit close in memory.
     if (impl_ == KernelImpl::kLattice) {
@@ -39,6 +42,10 @@ class Kernel {
       for (Eigen::Index i = 0; i < f_.rows(); ++i) sorted.row(i) = f_.row(perm_[i]);
       reference_ = std::make_unique<internal::ReferencePermutohedralLattice>(sorted);
     }
+    if (normalize) Normalize();
+  }
+  // D^-1/2 from D = K 1.
+  void Normalize() {
     Matrix ones = Matrix::Ones(f_.rows(), 1), k1;
     Raw(ones, &k1);
     norm_.resize(f_.rows());
@@ -117,19 +124,25 @@ Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
 Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl exact) {
   Kernels k;
   const Matrix none(g.positions.rows(), 0);
+  const bool fast = exact == KernelImpl::kLattice;
   auto smooth = [&] {
     k.smooth = std::make_unique<Kernel>(
         Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
-        exact);
+        exact, !fast);
   };
   auto app = [&] {
     k.app = std::make_unique<Kernel>(
-        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact);
+        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact,
+        !fast);
   };
-  if (exact == KernelImpl::kLattice) {
-    // One after the other: the fast lattice builds on both threads itself.
+  if (fast) {
+    // One after the other: the fast lattice builds on both threads itself. Then the two
+    // normalizations side by side: a one-channel filtering splats and blurs on one thread.
     smooth();
     app();
+    std::thread worker([&] { k.app->Normalize(); });
+    k.smooth->Normalize();
+    worker.join();
   } else {
     // The two kernels concurrently, one per thread.
     std::thread worker(app);
