@@ -70,7 +70,11 @@ void LinearEdgeLogPotentials::FillDiagonal(int edge, int num_labels, float* out)
     }
   }
   const float* values = &diagonal_values_[static_cast<size_t>(edge) * pairs];
-  for (int a = 0; a < num_labels; ++a) out[a] = values[m_->pair(a, a)];
+  if (pairs == 1) {
+    std::fill_n(out, num_labels, values[0]);  // Potts: one value for every label
+  } else {
+    std::copy_n(values, num_labels, out);  // associative: pair(a, a) == a
+  }
 }
 
 }  // namespace internal

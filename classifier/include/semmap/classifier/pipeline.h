@@ -71,7 +71,7 @@ struct BackendOptions {
   /// "associative" (Lang eq. 4), "potts" (one equal-label weight vector for all labels) or
   /// "full" (RPC eq. 1).
   std::string crf_form = "associative";
-  std::string crf_training = "pl";       ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
+  std::string crf_training = "pl";  ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
   float crf_l2 = 1e-3f;
   int lbp_iterations = 50;
   /// Node potentials of crf.lbp: "features" (log-linear in the node features, Lang eq. 4) or
