@@ -459,15 +459,24 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
       },
       4096);
   // 2. Vertex ids: each half of the keys (by hash) gets its own table and thread; within a half,
-  // ids follow the first occurrence in point order. A key that repeats one of the previous
-  // point's (most do, in Morton order) takes its id without a probe.
+  // ids follow the first occurrence in point order. A key met a few points before (most are, in
+  // Morton order) is found in a small direct-mapped cache of recent vertices without a probe.
   const size_t expected = n / 2 + 1;
   VertexTable tables[2] = {VertexTable(d, expected), VertexTable(d, expected)};
   // p = k / (d+1) by the high half of a 128-bit multiply (exact for k < 2^64 / (d+1)).
   const uint64_t magic = ~uint64_t{0} / d1 + 1;
   auto assign = [&](int half) {
     VertexTable& table = tables[half];
-    std::array<int, kMaxDim> key{}, other{};
+    std::array<int, kMaxDim> key{};
+    // The vertices met last, direct-mapped by hash bits the table does not index by (32 KiB):
+    // checking only the previous point's simplex found fewer (the build of the 300k-point
+    // lattices 0.88-0.9x the time with this; 128 entries gained nothing, 8192 lost again).
+    struct Recent {
+      uint64_t hash = 0;
+      int id = -1;
+    };
+    constexpr size_t kRecent = 2048;
+    std::vector<Recent> recents(kRecent);
     constexpr size_t kAhead = 32;
     // This half's entries in point order: per part, from the split outwards.
     for (int part = 0; part < 2; ++part) {
@@ -482,21 +491,14 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
         const size_t k = entry(i);
         const size_t p = static_cast<size_t>((static_cast<unsigned __int128>(k) * magic) >> 64);
         const int r = static_cast<int>(k - p * d1);
-        const size_t k0 = p * d1;
         const uint64_t h = hash[k];
         key_of(p, r, key.data());
-        int id = -1;
-        if (p > 0) {
-          for (int t = 0; t <= d; ++t) {
-            if (hash[k0 - d1 + t] != h) continue;
-            key_of(p - 1, t, other.data());
-            if (SameKey(key.data(), other.data(), d)) {
-              id = point_vertex_[k0 - d1 + t];
-              break;
-            }
-          }
+        Recent& recent = recents[(h >> 40) & (kRecent - 1)];
+        int id = recent.id;
+        if (id < 0 || recent.hash != h || !SameKey(key.data(), table.key(id), d)) {
+          id = table.FindOrInsert(key.data(), h);
+          recent = Recent{h, id};
         }
-        if (id < 0) id = table.FindOrInsert(key.data(), h);
         point_vertex_[k] = id;  // local to the half until the renumbering below
       }
     }
