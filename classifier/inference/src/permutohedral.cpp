@@ -345,7 +345,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
   const size_t n = static_cast<size_t>(n_), entries = n * d1;
   order_ = MortonOrder(features);
   std::array<float, kMaxDim> scale{};
-  const float inv_std = std::sqrt(2.0f / 3.0f) * d1;
+  const float inv_std = std::sqrt(2.0f / 3.0f) * d1, inv_d1 = 1.0f / d1;
   for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
   point_vertex_.Reset(entries);
   point_weight_.Reset(entries);
@@ -388,41 +388,46 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
             sm += cf;
           }
           elevated[0] = sm;
+          // The nearest remainder-0 point: each coordinate to the nearer of the multiples of
+          // d+1 below and above it (ties down), as the reference does with ceil and floor;
+          // here without branches, on integers while |e| < 2^22, else with std::ceil/floor.
           int sum = 0;
+          bool small = true;
+          for (int i = 0; i <= d; ++i) small &= std::abs(elevated[i]) < 4194304.0f;
           for (int i = 0; i <= d; ++i) {
-            const float v = elevated[i] / d1;
-            const float cv = std::ceil(v), fv = std::floor(v);
-            const float up = cv * d1, down = fv * d1;
-            const bool round_up = up - elevated[i] < elevated[i] - down;
-            gr[i] = static_cast<int>(round_up ? up : down);
-            // gr / d1 without an integer division (exact while |v| * (d+1) < 2^24).
-            sum += std::abs(v) < 1e6f ? static_cast<int>(round_up ? cv : fv) : gr[i] / d1;
+            // v only brackets e between two multiples (a v rounded onto an integer N picks
+            // N (d+1) either way), so a multiply by 1 / (d+1) does instead of a division.
+            const float e = elevated[i], v = e * inv_d1;
+            int fi, ci;
+            if (small) {
+              const int ti = static_cast<int>(v);  // toward zero
+              fi = ti - (static_cast<float>(ti) > v);
+              ci = fi + (static_cast<float>(fi) < v);
+            } else {
+              fi = static_cast<int>(std::floor(v));
+              ci = static_cast<int>(std::ceil(v));
+            }
+            const float up = static_cast<float>(ci) * d1, down = static_cast<float>(fi) * d1;
+            const int k = fi + ((up - e < e - down) ? ci - fi : 0);
+            gr[i] = k * d1;
+            sum += k;
           }
+          std::array<float, kMaxDim + 1> res;
+          for (int i = 0; i <= d; ++i) res[i] = elevated[i] - gr[i];
           std::fill(rank.begin(), rank.begin() + d1, 0);
           for (int i = 0; i < d; ++i)
             for (int j = i + 1; j <= d; ++j) {
-              const int lt = elevated[i] - gr[i] < elevated[j] - gr[j];
+              const int lt = res[i] < res[j];
               rank[i] += lt;
               rank[j] += 1 - lt;
             }
-          if (sum > 0) {
-            for (int i = 0; i <= d; ++i) {
-              if (rank[i] >= d1 - sum) {
-                gr[i] -= d1;
-                rank[i] += sum - d1;
-              } else {
-                rank[i] += sum;
-              }
-            }
-          } else if (sum < 0) {
-            for (int i = 0; i <= d; ++i) {
-              if (rank[i] < -sum) {
-                gr[i] += d1;
-                rank[i] += d1 + sum;
-              } else {
-                rank[i] += sum;
-              }
-            }
+          // Back onto the plane: rank += sum, and the coordinates whose rank leaves [0, d] wrap
+          // by d+1 (sum > 0: the largest ranks down; sum < 0: the smallest up).
+          for (int i = 0; i <= d; ++i) {
+            const int r = rank[i] + sum;
+            const int wrap = (r < 0) - (r >= d1);
+            gr[i] += wrap * d1;
+            rank[i] = r + wrap * d1;
           }
           std::fill(bary.begin(), bary.begin() + d + 2, 0.0f);
           for (int i = 0; i <= d; ++i) {
