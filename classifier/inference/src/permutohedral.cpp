@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <stdexcept>
@@ -160,7 +161,7 @@ using ConstPacketMap = Eigen::Map<const Packet>;
 template <int kP>
 void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, const int* order,
                const float* point_scale, const int* point_vertex, const float* point_weight,
-               const int* chains, const size_t* chain_begin, int m, float* a) {
+               const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
   const int p = kP > 0 ? kP : p_runtime;
   const int s = 4 * p;
   std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
@@ -197,38 +198,39 @@ void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, c
   Packet* cur = kP > 0 ? f_cur.data() : d_cur.data();
   Packet* next = kP > 0 ? f_next.data() : d_next.data();
   constexpr int kAhead = 128;
-  for (int j = 0; j < d1; ++j) {
-    const int* c = chains + chain_begin[j];
-    const int* end = chains + chain_begin[j + 1];
-    while (c < end) {
-      const int len = *c++;
-      // The rows about 50 chains ahead, some 130 vertex visits: 24 entries ahead left the
-      // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
-      for (int t = 0; t <= len; ++t)
-        if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
-      for (int q = 0; q < p; ++q) {
-        prev[q].setZero();
-        cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
-      }
-      for (int t = 0; t < len; ++t) {
-        if (t + 1 < len) {
-          const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
-          for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
-        } else {
-          for (int q = 0; q < p; ++q) next[q].setZero();
-        }
-        float* y = a + static_cast<size_t>(c[t]) * s;
+  for (int j = 0; j < d1; ++j)
+    for (int part = 0; part < 2; ++part) {
+      const int* c = chains[part] + chain_begin[part][j];
+      const int* end = chains[part] + chain_begin[part][j + 1];
+      while (c < end) {
+        const int len = *c++;
+        // The rows about 50 chains ahead, some 130 vertex visits: 24 entries ahead left the
+        // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
+        for (int t = 0; t <= len; ++t)
+          if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
         for (int q = 0; q < p; ++q) {
-          Packet r = cur[q] + 0.5f * prev[q];
-          r += 0.5f * next[q];
-          PacketMap(y + 4 * q) = r;
-          prev[q] = cur[q];
-          cur[q] = next[q];
+          prev[q].setZero();
+          cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
         }
+        for (int t = 0; t < len; ++t) {
+          if (t + 1 < len) {
+            const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
+            for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
+          } else {
+            for (int q = 0; q < p; ++q) next[q].setZero();
+          }
+          float* y = a + static_cast<size_t>(c[t]) * s;
+          for (int q = 0; q < p; ++q) {
+            Packet r = cur[q] + 0.5f * prev[q];
+            r += 0.5f * next[q];
+            PacketMap(y + 4 * q) = r;
+            prev[q] = cur[q];
+            cur[q] = next[q];
+          }
+        }
+        c += len;
       }
-      c += len;
     }
-  }
 }
 
 // Slice of points [begin, end) from the blurred vertex values `v` (4 p floats per vertex) into
@@ -616,6 +618,11 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
         int w = tables[half].Find(key.data(), nh[t]);
         w = w < 0 ? m_ : w + (half ? m0 : 0);
         next[static_cast<size_t>(j) * m_ + v] = w;
+        // w may be in the other thread's range: a relaxed atomic byte store (a plain store on
+        // x86) keeps the two threads' flags of one word apart.
+        if (w != m_)
+          std::atomic_ref<uint8_t>(has_prev[static_cast<size_t>(j) * m_ + w])
+              .store(1, std::memory_order_relaxed);
       }
     }
   };
@@ -627,37 +634,41 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
     lookups(0, m_);
   }
   // 5. The chains: per direction, the lattice lines of two or more vertices, each from its vertex
-  // without a predecessor along the successors (directions split over the two threads). The
-  // predecessor flags the simplex edges did not set come from the successors found by lookup.
-  std::vector<std::vector<int>> chains(d1);
-  auto walk = [&](int j_begin, int j_end) {
-    for (int j = j_begin; j < j_end; ++j) {
+  // without a predecessor along the successors (all predecessor flags are set by now: the
+  // simplex edges' in step 3, the looked-up successors' in step 4). Each thread walks the chains
+  // that start in its half of the vertices, for every direction, into its own array: a
+  // direction has at most m/2 chains of two or more vertices and m vertices on them, so 1.5 m
+  // entries per direction bound either thread's share (only what is written is touched).
+  const int parts = m_ >= 4096 ? 2 : 1;
+  for (int t = 0; t < 2; ++t) {
+    chains_[t].Reset(t < parts ? static_cast<size_t>(d1) * (3 * static_cast<size_t>(m_) / 2 + 1)
+                               : 1);
+    chain_begin_[t].assign(d1 + 1, 0);
+  }
+  auto walk = [&](int t) {
+    const int v_begin = parts == 1 ? 0 : t == 0 ? 0 : m_ / 2;
+    const int v_end = parts == 1 || t == 1 ? m_ : m_ / 2;
+    int* out = chains_[t].data();
+    size_t at = 0;
+    for (int j = 0; j < d1; ++j) {
       const int* nx = next.data() + static_cast<size_t>(j) * m_;
-      uint8_t* hp = has_prev.data() + static_cast<size_t>(j) * m_;
-      for (int v = 0; v < m_; ++v)
-        if (nx[v] != m_) hp[nx[v]] = 1;
-      std::vector<int>& out = chains[j];
-      for (int v = 0; v < m_; ++v) {
+      const uint8_t* hp = has_prev.data() + static_cast<size_t>(j) * m_;
+      for (int v = v_begin; v < v_end; ++v) {
         if (hp[v] || nx[v] == m_) continue;
-        const size_t at = out.size();
-        out.push_back(0);
-        for (int w = v; w != m_; w = nx[w]) out.push_back(w);
-        out[at] = static_cast<int>(out.size() - at - 1);
+        const size_t len_at = at++;
+        for (int w = v; w != m_; w = nx[w]) out[at++] = w;
+        out[len_at] = static_cast<int>(at - len_at - 1);
       }
+      chain_begin_[t][j + 1] = at;
     }
   };
-  if (m_ >= 4096) {
-    std::thread worker(walk, d1 / 2, d1);
-    walk(0, d1 / 2);
+  if (parts == 2) {
+    std::thread worker(walk, 1);
+    walk(0);
     worker.join();
   } else {
-    walk(0, d1);
+    walk(0);
   }
-  chain_begin_.assign(d1 + 1, 0);
-  for (int j = 0; j < d1; ++j) chain_begin_[j + 1] = chain_begin_[j] + chains[j].size();
-  chains_.Reset(std::max<size_t>(chain_begin_[d1], 1));
-  for (int j = 0; j < d1; ++j)
-    std::copy(chains[j].begin(), chains[j].end(), &chains_[chain_begin_[j]]);
 }
 
 void PermutohedralLattice::SetPointScale(const std::vector<float>& scale) {
@@ -669,12 +680,13 @@ const float* PermutohedralLattice::SplatBlurChannels(const Matrix& in, int c0, i
                                                      int part) const {
   const int p = (cw + 3) / 4, s = 4 * p, d1 = d_ + 1;
   LargeArray<float>& a = buffers_[part];
+  const int* chains[2] = {chains_[0].data(), chains_[1].data()};
+  const size_t* chain_begin[2] = {chain_begin_[0].data(), chain_begin_[1].data()};
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
   WithPackets(p, [&](auto kp) {
     SplatBlur<decltype(kp)::value>(in, c0, cw, n_, d1, p, order_.data(),
                                    scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
-                                   point_weight_.data(), chains_.data(), chain_begin_.data(), m_,
-                                   a.data());
+                                   point_weight_.data(), chains, chain_begin, m_, a.data());
   });
   return a.data();
 }
