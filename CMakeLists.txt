@@ -34,6 +34,12 @@ if(SEMMAP_USE_LLD)
   endif()
 endif()
 
+# Sanitizer builds keep line tables only (-g1, after the build type's -g): their reports name
+# functions, files and lines all the same, and a heavy test file compiles about 12 % faster with
+# a third smaller object (server_test.cpp under ASan: 27.0 -> 23.7 s, 17 -> 11.5 MB).
+if(NOT SEMMAP_SANITIZE STREQUAL "")
+  add_compile_options(-g1)
+endif()
 if(SEMMAP_SANITIZE STREQUAL "address")
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
