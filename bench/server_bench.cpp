@@ -46,6 +46,7 @@
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 
@@ -372,10 +373,8 @@ class Client {
       writer->WritesDone();
       grpc::Status st = writer->Finish();
       if (st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
-        int wait_ms = 500;
-        const auto& md = ctx.GetServerTrailingMetadata();
-        auto it = md.find("retry-after-ms");
-        if (it != md.end()) wait_ms = std::stoi(std::string(it->second.data(), it->second.size()));
+        const int hint = server::RetryAfterMs(ctx.GetServerTrailingMetadata());
+        const int wait_ms = hint < 0 ? 500 : hint;
         if (retries) ++*retries;
         std::this_thread::sleep_for(std::chrono::milliseconds(wait_ms));
         continue;

@@ -10,6 +10,7 @@ add_library(semmap_server
   src/plan_service.cpp
   src/model_store.cpp
   src/classify_service.cpp
+  src/retry_after.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

@@ -10,6 +10,8 @@
 #include <regex>
 #include <thread>
 
+#include "semmap/server/retry_after.h"
+
 namespace semmap::cli {
 
 int ExitCodeForGrpc(grpc::StatusCode code) {
@@ -309,14 +311,7 @@ grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanRes
   if (open) writer->WritesDone();
   grpc::Status status = writer->Finish();
   if (status.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
-    const auto& md = ctx.GetServerTrailingMetadata();
-    auto it = md.find("retry-after-ms");
-    if (it != md.end()) {
-      const std::string v(it->second.data(), it->second.size());
-      char* end = nullptr;
-      const long ms = std::strtol(v.c_str(), &end, 10);
-      if (end != v.c_str() && ms >= 0) *retry_after_ms = static_cast<int>(std::min(ms, 600000L));
-    }
+    *retry_after_ms = server::RetryAfterMs(ctx.GetServerTrailingMetadata());
   }
   return status;
 }

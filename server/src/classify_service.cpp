@@ -9,6 +9,7 @@
 #include "convert.h"
 #include "grpc_status.h"
 #include "semmap/mapstore/label_schema.h"
+#include "semmap/server/retry_after.h"
 
 namespace semmap::server {
 namespace {
@@ -177,7 +178,7 @@ grpc::Status ServeClassifyScan(
   if (scan.points.empty()) return Invalid("every point of the scan has NaN/Inf coordinates");
 
   if (!slots->TryAcquire()) {
-    ctx->AddTrailingMetadata("retry-after-ms", "500");
+    ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
     return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                         "the server is classifying " + std::to_string(slots->capacity()) +
                             " scans already (--max-concurrent-classify); retry after about "

@@ -11,6 +11,7 @@
 #include "plan_service.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
+#include "semmap/server/retry_after.h"
 #include "traversable_rpc.h"
 
 namespace semmap::server {
@@ -151,7 +152,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
     if (r.status().code() == StatusCode::kResourceExhausted) {
-      ctx->AddTrailingMetadata("retry-after-ms", "500");
+      ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
     }
     return ToGrpcStatus(r.status());
   }

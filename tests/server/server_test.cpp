@@ -10,11 +10,13 @@
 
 #include <atomic>
 #include <filesystem>
+#include <map>
 #include <mutex>
 #include <random>
 #include <set>
 #include <thread>
 
+#include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "server_testing.h"
 
@@ -669,6 +671,21 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
   EXPECT_TRUE(seen.count(kScans)) << "the last queries see every scan";
   std::cout << queries << " queries during ingest saw " << seen.size() << " distinct map states"
             << std::endl;
+}
+
+TEST(RetryAfterTest, ReadsTheHintAndRejectsWhatIsNotAWholeNonNegativeNumber) {
+  EXPECT_EQ(ParseRetryAfterMs("500"), 500);
+  EXPECT_EQ(ParseRetryAfterMs("0"), 0);
+  EXPECT_EQ(ParseRetryAfterMs("12ms"), 12);
+  EXPECT_EQ(ParseRetryAfterMs("99999999999"), 600000);  // capped at ten minutes
+  EXPECT_EQ(ParseRetryAfterMs(""), -1);
+  EXPECT_EQ(ParseRetryAfterMs("soon"), -1);
+  EXPECT_EQ(ParseRetryAfterMs("-5"), -1);
+  EXPECT_EQ(ParseRetryAfterMs("999999999999999999999999"), -1);  // out of range
+  std::multimap<std::string, std::string> trailing{{"other", "7"}};
+  EXPECT_EQ(RetryAfterMs(trailing), -1);
+  trailing.emplace(kRetryAfterMsKey, "250");
+  EXPECT_EQ(RetryAfterMs(trailing), 250);
 }
 
 }  // namespace
