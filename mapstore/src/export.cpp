@@ -300,6 +300,28 @@ std::string CloudDescription(const SemanticMap& map, const ExportOptions& opts) 
   return s;
 }
 
+// The fields both cloud formats share, in their order: x y z class class_prob occupancy (binary:
+// little-endian double x 3, int32, float x 2; ASCII: space-separated, no line end).
+void WritePointFields(const CloudPoint& p, internal::ByteWriter* w) {
+  w->F64(p.x);
+  w->F64(p.y);
+  w->F64(p.z);
+  w->I32(p.cls);
+  w->F32(p.class_prob);
+  w->F32(p.occupancy);
+}
+
+void AppendPointFields(const CloudPoint& p, std::string* out) {
+  for (double c : {p.x, p.y, p.z}) {
+    AppendNumber(c, out);
+    *out += ' ';
+  }
+  *out += std::to_string(p.cls) + ' ';
+  AppendNumber(p.class_prob, out);
+  *out += ' ';
+  AppendNumber(p.occupancy, out);
+}
+
 std::string EncodePly(const SemanticMap& map, const ExportOptions& opts,
                       const std::vector<CloudPoint>& points) {
   const auto& classes = map.schema().classes();
@@ -325,26 +347,14 @@ std::string EncodePly(const SemanticMap& map, const ExportOptions& opts,
     internal::ByteWriter w;
     w.Bytes(h);
     for (const CloudPoint& p : points) {
-      w.F64(p.x);
-      w.F64(p.y);
-      w.F64(p.z);
-      w.I32(p.cls);
-      w.F32(p.class_prob);
-      w.F32(p.occupancy);
+      WritePointFields(p, &w);
       for (uint8_t c : rgb(p.cls)) w.U8(c);
     }
     return std::move(w).Take();
   }
   std::string out = std::move(h);
   for (const CloudPoint& p : points) {
-    for (double c : {p.x, p.y, p.z}) {
-      AppendNumber(c, &out);
-      out += ' ';
-    }
-    out += std::to_string(p.cls) + ' ';
-    AppendNumber(p.class_prob, &out);
-    out += ' ';
-    AppendNumber(p.occupancy, &out);
+    AppendPointFields(p, &out);
     const auto c = rgb(p.cls);
     out += ' ' + std::to_string(c[0]) + ' ' + std::to_string(c[1]) + ' ' + std::to_string(c[2]);
     out += '\n';
@@ -371,26 +381,12 @@ std::string EncodePcd(const SemanticMap& map, const ExportOptions& opts,
   if (opts.binary) {
     internal::ByteWriter w;
     w.Bytes(h);
-    for (const CloudPoint& p : points) {
-      w.F64(p.x);
-      w.F64(p.y);
-      w.F64(p.z);
-      w.I32(p.cls);
-      w.F32(p.class_prob);
-      w.F32(p.occupancy);
-    }
+    for (const CloudPoint& p : points) WritePointFields(p, &w);
     return std::move(w).Take();
   }
   std::string out = std::move(h);
   for (const CloudPoint& p : points) {
-    for (double c : {p.x, p.y, p.z}) {
-      AppendNumber(c, &out);
-      out += ' ';
-    }
-    out += std::to_string(p.cls) + ' ';
-    AppendNumber(p.class_prob, &out);
-    out += ' ';
-    AppendNumber(p.occupancy, &out);
+    AppendPointFields(p, &out);
     out += '\n';
   }
   return out;
