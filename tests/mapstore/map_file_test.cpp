@@ -13,6 +13,8 @@
 
 #include "semmap/mapstore/file_env.h"
 
+#include "temp_dir.h"
+
 namespace semmap {
 namespace {
 
@@ -255,29 +257,8 @@ TEST(MapFileTest, SavingTwiceGivesIdenticalBytes) {
 
 // --- Files on disk ---------------------------------------------------------------------------
 
-class TempDir {
- public:
-  TempDir() {
-    std::random_device rd;
-    path_ = std::filesystem::temp_directory_path() /
-            ("semmap_map_file_test_" + std::to_string(::getpid()) + "_" + std::to_string(rd()));
-    std::filesystem::create_directories(path_);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  std::string File(const std::string& name) const { return (path_ / name).string(); }
-  std::set<std::string> List() const {
-    std::set<std::string> out;
-    for (const auto& e : std::filesystem::directory_iterator(path_)) {
-      out.insert(e.path().filename().string());
-    }
-    return out;
-  }
-
- private:
-  std::filesystem::path path_;
+struct TempDir : testing::TempDir {
+  TempDir() : testing::TempDir("semmap_map_file_test") {}
 };
 
 TEST(MapFileTest, PosixSaveAndLoadRoundTripAndLeaveNoTemporaryFile) {
