@@ -21,6 +21,7 @@
 
 #include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
+#include "clients/demo_points.h"
 #include "semmap/mapstore/demo_scene.h"
 
 namespace {
@@ -30,28 +31,7 @@ using nlohmann::json;
 
 using semmap::cli_testing::ReadAll;
 using semmap::cli_testing::RunResult;
-
-// Writes demo-scene surface samples of `seed` as `x y z label`; `ignored_every` > 0 writes every
-// n-th point with label 99 (no demo class: ignored by the schema).
-void WriteDemoPoints(const std::string& path, uint64_t seed, int ignored_every = 0) {
-  semmap::DemoSceneOptions o;
-  o.seed = seed;
-  o.length_m = 30.0;
-  o.num_poles = 3;
-  auto scene = semmap::DemoScene::Generate(o);
-  ASSERT_TRUE(scene.ok()) << scene.status().ToString();
-  auto scan = scene->SampleSurfaces(0.5, seed);
-  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
-  std::ofstream out(path);
-  char line[128];
-  for (size_t i = 0; i < scan->size(); ++i) {
-    const auto& p = scan->points[i];
-    const int label = ignored_every > 0 && i % ignored_every == 0 ? 99 : scan->labels[i];
-    std::snprintf(line, sizeof(line), "%.4f %.4f %.4f %d\n", p.x(), p.y(), p.z(), label);
-    out << line;
-  }
-  ASSERT_TRUE(out.good());
-}
+using semmap::cli_testing::WriteDemoPoints;
 
 std::set<std::string> Keys(const json& j) {
   std::set<std::string> keys;

@@ -16,6 +16,7 @@
 
 #include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
+#include "clients/demo_points.h"
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/readers.h"
 #include "test_data.h"
@@ -26,6 +27,7 @@ namespace fs = std::filesystem;
 using nlohmann::json;
 using semmap::cli_testing::ReadAll;
 using semmap::cli_testing::RunResult;
+using semmap::cli_testing::WriteDemoPoints;
 using semmap::testing_util::DataPath;
 
 class ClassifyDataCliTest : public semmap::cli_testing::CliDirTest {
@@ -133,26 +135,6 @@ TEST_F(ClassifyDataCliTest, IsprsGroundPairs) {
   EXPECT_EQ(e["per_class"]["ground"].value("support", 0u), ground->size());
   EXPECT_EQ(e["per_class"]["non_ground"].value("support", 0u), all->size() - ground->size());
   EXPECT_GT(e.value("overall_accuracy", 0.0), 0.7);
-}
-
-// Labelled demo-scene points as `x y z label`.
-void WriteDemoPoints(const std::string& path, uint64_t seed) {
-  semmap::DemoSceneOptions o;
-  o.seed = seed;
-  o.length_m = 30.0;
-  o.num_poles = 3;
-  auto scene = semmap::DemoScene::Generate(o);
-  ASSERT_TRUE(scene.ok()) << scene.status().ToString();
-  auto scan = scene->SampleSurfaces(0.5, seed);
-  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
-  std::ofstream out(path);
-  char line[128];
-  for (size_t i = 0; i < scan->size(); ++i) {
-    const auto& p = scan->points[i];
-    std::snprintf(line, sizeof(line), "%.4f %.4f %.4f %d\n", p.x(), p.y(), p.z(), scan->labels[i]);
-    out << line;
-  }
-  ASSERT_TRUE(out.good());
 }
 
 TEST_F(ClassifyDataCliTest, AugmentationIsSeededAndCountsEveryCopy) {
