@@ -8,7 +8,7 @@
 
 #include <gtest/gtest.h>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "demo_samples.h"
 
 namespace semmap::cli_testing {
 
@@ -16,13 +16,7 @@ namespace semmap::cli_testing {
 /// `ignored_every` > 0 writes every n-th point with label 99 (no demo class: ignored by the
 /// schema).
 inline void WriteDemoPoints(const std::string& path, uint64_t seed, int ignored_every = 0) {
-  DemoSceneOptions o;
-  o.seed = seed;
-  o.length_m = 30.0;
-  o.num_poles = 3;
-  auto scene = DemoScene::Generate(o);
-  ASSERT_TRUE(scene.ok()) << scene.status().ToString();
-  auto scan = scene->SampleSurfaces(0.5, seed);
+  auto scan = testing_util::DemoStreetSamples(seed, 0.5);
   ASSERT_TRUE(scan.ok()) << scan.status().ToString();
   std::ofstream out(path);
   char line[128];

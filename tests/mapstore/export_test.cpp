@@ -117,8 +117,8 @@ size_t CountVoxels(const SemanticMap& map, int depth, bool occupied_only) {
   return n;
 }
 
-struct TempDir : testing::TempDir {
-  TempDir() : testing::TempDir("semmap_export_test") {}
+struct TempDir : testing_util::TempDir {
+  TempDir() : testing_util::TempDir("semmap_export_test") {}
 };
 
 nlohmann::json ReadJson(const std::string& path) {

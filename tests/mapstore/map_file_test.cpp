@@ -257,8 +257,8 @@ TEST(MapFileTest, SavingTwiceGivesIdenticalBytes) {
 
 // --- Files on disk ---------------------------------------------------------------------------
 
-struct TempDir : testing::TempDir {
-  TempDir() : testing::TempDir("semmap_map_file_test") {}
+struct TempDir : testing_util::TempDir {
+  TempDir() : testing_util::TempDir("semmap_map_file_test") {}
 };
 
 TEST(MapFileTest, PosixSaveAndLoadRoundTripAndLeaveNoTemporaryFile) {

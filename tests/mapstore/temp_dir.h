@@ -10,7 +10,7 @@
 #include <string>
 #include <system_error>
 
-namespace semmap::testing {
+namespace semmap::testing_util {
 
 class TempDir {
  public:
@@ -42,4 +42,4 @@ class TempDir {
   std::filesystem::path path_;
 };
 
-}  // namespace semmap::testing
+}  // namespace semmap::testing_util

@@ -12,6 +12,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "demo_samples.h"
 #include "semmap/mapstore/demo_scene.h"
 
 namespace semmap::classifier {
@@ -19,13 +20,7 @@ namespace {
 
 // Dense labelled surface samples of a small demo street (world frame, `labels` = demo ids).
 Scan DemoPoints(uint64_t seed, double spacing_m = 0.35) {
-  DemoSceneOptions o;
-  o.seed = seed;
-  o.length_m = 30.0;
-  o.num_poles = 3;
-  auto scene = DemoScene::Generate(o);
-  EXPECT_TRUE(scene.ok()) << scene.status().ToString();
-  auto scan = scene->SampleSurfaces(spacing_m, seed);
+  auto scan = testing_util::DemoStreetSamples(seed, spacing_m);
   EXPECT_TRUE(scan.ok()) << scan.status().ToString();
   scan->source = "demo:" + std::to_string(seed);
   return std::move(scan).value();
