@@ -99,8 +99,9 @@ endif()
 # Sanitizer Debug builds: the targets whose tests spend their time in arithmetic (Eigen, ray
 # casting) are compiled with SEMMAP_SANITIZE_DEBUG_FLAGS (ASan's recommended -O1;
 # -fno-optimize-sibling-calls keeps every frame in the reports' stack traces). At -O0
-# classifier_permutohedral_test needs 10 times the CPU time it needs at -O1; but -O1 doubles the compile time of a file, which a CI run
-# from a cold compiler cache pays in full, so the rest (gRPC, protobuf, most tests) stays at -O0.
+# classifier_permutohedral_test needs 10 times the CPU time it needs at -O1; but -O1 doubles the
+# compile time of a file, which a CI run from a cold compiler cache pays in full, so the rest
+# (gRPC, protobuf, most tests) stays at -O0.
 # Set SEMMAP_SANITIZE_OPTIMIZED to a list of targets (empty: none).
 set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
     "Extra compile flags of the SEMMAP_SANITIZE_OPTIMIZED targets in sanitizer Debug builds")
