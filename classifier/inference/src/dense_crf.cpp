@@ -29,13 +29,15 @@ enum class KernelImpl { kLattice, kReferenceLattice, kExact };
 class Kernel {
  public:
   // `normalize` false: Normalize() must be called before Apply (BuildKernels normalizes the
-  // two fast lattices side by side).
-  Kernel(Matrix features, KernelImpl impl, bool normalize = true)
+  // two fast lattices side by side). `order`: the fast lattice's point order (empty: its own).
+  Kernel(Matrix features, KernelImpl impl, bool normalize = true, std::vector<int> order = {})
       : f_(std::move(features)), impl_(impl) {
     // The lattice orders the points along a Morton curve of their (kernel-scaled) positions,
     // so that vertices that blur into each other sit close in memory.
     if (impl_ == KernelImpl::kLattice) {
-      lattice_ = std::make_unique<internal::PermutohedralLattice>(f_);
+      lattice_ = order.empty()
+                     ? std::make_unique<internal::PermutohedralLattice>(f_)
+                     : std::make_unique<internal::PermutohedralLattice>(f_, std::move(order));
     } else if (impl_ == KernelImpl::kReferenceLattice) {
       perm_ = internal::MortonOrder(f_);
       Matrix sorted(f_.rows(), f_.cols());
@@ -53,6 +55,8 @@ class Kernel {
     // The fast lattice applies D^-1/2 on its way in and out (no scaled copies per call).
     if (lattice_) lattice_->SetPointScale(norm_);
   }
+  // The fast lattice, or nullptr.
+  const internal::PermutohedralLattice* lattice() const { return lattice_.get(); }
   long long vertices() const {
     return lattice_ ? lattice_->num_vertices() : reference_ ? reference_->num_vertices() : 0;
   }
@@ -125,21 +129,24 @@ Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl 
   Kernels k;
   const Matrix none(g.positions.rows(), 0);
   const bool fast = exact == KernelImpl::kLattice;
-  auto smooth = [&] {
-    k.smooth = std::make_unique<Kernel>(
-        Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n),
-        exact, !fast);
+  auto smooth_features = [&] {
+    return Concat(g.positions, m.theta_p_smooth_m, g.normals.size() ? g.normals : none, m.theta_n);
   };
-  auto app = [&] {
-    k.app = std::make_unique<Kernel>(
-        Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c), exact,
-        !fast);
+  auto app_features = [&] {
+    return Concat(g.positions, m.theta_p_app_m, g.colors.size() ? g.colors : none, m.theta_c);
   };
+  auto smooth = [&] { k.smooth = std::make_unique<Kernel>(smooth_features(), exact, !fast); };
+  auto app = [&] { k.app = std::make_unique<Kernel>(app_features(), exact, !fast); };
   if (fast) {
-    // One after the other: the fast lattice builds on both threads itself. Then the two
+    // One after the other: the fast lattice builds on both threads itself. Both visit the
+    // points in the smoothness kernel's Morton order (finer cells, and the same curve at the
+    // appearance kernel's scale up to the cell size), so that the mean-field update can slice
+    // the two kernels point by point together (FastLoop::RunFused). Then the two
     // normalizations side by side: a one-channel filtering splats and blurs on one thread.
-    smooth();
-    app();
+    Matrix fs = smooth_features();
+    std::vector<int> order = internal::MortonOrder(fs);
+    k.smooth = std::make_unique<Kernel>(std::move(fs), exact, false, order);
+    k.app = std::make_unique<Kernel>(app_features(), exact, false, std::move(order));
     std::thread worker([&] { k.app->Normalize(); });
     k.smooth->Normalize();
     worker.join();
@@ -284,6 +291,10 @@ class FastLoop {
     Matrix& q = *q_out;
     n_ = q.rows();
     c_ = q.cols();
+    if (CanFuse(params)) {
+      RunFused(params.iterations, q_out, stats);
+      return;
+    }
     const size_t size = static_cast<size_t>(n_) * c_;
     for (LargeArray* b : {&a_, &b_, &bmu_}) b->Reset(size);
     if (params.enforce_descent)
@@ -352,6 +363,119 @@ class FastLoop {
   using CRef = Eigen::Ref<const Matrix>;
   CMapM Map(const LargeArray& b) const { return CMapM(b.data(), n_, c_); }
   MapM MutableMap(LargeArray& b) const { return MapM(b.data(), n_, c_); }
+
+  // Plain updates (no descent check, no energies recorded) on two fast lattices with one point
+  // order and at most 16 labels: RunFused.
+  bool CanFuse(const MeanFieldParams& params) const {
+    const internal::PermutohedralLattice* ls = k_.smooth->lattice();
+    const internal::PermutohedralLattice* la = k_.app->lattice();
+    return !params.enforce_descent && !params.record_free_energy && ls && la && c_ <= 16 &&
+           ls->order() == la->order();
+  }
+
+  // The plain updates with the two kernels sliced together, in the lattices' point order: the
+  // unary and the marginals are kept in that order (rows padded to whole packets, so every
+  // pass reads and writes them in sequence), both kernels are splatted and blurred, and then each
+  // thread slices a block of its points from both lattices into two small buffers and computes
+  // the points' new marginals from them at once. The n x c kernel outputs, the separate b mu2
+  // pass and the update pass of Run() are not needed. The same updates as Run() (to float
+  // rounding: the product with mu2 and the normalization are summed in another order).
+  void RunFused(int iterations, Matrix* q_out, MeanFieldStats* stats) {
+    Matrix& q = *q_out;
+    const internal::PermutohedralLattice& ls = *k_.smooth->lattice();
+    const internal::PermutohedralLattice& la = *k_.app->lattice();
+    const std::vector<int>& order = ls.order();
+    const int c = static_cast<int>(c_), packets = (c + 3) / 4, stride = 4 * packets;
+    const size_t size = static_cast<size_t>(n_) * stride;
+    a_.Reset(size);    // the marginals in lattice order
+    b_.Reset(size);    // the next marginals
+    bmu_.Reset(size);  // the unary
+    // mu2's rows padded to `stride`, and the padding lanes' offset to the logits (none of the
+    // exp of a padding lane survives the mask).
+    std::vector<float> mu(static_cast<size_t>(c) * stride, 0.0f), pad(stride), valid(stride);
+    for (int k = 0; k < c; ++k)
+      for (int l = 0; l < c; ++l) mu[static_cast<size_t>(k) * stride + l] = mu2_(k, l);
+    for (int l = 0; l < stride; ++l) {
+      pad[l] = l < c ? 0.0f : -1e30f;
+      valid[l] = l < c ? 1.0f : 0.0f;
+    }
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i) {
+        float* qi = a_.data() + static_cast<size_t>(i) * stride;
+        float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
+        std::fill_n(qi, stride, 0.0f);
+        std::fill_n(ui, stride, 0.0f);
+        std::copy_n(q.row(order[i]).data(), c, qi);
+        std::copy_n(u_.row(order[i]).data(), c, ui);
+      }
+    });
+    for (int t = 0; t < iterations; ++t) {
+      ls.SplatBlur(a_.data(), stride, c, true);
+      la.SplatBlur(a_.data(), stride, c, true);
+      internal::ParallelFor(n_, [&](long long b, long long e, int) {
+        constexpr int kBlock = 128;
+        // Padding lanes stay 0 (the slices write c channels per row).
+        std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);
+        for (long long b0 = b; b0 < e; b0 += kBlock) {
+          const long long e0 = std::min(e, b0 + kBlock);
+          ls.SliceRows(b0, e0, ka.data(), stride);
+          la.SliceRows(b0, e0, kb.data(), stride);
+          const long long rows = e0 - b0;
+          const float* u = bmu_.data() + static_cast<size_t>(b0) * stride;
+          float* next = b_.data() + static_cast<size_t>(b0) * stride;
+          const float* args[5] = {ka.data(), kb.data(), mu.data(), pad.data(), valid.data()};
+          float* lg = logits.data();
+          switch (packets) {
+            case 1:
+              FusedRows<1>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            case 2:
+              FusedRows<2>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            case 3:
+              FusedRows<3>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            default:
+              FusedRows<4>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+          }
+        }
+      });
+      std::swap(a_, b_);
+      if (stats) ++stats->accepted_iterations;
+    }
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i)
+        std::copy_n(a_.data() + static_cast<size_t>(i) * stride, c, q.row(order[i]).data());
+    });
+  }
+  // Rows of m = softmax(-u - w1 Potts(a) - w2 b mu2) from the kernels' outputs `ka` and `kb`,
+  // the unary `u` and into `m`, all 4 kP floats per row (16-byte aligned); `logits` has room for
+  // the rows. Fixed-size rows, so that the compiler keeps a row in registers; the shifted logits
+  // of all rows first and then one exp over them (the exp of one row is a chain of dependent
+  // steps, of many rows a stream).
+  template <int kP>
+  void FusedRows(long long rows, const float* ka, const float* kb, const float* u, float* m,
+                 const float* mu, const float* pad, const float* valid, float* logits) const {
+    using Row = Eigen::Array<float, 4 * kP, 1>;
+    using RowMap = Eigen::Map<Row, Eigen::Aligned16>;
+    using CRowMap = Eigen::Map<const Row, Eigen::Aligned16>;
+    const int c = static_cast<int>(c_), s = 4 * kP;
+    const CRowMap pad_row(pad), valid_row(valid);
+    for (long long i = 0; i < rows; ++i) {
+      const float* b = kb + i * s;
+      Row acc = Row::Zero();
+      for (int k = 0; k < c; ++k) acc += b[k] * CRowMap(mu + static_cast<size_t>(k) * s);
+      const CRowMap a(ka + i * s);
+      const Row lg = pad_row - CRowMap(u + i * s) - w1_ * (a.sum() - a) - w2_ * acc;
+      RowMap(logits + i * s) = lg - lg.maxCoeff();
+    }
+    auto all = Eigen::Map<Eigen::ArrayXf, Eigen::Aligned16>(logits, rows * s);
+    all = all.exp();
+    for (long long i = 0; i < rows; ++i) {
+      const Row e = CRowMap(logits + i * s) * valid_row;
+      RowMap(m + i * s) = e * (1.0f / e.sum());
+    }
+  }
 
   // out = x mu2, in the two halves.
   void Product(const LargeArray& x, LargeArray* out) const {

@@ -152,43 +152,63 @@ using PacketMap = Eigen::Map<Packet>;
 using ConstPacketMap = Eigen::Map<const Packet>;
 
 // Splat and blur of one channel block of kP packets (kP = 0: `p` packets at run time) into `a`
-// ((m + 1) x 4p floats). Splat: the points' values (channels [c0, c0 + cw) of the rows of `in`
-// in lattice order, times the point scale) are added into their simplex vertices in point order,
-// which is the reference's summation order per vertex. Blur: in place along the chains of each
-// direction (see `chains_`), y = x + x_side0 / 2 + x_side1 / 2 with the old neighbour values;
-// the reference's [1 2 1] / 4 is this times 1/2, and scaling by a power of two commutes with
-// float rounding, so the result is the reference's exactly times 2^(d+1) (Slice takes it out).
+// ((m + 1) x 4p floats). Splat: the points' values (channels [c0, c0 + cw) of their rows at `in`,
+// row order[i] for lattice position i, or row i without `order`, times the point scale) are
+// added into their simplex vertices in point order, which is the reference's summation order per
+// vertex; `whole` says that the rows have 4p values from c0 on (zero past cw), so that a point's
+// values are read as whole packets. Blur: in place along the chains of each direction (see
+// `chains_`), y = x + x_side0 / 2 + x_side1 / 2 with the old neighbour values; the reference's
+// [1 2 1] / 4 is this times 1/2, and scaling by a power of two commutes with float rounding, so
+// the result is the reference's exactly times 2^(d+1) (Slice takes it out). With kP > 0 a
+// vertex's values are one fixed-size Eigen array, which the compiler keeps in registers (loops
+// over the packets were left as loops, with the values on the stack).
 template <int kP>
-void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, const int* order,
-               const float* point_scale, const int* point_vertex, const float* point_weight,
-               const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
+void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, int n, int d1,
+                  int p_runtime, const int* order, const float* point_scale,
+                  const int* point_vertex, const float* point_weight, const int* const* chains,
+                  const size_t* const* chain_begin, int m, float* a) {
   const int p = kP > 0 ? kP : p_runtime;
   const int s = 4 * p;
   std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
+  using Row = Eigen::Array<float, 4 * (kP > 0 ? kP : 1), 1>;
+  using RowMap = Eigen::Map<Row>;
+  using ConstRowMap = Eigen::Map<const Row>;
   std::array<float, 4 * (kP > 0 ? kP : 1)> fixed{};
   std::vector<float> dynamic(kP > 0 ? 0 : s, 0.0f);
   float* x = kP > 0 ? fixed.data() : dynamic.data();
   constexpr int kPointsAhead = 16;
   for (int i = 0; i < n; ++i) {
-    if (i + 2 * kPointsAhead < n)
-      __builtin_prefetch(in.row(order[i + 2 * kPointsAhead]).data() + c0);
+    if (order && i + 2 * kPointsAhead < n)
+      __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
     if (i + kPointsAhead < n) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
       for (int r = 0; r < d1; ++r) __builtin_prefetch(a + static_cast<size_t>(pa[r]) * s);
     }
-    const float* src = in.row(order[i]).data() + c0;
-    if (point_scale) {
-      const float w = point_scale[i];
-      for (int q = 0; q < cw; ++q) x[q] = src[q] * w;
-    } else {
-      for (int q = 0; q < cw; ++q) x[q] = src[q];
-    }
+    const float* src = in + static_cast<size_t>(order ? order[i] : i) * in_stride + c0;
     const int* pv = point_vertex + static_cast<size_t>(i) * d1;
     const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    for (int r = 0; r < d1; ++r) {
-      const float w = pw[r];
-      float* y = a + static_cast<size_t>(pv[r]) * s;
-      for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) += w * ConstPacketMap(x + 4 * q);
+    if constexpr (kP > 0) {
+      Row xr;
+      if (whole) {
+        xr = ConstRowMap(src);
+      } else {
+        std::copy_n(src, cw, x);
+        xr = ConstRowMap(x);
+      }
+      if (point_scale) xr *= point_scale[i];
+      for (int r = 0; r < d1; ++r) RowMap(a + static_cast<size_t>(pv[r]) * s) += pw[r] * xr;
+    } else {
+      if (point_scale) {
+        const float w = point_scale[i];
+        for (int q = 0; q < cw; ++q) x[q] = src[q] * w;
+      } else {
+        for (int q = 0; q < cw; ++q) x[q] = src[q];
+      }
+      for (int r = 0; r < d1; ++r) {
+        const float w = pw[r];
+        float* y = a + static_cast<size_t>(pv[r]) * s;
+        for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) += w * ConstPacketMap(x + 4 * q);
+      }
     }
   }
   constexpr int kFixed = kP > 0 ? kP : 1;
@@ -208,24 +228,37 @@ void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, c
         // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
         for (int t = 0; t <= len; ++t)
           if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
-        for (int q = 0; q < p; ++q) {
-          prev[q].setZero();
-          cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
-        }
-        for (int t = 0; t < len; ++t) {
-          if (t + 1 < len) {
-            const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
-            for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
-          } else {
-            for (int q = 0; q < p; ++q) next[q].setZero();
+        if constexpr (kP > 0) {
+          Row rprev = Row::Zero(), rcur = ConstRowMap(a + static_cast<size_t>(c[0]) * s);
+          for (int t = 0; t < len; ++t) {
+            const Row rnext =
+                t + 1 < len ? Row(ConstRowMap(a + static_cast<size_t>(c[t + 1]) * s)) : Row::Zero();
+            Row r = rcur + 0.5f * rprev;
+            r += 0.5f * rnext;
+            RowMap(a + static_cast<size_t>(c[t]) * s) = r;
+            rprev = rcur;
+            rcur = rnext;
           }
-          float* y = a + static_cast<size_t>(c[t]) * s;
+        } else {
           for (int q = 0; q < p; ++q) {
-            Packet r = cur[q] + 0.5f * prev[q];
-            r += 0.5f * next[q];
-            PacketMap(y + 4 * q) = r;
-            prev[q] = cur[q];
-            cur[q] = next[q];
+            prev[q].setZero();
+            cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
+          }
+          for (int t = 0; t < len; ++t) {
+            if (t + 1 < len) {
+              const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
+              for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
+            } else {
+              for (int q = 0; q < p; ++q) next[q].setZero();
+            }
+            float* y = a + static_cast<size_t>(c[t]) * s;
+            for (int q = 0; q < p; ++q) {
+              Packet r = cur[q] + 0.5f * prev[q];
+              r += 0.5f * next[q];
+              PacketMap(y + 4 * q) = r;
+              prev[q] = cur[q];
+              cur[q] = next[q];
+            }
           }
         }
         c += len;
@@ -233,39 +266,54 @@ void SplatBlur(const Matrix& in, int c0, int cw, int n, int d1, int p_runtime, c
     }
 }
 
-// Slice of points [begin, end) from the blurred vertex values `v` (4 p floats per vertex) into
-// channels [c0, c0 + cw) of the rows of `out`, times the point scale and `post`.
+// Slice of lattice positions [begin, end) from the blurred vertex values `v` (4 p floats per
+// vertex) into channels [c0, c0 + cw) of the rows of `out` (row order[i] for position i, or row
+// i - begin without `order`), times the point scale and `post`; `whole`: the rows have room for
+// 4p values from c0 on (written as whole packets, zero past cw).
 template <int kP>
-void Slice(long long begin, long long end, int c0, int cw, int d1, int p_runtime, const int* order,
-           const float* point_scale, float post, const int* point_vertex, const float* point_weight,
-           const float* v, float* out, int out_stride) {
+void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, int p_runtime,
+           const int* order, const float* point_scale, float post, const int* point_vertex,
+           const float* point_weight, const float* v, float* out, int out_stride) {
   const int p = kP > 0 ? kP : p_runtime;
   const int s = 4 * p;
-  std::array<Packet, (kP > 0 ? kP : 1)> fixed;
+  using Row = Eigen::Array<float, 4 * (kP > 0 ? kP : 1), 1>;
   std::vector<Packet> dynamic(kP > 0 ? 0 : p);
-  Packet* acc = kP > 0 ? fixed.data() : dynamic.data();
-  std::array<float, 4 * (kP > 0 ? kP : 1)> fixed_y{};
   std::vector<float> dynamic_y(kP > 0 ? 0 : s);
-  float* y = kP > 0 ? fixed_y.data() : dynamic_y.data();
   constexpr int kPointsAhead = 16;
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
       for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
-      __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
+      if (order)
+        __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
     }
-    for (int q = 0; q < p; ++q) acc[q].setZero();
     const int* pv = point_vertex + static_cast<size_t>(i) * d1;
     const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    for (int r = 0; r < d1; ++r) {
-      const float w = pw[r];
-      const float* x = v + static_cast<size_t>(pv[r]) * s;
-      for (int q = 0; q < p; ++q) acc[q] += w * ConstPacketMap(x + 4 * q);
-    }
-    for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) = acc[q];
-    float* dst = out + static_cast<size_t>(order[i]) * out_stride + c0;
+    float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0;
     const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
-    for (int q = 0; q < cw; ++q) dst[q] = y[q] * w;
+    if constexpr (kP > 0) {
+      Row acc = Row::Zero();
+      for (int r = 0; r < d1; ++r)
+        acc += pw[r] * Eigen::Map<const Row>(v + static_cast<size_t>(pv[r]) * s);
+      if (whole) {
+        Eigen::Map<Row> dst_row(dst);
+        dst_row = acc * w;
+      } else {
+        const Row y = acc * w;
+        std::copy_n(y.data(), cw, dst);
+      }
+    } else {
+      Packet* acc = dynamic.data();
+      for (int q = 0; q < p; ++q) acc[q].setZero();
+      for (int r = 0; r < d1; ++r) {
+        const float wr = pw[r];
+        const float* x = v + static_cast<size_t>(pv[r]) * s;
+        for (int q = 0; q < p; ++q) acc[q] += wr * ConstPacketMap(x + 4 * q);
+      }
+      float* y = dynamic_y.data();
+      for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) = acc[q];
+      for (int q = 0; q < cw; ++q) dst[q] = y[q] * w;
+    }
   }
 }
 
@@ -340,12 +388,17 @@ std::vector<int> MortonOrder(const Matrix& features) {
   return order;
 }
 
-PermutohedralLattice::PermutohedralLattice(const Matrix& features) {
+PermutohedralLattice::PermutohedralLattice(const Matrix& features)
+    : PermutohedralLattice(features, MortonOrder(features)) {}
+
+PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<int> order)
+    : order_(std::move(order)) {
   n_ = static_cast<int>(features.rows());
   d_ = static_cast<int>(features.cols());
+  if (order_.size() != static_cast<size_t>(n_))
+    throw std::invalid_argument("PermutohedralLattice: order must have one entry per point");
   const int d = d_, d1 = d + 1;
   const size_t n = static_cast<size_t>(n_), entries = n * d1;
-  order_ = MortonOrder(features);
   std::array<float, kMaxDim> scale{};
   const float inv_std = std::sqrt(2.0f / 3.0f) * d1, inv_d1 = 1.0f / d1;
   for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
@@ -676,19 +729,62 @@ void PermutohedralLattice::SetPointScale(const std::vector<float>& scale) {
   for (int p = 0; p < n_; ++p) scale_[p] = scale[order_[p]];
 }
 
-const float* PermutohedralLattice::SplatBlurChannels(const Matrix& in, int c0, int cw,
-                                                     int part) const {
+const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_stride, bool ordered,
+                                                     int c0, int cw, int part) const {
   const int p = (cw + 3) / 4, s = 4 * p, d1 = d_ + 1;
   LargeArray<float>& a = buffers_[part];
   const int* chains[2] = {chains_[0].data(), chains_[1].data()};
   const size_t* chain_begin[2] = {chain_begin_[0].data(), chain_begin_[1].data()};
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
   WithPackets(p, [&](auto kp) {
-    SplatBlur<decltype(kp)::value>(in, c0, cw, n_, d1, p, order_.data(),
-                                   scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
-                                   point_weight_.data(), chains, chain_begin, m_, a.data());
+    SplatAndBlur<decltype(kp)::value>(
+        in, in_stride, c0 + s <= in_stride, c0, cw, n_, d1, p, ordered ? nullptr : order_.data(),
+        scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(), point_weight_.data(),
+        chains, chain_begin, m_, a.data());
   });
   return a.data();
+}
+
+void PermutohedralLattice::SplatBlur(const float* in, int in_stride, int channels,
+                                     bool in_lattice_order) const {
+  channels_ = channels;
+  if (n_ == 0 || channels == 0) return;
+  // Two channel blocks of whole packets when there are more than 4 channels, splatted and
+  // blurred on one thread each.
+  const int c = channels, packets = (c + 3) / 4;
+  c_first_ = packets > 1 ? std::min(c, 4 * ((packets + 1) / 2)) : c;
+  if (c_first_ < c) {
+    std::thread worker(
+        [&] { SplatBlurChannels(in, in_stride, in_lattice_order, c_first_, c - c_first_, 1); });
+    SplatBlurChannels(in, in_stride, in_lattice_order, 0, c_first_, 0);
+    worker.join();
+  } else {
+    SplatBlurChannels(in, in_stride, in_lattice_order, 0, c, 0);
+  }
+}
+
+void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatter, float* out,
+                                      int out_stride) const {
+  const int c = channels_, d1 = d_ + 1;
+  if (c == 0 || begin >= end) return;
+  const float* point_scale = scale_.empty() ? nullptr : scale_.data();
+  const float post = std::ldexp(1.0f, -d1);  // the blur's 2^-(d+1), see SplatAndBlur
+  for (int part = 0; part < 2; ++part) {
+    const int cb = part == 0 ? 0 : c_first_, cw = part == 0 ? c_first_ : c - c_first_;
+    if (cw == 0) continue;
+    const int p = (cw + 3) / 4;
+    WithPackets(p, [&](auto kp) {
+      Slice<decltype(kp)::value>(begin, end, cb + 4 * p <= out_stride, cb, cw, d1, p,
+                                 scatter ? order_.data() : nullptr, point_scale, post,
+                                 point_vertex_.data(), point_weight_.data(), buffers_[part].data(),
+                                 out, out_stride);
+    });
+  }
+}
+
+void PermutohedralLattice::SliceRows(long long begin, long long end, float* out,
+                                     int out_stride) const {
+  SliceRange(begin, end, false, out, out_stride);
 }
 
 void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
@@ -699,36 +795,10 @@ void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
 void PermutohedralLattice::Filter(const Matrix& in, float* out) const {
   const int c = static_cast<int>(in.cols());
   if (n_ == 0 || c == 0) return;
-  // Two channel blocks of whole packets when there are more than 4 channels, splatted and
-  // blurred on one thread each; then both threads slice half of the points each.
-  const int packets = (c + 3) / 4;
-  const int c_first = packets > 1 ? std::min(c, 4 * ((packets + 1) / 2)) : c;
-  const float* blurred[2] = {nullptr, nullptr};
-  if (c_first < c) {
-    std::thread worker([&] { blurred[1] = SplatBlurChannels(in, c_first, c - c_first, 1); });
-    blurred[0] = SplatBlurChannels(in, 0, c_first, 0);
-    worker.join();
-  } else {
-    blurred[0] = SplatBlurChannels(in, 0, c, 0);
-  }
-  const int d1 = d_ + 1;
-  const float* point_scale = scale_.empty() ? nullptr : scale_.data();
-  const float post = std::ldexp(1.0f, -d1);  // the blur's 2^-(d+1), see SplatBlur
+  SplatBlur(in.data(), c, c, false);
+  // Both threads slice half of the points each.
   ParallelFor(
-      n_,
-      [&](long long begin, long long end, int) {
-        for (int part = 0; part < 2; ++part) {
-          const int cb = part == 0 ? 0 : c_first, cw = part == 0 ? c_first : c - c_first;
-          if (cw == 0) continue;
-          const int p = (cw + 3) / 4;
-          WithPackets(p, [&](auto kp) {
-            Slice<decltype(kp)::value>(begin, end, cb, cw, d1, p, order_.data(), point_scale, post,
-                                       point_vertex_.data(), point_weight_.data(), blurred[part],
-                                       out, c);
-          });
-        }
-      },
-      4096);
+      n_, [&](long long begin, long long end, int) { SliceRange(begin, end, true, out, c); }, 4096);
 }
 
 }  // namespace semmap::classifier::internal

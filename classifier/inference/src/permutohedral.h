@@ -32,8 +32,12 @@ std::vector<int> MortonOrder(const Matrix& features);
 class PermutohedralLattice {
  public:
   /// `features` is N x d (already divided by the kernel's standard deviations), d in [1, 16].
-  /// Uses two threads.
+  /// Uses two threads. The points are visited in MortonOrder(features).
   explicit PermutohedralLattice(const Matrix& features);
+  /// The same with the points visited in `order` (a permutation of the rows), for example the
+  /// order of another kernel's lattice, so that two lattices can be sliced point by point
+  /// together (see SplatBlur).
+  PermutohedralLattice(const Matrix& features, std::vector<int> order);
 
   /// Filter() then computes out = S K S in with S = diag(scale) (one entry per point, in the
   /// order of `features`); the dense CRF's symmetric normalization D^-1/2 K D^-1/2.
@@ -46,13 +50,31 @@ class PermutohedralLattice {
   /// The same into N x C row-major floats at `out`.
   void Filter(const Matrix& in, float* out) const;
 
+  /// Filter() in two steps, for a caller that consumes the filtered values of a few points at
+  /// a time (the dense CRF's fused mean-field update): SplatBlur() splats and blurs `channels`
+  /// values per point (row p of `in` at in + p * in_stride: by point when `in_lattice_order` is
+  /// false, by lattice position when true) and keeps the result; then SliceRows() writes the
+  /// filtered values of lattice positions [begin, end) to out + (i - begin) * out_stride, and may
+  /// be called from several threads at once. The same sums as Filter(). Rows are read and
+  /// written in whole packets of 4 floats where the stride leaves room: the values of `in` past
+  /// `channels` up to the next multiple of 4 must then be 0, and SliceRows writes 0 there.
+  void SplatBlur(const float* in, int in_stride, int channels, bool in_lattice_order) const;
+  void SliceRows(long long begin, long long end, float* out, int out_stride) const;
+
+  /// Lattice position -> point.
+  const std::vector<int>& order() const { return order_; }
   int num_points() const { return n_; }
   int num_vertices() const { return m_; }
 
  private:
-  // Splats and blurs channels [c0, c0 + cw) of `in` with the buffers of `part`; returns the
-  // blurred vertex values (4 ceil(cw / 4) floats per vertex).
-  const float* SplatBlurChannels(const Matrix& in, int c0, int cw, int part) const;
+  // Splats and blurs channels [c0, c0 + cw) of the rows at `in` (lattice order when `ordered`)
+  // with the buffers of `part`; returns the blurred vertex values (4 ceil(cw / 4) floats per
+  // vertex).
+  const float* SplatBlurChannels(const float* in, int in_stride, bool ordered, int c0, int cw,
+                                 int part) const;
+  // Slices lattice positions [begin, end) of the last SplatBlur into rows of `out`: row
+  // order_[i] when `scatter`, else row i - begin.
+  void SliceRange(long long begin, long long end, bool scatter, float* out, int out_stride) const;
 
   int n_ = 0, d_ = 0, m_ = 0;
   std::vector<int> order_;          // lattice position -> row of `features`
@@ -66,6 +88,9 @@ class PermutohedralLattice {
   LargeArray<int> chains_[2];
   std::vector<size_t> chain_begin_[2];    // d+2 offsets each
   mutable LargeArray<float> buffers_[2];  // per channel block: (M + 1) x 4 packets
+  // The last SplatBlur: its channel count and the first channel of block 1 (= channels: one
+  // block).
+  mutable int channels_ = 0, c_first_ = 0;
 };
 
 /// The first implementation (a growing hash table, a neighbour table per vertex, one

@@ -224,6 +224,27 @@ TEST(MeanFieldFast, EqualsTheReferenceImplementation) {
       EXPECT_GT((*fast - q0).cwiseAbs().mean(), 1e-3) << what;
     }
   }
+  // Plain updates without recorded energies take the fused loop (both kernels sliced together
+  // in one point order): the same marginals to float rounding, for every packet count of the
+  // labels (1 to 4 packets: 3, 5, 13 and 16 labels) and past 16 labels (the unfused loop).
+  for (int labels : {3, 5, 13, 16, 17}) {
+    DenseCrfModel ml = m;
+    ml.app_compat = Matrix::Ones(labels, labels) - Matrix::Identity(labels, labels);
+    if (labels > 3) ml.app_compat(2, 3) = ml.app_compat(3, 2) = -0.5f;
+    const Matrix u = testing::RandomMatrix(n, labels, 1.5f, 45 + labels).cwiseAbs();
+    MeanFieldParams p;
+    p.iterations = 5;
+    p.enforce_descent = false;
+    MeanFieldStats fast_stats, ref_stats;
+    auto fast = DenseMeanField(u, g, ml, p, &fast_stats);
+    auto ref = internal::ReferenceDenseMeanField(u, g, ml, p, &ref_stats);
+    ASSERT_TRUE(fast.ok() && ref.ok());
+    EXPECT_EQ(fast_stats.accepted_iterations, 5) << labels;
+    EXPECT_EQ(fast_stats.lattice_vertices, ref_stats.lattice_vertices) << labels;
+    EXPECT_LE((*fast - *ref).cwiseAbs().maxCoeff(), 1e-4f) << labels;
+    EXPECT_LE(((*fast).rowwise().sum().array() - 1.0f).abs().maxCoeff(), 1e-5f) << labels;
+    EXPECT_GT((*fast - *ref).cwiseAbs().maxCoeff(), 0.0f) << labels << ": not the same code";
+  }
 }
 
 }  // namespace
