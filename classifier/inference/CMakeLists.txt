@@ -13,6 +13,7 @@ add_library(semmap_inference
   src/lbp.cpp
   src/pairwise_crf.cpp
   src/large_array.cpp
+  src/fast_exp.cpp
   src/permutohedral.cpp
   src/permutohedral_reference.cpp
   src/dense_crf.cpp

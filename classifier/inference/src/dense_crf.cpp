@@ -11,6 +11,7 @@
 
 #include "bytes.h"
 #include "dense_crf_internal.h"
+#include "fast_exp.h"
 #include "large_array.h"
 #include "parallel.h"
 #include "permutohedral.h"
@@ -469,8 +470,7 @@ class FastLoop {
       const Row lg = pad_row - CRowMap(u + i * s) - w1_ * (a.sum() - a) - w2_ * acc;
       RowMap(logits + i * s) = lg - lg.maxCoeff();
     }
-    auto all = Eigen::Map<Eigen::ArrayXf, Eigen::Aligned16>(logits, rows * s);
-    all = all.exp();
+    internal::ExpInPlace(logits, static_cast<size_t>(rows) * s);
     for (long long i = 0; i < rows; ++i) {
       const Row e = CRowMap(logits + i * s) * valid_row;
       RowMap(m + i * s) = e * (1.0f / e.sum());
@@ -508,8 +508,7 @@ class FastLoop {
           r = -u_.row(i).array() - w1_ * (a.sum() - a) - w2_ * bmum.row(i).array();
           r -= r.maxCoeff();
         }
-        auto block = Eigen::Map<Eigen::ArrayXf>(m_.row(b0).data(), (e0 - b0) * c_);
-        block = block.exp();
+        internal::ExpInPlace(m_.row(b0).data(), static_cast<size_t>(e0 - b0) * c_);
         for (long long i = b0; i < e0; ++i) m_.row(i) /= m_.row(i).sum();
       }
     });

@@ -4,6 +4,7 @@
 #include "permutohedral.h"
 
 #include "dense_crf_internal.h"
+#include "fast_exp.h"
 #include "semmap/classifier/dense_crf.h"
 
 #include <algorithm>
@@ -174,6 +175,34 @@ TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
     std::printf("d %d: mean |lattice - exact| %.4f, mean |exact - mean| %.4f\n", d, err, spread);
     EXPECT_LT(err, 0.2 * spread) << "d " << d;
   }
+}
+
+// The mean-field updates' exp against std::exp (in double) over the range the softmax uses
+// (shifted logits <= 0) and beyond, for every length modulo the vector width.
+TEST(ExpInPlace, MatchesStdExp) {
+  std::printf("ExpInPlace: %s\n", internal::ExpInPlaceIsVectorized8() ? "AVX2 + FMA" : "Eigen");
+  std::vector<float> x;
+  for (float v = -87.0f; v <= 88.0f; v += 0.0137f) x.push_back(v);
+  for (float v : {0.0f, -0.0f, 1e-8f, -1e-8f, 0.5f, -0.5f, 1.0f}) x.push_back(v);
+  for (size_t len :
+       {size_t{0}, size_t{1}, size_t{7}, size_t{8}, size_t{15}, size_t{17}, x.size()}) {
+    std::vector<float> y(x.begin(), x.begin() + len);
+    internal::ExpInPlace(y.data(), y.size());
+    double worst = 0;
+    for (size_t i = 0; i < len; ++i) {
+      const double want = std::exp(static_cast<double>(x[i]));
+      worst = std::max(worst, std::abs(y[i] - want) / want);
+    }
+    EXPECT_LT(worst, 1e-6) << "length " << len;
+  }
+  // Far below the range: 0 or a value that vanishes next to any normal one; far above: +inf.
+  std::vector<float> far = {-1e30f, -200.0f, -90.0f, 200.0f};
+  internal::ExpInPlace(far.data(), far.size());
+  EXPECT_LT(far[0], 1e-37f);
+  EXPECT_LT(far[1], 1e-37f);
+  EXPECT_LT(far[2], 1e-37f);
+  EXPECT_GE(far[0], 0.0f);
+  EXPECT_GT(far[3], 1e38f);
 }
 
 // The fast mean-field loop and lattice against the first implementation of both, on a scene
