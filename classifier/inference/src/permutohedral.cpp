@@ -469,13 +469,15 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
           }
           std::array<float, kMaxDim + 1> res;
           for (int i = 0; i <= d; ++i) res[i] = elevated[i] - gr[i];
-          std::fill(rank.begin(), rank.begin() + d1, 0);
-          for (int i = 0; i < d; ++i)
-            for (int j = i + 1; j <= d; ++j) {
-              const int lt = res[i] < res[j];
-              rank[i] += lt;
-              rank[j] += 1 - lt;
-            }
+          // The reference's ranks (for i < j: res[i] < res[j] ranks i up, else j), each counted
+          // in a register: pairwise increments of the array were a chain of dependent stores.
+          for (int i = 0; i <= d; ++i) {
+            const float ri = res[i];
+            int r = 0;
+            for (int j = 0; j < i; ++j) r += res[j] >= ri;
+            for (int j = i + 1; j <= d; ++j) r += res[j] > ri;
+            rank[i] = r;
+          }
           // Back onto the plane: rank += sum, and the coordinates whose rank leaves [0, d] wrap
           // by d+1 (sum > 0: the largest ranks down; sum < 0: the smallest up).
           for (int i = 0; i <= d; ++i) {
@@ -531,12 +533,15 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     // The vertices met last, direct-mapped by hash bits the table does not index by (32 KiB):
     // checking only the previous point's simplex found fewer (the build of the 300k-point
     // lattices 0.88-0.9x the time with this; 128 entries gained nothing, 8192 lost again).
+    // Each with a copy of its key, so that a hit is confirmed without reading the table's keys
+    // (scattered over megabytes).
     struct Recent {
       uint64_t hash = 0;
       int id = -1;
     };
     constexpr size_t kRecent = 2048;
     std::vector<Recent> recents(kRecent);
+    std::vector<int> recent_keys(kRecent * d);
     constexpr size_t kAhead = 32;
     // This half's entries in point order: per part, from the split outwards.
     for (int part = 0; part < 2; ++part) {
@@ -553,11 +558,14 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         const int r = static_cast<int>(k - p * d1);
         const uint64_t h = hash[k];
         key_of(p, r, key.data());
-        Recent& recent = recents[(h >> 40) & (kRecent - 1)];
+        const size_t slot = (h >> 40) & (kRecent - 1);
+        Recent& recent = recents[slot];
+        int* recent_key = &recent_keys[slot * d];
         int id = recent.id;
-        if (id < 0 || recent.hash != h || !SameKey(key.data(), table.key(id), d)) {
+        if (id < 0 || recent.hash != h || !SameKey(key.data(), recent_key, d)) {
           id = table.FindOrInsert(key.data(), h);
           recent = Recent{h, id};
+          std::copy_n(key.data(), d, recent_key);
         }
         point_vertex_[k] = id;  // local to the half until the renumbering below
       }
@@ -573,24 +581,25 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // 3. Global ids (half 1 after half 0), and the blur links that simplex edges give: vertex
   // r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j, so the successor
   // (key - u_j) of r along j is r+1 and r+1 has a predecessor (key + u_j). Only successors are
-  // stored (-1 unknown, m_ none); predecessors are flags. Each thread writes the rows of its half
-  // of the vertices only. A point whose simplex is the previous point's (common in Morton order)
-  // adds nothing new.
+  // stored (-1 unknown, m_ none); predecessors are flags. A point whose simplex is the previous
+  // point's (common in Morton order) adds nothing new.
   LargeArray<int> next(static_cast<size_t>(d1) * m_);
   LargeArray<uint8_t> has_prev(static_cast<size_t>(d1) * m_);
   ParallelFor(
       static_cast<long long>(entries),
       [&](long long begin, long long end, int) {
-        for (long long k = begin; k < end; ++k)
-          if (HalfOf(hash[k])) point_vertex_[k] += m0;
+        for (long long k = begin; k < end; ++k) point_vertex_[k] += HalfOf(hash[k]) * m0;
         const size_t b0 = next.size() * begin / entries, b1 = next.size() * end / entries;
         std::fill(next.data() + b0, next.data() + b1, -1);
         std::fill(has_prev.data() + b0, has_prev.data() + b1, uint8_t{0});
       },
       4096);
-  auto edges = [&](int half) {
-    auto mine = [&](int v) { return (v >= m0) == (half == 1); };
-    for (size_t p = 0; p < n; ++p) {
+  // Each thread the edges of half of the points. A link can be written by both (a vertex shared
+  // by points of both halves): the same value, by relaxed atomic stores (plain stores on x86).
+  // Writing only the links of one's own half of the vertices, from all the points, was a
+  // mispredicted branch per link.
+  auto edges = [&](size_t p_begin, size_t p_end) {
+    for (size_t p = p_begin; p < p_end; ++p) {
       const int* ids = &point_vertex_[p * d1];
       const uint8_t* dirs = &edge_dir[p * d1];
       if (p > 0 && std::equal(ids, ids + d1, ids - d1) && std::equal(dirs, dirs + d1, dirs - d1))
@@ -598,18 +607,17 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       for (int r = 0; r <= d; ++r) {
         const int from = ids[r], to = ids[r < d ? r + 1 : 0];
         const size_t j = dirs[r];
-        if (mine(from)) next[j * m_ + from] = to;
-        if (mine(to)) has_prev[j * m_ + to] = 1;
+        std::atomic_ref<int>(next[j * m_ + from]).store(to, std::memory_order_relaxed);
+        std::atomic_ref<uint8_t>(has_prev[j * m_ + to]).store(1, std::memory_order_relaxed);
       }
     }
   };
   if (n_ >= 4096) {
-    std::thread worker(edges, 1);
-    edges(0);
+    std::thread worker(edges, n / 2, n);
+    edges(0, n / 2);
     worker.join();
   } else {
-    edges(0);
-    edges(1);
+    edges(0, n);
   }
   // 4. The remaining successors key - u_j = key + 1 - (d+1) e_j by hash lookup (read-only
   // tables; the two halves of the vertices on two threads), absent ones -> m_.
@@ -641,26 +649,26 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       for (int v = v0; v < v1; ++v) {
         const int* kv = vertex_key(v);
         const int first = pending;
-        for (int j = 0; j < d1; ++j)
-          if (next[static_cast<size_t>(j) * m_ + v] < 0) {
-            vertex_of[pending] = v;
-            dir_of[pending++] = j;
-          }
+        for (int j = 0; j < d1; ++j) {  // without a branch: a quarter of the slots are known
+          vertex_of[pending] = v;
+          dir_of[pending] = j;
+          pending += next[static_cast<size_t>(j) * m_ + v] < 0;
+        }
         // The successor keys' hashes, from the vertex key's Linear.
         const uint64_t lin = Linear(kv, d);
         for (int t = first; t < pending; ++t) nh[t] = Mix(lin + steps.step[dir_of[t]]);
         for (int t = first; t < pending; ++t) __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
       }
+      // Without a branch per slot: every slot is set to "none", and the ones whose bit is set
+      // are probed (and overwritten) below.
       int probes = 0;
       for (int t = 0; t < pending; ++t) {
         const uint64_t b = bit_of(nh[t]);
-        if (present[b >> 6] >> (b & 63) & 1) {
-          tables[HalfOf(nh[t])].Prefetch(nh[t]);
-          probe[probes++] = t;
-        } else {
-          next[static_cast<size_t>(dir_of[t]) * m_ + vertex_of[t]] = m_;
-        }
+        next[static_cast<size_t>(dir_of[t]) * m_ + vertex_of[t]] = m_;
+        probe[probes] = t;
+        probes += static_cast<int>(present[b >> 6] >> (b & 63) & 1);
       }
+      for (int u = 0; u < probes; ++u) tables[HalfOf(nh[probe[u]])].Prefetch(nh[probe[u]]);
       for (int u = 0; u < probes; ++u) tables[HalfOf(nh[probe[u]])].PrefetchKey(nh[probe[u]]);
       for (int u = 0; u < probes; ++u) {
         const int t = probe[u], j = dir_of[t], v = vertex_of[t];
