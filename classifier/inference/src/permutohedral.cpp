@@ -410,6 +410,9 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // key, and the lattice direction of every simplex edge r -> r+1 (mod d+1).
   LargeArray<int> greedy(n * d);
   LargeArray<uint8_t> rank_of(entries), edge_dir(entries);
+  // 1 where a point's simplex is the previous point's (in the same part): its vertex ids are then
+  // the previous point's (step 2 copies them).
+  LargeArray<uint8_t> same_as_prev(n);
   LargeArray<uint64_t> hash(entries);
   // The entries of each half of the keys, bucketed per part of the points as they are hashed:
   // part q's region of `bucket` (entries [q n/2 (d+1), ...) for two parts) holds its half-0
@@ -494,6 +497,9 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
           }
           bary[0] += 1.0f + bary[d + 1];
           const size_t k0 = static_cast<size_t>(p) * d1;
+          same_as_prev[p] = p > begin &&
+                            std::equal(gr.begin(), gr.begin() + d, &greedy[(p - 1) * d]) &&
+                            std::equal(rank.begin(), rank.begin() + d1, &rank_of[k0 - d1]);
           std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
           for (int i = 0; i <= d; ++i) {
             rank_of[k0 + i] = static_cast<uint8_t>(rank[i]);
@@ -555,6 +561,10 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         if (i + kAhead / 2 < count) table.PrefetchKey(hash[entry(i + kAhead / 2)]);
         const size_t k = entry(i);
         const size_t p = static_cast<size_t>((static_cast<unsigned __int128>(k) * magic) >> 64);
+        if (same_as_prev[p]) {  // the same key, of this half, met just before
+          point_vertex_[k] = point_vertex_[k - d1];
+          continue;
+        }
         const int r = static_cast<int>(k - p * d1);
         const uint64_t h = hash[k];
         key_of(p, r, key.data());
@@ -600,10 +610,9 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // mispredicted branch per link.
   auto edges = [&](size_t p_begin, size_t p_end) {
     for (size_t p = p_begin; p < p_end; ++p) {
+      if (same_as_prev[p]) continue;
       const int* ids = &point_vertex_[p * d1];
       const uint8_t* dirs = &edge_dir[p * d1];
-      if (p > 0 && std::equal(ids, ids + d1, ids - d1) && std::equal(dirs, dirs + d1, dirs - d1))
-        continue;
       for (int r = 0; r <= d; ++r) {
         const int from = ids[r], to = ids[r < d ? r + 1 : 0];
         const size_t j = dirs[r];
