@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdint>
 #include <memory>
+#include <numeric>
 #include <thread>
 
 #include <LBFGS.h>
@@ -286,16 +287,20 @@ double ParallelSum(Eigen::Index n, Fn&& fn) {
 class FastLoop {
  public:
   FastLoop(const Matrix& unary, const Kernels& k, float w1, float w2, const Matrix& mu2)
-      : u_(unary), k_(k), w1_(w1), w2_(w2), mu2_(mu2) {}
+      : u_(unary), k_(k), w1_(w1), w2_(w2), mu2_(mu2), n_(unary.rows()), c_(unary.cols()) {}
 
+  // Whether RunFused can do these updates: plain ones (no descent check, no energies recorded)
+  // on two fast lattices with one point order and at most 16 labels.
+  bool Fuses(const MeanFieldParams& params) const {
+    const internal::PermutohedralLattice* ls = k_.smooth->lattice();
+    const internal::PermutohedralLattice* la = k_.app->lattice();
+    return !params.enforce_descent && !params.record_free_energy && ls && la && c_ <= 16 &&
+           ls->order() == la->order();
+  }
+
+  // The updates from `q` (n x c, softmax(-unary) on entry).
   void Run(const MeanFieldParams& params, Matrix* q_out, MeanFieldStats* stats) {
     Matrix& q = *q_out;
-    n_ = q.rows();
-    c_ = q.cols();
-    if (CanFuse(params)) {
-      RunFused(params.iterations, q_out, stats);
-      return;
-    }
     const size_t size = static_cast<size_t>(n_) * c_;
     for (LargeArray* b : {&a_, &b_, &bmu_}) b->Reset(size);
     if (params.enforce_descent)
@@ -365,22 +370,15 @@ class FastLoop {
   CMapM Map(const LargeArray& b) const { return CMapM(b.data(), n_, c_); }
   MapM MutableMap(LargeArray& b) const { return MapM(b.data(), n_, c_); }
 
-  // Plain updates (no descent check, no energies recorded) on two fast lattices with one point
-  // order and at most 16 labels: RunFused.
-  bool CanFuse(const MeanFieldParams& params) const {
-    const internal::PermutohedralLattice* ls = k_.smooth->lattice();
-    const internal::PermutohedralLattice* la = k_.app->lattice();
-    return !params.enforce_descent && !params.record_free_energy && ls && la && c_ <= 16 &&
-           ls->order() == la->order();
-  }
-
+ public:
   // The plain updates with the two kernels sliced together, in the lattices' point order: the
   // unary and the marginals are kept in that order (rows padded to whole packets, so every
   // pass reads and writes them in sequence), both kernels are splatted and blurred, and then each
   // thread slices a block of its points from both lattices into two small buffers and computes
   // the points' new marginals from them at once. The n x c kernel outputs, the separate b mu2
   // pass and the update pass of Run() are not needed. The same updates as Run() (to float
-  // rounding: the product with mu2 and the normalization are summed in another order).
+  // rounding: the product with mu2 and the normalization are summed in another order), from
+  // softmax(-unary), which this computes itself (in lattice order), into `q` (n x c).
   void RunFused(int iterations, Matrix* q_out, MeanFieldStats* stats) {
     Matrix& q = *q_out;
     const internal::PermutohedralLattice& ls = *k_.smooth->lattice();
@@ -400,21 +398,36 @@ class FastLoop {
       pad[l] = l < c ? 0.0f : -1e30f;
       valid[l] = l < c ? 1.0f : 0.0f;
     }
+    constexpr int kBlock = 128;
     internal::ParallelFor(n_, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
-        float* qi = a_.data() + static_cast<size_t>(i) * stride;
         float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
-        std::fill_n(qi, stride, 0.0f);
         std::fill_n(ui, stride, 0.0f);
-        std::copy_n(q.row(order[i]).data(), c, qi);
         std::copy_n(u_.row(order[i]).data(), c, ui);
+      }
+      // The start, softmax(-u), per block of rows: the shifted logits, one exp, the
+      // normalization (the padding lanes 0).
+      for (long long b0 = b; b0 < e; b0 += kBlock) {
+        const long long e0 = std::min(e, b0 + kBlock);
+        for (long long i = b0; i < e0; ++i) {
+          const float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
+          float* qi = a_.data() + static_cast<size_t>(i) * stride;
+          const float top = -*std::min_element(ui, ui + c);
+          for (int l = 0; l < stride; ++l) qi[l] = l < c ? -ui[l] - top : -1e30f;
+        }
+        float* q0 = a_.data() + static_cast<size_t>(b0) * stride;
+        internal::ExpInPlace(q0, static_cast<size_t>(e0 - b0) * stride);
+        for (long long i = b0; i < e0; ++i) {
+          float* qi = a_.data() + static_cast<size_t>(i) * stride;
+          const float inv = 1.0f / std::accumulate(qi, qi + c, 0.0f);
+          for (int l = 0; l < stride; ++l) qi[l] = l < c ? qi[l] * inv : 0.0f;
+        }
       }
     });
     for (int t = 0; t < iterations; ++t) {
       ls.SplatBlur(a_.data(), stride, c, true);
       la.SplatBlur(a_.data(), stride, c, true);
       internal::ParallelFor(n_, [&](long long b, long long e, int) {
-        constexpr int kBlock = 128;
         // Padding lanes stay 0 (the slices write c channels per row).
         std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);
         for (long long b0 = b; b0 < e; b0 += kBlock) {
@@ -449,6 +462,8 @@ class FastLoop {
         std::copy_n(a_.data() + static_cast<size_t>(i) * stride, c, q.row(order[i]).data());
     });
   }
+
+ private:
   // Rows of m = softmax(-u - w1 Potts(a) - w2 b mu2) from the kernels' outputs `ka` and `kb`,
   // the unary `u` and into `m`, all 4 kP floats per row (16-byte aligned); `logits` has room for
   // the rows. Fixed-size rows, so that the compiler keeps a row in registers; the shifted logits
@@ -562,10 +577,14 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
   SEMMAP_RETURN_IF_ERROR(CheckModel(model, c));
   const Matrix mu2 = CompatOrPotts(model, c);
   const float w1 = model.w_smooth, w2 = model.w_app;
-  Matrix q = -unary;
-  if (reference) {
-    SoftmaxRows(&q);
-  } else {
+  // The start, softmax(-unary) (the fused loop computes it itself).
+  Matrix q;
+  auto start = [&] {
+    q = -unary;
+    if (reference) {
+      SoftmaxRows(&q);
+      return;
+    }
     internal::ParallelFor(n, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
         auto r = q.row(i);
@@ -574,8 +593,11 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
         r /= r.sum();
       }
     });
+  };
+  if (n == 0 || params.iterations == 0) {
+    start();
+    return q;
   }
-  if (n == 0 || params.iterations == 0) return q;
   const auto t0 = std::chrono::steady_clock::now();
   const KernelImpl impl = params.exact_kernels ? KernelImpl::kExact
                           : reference          ? KernelImpl::kReferenceLattice
@@ -588,17 +610,28 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
     stats->free_energy.clear();
     stats->accepted_iterations = 0;
   }
+  bool renormalize = true;
   if (reference) {
+    start();
     ReferenceLoop(unary, k, params, w1, w2, mu2, &q, stats);
   } else {
-    FastLoop(unary, k, w1, w2, mu2).Run(params, &q, stats);
+    FastLoop loop(unary, k, w1, w2, mu2);
+    if (loop.Fuses(params)) {
+      q.resize(n, c);
+      loop.RunFused(params.iterations, &q, stats);
+      renormalize = false;  // its rows are normalized as they are written
+    } else {
+      start();
+      loop.Run(params, &q, stats);
+    }
   }
   if (stats)
     stats->iterate_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
   // Renormalize against rounding in the mixed steps.
-  internal::ParallelFor(n, [&](long long b, long long e, int) {
-    for (long long i = b; i < e; ++i) q.row(i) /= q.row(i).sum();
-  });
+  if (renormalize)
+    internal::ParallelFor(n, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i) q.row(i) /= q.row(i).sum();
+    });
   return q;
 }
 
