@@ -10,6 +10,10 @@
 
 #include <LBFGS.h>
 
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
+
 #include "bytes.h"
 #include "dense_crf_internal.h"
 #include "fast_exp.h"
@@ -284,6 +288,71 @@ double ParallelSum(Eigen::Index n, Fn&& fn) {
 // energy of a trial step Q + s (M - Q) is summed row by row without materializing the step. Same
 // updates and acceptance rule as ReferenceLoop; results agree to float rounding (MeanFieldFast.*
 // tests).
+#if defined(__x86_64__) && defined(__GNUC__)
+// FastLoop::FusedRows (see there) for 8 kY floats per row with AVX2 + FMA (a target attribute:
+// only this function gets the instructions; called when CpuHasAvx2Fma()). The row's b mu2 is
+// kY registers of fused multiply-adds instead of 2 kY packets of four-lane multiplies and adds.
+template <int kY>
+__attribute__((target("avx2,fma"))) void FusedRowsAvx2(long long rows, int c, float w1, float w2,
+                                                       const float* ka, const float* kb,
+                                                       const float* u, float* m, const float* mu,
+                                                       const float* pad, const float* valid,
+                                                       float* logits) {
+  constexpr int s = 8 * kY;
+  auto hsum = [](__m256 v) __attribute__((target("avx2,fma"))) {
+    const __m128 h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    const __m128 q = _mm_add_ps(h, _mm_movehl_ps(h, h));
+    return _mm_cvtss_f32(_mm_add_ss(q, _mm_shuffle_ps(q, q, 1)));
+  };
+  auto hmax = [](__m256 v) __attribute__((target("avx2,fma"))) {
+    const __m128 h = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    const __m128 q = _mm_max_ps(h, _mm_movehl_ps(h, h));
+    return _mm_cvtss_f32(_mm_max_ss(q, _mm_shuffle_ps(q, q, 1)));
+  };
+  const __m256 vw1 = _mm256_set1_ps(w1), vw2 = _mm256_set1_ps(w2);
+  for (long long i = 0; i < rows; ++i) {
+    const float* a = ka + i * s;
+    const float* b = kb + i * s;
+    __m256 acc[kY], av[kY];
+    __m256 sa = _mm256_setzero_ps();
+    for (int y = 0; y < kY; ++y) {
+      acc[y] = _mm256_setzero_ps();
+      av[y] = _mm256_loadu_ps(a + 8 * y);
+      sa = _mm256_add_ps(sa, av[y]);
+    }
+    for (int k = 0; k < c; ++k) {
+      const __m256 bk = _mm256_set1_ps(b[k]);
+      for (int y = 0; y < kY; ++y)
+        acc[y] =
+            _mm256_fmadd_ps(bk, _mm256_loadu_ps(mu + static_cast<size_t>(k) * s + 8 * y), acc[y]);
+    }
+    const __m256 sum_a = _mm256_set1_ps(hsum(sa));
+    __m256 lg[kY];
+    __m256 mx = _mm256_set1_ps(-3e38f);
+    for (int y = 0; y < kY; ++y) {
+      __m256 l = _mm256_sub_ps(_mm256_loadu_ps(pad + 8 * y), _mm256_loadu_ps(u + i * s + 8 * y));
+      l = _mm256_fnmadd_ps(vw1, _mm256_sub_ps(sum_a, av[y]), l);
+      lg[y] = _mm256_fnmadd_ps(vw2, acc[y], l);
+      mx = _mm256_max_ps(mx, lg[y]);
+    }
+    const __m256 top = _mm256_set1_ps(hmax(mx));
+    for (int y = 0; y < kY; ++y)
+      _mm256_storeu_ps(logits + i * s + 8 * y, _mm256_sub_ps(lg[y], top));
+  }
+  internal::ExpInPlace(logits, static_cast<size_t>(rows) * s);
+  for (long long i = 0; i < rows; ++i) {
+    __m256 e[kY];
+    __m256 total = _mm256_setzero_ps();
+    for (int y = 0; y < kY; ++y) {
+      e[y] = _mm256_mul_ps(_mm256_loadu_ps(logits + i * s + 8 * y), _mm256_loadu_ps(valid + 8 * y));
+      total = _mm256_add_ps(total, e[y]);
+    }
+    const __m256 inv = _mm256_set1_ps(1.0f / hsum(total));
+    for (int y = 0; y < kY; ++y) _mm256_storeu_ps(m + i * s + 8 * y, _mm256_mul_ps(e[y], inv));
+  }
+}
+#endif
+
 class FastLoop {
  public:
   FastLoop(const Matrix& unary, const Kernels& k, float w1, float w2, const Matrix& mu2)
@@ -399,6 +468,7 @@ class FastLoop {
       valid[l] = l < c ? 1.0f : 0.0f;
     }
     constexpr int kBlock = 128;
+    const bool avx2 = internal::CpuHasAvx2Fma();
     internal::ParallelFor(n_, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
         float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
@@ -444,12 +514,26 @@ class FastLoop {
               FusedRows<1>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
               break;
             case 2:
+#if defined(__x86_64__) && defined(__GNUC__)
+              if (avx2) {
+                FusedRowsAvx2<1>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
+                                 args[4], lg);
+                break;
+              }
+#endif
               FusedRows<2>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
               break;
             case 3:
               FusedRows<3>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
               break;
             default:
+#if defined(__x86_64__) && defined(__GNUC__)
+              if (avx2) {
+                FusedRowsAvx2<2>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
+                                 args[4], lg);
+                break;
+              }
+#endif
               FusedRows<4>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
           }
         }

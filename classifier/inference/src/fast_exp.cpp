@@ -65,7 +65,7 @@ void ExpEigen(float* x, size_t n) {
 
 }  // namespace
 
-bool ExpInPlaceIsVectorized8() {
+bool CpuHasAvx2Fma() {
 #ifdef SEMMAP_EXP_AVX2
   return HasAvx2Fma();
 #else

@@ -14,7 +14,8 @@ namespace semmap::classifier::internal {
 /// +inf. Thread-safe.
 void ExpInPlace(float* x, size_t n);
 
-/// Whether ExpInPlace uses the AVX2 + FMA path on this CPU.
-bool ExpInPlaceIsVectorized8();
+/// Whether this CPU has AVX2 and FMA (ExpInPlace and the dense CRF's fused update then use
+/// them; everything else is compiled for the x86-64 baseline).
+bool CpuHasAvx2Fma();
 
 }  // namespace semmap::classifier::internal

@@ -180,7 +180,7 @@ TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
 // The mean-field updates' exp against std::exp (in double) over the range the softmax uses
 // (shifted logits <= 0) and beyond, for every length modulo the vector width.
 TEST(ExpInPlace, MatchesStdExp) {
-  std::printf("ExpInPlace: %s\n", internal::ExpInPlaceIsVectorized8() ? "AVX2 + FMA" : "Eigen");
+  std::printf("ExpInPlace: %s\n", internal::CpuHasAvx2Fma() ? "AVX2 + FMA" : "Eigen");
   std::vector<float> x;
   for (float v = -87.0f; v <= 88.0f; v += 0.0137f) x.push_back(v);
   for (float v : {0.0f, -0.0f, 1e-8f, -1e-8f, 0.5f, -0.5f, 1.0f}) x.push_back(v);
