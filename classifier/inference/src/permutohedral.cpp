@@ -10,6 +10,11 @@
 
 #include <Eigen/Core>
 
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
+
+#include "fast_exp.h"
 #include "parallel.h"
 
 namespace semmap::classifier::internal {
@@ -316,6 +321,103 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
     }
   }
 }
+
+#if defined(__x86_64__) && defined(__GNUC__)
+// SplatAndBlur<2> and Slice<2> (8 floats per vertex: a channel block of 5 to 8 channels, as each
+// half of 13 labels) on one AVX2 register per vertex where the baseline build uses two SSE
+// packets; called when CpuHasAvx2Fma(). Multiplies and adds stay separate (no FMA), so the sums
+// are rounded exactly as in the templates. A target attribute, not a file flag: no inline
+// function of a shared header gets an AVX2 body.
+__attribute__((target("avx2,fma"))) void SplatAndBlur8(
+    const float* in, int in_stride, bool whole, int c0, int cw, int n, int d1, const int* order,
+    const float* point_scale, const int* point_vertex, const float* point_weight,
+    const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
+  constexpr int s = 8;
+  std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
+  alignas(32) float fixed[8] = {};
+  constexpr int kPointsAhead = 16;
+  for (int i = 0; i < n; ++i) {
+    if (order && i + 2 * kPointsAhead < n)
+      __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
+    if (i + kPointsAhead < n) {
+      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+      for (int r = 0; r < d1; ++r) __builtin_prefetch(a + static_cast<size_t>(pa[r]) * s);
+    }
+    const float* src = in + static_cast<size_t>(order ? order[i] : i) * in_stride + c0;
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    __m256 x;
+    if (whole) {
+      x = _mm256_loadu_ps(src);
+    } else {
+      std::copy_n(src, cw, fixed);
+      x = _mm256_load_ps(fixed);
+    }
+    if (point_scale) x = _mm256_mul_ps(x, _mm256_set1_ps(point_scale[i]));
+    for (int r = 0; r < d1; ++r) {
+      float* y = a + static_cast<size_t>(pv[r]) * s;
+      _mm256_storeu_ps(y,
+                       _mm256_add_ps(_mm256_loadu_ps(y), _mm256_mul_ps(_mm256_set1_ps(pw[r]), x)));
+    }
+  }
+  const __m256 half = _mm256_set1_ps(0.5f);
+  constexpr int kAhead = 128;
+  for (int j = 0; j < d1; ++j)
+    for (int part = 0; part < 2; ++part) {
+      const int* c = chains[part] + chain_begin[part][j];
+      const int* end = chains[part] + chain_begin[part][j + 1];
+      while (c < end) {
+        const int len = *c++;
+        for (int t = 0; t <= len; ++t)
+          if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
+        __m256 prev = _mm256_setzero_ps(), cur = _mm256_loadu_ps(a + static_cast<size_t>(c[0]) * s);
+        for (int t = 0; t < len; ++t) {
+          const __m256 next = t + 1 < len ? _mm256_loadu_ps(a + static_cast<size_t>(c[t + 1]) * s)
+                                          : _mm256_setzero_ps();
+          __m256 r = _mm256_add_ps(cur, _mm256_mul_ps(half, prev));
+          r = _mm256_add_ps(r, _mm256_mul_ps(half, next));
+          _mm256_storeu_ps(a + static_cast<size_t>(c[t]) * s, r);
+          prev = cur;
+          cur = next;
+        }
+        c += len;
+      }
+    }
+}
+
+__attribute__((target("avx2,fma"))) void Slice8(long long begin, long long end, bool whole, int c0,
+                                                int cw, int d1, const int* order,
+                                                const float* point_scale, float post,
+                                                const int* point_vertex, const float* point_weight,
+                                                const float* v, float* out, int out_stride) {
+  constexpr int s = 8;
+  alignas(32) float y[8];
+  constexpr int kPointsAhead = 16;
+  for (long long i = begin; i < end; ++i) {
+    if (i + kPointsAhead < end) {
+      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+      for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
+      if (order)
+        __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
+    }
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0;
+    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
+    __m256 acc = _mm256_setzero_ps();
+    for (int r = 0; r < d1; ++r)
+      acc = _mm256_add_ps(acc, _mm256_mul_ps(_mm256_set1_ps(pw[r]),
+                                             _mm256_loadu_ps(v + static_cast<size_t>(pv[r]) * s)));
+    acc = _mm256_mul_ps(acc, _mm256_set1_ps(w));
+    if (whole) {
+      _mm256_storeu_ps(dst, acc);
+    } else {
+      _mm256_store_ps(y, acc);
+      std::copy_n(y, cw, dst);
+    }
+  }
+}
+#endif
 
 // Calls fn(std::integral_constant<int, kP>()) for the packet count p (1..4 unrolled, else 0).
 template <typename Fn>
@@ -753,6 +855,14 @@ const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_str
   const int* chains[2] = {chains_[0].data(), chains_[1].data()};
   const size_t* chain_begin[2] = {chain_begin_[0].data(), chain_begin_[1].data()};
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
+#if defined(__x86_64__) && defined(__GNUC__)
+  if (p == 2 && CpuHasAvx2Fma()) {
+    SplatAndBlur8(in, in_stride, c0 + s <= in_stride, c0, cw, n_, d1,
+                  ordered ? nullptr : order_.data(), scale_.empty() ? nullptr : scale_.data(),
+                  point_vertex_.data(), point_weight_.data(), chains, chain_begin, m_, a.data());
+    return a.data();
+  }
+#endif
   WithPackets(p, [&](auto kp) {
     SplatAndBlur<decltype(kp)::value>(
         in, in_stride, c0 + s <= in_stride, c0, cw, n_, d1, p, ordered ? nullptr : order_.data(),
@@ -790,6 +900,14 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
     const int cb = part == 0 ? 0 : c_first_, cw = part == 0 ? c_first_ : c - c_first_;
     if (cw == 0) continue;
     const int p = (cw + 3) / 4;
+#if defined(__x86_64__) && defined(__GNUC__)
+    if (p == 2 && CpuHasAvx2Fma()) {
+      Slice8(begin, end, cb + 8 <= out_stride, cb, cw, d1, scatter ? order_.data() : nullptr,
+             point_scale, post, point_vertex_.data(), point_weight_.data(), buffers_[part].data(),
+             out, out_stride);
+      continue;
+    }
+#endif
     WithPackets(p, [&](auto kp) {
       Slice<decltype(kp)::value>(begin, end, cb + 4 * p <= out_stride, cb, cw, d1, p,
                                  scatter ? order_.data() : nullptr, point_scale, post,
