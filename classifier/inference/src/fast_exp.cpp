@@ -1,5 +1,7 @@
 #include "fast_exp.h"
 
+#include <atomic>
+
 #include <Eigen/Core>
 
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -65,17 +67,24 @@ void ExpEigen(float* x, size_t n) {
 
 }  // namespace
 
+namespace {
+std::atomic<int> baseline_only{0};  // live BaselineOnlyForTesting objects
+}  // namespace
+
 bool CpuHasAvx2Fma() {
 #ifdef SEMMAP_EXP_AVX2
-  return HasAvx2Fma();
+  return HasAvx2Fma() && baseline_only.load(std::memory_order_relaxed) == 0;
 #else
   return false;
 #endif
 }
 
+BaselineOnlyForTesting::BaselineOnlyForTesting() { ++baseline_only; }
+BaselineOnlyForTesting::~BaselineOnlyForTesting() { --baseline_only; }
+
 void ExpInPlace(float* x, size_t n) {
 #ifdef SEMMAP_EXP_AVX2
-  if (HasAvx2Fma()) {
+  if (CpuHasAvx2Fma()) {
     ExpAvx2(x, n);
     return;
   }

@@ -11,7 +11,9 @@
 #include <cmath>
 #include <cstdint>
 #include <numeric>
+#include <optional>
 #include <random>
+#include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -62,7 +64,7 @@ Matrix ReferenceFilter(const Matrix& features, const Matrix& in, const std::vect
   return out;
 }
 
-TEST(PermutohedralFast, MortonOrderIsAStablePermutation) {
+TEST(MortonOrder, IsAStablePermutation) {
   Matrix f = ClusteredFeatures(3000, 3, 1);
   f.row(10) = f.row(20);  // a tie keeps the row order
   const std::vector<int> order = MortonOrder(f);
@@ -78,7 +80,7 @@ TEST(PermutohedralFast, MortonOrderIsAStablePermutation) {
 
 // The order sorts the points by their Z-order code, computed here bit by bit: bits 20..0 of the
 // three unit-cell coordinates (from the minimum), interleaved most significant first.
-TEST(PermutohedralFast, MortonOrderSortsByInterleavedBits) {
+TEST(MortonOrder, SortsByInterleavedBits) {
   for (int d : {1, 2, 3, 6}) {
     const Matrix f = ClusteredFeatures(5000, d, 60 + d);
     const int dims = std::min(3, d);
@@ -103,7 +105,24 @@ TEST(PermutohedralFast, MortonOrderSortsByInterleavedBits) {
   }
 }
 
-TEST(PermutohedralFast, EqualsTheReferenceImplementation) {
+// The tests of the fast code run its vectorized paths (when the CPU has AVX2 + FMA) and the
+// x86-64 baseline ones.
+class BothPaths : public ::testing::TestWithParam<bool> {
+ protected:
+  BothPaths() {
+    if (GetParam()) baseline_.emplace();
+  }
+  std::optional<internal::BaselineOnlyForTesting> baseline_;
+};
+std::string PathName(const ::testing::TestParamInfo<bool>& info) {
+  return info.param ? "Baseline" : "Native";
+}
+class PermutohedralFast : public BothPaths {};
+class MeanFieldFast : public BothPaths {};
+INSTANTIATE_TEST_SUITE_P(Paths, PermutohedralFast, ::testing::Values(false, true), PathName);
+INSTANTIATE_TEST_SUITE_P(Paths, MeanFieldFast, ::testing::Values(false, true), PathName);
+
+TEST_P(PermutohedralFast, EqualsTheReferenceImplementation) {
   for (int d : {1, 3, 6}) {
     for (int c : {1, 3, 5, 13, 40}) {
       // Below and above the size (4096 points) from which the build runs on two threads.
@@ -124,7 +143,7 @@ TEST(PermutohedralFast, EqualsTheReferenceImplementation) {
   }
 }
 
-TEST(PermutohedralFast, PointScaleEqualsScaledReference) {
+TEST_P(PermutohedralFast, PointScaleEqualsScaledReference) {
   const int n = 3000, d = 6, c = 13;
   const Matrix f = ClusteredFeatures(n, d, 5);
   const Matrix in = testing::RandomMatrix(n, c, 1.0f, 6);
@@ -143,7 +162,7 @@ TEST(PermutohedralFast, PointScaleEqualsScaledReference) {
 
 // Normalized filtering (K v / K 1) with the lattice against the exact Gaussian sums over all
 // pairs: the lattice's kernel is an approximation of the Gaussian (Adams et al.).
-TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
+TEST_P(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
   for (int d : {2, 3, 5}) {
     const int n = 1500;
     std::mt19937 rng(30 + d);
@@ -179,7 +198,7 @@ TEST(PermutohedralFast, ApproximatesTheBruteForceGaussianFilter) {
 
 // The mean-field updates' exp against std::exp (in double) over the range the softmax uses
 // (shifted logits <= 0) and beyond, for every length modulo the vector width.
-TEST(ExpInPlace, MatchesStdExp) {
+TEST_P(PermutohedralFast, ExpInPlaceMatchesStdExp) {
   std::printf("ExpInPlace: %s\n", internal::CpuHasAvx2Fma() ? "AVX2 + FMA" : "Eigen");
   std::vector<float> x;
   for (float v = -87.0f; v <= 88.0f; v += 0.0137f) x.push_back(v);
@@ -207,7 +226,7 @@ TEST(ExpInPlace, MatchesStdExp) {
 
 // The fast mean-field loop and lattice against the first implementation of both, on a scene
 // with 13 labels: same accepted iterations, the same marginals to float rounding.
-TEST(MeanFieldFast, EqualsTheReferenceImplementation) {
+TEST_P(MeanFieldFast, EqualsTheReferenceImplementation) {
   const int n = 4000, c = 13;
   SceneGeometry g;
   g.positions = ClusteredFeatures(n, 3, 41) * 0.3f;
