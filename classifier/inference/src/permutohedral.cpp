@@ -322,6 +322,53 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
   }
 }
 
+// SplatAndBlur and Slice of a single channel (the dense CRF's normalization K 1) with one float
+// per vertex instead of a packet of four: the smoothness lattice's values then fit in the core's
+// cache. The same sums in the same order.
+void SplatAndBlur1(const float* in, int in_stride, int c0, int n, int d1, const int* order,
+                   const float* point_scale, const int* point_vertex, const float* point_weight,
+                   const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
+  std::fill_n(a, static_cast<size_t>(m + 1), 0.0f);
+  for (int i = 0; i < n; ++i) {
+    float x = in[static_cast<size_t>(order ? order[i] : i) * in_stride + c0];
+    if (point_scale) x *= point_scale[i];
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    for (int r = 0; r < d1; ++r) a[pv[r]] += pw[r] * x;
+  }
+  for (int j = 0; j < d1; ++j)
+    for (int part = 0; part < 2; ++part) {
+      const int* c = chains[part] + chain_begin[part][j];
+      const int* end = chains[part] + chain_begin[part][j + 1];
+      while (c < end) {
+        const int len = *c++;
+        float prev = 0.0f, cur = a[c[0]];
+        for (int t = 0; t < len; ++t) {
+          const float next = t + 1 < len ? a[c[t + 1]] : 0.0f;
+          float r = cur + 0.5f * prev;
+          r += 0.5f * next;
+          a[c[t]] = r;
+          prev = cur;
+          cur = next;
+        }
+        c += len;
+      }
+    }
+}
+
+void Slice1(long long begin, long long end, int c0, int d1, const int* order,
+            const float* point_scale, float post, const int* point_vertex,
+            const float* point_weight, const float* v, float* out, int out_stride) {
+  for (long long i = begin; i < end; ++i) {
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    float acc = 0.0f;
+    for (int r = 0; r < d1; ++r) acc += pw[r] * v[pv[r]];
+    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
+    out[static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0] = acc * w;
+  }
+}
+
 #if defined(__x86_64__) && defined(__GNUC__)
 // SplatAndBlur<2> and Slice<2> (8 floats per vertex: a channel block of 5 to 8 channels, as each
 // half of 13 labels) on one AVX2 register per vertex where the baseline build uses two SSE
@@ -854,6 +901,13 @@ const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_str
   LargeArray<float>& a = buffers_[part];
   const int* chains[2] = {chains_[0].data(), chains_[1].data()};
   const size_t* chain_begin[2] = {chain_begin_[0].data(), chain_begin_[1].data()};
+  if (cw == 1) {
+    a.Reserve(static_cast<size_t>(m_ + 1));
+    SplatAndBlur1(in, in_stride, c0, n_, d1, ordered ? nullptr : order_.data(),
+                  scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
+                  point_weight_.data(), chains, chain_begin, m_, a.data());
+    return a.data();
+  }
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
 #if defined(__x86_64__) && defined(__GNUC__)
   if (p == 2 && CpuHasAvx2Fma()) {
@@ -900,6 +954,11 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
     const int cb = part == 0 ? 0 : c_first_, cw = part == 0 ? c_first_ : c - c_first_;
     if (cw == 0) continue;
     const int p = (cw + 3) / 4;
+    if (cw == 1) {
+      Slice1(begin, end, cb, d1, scatter ? order_.data() : nullptr, point_scale, post,
+             point_vertex_.data(), point_weight_.data(), buffers_[part].data(), out, out_stride);
+      continue;
+    }
 #if defined(__x86_64__) && defined(__GNUC__)
     if (p == 2 && CpuHasAvx2Fma()) {
       Slice8(begin, end, cb + 8 <= out_stride, cb, cw, d1, scatter ? order_.data() : nullptr,

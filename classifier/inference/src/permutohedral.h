@@ -57,7 +57,7 @@ class PermutohedralLattice {
   /// filtered values of lattice positions [begin, end) to out + (i - begin) * out_stride, and may
   /// be called from several threads at once. The same sums as Filter(). Rows are read and
   /// written in whole packets of 4 floats where the stride leaves room: the values of `in` past
-  /// `channels` up to the next multiple of 4 must then be 0, and SliceRows writes 0 there.
+  /// `channels` up to the next multiple of 4 must then be 0, and SliceRows may write 0 there.
   void SplatBlur(const float* in, int in_stride, int channels, bool in_lattice_order) const;
   void SliceRows(long long begin, long long end, float* out, int out_stride) const;
 
