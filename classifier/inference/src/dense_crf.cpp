@@ -145,8 +145,8 @@ Kernels BuildKernels(const SceneGeometry& g, const DenseCrfModel& m, KernelImpl 
   auto app = [&] { k.app = std::make_unique<Kernel>(app_features(), exact, !fast); };
   if (fast) {
     // One after the other: the fast lattice builds on both threads itself. Both visit the
-    // points in the smoothness kernel's Morton order (finer cells, and the same curve at the
-    // appearance kernel's scale up to the cell size), so that the mean-field update can slice
+    // points in the smoothness kernel's Morton order (its cells are the finer ones, so the order
+    // is as local at the appearance kernel's scale), so that the mean-field update can slice
     // the two kernels point by point together (FastLoop::RunFused). Then the two
     // normalizations side by side: a one-channel filtering splats and blurs on one thread.
     Matrix fs = smooth_features();
@@ -282,12 +282,6 @@ double ParallelSum(Eigen::Index n, Fn&& fn) {
   return sum;
 }
 
-// The mean-field loop without whole-matrix temporaries: every buffer is allocated once (the
-// kernel outputs uninitialized, see large_array.h), each row-wise step is one fused pass over two
-// fixed halves of the rows, b mu2 is carried along with b (linear in the step), and the free
-// energy of a trial step Q + s (M - Q) is summed row by row without materializing the step. Same
-// updates and acceptance rule as ReferenceLoop; results agree to float rounding (MeanFieldFast.*
-// tests).
 #if defined(__x86_64__) && defined(__GNUC__)
 // FastLoop::FusedRows (see there) for 8 kY floats per row with AVX2 + FMA (a target attribute:
 // only this function gets the instructions; called when CpuHasAvx2Fma()). The row's b mu2 is
@@ -353,6 +347,12 @@ __attribute__((target("avx2,fma"))) void FusedRowsAvx2(long long rows, int c, fl
 }
 #endif
 
+// The mean-field loop without whole-matrix temporaries: every buffer is allocated once (the
+// kernel outputs uninitialized, see large_array.h), each row-wise step is one fused pass over two
+// fixed halves of the rows, b mu2 is carried along with b (linear in the step), and the free
+// energy of a trial step Q + s (M - Q) is summed row by row without materializing the step. Same
+// updates and acceptance rule as ReferenceLoop; results agree to float rounding (MeanFieldFast.*
+// tests).
 class FastLoop {
  public:
   FastLoop(const Matrix& unary, const Kernels& k, float w1, float w2, const Matrix& mu2)
@@ -365,6 +365,113 @@ class FastLoop {
     const internal::PermutohedralLattice* la = k_.app->lattice();
     return !params.enforce_descent && !params.record_free_energy && ls && la && c_ <= 16 &&
            ls->order() == la->order();
+  }
+
+  // The plain updates with the two kernels sliced together, in the lattices' point order: the
+  // unary and the marginals are kept in that order (rows padded to whole packets, so every
+  // pass reads and writes them in sequence), both kernels are splatted and blurred, and then each
+  // thread slices a block of its points from both lattices into two small buffers and computes
+  // the points' new marginals from them at once. The n x c kernel outputs, the separate b mu2
+  // pass and the update pass of Run() are not needed. The same updates as Run() (to float
+  // rounding: the product with mu2 and the normalization are summed in another order), from
+  // softmax(-unary), which this computes itself (in lattice order), into `q` (n x c).
+  void RunFused(int iterations, Matrix* q_out, MeanFieldStats* stats) {
+    Matrix& q = *q_out;
+    const internal::PermutohedralLattice& ls = *k_.smooth->lattice();
+    const internal::PermutohedralLattice& la = *k_.app->lattice();
+    const std::vector<int>& order = ls.order();
+    const int c = static_cast<int>(c_), packets = (c + 3) / 4, stride = 4 * packets;
+    const size_t size = static_cast<size_t>(n_) * stride;
+    a_.Reset(size);    // the marginals in lattice order
+    b_.Reset(size);    // the next marginals
+    bmu_.Reset(size);  // the unary
+    // mu2's rows padded to `stride`, and the padding lanes' offset to the logits (none of the
+    // exp of a padding lane survives the mask).
+    std::vector<float> mu(static_cast<size_t>(c) * stride, 0.0f), pad(stride), valid(stride);
+    for (int k = 0; k < c; ++k)
+      for (int l = 0; l < c; ++l) mu[static_cast<size_t>(k) * stride + l] = mu2_(k, l);
+    for (int l = 0; l < stride; ++l) {
+      pad[l] = l < c ? 0.0f : -1e30f;
+      valid[l] = l < c ? 1.0f : 0.0f;
+    }
+    constexpr int kBlock = 128;
+    const bool avx2 = internal::CpuHasAvx2Fma();
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i) {
+        float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
+        std::fill_n(ui, stride, 0.0f);
+        std::copy_n(u_.row(order[i]).data(), c, ui);
+      }
+      // The start, softmax(-u), per block of rows: the shifted logits, one exp, the
+      // normalization (the padding lanes 0).
+      for (long long b0 = b; b0 < e; b0 += kBlock) {
+        const long long e0 = std::min(e, b0 + kBlock);
+        for (long long i = b0; i < e0; ++i) {
+          const float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
+          float* qi = a_.data() + static_cast<size_t>(i) * stride;
+          const float top = -*std::min_element(ui, ui + c);
+          for (int l = 0; l < stride; ++l) qi[l] = l < c ? -ui[l] - top : -1e30f;
+        }
+        float* q0 = a_.data() + static_cast<size_t>(b0) * stride;
+        internal::ExpInPlace(q0, static_cast<size_t>(e0 - b0) * stride);
+        for (long long i = b0; i < e0; ++i) {
+          float* qi = a_.data() + static_cast<size_t>(i) * stride;
+          const float inv = 1.0f / std::accumulate(qi, qi + c, 0.0f);
+          for (int l = 0; l < stride; ++l) qi[l] = l < c ? qi[l] * inv : 0.0f;
+        }
+      }
+    });
+    for (int t = 0; t < iterations; ++t) {
+      ls.SplatBlur(a_.data(), stride, c, true);
+      la.SplatBlur(a_.data(), stride, c, true);
+      internal::ParallelFor(n_, [&](long long b, long long e, int) {
+        // Padding lanes stay 0 (the slices write 0 or nothing there).
+        std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);
+        for (long long b0 = b; b0 < e; b0 += kBlock) {
+          const long long e0 = std::min(e, b0 + kBlock);
+          ls.SliceRows(b0, e0, ka.data(), stride);
+          la.SliceRows(b0, e0, kb.data(), stride);
+          const long long rows = e0 - b0;
+          const float* u = bmu_.data() + static_cast<size_t>(b0) * stride;
+          float* next = b_.data() + static_cast<size_t>(b0) * stride;
+          const float* args[5] = {ka.data(), kb.data(), mu.data(), pad.data(), valid.data()};
+          float* lg = logits.data();
+          switch (packets) {
+            case 1:
+              FusedRows<1>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            case 2:
+#if defined(__x86_64__) && defined(__GNUC__)
+              if (avx2) {
+                FusedRowsAvx2<1>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
+                                 args[4], lg);
+                break;
+              }
+#endif
+              FusedRows<2>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            case 3:
+              FusedRows<3>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              break;
+            default:
+#if defined(__x86_64__) && defined(__GNUC__)
+              if (avx2) {
+                FusedRowsAvx2<2>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
+                                 args[4], lg);
+                break;
+              }
+#endif
+              FusedRows<4>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+          }
+        }
+      });
+      std::swap(a_, b_);
+      if (stats) ++stats->accepted_iterations;
+    }
+    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      for (long long i = b; i < e; ++i)
+        std::copy_n(a_.data() + static_cast<size_t>(i) * stride, c, q.row(order[i]).data());
+    });
   }
 
   // The updates from `q` (n x c, softmax(-unary) on entry).
@@ -439,115 +546,6 @@ class FastLoop {
   CMapM Map(const LargeArray& b) const { return CMapM(b.data(), n_, c_); }
   MapM MutableMap(LargeArray& b) const { return MapM(b.data(), n_, c_); }
 
- public:
-  // The plain updates with the two kernels sliced together, in the lattices' point order: the
-  // unary and the marginals are kept in that order (rows padded to whole packets, so every
-  // pass reads and writes them in sequence), both kernels are splatted and blurred, and then each
-  // thread slices a block of its points from both lattices into two small buffers and computes
-  // the points' new marginals from them at once. The n x c kernel outputs, the separate b mu2
-  // pass and the update pass of Run() are not needed. The same updates as Run() (to float
-  // rounding: the product with mu2 and the normalization are summed in another order), from
-  // softmax(-unary), which this computes itself (in lattice order), into `q` (n x c).
-  void RunFused(int iterations, Matrix* q_out, MeanFieldStats* stats) {
-    Matrix& q = *q_out;
-    const internal::PermutohedralLattice& ls = *k_.smooth->lattice();
-    const internal::PermutohedralLattice& la = *k_.app->lattice();
-    const std::vector<int>& order = ls.order();
-    const int c = static_cast<int>(c_), packets = (c + 3) / 4, stride = 4 * packets;
-    const size_t size = static_cast<size_t>(n_) * stride;
-    a_.Reset(size);    // the marginals in lattice order
-    b_.Reset(size);    // the next marginals
-    bmu_.Reset(size);  // the unary
-    // mu2's rows padded to `stride`, and the padding lanes' offset to the logits (none of the
-    // exp of a padding lane survives the mask).
-    std::vector<float> mu(static_cast<size_t>(c) * stride, 0.0f), pad(stride), valid(stride);
-    for (int k = 0; k < c; ++k)
-      for (int l = 0; l < c; ++l) mu[static_cast<size_t>(k) * stride + l] = mu2_(k, l);
-    for (int l = 0; l < stride; ++l) {
-      pad[l] = l < c ? 0.0f : -1e30f;
-      valid[l] = l < c ? 1.0f : 0.0f;
-    }
-    constexpr int kBlock = 128;
-    const bool avx2 = internal::CpuHasAvx2Fma();
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
-      for (long long i = b; i < e; ++i) {
-        float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
-        std::fill_n(ui, stride, 0.0f);
-        std::copy_n(u_.row(order[i]).data(), c, ui);
-      }
-      // The start, softmax(-u), per block of rows: the shifted logits, one exp, the
-      // normalization (the padding lanes 0).
-      for (long long b0 = b; b0 < e; b0 += kBlock) {
-        const long long e0 = std::min(e, b0 + kBlock);
-        for (long long i = b0; i < e0; ++i) {
-          const float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
-          float* qi = a_.data() + static_cast<size_t>(i) * stride;
-          const float top = -*std::min_element(ui, ui + c);
-          for (int l = 0; l < stride; ++l) qi[l] = l < c ? -ui[l] - top : -1e30f;
-        }
-        float* q0 = a_.data() + static_cast<size_t>(b0) * stride;
-        internal::ExpInPlace(q0, static_cast<size_t>(e0 - b0) * stride);
-        for (long long i = b0; i < e0; ++i) {
-          float* qi = a_.data() + static_cast<size_t>(i) * stride;
-          const float inv = 1.0f / std::accumulate(qi, qi + c, 0.0f);
-          for (int l = 0; l < stride; ++l) qi[l] = l < c ? qi[l] * inv : 0.0f;
-        }
-      }
-    });
-    for (int t = 0; t < iterations; ++t) {
-      ls.SplatBlur(a_.data(), stride, c, true);
-      la.SplatBlur(a_.data(), stride, c, true);
-      internal::ParallelFor(n_, [&](long long b, long long e, int) {
-        // Padding lanes stay 0 (the slices write c channels per row).
-        std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);
-        for (long long b0 = b; b0 < e; b0 += kBlock) {
-          const long long e0 = std::min(e, b0 + kBlock);
-          ls.SliceRows(b0, e0, ka.data(), stride);
-          la.SliceRows(b0, e0, kb.data(), stride);
-          const long long rows = e0 - b0;
-          const float* u = bmu_.data() + static_cast<size_t>(b0) * stride;
-          float* next = b_.data() + static_cast<size_t>(b0) * stride;
-          const float* args[5] = {ka.data(), kb.data(), mu.data(), pad.data(), valid.data()};
-          float* lg = logits.data();
-          switch (packets) {
-            case 1:
-              FusedRows<1>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
-              break;
-            case 2:
-#if defined(__x86_64__) && defined(__GNUC__)
-              if (avx2) {
-                FusedRowsAvx2<1>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
-                                 args[4], lg);
-                break;
-              }
-#endif
-              FusedRows<2>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
-              break;
-            case 3:
-              FusedRows<3>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
-              break;
-            default:
-#if defined(__x86_64__) && defined(__GNUC__)
-              if (avx2) {
-                FusedRowsAvx2<2>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
-                                 args[4], lg);
-                break;
-              }
-#endif
-              FusedRows<4>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
-          }
-        }
-      });
-      std::swap(a_, b_);
-      if (stats) ++stats->accepted_iterations;
-    }
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
-      for (long long i = b; i < e; ++i)
-        std::copy_n(a_.data() + static_cast<size_t>(i) * stride, c, q.row(order[i]).data());
-    });
-  }
-
- private:
   // Rows of m = softmax(-u - w1 Potts(a) - w2 b mu2) from the kernels' outputs `ka` and `kb`,
   // the unary `u` and into `m`, all 4 kP floats per row (16-byte aligned); `logits` has room for
   // the rows. Fixed-size rows, so that the compiler keeps a row in registers; the shifted logits
