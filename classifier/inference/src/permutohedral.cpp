@@ -372,10 +372,11 @@ void Slice1(long long begin, long long end, int c0, int d1, const int* order,
 #if defined(__x86_64__) && defined(__GNUC__)
 // SplatAndBlur<2> and Slice<2> (8 floats per vertex: a channel block of 5 to 8 channels, as each
 // half of 13 labels) on one AVX2 register per vertex where the baseline build uses two SSE
-// packets; called when CpuHasAvx2Fma(). Multiplies and adds stay separate (no FMA), so the sums
-// are rounded exactly as in the templates. A target attribute, not a file flag: no inline
-// function of a shared header gets an AVX2 body.
-__attribute__((target("avx2,fma"))) void SplatAndBlur8(
+// packets; called when CpuHasAvx2Fma(). The target is AVX2 without FMA, so that the compiler
+// cannot contract a multiply and an add (with FMA enabled GCC did): the sums are rounded exactly
+// as in the templates. A target attribute, not a file flag: no inline function of a shared
+// header gets an AVX2 body.
+__attribute__((target("avx2"))) void SplatAndBlur8(
     const float* in, int in_stride, bool whole, int c0, int cw, int n, int d1, const int* order,
     const float* point_scale, const int* point_vertex, const float* point_weight,
     const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
@@ -432,7 +433,7 @@ __attribute__((target("avx2,fma"))) void SplatAndBlur8(
     }
 }
 
-__attribute__((target("avx2,fma"))) void Slice8(long long begin, long long end, bool whole, int c0,
+__attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool whole, int c0,
                                                 int cw, int d1, const int* order,
                                                 const float* point_scale, float post,
                                                 const int* point_vertex, const float* point_weight,

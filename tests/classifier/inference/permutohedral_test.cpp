@@ -143,6 +143,27 @@ TEST_P(PermutohedralFast, EqualsTheReferenceImplementation) {
   }
 }
 
+// The AVX2 splat, blur and slice compute the same floats as the baseline ones (no contracted
+// multiply-adds), for every channel split (1 to 16 channels) and with a point scale.
+TEST_P(PermutohedralFast, VectorizedLatticeEqualsTheBaselineBitForBit) {
+  const int n = 6000, d = 6;
+  const Matrix f = ClusteredFeatures(n, d, 7);
+  std::vector<float> scale(n);
+  for (int i = 0; i < n; ++i) scale[i] = 0.5f + 0.001f * (i % 997);
+  PermutohedralLattice lattice(f);
+  lattice.SetPointScale(scale);
+  for (int c : {1, 5, 8, 13, 16}) {
+    const Matrix in = testing::RandomMatrix(n, c, 1.0f, 60 + c);
+    Matrix native, baseline;
+    lattice.Filter(in, &native);
+    {
+      internal::BaselineOnlyForTesting only;
+      lattice.Filter(in, &baseline);
+    }
+    EXPECT_EQ(native, baseline) << c << " channels";
+  }
+}
+
 TEST_P(PermutohedralFast, PointScaleEqualsScaledReference) {
   const int n = 3000, d = 6, c = 13;
   const Matrix f = ClusteredFeatures(n, d, 5);
