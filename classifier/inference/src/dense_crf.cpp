@@ -434,34 +434,34 @@ class FastLoop {
           const long long rows = e0 - b0;
           const float* u = bmu_.data() + static_cast<size_t>(b0) * stride;
           float* next = b_.data() + static_cast<size_t>(b0) * stride;
-          const float* args[5] = {ka.data(), kb.data(), mu.data(), pad.data(), valid.data()};
           float* lg = logits.data();
+          // kP packets per row; with 2 or 4 the AVX2 rows when the CPU has them.
+          auto rows_of = [&](auto kp) {
+            constexpr int kP = decltype(kp)::value;
+#if defined(__x86_64__) && defined(__GNUC__)
+            if constexpr (kP % 2 == 0) {
+              if (avx2) {
+                FusedRowsAvx2<kP / 2>(rows, c, w1_, w2_, ka.data(), kb.data(), u, next, mu.data(),
+                                      pad.data(), valid.data(), lg);
+                return;
+              }
+            }
+#endif
+            this->template FusedRows<kP>(rows, ka.data(), kb.data(), u, next, mu.data(), pad.data(),
+                                         valid.data(), lg);
+          };
           switch (packets) {
             case 1:
-              FusedRows<1>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              rows_of(std::integral_constant<int, 1>());
               break;
             case 2:
-#if defined(__x86_64__) && defined(__GNUC__)
-              if (avx2) {
-                FusedRowsAvx2<1>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
-                                 args[4], lg);
-                break;
-              }
-#endif
-              FusedRows<2>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              rows_of(std::integral_constant<int, 2>());
               break;
             case 3:
-              FusedRows<3>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              rows_of(std::integral_constant<int, 3>());
               break;
             default:
-#if defined(__x86_64__) && defined(__GNUC__)
-              if (avx2) {
-                FusedRowsAvx2<2>(rows, c, w1_, w2_, args[0], args[1], u, next, args[2], args[3],
-                                 args[4], lg);
-                break;
-              }
-#endif
-              FusedRows<4>(rows, args[0], args[1], u, next, args[2], args[3], args[4], lg);
+              rows_of(std::integral_constant<int, 4>());
           }
         }
       });
