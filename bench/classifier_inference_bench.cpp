@@ -115,6 +115,36 @@ std::vector<std::vector<int>> Knn(const Eigen::Matrix<float, Eigen::Dynamic, 3>&
   return out;
 }
 
+// The first n benchmark points as an n x 3 matrix, with their k nearest neighbours.
+struct BenchPoints {
+  Cloud4 cloud;
+  Eigen::Matrix<float, Eigen::Dynamic, 3> xyz;
+  std::vector<std::vector<int>> nn;
+};
+
+BenchPoints LoadBenchPoints(int n, int k) {
+  BenchPoints b;
+  b.cloud = LoadPoints(n);
+  b.xyz.resize(n, 3);
+  for (int i = 0; i < n; ++i) b.xyz.row(i) = b.cloud.pts[i].head<3>().transpose();
+  b.nn = Knn(b.xyz, k);
+  return b;
+}
+
+// A noisy classifier's scores: `margin` for a pseudo-class from the height, plus unit Gaussian
+// noise (seeded), point by point and label by label.
+Matrix NoisyScores(const Eigen::Matrix<float, Eigen::Dynamic, 3>& xyz, float margin,
+                   unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> nd(0.0f, 1.0f);
+  Matrix scores(xyz.rows(), kLabels);
+  for (Eigen::Index i = 0; i < xyz.rows(); ++i) {
+    const int cls = std::clamp(static_cast<int>((xyz(i, 2) + 2.0f) * 3.0f), 0, kLabels - 1);
+    for (int l = 0; l < kLabels; ++l) scores(i, l) = (l == cls ? margin : 0.0f) + nd(rng);
+  }
+  return scores;
+}
+
 struct DenseInput {
   Matrix unary;
   SceneGeometry geometry;
@@ -125,17 +155,13 @@ const DenseInput& Dense300k() {
   static const DenseInput* in = [] {
     auto* d = new DenseInput;
     const int n = 300000;
-    const Cloud4 c = LoadPoints(n);
-    d->source = c.source;
-    Eigen::Matrix<float, Eigen::Dynamic, 3> xyz(n, 3);
-    for (int i = 0; i < n; ++i) xyz.row(i) = c.pts[i].head<3>().transpose();
-    const auto nn = Knn(xyz, 10);
+    const BenchPoints b = LoadBenchPoints(n, 10);
+    const auto& xyz = b.xyz;
+    const auto& nn = b.nn;
+    d->source = b.cloud.source;
     d->geometry.positions.resize(n, 3);
     d->geometry.normals.resize(n, 3);
     d->geometry.colors.resize(n, 3);
-    std::mt19937 rng(3);
-    std::normal_distribution<float> nd(0.0f, 1.0f);
-    d->unary.resize(n, kLabels);
     for (int i = 0; i < n; ++i) {
       d->geometry.positions.row(i) = xyz.row(i);
       Eigen::Vector3f mean = xyz.row(i).transpose();
@@ -148,15 +174,11 @@ const DenseInput& Dense300k() {
       }
       Eigen::SelfAdjointEigenSolver<Eigen::Matrix3f> es(cov);
       d->geometry.normals.row(i) = es.eigenvectors().col(0).transpose();
-      const float r = c.pts[i].w();
+      const float r = b.cloud.pts[i].w();
       d->geometry.colors.row(i) << r, r, r;
-      // A noisy classifier: a pseudo-class from height and range, confidence varies.
-      const int cls = std::clamp(static_cast<int>((xyz(i, 2) + 2.0f) * 3.0f), 0, kLabels - 1);
-      for (int l = 0; l < kLabels; ++l) {
-        const float logit = (l == cls ? 2.0f : 0.0f) + 1.0f * nd(rng);
-        d->unary(i, l) = -logit;  // energies up to a per-row constant
-      }
     }
+    // Energies (up to a per-row constant) of a noisy classifier with varying confidence.
+    d->unary = -NoisyScores(xyz, 2.0f, 3);
     return d;
   }();
   return *in;
@@ -305,11 +327,9 @@ const LbpInput& Lbp125k() {
   static const LbpInput* in = [] {
     auto* d = new LbpInput;
     const int n = 125000;
-    const Cloud4 c = LoadPoints(n);
-    d->source = c.source;
-    Eigen::Matrix<float, Eigen::Dynamic, 3> xyz(n, 3);
-    for (int i = 0; i < n; ++i) xyz.row(i) = c.pts[i].head<3>().transpose();
-    const auto nn = Knn(xyz, 6);
+    const BenchPoints b = LoadBenchPoints(n, 6);
+    const auto& nn = b.nn;
+    d->source = b.cloud.source;
     d->graph.num_nodes = n;
     for (int i = 0; i < n; ++i)
       for (int j : nn[i]) {
@@ -318,13 +338,7 @@ const LbpInput& Lbp125k() {
         if (!mutual || i < j) d->graph.edges.emplace_back(std::min(i, j), std::max(i, j));
       }
     d->graph.BuildAdjacency();
-    std::mt19937 rng(5);
-    std::normal_distribution<float> nd(0.0f, 1.0f);
-    d->unary.resize(n, kLabels);
-    for (int i = 0; i < n; ++i) {
-      const int cls = std::clamp(static_cast<int>((xyz(i, 2) + 2.0f) * 3.0f), 0, kLabels - 1);
-      for (int l = 0; l < kLabels; ++l) d->unary(i, l) = (l == cls ? 1.5f : 0.0f) + nd(rng);
-    }
+    d->unary = NoisyScores(b.xyz, 1.5f, 5);
     d->potts = Matrix::Zero(1, kLabels * kLabels);
     for (int l = 0; l < kLabels; ++l) d->potts(0, l * kLabels + l) = 1.0f;
     return d;
