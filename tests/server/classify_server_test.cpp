@@ -9,6 +9,7 @@
 #include <filesystem>
 #include <random>
 
+#include "mapstore/temp_dir.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/server/server.h"
 #include "semmapd_process.h"
@@ -180,21 +181,13 @@ Classified ClassifyRemote(v1::MapService::Stub* stub, const std::string& model, 
 
 class ClassifyServerTest : public ::testing::Test {
  protected:
-  void SetUp() override {
-    dir_ = std::filesystem::path(::testing::TempDir()) /
-           ("semmapd-cls-" + std::to_string(std::random_device{}()));
-    std::filesystem::create_directories(dir_);
-    StartServer();
-  }
-  void TearDown() override {
-    server_.reset();
-    std::filesystem::remove_all(dir_);
-  }
+  void SetUp() override { StartServer(); }
+  void TearDown() override { server_.reset(); }  // before dir_ is removed
 
   void StartServer(int max_classify_points = 2'000'000) {
     ServerOptions o;
     o.listen = "127.0.0.1:0";
-    o.data_dir = (dir_ / "data").string();
+    o.data_dir = dir_.File("data");
     o.checkpoint_every_scans = 2;
     o.max_classify_points = max_classify_points;
     auto s = Server::Start(o);
@@ -219,7 +212,7 @@ class ClassifyServerTest : public ::testing::Test {
     return names;
   }
 
-  std::filesystem::path dir_;
+  testing_util::TempDir dir_{"semmapd-cls"};
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;

@@ -16,6 +16,7 @@
 #include <set>
 #include <thread>
 
+#include "mapstore/temp_dir.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "server_testing.h"
@@ -106,21 +107,13 @@ class CuttableProxy {
 
 class ServerTest : public ::testing::Test {
  protected:
-  void SetUp() override {
-    dir_ = std::filesystem::path(::testing::TempDir()) /
-           ("semmapd-" + std::to_string(std::random_device{}()));
-    std::filesystem::create_directories(dir_);
-    StartServer();
-  }
-  void TearDown() override {
-    server_.reset();
-    std::filesystem::remove_all(dir_);
-  }
+  void SetUp() override { StartServer(); }
+  void TearDown() override { server_.reset(); }  // before dir_ is removed
 
   void StartServer() {
     ServerOptions o;
     o.listen = "127.0.0.1:0";
-    o.data_dir = (dir_ / "data").string();
+    o.data_dir = dir_.File("data");
     o.queue_capacity = 8;
     o.checkpoint_every_scans = 2;
     auto s = Server::Start(o);
@@ -190,7 +183,7 @@ class ServerTest : public ::testing::Test {
     return stub_->GetScanStatus(&ctx, req, out);
   }
 
-  std::filesystem::path dir_;
+  testing_util::TempDir dir_{"semmapd"};
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
@@ -607,7 +600,9 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
   auto offline = SemanticMap::Create(o);
   ASSERT_TRUE(offline.ok());
   for (int j = 0; j <= kScans; ++j) {
-    if (j > 0) ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
+    if (j > 0) {
+      ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
+    }
     Answer a;
     for (const auto& p : probes) {
       auto v = (*offline)->Query(p);
