@@ -41,6 +41,15 @@ inline std::string DataPath(const std::string& rel) {
   return std::filesystem::exists(path, ec) ? path : "";
 }
 
+/// The seven Oakland 3-D part3 files (paths inside the data folder), which the real-data
+/// planning and traversability tests map together.
+inline constexpr const char* kOaklandPart3Files[] = {
+    "oakland3d/oakland_part3_aj.xyz_label_conf", "oakland3d/oakland_part3_ak.xyz_label_conf",
+    "oakland3d/oakland_part3_al.xyz_label_conf", "oakland3d/oakland_part3_am.xyz_label_conf",
+    "oakland3d/oakland_part3_an.xyz_label_conf", "oakland3d/oakland_part3_ao.xyz_label_conf",
+    "oakland3d/oakland_part3_ap.xyz_label_conf",
+};
+
 }  // namespace semmap::testing_util
 
 /// Skips the current test (from its body) unless `rel` exists inside the shared data folder.

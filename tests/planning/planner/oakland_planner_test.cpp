@@ -18,15 +18,10 @@
 namespace semmap::planning {
 namespace {
 
-const char* const kFiles[] = {
-    "oakland3d/oakland_part3_aj.xyz_label_conf", "oakland3d/oakland_part3_ak.xyz_label_conf",
-    "oakland3d/oakland_part3_al.xyz_label_conf", "oakland3d/oakland_part3_am.xyz_label_conf",
-    "oakland3d/oakland_part3_an.xyz_label_conf", "oakland3d/oakland_part3_ao.xyz_label_conf",
-    "oakland3d/oakland_part3_ap.xyz_label_conf",
-};
+using testing_util::kOaklandPart3Files;
 
 TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
-  for (const char* f : kFiles) SEMMAP_REQUIRE_DATA(f);
+  for (const char* f : kOaklandPart3Files) SEMMAP_REQUIRE_DATA(f);
   SeedPlannerRng(3);
   MapOptions o;
   constexpr double kRes = 0.1;
@@ -35,7 +30,7 @@ TEST(OaklandPlannerTest, GroundPathAvoidsGrassAndVegetationCellByCell) {
   auto map_or = SemanticMap::Create(o);
   ASSERT_TRUE(map_or.ok());
   SemanticMap& map = **map_or;
-  for (const char* f : kFiles) {
+  for (const char* f : kOaklandPart3Files) {
     auto scan = ReadScan(testing_util::DataPath(f));
     ASSERT_TRUE(scan.ok()) << scan.status().ToString();
     ASSERT_TRUE(map.Integrate(*scan).ok());

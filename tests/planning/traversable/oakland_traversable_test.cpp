@@ -17,12 +17,7 @@
 namespace semmap::planning {
 namespace {
 
-const char* const kFiles[] = {
-    "oakland3d/oakland_part3_aj.xyz_label_conf", "oakland3d/oakland_part3_ak.xyz_label_conf",
-    "oakland3d/oakland_part3_al.xyz_label_conf", "oakland3d/oakland_part3_am.xyz_label_conf",
-    "oakland3d/oakland_part3_an.xyz_label_conf", "oakland3d/oakland_part3_ao.xyz_label_conf",
-    "oakland3d/oakland_part3_ap.xyz_label_conf",
-};
+using testing_util::kOaklandPart3Files;
 
 uint64_t Pack(int64_t x, int64_t y) {
   return (static_cast<uint64_t>(x + (int64_t{1} << 31)) << 32) |
@@ -30,7 +25,7 @@ uint64_t Pack(int64_t x, int64_t y) {
 }
 
 TEST(OaklandTraversableTest, TraversableAreaAgreesWithTheLabelledGroundPoints) {
-  for (const char* f : kFiles) SEMMAP_REQUIRE_DATA(f);
+  for (const char* f : kOaklandPart3Files) SEMMAP_REQUIRE_DATA(f);
   MapOptions o;
   o.resolution_m = 0.1;
   o.schema = *LabelSchema::Builtin("oakland-terrain");
@@ -43,7 +38,7 @@ TEST(OaklandTraversableTest, TraversableAreaAgreesWithTheLabelledGroundPoints) {
   // The columns that hold a labelled ground point.
   std::unordered_set<uint64_t> ground_cols;
   size_t ground_points = 0;
-  for (const char* f : kFiles) {
+  for (const char* f : kOaklandPart3Files) {
     auto scan = ReadScan(testing_util::DataPath(f));
     ASSERT_TRUE(scan.ok()) << scan.status().ToString();
     ASSERT_FALSE(scan->has_origin());
