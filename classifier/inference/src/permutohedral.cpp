@@ -156,31 +156,36 @@ using Packet = Eigen::Array4f;
 using PacketMap = Eigen::Map<Packet>;
 using ConstPacketMap = Eigen::Map<const Packet>;
 
-// Splat and blur of one channel block of kP packets (kP = 0: `p` packets at run time) into `a`
-// ((m + 1) x 4p floats). Splat: the points' values (channels [c0, c0 + cw) of their rows at `in`,
-// row order[i] for lattice position i, or row i without `order`, times the point scale) are
-// added into their simplex vertices in point order, which is the reference's summation order per
-// vertex; `whole` says that the rows have 4p values from c0 on (zero past cw), so that a point's
-// values are read as whole packets. Blur: in place along the chains of each direction (see
-// `chains_`), y = x + x_side0 / 2 + x_side1 / 2 with the old neighbour values; the reference's
-// [1 2 1] / 4 is this times 1/2, and scaling by a power of two commutes with float rounding, so
-// the result is the reference's exactly times 2^(d+1) (Slice takes it out). With kP > 0 a
-// vertex's values are one fixed-size Eigen array, which the compiler keeps in registers (loops
-// over the packets were left as loops, with the values on the stack).
+// The floats per vertex of a channel block of kP packets in SplatAndBlur and Slice: kP = -1 is a
+// single channel (the dense CRF's normalization K 1) with one float per vertex, so that even the
+// smoothness lattice's values fit in the core's cache.
+constexpr int RowFloats(int kP) { return kP > 0 ? 4 * kP : 1; }
+
+// Splat and blur of one channel block of kP packets (kP = 0: `p` packets at run time; kP = -1:
+// one channel) into `a` ((m + 1) x 4p floats, one float for kP = -1). Splat: the points' values
+// (channels [c0, c0 + cw) of their rows at `in`, row order[i] for lattice position i, or row i
+// without `order`, times the point scale) are added into their simplex vertices in point order,
+// which is the reference's summation order per vertex; `whole` says that the rows have 4p values
+// from c0 on (zero past cw), so that a point's values are read as whole packets. Blur: in place
+// along the chains of each direction (see `chains_`), y = x + x_side0 / 2 + x_side1 / 2 with the
+// old neighbour values; the reference's [1 2 1] / 4 is this times 1/2, and scaling by a power of
+// two commutes with float rounding, so the result is the reference's exactly times 2^(d+1) (Slice
+// takes it out). With kP != 0 a vertex's values are one fixed-size Eigen array, which the compiler
+// keeps in registers (loops over the packets were left as loops, with the values on the stack).
 template <int kP>
 void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, int n, int d1,
                   int p_runtime, const int* order, const float* point_scale,
                   const int* point_vertex, const float* point_weight, const int* const* chains,
                   const size_t* const* chain_begin, int m, float* a) {
   const int p = kP > 0 ? kP : p_runtime;
-  const int s = 4 * p;
+  const int s = kP != 0 ? RowFloats(kP) : 4 * p;
   std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
-  using Row = Eigen::Array<float, 4 * (kP > 0 ? kP : 1), 1>;
+  using Row = Eigen::Array<float, RowFloats(kP), 1>;
   using RowMap = Eigen::Map<Row>;
   using ConstRowMap = Eigen::Map<const Row>;
-  std::array<float, 4 * (kP > 0 ? kP : 1)> fixed{};
-  std::vector<float> dynamic(kP > 0 ? 0 : s, 0.0f);
-  float* x = kP > 0 ? fixed.data() : dynamic.data();
+  std::array<float, RowFloats(kP)> fixed{};
+  std::vector<float> dynamic(kP != 0 ? 0 : s, 0.0f);
+  float* x = kP != 0 ? fixed.data() : dynamic.data();
   constexpr int kPointsAhead = 16;
   for (int i = 0; i < n; ++i) {
     if (order && i + 2 * kPointsAhead < n)
@@ -192,7 +197,7 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
     const float* src = in + static_cast<size_t>(order ? order[i] : i) * in_stride + c0;
     const int* pv = point_vertex + static_cast<size_t>(i) * d1;
     const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    if constexpr (kP > 0) {
+    if constexpr (kP != 0) {
       Row xr;
       if (whole) {
         xr = ConstRowMap(src);
@@ -216,12 +221,10 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
       }
     }
   }
-  constexpr int kFixed = kP > 0 ? kP : 1;
-  std::array<Packet, kFixed> f_prev, f_cur, f_next;
-  std::vector<Packet> d_prev(kP > 0 ? 0 : p), d_cur(kP > 0 ? 0 : p), d_next(kP > 0 ? 0 : p);
-  Packet* prev = kP > 0 ? f_prev.data() : d_prev.data();
-  Packet* cur = kP > 0 ? f_cur.data() : d_cur.data();
-  Packet* next = kP > 0 ? f_next.data() : d_next.data();
+  std::vector<Packet> d_prev(kP != 0 ? 0 : p), d_cur(kP != 0 ? 0 : p), d_next(kP != 0 ? 0 : p);
+  Packet* prev = d_prev.data();
+  Packet* cur = d_cur.data();
+  Packet* next = d_next.data();
   constexpr int kAhead = 128;
   for (int j = 0; j < d1; ++j)
     for (int part = 0; part < 2; ++part) {
@@ -233,7 +236,7 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
         // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
         for (int t = 0; t <= len; ++t)
           if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
-        if constexpr (kP > 0) {
+        if constexpr (kP != 0) {
           Row rprev = Row::Zero(), rcur = ConstRowMap(a + static_cast<size_t>(c[0]) * s);
           for (int t = 0; t < len; ++t) {
             const Row rnext =
@@ -271,19 +274,19 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
     }
 }
 
-// Slice of lattice positions [begin, end) from the blurred vertex values `v` (4 p floats per
-// vertex) into channels [c0, c0 + cw) of the rows of `out` (row order[i] for position i, or row
-// i - begin without `order`), times the point scale and `post`; `whole`: the rows have room for
-// 4p values from c0 on (written as whole packets, zero past cw).
+// Slice of lattice positions [begin, end) from the blurred vertex values `v` (RowFloats(kP), or
+// 4 p for kP = 0, floats per vertex) into channels [c0, c0 + cw) of the rows of `out` (row order[i]
+// for position i, or row i - begin without `order`), times the point scale and `post`; `whole`: the
+// rows have room for 4p values from c0 on (written as whole packets, zero past cw).
 template <int kP>
 void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, int p_runtime,
            const int* order, const float* point_scale, float post, const int* point_vertex,
            const float* point_weight, const float* v, float* out, int out_stride) {
   const int p = kP > 0 ? kP : p_runtime;
-  const int s = 4 * p;
-  using Row = Eigen::Array<float, 4 * (kP > 0 ? kP : 1), 1>;
-  std::vector<Packet> dynamic(kP > 0 ? 0 : p);
-  std::vector<float> dynamic_y(kP > 0 ? 0 : s);
+  const int s = kP != 0 ? RowFloats(kP) : 4 * p;
+  using Row = Eigen::Array<float, RowFloats(kP), 1>;
+  std::vector<Packet> dynamic(kP != 0 ? 0 : p);
+  std::vector<float> dynamic_y(kP != 0 ? 0 : s);
   constexpr int kPointsAhead = 16;
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
@@ -296,7 +299,7 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
     const float* pw = point_weight + static_cast<size_t>(i) * d1;
     float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0;
     const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
-    if constexpr (kP > 0) {
+    if constexpr (kP != 0) {
       Row acc = Row::Zero();
       for (int r = 0; r < d1; ++r)
         acc += pw[r] * Eigen::Map<const Row>(v + static_cast<size_t>(pv[r]) * s);
@@ -319,53 +322,6 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
       for (int q = 0; q < p; ++q) PacketMap(y + 4 * q) = acc[q];
       for (int q = 0; q < cw; ++q) dst[q] = y[q] * w;
     }
-  }
-}
-
-// SplatAndBlur and Slice of a single channel (the dense CRF's normalization K 1) with one float
-// per vertex instead of a packet of four: the smoothness lattice's values then fit in the core's
-// cache. The same sums in the same order.
-void SplatAndBlur1(const float* in, int in_stride, int c0, int n, int d1, const int* order,
-                   const float* point_scale, const int* point_vertex, const float* point_weight,
-                   const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
-  std::fill_n(a, static_cast<size_t>(m + 1), 0.0f);
-  for (int i = 0; i < n; ++i) {
-    float x = in[static_cast<size_t>(order ? order[i] : i) * in_stride + c0];
-    if (point_scale) x *= point_scale[i];
-    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
-    const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    for (int r = 0; r < d1; ++r) a[pv[r]] += pw[r] * x;
-  }
-  for (int j = 0; j < d1; ++j)
-    for (int part = 0; part < 2; ++part) {
-      const int* c = chains[part] + chain_begin[part][j];
-      const int* end = chains[part] + chain_begin[part][j + 1];
-      while (c < end) {
-        const int len = *c++;
-        float prev = 0.0f, cur = a[c[0]];
-        for (int t = 0; t < len; ++t) {
-          const float next = t + 1 < len ? a[c[t + 1]] : 0.0f;
-          float r = cur + 0.5f * prev;
-          r += 0.5f * next;
-          a[c[t]] = r;
-          prev = cur;
-          cur = next;
-        }
-        c += len;
-      }
-    }
-}
-
-void Slice1(long long begin, long long end, int c0, int d1, const int* order,
-            const float* point_scale, float post, const int* point_vertex,
-            const float* point_weight, const float* v, float* out, int out_stride) {
-  for (long long i = begin; i < end; ++i) {
-    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
-    const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    float acc = 0.0f;
-    for (int r = 0; r < d1; ++r) acc += pw[r] * v[pv[r]];
-    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
-    out[static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0] = acc * w;
   }
 }
 
@@ -434,10 +390,10 @@ __attribute__((target("avx2"))) void SplatAndBlur8(
 }
 
 __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool whole, int c0,
-                                                int cw, int d1, const int* order,
-                                                const float* point_scale, float post,
-                                                const int* point_vertex, const float* point_weight,
-                                                const float* v, float* out, int out_stride) {
+                                            int cw, int d1, const int* order,
+                                            const float* point_scale, float post,
+                                            const int* point_vertex, const float* point_weight,
+                                            const float* v, float* out, int out_stride) {
   constexpr int s = 8;
   alignas(32) float y[8];
   constexpr int kPointsAhead = 16;
@@ -904,9 +860,9 @@ const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_str
   const size_t* chain_begin[2] = {chain_begin_[0].data(), chain_begin_[1].data()};
   if (cw == 1) {
     a.Reserve(static_cast<size_t>(m_ + 1));
-    SplatAndBlur1(in, in_stride, c0, n_, d1, ordered ? nullptr : order_.data(),
-                  scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
-                  point_weight_.data(), chains, chain_begin, m_, a.data());
+    SplatAndBlur<-1>(in, in_stride, true, c0, cw, n_, d1, 1, ordered ? nullptr : order_.data(),
+                     scale_.empty() ? nullptr : scale_.data(), point_vertex_.data(),
+                     point_weight_.data(), chains, chain_begin, m_, a.data());
     return a.data();
   }
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
@@ -956,8 +912,9 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
     if (cw == 0) continue;
     const int p = (cw + 3) / 4;
     if (cw == 1) {
-      Slice1(begin, end, cb, d1, scatter ? order_.data() : nullptr, point_scale, post,
-             point_vertex_.data(), point_weight_.data(), buffers_[part].data(), out, out_stride);
+      Slice<-1>(begin, end, true, cb, cw, d1, 1, scatter ? order_.data() : nullptr, point_scale,
+                post, point_vertex_.data(), point_weight_.data(), buffers_[part].data(), out,
+                out_stride);
       continue;
     }
 #if defined(__x86_64__) && defined(__GNUC__)
