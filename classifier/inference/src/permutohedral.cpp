@@ -69,6 +69,184 @@ struct LinearSteps {
 // table, filled by its own thread.
 inline int HalfOf(uint64_t h) { return static_cast<int>(h >> 63); }
 
+// The enclosing simplices of up to 8 points, lane l of every array for point l: the
+// remainder-0 point `gr` (coordinates 0..d), the ranks (vertex r's key is gr + r, minus d+1
+// where rank > d - r), the lattice direction `dir` of every simplex edge r -> r+1 (mod d+1),
+// and the barycentric weight of every vertex.
+struct Simplices8 {
+  alignas(32) int gr[kMaxDim + 1][8];
+  alignas(32) int rank[kMaxDim + 1][8];
+  alignas(32) int dir[kMaxDim + 1][8];
+  alignas(32) float bary[kMaxDim + 1][8];
+};
+
+// The simplex of the point with features f (d floats; scale: the elevation's per-axis factors)
+// into lane l of `out`: Adams et al.'s construction, with the reference's arithmetic.
+void SimplexOf(const float* f, int d, const float* scale, Simplices8* out, int l) {
+  const int d1 = d + 1;
+  const float inv_d1 = 1.0f / d1;
+  std::array<float, kMaxDim + 1> elevated;
+  std::array<int, kMaxDim + 1> gr, rank;
+  float sm = 0;
+  for (int j = d; j > 0; --j) {
+    const float cf = f[j - 1] * scale[j - 1];
+    elevated[j] = sm - j * cf;
+    sm += cf;
+  }
+  elevated[0] = sm;
+  // The nearest remainder-0 point: each coordinate to the nearer of the multiples of d+1 below
+  // and above it (ties down), as the reference does with ceil and floor; here without branches,
+  // on integers while |e| < 2^22, else with std::ceil/floor.
+  int sum = 0;
+  bool small = true;
+  for (int i = 0; i <= d; ++i) small &= std::abs(elevated[i]) < 4194304.0f;
+  for (int i = 0; i <= d; ++i) {
+    // v only brackets e between two multiples (a v rounded onto an integer N picks N (d+1)
+    // either way), so a multiply by 1 / (d+1) does instead of a division.
+    const float e = elevated[i], v = e * inv_d1;
+    int fi, ci;
+    if (small) {
+      const int ti = static_cast<int>(v);  // toward zero
+      fi = ti - (static_cast<float>(ti) > v);
+      ci = fi + (static_cast<float>(fi) < v);
+    } else {
+      fi = static_cast<int>(std::floor(v));
+      ci = static_cast<int>(std::ceil(v));
+    }
+    const float up = static_cast<float>(ci) * d1, down = static_cast<float>(fi) * d1;
+    const int k = fi + ((up - e < e - down) ? ci - fi : 0);
+    gr[i] = k * d1;
+    sum += k;
+  }
+  std::array<float, kMaxDim + 1> res;
+  for (int i = 0; i <= d; ++i) res[i] = elevated[i] - gr[i];
+  // The reference's ranks (for i < j: res[i] < res[j] ranks i up, else j), each counted in a
+  // register: pairwise increments of the array were a chain of dependent stores.
+  for (int i = 0; i <= d; ++i) {
+    const float ri = res[i];
+    int r = 0;
+    for (int j = 0; j < i; ++j) r += res[j] >= ri;
+    for (int j = i + 1; j <= d; ++j) r += res[j] > ri;
+    rank[i] = r;
+  }
+  // Back onto the plane: rank += sum, and the coordinates whose rank leaves [0, d] wrap by d+1
+  // (sum > 0: the largest ranks down; sum < 0: the smallest up).
+  for (int i = 0; i <= d; ++i) {
+    const int r = rank[i] + sum;
+    const int wrap = (r < 0) - (r >= d1);
+    gr[i] += wrap * d1;
+    rank[i] = r + wrap * d1;
+  }
+  std::array<float, kMaxDim + 2> bary{};
+  for (int i = 0; i <= d; ++i) {
+    const float delta = (elevated[i] - gr[i]) / d1;
+    bary[d - rank[i]] += delta;
+    bary[d + 1 - rank[i]] -= delta;
+  }
+  bary[0] += 1.0f + bary[d + 1];
+  for (int i = 0; i <= d; ++i) {
+    out->gr[i][l] = gr[i];
+    out->rank[i][l] = rank[i];
+    // Edge r -> r+1 is along the coordinate j of rank d - r (j = d: the implicit last).
+    out->dir[d - rank[i]][l] = i;
+    out->bary[i][l] = bary[i];
+  }
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+// SimplexOf for the 8 points of rows rows[0..8) of `features` (d floats per row), one per AVX2
+// lane: the same float operations (the target is AVX2 without FMA, so that nothing is
+// contracted), so the same results bit for bit. Returns false, writing nothing, when an elevated
+// coordinate of a lane is not below 2^22 in magnitude (or NaN), where SimplexOf rounds with
+// std::floor and std::ceil.
+__attribute__((target("avx2"))) bool Simplices8Avx2(const float* features, const int* rows, int d,
+                                                    const float* scale, Simplices8* out) {
+  const int d1 = d + 1;
+  const __m256 d1f = _mm256_set1_ps(static_cast<float>(d1)), inv_d1 = _mm256_set1_ps(1.0f / d1);
+  const __m256i d1i = _mm256_set1_epi32(d1);
+  const __m256i row = _mm256_mullo_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(rows)),
+                                         _mm256_set1_epi32(d));
+  __m256 elevated[kMaxDim + 1];
+  __m256 sm = _mm256_setzero_ps();
+  for (int j = d; j > 0; --j) {
+    const __m256 f =
+        _mm256_i32gather_ps(features, _mm256_add_epi32(row, _mm256_set1_epi32(j - 1)), 4);
+    const __m256 cf = _mm256_mul_ps(f, _mm256_set1_ps(scale[j - 1]));
+    elevated[j] = _mm256_sub_ps(sm, _mm256_mul_ps(_mm256_set1_ps(static_cast<float>(j)), cf));
+    sm = _mm256_add_ps(sm, cf);
+  }
+  elevated[0] = sm;
+  const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  __m256 small = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+  for (int i = 0; i <= d; ++i)
+    small = _mm256_and_ps(small, _mm256_cmp_ps(_mm256_and_ps(elevated[i], abs_mask),
+                                               _mm256_set1_ps(4194304.0f), _CMP_LT_OQ));
+  if (_mm256_movemask_ps(small) != 0xff) return false;
+  // Comparison masks are -1 where true: adding one subtracts 1.
+  __m256i gr[kMaxDim + 1], rank[kMaxDim + 1];
+  __m256 res[kMaxDim + 1];
+  __m256i sum = _mm256_setzero_si256();
+  for (int i = 0; i <= d; ++i) {
+    const __m256 e = elevated[i], v = _mm256_mul_ps(e, inv_d1);
+    const __m256i ti = _mm256_cvttps_epi32(v);
+    const __m256i fi = _mm256_add_epi32(
+        ti, _mm256_castps_si256(_mm256_cmp_ps(_mm256_cvtepi32_ps(ti), v, _CMP_GT_OQ)));
+    const __m256 ff = _mm256_cvtepi32_ps(fi);
+    const __m256i ci = _mm256_sub_epi32(fi, _mm256_castps_si256(_mm256_cmp_ps(ff, v, _CMP_LT_OQ)));
+    const __m256 up = _mm256_mul_ps(_mm256_cvtepi32_ps(ci), d1f), down = _mm256_mul_ps(ff, d1f);
+    const __m256 take_up = _mm256_cmp_ps(_mm256_sub_ps(up, e), _mm256_sub_ps(e, down), _CMP_LT_OQ);
+    const __m256i k = _mm256_castps_si256(
+        _mm256_blendv_ps(_mm256_castsi256_ps(fi), _mm256_castsi256_ps(ci), take_up));
+    gr[i] = _mm256_mullo_epi32(k, d1i);
+    sum = _mm256_add_epi32(sum, k);
+    res[i] = _mm256_sub_ps(e, _mm256_cvtepi32_ps(gr[i]));
+  }
+  for (int i = 0; i <= d; ++i) {
+    __m256i r = _mm256_setzero_si256();
+    for (int j = 0; j < i; ++j)
+      r = _mm256_sub_epi32(r, _mm256_castps_si256(_mm256_cmp_ps(res[j], res[i], _CMP_GE_OQ)));
+    for (int j = i + 1; j <= d; ++j)
+      r = _mm256_sub_epi32(r, _mm256_castps_si256(_mm256_cmp_ps(res[j], res[i], _CMP_GT_OQ)));
+    r = _mm256_add_epi32(r, sum);
+    // wrap = (r < 0) - (r >= d+1)
+    const __m256i wrap = _mm256_sub_epi32(_mm256_cmpgt_epi32(r, _mm256_set1_epi32(d)),
+                                          _mm256_cmpgt_epi32(_mm256_setzero_si256(), r));
+    const __m256i shift = _mm256_mullo_epi32(wrap, d1i);
+    gr[i] = _mm256_add_epi32(gr[i], shift);
+    rank[i] = _mm256_add_epi32(r, shift);
+  }
+  // SimplexOf adds each coordinate's delta to the weight of vertex d - rank and subtracts it
+  // from that of d + 1 - rank: a[r] is the delta added to weight r and dir[r] its coordinate
+  // (the edge r -> r+1's direction). Weight r (0 < r <= d) is then 0 + a[r] - a[r-1] in either
+  // order of the two terms (both round a[r] - a[r-1], and both turn a zero result into +0), and
+  // weight 0 is 0 + a[0] + (1 - a[d]).
+  __m256 delta[kMaxDim + 1], a[kMaxDim + 1] = {};
+  __m256i dir[kMaxDim + 1];
+  for (int i = 0; i <= d; ++i)
+    delta[i] = _mm256_div_ps(_mm256_sub_ps(elevated[i], _mm256_cvtepi32_ps(gr[i])), d1f);
+  for (int r = 0; r <= d; ++r) {
+    dir[r] = _mm256_setzero_si256();
+    const __m256i want = _mm256_set1_epi32(d - r);
+    for (int i = 0; i <= d; ++i) {
+      const __m256i hit = _mm256_cmpeq_epi32(rank[i], want);
+      a[r] = _mm256_blendv_ps(a[r], delta[i], _mm256_castsi256_ps(hit));
+      dir[r] = _mm256_blendv_epi8(dir[r], _mm256_set1_epi32(i), hit);
+    }
+  }
+  const __m256 zero = _mm256_setzero_ps();
+  for (int r = 1; r <= d; ++r)
+    _mm256_store_ps(out->bary[r], _mm256_sub_ps(_mm256_add_ps(zero, a[r]), a[r - 1]));
+  _mm256_store_ps(out->bary[0], _mm256_add_ps(_mm256_add_ps(zero, a[0]),
+                                              _mm256_sub_ps(_mm256_set1_ps(1.0f), a[d])));
+  for (int i = 0; i <= d; ++i) {
+    _mm256_store_si256(reinterpret_cast<__m256i*>(out->gr[i]), gr[i]);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(out->rank[i]), rank[i]);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(out->dir[i]), dir[i]);
+  }
+  return true;
+}
+#endif
+
 // Open-addressing hash from a d-int key (with its Mix(Linear) hash) to a vertex id: slots hold a
 // 32-bit tag of the hash and the id (8 bytes, so a probe rarely leaves one cache line), keys and
 // hashes are stored once per vertex.
@@ -506,7 +684,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   const int d = d_, d1 = d + 1;
   const size_t n = static_cast<size_t>(n_), entries = n * d1;
   std::array<float, kMaxDim> scale{};
-  const float inv_std = std::sqrt(2.0f / 3.0f) * d1, inv_d1 = 1.0f / d1;
+  const float inv_std = std::sqrt(2.0f / 3.0f) * d1;
   for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
   point_vertex_.Reset(entries);
   point_weight_.Reset(entries);
@@ -534,99 +712,56 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
   };
   const LinearSteps steps(d);
+  // The simplices of blocks of 8 points on AVX2 lanes (half the time of this step one by one)
+  // when the CPU has them and the rows' offsets fit the gathers' 32-bit indices.
+  const bool avx2 = CpuHasAvx2Fma() && n * d < (size_t{1} << 31);
   if (n_ >= 4096) region[1] = static_cast<size_t>(n_ / 2) * d1;  // ParallelFor's two parts
   ParallelFor(
       n_,
       [&](long long begin, long long end, int part) {
         size_t lo = region[part], hi = region[part + 1];
-        std::array<float, kMaxDim + 1> elevated{};
-        std::array<float, kMaxDim + 2> bary{};
-        std::array<int, kMaxDim + 1> gr{}, rank{}, dir{};
-        for (long long p = begin; p < end; ++p) {
-          if (p + 16 < end) __builtin_prefetch(features.row(order_[p + 16]).data());
-          const float* f = features.row(order_[p]).data();
-          float sm = 0;
-          for (int j = d; j > 0; --j) {
-            const float cf = f[j - 1] * scale[j - 1];
-            elevated[j] = sm - j * cf;
-            sm += cf;
-          }
-          elevated[0] = sm;
-          // The nearest remainder-0 point: each coordinate to the nearer of the multiples of
-          // d+1 below and above it (ties down), as the reference does with ceil and floor;
-          // here without branches, on integers while |e| < 2^22, else with std::ceil/floor.
-          int sum = 0;
-          bool small = true;
-          for (int i = 0; i <= d; ++i) small &= std::abs(elevated[i]) < 4194304.0f;
-          for (int i = 0; i <= d; ++i) {
-            // v only brackets e between two multiples (a v rounded onto an integer N picks
-            // N (d+1) either way), so a multiply by 1 / (d+1) does instead of a division.
-            const float e = elevated[i], v = e * inv_d1;
-            int fi, ci;
-            if (small) {
-              const int ti = static_cast<int>(v);  // toward zero
-              fi = ti - (static_cast<float>(ti) > v);
-              ci = fi + (static_cast<float>(fi) < v);
-            } else {
-              fi = static_cast<int>(std::floor(v));
-              ci = static_cast<int>(std::ceil(v));
+        Simplices8 block;
+        for (long long p0 = begin; p0 < end; p0 += 8) {
+          const int lanes = static_cast<int>(std::min<long long>(8, end - p0));
+          for (int l = 0; l < lanes && p0 + 16 + l < end; ++l)
+            __builtin_prefetch(features.row(order_[p0 + 16 + l]).data());
+          bool done = false;
+#if defined(__x86_64__) && defined(__GNUC__)
+          if (lanes == 8 && avx2)
+            done = Simplices8Avx2(features.data(), &order_[p0], d, scale.data(), &block);
+#endif
+          if (!done)
+            for (int l = 0; l < lanes; ++l)
+              SimplexOf(features.row(order_[p0 + l]).data(), d, scale.data(), &block, l);
+          for (int l = 0; l < lanes; ++l) {
+            const long long p = p0 + l;
+            const size_t k0 = static_cast<size_t>(p) * d1;
+            std::array<int, kMaxDim + 1> gr;
+            for (int i = 0; i < d; ++i) gr[i] = block.gr[i][l];
+            bool same = p > begin;
+            if (same) {
+              for (int i = 0; i < d; ++i) same &= gr[i] == greedy[(p - 1) * d + i];
+              for (int i = 0; i <= d; ++i) same &= block.rank[i][l] == rank_of[k0 - d1 + i];
             }
-            const float up = static_cast<float>(ci) * d1, down = static_cast<float>(fi) * d1;
-            const int k = fi + ((up - e < e - down) ? ci - fi : 0);
-            gr[i] = k * d1;
-            sum += k;
-          }
-          std::array<float, kMaxDim + 1> res;
-          for (int i = 0; i <= d; ++i) res[i] = elevated[i] - gr[i];
-          // The reference's ranks (for i < j: res[i] < res[j] ranks i up, else j), each counted
-          // in a register: pairwise increments of the array were a chain of dependent stores.
-          for (int i = 0; i <= d; ++i) {
-            const float ri = res[i];
-            int r = 0;
-            for (int j = 0; j < i; ++j) r += res[j] >= ri;
-            for (int j = i + 1; j <= d; ++j) r += res[j] > ri;
-            rank[i] = r;
-          }
-          // Back onto the plane: rank += sum, and the coordinates whose rank leaves [0, d] wrap
-          // by d+1 (sum > 0: the largest ranks down; sum < 0: the smallest up).
-          for (int i = 0; i <= d; ++i) {
-            const int r = rank[i] + sum;
-            const int wrap = (r < 0) - (r >= d1);
-            gr[i] += wrap * d1;
-            rank[i] = r + wrap * d1;
-          }
-          std::fill(bary.begin(), bary.begin() + d + 2, 0.0f);
-          for (int i = 0; i <= d; ++i) {
-            const float delta = (elevated[i] - gr[i]) / d1;
-            bary[d - rank[i]] += delta;
-            bary[d + 1 - rank[i]] -= delta;
-          }
-          bary[0] += 1.0f + bary[d + 1];
-          const size_t k0 = static_cast<size_t>(p) * d1;
-          same_as_prev[p] = p > begin &&
-                            std::equal(gr.begin(), gr.begin() + d, &greedy[(p - 1) * d]) &&
-                            std::equal(rank.begin(), rank.begin() + d1, &rank_of[k0 - d1]);
-          std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
-          for (int i = 0; i <= d; ++i) {
-            rank_of[k0 + i] = static_cast<uint8_t>(rank[i]);
-            // Edge r -> r+1 is along the coordinate j of rank d - r (j = d: the implicit last).
-            dir[d - rank[i]] = i;
-          }
-          // Vertex r+1 = vertex r + 1 - (d+1) e_dir[r]: each hash from the previous Linear.
-          std::array<uint64_t, kMaxDim + 1> h;
-          uint64_t lin = Linear(gr.data(), d);
-          for (int r = 0; r <= d; ++r) {
-            h[r] = Mix(lin);
-            lin += steps.step[dir[r]];
-          }
-          for (int r = 0; r <= d; ++r) {
-            hash[k0 + r] = h[r];
-            point_weight_[k0 + r] = bary[r];
-            edge_dir[k0 + r] = static_cast<uint8_t>(dir[r]);
-            const size_t upper = static_cast<size_t>(HalfOf(hash[k0 + r]));
-            bucket[upper ? hi - 1 : lo] = static_cast<uint32_t>(k0 + r);
-            lo += 1 - upper;
-            hi -= upper;
+            same_as_prev[p] = same;
+            std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
+            for (int i = 0; i <= d; ++i) rank_of[k0 + i] = static_cast<uint8_t>(block.rank[i][l]);
+            // Vertex r+1 = vertex r + 1 - (d+1) e_dir[r]: each hash from the previous Linear.
+            std::array<uint64_t, kMaxDim + 1> h;
+            uint64_t lin = Linear(gr.data(), d);
+            for (int r = 0; r <= d; ++r) {
+              h[r] = Mix(lin);
+              lin += steps.step[block.dir[r][l]];
+            }
+            for (int r = 0; r <= d; ++r) {
+              hash[k0 + r] = h[r];
+              point_weight_[k0 + r] = block.bary[r][l];
+              edge_dir[k0 + r] = static_cast<uint8_t>(block.dir[r][l]);
+              const size_t upper = static_cast<size_t>(HalfOf(h[r]));
+              bucket[upper ? hi - 1 : lo] = static_cast<uint32_t>(k0 + r);
+              lo += 1 - upper;
+              hi -= upper;
+            }
           }
         }
         split[part] = lo;

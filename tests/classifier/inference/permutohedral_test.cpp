@@ -164,6 +164,31 @@ TEST_P(PermutohedralFast, VectorizedLatticeEqualsTheBaselineBitForBit) {
   }
 }
 
+// The AVX2 simplex search builds the same lattice as the baseline one (the same vertices and
+// weights bit for bit), also for points on lattice vertices, on ties, far from the origin (where
+// a block of 8 points falls back to the baseline) and in a last block of fewer than 8 points.
+TEST_P(PermutohedralFast, VectorizedBuildEqualsTheBaselineBitForBit) {
+  for (int d : {1, 3, 6, 16}) {
+    const int n = 5003;
+    Matrix f = ClusteredFeatures(n, d, 40 + d);
+    for (int i = 0; i < n; i += 37) f.row(i).setZero();
+    for (int i = 5; i < n; i += 41) f.row(i) = f.row(i).array().round().matrix();
+    for (int i = 9; i < n; i += 53) f.row(i).setConstant(0.5f);
+    for (int i = 13; i < n; i += 301) f(i, 0) = 3e6f;
+    const Matrix in = testing::RandomMatrix(n, 5, 1.0f, 70 + d);
+    PermutohedralLattice native(f);
+    Matrix from_native, from_baseline;
+    {
+      internal::BaselineOnlyForTesting only;
+      PermutohedralLattice baseline(f);
+      EXPECT_EQ(native.num_vertices(), baseline.num_vertices()) << "d " << d;
+      native.Filter(in, &from_native);
+      baseline.Filter(in, &from_baseline);
+    }
+    EXPECT_EQ(from_native, from_baseline) << "d " << d;
+  }
+}
+
 TEST_P(PermutohedralFast, PointScaleEqualsScaledReference) {
   const int n = 3000, d = 6, c = 13;
   const Matrix f = ClusteredFeatures(n, d, 5);
