@@ -832,17 +832,21 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // 3. Global ids (half 1 after half 0), and the blur links that simplex edges give: vertex
   // r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j, so the successor
   // (key - u_j) of r along j is r+1 and r+1 has a predecessor (key + u_j). Only successors are
-  // stored (-1 unknown, m_ none); predecessors are flags. A point whose simplex is the previous
-  // point's (common in Morton order) adds nothing new.
+  // stored (m_: none, until found); predecessors are flags. A point whose simplex is the
+  // previous point's (common in Morton order) adds nothing new.
   LargeArray<int> next(static_cast<size_t>(d1) * m_);
   LargeArray<uint8_t> has_prev(static_cast<size_t>(d1) * m_);
+  // Which successors the simplex edges gave, by vertex (d+1 bytes each): step 4 reads them in
+  // one stream (reading `next`'s d+1 direction rows instead, the step took 1.4x as long).
+  LargeArray<uint8_t> linked(static_cast<size_t>(d1) * m_);
   ParallelFor(
       static_cast<long long>(entries),
       [&](long long begin, long long end, int) {
         for (long long k = begin; k < end; ++k) point_vertex_[k] += HalfOf(hash[k]) * m0;
         const size_t b0 = next.size() * begin / entries, b1 = next.size() * end / entries;
-        std::fill(next.data() + b0, next.data() + b1, -1);
+        std::fill(next.data() + b0, next.data() + b1, m_);
         std::fill(has_prev.data() + b0, has_prev.data() + b1, uint8_t{0});
+        std::fill(linked.data() + b0, linked.data() + b1, uint8_t{0});
       },
       4096);
   // Each thread the edges of half of the points. A link can be written by both (a vertex shared
@@ -859,6 +863,8 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         const size_t j = dirs[r];
         std::atomic_ref<int>(next[j * m_ + from]).store(to, std::memory_order_relaxed);
         std::atomic_ref<uint8_t>(has_prev[j * m_ + to]).store(1, std::memory_order_relaxed);
+        std::atomic_ref<uint8_t>(linked[static_cast<size_t>(from) * d1 + j])
+            .store(1, std::memory_order_relaxed);
       }
     }
   };
@@ -870,7 +876,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     edges(0, n);
   }
   // 4. The remaining successors key - u_j = key + 1 - (d+1) e_j by hash lookup (read-only
-  // tables; the two halves of the vertices on two threads), absent ones -> m_.
+  // tables; the two halves of the vertices on two threads); absent ones stay m_.
   auto vertex_key = [&](int v) { return v < m0 ? tables[0].key(v) : tables[1].key(v - m0); };
   // A presence bitmap of the vertex hashes (32 bits per vertex, so about 3% false positives):
   // in a sparse lattice most neighbour keys are absent, and a bit answers that without a probe
@@ -899,22 +905,22 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       for (int v = v0; v < v1; ++v) {
         const int* kv = vertex_key(v);
         const int first = pending;
+        const uint8_t* known = &linked[static_cast<size_t>(v) * d1];
         for (int j = 0; j < d1; ++j) {  // without a branch: a quarter of the slots are known
           vertex_of[pending] = v;
           dir_of[pending] = j;
-          pending += next[static_cast<size_t>(j) * m_ + v] < 0;
+          pending += known[j] == 0;
         }
         // The successor keys' hashes, from the vertex key's Linear.
         const uint64_t lin = Linear(kv, d);
         for (int t = first; t < pending; ++t) nh[t] = Mix(lin + steps.step[dir_of[t]]);
         for (int t = first; t < pending; ++t) __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
       }
-      // Without a branch per slot: every slot is set to "none", and the ones whose bit is set
-      // are probed (and overwritten) below.
+      // Without a branch per slot: the ones whose bit is set are probed below (the others stay
+      // "none").
       int probes = 0;
       for (int t = 0; t < pending; ++t) {
         const uint64_t b = bit_of(nh[t]);
-        next[static_cast<size_t>(dir_of[t]) * m_ + vertex_of[t]] = m_;
         probe[probes] = t;
         probes += static_cast<int>(present[b >> 6] >> (b & 63) & 1);
       }
@@ -926,14 +932,14 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         for (int i = 0; i < d; ++i) key[i] = kv[i] + 1;
         if (j < d) key[j] = kv[j] - d;
         const int half = HalfOf(nh[t]);
-        int w = tables[half].Find(key.data(), nh[t]);
-        w = w < 0 ? m_ : w + (half ? m0 : 0);
+        const int found = tables[half].Find(key.data(), nh[t]);
+        if (found < 0) continue;
+        const int w = found + (half ? m0 : 0);
         next[static_cast<size_t>(j) * m_ + v] = w;
         // w may be in the other thread's range: a relaxed atomic byte store (a plain store on
         // x86) keeps the two threads' flags of one word apart.
-        if (w != m_)
-          std::atomic_ref<uint8_t>(has_prev[static_cast<size_t>(j) * m_ + w])
-              .store(1, std::memory_order_relaxed);
+        std::atomic_ref<uint8_t>(has_prev[static_cast<size_t>(j) * m_ + w])
+            .store(1, std::memory_order_relaxed);
       }
     }
   };
