@@ -629,10 +629,22 @@ std::vector<int> MortonOrder(const Matrix& features) {
   const int dims = static_cast<int>(std::min<Eigen::Index>(3, features.cols()));
   std::vector<uint64_t> code(n, 0);
   std::vector<int> order(n);
-  for (Eigen::Index i = 0; i < n; ++i) order[i] = static_cast<int>(i);
-  if (n == 0 || dims == 0) return order;
+  if (n == 0 || dims == 0) {
+    for (Eigen::Index i = 0; i < n; ++i) order[i] = static_cast<int>(i);
+    return order;
+  }
+  // The lowest coordinates, in one pass over the rows per thread.
+  std::array<std::array<float, 3>, 2> part_lo;
+  ParallelFor(n, [&](long long begin, long long end, int part) {
+    std::array<float, 3> lo{};
+    for (int a = 0; a < dims; ++a) lo[a] = features(begin, a);
+    for (long long i = begin; i < end; ++i)
+      for (int a = 0; a < dims; ++a) lo[a] = std::min(lo[a], features(i, a));
+    part_lo[part] = lo;
+  });
   Eigen::Vector3f lo = Eigen::Vector3f::Zero();
-  for (int a = 0; a < dims; ++a) lo[a] = features.col(a).minCoeff();
+  for (int a = 0; a < dims; ++a)
+    lo[a] = n >= 2048 ? std::min(part_lo[0][a], part_lo[1][a]) : part_lo[0][a];
   // Bit b of coordinate a goes to bit 3 b + 2 - a of the code.
   auto spread = [](uint64_t x) {  // bits 0..20 of x to bits 0, 3, 6, ...
     x &= 0x1fffff;
@@ -643,7 +655,13 @@ std::vector<int> MortonOrder(const Matrix& features) {
     x = (x | x << 2) & 0x1249249249249249ull;
     return x;
   };
-  ParallelFor(n, [&](long long begin, long long end, int) {
+  // The codes, and the histograms of all digits of the radix sort below, in one pass.
+  constexpr int kDigitBits = 11, kDigits = (64 + kDigitBits - 1) / kDigitBits;
+  constexpr size_t kBuckets = size_t{1} << kDigitBits;
+  std::vector<std::array<size_t, kBuckets>> counts(2 * kDigits);
+  for (auto& c : counts) c.fill(0);
+  ParallelFor(n, [&](long long begin, long long end, int part) {
+    std::array<size_t, kBuckets>* count = &counts[static_cast<size_t>(part) * kDigits];
     for (long long i = begin; i < end; ++i) {
       uint64_t c = 0;
       for (int a = 0; a < dims; ++a) {
@@ -651,20 +669,30 @@ std::vector<int> MortonOrder(const Matrix& features) {
         c |= spread(static_cast<uint32_t>(v)) << (2 - a);
       }
       code[i] = c;
+      for (int g = 0; g < kDigits; ++g) ++count[g][(c >> (g * kDigitBits)) & (kBuckets - 1)];
     }
   });
-  // Stable LSD radix sort by code (ties keep the row order, as sorting (code, row) pairs).
+  // Stable LSD radix sort by code (ties keep the row order, as sorting (code, row) pairs),
+  // skipping the digits that all codes share.
+  for (Eigen::Index i = 0; i < n; ++i) order[i] = static_cast<int>(i);
   std::vector<uint64_t> code2(n);
   std::vector<int> order2(n);
-  for (int shift = 0; shift < 64; shift += 8) {
-    size_t count[257] = {};
-    for (Eigen::Index i = 0; i < n; ++i) ++count[((code[i] >> shift) & 0xff) + 1];
-    if (count[((code[0] >> shift) & 0xff) + 1] == static_cast<size_t>(n)) continue;  // one bucket
-    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+  for (int g = 0; g < kDigits; ++g) {
+    std::array<size_t, kBuckets> at;
+    size_t total = 0;
+    bool one_bucket = false;
+    for (size_t b = 0; b < kBuckets; ++b) {
+      const size_t c = counts[g][b] + counts[kDigits + g][b];
+      one_bucket |= c == static_cast<size_t>(n);
+      at[b] = total;
+      total += c;
+    }
+    if (one_bucket) continue;
+    const int shift = g * kDigitBits;
     for (Eigen::Index i = 0; i < n; ++i) {
-      const size_t at = count[(code[i] >> shift) & 0xff]++;
-      code2[at] = code[i];
-      order2[at] = order[i];
+      const size_t to = at[(code[i] >> shift) & (kBuckets - 1)]++;
+      code2[to] = code[i];
+      order2[to] = order[i];
     }
     code.swap(code2);
     order.swap(order2);
