@@ -599,6 +599,49 @@ __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool
     }
   }
 }
+
+// Slice8 of two channel blocks of 8 floats per vertex at once (v0 into channels [0, 8) of the
+// rows, v1 into [8, 8 + cw1)): each point's vertex ids and weights read once for both. The
+// same sums as two Slice8 calls.
+__attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bool whole1, int cw1,
+                                              int d1, const int* order, const float* point_scale,
+                                              float post, const int* point_vertex,
+                                              const float* point_weight, const float* v0,
+                                              const float* v1, float* out, int out_stride) {
+  constexpr int s = 8;
+  alignas(32) float y[8];
+  constexpr int kPointsAhead = 16;
+  for (long long i = begin; i < end; ++i) {
+    if (i + kPointsAhead < end) {
+      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+      for (int r = 0; r < d1; ++r) {
+        __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
+        __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
+      }
+      if (order)
+        __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride, 1);
+    }
+    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
+    const float* pw = point_weight + static_cast<size_t>(i) * d1;
+    float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride;
+    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
+    __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
+    for (int r = 0; r < d1; ++r) {
+      const __m256 wr = _mm256_set1_ps(pw[r]);
+      const size_t at = static_cast<size_t>(pv[r]) * s;
+      acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(wr, _mm256_loadu_ps(v0 + at)));
+      acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(wr, _mm256_loadu_ps(v1 + at)));
+    }
+    _mm256_storeu_ps(dst, _mm256_mul_ps(acc0, _mm256_set1_ps(w)));
+    acc1 = _mm256_mul_ps(acc1, _mm256_set1_ps(w));
+    if (whole1) {
+      _mm256_storeu_ps(dst + 8, acc1);
+    } else {
+      _mm256_store_ps(y, acc1);
+      std::copy_n(y, cw1, dst + 8);
+    }
+  }
+}
 #endif
 
 // Calls fn(std::integral_constant<int, kP>()) for the packet count p (1..4 unrolled, else 0).
@@ -1076,6 +1119,14 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
   if (c == 0 || begin >= end) return;
   const float* point_scale = scale_.empty() ? nullptr : scale_.data();
   const float post = std::ldexp(1.0f, -d1);  // the blur's 2^-(d+1), see SplatAndBlur
+#if defined(__x86_64__) && defined(__GNUC__)
+  if (c_first_ == 8 && c > 12 && CpuHasAvx2Fma()) {  // two blocks of 8 floats per vertex
+    Slice8x2(begin, end, 16 <= out_stride, c - 8, d1, scatter ? order_.data() : nullptr,
+             point_scale, post, point_vertex_.data(), point_weight_.data(), buffers_[0].data(),
+             buffers_[1].data(), out, out_stride);
+    return;
+  }
+#endif
   for (int part = 0; part < 2; ++part) {
     const int cb = part == 0 ? 0 : c_first_, cw = part == 0 ? c_first_ : c - c_first_;
     if (cw == 0) continue;
