@@ -422,8 +422,7 @@ class FastLoop {
       }
     });
     for (int t = 0; t < iterations; ++t) {
-      ls.SplatBlur(a_.data(), stride, c, true);
-      la.SplatBlur(a_.data(), stride, c, true);
+      ls.SplatBlurWith(la, a_.data(), stride, c);
       internal::ParallelFor(n_, [&](long long b, long long e, int) {
         // Padding lanes stay 0 (the slices write 0 or nothing there).
         std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);

@@ -510,24 +510,37 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
 // cannot contract a multiply and an add (with FMA enabled GCC did): the sums are rounded exactly
 // as in the templates. A target attribute, not a file flag: no inline function of a shared
 // header gets an AVX2 body.
-__attribute__((target("avx2"))) void SplatAndBlur8(
-    const float* in, int in_stride, bool whole, int c0, int cw, int n, int d1, const int* order,
-    const float* point_scale, const int* point_vertex, const float* point_weight,
-    const int* const* chains, const size_t* const* chain_begin, int m, float* a) {
+//
+// The splat of the points into the vertices of kL lattices that visit the points in one order
+// (the dense CRF's two kernels), each point's channels read once for all of them.
+struct SplatTarget {
+  int d1;                    // the lattice's d + 1
+  const float* point_scale;  // nullptr: 1
+  const int* point_vertex;
+  const float* point_weight;
+  int m;     // vertices
+  float* a;  // (m + 1) x 8 floats
+};
+template <int kL>
+__attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool whole, int c0,
+                                            int cw, int n, const int* order,
+                                            const SplatTarget* targets) {
   constexpr int s = 8;
-  std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
+  for (int l = 0; l < kL; ++l)
+    std::fill_n(targets[l].a, static_cast<size_t>(targets[l].m + 1) * s, 0.0f);
   alignas(32) float fixed[8] = {};
   constexpr int kPointsAhead = 16;
   for (int i = 0; i < n; ++i) {
     if (order && i + 2 * kPointsAhead < n)
       __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
-    if (i + kPointsAhead < n) {
-      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      for (int r = 0; r < d1; ++r) __builtin_prefetch(a + static_cast<size_t>(pa[r]) * s);
-    }
+    if (i + kPointsAhead < n)
+      for (int l = 0; l < kL; ++l) {
+        const int d1 = targets[l].d1;
+        const int* pa = targets[l].point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
+        for (int r = 0; r < d1; ++r)
+          __builtin_prefetch(targets[l].a + static_cast<size_t>(pa[r]) * s);
+      }
     const float* src = in + static_cast<size_t>(order ? order[i] : i) * in_stride + c0;
-    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
-    const float* pw = point_weight + static_cast<size_t>(i) * d1;
     __m256 x;
     if (whole) {
       x = _mm256_loadu_ps(src);
@@ -535,13 +548,25 @@ __attribute__((target("avx2"))) void SplatAndBlur8(
       std::copy_n(src, cw, fixed);
       x = _mm256_load_ps(fixed);
     }
-    if (point_scale) x = _mm256_mul_ps(x, _mm256_set1_ps(point_scale[i]));
-    for (int r = 0; r < d1; ++r) {
-      float* y = a + static_cast<size_t>(pv[r]) * s;
-      _mm256_storeu_ps(y,
-                       _mm256_add_ps(_mm256_loadu_ps(y), _mm256_mul_ps(_mm256_set1_ps(pw[r]), x)));
+    for (int l = 0; l < kL; ++l) {
+      const SplatTarget& t = targets[l];
+      const int d1 = t.d1;
+      const int* pv = t.point_vertex + static_cast<size_t>(i) * d1;
+      const float* pw = t.point_weight + static_cast<size_t>(i) * d1;
+      const __m256 xl = t.point_scale ? _mm256_mul_ps(x, _mm256_set1_ps(t.point_scale[i])) : x;
+      for (int r = 0; r < d1; ++r) {
+        float* y = t.a + static_cast<size_t>(pv[r]) * s;
+        _mm256_storeu_ps(
+            y, _mm256_add_ps(_mm256_loadu_ps(y), _mm256_mul_ps(_mm256_set1_ps(pw[r]), xl)));
+      }
     }
   }
+}
+
+// The blur of SplatAndBlur<2> in place on 8 floats per vertex.
+__attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
+                                           const size_t* const* chain_begin, float* a) {
+  constexpr int s = 8;
   const __m256 half = _mm256_set1_ps(0.5f);
   constexpr int kAhead = 128;
   for (int j = 0; j < d1; ++j)
@@ -1080,9 +1105,15 @@ const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_str
   a.Reserve(static_cast<size_t>(m_ + 1) * s);
 #if defined(__x86_64__) && defined(__GNUC__)
   if (p == 2 && CpuHasAvx2Fma()) {
-    SplatAndBlur8(in, in_stride, c0 + s <= in_stride, c0, cw, n_, d1,
-                  ordered ? nullptr : order_.data(), scale_.empty() ? nullptr : scale_.data(),
-                  point_vertex_.data(), point_weight_.data(), chains, chain_begin, m_, a.data());
+    const SplatTarget target{d1,
+                             scale_.empty() ? nullptr : scale_.data(),
+                             point_vertex_.data(),
+                             point_weight_.data(),
+                             m_,
+                             a.data()};
+    Splat8<1>(in, in_stride, c0 + s <= in_stride, c0, cw, n_, ordered ? nullptr : order_.data(),
+              &target);
+    Blur8(d1, chains, chain_begin, a.data());
     return a.data();
   }
 #endif
@@ -1111,6 +1142,48 @@ void PermutohedralLattice::SplatBlur(const float* in, int in_stride, int channel
   } else {
     SplatBlurChannels(in, in_stride, in_lattice_order, 0, c, 0);
   }
+}
+
+void PermutohedralLattice::SplatBlurWith(const PermutohedralLattice& other, const float* in,
+                                         int in_stride, int channels) const {
+  if (other.n_ != n_)
+    throw std::invalid_argument("PermutohedralLattice::SplatBlurWith: the point counts differ");
+#if defined(__x86_64__) && defined(__GNUC__)
+  // Two blocks of 8 floats per vertex (13 to 16 channels, as SplatBlur splits them): each thread
+  // splats its block into both lattices in one pass over the points, then blurs both.
+  if (n_ > 0 && channels > 12 && channels <= 16 && CpuHasAvx2Fma()) {
+    for (const PermutohedralLattice* l : {this, &other}) {
+      l->channels_ = channels;
+      l->c_first_ = 8;
+    }
+    auto run = [&](int part) {
+      const int c0 = part == 0 ? 0 : 8, cw = part == 0 ? 8 : channels - 8;
+      SplatTarget targets[2];
+      int t = 0;
+      for (const PermutohedralLattice* l : {this, &other}) {
+        l->buffers_[part].Reserve(static_cast<size_t>(l->m_ + 1) * 8);
+        targets[t++] = SplatTarget{l->d_ + 1,
+                                   l->scale_.empty() ? nullptr : l->scale_.data(),
+                                   l->point_vertex_.data(),
+                                   l->point_weight_.data(),
+                                   l->m_,
+                                   l->buffers_[part].data()};
+      }
+      Splat8<2>(in, in_stride, c0 + 8 <= in_stride, c0, cw, n_, nullptr, targets);
+      for (const PermutohedralLattice* l : {this, &other}) {
+        const int* chains[2] = {l->chains_[0].data(), l->chains_[1].data()};
+        const size_t* chain_begin[2] = {l->chain_begin_[0].data(), l->chain_begin_[1].data()};
+        Blur8(l->d_ + 1, chains, chain_begin, l->buffers_[part].data());
+      }
+    };
+    std::thread worker(run, 1);
+    run(0);
+    worker.join();
+    return;
+  }
+#endif
+  SplatBlur(in, in_stride, channels, true);
+  other.SplatBlur(in, in_stride, channels, true);
 }
 
 void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatter, float* out,

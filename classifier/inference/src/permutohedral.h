@@ -59,6 +59,12 @@ class PermutohedralLattice {
   /// written in whole packets of 4 floats where the stride leaves room: the values of `in` past
   /// `channels` up to the next multiple of 4 must then be 0, and SliceRows may write 0 there.
   void SplatBlur(const float* in, int in_stride, int channels, bool in_lattice_order) const;
+  /// SplatBlur(in, in_stride, channels, true) on this lattice and on `other`, which must visit the
+  /// same points in the same order (other.order() == order(); another point count is
+  /// std::invalid_argument): with 13 to 16 channels on AVX2 each thread reads its channels of a
+  /// point once for both lattices. The same sums.
+  void SplatBlurWith(const PermutohedralLattice& other, const float* in, int in_stride,
+                     int channels) const;
   void SliceRows(long long begin, long long end, float* out, int out_stride) const;
 
   /// Lattice position -> point.

@@ -189,6 +189,44 @@ TEST_P(PermutohedralFast, VectorizedBuildEqualsTheBaselineBitForBit) {
   }
 }
 
+// Two lattices in one point order splatted and blurred together equal each splatted and blurred
+// alone, bit for bit (the pair's one pass over the points for 13 to 16 channels, else two
+// SplatBlur calls); another point count is refused.
+TEST_P(PermutohedralFast, SplatBlurWithEqualsTwoSplatBlurs) {
+  const int n = 6000;
+  const Matrix fa = ClusteredFeatures(n, 6, 81), fb = ClusteredFeatures(n, 4, 82) * 0.3f;
+  const std::vector<int> order = MortonOrder(fa);
+  PermutohedralLattice a(fa, order), b(fb, order);
+  std::vector<float> sa(n), sb(n);
+  for (int i = 0; i < n; ++i) {
+    sa[i] = 0.5f + 0.001f * (i % 997);
+    sb[i] = 1.5f - 0.002f * (i % 331);
+  }
+  a.SetPointScale(sa);
+  b.SetPointScale(sb);
+  for (int c : {5, 13, 16}) {
+    const int stride = 16;
+    std::vector<float> in(static_cast<size_t>(n) * stride, 0.0f);
+    const Matrix values = testing::RandomMatrix(n, c, 1.0f, 90 + c);
+    for (int i = 0; i < n; ++i)
+      for (int k = 0; k < c; ++k) in[static_cast<size_t>(i) * stride + k] = values(i, k);
+    auto slices = [&](const PermutohedralLattice& l) {
+      std::vector<float> out(static_cast<size_t>(n) * stride, 0.0f);
+      l.SliceRows(0, n, out.data(), stride);
+      return out;
+    };
+    a.SplatBlurWith(b, in.data(), stride, c);
+    const std::vector<float> pa = slices(a), pb = slices(b);
+    a.SplatBlur(in.data(), stride, c, true);
+    b.SplatBlur(in.data(), stride, c, true);
+    EXPECT_EQ(pa, slices(a)) << c << " channels";
+    EXPECT_EQ(pb, slices(b)) << c << " channels";
+  }
+  PermutohedralLattice fewer(fa.topRows(n - 1));
+  std::vector<float> in(static_cast<size_t>(n) * 16, 0.0f);
+  EXPECT_THROW(a.SplatBlurWith(fewer, in.data(), 16, 13), std::invalid_argument);
+}
+
 TEST_P(PermutohedralFast, PointScaleEqualsScaledReference) {
   const int n = 3000, d = 6, c = 13;
   const Matrix f = ClusteredFeatures(n, d, 5);
