@@ -511,6 +511,12 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
 // as in the templates. A target attribute, not a file flag: no inline function of a shared
 // header gets an AVX2 body.
 //
+// Lattices of fewer vertices than this keep their rows (8 floats each, 2 MiB) in the core's
+// caches through a pass: their splat, blur and slice do not prefetch vertex rows, which there only
+// costs instructions (the 29.6k-vertex appearance lattice of the 300k-point benchmark: its splat
+// 0.8 ms faster per mean-field iteration without).
+constexpr int kPrefetchFromVertices = 65536;
+
 // The splat of the points into the vertices of kL lattices that visit the points in one order
 // (the dense CRF's two kernels), each point's channels read once for all of them.
 struct SplatTarget {
@@ -535,6 +541,7 @@ __attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool
       __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
     if (i + kPointsAhead < n)
       for (int l = 0; l < kL; ++l) {
+        if (targets[l].m < kPrefetchFromVertices) continue;
         const int d1 = targets[l].d1;
         const int* pa = targets[l].point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
         for (int r = 0; r < d1; ++r)
@@ -565,7 +572,7 @@ __attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool
 
 // The blur of SplatAndBlur<2> in place on 8 floats per vertex.
 __attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
-                                           const size_t* const* chain_begin, float* a) {
+                                           const size_t* const* chain_begin, int m, float* a) {
   constexpr int s = 8;
   const __m256 half = _mm256_set1_ps(0.5f);
   constexpr int kAhead = 128;
@@ -575,8 +582,10 @@ __attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
       const int* end = chains[part] + chain_begin[part][j + 1];
       while (c < end) {
         const int len = *c++;
-        for (int t = 0; t <= len; ++t)
-          if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
+        if (m >= kPrefetchFromVertices)
+          for (int t = 0; t <= len; ++t)
+            if (c + kAhead + t < end)
+              __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
         __m256 prev = _mm256_setzero_ps(), cur = _mm256_loadu_ps(a + static_cast<size_t>(c[0]) * s);
         for (int t = 0; t < len; ++t) {
           const __m256 next = t + 1 < len ? _mm256_loadu_ps(a + static_cast<size_t>(c[t + 1]) * s)
@@ -631,7 +640,7 @@ __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool
 __attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bool whole1, int cw1,
                                               int d1, const int* order, const float* point_scale,
                                               float post, const int* point_vertex,
-                                              const float* point_weight, const float* v0,
+                                              const float* point_weight, int m, const float* v0,
                                               const float* v1, float* out, int out_stride) {
   constexpr int s = 8;
   alignas(32) float y[8];
@@ -639,10 +648,11 @@ __attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bo
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      for (int r = 0; r < d1; ++r) {
-        __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
-        __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
-      }
+      if (m >= kPrefetchFromVertices)
+        for (int r = 0; r < d1; ++r) {
+          __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
+          __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
+        }
       if (order)
         __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride, 1);
     }
@@ -1113,7 +1123,7 @@ const float* PermutohedralLattice::SplatBlurChannels(const float* in, int in_str
                              a.data()};
     Splat8<1>(in, in_stride, c0 + s <= in_stride, c0, cw, n_, ordered ? nullptr : order_.data(),
               &target);
-    Blur8(d1, chains, chain_begin, a.data());
+    Blur8(d1, chains, chain_begin, m_, a.data());
     return a.data();
   }
 #endif
@@ -1173,7 +1183,7 @@ void PermutohedralLattice::SplatBlurWith(const PermutohedralLattice& other, cons
       for (const PermutohedralLattice* l : {this, &other}) {
         const int* chains[2] = {l->chains_[0].data(), l->chains_[1].data()};
         const size_t* chain_begin[2] = {l->chain_begin_[0].data(), l->chain_begin_[1].data()};
-        Blur8(l->d_ + 1, chains, chain_begin, l->buffers_[part].data());
+        Blur8(l->d_ + 1, chains, chain_begin, l->m_, l->buffers_[part].data());
       }
     };
     std::thread worker(run, 1);
@@ -1195,7 +1205,7 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
 #if defined(__x86_64__) && defined(__GNUC__)
   if (c_first_ == 8 && c > 12 && CpuHasAvx2Fma()) {  // two blocks of 8 floats per vertex
     Slice8x2(begin, end, 16 <= out_stride, c - 8, d1, scatter ? order_.data() : nullptr,
-             point_scale, post, point_vertex_.data(), point_weight_.data(), buffers_[0].data(),
+             point_scale, post, point_vertex_.data(), point_weight_.data(), m_, buffers_[0].data(),
              buffers_[1].data(), out, out_stride);
     return;
   }
