@@ -339,6 +339,15 @@ using ConstPacketMap = Eigen::Map<const Packet>;
 // smoothness lattice's values fit in the core's cache.
 constexpr int RowFloats(int kP) { return kP > 0 ? 4 * kP : 1; }
 
+// Whether the splat, blur and slice prefetch the vertex rows (row_floats each) of m vertices:
+// under 2 MiB of rows they stay in the core's caches through a pass, and the prefetches only cost
+// instructions (without them, for the 300k-point benchmark, the 29.6k-vertex appearance
+// lattice's 8-float splat 0.8 ms faster per mean-field iteration, and the 379k-vertex smoothness
+// lattice's one-channel normalization 8.4 -> 7.0 ms).
+inline bool PrefetchRows(int m, int row_floats) {
+  return static_cast<size_t>(m) * row_floats * sizeof(float) >= (size_t{2} << 20);
+}
+
 // Splat and blur of one channel block of kP packets (kP = 0: `p` packets at run time; kP = -1:
 // one channel) into `a` ((m + 1) x 4p floats, one float for kP = -1). Splat: the points' values
 // (channels [c0, c0 + cw) of their rows at `in`, row order[i] for lattice position i, or row i
@@ -358,6 +367,7 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
   const int p = kP > 0 ? kP : p_runtime;
   const int s = kP != 0 ? RowFloats(kP) : 4 * p;
   std::fill_n(a, static_cast<size_t>(m + 1) * s, 0.0f);
+  const bool prefetch = PrefetchRows(m, s);
   using Row = Eigen::Array<float, RowFloats(kP), 1>;
   using RowMap = Eigen::Map<Row>;
   using ConstRowMap = Eigen::Map<const Row>;
@@ -368,7 +378,7 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
   for (int i = 0; i < n; ++i) {
     if (order && i + 2 * kPointsAhead < n)
       __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
-    if (i + kPointsAhead < n) {
+    if (prefetch && i + kPointsAhead < n) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
       for (int r = 0; r < d1; ++r) __builtin_prefetch(a + static_cast<size_t>(pa[r]) * s);
     }
@@ -412,8 +422,10 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
         const int len = *c++;
         // The rows about 50 chains ahead, some 130 vertex visits: 24 entries ahead left the
         // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
-        for (int t = 0; t <= len; ++t)
-          if (c + kAhead + t < end) __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
+        if (prefetch)
+          for (int t = 0; t <= len; ++t)
+            if (c + kAhead + t < end)
+              __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
         if constexpr (kP != 0) {
           Row rprev = Row::Zero(), rcur = ConstRowMap(a + static_cast<size_t>(c[0]) * s);
           for (int t = 0; t < len; ++t) {
@@ -459,9 +471,10 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
 template <int kP>
 void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, int p_runtime,
            const int* order, const float* point_scale, float post, const int* point_vertex,
-           const float* point_weight, const float* v, float* out, int out_stride) {
+           const float* point_weight, int m, const float* v, float* out, int out_stride) {
   const int p = kP > 0 ? kP : p_runtime;
   const int s = kP != 0 ? RowFloats(kP) : 4 * p;
+  const bool prefetch = PrefetchRows(m, s);
   using Row = Eigen::Array<float, RowFloats(kP), 1>;
   std::vector<Packet> dynamic(kP != 0 ? 0 : p);
   std::vector<float> dynamic_y(kP != 0 ? 0 : s);
@@ -469,7 +482,8 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
+      if (prefetch)
+        for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
       if (order)
         __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
     }
@@ -510,12 +524,6 @@ void Slice(long long begin, long long end, bool whole, int c0, int cw, int d1, i
 // cannot contract a multiply and an add (with FMA enabled GCC did): the sums are rounded exactly
 // as in the templates. A target attribute, not a file flag: no inline function of a shared
 // header gets an AVX2 body.
-//
-// Lattices of fewer vertices than this keep their rows (8 floats each, 2 MiB) in the core's
-// caches through a pass: their splat, blur and slice do not prefetch vertex rows, which there only
-// costs instructions (the 29.6k-vertex appearance lattice of the 300k-point benchmark: its splat
-// 0.8 ms faster per mean-field iteration without).
-constexpr int kPrefetchFromVertices = 65536;
 
 // The splat of the points into the vertices of kL lattices that visit the points in one order
 // (the dense CRF's two kernels), each point's channels read once for all of them.
@@ -541,7 +549,7 @@ __attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool
       __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
     if (i + kPointsAhead < n)
       for (int l = 0; l < kL; ++l) {
-        if (targets[l].m < kPrefetchFromVertices) continue;
+        if (!PrefetchRows(targets[l].m, s)) continue;
         const int d1 = targets[l].d1;
         const int* pa = targets[l].point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
         for (int r = 0; r < d1; ++r)
@@ -582,7 +590,7 @@ __attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
       const int* end = chains[part] + chain_begin[part][j + 1];
       while (c < end) {
         const int len = *c++;
-        if (m >= kPrefetchFromVertices)
+        if (PrefetchRows(m, s))
           for (int t = 0; t <= len; ++t)
             if (c + kAhead + t < end)
               __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
@@ -605,14 +613,16 @@ __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool
                                             int cw, int d1, const int* order,
                                             const float* point_scale, float post,
                                             const int* point_vertex, const float* point_weight,
-                                            const float* v, float* out, int out_stride) {
+                                            int m, const float* v, float* out, int out_stride) {
   constexpr int s = 8;
+  const bool prefetch = PrefetchRows(m, s);
   alignas(32) float y[8];
   constexpr int kPointsAhead = 16;
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
+      if (prefetch)
+        for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
       if (order)
         __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
     }
@@ -648,7 +658,7 @@ __attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bo
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      if (m >= kPrefetchFromVertices)
+      if (PrefetchRows(m, s))
         for (int r = 0; r < d1; ++r) {
           __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
           __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
@@ -1216,23 +1226,23 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
     const int p = (cw + 3) / 4;
     if (cw == 1) {
       Slice<-1>(begin, end, true, cb, cw, d1, 1, scatter ? order_.data() : nullptr, point_scale,
-                post, point_vertex_.data(), point_weight_.data(), buffers_[part].data(), out,
+                post, point_vertex_.data(), point_weight_.data(), m_, buffers_[part].data(), out,
                 out_stride);
       continue;
     }
 #if defined(__x86_64__) && defined(__GNUC__)
     if (p == 2 && CpuHasAvx2Fma()) {
       Slice8(begin, end, cb + 8 <= out_stride, cb, cw, d1, scatter ? order_.data() : nullptr,
-             point_scale, post, point_vertex_.data(), point_weight_.data(), buffers_[part].data(),
-             out, out_stride);
+             point_scale, post, point_vertex_.data(), point_weight_.data(), m_,
+             buffers_[part].data(), out, out_stride);
       continue;
     }
 #endif
     WithPackets(p, [&](auto kp) {
       Slice<decltype(kp)::value>(begin, end, cb + 4 * p <= out_stride, cb, cw, d1, p,
                                  scatter ? order_.data() : nullptr, point_scale, post,
-                                 point_vertex_.data(), point_weight_.data(), buffers_[part].data(),
-                                 out, out_stride);
+                                 point_vertex_.data(), point_weight_.data(), m_,
+                                 buffers_[part].data(), out, out_stride);
     });
   }
 }
