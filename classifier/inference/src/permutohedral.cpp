@@ -1086,12 +1086,30 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     for (int j = 0; j < d1; ++j) {
       const int* nx = next.data() + static_cast<size_t>(j) * m_;
       const uint8_t* hp = has_prev.data() + static_cast<size_t>(j) * m_;
-      for (int v = v_begin; v < v_end; ++v) {
-        if (hp[v] || nx[v] == m_) continue;
+      // The chain starts (no predecessor, a successor) of 16 vertices at a time as a bit mask,
+      // so that the three quarters of the vertices that start no chain cost no branch each.
+      auto walk_from = [&](int v) {
         const size_t len_at = at++;
         for (int w = v; w != m_; w = nx[w]) out[at++] = w;
         out[len_at] = static_cast<int>(at - len_at - 1);
+      };
+      int v = v_begin;
+#if defined(__x86_64__) && defined(__GNUC__)
+      const __m128i none = _mm_set1_epi32(m_), zero = _mm_setzero_si128();
+      for (; v + 16 <= v_end; v += 16) {
+        const int no_prev = _mm_movemask_epi8(
+            _mm_cmpeq_epi8(_mm_loadu_si128(reinterpret_cast<const __m128i*>(hp + v)), zero));
+        int has_next = 0;
+        for (int q = 0; q < 4; ++q) {
+          const __m128i x = _mm_loadu_si128(reinterpret_cast<const __m128i*>(nx + v + 4 * q));
+          has_next |= _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(x, none))) << (4 * q);
+        }
+        for (unsigned starts = no_prev & ~has_next & 0xffff; starts != 0; starts &= starts - 1)
+          walk_from(v + __builtin_ctz(starts));
       }
+#endif
+      for (; v < v_end; ++v)
+        if (!hp[v] && nx[v] != m_) walk_from(v);
       chain_begin_[t][j + 1] = at;
     }
   };
