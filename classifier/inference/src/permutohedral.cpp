@@ -1019,18 +1019,19 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       const int v1 = std::min(v_end, v0 + kBlock);
       int pending = 0;
       for (int v = v0; v < v1; ++v) {
-        const int* kv = vertex_key(v);
-        const int first = pending;
+        // The successor keys' hashes, from the vertex key's Linear, of the slots the simplex
+        // edges left unknown: all d+1 computed and the known ones dropped without a branch (a
+        // quarter of the slots are known, unpredictably: loops over just the unknown ones ended
+        // in a mispredicted branch).
+        const uint64_t lin = Linear(vertex_key(v), d);
         const uint8_t* known = &linked[static_cast<size_t>(v) * d1];
-        for (int j = 0; j < d1; ++j) {  // without a branch: a quarter of the slots are known
+        for (int j = 0; j < d1; ++j) {
           vertex_of[pending] = v;
           dir_of[pending] = j;
+          nh[pending] = Mix(lin + steps.step[j]);
+          __builtin_prefetch(&present[bit_of(nh[pending]) >> 6]);
           pending += known[j] == 0;
         }
-        // The successor keys' hashes, from the vertex key's Linear.
-        const uint64_t lin = Linear(kv, d);
-        for (int t = first; t < pending; ++t) nh[t] = Mix(lin + steps.step[dir_of[t]]);
-        for (int t = first; t < pending; ++t) __builtin_prefetch(&present[bit_of(nh[t]) >> 6]);
       }
       // Without a branch per slot: the ones whose bit is set are probed below (the others stay
       // "none").
