@@ -339,6 +339,12 @@ using ConstPacketMap = Eigen::Map<const Packet>;
 // smoothness lattice's values fit in the core's cache.
 constexpr int RowFloats(int kP) { return kP > 0 ? 4 * kP : 1; }
 
+// The chains (see `chains_`): vertex ids, the last of each chain with the sign bit set, and after
+// the last chain of each array kChainsPadding ids of the blur's zero row m, so that the blur can
+// read one entry and prefetch kChainsAhead entries ahead without a bound check.
+constexpr int kChainId = 0x7fffffff;
+constexpr int kChainsAhead = 128, kChainsPadding = kChainsAhead + 1;
+
 // Whether the splat, blur and slice prefetch the vertex rows (row_floats each) of m vertices:
 // under 2 MiB of rows they stay in the core's caches through a pass, and the prefetches only cost
 // instructions (without them, for the 300k-point benchmark, the 29.6k-vertex appearance
@@ -409,57 +415,53 @@ void SplatAndBlur(const float* in, int in_stride, bool whole, int c0, int cw, in
       }
     }
   }
-  std::vector<Packet> d_prev(kP != 0 ? 0 : p), d_cur(kP != 0 ? 0 : p), d_next(kP != 0 ? 0 : p);
+  // One loop over a direction's entries (no loop per chain, whose end a branch mispredicted
+  // about once a chain): the next entry's row is read for every entry and dropped at the end of
+  // a chain (multiplied by 0: a zero of either sign, which adds nothing), and so is the
+  // previous row at its start.
+  std::vector<Packet> d_prev(kP != 0 ? 0 : p), d_cur(kP != 0 ? 0 : p), d_after(kP != 0 ? 0 : p);
   Packet* prev = d_prev.data();
   Packet* cur = d_cur.data();
-  Packet* next = d_next.data();
-  constexpr int kAhead = 128;
+  Packet* after = d_after.data();
   for (int j = 0; j < d1; ++j)
     for (int part = 0; part < 2; ++part) {
       const int* c = chains[part] + chain_begin[part][j];
       const int* end = chains[part] + chain_begin[part][j + 1];
-      while (c < end) {
-        const int len = *c++;
-        // The rows about 50 chains ahead, some 130 vertex visits: 24 entries ahead left the
-        // smoothness blur waiting on memory (a length read as an id only wastes a prefetch).
-        if (prefetch)
-          for (int t = 0; t <= len; ++t)
-            if (c + kAhead + t < end)
-              __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
-        if constexpr (kP != 0) {
-          Row rprev = Row::Zero(), rcur = ConstRowMap(a + static_cast<size_t>(c[0]) * s);
-          for (int t = 0; t < len; ++t) {
-            const Row rnext =
-                t + 1 < len ? Row(ConstRowMap(a + static_cast<size_t>(c[t + 1]) * s)) : Row::Zero();
-            Row r = rcur + 0.5f * rprev;
-            r += 0.5f * rnext;
-            RowMap(a + static_cast<size_t>(c[t]) * s) = r;
-            rprev = rcur;
-            rcur = rnext;
-          }
-        } else {
+      if (c == end) continue;
+      if constexpr (kP != 0) {
+        Row rprev = Row::Zero(), rcur = ConstRowMap(a + static_cast<size_t>(c[0] & kChainId) * s);
+        for (; c < end; ++c) {
+          // The rows some 130 vertex visits ahead: 24 left the smoothness blur waiting on memory.
+          if (prefetch) __builtin_prefetch(a + static_cast<size_t>(c[kChainsAhead] & kChainId) * s);
+          const int e = c[0];
+          const float keep = static_cast<float>((static_cast<unsigned>(e) >> 31) ^ 1u);
+          const Row rafter = ConstRowMap(a + static_cast<size_t>(c[1] & kChainId) * s);
+          Row r = rcur + 0.5f * rprev;
+          r += 0.5f * (rafter * keep);
+          RowMap(a + static_cast<size_t>(e & kChainId) * s) = r;
+          rprev = rcur * keep;
+          rcur = rafter;
+        }
+      } else {
+        for (int q = 0; q < p; ++q) {
+          prev[q].setZero();
+          cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0] & kChainId) * s + 4 * q);
+        }
+        for (; c < end; ++c) {
+          if (prefetch) __builtin_prefetch(a + static_cast<size_t>(c[kChainsAhead] & kChainId) * s);
+          const int e = c[0];
+          const float keep = static_cast<float>((static_cast<unsigned>(e) >> 31) ^ 1u);
+          const float* xa = a + static_cast<size_t>(c[1] & kChainId) * s;
+          float* y = a + static_cast<size_t>(e & kChainId) * s;
           for (int q = 0; q < p; ++q) {
-            prev[q].setZero();
-            cur[q] = ConstPacketMap(a + static_cast<size_t>(c[0]) * s + 4 * q);
-          }
-          for (int t = 0; t < len; ++t) {
-            if (t + 1 < len) {
-              const float* xn = a + static_cast<size_t>(c[t + 1]) * s;
-              for (int q = 0; q < p; ++q) next[q] = ConstPacketMap(xn + 4 * q);
-            } else {
-              for (int q = 0; q < p; ++q) next[q].setZero();
-            }
-            float* y = a + static_cast<size_t>(c[t]) * s;
-            for (int q = 0; q < p; ++q) {
-              Packet r = cur[q] + 0.5f * prev[q];
-              r += 0.5f * next[q];
-              PacketMap(y + 4 * q) = r;
-              prev[q] = cur[q];
-              cur[q] = next[q];
-            }
+            after[q] = ConstPacketMap(xa + 4 * q);
+            Packet r = cur[q] + 0.5f * prev[q];
+            r += 0.5f * (after[q] * keep);
+            PacketMap(y + 4 * q) = r;
+            prev[q] = cur[q] * keep;
+            cur[q] = after[q];
           }
         }
-        c += len;
       }
     }
 }
@@ -583,28 +585,24 @@ __attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
                                            const size_t* const* chain_begin, int m, float* a) {
   constexpr int s = 8;
   const __m256 half = _mm256_set1_ps(0.5f);
-  constexpr int kAhead = 128;
+  const bool prefetch = PrefetchRows(m, s);
   for (int j = 0; j < d1; ++j)
     for (int part = 0; part < 2; ++part) {
       const int* c = chains[part] + chain_begin[part][j];
       const int* end = chains[part] + chain_begin[part][j + 1];
-      while (c < end) {
-        const int len = *c++;
-        if (PrefetchRows(m, s))
-          for (int t = 0; t <= len; ++t)
-            if (c + kAhead + t < end)
-              __builtin_prefetch(a + static_cast<size_t>(c[kAhead + t]) * s);
-        __m256 prev = _mm256_setzero_ps(), cur = _mm256_loadu_ps(a + static_cast<size_t>(c[0]) * s);
-        for (int t = 0; t < len; ++t) {
-          const __m256 next = t + 1 < len ? _mm256_loadu_ps(a + static_cast<size_t>(c[t + 1]) * s)
-                                          : _mm256_setzero_ps();
-          __m256 r = _mm256_add_ps(cur, _mm256_mul_ps(half, prev));
-          r = _mm256_add_ps(r, _mm256_mul_ps(half, next));
-          _mm256_storeu_ps(a + static_cast<size_t>(c[t]) * s, r);
-          prev = cur;
-          cur = next;
-        }
-        c += len;
+      if (c == end) continue;
+      __m256 prev = _mm256_setzero_ps();
+      __m256 cur = _mm256_loadu_ps(a + static_cast<size_t>(c[0] & kChainId) * s);
+      for (; c < end; ++c) {
+        if (prefetch) __builtin_prefetch(a + static_cast<size_t>(c[kChainsAhead] & kChainId) * s);
+        const int e = c[0];
+        const __m256 last = _mm256_castsi256_ps(_mm256_set1_epi32(e >> 31));  // all ones if last
+        const __m256 after = _mm256_loadu_ps(a + static_cast<size_t>(c[1] & kChainId) * s);
+        __m256 r = _mm256_add_ps(cur, _mm256_mul_ps(half, prev));
+        r = _mm256_add_ps(r, _mm256_mul_ps(half, _mm256_andnot_ps(last, after)));
+        _mm256_storeu_ps(a + static_cast<size_t>(e & kChainId) * s, r);
+        prev = _mm256_andnot_ps(last, cur);
+        cur = after;
       }
     }
 }
@@ -1070,13 +1068,12 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // 5. The chains: per direction, the lattice lines of two or more vertices, each from its vertex
   // without a predecessor along the successors (all predecessor flags are set by now: the
   // simplex edges' in step 3, the looked-up successors' in step 4). Each thread walks the chains
-  // that start in its half of the vertices, for every direction, into its own array: a
-  // direction has at most m/2 chains of two or more vertices and m vertices on them, so 1.5 m
-  // entries per direction bound either thread's share (only what is written is touched).
+  // that start in its half of the vertices, for every direction, into its own array: a vertex is
+  // on one chain of a direction at the most, so m entries per direction bound either thread's
+  // share (only what is written is touched).
   const int parts = m_ >= 4096 ? 2 : 1;
   for (int t = 0; t < 2; ++t) {
-    chains_[t].Reset(t < parts ? static_cast<size_t>(d1) * (3 * static_cast<size_t>(m_) / 2 + 1)
-                               : 1);
+    chains_[t].Reset((t < parts ? static_cast<size_t>(d1) * m_ : 0) + kChainsPadding);
     chain_begin_[t].assign(d1 + 1, 0);
   }
   auto walk = [&](int t) {
@@ -1090,9 +1087,8 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       // The chain starts (no predecessor, a successor) of 16 vertices at a time as a bit mask,
       // so that the three quarters of the vertices that start no chain cost no branch each.
       auto walk_from = [&](int v) {
-        const size_t len_at = at++;
         for (int w = v; w != m_; w = nx[w]) out[at++] = w;
-        out[len_at] = static_cast<int>(at - len_at - 1);
+        out[at - 1] |= ~kChainId;  // the last of the chain
       };
       int v = v_begin;
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -1100,12 +1096,12 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
       for (; v + 16 <= v_end; v += 16) {
         const int no_prev = _mm_movemask_epi8(
             _mm_cmpeq_epi8(_mm_loadu_si128(reinterpret_cast<const __m128i*>(hp + v)), zero));
-        int has_next = 0;
+        int no_next = 0;
         for (int q = 0; q < 4; ++q) {
           const __m128i x = _mm_loadu_si128(reinterpret_cast<const __m128i*>(nx + v + 4 * q));
-          has_next |= _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(x, none))) << (4 * q);
+          no_next |= _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(x, none))) << (4 * q);
         }
-        for (unsigned starts = no_prev & ~has_next & 0xffff; starts != 0; starts &= starts - 1)
+        for (unsigned starts = no_prev & ~no_next & 0xffff; starts != 0; starts &= starts - 1)
           walk_from(v + __builtin_ctz(starts));
       }
 #endif
@@ -1113,6 +1109,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         if (!hp[v] && nx[v] != m_) walk_from(v);
       chain_begin_[t][j + 1] = at;
     }
+    std::fill_n(out + at, kChainsPadding, m_);
   };
   if (parts == 2) {
     std::thread worker(walk, 1);
@@ -1120,6 +1117,7 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     worker.join();
   } else {
     walk(0);
+    std::fill_n(chains_[1].data(), kChainsPadding, m_);
   }
 }
 

@@ -87,10 +87,11 @@ class PermutohedralLattice {
   std::vector<float> scale_;        // by lattice position; empty = 1
   LargeArray<int> point_vertex_;    // N x (d+1) vertex ids, by lattice position
   LargeArray<float> point_weight_;  // N x (d+1) barycentric weights
-  // Per direction j, the lattice lines along j with two or more vertices: a length, then the
-  // vertex ids in order of decreasing key along u_j. A vertex on no chain of direction j has no
-  // blur neighbour along j. In two arrays (the chains starting in each half of the vertices),
-  // direction j's from chain_begin_[t][j] to chain_begin_[t][j + 1] in chains_[t].
+  // Per direction j, the lattice lines along j with two or more vertices: their vertex ids in
+  // order of decreasing key along u_j, the last one's with the sign bit set. A vertex on no chain
+  // of direction j has no blur neighbour along j. In two arrays (the chains starting in each half
+  // of the vertices), direction j's from chain_begin_[t][j] to chain_begin_[t][j + 1] in
+  // chains_[t].
   LargeArray<int> chains_[2];
   std::vector<size_t> chain_begin_[2];    // d+2 offsets each
   mutable LargeArray<float> buffers_[2];  // per channel block: (M + 1) x 4 packets
