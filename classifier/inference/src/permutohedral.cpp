@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <stdexcept>
 #include <thread>
 
@@ -349,7 +350,7 @@ constexpr int kChainsAhead = 128, kChainsPadding = kChainsAhead + 1;
 // under 2 MiB of rows they stay in the core's caches through a pass, and the prefetches only cost
 // instructions (without them, for the 300k-point benchmark, the 29.6k-vertex appearance
 // lattice's 8-float splat 0.8 ms faster per mean-field iteration, and the 379k-vertex smoothness
-// lattice's one-channel normalization 8.4 -> 7.0 ms).
+// lattice's one-channel normalization 8.4 -> 7.1 ms).
 inline bool PrefetchRows(int m, int row_floats) {
   return static_cast<size_t>(m) * row_floats * sizeof(float) >= (size_t{2} << 20);
 }
@@ -721,6 +722,7 @@ std::vector<int> MortonOrder(const Matrix& features) {
   }
   // The lowest coordinates, in one pass over the rows per thread.
   std::array<std::array<float, 3>, 2> part_lo;
+  for (auto& l : part_lo) l.fill(std::numeric_limits<float>::infinity());  // a part may be empty
   ParallelFor(n, [&](long long begin, long long end, int part) {
     std::array<float, 3> lo{};
     for (int a = 0; a < dims; ++a) lo[a] = features(begin, a);
@@ -729,8 +731,7 @@ std::vector<int> MortonOrder(const Matrix& features) {
     part_lo[part] = lo;
   });
   Eigen::Vector3f lo = Eigen::Vector3f::Zero();
-  for (int a = 0; a < dims; ++a)
-    lo[a] = n >= 2048 ? std::min(part_lo[0][a], part_lo[1][a]) : part_lo[0][a];
+  for (int a = 0; a < dims; ++a) lo[a] = std::min(part_lo[0][a], part_lo[1][a]);
   // Bit b of coordinate a goes to bit 3 b + 2 - a of the code.
   auto spread = [](uint64_t x) {  // bits 0..20 of x to bits 0, 3, 6, ...
     x &= 0x1fffff;
