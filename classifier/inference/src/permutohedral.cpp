@@ -543,8 +543,11 @@ __attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool
                                             int cw, int n, const int* order,
                                             const SplatTarget* targets) {
   constexpr int s = 8;
-  for (int l = 0; l < kL; ++l)
+  bool prefetch[kL];
+  for (int l = 0; l < kL; ++l) {
     std::fill_n(targets[l].a, static_cast<size_t>(targets[l].m + 1) * s, 0.0f);
+    prefetch[l] = PrefetchRows(targets[l].m, s);
+  }
   alignas(32) float fixed[8] = {};
   constexpr int kPointsAhead = 16;
   for (int i = 0; i < n; ++i) {
@@ -552,7 +555,7 @@ __attribute__((target("avx2"))) void Splat8(const float* in, int in_stride, bool
       __builtin_prefetch(in + static_cast<size_t>(order[i + 2 * kPointsAhead]) * in_stride + c0);
     if (i + kPointsAhead < n)
       for (int l = 0; l < kL; ++l) {
-        if (!PrefetchRows(targets[l].m, s)) continue;
+        if (!prefetch[l]) continue;
         const int d1 = targets[l].d1;
         const int* pa = targets[l].point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
         for (int r = 0; r < d1; ++r)
@@ -652,12 +655,13 @@ __attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bo
                                               const float* point_weight, int m, const float* v0,
                                               const float* v1, float* out, int out_stride) {
   constexpr int s = 8;
+  const bool prefetch = PrefetchRows(m, s);
   alignas(32) float y[8];
   constexpr int kPointsAhead = 16;
   for (long long i = begin; i < end; ++i) {
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      if (PrefetchRows(m, s))
+      if (prefetch)
         for (int r = 0; r < d1; ++r) {
           __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
           __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
