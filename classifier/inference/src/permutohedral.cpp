@@ -611,11 +611,17 @@ __attribute__((target("avx2"))) void Blur8(int d1, const int* const* chains,
     }
 }
 
-__attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool whole, int c0,
-                                            int cw, int d1, const int* order,
+// Slice<2> of kB channel blocks of 8 floats per vertex at once (block b's values at v[b] into
+// channels [c0 + 8 b, c0 + 8 b + 8) of the rows, the last block's cw_last of them; whole_last:
+// the rows have room for all 8 of it): each point's vertex ids and weights read once for all
+// blocks. The same sums per block as Slice<2>.
+template <int kB>
+__attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool whole_last, int c0,
+                                            int cw_last, int d1, const int* order,
                                             const float* point_scale, float post,
                                             const int* point_vertex, const float* point_weight,
-                                            int m, const float* v, float* out, int out_stride) {
+                                            int m, const float* const* v, float* out,
+                                            int out_stride) {
   constexpr int s = 8;
   const bool prefetch = PrefetchRows(m, s);
   alignas(32) float y[8];
@@ -624,7 +630,8 @@ __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool
     if (i + kPointsAhead < end) {
       const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
       if (prefetch)
-        for (int r = 0; r < d1; ++r) __builtin_prefetch(v + static_cast<size_t>(pa[r]) * s);
+        for (int r = 0; r < d1; ++r)
+          for (int b = 0; b < kB; ++b) __builtin_prefetch(v[b] + static_cast<size_t>(pa[r]) * s);
       if (order)
         __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride + c0, 1);
     }
@@ -632,61 +639,22 @@ __attribute__((target("avx2"))) void Slice8(long long begin, long long end, bool
     const float* pw = point_weight + static_cast<size_t>(i) * d1;
     float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride + c0;
     const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
-    __m256 acc = _mm256_setzero_ps();
-    for (int r = 0; r < d1; ++r)
-      acc = _mm256_add_ps(acc, _mm256_mul_ps(_mm256_set1_ps(pw[r]),
-                                             _mm256_loadu_ps(v + static_cast<size_t>(pv[r]) * s)));
-    acc = _mm256_mul_ps(acc, _mm256_set1_ps(w));
-    if (whole) {
-      _mm256_storeu_ps(dst, acc);
-    } else {
-      _mm256_store_ps(y, acc);
-      std::copy_n(y, cw, dst);
-    }
-  }
-}
-
-// Slice8 of two channel blocks of 8 floats per vertex at once (v0 into channels [0, 8) of the
-// rows, v1 into [8, 8 + cw1)): each point's vertex ids and weights read once for both. The
-// same sums as two Slice8 calls.
-__attribute__((target("avx2"))) void Slice8x2(long long begin, long long end, bool whole1, int cw1,
-                                              int d1, const int* order, const float* point_scale,
-                                              float post, const int* point_vertex,
-                                              const float* point_weight, int m, const float* v0,
-                                              const float* v1, float* out, int out_stride) {
-  constexpr int s = 8;
-  const bool prefetch = PrefetchRows(m, s);
-  alignas(32) float y[8];
-  constexpr int kPointsAhead = 16;
-  for (long long i = begin; i < end; ++i) {
-    if (i + kPointsAhead < end) {
-      const int* pa = point_vertex + static_cast<size_t>(i + kPointsAhead) * d1;
-      if (prefetch)
-        for (int r = 0; r < d1; ++r) {
-          __builtin_prefetch(v0 + static_cast<size_t>(pa[r]) * s);
-          __builtin_prefetch(v1 + static_cast<size_t>(pa[r]) * s);
-        }
-      if (order)
-        __builtin_prefetch(out + static_cast<size_t>(order[i + kPointsAhead]) * out_stride, 1);
-    }
-    const int* pv = point_vertex + static_cast<size_t>(i) * d1;
-    const float* pw = point_weight + static_cast<size_t>(i) * d1;
-    float* dst = out + static_cast<size_t>(order ? order[i] : i - begin) * out_stride;
-    const float w = point_scale ? point_scale[i] * post : post;  // exact: post is 2^-k
-    __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
+    __m256 acc[kB];
+    for (int b = 0; b < kB; ++b) acc[b] = _mm256_setzero_ps();
     for (int r = 0; r < d1; ++r) {
       const __m256 wr = _mm256_set1_ps(pw[r]);
       const size_t at = static_cast<size_t>(pv[r]) * s;
-      acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(wr, _mm256_loadu_ps(v0 + at)));
-      acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(wr, _mm256_loadu_ps(v1 + at)));
+      for (int b = 0; b < kB; ++b)
+        acc[b] = _mm256_add_ps(acc[b], _mm256_mul_ps(wr, _mm256_loadu_ps(v[b] + at)));
     }
-    _mm256_storeu_ps(dst, _mm256_mul_ps(acc0, _mm256_set1_ps(w)));
-    acc1 = _mm256_mul_ps(acc1, _mm256_set1_ps(w));
-    if (whole1) {
-      _mm256_storeu_ps(dst + 8, acc1);
+    for (int b = 0; b + 1 < kB; ++b)
+      _mm256_storeu_ps(dst + 8 * b, _mm256_mul_ps(acc[b], _mm256_set1_ps(w)));
+    const __m256 last = _mm256_mul_ps(acc[kB - 1], _mm256_set1_ps(w));
+    if (whole_last) {
+      _mm256_storeu_ps(dst + 8 * (kB - 1), last);
     } else {
-      _mm256_store_ps(y, acc1);
-      std::copy_n(y, cw1, dst + 8);
+      _mm256_store_ps(y, last);
+      std::copy_n(y, cw_last, dst + 8 * (kB - 1));
     }
   }
 }
@@ -1236,9 +1204,10 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
   const float post = std::ldexp(1.0f, -d1);  // the blur's 2^-(d+1), see SplatAndBlur
 #if defined(__x86_64__) && defined(__GNUC__)
   if (c_first_ == 8 && c > 12 && CpuHasAvx2Fma()) {  // two blocks of 8 floats per vertex
-    Slice8x2(begin, end, 16 <= out_stride, c - 8, d1, scatter ? order_.data() : nullptr,
-             point_scale, post, point_vertex_.data(), point_weight_.data(), m_, buffers_[0].data(),
-             buffers_[1].data(), out, out_stride);
+    const float* v[2] = {buffers_[0].data(), buffers_[1].data()};
+    Slice8<2>(begin, end, 16 <= out_stride, 0, c - 8, d1, scatter ? order_.data() : nullptr,
+              point_scale, post, point_vertex_.data(), point_weight_.data(), m_, v, out,
+              out_stride);
     return;
   }
 #endif
@@ -1254,9 +1223,10 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
     }
 #if defined(__x86_64__) && defined(__GNUC__)
     if (p == 2 && CpuHasAvx2Fma()) {
-      Slice8(begin, end, cb + 8 <= out_stride, cb, cw, d1, scatter ? order_.data() : nullptr,
-             point_scale, post, point_vertex_.data(), point_weight_.data(), m_,
-             buffers_[part].data(), out, out_stride);
+      const float* v = buffers_[part].data();
+      Slice8<1>(begin, end, cb + 8 <= out_stride, cb, cw, d1, scatter ? order_.data() : nullptr,
+                point_scale, post, point_vertex_.data(), point_weight_.data(), m_, &v, out,
+                out_stride);
       continue;
     }
 #endif
