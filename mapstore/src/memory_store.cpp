@@ -15,6 +15,11 @@ std::string Quote(const std::string& s) { return "'" + s + "'"; }
 
 std::string TileName(const TileKey& k) { return TileKeyName(k); }
 
+Status OtherGeneration(const std::string& map) {
+  return Status::NotFound("map " + Quote(map) +
+                          " was deleted (a map created since under its name is another map)");
+}
+
 class MemoryStoreImpl final : public MemoryStore {
  public:
   explicit MemoryStoreImpl(const MemoryStoreOptions& options) : options_(options) {}
@@ -61,13 +66,14 @@ class MemoryStoreImpl final : public MemoryStore {
   }
 
   StatusOr<AppendResult> AppendScan(const std::string& map, const std::string& client_scan_id,
-                                    const Scan& scan) override {
+                                    const Scan& scan, uint64_t generation) override {
     SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
     SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
     {
       // Cheap answers first: an unknown map or a retried scan need no encoding.
       std::lock_guard<std::mutex> lock(mu_);
       SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+      if (generation != 0 && m->info.generation != generation) return OtherGeneration(map);
       auto it = m->ids.find(client_scan_id);
       if (it != m->ids.end()) return AppendResult{it->second, true};
     }
@@ -76,8 +82,10 @@ class MemoryStoreImpl final : public MemoryStore {
                             EncodeScanRecord(client_scan_id, StoreNowUnixMs(), scan));
     const std::string state = EncodeScanStateRecord(ScanState{});
     std::lock_guard<std::mutex> lock(mu_);
-    // Looked up again: the map may have been deleted, or the id journaled, meanwhile.
+    // Looked up again: the map may have been deleted (and created again), or the id journaled,
+    // meanwhile.
     SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    if (generation != 0 && m->info.generation != generation) return OtherGeneration(map);
     auto it = m->ids.find(client_scan_id);
     if (it != m->ids.end()) return AppendResult{it->second, true};
     const uint64_t added = record.size() + state.size();

@@ -154,7 +154,7 @@ class RocksDbStore final : public MapStore {
   StatusOr<std::vector<StoredMapInfo>> ListMaps() override;
   Status DeleteMap(const std::string& name) override;
   StatusOr<AppendResult> AppendScan(const std::string& map, const std::string& client_scan_id,
-                                    const Scan& scan) override;
+                                    const Scan& scan, uint64_t generation) override;
   StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) override;
   StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) override;
   StatusOr<std::optional<uint64_t>> FindScanId(const std::string& map,
@@ -566,9 +566,15 @@ Status RocksDbStore::DeleteMap(const std::string& name) {
 
 StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
                                                 const std::string& client_scan_id,
-                                                const Scan& scan) {
+                                                const Scan& scan, uint64_t generation) {
   SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  // A MapState is one generation of the name (CreateMap makes a new one), and Run() refuses a
+  // deleted one, so checking it here is checking it at the write.
+  if (generation != 0 && st->info.generation != generation) {
+    return Status::NotFound("map " + Quote(map) +
+                            " was deleted (a map created since under its name is another map)");
+  }
   {
     // A retry of a journaled scan is answered from the index without encoding the scan. An id,
     // once journaled, stays until the map is deleted, so this read needs no queue.

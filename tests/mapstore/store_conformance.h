@@ -743,6 +743,27 @@ TEST_P(StoreConformanceTest, DeleteRemovesEverythingAndANewMapOfTheSameNameStart
   ExpectSameScan(SmallTestScan(20), e.scan);
 }
 
+TEST_P(StoreConformanceTest, AppendForAnOlderGenerationOfTheNameIsNotFoundAndWritesNothing) {
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo first, store().CreateMap("m", StoreTestOptions()));
+  ASSERT_EQ(Append("m", "kept", SmallTestScan(1)), 1u);
+  STORE_ASSERT_OK(store().DeleteMap("m"));
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo second, store().CreateMap("m", StoreTestOptions()));
+  ASSERT_NE(first.generation, second.generation);
+  // A writer that still holds the first map: its scan must not land in the second one.
+  STORE_EXPECT_CODE(store().AppendScan("m", "late", SmallTestScan(2), first.generation).status(),
+                    StatusCode::kNotFound);
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.last_seq, 0u);
+  STORE_ASSIGN_OR_FAIL(std::optional<uint64_t> late, store().FindScanId("m", "late"));
+  EXPECT_EQ(late, std::nullopt);
+  // The current generation, or none given, is accepted.
+  STORE_ASSIGN_OR_FAIL(AppendResult r,
+                       store().AppendScan("m", "late", SmallTestScan(2), second.generation));
+  EXPECT_EQ(r.seq, 1u);
+  EXPECT_FALSE(r.duplicate);
+  ASSERT_EQ(Append("m", "any", SmallTestScan(3)), 2u);
+}
+
 TEST_P(StoreConformanceTest, DeletingAMapLeavesMapsWithSimilarNamesAlone) {
   // Names that share a prefix with "a": a key layout that forgets a separator mixes them up.
   const std::vector<std::string> names = {"a", "a.b", "a-b", "ab", "a_", "A", "aa"};

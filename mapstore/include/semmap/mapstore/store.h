@@ -196,9 +196,13 @@ class MapStore {
   /// returns the original sequence number with `duplicate = true` (the stored scan is not
   /// compared with `scan`). The store keeps the scan as given; validating it is the caller's
   /// job. RESOURCE_EXHAUSTED for a scan whose record exceeds kMaxStoreRecordBytes.
+  /// With `generation` > 0 the map must be that generation of the name (StoredMapInfo::
+  /// generation), checked in the same atomic step as the write: NOT_FOUND otherwise, so a scan
+  /// meant for a map that was deleted and created again under its name never lands in the new
+  /// one.
   virtual StatusOr<AppendResult> AppendScan(const std::string& map,
-                                            const std::string& client_scan_id,
-                                            const Scan& scan) = 0;
+                                            const std::string& client_scan_id, const Scan& scan,
+                                            uint64_t generation = 0) = 0;
   /// The journal entry `seq`, with its scan and current state.
   virtual StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) = 0;
   /// The state of entry `seq` alone (cheap: it does not read the scan).
