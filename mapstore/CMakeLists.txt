@@ -7,6 +7,7 @@ add_library(semmap_mapstore
   src/label_codec.cpp
   src/scan_batch.cpp
   src/semantic_map.cpp
+  src/scan_cost.cpp
   src/file_env.cpp
   src/map_file.cpp
   src/options_codec.cpp

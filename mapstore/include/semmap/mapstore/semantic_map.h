@@ -63,6 +63,40 @@ struct IntegrationStats {
   std::vector<TileKey> tiles_touched;
 };
 
+/// What integrating one scan may cost, estimated before it is integrated (the server refuses at
+/// ingest a scan that would cost too much: docs/reliability.md, "Poison scans").
+struct ScanCostEstimate {
+  /// Voxels the scan's rays and endpoints may touch: per point, the voxels its ray crosses (at
+  /// most the Manhattan length in voxels + 1, after max range and the longest-ray cut), or 1
+  /// endpoints-only. An upper bound of the voxels it updates, and the measure of its work.
+  uint64_t ray_voxels = 0;
+  /// Distinct cells of kScanCostCellVoxels^3 voxels the rays cross.
+  uint64_t cells = 0;
+  /// The bytes it may add to the map: min(cells x kBytesPerScanCostCell, ray_voxels x
+  /// kBytesPerRayVoxel): rays that share cells share tree nodes (a LIDAR's fan of rays), rays
+  /// apart from each other cost a chain of nodes per voxel (a few points far away).
+  uint64_t map_bytes = 0;
+  /// The estimate stopped early (EstimateScanCost's `stop_above_bytes`): map_bytes is only known
+  /// to exceed that bound (it is the part counted so far, or the upper bound of ray_voxels).
+  bool stopped_early = false;
+};
+/// The cell edge of ScanCostEstimate::cells, in voxels, and the estimate's two constants, measured
+/// on KITTI frames at 0.1 and 0.2 m (21-32 KiB of map per cell crossed) and on scans of points
+/// 1e8 m away (128 bytes per voxel of a lone ray).
+inline constexpr int kScanCostCellVoxels = 16;
+inline constexpr uint64_t kBytesPerScanCostCell = 32 << 10;
+inline constexpr uint64_t kBytesPerRayVoxel = 128;
+/// Estimates the cost of integrating `scan` into a map with `options` (resolution, max range),
+/// as Integrate with default options would (rays when the scan has an origin). Points with NaN/Inf
+/// coordinates or beyond the extent are skipped (Integrate refuses the latter). Casts each ray on
+/// the coarse grid of cells, so it costs about 1/16 of the ray casting of the integration. With
+/// `stop_above_bytes` > 0 it stops as soon as the estimate is known to exceed it, or when the
+/// cast takes more than 64 coarse steps a point (rays that keep crossing the same cells, where
+/// ray_voxels x kBytesPerRayVoxel is taken instead), so its own work stays bounded whatever the
+/// scan. Thread-safe.
+ScanCostEstimate EstimateScanCost(const Scan& scan, const MapOptions& options,
+                                  uint64_t stop_above_bytes = 0);
+
 /// A box query: voxels whose centres lie in [min_m, max_m], read at `depth`, filtered.
 struct BoxQuery {
   Eigen::Vector3d min_m = Eigen::Vector3d::Zero();
