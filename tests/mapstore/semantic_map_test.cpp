@@ -87,6 +87,53 @@ size_t CompareWithOctoMap(const SemanticMap& map, const octomap::OcTree& ref, si
   return differ;
 }
 
+// Points `distance_m` from the origin in n directions: lone rays, the costliest per voxel.
+Scan FarPoints(int n, double distance_m) {
+  Scan s;
+  s.origin_world = Eigen::Vector3d::Zero();
+  for (int i = 0; i < n; ++i) {
+    const double a = 0.15 * i;
+    s.points.emplace_back(distance_m * std::cos(a), distance_m * std::sin(a), 1e3 * i);
+  }
+  return s;
+}
+
+TEST(ScanCostTest, EstimateIsWithinAFactorOfThreeOfWhatTheScanAdds) {
+  MapOptions o = Options();
+  o.resolution_m = 0.2;
+  for (const Scan& scan : {RandomScan(7, Eigen::Vector3d(1, 2, 3), 20'000), FarPoints(4, 1e5)}) {
+    auto map = NewMap(o);
+    const uint64_t before = map->Memory().bytes;
+    const ScanCostEstimate cost = EstimateScanCost(scan, o);
+    ASSERT_TRUE(map->Integrate(scan).ok());
+    const double added = static_cast<double>(map->Memory().bytes - before);
+    SCOPED_TRACE("estimate " + std::to_string(cost.map_bytes) + " bytes, added " +
+                 std::to_string(added));
+    EXPECT_FALSE(cost.stopped_early);
+    EXPECT_GT(static_cast<double>(cost.map_bytes), added / 3);
+    EXPECT_LT(static_cast<double>(cost.map_bytes), added * 3);
+    EXPECT_GE(cost.ray_voxels, 0.5 * added / static_cast<double>(kBytesPerRayVoxel));
+  }
+}
+
+TEST(ScanCostTest, FarPointsAreCostlyAndTheEstimateStopsEarlyAtItsBound) {
+  MapOptions o = Options();
+  const Scan far = FarPoints(40, 1e8);
+  const uint64_t bound = uint64_t{1} << 30;
+  const ScanCostEstimate full = EstimateScanCost(far, o);
+  EXPECT_GT(full.map_bytes, bound) << "40 lone rays of 2^18 voxels cost more than a GiB";
+  const ScanCostEstimate early = EstimateScanCost(far, o, bound);
+  EXPECT_TRUE(early.stopped_early);
+  EXPECT_GT(early.map_bytes, bound);
+  EXPECT_LT(early.cells, full.cells);
+  // A scan below the bound is estimated in full; max range cuts the rays.
+  o.max_range_m = 20;
+  const ScanCostEstimate cut = EstimateScanCost(far, o, bound);
+  EXPECT_FALSE(cut.stopped_early);
+  EXPECT_LT(cut.map_bytes, uint64_t{16} << 20);
+  EXPECT_LT(cut.ray_voxels, 40 * (3 * 20 / 0.1 + 4));
+}
+
 TEST(SemanticMapTest, RejectsInvalidOptions) {
   MapOptions o = Options();
   o.resolution_m = 0.0;
