@@ -8,6 +8,7 @@
 
 #include "model.pb.h"
 #include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/file_env.h"
 
 namespace semmap::classifier {
 
@@ -40,10 +41,14 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(
 namespace {
 
 constexpr uint32_t kMagic = 0x4C444D53;  // "SMDL"
-constexpr uint32_t kFormatVersion = 1;
+// Version 2: the checksum is FNV-1a 64 with its standard offset basis. Version 1 files (whose
+// checksum used 1469598103934665603, the basis with a digit missing) are still read.
+constexpr uint32_t kFormatVersion = 2;
+constexpr uint64_t kFnvOffsetBasis = 14695981039346656037ull;
+constexpr uint64_t kFnvOffsetBasisV1 = 1469598103934665603ull;
 
-uint64_t Fnv1a64(const std::string& bytes) {
-  uint64_t h = 1469598103934665603ull;
+uint64_t Fnv1a64(const std::string& bytes, uint64_t basis = kFnvOffsetBasis) {
+  uint64_t h = basis;
   for (unsigned char c : bytes) {
     h ^= c;
     h *= 1099511628211ull;
@@ -150,16 +155,8 @@ StatusOr<std::string> Classifier::SaveToBytes() const {
 
 Status Classifier::Save(const std::string& path) const {
   SEMMAP_ASSIGN_OR_RETURN(std::string bytes, SaveToBytes());
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) return Status::IoError("cannot write model file " + tmp);
-    out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-    if (!out) return Status::IoError("write failed: " + tmp);
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0)
-    return Status::IoError("cannot rename " + tmp + " to " + path);
-  return Status::Ok();
+  // Written to a temporary file, synced and renamed (and the folder synced), like map files.
+  return DefaultFileEnv()->WriteFileAtomic(path, bytes);
 }
 
 StatusOr<Classifier> Classifier::Load(const std::string& path, const ConfigAdjust& adjust) {
@@ -178,11 +175,13 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
     return Status::DataLoss(source + ": not a semmap model file, or corrupt or truncated");
   if (file.magic() != kMagic)
     return Status::DataLoss(source + ": not a semmap model file (bad magic)");
-  if (file.format_version() != kFormatVersion)
+  if (file.format_version() != kFormatVersion && file.format_version() != 1)
     return Status::FailedPrecondition(
         source + ": model format version " + std::to_string(file.format_version()) +
-        " is not supported (this build reads version " + std::to_string(kFormatVersion) + ")");
-  if (Fnv1a64(file.payload()) != file.checksum())
+        " is not supported (this build reads versions 1 and " + std::to_string(kFormatVersion) +
+        ")");
+  const uint64_t basis = file.format_version() == 1 ? kFnvOffsetBasisV1 : kFnvOffsetBasis;
+  if (Fnv1a64(file.payload(), basis) != file.checksum())
     return Status::DataLoss(source +
                             ": checksum mismatch (the model file is corrupt or truncated)");
   modelfile::ModelPayload payload;

@@ -282,12 +282,12 @@ TEST_F(ClassifyServerTest, CorruptTruncatedOrOtherVersionModelsAreRefusedAndTheS
   s = Upload(stub_.get(), "truncated", good.substr(0, good.size() - 100), &info);
   EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << s.error_message();
 
-  // format_version (field 2, a varint) 1 -> 2: the bytes after the fixed32 magic (field 1).
+  // format_version (field 2, a varint) 2 -> 3: the bytes after the fixed32 magic (field 1).
   std::string v2 = good;
   ASSERT_EQ(static_cast<uint8_t>(v2[0]), 0x0D);
   ASSERT_EQ(static_cast<uint8_t>(v2[5]), 0x10);
-  ASSERT_EQ(static_cast<uint8_t>(v2[6]), 0x01);
-  v2[6] = 0x02;
+  ASSERT_EQ(static_cast<uint8_t>(v2[6]), 0x02);
+  v2[6] = 0x03;
   s = Upload(stub_.get(), "future", v2, &info);
   EXPECT_EQ(s.error_code(), grpc::StatusCode::FAILED_PRECONDITION) << s.error_message();
   EXPECT_NE(s.error_message().find("version"), std::string::npos) << s.error_message();

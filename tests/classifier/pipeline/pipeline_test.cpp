@@ -314,6 +314,42 @@ TEST(ModelFileTest, WrongSchemaIsRejected) {
   EXPECT_TRUE(CheckSameClasses(c.schema(), DemoScene::Schema()).ok());
 }
 
+// FNV-1a 64 with a given offset basis.
+uint64_t Fnv1a(const std::string& bytes, uint64_t basis) {
+  for (unsigned char c : bytes) basis = (basis ^ c) * 1099511628211ull;
+  return basis;
+}
+
+TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
+  auto bytes = TrainedRf().SaveToBytes();
+  ASSERT_TRUE(bytes.ok());
+  // Layout: 0x0D magic(4), 0x10 version, 0x1A varint length payload, 0x21 checksum(8).
+  std::string b = *bytes;
+  ASSERT_EQ(static_cast<unsigned char>(b[7]), 0x1A);
+  size_t at = 8, length = 0;
+  for (int shift = 0;; shift += 7) {
+    const auto c = static_cast<unsigned char>(b[at++]);
+    length |= static_cast<size_t>(c & 0x7F) << shift;
+    if (!(c & 0x80)) break;
+  }
+  const std::string payload = b.substr(at, length);
+  ASSERT_EQ(b.size(), at + length + 9);
+  ASSERT_EQ(static_cast<unsigned char>(b[at + length]), 0x21);
+  uint64_t stored = 0;
+  for (int i = 7; i >= 0; --i) stored = (stored << 8) | static_cast<unsigned char>(b[at + length + 1 + i]);
+  EXPECT_EQ(stored, Fnv1a(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
+  // A version-1 file (checksum with the old basis, 1469598103934665603) loads; with the new
+  // basis at version 1 it is corrupt.
+  std::string v1 = b;
+  v1[6] = 0x01;
+  const uint64_t old_sum = Fnv1a(payload, 1469598103934665603ull);
+  for (int i = 0; i < 8; ++i) v1[at + length + 1 + i] = static_cast<char>((old_sum >> (8 * i)) & 0xFF);
+  EXPECT_TRUE(Classifier::LoadFromBytes(v1, "v1.model").ok());
+  std::string v1_new_sum = b;
+  v1_new_sum[6] = 0x01;
+  EXPECT_EQ(Classifier::LoadFromBytes(v1_new_sum, "v1.model").status().code(), StatusCode::kDataLoss);
+}
+
 TEST(ModelFileTest, WrongVersionBadMagicCorruptAndTruncatedFilesFail) {
   Classifier c = TrainedRf();
   auto bytes = c.SaveToBytes();
@@ -322,14 +358,14 @@ TEST(ModelFileTest, WrongVersionBadMagicCorruptAndTruncatedFilesFail) {
   // Layout (proto wire format): 0x0D + fixed32 magic, 0x10 + varint version, payload, checksum.
   ASSERT_EQ(static_cast<unsigned char>((*bytes)[0]), 0x0D);
   ASSERT_EQ(static_cast<unsigned char>((*bytes)[5]), 0x10);
-  ASSERT_EQ(static_cast<unsigned char>((*bytes)[6]), 0x01);
+  ASSERT_EQ(static_cast<unsigned char>((*bytes)[6]), 0x02);
 
   std::string version = *bytes;
-  version[6] = 0x02;
+  version[6] = 0x03;
   auto r = Classifier::LoadFromBytes(version, "m.model");
   ASSERT_FALSE(r.ok());
   EXPECT_EQ(r.status().code(), StatusCode::kFailedPrecondition);
-  EXPECT_NE(r.status().message().find("version 2"), std::string::npos) << r.status().message();
+  EXPECT_NE(r.status().message().find("version 3"), std::string::npos) << r.status().message();
 
   std::string magic = *bytes;
   magic[1] ^= 0x5A;
