@@ -11,6 +11,7 @@ add_library(semmap_server
   src/model_store.cpp
   src/classify_service.cpp
   src/retry_after.cpp
+  src/admission.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

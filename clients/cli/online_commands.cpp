@@ -540,10 +540,10 @@ int RunOnlineQuery(const std::string& server, const std::string& map, const std:
     center.push_back((static_cast<double>(FloorDiv(idx, span) * span) + span * 0.5) * res);
   }
   nlohmann::json labels = nlohmann::json::array();
-  const int top = static_cast<int>(r.top_labels());
-  for (int k = 0; k < top && k < r.label_ids_size(); ++k) {
-    const int id = r.label_ids(k);
-    if (id < 0 || r.label_probs(k) <= 0) continue;
+  // The point's labels, most likely first: the first label_counts[0] entries.
+  const int count = r.label_counts_size() > 0 ? static_cast<int>(r.label_counts(0)) : 0;
+  for (int k = 0; k < count && k < r.label_ids_size() && k < r.label_probs_size(); ++k) {
+    const int id = static_cast<int>(r.label_ids(k));
     labels.push_back({{"class", class_name(id)}, {"id", id}, {"prob", r.label_probs(k)}});
   }
   const char* state = r.state(0) == v1::VOXEL_STATE_OCCUPIED ? "occupied"

@@ -18,12 +18,6 @@ grpc::Status Invalid(const std::string& m) {
   return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, m);
 }
 
-// Releases a ClassifySlots slot on scope exit.
-struct SlotGuard {
-  ClassifySlots* slots;
-  ~SlotGuard() { slots->Release(); }
-};
-
 }  // namespace
 
 bool NeedsClassification(const Scan& scan) {
@@ -62,24 +56,19 @@ StatusOr<Scan> LabelWithModel(ModelStore* models, const std::string& model, cons
   return LabelScan(*loaded, scan);
 }
 
-bool ClassifySlots::TryAcquire() {
-  std::lock_guard<std::mutex> lock(mu_);
-  if (in_use_ >= capacity_) return false;
-  ++in_use_;
-  return true;
-}
-
-void ClassifySlots::Release() {
-  std::lock_guard<std::mutex> lock(mu_);
-  --in_use_;
-}
-
 grpc::Status ServeClassifyScan(
-    ModelStore* models, const ClassifyLimits& limits, ClassifySlots* slots,
-    grpc::ServerContext* ctx,
+    ModelStore* models, const ClassifyLimits& limits, CallSlots* slots,
+    const StreamAdmission& admission, grpc::ServerContext* ctx,
     grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
+  auto watch = admission.watchdog->Start(ctx, "ClassifyScan");
+  ByteReservation bytes(admission.inflight, admission.max_stream_bytes, "ClassifyScan",
+                        "--max-stream-bytes");
   v1::ClassifyScanChunk chunk;
-  if (!stream->Read(&chunk)) return Invalid("empty stream: the ClassifyScan header is missing");
+  if (!stream->Read(&chunk)) {
+    if (watch->expired()) return watch->Expired();
+    return Invalid("empty stream: the ClassifyScan header is missing");
+  }
+  watch->Touch();
   if (!chunk.has_header()) return Invalid("the first message must be the ClassifyScan header");
   const v1::ClassifyScanHeader header = chunk.header();
   if (header.model().empty()) return Invalid("header.model is required");
@@ -114,6 +103,7 @@ grpc::Status ServeClassifyScan(
   std::vector<uint8_t> kept;
   bool has_intensity = false, has_rgb = false, first_block = true;
   while (stream->Read(&chunk)) {
+    watch->Touch();
     if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
     if (chunk.has_header()) return Invalid("the ClassifyScan header was sent twice");
     const v1::PointBlock& b = chunk.points();
@@ -153,6 +143,11 @@ grpc::Status ServeClassifyScan(
       return Invalid("points.rgb holds " + std::to_string(b.rgb().size()) + " bytes for " +
                      std::to_string(n) + " points (3 a point)");
     }
+    // The points kept so far and these, with their extras and the result arrays to come.
+    const uint64_t per_point = sizeof(Eigen::Vector3d) + 1 + (bi ? 4 : 0) + (bc ? 3 : 0) + 8;
+    bool retryable = false;
+    Status room = bytes.GrowTo((kept.size() + n) * per_point, &retryable);
+    if (!room.ok()) return Refused(ctx, room, retryable);
     for (size_t i = 0; i < n; ++i) {
       const double x = f32 ? b.xyz(3 * i) : b.xyz_f64(3 * i);
       const double y = f32 ? b.xyz(3 * i + 1) : b.xyz_f64(3 * i + 1);
@@ -167,6 +162,8 @@ grpc::Status ServeClassifyScan(
       }
     }
   }
+  if (watch->expired()) return watch->Expired();
+  watch->Stop();
   if (ctx->IsCancelled()) {
     return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away mid-scan");
   }
@@ -177,16 +174,12 @@ grpc::Status ServeClassifyScan(
   }
   if (scan.points.empty()) return Invalid("every point of the scan has NaN/Inf coordinates");
 
-  if (!slots->TryAcquire()) {
-    ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
-    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
-                        "the server is classifying " + std::to_string(slots->capacity()) +
-                            " scans already (--max-concurrent-classify); retry after about "
-                            "500 ms");
-  }
   classifier::PointClassification result;
   {
-    const SlotGuard guard{slots};
+    const SlotHold slot(slots);
+    if (!slot.held()) {
+      return Refused(ctx, NoFreeSlot("ClassifyScan", *slots, "--max-concurrent-classify"), true);
+    }
     auto c = (*model)->Classify(scan);
     if (!c.ok()) return ToGrpcStatus(c.status().WithContext("model '" + header.model() + "'"));
     result = std::move(*c);
@@ -234,10 +227,17 @@ grpc::Status ServeClassifyScan(
 }
 
 grpc::Status ReceiveModel(ModelStore* models, const ClassifyLimits& limits,
-                          grpc::ServerContext* ctx,
+                          const StreamAdmission& admission, grpc::ServerContext* ctx,
                           grpc::ServerReader<v1::UploadModelChunk>* reader, ModelSummary* summary) {
+  auto watch = admission.watchdog->Start(ctx, "UploadModel");
+  ByteReservation held(admission.inflight, admission.max_stream_bytes, "UploadModel",
+                       "--max-stream-bytes");
   v1::UploadModelChunk chunk;
-  if (!reader->Read(&chunk)) return Invalid("empty stream: the UploadModel header is missing");
+  if (!reader->Read(&chunk)) {
+    if (watch->expired()) return watch->Expired();
+    return Invalid("empty stream: the UploadModel header is missing");
+  }
+  watch->Touch();
   if (!chunk.has_header()) return Invalid("the first message must be the UploadModel header");
   const v1::UploadModelHeader header = chunk.header();
   Status name_ok = ValidateMapName(header.name());
@@ -248,9 +248,11 @@ grpc::Status ReceiveModel(ModelStore* models, const ClassifyLimits& limits,
                             " exceeds the limit of " + std::to_string(limits.max_model_bytes) +
                             " bytes per model (--max-model-bytes)");
   }
+  // The header's size is not trusted with memory: the buffer grows with the bytes that arrive
+  // (and the byte budget with it), so a header claiming 256 MiB reserves nothing.
   std::string bytes;
-  if (header.size_bytes() > 0) bytes.reserve(header.size_bytes());
   while (reader->Read(&chunk)) {
+    watch->Touch();
     if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
     if (chunk.has_header()) return Invalid("the UploadModel header was sent twice");
     if (bytes.size() + chunk.data().size() > limits.max_model_bytes) {
@@ -259,8 +261,13 @@ grpc::Status ReceiveModel(ModelStore* models, const ClassifyLimits& limits,
                               std::to_string(limits.max_model_bytes) +
                               " bytes per model (--max-model-bytes)");
     }
+    bool retryable = false;
+    Status room = held.GrowTo(bytes.size() + chunk.data().size(), &retryable);
+    if (!room.ok()) return Refused(ctx, room, retryable);
     bytes += chunk.data();
   }
+  if (watch->expired()) return watch->Expired();
+  watch->Stop();
   if (ctx->IsCancelled()) {
     return grpc::Status(grpc::StatusCode::CANCELLED, "the client went away mid-upload");
   }

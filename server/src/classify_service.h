@@ -10,6 +10,7 @@
 #include <mutex>
 #include <string>
 
+#include "admission.h"
 #include "model_store.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/scan.h"
@@ -39,30 +40,24 @@ struct ClassifyLimits {
   size_t max_model_bytes = size_t{256} << 20;
 };
 
-/// Counts the ClassifyScan calls that classify; thread-safe.
-class ClassifySlots {
- public:
-  explicit ClassifySlots(int capacity) : capacity_(capacity) {}
-  bool TryAcquire();
-  void Release();
-  int capacity() const { return capacity_; }
-
- private:
-  std::mutex mu_;
-  int in_use_ = 0;
-  const int capacity_;
+/// What the streaming handlers below share with the service: the byte budget of the calls in
+/// flight (with the per-call cap) and the stream watchdog. Not owned.
+struct StreamAdmission {
+  ByteBudget* inflight;
+  uint64_t max_stream_bytes;
+  StreamWatchdog* watchdog;
 };
 
-/// The body of the ClassifyScan handler.
+/// The body of the ClassifyScan handler. `slots` counts the calls that classify.
 grpc::Status ServeClassifyScan(
-    ModelStore* models, const ClassifyLimits& limits, ClassifySlots* slots,
-    grpc::ServerContext* ctx,
+    ModelStore* models, const ClassifyLimits& limits, CallSlots* slots,
+    const StreamAdmission& admission, grpc::ServerContext* ctx,
     grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream);
 
 /// The body of the UploadModel handler: the stream's bytes, checked and stored under the
 /// header's name. `summary` is what was stored.
 grpc::Status ReceiveModel(ModelStore* models, const ClassifyLimits& limits,
-                          grpc::ServerContext* ctx,
+                          const StreamAdmission& admission, grpc::ServerContext* ctx,
                           grpc::ServerReader<v1::UploadModelChunk>* reader, ModelSummary* summary);
 
 }  // namespace semmap::server

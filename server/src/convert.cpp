@@ -12,6 +12,25 @@ bool Finite3(double x, double y, double z) {
 
 }  // namespace
 
+Status ValidateNewMapName(const std::string& name) {
+  SEMMAP_RETURN_IF_ERROR(ValidateMapName(name));
+  if (name.size() > kMaxNewMapNameLength) {
+    return Status::InvalidArgument("a new map's name must have at most " +
+                                   std::to_string(kMaxNewMapNameLength) + " characters (got " +
+                                   std::to_string(name.size()) + ")");
+  }
+  return Status::Ok();
+}
+
+StatusOr<uint32_t> SizeField(uint64_t value, uint32_t fallback, uint32_t max, const char* field) {
+  if (value == 0) return std::min(fallback, max);
+  if (value > max) {
+    return Status::InvalidArgument(std::string(field) + " " + std::to_string(value) +
+                                   " exceeds the limit of " + std::to_string(max));
+  }
+  return static_cast<uint32_t>(value);
+}
+
 StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text) {
   if (text.empty()) return Status::InvalidArgument("config.label_schema is required");
   const size_t first = text.find_first_not_of(" \t\r\n");
@@ -46,7 +65,12 @@ StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
     case v1::PAYLOAD_LAYOUT_FULL: o.layout = PayloadLayout::kFull; break;
     default: return Status::InvalidArgument("config.layout: unknown value");
   }
-  o.top_k = c.top_k() == 0 ? 4 : static_cast<int>(c.top_k());
+  SEMMAP_ASSIGN_OR_RETURN(const uint32_t top_k, SizeField(c.top_k(), 4, 8, "config.top_k"));
+  o.top_k = static_cast<int>(top_k);
+  if (!std::isfinite(c.max_range_m())) {
+    return Status::InvalidArgument("config.max_range_m must be finite (<= 0: no limit; got " +
+                                   std::to_string(c.max_range_m()) + ")");
+  }
   o.max_range_m = c.max_range_m() > 0 ? c.max_range_m() : -1.0;
   switch (c.inner_occupancy()) {
     case v1::INNER_OCCUPANCY_RULE_UNSPECIFIED:
@@ -239,6 +263,20 @@ Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
   }
   if (b.intensity_size() > 0) SEMMAP_RETURN_IF_ERROR(expect(b.intensity_size(), n, "intensity"));
   if (!b.rgb().empty()) SEMMAP_RETURN_IF_ERROR(expect(b.rgb().size(), 3 * n, "rgb"));
+  // Either every block carries a per-point field or none does.
+  auto same_fields = [&](std::optional<bool>* first, bool has, const char* field) -> Status {
+    if (!first->has_value()) {
+      *first = has;
+      return Status::Ok();
+    }
+    if (**first == has) return Status::Ok();
+    return Status::InvalidArgument(
+        std::string("points.") + field + ": block " + std::to_string(blocks_) +
+        (has ? " carries it but block 0 did not" : " lacks it but block 0 carried it") +
+        "; either every block of a scan carries " + field + " or none does");
+  };
+  SEMMAP_RETURN_IF_ERROR(same_fields(&has_intensity_, b.intensity_size() > 0, "intensity"));
+  SEMMAP_RETURN_IF_ERROR(same_fields(&has_rgb_, !b.rgb().empty(), "rgb"));
 
   for (size_t i = 0; i < n; ++i) {
     const double x = f32 ? b.xyz(3 * i) : b.xyz_f64(3 * i);
@@ -270,12 +308,72 @@ Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
     }
   }
   received_ += n;
+  ++blocks_;
+  return Status::Ok();
+}
+
+uint64_t ScanAssembler::BytesPerPoint() const {
+  uint64_t b = sizeof(Eigen::Vector3d);
+  switch (kind_) {
+    case v1::LABEL_KIND_CLASS_IDS: b += sizeof(uint16_t); break;
+    case v1::LABEL_KIND_PROBABILITIES: b += sizeof(float) * options_.schema.size(); break;
+    case v1::LABEL_KIND_RAW_CODES: b += sizeof(int32_t); break;
+    default: break;
+  }
+  if (has_intensity_.value_or(false)) b += sizeof(float);
+  if (has_rgb_.value_or(false)) b += 3;
+  return b;
+}
+
+Status ScanAssembler::CheckCost() const {
+  ScanCostEstimate cost;
+  const std::optional<Eigen::Vector3d> origin = scan_.SensorOrigin();
+  if (no_raycast_ && origin) {
+    // Integrated endpoints-only (Finish drops the origin): one voxel a point.
+    cost.ray_voxels = scan_.points.size();
+    cost.map_bytes = cost.ray_voxels * kBytesPerRayVoxel;
+  } else {
+    cost = EstimateScanCost(scan_, options_, limits_.max_scan_map_bytes);
+  }
+  // The farthest point from the sensor, which is what usually makes a scan too costly.
+  std::string farthest;
+  if (origin && !no_raycast_) {
+    double best = -1;
+    size_t at = 0;
+    for (size_t i = 0; i < scan_.points.size(); ++i) {
+      const double d = (scan_.WorldPoint(i) - *origin).norm();
+      if (d > best) best = d, at = i;
+    }
+    if (best >= 0) {
+      farthest = "; its farthest point (" + std::to_string(at) + ") is " + std::to_string(best) +
+                 " m from the sensor";
+    }
+  }
+  if (cost.ray_voxels > limits_.max_scan_ray_voxels) {
+    return Status::OutOfRange("the scan's rays cross up to " + std::to_string(cost.ray_voxels) +
+                              " voxels; the limit is " +
+                              std::to_string(limits_.max_scan_ray_voxels) +
+                              " per scan (--max-scan-ray-voxels)" + farthest);
+  }
+  if (cost.map_bytes > limits_.max_scan_map_bytes) {
+    return Status::OutOfRange(
+        "the scan would add " + std::string(cost.stopped_early ? "more than " : "about ") +
+        std::to_string(cost.map_bytes) + " bytes to the map (its rays cross " +
+        std::to_string(cost.cells) + "+ cells of " + std::to_string(kScanCostCellVoxels) +
+        "^3 voxels, " + std::to_string(cost.ray_voxels) +
+        " voxels in all); the limit is " + std::to_string(limits_.max_scan_map_bytes) +
+        " bytes per scan (--max-scan-map-bytes)" + farthest);
+  }
   return Status::Ok();
 }
 
 StatusOr<Scan> ScanAssembler::Finish() {
   if (!has_header_) return Status::InvalidArgument("the scan header is missing");
   if (received_ == 0) return Status::InvalidArgument("empty scan: no point blocks were sent");
+  if (scan_.points.empty()) {
+    return Status::InvalidArgument("every one of the scan's " + std::to_string(received_) +
+                                   " points has a NaN or Inf coordinate: nothing to integrate");
+  }
   if (announced_ != 0 && announced_ != received_) {
     return Status::InvalidArgument("header.num_points announced " + std::to_string(announced_) +
                                    " points but " + std::to_string(received_) + " arrived");
@@ -291,6 +389,7 @@ StatusOr<Scan> ScanAssembler::Finish() {
                                 std::to_string(options_.resolution_m) + " m");
     }
   }
+  SEMMAP_RETURN_IF_ERROR(CheckCost());
   if (no_raycast_ && scan_.has_origin()) {
     // Endpoints only: the scan is journaled in the world frame without an origin, so every
     // integration of it (now, or a replay after a crash) skips the rays, as the client asked.

@@ -4,6 +4,7 @@
 #pragma once
 
 #include <cstdint>
+#include <optional>
 #include <string>
 
 #include "semmap/mapstore/map_options.h"
@@ -22,7 +23,20 @@ struct IngestLimits {
   size_t max_points_per_block = 1 << 18;   // 262,144 points (3 MiB of float xyz)
   size_t max_points_per_scan = 4'000'000;
   size_t max_client_scan_id = 256;
+  /// The cost one scan may have (EstimateScanCost): voxels its rays cross, bytes it may add.
+  uint64_t max_scan_ray_voxels = 2'000'000'000;
+  uint64_t max_scan_map_bytes = uint64_t{1} << 30;
 };
+
+/// The longest name CreateMap accepts (the proto's contract). The store allows longer names
+/// (kMaxMapNameLength) for its other objects, and maps stored under longer names stay readable.
+inline constexpr size_t kMaxNewMapNameLength = 64;
+/// ValidateMapName, and at most kMaxNewMapNameLength characters.
+Status ValidateNewMapName(const std::string& name);
+
+/// A size field of a request (page sizes, label counts) as the unsigned value it is: `value`, or
+/// `fallback` when it is 0. INVALID_ARGUMENT naming `field` and the limit when it exceeds `max`.
+StatusOr<uint32_t> SizeField(uint64_t value, uint32_t fallback, uint32_t max, const char* field);
 
 /// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
@@ -41,15 +55,21 @@ class ScanAssembler {
   Status AddHeader(const v1::ScanHeader& header);
   Status AddBlock(const v1::PointBlock& block);
   /// Checks the whole scan (not empty, count as announced, every point within the supported
-  /// extent) and hands it over.
+  /// extent, its cost within the limits: OUT_OF_RANGE naming the limit otherwise) and hands it
+  /// over.
   StatusOr<Scan> Finish();
 
   bool has_header() const { return has_header_; }
   const std::string& map() const { return map_; }
   const std::string& client_scan_id() const { return client_scan_id_; }
   uint64_t points_received() const { return received_; }
+  /// Bytes the scan being assembled holds per point (coordinates, labels, extras), for the byte
+  /// budget of the call.
+  uint64_t BytesPerPoint() const;
 
  private:
+  Status CheckCost() const;
+
   const MapOptions& options_;
   IngestLimits limits_;
   bool has_header_ = false;
@@ -59,6 +79,11 @@ class ScanAssembler {
   uint64_t received_ = 0;
   Scan scan_;
   bool no_raycast_ = false;  ///< header.no_raycast: the scan is journaled without its origin
+  // Whether the blocks carry intensity / rgb: fixed by the first block, and every later block
+  // must agree (the scan's arrays are per point, so a field carried by some blocks only would
+  // leave them shorter than the points).
+  std::optional<bool> has_intensity_, has_rgb_;
+  uint64_t blocks_ = 0;  ///< blocks received
 };
 
 /// The domain Status of a LabelSchema's JSON/built-in name given in a MapConfig.

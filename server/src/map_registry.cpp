@@ -7,6 +7,16 @@
 #include "classify_service.h"
 
 namespace semmap::server {
+namespace {
+
+// The bytes a Scan holds (what a queued one costs in memory).
+uint64_t ScanMemoryBytes(const Scan& s) {
+  return s.points.size() * sizeof(Eigen::Vector3d) + s.raw_labels.size() * sizeof(int32_t) +
+         s.labels.size() * sizeof(uint16_t) + s.label_probs.size() * sizeof(float) +
+         s.intensity.size() * sizeof(float) + s.rgb.size();
+}
+
+}  // namespace
 
 StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelStore* models,
                                                          const RegistryOptions& o) {
@@ -18,6 +28,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     entry->name = info.name;
     entry->options = info.options;
     entry->created_unix_ms = info.created_unix_ms;
+    entry->generation = info.generation;
     if (auto b = bindings.find(info.name); b != bindings.end()) {
       entry->model = b->second;
       bindings.erase(b);
@@ -89,6 +100,7 @@ StatusOr<std::shared_ptr<MapEntry>> MapRegistry::CreateMap(const std::string& na
   entry->options = o;
   entry->model = model;
   entry->created_unix_ms = info.created_unix_ms;
+  entry->generation = info.generation;
   entry->map = std::move(map);
   maps_[name] = entry;
   return entry;
@@ -113,6 +125,7 @@ Status MapRegistry::DeleteMap(const std::string& name) {
     std::lock_guard<std::mutex> lock(mu_);
     std::lock_guard<std::mutex> state(entry->state_mu);
     queued_ -= static_cast<int>(entry->queue.size());
+    for (const MapEntry::Pending& p : entry->queue) queued_bytes_ -= p.bytes;
     entry->queue.clear();
     idle_cv_.notify_all();
   }
@@ -165,6 +178,19 @@ std::vector<std::shared_ptr<MapEntry>> MapRegistry::List() const {
   return out;
 }
 
+Status MapRegistry::QueueFull() const {
+  return Status::ResourceExhausted("the ingest queue is full (" + std::to_string(queued_) +
+                                   " of " + std::to_string(options_.queue_capacity) +
+                                   " scans waiting to be integrated, --queue-capacity); retry "
+                                   "after about 500 ms");
+}
+
+Status MapRegistry::CheckQueueRoom() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (stopping_) return Status::Cancelled("the server is shutting down");
+  return queued_ >= options_.queue_capacity ? QueueFull() : Status::Ok();
+}
+
 int MapRegistry::queued() const {
   std::lock_guard<std::mutex> lock(mu_);
   return queued_;
@@ -173,22 +199,24 @@ int MapRegistry::queued() const {
 StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entry,
                                            const std::string& client_scan_id, Scan scan) {
   std::lock_guard<std::mutex> ingest(entry->ingest_mu);
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    if (entry->deleted) return Status::NotFound("map '" + entry->name + "' was deleted");
+  }
   // A duplicate is acknowledged even when the queue is full: it costs nothing.
   SEMMAP_ASSIGN_OR_RETURN(auto existing, store_->FindScanId(entry->name, client_scan_id));
   if (existing) return AppendResult{*existing, true};
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (stopping_) return Status::Cancelled("the server is shutting down");
-    if (queued_ >= options_.queue_capacity) {
-      return Status::ResourceExhausted(
-          "the ingest queue is full (" + std::to_string(queued_) + " of " +
-          std::to_string(options_.queue_capacity) +
-          " scans waiting to be integrated); retry after about 500 ms");
-    }
+    if (queued_ >= options_.queue_capacity) return QueueFull();
     ++queued_;  // reserve the slot before the (slow, synced) journal write
   }
   auto shared = std::make_shared<const Scan>(std::move(scan));
-  StatusOr<AppendResult> r = store_->AppendScan(entry->name, client_scan_id, *shared);
+  // The generation makes the journal write refuse a map deleted (and maybe created again under
+  // its name) since this call found it.
+  StatusOr<AppendResult> r =
+      store_->AppendScan(entry->name, client_scan_id, *shared, entry->generation);
   std::lock_guard<std::mutex> lock(mu_);
   if (!r.ok() || r->duplicate) {
     --queued_;
@@ -203,7 +231,14 @@ StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entr
       return Status::NotFound("map '" + entry->name + "' was deleted");
     }
     entry->acked_seq = r->seq;
-    entry->queue.push_back({r->seq, shared});
+    // Kept in memory while the queued scans' bytes allow; else read back from the journal.
+    const uint64_t bytes = ScanMemoryBytes(*shared);
+    if (queued_bytes_ + bytes <= options_.max_queued_scan_bytes) {
+      queued_bytes_ += bytes;
+      entry->queue.push_back({r->seq, shared, bytes});
+    } else {
+      entry->queue.push_back({r->seq, nullptr, 0});
+    }
     if (!entry->busy && entry->queue.size() == 1) ready_.push_back(entry);
   }
   work_cv_.notify_one();
@@ -251,6 +286,7 @@ void MapRegistry::WorkerLoop() {
         if (entry->deleted || entry->queue.empty()) continue;
         item = entry->queue.front();
         entry->queue.pop_front();
+        queued_bytes_ -= item.bytes;
         entry->busy = true;
       }
     }
@@ -273,61 +309,104 @@ void MapRegistry::WorkerLoop() {
   }
 }
 
-void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item) {
+StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& entry,
+                                                               const MapEntry::Pending& item) {
   std::shared_ptr<const Scan> scan = item.scan;
-  ScanState state;
   if (!scan) {
-    auto j = store_->GetScan(entry->name, item.seq);
-    if (j.ok()) {
-      scan = std::make_shared<const Scan>(std::move(j->scan));
-    } else {
-      state.status = ScanStatus::kFailed;
-      state.reason = "journal entry unreadable: " + j.status().ToString();
-    }
+    auto j = store_->GetScan(entry.name, item.seq);
+    if (!j.ok()) return j.status().WithContext("journal entry unreadable");
+    scan = std::make_shared<const Scan>(std::move(j->scan));
   }
   // Classification of a scan that came without labels, before the map is locked (queries go on
   // meanwhile). The journal holds the scan as sent; its labels are computed again on a replay,
   // from the same journaled points with the same (immutable) model, so they are the same.
-  if (scan && !entry->model.empty() && NeedsClassification(*scan)) {
-    auto labelled = LabelWithModel(models_, entry->model, *scan);
-    if (labelled.ok()) {
-      scan = std::make_shared<const Scan>(std::move(*labelled));
-    } else {
-      scan = nullptr;
-      state.status = ScanStatus::kFailed;
-      state.reason = "classification with model '" + entry->model +
-                     "' failed: " + labelled.status().ToString();
-      if (state.reason.size() > kMaxScanStateReasonLength) {
-        state.reason.resize(kMaxScanStateReasonLength);
-      }
+  if (!entry.model.empty() && NeedsClassification(*scan)) {
+    auto labelled = LabelWithModel(models_, entry.model, *scan);
+    if (!labelled.ok()) {
+      return labelled.status().WithContext("classification with model '" + entry.model + "'");
     }
+    scan = std::make_shared<const Scan>(std::move(*labelled));
   }
+  return scan;
+}
+
+namespace {
+
+ScanState FailedState(std::string reason) {
+  ScanState state;
+  state.status = ScanStatus::kFailed;
+  if (reason.empty()) reason = "unknown failure";
+  if (reason.size() > kMaxScanStateReasonLength) reason.resize(kMaxScanStateReasonLength);
+  state.reason = std::move(reason);
+  return state;
+}
+
+}  // namespace
+
+void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item) {
+  // The exception barrier: whatever a scan does (a classifier or the map throwing, bad_alloc),
+  // the scan is marked FAILED, durably at once (so a restart never retries it), and the server
+  // goes on. A failure inside the integration may have left the map half-updated: it is rebuilt
+  // from the stored tiles and the scans integrated since.
+  ScanState state;
   IntegrationStats stats;
-  {
+  bool map_touched = false;
+  try {
+    auto scan = PrepareScan(*entry, item);
     std::unique_lock<std::shared_mutex> lock(entry->map_mu);
-    if (scan) {
-      auto r = entry->map->Integrate(*scan);
+    if (!scan.ok()) {
+      state = FailedState(scan.status().ToString());
+    } else {
+      map_touched = true;
+      auto r = entry->map->Integrate(**scan);
+      if (r.ok() && options_.after_integrate_for_testing) {
+        options_.after_integrate_for_testing(**scan);
+      }
       if (r.ok()) {
         stats = std::move(*r);
         state.status = ScanStatus::kIntegrated;
         state.points_used = stats.points_used;
-        // Points without a usable label still update occupancy: only non-finite ones are dropped.
+        // Points without a usable label still update occupancy: only non-finite ones are
+        // dropped.
         state.points_dropped = stats.dropped_nonfinite;
       } else {
-        state.status = ScanStatus::kFailed;
-        state.reason = r.status().ToString();
+        state = FailedState(r.status().ToString());  // refused before the map changed
+        map_touched = false;
       }
     }
     entry->map_seq = item.seq;
+  } catch (const std::exception& e) {
+    state = FailedState(std::string("the integration failed: ") + e.what());
+    stats = IntegrationStats{};
+  } catch (...) {
+    state = FailedState("the integration failed with an unknown exception");
+    stats = IntegrationStats{};
   }
-  if (state.status == ScanStatus::kFailed) {
+  const bool failed = state.status == ScanStatus::kFailed;
+  if (failed) {
     spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);
   }
-  bool checkpoint = false;
+  if (failed && map_touched) {
+    std::unique_lock<std::shared_mutex> lock(entry->map_mu);
+    Status rebuilt;
+    try {
+      rebuilt = RebuildMap(*entry);
+    } catch (const std::exception& e) {
+      rebuilt = Status::Internal(std::string("rebuilding threw: ") + e.what());
+    }
+    if (!rebuilt.ok()) {
+      spdlog::error("map '{}': cannot rebuild the map after scan {} failed: {}", entry->name,
+                    item.seq, rebuilt.ToString());
+    } else {
+      spdlog::info("map '{}': rebuilt without scan {}", entry->name, item.seq);
+    }
+    entry->map_seq = item.seq;
+  }
+  bool checkpoint = failed;  // the FAILED mark is made durable at once
   {
     std::lock_guard<std::mutex> s(entry->state_mu);
     entry->integrated_seq = item.seq;
-    if (state.status == ScanStatus::kFailed) ++entry->failed;
+    if (failed) ++entry->failed;
     for (const TileKey& t : stats.tiles_touched) entry->dirty_tiles.insert(t);
     if (entry->uncheckpointed.empty()) entry->first_uncheckpointed = std::chrono::steady_clock::now();
     entry->uncheckpointed.push_back({item.seq, state});
@@ -337,13 +416,34 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     const double age = std::chrono::duration<double>(std::chrono::steady_clock::now() -
                                                      entry->first_uncheckpointed)
                            .count();
-    checkpoint = static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
+    checkpoint = checkpoint ||
+                 static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
                  age >= options_.checkpoint_interval_s;
   }
   if (checkpoint) {
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': checkpoint failed: {}", entry->name, s.ToString());
   }
+}
+
+Status MapRegistry::RebuildMap(MapEntry& entry) {
+  SEMMAP_ASSIGN_OR_RETURN(auto map, SemanticMap::Create(entry.options));
+  SEMMAP_ASSIGN_OR_RETURN(auto tiles, store_->LoadTiles(entry.name));
+  for (const StoredTile& t : tiles) SEMMAP_RETURN_IF_ERROR(map->SetTileData(t.key, t.data));
+  std::vector<uint64_t> redo;
+  {
+    std::lock_guard<std::mutex> s(entry.state_mu);
+    for (const ScanStateUpdate& u : entry.uncheckpointed) {
+      if (u.state.status == ScanStatus::kIntegrated) redo.push_back(u.seq);
+    }
+  }
+  for (uint64_t seq : redo) {
+    SEMMAP_ASSIGN_OR_RETURN(auto scan, PrepareScan(entry, MapEntry::Pending{seq, nullptr}));
+    SEMMAP_RETURN_IF_ERROR(map->Integrate(*scan).status().WithContext(
+        "scan " + std::to_string(seq) + " integrated again"));
+  }
+  entry.map = std::move(map);
+  return Status::Ok();
 }
 
 Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {

@@ -12,6 +12,7 @@
 #include <chrono>
 #include <condition_variable>
 #include <deque>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -34,6 +35,9 @@ struct MapEntry {
   std::string name;
   MapOptions options;
   int64_t created_unix_ms = 0;
+  /// The store's generation of the map (StoredMapInfo::generation): its identity, which a map
+  /// created later under the same name does not share.
+  uint64_t generation = 0;
   /// The classifier model that labels the map's unlabelled scans (empty: none). Fixed when the
   /// map is created; the model cannot change or go away while the map exists.
   std::string model;
@@ -52,6 +56,7 @@ struct MapEntry {
   struct Pending {
     uint64_t seq;
     std::shared_ptr<const Scan> scan;  // null: read it from the journal when its turn comes
+    uint64_t bytes = 0;                // of `scan`, counted in the registry's queued bytes
   };
   std::deque<Pending> queue;
   bool busy = false;                 // a worker holds this map
@@ -78,6 +83,12 @@ struct RegistryOptions {
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
+  /// Bytes of queued scans kept in memory; past it a queued scan is read back from the journal
+  /// when its turn comes.
+  uint64_t max_queued_scan_bytes = uint64_t{256} << 20;
+  /// Tests only: called by the worker right after a scan was fused into the map, under the map's
+  /// lock; whatever it throws is handled like a failure inside the integration.
+  std::function<void(const Scan&)> after_integrate_for_testing;
 };
 
 class MapRegistry {
@@ -119,12 +130,23 @@ class MapRegistry {
 
   /// Scans queued over all maps (for the retry hint).
   int queued() const;
+  /// RESOURCE_EXHAUSTED (naming the queue's capacity and the flag) when the queue is full: what
+  /// Ingest would answer now, checked when a scan's stream starts.
+  Status CheckQueueRoom() const;
 
  private:
   MapRegistry(MapStore* store, ModelStore* models, const RegistryOptions& o)
       : store_(store), models_(models), options_(o) {}
+  Status QueueFull() const;  // needs mu_
   void WorkerLoop();
   void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
+  // The scan of `item` ready to be fused (read from the journal, classified), or the reason it
+  // cannot be.
+  StatusOr<std::shared_ptr<const Scan>> PrepareScan(const MapEntry& entry,
+                                                    const MapEntry::Pending& item);
+  // Rebuilds entry->map from the stored tiles and the scans integrated since the last checkpoint
+  // (after a failure left it half-updated). Needs entry->map_mu exclusively.
+  Status RebuildMap(MapEntry& entry);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
 
   MapStore* store_;  // not owned
@@ -137,6 +159,7 @@ class MapRegistry {
   std::condition_variable work_cv_;
   std::condition_variable idle_cv_;
   int queued_ = 0;
+  uint64_t queued_bytes_ = 0;  // of the queued scans kept in memory
   bool stopping_ = false;
   std::vector<std::thread> workers_;
 };

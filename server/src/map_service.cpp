@@ -75,7 +75,7 @@ grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMap
                                        v1::MapInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
-  Status s = ValidateMapName(req->name());
+  Status s = ValidateNewMapName(req->name());
   if (!s.ok()) return ToGrpcStatus(s.WithContext("name"));
   if (!req->has_config()) return Invalid("config is required");
   auto options = MapOptionsFromProto(req->config());
@@ -121,22 +121,48 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
                                         v1::IngestScanResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&ingest_slots_);
+  if (!slot.held()) {
+    return Refused(ctx, NoFreeSlot("IngestScan", ingest_slots_, "--max-concurrent-ingest"), true);
+  }
+  auto watch = watchdog_.Start(ctx, "IngestScan");
   v1::IngestScanChunk chunk;
-  if (!reader->Read(&chunk)) return Invalid("empty stream: the scan header is missing");
+  if (!reader->Read(&chunk)) {
+    if (watch->expired()) return watch->Expired();
+    return Invalid("empty stream: the scan header is missing");
+  }
+  watch->Touch();
   if (!chunk.has_header()) return Invalid("the first message must be the scan header");
   auto entry = registry_->Get(chunk.header().map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("header.map"));
+  // A full queue is answered now, before the client sends the points.
+  Status room = registry_->CheckQueueRoom();
+  if (!room.ok()) return Refused(ctx, room, true);
   ScanAssembler assembler((*entry)->options, limits_.ingest);
   Status s = assembler.AddHeader(chunk.header());
   if (!s.ok()) return ToGrpcStatus(s);
+  // The scan's memory, taken from the byte budget as it arrives (all of it at once when the
+  // header announces the count).
+  ByteReservation bytes(&inflight_, limits_.max_stream_bytes, "IngestScan", "--max-stream-bytes");
+  bool retryable = false;
+  s = bytes.GrowTo(chunk.header().num_points() * assembler.BytesPerPoint(), &retryable);
+  if (!s.ok()) return Refused(ctx, s, retryable);
   while (reader->Read(&chunk)) {
+    watch->Touch();
     if (ctx->IsCancelled()) {
       return grpc::Status(grpc::StatusCode::CANCELLED, "the client cancelled the scan");
     }
     if (chunk.has_header()) return ToGrpcStatus(assembler.AddHeader(chunk.header()));
+    const uint64_t values = static_cast<uint64_t>(
+        std::max(chunk.points().xyz_size(), chunk.points().xyz_f64_size()));
+    s = bytes.GrowTo((assembler.points_received() + values / 3) * assembler.BytesPerPoint(),
+                     &retryable);
+    if (!s.ok()) return Refused(ctx, s, retryable);
     s = assembler.AddBlock(chunk.points());
     if (!s.ok()) return ToGrpcStatus(s);
   }
+  if (watch->expired()) return watch->Expired();
+  watch->Stop();
   // The stream ended: either the client finished it (WritesDone) or it went away. A client that
   // disconnects mid-stream leaves nothing behind.
   if (ctx->IsCancelled()) {
@@ -151,10 +177,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   const bool classify = !(*entry)->model.empty() && NeedsClassification(*scan);
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
-    if (r.status().code() == StatusCode::kResourceExhausted) {
-      ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
-    }
-    return ToGrpcStatus(r.status());
+    return Refused(ctx, r.status(), r.status().code() == StatusCode::kResourceExhausted);
   }
   resp->set_seq(r->seq);
   resp->set_duplicate(r->duplicate);
@@ -220,15 +243,40 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   const size_t n = req->xyz_size() / 3;
   if (n > 1'000'000) return Invalid("at most 1,000,000 points per QueryPoints call");
   const int depth = DepthOf(req->depth());
-  const int top = req->top_labels() == 0 ? 3 : static_cast<int>(req->top_labels());
-  if (top > 32) return Invalid("top_labels must be at most 32");
+  auto top_labels = SizeField(req->top_labels(), 3, 32, "top_labels");
+  if (!top_labels.ok()) return ToGrpcStatus(top_labels.status());
+  const int top = static_cast<int>(*top_labels);
+  // The answer's size, checked before the work (its fixed part) and as it grows (the labels):
+  // per point about 12 bytes of state, occupancy, argmax, entropy, depth and label count, and up
+  // to 6 per label.
+  const uint64_t max_answer = limits_.max_answer_bytes;
+  auto too_big = [&](uint64_t bytes) {
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "the QueryPoints answer for " + std::to_string(n) + " points and " +
+                            std::to_string(top) + " top_labels would exceed " +
+                            std::to_string(bytes) + " bytes; the limit is " +
+                            std::to_string(max_answer) +
+                            " (--max-answer-bytes): ask for fewer points or labels per call");
+  };
+  constexpr uint64_t kFixedBytesPerPoint = 12, kBytesPerLabel = 6;
+  if (n * kFixedBytesPerPoint > max_answer) return too_big(n * kFixedBytesPerPoint);
   resp->set_top_labels(top);
+  resp->mutable_state()->Reserve(static_cast<int>(n));
+  resp->mutable_occupancy()->Reserve(static_cast<int>(n));
+  resp->mutable_argmax()->Reserve(static_cast<int>(n));
+  resp->mutable_entropy()->Reserve(static_cast<int>(n));
+  resp->mutable_depth()->Reserve(static_cast<int>(n));
+  resp->mutable_label_counts()->Reserve(static_cast<int>(n));
+  uint64_t labels = 0;
+  std::vector<int> order;
   const MapEntry& e = **entry;
   std::shared_lock<std::shared_mutex> lock(e.map_mu);
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   for (size_t i = 0; i < n; ++i) {
-    if ((i & 1023) == 0 && ctx->IsCancelled()) {
-      return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    if ((i & 1023) == 0) {
+      if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+      const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
+      if (bytes > max_answer) return too_big(bytes);
     }
     const Eigen::Vector3d p(req->xyz(3 * i), req->xyz(3 * i + 1), req->xyz(3 * i + 2));
     auto v = e.map->Query(p, depth);
@@ -238,16 +286,23 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
     resp->add_argmax(v->argmax);
     resp->add_entropy(static_cast<float>(v->entropy));
     resp->add_depth(v->depth);
-    std::vector<int> order(v->probs.size());
-    for (size_t k = 0; k < order.size(); ++k) order[k] = static_cast<int>(k);
-    const int kept = std::min<int>(top, static_cast<int>(order.size()));
-    std::partial_sort(order.begin(), order.begin() + kept, order.end(),
-                      [&](int a, int b) { return v->probs[a] > v->probs[b]; });
-    for (int k = 0; k < top; ++k) {
-      resp->add_label_ids(k < kept ? order[k] : -1);
-      resp->add_label_probs(k < kept ? v->probs[order[k]] : 0.0f);
+    order.clear();
+    for (size_t k = 0; k < v->probs.size(); ++k) {
+      if (v->probs[k] > 0) order.push_back(static_cast<int>(k));
     }
+    const int kept = std::min<int>(top, static_cast<int>(order.size()));
+    std::partial_sort(order.begin(), order.begin() + kept, order.end(), [&](int a, int b) {
+      return v->probs[a] > v->probs[b] || (v->probs[a] == v->probs[b] && a < b);
+    });
+    resp->add_label_counts(static_cast<uint32_t>(kept));
+    for (int k = 0; k < kept; ++k) {
+      resp->add_label_ids(static_cast<uint32_t>(order[k]));
+      resp->add_label_probs(v->probs[order[k]]);
+    }
+    labels += static_cast<uint64_t>(kept);
   }
+  const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
+  if (bytes > max_answer) return too_big(bytes);
   return grpc::Status::OK;
 }
 
@@ -256,14 +311,14 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
                                          grpc::ServerWriter<v1::QueryRegionPage>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&region_slots_);
+  if (!slot.held()) return Refused(ctx, NoFreeSlot("QueryRegion", region_slots_, "--max-concurrent-region"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
-  const int page = req->page_size() == 0 ? 10'000 : static_cast<int>(req->page_size());
-  if (page > limits_.max_region_page) {
-    return Invalid("page_size " + std::to_string(page) + " exceeds the limit of " +
-                   std::to_string(limits_.max_region_page));
-  }
+  auto page_size = SizeField(req->page_size(), 10'000, limits_.max_region_page, "page_size");
+  if (!page_size.ok()) return ToGrpcStatus(page_size.status());
+  const int page = static_cast<int>(*page_size);
   BoxQuery q;
   q.min_m = Eigen::Vector3d(req->min().x(), req->min().y(), req->min().z());
   q.max_m = Eigen::Vector3d(req->max().x(), req->max().y(), req->max().z());
@@ -315,8 +370,11 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
                                        grpc::ServerWriter<v1::ExportChunk>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&export_slots_);
+  if (!slot.held()) return Refused(ctx, NoFreeSlot("ExportMap", export_slots_, "--max-concurrent-export"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
   // Written to a private temporary folder, then streamed; the folder is removed afterwards.
   std::error_code ec;
   const auto dir = std::filesystem::temp_directory_path() /
@@ -388,6 +446,22 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   MapEntry& e = **entry;
   uint64_t next = req->after_seq() + 1;
+  {
+    // The feed keeps the events of the last kMaxRecentChanges scans integrated since the server
+    // started: a client asking for older ones would silently miss some, so it is told.
+    std::lock_guard<std::mutex> st(e.state_mu);
+    const uint64_t oldest =
+        e.recent_changes.empty() ? e.integrated_seq + 1 : e.recent_changes.front().seq;
+    if (next < oldest) {
+      return grpc::Status(
+          grpc::StatusCode::OUT_OF_RANGE,
+          "after_seq " + std::to_string(req->after_seq()) + ": the change feed of map '" +
+              e.name + "' holds the events after sequence number " + std::to_string(oldest - 1) +
+              " only (the last " + std::to_string(MapEntry::kMaxRecentChanges) +
+              " scans integrated since the server started); read the map again (ExportMap, "
+              "QueryRegion) and watch from its integrated_seq");
+    }
+  }
   while (!ctx->IsCancelled() && !shutting_down_) {
     std::vector<MapEntry::Change> out;
     {
@@ -421,6 +495,8 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
                                                 grpc::ServerWriter<v1::TraversablePage>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&traversable_slots_);
+  if (!slot.held()) return Refused(ctx, NoFreeSlot("ExtractTraversable", traversable_slots_, "--max-concurrent-traversable"), true);
   return ServeExtractTraversable(registry_, limits_.max_region_page,
                                  [this] { return shutting_down_.load(); }, ctx, req, writer);
 }
@@ -429,6 +505,8 @@ grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPa
                                       v1::PlanPathResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&plan_slots_);
+  if (!slot.held()) return Refused(ctx, NoFreeSlot("PlanPath", plan_slots_, "--max-concurrent-plan"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
@@ -449,8 +527,11 @@ grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
                                          v1::ModelInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  const SlotHold slot(&upload_slots_);
+  if (!slot.held()) return Refused(ctx, NoFreeSlot("UploadModel", upload_slots_, "--max-concurrent-upload"), true);
   ModelSummary stored;
-  grpc::Status s = ReceiveModel(registry_->models(), limits_.classify, ctx, reader, &stored);
+  grpc::Status s = ReceiveModel(registry_->models(), limits_.classify, Admission(), ctx, reader,
+                                &stored);
   if (!s.ok()) return s;
   FillModelInfo(stored, resp);
   return grpc::Status::OK;
@@ -490,7 +571,8 @@ grpc::Status MapServiceImpl::ClassifyScan(
     grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
-  return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, ctx, stream);
+  return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, Admission(), ctx,
+                           stream);
 }
 
 }  // namespace semmap::server

@@ -7,6 +7,7 @@
 #include <condition_variable>
 #include <mutex>
 
+#include "admission.h"
 #include "classify_service.h"
 #include "convert.h"
 #include "map_registry.h"
@@ -14,17 +15,39 @@
 
 namespace semmap::server {
 
+/// The handlers' limits (ServerOptions documents each).
 struct ServiceLimits {
   IngestLimits ingest;
   int max_region_page = 100'000;
   ClassifyLimits classify;
+  uint64_t max_inflight_bytes = uint64_t{1} << 30;
+  uint64_t max_stream_bytes = uint64_t{512} << 20;
+  uint64_t max_answer_bytes = uint64_t{64} << 20;
+  double stream_idle_timeout_s = 30.0;
+  double stream_timeout_s = 600.0;
+  int max_concurrent_ingest = 32;
+  int max_concurrent_plan = 4;
+  int max_concurrent_traversable = 2;
+  int max_concurrent_region = 8;
+  int max_concurrent_export = 2;
+  int max_concurrent_upload = 2;
 };
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:
   /// `registry` must outlive the service.
   MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits)
-      : registry_(registry), limits_(limits), classify_slots_(limits.classify.max_concurrent) {}
+      : registry_(registry),
+        limits_(limits),
+        inflight_(limits.max_inflight_bytes),
+        watchdog_(limits.stream_idle_timeout_s, limits.stream_timeout_s),
+        classify_slots_(limits.classify.max_concurrent),
+        ingest_slots_(limits.max_concurrent_ingest),
+        plan_slots_(limits.max_concurrent_plan),
+        traversable_slots_(limits.max_concurrent_traversable),
+        region_slots_(limits.max_concurrent_region),
+        export_slots_(limits.max_concurrent_export),
+        upload_slots_(limits.max_concurrent_upload) {}
 
   /// After this, new calls fail with UNAVAILABLE and streaming handlers stop at their next step.
   void BeginShutdown() { shutting_down_ = true; }
@@ -78,6 +101,7 @@ class MapServiceImpl final : public v1::MapService::Service {
   void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
   void FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) const;
   grpc::Status Refuse() const;
+  StreamAdmission Admission() { return {&inflight_, limits_.max_stream_bytes, &watchdog_}; }
 
   MapRegistry* registry_;  // not owned
   ServiceLimits limits_;
@@ -85,7 +109,10 @@ class MapServiceImpl final : public v1::MapService::Service {
   std::mutex calls_mu_;
   std::condition_variable calls_cv_;
   int calls_ = 0;  // handlers running
-  ClassifySlots classify_slots_;
+  ByteBudget inflight_;  // bytes held by the bodies of the calls in flight
+  StreamWatchdog watchdog_;
+  CallSlots classify_slots_, ingest_slots_, plan_slots_, traversable_slots_, region_slots_,
+      export_slots_, upload_slots_;
 };
 
 }  // namespace semmap::server

@@ -2,12 +2,16 @@
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
 #include <grpcpp/server.h>
 #include <grpcpp/server_builder.h>
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <mutex>
+#include <utility>
 
 #include "map_registry.h"
 #include "map_service.h"
@@ -42,6 +46,46 @@ Status ServerOptions::Validate() const {
     return Status::InvalidArgument("max_concurrent_classify must be >= 1");
   }
   if (max_model_bytes < 1) return Status::InvalidArgument("max_model_bytes must be >= 1");
+  auto at_least = [](int64_t v, int64_t min, const char* name) {
+    return v >= min ? Status::Ok()
+                    : Status::InvalidArgument(std::string(name) + " must be >= " +
+                                              std::to_string(min) + " (got " +
+                                              std::to_string(v) + ")");
+  };
+  for (auto [v, name] : {std::pair<int64_t, const char*>{max_concurrent_ingest, "max_concurrent_ingest"},
+                         {max_concurrent_plan, "max_concurrent_plan"},
+                         {max_concurrent_traversable, "max_concurrent_traversable"},
+                         {max_concurrent_region, "max_concurrent_region"},
+                         {max_concurrent_export, "max_concurrent_export"},
+                         {max_concurrent_upload, "max_concurrent_upload"},
+                         {max_concurrent_streams, "max_concurrent_streams"},
+                         {grpc_max_threads, "grpc_max_threads"}}) {
+    SEMMAP_RETURN_IF_ERROR(at_least(v, 1, name));
+  }
+  SEMMAP_RETURN_IF_ERROR(at_least(max_inflight_bytes, 1 << 20, "max_inflight_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(max_stream_bytes, 1 << 20, "max_stream_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(max_answer_bytes, 1 << 16, "max_answer_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(grpc_memory_bytes, 16 << 20, "grpc_memory_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(max_scan_ray_voxels, 1, "max_scan_ray_voxels"));
+  SEMMAP_RETURN_IF_ERROR(at_least(max_scan_map_bytes, 1 << 20, "max_scan_map_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(max_queued_scan_bytes, 0, "max_queued_scan_bytes"));
+  if (max_stream_bytes > max_inflight_bytes) {
+    return Status::InvalidArgument("max_stream_bytes must be <= max_inflight_bytes");
+  }
+  for (auto [v, name] : {std::pair<double, const char*>{stream_idle_timeout_s, "stream_idle_timeout_s"},
+                         {stream_timeout_s, "stream_timeout_s"},
+                         {keepalive_time_s, "keepalive_time_s"},
+                         {keepalive_timeout_s, "keepalive_timeout_s"}}) {
+    if (!(v > 0) || !std::isfinite(v)) {
+      return Status::InvalidArgument(std::string(name) + " must be a finite value > 0");
+    }
+  }
+  for (auto [v, name] : {std::pair<double, const char*>{max_connection_idle_s, "max_connection_idle_s"},
+                         {max_connection_age_s, "max_connection_age_s"}}) {
+    if (!(v >= 0) || !std::isfinite(v)) {
+      return Status::InvalidArgument(std::string(name) + " must be a finite value >= 0 (0: none)");
+    }
+  }
   return Status::Ok();
 }
 
@@ -65,6 +109,8 @@ class ServerImpl final : public Server {
     ro.queue_capacity = o.queue_capacity;
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
+    ro.max_queued_scan_bytes = static_cast<uint64_t>(o.max_queued_scan_bytes);
+    ro.after_integrate_for_testing = o.after_integrate_for_testing;
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));
@@ -76,6 +122,19 @@ class ServerImpl final : public Server {
     limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
     limits.classify.max_concurrent = o.max_concurrent_classify;
     limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
+    limits.ingest.max_scan_ray_voxels = static_cast<uint64_t>(o.max_scan_ray_voxels);
+    limits.ingest.max_scan_map_bytes = static_cast<uint64_t>(o.max_scan_map_bytes);
+    limits.max_inflight_bytes = static_cast<uint64_t>(o.max_inflight_bytes);
+    limits.max_stream_bytes = static_cast<uint64_t>(o.max_stream_bytes);
+    limits.max_answer_bytes = static_cast<uint64_t>(o.max_answer_bytes);
+    limits.stream_idle_timeout_s = o.stream_idle_timeout_s;
+    limits.stream_timeout_s = o.stream_timeout_s;
+    limits.max_concurrent_ingest = o.max_concurrent_ingest;
+    limits.max_concurrent_plan = o.max_concurrent_plan;
+    limits.max_concurrent_traversable = o.max_concurrent_traversable;
+    limits.max_concurrent_region = o.max_concurrent_region;
+    limits.max_concurrent_export = o.max_concurrent_export;
+    limits.max_concurrent_upload = o.max_concurrent_upload;
     self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), limits);
 
     grpc::EnableDefaultHealthCheckService(true);
@@ -83,6 +142,27 @@ class ServerImpl final : public Server {
     grpc::ServerBuilder builder;
     builder.AddListeningPort(o.listen, grpc::InsecureServerCredentials(), &self->port_);
     builder.SetMaxReceiveMessageSize(o.max_receive_message_bytes);
+    // gRPC's own bounds: the memory of its buffers and its handler threads (a call beyond them
+    // is refused by gRPC with RESOURCE_EXHAUSTED), streams per connection, and keepalive pings
+    // that find dead peers so their streams end.
+    grpc::ResourceQuota quota("semmapd");
+    quota.Resize(static_cast<size_t>(o.grpc_memory_bytes));
+    quota.SetMaxThreads(o.grpc_max_threads);
+    builder.SetResourceQuota(quota);
+    builder.AddChannelArgument(GRPC_ARG_MAX_CONCURRENT_STREAMS, o.max_concurrent_streams);
+    auto ms = [](double s) { return static_cast<int>(std::min(s * 1000.0, 2.0e9)); };
+    builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, ms(o.keepalive_time_s));
+    builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, ms(o.keepalive_timeout_s));
+    builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+    // Clients may ping as often as every 10 s without being told to go away.
+    builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10'000);
+    if (o.max_connection_idle_s > 0) {
+      builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_IDLE_MS, ms(o.max_connection_idle_s));
+    }
+    if (o.max_connection_age_s > 0) {
+      builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_MS, ms(o.max_connection_age_s));
+      builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_GRACE_MS, ms(o.shutdown_grace_s));
+    }
     builder.RegisterService(self->service_.get());
     self->grpc_ = builder.BuildAndStart();
     if (!self->grpc_ || self->port_ == 0) {
@@ -117,7 +197,9 @@ class ServerImpl final : public Server {
     if (!service_->WaitForCalls(deadline)) {
       spdlog::warn("grace period over: cancelling the calls still in flight");
     }
-    grpc_->Shutdown(deadline);
+    // Once no handler runs, nothing is left to wait for: gRPC's own shutdown would otherwise
+    // wait, up to the deadline, for idle client connections to go away.
+    grpc_->Shutdown(std::chrono::system_clock::now());
     registry_->Stop();
     registry_.reset();
     models_.reset();

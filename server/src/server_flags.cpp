@@ -44,6 +44,63 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
       ->capture_default_str();
   app.add_option("--max-model-bytes", o->max_model_bytes, "UploadModel file size limit")
       ->capture_default_str();
+  // Admission limits (docs/reliability.md, "Limits").
+  app.add_option("--max-inflight-bytes", o->max_inflight_bytes,
+                 "Bytes the bodies of all calls in flight may hold (scans being received, models)")
+      ->capture_default_str();
+  app.add_option("--max-stream-bytes", o->max_stream_bytes,
+                 "Bytes one IngestScan, ClassifyScan or UploadModel call may hold")
+      ->capture_default_str();
+  app.add_option("--max-answer-bytes", o->max_answer_bytes, "Bytes of one QueryPoints answer")
+      ->capture_default_str();
+  app.add_option("--stream-idle-timeout-s", o->stream_idle_timeout_s,
+                 "A client stream that sends nothing this long is closed (DEADLINE_EXCEEDED)")
+      ->capture_default_str();
+  app.add_option("--stream-timeout-s", o->stream_timeout_s,
+                 "A client stream open longer than this is closed (DEADLINE_EXCEEDED)")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-ingest", o->max_concurrent_ingest, "IngestScan calls at once")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-plan", o->max_concurrent_plan, "PlanPath calls at once")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-traversable", o->max_concurrent_traversable,
+                 "ExtractTraversable calls at once")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-region", o->max_concurrent_region, "QueryRegion calls at once")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-export", o->max_concurrent_export, "ExportMap calls at once")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-upload", o->max_concurrent_upload, "UploadModel calls at once")
+      ->capture_default_str();
+  app.add_option("--grpc-memory-bytes", o->grpc_memory_bytes,
+                 "Memory of gRPC's buffers (its ResourceQuota)")
+      ->capture_default_str();
+  app.add_option("--grpc-max-threads", o->grpc_max_threads, "gRPC handler threads at most")
+      ->capture_default_str();
+  app.add_option("--max-concurrent-streams", o->max_concurrent_streams,
+                 "Concurrent calls per client connection")
+      ->capture_default_str();
+  app.add_option("--keepalive-time-s", o->keepalive_time_s,
+                 "Ping an idle connection after this long")
+      ->capture_default_str();
+  app.add_option("--keepalive-timeout-s", o->keepalive_timeout_s,
+                 "Close a connection whose ping is not answered within this")
+      ->capture_default_str();
+  app.add_option("--max-connection-idle-s", o->max_connection_idle_s,
+                 "Close connections idle this long (0: never)")
+      ->capture_default_str();
+  app.add_option("--max-connection-age-s", o->max_connection_age_s,
+                 "Close connections older than this, gracefully (0: never)")
+      ->capture_default_str();
+  app.add_option("--max-scan-ray-voxels", o->max_scan_ray_voxels,
+                 "Voxels the rays of one scan may cross (its work); more is OUT_OF_RANGE")
+      ->capture_default_str();
+  app.add_option("--max-scan-map-bytes", o->max_scan_map_bytes,
+                 "Map memory one scan may add, estimated at ingest; more is OUT_OF_RANGE")
+      ->capture_default_str();
+  app.add_option("--max-queued-scan-bytes", o->max_queued_scan_bytes,
+                 "Queued scans kept in memory (beyond: read back from the journal)")
+      ->capture_default_str();
 }
 
 int RunServerUntilSignal(const ServerOptions& options) {

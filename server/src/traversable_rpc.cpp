@@ -7,6 +7,7 @@
 #include <sstream>
 #include <string>
 
+#include "convert.h"
 #include "grpc_status.h"
 
 namespace semmap::server {
@@ -119,13 +120,9 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
                                      grpc::ServerWriter<v1::TraversablePage>* writer) {
   auto entry = registry->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
-  const int page =
-      req->page_size() == 0 ? std::min(10'000, max_page) : static_cast<int>(req->page_size());
-  if (page > max_page) {
-    return grpc::Status(
-        grpc::StatusCode::INVALID_ARGUMENT,
-        "page_size " + std::to_string(page) + " exceeds the limit of " + std::to_string(max_page));
-  }
+  auto page_size = SizeField(req->page_size(), 10'000, static_cast<uint32_t>(max_page), "page_size");
+  if (!page_size.ok()) return ToGrpcStatus(page_size.status());
+  const int page = static_cast<int>(*page_size);
   auto request = TraversableRequestFromProto(*req);
   if (!request.ok()) return ToGrpcStatus(request.status());
   const MapEntry& e = **entry;

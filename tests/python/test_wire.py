@@ -57,13 +57,23 @@ class WireTest(unittest.TestCase):
     def test_query_answers_decode_like_protobuf(self):
         rng = np.random.default_rng(11)
         n, top = 500, 3
+        # Each point carries 0 to top labels; the client pads its rows with -1 and 0.
+        counts = rng.integers(0, top + 1, n)
+        ids = rng.integers(0, 40000, counts.sum())
+        probs = rng.random(counts.sum())
+        padded_ids = np.full((n, top), -1)
+        padded_probs = np.zeros((n, top), np.float32)
+        k = 0
+        for i, c in enumerate(counts):
+            padded_ids[i, :c] = ids[k:k + c]
+            padded_probs[i, :c] = np.float32(probs[k:k + c])
+            k += c
         resp = pb.QueryPointsResponse(
             state=rng.integers(0, 3, n).tolist(), occupancy=rng.random(n).tolist(),
             argmax=rng.integers(-1, 300, n).tolist(), entropy=rng.random(n).tolist(),
             depth=rng.integers(1, 17, n).tolist(),
-            label_ids=rng.integers(-1, 40000, n * top).tolist(),
-            label_probs=rng.random(n * top).tolist(), top_labels=top,
-            integrated_seq=(1 << 40) + 3)
+            label_ids=ids.tolist(), label_probs=probs.tolist(), label_counts=counts.tolist(),
+            top_labels=top, integrated_seq=(1 << 40) + 3)
         raw = resp.SerializeToString()
         # The same message with `state` unpacked (valid protobuf, not what the server writes)
         # goes through the fallback parser.
@@ -77,14 +87,19 @@ class WireTest(unittest.TestCase):
             np.testing.assert_array_equal(r.state, list(resp.state))
             np.testing.assert_array_equal(r.argmax, list(resp.argmax))
             np.testing.assert_array_equal(r.depth, list(resp.depth))
-            np.testing.assert_array_equal(r.label_ids.ravel(), list(resp.label_ids))
+            np.testing.assert_array_equal(r.label_ids, padded_ids)
             np.testing.assert_array_equal(r.occupancy, np.float32(list(resp.occupancy)))
             np.testing.assert_array_equal(r.entropy, np.float32(list(resp.entropy)))
-            np.testing.assert_array_equal(r.label_probs.ravel(), np.float32(list(resp.label_probs)))
+            np.testing.assert_array_equal(r.label_probs, padded_probs)
             self.assertEqual(r.label_ids.shape, (n, top))
             self.assertEqual(r.integrated_seq, (1 << 40) + 3)
         with self.assertRaises(semmap.SemmapError):
             client._points_result(raw, n + 1)  # answers for fewer points than asked
+        broken = pb.QueryPointsResponse()
+        broken.CopyFrom(resp)
+        broken.label_counts[0] = top + 1  # more labels than top_labels
+        with self.assertRaises(semmap.SemmapError):
+            client._points_result(broken.SerializeToString(), n)
 
         m = 300
         page = pb.QueryRegionPage(

@@ -3,6 +3,12 @@ semmap_add_test(server_test
   SOURCES server_test.cpp
   LIBS semmap_server semmap_proto)
 
+# Regression tests of the defects found with raw gRPC stubs (docs/reliability.md): malformed
+# scans, poison scans, size fields, byte budgets, stream deadlines, map identity, the feed.
+semmap_add_test(hardening_test
+  SOURCES hardening_test.cpp
+  LIBS semmap_server semmap_proto)
+
 # The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
 # restarts over real scans (a minute or two in release).
 semmap_add_test(crash_test

@@ -216,7 +216,8 @@ def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     return pb.Pose(translation=_vec3(M[:3, 3], field), qx=q[0], qy=q[1], qz=q[2], qw=q[3])
 
 
-_POINTS_FIELDS = {1: "uint", 2: "<f4", 3: "int32", 4: "<f4", 5: "uint", 6: "int32", 7: "<f4"}
+_POINTS_FIELDS = {1: "uint", 2: "<f4", 3: "int32", 4: "<f4", 5: "uint", 6: "uint", 7: "<f4",
+                  10: "uint"}
 _REGION_FIELDS = {1: "<f8", 2: "<f4", 3: "uint", 4: "<f4", 5: "int32", 6: "<f4"}
 
 
@@ -225,28 +226,43 @@ def _points_result(raw: bytes, n: int) -> PointsResult:
     try:
         f = _wire.decode(raw, _POINTS_FIELDS, (8, 9))
         top = int(f[8])
-        arrays = [f[1], f[2], f[3], f[4], f[5], f[6], f[7]]
+        arrays = [f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[10]]
     except _wire.WireError:  # not the packed encoding the server writes: the generic parser
         r = pb.QueryPointsResponse.FromString(raw)
         top = r.top_labels
-        arrays = [_array(x, np.int64) for x in (r.state, r.argmax, r.depth, r.label_ids)]
-        arrays = [arrays[0], _array(r.occupancy, np.float32), arrays[1],
-                  _array(r.entropy, np.float32), arrays[2], arrays[3],
-                  _array(r.label_probs, np.float32)]
+        ints = [_array(x, np.int64) for x in (r.state, r.argmax, r.depth, r.label_ids,
+                                              r.label_counts)]
+        arrays = [ints[0], _array(r.occupancy, np.float32), ints[1],
+                  _array(r.entropy, np.float32), ints[2], ints[3],
+                  _array(r.label_probs, np.float32), ints[4]]
         f = {9: r.integrated_seq}
-    state, occupancy, argmax, entropy, depth, label_ids, label_probs = arrays
+    state, occupancy, argmax, entropy, depth, ids, probs, counts = arrays
     for name, a, want in (("state", state, n), ("occupancy", occupancy, n), ("argmax", argmax, n),
                           ("entropy", entropy, n), ("depth", depth, n),
-                          ("label_ids", label_ids, n * top), ("label_probs", label_probs, n * top)):
+                          ("label_counts", counts, n)):
         if len(a) != want:
             raise SemmapError(grpc.StatusCode.DATA_LOSS,
                               f"QueryPoints answered {len(a)} {name} values for {n} points",
                               "QueryPoints")
+    counts = counts.astype(np.int64)
+    if np.any(counts > top) or len(ids) != counts.sum() or len(probs) != len(ids):
+        raise SemmapError(grpc.StatusCode.DATA_LOSS,
+                          f"QueryPoints answered {len(ids)} label ids and {len(probs)} "
+                          f"probabilities for label counts summing to {counts.sum()} "
+                          f"(at most {top} a point)", "QueryPoints")
+    # The wire sends only the labels that exist; the result pads each row to top_labels with
+    # class -1 and probability 0.
+    label_ids = np.full((n, top), -1, np.int32)
+    label_probs = np.zeros((n, top), np.float32)
+    rows = np.repeat(np.arange(n), counts)
+    cols = np.arange(len(ids)) - np.repeat(np.cumsum(counts) - counts, counts)
+    label_ids[rows, cols] = ids
+    label_probs[rows, cols] = probs
     return PointsResult(
         state=state.astype(np.uint8), occupancy=occupancy.astype(np.float32),
         argmax=argmax.astype(np.int32), entropy=entropy.astype(np.float32),
-        depth=depth.astype(np.uint8), label_ids=label_ids.astype(np.int32).reshape(n, top),
-        label_probs=label_probs.astype(np.float32).reshape(n, top), integrated_seq=int(f[9]))
+        depth=depth.astype(np.uint8), label_ids=label_ids, label_probs=label_probs,
+        integrated_seq=int(f[9]))
 
 
 def _region_page(raw: bytes) -> RegionPage:

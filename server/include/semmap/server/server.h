@@ -3,9 +3,11 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <string>
 
+#include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
 namespace semmap::server {
@@ -39,6 +41,48 @@ struct ServerOptions {
   int max_classify_points = 2'000'000;
   int max_concurrent_classify = 2;
   int64_t max_model_bytes = int64_t{256} << 20;
+
+  // ---- Admission limits (docs/reliability.md, "Limits"): each checked before the work it
+  // bounds; a call over one gets RESOURCE_EXHAUSTED (with a retry hint where a retry can succeed).
+  /// Bytes that the bodies of all calls in flight may hold together: scans being received by
+  /// IngestScan and ClassifyScan, model files being uploaded.
+  int64_t max_inflight_bytes = int64_t{1} << 30;
+  /// Bytes one such call may hold.
+  int64_t max_stream_bytes = int64_t{512} << 20;
+  /// Bytes of one QueryPoints answer.
+  int64_t max_answer_bytes = int64_t{64} << 20;
+  /// A client stream (IngestScan, ClassifyScan, UploadModel) that sends nothing for this long,
+  /// or is open for longer than stream_timeout_s, is closed with DEADLINE_EXCEEDED.
+  double stream_idle_timeout_s = 30.0;
+  double stream_timeout_s = 600.0;
+  /// Calls of one RPC running at once; more are RESOURCE_EXHAUSTED with a retry hint.
+  int max_concurrent_ingest = 32;
+  int max_concurrent_plan = 4;
+  int max_concurrent_traversable = 2;
+  int max_concurrent_region = 8;
+  int max_concurrent_export = 2;
+  int max_concurrent_upload = 2;
+  /// gRPC's own limits: the memory of its buffers (ResourceQuota), its handler threads,
+  /// concurrent streams per connection, keepalive pings and connection ages (0: no limit).
+  int64_t grpc_memory_bytes = int64_t{2} << 30;
+  int grpc_max_threads = 256;
+  int max_concurrent_streams = 100;
+  double keepalive_time_s = 60.0;
+  double keepalive_timeout_s = 20.0;
+  double max_connection_idle_s = 0.0;
+  double max_connection_age_s = 0.0;
+  /// The work and memory one scan may cause (EstimateScanCost; docs/reliability.md, "Poison
+  /// scans"): the voxels its rays may cross, and the bytes it may add to the map. A scan over
+  /// either is refused at ingest with OUT_OF_RANGE.
+  int64_t max_scan_ray_voxels = 2'000'000'000;
+  int64_t max_scan_map_bytes = int64_t{1} << 30;
+  /// Bytes of queued scans kept in memory for the workers; beyond it they are read back from the
+  /// journal when their turn comes.
+  int64_t max_queued_scan_bytes = int64_t{256} << 20;
+
+  /// Tests only (no flag): called by the ingest worker right after each scan was fused into the
+  /// map, under the map's lock; what it throws is handled like a failure of the integration.
+  std::function<void(const Scan&)> after_integrate_for_testing;
 
   Status Validate() const;
 };
