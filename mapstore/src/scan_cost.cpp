@@ -49,7 +49,8 @@ uint64_t Mix(uint64_t x) {  // splitmix64's finalizer
 }
 
 uint64_t CellHash(int64_t x, int64_t y, int64_t z) {
-  return Mix(static_cast<uint64_t>(x) ^ Mix(static_cast<uint64_t>(y) ^ Mix(static_cast<uint64_t>(z))));
+  return Mix(static_cast<uint64_t>(x) ^
+             Mix(static_cast<uint64_t>(y) ^ Mix(static_cast<uint64_t>(z))));
 }
 
 }  // namespace
@@ -124,7 +125,8 @@ ScanCostEstimate EstimateScanCost(const Scan& scan, const MapOptions& options,
     // At most |last - k| steps per axis: bounded even where rounding would let t_max drift.
     int64_t left = std::abs(last[0] - k[0]) + std::abs(last[1] - k[1]) + std::abs(last[2] - k[2]);
     while (left-- > 0) {
-      const int a = t_max[0] < t_max[1] ? (t_max[0] < t_max[2] ? 0 : 2) : (t_max[1] < t_max[2] ? 1 : 2);
+      const int a =
+          t_max[0] < t_max[1] ? (t_max[0] < t_max[2] ? 0 : 2) : (t_max[1] < t_max[2] ? 1 : 2);
       if (t_max[a] > 1.0) break;
       k[a] += step[a];
       t_max[a] += t_delta[a];
