@@ -55,7 +55,7 @@ StatusOr<BenchSequence> LoadSequence(const std::string& name) {
       SEMMAP_ASSIGN_OR_RETURN(Scan s, ReadKittiSequenceScan(k + "/" + f, calib, poses));
       seq.scans.push_back(std::move(s));
     }
-    seq.schema = "semantickitti";
+    seq.schema = "semantickitti-train";
   } else if (name == "3dtk") {
     if (data.empty()) return Status::NotFound("shared data folder not found");
     for (const char* f : {"scan000.3d", "scan001.3d"}) {

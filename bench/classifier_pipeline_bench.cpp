@@ -134,7 +134,7 @@ int Run(int argc, char** argv) {
   }
   const std::map<std::string, Dataset> known = {
       {"kitti",
-       {"kitti", "semantickitti", dir + "/semantickitti-seq00-near-gt/000030.bin",
+       {"kitti", "semantickitti-train", dir + "/semantickitti-seq00-near-gt/000030.bin",
         dir + "/semantickitti-seq00-near-gt/000020.bin"}},
       {"oakland",
        {"oakland", "oakland5", dir + "/oakland3d/oakland_part3_an.xyz_label_conf",

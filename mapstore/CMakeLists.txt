@@ -2,6 +2,7 @@
 add_library(semmap_mapstore
   src/status.cpp
   src/scan.cpp
+  src/label_check.cpp
   src/label_schema.cpp
   src/map_options.cpp
   src/label_codec.cpp

@@ -13,6 +13,7 @@
 
 #include "cli_util.h"
 #include "commands.h"
+#include "scan_input.h"
 #include "semmap/classifier/augment.h"
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/pipeline.h"
@@ -35,6 +36,7 @@ StatusOr<Scan> ReadDataFile(const std::string& path, const std::string& format,
                             const LabelSchema* schema, const std::string& pose = "") {
   ReadOptions ro;
   SEMMAP_ASSIGN_OR_RETURN(ro.format, ScanFormatFromName(format));
+  ro.schema = schema;
   std::optional<Eigen::Isometry3d> T;
   if (!pose.empty()) {
     auto p = ParsePose(pose, "--pose");
@@ -49,6 +51,10 @@ StatusOr<Scan> ReadDataFile(const std::string& path, const std::string& format,
   } else {
     scan = ReadScan(path, ro);
   }
+  // Training on, or scoring against, a file read with the wrong schema would go on silently with
+  // the few codes that happen to map (in wrong classes): the same check as `map build`.
+  if (scan.ok() && schema != nullptr)
+    SEMMAP_RETURN_IF_ERROR(CheckScanLabels(*scan, *schema, "--labels"));
   if (!scan.ok() || !T) return scan;
   // p -> T p about the frame's origin: TransformScan(c + L (p - c)) with c = 0, then the shift.
   Scan moved = cls::TransformScan(*scan, T->linear(), Eigen::Vector3d::Zero(), "");

@@ -146,6 +146,7 @@ nlohmann::json StatsToJson(const IntegrationStats& s) {
           {"points_used", s.points_used},
           {"dropped_nonfinite", s.dropped_nonfinite},
           {"dropped_unlabelled", s.dropped_unlabelled},
+          {"points_unmapped_label", s.unmapped_labels},
           {"max_range_rays", s.max_range_rays},
           {"free_updates", s.free_updates},
           {"occupied_updates", s.occupied_updates},

@@ -53,7 +53,7 @@ int RunBuild(const BuildArgs& a) {
   if (!map_or.ok()) return Fail(map_or.status());
   auto& map = *map_or;
 
-  auto input = ScanInput::Open(a.input);
+  auto input = ScanInput::Open(a.input, &map->schema());
   if (!input.ok()) return Fail(input.status());
 
   IntegrateOptions io;
@@ -66,12 +66,17 @@ int RunBuild(const BuildArgs& a) {
     progress.Update(i, input->size(), path);
     StatusOr<Scan> scan = input->Read(i);
     if (!scan.ok()) return Fail(scan.status());
+    if (Status fit = CheckScanLabels(*scan, map->schema(), "--labels"); !fit.ok()) {
+      progress.Done();
+      return Fail(fit);
+    }
     auto st = map->Integrate(*scan, io);
     if (!st.ok()) return Fail(st.status().WithContext(path));
     total.points_in += st->points_in;
     total.points_used += st->points_used;
     total.dropped_nonfinite += st->dropped_nonfinite;
     total.dropped_unlabelled += st->dropped_unlabelled;
+    total.unmapped_labels += st->unmapped_labels;
     total.max_range_rays += st->max_range_rays;
     total.free_updates += st->free_updates;
     total.occupied_updates += st->occupied_updates;
@@ -96,6 +101,9 @@ int RunBuild(const BuildArgs& a) {
   } else {
     std::cout << "wrote " << a.out << ": " << input->size() << " scans, " << total.points_used
               << " points used (" << total.dropped_nonfinite << " non-finite dropped), "
+              << (total.unmapped_labels > 0
+                      ? std::to_string(total.unmapped_labels) + " with unmapped label codes, "
+                      : std::string())
               << total.occupied_updates << " occupied and " << total.free_updates
               << " free voxel updates, " << map->NumTiles() << " tile(s), " << mem.num_nodes
               << " nodes, " << mem.bytes / 1024 << " KiB\n";
@@ -246,8 +254,9 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
   build->add_option("--out", a->out, "Map file to write (.smap)")->required();
   build->add_option("--resolution", a->resolution, "Voxel edge length in metres");
   build->add_option("--labels", a->labels,
-                    "Label schema: oakland5, oakland-terrain, semantickitti, semantickitti-raw, "
-                    "ground, demo, or a schema file");
+                    "Label schema: oakland5, oakland-terrain, semantickitti (original ids; alias "
+                    "semantickitti-raw), semantickitti-train (train ids 0..18), ground, table, "
+                    "demo, or a schema file");
   build->add_option("--max-range", a->max_range, "Cut rays at this range in metres (<=0: none)");
   build->add_flag("--no-raycast", a->no_raycast, "Integrate endpoints only");
   build->add_option("--fusion", a->fusion, "Label fusion: bayesian, max, counting");

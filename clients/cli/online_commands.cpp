@@ -248,6 +248,7 @@ struct IngestArgs {
 struct IngestedScan {
   std::string file, id;
   uint64_t seq = 0, points_sent = 0, points_received = 0, dropped_nonfinite_read = 0;
+  uint64_t points_unmapped_label = 0;  // the server's count (IngestScanResponse)
   bool duplicate = false;
   std::string classified_by;  // the map's model labels the scan before fusion
   int retries = 0;
@@ -262,15 +263,27 @@ int RunIngest(const IngestArgs& a) {
   if (!(a.retry_for_s >= 0) || !(a.wait_timeout_s > 0)) {
     return FailLocal(Status::InvalidArgument("--retry-for must be >= 0 and --wait-timeout > 0"));
   }
-  auto input = ScanInput::Open(a.input);
-  if (!input.ok()) return Fail(input.status());
   ServerClient client(a.server);
+  LabelSchema schema;
   {
     // An unknown map or an unreachable server fails before any file is read.
     v1::MapInfo info;
     grpc::Status s = client.GetMap(a.map, &info);
     if (!s.ok()) return FailRpc(s, a.server);
+    // The map's schema with its code table, to check each file's label codes before it is sent
+    // (the server checks them again).
+    const std::string& text = info.config().label_schema();
+    const size_t first = text.find_first_not_of(" \t\r\n");
+    auto parsed = first != std::string::npos && text[first] == '{' ? LabelSchema::FromJson(text)
+                                                                   : LabelSchema::Builtin(text);
+    if (!parsed.ok()) {
+      return FailLocal(Status::Internal("the server's schema of map '" + a.map +
+                                        "' does not parse: " + parsed.status().ToString()));
+    }
+    schema = std::move(parsed).value();
   }
+  auto input = ScanInput::Open(a.input, &schema);
+  if (!input.ok()) return Fail(input.status());
   // Progress only for a person watching: stdout and stderr both a terminal, no --json.
   const bool tty = !a.json && isatty(STDOUT_FILENO) == 1 && isatty(STDERR_FILENO) == 1;
   auto progress = [&](const std::string& line) {
@@ -288,6 +301,10 @@ int RunIngest(const IngestArgs& a) {
     if (!scan.ok()) {
       progress("");
       return Fail(scan.status());
+    }
+    if (Status fit = CheckScanLabels(*scan, schema, "a map created with --labels"); !fit.ok()) {
+      progress("");
+      return Fail(fit);
     }
     IngestedScan r;
     r.file = path;
@@ -315,6 +332,7 @@ int RunIngest(const IngestArgs& a) {
     r.duplicate = resp.duplicate();
     r.classified_by = resp.classified_by();
     r.points_received = resp.points_received();
+    r.points_unmapped_label = resp.points_unmapped_label();
     done.push_back(std::move(r));
   }
   size_t failed = 0;
@@ -371,6 +389,7 @@ int RunIngest(const IngestArgs& a) {
                           {"points_sent", r.points_sent},
                           {"points_received", r.points_received},
                           {"dropped_nonfinite_read", r.dropped_nonfinite_read},
+                          {"points_unmapped_label", r.points_unmapped_label},
                           {"retries", r.retries},
                           {"block_points", r.block_points}};
       if (a.wait) {
@@ -399,6 +418,9 @@ int RunIngest(const IngestArgs& a) {
       std::cout << r.file << ": seq " << r.seq;
       if (r.duplicate) std::cout << " (already ingested, not fused again)";
       std::cout << ", " << r.points_received << " points";
+      if (r.points_unmapped_label > 0) {
+        std::cout << " (" << r.points_unmapped_label << " with unmapped label codes)";
+      }
       if (!r.classified_by.empty()) std::cout << ", classified by model " << r.classified_by;
       if (r.retries > 0) std::cout << ", " << r.retries << " retries";
       if (a.wait) {
@@ -782,8 +804,9 @@ void AddMapsCommands(CLI::App& app, int* exit_code) {
   create->add_option("--resolution", c->resolution, "Voxel edge length in metres")->required();
   create
       ->add_option("--labels", c->labels,
-                   "Label schema: oakland5, oakland-terrain, semantickitti, semantickitti-raw, "
-                   "ground, demo, or a schema file")
+                   "Label schema: oakland5, oakland-terrain, semantickitti (original ids; alias "
+                   "semantickitti-raw), semantickitti-train (train ids 0..18), ground, table, "
+                   "demo, or a schema file")
       ->required();
   create->add_option("--max-range", c->max_range, "Cut rays at this range in metres (<=0: none)");
   create->add_option("--fusion", c->fusion, "Label fusion: bayesian, max, counting");

@@ -2,6 +2,10 @@
 
 #include "cli_util.h"
 
+#include <iostream>
+
+#include "semmap/mapstore/label_check.h"
+
 namespace semmap::cli {
 
 void AddScanInputOptions(CLI::App* cmd, ScanInputArgs* a) {
@@ -13,9 +17,10 @@ void AddScanInputOptions(CLI::App* cmd, ScanInputArgs* a) {
   cmd->add_option("SCAN", a->scans, "Scan files")->required();
 }
 
-StatusOr<ScanInput> ScanInput::Open(const ScanInputArgs& a) {
+StatusOr<ScanInput> ScanInput::Open(const ScanInputArgs& a, const LabelSchema* schema) {
   ScanInput in;
   in.scans_ = a.scans;
+  in.ro_.schema = schema;
   {
     auto f = ScanFormatFromName(a.format);
     if (!f.ok()) return f.status().WithContext("--format");
@@ -58,6 +63,21 @@ StatusOr<Scan> ScanInput::Read(size_t i) const {
     scan->origin_world = *origin_;
   }
   return scan;
+}
+
+Status CheckScanLabels(const Scan& scan, const LabelSchema& schema, const std::string& hint_flag) {
+  RawCodeCounts counts;
+  Status s = CheckRawCodes(
+      scan, schema,
+      [&hint_flag](const std::string& name) { return "use " + hint_flag + " " + name; }, &counts);
+  // A file whose labels the schema mostly does not know is malformed input for that schema:
+  // exit 4, as for any other input that does not read as what it claims to be.
+  if (!s.ok()) return Status::DataLoss(s.message());
+  if (counts.unmapped > 0) {
+    std::cerr << "semmap: warning: " << scan.source << ": " << DescribeUnmapped(counts, schema)
+              << "; those points update occupancy only\n";
+  }
+  return Status::Ok();
 }
 
 }  // namespace semmap::cli

@@ -25,8 +25,10 @@ void AddScanInputOptions(CLI::App* cmd, ScanInputArgs* a);
 
 class ScanInput {
  public:
-  /// Validates the arguments and reads the poses and calib files (errors name the flag).
-  static StatusOr<ScanInput> Open(const ScanInputArgs& a);
+  /// Validates the arguments and reads the poses and calib files (errors name the flag). With a
+  /// `schema` (not owned; it must outlive the ScanInput), Read counts the raw codes it does not
+  /// map in Scan::unmapped_labels.
+  static StatusOr<ScanInput> Open(const ScanInputArgs& a, const LabelSchema* schema = nullptr);
   size_t size() const { return scans_.size(); }
   const std::string& path(size_t i) const { return scans_[i]; }
   /// Reads scan i with the pose it gets from --poses/--calib, --pose or --origin.
@@ -40,5 +42,10 @@ class ScanInput {
   std::optional<Eigen::Vector3d> origin_;
   std::optional<Eigen::Isometry3d> pose_;
 };
+
+/// The label-code check of `map build` and `ingest` (label_check.h): DATA_LOSS (exit 4) when most
+/// of the scan's labelled points carry codes `schema` does not map, naming the built-in schema
+/// that fits as "use <hint_flag> NAME"; a warning on stderr when some do.
+Status CheckScanLabels(const Scan& scan, const LabelSchema& schema, const std::string& hint_flag);
 
 }  // namespace semmap::cli

@@ -18,8 +18,10 @@ namespace {
 
 using Json = nlohmann::ordered_json;
 
-// The version ToJson writes and the newest FromJson accepts.
-constexpr int kSchemaJsonVersion = 1;
+// The newest version FromJson accepts. ToJson writes 2 only for a schema with ignored codes
+// (version 2 added "ignored_codes"), else 1, so that files of schemas without them stay readable
+// by builds that only know version 1.
+constexpr int kSchemaJsonVersion = 2;
 
 bool IsValidClassName(const std::string& name) {
   if (name.empty()) return false;
@@ -52,7 +54,8 @@ std::vector<int32_t> Concat(std::initializer_list<std::vector<int32_t>> parts) {
 }
 
 StatusOr<LabelSchema> BuildFromTable(const std::string& name,
-                                     const std::vector<BuiltinClass>& table) {
+                                     const std::vector<BuiltinClass>& table,
+                                     const std::vector<int32_t>& ignored = {}) {
   std::vector<LabelClass> classes;
   std::unordered_map<int32_t, uint16_t> codes;
   for (size_t i = 0; i < table.size(); ++i) {
@@ -69,12 +72,13 @@ StatusOr<LabelSchema> BuildFromTable(const std::string& name,
       }
     }
   }
-  return LabelSchema::Create(name, std::move(classes), std::move(codes));
+  return LabelSchema::Create(name, std::move(classes), std::move(codes),
+                             {ignored.begin(), ignored.end()});
 }
 
-// The CVPR09 five classes; codes exactly as in shared/data/oakland3d/CLASSES.md. Codes the table
-// lists as ignored (1000-1003, 1005, 1207, 1500, 1501, 1600, 1601, 9999) are absent on purpose,
-// so MapRawCode returns nullopt for them.
+// The CVPR09 five classes; codes exactly as in shared/data/oakland3d/CLASSES.md. The codes the
+// table lists as ignored are Oakland5Ignored(): MapRawCode returns nullopt for them, and they do
+// not count as unmapped.
 // ASPRS: wire -> 14 (wire conductor), ground -> 2, vegetation -> 5 (high vegetation: most of it is
 // foliage and branches), facade -> 6 (building). pole_trunk has no code: 15 means transmission
 // tower, which utility poles, lamps, signs and tree trunks are not, and a user code (64+) would
@@ -87,6 +91,10 @@ std::vector<BuiltinClass> Oakland5Table() {
       {"vegetation", {34, 139, 34}, 5, {1004, 1300, 1301, 1304, 1305, 1306}},
       {"facade", {70, 130, 180}, 6, Range(1400, 1413)},
   };
+}
+
+std::vector<int32_t> Oakland5Ignored() {
+  return {1000, 1001, 1002, 1003, 1005, 1207, 1500, 1501, 1600, 1601, 9999};
 }
 
 // Terrain-aware Oakland classes (CLASSES.md, second table). ASPRS: road -> 11 (road surface),
@@ -107,13 +115,19 @@ std::vector<BuiltinClass> OaklandTerrainTable() {
   };
 }
 
+// "every other code" of CLASSES.md's second table: the codes of the files' 44 (and 9999) that
+// OaklandTerrainTable does not map.
+std::vector<int32_t> OaklandTerrainIgnored() {
+  return {1000, 1001, 1002, 1003, 1005, 1207, 1500, 1600, 1601, 9999};
+}
+
 // The 19 SemanticKITTI training classes in train-id order. Colours are semantic-kitti.yaml's
 // color_map entries of each class's learning_map_inv raw id, converted from the yaml's BGR to RGB.
 // ASPRS: road/parking -> 11 (road surface), sidewalk/other-ground/terrain -> 2 (ground),
 // building -> 6, vegetation -> 5 (high vegetation); the rest have no ASPRS class.
 // `raw_ids` are the original SemanticKITTI ids (lower 16 bits of a .label value) folded onto the
 // class exactly as semantic-kitti.yaml's learning_map does; the ids learning_map sends to
-// "unlabeled" (0, 1, 52, 99) are absent.
+// "unlabeled" (0, 1, 52, 99) are the ignored codes (KittiIgnored).
 struct KittiClass {
   const char* name;
   std::array<uint8_t, 3> rgb;
@@ -145,21 +159,27 @@ std::vector<KittiClass> KittiClasses() {
   };
 }
 
-// "semantickitti": raw code = train id 0..18 (what shared/data/semantickitti-seq00-near-gt holds).
+// The original ids learning_map sends to "unlabeled": 0 unlabeled, 1 outlier, 52 other-structure,
+// 99 other-object.
+std::vector<int32_t> KittiIgnored() { return {0, 1, 52, 99}; }
+
+// "semantickitti": raw code = original SemanticKITTI id, as its .label files ship them. It cannot
+// share a table with the train ids: ids 10, 11, 15 and 18 are both original ids and train ids
+// of other classes.
 std::vector<BuiltinClass> SemanticKittiTable() {
+  std::vector<BuiltinClass> t;
+  for (const auto& c : KittiClasses()) t.push_back({c.name, c.rgb, c.asprs, c.raw_ids});
+  return t;
+}
+
+// "semantickitti-train": raw code = train id 0..18 (learning_map's 1..19 minus 1, without its 0 =
+// unlabeled), what shared/data/semantickitti-seq00-near-gt holds.
+std::vector<BuiltinClass> SemanticKittiTrainTable() {
   std::vector<BuiltinClass> t;
   const auto classes = KittiClasses();
   for (size_t i = 0; i < classes.size(); ++i) {
     t.push_back({classes[i].name, classes[i].rgb, classes[i].asprs, {static_cast<int32_t>(i)}});
   }
-  return t;
-}
-
-// "semantickitti-raw": raw code = original SemanticKITTI id. It cannot share a table with the
-// identity codes: ids 10, 11, 15 and 18 are both raw ids and train ids of other classes.
-std::vector<BuiltinClass> SemanticKittiRawTable() {
-  std::vector<BuiltinClass> t;
-  for (const auto& c : KittiClasses()) t.push_back({c.name, c.rgb, c.asprs, c.raw_ids});
   return t;
 }
 
@@ -173,7 +193,8 @@ std::vector<BuiltinClass> GroundTable() {
 }
 
 // Table top (shared/data/pcl-mosd, the mOSD labels): 1-9 = parts of the supporting table,
-// 10-999 = objects (20-29 the first object, 30-39 the second, ...); 0 marks the NaN points.
+// 10-999 = objects (20-29 the first object, 30-39 the second, ...); 0 marks the NaN points (an
+// ignored code).
 std::vector<BuiltinClass> TableTable() {
   return {
       {"table", {150, 110, 70}, -1, Range(1, 9)},
@@ -230,6 +251,7 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
   size_t line = 1;
   std::string name;
   const Json* classes_json = nullptr;
+  std::unordered_set<int32_t> ignored;
   for (const auto& [key, value] : doc.items()) {
     line = FindKeyLine(text, "\"" + key + "\"", 0, &cursor);
     if (key == "name") {
@@ -246,6 +268,20 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
     } else if (key == "classes") {
       if (!value.is_array()) return JsonError(where, line, "field 'classes' must be an array");
       classes_json = &value;
+    } else if (key == "ignored_codes") {
+      if (!value.is_array()) {
+        return JsonError(where, line, "field 'ignored_codes' must be an array");
+      }
+      for (const Json& code : value) {
+        auto v = JsonInt(code, "ignored_codes");
+        if (!v.ok()) return JsonError(where, line, v.status().message());
+        if (*v < INT32_MIN || *v > INT32_MAX) {
+          return JsonError(
+              where, line,
+              "field 'ignored_codes' value " + std::to_string(*v) + " does not fit a 32-bit code");
+        }
+        ignored.insert(static_cast<int32_t>(*v));
+      }
     } else {
       return JsonError(where, line, "unknown field '" + key + "'");
     }
@@ -340,7 +376,7 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
     }
     classes.push_back(std::move(c));
   }
-  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes));
+  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes), std::move(ignored));
   if (!schema.ok()) return Status::InvalidArgument(where + ": " + schema.status().message());
   return schema;
 }
@@ -369,6 +405,7 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
   std::string name;
   std::vector<LabelClass> classes;
   std::unordered_map<int32_t, uint16_t> codes;
+  std::unordered_set<int32_t> ignored;
   std::map<std::string, size_t> name_lines;
   std::istringstream in(text);
   std::string raw_line;
@@ -386,6 +423,26 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
       if (tok.size() != 2) return error("'name:' takes exactly one schema name");
       if (!name.empty()) return error("second 'name:' line");
       name = tok[1];
+      continue;
+    }
+    if (tok[0] == "ignore:") {
+      // Comma-separated codes, in one or several fields ("ignore: 0,1" or "ignore: 0, 1").
+      for (size_t t = 1; t < tok.size(); ++t) {
+        size_t start = 0;
+        while (start < tok[t].size()) {
+          size_t comma = tok[t].find(',', start);
+          if (comma == std::string::npos) comma = tok[t].size();
+          const std::string item = tok[t].substr(start, comma - start);
+          int64_t v = 0;
+          if (!item.empty()) {
+            if (!ParseInt64(item, &v) || v < INT32_MIN || v > INT32_MAX) {
+              return error("'ignore:' code '" + item + "' is not a 32-bit integer");
+            }
+            ignored.insert(static_cast<int32_t>(v));
+          }
+          start = comma + 1;
+        }
+      }
       continue;
     }
     if (tok.size() < 4) {
@@ -453,7 +510,7 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
   }
   if (classes.empty()) return Status::InvalidArgument(where + ": no classes (empty schema)");
   if (name.empty()) name = default_name;
-  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes));
+  auto schema = LabelSchema::Create(name, std::move(classes), std::move(codes), std::move(ignored));
   if (!schema.ok()) return Status::InvalidArgument(where + ": " + schema.status().message());
   return schema;
 }
@@ -461,7 +518,8 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
 }  // namespace
 
 StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelClass> classes,
-                                          std::unordered_map<int32_t, uint16_t> raw_codes) {
+                                          std::unordered_map<int32_t, uint16_t> raw_codes,
+                                          std::unordered_set<int32_t> ignored_codes) {
   if (name.empty()) return Status::InvalidArgument("schema name must not be empty");
   if (classes.empty()) {
     return Status::InvalidArgument("schema '" + name + "' has no classes (need 1.." +
@@ -499,24 +557,60 @@ StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelCla
                                      std::to_string(classes.size()) + " classes");
     }
   }
+  for (int32_t code : ignored_codes) {
+    // A schema without a code table maps c to class c for c < N: those cannot be ignored either.
+    const bool mapped = raw_codes.empty() ? code >= 0 && static_cast<size_t>(code) < classes.size()
+                                          : raw_codes.count(code) > 0;
+    if (mapped) {
+      return Status::InvalidArgument("schema '" + name + "': raw code " + std::to_string(code) +
+                                     " is both mapped to a class and ignored");
+    }
+  }
   LabelSchema s;
   s.name_ = std::move(name);
   s.classes_ = std::move(classes);
   s.raw_codes_ = std::move(raw_codes);
+  s.ignored_codes_ = std::move(ignored_codes);
   return s;
 }
 
 std::vector<std::string> LabelSchema::BuiltinNames() {
-  return {"oakland5", "oakland-terrain", "semantickitti", "semantickitti-raw", "ground", "demo", "table"};
+  return {"oakland5",
+          "oakland-terrain",
+          "semantickitti",
+          "semantickitti-raw",
+          "semantickitti-train",
+          "ground",
+          "demo",
+          "table"};
+}
+
+std::string LabelSchema::BuiltinDescription(const std::string& name) {
+  if (name == "oakland5") return "Oakland 3-D codes (1xxx) in the CVPR09 five classes";
+  if (name == "oakland-terrain") return "Oakland 3-D codes (1xxx) in the terrain classes";
+  if (name == "semantickitti" || name == "semantickitti-raw") {
+    return "SemanticKITTI's original label ids (10 car, 40 road, 70 vegetation, ...)";
+  }
+  if (name == "semantickitti-train")
+    return "SemanticKITTI train ids 0..18 (0 car ... 18 traffic-sign)";
+  if (name == "ground") return "ground / non-ground codes (0 or ASPRS 2 ground, 1 non-ground)";
+  if (name == "table") return "mOSD table-top labels (1-9 table, 10-999 objects)";
+  if (name == "demo") return "the generated street's class ids 0..8";
+  return "";
 }
 
 StatusOr<LabelSchema> LabelSchema::Builtin(const std::string& name) {
-  if (name == "oakland5") return BuildFromTable(name, Oakland5Table());
-  if (name == "oakland-terrain") return BuildFromTable(name, OaklandTerrainTable());
-  if (name == "semantickitti") return BuildFromTable(name, SemanticKittiTable());
-  if (name == "semantickitti-raw") return BuildFromTable(name, SemanticKittiRawTable());
+  if (name == "oakland5") return BuildFromTable(name, Oakland5Table(), Oakland5Ignored());
+  if (name == "oakland-terrain") {
+    return BuildFromTable(name, OaklandTerrainTable(), OaklandTerrainIgnored());
+  }
+  // The alias builds the very same schema (same name), so maps made under either are equal.
+  if (name == "semantickitti" || name == "semantickitti-raw") {
+    return BuildFromTable("semantickitti", SemanticKittiTable(), KittiIgnored());
+  }
+  if (name == "semantickitti-train") return BuildFromTable(name, SemanticKittiTrainTable());
   if (name == "ground") return BuildFromTable(name, GroundTable());
-  if (name == "table") return BuildFromTable(name, TableTable());
+  if (name == "table") return BuildFromTable(name, TableTable(), {0});
   if (name == "demo") {
     // The generated street scene's classes (DemoScene, demo_scene.h); the order is the demo_class
     // ids. Colours and ASPRS codes follow "oakland-terrain" where classes match.
@@ -576,7 +670,7 @@ std::string LabelSchema::ToJson() const {
   std::vector<std::vector<int32_t>> codes(classes_.size());
   for (const auto& [code, id] : raw_codes_) codes[id].push_back(code);
   Json doc;
-  doc["version"] = kSchemaJsonVersion;
+  doc["version"] = 1;
   doc["name"] = name_;
   Json classes = Json::array();
   for (const LabelClass& c : classes_) {
@@ -591,6 +685,12 @@ std::string LabelSchema::ToJson() const {
     classes.push_back(std::move(cj));
   }
   doc["classes"] = std::move(classes);
+  if (!ignored_codes_.empty()) {
+    doc["version"] = 2;
+    std::vector<int32_t> ignored(ignored_codes_.begin(), ignored_codes_.end());
+    std::sort(ignored.begin(), ignored.end());
+    doc["ignored_codes"] = ignored;
+  }
   return doc.dump(2) + "\n";
 }
 
@@ -610,6 +710,12 @@ std::string LabelSchema::ToText() const {
     std::vector<int32_t>& mine = codes[c.id];
     std::sort(mine.begin(), mine.end());
     for (size_t i = 0; i < mine.size(); ++i) out << (i == 0 ? " codes=" : ",") << mine[i];
+    out << "\n";
+  }
+  if (!ignored_codes_.empty()) {
+    std::vector<int32_t> ignored(ignored_codes_.begin(), ignored_codes_.end());
+    std::sort(ignored.begin(), ignored.end());
+    for (size_t i = 0; i < ignored.size(); ++i) out << (i == 0 ? "ignore: " : ",") << ignored[i];
     out << "\n";
   }
   return out.str();
@@ -640,7 +746,8 @@ std::optional<uint16_t> LabelSchema::MapRawCode(int32_t code) const {
 }
 
 bool LabelSchema::operator==(const LabelSchema& o) const {
-  if (name_ != o.name_ || classes_.size() != o.classes_.size() || raw_codes_ != o.raw_codes_) {
+  if (name_ != o.name_ || classes_.size() != o.classes_.size() || raw_codes_ != o.raw_codes_ ||
+      ignored_codes_ != o.ignored_codes_) {
     return false;
   }
   for (size_t i = 0; i < classes_.size(); ++i) {

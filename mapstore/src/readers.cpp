@@ -15,6 +15,7 @@
 #include <unordered_map>
 
 #include "readers_pcl.h"
+#include "semmap/mapstore/label_check.h"
 
 namespace semmap {
 namespace {
@@ -423,18 +424,32 @@ StatusOr<Scan> ReadScan(const std::string& path, const ReadOptions& options, Rea
   }
   if (stats) *stats = ReadStats{};
   if (stats) stats->format = format;
+  StatusOr<Scan> scan = Status::Internal("unhandled scan format");
   switch (format) {
     case ScanFormat::kPcd:
     case ScanFormat::kPly:
       SEMMAP_RETURN_IF_ERROR(CheckRegularFile(path, "scan file"));
-      return internal::ReadPclFile(path, format == ScanFormat::kPly, options);
-    case ScanFormat::kOaklandXyzLabelConf: return ReadOakland(path, options);
-    case ScanFormat::kKittiBin: return ReadKittiBin(path, options, stats);
-    case ScanFormat::kXyzText: return ReadXyzText(path, options);
-    case ScanFormat::k3dtk: return Read3dtk(path, options, stats);
+      scan = internal::ReadPclFile(path, format == ScanFormat::kPly, options);
+      break;
+    case ScanFormat::kOaklandXyzLabelConf:
+      scan = ReadOakland(path, options);
+      break;
+    case ScanFormat::kKittiBin:
+      scan = ReadKittiBin(path, options, stats);
+      break;
+    case ScanFormat::kXyzText:
+      scan = ReadXyzText(path, options);
+      break;
+    case ScanFormat::k3dtk:
+      scan = Read3dtk(path, options, stats);
+      break;
     case ScanFormat::kAuto: break;
   }
-  return Status::Internal("unhandled scan format");
+  // One count for every format, so that the readers agree with the server's (label_check.h).
+  if (scan.ok() && options.schema != nullptr) {
+    scan->unmapped_labels = CountRawCodes(scan->raw_labels, *options.schema).unmapped;
+  }
+  return scan;
 }
 
 StatusOr<Scan> ReadIsprsGroundPair(const std::string& all_pcd, const std::string& ground_pcd) {

@@ -454,6 +454,18 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
     }
     valid[i] = 1;
   }
+  if (source == Source::kRaw) {
+    // Over every finite point, used or not (as the readers and the server count at ingest), so
+    // that the count says how well the file fits the schema, not how far the sensor reached.
+    const LabelSchema& schema = options.schema;
+    for (size_t i = 0; i < n; ++i) {
+      const int32_t code = scan.raw_labels[i];
+      if (valid[i] && code != kNoRawLabel && !schema.IgnoresRawCode(code) &&
+          !schema.MapRawCode(code)) {
+        ++stats->unmapped_labels;
+      }
+    }
+  }
 
   // ---- rays and endpoints
   const double octomap_half_extent = static_cast<double>(kTileKeyOffset) * res;

@@ -471,11 +471,15 @@ StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes) {
 // --- Small records -----------------------------------------------------------------------------
 
 std::string EncodeScanStateRecord(const ScanState& state) {
-  RecordWriter w(kStateRecordType, 1 + 8 + 8 + 4 + state.reason.size());
+  RecordWriter w(kStateRecordType, 1 + 8 + 8 + 4 + state.reason.size() + 8 + 8);
   w.U8(static_cast<uint8_t>(state.status));
   w.U64(state.points_used);
   w.U64(state.points_dropped);
   w.Str(state.reason);
+  // Appended after the reason, so that records written before these counts existed (which end
+  // at the reason) still decode, with the counts 0.
+  w.U64(state.points_unlabelled);
+  w.U64(state.points_unmapped_label);
   return std::move(w).Finish();
 }
 
@@ -492,6 +496,10 @@ StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
   SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_used));
   SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_dropped));
   SEMMAP_RETURN_IF_ERROR(r.Str(&st.reason, kMaxScanStateReasonLength));
+  if (!r.AtEnd()) {
+    SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_unlabelled));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_unmapped_label));
+  }
   SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kStateRecordType));
   return st;
 }

@@ -2,6 +2,9 @@
 
 #include <algorithm>
 #include <cmath>
+#include <sstream>
+
+#include "semmap/mapstore/label_check.h"
 
 namespace semmap::server {
 namespace {
@@ -273,6 +276,19 @@ Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
   return Status::Ok();
 }
 
+Status ScanAssembler::CheckLabelCodes() {
+  if (kind_ != v1::LABEL_KIND_RAW_CODES) return Status::Ok();
+  RawCodeCounts counts;
+  Status s = CheckRawCodes(
+      scan_, options_.schema,
+      [](const std::string& name) {
+        return "create the map with config.label_schema '" + name + "'";
+      },
+      &counts);
+  scan_.unmapped_labels = counts.unmapped;
+  return s.WithContext("points.raw_codes");
+}
+
 StatusOr<Scan> ScanAssembler::Finish() {
   if (!has_header_) return Status::InvalidArgument("the scan header is missing");
   if (received_ == 0) return Status::InvalidArgument("empty scan: no point blocks were sent");
@@ -280,6 +296,7 @@ StatusOr<Scan> ScanAssembler::Finish() {
     return Status::InvalidArgument("header.num_points announced " + std::to_string(announced_) +
                                    " points but " + std::to_string(received_) + " arrived");
   }
+  SEMMAP_RETURN_IF_ERROR(CheckLabelCodes());
   // Every world point within the supported extent, checked before the scan is journaled.
   const double bound_m = static_cast<double>(kMaxGlobalIndex) * options_.resolution_m;
   for (size_t i = 0; i < scan_.points.size(); ++i) {

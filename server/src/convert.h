@@ -40,8 +40,9 @@ class ScanAssembler {
   /// The header must come first and only once.
   Status AddHeader(const v1::ScanHeader& header);
   Status AddBlock(const v1::PointBlock& block);
-  /// Checks the whole scan (not empty, count as announced, every point within the supported
-  /// extent) and hands it over.
+  /// Checks the whole scan (not empty, count as announced, raw label codes that mostly fit the
+  /// map's schema, every point within the supported extent) and hands it over, with
+  /// Scan::unmapped_labels counted.
   StatusOr<Scan> Finish();
 
   bool has_header() const { return has_header_; }
@@ -50,6 +51,10 @@ class ScanAssembler {
   uint64_t points_received() const { return received_; }
 
  private:
+  /// Counts the raw codes the schema does not map into scan_.unmapped_labels; INVALID_ARGUMENT
+  /// naming the schema that fits when most labelled points are unmapped (label_check.h).
+  Status CheckLabelCodes();
+
   const MapOptions& options_;
   IngestLimits limits_;
   bool has_header_ = false;

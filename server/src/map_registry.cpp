@@ -313,6 +313,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
         state.points_used = stats.points_used;
         // Points without a usable label still update occupancy: only non-finite ones are dropped.
         state.points_dropped = stats.dropped_nonfinite;
+        state.points_unlabelled = stats.dropped_unlabelled;
+        state.points_unmapped_label = stats.unmapped_labels;
       } else {
         state.status = ScanStatus::kFailed;
         state.reason = r.status().ToString();

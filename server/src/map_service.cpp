@@ -149,6 +149,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
                         "the call's deadline passed before the scan was journaled");
   }
   const bool classify = !(*entry)->model.empty() && NeedsClassification(*scan);
+  const uint64_t unmapped = scan->unmapped_labels;
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
     if (r.status().code() == StatusCode::kResourceExhausted) {
@@ -159,6 +160,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   resp->set_seq(r->seq);
   resp->set_duplicate(r->duplicate);
   resp->set_points_received(assembler.points_received());
+  resp->set_points_unmapped_label(unmapped);
   if (classify) resp->set_classified_by((*entry)->model);
   return grpc::Status::OK;
 }
@@ -198,6 +200,8 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
   }
   resp->set_points_used(state->points_used);
   resp->set_points_dropped_nonfinite(state->points_dropped);
+  resp->set_points_dropped_unlabelled(state->points_unlabelled);
+  resp->set_points_unmapped_label(state->points_unmapped_label);
   if (!(*entry)->model.empty()) {
     // Whether the scan came without labels is in its journal entry (the state record does not
     // repeat it).

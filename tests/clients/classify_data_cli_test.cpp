@@ -88,9 +88,10 @@ TEST_F(ClassifyDataCliTest, OaklandWithBothSchemas) {
 TEST_F(ClassifyDataCliTest, SemanticKittiBinWithLabels) {
   SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
   SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000030.bin");
-  // These frames hold train ids 0..18: the "semantickitti" schema; nothing is ignored.
-  const json e = TrainAndEval("semantickitti", DataPath("semantickitti-seq00-near-gt/000020.bin"),
-                              DataPath("semantickitti-seq00-near-gt/000030.bin"), 0.05, 0.05);
+  // These frames hold train ids 0..18: the "semantickitti-train" schema; nothing is ignored.
+  const json e =
+      TrainAndEval("semantickitti-train", DataPath("semantickitti-seq00-near-gt/000020.bin"),
+                   DataPath("semantickitti-seq00-near-gt/000030.bin"), 0.05, 0.05);
   EXPECT_EQ(e.value("ignored", -1), 0);
   EXPECT_GE(Present(e), 8);  // road, sidewalk, building, vegetation, car, ... in one frame
   const double points = e.value("points", 0.0);

@@ -23,10 +23,11 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "clients/cli_testing.h"
+#include "kitti_labels.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
-#include "clients/cli_testing.h"
 #include "test_data.h"
 
 namespace {
@@ -430,6 +431,38 @@ TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServers
   EXPECT_EQ(Run({"maps", "delete", "--server", server_, "slow"}).exit_code, 0);
 }
 
+// `semmap ingest` checks each file's label codes against the map's schema before sending it:
+// SemanticKITTI's original ids go to a "semantickitti" map; the shared train-id frame exits 4
+// naming the schema it needs, and nothing of it is sent.
+TEST_F(CliServerTest, IngestRefusesAFileWhoseLabelCodesTheMapsSchemaDoesNotMap) {
+  SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
+  SEMMAP_REQUIRE_DATA("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  using semmap::testing_util::DataPath;
+  const std::string poses = DataPath("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  const std::string calib = DataPath("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt");
+  const std::string train = DataPath("semantickitti-seq00-near-gt/000020.bin");
+  fs::create_directories(Path("original"));
+  const std::string original = semmap::testing_util::WriteOriginalIdFrame(train, Path("original"));
+  ASSERT_FALSE(original.empty());
+  StartServer();
+  ASSERT_EQ(Run({"maps", "create", "--server", server_, "kitti", "--resolution", "0.2", "--labels",
+                 "semantickitti", "--max-range", "30"})
+                .exit_code,
+            0);
+  const json j = RunJson({"ingest", "--server", server_, "--map", "kitti", "--poses", poses,
+                          "--calib", calib, original, "--json"});
+  EXPECT_EQ(j["scans"][0]["points_unmapped_label"], 0);
+  const RunResult r = Run({"ingest", "--server", server_, "--map", "kitti", "--poses", poses,
+                           "--calib", calib, train, "--json"});
+  EXPECT_EQ(r.exit_code, 4) << r.err;
+  EXPECT_NE(r.err.find("these look like SemanticKITTI train ids 0..18"), std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("use a map created with --labels semantickitti-train"), std::string::npos)
+      << r.err;
+  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "kitti", "--json"})["scans_acknowledged"],
+            1);
+}
+
 TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
   SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
   SEMMAP_REQUIRE_DATA("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
@@ -441,7 +474,7 @@ TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
   const std::string f30 = semmap::testing_util::DataPath("semantickitti-seq00-near-gt/000030.bin");
   StartServer();
   ASSERT_EQ(Run({"maps", "create", "--server", server_, "kitti", "--resolution", "0.2", "--labels",
-                 "semantickitti", "--max-range", "30"})
+                 "semantickitti-train", "--max-range", "30"})
                 .exit_code,
             0);
   const std::vector<std::string> ingest = {"ingest",  "--server", server_,   "--map", "kitti",
@@ -463,11 +496,11 @@ TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
                  Path("server.smap")})
                 .exit_code,
             0);
-  ASSERT_EQ(
-      Run({"map", "build", "--out", Path("offline.smap"), "--resolution", "0.2", "--labels",
-           "semantickitti", "--max-range", "30", "--poses", poses, "--calib", calib, f20, f30})
-          .exit_code,
-      0);
+  ASSERT_EQ(Run({"map", "build", "--out", Path("offline.smap"), "--resolution", "0.2", "--labels",
+                 "semantickitti-train", "--max-range", "30", "--poses", poses, "--calib", calib,
+                 f20, f30})
+                .exit_code,
+            0);
   auto a = semmap::LoadMap(Path("server.smap"));
   auto b = semmap::LoadMap(Path("offline.smap"));
   ASSERT_TRUE(a.ok() && b.ok());
@@ -479,7 +512,7 @@ TEST_F(CliServerTest, KittiFramesThroughTheServerEqualTheOfflineMap) {
   auto scan = semmap::ReadKittiSequenceScan(f20, *calib_r, *poses_r);
   ASSERT_TRUE(scan.ok());
   ASSERT_EQ(scan->raw_labels.size(), scan->size());
-  auto schema = semmap::LabelSchema::Builtin("semantickitti");
+  auto schema = semmap::LabelSchema::Builtin("semantickitti-train");
   ASSERT_TRUE(schema.ok());
   const auto road = schema->FindByName("road");
   ASSERT_TRUE(road.has_value());

@@ -22,9 +22,11 @@
 #include <octomap/OcTree.h>
 #include <nlohmann/json.hpp>
 
-#include "semmap/mapstore/label_schema.h"
-#include "semmap/mapstore/readers.h"
 #include "clients/cli_testing.h"
+#include "kitti_labels.h"
+#include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/map_file.h"
+#include "semmap/mapstore/readers.h"
 #include "test_data.h"
 
 namespace {
@@ -156,10 +158,12 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   const json b = RunJson({"map", "build", "--out", Path("m.smap"), "--resolution", "0.2",
                           "--labels", "ground", "--origin", kOrigin, "--json", Path("scan.xyz")});
   EXPECT_EQ(Keys(b), (std::set<std::string>{"points_in", "points_used", "dropped_nonfinite",
-                                            "dropped_unlabelled", "max_range_rays", "free_updates",
-                                            "occupied_updates", "labelled_voxels", "map", "scans",
-                                            "tiles", "nodes", "memory_bytes"}));
+                                            "dropped_unlabelled", "points_unmapped_label",
+                                            "max_range_rays", "free_updates", "occupied_updates",
+                                            "labelled_voxels", "map", "scans", "tiles", "nodes",
+                                            "memory_bytes"}));
   EXPECT_EQ(b["points_in"], 40 * 20 + 20 * 19);
+  EXPECT_EQ(b["points_unmapped_label"], 0);
   EXPECT_EQ(b["points_used"], b["points_in"]);
   EXPECT_EQ(b["dropped_nonfinite"], 0);
   EXPECT_GT(b["free_updates"].get<int64_t>(), 0);
@@ -606,6 +610,68 @@ constexpr char kKittiBin[] = "semantickitti-seq00-near-gt/000020.bin";
 constexpr char kKittiPoses[] = "kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt";
 constexpr char kKittiCalib[] = "kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt";
 
+// A SemanticKITTI .label with its original ids (made from the shared frame's train ids through
+// learning_map_inv) read with --labels semantickitti builds the map the train-id file builds with
+// --labels semantickitti-train; each read with the other's schema exits 4 naming the right one,
+// and writes no map; a few unknown codes are counted, reported and warned about.
+TEST_F(CliTest, KittiLabelCodesAreMappedByTheirSchemaAndAWrongSchemaIsRefusedNamingTheRightOne) {
+  SEMMAP_REQUIRE_DATA(kKittiBin);
+  SEMMAP_REQUIRE_DATA(kKittiPoses);
+  SEMMAP_REQUIRE_DATA(kKittiCalib);
+  using semmap::testing_util::DataPath;
+  const std::string train_bin = DataPath(kKittiBin);
+  fs::create_directories(Path("original"));
+  const std::string original_bin =
+      semmap::testing_util::WriteOriginalIdFrame(train_bin, Path("original"));
+  ASSERT_FALSE(original_bin.empty());
+  auto build = [&](const std::string& out, const std::string& labels, const std::string& bin) {
+    return Run({"map", "build", "--out", Path(out), "--resolution", "0.2", "--labels", labels,
+                "--max-range", "30", "--poses", DataPath(kKittiPoses), "--calib",
+                DataPath(kKittiCalib), "--json", bin});
+  };
+  RunResult r = build("original.smap", "semantickitti", original_bin);
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_EQ(r.err.find("warning"), std::string::npos) << r.err;
+  json j = json::parse(r.out);
+  EXPECT_EQ(j["points_unmapped_label"], 0);
+  EXPECT_EQ(j["scans"][0]["points_unmapped_label"], 0);
+  r = build("train.smap", "semantickitti-train", train_bin);
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  auto a = semmap::LoadMap(Path("original.smap"));
+  auto b = semmap::LoadMap(Path("train.smap"));
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_TRUE((*a)->SameContent(**b)) << "the same classes in the same voxels";
+
+  r = build("wrong1.smap", "semantickitti", train_bin);
+  EXPECT_EQ(r.exit_code, 4) << r.err;
+  EXPECT_NE(r.err.find("these look like SemanticKITTI train ids 0..18"), std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("use --labels semantickitti-train"), std::string::npos) << r.err;
+  EXPECT_FALSE(fs::exists(Path("wrong1.smap")));
+  r = build("wrong2.smap", "semantickitti-train", original_bin);
+  EXPECT_EQ(r.exit_code, 4) << r.err;
+  EXPECT_NE(r.err.find("use --labels semantickitti\n"), std::string::npos) << r.err;
+  EXPECT_FALSE(fs::exists(Path("wrong2.smap")));
+
+  // One point in 20 with an id SemanticKITTI does not have: counted per scan and warned about.
+  std::vector<uint32_t> codes = semmap::testing_util::ReadLabelFile(Path("original/000020.label"));
+  ASSERT_FALSE(codes.empty());
+  uint64_t unknown = 0;
+  for (size_t i = 0; i < codes.size(); i += 20, ++unknown) codes[i] = 7;
+  semmap::testing_util::WriteLabelFile(Path("original/000020.label"), codes);
+  r = build("some.smap", "semantickitti", original_bin);
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  j = json::parse(r.out);
+  EXPECT_EQ(j["points_unmapped_label"], unknown);
+  EXPECT_EQ(j["scans"][0]["points_unmapped_label"], unknown);
+  EXPECT_NE(
+      r.err.find("semmap: warning: " + original_bin + ": " + std::to_string(unknown) + " of "),
+      std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("(code 7: " + std::to_string(unknown) + " points)"), std::string::npos)
+      << r.err;
+}
+
 TEST_F(CliTest, KittiFrameBuildsAMapWhereARoadPointIsOccupiedRoad) {
   SEMMAP_REQUIRE_DATA(kKittiBin);
   SEMMAP_REQUIRE_DATA(kKittiPoses);
@@ -613,7 +679,7 @@ TEST_F(CliTest, KittiFrameBuildsAMapWhereARoadPointIsOccupiedRoad) {
   using semmap::testing_util::DataPath;
   const std::string bin = DataPath(kKittiBin);
   const RunResult build = Run({"map", "build", "--out", Path("k.smap"), "--resolution", "0.2",
-                               "--labels", "semantickitti", "--max-range", "30", "--poses",
+                               "--labels", "semantickitti-train", "--max-range", "30", "--poses",
                                DataPath(kKittiPoses), "--calib", DataPath(kKittiCalib), bin});
   ASSERT_EQ(build.exit_code, 0) << build.err;
 
@@ -626,7 +692,7 @@ TEST_F(CliTest, KittiFrameBuildsAMapWhereARoadPointIsOccupiedRoad) {
   auto scan = semmap::ReadKittiSequenceScan(bin, *calib, *poses);
   ASSERT_TRUE(scan.ok()) << scan.status().ToString();
   ASSERT_EQ(scan->raw_labels.size(), scan->size());
-  auto schema = semmap::LabelSchema::Builtin("semantickitti");
+  auto schema = semmap::LabelSchema::Builtin("semantickitti-train");
   ASSERT_TRUE(schema.ok());
   const auto road = schema->FindByName("road");
   ASSERT_TRUE(road.has_value());
@@ -667,7 +733,7 @@ TEST_F(CliTest, KittiFrameBuildsAMapWhereARoadPointIsOccupiedRoad) {
   EXPECT_EQ(q["argmax"], "road") << point.str() << " " << q.dump();
 
   const json info = RunJson({"map", "info", Path("k.smap"), "--json"});
-  EXPECT_EQ(info["schema"]["name"], "semantickitti");
+  EXPECT_EQ(info["schema"]["name"], "semantickitti-train");
   EXPECT_DOUBLE_EQ(info["max_range"].get<double>(), 30.0);
   EXPECT_GT(info["free_leaves"].get<int64_t>(), 0);  // KITTI scans have an origin: rays
   EXPECT_GT(info["leaves_by_argmax"]["road"].get<int64_t>(), 0);

@@ -35,6 +35,7 @@ TEST(LabelSchemaTest, EveryBuiltinLoadsWithItsDocumentedSize) {
                                                   {"oakland-terrain", 9},
                                                   {"semantickitti", 19},
                                                   {"semantickitti-raw", 19},
+                                                  {"semantickitti-train", 19},
                                                   {"ground", 2},
                                                   {"demo", 9},
                                                   {"table", 2}};
@@ -45,7 +46,9 @@ TEST(LabelSchemaTest, EveryBuiltinLoadsWithItsDocumentedSize) {
     ASSERT_TRUE(expected.count(name));
     auto s = LabelSchema::Builtin(name);
     ASSERT_TRUE(s.ok()) << s.status().ToString();
-    EXPECT_EQ(s->name(), name);
+    // "semantickitti-raw" is an alias: it builds the schema named "semantickitti".
+    EXPECT_EQ(s->name(), name == "semantickitti-raw" ? "semantickitti" : name);
+    EXPECT_FALSE(LabelSchema::BuiltinDescription(name).empty());
     EXPECT_EQ(s->size(), expected.at(name));
     // The demo scene's labels are already class ids; every dataset schema has a code table.
     EXPECT_EQ(s->has_raw_codes(), name != "demo");
@@ -108,20 +111,22 @@ TEST(LabelSchemaTest, Oakland5CollapsesTheCvpr09CodeRanges) {
   EXPECT_EQ(five.raw_codes().size(), 4u + 18u + 7u + 6u + 14u);
 }
 
-TEST(LabelSchemaTest, SemanticKittiMapsTrainIdsByIdentityAndRawIdsThroughLearningMap) {
-  const LabelSchema ids = BuiltinOrDie("semantickitti");
-  const LabelSchema raw = BuiltinOrDie("semantickitti-raw");
-  ASSERT_EQ(ids.size(), raw.size());
-  for (uint16_t i = 0; i < ids.size(); ++i) {
-    EXPECT_EQ(ids.MapRawCode(i), std::optional<uint16_t>(i));
-    EXPECT_EQ(ids.at(i).name, raw.at(i).name);
-    EXPECT_EQ(ids.at(i).rgb, raw.at(i).rgb);
+TEST(LabelSchemaTest, SemanticKittiMapsOriginalIdsThroughLearningMapAndTrainIdsByIdentity) {
+  const LabelSchema raw = BuiltinOrDie("semantickitti");
+  const LabelSchema train = BuiltinOrDie("semantickitti-train");
+  EXPECT_TRUE(raw == BuiltinOrDie("semantickitti-raw")) << "the alias is the same schema";
+  ASSERT_EQ(train.size(), raw.size());
+  for (uint16_t i = 0; i < train.size(); ++i) {
+    EXPECT_EQ(train.MapRawCode(i), std::optional<uint16_t>(i));
+    EXPECT_EQ(train.at(i).name, raw.at(i).name);
+    EXPECT_EQ(train.at(i).rgb, raw.at(i).rgb);
   }
-  EXPECT_FALSE(ids.MapRawCode(19).has_value());
-  EXPECT_EQ(ids.at(0).name, "car");
-  EXPECT_EQ(ids.at(18).name, "traffic-sign");
-  EXPECT_EQ(ids.at(8).name, "road");
-  EXPECT_EQ((ids.at(0).rgb), (std::array<uint8_t, 3>{100, 150, 245}));
+  EXPECT_FALSE(train.MapRawCode(19).has_value());
+  EXPECT_TRUE(train.ignored_codes().empty()) << "the train-id files have no ignore class";
+  EXPECT_EQ(train.at(0).name, "car");
+  EXPECT_EQ(train.at(18).name, "traffic-sign");
+  EXPECT_EQ(train.at(8).name, "road");
+  EXPECT_EQ((train.at(0).rgb), (std::array<uint8_t, 3>{100, 150, 245}));
 
   auto raw_name = [&](int32_t code) {
     auto id = raw.MapRawCode(code);
@@ -138,9 +143,58 @@ TEST(LabelSchemaTest, SemanticKittiMapsTrainIdsByIdentityAndRawIdsThroughLearnin
   EXPECT_EQ(raw_name(254), "person");
   EXPECT_EQ(raw_name(255), "motorcyclist");
   EXPECT_EQ(raw_name(40), "road");
+  EXPECT_EQ(raw_name(60), "road");  // lane-marking
   EXPECT_EQ(raw_name(81), "traffic-sign");
-  EXPECT_EQ(raw_name(0), "<none>");   // unlabeled
-  EXPECT_EQ(raw_name(52), "<none>");  // other-structure -> unlabeled in learning_map
+  // learning_map's "unlabeled" ids: known, no class, not unmapped.
+  for (int32_t code : {0, 1, 52, 99}) {
+    EXPECT_EQ(raw_name(code), "<none>") << code;
+    EXPECT_TRUE(raw.IgnoresRawCode(code)) << code;
+  }
+  EXPECT_FALSE(raw.IgnoresRawCode(8));
+  EXPECT_EQ(raw_name(8), "<none>");  // a train id, not an original id
+}
+
+TEST(LabelSchemaTest, OaklandSchemasIgnoreTheCodesTheirCollapseLeavesOut) {
+  const LabelSchema five = BuiltinOrDie("oakland5");
+  const LabelSchema terrain = BuiltinOrDie("oakland-terrain");
+  for (int32_t code : {1000, 1207, 1500, 9999}) {
+    EXPECT_TRUE(five.IgnoresRawCode(code)) << code;
+    EXPECT_TRUE(terrain.IgnoresRawCode(code)) << code;
+  }
+  // 1501 (vehicle) is ignored by the five classes and a class of the terrain schema.
+  EXPECT_TRUE(five.IgnoresRawCode(1501));
+  EXPECT_FALSE(terrain.IgnoresRawCode(1501));
+  EXPECT_TRUE(terrain.MapRawCode(1501).has_value());
+  EXPECT_TRUE(BuiltinOrDie("table").IgnoresRawCode(0));
+}
+
+TEST(LabelSchemaTest, IgnoredCodesRoundTripAndMustNotAlsoBeMapped) {
+  const LabelSchema raw = BuiltinOrDie("semantickitti");
+  auto json = LabelSchema::FromJson(raw.ToJson());
+  ASSERT_TRUE(json.ok()) << json.status().ToString();
+  EXPECT_TRUE(*json == raw);
+  EXPECT_TRUE(Contains(raw.ToJson(), "\"ignored_codes\""));
+  EXPECT_TRUE(Contains(raw.ToJson(), "\"version\": 2"));
+  // A schema without ignored codes writes version 1, as before ignored codes existed.
+  EXPECT_TRUE(Contains(BuiltinOrDie("demo").ToJson(), "\"version\": 1"));
+  EXPECT_FALSE(Contains(BuiltinOrDie("demo").ToJson(), "ignored_codes"));
+  auto text = LabelSchema::FromText(raw.ToText(), "x");
+  ASSERT_TRUE(text.ok()) << text.status().ToString();
+  EXPECT_TRUE(*text == raw);
+  EXPECT_TRUE(Contains(raw.ToText(), "ignore: 0,1,52,99"));
+
+  const std::vector<LabelClass> two = {{0, "a", {1, 2, 3}, {}}, {1, "b", {4, 5, 6}, {}}};
+  auto both = LabelSchema::Create("x", two, {{5, 0}}, {5});
+  ASSERT_FALSE(both.ok());
+  EXPECT_TRUE(
+      Contains(both.status().message(), "raw code 5 is both mapped to a class and ignored"));
+  auto identity = LabelSchema::Create("x", two, {}, {1});
+  EXPECT_FALSE(identity.ok()) << "without a code table, code 1 maps to class 1";
+  EXPECT_TRUE(LabelSchema::Create("x", two, {}, {-7, 2}).ok());
+  auto bad = LabelSchema::FromJson(
+      "{\"name\": \"x\", \"classes\": [{\"name\": \"a\"}], \"ignored_codes\": [\"zero\"]}");
+  ASSERT_FALSE(bad.ok());
+  EXPECT_TRUE(Contains(bad.status().message(), "ignored_codes"));
 }
 
 TEST(LabelSchemaTest, GroundSchemaAcceptsBinaryAndAsprsGroundCodes) {
@@ -359,9 +413,11 @@ TEST(LabelSchemaTest, MissingFileIsNotFound) {
 }
 
 TEST(LabelSchemaTest, FromNameOrFilePrefersBuiltins) {
-  auto s = LabelSchema::FromNameOrFile("semantickitti");
-  ASSERT_TRUE(s.ok()) << s.status().ToString();
-  EXPECT_EQ(s->size(), 19u);
+  for (const char* name : {"semantickitti", "semantickitti-train"}) {
+    auto s = LabelSchema::FromNameOrFile(name);
+    ASSERT_TRUE(s.ok()) << s.status().ToString();
+    EXPECT_EQ(s->size(), 19u);
+  }
 }
 
 }  // namespace

@@ -610,7 +610,7 @@ TEST(KittiRealDataTest, Frame20HasAboutOneHundredTwentyFiveThousandLabelledPoint
   EXPECT_EQ(s->raw_labels.size(), s->size());
   EXPECT_EQ(s->intensity.size(), s->size());
   EXPECT_FALSE(stats.label_path.empty());
-  const auto schema = LabelSchema::Builtin("semantickitti");
+  const auto schema = LabelSchema::Builtin("semantickitti-train");
   ASSERT_TRUE(schema.ok());
   for (int32_t l : s->raw_labels) ASSERT_TRUE(schema->MapRawCode(l).has_value()) << l;
   // Range: a Velodyne HDL-64 sees up to ~120 m; nothing should be absurdly far.

@@ -43,7 +43,7 @@ octomap::OcTree OctoMapOf(const Scan& scan, double res, double max_range) {
 MapOptions KittiOptions() {
   MapOptions o;
   o.resolution_m = 0.1;
-  o.schema = *LabelSchema::Builtin("semantickitti");
+  o.schema = *LabelSchema::Builtin("semantickitti-train");
   o.max_range_m = 30.0;
   return o;
 }

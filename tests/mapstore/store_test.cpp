@@ -629,6 +629,31 @@ TEST(StoreRecordTest, EveryFlippedBitOfAScanRecordIsDataLoss) {
   }
 }
 
+TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZero) {
+  ScanState st = IntegratedState(1000, 3);
+  st.points_unlabelled = 250;
+  st.points_unmapped_label = 120;
+  const std::string record = EncodeScanStateRecord(st);
+  auto back = DecodeScanStateRecord(record);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(*back, st);
+  // A record written before the counts existed ends right after the reason.
+  std::string older = record;
+  older.erase(older.size() - 4 - 16, 16);
+  Reseal(&older);
+  back = DecodeScanStateRecord(older);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(back->points_used, 1000u);
+  EXPECT_EQ(back->points_dropped, 3u);
+  EXPECT_EQ(back->points_unlabelled, 0u);
+  EXPECT_EQ(back->points_unmapped_label, 0u);
+  // Half of the counts is a truncated record, not an older one.
+  std::string half = record;
+  half.erase(half.size() - 4 - 8, 8);
+  Reseal(&half);
+  EXPECT_EQ(DecodeScanStateRecord(half).status().code(), StatusCode::kDataLoss);
+}
+
 TEST(StoreRecordTest, ResealedButMalformedRecordsAreDataLossNamingTheProblem) {
   // A valid checksum over bad content: what a buggy writer or a newer semmap leaves.
   std::string newer = EncodeScanStateRecord(IntegratedState(1));

@@ -4,6 +4,7 @@ import contextlib
 import importlib.util
 import io
 import os
+import struct
 import tempfile
 import unittest
 
@@ -24,10 +25,10 @@ class KittiTest(ClientTestBase):
         if not bin_path or not label_path:
             self.skipTest("shared data absent: semantickitti-seq00-near-gt/000020.{bin,label}")
         scan = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
-        # These labels are SemanticKITTI's 19 train ids minus 1: the "semantickitti" class ids.
+        # These labels are SemanticKITTI's 19 train ids minus 1: the "semantickitti-train" class ids.
         labels = (np.fromfile(label_path, dtype=np.uint32) & 0xFFFF).astype(np.int64)
         self.assertEqual(len(scan), len(labels))
-        self.client.create_map("kitti", 0.2, "semantickitti")
+        self.client.create_map("kitti", 0.2, "semantickitti-train")
         try:
             ack = self.client.ingest("kitti", scan[:, :3], T_world_sensor=np.eye(4),
                                      labels=labels, intensity=scan[:, 3], scan_id="00/000020")
@@ -44,6 +45,48 @@ class KittiTest(ClientTestBase):
             self.assertGreater(agree, 0.9)
         finally:
             self.client.delete_map("kitti")
+
+    def test_original_and_train_ids_give_the_same_map_with_their_schemas(self):
+        """A SemanticKITTI .label with its original ids (made here from the shared frame's train
+        ids) sent to a "semantickitti" map gives the map of the train ids in a
+        "semantickitti-train" map; train ids sent to the original-id map are refused, naming the
+        train-id schema."""
+        bin_path = data_path("semantickitti-seq00-near-gt/000020.bin")
+        label_path = data_path("semantickitti-seq00-near-gt/000020.label")
+        if not bin_path or not label_path:
+            self.skipTest("shared data absent: semantickitti-seq00-near-gt/000020.{bin,label}")
+        scan = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
+        train = (np.fromfile(label_path, dtype=np.uint32) & 0xFFFF).astype(np.int64)
+        # semantic-kitti.yaml's learning_map_inv (train id t is its t + 1), moving cars (252)
+        # for every other car point, and an instance id in the upper 16 bits of car points.
+        inverse = np.array([10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72,
+                            80, 81], dtype=np.uint32)
+        original = inverse[train]
+        car = original == 10
+        original[car & (np.arange(len(original)) % 2 == 1)] = 252
+        original[car] |= np.uint32(3 << 16)
+        codes = (original & 0xFFFF).astype(np.int32)
+        with tempfile.TemporaryDirectory() as d:
+            tiles = {}
+            for name, schema, c in (("original", "semantickitti", codes),
+                                    ("train", "semantickitti-train", train)):
+                self.client.create_map(name, 0.2, schema, max_range_m=30.0)
+                try:
+                    ack = self.client.ingest(name, scan[:, :3], T_world_sensor=np.eye(4),
+                                             raw_codes=c, scan_id="00/000020")
+                    self.assertEqual(ack.points_unmapped_label, 0)
+                    status = self.client.wait_integrated(name, ack.seq)
+                    self.assertEqual(status.points_unmapped_label, 0)
+                    if name == "original":
+                        with self.assertRaises(semmap.InvalidArgumentError) as e:
+                            self.client.ingest(name, scan[:, :3], T_world_sensor=np.eye(4),
+                                               raw_codes=train, scan_id="train-ids")
+                        self.assertIn("'semantickitti-train'", e.exception.details)
+                    files = self.client.export(name, "smap", os.path.join(d, name + ".smap"))
+                    tiles[name] = smap_tiles(files[0])
+                finally:
+                    self.client.delete_map(name)
+            self.assertEqual(tiles["original"], tiles["train"])
 
     def test_kitti_example_places_frames_in_one_world(self):
         scans = data_path("semantickitti-seq00-near-gt")
@@ -79,6 +122,22 @@ class KittiTest(ClientTestBase):
             self.assertGreater(hit_posed, 3 * hit_unposed)
         finally:
             self.client.delete_map("kitti-example")
+
+
+def smap_tiles(path):
+    """The tiles of a .smap file (docs/formats.md) as [(x, y, z, tile record bytes)]: equal for
+    two files exactly when their maps are equal node for node, whoever wrote them and whatever
+    their schemas' JSON (which moves the records' offsets)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    (header_len,) = struct.unpack_from("<I", data, 16)
+    index = 24 + header_len
+    (count,) = struct.unpack_from("<I", data, index)
+    tiles = []
+    for i in range(count):
+        x, y, z, offset, length, _ = struct.unpack_from("<iiiQQI", data, index + 4 + 32 * i)
+        tiles.append((x, y, z, data[offset:offset + length]))
+    return tiles
 
 
 def load_example(name):

@@ -346,6 +346,81 @@ TEST_F(ServerTest, BadScansGetAPreciseStatusAndLeaveNothingBehind) {
   EXPECT_EQ(resp.seq(), 1u);
 }
 
+// Raw codes the map's schema does not map are counted in the acknowledgement and the scan's
+// status; a scan made mostly of them is refused before it is journaled, naming the schema.
+TEST_F(ServerTest, UnmappedRawCodesAreCountedAndAMostlyUnmappedScanIsRefused) {
+  ASSERT_TRUE(CreateMap("kitti", 0.2, "semantickitti").ok());
+  Scan scan = DemoScans(1)[0];
+  const size_t n = scan.size();
+  // Original SemanticKITTI ids: road (40), with every 10th point an id SemanticKITTI does not
+  // have (7) and every 7th point unlabelled (0, an ignored code: not unmapped).
+  scan.labels.clear();
+  scan.raw_labels.assign(n, 40);
+  uint64_t unmapped = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (i % 10 == 0) {
+      scan.raw_labels[i] = 7;
+      ++unmapped;
+    } else if (i % 7 == 0) {
+      scan.raw_labels[i] = 0;
+    }
+  }
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("kitti", "some-unmapped", scan, &resp).ok());
+  EXPECT_EQ(resp.points_unmapped_label(), unmapped);
+  server_->WaitIdle();
+  v1::ScanStatus status;
+  ASSERT_TRUE(ScanStatusOf("kitti", "some-unmapped", &status).ok());
+  EXPECT_EQ(status.state(), v1::ScanStatus::STATE_INTEGRATED);
+  EXPECT_EQ(status.points_unmapped_label(), unmapped);
+  // Unmapped and ignored endpoints update occupancy only.
+  EXPECT_GT(status.points_dropped_unlabelled(), 0u);
+  EXPECT_LT(status.points_dropped_unlabelled(), status.points_used());
+  // The counts are stored with the scan's state: a restart reports the same.
+  RestartServer();
+  ASSERT_TRUE(ScanStatusOf("kitti", "some-unmapped", &status).ok());
+  EXPECT_EQ(status.points_unmapped_label(), unmapped);
+
+  // The demo's class ids 0..8 sent as raw codes to this map: mostly unmapped, refused; the
+  // message names the schema whose codes they are.
+  Scan demo = DemoScans(1)[0];
+  demo.raw_labels.assign(demo.labels.begin(), demo.labels.end());
+  demo.labels.clear();
+  const grpc::Status st = Ingest("kitti", "demo-codes", demo, &resp);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_NE(st.error_message().find("points.raw_codes"), std::string::npos) << st.error_message();
+  EXPECT_NE(st.error_message().find("label schema 'semantickitti' does not map"), std::string::npos)
+      << st.error_message();
+  EXPECT_NE(st.error_message().find("more than the 50.0 %"), std::string::npos)
+      << st.error_message();
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap("kitti", &info).ok());
+  EXPECT_EQ(info.scans_acknowledged(), 1u) << "the refused scan was not journaled";
+}
+
+// The shared frames carry train ids: sent to a map of SemanticKITTI's original ids they are
+// refused with the name of the train-id schema, and accepted by a map of that schema.
+TEST_F(ServerTest, KittiTrainIdsSentToAnOriginalIdMapAreRefusedNamingTheTrainIdSchema) {
+  SEMMAP_REQUIRE_DATA(test_client::kKittiFrames[0]);
+  SEMMAP_REQUIRE_DATA(test_client::kKittiPoses);
+  const std::vector<Scan> scans = test_client::KittiScans(1);
+  ASSERT_EQ(scans.size(), 1u);
+  ASSERT_TRUE(CreateMap("original", 0.2, "semantickitti").ok());
+  ASSERT_TRUE(CreateMap("train", 0.2, "semantickitti-train").ok());
+  v1::IngestScanResponse resp;
+  const grpc::Status st = Ingest("original", "f20", scans[0], &resp, 65536);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_NE(st.error_message().find("these look like SemanticKITTI train ids 0..18"),
+            std::string::npos)
+      << st.error_message();
+  EXPECT_NE(st.error_message().find("create the map with config.label_schema "
+                                    "'semantickitti-train'"),
+            std::string::npos)
+      << st.error_message();
+  ASSERT_TRUE(Ingest("train", "f20", scans[0], &resp, 65536).ok());
+  EXPECT_EQ(resp.points_unmapped_label(), 0u);
+}
+
 TEST_F(ServerTest, NoRaycastIntegratesEndpointsOnly) {
   ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
   const Scan scan = DemoScans(1)[0];

@@ -182,7 +182,7 @@ struct ScanSequence {
 };
 
 /// `n` real scans: the three labelled SemanticKITTI frames (raw codes = train ids, schema
-/// "semantickitti") with their ground-truth poses, cycled; every round of three is shifted by
+/// "semantickitti-train") with their ground-truth poses, cycled; every round of three is shifted by
 /// 1.5 m and turned by 2 degrees about z, so that no two scans are the same. Empty when the
 /// shared data folder is absent.
 inline std::vector<Scan> KittiScans(int n) {
@@ -240,7 +240,7 @@ inline ScanSequence RealOrDemoScans(int n) {
   seq.scans = KittiScans(n);
   if (!seq.scans.empty()) {
     seq.source = "SemanticKITTI seq 00 frames 20, 30, 4413, cycled with shifted poses";
-    seq.schema = "semantickitti";
+    seq.schema = "semantickitti-train";
     return seq;
   }
   seq.source = "the generated demo street (shared data absent)";

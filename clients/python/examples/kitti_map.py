@@ -9,10 +9,12 @@
         --frames 20 30 --out out/kitti
 
 Each frame NNNNNN.bin (float32 x, y, z, reflectance) with NNNNNN.label (uint32; the low 16 bits
-are the class id of the "semantickitti" schema here) is sent with its pose in a z-up world, the
-Velodyne frame of frame 0: T_world_velo(i) = Tr^-1 * P_i * Tr (P_i: the camera-0 pose of frame
-i, Tr: Velodyne to camera 0). Prints the map's size and the classes of its occupied voxels, and
-exports a .ot and a .ply.
+are the label code: SemanticKITTI's original ids in its own files, --labels semantickitti; the
+train ids 0..18 in the shared near-ground-truth frames, --labels semantickitti-train, the
+default) is sent with its pose in a z-up world, the Velodyne frame of frame 0:
+T_world_velo(i) = Tr^-1 * P_i * Tr (P_i: the camera-0 pose of frame i, Tr: Velodyne to camera 0),
+as its 4x4 matrix (the server applies it exactly). Prints the map's size and the classes of its
+occupied voxels, and exports a .ot and a .ply.
 """
 
 import argparse
@@ -51,6 +53,9 @@ def main(argv=None):
     ap.add_argument("--map", default="kitti")
     ap.add_argument("--resolution", type=float, default=0.2)
     ap.add_argument("--max-range", type=float, default=30.0)
+    ap.add_argument("--labels", default="semantickitti-train",
+                    help="the map's label schema: semantickitti (original ids) or "
+                         "semantickitti-train (train ids 0..18)")
     ap.add_argument("--out", help="folder for the exports (none: no export)")
     args = ap.parse_args(argv)
 
@@ -60,22 +65,25 @@ def main(argv=None):
     with semmap.Client(args.server) as c:
         c.wait_ready()
         try:
-            c.create_map(args.map, args.resolution, "semantickitti", max_range_m=args.max_range)
+            c.create_map(args.map, args.resolution, args.labels, max_range_m=args.max_range)
         except semmap.AlreadyExistsError:
             print(f"map '{args.map}' exists: adding to it (frames already sent are skipped)")
         last = None
         for i in args.frames:
             stem = os.path.join(args.scans, f"{i:06d}")
             scan = np.fromfile(stem + ".bin", dtype=np.float32).reshape(-1, 4)
-            labels = np.fromfile(stem + ".label", dtype=np.uint32) & 0xFFFF
+            codes = (np.fromfile(stem + ".label", dtype=np.uint32) & 0xFFFF).astype(np.int32)
             T_world_velo = Tr_inv @ poses[i] @ Tr
             # Orthonormalise: the poses file rounds to 7 digits.
             u, _, vt = np.linalg.svd(T_world_velo[:3, :3])
             T_world_velo[:3, :3] = u @ vt
-            last = c.ingest(args.map, scan[:, :3], T_world_sensor=T_world_velo, labels=labels,
+            # Raw codes: the map's schema maps them to its classes (and counts those it does not).
+            last = c.ingest(args.map, scan[:, :3], T_world_sensor=T_world_velo, raw_codes=codes,
                             intensity=scan[:, 3], scan_id=f"seq00/{i:06d}")
+            unmapped = (f", {last.points_unmapped_label} with label codes the schema does not map"
+                        if last.points_unmapped_label else "")
             print(f"frame {i}: {last.points_received} points, seq {last.seq}"
-                  f"{' (already sent)' if last.duplicate else ''}")
+                  f"{' (already sent)' if last.duplicate else ''}{unmapped}")
         status = c.wait_integrated(args.map, last.seq, timeout_s=300)
         if status.state != semmap.pb.ScanStatus.STATE_INTEGRATED:
             print(f"scan {last.seq} failed: {status.failure_reason}", file=sys.stderr)

@@ -67,6 +67,9 @@ class IngestResult:
     # The model that labels the scan before it is fused (sent without labels to a map with a
     # model); empty when the scan is fused as sent.
     classified_by: str = ""
+    # Points whose raw code the map's schema neither maps nor ignores (they update occupancy
+    # only); a scan where they are most of the labelled points is refused (InvalidArgumentError).
+    points_unmapped_label: int = 0
 
 
 @dataclasses.dataclass
@@ -487,7 +490,8 @@ class Client:
                     chunks(), timeout=self.timeout_s if timeout_s is None else timeout_s)
                 return IngestResult(seq=resp.seq, duplicate=resp.duplicate,
                                     points_received=resp.points_received, attempts=attempt,
-                                    classified_by=resp.classified_by)
+                                    classified_by=resp.classified_by,
+                                    points_unmapped_label=resp.points_unmapped_label)
             except grpc.RpcError as e:
                 if (e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or attempt > max_retries):
                     raise from_rpc_error(e, "IngestScan") from None

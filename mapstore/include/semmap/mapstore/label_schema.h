@@ -6,6 +6,7 @@
 #include <optional>
 #include <string>
 #include <unordered_map>
+#include <unordered_set>
 #include <vector>
 
 #include "semmap/mapstore/status.h"
@@ -19,8 +20,10 @@ struct LabelClass {
   std::optional<int> asprs_code;    // ASPRS LAS classification code, when one fits
 };
 
-/// A map's classes plus the mapping from a dataset's raw codes to class ids.
-/// Immutable after construction; safe to share between threads.
+/// A map's classes plus the mapping from a dataset's raw codes to class ids, and the raw codes
+/// the dataset uses for "no label" (ignored codes: SemanticKITTI's unlabelled and outlier ids,
+/// Oakland's codes outside the collapse), which are known, map to no class and are not
+/// counted as unmapped. Immutable after construction; safe to share between threads.
 class LabelSchema {
  public:
   /// The most classes a schema may have (class ids must stay below kNoLabel and fit a byte in
@@ -30,20 +33,33 @@ class LabelSchema {
   LabelSchema() = default;
 
   /// Validates and builds a schema: ids must be 0..N-1 in order, names unique and non-empty,
-  /// 1 <= N <= kMaxClasses, raw codes mapping to existing ids.
+  /// 1 <= N <= kMaxClasses, raw codes mapping to existing ids, no code both mapped and ignored.
   static StatusOr<LabelSchema> Create(std::string name, std::vector<LabelClass> classes,
-                                      std::unordered_map<int32_t, uint16_t> raw_codes = {});
+                                      std::unordered_map<int32_t, uint16_t> raw_codes = {},
+                                      std::unordered_set<int32_t> ignored_codes = {});
 
-  /// A built-in schema by name: "oakland5", "oakland-terrain", "semantickitti" (raw codes = the
-  /// 0..18 train ids), "semantickitti-raw" (raw codes = original SemanticKITTI ids, the lower 16
-  /// bits of a .label value), "ground" (raw 0 / ASPRS 2 = ground, 1 = non_ground). NOT_FOUND for
-  /// any other name.
+  /// A built-in schema by name (docs/formats.md, "Label schemas"):
+  /// - "oakland5", "oakland-terrain": the Oakland 3-D 1xxx codes collapsed as
+  ///   shared/data/oakland3d/CLASSES.md says (its "ignored" codes are ignored codes here);
+  /// - "semantickitti": the 19 SemanticKITTI classes with raw codes = the ids SemanticKITTI's
+  ///   `.label` files ship (the lower 16 bits of each uint32), folded onto the classes as its
+  ///   `learning_map` does (moving classes onto their static class; 0 unlabelled, 1 outlier,
+  ///   52 other-structure and 99 other-object are ignored codes); "semantickitti-raw" is an alias
+  ///   that returns the same schema (named "semantickitti");
+  /// - "semantickitti-train": the same classes with raw codes = the train ids 0..18 (what
+  ///   networks predict and the shared near-ground-truth frames carry);
+  /// - "ground" (raw 0 / ASPRS 2 = ground, 1 = non_ground), "table" (mOSD), "demo".
+  /// NOT_FOUND for any other name.
   static StatusOr<LabelSchema> Builtin(const std::string& name);
   static std::vector<std::string> BuiltinNames();
+  /// One line saying which codes a built-in schema reads ("SemanticKITTI train ids 0..18");
+  /// empty for other names.
+  static std::string BuiltinDescription(const std::string& name);
 
   /// A schema from a JSON file ({"name":..., "classes":[{"name":..., "color":[r,g,b],
-  /// "asprs":2, "codes":[1200, 1201]}, ...]}) or a text file with one class a line:
-  /// `name r g b [asprs=N] [codes=a,b,c]` ('#' starts a comment).
+  /// "asprs":2, "codes":[1200, 1201]}, ...], "ignored_codes":[0, 1]}) or a text file with one
+  /// class a line: `name r g b [asprs=N] [codes=a,b,c]`, and optionally `ignore: a,b,c` ('#'
+  /// starts a comment). docs/formats.md has both forms.
   static StatusOr<LabelSchema> LoadFile(const std::string& path);
   /// A built-in name, or else a file path.
   static StatusOr<LabelSchema> FromNameOrFile(const std::string& name_or_path);
@@ -71,6 +87,9 @@ class LabelSchema {
   std::optional<uint16_t> MapRawCode(int32_t code) const;
   bool has_raw_codes() const { return !raw_codes_.empty(); }
   const std::unordered_map<int32_t, uint16_t>& raw_codes() const { return raw_codes_; }
+  /// True for a code the schema knows as "no label" (see the class comment).
+  bool IgnoresRawCode(int32_t code) const { return ignored_codes_.count(code) > 0; }
+  const std::unordered_set<int32_t>& ignored_codes() const { return ignored_codes_; }
 
   bool operator==(const LabelSchema& o) const;
 
@@ -78,6 +97,7 @@ class LabelSchema {
   std::string name_;
   std::vector<LabelClass> classes_;
   std::unordered_map<int32_t, uint16_t> raw_codes_;
+  std::unordered_set<int32_t> ignored_codes_;
 };
 
 }  // namespace semmap

@@ -3,6 +3,8 @@
 // Every reader:
 // - drops points with a NaN or Inf coordinate (with their labels and extras) and counts them in
 //   `Scan::dropped_nonfinite`; it never returns one;
+// - given a schema (ReadOptions::schema), counts the labelled points whose code it does not map
+//   in `Scan::unmapped_labels`;
 // - returns NOT_FOUND naming the path for a missing file, DATA_LOSS naming `file:line` for a
 //   malformed text line and DATA_LOSS for a truncated binary file;
 // - sets `Scan::source` to the path it read;
@@ -19,6 +21,7 @@
 
 #include <Eigen/Geometry>
 
+#include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
@@ -62,6 +65,9 @@ struct ReadOptions {
   ScanFormat format = ScanFormat::kAuto;
   /// Fill raw_labels when the file (or a companion label file) has labels.
   bool read_labels = true;
+  /// When set, the raw codes this schema neither maps nor ignores are counted in
+  /// Scan::unmapped_labels (CountRawCodes). Not owned; must outlive the call.
+  const LabelSchema* schema = nullptr;
   /// PCD only: use the header's VIEWPOINT as T_world_sensor (points then stay in the sensor
   /// frame). Off by default because a PCD written without a viewpoint carries the same identity
   /// viewpoint as one taken at the origin, and casting rays from (0,0,0) through a UTM tile would

@@ -44,6 +44,10 @@ struct Scan {
   double timestamp_s = 0.0;
   std::string source;           // file name or client scan id, for messages
   uint64_t dropped_nonfinite = 0;  // points a reader dropped because a coordinate was NaN/Inf
+  /// Points whose raw code the map's schema neither maps nor ignores (label_check.h), counted by
+  /// a reader given the schema (ReadOptions::schema) and by the server at ingest; 0 when nobody
+  /// counted. Derived from raw_labels, so it is not journaled.
+  uint64_t unmapped_labels = 0;
 
   size_t size() const { return points.size(); }
   bool has_origin() const { return T_world_sensor.has_value() || origin_world.has_value(); }

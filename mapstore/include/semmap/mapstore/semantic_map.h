@@ -56,6 +56,9 @@ struct IntegrationStats {
   uint64_t points_used = 0;           ///< endpoints within range that updated a voxel
   uint64_t dropped_nonfinite = 0;     ///< NaN/Inf coordinates (plus those the reader dropped)
   uint64_t dropped_unlabelled = 0;    ///< label given but kNoLabel / unmapped code: occupancy only
+  /// Finite points (used or not) whose raw code the schema neither maps nor ignores
+  /// (label_check.h).
+  uint64_t unmapped_labels = 0;
   uint64_t max_range_rays = 0;        ///< rays cut at max range (endpoint not marked)
   uint64_t free_updates = 0;          ///< distinct voxels updated as free
   uint64_t occupied_updates = 0;      ///< distinct voxels updated as occupied

@@ -82,6 +82,11 @@ struct ScanState {
   std::string reason;
   uint64_t points_used = 0;     ///< endpoints that updated the map
   uint64_t points_dropped = 0;  ///< points dropped as non-finite (NaN/Inf coordinates)
+  /// Endpoints that came with a label but had no usable one (IntegrationStats::dropped_unlabelled).
+  uint64_t points_unlabelled = 0;
+  /// Points whose raw code the map's schema neither maps nor ignores
+  /// (IntegrationStats::unmapped_labels).
+  uint64_t points_unmapped_label = 0;
 
   bool operator==(const ScanState& o) const = default;
 };
