@@ -175,41 +175,15 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
 struct Data {
   std::string name;
   std::string schema;
-  std::vector<Scan> distinct;  // the frames as the client sends them
-  std::vector<Scan> local;     // the same as the server rebuilds them, for the in-process side
+  std::vector<Scan> distinct;  // the frames as the client sends them (and the server integrates)
   int distinct_frames = 0;
 };
 
-// The pose through a normalized quaternion, computed as the client sends it and the server
-// rebuilds it.
-Eigen::Isometry3d ThroughQuaternion(const Eigen::Isometry3d& T_in) {
-  const Eigen::Quaterniond q(T_in.linear());
-  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-  T.linear() = Eigen::Quaterniond(q.w(), q.x(), q.y(), q.z()).normalized().toRotationMatrix();
-  T.translation() = T_in.translation();
-  return T;
-}
-
-// The scan as the server rebuilds it from what the client sends: the in-process side
-// integrates exactly this, so both sides do the same work.
-Scan AsTheServerSees(const Scan& wire) {
-  Scan s = wire;
-  if (s.T_world_sensor) s.T_world_sensor = ThroughQuaternion(*s.T_world_sensor);
-  return s;
-}
-
-// Scans as the wire carries them: float xyz (exact on the wire) and a pose already through a
-// normalized quaternion.
+// Scans as the wire carries them: float xyz (exact on the wire); the pose travels as its matrix,
+// so the server integrates exactly these scans, as the in-process side does.
 Scan AsOnTheWire(const Scan& s) {
   Scan w = s;
   for (Eigen::Vector3d& p : w.points) p = p.cast<float>().cast<double>();
-  if (w.T_world_sensor) {
-    const Eigen::Quaterniond q(w.T_world_sensor->linear());
-    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-    T.linear() = q.normalized().toRotationMatrix();
-    T.translation() = w.T_world_sensor->translation();
-    w.T_world_sensor = T;
-  }
   return w;
 }
 
@@ -235,7 +209,6 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
     return Status::InvalidArgument("--sequence must be kitti or generated (got '" + name + "')");
   }
   d.distinct_frames = static_cast<int>(d.distinct.size());
-  for (const Scan& s : d.distinct) d.local.push_back(AsTheServerSees(s));
   return d;
 }
 
@@ -243,9 +216,6 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
 // over them again, as a robot that stands still would).
 const Scan& ScanAt(const Data& d, int i) {
   return d.distinct[static_cast<size_t>(i) % d.distinct.size()];
-}
-const Scan& LocalAt(const Data& d, int i) {
-  return d.local[static_cast<size_t>(i) % d.local.size()];
 }
 
 StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
@@ -324,15 +294,11 @@ class Client {
       h->set_client_scan_id(id);
       const bool world = !scan.T_world_sensor.has_value();
       if (scan.T_world_sensor) {
-        const Eigen::Quaterniond q(scan.T_world_sensor->linear());
+        const Eigen::Matrix4d& m = scan.T_world_sensor->matrix();
         v1::Pose* p = h->mutable_t_world_sensor();
-        p->mutable_translation()->set_x(scan.T_world_sensor->translation().x());
-        p->mutable_translation()->set_y(scan.T_world_sensor->translation().y());
-        p->mutable_translation()->set_z(scan.T_world_sensor->translation().z());
-        p->set_qx(q.x());
-        p->set_qy(q.y());
-        p->set_qz(q.z());
-        p->set_qw(q.w());
+        for (int r = 0; r < 3; ++r) {
+          for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
+        }
       } else if (scan.origin_world) {
         h->mutable_sensor_origin()->set_x(scan.origin_world->x());
         h->mutable_sensor_origin()->set_y(scan.origin_world->y());
@@ -550,7 +516,7 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
       auto map = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
       const auto t0 = Clock::now();
       for (int i = 0; i < f.scans; ++i) {
-        BenchValue(map->Integrate(LocalAt(d, i)), "Integrate");
+        BenchValue(map->Integrate(ScanAt(d, i)), "Integrate");
       }
       local_s.push_back(Seconds(t0, Clock::now()));
       local_nodes = map->Memory().num_nodes;
@@ -576,7 +542,7 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
   // The same map in-process, for the reference rate.
   const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
   auto local = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
-  for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(LocalAt(d, i)), "Integrate");
+  for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(ScanAt(d, i)), "Integrate");
   const std::string load0 = LoadAvg();
   for (size_t batch : {size_t{1}, size_t{100}, size_t{10'000}}) {
     // About 1 M points or 3000 calls per repetition, whichever is fewer calls.

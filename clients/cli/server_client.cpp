@@ -95,16 +95,14 @@ std::string DefaultServerAddress() {
 
 namespace {
 
-// T_world_sensor into the wire's translation + unit quaternion.
+// T_world_sensor as the wire's row-major 3x4 matrix: the server applies exactly the transform the
+// offline map integrates (a quaternion would be rebuilt and normalized there, which moves a few
+// points of a KITTI scan into the neighbouring voxel).
 void SetPose(const Eigen::Isometry3d& T, v1::Pose* p) {
-  const Eigen::Quaterniond q(T.linear());
-  p->mutable_translation()->set_x(T.translation().x());
-  p->mutable_translation()->set_y(T.translation().y());
-  p->mutable_translation()->set_z(T.translation().z());
-  p->set_qx(q.x());
-  p->set_qy(q.y());
-  p->set_qz(q.z());
-  p->set_qw(q.w());
+  const Eigen::Matrix4d& m = T.matrix();
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
+  }
 }
 
 class Fnv1a {

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 
 #include "convert.h"
 #include "grpc_status.h"
@@ -93,21 +94,12 @@ grpc::Status ServeClassifyScan(
 
   Scan scan;
   if (header.has_t_world_sensor()) {
-    const v1::Pose& p = header.t_world_sensor();
-    const double qn =
-        std::sqrt(p.qx() * p.qx() + p.qy() * p.qy() + p.qz() * p.qz() + p.qw() * p.qw());
-    if (!std::isfinite(qn) || std::fabs(qn - 1.0) > 1e-3) {
-      return Invalid("header.T_world_sensor quaternion has norm " + std::to_string(qn) +
-                     "; it must be 1 within 1e-3");
-    }
-    const v1::Vec3& t = p.translation();
-    if (!std::isfinite(t.x()) || !std::isfinite(t.y()) || !std::isfinite(t.z())) {
-      return Invalid("header.T_world_sensor translation is NaN or Inf");
-    }
-    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
-    T.translation() = Eigen::Vector3d(t.x(), t.y(), t.z());
-    scan.T_world_sensor = T;
+    // ClassifyScan fuses nothing, so the map's key range does not bound the pose; a pose must
+    // still be finite.
+    auto T = PoseFromProto(header.t_world_sensor(), "header.T_world_sensor",
+                           std::numeric_limits<double>::infinity());
+    if (!T.ok()) return ToGrpcStatus(T.status());
+    scan.T_world_sensor = *T;
   }
   scan.source = "ClassifyScan";
   // Which input points were kept (finite): results go back in input order.

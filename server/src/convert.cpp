@@ -15,6 +15,66 @@ bool Finite3(double x, double y, double z) {
 
 }  // namespace
 
+StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& p, const std::string& field,
+                                          double bound_m) {
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  const v1::Vec3& t = p.translation();
+  if (p.matrix_size() > 0) {
+    if (p.has_translation() || p.qx() != 0 || p.qy() != 0 || p.qz() != 0 || p.qw() != 0) {
+      return Status::InvalidArgument(field + ": give matrix or translation + quaternion, not both");
+    }
+    const int n = p.matrix_size();
+    if (n != 12 && n != 16) {
+      return Status::InvalidArgument(field + ".matrix holds " + std::to_string(n) +
+                                     " values; it takes 12 (row-major 3x4) or 16 (row-major 4x4)");
+    }
+    for (int i = 0; i < n; ++i) {
+      if (!std::isfinite(p.matrix(i))) {
+        return Status::InvalidArgument(field + ".matrix value " + std::to_string(i) +
+                                       " is NaN or Inf");
+      }
+    }
+    if (n == 16 &&
+        (p.matrix(12) != 0 || p.matrix(13) != 0 || p.matrix(14) != 0 || p.matrix(15) != 1)) {
+      return Status::InvalidArgument(field + ".matrix: the last row of a 4x4 must be 0 0 0 1");
+    }
+    Eigen::Matrix3d R;
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 3; ++c) R(r, c) = p.matrix(4 * r + c);
+    }
+    const double off = (R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff();
+    const double det = R.determinant();
+    if (off > kPoseRotationTolerance || std::fabs(det - 1.0) > kPoseRotationTolerance) {
+      std::ostringstream m;
+      m << field << ".matrix: the 3x3 block is not a rotation (largest entry of R^T R - I is "
+        << off << ", det(R) is " << det << "; both must be within " << kPoseRotationTolerance
+        << " of a rotation's)";
+      return Status::InvalidArgument(m.str());
+    }
+    T.linear() = R;
+    T.translation() = Eigen::Vector3d(p.matrix(3), p.matrix(7), p.matrix(11));
+  } else {
+    const double qn =
+        std::sqrt(p.qx() * p.qx() + p.qy() * p.qy() + p.qz() * p.qz() + p.qw() * p.qw());
+    if (!std::isfinite(qn)) return Status::InvalidArgument(field + " quaternion is NaN or Inf");
+    if (std::fabs(qn - 1.0) > 1e-3) {
+      return Status::InvalidArgument(field + " quaternion has norm " + std::to_string(qn) +
+                                     "; it must be 1 within 1e-3");
+    }
+    if (!Finite3(t.x(), t.y(), t.z())) {
+      return Status::InvalidArgument(field + " translation is NaN or Inf");
+    }
+    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
+    T.translation() = Eigen::Vector3d(t.x(), t.y(), t.z());
+  }
+  const Eigen::Vector3d& o = T.translation();
+  if (std::fabs(o.x()) >= bound_m || std::fabs(o.y()) >= bound_m || std::fabs(o.z()) >= bound_m) {
+    return Status::OutOfRange(field + " translation is beyond the supported extent of +-" +
+                              std::to_string(bound_m) + " m per axis");
+  }
+  return T;
+}
+
 StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text) {
   if (text.empty()) return Status::InvalidArgument("config.label_schema is required");
   const size_t first = text.find_first_not_of(" \t\r\n");
@@ -126,28 +186,8 @@ Status ScanAssembler::AddHeader(const v1::ScanHeader& h) {
         "world frame), not both");
   }
   if (h.has_t_world_sensor()) {
-    const v1::Pose& p = h.t_world_sensor();
-    const double qn = std::sqrt(p.qx() * p.qx() + p.qy() * p.qy() + p.qz() * p.qz() +
-                                p.qw() * p.qw());
-    if (!std::isfinite(qn)) {
-      return Status::InvalidArgument("header.T_world_sensor quaternion is NaN or Inf");
-    }
-    if (std::fabs(qn - 1.0) > 1e-3) {
-      return Status::InvalidArgument("header.T_world_sensor quaternion has norm " +
-                                     std::to_string(qn) + "; it must be 1 within 1e-3");
-    }
-    const v1::Vec3& t = p.translation();
-    if (!Finite3(t.x(), t.y(), t.z())) {
-      return Status::InvalidArgument("header.T_world_sensor translation is NaN or Inf");
-    }
-    if (std::fabs(t.x()) >= bound_m || std::fabs(t.y()) >= bound_m || std::fabs(t.z()) >= bound_m) {
-      return Status::OutOfRange("header.T_world_sensor translation is beyond the supported extent "
-                                "of +-" + std::to_string(bound_m) + " m per axis");
-    }
-    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
-    T.translation() = Eigen::Vector3d(t.x(), t.y(), t.z());
-    scan_.T_world_sensor = T;
+    SEMMAP_ASSIGN_OR_RETURN(scan_.T_world_sensor,
+                            PoseFromProto(h.t_world_sensor(), "header.T_world_sensor", bound_m));
   } else if (h.has_sensor_origin()) {
     const v1::Vec3& o = h.sensor_origin();
     if (!Finite3(o.x(), o.y(), o.z())) {

@@ -24,6 +24,19 @@ struct IngestLimits {
   size_t max_client_scan_id = 256;
 };
 
+/// How far the rotation part R of a Pose's `matrix` may be from a rotation: every entry of
+/// R^T R - I, and det(R) - 1, within this. KITTI's pose files are within 1e-6 (seq 00: 2.2e-7,
+/// the velodyne poses composed with the calibration 6.6e-7); at 100 m from the sensor 1e-5 moves
+/// a point by at most a millimetre.
+inline constexpr double kPoseRotationTolerance = 1e-5;
+
+/// A Pose -> the rigid transform it carries, validated: the matrix form exactly as sent, else the
+/// normalized quaternion and the translation (proto/semmap/v1/map_service.proto). `field` names
+/// the pose in messages ("header.T_world_sensor"); the translation must lie within +-`bound_m`
+/// per axis (OUT_OF_RANGE), everything else is INVALID_ARGUMENT naming the field and the limit.
+StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::string& field,
+                                          double bound_m);
+
 /// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
 void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);

@@ -431,6 +431,41 @@ TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServers
   EXPECT_EQ(Run({"maps", "delete", "--server", server_, "slow"}).exit_code, 0);
 }
 
+// Issue 14: `semmap ingest` and `semmap map build` of the first labelled KITTI frame at 0.1 m
+// give the same map node for node (the pose travels as its matrix; through a quaternion some
+// voxels differed).
+TEST_F(CliServerTest, KittiFrameAtTenCentimetresThroughTheServerIsTheOfflineMapNodeForNode) {
+  SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
+  SEMMAP_REQUIRE_DATA("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  using semmap::testing_util::DataPath;
+  const std::string poses = DataPath("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt");
+  const std::string calib = DataPath("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt");
+  const std::string f20 = DataPath("semantickitti-seq00-near-gt/000020.bin");
+  StartServer();
+  ASSERT_EQ(Run({"maps", "create", "--server", server_, "kitti", "--resolution", "0.1", "--labels",
+                 "semantickitti-train", "--max-range", "30"})
+                .exit_code,
+            0);
+  const json j = RunJson({"ingest", "--server", server_, "--map", "kitti", "--poses", poses,
+                          "--calib", calib, f20, "--wait", "--json"});
+  ASSERT_EQ(j["scans"].size(), 1u);
+  EXPECT_EQ(j["scans"][0]["state"], "integrated");
+  EXPECT_EQ(j["scans"][0]["points_unmapped_label"], 0);
+  ASSERT_EQ(Run({"export", "--server", server_, "--map", "kitti", "--format", "smap", "--out",
+                 Path("server.smap")})
+                .exit_code,
+            0);
+  ASSERT_EQ(
+      Run({"map", "build", "--out", Path("offline.smap"), "--resolution", "0.1", "--labels",
+           "semantickitti-train", "--max-range", "30", "--poses", poses, "--calib", calib, f20})
+          .exit_code,
+      0);
+  auto a = semmap::LoadMap(Path("server.smap"));
+  auto b = semmap::LoadMap(Path("offline.smap"));
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_TRUE((*a)->SameContent(**b));
+}
+
 // `semmap ingest` checks each file's label codes against the map's schema before sending it:
 // SemanticKITTI's original ids go to a "semantickitti" map; the shared train-id frame exits 4
 // naming the schema it needs, and nothing of it is sent.

@@ -5,6 +5,7 @@ import importlib.util
 import io
 import os
 import struct
+import subprocess
 import tempfile
 import unittest
 
@@ -45,6 +46,56 @@ class KittiTest(ClientTestBase):
             self.assertGreater(agree, 0.9)
         finally:
             self.client.delete_map("kitti")
+
+    def test_the_python_clients_map_is_the_offline_map_node_for_node(self):
+        """Issue 14: a frame sent with its 4x4 pose is the map `semmap map build` makes from the
+        same file and matrix, byte for byte in every tile; the pose as a quaternion is not."""
+        bin_path = data_path("semantickitti-seq00-near-gt/000020.bin")
+        label_path = data_path("semantickitti-seq00-near-gt/000020.label")
+        poses = data_path("kitti-seq00-poses-calib/KITTI_00_gt_poses_evo.txt")
+        calib = data_path("kitti-seq00-poses-calib/calib_seq00_from_Aethernox.txt")
+        if not (bin_path and label_path and poses and calib):
+            self.skipTest("shared data absent: semantickitti-seq00-near-gt/000020.{bin,label}, "
+                          "kitti-seq00-poses-calib")
+        example = load_example("kitti_map")
+        Tr = example.read_velo_to_cam(calib)
+        T = np.linalg.inv(Tr) @ example.read_poses(poses)[20] @ Tr  # the velodyne's z-up pose
+        scan = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
+        codes = (np.fromfile(label_path, dtype=np.uint32) & 0xFFFF).astype(np.int32)
+        with tempfile.TemporaryDirectory() as d:
+            # The same matrix for the CLI: a poses file whose line 20 is T (repr keeps every bit)
+            # with an identity calibration, so that the CLI's Tr^-1 * P * Tr is T exactly.
+            with open(os.path.join(d, "poses.txt"), "w") as f:
+                for i in range(21):
+                    M = T if i == 20 else np.eye(4)
+                    f.write(" ".join(repr(float(v)) for v in M[:3, :4].reshape(-1)) + "\n")
+            with open(os.path.join(d, "calib.txt"), "w") as f:
+                f.write("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+            offline = os.path.join(d, "offline.smap")
+            cli = subprocess.run(
+                [os.environ["SEMMAP_CLI"], "map", "build", "--out", offline, "--resolution",
+                 "0.1", "--labels", "semantickitti-train", "--max-range", "30", "--poses",
+                 os.path.join(d, "poses.txt"), "--calib", os.path.join(d, "calib.txt"),
+                 bin_path], capture_output=True, text=True)
+            self.assertEqual(cli.returncode, 0, cli.stderr)
+            tiles = {}
+            for name, pose in (("exact", T),
+                               ("quaternion", (T[:3, 3], semmap.quaternion_from_rotation(T[:3, :3])))):
+                self.client.create_map(name, 0.1, "semantickitti-train", max_range_m=30.0)
+                try:
+                    ack = self.client.ingest(name, scan[:, :3], T_world_sensor=pose,
+                                             raw_codes=codes, scan_id="00/000020")
+                    self.assertEqual(ack.points_unmapped_label, 0)
+                    status = self.client.wait_integrated(name, ack.seq)
+                    self.assertEqual(status.state, semmap.pb.ScanStatus.STATE_INTEGRATED,
+                                     status.failure_reason)
+                    files = self.client.export(name, "smap", os.path.join(d, name + ".smap"))
+                    tiles[name] = smap_tiles(files[0])
+                finally:
+                    self.client.delete_map(name)
+            self.assertEqual(tiles["exact"], smap_tiles(offline))
+            self.assertNotEqual(tiles["quaternion"], tiles["exact"],
+                                "a normalized quaternion moves some points into other voxels")
 
     def test_original_and_train_ids_give_the_same_map_with_their_schemas(self):
         """A SemanticKITTI .label with its original ids (made here from the shared frame's train

@@ -103,6 +103,29 @@ class WireTest(unittest.TestCase):
         self.assertEqual(len(empty), 0)
         self.assertEqual(empty.center.shape, (0, 3))
 
+    def test_a_4x4_pose_travels_as_its_exact_matrix(self):
+        c, s = np.cos(0.3), np.sin(0.3)
+        T = np.array([[c, -s, 0, 1.25], [s, c, 0, -7.5], [0, 0, 1, 0.1], [0, 0, 0, 1]])
+        p = client._pose(T)
+        self.assertEqual(list(p.matrix), [float(v) for v in T[:3].reshape(-1)])
+        self.assertFalse(p.HasField("translation"))
+        self.assertEqual((p.qx, p.qy, p.qz, p.qw), (0, 0, 0, 0))
+        # The (translation, quaternion) form stays as it is, for clients that have one.
+        q = client._pose(((1, 2, 3), (0, 0, 0, 1)))
+        self.assertEqual(len(q.matrix), 0)
+        self.assertEqual((q.translation.x, q.qw), (1, 1))
+        bad_row = T.copy()
+        bad_row[3, 3] = 1 + 1e-12
+        with self.assertRaisesRegex(ValueError, r"the last row must be \[0, 0, 0, 1\]"):
+            client._pose(bad_row)
+        scaled = T.copy()
+        scaled[:3, :3] *= 1 + 1e-4
+        with self.assertRaisesRegex(ValueError, "not a rotation .* the limit is 1e-05"):
+            client._pose(scaled)
+        reflection = np.diag([1.0, 1.0, -1.0, 1.0])
+        with self.assertRaisesRegex(ValueError, "not a rotation"):
+            client._pose(reflection)
+
     def test_quaternion_from_rotation(self):
         rng = np.random.default_rng(3)
         for _ in range(200):

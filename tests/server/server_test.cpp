@@ -10,11 +10,14 @@
 
 #include <atomic>
 #include <filesystem>
+#include <iostream>
 #include <map>
 #include <mutex>
 #include <random>
 #include <set>
 #include <thread>
+
+#include <octomap/OcTree.h>
 
 #include "mapstore/temp_dir.h"
 #include "semmap/server/retry_after.h"
@@ -311,15 +314,33 @@ TEST_F(ServerTest, BadScansGetAPreciseStatusAndLeaveNothingBehind) {
   auto code = [&](const std::function<void(v1::ScanHeader*)>& edit, const Scan& s = Scan()) {
     return Ingest("street", "bad", s.size() ? s : scan, &resp, 4096, edit);
   };
-  auto st = code([](v1::ScanHeader* h) { h->mutable_t_world_sensor()->set_qw(2.0); });
+  // The quaternion form of the pose (clients that only have a quaternion send it).
+  auto quaternion = [](v1::ScanHeader* h) {
+    v1::Pose* p = h->mutable_t_world_sensor();
+    p->Clear();
+    p->set_qw(1.0);
+    return p;
+  };
+  auto st = code([&](v1::ScanHeader* h) { quaternion(h)->set_qw(2.0); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
-  EXPECT_NE(st.error_message().find("quaternion"), std::string::npos);
-  st = code([](v1::ScanHeader* h) { h->mutable_t_world_sensor()->set_qx(std::nan("")); });
+  EXPECT_NE(st.error_message().find("header.T_world_sensor quaternion has norm 2"),
+            std::string::npos)
+      << st.error_message();
+  st = code([&](v1::ScanHeader* h) { quaternion(h)->set_qx(std::nan("")); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
-  st = code(
-      [](v1::ScanHeader* h) { h->mutable_t_world_sensor()->mutable_translation()->set_x(1e12); });
+  st = code([&](v1::ScanHeader* h) { quaternion(h)->mutable_translation()->set_x(1e12); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::OUT_OF_RANGE);
   EXPECT_NE(st.error_message().find("supported extent"), std::string::npos);
+  // The same for the matrix form: its translation is column 3.
+  st = code([](v1::ScanHeader* h) {
+    h->clear_t_world_sensor();
+    test_client::PoseToProto(Eigen::Isometry3d(Eigen::Translation3d(1e12, 0, 0)),
+                             h->mutable_t_world_sensor());
+  });
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::OUT_OF_RANGE);
+  EXPECT_NE(st.error_message().find("header.T_world_sensor translation is beyond the supported"),
+            std::string::npos)
+      << st.error_message();
   st = code([](v1::ScanHeader* h) { h->set_map("nope"); });
   EXPECT_EQ(st.error_code(), grpc::StatusCode::NOT_FOUND);
   st = code([](v1::ScanHeader* h) { h->set_client_scan_id(""); });
@@ -344,6 +365,150 @@ TEST_F(ServerTest, BadScansGetAPreciseStatusAndLeaveNothingBehind) {
   // Nothing of the above was journaled: the next scan is number 1.
   ASSERT_TRUE(Ingest("street", "good", scan, &resp).ok());
   EXPECT_EQ(resp.seq(), 1u);
+}
+
+// The pose's matrix form: used exactly as sent when it is a rigid transform, refused with the
+// field and the limit otherwise; nothing refused is journaled.
+TEST_F(ServerTest, PoseMatrixIsUsedExactlyAndValidatedNamingTheFieldAndTheLimit) {
+  ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
+  const Scan scan = DemoScans(1)[0];
+  ASSERT_TRUE(scan.T_world_sensor.has_value());
+  v1::IngestScanResponse resp;
+  // Replaces the header's pose with `values` as its matrix.
+  auto with_matrix = [&](const std::vector<double>& values) {
+    return Ingest("street", "m", scan, &resp, 4096, [&](v1::ScanHeader* h) {
+      h->clear_t_world_sensor();
+      for (double v : values) h->mutable_t_world_sensor()->add_matrix(v);
+    });
+  };
+  const std::vector<double> identity = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0};
+  struct Bad {
+    std::vector<double> matrix;
+    const char* message;
+  };
+  std::vector<Bad> bad = {
+      {{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1},
+       "header.T_world_sensor.matrix holds 11 values; it takes "
+       "12 (row-major 3x4) or 16 (row-major 4x4)"},
+      {{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, std::nan("")},
+       "header.T_world_sensor.matrix value 11 is NaN or Inf"},
+      {{2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0}, "the 3x3 block is not a rotation"},
+      {{-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0}, "det(R) is -1"},  // a reflection
+      {{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1 + 2e-5, 0}, "within 1e-05"},
+      {{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 2}, "the last row of a 4x4 must be 0 0 0 1"},
+  };
+  for (const Bad& b : bad) {
+    const grpc::Status st = with_matrix(b.matrix);
+    EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << b.message;
+    EXPECT_NE(st.error_message().find(b.message), std::string::npos) << st.error_message();
+  }
+  grpc::Status st = Ingest("street", "m", scan, &resp, 4096, [&](v1::ScanHeader* h) {
+    h->mutable_t_world_sensor()->set_qw(1.0);  // beside the matrix PoseToProto wrote
+  });
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_NE(st.error_message().find("give matrix or translation + quaternion, not both"),
+            std::string::npos)
+      << st.error_message();
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap("street", &info).ok());
+  EXPECT_EQ(info.scans_acknowledged(), 0u) << "nothing refused was journaled";
+
+  // Accepted: the scan's own pose as a 4x4 (16 values), and the identity off by 3e-6 per entry
+  // (within the tolerance, as real pose files are). The map is the offline map of exactly these
+  // transforms.
+  std::vector<double> m16;
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) m16.push_back(scan.T_world_sensor->matrix()(r, c));
+  }
+  ASSERT_TRUE(with_matrix(m16).ok());
+  std::vector<double> skewed = identity;
+  skewed[0] = 1 - 3e-6;
+  skewed[1] = 3e-6;
+  ASSERT_TRUE(Ingest("street", "skewed", scan, &resp, 4096, [&](v1::ScanHeader* h) {
+                h->clear_t_world_sensor();
+                for (double v : skewed) h->mutable_t_world_sensor()->add_matrix(v);
+              }).ok());
+  server_->WaitIdle();
+  MapOptions o;
+  o.resolution_m = 0.2;
+  o.schema = DemoScene::Schema();
+  o.max_range_m = 20.0;
+  auto offline = SemanticMap::Create(o);
+  ASSERT_TRUE(offline.ok());
+  ASSERT_TRUE((*offline)->Integrate(scan).ok());
+  Scan skewed_scan = scan;
+  Eigen::Matrix4d sm = Eigen::Matrix4d::Identity();
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) sm(r, c) = skewed[4 * r + c];
+  }
+  skewed_scan.T_world_sensor = Eigen::Isometry3d(sm);
+  ASSERT_TRUE((*offline)->Integrate(skewed_scan).ok());
+  auto served = DownloadMap("street");
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(test_client::MapDifference(*served, **offline), "");
+}
+
+// Issue 14: the first labelled KITTI frame at 0.1 m, sent with its pose, is the offline map of
+// the same scan node for node, and without labels it is OctoMap's insertPointCloud tree. The
+// pose through a quaternion (the wire's older form) gives another map, so the comparison is
+// sharp enough to tell.
+TEST_F(ServerTest, KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree) {
+  SEMMAP_REQUIRE_DATA(test_client::kKittiFrames[0]);
+  SEMMAP_REQUIRE_DATA(test_client::kKittiPoses);
+  const std::vector<Scan> scans = test_client::KittiScans(1);
+  ASSERT_EQ(scans.size(), 1u);
+  const Scan& labelled = scans[0];
+  Scan plain = labelled;
+  plain.raw_labels.clear();
+  for (const char* name : {"labelled", "plain"}) {
+    v1::CreateMapRequest req;
+    req.set_name(name);
+    req.mutable_config()->set_resolution_m(0.1);
+    req.mutable_config()->set_label_schema("semantickitti-train");
+    req.mutable_config()->set_max_range_m(30.0);
+    v1::MapInfo info;
+    grpc::ClientContext ctx;
+    ASSERT_TRUE(stub_->CreateMap(&ctx, req, &info).ok());
+  }
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("labelled", "f20", labelled, &resp, 65536).ok());
+  EXPECT_EQ(resp.points_unmapped_label(), 0u);
+  ASSERT_TRUE(Ingest("plain", "f20", plain, &resp, 65536).ok());
+  server_->WaitIdle();
+
+  test_client::ScanSequence seq;
+  seq.schema = "semantickitti-train";
+  seq.resolution_m = 0.1;
+  seq.max_range_m = 30.0;
+  seq.scans = {labelled};
+  auto offline = test_client::OfflineMap(seq, 1);
+  auto served = DownloadMap("labelled");
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(test_client::MapDifference(*served, *offline), "");
+
+  auto served_plain = DownloadMap("plain");
+  ASSERT_NE(served_plain, nullptr);
+  octomap::OcTree ref(0.1);
+  octomap::Pointcloud pc;
+  for (size_t i = 0; i < plain.size(); ++i) {
+    const Eigen::Vector3d p = plain.WorldPoint(i);
+    pc.push_back(static_cast<float>(p.x()), static_cast<float>(p.y()), static_cast<float>(p.z()));
+  }
+  const Eigen::Vector3d o = *plain.SensorOrigin();
+  ref.insertPointCloud(pc, octomap::point3d(o.x(), o.y(), o.z()), 30.0);
+  ASSERT_EQ(served_plain->Tiles(), (std::vector<TileKey>{TileKey{0, 0, 0}}));
+  auto tree = served_plain->TileToOcTree(TileKey{0, 0, 0});
+  ASSERT_TRUE(tree.ok()) << tree.status().ToString();
+  EXPECT_EQ((*tree)->size(), ref.size());
+  EXPECT_TRUE(**tree == ref) << "the served map is OctoMap's tree, node for node";
+
+  seq.scans[0].T_world_sensor = test_client::ThroughQuaternion(*labelled.T_world_sensor);
+  auto through_quaternion = test_client::OfflineMap(seq, 1);
+  const std::string moved = test_client::MapDifference(*served, *through_quaternion);
+  EXPECT_NE(moved, "") << "a quaternion's rounding moves some of the frame's points into other "
+                          "voxels";
+  RecordProperty("through_a_quaternion", moved);
+  std::cout << "the same frame with its pose through a quaternion: " << moved << "\n";
 }
 
 // Raw codes the map's schema does not map are counted in the acknowledgement and the scan's

@@ -7,7 +7,9 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <functional>
+#include <iterator>
 #include <sstream>
 #include <string>
 #include <tuple>
@@ -24,8 +26,17 @@ namespace semmap::server::test_client {
 
 namespace v1 = ::semmap::v1;
 
-/// The pose as the wire carries it (translation + quaternion) and the server rebuilds it.
+/// The pose as the clients send it: the row-major 3x4 matrix, which the server applies exactly.
 inline void PoseToProto(const Eigen::Isometry3d& T, v1::Pose* p) {
+  const Eigen::Matrix4d& m = T.matrix();
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
+  }
+}
+
+/// The older form, translation + quaternion, for the tests of clients that only have one; the
+/// server rebuilds the rotation from the normalized quaternion.
+inline void PoseToQuaternionProto(const Eigen::Isometry3d& T, v1::Pose* p) {
   const Eigen::Quaterniond q(T.linear());
   p->mutable_translation()->set_x(T.translation().x());
   p->mutable_translation()->set_y(T.translation().y());
@@ -36,20 +47,23 @@ inline void PoseToProto(const Eigen::Isometry3d& T, v1::Pose* p) {
   p->set_qw(q.w());
 }
 
-/// `scan` exactly as the server sees it after the wire: float coordinates and the pose rebuilt
-/// from its quaternion (what the offline reference map must integrate to be comparable).
+/// The transform the server applies for a pose sent with PoseToQuaternionProto.
+inline Eigen::Isometry3d ThroughQuaternion(const Eigen::Isometry3d& T) {
+  v1::Pose p;
+  PoseToQuaternionProto(T, &p);
+  Eigen::Isometry3d out = Eigen::Isometry3d::Identity();
+  out.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
+  out.translation() =
+      Eigen::Vector3d(p.translation().x(), p.translation().y(), p.translation().z());
+  return out;
+}
+
+/// `scan` exactly as the server sees it after the wire (what the offline reference map must
+/// integrate to be comparable): float coordinates, as BlockChunk sends them. The pose travels as
+/// its matrix and needs no change.
 inline Scan WireScan(const Scan& scan) {
   Scan s = scan;
   for (auto& p : s.points) p = p.cast<float>().cast<double>();
-  if (s.T_world_sensor) {
-    v1::Pose p;
-    PoseToProto(*s.T_world_sensor, &p);
-    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-    T.linear() = Eigen::Quaterniond(p.qw(), p.qx(), p.qy(), p.qz()).normalized().toRotationMatrix();
-    T.translation() =
-        Eigen::Vector3d(p.translation().x(), p.translation().y(), p.translation().z());
-    s.T_world_sensor = T;
-  }
   s.intensity.clear();
   s.rgb.clear();
   return s;
@@ -157,9 +171,13 @@ inline std::string MapDifference(const SemanticMap& served, const SemanticMap& o
   if (a.size() != b.size()) {
     out << "served map has " << a.size() << " voxels, offline map " << b.size() << "; ";
   }
-  size_t differ = 0;
-  for (size_t i = 0; i < std::min(a.size(), b.size()); ++i) differ += a[i] != b[i];
-  if (differ) out << differ << " voxels differ in centre, state or argmax; ";
+  // Both are sorted: the rows of either map without an equal row in the other.
+  std::vector<VoxelRow> only;
+  std::set_symmetric_difference(a.begin(), a.end(), b.begin(), b.end(), std::back_inserter(only));
+  if (!only.empty()) {
+    out << only.size() << " voxels of one map have no voxel of the same centre, state and argmax "
+        << "in the other; ";
+  }
   if (!served.SameContent(offline)) out << "the trees differ (structure, log-odds or labels)";
   return out.str();
 }

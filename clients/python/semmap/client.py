@@ -190,11 +190,18 @@ def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+# How far the 3x3 block of a matrix pose may be from a rotation (the server's limit): every entry
+# of R^T R - I and det(R) - 1 within this.
+POSE_ROTATION_TOLERANCE = 1e-5
+
+
 def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     """A Pose from a 4x4 rigid transform, a (translation, quaternion xyzw) pair, or a Pose.
 
-    A 4x4 matrix is checked here (finite, rigid); a quaternion given explicitly is sent as it is,
-    and the server checks it (|q| = 1 within 1e-3).
+    A 4x4 matrix is checked here (finite, a rotation within POSE_ROTATION_TOLERANCE, last row
+    0 0 0 1) and sent as its row-major 3x4 ``Pose.matrix``: the server applies exactly these
+    doubles, so the map equals one built offline with the same matrix. A quaternion given
+    explicitly is sent as it is, and the server checks it (|q| = 1 within 1e-3).
     """
     if isinstance(T, pb.Pose):
         return T
@@ -211,12 +218,15 @@ def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     if not np.all(np.isfinite(M)):
         raise ValueError(f"{field} holds NaN or Inf")
     R = M[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-        raise ValueError(f"{field}: the upper-left 3x3 block is not a rotation (R^T R != I)")
-    if np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9:
+    off = np.abs(R.T @ R - np.eye(3)).max()
+    det = np.linalg.det(R)
+    if off > POSE_ROTATION_TOLERANCE or abs(det - 1.0) > POSE_ROTATION_TOLERANCE:
+        raise ValueError(f"{field}: the upper-left 3x3 block is not a rotation (largest entry of "
+                         f"R^T R - I {off:.3g}, det {det:.6g}; the limit is "
+                         f"{POSE_ROTATION_TOLERANCE})")
+    if not np.array_equal(M[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{field}: the last row must be [0, 0, 0, 1]")
-    q = quaternion_from_rotation(R)
-    return pb.Pose(translation=_vec3(M[:3, 3], field), qx=q[0], qy=q[1], qz=q[2], qw=q[3])
+    return pb.Pose(matrix=[float(v) for v in M[:3, :].reshape(-1)])
 
 
 _POINTS_FIELDS = {1: "uint", 2: "<f4", 3: "int32", 4: "<f4", 5: "uint", 6: "int32", 7: "<f4"}
@@ -392,8 +402,9 @@ class Client:
           points: (N, 3) coordinates; in the sensor frame with ``T_world_sensor``, in the world
             frame otherwise. NaN/Inf rows are dropped (and counted) by the server.
           origin: the sensor origin (3,) in the world frame, for world-frame points.
-          T_world_sensor: a 4x4 rigid transform, ``(translation, quaternion_xyzw)``, or a Pose.
-            Neither origin nor pose: endpoints only.
+          T_world_sensor: a 4x4 rigid transform (sent as its exact matrix),
+            ``(translation, quaternion_xyzw)``, or a Pose. Neither origin nor pose: endpoints
+            only.
           labels: (N,) class ids of the map's schema (negative or 65535: none).
           probs: (N, C) class distributions over the schema's C classes.
           raw_codes: (N,) dataset codes mapped by the schema's code table.
