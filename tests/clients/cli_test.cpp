@@ -157,11 +157,11 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   WriteAll(Path("scan.xyz"), FloorAndWallScan(0, 1));
   const json b = RunJson({"map", "build", "--out", Path("m.smap"), "--resolution", "0.2",
                           "--labels", "ground", "--origin", kOrigin, "--json", Path("scan.xyz")});
-  EXPECT_EQ(Keys(b), (std::set<std::string>{"points_in", "points_used", "dropped_nonfinite",
-                                            "dropped_unlabelled", "points_unmapped_label",
-                                            "max_range_rays", "free_updates", "occupied_updates",
-                                            "labelled_voxels", "map", "scans", "tiles", "nodes",
-                                            "memory_bytes"}));
+  EXPECT_EQ(Keys(b),
+            (std::set<std::string>{"points_in", "points_used", "dropped_nonfinite",
+                                   "dropped_unlabelled", "points_unmapped_label", "max_range_rays",
+                                   "free_updates", "occupied_updates", "labelled_voxels", "map",
+                                   "scans", "tiles", "nodes", "memory_bytes"}));
   EXPECT_EQ(b["points_in"], 40 * 20 + 20 * 19);
   EXPECT_EQ(b["points_unmapped_label"], 0);
   EXPECT_EQ(b["points_used"], b["points_in"]);
