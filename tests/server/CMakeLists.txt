@@ -1,7 +1,8 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
   SOURCES server_test.cpp
-  LIBS semmap_server semmap_proto)
+  LIBS semmap_server semmap_proto
+  COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
 
 # The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
 # restarts over real scans (a minute or two in release).

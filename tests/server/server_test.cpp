@@ -473,7 +473,9 @@ TEST_F(ServerTest, KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree) {
   v1::IngestScanResponse resp;
   ASSERT_TRUE(Ingest("labelled", "f20", labelled, &resp, 65536).ok());
   EXPECT_EQ(resp.points_unmapped_label(), 0u);
+#ifndef SEMMAP_SANITIZED
   ASSERT_TRUE(Ingest("plain", "f20", plain, &resp, 65536).ok());
+#endif
   server_->WaitIdle();
 
   test_client::ScanSequence seq;
@@ -486,6 +488,9 @@ TEST_F(ServerTest, KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree) {
   ASSERT_NE(served, nullptr);
   EXPECT_EQ(test_client::MapDifference(*served, *offline), "");
 
+#ifndef SEMMAP_SANITIZED
+  // The sanitizer builds (several times slower) compare the labelled map only; the release build
+  // also checks OctoMap's tree and that a quaternion's rounding is caught.
   auto served_plain = DownloadMap("plain");
   ASSERT_NE(served_plain, nullptr);
   octomap::OcTree ref(0.1);
@@ -509,6 +514,7 @@ TEST_F(ServerTest, KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree) {
                           "voxels";
   RecordProperty("through_a_quaternion", moved);
   std::cout << "the same frame with its pose through a quaternion: " << moved << "\n";
+#endif
 }
 
 // Raw codes the map's schema does not map are counted in the acknowledgement and the scan's
