@@ -38,6 +38,19 @@ Status ValidateNewMapName(const std::string& name);
 /// `fallback` when it is 0. INVALID_ARGUMENT naming `field` and the limit when it exceeds `max`.
 StatusOr<uint32_t> SizeField(uint64_t value, uint32_t fallback, uint32_t max, const char* field);
 
+/// How far the rotation part R of a Pose's `matrix` may be from a rotation: every entry of
+/// R^T R - I, and det(R) - 1, within this. KITTI's pose files are within 1e-6 (seq 00: 2.2e-7,
+/// the velodyne poses composed with the calibration 6.6e-7); at 100 m from the sensor 1e-5 moves
+/// a point by at most a millimetre.
+inline constexpr double kPoseRotationTolerance = 1e-5;
+
+/// A Pose -> the rigid transform it carries, validated: the matrix form exactly as sent, else the
+/// normalized quaternion and the translation (proto/semmap/v1/map_service.proto). `field` names
+/// the pose in messages ("header.T_world_sensor"); the translation must lie within +-`bound_m`
+/// per axis (OUT_OF_RANGE), everything else is INVALID_ARGUMENT naming the field and the limit.
+StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::string& field,
+                                          double bound_m);
+
 /// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
 void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
@@ -54,9 +67,10 @@ class ScanAssembler {
   /// The header must come first and only once.
   Status AddHeader(const v1::ScanHeader& header);
   Status AddBlock(const v1::PointBlock& block);
-  /// Checks the whole scan (not empty, count as announced, every point within the supported
-  /// extent, its cost within the limits: OUT_OF_RANGE naming the limit otherwise) and hands it
-  /// over.
+  /// Checks the whole scan (not empty, count as announced, raw label codes that mostly fit the
+  /// map's schema, every point within the supported extent, its cost within the limits:
+  /// OUT_OF_RANGE naming the limit otherwise) and hands it over, with Scan::unmapped_labels
+  /// counted.
   StatusOr<Scan> Finish();
 
   bool has_header() const { return has_header_; }
@@ -69,6 +83,9 @@ class ScanAssembler {
 
  private:
   Status CheckCost() const;
+  /// Counts the raw codes the schema does not map into scan_.unmapped_labels; INVALID_ARGUMENT
+  /// naming the schema that fits when most labelled points are unmapped (label_check.h).
+  Status CheckLabelCodes();
 
   const MapOptions& options_;
   IngestLimits limits_;

@@ -369,6 +369,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
         // Points without a usable label still update occupancy: only non-finite ones are
         // dropped.
         state.points_dropped = stats.dropped_nonfinite;
+        state.points_unlabelled = stats.dropped_unlabelled;
+        state.points_unmapped_label = stats.unmapped_labels;
       } else {
         state = FailedState(r.status().ToString());  // refused before the map changed
         map_touched = false;

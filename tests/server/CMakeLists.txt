@@ -1,7 +1,8 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
   SOURCES server_test.cpp
-  LIBS semmap_server semmap_proto)
+  LIBS semmap_server semmap_proto
+  COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
 
 # Regression tests of the defects found with raw gRPC stubs (docs/reliability.md): malformed
 # scans, poison scans, size fields, byte budgets, stream deadlines, map identity, the feed.
