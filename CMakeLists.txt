@@ -66,6 +66,8 @@ find_package(nlohmann_json 3 REQUIRED)
 find_package(spdlog REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
+# SHA-256 of tokens and the checks of TLS files (libcrypto, which gRPC links already).
+find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 find_package(ompl REQUIRED)
 find_package(RocksDB CONFIG REQUIRED)
 

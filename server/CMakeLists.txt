@@ -1,5 +1,6 @@
 # semmap_server: the gRPC service, the ingest pipeline and the embedded store; semmapd: its main.
 add_library(semmap_server
+  src/auth.cpp
   src/grpc_status.cpp
   src/convert.cpp
   src/map_registry.cpp
@@ -11,6 +12,7 @@ add_library(semmap_server
   src/model_store.cpp
   src/classify_service.cpp
   src/retry_after.cpp
+  src/tls.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -18,7 +20,7 @@ target_link_libraries(semmap_server
   PUBLIC semmap_mapstore semmap_planner CLI11::CLI11
   PRIVATE semmap_classifier
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
-          Threads::Threads)
+          Threads::Threads OpenSSL::Crypto)
 target_link_libraries(semmap_server PRIVATE semmap_traversable)
 target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
 

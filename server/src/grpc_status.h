@@ -8,7 +8,8 @@
 namespace semmap::server {
 
 /// INVALID_ARGUMENT -> INVALID_ARGUMENT, NOT_FOUND -> NOT_FOUND, ..., DATA_LOSS -> DATA_LOSS,
-/// IO_ERROR -> UNAVAILABLE (the disk may come back), INTERNAL -> INTERNAL.
+/// IO_ERROR -> UNAVAILABLE (the disk may come back), INTERNAL -> INTERNAL, UNAUTHENTICATED and
+/// PERMISSION_DENIED (auth.h) to the codes of the same name.
 grpc::Status ToGrpcStatus(const Status& s);
 
 }  // namespace semmap::server

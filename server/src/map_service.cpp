@@ -2,6 +2,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -44,6 +45,56 @@ grpc::Status MapServiceImpl::Refuse() const {
   return grpc::Status(grpc::StatusCode::UNAVAILABLE, "the server is shutting down");
 }
 
+grpc::Status MapServiceImpl::Authorize(grpc::ServerContext* ctx, Rpc rpc, std::string_view subject,
+                                       Caller* caller) const {
+  const RpcRule& rule = RuleFor(rpc);
+  StatusOr<Caller> who = Caller::Unrestricted();
+  if (auth_ != nullptr) {
+    const auto range = ctx->client_metadata().equal_range("authorization");
+    std::string_view value;
+    const std::string_view* header = nullptr;
+    if (range.first != range.second) {
+      value = std::string_view(range.first->second.data(), range.first->second.size());
+      header = &value;
+    }
+    if (header != nullptr && std::next(range.first) != range.second) {
+      who = Status::Unauthenticated("the call carries more than one authorization metadata");
+    } else {
+      who = auth_->Authorize(header, rpc, subject);
+    }
+  }
+  // Admin calls are logged whoever makes them; a refused call of any scope too (a token used
+  // beyond its rights, or a guess). The log line names the token, never its value.
+  if (rule.scope == Scope::kAdmin || !who.ok()) {
+    std::string peer = ctx->peer();
+    const auto cn = ctx->auth_context()
+                        ? ctx->auth_context()->FindPropertyValues("x509_common_name")
+                        : std::vector<grpc::string_ref>{};
+    if (!cn.empty()) peer += " cert CN " + Quoted(std::string_view(cn[0].data(), cn[0].size()));
+    const std::string what =
+        std::string(rule.name) + (subject.empty() ? "" : " " + Quoted(subject));
+    if (who.ok()) {
+      spdlog::info("admin call {} by token '{}' from {}", what, who->token_name(), peer);
+    } else {
+      spdlog::warn("refused {} from {}: {}", what, peer, who.status().ToString());
+    }
+  }
+  if (!who.ok()) return ToGrpcStatus(who.status());
+  if (caller != nullptr) *caller = *who;
+  return grpc::Status::OK;
+}
+
+void MapServiceImpl::HideUnreadable(const Caller& caller, v1::ModelInfo* model) {
+  auto* maps = model->mutable_used_by_maps();
+  maps->erase(std::remove_if(maps->begin(), maps->end(),
+                             [&](const std::string& m) { return !caller.MayRead(m); }),
+              maps->end());
+}
+
+void MapServiceImpl::HideUnreadable(const Caller& caller, v1::MapInfo* map) {
+  if (map->has_model()) HideUnreadable(caller, map->mutable_model());
+}
+
 void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
   out->set_name(e.name);
   MapOptionsToProto(e.options, out->mutable_config());
@@ -71,10 +122,11 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
   out->set_memory_bytes(m.bytes);
 }
 
-grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMapRequest* req,
+grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext* ctx, const v1::CreateMapRequest* req,
                                        v1::MapInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kCreateMap, req->name()); !denied.ok()) return denied;
   Status s = ValidateMapName(req->name());
   if (!s.ok()) return ToGrpcStatus(s.WithContext("name"));
   if (!req->has_config()) return Invalid("config is required");
@@ -89,28 +141,38 @@ grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext*, const v1::CreateMap
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::GetMap(grpc::ServerContext*, const v1::GetMapRequest* req,
+grpc::Status MapServiceImpl::GetMap(grpc::ServerContext* ctx, const v1::GetMapRequest* req,
                                     v1::MapInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  Caller caller = Caller::Unrestricted();
+  if (auto denied = Authorize(ctx, Rpc::kGetMap, req->name(), &caller); !denied.ok()) return denied;
   auto entry = registry_->Get(req->name());
   if (!entry.ok()) return ToGrpcStatus(entry.status());
   FillInfo(**entry, resp);
+  HideUnreadable(caller, resp);
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext*, const v1::ListMapsRequest*,
+grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMapsRequest*,
                                       v1::ListMapsResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
-  for (const auto& e : registry_->List()) FillInfo(*e, resp->add_maps());
+  Caller caller = Caller::Unrestricted();
+  if (auto denied = Authorize(ctx, Rpc::kListMaps, "", &caller); !denied.ok()) return denied;
+  for (const auto& e : registry_->List()) {
+    if (!caller.MayRead(e->name)) continue;  // a map it may not read is not listed at all
+    FillInfo(*e, resp->add_maps());
+    HideUnreadable(caller, resp->mutable_maps(resp->maps_size() - 1));
+  }
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext*, const v1::DeleteMapRequest* req,
+grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext* ctx, const v1::DeleteMapRequest* req,
                                        v1::DeleteMapResponse*) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kDeleteMap, req->name()); !denied.ok()) return denied;
   Status s = registry_->DeleteMap(req->name());
   if (s.ok()) spdlog::info("deleted map '{}'", req->name());
   return ToGrpcStatus(s);
@@ -121,9 +183,14 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
                                         v1::IngestScanResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  // The token is checked before anything is read, the map as soon as the header names it.
+  Caller caller = Caller::Unrestricted();
+  if (auto denied = Authorize(ctx, Rpc::kIngestScan, "", &caller); !denied.ok()) return denied;
   v1::IngestScanChunk chunk;
   if (!reader->Read(&chunk)) return Invalid("empty stream: the scan header is missing");
   if (!chunk.has_header()) return Invalid("the first message must be the scan header");
+  Status permit = caller.PermitMap("IngestScan", chunk.header().map());
+  if (!permit.ok()) return ToGrpcStatus(permit.WithContext("header.map"));
   auto entry = registry_->Get(chunk.header().map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("header.map"));
   ScanAssembler assembler((*entry)->options, limits_.ingest);
@@ -163,11 +230,12 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
+grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
                                            const v1::GetScanStatusRequest* req,
                                            v1::ScanStatus* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kGetScanStatus, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   uint64_t seq = 0;
@@ -213,6 +281,7 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
                                          v1::QueryPointsResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kQueryPoints, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->xyz_size() % 3 != 0) return Invalid("xyz must hold x,y,z triples");
@@ -256,6 +325,7 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
                                          grpc::ServerWriter<v1::QueryRegionPage>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kQueryRegion, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
@@ -315,6 +385,7 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
                                        grpc::ServerWriter<v1::ExportChunk>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kExportMap, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   // Written to a private temporary folder, then streamed; the folder is removed afterwards.
@@ -384,6 +455,7 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
                                       grpc::ServerWriter<v1::MapEvent>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kWatchMap, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   MapEntry& e = **entry;
@@ -421,6 +493,9 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
                                                 grpc::ServerWriter<v1::TraversablePage>* writer) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kExtractTraversable, req->map()); !denied.ok()) {
+    return denied;
+  }
   return ServeExtractTraversable(registry_, limits_.max_region_page,
                                  [this] { return shutting_down_.load(); }, ctx, req, writer);
 }
@@ -429,6 +504,7 @@ grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPa
                                       v1::PlanPathResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kPlanPath, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
@@ -449,6 +525,7 @@ grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
                                          v1::ModelInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kUploadModel, ""); !denied.ok()) return denied;
   ModelSummary stored;
   grpc::Status s = ReceiveModel(registry_->models(), limits_.classify, ctx, reader, &stored);
   if (!s.ok()) return s;
@@ -456,30 +533,40 @@ grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::ListModels(grpc::ServerContext*, const v1::ListModelsRequest*,
+grpc::Status MapServiceImpl::ListModels(grpc::ServerContext* ctx, const v1::ListModelsRequest*,
                                         v1::ListModelsResponse* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  Caller caller = Caller::Unrestricted();
+  if (auto denied = Authorize(ctx, Rpc::kListModels, "", &caller); !denied.ok()) return denied;
   auto models = registry_->models()->List();
   if (!models.ok()) return ToGrpcStatus(models.status());
   for (const ModelSummary& m : *models) FillModelInfo(m, resp->add_models());
+  for (v1::ModelInfo& m : *resp->mutable_models()) HideUnreadable(caller, &m);
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::GetModel(grpc::ServerContext*, const v1::GetModelRequest* req,
+grpc::Status MapServiceImpl::GetModel(grpc::ServerContext* ctx, const v1::GetModelRequest* req,
                                       v1::ModelInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  Caller caller = Caller::Unrestricted();
+  if (auto denied = Authorize(ctx, Rpc::kGetModel, req->name(), &caller); !denied.ok()) {
+    return denied;
+  }
   auto m = registry_->models()->Info(req->name());
   if (!m.ok()) return ToGrpcStatus(m.status());
   FillModelInfo(*m, resp);
+  HideUnreadable(caller, resp);
   return grpc::Status::OK;
 }
 
-grpc::Status MapServiceImpl::DeleteModel(grpc::ServerContext*, const v1::DeleteModelRequest* req,
+grpc::Status MapServiceImpl::DeleteModel(grpc::ServerContext* ctx,
+                                         const v1::DeleteModelRequest* req,
                                          v1::DeleteModelResponse*) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kDeleteModel, req->name()); !denied.ok()) return denied;
   Status s = registry_->DeleteModel(req->name());
   if (s.ok()) spdlog::info("deleted model '{}'", req->name());
   return ToGrpcStatus(s);
@@ -490,6 +577,7 @@ grpc::Status MapServiceImpl::ClassifyScan(
     grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
+  if (auto denied = Authorize(ctx, Rpc::kClassifyScan, ""); !denied.ok()) return denied;
   return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, ctx, stream);
 }
 

@@ -7,6 +7,7 @@
 #include <condition_variable>
 #include <mutex>
 
+#include "auth.h"
 #include "classify_service.h"
 #include "convert.h"
 #include "map_registry.h"
@@ -22,9 +23,14 @@ struct ServiceLimits {
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:
-  /// `registry` must outlive the service.
-  MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits)
-      : registry_(registry), limits_(limits), classify_slots_(limits.classify.max_concurrent) {}
+  /// `registry` and `auth` must outlive the service; a null `auth` (no token file) allows every
+  /// call.
+  MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits,
+                 const Authorizer* auth = nullptr)
+      : registry_(registry),
+        limits_(limits),
+        auth_(auth),
+        classify_slots_(limits.classify.max_concurrent) {}
 
   /// After this, new calls fail with UNAVAILABLE and streaming handlers stop at their next step.
   void BeginShutdown() { shutting_down_ = true; }
@@ -78,9 +84,21 @@ class MapServiceImpl final : public v1::MapService::Service {
   void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
   void FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) const;
   grpc::Status Refuse() const;
+  // The first line of every handler: UNAUTHENTICATED / PERMISSION_DENIED unless the call's
+  // `authorization: Bearer TOKEN` allows `rpc` (auth.h has the table), on `subject` when the
+  // RPC names a map (checked before the map is looked up, so the answer is the same whether it
+  // exists or not). `subject` is also what an admin call's log line names (a map or a model).
+  // `caller` (optional) gets who called, for IngestScan's later PermitMap and the filters below.
+  grpc::Status Authorize(grpc::ServerContext* ctx, Rpc rpc, std::string_view subject,
+                         Caller* caller = nullptr) const;
+  // Removes from a model's used_by_maps (of a map's model) the maps `caller` may not read: a
+  // token learns no map name beyond its patterns.
+  static void HideUnreadable(const Caller& caller, v1::ModelInfo* model);
+  static void HideUnreadable(const Caller& caller, v1::MapInfo* map);
 
   MapRegistry* registry_;  // not owned
   ServiceLimits limits_;
+  const Authorizer* auth_;  // not owned; null: every call allowed
   std::atomic<bool> shutting_down_{false};
   std::mutex calls_mu_;
   std::condition_variable calls_cv_;

@@ -9,9 +9,11 @@
 #include <chrono>
 #include <mutex>
 
+#include "auth.h"
 #include "map_registry.h"
 #include "map_service.h"
 #include "semmap/mapstore/rocksdb_store.h"
+#include "tls.h"
 
 namespace semmap::server {
 
@@ -42,6 +44,27 @@ Status ServerOptions::Validate() const {
     return Status::InvalidArgument("max_concurrent_classify must be >= 1");
   }
   if (max_model_bytes < 1) return Status::InvalidArgument("max_model_bytes must be >= 1");
+  if (tls_cert.empty() != tls_key.empty()) {
+    return Status::InvalidArgument("--tls-cert and --tls-key go together (got only " +
+                                   std::string(tls_cert.empty() ? "--tls-key" : "--tls-cert") +
+                                   ")");
+  }
+  if (!tls_client_ca.empty() && tls_cert.empty()) {
+    return Status::InvalidArgument("--tls-client-ca needs --tls-cert and --tls-key");
+  }
+  // Secure by default: loopback is reachable from this machine only, so a developer needs no
+  // credentials there; anywhere else the port is open to a network.
+  if (!insecure && !IsLoopbackListenAddress(listen) &&
+      (tls_cert.empty() || auth_tokens_file.empty())) {
+    std::string missing = tls_cert.empty() ? "TLS (--tls-cert, --tls-key)" : "";
+    if (auth_tokens_file.empty()) {
+      missing += std::string(missing.empty() ? "" : " and ") + "tokens (--auth-tokens)";
+    }
+    return Status::InvalidArgument(
+        "--listen " + listen + " is not a loopback address (127.0.0.0/8, [::1], localhost) and " +
+        missing + " are not configured: anyone who reaches it could read, change and delete " +
+        "every map. Configure them, listen on loopback, or pass --insecure to accept that");
+  }
   return Status::Ok();
 }
 
@@ -57,6 +80,31 @@ class ServerImpl final : public Server {
     SEMMAP_RETURN_IF_ERROR(o.Validate());
     auto self = std::make_unique<ServerImpl>();
     self->options_ = o;
+    // The credentials first: a bad file stops the start before the store is opened.
+    std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
+    if (!o.tls_cert.empty()) {
+      SEMMAP_ASSIGN_OR_RETURN(TlsFiles tls, LoadTlsFiles(o.tls_cert, o.tls_key, o.tls_client_ca));
+      credentials = MakeServerCredentials(tls);
+      spdlog::info("TLS on: certificate {}{}", tls.subject,
+                   o.tls_client_ca.empty()
+                       ? ""
+                       : "; client certificates required (CA " + o.tls_client_ca + ")");
+    }
+    if (!o.auth_tokens_file.empty()) {
+      SEMMAP_ASSIGN_OR_RETURN(self->auth_, Authorizer::Load(o.auth_tokens_file));
+      spdlog::info(
+          "tokens required: {} token(s) from {}{}", self->auth_->size(), o.auth_tokens_file,
+          o.tls_cert.empty() ? " (without TLS they travel in plaintext: loopback only)" : "");
+    }
+    if (!IsLoopbackListenAddress(o.listen) && (o.tls_cert.empty() || o.auth_tokens_file.empty())) {
+      // Validate let this through only with --insecure.
+      spdlog::warn("INSECURE (--insecure): serving {} {}{}{}: anyone who reaches it can {}",
+                   o.listen, o.tls_cert.empty() ? "without TLS" : "",
+                   o.tls_cert.empty() && o.auth_tokens_file.empty() ? " and " : "",
+                   o.auth_tokens_file.empty() ? "without tokens" : "",
+                   o.auth_tokens_file.empty() ? "read, change and delete every map"
+                                              : "read the traffic, tokens included");
+    }
     auto store = OpenRocksDbStore(o.data_dir);
     if (!store.ok()) return store.status().WithContext("data dir " + o.data_dir);
     self->store_ = std::move(*store);
@@ -76,12 +124,13 @@ class ServerImpl final : public Server {
     limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
     limits.classify.max_concurrent = o.max_concurrent_classify;
     limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
-    self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), limits);
+    self->service_ =
+        std::make_unique<MapServiceImpl>(self->registry_.get(), limits, self->auth_.get());
 
     grpc::EnableDefaultHealthCheckService(true);
     grpc::reflection::InitProtoReflectionServerBuilderPlugin();
     grpc::ServerBuilder builder;
-    builder.AddListeningPort(o.listen, grpc::InsecureServerCredentials(), &self->port_);
+    builder.AddListeningPort(o.listen, credentials, &self->port_);
     builder.SetMaxReceiveMessageSize(o.max_receive_message_bytes);
     builder.RegisterService(self->service_.get());
     self->grpc_ = builder.BuildAndStart();
@@ -136,6 +185,7 @@ class ServerImpl final : public Server {
 
  private:
   ServerOptions options_;
+  std::unique_ptr<Authorizer> auth_;  // null: no tokens; outlives service_
   std::unique_ptr<MapStore> store_;
   std::unique_ptr<ModelStore> models_;
   std::unique_ptr<MapRegistry> registry_;

@@ -44,6 +44,16 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
       ->capture_default_str();
   app.add_option("--max-model-bytes", o->max_model_bytes, "UploadModel file size limit")
       ->capture_default_str();
+  app.add_option("--tls-cert", o->tls_cert,
+                 "PEM certificate chain of the server: serve TLS (with --tls-key)");
+  app.add_option("--tls-key", o->tls_key, "PEM private key of --tls-cert (unencrypted)");
+  app.add_option("--tls-client-ca", o->tls_client_ca,
+                 "PEM CA certificates: require and verify client certificates (mTLS)");
+  app.add_option("--auth-tokens", o->auth_tokens_file,
+                 "Token file, 'NAME SCOPE MAPS SHA256' a line: every call needs "
+                 "'authorization: Bearer TOKEN' allowed by its scope and map patterns");
+  app.add_flag("--insecure", o->insecure,
+               "Allow a non-loopback --listen without TLS and tokens (warns at start)");
 }
 
 int RunServerUntilSignal(const ServerOptions& options) {

@@ -21,3 +21,18 @@ semmap_add_test(classify_server_test
   LIBS semmap_server semmap_classifier semmap_proto)
 target_compile_definitions(classify_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(classify_server_test semmapd)
+
+# The authorization module alone: token file, SHA-256, the per-RPC scope table, listen addresses.
+semmap_add_test(auth_test
+  SOURCES auth_test.cpp
+  LIBS semmap_server)
+target_include_directories(auth_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
+
+# TLS, tokens and scopes through the real server (in-process, and the semmapd binary for the
+# listen-address policy and the config file); certificates made with `openssl` at run time.
+semmap_add_test(auth_server_test
+  SOURCES auth_server_test.cpp
+  LIBS semmap_server semmap_proto spdlog::spdlog)
+target_include_directories(auth_server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
+target_compile_definitions(auth_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
+add_dependencies(auth_server_test semmapd)

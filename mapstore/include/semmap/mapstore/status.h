@@ -26,6 +26,8 @@ enum class StatusCode {
   kDeadlineExceeded,   // the caller's deadline passed
   kIoError,            // the operating system failed a read or write (maps to UNAVAILABLE/INTERNAL)
   kInternal,           // a bug: an invariant did not hold
+  kUnauthenticated,    // the call carries no valid credentials (token)
+  kPermissionDenied,   // the credentials are valid but do not allow this call
 };
 
 /// The name of a code, for messages ("INVALID_ARGUMENT").
@@ -54,6 +56,12 @@ class [[nodiscard]] Status {
   static Status Cancelled(std::string m) { return {StatusCode::kCancelled, std::move(m)}; }
   static Status IoError(std::string m) { return {StatusCode::kIoError, std::move(m)}; }
   static Status Internal(std::string m) { return {StatusCode::kInternal, std::move(m)}; }
+  static Status Unauthenticated(std::string m) {
+    return {StatusCode::kUnauthenticated, std::move(m)};
+  }
+  static Status PermissionDenied(std::string m) {
+    return {StatusCode::kPermissionDenied, std::move(m)};
+  }
 
   bool ok() const { return code_ == StatusCode::kOk; }
   StatusCode code() const { return code_; }

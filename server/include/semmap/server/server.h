@@ -39,18 +39,36 @@ struct ServerOptions {
   int max_classify_points = 2'000'000;
   int max_concurrent_classify = 2;
   int64_t max_model_bytes = int64_t{256} << 20;
+  /// TLS (docs/server.md, "TLS and tokens"): PEM files of the server's certificate chain and its
+  /// unencrypted private key; both or neither. With `tls_client_ca` (a PEM file of CA
+  /// certificates; needs the other two) every client must present a certificate signed by one
+  /// of them (mTLS).
+  std::string tls_cert;
+  std::string tls_key;
+  std::string tls_client_ca;
+  /// The token file (`NAME SCOPE MAPS SHA256` a line): every MapService call then needs
+  /// `authorization: Bearer TOKEN` of a listed token whose scope and map patterns allow it.
+  /// Empty: no tokens (every call allowed; loopback only unless `insecure`).
+  std::string auth_tokens_file;
+  /// Serve on an address other than loopback without TLS and tokens (a warning at start).
+  bool insecure = false;
 
+  /// INVALID_ARGUMENT for a bad value, naming the option and its limit; also when `listen` is
+  /// not a loopback address and TLS or tokens are missing, unless `insecure`. Reads no file.
   Status Validate() const;
 };
 
-/// A running server: the gRPC MapService, health checking and reflection on `listen`, the store
-/// in `data_dir`, the ingest workers. Thread-safe.
+/// A running server: the gRPC MapService, health checking and reflection on `listen` (over TLS
+/// when configured; health and reflection answer without a token), the store in `data_dir`, the
+/// ingest workers. Thread-safe.
 class Server {
  public:
   virtual ~Server();
   /// Opens the store, loads every map (tiles, then a replay of journaled scans that were not
   /// integrated) and starts serving. FAILED_PRECONDITION when the data directory is in use by
-  /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound.
+  /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound; INVALID_ARGUMENT
+  /// or NOT_FOUND naming the flag for an unusable TLS or token file (checked before the store
+  /// is opened).
   static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
 
   /// The bound port.
