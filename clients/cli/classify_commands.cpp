@@ -656,6 +656,7 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
         ->required();
     c->add_option("--server", a->server,
                   "Classify on this semmapd (HOST:PORT) with its model --model; fuses nothing");
+    AddConnectionOptions(c);
     c->add_option("--out", a->out, "Output .ply or .pcd (x y z label confidence)")->required();
     c->add_option("--format", a->format, "Input format");
     c->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to the file's points");

@@ -22,6 +22,8 @@ int ExitCodeFor(const Status& s) {
     case StatusCode::kDataLoss: return 4;
     case StatusCode::kOutOfRange: return 5;
     case StatusCode::kIoError: return 6;
+    case StatusCode::kUnauthenticated:
+    case StatusCode::kPermissionDenied: return 8;
     default: return 1;
   }
 }

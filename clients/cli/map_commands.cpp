@@ -292,6 +292,7 @@ void AddQueryCommand(CLI::App& app, int* exit_code) {
   q->add_option("--server", a->server,
                 "Ask this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or 127.0.0.1:50051)");
   q->add_option("--map", a->server_map, "Map name on the server");
+  AddConnectionOptions(q);
   q->add_option("--point", a->point, "X,Y,Z in metres (world frame)")->required();
   q->add_option("--depth", a->depth, "Tree depth to answer at (16 = finest)");
   q->add_flag("--json", a->json, "Print JSON");
@@ -322,6 +323,7 @@ void AddExportCommand(CLI::App& app, int* exit_code) {
                 "Export from this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or "
                 "127.0.0.1:50051)");
   e->add_option("--map", a->server_map, "Map name on the server");
+  AddConnectionOptions(e);
   e->add_option("--format", a->format, "bt, color-ot, ply, pcd (and smap with --server)")
       ->required();
   e->add_option("--out", a->out, "Output file")->required();

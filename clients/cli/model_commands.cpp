@@ -124,6 +124,7 @@ CLI::App* AddWithServer(CLI::App* parent, const char* name, const char* help, Mo
   a->server = DefaultServerAddress();
   cmd->add_option("--server", a->server,
                   "semmapd address HOST:PORT (default: $SEMMAP_SERVER, else 127.0.0.1:50051)");
+  AddConnectionOptions(cmd);
   cmd->add_flag("--json", a->json, "Print JSON");
   return cmd;
 }

@@ -36,6 +36,7 @@ void AddServerOption(CLI::App* cmd, std::string* server) {
   cmd->add_option("--server", *server,
                   "semmapd address HOST:PORT (default: $SEMMAP_SERVER, else "
                   "127.0.0.1:50051)");
+  AddConnectionOptions(cmd);
 }
 
 const char* FusionName(v1::FusionRule f) {

@@ -218,6 +218,7 @@ void AddPlanCommand(CLI::App& app, int* exit_code) {
                 "Plan on this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or "
                 "127.0.0.1:50051)");
   p->add_option("--map", a->server_map, "Map name on the server");
+  AddConnectionOptions(p);
   p->add_option("--start", a->start, "X,Y,Z (ground: anywhere above the surface)")->required();
   p->add_option("--goal", a->goal, "X,Y,Z")->required();
   p->add_option("--mode", a->mode, "ground (on the traversable surface) or flying");

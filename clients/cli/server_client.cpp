@@ -1,13 +1,16 @@
 #include "server_client.h"
 
 #include <grpcpp/generic/generic_stub.h>
+#include <grpcpp/support/client_interceptor.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
 #include <regex>
+#include <sstream>
 #include <thread>
 
 #include "semmap/server/retry_after.h"
@@ -31,6 +34,9 @@ int ExitCodeForGrpc(grpc::StatusCode code) {
     case grpc::StatusCode::UNAVAILABLE:
     case grpc::StatusCode::DEADLINE_EXCEEDED:
       return 7;
+    case grpc::StatusCode::UNAUTHENTICATED:
+    case grpc::StatusCode::PERMISSION_DENIED:
+      return 8;
     default:
       return 1;
   }
@@ -93,7 +99,106 @@ std::string DefaultServerAddress() {
   return env != nullptr && *env != '\0' ? env : "127.0.0.1:50051";
 }
 
+ClientConnection& DefaultConnection() {
+  static ClientConnection connection;
+  return connection;
+}
+
 namespace {
+
+// The flag's value, else the environment variable's.
+std::string FlagOrEnv(const std::string& flag, const char* env) {
+  if (!flag.empty()) return flag;
+  const char* e = std::getenv(env);
+  return e != nullptr ? e : "";
+}
+
+// The whole file, or a usage error naming where its name came from.
+std::string ReadPemFile(const std::string& path, const std::string& from) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream ss;
+  if (in) ss << in.rdbuf();
+  if (!in || in.bad()) throw CLI::ValidationError(from, "cannot read " + path);
+  return ss.str();
+}
+
+}  // namespace
+
+void AddConnectionOptions(CLI::App* cmd) {
+  struct Flags {
+    std::string token, ca, cert, key;
+  };
+  auto flags = std::make_shared<Flags>();
+  cmd->add_option("--token", flags->token,
+                  "Bearer token sent to the server (default: $SEMMAP_TOKEN, which keeps it out "
+                  "of process listings)");
+  cmd->add_option("--tls-ca", flags->ca,
+                  "PEM CA certificates: talk TLS and verify the server with them (default: "
+                  "$SEMMAP_TLS_CA)")
+      ->type_name("FILE");
+  cmd->add_option("--tls-cert", flags->cert,
+                  "PEM client certificate, for a server that requires one (default: "
+                  "$SEMMAP_TLS_CERT; with --tls-key)")
+      ->type_name("FILE");
+  cmd->add_option("--tls-key", flags->key,
+                  "PEM private key of --tls-cert (default: $SEMMAP_TLS_KEY)")
+      ->type_name("FILE");
+  // Resolved when this command's arguments are parsed, and only then: CLI11 would apply an
+  // option's envname() to every command of the binary, so an offline command would fail over a
+  // SEMMAP_TLS_CA it never uses. A thrown ValidationError exits 2 like any bad flag.
+  cmd->parse_complete_callback([flags] {
+    ClientConnection& c = DefaultConnection();
+    c.token = FlagOrEnv(flags->token, "SEMMAP_TOKEN");
+    const std::string ca = FlagOrEnv(flags->ca, "SEMMAP_TLS_CA");
+    const std::string cert = FlagOrEnv(flags->cert, "SEMMAP_TLS_CERT");
+    const std::string key = FlagOrEnv(flags->key, "SEMMAP_TLS_KEY");
+    if (cert.empty() != key.empty()) {
+      throw CLI::ValidationError("--tls-cert and --tls-key", "go together (or neither)");
+    }
+    if (!cert.empty() && ca.empty()) {
+      throw CLI::ValidationError("--tls-cert", "needs --tls-ca (a client certificate is TLS)");
+    }
+    if (!ca.empty()) {
+      c.tls_ca_pem = ReadPemFile(ca, flags->ca.empty() ? "SEMMAP_TLS_CA" : "--tls-ca");
+    }
+    if (!cert.empty()) {
+      c.tls_cert_pem = ReadPemFile(cert, flags->cert.empty() ? "SEMMAP_TLS_CERT" : "--tls-cert");
+      c.tls_key_pem = ReadPemFile(key, flags->key.empty() ? "SEMMAP_TLS_KEY" : "--tls-key");
+    }
+  });
+}
+
+namespace {
+
+// Adds `authorization: Bearer TOKEN` to every call of a channel. An interceptor rather than
+// gRPC's call credentials because those refuse plaintext channels, and a token over plaintext
+// to a server on loopback is a supported set-up (docs/server.md, "TLS and tokens").
+class BearerTokenInterceptor final : public grpc::experimental::Interceptor {
+ public:
+  explicit BearerTokenInterceptor(const std::string* header) : header_(header) {}
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    if (methods->QueryInterceptionHookPoint(
+            grpc::experimental::InterceptionHookPoints::PRE_SEND_INITIAL_METADATA)) {
+      methods->GetSendInitialMetadata()->emplace("authorization", *header_);
+    }
+    methods->Proceed();
+  }
+
+ private:
+  const std::string* header_;  // owned by the factory, which the channel keeps
+};
+
+class BearerTokenFactory final : public grpc::experimental::ClientInterceptorFactoryInterface {
+ public:
+  explicit BearerTokenFactory(const std::string& token) : header_("Bearer " + token) {}
+  grpc::experimental::Interceptor* CreateClientInterceptor(
+      grpc::experimental::ClientRpcInfo*) override {
+    return new BearerTokenInterceptor(&header_);
+  }
+
+ private:
+  const std::string header_;
+};
 
 // T_world_sensor into the wire's translation + unit quaternion.
 void SetPose(const Eigen::Isometry3d& T, v1::Pose* p) {
@@ -160,7 +265,19 @@ ServerClient::ServerClient(std::string address, double timeout_s, double stream_
     : address_(std::move(address)), timeout_s_(timeout_s), stream_timeout_s_(stream_timeout_s) {
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(256 << 20);  // a QueryPoints answer for a million points fits
-  channel_ = grpc::CreateCustomChannel(address_, grpc::InsecureChannelCredentials(), args);
+  const ClientConnection& c = DefaultConnection();
+  std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
+  if (!c.tls_ca_pem.empty()) {
+    grpc::SslCredentialsOptions ssl;
+    ssl.pem_root_certs = c.tls_ca_pem;
+    ssl.pem_cert_chain = c.tls_cert_pem;
+    ssl.pem_private_key = c.tls_key_pem;
+    credentials = grpc::SslCredentials(ssl);
+  }
+  std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> hooks;
+  if (!c.token.empty()) hooks.push_back(std::make_unique<BearerTokenFactory>(c.token));
+  channel_ = grpc::experimental::CreateCustomChannelWithInterceptors(address_, credentials, args,
+                                                                     std::move(hooks));
   stub_ = v1::MapService::NewStub(channel_);
 }
 

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include <grpcpp/grpcpp.h>
+#include <CLI/CLI.hpp>
 
 #include "semmap/mapstore/scan.h"
 #include "semmap/v1/map_service.grpc.pb.h"
@@ -20,7 +21,8 @@ namespace v1 = ::semmap::v1;
 
 /// What an online command prints and returns for a failed call: "semmap: <GRPC_CODE>: <text>" on
 /// stderr, and the exit code of docs/cli.md (2 bad argument / exists, 3 not found, 4 data loss,
-/// 5 out of range, 7 unreachable / unavailable / deadline, 1 anything else).
+/// 5 out of range, 7 unreachable / unavailable / deadline, 8 unauthenticated / permission
+/// denied, 1 anything else).
 int ExitCodeForGrpc(grpc::StatusCode code);
 const char* GrpcCodeName(grpc::StatusCode code);
 int FailRpc(const grpc::Status& s, const std::string& server);
@@ -28,6 +30,27 @@ int FailRpc(const grpc::Status& s, const std::string& server);
 /// The server address the online commands use when --server is not given: $SEMMAP_SERVER, else
 /// 127.0.0.1:50051.
 std::string DefaultServerAddress();
+
+/// How the online commands reach the server besides its address: a bearer token, sent as
+/// `authorization: Bearer TOKEN` on every call, and TLS. Empty fields: no token, plaintext.
+struct ClientConnection {
+  std::string token;
+  std::string tls_ca_pem;    // CA certificates that verify the server: TLS when set
+  std::string tls_cert_pem;  // a client certificate and its key, for a server that wants one
+  std::string tls_key_pem;
+};
+
+/// The process-wide connection settings that ServerClient uses: empty until
+/// AddConnectionOptions' flags (or their environment variables) are parsed. One invocation of
+/// the CLI runs one command, so one set is enough.
+ClientConnection& DefaultConnection();
+
+/// Registers --token, --tls-ca FILE, --tls-cert FILE and --tls-key FILE on an online command
+/// (each defaulting to $SEMMAP_TOKEN, $SEMMAP_TLS_CA, $SEMMAP_TLS_CERT, $SEMMAP_TLS_KEY; the
+/// client certificate and key go together and need a CA). When that command is parsed they fill
+/// DefaultConnection(), files read; a file that cannot be read is a usage error (exit 2). Uses
+/// the command's parse_complete_callback.
+void AddConnectionOptions(CLI::App* cmd);
 
 /// One scan to upload.
 struct ScanUpload {
@@ -47,7 +70,9 @@ std::string ClientScanIdFor(const std::string& path, const Scan& scan, bool no_r
 /// Thread-compatible (one per thread).
 class ServerClient {
  public:
-  /// `timeout_s`: the deadline of unary calls; streaming calls get `stream_timeout_s`.
+  /// `timeout_s`: the deadline of unary calls; streaming calls get `stream_timeout_s`. The token
+  /// and TLS settings come from DefaultConnection() (over TLS, the server's certificate must
+  /// name the host of `address`).
   explicit ServerClient(std::string address, double timeout_s = 30, double stream_timeout_s = 600);
 
   const std::string& address() const { return address_; }

@@ -327,6 +327,7 @@ void AddTraversableCommand(CLI::App& app, int* exit_code) {
       "--server", a->server,
       "Ask this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or 127.0.0.1:50051)");
   t->add_option("--map", a->server_map, "Map name on the server");
+  AddConnectionOptions(t);
   t->add_option("--box", a->box, "X0,Y0,Z0,X1,Y1,Z1: only cells in this box (default: the map)");
   t->add_option("--classes", a->classes,
                 "Traversable classes, comma-separated (default: the schema's ground classes)");

@@ -36,3 +36,11 @@ semmap_add_test(classify_data_cli_test
   COSTS ClassifyDataCliTest.AugmentationIsSeededAndCountsEveryCopy=71)
 add_dependencies(classify_data_cli_test semmap)
 target_compile_definitions(classify_data_cli_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
+
+# The online commands with --token / --tls-ca (and their environment variables) against a real
+# `semmap serve` with TLS and tokens; certificates made with `openssl` at run time.
+semmap_add_test(cli_auth_test
+  SOURCES cli_auth_test.cpp
+  LIBS nlohmann_json::nlohmann_json)
+add_dependencies(cli_auth_test semmap)
+target_compile_definitions(cli_auth_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
