@@ -1,4 +1,5 @@
-# The Python client's unittest suites. test_client, test_kitti and test_lifecycle start the real
+# The Python client's unittest suites. test_client, test_kitti, test_lifecycle, test_models and
+# test_auth (with TLS certificates made by openssl and a token file) start the real
 # semmapd on a free loopback port with a temporary data folder; test_wire needs no server. The
 # shared data folder is $SEMMAP_DATA_DIR or ../shared/data beside the checkout, as for the C++
 # tests.
@@ -18,7 +19,7 @@ set(semmap_python_env
 # test_kitti and test_lifecycle take minutes in the sanitizer build (KITTI frames, dozens of
 # dense scans), so they are labelled slow; the server code they run is covered there by the C++
 # suites.
-foreach(suite test_wire test_client test_kitti test_lifecycle test_models)
+foreach(suite test_wire test_client test_kitti test_lifecycle test_models test_auth)
   set(labels python)
   if(suite STREQUAL "test_kitti" OR suite STREQUAL "test_lifecycle")
     list(APPEND labels slow)

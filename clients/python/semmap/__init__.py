@@ -23,14 +23,14 @@ from semmap.client import (FREE, MAX_BLOCK_POINTS, NO_LABEL, OCCUPIED, UNKNOWN, 
                            RegionPage,
                            quaternion_from_rotation)
 from semmap.errors import (AlreadyExistsError, InvalidArgumentError, NotFoundError,  # noqa: E402
-                           OutOfRangeError, ResourceExhaustedError, SemmapError,
-                           UnavailableError)
+                           OutOfRangeError, PermissionDeniedError, ResourceExhaustedError,
+                           SemmapError, UnauthenticatedError, UnavailableError)
 from semmap.v1 import map_service_pb2 as pb  # noqa: E402
 
 __all__ = [
     "AlreadyExistsError", "ClassifyResult", "Client", "FREE", "IngestResult", "InvalidArgumentError",
     "MAX_BLOCK_POINTS", "MapEvent", "MapWatch", "NO_LABEL", "NotFoundError", "OCCUPIED",
-    "OutOfRangeError",
+    "OutOfRangeError", "PermissionDeniedError",
     "PointsResult", "RegionPage", "ResourceExhaustedError", "SemmapError", "UNKNOWN",
-    "UnavailableError", "pb", "quaternion_from_rotation",
+    "UnauthenticatedError", "UnavailableError", "pb", "quaternion_from_rotation",
 ]

@@ -5,6 +5,7 @@ labels, query answers) goes in and out as numpy arrays. Every failed call raises
 :class:`~semmap.errors.SemmapError` carrying the gRPC status code and the server's message.
 """
 
+import collections
 import dataclasses
 import json
 import os
@@ -268,6 +269,54 @@ def _region_page(raw: bytes) -> RegionPage:
                       last=bool(f[7]), integrated_seq=int(f[8]))
 
 
+class _CallDetails(
+        collections.namedtuple("_CallDetails", ("method", "timeout", "metadata", "credentials",
+                                                "wait_for_ready", "compression")),
+        grpc.ClientCallDetails):
+    pass
+
+
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                   grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds ``authorization: Bearer TOKEN`` to every call of a channel.
+
+    An interceptor rather than ``grpc.access_token_call_credentials``, which gRPC refuses on a
+    plaintext channel: a token over plaintext to a server on loopback is a supported set-up.
+    """
+
+    def __init__(self, token: str):
+        self._header = ("authorization", "Bearer " + token)
+
+    def _with_token(self, d):
+        return _CallDetails(d.method, d.timeout, list(d.metadata or ()) + [self._header],
+                            d.credentials, d.wait_for_ready, getattr(d, "compression", None))
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._with_token(details), request)
+
+    def intercept_unary_stream(self, continuation, details, request):
+        return continuation(self._with_token(details), request)
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return continuation(self._with_token(details), request_iterator)
+
+    def intercept_stream_stream(self, continuation, details, request_iterator):
+        return continuation(self._with_token(details), request_iterator)
+
+
+def _pem(value, what: str) -> Optional[bytes]:
+    """PEM bytes from bytes (the PEM itself) or a path; None stays None."""
+    if value is None:
+        return None
+    if isinstance(value, bytes):
+        return value
+    try:
+        with open(os.fspath(value), "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise ValueError(f"{what}: cannot read {value!r}: {e.strerror}") from None
+
+
 def _rename_in_sidecar(path: str, renamed: dict) -> None:
     """Points an export's ``.origin.json`` sidecar at the files' local names."""
     with open(path, encoding="utf-8") as f:
@@ -288,20 +337,47 @@ class Client:
       address: ``HOST:PORT`` of the server (``localhost:50051``).
       timeout_s: default deadline of every call (None: none); streaming calls get it too, except
         ``watch``.
-      channel: an existing ``grpc.Channel`` to use instead of opening one.
+      channel: an existing ``grpc.Channel`` to use instead of opening one (``token`` still
+        applies to it; the ``tls_*`` arguments do not).
+      token: a bearer token for a server started with ``--auth-tokens``; sent as
+        ``authorization: Bearer TOKEN`` on every call.
+      tls_ca: the CA certificates (a PEM file's path, or its bytes) that verify a server started
+        with ``--tls-cert``; the channel is then TLS, and the server's certificate must name the
+        host of ``address``.
+      tls_cert, tls_key: a client certificate and its key (paths or PEM bytes), for a server
+        started with ``--tls-client-ca``; need ``tls_ca``.
 
     The client is thread-safe as far as gRPC channels are (calls may run concurrently). Use it as
     a context manager or call ``close()``.
     """
 
     def __init__(self, address: str, timeout_s: Optional[float] = 60.0,
-                 channel: Optional[grpc.Channel] = None):
+                 channel: Optional[grpc.Channel] = None, token: Optional[str] = None,
+                 tls_ca=None, tls_cert=None, tls_key=None):
         self.address = address
         self.timeout_s = timeout_s
+        if (tls_cert is None) != (tls_key is None):
+            raise ValueError("tls_cert and tls_key go together")
+        if tls_cert is not None and tls_ca is None:
+            raise ValueError("tls_cert needs tls_ca (a client certificate is TLS)")
+        if channel is not None and tls_ca is not None:
+            raise ValueError("give tls_ca when the client opens its channel, not with channel=")
         self._own_channel = channel is None
-        self._channel = channel or grpc.insecure_channel(
-            address, options=[("grpc.max_receive_message_length", 512 << 20),
-                              ("grpc.max_send_message_length", 512 << 20)])
+        if channel is None:
+            options = [("grpc.max_receive_message_length", 512 << 20),
+                       ("grpc.max_send_message_length", 512 << 20)]
+            if tls_ca is not None:
+                credentials = grpc.ssl_channel_credentials(
+                    root_certificates=_pem(tls_ca, "tls_ca"),
+                    private_key=_pem(tls_key, "tls_key"),
+                    certificate_chain=_pem(tls_cert, "tls_cert"))
+                channel = grpc.secure_channel(address, credentials, options=options)
+            else:
+                channel = grpc.insecure_channel(address, options=options)
+        self._raw_channel = channel
+        if token:
+            channel = grpc.intercept_channel(channel, _BearerToken(token))
+        self._channel = channel
         self._stub = pb_grpc.MapServiceStub(self._channel)
         # The bulk answers arrive as bytes and are decoded into numpy arrays (_wire.decode).
         self._query_points_raw = self._channel.unary_unary(
@@ -316,7 +392,7 @@ class Client:
 
     def close(self) -> None:
         if self._own_channel:
-            self._channel.close()
+            self._raw_channel.close()
 
     def __enter__(self) -> "Client":
         return self

@@ -48,6 +48,14 @@ class UnavailableError(SemmapError):
     """UNAVAILABLE: the server is shutting down, unreachable, or its disk failed."""
 
 
+class UnauthenticatedError(SemmapError):
+    """UNAUTHENTICATED: the server wants a token and the call had none, or not a valid one."""
+
+
+class PermissionDeniedError(SemmapError):
+    """PERMISSION_DENIED: the token's scope or map patterns do not allow the call."""
+
+
 _BY_CODE = {
     grpc.StatusCode.INVALID_ARGUMENT: InvalidArgumentError,
     grpc.StatusCode.OUT_OF_RANGE: OutOfRangeError,
@@ -55,6 +63,8 @@ _BY_CODE = {
     grpc.StatusCode.ALREADY_EXISTS: AlreadyExistsError,
     grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhaustedError,
     grpc.StatusCode.UNAVAILABLE: UnavailableError,
+    grpc.StatusCode.UNAUTHENTICATED: UnauthenticatedError,
+    grpc.StatusCode.PERMISSION_DENIED: PermissionDeniedError,
 }
 
 
