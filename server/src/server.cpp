@@ -94,7 +94,7 @@ class ServerImpl final : public Server {
       SEMMAP_ASSIGN_OR_RETURN(self->auth_, Authorizer::Load(o.auth_tokens_file));
       spdlog::info(
           "tokens required: {} token(s) from {}{}", self->auth_->size(), o.auth_tokens_file,
-          o.tls_cert.empty() ? " (without TLS they travel in plaintext: loopback only)" : "");
+          o.tls_cert.empty() ? " (without TLS they travel in plaintext)" : "");
     }
     if (!IsLoopbackListenAddress(o.listen) && (o.tls_cert.empty() || o.auth_tokens_file.empty())) {
       // Validate let this through only with --insecure.
