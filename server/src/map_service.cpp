@@ -66,11 +66,16 @@ grpc::Status MapServiceImpl::Authorize(grpc::ServerContext* ctx, Rpc rpc, std::s
   // Admin calls are logged whoever makes them; a refused call of any scope too (a token used
   // beyond its rights, or a guess). The log line names the token, never its value.
   if (rule.scope == Scope::kAdmin || !who.ok()) {
-    std::string peer = ctx->peer();
-    const auto cn = ctx->auth_context()
-                        ? ctx->auth_context()->FindPropertyValues("x509_common_name")
-                        : std::vector<grpc::string_ref>{};
-    if (!cn.empty()) peer += " cert CN " + Quoted(std::string_view(cn[0].data(), cn[0].size()));
+    // A context that belongs to no call (a handler driven in-process, as the fuzz targets do)
+    // has no peer to ask.
+    std::string peer = "an in-process caller";
+    if (ctx->c_call() != nullptr) {
+      peer = ctx->peer();
+      const auto ac = ctx->auth_context();
+      const auto cn =
+          ac ? ac->FindPropertyValues("x509_common_name") : std::vector<grpc::string_ref>{};
+      if (!cn.empty()) peer += " cert CN " + Quoted(std::string_view(cn[0].data(), cn[0].size()));
+    }
     const std::string what =
         std::string(rule.name) + (subject.empty() ? "" : " " + Quoted(subject));
     if (who.ok()) {

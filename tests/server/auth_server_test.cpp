@@ -667,7 +667,9 @@ class LogCapture {
 
 TEST_F(AuthServerTest, AdminCallsAreLoggedWithTheTokensNameAndNeverItsValue) {
   LogCapture log;  // before the server starts: no handler runs while the sinks change
-  Start(Options());
+  ServerOptions o = Options();
+  o.tls_client_ca = pki_->ca;  // so that the log names the client certificate too
+  Start(o);
   auto stub = Stub(WithCert(pki_->client_cert, pki_->client_key));
   ASSERT_TRUE(CreateMap(stub.get(), kAdmin.token, "field-7").ok());
   EXPECT_EQ(CreateMap(stub.get(), kReader.token, "field-8").error_code(),
@@ -684,6 +686,7 @@ TEST_F(AuthServerTest, AdminCallsAreLoggedWithTheTokensNameAndNeverItsValue) {
             std::string::npos)
       << text;
   EXPECT_NE(text.find("admin call DeleteMap 'field-7' by token 'root'"), std::string::npos) << text;
+  EXPECT_NE(text.find("cert CN 'robot-7'"), std::string::npos) << text;
   EXPECT_NE(text.find("refused CreateMap 'field-8'"), std::string::npos) << text;
   EXPECT_NE(text.find("token 'reader' has scope read; CreateMap needs admin"), std::string::npos)
       << text;
