@@ -13,6 +13,7 @@ semmap_add_test(mapstore_test
   COSTS RealDataMapTest.ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly=56
         RealDataMapTest.KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel=17)
 
+add_subdirectory(support)
 add_subdirectory(clients)
 add_subdirectory(server)
 add_subdirectory(classifier)
