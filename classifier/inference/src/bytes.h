@@ -100,7 +100,14 @@ class ByteReader {
     uint32_t r = 0, c = 0;
     SEMMAP_RETURN_IF_ERROR(U32(&r));
     SEMMAP_RETURN_IF_ERROR(U32(&c));
-    if (pos_ + 4ull * r * c > b_.size()) return Truncated();
+    // 4 * r * c does not fit 64 bits for every pair of 32-bit dimensions (2^31 x 2^31 floats
+    // wraps to 0), so the bound is checked by division, never by multiplying.
+    const uint64_t left_floats = (b_.size() - pos_) / 4;
+    if (r != 0 && c > left_floats / r) {
+      return Status::DataLoss(what_ + ": a " + std::to_string(r) + " x " + std::to_string(c) +
+                              " matrix needs more than the " + std::to_string(b_.size() - pos_) +
+                              " bytes left (truncated or corrupt model bytes)");
+    }
     m->resize(r, c);
     for (Eigen::Index i = 0; i < m->size(); ++i) SEMMAP_RETURN_IF_ERROR(F32(m->data() + i));
     return Status::Ok();

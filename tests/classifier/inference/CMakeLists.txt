@@ -14,3 +14,10 @@ semmap_add_test(classifier_permutohedral_test
   LIBS semmap_inference)
 target_include_directories(classifier_permutohedral_test PRIVATE
   ${PROJECT_SOURCE_DIR}/classifier/inference/src)
+
+# The models' byte reader on crafted records (no training: fast).
+semmap_add_test(classifier_bytes_test
+  SOURCES bytes_test.cpp
+  LIBS semmap_inference)
+target_include_directories(classifier_bytes_test PRIVATE
+  ${PROJECT_SOURCE_DIR}/classifier/inference/src)
