@@ -8,6 +8,7 @@
 
 #include "model.pb.h"
 #include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/file_env.h"
 
 namespace semmap::classifier {
 
@@ -148,18 +149,10 @@ StatusOr<std::string> Classifier::SaveToBytes() const {
   return out;
 }
 
-Status Classifier::Save(const std::string& path) const {
+Status Classifier::Save(const std::string& path, FileEnv* env) const {
   SEMMAP_ASSIGN_OR_RETURN(std::string bytes, SaveToBytes());
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) return Status::IoError("cannot write model file " + tmp);
-    out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-    if (!out) return Status::IoError("write failed: " + tmp);
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0)
-    return Status::IoError("cannot rename " + tmp + " to " + path);
-  return Status::Ok();
+  if (env == nullptr) env = DefaultFileEnv();
+  return env->WriteFileAtomic(path, bytes).WithContext("model file " + path);
 }
 
 StatusOr<Classifier> Classifier::Load(const std::string& path, const ConfigAdjust& adjust) {

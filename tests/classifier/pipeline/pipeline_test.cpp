@@ -14,6 +14,7 @@
 
 #include "demo_samples.h"
 #include "semmap/mapstore/demo_scene.h"
+#include "semmap/mapstore/file_env.h"
 
 namespace semmap::classifier {
 namespace {
@@ -283,6 +284,37 @@ TEST(ModelFileTest, RoundTripGivesIdenticalResults) {
   EXPECT_EQ(a->labels, b->labels);
   EXPECT_TRUE(a->probabilities.isApprox(b->probabilities, 0.0f) ||
               a->probabilities == b->probabilities);
+}
+
+TEST(ModelFileTest, SaveReplacesTheFileAtomicallyAndDurablyThroughFileEnv) {
+  // The in-memory FileEnv keeps what a power loss would keep: a save is only durable once its
+  // temporary file was fsync'ed, renamed and the directory fsync'ed.
+  Classifier c = TrainedRf();
+  MemFileEnv env;
+  const std::string path = "/models/street.model";
+  env.PutFile(path, "the previous model");
+  for (MemFileEnv::CrashPoint point :
+       {MemFileEnv::CrashPoint::kBeforeSync, MemFileEnv::CrashPoint::kBeforeRename,
+        MemFileEnv::CrashPoint::kBeforeDirSync}) {
+    env.CrashAt(point);
+    const Status s = c.Save(path, &env);
+    EXPECT_EQ(s.code(), StatusCode::kIoError) << s.ToString();
+    EXPECT_NE(s.message().find(path), std::string::npos) << s.ToString();
+    env.DropUnsyncedData();
+    auto kept = env.ReadFile(path);
+    ASSERT_TRUE(kept.ok()) << kept.status().ToString();
+    EXPECT_EQ(*kept, "the previous model") << "a save interrupted before the directory sync";
+  }
+  ASSERT_TRUE(c.Save(path, &env).ok());
+  env.DropUnsyncedData();
+  auto saved = env.ReadFile(path);
+  ASSERT_TRUE(saved.ok()) << saved.status().ToString();
+  auto loaded = Classifier::LoadFromBytes(*saved, path);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  EXPECT_EQ(ClassifierConfigToJson(loaded->config()), ClassifierConfigToJson(c.config()));
+  for (const std::string& f : env.ListFiles()) {
+    EXPECT_EQ(f, path) << "no temporary file is left behind after a power loss";
+  }
 }
 
 TEST(ModelFileTest, GraphBackendRoundTrip) {

@@ -20,6 +20,10 @@
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
+namespace semmap {
+class FileEnv;
+}  // namespace semmap
+
 namespace semmap::classifier {
 
 /// What the graph nodes are and how they are connected.
@@ -197,7 +201,11 @@ class Classifier {
                   const std::vector<bool>& point_mask = {}) const;
 
   /// Model files (format in docs/classifier.md, "Model file").
-  Status Save(const std::string& path) const;
+  ///
+  /// Save writes the file atomically and durably through `env` (DefaultFileEnv() when null):
+  /// temporary file, fsync, rename, directory fsync (FileEnv::WriteFileAtomic), so a crash or a
+  /// power loss leaves the old file or the new one, never a torn or empty one.
+  Status Save(const std::string& path, FileEnv* env = nullptr) const;
   StatusOr<std::string> SaveToBytes() const;
   /// DATA_LOSS for a corrupt or truncated file, FAILED_PRECONDITION for another format version,
   /// INVALID_ARGUMENT for an unknown backend; the message names the file and the check.
