@@ -376,9 +376,11 @@ class MemoryStoreImpl final : public MemoryStore {
     if (options_.max_bytes != 0 && delta_bytes > 0 &&
         bytes_ + static_cast<uint64_t>(delta_bytes) > options_.max_bytes) {
       *fail_after = false;
-      return Status::ResourceExhausted("memory store is full: " + std::to_string(bytes_) + " + " +
-                                       std::to_string(delta_bytes) + " bytes exceed max_bytes " +
-                                       std::to_string(options_.max_bytes));
+      // A full disk is a failed write (IO_ERROR, UNAVAILABLE to clients), as in the RocksDB
+      // store; RESOURCE_EXHAUSTED would tell a client to retry soon.
+      return Status::IoError("no space left in the memory store: " + std::to_string(bytes_) +
+                             " + " + std::to_string(delta_bytes) + " bytes exceed max_bytes " +
+                             std::to_string(options_.max_bytes));
     }
     return Status::Ok();
   }

@@ -1,5 +1,7 @@
 // The RocksDB MapStore: one database in one directory, one key space (layout in docs/formats.md,
-// "Store layout (RocksDB)"), synced WriteBatches for every change.
+// "Store layout (RocksDB)"), synced WriteBatches for every change, and beside the database a
+// small catalog of what was acknowledged (docs/formats.md, "The store catalog"), from which the
+// store tells at open which acknowledged scans a damaged store lost.
 //
 // Concurrency: a registry of maps (maps_mu_) and, per map, a FIFO queue of writers after
 // LevelDB's DBImpl::Write. The writer at the front of a map's queue is the only one that changes
@@ -9,21 +11,34 @@
 // gap-free (they are assigned only to a batch that is about to be written, and the counter moves
 // only when the write succeeded), and a burst of concurrent appends costs one sync, not one
 // each. Reads go straight to RocksDB: every write is one atomic batch, and reads that need
-// several keys use one snapshot.
+// several keys use one snapshot. Every use of the database holds db_mu_ shared; only a reopen
+// after a write error RocksDB cannot resume from holds it exclusively.
+//
+// Failing disks (docs/reliability.md, "Power loss, failing disks and corrupt stores"): the file
+// system under RocksDB is wrapped so that the store sees every failed sync. A failed sync is
+// fail-stop (after it, the disk's contents since the last good sync are unknown: PostgreSQL's
+// "fsyncgate"); any other failed write (ENOSPC, EIO) leaves the store recovering: the next write
+// first resumes RocksDB (or reopens it when RocksDB calls the error fatal) and then proceeds.
 #include "semmap/mapstore/rocksdb_store.h"
 
 #include <fcntl.h>
 #include <rocksdb/db.h>
+#include <rocksdb/env.h>
+#include <rocksdb/file_system.h>
+#include <rocksdb/listener.h>
 #include <rocksdb/options.h>
 #include <rocksdb/slice.h>
 #include <rocksdb/snapshot.h>
 #include <rocksdb/write_batch.h>
 #include <sys/file.h>
 #include <unistd.h>
+#include <zlib.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cctype>
 #include <cerrno>
+#include <chrono>
 #include <condition_variable>
 #include <cstring>
 #include <deque>
@@ -32,7 +47,10 @@
 #include <map>
 #include <mutex>
 #include <set>
+#include <shared_mutex>
 #include <unordered_map>
+
+#include "byte_io.h"
 
 namespace semmap {
 namespace {
@@ -121,15 +139,467 @@ Status NoMap(const std::string& map) {
   return Status::NotFound("map " + Quote(map) + " does not exist");
 }
 
-// RocksDB's status in semmap's terms, `what` naming the operation.
+std::string LossKey(const std::string& map) { return "l/" + map; }
+// The store's catalog of acknowledgements, beside RocksDB's files (RocksDB deletes only files it
+// names itself).
+constexpr char kCatalogName[] = "semmap-catalog";
+
+// How the operator repairs a store RocksDB cannot open, and what that costs.
+std::string RepairAdvice(const std::string& dir) {
+  return "Nothing has been changed yet, but no map can be served. To repair: stop semmapd, copy " +
+         dir + " somewhere safe, then run `semmap store repair --data-dir " + dir +
+         "` (RocksDB's RepairDB): it keeps every record of the intact files and drops what it "
+         "cannot read; the acknowledged scans that were in the damaged parts are then reported "
+         "lost (DATA_LOSS, by sequence number, in the log, `semmap status` and the maps' info) "
+         "when semmapd starts";
+}
+
+// RocksDB's status in semmap's terms, `what` naming the operation. A full disk is a failed write
+// like any other (IO_ERROR, UNAVAILABLE to clients): RESOURCE_EXHAUSTED would tell a client that
+// a retry in a moment can succeed.
 Status FromRocks(const rocksdb::Status& s, const std::string& what) {
   if (s.ok()) return Status::Ok();
   const std::string msg = what + ": " + s.ToString();
   if (s.IsNotFound()) return Status::NotFound(msg);
   if (s.IsCorruption()) return Status::DataLoss(msg);
-  if (s.IsNoSpace()) return Status::ResourceExhausted(msg);
+  if (s.IsNoSpace()) return Status::IoError(msg + " (the disk is full)");
   return Status::IoError(msg);
 }
+
+uint32_t Crc32(std::string_view b) {
+  return static_cast<uint32_t>(crc32_z(0L, reinterpret_cast<const Bytef*>(b.data()), b.size()));
+}
+
+// --- Watching the disk -------------------------------------------------------------------------
+
+// What the file system under RocksDB saw fail, shared by the store and its file system.
+struct DiskFaults {
+  std::atomic<bool> sync_failed{false};
+  std::mutex mu;
+  std::string first_sync_failure;  // guarded by mu
+
+  void SyncFailed(const std::string& what, const rocksdb::IOStatus& s) {
+    std::lock_guard<std::mutex> lock(mu);
+    if (first_sync_failure.empty()) first_sync_failure = what + ": " + s.ToString();
+    sync_failed = true;
+  }
+  std::string FirstSyncFailure() {
+    std::lock_guard<std::mutex> lock(mu);
+    return first_sync_failure;
+  }
+};
+
+class WatchedFile : public rocksdb::FSWritableFileOwnerWrapper {
+ public:
+  WatchedFile(std::shared_ptr<DiskFaults> faults, std::string name,
+              std::unique_ptr<rocksdb::FSWritableFile> file)
+      : FSWritableFileOwnerWrapper(std::move(file)),
+        faults_(std::move(faults)),
+        name_(std::move(name)) {}
+  rocksdb::IOStatus Sync(const rocksdb::IOOptions& o, rocksdb::IODebugContext* d) override {
+    return Watch(target()->Sync(o, d));
+  }
+  rocksdb::IOStatus Fsync(const rocksdb::IOOptions& o, rocksdb::IODebugContext* d) override {
+    return Watch(target()->Fsync(o, d));
+  }
+
+ private:
+  rocksdb::IOStatus Watch(rocksdb::IOStatus s) {
+    if (!s.ok()) faults_->SyncFailed("sync of " + name_, s);
+    return s;
+  }
+  std::shared_ptr<DiskFaults> faults_;
+  std::string name_;
+};
+
+class WatchedDirectory : public rocksdb::FSDirectoryWrapper {
+ public:
+  WatchedDirectory(std::shared_ptr<DiskFaults> faults, std::string name,
+                   std::unique_ptr<rocksdb::FSDirectory> dir)
+      : FSDirectoryWrapper(std::move(dir)), faults_(std::move(faults)), name_(std::move(name)) {}
+  rocksdb::IOStatus Fsync(const rocksdb::IOOptions& o, rocksdb::IODebugContext* d) override {
+    return Watch(FSDirectoryWrapper::Fsync(o, d));
+  }
+  rocksdb::IOStatus FsyncWithDirOptions(const rocksdb::IOOptions& o, rocksdb::IODebugContext* d,
+                                        const rocksdb::DirFsyncOptions& f) override {
+    return Watch(FSDirectoryWrapper::FsyncWithDirOptions(o, d, f));
+  }
+
+ private:
+  rocksdb::IOStatus Watch(rocksdb::IOStatus s) {
+    if (!s.ok()) faults_->SyncFailed("fsync of directory " + name_, s);
+    return s;
+  }
+  std::shared_ptr<DiskFaults> faults_;
+  std::string name_;
+};
+
+// The file system under the store: the given one, with every sync of a file or directory
+// watched.
+class WatchedFs : public rocksdb::FileSystemWrapper {
+ public:
+  WatchedFs(const std::shared_ptr<rocksdb::FileSystem>& base, std::shared_ptr<DiskFaults> faults)
+      : FileSystemWrapper(base), faults_(std::move(faults)) {}
+  static const char* kClassName() { return "SemmapWatchedFs"; }
+  const char* Name() const override { return kClassName(); }
+
+  rocksdb::IOStatus NewWritableFile(const std::string& f, const rocksdb::FileOptions& o,
+                                    std::unique_ptr<rocksdb::FSWritableFile>* r,
+                                    rocksdb::IODebugContext* d) override {
+    std::unique_ptr<rocksdb::FSWritableFile> file;
+    rocksdb::IOStatus s = target()->NewWritableFile(f, o, &file, d);
+    if (s.ok()) r->reset(new WatchedFile(faults_, f, std::move(file)));
+    return s;
+  }
+  rocksdb::IOStatus ReopenWritableFile(const std::string& f, const rocksdb::FileOptions& o,
+                                       std::unique_ptr<rocksdb::FSWritableFile>* r,
+                                       rocksdb::IODebugContext* d) override {
+    std::unique_ptr<rocksdb::FSWritableFile> file;
+    rocksdb::IOStatus s = target()->ReopenWritableFile(f, o, &file, d);
+    if (s.ok()) r->reset(new WatchedFile(faults_, f, std::move(file)));
+    return s;
+  }
+  rocksdb::IOStatus ReuseWritableFile(const std::string& f, const std::string& old,
+                                      const rocksdb::FileOptions& o,
+                                      std::unique_ptr<rocksdb::FSWritableFile>* r,
+                                      rocksdb::IODebugContext* d) override {
+    std::unique_ptr<rocksdb::FSWritableFile> file;
+    rocksdb::IOStatus s = target()->ReuseWritableFile(f, old, o, &file, d);
+    if (s.ok()) r->reset(new WatchedFile(faults_, f, std::move(file)));
+    return s;
+  }
+  rocksdb::IOStatus NewDirectory(const std::string& name, const rocksdb::IOOptions& o,
+                                 std::unique_ptr<rocksdb::FSDirectory>* r,
+                                 rocksdb::IODebugContext* d) override {
+    std::unique_ptr<rocksdb::FSDirectory> dir;
+    rocksdb::IOStatus s = target()->NewDirectory(name, o, &dir, d);
+    if (s.ok()) r->reset(new WatchedDirectory(faults_, name, std::move(dir)));
+    return s;
+  }
+
+ private:
+  std::shared_ptr<DiskFaults> faults_;
+};
+
+// RocksDB recovers from some background errors by itself (polling free space, retrying). The
+// store decides when to resume instead, so that a manual Resume is never answered "busy" and
+// every recovery goes through one path.
+class NoAutoRecovery : public rocksdb::EventListener {
+ public:
+  void OnErrorRecoveryBegin(rocksdb::BackgroundErrorReason, rocksdb::Status,
+                            bool* auto_recovery) override {
+    *auto_recovery = false;
+  }
+};
+
+// --- The catalog -------------------------------------------------------------------------------
+//
+// A small append-only file beside the database that records, for every map, its generation and
+// the highest sequence number acknowledged, with the client ids of the latest acknowledgements.
+// It is appended and synced after the journal write and before the acknowledgement, so it never
+// claims more than the journal holds; when the journal holds less (a damaged write-ahead log cut
+// short by RocksDB's point-in-time recovery, a repaired store), the difference is what was lost.
+// Format: docs/formats.md, "The store catalog".
+
+constexpr char kCatalogMagic[8] = {'S', 'M', 'C', 'A', 'T', 'L', 'G', '1'};
+constexpr uint8_t kCatalogMap = 'M';
+constexpr uint8_t kCatalogAck = 'A';
+constexpr uint8_t kCatalogDelete = 'D';
+// Client ids kept per map, for naming lost scans.
+constexpr size_t kCatalogIds = 1024;
+// The file is rewritten as a snapshot once it grows past this.
+constexpr uint64_t kCatalogRewriteBytes = uint64_t{4} << 20;
+
+struct CatalogMap {
+  uint64_t generation = 0;
+  uint64_t acked = 0;                                   // the highest sequence number acknowledged
+  std::deque<std::pair<uint64_t, std::string>> recent;  // (seq, client id), ascending
+};
+
+class Catalog {
+ public:
+  Catalog(rocksdb::FileSystem* fs, std::string dir)
+      : fs_(fs), dir_(std::move(dir)), path_(dir_ + "/" + kCatalogName) {}
+
+  // Reads the file (absent: empty). A record that does not decode ends the reading: at the end of
+  // the file that is a write cut short, whose acknowledgement was never given; `note` says so.
+  Status Read(std::map<std::string, CatalogMap>* maps, bool* existed, std::string* note) {
+    *existed = false;
+    note->clear();
+    const rocksdb::IOOptions io;
+    if (fs_->FileExists(path_, io, nullptr).IsNotFound()) return Status::Ok();
+    *existed = true;
+    std::unique_ptr<rocksdb::FSSequentialFile> f;
+    rocksdb::IOStatus s = fs_->NewSequentialFile(path_, rocksdb::FileOptions(), &f, nullptr);
+    if (!s.ok()) return Status::IoError("reading the catalog " + path_ + ": " + s.ToString());
+    std::string bytes, buffer(1 << 16, '\0');
+    while (true) {
+      rocksdb::Slice got;
+      s = f->Read(buffer.size(), io, &got, buffer.data(), nullptr);
+      if (!s.ok()) return Status::IoError("reading the catalog " + path_ + ": " + s.ToString());
+      if (got.empty()) break;
+      bytes.append(got.data(), got.size());
+    }
+    if (bytes.size() < sizeof(kCatalogMagic) ||
+        std::memcmp(bytes.data(), kCatalogMagic, sizeof(kCatalogMagic)) != 0) {
+      *note = "the catalog " + path_ +
+              " is not a semmap catalog (bad magic); it is rebuilt from "
+              "the store, so losses before this start cannot be detected";
+      return Status::Ok();
+    }
+    size_t pos = sizeof(kCatalogMagic);
+    while (pos < bytes.size()) {
+      const size_t start = pos;
+      internal::ByteReader frame(std::string_view(bytes).substr(pos));
+      uint32_t len = 0, crc = 0;
+      std::string_view body;
+      if (!frame.U32(&len).ok() || !frame.Bytes(len, &body).ok() || !frame.U32(&crc).ok() ||
+          Crc32(body) != crc || !Apply(body, maps)) {
+        *note = "the catalog " + path_ + " ends with " + std::to_string(bytes.size() - start) +
+                " byte(s) that are not a whole record (a write cut short, whose acknowledgement "
+                "was never given, or damage: acknowledgements recorded after byte " +
+                std::to_string(start) + " cannot be checked)";
+        break;
+      }
+      pos = start + frame.offset();
+    }
+    return Status::Ok();
+  }
+
+  // Replaces the file with a snapshot of `maps` (temporary file, sync, rename, directory sync)
+  // and keeps it open for appending.
+  Status Rewrite(const std::map<std::string, CatalogMap>& maps) {
+    std::lock_guard<std::mutex> lock(mu_);
+    maps_ = maps;
+    return RewriteLocked();
+  }
+
+  Status RecordMap(const std::string& map, uint64_t generation) {
+    std::lock_guard<std::mutex> lock(mu_);
+    CatalogMap& m = maps_[map];
+    m = CatalogMap{};
+    m.generation = generation;
+    return AppendLocked(Record(kCatalogMap, map, generation));
+  }
+  Status RecordDelete(const std::string& map, uint64_t generation) {
+    std::lock_guard<std::mutex> lock(mu_);
+    maps_.erase(map);
+    return AppendLocked(Record(kCatalogDelete, map, generation));
+  }
+  // The entry of `map` now, if any.
+  std::optional<CatalogMap> Entry(const std::string& map) {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = maps_.find(map);
+    if (it == maps_.end()) return std::nullopt;
+    return it->second;
+  }
+  // Records `m` again (after a deletion that failed in the store).
+  Status Restore(const std::string& map, const CatalogMap& m) {
+    std::lock_guard<std::mutex> lock(mu_);
+    maps_[map] = m;
+    return AppendLocked(Record(kCatalogMap, map, m.generation) +
+                        Record(kCatalogAck, map, m.generation, m.acked, ""));
+  }
+  Status RecordAcks(const std::string& map, uint64_t generation,
+                    const std::vector<std::pair<uint64_t, std::string>>& acks) {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::string records;
+    for (const auto& [seq, id] : acks) records += Record(kCatalogAck, map, generation, seq, id);
+    ApplyAcks(&maps_[map], generation, acks);
+    return AppendLocked(records);
+  }
+
+ private:
+  static std::string Record(uint8_t type, const std::string& map, uint64_t generation,
+                            uint64_t seq = 0, const std::string& id = "") {
+    internal::ByteWriter body;
+    body.U8(type);
+    body.Str(map);
+    body.U64(generation);
+    if (type == kCatalogAck) {
+      body.U64(seq);
+      body.Str(id);
+    }
+    internal::ByteWriter frame;
+    frame.U32(static_cast<uint32_t>(body.size()));
+    frame.Bytes(body.data());
+    frame.U32(Crc32(body.data()));
+    return std::move(frame).Take();
+  }
+
+  static void ApplyAcks(CatalogMap* m, uint64_t generation,
+                        const std::vector<std::pair<uint64_t, std::string>>& acks) {
+    if (m->generation != generation) *m = CatalogMap{generation, 0, {}};
+    for (const auto& [seq, id] : acks) {
+      m->acked = std::max(m->acked, seq);
+      m->recent.emplace_back(seq, id);
+      if (m->recent.size() > kCatalogIds) m->recent.pop_front();
+    }
+  }
+
+  // False for a record that does not decode.
+  static bool Apply(std::string_view body, std::map<std::string, CatalogMap>* maps) {
+    internal::ByteReader r(body);
+    uint8_t type = 0;
+    std::string map;
+    uint64_t generation = 0;
+    if (!r.U8(&type).ok() || !r.Str(&map, kMaxMapNameLength).ok() || !r.U64(&generation).ok()) {
+      return false;
+    }
+    if (type == kCatalogMap) {
+      (*maps)[map] = CatalogMap{generation, 0, {}};
+    } else if (type == kCatalogDelete) {
+      auto it = maps->find(map);
+      if (it != maps->end() && it->second.generation <= generation) maps->erase(it);
+    } else if (type == kCatalogAck) {
+      uint64_t seq = 0;
+      std::string id;
+      if (!r.U64(&seq).ok() || !r.Str(&id, kMaxClientScanIdLength).ok()) return false;
+      CatalogMap& m = (*maps)[map];
+      if (generation < m.generation) return r.AtEnd();  // an older map of the same name
+      ApplyAcks(&m, generation, {{seq, id}});
+    } else {
+      return false;
+    }
+    return r.AtEnd();
+  }
+
+  Status Io(const rocksdb::IOStatus& s, const std::string& what) const {
+    return s.ok() ? Status::Ok() : FromRocks(s, what + " the catalog " + path_);
+  }
+
+  Status AppendLocked(const std::string& records) {
+    if (!file_) SEMMAP_RETURN_IF_ERROR(RewriteLocked());
+    const rocksdb::IOOptions io;
+    Status s = Io(file_->Append(records, io, nullptr), "appending to");
+    if (s.ok()) s = Io(file_->Sync(io, nullptr), "syncing");
+    if (!s.ok()) {
+      // The file's end is unknown now: the next record starts a fresh snapshot.
+      file_.reset();
+      return s;
+    }
+    file_bytes_ += records.size();
+    if (file_bytes_ > kCatalogRewriteBytes) return RewriteLocked();
+    return Status::Ok();
+  }
+
+  Status RewriteLocked() {
+    const rocksdb::IOOptions io;
+    if (file_) (void)file_->Close(io, nullptr);
+    file_.reset();
+    std::string bytes(kCatalogMagic, sizeof(kCatalogMagic));
+    for (const auto& [name, m] : maps_) {
+      bytes += Record(kCatalogMap, name, m.generation);
+      for (const auto& [seq, id] : m.recent)
+        bytes += Record(kCatalogAck, name, m.generation, seq, id);
+      if (m.recent.empty() || m.recent.back().first != m.acked) {
+        bytes += Record(kCatalogAck, name, m.generation, m.acked, "");
+      }
+    }
+    const std::string tmp = path_ + ".tmp";
+    std::unique_ptr<rocksdb::FSWritableFile> f;
+    SEMMAP_RETURN_IF_ERROR(
+        Io(fs_->NewWritableFile(tmp, rocksdb::FileOptions(), &f, nullptr), "creating a new"));
+    SEMMAP_RETURN_IF_ERROR(Io(f->Append(bytes, io, nullptr), "writing"));
+    SEMMAP_RETURN_IF_ERROR(Io(f->Sync(io, nullptr), "syncing"));
+    SEMMAP_RETURN_IF_ERROR(Io(fs_->RenameFile(tmp, path_, io, nullptr), "renaming"));
+    std::unique_ptr<rocksdb::FSDirectory> d;
+    SEMMAP_RETURN_IF_ERROR(
+        Io(fs_->NewDirectory(dir_, io, &d, nullptr), "opening the directory of"));
+    SEMMAP_RETURN_IF_ERROR(
+        Io(d->FsyncWithDirOptions(io, nullptr, rocksdb::DirFsyncOptions(std::string(kCatalogName))),
+           "syncing the directory of"));
+    // The renamed file stays open: later records are appended to it.
+    file_ = std::move(f);
+    file_bytes_ = bytes.size();
+    return Status::Ok();
+  }
+
+  rocksdb::FileSystem* fs_;  // the store's, outlives the catalog
+  const std::string dir_, path_;
+  std::mutex mu_;  // serializes appends; guards the fields below
+  std::map<std::string, CatalogMap> maps_;
+  std::unique_ptr<rocksdb::FSWritableFile> file_;
+  uint64_t file_bytes_ = 0;
+};
+
+// --- The loss record ---------------------------------------------------------------------------
+//
+// "l/<map>": the acknowledged scans the store found lost at an open, so that they stay reported
+// after the evidence is gone. 'L', version 1, u64 generation, u32 count, count x (u64 seq, str
+// client id), str reason, i64 unix ms, u32 crc32 of everything before it.
+
+constexpr uint8_t kLossRecordType = 'L';
+
+std::string EncodeLossRecord(uint64_t generation, const std::vector<LostScan>& lost,
+                             const std::string& reason) {
+  internal::ByteWriter w;
+  w.U8(kLossRecordType);
+  w.U8(1);
+  w.U64(generation);
+  w.U32(static_cast<uint32_t>(lost.size()));
+  for (const LostScan& l : lost) {
+    w.U64(l.seq);
+    w.Str(l.client_scan_id);
+  }
+  w.Str(reason.substr(0, kMaxScanStateReasonLength));
+  w.U64(static_cast<uint64_t>(StoreNowUnixMs()));
+  const uint32_t crc = Crc32(w.data());
+  w.U32(crc);
+  return std::move(w).Take();
+}
+
+Status DecodeLossRecord(std::string_view bytes, uint64_t* generation, std::vector<LostScan>* lost,
+                        std::string* reason) {
+  if (bytes.size() < 4 + 2) {
+    return Status::DataLoss("loss record truncated: " + std::to_string(bytes.size()) + " bytes");
+  }
+  internal::ByteReader crc_reader(bytes.substr(bytes.size() - 4));
+  uint32_t stored = 0;
+  SEMMAP_RETURN_IF_ERROR(crc_reader.U32(&stored));
+  if (stored != Crc32(bytes.substr(0, bytes.size() - 4))) {
+    return Status::DataLoss("loss record checksum mismatch over " + std::to_string(bytes.size()) +
+                            " bytes");
+  }
+  internal::ByteReader r(bytes.substr(0, bytes.size() - 4));
+  uint8_t type = 0, version = 0;
+  uint32_t count = 0;
+  SEMMAP_RETURN_IF_ERROR(r.U8(&type));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&version));
+  if (type != kLossRecordType || version != 1) {
+    return Status::DataLoss("not a version 1 loss record (type " + std::to_string(type) +
+                            ", version " + std::to_string(version) + ")");
+  }
+  SEMMAP_RETURN_IF_ERROR(r.U64(generation));
+  SEMMAP_RETURN_IF_ERROR(r.U32(&count));
+  if (count > r.remaining() / 12) return r.Corrupt("loss record count " + std::to_string(count));
+  lost->resize(count);
+  for (LostScan& l : *lost) {
+    SEMMAP_RETURN_IF_ERROR(r.U64(&l.seq));
+    SEMMAP_RETURN_IF_ERROR(r.Str(&l.client_scan_id, kMaxClientScanIdLength));
+  }
+  SEMMAP_RETURN_IF_ERROR(r.Str(reason, kMaxScanStateReasonLength));
+  uint64_t when = 0;
+  SEMMAP_RETURN_IF_ERROR(r.U64(&when));
+  if (!r.AtEnd()) return r.Corrupt("loss record has bytes after its last field");
+  return Status::Ok();
+}
+
+// "5-7, 9": sequence numbers for messages.
+std::string SeqList(const std::vector<LostScan>& lost) {
+  std::string out;
+  for (size_t i = 0; i < lost.size();) {
+    size_t j = i;
+    while (j + 1 < lost.size() && lost[j + 1].seq == lost[j].seq + 1) ++j;
+    if (!out.empty()) out += ", ";
+    out += std::to_string(lost[i].seq);
+    if (j > i) out += "-" + std::to_string(lost[j].seq);
+    i = j + 1;
+  }
+  return out;
+}
+
+// --- The store ---------------------------------------------------------------------------------
 
 class RocksDbStore final : public MapStore {
  public:
@@ -137,15 +607,22 @@ class RocksDbStore final : public MapStore {
                                                   const RocksDbStoreOptions& options);
 
   ~RocksDbStore() override {
-    if (db_) {
-      // Persist the memtables so the next Open does not replay the write-ahead log (the synced
-      // WAL already holds everything: this only makes a clean restart fast).
-      rocksdb::FlushOptions flush;
-      flush.wait = true;
-      db_->Flush(flush).PermitUncheckedError();
-      db_->Close().PermitUncheckedError();
+    {
+      std::unique_lock<std::shared_mutex> lock(db_mu_);
+      if (db_) {
+        // Persist the memtables so the next Open does not replay the write-ahead log (the synced
+        // WAL already holds everything: this only makes a clean restart fast). Not after a
+        // failed write: a store that stopped writes writes nothing more.
+        if (Health().writes == StoreWrites::kOk) {
+          rocksdb::FlushOptions flush;
+          flush.wait = true;
+          db_->Flush(flush).PermitUncheckedError();
+        }
+        db_->Close().PermitUncheckedError();
+      }
+      db_.reset();
     }
-    db_.reset();
+    catalog_.reset();                      // before the file system it writes through
     if (lock_fd_ >= 0) ::close(lock_fd_);  // releases the flock
   }
 
@@ -172,6 +649,7 @@ class RocksDbStore final : public MapStore {
   StoreCapabilities capabilities() const override {
     return StoreCapabilities{.shared = false, .durable = true};
   }
+  StoreHealth Health() const override;
 
  private:
   // One call waiting to change a map: an append (record != nullptr) or an exclusive operation.
@@ -194,13 +672,39 @@ class RocksDbStore final : public MapStore {
     bool deleted = false;         // guarded by mu
   };
 
-  RocksDbStore(std::string dir, int lock_fd, std::unique_ptr<rocksdb::DB> db)
-      : dir_(std::move(dir)), lock_fd_(lock_fd), db_(std::move(db)) {
-    sync_.sync = true;
+  // A use of the database: holds db_mu_ shared, so that no reopen closes it meanwhile. Never
+  // held while writing through Write() (which takes its own) or while recovering.
+  class DbUse {
+   public:
+    DbUse(std::shared_lock<std::shared_mutex> lock, rocksdb::DB* db)
+        : lock_(std::move(lock)), db_(db) {}
+    rocksdb::DB* operator->() const { return db_; }
+    rocksdb::DB* get() const { return db_; }
+
+   private:
+    std::shared_lock<std::shared_mutex> lock_;
+    rocksdb::DB* db_;
+  };
+
+  RocksDbStore(std::string dir, int lock_fd, const RocksDbStoreOptions& options);
+
+  // Opens RocksDB into db_ (the caller holds db_mu_ exclusively or is Open): first with
+  // kAbsoluteConsistency, and when that finds a damaged write-ahead log with point-in-time
+  // recovery, which keeps the records before the damage; `wal_note` then says what was found.
+  Status OpenDbLocked(std::string* wal_note);
+  Status LoadMaps(const std::string& wal_note);
+  // The map's progress, the end of its journal and its recorded losses into `info`.
+  Status LoadProgress(rocksdb::DB* db, StoredMapInfo* info);
+  void Warn(const std::string& message) const {
+    if (options_.on_warning) options_.on_warning(message);
   }
 
-  Status LoadMaps();
+  StatusOr<DbUse> UseDb() const;
   StatusOr<std::shared_ptr<MapState>> Find(const std::string& name);
+  // Find, and the map's damage for a map that is unavailable.
+  StatusOr<std::shared_ptr<MapState>> FindUsable(const std::string& name);
+  // NOT_FOUND for a scan that never was, DATA_LOSS for an acknowledged one the store lost.
+  Status MissingScan(const std::string& map, uint64_t seq);
   // Queues `w` on the map and returns once it was executed (by this thread or a group leader).
   Status Run(MapState& st, Writer* w);
   Status RunExclusive(MapState& st, std::function<Status()> op) {
@@ -208,27 +712,76 @@ class RocksDbStore final : public MapStore {
     w.op = std::move(op);
     return Run(st, &w);
   }
-  // Commits a group of appends; called by the leader without the map's mutex.
+  // Commits a group of appends; called by the leader without the map's mutex. `new_last_seq`
+  // moves once the journal write succeeded, even if recording the acknowledgements then fails.
   Status CommitAppends(const MapState& st, const std::vector<Writer*>& group, uint64_t last_seq,
                        uint64_t* new_last_seq);
   // Reads `key` into `value`; false (and OK) when it is absent.
-  StatusOr<bool> Get(const rocksdb::ReadOptions& ro, const std::string& key,
-                     rocksdb::PinnableSlice* value);
-  Status Write(rocksdb::WriteBatch* batch, const std::string& what) {
-    return FromRocks(db_->Write(sync_, batch), what + " (store " + dir_ + ")");
-  }
-  StatusOr<ScanState> ReadState(const rocksdb::ReadOptions& ro, const std::string& map,
-                                uint64_t seq);
+  StatusOr<bool> Get(rocksdb::DB* db, const rocksdb::ReadOptions& ro, const std::string& key,
+                     rocksdb::PinnableSlice* value) const;
+  StatusOr<ScanState> ReadState(rocksdb::DB* db, const rocksdb::ReadOptions& ro,
+                                const std::string& map, uint64_t seq);
+  // One synced batch. Fails at once while writes are not ok; classifies a failure.
+  Status Write(rocksdb::WriteBatch* batch, const std::string& what);
+
+  // --- Health ---
+  // Called first by every public method that writes, with no store lock held: fails while the
+  // store is stopped and, while it is recovering, tries to recover.
+  Status ReadyToWrite();
+  // Classifies a failed write (the store's or the catalog's) and returns what the caller reports.
+  Status WriteFailed(const Status& failure);
+  Status Recover();
+  Status Reopen();
+  void SetHealth(StoreWrites writes, const std::string& reason);
+  Status NotWritable(const StoreHealth& h) const;
 
   const std::string dir_;
   const int lock_fd_;  // holds an flock on dir_/semmap.lock for the store's lifetime
-  std::unique_ptr<rocksdb::DB> db_;
+  const RocksDbStoreOptions options_;
+  const std::shared_ptr<DiskFaults> faults_;
+  std::shared_ptr<rocksdb::FileSystem> fs_;  // the watched file system under everything
+  std::unique_ptr<rocksdb::Env> env_;
+  rocksdb::Options db_options_;
   rocksdb::WriteOptions sync_;
+  mutable std::shared_mutex db_mu_;  // shared: a use of db_; exclusive: closing or reopening it
+  std::unique_ptr<rocksdb::DB> db_;  // null only after a reopen failed
+  std::unique_ptr<Catalog> catalog_;
+
+  mutable std::mutex health_mu_;
+  StoreHealth health_;                                  // guarded by health_mu_
+  std::chrono::steady_clock::time_point next_attempt_;  // guarded by health_mu_
+  std::mutex recover_mu_;                               // one recovery at a time
 
   std::mutex maps_mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;  // guarded by maps_mu_
   uint64_t generation_ = 0;                                // guarded by maps_mu_
 };
+
+// Recovery attempts while the disk keeps failing, at most one per this interval (the others fail
+// at once with the last error).
+constexpr auto kRecoveryInterval = std::chrono::milliseconds(100);
+
+RocksDbStore::RocksDbStore(std::string dir, int lock_fd, const RocksDbStoreOptions& options)
+    : dir_(std::move(dir)),
+      lock_fd_(lock_fd),
+      options_(options),
+      faults_(std::make_shared<DiskFaults>()) {
+  fs_ = std::make_shared<WatchedFs>(
+      options.file_system ? options.file_system : rocksdb::FileSystem::Default(), faults_);
+  env_ = rocksdb::NewCompositeEnv(fs_);
+  db_options_.env = env_.get();
+  db_options_.create_if_missing = options.create_if_missing;
+  db_options_.paranoid_checks = true;
+  db_options_.write_buffer_size = options.write_buffer_bytes;
+  db_options_.keep_log_file_num = 10;
+  db_options_.listeners.push_back(std::make_shared<NoAutoRecovery>());
+  if (options.min_blob_bytes > 0) {
+    db_options_.enable_blob_files = true;
+    db_options_.min_blob_size = options.min_blob_bytes;
+    db_options_.enable_blob_garbage_collection = true;
+  }
+  sync_.sync = true;
+}
 
 // --- Opening -----------------------------------------------------------------------------------
 
@@ -263,47 +816,76 @@ StatusOr<std::unique_ptr<MapStore>> RocksDbStore::Open(const std::string& dir,
     }
     return Status::IoError("cannot lock " + lock_path + ": " + std::strerror(err));
   }
-  auto unlock = [lock_fd] { ::close(lock_fd); };
-
-  rocksdb::Options o;
-  o.create_if_missing = options.create_if_missing;
-  o.paranoid_checks = true;
-  o.write_buffer_size = options.write_buffer_bytes;
-  o.keep_log_file_num = 10;
-  if (options.min_blob_bytes > 0) {
-    o.enable_blob_files = true;
-    o.min_blob_size = options.min_blob_bytes;
-    o.enable_blob_garbage_collection = true;
+  // From here the store owns the lock: destroying it (on any error below) releases it.
+  std::unique_ptr<RocksDbStore> store(new RocksDbStore(dir, lock_fd, options));
+  std::string wal_note;
+  {
+    std::unique_lock<std::shared_mutex> lock(store->db_mu_);
+    SEMMAP_RETURN_IF_ERROR(store->OpenDbLocked(&wal_note));
   }
-  rocksdb::DB* raw = nullptr;
-  rocksdb::Status s = rocksdb::DB::Open(o, dir, &raw);
-  if (!s.ok()) {
-    unlock();
-    std::string text = s.ToString();
-    std::string lower = text;
-    std::transform(lower.begin(), lower.end(), lower.begin(),
-                   [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
-    if (s.IsIOError() && lower.find("lock") != std::string::npos) {
-      return Status::FailedPrecondition("store directory " + dir +
-                                        " is in use: RocksDB's LOCK is held (" + text + ")");
-    }
-    if (!options.create_if_missing && s.IsInvalidArgument()) {
-      return Status::NotFound("store directory " + dir + " holds no store (" + text + ")");
-    }
-    return FromRocks(s, "cannot open store " + dir);
-  }
-  std::unique_ptr<RocksDbStore> store(
-      new RocksDbStore(dir, lock_fd, std::unique_ptr<rocksdb::DB>(raw)));
-  SEMMAP_RETURN_IF_ERROR(store->LoadMaps());
+  store->catalog_ = std::make_unique<Catalog>(store->fs_.get(), dir);
+  SEMMAP_RETURN_IF_ERROR(store->LoadMaps(wal_note));
   return std::unique_ptr<MapStore>(std::move(store));
 }
 
-Status RocksDbStore::LoadMaps() {
+Status RocksDbStore::OpenDbLocked(std::string* wal_note) {
+  wal_note->clear();
+  rocksdb::Options o = db_options_;
+  o.wal_recovery_mode = rocksdb::WALRecoveryMode::kAbsoluteConsistency;
+  rocksdb::DB* raw = nullptr;
+  rocksdb::Status s = rocksdb::DB::Open(o, dir_, &raw);
+  std::string first;
+  if (s.IsCorruption()) {
+    // A damaged record in the write-ahead log (or a torn tail, after a power cut during a write
+    // that was never acknowledged). Point-in-time recovery keeps every batch before the damage;
+    // whether acknowledged scans were after it, the catalog tells (LoadMaps).
+    first = s.ToString();
+    o.wal_recovery_mode = rocksdb::WALRecoveryMode::kPointInTimeRecovery;
+    raw = nullptr;
+    s = rocksdb::DB::Open(o, dir_, &raw);
+    if (s.ok()) *wal_note = first;
+  }
+  if (s.ok()) {
+    db_.reset(raw);
+    return Status::Ok();
+  }
+  std::string text = s.ToString();
+  std::string lower = text;
+  std::transform(lower.begin(), lower.end(), lower.begin(),
+                 [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
+  if (s.IsIOError() && lower.find("lock") != std::string::npos) {
+    return Status::FailedPrecondition("store directory " + dir_ +
+                                      " is in use: RocksDB's LOCK is held (" + text + ")");
+  }
+  if (!options_.create_if_missing && s.IsInvalidArgument()) {
+    return Status::NotFound("store directory " + dir_ + " holds no store (" + text + ")");
+  }
+  if (s.IsCorruption()) {
+    return Status::DataLoss(
+        "RocksDB cannot open the store in " + dir_ + ": " + text +
+        (first.empty() || first == text ? std::string() : " (first attempt: " + first + ")") +
+        ". " + RepairAdvice(dir_));
+  }
+  return FromRocks(s, "cannot open store " + dir_);
+}
+
+StatusOr<RocksDbStore::DbUse> RocksDbStore::UseDb() const {
+  std::shared_lock<std::shared_mutex> lock(db_mu_);
+  if (!db_) {
+    return Status::IoError("store " + dir_ + " is closed: reopening it after a failed write did " +
+                           "not succeed yet (" + Health().reason + ")");
+  }
+  rocksdb::DB* db = db_.get();
+  return DbUse(std::move(lock), db);
+}
+
+Status RocksDbStore::LoadMaps(const std::string& wal_note) {
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   rocksdb::ReadOptions ro;
   rocksdb::PinnableSlice v;
-  SEMMAP_ASSIGN_OR_RETURN(bool has_format, Get(ro, kFormatKey, &v));
+  SEMMAP_ASSIGN_OR_RETURN(bool has_format, Get(db.get(), ro, kFormatKey, &v));
   if (!has_format) {
-    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro));
+    std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
     it->SeekToFirst();
     SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "reading store " + dir_));
     if (it->Valid()) {
@@ -311,9 +893,17 @@ Status RocksDbStore::LoadMaps() {
                                         " holds a RocksDB database that is not a semmap store "
                                         "(it has no 'format' key)");
     }
+    it.reset();
     rocksdb::WriteBatch batch;
     batch.Put(kFormatKey, kFormatValue);
-    return Write(&batch, "initializing the store");
+    db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);  // Write takes its own
+    SEMMAP_RETURN_IF_ERROR(Write(&batch, "initializing the store"));
+    SEMMAP_ASSIGN_OR_RETURN(db, UseDb());
+    // Not done yet: an empty database beside a catalog that names maps is a store that lost
+    // everything (the catalog is only written once the format key is durable), and the maps are
+    // reported below.
+    v.Reset();
+    v.PinSelf(kFormatValue);
   }
   const std::string format = v.ToString();
   if (format != kFormatValue) {
@@ -327,36 +917,174 @@ Status RocksDbStore::LoadMaps() {
   }
 
   v.Reset();
-  SEMMAP_ASSIGN_OR_RETURN(bool has_generation, Get(ro, kGenerationKey, &v));
+  SEMMAP_ASSIGN_OR_RETURN(bool has_generation, Get(db.get(), ro, kGenerationKey, &v));
   if (has_generation) {
     StatusOr<uint64_t> g = DecodeSeqRecord(v.ToStringView());
     if (!g.ok()) return g.status().WithContext("record generation");
     generation_ = *g;
   }
 
+  std::map<std::string, CatalogMap> catalog;
+  bool catalog_existed = false;
+  std::string catalog_note;
+  SEMMAP_RETURN_IF_ERROR(catalog_->Read(&catalog, &catalog_existed, &catalog_note));
+  if (!catalog_note.empty()) Warn(catalog_note);
+  if (!wal_note.empty()) {
+    Warn("store " + dir_ + ": RocksDB could not replay its write-ahead log as it was (" + wal_note +
+         ") and kept the records before the damage; the catalog tells whether acknowledged scans "
+         "were in the part it dropped");
+  }
+  for (const auto& [name, c] : catalog) generation_ = std::max(generation_, c.generation);
+
+  // 1. The map records. A damaged one leaves its map unavailable, not the store.
+  std::map<std::string, StoredMapInfo> infos;
+  auto decode = [&](const std::string& name, std::string_view bytes) {
+    StoredMapInfo info;
+    StatusOr<StoredMapInfo> decoded = DecodeMapRecord(bytes);
+    if (!decoded.ok()) {
+      info.name = name;
+      info.damage = decoded.status().WithContext("map " + Quote(name) + ", record m/" + name);
+    } else if (decoded->name != name) {
+      info.name = name;
+      info.damage = Status::DataLoss("map " + Quote(name) + ": record m/" + name +
+                                     " describes map " + Quote(decoded->name));
+    } else {
+      info = std::move(decoded).value();
+    }
+    return info;
+  };
   const std::string begin = "m/";
   const std::string end = "m0";
-  rocksdb::Slice upper(end);
-  rocksdb::ReadOptions scan_ro;
-  scan_ro.iterate_upper_bound = &upper;
-  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(scan_ro));
-  for (it->Seek(begin); it->Valid(); it->Next()) {
-    const std::string key = it->key().ToString();
-    const std::string name = key.substr(begin.size());
-    StatusOr<StoredMapInfo> info = DecodeMapRecord(it->value().ToStringView());
-    if (!info.ok()) return info.status().WithContext("record " + key);
-    if (info->name != name) {
-      return Status::DataLoss("record " + key + " describes map " + Quote(info->name));
+  Status listing = Status::Ok();
+  {
+    rocksdb::Slice upper(end);
+    rocksdb::ReadOptions scan_ro;
+    scan_ro.iterate_upper_bound = &upper;
+    std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(scan_ro));
+    for (it->Seek(begin); it->Valid(); it->Next()) {
+      const std::string name = it->key().ToString().substr(begin.size());
+      infos.emplace(name, decode(name, it->value().ToStringView()));
     }
-    rocksdb::PinnableSlice p;
-    SEMMAP_ASSIGN_OR_RETURN(bool has_progress, Get(ro, ProgressKey(name), &p));
-    if (has_progress) {
-      Status ps = DecodeProgressRecord(p.ToStringView(), &info->applied_seq, &info->tiles_version);
-      if (!ps.ok()) return ps.WithContext("record " + ProgressKey(name));
+    listing = FromRocks(it->status(), "reading the map records of store " + dir_);
+  }
+  if (!listing.ok()) {
+    Warn(listing.message() + (catalog_existed
+                                  ? "; the maps the catalog names are looked up one by one"
+                                  : "; there is no catalog: maps whose records are past the "
+                                    "damage cannot be found"));
+  }
+  // 2. Maps the catalog knows that the listing did not show: past the damage, or gone.
+  for (const auto& [name, c] : catalog) {
+    if (infos.count(name) != 0) continue;
+    v.Reset();
+    StatusOr<bool> found = Get(db.get(), ro, MapKey(name), &v);
+    if (found.ok() && *found) {
+      infos.emplace(name, decode(name, v.ToStringView()));
+      continue;
     }
-    // The journal's last key is the last sequence number: appends write journal entries in
-    // order, one batch at a time.
-    std::unique_ptr<rocksdb::Iterator> j(db_->NewIterator(ro));
+    StoredMapInfo info;
+    info.name = name;
+    info.generation = c.generation;
+    if (!found.ok()) {
+      info.damage = found.status().WithContext("map " + Quote(name) + ", record m/" + name);
+      infos.emplace(name, std::move(info));
+      continue;
+    }
+    // The catalog records its creation (written after the map's record was durable) and no
+    // deletion: the store lost the map.
+    info.last_seq = c.acked;
+    std::map<uint64_t, std::string> ids(c.recent.begin(), c.recent.end());
+    for (uint64_t seq = 1; seq <= c.acked; ++seq) {
+      auto id = ids.find(seq);
+      info.lost_scans.push_back({seq, id == ids.end() ? "" : id->second});
+    }
+    info.loss_reason = wal_note.empty()
+                           ? "its records are missing from the store"
+                           : "the damaged write-ahead log held them (" + wal_note + ")";
+    info.damage = Status::DataLoss(
+        "map " + Quote(name) + " (generation " + std::to_string(c.generation) +
+        ") is gone from the store although the catalog records its creation" +
+        (c.acked > 0 ? " and " + std::to_string(c.acked) + " acknowledged scan(s)" : "") + ": " +
+        info.loss_reason + "; delete the map to clear this");
+    infos.emplace(name, std::move(info));
+  }
+
+  // 3. Each map's progress, journal end and recorded losses, compared with the catalog.
+  std::map<std::string, CatalogMap> snapshot;
+  for (auto& [name, info] : infos) {
+    auto c = catalog.find(name);
+    if (info.damage.ok()) {
+      Status progress = LoadProgress(db.get(), &info);
+      if (!progress.ok()) info.damage = progress.WithContext("map " + Quote(name));
+    }
+    if (info.damage.ok() && c != catalog.end() && c->second.generation > info.generation) {
+      info.damage = Status::DataLoss(
+          "map " + Quote(name) + ": the store holds its generation " +
+          std::to_string(info.generation) + ", but the catalog records generation " +
+          std::to_string(c->second.generation) + ", created later: the later map's records were " +
+          "lost (" + (wal_note.empty() ? std::string("a damaged or repaired store") : wal_note) +
+          "); delete the map to clear this");
+    }
+    if (info.damage.ok() && c != catalog.end() && c->second.generation == info.generation &&
+        c->second.acked > info.last_seq) {
+      // Acknowledged (the catalog was synced before the acknowledgement) but not in the store.
+      std::map<uint64_t, std::string> ids(c->second.recent.begin(), c->second.recent.end());
+      std::vector<LostScan> lost;
+      for (uint64_t seq = info.last_seq + 1; seq <= c->second.acked; ++seq) {
+        auto id = ids.find(seq);
+        lost.push_back({seq, id == ids.end() ? "" : id->second});
+      }
+      const std::string reason =
+          wal_note.empty()
+              ? "the catalog records their acknowledgement, but the store does not hold them (a "
+                "damaged or repaired store)"
+              : "the write-ahead log was damaged (" + wal_note +
+                    "); RocksDB's recovery kept only the records before the damage";
+      info.loss_reason =
+          info.loss_reason.empty() ? reason : info.loss_reason + "; later: " + reason;
+      info.lost_scans.insert(info.lost_scans.end(), lost.begin(), lost.end());
+      info.last_seq = c->second.acked;
+      // Recorded in the store before anything else is written, so that the loss stays reported
+      // (and the numbers are never reused) after the evidence is gone.
+      rocksdb::WriteBatch batch;
+      batch.Put(LossKey(name),
+                EncodeLossRecord(info.generation, info.lost_scans, info.loss_reason));
+      db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);  // Write takes its own
+      SEMMAP_RETURN_IF_ERROR(Write(&batch, "recording the lost scans of " + Quote(name)));
+      SEMMAP_ASSIGN_OR_RETURN(db, UseDb());
+      Warn("map " + Quote(name) + ": acknowledged scan(s) " + SeqList(lost) +
+           " were lost: " + reason);
+    }
+    CatalogMap entry;
+    if (c != catalog.end() && (c->second.generation == info.generation || !info.damage.ok())) {
+      entry = c->second;
+    }
+    if (info.damage.ok() || c == catalog.end()) {
+      entry.generation = info.generation;
+      entry.acked = std::max(entry.acked, info.last_seq);
+    }
+    snapshot[name] = std::move(entry);
+    generation_ = std::max(generation_, info.generation);
+    maps_.emplace(name, std::make_shared<MapState>(std::move(info)));
+  }
+  db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);
+  // 4. The catalog as reconciled: from now on it and the store agree.
+  return catalog_->Rewrite(snapshot);
+}
+
+Status RocksDbStore::LoadProgress(rocksdb::DB* db, StoredMapInfo* info) {
+  const std::string& name = info->name;
+  rocksdb::ReadOptions ro;
+  rocksdb::PinnableSlice p;
+  SEMMAP_ASSIGN_OR_RETURN(bool has_progress, Get(db, ro, ProgressKey(name), &p));
+  if (has_progress) {
+    Status ps = DecodeProgressRecord(p.ToStringView(), &info->applied_seq, &info->tiles_version);
+    if (!ps.ok()) return ps.WithContext("record " + ProgressKey(name));
+  }
+  // The journal's last key is the last sequence number: appends write journal entries in
+  // order, one batch at a time.
+  {
+    std::unique_ptr<rocksdb::Iterator> j(db->NewIterator(ro));
     const std::string prefix = Prefix('j', name);
     j->SeekForPrev(PrefixEnd(prefix));
     SEMMAP_RETURN_IF_ERROR(FromRocks(j->status(), "reading the journal of " + Quote(name)));
@@ -369,20 +1097,193 @@ Status RocksDbStore::LoadMaps() {
       }
       info->last_seq = GetBe(std::string_view(k.data() + prefix.size(), 8));
     }
-    if (info->generation > generation_) generation_ = info->generation;
-    maps_.emplace(name, std::make_shared<MapState>(std::move(info).value()));
   }
-  return FromRocks(it->status(), "reading the maps of store " + dir_);
+  p.Reset();
+  SEMMAP_ASSIGN_OR_RETURN(bool has_loss, Get(db, ro, LossKey(name), &p));
+  if (has_loss) {
+    uint64_t generation = 0;
+    Status ls =
+        DecodeLossRecord(p.ToStringView(), &generation, &info->lost_scans, &info->loss_reason);
+    if (!ls.ok()) return ls.WithContext("record " + LossKey(name));
+    if (!info->lost_scans.empty()) {
+      info->last_seq = std::max(info->last_seq, info->lost_scans.back().seq);
+    }
+  }
+  // Numbers are never reused, also if a journal's newest entries were ever removed.
+  info->last_seq = std::max(info->last_seq, info->applied_seq);
+  return Status::Ok();
+}
+
+// --- Health ------------------------------------------------------------------------------------
+
+StoreHealth RocksDbStore::Health() const {
+  std::lock_guard<std::mutex> lock(health_mu_);
+  StoreHealth h = health_;
+  if (faults_->sync_failed && h.writes != StoreWrites::kStopped) {
+    // A background sync (a flush) failed and no write has noticed yet.
+    h.writes = StoreWrites::kStopped;
+    h.reason = "a sync failed (" + faults_->FirstSyncFailure() + ")";
+  }
+  return h;
+}
+
+void RocksDbStore::SetHealth(StoreWrites writes, const std::string& reason) {
+  StoreHealth now;
+  {
+    std::lock_guard<std::mutex> lock(health_mu_);
+    // Fail-stop is final for this store object.
+    if (health_.writes == StoreWrites::kStopped) return;
+    if (health_.writes == writes && health_.reason == reason) return;
+    const bool changed = health_.writes != writes;
+    health_.writes = writes;
+    health_.reason = reason;
+    if (!changed) return;
+    now = health_;
+  }
+  if (options_.on_health_change) options_.on_health_change(now);
+}
+
+Status RocksDbStore::NotWritable(const StoreHealth& h) const {
+  if (h.writes == StoreWrites::kStopped) {
+    return Status::IoError("store " + dir_ + " stopped accepting writes: " + h.reason +
+                           ". What the disk holds after the last good sync is unknown, so "
+                           "nothing is written or acknowledged any more; restart semmapd once "
+                           "the disk is repaired (every acknowledged scan is recovered from the "
+                           "journal)");
+  }
+  return Status::IoError("store " + dir_ + " cannot write: " + h.reason +
+                         " (it retries on the next write, and recovers by itself once the disk "
+                         "takes writes again)");
+}
+
+Status RocksDbStore::WriteFailed(const Status& failure) {
+  if (faults_->sync_failed) {
+    SetHealth(StoreWrites::kStopped, "a sync failed (" + faults_->FirstSyncFailure() + ")");
+    return NotWritable(Health());
+  }
+  SetHealth(StoreWrites::kRecovering, failure.message());
+  return Status::IoError(failure.message() +
+                         " (the store retries on the next write, and recovers by itself once "
+                         "the disk takes writes again)");
+}
+
+Status RocksDbStore::ReadyToWrite() {
+  if (faults_->sync_failed) {
+    SetHealth(StoreWrites::kStopped, "a sync failed (" + faults_->FirstSyncFailure() + ")");
+  }
+  const StoreHealth h = Health();
+  if (h.writes == StoreWrites::kOk) return Status::Ok();
+  if (h.writes == StoreWrites::kStopped) return NotWritable(h);
+  return Recover();
+}
+
+Status RocksDbStore::Recover() {
+  std::unique_lock<std::mutex> one(recover_mu_, std::try_to_lock);
+  if (!one.owns_lock()) return NotWritable(Health());  // another call is recovering
+  {
+    std::lock_guard<std::mutex> lock(health_mu_);
+    if (health_.writes == StoreWrites::kOk) return Status::Ok();
+    const auto now = std::chrono::steady_clock::now();
+    if (now < next_attempt_) {
+      StoreHealth h = health_;
+      return Status::IoError("store " + dir_ + " cannot write: " + h.reason +
+                             " (retrying shortly)");
+    }
+    next_attempt_ = now + kRecoveryInterval;
+  }
+  rocksdb::Status resumed;
+  bool closed = true;  // a reopen failed earlier
+  {
+    StatusOr<DbUse> db = UseDb();
+    if (db.ok()) {
+      closed = false;
+      resumed = (*db)->Resume();
+    }
+  }
+  Status s = Status::Ok();
+  if (closed || (!resumed.ok() && resumed.severity() >= rocksdb::Status::Severity::kFatalError)) {
+    // RocksDB does not resume after errors it calls fatal (EIO on its log, a failed flush):
+    // the database has to be opened again, which replays the synced log.
+    s = Reopen();
+  } else if (!resumed.ok()) {
+    s = FromRocks(resumed, "resuming store " + dir_);
+  }
+  if (faults_->sync_failed) {
+    SetHealth(StoreWrites::kStopped, "a sync failed (" + faults_->FirstSyncFailure() + ")");
+    return NotWritable(Health());
+  }
+  if (!s.ok()) {
+    SetHealth(StoreWrites::kRecovering, s.message());
+    return NotWritable(Health());
+  }
+  SetHealth(StoreWrites::kOk, "");
+  return Status::Ok();
+}
+
+Status RocksDbStore::Reopen() {
+  // What every map's journal must end at after the reopen: the numbers acknowledged (or lost)
+  // so far. Gathered before the database is locked (a writer holding maps_mu_ may be waiting for
+  // it); nothing changes meanwhile, since every write fails while the store recovers.
+  std::vector<std::pair<std::string, uint64_t>> expected;
+  {
+    std::lock_guard<std::mutex> lock(maps_mu_);
+    for (const auto& [name, st] : maps_) {
+      std::lock_guard<std::mutex> s(st->mu);
+      if (st->info.damage.ok() && !st->deleted) expected.emplace_back(name, st->info.last_seq);
+    }
+  }
+  std::unique_lock<std::shared_mutex> lock(db_mu_);
+  if (db_) {
+    db_->Close().PermitUncheckedError();
+    db_.reset();
+  }
+  std::string wal_note;
+  SEMMAP_RETURN_IF_ERROR(OpenDbLocked(&wal_note));
+  if (!wal_note.empty()) {
+    Warn("store " + dir_ +
+         " reopened after a failed write: RocksDB dropped the incomplete end of "
+         "its write-ahead log (" +
+         wal_note + "), the write that failed");
+  }
+  for (const auto& [name, last] : expected) {
+    StoredMapInfo info;
+    info.name = name;
+    Status s = LoadProgress(db_.get(), &info);
+    if (!s.ok() || info.last_seq != last) {
+      // Should not happen (a failed write changes nothing), but if it does, writing on would
+      // be writing over what is not understood.
+      faults_->SyncFailed("reopening after a failed write",
+                          rocksdb::IOStatus::IOError("map '" + name + "': the journal ends at " +
+                                                     std::to_string(info.last_seq) + ", but " +
+                                                     std::to_string(last) + " were acknowledged" +
+                                                     (s.ok() ? "" : " (" + s.ToString() + ")")));
+      return Status::IoError("store " + dir_ + ": after reopening, map " + Quote(name) +
+                             " does not match what was acknowledged");
+    }
+  }
+  return Status::Ok();
 }
 
 // --- Helpers -----------------------------------------------------------------------------------
 
-StatusOr<bool> RocksDbStore::Get(const rocksdb::ReadOptions& ro, const std::string& key,
-                                 rocksdb::PinnableSlice* value) {
-  rocksdb::Status s = db_->Get(ro, db_->DefaultColumnFamily(), key, value);
+StatusOr<bool> RocksDbStore::Get(rocksdb::DB* db, const rocksdb::ReadOptions& ro,
+                                 const std::string& key, rocksdb::PinnableSlice* value) const {
+  rocksdb::Status s = db->Get(ro, db->DefaultColumnFamily(), key, value);
   if (s.IsNotFound()) return false;
   SEMMAP_RETURN_IF_ERROR(FromRocks(s, "reading store " + dir_));
   return true;
+}
+
+Status RocksDbStore::Write(rocksdb::WriteBatch* batch, const std::string& what) {
+  const StoreHealth h = Health();
+  if (h.writes != StoreWrites::kOk) return NotWritable(h);
+  rocksdb::Status s;
+  {
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    s = db->Write(sync_, batch);
+  }
+  if (s.ok()) return Status::Ok();
+  return WriteFailed(FromRocks(s, what + " (store " + dir_ + ")"));
 }
 
 StatusOr<std::shared_ptr<RocksDbStore::MapState>> RocksDbStore::Find(const std::string& name) {
@@ -393,11 +1294,33 @@ StatusOr<std::shared_ptr<RocksDbStore::MapState>> RocksDbStore::Find(const std::
   return it->second;
 }
 
-StatusOr<ScanState> RocksDbStore::ReadState(const rocksdb::ReadOptions& ro, const std::string& map,
-                                            uint64_t seq) {
+StatusOr<std::shared_ptr<RocksDbStore::MapState>> RocksDbStore::FindUsable(
+    const std::string& name) {
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(name));
+  std::lock_guard<std::mutex> lock(st->mu);
+  if (!st->info.damage.ok()) return st->info.damage;
+  return st;
+}
+
+Status RocksDbStore::MissingScan(const std::string& map, uint64_t seq) {
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  std::lock_guard<std::mutex> lock(st->mu);
+  const auto& lost = st->info.lost_scans;
+  auto it = std::lower_bound(lost.begin(), lost.end(), seq,
+                             [](const LostScan& l, uint64_t s) { return l.seq < s; });
+  if (it == lost.end() || it->seq != seq) return NoScan(map, seq);
+  return Status::DataLoss(
+      "scan " + std::to_string(seq) +
+      (it->client_scan_id.empty() ? "" : " (" + Quote(it->client_scan_id) + ")") + " of map " +
+      Quote(map) + " was acknowledged and then lost: " + st->info.loss_reason +
+      " (lost sequence numbers: " + SeqList(lost) + ")");
+}
+
+StatusOr<ScanState> RocksDbStore::ReadState(rocksdb::DB* db, const rocksdb::ReadOptions& ro,
+                                            const std::string& map, uint64_t seq) {
   rocksdb::PinnableSlice v;
-  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(ro, SeqKey('s', map, seq), &v));
-  if (!found) return NoScan(map, seq);
+  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(db, ro, SeqKey('s', map, seq), &v));
+  if (!found) return MissingScan(map, seq);
   StatusOr<ScanState> st = DecodeScanStateRecord(v.ToStringView());
   if (!st.ok()) return st.status().WithContext(SeqRecordName('s', map, seq));
   return st;
@@ -427,9 +1350,10 @@ Status RocksDbStore::Run(MapState& st, Writer* w) {
     const uint64_t last = st.info.last_seq;
     lock.unlock();
     uint64_t new_last = last;
-    Status s = CommitAppends(st, group, last, &new_last);
+    (void)CommitAppends(st, group, last, &new_last);
     lock.lock();
-    if (s.ok()) st.info.last_seq = new_last;
+    // Also after an error: numbers the journal holds are never handed out again.
+    if (new_last > st.info.last_seq) st.info.last_seq = new_last;
   }
   for (Writer* x : group) {
     st.writers.pop_front();
@@ -446,43 +1370,57 @@ Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*
   rocksdb::WriteBatch batch;
   std::unordered_map<std::string_view, uint64_t> in_group;  // ids this batch journals
   std::vector<Writer*> in_batch;  // writers whose result depends on the batch being written
+  std::vector<std::pair<uint64_t, std::string>> acks;
   const std::string queued_state = EncodeScanStateRecord(ScanState{});
   uint64_t seq = last_seq;
-  for (Writer* x : group) {
-    const std::string& id = *x->client_scan_id;
-    auto g = in_group.find(id);
-    if (g != in_group.end()) {
-      x->result = AppendResult{g->second, true};
-      in_batch.push_back(x);
-      continue;
-    }
-    const std::string id_key = IdKey(st.name, id);
-    rocksdb::PinnableSlice v;
-    StatusOr<bool> found = Get(ro, id_key, &v);
-    if (!found.ok()) {
-      x->status = found.status();
-      continue;
-    }
-    if (*found) {
-      StatusOr<uint64_t> original = DecodeSeqRecord(v.ToStringView());
-      if (!original.ok()) {
-        x->status = original.status().WithContext("record i/" + st.name + "/" + id);
-      } else {
-        x->result = AppendResult{*original, true};
+  uint64_t generation = 0;
+  {
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    for (Writer* x : group) {
+      const std::string& id = *x->client_scan_id;
+      auto g = in_group.find(id);
+      if (g != in_group.end()) {
+        x->result = AppendResult{g->second, true};
+        in_batch.push_back(x);
+        continue;
       }
-      continue;
+      const std::string id_key = IdKey(st.name, id);
+      rocksdb::PinnableSlice v;
+      StatusOr<bool> found = Get(db.get(), ro, id_key, &v);
+      if (!found.ok()) {
+        x->status = found.status();
+        continue;
+      }
+      if (*found) {
+        StatusOr<uint64_t> original = DecodeSeqRecord(v.ToStringView());
+        if (!original.ok()) {
+          x->status = original.status().WithContext("record i/" + st.name + "/" + id);
+        } else {
+          x->result = AppendResult{*original, true};
+        }
+        continue;
+      }
+      ++seq;
+      batch.Put(SeqKey('j', st.name, seq), *x->record);
+      batch.Put(SeqKey('s', st.name, seq), queued_state);
+      batch.Put(SeqKey('q', st.name, seq), rocksdb::Slice());
+      batch.Put(id_key, EncodeSeqRecord(seq));
+      in_group.emplace(id, seq);
+      acks.emplace_back(seq, id);
+      x->result = AppendResult{seq, false};
+      in_batch.push_back(x);
     }
-    ++seq;
-    batch.Put(SeqKey('j', st.name, seq), *x->record);
-    batch.Put(SeqKey('s', st.name, seq), queued_state);
-    batch.Put(SeqKey('q', st.name, seq), rocksdb::Slice());
-    batch.Put(id_key, EncodeSeqRecord(seq));
-    in_group.emplace(id, seq);
-    x->result = AppendResult{seq, false};
-    in_batch.push_back(x);
+    generation = st.info.generation;  // immutable after creation
   }
   if (seq == last_seq) return Status::Ok();  // nothing new to write
   Status s = Write(&batch, "appending to the journal of " + Quote(st.name));
+  if (s.ok()) {
+    *new_last_seq = seq;
+    // The acknowledgement is recorded (and synced) beside the journal before it is given, so
+    // that a journal that later loses it is caught (LoadMaps).
+    s = catalog_->RecordAcks(st.name, generation, acks);
+    if (!s.ok()) s = WriteFailed(s.WithContext("journaled, but not acknowledged"));
+  }
   if (!s.ok()) {
     for (Writer* x : in_batch) {
       x->status = s;
@@ -490,7 +1428,6 @@ Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*
     }
     return s;
   }
-  *new_last_seq = seq;
   return Status::Ok();
 }
 
@@ -501,9 +1438,18 @@ StatusOr<StoredMapInfo> RocksDbStore::CreateMap(const std::string& name,
   SEMMAP_RETURN_IF_ERROR(ValidateMapName(name));
   Status valid = options.Validate();
   if (!valid.ok()) return valid.WithContext("map " + Quote(name));
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   // Creating holds the registry for one synced write; creating maps is rare.
   std::lock_guard<std::mutex> lock(maps_mu_);
-  if (maps_.count(name) != 0) return Status::AlreadyExists("map " + Quote(name) + " exists");
+  if (auto it = maps_.find(name); it != maps_.end()) {
+    std::lock_guard<std::mutex> s(it->second->mu);
+    if (!it->second->info.damage.ok()) {
+      return Status::AlreadyExists(
+          "map " + Quote(name) +
+          " exists but is unavailable (delete it first): " + it->second->info.damage.message());
+    }
+    return Status::AlreadyExists("map " + Quote(name) + " exists");
+  }
   StoredMapInfo info;
   info.name = name;
   info.options = options;
@@ -515,6 +1461,10 @@ StatusOr<StoredMapInfo> RocksDbStore::CreateMap(const std::string& name,
   SEMMAP_RETURN_IF_ERROR(Write(&batch, "creating map " + Quote(name)));
   generation_ = info.generation;
   maps_.emplace(name, std::make_shared<MapState>(info));
+  // The map is durable; the catalog learns it after, so that it never names a map the store
+  // does not hold.
+  Status c = catalog_->RecordMap(name, info.generation);
+  if (!c.ok()) return WriteFailed(c.WithContext("map " + Quote(name) + " was created, but"));
   return info;
 }
 
@@ -541,16 +1491,35 @@ StatusOr<std::vector<StoredMapInfo>> RocksDbStore::ListMaps() {
 }
 
 Status RocksDbStore::DeleteMap(const std::string& name) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(name));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(name));  // damaged ones too
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   return RunExclusive(*st, [&]() -> Status {
+    uint64_t generation = 0;
+    {
+      std::lock_guard<std::mutex> lock(st->mu);
+      generation = st->info.generation;
+    }
+    // The catalog first: it may forget a map the store still holds (a failed delete then
+    // leaves a map it learns again at the next open), never hold one the store deleted.
+    std::optional<CatalogMap> before = catalog_->Entry(name);
+    Status c = catalog_->RecordDelete(name, generation);
+    if (!c.ok()) {
+      if (before) (void)catalog_->Restore(name, *before);
+      return WriteFailed(c.WithContext("deleting map " + Quote(name)));
+    }
     rocksdb::WriteBatch batch;
     batch.Delete(MapKey(name));
     batch.Delete(ProgressKey(name));
+    batch.Delete(LossKey(name));
     for (char kind : {'j', 's', 'q', 'i', 't'}) {
       const std::string prefix = Prefix(kind, name);
       batch.DeleteRange(prefix, PrefixEnd(prefix));
     }
-    SEMMAP_RETURN_IF_ERROR(Write(&batch, "deleting map " + Quote(name)));
+    Status s = Write(&batch, "deleting map " + Quote(name));
+    if (!s.ok()) {
+      if (before) (void)catalog_->Restore(name, *before);
+      return s;
+    }
     {
       std::lock_guard<std::mutex> lock(st->mu);
       st->deleted = true;
@@ -568,13 +1537,15 @@ StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
                                                 const std::string& client_scan_id,
                                                 const Scan& scan) {
   SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   {
-    // A retry of a journaled scan is answered from the index without encoding the scan. An id,
-    // once journaled, stays until the map is deleted, so this read needs no queue.
+    // A retry of a journaled scan is answered from the index without encoding the scan, also
+    // while the disk fails (it is durable already). An id, once journaled, stays until the map
+    // is deleted, so this read needs no queue.
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
     rocksdb::PinnableSlice v;
     SEMMAP_ASSIGN_OR_RETURN(bool found,
-                            Get(rocksdb::ReadOptions(), IdKey(map, client_scan_id), &v));
+                            Get(db.get(), rocksdb::ReadOptions(), IdKey(map, client_scan_id), &v));
     if (found) {
       StatusOr<uint64_t> seq = DecodeSeqRecord(v.ToStringView());
       if (!seq.ok()) return seq.status().WithContext("record i/" + map + "/" + client_scan_id);
@@ -584,6 +1555,7 @@ StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
   // Encoded by the caller's thread, before queueing: the leader only copies bytes.
   SEMMAP_ASSIGN_OR_RETURN(std::string record,
                           EncodeScanRecord(client_scan_id, StoreNowUnixMs(), scan));
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   Writer w;
   w.client_scan_id = &client_scan_id;
   w.record = &record;
@@ -592,40 +1564,44 @@ StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
 }
 
 StatusOr<JournalEntry> RocksDbStore::GetScan(const std::string& map, uint64_t seq) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   // One snapshot for the record and its state.
-  rocksdb::ManagedSnapshot snapshot(db_.get());
+  rocksdb::ManagedSnapshot snapshot(db.get());
   rocksdb::ReadOptions ro;
   ro.snapshot = snapshot.snapshot();
   JournalEntry e;
   {
     rocksdb::PinnableSlice v;
-    SEMMAP_ASSIGN_OR_RETURN(bool found, Get(ro, SeqKey('j', map, seq), &v));
-    if (!found) return NoScan(map, seq);
+    SEMMAP_ASSIGN_OR_RETURN(bool found, Get(db.get(), ro, SeqKey('j', map, seq), &v));
+    if (!found) return MissingScan(map, seq);
     StatusOr<ScanRecord> rec = DecodeScanRecord(v.ToStringView());
     if (!rec.ok()) return rec.status().WithContext(SeqRecordName('j', map, seq));
     e.client_scan_id = std::move(rec->client_scan_id);
     e.appended_unix_ms = rec->appended_unix_ms;
     e.scan = std::move(rec->scan);
   }
-  SEMMAP_ASSIGN_OR_RETURN(e.state, ReadState(ro, map, seq));
+  SEMMAP_ASSIGN_OR_RETURN(e.state, ReadState(db.get(), ro, map, seq));
   e.map = map;
   e.seq = seq;
   return e;
 }
 
 StatusOr<ScanState> RocksDbStore::GetScanState(const std::string& map, uint64_t seq) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
-  return ReadState(rocksdb::ReadOptions(), map, seq);
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+  return ReadState(db.get(), rocksdb::ReadOptions(), map, seq);
 }
 
 StatusOr<std::optional<uint64_t>> RocksDbStore::FindScanId(const std::string& map,
                                                            const std::string& client_scan_id) {
   SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
   SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   rocksdb::PinnableSlice v;
-  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(rocksdb::ReadOptions(), IdKey(map, client_scan_id), &v));
+  SEMMAP_ASSIGN_OR_RETURN(bool found,
+                          Get(db.get(), rocksdb::ReadOptions(), IdKey(map, client_scan_id), &v));
   if (!found) return std::optional<uint64_t>();
   StatusOr<uint64_t> seq = DecodeSeqRecord(v.ToStringView());
   if (!seq.ok()) return seq.status().WithContext("record i/" + map + "/" + client_scan_id);
@@ -633,13 +1609,14 @@ StatusOr<std::optional<uint64_t>> RocksDbStore::FindScanId(const std::string& ma
 }
 
 StatusOr<std::vector<uint64_t>> RocksDbStore::PendingScans(const std::string& map) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   const std::string prefix = Prefix('q', map);
   const std::string end = PrefixEnd(prefix);
   rocksdb::Slice upper(end);
   rocksdb::ReadOptions ro;
   ro.iterate_upper_bound = &upper;
-  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+  std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
   std::vector<uint64_t> out;
   for (it->Seek(prefix); it->Valid(); it->Next()) {
     const rocksdb::Slice k = it->key();
@@ -657,11 +1634,16 @@ StatusOr<std::vector<uint64_t>> RocksDbStore::PendingScans(const std::string& ma
 Status RocksDbStore::SetScanState(const std::string& map, uint64_t seq, const ScanState& state) {
   SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
   SEMMAP_RETURN_IF_ERROR(ValidateScanState(state));
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   return RunExclusive(*st, [&]() -> Status {
-    rocksdb::PinnableSlice v;
-    SEMMAP_ASSIGN_OR_RETURN(bool found, Get(rocksdb::ReadOptions(), SeqKey('s', map, seq), &v));
-    if (!found) return NoScan(map, seq);
+    {
+      SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+      rocksdb::PinnableSlice v;
+      SEMMAP_ASSIGN_OR_RETURN(bool found,
+                              Get(db.get(), rocksdb::ReadOptions(), SeqKey('s', map, seq), &v));
+      if (!found) return MissingScan(map, seq);
+    }
     rocksdb::WriteBatch batch;
     batch.Put(SeqKey('s', map, seq), EncodeScanStateRecord(state));
     if (state.status == ScanStatus::kQueued) {
@@ -694,15 +1676,19 @@ Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileW
     SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
     if (u.state.status == ScanStatus::kIntegrated) max_integrated = std::max(max_integrated, u.seq);
   }
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   if (tiles.empty() && journal_updates.empty()) return Status::Ok();
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
 
   return RunExclusive(*st, [&]() -> Status {
-    rocksdb::ReadOptions ro;
-    for (const ScanStateUpdate& u : journal_updates) {
-      rocksdb::PinnableSlice v;
-      SEMMAP_ASSIGN_OR_RETURN(bool found, Get(ro, SeqKey('s', map, u.seq), &v));
-      if (!found) return NoScan(map, u.seq);
+    {
+      SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+      rocksdb::ReadOptions ro;
+      for (const ScanStateUpdate& u : journal_updates) {
+        rocksdb::PinnableSlice v;
+        SEMMAP_ASSIGN_OR_RETURN(bool found, Get(db.get(), ro, SeqKey('s', map, u.seq), &v));
+        if (!found) return MissingScan(map, u.seq);
+      }
     }
     uint64_t applied = 0, version = 0;
     {
@@ -728,14 +1714,15 @@ Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileW
 }
 
 StatusOr<std::vector<StoredTile>> RocksDbStore::LoadTiles(const std::string& map) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   const std::string prefix = Prefix('t', map);
   const std::string end = PrefixEnd(prefix);
   rocksdb::Slice upper(end);
   rocksdb::ReadOptions ro;
   ro.iterate_upper_bound = &upper;
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   // An iterator reads one implicit snapshot: all of a CommitTiles or none of it.
-  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro));
+  std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
   std::vector<StoredTile> out;
   for (it->Seek(prefix); it->Valid(); it->Next()) {
     const rocksdb::Slice k = it->key();
@@ -755,9 +1742,11 @@ StatusOr<std::vector<StoredTile>> RocksDbStore::LoadTiles(const std::string& map
 }
 
 StatusOr<StoredTile> RocksDbStore::GetTile(const std::string& map, const TileKey& key) {
-  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, Find(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   rocksdb::PinnableSlice v;
-  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(rocksdb::ReadOptions(), TileKeyString(map, key), &v));
+  SEMMAP_ASSIGN_OR_RETURN(bool found,
+                          Get(db.get(), rocksdb::ReadOptions(), TileKeyString(map, key), &v));
   if (!found) return Status::NotFound("map " + Quote(map) + " has no tile " + TileName(key));
   StoredTile t;
   t.key = key;
@@ -771,6 +1760,7 @@ StatusOr<StoredTile> RocksDbStore::GetTile(const std::string& map, const TileKey
 Status RocksDbStore::WriteObjects(const std::vector<ObjectWrite>& writes) {
   SEMMAP_RETURN_IF_ERROR(ValidateObjectWrites(writes));
   if (writes.empty()) return Status::Ok();
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   rocksdb::WriteBatch batch;
   for (const ObjectWrite& w : writes) {
     const std::string key = ObjectKey(w.kind, w.name);
@@ -786,8 +1776,10 @@ Status RocksDbStore::WriteObjects(const std::vector<ObjectWrite>& writes) {
 StatusOr<std::optional<std::string>> RocksDbStore::GetObject(const std::string& kind,
                                                              const std::string& name) {
   SEMMAP_RETURN_IF_ERROR(ValidateObjectKey(kind, name));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   rocksdb::PinnableSlice v;
-  SEMMAP_ASSIGN_OR_RETURN(bool found, Get(rocksdb::ReadOptions(), ObjectKey(kind, name), &v));
+  SEMMAP_ASSIGN_OR_RETURN(bool found,
+                          Get(db.get(), rocksdb::ReadOptions(), ObjectKey(kind, name), &v));
   if (!found) return std::optional<std::string>();
   return std::optional<std::string>(v.ToString());
 }
@@ -799,7 +1791,8 @@ StatusOr<std::vector<std::string>> RocksDbStore::ListObjects(const std::string& 
   rocksdb::Slice upper(end);
   rocksdb::ReadOptions ro;
   ro.iterate_upper_bound = &upper;
-  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro));
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+  std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
   std::vector<std::string> out;
   for (it->Seek(prefix); it->Valid(); it->Next()) {
     out.push_back(it->key().ToString().substr(prefix.size()));
@@ -813,6 +1806,43 @@ StatusOr<std::vector<std::string>> RocksDbStore::ListObjects(const std::string& 
 StatusOr<std::unique_ptr<MapStore>> OpenRocksDbStore(const std::string& dir,
                                                      const RocksDbStoreOptions& options) {
   return RocksDbStore::Open(dir, options);
+}
+
+StatusOr<RepairReport> RepairRocksDbStore(const std::string& dir,
+                                          const RocksDbStoreOptions& options) {
+  std::error_code ec;
+  if (!std::filesystem::is_directory(dir, ec)) {
+    return Status::NotFound("store directory " + dir + " does not exist");
+  }
+  const std::string lock_path = (std::filesystem::path(dir) / kLockFileName).string();
+  const int lock_fd = ::open(lock_path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+  if (lock_fd < 0) {
+    return Status::IoError("cannot open lock file " + lock_path + ": " + std::strerror(errno));
+  }
+  struct Unlock {
+    int fd;
+    ~Unlock() { ::close(fd); }
+  } unlock{lock_fd};
+  if (::flock(lock_fd, LOCK_EX | LOCK_NB) != 0) {
+    return Status::FailedPrecondition("store directory " + dir +
+                                      " is in use (a running semmapd holds its lock): stop it "
+                                      "before repairing");
+  }
+  auto faults = std::make_shared<DiskFaults>();
+  auto fs = std::make_shared<WatchedFs>(
+      options.file_system ? options.file_system : rocksdb::FileSystem::Default(), faults);
+  std::unique_ptr<rocksdb::Env> env = rocksdb::NewCompositeEnv(fs);
+  rocksdb::Options o;
+  o.env = env.get();
+  o.write_buffer_size = options.write_buffer_bytes;
+  if (options.min_blob_bytes > 0) {
+    o.enable_blob_files = true;
+    o.min_blob_size = options.min_blob_bytes;
+  }
+  rocksdb::Status s = rocksdb::RepairDB(dir, o);
+  if (!s.ok()) return FromRocks(s, "repairing store " + dir);
+  return RepairReport{"RocksDB rebuilt the store in " + dir +
+                      " from its intact files; start semmapd to see what was lost"};
 }
 
 }  // namespace semmap

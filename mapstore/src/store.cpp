@@ -20,6 +20,19 @@ namespace semmap {
 MapStore::~MapStore() = default;
 
 StoreCapabilities MapStore::capabilities() const { return StoreCapabilities{}; }
+StoreHealth MapStore::Health() const { return StoreHealth{}; }
+
+const char* StoreWritesName(StoreWrites w) {
+  switch (w) {
+    case StoreWrites::kOk:
+      return "ok";
+    case StoreWrites::kRecovering:
+      return "recovering";
+    case StoreWrites::kStopped:
+      return "stopped";
+  }
+  return "unknown";
+}
 
 Status MapStore::WriteObjects(const std::vector<ObjectWrite>&) {
   return Status::Unimplemented("this store backend keeps no objects");
@@ -392,10 +405,13 @@ StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_
   body += 8 + uint64_t{scan.intensity.size()} * 4;
   body += 8 + uint64_t{scan.rgb.size()};
   if (body + kRecordOverhead > kMaxStoreRecordBytes) {
-    return Status::ResourceExhausted("scan of " + std::to_string(n) + " points needs a record of " +
-                                     std::to_string(body + kRecordOverhead) +
-                                     " bytes; the store's limit is " +
-                                     std::to_string(kMaxStoreRecordBytes));
+    // The client's scan is too big for one record: bad input (a retry cannot succeed), so
+    // INVALID_ARGUMENT with the limit, not RESOURCE_EXHAUSTED.
+    return Status::InvalidArgument("scan of " + std::to_string(n) + " points needs a record of " +
+                                   std::to_string(body + kRecordOverhead) +
+                                   " bytes; the store's limit for one scan record is " +
+                                   std::to_string(kMaxStoreRecordBytes) +
+                                   " bytes (send fewer points per scan)");
   }
 
   RecordWriter w(kScanRecordType, static_cast<size_t>(body));

@@ -927,6 +927,28 @@ TEST_P(StoreConformanceTest, BigScanRoundTrips) {
   ExpectSameScan(SmallTestScan(1), after.scan);
 }
 
+TEST_P(StoreConformanceTest, ScanOverTheRecordLimitIsInvalidArgumentNamingTheLimit) {
+#ifdef SEMMAP_SANITIZED
+  GTEST_SKIP() << "needs a 1 GiB allocation (never touched), which the sanitizers' allocators "
+                  "reserve and poison";
+#else
+  Create("m");
+  ASSERT_EQ(Append("m", "before", SmallTestScan(1)), 1u);
+  // One point more than a record of kMaxStoreRecordBytes holds at 24 bytes a point. The points
+  // are never written (Eigen leaves them uninitialized and the size is checked first), so the
+  // 1 GiB stays virtual.
+  Scan huge;
+  huge.points.resize(kMaxStoreRecordBytes / 24 + 1);
+  const Status s = store().AppendScan("m", "huge", huge).status();
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << s.ToString();
+  EXPECT_NE(s.message().find(std::to_string(kMaxStoreRecordBytes)), std::string::npos)
+      << s.ToString();
+  STORE_ASSIGN_OR_FAIL(std::optional<uint64_t> found, store().FindScanId("m", "huge"));
+  EXPECT_FALSE(found.has_value()) << "nothing was journaled";
+  EXPECT_EQ(Append("m", "after", SmallTestScan(2)), 2u);
+#endif
+}
+
 // --- Durability ----------------------------------------------------------------------------------
 
 TEST_P(StoreConformanceTest, DurableStoreKeepsEverythingAcrossReopen) {

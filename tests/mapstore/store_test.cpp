@@ -257,12 +257,15 @@ TEST(RocksDbStoreTest, CorruptRecordsReadAsDataLossNamingTheKey) {
   ASSERT_TRUE(s4.ok()) << s4.status().ToString();
 }
 
-TEST(RocksDbStoreTest, CorruptMapRecordFailsTheOpenNamingTheKey) {
+TEST(RocksDbStoreTest, CorruptMapRecordLeavesThatMapUnavailableAndTheOthersServed) {
   ScopedDir dir(NewTempPath("corrupt_map"));
   {
     std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
     ASSERT_NE(store, nullptr);
     ASSERT_TRUE(store->CreateMap("lab", StoreTestOptions()).ok());
+    ASSERT_TRUE(store->CreateMap("yard", StoreTestOptions()).ok());
+    ASSERT_TRUE(store->AppendScan("lab", "a", SmallTestScan(1)).ok());
+    ASSERT_TRUE(store->AppendScan("yard", "b", SmallTestScan(2)).ok());
   }
   WithRawDb(dir.path, [](rocksdb::DB* db) {
     std::string v;
@@ -270,12 +273,34 @@ TEST(RocksDbStoreTest, CorruptMapRecordFailsTheOpenNamingTheKey) {
     v[v.size() / 2] = static_cast<char>(v[v.size() / 2] ^ 0x10);
     ASSERT_TRUE(db->Put(rocksdb::WriteOptions(), "m/lab", v).ok());
   });
-  auto store = OpenRocksDbStore(dir.path);
-  ASSERT_FALSE(store.ok());
-  EXPECT_EQ(store.status().code(), StatusCode::kDataLoss) << store.status().ToString();
-  EXPECT_NE(store.status().message().find("m/lab"), std::string::npos) << store.status().ToString();
-  EXPECT_NE(store.status().message().find("checksum"), std::string::npos)
-      << store.status().ToString();
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr) << "one damaged map does not take the store down";
+  auto lab = store->GetMap("lab");
+  ASSERT_TRUE(lab.ok()) << lab.status().ToString();
+  EXPECT_EQ(lab->damage.code(), StatusCode::kDataLoss) << lab->damage.ToString();
+  EXPECT_NE(lab->damage.message().find("m/lab"), std::string::npos) << lab->damage.ToString();
+  EXPECT_NE(lab->damage.message().find("checksum"), std::string::npos) << lab->damage.ToString();
+  auto listed = store->ListMaps();
+  ASSERT_TRUE(listed.ok());
+  ASSERT_EQ(listed->size(), 2u) << "the damaged map is listed, as unavailable";
+  // Every other call on it answers the damage; the other map is served as before.
+  for (const Status& s :
+       {store->AppendScan("lab", "c", SmallTestScan(3)).status(), store->GetScan("lab", 1).status(),
+        store->LoadTiles("lab").status(), store->PendingScans("lab").status()}) {
+    EXPECT_EQ(s.code(), StatusCode::kDataLoss) << s.ToString();
+    EXPECT_NE(s.message().find("m/lab"), std::string::npos) << s.ToString();
+  }
+  EXPECT_TRUE(store->GetMap("yard")->damage.ok());
+  auto yard = store->GetScan("yard", 1);
+  ASSERT_TRUE(yard.ok()) << yard.status().ToString();
+  ExpectSameScan(SmallTestScan(2), yard->scan);
+  EXPECT_EQ(store->AppendScan("yard", "d", SmallTestScan(4))->seq, 2u);
+  // Creating over it is refused; deleting it clears it, and the name can be used again.
+  EXPECT_EQ(store->CreateMap("lab", StoreTestOptions()).status().code(),
+            StatusCode::kAlreadyExists);
+  ASSERT_TRUE(store->DeleteMap("lab").ok());
+  ASSERT_TRUE(store->CreateMap("lab", StoreTestOptions()).ok());
+  EXPECT_EQ(store->AppendScan("lab", "a", SmallTestScan(1))->seq, 1u);
 }
 
 TEST(RocksDbStoreTest, OpenRefusesDatabasesThatAreNotASemmapStore) {
@@ -569,7 +594,7 @@ TEST(MemoryStoreTest, FailAllWritesRejectsEveryWriteAndReadsStillWork) {
   EXPECT_EQ(store->AppendScan("m", "b", SmallTestScan(2))->seq, 2u);
 }
 
-TEST(MemoryStoreTest, FullStoreRejectsWritesWithResourceExhausted) {
+TEST(MemoryStoreTest, FullStoreRejectsWritesAsAFailedDiskAndChangesNothing) {
   MemoryStoreOptions o;
   o.max_bytes = 4000;
   auto store = NewMemoryStore(o);
@@ -578,7 +603,8 @@ TEST(MemoryStoreTest, FullStoreRejectsWritesWithResourceExhausted) {
   const uint64_t used = store->stored_bytes();
   EXPECT_GT(used, 0u);
   Status s = store->AppendScan("m", "big", SmallTestScan(2, 1000)).status();
-  EXPECT_EQ(s.code(), StatusCode::kResourceExhausted) << s.ToString();
+  EXPECT_EQ(s.code(), StatusCode::kIoError) << s.ToString();
+  EXPECT_NE(s.message().find("no space left"), std::string::npos) << s.ToString();
   EXPECT_EQ(store->stored_bytes(), used);
   EXPECT_EQ(store->GetMap("m")->last_seq, 1u);
   // Deleting makes room again.

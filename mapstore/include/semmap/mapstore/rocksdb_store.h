@@ -4,11 +4,16 @@
 #pragma once
 
 #include <cstddef>
+#include <functional>
 #include <memory>
 #include <string>
 
 #include "semmap/mapstore/status.h"
 #include "semmap/mapstore/store.h"
+
+namespace rocksdb {
+class FileSystem;
+}  // namespace rocksdb
 
 namespace semmap {
 
@@ -22,6 +27,17 @@ struct RocksDbStoreOptions {
   /// Values at least this large (scan records, big tiles) go to RocksDB blob files, so that
   /// compactions do not rewrite them again and again. 0 keeps everything in the LSM tree.
   size_t min_blob_bytes = size_t{64} << 10;
+  /// The file system under the store (RocksDB's files and the store's catalog); null: the real
+  /// one. Tests pass a fault-injecting one (tests/support/fault_fs.h). Only a forward declaration
+  /// of rocksdb::FileSystem is needed to leave it null.
+  std::shared_ptr<rocksdb::FileSystem> file_system;
+  /// Called whenever Health() changes, e.g. to kStopped after a failed sync, from the thread
+  /// whose write noticed it (which may hold store locks: it must not call the store). May be
+  /// empty.
+  std::function<void(const StoreHealth&)> on_health_change;
+  /// Called at open for what the operator should hear about even when nothing was lost (RocksDB
+  /// dropped a damaged write-ahead log tail, the catalog was damaged). May be empty.
+  std::function<void(const std::string&)> on_warning;
 };
 
 /// Opens (or creates) the store in `dir`. The store locks the directory until it is destroyed
@@ -29,8 +45,20 @@ struct RocksDbStoreOptions {
 /// a second open of the same directory, from this process or another, fails with
 /// FAILED_PRECONDITION and touches none of the open store's files. Other errors: NOT_FOUND for
 /// a missing store with create_if_missing = false; FAILED_PRECONDITION when `dir` holds a
-/// RocksDB database that is not a semmap store, or one of a newer layout version; DATA_LOSS when
-/// a map record does not decode; IO_ERROR when RocksDB cannot open it.
+/// RocksDB database that is not a semmap store, or one of a newer layout version; DATA_LOSS
+/// (naming the damage, how to repair it and what a repair loses) when RocksDB itself cannot
+/// open the database; IO_ERROR when the disk fails.
+///
+/// Damage is contained to the maps it hits: a map whose records cannot be read (a corrupt map
+/// or progress record, a damaged table file) opens as unavailable (StoredMapInfo::damage) while
+/// every other map is served. Acknowledged scans that are gone (a damaged write-ahead log that
+/// RocksDB's point-in-time recovery cut short) are found by comparing what survived with the
+/// store's catalog (docs/formats.md, "The store catalog"): they are reported in
+/// StoredMapInfo::lost_scans, recorded in the store, and never silently forgotten.
+///
+/// Failing disks (docs/reliability.md): a failed sync stops all writes until the store is
+/// reopened (StoreWrites::kStopped); another failed write (a full disk, EIO) makes the next
+/// write try to recover first (StoreWrites::kRecovering). Reads are served either way.
 ///
 /// Destroy the store only when no call on it is in flight.
 ///
@@ -39,5 +67,17 @@ struct RocksDbStoreOptions {
 /// without each waiting for a sync of its own.
 StatusOr<std::unique_ptr<MapStore>> OpenRocksDbStore(const std::string& dir,
                                                      const RocksDbStoreOptions& options = {});
+
+/// What RepairRocksDbStore did.
+struct RepairReport {
+  std::string message;  ///< what RocksDB's repair said, for the operator
+};
+
+/// Rebuilds a store that RocksDB cannot open (rocksdb::RepairDB): it keeps every record of the
+/// intact table, blob and log files and drops what it cannot read. Scans whose records were in
+/// the damaged parts are reported as lost (DATA_LOSS, by sequence number) the next time the store
+/// opens, from its catalog. The store must not be open; FAILED_PRECONDITION when it is.
+StatusOr<RepairReport> RepairRocksDbStore(const std::string& dir,
+                                          const RocksDbStoreOptions& options = {});
 
 }  // namespace semmap

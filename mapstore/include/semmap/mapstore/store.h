@@ -38,8 +38,9 @@ inline constexpr size_t kMaxMapNameLength = 128;
 inline constexpr size_t kMaxClientScanIdLength = 256;
 /// The longest failure reason a ScanState keeps.
 inline constexpr size_t kMaxScanStateReasonLength = 4096;
-/// The largest encoded scan record or tile (1 GiB, about 40 million points with labels):
-/// larger ones are RESOURCE_EXHAUSTED.
+/// The largest encoded scan record, tile or object (1 GiB, about 40 million points with
+/// labels): a larger scan is INVALID_ARGUMENT (the client sent too much for one scan), a larger
+/// tile or object RESOURCE_EXHAUSTED.
 inline constexpr size_t kMaxStoreRecordBytes = size_t{1} << 30;
 
 /// INVALID_ARGUMENT (naming the rule and the first bad character) unless `name` is a valid map
@@ -49,6 +50,12 @@ Status ValidateMapName(std::string_view name);
 Status ValidateClientScanId(std::string_view id);
 
 // --- Domain types ------------------------------------------------------------------------------
+
+/// An acknowledged scan the store lost (its journal entry was in a damaged part of the store).
+struct LostScan {
+  uint64_t seq = 0;
+  std::string client_scan_id;  ///< empty when the store cannot tell any more
+};
 
 /// A map as the store knows it.
 struct StoredMapInfo {
@@ -65,6 +72,33 @@ struct StoredMapInfo {
   uint64_t applied_seq = 0;
   /// The number of CommitTiles calls that changed the map: a cheap "tiles changed" token.
   uint64_t tiles_version = 0;
+  /// OK, or DATA_LOSS naming the record (or file) that cannot be read: the map is unavailable.
+  /// GetMap and ListMaps still return it (with `name` and whatever else could be read; `options`
+  /// may be default), DeleteMap removes it, and every other call on it returns this status.
+  Status damage;
+  /// Acknowledged scans the store lost, ascending by sequence number, and why. They stay
+  /// reported (GetScan and GetScanState answer DATA_LOSS for them) until the map is deleted;
+  /// later scans get sequence numbers after them, so no number is ever reused.
+  std::vector<LostScan> lost_scans;
+  std::string loss_reason;
+};
+
+/// Whether the store takes writes now (MapStore::Health).
+enum class StoreWrites : uint8_t {
+  kOk = 0,
+  /// The last write failed (a full disk, a write error): writes fail with IO_ERROR, and each
+  /// write first tries to recover (RocksDB: Resume, or a reopen), so writes succeed again without
+  /// a restart once the disk does. Reads are served.
+  kRecovering = 1,
+  /// Fail-stop: a sync failed, so what the disk holds since the last good sync is unknown; every
+  /// write fails with IO_ERROR until the store is reopened (a restart). Reads are served.
+  kStopped = 2,
+};
+const char* StoreWritesName(StoreWrites w);  // "ok", "recovering", "stopped"
+
+struct StoreHealth {
+  StoreWrites writes = StoreWrites::kOk;
+  std::string reason;  ///< why, when not kOk
 };
 
 /// Where a journal entry is in the pipeline.
@@ -163,8 +197,10 @@ struct StoreCapabilities {
 /// - NOT_FOUND for a map, sequence number or tile that does not exist (the message names it);
 /// - DATA_LOSS for a stored record that fails to decode (bad checksum, unknown version,
 ///   truncated), the message naming the record;
-/// - IO_ERROR when the backend's storage fails; then nothing was changed, unless the method says
-///   otherwise.
+/// - IO_ERROR when the backend's storage fails (a failed or full disk); then nothing was changed,
+///   unless the method says otherwise. Health() tells whether a retry can succeed.
+/// - DATA_LOSS (the map's `damage`) for a map whose records cannot be read, and for an
+///   acknowledged scan the store lost (StoredMapInfo::lost_scans).
 ///
 /// Every method that changes the store returns OK only after the change is durable (a synced
 /// write for RocksDB, a committed transaction for PostgreSQL) and is atomic: after an error or a
@@ -195,7 +231,8 @@ class MapStore {
   /// before returning OK. When `client_scan_id` is already journaled it writes nothing and
   /// returns the original sequence number with `duplicate = true` (the stored scan is not
   /// compared with `scan`). The store keeps the scan as given; validating it is the caller's
-  /// job. RESOURCE_EXHAUSTED for a scan whose record exceeds kMaxStoreRecordBytes.
+  /// job. INVALID_ARGUMENT, naming the limit, for a scan whose record exceeds
+  /// kMaxStoreRecordBytes.
   virtual StatusOr<AppendResult> AppendScan(const std::string& map,
                                             const std::string& client_scan_id,
                                             const Scan& scan) = 0;
@@ -230,6 +267,8 @@ class MapStore {
 
   /// What this backend can do. The default: neither shared nor durable.
   virtual StoreCapabilities capabilities() const;
+  /// Whether writes are possible now. The default: always kOk.
+  virtual StoreHealth Health() const;
 
   /// Named objects beside the maps, for what the layers above keep durably (the server's
   /// classifier models and which map uses which): opaque values keyed by (kind, name), at most
@@ -250,7 +289,8 @@ class MapStore {
 /// Options of NewMemoryStore.
 struct MemoryStoreOptions {
   /// Simulates a full disk: a write that would make the stored bytes (scan records and tiles)
-  /// exceed this fails with RESOURCE_EXHAUSTED and changes nothing. 0: no limit.
+  /// exceed this fails with IO_ERROR ("no space left", as the durable backends report a full
+  /// disk) and changes nothing. 0: no limit.
   uint64_t max_bytes = 0;
 };
 
@@ -300,8 +340,8 @@ std::unique_ptr<MemoryStore> NewMemoryStore(const MemoryStoreOptions& options = 
 // wrong type, an unknown version, a checksum mismatch, a truncated record or trailing bytes;
 // callers prefix the record's name with Status::WithContext.
 
-/// The journal record of a scan. INVALID_ARGUMENT for a bad client scan id, RESOURCE_EXHAUSTED
-/// when the record would exceed kMaxStoreRecordBytes.
+/// The journal record of a scan. INVALID_ARGUMENT for a bad client scan id or when the record
+/// would exceed kMaxStoreRecordBytes (checked from the sizes, before anything is encoded).
 StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_t appended_unix_ms,
                                        const Scan& scan);
 struct ScanRecord {
