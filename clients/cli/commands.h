@@ -17,6 +17,7 @@ int ServeMain(int argc, char** argv);
 void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, info, delete
 void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);  // status
+void AddStoreCommands(CLI::App& app, int* exit_code);  // store repair (local)
 void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
 void AddTraversableCommand(CLI::App& app, int* exit_code);  // traversable (offline and online)
 void AddPlanCommand(CLI::App& app, int* exit_code);       // plan (a map file, or --map online)

@@ -20,6 +20,7 @@ int main(int argc, char** argv) {
   semmap::cli::AddMapsCommands(app, &exit_code);
   semmap::cli::AddIngestCommand(app, &exit_code);
   semmap::cli::AddStatusCommand(app, &exit_code);
+  semmap::cli::AddStoreCommands(app, &exit_code);
   semmap::cli::AddClassifyCommands(app, &exit_code);
   semmap::cli::AddTraversableCommand(app, &exit_code);
   semmap::cli::AddPlanCommand(app, &exit_code);

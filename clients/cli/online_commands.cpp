@@ -23,6 +23,7 @@
 #include "semmap/mapstore/keys.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/map_options.h"
+#include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/server/server.h"
 #include "server_flags.h"
 
@@ -122,6 +123,21 @@ struct CreateArgs {
   bool json = false;
 };
 
+// "5-7, 9": the lost sequence numbers the server listed.
+std::string LostSeqs(const v1::MapInfo& m) {
+  std::string out;
+  for (int i = 0; i < m.lost_seqs_size();) {
+    int j = i;
+    while (j + 1 < m.lost_seqs_size() && m.lost_seqs(j + 1) == m.lost_seqs(j) + 1) ++j;
+    if (!out.empty()) out += ", ";
+    out += std::to_string(m.lost_seqs(i));
+    if (j > i) out += "-" + std::to_string(m.lost_seqs(j));
+    i = j + 1;
+  }
+  if (m.scans_lost() > static_cast<uint64_t>(m.lost_seqs_size())) out += ", ...";
+  return out;
+}
+
 void PrintMapText(const v1::MapInfo& m) {
   std::cout << m.name() << "\n"
             << "  resolution   " << m.config().resolution_m() << " m\n"
@@ -138,6 +154,11 @@ void PrintMapText(const v1::MapInfo& m) {
             << Queued(m) << " queued\n"
             << "  tiles        " << m.tiles() << "\n"
             << "  nodes        " << m.nodes() << " (" << m.memory_bytes() / 1024 << " KiB)\n";
+  if (m.unavailable()) std::cout << "  UNAVAILABLE  " << m.unavailable_reason() << "\n";
+  if (m.scans_lost() > 0) {
+    std::cout << "  LOST         " << m.scans_lost() << " acknowledged scan(s), seq " << LostSeqs(m)
+              << ": " << m.loss_reason() << "\n";
+  }
 }
 
 int RunCreate(const CreateArgs& a) {
@@ -434,9 +455,11 @@ int RunStatus(const std::string& server, bool json) {
   s = client.ListMaps(&maps);
   if (!s.ok()) return FailRpc(s, server);
   uint64_t queued = 0;
+  bool damaged = false;
   nlohmann::json arr = nlohmann::json::array();
   for (const auto& m : maps.maps()) {
     queued += Queued(m);
+    damaged = damaged || m.unavailable() || m.scans_lost() > 0;
     arr.push_back({{"name", m.name()},
                    {"scans_acknowledged", m.scans_acknowledged()},
                    {"scans_integrated", m.scans_integrated()},
@@ -444,7 +467,12 @@ int RunStatus(const std::string& server, bool json) {
                    {"scans_queued", Queued(m)},
                    {"tiles", m.tiles()},
                    {"nodes", m.nodes()},
-                   {"memory_bytes", m.memory_bytes()}});
+                   {"memory_bytes", m.memory_bytes()},
+                   {"unavailable", m.unavailable()},
+                   {"unavailable_reason", m.unavailable_reason()},
+                   {"scans_lost", m.scans_lost()},
+                   {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
+                   {"loss_reason", m.loss_reason()}});
   }
   if (json) {
     std::cout << nlohmann::json{{"server", server},
@@ -457,13 +485,24 @@ int RunStatus(const std::string& server, bool json) {
     std::cout << server << ": " << health << ", " << maps.maps_size() << " map(s), " << queued
               << " scan(s) queued\n";
     for (const auto& m : maps.maps()) {
-      std::cout << "  " << m.name() << ": " << m.scans_acknowledged() << " scans acknowledged, "
-                << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
-                << Queued(m) << " queued; " << m.tiles() << " tile(s), " << m.nodes() << " nodes, "
-                << m.memory_bytes() / 1024 << " KiB\n";
+      if (m.unavailable()) {
+        std::cout << "  " << m.name() << ": UNAVAILABLE: " << m.unavailable_reason() << "\n";
+      } else {
+        std::cout << "  " << m.name() << ": " << m.scans_acknowledged() << " scans acknowledged, "
+                  << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
+                  << Queued(m) << " queued; " << m.tiles() << " tile(s), " << m.nodes()
+                  << " nodes, " << m.memory_bytes() / 1024 << " KiB\n";
+      }
+      if (m.scans_lost() > 0) {
+        std::cout << "  " << m.name() << ": DATA_LOSS: " << m.scans_lost()
+                  << " acknowledged scan(s) lost, seq " << LostSeqs(m) << ": " << m.loss_reason()
+                  << "\n";
+      }
     }
   }
-  return health == "SERVING" ? 0 : 7;
+  // Not serving: 7; serving, but a map is unavailable or lost scans: 4 (as DATA_LOSS).
+  if (health != "SERVING") return 7;
+  return damaged ? 4 : 0;
 }
 
 }  // namespace
@@ -496,7 +535,12 @@ nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
           {"tiles", m.tiles()},
           {"nodes", m.nodes()},
           {"memory_bytes", m.memory_bytes()},
-          {"created_unix_s", m.created_unix_s()}};
+          {"created_unix_s", m.created_unix_s()},
+          {"unavailable", m.unavailable()},
+          {"unavailable_reason", m.unavailable_reason()},
+          {"scans_lost", m.scans_lost()},
+          {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
+          {"loss_reason", m.loss_reason()}};
 }
 
 int RunOnlineQuery(const std::string& server, const std::string& map, const std::string& point,
@@ -846,6 +890,36 @@ void AddStatusCommand(CLI::App& app, int* exit_code) {
   AddServerOption(st, server.get());
   st->add_flag("--json", *json, "Print JSON");
   st->callback([=] { *exit_code = RunStatus(*server, *json); });
+}
+
+void AddStoreCommands(CLI::App& app, int* exit_code) {
+  CLI::App* store = app.add_subcommand("store", "Local maintenance of a server's data directory");
+  store->require_subcommand(1);
+  auto dir = std::make_shared<std::string>();
+  auto json = std::make_shared<bool>(false);
+  CLI::App* repair = store->add_subcommand(
+      "repair",
+      "Rebuild a store RocksDB cannot open, keeping every intact record (semmapd must be "
+      "stopped; copy the directory first)");
+  repair->add_option("--data-dir", *dir, "The server's --data-dir")->required();
+  repair->add_flag("--json", *json, "Print JSON");
+  repair->callback([=] {
+    auto report = RepairRocksDbStore(*dir);
+    if (!report.ok()) {
+      *exit_code = Fail(report.status().WithContext("semmap store repair"));
+      return;
+    }
+    if (*json) {
+      std::cout << nlohmann::json{{"data_dir", *dir},
+                                  {"repaired", true},
+                                  {"message", report->message}}
+                       .dump(2)
+                << "\n";
+    } else {
+      std::cout << report->message << "\n";
+    }
+    *exit_code = 0;
+  });
 }
 
 }  // namespace semmap::cli

@@ -18,25 +18,43 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     entry->name = info.name;
     entry->options = info.options;
     entry->created_unix_ms = info.created_unix_ms;
+    entry->lost_scans = info.lost_scans;
+    entry->loss_reason = info.loss_reason;
     if (auto b = bindings.find(info.name); b != bindings.end()) {
       entry->model = b->second;
       bindings.erase(b);
     }
-    SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
-    SEMMAP_ASSIGN_OR_RETURN(auto tiles, store->LoadTiles(info.name));
-    for (const StoredTile& t : tiles) {
-      SEMMAP_RETURN_IF_ERROR(
-          entry->map->SetTileData(t.key, t.data).WithContext("map '" + info.name + "'"));
+    if (!info.lost_scans.empty()) {
+      std::string seqs;
+      for (const LostScan& l : info.lost_scans) {
+        seqs += (seqs.empty() ? "" : ", ") + std::to_string(l.seq) +
+                (l.client_scan_id.empty() ? "" : " ('" + l.client_scan_id + "')");
+      }
+      spdlog::error(
+          "DATA_LOSS: map '{}': {} acknowledged scan(s) are lost: sequence number(s) {}: "
+          "{}",
+          info.name, info.lost_scans.size(), seqs, info.loss_reason);
     }
-    SEMMAP_ASSIGN_OR_RETURN(auto pending, store->PendingScans(info.name));
-    entry->acked_seq = info.last_seq;
-    // Everything up to the first pending scan is in the tiles (integrated or failed).
-    entry->integrated_seq = pending.empty() ? info.last_seq : pending.front() - 1;
-    entry->map_seq = entry->integrated_seq;
-    for (uint64_t seq : pending) entry->queue.push_back({seq, nullptr});
-    spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, tiles.size(),
-                 pending.size());
-    r->queued_ += static_cast<int>(pending.size());
+    // One map at a time: a map whose records do not read is served as unavailable, and the
+    // others are served.
+    Status loaded = info.damage;
+    size_t num_tiles = 0;
+    if (loaded.ok()) loaded = r->LoadEntry(info, entry.get(), &num_tiles);
+    if (!loaded.ok()) {
+      entry->map.reset();
+      entry->queue.clear();
+      entry->unavailable =
+          loaded.code() == StatusCode::kIoError
+              ? loaded.WithContext("map '" + info.name + "' is unavailable")
+              : Status::DataLoss("map '" + info.name + "' is unavailable: " + loaded.message());
+      spdlog::error("{} (the other maps are served; DeleteMap removes it)",
+                    entry->unavailable.message());
+      r->maps_[info.name] = entry;
+      continue;
+    }
+    spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, num_tiles,
+                 entry->queue.size());
+    r->queued_ += static_cast<int>(entry->queue.size());
     if (!entry->queue.empty()) r->ready_.push_back(entry);
     r->maps_[info.name] = entry;
   }
@@ -51,6 +69,24 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
   }
   return r;
+}
+
+Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles) {
+  SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
+  SEMMAP_ASSIGN_OR_RETURN(auto tiles, store_->LoadTiles(info.name));
+  for (const StoredTile& t : tiles) {
+    SEMMAP_RETURN_IF_ERROR(
+        entry->map->SetTileData(t.key, t.data)
+            .WithContext("tile record t/" + info.name + "/" + TileKeyName(t.key)));
+  }
+  *num_tiles = tiles.size();
+  SEMMAP_ASSIGN_OR_RETURN(auto pending, store_->PendingScans(info.name));
+  entry->acked_seq = info.last_seq;
+  // Everything up to the first pending scan is in the tiles (integrated or failed).
+  entry->integrated_seq = pending.empty() ? info.last_seq : pending.front() - 1;
+  entry->map_seq = entry->integrated_seq;
+  for (uint64_t seq : pending) entry->queue.push_back({seq, nullptr});
+  return Status::Ok();
 }
 
 MapRegistry::~MapRegistry() { Stop(); }
@@ -152,6 +188,12 @@ std::vector<std::string> MapRegistry::MapsUsingModel(const std::string& model) c
 }
 
 StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Get(const std::string& name) const {
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapEntry> entry, GetAny(name));
+  if (!entry->unavailable.ok()) return entry->unavailable;
+  return entry;
+}
+
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::GetAny(const std::string& name) const {
   std::lock_guard<std::mutex> lock(mu_);
   auto it = maps_.find(name);
   if (it == maps_.end()) return Status::NotFound("no map '" + name + "'");

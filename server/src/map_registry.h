@@ -37,6 +37,14 @@ struct MapEntry {
   /// The classifier model that labels the map's unlabelled scans (empty: none). Fixed when the
   /// map is created; the model cannot change or go away while the map exists.
   std::string model;
+  /// OK, or why the map cannot be served (DATA_LOSS naming the map and the record that does not
+  /// read: a corrupt map record, tile or table file). Such an entry has no `map` and no work;
+  /// only GetMap, ListMaps and DeleteMap reach it (MapRegistry::GetAny), every other call gets
+  /// this status. Set by Open, immutable after.
+  Status unavailable;
+  /// Acknowledged scans the store lost (StoredMapInfo::lost_scans) and why; immutable after Open.
+  std::vector<LostScan> lost_scans;
+  std::string loss_reason;
 
   mutable std::shared_mutex map_mu;
   std::unique_ptr<SemanticMap> map;
@@ -84,7 +92,9 @@ class MapRegistry {
  public:
   /// Loads every map of `store` (which must outlive the registry, as must `models`, the models
   /// kept in the same store) and queues the replay of its uncheckpointed scans; starts the
-  /// workers.
+  /// workers. Maps are loaded one by one: a map whose records do not read is kept as
+  /// unavailable (MapEntry::unavailable, logged) and the others are served; lost scans are
+  /// logged as errors.
   static StatusOr<std::unique_ptr<MapRegistry>> Open(MapStore* store, ModelStore* models,
                                                      const RegistryOptions& o);
   ~MapRegistry();
@@ -99,7 +109,12 @@ class MapRegistry {
   std::vector<std::string> MapsUsingModel(const std::string& model) const;
   ModelStore* models() const { return models_; }
   Status DeleteMap(const std::string& name);
+  /// The map, ready to serve: NOT_FOUND for an unknown one, its `unavailable` status for one
+  /// that cannot be served.
   StatusOr<std::shared_ptr<MapEntry>> Get(const std::string& name) const;
+  /// The map, also when it is unavailable (for GetMap).
+  StatusOr<std::shared_ptr<MapEntry>> GetAny(const std::string& name) const;
+  /// Every map, unavailable ones included.
   std::vector<std::shared_ptr<MapEntry>> List() const;
 
   /// Journals `scan` durably and queues it. RESOURCE_EXHAUSTED (nothing journaled) when the
@@ -123,6 +138,8 @@ class MapRegistry {
  private:
   MapRegistry(MapStore* store, ModelStore* models, const RegistryOptions& o)
       : store_(store), models_(models), options_(o) {}
+  // Builds the map of a loaded entry: its tiles, then its queue of scans to replay.
+  Status LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles);
   void WorkerLoop();
   void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);

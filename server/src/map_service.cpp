@@ -64,6 +64,18 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_scans_integrated(e.integrated_seq);
     out->set_scans_failed(e.failed);
   }
+  if (!e.lost_scans.empty()) {
+    out->set_scans_lost(e.lost_scans.size());
+    for (size_t i = 0; i < e.lost_scans.size() && i < 1000; ++i) {
+      out->add_lost_seqs(e.lost_scans[i].seq);
+    }
+    out->set_loss_reason(e.loss_reason);
+  }
+  if (!e.unavailable.ok()) {  // no map in memory: nothing more to report
+    out->set_unavailable(true);
+    out->set_unavailable_reason(e.unavailable.message());
+    return;
+  }
   std::shared_lock<std::shared_mutex> lock(e.map_mu);
   const MemoryUsage m = e.map->Memory();
   out->set_tiles(static_cast<uint32_t>(e.map->NumTiles()));
@@ -93,7 +105,8 @@ grpc::Status MapServiceImpl::GetMap(grpc::ServerContext*, const v1::GetMapReques
                                     v1::MapInfo* resp) {
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
-  auto entry = registry_->Get(req->name());
+  // Unavailable maps too: their info says why.
+  auto entry = registry_->GetAny(req->name());
   if (!entry.ok()) return ToGrpcStatus(entry.status());
   FillInfo(**entry, resp);
   return grpc::Status::OK;
@@ -151,8 +164,14 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   const bool classify = !(*entry)->model.empty() && NeedsClassification(*scan);
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
+    // The retry hint only where a retry can succeed: a full queue drains in moments; a store
+    // that is recovering from a failed write (a full disk) may take writes again later; a store
+    // stopped after a failed sync does not until a restart (no hint).
     if (r.status().code() == StatusCode::kResourceExhausted) {
       ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
+    } else if (r.status().code() == StatusCode::kIoError &&
+               registry_->store()->Health().writes == StoreWrites::kRecovering) {
+      ctx->AddTrailingMetadata(kRetryAfterMsKey, "5000");
     }
     return ToGrpcStatus(r.status());
   }
@@ -177,6 +196,12 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext*,
     auto found = registry_->store()->FindScanId(req->map(), req->client_scan_id());
     if (!found.ok()) return ToGrpcStatus(found.status());
     if (!*found) {
+      // An acknowledged scan the store lost: the store's DATA_LOSS for its number says so.
+      for (const LostScan& l : (*entry)->lost_scans) {
+        if (l.client_scan_id == req->client_scan_id()) {
+          return ToGrpcStatus(registry_->ScanStateOf(*entry, l.seq).status());
+        }
+      }
       return grpc::Status(grpc::StatusCode::NOT_FOUND,
                           "no scan '" + req->client_scan_id() + "' in map '" + req->map() + "'");
     }

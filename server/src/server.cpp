@@ -57,7 +57,11 @@ class ServerImpl final : public Server {
     SEMMAP_RETURN_IF_ERROR(o.Validate());
     auto self = std::make_unique<ServerImpl>();
     self->options_ = o;
-    auto store = OpenRocksDbStore(o.data_dir);
+    RocksDbStoreOptions so;
+    so.file_system = o.test_file_system;
+    so.on_health_change = [raw = self.get()](const StoreHealth& h) { raw->OnStoreHealth(h); };
+    so.on_warning = [](const std::string& m) { spdlog::warn("{}", m); };
+    auto store = OpenRocksDbStore(o.data_dir, so);
     if (!store.ok()) return store.status().WithContext("data dir " + o.data_dir);
     self->store_ = std::move(*store);
     RegistryOptions ro;
@@ -88,7 +92,11 @@ class ServerImpl final : public Server {
     if (!self->grpc_ || self->port_ == 0) {
       return Status::IoError("cannot listen on " + o.listen);
     }
-    self->grpc_->GetHealthCheckService()->SetServingStatus(true);
+    {
+      std::lock_guard<std::mutex> lock(self->health_mu_);
+      self->health_ready_ = true;
+      self->grpc_->GetHealthCheckService()->SetServingStatus(!self->store_stopped_);
+    }
     spdlog::info("semmapd serving on port {} (data in {})", self->port_, o.data_dir);
     return std::unique_ptr<Server>(std::move(self));
   }
@@ -107,7 +115,11 @@ class ServerImpl final : public Server {
     spdlog::info("shutting down: {} s grace for in-flight calls", options_.shutdown_grace_s);
     // Refuse new calls first, so that a client that has seen NOT_SERVING is refused too.
     service_->BeginShutdown();
-    grpc_->GetHealthCheckService()->SetServingStatus(false);
+    {
+      std::lock_guard<std::mutex> lock(health_mu_);
+      health_ready_ = false;  // NOT_SERVING from here on, whatever the store reports
+      grpc_->GetHealthCheckService()->SetServingStatus(false);
+    }
     const auto deadline = std::chrono::system_clock::now() +
                           std::chrono::milliseconds(
                               static_cast<int64_t>(options_.shutdown_grace_s * 1000));
@@ -134,6 +146,32 @@ class ServerImpl final : public Server {
 
   void WaitIdle() override { registry_->WaitIdle(); }
 
+  // The store's write health changed (called from the writing thread).
+  void OnStoreHealth(const StoreHealth& h) {
+    switch (h.writes) {
+      case StoreWrites::kStopped: {
+        spdlog::error(
+            "the store stopped taking writes (fail-stop): {}; ingest answers "
+            "UNAVAILABLE, queries are still served, health is NOT_SERVING; restart "
+            "semmapd once the disk is repaired",
+            h.reason);
+        std::lock_guard<std::mutex> lock(health_mu_);
+        store_stopped_ = true;
+        if (health_ready_) grpc_->GetHealthCheckService()->SetServingStatus(false);
+        break;
+      }
+      case StoreWrites::kRecovering:
+        spdlog::error(
+            "store writes fail: {}; writes answer UNAVAILABLE, queries are still "
+            "served, and the next write tries to recover",
+            h.reason);
+        break;
+      case StoreWrites::kOk:
+        spdlog::info("store writes recovered");
+        break;
+    }
+  }
+
  private:
   ServerOptions options_;
   std::unique_ptr<MapStore> store_;
@@ -142,6 +180,9 @@ class ServerImpl final : public Server {
   std::unique_ptr<MapServiceImpl> service_;
   std::unique_ptr<grpc::Server> grpc_;
   int port_ = 0;
+  std::mutex health_mu_;       // health_ready_, store_stopped_, the serving status
+  bool health_ready_ = false;  // serving, not yet shutting down
+  bool store_stopped_ = false;
   std::mutex shutdown_mu_;
   std::condition_variable done_cv_;
   bool done_ = false;

@@ -8,6 +8,10 @@
 
 #include "semmap/mapstore/status.h"
 
+namespace rocksdb {
+class FileSystem;
+}  // namespace rocksdb
+
 namespace semmap::server {
 
 struct ServerOptions {
@@ -40,6 +44,11 @@ struct ServerOptions {
   int max_concurrent_classify = 2;
   int64_t max_model_bytes = int64_t{256} << 20;
 
+  /// Test-only: the file system under the store (null: the real one). The reliability tests
+  /// pass a fault-injecting one (tests/support/fault_fs.h) to cut the power or fail the disk
+  /// under a running server. Not a flag or config key.
+  std::shared_ptr<rocksdb::FileSystem> test_file_system;
+
   Status Validate() const;
 };
 
@@ -50,7 +59,13 @@ class Server {
   virtual ~Server();
   /// Opens the store, loads every map (tiles, then a replay of journaled scans that were not
   /// integrated) and starts serving. FAILED_PRECONDITION when the data directory is in use by
-  /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound.
+  /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound; DATA_LOSS
+  /// (saying how to repair it) when RocksDB cannot open the store. A map whose records do not
+  /// read is served as unavailable, the others as usual.
+  ///
+  /// Health checking reports SERVING once started, and NOT_SERVING from shutdown on, or from
+  /// the moment the store stops taking writes after a failed sync (fail-stop: ingest answers
+  /// UNAVAILABLE, queries are still answered, a restart on the repaired disk recovers).
   static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
 
   /// The bound port.
