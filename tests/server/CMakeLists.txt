@@ -21,3 +21,14 @@ semmap_add_test(classify_server_test
   LIBS semmap_server semmap_classifier semmap_proto)
 target_compile_definitions(classify_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(classify_server_test semmapd)
+
+# Power loss, failing disks and damaged stores (docs/reliability.md): the real store over FaultFs
+# under the in-process server, and the real semmapd and CLI for a damaged write-ahead log.
+semmap_add_test(reliability_test
+  SOURCES reliability_test.cpp
+  LIBS semmap_server semmap_proto semmap_test_support spdlog::spdlog
+  LABELS reliability
+  COSTS ReliabilityTest.PowerCutsAtRandomMomentsLoseNoAcknowledgedScanAndFuseNoneTwice=40)
+target_compile_definitions(reliability_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
+                                                    SEMMAP_CLI_PATH="$<TARGET_FILE:semmap>")
+add_dependencies(reliability_test semmapd semmap)

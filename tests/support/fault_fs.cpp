@@ -37,7 +37,8 @@ bool EndsWith(const std::string& s, const std::string& tail) {
 }  // namespace
 
 FaultFs::FileKind FaultFileKind(const std::string& path) {
-  const std::string name = path.substr(path.rfind('/') == std::string::npos ? 0 : path.rfind('/') + 1);
+  const std::string name =
+      path.substr(path.rfind('/') == std::string::npos ? 0 : path.rfind('/') + 1);
   if (EndsWith(name, ".log")) return FaultFs::kWal;
   if (EndsWith(name, ".sst")) return FaultFs::kTable;
   if (EndsWith(name, ".blob")) return FaultFs::kBlob;
@@ -110,11 +111,13 @@ class FaultFs::WritableFile : public rocksdb::FSWritableFileOwnerWrapper {
     }
     return s;
   }
+  // The bookkeeping decides what a power cut keeps, so the real file needs no fsync (the class
+  // comment); Flush still hands RocksDB's buffer to the kernel.
   IOStatus Sync(const rocksdb::IOOptions& options, rocksdb::IODebugContext* dbg) override {
-    return SyncWith([&] { return target()->Sync(options, dbg); });
+    return SyncWith([&] { return target()->Flush(options, dbg); });
   }
   IOStatus Fsync(const rocksdb::IOOptions& options, rocksdb::IODebugContext* dbg) override {
-    return SyncWith([&] { return target()->Fsync(options, dbg); });
+    return SyncWith([&] { return target()->Flush(options, dbg); });
   }
   // sync_file_range starts writeback but promises nothing about a power cut: it changes no
   // durable size, but it does not reach the disk once the power is gone.
@@ -160,13 +163,13 @@ class FaultFs::Directory : public rocksdb::FSDirectoryWrapper {
   Directory(FaultFs* fs, std::string path, std::unique_ptr<rocksdb::FSDirectory> target)
       : FSDirectoryWrapper(std::move(target)), fs_(fs), path_(std::move(path)) {}
 
-  IOStatus Fsync(const rocksdb::IOOptions& options, rocksdb::IODebugContext* dbg) override {
-    return SyncWith([&] { return FSDirectoryWrapper::Fsync(options, dbg); });
+  // No real fsync (the class comment): the bookkeeping makes the entries durable.
+  IOStatus Fsync(const rocksdb::IOOptions&, rocksdb::IODebugContext*) override {
+    return SyncWith([] { return IOStatus::OK(); });
   }
-  IOStatus FsyncWithDirOptions(const rocksdb::IOOptions& options, rocksdb::IODebugContext* dbg,
-                               const rocksdb::DirFsyncOptions& dir_options) override {
-    return SyncWith(
-        [&] { return FSDirectoryWrapper::FsyncWithDirOptions(options, dbg, dir_options); });
+  IOStatus FsyncWithDirOptions(const rocksdb::IOOptions&, rocksdb::IODebugContext*,
+                               const rocksdb::DirFsyncOptions&) override {
+    return SyncWith([] { return IOStatus::OK(); });
   }
 
  private:
@@ -196,6 +199,7 @@ IOStatus FaultFs::CheckLocked(std::optional<Op> op, FileKind kind, const std::st
   if (power_cut_) return IOStatus::IOError("power cut: " + what);
   if (power_countdown_ > 0 && --power_countdown_ == 0) {
     power_cut_ = true;
+    cut_at_ = what;
     ++injected_;
     return IOStatus::IOError("power cut: " + what);
   }
@@ -234,6 +238,11 @@ bool FaultFs::power_cut() const {
   return power_cut_;
 }
 
+std::string FaultFs::cut_at() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return cut_at_;
+}
+
 void FaultFs::FailNth(Op op, int n, Error error, unsigned kinds) {
   if (n <= 0) return;
   std::lock_guard<std::mutex> lock(mu_);
@@ -250,6 +259,7 @@ void FaultFs::Reset() {
   faults_.clear();
   power_cut_ = false;
   power_countdown_ = 0;
+  cut_at_.clear();
 }
 
 int FaultFs::writes() const {
@@ -446,8 +456,8 @@ IOStatus FaultFs::DeleteFile(const std::string& fname, const rocksdb::IOOptions&
   return s;
 }
 
-IOStatus FaultFs::Truncate(const std::string& fname, size_t size,
-                           const rocksdb::IOOptions& options, rocksdb::IODebugContext* dbg) {
+IOStatus FaultFs::Truncate(const std::string& fname, size_t size, const rocksdb::IOOptions& options,
+                           rocksdb::IODebugContext* dbg) {
   const std::string path = Normal(fname);
   std::lock_guard<std::mutex> lock(mu_);
   IOStatus s = CheckLocked(std::nullopt, FaultFileKind(path), "truncate " + path);
@@ -496,8 +506,7 @@ IOStatus FaultFs::CreateDir(const std::string& dirname, const rocksdb::IOOptions
   return target()->CreateDir(dirname, options, dbg);
 }
 
-IOStatus FaultFs::CreateDirIfMissing(const std::string& dirname,
-                                     const rocksdb::IOOptions& options,
+IOStatus FaultFs::CreateDirIfMissing(const std::string& dirname, const rocksdb::IOOptions& options,
                                      rocksdb::IODebugContext* dbg) {
   // Called at every open for directories that exist: only a real creation changes the disk.
   bool is_dir = false;
@@ -557,8 +566,8 @@ Status FaultFs::DropUnsyncedData() {
     auto live = live_.find(path);
     if (live == live_.end() || live->second != node) continue;
     uint64_t size = 0;
-    SEMMAP_RETURN_IF_ERROR(io(target()->GetFileSize(path, rocksdb::IOOptions(), &size, nullptr),
-                              "sizing " + path));
+    SEMMAP_RETURN_IF_ERROR(
+        io(target()->GetFileSize(path, rocksdb::IOOptions(), &size, nullptr), "sizing " + path));
     if (size > node->synced) {
       // RocksDB's POSIX FileSystem has no Truncate by name; the file is closed, so truncate(2).
       if (::truncate(path.c_str(), static_cast<off_t>(node->synced)) != 0) {
@@ -571,7 +580,8 @@ Status FaultFs::DropUnsyncedData() {
     std::unique_ptr<rocksdb::FSWritableFile> f;
     SEMMAP_RETURN_IF_ERROR(io(target()->NewWritableFile(path, rocksdb::FileOptions(), &f, nullptr),
                               "restoring " + path));
-    SEMMAP_RETURN_IF_ERROR(io(f->Append(bytes, rocksdb::IOOptions(), nullptr), "restoring " + path));
+    SEMMAP_RETURN_IF_ERROR(
+        io(f->Append(bytes, rocksdb::IOOptions(), nullptr), "restoring " + path));
     SEMMAP_RETURN_IF_ERROR(io(f->Sync(rocksdb::IOOptions(), nullptr), "restoring " + path));
     SEMMAP_RETURN_IF_ERROR(io(f->Close(rocksdb::IOOptions(), nullptr), "restoring " + path));
   }

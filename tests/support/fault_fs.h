@@ -18,6 +18,10 @@
 // directory before the store opens it), and RocksDB's info log (LOG) is written around the
 // wrapper by RocksDB itself; neither matters for what the store promises.
 //
+// The real file system is never asked to sync (Sync, Fsync and directory fsyncs only update the
+// bookkeeping): what survives a simulated power cut is decided by that bookkeeping, not by the
+// kernel, so skipping the real syncs keeps every test exactly as strict and makes it fast.
+//
 // Thread safety: every method may be called from any thread (one mutex); RocksDB calls it from
 // its writers and its background threads.
 #pragma once
@@ -45,12 +49,12 @@ class FaultFs : public rocksdb::FileSystemWrapper {
   enum class Op { kWrite, kSync };
   /// Which files a fault applies to, by RocksDB's file names (a bit mask).
   enum FileKind : unsigned {
-    kWal = 1,        ///< NNNNNN.log
-    kTable = 2,      ///< NNNNNN.sst
-    kBlob = 4,       ///< NNNNNN.blob
-    kManifest = 8,   ///< MANIFEST-NNNNNN
-    kDirectory = 16, ///< a directory's fsync (Op::kSync only)
-    kOther = 32,     ///< everything else (CURRENT, OPTIONS, IDENTITY, the store's own files)
+    kWal = 1,         ///< NNNNNN.log
+    kTable = 2,       ///< NNNNNN.sst
+    kBlob = 4,        ///< NNNNNN.blob
+    kManifest = 8,    ///< MANIFEST-NNNNNN
+    kDirectory = 16,  ///< a directory's fsync (Op::kSync only)
+    kOther = 32,      ///< everything else (CURRENT, OPTIONS, IDENTITY, the store's own files)
     kAnyFile = 63,
   };
 
@@ -71,6 +75,9 @@ class FaultFs : public rocksdb::FileSystemWrapper {
   /// which already fails). n <= 0 disarms.
   void CutPowerAfter(int n);
   bool power_cut() const;
+  /// The call that cut the power ("append to DIR/000004.log", "sync of ..."), or empty when the
+  /// power was cut by CutPower() or not at all.
+  std::string cut_at() const;
   /// Makes the files what the power cut leaves (see the class comment), then forgets what it
   /// tracked: everything on disk is durable now. FAILED_PRECONDITION while a file opened for
   /// writing is still open (close the store first: RocksDB truncating a file on close after the
@@ -176,6 +183,7 @@ class FaultFs : public rocksdb::FileSystemWrapper {
   std::vector<Fault> faults_;
   bool power_cut_ = false;
   int power_countdown_ = 0;  // > 0: the call that brings it to 0 cuts the power
+  std::string cut_at_;
   int writes_ = 0, syncs_ = 0, injected_ = 0, open_writers_ = 0;
   uint64_t next_node_id_ = 1;
 };

@@ -89,7 +89,7 @@ TEST_F(FaultFsTest, NewFileVanishesUnlessItsDirectoryWasSynced) {
   ASSERT_TRUE(Sync(b.get()).ok());
   Close(&b);
   ASSERT_TRUE(SyncDir().ok());  // both entries durable now
-  auto c = Create("c.sst");      // synced data, unsynced entry
+  auto c = Create("c.sst");     // synced data, unsynced entry
   ASSERT_TRUE(Append(c.get(), "cccc").ok());
   ASSERT_TRUE(Sync(c.get()).ok());
   Close(&c);
@@ -105,8 +105,8 @@ TEST_F(FaultFsTest, UnsyncedRenameIsUndoneAndSyncedOneKept) {
   ASSERT_TRUE(Append(tmp.get(), "MANIFEST-000002\n").ok());
   ASSERT_TRUE(Sync(tmp.get()).ok());
   Close(&tmp);
-  ASSERT_TRUE(fs_->RenameFile(dir_.File("000002.dbtmp"), dir_.File("CURRENT"), IOOptions(), nullptr)
-                  .ok());
+  ASSERT_TRUE(
+      fs_->RenameFile(dir_.File("000002.dbtmp"), dir_.File("CURRENT"), IOOptions(), nullptr).ok());
   EXPECT_EQ(Read("CURRENT"), "MANIFEST-000002\n");
   PowerLoss();
   EXPECT_EQ(Read("CURRENT"), "MANIFEST-000001\n") << "the rename was never made durable";
@@ -117,8 +117,8 @@ TEST_F(FaultFsTest, UnsyncedRenameIsUndoneAndSyncedOneKept) {
   ASSERT_TRUE(Append(tmp.get(), "MANIFEST-000003\n").ok());
   ASSERT_TRUE(Sync(tmp.get()).ok());
   Close(&tmp);
-  ASSERT_TRUE(fs_->RenameFile(dir_.File("000003.dbtmp"), dir_.File("CURRENT"), IOOptions(), nullptr)
-                  .ok());
+  ASSERT_TRUE(
+      fs_->RenameFile(dir_.File("000003.dbtmp"), dir_.File("CURRENT"), IOOptions(), nullptr).ok());
   ASSERT_TRUE(SyncDir().ok());
   PowerLoss();
   EXPECT_EQ(Read("CURRENT"), "MANIFEST-000003\n");
@@ -166,7 +166,8 @@ TEST_F(FaultFsTest, AfterTheCutEveryChangeFailsAndReadsStillWork) {
   EXPECT_TRUE(Append(f.get(), "z").IsIOError());
   EXPECT_TRUE(SyncDir().IsIOError());
   std::unique_ptr<rocksdb::FSWritableFile> g;
-  EXPECT_TRUE(fs_->NewWritableFile(dir_.File("b"), rocksdb::FileOptions(), &g, nullptr).IsIOError());
+  EXPECT_TRUE(
+      fs_->NewWritableFile(dir_.File("b"), rocksdb::FileOptions(), &g, nullptr).IsIOError());
   EXPECT_TRUE(
       fs_->RenameFile(dir_.File("000001.log"), dir_.File("c"), IOOptions(), nullptr).IsIOError());
   EXPECT_TRUE(fs_->DeleteFile(dir_.File("000001.log"), IOOptions(), nullptr).IsIOError());
@@ -174,7 +175,10 @@ TEST_F(FaultFsTest, AfterTheCutEveryChangeFailsAndReadsStillWork) {
   const Status open = fs_->DropUnsyncedData();
   EXPECT_EQ(open.code(), StatusCode::kFailedPrecondition) << "a writer is still open";
   Close(&f);
-  { const Status d = fs_->DropUnsyncedData(); ASSERT_TRUE(d.ok()) << d.ToString(); }
+  {
+    const Status d = fs_->DropUnsyncedData();
+    ASSERT_TRUE(d.ok()) << d.ToString();
+  }
   EXPECT_EQ(Read("000001.log"), "x");
   EXPECT_TRUE(fs_->power_cut()) << "the power stays off until Reset";
   fs_->Reset();
@@ -238,7 +242,10 @@ TEST_F(FaultFsTest, RocksDbKeepsSyncedWritesAndLosesUnsyncedOnesAtAPowerCut) {
     fs_->CutPower();
     (void)db->Close();
   }
-  { const Status d = fs_->DropUnsyncedData(); ASSERT_TRUE(d.ok()) << d.ToString(); }
+  {
+    const Status d = fs_->DropUnsyncedData();
+    ASSERT_TRUE(d.ok()) << d.ToString();
+  }
   fs_->Reset();
   rocksdb::DB* raw = nullptr;
   const rocksdb::Status open = rocksdb::DB::Open(o, db_dir, &raw);
