@@ -2,11 +2,29 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
 
 #include "classify_service.h"
 
 namespace semmap::server {
+
+namespace {
+
+// `seq`, or the last of the lost scans right after it: a lost scan is never integrated, so
+// "integrated up to" passes over it (else a map that lost its newest scans would never count as
+// caught up).
+uint64_t PastLostScans(const MapEntry& e, uint64_t seq) {
+  auto it = std::lower_bound(e.lost_scans.begin(), e.lost_scans.end(), seq + 1,
+                             [](const LostScan& l, uint64_t s) { return l.seq < s; });
+  while (it != e.lost_scans.end() && it->seq == seq + 1) {
+    ++seq;
+    ++it;
+  }
+  return seq;
+}
+
+}  // namespace
 
 StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelStore* models,
                                                          const RegistryOptions& o) {
@@ -360,7 +378,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
         state.reason = r.status().ToString();
       }
     }
-    entry->map_seq = item.seq;
+    entry->map_seq = PastLostScans(*entry, item.seq);
   }
   if (state.status == ScanStatus::kFailed) {
     spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);
@@ -368,7 +386,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool checkpoint = false;
   {
     std::lock_guard<std::mutex> s(entry->state_mu);
-    entry->integrated_seq = item.seq;
+    entry->integrated_seq = PastLostScans(*entry, item.seq);
     if (state.status == ScanStatus::kFailed) ++entry->failed;
     for (const TileKey& t : stats.tiles_touched) entry->dirty_tiles.insert(t);
     if (entry->uncheckpointed.empty()) entry->first_uncheckpointed = std::chrono::steady_clock::now();

@@ -553,5 +553,184 @@ TEST(ReliabilityTest, EioOnWritesIsUnavailableQueriesGoOnAndIngestRecoversWhenTh
   FailWritesThenRecover(FaultFs::Error::kIo, FaultFs::kWal, "eio");
 }
 
+// --- a damaged write-ahead log -------------------------------------------------------------------
+
+// Runs `command` through the shell; its output in `*out`, its exit code returned.
+int RunCommand(const std::string& command, std::string* out) {
+  out->clear();
+  FILE* p = ::popen((command + " 2>&1").c_str(), "r");
+  if (p == nullptr) return -1;
+  char buf[4096];
+  size_t n = 0;
+  while ((n = std::fread(buf, 1, sizeof buf, p)) > 0) out->append(buf, n);
+  const int status = ::pclose(p);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+}
+
+// The newest non-empty write-ahead log (NNNNNN.log) of a store directory.
+std::filesystem::path NewestWal(const std::filesystem::path& dir) {
+  std::filesystem::path newest;
+  for (const auto& e : std::filesystem::directory_iterator(dir)) {
+    const std::string name = e.path().filename().string();
+    if (e.path().extension() != ".log" || std::filesystem::file_size(e.path()) == 0) continue;
+    if (newest.empty() || name > newest.filename().string()) newest = e.path();
+  }
+  return newest;
+}
+
+// The defect of issue 14: after a SIGKILL, 64 bytes flipped in the newest write-ahead log made
+// RocksDB's point-in-time recovery drop the log's tail, and semmapd started SERVING with 2 to 4
+// of each map's 6 acknowledged scans gone and nothing said. Now the scans that are gone are
+// DATA_LOSS by number in the log, `semmap status`, the maps' info and the scans' status; their
+// numbers are never given to other scans; the loss stays reported after another restart; and the
+// map is the map of the scans that survived.
+TEST(ReliabilityTest, DamagedWriteAheadLogLosesScansOnlyWithALoudDataLossNamingThem) {
+  TempDir dir("semmap_damaged_wal");
+  const std::string data = dir.File("data");
+  // No checkpoint: every scan stays in the write-ahead log. No grace period: nothing is in
+  // flight at SIGTERM.
+  const std::vector<std::string> flags = {"--checkpoint-every-scans", "100",
+                                          "--checkpoint-interval-s",  "100",
+                                          "--shutdown-grace-s",       "0"};
+  const std::vector<std::string> maps = {"a", "b"};
+  constexpr uint32_t kScans = 6;
+  auto scan_index = [](size_t m, uint32_t k) { return static_cast<uint32_t>(100 * m + k); };
+  {
+    test_client::Semmapd server(data, dir.File("first.log"), flags);
+    const std::string err = server.Start();
+    ASSERT_EQ(err, "") << err;
+    for (const std::string& m : maps) ASSERT_TRUE(CreateMap(server.stub(), m).ok());
+    for (uint32_t k = 0; k < kScans; ++k) {
+      for (size_t m = 0; m < maps.size(); ++m) {
+        v1::IngestScanResponse resp;
+        const grpc::Status st =
+            Send(server.stub(), maps[m], ScanId(maps[m], k), scan_index(m, k), &resp);
+        ASSERT_TRUE(st.ok()) << st.error_message();
+        ASSERT_EQ(resp.seq(), k + 1);
+      }
+    }
+    server.Signal(SIGKILL);
+    server.Wait();
+  }
+  const std::filesystem::path wal = NewestWal(data);
+  ASSERT_FALSE(wal.empty()) << "no write-ahead log in " << data;
+  {
+    std::fstream f(wal, std::ios::in | std::ios::out | std::ios::binary);
+    const auto size = static_cast<std::streamoff>(std::filesystem::file_size(wal));
+    std::string bytes(64, '\0');
+    f.seekg(size / 2);
+    f.read(bytes.data(), 64);
+    for (char& c : bytes) c = static_cast<char>(c ^ 0xFF);
+    f.seekp(size / 2);
+    f.write(bytes.data(), 64);
+    ASSERT_TRUE(f.good());
+    std::cout << "flipped 64 bytes at " << size / 2 << " of " << wal.filename() << " (" << size
+              << " bytes)" << std::endl;
+  }
+
+  std::map<std::string, std::vector<uint64_t>> lost;
+  size_t total_lost = 0;
+  for (int life = 0; life < 2; ++life) {
+    SCOPED_TRACE("restart " + std::to_string(life + 1));
+    test_client::Semmapd server(data, dir.File("restart-" + std::to_string(life) + ".log"), flags);
+    const std::string err = server.Start();
+    ASSERT_EQ(err, "") << err;
+    EXPECT_EQ(Health(server.channel()), 1) << "the other scans and maps are served";
+    for (size_t m = 0; m < maps.size(); ++m) {
+      const std::string& name = maps[m];
+      v1::MapInfo info;
+      ASSERT_TRUE(GetMap(server.stub(), name, &info).ok());
+      EXPECT_FALSE(info.unavailable()) << info.unavailable_reason();
+      EXPECT_EQ(info.scans_acknowledged(), kScans) << name << ": numbers are never reused";
+      const std::vector<uint64_t> seqs(info.lost_seqs().begin(), info.lost_seqs().end());
+      EXPECT_EQ(info.scans_lost(), seqs.size());
+      if (life == 0) {
+        lost[name] = seqs;
+        total_lost += seqs.size();
+        if (!seqs.empty()) {
+          EXPECT_NE(info.loss_reason().find("write-ahead log"), std::string::npos)
+              << info.loss_reason();
+        }
+      } else {
+        EXPECT_EQ(seqs, lost[name]) << name
+                                    << ": the loss is still reported after the evidence "
+                                       "(the damaged log) is gone";
+      }
+      OfflineBuild survivors;
+      for (uint32_t k = 0; k < kScans; ++k) {
+        const bool is_lost = std::count(seqs.begin(), seqs.end(), k + 1) != 0;
+        v1::ScanStatus ss;
+        const grpc::Status by_seq = ScanStatusBySeq(server.stub(), name, k + 1, &ss);
+        const grpc::Status by_id = ScanStatusById(server.stub(), name, ScanId(name, k), &ss);
+        if (is_lost) {
+          EXPECT_EQ(by_seq.error_code(), grpc::StatusCode::DATA_LOSS) << by_seq.error_message();
+          EXPECT_EQ(by_id.error_code(), grpc::StatusCode::DATA_LOSS) << by_id.error_message();
+          EXPECT_NE(by_seq.error_message().find("scan " + std::to_string(k + 1)), std::string::npos)
+              << by_seq.error_message();
+        } else {
+          EXPECT_TRUE(by_seq.ok()) << by_seq.error_message();
+          EXPECT_TRUE(by_id.ok()) << by_id.error_message();
+          survivors.Add(scan_index(m, k));
+        }
+      }
+      // The map holds exactly the scans that survived, in order.
+      for (int wait = 0; wait < 3000; ++wait) {
+        ASSERT_TRUE(GetMap(server.stub(), name, &info).ok());
+        if (info.scans_integrated() >= info.scans_acknowledged()) break;
+        std::this_thread::sleep_for(10ms);
+      }
+      ASSERT_EQ(info.scans_integrated(), info.scans_acknowledged())
+          << name << ": the replay of the survivors ends past the lost scans";
+      auto served = test_client::DownloadMap(server.stub(), name);
+      ASSERT_NE(served, nullptr);
+      EXPECT_EQ(test_client::MapDifference(*served, survivors.map()), "") << name;
+    }
+    // The log says it, with the numbers.
+    const std::string log = server.log();
+    for (const auto& [name, seqs] : lost) {
+      if (seqs.empty() || life > 0) continue;
+      EXPECT_NE(log.find("DATA_LOSS: map '" + name + "'"), std::string::npos)
+          << test_client::Tail(log);
+      EXPECT_NE(log.find("sequence number(s) " + std::to_string(seqs.front())), std::string::npos)
+          << test_client::Tail(log);
+    }
+    // `semmap status` says it and exits 4.
+    std::string out;
+    const std::string address = "127.0.0.1:" + std::to_string(server.port());
+    const int rc = RunCommand(std::string(SEMMAP_CLI_PATH) + " status --server " + address, &out);
+    EXPECT_EQ(rc, total_lost > 0 ? 4 : 0) << out;
+    for (const auto& [name, seqs] : lost) {
+      if (seqs.empty()) continue;
+      EXPECT_NE(out.find(name + ": DATA_LOSS: " + std::to_string(seqs.size()) +
+                         " acknowledged scan(s) lost, seq " + std::to_string(seqs.front())),
+                std::string::npos)
+          << out;
+    }
+    if (life == 1) {
+      // New scans continue after the lost numbers; a lost scan sent again is taken as new.
+      for (const auto& [name, seqs] : lost) {
+        v1::IngestScanResponse resp;
+        ASSERT_TRUE(Send(server.stub(), name, ScanId(name, 99), 99, &resp).ok());
+        EXPECT_EQ(resp.seq(), kScans + 1);
+        if (!seqs.empty()) {
+          const uint32_t k = static_cast<uint32_t>(seqs.front() - 1);
+          ASSERT_TRUE(Send(server.stub(), name, ScanId(name, k), k, &resp).ok());
+          EXPECT_FALSE(resp.duplicate()) << "it was lost, so it is journaled again";
+          EXPECT_EQ(resp.seq(), kScans + 2);
+        }
+      }
+    }
+    server.Signal(SIGTERM);
+    server.Wait();
+  }
+  std::cout << "damaged write-ahead log: lost";
+  for (const auto& [name, seqs] : lost) {
+    std::cout << " " << name << ":";
+    for (uint64_t q : seqs) std::cout << " " << q;
+  }
+  std::cout << std::endl;
+  EXPECT_GT(total_lost, 0u) << "the damage hit no acknowledged scan: the test tested nothing";
+}
+
 }  // namespace
 }  // namespace semmap::server

@@ -103,6 +103,7 @@ class Semmapd {
     return status;
   }
   pid_t pid() const { return pid_; }
+  int port() const { return port_; }
   v1::MapService::Stub* stub() const { return stub_.get(); }
   std::shared_ptr<grpc::Channel> channel() const { return channel_; }
   std::string log() const { return ReadFile(log_); }
