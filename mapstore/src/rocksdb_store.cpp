@@ -29,6 +29,7 @@
 #include <rocksdb/options.h>
 #include <rocksdb/slice.h>
 #include <rocksdb/snapshot.h>
+#include <rocksdb/sst_file_reader.h>
 #include <rocksdb/write_batch.h>
 #include <sys/file.h>
 #include <unistd.h>
@@ -148,10 +149,11 @@ constexpr char kCatalogName[] = "semmap-catalog";
 std::string RepairAdvice(const std::string& dir) {
   return "Nothing has been changed yet, but no map can be served. To repair: stop semmapd, copy " +
          dir + " somewhere safe, then run `semmap store repair --data-dir " + dir +
-         "` (RocksDB's RepairDB): it keeps every record of the intact files and drops what it "
-         "cannot read; the acknowledged scans that were in the damaged parts are then reported "
-         "lost (DATA_LOSS, by sequence number, in the log, `semmap status` and the maps' info) "
-         "when semmapd starts";
+         "`: it moves the table files whose checksums fail to " + dir +
+         "/lost and opens the newest state whose files are all intact (without replaying the "
+         "write-ahead log; a copy stays in lost/); what that loses, every acknowledged scan that "
+         "is gone, is then reported lost (DATA_LOSS, by sequence number, in the log, "
+         "`semmap status` and the maps' info) when semmapd starts";
 }
 
 // RocksDB's status in semmap's terms, `what` naming the operation. A full disk is a failed write
@@ -824,7 +826,13 @@ StatusOr<std::unique_ptr<MapStore>> RocksDbStore::Open(const std::string& dir,
     SEMMAP_RETURN_IF_ERROR(store->OpenDbLocked(&wal_note));
   }
   store->catalog_ = std::make_unique<Catalog>(store->fs_.get(), dir);
-  SEMMAP_RETURN_IF_ERROR(store->LoadMaps(wal_note));
+  Status loaded = store->LoadMaps(wal_note);
+  if (loaded.code() == StatusCode::kDataLoss) {
+    // RocksDB opened, but a record every map needs (the format or generation key) does not
+    // read: no map can be served.
+    return Status::DataLoss(loaded.message() + ". " + RepairAdvice(dir));
+  }
+  SEMMAP_RETURN_IF_ERROR(loaded);
   return std::unique_ptr<MapStore>(std::move(store));
 }
 
@@ -883,17 +891,31 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
   SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
   rocksdb::ReadOptions ro;
   rocksdb::PinnableSlice v;
+  // The catalog first: it also tells whether a database without its format key is a semmap
+  // store that lost that key (a repaired store) or somebody else's database.
+  std::map<std::string, CatalogMap> catalog;
+  bool catalog_existed = false;
+  std::string catalog_note;
+  SEMMAP_RETURN_IF_ERROR(catalog_->Read(&catalog, &catalog_existed, &catalog_note));
+  const bool catalog_valid = catalog_existed && catalog_note.find("bad magic") == std::string::npos;
+
   SEMMAP_ASSIGN_OR_RETURN(bool has_format, Get(db.get(), ro, kFormatKey, &v));
   if (!has_format) {
     std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
     it->SeekToFirst();
     SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "reading store " + dir_));
-    if (it->Valid()) {
+    const bool empty = !it->Valid();
+    it.reset();
+    if (!empty && !catalog_valid) {
       return Status::FailedPrecondition("directory " + dir_ +
                                         " holds a RocksDB database that is not a semmap store "
                                         "(it has no 'format' key)");
     }
-    it.reset();
+    if (!empty) {
+      Warn("store " + dir_ +
+           " lost its 'format' key (a repaired store?); its catalog shows it is "
+           "a semmap store, so the key is written again");
+    }
     rocksdb::WriteBatch batch;
     batch.Put(kFormatKey, kFormatValue);
     db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);  // Write takes its own
@@ -924,10 +946,6 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
     generation_ = *g;
   }
 
-  std::map<std::string, CatalogMap> catalog;
-  bool catalog_existed = false;
-  std::string catalog_note;
-  SEMMAP_RETURN_IF_ERROR(catalog_->Read(&catalog, &catalog_existed, &catalog_note));
   if (!catalog_note.empty()) Warn(catalog_note);
   if (!wal_note.empty()) {
     Warn("store " + dir_ + ": RocksDB could not replay its write-ahead log as it was (" + wal_note +
@@ -1737,7 +1755,11 @@ StatusOr<std::vector<StoredTile>> RocksDbStore::LoadTiles(const std::string& map
     if (!s.ok()) return s.WithContext("record t/" + map + "/" + TileName(t.key));
     out.push_back(std::move(t));
   }
-  SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "reading the tiles of " + Quote(map)));
+  SEMMAP_RETURN_IF_ERROR(
+      FromRocks(it->status(), "reading the tile records t/" + map + "/ (" +
+                                  (out.empty() ? std::string("at the first tile")
+                                               : "after tile " + TileName(out.back().key)) +
+                                  ")"));
   return out;
 }
 
@@ -1834,15 +1856,73 @@ StatusOr<RepairReport> RepairRocksDbStore(const std::string& dir,
   std::unique_ptr<rocksdb::Env> env = rocksdb::NewCompositeEnv(fs);
   rocksdb::Options o;
   o.env = env.get();
+  o.create_if_missing = false;
   o.write_buffer_size = options.write_buffer_bytes;
   if (options.min_blob_bytes > 0) {
     o.enable_blob_files = true;
     o.min_blob_size = options.min_blob_bytes;
+    o.enable_blob_garbage_collection = true;
   }
-  rocksdb::Status s = rocksdb::RepairDB(dir, o);
+  // RocksDB's RepairDB rebuilds the MANIFEST from the table files but forgets the blob files,
+  // so every blob reference (every scan record and big tile) would dangle afterwards. Instead:
+  // move the table files whose checksums fail out of the way, keep the logs, and let RocksDB's
+  // best-efforts recovery open the newest state whose files are all there.
+  const std::filesystem::path lost = std::filesystem::path(dir) / "lost";
+  std::vector<std::string> moved, kept_logs;
+  for (const auto& e : std::filesystem::directory_iterator(dir, ec)) {
+    const std::string name = e.path().filename().string();
+    if (e.path().extension() != ".sst") continue;
+    rocksdb::SstFileReader reader(o);
+    rocksdb::Status s = reader.Open(e.path().string());
+    if (s.ok()) s = reader.VerifyChecksum();
+    if (s.ok()) continue;
+    std::filesystem::create_directories(lost, ec);
+    std::filesystem::rename(e.path(), lost / name, ec);
+    if (ec) return Status::IoError("cannot move " + e.path().string() + " to " + lost.string());
+    moved.push_back(name + " (" + s.ToString() + ")");
+  }
+  // Best-efforts recovery does not replay write-ahead logs: copies of them are kept in lost/.
+  for (const auto& e : std::filesystem::directory_iterator(dir, ec)) {
+    if (e.path().extension() != ".log" || std::filesystem::file_size(e.path(), ec) == 0) continue;
+    std::filesystem::create_directories(lost, ec);
+    std::filesystem::copy_file(e.path(), lost / e.path().filename(),
+                               std::filesystem::copy_options::overwrite_existing, ec);
+    kept_logs.push_back(e.path().filename().string());
+  }
+  rocksdb::DB* raw = nullptr;
+  rocksdb::Status s = rocksdb::DB::Open(o, dir, &raw);
+  bool best_efforts = false;
+  if (!s.ok()) {
+    o.best_efforts_recovery = true;
+    best_efforts = true;
+    s = rocksdb::DB::Open(o, dir, &raw);
+  }
   if (!s.ok()) return FromRocks(s, "repairing store " + dir);
-  return RepairReport{"RocksDB rebuilt the store in " + dir +
-                      " from its intact files; start semmapd to see what was lost"};
+  std::unique_ptr<rocksdb::DB> db(raw);
+  rocksdb::FlushOptions flush;
+  flush.wait = true;
+  s = db->Flush(flush);
+  if (s.ok()) s = db->Close();
+  if (!s.ok()) return FromRocks(s, "repairing store " + dir);
+  std::string message = "store " + dir + " repaired: ";
+  if (moved.empty()) {
+    message += "no table file was damaged";
+  } else {
+    message += "moved the damaged table file(s) " + moved.front();
+    for (size_t i = 1; i < moved.size(); ++i) message += ", " + moved[i];
+    message += " to " + lost.string();
+  }
+  if (best_efforts) {
+    message +=
+        "; RocksDB went back to the newest state whose files are all intact" +
+        std::string(kept_logs.empty() ? ""
+                                      : " without replaying its write-ahead log (copies kept in " +
+                                            lost.string() + ")");
+  }
+  message +=
+      ". Start semmapd: it reports every acknowledged scan that is gone (DATA_LOSS, by "
+      "sequence number)";
+  return RepairReport{message};
 }
 
 }  // namespace semmap

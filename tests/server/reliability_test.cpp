@@ -732,5 +732,260 @@ TEST(ReliabilityTest, DamagedWriteAheadLogLosesScansOnlyWithALoudDataLossNamingT
   EXPECT_GT(total_lost, 0u) << "the damage hit no acknowledged scan: the test tested nothing";
 }
 
+// --- damaged records and files ------------------------------------------------------------------
+
+// A server on the real file system, stopped cleanly (every map checkpointed, the memtables
+// flushed into table and blob files).
+class PlainServer : public ServerOverFaultFs {
+ public:
+  explicit PlainServer(std::string data_dir) : ServerOverFaultFs(std::move(data_dir), nullptr) {}
+};
+
+// Ingests scans `first`.. `first + n - 1` into `map` (created when `create`), as scan ids
+// map/0.. in order.
+void Fill(ServerOverFaultFs& s, const std::string& map, uint32_t first, uint32_t n, bool create,
+          OfflineBuild* offline) {
+  if (create) ASSERT_TRUE(CreateMap(s.stub(), map).ok());
+  for (uint32_t k = 0; k < n; ++k) {
+    v1::IngestScanResponse resp;
+    const grpc::Status st = Send(s.stub(), map, ScanId(map, k), first + k, &resp);
+    ASSERT_TRUE(st.ok()) << st.error_message();
+    if (offline) offline->Add(first + k);
+  }
+}
+
+// Runs `edit` on the store's database, opened directly (the server must be stopped).
+void EditRawDb(const std::string& dir, const std::function<void(rocksdb::DB*)>& edit) {
+  rocksdb::Options o;
+  rocksdb::DB* raw = nullptr;
+  const rocksdb::Status s = rocksdb::DB::Open(o, dir, &raw);
+  ASSERT_TRUE(s.ok()) << s.ToString();
+  std::unique_ptr<rocksdb::DB> db(raw);
+  edit(db.get());
+  ASSERT_TRUE(db->Close().ok());
+}
+
+// Flips one byte of the value of the first key with `prefix` (rewritten through RocksDB, so
+// only the record is damaged, as a bit flip in a record that RocksDB's checksums missed).
+void FlipRecord(rocksdb::DB* db, const std::string& prefix) {
+  std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(rocksdb::ReadOptions()));
+  it->Seek(prefix);
+  ASSERT_TRUE(it->Valid() && it->key().starts_with(prefix)) << "no key " << prefix;
+  const std::string key = it->key().ToString();
+  std::string value = it->value().ToString();
+  it.reset();
+  value[value.size() / 2] = static_cast<char>(value[value.size() / 2] ^ 0x40);
+  ASSERT_TRUE(db->Put(rocksdb::WriteOptions(), key, value).ok());
+}
+
+// Every call on a damaged map answers DATA_LOSS naming the map and `record`; GetMap and
+// ListMaps show it as unavailable.
+void ExpectUnavailable(v1::MapService::Stub* stub, const std::string& map,
+                       const std::string& record) {
+  SCOPED_TRACE("map " + map);
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap(stub, map, &info).ok());
+  EXPECT_TRUE(info.unavailable());
+  EXPECT_NE(info.unavailable_reason().find("map '" + map + "'"), std::string::npos)
+      << info.unavailable_reason();
+  EXPECT_NE(info.unavailable_reason().find(record), std::string::npos) << info.unavailable_reason();
+  v1::QueryPointsResponse q;
+  grpc::Status st = QueryOnePoint(stub, map, &q);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::DATA_LOSS) << st.error_message();
+  EXPECT_NE(st.error_message().find(record), std::string::npos) << st.error_message();
+  v1::IngestScanResponse resp;
+  st = Send(stub, map, ScanId(map, 50), 50, &resp);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::DATA_LOSS) << st.error_message();
+  v1::ScanStatus ss;
+  st = ScanStatusBySeq(stub, map, 1, &ss);
+  EXPECT_EQ(st.error_code(), grpc::StatusCode::DATA_LOSS) << st.error_message();
+  v1::ExportMapRequest req;
+  req.set_map(map);
+  req.set_format(v1::EXPORT_FORMAT_SMAP);
+  grpc::ClientContext ctx;
+  auto reader = stub->ExportMap(&ctx, req);
+  v1::ExportChunk chunk;
+  while (reader->Read(&chunk)) {
+  }
+  EXPECT_EQ(reader->Finish().error_code(), grpc::StatusCode::DATA_LOSS);
+}
+
+// The other map is served in full: queries, ingest, and its map equals the offline one.
+void ExpectServed(ServerOverFaultFs& s, const std::string& map, uint32_t first, uint32_t n,
+                  OfflineBuild* offline) {
+  SCOPED_TRACE("map " + map);
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap(s.stub(), map, &info).ok());
+  EXPECT_FALSE(info.unavailable()) << info.unavailable_reason();
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Send(s.stub(), map, ScanId(map, n), first + n, &resp).ok());
+  EXPECT_EQ(resp.seq(), n + 1);
+  offline->Add(first + n);
+  s.server()->WaitIdle();
+  auto served = test_client::DownloadMap(s.stub(), map);
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(test_client::MapDifference(*served, offline->map()), "");
+}
+
+// One corrupt tile record and one corrupt map record (a flipped byte the record's crc32 catches)
+// used to make the whole server refuse to start. Now only those two maps are unavailable, their
+// calls answer DATA_LOSS naming the map and the record, the third map is served, `semmap status`
+// shows it (exit 4), and deleting a damaged map frees its name.
+TEST(ReliabilityTest, CorruptTileOrMapRecordMakesOnlyThatMapUnavailable) {
+  TempDir dir("semmap_corrupt_records");
+  const std::string data = dir.File("data");
+  OfflineBuild intact;
+  {
+    PlainServer s(data);
+    ASSERT_EQ(s.Start(), "");
+    Fill(s, "tiles", 0, 2, true, nullptr);
+    Fill(s, "record", 10, 2, true, nullptr);
+    Fill(s, "intact", 20, 2, true, &intact);
+    s.server()->WaitIdle();
+  }
+  EditRawDb(data, [](rocksdb::DB* db) {
+    FlipRecord(db, "t/tiles/");
+    FlipRecord(db, "m/record");
+  });
+  PlainServer s(data);
+  ASSERT_EQ(s.Start(), "") << "one damaged map does not keep the server from starting";
+  EXPECT_EQ(Health(s.channel()), 1);
+  v1::ListMapsResponse list;
+  {
+    grpc::ClientContext ctx;
+    ASSERT_TRUE(s.stub()->ListMaps(&ctx, v1::ListMapsRequest(), &list).ok());
+  }
+  ASSERT_EQ(list.maps_size(), 3) << "the damaged maps are listed";
+  ExpectUnavailable(s.stub(), "tiles", "t/tiles/(0, 0, 0)");
+  ExpectUnavailable(s.stub(), "record", "m/record");
+  ExpectServed(s, "intact", 20, 2, &intact);
+  std::string out;
+  const int rc = RunCommand(std::string(SEMMAP_CLI_PATH) +
+                                " status --server 127.0.0.1:" + std::to_string(s.server()->port()),
+                            &out);
+  EXPECT_EQ(rc, 4) << out;
+  EXPECT_NE(out.find("tiles: UNAVAILABLE: map 'tiles' is unavailable"), std::string::npos) << out;
+  EXPECT_NE(out.find("record: UNAVAILABLE"), std::string::npos) << out;
+  // CreateMap over a damaged map is refused; DeleteMap removes it and frees the name.
+  EXPECT_EQ(CreateMap(s.stub(), "tiles").error_code(), grpc::StatusCode::ALREADY_EXISTS);
+  {
+    v1::DeleteMapRequest req;
+    req.set_name("tiles");
+    v1::DeleteMapResponse resp;
+    grpc::ClientContext ctx;
+    ASSERT_TRUE(s.stub()->DeleteMap(&ctx, req, &resp).ok());
+  }
+  OfflineBuild fresh;
+  Fill(s, "tiles", 30, 2, true, &fresh);
+  s.server()->WaitIdle();
+  auto served = test_client::DownloadMap(s.stub(), "tiles");
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(test_client::MapDifference(*served, fresh.map()), "");
+}
+
+// The byte offset of `needle` in a file (npos when absent).
+size_t FindInFile(const std::filesystem::path& file, const std::string& needle) {
+  return test_client::ReadFile(file).find(needle);
+}
+
+void FlipBytes(const std::filesystem::path& file, size_t offset, size_t n) {
+  std::fstream f(file, std::ios::in | std::ios::out | std::ios::binary);
+  std::string bytes(n, '\0');
+  f.seekg(static_cast<std::streamoff>(offset));
+  f.read(bytes.data(), static_cast<std::streamsize>(n));
+  for (char& c : bytes) c = static_cast<char>(c ^ 0xFF);
+  f.seekp(static_cast<std::streamoff>(offset));
+  f.write(bytes.data(), static_cast<std::streamsize>(n));
+  ASSERT_TRUE(f.good());
+}
+
+// A damaged RocksDB data file: bytes flipped inside one map's tile in the blob file that holds
+// the tiles of both maps (RocksDB checks each blob record on its own). The map whose tile it is
+// is unavailable with a DATA_LOSS naming the map and the file; the other map is served.
+TEST(ReliabilityTest, DamagedBlobFileMakesOnlyTheMapWhoseRecordItHoldsUnavailable) {
+  TempDir dir("semmap_damaged_blob");
+  const std::string data = dir.File("data");
+  OfflineBuild intact;
+  {
+    PlainServer s(data);
+    ASSERT_EQ(s.Start(), "");
+    Fill(s, "damaged", 0, 3, true, nullptr);
+    Fill(s, "intact", 20, 3, true, &intact);
+    s.server()->WaitIdle();
+  }
+  // The damaged map's tile: its key is stored in its blob record, right before the value.
+  std::filesystem::path blob;
+  size_t at = std::string::npos;
+  for (const auto& e : std::filesystem::directory_iterator(data)) {
+    if (e.path().extension() != ".blob") continue;
+    const size_t found = FindInFile(e.path(), "t/damaged/");
+    if (found != std::string::npos) blob = e.path(), at = found;
+  }
+  ASSERT_FALSE(blob.empty()) << "no blob file holds the tile of 'damaged'";
+  FlipBytes(blob, at + 200, 16);
+  PlainServer s(data);
+  ASSERT_EQ(s.Start(), "");
+  ExpectUnavailable(s.stub(), "damaged", "tile records t/damaged/");
+  ExpectServed(s, "intact", 20, 3, &intact);
+}
+
+// When RocksDB itself cannot open the store (a table file's footer destroyed), the server does
+// not start, and says how to repair the store and what that loses. `semmap store repair` then
+// rebuilds it from the intact files, and the next start serves the map in them and reports the
+// map whose records were in the destroyed file, with its acknowledged scans, as lost.
+TEST(ReliabilityTest, StoreRocksDbCannotOpenNamesTheRepairAndTheRepairReportsWhatWasLost) {
+  TempDir dir("semmap_unopenable");
+  const std::string data = dir.File("data");
+  OfflineBuild early;
+  {
+    PlainServer s(data);
+    ASSERT_EQ(s.Start(), "");
+    Fill(s, "early", 0, 2, true, &early);
+    s.server()->WaitIdle();
+  }  // its records are flushed into a table file of their own
+  {
+    PlainServer s(data);
+    ASSERT_EQ(s.Start(), "");
+    Fill(s, "late", 10, 2, true, nullptr);
+    s.server()->WaitIdle();
+  }  // and these into a newer one
+  std::filesystem::path newest;
+  for (const auto& e : std::filesystem::directory_iterator(data)) {
+    if (e.path().extension() != ".sst") continue;
+    if (newest.empty() || e.path().filename() > newest.filename()) newest = e.path();
+  }
+  ASSERT_FALSE(newest.empty());
+  const size_t size = std::filesystem::file_size(newest);
+  FlipBytes(newest, size - 8, 8);  // the footer's magic number
+  {
+    PlainServer s(data);
+    const std::string err = s.Start();
+    ASSERT_NE(err, "") << "RocksDB opened a store with a destroyed table file";
+    EXPECT_NE(err.find("DATA_LOSS"), std::string::npos) << err;
+    EXPECT_NE(err.find("semmap store repair --data-dir " + data), std::string::npos) << err;
+    EXPECT_NE(err.find("reported lost"), std::string::npos) << err;
+  }
+  std::string out;
+  int rc = RunCommand(std::string(SEMMAP_CLI_PATH) + " store repair --data-dir " + data, &out);
+  ASSERT_EQ(rc, 0) << out;
+  PlainServer s(data);
+  ASSERT_EQ(s.Start(), "");
+  v1::MapInfo info;
+  ASSERT_TRUE(GetMap(s.stub(), "late", &info).ok());
+  EXPECT_TRUE(info.unavailable());
+  EXPECT_NE(info.unavailable_reason().find("gone from the store"), std::string::npos)
+      << info.unavailable_reason();
+  EXPECT_EQ(info.scans_lost(), 2u);
+  EXPECT_EQ(std::vector<uint64_t>(info.lost_seqs().begin(), info.lost_seqs().end()),
+            (std::vector<uint64_t>{1, 2}));
+  ExpectServed(s, "early", 0, 2, &early);
+  rc = RunCommand(std::string(SEMMAP_CLI_PATH) +
+                      " status --server 127.0.0.1:" + std::to_string(s.server()->port()),
+                  &out);
+  EXPECT_EQ(rc, 4) << out;
+  EXPECT_NE(out.find("late: DATA_LOSS: 2 acknowledged scan(s) lost, seq 1-2"), std::string::npos)
+      << out;
+}
+
 }  // namespace
 }  // namespace semmap::server

@@ -70,13 +70,15 @@ StatusOr<std::unique_ptr<MapStore>> OpenRocksDbStore(const std::string& dir,
 
 /// What RepairRocksDbStore did.
 struct RepairReport {
-  std::string message;  ///< what RocksDB's repair said, for the operator
+  std::string message;  ///< what was moved and recovered, for the operator
 };
 
-/// Rebuilds a store that RocksDB cannot open (rocksdb::RepairDB): it keeps every record of the
-/// intact table, blob and log files and drops what it cannot read. Scans whose records were in
-/// the damaged parts are reported as lost (DATA_LOSS, by sequence number) the next time the store
-/// opens, from its catalog. The store must not be open; FAILED_PRECONDITION when it is.
+/// Repairs a store RocksDB cannot open: moves the table files whose checksums fail to
+/// `dir/lost`, keeps copies of the write-ahead logs there, and opens the newest state whose files
+/// are all intact (RocksDB's best-efforts recovery, which does not replay the logs; RocksDB's
+/// RepairDB is not used, since it forgets the blob files that hold scan records and big tiles).
+/// The acknowledged scans that are gone are then reported lost (DATA_LOSS, by sequence number)
+/// the next time the store opens, from its catalog. FAILED_PRECONDITION while the store is open.
 StatusOr<RepairReport> RepairRocksDbStore(const std::string& dir,
                                           const RocksDbStoreOptions& options = {});
 
