@@ -3,6 +3,7 @@
 // injection, and the shared record codec.
 #include <fcntl.h>
 #include <rocksdb/db.h>
+#include <rocksdb/write_batch.h>
 #include <signal.h>
 #include <sys/types.h>
 #include <unistd.h>
@@ -336,6 +337,89 @@ TEST(RocksDbStoreTest, OpenWithoutCreateIfMissingReportsAMissingStore) {
   s = OpenRocksDbStore(dir.path, o);
   EXPECT_EQ(s.status().code(), StatusCode::kNotFound) << s.status().ToString();
   EXPECT_TRUE(std::filesystem::is_empty(dir.path)) << "nothing was created in an empty directory";
+}
+
+// The catalog beside the database records every acknowledgement (docs/formats.md, "The store
+// catalog"): journal entries the store no longer holds are lost scans, reported by number and
+// client id, DATA_LOSS when read, never numbered again, and still reported after a restart.
+TEST(RocksDbStoreTest, AcknowledgedEntriesMissingFromTheStoreAreLostScansNeverRenumbered) {
+  ScopedDir dir(NewTempPath("lost"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    for (int i = 1; i <= 5; ++i) {
+      ASSERT_TRUE(store->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).ok());
+    }
+  }
+  // What a write-ahead log cut short at recovery leaves: the last two appends are gone.
+  WithRawDb(dir.path, [](rocksdb::DB* db) {
+    rocksdb::WriteBatch batch;
+    for (uint64_t seq : {4, 5}) {
+      for (char kind : {'j', 's', 'q'}) batch.Delete(JournalKeyBytes(kind, "m", seq));
+      batch.Delete("i/m/s" + std::to_string(seq));
+    }
+    ASSERT_TRUE(db->Write(rocksdb::WriteOptions(), &batch).ok());
+  });
+  for (int open = 0; open < 2; ++open) {
+    SCOPED_TRACE("open " + std::to_string(open + 1));
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    auto info = store->GetMap("m");
+    ASSERT_TRUE(info.ok()) << info.status().ToString();
+    EXPECT_TRUE(info->damage.ok()) << info->damage.ToString();
+    ASSERT_EQ(info->lost_scans.size(), 2u);
+    EXPECT_EQ(info->lost_scans[0].seq, 4u);
+    EXPECT_EQ(info->lost_scans[0].client_scan_id, "s4");
+    EXPECT_EQ(info->lost_scans[1].seq, 5u);
+    EXPECT_FALSE(info->loss_reason.empty());
+    EXPECT_EQ(info->last_seq, open == 0 ? 5u : 6u) << "the lost numbers stay taken";
+    const Status gone = store->GetScan("m", 5).status();
+    EXPECT_EQ(gone.code(), StatusCode::kDataLoss) << gone.ToString();
+    EXPECT_NE(gone.message().find("scan 5 ('s5')"), std::string::npos) << gone.ToString();
+    EXPECT_EQ(store->GetScanState("m", 4).status().code(), StatusCode::kDataLoss);
+    EXPECT_EQ(store->GetScan("m", 9).status().code(), StatusCode::kNotFound);
+    ASSERT_TRUE(store->GetScan("m", 3).ok());
+    if (open == 0) {
+      auto next = store->AppendScan("m", "s6", SmallTestScan(6));
+      ASSERT_TRUE(next.ok());
+      EXPECT_EQ(next->seq, 6u);
+    }
+  }
+  // Deleting the map clears the loss with it.
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_TRUE(store->DeleteMap("m").ok());
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  EXPECT_TRUE(store->GetMap("m")->lost_scans.empty());
+  EXPECT_EQ(store->AppendScan("m", "s1", SmallTestScan(1))->seq, 1u);
+}
+
+// A catalog whose last record was cut short (a power cut while it was appended, before the
+// acknowledgement) claims nothing the journal does not hold: no scan is reported lost.
+TEST(RocksDbStoreTest, CatalogWithATornLastRecordReportsNoLoss) {
+  ScopedDir dir(NewTempPath("torn_catalog"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    for (int i = 1; i <= 3; ++i) {
+      ASSERT_TRUE(store->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).ok());
+    }
+  }
+  const std::filesystem::path catalog = std::filesystem::path(dir.path) / "semmap-catalog";
+  ASSERT_TRUE(std::filesystem::exists(catalog));
+  std::filesystem::resize_file(catalog, std::filesystem::file_size(catalog) - 3);
+  std::string warnings;
+  RocksDbStoreOptions o;
+  o.on_warning = [&](const std::string& w) { warnings += w + "\n"; };
+  auto store = OpenRocksDbStore(dir.path, o);
+  ASSERT_TRUE(store.ok()) << store.status().ToString();
+  auto info = (*store)->GetMap("m");
+  ASSERT_TRUE(info.ok());
+  EXPECT_TRUE(info->lost_scans.empty());
+  EXPECT_EQ(info->last_seq, 3u);
+  EXPECT_NE(warnings.find("not a whole record"), std::string::npos) << warnings;
+  EXPECT_EQ((*store)->AppendScan("m", "s4", SmallTestScan(4))->seq, 4u);
 }
 
 TEST(RocksDbStoreTest, CapabilitiesSayDurableAndNotShared) {
