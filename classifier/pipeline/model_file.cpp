@@ -153,10 +153,10 @@ StatusOr<std::string> Classifier::SaveToBytes() const {
   return out;
 }
 
-Status Classifier::Save(const std::string& path) const {
+Status Classifier::Save(const std::string& path, FileEnv* env) const {
   SEMMAP_ASSIGN_OR_RETURN(std::string bytes, SaveToBytes());
-  // Written to a temporary file, synced and renamed (and the folder synced), like map files.
-  return DefaultFileEnv()->WriteFileAtomic(path, bytes);
+  if (env == nullptr) env = DefaultFileEnv();
+  return env->WriteFileAtomic(path, bytes).WithContext("model file " + path);
 }
 
 StatusOr<Classifier> Classifier::Load(const std::string& path, const ConfigAdjust& adjust) {

@@ -120,6 +120,18 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_scans_integrated(e.integrated_seq);
     out->set_scans_failed(e.failed);
   }
+  if (!e.lost_scans.empty()) {
+    out->set_scans_lost(e.lost_scans.size());
+    for (size_t i = 0; i < e.lost_scans.size() && i < 1000; ++i) {
+      out->add_lost_seqs(e.lost_scans[i].seq);
+    }
+    out->set_loss_reason(e.loss_reason);
+  }
+  if (!e.unavailable.ok()) {  // no map in memory: nothing more to report
+    out->set_unavailable(true);
+    out->set_unavailable_reason(e.unavailable.message());
+    return;
+  }
   std::shared_lock<std::shared_mutex> lock(e.map_mu);
   const MemoryUsage m = e.map->Memory();
   out->set_tiles(static_cast<uint32_t>(e.map->NumTiles()));
@@ -152,7 +164,8 @@ grpc::Status MapServiceImpl::GetMap(grpc::ServerContext* ctx, const v1::GetMapRe
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kGetMap, req->name(), &caller); !denied.ok()) return denied;
-  auto entry = registry_->Get(req->name());
+  // Unavailable maps too: their info says why.
+  auto entry = registry_->GetAny(req->name());
   if (!entry.ok()) return ToGrpcStatus(entry.status());
   FillInfo(**entry, resp);
   HideUnreadable(caller, resp);
@@ -250,7 +263,16 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   const uint64_t unmapped = scan->unmapped_labels;
   auto r = registry_->Ingest(*entry, assembler.client_scan_id(), std::move(*scan));
   if (!r.ok()) {
-    return Refused(ctx, r.status(), r.status().code() == StatusCode::kResourceExhausted);
+    // The retry hint only where a retry can succeed: a full queue drains in moments; a store
+    // that is recovering from a failed write (a full disk) may take writes again later; a store
+    // stopped after a failed sync does not until a restart (no hint).
+    if (r.status().code() == StatusCode::kResourceExhausted) {
+      ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
+    } else if (r.status().code() == StatusCode::kIoError &&
+               registry_->store()->Health().writes == StoreWrites::kRecovering) {
+      ctx->AddTrailingMetadata(kRetryAfterMsKey, "5000");
+    }
+    return ToGrpcStatus(r.status());
   }
   resp->set_seq(r->seq);
   resp->set_duplicate(r->duplicate);
@@ -275,6 +297,12 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
     auto found = registry_->store()->FindScanId(req->map(), req->client_scan_id());
     if (!found.ok()) return ToGrpcStatus(found.status());
     if (!*found) {
+      // An acknowledged scan the store lost: the store's DATA_LOSS for its number says so.
+      for (const LostScan& l : (*entry)->lost_scans) {
+        if (l.client_scan_id == req->client_scan_id()) {
+          return ToGrpcStatus(registry_->ScanStateOf(*entry, l.seq).status());
+        }
+      }
       return grpc::Status(grpc::StatusCode::NOT_FOUND,
                           "no scan '" + req->client_scan_id() + "' in map '" + req->map() + "'");
     }

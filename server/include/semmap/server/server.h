@@ -10,6 +10,10 @@
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
+namespace rocksdb {
+class FileSystem;
+}  // namespace rocksdb
+
 namespace semmap::server {
 
 struct ServerOptions {
@@ -97,6 +101,11 @@ struct ServerOptions {
   /// map, under the map's lock; what it throws is handled like a failure of the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
 
+  /// Test-only: the file system under the store (null: the real one). The reliability tests
+  /// pass a fault-injecting one (tests/support/fault_fs.h) to cut the power or fail the disk
+  /// under a running server. Not a flag or config key.
+  std::shared_ptr<rocksdb::FileSystem> test_file_system;
+
   /// INVALID_ARGUMENT for a bad value, naming the option and its limit; also when `listen` is
   /// not a loopback address and TLS or tokens are missing, unless `insecure`. Reads no file.
   Status Validate() const;
@@ -112,7 +121,12 @@ class Server {
   /// integrated) and starts serving. FAILED_PRECONDITION when the data directory is in use by
   /// another server; UNAVAILABLE-like IO_ERROR when the address cannot be bound; INVALID_ARGUMENT
   /// or NOT_FOUND naming the flag for an unusable TLS or token file (checked before the store
-  /// is opened).
+  /// is opened); DATA_LOSS (saying how to repair it) when RocksDB cannot open the store. A map
+  /// whose records do not read is served as unavailable, the others as usual.
+  ///
+  /// Health checking reports SERVING once started, and NOT_SERVING from shutdown on, or from
+  /// the moment the store stops taking writes after a failed sync (fail-stop: ingest answers
+  /// UNAVAILABLE, queries are still answered, a restart on the repaired disk recovers).
   static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
 
   /// The bound port.
