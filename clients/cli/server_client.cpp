@@ -86,7 +86,8 @@ const char* GrpcCodeName(grpc::StatusCode code) {
 int FailRpc(const grpc::Status& s, const std::string& server) {
   std::string text = s.error_message();
   if (s.error_code() == grpc::StatusCode::UNAVAILABLE) {
-    text = "cannot reach the server at " + server + ": " + text;
+    // Both an unreachable server and one that answers so (shutting down, a failed disk).
+    text = "the server at " + server + " is unavailable: " + text;
   } else if (s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) {
     text = "the server at " + server + " did not answer in time: " + text;
   }
