@@ -27,3 +27,8 @@ target_link_libraries(semmap_mapstore
           RocksDB::rocksdb)
 target_compile_options(semmap_mapstore PRIVATE ${SEMMAP_WARNINGS})
 # PCL headers are slow to compile: only src/readers_pcl.cpp includes them.
+
+# The command-line flags of a ParamSet (semmap/mapstore/params_cli.h, header-only): for the
+# programs that parse flags; the libraries never depend on CLI11.
+add_library(semmap_params_cli INTERFACE)
+target_link_libraries(semmap_params_cli INTERFACE semmap_mapstore CLI11::CLI11)

@@ -10,7 +10,8 @@ semmap_add_test(mapstore_test
     mapstore/export_test.cpp
     mapstore/real_data_map_test.cpp
     mapstore/store_test.cpp
-  LIBS semmap_mapstore ${PCL_LIBRARIES}
+    mapstore/params_test.cpp
+  LIBS semmap_mapstore semmap_params_cli ${PCL_LIBRARIES}
   COSTS RealDataMapTest.ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly=56
         RealDataMapTest.KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel=17)
 
