@@ -1393,7 +1393,14 @@ Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*
   uint64_t seq = last_seq;
   uint64_t generation = 0;
   {
-    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    StatusOr<DbUse> use = UseDb();
+    if (!use.ok()) {
+      // Every writer of the group gets the error: Run() answers each with its own status, and
+      // an untouched one would read as a success with sequence number 0.
+      for (Writer* x : group) x->status = use.status();
+      return use.status();
+    }
+    DbUse db = std::move(*use);
     for (Writer* x : group) {
       const std::string& id = *x->client_scan_id;
       auto g = in_group.find(id);
