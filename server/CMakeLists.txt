@@ -13,12 +13,13 @@ add_library(semmap_server
   src/classify_service.cpp
   src/retry_after.cpp
   src/admission.cpp
+  src/server_params.cpp
   src/tls.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(semmap_server
-  PUBLIC semmap_mapstore semmap_planner CLI11::CLI11
+  PUBLIC semmap_mapstore semmap_planner semmap_params_cli
   PRIVATE semmap_classifier
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)

@@ -26,67 +26,17 @@ Status ServerOptions::Validate() const {
   if (listen.empty() || listen.find(':') == std::string::npos) {
     return Status::InvalidArgument("--listen must be HOST:PORT (got '" + listen + "')");
   }
-  if (workers < 1 || workers > 64) return Status::InvalidArgument("workers must be 1..64");
-  if (queue_capacity < 1) return Status::InvalidArgument("queue_capacity must be >= 1");
-  if (checkpoint_every_scans < 1) {
-    return Status::InvalidArgument("checkpoint_every_scans must be >= 1");
-  }
-  if (!(checkpoint_interval_s > 0)) return Status::InvalidArgument("checkpoint_interval_s must be > 0");
-  if (!(shutdown_grace_s >= 0)) return Status::InvalidArgument("shutdown_grace_s must be >= 0");
-  if (max_receive_message_bytes < (1 << 20)) {
-    return Status::InvalidArgument("max_receive_message_bytes must be >= 1 MiB");
-  }
-  if (max_points_per_block < 1 || max_points_per_scan < max_points_per_block) {
-    return Status::InvalidArgument("need 1 <= max_points_per_block <= max_points_per_scan");
+  // Every option's own range (server_params.cpp), then what relates options to each other.
+  SEMMAP_RETURN_IF_ERROR(ServerParams().Validate(*this));
+  if (max_points_per_scan < max_points_per_block) {
+    return Status::InvalidArgument("max_points_per_block must be <= max_points_per_scan");
   }
   // A full block of float xyz plus labels must fit one message.
   if (static_cast<int64_t>(max_points_per_block) * 40 > max_receive_message_bytes) {
     return Status::InvalidArgument("max_points_per_block x 40 bytes exceeds max_receive_message_bytes");
   }
-  if (max_classify_points < 1) return Status::InvalidArgument("max_classify_points must be >= 1");
-  if (max_concurrent_classify < 1) {
-    return Status::InvalidArgument("max_concurrent_classify must be >= 1");
-  }
-  if (max_model_bytes < 1) return Status::InvalidArgument("max_model_bytes must be >= 1");
-  auto at_least = [](int64_t v, int64_t min, const char* name) {
-    return v >= min ? Status::Ok()
-                    : Status::InvalidArgument(std::string(name) + " must be >= " +
-                                              std::to_string(min) + " (got " +
-                                              std::to_string(v) + ")");
-  };
-  for (auto [v, name] : {std::pair<int64_t, const char*>{max_concurrent_ingest, "max_concurrent_ingest"},
-                         {max_concurrent_plan, "max_concurrent_plan"},
-                         {max_concurrent_traversable, "max_concurrent_traversable"},
-                         {max_concurrent_region, "max_concurrent_region"},
-                         {max_concurrent_export, "max_concurrent_export"},
-                         {max_concurrent_upload, "max_concurrent_upload"},
-                         {max_concurrent_streams, "max_concurrent_streams"},
-                         {grpc_max_threads, "grpc_max_threads"}}) {
-    SEMMAP_RETURN_IF_ERROR(at_least(v, 1, name));
-  }
-  SEMMAP_RETURN_IF_ERROR(at_least(max_inflight_bytes, 1 << 20, "max_inflight_bytes"));
-  SEMMAP_RETURN_IF_ERROR(at_least(max_stream_bytes, 1 << 20, "max_stream_bytes"));
-  SEMMAP_RETURN_IF_ERROR(at_least(max_answer_bytes, 1 << 16, "max_answer_bytes"));
-  SEMMAP_RETURN_IF_ERROR(at_least(grpc_memory_bytes, 16 << 20, "grpc_memory_bytes"));
-  SEMMAP_RETURN_IF_ERROR(at_least(max_scan_ray_voxels, 1, "max_scan_ray_voxels"));
-  SEMMAP_RETURN_IF_ERROR(at_least(max_scan_map_bytes, 1 << 20, "max_scan_map_bytes"));
-  SEMMAP_RETURN_IF_ERROR(at_least(max_queued_scan_bytes, 0, "max_queued_scan_bytes"));
   if (max_stream_bytes > max_inflight_bytes) {
     return Status::InvalidArgument("max_stream_bytes must be <= max_inflight_bytes");
-  }
-  for (auto [v, name] : {std::pair<double, const char*>{stream_idle_timeout_s, "stream_idle_timeout_s"},
-                         {stream_timeout_s, "stream_timeout_s"},
-                         {keepalive_time_s, "keepalive_time_s"},
-                         {keepalive_timeout_s, "keepalive_timeout_s"}}) {
-    if (!(v > 0) || !std::isfinite(v)) {
-      return Status::InvalidArgument(std::string(name) + " must be a finite value > 0");
-    }
-  }
-  for (auto [v, name] : {std::pair<double, const char*>{max_connection_idle_s, "max_connection_idle_s"},
-                         {max_connection_age_s, "max_connection_age_s"}}) {
-    if (!(v >= 0) || !std::isfinite(v)) {
-      return Status::InvalidArgument(std::string(name) + " must be a finite value >= 0 (0: none)");
-    }
   }
   if (tls_cert.empty() != tls_key.empty()) {
     return Status::InvalidArgument("--tls-cert and --tls-key go together (got only " +

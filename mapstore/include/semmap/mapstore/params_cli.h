@@ -32,13 +32,19 @@ void AddParamFlags(CLI::App& app, const ParamSet<T>& set, T* target, const T& de
           },
           help);
     } else {
+      std::string type = p.type == Type::kInt ? "INT" : p.type == Type::kDouble ? "NUMBER" : "TEXT";
+      if (p.type == Type::kEnum) {
+        type.clear();
+        for (const std::string& c : p.choices) type += (type.empty() ? "" : "|") + c;
+      }
       app.add_option_function<std::string>(
-          flag,
-          [&p, target, flag](const std::string& text) {
-            const Status s = p.set(target, text);
-            if (!s.ok()) throw CLI::ValidationError(flag, s.message());
-          },
-          help);
+             flag,
+             [&p, target, flag](const std::string& text) {
+               const Status s = p.set(target, text);
+               if (!s.ok()) throw CLI::ValidationError(flag, s.message());
+             },
+             help)
+          ->type_name(type);
     }
   }
 }

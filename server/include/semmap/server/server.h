@@ -7,6 +7,7 @@
 #include <memory>
 #include <string>
 
+#include "semmap/mapstore/params.h"
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
@@ -16,71 +17,37 @@ class FileSystem;
 
 namespace semmap::server {
 
+/// semmapd's options. Each one's meaning, range, flag and config key are declared once, in
+/// ServerParams() (server/src/server_params.cpp); the defaults are the initializers here.
 struct ServerOptions {
-  /// HOST:PORT to listen on; port 0 picks a free one (see Server::port()).
   std::string listen = "127.0.0.1:50051";
-  /// Where the embedded store (RocksDB) keeps everything. Required.
-  std::string data_dir;
-  /// Threads that integrate scans (each map's scans are integrated in journal order, one at a
-  /// time; different maps in parallel).
+  std::string data_dir;  // required
   int workers = 2;
-  /// Scans acknowledged but not yet integrated, over all maps. When full, IngestScan fails fast
-  /// with RESOURCE_EXHAUSTED and a retry hint.
   int queue_capacity = 32;
-  /// A checkpoint (dirty tiles + journal states, one atomic write) after this many integrated
-  /// scans of a map, or this long after its first uncheckpointed scan, and at shutdown.
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
-  /// How long in-flight calls get to finish on shutdown before they are cancelled.
+  int64_t max_queued_scan_bytes = int64_t{256} << 20;
   double shutdown_grace_s = 5.0;
-  /// gRPC's receive limit, set explicitly (a point block of the maximum size fits).
   int max_receive_message_bytes = 32 << 20;
-  /// Points per IngestScan block / scan.
   int max_points_per_block = 1 << 18;
   int max_points_per_scan = 4'000'000;
-  /// Voxels per QueryRegion page at most.
   int max_region_page = 100'000;
-  /// Points of one ClassifyScan call; ClassifyScan calls classifying at once (more are
-  /// RESOURCE_EXHAUSTED with a retry hint); bytes of one uploaded model file.
   int max_classify_points = 2'000'000;
-  int max_concurrent_classify = 2;
   int64_t max_model_bytes = int64_t{256} << 20;
-  /// TLS (docs/server.md, "TLS and tokens"): PEM files of the server's certificate chain and its
-  /// unencrypted private key; both or neither. With `tls_client_ca` (a PEM file of CA
-  /// certificates; needs the other two) every client must present a certificate signed by one
-  /// of them (mTLS).
-  std::string tls_cert;
-  std::string tls_key;
-  std::string tls_client_ca;
-  /// The token file (`NAME SCOPE MAPS SHA256` a line): every MapService call then needs
-  /// `authorization: Bearer TOKEN` of a listed token whose scope and map patterns allow it.
-  /// Empty: no tokens (every call allowed; loopback only unless `insecure`).
-  std::string auth_tokens_file;
-  /// Serve on an address other than loopback without TLS and tokens (a warning at start).
-  bool insecure = false;
-
-  // ---- Admission limits (docs/reliability.md, "Limits"): each checked before the work it
-  // bounds; a call over one gets RESOURCE_EXHAUSTED (with a retry hint where a retry can succeed).
-  /// Bytes that the bodies of all calls in flight may hold together: scans being received by
-  /// IngestScan and ClassifyScan, model files being uploaded.
   int64_t max_inflight_bytes = int64_t{1} << 30;
-  /// Bytes one such call may hold.
   int64_t max_stream_bytes = int64_t{512} << 20;
-  /// Bytes of one QueryPoints answer.
   int64_t max_answer_bytes = int64_t{64} << 20;
-  /// A client stream (IngestScan, ClassifyScan, UploadModel) that sends nothing for this long,
-  /// or is open for longer than stream_timeout_s, is closed with DEADLINE_EXCEEDED.
   double stream_idle_timeout_s = 30.0;
   double stream_timeout_s = 600.0;
-  /// Calls of one RPC running at once; more are RESOURCE_EXHAUSTED with a retry hint.
   int max_concurrent_ingest = 32;
+  int max_concurrent_classify = 2;
   int max_concurrent_plan = 4;
   int max_concurrent_traversable = 2;
   int max_concurrent_region = 8;
   int max_concurrent_export = 2;
   int max_concurrent_upload = 2;
-  /// gRPC's own limits: the memory of its buffers (ResourceQuota), its handler threads,
-  /// concurrent streams per connection, keepalive pings and connection ages (0: no limit).
+  int64_t max_scan_ray_voxels = 2'000'000'000;
+  int64_t max_scan_map_bytes = int64_t{1} << 30;
   int64_t grpc_memory_bytes = int64_t{2} << 30;
   int grpc_max_threads = 256;
   int max_concurrent_streams = 100;
@@ -88,19 +55,13 @@ struct ServerOptions {
   double keepalive_timeout_s = 20.0;
   double max_connection_idle_s = 0.0;
   double max_connection_age_s = 0.0;
-  /// The work and memory one scan may cause (EstimateScanCost; docs/reliability.md, "Poison
-  /// scans"): the voxels its rays may cross, and the bytes it may add to the map. A scan over
-  /// either is refused at ingest with OUT_OF_RANGE.
-  int64_t max_scan_ray_voxels = 2'000'000'000;
-  int64_t max_scan_map_bytes = int64_t{1} << 30;
-  /// Bytes of queued scans kept in memory for the workers; beyond it they are read back from the
-  /// journal when their turn comes.
-  int64_t max_queued_scan_bytes = int64_t{256} << 20;
+  std::string tls_cert, tls_key, tls_client_ca;  // docs/server.md, "TLS and tokens"
+  std::string auth_tokens_file;
+  bool insecure = false;
 
   /// Tests only (no flag): called by the ingest worker right after each scan was fused into the
   /// map, under the map's lock; what it throws is handled like a failure of the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
-
   /// Test-only: the file system under the store (null: the real one). The reliability tests
   /// pass a fault-injecting one (tests/support/fault_fs.h) to cut the power or fail the disk
   /// under a running server. Not a flag or config key.
@@ -110,6 +71,9 @@ struct ServerOptions {
   /// not a loopback address and TLS or tokens are missing, unless `insecure`. Reads no file.
   Status Validate() const;
 };
+
+/// The declaration of every ServerOptions field that has a flag: its name, doc and range.
+const ParamSet<ServerOptions>& ServerParams();
 
 /// A running server: the gRPC MapService, health checking and reflection on `listen` (over TLS
 /// when configured; health and reflection answer without a token), the store in `data_dir`, the
