@@ -19,6 +19,9 @@ option(SEMMAP_BUILD_SLOW_TESTS "Build the test binaries labelled slow" ON)
 # or two. Used when the compiler accepts -fuse-ld=lld (Debian's lld package).
 option(SEMMAP_USE_LLD "Link with lld when it is available" ON)
 set(SEMMAP_SANITIZE "" CACHE STRING "Sanitizers to build with: empty, address (ASan+UBSan) or thread")
+# The libFuzzer targets of tests/fuzz and their CTest runs (label fuzz); needs clang and
+# SEMMAP_SANITIZE=address (docs/reliability.md, "Fuzzing").
+option(SEMMAP_BUILD_FUZZERS "Build the libFuzzer targets in tests/fuzz" OFF)
 
 find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)
@@ -53,6 +56,16 @@ elseif(SEMMAP_SANITIZE STREQUAL "thread")
   add_link_options(-fsanitize=thread)
 elseif(NOT SEMMAP_SANITIZE STREQUAL "")
   message(FATAL_ERROR "SEMMAP_SANITIZE must be empty, address or thread")
+endif()
+if(SEMMAP_BUILD_FUZZERS)
+  if(NOT CMAKE_CXX_COMPILER_ID STREQUAL "Clang" OR NOT SEMMAP_SANITIZE STREQUAL "address")
+    message(FATAL_ERROR "SEMMAP_BUILD_FUZZERS needs clang (-DCMAKE_CXX_COMPILER=clang++-14 "
+                        "-DCMAKE_C_COMPILER=clang-14) and -DSEMMAP_SANITIZE=address")
+  endif()
+  # Coverage for libFuzzer in everything the targets link; the targets themselves link its
+  # runtime (-fsanitize=fuzzer). The tests of such a build run as usual: without libFuzzer the
+  # instrumentation's callbacks are the sanitizer runtime's empty defaults.
+  add_compile_options(-fsanitize=fuzzer-no-link)
 endif()
 
 # Every dependency comes from Debian 12's packages (scripts/install-deps installs them).
@@ -94,6 +107,11 @@ endif()
 if(SEMMAP_BUILD_BENCH)
   find_package(benchmark REQUIRED)
   add_subdirectory(bench)
+endif()
+
+if(SEMMAP_BUILD_FUZZERS)
+  enable_testing()
+  add_subdirectory(tests/fuzz)
 endif()
 
 # Sanitizer Debug builds: the targets whose tests spend their time in arithmetic (Eigen, ray
