@@ -48,3 +48,15 @@ semmap_add_fuzzer(threedtk SOURCES threedtk_fuzzer.cpp LIBS semmap_mapstore DICT
 semmap_add_fuzzer(server_config SOURCES server_config_fuzzer.cpp LIBS semmap_server
                   DICT server_config.dict)
 target_include_directories(server_config_fuzzer PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
+
+# The RPC handlers, through an in-process gRPC server (rpc_harness.h).
+add_library(semmap_rpc_fuzz_harness STATIC rpc_harness.cpp)
+target_include_directories(semmap_rpc_fuzz_harness
+  PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/server/src)
+target_link_libraries(semmap_rpc_fuzz_harness
+  PUBLIC semmap_server semmap_classifier semmap_proto spdlog::spdlog Threads::Threads)
+target_compile_options(semmap_rpc_fuzz_harness PRIVATE ${SEMMAP_WARNINGS})
+foreach(rpc admin ingest query_points query_region export_map watch_map traversable plan_path
+        upload_model classify_scan)
+  semmap_add_fuzzer(rpc_${rpc} SOURCES rpc_${rpc}_fuzzer.cpp LIBS semmap_rpc_fuzz_harness)
+endforeach()
