@@ -60,3 +60,9 @@ foreach(rpc admin ingest query_points query_region export_map watch_map traversa
         upload_model classify_scan)
   semmap_add_fuzzer(rpc_${rpc} SOURCES rpc_${rpc}_fuzzer.cpp LIBS semmap_rpc_fuzz_harness)
 endforeach()
+
+# Writes the seed corpora (corpus/README.md); not part of the tests.
+add_executable(fuzz_corpus_gen EXCLUDE_FROM_ALL corpus_gen.cpp)
+target_link_libraries(fuzz_corpus_gen PRIVATE semmap_rpc_fuzz_harness semmap_mapstore
+                                              ${PCL_LIBRARIES})
+target_compile_options(fuzz_corpus_gen PRIVATE ${SEMMAP_WARNINGS})
