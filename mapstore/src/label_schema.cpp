@@ -28,6 +28,45 @@ bool IsValidClassName(const std::string& name) {
   });
 }
 
+// The offset of the first byte of `s` that is not part of well-formed UTF-8 text without control
+// characters, or npos. Schema names go into JSON (map files, records, the API), which must be
+// UTF-8: a name that is not made the JSON writer throw.
+size_t FirstBadNameByte(const std::string& s) {
+  size_t i = 0;
+  while (i < s.size()) {
+    const auto b = static_cast<unsigned char>(s[i]);
+    if (b < 0x80) {
+      if (b < 0x20 || b == 0x7F) return i;
+      ++i;
+      continue;
+    }
+    // Lead byte: the sequence length and the range of its second byte (no overlong forms, no
+    // surrogates, nothing above U+10FFFF).
+    size_t n = 0;
+    unsigned char lo = 0x80, hi = 0xBF;
+    if (b >= 0xC2 && b <= 0xDF) {
+      n = 2;
+    } else if (b >= 0xE0 && b <= 0xEF) {
+      n = 3;
+      if (b == 0xE0) lo = 0xA0;
+      if (b == 0xED) hi = 0x9F;
+    } else if (b >= 0xF0 && b <= 0xF4) {
+      n = 4;
+      if (b == 0xF0) lo = 0x90;
+      if (b == 0xF4) hi = 0x8F;
+    } else {
+      return i;
+    }
+    if (i + n > s.size()) return i;
+    for (size_t k = 1; k < n; ++k) {
+      const auto c = static_cast<unsigned char>(s[i + k]);
+      if (k == 1 ? (c < lo || c > hi) : (c < 0x80 || c > 0xBF)) return i;
+    }
+    i += n;
+  }
+  return std::string::npos;
+}
+
 // ---------------------------------------------------------------------------------------------
 // Built-in tables.
 
@@ -212,6 +251,11 @@ StatusOr<int64_t> JsonInt(const Json& v, const std::string& field) {
     return Status::InvalidArgument("field '" + field + "' must be an integer (got " +
                                    std::string(v.type_name()) + ")");
   }
+  // Integers above INT64_MAX are stored unsigned; get<int64_t> would wrap them to negatives.
+  if (v.is_number_unsigned() && v.get<uint64_t>() > uint64_t{INT64_MAX}) {
+    return Status::InvalidArgument("field '" + field + "' value " +
+                                   std::to_string(v.get<uint64_t>()) + " is out of range");
+  }
   return v.get<int64_t>();
 }
 
@@ -223,6 +267,10 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
   } catch (const nlohmann::json::parse_error& e) {
     return JsonError(where, LineOfOffset(text, e.byte == 0 ? 0 : e.byte - 1),
                      std::string("malformed JSON: ") + e.what());
+  } catch (const nlohmann::json::exception& e) {
+    // Well-formed text the parser still refuses, such as a number beyond a double (1e999): it
+    // throws out_of_range, not parse_error, and carries no position.
+    return Status::InvalidArgument(where + ": malformed JSON: " + e.what());
   }
   if (!doc.is_object()) return JsonError(where, 1, "top level must be an object");
 
@@ -439,8 +487,10 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
           }
           auto [it, inserted] = codes.emplace(static_cast<int32_t>(v), c.id);
           if (!inserted) {
+            // The class holding it may be this one, which is not in `classes` yet.
+            const std::string& holder = it->second == c.id ? c.name : classes[it->second].name;
             return error("field codes: raw code " + std::to_string(v) +
-                         " is already mapped to class " + classes[it->second].name);
+                         " is already mapped to class " + holder);
           }
           start = comma + 1;
         }
@@ -463,6 +513,10 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
 StatusOr<LabelSchema> LabelSchema::Create(std::string name, std::vector<LabelClass> classes,
                                           std::unordered_map<int32_t, uint16_t> raw_codes) {
   if (name.empty()) return Status::InvalidArgument("schema name must not be empty");
+  if (const size_t bad = FirstBadNameByte(name); bad != std::string::npos) {
+    const std::string rule = "schema name must be UTF-8 text without control characters";
+    return Status::InvalidArgument(rule + " (byte " + std::to_string(bad) + " is not)");
+  }
   if (classes.empty()) {
     return Status::InvalidArgument("schema '" + name + "' has no classes (need 1.." +
                                    std::to_string(kMaxClasses) + ")");

@@ -306,28 +306,52 @@ INSTANTIATE_TEST_SUITE_P(
         MalformedCase{"code_twice.txt", "a 1 2 3 codes=5\nb 4 5 6 codes=6,5\n",
                       ":2: field codes: raw code 5 is already mapped"},
         MalformedCase{"bad_code.txt", "a 1 2 3 codes=5,x\n", "'x'"},
+        // Found by fuzzing: a name that is not UTF-8 was accepted, and writing the schema as
+        // JSON (a map file, a map record) then threw.
+        MalformedCase{"latin1_name.txt",
+                      "name: stra\xdf"
+                      "e\nroad 1 2 3\n",
+                      "schema name must be UTF-8 text without control characters (byte 4 is not)"},
+        MalformedCase{"control_name.txt",
+                      "name: a\x01"
+                      "b\nroad 1 2 3\n",
+                      "(byte 1"},
+        // Found by fuzzing: a code repeated within one class named a class that did not exist
+        // yet (read past the end of the class list).
+        MalformedCase{"code_twice_one_class.txt", "a 1 2 3\nroad 4 5 6 codes=7,7\n",
+                      ":2: field codes: raw code 7 is already mapped to class road"},
         MalformedCase{"empty.json", "{}", "missing or empty field 'name'"},
         MalformedCase{"ids.json",
                       R"({"name": "s", "classes": [{"id": 0, "name": "a", "color": [1, 2, 3]},
                         {"id": 2, "name": "b", "color": [1, 2, 3]}]})",
                       "classes[1].id is 2 but class ids must be dense"},
-        MalformedCase{"dup.json",
-                      R"({"name": "s", "classes": [{"name": "a"}, {"name": "a"}]})",
+        MalformedCase{"dup.json", R"({"name": "s", "classes": [{"name": "a"}, {"name": "a"}]})",
                       "duplicate class name 'a'"},
-        MalformedCase{"colour.json", R"({"name": "s", "classes": [{"name": "a", "color": [1, 2, 300]}]})",
+        MalformedCase{"colour.json",
+                      R"({"name": "s", "classes": [{"name": "a", "color": [1, 2, 300]}]})",
                       "classes[0].color component 300 is outside 0..255"},
         MalformedCase{"type.json", R"({"name": "s", "classes": [{"name": "a", "color": "red"}]})",
                       "classes[0].color must be an array of 3 integers"},
         MalformedCase{"asprs_type.json",
                       R"({"name": "s", "classes": [{"name": "a", "asprs": "two"}]})",
                       "field 'classes[0].asprs' must be an integer (got string)"},
-        MalformedCase{"unknown.json", R"({"name": "s", "classes": [{"name": "a", "colour": [1, 2, 3]}]})",
+        MalformedCase{"unknown.json",
+                      R"({"name": "s", "classes": [{"name": "a", "colour": [1, 2, 3]}]})",
                       "unknown field 'classes[0].colour'"},
         MalformedCase{"version.json", R"({"version": 9, "name": "s", "classes": [{"name": "a"}]})",
                       "field 'version' is 9"},
         MalformedCase{"syntax.json", "{\n  \"name\": \"s\",\n  \"classes\": [\n}\n",
                       "malformed JSON"},
-        MalformedCase{"no_classes.json", R"({"name": "s", "classes": []})", "no classes"}),
+        MalformedCase{"no_classes.json", R"({"name": "s", "classes": []})", "no classes"},
+        // Found by fuzzing: a number beyond a double made the JSON parser throw an exception
+        // that escaped FromJson (and ended semmapd through CreateMap).
+        MalformedCase{"huge_number.json", R"({"name": "s", "version": 1e999, "classes": []})",
+                      "malformed JSON"},
+        // 2^64 - 1 was read as the code -1.
+        MalformedCase{
+            "unsigned_code.json",
+            R"({"name": "s", "classes": [{"name": "a", "codes": [18446744073709551615]}]})",
+            "value 18446744073709551615 is out of range"}),
     [](const ::testing::TestParamInfo<MalformedCase>& info) {
       std::string n = info.param.file;
       for (char& ch : n) {
@@ -335,6 +359,26 @@ INSTANTIATE_TEST_SUITE_P(
       }
       return n;
     });
+
+TEST(LabelSchemaTest, Utf8SchemaNameRoundTripsThroughJsonAndText) {
+  auto s = LabelSchema::FromText(
+      "name: stra\xc3\x9f"
+      "e-\xe6\x9d\xb1\nroad 1 2 3\n",
+      "x");
+  ASSERT_TRUE(s.ok()) << s.status().ToString();
+  EXPECT_EQ(s->name(),
+            "stra\xc3\x9f"
+            "e-\xe6\x9d\xb1");
+  auto json = LabelSchema::FromJson(s->ToJson());
+  ASSERT_TRUE(json.ok()) << json.status().ToString();
+  EXPECT_TRUE(*json == *s);
+  // Overlong, surrogate and truncated sequences are not UTF-8.
+  for (const char* bad : {"name: a\xc0\xaf\n", "name: a\xed\xa0\x80\n", "name: a\xe6\x9d\n"}) {
+    EXPECT_EQ(LabelSchema::FromText(std::string(bad) + "road 1 2 3\n", "x").status().code(),
+              StatusCode::kInvalidArgument)
+        << bad;
+  }
+}
 
 TEST(LabelSchemaTest, JsonErrorsNameTheLine) {
   const std::string path = WriteTemp("lines.json",

@@ -223,6 +223,19 @@ TEST_F(ServerTest, CreateGetListDeleteMaps) {
   EXPECT_TRUE(CreateMap("street", 0.2, "demo").ok()) << "a deleted name can be reused";
 }
 
+// Found by fuzzing the label schema JSON: a number beyond a double made the JSON parser throw
+// an exception that escaped CreateMap's handler and ended semmapd (std::terminate).
+TEST_F(ServerTest, CreateMapWithAnOverflowingNumberInItsSchemaIsInvalidAndTheServerServes) {
+  const auto bad =
+      CreateMap("overflow", 0.2, R"({"name": "s", "version": 1e999, "classes": [{"name": "a"}]})");
+  EXPECT_EQ(bad.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << bad.error_message();
+  EXPECT_NE(bad.error_message().find("config.label_schema"), std::string::npos)
+      << bad.error_message();
+  EXPECT_TRUE(CreateMap("after", 0.2, "demo").ok());
+  v1::MapInfo info;
+  EXPECT_EQ(GetMap("overflow", &info).error_code(), grpc::StatusCode::NOT_FOUND);
+}
+
 TEST_F(ServerTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
   ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
   const std::vector<Scan> scans = DemoScans(3);
