@@ -1,6 +1,10 @@
-// The only translation unit that includes PCL (see readers_pcl.h).
+// The only translation unit that includes PCL (see readers_pcl.h). PLY is parsed here, PCD by
+// PCL after a check of its header.
 #include "readers_pcl.h"
 
+#include <algorithm>
+#include <cctype>
+#include <charconv>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -11,12 +15,12 @@
 #include <optional>
 #include <set>
 #include <sstream>
+#include <string_view>
 #include <vector>
 
 #include <pcl/PCLPointCloud2.h>
 #include <pcl/PCLPointField.h>
 #include <pcl/io/pcd_io.h>
-#include <pcl/io/ply_io.h>
 
 namespace semmap::internal {
 namespace {
@@ -87,16 +91,36 @@ std::optional<int64_t> LoadInteger(const uint8_t* p, uint8_t datatype) {
   }
 }
 
-// PCL 1.13's PCDReader dereferences garbage when a header lacks fields (a text file that is not
-// a PCD crashes it), so the header is checked here before PCL sees the file.
-Status PrecheckPcdHeader(const std::string& path) {
+// The whole file; the readers keep files in memory anyway (PCL reads them whole too).
+StatusOr<std::string> ReadWholeFile(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
   if (!in) return Status::IoError("cannot open " + path);
+  std::ostringstream out;
+  out << in.rdbuf();
+  if (in.bad()) return Status::IoError("cannot read " + path);
+  return out.str();
+}
+
+bool ParseCount(const std::string& s, uint64_t* out) {
+  const char* end = s.data() + s.size();
+  auto [ptr, ec] = std::from_chars(s.data(), end, *out);
+  return ec == std::errc() && ptr == end && !s.empty();
+}
+
+// PCL 1.13's PCDReader dereferences garbage when a header lacks fields (a text file that is not
+// a PCD crashes it), and it allocates what the header's sizes claim before it reads the data
+// (WIDTH 100000000 in a 200-byte file asks for gigabytes). So the header is checked here before
+// PCL sees the file, and every size it claims against the bytes the file has.
+Status PrecheckPcd(const std::string& path, const std::string& file) {
   std::map<std::string, std::vector<std::string>> keys;
-  std::string line;
   size_t line_no = 0;
+  size_t pos = 0;  // start of the next line; after the DATA line, of the data
   constexpr size_t kMaxHeaderLines = 64;
-  while (line_no < kMaxHeaderLines && std::getline(in, line)) {
+  while (line_no < kMaxHeaderLines && pos < file.size()) {
+    size_t end = file.find('\n', pos);
+    if (end == std::string::npos) end = file.size();
+    std::string line = file.substr(pos, end - pos);
+    pos = std::min(file.size(), end + 1);
     ++line_no;
     if (!line.empty() && line.back() == '\r') line.pop_back();
     std::istringstream ls(line);
@@ -131,26 +155,361 @@ Status PrecheckPcdHeader(const std::string& path) {
   if (data != "ascii" && data != "binary" && data != "binary_compressed") {
     return Status::DataLoss(path + ": unknown PCD DATA kind '" + data + "'");
   }
+
+  // The sizes the header claims, each bounded so that products stay far from overflow.
+  auto count = [&](const std::string& key, const std::string& v, uint64_t max,
+                   uint64_t* out) -> Status {
+    if (!ParseCount(v, out) || *out > max) {
+      return Status::DataLoss(path + ": PCD " + key + " '" + v.substr(0, 20) +
+                              "' is not an integer in 0.." + std::to_string(max));
+    }
+    return Status::Ok();
+  };
+  constexpr uint64_t kMaxDim = uint64_t{1} << 32;
+  uint64_t width = 0, height = 1, points = 0;
+  SEMMAP_RETURN_IF_ERROR(count("WIDTH", keys["WIDTH"][0], kMaxDim, &width));
+  if (keys.count("HEIGHT") && !keys["HEIGHT"].empty()) {
+    SEMMAP_RETURN_IF_ERROR(count("HEIGHT", keys["HEIGHT"][0], kMaxDim, &height));
+  }
+  SEMMAP_RETURN_IF_ERROR(count("POINTS", keys["POINTS"][0], kMaxDim, &points));
+  uint64_t point_bytes = 0, values = 0;
+  for (size_t i = 0; i < num_fields; ++i) {
+    uint64_t size = 0, n = 1;
+    SEMMAP_RETURN_IF_ERROR(count("SIZE", keys["SIZE"][i], 8, &size));
+    if (keys.count("COUNT")) SEMMAP_RETURN_IF_ERROR(count("COUNT", keys["COUNT"][i], 1 << 16, &n));
+    point_bytes += size * n;
+    values += n;
+  }
+  // PCL allocates the larger of the two point counts.
+  const uint64_t claimed = std::max(points, width * height);
+  const uint64_t have = file.size() - pos;
+  std::string why;
+  if (data == "binary") {
+    if (claimed * point_bytes > have) why = "points of " + std::to_string(point_bytes) + " bytes";
+  } else if (data == "ascii") {
+    // A value is at least one character and a separator.
+    if (claimed * values > have / 2 + 1) why = "points of " + std::to_string(values) + " values";
+  } else {
+    // binary_compressed: the compressed and uncompressed sizes (u32 each), then LZF data,
+    // which expands at most 88-fold (a 3-byte back reference copies 264 bytes).
+    if (have < 8) {
+      why = "points (no compressed data)";
+    } else {
+      uint32_t compressed = 0, uncompressed = 0;
+      std::memcpy(&compressed, file.data() + pos, 4);
+      std::memcpy(&uncompressed, file.data() + pos + 4, 4);
+      if (compressed > have - 8 || uint64_t{uncompressed} > 88 * uint64_t{compressed} + 8 ||
+          claimed * point_bytes > 88 * uint64_t{compressed} + 8) {
+        why = "points (" + std::to_string(compressed) + " compressed bytes that expand to " +
+              std::to_string(uncompressed) + ")";
+      }
+    }
+  }
+  if (!why.empty()) {
+    return Status::DataLoss(path + ": the PCD header claims " + std::to_string(claimed) + " " +
+                            why + " but the file has " + std::to_string(have) +
+                            " bytes of data (truncated or corrupt)");
+  }
+  return Status::Ok();
+}
+
+// ---- PLY ---------------------------------------------------------------------------------------
+//
+// Parsed here, not by PCL: PCL 1.13's PLY reader asserts (Debian builds it with assertions) when
+// a body holds more than its header declares, so a malformed file aborted the whole process. The
+// vertex element's scalar properties become the fields of a PCLPointCloud2, exactly as the PCD
+// path gets them, so that both formats share the field rules below; elements before the
+// vertices are skipped, those after them never read. Formats: ascii, binary_little_endian,
+// binary_big_endian (version 1.0), the types of the PLY specification by either name.
+
+enum class PlyFormat { kAscii, kLittleEndian, kBigEndian };
+
+struct PlyProperty {
+  std::string name;
+  uint8_t type = 0;  // a PCLPointField datatype
+  bool list = false;
+  uint8_t count_type = 0;  // lists: the type of the item count
+};
+
+struct PlyElement {
+  std::string name;
+  uint64_t count = 0;
+  std::vector<PlyProperty> props;
+};
+
+uint8_t PlyType(const std::string& t) {
+  if (t == "char" || t == "int8") return Field::INT8;
+  if (t == "uchar" || t == "uint8") return Field::UINT8;
+  if (t == "short" || t == "int16") return Field::INT16;
+  if (t == "ushort" || t == "uint16") return Field::UINT16;
+  if (t == "int" || t == "int32") return Field::INT32;
+  if (t == "uint" || t == "uint32") return Field::UINT32;
+  if (t == "float" || t == "float32") return Field::FLOAT32;
+  if (t == "double" || t == "float64") return Field::FLOAT64;
+  return 0;
+}
+
+bool IsIntegerType(uint8_t t) { return t != Field::FLOAT32 && t != Field::FLOAT64; }
+
+// The range of an integer datatype.
+int64_t IntegerMin(uint8_t t) {
+  return t == Field::INT8    ? INT8_MIN
+         : t == Field::INT16 ? INT16_MIN
+         : t == Field::INT32 ? INT32_MIN
+                             : 0;
+}
+int64_t IntegerMax(uint8_t t) {
+  switch (t) {
+    case Field::INT8:
+      return INT8_MAX;
+    case Field::UINT8:
+      return UINT8_MAX;
+    case Field::INT16:
+      return INT16_MAX;
+    case Field::UINT16:
+      return UINT16_MAX;
+    case Field::INT32:
+      return INT32_MAX;
+    default:
+      return UINT32_MAX;
+  }
+}
+
+// Reads the values of a PLY body in the file's encoding: each value as its little-endian bytes
+// (what a PCLPointCloud2 holds on this host).
+class PlyBody {
+ public:
+  PlyBody(std::string_view bytes, PlyFormat format) : b_(bytes), format_(format) {}
+
+  /// One value of `type` into `out` (TypeSize(type) bytes). False at the end of the data or
+  /// for an ascii token that is not a number of that type.
+  bool Value(uint8_t type, uint8_t* out) {
+    const size_t size = TypeSize(type);
+    if (format_ != PlyFormat::kAscii) {
+      if (b_.size() - pos_ < size) return false;
+      for (size_t i = 0; i < size; ++i) {
+        out[i] =
+            static_cast<uint8_t>(b_[pos_ + (format_ == PlyFormat::kBigEndian ? size - 1 - i : i)]);
+      }
+      pos_ += size;
+      return true;
+    }
+    while (pos_ < b_.size() && std::isspace(static_cast<unsigned char>(b_[pos_]))) ++pos_;
+    const size_t start = pos_;
+    while (pos_ < b_.size() && !std::isspace(static_cast<unsigned char>(b_[pos_]))) ++pos_;
+    if (pos_ == start) return false;
+    const char* first = b_.data() + start;
+    const char* last = b_.data() + pos_;
+    if (first != last && *first == '+') ++first;
+    if (!IsIntegerType(type)) {
+      double v = 0;
+      auto [ptr, ec] = std::from_chars(first, last, v);
+      if (ec != std::errc() || ptr != last) return false;
+      if (type == Field::FLOAT32) {
+        const float f = static_cast<float>(v);
+        std::memcpy(out, &f, 4);
+      } else {
+        std::memcpy(out, &v, 8);
+      }
+      return true;
+    }
+    int64_t v = 0;
+    auto [ptr, ec] = std::from_chars(first, last, v);
+    if (ec != std::errc() || ptr != last) return false;
+    if (v < IntegerMin(type) || v > IntegerMax(type)) return false;
+    const uint64_t u = static_cast<uint64_t>(v);
+    for (size_t i = 0; i < size; ++i) out[i] = static_cast<uint8_t>((u >> (8 * i)) & 0xFF);
+    return true;
+  }
+  /// An item count of a list: an integer >= 0 of `type`.
+  bool Count(uint8_t type, uint64_t* n) {
+    uint8_t raw[8] = {};
+    if (!Value(type, raw)) return false;
+    const std::optional<int64_t> v = LoadInteger(raw, type);
+    if (!v || *v < 0) return false;
+    *n = static_cast<uint64_t>(*v);
+    return true;
+  }
+  size_t remaining() const { return b_.size() - pos_; }
+
+ private:
+  std::string_view b_;
+  PlyFormat format_;
+  size_t pos_ = 0;
+};
+
+Status ParsePly(const std::string& path, const std::string& file, pcl::PCLPointCloud2* cloud) {
+  auto bad = [&](size_t line, const std::string& what) {
+    return Status::DataLoss(path + ":" + std::to_string(line) + ": " + what);
+  };
+  std::vector<PlyElement> elements;
+  std::optional<PlyFormat> format;
+  size_t pos = 0, line_no = 0;
+  bool ended = false;
+  constexpr size_t kMaxHeaderLines = 4096;
+  while (!ended && pos < file.size() && line_no < kMaxHeaderLines) {
+    size_t end = file.find('\n', pos);
+    if (end == std::string::npos) break;
+    std::string line = file.substr(pos, end - pos);
+    pos = end + 1;
+    ++line_no;
+    if (!line.empty() && line.back() == '\r') line.pop_back();
+    std::istringstream ls(line);
+    std::vector<std::string> tok;
+    for (std::string t; ls >> t;) tok.push_back(t);
+    if (line_no == 1) {
+      if (tok.size() != 1 || tok[0] != "ply") return bad(1, "not a PLY file (no 'ply' line)");
+      continue;
+    }
+    if (tok.empty() || tok[0] == "comment" || tok[0] == "obj_info") continue;
+    if (tok[0] == "format") {
+      if (format || tok.size() != 3 || tok[2] != "1.0") return bad(line_no, "bad 'format' line");
+      if (tok[1] == "ascii") {
+        format = PlyFormat::kAscii;
+      } else if (tok[1] == "binary_little_endian") {
+        format = PlyFormat::kLittleEndian;
+      } else if (tok[1] == "binary_big_endian") {
+        format = PlyFormat::kBigEndian;
+      } else {
+        return bad(line_no, "unknown PLY format '" + tok[1].substr(0, 40) + "'");
+      }
+    } else if (tok[0] == "element") {
+      PlyElement e;
+      if (tok.size() != 3 || !ParseCount(tok[2], &e.count)) {
+        return bad(line_no, "expected 'element NAME COUNT'");
+      }
+      e.name = tok[1];
+      elements.push_back(std::move(e));
+    } else if (tok[0] == "property") {
+      if (elements.empty()) return bad(line_no, "a property before any element");
+      PlyProperty p;
+      if (tok.size() == 5 && tok[1] == "list") {
+        p.list = true;
+        p.count_type = PlyType(tok[2]);
+        p.type = PlyType(tok[3]);
+        p.name = tok[4];
+        if (p.count_type == 0 || !IsIntegerType(p.count_type) || p.type == 0) {
+          return bad(line_no, "bad list property types");
+        }
+      } else if (tok.size() == 3) {
+        p.type = PlyType(tok[1]);
+        p.name = tok[2];
+        if (p.type == 0)
+          return bad(line_no, "unknown property type '" + tok[1].substr(0, 20) + "'");
+      } else {
+        return bad(line_no, "expected 'property TYPE NAME' or 'property list T T NAME'");
+      }
+      constexpr size_t kMaxProperties = 256;
+      if (elements.back().props.size() == kMaxProperties) {
+        return bad(line_no, "more than " + std::to_string(kMaxProperties) + " properties");
+      }
+      elements.back().props.push_back(std::move(p));
+    } else if (tok[0] == "end_header") {
+      ended = true;
+    } else {
+      return bad(line_no, "not a PLY header line: '" + line.substr(0, 60) + "'");
+    }
+  }
+  if (!ended) return Status::DataLoss(path + ": the PLY header has no end_header line");
+  if (!format) return Status::DataLoss(path + ": the PLY header has no format line");
+  const auto vertex = std::find_if(elements.begin(), elements.end(),
+                                   [](const PlyElement& e) { return e.name == "vertex"; });
+  if (vertex == elements.end()) return Status::DataLoss(path + ": the PLY file has no vertices");
+
+  PlyBody body(std::string_view(file).substr(pos), *format);
+  auto truncated = [&](const PlyElement& e, uint64_t i) {
+    return Status::DataLoss(path + ": PLY data ends in " + e.name + " " + std::to_string(i) +
+                            " of " + std::to_string(e.count) + " (truncated or malformed)");
+  };
+  uint8_t scratch[8];
+  for (auto e = elements.begin(); e != vertex; ++e) {
+    // An instance without properties takes no bytes: nothing to skip, however many there are.
+    if (e->props.empty()) continue;
+    for (uint64_t i = 0; i < e->count; ++i) {
+      for (const PlyProperty& p : e->props) {
+        uint64_t n = 1;
+        if (p.list && !body.Count(p.count_type, &n)) return truncated(*e, i);
+        for (uint64_t k = 0; k < n; ++k) {
+          if (!body.Value(p.type, scratch)) return truncated(*e, i);
+        }
+      }
+    }
+  }
+
+  // The vertices' scalar properties become the cloud's fields; list properties are skipped.
+  cloud->fields.clear();
+  uint32_t step = 0;
+  uint64_t min_bytes = 0;  // the least an instance can take, for the size check below
+  for (const PlyProperty& p : vertex->props) {
+    if (p.list) {
+      min_bytes += *format == PlyFormat::kAscii ? 2 : TypeSize(p.count_type);
+      continue;
+    }
+    Field f;
+    f.name = p.name;
+    f.offset = step;
+    f.datatype = p.type;
+    f.count = 1;
+    cloud->fields.push_back(f);
+    step += static_cast<uint32_t>(TypeSize(p.type));
+    min_bytes += *format == PlyFormat::kAscii ? 2 : TypeSize(p.type);
+  }
+  // Checked before the points are allocated, so a header cannot claim more than the file holds
+  // (an ascii value is at least a character and a separator, the last one perhaps without).
+  const uint64_t room = body.remaining() + (*format == PlyFormat::kAscii ? 1 : 0);
+  if (vertex->count > 0 && (min_bytes == 0 || vertex->count > room / min_bytes)) {
+    return Status::DataLoss(path + ": the PLY header claims " + std::to_string(vertex->count) +
+                            " vertices but the file has " + std::to_string(body.remaining()) +
+                            " bytes of data for them (truncated or corrupt)");
+  }
+  cloud->height = 1;
+  cloud->width = static_cast<uint32_t>(vertex->count);
+  cloud->point_step = step;
+  cloud->row_step = static_cast<uint32_t>(step * vertex->count);
+  cloud->is_bigendian = false;
+  cloud->is_dense = false;
+  cloud->data.assign(static_cast<size_t>(step * vertex->count), 0);
+  for (uint64_t i = 0; i < vertex->count; ++i) {
+    uint8_t* point = cloud->data.data() + i * step;
+    size_t field = 0;
+    for (const PlyProperty& p : vertex->props) {
+      if (p.list) {
+        uint64_t n = 0;
+        if (!body.Count(p.count_type, &n)) return truncated(*vertex, i);
+        for (uint64_t k = 0; k < n; ++k) {
+          if (!body.Value(p.type, scratch)) return truncated(*vertex, i);
+        }
+        continue;
+      }
+      if (!body.Value(p.type, point + cloud->fields[field++].offset)) {
+        return truncated(*vertex, i);
+      }
+    }
+  }
   return Status::Ok();
 }
 
 }  // namespace
 
 StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions& options) {
-  if (!ply) SEMMAP_RETURN_IF_ERROR(PrecheckPcdHeader(path));
+  SEMMAP_ASSIGN_OR_RETURN(const std::string file, ReadWholeFile(path));
   pcl::PCLPointCloud2 cloud;
   Eigen::Vector4f origin = Eigen::Vector4f::Zero();
   Eigen::Quaternionf orientation = Eigen::Quaternionf::Identity();
-  int rc = -1;
-  try {
-    rc = ply ? pcl::io::loadPLYFile(path, cloud, origin, orientation)
-             : pcl::io::loadPCDFile(path, cloud, origin, orientation);
-  } catch (const std::exception& e) {
-    return Status::DataLoss(path + ": PCL could not parse the file: " + e.what());
-  }
-  if (rc < 0) {
-    return Status::DataLoss(path + ": PCL could not parse the " + (ply ? "PLY" : "PCD") +
-                            " file (error " + std::to_string(rc) + ")");
+  if (ply) {
+    SEMMAP_RETURN_IF_ERROR(ParsePly(path, file, &cloud));
+  } else {
+    SEMMAP_RETURN_IF_ERROR(PrecheckPcd(path, file));
+    int rc = -1;
+    try {
+      rc = pcl::io::loadPCDFile(path, cloud, origin, orientation);
+    } catch (const std::exception& e) {
+      return Status::DataLoss(path + ": PCL could not parse the file: " + e.what());
+    }
+    if (rc < 0) {
+      return Status::DataLoss(path + ": PCL could not parse the PCD file (error " +
+                              std::to_string(rc) + ")");
+    }
   }
 
   const size_t n = static_cast<size_t>(cloud.width) * cloud.height;

@@ -10,8 +10,9 @@
 
 namespace semmap::internal {
 
-/// Reads a .pcd (`ply` false) or .ply (`ply` true) file with PCL into a Scan: x y z (float32 or
-/// float64, kept at full precision), `label`/`classification` (any integer type, or a float that
+/// Reads a .pcd (`ply` false, with PCL after checking its header against the file's size) or .ply
+/// (`ply` true, with semmap's own parser) file into a Scan: x y z (float32 or float64, kept at
+/// full precision), `label`/`classification` (any integer type, or a float that
 /// holds an integer) -> raw_labels, `rgb`/`rgba` (packed) or `red green blue` -> rgb,
 /// `intensity`/`reflectance` -> intensity. Non-finite points are dropped and counted. The caller
 /// has checked that the file exists. Thread-compatible.

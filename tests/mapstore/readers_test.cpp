@@ -464,6 +464,133 @@ TEST(PlyReaderTest, BinaryPlyWithColourLabelAndNaNPoint) {
   EXPECT_EQ(s->rgb, (std::vector<uint8_t>{10, 20, 30, 200, 100, 50}));
 }
 
+// Found by fuzzing: PCL allocates what a PCD header claims before it reads the data.
+TEST(PcdReaderTest, HeaderClaimingMoreThanTheFileHoldsIsDataLossBeforePclAllocatesIt) {
+  const std::string dir = TempFolder();
+  const std::string header =
+      "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+      "WIDTH 100000000\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 100000000\n";
+  std::string binary = header + "DATA binary\n";
+  Append(&binary, 1.0f);
+  std::string ascii = header + "DATA ascii\n1 2 3\n";
+  // 6 points promised, and the compressed block claims to expand to 1.3 GB (the fuzzer's input).
+  std::string compressed =
+      "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 6\nHEIGHT 1\n"
+      "POINTS 6\nDATA binary_compressed\n";
+  Append(&compressed, uint32_t{16});
+  Append(&compressed, uint32_t{0x4D4C4F43});
+  compressed += std::string(16, '\0');
+  for (const auto& [name, bytes] : {std::pair<std::string, std::string>{"binary", binary},
+                                    {"ascii", ascii},
+                                    {"compressed", compressed}}) {
+    auto s = ReadScan(WriteFile(dir + "/" + name + ".pcd", bytes));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << name;
+    EXPECT_TRUE(Contains(s.status().message(), "the PCD header claims")) << name;
+  }
+  // The fuzzer's input itself (the repository's corpus), when the source tree is at hand.
+  const std::string found =
+      std::string(SEMMAP_SOURCE_DIR) + "/tests/fuzz/corpus/pcd/regress-compressed-size";
+  std::ifstream in(found, std::ios::binary);
+  if (in) {
+    std::stringstream ss;
+    ss << in.rdbuf();
+    auto s = ReadScan(WriteFile(dir + "/found.pcd", ss.str().substr(1)));  // after the flags byte
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << s.status().ToString();
+  }
+}
+
+TEST(PlyReaderTest, BigEndianPlyWithElementsBeforeAndAfterTheVerticesAndAListProperty) {
+  std::string bytes =
+      "ply\nformat binary_big_endian 1.0\ncomment written by hand\n"
+      "element camera 1\nproperty float view_px\nproperty list uchar int ids\n"
+      "element vertex 2\nproperty double x\nproperty double y\nproperty double z\n"
+      "property list uchar float extra\nproperty ushort label\n"
+      "element face 1\nproperty list uchar int vertex_indices\nend_header\n";
+  auto big = [&](auto v) {
+    std::string le(sizeof(v), '\0');
+    std::memcpy(le.data(), &v, sizeof(v));
+    bytes.append(le.rbegin(), le.rend());
+  };
+  big(1.5f);        // camera: view_px
+  big(uint8_t{2});  // ... and 2 ids
+  big(int32_t{7});
+  big(int32_t{8});
+  big(512743.625);  // vertex 0
+  big(-2.0);
+  big(3.0);
+  big(uint8_t{1});  // one extra float, skipped
+  big(9.0f);
+  big(uint16_t{1203});
+  big(1.0);  // vertex 1
+  big(2.0);
+  big(3.0);
+  big(uint8_t{0});
+  big(uint16_t{7});
+  bytes += "this face is never read";
+  auto s = ReadScan(WriteFile(TempFolder() + "/big.ply", bytes));
+  ASSERT_TRUE(s.ok()) << s.status().ToString();
+  ASSERT_EQ(s->size(), 2u);
+  EXPECT_EQ(s->points[0], Eigen::Vector3d(512743.625, -2, 3));
+  EXPECT_EQ(s->points[1], Eigen::Vector3d(1, 2, 3));
+  EXPECT_EQ(s->raw_labels, (std::vector<int32_t>{1203, 7}));
+}
+
+TEST(PlyReaderTest, AsciiPlyWithFacesAndCommentsReadsTheVertices) {
+  const std::string path = WriteFile(TempFolder() + "/mesh.ply",
+                                     "ply\r\nformat ascii 1.0\r\nobj_info scanner\r\n"
+                                     "element vertex 3\r\nproperty float x\r\nproperty float y\r\n"
+                                     "property float z\r\nproperty float intensity\r\n"
+                                     "element face 1\r\nproperty list uchar int vertex_indices\r\n"
+                                     "end_header\r\n"
+                                     "1 2 3 0.5\r\n+4 5e0 6 1\r\nnan 0 0 2\r\n3 0 1 2\r\n");
+  auto s = ReadScan(path);
+  ASSERT_TRUE(s.ok()) << s.status().ToString();
+  ASSERT_EQ(s->size(), 2u);
+  EXPECT_EQ(s->dropped_nonfinite, 1u);
+  EXPECT_EQ(s->points[1], Eigen::Vector3d(4, 5, 6));
+  EXPECT_EQ(s->intensity, (std::vector<float>{0.5f, 1.0f}));
+}
+
+// Found by fuzzing: PCL's PLY reader (which semmap used before) asserts, aborting the process,
+// on files like these; semmap's own parser refuses them.
+TEST(PlyReaderTest, MalformedOrOversizedPlyIsDataLossNotAnAbort) {
+  const std::string dir = TempFolder();
+  const std::string header =
+      "ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+      "property float y\nproperty float z\nend_header\n";
+  std::string more = header;  // 4 vertices after a header that declares 3
+  for (int i = 0; i < 12; ++i) Append(&more, 1.0f * i);
+  auto ok = ReadScan(WriteFile(dir + "/more.ply", more));
+  ASSERT_TRUE(ok.ok()) << ok.status().ToString();
+  EXPECT_EQ(ok->size(), 3u);
+  const std::pair<const char*, std::string> bad[] = {
+      {"huge",
+       "ply\nformat ascii 1.0\nelement vertex 4000000000\nproperty float x\n"
+       "property float y\nproperty float z\nend_header\n1 2 3\n"},
+      {"noend", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n1 2 3\n"},
+      {"noformat", "ply\nelement vertex 1\nproperty float x\nend_header\n1\n"},
+      {"type", "ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n1\n"},
+      {"range", "ply\nformat ascii 1.0\nelement vertex 1\nproperty uchar x\nend_header\n300\n"},
+      {"list",
+       "ply\nformat ascii 1.0\nelement vertex 1\nproperty list float int x\n"
+       "end_header\n1 2\n"},
+      {"short", header + std::string(7, '\0')},
+      {"novertex", "ply\nformat ascii 1.0\nelement face 1\nproperty uchar n\nend_header\n1\n"}};
+  for (const auto& [name, bytes] : bad) {
+    auto s = ReadScan(WriteFile(dir + "/" + name + ".ply", bytes));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << name << ": " << s.status().ToString();
+  }
+  const std::string found =
+      std::string(SEMMAP_SOURCE_DIR) + "/tests/fuzz/corpus/ply/regress-pcl-assert";
+  std::ifstream in(found, std::ios::binary);
+  if (in) {
+    std::stringstream ss;
+    ss << in.rdbuf();
+    auto s = ReadScan(WriteFile(dir + "/found.ply", ss.str().substr(1)));  // after the flags byte
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << s.status().ToString();
+  }
+}
+
 // ---- 3DTK ---------------------------------------------------------------------------------------
 
 TEST(ThreeDtkReaderTest, AxisConversionIsRightHandedZUpMetric) {
