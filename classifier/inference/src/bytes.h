@@ -100,7 +100,9 @@ class ByteReader {
     uint32_t r = 0, c = 0;
     SEMMAP_RETURN_IF_ERROR(U32(&r));
     SEMMAP_RETURN_IF_ERROR(U32(&c));
-    if (pos_ + 4ull * r * c > b_.size()) return Truncated();
+    // 4 * r * c can pass 2^64 (r = c = 2^31 wraps to 0), so the bytes left are divided instead.
+    const uint64_t left = (b_.size() - pos_) / 4;
+    if (r != 0 && c > left / r) return Truncated();
     m->resize(r, c);
     for (Eigen::Index i = 0; i < m->size(); ++i) SEMMAP_RETURN_IF_ERROR(F32(m->data() + i));
     return Status::Ok();

@@ -308,7 +308,9 @@ class PairwiseCrf : public Backend {
     } else if (unary_kind != 0) {
       return Status::DataLoss("crf.lbp: bad unary kind in the model bytes");
     }
-    if (form < 0 || form > 2 || mode < 0 || mode > 1 || m.c < 2 || m.d < 1 || m.f < 0)
+    // Bounded before the sizes below are computed from them (int arithmetic).
+    if (form < 0 || form > 2 || mode < 0 || mode > 1 || m.c < 2 || m.c > 1000 || m.d < 1 ||
+        m.d > (1 << 16) || m.f < 0 || m.f > (1 << 16) || iters < 0 || iters > 1000)
       return Status::DataLoss("crf.lbp: bad header fields in the model bytes");
     m.form = static_cast<PairwiseForm>(form);
     lbp.mode = static_cast<LbpMode>(mode);

@@ -18,6 +18,90 @@ namespace {
 using internal::ByteReader;
 using internal::ByteWriter;
 
+// What a stored model may claim before anything is sized from it (a model of semmap's has at
+// most LabelSchema::kMaxClasses classes and a few hundred features).
+constexpr int kMaxModelClasses = 1000;
+constexpr int kMaxModelFeatures = 1 << 16;
+
+// The ints of a YAML sequence (cv::Exception when it holds something else).
+std::vector<int> IntsOf(const cv::FileNode& n) {
+  std::vector<int> out;
+  for (auto it = n.begin(); it != n.end(); ++it) out.push_back(static_cast<int>(*it));
+  return out;
+}
+
+// OpenCV reads a forest without checking that its indices point inside it: a tree without
+// nodes, a split on a variable or a child beyond the arrays, a categorical split in a forest of
+// ordered features, each loads and then crashes the first prediction (found by fuzzing the
+// model file). semmap's forests are classifiers over `d` ordered features; everything the
+// prediction follows is checked against that, in the stored header first and in the trees
+// OpenCV built from it after.
+Status CheckForestHeader(const cv::FileNode& root, int d, int* num_labels) {
+  auto bad = [](const std::string& what) {
+    return Status::DataLoss("unary.rf: the stored forest " + what);
+  };
+  if (!root.isMap()) return bad("is not a YAML map");
+  if (static_cast<int>(root["is_classifier"]) != 1) return bad("is not a classifier");
+  if (!root["var_idx"].empty()) {
+    const std::vector<int> idx = IntsOf(root["var_idx"]);
+    bool identity = idx.size() == static_cast<size_t>(d);
+    for (size_t i = 0; identity && i < idx.size(); ++i) identity = idx[i] == static_cast<int>(i);
+    if (!identity) return bad("does not use each of its " + std::to_string(d) + " features once");
+  }
+  const std::vector<int> types = IntsOf(root["var_type"]);
+  if (types.size() != static_cast<size_t>(d) + 1 ||
+      std::any_of(types.begin(), types.end() - 1, [](int t) { return t != 0; }) ||
+      types.back() != 1) {
+    return bad("does not have " + std::to_string(d) + " ordered features and a class response");
+  }
+  *num_labels = static_cast<int>(IntsOf(root["class_labels"]).size());
+  if (*num_labels < 1) return bad("has no class labels");
+  return Status::Ok();
+}
+
+Status CheckForestTrees(const cv::ml::RTrees& model, int d, int num_labels) {
+  auto bad = [](const std::string& what) {
+    return Status::DataLoss("unary.rf: the stored forest has " + what);
+  };
+  const std::vector<int>& roots = model.getRoots();
+  const std::vector<cv::ml::DTrees::Node>& nodes = model.getNodes();
+  const std::vector<cv::ml::DTrees::Split>& splits = model.getSplits();
+  if (roots.empty()) return bad("no trees");
+  const int num_nodes = static_cast<int>(nodes.size());
+  const int num_splits = static_cast<int>(splits.size());
+  // Each node is reached once, from one root: the trees are trees, so every walk ends.
+  std::vector<char> seen(nodes.size(), 0);
+  std::vector<int> stack;
+  for (int r : roots) {
+    stack.assign(1, r);
+    while (!stack.empty()) {
+      const int i = stack.back();
+      stack.pop_back();
+      if (i < 0 || i >= num_nodes || seen[i]) return bad("a node index outside its tree");
+      seen[i] = 1;
+      const cv::ml::DTrees::Node& n = nodes[i];
+      if (n.classIdx < 0 || n.classIdx >= num_labels || !std::isfinite(n.value)) {
+        return bad("a node of an unknown class");
+      }
+      if (n.split < 0) {
+        if (n.left >= 0 || n.right >= 0) return bad("children without a split");
+        continue;
+      }
+      int steps = 0;
+      for (int s = n.split; s >= 0; s = splits[s].next) {
+        if (s >= num_splits || ++steps > num_splits) return bad("a split index outside its tree");
+        // (subsetOfs is only read for categorical variables, which the header check excludes.)
+        if (splits[s].varIdx < 0 || splits[s].varIdx >= d) {
+          return bad("a split on a feature it does not have");
+        }
+      }
+      stack.push_back(n.left);
+      stack.push_back(n.right);
+    }
+  }
+  return Status::Ok();
+}
+
 Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels, int num_classes,
                           const char* what) {
   if (num_classes < 2 || num_classes > 1000)
@@ -227,17 +311,21 @@ class RandomForest : public UnaryModel {
     SEMMAP_RETURN_IF_ERROR(r.Floats(&vote_weights));
     SEMMAP_RETURN_IF_ERROR(r.Str(&yml));
     SEMMAP_RETURN_IF_ERROR(r.Done());
-    if (c < 2 || d < 1 || static_cast<int>(vote_weights.size()) != c)
+    if (c < 2 || c > kMaxModelClasses || d < 1 || d > kMaxModelFeatures ||
+        static_cast<int>(vote_weights.size()) != c)
       return Status::DataLoss("unary.rf: bad class or feature count");
     auto model = cv::ml::RTrees::create();
+    int num_labels = 0;
     try {
       cv::FileStorage fs(yml, cv::FileStorage::READ | cv::FileStorage::MEMORY);
+      SEMMAP_RETURN_IF_ERROR(CheckForestHeader(fs["rtrees"], d, &num_labels));
       model->read(fs["rtrees"]);
     } catch (const cv::Exception& e) {
       return Status::DataLoss(std::string("unary.rf: unreadable forest: ") + e.what());
     }
     if (!model->isTrained() || model->getVarCount() != d)
       return Status::DataLoss("unary.rf: the stored forest is empty or has the wrong width");
+    SEMMAP_RETURN_IF_ERROR(CheckForestTrees(*model, d, num_labels));
     model_ = model;
     num_classes_ = c;
     num_features_ = d;
@@ -393,8 +481,9 @@ class Logistic : public UnaryModel {
     SEMMAP_RETURN_IF_ERROR(r.Floats(&scale));
     SEMMAP_RETURN_IF_ERROR(r.Mat(&w));
     SEMMAP_RETURN_IF_ERROR(r.Done());
-    if (c < 2 || d < 1 || static_cast<int>(mean.size()) != d ||
-        static_cast<int>(scale.size()) != d || w.rows() != c || w.cols() != d + 1)
+    if (c < 2 || c > kMaxModelClasses || d < 1 || d > kMaxModelFeatures ||
+        static_cast<int>(mean.size()) != d || static_cast<int>(scale.size()) != d ||
+        w.rows() != c || w.cols() != d + 1)
       return Status::DataLoss("unary.logistic: inconsistent sizes in the model bytes");
     num_classes_ = c;
     num_features_ = d;

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 
 #include <gtest/gtest.h>
 
@@ -182,6 +183,100 @@ TEST(UnaryModels, IgnoredLabelsAreSkippedAndBadInputRejected) {
   EXPECT_EQ(m->Train(x, {0, 1, 0, 1}, 1).code(), StatusCode::kInvalidArgument);
   ASSERT_TRUE(m->Train(x, {0, -1, 1, 1}, 2).ok());
   EXPECT_EQ(m->Predict(Matrix::Zero(2, 3)).status().code(), StatusCode::kInvalidArgument);
+}
+
+// Little-endian fields of a model's bytes, as the backends write them.
+void PutU32(std::string* b, uint32_t v) {
+  for (int i = 0; i < 4; ++i) b->push_back(static_cast<char>((v >> (8 * i)) & 0xff));
+}
+void PutF32(std::string* b, float f) {
+  uint32_t u = 0;
+  std::memcpy(&u, &f, 4);
+  PutU32(b, u);
+}
+
+// `bytes` of a unary.rf model (its forest's YAML last, after its u32 length) with the first
+// occurrence of `from` in the YAML at or after `after` replaced by `to`.
+std::string EditForest(const std::string& bytes, const std::string& from, const std::string& to,
+                       const std::string& after = "") {
+  const size_t yaml = bytes.find("%YAML");
+  EXPECT_NE(yaml, std::string::npos);
+  std::string text = bytes.substr(yaml);
+  const size_t at = text.find(from, after.empty() ? 0 : text.find(after));
+  EXPECT_NE(at, std::string::npos) << from;
+  text.replace(at, from.size(), to);
+  std::string out = bytes.substr(0, yaml - 4);
+  PutU32(&out, static_cast<uint32_t>(text.size()));
+  return out + text;
+}
+
+// Found by fuzzing the model file: OpenCV reads a stored forest without checking its indices, so
+// a tree without nodes, a split on a feature the forest does not have, or a categorical input
+// loaded and then crashed (SIGSEGV) the first prediction.
+TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
+  Matrix x;
+  std::vector<int> y;
+  ImbalancedData(&x, &y, 3);
+  RandomForestParams p;
+  p.num_trees = 3;
+  p.max_depth = 4;
+  auto rf = MakeRandomForest(p);
+  ASSERT_TRUE(rf->Train(x, y, 2).ok());
+  auto bytes = rf->Save();
+  ASSERT_TRUE(bytes.ok());
+  ASSERT_TRUE(MakeRandomForest()->Load(*bytes).ok());
+  const std::string edits[][3] = {
+      // A tree's nodes under another key (the fuzzer's edit): OpenCV builds a tree without one.
+      {"nodes:", "nodez:", "ntrees"},
+      {"{ var:", "{ var:40000", ""},  // a split on feature 40000...
+      {"var_type: [ 0,", "var_type: [ 1,", ""},
+      {"var_idx: [ 0,", "var_idx: [ 7,", ""},
+      {"norm_class_idx: 0", "norm_class_idx: 9", ""},
+  };
+  for (const auto& e : edits) {
+    const std::string edited = EditForest(*bytes, e[0], e[1], e[2]);
+    const Status st = MakeRandomForest()->Load(edited);
+    EXPECT_EQ(st.code(), StatusCode::kDataLoss) << e[0] << " -> " << e[1] << ": " << st.ToString();
+  }
+}
+
+// Found by fuzzing the model file: sizes a stored model claims were used before they were
+// bounded, so a header of 2^31 features allocated gigabytes, 4 * rows * cols of a matrix wrapped
+// past 2^64 and passed the size check, and crf.lbp computed its sizes in overflowing ints.
+TEST(UnaryModels, StoredSizesBeyondWhatTheBytesHoldAreDataLoss) {
+  std::string huge_matrix = "SMLR";
+  PutU32(&huge_matrix, 1);       // version
+  PutU32(&huge_matrix, 2);       // classes
+  PutU32(&huge_matrix, 1);       // features
+  for (int k = 0; k < 2; ++k) {  // mean, scale: one float each
+    PutU32(&huge_matrix, 1);
+    PutF32(&huge_matrix, 1.0f);
+  }
+  PutU32(&huge_matrix, 0x80000000u);  // rows: 4 * 2^31 * 2^31 = 2^64, which wrapped to 0
+  PutU32(&huge_matrix, 0x80000000u);
+  EXPECT_EQ(MakeLogistic()->Load(huge_matrix).code(), StatusCode::kDataLoss);
+
+  Matrix x;
+  std::vector<int> y;
+  ImbalancedData(&x, &y, 4);
+  auto rf = MakeRandomForest();
+  ASSERT_TRUE(rf->Train(x.topRows(400), std::vector<int>(y.begin(), y.begin() + 400), 2).ok());
+  std::string wide = *rf->Save();
+  wide.replace(12, 4, std::string("\xff\xff\xff\x7f", 4));  // features: 2^31 - 1
+  EXPECT_EQ(MakeRandomForest()->Load(wide).code(), StatusCode::kDataLoss);
+
+  std::string lbp = "SMCL";
+  PutU32(&lbp, 2);
+  for (uint32_t v : {100000u, 1u, 0u, 0u}) PutU32(&lbp, v);  // c, d, f, form (full)
+  for (int k = 0; k < 5; ++k) PutU32(&lbp, 0);               // five empty float arrays
+  PutU32(&lbp, 0);                                           // mode
+  PutF32(&lbp, 0.5f);
+  PutF32(&lbp, 1e-3f);
+  PutU32(&lbp, 10);  // iterations
+  PutU32(&lbp, 0);   // unary kind
+  PutU32(&lbp, 0);   // raw features
+  PutU32(&lbp, 0);   // no forest
+  EXPECT_EQ(MakePairwiseCrf()->Load(lbp).code(), StatusCode::kDataLoss);
 }
 
 // Regression: mrf.greedy reported needs_positions / needs_normals from its trained shape count,
