@@ -492,6 +492,22 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels,
   const BackendCapabilities caps = backend_->capabilities();
   // Subtract a rounded point of the scan so that UTM-sized coordinates keep float precision.
   const Eigen::Vector3d offset = (scan.WorldPoint(0) / 100.0).array().floor().matrix() * 100.0;
+  // The features work in float metres from that point and turn coordinates into grid cells: a
+  // scan wider than kMaxScanExtentM (or whose posed points are not finite) has no meaningful
+  // features, and its cell indices would not fit an integer (found by fuzzing ClassifyScan).
+  for (size_t i = 0; i < scan.size(); ++i) {
+    if (!((scan.WorldPoint(i) - offset).cwiseAbs().maxCoeff() <= kMaxScanExtentM)) {
+      return Status::OutOfRange(scan.source + ": point " + std::to_string(i) + " lies more than " +
+                                std::to_string(static_cast<int64_t>(kMaxScanExtentM)) +
+                                " m from the scan's first point (or is not finite)");
+    }
+  }
+  if (const auto origin = scan.SensorOrigin();
+      origin && !((*origin - offset).cwiseAbs().maxCoeff() <= kMaxScanExtentM)) {
+    return Status::OutOfRange(scan.source + ": the sensor origin lies more than " +
+                              std::to_string(static_cast<int64_t>(kMaxScanExtentM)) +
+                              " m from the scan's first point (or is not finite)");
+  }
   Cloud cloud = CloudFromScan(scan, offset);
   if (config_.features.color && !cloud.has_colors())
     return Status::InvalidArgument(scan.source +

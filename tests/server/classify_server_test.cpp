@@ -478,6 +478,23 @@ TEST_F(ClassifyServerTest, ClassifyScanEqualsOfflineClassifyAndFusesNothing) {
       << bad.status.error_message();
 }
 
+// Found by fuzzing ClassifyScan: the features turned a point 1e28 m away into a grid cell index
+// no integer holds (undefined behaviour in a handler of semmapd); such a scan is refused.
+TEST_F(ClassifyServerTest, ScanWiderThanTheFeaturesCanHoldIsOutOfRangeAndTheServerServesOn) {
+  v1::ModelInfo model;
+  ASSERT_TRUE(Upload(stub_.get(), "street-rf", ModelBytes(), &model).ok());
+  const Scan scan = WithoutLabels(StreetScans(1, 1)[0]);
+  Scan wide = scan;
+  wide.points[3].x() = 3e28;
+  const Classified bad = ClassifyRemote(stub_.get(), "street-rf", wide, false);
+  EXPECT_EQ(bad.status.error_code(), grpc::StatusCode::OUT_OF_RANGE) << bad.status.error_message();
+  EXPECT_NE(bad.status.error_message().find("point 3"), std::string::npos)
+      << bad.status.error_message();
+  const Classified good = ClassifyRemote(stub_.get(), "street-rf", scan, false);
+  ASSERT_TRUE(good.status.ok()) << good.status.error_message();
+  EXPECT_EQ(good.ids.size(), scan.size());
+}
+
 TEST_F(ClassifyServerTest, DeletingAModelAMapUsesIsRefusedNamingTheMap) {
   v1::ModelInfo model;
   ASSERT_TRUE(Upload(stub_.get(), "street-rf", ModelBytes(), &model).ok());

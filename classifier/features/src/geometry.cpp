@@ -61,9 +61,13 @@ std::vector<Eigen::Vector3f> VoxelCentroids(const std::vector<Eigen::Vector3f>& 
   std::vector<std::pair<uint64_t, uint32_t>> keyed(points.size());
   for (size_t i = 0; i < points.size(); ++i) {
     const Eigen::Vector3d c = ((points[i] - lo).cast<double>() * inv).array().floor();
-    // 21 bits per axis; cells beyond wrap, which only merges far-apart cells' keys.
-    const uint64_t x = uint64_t(c.x()) & 0x1fffff, y = uint64_t(c.y()) & 0x1fffff,
-                   z = uint64_t(c.z()) & 0x1fffff;
+    // 21 bits per axis; cells beyond wrap, which only merges far-apart cells' keys. Beyond 2^63
+    // cells (a cloud spanning 1e30 m, say) the conversion is undefined, so those share the last
+    // key (found by fuzzing ClassifyScan).
+    auto cell = [](double v) {
+      return v < 9.2e18 ? static_cast<uint64_t>(v) & 0x1fffff : uint64_t{0x1fffff};
+    };
+    const uint64_t x = cell(c.x()), y = cell(c.y()), z = cell(c.z());
     keyed[i] = {(x << 42) | (y << 21) | z, static_cast<uint32_t>(i)};
   }
   std::sort(keyed.begin(), keyed.end());

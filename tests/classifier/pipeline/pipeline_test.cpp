@@ -263,6 +263,28 @@ TEST(PipelineTest, UntrainedAndUnlabelledInputsFailClearly) {
   EXPECT_FALSE(c->Save("/nonexistent/x.model").ok());
 }
 
+// Found by fuzzing ClassifyScan: the features turn coordinates into integer grid cells, which a
+// scan spanning 1e28 m overflowed (undefined behaviour); such a scan is refused before.
+TEST(PipelineTest, ScanWiderThanTheFeaturesCanHoldIsOutOfRange) {
+  const Classifier c = TrainedRf();
+  Scan wide = TestScan();
+  wide.labels.clear();
+  ASSERT_TRUE(c.Classify(wide).ok());
+  wide.points[7].x() += 1.5 * Classifier::kMaxScanExtentM;
+  auto r = c.Classify(wide);
+  EXPECT_EQ(r.status().code(), StatusCode::kOutOfRange) << r.status().ToString();
+  EXPECT_NE(r.status().message().find("point 7"), std::string::npos) << r.status().message();
+  Scan far_origin = TestScan();
+  far_origin.labels.clear();
+  far_origin.origin_world = Eigen::Vector3d(3e28, 0, 0);
+  EXPECT_EQ(c.Classify(far_origin).status().code(), StatusCode::kOutOfRange);
+  Scan posed = TestScan();
+  posed.labels.clear();
+  posed.T_world_sensor = Eigen::Isometry3d(Eigen::Translation3d(1e308, 0, 0));
+  posed.points[0].x() = 1e308;  // posed, it is +inf
+  EXPECT_EQ(c.Classify(posed).status().code(), StatusCode::kOutOfRange);
+}
+
 // ---- model file ------------------------------------------------------------------------------
 
 TEST(ModelFileTest, RoundTripGivesIdenticalResults) {

@@ -177,6 +177,10 @@ class Classifier {
  public:
   static StatusOr<Classifier> Create(ClassifierConfig config, LabelSchema schema);
 
+  /// The farthest a scan's points (and its sensor origin) may lie from its first point, per
+  /// axis; wider scans are OUT_OF_RANGE in Prepare, Classify and Train.
+  static constexpr double kMaxScanExtentM = 1e6;
+
   /// Builds the scene of one scan (features, graph, geometry as the backend needs).
   /// `with_labels` also fills scene.labels (majority label of each node's points) and
   /// point_labels.
