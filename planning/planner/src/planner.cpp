@@ -270,6 +270,24 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const Sema
                                                                       const PlanRequest& request) {
   const auto t0 = std::chrono::steady_clock::now();
   SEMMAP_RETURN_IF_ERROR(ValidatePlanRequest(request, map.schema()));
+  // The worlds turn start, goal and bounds into voxel indices; beyond the map's extent that is
+  // undefined (found by fuzzing PlanPath with coordinates of 1e300 m). The margin around start
+  // and goal (at most 10 km) keeps the derived box far inside what the indices hold.
+  {
+    const double lim_m = static_cast<double>(kMaxGlobalIndex) * map.resolution();
+    std::vector<std::pair<const char*, Eigen::Vector3d>> points = {{"start", request.start_m},
+                                                                   {"goal", request.goal_m}};
+    if (request.bounds_m) {
+      points.push_back({"bounds_min", request.bounds_m->min()});
+      points.push_back({"bounds_max", request.bounds_m->max()});
+    }
+    for (const auto& [name, p] : points) {
+      if (p.cwiseAbs().maxCoeff() >= lim_m) {
+        return Status::OutOfRange(std::string(name) + " is beyond the map's extent of +-" +
+                                  Num(lim_m) + " m per axis");
+      }
+    }
+  }
   SEMMAP_ASSIGN_OR_RETURN(ClassRules rules, ResolveClassRules(request, map.schema()));
   std::unique_ptr<World> world;
   if (request.mode == RobotMode::kFlying) {

@@ -626,21 +626,36 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   for (uint16_t id : grid.class_ids_) is_traversable_class_[id] = true;
 
   const double inv = 1.0 / res_;
-  const int n_height = std::max(1, static_cast<int>(std::ceil(req_.robot_height_m * inv - 1e-6)));
-  const int n_step = StepVoxels(req_.max_step_m, res_);
-  const int n_radius = static_cast<int>(std::floor(req_.robot_radius_m * inv + 1e-6));
-  const int w = req_.slope_window_cells;
-  if (n_height > 1000) {
+  // The limits are checked on the voxel counts as doubles: converting a robot of 1e176 m to an
+  // int first is undefined (found by fuzzing ExtractTraversable). max_step < robot_height, so
+  // the height's limit bounds the step's count too.
+  const double height_voxels = std::ceil(req_.robot_height_m * inv - 1e-6);
+  const double radius_voxels = std::floor(req_.robot_radius_m * inv + 1e-6);
+  if (height_voxels > 1000) {
     return Status::OutOfRange("robot_height_m must be at most 1000 voxels (" + Num(1000 * res_) +
                               " m at this map's resolution; got " + Num(req_.robot_height_m) + ")");
   }
-  if (n_radius > 100) {
+  if (radius_voxels > 100) {
     return Status::OutOfRange("robot_radius_m must be at most 100 voxels (" + Num(100 * res_) +
                               " m at this map's resolution; got " + Num(req_.robot_radius_m) + ")");
   }
+  const int n_height = std::max(1, static_cast<int>(height_voxels));
+  const int n_step = StepVoxels(req_.max_step_m, res_);
+  const int n_radius = static_cast<int>(radius_voxels);
+  const int w = req_.slope_window_cells;
   const int margin_xy = std::max({n_radius, w, 1});
   const int64_t margin_below = int64_t{w} * std::max(n_step, 1) + 1;
 
+  // The seed is turned into a column index too: beyond the extent that is undefined (found by
+  // fuzzing ExtractTraversable with a seed at 1e300 m and no box).
+  if (req_.seed_m) {
+    for (int i = 0; i < 3; ++i) {
+      if (std::abs((*req_.seed_m)[i] * inv) > static_cast<double>(kMaxGlobalIndex)) {
+        return Status::OutOfRange("seed_m is beyond the map's extent of +-" +
+                                  Num(static_cast<double>(kMaxGlobalIndex) * res_) + " m");
+      }
+    }
+  }
   // The cells' box in voxel indices (voxel centres inside box_m) and the read region around it.
   if (req_.box_m) {
     auto lo_idx = [&](double v) { return static_cast<int64_t>(std::ceil(v * inv - 0.5 - 1e-9)); };

@@ -156,6 +156,19 @@ TEST_F(PlanServerTest, BadRequestsAreInvalidArgumentNamingTheFieldAndUnknownMapI
   expect(q, grpc::StatusCode::INVALID_ARGUMENT, "goal");
 }
 
+// Found by fuzzing PlanPath: a start 1e300 m away was converted to a voxel index no integer
+// holds (undefined behaviour in a handler of semmapd).
+TEST_F(PlanServerTest, StartBeyondTheMapsExtentIsOutOfRangeAndTheServerPlansOn) {
+  v1::PlanPathRequest q = WalkwayRequest();
+  q.mutable_start()->set_x(1e300);
+  v1::PlanPathResponse r;
+  const grpc::Status s = Plan(q, &r);
+  EXPECT_EQ(s.error_code(), grpc::StatusCode::OUT_OF_RANGE) << s.error_message();
+  EXPECT_NE(s.error_message().find("start"), std::string::npos) << s.error_message();
+  ASSERT_TRUE(Plan(WalkwayRequest(), &r).ok());
+  EXPECT_EQ(r.status(), v1::PlanPathResponse::STATUS_EXACT) << r.explanation();
+}
+
 TEST_F(PlanServerTest, IngestGoesOnWhilePlanning) {
   // An optimizing planner uses its whole time limit; a scan sent meanwhile is integrated
   // before the plan comes back, because planning holds the map's lock only while it copies.

@@ -336,6 +336,31 @@ TEST_F(PlannerTest, BadRequestsAreErrorsNamingTheField) {
   expect_invalid(r, "bounds");
 }
 
+// Found by fuzzing PlanPath: finite coordinates far beyond the map's extent were converted to
+// voxel indices that no integer holds (undefined behaviour).
+TEST_F(PlannerTest, StartGoalOrBoundsBeyondTheMapsExtentAreOutOfRange) {
+  auto map = WalkwayScene();
+  const PlanRequest ok = Ground({1.0, 0.0, 1.0}, {9.0, 0.0, 1.0});
+  const double beyond = static_cast<double>(kMaxGlobalIndex) * map->resolution() * 1.01;
+  std::vector<std::pair<std::string, PlanRequest>> cases;
+  PlanRequest r = ok;
+  r.start_m.x() = 1e300;
+  cases.push_back({"start", r});
+  r = ok;
+  r.goal_m.z() = -beyond;
+  cases.push_back({"goal", r});
+  r = ok;
+  r.mode = RobotMode::kFlying;
+  r.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(-1, -1, -1), Eigen::Vector3d(1e200, 10, 10));
+  cases.push_back({"bounds_max", r});
+  for (const auto& [field, req] : cases) {
+    auto res = PlanPath(*map, req);
+    ASSERT_FALSE(res.ok()) << field;
+    EXPECT_EQ(res.status().code(), StatusCode::kOutOfRange) << res.status().ToString();
+    EXPECT_NE(res.status().message().find(field), std::string::npos) << res.status().ToString();
+  }
+}
+
 TEST_F(PlannerTest, SnapshotOutlivesTheMapAndPlansFromSeveralThreads) {
   auto map = WalkwayScene();
   PlanRequest req = Ground({1.0, 0.0, 1.0}, {9.0, 0.0, 1.0});

@@ -185,6 +185,11 @@ TEST_F(TraversableServerTest, BadRequestsAreInvalidArgumentNamingTheFieldUnknown
        "exceeds the limit of 5000"},
       {[](auto* r) { r->set_slope_window_cells(9); }, grpc::StatusCode::INVALID_ARGUMENT,
        "slope_window_cells"},
+      // Found by fuzzing: converted to voxel counts and indices before they were bounded.
+      {[](auto* r) { r->set_robot_height(1.7e176); }, grpc::StatusCode::OUT_OF_RANGE,
+       "robot_height_m must be at most 1000 voxels"},
+      {[](auto* r) { r->mutable_seed()->set_x(1e300); }, grpc::StatusCode::OUT_OF_RANGE,
+       "seed_m is beyond the map's extent"},
   };
   for (const Case& c : cases) {
     v1::ExtractTraversableRequest req;

@@ -409,6 +409,28 @@ TEST(TraversableTest, BadRequestsNameTheFieldAndTheLimit) {
   EXPECT_EQ(*ParseUnknownSpace("free"), UnknownSpace::kFree);
 }
 
+// Found by fuzzing ExtractTraversable: a robot of 1e176 m was converted to a voxel count (an
+// int) before its limit was checked, and a seed far beyond the map to a column index (an
+// int64); both undefined.
+TEST(TraversableTest, HugeRobotOrFarSeedIsOutOfRangeNotUndefined) {
+  VoxelSceneBuilder b;
+  b.Surface(0, 1, 0, 1, 0.1, dc::kRoad);
+  auto map = b.Build();
+  TraversableRequest r = FreeRequest();
+  r.robot_height_m = 1.7e176;
+  auto g = ExtractTraversable(*map, r);
+  EXPECT_EQ(g.status().code(), StatusCode::kOutOfRange) << g.status().ToString();
+  EXPECT_NE(g.status().message().find("robot_height_m"), std::string::npos);
+  r = FreeRequest();
+  r.robot_radius_m = 1e300;
+  EXPECT_EQ(ExtractTraversable(*map, r).status().code(), StatusCode::kOutOfRange);
+  r = FreeRequest();
+  r.seed_m = Eigen::Vector3d(1e300, 0, 0);
+  g = ExtractTraversable(*map, r);
+  EXPECT_EQ(g.status().code(), StatusCode::kOutOfRange) << g.status().ToString();
+  EXPECT_NE(g.status().message().find("seed_m"), std::string::npos);
+}
+
 TEST(TraversableTest, CancelledExtractionStops) {
   VoxelSceneBuilder b;
   b.Surface(0, 10, 0, 10, 0.1, dc::kRoad);
