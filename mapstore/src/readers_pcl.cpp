@@ -191,7 +191,9 @@ Status PrecheckPcd(const std::string& path, const std::string& file) {
     if (claimed * values > have / 2 + 1) why = "points of " + std::to_string(values) + " values";
   } else {
     // binary_compressed: the compressed and uncompressed sizes (u32 each), then LZF data,
-    // which expands at most 88-fold (a 3-byte back reference copies 264 bytes).
+    // which expands at most 88-fold (a 3-byte back reference copies 264 bytes). PCL copies
+    // every point's fields out of the uncompressed block without checking its size, so it must
+    // be exactly the points the header claims (a COUNT raised by one read past it).
     if (have < 8) {
       why = "points (no compressed data)";
     } else {
@@ -199,9 +201,9 @@ Status PrecheckPcd(const std::string& path, const std::string& file) {
       std::memcpy(&compressed, file.data() + pos, 4);
       std::memcpy(&uncompressed, file.data() + pos + 4, 4);
       if (compressed > have - 8 || uint64_t{uncompressed} > 88 * uint64_t{compressed} + 8 ||
-          claimed * point_bytes > 88 * uint64_t{compressed} + 8) {
-        why = "points (" + std::to_string(compressed) + " compressed bytes that expand to " +
-              std::to_string(uncompressed) + ")";
+          points != width * height || uint64_t{uncompressed} != claimed * point_bytes) {
+        why = "points of " + std::to_string(point_bytes) + " bytes (" + std::to_string(compressed) +
+              " compressed bytes that expand to " + std::to_string(uncompressed) + ")";
       }
     }
   }

@@ -480,9 +480,18 @@ TEST(PcdReaderTest, HeaderClaimingMoreThanTheFileHoldsIsDataLossBeforePclAllocat
   Append(&compressed, uint32_t{16});
   Append(&compressed, uint32_t{0x4D4C4F43});
   compressed += std::string(16, '\0');
+  // Found next: COUNT 2 for a field, so the 120 uncompressed bytes of 6 points of 20 bytes are
+  // read as points of 24 (PCL copied past the end of its buffer).
+  std::string count2 =
+      "VERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 4\nTYPE F F F U\nCOUNT 1 1 1 2\nWIDTH 6\n"
+      "HEIGHT 1\nPOINTS 6\nDATA binary_compressed\n";
+  Append(&count2, uint32_t{100});
+  Append(&count2, uint32_t{6 * 16});
+  count2 += std::string(100, '\0');
   for (const auto& [name, bytes] : {std::pair<std::string, std::string>{"binary", binary},
                                     {"ascii", ascii},
-                                    {"compressed", compressed}}) {
+                                    {"compressed", compressed},
+                                    {"count2", count2}}) {
     auto s = ReadScan(WriteFile(dir + "/" + name + ".pcd", bytes));
     EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << name;
     EXPECT_TRUE(Contains(s.status().message(), "the PCD header claims")) << name;
