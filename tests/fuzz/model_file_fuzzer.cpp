@@ -3,8 +3,8 @@
 // weights; and a loaded model classifying a small scan, as the server does with an uploaded one.
 //
 // Input: one mode byte, then bytes. Mode bit 0 clear: the bytes are the model file. Set: they
-// are the ModelPayload message, wrapped here in a valid envelope (magic, version 1, checksum), so
-// that mutations reach the schema, config and weights behind the checksum.
+// are the ModelPayload message, wrapped here in a valid envelope (magic, the version and checksum
+// this build writes), so that mutations reach the schema, config and weights behind the checksum.
 // Properties: a model that loads classifies the scan (or refuses it with a status), gives one
 // class of its schema per point, and saves to a file that loads again.
 #include <google/protobuf/stubs/logging.h>
@@ -43,46 +43,62 @@ void Le(uint64_t v, int n, std::string* out) {
   for (int i = 0; i < n; ++i) out->push_back(static_cast<char>((v >> (8 * i)) & 0xFF));
 }
 
+// How this build writes the envelope: its format version and the checksum's offset basis.
+struct EnvelopeFormat {
+  uint64_t version = 1;
+  uint64_t basis = 0;
+};
+
 // The ModelFile message (classifier/proto/model.proto) around `payload`, field by field in the
 // order protobuf writes them.
-std::string Envelope(const std::string& payload, uint64_t basis) {
+std::string Envelope(const std::string& payload, const EnvelopeFormat& format) {
   std::string f;
   f.push_back(0x0D);  // 1: magic, fixed32
   Le(0x4C444D53, 4, &f);
   f.push_back(0x10);  // 2: format_version, varint
-  Varint(1, &f);
+  Varint(format.version, &f);
   f.push_back(0x1A);  // 3: payload, bytes
   Varint(payload.size(), &f);
   f += payload;
   f.push_back(0x21);  // 4: checksum, fixed64
-  Le(Fnv1a(payload, basis), 8, &f);
+  Le(Fnv1a(payload, format.basis), 8, &f);
   return f;
 }
 
-// The checksum's offset basis this build uses: the standard FNV-1a basis, or the one model
-// files were written with before it was corrected. Found once by wrapping the payload of a
-// model this build saved both ways.
-uint64_t ChecksumBasis() {
-  static const uint64_t basis = [] {
+// Reads a varint at `*pos` of `b`.
+uint64_t ReadVarint(const std::string& b, size_t* pos) {
+  uint64_t v = 0;
+  for (int shift = 0; *pos < b.size() && shift < 64; shift += 7) {
+    const auto c = static_cast<uint8_t>(b[(*pos)++]);
+    v |= uint64_t{c & 0x7Fu} << shift;
+    if (!(c & 0x80)) break;
+  }
+  return v;
+}
+
+// The version and basis of this build's files (the standard FNV-1a basis, or the one version 1
+// files were written with before it was corrected): read off a model this build saved, so that
+// the wrapped payloads keep reaching the decoder whichever the build writes.
+const EnvelopeFormat& BuildFormat() {
+  static const EnvelopeFormat format = [] {
     const std::string saved = semmap::fuzz::TinyModelBytes("unary.logistic");
-    // Field 3 follows the 5 bytes of field 1 and the 2 of field 2; field 4 is the last 9 bytes.
-    Check(saved.size() > 16 && saved[0] == 0x0D && saved[5] == 0x10 && saved[7] == 0x1A,
+    Check(saved.size() > 16 && saved[0] == 0x0D && saved[5] == 0x10,
           "a saved model has the envelope's field order");
-    size_t pos = 8;
-    uint64_t len = 0;
-    for (int shift = 0; pos < saved.size(); shift += 7) {
-      const auto b = static_cast<uint8_t>(saved[pos++]);
-      len |= uint64_t{b & 0x7Fu} << shift;
-      if (!(b & 0x80)) break;
-    }
+    size_t pos = 6;
+    EnvelopeFormat f;
+    f.version = ReadVarint(saved, &pos);
+    Check(pos < saved.size() && saved[pos] == 0x1A, "the payload follows the version");
+    ++pos;
+    const uint64_t len = ReadVarint(saved, &pos);
     const std::string payload = saved.substr(pos, len);
     for (uint64_t candidate : {0xcbf29ce484222325ull, 1469598103934665603ull}) {
-      if (Envelope(payload, candidate) == saved) return candidate;
+      f.basis = candidate;
+      if (Envelope(payload, f) == saved) return f;
     }
     Check(false, "the model checksum is FNV-1a 64 with a known offset basis");
-    return uint64_t{0};
+    return f;
   }();
-  return basis;
+  return format;
 }
 
 }  // namespace
@@ -90,14 +106,14 @@ uint64_t ChecksumBasis() {
 extern "C" int LLVMFuzzerInitialize(int*, char***) {
   // Protobuf logs every string field that is not UTF-8: thousands of lines a second here.
   google::protobuf::SetLogHandler(nullptr);
-  ChecksumBasis();
+  BuildFormat();
   return 0;
 }
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size < 1) return -1;
   std::string bytes(reinterpret_cast<const char*>(data) + 1, size - 1);
-  if (data[0] & 1) bytes = Envelope(bytes, ChecksumBasis());
+  if (data[0] & 1) bytes = Envelope(bytes, BuildFormat());
   auto model = semmap::classifier::Classifier::LoadFromBytes(bytes, "fuzz model");
   if (!model.ok()) return 0;
   Check(model->trained(), "a loaded model is not trained");
