@@ -30,7 +30,8 @@ class LabelSchema {
   LabelSchema() = default;
 
   /// Validates and builds a schema: ids must be 0..N-1 in order, names unique and non-empty,
-  /// 1 <= N <= kMaxClasses, raw codes mapping to existing ids.
+  /// 1 <= N <= kMaxClasses, raw codes mapping to existing ids; the schema's name non-empty UTF-8
+  /// text without control characters (it is written into JSON).
   static StatusOr<LabelSchema> Create(std::string name, std::vector<LabelClass> classes,
                                       std::unordered_map<int32_t, uint16_t> raw_codes = {});
 
