@@ -289,7 +289,7 @@ class MapImpl final : public SemanticMap {
   }
 
   Status ReadPayload(ByteReader* r, FullPayload* p) const {
-    uint8_t has;
+    uint8_t has = 0;
     SEMMAP_RETURN_IF_ERROR(r->U8(&has));
     if (has > 1) return r->Corrupt("label flag must be 0 or 1");
     if (!has) return Status::Ok();
@@ -317,7 +317,7 @@ class MapImpl final : public SemanticMap {
   }
 
   Status ReadNode(ByteReader* r, Tile* tile, Node* node, int depth, uint64_t* count) const {
-    uint8_t mask;
+    uint8_t mask = 0;
     float l;
     SEMMAP_RETURN_IF_ERROR(r->U8(&mask));
     SEMMAP_RETURN_IF_ERROR(r->F32(&l));
@@ -336,9 +336,9 @@ class MapImpl final : public SemanticMap {
 
   Status DoSetTileData(const TileKey& tk, const std::string& bytes) override {
     ByteReader r(bytes);
-    uint8_t version, layout, k, fusion;
-    uint16_t n;
-    uint64_t nodes;
+    uint8_t version = 0, layout = 0, k = 0, fusion = 0;
+    uint16_t n = 0;
+    uint64_t nodes = 0;
     SEMMAP_RETURN_IF_ERROR(r.U8(&version));
     if (version != kTileDataVersion) {
       return r.Corrupt("tile data version " + std::to_string(version) + " is not supported (" +

@@ -461,7 +461,9 @@ TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
   for (int i = 0; i < kPoints; ++i) {
     const uint32_t count = resp.label_counts(i);
     EXPECT_LE(count, 32u);
-    if (i >= kKnown) EXPECT_EQ(count, 0u) << "unknown space has no labels";
+    if (i >= kKnown) {
+      EXPECT_EQ(count, 0u) << "unknown space has no labels";
+    }
     for (uint32_t k = 1; k < count; ++k) {
       EXPECT_GE(resp.label_probs(labels + k - 1), resp.label_probs(labels + k));
     }

@@ -745,7 +745,9 @@ class PlainServer : public ServerOverFaultFs {
 // map/0.. in order.
 void Fill(ServerOverFaultFs& s, const std::string& map, uint32_t first, uint32_t n, bool create,
           OfflineBuild* offline) {
-  if (create) ASSERT_TRUE(CreateMap(s.stub(), map).ok());
+  if (create) {
+    ASSERT_TRUE(CreateMap(s.stub(), map).ok());
+  }
   for (uint32_t k = 0; k < n; ++k) {
     v1::IngestScanResponse resp;
     const grpc::Status st = Send(s.stub(), map, ScanId(map, k), first + k, &resp);
