@@ -26,6 +26,31 @@ int DepthOf(uint32_t d) { return d == 0 ? kTreeDepth : static_cast<int>(d); }
 
 }  // namespace
 
+ServiceLimits ServiceLimitsOf(const ServerOptions& o) {
+  ServiceLimits limits;
+  limits.ingest.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
+  limits.ingest.max_points_per_scan = static_cast<size_t>(o.max_points_per_scan);
+  limits.ingest.max_scan_ray_voxels = static_cast<uint64_t>(o.max_scan_ray_voxels);
+  limits.ingest.max_scan_map_bytes = static_cast<uint64_t>(o.max_scan_map_bytes);
+  limits.max_region_page = o.max_region_page;
+  limits.classify.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
+  limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
+  limits.classify.max_concurrent = o.max_concurrent_classify;
+  limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
+  limits.max_inflight_bytes = static_cast<uint64_t>(o.max_inflight_bytes);
+  limits.max_stream_bytes = static_cast<uint64_t>(o.max_stream_bytes);
+  limits.max_answer_bytes = static_cast<uint64_t>(o.max_answer_bytes);
+  limits.stream_idle_timeout_s = o.stream_idle_timeout_s;
+  limits.stream_timeout_s = o.stream_timeout_s;
+  limits.max_concurrent_ingest = o.max_concurrent_ingest;
+  limits.max_concurrent_plan = o.max_concurrent_plan;
+  limits.max_concurrent_traversable = o.max_concurrent_traversable;
+  limits.max_concurrent_region = o.max_concurrent_region;
+  limits.max_concurrent_export = o.max_concurrent_export;
+  limits.max_concurrent_upload = o.max_concurrent_upload;
+  return limits;
+}
+
 MapServiceImpl::CallScope::CallScope(MapServiceImpl* s) : s_(s) {
   std::lock_guard<std::mutex> lock(s_->calls_mu_);
   ++s_->calls_;

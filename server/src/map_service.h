@@ -12,6 +12,7 @@
 #include "classify_service.h"
 #include "convert.h"
 #include "map_registry.h"
+#include "semmap/server/server.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 
 namespace semmap::server {
@@ -33,6 +34,9 @@ struct ServiceLimits {
   int max_concurrent_export = 2;
   int max_concurrent_upload = 2;
 };
+
+/// The limits of semmapd's options `o` (Server::Start and the fuzz harness serve with them).
+ServiceLimits ServiceLimitsOf(const ServerOptions& o);
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:

@@ -116,29 +116,9 @@ class ServerImpl final : public Server {
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));
-    ServiceLimits limits;
-    limits.ingest.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
-    limits.ingest.max_points_per_scan = static_cast<size_t>(o.max_points_per_scan);
-    limits.max_region_page = o.max_region_page;
-    limits.classify.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
-    limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
-    limits.classify.max_concurrent = o.max_concurrent_classify;
-    limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
-    limits.ingest.max_scan_ray_voxels = static_cast<uint64_t>(o.max_scan_ray_voxels);
-    limits.ingest.max_scan_map_bytes = static_cast<uint64_t>(o.max_scan_map_bytes);
-    limits.max_inflight_bytes = static_cast<uint64_t>(o.max_inflight_bytes);
-    limits.max_stream_bytes = static_cast<uint64_t>(o.max_stream_bytes);
-    limits.max_answer_bytes = static_cast<uint64_t>(o.max_answer_bytes);
-    limits.stream_idle_timeout_s = o.stream_idle_timeout_s;
-    limits.stream_timeout_s = o.stream_timeout_s;
-    limits.max_concurrent_ingest = o.max_concurrent_ingest;
-    limits.max_concurrent_plan = o.max_concurrent_plan;
-    limits.max_concurrent_traversable = o.max_concurrent_traversable;
-    limits.max_concurrent_region = o.max_concurrent_region;
-    limits.max_concurrent_export = o.max_concurrent_export;
-    limits.max_concurrent_upload = o.max_concurrent_upload;
     self->service_ =
-        std::make_unique<MapServiceImpl>(self->registry_.get(), limits, self->auth_.get());
+        std::make_unique<MapServiceImpl>(self->registry_.get(), ServiceLimitsOf(o),
+                                         self->auth_.get());
 
     grpc::EnableDefaultHealthCheckService(true);
     grpc::reflection::InitProtoReflectionServerBuilderPlugin();

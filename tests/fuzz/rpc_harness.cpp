@@ -17,17 +17,7 @@
 namespace semmap::fuzz {
 
 server::ServiceLimits HarnessLimits() {
-  // semmapd's defaults, mapped as Server::Start maps them.
-  const server::ServerOptions o;
-  server::ServiceLimits limits;
-  limits.ingest.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
-  limits.ingest.max_points_per_scan = static_cast<size_t>(o.max_points_per_scan);
-  limits.max_region_page = o.max_region_page;
-  limits.classify.max_points_per_block = static_cast<size_t>(o.max_points_per_block);
-  limits.classify.max_points_per_call = static_cast<size_t>(o.max_classify_points);
-  limits.classify.max_concurrent = o.max_concurrent_classify;
-  limits.classify.max_model_bytes = static_cast<size_t>(o.max_model_bytes);
-  return limits;
+  return server::ServiceLimitsOf(server::ServerOptions());  // semmapd's defaults
 }
 
 // Hands every call to the current backend's MapServiceImpl (not owned; replaced only while no

@@ -33,9 +33,8 @@ namespace semmap::fuzz {
 
 namespace v1 = ::semmap::v1;
 
-/// The limits the harness's service runs with: the server's defaults, except for those whose
-/// default would let a single input allocate hundreds of MiB (they are configuration, and the
-/// targets check that each one is honoured).
+/// The limits the harness's service runs with: semmapd's defaults, mapped from ServerOptions as
+/// Server::Start maps them (ServiceLimitsOf); the targets check that each one is honoured.
 server::ServiceLimits HarnessLimits();
 
 class RpcHarness {

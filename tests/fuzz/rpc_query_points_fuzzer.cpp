@@ -1,8 +1,9 @@
 // QueryPoints on the fixture's maps with content (rpc_harness.h), one request per input.
 //
 // Input: the serialized QueryPointsRequest. Properties: the answer passes CheckStatus; an
-// answer has one entry per point in every per-point array and top_labels entries per point in
-// the label arrays, the classes of the map's schema (or -1) and the map state it was asked of.
+// answer has one entry per point in every per-point array, at most top_labels labels per point
+// (label_counts) and exactly the counted entries in the label arrays, the classes of the map's
+// schema (argmax -1 where unknown) and the map state it was asked of.
 #include <cstddef>
 #include <cstdint>
 
@@ -26,12 +27,20 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
         "QueryPoints: one entry per point");
   const int top = static_cast<int>(resp.top_labels());
   Check(top >= 1 && top <= 32, "QueryPoints: top_labels in 1..32");
-  Check(resp.label_ids_size() == n * top && resp.label_probs_size() == n * top,
-        "QueryPoints: top_labels label entries per point");
+  Check(resp.label_counts_size() == n, "QueryPoints: one label count per point");
+  int64_t labels = 0;
+  for (uint32_t c : resp.label_counts()) {
+    Check(c <= static_cast<uint32_t>(top), "QueryPoints: more labels than top_labels");
+    labels += c;
+  }
+  Check(resp.label_ids_size() == labels && resp.label_probs_size() == labels,
+        "QueryPoints: label arrays hold the labels the counts say");
   auto entry = harness.registry()->Get(req.map());
   Check(entry.ok(), "QueryPoints answered for a map that does not exist");
   const int classes = static_cast<int>((*entry)->options.schema.size());
-  for (int id : resp.label_ids()) Check(id >= -1 && id < classes, "QueryPoints: a class id");
+  for (uint32_t id : resp.label_ids()) {
+    Check(id < static_cast<uint32_t>(classes), "QueryPoints: a class id");
+  }
   for (int id : resp.argmax()) Check(id >= -1 && id < classes, "QueryPoints: an argmax");
   for (uint32_t d : resp.depth()) Check(d <= 16, "QueryPoints: a depth beyond 16");
   return 0;

@@ -59,7 +59,12 @@ void FuzzScanRecord(const std::string& rec) {
 void FuzzStateRecord(const std::string& rec) {
   auto a = semmap::DecodeScanStateRecord(rec);
   if (!a.ok()) return;
-  Check(semmap::EncodeScanStateRecord(*a) == rec, "a state record does not encode back");
+  // Older, shorter forms decode too (docs/formats.md), so the property is on the decoded state:
+  // the encoding of it decodes to the same state, and encoding is stable.
+  const std::string once = semmap::EncodeScanStateRecord(*a);
+  auto b = semmap::DecodeScanStateRecord(once);
+  Check(b.ok() && *b == *a, "a state record does not decode back to the same state");
+  Check(semmap::EncodeScanStateRecord(*b) == once, "a state record's encoding is not stable");
 }
 
 void FuzzMapRecord(const std::string& rec) {
