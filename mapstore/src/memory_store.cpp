@@ -6,6 +6,7 @@
 #include <set>
 #include <unordered_map>
 
+#include "journal_retention.h"
 #include "semmap/mapstore/store.h"
 
 namespace semmap {
@@ -78,8 +79,9 @@ class MemoryStoreImpl final : public MemoryStore {
       if (it != m->ids.end()) return AppendResult{it->second, true};
     }
     // Encoded without the lock: a big scan does not stall the other callers.
+    const int64_t appended_ms = StoreNowUnixMs();
     SEMMAP_ASSIGN_OR_RETURN(std::string record,
-                            EncodeScanRecord(client_scan_id, StoreNowUnixMs(), scan));
+                            EncodeScanRecord(client_scan_id, appended_ms, scan));
     const std::string state = EncodeScanStateRecord(ScanState{});
     std::lock_guard<std::mutex> lock(mu_);
     // Looked up again: the map may have been deleted (and created again), or the id journaled,
@@ -92,7 +94,11 @@ class MemoryStoreImpl final : public MemoryStore {
     bool fail_after = false;
     SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(static_cast<int64_t>(added), &fail_after));
     const uint64_t seq = ++m->info.last_seq;
-    m->records[seq] = std::make_shared<const std::string>(std::move(record));
+    MapStoreSizes& sizes = m->info.sizes;
+    ++sizes.journal_scans;
+    sizes.journal_bytes += record.size();
+    sizes.other_bytes += state.size() + IndexEntryBytes(client_scan_id);
+    m->records[seq] = Raw{std::make_shared<const std::string>(std::move(record)), appended_ms};
     m->states[seq] = state;
     m->queued.insert(seq);
     m->ids.emplace(client_scan_id, seq);
@@ -108,8 +114,11 @@ class MemoryStoreImpl final : public MemoryStore {
       std::lock_guard<std::mutex> lock(mu_);
       SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
       auto it = m->records.find(seq);
-      if (it == m->records.end()) return NoScan(map, seq);
-      record = it->second;
+      if (it == m->records.end()) {
+        if (m->states.count(seq) != 0) return Pruned(*m, seq);
+        return NoScan(map, seq);
+      }
+      record = it->second.record;
       SEMMAP_ASSIGN_OR_RETURN(state, StateLocked(*m, seq));
     }
     // Decoded without the lock; the record is immutable and kept alive by `record`.
@@ -156,6 +165,9 @@ class MemoryStoreImpl final : public MemoryStore {
     SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
     auto it = m->states.find(seq);
     if (it == m->states.end()) return NoScan(map, seq);
+    if (state.status == ScanStatus::kQueued && m->records.count(seq) == 0) {
+      return Status::FailedPrecondition(Pruned(*m, seq).message() + ": it cannot be queued again");
+    }
     const int64_t delta =
         static_cast<int64_t>(record.size()) - static_cast<int64_t>(it->second.size());
     bool fail_after = false;
@@ -206,6 +218,16 @@ class MemoryStoreImpl final : public MemoryStore {
     SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(delta, &fail_after));
     m->info.applied_seq = std::max(m->info.applied_seq, max_integrated);
     ++m->info.tiles_version;
+    MapStoreSizes& sizes = m->info.sizes;
+    for (const TileWrite& t : tiles) {
+      auto old = m->tiles.find(t.key);
+      if (old == m->tiles.end()) {
+        ++sizes.tiles;
+      } else {
+        sizes.tile_bytes -= TileRecordBytes(old->second.data.size());
+      }
+      sizes.tile_bytes += TileRecordBytes(t.data.size());
+    }
     for (const TileWrite& t : tiles) {
       StoredTile& stored = m->tiles[t.key];
       stored.key = t.key;
@@ -218,6 +240,40 @@ class MemoryStoreImpl final : public MemoryStore {
     }
     AddBytesLocked(m, delta);
     return fail_after ? InjectedAfter() : Status::Ok();
+  }
+
+  StatusOr<PruneResult> PruneJournal(const std::string& map,
+                                     const JournalRetention& retention) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    internal::RetentionCut cut(retention, m->info.sizes.journal_bytes,
+                               m->queued.empty() ? UINT64_MAX : *m->queued.begin());
+    for (const auto& [seq, raw] : m->records) {
+      if (!cut.Remove(seq, raw.record->size(), raw.appended_unix_ms)) break;
+    }
+    PruneResult r = cut.result();
+    if (r.scans == 0) {
+      r.pruned_seq = m->info.pruned_seq;
+      return r;
+    }
+    bool fail_after = false;
+    SEMMAP_RETURN_IF_ERROR(BeginWriteLocked(-static_cast<int64_t>(r.bytes), &fail_after));
+    m->records.erase(m->records.begin(), m->records.upper_bound(r.pruned_seq));
+    m->info.pruned_seq = r.pruned_seq;
+    m->info.sizes.journal_scans -= r.scans;
+    m->info.sizes.journal_bytes -= r.bytes;
+    AddBytesLocked(m, -static_cast<int64_t>(r.bytes));
+    if (fail_after) return InjectedAfter();
+    return r;
+  }
+
+  StatusOr<StoreUsage> Usage() override {
+    std::lock_guard<std::mutex> lock(mu_);
+    StoreUsage u;
+    for (const auto& [name, m] : maps_) AddSizes(m.info.sizes, &u.maps);
+    u.objects = objects_.size();
+    for (const auto& [key, value] : objects_) u.object_bytes += value.size();
+    return u;
   }
 
   StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) override {
@@ -304,9 +360,9 @@ class MemoryStoreImpl final : public MemoryStore {
     SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
     auto it = m->records.find(seq);
     if (it == m->records.end()) return NoScan(map, seq);
-    std::string bad = *it->second;
+    std::string bad = *it->second.record;
     bad[bad.size() / 2] = static_cast<char>(bad[bad.size() / 2] ^ 0x5A);
-    it->second = std::make_shared<const std::string>(std::move(bad));
+    it->second.record = std::make_shared<const std::string>(std::move(bad));
     return Status::Ok();
   }
 
@@ -321,9 +377,14 @@ class MemoryStoreImpl final : public MemoryStore {
   }
 
  private:
+  // A raw scan record the journal holds, and when it was journaled (for retention by age).
+  struct Raw {
+    std::shared_ptr<const std::string> record;
+    int64_t appended_unix_ms = 0;
+  };
   struct Map {
-    StoredMapInfo info;  // last_seq, applied_seq and tiles_version kept current
-    std::map<uint64_t, std::shared_ptr<const std::string>> records;  // seq -> scan record
+    StoredMapInfo info;               // progress, counters and sizes kept current
+    std::map<uint64_t, Raw> records;  // seq -> scan record, (pruned_seq, last_seq] but lost ones
     std::map<uint64_t, std::string> states;                          // seq -> state record
     std::set<uint64_t> queued;
     std::unordered_map<std::string, uint64_t> ids;
@@ -337,6 +398,12 @@ class MemoryStoreImpl final : public MemoryStore {
   static Status NoScan(const std::string& map, uint64_t seq) {
     return Status::NotFound("map " + Quote(map) + " has no scan with sequence number " +
                             std::to_string(seq));
+  }
+  static Status Pruned(const Map& m, uint64_t seq) {
+    return Status::NotFound(
+        "the raw scan of entry " + std::to_string(seq) + " of map " + Quote(m.info.name) +
+        " was removed by journal retention (raw scans are kept after " +
+        std::to_string(m.info.pruned_seq) + "); its state and client scan id are kept");
   }
   static Status InjectedAfter() {
     return Status::IoError("injected fault: the write was applied but its reply was lost");
@@ -356,8 +423,15 @@ class MemoryStoreImpl final : public MemoryStore {
     return st;
   }
 
+  // Replaces the state record of `seq` (which exists), keeping the failed count and the sizes.
   void ApplyStateLocked(Map* m, uint64_t seq, ScanStatus status, std::string record) {
-    m->states[seq] = std::move(record);
+    std::string& old = m->states.at(seq);
+    StatusOr<ScanState> before = DecodeScanStateRecord(old);
+    const bool was_failed = before.ok() && before->status == ScanStatus::kFailed;
+    const bool failed = status == ScanStatus::kFailed;
+    m->info.scans_failed = m->info.scans_failed + (failed ? 1 : 0) - (was_failed ? 1 : 0);
+    m->info.sizes.other_bytes = m->info.sizes.other_bytes + record.size() - old.size();
+    old = std::move(record);
     if (status == ScanStatus::kQueued) {
       m->queued.insert(seq);
     } else {

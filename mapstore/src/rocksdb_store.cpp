@@ -52,6 +52,7 @@
 #include <unordered_map>
 
 #include "byte_io.h"
+#include "journal_retention.h"
 
 namespace semmap {
 namespace {
@@ -62,7 +63,13 @@ constexpr char kFormatKey[] = "format";
 constexpr char kGenerationKey[] = "generation";
 // The value of kFormatKey: the layout this code reads and writes.
 constexpr char kFormatPrefix[] = "semmap-store/";
-constexpr char kFormatValue[] = "semmap-store/1";
+constexpr char kFormatValue[] = "semmap-store/2";
+// Layout 1 had no retention index (r/), a version 1 progress record without the counters, no
+// progress record before the first CommitTiles and no object usage record; it is upgraded at
+// open (LoadMaps).
+constexpr char kLayout1Value[] = "semmap-store/1";
+// The named objects' count and bytes (MapStore::Usage), kept beside them.
+constexpr char kObjectUsageKey[] = "object-usage";
 // semmap's own lock, taken before RocksDB is asked to open the directory: a refused second open
 // then touches none of RocksDB's files (RocksDB creates or rotates its LOG before it takes its
 // own LOCK). RocksDB's LOCK stays the second line of defence.
@@ -94,8 +101,8 @@ std::string ObjectKey(const std::string& kind, const std::string& name) {
   return "o/" + kind + "/" + name;
 }
 // "<kind>/<map>/": the keys of one map's journal ('j'), states ('s'), queue ('q'), client id
-// index ('i') or tiles ('t'). Map names cannot contain '/', so one map's prefix is never a
-// prefix of another's.
+// index ('i'), retention index ('r') or tiles ('t'). Map names cannot contain '/', so one map's
+// prefix is never a prefix of another's.
 std::string Prefix(char kind, const std::string& map) {
   return std::string(1, kind) + "/" + map + "/";
 }
@@ -601,6 +608,66 @@ std::string SeqList(const std::vector<LostScan>& lost) {
   return out;
 }
 
+// --- The retention index and the object usage record --------------------------------------------
+//
+// "r/<map>/<seq>": present exactly while the journal holds the raw scan `seq`, so that retention
+// (PruneJournal) finds the oldest raw scans, their sizes and their journal times without reading
+// the scans themselves (RocksDB cannot tell a value's size without reading it). 'R', version 1,
+// u64 bytes of the J record, u64 appended_unix_ms, u32 crc32 of everything before it.
+// "object-usage": 'U', version 1, u64 objects, u64 bytes of their values, u32 crc32.
+
+constexpr uint8_t kRetainedRecordType = 'R';
+constexpr uint8_t kObjectUsageRecordType = 'U';
+
+std::string EncodeTwoU64Record(uint8_t type, uint64_t a, uint64_t b) {
+  internal::ByteWriter w;
+  w.U8(type);
+  w.U8(1);
+  w.U64(a);
+  w.U64(b);
+  const uint32_t crc = Crc32(w.data());
+  w.U32(crc);
+  return std::move(w).Take();
+}
+
+Status DecodeTwoU64Record(std::string_view bytes, uint8_t type, uint64_t* a, uint64_t* b) {
+  const std::string what =
+      type == kRetainedRecordType ? "retention index record" : "object usage record";
+  if (bytes.size() != 2 + 16 + 4) {
+    return Status::DataLoss(what + " has " + std::to_string(bytes.size()) + " bytes, 22 expected");
+  }
+  internal::ByteReader r(bytes);
+  uint8_t got_type = 0, version = 0;
+  uint32_t crc = 0;
+  SEMMAP_RETURN_IF_ERROR(r.U8(&got_type));
+  SEMMAP_RETURN_IF_ERROR(r.U8(&version));
+  SEMMAP_RETURN_IF_ERROR(r.U64(a));
+  SEMMAP_RETURN_IF_ERROR(r.U64(b));
+  SEMMAP_RETURN_IF_ERROR(r.U32(&crc));
+  if (crc != Crc32(bytes.substr(0, bytes.size() - 4))) {
+    return Status::DataLoss(what + " checksum mismatch");
+  }
+  if (got_type != type || version != 1) {
+    return Status::DataLoss("not a version 1 " + what + " (type " + std::to_string(got_type) +
+                            ", version " + std::to_string(version) + ")");
+  }
+  return Status::Ok();
+}
+
+// The bytes of every regular file under `dir`, and of its write-ahead logs (*.log at the top).
+void DirectoryBytes(const std::string& dir, uint64_t* total, uint64_t* wal) {
+  std::error_code ec;
+  for (auto it = std::filesystem::recursive_directory_iterator(dir, ec);
+       !ec && it != std::filesystem::recursive_directory_iterator(); it.increment(ec)) {
+    std::error_code fe;
+    if (!it->is_regular_file(fe)) continue;
+    const uint64_t size = it->file_size(fe);
+    if (fe) continue;  // removed meanwhile (RocksDB deletes obsolete files at any time)
+    *total += size;
+    if (it.depth() == 0 && it->path().extension() == ".log") *wal += size;
+  }
+}
+
 // --- The store ---------------------------------------------------------------------------------
 
 class RocksDbStore final : public MapStore {
@@ -644,6 +711,9 @@ class RocksDbStore final : public MapStore {
                      const std::vector<ScanStateUpdate>& journal_updates) override;
   StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) override;
   StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) override;
+  StatusOr<PruneResult> PruneJournal(const std::string& map,
+                                     const JournalRetention& retention) override;
+  StatusOr<StoreUsage> Usage() override;
   Status WriteObjects(const std::vector<ObjectWrite>& writes) override;
   StatusOr<std::optional<std::string>> GetObject(const std::string& kind,
                                                  const std::string& name) override;
@@ -658,6 +728,7 @@ class RocksDbStore final : public MapStore {
   struct Writer {
     const std::string* client_scan_id = nullptr;
     const std::string* record = nullptr;
+    int64_t appended_unix_ms = 0;  // the journal time encoded in `record`
     std::function<Status()> op;
     Status status;
     AppendResult result;
@@ -672,7 +743,24 @@ class RocksDbStore final : public MapStore {
     std::deque<Writer*> writers;  // guarded by mu; the front one is changing the map
     StoredMapInfo info;           // guarded by mu; the progress fields kept current
     bool deleted = false;         // guarded by mu
+    // The record sizes of the tiles seen so far (loaded, read or written), so that a commit
+    // that replaces a tile knows what it replaces without reading it again. Only the writer at
+    // the front of the queue, or a reader holding mu, touches it; guarded by mu.
+    std::map<TileKey, uint64_t> tile_record_bytes;
   };
+
+  // The progress record of `info` (its P record's fields).
+  static MapProgress ProgressOf(const StoredMapInfo& info) {
+    return MapProgress{info.applied_seq, info.tiles_version, info.pruned_seq, info.scans_failed,
+                       info.sizes};
+  }
+  static void SetProgress(const MapProgress& p, StoredMapInfo* info) {
+    info->applied_seq = p.applied_seq;
+    info->tiles_version = p.tiles_version;
+    info->pruned_seq = p.pruned_seq;
+    info->scans_failed = p.scans_failed;
+    info->sizes = p.sizes;
+  }
 
   // A use of the database: holds db_mu_ shared, so that no reopen closes it meanwhile. Never
   // held while writing through Write() (which takes its own) or while recovering.
@@ -696,7 +784,21 @@ class RocksDbStore final : public MapStore {
   Status OpenDbLocked(std::string* wal_note);
   Status LoadMaps(const std::string& wal_note);
   // The map's progress, the end of its journal and its recorded losses into `info`.
-  Status LoadProgress(rocksdb::DB* db, StoredMapInfo* info);
+  // `*layout1` (optional) tells whether the map still has layout 1's progress (no counters).
+  Status LoadProgress(rocksdb::DB* db, StoredMapInfo* info, bool* layout1 = nullptr);
+  // Brings a map of layout 1 to layout 2: counts what it holds (reading its raw scans and tiles
+  // once), writes its retention index and a version 2 progress record, in one batch.
+  Status UpgradeLayout1Map(StoredMapInfo* info);
+  // The state of entry `seq` for a commit that replaces it: whether it exists, its status and
+  // the size of its record.
+  struct OldState {
+    bool found = false;
+    bool failed = false;
+    uint64_t bytes = 0;
+  };
+  StatusOr<OldState> ReadOldState(rocksdb::DB* db, const std::string& map, uint64_t seq);
+  // The record size of tile `key` as stored now (0: absent), from the map's cache or the store.
+  StatusOr<uint64_t> StoredTileBytes(rocksdb::DB* db, MapState& st, const TileKey& key);
   void Warn(const std::string& message) const {
     if (options_.on_warning) options_.on_warning(message);
   }
@@ -716,8 +818,11 @@ class RocksDbStore final : public MapStore {
   }
   // Commits a group of appends; called by the leader without the map's mutex. `new_last_seq`
   // moves once the journal write succeeded, even if recording the acknowledgements then fails.
+  // `progress` is the map's progress before the group; `*new_progress` moves with
+  // `*new_last_seq`.
   Status CommitAppends(const MapState& st, const std::vector<Writer*>& group, uint64_t last_seq,
-                       uint64_t* new_last_seq);
+                       const MapProgress& progress, uint64_t* new_last_seq,
+                       MapProgress* new_progress);
   // Reads `key` into `value`; false (and OK) when it is absent.
   StatusOr<bool> Get(rocksdb::DB* db, const rocksdb::ReadOptions& ro, const std::string& key,
                      rocksdb::PinnableSlice* value) const;
@@ -757,6 +862,10 @@ class RocksDbStore final : public MapStore {
   std::mutex maps_mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;  // guarded by maps_mu_
   uint64_t generation_ = 0;                                // guarded by maps_mu_
+
+  std::mutex objects_mu_;  // serializes WriteObjects; guards the two counts
+  uint64_t objects_ = 0;   // the named objects (kObjectUsageKey)
+  uint64_t object_bytes_ = 0;
 };
 
 // Recovery attempts while the disk keeps failing, at most one per this interval (the others fail
@@ -928,7 +1037,8 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
     v.PinSelf(kFormatValue);
   }
   const std::string format = v.ToString();
-  if (format != kFormatValue) {
+  const bool store_layout1 = format == kLayout1Value;
+  if (format != kFormatValue && !store_layout1) {
     if (format.rfind(kFormatPrefix, 0) == 0) {
       return Status::FailedPrecondition("store " + dir_ + " has layout " + format +
                                         "; this semmap reads " + kFormatValue);
@@ -1032,7 +1142,15 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
   for (auto& [name, info] : infos) {
     auto c = catalog.find(name);
     if (info.damage.ok()) {
-      Status progress = LoadProgress(db.get(), &info);
+      bool layout1 = false;
+      Status progress = LoadProgress(db.get(), &info, &layout1);
+      if (progress.ok() && layout1) {
+        db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);  // Write takes its own
+        progress = UpgradeLayout1Map(&info);
+        SEMMAP_ASSIGN_OR_RETURN(db, UseDb());
+        // A failing disk fails the open, as any other write here; damage is the map's.
+        if (progress.code() == StatusCode::kIoError) return progress;
+      }
       if (!progress.ok()) info.damage = progress.WithContext("map " + Quote(name));
     }
     if (info.damage.ok() && c != catalog.end() && c->second.generation > info.generation) {
@@ -1085,31 +1203,67 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
     generation_ = std::max(generation_, info.generation);
     maps_.emplace(name, std::make_shared<MapState>(std::move(info)));
   }
+  // 4. The objects' count and bytes: kept in their record; a store of layout 1 counts them
+  // once (reading every object).
+  v.Reset();
+  SEMMAP_ASSIGN_OR_RETURN(bool has_usage, Get(db.get(), ro, kObjectUsageKey, &v));
+  if (has_usage) {
+    Status u =
+        DecodeTwoU64Record(v.ToStringView(), kObjectUsageRecordType, &objects_, &object_bytes_);
+    if (!u.ok()) return u.WithContext("record " + std::string(kObjectUsageKey));
+  } else {
+    const std::string end = "o0";
+    rocksdb::Slice upper(end);
+    rocksdb::ReadOptions oro;
+    oro.iterate_upper_bound = &upper;
+    std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(oro));
+    for (it->Seek("o/"); it->Valid(); it->Next()) {
+      ++objects_;
+      object_bytes_ += it->value().size();
+    }
+    SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "counting the objects of store " + dir_));
+  }
   db = DbUse(std::shared_lock<std::shared_mutex>(), nullptr);
-  // 4. The catalog as reconciled: from now on it and the store agree.
+  if (!has_usage && objects_ > 0) {
+    rocksdb::WriteBatch batch;
+    batch.Put(kObjectUsageKey, EncodeTwoU64Record(kObjectUsageRecordType, objects_, object_bytes_));
+    SEMMAP_RETURN_IF_ERROR(Write(&batch, "recording the object usage"));
+  }
+  if (store_layout1) {
+    // Every map is counted and indexed now (a damaged one keeps layout 1's records, which this
+    // code reads too): the store has layout 2, which an older semmap refuses to open.
+    rocksdb::WriteBatch batch;
+    batch.Put(kFormatKey, kFormatValue);
+    SEMMAP_RETURN_IF_ERROR(Write(&batch, "upgrading the store to " + std::string(kFormatValue)));
+  }
+  // 5. The catalog as reconciled: from now on it and the store agree.
   return catalog_->Rewrite(snapshot);
 }
 
-Status RocksDbStore::LoadProgress(rocksdb::DB* db, StoredMapInfo* info) {
+Status RocksDbStore::LoadProgress(rocksdb::DB* db, StoredMapInfo* info, bool* layout1) {
   const std::string& name = info->name;
   rocksdb::ReadOptions ro;
   rocksdb::PinnableSlice p;
   SEMMAP_ASSIGN_OR_RETURN(bool has_progress, Get(db, ro, ProgressKey(name), &p));
+  bool has_counters = false;
   if (has_progress) {
-    Status ps = DecodeProgressRecord(p.ToStringView(), &info->applied_seq, &info->tiles_version);
-    if (!ps.ok()) return ps.WithContext("record " + ProgressKey(name));
+    StatusOr<MapProgress> progress = DecodeMapProgressRecord(p.ToStringView(), &has_counters);
+    if (!progress.ok()) return progress.status().WithContext("record " + ProgressKey(name));
+    SetProgress(*progress, info);
   }
-  // The journal's last key is the last sequence number: appends write journal entries in
-  // order, one batch at a time.
+  if (layout1 != nullptr) *layout1 = !has_counters;
+  // The last state key is the last sequence number: appends write their entries in order, one
+  // batch at a time, and states are removed only with their map (retention removes raw scans,
+  // never states, so the journal's own last key would not do).
   {
     std::unique_ptr<rocksdb::Iterator> j(db->NewIterator(ro));
-    const std::string prefix = Prefix('j', name);
+    const std::string prefix = Prefix('s', name);
     j->SeekForPrev(PrefixEnd(prefix));
     SEMMAP_RETURN_IF_ERROR(FromRocks(j->status(), "reading the journal of " + Quote(name)));
     if (j->Valid() && j->key().starts_with(prefix)) {
       const rocksdb::Slice k = j->key();
       if (k.size() != prefix.size() + 8) {
-        return Status::DataLoss("journal key of map " + Quote(name) + " has " +
+        return Status::DataLoss("state key of map " + Quote(name) + " has " +
                                 std::to_string(k.size() - prefix.size()) +
                                 " bytes after its prefix, 8 expected");
       }
@@ -1128,7 +1282,78 @@ Status RocksDbStore::LoadProgress(rocksdb::DB* db, StoredMapInfo* info) {
     }
   }
   // Numbers are never reused, also if a journal's newest entries were ever removed.
-  info->last_seq = std::max(info->last_seq, info->applied_seq);
+  info->last_seq = std::max({info->last_seq, info->applied_seq, info->pruned_seq});
+  return Status::Ok();
+}
+
+Status RocksDbStore::UpgradeLayout1Map(StoredMapInfo* info) {
+  const std::string& name = info->name;
+  const auto t0 = std::chrono::steady_clock::now();
+  MapProgress p;
+  p.applied_seq = info->applied_seq;
+  p.tiles_version = info->tiles_version;
+  rocksdb::WriteBatch batch;
+  {
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    // Iterates the keys of `kind` of the map, calling fn(key suffix, value); one snapshot.
+    rocksdb::ManagedSnapshot snapshot(db.get());
+    auto each = [&](char kind,
+                    const std::function<Status(std::string_view, std::string_view)>& fn) -> Status {
+      const std::string prefix = Prefix(kind, name);
+      const std::string end = PrefixEnd(prefix);
+      rocksdb::Slice upper(end);
+      rocksdb::ReadOptions ro;
+      ro.snapshot = snapshot.snapshot();
+      ro.iterate_upper_bound = &upper;
+      std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
+      for (it->Seek(prefix); it->Valid(); it->Next()) {
+        const rocksdb::Slice k = it->key();
+        SEMMAP_RETURN_IF_ERROR(
+            fn(std::string_view(k.data() + prefix.size(), k.size() - prefix.size()),
+               it->value().ToStringView()));
+      }
+      return FromRocks(it->status(), std::string("reading the records ") + kind + "/" + name + "/");
+    };
+    SEMMAP_RETURN_IF_ERROR(each('j', [&](std::string_view k, std::string_view v) -> Status {
+      if (k.size() != 8)
+        return Status::DataLoss("journal key of map " + Quote(name) + " is not 8 bytes");
+      const uint64_t seq = GetBe(k);
+      // A damaged record keeps its index entry with time 0 (the oldest), so retention by age
+      // removes it first; GetScan reports the damage until then.
+      StatusOr<int64_t> appended = ScanRecordAppendedUnixMs(v);
+      batch.Put(SeqKey('r', name, seq),
+                EncodeTwoU64Record(kRetainedRecordType, v.size(),
+                                   static_cast<uint64_t>(appended.ok() ? *appended : 0)));
+      ++p.sizes.journal_scans;
+      p.sizes.journal_bytes += v.size();
+      return Status::Ok();
+    }));
+    SEMMAP_RETURN_IF_ERROR(each('s', [&](std::string_view, std::string_view v) -> Status {
+      StatusOr<ScanState> st = DecodeScanStateRecord(v);
+      if (st.ok() && st->status == ScanStatus::kFailed) ++p.scans_failed;
+      p.sizes.other_bytes += v.size();
+      return Status::Ok();
+    }));
+    SEMMAP_RETURN_IF_ERROR(each('i', [&](std::string_view k, std::string_view) -> Status {
+      p.sizes.other_bytes += IndexEntryBytes(std::string(k));
+      return Status::Ok();
+    }));
+    SEMMAP_RETURN_IF_ERROR(each('t', [&](std::string_view, std::string_view v) -> Status {
+      ++p.sizes.tiles;
+      p.sizes.tile_bytes += v.size();
+      return Status::Ok();
+    }));
+  }
+  batch.Put(ProgressKey(name), EncodeMapProgressRecord(p));
+  SEMMAP_RETURN_IF_ERROR(Write(&batch, "upgrading map " + Quote(name) + " to layout 2"));
+  SetProgress(p, info);
+  Warn(
+      "store " + dir_ + ": map " + Quote(name) +
+      " upgraded from layout 1: " + std::to_string(p.sizes.journal_scans) + " raw scan(s) (" +
+      std::to_string(p.sizes.journal_bytes) + " bytes) and " + std::to_string(p.sizes.tiles) +
+      " tile(s) (" + std::to_string(p.sizes.tile_bytes) + " bytes) counted in " +
+      std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()) +
+      " s");
   return Status::Ok();
 }
 
@@ -1326,7 +1551,15 @@ Status RocksDbStore::MissingScan(const std::string& map, uint64_t seq) {
   const auto& lost = st->info.lost_scans;
   auto it = std::lower_bound(lost.begin(), lost.end(), seq,
                              [](const LostScan& l, uint64_t s) { return l.seq < s; });
-  if (it == lost.end() || it->seq != seq) return NoScan(map, seq);
+  if (it == lost.end() || it->seq != seq) {
+    if (seq >= 1 && seq <= st->info.pruned_seq) {
+      return Status::NotFound(
+          "the raw scan of entry " + std::to_string(seq) + " of map " + Quote(map) +
+          " was removed by journal retention (raw scans are kept after " +
+          std::to_string(st->info.pruned_seq) + "); its state and client scan id are kept");
+    }
+    return NoScan(map, seq);
+  }
   return Status::DataLoss(
       "scan " + std::to_string(seq) +
       (it->client_scan_id.empty() ? "" : " (" + Quote(it->client_scan_id) + ")") + " of map " +
@@ -1342,6 +1575,36 @@ StatusOr<ScanState> RocksDbStore::ReadState(rocksdb::DB* db, const rocksdb::Read
   StatusOr<ScanState> st = DecodeScanStateRecord(v.ToStringView());
   if (!st.ok()) return st.status().WithContext(SeqRecordName('s', map, seq));
   return st;
+}
+
+StatusOr<RocksDbStore::OldState> RocksDbStore::ReadOldState(rocksdb::DB* db, const std::string& map,
+                                                            uint64_t seq) {
+  rocksdb::PinnableSlice v;
+  OldState old;
+  SEMMAP_ASSIGN_OR_RETURN(old.found, Get(db, rocksdb::ReadOptions(), SeqKey('s', map, seq), &v));
+  if (!old.found) return old;
+  old.bytes = v.size();
+  // A state record that does not decode is replaced all the same (it counted as not failed).
+  StatusOr<ScanState> decoded = DecodeScanStateRecord(v.ToStringView());
+  old.failed = decoded.ok() && decoded->status == ScanStatus::kFailed;
+  return old;
+}
+
+StatusOr<uint64_t> RocksDbStore::StoredTileBytes(rocksdb::DB* db, MapState& st,
+                                                 const TileKey& key) {
+  {
+    std::lock_guard<std::mutex> lock(st.mu);
+    auto it = st.tile_record_bytes.find(key);
+    if (it != st.tile_record_bytes.end()) return it->second;
+  }
+  // Read once per tile and process: RocksDB cannot tell a value's size without reading it.
+  rocksdb::PinnableSlice v;
+  SEMMAP_ASSIGN_OR_RETURN(bool found,
+                          Get(db, rocksdb::ReadOptions(), TileKeyString(st.name, key), &v));
+  const uint64_t bytes = found ? v.size() : 0;
+  std::lock_guard<std::mutex> lock(st.mu);
+  st.tile_record_bytes[key] = bytes;
+  return bytes;
 }
 
 Status RocksDbStore::Run(MapState& st, Writer* w) {
@@ -1366,12 +1629,17 @@ Status RocksDbStore::Run(MapState& st, Writer* w) {
       bytes += x->record->size();
     }
     const uint64_t last = st.info.last_seq;
+    const MapProgress progress = ProgressOf(st.info);
     lock.unlock();
     uint64_t new_last = last;
-    (void)CommitAppends(st, group, last, &new_last);
+    MapProgress new_progress = progress;
+    (void)CommitAppends(st, group, last, progress, &new_last, &new_progress);
     lock.lock();
     // Also after an error: numbers the journal holds are never handed out again.
-    if (new_last > st.info.last_seq) st.info.last_seq = new_last;
+    if (new_last > st.info.last_seq) {
+      st.info.last_seq = new_last;
+      SetProgress(new_progress, &st.info);
+    }
   }
   for (Writer* x : group) {
     st.writers.pop_front();
@@ -1383,7 +1651,9 @@ Status RocksDbStore::Run(MapState& st, Writer* w) {
 }
 
 Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*>& group,
-                                   uint64_t last_seq, uint64_t* new_last_seq) {
+                                   uint64_t last_seq, const MapProgress& progress,
+                                   uint64_t* new_last_seq, MapProgress* new_progress) {
+  MapProgress p = progress;
   rocksdb::ReadOptions ro;
   rocksdb::WriteBatch batch;
   std::unordered_map<std::string_view, uint64_t> in_group;  // ids this batch journals
@@ -1423,6 +1693,12 @@ Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*
       batch.Put(SeqKey('s', st.name, seq), queued_state);
       batch.Put(SeqKey('q', st.name, seq), rocksdb::Slice());
       batch.Put(id_key, EncodeSeqRecord(seq));
+      batch.Put(SeqKey('r', st.name, seq),
+                EncodeTwoU64Record(kRetainedRecordType, x->record->size(),
+                                   static_cast<uint64_t>(x->appended_unix_ms)));
+      ++p.sizes.journal_scans;
+      p.sizes.journal_bytes += x->record->size();
+      p.sizes.other_bytes += queued_state.size() + IndexEntryBytes(id);
       in_group.emplace(id, seq);
       acks.emplace_back(seq, id);
       x->result = AppendResult{seq, false};
@@ -1431,9 +1707,11 @@ Status RocksDbStore::CommitAppends(const MapState& st, const std::vector<Writer*
     generation = st.info.generation;  // immutable after creation
   }
   if (seq == last_seq) return Status::Ok();  // nothing new to write
+  batch.Put(ProgressKey(st.name), EncodeMapProgressRecord(p));
   Status s = Write(&batch, "appending to the journal of " + Quote(st.name));
   if (s.ok()) {
     *new_last_seq = seq;
+    *new_progress = p;
     // The acknowledgement is recorded (and synced) beside the journal before it is given, so
     // that a journal that later loses it is caught (LoadMaps).
     s = catalog_->RecordAcks(st.name, generation, acks);
@@ -1475,6 +1753,7 @@ StatusOr<StoredMapInfo> RocksDbStore::CreateMap(const std::string& name,
   info.generation = generation_ + 1;
   rocksdb::WriteBatch batch;
   batch.Put(MapKey(name), EncodeMapRecord(info));
+  batch.Put(ProgressKey(name), EncodeMapProgressRecord(MapProgress{}));
   batch.Put(kGenerationKey, EncodeSeqRecord(info.generation));
   SEMMAP_RETURN_IF_ERROR(Write(&batch, "creating map " + Quote(name)));
   generation_ = info.generation;
@@ -1529,7 +1808,7 @@ Status RocksDbStore::DeleteMap(const std::string& name) {
     batch.Delete(MapKey(name));
     batch.Delete(ProgressKey(name));
     batch.Delete(LossKey(name));
-    for (char kind : {'j', 's', 'q', 'i', 't'}) {
+    for (char kind : {'j', 's', 'q', 'i', 'r', 't'}) {
       const std::string prefix = Prefix(kind, name);
       batch.DeleteRange(prefix, PrefixEnd(prefix));
     }
@@ -1577,12 +1856,13 @@ StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
     }
   }
   // Encoded by the caller's thread, before queueing: the leader only copies bytes.
-  SEMMAP_ASSIGN_OR_RETURN(std::string record,
-                          EncodeScanRecord(client_scan_id, StoreNowUnixMs(), scan));
+  const int64_t appended_ms = StoreNowUnixMs();
+  SEMMAP_ASSIGN_OR_RETURN(std::string record, EncodeScanRecord(client_scan_id, appended_ms, scan));
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
   Writer w;
   w.client_scan_id = &client_scan_id;
   w.record = &record;
+  w.appended_unix_ms = appended_ms;
   SEMMAP_RETURN_IF_ERROR(Run(*st, &w));
   return w.result;
 }
@@ -1660,22 +1940,39 @@ Status RocksDbStore::SetScanState(const std::string& map, uint64_t seq, const Sc
   SEMMAP_RETURN_IF_ERROR(ValidateScanState(state));
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
+  const std::string record = EncodeScanStateRecord(state);
   return RunExclusive(*st, [&]() -> Status {
+    OldState old;
     {
       SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
-      rocksdb::PinnableSlice v;
-      SEMMAP_ASSIGN_OR_RETURN(bool found,
-                              Get(db.get(), rocksdb::ReadOptions(), SeqKey('s', map, seq), &v));
-      if (!found) return MissingScan(map, seq);
+      SEMMAP_ASSIGN_OR_RETURN(old, ReadOldState(db.get(), map, seq));
     }
+    if (!old.found) return MissingScan(map, seq);
+    MapProgress p;
+    {
+      std::lock_guard<std::mutex> lock(st->mu);
+      p = ProgressOf(st->info);
+    }
+    if (state.status == ScanStatus::kQueued && seq <= p.pruned_seq) {
+      return Status::FailedPrecondition(MissingScan(map, seq).message() +
+                                        ": it cannot be queued again");
+    }
+    p.scans_failed =
+        p.scans_failed + (state.status == ScanStatus::kFailed ? 1 : 0) - (old.failed ? 1 : 0);
+    p.sizes.other_bytes = p.sizes.other_bytes + record.size() - old.bytes;
     rocksdb::WriteBatch batch;
-    batch.Put(SeqKey('s', map, seq), EncodeScanStateRecord(state));
+    batch.Put(SeqKey('s', map, seq), record);
     if (state.status == ScanStatus::kQueued) {
       batch.Put(SeqKey('q', map, seq), rocksdb::Slice());
     } else {
       batch.Delete(SeqKey('q', map, seq));
     }
-    return Write(&batch, "setting the state of scan " + std::to_string(seq) + " of " + Quote(map));
+    batch.Put(ProgressKey(map), EncodeMapProgressRecord(p));
+    SEMMAP_RETURN_IF_ERROR(
+        Write(&batch, "setting the state of scan " + std::to_string(seq) + " of " + Quote(map)));
+    std::lock_guard<std::mutex> lock(st->mu);
+    SetProgress(p, &st->info);
+    return Status::Ok();
   });
 }
 
@@ -1705,34 +2002,47 @@ Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileW
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
 
   return RunExclusive(*st, [&]() -> Status {
-    {
-      SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
-      rocksdb::ReadOptions ro;
-      for (const ScanStateUpdate& u : journal_updates) {
-        rocksdb::PinnableSlice v;
-        SEMMAP_ASSIGN_OR_RETURN(bool found, Get(db.get(), ro, SeqKey('s', map, u.seq), &v));
-        if (!found) return MissingScan(map, u.seq);
-      }
-    }
-    uint64_t applied = 0, version = 0;
+    MapProgress p;
     {
       std::lock_guard<std::mutex> lock(st->mu);
-      applied = std::max(st->info.applied_seq, max_integrated);
-      version = st->info.tiles_version + 1;
+      p = ProgressOf(st->info);
     }
+    std::vector<std::string> states;
+    states.reserve(journal_updates.size());
+    std::vector<uint64_t> tile_bytes;
+    tile_bytes.reserve(tiles.size());
+    {
+      SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+      for (const ScanStateUpdate& u : journal_updates) {
+        SEMMAP_ASSIGN_OR_RETURN(OldState old, ReadOldState(db.get(), map, u.seq));
+        if (!old.found) return MissingScan(map, u.seq);
+        states.push_back(EncodeScanStateRecord(u.state));
+        p.scans_failed =
+            p.scans_failed + (u.state.status == ScanStatus::kFailed ? 1 : 0) - (old.failed ? 1 : 0);
+        p.sizes.other_bytes = p.sizes.other_bytes + states.back().size() - old.bytes;
+      }
+      for (const TileWrite& t : tiles) {
+        SEMMAP_ASSIGN_OR_RETURN(uint64_t old_bytes, StoredTileBytes(db.get(), *st, t.key));
+        if (old_bytes == 0) ++p.sizes.tiles;
+        tile_bytes.push_back(TileRecordBytes(t.data.size()));
+        p.sizes.tile_bytes = p.sizes.tile_bytes + tile_bytes.back() - old_bytes;
+      }
+    }
+    p.applied_seq = std::max(p.applied_seq, max_integrated);
+    ++p.tiles_version;
     rocksdb::WriteBatch batch;
     for (const TileWrite& t : tiles) {
-      batch.Put(TileKeyString(map, t.key), EncodeTileRecord(applied, t.data));
+      batch.Put(TileKeyString(map, t.key), EncodeTileRecord(p.applied_seq, t.data));
     }
-    for (const ScanStateUpdate& u : journal_updates) {
-      batch.Put(SeqKey('s', map, u.seq), EncodeScanStateRecord(u.state));
-      batch.Delete(SeqKey('q', map, u.seq));
+    for (size_t i = 0; i < journal_updates.size(); ++i) {
+      batch.Put(SeqKey('s', map, journal_updates[i].seq), states[i]);
+      batch.Delete(SeqKey('q', map, journal_updates[i].seq));
     }
-    batch.Put(ProgressKey(map), EncodeProgressRecord(applied, version));
+    batch.Put(ProgressKey(map), EncodeMapProgressRecord(p));
     SEMMAP_RETURN_IF_ERROR(Write(&batch, "committing tiles of " + Quote(map)));
     std::lock_guard<std::mutex> lock(st->mu);
-    st->info.applied_seq = applied;
-    st->info.tiles_version = version;
+    SetProgress(p, &st->info);
+    for (size_t i = 0; i < tiles.size(); ++i) st->tile_record_bytes[tiles[i].key] = tile_bytes[i];
     return Status::Ok();
   });
 }
@@ -1783,22 +2093,166 @@ StatusOr<StoredTile> RocksDbStore::GetTile(const std::string& map, const TileKey
   return t;
 }
 
+// --- Retention and sizes -----------------------------------------------------------------------
+
+StatusOr<PruneResult> RocksDbStore::PruneJournal(const std::string& map,
+                                                 const JournalRetention& retention) {
+  SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
+  PruneResult result;
+  uint64_t first = 0;
+  SEMMAP_RETURN_IF_ERROR(RunExclusive(*st, [&]() -> Status {
+    MapProgress p;
+    {
+      std::lock_guard<std::mutex> lock(st->mu);
+      p = ProgressOf(st->info);
+    }
+    first = p.pruned_seq + 1;
+    {
+      SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+      rocksdb::ManagedSnapshot snapshot(db.get());
+      // The oldest queued entry bounds the cut: nothing at or after it is removed.
+      uint64_t first_queued = UINT64_MAX;
+      {
+        const std::string prefix = Prefix('q', map);
+        const std::string end = PrefixEnd(prefix);
+        rocksdb::Slice upper(end);
+        rocksdb::ReadOptions ro;
+        ro.snapshot = snapshot.snapshot();
+        ro.iterate_upper_bound = &upper;
+        std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
+        it->Seek(prefix);
+        if (it->Valid() && it->key().size() == prefix.size() + 8) {
+          first_queued = GetBe(std::string_view(it->key().data() + prefix.size(), 8));
+        }
+        SEMMAP_RETURN_IF_ERROR(FromRocks(it->status(), "reading the queue of " + Quote(map)));
+      }
+      internal::RetentionCut cut(retention, p.sizes.journal_bytes, first_queued);
+      const std::string prefix = Prefix('r', map);
+      const std::string end = PrefixEnd(prefix);
+      rocksdb::Slice upper(end);
+      rocksdb::ReadOptions ro;
+      ro.snapshot = snapshot.snapshot();
+      ro.iterate_upper_bound = &upper;
+      std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
+      for (it->Seek(SeqKey('r', map, first)); it->Valid(); it->Next()) {
+        const rocksdb::Slice k = it->key();
+        if (k.size() != prefix.size() + 8) {
+          return Status::DataLoss("retention index key of map " + Quote(map) + " is not " +
+                                  std::to_string(prefix.size() + 8) + " bytes");
+        }
+        const uint64_t seq = GetBe(std::string_view(k.data() + prefix.size(), 8));
+        uint64_t bytes = 0, appended = 0;
+        Status d =
+            DecodeTwoU64Record(it->value().ToStringView(), kRetainedRecordType, &bytes, &appended);
+        if (!d.ok()) return d.WithContext(SeqRecordName('r', map, seq));
+        if (!cut.Remove(seq, bytes, static_cast<int64_t>(appended))) break;
+      }
+      SEMMAP_RETURN_IF_ERROR(
+          FromRocks(it->status(), "reading the retention index of " + Quote(map)));
+      result = cut.result();
+    }
+    if (result.scans == 0) {
+      result.pruned_seq = p.pruned_seq;
+      return Status::Ok();
+    }
+    p.pruned_seq = result.pruned_seq;
+    p.sizes.journal_scans -= result.scans;
+    p.sizes.journal_bytes -= result.bytes;
+    rocksdb::WriteBatch batch;
+    const std::string from_j = SeqKey('j', map, first), to_j = SeqKey('j', map, p.pruned_seq + 1);
+    batch.DeleteRange(from_j, to_j);
+    batch.DeleteRange(SeqKey('r', map, first), SeqKey('r', map, p.pruned_seq + 1));
+    batch.Put(ProgressKey(map), EncodeMapProgressRecord(p));
+    SEMMAP_RETURN_IF_ERROR(Write(&batch, "removing raw scans " + std::to_string(first) + "-" +
+                                             std::to_string(p.pruned_seq) + " of " + Quote(map)));
+    std::lock_guard<std::mutex> lock(st->mu);
+    SetProgress(p, &st->info);
+    return Status::Ok();
+  }));
+  if (result.scans > 0 && options_.compact_after_prune) {
+    // The deletion is durable; this only gives the space back now. RocksDB compacts every table
+    // file that overlaps the range, which drops the removed scans' blob references (and the
+    // overwritten tile versions those files still name), so blob files that hold nothing live
+    // are deleted and the oldest ones are garbage-collected.
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    const std::string from = SeqKey('j', map, first), to = SeqKey('j', map, result.pruned_seq + 1);
+    rocksdb::Slice b(from), e(to);
+    rocksdb::CompactRangeOptions cro;
+    cro.exclusive_manual_compaction = false;
+    rocksdb::Status cs = db->CompactRange(cro, &b, &e);
+    if (!cs.ok()) {
+      Warn("store " + dir_ + ": compacting the raw scans removed from " + Quote(map) + " failed (" +
+           cs.ToString() +
+           "); they are removed, their space comes back with "
+           "RocksDB's later compactions");
+    }
+  }
+  return result;
+}
+
+StatusOr<StoreUsage> RocksDbStore::Usage() {
+  StoreUsage u;
+  {
+    std::lock_guard<std::mutex> lock(maps_mu_);
+    for (const auto& [name, st] : maps_) {
+      std::lock_guard<std::mutex> s(st->mu);
+      if (!st->deleted && st->info.damage.ok()) AddSizes(st->info.sizes, &u.maps);
+    }
+  }
+  {
+    std::lock_guard<std::mutex> lock(objects_mu_);
+    u.objects = objects_;
+    u.object_bytes = object_bytes_;
+  }
+  DirectoryBytes(dir_, &u.disk_bytes, &u.wal_bytes);
+  StatusOr<DbUse> db = UseDb();
+  if (db.ok()) {
+    uint64_t garbage = 0;
+    if ((*db)->GetIntProperty(rocksdb::DB::Properties::kLiveBlobFileGarbageSize, &garbage)) {
+      u.blob_garbage_bytes = garbage;
+    }
+  }
+  return u;
+}
+
 // --- Objects -----------------------------------------------------------------------------------
 
 Status RocksDbStore::WriteObjects(const std::vector<ObjectWrite>& writes) {
   SEMMAP_RETURN_IF_ERROR(ValidateObjectWrites(writes));
   if (writes.empty()) return Status::Ok();
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());
+  // One writer of objects at a time, so that the counts follow the objects exactly; objects
+  // change rarely (models are uploaded and deleted by an operator).
+  std::lock_guard<std::mutex> lock(objects_mu_);
+  uint64_t count = objects_, bytes = object_bytes_;
   rocksdb::WriteBatch batch;
-  for (const ObjectWrite& w : writes) {
-    const std::string key = ObjectKey(w.kind, w.name);
-    if (w.value) {
-      batch.Put(key, *w.value);
-    } else {
-      batch.Delete(key);
+  {
+    SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+    for (const ObjectWrite& w : writes) {
+      const std::string key = ObjectKey(w.kind, w.name);
+      // What it replaces (read once: RocksDB cannot tell a value's size otherwise).
+      rocksdb::PinnableSlice old;
+      SEMMAP_ASSIGN_OR_RETURN(bool existed, Get(db.get(), rocksdb::ReadOptions(), key, &old));
+      if (existed) {
+        --count;
+        bytes -= old.size();
+      }
+      if (w.value) {
+        batch.Put(key, *w.value);
+        ++count;
+        bytes += w.value->size();
+      } else {
+        batch.Delete(key);
+      }
     }
   }
-  return Write(&batch, "writing " + std::to_string(writes.size()) + " object(s)");
+  batch.Put(kObjectUsageKey, EncodeTwoU64Record(kObjectUsageRecordType, count, bytes));
+  SEMMAP_RETURN_IF_ERROR(Write(&batch, "writing " + std::to_string(writes.size()) + " object(s)"));
+  objects_ = count;
+  object_bytes_ = bytes;
+  return Status::Ok();
 }
 
 StatusOr<std::optional<std::string>> RocksDbStore::GetObject(const std::string& kind,

@@ -20,6 +20,21 @@ namespace semmap {
 MapStore::~MapStore() = default;
 
 StoreCapabilities MapStore::capabilities() const { return StoreCapabilities{}; }
+
+StatusOr<StoreUsage> MapStore::Usage() {
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<StoredMapInfo> maps, ListMaps());
+  StoreUsage u;
+  for (const StoredMapInfo& m : maps) AddSizes(m.sizes, &u.maps);
+  return u;
+}
+
+void AddSizes(const MapStoreSizes& add, MapStoreSizes* to) {
+  to->journal_scans += add.journal_scans;
+  to->journal_bytes += add.journal_bytes;
+  to->tiles += add.tiles;
+  to->tile_bytes += add.tile_bytes;
+  to->other_bytes += add.other_bytes;
+}
 StoreHealth MapStore::Health() const { return StoreHealth{}; }
 
 const char* StoreWritesName(StoreWrites w) {
@@ -138,15 +153,17 @@ constexpr uint8_t kProgressRecordType = 'P';
 constexpr uint8_t kTileRecordType = 'T';
 constexpr uint8_t kSeqRecordType = 'I';
 constexpr uint8_t kRecordVersion = 1;
+// The progress record is at version 2 (it carries the store's counters); version 1 still reads.
+constexpr uint8_t kProgressRecordVersion = 2;
 constexpr size_t kRecordOverhead = 2 + 4;  // type, version ... crc32
 
 // Appends little-endian values to a string whose final size is known up front.
 class RecordWriter {
  public:
-  RecordWriter(uint8_t type, size_t body_bytes) {
+  RecordWriter(uint8_t type, size_t body_bytes, uint8_t version = kRecordVersion) {
     out_.reserve(kRecordOverhead + body_bytes);
     U8(type);
-    U8(kRecordVersion);
+    U8(version);
   }
   void U8(uint8_t v) { out_.push_back(static_cast<char>(v)); }
   void U32(uint32_t v) { Le(v, 4); }
@@ -208,8 +225,10 @@ const char* RecordName(uint8_t type) {
   return "record";
 }
 
-// Checks the frame of a record (length, checksum, type, version) and returns its body.
-StatusOr<std::string_view> OpenRecord(std::string_view bytes, uint8_t type) {
+// Checks the frame of a record (length, checksum, type, version 1..max_version) and returns its
+// body; `*version` gets the record's version.
+StatusOr<std::string_view> OpenVersionedRecord(std::string_view bytes, uint8_t type,
+                                               uint8_t max_version, uint8_t* version) {
   const std::string what = RecordName(type);
   if (bytes.size() < kRecordOverhead) {
     return Status::DataLoss(what + " truncated: " + std::to_string(bytes.size()) +
@@ -232,12 +251,19 @@ StatusOr<std::string_view> OpenRecord(std::string_view bytes, uint8_t type) {
                             ", expected " + std::to_string(type) + " ('" +
                             std::string(1, static_cast<char>(type)) + "')");
   }
-  if (got_version != kRecordVersion) {
+  if (got_version < 1 || got_version > max_version) {
     return Status::DataLoss(what + " version " + std::to_string(got_version) +
-                            " is not supported (this semmap reads version " +
-                            std::to_string(kRecordVersion) + ")");
+                            " is not supported (this semmap reads version" +
+                            (max_version == 1 ? " 1" : "s 1 to " + std::to_string(max_version)) +
+                            ")");
   }
+  *version = got_version;
   return bytes.substr(2, bytes.size() - kRecordOverhead);
+}
+
+StatusOr<std::string_view> OpenRecord(std::string_view bytes, uint8_t type) {
+  uint8_t version = 0;
+  return OpenVersionedRecord(bytes, type, kRecordVersion, &version);
 }
 
 Status ExpectEnd(const ByteReader& r, uint8_t type) {
@@ -311,6 +337,8 @@ Status ReadPoints(ByteReader* r, std::vector<Eigen::Vector3d>* points) {
 
 constexpr uint8_t kPoseBit = 1;
 constexpr uint8_t kOriginBit = 2;
+// Flags of the scan state record.
+constexpr uint8_t kLabelledByModelBit = 1;
 static_assert(sizeof(Eigen::Vector3d) == 3 * sizeof(double),
               "points are encoded as one contiguous array of doubles");
 
@@ -487,15 +515,16 @@ StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes) {
 // --- Small records -----------------------------------------------------------------------------
 
 std::string EncodeScanStateRecord(const ScanState& state) {
-  RecordWriter w(kStateRecordType, 1 + 8 + 8 + 4 + state.reason.size() + 8 + 8);
+  RecordWriter w(kStateRecordType, 1 + 8 + 8 + 4 + state.reason.size() + 8 + 8 + 1);
   w.U8(static_cast<uint8_t>(state.status));
   w.U64(state.points_used);
   w.U64(state.points_dropped);
   w.Str(state.reason);
   // Appended after the reason, so that records written before these counts existed (which end
-  // at the reason) still decode, with the counts 0.
+  // at the reason) still decode, with the counts 0; the flags byte likewise after them.
   w.U64(state.points_unlabelled);
   w.U64(state.points_unmapped_label);
+  w.U8(state.labelled_by_model ? kLabelledByModelBit : 0);
   return std::move(w).Finish();
 }
 
@@ -515,6 +544,14 @@ StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
   if (!r.AtEnd()) {
     SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_unlabelled));
     SEMMAP_RETURN_IF_ERROR(r.U64(&st.points_unmapped_label));
+  }
+  if (!r.AtEnd()) {
+    uint8_t flags = 0;
+    SEMMAP_RETURN_IF_ERROR(r.U8(&flags));
+    if ((flags & ~kLabelledByModelBit) != 0) {
+      return Status::DataLoss("scan state record: unknown flags " + std::to_string(flags));
+    }
+    st.labelled_by_model = (flags & kLabelledByModelBit) != 0;
   }
   SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kStateRecordType));
   return st;
@@ -549,8 +586,45 @@ StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes) {
   return info;
 }
 
+std::string EncodeMapProgressRecord(const MapProgress& p) {
+  RecordWriter w(kProgressRecordType, 9 * 8, kProgressRecordVersion);
+  w.U64(p.applied_seq);
+  w.U64(p.tiles_version);
+  w.U64(p.pruned_seq);
+  w.U64(p.scans_failed);
+  w.U64(p.sizes.journal_scans);
+  w.U64(p.sizes.journal_bytes);
+  w.U64(p.sizes.tiles);
+  w.U64(p.sizes.tile_bytes);
+  w.U64(p.sizes.other_bytes);
+  return std::move(w).Finish();
+}
+
+StatusOr<MapProgress> DecodeMapProgressRecord(std::string_view bytes, bool* has_counters) {
+  uint8_t version = 0;
+  SEMMAP_ASSIGN_OR_RETURN(
+      std::string_view body,
+      OpenVersionedRecord(bytes, kProgressRecordType, kProgressRecordVersion, &version));
+  ByteReader r(body);
+  MapProgress p;
+  SEMMAP_RETURN_IF_ERROR(r.U64(&p.applied_seq));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&p.tiles_version));
+  if (version >= 2) {
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.pruned_seq));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.scans_failed));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.sizes.journal_scans));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.sizes.journal_bytes));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.sizes.tiles));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.sizes.tile_bytes));
+    SEMMAP_RETURN_IF_ERROR(r.U64(&p.sizes.other_bytes));
+  }
+  SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kProgressRecordType));
+  if (has_counters != nullptr) *has_counters = version >= 2;
+  return p;
+}
+
 std::string EncodeProgressRecord(uint64_t applied_seq, uint64_t tiles_version) {
-  RecordWriter w(kProgressRecordType, 16);
+  RecordWriter w(kProgressRecordType, 16, 1);
   w.U64(applied_seq);
   w.U64(tiles_version);
   return std::move(w).Finish();
@@ -558,11 +632,20 @@ std::string EncodeProgressRecord(uint64_t applied_seq, uint64_t tiles_version) {
 
 Status DecodeProgressRecord(std::string_view bytes, uint64_t* applied_seq,
                             uint64_t* tiles_version) {
-  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kProgressRecordType));
+  SEMMAP_ASSIGN_OR_RETURN(MapProgress p, DecodeMapProgressRecord(bytes));
+  *applied_seq = p.applied_seq;
+  *tiles_version = p.tiles_version;
+  return Status::Ok();
+}
+
+StatusOr<int64_t> ScanRecordAppendedUnixMs(std::string_view bytes) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kScanRecordType));
   ByteReader r(body);
-  SEMMAP_RETURN_IF_ERROR(r.U64(applied_seq));
-  SEMMAP_RETURN_IF_ERROR(r.U64(tiles_version));
-  return ExpectEnd(r, kProgressRecordType);
+  std::string id;
+  uint64_t appended = 0;
+  SEMMAP_RETURN_IF_ERROR(r.Str(&id, kMaxClientScanIdLength));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&appended));
+  return static_cast<int64_t>(appended);
 }
 
 std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data) {
@@ -570,6 +653,12 @@ std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data) {
   w.U64(applied_seq);
   w.Str(data);
   return std::move(w).Finish();
+}
+
+uint64_t TileRecordBytes(uint64_t data_bytes) { return kRecordOverhead + 8 + 4 + data_bytes; }
+
+uint64_t IndexEntryBytes(const std::string& client_scan_id) {
+  return client_scan_id.size() + kRecordOverhead + 8;
 }
 
 Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::string* data) {

@@ -970,6 +970,262 @@ TEST_P(StoreConformanceTest, ScanOverTheRecordLimitIsInvalidArgumentNamingTheLim
 #endif
 }
 
+// --- Journal retention and sizes -----------------------------------------------------------------
+
+// The bytes of the scan record AppendScan journals for `scan` (the time field has a fixed width).
+inline uint64_t ScanRecordBytes(const std::string& id, const Scan& scan) {
+  auto r = EncodeScanRecord(id, 0, scan);
+  EXPECT_TRUE(r.ok()) << r.status().ToString();
+  return r.ok() ? r->size() : 0;
+}
+
+TEST_P(StoreConformanceTest, PruneRemovesOnlyRawScansOfIntegratedOrFailedEntriesOldestFirst) {
+  Create("m");
+  for (uint64_t i = 1; i <= 6; ++i)
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i)), i);
+  STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, TestTileBytes("t")}},
+                                      {{1, IntegratedState(16)},
+                                       {2, IntegratedState(15, 1)},
+                                       {3, IntegratedState(16)},
+                                       {4, FailedState("bad pose")}}));
+  // Every limit wants all of them gone; 5 and 6 are still queued, so they stay.
+  JournalRetention all;
+  all.max_bytes = 1;
+  STORE_ASSIGN_OR_FAIL(PruneResult r, store().PruneJournal("m", all));
+  EXPECT_EQ(r.scans, 4u);
+  EXPECT_EQ(r.pruned_seq, 4u);
+  uint64_t want_bytes = 0;
+  for (uint64_t i = 1; i <= 4; ++i)
+    want_bytes += ScanRecordBytes("s" + std::to_string(i), SmallTestScan(i));
+  EXPECT_EQ(r.bytes, want_bytes);
+  EXPECT_NE(r.held_back.find("scan 5 is not integrated"), std::string::npos) << r.held_back;
+
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.pruned_seq, 4u);
+  EXPECT_EQ(info.last_seq, 6u);
+  EXPECT_EQ(info.sizes.journal_scans, 2u);
+  EXPECT_EQ(info.sizes.journal_bytes,
+            ScanRecordBytes("s5", SmallTestScan(5)) + ScanRecordBytes("s6", SmallTestScan(6)));
+  // The pruned entries keep their states and ids: a retry is a duplicate, the state answers.
+  for (uint64_t i = 1; i <= 4; ++i) {
+    SCOPED_TRACE(i);
+    Status gone = store().GetScan("m", i).status();
+    EXPECT_EQ(gone.code(), StatusCode::kNotFound) << gone.ToString();
+    EXPECT_NE(gone.message().find("retention"), std::string::npos) << gone.ToString();
+    STORE_ASSIGN_OR_FAIL(ScanState st, store().GetScanState("m", i));
+    EXPECT_EQ(st.status, i == 4 ? ScanStatus::kFailed : ScanStatus::kIntegrated);
+    STORE_ASSIGN_OR_FAIL(std::optional<uint64_t> found,
+                         store().FindScanId("m", "s" + std::to_string(i)));
+    EXPECT_EQ(found, std::optional<uint64_t>(i));
+    STORE_ASSIGN_OR_FAIL(AppendResult dup,
+                         store().AppendScan("m", "s" + std::to_string(i), SmallTestScan(99)));
+    EXPECT_TRUE(dup.duplicate);
+    EXPECT_EQ(dup.seq, i);
+  }
+  for (uint64_t i = 5; i <= 6; ++i) {
+    STORE_ASSIGN_OR_FAIL(JournalEntry e, store().GetScan("m", i));
+    ExpectSameScan(SmallTestScan(i), e.scan);
+  }
+  EXPECT_EQ(Pending("m"), (std::vector<uint64_t>{5, 6}));
+  // A pruned entry has nothing left to integrate: it cannot be queued again.
+  STORE_EXPECT_CODE(store().SetScanState("m", 2, ScanState{}), StatusCode::kFailedPrecondition);
+  // Numbering goes on after the pruned entries, and a second prune removes nothing more.
+  EXPECT_EQ(Append("m", "s7", SmallTestScan(7)), 7u);
+  STORE_ASSIGN_OR_FAIL(PruneResult again, store().PruneJournal("m", all));
+  EXPECT_EQ(again.scans, 0u);
+  EXPECT_EQ(again.pruned_seq, 4u);
+}
+
+TEST_P(StoreConformanceTest, PruneByBytesKeepsTheNewestRawScansThatFitTheLimit) {
+  Create("m");
+  std::vector<ScanStateUpdate> done;
+  uint64_t one = 0;
+  for (uint64_t i = 1; i <= 5; ++i) {
+    // Same-sized scans (ids of one length), so the limit counts whole scans.
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i, 64)), i);
+    done.push_back({i, IntegratedState(64)});
+    one = ScanRecordBytes("s1", SmallTestScan(1, 64));
+  }
+  STORE_ASSERT_OK(store().CommitTiles("m", {}, done));
+  JournalRetention keep_two;
+  keep_two.max_bytes = 2 * one + one / 2;  // room for two and a half
+  STORE_ASSIGN_OR_FAIL(PruneResult r, store().PruneJournal("m", keep_two));
+  EXPECT_EQ(r.scans, 3u);
+  EXPECT_EQ(r.pruned_seq, 3u);
+  EXPECT_TRUE(r.held_back.empty()) << r.held_back;
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.sizes.journal_scans, 2u);
+  EXPECT_EQ(info.sizes.journal_bytes, 2 * one);
+  EXPECT_LE(info.sizes.journal_bytes, keep_two.max_bytes);
+  // The caller's bound: nothing past through_seq goes, whatever the limits say.
+  JournalRetention held;
+  held.max_bytes = 1;
+  held.through_seq = 4;
+  STORE_ASSIGN_OR_FAIL(PruneResult h, store().PruneJournal("m", held));
+  EXPECT_EQ(h.scans, 1u);
+  EXPECT_EQ(h.pruned_seq, 4u);
+  EXPECT_NE(h.held_back.find("held by the caller"), std::string::npos) << h.held_back;
+  STORE_ASSIGN_OR_FAIL(JournalEntry e5, store().GetScan("m", 5));
+  ExpectSameScan(SmallTestScan(5, 64), e5.scan);
+}
+
+TEST_P(StoreConformanceTest, PruneByAgeMeasuresAgainstTheCallersClock) {
+  Create("m");
+  const int64_t before = StoreNowUnixMs();
+  for (uint64_t i = 1; i <= 3; ++i)
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i)), i);
+  STORE_ASSERT_OK(store().CommitTiles(
+      "m", {}, {{1, IntegratedState(16)}, {2, IntegratedState(16)}, {3, IntegratedState(16)}}));
+  JournalRetention day;
+  day.max_age_ms = 24 * 3600 * 1000;
+  day.now_unix_ms = before;  // a clock that says they were journaled just now: all kept
+  STORE_ASSIGN_OR_FAIL(PruneResult fresh, store().PruneJournal("m", day));
+  EXPECT_EQ(fresh.scans, 0u);
+  day.now_unix_ms = before + 2 * day.max_age_ms;  // two days later: all older than a day
+  STORE_ASSIGN_OR_FAIL(PruneResult old, store().PruneJournal("m", day));
+  EXPECT_EQ(old.scans, 3u);
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.pruned_seq, 3u);
+  EXPECT_EQ(info.sizes.journal_scans, 0u);
+  EXPECT_EQ(info.sizes.journal_bytes, 0u);
+}
+
+TEST_P(StoreConformanceTest, PruneNeverRemovesAQueuedScanNorAnyAfterIt) {
+  Create("m");
+  for (uint64_t i = 1; i <= 3; ++i)
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i)), i);
+  // 2 and 3 are done, 1 is still queued: what stays is one range, so nothing goes.
+  STORE_ASSERT_OK(store().CommitTiles("m", {}, {{2, IntegratedState(1)}, {3, IntegratedState(1)}}));
+  JournalRetention all;
+  all.max_bytes = 1;
+  STORE_ASSIGN_OR_FAIL(PruneResult r, store().PruneJournal("m", all));
+  EXPECT_EQ(r.scans, 0u);
+  EXPECT_EQ(r.pruned_seq, 0u);
+  EXPECT_NE(r.held_back.find("scan 1 is not integrated"), std::string::npos) << r.held_back;
+  for (uint64_t i = 1; i <= 3; ++i) STORE_ASSERT_OK(store().GetScan("m", i).status());
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.pruned_seq, 0u);
+  EXPECT_EQ(info.sizes.journal_scans, 3u);
+  STORE_EXPECT_CODE(store().PruneJournal("nope", all).status(), StatusCode::kNotFound);
+  STORE_EXPECT_CODE(store().PruneJournal("bad/name", all).status(), StatusCode::kInvalidArgument);
+}
+
+TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTransitions) {
+  Create("m");
+  Create("other");
+  uint64_t journal = 0, other = 0;
+  const uint64_t queued_state = EncodeScanStateRecord(ScanState{}).size();
+  for (uint64_t i = 1; i <= 4; ++i) {
+    const std::string id = "scan-" + std::to_string(i * 11);
+    ASSERT_EQ(Append("m", id, FullTestScan(i, 10 * i)), i);
+    journal += ScanRecordBytes(id, FullTestScan(i, 10 * i));
+    other += queued_state + IndexEntryBytes(id);
+  }
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 0, 0, other}));
+  EXPECT_EQ(info.scans_failed, 0u);
+
+  const std::string small = TestTileBytes("a", 100), big = TestTileBytes("b", 5000);
+  const ScanState failed = FailedState("the classifier threw");
+  STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, small}, {TileKey{1, 0, -1}, small}},
+                                      {{1, IntegratedState(10)}, {2, failed}}));
+  other += EncodeScanStateRecord(IntegratedState(10)).size() - queued_state;
+  other += EncodeScanStateRecord(failed).size() - queued_state;
+  STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
+  EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 2, 2 * TileRecordBytes(small.size()), other}));
+  EXPECT_EQ(info.scans_failed, 1u);
+  // A tile replaced by a bigger one counts once, with its new size; a failed scan retried and
+  // integrated is no longer counted as failed; another fails.
+  STORE_ASSERT_OK(store().SetScanState("m", 2, ScanState{}));
+  STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{1, 0, -1}, big}},
+                                      {{2, IntegratedState(20)}, {3, failed}}));
+  STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
+  other = other - EncodeScanStateRecord(failed).size() +
+          EncodeScanStateRecord(IntegratedState(20)).size();
+  other += EncodeScanStateRecord(failed).size() - queued_state;
+  const uint64_t tiles = TileRecordBytes(small.size()) + TileRecordBytes(big.size());
+  EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 2, tiles, other}));
+  EXPECT_EQ(info.scans_failed, 1u);
+  STORE_ASSERT_OK(store().SetScanState("m", 4, failed));
+  STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
+  EXPECT_EQ(info.scans_failed, 2u);
+  other += EncodeScanStateRecord(failed).size() - queued_state;
+
+  // The store's totals: every map, plus the objects.
+  ASSERT_EQ(Append("other", "x", SmallTestScan(1)), 1u);
+  const uint64_t other_journal = ScanRecordBytes("x", SmallTestScan(1));
+  STORE_ASSERT_OK(store().WriteObjects(
+      {{"model", "rf", std::string(1000, 'm')}, {"modelinfo", "rf", std::string("{}")}}));
+  STORE_ASSIGN_OR_FAIL(StoreUsage usage, store().Usage());
+  EXPECT_EQ(usage.maps.journal_scans, 5u);
+  EXPECT_EQ(usage.maps.journal_bytes, journal + other_journal);
+  EXPECT_EQ(usage.maps.tiles, 2u);
+  EXPECT_EQ(usage.maps.tile_bytes, tiles);
+  EXPECT_EQ(usage.maps.other_bytes, other + queued_state + IndexEntryBytes("x"));
+  EXPECT_EQ(usage.objects, 2u);
+  EXPECT_EQ(usage.object_bytes, 1002u);
+  STORE_ASSERT_OK(store().WriteObjects(
+      {{"model", "rf", std::string(10, 'm')}, {"modelinfo", "rf", std::nullopt}}));
+  STORE_ASSIGN_OR_FAIL(usage, store().Usage());
+  EXPECT_EQ(usage.objects, 1u);
+  EXPECT_EQ(usage.object_bytes, 10u);
+  if (store().capabilities().durable) EXPECT_GT(usage.disk_bytes, journal);
+
+  // Deleting a map takes its sizes with it.
+  STORE_ASSERT_OK(store().DeleteMap("other"));
+  STORE_ASSIGN_OR_FAIL(usage, store().Usage());
+  EXPECT_EQ(usage.maps.journal_scans, 4u);
+
+  if (!store().capabilities().durable) return;
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo before, store().GetMap("m"));
+  Reopen();
+  if (HasFatalFailure()) return;
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo after, store().GetMap("m"));
+  EXPECT_EQ(after.sizes, before.sizes);
+  EXPECT_EQ(after.scans_failed, 2u);
+  STORE_ASSIGN_OR_FAIL(usage, store().Usage());
+  EXPECT_EQ(usage.objects, 1u);
+  EXPECT_EQ(usage.object_bytes, 10u);
+  // After a reopen the store still knows what a replaced tile replaces.
+  STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, big}}, {}));
+  STORE_ASSIGN_OR_FAIL(after, store().GetMap("m"));
+  EXPECT_EQ(after.sizes.tiles, 2u);
+  EXPECT_EQ(after.sizes.tile_bytes, 2 * TileRecordBytes(big.size()));
+}
+
+TEST_P(StoreConformanceTest, PruningEveryRawScanNeverReusesANumberNorReportsALoss) {
+  Create("m");
+  for (uint64_t i = 1; i <= 3; ++i)
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i)), i);
+  // The newest one failed: with no raw scan left, only the states tell where the journal ends.
+  STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, TestTileBytes("t")}},
+                                      {{1, IntegratedState(16)}, {2, IntegratedState(16)}}));
+  STORE_ASSERT_OK(store().SetScanState("m", 3, FailedState("refused")));
+  JournalRetention all;
+  all.max_bytes = 1;
+  STORE_ASSIGN_OR_FAIL(PruneResult r, store().PruneJournal("m", all));
+  EXPECT_EQ(r.scans, 3u);
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
+  EXPECT_EQ(info.sizes.journal_scans, 0u);
+  EXPECT_EQ(info.last_seq, 3u);
+  if (store().capabilities().durable) {
+    Reopen();
+    if (HasFatalFailure()) return;
+    STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
+    EXPECT_EQ(info.last_seq, 3u);
+    EXPECT_EQ(info.pruned_seq, 3u);
+    EXPECT_EQ(info.applied_seq, 2u);
+    EXPECT_TRUE(info.lost_scans.empty()) << info.loss_reason;
+    EXPECT_TRUE(info.damage.ok()) << info.damage.ToString();
+    EXPECT_EQ(info.scans_failed, 1u);
+    STORE_ASSIGN_OR_FAIL(AppendResult dup, store().AppendScan("m", "s3", SmallTestScan(3)));
+    EXPECT_TRUE(dup.duplicate);
+    EXPECT_EQ(dup.seq, 3u);
+  }
+  EXPECT_EQ(Append("m", "s4", SmallTestScan(4)), 4u);
+  EXPECT_EQ(Pending("m"), (std::vector<uint64_t>{4}));
+}
+
 // --- Durability ----------------------------------------------------------------------------------
 
 TEST_P(StoreConformanceTest, DurableStoreKeepsEverythingAcrossReopen) {

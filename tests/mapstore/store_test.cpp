@@ -422,6 +422,136 @@ TEST(RocksDbStoreTest, CatalogWithATornLastRecordReportsNoLoss) {
   EXPECT_EQ((*store)->AppendScan("m", "s4", SmallTestScan(4))->seq, 4u);
 }
 
+// Journal retention gives the disk space back: the removed raw scans' key range is compacted,
+// so the blob files that held them are deleted (docs/reliability.md, "Journal retention and
+// store sizes").
+TEST(RocksDbStoreTest, PrunedRawScansGiveTheirDiskSpaceBackOnceTheirRangeIsCompacted) {
+  ScopedDir dir(NewTempPath("prune_space"));
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  constexpr int kScans = 12;
+  std::vector<ScanStateUpdate> done;
+  for (int i = 1; i <= kScans; ++i) {
+    auto r = store->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i, 100'000));
+    ASSERT_TRUE(r.ok()) << r.status().ToString();
+    done.push_back({r->seq, IntegratedState(100'000)});
+  }
+  ASSERT_TRUE(
+      store->CommitTiles("m", {{TileKey{0, 0, 0}, TestTileBytes("t", 1 << 20)}}, done).ok());
+  auto before = store->Usage();
+  ASSERT_TRUE(before.ok()) << before.status().ToString();
+  const uint64_t raw = before->maps.journal_bytes;
+  ASSERT_GT(raw, uint64_t{kScans} * 2'000'000);
+  // The raw scans are on disk (in the write-ahead log or in blob files), about once.
+  EXPECT_GT(before->disk_bytes, raw);
+
+  JournalRetention keep_two;
+  keep_two.max_bytes = raw / kScans * 2 + 1000;
+  auto pruned = store->PruneJournal("m", keep_two);
+  ASSERT_TRUE(pruned.ok()) << pruned.status().ToString();
+  EXPECT_EQ(pruned->scans, uint64_t{kScans - 2});
+  auto after = store->Usage();
+  ASSERT_TRUE(after.ok());
+  EXPECT_EQ(after->maps.journal_scans, 2u);
+  EXPECT_LT(after->maps.journal_bytes, raw / 5);
+  // Most of what was removed is gone from the disk too (not only from the counts).
+  EXPECT_LT(after->disk_bytes + pruned->bytes * 8 / 10, before->disk_bytes)
+      << "disk " << before->disk_bytes << " -> " << after->disk_bytes << " after removing "
+      << pruned->bytes << " bytes of raw scans";
+  // And it stays so after a reopen, with the kept raw scans intact.
+  store.reset();
+  store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  auto reopened = store->Usage();
+  ASSERT_TRUE(reopened.ok());
+  EXPECT_LT(reopened->disk_bytes + pruned->bytes * 8 / 10, before->disk_bytes);
+  for (int i = kScans - 1; i <= kScans; ++i) {
+    auto e = store->GetScan("m", static_cast<uint64_t>(i));
+    ASSERT_TRUE(e.ok()) << e.status().ToString();
+    ExpectSameScan(SmallTestScan(i, 100'000), e->scan);
+  }
+}
+
+// A store written by a semmap of layout 1 (no counters, no retention index) is counted once at
+// open and upgraded: the same sizes and failed count as a store that counted as it went, and
+// retention works on it.
+TEST(RocksDbStoreTest, StoreOfLayout1IsUpgradedAtOpenCountingWhatItHolds) {
+  ScopedDir dir(NewTempPath("layout1"));
+  StoredMapInfo want_m, want_fresh;
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    ASSERT_TRUE(store->CreateMap("fresh", StoreTestOptions()).ok());
+    for (int i = 1; i <= 4; ++i) {
+      ASSERT_TRUE(store->AppendScan("m", "s" + std::to_string(i), FullTestScan(i, 300)).ok());
+    }
+    ASSERT_TRUE(store->AppendScan("fresh", "only", SmallTestScan(1)).ok());
+    ASSERT_TRUE(
+        store
+            ->CommitTiles(
+                "m", {{TileKey{0, 0, 0}, TestTileBytes("t", 200'000)}},
+                {{1, IntegratedState(300)}, {2, FailedState("bad")}, {3, IntegratedState(299, 1)}})
+            .ok());
+    ASSERT_TRUE(store->WriteObjects({{"model", "rf", std::string(70'000, 'x')}}).ok());
+    want_m = *store->GetMap("m");
+    want_fresh = *store->GetMap("fresh");
+  }
+  // What layout 1 held: no retention index, a version 1 progress record (none for a map that
+  // never committed tiles), no object usage record, the old format key.
+  WithRawDb(dir.path, [&](rocksdb::DB* db) {
+    rocksdb::WriteBatch batch;
+    for (const char* map : {"m", "fresh"}) {
+      batch.DeleteRange(std::string("r/") + map + "/", std::string("r/") + map + "0");
+    }
+    batch.Put("p/m", EncodeProgressRecord(want_m.applied_seq, want_m.tiles_version));
+    batch.Delete("p/fresh");
+    batch.Delete("object-usage");
+    batch.Put("format", "semmap-store/1");
+    ASSERT_TRUE(db->Write(rocksdb::WriteOptions(), &batch).ok());
+  });
+  std::string warnings;
+  RocksDbStoreOptions o;
+  o.on_warning = [&](const std::string& w) { warnings += w + "\n"; };
+  {
+    auto opened = OpenRocksDbStore(dir.path, o);
+    ASSERT_TRUE(opened.ok()) << opened.status().ToString();
+    std::unique_ptr<MapStore> store = std::move(opened).value();
+    for (const StoredMapInfo* want : {&want_m, &want_fresh}) {
+      SCOPED_TRACE(want->name);
+      auto got = store->GetMap(want->name);
+      ASSERT_TRUE(got.ok());
+      EXPECT_EQ(got->sizes, want->sizes);
+      EXPECT_EQ(got->scans_failed, want->scans_failed);
+      EXPECT_EQ(got->applied_seq, want->applied_seq);
+      EXPECT_EQ(got->tiles_version, want->tiles_version);
+      EXPECT_EQ(got->last_seq, want->last_seq);
+    }
+    EXPECT_NE(warnings.find("upgraded from layout 1"), std::string::npos) << warnings;
+    auto usage = store->Usage();
+    ASSERT_TRUE(usage.ok());
+    EXPECT_EQ(usage->objects, 1u);
+    EXPECT_EQ(usage->object_bytes, 70'000u);
+    JournalRetention all;
+    all.max_bytes = 1;
+    auto pruned = store->PruneJournal("m", all);
+    ASSERT_TRUE(pruned.ok()) << pruned.status().ToString();
+    EXPECT_EQ(pruned->scans, 3u) << "1-3 are done, 4 is queued";
+    EXPECT_EQ(store->GetMap("m")->sizes.journal_scans, 1u);
+  }
+  std::string format;
+  WithRawDb(dir.path, [&](rocksdb::DB* db) {
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), "format", &format).ok());
+  });
+  EXPECT_EQ(format, "semmap-store/2");
+  warnings.clear();
+  auto again = OpenRocksDbStore(dir.path, o);
+  ASSERT_TRUE(again.ok()) << again.status().ToString();
+  EXPECT_EQ(warnings.find("upgraded"), std::string::npos) << "upgraded once: " << warnings;
+  EXPECT_EQ((*again)->GetMap("m")->pruned_seq, 3u);
+}
+
 TEST(RocksDbStoreTest, CapabilitiesSayDurableAndNotShared) {
   ScopedDir dir(NewTempPath("caps"));
   std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
@@ -696,6 +826,33 @@ TEST(MemoryStoreTest, FullStoreRejectsWritesAsAFailedDiskAndChangesNothing) {
   EXPECT_EQ(store->stored_bytes(), 0u);
 }
 
+TEST(MemoryStoreTest, FailedPruneRemovesNothingAndALostReplyPruneIsApplied) {
+  auto store = NewMemoryStore();
+  ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+  for (int i = 1; i <= 3; ++i)
+    ASSERT_TRUE(store->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).ok());
+  ASSERT_TRUE(store->CommitTiles("m", {}, {{1, IntegratedState(1)}, {2, IntegratedState(1)}}).ok());
+  const uint64_t bytes = store->stored_bytes();
+  JournalRetention all;
+  all.max_bytes = 1;
+  store->FailNthWrite(1);
+  EXPECT_EQ(store->PruneJournal("m", all).status().code(), StatusCode::kIoError);
+  EXPECT_EQ(store->GetMap("m")->pruned_seq, 0u);
+  EXPECT_EQ(store->GetMap("m")->sizes.journal_scans, 3u);
+  EXPECT_TRUE(store->GetScan("m", 1).ok());
+  EXPECT_EQ(store->stored_bytes(), bytes);
+  store->FailNthWrite(1, MemoryStore::WriteFault::kAfter);
+  EXPECT_EQ(store->PruneJournal("m", all).status().code(), StatusCode::kIoError);
+  EXPECT_EQ(store->GetMap("m")->pruned_seq, 2u);
+  EXPECT_LT(store->stored_bytes(), bytes);
+  // Removing nothing is not a write.
+  const int writes = store->write_calls();
+  auto none = store->PruneJournal("m", all);
+  ASSERT_TRUE(none.ok());
+  EXPECT_EQ(none->scans, 0u);
+  EXPECT_EQ(store->write_calls(), writes);
+}
+
 TEST(MemoryStoreTest, CorruptedScanRecordReadsAsDataLossNamingTheRecord) {
   auto store = NewMemoryStore();
   ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
@@ -747,9 +904,10 @@ TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZe
   auto back = DecodeScanStateRecord(record);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(*back, st);
-  // A record written before the counts existed ends right after the reason.
+  // A record written before the counts existed ends right after the reason (and before the
+  // flags byte that follows them).
   std::string older = record;
-  older.erase(older.size() - 4 - 16, 16);
+  older.erase(older.size() - 4 - 17, 17);
   Reseal(&older);
   back = DecodeScanStateRecord(older);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
@@ -759,9 +917,66 @@ TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZe
   EXPECT_EQ(back->points_unmapped_label, 0u);
   // Half of the counts is a truncated record, not an older one.
   std::string half = record;
-  half.erase(half.size() - 4 - 8, 8);
+  half.erase(half.size() - 4 - 9, 9);
   Reseal(&half);
   EXPECT_EQ(DecodeScanStateRecord(half).status().code(), StatusCode::kDataLoss);
+}
+
+TEST(StoreRecordTest, ScanStateLabelledByModelRoundTripsAndARecordWithoutItReadsFalse) {
+  ScanState st = IntegratedState(10);
+  st.labelled_by_model = true;
+  const std::string record = EncodeScanStateRecord(st);
+  auto back = DecodeScanStateRecord(record);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(*back, st);
+  std::string older = record;  // written before the flags byte: ends with the counts
+  older.erase(older.size() - 4 - 1, 1);
+  Reseal(&older);
+  back = DecodeScanStateRecord(older);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_FALSE(back->labelled_by_model);
+  std::string unknown = record;
+  unknown[unknown.size() - 5] = 0x06;
+  Reseal(&unknown);
+  const Status s = DecodeScanStateRecord(unknown).status();
+  EXPECT_EQ(s.code(), StatusCode::kDataLoss);
+  EXPECT_NE(s.message().find("unknown flags"), std::string::npos) << s.ToString();
+}
+
+TEST(StoreRecordTest, ProgressRecordVersion2RoundTripsAndVersion1ReadsWithoutCounters) {
+  MapProgress p;
+  p.applied_seq = 41;
+  p.tiles_version = 7;
+  p.pruned_seq = 30;
+  p.scans_failed = 2;
+  p.sizes = MapStoreSizes{11, 123456789012, 3, 4567, 890};
+  const std::string record = EncodeMapProgressRecord(p);
+  EXPECT_EQ(record[1], 2) << "version";
+  bool counters = false;
+  auto back = DecodeMapProgressRecord(record, &counters);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(*back, p);
+  EXPECT_TRUE(counters);
+  uint64_t applied = 0, version = 0;
+  ASSERT_TRUE(DecodeProgressRecord(record, &applied, &version).ok());
+  EXPECT_EQ(applied, 41u);
+  EXPECT_EQ(version, 7u);
+  back = DecodeMapProgressRecord(EncodeProgressRecord(41, 7), &counters);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_FALSE(counters);
+  EXPECT_EQ(back->applied_seq, 41u);
+  EXPECT_EQ(back->tiles_version, 7u);
+  EXPECT_EQ(back->sizes, MapStoreSizes{});
+  std::string future = record;
+  future[1] = 3;
+  Reseal(&future);
+  const Status s = DecodeMapProgressRecord(future).status();
+  EXPECT_EQ(s.code(), StatusCode::kDataLoss);
+  EXPECT_NE(s.message().find("version 3"), std::string::npos) << s.ToString();
+  std::string short_v2 = EncodeProgressRecord(1, 1);
+  short_v2[1] = 2;  // a version 2 record with version 1's body is truncated
+  Reseal(&short_v2);
+  EXPECT_EQ(DecodeMapProgressRecord(short_v2).status().code(), StatusCode::kDataLoss);
 }
 
 TEST(StoreRecordTest, ResealedButMalformedRecordsAreDataLossNamingTheProblem) {

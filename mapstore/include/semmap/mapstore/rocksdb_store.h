@@ -27,6 +27,11 @@ struct RocksDbStoreOptions {
   /// Values at least this large (scan records, big tiles) go to RocksDB blob files, so that
   /// compactions do not rewrite them again and again. 0 keeps everything in the LSM tree.
   size_t min_blob_bytes = size_t{64} << 10;
+  /// After PruneJournal removed raw scans, compact the removed key range (CompactRange) before
+  /// returning, so that their blob files, and the old tile versions in the same files, are given
+  /// back to the disk now rather than whenever RocksDB's own compactions get there
+  /// (docs/reliability.md, "Journal retention and store sizes", has the figures).
+  bool compact_after_prune = true;
   /// The file system under the store (RocksDB's files and the store's catalog); null: the real
   /// one. Tests pass a fault-injecting one (tests/support/fault_fs.h). Only a forward declaration
   /// of rocksdb::FileSystem is needed to leave it null.

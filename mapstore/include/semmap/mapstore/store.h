@@ -11,6 +11,11 @@
 // in one atomic step. After a crash the server loads the tiles and replays PendingScans(): no
 // acknowledged scan is lost and none is fused twice.
 //
+// Journal retention (PruneJournal) removes the raw scans of the oldest entries once they are
+// integrated (or failed) and checkpointed, and nothing else: the map is then the tiles (which
+// contain every integrated scan) plus the raw scans of the entries after StoredMapInfo::
+// pruned_seq, and every entry keeps its state and client scan id.
+//
 // The record encodings the backends share (scan, state, map and tile records) are declared at
 // the end of this header and documented in docs/formats.md ("Store layout (RocksDB)").
 #pragma once
@@ -57,6 +62,29 @@ struct LostScan {
   std::string client_scan_id;  ///< empty when the store cannot tell any more
 };
 
+/// What one map holds in the store, by kind, as the store counts it while it writes (so it
+/// survives restarts and costs nothing to read): the encoded bytes of the records of
+/// docs/formats.md ("Records"), the same in every backend. Not in it: keys, a backend's own
+/// overhead (RocksDB's indexes, compression, old versions that wait for a compaction) and the
+/// RocksDB-only retention index; StoreUsage::disk_bytes is what the disk holds.
+struct MapStoreSizes {
+  /// Raw scan records (`J`) the journal still holds: every acknowledged scan after the map's
+  /// pruned_seq, except lost ones.
+  uint64_t journal_scans = 0;
+  uint64_t journal_bytes = 0;
+  /// Tiles (`T` records) and their bytes.
+  uint64_t tiles = 0;
+  uint64_t tile_bytes = 0;
+  /// Everything else per journal entry: its state record (`S`), and its client scan id with the
+  /// index record (`I`) it maps to. Kept for every entry, also after retention removed its raw
+  /// scan.
+  uint64_t other_bytes = 0;
+
+  bool operator==(const MapStoreSizes& o) const = default;
+};
+/// Adds every count of `add` to `to`.
+void AddSizes(const MapStoreSizes& add, MapStoreSizes* to);
+
 /// A map as the store knows it.
 struct StoredMapInfo {
   std::string name;
@@ -72,6 +100,15 @@ struct StoredMapInfo {
   uint64_t applied_seq = 0;
   /// The number of CommitTiles calls that changed the map: a cheap "tiles changed" token.
   uint64_t tiles_version = 0;
+  /// Journal retention (PruneJournal): the raw scan records of the entries up to this sequence
+  /// number were removed (their states and client scan ids stay). The journal holds the raw
+  /// scan of every entry in (pruned_seq, last_seq] except the lost ones: that range is what can
+  /// be fused again. 0: nothing was removed.
+  uint64_t pruned_seq = 0;
+  /// Entries in state kFailed now (kept by the store, so the count survives restarts).
+  uint64_t scans_failed = 0;
+  /// What the map holds, by kind.
+  MapStoreSizes sizes;
   /// OK, or DATA_LOSS naming the record (or file) that cannot be read: the map is unavailable.
   /// GetMap and ListMaps still return it (with `name` and whatever else could be read; `options`
   /// may be default), DeleteMap removes it, and every other call on it returns this status.
@@ -121,6 +158,10 @@ struct ScanState {
   /// Points whose raw code the map's schema neither maps nor ignores
   /// (IntegrationStats::unmapped_labels).
   uint64_t points_unmapped_label = 0;
+  /// The scan came without labels, so the map's classifier model labels it before it is fused
+  /// (what the server reports as ScanStatus.classified_by). Recorded with the state because the
+  /// raw scan that tells it may be removed by journal retention.
+  bool labelled_by_model = false;
 
   bool operator==(const ScanState& o) const = default;
 };
@@ -147,6 +188,54 @@ struct JournalEntry {
 struct ScanStateUpdate {
   uint64_t seq = 0;
   ScanState state;  ///< kIntegrated or kFailed
+};
+
+/// Which raw scans PruneJournal removes. Only ever a prefix of the journal: the oldest raw scans
+/// first, so what stays is one range of sequence numbers.
+struct JournalRetention {
+  /// Keep at most this many bytes of raw scan records (MapStoreSizes::journal_bytes) in the
+  /// map: the oldest go first. 0: no limit by bytes.
+  uint64_t max_bytes = 0;
+  /// Remove the raw scans journaled more than this long before `now_unix_ms`
+  /// (JournalEntry::appended_unix_ms). 0: no limit by age.
+  int64_t max_age_ms = 0;
+  /// The clock the age is measured against (Unix time, ms): the caller's, so tests inject one.
+  int64_t now_unix_ms = 0;
+  /// Never remove past this sequence number (a caller that still needs raw scans, e.g. for a
+  /// re-fusion in progress, holds them with it).
+  uint64_t through_seq = UINT64_MAX;
+};
+
+/// What PruneJournal removed.
+struct PruneResult {
+  uint64_t scans = 0;  ///< raw scan records removed
+  uint64_t bytes = 0;  ///< their bytes (as MapStoreSizes::journal_bytes counts them)
+  /// StoredMapInfo::pruned_seq after the call (unchanged when nothing was removed).
+  uint64_t pruned_seq = 0;
+  /// Why it stopped before its limits were met, when it did: the oldest raw scan it had to keep
+  /// is queued (not yet integrated and checkpointed), or `through_seq` was reached. Empty when
+  /// the limits are met.
+  std::string held_back;
+};
+
+/// The whole store, by kind (MapStore::Usage).
+struct StoreUsage {
+  /// Summed over every map that can be read.
+  MapStoreSizes maps;
+  /// The named objects (MapStore::WriteObjects: classifier models): how many, their bytes.
+  uint64_t objects = 0;
+  uint64_t object_bytes = 0;
+  /// Bytes of every file under the store's directory, as the file system reports their sizes
+  /// (RocksDB's tables, blob files, write-ahead logs and manifests, the catalog, `lost/`); 0
+  /// for a store without files.
+  uint64_t disk_bytes = 0;
+  /// Of those: the write-ahead logs (RocksDB keeps them until their memtables are flushed).
+  uint64_t wal_bytes = 0;
+  /// Bytes of blob files that RocksDB already counts as garbage (old versions of overwritten or
+  /// deleted values), given back when a compaction relocates the rest of their files. Old
+  /// versions still referenced from older table files are not in it until a compaction reaches
+  /// them.
+  uint64_t blob_garbage_bytes = 0;
 };
 
 /// A tile to write: its key and its octree as SemanticMap::TileData returns it.
@@ -244,7 +333,8 @@ class MapStore {
   virtual StatusOr<AppendResult> AppendScan(const std::string& map,
                                             const std::string& client_scan_id, const Scan& scan,
                                             uint64_t generation = 0) = 0;
-  /// The journal entry `seq`, with its scan and current state.
+  /// The journal entry `seq`, with its scan and current state. NOT_FOUND (saying so) for an
+  /// entry whose raw scan journal retention removed (PruneJournal).
   virtual StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) = 0;
   /// The state of entry `seq` alone (cheap: it does not read the scan).
   virtual StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) = 0;
@@ -255,7 +345,22 @@ class MapStore {
   /// replays.
   virtual StatusOr<std::vector<uint64_t>> PendingScans(const std::string& map) = 0;
   /// Sets the state of entry `seq` (any transition; setting kQueued again re-queues it).
+  /// FAILED_PRECONDITION for kQueued when retention removed the entry's raw scan (there is
+  /// nothing left to integrate).
   virtual Status SetScanState(const std::string& map, uint64_t seq, const ScanState& state) = 0;
+
+  /// Journal retention: removes the raw scan records of the oldest entries, as `retention`
+  /// allows, in one atomic, durable step, and raises StoredMapInfo::pruned_seq to the last entry
+  /// removed. Never an entry in state kQueued nor any entry after one: what is removed is always
+  /// integrated or failed, and (with the server's use of CommitTiles) covered by the tiles. A
+  /// removed entry keeps its state and its client scan id: GetScanState answers as before,
+  /// AppendScan of its id is still a duplicate, FindScanId finds it; GetScan answers NOT_FOUND
+  /// saying that retention removed it. Sequence numbers are never reused, also when every raw
+  /// scan was removed; lost scans stay reported. Removing nothing is OK and writes nothing. A
+  /// backend may also give the space back (RocksDB compacts the removed range); the call then
+  /// returns after that, and a failure of it is only a warning (the removal is durable).
+  virtual StatusOr<PruneResult> PruneJournal(const std::string& map,
+                                             const JournalRetention& retention) = 0;
 
   /// Writes `tiles` (replacing stored tiles of the same keys) and the new states of the journal
   /// entries they integrate in one atomic, durable step, so that after a crash the tiles contain
@@ -272,6 +377,10 @@ class MapStore {
   virtual StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) = 0;
   /// One tile, for paging tiles in. NOT_FOUND when the map has no such tile.
   virtual StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) = 0;
+
+  /// The store's size by kind: the maps' sizes summed (ListMaps), the objects, and the files on
+  /// disk. The default sums ListMaps and reports no objects and no files.
+  virtual StatusOr<StoreUsage> Usage();
 
   /// What this backend can do. The default: neither shared nor durable.
   virtual StoreCapabilities capabilities() const;
@@ -324,8 +433,9 @@ class MemoryStore : public MapStore {
   };
 
   /// The `n`-th write from now (1 = the next) fails as `fault`. A write is a call of CreateMap,
-  /// DeleteMap, AppendScan (not a duplicate), SetScanState or a non-empty CommitTiles that passed
-  /// its validation and is about to change the store. n <= 0 disarms. One-shot.
+  /// DeleteMap, AppendScan (not a duplicate), SetScanState, a non-empty CommitTiles or a
+  /// PruneJournal that removes something, that passed its validation and is about to change the
+  /// store. n <= 0 disarms. One-shot.
   virtual void FailNthWrite(int n, WriteFault fault = WriteFault::kBefore) = 0;
   /// While set, every write fails with IO_ERROR and changes nothing (a dead disk).
   virtual void FailAllWrites(bool fail) = 0;
@@ -368,16 +478,40 @@ std::string EncodeMapRecord(const StoredMapInfo& info);
 /// Decodes and validates the options (a record with invalid options is DATA_LOSS too).
 StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes);
 
-/// A map's mutable journal progress: applied_seq and tiles_version.
+/// A map's mutable progress and the counters the store keeps with it (the `P` record, version
+/// 2): what StoredMapInfo reports beside the immutable map record.
+struct MapProgress {
+  uint64_t applied_seq = 0;
+  uint64_t tiles_version = 0;
+  uint64_t pruned_seq = 0;
+  uint64_t scans_failed = 0;
+  MapStoreSizes sizes;
+
+  bool operator==(const MapProgress& o) const = default;
+};
+std::string EncodeMapProgressRecord(const MapProgress& progress);
+/// Decodes version 2, and version 1 (written by stores of layout 1, which knew only applied_seq
+/// and tiles_version): then `*has_counters` is false and the other fields are 0.
+StatusOr<MapProgress> DecodeMapProgressRecord(std::string_view bytes, bool* has_counters = nullptr);
+/// The version 1 record (applied_seq and tiles_version), as stores of layout 1 wrote it; the
+/// decoder reads both versions.
 std::string EncodeProgressRecord(uint64_t applied_seq, uint64_t tiles_version);
 Status DecodeProgressRecord(std::string_view bytes, uint64_t* applied_seq, uint64_t* tiles_version);
 
+/// The journal time of a scan record (its `appended_unix_ms`), read from the record's first
+/// fields without decoding the scan; DATA_LOSS as DecodeScanRecord for a damaged frame.
+StatusOr<int64_t> ScanRecordAppendedUnixMs(std::string_view bytes);
+
 /// A tile: its applied_seq and data (the key is the record's name, not part of it).
 std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data);
+/// The size of the tile record of `data_bytes` bytes of tile data, without encoding it.
+uint64_t TileRecordBytes(uint64_t data_bytes);
 Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::string* data);
 
 /// The client-scan-id index entry: the scan's sequence number.
 std::string EncodeSeqRecord(uint64_t seq);
+/// What one journal entry's client scan id and index record add to MapStoreSizes::other_bytes.
+uint64_t IndexEntryBytes(const std::string& client_scan_id);
 StatusOr<uint64_t> DecodeSeqRecord(std::string_view bytes);
 
 /// The current time as the store records it (Unix time, milliseconds).
