@@ -263,6 +263,8 @@ bool Caller::MayRead(std::string_view map) const {
   return token_ == nullptr || token_->MatchesMap(map);
 }
 
+bool Caller::MayReadEveryMap() const { return token_ == nullptr || token_->CoversEveryMap(); }
+
 StatusOr<std::unique_ptr<Authorizer>> Authorizer::Load(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
   if (!in) return Status::NotFound("--auth-tokens " + path + ": cannot open the file");

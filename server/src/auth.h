@@ -127,6 +127,9 @@ class Caller {
   /// The token has at least read scope and a pattern matching `map` (ListMaps' filter, and the
   /// maps named in model answers).
   bool MayRead(std::string_view map) const;
+  /// MayRead holds for every map, present and future (no token file, or the pattern `*`): what
+  /// an answer about the whole store (its size) needs.
+  bool MayReadEveryMap() const;
 
  private:
   const TokenEntry* token_;  // null: unrestricted; else owned by the Authorizer, which outlives

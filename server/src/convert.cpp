@@ -181,6 +181,47 @@ void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out) {
   }
 }
 
+namespace {
+
+void SizesToProto(const MapStoreSizes& s, v1::StoreUsage* out) {
+  out->set_journal_scans(s.journal_scans);
+  out->set_journal_bytes(s.journal_bytes);
+  out->set_tiles(s.tiles);
+  out->set_tile_bytes(s.tile_bytes);
+  out->set_other_bytes(s.other_bytes);
+}
+
+bool IsLost(const StoredMapInfo& info, uint64_t seq) {
+  return std::binary_search(
+      info.lost_scans.begin(), info.lost_scans.end(), LostScan{seq, ""},
+      [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
+}
+
+}  // namespace
+
+void MapStoreUsageToProto(const StoredMapInfo& info, v1::StoreUsage* out) {
+  SizesToProto(info.sizes, out);
+  if (info.sizes.journal_scans == 0) return;
+  // (pruned_seq, last_seq] without the lost scans: their ends are the retained range's.
+  uint64_t first = info.pruned_seq + 1, last = info.last_seq;
+  while (first <= last && IsLost(info, first)) ++first;
+  while (last >= first && IsLost(info, last)) --last;
+  if (first > last) return;
+  out->set_journal_first_seq(first);
+  out->set_journal_last_seq(last);
+}
+
+void StoreUsageToProto(const StoreUsage& usage, uint64_t retention_bytes, double retention_age_s,
+                       v1::StoreUsage* out) {
+  SizesToProto(usage.maps, out);
+  out->set_model_bytes(usage.object_bytes);
+  out->set_disk_bytes(usage.disk_bytes);
+  out->set_wal_bytes(usage.wal_bytes);
+  out->set_blob_garbage_bytes(usage.blob_garbage_bytes);
+  out->set_journal_retention_bytes(retention_bytes);
+  out->set_journal_retention_age_s(retention_age_s);
+}
+
 v1::VoxelState VoxelStateToProto(VoxelState s) {
   switch (s) {
     case VoxelState::kFree: return v1::VOXEL_STATE_FREE;

@@ -108,4 +108,11 @@ StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text);
 
 v1::VoxelState VoxelStateToProto(VoxelState s);
 
+/// A map's part of the store (MapInfo.store): its sizes and the range of sequence numbers whose
+/// raw scans the journal holds, from the store's view of the map.
+void MapStoreUsageToProto(const StoredMapInfo& info, v1::StoreUsage* out);
+/// The whole store (ListMapsResponse.store) and the retention policy.
+void StoreUsageToProto(const StoreUsage& usage, uint64_t retention_bytes, double retention_age_s,
+                       v1::StoreUsage* out);
+
 }  // namespace semmap::server

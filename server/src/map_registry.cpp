@@ -49,6 +49,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     entry->generation = info.generation;
     entry->lost_scans = info.lost_scans;
     entry->loss_reason = info.loss_reason;
+    entry->failed = info.scans_failed;
     if (auto b = bindings.find(info.name); b != bindings.end()) {
       entry->model = b->second;
       bindings.erase(b);
@@ -83,6 +84,8 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     }
     spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, num_tiles,
                  entry->queue.size());
+    // At start too: a policy that got stricter applies without waiting for new scans.
+    r->ApplyRetention(*entry);
     r->queued_ += static_cast<int>(entry->queue.size());
     if (!entry->queue.empty()) r->ready_.push_back(entry);
     r->maps_[info.name] = entry;
@@ -370,7 +373,8 @@ void MapRegistry::WorkerLoop() {
 }
 
 StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& entry,
-                                                               const MapEntry::Pending& item) {
+                                                               const MapEntry::Pending& item,
+                                                               bool* labelled_by_model) {
   std::shared_ptr<const Scan> scan = item.scan;
   if (!scan) {
     auto j = store_->GetScan(entry.name, item.seq);
@@ -381,6 +385,7 @@ StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& e
   // meanwhile). The journal holds the scan as sent; its labels are computed again on a replay,
   // from the same journaled points with the same (immutable) model, so they are the same.
   if (!entry.model.empty() && NeedsClassification(*scan)) {
+    if (labelled_by_model != nullptr) *labelled_by_model = true;
     auto labelled = LabelWithModel(models_, entry.model, *scan);
     if (!labelled.ok()) {
       return labelled.status().WithContext("classification with model '" + entry.model + "'");
@@ -411,8 +416,9 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   ScanState state;
   IntegrationStats stats;
   bool map_touched = false;
+  bool labelled_by_model = false;
   try {
-    auto scan = PrepareScan(*entry, item);
+    auto scan = PrepareScan(*entry, item, &labelled_by_model);
     std::unique_lock<std::shared_mutex> lock(entry->map_mu);
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
@@ -444,6 +450,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     state = FailedState("the integration failed with an unknown exception");
     stats = IntegrationStats{};
   }
+  // Kept with the state: journal retention may remove the raw scan that tells it.
+  state.labelled_by_model = labelled_by_model;
   const bool failed = state.status == ScanStatus::kFailed;
   if (failed) {
     spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);
@@ -527,13 +535,44 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
     }
   }
   SEMMAP_RETURN_IF_ERROR(store_->CommitTiles(entry->name, tiles, updates));
-  std::lock_guard<std::mutex> s(entry->state_mu);
-  // Only what this checkpoint wrote is done. The caller holds the map (`busy`), so no scan was
-  // integrated in between.
-  entry->uncheckpointed.clear();
-  entry->dirty_tiles.clear();
-  for (const ScanStateUpdate& u : updates) entry->recent_states.erase(u.seq);
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    // Only what this checkpoint wrote is done. The caller holds the map (`busy`), so no scan
+    // was integrated in between.
+    entry->uncheckpointed.clear();
+    entry->dirty_tiles.clear();
+    for (const ScanStateUpdate& u : updates) entry->recent_states.erase(u.seq);
+  }
+  // The scans just checkpointed may now leave the journal.
+  ApplyRetention(*entry);
   return Status::Ok();
+}
+
+void MapRegistry::ApplyRetention(const MapEntry& entry) {
+  if (options_.journal_retention_bytes == 0 && options_.journal_retention_age_s <= 0) return;
+  JournalRetention r;
+  r.max_bytes = options_.journal_retention_bytes;
+  r.max_age_ms = static_cast<int64_t>(options_.journal_retention_age_s * 1000.0);
+  r.now_unix_ms = options_.retention_clock_for_testing ? options_.retention_clock_for_testing()
+                                                       : StoreNowUnixMs();
+  const auto t0 = std::chrono::steady_clock::now();
+  auto pruned = store_->PruneJournal(entry.name, r);
+  if (!pruned.ok()) {
+    spdlog::warn("map '{}': journal retention failed (the raw scans stay until the next "
+                 "checkpoint): {}",
+                 entry.name, pruned.status().ToString());
+    return;
+  }
+  if (pruned->scans > 0) {
+    spdlog::info(
+        "map '{}': journal retention removed {} raw scan(s), {} bytes, through sequence number "
+        "{} (their states and client scan ids are kept), in {:.3f} s",
+        entry.name, pruned->scans, pruned->bytes, pruned->pruned_seq,
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+  }
+  if (!pruned->held_back.empty()) {
+    spdlog::debug("map '{}': journal retention: {}", entry.name, pruned->held_back);
+  }
 }
 
 void MapRegistry::WaitIdle() {

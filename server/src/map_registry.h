@@ -6,7 +6,9 @@
 // journal states of the scans they contain are written in one atomic step
 // (MapStore::CommitTiles). After a crash, Open() loads the tiles and replays the journaled scans
 // that no checkpoint covers; integration is deterministic, so the map is the same as if nothing
-// had happened.
+// had happened. After each checkpoint (and at Open) journal retention removes the raw scans the
+// policy no longer keeps (MapStore::PruneJournal): only integrated or failed ones, which the
+// checkpointed tiles already contain.
 #pragma once
 
 #include <chrono>
@@ -60,6 +62,8 @@ struct MapEntry {
   std::condition_variable changed;   // signalled when a scan is integrated or fails
   uint64_t acked_seq = 0;            // highest journaled sequence number
   uint64_t integrated_seq = 0;       // highest sequence number applied to `map` (or failed)
+  // Scans that failed: the store's count at Open (StoredMapInfo::scans_failed) plus those failed
+  // since.
   uint64_t failed = 0;
   struct Pending {
     uint64_t seq;
@@ -97,6 +101,13 @@ struct RegistryOptions {
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
+  /// Journal retention per map (ServerOptions documents them): the raw scans' bytes and age
+  /// kept, 0: no limit. Applied after every checkpoint and at Open.
+  uint64_t journal_retention_bytes = 0;
+  double journal_retention_age_s = 0;
+  /// Tests only: the clock journal retention measures ages against (Unix ms); empty: the
+  /// system clock.
+  std::function<int64_t()> retention_clock_for_testing;
 };
 
 class MapRegistry {
@@ -136,6 +147,7 @@ class MapRegistry {
   /// The state of a scan: the in-memory one when it is newer than the store's.
   StatusOr<ScanState> ScanStateOf(const std::shared_ptr<MapEntry>& entry, uint64_t seq);
   MapStore* store() const { return store_; }
+  const RegistryOptions& options() const { return options_; }
 
   /// Blocks until no map has queued scans.
   void WaitIdle();
@@ -158,9 +170,12 @@ class MapRegistry {
   void WorkerLoop();
   void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
   // The scan of `item` ready to be fused (read from the journal, classified), or the reason it
-  // cannot be.
+  // cannot be. `*labelled_by_model` (optional) tells whether the map's model labels it.
   StatusOr<std::shared_ptr<const Scan>> PrepareScan(const MapEntry& entry,
-                                                    const MapEntry::Pending& item);
+                                                    const MapEntry::Pending& item,
+                                                    bool* labelled_by_model = nullptr);
+  // Journal retention for one map (a failure is logged: the raw scans stay until next time).
+  void ApplyRetention(const MapEntry& entry);
   // Rebuilds entry->map from the stored tiles and the scans integrated since the last checkpoint
   // (after a failure left it half-updated). Needs entry->map_mu exclusively.
   Status RebuildMap(MapEntry& entry);

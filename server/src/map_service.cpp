@@ -120,6 +120,9 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_scans_integrated(e.integrated_seq);
     out->set_scans_failed(e.failed);
   }
+  // The store's view: what the map holds by kind and which raw scans are retained.
+  auto stored = registry_->store()->GetMap(e.name);
+  if (stored.ok()) MapStoreUsageToProto(*stored, out->mutable_store());
   if (!e.lost_scans.empty()) {
     out->set_scans_lost(e.lost_scans.size());
     for (size_t i = 0; i < e.lost_scans.size() && i < 1000; ++i) {
@@ -182,6 +185,14 @@ grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMa
     if (!caller.MayRead(e->name)) continue;  // a map it may not read is not listed at all
     FillInfo(*e, resp->add_maps());
     HideUnreadable(caller, resp->mutable_maps(resp->maps_size() - 1));
+  }
+  // The store's totals count every map, so only a caller that may read them all learns them.
+  if (caller.MayReadEveryMap()) {
+    auto usage = registry_->store()->Usage();
+    if (!usage.ok()) return ToGrpcStatus(usage.status().WithContext("the store's size"));
+    const RegistryOptions& o = registry_->options();
+    StoreUsageToProto(*usage, o.journal_retention_bytes, o.journal_retention_age_s,
+                      resp->mutable_store());
   }
   return grpc::Status::OK;
 }
@@ -326,12 +337,21 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
   resp->set_points_dropped_nonfinite(state->points_dropped);
   resp->set_points_dropped_unlabelled(state->points_unlabelled);
   resp->set_points_unmapped_label(state->points_unmapped_label);
+  auto stored = registry_->store()->GetMap(req->map());
+  if (!stored.ok()) return ToGrpcStatus(stored.status());
+  // Lost scans answered DATA_LOSS above, so the raw scan is there unless retention removed it.
+  const bool retained = seq > stored->pruned_seq;
+  resp->set_raw_retained(retained);
   if (!(*entry)->model.empty()) {
-    // Whether the scan came without labels is in its journal entry (the state record does not
-    // repeat it).
-    auto journaled = registry_->store()->GetScan(req->map(), seq);
-    if (!journaled.ok()) return ToGrpcStatus(journaled.status());
-    if (NeedsClassification(journaled->scan)) resp->set_classified_by((*entry)->model);
+    if (retained) {
+      // Whether the scan came without labels is in its journal entry (states written before
+      // labelled_by_model existed do not say).
+      auto journaled = registry_->store()->GetScan(req->map(), seq);
+      if (!journaled.ok()) return ToGrpcStatus(journaled.status());
+      if (NeedsClassification(journaled->scan)) resp->set_classified_by((*entry)->model);
+    } else if (state->labelled_by_model) {
+      resp->set_classified_by((*entry)->model);
+    }
   }
   return grpc::Status::OK;
 }

@@ -71,6 +71,11 @@ Status ServerOptions::Validate() const {
   SEMMAP_RETURN_IF_ERROR(at_least(max_scan_ray_voxels, 1, "max_scan_ray_voxels"));
   SEMMAP_RETURN_IF_ERROR(at_least(max_scan_map_bytes, 1 << 20, "max_scan_map_bytes"));
   SEMMAP_RETURN_IF_ERROR(at_least(max_queued_scan_bytes, 0, "max_queued_scan_bytes"));
+  SEMMAP_RETURN_IF_ERROR(at_least(journal_retention_bytes, 0, "journal_retention_bytes"));
+  if (!(journal_retention_age_s >= 0) || !std::isfinite(journal_retention_age_s)) {
+    return Status::InvalidArgument(
+        "journal_retention_age_s must be a finite value >= 0 (0: no limit by age)");
+  }
   if (max_stream_bytes > max_inflight_bytes) {
     return Status::InvalidArgument("max_stream_bytes must be <= max_inflight_bytes");
   }
@@ -163,6 +168,9 @@ class ServerImpl final : public Server {
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
     ro.max_queued_scan_bytes = static_cast<uint64_t>(o.max_queued_scan_bytes);
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
+    ro.journal_retention_bytes = static_cast<uint64_t>(o.journal_retention_bytes);
+    ro.journal_retention_age_s = o.journal_retention_age_s;
+    ro.retention_clock_for_testing = o.retention_clock_for_testing;
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));

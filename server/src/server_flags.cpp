@@ -111,6 +111,14 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
   app.add_option("--max-queued-scan-bytes", o->max_queued_scan_bytes,
                  "Queued scans kept in memory (beyond: read back from the journal)")
       ->capture_default_str();
+  // Journal retention (docs/server.md, "Journal retention and store sizes").
+  app.add_option("--journal-retention-bytes", o->journal_retention_bytes,
+                 "Raw scans kept per map, in bytes; older ones go once integrated and "
+                 "checkpointed (0: no limit)")
+      ->capture_default_str();
+  app.add_option("--journal-retention-age-s", o->journal_retention_age_s,
+                 "Raw scans older than this go once integrated and checkpointed (0: no limit)")
+      ->capture_default_str();
 }
 
 int RunServerUntilSignal(const ServerOptions& options) {

@@ -53,3 +53,9 @@ semmap_add_test(reliability_test
 target_compile_definitions(reliability_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
                                                     SEMMAP_CLI_PATH="$<TARGET_FILE:semmap>")
 add_dependencies(reliability_test semmapd semmap)
+
+# Journal retention through the in-process server: by bytes, by age (an injected clock), across
+# restarts, and the disk space it gives back.
+semmap_add_test(retention_test
+  SOURCES retention_test.cpp
+  LIBS semmap_server semmap_proto)

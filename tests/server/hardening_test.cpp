@@ -261,7 +261,9 @@ TEST_F(HardeningTest, ScanThatThrowsIsFailedNeverRetriedAndLeavesTheMapAsIfItWas
     }
     const v1::MapInfo info = Info("m");
     EXPECT_EQ(info.scans_integrated(), 3u);
-    if (round == 0) EXPECT_EQ(info.scans_failed(), 1u);
+    // The failed count is the store's (kept with the map's progress), so a restart keeps it.
+    EXPECT_EQ(info.scans_failed(), 1u);
+    EXPECT_EQ(info.scans_lost(), 0u);
     auto served = test_client::DownloadMap(stub(), "m");
     ASSERT_NE(served, nullptr);
     EXPECT_EQ(test_client::MapDifference(*served, **offline), "");

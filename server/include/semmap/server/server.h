@@ -97,6 +97,19 @@ struct ServerOptions {
   /// journal when their turn comes.
   int64_t max_queued_scan_bytes = int64_t{256} << 20;
 
+  /// Journal retention (docs/server.md, "Journal retention and store sizes"): per map, the raw
+  /// scans the journal keeps, by their bytes and by their age since they were journaled; the
+  /// oldest go first, and only once they are integrated (or failed) and checkpointed, so the map
+  /// is the checkpointed tiles plus the raw scans kept. Their states and client scan ids stay.
+  /// Applied after every checkpoint and at start. 0: no limit of that kind. The defaults keep
+  /// a week of raw scans and at most 8 GiB of them per map: room to fuse the recent scans again
+  /// (after a loop closure), bounded disk for a robot that maps every day.
+  int64_t journal_retention_bytes = int64_t{8} << 30;
+  double journal_retention_age_s = 7 * 24 * 3600.0;
+  /// Tests only (no flag): the clock journal retention measures ages against (Unix time, ms);
+  /// empty: the system clock.
+  std::function<int64_t()> retention_clock_for_testing;
+
   /// Tests only (no flag): called by the ingest worker right after each scan was fused into the
   /// map, under the map's lock; what it throws is handled like a failure of the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
