@@ -575,29 +575,64 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   MapEntry& e = **entry;
   uint64_t next = req->after_seq() + 1;
-  {
-    // The feed keeps the events of the last kMaxRecentChanges scans integrated since the server
-    // started: a client asking for older ones would silently miss some, so it is told.
-    std::lock_guard<std::mutex> st(e.state_mu);
-    const uint64_t oldest =
-        e.recent_changes.empty() ? e.integrated_seq + 1 : e.recent_changes.front().seq;
-    if (next < oldest) {
-      return grpc::Status(
-          grpc::StatusCode::OUT_OF_RANGE,
-          "after_seq " + std::to_string(req->after_seq()) + ": the change feed of map '" +
-              e.name + "' holds the events after sequence number " + std::to_string(oldest - 1) +
-              " only (the last " + std::to_string(MapEntry::kMaxRecentChanges) +
-              " scans integrated since the server started); read the map again (ExportMap, "
-              "QueryRegion) and watch from its integrated_seq");
-    }
-  }
+  auto lost = [&e](uint64_t seq) {
+    return std::binary_search(
+        e.lost_scans.begin(), e.lost_scans.end(), LostScan{seq, ""},
+        [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
+  };
   while (!ctx->IsCancelled() && !shutting_down_) {
+    // The in-memory feed holds the events of the last kMaxRecentChanges scans integrated since
+    // the server started. Older events (after a restart, for an old after_seq, or for a client
+    // that fell behind) come from the journal, which keeps every scan's state, but not the
+    // tiles it changed.
+    uint64_t from_memory = 0, integrated = 0;
+    {
+      std::lock_guard<std::mutex> st(e.state_mu);
+      from_memory = e.recent_changes.empty() ? e.integrated_seq + 1 : e.recent_changes.front().seq;
+      integrated = e.integrated_seq;
+    }
+    if (next < from_memory && next <= integrated) {
+      const uint64_t first = next;
+      const uint64_t end = std::min(from_memory, integrated + 1);
+      for (; next < end; ++next) {
+        if (ctx->IsCancelled() || shutting_down_) return grpc::Status::OK;
+        if (lost(next)) continue;  // never integrated: no event (MapInfo.lost_seqs names it)
+        auto state = registry_->ScanStateOf(*entry, next);
+        if (state.status().code() == StatusCode::kNotFound) {
+          // Only where the journal holds nothing any more: no store removes states today.
+          return grpc::Status(grpc::StatusCode::OUT_OF_RANGE,
+                              "after_seq " + std::to_string(req->after_seq()) + ": map '" +
+                                  e.name + "' no longer holds the state of scan " +
+                                  std::to_string(next) +
+                                  "; the oldest event available is for sequence number " +
+                                  std::to_string(from_memory) +
+                                  "; read the map again (ExportMap, QueryRegion) and watch from "
+                                  "its integrated_seq");
+        }
+        if (!state.ok()) return ToGrpcStatus(state.status());
+        if (state->status == ScanStatus::kQueued) break;  // not decided yet: wait for it
+        v1::MapEvent ev;
+        ev.set_seq(next);
+        ev.set_state(state->status == ScanStatus::kIntegrated ? v1::ScanStatus::STATE_INTEGRATED
+                                                              : v1::ScanStatus::STATE_FAILED);
+        ev.set_tiles_unknown(true);
+        if (!writer->Write(ev)) return grpc::Status::OK;
+      }
+      if (next > first) continue;
+      // Nothing to send yet (a state not written yet): wait as the in-memory feed does.
+    }
     std::vector<MapEntry::Change> out;
     {
       std::unique_lock<std::mutex> s(e.state_mu);
       e.changed.wait_for(s, std::chrono::milliseconds(200),
                          [&] { return e.integrated_seq >= next || e.deleted; });
       if (e.deleted) return grpc::Status(grpc::StatusCode::NOT_FOUND, "the map was deleted");
+      // The window moved past `next` while this client was away: the journal fills the gap
+      // first (above), so that no event is skipped.
+      if (!e.recent_changes.empty() && e.recent_changes.front().seq > next &&
+          next <= e.integrated_seq) {
+        continue;
+      }
       for (const auto& c : e.recent_changes) {
         if (c.seq >= next) out.push_back(c);
       }

@@ -539,7 +539,7 @@ TEST_F(HardeningTest, RegionQueriesBeyondTheirConcurrencyLimitAreRefusedWithARet
 
 // ---- Change feed, shutdown ---------------------------------------------------------------------
 
-TEST_F(HardeningTest, WatchingFromBeforeTheFeedsHistoryIsOutOfRangeNamingTheOldest) {
+TEST_F(HardeningTest, WatchingFromBeforeARestartReplaysTheJournalsStatesWithTilesUnknown) {
   srv.Start();
   ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
   v1::IngestScanResponse resp;
@@ -547,31 +547,45 @@ TEST_F(HardeningTest, WatchingFromBeforeTheFeedsHistoryIsOutOfRangeNamingTheOlde
   ASSERT_TRUE(SendScan(stub(), "m", "a", scans[0], &resp).ok());
   ASSERT_TRUE(SendScan(stub(), "m", "b", scans[1], &resp).ok());
   srv.server()->WaitIdle();
-  auto watch = [&](uint64_t after, v1::MapEvent* first) {
+  // The first `n` events after `after`, or the stream's status when it ends before.
+  auto watch = [&](uint64_t after, size_t n, std::vector<v1::MapEvent>* events) {
     v1::WatchMapRequest req;
     req.set_map("m");
     req.set_after_seq(after);
     grpc::ClientContext ctx;
     ctx.set_deadline(std::chrono::system_clock::now() + 30s);
     auto reader = stub()->WatchMap(&ctx, req);
-    const bool got = reader->Read(first);
+    events->clear();
+    v1::MapEvent ev;
+    while (events->size() < n && reader->Read(&ev)) events->push_back(ev);
+    const bool got = events->size() == n;
     if (got) ctx.TryCancel();  // (before Finish, a cancel would hide the server's status)
     const grpc::Status s = reader->Finish();
     return got ? grpc::Status::OK : s;
   };
-  v1::MapEvent ev;
-  ASSERT_TRUE(watch(0, &ev).ok());
-  EXPECT_EQ(ev.seq(), 1u) << "within the history, events are replayed";
-  // After a restart the history starts at the map's current state: asking for older events is
-  // refused instead of silently skipping them.
+  std::vector<v1::MapEvent> events;
+  ASSERT_TRUE(watch(0, 1, &events).ok());
+  EXPECT_EQ(events[0].seq(), 1u) << "within the history, events are replayed";
+  EXPECT_FALSE(events[0].tiles_unknown());
+  EXPECT_FALSE(events[0].changed_tiles().empty());
+  // After a restart the in-memory history is empty: the older events come from the journal's
+  // states, in order, none skipped, and say that their tiles are not known.
   srv.Restart();
-  const grpc::Status s = watch(0, &ev);
-  EXPECT_EQ(s.error_code(), grpc::StatusCode::OUT_OF_RANGE) << s.error_message();
-  EXPECT_TRUE(Contains(s.error_message(), "after sequence number 2")) << s.error_message();
-  // From the current state on, the feed works.
+  ASSERT_TRUE(watch(0, 2, &events).ok());
+  for (uint64_t i = 0; i < 2; ++i) {
+    EXPECT_EQ(events[i].seq(), i + 1);
+    EXPECT_EQ(events[i].state(), v1::ScanStatus::STATE_INTEGRATED);
+    EXPECT_TRUE(events[i].tiles_unknown());
+    EXPECT_TRUE(events[i].changed_tiles().empty());
+  }
+  // The journal's events run into the live ones.
   ASSERT_TRUE(SendScan(stub(), "m", "c", scans[0], &resp).ok());
-  ASSERT_TRUE(watch(2, &ev).ok());
-  EXPECT_EQ(ev.seq(), 3u);
+  ASSERT_TRUE(watch(1, 2, &events).ok());
+  EXPECT_EQ(events[0].seq(), 2u);
+  EXPECT_TRUE(events[0].tiles_unknown());
+  EXPECT_EQ(events[1].seq(), 3u);
+  EXPECT_FALSE(events[1].tiles_unknown());
+  EXPECT_FALSE(events[1].changed_tiles().empty());
 }
 
 TEST_F(HardeningTest, ShutdownDoesNotWaitForIdleClientConnections) {
