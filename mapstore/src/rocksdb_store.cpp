@@ -889,6 +889,7 @@ RocksDbStore::RocksDbStore(std::string dir, int lock_fd, const RocksDbStoreOptio
   if (options.min_blob_bytes > 0) {
     db_options_.enable_blob_files = true;
     db_options_.min_blob_size = options.min_blob_bytes;
+    db_options_.blob_file_size = options.blob_file_bytes;
     db_options_.enable_blob_garbage_collection = true;
   }
   sync_.sync = true;
@@ -2321,6 +2322,7 @@ StatusOr<RepairReport> RepairRocksDbStore(const std::string& dir,
   if (options.min_blob_bytes > 0) {
     o.enable_blob_files = true;
     o.min_blob_size = options.min_blob_bytes;
+    o.blob_file_size = options.blob_file_bytes;
     o.enable_blob_garbage_collection = true;
   }
   // RocksDB's RepairDB rebuilds the MANIFEST from the table files but forgets the blob files,

@@ -1169,7 +1169,9 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   STORE_ASSIGN_OR_FAIL(usage, store().Usage());
   EXPECT_EQ(usage.objects, 1u);
   EXPECT_EQ(usage.object_bytes, 10u);
-  if (store().capabilities().durable) EXPECT_GT(usage.disk_bytes, journal);
+  if (store().capabilities().durable) {
+    EXPECT_GT(usage.disk_bytes, journal);
+  }
 
   // Deleting a map takes its sizes with it.
   STORE_ASSERT_OK(store().DeleteMap("other"));

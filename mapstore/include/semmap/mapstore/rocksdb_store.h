@@ -27,6 +27,11 @@ struct RocksDbStoreOptions {
   /// Values at least this large (scan records, big tiles) go to RocksDB blob files, so that
   /// compactions do not rewrite them again and again. 0 keeps everything in the LSM tree.
   size_t min_blob_bytes = size_t{64} << 10;
+  /// The size at which RocksDB starts a new blob file (blob_file_size). A blob file is deleted
+  /// only once every value in it is garbage, so this is the grain at which journal retention
+  /// gives raw scans back to the disk: with RocksDB's 256 MiB default one memtable flush (64
+  /// MiB) lands in one file, which stays as long as one scan in it is retained.
+  size_t blob_file_bytes = size_t{8} << 20;
   /// After PruneJournal removed raw scans, compact the removed key range (CompactRange) before
   /// returning, so that their blob files, and the old tile versions in the same files, are given
   /// back to the disk now rather than whenever RocksDB's own compactions get there
