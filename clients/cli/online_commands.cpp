@@ -7,12 +7,14 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <csignal>
 #include <filesystem>
 #include <fstream>
 #include <iomanip>
 #include <iostream>
 #include <map>
+#include <sstream>
 #include <thread>
 
 #include "cli_util.h"
@@ -139,6 +141,68 @@ std::string LostSeqs(const v1::MapInfo& m) {
   return out;
 }
 
+// "12.3 MiB": bytes for people (powers of 1024).
+std::string HumanBytes(uint64_t bytes) {
+  static const char* kUnits[] = {"B", "KiB", "MiB", "GiB", "TiB"};
+  double v = static_cast<double>(bytes);
+  int u = 0;
+  while (v >= 1024.0 && u < 4) {
+    v /= 1024.0;
+    ++u;
+  }
+  std::ostringstream os;
+  if (u == 0) {
+    os << bytes << " B";
+  } else {
+    os << std::fixed << std::setprecision(v < 10 ? 2 : 1) << v << " " << kUnits[u];
+  }
+  return os.str();
+}
+
+// "7 d", "36 h", "90 s"; "no limit" for 0.
+std::string HumanAge(double s) {
+  if (s <= 0) return "no limit";
+  std::ostringstream os;
+  if (s >= 86400 && std::fmod(s, 86400) == 0) {
+    os << s / 86400 << " d";
+  } else if (s >= 3600 && std::fmod(s, 3600) == 0) {
+    os << s / 3600 << " h";
+  } else {
+    os << s << " s";
+  }
+  return os.str();
+}
+
+// A map's store line: "journal 12 raw scans (9.1 MiB, seq 5-16), tiles 1 (3.2 MiB), other 2 KiB".
+std::string MapStoreText(const v1::StoreUsage& u) {
+  std::string out = "journal " + std::to_string(u.journal_scans()) + " raw scan(s) (" +
+                    HumanBytes(u.journal_bytes());
+  if (u.journal_scans() > 0) {
+    out += ", seq " + std::to_string(u.journal_first_seq()) + "-" +
+           std::to_string(u.journal_last_seq());
+  }
+  return out + "), tiles " + std::to_string(u.tiles()) + " (" + HumanBytes(u.tile_bytes()) +
+         "), other " + HumanBytes(u.other_bytes());
+}
+
+nlohmann::json StoreUsageToJson(const v1::StoreUsage& u, bool whole_store) {
+  nlohmann::json j = {{"journal_scans", u.journal_scans()},   {"journal_bytes", u.journal_bytes()},
+                      {"tiles", u.tiles()},                   {"tile_bytes", u.tile_bytes()},
+                      {"other_bytes", u.other_bytes()}};
+  if (whole_store) {
+    j["model_bytes"] = u.model_bytes();
+    j["disk_bytes"] = u.disk_bytes();
+    j["wal_bytes"] = u.wal_bytes();
+    j["blob_garbage_bytes"] = u.blob_garbage_bytes();
+    j["journal_retention_bytes"] = u.journal_retention_bytes();
+    j["journal_retention_age_s"] = u.journal_retention_age_s();
+  } else {
+    j["journal_first_seq"] = u.journal_first_seq();
+    j["journal_last_seq"] = u.journal_last_seq();
+  }
+  return j;
+}
+
 void PrintMapText(const v1::MapInfo& m) {
   std::cout << m.name() << "\n"
             << "  resolution   " << m.config().resolution_m() << " m\n"
@@ -154,7 +218,8 @@ void PrintMapText(const v1::MapInfo& m) {
             << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
             << Queued(m) << " queued\n"
             << "  tiles        " << m.tiles() << "\n"
-            << "  nodes        " << m.nodes() << " (" << m.memory_bytes() / 1024 << " KiB)\n";
+            << "  nodes        " << m.nodes() << " (" << m.memory_bytes() / 1024 << " KiB)\n"
+            << "  store        " << MapStoreText(m.store()) << "\n";
   if (m.unavailable()) std::cout << "  UNAVAILABLE  " << m.unavailable_reason() << "\n";
   if (m.scans_lost() > 0) {
     std::cout << "  LOST         " << m.scans_lost() << " acknowledged scan(s), seq " << LostSeqs(m)
@@ -495,18 +560,31 @@ int RunStatus(const std::string& server, bool json) {
                    {"unavailable_reason", m.unavailable_reason()},
                    {"scans_lost", m.scans_lost()},
                    {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
-                   {"loss_reason", m.loss_reason()}});
+                   {"loss_reason", m.loss_reason()},
+                   {"store", StoreUsageToJson(m.store(), false)}});
   }
   if (json) {
-    std::cout << nlohmann::json{{"server", server},
-                                {"health", health},
-                                {"maps", arr},
-                                {"scans_queued", queued}}
-                     .dump(2)
-              << "\n";
+    nlohmann::json out = {
+        {"server", server}, {"health", health}, {"maps", arr}, {"scans_queued", queued}};
+    // The store's totals come only to a caller that may read every map.
+    if (maps.has_store()) out["store"] = StoreUsageToJson(maps.store(), true);
+    std::cout << out.dump(2) << "\n";
   } else {
     std::cout << server << ": " << health << ", " << maps.maps_size() << " map(s), " << queued
               << " scan(s) queued\n";
+    if (maps.has_store()) {
+      const v1::StoreUsage& u = maps.store();
+      std::cout << "  store: " << HumanBytes(u.disk_bytes()) << " on disk (write-ahead log "
+                << HumanBytes(u.wal_bytes()) << ", blob garbage "
+                << HumanBytes(u.blob_garbage_bytes()) << "): journal " << u.journal_scans()
+                << " raw scan(s) " << HumanBytes(u.journal_bytes()) << ", tiles " << u.tiles()
+                << " " << HumanBytes(u.tile_bytes()) << ", other "
+                << HumanBytes(u.other_bytes()) << ", models " << HumanBytes(u.model_bytes())
+                << "; retention "
+                << (u.journal_retention_bytes() == 0 ? std::string("no limit")
+                                                     : HumanBytes(u.journal_retention_bytes()))
+                << " per map, " << HumanAge(u.journal_retention_age_s()) << "\n";
+    }
     for (const auto& m : maps.maps()) {
       if (m.unavailable()) {
         std::cout << "  " << m.name() << ": UNAVAILABLE: " << m.unavailable_reason() << "\n";
@@ -514,7 +592,8 @@ int RunStatus(const std::string& server, bool json) {
         std::cout << "  " << m.name() << ": " << m.scans_acknowledged() << " scans acknowledged, "
                   << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
                   << Queued(m) << " queued; " << m.tiles() << " tile(s), " << m.nodes()
-                  << " nodes, " << m.memory_bytes() / 1024 << " KiB\n";
+                  << " nodes, " << m.memory_bytes() / 1024 << " KiB; store: "
+                  << MapStoreText(m.store()) << "\n";
       }
       if (m.scans_lost() > 0) {
         std::cout << "  " << m.name() << ": DATA_LOSS: " << m.scans_lost()
@@ -563,7 +642,8 @@ nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
           {"unavailable_reason", m.unavailable_reason()},
           {"scans_lost", m.scans_lost()},
           {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
-          {"loss_reason", m.loss_reason()}};
+          {"loss_reason", m.loss_reason()},
+          {"store", StoreUsageToJson(m.store(), false)}};
 }
 
 int RunOnlineQuery(const std::string& server, const std::string& map, const std::string& point,

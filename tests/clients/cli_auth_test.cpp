@@ -146,6 +146,11 @@ TEST_F(CliAuthTest, OnlineCommandsTakeTokenAndTlsCaFlags) {
   const json st = RunJson(
       {"status", "--server", server_, "--tls-ca", pki_.ca, "--token", kReaderToken, "--json"});
   EXPECT_EQ(st["health"], "SERVING");
+  // The whole store's size counts every map: for a token that may read them all only.
+  EXPECT_TRUE(st.contains("store")) << st.dump();
+  EXPECT_FALSE(RunJson({"status", "--server", server_, "--tls-ca", pki_.ca, "--token",
+                        kWriterToken, "--json"})
+                   .contains("store"));
   EXPECT_TRUE(RunJson({"maps", "delete", "--server", server_, "--tls-ca", pki_.ca, "--token",
                        kRootToken, "field-1", "--json"})
                   .contains("deleted"));

@@ -339,11 +339,33 @@ TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent
   const json ply = RunJson({"export", "--server", server_, "--map", "room", "--format", "ply",
                             "--out", Path("room.ply"), "--json"});
   EXPECT_GT(ply["bytes"].get<int64_t>(), 0);
-  // Status: per-map scan counts.
+  // Status: per-map scan counts and store sizes, and the whole store's.
   const json st = RunJson({"status", "--server", server_, "--json"});
   ASSERT_EQ(st["maps"].size(), 1u);
   EXPECT_EQ(st["maps"][0]["name"], "room");
   EXPECT_EQ(st["maps"][0]["scans_integrated"], 1);
+  const json& map_store = st["maps"][0]["store"];
+  EXPECT_EQ(map_store["journal_scans"], 1) << st.dump();
+  EXPECT_GT(map_store["journal_bytes"].get<int64_t>(), 0);
+  EXPECT_EQ(map_store["journal_first_seq"], 1);
+  EXPECT_EQ(map_store["journal_last_seq"], 1);
+  ASSERT_TRUE(st.contains("store")) << "a caller without tokens may read every map";
+  EXPECT_EQ(st["store"]["journal_bytes"], map_store["journal_bytes"]);
+  EXPECT_GT(st["store"]["disk_bytes"].get<int64_t>(), map_store["journal_bytes"].get<int64_t>());
+  EXPECT_EQ(st["store"]["journal_retention_bytes"], int64_t{8} << 30) << "the default";
+  EXPECT_EQ(st["store"]["journal_retention_age_s"], 7 * 24 * 3600.0);
+  const RunResult text = Run({"status", "--server", server_});
+  ASSERT_EQ(text.exit_code, 0) << text.err;
+  EXPECT_NE(text.out.find("on disk"), std::string::npos) << text.out;
+  EXPECT_NE(text.out.find("retention 8.00 GiB per map, 7 d"), std::string::npos) << text.out;
+  EXPECT_NE(text.out.find("store: journal 1 raw scan(s) ("), std::string::npos) << text.out;
+  EXPECT_NE(text.out.find(", seq 1-1), tiles "), std::string::npos) << text.out;
+  const RunResult info_text = Run({"maps", "info", "--server", server_, "room"});
+  ASSERT_EQ(info_text.exit_code, 0) << info_text.err;
+  EXPECT_NE(info_text.out.find("store        journal 1 raw scan(s)"), std::string::npos)
+      << info_text.out;
+  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"],
+            map_store);
 }
 
 TEST_F(CliServerTest, UnknownMapAndBadArgumentsFailWithTheRightCode) {
