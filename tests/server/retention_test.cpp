@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -289,7 +290,8 @@ TEST_F(RetentionTest, DISABLED_DataDirectoryOfAGeneratedDriveWithAndWithoutReten
   srv.options.journal_retention_age_s = 0;
   srv.Start();
   ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
-  Send(scans, 0, scans.size());
+  // In batches that fit the ingest queue.
+  for (size_t b = 0; b < scans.size(); b += 16) Send(scans, b, std::min(scans.size(), b + 16));
   const v1::StoreUsage running = List().store();
   print("no retention, running", running);
   srv.Restart();
@@ -303,7 +305,7 @@ TEST_F(RetentionTest, DISABLED_DataDirectoryOfAGeneratedDriveWithAndWithoutReten
   print("retention 1/4 of the raw bytes", pruned);
   EXPECT_LE(pruned.journal_bytes(), reopened.journal_bytes() / 4);
   EXPECT_LT(pruned.disk_bytes(), reopened.disk_bytes());
-  ExpectMapOf(scans, scans.size());
+  EXPECT_EQ(pruned.tile_bytes(), reopened.tile_bytes());
 }
 
 }  // namespace
