@@ -163,6 +163,24 @@ TEST_F(RetentionTest, NeverRemovesARawScanTheTilesDoNotContainYetAndNeverReusesI
   EXPECT_EQ(info.scans_integrated(), 10u);
   EXPECT_FALSE(Retained(9));
   ExpectMapOf(scans, 10);
+  // The change feed still has every scan's event: from the journal's states, which stay.
+  {
+    v1::WatchMapRequest req;
+    req.set_map("m");
+    req.set_after_seq(0);
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + 30s);
+    auto reader = srv.stub()->WatchMap(&ctx, req);
+    v1::MapEvent ev;
+    for (uint64_t seq = 1; seq <= 10; ++seq) {
+      ASSERT_TRUE(reader->Read(&ev)) << seq;
+      EXPECT_EQ(ev.seq(), seq);
+      EXPECT_EQ(ev.state(), v1::ScanStatus::STATE_INTEGRATED);
+      EXPECT_TRUE(ev.tiles_unknown());
+    }
+    ctx.TryCancel();
+    reader->Finish();
+  }
   // Pruned scans stay duplicates; a new scan gets the next number, also with no raw scan left.
   v1::IngestScanResponse resp;
   ASSERT_TRUE(SendScan(srv.stub(), "m", "s9", scans[9], &resp).ok());
