@@ -2110,9 +2110,16 @@ StatusOr<PruneResult> RocksDbStore::PruneJournal(const std::string& map,
       p = ProgressOf(st->info);
     }
     first = p.pruned_seq + 1;
+    if (p.sizes.journal_scans == 0) {
+      result.pruned_seq = p.pruned_seq;  // nothing to remove, nothing to read
+      return Status::Ok();
+    }
     {
       SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
-      rocksdb::ManagedSnapshot snapshot(db.get());
+      // No snapshot: this runs in the map's writer queue, so none of the map's keys change
+      // meanwhile, and releasing a snapshot makes RocksDB look for bottommost files to compact
+      // (which, run at every checkpoint, raced with the flush at shutdown and left the
+      // MANIFEST with versions that the repair's best-efforts recovery cannot go back to).
       // The oldest queued entry bounds the cut: nothing at or after it is removed.
       uint64_t first_queued = UINT64_MAX;
       {
@@ -2120,7 +2127,6 @@ StatusOr<PruneResult> RocksDbStore::PruneJournal(const std::string& map,
         const std::string end = PrefixEnd(prefix);
         rocksdb::Slice upper(end);
         rocksdb::ReadOptions ro;
-        ro.snapshot = snapshot.snapshot();
         ro.iterate_upper_bound = &upper;
         std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
         it->Seek(prefix);
@@ -2134,7 +2140,6 @@ StatusOr<PruneResult> RocksDbStore::PruneJournal(const std::string& map,
       const std::string end = PrefixEnd(prefix);
       rocksdb::Slice upper(end);
       rocksdb::ReadOptions ro;
-      ro.snapshot = snapshot.snapshot();
       ro.iterate_upper_bound = &upper;
       std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
       for (it->Seek(SeqKey('r', map, first)); it->Valid(); it->Next()) {
