@@ -352,6 +352,7 @@ class IngestQueryTest(ClientTestBase):
             self.assertEqual(e.changed_tiles.ndim, 2)
             self.assertEqual(e.changed_tiles.shape[1], 3)
             self.assertGreaterEqual(len(e.changed_tiles), 1)
+            self.assertFalse(e.tiles_unknown)  # within the in-memory feed
         # A watch that sees nothing new ends at its deadline without an error.
         self.assertEqual(list(self.client.watch(self.map, after_seq=seqs[-1], timeout_s=0.5)),
                          [])

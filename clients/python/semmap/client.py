@@ -138,6 +138,9 @@ class MapEvent:
     client_scan_id: str
     state: int  # pb.ScanStatus.STATE_INTEGRATED or STATE_FAILED
     changed_tiles: np.ndarray  # (T, 3) int32 tile keys
+    # The event came from the journal (older than the server's in-memory feed, e.g. from before
+    # a restart): the tiles it changed are not known and changed_tiles is empty.
+    tiles_unknown: bool = False
 
 
 def _array(values, dtype, n=None) -> np.ndarray:
@@ -923,7 +926,8 @@ class MapWatch:
                 raise StopIteration from None
             raise from_rpc_error(e, "WatchMap") from None
         return MapEvent(seq=ev.seq, client_scan_id=ev.client_scan_id, state=ev.state,
-                        changed_tiles=_array(ev.changed_tiles, np.int32).reshape(-1, 3))
+                        changed_tiles=_array(ev.changed_tiles, np.int32).reshape(-1, 3),
+                        tiles_unknown=ev.tiles_unknown)
 
     def cancel(self) -> None:
         self._call.cancel()
