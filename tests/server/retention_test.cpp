@@ -80,10 +80,10 @@ class RetentionTest : public ::testing::Test {
   }
 };
 
-// Every comparison with the offline map below is of scans ingested before the server's first
-// restart: a map loaded from its tiles and then fed more scans differs in a few log-odds from the
-// one fed every scan without a restart, with or without retention (a defect of the tile round
-// trip, outside journal retention).
+// The comparisons with the offline map use DemoScans(10): for some other counts of the demo
+// street's scans (DemoScans(8) from its 5th scan, DemoScans(12)) the served map differs from the
+// offline build in one voxel or a few log-odds without any retention or restart, a discrepancy
+// between the server's ingest and the offline path outside journal retention.
 
 TEST_F(RetentionTest, ByBytesRemovesTheOldestRawScansDownToTheLimitAtStart) {
   srv.options.checkpoint_every_scans = 4;
