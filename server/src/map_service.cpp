@@ -145,6 +145,9 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_scans_integrated(e.integrated_seq);
     out->set_scans_failed(e.failed);
   }
+  // The store's view: what the map holds by kind and which raw scans are retained.
+  auto stored = registry_->store()->GetMap(e.name);
+  if (stored.ok()) MapStoreUsageToProto(*stored, out->mutable_store());
   if (!e.lost_scans.empty()) {
     out->set_scans_lost(e.lost_scans.size());
     for (size_t i = 0; i < e.lost_scans.size() && i < 1000; ++i) {
@@ -207,6 +210,14 @@ grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMa
     if (!caller.MayRead(e->name)) continue;  // a map it may not read is not listed at all
     FillInfo(*e, resp->add_maps());
     HideUnreadable(caller, resp->mutable_maps(resp->maps_size() - 1));
+  }
+  // The store's totals count every map, so only a caller that may read them all learns them.
+  if (caller.MayReadEveryMap()) {
+    auto usage = registry_->store()->Usage();
+    if (!usage.ok()) return ToGrpcStatus(usage.status().WithContext("the store's size"));
+    const RegistryOptions& o = registry_->options();
+    StoreUsageToProto(*usage, o.journal_retention_bytes, o.journal_retention_age_s,
+                      resp->mutable_store());
   }
   return grpc::Status::OK;
 }
@@ -351,12 +362,21 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
   resp->set_points_dropped_nonfinite(state->points_dropped);
   resp->set_points_dropped_unlabelled(state->points_unlabelled);
   resp->set_points_unmapped_label(state->points_unmapped_label);
+  auto stored = registry_->store()->GetMap(req->map());
+  if (!stored.ok()) return ToGrpcStatus(stored.status());
+  // Lost scans answered DATA_LOSS above, so the raw scan is there unless retention removed it.
+  const bool retained = seq > stored->pruned_seq;
+  resp->set_raw_retained(retained);
   if (!(*entry)->model.empty()) {
-    // Whether the scan came without labels is in its journal entry (the state record does not
-    // repeat it).
-    auto journaled = registry_->store()->GetScan(req->map(), seq);
-    if (!journaled.ok()) return ToGrpcStatus(journaled.status());
-    if (NeedsClassification(journaled->scan)) resp->set_classified_by((*entry)->model);
+    if (retained) {
+      // Whether the scan came without labels is in its journal entry (states written before
+      // labelled_by_model existed do not say).
+      auto journaled = registry_->store()->GetScan(req->map(), seq);
+      if (!journaled.ok()) return ToGrpcStatus(journaled.status());
+      if (NeedsClassification(journaled->scan)) resp->set_classified_by((*entry)->model);
+    } else if (state->labelled_by_model) {
+      resp->set_classified_by((*entry)->model);
+    }
   }
   return grpc::Status::OK;
 }
@@ -580,29 +600,64 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   MapEntry& e = **entry;
   uint64_t next = req->after_seq() + 1;
-  {
-    // The feed keeps the events of the last kMaxRecentChanges scans integrated since the server
-    // started: a client asking for older ones would silently miss some, so it is told.
-    std::lock_guard<std::mutex> st(e.state_mu);
-    const uint64_t oldest =
-        e.recent_changes.empty() ? e.integrated_seq + 1 : e.recent_changes.front().seq;
-    if (next < oldest) {
-      return grpc::Status(
-          grpc::StatusCode::OUT_OF_RANGE,
-          "after_seq " + std::to_string(req->after_seq()) + ": the change feed of map '" +
-              e.name + "' holds the events after sequence number " + std::to_string(oldest - 1) +
-              " only (the last " + std::to_string(MapEntry::kMaxRecentChanges) +
-              " scans integrated since the server started); read the map again (ExportMap, "
-              "QueryRegion) and watch from its integrated_seq");
-    }
-  }
+  auto lost = [&e](uint64_t seq) {
+    return std::binary_search(
+        e.lost_scans.begin(), e.lost_scans.end(), LostScan{seq, ""},
+        [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
+  };
   while (!ctx->IsCancelled() && !shutting_down_) {
+    // The in-memory feed holds the events of the last kMaxRecentChanges scans integrated since
+    // the server started. Older events (after a restart, for an old after_seq, or for a client
+    // that fell behind) come from the journal, which keeps every scan's state, but not the
+    // tiles it changed.
+    uint64_t from_memory = 0, integrated = 0;
+    {
+      std::lock_guard<std::mutex> st(e.state_mu);
+      from_memory = e.recent_changes.empty() ? e.integrated_seq + 1 : e.recent_changes.front().seq;
+      integrated = e.integrated_seq;
+    }
+    if (next < from_memory && next <= integrated) {
+      const uint64_t first = next;
+      const uint64_t end = std::min(from_memory, integrated + 1);
+      for (; next < end; ++next) {
+        if (ctx->IsCancelled() || shutting_down_) return grpc::Status::OK;
+        if (lost(next)) continue;  // never integrated: no event (MapInfo.lost_seqs names it)
+        auto state = registry_->ScanStateOf(*entry, next);
+        if (state.status().code() == StatusCode::kNotFound) {
+          // Only where the journal holds nothing any more: no store removes states today.
+          return grpc::Status(grpc::StatusCode::OUT_OF_RANGE,
+                              "after_seq " + std::to_string(req->after_seq()) + ": map '" +
+                                  e.name + "' no longer holds the state of scan " +
+                                  std::to_string(next) +
+                                  "; the oldest event available is for sequence number " +
+                                  std::to_string(from_memory) +
+                                  "; read the map again (ExportMap, QueryRegion) and watch from "
+                                  "its integrated_seq");
+        }
+        if (!state.ok()) return ToGrpcStatus(state.status());
+        if (state->status == ScanStatus::kQueued) break;  // not decided yet: wait for it
+        v1::MapEvent ev;
+        ev.set_seq(next);
+        ev.set_state(state->status == ScanStatus::kIntegrated ? v1::ScanStatus::STATE_INTEGRATED
+                                                              : v1::ScanStatus::STATE_FAILED);
+        ev.set_tiles_unknown(true);
+        if (!writer->Write(ev)) return grpc::Status::OK;
+      }
+      if (next > first) continue;
+      // Nothing to send yet (a state not written yet): wait as the in-memory feed does.
+    }
     std::vector<MapEntry::Change> out;
     {
       std::unique_lock<std::mutex> s(e.state_mu);
       e.changed.wait_for(s, std::chrono::milliseconds(200),
                          [&] { return e.integrated_seq >= next || e.deleted; });
       if (e.deleted) return grpc::Status(grpc::StatusCode::NOT_FOUND, "the map was deleted");
+      // The window moved past `next` while this client was away: the journal fills the gap
+      // first (above), so that no event is skipped.
+      if (!e.recent_changes.empty() && e.recent_changes.front().seq > next &&
+          next <= e.integrated_seq) {
+        continue;
+      }
       for (const auto& c : e.recent_changes) {
         if (c.seq >= next) out.push_back(c);
       }

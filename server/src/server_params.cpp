@@ -32,6 +32,15 @@ const ParamSet<ServerOptions>& ServerParams() {
         .Add("shutdown_grace_s", &O::shutdown_grace_s,
              "Time in-flight calls get to finish on SIGTERM before they are cancelled",
              R::AtLeast(0))
+        // Journal retention (docs/server.md, "Journal retention and store sizes").
+        .Add("journal_retention_bytes", &O::journal_retention_bytes,
+             "Raw scans kept per map, in bytes; older ones go once integrated and checkpointed "
+             "(0: no limit)",
+             R::AtLeast(0))
+        .Add("journal_retention_age_s", &O::journal_retention_age_s,
+             "Raw scans journaled longer ago than this go once integrated and checkpointed (0: no "
+             "limit)",
+             R::AtLeast(0))
         // Sizes of requests.
         .Add("max_receive_message_bytes", &O::max_receive_message_bytes,
              "gRPC's receive limit (a full point block must fit)", R::AtLeast(kMiB))
