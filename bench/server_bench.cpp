@@ -43,6 +43,7 @@
 #include <vector>
 
 #include "bench_data.h"
+#include "server_calls.h"
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
@@ -66,29 +67,6 @@ constexpr const char* kMapName = "bench";
 
 double Seconds(Clock::time_point a, Clock::time_point b) {
   return std::chrono::duration<double>(b - a).count();
-}
-
-double Median(std::vector<double> v) {
-  if (v.empty()) return 0.0;
-  std::sort(v.begin(), v.end());
-  const size_t n = v.size();
-  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
-}
-
-// Nearest-rank percentile, q in [0, 1].
-double Percentile(std::vector<double> v, double q) {
-  if (v.empty()) return 0.0;
-  std::sort(v.begin(), v.end());
-  size_t k = static_cast<size_t>(std::ceil(q * static_cast<double>(v.size())));
-  k = std::clamp<size_t>(k, 1, v.size());
-  return v[k - 1];
-}
-
-std::string LoadAvg() {
-  std::ifstream f("/proc/loadavg");
-  std::string a, b, c;
-  f >> a >> b >> c;
-  return a + " " + b + " " + c;
 }
 
 struct Flags {
@@ -179,14 +157,6 @@ struct Data {
   int distinct_frames = 0;
 };
 
-// Scans as the wire carries them: float xyz (exact on the wire); the pose travels as its matrix,
-// so the server integrates exactly these scans, as the in-process side does.
-Scan AsOnTheWire(const Scan& s) {
-  Scan w = s;
-  for (Eigen::Vector3d& p : w.points) p = p.cast<float>().cast<double>();
-  return w;
-}
-
 StatusOr<Data> LoadData(const std::string& name, int wanted) {
   Data d;
   d.name = name;
@@ -232,19 +202,9 @@ StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
 
 // Hit points within range of the first `n` scans, world frame, shuffled with a fixed seed.
 std::vector<Eigen::Vector3d> QueryPool(const Data& d, int n, size_t count) {
-  std::vector<Eigen::Vector3d> pool;
-  for (int i = 0; i < std::min(n, d.distinct_frames); ++i) {
-    const Scan& s = ScanAt(d, i);
-    const Eigen::Vector3d o = s.SensorOrigin().value_or(Eigen::Vector3d::Zero());
-    for (size_t k = 0; k < s.size(); ++k) {
-      const Eigen::Vector3d p = s.WorldPoint(k);
-      if ((p - o).norm() < kMaxRangeM) pool.push_back(p);
-    }
-  }
-  std::mt19937_64 rng(7);
-  std::shuffle(pool.begin(), pool.end(), rng);
-  if (pool.size() > count) pool.resize(count);
-  return pool;
+  std::vector<Scan> first;
+  for (int i = 0; i < std::min(n, d.distinct_frames); ++i) first.push_back(ScanAt(d, i));
+  return HitPoints(first, kMaxRangeM, count, 7);
 }
 
 // ---- the client -----------------------------------------------------------------------------
@@ -288,53 +248,8 @@ class Client {
       grpc::ClientContext ctx;
       v1::IngestScanResponse resp;
       auto writer = stub_->IngestScan(&ctx, &resp);
-      v1::IngestScanChunk chunk;
-      v1::ScanHeader* h = chunk.mutable_header();
-      h->set_map(map);
-      h->set_client_scan_id(id);
-      const bool world = !scan.T_world_sensor.has_value();
-      if (scan.T_world_sensor) {
-        const Eigen::Matrix4d& m = scan.T_world_sensor->matrix();
-        v1::Pose* p = h->mutable_t_world_sensor();
-        for (int r = 0; r < 3; ++r) {
-          for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
-        }
-      } else if (scan.origin_world) {
-        h->mutable_sensor_origin()->set_x(scan.origin_world->x());
-        h->mutable_sensor_origin()->set_y(scan.origin_world->y());
-        h->mutable_sensor_origin()->set_z(scan.origin_world->z());
-      }
-      const bool raw = !scan.raw_labels.empty() && scan.labels.empty();
-      h->set_labels(!scan.labels.empty() ? v1::LABEL_KIND_CLASS_IDS
-                    : raw                ? v1::LABEL_KIND_RAW_CODES
-                                         : v1::LABEL_KIND_NONE);
-      h->set_num_points(scan.size());
-      h->set_timestamp_s(scan.timestamp_s);
-      writer->Write(chunk);
-      for (size_t b = 0; b < scan.size(); b += kBlockPoints) {
-        const size_t e = std::min(scan.size(), b + kBlockPoints);
-        v1::IngestScanChunk pc;
-        v1::PointBlock* pb = pc.mutable_points();
-        if (world) {
-          pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
-        } else {
-          pb->mutable_xyz()->Reserve(static_cast<int>(3 * (e - b)));
-        }
-        for (size_t i = b; i < e; ++i) {
-          const Eigen::Vector3d& p = scan.points[i];
-          if (world) {
-            pb->add_xyz_f64(p.x());
-            pb->add_xyz_f64(p.y());
-            pb->add_xyz_f64(p.z());
-          } else {
-            pb->add_xyz(static_cast<float>(p.x()));
-            pb->add_xyz(static_cast<float>(p.y()));
-            pb->add_xyz(static_cast<float>(p.z()));
-          }
-          if (!scan.labels.empty()) pb->add_class_ids(scan.labels[i]);
-          if (raw) pb->add_raw_codes(scan.raw_labels[i]);
-        }
-        if (!writer->Write(pc)) break;
+      for (const v1::IngestScanChunk& c : IngestChunks(map, id, scan, kBlockPoints)) {
+        if (!writer->Write(c)) break;
       }
       writer->WritesDone();
       grpc::Status st = writer->Finish();
