@@ -33,6 +33,15 @@ target_link_libraries(server_bench PRIVATE semmap_server semmap_proto semmap_map
 target_compile_definitions(server_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(server_bench PRIVATE ${SEMMAP_WARNINGS})
 
+# Load, soak and overload of a running semmapd (bench/run_load_bench; tests/server/load_test.cpp
+# runs a short version in CTest). A client only: semmap_server is linked for the retry hint's
+# parser.
+add_executable(load_gen load_gen.cpp bench_data.cpp server_calls.cpp)
+target_link_libraries(load_gen PRIVATE semmap_server semmap_proto semmap_mapstore gRPC::grpc++
+                                       CLI11::CLI11 nlohmann_json::nlohmann_json)
+target_compile_definitions(load_gen PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(load_gen PRIVATE ${SEMMAP_WARNINGS})
+
 # Inference backends: dense-CRF mean field, residual LBP and random-forest prediction at
 # realistic sizes (KITTI frames from the shared data when present).
 add_executable(classifier_inference_bench classifier_inference_bench.cpp)
