@@ -413,7 +413,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool map_touched = false;
   try {
     auto scan = PrepareScan(*entry, item);
-    std::unique_lock<std::shared_mutex> lock(entry->map_mu);
+    std::unique_lock lock(entry->map_mu);
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
     } else {
@@ -449,7 +449,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     spdlog::warn("map '{}': scan {} failed: {}", entry->name, item.seq, state.reason);
   }
   if (failed && map_touched) {
-    std::unique_lock<std::shared_mutex> lock(entry->map_mu);
+    std::unique_lock lock(entry->map_mu);
     Status rebuilt;
     try {
       rebuilt = RebuildMap(*entry);
@@ -519,7 +519,7 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
   }
   std::vector<TileWrite> tiles;
   {
-    std::shared_lock<std::shared_mutex> lock(entry->map_mu);
+    std::shared_lock lock(entry->map_mu);
     for (const TileKey& t : dirty) {
       auto data = entry->map->TileData(t);
       if (!data.ok()) return data.status();

@@ -25,6 +25,7 @@
 #include "model_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/store.h"
+#include "writer_first_mutex.h"
 
 namespace semmap::server {
 
@@ -50,7 +51,7 @@ struct MapEntry {
   std::vector<LostScan> lost_scans;
   std::string loss_reason;
 
-  mutable std::shared_mutex map_mu;
+  mutable WriterFirstSharedMutex map_mu;  // a waiting worker goes before later readers
   std::unique_ptr<SemanticMap> map;
   // The highest sequence number applied to `map` (or failed): what a reader holding `map_mu`
   // sees, exactly. `integrated_seq` follows it after the lock is released.

@@ -132,7 +132,7 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_unavailable_reason(e.unavailable.message());
     return;
   }
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   const MemoryUsage m = e.map->Memory();
   out->set_tiles(static_cast<uint32_t>(e.map->NumTiles()));
   out->set_nodes(m.num_nodes);
@@ -376,7 +376,7 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   uint64_t labels = 0;
   std::vector<int> order;
   const MapEntry& e = **entry;
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   for (size_t i = 0; i < n; ++i) {
     if ((i & 1023) == 0) {
@@ -439,7 +439,7 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   q.min_class_prob = req->min_class_prob();
   const MapEntry& e = **entry;
   // One consistent snapshot: pages are built under one shared lock and sent as they fill.
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   const uint64_t seq = e.map_seq;
   v1::QueryRegionPage p;
   bool broken = false;
@@ -498,7 +498,7 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
   } cleanup{dir};
   std::vector<std::string> files;
   {
-    std::shared_lock<std::shared_mutex> lock((*entry)->map_mu);
+    std::shared_lock lock((*entry)->map_mu);
     const SemanticMap& map = *(*entry)->map;
     const std::string base = (dir / req->map()).string();
     if (req->format() == v1::EXPORT_FORMAT_SMAP) {

@@ -223,7 +223,7 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
   {
     // Only the snapshot reads the map; planning itself runs on the copy, so scans integrate
     // while the planner works.
-    std::shared_lock<std::shared_mutex> lock(entry.map_mu);
+    std::shared_lock lock(entry.map_mu);
     response->set_integrated_seq(entry.map_seq);
     auto s = planning::PlanningSnapshot::Prepare(*entry.map, *req);
     if (!s.ok()) return ToGrpcStatus(s.status());

@@ -133,7 +133,7 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   uint64_t seq = 0;
   StatusOr<planning::TraversableGrid> grid = Status::Internal("not extracted");
   {
-    std::shared_lock<std::shared_mutex> lock(e.map_mu);
+    std::shared_lock lock(e.map_mu);
     seq = e.map_seq;
     grid = planning::ExtractTraversable(*e.map, *request, cancelled);
   }

@@ -3,6 +3,8 @@ semmap_add_test(server_test
   SOURCES server_test.cpp
   LIBS semmap_server semmap_proto
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
+# WriterFirstSharedMutexTest tests the map lock, a header of the server's own sources.
+target_include_directories(server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 
 # Regression tests of the defects found with raw gRPC stubs (docs/reliability.md): malformed
 # scans, poison scans, size fields, byte budgets, stream deadlines, map identity, the feed.

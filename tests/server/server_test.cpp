@@ -15,6 +15,7 @@
 #include <mutex>
 #include <random>
 #include <set>
+#include <shared_mutex>
 #include <thread>
 
 #include <octomap/OcTree.h>
@@ -23,6 +24,7 @@
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "server_testing.h"
+#include "writer_first_mutex.h"
 
 namespace semmap::server {
 namespace {
@@ -912,6 +914,112 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
   EXPECT_TRUE(seen.count(kScans)) << "the last queries see every scan";
   std::cout << queries << " queries during ingest saw " << seen.size() << " distinct map states"
             << std::endl;
+}
+
+TEST_F(ServerTest, RegionQueriesBackToBackDoNotKeepScansFromBeingIntegrated) {
+  // Eight clients sending QueryRegion back to back hold the map's shared lock in overlapping
+  // turns. With a lock that admits new readers while a writer waits (std::shared_mutex on
+  // glibc), the worker never got the map: no scan was integrated while they went on (found by
+  // bench/load_gen). Now the waiting worker goes before the readers that come after it.
+  ASSERT_TRUE(CreateMap("street", 0.1, "demo").ok());
+  const std::vector<Scan> scans = DemoScans(3);
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(Ingest("street", "a", scans[0], &resp).ok());
+  server_->WaitIdle();
+  v1::QueryRegionRequest req;
+  req.set_map("street");
+  req.mutable_min()->set_x(0);
+  req.mutable_min()->set_y(-20);
+  req.mutable_min()->set_z(-1);
+  req.mutable_max()->set_x(80);
+  req.mutable_max()->set_y(20);
+  req.mutable_max()->set_z(10);
+  req.set_page_size(1000);
+  // Each reader stops once the scan is integrated, or after kMaxCalls calls: the bound that a
+  // starved worker would run into.
+  constexpr int kReaders = 8, kMaxCalls = 100;
+  std::atomic<bool> integrated{false};
+  std::atomic<int> readers_exhausted{0}, readers_done{0}, region_calls{0};
+  auto reader = [&] {
+    for (int i = 0; i < kMaxCalls && !integrated.load(); ++i) {
+      grpc::ClientContext ctx;
+      auto r = stub_->QueryRegion(&ctx, req);
+      v1::QueryRegionPage page;
+      while (r->Read(&page)) {
+      }
+      const grpc::Status st = r->Finish();
+      EXPECT_TRUE(st.ok() || st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED)
+          << st.error_message();
+      ++region_calls;
+    }
+    if (!integrated.load()) ++readers_exhausted;
+    ++readers_done;
+  };
+  std::vector<std::thread> readers;
+  for (int i = 0; i < kReaders; ++i) readers.emplace_back(reader);
+  // The scans go in once every reader has had a call answered, so that the readers' holds
+  // overlap when the worker wants the map.
+  while (region_calls.load() < kReaders && readers_done.load() == 0) {
+    std::this_thread::sleep_for(5ms);
+  }
+  ASSERT_TRUE(Ingest("street", "b", scans[1], &resp).ok());
+  const uint64_t seq = resp.seq();
+  while (!integrated.load() && readers_exhausted.load() < kReaders) {
+    v1::ScanStatus st;
+    grpc::ClientContext ctx;
+    v1::GetScanStatusRequest q;
+    q.set_map("street");
+    q.set_seq(seq);
+    const grpc::Status got = stub_->GetScanStatus(&ctx, q, &st);
+    EXPECT_TRUE(got.ok()) << got.error_message();
+    if (!got.ok()) break;  // the readers still stop after kMaxCalls, and are joined below
+    if (st.state() == v1::ScanStatus::STATE_INTEGRATED) integrated = true;
+    std::this_thread::sleep_for(5ms);
+  }
+  const int exhausted = readers_exhausted.load();
+  integrated = true;
+  for (auto& t : readers) t.join();
+  EXPECT_EQ(exhausted, 0) << "the scan was not integrated while " << kReaders
+                          << " clients queried regions (" << region_calls.load() << " calls)";
+  std::cout << "scan integrated after " << region_calls.load() << " region calls of " << kReaders
+            << " clients" << std::endl;
+}
+
+TEST(WriterFirstSharedMutexTest, AWaitingWriterGoesBeforeReadersThatComeAfterIt) {
+  WriterFirstSharedMutex mu;
+  mu.lock_shared();  // a reader inside
+  std::atomic<bool> wrote{false};
+  std::thread writer([&] {
+    mu.lock();
+    wrote = true;
+    mu.unlock();
+  });
+  // Readers keep coming; once the writer waits, none may enter before it. (std::shared_mutex
+  // on glibc lets every one of them in.)
+  bool refused = false;
+  for (int i = 0; i < 100'000 && !refused; ++i) {
+    if (mu.try_lock_shared()) {
+      mu.unlock_shared();
+      std::this_thread::sleep_for(50us);
+    } else {
+      refused = true;
+    }
+  }
+  EXPECT_TRUE(refused) << "later readers entered while the writer waited";
+  EXPECT_FALSE(wrote.load()) << "the writer went in while a reader held the lock";
+  mu.unlock_shared();
+  writer.join();
+  EXPECT_TRUE(wrote.load());
+  // And it works as a plain shared mutex: readers together, a writer alone.
+  {
+    std::shared_lock a(mu);
+    EXPECT_TRUE(mu.try_lock_shared());
+    mu.unlock_shared();
+    EXPECT_FALSE(mu.try_lock());
+  }
+  EXPECT_TRUE(mu.try_lock());
+  EXPECT_FALSE(mu.try_lock_shared());
+  mu.unlock();
 }
 
 TEST(RetryAfterTest, ReadsTheHintAndRejectsWhatIsNotAWholeNonNegativeNumber) {
