@@ -451,8 +451,11 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
     p.Clear();
     in_page = 0;
   };
+  uint64_t visited = 0;
   Status s = e.map->ForEachVoxel(q, [&](const VoxelInfo& v) {
-    if (ctx->IsCancelled() || shutting_down_) {
+    // IsCancelled polls the completion queue (a system call or more): once a voxel made the
+    // walk spend most of its time in the kernel and hold the shared lock many times longer.
+    if ((visited++ & 1023) == 0 && (ctx->IsCancelled() || shutting_down_)) {
       broken = true;
       return false;
     }
