@@ -55,3 +55,17 @@ semmap_add_test(reliability_test
 target_compile_definitions(reliability_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
                                                     SEMMAP_CLI_PATH="$<TARGET_FILE:semmap>")
 add_dependencies(reliability_test semmapd semmap)
+# Load through the real semmapd (docs/reliability.md, "Load, soak and overload"): bench/load_gen's
+# clients for about 15 s with only expected answers, and SIGTERM under load losing no acknowledged
+# scan. Built with the benchmarks (it runs their load_gen), so not in the sanitizer builds.
+if(SEMMAP_BUILD_BENCH)
+  semmap_add_test(load_test
+    SOURCES load_test.cpp
+    LIBS semmap_proto nlohmann_json::nlohmann_json
+    LABELS reliability
+    COSTS LoadTest.FewClientsMixingEveryKindOfCallGetOnlyExpectedAnswersAndTheServerStopsCleanly=30
+          LoadTest.SigtermWhileClientsIngestExitsZeroAndLosesNoAcknowledgedScan=20)
+  target_compile_definitions(load_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
+                                               LOAD_GEN_PATH="$<TARGET_FILE:load_gen>")
+  add_dependencies(load_test semmapd load_gen)
+endif()
