@@ -86,12 +86,24 @@ def rss_summary(name, rows, marks):
     last = [r for r in rows if r[0] >= third[0]]
     peak = max(last, key=lambda r: r[1])
     growth = (peak[1] - third[1]) / third[1] * 100
+    # The trend as well: a least-squares line through the last two thirds, its rise over them
+    # against its value at their start (the maximum alone also measures the calls in flight).
+    n = len(last)
+    sx = sum(r[0] for r in last)
+    sy = sum(r[1] for r in last)
+    sxx = sum(r[0] * r[0] for r in last)
+    sxy = sum(r[0] * r[1] for r in last)
+    d = n * sxx - sx * sx
+    slope = (n * sxy - sx * sy) / d if n > 2 and d > 0 else 0.0
+    base = (sy - slope * sx) / n + slope * third[0] if n > 0 else third[1]
+    trend = slope * (end - third[0]) / base * 100 if base > 0 else 0.0
     cells = [f"{mib(at(rows, t)[1]):.0f} MiB at {t / 60:.0f} min" for t in marks if t <= end + 5]
     top = max(rows, key=lambda r: r[1])
     return [f"{name}: RSS " + ", ".join(cells) + f"; max {mib(top[1]):.0f} MiB at "
             f"{top[0] / 60:.1f} min; VmSize max {mib(max(r[2] for r in rows)):.0f} MiB; threads max "
             f"{max(r[3] for r in rows)}; growth over the last two thirds (max after "
-            f"{third[0] / 60:.1f} min against the value then): {growth:+.2f} %"]
+            f"{third[0] / 60:.1f} min against the value then): {growth:+.2f} %, of the "
+            f"least-squares trend: {trend:+.2f} %"]
 
 
 def main(argv):
