@@ -160,7 +160,7 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
     out->set_unavailable_reason(e.unavailable.message());
     return;
   }
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   const MemoryUsage m = e.map->Memory();
   out->set_tiles(static_cast<uint32_t>(e.map->NumTiles()));
   out->set_nodes(m.num_nodes);
@@ -421,7 +421,7 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   uint64_t labels = 0;
   std::vector<int> order;
   const MapEntry& e = **entry;
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   for (size_t i = 0; i < n; ++i) {
     if ((i & 1023) == 0) {
@@ -484,7 +484,7 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   q.min_class_prob = req->min_class_prob();
   const MapEntry& e = **entry;
   // One consistent snapshot: pages are built under one shared lock and sent as they fill.
-  std::shared_lock<std::shared_mutex> lock(e.map_mu);
+  std::shared_lock lock(e.map_mu);
   const uint64_t seq = e.map_seq;
   v1::QueryRegionPage p;
   bool broken = false;
@@ -496,8 +496,11 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
     p.Clear();
     in_page = 0;
   };
+  uint64_t visited = 0;
   Status s = e.map->ForEachVoxel(q, [&](const VoxelInfo& v) {
-    if (ctx->IsCancelled() || shutting_down_) {
+    // IsCancelled polls the completion queue (a system call or more): once a voxel made the
+    // walk spend most of its time in the kernel and hold the shared lock many times longer.
+    if ((visited++ & 1023) == 0 && (ctx->IsCancelled() || shutting_down_)) {
       broken = true;
       return false;
     }
@@ -543,7 +546,7 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
   } cleanup{dir};
   std::vector<std::string> files;
   {
-    std::shared_lock<std::shared_mutex> lock((*entry)->map_mu);
+    std::shared_lock lock((*entry)->map_mu);
     const SemanticMap& map = *(*entry)->map;
     const std::string base = (dir / req->map()).string();
     if (req->format() == v1::EXPORT_FORMAT_SMAP) {

@@ -3,6 +3,8 @@ semmap_add_test(server_test
   SOURCES server_test.cpp
   LIBS semmap_server semmap_proto
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
+# WriterFirstSharedMutexTest tests the map lock, a header of the server's own sources.
+target_include_directories(server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 
 # Regression tests of the defects found with raw gRPC stubs (docs/reliability.md): malformed
 # scans, poison scans, size fields, byte budgets, stream deadlines, map identity, the feed.
@@ -59,3 +61,18 @@ add_dependencies(reliability_test semmapd semmap)
 semmap_add_test(retention_test
   SOURCES retention_test.cpp
   LIBS semmap_server semmap_proto)
+
+# Load through the real semmapd (docs/reliability.md, "Load, soak and overload"): bench/load_gen's
+# clients for about 15 s with only expected answers, and SIGTERM under load losing no acknowledged
+# scan. Built with the benchmarks (it runs their load_gen), so not in the sanitizer builds.
+if(SEMMAP_BUILD_BENCH)
+  semmap_add_test(load_test
+    SOURCES load_test.cpp
+    LIBS semmap_proto nlohmann_json::nlohmann_json
+    LABELS reliability
+    COSTS LoadTest.FewClientsMixingEveryKindOfCallGetOnlyExpectedAnswersAndTheServerStopsCleanly=30
+          LoadTest.SigtermWhileClientsIngestExitsZeroAndLosesNoAcknowledgedScan=20)
+  target_compile_definitions(load_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
+                                               LOAD_GEN_PATH="$<TARGET_FILE:load_gen>")
+  add_dependencies(load_test semmapd load_gen)
+endif()
