@@ -31,7 +31,7 @@ std::string LoadAvg() {
 
 Scan AsOnTheWire(const Scan& s) {
   Scan w = s;
-  for (Eigen::Vector3d& p : w.points) p = p.cast<float>().cast<double>();
+  for (Eigen::Vector3d& p : w.points) p = RoundToFloat(p);
   return w;
 }
 

@@ -383,7 +383,7 @@ grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanRes
   for (size_t i = 0; f32 && i < n; ++i) {
     for (int k = 0; k < 3; ++k) {
       const double v = scan.points[i][k];
-      if (static_cast<double>(static_cast<float>(v)) != v) f32 = false;
+      if (RoundToFloat(v) != v) f32 = false;
     }
   }
   const size_t nc = static_cast<size_t>(std::max(scan.num_classes, 0));

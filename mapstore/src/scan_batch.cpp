@@ -525,7 +525,7 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
       }
       if (endpoint) {
         // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
-        const GlobalKey g = in_octomap_range(p) ? KeyOf(p.cast<float>().cast<double>(), inv_res)
+        const GlobalKey g = in_octomap_range(p) ? KeyOf(RoundToFloat(p), inv_res)
                                                 : KeyOf(p, inv_res);
         const TileKey t = TileOf(g);
         endpoints.push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});

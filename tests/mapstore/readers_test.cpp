@@ -901,7 +901,7 @@ TEST(IsprsReaderRealDataTest, Samp11KeepsTheStoredUtmCoordinatesExactly) {
   // Every coordinate is exactly a float32 value: nothing was added in the conversion.
   for (const auto& p : s->points) {
     for (int k = 0; k < 3; ++k) {
-      ASSERT_EQ(static_cast<double>(static_cast<float>(p[k])), p[k]);
+      ASSERT_EQ(RoundToFloat(p[k]), p[k]);
     }
   }
 }

@@ -4,6 +4,7 @@
 #include <octomap/ColorOcTree.h>
 #include <octomap/OcTree.h>
 
+#include <cstring>
 #include <random>
 
 namespace semmap {
@@ -132,6 +133,25 @@ TEST(ScanCostTest, FarPointsAreCostlyAndTheEstimateStopsEarlyAtItsBound) {
   EXPECT_FALSE(cut.stopped_early);
   EXPECT_LT(cut.map_bytes, uint64_t{16} << 20);
   EXPECT_LT(cut.ray_voxels, 40 * (3 * 20 / 0.1 + 4));
+}
+
+// The pattern GCC 12.2 -O2 miscompiles: a loop rounding the coordinates of many points through
+// float, which its vectorizer pairs and then folds away. Checked on the bits (a float-valued
+// double has its 29 low mantissa bits clear), not by another float round trip that could be
+// folded the same way.
+TEST(RoundToFloatTest, ALoopOfPointsComesOutAsFloatValues) {
+  std::vector<Eigen::Vector3d> points;
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<double> u(-100.0, 100.0);
+  for (int i = 0; i < 64; ++i) points.emplace_back(u(rng), u(rng), u(rng));
+  for (auto& p : points) p = RoundToFloat(p);
+  for (const auto& p : points) {
+    for (int k = 0; k < 3; ++k) {
+      uint64_t bits = 0;
+      std::memcpy(&bits, &p[k], sizeof bits);
+      EXPECT_EQ(bits & ((uint64_t{1} << 29) - 1), 0u) << p[k];
+    }
+  }
 }
 
 TEST(SemanticMapTest, RejectsInvalidOptions) {

@@ -590,6 +590,32 @@ TEST_F(HardeningTest, WatchingFromBeforeARestartReplaysTheJournalsStatesWithTile
   EXPECT_FALSE(events[1].changed_tiles().empty());
 }
 
+// Eight scans of the demo street, whose coordinates are computed doubles, sent as the float
+// blocks of the wire: after each one the served map is the offline build of the same floats,
+// node for node. From the fifth scan on a voxel differed, because the test's float copies of the
+// scans were not rounded at all (GCC 12.2 -O2 folded the double -> float -> double round trip
+// away; RoundToFloat in scan.h).
+TEST_F(HardeningTest, DemoStreetScansGiveTheOfflineMapOfTheirFloatsNodeForNode) {
+  srv.Start();
+  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+  const std::vector<Scan> scans = test_client::DemoScans(8);
+  MapOptions o;
+  o.resolution_m = 0.2;
+  o.schema = *LabelSchema::Builtin("demo");
+  o.max_range_m = 20.0;
+  auto offline = SemanticMap::Create(o);
+  ASSERT_TRUE(offline.ok());
+  for (size_t i = 0; i < scans.size(); ++i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(SendScan(stub(), "m", "s" + std::to_string(i), scans[i], &resp).ok());
+    ASSERT_TRUE((*offline)->Integrate(scans[i]).ok());
+    srv.server()->WaitIdle();
+    auto served = test_client::DownloadMap(stub(), "m");
+    ASSERT_NE(served, nullptr);
+    EXPECT_EQ(test_client::MapDifference(*served, **offline), "") << "after scan " << i;
+  }
+}
+
 TEST_F(HardeningTest, ShutdownDoesNotWaitForIdleClientConnections) {
   srv.options.shutdown_grace_s = 300.0;
   srv.Start();

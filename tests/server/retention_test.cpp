@@ -80,11 +80,6 @@ class RetentionTest : public ::testing::Test {
   }
 };
 
-// The comparisons with the offline map use DemoScans(10): for some other counts of the demo
-// street's scans (DemoScans(8) from its 5th scan, DemoScans(12)) the served map differs from the
-// offline build in one voxel or a few log-odds without any retention or restart, a discrepancy
-// between the server's ingest and the offline path outside journal retention.
-
 TEST_F(RetentionTest, ByBytesRemovesTheOldestRawScansDownToTheLimitAtStart) {
   srv.options.checkpoint_every_scans = 4;
   srv.options.checkpoint_interval_s = 3600;  // checkpoints by count (and at shutdown) only

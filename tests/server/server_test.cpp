@@ -260,7 +260,7 @@ TEST_F(ServerTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
   auto offline = SemanticMap::Create(o);
   ASSERT_TRUE(offline.ok());
   for (Scan s : scans) {
-    for (auto& p : s.points) p = p.cast<float>().cast<double>();  // the wire carries floats
+    for (auto& p : s.points) p = RoundToFloat(p);  // the wire carries floats
     ASSERT_TRUE((*offline)->Integrate(s).ok());
   }
   auto served = DownloadMap("street");
@@ -624,7 +624,7 @@ TEST_F(ServerTest, NoRaycastIntegratesEndpointsOnly) {
   auto endpoints = SemanticMap::Create(o);
   ASSERT_TRUE(with_rays.ok() && endpoints.ok());
   Scan s = scan;
-  for (auto& p : s.points) p = p.cast<float>().cast<double>();  // the wire carries floats
+  for (auto& p : s.points) p = RoundToFloat(p);  // the wire carries floats
   ASSERT_TRUE((*with_rays)->Integrate(s).ok());
   IntegrateOptions no_rays;
   no_rays.raycast = false;

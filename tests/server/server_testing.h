@@ -63,7 +63,7 @@ inline Eigen::Isometry3d ThroughQuaternion(const Eigen::Isometry3d& T) {
 /// its matrix and needs no change.
 inline Scan WireScan(const Scan& scan) {
   Scan s = scan;
-  for (auto& p : s.points) p = p.cast<float>().cast<double>();
+  for (auto& p : s.points) p = RoundToFloat(p);
   s.intensity.clear();
   s.rgb.clear();
   return s;

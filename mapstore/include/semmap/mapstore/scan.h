@@ -14,6 +14,24 @@ namespace semmap {
 inline constexpr int32_t kNoRawLabel = -1;
 inline constexpr uint16_t kNoLabel = 0xFFFF;
 
+/// `v` rounded to the nearest float: a coordinate as the wire (float point blocks) and OctoMap
+/// (float points) carry it. Use this, never `static_cast<double>(static_cast<float>(v))` or
+/// Eigen's `cast<float>().cast<double>()`: GCC 12.2 at -O2 (Debian 12's compiler) drops such a
+/// round trip where its vectorizer pairs two of them (a loop over points), so the value silently
+/// stays a double; the tests' wire copies of the demo street's scans came out unrounded, and the
+/// server's map (built from the floats it received) then differed from their offline build in a
+/// voxel. The empty asm makes the float exist in memory, so no optimization can skip it.
+inline double RoundToFloat(double v) {
+  float f = static_cast<float>(v);
+#if defined(__GNUC__)
+  asm("" : "+m"(f));
+#endif
+  return f;
+}
+inline Eigen::Vector3d RoundToFloat(const Eigen::Vector3d& p) {
+  return {RoundToFloat(p.x()), RoundToFloat(p.y()), RoundToFloat(p.z())};
+}
+
 /// One registered scan.
 ///
 /// Frames: when `T_world_sensor` is set, `points` are in the sensor frame and the sensor origin
