@@ -240,14 +240,10 @@ TEST_F(HardeningTest, ScanThatThrowsIsFailedNeverRetriedAndLeavesTheMapAsIfItWas
   ASSERT_TRUE(SendScan(stub(), "m", "c", scans[2], &resp).ok());
   srv.server()->WaitIdle();
 
-  MapOptions o;
-  o.resolution_m = 0.2;
-  o.schema = *LabelSchema::Builtin("demo");
-  o.max_range_m = 20.0;
-  auto offline = SemanticMap::Create(o);
-  ASSERT_TRUE(offline.ok());
-  ASSERT_TRUE((*offline)->Integrate(scans[0]).ok());
-  ASSERT_TRUE((*offline)->Integrate(scans[2]).ok());
+  auto offline = test_client::EmptyOfflineMap(0.2, "demo");
+  ASSERT_NE(offline, nullptr);
+  ASSERT_TRUE(offline->Integrate(scans[0]).ok());
+  ASSERT_TRUE(offline->Integrate(scans[2]).ok());
 
   for (int round = 0; round < 3; ++round) {
     SCOPED_TRACE(round == 0 ? "before any restart" : "after restart " + std::to_string(round));
@@ -266,7 +262,7 @@ TEST_F(HardeningTest, ScanThatThrowsIsFailedNeverRetriedAndLeavesTheMapAsIfItWas
     EXPECT_EQ(info.scans_lost(), 0u);
     auto served = test_client::DownloadMap(stub(), "m");
     ASSERT_NE(served, nullptr);
-    EXPECT_EQ(test_client::MapDifference(*served, **offline), "");
+    EXPECT_EQ(test_client::MapDifference(*served, *offline), "");
     EXPECT_EQ(throws->load(), 1) << "a failed scan is never retried";
     if (round < 2) {
       srv.Restart();
@@ -599,20 +595,16 @@ TEST_F(HardeningTest, DemoStreetScansGiveTheOfflineMapOfTheirFloatsNodeForNode) 
   srv.Start();
   ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
   const std::vector<Scan> scans = test_client::DemoScans(8);
-  MapOptions o;
-  o.resolution_m = 0.2;
-  o.schema = *LabelSchema::Builtin("demo");
-  o.max_range_m = 20.0;
-  auto offline = SemanticMap::Create(o);
-  ASSERT_TRUE(offline.ok());
+  auto offline = test_client::EmptyOfflineMap(0.2, "demo");
+  ASSERT_NE(offline, nullptr);
   for (size_t i = 0; i < scans.size(); ++i) {
     v1::IngestScanResponse resp;
     ASSERT_TRUE(SendScan(stub(), "m", "s" + std::to_string(i), scans[i], &resp).ok());
-    ASSERT_TRUE((*offline)->Integrate(scans[i]).ok());
+    ASSERT_TRUE(offline->Integrate(scans[i]).ok());
     srv.server()->WaitIdle();
     auto served = test_client::DownloadMap(stub(), "m");
     ASSERT_NE(served, nullptr);
-    EXPECT_EQ(test_client::MapDifference(*served, **offline), "") << "after scan " << i;
+    EXPECT_EQ(test_client::MapDifference(*served, *offline), "") << "after scan " << i;
   }
 }
 

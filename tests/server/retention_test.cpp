@@ -67,16 +67,12 @@ class RetentionTest : public ::testing::Test {
   }
   // The served map is the offline build of scans[0, n).
   void ExpectMapOf(const std::vector<Scan>& scans, size_t n) {
-    MapOptions o;
-    o.resolution_m = 0.2;
-    o.schema = *LabelSchema::Builtin("demo");
-    o.max_range_m = 20.0;
-    auto offline = SemanticMap::Create(o);
-    ASSERT_TRUE(offline.ok());
-    for (size_t i = 0; i < n; ++i) ASSERT_TRUE((*offline)->Integrate(scans[i]).ok());
+    auto offline = test_client::EmptyOfflineMap(0.2, "demo");
+    ASSERT_NE(offline, nullptr);
+    for (size_t i = 0; i < n; ++i) ASSERT_TRUE(offline->Integrate(scans[i]).ok());
     auto served = test_client::DownloadMap(srv.stub(), "m");
     ASSERT_NE(served, nullptr);
-    EXPECT_EQ(test_client::MapDifference(*served, **offline), "");
+    EXPECT_EQ(test_client::MapDifference(*served, *offline), "");
   }
 };
 

@@ -267,19 +267,27 @@ inline ScanSequence RealOrDemoScans(int n) {
   return seq;
 }
 
+/// An empty map with the options of a served map created with these config fields (the
+/// fixtures' CreateMap), to integrate the served map's scans into offline.
+inline std::unique_ptr<SemanticMap> EmptyOfflineMap(double resolution_m, const std::string& schema,
+                                                    double max_range_m = 20.0) {
+  MapOptions o;
+  o.resolution_m = resolution_m;
+  o.schema = *LabelSchema::Builtin(schema);
+  o.max_range_m = max_range_m;
+  auto map = SemanticMap::Create(o);
+  EXPECT_TRUE(map.ok()) << map.status().ToString();
+  return map.ok() ? std::move(*map) : nullptr;
+}
+
 /// The map built offline, in-process, from `scans` in order.
 inline std::unique_ptr<SemanticMap> OfflineMap(const ScanSequence& seq, size_t count) {
-  MapOptions o;
-  o.resolution_m = seq.resolution_m;
-  o.schema = *LabelSchema::Builtin(seq.schema);
-  o.max_range_m = seq.max_range_m;
-  auto map = SemanticMap::Create(o);
-  EXPECT_TRUE(map.ok());
-  for (size_t i = 0; i < count; ++i) {
-    auto r = (*map)->Integrate(seq.scans[i]);
+  auto map = EmptyOfflineMap(seq.resolution_m, seq.schema, seq.max_range_m);
+  for (size_t i = 0; map && i < count; ++i) {
+    auto r = map->Integrate(seq.scans[i]);
     EXPECT_TRUE(r.ok()) << r.status().ToString();
   }
-  return std::move(*map);
+  return map;
 }
 
 }  // namespace semmap::server::test_client
