@@ -42,7 +42,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     Check(map.ok(), "ExportMap: the .smap export does not decode");
     auto entry = harness.registry()->Get(req.map());
     Check(entry.ok(), "ExportMap exported a map that does not exist");
-    std::shared_lock<std::shared_mutex> lock((*entry)->map_mu);
+    std::shared_lock lock((*entry)->map_mu);
     Check((*map)->SameContent(*(*entry)->map), "ExportMap: the .smap export is another map");
   }
   return 0;

@@ -108,7 +108,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   for (const auto& entry : before) {
     auto now = harness.registry()->Get(entry->name);
     Check(now.ok(), "a map is gone after a restart");
-    std::shared_lock<std::shared_mutex> a(entry->map_mu), b((*now)->map_mu);
+    std::shared_lock a(entry->map_mu);  // the old registry's entry, not the new one's
+    std::shared_lock b((*now)->map_mu);
     Check((*now)->map->SameContent(*entry->map), "the replay after a crash built another map");
   }
   return ok ? 0 : -1;
