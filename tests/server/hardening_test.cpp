@@ -356,9 +356,16 @@ TEST_F(HardeningTest, HalfOpenStreamHoldsItsBytesUntilTheIdleTimeoutClosesIt) {
   const grpc::Status closed = stalled->Finish();
   EXPECT_EQ(closed.error_code(), grpc::StatusCode::CANCELLED) << closed.error_message();
   EXPECT_EQ(Info("m").scans_acknowledged(), 0u);
-  v1::IngestScanResponse resp;
-  const grpc::Status s = SendScan(stub(), "m", "second", big, &resp, 1 << 18,
-                                  [&](v1::ScanHeader* h) { h->set_num_points(big.size()); });
+  // The handler gives the bytes back as it ends, which can be just after the client saw the
+  // cancellation (seen under ThreadSanitizer): a client retries after the hint, as it should.
+  grpc::Status s;
+  for (int attempt = 0; attempt < 50; ++attempt) {
+    v1::IngestScanResponse resp;
+    s = SendScan(stub(), "m", "second", big, &resp, 1 << 18,
+                 [&](v1::ScanHeader* h) { h->set_num_points(big.size()); });
+    if (s.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) break;
+    std::this_thread::sleep_for(100ms);
+  }
   EXPECT_TRUE(s.ok()) << s.error_message();
 }
 
