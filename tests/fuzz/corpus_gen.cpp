@@ -129,6 +129,17 @@ void StoreRecordSeeds() {
   info.generation = 3;
   Seed("store_record", "map", Byte(1) + semmap::EncodeMapRecord(info));
   Seed("store_record", "progress", Byte(1) + semmap::EncodeProgressRecord(7, 3));
+  semmap::MapProgress progress;  // version 2: retention's pruned_seq, the counts and sizes
+  progress.applied_seq = 9;
+  progress.tiles_version = 4;
+  progress.pruned_seq = 2;
+  progress.scans_failed = 1;
+  progress.sizes.journal_scans = 7;
+  progress.sizes.journal_bytes = 70'000;
+  progress.sizes.tiles = 3;
+  progress.sizes.tile_bytes = 12'000;
+  progress.sizes.other_bytes = 900;
+  Seed("store_record", "progress-v2", Byte(1) + semmap::EncodeMapProgressRecord(progress));
   Seed("store_record", "seq", Byte(1) + semmap::EncodeSeqRecord(42));
 
   for (int which = 0; which <= 2; ++which) {

@@ -81,9 +81,18 @@ void FuzzMapRecord(const std::string& rec) {
 }
 
 void FuzzProgressRecord(const std::string& rec) {
-  uint64_t applied = 0, version = 0;
-  if (!semmap::DecodeProgressRecord(rec, &applied, &version).ok()) return;
-  Check(semmap::EncodeProgressRecord(applied, version) == rec, "progress record round trip");
+  // Both versions decode (version 1 from stores of layout 1, without the counters).
+  bool has_counters = false;
+  auto a = semmap::DecodeMapProgressRecord(rec, &has_counters);
+  if (!a.ok()) return;
+  if (!has_counters) {
+    Check(semmap::EncodeProgressRecord(a->applied_seq, a->tiles_version) == rec,
+          "a version 1 progress record does not encode back");
+  }
+  const std::string once = semmap::EncodeMapProgressRecord(*a);
+  auto b = semmap::DecodeMapProgressRecord(once);
+  Check(b.ok() && *b == *a, "a progress record does not decode back to the same progress");
+  Check(semmap::EncodeMapProgressRecord(*b) == once, "progress record encoding is not stable");
 }
 
 void FuzzTileRecord(const std::string& rec, int which) {
