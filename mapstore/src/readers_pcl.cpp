@@ -172,10 +172,26 @@ Status PrecheckPcd(const std::string& path, const std::string& file) {
     SEMMAP_RETURN_IF_ERROR(count("HEIGHT", keys["HEIGHT"][0], kMaxDim, &height));
   }
   SEMMAP_RETURN_IF_ERROR(count("POINTS", keys["POINTS"][0], kMaxDim, &points));
+  // PCL reads every point WIDTH x HEIGHT wide and trusts each field's TYPE and SIZE: an unknown
+  // type or WIDTH 0 with POINTS 8 made its reader dereference null (found by the pcd fuzzer).
+  if (width * height != points) {
+    return Status::DataLoss(path + ": PCD WIDTH x HEIGHT (" + std::to_string(width) + " x " +
+                            std::to_string(height) + ") is not POINTS (" + std::to_string(points) +
+                            ")");
+  }
   uint64_t point_bytes = 0, values = 0;
   for (size_t i = 0; i < num_fields; ++i) {
     uint64_t size = 0, n = 1;
     SEMMAP_RETURN_IF_ERROR(count("SIZE", keys["SIZE"][i], 8, &size));
+    const std::string& type = keys["TYPE"][i];
+    const bool known = (type == "F" && (size == 4 || size == 8)) ||
+                       ((type == "I" || type == "U") &&
+                        (size == 1 || size == 2 || size == 4 || size == 8));
+    if (!known) {
+      return Status::DataLoss(path + ": PCD field " + std::to_string(i) + " has TYPE '" +
+                              type.substr(0, 8) + "' and SIZE " + std::to_string(size) +
+                              " (F takes 4 or 8, I and U 1, 2, 4 or 8)");
+    }
     if (keys.count("COUNT")) SEMMAP_RETURN_IF_ERROR(count("COUNT", keys["COUNT"][i], 1 << 16, &n));
     point_bytes += size * n;
     values += n;

@@ -12,6 +12,7 @@
 #include <random>
 #include <sstream>
 #include <string>
+#include <tuple>
 #include <unordered_map>
 #include <vector>
 
@@ -465,6 +466,29 @@ TEST(PlyReaderTest, BinaryPlyWithColourLabelAndNaNPoint) {
 }
 
 // Found by fuzzing: PCL allocates what a PCD header claims before it reads the data.
+// Found by the pcd fuzzer: a TYPE PCL does not know, or WIDTH 0 with POINTS 8, made PCL's
+// reader dereference null (semmap map build would have died on such a file).
+TEST(PcdReaderTest, UnknownFieldTypeOrWidthThatIsNotThePointCountIsDataLossBeforePclReadsIt) {
+  const std::string dir = TempFolder();
+  const std::string bad_type =
+      "VERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 4\nTYPE F F F 1\nWIDTH 2\nHEIGHT 1\n"
+      "POINTS 2\nDATA ascii\n1 2 3 4\n5 6 7 8\n";
+  const std::string bad_size =
+      "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nWIDTH 2\nHEIGHT 1\n"
+      "POINTS 2\nDATA ascii\n1 2 3\n5 6 7\n";
+  const std::string width0 =
+      "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 0\nPOINTS 2\nDATA ascii\n"
+      "1 2 3\n5 6 7\n";
+  for (const auto& [name, bytes, says] :
+       {std::tuple<std::string, std::string, std::string>{"type", bad_type, "TYPE '1'"},
+        {"size", bad_size, "SIZE 3"},
+        {"width", width0, "is not POINTS"}}) {
+    auto s = ReadScan(WriteFile(dir + "/" + name + ".pcd", bytes));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << name;
+    EXPECT_TRUE(Contains(s.status().message(), says)) << name << ": " << s.status().ToString();
+  }
+}
+
 TEST(PcdReaderTest, HeaderClaimingMoreThanTheFileHoldsIsDataLossBeforePclAllocatesIt) {
   const std::string dir = TempFolder();
   const std::string header =
