@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <fstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -205,9 +206,14 @@ TEST(PipelineTest, PrepareTimesEveryStageWithoutChangingTheScene) {
   ASSERT_TRUE(timed.ok() && plain.ok());
   EXPECT_TRUE(timed->scene.features.cwiseEqual(plain->scene.features).all());
   EXPECT_EQ(timed->scene.labels, plain->scene.labels);
+  // Every stage is timed on the clocks it claims: some wall time passes (a steady clock in
+  // nanoseconds), and the process's CPU time cannot exceed the wall time on every core (a CPU
+  // time in the wrong unit, or a clock read in the wrong order, would).
+  const double cores = std::max(1u, std::thread::hardware_concurrency());
   for (const StageTime* s : {&t.cloud, &t.graph, &t.features, &t.scene}) {
-    EXPECT_GE(s->wall_s, 0.0);
+    EXPECT_GT(s->wall_s, 0.0);
     EXPECT_GE(s->cpu_s, 0.0);
+    EXPECT_LE(s->cpu_s, s->wall_s * cores + 0.01);
   }
   // The feature stage (kNN queries over every point) is not free.
   EXPECT_GT(t.features.wall_s, 0.0);
