@@ -274,6 +274,13 @@ void ExpectEveryAcknowledgedScanOnce(ServerOverFaultFs& s, const std::string& ma
 
 // --- power cuts ----------------------------------------------------------------------------------
 
+// After a power cut: the disk keeps only what was synced, and the file system works again.
+void ComeBackAfterPowerCut(FaultFs& fs) {
+  ASSERT_TRUE(fs.DropUnsyncedData().ok());
+  fs.Reset();
+}
+
+
 // What a cutting call (FaultFs::cut_at) changed, for the test's summary: the journal and tile
 // checkpoints go through RocksDB's write-ahead log, flushes write tables, the catalog is the
 // store's own file.
@@ -349,8 +356,7 @@ TEST(ReliabilityTest, PowerCutsAtRandomMomentsLoseNoAcknowledgedScanAndFuseNoneT
       ++cut_at_start;
       cut_at[CutKind(fs->cut_at())] += 1;
       s.Stop();
-      ASSERT_TRUE(fs->DropUnsyncedData().ok());
-      fs->Reset();
+      ASSERT_NO_FATAL_FAILURE(ComeBackAfterPowerCut(*fs));
       continue;
     }
     fs->CutPowerAfter(0);  // a start that got through disarms what is left of its countdown
@@ -452,8 +458,7 @@ TEST(ReliabilityTest, FailedSyncIsFailStopAndARestartOnTheRepairedDiskRecoversEv
   }
   // The worst case of a failed sync: whatever it was to persist is gone.
   fs->CutPower();
-  ASSERT_TRUE(fs->DropUnsyncedData().ok());
-  fs->Reset();
+  ASSERT_NO_FATAL_FAILURE(ComeBackAfterPowerCut(*fs));
   ServerOverFaultFs s(dir.File("data"), fs);
   ASSERT_EQ(s.Start(), "");
   EXPECT_EQ(Health(s.channel()), 1);
@@ -536,8 +541,7 @@ void FailWritesThenRecover(FaultFs::Error error, unsigned kinds, const char* tag
   // What was acknowledged after the recovery is as durable as the rest.
   s.Stop();
   fs->CutPower();
-  ASSERT_TRUE(fs->DropUnsyncedData().ok());
-  fs->Reset();
+  ASSERT_NO_FATAL_FAILURE(ComeBackAfterPowerCut(*fs));
   ServerOverFaultFs again(dir.File("data"), fs);
   ASSERT_EQ(again.Start(), "");
   size_t acked = next;
