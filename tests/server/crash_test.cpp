@@ -120,13 +120,7 @@ grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name,
   return stub->CreateMap(&ctx, req, &info);
 }
 
-grpc::Status GetMap(v1::MapService::Stub* stub, const std::string& name, v1::MapInfo* info) {
-  v1::GetMapRequest req;
-  req.set_name(name);
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
-  return stub->GetMap(&ctx, req, info);
-}
+using test_client::GetMap;
 
 grpc::Status ScanStatusOf(v1::MapService::Stub* stub, const std::string& map, const std::string& id,
                           v1::ScanStatus* out) {

@@ -99,13 +99,7 @@ std::vector<Ack> ReadAcks(const std::filesystem::path& p) {
   return out;
 }
 
-grpc::Status GetMap(v1::MapService::Stub* stub, const std::string& name, v1::MapInfo* info) {
-  v1::GetMapRequest req;
-  req.set_name(name);
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
-  return stub->GetMap(&ctx, req, info);
-}
+using test_client::GetMap;
 
 class LoadTest : public ::testing::Test {
  protected:

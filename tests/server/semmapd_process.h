@@ -118,4 +118,14 @@ class Semmapd {
   std::unique_ptr<v1::MapService::Stub> stub_;
 };
 
+/// GetMap of a server process, with a deadline (a test of a process never waits forever).
+inline grpc::Status GetMap(v1::MapService::Stub* stub, const std::string& name,
+                           v1::MapInfo* info) {
+  v1::GetMapRequest req;
+  req.set_name(name);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+  return stub->GetMap(&ctx, req, info);
+}
+
 }  // namespace semmap::server::test_client
