@@ -1,5 +1,6 @@
-// The real semmapd binary as a child process, for the tests that kill it (crash_test and
-// classify_server_test). The tests define SEMMAPD_PATH as the binary's path.
+// The real semmapd binary as a child process, for the tests that kill or load it (crash_test,
+// classify_server_test, load_test, reliability_test). The tests define SEMMAPD_PATH as the
+// binary's path.
 #pragma once
 
 #include <fcntl.h>
