@@ -107,41 +107,214 @@ bool ParseCount(const std::string& s, uint64_t* out) {
   return ec == std::errc() && ptr == end && !s.empty();
 }
 
+bool IsIntegerType(uint8_t t) { return t != Field::FLOAT32 && t != Field::FLOAT64; }
+
+// The range of an integer datatype (UINT64 is checked on its own).
+int64_t IntegerMin(uint8_t t) {
+  switch (t) {
+    case Field::INT8: return INT8_MIN;
+    case Field::INT16: return INT16_MIN;
+    case Field::INT32: return INT32_MIN;
+    case Field::INT64: return INT64_MIN;
+    default: return 0;
+  }
+}
+int64_t IntegerMax(uint8_t t) {
+  switch (t) {
+    case Field::INT8: return INT8_MAX;
+    case Field::BOOL:
+    case Field::UINT8: return UINT8_MAX;
+    case Field::INT16: return INT16_MAX;
+    case Field::UINT16: return UINT16_MAX;
+    case Field::INT32: return INT32_MAX;
+    case Field::INT64: return INT64_MAX;
+    default: return UINT32_MAX;
+  }
+}
+
+// One number of a text body (PCD ascii, PLY ascii) as the little-endian bytes of `type`
+// (TypeSize(type) of them, what a PCLPointCloud2 holds on this host). False for a token that is
+// not a number of that type: an integer out of its type's range, a fraction for an integer.
+bool ParseTextValue(std::string_view token, uint8_t type, uint8_t* out) {
+  const char* first = token.data();
+  const char* last = first + token.size();
+  if (first != last && *first == '+') ++first;
+  if (first == last) return false;
+  if (!IsIntegerType(type)) {
+    double v = 0;
+    auto [ptr, ec] = std::from_chars(first, last, v);
+    if (ec != std::errc() || ptr != last) return false;
+    if (type == Field::FLOAT32) {
+      const float f = static_cast<float>(v);
+      std::memcpy(out, &f, 4);
+    } else {
+      std::memcpy(out, &v, 8);
+    }
+    return true;
+  }
+  uint64_t u = 0;
+  if (type == Field::UINT64) {
+    auto [ptr, ec] = std::from_chars(first, last, u);
+    if (ec != std::errc() || ptr != last) return false;
+  } else {
+    int64_t v = 0;
+    auto [ptr, ec] = std::from_chars(first, last, v);
+    if (ec != std::errc() || ptr != last) return false;
+    if (v < IntegerMin(type) || v > IntegerMax(type)) return false;
+    u = static_cast<uint64_t>(v);
+  }
+  for (size_t i = 0; i < TypeSize(type); ++i) out[i] = static_cast<uint8_t>((u >> (8 * i)) & 0xFF);
+  return true;
+}
+
+// ---- PCD ---------------------------------------------------------------------------------------
+
+// A PCD field's datatype from its TYPE letter and SIZE (both checked).
+uint8_t PcdType(char type, uint64_t size) {
+  if (type == 'F') return size == 4 ? Field::FLOAT32 : Field::FLOAT64;
+  const bool u = type == 'U';
+  switch (size) {
+    case 1: return u ? Field::UINT8 : Field::INT8;
+    case 2: return u ? Field::UINT16 : Field::INT16;
+    case 4: return u ? Field::UINT32 : Field::INT32;
+    default: return u ? Field::UINT64 : Field::INT64;
+  }
+}
+
+// The keys of a PCD header in the order the format has them (FIELDS may be spelt COLUMNS).
+constexpr const char* kPcdKeys[] = {"VERSION", "FIELDS", "SIZE",      "TYPE",   "COUNT",
+                                    "WIDTH",   "HEIGHT", "VIEWPOINT", "POINTS", "DATA"};
+
+// The key PCL's reader takes from a line: its first word, words ending at any isspace().
+std::string_view PcdKeyOf(std::string_view line) {
+  auto space = [](char c) { return std::isspace(static_cast<unsigned char>(c)) != 0; };
+  size_t b = 0;
+  while (b < line.size() && space(line[b])) ++b;
+  size_t e = b;
+  while (e < line.size() && !space(line[e])) ++e;
+  return line.substr(b, e - b);
+}
+
+// Whether PCL's reader takes a line with this key for a header line: it compares only the key's
+// first characters with its keywords ("WIDTHS" is a WIDTH line to it), '#' starts a comment.
+bool PclReadsAsHeader(std::string_view key) {
+  if (key.empty()) return false;
+  if (key[0] == '#' || key.rfind("COLUMNS", 0) == 0) return true;
+  for (const char* k : kPcdKeys) {
+    if (key.rfind(k, 0) == 0) return true;
+  }
+  return false;
+}
+
 // PCL 1.13's PCDReader dereferences garbage when a header lacks fields (a text file that is not
 // a PCD crashes it), and it allocates what the header's sizes claim before it reads the data
 // (WIDTH 100000000 in a 200-byte file asks for gigabytes). So the header is checked here before
-// PCL sees the file, and every size it claims against the bytes the file has.
-Status PrecheckPcd(const std::string& path, const std::string& file) {
+// PCL sees the file, and every size it claims against the bytes the file has. The check reads
+// the header as PCL's loop does (PCDReader::readHeader): lines end at '\n', an empty one is
+// skipped, a line's key is its first word and its values the words between ' ', '\t' and '\r',
+// and the first line whose key PCL does not know ends the header wherever it is: a line of only
+// spaces or a lone "\r" before DATA left PCL with no fields and no points, and its reader then
+// dereferenced null (found by the pcd fuzzer); after DATA, PCL goes on reading lines of the data
+// as header lines until one is not one.
+// What the header says, as PCL would read it.
+struct PcdHeader {
+  std::vector<Field> fields;  // offsets laid out with SIZE and COUNT
+  uint32_t point_step = 0;
+  uint64_t width = 0, height = 1, points = 0;
+  std::string data;     // ascii, binary or binary_compressed
+  size_t data_pos = 0;  // the first byte after the DATA line
+  size_t data_line = 0;  // the DATA line's number
+  Eigen::Vector4f origin = Eigen::Vector4f::Zero();
+  Eigen::Quaternionf orientation = Eigen::Quaternionf::Identity();
+};
+
+Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeader* header) {
   std::map<std::string, std::vector<std::string>> keys;
   size_t line_no = 0;
-  size_t pos = 0;  // start of the next line; after the DATA line, of the data
+  size_t pos = 0;       // start of the next line
+  size_t data_pos = 0;  // start of the data, after the DATA line
+  bool data_seen = false;
+  int last_rank = -1;   // of the last key, in kPcdKeys
   constexpr size_t kMaxHeaderLines = 64;
-  while (line_no < kMaxHeaderLines && pos < file.size()) {
+  while (pos < file.size()) {
     size_t end = file.find('\n', pos);
     if (end == std::string::npos) end = file.size();
-    std::string line = file.substr(pos, end - pos);
+    const std::string_view line = std::string_view(file).substr(pos, end - pos);
     pos = std::min(file.size(), end + 1);
     ++line_no;
-    if (!line.empty() && line.back() == '\r') line.pop_back();
-    std::istringstream ls(line);
-    std::string key;
-    if (!(ls >> key) || key[0] == '#') continue;
-    std::vector<std::string> values;
-    for (std::string v; ls >> v;) values.push_back(v);
-    static const std::set<std::string> kKnown = {"VERSION", "FIELDS", "COLUMNS", "SIZE", "TYPE",
-                                                 "COUNT",   "WIDTH",  "HEIGHT",  "VIEWPOINT",
-                                                 "POINTS",  "DATA"};
-    if (!kKnown.count(key)) {
-      return Status::DataLoss(path + ":" + std::to_string(line_no) +
-                              ": not a PCD header line: '" + line.substr(0, 60) + "'");
+    if (line.empty()) continue;
+    const std::string_view key = PcdKeyOf(line);
+    const std::string where = path + ":" + std::to_string(line_no) + ": ";
+    if (data_seen) {
+      if (!PclReadsAsHeader(key)) break;  // PCL's header ends here too
+      if (key[0] == '#' || key.rfind("VERSION", 0) == 0) continue;  // PCL skips these
+      return Status::DataLoss(where + "a PCD header line after DATA ('" +
+                              std::string(key.substr(0, 20)) + "'), which PCL would read as one");
     }
-    keys[key == "COLUMNS" ? "FIELDS" : key] = values;
-    if (key == "DATA") break;
+    if (line_no > kMaxHeaderLines) break;
+    if (key.empty()) {
+      return Status::DataLoss(where + "a blank line (spaces, tabs or \\r only) inside the PCD "
+                              "header, where PCL's reader stops reading it, before DATA");
+    }
+    if (key[0] == '#') continue;
+    if (line.find_first_of("\v\f") != std::string_view::npos) {
+      return Status::DataLoss(where + "a vertical tab or form feed in a PCD header line");
+    }
+    std::vector<std::string> words;
+    for (size_t b = line.find_first_not_of(" \t\r"); b != std::string_view::npos;) {
+      const size_t e = std::min(line.size(), line.find_first_of(" \t\r", b));
+      words.emplace_back(line.substr(b, e - b));
+      b = line.find_first_not_of(" \t\r", e);
+    }
+    const std::string name = words[0] == "COLUMNS" ? "FIELDS" : words[0];
+    const auto* known = std::find_if(std::begin(kPcdKeys), std::end(kPcdKeys),
+                                     [&](const char* k) { return name == k; });
+    if (known == std::end(kPcdKeys)) {
+      return Status::DataLoss(where + "not a PCD header line: '" +
+                              std::string(line.substr(0, 60)) + "'");
+    }
+    // PCL reads the lines one after another, each on the state the earlier ones left: a second
+    // FIELDS resets the types a TYPE line gave. The format has each key once, in this order.
+    const int rank = static_cast<int>(known - std::begin(kPcdKeys));
+    if (rank <= last_rank) {
+      return Status::DataLoss(where + "PCD header key " + name + " after " +
+                              kPcdKeys[last_rank] +
+                              " (each key once, in the order VERSION FIELDS SIZE TYPE COUNT "
+                              "WIDTH HEIGHT VIEWPOINT POINTS DATA)");
+    }
+    last_rank = rank;
+    keys[name].assign(words.begin() + 1, words.end());
+    if (name == "DATA") {
+      data_seen = true;
+      data_pos = pos;
+      header->data_line = line_no;
+    }
   }
+  if (!data_seen && line_no > kMaxHeaderLines) {
+    return Status::DataLoss(path + ": no PCD DATA line in the first " +
+                            std::to_string(kMaxHeaderLines) + " lines");
+  }
+  pos = data_pos;
   for (const char* required : {"FIELDS", "SIZE", "TYPE", "WIDTH", "POINTS", "DATA"}) {
     if (!keys.count(required) || keys[required].empty()) {
       return Status::DataLoss(path + ": PCD header has no " + required + " line");
     }
+  }
+  if (keys.count("VIEWPOINT")) {
+    // PCL reads seven floats and keeps whatever a failed read left (uninitialized values).
+    const std::vector<std::string>& v = keys["VIEWPOINT"];
+    float vp[7] = {};
+    bool numbers = v.size() == 7;
+    for (size_t i = 0; numbers && i < v.size(); ++i) {
+      numbers = ParseTextValue(v[i], Field::FLOAT32, reinterpret_cast<uint8_t*>(&vp[i])) &&
+                std::isfinite(vp[i]);
+    }
+    if (!numbers) {
+      return Status::DataLoss(path + ": PCD VIEWPOINT is not 7 finite numbers (tx ty tz qw qx "
+                              "qy qz)");
+    }
+    header->origin = Eigen::Vector4f(vp[0], vp[1], vp[2], 0.0f);
+    header->orientation = Eigen::Quaternionf(vp[3], vp[4], vp[5], vp[6]);
   }
   const size_t num_fields = keys["FIELDS"].size();
   for (const char* per_field : {"SIZE", "TYPE", "COUNT"}) {
@@ -192,7 +365,19 @@ Status PrecheckPcd(const std::string& path, const std::string& file) {
                               type.substr(0, 8) + "' and SIZE " + std::to_string(size) +
                               " (F takes 4 or 8, I and U 1, 2, 4 or 8)");
     }
-    if (keys.count("COUNT")) SEMMAP_RETURN_IF_ERROR(count("COUNT", keys["COUNT"][i], 1 << 16, &n));
+    if (keys.count("COUNT")) {
+      // PCL drops a field of COUNT 0 after its offsets were laid out with it.
+      SEMMAP_RETURN_IF_ERROR(count("COUNT", keys["COUNT"][i], 1 << 16, &n));
+      if (n == 0) {
+        return Status::DataLoss(path + ": PCD field " + std::to_string(i) + " has COUNT 0");
+      }
+    }
+    Field f;
+    f.name = keys["FIELDS"][i];
+    f.offset = static_cast<uint32_t>(point_bytes);
+    f.datatype = PcdType(type[0], size);
+    f.count = static_cast<uint32_t>(n);
+    header->fields.push_back(f);
     point_bytes += size * n;
     values += n;
   }
@@ -227,6 +412,76 @@ Status PrecheckPcd(const std::string& path, const std::string& file) {
     return Status::DataLoss(path + ": the PCD header claims " + std::to_string(claimed) + " " +
                             why + " but the file has " + std::to_string(have) +
                             " bytes of data (truncated or corrupt)");
+  }
+  header->point_step = static_cast<uint32_t>(point_bytes);
+  header->width = width;
+  header->height = height;
+  header->points = points;
+  header->data = data;
+  header->data_pos = pos;
+  return Status::Ok();
+}
+
+// DATA ascii is parsed here, not by PCL: PCL 1.13's text reader keeps a line with the wrong
+// number of values as a point of zeros (a comment line after DATA became a point at the
+// origin) and a value that is not a number as 0. Here a point is a line of exactly the values
+// its fields have, each a number of its field's type ("nan" for floats); empty or blank lines
+// carry no point; fewer or more points than POINTS is data loss.
+Status ParsePcdAscii(const std::string& path, const std::string& file, const PcdHeader& h,
+                     pcl::PCLPointCloud2* cloud) {
+  size_t values = 0;
+  for (const Field& f : h.fields) values += f.count;
+  cloud->fields = h.fields;
+  cloud->width = static_cast<uint32_t>(h.width);
+  cloud->height = static_cast<uint32_t>(h.height);
+  cloud->point_step = h.point_step;
+  cloud->row_step = static_cast<uint32_t>(h.point_step * h.width);
+  cloud->is_bigendian = false;
+  cloud->is_dense = false;
+  cloud->data.assign(static_cast<size_t>(h.points * h.point_step), 0);
+  uint64_t point = 0;
+  size_t line_no = h.data_line;
+  std::vector<std::string_view> words;
+  for (size_t pos = h.data_pos; pos < file.size();) {
+    size_t end = file.find('\n', pos);
+    if (end == std::string::npos) end = file.size();
+    const std::string_view line = std::string_view(file).substr(pos, end - pos);
+    pos = end + 1;
+    ++line_no;
+    words.clear();
+    for (size_t b = line.find_first_not_of(" \t\r"); b != std::string_view::npos;) {
+      const size_t e = std::min(line.size(), line.find_first_of(" \t\r", b));
+      words.push_back(line.substr(b, e - b));
+      b = line.find_first_not_of(" \t\r", e);
+    }
+    if (words.empty()) continue;
+    const std::string where = path + ":" + std::to_string(line_no) + ": ";
+    if (point == h.points) {
+      return Status::DataLoss(where + "more points than the PCD header's POINTS " +
+                              std::to_string(h.points));
+    }
+    if (words.size() != values) {
+      return Status::DataLoss(where + "a PCD point of " + std::to_string(words.size()) +
+                              " values where the fields have " + std::to_string(values));
+    }
+    uint8_t* out = cloud->data.data() + point * h.point_step;
+    size_t w = 0;
+    for (const Field& f : h.fields) {
+      for (uint32_t c = 0; c < f.count; ++c, ++w) {
+        const size_t size = TypeSize(f.datatype);
+        if (!ParseTextValue(words[w], f.datatype, out + f.offset + c * size)) {
+          return Status::DataLoss(where + "value " + std::to_string(w + 1) + " ('" +
+                                  std::string(words[w].substr(0, 20)) + "') of field '" + f.name +
+                                  "' is not a number of its TYPE and SIZE");
+        }
+      }
+    }
+    ++point;
+  }
+  if (point != h.points) {
+    return Status::DataLoss(path + ": the PCD data has " + std::to_string(point) +
+                            " points, its header POINTS " + std::to_string(h.points) +
+                            " (truncated)");
   }
   return Status::Ok();
 }
@@ -267,32 +522,6 @@ uint8_t PlyType(const std::string& t) {
   return 0;
 }
 
-bool IsIntegerType(uint8_t t) { return t != Field::FLOAT32 && t != Field::FLOAT64; }
-
-// The range of an integer datatype.
-int64_t IntegerMin(uint8_t t) {
-  return t == Field::INT8    ? INT8_MIN
-         : t == Field::INT16 ? INT16_MIN
-         : t == Field::INT32 ? INT32_MIN
-                             : 0;
-}
-int64_t IntegerMax(uint8_t t) {
-  switch (t) {
-    case Field::INT8:
-      return INT8_MAX;
-    case Field::UINT8:
-      return UINT8_MAX;
-    case Field::INT16:
-      return INT16_MAX;
-    case Field::UINT16:
-      return UINT16_MAX;
-    case Field::INT32:
-      return INT32_MAX;
-    default:
-      return UINT32_MAX;
-  }
-}
-
 // Reads the values of a PLY body in the file's encoding: each value as its little-endian bytes
 // (what a PCLPointCloud2 holds on this host).
 class PlyBody {
@@ -316,28 +545,7 @@ class PlyBody {
     const size_t start = pos_;
     while (pos_ < b_.size() && !std::isspace(static_cast<unsigned char>(b_[pos_]))) ++pos_;
     if (pos_ == start) return false;
-    const char* first = b_.data() + start;
-    const char* last = b_.data() + pos_;
-    if (first != last && *first == '+') ++first;
-    if (!IsIntegerType(type)) {
-      double v = 0;
-      auto [ptr, ec] = std::from_chars(first, last, v);
-      if (ec != std::errc() || ptr != last) return false;
-      if (type == Field::FLOAT32) {
-        const float f = static_cast<float>(v);
-        std::memcpy(out, &f, 4);
-      } else {
-        std::memcpy(out, &v, 8);
-      }
-      return true;
-    }
-    int64_t v = 0;
-    auto [ptr, ec] = std::from_chars(first, last, v);
-    if (ec != std::errc() || ptr != last) return false;
-    if (v < IntegerMin(type) || v > IntegerMax(type)) return false;
-    const uint64_t u = static_cast<uint64_t>(v);
-    for (size_t i = 0; i < size; ++i) out[i] = static_cast<uint8_t>((u >> (8 * i)) & 0xFF);
-    return true;
+    return ParseTextValue(b_.substr(start, pos_ - start), type, out);
   }
   /// An item count of a list: an integer >= 0 of `type`.
   bool Count(uint8_t type, uint64_t* n) {
@@ -517,16 +725,23 @@ StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions&
   if (ply) {
     SEMMAP_RETURN_IF_ERROR(ParsePly(path, file, &cloud));
   } else {
-    SEMMAP_RETURN_IF_ERROR(PrecheckPcd(path, file));
-    int rc = -1;
-    try {
-      rc = pcl::io::loadPCDFile(path, cloud, origin, orientation);
-    } catch (const std::exception& e) {
-      return Status::DataLoss(path + ": PCL could not parse the file: " + e.what());
-    }
-    if (rc < 0) {
-      return Status::DataLoss(path + ": PCL could not parse the PCD file (error " +
-                              std::to_string(rc) + ")");
+    PcdHeader header;
+    SEMMAP_RETURN_IF_ERROR(ParsePcdHeader(path, file, &header));
+    origin = header.origin;
+    orientation = header.orientation;
+    if (header.data == "ascii") {
+      SEMMAP_RETURN_IF_ERROR(ParsePcdAscii(path, file, header, &cloud));
+    } else {
+      int rc = -1;
+      try {
+        rc = pcl::io::loadPCDFile(path, cloud, origin, orientation);
+      } catch (const std::exception& e) {
+        return Status::DataLoss(path + ": PCL could not parse the file: " + e.what());
+      }
+      if (rc < 0) {
+        return Status::DataLoss(path + ": PCL could not parse the PCD file (error " +
+                                std::to_string(rc) + ")");
+      }
     }
   }
 

@@ -532,6 +532,88 @@ TEST(PcdReaderTest, HeaderClaimingMoreThanTheFileHoldsIsDataLossBeforePclAllocat
   }
 }
 
+// DATA ascii is parsed by semmap: PCL's text reader kept a line of the wrong number of values
+// as a point of zeros (a comment after DATA was a point at the origin) and a word as 0.
+TEST(PcdReaderTest, AsciiBodyWithAPointThatIsNotOneIsDataLossNamingTheLine) {
+  const std::string dir = TempFolder();
+  const std::string header =
+      "VERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 2\nTYPE F F F U\nCOUNT 1 1 1 1\nWIDTH 2\n"
+      "HEIGHT 1\nPOINTS 2\nDATA ascii\n";
+  struct Case {
+    std::string name, body, says;
+  };
+  const std::vector<Case> cases = {
+      {"comment", "# note\n1 2 3 4\n5 6 7 8\n", ":10: a PCD point of 2 values where the fields have 4"},
+      {"word", "1 2 3 4\n5 six 7 8\n", ":11: value 2 ('six') of field 'y'"},
+      {"range", "1 2 3 4\n5 6 7 70000\n", "value 4 ('70000') of field 'label'"},
+      {"fraction", "1 2 3 4.5\n5 6 7 8\n", "value 4 ('4.5')"},
+      {"short", "1.000000 2.000000 3.000000 4\n", "the PCD data has 1 points, its header POINTS 2"},
+      {"long", "1 2 3 4\n5 6 7 8\n9 10 11 12\n", ":12: more points than the PCD header's POINTS 2"},
+  };
+  for (const Case& c : cases) {
+    auto s = ReadScan(WriteFile(dir + "/" + c.name + ".pcd", header + c.body));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << c.name;
+    EXPECT_TRUE(Contains(s.status().message(), c.says)) << c.name << ": " << s.status().ToString();
+  }
+  ReadOptions labels;
+  labels.read_labels = true;
+  auto ok = ReadScan(WriteFile(dir + "/ok.pcd", header + "1 2 3 4\nnan 6 7 65535\n"), labels);
+  ASSERT_TRUE(ok.ok()) << ok.status().ToString();
+  ASSERT_EQ(ok->points.size(), 1u);  // the NaN point is dropped (and counted)
+  EXPECT_EQ(ok->raw_labels, std::vector<int32_t>{4});
+}
+
+// PCL's header loop stops at the first line it does not know, even a blank one of spaces or a
+// lone "\r", and reads on past DATA while lines look like header lines; a header it read
+// differently from semmap's check made it dereference null (found by the pcd fuzzer: a "\r" line
+// first, so PCL saw no fields and no points). Such headers are refused before PCL reads them.
+TEST(PcdReaderTest, HeaderThatPclWouldReadDifferentlyIsDataLossNamingTheLine) {
+  const std::string dir = TempFolder();
+  const std::string fields = "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n";
+  const std::string tail = "WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n1 2 3\n4 5 6\n";
+  struct Case {
+    std::string name, bytes, says;
+  };
+  const std::vector<Case> cases = {
+      {"cr", "\r\n" + fields + tail, ":1: a blank line"},
+      {"spaces", "VERSION 0.7\n" + fields + "  \t \n" + tail, ":5: a blank line"},
+      {"vtab", "VERSION 0.7\nFIELDS x\vy z\nSIZE 4 4 4\nTYPE F F F\n" + tail,
+       ":2: a vertical tab"},
+      {"order", "VERSION 0.7\n" + fields + "POINTS 2\nWIDTH 2\nHEIGHT 1\nDATA ascii\n1 2 3\n4 5 6\n",
+       ":6: PCD header key WIDTH after POINTS"},
+      {"twice", "VERSION 0.7\n" + fields + "FIELDS x y z\n" + tail, "key FIELDS after TYPE"},
+      {"after_data", "VERSION 0.7\n" + fields + tail.substr(0, tail.find("1 2 3")) +
+                         "# note\nPOINTS 9\n1 2 3\n4 5 6\n",
+       ":10: a PCD header line after DATA ('POINTS')"},
+      {"viewpoint", "VERSION 0.7\n" + fields + "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 nan 1 0 0 0\n" +
+                        "POINTS 2\nDATA ascii\n1 2 3\n4 5 6\n",
+       "VIEWPOINT is not 7 finite numbers"},
+      {"count0", "VERSION 0.7\n" + fields + "COUNT 1 0 1\n" + tail, "field 1 has COUNT 0"},
+  };
+  for (const Case& c : cases) {
+    auto s = ReadScan(WriteFile(dir + "/" + c.name + ".pcd", c.bytes));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << c.name;
+    EXPECT_TRUE(Contains(s.status().message(), c.says)) << c.name << ": " << s.status().ToString();
+  }
+  // The same file with the lines PCL skips (empty ones, comments) reads.
+  auto ok = ReadScan(WriteFile(dir + "/ok.pcd", "# c\n\nVERSION 0.7\n" + fields + "\n" +
+                                                    tail.substr(0, tail.find("1 2 3")) +
+                                                    "\n1 2 3\n \r\n4 5 6"));
+  ASSERT_TRUE(ok.ok()) << ok.status().ToString();
+  ASSERT_EQ(ok->points.size(), 2u);
+  EXPECT_EQ(ok->points[1].z(), 6.0);
+  // The fuzzer's input (the repository's corpus), when the source tree is at hand.
+  std::ifstream in(std::string(SEMMAP_SOURCE_DIR) + "/tests/fuzz/corpus/pcd/regress-blank-header-line",
+                   std::ios::binary);
+  if (in) {
+    std::stringstream ss;
+    ss << in.rdbuf();
+    auto s = ReadScan(WriteFile(dir + "/found.pcd", ss.str().substr(1)));  // after the flags byte
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << s.status().ToString();
+    EXPECT_TRUE(Contains(s.status().message(), ":1: a blank line")) << s.status().ToString();
+  }
+}
+
 TEST(PlyReaderTest, BigEndianPlyWithElementsBeforeAndAfterTheVerticesAndAListProperty) {
   std::string bytes =
       "ply\nformat binary_big_endian 1.0\ncomment written by hand\n"
