@@ -216,7 +216,7 @@ class RandomForest : public UnaryModel {
     std::string error;
     try {
       ok = model->train(data);
-    } catch (const cv::Exception& e) {
+    } catch (const std::exception& e) {
       error = e.what();
     }
     cv::theRNG().state = saved_state;
@@ -320,7 +320,9 @@ class RandomForest : public UnaryModel {
       cv::FileStorage fs(yml, cv::FileStorage::READ | cv::FileStorage::MEMORY);
       SEMMAP_RETURN_IF_ERROR(CheckForestHeader(fs["rtrees"], d, &num_labels));
       model->read(fs["rtrees"]);
-    } catch (const cv::Exception& e) {
+    } catch (const std::exception& e) {
+      // Not only cv::Exception: OpenCV's YAML parser let a std::length_error out of a key it
+      // misread (found by the model_file fuzzer), which ended the process.
       return Status::DataLoss(std::string("unary.rf: unreadable forest: ") + e.what());
     }
     if (!model->isTrained() || model->getVarCount() != d)

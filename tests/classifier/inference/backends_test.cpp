@@ -240,6 +240,27 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
   }
 }
 
+// Found by fuzzing the model file: a key of the forest's YAML cut to nothing (": 0.1" where a
+// key was) made OpenCV's parser throw std::length_error, not a cv::Exception, and the exception
+// ended the process (semmap classify, or semmapd on an uploaded model).
+TEST(UnaryModels, StoredForestWhoseYamlOpenCvCannotParseIsDataLoss) {
+  Matrix x;
+  std::vector<int> y;
+  ImbalancedData(&x, &y, 3);
+  RandomForestParams p;
+  p.num_trees = 2;
+  p.max_depth = 3;
+  auto rf = MakeRandomForest(p);
+  ASSERT_TRUE(rf->Train(x, y, 2).ok());
+  auto bytes = rf->Save();
+  ASSERT_TRUE(bytes.ok());
+  // A key at the indentation of its neighbours, emptied (the fuzzer's input had one there).
+  const std::string edited = EditForest(*bytes, "ntrees:", ": 0.1,\n   ntrees:");
+  const Status st = MakeRandomForest()->Load(edited);
+  EXPECT_EQ(st.code(), StatusCode::kDataLoss) << st.ToString();
+  EXPECT_NE(st.message().find("unreadable forest"), std::string::npos) << st.ToString();
+}
+
 // Found by fuzzing the model file: sizes a stored model claims were used before they were
 // bounded, so a header of 2^31 features allocated gigabytes, 4 * rows * cols of a matrix wrapped
 // past 2^64 and passed the size check, and crf.lbp computed its sizes in overflowing ints.
