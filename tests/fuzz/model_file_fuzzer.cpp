@@ -11,6 +11,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <cstdio>
 #include <string>
 
 #include "fuzz_models.h"
@@ -130,7 +131,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   }
   auto saved = model->SaveToBytes();
   Check(saved.ok(), "a loaded model does not save");
-  Check(semmap::classifier::Classifier::LoadFromBytes(*saved, "saved").ok(),
-        "a saved model does not load");
+  auto reloaded = semmap::classifier::Classifier::LoadFromBytes(*saved, "saved");
+  if (!reloaded.ok()) std::fprintf(stderr, "%s\n", reloaded.status().ToString().c_str());
+  Check(reloaded.ok(), "a saved model does not load");
   return 0;
 }

@@ -54,6 +54,14 @@ Status CheckForestHeader(const cv::FileNode& root, int d, int* num_labels) {
       types.back() != 1) {
     return bad("does not have " + std::to_string(d) + " ordered features and a class response");
   }
+  // Without its training parameters OpenCV keeps DTrees' defaults, whose 10 cross-validation
+  // folds RTrees refuses to read back: such a forest loaded, but the model it saved did not
+  // (found by the model_file fuzzer: a saved model must load).
+  const cv::FileNode folds = root["training_params"]["cross_validation_folds"];
+  if (!root["training_params"].isMap() || folds.empty() || !folds.isInt() ||
+      static_cast<int>(folds) < 0 || static_cast<int>(folds) > 1) {
+    return bad("has no training_params with cross_validation_folds 0 or 1");
+  }
   *num_labels = static_cast<int>(IntsOf(root["class_labels"]).size());
   if (*num_labels < 1) return bad("has no class labels");
   return Status::Ok();

@@ -232,6 +232,10 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
       {"var_type: [ 0,", "var_type: [ 1,", ""},
       {"var_idx: [ 0,", "var_idx: [ 7,", ""},
       {"norm_class_idx: 0", "norm_class_idx: 9", ""},
+      // No training parameters: OpenCV kept 10 cross-validation folds, which loaded but could
+      // not be read back once saved (found by a ten-minute model_file run).
+      {"training_params:", "training_paramz:", ""},
+      {"cross_validation_folds: 0", "cross_validation_folds: 2", ""},
   };
   for (const auto& e : edits) {
     const std::string edited = EditForest(*bytes, e[0], e[1], e[2]);
