@@ -21,3 +21,20 @@ add_subdirectory(server)
 add_subdirectory(classifier)
 add_subdirectory(planning)
 add_subdirectory(python)
+
+# The include rules between the folders (docs/architecture.md, "Include rules"): a python3 script
+# over the source tree, and its own test on small fake trees. Both take well under a second, so
+# every phase of scripts/test runs them (no `slow` label).
+if(SEMMAP_PYTHON3)
+  add_test(NAME IncludeRules
+           COMMAND ${SEMMAP_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/check_includes.py
+                   ${PROJECT_SOURCE_DIR})
+  add_test(NAME IncludeRules.SelfTest
+           COMMAND ${SEMMAP_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/check_includes_test.py)
+  set_tests_properties(IncludeRules IncludeRules.SelfTest PROPERTIES
+    LABELS rules
+    TIMEOUT 60
+    ENVIRONMENT PYTHONDONTWRITEBYTECODE=1)
+else()
+  message(WARNING "no /usr/bin/python3: the IncludeRules tests are not registered")
+endif()
