@@ -2,6 +2,9 @@
 
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <stdexcept>
+
 #include "semmap/mapstore/params_cli.h"
 
 namespace semmap {
@@ -133,11 +136,93 @@ TEST(ParamSetTest, FlagsAndConfigKeysComeFromTheDeclaration) {
     app2.parse(static_cast<int>(bad_argv.size()), bad_argv.data());
     ADD_FAILURE() << "--window-cells 0 was accepted";
   } catch (const CLI::ParseError& e) {
-    EXPECT_NE(std::string(e.what()).find("window_cells must be in [1, 5] (got 0)"),
+    EXPECT_NE(std::string(e.what()).find("--window-cells must be in [1, 5] (got 0)"),
               std::string::npos)
         << e.what();
   }
   EXPECT_EQ(bad.window_cells, 2);
+}
+
+// A parameter renamed (the unit added, or another unit) keeps its old names as aliases: old
+// flags still parse (saying on stderr that they are deprecated), old request fields are
+// converted from their unit, and an enum keeps its old spellings.
+struct Arm {
+  double max_slope_deg = 20;
+  double reach_m = 1;
+  bool simplify = true;
+  Mode mode = Mode::kGround;
+};
+
+const ParamSet<Arm>& ArmParams() {
+  static const ParamSet<Arm>* set = [] {
+    auto* s = new ParamSet<Arm>();
+    s->Add("max_slope_deg", &Arm::max_slope_deg, "Steepest", ParamRange::Open(0, 90))
+        .Add("reach_m", &Arm::reach_m, "Reach", ParamRange::AboveAtMost(0, 10))
+        .Add("simplify", &Arm::simplify, "Shortcut the path")
+        .AddEnum("mode", &Arm::mode, {{"ground", Mode::kGround}, {"flying", Mode::kFlying}},
+                 "How it moves", {{"air", Mode::kFlying}});
+    s->Alias("max_slope_deg", {"max_slope", ParamAlias::kFlag})
+        .Alias("max_slope_deg", {"max_slope", ParamAlias::kField, 180.0 / M_PI, "radians"})
+        .Alias("reach_m", {"reach"});
+    return s;
+  }();
+  return *set;
+}
+
+TEST(ParamSetTest, AliasesKeepOldNamesInTheirOwnUnitsAndSayTheyAreDeprecated) {
+  const auto& ps = ArmParams();
+  auto [slope, field] = ps.FindAlias("max_slope", ParamAlias::kField);
+  ASSERT_NE(slope, nullptr);
+  EXPECT_EQ(slope->name, "max_slope_deg");
+  Arm a;
+  ASSERT_TRUE(slope->SetFromAlias(&a, *field, M_PI / 6).ok());
+  EXPECT_NEAR(a.max_slope_deg, 30.0, 1e-12);
+  Status s = slope->SetFromAlias(&a, *field, 2.0);
+  EXPECT_EQ(s.message(),
+            "max_slope must be in (0, 1.5708) radians (got 2; deprecated, use max_slope_deg)");
+  EXPECT_NEAR(a.max_slope_deg, 30.0, 1e-12) << "a refused value leaves the field alone";
+  auto [reach, old] = ps.FindAlias("reach", ParamAlias::kFlag);
+  ASSERT_NE(reach, nullptr);
+  s = reach->SetFromAlias(&a, *old, 11);
+  EXPECT_EQ(s.message(), "reach must be in (0, 10] (got 11; deprecated, use reach_m)");
+  EXPECT_EQ(ps.FindAlias("max_slope_deg", ParamAlias::kFlag).first, nullptr);
+  EXPECT_EQ(ps.Find("mode")->Replacement("air"), "flying");
+  ASSERT_TRUE(ps.Set(&a, "mode", "air").ok());
+  EXPECT_EQ(a.mode, Mode::kFlying);
+  EXPECT_THROW(ParamSet<Arm>().Alias("nothing", {"old"}), std::invalid_argument);
+}
+
+TEST(ParamSetTest, OldFlagsParseInTheirUnitAndAParameterAndItsOldFlagExcludeEachOther) {
+  auto parse = [](std::vector<std::string> args, Arm* a) {
+    CLI::App app;
+    AddParamFlags(app, ArmParams(), a, Arm{}, {{}, {}, "note: "});
+    args.insert(args.begin(), "prog");
+    std::vector<char*> argv;
+    for (auto& x : args) argv.push_back(x.data());
+    app.parse(static_cast<int>(argv.size()), argv.data());
+  };
+  Arm a;
+  ::testing::internal::CaptureStderr();
+  parse({"--max-slope", "35", "--reach", "2", "--mode", "air", "--no-simplify"}, &a);
+  const std::string err = ::testing::internal::GetCapturedStderr();
+  EXPECT_EQ(a.max_slope_deg, 35.0) << "the old flag was in degrees already";
+  EXPECT_EQ(a.reach_m, 2.0);
+  EXPECT_EQ(a.mode, Mode::kFlying);
+  EXPECT_FALSE(a.simplify);
+  EXPECT_NE(err.find("note: --max-slope is deprecated, use --max-slope-deg"), std::string::npos)
+      << err;
+  EXPECT_NE(err.find("note: --mode air is deprecated, use --mode flying"), std::string::npos)
+      << err;
+  Arm b;
+  EXPECT_THROW(parse({"--max-slope", "35", "--max-slope-deg", "30"}, &b), CLI::ParseError);
+  try {
+    Arm c;
+    parse({"--reach", "0"}, &c);
+    ADD_FAILURE() << "--reach 0 was accepted";
+  } catch (const CLI::ParseError& e) {
+    EXPECT_NE(std::string(e.what()).find("--reach must be in (0, 10] (got 0"), std::string::npos)
+        << e.what();
+  }
 }
 
 }  // namespace

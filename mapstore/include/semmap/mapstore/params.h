@@ -6,6 +6,9 @@
 // (the proto fields of the same name, in the server's conversion code) and the example config
 // files and docs (ToToml).
 //
+// Names change: a parameter keeps its old names as deprecated aliases (ParamAlias), still honoured
+// as flags and request fields, and an enum its old spellings, so that no user script breaks.
+//
 // A ParamSet is built once (typically by a function returning a static instance) and is
 // immutable afterwards: its const methods may be called from any number of threads.
 #pragma once
@@ -18,6 +21,7 @@
 #include <limits>
 #include <optional>
 #include <sstream>
+#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <type_traits>
@@ -53,6 +57,16 @@ struct ParamRange {
   static ParamRange Between(double a, double b) { return {a, b, false, false}; }
   /// (a, b)
   static ParamRange Open(double a, double b) { return {a, b, true, true}; }
+  /// (a, b]
+  static ParamRange AboveAtMost(double a, double b) { return {a, b, true, false}; }
+
+  /// The same range in another unit: both bounds times `factor` (> 0).
+  ParamRange Scaled(double factor) const {
+    ParamRange r = *this;
+    if (r.min) *r.min *= factor;
+    if (r.max) *r.max *= factor;
+    return r;
+  }
 
   bool Contains(double v) const {
     if (!std::isfinite(v)) return false;
@@ -60,9 +74,15 @@ struct ParamRange {
     if (max && (max_exclusive ? !(v < *max) : !(v <= *max))) return false;
     return true;
   }
-  /// "> 0", ">= 1", "<= 64", "in [1, 64]", "in (0, 90)"; empty for no bounds.
-  std::string Text() const {
-    auto num = ShortestNumberText;
+  /// "> 0", ">= 1", "<= 64", "in [1, 64]", "in (0, 90)"; empty for no bounds. Numbers in the
+  /// fewest digits that read back exactly, or in `digits` significant digits when given.
+  std::string Text(int digits = 0) const {
+    auto num = [digits](double v) {
+      if (digits <= 0) return ShortestNumberText(v);
+      char buf[32];
+      std::snprintf(buf, sizeof buf, "%.*g", digits, v);
+      return std::string(buf);
+    };
     if (min && max) {
       return std::string("in ") + (min_exclusive ? "(" : "[") + num(*min) + ", " + num(*max) +
              (max_exclusive ? ")" : "]");
@@ -71,6 +91,29 @@ struct ParamRange {
     if (max) return std::string(max_exclusive ? "< " : "<= ") + num(*max);
     return "";
   }
+};
+
+/// "robot_height_m" -> "robot-height-m": the spelling of a name as a flag and config key.
+inline std::string FlagSpelling(std::string_view name) {
+  std::string s(name);
+  for (char& c : s) {
+    if (c == '_') c = '-';
+  }
+  return s;
+}
+
+/// A deprecated name of a parameter that is still honoured: an old flag (`--robot-height`) or an
+/// old request field (`robot_height`). An old field may have had another unit (radians where the
+/// parameter is in degrees): the parameter's value is the alias's times `scale`. Because the old
+/// flag and the old field of one name may differ in unit, each alias says where it applies.
+struct ParamAlias {
+  enum Where : unsigned { kFlag = 1u, kField = 2u, kFlagAndField = 3u };
+  std::string name;  ///< snake_case, as the old field was spelled
+  Where where = kFlagAndField;
+  double scale = 1.0;  ///< parameter value = alias value * scale
+  std::string unit{};  ///< the alias's unit when scale != 1 ("radians"), for messages
+
+  std::string flag_name() const { return FlagSpelling(name); }
 };
 
 /// The declared parameters of a struct T. See the file comment.
@@ -97,16 +140,56 @@ class ParamSet {
     std::function<std::optional<double>(const T&)> number;
     /// Sets a number field from a double (range-checked like `set`).
     std::function<Status(T*, double)> set_number;
+    /// Where the field lives inside `t` (tests check that every field of T is declared).
+    std::function<const void*(const T&)> address;
+    /// Deprecated names, still honoured (ParamSet::Alias).
+    std::vector<ParamAlias> aliases;
+    /// Enums: deprecated spellings that `set` still accepts, each with the one spelling it stands
+    /// for ({"max", "max_confidence"}).
+    std::vector<std::pair<std::string, std::string>> deprecated_choices;
 
     /// "robot_height_m" -> "robot-height-m": the flag and config key.
-    std::string flag_name() const {
-      std::string s = name;
-      for (char& c : s) {
-        if (c == '_') c = '-';
+    std::string flag_name() const { return FlagSpelling(name); }
+
+    /// The alias called `alias_name` (snake_case or flag spelling) that applies `where`, or null.
+    const ParamAlias* FindAlias(std::string_view alias_name, ParamAlias::Where where) const {
+      for (const ParamAlias& a : aliases) {
+        if ((a.where & where) != 0 && (a.name == alias_name || a.flag_name() == alias_name)) {
+          return &a;
+        }
       }
-      return s;
+      return nullptr;
+    }
+    /// Enums: the one spelling that the deprecated spelling `text` stands for; "" when `text` is
+    /// not a deprecated spelling.
+    std::string Replacement(std::string_view text) const {
+      for (const auto& [old, now] : deprecated_choices) {
+        if (old == text) return now;
+      }
+      return "";
+    }
+    /// Sets the field from `v` given under `alias` (numbers): the value times alias.scale,
+    /// range-checked. A refusal names the alias and its range in the alias's own unit ("max_slope
+    /// must be in (0, 1.5708) radians (got 2; deprecated, use max_slope_deg)").
+    Status SetFromAlias(T* t, const ParamAlias& alias, double v) const {
+      const double scaled = v * alias.scale;
+      if (type == Type::kDouble && !range.Contains(scaled)) {
+        return Status::InvalidArgument(
+            alias.name + " must be " +
+            (alias.scale == 1.0 ? range.Text() : range.Scaled(1.0 / alias.scale).Text(6)) +
+            (alias.unit.empty() ? "" : " " + alias.unit) + " (got " + ShortestNumberText(v) +
+            "; deprecated, use " + name + ")");
+      }
+      return RenameParam(set_number(t, scaled), name, alias.name);
     }
   };
+
+  /// `s` with the parameter name `from` at the start of its message replaced by `to` (the flag
+  /// or field the user wrote): the messages of a Param start with its name.
+  static Status RenameParam(const Status& s, const std::string& from, const std::string& to) {
+    if (s.ok() || s.message().rfind(from, 0) != 0) return s;
+    return Status(s.code(), to + s.message().substr(from.size()));
+  }
 
   /// Integer fields (int, int64_t, uint32_t, size_t, ...), checked against `range`.
   template <class I>
@@ -120,10 +203,13 @@ class ParamSet {
       return InRange(n, static_cast<double>(t.*field), range);
     };
     p.number = [field](const T& t) { return std::optional<double>(static_cast<double>(t.*field)); };
+    p.address = [field](const T& t) -> const void* { return &(t.*field); };
     p.set_number = [field, range, n](T* t, double v) -> Status {
+      // max() + 1 as a double is exact for every integer type (a power of two), so `<` keeps the
+      // cast below defined also at the top of 64-bit types.
       if (v != std::floor(v) || !std::isfinite(v) ||
           v < static_cast<double>(std::numeric_limits<I>::lowest()) ||
-          v > static_cast<double>(std::numeric_limits<I>::max())) {
+          !(v < static_cast<double>(std::numeric_limits<I>::max()) + 1.0)) {
         return Status::InvalidArgument(n + " must be a whole number" + Suffix(range) + " (got " +
                                        Num(v) + ")");
       }
@@ -158,6 +244,7 @@ class ParamSet {
     p.get = [field](const T& t) { return Num(t.*field); };
     p.check = [field, range, n](const T& t) { return InRange(n, t.*field, range); };
     p.number = [field](const T& t) { return std::optional<double>(t.*field); };
+    p.address = [field](const T& t) -> const void* { return &(t.*field); };
     p.set_number = [field, range, n](T* t, double v) -> Status {
       SEMMAP_RETURN_IF_ERROR(InRange(n, v, range));
       t->*field = v;
@@ -189,6 +276,7 @@ class ParamSet {
     p.get = [field](const T& t) { return std::string(t.*field ? "true" : "false"); };
     p.check = [](const T&) { return Status::Ok(); };
     p.number = [field](const T& t) { return std::optional<double>(t.*field ? 1.0 : 0.0); };
+    p.address = [field](const T& t) -> const void* { return &(t.*field); };
     p.set_number = [field, n](T* t, double v) -> Status {
       if (v != 0 && v != 1) return Status::InvalidArgument(n + " must be true or false");
       t->*field = v != 0;
@@ -215,6 +303,7 @@ class ParamSet {
     p.get = [field](const T& t) { return t.*field; };
     p.check = [](const T&) { return Status::Ok(); };
     p.number = [](const T&) { return std::optional<double>(); };
+    p.address = [field](const T& t) -> const void* { return &(t.*field); };
     p.set_number = [n = p.name](T*, double) {
       return Status::InvalidArgument(n + " is text, not a number");
     };
@@ -227,13 +316,19 @@ class ParamSet {
   }
 
   /// Enum fields, by the names given (the one spelling in every surface: C++, flags, config,
-  /// JSON, Python); the proto's enum values map by position through `set_number`/`number`
-  /// (0-based index into `choices`).
+  /// JSON, Python; the server maps a proto enum by its value names, docs/api.md "Spellings").
+  /// `deprecated` spellings are still accepted by `set` (and `Param::Replacement` names the one
+  /// they stand for). `number`/`set_number` use the position in `choices` (0-based).
   template <class E>
   ParamSet& AddEnum(std::string name, E T::*field, std::vector<std::pair<std::string, E>> choices,
-                    std::string doc) {
+                    std::string doc, std::vector<std::pair<std::string, E>> deprecated = {}) {
     Param p = Base(std::move(name), std::move(doc), Type::kEnum);
     for (const auto& [text, value] : choices) p.choices.push_back(text);
+    for (const auto& [old, value] : deprecated) {
+      for (const auto& [text, v] : choices) {
+        if (v == value) p.deprecated_choices.emplace_back(old, text);
+      }
+    }
     const std::string n = p.name;
     const std::string list = Join(p.choices);
     p.get = [field, choices](const T& t) {
@@ -254,6 +349,7 @@ class ParamSet {
       }
       return std::nullopt;
     };
+    p.address = [field](const T& t) -> const void* { return &(t.*field); };
     p.set_number = [field, choices, n, list](T* t, double v) -> Status {
       if (!(v >= 0) || v != std::floor(v) || v >= static_cast<double>(choices.size())) {
         return Status::InvalidArgument(n + ": unknown value " + Num(v) + " (one of " + list + ")");
@@ -261,11 +357,13 @@ class ParamSet {
       t->*field = choices[static_cast<size_t>(v)].second;
       return Status::Ok();
     };
-    p.set = [field, choices, n, list](T* t, std::string_view text) -> Status {
-      for (const auto& [c, value] : choices) {
-        if (c == text) {
-          t->*field = value;
-          return Status::Ok();
+    p.set = [field, choices, deprecated, n, list](T* t, std::string_view text) -> Status {
+      for (const auto* table : {&choices, &deprecated}) {
+        for (const auto& [c, value] : *table) {
+          if (c == text) {
+            t->*field = value;
+            return Status::Ok();
+          }
         }
       }
       return Status::InvalidArgument(n + " must be one of " + list + " (got '" + std::string(text) +
@@ -275,6 +373,18 @@ class ParamSet {
     return *this;
   }
 
+  /// Gives the declared parameter `param` a deprecated name (see ParamAlias). Declaring an alias
+  /// of a parameter that is not declared is a programmer error (std::invalid_argument).
+  ParamSet& Alias(std::string_view param, ParamAlias alias) {
+    for (Param& p : params_) {
+      if (p.name == param) {
+        p.aliases.push_back(std::move(alias));
+        return *this;
+      }
+    }
+    throw std::invalid_argument("ParamSet::Alias: no parameter '" + std::string(param) + "'");
+  }
+
   const std::vector<Param>& params() const { return params_; }
   /// The parameter named `name` (snake_case or its flag spelling), or null.
   const Param* Find(std::string_view name) const {
@@ -282,6 +392,15 @@ class ParamSet {
       if (p.name == name || p.flag_name() == name) return &p;
     }
     return nullptr;
+  }
+  /// The parameter with a deprecated name `name` that applies `where`, and that alias; {null,
+  /// null} when none.
+  std::pair<const Param*, const ParamAlias*> FindAlias(std::string_view name,
+                                                       ParamAlias::Where where) const {
+    for (const Param& p : params_) {
+      if (const ParamAlias* a = p.FindAlias(name, where)) return {&p, a};
+    }
+    return {nullptr, nullptr};
   }
   /// Checks every declared field; the first one out of its range is INVALID_ARGUMENT naming it.
   Status Validate(const T& t) const {
