@@ -3,6 +3,7 @@ add_library(semmap_server
   src/auth.cpp
   src/grpc_status.cpp
   src/convert.cpp
+  src/param_fields.cpp
   src/map_registry.cpp
   src/map_service.cpp
   src/server.cpp

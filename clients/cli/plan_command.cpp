@@ -11,6 +11,7 @@
 #include "commands.h"
 #include "plan_output.h"
 #include "plan_service.h"
+#include "semmap/mapstore/params_cli.h"
 #include "semmap/planning/planner.h"
 #include "server_client.h"
 
@@ -37,29 +38,17 @@ std::vector<std::string> SplitList(const std::string& s) {
 
 struct PlanArgs {
   std::string map_file, server, server_map;
-  std::string start, goal, mode = "ground", traversable, forbid, cost, unknown = "blocked";
-  std::string planner = "rrtconnect", bounds;
-  double forbid_clearance = 0.0, min_class_prob = 0.5;
-  double robot_height = 1.0, robot_radius = 0.3, max_slope = 20.0, max_step = 0.1;
-  double time_limit = 1.0, margin = 5.0;
-  bool no_simplify = false, ignore_classes = false, json = false;
+  std::string start, goal, traversable, forbid, cost, bounds;
+  /// mode, the robot, the planner and its limits, set by their flags (PlanParams).
+  PlanRequest params;
+  bool json = false;
   uint64_t seed = 1;
 };
 
 StatusOr<PlanRequest> RequestFromArgs(const PlanArgs& a) {
-  PlanRequest r;
+  PlanRequest r = a.params;
   SEMMAP_ASSIGN_OR_RETURN(r.start_m, ParseVector3(a.start, "--start"));
   SEMMAP_ASSIGN_OR_RETURN(r.goal_m, ParseVector3(a.goal, "--goal"));
-  {
-    auto m = planning::ParseRobotMode(a.mode);
-    if (!m.ok()) return m.status().WithContext("--mode");
-    r.mode = *m;
-  }
-  {
-    auto u = planning::ParseUnknownSpace(a.unknown);
-    if (!u.ok()) return u.status().WithContext("--unknown");
-    r.unknown = *u;
-  }
   r.traversable_classes = SplitList(a.traversable);
   r.forbidden_classes = SplitList(a.forbid);
   for (const std::string& item : SplitList(a.cost)) {
@@ -76,17 +65,6 @@ StatusOr<PlanRequest> RequestFromArgs(const PlanArgs& a) {
     }
     r.class_costs[item.substr(0, eq)] = v;
   }
-  r.forbidden_clearance_m = a.forbid_clearance;
-  r.min_class_prob = a.min_class_prob;
-  r.robot_height_m = a.robot_height;
-  r.robot_radius_m = a.robot_radius;
-  r.max_slope_deg = a.max_slope;
-  r.max_step_m = a.max_step;
-  r.planner = a.planner;
-  r.time_limit_s = a.time_limit;
-  r.simplify = !a.no_simplify;
-  r.ignore_classes = a.ignore_classes;
-  r.margin_m = a.margin;
   if (!a.bounds.empty()) {
     SEMMAP_ASSIGN_OR_RETURN(auto b, ParseNumbers(a.bounds, 6, "--bounds (x0,y0,z0,x1,y1,z1)"));
     r.bounds_m =
@@ -141,7 +119,7 @@ int RunOnline(const PlanArgs& a) {
   // The server plans for at most the time limit, plus reading the map and simplifying.
   ctx.set_deadline(std::chrono::system_clock::now() +
                    std::chrono::milliseconds(static_cast<int64_t>(
-                       1000.0 * (std::min(a.time_limit, planning::kMaxTimeLimitS) + 60.0))));
+                       1000.0 * (std::min(req->time_limit_s, planning::kMaxTimeLimitS) + 60.0))));
   v1::PlanPathResponse resp;
   s = stub->PlanPath(&ctx, q, &resp);
   if (!s.ok()) return FailRpc(s, server);
@@ -221,25 +199,13 @@ void AddPlanCommand(CLI::App& app, int* exit_code) {
   AddConnectionOptions(p);
   p->add_option("--start", a->start, "X,Y,Z (ground: anywhere above the surface)")->required();
   p->add_option("--goal", a->goal, "X,Y,Z")->required();
-  p->add_option("--mode", a->mode, "ground (on the traversable surface) or flying");
   p->add_option("--traversable", a->traversable, "CLASS,...: where a ground robot may drive");
   p->add_option("--forbid", a->forbid, "CLASS,...: never entered");
-  p->add_option("--forbid-clearance", a->forbid_clearance,
-                "Metres kept from forbidden classes beyond the robot's radius");
   p->add_option("--cost", a->cost, "CLASS=W,...: cost per metre (others 1)");
-  p->add_option("--min-class-prob", a->min_class_prob,
-                "Below this probability a voxel's class counts as unknown");
-  p->add_option("--robot-height", a->robot_height, "Metres of free space a ground robot needs");
-  p->add_option("--robot-radius", a->robot_radius, "Footprint / sphere radius, metres");
-  p->add_option("--max-slope", a->max_slope, "Steepest surface, degrees (ground)");
-  p->add_option("--max-step", a->max_step, "Largest step between cells, metres (ground)");
-  p->add_option("--unknown", a->unknown, "Unknown space: blocked or free");
-  p->add_option("--planner", a->planner, "rrtconnect, rrtstar, prmstar, informedrrtstar, bitstar");
-  p->add_option("--time-limit", a->time_limit, "Seconds, (0, 60]");
   p->add_option("--bounds", a->bounds, "x0,y0,z0,x1,y1,z1: the box to plan in");
-  p->add_option("--margin", a->margin, "Metres the default box extends around start and goal");
-  p->add_flag("--no-simplify", a->no_simplify, "Keep the planner's raw path");
-  p->add_flag("--ignore-classes", a->ignore_classes, "Plain collision checking");
+  // --mode, --robot-height-m, ..., --time-limit-s, --simplify/--no-simplify, --margin-m, and the
+  // first flags (--robot-height, --time-limit, --margin, ...) as deprecated aliases.
+  AddParamFlags(*p, planning::PlanParams(), &a->params, PlanRequest{}, {{}, {}, "semmap: warning: "});
   p->add_option("--seed", a->seed, "Seed of the planner's random numbers (offline)");
   p->add_flag("--json", a->json, "Print JSON");
   p->callback([a, exit_code] {

@@ -15,6 +15,7 @@
 #include "cli_util.h"
 #include "commands.h"
 #include "convert.h"
+#include "semmap/mapstore/params_cli.h"
 #include "semmap/planning/traversable.h"
 #include "server_client.h"
 
@@ -26,9 +27,9 @@ using planning::TraversableRequest;
 
 struct TraversableArgs {
   std::string file, server, server_map;
-  std::string box, classes, unknown = "blocked", seed;
-  double min_prob = 0.5, robot_height = 1.0, robot_radius = 0.3, max_slope = 20.0, max_step = 0.1;
-  int slope_window = 2;
+  std::string box, classes, seed;
+  /// The robot's parameters and slope_window_cells, set by their flags (TraversableParams).
+  TraversableRequest params;
   std::string pgm, ply, pcd;
   bool all_cells = false, json = false;
 };
@@ -45,7 +46,7 @@ std::vector<std::string> SplitCommas(const std::string& text) {
 
 // The request from the flags; INVALID_ARGUMENT naming the flag.
 StatusOr<TraversableRequest> RequestFromArgs(const TraversableArgs& a) {
-  TraversableRequest r;
+  TraversableRequest r = a.params;
   if (!a.box.empty()) {
     auto v = ParseNumbers(a.box, 6, "--box");
     if (!v.ok()) return v.status();
@@ -61,15 +62,6 @@ StatusOr<TraversableRequest> RequestFromArgs(const TraversableArgs& a) {
         Eigen::AlignedBox3d(Eigen::Vector3d(b[0], b[1], b[2]), Eigen::Vector3d(b[3], b[4], b[5]));
   }
   r.classes = SplitCommas(a.classes);
-  r.min_class_prob = a.min_prob;
-  r.robot_height_m = a.robot_height;
-  r.robot_radius_m = a.robot_radius;
-  r.max_slope_deg = a.max_slope;
-  r.max_step_m = a.max_step;
-  r.slope_window_cells = a.slope_window;
-  auto u = planning::ParseUnknownSpace(a.unknown);
-  if (!u.ok()) return u.status().WithContext("--unknown");
-  r.unknown = *u;
   if (!a.seed.empty()) {
     auto s = ParseVector3(a.seed, "--seed");
     if (!s.ok()) return s.status();
@@ -78,17 +70,18 @@ StatusOr<TraversableRequest> RequestFromArgs(const TraversableArgs& a) {
   return r;
 }
 
-// The library's field names in a message -> the flags the user typed.
+// The library's field names in a message -> the flags (the parameters' flags are their names
+// spelt with dashes, params.h).
 Status ToFlags(const Status& s) {
   if (s.ok()) return s;
   std::string m = s.message();
   const std::pair<const char*, const char*> names[] = {
-      {"robot_height_m", "--robot-height"},
-      {"robot_radius_m", "--robot-radius"},
-      {"max_slope_deg", "--max-slope"},
-      {"max_step_m", "--max-step"},
-      {"min_class_prob", "--min-prob"},
-      {"slope_window_cells", "--slope-window"},
+      {"robot_height_m", "--robot-height-m"},
+      {"robot_radius_m", "--robot-radius-m"},
+      {"max_slope_deg", "--max-slope-deg"},
+      {"max_step_m", "--max-step-m"},
+      {"min_class_prob", "--min-class-prob"},
+      {"slope_window_cells", "--slope-window-cells"},
       {"seed_m", "--seed"},
       {"box_m", "--box"},
   };
@@ -244,10 +237,10 @@ int RunOnline(const TraversableArgs& a) {
   }
   for (const auto& c : r->classes) req.add_classes(c);
   req.set_min_class_prob(r->min_class_prob);
-  req.set_robot_height(r->robot_height_m);
-  req.set_robot_radius(r->robot_radius_m);
-  req.set_max_slope(r->max_slope_deg * M_PI / 180.0);
-  req.set_max_step(r->max_step_m);
+  req.set_robot_height_m(r->robot_height_m);
+  req.set_robot_radius_m(r->robot_radius_m);
+  req.set_max_slope_deg(r->max_slope_deg);
+  req.set_max_step_m(r->max_step_m);
   req.set_unknown(r->unknown == planning::UnknownSpace::kFree ? v1::UNKNOWN_SPACE_FREE
                                                               : v1::UNKNOWN_SPACE_BLOCKED);
   if (r->seed_m) {
@@ -331,14 +324,10 @@ void AddTraversableCommand(CLI::App& app, int* exit_code) {
   t->add_option("--box", a->box, "X0,Y0,Z0,X1,Y1,Z1: only cells in this box (default: the map)");
   t->add_option("--classes", a->classes,
                 "Traversable classes, comma-separated (default: the schema's ground classes)");
-  t->add_option("--min-prob", a->min_prob, "Least summed probability of those classes (0.5)");
-  t->add_option("--robot-height", a->robot_height, "Free height the robot needs, m (1.0)");
-  t->add_option("--robot-radius", a->robot_radius, "Footprint radius, m (0.3)");
-  t->add_option("--max-slope", a->max_slope, "Steepest slope, degrees (20)");
-  t->add_option("--max-step", a->max_step, "Highest step, m (0.1)");
-  t->add_option("--slope-window", a->slope_window, "Slope fit half-width in cells, 1..5 (2)");
-  t->add_option("--unknown", a->unknown,
-                "blocked (unobserved space may hold obstacles) or free (maps built without rays)");
+  // --min-class-prob, --robot-height-m, ..., --unknown, --slope-window-cells, and the first
+  // flags (--robot-height, --max-slope, ...) as deprecated aliases.
+  AddParamFlags(*t, planning::TraversableParams(), &a->params, TraversableRequest{},
+                {{}, {}, "semmap: warning: "});
   t->add_option("--seed", a->seed, "X,Y,Z: report the connected component under this point");
   t->add_option("--pgm", a->pgm, "Write the 2.5-D occupancy grid (PGM + YAML for Nav2)");
   auto* ply = t->add_option("--ply", a->ply, "Write the cells as labelled PLY");

@@ -3,6 +3,7 @@
 #include <shared_mutex>
 
 #include "grpc_status.h"
+#include "param_fields.h"
 #include "traversable_rpc.h"
 
 namespace semmap::server {
@@ -30,37 +31,18 @@ StatusOr<PlanRequest> PlanRequestFromProto(const v1::PlanPathRequest& q) {
   r.goal_m = FromVec3(q.goal());
   if (!q.has_start()) return Status::InvalidArgument("start is required");
   if (!q.has_goal()) return Status::InvalidArgument("goal is required");
-  switch (q.mode()) {
-    case v1::PlanPathRequest::MODE_GROUND:
-      r.mode = planning::RobotMode::kGround;
-      break;
-    case v1::PlanPathRequest::MODE_FLYING:
-      r.mode = planning::RobotMode::kFlying;
-      break;
-    default:
-      return Status::InvalidArgument("mode must be MODE_GROUND or MODE_FLYING");
-  }
-  SEMMAP_ASSIGN_OR_RETURN(r.unknown, UnknownSpaceFromProto(q.unknown()));
+  // mode, the robot, the planner and its limits, as declared (PlanParams).
+  SEMMAP_RETURN_IF_ERROR(ApplyParamFields(q, planning::PlanParams(), &r));
   r.traversable_classes.assign(q.traversable_classes().begin(), q.traversable_classes().end());
   r.forbidden_classes.assign(q.forbidden_classes().begin(), q.forbidden_classes().end());
-  r.forbidden_clearance_m = q.forbidden_clearance_m();
   for (const auto& [name, w] : q.class_costs()) r.class_costs[name] = w;
-  if (q.has_min_class_prob()) r.min_class_prob = q.min_class_prob();
-  if (q.has_robot_height_m()) r.robot_height_m = q.robot_height_m();
-  if (q.has_robot_radius_m()) r.robot_radius_m = q.robot_radius_m();
-  if (q.has_max_slope_deg()) r.max_slope_deg = q.max_slope_deg();
-  if (q.has_max_step_m()) r.max_step_m = q.max_step_m();
-  if (!q.planner().empty()) r.planner = q.planner();
-  if (q.has_time_limit_s()) r.time_limit_s = q.time_limit_s();
   r.simplify = !q.no_simplify();
-  r.ignore_classes = q.ignore_classes();
   if (q.has_bounds_min() != q.has_bounds_max()) {
     return Status::InvalidArgument("bounds_min and bounds_max go together");
   }
   if (q.has_bounds_min()) {
     r.bounds_m = Eigen::AlignedBox3d(FromVec3(q.bounds_min()), FromVec3(q.bounds_max()));
   }
-  if (q.has_margin_m()) r.margin_m = q.margin_m();
   return r;
 }
 

@@ -9,6 +9,7 @@
 
 #include "convert.h"
 #include "grpc_status.h"
+#include "param_fields.h"
 
 namespace semmap::server {
 
@@ -57,46 +58,13 @@ StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     r.box_m = Eigen::AlignedBox3d(lo, hi);
   }
   r.classes.assign(req.classes().begin(), req.classes().end());
-  if (req.has_min_class_prob()) {
-    if (!(req.min_class_prob() >= 0 && req.min_class_prob() <= 1)) {
-      return Status::InvalidArgument("min_class_prob must be in [0, 1] (got " +
-                                     Num(req.min_class_prob()) + ")");
-    }
-    r.min_class_prob = req.min_class_prob();
-  }
-  if (req.has_robot_height()) {
-    if (!(req.robot_height() > 0) || !std::isfinite(req.robot_height())) {
-      return Status::InvalidArgument("robot_height must be > 0 metres (got " +
-                                     Num(req.robot_height()) + ")");
-    }
-    r.robot_height_m = req.robot_height();
-  }
-  if (req.has_robot_radius()) {
-    if (!(req.robot_radius() >= 0) || !std::isfinite(req.robot_radius())) {
-      return Status::InvalidArgument("robot_radius must be >= 0 metres (got " +
-                                     Num(req.robot_radius()) + ")");
-    }
-    r.robot_radius_m = req.robot_radius();
-  }
-  if (req.has_max_slope()) {
-    if (!(req.max_slope() > 0 && req.max_slope() < M_PI / 2)) {
-      return Status::InvalidArgument("max_slope must be in (0, pi/2) radians (got " +
-                                     Num(req.max_slope()) + ")");
-    }
-    r.max_slope_deg = req.max_slope() * 180.0 / M_PI;
-  }
-  if (req.has_max_step()) {
-    if (!(req.max_step() >= 0) || !std::isfinite(req.max_step())) {
-      return Status::InvalidArgument("max_step must be >= 0 metres (got " + Num(req.max_step()) +
-                                     ")");
-    }
-    r.max_step_m = req.max_step();
-  }
+  // The robot's fields and slope_window_cells, as declared (TraversableParams), also under their
+  // deprecated names (robot_height, ..., max_slope in radians).
+  SEMMAP_RETURN_IF_ERROR(ApplyParamFields(req, planning::TraversableParams(), &r));
   if (r.max_step_m >= r.robot_height_m) {
-    return Status::InvalidArgument("max_step must be < robot_height (got " + Num(r.max_step_m) +
+    return Status::InvalidArgument("max_step_m must be < robot_height_m (got " + Num(r.max_step_m) +
                                    " >= " + Num(r.robot_height_m) + ")");
   }
-  SEMMAP_ASSIGN_OR_RETURN(r.unknown, UnknownSpaceFromProto(req.unknown()));
   if (req.has_seed()) {
     if (!V(req.seed()).allFinite()) return Status::InvalidArgument("seed must be finite");
     if (r.box_m && !r.box_m->contains(V(req.seed()))) {
@@ -105,12 +73,6 @@ StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     }
     r.seed_m = V(req.seed());
   }
-  if (req.slope_window_cells() > 5) {
-    return Status::InvalidArgument("slope_window_cells must be 1..5 (0 = 2; got " +
-                                   std::to_string(req.slope_window_cells()) + ")");
-  }
-  if (req.slope_window_cells() != 0)
-    r.slope_window_cells = static_cast<int>(req.slope_window_cells());
   return r;
 }
 

@@ -550,10 +550,10 @@ void RpcSeeds() {
     t.mutable_seed()->set_x(1);
     t.mutable_seed()->set_y(0);
     t.mutable_seed()->set_z(0.5);
-    t.set_robot_height(1.2);
-    t.set_robot_radius(0.2);
-    t.set_max_slope(0.4);
-    t.set_max_step(0.15);
+    t.set_robot_height_m(1.2);
+    t.set_robot_radius_m(0.2);
+    t.set_max_slope_deg(23);
+    t.set_max_step_m(0.15);
     t.set_page_size(16);
     t.set_traversable_only(true);
     t.set_slope_window_cells(3);

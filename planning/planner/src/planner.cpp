@@ -157,6 +157,34 @@ void SeedPlannerRng(uint64_t seed) {
 
 // ---- validation ----------------------------------------------------------------------------
 
+const ParamSet<PlanRequest>& PlanParams() {
+  static const ParamSet<PlanRequest>* params = [] {
+    auto* p = new ParamSet<PlanRequest>();
+    p->AddEnum("mode", &PlanRequest::mode,
+               {{"ground", RobotMode::kGround}, {"flying", RobotMode::kFlying}},
+               "ground (on the traversable surface) or flying (a sphere in free space)");
+    DeclareRobotParams(p);
+    p->Add("forbidden_clearance_m", &PlanRequest::forbidden_clearance_m,
+           "Distance kept from forbidden classes beyond the robot's radius",
+           ParamRange::Between(0, 100))
+        .Add("planner", &PlanRequest::planner, "The OMPL planner: " + PlannerNames())
+        .Add("time_limit_s", &PlanRequest::time_limit_s, "Time the planner may take",
+             ParamRange::AboveAtMost(0, kMaxTimeLimitS))
+        .Add("simplify", &PlanRequest::simplify,
+             "Shortcut the path (a shortcut is kept only when every constraint holds)")
+        .Add("ignore_classes", &PlanRequest::ignore_classes,
+             "Plain collision checking: every surface traversable, no class forbidden or costed")
+        .Add("margin_m", &PlanRequest::margin_m,
+             "How far the default planning box extends around start and goal",
+             ParamRange::Between(0, 10000));
+    p->Alias("forbidden_clearance_m", {"forbid_clearance", ParamAlias::kFlag})
+        .Alias("time_limit_s", {"time_limit", ParamAlias::kFlag})
+        .Alias("margin_m", {"margin", ParamAlias::kFlag});
+    return p;
+  }();
+  return *params;
+}
+
 Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
   auto finite3 = [](const Eigen::Vector3d& v) { return v.allFinite(); };
   if (!finite3(r.start_m)) return Status::InvalidArgument("start must be 3 finite numbers");
@@ -165,37 +193,7 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
     return Status::InvalidArgument("planner '" + r.planner +
                                    "' is unknown; known: " + PlannerNames());
   }
-  if (!(r.time_limit_s > 0) || !(r.time_limit_s <= kMaxTimeLimitS)) {
-    return Status::InvalidArgument("time_limit must be in (0, " + Num(kMaxTimeLimitS) +
-                                   "] seconds (got " + Num(r.time_limit_s) + ")");
-  }
-  struct Range {
-    const char* name;
-    double v, lo, hi;
-  };
-  const Range ranges[] = {
-      {"robot_height", r.robot_height_m, 0.0, 100.0},
-      {"robot_radius", r.robot_radius_m, 0.0, 100.0},
-      {"max_slope", r.max_slope_deg, 0.0, 90.0},  // open interval, checked below
-      {"max_step", r.max_step_m, 0.0, 100.0},
-      {"forbidden_clearance", r.forbidden_clearance_m, 0.0, 100.0},
-      {"min_class_prob", r.min_class_prob, 0.0, 1.0},
-      {"margin", r.margin_m, 0.0, 10000.0},
-  };
-  for (const Range& x : ranges) {
-    if (!(x.v >= x.lo && x.v <= x.hi)) {
-      return Status::InvalidArgument(std::string(x.name) + " must be in [" + Num(x.lo) + ", " +
-                                     Num(x.hi) + "] (got " + Num(x.v) + ")");
-    }
-  }
-  if (r.mode == RobotMode::kGround && !(r.robot_height_m > 0)) {
-    return Status::InvalidArgument("robot_height must be > 0 for a ground robot (got " +
-                                   Num(r.robot_height_m) + ")");
-  }
-  if (r.mode == RobotMode::kGround && !(r.max_slope_deg > 0 && r.max_slope_deg < 90)) {
-    return Status::InvalidArgument("max_slope must be in (0, 90) degrees (got " +
-                                   Num(r.max_slope_deg) + ")");
-  }
+  SEMMAP_RETURN_IF_ERROR(PlanParams().Validate(r));
   if (r.bounds_m) {
     if (!r.bounds_m->min().allFinite() || !r.bounds_m->max().allFinite() ||
         (r.bounds_m->max() - r.bounds_m->min()).minCoeff() <= 0) {

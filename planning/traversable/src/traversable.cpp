@@ -51,6 +51,19 @@ std::vector<uint16_t> DefaultTraversableClasses(const LabelSchema& schema) {
   return out;
 }
 
+const ParamSet<TraversableRequest>& TraversableParams() {
+  static const ParamSet<TraversableRequest>* params = [] {
+    auto* p = new ParamSet<TraversableRequest>();
+    DeclareRobotParams(p);
+    p->Add("slope_window_cells", &TraversableRequest::slope_window_cells,
+           "Half-width in cells of the window the slope's plane is fitted on",
+           ParamRange::Between(1, 5))
+        .Alias("slope_window_cells", {"slope_window", ParamAlias::kFlag});
+    return p;
+  }();
+  return *params;
+}
+
 Status ValidateTraversableRequest(const TraversableRequest& r, const LabelSchema& schema) {
   auto finite = [](double v) { return std::isfinite(v); };
   if (r.box_m) {
@@ -79,32 +92,10 @@ Status ValidateTraversableRequest(const TraversableRequest& r, const LabelSchema
     return Status::InvalidArgument("classes: none given and schema '" + schema.name() +
                                    "' has no ground class (ASPRS 2, 3 or 11) to default to");
   }
-  if (!(r.min_class_prob >= 0.0 && r.min_class_prob <= 1.0)) {
-    return Status::InvalidArgument("min_class_prob must be in [0, 1] (got " +
-                                   Num(r.min_class_prob) + ")");
-  }
-  if (!(r.robot_height_m > 0.0) || !finite(r.robot_height_m)) {
-    return Status::InvalidArgument("robot_height_m must be > 0 (got " + Num(r.robot_height_m) +
-                                   ")");
-  }
-  if (!(r.robot_radius_m >= 0.0) || !finite(r.robot_radius_m)) {
-    return Status::InvalidArgument("robot_radius_m must be >= 0 (got " + Num(r.robot_radius_m) +
-                                   ")");
-  }
-  if (!(r.max_slope_deg > 0.0 && r.max_slope_deg < 90.0)) {
-    return Status::InvalidArgument("max_slope_deg must be in (0, 90) (got " + Num(r.max_slope_deg) +
-                                   ")");
-  }
-  if (!(r.max_step_m >= 0.0) || !finite(r.max_step_m)) {
-    return Status::InvalidArgument("max_step_m must be >= 0 (got " + Num(r.max_step_m) + ")");
-  }
+  SEMMAP_RETURN_IF_ERROR(TraversableParams().Validate(r));
   if (r.max_step_m >= r.robot_height_m) {
     return Status::InvalidArgument("max_step_m must be < robot_height_m (got " + Num(r.max_step_m) +
                                    " >= " + Num(r.robot_height_m) + ")");
-  }
-  if (r.slope_window_cells < 1 || r.slope_window_cells > 5) {
-    return Status::InvalidArgument("slope_window_cells must be in 1..5 (got " +
-                                   std::to_string(r.slope_window_cells) + ")");
   }
   if (r.max_cells == 0) return Status::InvalidArgument("max_cells must be > 0");
   if (r.seed_m) {

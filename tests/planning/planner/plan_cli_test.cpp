@@ -39,7 +39,7 @@ class PlanCliTest : public planning_testing::WallSceneCliTest {
 const std::vector<std::string> kQuery = {
     "--start",        "1,-1.5,0.5",    "--goal",       "5,-1.5,0.5", "--mode",
     "ground",         "--traversable", "road",         "--unknown",  "free",
-    "--robot-radius", "0.2",           "--time-limit", "2",          "--json"};
+    "--robot-radius-m", "0.2",         "--time-limit-s", "2",        "--json"};
 
 std::vector<std::string> Args(std::vector<std::string> head, const std::vector<std::string>& tail) {
   head.insert(head.end(), tail.begin(), tail.end());
@@ -80,7 +80,7 @@ TEST_F(PlanCliTest, NoExactPathExitsEightAndSaysWhy) {
   // The goal inside the wall: a status with the reason, not an argument error.
   RunResult r =
       Run({"plan", "m.smap", "--start", "1,-1.5,0.5", "--goal", "3,-1.5,2.5", "--mode", "ground",
-           "--traversable", "road", "--unknown", "free", "--time-limit", "1", "--json"});
+           "--traversable", "road", "--unknown", "free", "--time-limit-s", "1", "--json"});
   EXPECT_EQ(r.exit_code, 8) << r.err;
   json j = json::parse(r.out, nullptr, false);
   ASSERT_FALSE(j.is_discarded()) << r.out;
@@ -91,7 +91,7 @@ TEST_F(PlanCliTest, NoExactPathExitsEightAndSaysWhy) {
   // A robot too wide for the door: the two sides are not connected.
   r = Run(Args({"plan", "m.smap", "--robot-radius", "0.8"},
                {"--start", "1,-1.5,0.5", "--goal", "5,-1.5,0.5", "--mode", "ground",
-                "--traversable", "road", "--unknown", "free", "--time-limit", "1", "--json"}));
+                "--traversable", "road", "--unknown", "free", "--time-limit-s", "1", "--json"}));
   EXPECT_EQ(r.exit_code, 8) << r.err;
   j = json::parse(r.out, nullptr, false);
   ASSERT_FALSE(j.is_discarded()) << r.out;
@@ -105,7 +105,9 @@ TEST_F(PlanCliTest, BadArgumentsNameTheFlag) {
   };
   const std::vector<Case> cases = {
       {{"--planner", "astar"}, "astar"},
-      {{"--time-limit", "0"}, "time"},
+      {{"--time-limit-s", "0"}, "--time-limit-s must be in (0, 60] (got 0)"},
+      // A deprecated flag still parses, checked in its unit, and names itself.
+      {{"--margin", "-1"}, "--margin must be in [0, 10000] (got -1; deprecated, use margin_m)"},
       {{"--traversable", "lava"}, "lava"},
       {{"--start", "nan,0,0"}, "--start"},
   };

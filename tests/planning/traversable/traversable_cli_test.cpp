@@ -30,8 +30,8 @@ using nlohmann::json;
 
 class TraversableCliTest : public planning_testing::WallSceneCliTest {};
 
-const std::vector<std::string> kRobot = {"--unknown",   "free", "--robot-radius", "0.3",
-                                         "--max-slope", "30",   "--seed",         "1,0,0.5"};
+const std::vector<std::string> kRobot = {"--unknown",       "free", "--robot-radius-m", "0.3",
+                                         "--max-slope-deg", "30",   "--seed",           "1,0,0.5"};
 
 std::vector<std::string> Args(std::vector<std::string> head, const std::vector<std::string>& tail) {
   head.insert(head.end(), tail.begin(), tail.end());
@@ -85,9 +85,12 @@ TEST_F(TraversableCliTest, BadArgumentsNameTheFlagAndExitNonZero) {
     std::string needle;
   };
   const std::vector<Case> cases = {
-      {{"--robot-height", "-1"}, 2, "--robot-height must be > 0"},
-      {{"--robot-radius", "-1"}, 2, "--robot-radius must be >= 0"},
+      {{"--robot-height", "-1"}, 2, "--robot-height must be in (0, 100]"},
+      {{"--robot-radius", "-1"}, 2, "--robot-radius must be in [0, 100]"},
       {{"--max-slope", "95"}, 2, "--max-slope must be in (0, 90)"},
+      {{"--robot-height-m", "0"}, 2, "--robot-height-m must be in (0, 100] (got 0)"},
+      {{"--slope-window-cells", "9"}, 2, "--slope-window-cells must be in [1, 5] (got 9)"},
+      {{"--robot-height", "1", "--robot-height-m", "1"}, 2, "excludes"},
       {{"--classes", "road,lava"}, 2, "no class 'lava'"},
       {{"--unknown", "maybe"}, 2, "--unknown"},
       {{"--box", "3,0,0,1,1,1"}, 2, "--box"},

@@ -15,6 +15,10 @@
 #include "semmap/server/server.h"
 #include "server/server_testing.h"
 
+// This test sends the deprecated robot fields (robot_height, ..., max_slope in radians) on purpose:
+// they must stay honoured.
+#pragma GCC diagnostic ignored "-Wdeprecated-declarations"
+
 namespace semmap::planning {
 namespace {
 
@@ -161,15 +165,28 @@ TEST_F(TraversableServerTest, BadRequestsAreInvalidArgumentNamingTheFieldUnknown
   };
   const std::vector<Case> cases = {
       {[](auto* r) { r->set_map("nope"); }, grpc::StatusCode::NOT_FOUND, "nope"},
+      // The deprecated fields are honoured and checked in their own units, naming them.
       {[](auto* r) { r->set_robot_height(-1); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "robot_height must be > 0"},
+       "robot_height must be in (0, 100] (got -1; deprecated, use robot_height_m)"},
       {[](auto* r) { r->set_robot_radius(-0.5); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "robot_radius must be >= 0"},
+       "robot_radius must be in [0, 100]"},
       {[](auto* r) { r->set_max_slope(2.0); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "max_slope must be in (0, pi/2) radians"},
+       "max_slope must be in (0, 1.5708) radians (got 2; deprecated, use max_slope_deg)"},
+      {[](auto* r) { r->set_robot_height_m(0); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "robot_height_m must be in (0, 100] (got 0)"},
+      {[](auto* r) { r->set_max_slope_deg(90); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "max_slope_deg must be in (0, 90) (got 90)"},
+      {[](auto* r) {
+         r->set_robot_height(1.5);
+         r->set_robot_height_m(1.5);
+       },
+       grpc::StatusCode::INVALID_ARGUMENT,
+       "robot_height (deprecated) and robot_height_m are both set"},
+      {[](auto* r) { r->set_unknown(static_cast<v1::UnknownSpace>(7)); },
+       grpc::StatusCode::INVALID_ARGUMENT, "unknown must be one of blocked, free"},
       {[](auto* r) { r->set_max_slope(0); }, grpc::StatusCode::INVALID_ARGUMENT, "max_slope"},
       {[](auto* r) { r->set_max_step(-0.1); }, grpc::StatusCode::INVALID_ARGUMENT,
-       "max_step must be >= 0"},
+       "max_step must be in [0, 100] (got -0.1; deprecated, use max_step_m)"},
       {[](auto* r) { r->set_min_class_prob(2); }, grpc::StatusCode::INVALID_ARGUMENT,
        "min_class_prob must be in [0, 1]"},
       {[](auto* r) { r->add_classes("lava"); }, grpc::StatusCode::INVALID_ARGUMENT,
@@ -185,9 +202,11 @@ TEST_F(TraversableServerTest, BadRequestsAreInvalidArgumentNamingTheFieldUnknown
        "exceeds the limit of 5000"},
       {[](auto* r) { r->set_slope_window_cells(9); }, grpc::StatusCode::INVALID_ARGUMENT,
        "slope_window_cells"},
-      // Found by fuzzing: converted to voxel counts and indices before they were bounded.
-      {[](auto* r) { r->set_robot_height(1.7e176); }, grpc::StatusCode::OUT_OF_RANGE,
-       "robot_height_m must be at most 1000 voxels"},
+      // Found by fuzzing: converted to voxel counts and indices before they were bounded (the
+      // robot's declared range refuses the height now; a height within it but beyond 1000
+      // voxels of the map is OUT_OF_RANGE, TraversableTest.HugeRobotOrFarSeed...).
+      {[](auto* r) { r->set_robot_height(1.7e176); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "robot_height must be in (0, 100] (got 1.7e+176"},
       {[](auto* r) { r->mutable_seed()->set_x(1e300); }, grpc::StatusCode::OUT_OF_RANGE,
        "seed_m is beyond the map's extent"},
   };

@@ -379,11 +379,12 @@ TEST(TraversableTest, BadRequestsNameTheFieldAndTheLimit) {
     std::string needle;
   };
   const std::vector<Case> cases = {
-      {[](TraversableRequest* r) { r->robot_height_m = -1; }, "robot_height_m must be > 0"},
-      {[](TraversableRequest* r) { r->robot_radius_m = -0.1; }, "robot_radius_m must be >= 0"},
+      {[](TraversableRequest* r) { r->robot_height_m = -1; }, "robot_height_m must be in (0, 100]"},
+      {[](TraversableRequest* r) { r->robot_height_m = 101; }, "robot_height_m must be in (0, 100]"},
+      {[](TraversableRequest* r) { r->robot_radius_m = -0.1; }, "robot_radius_m must be in [0, 100]"},
       {[](TraversableRequest* r) { r->max_slope_deg = 0; }, "max_slope_deg must be in (0, 90)"},
       {[](TraversableRequest* r) { r->max_slope_deg = 90; }, "max_slope_deg must be in (0, 90)"},
-      {[](TraversableRequest* r) { r->max_step_m = -1; }, "max_step_m must be >= 0"},
+      {[](TraversableRequest* r) { r->max_step_m = -1; }, "max_step_m must be in [0, 100]"},
       {[](TraversableRequest* r) { r->min_class_prob = 1.5; }, "min_class_prob must be in [0, 1]"},
       {[](TraversableRequest* r) { r->classes = {"lava"}; }, "no class 'lava'"},
       {[](TraversableRequest* r) { r->slope_window_cells = 0; }, "slope_window_cells"},
@@ -411,18 +412,27 @@ TEST(TraversableTest, BadRequestsNameTheFieldAndTheLimit) {
 
 // Found by fuzzing ExtractTraversable: a robot of 1e176 m was converted to a voxel count (an
 // int) before its limit was checked, and a seed far beyond the map to a column index (an
-// int64); both undefined.
+// int64); both undefined. Such a robot is outside its declared range now (INVALID_ARGUMENT);
+// one within it but more than 1000 voxels of a fine map is OUT_OF_RANGE.
 TEST(TraversableTest, HugeRobotOrFarSeedIsOutOfRangeNotUndefined) {
-  VoxelSceneBuilder b;
+  VoxelSceneBuilder b(0.05);  // 1000 voxels are 50 m, within the declared range
   b.Surface(0, 1, 0, 1, 0.1, dc::kRoad);
   auto map = b.Build();
+  ASSERT_LT(map->resolution() * 1000, 100.0);
   TraversableRequest r = FreeRequest();
   r.robot_height_m = 1.7e176;
   auto g = ExtractTraversable(*map, r);
+  EXPECT_EQ(g.status().code(), StatusCode::kInvalidArgument) << g.status().ToString();
+  EXPECT_NE(g.status().message().find("robot_height_m must be in (0, 100]"), std::string::npos);
+  r.robot_height_m = 99;
+  g = ExtractTraversable(*map, r);
   EXPECT_EQ(g.status().code(), StatusCode::kOutOfRange) << g.status().ToString();
-  EXPECT_NE(g.status().message().find("robot_height_m"), std::string::npos);
+  EXPECT_NE(g.status().message().find("robot_height_m must be at most 1000 voxels"),
+            std::string::npos);
   r = FreeRequest();
   r.robot_radius_m = 1e300;
+  EXPECT_EQ(ExtractTraversable(*map, r).status().code(), StatusCode::kInvalidArgument);
+  r.robot_radius_m = 99;
   EXPECT_EQ(ExtractTraversable(*map, r).status().code(), StatusCode::kOutOfRange);
   r = FreeRequest();
   r.seed_m = Eigen::Vector3d(1e300, 0, 0);

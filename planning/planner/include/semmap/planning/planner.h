@@ -87,6 +87,13 @@ struct PlanRequest {
   double margin_m = 5.0;
 };
 
+/// PlanRequest's parameters (params.h): the robot's (DeclareRobotParams, as for ExtractTraversable)
+/// and forbidden_clearance_m in [0, 100], planner (one of Planners()), time_limit_s in
+/// (0, kMaxTimeLimitS], simplify, ignore_classes, margin_m in [0, 10000] and mode (ground,
+/// flying); the first flags of `semmap plan` (--forbid-clearance, --time-limit, --margin) are
+/// aliases. Start, goal, bounds and the class lists are not parameters (ValidatePlanRequest).
+const ParamSet<PlanRequest>& PlanParams();
+
 /// How a query ended. kExact: a path to the goal. kApproximate: the planner stopped at the
 /// closest state it reached (`goal_distance_m`). kTimeout: no path within the time limit.
 /// kInfeasible: no path exists (start or goal not valid, or not connected to each other).

@@ -22,6 +22,7 @@
 #include "semmap/mapstore/file_env.h"
 #include "semmap/mapstore/keys.h"
 #include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/params.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
 
@@ -67,6 +68,43 @@ struct TraversableRequest {
   /// The most surface cells to extract; more is RESOURCE_EXHAUSTED (restrict the box).
   size_t max_cells = 50'000'000;
 };
+
+/// The robot's parameters, declared once (params.h) for every request that has them
+/// (TraversableRequest, PlanRequest: fields of these names): min_class_prob in [0, 1],
+/// robot_height_m in (0, 100], robot_radius_m in [0, 100], max_slope_deg in (0, 90), max_step_m in
+/// [0, 100] and unknown (blocked, free). Their deprecated names stay honoured as aliases: the
+/// first fields of ExtractTraversableRequest (robot_height, robot_radius and max_step in metres,
+/// max_slope in radians) and the first flags of `semmap traversable` (--min-prob, --robot-height,
+/// --robot-radius, --max-slope in degrees, --max-step).
+template <class T>
+void DeclareRobotParams(ParamSet<T>* s) {
+  s->Add("min_class_prob", &T::min_class_prob,
+         "Least probability of the allowed classes for a voxel to count as one of them",
+         ParamRange::Between(0, 1))
+      .Add("robot_height_m", &T::robot_height_m, "Free height the robot needs above the surface",
+           ParamRange::AboveAtMost(0, 100))
+      .Add("robot_radius_m", &T::robot_radius_m, "Footprint radius (flying: the sphere's radius)",
+           ParamRange::Between(0, 100))
+      .Add("max_slope_deg", &T::max_slope_deg, "Steepest surface the robot may stand on",
+           ParamRange::Open(0, 90))
+      .Add("max_step_m", &T::max_step_m,
+           "Largest height difference between neighbouring cells the robot can climb",
+           ParamRange::Between(0, 100))
+      .AddEnum("unknown", &T::unknown,
+               {{"blocked", UnknownSpace::kBlocked}, {"free", UnknownSpace::kFree}},
+               "Unobserved space: blocked (may hold obstacles) or free (maps built without rays)");
+  s->Alias("min_class_prob", {"min_prob", ParamAlias::kFlag})
+      .Alias("robot_height_m", {"robot_height"})
+      .Alias("robot_radius_m", {"robot_radius"})
+      .Alias("max_step_m", {"max_step"})
+      .Alias("max_slope_deg", {"max_slope", ParamAlias::kFlag})
+      .Alias("max_slope_deg", {"max_slope", ParamAlias::kField, 180.0 / 3.14159265358979323846,
+                               "radians"});
+}
+
+/// TraversableRequest's parameters: DeclareRobotParams and slope_window_cells (1..5; the old flag
+/// --slope-window an alias). The box, the classes and the seed are not parameters (ValidateTraversableRequest checks them).
+const ParamSet<TraversableRequest>& TraversableParams();
 
 /// The classes of `schema` that are ground to drive on by their ASPRS code: 2 (ground), 3 (low
 /// vegetation) and 11 (road surface). For "demo" and "oakland-terrain": road, walkway, grass,
