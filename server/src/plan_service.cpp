@@ -4,7 +4,6 @@
 
 #include "grpc_status.h"
 #include "param_fields.h"
-#include "traversable_rpc.h"
 
 namespace semmap::server {
 

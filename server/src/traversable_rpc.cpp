@@ -25,18 +25,6 @@ Eigen::Vector3d V(const v1::Vec3& v) { return Eigen::Vector3d(v.x(), v.y(), v.z(
 
 }  // namespace
 
-StatusOr<planning::UnknownSpace> UnknownSpaceFromProto(v1::UnknownSpace unknown) {
-  switch (unknown) {
-    case v1::UNKNOWN_SPACE_UNSPECIFIED:
-    case v1::UNKNOWN_SPACE_BLOCKED:
-      return planning::UnknownSpace::kBlocked;
-    case v1::UNKNOWN_SPACE_FREE:
-      return planning::UnknownSpace::kFree;
-    default:
-      return Status::InvalidArgument("unknown must be UNKNOWN_SPACE_BLOCKED or UNKNOWN_SPACE_FREE");
-  }
-}
-
 StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     const v1::ExtractTraversableRequest& req) {
   planning::TraversableRequest r;
@@ -60,11 +48,9 @@ StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
   r.classes.assign(req.classes().begin(), req.classes().end());
   // The robot's fields and slope_window_cells, as declared (TraversableParams), also under their
   // deprecated names (robot_height, ..., max_slope in radians).
+  // The checks between fields (max_step_m below robot_height_m) are ValidateTraversableRequest's,
+  // which ExtractTraversable runs.
   SEMMAP_RETURN_IF_ERROR(ApplyParamFields(req, planning::TraversableParams(), &r));
-  if (r.max_step_m >= r.robot_height_m) {
-    return Status::InvalidArgument("max_step_m must be < robot_height_m (got " + Num(r.max_step_m) +
-                                   " >= " + Num(r.robot_height_m) + ")");
-  }
   if (req.has_seed()) {
     if (!V(req.seed()).allFinite()) return Status::InvalidArgument("seed must be finite");
     if (r.box_m && !r.box_m->contains(V(req.seed()))) {

@@ -12,11 +12,8 @@
 
 namespace semmap::server {
 
-/// The API's unknown-space policy (unspecified = blocked); INVALID_ARGUMENT for another value.
-StatusOr<planning::UnknownSpace> UnknownSpaceFromProto(v1::UnknownSpace unknown);
-
 /// ExtractTraversableRequest -> TraversableRequest; INVALID_ARGUMENT naming the proto field and
-/// its limit (angles in radians on the wire).
+/// its limit (the robot's fields through TraversableParams, also under their deprecated names).
 StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
     const v1::ExtractTraversableRequest& req);
 
