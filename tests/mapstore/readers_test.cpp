@@ -532,6 +532,19 @@ TEST(PcdReaderTest, HeaderClaimingMoreThanTheFileHoldsIsDataLossBeforePclAllocat
   }
 }
 
+// A PCD file `prefix + bytes` named `name` that reads as DATA_LOSS saying `says`.
+struct PcdCase {
+  std::string name, bytes, says;
+};
+void ExpectEachIsDataLoss(const std::string& dir, const std::string& prefix,
+                          const std::vector<PcdCase>& cases) {
+  for (const PcdCase& c : cases) {
+    auto s = ReadScan(WriteFile(dir + "/" + c.name + ".pcd", prefix + c.bytes));
+    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << c.name;
+    EXPECT_TRUE(Contains(s.status().message(), c.says)) << c.name << ": " << s.status().ToString();
+  }
+}
+
 // DATA ascii is parsed by semmap: PCL's text reader kept a line of the wrong number of values
 // as a point of zeros (a comment after DATA was a point at the origin) and a word as 0.
 TEST(PcdReaderTest, AsciiBodyWithAPointThatIsNotOneIsDataLossNamingTheLine) {
@@ -539,10 +552,7 @@ TEST(PcdReaderTest, AsciiBodyWithAPointThatIsNotOneIsDataLossNamingTheLine) {
   const std::string header =
       "VERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 2\nTYPE F F F U\nCOUNT 1 1 1 1\nWIDTH 2\n"
       "HEIGHT 1\nPOINTS 2\nDATA ascii\n";
-  struct Case {
-    std::string name, body, says;
-  };
-  const std::vector<Case> cases = {
+  const std::vector<PcdCase> cases = {
       {"comment", "# note\n1 2 3 4\n5 6 7 8\n", ":10: a PCD point of 2 values where the fields have 4"},
       {"word", "1 2 3 4\n5 six 7 8\n", ":11: value 2 ('six') of field 'y'"},
       {"range", "1 2 3 4\n5 6 7 70000\n", "value 4 ('70000') of field 'label'"},
@@ -550,11 +560,7 @@ TEST(PcdReaderTest, AsciiBodyWithAPointThatIsNotOneIsDataLossNamingTheLine) {
       {"short", "1.000000 2.000000 3.000000 4\n", "the PCD data has 1 points, its header POINTS 2"},
       {"long", "1 2 3 4\n5 6 7 8\n9 10 11 12\n", ":12: more points than the PCD header's POINTS 2"},
   };
-  for (const Case& c : cases) {
-    auto s = ReadScan(WriteFile(dir + "/" + c.name + ".pcd", header + c.body));
-    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << c.name;
-    EXPECT_TRUE(Contains(s.status().message(), c.says)) << c.name << ": " << s.status().ToString();
-  }
+  ExpectEachIsDataLoss(dir, header, cases);
   ReadOptions labels;
   labels.read_labels = true;
   auto ok = ReadScan(WriteFile(dir + "/ok.pcd", header + "1 2 3 4\nnan 6 7 65535\n"), labels);
@@ -571,10 +577,7 @@ TEST(PcdReaderTest, HeaderThatPclWouldReadDifferentlyIsDataLossNamingTheLine) {
   const std::string dir = TempFolder();
   const std::string fields = "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n";
   const std::string tail = "WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n1 2 3\n4 5 6\n";
-  struct Case {
-    std::string name, bytes, says;
-  };
-  const std::vector<Case> cases = {
+  const std::vector<PcdCase> cases = {
       {"cr", "\r\n" + fields + tail, ":1: a blank line"},
       {"spaces", "VERSION 0.7\n" + fields + "  \t \n" + tail, ":5: a blank line"},
       {"vtab", "VERSION 0.7\nFIELDS x\vy z\nSIZE 4 4 4\nTYPE F F F\n" + tail,
@@ -590,11 +593,7 @@ TEST(PcdReaderTest, HeaderThatPclWouldReadDifferentlyIsDataLossNamingTheLine) {
        "VIEWPOINT is not 7 finite numbers"},
       {"count0", "VERSION 0.7\n" + fields + "COUNT 1 0 1\n" + tail, "field 1 has COUNT 0"},
   };
-  for (const Case& c : cases) {
-    auto s = ReadScan(WriteFile(dir + "/" + c.name + ".pcd", c.bytes));
-    EXPECT_EQ(s.status().code(), StatusCode::kDataLoss) << c.name;
-    EXPECT_TRUE(Contains(s.status().message(), c.says)) << c.name << ": " << s.status().ToString();
-  }
+  ExpectEachIsDataLoss(dir, "", cases);
   // The same file with the lines PCL skips (empty ones, comments) reads.
   auto ok = ReadScan(WriteFile(dir + "/ok.pcd", "# c\n\nVERSION 0.7\n" + fields + "\n" +
                                                     tail.substr(0, tail.find("1 2 3")) +

@@ -213,7 +213,8 @@ std::string EditForest(const std::string& bytes, const std::string& from, const 
 // Found by fuzzing the model file: OpenCV reads a stored forest without checking its indices, so
 // a tree without nodes, a split on a feature the forest does not have, or a categorical input
 // loaded and then crashed (SIGSEGV) the first prediction.
-TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
+// The bytes of a small trained unary.rf model (3 trees of depth 4), which loads.
+std::string SmallForestBytes() {
   Matrix x;
   std::vector<int> y;
   ImbalancedData(&x, &y, 3);
@@ -221,10 +222,15 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
   p.num_trees = 3;
   p.max_depth = 4;
   auto rf = MakeRandomForest(p);
-  ASSERT_TRUE(rf->Train(x, y, 2).ok());
+  EXPECT_TRUE(rf->Train(x, y, 2).ok());
   auto bytes = rf->Save();
-  ASSERT_TRUE(bytes.ok());
-  ASSERT_TRUE(MakeRandomForest()->Load(*bytes).ok());
+  EXPECT_TRUE(bytes.ok());
+  EXPECT_TRUE(bytes.ok() && MakeRandomForest()->Load(*bytes).ok());
+  return bytes.ok() ? *bytes : std::string();
+}
+
+TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
+  const std::string bytes = SmallForestBytes();
   const std::string edits[][3] = {
       // A tree's nodes under another key (the fuzzer's edit): OpenCV builds a tree without one.
       {"nodes:", "nodez:", "ntrees"},
@@ -238,7 +244,7 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
       {"cross_validation_folds: 0", "cross_validation_folds: 2", ""},
   };
   for (const auto& e : edits) {
-    const std::string edited = EditForest(*bytes, e[0], e[1], e[2]);
+    const std::string edited = EditForest(bytes, e[0], e[1], e[2]);
     const Status st = MakeRandomForest()->Load(edited);
     EXPECT_EQ(st.code(), StatusCode::kDataLoss) << e[0] << " -> " << e[1] << ": " << st.ToString();
   }
@@ -248,18 +254,8 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
 // key was) made OpenCV's parser throw std::length_error, not a cv::Exception, and the exception
 // ended the process (semmap classify, or semmapd on an uploaded model).
 TEST(UnaryModels, StoredForestWhoseYamlOpenCvCannotParseIsDataLoss) {
-  Matrix x;
-  std::vector<int> y;
-  ImbalancedData(&x, &y, 3);
-  RandomForestParams p;
-  p.num_trees = 2;
-  p.max_depth = 3;
-  auto rf = MakeRandomForest(p);
-  ASSERT_TRUE(rf->Train(x, y, 2).ok());
-  auto bytes = rf->Save();
-  ASSERT_TRUE(bytes.ok());
   // A key at the indentation of its neighbours, emptied (the fuzzer's input had one there).
-  const std::string edited = EditForest(*bytes, "ntrees:", ": 0.1,\n   ntrees:");
+  const std::string edited = EditForest(SmallForestBytes(), "ntrees:", ": 0.1,\n   ntrees:");
   const Status st = MakeRandomForest()->Load(edited);
   EXPECT_EQ(st.code(), StatusCode::kDataLoss) << st.ToString();
   EXPECT_NE(st.message().find("unreadable forest"), std::string::npos) << st.ToString();
