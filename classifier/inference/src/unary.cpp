@@ -30,6 +30,31 @@ std::vector<int> IntsOf(const cv::FileNode& n) {
   return out;
 }
 
+// Whether every matrix stored under `n` (a map with rows, cols and data, as cv::write writes a
+// cv::Mat) has integer dimensions whose product is the number of values it holds. OpenCV's
+// reader allocates rows x cols before it reads the data: a mangled "cols:" of a 9 KB file asked
+// for 8 GB (found by the model_file fuzzer).
+bool StoredMatricesFitTheirData(const cv::FileNode& n, int depth) {
+  if (depth > 64) return false;
+  if (n.isMap()) {
+    const cv::FileNode rows = n["rows"], cols = n["cols"], data = n["data"];
+    if (!rows.empty() || !cols.empty() || (!data.empty() && !n["dt"].empty())) {
+      if (!rows.isInt() || !cols.isInt() || !data.isSeq()) return false;
+      const int64_t r = static_cast<int>(rows), c = static_cast<int>(cols);
+      if (r < 0 || c < 0 || r * c != static_cast<int64_t>(data.size())) return false;
+    }
+  }
+  if (n.isMap() || n.isSeq()) {
+    for (auto it = n.begin(); it != n.end(); ++it) {
+      const cv::FileNode child = *it;
+      if ((child.isMap() || child.isSeq()) && !StoredMatricesFitTheirData(child, depth + 1)) {
+        return false;
+      }
+    }
+  }
+  return true;
+}
+
 // OpenCV reads a forest without checking that its indices point inside it: a tree without
 // nodes, a split on a variable or a child beyond the arrays, a categorical split in a forest of
 // ordered features, each loads and then crashes the first prediction (found by fuzzing the
@@ -41,6 +66,9 @@ Status CheckForestHeader(const cv::FileNode& root, int d, int* num_labels) {
     return Status::DataLoss("unary.rf: the stored forest " + what);
   };
   if (!root.isMap()) return bad("is not a YAML map");
+  if (!StoredMatricesFitTheirData(root, 0)) {
+    return bad("holds a matrix whose rows and cols are not the values it has");
+  }
   if (static_cast<int>(root["is_classifier"]) != 1) return bad("is not a classifier");
   if (!root["var_idx"].empty()) {
     const std::vector<int> idx = IntsOf(root["var_idx"]);

@@ -242,11 +242,20 @@ TEST(UnaryModels, StoredForestWhoseIndicesPointOutsideItIsDataLoss) {
       // not be read back once saved (found by a ten-minute model_file run).
       {"training_params:", "training_paramz:", ""},
       {"cross_validation_folds: 0", "cross_validation_folds: 2", ""},
+      // A matrix's dimensions beyond its data: OpenCV allocated rows x cols first (8 GB for the
+      // fuzzer's "cols:)2").
+      {"cols: 2", "cols: 1073741824", "priors"},
+      {"cols: 2", "cols:)2", "priors"},
   };
   for (const auto& e : edits) {
     const std::string edited = EditForest(bytes, e[0], e[1], e[2]);
     const Status st = MakeRandomForest()->Load(edited);
     EXPECT_EQ(st.code(), StatusCode::kDataLoss) << e[0] << " -> " << e[1] << ": " << st.ToString();
+    if (std::string(e[2]) == "priors") {
+      // Refused before OpenCV reads (and sizes) the matrix.
+      EXPECT_NE(st.message().find("holds a matrix whose rows and cols"), std::string::npos)
+          << st.ToString();
+    }
   }
 }
 
