@@ -132,11 +132,20 @@ class FlyingWorld final : public PlanningSnapshot::World {
     return false;
   }
 
+  /// The distance fields and the classes below, from what MakeFlyingWorld read of the map.
+  Status Finish() override;
+
   // Filled by MakeFlyingWorld.
   GlobalKey origin_;
   int nx_, ny_, nz_;
   std::vector<uint8_t> flags_;
   std::vector<uint8_t> below_;
+  // What MakeFlyingWorld read of the map, for Finish (which frees it): per voxel 0 unknown, 1
+  // free, 2 occupied and its class (kNoClass without a confident one); per column the class of
+  // the highest occupied voxel below the box.
+  std::vector<uint8_t> state_, cls_, top_cls_;
+  bool unknown_blocks_ = true;
+  double radius_vox_ = 0, forbidden_vox_ = 0;  // the robot's radius and that plus the clearance
 
   int64_t Index(const Eigen::Vector3d& p) const {
     const double inv = 1.0 / resolution_m_;
@@ -214,6 +223,57 @@ void SquaredDistanceTransform3d(std::vector<float>* grid, int nx, int ny, int nz
   }
 }
 
+namespace {
+
+Status FlyingWorld::Finish() {
+  const size_t n = flags_.size();
+  const int64_t nx = nx_, ny = ny_, nz = nz_;
+  const ClassRules& r = rules();
+  constexpr float kFar = 1e18f;
+  std::vector<float> d(n);
+  for (size_t i = 0; i < n; ++i) {
+    const bool obstacle = state_[i] == 2 || (state_[i] == 0 && unknown_blocks_);
+    d[i] = obstacle ? 0.0f : kFar;
+    if (obstacle) flags_[i] |= kObstacle;
+  }
+  SquaredDistanceTransform3d(&d, nx_, ny_, nz_);
+  const float r2 = static_cast<float>(radius_vox_ * radius_vox_);
+  for (size_t i = 0; i < n; ++i) {
+    if (d[i] > r2) flags_[i] |= kValid;
+  }
+  bool any_forbidden = false;
+  for (size_t i = 0; i < n; ++i) {
+    const bool f = cls_[i] != kNoClass && r.forbidden[cls_[i]];
+    any_forbidden |= f;
+    d[i] = f ? 0.0f : kFar;
+  }
+  if (any_forbidden) {
+    SquaredDistanceTransform3d(&d, nx_, ny_, nz_);
+    const float f2 = static_cast<float>(forbidden_vox_ * forbidden_vox_);
+    for (size_t i = 0; i < n; ++i) {
+      if (d[i] <= f2 && (flags_[i] & kValid)) {
+        flags_[i] = static_cast<uint8_t>((flags_[i] & ~kValid) | kForbidden);
+      }
+    }
+  }
+  for (int64_t y = 0; y < ny; ++y) {
+    for (int64_t x = 0; x < nx; ++x) {
+      uint8_t last = top_cls_[x + nx * y];
+      for (int64_t z = 0; z < nz; ++z) {
+        const size_t i = x + nx * (y + ny * z);
+        if (state_[i] == 2) last = cls_[i];
+        below_[i] = last;
+      }
+    }
+  }
+  state_ = {};
+  cls_ = {};
+  top_cls_ = {};
+  return Status::Ok();
+}
+
+}  // namespace
+
 StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const SemanticMap& map,
                                                                    const PlanRequest& req,
                                                                    ClassRules rules) {
@@ -242,10 +302,12 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
   }
   auto world = std::make_unique<FlyingWorld>(res, std::move(rules), lo, static_cast<int>(nx),
                                              static_cast<int>(ny), static_cast<int>(nz));
-  const ClassRules& r = world->rules();
   const size_t n = static_cast<size_t>(cells);
   // 0 unknown, 1 free, 2 occupied; class per voxel (kNoClass without a confident class).
-  std::vector<uint8_t> state(n, 0), cls(n, kNoClass);
+  std::vector<uint8_t>& state = world->state_;
+  std::vector<uint8_t>& cls = world->cls_;
+  state.assign(n, 0);
+  cls.assign(n, kNoClass);
   BoxQuery q;
   q.min_m = box.min();
   q.max_m = box.max();
@@ -274,43 +336,16 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
   });
   if (!s.ok()) return s;
 
-  const bool unknown_blocks = req.unknown == UnknownSpace::kBlocked;
-  constexpr float kFar = 1e18f;
-  std::vector<float> d(n);
-  for (size_t i = 0; i < n; ++i) {
-    const bool obstacle = state[i] == 2 || (state[i] == 0 && unknown_blocks);
-    d[i] = obstacle ? 0.0f : kFar;
-    if (obstacle) world->flags_[i] |= kObstacle;
-  }
-  SquaredDistanceTransform3d(&d, static_cast<int>(nx), static_cast<int>(ny), static_cast<int>(nz));
-  const double rc = req.robot_radius_m * inv;  // in voxels
-  const float r2 = static_cast<float>(rc * rc);
-  for (size_t i = 0; i < n; ++i) {
-    if (d[i] > r2) world->flags_[i] |= kValid;
-  }
-  bool any_forbidden = false;
-  for (size_t i = 0; i < n; ++i) {
-    const bool f = cls[i] != kNoClass && r.forbidden[cls[i]];
-    any_forbidden |= f;
-    d[i] = f ? 0.0f : kFar;
-  }
-  if (any_forbidden) {
-    SquaredDistanceTransform3d(&d, static_cast<int>(nx), static_cast<int>(ny),
-                               static_cast<int>(nz));
-    const double fc = (req.robot_radius_m + req.forbidden_clearance_m) * inv;
-    const float f2 = static_cast<float>(fc * fc);
-    for (size_t i = 0; i < n; ++i) {
-      if (d[i] <= f2 && (world->flags_[i] & kValid)) {
-        world->flags_[i] = static_cast<uint8_t>((world->flags_[i] & ~kValid) | kForbidden);
-      }
-    }
-  }
+  world->unknown_blocks_ = req.unknown == UnknownSpace::kBlocked;
+  world->radius_vox_ = req.robot_radius_m * inv;
+  world->forbidden_vox_ = (req.robot_radius_m + req.forbidden_clearance_m) * inv;
   // The class below: scanning each column upwards, the class of the last occupied voxel; a
   // column that has none inside the box starts with the highest occupied voxel of the
   // kBelowSearchM below it (the ground under a box that starts above it).
   constexpr double kBelowSearchM = 20.0;
   std::vector<int64_t> top_z(static_cast<size_t>(nx) * ny, std::numeric_limits<int64_t>::min());
-  std::vector<uint8_t> top_cls(static_cast<size_t>(nx) * ny, kNoClass);
+  std::vector<uint8_t>& top_cls = world->top_cls_;
+  top_cls.assign(static_cast<size_t>(nx) * ny, kNoClass);
   BoxQuery under;
   under.min_m = Eigen::Vector3d(box.min().x(), box.min().y(), box.min().z() - kBelowSearchM);
   under.max_m = Eigen::Vector3d(box.max().x(), box.max().y(), lo.z * res - 0.5 * res);
@@ -337,16 +372,7 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
     return true;
   });
   if (!s.ok()) return s;
-  for (int64_t y = 0; y < ny; ++y) {
-    for (int64_t x = 0; x < nx; ++x) {
-      uint8_t last = top_cls[x + nx * y];
-      for (int64_t z = 0; z < nz; ++z) {
-        const size_t i = x + nx * (y + ny * z);
-        if (state[i] == 2) last = cls[i];
-        world->below_[i] = last;
-      }
-    }
-  }
+  // The rest needs no map: Finish, after the caller has released the map's lock.
   return std::unique_ptr<PlanningSnapshot::World>(std::move(world));
 }
 

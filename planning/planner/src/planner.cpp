@@ -264,6 +264,15 @@ PlanningSnapshot::PlanningSnapshot(PlanRequest request, std::unique_ptr<World> w
 
 PlanningSnapshot::~PlanningSnapshot() = default;
 
+Status PlanningSnapshot::Complete() const {
+  std::call_once(completed_, [this] {
+    const auto t0 = std::chrono::steady_clock::now();
+    complete_status_ = world_->Finish();
+    complete_s_ = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  });
+  return complete_status_;
+}
+
 StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const SemanticMap& map,
                                                                       const PlanRequest& request) {
   const auto t0 = std::chrono::steady_clock::now();
@@ -554,6 +563,7 @@ void FillPath(const World& w, std::vector<Eigen::Vector3d> pts, PlanResult* r) {
 
 StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& cancelled) {
   QuietOmpl();
+  SEMMAP_RETURN_IF_ERROR(snapshot.Complete());
   const PlanRequest& req = snapshot.request();
   const World& world = snapshot.world();
   PlanResult result;

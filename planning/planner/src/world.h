@@ -63,6 +63,10 @@ class PlanningSnapshot::World {
 
   const ClassRules& rules() const { return rules_; }
 
+  /// The work that needs no map (the flying robot's distance fields): PlanningSnapshot::Complete
+  /// calls it once, after the caller may have released the map's lock, before the world is used.
+  virtual Status Finish() { return Status::Ok(); }
+
  protected:
   World(double resolution_m, ClassRules rules)
       : resolution_m_(resolution_m), rules_(std::move(rules)) {}

@@ -377,6 +377,35 @@ TEST_F(PlannerTest, SnapshotOutlivesTheMapAndPlansFromSeveralThreads) {
   for (const auto& res : results) EXPECT_EQ(res.status, PlanStatus::kExact) << res.reason;
 }
 
+// A flying snapshot leaves its distance fields to Complete, which Plan runs once, from any of
+// the threads that plan, after the map is gone: Complete reads nothing of the map (the server
+// releases the map's lock after Prepare, so ingest does not wait for the fields).
+TEST_F(PlannerTest, FlyingSnapshotCompletesWithoutTheMapOnceForEveryThread) {
+  auto map = WallScene();
+  PlanRequest req = Flying({2.0, -2.0, 1.0}, {6.0, -2.0, 1.0});
+  req.bounds_m =
+      Eigen::AlignedBox3d(Eigen::Vector3d(0.0, -3.0, 0.3), Eigen::Vector3d(8.0, 3.0, 1.9));
+  auto snap = PlanningSnapshot::Prepare(*map, req);
+  ASSERT_TRUE(snap.ok()) << snap.status().ToString();
+  map.reset();
+  std::vector<PlanResult> results(3);
+  std::vector<std::thread> threads;
+  for (auto& res : results) {
+    threads.emplace_back([&] { res = Plan(**snap).value(); });
+  }
+  for (auto& t : threads) t.join();
+  for (const auto& res : results) {
+    ASSERT_EQ(res.status, PlanStatus::kExact) << res.reason;
+    for (const auto& p : Interpolate(res)) {  // through the door, as from the map itself
+      if (p.x() >= kWallX0 - 0.2 && p.x() <= kWallX1 + 0.2) {
+        EXPECT_GT(p.y(), kDoorY0) << p.transpose();
+        EXPECT_LT(p.y(), kDoorY1) << p.transpose();
+      }
+    }
+  }
+  EXPECT_TRUE((*snap)->Complete().ok());
+}
+
 TEST_F(PlannerTest, CancellationStopsPlanning) {
   auto map = WalkwayScene();
   PlanRequest req = Ground({1.0, 0.0, 1.0}, {9.0, 0.0, 1.0});

@@ -18,6 +18,7 @@
 #include <functional>
 #include <map>
 #include <memory>
+#include <mutex>
 #include <optional>
 #include <string>
 #include <vector>
@@ -159,11 +160,17 @@ class PlanningSnapshot {
  public:
   virtual ~PlanningSnapshot();
   /// Reads the map (the caller holds whatever lock makes `map` consistent for this call).
-  /// Validates the request first.
+  /// Validates the request first. What needs no map (the flying robot's distance fields over
+  /// its whole box, seconds for millions of voxels) is left to Complete, so that the caller's
+  /// lock is held only while the map is read.
   static StatusOr<std::unique_ptr<PlanningSnapshot>> Prepare(const SemanticMap& map,
                                                              const PlanRequest& request);
+  /// Builds what Prepare left (once; later calls return the first call's status). Plan calls
+  /// it; call it first to time it apart, or off a lock. Thread-safe.
+  Status Complete() const;
   const PlanRequest& request() const { return request_; }
-  double prepare_s() const { return prepare_s_; }
+  /// Prepare's time and, once it ran, Complete's.
+  double prepare_s() const { return prepare_s_ + complete_s_; }
 
   /// Implementation detail (defined in the library's sources).
   class World;
@@ -174,6 +181,9 @@ class PlanningSnapshot {
   PlanRequest request_;
   std::unique_ptr<World> world_;
   double prepare_s_ = 0.0;
+  mutable std::once_flag completed_;
+  mutable Status complete_status_ = Status::Ok();
+  mutable double complete_s_ = 0.0;
 };
 
 /// Returns true when the caller wants planning to stop early (called often; must be cheap).
