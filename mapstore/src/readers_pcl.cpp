@@ -185,6 +185,25 @@ uint8_t PcdType(char type, uint64_t size) {
 constexpr const char* kPcdKeys[] = {"VERSION", "FIELDS", "SIZE",      "TYPE",   "COUNT",
                                     "WIDTH",   "HEIGHT", "VIEWPOINT", "POINTS", "DATA"};
 
+// The line of `file` that starts at `*pos`, without its '\n'; `*pos` moves past it.
+std::string_view NextLine(std::string_view file, size_t* pos) {
+  size_t end = file.find('\n', *pos);
+  if (end == std::string_view::npos) end = file.size();
+  const std::string_view line = file.substr(*pos, end - *pos);
+  *pos = std::min(file.size(), end + 1);
+  return line;
+}
+
+// The words of a line as PCL splits them (pcl::split): between ' ', '\t' and '\r'.
+void PcdWords(std::string_view line, std::vector<std::string_view>* words) {
+  words->clear();
+  for (size_t b = line.find_first_not_of(" \t\r"); b != std::string_view::npos;) {
+    const size_t e = std::min(line.size(), line.find_first_of(" \t\r", b));
+    words->push_back(line.substr(b, e - b));
+    b = line.find_first_not_of(" \t\r", e);
+  }
+}
+
 // The key PCL's reader takes from a line: its first word, words ending at any isspace().
 std::string_view PcdKeyOf(std::string_view line) {
   auto space = [](char c) { return std::isspace(static_cast<unsigned char>(c)) != 0; };
@@ -236,11 +255,9 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
   bool data_seen = false;
   int last_rank = -1;   // of the last key, in kPcdKeys
   constexpr size_t kMaxHeaderLines = 64;
+  std::vector<std::string_view> words;
   while (pos < file.size()) {
-    size_t end = file.find('\n', pos);
-    if (end == std::string::npos) end = file.size();
-    const std::string_view line = std::string_view(file).substr(pos, end - pos);
-    pos = std::min(file.size(), end + 1);
+    const std::string_view line = NextLine(file, &pos);
     ++line_no;
     if (line.empty()) continue;
     const std::string_view key = PcdKeyOf(line);
@@ -260,13 +277,8 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
     if (line.find_first_of("\v\f") != std::string_view::npos) {
       return Status::DataLoss(where + "a vertical tab or form feed in a PCD header line");
     }
-    std::vector<std::string> words;
-    for (size_t b = line.find_first_not_of(" \t\r"); b != std::string_view::npos;) {
-      const size_t e = std::min(line.size(), line.find_first_of(" \t\r", b));
-      words.emplace_back(line.substr(b, e - b));
-      b = line.find_first_not_of(" \t\r", e);
-    }
-    const std::string name = words[0] == "COLUMNS" ? "FIELDS" : words[0];
+    PcdWords(line, &words);
+    const std::string name = words[0] == "COLUMNS" ? "FIELDS" : std::string(words[0]);
     const auto* known = std::find_if(std::begin(kPcdKeys), std::end(kPcdKeys),
                                      [&](const char* k) { return name == k; });
     if (known == std::end(kPcdKeys)) {
@@ -443,25 +455,17 @@ Status ParsePcdAscii(const std::string& path, const std::string& file, const Pcd
   size_t line_no = h.data_line;
   std::vector<std::string_view> words;
   for (size_t pos = h.data_pos; pos < file.size();) {
-    size_t end = file.find('\n', pos);
-    if (end == std::string::npos) end = file.size();
-    const std::string_view line = std::string_view(file).substr(pos, end - pos);
-    pos = end + 1;
+    PcdWords(NextLine(file, &pos), &words);
     ++line_no;
-    words.clear();
-    for (size_t b = line.find_first_not_of(" \t\r"); b != std::string_view::npos;) {
-      const size_t e = std::min(line.size(), line.find_first_of(" \t\r", b));
-      words.push_back(line.substr(b, e - b));
-      b = line.find_first_not_of(" \t\r", e);
-    }
     if (words.empty()) continue;
-    const std::string where = path + ":" + std::to_string(line_no) + ": ";
+    // Built only for a message: this loop runs once a point.
+    auto where = [&] { return path + ":" + std::to_string(line_no) + ": "; };
     if (point == h.points) {
-      return Status::DataLoss(where + "more points than the PCD header's POINTS " +
+      return Status::DataLoss(where() + "more points than the PCD header's POINTS " +
                               std::to_string(h.points));
     }
     if (words.size() != values) {
-      return Status::DataLoss(where + "a PCD point of " + std::to_string(words.size()) +
+      return Status::DataLoss(where() + "a PCD point of " + std::to_string(words.size()) +
                               " values where the fields have " + std::to_string(values));
     }
     uint8_t* out = cloud->data.data() + point * h.point_step;
@@ -470,7 +474,7 @@ Status ParsePcdAscii(const std::string& path, const std::string& file, const Pcd
       for (uint32_t c = 0; c < f.count; ++c, ++w) {
         const size_t size = TypeSize(f.datatype);
         if (!ParseTextValue(words[w], f.datatype, out + f.offset + c * size)) {
-          return Status::DataLoss(where + "value " + std::to_string(w + 1) + " ('" +
+          return Status::DataLoss(where() + "value " + std::to_string(w + 1) + " ('" +
                                   std::string(words[w].substr(0, 20)) + "') of field '" + f.name +
                                   "' is not a number of its TYPE and SIZE");
         }
