@@ -70,26 +70,20 @@ StatusOr<TraversableRequest> RequestFromArgs(const TraversableArgs& a) {
   return r;
 }
 
-// The library's field names in a message -> the flags (the parameters' flags are their names
-// spelt with dashes, params.h).
+// The library's field names in a message -> the flags: a parameter's flag is its name spelt with
+// dashes (params.h), the box and the seed have their own.
 Status ToFlags(const Status& s) {
   if (s.ok()) return s;
   std::string m = s.message();
-  const std::pair<const char*, const char*> names[] = {
-      {"robot_height_m", "--robot-height-m"},
-      {"robot_radius_m", "--robot-radius-m"},
-      {"max_slope_deg", "--max-slope-deg"},
-      {"max_step_m", "--max-step-m"},
-      {"min_class_prob", "--min-class-prob"},
-      {"slope_window_cells", "--slope-window-cells"},
-      {"seed_m", "--seed"},
-      {"box_m", "--box"},
-  };
+  std::vector<std::pair<std::string, std::string>> names = {{"seed_m", "--seed"},
+                                                            {"box_m", "--box"}};
+  for (const auto& p : planning::TraversableParams().params()) {
+    names.emplace_back(p.name, "--" + p.flag_name());
+  }
   if (m.rfind("classes:", 0) == 0) m = "--" + m;
   for (const auto& [from, to] : names) {
-    for (size_t at = m.find(from); at != std::string::npos;
-         at = m.find(from, at + std::strlen(to))) {
-      m.replace(at, std::strlen(from), to);
+    for (size_t at = m.find(from); at != std::string::npos; at = m.find(from, at + to.size())) {
+      m.replace(at, from.size(), to);
     }
   }
   return Status(s.code(), m);
