@@ -274,14 +274,15 @@ TEST_F(RetentionTest, PrunedRawScansLeaveTheDataDirectory) {
   ExpectMapOf(scans, 12);
 }
 
-// The figure of docs/reliability.md ("Journal retention and store sizes"): a generated drive of
-// SEMMAP_RETENTION_SCANS scans (default 300) through the server, with the default checkpoints,
-// without retention and with a retention of a quarter of the raw scans' bytes; prints what the
-// data directory weighs, by kind. Disabled: it measures (a minute or more), run it with
-// --gtest_also_run_disabled_tests --gtest_filter='*DataDirectory*Drive*'.
-TEST_F(RetentionTest, DISABLED_DataDirectoryOfAGeneratedDriveWithAndWithoutRetention) {
+// A generated drive of SEMMAP_RETENTION_SCANS scans (default 16, 2 s) through the server, with
+// the default checkpoints, without retention and then with a retention of a quarter of the raw
+// scans' bytes across restarts: the raw scans shrink to that, the data directory with them, the
+// tiles stay. It prints what the data directory weighs, by kind: the figure of
+// docs/reliability.md ("Journal retention and store sizes") is this test with
+// SEMMAP_RETENTION_SCANS=300 (a minute or more).
+TEST_F(RetentionTest, DataDirectoryOfAGeneratedDriveWithAndWithoutRetention) {
   const char* env = std::getenv("SEMMAP_RETENTION_SCANS");
-  const int n = env != nullptr ? std::atoi(env) : 300;
+  const int n = env != nullptr ? std::atoi(env) : 16;
   ASSERT_GT(n, 4);
   const std::vector<Scan> scans = test_client::DemoScans(n, 0.25, 120.0 / n);
   size_t points = 0;

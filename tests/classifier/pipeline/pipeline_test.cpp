@@ -212,7 +212,7 @@ TEST(PipelineTest, PrepareTimesEveryStageWithoutChangingTheScene) {
   const double cores = std::max(1u, std::thread::hardware_concurrency());
   for (const StageTime* s : {&t.cloud, &t.graph, &t.features, &t.scene}) {
     EXPECT_GT(s->wall_s, 0.0);
-    EXPECT_GE(s->cpu_s, 0.0);
+    EXPECT_GE(s->cpu_s, 0.0);  // a clock read in the wrong order gives a negative time
     EXPECT_LE(s->cpu_s, s->wall_s * cores + 0.01);
   }
   // The feature stage (kNN queries over every point) is not free.
