@@ -49,7 +49,8 @@ StatusOr<BenchSequence> LoadSequence(const std::string& name) {
     if (data.empty()) return Status::NotFound("shared data folder not found");
     const std::string k = data + "/semantickitti-seq00-near-gt";
     const std::string pc = data + "/kitti-seq00-poses-calib";
-    SEMMAP_ASSIGN_OR_RETURN(KittiCalib calib, ReadKittiCalib(pc + "/calib_seq00_from_Aethernox.txt"));
+    SEMMAP_ASSIGN_OR_RETURN(KittiCalib calib,
+                            ReadKittiCalib(pc + "/calib_seq00_from_Aethernox.txt"));
     SEMMAP_ASSIGN_OR_RETURN(auto poses, ReadKittiPoses(pc + "/KITTI_00_gt_poses_evo.txt"));
     for (const char* f : {"000020.bin", "000030.bin", "004413.bin"}) {
       SEMMAP_ASSIGN_OR_RETURN(Scan s, ReadKittiSequenceScan(k + "/" + f, calib, poses));

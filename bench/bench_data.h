@@ -13,9 +13,9 @@
 namespace semmap::bench {
 
 struct BenchSequence {
-  std::string name;              // "kitti", "3dtk", "generated"
-  std::string schema;            // label schema of its labels
-  std::vector<Scan> scans;       // as semmap integrates them
+  std::string name;         // "kitti", "3dtk", "generated"
+  std::string schema;       // label schema of its labels
+  std::vector<Scan> scans;  // as semmap integrates them
   // The same points for OctoMap: world frame, float, with the sensor origin.
   std::vector<octomap::Pointcloud> clouds;
   std::vector<octomap::point3d> origins;

@@ -109,13 +109,22 @@ int main(int argc, char** argv) {
       const std::string suffix = "/" + seq->name + "/" + (res == 0.1 ? "0.1" : "0.2");
       const BenchSequence* s = seq.get();
       benchmark::RegisterBenchmark(("octomap" + suffix).c_str(), BM_OctoMap, s, res)
-          ->Unit(benchmark::kMillisecond)->Iterations(1)->UseRealTime();
+          ->Unit(benchmark::kMillisecond)
+          ->Iterations(1)
+          ->UseRealTime();
       benchmark::RegisterBenchmark(("semmap" + suffix).c_str(), BM_Semmap, s, res, true, 1)
-          ->Unit(benchmark::kMillisecond)->Iterations(1)->UseRealTime();
-      benchmark::RegisterBenchmark(("semmap_nolabels" + suffix).c_str(), BM_Semmap, s, res, false, 1)
-          ->Unit(benchmark::kMillisecond)->Iterations(1)->UseRealTime();
+          ->Unit(benchmark::kMillisecond)
+          ->Iterations(1)
+          ->UseRealTime();
+      benchmark::RegisterBenchmark(("semmap_nolabels" + suffix).c_str(), BM_Semmap, s, res, false,
+                                   1)
+          ->Unit(benchmark::kMillisecond)
+          ->Iterations(1)
+          ->UseRealTime();
       benchmark::RegisterBenchmark(("semmap_2threads" + suffix).c_str(), BM_Semmap, s, res, true, 2)
-          ->Unit(benchmark::kMillisecond)->Iterations(1)->UseRealTime();
+          ->Unit(benchmark::kMillisecond)
+          ->Iterations(1)
+          ->UseRealTime();
     }
   }
   benchmark::RunSpecifiedBenchmarks();

@@ -53,11 +53,11 @@ inline constexpr const char* kOaklandPart3Files[] = {
 }  // namespace semmap::testing_util
 
 /// Skips the current test (from its body) unless `rel` exists inside the shared data folder.
-#define SEMMAP_REQUIRE_DATA(rel)                                                         \
-  do {                                                                                   \
-    if (::semmap::testing_util::DataPath(rel).empty()) {                                 \
-      GTEST_SKIP() << "shared data not found: "                                          \
+#define SEMMAP_REQUIRE_DATA(rel)                                                          \
+  do {                                                                                    \
+    if (::semmap::testing_util::DataPath(rel).empty()) {                                  \
+      GTEST_SKIP() << "shared data not found: "                                           \
                    << ::semmap::testing_util::DataDirCandidate() + "/" + std::string(rel) \
-                   << " (set SEMMAP_DATA_DIR)";                                          \
-    }                                                                                    \
+                   << " (set SEMMAP_DATA_DIR)";                                           \
+    }                                                                                     \
   } while (0)

@@ -176,10 +176,10 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
   if (file.magic() != kMagic)
     return Status::DataLoss(source + ": not a semmap model file (bad magic)");
   if (file.format_version() != kFormatVersion && file.format_version() != 1)
-    return Status::FailedPrecondition(
-        source + ": model format version " + std::to_string(file.format_version()) +
-        " is not supported (this build reads versions 1 and " + std::to_string(kFormatVersion) +
-        ")");
+    return Status::FailedPrecondition(source + ": model format version " +
+                                      std::to_string(file.format_version()) +
+                                      " is not supported (this build reads versions 1 and " +
+                                      std::to_string(kFormatVersion) + ")");
   const uint64_t basis = file.format_version() == 1 ? kFnvOffsetBasisV1 : kFnvOffsetBasis;
   if (Fnv1a64(file.payload(), basis) != file.checksum())
     return Status::DataLoss(source +

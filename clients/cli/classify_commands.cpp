@@ -359,7 +359,8 @@ int RunTrain(const TrainArgs& a) {
       const Scan& copy = (*copies)[c];
       // The cache key names everything that changes the points: pose, subsample, copy.
       char extra[160];
-      std::snprintf(extra, sizeof(extra), "pose %s subsample %.17g seed %llu copy %zu of %zu %s seed %llu",
+      std::snprintf(extra, sizeof(extra),
+                    "pose %s subsample %.17g seed %llu copy %zu of %zu %s seed %llu",
                     a.pose.c_str(), a.subsample, static_cast<unsigned long long>(a.seed + k), c,
                     copies->size(), a.augment.mirror ? "mirror" : "",
                     static_cast<unsigned long long>(a.augment.seed));

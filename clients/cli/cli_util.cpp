@@ -14,17 +14,25 @@ namespace semmap::cli {
 
 int ExitCodeFor(const Status& s) {
   switch (s.code()) {
-    case StatusCode::kOk: return 0;
+    case StatusCode::kOk:
+      return 0;
     case StatusCode::kInvalidArgument:
     case StatusCode::kAlreadyExists:
-    case StatusCode::kFailedPrecondition: return 2;
-    case StatusCode::kNotFound: return 3;
-    case StatusCode::kDataLoss: return 4;
-    case StatusCode::kOutOfRange: return 5;
-    case StatusCode::kIoError: return 6;
+    case StatusCode::kFailedPrecondition:
+      return 2;
+    case StatusCode::kNotFound:
+      return 3;
+    case StatusCode::kDataLoss:
+      return 4;
+    case StatusCode::kOutOfRange:
+      return 5;
+    case StatusCode::kIoError:
+      return 6;
     case StatusCode::kUnauthenticated:
-    case StatusCode::kPermissionDenied: return 8;
-    default: return 1;
+    case StatusCode::kPermissionDenied:
+      return 8;
+    default:
+      return 1;
   }
 }
 
@@ -123,8 +131,8 @@ nlohmann::json VoxelToJson(const VoxelInfo& v, const LabelSchema& schema, int to
     std::stable_sort(order.begin(), order.end(),
                      [&v](int a, int b) { return v.probs[a] > v.probs[b]; });
     for (int i = 0; i < std::min<int>(top, static_cast<int>(order.size())); ++i) {
-      labels.push_back({{"class", schema.at(order[i]).name}, {"id", order[i]},
-                        {"prob", v.probs[order[i]]}});
+      labels.push_back(
+          {{"class", schema.at(order[i]).name}, {"id", order[i]}, {"prob", v.probs[order[i]]}});
     }
     j["argmax"] = schema.at(v.argmax).name;
   } else {

@@ -29,7 +29,8 @@ StatusOr<LabelSchema> ResolveSchema(const std::string& name_or_path);
 StatusOr<std::unique_ptr<SemanticMap>> LoadMapFile(const std::string& path);
 
 /// "1.5,2,-3" -> vector. INVALID_ARGUMENT naming `what` when it is not N finite numbers.
-StatusOr<std::vector<double>> ParseNumbers(const std::string& text, size_t n, const std::string& what);
+StatusOr<std::vector<double>> ParseNumbers(const std::string& text, size_t n,
+                                           const std::string& what);
 StatusOr<Eigen::Vector3d> ParseVector3(const std::string& text, const std::string& what);
 /// "x,y,z,qx,qy,qz,qw" (ROS order); the quaternion must be unit within 1e-3.
 StatusOr<Eigen::Isometry3d> ParsePose(const std::string& text, const std::string& what);

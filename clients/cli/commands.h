@@ -14,13 +14,13 @@ void AddDemoCommand(CLI::App& app, int* exit_code);    // demo
 void AddServeCommand(CLI::App& app, int* exit_code);  // serve (listed; ServeMain runs it)
 /// `semmap serve ARGS...`: argv[0] is "serve". Returns the exit code.
 int ServeMain(int argc, char** argv);
-void AddMapsCommands(CLI::App& app, int* exit_code);   // maps create, list, info, delete
-void AddIngestCommand(CLI::App& app, int* exit_code);  // ingest
-void AddStatusCommand(CLI::App& app, int* exit_code);  // status
-void AddStoreCommands(CLI::App& app, int* exit_code);  // store repair (local)
-void AddClassifyCommands(CLI::App& app, int* exit_code);  // train, classify, eval
+void AddMapsCommands(CLI::App& app, int* exit_code);        // maps create, list, info, delete
+void AddIngestCommand(CLI::App& app, int* exit_code);       // ingest
+void AddStatusCommand(CLI::App& app, int* exit_code);       // status
+void AddStoreCommands(CLI::App& app, int* exit_code);       // store repair (local)
+void AddClassifyCommands(CLI::App& app, int* exit_code);    // train, classify, eval
 void AddTraversableCommand(CLI::App& app, int* exit_code);  // traversable (offline and online)
-void AddPlanCommand(CLI::App& app, int* exit_code);       // plan (a map file, or --map online)
-void AddModelsCommands(CLI::App& app, int* exit_code);    // models upload, list, info, delete
+void AddPlanCommand(CLI::App& app, int* exit_code);         // plan (a map file, or --map online)
+void AddModelsCommands(CLI::App& app, int* exit_code);      // models upload, list, info, delete
 
 }  // namespace semmap::cli

@@ -19,16 +19,16 @@
 #include "cli_util.h"
 #include "commands.h"
 #include "online.h"
-#include "semmap/server/server.h"
-#include "server_client.h"
+#include "plan_output.h"
+#include "plan_service.h"
+#include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
-#include "plan_output.h"
-#include "plan_service.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
-#include "semmap/classifier/pipeline.h"
+#include "semmap/server/server.h"
+#include "server_client.h"
 
 namespace semmap::cli {
 namespace {
@@ -56,9 +56,8 @@ struct RegionVoxel {
 };
 
 // The labelled occupied voxels of a box, through QueryRegion.
-grpc::Status LabelledVoxels(ServerClient& client, const std::string& map,
-                            const Eigen::Vector3d& lo, const Eigen::Vector3d& hi,
-                            std::vector<RegionVoxel>* out) {
+grpc::Status LabelledVoxels(ServerClient& client, const std::string& map, const Eigen::Vector3d& lo,
+                            const Eigen::Vector3d& hi, std::vector<RegionVoxel>* out) {
   v1::QueryRegionRequest q;
   q.set_map(map);
   q.mutable_min()->set_x(lo.x());
@@ -339,8 +338,11 @@ int RunDemo(const DemoArgs& a) {
       std::to_string(scans->size()) + " LIDAR sweeps (" + std::to_string(lidar.beams) +
       " beams), " + std::to_string(points) + " labelled points, simulated in " +
       fmt(Seconds(t0), 2) + " s");
-  summary["scene"] = {{"length_m", so.length_m}, {"width_m", so.width_m},
-                      {"sweeps", scans->size()}, {"points", points}, {"seed", a.seed}};
+  summary["scene"] = {{"length_m", so.length_m},
+                      {"width_m", so.width_m},
+                      {"sweeps", scans->size()},
+                      {"points", points},
+                      {"seed", a.seed}};
 
   // 2. The embedded server.
   spdlog::set_level(spdlog::level::warn);
@@ -417,12 +419,14 @@ int RunDemo(const DemoArgs& a) {
     grpc::Status s = client.GetMap(name, &info);
     if (!s.ok()) return FailRpc(s, address);
   }
-  say("[map] " + std::to_string(info.scans_integrated()) + " scans integrated " +
-      fmt(t_int, 2) + " s after the first was sent (" + fmt(points / std::max(t_int, 1e-9), 0) +
-      " points/s), " + std::to_string(used) + " points used, " + std::to_string(info.nodes()) +
-      " nodes, " + fmt(info.memory_bytes() / 1048576.0, 1) + " MiB");
-  summary["map"] = {{"scans_integrated", info.scans_integrated()}, {"points_used", used},
-                    {"nodes", info.nodes()}, {"memory_bytes", info.memory_bytes()},
+  say("[map] " + std::to_string(info.scans_integrated()) + " scans integrated " + fmt(t_int, 2) +
+      " s after the first was sent (" + fmt(points / std::max(t_int, 1e-9), 0) + " points/s), " +
+      std::to_string(used) + " points used, " + std::to_string(info.nodes()) + " nodes, " +
+      fmt(info.memory_bytes() / 1048576.0, 1) + " MiB");
+  summary["map"] = {{"scans_integrated", info.scans_integrated()},
+                    {"points_used", used},
+                    {"nodes", info.nodes()},
+                    {"memory_bytes", info.memory_bytes()},
                     {"seconds", t_int}};
 
   // 5. Queries through the API.
@@ -463,8 +467,8 @@ int RunDemo(const DemoArgs& a) {
     std::ostringstream line;
     line << "  " << std::left << std::setw(12) << p.what << std::right << " (" << std::fixed
          << std::setprecision(1) << p.x << ", " << p.y << "): ";
-    nlohmann::json jp = {{"what", p.what}, {"x", p.x}, {"y", p.y},
-                         {"truth", truth ? cname(truth->cls) : "?"}};
+    nlohmann::json jp = {
+        {"what", p.what}, {"x", p.x}, {"y", p.y}, {"truth", truth ? cname(truth->cls) : "?"}};
     if (best == nullptr) {
       line << "not observed";
       jp["argmax"] = nullptr;
@@ -489,8 +493,8 @@ int RunDemo(const DemoArgs& a) {
     const char* state = r.state(0) == v1::VOXEL_STATE_FREE       ? "free"
                         : r.state(0) == v1::VOXEL_STATE_OCCUPIED ? "occupied"
                                                                  : "unknown";
-    say("  air above road at 1 m (QueryPoints): " + std::string(state) + " (P(occ)=" +
-        fmt(r.occupancy(0), 3) + ")");
+    say("  air above road at 1 m (QueryPoints): " + std::string(state) +
+        " (P(occ)=" + fmt(r.occupancy(0), 3) + ")");
     summary["air_above_road"] = {{"state", state}, {"occupancy", r.occupancy(0)}};
   }
   summary["probes"] = jprobes;
@@ -527,9 +531,12 @@ int RunDemo(const DemoArgs& a) {
 
   // 6. Exports through ExportMap.
   nlohmann::json jfiles = nlohmann::json::array();
-  for (const auto& [format, file] : std::vector<std::pair<std::string, std::string>>{
-           {"bt", "demo.bt"}, {"color-ot", "demo.ot"}, {"ply", "demo.ply"}, {"pcd", "demo.pcd"},
-           {"smap", "demo.smap"}}) {
+  for (const auto& [format, file] :
+       std::vector<std::pair<std::string, std::string>>{{"bt", "demo.bt"},
+                                                        {"color-ot", "demo.ot"},
+                                                        {"ply", "demo.ply"},
+                                                        {"pcd", "demo.pcd"},
+                                                        {"smap", "demo.smap"}}) {
     ExportOutcome o = ExportFromServer(client, name, format, a.out + "/" + file, kTreeDepth);
     if (!o.local.ok()) return Fail(o.local);
     if (!o.rpc.ok()) return FailRpc(o.rpc, address);
@@ -670,8 +677,8 @@ int RunDemo(const DemoArgs& a) {
     v1::PlanPathRequest q;
     q.set_map(survey_name);
     server::PlanRequestToProto(pr, &q);
-    auto stub = v1::MapService::NewStub(
-        grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
+    auto stub =
+        v1::MapService::NewStub(grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
     grpc::ClientContext ctx;
     ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
     v1::PlanPathResponse resp;
@@ -694,13 +701,14 @@ int RunDemo(const DemoArgs& a) {
       f << jp.dump(2) << "\n";
       if (!f) return Fail(Status::IoError("cannot write " + path_file));
     }
-    say("[plan] PlanPath on '" + survey_name + "' (ground, walkway only, grass and road forbidden): " +
-        PlanSummary(r, names) + "; " + std::to_string(on_walkway) + "/" +
-        std::to_string(r.waypoints.size()) + " waypoints on the scene's walkway; " + path_file);
-    summary["plan"] = {{"status", jp["status"]},     {"length", r.length_m},
-                       {"cost", r.cost},             {"waypoints", r.waypoints.size()},
-                       {"on_walkway", on_walkway},   {"classes", jp["classes"]},
-                       {"forbidden", {"grass", "road"}}, {"file", path_file}};
+    say("[plan] PlanPath on '" + survey_name +
+        "' (ground, walkway only, grass and road forbidden): " + PlanSummary(r, names) + "; " +
+        std::to_string(on_walkway) + "/" + std::to_string(r.waypoints.size()) +
+        " waypoints on the scene's walkway; " + path_file);
+    summary["plan"] = {
+        {"status", jp["status"]},          {"length", r.length_m},     {"cost", r.cost},
+        {"waypoints", r.waypoints.size()}, {"on_walkway", on_walkway}, {"classes", jp["classes"]},
+        {"forbidden", {"grass", "road"}},  {"file", path_file}};
     summary["files"].push_back(path_file);
     if (r.status != planning::PlanStatus::kExact) {
       return Fail(Status::Internal("the demo's path was not found: " + r.reason));

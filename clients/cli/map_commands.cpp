@@ -21,7 +21,8 @@ struct BuildArgs {
   double resolution = 0.1;
   std::string labels = "ground";
   double max_range = -1;
-  std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max", inner_labels = "product";
+  std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max",
+              inner_labels = "product";
   int top_k = 4;
   bool no_raycast = false, json = false;
   ScanInputArgs input;
@@ -219,8 +220,8 @@ int RunQuery(const std::string& path, const std::string& point, int depth, bool 
   return 0;
 }
 
-int RunExport(const std::string& path, const std::string& format, const std::string& out,
-              int depth, bool ascii, bool all, bool json) {
+int RunExport(const std::string& path, const std::string& format, const std::string& out, int depth,
+              bool ascii, bool all, bool json) {
   auto f = ParseExportFormat(format);
   if (!f.ok()) return Fail(f.status().WithContext("--format"));
   auto map = LoadMapFile(path);
@@ -298,8 +299,9 @@ void AddQueryCommand(CLI::App& app, int* exit_code) {
   auto a = std::make_shared<Args>();
   CLI::App* q = app.add_subcommand("query", "What the map knows at a point");
   q->add_option("MAP", a->map, "Map file");
-  q->add_option("--server", a->server,
-                "Ask this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or 127.0.0.1:50051)");
+  q->add_option(
+      "--server", a->server,
+      "Ask this semmapd (HOST:PORT; with --map alone: $SEMMAP_SERVER or 127.0.0.1:50051)");
   q->add_option("--map", a->server_map, "Map name on the server");
   AddConnectionOptions(q);
   q->add_option("--point", a->point, "X,Y,Z in metres (world frame)")->required();
@@ -336,8 +338,9 @@ void AddExportCommand(CLI::App& app, int* exit_code) {
   e->add_option("--format", a->format, "bt, color-ot, ply, pcd (and smap with --server)")
       ->required();
   e->add_option("--out", a->out, "Output file")->required();
-  e->add_option("--depth", a->depth, "Tree depth 0..16 (16 = finest): bt/color-ot cut the tree there, "
-                 "ply/pcd write voxels of that depth");
+  e->add_option("--depth", a->depth,
+                "Tree depth 0..16 (16 = finest): bt/color-ot cut the tree there, "
+                "ply/pcd write voxels of that depth");
   e->add_flag("--ascii", a->ascii, "ply/pcd: write ASCII instead of binary (offline only)");
   e->add_flag("--all", a->all, "ply/pcd: free voxels too (offline only)");
   e->add_flag("--json", a->json, "Print the files written as JSON");

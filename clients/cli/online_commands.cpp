@@ -186,8 +186,10 @@ std::string MapStoreText(const v1::StoreUsage& u) {
 }
 
 nlohmann::json StoreUsageToJson(const v1::StoreUsage& u, bool whole_store) {
-  nlohmann::json j = {{"journal_scans", u.journal_scans()},   {"journal_bytes", u.journal_bytes()},
-                      {"tiles", u.tiles()},                   {"tile_bytes", u.tile_bytes()},
+  nlohmann::json j = {{"journal_scans", u.journal_scans()},
+                      {"journal_bytes", u.journal_bytes()},
+                      {"tiles", u.tiles()},
+                      {"tile_bytes", u.tile_bytes()},
                       {"other_bytes", u.other_bytes()}};
   if (whole_store) {
     j["model_bytes"] = u.model_bytes();
@@ -578,9 +580,8 @@ int RunStatus(const std::string& server, bool json) {
                 << HumanBytes(u.wal_bytes()) << ", blob garbage "
                 << HumanBytes(u.blob_garbage_bytes()) << "): journal " << u.journal_scans()
                 << " raw scan(s) " << HumanBytes(u.journal_bytes()) << ", tiles " << u.tiles()
-                << " " << HumanBytes(u.tile_bytes()) << ", other "
-                << HumanBytes(u.other_bytes()) << ", models " << HumanBytes(u.model_bytes())
-                << "; retention "
+                << " " << HumanBytes(u.tile_bytes()) << ", other " << HumanBytes(u.other_bytes())
+                << ", models " << HumanBytes(u.model_bytes()) << "; retention "
                 << (u.journal_retention_bytes() == 0 ? std::string("no limit")
                                                      : HumanBytes(u.journal_retention_bytes()))
                 << " per map, " << HumanAge(u.journal_retention_age_s()) << "\n";
@@ -592,8 +593,8 @@ int RunStatus(const std::string& server, bool json) {
         std::cout << "  " << m.name() << ": " << m.scans_acknowledged() << " scans acknowledged, "
                   << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
                   << Queued(m) << " queued; " << m.tiles() << " tile(s), " << m.nodes()
-                  << " nodes, " << m.memory_bytes() / 1024 << " KiB; store: "
-                  << MapStoreText(m.store()) << "\n";
+                  << " nodes, " << m.memory_bytes() / 1024
+                  << " KiB; store: " << MapStoreText(m.store()) << "\n";
       }
       if (m.scans_lost() > 0) {
         std::cout << "  " << m.name() << ": DATA_LOSS: " << m.scans_lost()

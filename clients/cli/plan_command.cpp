@@ -205,7 +205,8 @@ void AddPlanCommand(CLI::App& app, int* exit_code) {
   p->add_option("--bounds", a->bounds, "x0,y0,z0,x1,y1,z1: the box to plan in");
   // --mode, --robot-height-m, ..., --time-limit-s, --simplify/--no-simplify, --margin-m, and the
   // first flags (--robot-height, --time-limit, --margin, ...) as deprecated aliases.
-  AddParamFlags(*p, planning::PlanParams(), &a->params, PlanRequest{}, {{}, {}, "semmap: warning: "});
+  AddParamFlags(*p, planning::PlanParams(), &a->params, PlanRequest{},
+                {{}, {}, "semmap: warning: "});
   p->add_option("--seed", a->seed, "Seed of the planner's random numbers (offline)");
   p->add_flag("--json", a->json, "Print JSON");
   p->callback([a, exit_code] {

@@ -81,7 +81,9 @@ class ByteReader {
   Status Str(std::string* s, size_t max_len) {
     uint32_t n = 0;
     SEMMAP_RETURN_IF_ERROR(U32(&n));
-    if (n > max_len) return Corrupt("string of " + std::to_string(n) + " bytes exceeds " + std::to_string(max_len));
+    if (n > max_len)
+      return Corrupt("string of " + std::to_string(n) + " bytes exceeds " +
+                     std::to_string(max_len));
     std::string_view v;
     SEMMAP_RETURN_IF_ERROR(Bytes(n, &v));
     s->assign(v);
@@ -100,7 +102,8 @@ class ByteReader {
   Status Le(T* v, int n) {
     if (data_.size() - pos_ < static_cast<size_t>(n)) return Truncated(n);
     uint64_t r = 0;
-    for (int i = 0; i < n; ++i) r |= static_cast<uint64_t>(static_cast<uint8_t>(data_[pos_ + i])) << (8 * i);
+    for (int i = 0; i < n; ++i)
+      r |= static_cast<uint64_t>(static_cast<uint8_t>(data_[pos_ + i])) << (8 * i);
     pos_ += n;
     *v = static_cast<T>(r);
     return Status::Ok();

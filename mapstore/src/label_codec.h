@@ -73,12 +73,17 @@ struct FullPayload {
   std::vector<float> v;
 
   bool empty() const { return v.empty(); }
-  void clear() { v.clear(); v.shrink_to_fit(); }
+  void clear() {
+    v.clear();
+    v.shrink_to_fit();
+  }
   bool operator==(const FullPayload& o) const { return v == o.v; }
   void Decode(const LabelCodec& c, float* values) const {
     std::memcpy(values, v.data(), sizeof(float) * c.num_classes());
   }
-  void Encode(const LabelCodec& c, const float* values) { v.assign(values, values + c.num_classes()); }
+  void Encode(const LabelCodec& c, const float* values) {
+    v.assign(values, values + c.num_classes());
+  }
   size_t HeapBytes() const { return v.capacity() * sizeof(float); }
   static constexpr int kTopK = 0;
 };
@@ -122,9 +127,9 @@ struct TopKPayload {
     } else {
       // rest == 0xFFFF encodes "no remaining mass"; clamp like every other value.
       float rest_log = -static_cast<float>(rest) / kScale;
-      other_value = others > 0 ? std::max(rest_log - std::log(static_cast<float>(others)),
-                                          c.min_log_prob())
-                               : c.min_log_prob();
+      other_value =
+          others > 0 ? std::max(rest_log - std::log(static_cast<float>(others)), c.min_log_prob())
+                     : c.min_log_prob();
     }
     for (int k = 0; k < n; ++k) values[k] = other_value;
     for (int i = 0; i < used; ++i) {

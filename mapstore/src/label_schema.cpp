@@ -366,8 +366,10 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
         if (!v.ok()) return JsonError(where, key_line, v.status().message());
         if (*v != static_cast<int64_t>(i)) {
           return JsonError(where, key_line,
-                           f + " is " + std::to_string(*v) + " but class ids must be dense 0..N-1 "
-                           "in order (expected " + std::to_string(i) + ")");
+                           f + " is " + std::to_string(*v) +
+                               " but class ids must be dense 0..N-1 "
+                               "in order (expected " +
+                               std::to_string(i) + ")");
         }
       } else if (key == "color") {
         if (!value.is_array() || value.size() != 3) {
@@ -396,8 +398,8 @@ StatusOr<LabelSchema> ParseJson(const std::string& text, const std::string& wher
           auto v = JsonInt(code, f);
           if (!v.ok()) return JsonError(where, key_line, v.status().message());
           if (*v < INT32_MIN || *v > INT32_MAX) {
-            return JsonError(where, key_line, f + " value " + std::to_string(*v) +
-                                                  " does not fit a 32-bit code");
+            return JsonError(where, key_line,
+                             f + " value " + std::to_string(*v) + " does not fit a 32-bit code");
           }
           const auto code32 = static_cast<int32_t>(*v);
           auto [it, inserted] = codes.emplace(code32, c.id);
@@ -515,8 +517,8 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
                      "' of class '" + c.name + "' is not an integer");
       }
       if (v < 0 || v > 255) {
-        return error(std::string("colour component ") + kComponent[k] + " = " +
-                     std::to_string(v) + " of class '" + c.name + "' is outside 0..255");
+        return error(std::string("colour component ") + kComponent[k] + " = " + std::to_string(v) +
+                     " of class '" + c.name + "' is outside 0..255");
       }
       c.rgb[k] = static_cast<uint8_t>(v);
     }

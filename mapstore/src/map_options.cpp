@@ -6,9 +6,12 @@ namespace semmap {
 
 const char* FusionRuleName(FusionRule r) {
   switch (r) {
-    case FusionRule::kBayesian: return "bayesian";
-    case FusionRule::kMaxConfidence: return "max";
-    case FusionRule::kCounting: return "counting";
+    case FusionRule::kBayesian:
+      return "bayesian";
+    case FusionRule::kMaxConfidence:
+      return "max";
+    case FusionRule::kCounting:
+      return "counting";
   }
   return "?";
 }
@@ -67,7 +70,8 @@ Status MapOptions::Validate() const {
     return Status::InvalidArgument("prob_miss must be in (0, 0.5)");
   }
   if (!Prob(clamp_min) || !Prob(clamp_max) || clamp_min >= clamp_max) {
-    return Status::InvalidArgument("clamping thresholds must satisfy 0 < clamp_min < clamp_max < 1");
+    return Status::InvalidArgument(
+        "clamping thresholds must satisfy 0 < clamp_min < clamp_max < 1");
   }
   if (!Prob(occupancy_threshold)) {
     return Status::InvalidArgument("occupancy_threshold must be in (0, 1)");

@@ -385,7 +385,7 @@ class MemoryStoreImpl final : public MemoryStore {
   struct Map {
     StoredMapInfo info;               // progress, counters and sizes kept current
     std::map<uint64_t, Raw> records;  // seq -> scan record, (pruned_seq, last_seq] but lost ones
-    std::map<uint64_t, std::string> states;                          // seq -> state record
+    std::map<uint64_t, std::string> states;  // seq -> state record
     std::set<uint64_t> queued;
     std::unordered_map<std::string, uint64_t> ids;
     std::map<TileKey, StoredTile> tiles;
@@ -474,12 +474,12 @@ class MemoryStoreImpl final : public MemoryStore {
 
   const MemoryStoreOptions options_;
   mutable std::mutex mu_;
-  std::map<std::string, Map> maps_;  // guarded by mu_
+  std::map<std::string, Map> maps_;                                     // guarded by mu_
   std::map<std::pair<std::string, std::string>, std::string> objects_;  // guarded by mu_
-  uint64_t generation_ = 0;          // guarded by mu_
-  uint64_t bytes_ = 0;               // guarded by mu_
-  int write_calls_ = 0;              // guarded by mu_
-  int fail_at_ = 0;                  // guarded by mu_; the write_calls_ value that fails, 0: none
+  uint64_t generation_ = 0;                                             // guarded by mu_
+  uint64_t bytes_ = 0;                                                  // guarded by mu_
+  int write_calls_ = 0;                                                 // guarded by mu_
+  int fail_at_ = 0;  // guarded by mu_; the write_calls_ value that fails, 0: none
   WriteFault fault_ = WriteFault::kBefore;  // guarded by mu_
   bool fail_all_ = false;                   // guarded by mu_
 };

@@ -141,8 +141,9 @@ StatusOr<Scan> ReadOakland(const std::string& path, const ReadOptions& options) 
     if (first == std::string_view::npos || line[first] == '#') return Status::Ok();
     Tokenize(line, false, &tok);
     if (tok.size() != 5) {
-      return LineError(path, line_no, "expected 'x y z label confidence', got " +
-                                          std::to_string(tok.size()) + " fields " + Quote(line));
+      return LineError(path, line_no,
+                       "expected 'x y z label confidence', got " + std::to_string(tok.size()) +
+                           " fields " + Quote(line));
     }
     Eigen::Vector3d p;
     for (int k = 0; k < 3; ++k) {
@@ -182,8 +183,9 @@ StatusOr<Scan> ReadXyzText(const std::string& path, const ReadOptions& options) 
     Tokenize(line, true, &tok);
     if (tok.empty()) return Status::Ok();
     if (tok.size() != 3 && tok.size() != 4) {
-      return LineError(path, line_no, "expected 'x y z [label]', got " +
-                                          std::to_string(tok.size()) + " fields " + Quote(line));
+      return LineError(
+          path, line_no,
+          "expected 'x y z [label]', got " + std::to_string(tok.size()) + " fields " + Quote(line));
     }
     Eigen::Vector3d p;
     for (int k = 0; k < 3; ++k) {
@@ -226,8 +228,7 @@ std::string FindKittiLabelFile(const std::string& bin_path) {
   return "";
 }
 
-StatusOr<Scan> ReadKittiBin(const std::string& path, const ReadOptions& options,
-                            ReadStats* stats) {
+StatusOr<Scan> ReadKittiBin(const std::string& path, const ReadOptions& options, ReadStats* stats) {
   SEMMAP_ASSIGN_OR_RETURN(const std::string data, ReadFileToString(path, "KITTI scan"));
   constexpr size_t kPointBytes = 4 * sizeof(float);
   if (data.size() % kPointBytes != 0) {
@@ -249,8 +250,8 @@ StatusOr<Scan> ReadKittiBin(const std::string& path, const ReadOptions& options,
       }
       const size_t num_labels = labels.size() / sizeof(uint32_t);
       if (num_labels != n) {
-        return Status::DataLoss(label_path + " has " + std::to_string(num_labels) +
-                                " labels but " + path + " has " + std::to_string(n) + " points");
+        return Status::DataLoss(label_path + " has " + std::to_string(num_labels) + " labels but " +
+                                path + " has " + std::to_string(n) + " points");
       }
       if (stats) stats->label_path = label_path;
     }
@@ -380,21 +381,28 @@ Eigen::Isometry3d IsometryFromRowMajor3x4(const double* v) {
 
 const char* ScanFormatName(ScanFormat format) {
   switch (format) {
-    case ScanFormat::kAuto: return "auto";
-    case ScanFormat::kPcd: return "pcd";
-    case ScanFormat::kPly: return "ply";
-    case ScanFormat::kOaklandXyzLabelConf: return "oakland";
-    case ScanFormat::kKittiBin: return "kitti";
-    case ScanFormat::kXyzText: return "xyz";
-    case ScanFormat::k3dtk: return "3dtk";
+    case ScanFormat::kAuto:
+      return "auto";
+    case ScanFormat::kPcd:
+      return "pcd";
+    case ScanFormat::kPly:
+      return "ply";
+    case ScanFormat::kOaklandXyzLabelConf:
+      return "oakland";
+    case ScanFormat::kKittiBin:
+      return "kitti";
+    case ScanFormat::kXyzText:
+      return "xyz";
+    case ScanFormat::k3dtk:
+      return "3dtk";
   }
   return "unknown";
 }
 
 StatusOr<ScanFormat> ScanFormatFromName(const std::string& name) {
-  for (ScanFormat f : {ScanFormat::kAuto, ScanFormat::kPcd, ScanFormat::kPly,
-                       ScanFormat::kOaklandXyzLabelConf, ScanFormat::kKittiBin,
-                       ScanFormat::kXyzText, ScanFormat::k3dtk}) {
+  for (ScanFormat f :
+       {ScanFormat::kAuto, ScanFormat::kPcd, ScanFormat::kPly, ScanFormat::kOaklandXyzLabelConf,
+        ScanFormat::kKittiBin, ScanFormat::kXyzText, ScanFormat::k3dtk}) {
     if (name == ScanFormatName(f)) return f;
   }
   return Status::InvalidArgument("unknown scan format '" + name +
@@ -443,7 +451,8 @@ StatusOr<Scan> ReadScan(const std::string& path, const ReadOptions& options, Rea
     case ScanFormat::k3dtk:
       scan = Read3dtk(path, options, stats);
       break;
-    case ScanFormat::kAuto: break;
+    case ScanFormat::kAuto:
+      break;
   }
   // One count for every format, so that the readers agree with the server's (label_check.h).
   if (scan.ok() && options.schema != nullptr) {
@@ -456,8 +465,8 @@ StatusOr<Scan> ReadIsprsGroundPair(const std::string& all_pcd, const std::string
   std::string ground_path = ground_pcd;
   if (ground_path.empty()) {
     const std::string ext = ".pcd";
-    if (all_pcd.size() < ext.size() || all_pcd.compare(all_pcd.size() - ext.size(), ext.size(),
-                                                       ext) != 0) {
+    if (all_pcd.size() < ext.size() ||
+        all_pcd.compare(all_pcd.size() - ext.size(), ext.size(), ext) != 0) {
       return Status::InvalidArgument(all_pcd + " does not end in .pcd; pass ground_pcd");
     }
     ground_path = all_pcd.substr(0, all_pcd.size() - ext.size()) + "-ground.pcd";
@@ -483,8 +492,7 @@ StatusOr<Scan> ReadIsprsGroundPair(const std::string& all_pcd, const std::string
   for (const auto& [key, count] : remaining) unmatched += count;
   if (unmatched > 0) {
     return Status::DataLoss(ground_path + ": " + std::to_string(unmatched) + " of " +
-                            std::to_string(ground.size()) + " ground points are not in " +
-                            all_pcd);
+                            std::to_string(ground.size()) + " ground points are not in " + all_pcd);
   }
   return all;
 }
@@ -557,8 +565,8 @@ StatusOr<Scan> ReadKittiSequenceScan(const std::string& bin_path, const KittiCal
     return Status::InvalidArgument(bin_path + ": the file name is not a frame number (000042.bin)");
   }
   if (static_cast<size_t>(*frame) >= poses.size()) {
-    return Status::OutOfRange(bin_path + ": frame " + std::to_string(*frame) +
-                              " is beyond the " + std::to_string(poses.size()) + " poses");
+    return Status::OutOfRange(bin_path + ": frame " + std::to_string(*frame) + " is beyond the " +
+                              std::to_string(poses.size()) + " poses");
   }
   ReadOptions o = options;
   o.format = ScanFormat::kKittiBin;
@@ -605,8 +613,9 @@ StatusOr<Eigen::Isometry3d> Read3dtkFrames(const std::string& path) {
     }
     if (num.size() <= 4) return Status::Ok();  // blank, or a colour / type line
     if (num.size() != 16 && num.size() != 17) {
-      return LineError(path, line_no, "expected 16 numbers of a 4x4 matrix (and a type), got " +
-                                          std::to_string(num.size()));
+      return LineError(
+          path, line_no,
+          "expected 16 numbers of a 4x4 matrix (and a type), got " + std::to_string(num.size()));
     }
     Eigen::Matrix4d M;
     for (int i = 0; i < 16; ++i) M(i % 4, i / 4) = num[i];  // column-major
@@ -645,11 +654,10 @@ StatusOr<Eigen::Isometry3d> Read3dtkPoseFile(const std::string& path) {
     if (!std::isfinite(v)) return Status::DataLoss(path + ": non-finite pose value");
   }
   constexpr double kDegToRad = std::numbers::pi / 180.0;
-  const Eigen::Matrix3d R =
-      (Eigen::AngleAxisd(values[3] * kDegToRad, Eigen::Vector3d::UnitX()) *
-       Eigen::AngleAxisd(values[4] * kDegToRad, Eigen::Vector3d::UnitY()) *
-       Eigen::AngleAxisd(values[5] * kDegToRad, Eigen::Vector3d::UnitZ()))
-          .toRotationMatrix();
+  const Eigen::Matrix3d R = (Eigen::AngleAxisd(values[3] * kDegToRad, Eigen::Vector3d::UnitX()) *
+                             Eigen::AngleAxisd(values[4] * kDegToRad, Eigen::Vector3d::UnitY()) *
+                             Eigen::AngleAxisd(values[5] * kDegToRad, Eigen::Vector3d::UnitZ()))
+                                .toRotationMatrix();
   Eigen::Matrix4d M = Eigen::Matrix4d::Identity();
   M.topLeftCorner<3, 3>() = R;
   M.topRightCorner<3, 1>() = Eigen::Vector3d(values[0], values[1], values[2]);

@@ -40,16 +40,21 @@ size_t TypeSize(uint8_t datatype) {
   switch (datatype) {
     case Field::BOOL:
     case Field::INT8:
-    case Field::UINT8: return 1;
+    case Field::UINT8:
+      return 1;
     case Field::INT16:
-    case Field::UINT16: return 2;
+    case Field::UINT16:
+      return 2;
     case Field::INT32:
     case Field::UINT32:
-    case Field::FLOAT32: return 4;
+    case Field::FLOAT32:
+      return 4;
     case Field::INT64:
     case Field::UINT64:
-    case Field::FLOAT64: return 8;
-    default: return 0;
+    case Field::FLOAT64:
+      return 8;
+    default:
+      return 0;
   }
 }
 
@@ -69,13 +74,20 @@ double LoadReal(const uint8_t* p, uint8_t datatype) {
 std::optional<int64_t> LoadInteger(const uint8_t* p, uint8_t datatype) {
   switch (datatype) {
     case Field::BOOL:
-    case Field::UINT8: return Load<uint8_t>(p);
-    case Field::INT8: return Load<int8_t>(p);
-    case Field::INT16: return Load<int16_t>(p);
-    case Field::UINT16: return Load<uint16_t>(p);
-    case Field::INT32: return Load<int32_t>(p);
-    case Field::UINT32: return Load<uint32_t>(p);
-    case Field::INT64: return Load<int64_t>(p);
+    case Field::UINT8:
+      return Load<uint8_t>(p);
+    case Field::INT8:
+      return Load<int8_t>(p);
+    case Field::INT16:
+      return Load<int16_t>(p);
+    case Field::UINT16:
+      return Load<uint16_t>(p);
+    case Field::INT32:
+      return Load<int32_t>(p);
+    case Field::UINT32:
+      return Load<uint32_t>(p);
+    case Field::INT64:
+      return Load<int64_t>(p);
     case Field::UINT64: {
       const uint64_t v = Load<uint64_t>(p);
       if (v > static_cast<uint64_t>(std::numeric_limits<int64_t>::max())) return std::nullopt;
@@ -87,7 +99,8 @@ std::optional<int64_t> LoadInteger(const uint8_t* p, uint8_t datatype) {
       if (!std::isfinite(v) || v != std::floor(v) || std::fabs(v) > 9.0e15) return std::nullopt;
       return static_cast<int64_t>(v);
     }
-    default: return std::nullopt;
+    default:
+      return std::nullopt;
   }
 }
 
@@ -112,23 +125,35 @@ bool IsIntegerType(uint8_t t) { return t != Field::FLOAT32 && t != Field::FLOAT6
 // The range of an integer datatype (UINT64 is checked on its own).
 int64_t IntegerMin(uint8_t t) {
   switch (t) {
-    case Field::INT8: return INT8_MIN;
-    case Field::INT16: return INT16_MIN;
-    case Field::INT32: return INT32_MIN;
-    case Field::INT64: return INT64_MIN;
-    default: return 0;
+    case Field::INT8:
+      return INT8_MIN;
+    case Field::INT16:
+      return INT16_MIN;
+    case Field::INT32:
+      return INT32_MIN;
+    case Field::INT64:
+      return INT64_MIN;
+    default:
+      return 0;
   }
 }
 int64_t IntegerMax(uint8_t t) {
   switch (t) {
-    case Field::INT8: return INT8_MAX;
+    case Field::INT8:
+      return INT8_MAX;
     case Field::BOOL:
-    case Field::UINT8: return UINT8_MAX;
-    case Field::INT16: return INT16_MAX;
-    case Field::UINT16: return UINT16_MAX;
-    case Field::INT32: return INT32_MAX;
-    case Field::INT64: return INT64_MAX;
-    default: return UINT32_MAX;
+    case Field::UINT8:
+      return UINT8_MAX;
+    case Field::INT16:
+      return INT16_MAX;
+    case Field::UINT16:
+      return UINT16_MAX;
+    case Field::INT32:
+      return INT32_MAX;
+    case Field::INT64:
+      return INT64_MAX;
+    default:
+      return UINT32_MAX;
   }
 }
 
@@ -174,10 +199,14 @@ uint8_t PcdType(char type, uint64_t size) {
   if (type == 'F') return size == 4 ? Field::FLOAT32 : Field::FLOAT64;
   const bool u = type == 'U';
   switch (size) {
-    case 1: return u ? Field::UINT8 : Field::INT8;
-    case 2: return u ? Field::UINT16 : Field::INT16;
-    case 4: return u ? Field::UINT32 : Field::INT32;
-    default: return u ? Field::UINT64 : Field::INT64;
+    case 1:
+      return u ? Field::UINT8 : Field::INT8;
+    case 2:
+      return u ? Field::UINT16 : Field::INT16;
+    case 4:
+      return u ? Field::UINT32 : Field::INT32;
+    default:
+      return u ? Field::UINT64 : Field::INT64;
   }
 }
 
@@ -240,8 +269,8 @@ struct PcdHeader {
   std::vector<Field> fields;  // offsets laid out with SIZE and COUNT
   uint32_t point_step = 0;
   uint64_t width = 0, height = 1, points = 0;
-  std::string data;     // ascii, binary or binary_compressed
-  size_t data_pos = 0;  // the first byte after the DATA line
+  std::string data;      // ascii, binary or binary_compressed
+  size_t data_pos = 0;   // the first byte after the DATA line
   size_t data_line = 0;  // the DATA line's number
   Eigen::Vector4f origin = Eigen::Vector4f::Zero();
   Eigen::Quaternionf orientation = Eigen::Quaternionf::Identity();
@@ -253,7 +282,7 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
   size_t pos = 0;       // start of the next line
   size_t data_pos = 0;  // start of the data, after the DATA line
   bool data_seen = false;
-  int last_rank = -1;   // of the last key, in kPcdKeys
+  int last_rank = -1;  // of the last key, in kPcdKeys
   constexpr size_t kMaxHeaderLines = 64;
   std::vector<std::string_view> words;
   while (pos < file.size()) {
@@ -263,14 +292,15 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
     const std::string_view key = PcdKeyOf(line);
     const std::string where = path + ":" + std::to_string(line_no) + ": ";
     if (data_seen) {
-      if (!PclReadsAsHeader(key)) break;  // PCL's header ends here too
+      if (!PclReadsAsHeader(key)) break;                            // PCL's header ends here too
       if (key[0] == '#' || key.rfind("VERSION", 0) == 0) continue;  // PCL skips these
       return Status::DataLoss(where + "a PCD header line after DATA ('" +
                               std::string(key.substr(0, 20)) + "'), which PCL would read as one");
     }
     if (line_no > kMaxHeaderLines) break;
     if (key.empty()) {
-      return Status::DataLoss(where + "a blank line (spaces, tabs or \\r only) inside the PCD "
+      return Status::DataLoss(where +
+                              "a blank line (spaces, tabs or \\r only) inside the PCD "
                               "header, where PCL's reader stops reading it, before DATA");
     }
     if (key[0] == '#') continue;
@@ -282,15 +312,14 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
     const auto* known = std::find_if(std::begin(kPcdKeys), std::end(kPcdKeys),
                                      [&](const char* k) { return name == k; });
     if (known == std::end(kPcdKeys)) {
-      return Status::DataLoss(where + "not a PCD header line: '" +
-                              std::string(line.substr(0, 60)) + "'");
+      return Status::DataLoss(where + "not a PCD header line: '" + std::string(line.substr(0, 60)) +
+                              "'");
     }
     // PCL reads the lines one after another, each on the state the earlier ones left: a second
     // FIELDS resets the types a TYPE line gave. The format has each key once, in this order.
     const int rank = static_cast<int>(known - std::begin(kPcdKeys));
     if (rank <= last_rank) {
-      return Status::DataLoss(where + "PCD header key " + name + " after " +
-                              kPcdKeys[last_rank] +
+      return Status::DataLoss(where + "PCD header key " + name + " after " + kPcdKeys[last_rank] +
                               " (each key once, in the order VERSION FIELDS SIZE TYPE COUNT "
                               "WIDTH HEIGHT VIEWPOINT POINTS DATA)");
     }
@@ -322,7 +351,8 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
                 std::isfinite(vp[i]);
     }
     if (!numbers) {
-      return Status::DataLoss(path + ": PCD VIEWPOINT is not 7 finite numbers (tx ty tz qw qx "
+      return Status::DataLoss(path +
+                              ": PCD VIEWPOINT is not 7 finite numbers (tx ty tz qw qx "
                               "qy qz)");
     }
     header->origin = Eigen::Vector4f(vp[0], vp[1], vp[2], 0.0f);
@@ -369,9 +399,9 @@ Status ParsePcdHeader(const std::string& path, const std::string& file, PcdHeade
     uint64_t size = 0, n = 1;
     SEMMAP_RETURN_IF_ERROR(count("SIZE", keys["SIZE"][i], 8, &size));
     const std::string& type = keys["TYPE"][i];
-    const bool known = (type == "F" && (size == 4 || size == 8)) ||
-                       ((type == "I" || type == "U") &&
-                        (size == 1 || size == 2 || size == 4 || size == 8));
+    const bool known =
+        (type == "F" && (size == 4 || size == 8)) ||
+        ((type == "I" || type == "U") && (size == 1 || size == 2 || size == 4 || size == 8));
     if (!known) {
       return Status::DataLoss(path + ": PCD field " + std::to_string(i) + " has TYPE '" +
                               type.substr(0, 8) + "' and SIZE " + std::to_string(size) +
@@ -750,8 +780,9 @@ StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions&
   }
 
   const size_t n = static_cast<size_t>(cloud.width) * cloud.height;
-  if (n > 0 && (cloud.point_step == 0 || cloud.row_step < cloud.point_step * uint64_t{cloud.width} ||
-                cloud.data.size() < uint64_t{cloud.row_step} * cloud.height)) {
+  if (n > 0 &&
+      (cloud.point_step == 0 || cloud.row_step < cloud.point_step * uint64_t{cloud.width} ||
+       cloud.data.size() < uint64_t{cloud.row_step} * cloud.height)) {
     return Status::DataLoss(path + ": point data is shorter than " + std::to_string(n) +
                             " points of " + std::to_string(cloud.point_step) + " bytes");
   }
@@ -779,8 +810,8 @@ StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions&
   for (const Field* f : {fx, fy, fz}) {
     if (f->datatype != Field::FLOAT32 && f->datatype != Field::FLOAT64) {
       return Status::DataLoss(path + ": coordinate field '" + f->name +
-                              "' must be float32 or float64 (type " +
-                              std::to_string(f->datatype) + ")");
+                              "' must be float32 or float64 (type " + std::to_string(f->datatype) +
+                              ")");
     }
     SEMMAP_RETURN_IF_ERROR(check_field(f, "coordinate"));
   }
@@ -810,8 +841,8 @@ StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions&
   if (fintensity) scan.intensity.reserve(n);
   for (uint32_t row = 0; row < cloud.height; ++row) {
     for (uint32_t col = 0; col < cloud.width; ++col) {
-      const uint8_t* pt = cloud.data.data() + size_t{row} * cloud.row_step +
-                          size_t{col} * cloud.point_step;
+      const uint8_t* pt =
+          cloud.data.data() + size_t{row} * cloud.row_step + size_t{col} * cloud.point_step;
       const Eigen::Vector3d p(LoadReal(pt + fx->offset, fx->datatype),
                               LoadReal(pt + fy->offset, fy->datatype),
                               LoadReal(pt + fz->offset, fz->datatype));
@@ -822,9 +853,9 @@ StatusOr<Scan> ReadPclFile(const std::string& path, bool ply, const ReadOptions&
       if (flabel) {
         const std::optional<int64_t> v = LoadInteger(pt + flabel->offset, flabel->datatype);
         if (!v || *v < 0 || *v > std::numeric_limits<int32_t>::max()) {
-          return Status::DataLoss(path + ": point " + std::to_string(size_t{row} * cloud.width + col) +
-                                  ": label field '" + flabel->name +
-                                  "' is not an integer in 0..2^31-1");
+          return Status::DataLoss(
+              path + ": point " + std::to_string(size_t{row} * cloud.width + col) +
+              ": label field '" + flabel->name + "' is not an integer in 0..2^31-1");
         }
         scan.raw_labels.push_back(static_cast<int32_t>(*v));
       }

@@ -1839,8 +1839,8 @@ Status RocksDbStore::DeleteMap(const std::string& name) {
 // --- Journal -----------------------------------------------------------------------------------
 
 StatusOr<AppendResult> RocksDbStore::AppendScan(const std::string& map,
-                                                const std::string& client_scan_id,
-                                                const Scan& scan, uint64_t generation) {
+                                                const std::string& client_scan_id, const Scan& scan,
+                                                uint64_t generation) {
   SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   // A MapState is one generation of the name (CreateMap makes a new one), and Run() refuses a

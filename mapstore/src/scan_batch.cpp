@@ -282,7 +282,9 @@ struct BlockRef {
   uint32_t index;  // in the block set
 };
 
-bool Finite(const Eigen::Vector3d& p) { return std::isfinite(p.x()) && std::isfinite(p.y()) && std::isfinite(p.z()); }
+bool Finite(const Eigen::Vector3d& p) {
+  return std::isfinite(p.x()) && std::isfinite(p.y()) && std::isfinite(p.z());
+}
 
 bool InRange(const Eigen::Vector3d& p, double inv_res) {
   const double bound = static_cast<double>(kMaxGlobalIndex);
@@ -375,9 +377,9 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
                                      options.schema.name() + "' has " + std::to_string(nc));
     }
     if (scan.label_probs.size() != n * static_cast<size_t>(nc)) {
-      return Status::InvalidArgument("label_probs holds " + std::to_string(scan.label_probs.size()) +
-                                     " values; expected points x classes = " +
-                                     std::to_string(n * nc));
+      return Status::InvalidArgument(
+          "label_probs holds " + std::to_string(scan.label_probs.size()) +
+          " values; expected points x classes = " + std::to_string(n * nc));
     }
     for (size_t i = 0; i < n; ++i) {
       double sum = 0;
@@ -390,8 +392,7 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
         sum += v;
       }
       if (sum <= 0) {
-        return Status::InvalidArgument("label_probs of point " + std::to_string(i) +
-                                       " sums to 0");
+        return Status::InvalidArgument("label_probs of point " + std::to_string(i) + " sums to 0");
       }
     }
     source = Source::kProbs;
@@ -525,8 +526,8 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
       }
       if (endpoint) {
         // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
-        const GlobalKey g = in_octomap_range(p) ? KeyOf(RoundToFloat(p), inv_res)
-                                                : KeyOf(p, inv_res);
+        const GlobalKey g =
+            in_octomap_range(p) ? KeyOf(RoundToFloat(p), inv_res) : KeyOf(p, inv_res);
         const TileKey t = TileOf(g);
         endpoints.push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
       }

@@ -22,7 +22,8 @@ constexpr uint8_t kTileDataVersion = 1;
 // Centre-of-node key as OctoMap's iterators report it: min corner + half the node's key span
 // (the min corner itself at the finest depth).
 LocalKey NodeKey(const LocalKey& min_corner, int depth) {
-  const uint16_t half = depth == kTreeDepth ? 0 : static_cast<uint16_t>(1u << (kTreeDepth - depth - 1));
+  const uint16_t half =
+      depth == kTreeDepth ? 0 : static_cast<uint16_t>(1u << (kTreeDepth - depth - 1));
   return LocalKey{static_cast<uint16_t>(min_corner.x + half),
                   static_cast<uint16_t>(min_corner.y + half),
                   static_cast<uint16_t>(min_corner.z + half)};
@@ -86,8 +87,8 @@ class MapImpl final : public SemanticMap {
     int d = 0;
     while (d < depth && tile.nodeHasChildren(node)) {
       const int bit = kTreeDepth - 1 - d;
-      const unsigned child = ((key.x >> bit) & 1u) | (((key.y >> bit) & 1u) << 1) |
-                             (((key.z >> bit) & 1u) << 2);
+      const unsigned child =
+          ((key.x >> bit) & 1u) | (((key.y >> bit) & 1u) << 1) | (((key.z >> bit) & 1u) << 2);
       if (!tile.nodeChildExists(node, child)) return nullptr;
       corner = ChildMinCorner(corner, d, child);
       node = tile.getNodeChild(node, child);
@@ -132,9 +133,9 @@ class MapImpl final : public SemanticMap {
     const int64_t span = int64_t{1} << (kTreeDepth - depth);
     auto floor_to = [span](int64_t v) { return FloorDiv(v, span) * span; };
     unknown.size_m = static_cast<double>(span) * res;
-    unknown.center_m = Eigen::Vector3d((floor_to(key.x) + span * 0.5) * res,
-                                       (floor_to(key.y) + span * 0.5) * res,
-                                       (floor_to(key.z) + span * 0.5) * res);
+    unknown.center_m =
+        Eigen::Vector3d((floor_to(key.x) + span * 0.5) * res, (floor_to(key.y) + span * 0.5) * res,
+                        (floor_to(key.z) + span * 0.5) * res);
     if (it == tiles_.end()) return unknown;
     int found = 0;
     LocalKey corner;
@@ -308,8 +309,8 @@ class MapImpl final : public SemanticMap {
       if (p->id[i] == 0xFF) {
         ended = true;
       } else if (ended || p->id[i] >= codec_.num_classes()) {
-        return r->Corrupt("label slot holds class " + std::to_string(p->id[i]) +
-                          " (schema has " + std::to_string(codec_.num_classes()) + ")");
+        return r->Corrupt("label slot holds class " + std::to_string(p->id[i]) + " (schema has " +
+                          std::to_string(codec_.num_classes()) + ")");
       }
     }
     for (int i = 0; i < K; ++i) SEMMAP_RETURN_IF_ERROR(r->U16(&p->q[i]));
@@ -435,9 +436,9 @@ StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) cons
     return Status::OutOfRange("query point is beyond the supported extent of +-" +
                               std::to_string(bound * resolution()) + " m per axis");
   }
-  return DoQuery(GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv),
-                           CoordToIndex(p.z(), inv)},
-                 depth);
+  return DoQuery(
+      GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
+      depth);
 }
 
 Status SemanticMap::ForEachVoxel(const BoxQuery& q,
@@ -483,9 +484,9 @@ Status SemanticMap::TraverseTile(const TileKey& tile,
 StatusOr<std::string> SemanticMap::TileData(const TileKey& tile) const { return DoTileData(tile); }
 
 Status SemanticMap::SetTileData(const TileKey& tile, const std::string& bytes) {
-  return DoSetTileData(tile, bytes).WithContext("tile (" + std::to_string(tile.x) + ", " +
-                                                std::to_string(tile.y) + ", " +
-                                                std::to_string(tile.z) + ")");
+  return DoSetTileData(tile, bytes)
+      .WithContext("tile (" + std::to_string(tile.x) + ", " + std::to_string(tile.y) + ", " +
+                   std::to_string(tile.z) + ")");
 }
 
 MemoryUsage SemanticMap::Memory() const { return DoMemory(); }
@@ -520,7 +521,7 @@ class TreeBuilder : public Tree {
 
 template <class Tree, class SetNode>
 StatusOr<std::unique_ptr<Tree>> BuildOctoMapTree(const SemanticMap& map, const TileKey& tile,
-                                                  SetNode&& set_node) {
+                                                 SetNode&& set_node) {
   auto tree = std::make_unique<TreeBuilder<Tree>>(map.resolution());
   const MapOptions& o = map.options();
   tree->setProbHit(o.prob_hit);
@@ -536,8 +537,8 @@ StatusOr<std::unique_ptr<Tree>> BuildOctoMapTree(const SemanticMap& map, const T
       node = tree->MakeRoot();
     } else {
       const int bit = kTreeDepth - v.depth;  // the key bit that picks this child at its parent
-      const unsigned child = ((v.key.x >> bit) & 1u) | (((v.key.y >> bit) & 1u) << 1) |
-                             (((v.key.z >> bit) & 1u) << 2);
+      const unsigned child =
+          ((v.key.x >> bit) & 1u) | (((v.key.y >> bit) & 1u) << 1) | (((v.key.z >> bit) & 1u) << 2);
       node = tree->createNodeChild(stack[v.depth - 1], child);
     }
     node->setLogOdds(v.log_odds);
@@ -573,9 +574,12 @@ StatusOr<std::unique_ptr<octomap::ColorOcTree>> SemanticMap::TileToColorOcTree(
 
 const char* VoxelStateName(VoxelState s) {
   switch (s) {
-    case VoxelState::kFree: return "free";
-    case VoxelState::kOccupied: return "occupied";
-    case VoxelState::kUnknown: break;
+    case VoxelState::kFree:
+      return "free";
+    case VoxelState::kOccupied:
+      return "occupied";
+    case VoxelState::kUnknown:
+      break;
   }
   return "unknown";
 }

@@ -94,10 +94,10 @@ struct BlockUpdate {
 
 /// Settings a tile needs during a batch.
 struct TileContext {
-  const LabelCodec* codec = nullptr;       // owned by the map
+  const LabelCodec* codec = nullptr;  // owned by the map
   InnerOccupancyRule inner_occupancy = InnerOccupancyRule::kMax;
   InnerLabelRule inner_labels = InnerLabelRule::kProduct;
-  const float* observations = nullptr;     // rows of codec->num_classes()
+  const float* observations = nullptr;  // rows of codec->num_classes()
 };
 
 /// Freed 2 MiB slabs, kept for the next pool that grows, up to kMaxSlabs: a tile built after

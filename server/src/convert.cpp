@@ -117,16 +117,28 @@ StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
   SEMMAP_ASSIGN_OR_RETURN(o.schema, SchemaFromConfigString(c.label_schema()));
   switch (c.fusion()) {
     case v1::FUSION_RULE_UNSPECIFIED:
-    case v1::FUSION_RULE_BAYESIAN: o.fusion = FusionRule::kBayesian; break;
-    case v1::FUSION_RULE_MAX_CONFIDENCE: o.fusion = FusionRule::kMaxConfidence; break;
-    case v1::FUSION_RULE_COUNTING: o.fusion = FusionRule::kCounting; break;
-    default: return Status::InvalidArgument("config.fusion: unknown value");
+    case v1::FUSION_RULE_BAYESIAN:
+      o.fusion = FusionRule::kBayesian;
+      break;
+    case v1::FUSION_RULE_MAX_CONFIDENCE:
+      o.fusion = FusionRule::kMaxConfidence;
+      break;
+    case v1::FUSION_RULE_COUNTING:
+      o.fusion = FusionRule::kCounting;
+      break;
+    default:
+      return Status::InvalidArgument("config.fusion: unknown value");
   }
   switch (c.layout()) {
     case v1::PAYLOAD_LAYOUT_UNSPECIFIED:
-    case v1::PAYLOAD_LAYOUT_TOP_K: o.layout = PayloadLayout::kTopK; break;
-    case v1::PAYLOAD_LAYOUT_FULL: o.layout = PayloadLayout::kFull; break;
-    default: return Status::InvalidArgument("config.layout: unknown value");
+    case v1::PAYLOAD_LAYOUT_TOP_K:
+      o.layout = PayloadLayout::kTopK;
+      break;
+    case v1::PAYLOAD_LAYOUT_FULL:
+      o.layout = PayloadLayout::kFull;
+      break;
+    default:
+      return Status::InvalidArgument("config.layout: unknown value");
   }
   SEMMAP_ASSIGN_OR_RETURN(const uint32_t top_k, SizeField(c.top_k(), 4, 8, "config.top_k"));
   o.top_k = static_cast<int>(top_k);
@@ -137,15 +149,25 @@ StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
   o.max_range_m = c.max_range_m() > 0 ? c.max_range_m() : -1.0;
   switch (c.inner_occupancy()) {
     case v1::INNER_OCCUPANCY_RULE_UNSPECIFIED:
-    case v1::INNER_OCCUPANCY_RULE_MAX: o.inner_occupancy = InnerOccupancyRule::kMax; break;
-    case v1::INNER_OCCUPANCY_RULE_MEAN: o.inner_occupancy = InnerOccupancyRule::kMean; break;
-    default: return Status::InvalidArgument("config.inner_occupancy: unknown value");
+    case v1::INNER_OCCUPANCY_RULE_MAX:
+      o.inner_occupancy = InnerOccupancyRule::kMax;
+      break;
+    case v1::INNER_OCCUPANCY_RULE_MEAN:
+      o.inner_occupancy = InnerOccupancyRule::kMean;
+      break;
+    default:
+      return Status::InvalidArgument("config.inner_occupancy: unknown value");
   }
   switch (c.inner_labels()) {
     case v1::INNER_LABEL_RULE_UNSPECIFIED:
-    case v1::INNER_LABEL_RULE_PRODUCT: o.inner_labels = InnerLabelRule::kProduct; break;
-    case v1::INNER_LABEL_RULE_MAX: o.inner_labels = InnerLabelRule::kMax; break;
-    default: return Status::InvalidArgument("config.inner_labels: unknown value");
+    case v1::INNER_LABEL_RULE_PRODUCT:
+      o.inner_labels = InnerLabelRule::kProduct;
+      break;
+    case v1::INNER_LABEL_RULE_MAX:
+      o.inner_labels = InnerLabelRule::kMax;
+      break;
+    default:
+      return Status::InvalidArgument("config.inner_labels: unknown value");
   }
   Status s = o.Validate();
   if (!s.ok()) return s.WithContext("config");
@@ -192,9 +214,8 @@ void SizesToProto(const MapStoreSizes& s, v1::StoreUsage* out) {
 }
 
 bool IsLost(const StoredMapInfo& info, uint64_t seq) {
-  return std::binary_search(
-      info.lost_scans.begin(), info.lost_scans.end(), LostScan{seq, ""},
-      [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
+  return std::binary_search(info.lost_scans.begin(), info.lost_scans.end(), LostScan{seq, ""},
+                            [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
 }
 
 }  // namespace
@@ -224,9 +245,12 @@ void StoreUsageToProto(const StoreUsage& usage, uint64_t retention_bytes, double
 
 v1::VoxelState VoxelStateToProto(VoxelState s) {
   switch (s) {
-    case VoxelState::kFree: return v1::VOXEL_STATE_FREE;
-    case VoxelState::kOccupied: return v1::VOXEL_STATE_OCCUPIED;
-    case VoxelState::kUnknown: break;
+    case VoxelState::kFree:
+      return v1::VOXEL_STATE_FREE;
+    case VoxelState::kOccupied:
+      return v1::VOXEL_STATE_OCCUPIED;
+    case VoxelState::kUnknown:
+      break;
   }
   return v1::VOXEL_STATE_UNKNOWN;
 }
@@ -272,12 +296,13 @@ Status ScanAssembler::AddHeader(const v1::ScanHeader& h) {
     return Status::InvalidArgument("header.labels: unknown label kind");
   }
   kind_ = h.labels();
-  if (kind_ == v1::LABEL_KIND_PROBABILITIES) scan_.num_classes = static_cast<int>(options_.schema.size());
+  if (kind_ == v1::LABEL_KIND_PROBABILITIES)
+    scan_.num_classes = static_cast<int>(options_.schema.size());
   announced_ = h.num_points();
   if (announced_ > limits_.max_points_per_scan) {
-    return Status::InvalidArgument("header.num_points " + std::to_string(announced_) +
-                                   " exceeds the limit of " +
-                                   std::to_string(limits_.max_points_per_scan) + " points per scan");
+    return Status::InvalidArgument(
+        "header.num_points " + std::to_string(announced_) + " exceeds the limit of " +
+        std::to_string(limits_.max_points_per_scan) + " points per scan");
   }
   scan_.source = client_scan_id_;
   return Status::Ok();
@@ -314,8 +339,9 @@ Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
       SEMMAP_RETURN_IF_ERROR(expect(b.class_ids_size(), n, "class_ids"));
       for (uint32_t id : b.class_ids()) {
         if (id != kNoLabel && id >= nc) {
-          return Status::InvalidArgument("points.class_ids: unknown label id " + std::to_string(id) +
-                                         " (schema '" + options_.schema.name() + "' has ids 0.." +
+          return Status::InvalidArgument("points.class_ids: unknown label id " +
+                                         std::to_string(id) + " (schema '" +
+                                         options_.schema.name() + "' has ids 0.." +
                                          std::to_string(nc - 1) + ", 65535 = none)");
         }
       }
@@ -399,10 +425,17 @@ Status ScanAssembler::AddBlock(const v1::PointBlock& b) {
 uint64_t ScanAssembler::BytesPerPoint() const {
   uint64_t b = sizeof(Eigen::Vector3d);
   switch (kind_) {
-    case v1::LABEL_KIND_CLASS_IDS: b += sizeof(uint16_t); break;
-    case v1::LABEL_KIND_PROBABILITIES: b += sizeof(float) * options_.schema.size(); break;
-    case v1::LABEL_KIND_RAW_CODES: b += sizeof(int32_t); break;
-    default: break;
+    case v1::LABEL_KIND_CLASS_IDS:
+      b += sizeof(uint16_t);
+      break;
+    case v1::LABEL_KIND_PROBABILITIES:
+      b += sizeof(float) * options_.schema.size();
+      break;
+    case v1::LABEL_KIND_RAW_CODES:
+      b += sizeof(int32_t);
+      break;
+    default:
+      break;
   }
   if (has_intensity_.value_or(false)) b += sizeof(float);
   if (has_rgb_.value_or(false)) b += 3;
@@ -444,9 +477,9 @@ Status ScanAssembler::CheckCost() const {
         "the scan would add " + std::string(cost.stopped_early ? "more than " : "about ") +
         std::to_string(cost.map_bytes) + " bytes to the map (its rays cross " +
         std::to_string(cost.cells) + "+ cells of " + std::to_string(kScanCostCellVoxels) +
-        "^3 voxels, " + std::to_string(cost.ray_voxels) +
-        " voxels in all); the limit is " + std::to_string(limits_.max_scan_map_bytes) +
-        " bytes per scan (--max-scan-map-bytes)" + farthest);
+        "^3 voxels, " + std::to_string(cost.ray_voxels) + " voxels in all); the limit is " +
+        std::to_string(limits_.max_scan_map_bytes) + " bytes per scan (--max-scan-map-bytes)" +
+        farthest);
   }
   return Status::Ok();
 }

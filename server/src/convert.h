@@ -20,7 +20,7 @@ namespace v1 = ::semmap::v1;
 
 /// Limits of one IngestScan call.
 struct IngestLimits {
-  size_t max_points_per_block = 1 << 18;   // 262,144 points (3 MiB of float xyz)
+  size_t max_points_per_block = 1 << 18;  // 262,144 points (3 MiB of float xyz)
   size_t max_points_per_scan = 4'000'000;
   size_t max_client_scan_id = 256;
   /// The cost one scan may have (EstimateScanCost): voxels its rays cross, bytes it may add.

@@ -242,8 +242,8 @@ std::vector<std::shared_ptr<MapEntry>> MapRegistry::List() const {
 }
 
 Status MapRegistry::QueueFull() const {
-  return Status::ResourceExhausted("the ingest queue is full (" + std::to_string(queued_) +
-                                   " of " + std::to_string(options_.queue_capacity) +
+  return Status::ResourceExhausted("the ingest queue is full (" + std::to_string(queued_) + " of " +
+                                   std::to_string(options_.queue_capacity) +
                                    " scans waiting to be integrated, --queue-capacity); retry "
                                    "after about 500 ms");
 }
@@ -308,8 +308,7 @@ StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entr
   return r;
 }
 
-StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& entry,
-                                             uint64_t seq) {
+StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& entry, uint64_t seq) {
   {
     std::lock_guard<std::mutex> s(entry->state_mu);
     auto it = entry->recent_states.find(seq);
@@ -478,17 +477,20 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     entry->integrated_seq = PastLostScans(*entry, item.seq);
     if (failed) ++entry->failed;
     for (const TileKey& t : stats.tiles_touched) entry->dirty_tiles.insert(t);
-    if (entry->uncheckpointed.empty()) entry->first_uncheckpointed = std::chrono::steady_clock::now();
+    if (entry->uncheckpointed.empty())
+      entry->first_uncheckpointed = std::chrono::steady_clock::now();
     entry->uncheckpointed.push_back({item.seq, state});
     entry->recent_states[item.seq] = state;
     entry->recent_changes.push_back({item.seq, state, stats.tiles_touched});
-    if (entry->recent_changes.size() > MapEntry::kMaxRecentChanges) entry->recent_changes.pop_front();
+    if (entry->recent_changes.size() > MapEntry::kMaxRecentChanges)
+      entry->recent_changes.pop_front();
     const double age = std::chrono::duration<double>(std::chrono::steady_clock::now() -
                                                      entry->first_uncheckpointed)
                            .count();
-    checkpoint = checkpoint ||
-                 static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
-                 age >= options_.checkpoint_interval_s;
+    checkpoint =
+        checkpoint ||
+        static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
+        age >= options_.checkpoint_interval_s;
   }
   if (checkpoint) {
     Status s = Checkpoint(entry);
@@ -558,9 +560,10 @@ void MapRegistry::ApplyRetention(const MapEntry& entry) {
   const auto t0 = std::chrono::steady_clock::now();
   auto pruned = store_->PruneJournal(entry.name, r);
   if (!pruned.ok()) {
-    spdlog::warn("map '{}': journal retention failed (the raw scans stay until the next "
-                 "checkpoint): {}",
-                 entry.name, pruned.status().ToString());
+    spdlog::warn(
+        "map '{}': journal retention failed (the raw scans stay until the next "
+        "checkpoint): {}",
+        entry.name, pruned.status().ToString());
     return;
   }
   if (pruned->scans > 0) {

@@ -60,9 +60,9 @@ struct MapEntry {
   uint64_t map_seq = 0;
 
   mutable std::mutex state_mu;
-  std::condition_variable changed;   // signalled when a scan is integrated or fails
-  uint64_t acked_seq = 0;            // highest journaled sequence number
-  uint64_t integrated_seq = 0;       // highest sequence number applied to `map` (or failed)
+  std::condition_variable changed;  // signalled when a scan is integrated or fails
+  uint64_t acked_seq = 0;           // highest journaled sequence number
+  uint64_t integrated_seq = 0;      // highest sequence number applied to `map` (or failed)
   // Scans that failed: the store's count at Open (StoredMapInfo::scans_failed) plus those failed
   // since.
   uint64_t failed = 0;
@@ -72,7 +72,7 @@ struct MapEntry {
     uint64_t bytes = 0;                // of `scan`, counted in the registry's queued bytes
   };
   std::deque<Pending> queue;
-  bool busy = false;                 // a worker holds this map
+  bool busy = false;  // a worker holds this map
   bool deleted = false;
   // Integrated since the last checkpoint.
   std::set<TileKey> dirty_tiles;
@@ -182,7 +182,7 @@ class MapRegistry {
   Status RebuildMap(MapEntry& entry);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
 
-  MapStore* store_;  // not owned
+  MapStore* store_;     // not owned
   ModelStore* models_;  // not owned
   RegistryOptions options_;
 

@@ -274,8 +274,8 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
       return grpc::Status(grpc::StatusCode::CANCELLED, "the client cancelled the scan");
     }
     if (chunk.has_header()) return ToGrpcStatus(assembler.AddHeader(chunk.header()));
-    const uint64_t values = static_cast<uint64_t>(
-        std::max(chunk.points().xyz_size(), chunk.points().xyz_f64_size()));
+    const uint64_t values =
+        static_cast<uint64_t>(std::max(chunk.points().xyz_size(), chunk.points().xyz_f64_size()));
     s = bytes.GrowTo((assembler.points_received() + values / 3) * assembler.BytesPerPoint(),
                      &retryable);
     if (!s.ok()) return Refused(ctx, s, retryable);
@@ -351,8 +351,12 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
   resp->set_seq(seq);
   resp->set_client_scan_id(req->client_scan_id());
   switch (state->status) {
-    case ScanStatus::kQueued: resp->set_state(v1::ScanStatus::STATE_QUEUED); break;
-    case ScanStatus::kIntegrated: resp->set_state(v1::ScanStatus::STATE_INTEGRATED); break;
+    case ScanStatus::kQueued:
+      resp->set_state(v1::ScanStatus::STATE_QUEUED);
+      break;
+    case ScanStatus::kIntegrated:
+      resp->set_state(v1::ScanStatus::STATE_INTEGRATED);
+      break;
     case ScanStatus::kFailed:
       resp->set_state(v1::ScanStatus::STATE_FAILED);
       resp->set_failure_reason(state->reason);
@@ -464,7 +468,8 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kQueryRegion, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&region_slots_);
-  if (!slot.held()) return Refused(ctx, NoFreeSlot("QueryRegion", region_slots_, "--max-concurrent-region"), true);
+  if (!slot.held())
+    return Refused(ctx, NoFreeSlot("QueryRegion", region_slots_, "--max-concurrent-region"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
@@ -527,7 +532,8 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kExportMap, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&export_slots_);
-  if (!slot.held()) return Refused(ctx, NoFreeSlot("ExportMap", export_slots_, "--max-concurrent-export"), true);
+  if (!slot.held())
+    return Refused(ctx, NoFreeSlot("ExportMap", export_slots_, "--max-concurrent-export"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
@@ -556,11 +562,20 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
     } else {
       ExportFormat f;
       switch (req->format()) {
-        case v1::EXPORT_FORMAT_BT: f = ExportFormat::kBt; break;
-        case v1::EXPORT_FORMAT_COLOR_OT: f = ExportFormat::kColorOt; break;
-        case v1::EXPORT_FORMAT_PLY: f = ExportFormat::kPly; break;
-        case v1::EXPORT_FORMAT_PCD: f = ExportFormat::kPcd; break;
-        default: return Invalid("format must be one of BT, COLOR_OT, PLY, PCD, SMAP");
+        case v1::EXPORT_FORMAT_BT:
+          f = ExportFormat::kBt;
+          break;
+        case v1::EXPORT_FORMAT_COLOR_OT:
+          f = ExportFormat::kColorOt;
+          break;
+        case v1::EXPORT_FORMAT_PLY:
+          f = ExportFormat::kPly;
+          break;
+        case v1::EXPORT_FORMAT_PCD:
+          f = ExportFormat::kPcd;
+          break;
+        default:
+          return Invalid("format must be one of BT, COLOR_OT, PLY, PCD, SMAP");
       }
       static const char* kExt[] = {".bt", ".ot", ".ply", ".pcd"};
       ExportOptions eo;
@@ -604,9 +619,8 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
   MapEntry& e = **entry;
   uint64_t next = req->after_seq() + 1;
   auto lost = [&e](uint64_t seq) {
-    return std::binary_search(
-        e.lost_scans.begin(), e.lost_scans.end(), LostScan{seq, ""},
-        [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
+    return std::binary_search(e.lost_scans.begin(), e.lost_scans.end(), LostScan{seq, ""},
+                              [](const LostScan& a, const LostScan& b) { return a.seq < b.seq; });
   };
   while (!ctx->IsCancelled() && !shutting_down_) {
     // The in-memory feed holds the events of the last kMaxRecentChanges scans integrated since
@@ -629,9 +643,8 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
         if (state.status().code() == StatusCode::kNotFound) {
           // Only where the journal holds nothing any more: no store removes states today.
           return grpc::Status(grpc::StatusCode::OUT_OF_RANGE,
-                              "after_seq " + std::to_string(req->after_seq()) + ": map '" +
-                                  e.name + "' no longer holds the state of scan " +
-                                  std::to_string(next) +
+                              "after_seq " + std::to_string(req->after_seq()) + ": map '" + e.name +
+                                  "' no longer holds the state of scan " + std::to_string(next) +
                                   "; the oldest event available is for sequence number " +
                                   std::to_string(from_memory) +
                                   "; read the map again (ExportMap, QueryRegion) and watch from "
@@ -669,7 +682,7 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
       v1::MapEvent ev;
       ev.set_seq(c.seq);
       ev.set_state(c.state.status == ScanStatus::kIntegrated ? v1::ScanStatus::STATE_INTEGRATED
-                                                            : v1::ScanStatus::STATE_FAILED);
+                                                             : v1::ScanStatus::STATE_FAILED);
       for (const TileKey& t : c.tiles) {
         ev.add_changed_tiles(t.x);
         ev.add_changed_tiles(t.y);
@@ -691,9 +704,13 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
     return denied;
   }
   const SlotHold slot(&traversable_slots_);
-  if (!slot.held()) return Refused(ctx, NoFreeSlot("ExtractTraversable", traversable_slots_, "--max-concurrent-traversable"), true);
-  return ServeExtractTraversable(registry_, limits_.max_region_page,
-                                 [this] { return shutting_down_.load(); }, ctx, req, writer);
+  if (!slot.held())
+    return Refused(
+        ctx, NoFreeSlot("ExtractTraversable", traversable_slots_, "--max-concurrent-traversable"),
+        true);
+  return ServeExtractTraversable(
+      registry_, limits_.max_region_page, [this] { return shutting_down_.load(); }, ctx, req,
+      writer);
 }
 
 grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPathRequest* req,
@@ -702,7 +719,8 @@ grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPa
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kPlanPath, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&plan_slots_);
-  if (!slot.held()) return Refused(ctx, NoFreeSlot("PlanPath", plan_slots_, "--max-concurrent-plan"), true);
+  if (!slot.held())
+    return Refused(ctx, NoFreeSlot("PlanPath", plan_slots_, "--max-concurrent-plan"), true);
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
@@ -725,10 +743,11 @@ grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kUploadModel, ""); !denied.ok()) return denied;
   const SlotHold slot(&upload_slots_);
-  if (!slot.held()) return Refused(ctx, NoFreeSlot("UploadModel", upload_slots_, "--max-concurrent-upload"), true);
+  if (!slot.held())
+    return Refused(ctx, NoFreeSlot("UploadModel", upload_slots_, "--max-concurrent-upload"), true);
   ModelSummary stored;
-  grpc::Status s = ReceiveModel(registry_->models(), limits_.classify, Admission(), ctx, reader,
-                                &stored);
+  grpc::Status s =
+      ReceiveModel(registry_->models(), limits_.classify, Admission(), ctx, reader, &stored);
   if (!s.ok()) return s;
   FillModelInfo(stored, resp);
   return grpc::Status::OK;
@@ -779,8 +798,8 @@ grpc::Status MapServiceImpl::ClassifyScan(
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kClassifyScan, ""); !denied.ok()) return denied;
-  return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, Admission(), ctx,
-                           stream);
+  return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, Admission(),
+                           ctx, stream);
 }
 
 }  // namespace semmap::server

@@ -128,7 +128,7 @@ class MapServiceImpl final : public v1::MapService::Service {
   std::atomic<bool> shutting_down_{false};
   std::mutex calls_mu_;
   std::condition_variable calls_cv_;
-  int calls_ = 0;  // handlers running
+  int calls_ = 0;        // handlers running
   ByteBudget inflight_;  // bytes held by the bodies of the calls in flight
   StreamWatchdog watchdog_;
   CallSlots classify_slots_, ingest_slots_, plan_slots_, traversable_slots_, region_slots_,

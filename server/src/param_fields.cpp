@@ -25,13 +25,27 @@ bool ParamFieldValue(const google::protobuf::Message& msg,
   const google::protobuf::Reflection* r = msg.GetReflection();
   *is_number = true;
   switch (field->cpp_type()) {
-    case F::CPPTYPE_DOUBLE: *number = r->GetDouble(msg, field); break;
-    case F::CPPTYPE_FLOAT: *number = r->GetFloat(msg, field); break;
-    case F::CPPTYPE_INT32: *number = r->GetInt32(msg, field); break;
-    case F::CPPTYPE_UINT32: *number = r->GetUInt32(msg, field); break;
-    case F::CPPTYPE_INT64: *number = static_cast<double>(r->GetInt64(msg, field)); break;
-    case F::CPPTYPE_UINT64: *number = static_cast<double>(r->GetUInt64(msg, field)); break;
-    case F::CPPTYPE_BOOL: *number = r->GetBool(msg, field) ? 1 : 0; break;
+    case F::CPPTYPE_DOUBLE:
+      *number = r->GetDouble(msg, field);
+      break;
+    case F::CPPTYPE_FLOAT:
+      *number = r->GetFloat(msg, field);
+      break;
+    case F::CPPTYPE_INT32:
+      *number = r->GetInt32(msg, field);
+      break;
+    case F::CPPTYPE_UINT32:
+      *number = r->GetUInt32(msg, field);
+      break;
+    case F::CPPTYPE_INT64:
+      *number = static_cast<double>(r->GetInt64(msg, field));
+      break;
+    case F::CPPTYPE_UINT64:
+      *number = static_cast<double>(r->GetUInt64(msg, field));
+      break;
+    case F::CPPTYPE_BOOL:
+      *number = r->GetBool(msg, field) ? 1 : 0;
+      break;
     case F::CPPTYPE_STRING:
       *is_number = false;
       *text = r->GetString(msg, field);
@@ -46,7 +60,8 @@ bool ParamFieldValue(const google::protobuf::Message& msg,
       *text = name;
       return true;
     }
-    default: return false;
+    default:
+      return false;
   }
   *text = ShortestNumberText(*number);
   return true;

@@ -2,8 +2,8 @@
 //   semmapd --listen HOST:PORT --data-dir DIR [--config FILE.json] [--workers N] ...
 // SIGTERM / SIGINT: stop accepting, let in-flight calls finish within the grace period,
 // checkpoint, exit 0.
-#include <CLI/CLI.hpp>
 #include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
 
 #include <csignal>
 #include <iostream>

@@ -33,7 +33,8 @@ Status ServerOptions::Validate() const {
   }
   // A full block of float xyz plus labels must fit one message.
   if (static_cast<int64_t>(max_points_per_block) * 40 > max_receive_message_bytes) {
-    return Status::InvalidArgument("max_points_per_block x 40 bytes exceeds max_receive_message_bytes");
+    return Status::InvalidArgument(
+        "max_points_per_block x 40 bytes exceeds max_receive_message_bytes");
   }
   if (max_stream_bytes > max_inflight_bytes) {
     return Status::InvalidArgument("max_stream_bytes must be <= max_inflight_bytes");
@@ -86,9 +87,9 @@ class ServerImpl final : public Server {
     }
     if (!o.auth_tokens_file.empty()) {
       SEMMAP_ASSIGN_OR_RETURN(self->auth_, Authorizer::Load(o.auth_tokens_file));
-      spdlog::info(
-          "tokens required: {} token(s) from {}{}", self->auth_->size(), o.auth_tokens_file,
-          o.tls_cert.empty() ? " (without TLS they travel in plaintext)" : "");
+      spdlog::info("tokens required: {} token(s) from {}{}", self->auth_->size(),
+                   o.auth_tokens_file,
+                   o.tls_cert.empty() ? " (without TLS they travel in plaintext)" : "");
     }
     if (!IsLoopbackListenAddress(o.listen) && (o.tls_cert.empty() || o.auth_tokens_file.empty())) {
       // Validate let this through only with --insecure.
@@ -119,9 +120,8 @@ class ServerImpl final : public Server {
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));
-    self->service_ =
-        std::make_unique<MapServiceImpl>(self->registry_.get(), ServiceLimitsOf(o),
-                                         self->auth_.get());
+    self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), ServiceLimitsOf(o),
+                                                      self->auth_.get());
 
     grpc::EnableDefaultHealthCheckService(true);
     grpc::reflection::InitProtoReflectionServerBuilderPlugin();
@@ -182,9 +182,9 @@ class ServerImpl final : public Server {
       health_ready_ = false;  // NOT_SERVING from here on, whatever the store reports
       grpc_->GetHealthCheckService()->SetServingStatus(false);
     }
-    const auto deadline = std::chrono::system_clock::now() +
-                          std::chrono::milliseconds(
-                              static_cast<int64_t>(options_.shutdown_grace_s * 1000));
+    const auto deadline =
+        std::chrono::system_clock::now() +
+        std::chrono::milliseconds(static_cast<int64_t>(options_.shutdown_grace_s * 1000));
     // In-flight calls get the grace period to finish while new ones are refused with
     // UNAVAILABLE by the handlers (a precise status, where gRPC's own shutdown would cancel
     // them); then gRPC stops listening and cancels whatever still runs.

@@ -12,7 +12,8 @@
 namespace semmap::server {
 
 void AddServerFlags(CLI::App& app, ServerOptions* o) {
-  app.set_config("--config", "", "TOML config file: the flags' long names as keys (data-dir = \"...\")");
+  app.set_config("--config", "",
+                 "TOML config file: the flags' long names as keys (data-dir = \"...\")");
   app.config_formatter(std::make_shared<CLI::ConfigTOML>());
   AddParamFlags(app, ServerParams(), o);
   app.get_option("--data-dir")->required();

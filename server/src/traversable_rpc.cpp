@@ -68,7 +68,8 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
                                      grpc::ServerWriter<v1::TraversablePage>* writer) {
   auto entry = registry->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
-  auto page_size = SizeField(req->page_size(), 10'000, static_cast<uint32_t>(max_page), "page_size");
+  auto page_size =
+      SizeField(req->page_size(), 10'000, static_cast<uint32_t>(max_page), "page_size");
   if (!page_size.ok()) return ToGrpcStatus(page_size.status());
   const int page = static_cast<int>(*page_size);
   auto request = TraversableRequestFromProto(*req);

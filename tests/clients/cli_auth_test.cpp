@@ -148,8 +148,8 @@ TEST_F(CliAuthTest, OnlineCommandsTakeTokenAndTlsCaFlags) {
   EXPECT_EQ(st["health"], "SERVING");
   // The whole store's size counts every map: for a token that may read them all only.
   EXPECT_TRUE(st.contains("store")) << st.dump();
-  EXPECT_FALSE(RunJson({"status", "--server", server_, "--tls-ca", pki_.ca, "--token",
-                        kWriterToken, "--json"})
+  EXPECT_FALSE(RunJson({"status", "--server", server_, "--tls-ca", pki_.ca, "--token", kWriterToken,
+                        "--json"})
                    .contains("store"));
   EXPECT_TRUE(RunJson({"maps", "delete", "--server", server_, "--tls-ca", pki_.ca, "--token",
                        kRootToken, "field-1", "--json"})

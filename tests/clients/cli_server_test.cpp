@@ -364,8 +364,7 @@ TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent
   ASSERT_EQ(info_text.exit_code, 0) << info_text.err;
   EXPECT_NE(info_text.out.find("store        journal 1 raw scan(s)"), std::string::npos)
       << info_text.out;
-  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"],
-            map_store);
+  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"], map_store);
 }
 
 TEST_F(CliServerTest, UnknownMapAndBadArgumentsFailWithTheRightCode) {
@@ -418,8 +417,8 @@ TEST_F(CliServerTest, IngestRetriesWhenTheQueueIsFullAndSplitsBlocksToTheServers
            << " 0\n";
     }
     WriteFile("slow.xyz", slow.str());
-    const json ack = RunJson({"ingest", "--server", server_, "--map", "slow", "--origin",
-                              "0,0,1.5", Path("slow.xyz"), "--json"});
+    const json ack = RunJson({"ingest", "--server", server_, "--map", "slow", "--origin", "0,0,1.5",
+                              Path("slow.xyz"), "--json"});
     ASSERT_EQ(ack["scans"][0]["seq"], 1);
   }
   std::vector<pid_t> pids;

@@ -454,8 +454,7 @@ TEST_F(CliTest, DemoRunsThePipelineAndItsLabelsMatchTheScene) {
   EXPECT_EQ(r.out.rfind("[scene] ", 0), 0u) << r.out;
   EXPECT_NE(r.out.find("3 LIDAR sweeps"), std::string::npos) << r.out;
   // The map came through the embedded server (ExportMap) and equals the one built offline.
-  EXPECT_NE(r.out.find("identical to the map built offline from the same scans"),
-            std::string::npos)
+  EXPECT_NE(r.out.find("identical to the map built offline from the same scans"), std::string::npos)
       << r.out;
   EXPECT_NE(r.out.find("[ingest] 3 scans acknowledged"), std::string::npos) << r.out;
   EXPECT_NE(r.out.find("[map] 3 scans integrated"), std::string::npos) << r.out;

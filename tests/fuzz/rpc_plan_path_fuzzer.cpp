@@ -19,8 +19,8 @@
 #include <Eigen/Geometry>
 
 #include "fuzz_util.h"
-#include "semmap/planning/planner.h"
 #include "rpc_harness.h"
+#include "semmap/planning/planner.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using semmap::fuzz::Check;
@@ -47,7 +47,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     }
     const Eigen::Vector3d cells = (box.sizes() / 0.2).array() + 1.0;
     const double n = cells.prod();
-    if (std::isfinite(n) && n > 1e6 && n <= static_cast<double>(semmap::planning::kMaxFlyingCells)) {
+    if (std::isfinite(n) && n > 1e6 &&
+        n <= static_cast<double>(semmap::planning::kMaxFlyingCells)) {
       return -1;
     }
   }

@@ -70,9 +70,9 @@ bool AllFinite(const Scan& scan) {
 // ---- format names ---------------------------------------------------------------------------
 
 TEST(ReaderFormatTest, NamesRoundTripAndUnknownNameIsInvalid) {
-  for (ScanFormat f : {ScanFormat::kAuto, ScanFormat::kPcd, ScanFormat::kPly,
-                       ScanFormat::kOaklandXyzLabelConf, ScanFormat::kKittiBin,
-                       ScanFormat::kXyzText, ScanFormat::k3dtk}) {
+  for (ScanFormat f :
+       {ScanFormat::kAuto, ScanFormat::kPcd, ScanFormat::kPly, ScanFormat::kOaklandXyzLabelConf,
+        ScanFormat::kKittiBin, ScanFormat::kXyzText, ScanFormat::k3dtk}) {
     auto back = ScanFormatFromName(ScanFormatName(f));
     ASSERT_TRUE(back.ok()) << ScanFormatName(f);
     EXPECT_EQ(*back, f);
@@ -553,7 +553,8 @@ TEST(PcdReaderTest, AsciiBodyWithAPointThatIsNotOneIsDataLossNamingTheLine) {
       "VERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 2\nTYPE F F F U\nCOUNT 1 1 1 1\nWIDTH 2\n"
       "HEIGHT 1\nPOINTS 2\nDATA ascii\n";
   const std::vector<PcdCase> cases = {
-      {"comment", "# note\n1 2 3 4\n5 6 7 8\n", ":10: a PCD point of 2 values where the fields have 4"},
+      {"comment", "# note\n1 2 3 4\n5 6 7 8\n",
+       ":10: a PCD point of 2 values where the fields have 4"},
       {"word", "1 2 3 4\n5 six 7 8\n", ":11: value 2 ('six') of field 'y'"},
       {"range", "1 2 3 4\n5 6 7 70000\n", "value 4 ('70000') of field 'label'"},
       {"fraction", "1 2 3 4.5\n5 6 7 8\n", "value 4 ('4.5')"},
@@ -580,16 +581,18 @@ TEST(PcdReaderTest, HeaderThatPclWouldReadDifferentlyIsDataLossNamingTheLine) {
   const std::vector<PcdCase> cases = {
       {"cr", "\r\n" + fields + tail, ":1: a blank line"},
       {"spaces", "VERSION 0.7\n" + fields + "  \t \n" + tail, ":5: a blank line"},
-      {"vtab", "VERSION 0.7\nFIELDS x\vy z\nSIZE 4 4 4\nTYPE F F F\n" + tail,
-       ":2: a vertical tab"},
-      {"order", "VERSION 0.7\n" + fields + "POINTS 2\nWIDTH 2\nHEIGHT 1\nDATA ascii\n1 2 3\n4 5 6\n",
+      {"vtab", "VERSION 0.7\nFIELDS x\vy z\nSIZE 4 4 4\nTYPE F F F\n" + tail, ":2: a vertical tab"},
+      {"order",
+       "VERSION 0.7\n" + fields + "POINTS 2\nWIDTH 2\nHEIGHT 1\nDATA ascii\n1 2 3\n4 5 6\n",
        ":6: PCD header key WIDTH after POINTS"},
       {"twice", "VERSION 0.7\n" + fields + "FIELDS x y z\n" + tail, "key FIELDS after TYPE"},
-      {"after_data", "VERSION 0.7\n" + fields + tail.substr(0, tail.find("1 2 3")) +
-                         "# note\nPOINTS 9\n1 2 3\n4 5 6\n",
+      {"after_data",
+       "VERSION 0.7\n" + fields + tail.substr(0, tail.find("1 2 3")) +
+           "# note\nPOINTS 9\n1 2 3\n4 5 6\n",
        ":10: a PCD header line after DATA ('POINTS')"},
-      {"viewpoint", "VERSION 0.7\n" + fields + "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 nan 1 0 0 0\n" +
-                        "POINTS 2\nDATA ascii\n1 2 3\n4 5 6\n",
+      {"viewpoint",
+       "VERSION 0.7\n" + fields + "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 nan 1 0 0 0\n" +
+           "POINTS 2\nDATA ascii\n1 2 3\n4 5 6\n",
        "VIEWPOINT is not 7 finite numbers"},
       {"count0", "VERSION 0.7\n" + fields + "COUNT 1 0 1\n" + tail, "field 1 has COUNT 0"},
   };
@@ -602,8 +605,9 @@ TEST(PcdReaderTest, HeaderThatPclWouldReadDifferentlyIsDataLossNamingTheLine) {
   ASSERT_EQ(ok->points.size(), 2u);
   EXPECT_EQ(ok->points[1].z(), 6.0);
   // The fuzzer's input (the repository's corpus), when the source tree is at hand.
-  std::ifstream in(std::string(SEMMAP_SOURCE_DIR) + "/tests/fuzz/corpus/pcd/regress-blank-header-line",
-                   std::ios::binary);
+  std::ifstream in(
+      std::string(SEMMAP_SOURCE_DIR) + "/tests/fuzz/corpus/pcd/regress-blank-header-line",
+      std::ios::binary);
   if (in) {
     std::stringstream ss;
     ss << in.rdbuf();
@@ -796,8 +800,7 @@ TEST(ThreeDtkReaderTest, MalformedScanPoseAndFramesAreDataLoss) {
   EXPECT_EQ(Read3dtkPoseFile(pose).status().code(), StatusCode::kDataLoss);
   const std::string frames = WriteFile(dir + "/f.frames", "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0\n");
   EXPECT_TRUE(Contains(Read3dtkFrames(frames).status().message(), frames + ":1:"));
-  const std::string sheared =
-      WriteFile(dir + "/g.frames", "1 0 0 0 0.5 1 0 0 0 0 1 0 0 0 0 1\n");
+  const std::string sheared = WriteFile(dir + "/g.frames", "1 0 0 0 0.5 1 0 0 0 0 1 0 0 0 0 1\n");
   EXPECT_EQ(Read3dtkFrames(sheared).status().code(), StatusCode::kDataLoss);
 }
 
@@ -983,9 +986,8 @@ TEST(IsprsReaderRealDataTest, Samp11KeepsTheStoredUtmCoordinatesExactly) {
   std::memcpy(&raw, bytes.data() + at + data_tag.size() + 4, 4);
   ASSERT_EQ(raw, n * 12);
   std::vector<uint8_t> soa(raw);
-  ASSERT_TRUE(LzfDecompress(reinterpret_cast<const uint8_t*>(bytes.data()) + at +
-                                data_tag.size() + 8,
-                            compressed, &soa));
+  ASSERT_TRUE(LzfDecompress(
+      reinterpret_cast<const uint8_t*>(bytes.data()) + at + data_tag.size() + 8, compressed, &soa));
   auto field = [&](int f, size_t i) {
     float v;
     std::memcpy(&v, soa.data() + (f * n + i) * 4, 4);

@@ -81,8 +81,7 @@ TEST(RealDataMapTest, ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly) {
     octomap::Pointcloud pc;
     for (size_t i = 0; i < scan.size(); ++i) {
       const Eigen::Vector3d p = scan.WorldPoint(i);
-      pc.push_back(static_cast<float>(p.x()), static_cast<float>(p.y()),
-                   static_cast<float>(p.z()));
+      pc.push_back(static_cast<float>(p.x()), static_cast<float>(p.y()), static_cast<float>(p.z()));
     }
     const Eigen::Vector3d o = *scan.SensorOrigin();
     ref.insertPointCloud(pc, octomap::point3d(o.x(), o.y(), o.z()), 30.0);

@@ -11,9 +11,8 @@ namespace semmap {
 namespace {
 
 LabelSchema ThreeClasses() {
-  auto s = LabelSchema::Create("abc", {{0, "a", {255, 0, 0}, {}},
-                                       {1, "b", {0, 255, 0}, {}},
-                                       {2, "c", {0, 0, 255}, {}}});
+  auto s = LabelSchema::Create(
+      "abc", {{0, "a", {255, 0, 0}, {}}, {1, "b", {0, 255, 0}, {}}, {2, "c", {0, 0, 255}, {}}});
   EXPECT_TRUE(s.ok()) << s.status().ToString();
   return *s;
 }
@@ -374,12 +373,14 @@ TEST_P(SemanticMapLayoutTest, BoxIterationFiltersByClassProbabilityAndState) {
   q.class_id = 2;
   q.min_class_prob = 0.5;
   size_t n = 0;
-  ASSERT_TRUE(map->ForEachVoxel(q, [&](const VoxelInfo& v) {
-                   EXPECT_EQ(v.state, VoxelState::kOccupied);
-                   EXPECT_GE(v.probs[2], 0.5f);
-                   ++n;
-                   return true;
-                 }).ok());
+  ASSERT_TRUE(map->ForEachVoxel(q,
+                                [&](const VoxelInfo& v) {
+                                  EXPECT_EQ(v.state, VoxelState::kOccupied);
+                                  EXPECT_GE(v.probs[2], 0.5f);
+                                  ++n;
+                                  return true;
+                                })
+                  .ok());
   EXPECT_GT(n, 100u);
   q.min_m.x() = 7;
   EXPECT_EQ(map->ForEachVoxel(q, [](const VoxelInfo&) { return true; }).code(),
@@ -415,18 +416,20 @@ TEST(SemanticMapTest, TopKWithEnoughSlotsEqualsFullLayout) {
   q.min_m = Eigen::Vector3d(-6, -6, -6);
   q.max_m = Eigen::Vector3d(6, 6, 6);
   q.want_free = false;
-  ASSERT_TRUE(full->ForEachVoxel(q, [&](const VoxelInfo& v) {
-                    auto t = topk->Query(v.center_m);
-                    EXPECT_EQ(t->state, v.state);
-                    EXPECT_EQ(t->has_labels(), v.has_labels());
-                    if (v.has_labels() && t->has_labels()) {
-                      for (size_t k = 0; k < v.probs.size(); ++k) {
-                        EXPECT_NEAR(t->probs[k], v.probs[k], 5e-3);
-                      }
-                    }
-                    ++compared;
-                    return true;
-                  }).ok());
+  ASSERT_TRUE(full->ForEachVoxel(q,
+                                 [&](const VoxelInfo& v) {
+                                   auto t = topk->Query(v.center_m);
+                                   EXPECT_EQ(t->state, v.state);
+                                   EXPECT_EQ(t->has_labels(), v.has_labels());
+                                   if (v.has_labels() && t->has_labels()) {
+                                     for (size_t k = 0; k < v.probs.size(); ++k) {
+                                       EXPECT_NEAR(t->probs[k], v.probs[k], 5e-3);
+                                     }
+                                   }
+                                   ++compared;
+                                   return true;
+                                 })
+                  .ok());
   EXPECT_GT(compared, 1000u);
 }
 
@@ -561,10 +564,12 @@ TEST_P(SemanticMapLayoutTest, BoxQueryCrossesTileBorders) {
   q.min_m = Eigen::Vector3d(border - 1, -1, -1);
   q.max_m = Eigen::Vector3d(border + 1, 1, 1);
   std::vector<int> classes;
-  ASSERT_TRUE(map->ForEachVoxel(q, [&](const VoxelInfo& v) {
-                   classes.push_back(v.argmax);
-                   return true;
-                 }).ok());
+  ASSERT_TRUE(map->ForEachVoxel(q,
+                                [&](const VoxelInfo& v) {
+                                  classes.push_back(v.argmax);
+                                  return true;
+                                })
+                  .ok());
   ASSERT_EQ(classes.size(), 2u);
   EXPECT_EQ(classes[0] + classes[1], 1);
 }

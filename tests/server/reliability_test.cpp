@@ -274,7 +274,6 @@ void ComeBackAfterPowerCut(FaultFs& fs) {
   fs.Reset();
 }
 
-
 // What a cutting call (FaultFs::cut_at) changed, for the test's summary: the journal and tile
 // checkpoints go through RocksDB's write-ahead log, flushes write tables, the catalog is the
 // store's own file.

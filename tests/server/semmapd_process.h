@@ -120,8 +120,7 @@ class Semmapd {
 };
 
 /// GetMap of a server process, with a deadline (a test of a process never waits forever).
-inline grpc::Status GetMap(v1::MapService::Stub* stub, const std::string& name,
-                           v1::MapInfo* info) {
+inline grpc::Status GetMap(v1::MapService::Stub* stub, const std::string& name, v1::MapInfo* info) {
   v1::GetMapRequest req;
   req.set_name(name);
   grpc::ClientContext ctx;

@@ -426,8 +426,8 @@ TEST(PairwiseCrf, PottsEdgesLeaveAHomogeneousRegionToTheUnaries) {
   auto r0 = node_only->Infer(grid);
   ASSERT_TRUE(r0.ok());
   EXPECT_GT(Accuracy(r->labels, grid.labels), Accuracy(r0->labels, grid.labels) + 0.05);
-  for (const Eigen::RowVector3f& row : {Eigen::RowVector3f(0.45f, 0.55f, 0.3f),
-                                       Eigen::RowVector3f(0.2f, 0.3f, 0.5f)}) {
+  for (const Eigen::RowVector3f& row :
+       {Eigen::RowVector3f(0.45f, 0.55f, 0.3f), Eigen::RowVector3f(0.2f, 0.3f, 0.5f)}) {
     Scene same = grid;
     for (Eigen::Index i = 0; i < same.features.rows(); ++i) same.features.row(i) = row;
     const Eigen::RowVectorXf e0 = same.edge_features.row(0);

@@ -4,8 +4,8 @@
 
 #include <cmath>
 #include <memory>
-#include <string>
 #include <random>
+#include <string>
 #include <utility>
 #include <vector>
 
@@ -167,7 +167,8 @@ inline double Accuracy(const std::vector<int>& predicted, const std::vector<int>
   return total ? static_cast<double>(ok) / total : 0.0;
 }
 
-/// `count` noisy grid scenes of size x size nodes and 3 labels for training (seeds 1000, 1001, ...).
+/// `count` noisy grid scenes of size x size nodes and 3 labels for training (seeds 1000, 1001,
+/// ...).
 inline std::vector<Scene> TrainingGrids(float noise, int count = 3, int size = 24) {
   std::vector<Scene> out;
   for (int s = 0; s < count; ++s) out.push_back(GridScene(size, size, 3, noise, 1000 + s));

@@ -396,18 +396,21 @@ TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
   ASSERT_EQ(b.size(), at + length + 9);
   ASSERT_EQ(static_cast<unsigned char>(b[at + length]), 0x21);
   uint64_t stored = 0;
-  for (int i = 7; i >= 0; --i) stored = (stored << 8) | static_cast<unsigned char>(b[at + length + 1 + i]);
+  for (int i = 7; i >= 0; --i)
+    stored = (stored << 8) | static_cast<unsigned char>(b[at + length + 1 + i]);
   EXPECT_EQ(stored, Fnv1a(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
   // A version-1 file (checksum with the old basis, 1469598103934665603) loads; with the new
   // basis at version 1 it is corrupt.
   std::string v1 = b;
   v1[6] = 0x01;
   const uint64_t old_sum = Fnv1a(payload, 1469598103934665603ull);
-  for (int i = 0; i < 8; ++i) v1[at + length + 1 + i] = static_cast<char>((old_sum >> (8 * i)) & 0xFF);
+  for (int i = 0; i < 8; ++i)
+    v1[at + length + 1 + i] = static_cast<char>((old_sum >> (8 * i)) & 0xFF);
   EXPECT_TRUE(Classifier::LoadFromBytes(v1, "v1.model").ok());
   std::string v1_new_sum = b;
   v1_new_sum[6] = 0x01;
-  EXPECT_EQ(Classifier::LoadFromBytes(v1_new_sum, "v1.model").status().code(), StatusCode::kDataLoss);
+  EXPECT_EQ(Classifier::LoadFromBytes(v1_new_sum, "v1.model").status().code(),
+            StatusCode::kDataLoss);
 }
 
 TEST(ModelFileTest, WrongVersionBadMagicCorruptAndTruncatedFilesFail) {

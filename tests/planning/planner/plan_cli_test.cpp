@@ -37,9 +37,9 @@ class PlanCliTest : public planning_testing::WallSceneCliTest {
 
 // Through the door: start and goal on either side of the wall, away from the door.
 const std::vector<std::string> kQuery = {
-    "--start",        "1,-1.5,0.5",    "--goal",       "5,-1.5,0.5", "--mode",
-    "ground",         "--traversable", "road",         "--unknown",  "free",
-    "--robot-radius-m", "0.2",         "--time-limit-s", "2",        "--json"};
+    "--start",          "1,-1.5,0.5",    "--goal",         "5,-1.5,0.5", "--mode",
+    "ground",           "--traversable", "road",           "--unknown",  "free",
+    "--robot-radius-m", "0.2",           "--time-limit-s", "2",          "--json"};
 
 std::vector<std::string> Args(std::vector<std::string> head, const std::vector<std::string>& tail) {
   head.insert(head.end(), tail.begin(), tail.end());

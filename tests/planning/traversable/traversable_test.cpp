@@ -380,8 +380,10 @@ TEST(TraversableTest, BadRequestsNameTheFieldAndTheLimit) {
   };
   const std::vector<Case> cases = {
       {[](TraversableRequest* r) { r->robot_height_m = -1; }, "robot_height_m must be in (0, 100]"},
-      {[](TraversableRequest* r) { r->robot_height_m = 101; }, "robot_height_m must be in (0, 100]"},
-      {[](TraversableRequest* r) { r->robot_radius_m = -0.1; }, "robot_radius_m must be in [0, 100]"},
+      {[](TraversableRequest* r) { r->robot_height_m = 101; },
+       "robot_height_m must be in (0, 100]"},
+      {[](TraversableRequest* r) { r->robot_radius_m = -0.1; },
+       "robot_radius_m must be in [0, 100]"},
       {[](TraversableRequest* r) { r->max_slope_deg = 0; }, "max_slope_deg must be in (0, 90)"},
       {[](TraversableRequest* r) { r->max_slope_deg = 90; }, "max_slope_deg must be in (0, 90)"},
       {[](TraversableRequest* r) { r->max_step_m = -1; }, "max_step_m must be in [0, 100]"},

@@ -16,9 +16,9 @@
 
 namespace semmap {
 
-inline constexpr int kTreeDepth = 16;                       // OctoMap's depth
+inline constexpr int kTreeDepth = 16;                             // OctoMap's depth
 inline constexpr int64_t kTileVoxels = int64_t{1} << kTreeDepth;  // voxels per tile and axis
-inline constexpr int64_t kTileKeyOffset = kTileVoxels / 2;   // OctoMap's tree_max_val
+inline constexpr int64_t kTileKeyOffset = kTileVoxels / 2;        // OctoMap's tree_max_val
 /// Global voxel indices are bounded so that every derived quantity fits comfortably in 64 bits
 /// and in int32 tile coordinates; a point beyond +-kMaxGlobalIndex voxels is OUT_OF_RANGE.
 inline constexpr int64_t kMaxGlobalIndex = int64_t{1} << 30;

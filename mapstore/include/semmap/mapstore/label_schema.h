@@ -14,10 +14,10 @@
 namespace semmap {
 
 struct LabelClass {
-  uint16_t id = 0;                  // dense: classes are numbered 0..N-1
-  std::string name;                 // unique, [a-z0-9_-]+
+  uint16_t id = 0;   // dense: classes are numbered 0..N-1
+  std::string name;  // unique, [a-z0-9_-]+
   std::array<uint8_t, 3> rgb{128, 128, 128};
-  std::optional<int> asprs_code;    // ASPRS LAS classification code, when one fits
+  std::optional<int> asprs_code;  // ASPRS LAS classification code, when one fits
 };
 
 /// A map's classes plus the mapping from a dataset's raw codes to class ids, and the raw codes
@@ -74,8 +74,7 @@ class LabelSchema {
   /// exactly through FromText / LoadFile.
   std::string ToText() const;
   /// Parses the text form; `default_name` is used when there is no `name:` line.
-  static StatusOr<LabelSchema> FromText(const std::string& text,
-                                        const std::string& default_name);
+  static StatusOr<LabelSchema> FromText(const std::string& text, const std::string& default_name);
 
   const std::string& name() const { return name_; }
   size_t size() const { return classes_.size(); }

@@ -71,18 +71,18 @@ void AddParamFlags(CLI::App& app, const ParamSet<T>& set, T* target, const T& de
         for (const std::string& c : p.choices) type += (type.empty() ? "" : "|") + c;
       }
       own = app.add_option_function<std::string>(
-                    flag,
-                    [&p, target, flag, fail, prefix](const std::string& text) {
-                      const Status s = p.set(target, text);
-                      if (!s.ok()) fail(s, p.name, flag);
-                      const std::string now = p.Replacement(text);
-                      if (!now.empty()) {
-                        std::cerr << prefix << flag << " " << text << " is deprecated, use "
-                                  << flag << " " << now << "\n";
-                      }
-                    },
-                    help)
-                 ->type_name(type);
+                   flag,
+                   [&p, target, flag, fail, prefix](const std::string& text) {
+                     const Status s = p.set(target, text);
+                     if (!s.ok()) fail(s, p.name, flag);
+                     const std::string now = p.Replacement(text);
+                     if (!now.empty()) {
+                       std::cerr << prefix << flag << " " << text << " is deprecated, use " << flag
+                                 << " " << now << "\n";
+                     }
+                   },
+                   help)
+                ->type_name(type);
     }
     for (const ParamAlias& a : p.aliases) {
       if ((a.where & ParamAlias::kFlag) == 0) continue;

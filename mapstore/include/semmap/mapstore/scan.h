@@ -60,7 +60,7 @@ struct Scan {
   std::vector<uint8_t> rgb;  // 3 bytes per point
 
   double timestamp_s = 0.0;
-  std::string source;           // file name or client scan id, for messages
+  std::string source;              // file name or client scan id, for messages
   uint64_t dropped_nonfinite = 0;  // points a reader dropped because a coordinate was NaN/Inf
   /// Points whose raw code the map's schema neither maps nor ignores (label_check.h), counted by
   /// a reader given the schema (ReadOptions::schema) and by the server at ingest; 0 when nobody

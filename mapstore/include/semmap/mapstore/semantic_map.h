@@ -29,15 +29,15 @@ const char* VoxelStateName(VoxelState s);  // "unknown", "free", "occupied"
 /// What the map knows about one voxel (a leaf, or an inner node when read at a coarser depth).
 struct VoxelInfo {
   VoxelState state = VoxelState::kUnknown;
-  double occupancy = 0.5;        ///< P(occupied); 0.5 when unknown
+  double occupancy = 0.5;  ///< P(occupied); 0.5 when unknown
   float log_odds = 0.0f;
-  int depth = 0;                 ///< depth of the node that answered (16 = finest)
+  int depth = 0;  ///< depth of the node that answered (16 = finest)
   Eigen::Vector3d center_m = Eigen::Vector3d::Zero();
-  double size_m = 0.0;           ///< edge length of that node
+  double size_m = 0.0;  ///< edge length of that node
   /// Class probabilities, one per schema class, summing to 1; empty if no label was observed.
   std::vector<float> probs;
-  int argmax = -1;               ///< most likely class, -1 without labels
-  double entropy = 0.0;          ///< of `probs` in nats; 0 without labels
+  int argmax = -1;       ///< most likely class, -1 without labels
+  double entropy = 0.0;  ///< of `probs` in nats; 0 without labels
   bool has_labels() const { return !probs.empty(); }
 };
 
@@ -53,16 +53,16 @@ struct IntegrateOptions {
 /// What one Integrate call did.
 struct IntegrationStats {
   uint64_t points_in = 0;
-  uint64_t points_used = 0;           ///< endpoints within range that updated a voxel
-  uint64_t dropped_nonfinite = 0;     ///< NaN/Inf coordinates (plus those the reader dropped)
-  uint64_t dropped_unlabelled = 0;    ///< label given but kNoLabel / unmapped code: occupancy only
+  uint64_t points_used = 0;         ///< endpoints within range that updated a voxel
+  uint64_t dropped_nonfinite = 0;   ///< NaN/Inf coordinates (plus those the reader dropped)
+  uint64_t dropped_unlabelled = 0;  ///< label given but kNoLabel / unmapped code: occupancy only
   /// Finite points (used or not) whose raw code the schema neither maps nor ignores
   /// (label_check.h).
   uint64_t unmapped_labels = 0;
-  uint64_t max_range_rays = 0;        ///< rays cut at max range (endpoint not marked)
-  uint64_t free_updates = 0;          ///< distinct voxels updated as free
-  uint64_t occupied_updates = 0;      ///< distinct voxels updated as occupied
-  uint64_t labelled_voxels = 0;       ///< of those, voxels whose labels were fused
+  uint64_t max_range_rays = 0;    ///< rays cut at max range (endpoint not marked)
+  uint64_t free_updates = 0;      ///< distinct voxels updated as free
+  uint64_t occupied_updates = 0;  ///< distinct voxels updated as occupied
+  uint64_t labelled_voxels = 0;   ///< of those, voxels whose labels were fused
   std::vector<TileKey> tiles_touched;
 };
 
@@ -124,9 +124,9 @@ struct MemoryUsage {
 /// One node of a tile's octree, as `TraverseTile` presents it (pre-order, children in OctoMap's
 /// child index order).
 struct TileNodeView {
-  int depth = 0;             ///< 0 = the tile's root, 16 = finest
-  LocalKey key;              ///< OctoMap key of the node (as OctoMap's iterators report it)
-  uint8_t child_mask = 0;    ///< bit i set when child i exists
+  int depth = 0;           ///< 0 = the tile's root, 16 = finest
+  LocalKey key;            ///< OctoMap key of the node (as OctoMap's iterators report it)
+  uint8_t child_mask = 0;  ///< bit i set when child i exists
   float log_odds = 0.0f;
   const float* probs = nullptr;  ///< schema-sized distribution, nullptr without labels
 };
@@ -164,8 +164,7 @@ class SemanticMap {
 
   /// Calls `fn` for every known voxel of the box that passes the filters, tile by tile; `fn`
   /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth.
-  Status ForEachVoxel(const BoxQuery& query,
-                      const std::function<bool(const VoxelInfo&)>& fn) const;
+  Status ForEachVoxel(const BoxQuery& query, const std::function<bool(const VoxelInfo&)>& fn) const;
 
   /// The tiles that hold data, in ascending TileKey order.
   std::vector<TileKey> Tiles() const;

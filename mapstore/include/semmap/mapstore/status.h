@@ -14,20 +14,20 @@ namespace semmap {
 
 enum class StatusCode {
   kOk = 0,
-  kInvalidArgument,    // the caller's input is malformed (NaN resolution, bad flag, ...)
-  kNotFound,           // a named thing (file, map, class) does not exist
-  kAlreadyExists,      // creating something that exists
-  kOutOfRange,         // a value beyond a documented bound (coordinate, range, depth)
-  kDataLoss,           // a file or record is corrupt or truncated
-  kFailedPrecondition, // the object is in the wrong state for this call
-  kResourceExhausted,  // a queue or a limit is full
-  kUnimplemented,      // not built (yet)
-  kCancelled,          // the caller cancelled
-  kDeadlineExceeded,   // the caller's deadline passed
-  kIoError,            // the operating system failed a read or write (maps to UNAVAILABLE/INTERNAL)
-  kInternal,           // a bug: an invariant did not hold
-  kUnauthenticated,    // the call carries no valid credentials (token)
-  kPermissionDenied,   // the credentials are valid but do not allow this call
+  kInvalidArgument,     // the caller's input is malformed (NaN resolution, bad flag, ...)
+  kNotFound,            // a named thing (file, map, class) does not exist
+  kAlreadyExists,       // creating something that exists
+  kOutOfRange,          // a value beyond a documented bound (coordinate, range, depth)
+  kDataLoss,            // a file or record is corrupt or truncated
+  kFailedPrecondition,  // the object is in the wrong state for this call
+  kResourceExhausted,   // a queue or a limit is full
+  kUnimplemented,       // not built (yet)
+  kCancelled,           // the caller cancelled
+  kDeadlineExceeded,    // the caller's deadline passed
+  kIoError,           // the operating system failed a read or write (maps to UNAVAILABLE/INTERNAL)
+  kInternal,          // a bug: an invariant did not hold
+  kUnauthenticated,   // the call carries no valid credentials (token)
+  kPermissionDenied,  // the credentials are valid but do not allow this call
 };
 
 /// The name of a code, for messages ("INVALID_ARGUMENT").
@@ -41,7 +41,9 @@ class [[nodiscard]] Status {
   Status(StatusCode code, std::string message) : code_(code), message_(std::move(message)) {}
 
   static Status Ok() { return Status(); }
-  static Status InvalidArgument(std::string m) { return {StatusCode::kInvalidArgument, std::move(m)}; }
+  static Status InvalidArgument(std::string m) {
+    return {StatusCode::kInvalidArgument, std::move(m)};
+  }
   static Status NotFound(std::string m) { return {StatusCode::kNotFound, std::move(m)}; }
   static Status AlreadyExists(std::string m) { return {StatusCode::kAlreadyExists, std::move(m)}; }
   static Status OutOfRange(std::string m) { return {StatusCode::kOutOfRange, std::move(m)}; }
@@ -82,15 +84,26 @@ template <typename T>
 class [[nodiscard]] StatusOr {
  public:
   StatusOr(const Status& status) : v_(status) { assert(!status.ok()); }  // NOLINT
-  StatusOr(Status&& status) : v_(std::move(status)) { assert(!std::get<Status>(v_).ok()); }  // NOLINT
-  StatusOr(const T& value) : v_(value) {}  // NOLINT
+  StatusOr(Status&& status) : v_(std::move(status)) {
+    assert(!std::get<Status>(v_).ok());
+  }                                              // NOLINT
+  StatusOr(const T& value) : v_(value) {}        // NOLINT
   StatusOr(T&& value) : v_(std::move(value)) {}  // NOLINT
 
   bool ok() const { return std::holds_alternative<T>(v_); }
   Status status() const { return ok() ? Status::Ok() : std::get<Status>(v_); }
-  T& value() & { assert(ok()); return std::get<T>(v_); }
-  const T& value() const& { assert(ok()); return std::get<T>(v_); }
-  T&& value() && { assert(ok()); return std::get<T>(std::move(v_)); }
+  T& value() & {
+    assert(ok());
+    return std::get<T>(v_);
+  }
+  const T& value() const& {
+    assert(ok());
+    return std::get<T>(v_);
+  }
+  T&& value() && {
+    assert(ok());
+    return std::get<T>(std::move(v_));
+  }
   T& operator*() & { return value(); }
   const T& operator*() const& { return value(); }
   T* operator->() { return &value(); }
@@ -102,10 +115,10 @@ class [[nodiscard]] StatusOr {
 
 }  // namespace semmap
 
-#define SEMMAP_RETURN_IF_ERROR(expr)          \
-  do {                                        \
-    ::semmap::Status _semmap_s = (expr);      \
-    if (!_semmap_s.ok()) return _semmap_s;    \
+#define SEMMAP_RETURN_IF_ERROR(expr)       \
+  do {                                     \
+    ::semmap::Status _semmap_s = (expr);   \
+    if (!_semmap_s.ok()) return _semmap_s; \
   } while (0)
 
 #define SEMMAP_CONCAT_INNER(a, b) a##b
@@ -113,6 +126,6 @@ class [[nodiscard]] StatusOr {
 #define SEMMAP_ASSIGN_OR_RETURN(lhs, expr) \
   SEMMAP_ASSIGN_OR_RETURN_IMPL(SEMMAP_CONCAT(_semmap_or_, __LINE__), lhs, expr)
 #define SEMMAP_ASSIGN_OR_RETURN_IMPL(tmp, lhs, expr) \
-  auto tmp = (expr);                                  \
-  if (!tmp.ok()) return tmp.status();                 \
+  auto tmp = (expr);                                 \
+  if (!tmp.ok()) return tmp.status();                \
   lhs = std::move(tmp).value()

@@ -98,12 +98,13 @@ void DeclareRobotParams(ParamSet<T>* s) {
       .Alias("robot_radius_m", {"robot_radius"})
       .Alias("max_step_m", {"max_step"})
       .Alias("max_slope_deg", {"max_slope", ParamAlias::kFlag})
-      .Alias("max_slope_deg", {"max_slope", ParamAlias::kField, 180.0 / 3.14159265358979323846,
-                               "radians"});
+      .Alias("max_slope_deg",
+             {"max_slope", ParamAlias::kField, 180.0 / 3.14159265358979323846, "radians"});
 }
 
 /// TraversableRequest's parameters: DeclareRobotParams and slope_window_cells (1..5; the old flag
-/// --slope-window an alias). The box, the classes and the seed are not parameters (ValidateTraversableRequest checks them).
+/// --slope-window an alias). The box, the classes and the seed are not parameters
+/// (ValidateTraversableRequest checks them).
 const ParamSet<TraversableRequest>& TraversableParams();
 
 /// The classes of `schema` that are ground to drive on by their ASPRS code: 2 (ground), 3 (low
