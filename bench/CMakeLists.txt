@@ -80,3 +80,9 @@ add_executable(classifier_pipeline_bench classifier_pipeline_bench.cpp bench_dat
 target_link_libraries(classifier_pipeline_bench PRIVATE semmap_classifier semmap_mapstore)
 target_compile_definitions(classifier_pipeline_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(classifier_pipeline_bench PRIVATE ${SEMMAP_WARNINGS})
+
+# The generated scenes (semmap_sim) for the benchmarks that measure on them (bench_data.cpp).
+foreach(t integration_bench server_bench load_gen classifier_features_bench planner_bench
+          classifier_pipeline_bench)
+  target_link_libraries(${t} PRIVATE semmap_sim)
+endforeach()

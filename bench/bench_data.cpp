@@ -3,7 +3,7 @@
 #include <cstdlib>
 #include <filesystem>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/readers.h"
 
 namespace semmap::bench {

@@ -15,7 +15,7 @@
 #include <memory>
 
 #include "bench_data.h"
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
 
 namespace semmap::bench {

@@ -43,7 +43,7 @@
 #include <vector>
 
 #include "bench_data.h"
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/server/retry_after.h"

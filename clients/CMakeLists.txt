@@ -1,3 +1,5 @@
+add_subdirectory(sim)
+
 # The semmap command-line interface: offline commands on map files, and online ones over gRPC
 # to a semmapd (or the one `semmap serve` and the demo embed).
 add_executable(semmap
@@ -17,6 +19,6 @@ add_executable(semmap
 target_include_directories(semmap PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_classifier semmap_planner semmap_proto CLI11::CLI11
                                      nlohmann_json::nlohmann_json spdlog::spdlog Threads::Threads)
-target_link_libraries(semmap PRIVATE semmap_traversable)
+target_link_libraries(semmap PRIVATE semmap_traversable semmap_sim)
 target_compile_options(semmap PRIVATE ${SEMMAP_WARNINGS})
 add_subdirectory(python)

@@ -19,7 +19,9 @@ function(semmap_add_test name)
   else()
     add_executable(${name} ${ARG_SOURCES})
   endif()
-  target_link_libraries(${name} PRIVATE ${ARG_LIBS} GTest::gtest GTest::gtest_main Threads::Threads)
+  # semmap_sim (the generated street and its simulated LIDAR) is every suite's fixture.
+  target_link_libraries(${name} PRIVATE ${ARG_LIBS} semmap_sim GTest::gtest GTest::gtest_main
+                                        Threads::Threads)
   target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests)
   target_compile_options(${name} PRIVATE ${SEMMAP_WARNINGS})
   target_compile_definitions(${name} PRIVATE

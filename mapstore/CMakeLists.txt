@@ -15,7 +15,6 @@ add_library(semmap_mapstore
   src/export.cpp
   src/readers.cpp
   src/readers_pcl.cpp
-  src/demo_scene.cpp
   src/store.cpp
   src/rocksdb_store.cpp
   src/memory_store.cpp

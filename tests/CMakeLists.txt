@@ -4,7 +4,6 @@ semmap_add_test(mapstore_test
     mapstore/label_schema_test.cpp
     mapstore/label_check_test.cpp
     mapstore/readers_test.cpp
-    mapstore/demo_scene_test.cpp
     mapstore/semantic_map_test.cpp
     mapstore/map_file_test.cpp
     mapstore/export_test.cpp

@@ -25,34 +25,22 @@ import sys
 
 # Where an included file lives: the first entry whose path is the file or a folder holding it
 # (entries are tried longest first). Public headers are named after their CMake target, private
-# ones after their folder. The classifier's public headers share one folder for five targets
-# (issue 15 item 4 gives each its own include/), so each is listed with its target; a new one
-# there must be added (None: "list each file").
+# ones after their folder.
 PARTS = {
     "proto/": "semmap_proto",
     "mapstore/include/semmap/mapstore/params_cli.h": "semmap_params_cli",
     "mapstore/include/": "semmap_mapstore",
     "mapstore/src/": "mapstore/src",
-    "classifier/include/": None,
-    "classifier/include/semmap/classifier/types.h": "semmap_classifier_types",
-    "classifier/include/semmap/classifier/cloud_from_scan.h": "semmap_features",
-    "classifier/include/semmap/classifier/features.h": "semmap_features",
-    "classifier/include/semmap/classifier/graphs.h": "semmap_features",
-    "classifier/include/semmap/classifier/backend.h": "semmap_inference",
-    "classifier/include/semmap/classifier/unary.h": "semmap_inference",
-    "classifier/include/semmap/classifier/unary_backend.h": "semmap_inference",
-    "classifier/include/semmap/classifier/lbp.h": "semmap_inference",
-    "classifier/include/semmap/classifier/pairwise_crf.h": "semmap_inference",
-    "classifier/include/semmap/classifier/dense_crf.h": "semmap_inference",
-    "classifier/include/semmap/classifier/mrf_greedy.h": "semmap_inference",
-    "classifier/include/semmap/classifier/metrics.h": "semmap_metrics",
-    "classifier/include/semmap/classifier/pipeline.h": "semmap_classifier",
-    "classifier/include/semmap/classifier/augment.h": "semmap_classifier",
+    "classifier/include/": "semmap_classifier_types",
+    "classifier/features/include/": "semmap_features",
     "classifier/features/src/": "classifier/features/src",
+    "classifier/inference/include/": "semmap_inference",
     "classifier/inference/src/": "classifier/inference/src",
-    "classifier/eval/": "classifier/eval",
-    "classifier/pipeline/": "classifier/pipeline",
-    "classifier/proto/": "classifier/pipeline",  # the model file's private protobuf
+    "classifier/eval/include/": "semmap_metrics",
+    "classifier/eval/src/": "classifier/eval/src",
+    "classifier/pipeline/include/": "semmap_classifier",
+    "classifier/pipeline/src/": "classifier/pipeline/src",
+    "classifier/proto/": "classifier/pipeline/src",  # the model file's private protobuf
     "planning/traversable/include/": "semmap_traversable",
     "planning/traversable/src/": "planning/traversable/src",
     "planning/planner/include/": "semmap_planner",
@@ -66,6 +54,8 @@ PARTS = {
     "server/src/model_store.h": "server/src[registry]",
     "server/src/model_store.cpp": "server/src[registry]",
     "server/src/writer_first_mutex.h": "server/src[registry]",
+    "clients/sim/include/": "semmap_sim",
+    "clients/sim/src/": "clients/sim/src",
     "clients/": "clients",
     "tests/": "tests",
     # White-box tests of private headers (their CMake targets add the folder): the server's
@@ -82,7 +72,12 @@ PARTS = {
 INCLUDE_DIRS = [
     "mapstore/include",
     "classifier/include",
+    "classifier/features/include",
     "classifier/features/src",
+    "classifier/inference/include",
+    "classifier/eval/include",
+    "classifier/pipeline/include",
+    "clients/sim/include",
     "classifier/inference/src",
     "planning/traversable/include",
     "planning/planner/include",
@@ -98,7 +93,7 @@ INCLUDE_DIRS = [
 # relative names, the part the headers belong to, the suffixes generated).
 GENERATED = [
     ("proto", "semmap_proto", (".pb.h", ".grpc.pb.h")),  # proto/CMakeLists.txt
-    ("classifier/proto", "classifier/pipeline", (".pb.h",)),  # classifier/pipeline/CMakeLists.txt
+    ("classifier/proto", "classifier/pipeline/src", (".pb.h",)),  # classifier/pipeline/CMakeLists.txt
 ]
 
 
@@ -121,7 +116,8 @@ TRAVERSABLE = _closure("semmap_traversable", MAPSTORE)
 PLANNER = _closure("semmap_planner", MAPSTORE, TRAVERSABLE)
 SERVER = _closure("semmap_server", MAPSTORE, PLANNER, PARAMS_CLI)
 PROTO = _closure("semmap_proto")
-EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO)
+SIM = _closure("semmap_sim", MAPSTORE)
+EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO, SIM)
 TESTS = _closure("tests", "tests/server", "tests/fuzz", "tests/classifier/inference")
 SERVER_PRIVATE = _closure("server/src", "server/src[registry]")
 
@@ -137,9 +133,11 @@ RULES = {
     "semmap_inference": INFERENCE,
     "classifier/inference/src": _closure(INFERENCE, "classifier/inference/src"),
     "semmap_metrics": METRICS,
-    "classifier/eval": _closure(METRICS, "classifier/eval"),
+    "classifier/eval/src": _closure(METRICS, "classifier/eval/src"),
     "semmap_classifier": CLASSIFIER,
-    "classifier/pipeline": _closure(CLASSIFIER, "classifier/pipeline"),
+    "classifier/pipeline/src": _closure(CLASSIFIER, "classifier/pipeline/src"),
+    "semmap_sim": SIM,
+    "clients/sim/src": _closure(SIM, "clients/sim/src"),
     "semmap_traversable": TRAVERSABLE,
     "planning/traversable/src": _closure(TRAVERSABLE, "planning/traversable/src"),
     "semmap_planner": PLANNER,

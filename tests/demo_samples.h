@@ -3,7 +3,7 @@
 
 #include <cstdint>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::testing_util {
 

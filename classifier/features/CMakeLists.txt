@@ -11,7 +11,8 @@ add_library(semmap_features
   src/graphs.cpp
   src/pcl_segmentation.cpp
 )
-target_include_directories(semmap_features PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_include_directories(semmap_features PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(semmap_features
   PUBLIC semmap_classifier_types semmap_mapstore
   PRIVATE ${PCL_LIBRARIES} Threads::Threads)

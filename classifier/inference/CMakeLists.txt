@@ -19,7 +19,7 @@ add_library(semmap_inference
   src/dense_crf.cpp
   src/mrf_greedy.cpp
 )
-target_include_directories(semmap_inference PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/../include)
+target_include_directories(semmap_inference PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(semmap_inference SYSTEM PRIVATE ${SEMMAP_OPENCV_INCLUDE} ${SEMMAP_LBFGSPP_INCLUDE})
 target_link_libraries(semmap_inference
   PUBLIC semmap_classifier_types semmap_mapstore Eigen3::Eigen

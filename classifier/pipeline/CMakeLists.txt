@@ -14,15 +14,16 @@ add_custom_command(
   COMMENT "protoc classifier/proto/model.proto")
 
 add_library(semmap_classifier
-  pipeline.cpp
-  model_file.cpp
-  augment.cpp
+  src/pipeline.cpp
+  src/model_file.cpp
+  src/augment.cpp
   ${SEMMAP_MODEL_PROTO_OUT}/model.pb.cc
 )
+target_include_directories(semmap_classifier PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(semmap_classifier SYSTEM PRIVATE ${SEMMAP_MODEL_PROTO_OUT})
 target_link_libraries(semmap_classifier
   PUBLIC semmap_features semmap_inference semmap_metrics semmap_mapstore
   PRIVATE protobuf::libprotobuf nlohmann_json::nlohmann_json)
 # Warnings only for the hand-written sources (the generated code is not ours).
-set_source_files_properties(pipeline.cpp model_file.cpp augment.cpp PROPERTIES COMPILE_OPTIONS
+set_source_files_properties(src/pipeline.cpp src/model_file.cpp src/augment.cpp PROPERTIES COMPILE_OPTIONS
   "${SEMMAP_WARNINGS}")

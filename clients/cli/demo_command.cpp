@@ -22,7 +22,7 @@
 #include "plan_output.h"
 #include "plan_service.h"
 #include "semmap/classifier/pipeline.h"
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/planner.h"

@@ -44,3 +44,8 @@ semmap_add_test(cli_auth_test
   LIBS nlohmann_json::nlohmann_json)
 add_dependencies(cli_auth_test semmap)
 target_compile_definitions(cli_auth_test PRIVATE SEMMAP_CLI="$<TARGET_FILE:semmap>")
+
+# The generated street and its simulated LIDAR (clients/sim).
+semmap_add_test(sim_test
+  SOURCES sim/demo_scene_test.cpp
+  LIBS semmap_sim semmap_mapstore)

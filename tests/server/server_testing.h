@@ -15,7 +15,7 @@
 #include <tuple>
 #include <vector>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"

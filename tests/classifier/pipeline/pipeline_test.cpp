@@ -14,7 +14,7 @@
 #include <nlohmann/json.hpp>
 
 #include "demo_samples.h"
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/file_env.h"
 
 namespace semmap::classifier {

@@ -9,7 +9,7 @@
 #include <functional>
 #include <memory>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
 
 namespace semmap::planning::testing_scenes {

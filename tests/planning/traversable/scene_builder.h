@@ -11,7 +11,7 @@
 #include <gtest/gtest.h>
 #include <Eigen/Geometry>
 
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
 
 namespace semmap::testing_util {

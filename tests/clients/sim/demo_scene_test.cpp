@@ -1,4 +1,4 @@
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 
 #include <gtest/gtest.h>
 

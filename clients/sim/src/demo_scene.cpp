@@ -6,7 +6,7 @@
 // change of ray_z - G. At the curb step G jumps, so the bisection converges onto the vertical
 // curb face, which is exactly where the ray meets it. Each primitive is guarded by a bounding-box
 // test; a 32 x 900 sweep against the default scene (~70 primitives) takes a few tens of ms.
-#include "semmap/mapstore/demo_scene.h"
+#include "semmap/sim/demo_scene.h"
 
 #include <algorithm>
 #include <cmath>
