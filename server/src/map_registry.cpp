@@ -139,6 +139,10 @@ StatusOr<std::shared_ptr<MapEntry>> MapRegistry::CreateMap(const std::string& na
   }
   std::lock_guard<std::mutex> lock(mu_);
   if (maps_.count(name)) return Status::AlreadyExists("map '" + name + "' already exists");
+  if (deleting_.count(name)) {
+    return Status::AlreadyExists("map '" + name +
+                                 "' is being deleted: create it again once DeleteMap returns");
+  }
   // The binding first: a crash before the map is created leaves a stale binding (removed at the
   // next start), never a map that lost its model. DeleteModel holds mu_ too, so the model cannot
   // go away between this check and the binding.
@@ -171,7 +175,16 @@ Status MapRegistry::DeleteMap(const std::string& name) {
     if (it == maps_.end()) return Status::NotFound("no map '" + name + "'");
     entry = it->second;
     maps_.erase(it);
+    deleting_.insert(name);
   }
+  struct Deleted {  // every return below ends the deletion
+    MapRegistry* r;
+    const std::string& name;
+    ~Deleted() {
+      std::lock_guard<std::mutex> lock(r->mu_);
+      r->deleting_.erase(name);
+    }
+  } deleted{this, name};
   {
     // Wait for a worker that holds the map; after `deleted` no worker takes it again.
     std::unique_lock<std::mutex> state(entry->state_mu);
@@ -188,6 +201,7 @@ Status MapRegistry::DeleteMap(const std::string& name) {
   }
   entry->changed.notify_all();
   SEMMAP_RETURN_IF_ERROR(store_->DeleteMap(name));
+  if (options_.after_store_delete_for_testing) options_.after_store_delete_for_testing(name);
   if (!entry->model.empty()) {
     // A failure leaves a stale binding, removed at the next start.
     Status s = models_->Unbind(name);

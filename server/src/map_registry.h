@@ -102,6 +102,9 @@ struct RegistryOptions {
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
+  /// Tests only: called by DeleteMap after the store deleted the map and before its model
+  /// binding is removed.
+  std::function<void(const std::string&)> after_store_delete_for_testing;
   /// Journal retention per map (ServerOptions documents them): the raw scans' bytes and age
   /// kept, 0: no limit. Applied after every checkpoint and at Open.
   uint64_t journal_retention_bytes = 0;
@@ -131,6 +134,7 @@ class MapRegistry {
   /// Maps whose model is `model`, by name.
   std::vector<std::string> MapsUsingModel(const std::string& model) const;
   ModelStore* models() const { return models_; }
+  /// A CreateMap of the same name while this runs gets ALREADY_EXISTS (the map is not gone yet).
   Status DeleteMap(const std::string& name);
   /// The map, ready to serve: NOT_FOUND for an unknown one, its `unavailable` status for one
   /// that cannot be served.
@@ -188,6 +192,9 @@ class MapRegistry {
 
   mutable std::mutex mu_;  // maps_, ready_, queued_, stopping_
   std::map<std::string, std::shared_ptr<MapEntry>> maps_;
+  // Names DeleteMap has taken out of maps_ and not finished deleting: CreateMap refuses them, so
+  // that a new map of the name cannot lose its model binding to the old one's deletion.
+  std::set<std::string> deleting_;
   std::deque<std::shared_ptr<MapEntry>> ready_;  // maps with queued scans and no worker
   std::condition_variable work_cv_;
   std::condition_variable idle_cv_;

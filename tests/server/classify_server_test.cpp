@@ -7,7 +7,10 @@
 
 #include <cmath>
 #include <filesystem>
+#include <functional>
+#include <future>
 #include <random>
+#include <thread>
 
 #include "mapstore/temp_dir.h"
 #include "semmap/classifier/pipeline.h"
@@ -190,6 +193,7 @@ class ClassifyServerTest : public ::testing::Test {
     o.data_dir = dir_.File("data");
     o.checkpoint_every_scans = 2;
     o.max_classify_points = max_classify_points;
+    o.after_store_delete_for_testing = after_store_delete_;
     auto s = Server::Start(o);
     ASSERT_TRUE(s.ok()) << s.status().ToString();
     server_ = std::move(*s);
@@ -213,6 +217,7 @@ class ClassifyServerTest : public ::testing::Test {
   }
 
   testing_util::TempDir dir_{"semmapd-cls"};
+  std::function<void(const std::string&)> after_store_delete_;  // for the next StartServer
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
@@ -525,6 +530,46 @@ TEST_F(ClassifyServerTest, DeletingAModelAMapUsesIsRefusedNamingTheMap) {
   grpc::ClientContext ctx;
   const grpc::Status s = stub_->DeleteModel(&ctx, req, &resp);
   EXPECT_EQ(s.error_code(), grpc::StatusCode::NOT_FOUND);
+}
+
+// A map created again while its deletion is still running (the store has deleted it, its model
+// binding is not yet removed) would lose its own binding to that removal; it is refused until
+// DeleteMap returns, and the map created afterwards keeps its model across a restart.
+TEST_F(ClassifyServerTest, CreatingAMapWhileItsDeletionRunsIsRefusedAndTheNextOneKeepsItsModel) {
+  v1::ModelInfo model;
+  ASSERT_TRUE(Upload(stub_.get(), "street-rf", ModelBytes(), &model).ok());
+  std::promise<void> reached, release;
+  std::shared_future<void> go = release.get_future().share();
+  after_store_delete_ = [&reached, go](const std::string&) {
+    reached.set_value();
+    go.wait();
+  };
+  RestartServer();
+  ASSERT_TRUE(CreateMap(stub_.get(), "street", "demo", "street-rf").ok());
+  std::thread deleter([&] {
+    grpc::ClientContext ctx;
+    v1::DeleteMapRequest d;
+    d.set_name("street");
+    v1::DeleteMapResponse dr;
+    EXPECT_TRUE(stub_->DeleteMap(&ctx, d, &dr).ok());
+  });
+  reached.get_future().wait();
+  const grpc::Status during = CreateMap(stub_.get(), "street", "demo", "street-rf");
+  release.set_value();
+  deleter.join();
+  EXPECT_EQ(during.error_code(), grpc::StatusCode::ALREADY_EXISTS) << during.error_message();
+  EXPECT_NE(during.error_message().find("being deleted"), std::string::npos)
+      << during.error_message();
+
+  after_store_delete_ = nullptr;
+  ASSERT_TRUE(CreateMap(stub_.get(), "street", "demo", "street-rf").ok());
+  RestartServer();
+  grpc::ClientContext gctx;
+  v1::GetMapRequest g;
+  g.set_name("street");
+  v1::MapInfo info;
+  ASSERT_TRUE(stub_->GetMap(&gctx, g, &info).ok());
+  EXPECT_EQ(info.config().model(), "street-rf");
 }
 
 // SIGKILL of the real semmapd after ingest, with no checkpoint taken: the restarted server
