@@ -17,7 +17,7 @@ add_executable(semmap
 )
 # server_flags.h (the semmapd flags `semmap serve` shares) lives beside the server's sources.
 target_include_directories(semmap PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
-target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_classifier semmap_planner semmap_proto CLI11::CLI11
+target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_classifier semmap_planner semmap_convert semmap_proto CLI11::CLI11
                                      nlohmann_json::nlohmann_json spdlog::spdlog Threads::Threads)
 target_link_libraries(semmap PRIVATE semmap_traversable semmap_sim)
 target_compile_options(semmap PRIVATE ${SEMMAP_WARNINGS})

@@ -2,8 +2,6 @@
 add_library(semmap_server
   src/auth.cpp
   src/grpc_status.cpp
-  src/convert.cpp
-  src/param_fields.cpp
   src/map_registry.cpp
   src/map_service.cpp
   src/server.cpp
@@ -21,7 +19,7 @@ target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/incl
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(semmap_server
   PUBLIC semmap_mapstore semmap_planner semmap_params_cli
-  PRIVATE semmap_classifier
+  PRIVATE semmap_classifier semmap_convert
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)
 target_link_libraries(semmap_server PRIVATE semmap_traversable)

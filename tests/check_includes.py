@@ -28,6 +28,8 @@ import sys
 # ones after their folder.
 PARTS = {
     "proto/": "semmap_proto",
+    "proto/convert/include/": "semmap_convert",
+    "proto/convert/src/": "proto/convert/src",
     "mapstore/include/semmap/mapstore/params_cli.h": "semmap_params_cli",
     "mapstore/include/": "semmap_mapstore",
     "mapstore/src/": "mapstore/src",
@@ -70,6 +72,7 @@ PARTS = {
 # The include directories of the CMakeLists.txt files (target_include_directories and
 # semmap_add_test / semmap_add_fuzzer), searched after the including file's own folder.
 INCLUDE_DIRS = [
+    "proto/convert/include",
     "mapstore/include",
     "classifier/include",
     "classifier/features/include",
@@ -117,7 +120,8 @@ PLANNER = _closure("semmap_planner", MAPSTORE, TRAVERSABLE)
 SERVER = _closure("semmap_server", MAPSTORE, PLANNER, PARAMS_CLI)
 PROTO = _closure("semmap_proto")
 SIM = _closure("semmap_sim", MAPSTORE)
-EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO, SIM)
+CONVERT = _closure("semmap_convert", PROTO, MAPSTORE)
+EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO, SIM, CONVERT)
 TESTS = _closure("tests", "tests/server", "tests/fuzz", "tests/classifier/inference")
 SERVER_PRIVATE = _closure("server/src", "server/src[registry]")
 
@@ -142,9 +146,12 @@ RULES = {
     "planning/traversable/src": _closure(TRAVERSABLE, "planning/traversable/src"),
     "semmap_planner": PLANNER,
     "planning/planner/src": _closure(PLANNER, "planning/planner/src"),
-    # semmap_server links semmap_classifier, semmap_traversable and semmap_proto PRIVATE.
+    "semmap_convert": CONVERT,
+    "proto/convert/src": _closure(CONVERT, "proto/convert/src"),
+    # semmap_server links semmap_classifier, semmap_traversable, semmap_convert and semmap_proto
+    # PRIVATE.
     "semmap_server": SERVER,
-    "server/src": _closure(SERVER, CLASSIFIER, PROTO, SERVER_PRIVATE),
+    "server/src": _closure(SERVER, CLASSIFIER, PROTO, CONVERT, SERVER_PRIVATE),
     "server/src[registry]": _closure(SERVER, CLASSIFIER, "server/src[registry]"),
     # The semmap CLI links the libraries, semmap_server and semmap_proto; not server/src.
     "clients": _closure(EVERY_PUBLIC, "clients"),
@@ -165,8 +172,6 @@ EXCEPTIONS = [
     ("clients/cli/plan_command.cpp", "plan_service.h",
      "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
     ("clients/cli/demo_command.cpp", "plan_service.h",
-     "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
-    ("clients/cli/traversable_command.cpp", "convert.h",
      "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
     ("clients/cli/online_commands.cpp", "server_flags.h",
      "issue 15 item 2 (the CLI no longer sees server/src; CLI11 private to what parses flags)"),

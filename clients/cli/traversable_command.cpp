@@ -14,7 +14,7 @@
 
 #include "cli_util.h"
 #include "commands.h"
-#include "convert.h"
+#include "semmap/convert/convert.h"
 #include "semmap/mapstore/params_cli.h"
 #include "semmap/planning/traversable.h"
 #include "server_client.h"

@@ -7,8 +7,8 @@
 #include <cstring>
 #include <limits>
 
-#include "convert.h"
 #include "grpc_status.h"
+#include "semmap/convert/convert.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/server/retry_after.h"
 

@@ -10,8 +10,8 @@
 #include "admission.h"
 #include "auth.h"
 #include "classify_service.h"
-#include "convert.h"
 #include "map_registry.h"
+#include "semmap/convert/convert.h"
 #include "semmap/server/server.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 

@@ -3,7 +3,7 @@
 #include <shared_mutex>
 
 #include "grpc_status.h"
-#include "param_fields.h"
+#include "semmap/convert/param_fields.h"
 
 namespace semmap::server {
 

@@ -7,9 +7,9 @@
 #include <sstream>
 #include <string>
 
-#include "convert.h"
 #include "grpc_status.h"
-#include "param_fields.h"
+#include "semmap/convert/convert.h"
+#include "semmap/convert/param_fields.h"
 
 namespace semmap::server {
 

@@ -54,7 +54,7 @@ add_library(semmap_rpc_fuzz_harness STATIC rpc_harness.cpp)
 target_include_directories(semmap_rpc_fuzz_harness
   PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/server/src)
 target_link_libraries(semmap_rpc_fuzz_harness
-  PUBLIC semmap_server semmap_classifier semmap_proto spdlog::spdlog Threads::Threads)
+  PUBLIC semmap_server semmap_classifier semmap_convert semmap_proto spdlog::spdlog Threads::Threads)
 target_compile_options(semmap_rpc_fuzz_harness PRIVATE ${SEMMAP_WARNINGS})
 foreach(rpc admin ingest query_points query_region export_map watch_map traversable plan_path
         upload_model classify_scan)

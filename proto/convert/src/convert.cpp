@@ -1,4 +1,4 @@
-#include "convert.h"
+#include "semmap/convert/convert.h"
 
 #include <algorithm>
 #include <cmath>

@@ -1,4 +1,4 @@
-#include "param_fields.h"
+#include "semmap/convert/param_fields.h"
 
 namespace semmap::server {
 
