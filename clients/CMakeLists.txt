@@ -15,9 +15,11 @@ add_executable(semmap
   cli/plan_command.cpp
   cli/model_commands.cpp
 )
-# server_flags.h (the semmapd flags `semmap serve` shares) lives beside the server's sources.
-target_include_directories(semmap PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
-target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_classifier semmap_planner semmap_convert semmap_proto CLI11::CLI11
+# The server through its public headers only: semmap_server (Server::Start for the demo),
+# semmap_server_flags (semmapd's flags for `semmap serve`), semmap_convert (the messages).
+target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_server_flags
+                                     semmap_convert semmap_classifier semmap_planner
+                                     semmap_params_cli semmap_proto CLI11::CLI11
                                      nlohmann_json::nlohmann_json spdlog::spdlog Threads::Threads)
 target_link_libraries(semmap PRIVATE semmap_traversable semmap_sim)
 target_compile_options(semmap PRIVATE ${SEMMAP_WARNINGS})

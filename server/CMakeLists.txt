@@ -4,8 +4,8 @@ add_library(semmap_server
   src/grpc_status.cpp
   src/map_registry.cpp
   src/map_service.cpp
+  src/scan_assembler.cpp
   src/server.cpp
-  src/server_flags.cpp
   src/traversable_rpc.cpp
   src/plan_service.cpp
   src/model_store.cpp
@@ -18,13 +18,21 @@ add_library(semmap_server
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(semmap_server
-  PUBLIC semmap_mapstore semmap_planner semmap_params_cli
+  PUBLIC semmap_mapstore semmap_planner
   PRIVATE semmap_classifier semmap_convert
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)
 target_link_libraries(semmap_server PRIVATE semmap_traversable)
 target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
 
+# semmap_server_flags: the flags and TOML config file of semmapd and the run until a signal
+# (semmap/server/server_flags.h), shared by semmapd and `semmap serve`. The server's only part
+# that parses flags, so CLI11 is its dependency and not semmap_server's.
+add_library(semmap_server_flags src/server_flags.cpp)
+target_link_libraries(semmap_server_flags
+  PUBLIC semmap_server CLI11::CLI11
+  PRIVATE semmap_params_cli spdlog::spdlog)
+target_compile_options(semmap_server_flags PRIVATE ${SEMMAP_WARNINGS})
+
 add_executable(semmapd src/semmapd_main.cpp)
-target_include_directories(semmapd PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
-target_link_libraries(semmapd PRIVATE semmap_server spdlog::spdlog)
+target_link_libraries(semmapd PRIVATE semmap_server_flags spdlog::spdlog)

@@ -48,7 +48,11 @@ PARTS = {
     "planning/planner/include/": "semmap_planner",
     "planning/planner/src/": "planning/planner/src",
     "server/include/": "semmap_server",
+    "server/include/semmap/server/server_flags.h": "semmap_server_flags",
     "server/src/": "server/src",
+    # semmap_server_flags' source (it parses flags, with CLI11) and semmapd's main, which links it.
+    "server/src/server_flags.cpp": "server/src[flags]",
+    "server/src/semmapd_main.cpp": "semmapd",
     # The ingest pipeline inside server/src (the maps, their journals, the workers, the models):
     # it speaks domain types only, so it includes neither protobuf nor an RPC handler's header.
     "server/src/map_registry.h": "server/src[registry]",
@@ -117,11 +121,12 @@ METRICS = _closure("semmap_metrics", TYPES, MAPSTORE)
 CLASSIFIER = _closure("semmap_classifier", FEATURES, INFERENCE, METRICS, MAPSTORE)
 TRAVERSABLE = _closure("semmap_traversable", MAPSTORE)
 PLANNER = _closure("semmap_planner", MAPSTORE, TRAVERSABLE)
-SERVER = _closure("semmap_server", MAPSTORE, PLANNER, PARAMS_CLI)
+SERVER = _closure("semmap_server", MAPSTORE, PLANNER)
+SERVER_FLAGS = _closure("semmap_server_flags", SERVER)  # PUBLIC semmap_server CLI11
 PROTO = _closure("semmap_proto")
 SIM = _closure("semmap_sim", MAPSTORE)
-CONVERT = _closure("semmap_convert", PROTO, MAPSTORE)
-EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO, SIM, CONVERT)
+CONVERT = _closure("semmap_convert", PROTO, MAPSTORE, PLANNER, TRAVERSABLE)
+EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, SERVER_FLAGS, PROTO, SIM, CONVERT)
 TESTS = _closure("tests", "tests/server", "tests/fuzz", "tests/classifier/inference")
 SERVER_PRIVATE = _closure("server/src", "server/src[registry]")
 
@@ -153,6 +158,9 @@ RULES = {
     "semmap_server": SERVER,
     "server/src": _closure(SERVER, CLASSIFIER, PROTO, CONVERT, SERVER_PRIVATE),
     "server/src[registry]": _closure(SERVER, CLASSIFIER, "server/src[registry]"),
+    "semmap_server_flags": SERVER_FLAGS,
+    "server/src[flags]": _closure(SERVER_FLAGS, PARAMS_CLI),
+    "semmapd": SERVER_FLAGS,
     # The semmap CLI links the libraries, semmap_server and semmap_proto; not server/src.
     "clients": _closure(EVERY_PUBLIC, "clients"),
     # Tests and benchmarks may include every public header and their own helpers; a few
@@ -169,12 +177,6 @@ RULES = {
 # occurs fails the check: delete it in the change that removes the include.
 EXCEPTIONS = [
     # (including file, the include as written, what removes it)
-    ("clients/cli/plan_command.cpp", "plan_service.h",
-     "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
-    ("clients/cli/demo_command.cpp", "plan_service.h",
-     "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
-    ("clients/cli/online_commands.cpp", "server_flags.h",
-     "issue 15 item 2 (the CLI no longer sees server/src; CLI11 private to what parses flags)"),
     ("server/src/map_registry.cpp", "classify_service.h",
      "named in issue 15's description (the ingest worker includes an RPC handler's header for "
      "LabelWithModel); none of its items removes it yet"),

@@ -20,14 +20,14 @@
 #include "commands.h"
 #include "online.h"
 #include "plan_output.h"
-#include "plan_service.h"
 #include "semmap/classifier/pipeline.h"
-#include "semmap/sim/demo_scene.h"
+#include "semmap/convert/plan.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "server_client.h"
 
 namespace semmap::cli {
@@ -676,7 +676,7 @@ int RunDemo(const DemoArgs& a) {
     pr.time_limit_s = 2.0;
     v1::PlanPathRequest q;
     q.set_map(survey_name);
-    server::PlanRequestToProto(pr, &q);
+    convert::PlanRequestToProto(pr, &q);
     auto stub =
         v1::MapService::NewStub(grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
     grpc::ClientContext ctx;
@@ -685,7 +685,7 @@ int RunDemo(const DemoArgs& a) {
     t0 = std::chrono::steady_clock::now();
     grpc::Status s = stub->PlanPath(&ctx, q, &resp);
     if (!s.ok()) return FailRpc(s, address);
-    const planning::PlanResult r = server::PlanResultFromProto(resp);
+    const planning::PlanResult r = convert::PlanResultFromProto(resp);
     std::vector<std::string> names;
     for (const auto& c : schema.classes()) names.push_back(c.name);
     // Each waypoint against the scene's ground truth.

@@ -27,7 +27,7 @@
 #include "semmap/mapstore/map_options.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/server/server.h"
-#include "server_flags.h"
+#include "semmap/server/server_flags.h"
 
 namespace semmap::cli {
 namespace {

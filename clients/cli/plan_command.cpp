@@ -10,7 +10,7 @@
 #include "cli_util.h"
 #include "commands.h"
 #include "plan_output.h"
-#include "plan_service.h"
+#include "semmap/convert/plan.h"
 #include "semmap/mapstore/params_cli.h"
 #include "semmap/planning/planner.h"
 #include "server_client.h"
@@ -112,7 +112,7 @@ int RunOnline(const PlanArgs& a) {
   if (!s.ok()) return FailRpc(s, server);
   v1::PlanPathRequest q;
   q.set_map(a.server_map);
-  server::PlanRequestToProto(*req, &q);
+  convert::PlanRequestToProto(*req, &q);
   auto channel = grpc::CreateChannel(server, grpc::InsecureChannelCredentials());
   auto stub = v1::MapService::NewStub(channel);
   grpc::ClientContext ctx;
@@ -126,7 +126,7 @@ int RunOnline(const PlanArgs& a) {
   std::vector<std::string> names;
   for (const auto& c : info.schema().classes()) names.push_back(c.name());
   return Print(
-      server::PlanResultFromProto(resp), names, a.json,
+      convert::PlanResultFromProto(resp), names, a.json,
       {{"map", a.server_map}, {"server", server}, {"integrated_seq", resp.integrated_seq()}});
 }
 

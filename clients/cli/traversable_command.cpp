@@ -212,7 +212,7 @@ int RunOnline(const TraversableArgs& a) {
   v1::MapInfo info;
   grpc::Status s = client.GetMap(a.server_map, &info);
   if (!s.ok()) return FailRpc(s, server);
-  auto schema = server::SchemaFromConfigString(info.config().label_schema());
+  auto schema = convert::SchemaFromConfigString(info.config().label_schema());
   if (!schema.ok()) return Fail(schema.status());
   // The library checks the request against the schema first, so errors name the flags.
   Status valid = planning::ValidateTraversableRequest(*r, *schema);

@@ -4,7 +4,11 @@
 add_library(semmap_convert
   src/convert.cpp
   src/param_fields.cpp
+  src/plan.cpp
+  src/traversable.cpp
 )
 target_include_directories(semmap_convert PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(semmap_convert PUBLIC semmap_proto semmap_mapstore)
+# PUBLIC: its headers speak the messages, the map's types and the planning requests.
+target_link_libraries(semmap_convert PUBLIC semmap_proto semmap_mapstore semmap_planner
+                                            semmap_traversable)
 target_compile_options(semmap_convert PRIVATE ${SEMMAP_WARNINGS})

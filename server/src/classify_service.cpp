@@ -13,6 +13,10 @@
 #include "semmap/server/retry_after.h"
 
 namespace semmap::server {
+
+using convert::PoseFromProto;
+using convert::SchemaToProto;
+
 namespace {
 
 grpc::Status Invalid(const std::string& m) {

@@ -10,12 +10,23 @@
 
 #include "grpc_status.h"
 #include "plan_service.h"
+#include "semmap/convert/convert.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/server/retry_after.h"
 #include "traversable_rpc.h"
 
 namespace semmap::server {
+
+using convert::MapOptionsFromProto;
+using convert::MapOptionsToProto;
+using convert::MapStoreUsageToProto;
+using convert::SchemaToProto;
+using convert::SizeField;
+using convert::StoreUsageToProto;
+using convert::ValidateNewMapName;
+using convert::VoxelStateToProto;
+
 namespace {
 
 grpc::Status Invalid(const std::string& m) {

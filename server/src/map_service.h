@@ -11,7 +11,7 @@
 #include "auth.h"
 #include "classify_service.h"
 #include "map_registry.h"
-#include "semmap/convert/convert.h"
+#include "scan_assembler.h"
 #include "semmap/server/server.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 

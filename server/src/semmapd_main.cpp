@@ -9,7 +9,7 @@
 #include <iostream>
 
 #include "semmap/server/server.h"
-#include "server_flags.h"
+#include "semmap/server/server_flags.h"
 
 int main(int argc, char** argv) {
   CLI::App app{"semmapd: the semmap semantic map server"};

@@ -1,4 +1,4 @@
-#include "server_flags.h"
+#include "semmap/server/server_flags.h"
 
 #include "semmap/mapstore/params_cli.h"
 

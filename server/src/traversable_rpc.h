@@ -1,5 +1,6 @@
-// ExtractTraversable: the RPC's conversion, validation, extraction under the map's shared lock
-// and paged streaming (the handler in map_service.cpp calls it).
+// ExtractTraversable: the RPC's validation against the map, extraction under the map's shared lock
+// and paged streaming (the handler in map_service.cpp calls it; the request's conversion is
+// semmap/convert/traversable.h).
 #pragma once
 
 #include <functional>
@@ -11,11 +12,6 @@
 #include "semmap/v1/map_service.grpc.pb.h"
 
 namespace semmap::server {
-
-/// ExtractTraversableRequest -> TraversableRequest; INVALID_ARGUMENT naming the proto field and
-/// its limit (the robot's fields through TraversableParams, also under their deprecated names).
-StatusOr<planning::TraversableRequest> TraversableRequestFromProto(
-    const v1::ExtractTraversableRequest& req);
 
 /// Serves one call: NOT_FOUND for an unknown map, INVALID_ARGUMENT for bad input (also checked
 /// against the map's schema), the extraction under the map's shared lock (released before the

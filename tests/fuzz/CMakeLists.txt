@@ -45,9 +45,8 @@ semmap_add_fuzzer(kitti SOURCES kitti_fuzzer.cpp LIBS semmap_mapstore)
 semmap_add_fuzzer(oakland SOURCES oakland_fuzzer.cpp LIBS semmap_mapstore DICT numbers.dict)
 semmap_add_fuzzer(xyz SOURCES xyz_fuzzer.cpp LIBS semmap_mapstore DICT numbers.dict)
 semmap_add_fuzzer(threedtk SOURCES threedtk_fuzzer.cpp LIBS semmap_mapstore DICT numbers.dict)
-semmap_add_fuzzer(server_config SOURCES server_config_fuzzer.cpp LIBS semmap_server
+semmap_add_fuzzer(server_config SOURCES server_config_fuzzer.cpp LIBS semmap_server_flags
                   DICT server_config.dict)
-target_include_directories(server_config_fuzzer PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 
 # The RPC handlers, through an in-process gRPC server (rpc_harness.h).
 add_library(semmap_rpc_fuzz_harness STATIC rpc_harness.cpp)

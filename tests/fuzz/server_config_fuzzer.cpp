@@ -11,7 +11,7 @@
 
 #include "fuzz_util.h"
 #include "semmap/server/server.h"
-#include "server_flags.h"
+#include "semmap/server/server_flags.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   const std::string path = semmap::fuzz::ScratchDir::Get().File("semmapd.toml");

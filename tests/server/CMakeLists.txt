@@ -1,7 +1,7 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
   SOURCES server_test.cpp
-  LIBS semmap_server semmap_proto
+  LIBS semmap_server semmap_convert semmap_proto
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
 # WriterFirstSharedMutexTest tests the map lock, a header of the server's own sources.
 target_include_directories(server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
@@ -10,13 +10,13 @@ target_include_directories(server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 # scans, poison scans, size fields, byte budgets, stream deadlines, map identity, the feed.
 semmap_add_test(hardening_test
   SOURCES hardening_test.cpp
-  LIBS semmap_server semmap_proto)
+  LIBS semmap_server semmap_convert semmap_proto)
 
 # The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
 # restarts over real scans (a minute or two in release).
 semmap_add_test(crash_test
   SOURCES crash_test.cpp
-  LIBS semmap_mapstore semmap_proto
+  LIBS semmap_mapstore semmap_convert semmap_proto
   LABELS slow
   COSTS CrashTest.SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice=190
         CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26)
@@ -27,7 +27,7 @@ add_dependencies(crash_test semmapd)
 # replay); a small random forest trained in the test.
 semmap_add_test(classify_server_test
   SOURCES classify_server_test.cpp
-  LIBS semmap_server semmap_classifier semmap_proto)
+  LIBS semmap_server semmap_classifier semmap_convert semmap_proto)
 target_compile_definitions(classify_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(classify_server_test semmapd)
 
@@ -41,7 +41,7 @@ target_include_directories(auth_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 # listen-address policy and the config file); certificates made with `openssl` at run time.
 semmap_add_test(auth_server_test
   SOURCES auth_server_test.cpp
-  LIBS semmap_server semmap_proto spdlog::spdlog)
+  LIBS semmap_server semmap_convert semmap_proto spdlog::spdlog)
 target_include_directories(auth_server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
 target_compile_definitions(auth_server_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(auth_server_test semmapd)
@@ -49,7 +49,7 @@ add_dependencies(auth_server_test semmapd)
 # under the in-process server, and the real semmapd and CLI for a damaged write-ahead log.
 semmap_add_test(reliability_test
   SOURCES reliability_test.cpp
-  LIBS semmap_server semmap_proto semmap_test_support spdlog::spdlog
+  LIBS semmap_server semmap_convert semmap_proto semmap_test_support spdlog::spdlog
   LABELS reliability
   COSTS ReliabilityTest.PowerCutsAtRandomMomentsLoseNoAcknowledgedScanAndFuseNoneTwice=40)
 target_compile_definitions(reliability_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>"
@@ -60,7 +60,7 @@ add_dependencies(reliability_test semmapd semmap)
 # restarts, and the disk space it gives back.
 semmap_add_test(retention_test
   SOURCES retention_test.cpp
-  LIBS semmap_server semmap_proto)
+  LIBS semmap_server semmap_convert semmap_proto)
 
 # Load through the real semmapd (docs/reliability.md, "Load, soak and overload"): bench/load_gen's
 # clients for about 15 s with only expected answers, and SIGTERM under load losing no acknowledged

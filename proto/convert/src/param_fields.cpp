@@ -1,6 +1,6 @@
 #include "semmap/convert/param_fields.h"
 
-namespace semmap::server {
+namespace semmap::convert {
 
 namespace {
 
@@ -67,4 +67,4 @@ bool ParamFieldValue(const google::protobuf::Message& msg,
   return true;
 }
 
-}  // namespace semmap::server
+}  // namespace semmap::convert

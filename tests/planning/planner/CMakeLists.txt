@@ -6,7 +6,7 @@ semmap_add_test(planner_test
 # PlanPath through a real server on loopback.
 semmap_add_test(plan_server_test
   SOURCES plan_server_test.cpp
-  LIBS semmap_server semmap_proto semmap_planner)
+  LIBS semmap_server semmap_convert semmap_proto semmap_planner)
 
 # Real data (the Oakland part3 files): reading and integrating them dominates, so the binary stays
 # out of the sanitizer run.

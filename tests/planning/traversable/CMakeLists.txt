@@ -15,7 +15,7 @@ semmap_add_test(traversable_oakland_test
 # ExtractTraversable through a real server on loopback.
 semmap_add_test(traversable_server_test
   SOURCES traversable_server_test.cpp
-  LIBS semmap_traversable semmap_server semmap_proto)
+  LIBS semmap_traversable semmap_server semmap_convert semmap_proto)
 
 # `semmap traversable` end to end, offline and against a real `semmap serve`.
 semmap_add_test(traversable_cli_test

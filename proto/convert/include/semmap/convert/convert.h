@@ -1,32 +1,23 @@
-// Conversions between the public API's protobuf messages and semmap's domain types, with the
-// validation that makes bad input a precise status before anything is stored. The only place
-// besides the service handlers where protobuf types appear.
+// Conversions between the public API's protobuf messages and semmap's domain types (poses, map
+// options and config, label schemas, voxel states, store usage), with the validation that makes
+// bad input a precise status naming the field before anything is stored. Shared by the server,
+// the CLI and the tests; the server's own policy (its limits, admission, the handlers) stays in
+// server/src and calls these. The planning requests are in plan.h and traversable.h, the scan
+// encoder in scan.h, the request fields of declared parameters in param_fields.h.
 #pragma once
 
 #include <cstdint>
-#include <optional>
 #include <string>
 
 #include "semmap/mapstore/map_options.h"
-#include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
 #include "semmap/mapstore/store.h"
 #include "semmap/v1/map_service.pb.h"
 
-namespace semmap::server {
+namespace semmap::convert {
 
 namespace v1 = ::semmap::v1;
-
-/// Limits of one IngestScan call.
-struct IngestLimits {
-  size_t max_points_per_block = 1 << 18;  // 262,144 points (3 MiB of float xyz)
-  size_t max_points_per_scan = 4'000'000;
-  size_t max_client_scan_id = 256;
-  /// The cost one scan may have (EstimateScanCost): voxels its rays cross, bytes it may add.
-  uint64_t max_scan_ray_voxels = 2'000'000'000;
-  uint64_t max_scan_map_bytes = uint64_t{1} << 30;
-};
 
 /// The longest name CreateMap accepts (the proto's contract). The store allows longer names
 /// (kMaxMapNameLength) for its other objects, and maps stored under longer names stay readable.
@@ -50,58 +41,15 @@ inline constexpr double kPoseRotationTolerance = 1e-5;
 /// per axis (OUT_OF_RANGE), everything else is INVALID_ARGUMENT naming the field and the limit.
 StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::string& field,
                                           double bound_m);
+/// A rigid transform -> Pose as its row-major 3x4 `matrix`: the form the clients send, because
+/// the server applies it exactly (a quaternion would be rebuilt and normalized there, which moves
+/// a few points of a KITTI scan into the neighbouring voxel).
+void PoseToProto(const Eigen::Isometry3d& T, v1::Pose* out);
 
 /// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
 void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
 void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out);
-
-/// Builds a Scan from an IngestScan stream: one header, then point blocks. Each call validates
-/// what it is given against the map's options and the limits; points with NaN/Inf coordinates
-/// are dropped and counted (with their labels). Not thread-safe (one per call).
-class ScanAssembler {
- public:
-  ScanAssembler(const MapOptions& options, const IngestLimits& limits)
-      : options_(options), limits_(limits) {}
-
-  /// The header must come first and only once.
-  Status AddHeader(const v1::ScanHeader& header);
-  Status AddBlock(const v1::PointBlock& block);
-  /// Checks the whole scan (not empty, count as announced, raw label codes that mostly fit the
-  /// map's schema, every point within the supported extent, its cost within the limits:
-  /// OUT_OF_RANGE naming the limit otherwise) and hands it over, with Scan::unmapped_labels
-  /// counted.
-  StatusOr<Scan> Finish();
-
-  bool has_header() const { return has_header_; }
-  const std::string& map() const { return map_; }
-  const std::string& client_scan_id() const { return client_scan_id_; }
-  uint64_t points_received() const { return received_; }
-  /// Bytes the scan being assembled holds per point (coordinates, labels, extras), for the byte
-  /// budget of the call.
-  uint64_t BytesPerPoint() const;
-
- private:
-  Status CheckCost() const;
-  /// Counts the raw codes the schema does not map into scan_.unmapped_labels; INVALID_ARGUMENT
-  /// naming the schema that fits when most labelled points are unmapped (label_check.h).
-  Status CheckLabelCodes();
-
-  const MapOptions& options_;
-  IngestLimits limits_;
-  bool has_header_ = false;
-  std::string map_, client_scan_id_;
-  v1::LabelKind kind_ = v1::LABEL_KIND_NONE;
-  uint64_t announced_ = 0;
-  uint64_t received_ = 0;
-  Scan scan_;
-  bool no_raycast_ = false;  ///< header.no_raycast: the scan is journaled without its origin
-  // Whether the blocks carry intensity / rgb: fixed by the first block, and every later block
-  // must agree (the scan's arrays are per point, so a field carried by some blocks only would
-  // leave them shorter than the points).
-  std::optional<bool> has_intensity_, has_rgb_;
-  uint64_t blocks_ = 0;  ///< blocks received
-};
 
 /// The domain Status of a LabelSchema's JSON/built-in name given in a MapConfig.
 StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text);
@@ -115,4 +63,4 @@ void MapStoreUsageToProto(const StoredMapInfo& info, v1::StoreUsage* out);
 void StoreUsageToProto(const StoreUsage& usage, uint64_t retention_bytes, double retention_age_s,
                        v1::StoreUsage* out);
 
-}  // namespace semmap::server
+}  // namespace semmap::convert

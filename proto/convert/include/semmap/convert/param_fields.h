@@ -15,7 +15,7 @@
 #include "semmap/mapstore/params.h"
 #include "semmap/mapstore/status.h"
 
-namespace semmap::server {
+namespace semmap::convert {
 
 /// The value of `field` of `msg` as text for `set` ("free" for UNKNOWN_SPACE_FREE) or as a number,
 /// whichever the field holds; false for a field of another kind (messages, repeated fields).
@@ -62,4 +62,4 @@ Status ApplyParamFields(const google::protobuf::Message& msg, const ParamSet<T>&
   return Status::Ok();
 }
 
-}  // namespace semmap::server
+}  // namespace semmap::convert

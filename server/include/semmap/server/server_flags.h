@@ -1,4 +1,6 @@
-// Flags and the config file of semmapd, shared by `semmapd` and `semmap serve`.
+// Flags and the config file of semmapd, shared by `semmapd` and `semmap serve`: the target
+// semmap_server_flags, the server's one part that parses flags (so CLI11 is its public
+// dependency, not semmap_server's).
 #pragma once
 
 #include <CLI/CLI.hpp>
