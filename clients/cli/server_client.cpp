@@ -13,6 +13,8 @@
 #include <sstream>
 #include <thread>
 
+#include "semmap/convert/convert.h"
+#include "semmap/convert/scan.h"
 #include "semmap/server/retry_after.h"
 
 namespace semmap::cli {
@@ -201,16 +203,6 @@ class BearerTokenFactory final : public grpc::experimental::ClientInterceptorFac
   const std::string header_;
 };
 
-// T_world_sensor as the wire's row-major 3x4 matrix: the server applies exactly the transform the
-// offline map integrates (a quaternion would be rebuilt and normalized there, which moves a few
-// points of a KITTI scan into the neighbouring voxel).
-void SetPose(const Eigen::Isometry3d& T, v1::Pose* p) {
-  const Eigen::Matrix4d& m = T.matrix();
-  for (int r = 0; r < 3; ++r) {
-    for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
-  }
-}
-
 class Fnv1a {
  public:
   void Add(const void* data, size_t n) {
@@ -231,13 +223,6 @@ class Fnv1a {
  private:
   uint64_t h_ = 0xcbf29ce484222325ULL;
 };
-
-v1::LabelKind KindOf(const Scan& s) {
-  if (!s.labels.empty()) return v1::LABEL_KIND_CLASS_IDS;
-  if (!s.label_probs.empty()) return v1::LABEL_KIND_PROBABILITIES;
-  if (!s.raw_labels.empty()) return v1::LABEL_KIND_RAW_CODES;
-  return v1::LABEL_KIND_NONE;
-}
 
 }  // namespace
 
@@ -356,73 +341,24 @@ grpc::Status ServerClient::IngestScanOnce(const ScanUpload& u, v1::IngestScanRes
   grpc::ClientContext ctx;
   SetDeadline(&ctx, stream_timeout_s_);
   auto writer = stub_->IngestScan(&ctx, response);
-  const v1::LabelKind kind = KindOf(scan);
-  const size_t n = scan.size();
+  const convert::PointEncoding encoding = convert::UploadEncoding(scan, u.block_points);
   bool open = true;
   {
     v1::IngestScanChunk chunk;
     v1::ScanHeader* h = chunk.mutable_header();
     h->set_map(u.map);
     h->set_client_scan_id(u.client_scan_id);
-    if (scan.T_world_sensor) {
-      SetPose(*scan.T_world_sensor, h->mutable_t_world_sensor());
-    } else if (scan.origin_world) {
-      h->mutable_sensor_origin()->set_x(scan.origin_world->x());
-      h->mutable_sensor_origin()->set_y(scan.origin_world->y());
-      h->mutable_sensor_origin()->set_z(scan.origin_world->z());
-    }
-    h->set_timestamp_s(scan.timestamp_s);
-    h->set_labels(kind);
-    h->set_num_points(n);
+    convert::ScanHeaderToProto(scan, encoding.labels, h);
+    h->set_num_points(scan.size());
     h->set_no_raycast(u.no_raycast);
     open = writer->Write(chunk);
   }
-  // Points travel as floats when that loses nothing (a LIDAR's float32 readings), else as doubles
-  // (computed or UTM-sized coordinates): the server then integrates exactly the points read.
-  bool f32 = true;
-  for (size_t i = 0; f32 && i < n; ++i) {
-    for (int k = 0; k < 3; ++k) {
-      const double v = scan.points[i][k];
-      if (RoundToFloat(v) != v) f32 = false;
-    }
-  }
-  const size_t nc = static_cast<size_t>(std::max(scan.num_classes, 0));
-  const size_t bp = std::max<size_t>(u.block_points, 1);
-  for (size_t b = 0; open && b < n; b += bp) {
-    const size_t e = std::min(n, b + bp);
-    v1::IngestScanChunk chunk;
-    v1::PointBlock* pb = chunk.mutable_points();
-    if (f32) {
-      pb->mutable_xyz()->Reserve(static_cast<int>(3 * (e - b)));
-      for (size_t i = b; i < e; ++i) {
-        for (int k = 0; k < 3; ++k) pb->add_xyz(static_cast<float>(scan.points[i][k]));
-      }
-    } else {
-      pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
-      for (size_t i = b; i < e; ++i) {
-        for (int k = 0; k < 3; ++k) pb->add_xyz_f64(scan.points[i][k]);
-      }
-    }
-    switch (kind) {
-      case v1::LABEL_KIND_CLASS_IDS:
-        for (size_t i = b; i < e; ++i) pb->add_class_ids(scan.labels[i]);
-        break;
-      case v1::LABEL_KIND_PROBABILITIES:
-        for (size_t i = b * nc; i < e * nc; ++i) pb->add_probabilities(scan.label_probs[i]);
-        break;
-      case v1::LABEL_KIND_RAW_CODES:
-        for (size_t i = b; i < e; ++i) pb->add_raw_codes(scan.raw_labels[i]);
-        break;
-      default:
-        break;
-    }
-    if (scan.intensity.size() == n) {
-      for (size_t i = b; i < e; ++i) pb->add_intensity(scan.intensity[i]);
-    }
-    if (scan.rgb.size() == 3 * n) {
-      pb->set_rgb(reinterpret_cast<const char*>(scan.rgb.data() + 3 * b), 3 * (e - b));
-    }
-    open = writer->Write(chunk);
+  if (open) {
+    open = convert::EncodePointBlocks(scan, encoding, [&](v1::PointBlock&& block) {
+      v1::IngestScanChunk chunk;
+      *chunk.mutable_points() = std::move(block);
+      return writer->Write(chunk);
+    });
   }
   if (open) writer->WritesDone();
   grpc::Status status = writer->Finish();
@@ -575,25 +511,17 @@ grpc::Status ServerClient::ClassifyScan(const std::string& model, const Scan& sc
   h->set_model(model);
   h->set_num_points(n);
   h->set_want_probabilities(want_probabilities);
-  if (scan.T_world_sensor) SetPose(*scan.T_world_sensor, h->mutable_t_world_sensor());
+  if (scan.T_world_sensor) convert::PoseToProto(*scan.T_world_sensor, h->mutable_t_world_sensor());
   bool open = stream->Write(header);
-  const size_t bp = std::max<size_t>(block_points, 1);
-  for (size_t b = 0; open && b < n; b += bp) {
-    const size_t e = std::min(n, b + bp);
-    v1::ClassifyScanChunk chunk;
-    v1::PointBlock* pb = chunk.mutable_points();
-    // Doubles: the server classifies exactly the points read.
-    pb->mutable_xyz_f64()->Reserve(static_cast<int>(3 * (e - b)));
-    for (size_t i = b; i < e; ++i) {
-      for (int k = 0; k < 3; ++k) pb->add_xyz_f64(scan.points[i][k]);
-    }
-    if (scan.intensity.size() == n) {
-      for (size_t i = b; i < e; ++i) pb->add_intensity(scan.intensity[i]);
-    }
-    if (scan.rgb.size() == 3 * n) {
-      pb->set_rgb(reinterpret_cast<const char*>(scan.rgb.data() + 3 * b), 3 * (e - b));
-    }
-    open = stream->Write(chunk);
+  // Doubles and no labels: the server classifies exactly the points read.
+  convert::PointEncoding encoding;
+  encoding.block_points = block_points;
+  if (open) {
+    open = convert::EncodePointBlocks(scan, encoding, [&](v1::PointBlock&& block) {
+      v1::ClassifyScanChunk chunk;
+      *chunk.mutable_points() = std::move(block);
+      return stream->Write(chunk);
+    });
   }
   if (open) stream->WritesDone();
   v1::ClassifyScanPage page;

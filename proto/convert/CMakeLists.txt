@@ -5,6 +5,7 @@ add_library(semmap_convert
   src/convert.cpp
   src/param_fields.cpp
   src/plan.cpp
+  src/scan.cpp
   src/traversable.cpp
 )
 target_include_directories(semmap_convert PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

@@ -36,6 +36,39 @@ class WireTest(unittest.TestCase):
         self.assertEqual(got, expected)
         self.assertEqual(got.SerializeToString(), expected.SerializeToString())
 
+    def test_scan_blocks_for_ingest_and_classify_match_protobuf(self):
+        # The one block encoder of Client.ingest and Client.classify_scan: each chunk holds the
+        # points [lo, hi) with the fields asked for, as protobuf itself would write them.
+        rng = np.random.default_rng(3)
+        n, block, classes = 25, 10, 3
+        xyz = rng.normal(scale=50.0, size=(n, 3))
+        probs = rng.random((n, classes)).astype(np.float32)
+        inten = rng.random(n).astype(np.float32)
+        rgb = rng.integers(0, 256, size=(n, 3), dtype=np.uint8)
+        cases = [
+            (pb.IngestScanChunk, False, pb.LABEL_KIND_PROBABILITIES, probs, None, rgb),
+            (pb.ClassifyScanChunk, True, pb.LABEL_KIND_NONE, None, inten, rgb),
+        ]
+        for chunk_type, f64, kind, labels, intensity, colours in cases:
+            got = list(client._point_blocks(chunk_type, xyz, block, f64=f64, kind=kind,
+                                            labels=labels, intensity=intensity, rgb=colours))
+            self.assertEqual(len(got), 3)
+            for i, chunk in enumerate(got):
+                lo, hi = i * block, min(n, (i + 1) * block)
+                expected = chunk_type()
+                points = expected.points
+                if f64:
+                    points.xyz_f64.extend(xyz[lo:hi].ravel().tolist())
+                else:
+                    points.xyz.extend(xyz[lo:hi].astype(np.float32).ravel().tolist())
+                if labels is not None:
+                    points.probabilities.extend(labels[lo:hi].ravel().tolist())
+                if intensity is not None:
+                    points.intensity.extend(intensity[lo:hi].tolist())
+                points.rgb = colours[lo:hi].tobytes()
+                self.assertEqual(chunk.SerializeToString(), expected.SerializeToString(),
+                                 (chunk_type.__name__, i))
+
     def test_one_byte_and_multi_byte_varints(self):
         for top in (1, 127, 128, 300, 65535, 1 << 21, (1 << 32) - 1):
             ids = np.arange(0, top + 1, max(1, top // 997), dtype=np.uint64)

@@ -155,13 +155,18 @@ Classified ClassifyRemote(v1::MapService::Stub* stub, const std::string& model, 
     test_client::PoseToProto(*scan.T_world_sensor, h.mutable_header()->mutable_t_world_sensor());
   }
   bool open = stream->Write(h);
-  for (size_t b = 0; open && b < scan.size(); b += block) {
-    v1::ClassifyScanChunk c;
-    for (size_t i = b; i < std::min(scan.size(), b + block); ++i) {
-      for (int k = 0; k < 3; ++k)
-        c.mutable_points()->add_xyz(static_cast<float>(scan.points[i][k]));
-    }
-    open = stream->Write(c);
+  // The points as floats, nothing else per point.
+  convert::PointEncoding encoding;
+  encoding.float_xyz = true;
+  encoding.intensity = false;
+  encoding.rgb = false;
+  encoding.block_points = block;
+  if (open) {
+    convert::EncodePointBlocks(scan, encoding, [&](v1::PointBlock&& points) {
+      v1::ClassifyScanChunk c;
+      *c.mutable_points() = std::move(points);
+      return stream->Write(c);
+    });
   }
   stream->WritesDone();
   Classified out;

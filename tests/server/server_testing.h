@@ -15,10 +15,12 @@
 #include <tuple>
 #include <vector>
 
-#include "semmap/sim/demo_scene.h"
+#include "semmap/convert/convert.h"
+#include "semmap/convert/scan.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "test_data.h"
 
@@ -27,12 +29,7 @@ namespace semmap::server::test_client {
 namespace v1 = ::semmap::v1;
 
 /// The pose as the clients send it: the row-major 3x4 matrix, which the server applies exactly.
-inline void PoseToProto(const Eigen::Isometry3d& T, v1::Pose* p) {
-  const Eigen::Matrix4d& m = T.matrix();
-  for (int r = 0; r < 3; ++r) {
-    for (int c = 0; c < 4; ++c) p->add_matrix(m(r, c));
-  }
-}
+using convert::PoseToProto;
 
 /// The older form, translation + quaternion, for the tests of clients that only have one; the
 /// server rebuilds the rotation from the normalized quaternion.
@@ -69,39 +66,36 @@ inline Scan WireScan(const Scan& scan) {
   return s;
 }
 
+/// How the tests send a scan's points: float coordinates (WireScan), no intensity or colour, and
+/// the raw label codes when the scan has them, else its class ids (a scan read with a schema has
+/// both; the tests of raw codes send what the file held).
+inline convert::PointEncoding TestEncoding(const Scan& scan) {
+  convert::PointEncoding e;
+  e.labels = !scan.raw_labels.empty() ? v1::LABEL_KIND_RAW_CODES
+             : !scan.labels.empty()   ? v1::LABEL_KIND_CLASS_IDS
+                                      : v1::LABEL_KIND_NONE;
+  e.float_xyz = true;
+  e.intensity = false;
+  e.rgb = false;
+  return e;
+}
+
+/// The header of `scan` as the clients encode it, without num_points (0: not announced), so that
+/// a test may send part of a scan; the tests of the announced count set it themselves.
 inline v1::IngestScanChunk HeaderChunk(const std::string& map, const std::string& id,
                                        const Scan& scan) {
   v1::IngestScanChunk chunk;
   v1::ScanHeader* h = chunk.mutable_header();
   h->set_map(map);
   h->set_client_scan_id(id);
-  if (scan.T_world_sensor) {
-    PoseToProto(*scan.T_world_sensor, h->mutable_t_world_sensor());
-  } else if (scan.origin_world) {
-    h->mutable_sensor_origin()->set_x(scan.origin_world->x());
-    h->mutable_sensor_origin()->set_y(scan.origin_world->y());
-    h->mutable_sensor_origin()->set_z(scan.origin_world->z());
-  }
-  h->set_labels(!scan.raw_labels.empty() ? v1::LABEL_KIND_RAW_CODES
-                : !scan.labels.empty()   ? v1::LABEL_KIND_CLASS_IDS
-                                         : v1::LABEL_KIND_NONE);
+  convert::ScanHeaderToProto(scan, TestEncoding(scan).labels, h);
   return chunk;
 }
 
-/// Points [begin, end) of `scan` as one block.
+/// Points [begin, end) of `scan` as one block (TestEncoding).
 inline v1::IngestScanChunk BlockChunk(const Scan& scan, size_t begin, size_t end) {
   v1::IngestScanChunk pc;
-  v1::PointBlock* pb = pc.mutable_points();
-  for (size_t i = begin; i < end; ++i) {
-    pb->add_xyz(static_cast<float>(scan.points[i].x()));
-    pb->add_xyz(static_cast<float>(scan.points[i].y()));
-    pb->add_xyz(static_cast<float>(scan.points[i].z()));
-    if (!scan.raw_labels.empty()) {
-      pb->add_raw_codes(scan.raw_labels[i]);
-    } else if (!scan.labels.empty()) {
-      pb->add_class_ids(scan.labels[i]);
-    }
-  }
+  convert::PointBlockToProto(scan, begin, end, TestEncoding(scan), pc.mutable_points());
   return pc;
 }
 

@@ -233,6 +233,49 @@ def _pose(T, field: str = "T_world_sensor") -> "pb.Pose":
     return pb.Pose(matrix=[float(v) for v in M[:3, :].reshape(-1)])
 
 
+def _per_point_extras(n: int, intensity, rgb):
+    """``intensity`` as float32 of shape (N,) and ``rgb`` as contiguous uint8 of shape (N, 3), each
+    None when not given; ValueError naming the argument for another shape."""
+    if intensity is not None:
+        intensity = np.asarray(intensity, dtype=np.float32)
+        if intensity.shape != (n,):
+            raise ValueError(f"intensity must have shape ({n},), got {intensity.shape}")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (n, 3):
+            raise ValueError(f"rgb must have shape ({n}, 3), got {rgb.shape}")
+        rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    return intensity, rgb
+
+
+def _point_blocks(chunk_type, xyz: np.ndarray, block_size: int, *, f64: bool, kind: int,
+                  labels: Optional[np.ndarray], intensity: Optional[np.ndarray],
+                  rgb: Optional[np.ndarray]):
+    """The scan's points as chunks of ``chunk_type`` (IngestScanChunk, ClassifyScanChunk), each
+    holding one PointBlock (field 2 of both) of at most ``block_size`` points: coordinates as
+    doubles (``f64``) or floats, the labels of ``kind`` (class ids, probabilities of shape (N, C),
+    raw codes), intensity and rgb when given. The blocks' bytes are written with numpy
+    (``_wire``) and parsed once by protobuf, in the field order of PointBlock."""
+    n = xyz.shape[0]
+    for lo in range(0, n, block_size):
+        hi = min(n, lo + block_size)
+        data = (_wire.packed_double(2, xyz[lo:hi].reshape(-1)) if f64
+                else _wire.packed_float(1, xyz[lo:hi].reshape(-1)))
+        if kind == pb.LABEL_KIND_CLASS_IDS:
+            data += _wire.packed_uint32(3, labels[lo:hi])
+        elif kind == pb.LABEL_KIND_PROBABILITIES:
+            data += _wire.packed_float(4, labels[lo:hi].reshape(-1))
+        elif kind == pb.LABEL_KIND_RAW_CODES:
+            data += _wire.packed_sint32(5, labels[lo:hi])
+        if intensity is not None:
+            data += _wire.packed_float(6, intensity[lo:hi])
+        if rgb is not None:
+            data += _wire.length_delimited(7, rgb[lo:hi].tobytes())
+        chunk = chunk_type()
+        chunk.MergeFromString(_wire.length_delimited(2, data))
+        yield chunk
+
+
 _POINTS_FIELDS = {1: "uint", 2: "<f4", 3: "int32", 4: "<f4", 5: "uint", 6: "uint", 7: "<f4",
                   10: "uint"}
 _REGION_FIELDS = {1: "<f8", 2: "<f4", 3: "uint", 4: "<f4", 5: "int32", 6: "<f4"}
@@ -524,7 +567,7 @@ class Client:
                  if v is not None]
         if len(given) > 1:
             raise ValueError(f"give at most one of labels, probs, raw_codes (got {given})")
-        kind = pb.LABEL_KIND_NONE
+        kind, lab = pb.LABEL_KIND_NONE, None
         if labels is not None:
             kind = pb.LABEL_KIND_CLASS_IDS
             lab = np.asarray(labels)
@@ -546,15 +589,7 @@ class Client:
                 raise ValueError(f"raw_codes must be an integer array of shape ({n},)")
             if lab.size and (lab.min() < -(1 << 31) or lab.max() >= (1 << 31)):
                 raise ValueError("raw_codes must fit in int32")
-        if intensity is not None:
-            intensity = np.asarray(intensity, dtype=np.float32)
-            if intensity.shape != (n,):
-                raise ValueError(f"intensity must have shape ({n},), got {intensity.shape}")
-        if rgb is not None:
-            rgb = np.asarray(rgb)
-            if rgb.shape != (n, 3):
-                raise ValueError(f"rgb must have shape ({n}, 3), got {rgb.shape}")
-            rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+        intensity, rgb = _per_point_extras(n, intensity, rgb)
 
         header = pb.ScanHeader(map=map, client_scan_id=scan_id or str(uuid.uuid4()),
                                timestamp_s=float(timestamp_s), labels=kind, num_points=n,
@@ -565,24 +600,9 @@ class Client:
             header.sensor_origin.CopyFrom(_vec3(origin, "origin"))
 
         # Blocks are encoded once and replayed on every attempt.
-        blocks = []
-        for lo in range(0, n, block_size):
-            hi = min(n, lo + block_size)
-            data = (_wire.packed_double(2, xyz[lo:hi].reshape(-1)) if f64
-                    else _wire.packed_float(1, xyz[lo:hi].reshape(-1)))
-            if kind == pb.LABEL_KIND_CLASS_IDS:
-                data += _wire.packed_uint32(3, lab[lo:hi])
-            elif kind == pb.LABEL_KIND_PROBABILITIES:
-                data += _wire.packed_float(4, lab[lo:hi].reshape(-1))
-            elif kind == pb.LABEL_KIND_RAW_CODES:
-                data += _wire.packed_sint32(5, lab[lo:hi])
-            if intensity is not None:
-                data += _wire.packed_float(6, intensity[lo:hi])
-            if rgb is not None:
-                data += _wire.length_delimited(7, rgb[lo:hi].tobytes())
-            chunk = pb.IngestScanChunk()
-            chunk.MergeFromString(_wire.length_delimited(2, data))
-            blocks.append(chunk)
+        blocks = list(_point_blocks(pb.IngestScanChunk, xyz, block_size, f64=f64, kind=kind,
+                                    labels=lab,
+                                    intensity=intensity, rgb=rgb))
 
         def chunks():
             yield pb.IngestScanChunk(header=header)
@@ -838,15 +858,7 @@ class Client:
             raise ValueError("points is empty")
         if not 1 <= block_size <= MAX_BLOCK_POINTS:
             raise ValueError(f"block_size must be 1..{MAX_BLOCK_POINTS} (got {block_size})")
-        if intensity is not None:
-            intensity = np.asarray(intensity, dtype=np.float32)
-            if intensity.shape != (n,):
-                raise ValueError(f"intensity must have shape ({n},), got {intensity.shape}")
-        if rgb is not None:
-            rgb = np.asarray(rgb)
-            if rgb.shape != (n, 3):
-                raise ValueError(f"rgb must have shape ({n}, 3), got {rgb.shape}")
-            rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+        intensity, rgb = _per_point_extras(n, intensity, rgb)
         header = pb.ClassifyScanHeader(model=model, num_points=n,
                                        want_probabilities=probabilities)
         if T_world_sensor is not None:
@@ -854,16 +866,9 @@ class Client:
 
         def chunks():
             yield pb.ClassifyScanChunk(header=header)
-            for lo in range(0, n, block_size):
-                hi = min(n, lo + block_size)
-                data = _wire.packed_double(2, xyz[lo:hi].reshape(-1))
-                if intensity is not None:
-                    data += _wire.packed_float(6, intensity[lo:hi])
-                if rgb is not None:
-                    data += _wire.length_delimited(7, rgb[lo:hi].tobytes())
-                chunk = pb.ClassifyScanChunk()
-                chunk.MergeFromString(_wire.length_delimited(2, data))
-                yield chunk
+            yield from _point_blocks(pb.ClassifyScanChunk, xyz, block_size, f64=True,
+                                     kind=pb.LABEL_KIND_NONE, labels=None, intensity=intensity,
+                                     rgb=rgb)
 
         ids, conf, probs = [], [], []
         schema, classes = None, 0
