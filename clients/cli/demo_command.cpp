@@ -10,6 +10,7 @@
 #include <functional>
 #include <iomanip>
 #include <iostream>
+#include <optional>
 
 #include <spdlog/spdlog.h>
 
@@ -45,6 +46,13 @@ struct DemoArgs {
 
 double Seconds(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+// `v` with `digits` digits after the point.
+std::string Fixed(double v, int digits) {
+  std::ostringstream o;
+  o << std::fixed << std::setprecision(digits) << v;
+  return o.str();
 }
 
 // A labelled occupied voxel from a QueryRegion page.
@@ -93,6 +101,61 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
   return false;
 }
 
+// What the demo's steps share: the arguments, the scene and its sweeps, the embedded server and
+// a client of it, the offline map the server's is compared with, and the summary being written.
+// Each step below returns 0 or the exit code of a failure, and the steps run in order.
+struct DemoRun {
+  explicit DemoRun(const DemoArgs& a) : args(a) {}
+
+  /// A line of the human summary (nothing with --json).
+  void Say(const std::string& line) const {
+    if (!args.json) std::cout << line << "\n";
+  }
+
+  const DemoArgs& args;
+  const std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
+  MapOptions options;                    ///< the demo map's, also the offline map's
+  std::unique_ptr<SemanticMap> offline;  ///< built from the same sweeps (CompareWithOffline)
+  std::optional<DemoScene> scene;
+  std::vector<Scan> scans;  ///< the labelled LIDAR sweeps
+  size_t points = 0;        ///< in all of `scans`
+  std::unique_ptr<server::Server> server;
+  std::string address;
+  std::unique_ptr<ServerClient> client;  ///< of `server`; destroyed before it
+  const std::string map = "demo";
+  const std::string survey_map_name = "demo-survey";
+  std::unique_ptr<SemanticMap> survey_map;  ///< the survey integrated offline
+  nlohmann::json summary;
+};
+
+// Deletes the previous run's map `req.name()` when there is one, then creates it.
+int RecreateMap(ServerClient& client, const std::string& address, const v1::CreateMapRequest& req) {
+  v1::MapInfo old;
+  if (client.GetMap(req.name(), &old).ok()) {
+    grpc::Status s = client.DeleteMap(req.name());
+    if (!s.ok()) return FailRpc(s, address);
+  }
+  v1::MapInfo info;
+  grpc::Status s = client.CreateMap(req, &info);
+  if (!s.ok()) return FailRpc(s, address);
+  return 0;
+}
+
+// Polls GetScanStatus until scan `seq` of `map` is integrated (its final status in `*st`); a
+// FAILED scan is an error whose message is `failed` followed by the scan's failure reason.
+int WaitIntegrated(ServerClient& client, const std::string& address, const std::string& map,
+                   uint64_t seq, const std::string& failed, v1::ScanStatus* st) {
+  while (true) {
+    grpc::Status s = client.GetScanStatus(map, seq, st);
+    if (!s.ok()) return FailRpc(s, address);
+    if (st->state() == v1::ScanStatus::STATE_FAILED) {
+      return Fail(Status::Internal(failed + st->failure_reason()));
+    }
+    if (st->state() == v1::ScanStatus::STATE_INTEGRATED) return 0;
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+}
+
 // The classifier in the server: a model trained on another generated street (another seed, so
 // another layout) is uploaded, a map names it, and the demo street's scans are ingested WITHOUT
 // labels (the same drive with a sparser LIDAR, 1 degree between columns, to keep the demo quick):
@@ -103,11 +166,6 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
 int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
                        const DemoScene& scene, const std::function<void(const std::string&)>& say,
                        nlohmann::json* out) {
-  auto fmt = [](double v, int digits) {
-    std::ostringstream o;
-    o << std::fixed << std::setprecision(digits) << v;
-    return o.str();
-  };
   const LabelSchema& schema = DemoScene::Schema();
   if (a.scans == 0) {
     say("[classifier] skipped: no sweeps (--scans 0)");
@@ -138,7 +196,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   for (const Scan& s : *train_scans) train_points += s.size();
   say("[classifier] unary.rf (" + std::to_string(config->options.forest_trees) +
       " trees) trained on another street (seed " + std::to_string(train_options.seed) + ", " +
-      std::to_string(train_points) + " labelled points) in " + fmt(Seconds(t0), 1) + " s");
+      std::to_string(train_points) + " labelled points) in " + Fixed(Seconds(t0), 1) + " s");
 
   // 2. Upload it and create a map naming it (the previous run's map and model go first).
   const std::string map = "demo-classified", model_name = "demo-rf";
@@ -193,25 +251,16 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
     seqs.push_back(resp.seq());
   }
   for (uint64_t seq : seqs) {
-    while (true) {
-      v1::ScanStatus st;
-      if (grpc::Status s = client.GetScanStatus(map, seq, &st); !s.ok()) {
-        return FailRpc(s, address);
-      }
-      if (st.state() == v1::ScanStatus::STATE_FAILED) {
-        return Fail(
-            Status::Internal("scan " + std::to_string(seq) + " failed: " + st.failure_reason()));
-      }
-      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) break;
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    }
+    v1::ScanStatus st;
+    const std::string failed = "scan " + std::to_string(seq) + " failed: ";
+    if (int rc = WaitIntegrated(client, address, map, seq, failed, &st); rc != 0) return rc;
   }
   const double t_fused = Seconds(t0);
   size_t sent_points = 0;
   for (const Scan& s : scans) sent_points += s.size();
   say("[classifier] " + std::to_string(seqs.size()) + " unlabelled sweeps (" +
       std::to_string(sent_points) + " points) classified by the server and fused in " +
-      fmt(t_fused, 1) + " s");
+      Fixed(t_fused, 1) + " s");
 
   // 4. Scores. Voxels: the labelled occupied voxels of the classified map against the same
   // voxels of the ground-truth map "demo" (QueryPoints at their centres) and against the scene.
@@ -253,16 +302,16 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   const double voxel_acc = 100.0 * agree / std::max<size_t>(compared, 1);
   const double consistent_pct = 100.0 * consistent / std::max<size_t>(voxels.size(), 1);
   say("[classifier] fused map: " + std::to_string(voxels.size()) +
-      " labelled occupied voxels; argmax = the ground-truth map's for " + fmt(voxel_acc, 1) +
+      " labelled occupied voxels; argmax = the ground-truth map's for " + Fixed(voxel_acc, 1) +
       " % of " + std::to_string(compared) + "; present in the scene geometry for " +
-      fmt(consistent_pct, 1) + " %");
+      Fixed(consistent_pct, 1) + " %");
   {
     std::string line = "   per class (voxel recall):";
     nlohmann::json per = nlohmann::json::object();
     for (size_t c = 0; c < schema.size(); ++c) {
       if (truth_count[c] == 0) continue;
       const double rc = 100.0 * truth_hit[c] / truth_count[c];
-      line += " " + schema.at(c).name + " " + fmt(rc, 0);
+      line += " " + schema.at(c).name + " " + Fixed(rc, 0);
       per[schema.at(c).name] = {{"voxels", truth_count[c]}, {"recall_percent", rc}};
     }
     say(line);
@@ -281,8 +330,8 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   for (size_t i = 0; i < probe.size(); ++i) right += c.class_ids[i] == probe.labels[i];
   const double point_acc = 100.0 * right / std::max<size_t>(probe.size(), 1);
   say("[classifier] ClassifyScan of sweep " + std::to_string(scans.size() / 2) + " (" +
-      std::to_string(probe.size()) + " points, " + fmt(t_classify, 2) + " s): point accuracy " +
-      fmt(point_acc, 1) + " %");
+      std::to_string(probe.size()) + " points, " + Fixed(t_classify, 2) + " s): point accuracy " +
+      Fixed(point_acc, 1) + " %");
   (*out)["model"] = {{"name", model_name},
                      {"backend", uploaded.backend()},
                      {"trees", config->options.forest_trees},
@@ -299,138 +348,130 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   return 0;
 }
 
-int RunDemo(const DemoArgs& a) {
-  // The map options first: a bad resolution or range must fail before anything is printed or
-  // created. The same options build the offline map the server's map is compared with.
-  MapOptions mo;
-  mo.resolution_m = a.resolution;
-  mo.schema = DemoScene::Schema();
-  mo.max_range_m = a.max_range;
-  auto map_or = SemanticMap::Create(mo);
-  if (!map_or.ok()) return Fail(map_or.status());
-  SemanticMap& offline = **map_or;
-  const auto t_all = std::chrono::steady_clock::now();
-  nlohmann::json summary;
-  auto say = [&a](const std::string& line) {
-    if (!a.json) std::cout << line << "\n";
-  };
-  auto fmt = [](double v, int digits) {
-    std::ostringstream o;
-    o << std::fixed << std::setprecision(digits) << v;
-    return o.str();
-  };
+// The map options first: a bad resolution or range must fail before anything is printed or
+// created. The same options build the offline map the server's map is compared with.
+int MakeOfflineMap(DemoRun& run) {
+  run.options.resolution_m = run.args.resolution;
+  run.options.schema = DemoScene::Schema();
+  run.options.max_range_m = run.args.max_range;
+  auto map = SemanticMap::Create(run.options);
+  if (!map.ok()) return Fail(map.status());
+  run.offline = std::move(*map);
+  return 0;
+}
 
-  // 1. Scene and scans (pure computation: bad --scans / --spacing fail here, before any output).
+// 1. Scene and scans (pure computation: bad --scans / --spacing fail here, before any output).
+int MakeScene(DemoRun& run) {
+  const DemoArgs& a = run.args;
   DemoSceneOptions so;
   so.seed = a.seed;
   auto scene = DemoScene::Generate(so);
   if (!scene.ok()) return Fail(scene.status());
+  run.scene.emplace(std::move(*scene));
   LidarOptions lidar;
-  auto t0 = std::chrono::steady_clock::now();
-  auto scans = scene->ScanAlong(a.scans, a.spacing, lidar);
+  const auto t0 = std::chrono::steady_clock::now();
+  auto scans = run.scene->ScanAlong(a.scans, a.spacing, lidar);
   if (!scans.ok()) return Fail(scans.status());
-  size_t points = 0;
-  for (const Scan& s : *scans) points += s.size();
+  run.scans = std::move(*scans);
+  for (const Scan& s : run.scans) run.points += s.size();
   std::error_code ec;
   std::filesystem::create_directories(a.out, ec);
   if (ec) return Fail(Status::IoError("cannot create " + a.out + ": " + ec.message()));
-  say("[scene] " + fmt(so.length_m, 0) + " x " + fmt(so.width_m, 0) + " m street, " +
-      std::to_string(scans->size()) + " LIDAR sweeps (" + std::to_string(lidar.beams) +
-      " beams), " + std::to_string(points) + " labelled points, simulated in " +
-      fmt(Seconds(t0), 2) + " s");
-  summary["scene"] = {{"length_m", so.length_m},
-                      {"width_m", so.width_m},
-                      {"sweeps", scans->size()},
-                      {"points", points},
-                      {"seed", a.seed}};
+  run.Say("[scene] " + Fixed(so.length_m, 0) + " x " + Fixed(so.width_m, 0) + " m street, " +
+          std::to_string(run.scans.size()) + " LIDAR sweeps (" + std::to_string(lidar.beams) +
+          " beams), " + std::to_string(run.points) + " labelled points, simulated in " +
+          Fixed(Seconds(t0), 2) + " s");
+  run.summary["scene"] = {{"length_m", so.length_m},
+                          {"width_m", so.width_m},
+                          {"sweeps", run.scans.size()},
+                          {"points", run.points},
+                          {"seed", a.seed}};
+  return 0;
+}
 
-  // 2. The embedded server.
+// 2. The embedded server and the demo's map in it.
+int StartServer(DemoRun& run) {
+  const DemoArgs& a = run.args;
   spdlog::set_level(spdlog::level::warn);
   server::ServerOptions srv;
   srv.listen = "127.0.0.1:0";
   srv.data_dir = a.out + "/server-data";
   auto server = server::Server::Start(srv);
   if (!server.ok()) return Fail(server.status().WithContext("cannot start the embedded server"));
-  const std::string address = "127.0.0.1:" + std::to_string((*server)->port());
-  ServerClient client(address);
-  const std::string name = "demo";
-  {
-    v1::MapInfo old;
-    if (client.GetMap(name, &old).ok()) {
-      grpc::Status s = client.DeleteMap(name);  // the previous run's map
-      if (!s.ok()) return FailRpc(s, address);
-    }
-    v1::CreateMapRequest req;
-    req.set_name(name);
-    req.mutable_config()->set_resolution_m(a.resolution);
-    req.mutable_config()->set_label_schema("demo");
-    req.mutable_config()->set_max_range_m(a.max_range);
-    v1::MapInfo info;
-    grpc::Status s = client.CreateMap(req, &info);
-    if (!s.ok()) return FailRpc(s, address);
-  }
-  say("[server] semmapd embedded on " + address + ", data in " + srv.data_dir + "; map '" + name +
-      "' created (" + fmt(a.resolution, 2) + " m, schema demo)");
-  summary["server"] = {{"address", address}, {"data_dir", srv.data_dir}, {"map", name}};
+  run.server = std::move(*server);
+  run.address = "127.0.0.1:" + std::to_string(run.server->port());
+  run.client = std::make_unique<ServerClient>(run.address);
+  v1::CreateMapRequest req;
+  req.set_name(run.map);
+  req.mutable_config()->set_resolution_m(a.resolution);
+  req.mutable_config()->set_label_schema("demo");
+  req.mutable_config()->set_max_range_m(a.max_range);
+  if (int rc = RecreateMap(*run.client, run.address, req); rc != 0) return rc;
+  run.Say("[server] semmapd embedded on " + run.address + ", data in " + srv.data_dir + "; map '" +
+          run.map + "' created (" + Fixed(a.resolution, 2) + " m, schema demo)");
+  run.summary["server"] = {{"address", run.address}, {"data_dir", srv.data_dir}, {"map", run.map}};
+  return 0;
+}
 
-  // 3. Ingest through IngestScan.
-  t0 = std::chrono::steady_clock::now();
+// 3. Ingest through IngestScan; 4. wait until integrated, through GetScanStatus.
+int IngestSweeps(DemoRun& run) {
+  ServerClient& client = *run.client;
+  const auto t0 = std::chrono::steady_clock::now();
   std::vector<uint64_t> seqs;
   int retries = 0;
-  for (size_t i = 0; i < scans->size(); ++i) {
+  for (size_t i = 0; i < run.scans.size(); ++i) {
     char file[32];
     std::snprintf(file, sizeof file, "sweep_%03zu", i);
     ScanUpload up;
-    up.scan = &(*scans)[i];
-    up.map = name;
-    up.client_scan_id = ClientScanIdFor(file, (*scans)[i], false);
+    up.scan = &run.scans[i];
+    up.map = run.map;
+    up.client_scan_id = ClientScanIdFor(file, run.scans[i], false);
     v1::IngestScanResponse resp;
     int r = 0;
     grpc::Status s = client.IngestScan(&up, 300, &resp, &r);
-    if (!s.ok()) return FailRpc(s, address);
+    if (!s.ok()) return FailRpc(s, run.address);
     retries += r;
     seqs.push_back(resp.seq());
   }
   const double t_ingest = Seconds(t0);
-  say("[ingest] " + std::to_string(seqs.size()) + " scans acknowledged (journaled) in " +
-      fmt(t_ingest, 2) + " s" + (retries > 0 ? ", " + std::to_string(retries) + " retries" : ""));
+  run.Say("[ingest] " + std::to_string(seqs.size()) + " scans acknowledged (journaled) in " +
+          Fixed(t_ingest, 2) + " s" +
+          (retries > 0 ? ", " + std::to_string(retries) + " retries" : ""));
 
-  // 4. Wait until integrated, through GetScanStatus.
   uint64_t used = 0;
   for (uint64_t seq : seqs) {
-    while (true) {
-      v1::ScanStatus st;
-      grpc::Status s = client.GetScanStatus(name, seq, &st);
-      if (!s.ok()) return FailRpc(s, address);
-      if (st.state() == v1::ScanStatus::STATE_FAILED) {
-        return Fail(Status::Internal("scan " + std::to_string(seq) +
-                                     " failed to integrate: " + st.failure_reason()));
-      }
-      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) {
-        used += st.points_used();
-        break;
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    v1::ScanStatus st;
+    const std::string failed = "scan " + std::to_string(seq) + " failed to integrate: ";
+    if (int rc = WaitIntegrated(client, run.address, run.map, seq, failed, &st); rc != 0) {
+      return rc;
     }
+    used += st.points_used();
   }
   const double t_int = Seconds(t0);
   v1::MapInfo info;
   {
-    grpc::Status s = client.GetMap(name, &info);
-    if (!s.ok()) return FailRpc(s, address);
+    grpc::Status s = client.GetMap(run.map, &info);
+    if (!s.ok()) return FailRpc(s, run.address);
   }
-  say("[map] " + std::to_string(info.scans_integrated()) + " scans integrated " + fmt(t_int, 2) +
-      " s after the first was sent (" + fmt(points / std::max(t_int, 1e-9), 0) + " points/s), " +
-      std::to_string(used) + " points used, " + std::to_string(info.nodes()) + " nodes, " +
-      fmt(info.memory_bytes() / 1048576.0, 1) + " MiB");
-  summary["map"] = {{"scans_integrated", info.scans_integrated()},
-                    {"points_used", used},
-                    {"nodes", info.nodes()},
-                    {"memory_bytes", info.memory_bytes()},
-                    {"seconds", t_int}};
+  run.Say("[map] " + std::to_string(info.scans_integrated()) + " scans integrated " +
+          Fixed(t_int, 2) + " s after the first was sent (" +
+          Fixed(run.points / std::max(t_int, 1e-9), 0) + " points/s), " + std::to_string(used) +
+          " points used, " + std::to_string(info.nodes()) + " nodes, " +
+          Fixed(info.memory_bytes() / 1048576.0, 1) + " MiB");
+  run.summary["map"] = {{"scans_integrated", info.scans_integrated()},
+                        {"points_used", used},
+                        {"nodes", info.nodes()},
+                        {"memory_bytes", info.memory_bytes()},
+                        {"seconds", t_int}};
+  return 0;
+}
 
-  // 5. Queries through the API.
-  const auto& layout = scene->layout();
+// 5. Queries through the API: surface voxels at three places against the scene's ground truth,
+// the air above the road, and every labelled occupied voxel against the scene's solids.
+int QueryMap(DemoRun& run) {
+  ServerClient& client = *run.client;
+  const DemoScene& scene = *run.scene;
+  const auto& layout = scene.layout();
   const LabelSchema& schema = DemoScene::Schema();
   auto cname = [&schema](int id) { return id >= 0 ? schema.at(id).name : std::string("none"); };
   struct Probe {
@@ -445,15 +486,15 @@ int RunDemo(const DemoArgs& a) {
       {"lawn", layout.length_m * 0.45, -(layout.walkway_outer_m + layout.lawn_outer_m) / 2, -0.2,
        0.5},
   };
-  say("[query] surface voxels (argmax, P) from QueryRegion vs the scene's ground truth:");
+  run.Say("[query] surface voxels (argmax, P) from QueryRegion vs the scene's ground truth:");
   nlohmann::json jprobes = nlohmann::json::array();
   for (const Probe& p : probes) {
     // The labelled occupied voxel nearest to the vertical line through (x, y): a LIDAR's rings
     // leave gaps on the ground between them.
     std::vector<RegionVoxel> vs;
-    grpc::Status s = LabelledVoxels(client, name, Eigen::Vector3d(p.x - 0.5, p.y - 0.5, p.z_lo),
+    grpc::Status s = LabelledVoxels(client, run.map, Eigen::Vector3d(p.x - 0.5, p.y - 0.5, p.z_lo),
                                     Eigen::Vector3d(p.x + 0.5, p.y + 0.5, p.z_hi), &vs);
-    if (!s.ok()) return FailRpc(s, address);
+    if (!s.ok()) return FailRpc(s, run.address);
     const RegionVoxel* best = nullptr;
     double best_d = 1e9;
     for (const RegionVoxel& v : vs) {
@@ -463,7 +504,7 @@ int RunDemo(const DemoArgs& a) {
         best = &v;
       }
     }
-    auto truth = scene->SurfaceClassAt(p.x, p.y);
+    auto truth = scene.SurfaceClassAt(p.x, p.y);
     std::ostringstream line;
     line << "  " << std::left << std::setw(12) << p.what << std::right << " (" << std::fixed
          << std::setprecision(1) << p.x << ", " << p.y << "): ";
@@ -478,58 +519,59 @@ int RunDemo(const DemoArgs& a) {
       jp["argmax"] = cname(best->argmax);
       jp["prob"] = best->prob;
     }
-    say(line.str());
+    run.Say(line.str());
     jprobes.push_back(jp);
   }
   {
     v1::QueryPointsRequest q;
-    q.set_map(name);
+    q.set_map(run.map);
     q.add_xyz(layout.length_m * 0.5);
     q.add_xyz(0.0);
     q.add_xyz(1.0);
     v1::QueryPointsResponse r;
     grpc::Status s = client.QueryPoints(q, &r);
-    if (!s.ok()) return FailRpc(s, address);
+    if (!s.ok()) return FailRpc(s, run.address);
     const char* state = r.state(0) == v1::VOXEL_STATE_FREE       ? "free"
                         : r.state(0) == v1::VOXEL_STATE_OCCUPIED ? "occupied"
                                                                  : "unknown";
-    say("  air above road at 1 m (QueryPoints): " + std::string(state) +
-        " (P(occ)=" + fmt(r.occupancy(0), 3) + ")");
-    summary["air_above_road"] = {{"state", state}, {"occupancy", r.occupancy(0)}};
+    run.Say("  air above road at 1 m (QueryPoints): " + std::string(state) +
+            " (P(occ)=" + Fixed(r.occupancy(0), 3) + ")");
+    run.summary["air_above_road"] = {{"state", state}, {"occupancy", r.occupancy(0)}};
   }
-  summary["probes"] = jprobes;
+  run.summary["probes"] = jprobes;
 
   // Every labelled occupied voxel against the scene's solids.
   std::vector<RegionVoxel> all;
   {
-    const auto bounds = scene->Bounds();
-    grpc::Status s = LabelledVoxels(client, name, bounds.min() - Eigen::Vector3d::Constant(1.0),
+    const auto bounds = scene.Bounds();
+    grpc::Status s = LabelledVoxels(client, run.map, bounds.min() - Eigen::Vector3d::Constant(1.0),
                                     bounds.max() + Eigen::Vector3d::Constant(1.0), &all);
-    if (!s.ok()) return FailRpc(s, address);
+    if (!s.ok()) return FailRpc(s, run.address);
   }
   size_t consistent = 0;
   std::vector<size_t> per_class(schema.size(), 0);
   for (const RegionVoxel& v : all) {
     ++per_class[v.argmax];
-    if (ClassInVoxel(*scene, v.center, v.size, static_cast<uint16_t>(v.argmax))) ++consistent;
+    if (ClassInVoxel(scene, v.center, v.size, static_cast<uint16_t>(v.argmax))) ++consistent;
   }
   const double pct = 100.0 * consistent / std::max<size_t>(all.size(), 1);
-  {
-    std::ostringstream line;
-    line << "  " << all.size() << " labelled occupied voxels; argmax class present in the voxel's "
-         << "scene geometry for " << std::fixed << std::setprecision(1) << pct << " %\n   ";
-    nlohmann::json jc = nlohmann::json::object();
-    for (size_t c = 0; c < schema.size(); ++c) {
-      line << " " << schema.at(c).name << " " << per_class[c];
-      jc[schema.at(c).name] = per_class[c];
-    }
-    say(line.str());
-    summary["labelled_voxels"] = all.size();
-    summary["consistent_percent"] = pct;
-    summary["voxels_by_argmax"] = jc;
+  std::ostringstream line;
+  line << "  " << all.size() << " labelled occupied voxels; argmax class present in the voxel's "
+       << "scene geometry for " << std::fixed << std::setprecision(1) << pct << " %\n   ";
+  nlohmann::json jc = nlohmann::json::object();
+  for (size_t c = 0; c < schema.size(); ++c) {
+    line << " " << schema.at(c).name << " " << per_class[c];
+    jc[schema.at(c).name] = per_class[c];
   }
+  run.Say(line.str());
+  run.summary["labelled_voxels"] = all.size();
+  run.summary["consistent_percent"] = pct;
+  run.summary["voxels_by_argmax"] = jc;
+  return 0;
+}
 
-  // 6. Exports through ExportMap.
+// 6. Exports through ExportMap.
+int ExportFiles(DemoRun& run) {
   nlohmann::json jfiles = nlohmann::json::array();
   for (const auto& [format, file] :
        std::vector<std::pair<std::string, std::string>>{{"bt", "demo.bt"},
@@ -537,191 +579,210 @@ int RunDemo(const DemoArgs& a) {
                                                         {"ply", "demo.ply"},
                                                         {"pcd", "demo.pcd"},
                                                         {"smap", "demo.smap"}}) {
-    ExportOutcome o = ExportFromServer(client, name, format, a.out + "/" + file, kTreeDepth);
+    ExportOutcome o =
+        ExportFromServer(*run.client, run.map, format, run.args.out + "/" + file, kTreeDepth);
     if (!o.local.ok()) return Fail(o.local);
-    if (!o.rpc.ok()) return FailRpc(o.rpc, address);
+    if (!o.rpc.ok()) return FailRpc(o.rpc, run.address);
     std::string line = "[export] " + format + ":";
     for (const auto& f : o.files) {
       line += " " + f;
       jfiles.push_back(f);
     }
-    say(line + " (" + std::to_string(o.bytes / 1024) + " KiB)");
+    run.Say(line + " (" + std::to_string(o.bytes / 1024) + " KiB)");
   }
-  summary["files"] = jfiles;
+  run.summary["files"] = jfiles;
+  return 0;
+}
 
-  // 7. The exported map file against a map built offline from the same scans.
-  for (const Scan& s : *scans) {
-    auto st = offline.Integrate(s);
+// 7. The exported map file against a map built offline from the same scans.
+int CompareWithOffline(DemoRun& run) {
+  for (const Scan& s : run.scans) {
+    auto st = run.offline->Integrate(s);
     if (!st.ok()) return Fail(st.status());
   }
-  const std::string map_path = a.out + "/demo.smap";
+  const std::string map_path = run.args.out + "/demo.smap";
   auto loaded = LoadMap(map_path);
   if (!loaded.ok()) return Fail(loaded.status());
-  const bool same = (*loaded)->SameContent(offline);
+  const bool same = (*loaded)->SameContent(*run.offline);
   if (!same) {
     return Fail(Status::Internal("the server's map (" + map_path +
                                  ") differs from the one built offline from the same scans"));
   }
-  say("[file] " + map_path + " (" + std::to_string(std::filesystem::file_size(map_path) / 1024) +
-      " KiB) loads and is identical to the map built offline from the same scans");
-  summary["identical_to_offline"] = same;
+  run.Say("[file] " + map_path + " (" +
+          std::to_string(std::filesystem::file_size(map_path) / 1024) +
+          " KiB) loads and is identical to the map built offline from the same scans");
+  run.summary["identical_to_offline"] = same;
+  return 0;
+}
 
-  // 8. The classifier in the server.
-  {
-    nlohmann::json jc;
-    const int rc = RunClassifierStage(a, client, address, *scene, say, &jc);
-    if (rc != 0) return rc;
-    summary["classifier"] = jc;
-  }
+// 8. The classifier in the server (RunClassifierStage).
+int ClassifierStep(DemoRun& run) {
+  nlohmann::json jc;
+  const int rc = RunClassifierStage(
+      run.args, *run.client, run.address, *run.scene,
+      [&run](const std::string& line) { run.Say(line); }, &jc);
+  if (rc != 0) return rc;
+  run.summary["classifier"] = jc;
+  return 0;
+}
 
-  // 9. The traversable region of the scene and a path through the API that avoids a forbidden
-  // class. At the map's resolution the simulated LIDAR's rings leave the ground full of gaps, and
-  // a ground robot cannot cross a column the map has never seen, so planning uses a second map:
-  // a dense labelled survey of the scene's surfaces (DemoScene::SampleSurfaces, no sensor origin:
-  // endpoints only, unknown space counts as free), ingested through IngestScan like any scan.
-  const std::string survey_name = "demo-survey";
-  std::unique_ptr<SemanticMap> survey_map;
-  {
-    t0 = std::chrono::steady_clock::now();
-    auto survey = scene->SampleSurfaces(0.6 * a.resolution, a.seed);
-    if (!survey.ok()) return Fail(survey.status());
-    v1::MapInfo old;
-    if (client.GetMap(survey_name, &old).ok()) {
-      grpc::Status s = client.DeleteMap(survey_name);
-      if (!s.ok()) return FailRpc(s, address);
-    }
-    v1::CreateMapRequest req;
-    req.set_name(survey_name);
-    req.mutable_config()->set_resolution_m(a.resolution);
-    req.mutable_config()->set_label_schema("demo");
-    v1::MapInfo sinfo;
-    grpc::Status s = client.CreateMap(req, &sinfo);
-    if (!s.ok()) return FailRpc(s, address);
-    ScanUpload up;
-    up.scan = &*survey;
-    up.map = survey_name;
-    up.client_scan_id = ClientScanIdFor("survey", *survey, false);
-    v1::IngestScanResponse resp;
-    int r = 0;
-    s = client.IngestScan(&up, 300, &resp, &r);
-    if (!s.ok()) return FailRpc(s, address);
-    while (true) {
-      v1::ScanStatus st;
-      s = client.GetScanStatus(survey_name, resp.seq(), &st);
-      if (!s.ok()) return FailRpc(s, address);
-      if (st.state() == v1::ScanStatus::STATE_FAILED) {
-        return Fail(Status::Internal("the survey failed to integrate: " + st.failure_reason()));
-      }
-      if (st.state() == v1::ScanStatus::STATE_INTEGRATED) break;
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    }
-    // The same survey offline, for the traversable extraction below.
-    MapOptions so2 = mo;
-    so2.max_range_m = -1;
-    auto m = SemanticMap::Create(so2);
-    if (!m.ok()) return Fail(m.status());
-    survey_map = std::move(*m);
-    auto st = survey_map->Integrate(*survey);
-    if (!st.ok()) return Fail(st.status());
-    say("[survey] map '" + survey_name + "': " + std::to_string(survey->size()) +
-        " labelled surface points (no sensor origin) ingested and integrated in " +
-        fmt(Seconds(t0), 2) + " s");
-    summary["survey"] = {{"map", survey_name}, {"points", survey->size()}};
+// 9. The traversable region of the scene and a path through the API that avoids a forbidden
+// class. At the map's resolution the simulated LIDAR's rings leave the ground full of gaps, and
+// a ground robot cannot cross a column the map has never seen, so planning uses a second map:
+// a dense labelled survey of the scene's surfaces (DemoScene::SampleSurfaces, no sensor origin:
+// endpoints only, unknown space counts as free), ingested through IngestScan like any scan, and
+// the same survey integrated offline for the traversable extraction.
+int IngestSurvey(DemoRun& run) {
+  const DemoArgs& a = run.args;
+  ServerClient& client = *run.client;
+  const auto t0 = std::chrono::steady_clock::now();
+  auto survey = run.scene->SampleSurfaces(0.6 * a.resolution, a.seed);
+  if (!survey.ok()) return Fail(survey.status());
+  v1::CreateMapRequest req;
+  req.set_name(run.survey_map_name);
+  req.mutable_config()->set_resolution_m(a.resolution);
+  req.mutable_config()->set_label_schema("demo");
+  if (int rc = RecreateMap(client, run.address, req); rc != 0) return rc;
+  ScanUpload up;
+  up.scan = &*survey;
+  up.map = run.survey_map_name;
+  up.client_scan_id = ClientScanIdFor("survey", *survey, false);
+  v1::IngestScanResponse resp;
+  int r = 0;
+  grpc::Status s = client.IngestScan(&up, 300, &resp, &r);
+  if (!s.ok()) return FailRpc(s, run.address);
+  v1::ScanStatus st;
+  if (int rc = WaitIntegrated(client, run.address, run.survey_map_name, resp.seq(),
+                              "the survey failed to integrate: ", &st);
+      rc != 0) {
+    return rc;
   }
-  {
-    t0 = std::chrono::steady_clock::now();
-    planning::TraversableRequest tr;
-    tr.box_m = scene->Bounds();
-    tr.unknown = planning::UnknownSpace::kFree;
-    auto grid = planning::ExtractTraversable(*survey_map, tr);
-    if (!grid.ok()) return Fail(grid.status().WithContext("traversable"));
-    const auto& st = grid->stats();
-    nlohmann::json jt = {{"surface_cells", st.surface_cells},
-                         {"traversable_cells", st.traversable_cells},
-                         {"traversable_area_m2", st.traversable_area_m2},
-                         {"components", st.num_components},
-                         {"seconds", Seconds(t0)}};
-    nlohmann::json tfiles = nlohmann::json::array();
-    auto cells = planning::WriteCellsPly(*grid, a.out + "/traversable.ply");
-    if (!cells.ok()) return Fail(cells.status());
-    tfiles.push_back(a.out + "/traversable.ply");
-    auto occ = planning::ToOccupancyGrid(*grid, /*seed_component_only=*/false);
-    if (!occ.ok()) return Fail(occ.status());
-    std::string yaml;
-    Status ws = planning::WriteOccupancyGrid(*occ, a.out + "/traversable.pgm", &yaml);
-    if (!ws.ok()) return Fail(ws);
-    tfiles.push_back(a.out + "/traversable.pgm");
-    tfiles.push_back(yaml);
-    jt["files"] = tfiles;
-    std::ostringstream line;
-    line << "[traversable] " << st.traversable_cells << " of " << st.surface_cells
-         << " surface cells traversable (" << fmt(st.traversable_area_m2, 0) << " m2, "
-         << st.num_components << " components) in " << fmt(Seconds(t0), 2) << " s:";
-    for (const auto& f : tfiles) line << " " << f.get<std::string>();
-    say(line.str());
-    summary["traversable"] = jt;
-  }
-  {
-    // Along the -y walkway, forbidding the lawn beside it; start and goal given 1 m above the
-    // surface, snapped down onto it.
-    const double y = -(layout.curb_outer_m + layout.walkway_outer_m) / 2;
-    planning::PlanRequest pr;
-    pr.start_m = Eigen::Vector3d(layout.length_m * 0.3, y, 1.0);
-    pr.goal_m = Eigen::Vector3d(layout.length_m * 0.7, y, 1.0);
-    pr.mode = planning::RobotMode::kGround;
-    pr.traversable_classes = {"walkway"};
-    pr.forbidden_classes = {"grass", "road"};
-    pr.unknown = planning::UnknownSpace::kFree;
-    pr.robot_radius_m = 0.3;
-    pr.time_limit_s = 2.0;
-    v1::PlanPathRequest q;
-    q.set_map(survey_name);
-    convert::PlanRequestToProto(pr, &q);
-    auto stub =
-        v1::MapService::NewStub(grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
-    grpc::ClientContext ctx;
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
-    v1::PlanPathResponse resp;
-    t0 = std::chrono::steady_clock::now();
-    grpc::Status s = stub->PlanPath(&ctx, q, &resp);
-    if (!s.ok()) return FailRpc(s, address);
-    const planning::PlanResult r = convert::PlanResultFromProto(resp);
-    std::vector<std::string> names;
-    for (const auto& c : schema.classes()) names.push_back(c.name);
-    // Each waypoint against the scene's ground truth.
-    size_t on_walkway = 0;
-    for (const auto& p : r.waypoints) {
-      auto truth = scene->SurfaceClassAt(p.x(), p.y());
-      if (truth && truth->cls == demo_class::kWalkway) ++on_walkway;
-    }
-    const std::string path_file = a.out + "/path.json";
-    nlohmann::json jp = PlanResultToJson(r, names);
-    {
-      std::ofstream f(path_file);
-      f << jp.dump(2) << "\n";
-      if (!f) return Fail(Status::IoError("cannot write " + path_file));
-    }
-    say("[plan] PlanPath on '" + survey_name +
-        "' (ground, walkway only, grass and road forbidden): " + PlanSummary(r, names) + "; " +
-        std::to_string(on_walkway) + "/" + std::to_string(r.waypoints.size()) +
-        " waypoints on the scene's walkway; " + path_file);
-    summary["plan"] = {
-        {"status", jp["status"]},          {"length", r.length_m},     {"cost", r.cost},
-        {"waypoints", r.waypoints.size()}, {"on_walkway", on_walkway}, {"classes", jp["classes"]},
-        {"forbidden", {"grass", "road"}},  {"file", path_file}};
-    summary["files"].push_back(path_file);
-    if (r.status != planning::PlanStatus::kExact) {
-      return Fail(Status::Internal("the demo's path was not found: " + r.reason));
-    }
-  }
+  // The same survey offline, for the traversable extraction.
+  MapOptions so2 = run.options;
+  so2.max_range_m = -1;
+  auto m = SemanticMap::Create(so2);
+  if (!m.ok()) return Fail(m.status());
+  run.survey_map = std::move(*m);
+  auto integrated = run.survey_map->Integrate(*survey);
+  if (!integrated.ok()) return Fail(integrated.status());
+  run.Say("[survey] map '" + run.survey_map_name + "': " + std::to_string(survey->size()) +
+          " labelled surface points (no sensor origin) ingested and integrated in " +
+          Fixed(Seconds(t0), 2) + " s");
+  run.summary["survey"] = {{"map", run.survey_map_name}, {"points", survey->size()}};
+  return 0;
+}
 
-  (*server)->Shutdown();
-  summary["seconds"] = Seconds(t_all);
-  if (a.json) {
-    std::cout << summary.dump(2) << "\n";
+// The traversable region of the survey, written as cells (PLY) and as an occupancy grid.
+int ExtractTraversableRegion(DemoRun& run) {
+  const std::string& out = run.args.out;
+  const auto t0 = std::chrono::steady_clock::now();
+  planning::TraversableRequest tr;
+  tr.box_m = run.scene->Bounds();
+  tr.unknown = planning::UnknownSpace::kFree;
+  auto grid = planning::ExtractTraversable(*run.survey_map, tr);
+  if (!grid.ok()) return Fail(grid.status().WithContext("traversable"));
+  const auto& st = grid->stats();
+  nlohmann::json jt = {{"surface_cells", st.surface_cells},
+                       {"traversable_cells", st.traversable_cells},
+                       {"traversable_area_m2", st.traversable_area_m2},
+                       {"components", st.num_components},
+                       {"seconds", Seconds(t0)}};
+  nlohmann::json tfiles = nlohmann::json::array();
+  auto cells = planning::WriteCellsPly(*grid, out + "/traversable.ply");
+  if (!cells.ok()) return Fail(cells.status());
+  tfiles.push_back(out + "/traversable.ply");
+  auto occ = planning::ToOccupancyGrid(*grid, /*seed_component_only=*/false);
+  if (!occ.ok()) return Fail(occ.status());
+  std::string yaml;
+  Status ws = planning::WriteOccupancyGrid(*occ, out + "/traversable.pgm", &yaml);
+  if (!ws.ok()) return Fail(ws);
+  tfiles.push_back(out + "/traversable.pgm");
+  tfiles.push_back(yaml);
+  jt["files"] = tfiles;
+  std::ostringstream line;
+  line << "[traversable] " << st.traversable_cells << " of " << st.surface_cells
+       << " surface cells traversable (" << Fixed(st.traversable_area_m2, 0) << " m2, "
+       << st.num_components << " components) in " << Fixed(Seconds(t0), 2) << " s:";
+  for (const auto& f : tfiles) line << " " << f.get<std::string>();
+  run.Say(line.str());
+  run.summary["traversable"] = jt;
+  return 0;
+}
+
+// PlanPath on the survey along the -y walkway, forbidding the lawn and the road beside it; start
+// and goal given 1 m above the surface, snapped down onto it. Each waypoint is checked against
+// the scene's ground truth, and the path is written to path.json.
+int PlanAlongWalkway(DemoRun& run) {
+  const auto& layout = run.scene->layout();
+  const double y = -(layout.curb_outer_m + layout.walkway_outer_m) / 2;
+  planning::PlanRequest pr;
+  pr.start_m = Eigen::Vector3d(layout.length_m * 0.3, y, 1.0);
+  pr.goal_m = Eigen::Vector3d(layout.length_m * 0.7, y, 1.0);
+  pr.mode = planning::RobotMode::kGround;
+  pr.traversable_classes = {"walkway"};
+  pr.forbidden_classes = {"grass", "road"};
+  pr.unknown = planning::UnknownSpace::kFree;
+  pr.robot_radius_m = 0.3;
+  pr.time_limit_s = 2.0;
+  v1::PlanPathRequest q;
+  q.set_map(run.survey_map_name);
+  convert::PlanRequestToProto(pr, &q);
+  auto stub =
+      v1::MapService::NewStub(grpc::CreateChannel(run.address, grpc::InsecureChannelCredentials()));
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  v1::PlanPathResponse resp;
+  grpc::Status s = stub->PlanPath(&ctx, q, &resp);
+  if (!s.ok()) return FailRpc(s, run.address);
+  const planning::PlanResult r = convert::PlanResultFromProto(resp);
+  std::vector<std::string> names;
+  for (const auto& c : DemoScene::Schema().classes()) names.push_back(c.name);
+  size_t on_walkway = 0;
+  for (const auto& p : r.waypoints) {
+    auto truth = run.scene->SurfaceClassAt(p.x(), p.y());
+    if (truth && truth->cls == demo_class::kWalkway) ++on_walkway;
+  }
+  const std::string path_file = run.args.out + "/path.json";
+  nlohmann::json jp = PlanResultToJson(r, names);
+  {
+    std::ofstream f(path_file);
+    f << jp.dump(2) << "\n";
+    if (!f) return Fail(Status::IoError("cannot write " + path_file));
+  }
+  run.Say("[plan] PlanPath on '" + run.survey_map_name +
+          "' (ground, walkway only, grass and road forbidden): " + PlanSummary(r, names) + "; " +
+          std::to_string(on_walkway) + "/" + std::to_string(r.waypoints.size()) +
+          " waypoints on the scene's walkway; " + path_file);
+  run.summary["plan"] = {
+      {"status", jp["status"]},          {"length", r.length_m},     {"cost", r.cost},
+      {"waypoints", r.waypoints.size()}, {"on_walkway", on_walkway}, {"classes", jp["classes"]},
+      {"forbidden", {"grass", "road"}},  {"file", path_file}};
+  run.summary["files"].push_back(path_file);
+  if (r.status != planning::PlanStatus::kExact) {
+    return Fail(Status::Internal("the demo's path was not found: " + r.reason));
+  }
+  return 0;
+}
+
+// The server shut down, then the summary: one JSON object with --json, else the closing line.
+int Finish(DemoRun& run) {
+  run.server->Shutdown();
+  run.summary["seconds"] = Seconds(run.start);
+  if (run.args.json) {
+    std::cout << run.summary.dump(2) << "\n";
   } else {
-    say("[done] in " + fmt(Seconds(t_all), 1) + " s; open " + a.out +
-        "/demo.ot in octovis to see the classes");
+    run.Say("[done] in " + Fixed(Seconds(run.start), 1) + " s; open " + run.args.out +
+            "/demo.ot in octovis to see the classes");
+  }
+  return 0;
+}
+
+int RunDemo(const DemoArgs& a) {
+  DemoRun run(a);
+  for (int (*step)(DemoRun&) : {MakeOfflineMap, MakeScene, StartServer, IngestSweeps, QueryMap,
+                                ExportFiles, CompareWithOffline, ClassifierStep, IngestSurvey,
+                                ExtractTraversableRegion, PlanAlongWalkway, Finish}) {
+    if (int rc = step(run); rc != 0) return rc;
   }
   return 0;
 }
