@@ -10,6 +10,11 @@ add_executable(semmap
   cli/demo_command.cpp
   cli/server_client.cpp
   cli/online_commands.cpp
+  cli/online_query_export.cpp
+  cli/serve_command.cpp
+  cli/ingest_command.cpp
+  cli/status_command.cpp
+  cli/store_commands.cpp
   cli/classify_commands.cpp
   cli/traversable_command.cpp
   cli/plan_command.cpp
