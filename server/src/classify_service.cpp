@@ -7,12 +7,16 @@
 #include <cstring>
 #include <limits>
 
-#include "convert.h"
 #include "grpc_status.h"
+#include "semmap/convert/convert.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/server/retry_after.h"
 
 namespace semmap::server {
+
+using convert::PoseFromProto;
+using convert::SchemaToProto;
+
 namespace {
 
 grpc::Status Invalid(const std::string& m) {

@@ -1,6 +1,7 @@
-// Conversions between the public API's protobuf messages and semmap's domain types, with the
-// validation that makes bad input a precise status before anything is stored. The only place
-// besides the service handlers where protobuf types appear.
+// ScanAssembler: the server's side of an IngestScan stream. It builds the Scan from the header
+// and the point blocks under the server's limits (IngestLimits, from the flags): counts, sizes,
+// label codes against the map's schema, the extent and the scan's cost. The pose goes through the
+// public conversion (semmap/convert/convert.h: PoseFromProto); what is policy stays here.
 #pragma once
 
 #include <cstdint>
@@ -9,9 +10,7 @@
 
 #include "semmap/mapstore/map_options.h"
 #include "semmap/mapstore/scan.h"
-#include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
-#include "semmap/mapstore/store.h"
 #include "semmap/v1/map_service.pb.h"
 
 namespace semmap::server {
@@ -27,34 +26,6 @@ struct IngestLimits {
   uint64_t max_scan_ray_voxels = 2'000'000'000;
   uint64_t max_scan_map_bytes = uint64_t{1} << 30;
 };
-
-/// The longest name CreateMap accepts (the proto's contract). The store allows longer names
-/// (kMaxMapNameLength) for its other objects, and maps stored under longer names stay readable.
-inline constexpr size_t kMaxNewMapNameLength = 64;
-/// ValidateMapName, and at most kMaxNewMapNameLength characters.
-Status ValidateNewMapName(const std::string& name);
-
-/// A size field of a request (page sizes, label counts) as the unsigned value it is: `value`, or
-/// `fallback` when it is 0. INVALID_ARGUMENT naming `field` and the limit when it exceeds `max`.
-StatusOr<uint32_t> SizeField(uint64_t value, uint32_t fallback, uint32_t max, const char* field);
-
-/// How far the rotation part R of a Pose's `matrix` may be from a rotation: every entry of
-/// R^T R - I, and det(R) - 1, within this. KITTI's pose files are within 1e-6 (seq 00: 2.2e-7,
-/// the velodyne poses composed with the calibration 6.6e-7); at 100 m from the sensor 1e-5 moves
-/// a point by at most a millimetre.
-inline constexpr double kPoseRotationTolerance = 1e-5;
-
-/// A Pose -> the rigid transform it carries, validated: the matrix form exactly as sent, else the
-/// normalized quaternion and the translation (proto/semmap/v1/map_service.proto). `field` names
-/// the pose in messages ("header.T_world_sensor"); the translation must lie within +-`bound_m`
-/// per axis (OUT_OF_RANGE), everything else is INVALID_ARGUMENT naming the field and the limit.
-StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::string& field,
-                                          double bound_m);
-
-/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
-StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
-void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
-void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out);
 
 /// Builds a Scan from an IngestScan stream: one header, then point blocks. Each call validates
 /// what it is given against the map's options and the limits; points with NaN/Inf coordinates
@@ -102,17 +73,5 @@ class ScanAssembler {
   std::optional<bool> has_intensity_, has_rgb_;
   uint64_t blocks_ = 0;  ///< blocks received
 };
-
-/// The domain Status of a LabelSchema's JSON/built-in name given in a MapConfig.
-StatusOr<LabelSchema> SchemaFromConfigString(const std::string& text);
-
-v1::VoxelState VoxelStateToProto(VoxelState s);
-
-/// A map's part of the store (MapInfo.store): its sizes and the range of sequence numbers whose
-/// raw scans the journal holds, from the store's view of the map.
-void MapStoreUsageToProto(const StoredMapInfo& info, v1::StoreUsage* out);
-/// The whole store (ListMapsResponse.store) and the retention policy.
-void StoreUsageToProto(const StoreUsage& usage, uint64_t retention_bytes, double retention_age_s,
-                       v1::StoreUsage* out);
 
 }  // namespace semmap::server
