@@ -3,8 +3,8 @@
 #include <cstdlib>
 #include <filesystem>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/readers.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::bench {
 

@@ -15,8 +15,8 @@
 #include <memory>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::bench {
 namespace {

@@ -46,8 +46,8 @@
 #include <vector>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/server/retry_after.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "server_calls.h"
 

@@ -43,11 +43,11 @@
 #include <vector>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "server_calls.h"
 

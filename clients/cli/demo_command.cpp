@@ -22,12 +22,12 @@
 #include "plan_output.h"
 #include "plan_service.h"
 #include "semmap/classifier/pipeline.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "server_client.h"
 
 namespace semmap::cli {

@@ -15,10 +15,10 @@
 #include <tuple>
 #include <vector>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "test_data.h"
 

@@ -14,8 +14,8 @@
 #include <nlohmann/json.hpp>
 
 #include "demo_samples.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::classifier {
 namespace {

@@ -9,8 +9,8 @@
 #include <functional>
 #include <memory>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::planning::testing_scenes {
 

@@ -11,8 +11,8 @@
 #include <gtest/gtest.h>
 #include <Eigen/Geometry>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::testing_util {
 
