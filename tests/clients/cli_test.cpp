@@ -185,7 +185,7 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   ASSERT_EQ(info["schema"]["classes"].size(), 2u);
   EXPECT_EQ(info["schema"]["classes"][0]["name"], "ground");
   EXPECT_EQ(info["fusion"], "bayesian");
-  EXPECT_EQ(info["layout"], "topk");
+  EXPECT_EQ(info["layout"], "top_k");
   EXPECT_EQ(info["top_k"], 4);
   EXPECT_EQ(info["tiles"], json::parse("[[0,0,0]]"));
   EXPECT_GT(info["free_leaves"].get<int64_t>(), 0);

@@ -1,9 +1,13 @@
-// How a semantic map fuses and summarizes: chosen per map when it is created.
+// How a semantic map fuses and summarizes: chosen per map when it is created. Its tunables are
+// declared once (MapOptionsParams, on params.h): the range checks of MapOptions::Validate, the
+// flags of `semmap map build` and `semmap maps create`, the CreateMap fields of the same name
+// and the docs (docs/api.md "Parameters") come from that declaration.
 #pragma once
 
 #include <string>
 
 #include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/params.h"
 #include "semmap/mapstore/status.h"
 
 namespace semmap {
@@ -27,14 +31,28 @@ enum class InnerLabelRule {
   kMax,      // per class the largest child probability, renormalized
 };
 
+// The one spelling of each value (the proto's value names in lower case: FUSION_RULE_MAX_CONFIDENCE
+// is "max_confidence"), used by C++, the CLI's flags and JSON, TOML and Python. The Parse
+// functions also accept the deprecated spellings ("max" and "max-confidence" for max_confidence,
+// "topk" for top_k), so that no script or config breaks.
+
+/// "bayesian", "max_confidence" or "counting".
 const char* FusionRuleName(FusionRule r);
-StatusOr<FusionRule> ParseFusionRule(const std::string& s);  // "bayesian", "max", "counting"
+/// The rule named `s` (FusionRuleName's spellings or a deprecated one); INVALID_ARGUMENT listing
+/// the names otherwise.
+StatusOr<FusionRule> ParseFusionRule(const std::string& s);
+/// "top_k" or "full".
 const char* PayloadLayoutName(PayloadLayout l);
-StatusOr<PayloadLayout> ParsePayloadLayout(const std::string& s);  // "full", "topk"
+/// The layout named `s` (PayloadLayoutName's spellings or "topk"); INVALID_ARGUMENT otherwise.
+StatusOr<PayloadLayout> ParsePayloadLayout(const std::string& s);
+/// "max" or "mean".
 const char* InnerOccupancyRuleName(InnerOccupancyRule r);
-StatusOr<InnerOccupancyRule> ParseInnerOccupancyRule(const std::string& s);  // "max", "mean"
+/// The rule named `s`; INVALID_ARGUMENT listing the names otherwise.
+StatusOr<InnerOccupancyRule> ParseInnerOccupancyRule(const std::string& s);
+/// "product" or "max".
 const char* InnerLabelRuleName(InnerLabelRule r);
-StatusOr<InnerLabelRule> ParseInnerLabelRule(const std::string& s);  // "product", "max"
+/// The rule named `s`; INVALID_ARGUMENT listing the names otherwise.
+StatusOr<InnerLabelRule> ParseInnerLabelRule(const std::string& s);
 
 /// Everything that defines a map's behaviour. Defaults follow OctoMap's (hit 0.7, miss 0.4,
 /// clamping 0.1192 / 0.971, threshold 0.5).
@@ -59,8 +77,17 @@ struct MapOptions {
   /// mind (the label analogue of OctoMap's occupancy clamping).
   double label_min_prob = 1e-4;
 
-  /// Checks every field; the message names the field and its limit.
+  /// Checks every field: the declared ranges (MapOptionsParams) and the rules that relate
+  /// several fields (clamp_min < clamp_max, top_k 2, 4 or 8 with the top_k layout,
+  /// label_min_prob below 1/classes). The message names the field and its limit; a resolution
+  /// that is a finite value > 0 but outside [0.001, 100] is OUT_OF_RANGE, the rest
+  /// INVALID_ARGUMENT.
   Status Validate() const;
 };
+
+/// MapOptions' tunables, declared once (params.h): every field but the schema, with its range
+/// and the enums by the spellings above (the deprecated ones still accepted). top_k's range
+/// [2, 8] applies with the top_k layout only (a full-layout map ignores it).
+const ParamSet<MapOptions>& MapOptionsParams();
 
 }  // namespace semmap
