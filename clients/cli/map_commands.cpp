@@ -10,6 +10,7 @@
 #include "scan_input.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
+#include "semmap/mapstore/params_cli.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
 
@@ -18,37 +19,19 @@ namespace {
 
 struct BuildArgs {
   std::string out;
-  double resolution = 0.1;
   std::string labels = "ground";
-  double max_range = -1;
-  std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max",
-              inner_labels = "product";
-  int top_k = 4;
+  /// The map's options but the schema, set by their flags (MapOptionsParams).
+  MapOptions options;
   bool no_raycast = false, json = false;
   ScanInputArgs input;
 };
 
 int RunBuild(const BuildArgs& a) {
-  MapOptions o;
-  o.resolution_m = a.resolution;
-  o.max_range_m = a.max_range;
-  o.top_k = a.top_k;
+  MapOptions o = a.options;
   {
     auto schema = ResolveSchema(a.labels);
     if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
     o.schema = *schema;
-    auto f = ParseFusionRule(a.fusion);
-    if (!f.ok()) return Fail(f.status().WithContext("--fusion"));
-    o.fusion = *f;
-    auto l = ParsePayloadLayout(a.layout);
-    if (!l.ok()) return Fail(l.status().WithContext("--layout"));
-    o.layout = *l;
-    auto io = ParseInnerOccupancyRule(a.inner_occupancy);
-    if (!io.ok()) return Fail(io.status().WithContext("--inner-occupancy"));
-    o.inner_occupancy = *io;
-    auto il = ParseInnerLabelRule(a.inner_labels);
-    if (!il.ok()) return Fail(il.status().WithContext("--inner-labels"));
-    o.inner_labels = *il;
   }
   auto map_or = SemanticMap::Create(o);
   if (!map_or.ok()) return Fail(map_or.status());
@@ -253,18 +236,15 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
   auto a = std::make_shared<BuildArgs>();
   CLI::App* build = map->add_subcommand("build", "Build a map file from registered scans");
   build->add_option("--out", a->out, "Map file to write (.smap)")->required();
-  build->add_option("--resolution", a->resolution, "Voxel edge length in metres");
   build->add_option("--labels", a->labels,
                     "Label schema: oakland5, oakland-terrain, semantickitti (original ids; alias "
                     "semantickitti-raw), semantickitti-train (train ids 0..18), ground, table, "
                     "demo, or a schema file");
-  build->add_option("--max-range", a->max_range, "Cut rays at this range in metres (<=0: none)");
+  // --resolution-m, --fusion, --layout, --top-k, ..., --label-min-prob, and the first flags
+  // (--resolution, --max-range) as deprecated aliases.
+  AddParamFlags(*build, MapOptionsParams(), &a->options, MapOptions{},
+                {{}, {}, "semmap: warning: "});
   build->add_flag("--no-raycast", a->no_raycast, "Integrate endpoints only");
-  build->add_option("--fusion", a->fusion, "Label fusion: bayesian, max, counting");
-  build->add_option("--layout", a->layout, "Voxel label layout: topk, full");
-  build->add_option("--top-k", a->top_k, "Classes kept per voxel with --layout topk: 2, 4, 8");
-  build->add_option("--inner-occupancy", a->inner_occupancy, "Inner nodes: max, mean");
-  build->add_option("--inner-labels", a->inner_labels, "Inner nodes: product, max");
   build->add_flag("--json", a->json, "Print the summary as JSON");
   AddScanInputOptions(build, &a->input);
   build->callback([a, exit_code] { *exit_code = RunBuild(*a); });

@@ -16,6 +16,7 @@
 #include <map>
 #include <sstream>
 #include <thread>
+#include <vector>
 
 #include "cli_util.h"
 #include "commands.h"
@@ -25,6 +26,7 @@
 #include "semmap/mapstore/keys.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/map_options.h"
+#include "semmap/mapstore/params_cli.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/server/server.h"
 #include "server_flags.h"
@@ -118,13 +120,14 @@ int RunServe(const server::ServerOptions& options, bool json) {
 
 struct CreateArgs {
   std::string server, name, labels, model;
-  double resolution = 0;
-  double max_range = -1;
-  std::string fusion = "bayesian", layout = "topk", inner_occupancy = "max",
-              inner_labels = "product";
-  int top_k = 4;
+  /// The CreateMap fields of the map's options, set by their flags (MapOptionsParams).
+  MapOptions options;
   bool json = false;
 };
+
+// The map options a CreateMap request carries (MapConfig's fields of the same names).
+const std::vector<std::string> kCreateMapParams = {
+    "resolution_m", "fusion", "layout", "top_k", "max_range_m", "inner_occupancy", "inner_labels"};
 
 // "5-7, 9": the lost sequence numbers the server listed.
 std::string LostSeqs(const v1::MapInfo& m) {
@@ -233,32 +236,26 @@ int RunCreate(const CreateArgs& a) {
   v1::CreateMapRequest req;
   req.set_name(a.name);
   v1::MapConfig* c = req.mutable_config();
-  c->set_resolution_m(a.resolution);
-  c->set_max_range_m(a.max_range);
+  const MapOptions& o = a.options;
+  c->set_resolution_m(o.resolution_m);
+  c->set_max_range_m(o.max_range_m);
   c->set_model(a.model);
   // A built-in name travels as the name; a schema file travels as its JSON.
   auto schema = ResolveSchema(a.labels);
   if (!schema.ok()) return FailLocal(schema.status().WithContext("--labels"));
   std::error_code ec;
   c->set_label_schema(fs::is_regular_file(a.labels, ec) ? schema->ToJson() : a.labels);
-  auto f = ParseFusionRule(a.fusion);
-  if (!f.ok()) return FailLocal(f.status().WithContext("--fusion"));
-  c->set_fusion(*f == FusionRule::kBayesian        ? v1::FUSION_RULE_BAYESIAN
-                : *f == FusionRule::kMaxConfidence ? v1::FUSION_RULE_MAX_CONFIDENCE
-                                                   : v1::FUSION_RULE_COUNTING);
-  auto l = ParsePayloadLayout(a.layout);
-  if (!l.ok()) return FailLocal(l.status().WithContext("--layout"));
-  c->set_layout(*l == PayloadLayout::kTopK ? v1::PAYLOAD_LAYOUT_TOP_K : v1::PAYLOAD_LAYOUT_FULL);
-  if (a.top_k < 0) return FailLocal(Status::InvalidArgument("--top-k must be 2, 4 or 8"));
-  c->set_top_k(static_cast<uint32_t>(a.top_k));
-  auto io = ParseInnerOccupancyRule(a.inner_occupancy);
-  if (!io.ok()) return FailLocal(io.status().WithContext("--inner-occupancy"));
-  c->set_inner_occupancy(*io == InnerOccupancyRule::kMax ? v1::INNER_OCCUPANCY_RULE_MAX
-                                                         : v1::INNER_OCCUPANCY_RULE_MEAN);
-  auto il = ParseInnerLabelRule(a.inner_labels);
-  if (!il.ok()) return FailLocal(il.status().WithContext("--inner-labels"));
-  c->set_inner_labels(*il == InnerLabelRule::kProduct ? v1::INNER_LABEL_RULE_PRODUCT
-                                                      : v1::INNER_LABEL_RULE_MAX);
+  c->set_fusion(o.fusion == FusionRule::kBayesian        ? v1::FUSION_RULE_BAYESIAN
+                : o.fusion == FusionRule::kMaxConfidence ? v1::FUSION_RULE_MAX_CONFIDENCE
+                                                         : v1::FUSION_RULE_COUNTING);
+  c->set_layout(o.layout == PayloadLayout::kTopK ? v1::PAYLOAD_LAYOUT_TOP_K
+                                                 : v1::PAYLOAD_LAYOUT_FULL);
+  c->set_top_k(static_cast<uint32_t>(o.top_k));
+  c->set_inner_occupancy(o.inner_occupancy == InnerOccupancyRule::kMax
+                             ? v1::INNER_OCCUPANCY_RULE_MAX
+                             : v1::INNER_OCCUPANCY_RULE_MEAN);
+  c->set_inner_labels(o.inner_labels == InnerLabelRule::kProduct ? v1::INNER_LABEL_RULE_PRODUCT
+                                                                 : v1::INNER_LABEL_RULE_MAX);
   ServerClient client(a.server);
   v1::MapInfo info;
   grpc::Status s = client.CreateMap(req, &info);
@@ -927,24 +924,31 @@ void AddMapsCommands(CLI::App& app, int* exit_code) {
   CLI::App* create = maps->add_subcommand("create", "Create a map on the server");
   AddServerOption(create, &c->server);
   create->add_option("NAME", c->name, "Map name ([A-Za-z0-9_.-])")->required();
-  create->add_option("--resolution", c->resolution, "Voxel edge length in metres")->required();
   create
       ->add_option("--labels", c->labels,
                    "Label schema: oakland5, oakland-terrain, semantickitti (original ids; alias "
                    "semantickitti-raw), semantickitti-train (train ids 0..18), ground, table, "
                    "demo, or a schema file")
       ->required();
-  create->add_option("--max-range", c->max_range, "Cut rays at this range in metres (<=0: none)");
-  create->add_option("--fusion", c->fusion, "Label fusion: bayesian, max, counting");
-  create->add_option("--layout", c->layout, "Voxel label layout: topk, full");
-  create->add_option("--top-k", c->top_k, "Classes kept per voxel with --layout topk: 2, 4, 8");
-  create->add_option("--inner-occupancy", c->inner_occupancy, "Inner nodes: max, mean");
-  create->add_option("--inner-labels", c->inner_labels, "Inner nodes: product, max");
+  // --resolution-m (required), --fusion, --layout, --top-k, --max-range-m, --inner-occupancy,
+  // --inner-labels, and the first flags (--resolution, --max-range) as deprecated aliases.
+  AddParamFlags(*create, MapOptionsParams(), &c->options, MapOptions{},
+                {kCreateMapParams, {}, "semmap: warning: "});
+  CLI::Option* resolution = create->get_option("--resolution-m");
+  CLI::Option* old_resolution = create->get_option("--resolution");
+  resolution->description(MapOptionsParams().Find("resolution_m")->doc + " (" +
+                          MapOptionsParams().Find("resolution_m")->range.Text() + ", required)");
   create->add_option("--model", c->model,
                      "Classifier model of the server (semmap models upload) that labels the "
                      "scans sent without labels");
   create->add_flag("--json", c->json, "Print the new map's info as JSON");
-  create->callback([c, exit_code] { *exit_code = RunCreate(*c); });
+  create->callback([c, exit_code, resolution, old_resolution] {
+    // Required under either name (CLI11's required() would refuse the deprecated one).
+    if (resolution->count() == 0 && old_resolution->count() == 0) {
+      throw CLI::RequiredError("--resolution-m");
+    }
+    *exit_code = RunCreate(*c);
+  });
 
   struct Args {
     std::string server, name;

@@ -211,13 +211,16 @@ TEST_F(CliServerTest, MapsCreateListInfoDeleteAndTheirErrors) {
       {"maps", "create", "--server", server_, "room", "--resolution", "0.2", "--labels", "ground"},
       2, "ALREADY_EXISTS");
   EXPECT_NE(r.err.find("room"), std::string::npos) << r.err;
-  r = ExpectFailure(
-      {"maps", "create", "--server", server_, "bad", "--resolution", "0", "--labels", "ground"}, 2,
-      "INVALID_ARGUMENT");
-  EXPECT_NE(r.err.find("resolution"), std::string::npos) << r.err;
-  ExpectFailure(
-      {"maps", "create", "--server", server_, "bad", "--resolution", "nan", "--labels", "ground"},
-      2, "INVALID_ARGUMENT");
+  // A resolution outside the declared range is refused by the flag itself (MapOptionsParams),
+  // before any call.
+  for (const char* res : {"0", "nan"}) {
+    r = Run(
+        {"maps", "create", "--server", server_, "bad", "--resolution", res, "--labels", "ground"});
+    EXPECT_EQ(r.exit_code, 2) << r.err;
+    EXPECT_NE(r.err.find("resolution must be in [0.001, 100] (got " + std::string(res)),
+              std::string::npos)
+        << r.err;
+  }
   r = Run({"maps", "create", "--server", server_, "bad", "--resolution", "0.1", "--labels",
            "no_such_schema"});
   EXPECT_EQ(r.exit_code, 2) << r.err;
@@ -233,6 +236,52 @@ TEST_F(CliServerTest, MapsCreateListInfoDeleteAndTheirErrors) {
   r = Run({"maps", "list", "--server", server_});
   EXPECT_EQ(r.exit_code, 0);
   EXPECT_NE(r.out.find("room"), std::string::npos) << r.out;
+}
+
+// `maps create` takes the CreateMap fields of the map options by their declaration
+// (MapOptionsParams): its ranges, its one spelling in the JSON, the first flags and spellings
+// still honoured with a warning.
+TEST_F(CliServerTest, MapsCreateFlagsTakeTheDeclaredRangesAndTheOldSpellingsStillWorkWithAWarning) {
+  StartServer();
+  RunResult r = Run({"maps", "create", "--server", server_, "bad", "--resolution-m", "0.2",
+                     "--labels", "ground", "--top-k", "16"});
+  EXPECT_EQ(r.exit_code, 2) << r.err;
+  EXPECT_NE(r.err.find("--top-k must be in [2, 8] (got 16)"), std::string::npos) << r.err;
+  r = Run({"maps", "create", "--server", server_, "bad", "--labels", "ground"});
+  EXPECT_EQ(r.exit_code, 2) << r.err;
+  EXPECT_NE(r.err.find("--resolution-m"), std::string::npos) << r.err;
+  // Only the options a CreateMap request carries are flags.
+  r = Run({"maps", "create", "--server", server_, "bad", "--resolution-m", "0.2", "--labels",
+           "ground", "--prob-hit", "0.6"});
+  EXPECT_EQ(r.exit_code, 2) << r.err;
+  EXPECT_EQ(RunJson({"maps", "list", "--server", server_, "--json"})["maps"].size(), 0u);
+
+  r = Run({"maps", "create", "--server", server_, "old", "--resolution", "0.2", "--labels",
+           "ground", "--max-range", "25", "--fusion", "max-confidence", "--layout", "topk",
+           "--json"});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  for (const char* warning :
+       {"semmap: warning: --resolution is deprecated, use --resolution-m\n",
+        "semmap: warning: --max-range is deprecated, use --max-range-m\n",
+        "semmap: warning: --fusion max-confidence is deprecated, use --fusion max_confidence\n",
+        "semmap: warning: --layout topk is deprecated, use --layout top_k\n"}) {
+    EXPECT_NE(r.err.find(warning), std::string::npos) << warning << " in " << r.err;
+  }
+  json j = json::parse(r.out);
+  EXPECT_DOUBLE_EQ(j["resolution"].get<double>(), 0.2);
+  EXPECT_DOUBLE_EQ(j["max_range"].get<double>(), 25.0);
+  EXPECT_EQ(j["fusion"], "max_confidence");
+  EXPECT_EQ(j["layout"], "top_k");
+  EXPECT_EQ(j["top_k"], 4);
+
+  r = Run({"maps", "create", "--server", server_, "new", "--resolution-m", "0.2", "--labels",
+           "ground", "--layout", "full", "--inner-occupancy", "mean", "--json"});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_EQ(r.err.find("warning"), std::string::npos) << r.err;
+  j = json::parse(r.out);
+  EXPECT_EQ(j["fusion"], "bayesian");
+  EXPECT_EQ(j["layout"], "full");
+  EXPECT_EQ(j["inner_occupancy"], "mean");
 }
 
 TEST_F(CliServerTest, EveryOnlineCommandExitsSevenWhenTheServerIsUnreachable) {

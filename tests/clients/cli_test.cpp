@@ -545,6 +545,65 @@ TEST_F(CliTest, BadBuildOptionsExitTwo) {
   EXPECT_FALSE(fs::exists(map));
 }
 
+// The map options' flags come from their declaration (MapOptionsParams): its ranges, named with
+// the flag as typed; the first flags and spellings still work, with a warning; the JSON uses
+// the one spelling.
+TEST_F(CliTest, MapOptionFlagsTakeTheDeclaredRangesAndTheOldSpellingsStillWorkWithAWarning) {
+  WriteAll(Path("scan.xyz"), FloorAndWallScan(0, 1));
+  const std::string scan = Path("scan.xyz"), map = Path("m.smap");
+  const std::vector<std::pair<std::vector<std::string>, std::string>> bad = {
+      {{"--resolution-m", "1000"}, "--resolution-m must be in [0.001, 100] (got 1000)"},
+      {{"--resolution", "0"}, "--resolution must be in [0.001, 100] (got 0; deprecated"},
+      {{"--prob-hit", "0.4"}, "--prob-hit must be in (0.5, 1) (got 0.4)"},
+      {{"--top-k", "16"}, "--top-k must be in [2, 8] (got 16)"},
+      {{"--layout", "sparse"}, "--layout must be one of top_k, full (got 'sparse')"},
+      {{"--resolution", "0.2", "--resolution-m", "0.2"}, "excludes"},
+  };
+  for (const auto& [flags, message] : bad) {
+    std::vector<std::string> args = {"map", "build", "--out", map};
+    args.insert(args.end(), flags.begin(), flags.end());
+    args.push_back(scan);
+    const RunResult r = ExpectFailure(args, 2);
+    EXPECT_NE(r.err.find(message), std::string::npos) << flags[0] << ": " << r.err;
+  }
+  EXPECT_FALSE(fs::exists(map));
+
+  RunResult r = Run({"map", "build", "--out", map, "--resolution", "0.2", "--max-range", "30",
+                     "--fusion", "max", "--layout", "topk", "--labels", "ground", scan});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  for (const char* warning :
+       {"semmap: warning: --resolution is deprecated, use --resolution-m\n",
+        "semmap: warning: --max-range is deprecated, use --max-range-m\n",
+        "semmap: warning: --fusion max is deprecated, use --fusion max_confidence\n",
+        "semmap: warning: --layout topk is deprecated, use --layout top_k\n"}) {
+    EXPECT_NE(r.err.find(warning), std::string::npos) << warning << " in " << r.err;
+  }
+  json info = RunJson({"map", "info", map, "--json"});
+  EXPECT_DOUBLE_EQ(info["resolution"].get<double>(), 0.2);
+  EXPECT_DOUBLE_EQ(info["max_range"].get<double>(), 30.0);
+  EXPECT_EQ(info["fusion"], "max_confidence");
+  EXPECT_EQ(info["layout"], "top_k");
+
+  r = Run({"map", "build", "--out", map, "--resolution-m", "0.5", "--fusion", "max_confidence",
+           "--layout", "full", "--inner-labels", "max", "--labels", "ground", scan});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_EQ(r.err.find("warning"), std::string::npos) << r.err;
+  info = RunJson({"map", "info", map, "--json"});
+  EXPECT_DOUBLE_EQ(info["resolution"].get<double>(), 0.5);
+  EXPECT_EQ(info["fusion"], "max_confidence");
+  EXPECT_EQ(info["layout"], "full");
+  EXPECT_EQ(info["inner_labels"], "max");
+
+  // The help shows each flag's range and the library's default.
+  r = Run({"map", "build", "--help"});
+  EXPECT_EQ(r.exit_code, 0);
+  EXPECT_NE(r.out.find("--resolution-m"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("(in [0.001, 100]) [default: 0.1]"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("(bayesian, max_confidence, counting) [default: bayesian]"),
+            std::string::npos)
+      << r.out;
+}
+
 TEST_F(CliTest, QueryOnAFileThatIsNotAMapExitsFour) {
   std::string garbage(4096, '\0');
   uint32_t x = 12345;
@@ -624,8 +683,8 @@ TEST_F(CliTest, KittiLabelCodesAreMappedByTheirSchemaAndAWrongSchemaIsRefusedNam
       semmap::testing_util::WriteOriginalIdFrame(train_bin, Path("original"));
   ASSERT_FALSE(original_bin.empty());
   auto build = [&](const std::string& out, const std::string& labels, const std::string& bin) {
-    return Run({"map", "build", "--out", Path(out), "--resolution", "0.2", "--labels", labels,
-                "--max-range", "30", "--poses", DataPath(kKittiPoses), "--calib",
+    return Run({"map", "build", "--out", Path(out), "--resolution-m", "0.2", "--labels", labels,
+                "--max-range-m", "30", "--poses", DataPath(kKittiPoses), "--calib",
                 DataPath(kKittiCalib), "--json", bin});
   };
   RunResult r = build("original.smap", "semantickitti", original_bin);
