@@ -4,6 +4,7 @@
 #include <cmath>
 #include <sstream>
 
+#include "param_fields.h"
 #include "semmap/mapstore/label_check.h"
 
 namespace semmap::server {
@@ -115,60 +116,16 @@ StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
   }
   o.resolution_m = c.resolution_m();
   SEMMAP_ASSIGN_OR_RETURN(o.schema, SchemaFromConfigString(c.label_schema()));
-  switch (c.fusion()) {
-    case v1::FUSION_RULE_UNSPECIFIED:
-    case v1::FUSION_RULE_BAYESIAN:
-      o.fusion = FusionRule::kBayesian;
-      break;
-    case v1::FUSION_RULE_MAX_CONFIDENCE:
-      o.fusion = FusionRule::kMaxConfidence;
-      break;
-    case v1::FUSION_RULE_COUNTING:
-      o.fusion = FusionRule::kCounting;
-      break;
-    default:
-      return Status::InvalidArgument("config.fusion: unknown value");
+  // The other fields of MapOptionsParams' names (fusion, layout, top_k, max_range_m, inner_*),
+  // range-checked by that declaration; unset (0) fields keep MapOptions' defaults (top_k 4).
+  // The resolution, set above, is checked by Validate: a size outside the supported ones stays
+  // OUT_OF_RANGE.
+  v1::MapConfig rest = c;
+  rest.clear_resolution_m();
+  if (Status f = ApplyParamFields(rest, MapOptionsParams(), &o); !f.ok()) {
+    return Status(f.code(), "config." + f.message());
   }
-  switch (c.layout()) {
-    case v1::PAYLOAD_LAYOUT_UNSPECIFIED:
-    case v1::PAYLOAD_LAYOUT_TOP_K:
-      o.layout = PayloadLayout::kTopK;
-      break;
-    case v1::PAYLOAD_LAYOUT_FULL:
-      o.layout = PayloadLayout::kFull;
-      break;
-    default:
-      return Status::InvalidArgument("config.layout: unknown value");
-  }
-  SEMMAP_ASSIGN_OR_RETURN(const uint32_t top_k, SizeField(c.top_k(), 4, 8, "config.top_k"));
-  o.top_k = static_cast<int>(top_k);
-  if (!std::isfinite(c.max_range_m())) {
-    return Status::InvalidArgument("config.max_range_m must be finite (<= 0: no limit; got " +
-                                   std::to_string(c.max_range_m()) + ")");
-  }
-  o.max_range_m = c.max_range_m() > 0 ? c.max_range_m() : -1.0;
-  switch (c.inner_occupancy()) {
-    case v1::INNER_OCCUPANCY_RULE_UNSPECIFIED:
-    case v1::INNER_OCCUPANCY_RULE_MAX:
-      o.inner_occupancy = InnerOccupancyRule::kMax;
-      break;
-    case v1::INNER_OCCUPANCY_RULE_MEAN:
-      o.inner_occupancy = InnerOccupancyRule::kMean;
-      break;
-    default:
-      return Status::InvalidArgument("config.inner_occupancy: unknown value");
-  }
-  switch (c.inner_labels()) {
-    case v1::INNER_LABEL_RULE_UNSPECIFIED:
-    case v1::INNER_LABEL_RULE_PRODUCT:
-      o.inner_labels = InnerLabelRule::kProduct;
-      break;
-    case v1::INNER_LABEL_RULE_MAX:
-      o.inner_labels = InnerLabelRule::kMax;
-      break;
-    default:
-      return Status::InvalidArgument("config.inner_labels: unknown value");
-  }
+  if (o.max_range_m <= 0) o.max_range_m = -1.0;  // "<= 0: none", kept as MapOptions says it
   Status s = o.Validate();
   if (!s.ok()) return s.WithContext("config");
   return o;

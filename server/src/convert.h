@@ -51,7 +51,9 @@ inline constexpr double kPoseRotationTolerance = 1e-5;
 StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::string& field,
                                           double bound_m);
 
-/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
+/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON; the other fields by
+/// MapOptionsParams, unset ones the defaults). Errors name the field and the limit
+/// ("config.top_k must be in [2, 8] (got 9)"); resolution_m is required.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
 void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
 void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out);

@@ -9,7 +9,9 @@
 #include <unistd.h>
 
 #include <atomic>
+#include <cmath>
 #include <filesystem>
+#include <functional>
 #include <iostream>
 #include <map>
 #include <mutex>
@@ -226,6 +228,68 @@ TEST_F(ServerTest, CreateGetListDeleteMaps) {
     ASSERT_TRUE(stub_->DeleteMap(&ctx, req, &resp).ok());
   }
   EXPECT_TRUE(CreateMap("street", 0.2, "demo").ok()) << "a deleted name can be reused";
+}
+
+// CreateMap's options are range-checked by their one declaration (MapOptionsParams): the error
+// names the field and the limit; unset fields take MapOptions' defaults.
+TEST_F(ServerTest, CreateMapChecksItsOptionsByTheirDeclarationNamingTheFieldAndTheLimit) {
+  auto create = [&](const std::string& name, const std::function<void(v1::MapConfig*)>& edit,
+                    v1::MapInfo* info) {
+    v1::CreateMapRequest req;
+    req.set_name(name);
+    req.mutable_config()->set_resolution_m(0.2);
+    req.mutable_config()->set_label_schema("demo");
+    edit(req.mutable_config());
+    grpc::ClientContext ctx;
+    return stub_->CreateMap(&ctx, req, info);
+  };
+  v1::MapInfo info;
+  struct Bad {
+    std::function<void(v1::MapConfig*)> edit;
+    grpc::StatusCode code;
+    std::string message;
+  };
+  const std::vector<Bad> bad = {
+      {[](v1::MapConfig* c) { c->set_top_k(9); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "config.top_k must be in [2, 8] (got 9)"},
+      {[](v1::MapConfig* c) { c->set_top_k(3); }, grpc::StatusCode::INVALID_ARGUMENT,
+       "top_k must be 2, 4 or 8 (got 3)"},
+      {[](v1::MapConfig* c) { c->set_max_range_m(std::nan("")); },
+       grpc::StatusCode::INVALID_ARGUMENT, "config.max_range_m must be finite"},
+      {[](v1::MapConfig* c) { c->set_resolution_m(1000); }, grpc::StatusCode::OUT_OF_RANGE,
+       "resolution_m must be in [0.001, 100] (got 1000)"},
+      {[](v1::MapConfig* c) { c->set_fusion(static_cast<v1::FusionRule>(7)); },
+       grpc::StatusCode::INVALID_ARGUMENT,
+       "config.fusion must be one of bayesian, max_confidence, counting"},
+  };
+  for (size_t i = 0; i < bad.size(); ++i) {
+    const grpc::Status s = create("bad" + std::to_string(i), bad[i].edit, &info);
+    EXPECT_EQ(s.error_code(), bad[i].code) << s.error_message();
+    EXPECT_NE(s.error_message().find(bad[i].message), std::string::npos) << s.error_message();
+  }
+  // The proto's value names are the declared spellings: MAX_CONFIDENCE is max_confidence.
+  ASSERT_TRUE(create(
+                  "rules",
+                  [](v1::MapConfig* c) {
+                    c->set_fusion(v1::FUSION_RULE_MAX_CONFIDENCE);
+                    c->set_layout(v1::PAYLOAD_LAYOUT_FULL);
+                    c->set_inner_occupancy(v1::INNER_OCCUPANCY_RULE_MEAN);
+                    c->set_inner_labels(v1::INNER_LABEL_RULE_MAX);
+                    c->set_max_range_m(-5);
+                  },
+                  &info)
+                  .ok());
+  EXPECT_EQ(info.config().fusion(), v1::FUSION_RULE_MAX_CONFIDENCE);
+  EXPECT_EQ(info.config().layout(), v1::PAYLOAD_LAYOUT_FULL);
+  EXPECT_EQ(info.config().inner_occupancy(), v1::INNER_OCCUPANCY_RULE_MEAN);
+  EXPECT_EQ(info.config().inner_labels(), v1::INNER_LABEL_RULE_MAX);
+  EXPECT_EQ(info.config().max_range_m(), 0.0) << "<= 0: no limit";
+  ASSERT_TRUE(create(
+                  "defaults", [](v1::MapConfig*) {}, &info)
+                  .ok());
+  EXPECT_EQ(info.config().fusion(), v1::FUSION_RULE_BAYESIAN);
+  EXPECT_EQ(info.config().layout(), v1::PAYLOAD_LAYOUT_TOP_K);
+  EXPECT_EQ(info.config().top_k(), 4u);
 }
 
 // Found by fuzzing the label schema JSON: a number beyond a double made the JSON parser throw
