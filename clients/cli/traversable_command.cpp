@@ -267,11 +267,13 @@ int RunOnline(const TraversableArgs& a) {
       first = false;
     }
     const int n = page.class_id_size();
+    // A server older than slope_deg sends the slope in radians only.
+    const bool degrees = page.slope_deg_size() == n;
     for (int i = 0; i < n; ++i) {
       planning::TraversableCell c;
       c.key = {page.key(3 * i), page.key(3 * i + 1), page.key(3 * i + 2)};
       c.height_m = page.position(3 * i + 2);
-      c.slope_deg = static_cast<float>(page.slope(i) * 180.0 / M_PI);
+      c.slope_deg = degrees ? page.slope_deg(i) : static_cast<float>(page.slope(i) * 180.0 / M_PI);
       c.class_id = page.class_id(i) < 0 ? kNoLabel : static_cast<uint16_t>(page.class_id(i));
       c.class_prob = page.class_prob(i);
       c.traversable_prob = page.traversable_prob(i);

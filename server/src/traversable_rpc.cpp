@@ -146,7 +146,8 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
     p.add_class_id(c.class_id == kNoLabel ? -1 : static_cast<int32_t>(c.class_id));
     p.add_class_prob(c.class_prob);
     p.add_traversable_prob(c.traversable_prob);
-    p.add_slope(static_cast<float>(c.slope_deg * M_PI / 180.0));
+    p.add_slope_deg(c.slope_deg);
+    p.add_slope(static_cast<float>(c.slope_deg * M_PI / 180.0));  // deprecated, still filled
     p.add_flags(c.flags);
     p.add_component(c.component);
     if (++in_page == page && !flush(false)) {

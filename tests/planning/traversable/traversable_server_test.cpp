@@ -129,6 +129,7 @@ TEST_F(TraversableServerTest, StreamedCellsEqualTheLibraryOnTheServedMap) {
   for (size_t i = 0; i + 1 < pages.size(); ++i) EXPECT_FALSE(pages[i].last());
   size_t k = 0;
   for (const auto& p : pages) {
+    ASSERT_EQ(p.slope_deg_size(), p.class_id_size());
     for (int j = 0; j < p.class_id_size(); ++j, ++k) {
       ASSERT_LT(k, n);
       const TraversableCell& c = g->cell(static_cast<CellIndex>(k));
@@ -138,6 +139,8 @@ TEST_F(TraversableServerTest, StreamedCellsEqualTheLibraryOnTheServedMap) {
       EXPECT_EQ(p.class_id(j), c.class_id == kNoLabel ? -1 : c.class_id);
       EXPECT_EQ(p.flags(j), c.flags);
       EXPECT_EQ(p.component(j), c.component);
+      // slope_deg in degrees, as every angle of the API; the deprecated slope still in radians.
+      EXPECT_EQ(p.slope_deg(j), static_cast<float>(c.slope_deg));
       EXPECT_NEAR(p.slope(j), c.slope_deg * M_PI / 180, 1e-6);
     }
   }
