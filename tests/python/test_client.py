@@ -21,6 +21,24 @@ setUpModule, tearDownModule = harness.setUpModule, harness.tearDownModule
 
 
 class MapsTest(ClientTestBase):
+    def test_enums_one_spelling_old_ones_warn(self):
+        info = self.client.create_map("spelled", RES, "demo", fusion="max_confidence",
+                                      layout="top_k", top_k=2)
+        self.assertEqual(info.config.fusion, semmap.pb.FUSION_RULE_MAX_CONFIDENCE)
+        self.assertEqual(info.config.layout, semmap.pb.PAYLOAD_LAYOUT_TOP_K)
+        self.client.delete_map("spelled")
+        with self.assertWarnsRegex(DeprecationWarning, "fusion='max' is deprecated, use "
+                                   "'max_confidence'"):
+            info = self.client.create_map("old-spelling", RES, "demo", fusion="max")
+        self.assertEqual(info.config.fusion, semmap.pb.FUSION_RULE_MAX_CONFIDENCE)
+        with self.assertWarnsRegex(DeprecationWarning, "layout='topk' is deprecated"):
+            self.client.delete_map("old-spelling")
+            info = self.client.create_map("old-spelling", RES, "demo", layout="topk")
+        self.assertEqual(info.config.layout, semmap.pb.PAYLOAD_LAYOUT_TOP_K)
+        self.client.delete_map("old-spelling")
+        with self.assertRaisesRegex(ValueError, "fusion must be one of"):
+            self.client.create_map("nope", RES, "demo", fusion="nope")
+
     def test_create_get_list_delete(self):
         info = self.client.create_map("second.map-2", 0.05, "semantickitti", fusion="counting",
                                       max_range_m=40)

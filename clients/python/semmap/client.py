@@ -11,6 +11,7 @@ import json
 import os
 import time
 import uuid
+import warnings
 from typing import Iterator, List, Optional, Sequence, Union
 
 import grpc
@@ -47,6 +48,12 @@ _FUSION = {
 _LAYOUT = {"top_k": pb.PAYLOAD_LAYOUT_TOP_K, "full": pb.PAYLOAD_LAYOUT_FULL}
 _INNER_OCCUPANCY = {"max": pb.INNER_OCCUPANCY_RULE_MAX, "mean": pb.INNER_OCCUPANCY_RULE_MEAN}
 _INNER_LABELS = {"product": pb.INNER_LABEL_RULE_PRODUCT, "max": pb.INNER_LABEL_RULE_MAX}
+# The spellings the C++ CLI used before the one spelling (docs/api.md "Parameters"): still
+# accepted, with a DeprecationWarning.
+_DEPRECATED_SPELLINGS = {
+    "fusion": {"max": "max_confidence", "max-confidence": "max_confidence"},
+    "layout": {"topk": "top_k"},
+}
 _EXPORT = {
     "bt": (pb.EXPORT_FORMAT_BT, ".bt"),
     "ot": (pb.EXPORT_FORMAT_COLOR_OT, ".ot"),
@@ -152,6 +159,11 @@ def _array(values, dtype, n=None) -> np.ndarray:
 def _enum(value, table: dict, field: str) -> int:
     if isinstance(value, str):
         key = value.lower()
+        now = _DEPRECATED_SPELLINGS.get(field, {}).get(key)
+        if now is not None:
+            warnings.warn(f"{field}={value!r} is deprecated, use {now!r}", DeprecationWarning,
+                          stacklevel=3)
+            key = now
         if key not in table:
             raise ValueError(f"{field} must be one of {sorted(table)} (got {value!r})")
         return table[key]
