@@ -23,11 +23,20 @@ TEST(MapOptionsTest, EveryFieldButTheSchemaIsDeclaredOnce) {
   for (const auto& p : MapOptionsParams().params()) {
     EXPECT_TRUE(declared.insert(p.address(o)).second) << p.name << " is declared twice";
   }
-  const std::vector<const void*> fields = {
-      &o.resolution_m,    &o.fusion,   &o.layout,        &o.top_k,
-      &o.inner_occupancy, &o.inner_labels, &o.prob_hit,  &o.prob_miss,
-      &o.clamp_min,       &o.clamp_max, &o.occupancy_threshold, &o.max_range_m,
-      &o.hard_label_confidence, &o.label_min_prob};
+  const std::vector<const void*> fields = {&o.resolution_m,
+                                           &o.fusion,
+                                           &o.layout,
+                                           &o.top_k,
+                                           &o.inner_occupancy,
+                                           &o.inner_labels,
+                                           &o.prob_hit,
+                                           &o.prob_miss,
+                                           &o.clamp_min,
+                                           &o.clamp_max,
+                                           &o.occupancy_threshold,
+                                           &o.max_range_m,
+                                           &o.hard_label_confidence,
+                                           &o.label_min_prob};
   for (const void* f : fields) EXPECT_EQ(declared.count(f), 1u);
   EXPECT_EQ(declared.size(), fields.size());
   EXPECT_EQ(declared.count(&o.schema), 0u);
@@ -45,7 +54,8 @@ TEST(MapOptionsTest, ValidateRefusesAFieldOutsideItsDeclaredRangeNamingItAndTheL
       {[](MapOptions* o) { o->top_k = 16; }, "top_k must be in [2, 8] (got 16)"},
       {[](MapOptions* o) { o->hard_label_confidence = 0; },
        "hard_label_confidence must be in (0, 1] (got 0)"},
-      {[](MapOptions* o) { o->resolution_m = -1; }, "resolution_m must be in [0.001, 100] (got -1)"},
+      {[](MapOptions* o) { o->resolution_m = -1; },
+       "resolution_m must be in [0.001, 100] (got -1)"},
   };
   for (const auto& [edit, message] : bad) {
     MapOptions o = Demo();
@@ -122,9 +132,9 @@ TEST(MapOptionsTest, EachValueHasOneSpellingAndTheOldOnesStillParse) {
 
 TEST(MapOptionsTest, TheDeclaredDefaultsAreMapOptionsInitializers) {
   const std::string toml = MapOptionsParams().ToToml(MapOptions{});
-  for (const char* line : {"resolution-m = 0.1\n", "fusion = \"bayesian\"\n",
-                           "layout = \"top_k\"\n", "top-k = 4\n", "prob-hit = 0.7\n",
-                           "max-range-m = -1\n", "label-min-prob = 0.0001\n"}) {
+  for (const char* line :
+       {"resolution-m = 0.1\n", "fusion = \"bayesian\"\n", "layout = \"top_k\"\n", "top-k = 4\n",
+        "prob-hit = 0.7\n", "max-range-m = -1\n", "label-min-prob = 0.0001\n"}) {
     EXPECT_NE(toml.find(line), std::string::npos) << line << " in\n" << toml;
   }
 }
