@@ -46,7 +46,9 @@ StatusOr<Eigen::Isometry3d> PoseFromProto(const v1::Pose& pose, const std::strin
 /// a few points of a KITTI scan into the neighbouring voxel).
 void PoseToProto(const Eigen::Isometry3d& T, v1::Pose* out);
 
-/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON). Errors name the field.
+/// MapConfig -> MapOptions (the schema by built-in name, or inline JSON; the other fields by
+/// MapOptionsParams, unset ones the defaults). Errors name the field and the limit
+/// ("config.top_k must be in [2, 8] (got 9)"); resolution_m is required.
 StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& config);
 void MapOptionsToProto(const MapOptions& options, v1::MapConfig* config);
 void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out);
