@@ -3,8 +3,8 @@
 #include <cstdlib>
 #include <filesystem>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/readers.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::bench {
 
@@ -65,9 +65,9 @@ StatusOr<BenchSequence> LoadSequence(const std::string& name) {
     }
     seq.schema = "ground";  // unlabelled: occupancy only
   } else if (name == "generated") {
-    DemoSceneOptions so;
-    SEMMAP_ASSIGN_OR_RETURN(DemoScene scene, DemoScene::Generate(so));
-    LidarOptions lidar;
+    sim::DemoSceneOptions so;
+    SEMMAP_ASSIGN_OR_RETURN(sim::DemoScene scene, sim::DemoScene::Generate(so));
+    sim::LidarOptions lidar;
     lidar.beams = 64;
     lidar.fov_down_deg = -24.8;
     lidar.fov_up_deg = 2.0;

@@ -15,8 +15,8 @@
 #include <memory>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::bench {
 namespace {
@@ -24,7 +24,7 @@ namespace {
 constexpr double kMaxRangeM = 30.0;
 
 StatusOr<LabelSchema> SchemaFor(const std::string& name) {
-  if (name == "demo") return DemoScene::Schema();
+  if (name == "demo") return sim::DemoScene::Schema();
   return LabelSchema::Builtin(name);
 }
 

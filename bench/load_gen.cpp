@@ -46,8 +46,8 @@
 #include <vector>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/server/retry_after.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "server_calls.h"
 
@@ -138,7 +138,7 @@ struct Workload {
   std::vector<Scan> scans;
   std::vector<std::vector<v1::IngestScanChunk>> chunks;  // per scan; the header's id is replaced
   std::vector<Eigen::Vector3d> pool;                     // hit points of the scans
-  std::optional<DemoScene> scene;                        // for PlanPath
+  std::optional<sim::DemoScene> scene;                   // for PlanPath
 };
 
 constexpr double kMaxRangeM = 30.0;
@@ -155,9 +155,10 @@ StatusOr<Workload> MakeWorkload(const Options& o) {
     w.schema = seq.schema;
     for (const Scan& s : seq.scans) w.scans.push_back(AsOnTheWire(s));
   } else if (which == "demo") {
-    SEMMAP_ASSIGN_OR_RETURN(DemoScene scene, DemoScene::Generate(DemoSceneOptions{}));
+    SEMMAP_ASSIGN_OR_RETURN(sim::DemoScene scene,
+                            sim::DemoScene::Generate(sim::DemoSceneOptions{}));
     // Six sweeps of the default 32-beam LIDAR, 8 m apart along the street, cycled.
-    SEMMAP_ASSIGN_OR_RETURN(auto scans, scene.ScanAlong(6, 8.0, LidarOptions{}));
+    SEMMAP_ASSIGN_OR_RETURN(auto scans, scene.ScanAlong(6, 8.0, sim::LidarOptions{}));
     w.source = "the generated demo street, 6 sweeps";
     w.schema = "demo";
     for (const Scan& s : scans) w.scans.push_back(AsOnTheWire(s));
@@ -168,7 +169,8 @@ StatusOr<Workload> MakeWorkload(const Options& o) {
   w.pool = HitPoints(w.scans, kMaxRangeM, 200'000, o.seed);
   if (w.pool.empty()) return Status::Internal("the scans have no hit point within range");
   if (o.weights[kPlan] > 0) {
-    SEMMAP_ASSIGN_OR_RETURN(DemoScene scene, DemoScene::Generate(DemoSceneOptions{}));
+    SEMMAP_ASSIGN_OR_RETURN(sim::DemoScene scene,
+                            sim::DemoScene::Generate(sim::DemoSceneOptions{}));
     w.scene.emplace(std::move(scene));
   }
   return w;
@@ -499,7 +501,7 @@ class Client {
   grpc::Status Plan(grpc::ClientContext* ctx, std::string* bad) {
     // Along the walkway on the -y side of the demo street, grass and road forbidden (as the
     // demo's plan), between random points of its left and right halves.
-    const DemoSceneLayout& l = w_.scene->layout();
+    const sim::DemoSceneLayout& l = w_.scene->layout();
     const double y = -(l.curb_outer_m + l.walkway_outer_m) / 2;
     std::uniform_real_distribution<double> a(0.25, 0.45), b(0.55, 0.75);
     v1::PlanPathRequest req;

@@ -43,11 +43,11 @@
 #include <vector>
 
 #include "bench_data.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "server_calls.h"
 
@@ -165,8 +165,9 @@ StatusOr<Data> LoadData(const std::string& name, int wanted) {
     d.schema = seq.schema;
     for (const Scan& s : seq.scans) d.distinct.push_back(AsOnTheWire(s));
   } else if (name == "generated") {
-    SEMMAP_ASSIGN_OR_RETURN(DemoScene scene, DemoScene::Generate(DemoSceneOptions{}));
-    LidarOptions lidar;
+    SEMMAP_ASSIGN_OR_RETURN(sim::DemoScene scene,
+                            sim::DemoScene::Generate(sim::DemoSceneOptions{}));
+    sim::LidarOptions lidar;
     lidar.beams = 64;
     lidar.fov_down_deg = -24.8;
     lidar.fov_up_deg = 2.0;
@@ -192,7 +193,7 @@ StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
   MapOptions o;
   o.resolution_m = res;
   if (d.schema == "demo") {
-    o.schema = DemoScene::Schema();
+    o.schema = sim::DemoScene::Schema();
   } else {
     SEMMAP_ASSIGN_OR_RETURN(o.schema, LabelSchema::Builtin(d.schema));
   }

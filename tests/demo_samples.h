@@ -10,11 +10,11 @@ namespace semmap::testing_util {
 /// Samples `spacing_m` apart on the surfaces of the 30 m demo street with 3 poles generated
 /// from `seed` (world frame; labels are the demo class ids).
 inline StatusOr<Scan> DemoStreetSamples(uint64_t seed, double spacing_m) {
-  DemoSceneOptions o;
+  sim::DemoSceneOptions o;
   o.seed = seed;
   o.length_m = 30.0;
   o.num_poles = 3;
-  auto scene = DemoScene::Generate(o);
+  auto scene = sim::DemoScene::Generate(o);
   if (!scene.ok()) return scene.status();
   return scene->SampleSurfaces(spacing_m, seed);
 }

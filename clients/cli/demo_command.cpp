@@ -22,12 +22,12 @@
 #include "plan_output.h"
 #include "plan_service.h"
 #include "semmap/classifier/pipeline.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "server_client.h"
 
 namespace semmap::cli {
@@ -79,7 +79,7 @@ grpc::Status LabelledVoxels(ServerClient& client, const std::string& map, const 
 }
 
 // Does `cls` occur in the scene's solids at any of 27 points spread over the voxel?
-bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double size,
+bool ClassInVoxel(const sim::DemoScene& scene, const Eigen::Vector3d& center, double size,
                   uint16_t cls) {
   const double h = size / 2;
   for (int i = -1; i <= 1; ++i) {
@@ -101,25 +101,25 @@ bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double 
 // scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
 // Returns 0 or the exit code of a failure.
 int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
-                       const DemoScene& scene, const std::function<void(const std::string&)>& say,
-                       nlohmann::json* out) {
+                       const sim::DemoScene& scene,
+                       const std::function<void(const std::string&)>& say, nlohmann::json* out) {
   auto fmt = [](double v, int digits) {
     std::ostringstream o;
     o << std::fixed << std::setprecision(digits) << v;
     return o.str();
   };
-  const LabelSchema& schema = DemoScene::Schema();
+  const LabelSchema& schema = sim::DemoScene::Schema();
   if (a.scans == 0) {
     say("[classifier] skipped: no sweeps (--scans 0)");
     return 0;
   }
   // 1. Train on another street: 3 sweeps of the scene with seed + 1000.
   auto t0 = std::chrono::steady_clock::now();
-  DemoSceneOptions train_options;
+  sim::DemoSceneOptions train_options;
   train_options.seed = a.seed + 1000;
-  auto train_scene = DemoScene::Generate(train_options);
+  auto train_scene = sim::DemoScene::Generate(train_options);
   if (!train_scene.ok()) return Fail(train_scene.status());
-  LidarOptions lidar;
+  sim::LidarOptions lidar;
   lidar.azimuth_step_deg = 1.0;
   auto train_scans = train_scene->ScanAlong(3, 20.0, lidar);
   if (!train_scans.ok()) return Fail(train_scans.status());
@@ -304,7 +304,7 @@ int RunDemo(const DemoArgs& a) {
   // created. The same options build the offline map the server's map is compared with.
   MapOptions mo;
   mo.resolution_m = a.resolution;
-  mo.schema = DemoScene::Schema();
+  mo.schema = sim::DemoScene::Schema();
   mo.max_range_m = a.max_range;
   auto map_or = SemanticMap::Create(mo);
   if (!map_or.ok()) return Fail(map_or.status());
@@ -321,11 +321,11 @@ int RunDemo(const DemoArgs& a) {
   };
 
   // 1. Scene and scans (pure computation: bad --scans / --spacing fail here, before any output).
-  DemoSceneOptions so;
+  sim::DemoSceneOptions so;
   so.seed = a.seed;
-  auto scene = DemoScene::Generate(so);
+  auto scene = sim::DemoScene::Generate(so);
   if (!scene.ok()) return Fail(scene.status());
-  LidarOptions lidar;
+  sim::LidarOptions lidar;
   auto t0 = std::chrono::steady_clock::now();
   auto scans = scene->ScanAlong(a.scans, a.spacing, lidar);
   if (!scans.ok()) return Fail(scans.status());
@@ -431,7 +431,7 @@ int RunDemo(const DemoArgs& a) {
 
   // 5. Queries through the API.
   const auto& layout = scene->layout();
-  const LabelSchema& schema = DemoScene::Schema();
+  const LabelSchema& schema = sim::DemoScene::Schema();
   auto cname = [&schema](int id) { return id >= 0 ? schema.at(id).name : std::string("none"); };
   struct Probe {
     std::string what;
@@ -692,7 +692,7 @@ int RunDemo(const DemoArgs& a) {
     size_t on_walkway = 0;
     for (const auto& p : r.waypoints) {
       auto truth = scene->SurfaceClassAt(p.x(), p.y());
-      if (truth && truth->cls == demo_class::kWalkway) ++on_walkway;
+      if (truth && truth->cls == sim::demo_class::kWalkway) ++on_walkway;
     }
     const std::string path_file = a.out + "/path.json";
     nlohmann::json jp = PlanResultToJson(r, names);

@@ -17,8 +17,8 @@
 #include "clients/cli_fixture.h"
 #include "clients/cli_testing.h"
 #include "clients/demo_points.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/readers.h"
+#include "semmap/sim/demo_scene.h"
 #include "test_data.h"
 
 namespace {

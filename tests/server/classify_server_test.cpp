@@ -27,8 +27,8 @@ using namespace std::chrono_literals;
 constexpr double kResolution = 0.25;
 constexpr double kMaxRange = 20.0;
 
-LidarOptions SparseLidar() {
-  LidarOptions lidar;
+sim::LidarOptions SparseLidar() {
+  sim::LidarOptions lidar;
   lidar.beams = 16;
   lidar.azimuth_step_deg = 2.0;
   return lidar;
@@ -36,9 +36,9 @@ LidarOptions SparseLidar() {
 
 // Labelled scans of the demo street generated with `seed` (1 is the default scene).
 std::vector<Scan> StreetScans(uint64_t seed, int n) {
-  DemoSceneOptions o;
+  sim::DemoSceneOptions o;
   o.seed = seed;
-  auto scene = DemoScene::Generate(o);
+  auto scene = sim::DemoScene::Generate(o);
   EXPECT_TRUE(scene.ok()) << scene.status().ToString();
   auto scans = scene->ScanAlong(n, 10.0, SparseLidar());
   EXPECT_TRUE(scans.ok()) << scans.status().ToString();
@@ -63,7 +63,7 @@ const std::string& ModelBytes() {
     EXPECT_TRUE(config.ok());
     config->options.forest_trees = 4;
     config->options.forest_depth = 10;
-    auto c = Classifier::Create(*config, DemoScene::Schema());
+    auto c = Classifier::Create(*config, sim::DemoScene::Schema());
     EXPECT_TRUE(c.ok()) << c.status().ToString();
     Status trained = c->Train(StreetScans(7, 2));
     EXPECT_TRUE(trained.ok()) << trained.ToString();
@@ -115,7 +115,7 @@ grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name,
 std::unique_ptr<SemanticMap> OfflineMap(const std::vector<Scan>& scans) {
   MapOptions o;
   o.resolution_m = kResolution;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = kMaxRange;
   auto map = SemanticMap::Create(o);
   EXPECT_TRUE(map.ok());
@@ -401,7 +401,7 @@ TEST_F(ClassifyServerTest, UnlabelledScansAreClassifiedBeforeFusionAsOfflineAndL
   ASSERT_NE(plain, nullptr);
   MapOptions o;
   o.resolution_m = kResolution;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = kMaxRange;
   auto reference = std::move(SemanticMap::Create(o)).value();
   for (const Scan& s : sent) ASSERT_TRUE(reference->Integrate(s).ok());

@@ -255,7 +255,7 @@ TEST_F(ServerTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
   // The same scans integrated offline give the same map, voxel for voxel.
   MapOptions o;
   o.resolution_m = 0.2;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = 20.0;
   auto offline = SemanticMap::Create(o);
   ASSERT_TRUE(offline.ok());
@@ -270,11 +270,11 @@ TEST_F(ServerTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
   // A road point seen by the LIDAR is occupied road.
   const Scan& s0 = scans[0];
   size_t road = 0;
-  while (s0.labels[road] != demo_class::kRoad) ++road;
+  while (s0.labels[road] != sim::demo_class::kRoad) ++road;
   auto r = Query("street", {s0.WorldPoint(road)});
   ASSERT_EQ(r.state_size(), 1);
   EXPECT_EQ(r.state(0), v1::VOXEL_STATE_OCCUPIED);
-  EXPECT_EQ(r.argmax(0), demo_class::kRoad);
+  EXPECT_EQ(r.argmax(0), sim::demo_class::kRoad);
   EXPECT_EQ(r.integrated_seq(), 3u);
 
   grpc::ClientContext ctx;
@@ -446,7 +446,7 @@ TEST_F(ServerTest, PoseMatrixIsUsedExactlyAndValidatedNamingTheFieldAndTheLimit)
   server_->WaitIdle();
   MapOptions o;
   o.resolution_m = 0.2;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = 20.0;
   auto offline = SemanticMap::Create(o);
   ASSERT_TRUE(offline.ok());
@@ -618,7 +618,7 @@ TEST_F(ServerTest, NoRaycastIntegratesEndpointsOnly) {
   server_->WaitIdle();
   MapOptions o;
   o.resolution_m = 0.2;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = 20.0;
   auto with_rays = SemanticMap::Create(o);
   auto endpoints = SemanticMap::Create(o);
@@ -856,7 +856,7 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
   std::vector<Answer> expected;
   MapOptions o;
   o.resolution_m = 0.1;
-  o.schema = DemoScene::Schema();
+  o.schema = sim::DemoScene::Schema();
   o.max_range_m = 20.0;
   auto offline = SemanticMap::Create(o);
   ASSERT_TRUE(offline.ok());

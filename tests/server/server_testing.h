@@ -15,10 +15,10 @@
 #include <tuple>
 #include <vector>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 #include "semmap/v1/map_service.grpc.pb.h"
 #include "test_data.h"
 
@@ -242,8 +242,8 @@ inline std::vector<Scan> KittiScans(int n) {
 /// `n` scans of the demo street (class ids of the "demo" schema), `spacing_m` apart along its
 /// road.
 inline std::vector<Scan> DemoScans(int n, double azimuth_step_deg = 1.0, double spacing_m = 8.0) {
-  auto scene = DemoScene::Generate(DemoSceneOptions{});
-  LidarOptions lidar;
+  auto scene = sim::DemoScene::Generate(sim::DemoSceneOptions{});
+  sim::LidarOptions lidar;
   lidar.azimuth_step_deg = azimuth_step_deg;
   auto scans = scene->ScanAlong(n, spacing_m, lidar);
   EXPECT_TRUE(scans.ok()) << scans.status().ToString();

@@ -16,7 +16,7 @@
 #include <numbers>
 #include <utility>
 
-namespace semmap {
+namespace semmap::sim {
 namespace {
 
 constexpr double kPi = std::numbers::pi;
@@ -1089,4 +1089,4 @@ StatusOr<std::vector<uint16_t>> RelabelDemoClasses(const std::vector<uint16_t>& 
   return out;
 }
 
-}  // namespace semmap
+}  // namespace semmap::sim

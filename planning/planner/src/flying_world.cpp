@@ -12,7 +12,7 @@
 
 #include "world.h"
 
-namespace semmap::planning {
+namespace semmap::planning::internal {
 namespace {
 
 constexpr uint8_t kNoClass = 255;
@@ -376,4 +376,4 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
   return std::unique_ptr<PlanningSnapshot::World>(std::move(world));
 }
 
-}  // namespace semmap::planning
+}  // namespace semmap::planning::internal

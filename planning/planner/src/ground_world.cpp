@@ -11,7 +11,7 @@
 #include "semmap/planning/traversable.h"
 #include "world.h"
 
-namespace semmap::planning {
+namespace semmap::planning::internal {
 namespace {
 
 class GroundWorld final : public PlanningSnapshot::World {
@@ -359,4 +359,4 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   return std::unique_ptr<PlanningSnapshot::World>(std::move(world));
 }
 
-}  // namespace semmap::planning
+}  // namespace semmap::planning::internal

@@ -236,7 +236,8 @@ Status ValidatePlanRequest(const PlanRequest& r, const LabelSchema& schema) {
   return Status::Ok();
 }
 
-StatusOr<ClassRules> ResolveClassRules(const PlanRequest& r, const LabelSchema& schema) {
+StatusOr<internal::ClassRules> internal::ResolveClassRules(const PlanRequest& r,
+                                                           const LabelSchema& schema) {
   ClassRules out;
   const size_t n = schema.size();
   out.traversable.assign(n, r.ignore_classes);
@@ -295,12 +296,13 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const Sema
       }
     }
   }
-  SEMMAP_ASSIGN_OR_RETURN(ClassRules rules, ResolveClassRules(request, map.schema()));
+  SEMMAP_ASSIGN_OR_RETURN(internal::ClassRules rules,
+                          internal::ResolveClassRules(request, map.schema()));
   std::unique_ptr<World> world;
   if (request.mode == RobotMode::kFlying) {
-    SEMMAP_ASSIGN_OR_RETURN(world, MakeFlyingWorld(map, request, std::move(rules)));
+    SEMMAP_ASSIGN_OR_RETURN(world, internal::MakeFlyingWorld(map, request, std::move(rules)));
   } else {
-    SEMMAP_ASSIGN_OR_RETURN(world, MakeGroundWorld(map, request, std::move(rules)));
+    SEMMAP_ASSIGN_OR_RETURN(world, internal::MakeGroundWorld(map, request, std::move(rules)));
   }
   const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return std::unique_ptr<PlanningSnapshot>(new PlanningSnapshot(request, std::move(world), s));

@@ -13,6 +13,7 @@
 #include "semmap/planning/planner.h"
 
 namespace semmap::planning {
+namespace internal {
 
 /// Class weights and sets resolved from a request against the schema.
 struct ClassRules {
@@ -26,6 +27,8 @@ struct ClassRules {
 };
 
 StatusOr<ClassRules> ResolveClassRules(const PlanRequest& request, const LabelSchema& schema);
+
+}  // namespace internal
 
 /// Immutable after construction; every const method is safe from several threads at once.
 class PlanningSnapshot::World {
@@ -61,21 +64,23 @@ class PlanningSnapshot::World {
   /// "sample the box uniformly".
   virtual const std::vector<Eigen::Vector3d>& SampleSet() const { return no_samples_; }
 
-  const ClassRules& rules() const { return rules_; }
+  const internal::ClassRules& rules() const { return rules_; }
 
   /// The work that needs no map (the flying robot's distance fields): PlanningSnapshot::Complete
   /// calls it once, after the caller may have released the map's lock, before the world is used.
   virtual Status Finish() { return Status::Ok(); }
 
  protected:
-  World(double resolution_m, ClassRules rules)
+  World(double resolution_m, internal::ClassRules rules)
       : resolution_m_(resolution_m), rules_(std::move(rules)) {}
   double resolution_m_;
-  ClassRules rules_;
+  internal::ClassRules rules_;
 
  private:
   std::vector<Eigen::Vector3d> no_samples_;
 };
+
+namespace internal {
 
 /// The flying robot's world: a dense grid over the planning box with, per voxel, whether a
 /// sphere centred there is clear of obstacles and forbidden classes, and the class below it.
@@ -93,4 +98,5 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
 /// elsewhere; on return each cell holds the squared distance, in cells, to the nearest feature.
 void SquaredDistanceTransform3d(std::vector<float>* f, int nx, int ny, int nz);
 
+}  // namespace internal
 }  // namespace semmap::planning

@@ -14,8 +14,8 @@
 #include <nlohmann/json.hpp>
 
 #include "demo_samples.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::classifier {
 namespace {
@@ -58,7 +58,7 @@ double Accuracy(const std::vector<int>& truth, const std::vector<int>& pred) {
 }
 
 Classifier TrainedRf() {
-  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
   EXPECT_TRUE(c.ok()) << c.status().ToString();
   const Status st = c->Train({TrainScan()});
   EXPECT_TRUE(st.ok()) << st.ToString();
@@ -133,11 +133,12 @@ TEST(ClassifierConfigTest, BadValuesNameTheField) {
 
 TEST(ClassifierConfigTest, CoarseAndColumnFeaturesAddNamedColumns) {
   ClassifierConfig c = SmallConfig("unary.rf");
-  const size_t base = Classifier::Create(c, DemoScene::Schema())->FeatureNamesForNodes().size();
+  const size_t base =
+      Classifier::Create(c, sim::DemoScene::Schema())->FeatureNamesForNodes().size();
   c.coarse_voxels_m = {0.5f, 1.5f};
   c.coarse_knn_scales = {10, 20};
   c.column_cells_m = {1.0f};
-  auto cl = Classifier::Create(c, DemoScene::Schema());
+  auto cl = Classifier::Create(c, sim::DemoScene::Schema());
   ASSERT_TRUE(cl.ok()) << cl.status().ToString();
   const auto names = cl->FeatureNamesForNodes();
   // 2 voxel sizes x 2 scales x (8 eigen + 2 height) + 3 column values.
@@ -234,7 +235,7 @@ TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
     cfg.graph.kind = k.graph;
     cfg.graph.voxel.voxel_size_m = 1.0f;
     cfg.graph.radius_m = 1.0f;
-    auto c = Classifier::Create(cfg, DemoScene::Schema());
+    auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
     ASSERT_TRUE(c.ok()) << c.status().ToString();
     auto prepared = c->Prepare(small, true);
     ASSERT_TRUE(prepared.ok()) << prepared.status().ToString();
@@ -252,7 +253,7 @@ TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
 }
 
 TEST(PipelineTest, UntrainedAndUnlabelledInputsFailClearly) {
-  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
   ASSERT_TRUE(c.ok());
   auto r = c->Classify(TestScan());
   ASSERT_FALSE(r.ok());
@@ -348,7 +349,7 @@ TEST(ModelFileTest, SaveReplacesTheFileAtomicallyAndDurablyThroughFileEnv) {
 TEST(ModelFileTest, GraphBackendRoundTrip) {
   const Scan small = DemoPoints(3, 0.6);
   ClassifierConfig cfg = SmallConfig("crf.lbp");
-  auto c = Classifier::Create(cfg, DemoScene::Schema());
+  auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
   ASSERT_TRUE(c.ok());
   ASSERT_TRUE(c->Train({small}).ok());
   auto bytes = c->SaveToBytes();
@@ -371,7 +372,7 @@ TEST(ModelFileTest, WrongSchemaIsRejected) {
   EXPECT_EQ(st.code(), StatusCode::kFailedPrecondition);
   EXPECT_NE(st.message().find("oakland5"), std::string::npos) << st.message();
   EXPECT_NE(st.message().find("demo"), std::string::npos) << st.message();
-  EXPECT_TRUE(CheckSameClasses(c.schema(), DemoScene::Schema()).ok());
+  EXPECT_TRUE(CheckSameClasses(c.schema(), sim::DemoScene::Schema()).ok());
 }
 
 // FNV-1a 64 with a given offset basis.

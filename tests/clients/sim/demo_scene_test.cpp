@@ -9,7 +9,7 @@
 #include <numbers>
 #include <vector>
 
-namespace semmap {
+namespace semmap::sim {
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
@@ -782,4 +782,4 @@ TEST(DemoSceneTest, SampleSurfacesIsDeterministicAndScalesWithSpacing) {
 }
 
 }  // namespace
-}  // namespace semmap
+}  // namespace semmap::sim

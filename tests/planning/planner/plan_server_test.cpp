@@ -110,7 +110,7 @@ TEST_F(PlanServerTest, PlansOnTheIngestedMapAndKeepsOffTheForbiddenClass) {
     EXPECT_TRUE(OnWalkway(r.waypoints(3 * i), r.waypoints(3 * i + 1)));
     EXPECT_NEAR(r.waypoints(3 * i + 2), 0.05, 1e-9);  // the surface voxel's centre
   }
-  for (int c : r.segment_classes()) EXPECT_EQ(c, demo_class::kWalkway);
+  for (int c : r.segment_classes()) EXPECT_EQ(c, sim::demo_class::kWalkway);
   EXPECT_NEAR(r.start().z(), 0.05, 1e-9);
   EXPECT_EQ(r.planner(), "rrtconnect");
 }
@@ -184,7 +184,7 @@ TEST_F(PlanServerTest, IngestGoesOnWhilePlanning) {
   });
   std::this_thread::sleep_for(std::chrono::milliseconds(300));
   SceneBuilder more;
-  more.Fill(0.0, 1.0, -3.0, -2.0, 2.0, 2.2, demo_class::kVegetation);
+  more.Fill(0.0, 1.0, -3.0, -2.0, 2.0, 2.2, sim::demo_class::kVegetation);
   IngestAndWait(more.scan(), "bush");
   EXPECT_FALSE(planned.load()) << "the scan waited for the planner";
   planner.join();

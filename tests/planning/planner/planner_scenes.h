@@ -9,8 +9,8 @@
 #include <functional>
 #include <memory>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::planning::testing_scenes {
 
@@ -21,7 +21,7 @@ class SceneBuilder {
   SceneBuilder() {
     MapOptions o;
     o.resolution_m = kRes;
-    o.schema = DemoScene::Schema();
+    o.schema = sim::DemoScene::Schema();
     map_ = std::move(SemanticMap::Create(o).value());
   }
 
@@ -80,7 +80,7 @@ inline bool OnWalkway(double x, double y) {
 
 inline void AddWalkwayScene(SceneBuilder* b) {
   b->Ground(0.0, 10.0, -3.0, 3.0, [](double x, double y) {
-    return OnWalkway(x, y) ? demo_class::kWalkway : demo_class::kGrass;
+    return OnWalkway(x, y) ? sim::demo_class::kWalkway : sim::demo_class::kGrass;
   });
 }
 
@@ -94,37 +94,37 @@ inline std::unique_ptr<SemanticMap> WalkwayScene() {
 inline constexpr double kWallX0 = 4.0, kWallX1 = 4.2, kDoorY0 = 1.0, kDoorY1 = 2.0;
 inline std::unique_ptr<SemanticMap> WallScene() {
   SceneBuilder b;
-  b.Ground(0.0, 8.0, -3.0, 3.0, [](double, double) { return demo_class::kRoad; });
-  b.Fill(kWallX0, kWallX1, -3.0, kDoorY0 - 0.01, 0.1, 2.0, demo_class::kFacade);
-  b.Fill(kWallX0, kWallX1, kDoorY1 + 0.01, 3.0, 0.1, 2.0, demo_class::kFacade);
+  b.Ground(0.0, 8.0, -3.0, 3.0, [](double, double) { return sim::demo_class::kRoad; });
+  b.Fill(kWallX0, kWallX1, -3.0, kDoorY0 - 0.01, 0.1, 2.0, sim::demo_class::kFacade);
+  b.Fill(kWallX0, kWallX1, kDoorY1 + 0.01, 3.0, 0.1, 2.0, sim::demo_class::kFacade);
   return b.Build();
 }
 
 /// A road with a closed room (walls all round, 2 m high, no door) around (6, 0).
 inline std::unique_ptr<SemanticMap> ClosedRoomScene() {
   SceneBuilder b;
-  b.Ground(0.0, 8.0, -3.0, 3.0, [](double, double) { return demo_class::kRoad; });
-  b.Fill(5.0, 7.0, -1.0, -0.9, 0.1, 2.0, demo_class::kFacade);
-  b.Fill(5.0, 7.0, 0.9, 1.0, 0.1, 2.0, demo_class::kFacade);
-  b.Fill(5.0, 5.1, -1.0, 1.0, 0.1, 2.0, demo_class::kFacade);
-  b.Fill(6.9, 7.0, -1.0, 1.0, 0.1, 2.0, demo_class::kFacade);
-  b.Fill(5.0, 7.0, -1.0, 1.0, 2.0, 2.0, demo_class::kFacade);  // a roof
+  b.Ground(0.0, 8.0, -3.0, 3.0, [](double, double) { return sim::demo_class::kRoad; });
+  b.Fill(5.0, 7.0, -1.0, -0.9, 0.1, 2.0, sim::demo_class::kFacade);
+  b.Fill(5.0, 7.0, 0.9, 1.0, 0.1, 2.0, sim::demo_class::kFacade);
+  b.Fill(5.0, 5.1, -1.0, 1.0, 0.1, 2.0, sim::demo_class::kFacade);
+  b.Fill(6.9, 7.0, -1.0, 1.0, 0.1, 2.0, sim::demo_class::kFacade);
+  b.Fill(5.0, 7.0, -1.0, 1.0, 2.0, 2.0, sim::demo_class::kFacade);  // a roof
   return b.Build();
 }
 
 /// A road whose far half (x >= 4) is a platform 0.5 m higher (a step across the whole width).
 inline std::unique_ptr<SemanticMap> StepScene() {
   SceneBuilder b;
-  b.Ground(0.0, 8.0, -2.0, 2.0, [](double, double) { return demo_class::kRoad; });
-  b.Fill(4.0, 8.0, -2.0, 2.0, 0.1, 0.5, demo_class::kRoad);
+  b.Ground(0.0, 8.0, -2.0, 2.0, [](double, double) { return sim::demo_class::kRoad; });
+  b.Fill(4.0, 8.0, -2.0, 2.0, 0.1, 0.5, sim::demo_class::kRoad);
   return b.Build();
 }
 
 /// A road with a solid 1 m box (a pillar of facade) at x, y in [3, 4] x [-0.5, 0.5], 1.5 m high.
 inline std::unique_ptr<SemanticMap> PillarScene() {
   SceneBuilder b;
-  b.Ground(0.0, 8.0, -2.0, 2.0, [](double, double) { return demo_class::kRoad; });
-  b.Fill(3.0, 4.0, -0.5, 0.5, 0.1, 1.5, demo_class::kFacade);
+  b.Ground(0.0, 8.0, -2.0, 2.0, [](double, double) { return sim::demo_class::kRoad; });
+  b.Fill(3.0, 4.0, -0.5, 0.5, 0.1, 1.5, sim::demo_class::kFacade);
   return b.Build();
 }
 

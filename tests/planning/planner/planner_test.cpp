@@ -79,7 +79,7 @@ TEST_F(PlannerTest, WalkwayBetweenLawnsStraightAcrossGrassWhenGrassIsAllowed) {
   EXPECT_LT(r.length_m, 8.0 * 1.15);
   bool crosses_grass = false;
   for (const auto& s : r.segments) {
-    for (int c : s.classes) crosses_grass |= c == demo_class::kGrass;
+    for (int c : s.classes) crosses_grass |= c == sim::demo_class::kGrass;
   }
   EXPECT_TRUE(crosses_grass);
 }
@@ -97,13 +97,13 @@ TEST_F(PlannerTest, ForbiddingGrassMakesThePathLongerAndKeepsEveryStateOffGrass)
   ASSERT_EQ(r.segments.size() + 1, r.waypoints.size());
   for (const auto& p : r.waypoints) {
     EXPECT_NEAR(p.z(), 0.05, 1e-9);
-    EXPECT_EQ(ClassAt(*map, p), demo_class::kWalkway) << p.transpose();
+    EXPECT_EQ(ClassAt(*map, p), sim::demo_class::kWalkway) << p.transpose();
   }
   // Every interpolated state is on walkway and keeps radius + clearance (0.3 m) from the grass,
   // to within the voxel discretization (centres are compared).
   for (const auto& p : Interpolate(r)) {
     ASSERT_TRUE(OnWalkway(p.x(), p.y())) << p.transpose();
-    EXPECT_EQ(ClassAt(*map, p), demo_class::kWalkway) << p.transpose();
+    EXPECT_EQ(ClassAt(*map, p), sim::demo_class::kWalkway) << p.transpose();
     // The voxel centre the state stands in keeps 0.3 m from every grass voxel centre.
     const double cx = (std::floor(p.x() / kRes) + 0.5) * kRes;
     const double cy = (std::floor(p.y() / kRes) + 0.5) * kRes;
@@ -118,7 +118,7 @@ TEST_F(PlannerTest, ForbiddingGrassMakesThePathLongerAndKeepsEveryStateOffGrass)
     }
   }
   for (const auto& s : r.segments) {
-    for (int c : s.classes) EXPECT_EQ(c, demo_class::kWalkway);
+    for (int c : s.classes) EXPECT_EQ(c, sim::demo_class::kWalkway);
   }
   EXPECT_GT(r.validity_checks, 0u);
 }
@@ -152,7 +152,7 @@ TEST_F(PlannerTest, EveryPlannerFindsAnExactPathOnTheWalkway) {
     EXPECT_EQ(r.status, PlanStatus::kExact) << p.name << ": " << r.reason;
     EXPECT_EQ(r.planner, p.name);
     for (const auto& q : Interpolate(r)) {
-      ASSERT_EQ(ClassAt(*map, q), demo_class::kWalkway) << p.name << " " << q.transpose();
+      ASSERT_EQ(ClassAt(*map, q), sim::demo_class::kWalkway) << p.name << " " << q.transpose();
     }
   }
 }
@@ -190,7 +190,7 @@ TEST_F(PlannerTest, FlyingRobotBelowTheWallTopAlsoUsesTheDoor) {
   }
   // Flying over the road: the class below is road.
   for (const auto& s : r.segments) {
-    for (int c : s.classes) EXPECT_EQ(c, demo_class::kRoad);
+    for (int c : s.classes) EXPECT_EQ(c, sim::demo_class::kRoad);
   }
 }
 

@@ -11,8 +11,8 @@
 #include <gtest/gtest.h>
 #include <Eigen/Geometry>
 
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::testing_util {
 
@@ -62,7 +62,7 @@ class VoxelSceneBuilder {
   std::unique_ptr<SemanticMap> Build() const {
     MapOptions o;
     o.resolution_m = res_;
-    o.schema = DemoScene::Schema();
+    o.schema = sim::DemoScene::Schema();
     auto map = SemanticMap::Create(o);
     EXPECT_TRUE(map.ok()) << map.status().ToString();
     // Free rays first: their endpoints are surface voxels that the labelled pass then marks

@@ -13,7 +13,7 @@ namespace semmap::planning {
 namespace {
 
 using testing_util::VoxelSceneBuilder;
-namespace dc = demo_class;
+namespace dc = sim::demo_class;
 
 // A 2 m x 1 m road with a hole (no surface) at x in [0.5, 0.7) and a 1.5 m high wall across it
 // at x in [1.2, 1.3): three components (a robot cannot cross the hole: there is no ground).

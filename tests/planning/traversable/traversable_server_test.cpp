@@ -23,7 +23,7 @@ namespace semmap::planning {
 namespace {
 
 namespace v1 = ::semmap::v1;
-namespace dc = demo_class;
+namespace dc = sim::demo_class;
 using testing_util::VoxelSceneBuilder;
 
 class TraversableServerTest : public ::testing::Test {

@@ -14,7 +14,7 @@ namespace semmap::planning {
 namespace {
 
 using testing_util::VoxelSceneBuilder;
-namespace dc = demo_class;
+namespace dc = sim::demo_class;
 
 TraversableRequest FreeRequest() {
   TraversableRequest r;

@@ -24,7 +24,7 @@
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
-namespace semmap {
+namespace semmap::sim {
 
 /// Class ids of the "demo" schema (DemoScene::Schema()), in schema order.
 namespace demo_class {
@@ -302,4 +302,4 @@ std::optional<std::string> DemoClassToOakland5(uint16_t demo_class);
 StatusOr<std::vector<uint16_t>> RelabelDemoClasses(const std::vector<uint16_t>& demo_labels,
                                                    const LabelSchema& target);
 
-}  // namespace semmap
+}  // namespace semmap::sim
