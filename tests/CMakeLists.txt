@@ -13,6 +13,9 @@ semmap_add_test(mapstore_test
   LIBS semmap_mapstore semmap_params_cli ${PCL_LIBRARIES}
   COSTS RealDataMapTest.ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly=56
         RealDataMapTest.KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel=17)
+# White-box: the store's tests read and write its records through the private codecs
+# (mapstore/src/store_internal.h).
+target_include_directories(mapstore_test PRIVATE ${PROJECT_SOURCE_DIR}/mapstore/src)
 
 add_subdirectory(support)
 add_subdirectory(clients)

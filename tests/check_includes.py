@@ -59,8 +59,10 @@ PARTS = {
     "clients/": "clients",
     "tests/": "tests",
     # White-box tests of private headers (their CMake targets add the folder): the server's
-    # auth module and map lock, the RPC fuzz harness and the config fuzzer, the lattice and the
-    # models' byte reader.
+    # auth module and map lock, the RPC fuzz harness and the config fuzzer, the store's record
+    # codecs (the store tests, the store_record fuzzer and the corpus generator), the lattice and
+    # the models' byte reader.
+    "tests/mapstore/": "tests/mapstore",
     "tests/server/": "tests/server",
     "tests/fuzz/": "tests/fuzz",
     "tests/classifier/inference/": "tests/classifier/inference",
@@ -71,6 +73,7 @@ PARTS = {
 # semmap_add_test / semmap_add_fuzzer), searched after the including file's own folder.
 INCLUDE_DIRS = [
     "mapstore/include",
+    "mapstore/src",
     "classifier/include",
     "classifier/features/include",
     "classifier/features/src",
@@ -118,7 +121,8 @@ SERVER = _closure("semmap_server", MAPSTORE, PLANNER, PARAMS_CLI)
 PROTO = _closure("semmap_proto")
 SIM = _closure("semmap_sim", MAPSTORE)
 EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, PROTO, SIM)
-TESTS = _closure("tests", "tests/server", "tests/fuzz", "tests/classifier/inference")
+TESTS = _closure("tests", "tests/mapstore", "tests/server", "tests/fuzz",
+                 "tests/classifier/inference")
 SERVER_PRIVATE = _closure("server/src", "server/src[registry]")
 
 # Who may include what: for each part of the including file, the parts it may include.
@@ -152,7 +156,8 @@ RULES = {
     # folders of them the private headers they test or measure.
     "tests": _closure(EVERY_PUBLIC, TESTS),
     "tests/server": _closure(EVERY_PUBLIC, TESTS, SERVER_PRIVATE),
-    "tests/fuzz": _closure(EVERY_PUBLIC, TESTS, SERVER_PRIVATE),
+    "tests/mapstore": _closure(EVERY_PUBLIC, TESTS, "mapstore/src"),
+    "tests/fuzz": _closure(EVERY_PUBLIC, TESTS, SERVER_PRIVATE, "mapstore/src"),
     "tests/classifier/inference": _closure(EVERY_PUBLIC, TESTS, "classifier/inference/src"),
     # The k-d tree and the lattice measured against their peers (bench/CMakeLists.txt).
     "bench": _closure(EVERY_PUBLIC, "bench", "classifier/features/src", "classifier/inference/src"),

@@ -8,9 +8,18 @@
 
 #include "journal_retention.h"
 #include "semmap/mapstore/store.h"
+#include "store_internal.h"
 
 namespace semmap {
 namespace {
+
+using internal::DecodeScanRecord;
+using internal::DecodeScanStateRecord;
+using internal::EncodeScanRecord;
+using internal::EncodeScanStateRecord;
+using internal::IndexEntryBytes;
+using internal::ScanRecord;
+using internal::TileRecordBytes;
 
 std::string Quote(const std::string& s) { return "'" + s + "'"; }
 
@@ -179,24 +188,11 @@ class MemoryStoreImpl final : public MemoryStore {
 
   Status CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                      const std::vector<ScanStateUpdate>& journal_updates) override {
-    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-    SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
-    std::set<uint64_t> seqs;
+    SEMMAP_ASSIGN_OR_RETURN(const uint64_t max_integrated,
+                            internal::ValidateCommitTiles(map, tiles, journal_updates));
     std::vector<std::string> records;
-    uint64_t max_integrated = 0;
+    records.reserve(journal_updates.size());
     for (const ScanStateUpdate& u : journal_updates) {
-      if (!seqs.insert(u.seq).second) {
-        return Status::InvalidArgument("scan " + std::to_string(u.seq) +
-                                       " appears twice in one commit");
-      }
-      if (u.state.status != ScanStatus::kIntegrated && u.state.status != ScanStatus::kFailed) {
-        return Status::InvalidArgument("a tile commit marks scans integrated or failed, not " +
-                                       std::string(ScanStatusName(u.state.status)) + " (scan " +
-                                       std::to_string(u.seq) + ")");
-      }
-      SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
-      if (u.state.status == ScanStatus::kIntegrated)
-        max_integrated = std::max(max_integrated, u.seq);
       records.push_back(EncodeScanStateRecord(u.state));
     }
 

@@ -53,9 +53,28 @@
 
 #include "byte_io.h"
 #include "journal_retention.h"
+#include "store_internal.h"
 
 namespace semmap {
 namespace {
+
+using internal::DecodeMapProgressRecord;
+using internal::DecodeMapRecord;
+using internal::DecodeScanRecord;
+using internal::DecodeScanStateRecord;
+using internal::DecodeSeqRecord;
+using internal::DecodeTileRecord;
+using internal::EncodeMapProgressRecord;
+using internal::EncodeMapRecord;
+using internal::EncodeScanRecord;
+using internal::EncodeScanStateRecord;
+using internal::EncodeSeqRecord;
+using internal::EncodeTileRecord;
+using internal::IndexEntryBytes;
+using internal::MapProgress;
+using internal::ScanRecord;
+using internal::ScanRecordAppendedUnixMs;
+using internal::TileRecordBytes;
 
 // --- Keys --------------------------------------------------------------------------------------
 
@@ -1988,23 +2007,8 @@ Status RocksDbStore::SetScanState(const std::string& map, uint64_t seq, const Sc
 
 Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                                  const std::vector<ScanStateUpdate>& journal_updates) {
-  SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-  SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
-  std::set<uint64_t> seqs;
-  uint64_t max_integrated = 0;
-  for (const ScanStateUpdate& u : journal_updates) {
-    if (!seqs.insert(u.seq).second) {
-      return Status::InvalidArgument("scan " + std::to_string(u.seq) +
-                                     " appears twice in one commit");
-    }
-    if (u.state.status != ScanStatus::kIntegrated && u.state.status != ScanStatus::kFailed) {
-      return Status::InvalidArgument("a tile commit marks scans integrated or failed, not " +
-                                     std::string(ScanStatusName(u.state.status)) + " (scan " +
-                                     std::to_string(u.seq) + ")");
-    }
-    SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
-    if (u.state.status == ScanStatus::kIntegrated) max_integrated = std::max(max_integrated, u.seq);
-  }
+  SEMMAP_ASSIGN_OR_RETURN(const uint64_t max_integrated,
+                          internal::ValidateCommitTiles(map, tiles, journal_updates));
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   if (tiles.empty() && journal_updates.empty()) return Status::Ok();
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());

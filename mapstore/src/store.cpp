@@ -14,6 +14,7 @@
 
 #include "byte_io.h"
 #include "options_codec.h"
+#include "store_internal.h"
 
 namespace semmap {
 
@@ -415,6 +416,30 @@ Status ValidateScanState(const ScanState& state) {
   return Status::Ok();
 }
 
+namespace internal {
+
+StatusOr<uint64_t> ValidateCommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
+                                       const std::vector<ScanStateUpdate>& journal_updates) {
+  SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+  SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
+  std::set<uint64_t> seqs;
+  uint64_t max_integrated = 0;
+  for (const ScanStateUpdate& u : journal_updates) {
+    if (!seqs.insert(u.seq).second) {
+      return Status::InvalidArgument("scan " + std::to_string(u.seq) +
+                                     " appears twice in one commit");
+    }
+    if (u.state.status != ScanStatus::kIntegrated && u.state.status != ScanStatus::kFailed) {
+      return Status::InvalidArgument("a tile commit marks scans integrated or failed, not " +
+                                     std::string(ScanStatusName(u.state.status)) + " (scan " +
+                                     std::to_string(u.seq) + ")");
+    }
+    SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
+    if (u.state.status == ScanStatus::kIntegrated) max_integrated = std::max(max_integrated, u.seq);
+  }
+  return max_integrated;
+}
+
 // --- Scan record -------------------------------------------------------------------------------
 
 StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_t appended_unix_ms,
@@ -685,4 +710,5 @@ StatusOr<uint64_t> DecodeSeqRecord(std::string_view bytes) {
   return seq;
 }
 
+}  // namespace internal
 }  // namespace semmap

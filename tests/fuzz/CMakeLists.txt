@@ -35,6 +35,8 @@ endfunction()
 # Parsers and decoders.
 semmap_add_fuzzer(map_file SOURCES map_file_fuzzer.cpp LIBS semmap_mapstore ZLIB::ZLIB)
 semmap_add_fuzzer(store_record SOURCES store_record_fuzzer.cpp LIBS semmap_mapstore ZLIB::ZLIB)
+# The store's record codecs are private (mapstore/src/store_internal.h).
+target_include_directories(store_record_fuzzer PRIVATE ${PROJECT_SOURCE_DIR}/mapstore/src)
 semmap_add_fuzzer(model_file SOURCES model_file_fuzzer.cpp
                   LIBS semmap_classifier protobuf::libprotobuf DICT model_file.dict)
 semmap_add_fuzzer(label_schema SOURCES label_schema_fuzzer.cpp LIBS semmap_mapstore
@@ -65,4 +67,5 @@ endforeach()
 add_executable(fuzz_corpus_gen EXCLUDE_FROM_ALL corpus_gen.cpp)
 target_link_libraries(fuzz_corpus_gen PRIVATE semmap_rpc_fuzz_harness semmap_mapstore
                                               ${PCL_LIBRARIES})
+target_include_directories(fuzz_corpus_gen PRIVATE ${PROJECT_SOURCE_DIR}/mapstore/src)
 target_compile_options(fuzz_corpus_gen PRIVATE ${SEMMAP_WARNINGS})

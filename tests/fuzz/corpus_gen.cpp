@@ -29,6 +29,7 @@
 #include "semmap/mapstore/map_file.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/store.h"
+#include "store_internal.h"
 
 namespace {
 
@@ -107,29 +108,31 @@ void StoreRecordSeeds() {
   scan.rgb = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
   scan.raw_labels = {1, 2, 3, 4, 5};
   scan.dropped_nonfinite = 2;
-  Seed("store_record", "scan-posed", Byte(1) + *semmap::EncodeScanRecord("scan-1", 1700, scan));
+  Seed("store_record", "scan-posed",
+       Byte(1) + *semmap::internal::EncodeScanRecord("scan-1", 1700, scan));
   semmap::Scan probs = semmap::fuzz::GroundScene(3, 8);
   probs.labels.clear();
   probs.num_classes = 2;
   probs.label_probs = {0.9f, 0.1f, 0.2f, 0.8f, 0.5f, 0.5f};
-  Seed("store_record", "scan-probs", Byte(1) + *semmap::EncodeScanRecord("p", 1, probs));
-  Seed("store_record", "scan-raw-crc", Byte(0) + *semmap::EncodeScanRecord("r", 2, scan));
+  Seed("store_record", "scan-probs", Byte(1) + *semmap::internal::EncodeScanRecord("p", 1, probs));
+  Seed("store_record", "scan-raw-crc", Byte(0) + *semmap::internal::EncodeScanRecord("r", 2, scan));
 
   semmap::ScanState failed;
   failed.status = semmap::ScanStatus::kFailed;
   failed.reason = "out of range";
   failed.points_used = 3;
-  Seed("store_record", "state-failed", Byte(1) + semmap::EncodeScanStateRecord(failed));
-  Seed("store_record", "state-queued", Byte(0) + semmap::EncodeScanStateRecord({}));
+  Seed("store_record", "state-failed", Byte(1) + semmap::internal::EncodeScanStateRecord(failed));
+  Seed("store_record", "state-queued", Byte(0) + semmap::internal::EncodeScanStateRecord({}));
 
   semmap::StoredMapInfo info;
   info.name = "street.1";
   info.options = semmap::fuzz::TileMapOptions(0);
   info.created_unix_ms = 1'700'000'000'000;
   info.generation = 3;
-  Seed("store_record", "map", Byte(1) + semmap::EncodeMapRecord(info));
-  Seed("store_record", "progress", Byte(1) + semmap::EncodeProgressRecord(7, 3));
-  semmap::MapProgress progress;  // version 2: retention's pruned_seq, the counts and sizes
+  Seed("store_record", "map", Byte(1) + semmap::internal::EncodeMapRecord(info));
+  Seed("store_record", "progress", Byte(1) + semmap::internal::EncodeProgressRecord(7, 3));
+  semmap::internal::MapProgress
+      progress;  // version 2: retention's pruned_seq, the counts and sizes
   progress.applied_seq = 9;
   progress.tiles_version = 4;
   progress.pruned_seq = 2;
@@ -139,8 +142,9 @@ void StoreRecordSeeds() {
   progress.sizes.tiles = 3;
   progress.sizes.tile_bytes = 12'000;
   progress.sizes.other_bytes = 900;
-  Seed("store_record", "progress-v2", Byte(1) + semmap::EncodeMapProgressRecord(progress));
-  Seed("store_record", "seq", Byte(1) + semmap::EncodeSeqRecord(42));
+  Seed("store_record", "progress-v2",
+       Byte(1) + semmap::internal::EncodeMapProgressRecord(progress));
+  Seed("store_record", "seq", Byte(1) + semmap::internal::EncodeSeqRecord(42));
 
   for (int which = 0; which <= 2; ++which) {
     const semmap::MapOptions o = semmap::fuzz::TileMapOptions(which);
@@ -150,7 +154,7 @@ void StoreRecordSeeds() {
     const std::string data = *m->TileData(tiles.front());
     // Flags: bit 0 fix the crc, bits 1-2 the tile map, bit 3 raw tile data.
     Seed("store_record", "tile" + std::to_string(which),
-         Byte(1 | (which << 1)) + semmap::EncodeTileRecord(5, data));
+         Byte(1 | (which << 1)) + semmap::internal::EncodeTileRecord(5, data));
     Seed("store_record", "tiledata" + std::to_string(which), Byte(8 | (which << 1)) + data);
   }
 }

@@ -21,6 +21,7 @@
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/store.h"
+#include "store_internal.h"
 
 namespace {
 
@@ -44,10 +45,10 @@ void FuzzTileData(const std::string& data, int which) {
 }
 
 void FuzzScanRecord(const std::string& rec) {
-  auto a = semmap::DecodeScanRecord(rec);
+  auto a = semmap::internal::DecodeScanRecord(rec);
   if (!a.ok()) return;
   // The encoder refuses ids the stores never write (control characters); the decoder reads any.
-  auto bytes = semmap::EncodeScanRecord(a->client_scan_id, a->appended_unix_ms, a->scan);
+  auto bytes = semmap::internal::EncodeScanRecord(a->client_scan_id, a->appended_unix_ms, a->scan);
   if (!bytes.ok()) {
     Check(!semmap::ValidateClientScanId(a->client_scan_id).ok(),
           "a decoded scan record with a valid id does not encode");
@@ -57,56 +58,58 @@ void FuzzScanRecord(const std::string& rec) {
 }
 
 void FuzzStateRecord(const std::string& rec) {
-  auto a = semmap::DecodeScanStateRecord(rec);
+  auto a = semmap::internal::DecodeScanStateRecord(rec);
   if (!a.ok()) return;
   // Older, shorter forms decode too (docs/formats.md), so the property is on the decoded state:
   // the encoding of it decodes to the same state, and encoding is stable.
-  const std::string once = semmap::EncodeScanStateRecord(*a);
-  auto b = semmap::DecodeScanStateRecord(once);
+  const std::string once = semmap::internal::EncodeScanStateRecord(*a);
+  auto b = semmap::internal::DecodeScanStateRecord(once);
   Check(b.ok() && *b == *a, "a state record does not decode back to the same state");
-  Check(semmap::EncodeScanStateRecord(*b) == once, "a state record's encoding is not stable");
+  Check(semmap::internal::EncodeScanStateRecord(*b) == once,
+        "a state record's encoding is not stable");
 }
 
 void FuzzMapRecord(const std::string& rec) {
-  auto a = semmap::DecodeMapRecord(rec);
+  auto a = semmap::internal::DecodeMapRecord(rec);
   if (!a.ok()) return;
-  const std::string once = semmap::EncodeMapRecord(*a);
-  auto b = semmap::DecodeMapRecord(once);
+  const std::string once = semmap::internal::EncodeMapRecord(*a);
+  auto b = semmap::internal::DecodeMapRecord(once);
   Check(b.ok(), "a re-encoded map record does not decode");
   Check(b->name == a->name && b->generation == a->generation &&
             b->created_unix_ms == a->created_unix_ms && b->options.schema == a->options.schema,
         "a re-encoded map record decodes to another map");
-  Check(semmap::EncodeMapRecord(*b) == once, "map record encoding is not a fixed point");
+  Check(semmap::internal::EncodeMapRecord(*b) == once, "map record encoding is not a fixed point");
   Check(semmap::SemanticMap::Create(a->options).ok(), "a decoded map record's map cannot be made");
 }
 
 void FuzzProgressRecord(const std::string& rec) {
   // Both versions decode (version 1 from stores of layout 1, without the counters).
   bool has_counters = false;
-  auto a = semmap::DecodeMapProgressRecord(rec, &has_counters);
+  auto a = semmap::internal::DecodeMapProgressRecord(rec, &has_counters);
   if (!a.ok()) return;
   if (!has_counters) {
-    Check(semmap::EncodeProgressRecord(a->applied_seq, a->tiles_version) == rec,
+    Check(semmap::internal::EncodeProgressRecord(a->applied_seq, a->tiles_version) == rec,
           "a version 1 progress record does not encode back");
   }
-  const std::string once = semmap::EncodeMapProgressRecord(*a);
-  auto b = semmap::DecodeMapProgressRecord(once);
+  const std::string once = semmap::internal::EncodeMapProgressRecord(*a);
+  auto b = semmap::internal::DecodeMapProgressRecord(once);
   Check(b.ok() && *b == *a, "a progress record does not decode back to the same progress");
-  Check(semmap::EncodeMapProgressRecord(*b) == once, "progress record encoding is not stable");
+  Check(semmap::internal::EncodeMapProgressRecord(*b) == once,
+        "progress record encoding is not stable");
 }
 
 void FuzzTileRecord(const std::string& rec, int which) {
   uint64_t applied = 0;
   std::string data;
-  if (!semmap::DecodeTileRecord(rec, &applied, &data).ok()) return;
-  Check(semmap::EncodeTileRecord(applied, data) == rec, "tile record round trip");
+  if (!semmap::internal::DecodeTileRecord(rec, &applied, &data).ok()) return;
+  Check(semmap::internal::EncodeTileRecord(applied, data) == rec, "tile record round trip");
   FuzzTileData(data, which);
 }
 
 void FuzzSeqRecord(const std::string& rec) {
-  auto seq = semmap::DecodeSeqRecord(rec);
+  auto seq = semmap::internal::DecodeSeqRecord(rec);
   if (!seq.ok()) return;
-  Check(semmap::EncodeSeqRecord(*seq) == rec, "scan id index record round trip");
+  Check(semmap::internal::EncodeSeqRecord(*seq) == rec, "scan id index record round trip");
 }
 
 }  // namespace
@@ -144,10 +147,12 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       // A record of no known type: every decoder must refuse it.
       uint64_t a = 0, b = 0;
       std::string d;
-      Check(!semmap::DecodeScanRecord(rec).ok() && !semmap::DecodeScanStateRecord(rec).ok() &&
-                !semmap::DecodeMapRecord(rec).ok() &&
-                !semmap::DecodeProgressRecord(rec, &a, &b).ok() &&
-                !semmap::DecodeTileRecord(rec, &a, &d).ok() && !semmap::DecodeSeqRecord(rec).ok(),
+      Check(!semmap::internal::DecodeScanRecord(rec).ok() &&
+                !semmap::internal::DecodeScanStateRecord(rec).ok() &&
+                !semmap::internal::DecodeMapRecord(rec).ok() &&
+                !semmap::internal::DecodeProgressRecord(rec, &a, &b).ok() &&
+                !semmap::internal::DecodeTileRecord(rec, &a, &d).ok() &&
+                !semmap::internal::DecodeSeqRecord(rec).ok(),
             "a decoder accepted a record of another type");
     }
   }

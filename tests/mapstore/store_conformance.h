@@ -29,6 +29,7 @@
 #include <vector>
 
 #include "semmap/mapstore/store.h"
+#include "store_internal.h"
 
 namespace semmap::testing_util {
 
@@ -974,7 +975,7 @@ TEST_P(StoreConformanceTest, ScanOverTheRecordLimitIsInvalidArgumentNamingTheLim
 
 // The bytes of the scan record AppendScan journals for `scan` (the time field has a fixed width).
 inline uint64_t ScanRecordBytes(const std::string& id, const Scan& scan) {
-  auto r = EncodeScanRecord(id, 0, scan);
+  auto r = internal::EncodeScanRecord(id, 0, scan);
   EXPECT_TRUE(r.ok()) << r.status().ToString();
   return r.ok() ? r->size() : 0;
 }
@@ -1114,12 +1115,12 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   Create("m");
   Create("other");
   uint64_t journal = 0, other = 0;
-  const uint64_t queued_state = EncodeScanStateRecord(ScanState{}).size();
+  const uint64_t queued_state = internal::EncodeScanStateRecord(ScanState{}).size();
   for (uint64_t i = 1; i <= 4; ++i) {
     const std::string id = "scan-" + std::to_string(i * 11);
     ASSERT_EQ(Append("m", id, FullTestScan(i, 10 * i)), i);
     journal += ScanRecordBytes(id, FullTestScan(i, 10 * i));
-    other += queued_state + IndexEntryBytes(id);
+    other += queued_state + internal::IndexEntryBytes(id);
   }
   STORE_ASSIGN_OR_FAIL(StoredMapInfo info, store().GetMap("m"));
   EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 0, 0, other}));
@@ -1129,10 +1130,11 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   const ScanState failed = FailedState("the classifier threw");
   STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, small}, {TileKey{1, 0, -1}, small}},
                                       {{1, IntegratedState(10)}, {2, failed}}));
-  other += EncodeScanStateRecord(IntegratedState(10)).size() - queued_state;
-  other += EncodeScanStateRecord(failed).size() - queued_state;
+  other += internal::EncodeScanStateRecord(IntegratedState(10)).size() - queued_state;
+  other += internal::EncodeScanStateRecord(failed).size() - queued_state;
   STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
-  EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 2, 2 * TileRecordBytes(small.size()), other}));
+  EXPECT_EQ(info.sizes,
+            (MapStoreSizes{4, journal, 2, 2 * internal::TileRecordBytes(small.size()), other}));
   EXPECT_EQ(info.scans_failed, 1u);
   // A tile replaced by a bigger one counts once, with its new size; a failed scan retried and
   // integrated is no longer counted as failed; another fails.
@@ -1140,16 +1142,17 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{1, 0, -1}, big}},
                                       {{2, IntegratedState(20)}, {3, failed}}));
   STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
-  other = other - EncodeScanStateRecord(failed).size() +
-          EncodeScanStateRecord(IntegratedState(20)).size();
-  other += EncodeScanStateRecord(failed).size() - queued_state;
-  const uint64_t tiles = TileRecordBytes(small.size()) + TileRecordBytes(big.size());
+  other = other - internal::EncodeScanStateRecord(failed).size() +
+          internal::EncodeScanStateRecord(IntegratedState(20)).size();
+  other += internal::EncodeScanStateRecord(failed).size() - queued_state;
+  const uint64_t tiles =
+      internal::TileRecordBytes(small.size()) + internal::TileRecordBytes(big.size());
   EXPECT_EQ(info.sizes, (MapStoreSizes{4, journal, 2, tiles, other}));
   EXPECT_EQ(info.scans_failed, 1u);
   STORE_ASSERT_OK(store().SetScanState("m", 4, failed));
   STORE_ASSIGN_OR_FAIL(info, store().GetMap("m"));
   EXPECT_EQ(info.scans_failed, 2u);
-  other += EncodeScanStateRecord(failed).size() - queued_state;
+  other += internal::EncodeScanStateRecord(failed).size() - queued_state;
 
   // The store's totals: every map, plus the objects.
   ASSERT_EQ(Append("other", "x", SmallTestScan(1)), 1u);
@@ -1161,7 +1164,7 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   EXPECT_EQ(usage.maps.journal_bytes, journal + other_journal);
   EXPECT_EQ(usage.maps.tiles, 2u);
   EXPECT_EQ(usage.maps.tile_bytes, tiles);
-  EXPECT_EQ(usage.maps.other_bytes, other + queued_state + IndexEntryBytes("x"));
+  EXPECT_EQ(usage.maps.other_bytes, other + queued_state + internal::IndexEntryBytes("x"));
   EXPECT_EQ(usage.objects, 2u);
   EXPECT_EQ(usage.object_bytes, 1002u);
   STORE_ASSERT_OK(store().WriteObjects(
@@ -1192,7 +1195,7 @@ TEST_P(StoreConformanceTest, SizesCountEveryRecordByKindAndFailedScansAcrossTran
   STORE_ASSERT_OK(store().CommitTiles("m", {{TileKey{0, 0, 0}, big}}, {}));
   STORE_ASSIGN_OR_FAIL(after, store().GetMap("m"));
   EXPECT_EQ(after.sizes.tiles, 2u);
-  EXPECT_EQ(after.sizes.tile_bytes, 2 * TileRecordBytes(big.size()));
+  EXPECT_EQ(after.sizes.tile_bytes, 2 * internal::TileRecordBytes(big.size()));
 }
 
 TEST_P(StoreConformanceTest, PruningEveryRawScanNeverReusesANumberNorReportsALoss) {

@@ -505,7 +505,7 @@ TEST(RocksDbStoreTest, StoreOfLayout1IsUpgradedAtOpenCountingWhatItHolds) {
     for (const char* map : {"m", "fresh"}) {
       batch.DeleteRange(std::string("r/") + map + "/", std::string("r/") + map + "0");
     }
-    batch.Put("p/m", EncodeProgressRecord(want_m.applied_seq, want_m.tiles_version));
+    batch.Put("p/m", internal::EncodeProgressRecord(want_m.applied_seq, want_m.tiles_version));
     batch.Delete("p/fresh");
     batch.Delete("object-usage");
     batch.Put("format", "semmap-store/1");
@@ -870,14 +870,14 @@ TEST(MemoryStoreTest, CorruptedScanRecordReadsAsDataLossNamingTheRecord) {
 // --- The shared record codec ---------------------------------------------------------------------
 
 TEST(StoreRecordTest, EveryTruncationOfAScanRecordIsDataLoss) {
-  auto record = EncodeScanRecord("id-1", 1234, FullTestScan(3, 3));
+  auto record = internal::EncodeScanRecord("id-1", 1234, FullTestScan(3, 3));
   ASSERT_TRUE(record.ok());
   for (size_t n = 0; n < record->size(); ++n) {
-    auto d = DecodeScanRecord(std::string_view(*record).substr(0, n));
+    auto d = internal::DecodeScanRecord(std::string_view(*record).substr(0, n));
     ASSERT_FALSE(d.ok()) << "length " << n;
     EXPECT_EQ(d.status().code(), StatusCode::kDataLoss) << n << ": " << d.status().ToString();
   }
-  auto whole = DecodeScanRecord(*record);
+  auto whole = internal::DecodeScanRecord(*record);
   ASSERT_TRUE(whole.ok()) << whole.status().ToString();
   EXPECT_EQ(whole->client_scan_id, "id-1");
   EXPECT_EQ(whole->appended_unix_ms, 1234);
@@ -885,12 +885,12 @@ TEST(StoreRecordTest, EveryTruncationOfAScanRecordIsDataLoss) {
 }
 
 TEST(StoreRecordTest, EveryFlippedBitOfAScanRecordIsDataLoss) {
-  auto record = EncodeScanRecord("id-1", 1234, FullTestScan(4, 2));
+  auto record = internal::EncodeScanRecord("id-1", 1234, FullTestScan(4, 2));
   ASSERT_TRUE(record.ok());
   for (size_t i = 0; i < record->size(); ++i) {
     std::string bad = *record;
     bad[i] = static_cast<char>(bad[i] ^ (1 << (i % 8)));
-    auto d = DecodeScanRecord(bad);
+    auto d = internal::DecodeScanRecord(bad);
     ASSERT_FALSE(d.ok()) << "byte " << i;
     EXPECT_EQ(d.status().code(), StatusCode::kDataLoss) << i;
   }
@@ -900,8 +900,8 @@ TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZe
   ScanState st = IntegratedState(1000, 3);
   st.points_unlabelled = 250;
   st.points_unmapped_label = 120;
-  const std::string record = EncodeScanStateRecord(st);
-  auto back = DecodeScanStateRecord(record);
+  const std::string record = internal::EncodeScanStateRecord(st);
+  auto back = internal::DecodeScanStateRecord(record);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(*back, st);
   // A record written before the counts existed ends right after the reason (and before the
@@ -909,7 +909,7 @@ TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZe
   std::string older = record;
   older.erase(older.size() - 4 - 17, 17);
   Reseal(&older);
-  back = DecodeScanStateRecord(older);
+  back = internal::DecodeScanStateRecord(older);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(back->points_used, 1000u);
   EXPECT_EQ(back->points_dropped, 3u);
@@ -919,49 +919,49 @@ TEST(StoreRecordTest, ScanStateLabelCountsRoundTripAndAnOlderRecordReadsThemAsZe
   std::string half = record;
   half.erase(half.size() - 4 - 9, 9);
   Reseal(&half);
-  EXPECT_EQ(DecodeScanStateRecord(half).status().code(), StatusCode::kDataLoss);
+  EXPECT_EQ(internal::DecodeScanStateRecord(half).status().code(), StatusCode::kDataLoss);
 }
 
 TEST(StoreRecordTest, ScanStateLabelledByModelRoundTripsAndARecordWithoutItReadsFalse) {
   ScanState st = IntegratedState(10);
   st.labelled_by_model = true;
-  const std::string record = EncodeScanStateRecord(st);
-  auto back = DecodeScanStateRecord(record);
+  const std::string record = internal::EncodeScanStateRecord(st);
+  auto back = internal::DecodeScanStateRecord(record);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(*back, st);
   std::string older = record;  // written before the flags byte: ends with the counts
   older.erase(older.size() - 4 - 1, 1);
   Reseal(&older);
-  back = DecodeScanStateRecord(older);
+  back = internal::DecodeScanStateRecord(older);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_FALSE(back->labelled_by_model);
   std::string unknown = record;
   unknown[unknown.size() - 5] = 0x06;
   Reseal(&unknown);
-  const Status s = DecodeScanStateRecord(unknown).status();
+  const Status s = internal::DecodeScanStateRecord(unknown).status();
   EXPECT_EQ(s.code(), StatusCode::kDataLoss);
   EXPECT_NE(s.message().find("unknown flags"), std::string::npos) << s.ToString();
 }
 
 TEST(StoreRecordTest, ProgressRecordVersion2RoundTripsAndVersion1ReadsWithoutCounters) {
-  MapProgress p;
+  internal::MapProgress p;
   p.applied_seq = 41;
   p.tiles_version = 7;
   p.pruned_seq = 30;
   p.scans_failed = 2;
   p.sizes = MapStoreSizes{11, 123456789012, 3, 4567, 890};
-  const std::string record = EncodeMapProgressRecord(p);
+  const std::string record = internal::EncodeMapProgressRecord(p);
   EXPECT_EQ(record[1], 2) << "version";
   bool counters = false;
-  auto back = DecodeMapProgressRecord(record, &counters);
+  auto back = internal::DecodeMapProgressRecord(record, &counters);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(*back, p);
   EXPECT_TRUE(counters);
   uint64_t applied = 0, version = 0;
-  ASSERT_TRUE(DecodeProgressRecord(record, &applied, &version).ok());
+  ASSERT_TRUE(internal::DecodeProgressRecord(record, &applied, &version).ok());
   EXPECT_EQ(applied, 41u);
   EXPECT_EQ(version, 7u);
-  back = DecodeMapProgressRecord(EncodeProgressRecord(41, 7), &counters);
+  back = internal::DecodeMapProgressRecord(internal::EncodeProgressRecord(41, 7), &counters);
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_FALSE(counters);
   EXPECT_EQ(back->applied_seq, 41u);
@@ -970,44 +970,44 @@ TEST(StoreRecordTest, ProgressRecordVersion2RoundTripsAndVersion1ReadsWithoutCou
   std::string future = record;
   future[1] = 3;
   Reseal(&future);
-  const Status s = DecodeMapProgressRecord(future).status();
+  const Status s = internal::DecodeMapProgressRecord(future).status();
   EXPECT_EQ(s.code(), StatusCode::kDataLoss);
   EXPECT_NE(s.message().find("version 3"), std::string::npos) << s.ToString();
-  std::string short_v2 = EncodeProgressRecord(1, 1);
+  std::string short_v2 = internal::EncodeProgressRecord(1, 1);
   short_v2[1] = 2;  // a version 2 record with version 1's body is truncated
   Reseal(&short_v2);
-  EXPECT_EQ(DecodeMapProgressRecord(short_v2).status().code(), StatusCode::kDataLoss);
+  EXPECT_EQ(internal::DecodeMapProgressRecord(short_v2).status().code(), StatusCode::kDataLoss);
 }
 
 TEST(StoreRecordTest, ResealedButMalformedRecordsAreDataLossNamingTheProblem) {
   // A valid checksum over bad content: what a buggy writer or a newer semmap leaves.
-  std::string newer = EncodeScanStateRecord(IntegratedState(1));
+  std::string newer = internal::EncodeScanStateRecord(IntegratedState(1));
   newer[1] = 2;
   Reseal(&newer);
-  Status s = DecodeScanStateRecord(newer).status();
+  Status s = internal::DecodeScanStateRecord(newer).status();
   EXPECT_EQ(s.code(), StatusCode::kDataLoss);
   EXPECT_NE(s.message().find("version 2"), std::string::npos) << s.ToString();
 
-  Status wrong_type = DecodeScanStateRecord(EncodeTileRecord(1, "x")).status();
+  Status wrong_type = internal::DecodeScanStateRecord(internal::EncodeTileRecord(1, "x")).status();
   EXPECT_EQ(wrong_type.code(), StatusCode::kDataLoss);
   EXPECT_NE(wrong_type.message().find("not a scan state record"), std::string::npos)
       << wrong_type.ToString();
 
-  std::string bad_status = EncodeScanStateRecord(IntegratedState(1));
+  std::string bad_status = internal::EncodeScanStateRecord(IntegratedState(1));
   bad_status[2] = 7;
   Reseal(&bad_status);
-  EXPECT_NE(DecodeScanStateRecord(bad_status).status().message().find("status code 7"),
+  EXPECT_NE(internal::DecodeScanStateRecord(bad_status).status().message().find("status code 7"),
             std::string::npos);
 
   // A points count that claims more than the record holds is refused before allocating.
-  auto scan = EncodeScanRecord("id", 1, Scan{});
+  auto scan = internal::EncodeScanRecord("id", 1, Scan{});
   ASSERT_TRUE(scan.ok());
   std::string huge = *scan;
   const size_t count_at = 2 + 4 + 2 + 8 + 8 + 8 + 4 + 0 + 1;  // after id "id", times, source, flags
   const uint64_t claimed = uint64_t{3} << 40;  // 3 x 2^40 coordinates: a multiple of 3
   for (int i = 0; i < 8; ++i) huge[count_at + i] = static_cast<char>((claimed >> (8 * i)) & 0xFF);
   Reseal(&huge);
-  Status h = DecodeScanRecord(huge).status();
+  Status h = internal::DecodeScanRecord(huge).status();
   EXPECT_EQ(h.code(), StatusCode::kDataLoss);
   EXPECT_NE(h.message().find("do not fit"), std::string::npos) << h.ToString();
 
@@ -1015,7 +1015,7 @@ TEST(StoreRecordTest, ResealedButMalformedRecordsAreDataLossNamingTheProblem) {
   info.name = "m";
   info.options = StoreTestOptions();
   info.options.resolution_m = -1.0;
-  Status invalid = DecodeMapRecord(EncodeMapRecord(info)).status();
+  Status invalid = internal::DecodeMapRecord(internal::EncodeMapRecord(info)).status();
   EXPECT_EQ(invalid.code(), StatusCode::kDataLoss);
   EXPECT_NE(invalid.message().find("resolution"), std::string::npos) << invalid.ToString();
 }
@@ -1028,7 +1028,7 @@ TEST(StoreRecordTest, MapRecordRoundTripsTheOptionsAndIdentity) {
   info.options.top_k = 3;  // not checked for the full layout, but kept
   info.created_unix_ms = 1712345678901;
   info.generation = 42;
-  auto back = DecodeMapRecord(EncodeMapRecord(info));
+  auto back = internal::DecodeMapRecord(internal::EncodeMapRecord(info));
   ASSERT_TRUE(back.ok()) << back.status().ToString();
   EXPECT_EQ(back->name, info.name);
   EXPECT_EQ(back->created_unix_ms, info.created_unix_ms);
