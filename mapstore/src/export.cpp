@@ -13,7 +13,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "byte_io.h"
+#include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
 namespace {

@@ -7,8 +7,8 @@
 #include <cstdio>
 #include <cstring>
 
-#include "byte_io.h"
 #include "options_codec.h"
+#include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
 namespace {

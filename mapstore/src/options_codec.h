@@ -9,7 +9,7 @@
 #include <string>
 #include <string_view>
 
-#include "byte_io.h"
+#include "semmap/mapstore/byte_io.h"
 #include "semmap/mapstore/map_options.h"
 #include "semmap/mapstore/status.h"
 

@@ -51,8 +51,8 @@
 #include <shared_mutex>
 #include <unordered_map>
 
-#include "byte_io.h"
 #include "journal_retention.h"
+#include "semmap/mapstore/byte_io.h"
 #include "store_internal.h"
 
 namespace semmap {

@@ -8,10 +8,10 @@
 #include <cstring>
 #include <map>
 
-#include "byte_io.h"
 #include "label_codec.h"
 #include "scan_batch.h"
 #include "semantic_octree.h"
+#include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
 namespace internal {

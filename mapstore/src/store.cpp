@@ -12,8 +12,8 @@
 #include <set>
 #include <type_traits>
 
-#include "byte_io.h"
 #include "options_codec.h"
+#include "semmap/mapstore/byte_io.h"
 #include "store_internal.h"
 
 namespace semmap {
