@@ -321,6 +321,221 @@ const LabelSchema& DemoScene::Schema() {
   return *schema;
 }
 
+namespace {
+
+// The low wall first: the building row on its side leaves room for it.
+void PlaceWall(const DemoSceneOptions& o, double foot, DemoSceneLayout* layout) {
+  DemoSceneLayout& lay = *layout;
+  const double len = o.length_m, half_w = o.width_m / 2.0, h = o.curb_height_m;
+  const double wo = lay.walkway_outer_m, lo = lay.lawn_outer_m;
+  DemoWall w;
+  w.x_m = o.wall_x_m.value_or(0.35 * len);
+  w.thickness_m = o.wall_thickness_m;
+  w.top_z_m = h + o.wall_height_m;
+  w.y_min_m = wo;
+  w.y_max_m = half_w;
+  const double gap_c = o.wall_gap_center_y_m.value_or((wo + lo) / 2.0);
+  w.gap_y_min_m = gap_c - o.wall_gap_width_m / 2.0;
+  w.gap_y_max_m = gap_c + o.wall_gap_width_m / 2.0;
+  const double x0 = w.x_m - w.thickness_m / 2.0;
+  const double x1 = w.x_m + w.thickness_m / 2.0;
+  if (w.gap_y_min_m > w.y_min_m) {
+    lay.boxes.push_back(
+        {MakeBox(x0, x1, w.y_min_m, w.gap_y_min_m, foot, w.top_z_m), demo_class::kFacade});
+  }
+  if (w.gap_y_max_m < w.y_max_m) {
+    lay.boxes.push_back(
+        {MakeBox(x0, x1, w.gap_y_max_m, w.y_max_m, foot, w.top_z_m), demo_class::kFacade});
+  }
+  lay.wall = w;
+}
+
+// Rows of box buildings on both lawns (none across the wall), then doors on the ones nearest the
+// middle of the street, where the default trajectory sees them.
+void PlaceBuildings(const DemoSceneOptions& o, double foot, DemoSceneLayout* layout) {
+  DemoSceneLayout& lay = *layout;
+  const double len = o.length_m, half_w = o.width_m / 2.0, h = o.curb_height_m;
+  const double lo = lay.lawn_outer_m;
+  Rng rng(MixSeed(o.seed, kBuildingStream));
+  for (int side : {+1, -1}) {
+    double keep_out_lo = kInf;
+    double keep_out_hi = -kInf;
+    if (side > 0 && lay.wall) {
+      keep_out_lo = lay.wall->x_m - lay.wall->thickness_m / 2.0 - 1.5;
+      keep_out_hi = lay.wall->x_m + lay.wall->thickness_m / 2.0 + 1.5;
+    }
+    double cursor = rng.Uniform(1.0, 4.0);
+    while (true) {
+      const double x0 = cursor;
+      double x1 = std::min(cursor + rng.Uniform(10.0, 18.0), len - 1.0);
+      const double depth = std::min(rng.Uniform(6.0, 9.0), half_w - lo);
+      const double height = rng.Uniform(5.0, 12.0);
+      const double next_gap = rng.Uniform(3.0, 6.0);
+      if (x1 > keep_out_lo && x0 < keep_out_hi) {
+        if (keep_out_lo - x0 < 5.0) {
+          cursor = keep_out_hi + next_gap / 3.0;
+          continue;
+        }
+        x1 = keep_out_lo;
+      }
+      if (x1 - x0 < 5.0) break;
+      const double y0 = side > 0 ? lo : -lo - depth;
+      lay.buildings.push_back({MakeBox(x0, x1, y0, y0 + depth, foot, h + height), std::nullopt});
+      cursor = x1 + next_gap;
+    }
+  }
+  // Doors on the buildings nearest the middle, where the default trajectory sees them.
+  std::vector<size_t> order(lay.buildings.size());
+  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+  std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) {
+    return std::abs(lay.buildings[a].outer.center().x() - len / 2.0) <
+           std::abs(lay.buildings[b].outer.center().x() - len / 2.0);
+  });
+  int doors = 0;
+  for (size_t i : order) {
+    if (doors >= o.num_buildings_with_door) break;
+    const Eigen::AlignedBox3d& b = lay.buildings[i].outer;
+    if (b.sizes().x() < o.door_width_m + 2.0 * kBuildingWall + 1.0) continue;
+    if (b.sizes().y() < 2.0 * kBuildingWall + 1.0) continue;
+    if (b.max().z() - kBuildingWall < h + o.door_height_m + 0.3) continue;
+    const bool pos = b.min().y() > 0.0;
+    const double front_y0 = pos ? b.min().y() : b.max().y() - kBuildingWall;
+    const double cx = b.center().x();
+    lay.buildings[i].door = MakeBox(cx - o.door_width_m / 2.0, cx + o.door_width_m / 2.0, front_y0,
+                                    front_y0 + kBuildingWall, h, h + o.door_height_m);
+    ++doors;
+  }
+}
+
+// The faces of the buildings: a solid box, or for a building with a door four walls below a
+// roof slab, whose footprint goes into `floors`.
+void AddBuildingBoxes(double foot, DemoSceneLayout* layout,
+                      std::vector<Eigen::AlignedBox2d>* floors) {
+  DemoSceneLayout& lay = *layout;
+  for (const DemoBuilding& bld : lay.buildings) {
+    const Eigen::AlignedBox3d& b = bld.outer;
+    if (!bld.door) {
+      lay.boxes.push_back({b, demo_class::kFacade});
+      continue;
+    }
+    // Four walls below a roof slab; faces meet without overlapping (see SampleSurfaces).
+    const double x0 = b.min().x(), x1 = b.max().x();
+    const double y0 = b.min().y(), y1 = b.max().y();
+    const double top = b.max().z();
+    const double wall_top = top - kBuildingWall;
+    const double t = kBuildingWall;
+    const Eigen::AlignedBox3d& door = *bld.door;
+    const bool pos = y0 > 0.0;
+    const double fy0 = pos ? y0 : y1 - t, fy1 = fy0 + t;  // road-facing wall
+    const double by0 = pos ? y1 - t : y0, by1 = by0 + t;  // back wall
+    auto add = [&](const Eigen::AlignedBox3d& box) {
+      lay.boxes.push_back({box, demo_class::kFacade});
+    };
+    add(MakeBox(x0, door.min().x(), fy0, fy1, foot, wall_top));
+    add(MakeBox(door.max().x(), x1, fy0, fy1, foot, wall_top));
+    add(MakeBox(door.min().x(), door.max().x(), fy0, fy1, door.max().z(), wall_top));
+    add(MakeBox(x0, x1, by0, by1, foot, wall_top));
+    add(MakeBox(x0, x0 + t, y0 + t, y1 - t, foot, wall_top));
+    add(MakeBox(x1 - t, x1, y0 + t, y1 - t, foot, wall_top));
+    add(MakeBox(x0, x1, y0, y1, wall_top, top));
+    floors->emplace_back(Eigen::Vector2d(x0, y0), Eigen::Vector2d(x1, y1));
+  }
+}
+
+// Utility poles along the +y walkway, and sagging wires between neighbouring poles' tops.
+void PlacePolesAndWires(const DemoSceneOptions& o, double foot, DemoSceneLayout* layout) {
+  DemoSceneLayout& lay = *layout;
+  const double len = o.length_m, h = o.curb_height_m;
+  const double wo = lay.walkway_outer_m;
+  Rng rng(MixSeed(o.seed, kPoleStream));
+  const double y = wo - std::min(0.45, o.walkway_width_m / 2.0);
+  const double pitch = len / o.num_poles;
+  for (int i = 0; i < o.num_poles; ++i) {
+    DemoCylinder c;
+    const double jitter = std::min(0.5, pitch / 4.0);
+    c.center_xy = Eigen::Vector2d((i + 0.5) * pitch + rng.Uniform(-jitter, jitter), y);
+    c.radius_m = rng.Uniform(0.10, 0.15);
+    c.z_min_m = foot;
+    c.z_max_m = h + rng.Uniform(5.5, 7.5);
+    c.cls = demo_class::kPole;
+    lay.poles.push_back(c);
+    lay.cylinders.push_back(c);
+  }
+  for (size_t i = 0; i + 1 < lay.poles.size(); ++i) {
+    const DemoCylinder& p = lay.poles[i];
+    const DemoCylinder& q = lay.poles[i + 1];
+    for (int k = 0; k < o.wires_per_span; ++k) {
+      const Eigen::Vector3d a(p.center_xy.x(), p.center_xy.y(), p.z_max_m - 0.25 - 0.45 * k);
+      const Eigen::Vector3d b(q.center_xy.x(), q.center_xy.y(), q.z_max_m - 0.25 - 0.45 * k);
+      const double sag = (b - a).norm() * rng.Uniform(0.015, 0.03);
+      DemoWire w;
+      w.radius_m = o.wire_radius_m;
+      for (int j = 0; j <= kWireSegments; ++j) {
+        const double u = static_cast<double>(j) / kWireSegments;
+        Eigen::Vector3d pt = a + u * (b - a);
+        pt.z() -= 4.0 * sag * u * (1.0 - u);  // parabolic sag, close to a catenary this shallow
+        w.polyline.push_back(pt);
+      }
+      lay.wires.push_back(std::move(w));
+    }
+  }
+}
+
+// Trees (a trunk and an ellipsoid crown) along the middle of the -y lawn.
+void PlaceTrees(const DemoSceneOptions& o, double foot, DemoSceneLayout* layout) {
+  DemoSceneLayout& lay = *layout;
+  const double len = o.length_m, h = o.curb_height_m;
+  const double wo = lay.walkway_outer_m, lo = lay.lawn_outer_m;
+  const double lawn_half = (lo - wo) / 2.0;
+  const double max_crown = std::min(2.4, lawn_half - 0.1);
+  if (!(o.num_trees > 0 && max_crown >= 0.5)) return;
+  Rng rng(MixSeed(o.seed, kTreeStream));
+  const double pitch = len / o.num_trees;
+  const double yc = -(wo + lo) / 2.0;
+  for (int i = 0; i < o.num_trees; ++i) {
+    DemoTree tree;
+    const double rxy = max_crown * rng.Uniform(0.65, 1.0);
+    const double ry = rxy * rng.Uniform(0.85, 1.0);
+    const double jitter_x = std::min(1.5, pitch / 4.0);
+    const double x =
+        std::clamp((i + 0.5) * pitch + rng.Uniform(-jitter_x, jitter_x), rxy, len - rxy);
+    const double slack = std::max(0.0, lawn_half - 0.1 - rxy);
+    const double y = yc + rng.Uniform(-1.0, 1.0) * std::min(0.3, slack);
+    const double crown_bottom = h + rng.Uniform(1.8, 2.6);
+    const double rz = rng.Uniform(1.8, 3.0);
+    tree.crown.center = Eigen::Vector3d(x, y, crown_bottom + rz);
+    tree.crown.radii_m = Eigen::Vector3d(rxy, ry, rz);
+    tree.crown.cls = demo_class::kVegetation;
+    tree.trunk.center_xy = Eigen::Vector2d(x, y);
+    tree.trunk.radius_m = rng.Uniform(0.15, 0.25);
+    tree.trunk.z_min_m = foot;
+    tree.trunk.z_max_m = crown_bottom + rz;
+    tree.trunk.cls = demo_class::kPole;
+    lay.cylinders.push_back(tree.trunk);
+    lay.ellipsoids.push_back(tree.crown);
+    lay.trees.push_back(tree);
+  }
+}
+
+// A parked car in the -y lane: body, cabin and four wheels.
+void PlaceVehicle(const DemoSceneOptions& o, double foot, DemoSceneLayout* layout) {
+  DemoSceneLayout& lay = *layout;
+  const double len = o.length_m;
+  const double xc = 0.6 * len;
+  const double yc = -o.road_half_width_m / 2.0;
+  auto add = [&](const Eigen::AlignedBox3d& b) { lay.boxes.push_back({b, demo_class::kVehicle}); };
+  add(MakeBox(xc - 2.2, xc + 2.2, yc - 0.9, yc + 0.9, 0.3, 1.0));   // body
+  add(MakeBox(xc - 1.3, xc + 0.9, yc - 0.8, yc + 0.8, 1.0, 1.45));  // cabin
+  for (double sx : {-1.4, 1.4}) {
+    for (double sy : {-0.75, 0.75}) {  // wheels
+      add(MakeBox(xc + sx - 0.3, xc + sx + 0.3, yc + sy - 0.12, yc + sy + 0.12, foot, 0.3));
+    }
+  }
+  lay.vehicle = MakeBox(xc - 2.2, xc + 2.2, yc - 0.9, yc + 0.9, 0.0, 1.45);
+}
+
+}  // namespace
+
 StatusOr<DemoScene> DemoScene::Generate(const DemoSceneOptions& o) {
   SEMMAP_RETURN_IF_ERROR(ValidateSceneOptions(o));
   DemoScene s;
@@ -337,7 +552,6 @@ StatusOr<DemoScene> DemoScene::Generate(const DemoSceneOptions& o) {
   lay.walkway_outer_m = lay.curb_outer_m + o.walkway_width_m;
   lay.lawn_outer_m = std::min(lay.walkway_outer_m + o.lawn_width_m, half_w);
   lay.grass_noise_m = o.grass_noise_m;
-  const double wo = lay.walkway_outer_m;
   const double lo = lay.lawn_outer_m;
   s.ground_z_min_ = std::min(0.0, h - o.grass_noise_m);
   s.ground_z_max_ = h + o.grass_noise_m;
@@ -354,192 +568,18 @@ StatusOr<DemoScene> DemoScene::Generate(const DemoSceneOptions& o) {
     }
   }
 
-  // The low wall first: the building row on its side leaves room for it.
-  if (o.with_wall) {
-    DemoWall w;
-    w.x_m = o.wall_x_m.value_or(0.35 * len);
-    w.thickness_m = o.wall_thickness_m;
-    w.top_z_m = h + o.wall_height_m;
-    w.y_min_m = wo;
-    w.y_max_m = half_w;
-    const double gap_c = o.wall_gap_center_y_m.value_or((wo + lo) / 2.0);
-    w.gap_y_min_m = gap_c - o.wall_gap_width_m / 2.0;
-    w.gap_y_max_m = gap_c + o.wall_gap_width_m / 2.0;
-    const double x0 = w.x_m - w.thickness_m / 2.0;
-    const double x1 = w.x_m + w.thickness_m / 2.0;
-    if (w.gap_y_min_m > w.y_min_m) {
-      lay.boxes.push_back(
-          {MakeBox(x0, x1, w.y_min_m, w.gap_y_min_m, foot, w.top_z_m), demo_class::kFacade});
-    }
-    if (w.gap_y_max_m < w.y_max_m) {
-      lay.boxes.push_back(
-          {MakeBox(x0, x1, w.gap_y_max_m, w.y_max_m, foot, w.top_z_m), demo_class::kFacade});
-    }
-    lay.wall = w;
-  }
-
+  // The low wall first: the building row on its side leaves room for it. Each kind of object
+  // draws from its own random stream, so that changing one kind's options moves no other.
+  if (o.with_wall) PlaceWall(o, foot, &lay);
   if (o.with_buildings && half_w - lo >= 2.0) {
-    Rng rng(MixSeed(o.seed, kBuildingStream));
-    for (int side : {+1, -1}) {
-      double keep_out_lo = kInf;
-      double keep_out_hi = -kInf;
-      if (side > 0 && lay.wall) {
-        keep_out_lo = lay.wall->x_m - lay.wall->thickness_m / 2.0 - 1.5;
-        keep_out_hi = lay.wall->x_m + lay.wall->thickness_m / 2.0 + 1.5;
-      }
-      double cursor = rng.Uniform(1.0, 4.0);
-      while (true) {
-        const double x0 = cursor;
-        double x1 = std::min(cursor + rng.Uniform(10.0, 18.0), len - 1.0);
-        const double depth = std::min(rng.Uniform(6.0, 9.0), half_w - lo);
-        const double height = rng.Uniform(5.0, 12.0);
-        const double next_gap = rng.Uniform(3.0, 6.0);
-        if (x1 > keep_out_lo && x0 < keep_out_hi) {
-          if (keep_out_lo - x0 < 5.0) {
-            cursor = keep_out_hi + next_gap / 3.0;
-            continue;
-          }
-          x1 = keep_out_lo;
-        }
-        if (x1 - x0 < 5.0) break;
-        const double y0 = side > 0 ? lo : -lo - depth;
-        lay.buildings.push_back({MakeBox(x0, x1, y0, y0 + depth, foot, h + height), std::nullopt});
-        cursor = x1 + next_gap;
-      }
-    }
-    // Doors on the buildings nearest the middle, where the default trajectory sees them.
-    std::vector<size_t> order(lay.buildings.size());
-    for (size_t i = 0; i < order.size(); ++i) order[i] = i;
-    std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) {
-      return std::abs(lay.buildings[a].outer.center().x() - len / 2.0) <
-             std::abs(lay.buildings[b].outer.center().x() - len / 2.0);
-    });
-    int doors = 0;
-    for (size_t i : order) {
-      if (doors >= o.num_buildings_with_door) break;
-      const Eigen::AlignedBox3d& b = lay.buildings[i].outer;
-      if (b.sizes().x() < o.door_width_m + 2.0 * kBuildingWall + 1.0) continue;
-      if (b.sizes().y() < 2.0 * kBuildingWall + 1.0) continue;
-      if (b.max().z() - kBuildingWall < h + o.door_height_m + 0.3) continue;
-      const bool pos = b.min().y() > 0.0;
-      const double front_y0 = pos ? b.min().y() : b.max().y() - kBuildingWall;
-      const double cx = b.center().x();
-      lay.buildings[i].door = MakeBox(cx - o.door_width_m / 2.0, cx + o.door_width_m / 2.0,
-                                      front_y0, front_y0 + kBuildingWall, h, h + o.door_height_m);
-      ++doors;
-    }
-    for (const DemoBuilding& bld : lay.buildings) {
-      const Eigen::AlignedBox3d& b = bld.outer;
-      if (!bld.door) {
-        lay.boxes.push_back({b, demo_class::kFacade});
-        continue;
-      }
-      // Four walls below a roof slab; faces meet without overlapping (see SampleSurfaces).
-      const double x0 = b.min().x(), x1 = b.max().x();
-      const double y0 = b.min().y(), y1 = b.max().y();
-      const double top = b.max().z();
-      const double wall_top = top - kBuildingWall;
-      const double t = kBuildingWall;
-      const Eigen::AlignedBox3d& door = *bld.door;
-      const bool pos = y0 > 0.0;
-      const double fy0 = pos ? y0 : y1 - t, fy1 = fy0 + t;  // road-facing wall
-      const double by0 = pos ? y1 - t : y0, by1 = by0 + t;  // back wall
-      auto add = [&](const Eigen::AlignedBox3d& box) {
-        lay.boxes.push_back({box, demo_class::kFacade});
-      };
-      add(MakeBox(x0, door.min().x(), fy0, fy1, foot, wall_top));
-      add(MakeBox(door.max().x(), x1, fy0, fy1, foot, wall_top));
-      add(MakeBox(door.min().x(), door.max().x(), fy0, fy1, door.max().z(), wall_top));
-      add(MakeBox(x0, x1, by0, by1, foot, wall_top));
-      add(MakeBox(x0, x0 + t, y0 + t, y1 - t, foot, wall_top));
-      add(MakeBox(x1 - t, x1, y0 + t, y1 - t, foot, wall_top));
-      add(MakeBox(x0, x1, y0, y1, wall_top, top));
-      s.floors_.emplace_back(Eigen::Vector2d(x0, y0), Eigen::Vector2d(x1, y1));
-    }
+    PlaceBuildings(o, foot, &lay);
+    AddBuildingBoxes(foot, &lay, &s.floors_);
   }
+  if (o.num_poles > 0) PlacePolesAndWires(o, foot, &lay);
+  PlaceTrees(o, foot, &lay);
+  if (o.with_vehicle && o.road_half_width_m >= 2.0) PlaceVehicle(o, foot, &lay);
 
-  if (o.num_poles > 0) {
-    Rng rng(MixSeed(o.seed, kPoleStream));
-    const double y = wo - std::min(0.45, o.walkway_width_m / 2.0);
-    const double pitch = len / o.num_poles;
-    for (int i = 0; i < o.num_poles; ++i) {
-      DemoCylinder c;
-      const double jitter = std::min(0.5, pitch / 4.0);
-      c.center_xy = Eigen::Vector2d((i + 0.5) * pitch + rng.Uniform(-jitter, jitter), y);
-      c.radius_m = rng.Uniform(0.10, 0.15);
-      c.z_min_m = foot;
-      c.z_max_m = h + rng.Uniform(5.5, 7.5);
-      c.cls = demo_class::kPole;
-      lay.poles.push_back(c);
-      lay.cylinders.push_back(c);
-    }
-    for (size_t i = 0; i + 1 < lay.poles.size(); ++i) {
-      const DemoCylinder& p = lay.poles[i];
-      const DemoCylinder& q = lay.poles[i + 1];
-      for (int k = 0; k < o.wires_per_span; ++k) {
-        const Eigen::Vector3d a(p.center_xy.x(), p.center_xy.y(), p.z_max_m - 0.25 - 0.45 * k);
-        const Eigen::Vector3d b(q.center_xy.x(), q.center_xy.y(), q.z_max_m - 0.25 - 0.45 * k);
-        const double sag = (b - a).norm() * rng.Uniform(0.015, 0.03);
-        DemoWire w;
-        w.radius_m = o.wire_radius_m;
-        for (int j = 0; j <= kWireSegments; ++j) {
-          const double u = static_cast<double>(j) / kWireSegments;
-          Eigen::Vector3d pt = a + u * (b - a);
-          pt.z() -= 4.0 * sag * u * (1.0 - u);  // parabolic sag, close to a catenary this shallow
-          w.polyline.push_back(pt);
-        }
-        lay.wires.push_back(std::move(w));
-      }
-    }
-  }
-
-  const double lawn_half = (lo - wo) / 2.0;
-  const double max_crown = std::min(2.4, lawn_half - 0.1);
-  if (o.num_trees > 0 && max_crown >= 0.5) {
-    Rng rng(MixSeed(o.seed, kTreeStream));
-    const double pitch = len / o.num_trees;
-    const double yc = -(wo + lo) / 2.0;
-    for (int i = 0; i < o.num_trees; ++i) {
-      DemoTree tree;
-      const double rxy = max_crown * rng.Uniform(0.65, 1.0);
-      const double ry = rxy * rng.Uniform(0.85, 1.0);
-      const double jitter_x = std::min(1.5, pitch / 4.0);
-      const double x =
-          std::clamp((i + 0.5) * pitch + rng.Uniform(-jitter_x, jitter_x), rxy, len - rxy);
-      const double slack = std::max(0.0, lawn_half - 0.1 - rxy);
-      const double y = yc + rng.Uniform(-1.0, 1.0) * std::min(0.3, slack);
-      const double crown_bottom = h + rng.Uniform(1.8, 2.6);
-      const double rz = rng.Uniform(1.8, 3.0);
-      tree.crown.center = Eigen::Vector3d(x, y, crown_bottom + rz);
-      tree.crown.radii_m = Eigen::Vector3d(rxy, ry, rz);
-      tree.crown.cls = demo_class::kVegetation;
-      tree.trunk.center_xy = Eigen::Vector2d(x, y);
-      tree.trunk.radius_m = rng.Uniform(0.15, 0.25);
-      tree.trunk.z_min_m = foot;
-      tree.trunk.z_max_m = crown_bottom + rz;
-      tree.trunk.cls = demo_class::kPole;
-      lay.cylinders.push_back(tree.trunk);
-      lay.ellipsoids.push_back(tree.crown);
-      lay.trees.push_back(tree);
-    }
-  }
-
-  if (o.with_vehicle && o.road_half_width_m >= 2.0) {
-    const double xc = 0.6 * len;
-    const double yc = -o.road_half_width_m / 2.0;
-    auto add = [&](const Eigen::AlignedBox3d& b) {
-      lay.boxes.push_back({b, demo_class::kVehicle});
-    };
-    add(MakeBox(xc - 2.2, xc + 2.2, yc - 0.9, yc + 0.9, 0.3, 1.0));   // body
-    add(MakeBox(xc - 1.3, xc + 0.9, yc - 0.8, yc + 0.8, 1.0, 1.45));  // cabin
-    for (double sx : {-1.4, 1.4}) {
-      for (double sy : {-0.75, 0.75}) {  // wheels
-        add(MakeBox(xc + sx - 0.3, xc + sx + 0.3, yc + sy - 0.12, yc + sy + 0.12, foot, 0.3));
-      }
-    }
-    lay.vehicle = MakeBox(xc - 2.2, xc + 2.2, yc - 0.9, yc + 0.9, 0.0, 1.45);
-  }
-
+  // The bounding boxes that let queries skip shapes quickly.
   for (const DemoCylinder& c : lay.cylinders) {
     s.cylinder_bounds_.emplace_back(
         Eigen::Vector3d(c.center_xy.x() - c.radius_m, c.center_xy.y() - c.radius_m, c.z_min_m),
