@@ -313,8 +313,35 @@ class TraversableBuilder {
     if (++poll_ % 4096 != 0) return false;
     return cancelled_();
   }
+  // The steps of Run, in order.
+  // The traversable classes, sorted and unique, into the grid and is_traversable_class_.
+  void ResolveClasses(TraversableGrid* grid);
+  // The robot's sizes in voxels, the cells' box and the read region around it; OUT_OF_RANGE for
+  // a robot, seed or box the voxel arithmetic cannot hold.
+  Status PlanReadRegion();
   Status ReadOccupied();
+  // The column map over the occupied columns and the footprint margin around them.
+  void IndexColumns();
   Status ReadFree();
+  // One cell per surface voxel inside the cells' box, with its class, slope and flags.
+  Status ExtractCells(TraversableGrid* grid);
+  // The connected components of the traversable cells, numbered by decreasing size.
+  Status LabelComponents(TraversableGrid* grid);
+  // The seed's cell, when the request has a seed.
+  Status FindSeed(TraversableGrid* grid);
+
+  // Columns whose centre is within the robot's radius (the own column excluded).
+  std::vector<std::pair<int, int>> FootprintDisc() const;
+  // The surface of column `c` nearest in z to iz among those at most `up` voxels above it and
+  // within `tol` voxels; returns the surface's z, or empty.
+  std::optional<int64_t> NearestSurface(const ReadColumn* c, int64_t iz, int64_t up,
+                                        int64_t tol) const;
+  // The slope of surface voxel v: the least-squares plane over its window, in degrees.
+  float SlopeDeg(const OccVoxel& v) const;
+  // The flags of a cell of a traversable class: clearance, footprint, slope and step.
+  void CheckRobotFits(const ReadColumn& col, const OccVoxel& v,
+                      const std::vector<std::pair<int, int>>& disc, TraversableCell* c) const;
+  bool UnknownBlocks() const { return req_.unknown == UnknownSpace::kBlocked; }
   // True when column c holds an occupied voxel with z in [z0, z1].
   bool AnyOccupied(const ReadColumn& c, int64_t z0, int64_t z1) const {
     if (z0 > z1) return false;
@@ -390,6 +417,9 @@ class TraversableBuilder {
   bool cancelled_seen_ = false;
 
   std::vector<bool> is_traversable_class_;
+  // The robot in voxels (PlanReadRegion): height, step, radius, the slope window's half-width,
+  // and the horizontal margin the read region keeps around the cells.
+  int n_height_ = 1, n_step_ = 0, n_radius_ = 0, window_ = 0, margin_xy_ = 1;
   // The cells' box and the read region (voxel indices, inclusive).
   GlobalKey cmin_, cmax_, rmin_, rmax_;
   // The rectangle of the column map: the occupied columns plus the footprint margin.
@@ -596,26 +626,23 @@ bool TraversableBuilder::AllKnown(const ReadColumn* c, int64_t z0, int64_t z1) c
   return true;
 }
 
-StatusOr<TraversableGrid> TraversableBuilder::Run() {
-  SEMMAP_RETURN_IF_ERROR(ValidateTraversableRequest(req_, map_.schema()));
+void TraversableBuilder::ResolveClasses(TraversableGrid* grid) {
   const LabelSchema& schema = map_.schema();
-  TraversableGrid grid;
-  grid.resolution_m_ = res_;
-  grid.schema_ = schema;
-  grid.request_ = req_;
   if (req_.classes.empty()) {
-    grid.class_ids_ = DefaultTraversableClasses(schema);
+    grid->class_ids_ = DefaultTraversableClasses(schema);
   } else {
-    for (const std::string& n : req_.classes) grid.class_ids_.push_back(*schema.FindByName(n));
+    for (const std::string& n : req_.classes) grid->class_ids_.push_back(*schema.FindByName(n));
   }
-  std::sort(grid.class_ids_.begin(), grid.class_ids_.end());
-  grid.class_ids_.erase(std::unique(grid.class_ids_.begin(), grid.class_ids_.end()),
-                        grid.class_ids_.end());
-  grid.request_.classes.clear();
-  for (uint16_t id : grid.class_ids_) grid.request_.classes.push_back(schema.at(id).name);
+  std::sort(grid->class_ids_.begin(), grid->class_ids_.end());
+  grid->class_ids_.erase(std::unique(grid->class_ids_.begin(), grid->class_ids_.end()),
+                         grid->class_ids_.end());
+  grid->request_.classes.clear();
+  for (uint16_t id : grid->class_ids_) grid->request_.classes.push_back(schema.at(id).name);
   is_traversable_class_.assign(schema.size(), false);
-  for (uint16_t id : grid.class_ids_) is_traversable_class_[id] = true;
+  for (uint16_t id : grid->class_ids_) is_traversable_class_[id] = true;
+}
 
+Status TraversableBuilder::PlanReadRegion() {
   const double inv = 1.0 / res_;
   // The limits are checked on the voxel counts as doubles: converting a robot of 1e176 m to an
   // int first is undefined (found by fuzzing ExtractTraversable). max_step < robot_height, so
@@ -630,12 +657,12 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
     return Status::OutOfRange("robot_radius_m must be at most 100 voxels (" + Num(100 * res_) +
                               " m at this map's resolution; got " + Num(req_.robot_radius_m) + ")");
   }
-  const int n_height = std::max(1, static_cast<int>(height_voxels));
-  const int n_step = StepVoxels(req_.max_step_m, res_);
-  const int n_radius = static_cast<int>(radius_voxels);
-  const int w = req_.slope_window_cells;
-  const int margin_xy = std::max({n_radius, w, 1});
-  const int64_t margin_below = int64_t{w} * std::max(n_step, 1) + 1;
+  n_height_ = std::max(1, static_cast<int>(height_voxels));
+  n_step_ = StepVoxels(req_.max_step_m, res_);
+  n_radius_ = static_cast<int>(radius_voxels);
+  window_ = req_.slope_window_cells;
+  margin_xy_ = std::max({n_radius_, window_, 1});
+  const int64_t margin_below = int64_t{window_} * std::max(n_step_, 1) + 1;
 
   // The seed is turned into a column index too: beyond the extent that is undefined (found by
   // fuzzing ExtractTraversable with a seed at 1e300 m and no box).
@@ -668,58 +695,135 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
     cmin_ = {-kMaxGlobalIndex + kRoom, -kMaxGlobalIndex + kRoom, -kMaxGlobalIndex + kRoom};
     cmax_ = {kMaxGlobalIndex - kRoom, kMaxGlobalIndex - kRoom, kMaxGlobalIndex - kRoom};
   }
-  rmin_ = {cmin_.x - margin_xy, cmin_.y - margin_xy, cmin_.z - margin_below};
-  rmax_ = {cmax_.x + margin_xy, cmax_.y + margin_xy, cmax_.z + n_height + 2};
+  rmin_ = {cmin_.x - margin_xy_, cmin_.y - margin_xy_, cmin_.z - margin_below};
+  rmax_ = {cmax_.x + margin_xy_, cmax_.y + margin_xy_, cmax_.z + n_height_ + 2};
   read_min_m_ = Eigen::Vector3d(IndexToCoord(rmin_.x, res_), IndexToCoord(rmin_.y, res_),
                                 IndexToCoord(rmin_.z, res_));
   read_max_m_ = Eigen::Vector3d(IndexToCoord(rmax_.x, res_), IndexToCoord(rmax_.y, res_),
                                 IndexToCoord(rmax_.z, res_));
+  return Status::Ok();
+}
 
-  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
-  if (!cols_.empty()) {
-    int64_t x_lo = cols_.front().x, x_hi = cols_.back().x, y_lo = cols_.front().y, y_hi = y_lo;
-    for (const ReadColumn& c : cols_) {
-      y_lo = std::min(y_lo, c.y);
-      y_hi = std::max(y_hi, c.y);
-    }
-    // Free columns can lie up to the margin beyond the occupied ones.
-    col_lo_ = {x_lo - margin_xy, y_lo - margin_xy, 0};
-    col_hi_ = {x_hi + margin_xy, y_hi + margin_xy, 0};
-    col_map_.Reset(col_lo_.x, col_lo_.y, col_hi_.x, col_hi_.y, cols_.size() * 2);
-    for (uint32_t i = 0; i < cols_.size(); ++i) col_map_.Set(cols_[i].x, cols_[i].y, i);
+void TraversableBuilder::IndexColumns() {
+  if (cols_.empty()) return;
+  int64_t x_lo = cols_.front().x, x_hi = cols_.back().x, y_lo = cols_.front().y, y_hi = y_lo;
+  for (const ReadColumn& c : cols_) {
+    y_lo = std::min(y_lo, c.y);
+    y_hi = std::max(y_hi, c.y);
   }
-  const bool unknown_blocks = req_.unknown == UnknownSpace::kBlocked;
-  if (unknown_blocks && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
+  // Free columns can lie up to the margin beyond the occupied ones.
+  col_lo_ = {x_lo - margin_xy_, y_lo - margin_xy_, 0};
+  col_hi_ = {x_hi + margin_xy_, y_hi + margin_xy_, 0};
+  col_map_.Reset(col_lo_.x, col_lo_.y, col_hi_.x, col_hi_.y, cols_.size() * 2);
+  for (uint32_t i = 0; i < cols_.size(); ++i) col_map_.Set(cols_[i].x, cols_[i].y, i);
+}
 
-  // Footprint offsets: columns whose centre is within the radius (the own column excluded).
+std::vector<std::pair<int, int>> TraversableBuilder::FootprintDisc() const {
+  const double inv = 1.0 / res_;
   std::vector<std::pair<int, int>> disc;
   const double r2 = req_.robot_radius_m * req_.robot_radius_m * inv * inv + 1e-6;
-  for (int dy = -n_radius; dy <= n_radius; ++dy) {
-    for (int dx = -n_radius; dx <= n_radius; ++dx) {
+  for (int dy = -n_radius_; dy <= n_radius_; ++dy) {
+    for (int dx = -n_radius_; dx <= n_radius_; ++dx) {
       if ((dx != 0 || dy != 0) && dx * dx + dy * dy <= r2) disc.emplace_back(dx, dy);
     }
   }
+  return disc;
+}
 
-  // The surface of column `c` nearest in z to iz among those at most `up` voxels above it and
-  // within `tol` voxels; returns the surface's z, or empty.
-  auto nearest_surface = [&](const ReadColumn* c, int64_t iz, int64_t up,
-                             int64_t tol) -> std::optional<int64_t> {
-    if (c == nullptr) return std::nullopt;
-    std::optional<int64_t> best;
-    int64_t best_d = tol + 1;
-    for (uint32_t s = c->surf_begin; s < c->surf_end; ++s) {
-      const int64_t z = occ_[surf_occ_[s]].z;
-      if (z > iz + up) break;
-      const int64_t d = std::abs(z - iz);
-      if (d < best_d) {
-        best = z;
-        best_d = d;
-      }
+std::optional<int64_t> TraversableBuilder::NearestSurface(const ReadColumn* c, int64_t iz,
+                                                          int64_t up, int64_t tol) const {
+  if (c == nullptr) return std::nullopt;
+  std::optional<int64_t> best;
+  int64_t best_d = tol + 1;
+  for (uint32_t s = c->surf_begin; s < c->surf_end; ++s) {
+    const int64_t z = occ_[surf_occ_[s]].z;
+    if (z > iz + up) break;
+    const int64_t d = std::abs(z - iz);
+    if (d < best_d) {
+      best = z;
+      best_d = d;
     }
-    return best;
-  };
+  }
+  return best;
+}
 
-  std::vector<TraversableCell>& cells = grid.cells_;
+float TraversableBuilder::SlopeDeg(const OccVoxel& v) const {
+  // Least-squares plane z = a x + b y + c over the window's surfaces that are on the cell's level
+  // (within a step per cell of distance), in metres relative to the cell.
+  const int w = window_;
+  double sxx = 0, sxy = 0, syy = 0, sx = 0, sy = 0, sz = 0, sxz = 0, syz = 0;
+  int n = 0;
+  for (int dy = -w; dy <= w; ++dy) {
+    for (int dx = -w; dx <= w; ++dx) {
+      const int d = std::max(std::abs(dx), std::abs(dy));
+      const int64_t tol = int64_t{d} * std::max(n_step_, 1);
+      std::optional<int64_t> z;
+      if (dx == 0 && dy == 0) {
+        z = v.z;
+      } else {
+        z = NearestSurface(Col(v.x + dx, v.y + dy), v.z, tol, tol);
+      }
+      if (!z) continue;
+      const double px = dx * res_, py = dy * res_, pz = static_cast<double>(*z - v.z) * res_;
+      sxx += px * px;
+      sxy += px * py;
+      syy += py * py;
+      sx += px;
+      sy += py;
+      sz += pz;
+      sxz += px * pz;
+      syz += py * pz;
+      ++n;
+    }
+  }
+  double slope = 0.0;
+  if (n >= 3) {
+    Eigen::Matrix3d A;
+    A << sxx, sxy, sx, sxy, syy, sy, sx, sy, n;
+    const Eigen::Vector3d rhs(sxz, syz, sz);
+    if (std::abs(A.determinant()) > 1e-12 * std::pow(res_, 4)) {
+      const Eigen::Vector3d abc = A.ldlt().solve(rhs);
+      slope = std::atan(std::hypot(abc.x(), abc.y())) * 180.0 / M_PI;
+    }
+  }
+  return static_cast<float>(slope);
+}
+
+void TraversableBuilder::CheckRobotFits(const ReadColumn& col, const OccVoxel& v,
+                                        const std::vector<std::pair<int, int>>& disc,
+                                        TraversableCell* c) const {
+  const bool unknown_blocks = UnknownBlocks();
+  // Own column: nothing occupied up to robot height above the surface.
+  if (AnyOccupied(col, v.z + 2, v.z + n_height_)) c->flags |= kCellNoClearance;
+  if (unknown_blocks && !AllKnown(Col(v.x, v.y), v.z + 1, v.z + n_height_)) {
+    c->flags |= kCellUnknownClearance;
+  }
+  // Footprint: obstacles higher than a step, below robot height, within the radius.
+  const int64_t band_lo = v.z + n_step_ + 1, band_hi = v.z + n_height_;
+  for (const auto& [dx, dy] : disc) {
+    const ReadColumn* fc = Col(v.x + dx, v.y + dy);
+    if (fc != nullptr && AnyOccupied(*fc, band_lo, band_hi)) c->flags |= kCellFootprint;
+    if (unknown_blocks && !AllKnown(fc, band_lo, band_hi)) c->flags |= kCellUnknownClearance;
+    if ((c->flags & kCellFootprint) && (!unknown_blocks || (c->flags & kCellUnknownClearance))) {
+      break;
+    }
+  }
+  if (c->slope_deg > req_.max_slope_deg) c->flags |= kCellTooSteep;
+  // Step: in each adjacent column the surface nearest in height (surfaces more than robot height
+  // above are overhead, another level) must be within a step.
+  for (int dy = -1; dy <= 1; ++dy) {
+    for (int dx = -1; dx <= 1; ++dx) {
+      if (dx == 0 && dy == 0) continue;
+      const auto z = NearestSurface(Col(v.x + dx, v.y + dy), v.z, n_height_,
+                                    std::numeric_limits<int32_t>::max());
+      if (z && std::abs(*z - v.z) > n_step_) c->flags |= kCellStepTooHigh;
+    }
+  }
+}
+
+Status TraversableBuilder::ExtractCells(TraversableGrid* grid) {
+  const std::vector<std::pair<int, int>> disc = FootprintDisc();
+  std::vector<TraversableCell>& cells = grid->cells_;
   for (const ReadColumn& col : cols_) {
     if (col.x < cmin_.x || col.x > cmax_.x || col.y < cmin_.y || col.y > cmax_.y) continue;
     for (uint32_t s = col.surf_begin; s < col.surf_end; ++s) {
@@ -744,89 +848,17 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
         c.class_prob = v.argmax == kNoLabel ? 0.0f : v.argmax_prob;
         c.flags |= kCellWrongClass;
       }
-
-      // Slope: least-squares plane z = a x + b y + c over the window's surfaces that are on the
-      // cell's level (within a step per cell of distance), in metres relative to the cell.
-      {
-        double sxx = 0, sxy = 0, syy = 0, sx = 0, sy = 0, sz = 0, sxz = 0, syz = 0;
-        int n = 0;
-        for (int dy = -w; dy <= w; ++dy) {
-          for (int dx = -w; dx <= w; ++dx) {
-            const int d = std::max(std::abs(dx), std::abs(dy));
-            const int64_t tol = int64_t{d} * std::max(n_step, 1);
-            std::optional<int64_t> z;
-            if (dx == 0 && dy == 0) {
-              z = v.z;
-            } else {
-              z = nearest_surface(Col(v.x + dx, v.y + dy), v.z, tol, tol);
-            }
-            if (!z) continue;
-            const double px = dx * res_, py = dy * res_, pz = static_cast<double>(*z - v.z) * res_;
-            sxx += px * px;
-            sxy += px * py;
-            syy += py * py;
-            sx += px;
-            sy += py;
-            sz += pz;
-            sxz += px * pz;
-            syz += py * pz;
-            ++n;
-          }
-        }
-        double slope = 0.0;
-        if (n >= 3) {
-          Eigen::Matrix3d A;
-          A << sxx, sxy, sx, sxy, syy, sy, sx, sy, n;
-          const Eigen::Vector3d rhs(sxz, syz, sz);
-          if (std::abs(A.determinant()) > 1e-12 * std::pow(res_, 4)) {
-            const Eigen::Vector3d abc = A.ldlt().solve(rhs);
-            slope = std::atan(std::hypot(abc.x(), abc.y())) * 180.0 / M_PI;
-          }
-        }
-        c.slope_deg = static_cast<float>(slope);
-      }
-
-      if (class_ok) {
-        const ReadColumn* own = &col;
-        // Own column: nothing occupied up to robot height above the surface.
-        if (AnyOccupied(*own, v.z + 2, v.z + n_height)) c.flags |= kCellNoClearance;
-        if (unknown_blocks && !AllKnown(Col(v.x, v.y), v.z + 1, v.z + n_height)) {
-          c.flags |= kCellUnknownClearance;
-        }
-        // Footprint: obstacles higher than a step, below robot height, within the radius.
-        const int64_t band_lo = v.z + n_step + 1, band_hi = v.z + n_height;
-        for (const auto& [dx, dy] : disc) {
-          const ReadColumn* fc = Col(v.x + dx, v.y + dy);
-          if (fc != nullptr && AnyOccupied(*fc, band_lo, band_hi)) c.flags |= kCellFootprint;
-          if (unknown_blocks && !AllKnown(fc, band_lo, band_hi)) c.flags |= kCellUnknownClearance;
-          if ((c.flags & kCellFootprint) &&
-              (!unknown_blocks || (c.flags & kCellUnknownClearance))) {
-            break;
-          }
-        }
-        if (c.slope_deg > req_.max_slope_deg) c.flags |= kCellTooSteep;
-        // Step: in each adjacent column the surface nearest in height (surfaces more than robot
-        // height above are overhead, another level) must be within a step.
-        for (int dy = -1; dy <= 1; ++dy) {
-          for (int dx = -1; dx <= 1; ++dx) {
-            if (dx == 0 && dy == 0) continue;
-            const auto z = nearest_surface(Col(v.x + dx, v.y + dy), v.z, n_height,
-                                           std::numeric_limits<int32_t>::max());
-            if (z && std::abs(*z - v.z) > n_step) c.flags |= kCellStepTooHigh;
-          }
-        }
-      }
+      c.slope_deg = SlopeDeg(v);
+      if (class_ok) CheckRobotFits(col, v, disc, &c);
       cells.push_back(c);
     }
   }
+  return Status::Ok();
+}
 
-  BuildIndex(&grid, n_step);
-  // Free the read region before the component search.
-  occ_ = {};
-  occ_z_ = {};
-  free_ = {};
-
-  // Connected components (breadth-first), then renumbered by decreasing size.
+Status TraversableBuilder::LabelComponents(TraversableGrid* grid) {
+  std::vector<TraversableCell>& cells = grid->cells_;
+  // Breadth-first, then renumbered by decreasing size.
   std::vector<int32_t> comp(cells.size(), -1);
   std::vector<size_t> sizes;
   std::vector<CellIndex> nb, queue;
@@ -841,7 +873,7 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
       const CellIndex u = queue.back();
       queue.pop_back();
       ++n;
-      grid.Neighbours(u, &nb, true);
+      grid->Neighbours(u, &nb, true);
       for (CellIndex j : nb) {
         if (comp[j] < 0) {
           comp[j] = id;
@@ -858,24 +890,47 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   std::stable_sort(order.begin(), order.end(),
                    [&](int32_t a, int32_t b) { return sizes[a] > sizes[b]; });
   std::vector<int32_t> rank(sizes.size());
-  grid.component_sizes_.resize(sizes.size());
+  grid->component_sizes_.resize(sizes.size());
   for (size_t r = 0; r < order.size(); ++r) {
     rank[order[r]] = static_cast<int32_t>(r);
-    grid.component_sizes_[r] = sizes[order[r]];
+    grid->component_sizes_[r] = sizes[order[r]];
   }
   for (CellIndex i = 0; i < cells.size(); ++i) {
     cells[i].component = comp[i] >= 0 ? rank[comp[i]] : -1;
   }
+  return Status::Ok();
+}
 
-  if (req_.seed_m) {
-    grid.seed_cell_ = grid.SurfaceBelow(*req_.seed_m, req_.max_step_m);
-    if (grid.seed_cell_ == kNoCell) {
-      return Status::InvalidArgument("seed_m (" + Num(req_.seed_m->x()) + ", " +
-                                     Num(req_.seed_m->y()) + ", " + Num(req_.seed_m->z()) +
-                                     "): no surface cell below it within max_step_m");
-    }
+Status TraversableBuilder::FindSeed(TraversableGrid* grid) {
+  if (!req_.seed_m) return Status::Ok();
+  grid->seed_cell_ = grid->SurfaceBelow(*req_.seed_m, req_.max_step_m);
+  if (grid->seed_cell_ == kNoCell) {
+    return Status::InvalidArgument("seed_m (" + Num(req_.seed_m->x()) + ", " +
+                                   Num(req_.seed_m->y()) + ", " + Num(req_.seed_m->z()) +
+                                   "): no surface cell below it within max_step_m");
   }
+  return Status::Ok();
+}
 
+StatusOr<TraversableGrid> TraversableBuilder::Run() {
+  SEMMAP_RETURN_IF_ERROR(ValidateTraversableRequest(req_, map_.schema()));
+  TraversableGrid grid;
+  grid.resolution_m_ = res_;
+  grid.schema_ = map_.schema();
+  grid.request_ = req_;
+  ResolveClasses(&grid);
+  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
+  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
+  IndexColumns();
+  if (UnknownBlocks() && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
+  SEMMAP_RETURN_IF_ERROR(ExtractCells(&grid));
+  BuildIndex(&grid, n_step_);
+  // Free the read region before the component search.
+  occ_ = {};
+  occ_z_ = {};
+  free_ = {};
+  SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
+  SEMMAP_RETURN_IF_ERROR(FindSeed(&grid));
   ComputeStats(&grid);
   return grid;
 }
