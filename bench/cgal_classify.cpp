@@ -42,6 +42,7 @@
 #include <nlohmann/json.hpp>
 
 #include "semmap/classifier/metrics.h"
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/readers.h"
 
@@ -160,23 +161,14 @@ LabelledCloud Subset(const LabelledCloud& c, const std::vector<size_t>& indices)
   return s;
 }
 
-// FNV-1a: a stable per-file seed component (std::hash is not stable across libraries).
-uint64_t Fnv1a(const std::string& s) {
-  uint64_t h = 1469598103934665603ull;
-  for (unsigned char ch : s) {
-    h ^= ch;
-    h *= 1099511628211ull;
-  }
-  return h;
-}
-
 // A seeded random order of a file's points; the first round(f * n) are its f-subset, so the
 // subsets of one file are nested (10 % within 20 % ...). Each subset is returned sorted.
 std::vector<size_t> SubsetIndices(size_t n, double fraction, uint64_t seed,
                                   const std::string& name) {
   std::vector<size_t> order(n);
   std::iota(order.begin(), order.end(), size_t{0});
-  std::mt19937_64 rng(seed ^ Fnv1a(name));
+  // FNV-1a: a stable per-file seed component (std::hash is not stable across libraries).
+  std::mt19937_64 rng(seed ^ semmap::Fnv1a64(name, semmap::kFnv1aShortBasis));
   std::shuffle(order.begin(), order.end(), rng);
   const size_t keep = std::min(n, static_cast<size_t>(std::llround(fraction * n)));
   order.resize(keep);

@@ -78,7 +78,7 @@ void Register(const Scene* scene) {
   add("knn50_query", [c](benchmark::State& st) {
     internal::KdTree tree(c->points);
     for (auto _ : st) {
-      internal::ParallelFor(c->size(), 2, [&](size_t b, size_t e, int) {
+      ParallelFor(c->size(), 2, [&](size_t b, size_t e, int) {
         std::vector<uint32_t> idx(50);
         std::vector<float> d2(50);
         for (size_t i = b; i < e; ++i) tree.Knn(c->points[i], 50, idx.data(), d2.data());

@@ -20,10 +20,10 @@ add_library(semmap_mapstore
   src/memory_store.cpp
 )
 target_include_directories(semmap_mapstore PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+# Threads is PUBLIC: semmap/mapstore/parallel.h (ParallelFor) starts threads in its users' code.
 target_link_libraries(semmap_mapstore
-  PUBLIC Eigen3::Eigen semmap_octomap
-  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} Threads::Threads
-          RocksDB::rocksdb)
+  PUBLIC Eigen3::Eigen semmap_octomap Threads::Threads
+  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} RocksDB::rocksdb)
 target_compile_options(semmap_mapstore PRIVATE ${SEMMAP_WARNINGS})
 # PCL headers are slow to compile: only src/readers_pcl.cpp includes them.
 

@@ -10,6 +10,7 @@ semmap_add_test(mapstore_test
     mapstore/real_data_map_test.cpp
     mapstore/store_test.cpp
     mapstore/params_test.cpp
+    mapstore/encoding_test.cpp
   LIBS semmap_mapstore semmap_params_cli ${PCL_LIBRARIES}
   COSTS RealDataMapTest.ThreeKittiFramesIntoOneMapAreOctoMapsTreeExactly=56
         RealDataMapTest.KittiFrameWithLabelsAgreesWithOctoMapOnEveryKnownVoxel=17)

@@ -17,6 +17,7 @@
 #include "semmap/classifier/augment.h"
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/mapstore/readers.h"
 #include "server_client.h"
 
@@ -141,12 +142,6 @@ void PrintMetrics(const cls::ConfusionMatrix& m, const LabelSchema& schema, std:
 // (path, size, modification time), the config without `options` and `threads`, the parts of
 // the scene the backend needs, and the subsample. Raw native-endian bytes: a cache is local.
 
-uint64_t Fnv(const std::string& s) {
-  uint64_t h = 1469598103934665603ull;
-  for (unsigned char ch : s) h = (h ^ ch) * 1099511628211ull;
-  return h;
-}
-
 std::string CacheKey(const cls::Classifier& c, const std::string& file, bool with_labels,
                      const std::string& extra) {
   nlohmann::json j = nlohmann::json::parse(cls::ClassifierConfigToJson(c.config()));
@@ -166,7 +161,8 @@ std::string CacheKey(const cls::Classifier& c, const std::string& file, bool wit
   j["schema"] = c.schema().ToJson();
   j["extra"] = extra;
   char hex[20];
-  std::snprintf(hex, sizeof(hex), "%016llx", static_cast<unsigned long long>(Fnv(j.dump())));
+  std::snprintf(hex, sizeof(hex), "%016llx",
+                static_cast<unsigned long long>(Fnv1a64(j.dump(), kFnv1aShortBasis)));
   return std::filesystem::path(file).filename().string() + "." + hex + ".prep";
 }
 

@@ -13,6 +13,7 @@
 #include <sstream>
 #include <thread>
 
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/server/retry_after.h"
 
 namespace semmap::cli {
@@ -211,26 +212,14 @@ void SetPose(const Eigen::Isometry3d& T, v1::Pose* p) {
   }
 }
 
-class Fnv1a {
- public:
-  void Add(const void* data, size_t n) {
-    const auto* p = static_cast<const unsigned char*>(data);
-    for (size_t i = 0; i < n; ++i) {
-      h_ ^= p[i];
-      h_ *= 0x100000001b3ULL;
-    }
-  }
-  template <typename T>
-  void AddVector(const std::vector<T>& v) {
-    const uint64_t n = v.size();
-    Add(&n, sizeof n);
-    if (!v.empty()) Add(v.data(), v.size() * sizeof(T));
-  }
-  uint64_t value() const { return h_; }
-
- private:
-  uint64_t h_ = 0xcbf29ce484222325ULL;
-};
+// A vector's element count and then its elements, in the host's byte order (the id is a name the
+// client keeps for retries, not a stored format).
+template <typename T>
+void AddVector(const std::vector<T>& v, Fnv1a64Hasher* h) {
+  const uint64_t n = v.size();
+  h->Add(&n, sizeof n);
+  if (!v.empty()) h->Add(v.data(), v.size() * sizeof(T));
+}
 
 v1::LabelKind KindOf(const Scan& s) {
   if (!s.labels.empty()) return v1::LABEL_KIND_CLASS_IDS;
@@ -242,11 +231,11 @@ v1::LabelKind KindOf(const Scan& s) {
 }  // namespace
 
 std::string ClientScanIdFor(const std::string& path, const Scan& scan, bool no_raycast) {
-  Fnv1a h;
+  Fnv1a64Hasher h;
   for (const Eigen::Vector3d& p : scan.points) h.Add(p.data(), 3 * sizeof(double));
-  h.AddVector(scan.labels);
-  h.AddVector(scan.label_probs);
-  h.AddVector(scan.raw_labels);
+  AddVector(scan.labels, &h);
+  AddVector(scan.label_probs, &h);
+  AddVector(scan.raw_labels, &h);
   const uint8_t frame = scan.T_world_sensor ? 1 : scan.origin_world ? 2 : 0;
   h.Add(&frame, 1);
   if (scan.T_world_sensor) h.Add(scan.T_world_sensor->matrix().data(), 16 * sizeof(double));

@@ -302,7 +302,7 @@ std::string CloudDescription(const SemanticMap& map, const ExportOptions& opts) 
 
 // The fields both cloud formats share, in their order: x y z class class_prob occupancy (binary:
 // little-endian double x 3, int32, float x 2; ASCII: space-separated, no line end).
-void WritePointFields(const CloudPoint& p, internal::ByteWriter* w) {
+void WritePointFields(const CloudPoint& p, ByteWriter* w) {
   w->F64(p.x);
   w->F64(p.y);
   w->F64(p.z);
@@ -344,7 +344,7 @@ std::string EncodePly(const SemanticMap& map, const ExportOptions& opts,
     return cls < 0 ? std::array<uint8_t, 3>{128, 128, 128} : classes[cls].rgb;
   };
   if (opts.binary) {
-    internal::ByteWriter w;
+    ByteWriter w;
     w.Bytes(h);
     for (const CloudPoint& p : points) {
       WritePointFields(p, &w);
@@ -379,7 +379,7 @@ std::string EncodePcd(const SemanticMap& map, const ExportOptions& opts,
   h += "POINTS " + std::to_string(points.size()) + "\n";
   h += opts.binary ? "DATA binary\n" : "DATA ascii\n";
   if (opts.binary) {
-    internal::ByteWriter w;
+    ByteWriter w;
     w.Bytes(h);
     for (const CloudPoint& p : points) WritePointFields(p, &w);
     return std::move(w).Take();

@@ -13,8 +13,6 @@
 namespace semmap {
 namespace {
 
-using internal::ByteReader;
-using internal::ByteWriter;
 using internal::EncodedMapOptions;
 using internal::EncodeMapOptions;
 using internal::ReadMapOptions;

@@ -378,7 +378,7 @@ class Catalog {
     size_t pos = sizeof(kCatalogMagic);
     while (pos < bytes.size()) {
       const size_t start = pos;
-      internal::ByteReader frame(std::string_view(bytes).substr(pos));
+      ByteReader frame(std::string_view(bytes).substr(pos));
       uint32_t len = 0, crc = 0;
       std::string_view body;
       if (!frame.U32(&len).ok() || !frame.Bytes(len, &body).ok() || !frame.U32(&crc).ok() ||
@@ -440,7 +440,7 @@ class Catalog {
  private:
   static std::string Record(uint8_t type, const std::string& map, uint64_t generation,
                             uint64_t seq = 0, const std::string& id = "") {
-    internal::ByteWriter body;
+    ByteWriter body;
     body.U8(type);
     body.Str(map);
     body.U64(generation);
@@ -448,7 +448,7 @@ class Catalog {
       body.U64(seq);
       body.Str(id);
     }
-    internal::ByteWriter frame;
+    ByteWriter frame;
     frame.U32(static_cast<uint32_t>(body.size()));
     frame.Bytes(body.data());
     frame.U32(Crc32(body.data()));
@@ -467,7 +467,7 @@ class Catalog {
 
   // False for a record that does not decode.
   static bool Apply(std::string_view body, std::map<std::string, CatalogMap>* maps) {
-    internal::ByteReader r(body);
+    ByteReader r(body);
     uint8_t type = 0;
     std::string map;
     uint64_t generation = 0;
@@ -561,7 +561,7 @@ constexpr uint8_t kLossRecordType = 'L';
 
 std::string EncodeLossRecord(uint64_t generation, const std::vector<LostScan>& lost,
                              const std::string& reason) {
-  internal::ByteWriter w;
+  ByteWriter w;
   w.U8(kLossRecordType);
   w.U8(1);
   w.U64(generation);
@@ -582,14 +582,14 @@ Status DecodeLossRecord(std::string_view bytes, uint64_t* generation, std::vecto
   if (bytes.size() < 4 + 2) {
     return Status::DataLoss("loss record truncated: " + std::to_string(bytes.size()) + " bytes");
   }
-  internal::ByteReader crc_reader(bytes.substr(bytes.size() - 4));
+  ByteReader crc_reader(bytes.substr(bytes.size() - 4));
   uint32_t stored = 0;
   SEMMAP_RETURN_IF_ERROR(crc_reader.U32(&stored));
   if (stored != Crc32(bytes.substr(0, bytes.size() - 4))) {
     return Status::DataLoss("loss record checksum mismatch over " + std::to_string(bytes.size()) +
                             " bytes");
   }
-  internal::ByteReader r(bytes.substr(0, bytes.size() - 4));
+  ByteReader r(bytes.substr(0, bytes.size() - 4));
   uint8_t type = 0, version = 0;
   uint32_t count = 0;
   SEMMAP_RETURN_IF_ERROR(r.U8(&type));
@@ -639,7 +639,7 @@ constexpr uint8_t kRetainedRecordType = 'R';
 constexpr uint8_t kObjectUsageRecordType = 'U';
 
 std::string EncodeTwoU64Record(uint8_t type, uint64_t a, uint64_t b) {
-  internal::ByteWriter w;
+  ByteWriter w;
   w.U8(type);
   w.U8(1);
   w.U64(a);
@@ -655,7 +655,7 @@ Status DecodeTwoU64Record(std::string_view bytes, uint8_t type, uint64_t* a, uin
   if (bytes.size() != 2 + 16 + 4) {
     return Status::DataLoss(what + " has " + std::to_string(bytes.size()) + " bytes, 22 expected");
   }
-  internal::ByteReader r(bytes);
+  ByteReader r(bytes);
   uint8_t got_type = 0, version = 0;
   uint32_t crc = 0;
   SEMMAP_RETURN_IF_ERROR(r.U8(&got_type));

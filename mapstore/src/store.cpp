@@ -107,7 +107,6 @@ int64_t StoreNowUnixMs() {
 
 namespace {
 
-using internal::ByteReader;
 using internal::EncodedMapOptions;
 using internal::EncodeMapOptions;
 using internal::ReadMapOptions;
@@ -158,54 +157,20 @@ constexpr uint8_t kRecordVersion = 1;
 constexpr uint8_t kProgressRecordVersion = 2;
 constexpr size_t kRecordOverhead = 2 + 4;  // type, version ... crc32
 
-// Appends little-endian values to a string whose final size is known up front.
-class RecordWriter {
+// A record: its type and version bytes, the fields (a ByteWriter sized up front), the crc32.
+class RecordWriter : public ByteWriter {
  public:
   RecordWriter(uint8_t type, size_t body_bytes, uint8_t version = kRecordVersion) {
-    out_.reserve(kRecordOverhead + body_bytes);
+    Reserve(kRecordOverhead + body_bytes);
     U8(type);
     U8(version);
   }
-  void U8(uint8_t v) { out_.push_back(static_cast<char>(v)); }
-  void U32(uint32_t v) { Le(v, 4); }
-  void U64(uint64_t v) { Le(v, 8); }
-  void I32(int32_t v) { Le(static_cast<uint32_t>(v), 4); }
-  void F64(double v) { Le(std::bit_cast<uint64_t>(v), 8); }
-  void Bytes(std::string_view b) { out_.append(b.data(), b.size()); }
-  void Str(std::string_view s) {
-    U32(static_cast<uint32_t>(s.size()));
-    Bytes(s);
-  }
-  /// A u64 element count followed by the elements, each little-endian.
-  template <typename T>
-  void Array(const T* data, size_t n) {
-    static_assert(std::is_arithmetic_v<T>);
-    U64(n);
-    if constexpr (std::endian::native == std::endian::little) {
-      if (n > 0) out_.append(reinterpret_cast<const char*>(data), n * sizeof(T));
-    } else {
-      for (size_t i = 0; i < n; ++i) {
-        if constexpr (std::is_floating_point_v<T>) {
-          using U = std::conditional_t<sizeof(T) == 8, uint64_t, uint32_t>;
-          Le(std::bit_cast<U>(data[i]), sizeof(T));
-        } else {
-          Le(static_cast<std::make_unsigned_t<T>>(data[i]), sizeof(T));
-        }
-      }
-    }
-  }
   /// Appends the checksum and returns the record.
   std::string Finish() && {
-    const uint32_t crc = Crc32(out_);
+    const uint32_t crc = Crc32(data());
     U32(crc);
-    return std::move(out_);
+    return std::move(*this).Take();
   }
-
- private:
-  void Le(uint64_t v, size_t n) {
-    for (size_t i = 0; i < n; ++i) out_.push_back(static_cast<char>((v >> (8 * i)) & 0xFF));
-  }
-  std::string out_;
 };
 
 const char* RecordName(uint8_t type) {
@@ -271,41 +236,6 @@ Status ExpectEnd(const ByteReader& r, uint8_t type) {
   if (r.AtEnd()) return Status::Ok();
   return Status::DataLoss(std::string(RecordName(type)) + " has " + std::to_string(r.remaining()) +
                           " bytes after its last field");
-}
-
-// Reads a u64 count and then `count` little-endian elements into `out`. The count is checked
-// against the bytes left before anything is allocated, so a corrupt count cannot ask for
-// terabytes.
-template <typename T>
-Status ReadArray(ByteReader* r, const char* field, std::vector<T>* out) {
-  static_assert(std::is_arithmetic_v<T>);
-  uint64_t n = 0;
-  SEMMAP_RETURN_IF_ERROR(r->U64(&n));
-  if (n > r->remaining() / sizeof(T)) {
-    return r->Corrupt(std::string(field) + ": " + std::to_string(n) + " elements of " +
-                      std::to_string(sizeof(T)) + " bytes do not fit the " +
-                      std::to_string(r->remaining()) + " bytes left");
-  }
-  std::string_view bytes;
-  SEMMAP_RETURN_IF_ERROR(r->Bytes(static_cast<size_t>(n) * sizeof(T), &bytes));
-  out->resize(static_cast<size_t>(n));
-  if constexpr (std::endian::native == std::endian::little) {
-    if (n > 0) std::memcpy(out->data(), bytes.data(), bytes.size());
-  } else {
-    for (size_t i = 0; i < n; ++i) {
-      uint64_t v = 0;
-      for (size_t b = 0; b < sizeof(T); ++b) {
-        v |= uint64_t{static_cast<uint8_t>(bytes[i * sizeof(T) + b])} << (8 * b);
-      }
-      if constexpr (std::is_floating_point_v<T>) {
-        using U = std::conditional_t<sizeof(T) == 8, uint64_t, uint32_t>;
-        (*out)[i] = std::bit_cast<T>(static_cast<U>(v));
-      } else {
-        (*out)[i] = static_cast<T>(v);
-      }
-    }
-  }
-  return Status::Ok();
 }
 
 // The points: a u64 count of coordinates (3 per point) and the x, y, z doubles, decoded straight
@@ -525,14 +455,14 @@ StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes) {
     s.origin_world = o;
   }
   SEMMAP_RETURN_IF_ERROR(ReadPoints(&r, &s.points));
-  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "raw labels", &s.raw_labels));
-  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "labels", &s.labels));
+  SEMMAP_RETURN_IF_ERROR(r.Array("raw labels", &s.raw_labels));
+  SEMMAP_RETURN_IF_ERROR(r.Array("labels", &s.labels));
   int32_t num_classes = 0;
   SEMMAP_RETURN_IF_ERROR(r.I32(&num_classes));
   s.num_classes = num_classes;
-  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "label probabilities", &s.label_probs));
-  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "intensity", &s.intensity));
-  SEMMAP_RETURN_IF_ERROR(ReadArray(&r, "rgb", &s.rgb));
+  SEMMAP_RETURN_IF_ERROR(r.Array("label probabilities", &s.label_probs));
+  SEMMAP_RETURN_IF_ERROR(r.Array("intensity", &s.intensity));
+  SEMMAP_RETURN_IF_ERROR(r.Array("rgb", &s.rgb));
   SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kScanRecordType));
   return rec;
 }
@@ -583,7 +513,7 @@ StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
 }
 
 std::string EncodeMapRecord(const StoredMapInfo& info) {
-  internal::ByteWriter options;
+  ByteWriter options;
   EncodeMapOptions(info.options, info.options.schema.ToJson(), TopKWidth::kI32, &options);
   RecordWriter w(kMapRecordType, 4 + info.name.size() + 16 + options.size());
   w.Str(info.name);

@@ -17,20 +17,11 @@
 #include "fuzz_models.h"
 #include "fuzz_util.h"
 #include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/fnv1a.h"
 
 namespace {
 
 using semmap::fuzz::Check;
-
-// FNV-1a 64 with the given offset basis (the model file's checksum).
-uint64_t Fnv1a(const std::string& bytes, uint64_t basis) {
-  uint64_t h = basis;
-  for (unsigned char c : bytes) {
-    h ^= c;
-    h *= 1099511628211ull;
-  }
-  return h;
-}
 
 void Varint(uint64_t v, std::string* out) {
   while (v >= 0x80) {
@@ -62,7 +53,7 @@ std::string Envelope(const std::string& payload, const EnvelopeFormat& format) {
   Varint(payload.size(), &f);
   f += payload;
   f.push_back(0x21);  // 4: checksum, fixed64
-  Le(Fnv1a(payload, format.basis), 8, &f);
+  Le(semmap::Fnv1a64(payload, format.basis), 8, &f);
   return f;
 }
 
@@ -92,7 +83,7 @@ const EnvelopeFormat& BuildFormat() {
     ++pos;
     const uint64_t len = ReadVarint(saved, &pos);
     const std::string payload = saved.substr(pos, len);
-    for (uint64_t candidate : {0xcbf29ce484222325ull, 1469598103934665603ull}) {
+    for (uint64_t candidate : {semmap::kFnv1aOffsetBasis, semmap::kFnv1aShortBasis}) {
       f.basis = candidate;
       if (Envelope(payload, f) == saved) return f;
     }

@@ -16,6 +16,7 @@
 #include <filesystem>
 
 #include "mapstore/store_conformance.h"
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/mapstore/rocksdb_store.h"
 
 namespace semmap::testing_util {
@@ -577,8 +578,7 @@ constexpr size_t kAcksBeforeKill = 12;
 
 // The scan a crash-test client id stands for ("w<thread>-<i>").
 Scan CrashScan(const std::string& id) {
-  uint64_t h = 1469598103934665603ull;  // FNV-1a: stable across processes
-  for (char c : id) h = (h ^ static_cast<uint8_t>(c)) * 1099511628211ull;
+  const uint64_t h = Fnv1a64(id, kFnv1aShortBasis);  // stable across processes
   return FullTestScan(h % 100000, 40);
 }
 

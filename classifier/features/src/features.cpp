@@ -348,7 +348,7 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   std::vector<Eigen::Vector3f> query_normals(config.fpfh ? queries.size() : 0);
   const int bins = config.hor_bins;
 
-  internal::ParallelFor(queries.size(), config.threads, [&](size_t begin, size_t end, int) {
+  ParallelFor(queries.size(), config.threads, [&](size_t begin, size_t end, int) {
     std::vector<uint32_t> idx(std::max(kmax, 1));
     std::vector<float> d2(std::max(kmax, 1));
     std::vector<std::pair<uint32_t, float>> ball;

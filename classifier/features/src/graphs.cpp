@@ -164,7 +164,7 @@ StatusOr<NodeGraph> BuildRadiusGraph(const Cloud& cloud, float radius_m, int max
   SEMMAP_RETURN_IF_ERROR(CheckThreads(threads, "threads"));
   const internal::KdTree tree(cloud.points);
   std::vector<std::vector<std::pair<int, int>>> per_thread(threads);
-  internal::ParallelFor(cloud.size(), threads, [&](size_t begin, size_t end, int t) {
+  ParallelFor(cloud.size(), threads, [&](size_t begin, size_t end, int t) {
     std::vector<std::pair<uint32_t, float>> ball;
     auto& out = per_thread[t];
     for (size_t i = begin; i < end; ++i) {

@@ -1,17 +1,19 @@
-// Internal: a nanoflann kd-tree over a vector of Eigen points, and a deterministic static
-// parallel-for. Not installed; used by the features and graph builders only.
+// Internal: a nanoflann kd-tree over a vector of Eigen points. Not installed; used by the
+// features and graph builders only, which split their queries over threads with ParallelFor
+// (semmap/mapstore/parallel.h, included here for them): each query is computed by exactly one
+// call whatever the split, so their results do not depend on the number of threads.
 #pragma once
 
 #include <algorithm>
 #include <cstdint>
-#include <functional>
 #include <memory>
-#include <thread>
 #include <utility>
 #include <vector>
 
 #include <Eigen/Core>
 #include <nanoflann.hpp>
+
+#include "semmap/mapstore/parallel.h"
 
 namespace semmap::classifier::internal {
 
@@ -61,24 +63,5 @@ class KdTree {
   PointVectorAdaptor adaptor_;
   std::unique_ptr<Index> index_;
 };
-
-/// Runs fn(begin, end, thread_index) over [0, n) in `threads` contiguous chunks. Each item is
-/// computed by exactly one call, independent of the thread count, so results that depend only on
-/// the item are identical for any `threads`.
-inline void ParallelFor(size_t n, int threads, const std::function<void(size_t, size_t, int)>& fn) {
-  const int t = std::max(1, std::min<int>(threads, static_cast<int>(std::max<size_t>(n, 1))));
-  if (t == 1 || n < 64) {
-    fn(0, n, 0);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const size_t chunk = (n + t - 1) / t;
-  for (int i = 1; i < t; ++i) {
-    const size_t b = std::min(n, i * chunk), e = std::min(n, (i + 1) * chunk);
-    pool.emplace_back([&fn, b, e, i] { fn(b, e, i); });
-  }
-  fn(0, std::min(n, chunk), 0);
-  for (auto& th : pool) th.join();
-}
 
 }  // namespace semmap::classifier::internal

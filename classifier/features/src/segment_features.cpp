@@ -106,7 +106,7 @@ StatusOr<Matrix> ComputeSegmentFeatures(const Cloud& cloud, const NodeMap& nodes
   }
   const SegmentLayout layout = MakeSegmentLayout(config);
   Matrix out = Matrix::Zero(nodes.num_nodes, layout.total);
-  internal::ParallelFor(nodes.num_nodes, config.threads, [&](size_t begin, size_t end, int) {
+  ParallelFor(nodes.num_nodes, config.threads, [&](size_t begin, size_t end, int) {
     std::vector<Eigen::Vector3f> pts, nrm;
     for (size_t node = begin; node < end; ++node) {
       const int b = start[node], e = start[node + 1];

@@ -23,6 +23,9 @@
 #include "semmap/classifier/unary_backend.h"
 
 namespace semmap::classifier {
+
+using internal::kMinParallel;
+using internal::kThreads;
 namespace {
 
 // One Gaussian kernel k(f_i, f_j) = exp(-|f_i - f_j|^2 / 2) over pre-scaled features, with the
@@ -276,7 +279,8 @@ void ReferenceLoop(const Matrix& unary, const Kernels& k, const MeanFieldParams&
 template <typename Fn>
 double ParallelSum(Eigen::Index n, Fn&& fn) {
   double part[internal::kThreads] = {};
-  internal::ParallelFor(n, [&](long long b, long long e, int t) { part[t] = fn(b, e); });
+  ParallelFor(n, kThreads, kMinParallel,
+              [&](long long b, long long e, int t) { part[t] = fn(b, e); });
   double sum = 0;
   for (double p : part) sum += p;
   return sum;
@@ -396,7 +400,7 @@ class FastLoop {
     }
     constexpr int kBlock = 128;
     const bool avx2 = internal::CpuHasAvx2Fma();
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+    ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
         float* ui = bmu_.data() + static_cast<size_t>(i) * stride;
         std::fill_n(ui, stride, 0.0f);
@@ -423,7 +427,7 @@ class FastLoop {
     });
     for (int t = 0; t < iterations; ++t) {
       ls.SplatBlurWith(la, a_.data(), stride, c);
-      internal::ParallelFor(n_, [&](long long b, long long e, int) {
+      ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
         // Padding lanes stay 0 (the slices write 0 or nothing there).
         std::vector<float> ka(kBlock * 16, 0.0f), kb(kBlock * 16, 0.0f), logits(kBlock * 16);
         for (long long b0 = b; b0 < e; b0 += kBlock) {
@@ -467,7 +471,7 @@ class FastLoop {
       std::swap(a_, b_);
       if (stats) ++stats->accepted_iterations;
     }
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+    ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i)
         std::copy_n(a_.data() + static_cast<size_t>(i) * stride, c, q.row(order[i]).data());
     });
@@ -577,7 +581,7 @@ class FastLoop {
   void Product(const LargeArray& x, LargeArray* out) const {
     const CMapM xm = Map(x);
     MapM om = MutableMap(*out);
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+    ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
       om.middleRows(b, e - b).noalias() = xm.middleRows(b, e - b) * mu2_;
     });
   }
@@ -585,7 +589,7 @@ class FastLoop {
   void MixRows(float s, float* x, const float* y) const {
     MapM xm(x, n_, c_);
     const CMapM ym(y, n_, c_);
-    internal::ParallelFor(n_, [&](long long b, long long e, int) {
+    ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
       xm.middleRows(b, e - b) += s * (ym.middleRows(b, e - b) - xm.middleRows(b, e - b));
     });
   }
@@ -594,7 +598,7 @@ class FastLoop {
   // 13-wide row would end in a scalar exp), then the rows' normalization.
   void Update() {
     const CMapM am = Map(a_), bmum = Map(bmu_);
-    internal::ParallelFor(u_.rows(), [&](long long b, long long e, int) {
+    ParallelFor(u_.rows(), kThreads, kMinParallel, [&](long long b, long long e, int) {
       constexpr long long kRows = 128;
       for (long long b0 = b; b0 < e; b0 += kRows) {
         const long long e0 = std::min(e, b0 + kRows);
@@ -666,7 +670,7 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
       SoftmaxRows(&q);
       return;
     }
-    internal::ParallelFor(n, [&](long long b, long long e, int) {
+    ParallelFor(n, kThreads, kMinParallel, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) {
         auto r = q.row(i);
         const float mx = r.maxCoeff();
@@ -710,7 +714,7 @@ StatusOr<Matrix> MeanField(const Matrix& unary, const SceneGeometry& geometry,
     stats->iterate_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
   // Renormalize against rounding in the mixed steps.
   if (renormalize)
-    internal::ParallelFor(n, [&](long long b, long long e, int) {
+    ParallelFor(n, kThreads, kMinParallel, [&](long long b, long long e, int) {
       for (long long i = b; i < e; ++i) q.row(i) /= q.row(i).sum();
     });
   return q;
@@ -808,7 +812,7 @@ class DenseCrf : public Backend {
   StatusOr<std::string> Save() const override {
     if (!trained_) return Status::FailedPrecondition("crf.dense: not trained");
     SEMMAP_ASSIGN_OR_RETURN(std::string forest, forest_->Save());
-    internal::ByteWriter w("SMDC", 1);
+    internal::ModelWriter w("SMDC", 1);
     w.Str(forest);
     for (float v : {model_.theta_p_smooth_m, model_.theta_n, model_.theta_p_app_m, model_.theta_c,
                     model_.w_smooth, model_.w_app})
@@ -816,11 +820,11 @@ class DenseCrf : public Backend {
     w.Mat(model_.app_compat);
     w.I32(p_.mean_field.iterations);
     w.I32(p_.mean_field.enforce_descent ? 1 : 0);
-    return w.Take();
+    return std::move(w).Take();
   }
 
   Status Load(const std::string& bytes) override {
-    internal::ByteReader r(bytes, "crf.dense");
+    internal::ModelReader r(bytes, "crf.dense");
     uint32_t version;
     SEMMAP_RETURN_IF_ERROR(r.Header("SMDC", 1, &version));
     std::string forest;

@@ -11,6 +11,9 @@
 #include "semmap/classifier/unary_backend.h"
 
 namespace semmap::classifier {
+
+using internal::kMinParallel;
+using internal::kThreads;
 namespace {
 
 // Neighbourhood shape of node v over {v} and its graph neighbours, each value in [0, 1]:
@@ -20,7 +23,7 @@ Matrix ShapeFeatures(const Scene& s, bool normals) {
   const Graph& g = s.graph;
   const int n = g.num_nodes;
   Matrix out(n, normals ? 5 : 3);
-  internal::ParallelFor(n, [&](long long b, long long e, int) {
+  ParallelFor(n, kThreads, kMinParallel, [&](long long b, long long e, int) {
     for (long long v = b; v < e; ++v) {
       Eigen::Vector3d mean = s.geometry.positions.row(v).cast<double>().transpose();
       Eigen::Vector3d nm = Eigen::Vector3d::Zero();
@@ -246,7 +249,7 @@ class MrfGreedy : public MrfGreedyBackend {
   StatusOr<std::string> Save() const override {
     if (c_ == 0) return Status::FailedPrecondition("mrf.greedy: not trained");
     SEMMAP_ASSIGN_OR_RETURN(std::string forest, forest_->Save());
-    internal::ByteWriter w("SMGM", 1);
+    internal::ModelWriter w("SMGM", 1);
     w.Str(forest);
     w.I32(c_);
     w.I32(b_);
@@ -255,11 +258,11 @@ class MrfGreedy : public MrfGreedyBackend {
     w.Floats(frac_lp_);
     w.Floats(deg_lp_);
     w.Floats(shape_lp_);
-    return w.Take();
+    return std::move(w).Take();
   }
 
   Status Load(const std::string& bytes) override {
-    internal::ByteReader r(bytes, "mrf.greedy");
+    internal::ModelReader r(bytes, "mrf.greedy");
     uint32_t version;
     SEMMAP_RETURN_IF_ERROR(r.Header("SMGM", 1, &version));
     std::string forest;

@@ -11,6 +11,9 @@
 #include "semmap/classifier/unary_backend.h"
 
 namespace semmap::classifier {
+
+using internal::kMinParallel;
+using internal::kThreads;
 namespace internal {
 
 Matrix NodeDesign(const CrfModel& m, const Matrix& x) {
@@ -241,7 +244,7 @@ class PairwiseCrf : public Backend {
 
   StatusOr<std::string> Save() const override {
     if (m_.c == 0) return Status::FailedPrecondition("crf.lbp: not trained");
-    internal::ByteWriter w("SMCL", 2);
+    internal::ModelWriter w("SMCL", 2);
     w.I32(m_.c);
     w.I32(m_.d);
     w.I32(m_.f);
@@ -267,11 +270,11 @@ class PairwiseCrf : public Backend {
       SEMMAP_ASSIGN_OR_RETURN(forest, forest_->Save());
     }
     w.Str(forest);
-    return w.Take();
+    return std::move(w).Take();
   }
 
   Status Load(const std::string& bytes) override {
-    internal::ByteReader r(bytes, "crf.lbp");
+    internal::ModelReader r(bytes, "crf.lbp");
     uint32_t version;
     SEMMAP_RETURN_IF_ERROR(r.Header("SMCL", 2, &version));
     CrfModel m;
@@ -359,53 +362,49 @@ class PairwiseCrf : public Backend {
       for (const auto& p : prep) {
         const Scene& s = *p.scene;
         const Graph& gr = s.graph;
-        internal::ParallelFor(
-            gr.num_nodes,
-            [&](long long b, long long e, int part) {
-              Eigen::VectorXd score(c), pv(m->num_pairs());
-              double* gp = g[part].data();
-              for (long long i = b; i < e; ++i) {
-                const int y = s.labels[i];
-                if (y < 0) continue;
-                const double wt = p.weight[i];
-                for (int a = 0; a < c; ++a) {
-                  double z = 0;
-                  for (int k = 0; k <= d; ++k) z += x[a * (d + 1) + k] * p.node_design(i, k);
-                  score[a] = z;
-                }
-                for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
-                  const int j = gr.adjacent[k];
-                  const int yj = s.labels[j];
-                  if (yj < 0) continue;
-                  const int edge = gr.edge_of[k];
-                  for (int a = 0; a < c; ++a) {
-                    const int pr = m->pair(a, yj);
-                    if (pr < 0) continue;
-                    double z = 0;
-                    const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
-                    for (int q = 0; q <= f; ++q) z += x[off + q] * p.edge_design(edge, q);
-                    score[a] += z;
-                  }
-                }
-                const double mx = score.maxCoeff();
-                const double lse = mx + std::log((score.array() - mx).exp().sum());
-                fx[part] += wt * (lse - score[y]);
-                for (int a = 0; a < c; ++a) {
-                  const double ga = wt * (std::exp(score[a] - lse) - (a == y ? 1.0 : 0.0));
-                  for (int k = 0; k <= d; ++k) gp[a * (d + 1) + k] += ga * p.node_design(i, k);
-                  for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
-                    const int yj = s.labels[gr.adjacent[k]];
-                    if (yj < 0) continue;
-                    const int pr = m->pair(a, yj);
-                    if (pr < 0) continue;
-                    const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
-                    for (int q = 0; q <= f; ++q)
-                      gp[off + q] += ga * p.edge_design(gr.edge_of[k], q);
-                  }
-                }
+        ParallelFor(gr.num_nodes, kThreads, 1024, [&](long long b, long long e, int part) {
+          Eigen::VectorXd score(c), pv(m->num_pairs());
+          double* gp = g[part].data();
+          for (long long i = b; i < e; ++i) {
+            const int y = s.labels[i];
+            if (y < 0) continue;
+            const double wt = p.weight[i];
+            for (int a = 0; a < c; ++a) {
+              double z = 0;
+              for (int k = 0; k <= d; ++k) z += x[a * (d + 1) + k] * p.node_design(i, k);
+              score[a] = z;
+            }
+            for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
+              const int j = gr.adjacent[k];
+              const int yj = s.labels[j];
+              if (yj < 0) continue;
+              const int edge = gr.edge_of[k];
+              for (int a = 0; a < c; ++a) {
+                const int pr = m->pair(a, yj);
+                if (pr < 0) continue;
+                double z = 0;
+                const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
+                for (int q = 0; q <= f; ++q) z += x[off + q] * p.edge_design(edge, q);
+                score[a] += z;
               }
-            },
-            1024);
+            }
+            const double mx = score.maxCoeff();
+            const double lse = mx + std::log((score.array() - mx).exp().sum());
+            fx[part] += wt * (lse - score[y]);
+            for (int a = 0; a < c; ++a) {
+              const double ga = wt * (std::exp(score[a] - lse) - (a == y ? 1.0 : 0.0));
+              for (int k = 0; k <= d; ++k) gp[a * (d + 1) + k] += ga * p.node_design(i, k);
+              for (int k = gr.offsets[i]; k < gr.offsets[i + 1]; ++k) {
+                const int yj = s.labels[gr.adjacent[k]];
+                if (yj < 0) continue;
+                const int pr = m->pair(a, yj);
+                if (pr < 0) continue;
+                const size_t off = m->v_offset() + static_cast<size_t>(pr) * (f + 1);
+                for (int q = 0; q <= f; ++q) gp[off + q] += ga * p.edge_design(gr.edge_of[k], q);
+              }
+            }
+          }
+        });
       }
       grad = (g[0] + g[1]) / total_w;
       double value = (fx[0] + fx[1]) / total_w;

@@ -1,26 +1,17 @@
-// Fixed two-way work splitting: results never depend on scheduling because every range is a
-// fixed function of n and reductions are combined in range order.
+// The inference backends' threading policy: two threads, and work below kMinParallel items on
+// the calling thread alone. The splitting itself is the tree's one ParallelFor
+// (semmap/mapstore/parallel.h): every range is a fixed function of n, and the backends combine
+// per-part reductions in part order, so results never depend on scheduling.
 #pragma once
 
-#include <algorithm>
-#include <thread>
+#include "semmap/mapstore/parallel.h"
 
 namespace semmap::classifier::internal {
 
+/// The number of parts (threads, the caller's included) the backends split their loops into;
+/// per-part scratch and reductions are sized by it.
 inline constexpr int kThreads = 2;
-
-/// Calls fn(begin, end, part) for kThreads contiguous parts of [0, n); part 0 runs on the
-/// calling thread. Small n runs inline.
-template <typename Fn>
-void ParallelFor(long long n, Fn&& fn, long long min_parallel = 2048) {
-  if (n < min_parallel) {
-    fn(0LL, n, 0);
-    return;
-  }
-  const long long half = n / 2;
-  std::thread worker([&] { fn(half, n, 1); });
-  fn(0LL, half, 0);
-  worker.join();
-}
+/// Loops over fewer items run inline: a thread costs more than it saves there.
+inline constexpr long long kMinParallel = 2048;
 
 }  // namespace semmap::classifier::internal

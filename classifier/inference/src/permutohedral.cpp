@@ -695,7 +695,7 @@ std::vector<int> MortonOrder(const Matrix& features) {
   // The lowest coordinates, in one pass over the rows per thread.
   std::array<std::array<float, 3>, 2> part_lo;
   for (auto& l : part_lo) l.fill(std::numeric_limits<float>::infinity());  // a part may be empty
-  ParallelFor(n, [&](long long begin, long long end, int part) {
+  ParallelFor(n, kThreads, kMinParallel, [&](long long begin, long long end, int part) {
     std::array<float, 3> lo{};
     for (int a = 0; a < dims; ++a) lo[a] = features(begin, a);
     for (long long i = begin; i < end; ++i)
@@ -719,7 +719,7 @@ std::vector<int> MortonOrder(const Matrix& features) {
   constexpr size_t kBuckets = size_t{1} << kDigitBits;
   std::vector<std::array<size_t, kBuckets>> counts(2 * kDigits);
   for (auto& c : counts) c.fill(0);
-  ParallelFor(n, [&](long long begin, long long end, int part) {
+  ParallelFor(n, kThreads, kMinParallel, [&](long long begin, long long end, int part) {
     std::array<size_t, kBuckets>* count = &counts[static_cast<size_t>(part) * kDigits];
     for (long long i = begin; i < end; ++i) {
       uint64_t c = 0;
@@ -803,57 +803,54 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // when the CPU has them and the rows' offsets fit the gathers' 32-bit indices.
   const bool avx2 = CpuHasAvx2Fma() && n * d < (size_t{1} << 31);
   if (n_ >= 4096) region[1] = static_cast<size_t>(n_ / 2) * d1;  // ParallelFor's two parts
-  ParallelFor(
-      n_,
-      [&](long long begin, long long end, int part) {
-        size_t lo = region[part], hi = region[part + 1];
-        Simplices8 block;
-        for (long long p0 = begin; p0 < end; p0 += 8) {
-          const int lanes = static_cast<int>(std::min<long long>(8, end - p0));
-          for (int l = 0; l < lanes && p0 + 16 + l < end; ++l)
-            __builtin_prefetch(features.row(order_[p0 + 16 + l]).data());
-          bool done = false;
+  ParallelFor(n_, kThreads, 4096, [&](long long begin, long long end, int part) {
+    size_t lo = region[part], hi = region[part + 1];
+    Simplices8 block;
+    for (long long p0 = begin; p0 < end; p0 += 8) {
+      const int lanes = static_cast<int>(std::min<long long>(8, end - p0));
+      for (int l = 0; l < lanes && p0 + 16 + l < end; ++l)
+        __builtin_prefetch(features.row(order_[p0 + 16 + l]).data());
+      bool done = false;
 #if defined(__x86_64__) && defined(__GNUC__)
-          if (lanes == 8 && avx2)
-            done = Simplices8Avx2(features.data(), &order_[p0], d, scale.data(), &block);
+      if (lanes == 8 && avx2)
+        done = Simplices8Avx2(features.data(), &order_[p0], d, scale.data(), &block);
 #endif
-          if (!done)
-            for (int l = 0; l < lanes; ++l)
-              SimplexOf(features.row(order_[p0 + l]).data(), d, scale.data(), &block, l);
-          for (int l = 0; l < lanes; ++l) {
-            const long long p = p0 + l;
-            const size_t k0 = static_cast<size_t>(p) * d1;
-            std::array<int, kMaxDim + 1> gr;
-            for (int i = 0; i < d; ++i) gr[i] = block.gr[i][l];
-            bool same = p > begin;
-            if (same) {
-              for (int i = 0; i < d; ++i) same &= gr[i] == greedy[(p - 1) * d + i];
-              for (int i = 0; i <= d; ++i) same &= block.rank[i][l] == rank_of[k0 - d1 + i];
-            }
-            same_as_prev[p] = same;
-            std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
-            for (int i = 0; i <= d; ++i) rank_of[k0 + i] = static_cast<uint8_t>(block.rank[i][l]);
-            // Vertex r+1 = vertex r + 1 - (d+1) e_dir[r]: each hash from the previous Linear.
-            std::array<uint64_t, kMaxDim + 1> h;
-            uint64_t lin = Linear(gr.data(), d);
-            for (int r = 0; r <= d; ++r) {
-              h[r] = Mix(lin);
-              lin += steps.step[block.dir[r][l]];
-            }
-            for (int r = 0; r <= d; ++r) {
-              hash[k0 + r] = h[r];
-              point_weight_[k0 + r] = block.bary[r][l];
-              edge_dir[k0 + r] = static_cast<uint8_t>(block.dir[r][l]);
-              const size_t upper = static_cast<size_t>(HalfOf(h[r]));
-              bucket[upper ? hi - 1 : lo] = static_cast<uint32_t>(k0 + r);
-              lo += 1 - upper;
-              hi -= upper;
-            }
-          }
+      if (!done)
+        for (int l = 0; l < lanes; ++l)
+          SimplexOf(features.row(order_[p0 + l]).data(), d, scale.data(), &block, l);
+      for (int l = 0; l < lanes; ++l) {
+        const long long p = p0 + l;
+        const size_t k0 = static_cast<size_t>(p) * d1;
+        std::array<int, kMaxDim + 1> gr;
+        for (int i = 0; i < d; ++i) gr[i] = block.gr[i][l];
+        bool same = p > begin;
+        if (same) {
+          for (int i = 0; i < d; ++i) same &= gr[i] == greedy[(p - 1) * d + i];
+          for (int i = 0; i <= d; ++i) same &= block.rank[i][l] == rank_of[k0 - d1 + i];
         }
-        split[part] = lo;
-      },
-      4096);
+        same_as_prev[p] = same;
+        std::copy_n(gr.begin(), d, &greedy[static_cast<size_t>(p) * d]);
+        for (int i = 0; i <= d; ++i) rank_of[k0 + i] = static_cast<uint8_t>(block.rank[i][l]);
+        // Vertex r+1 = vertex r + 1 - (d+1) e_dir[r]: each hash from the previous Linear.
+        std::array<uint64_t, kMaxDim + 1> h;
+        uint64_t lin = Linear(gr.data(), d);
+        for (int r = 0; r <= d; ++r) {
+          h[r] = Mix(lin);
+          lin += steps.step[block.dir[r][l]];
+        }
+        for (int r = 0; r <= d; ++r) {
+          hash[k0 + r] = h[r];
+          point_weight_[k0 + r] = block.bary[r][l];
+          edge_dir[k0 + r] = static_cast<uint8_t>(block.dir[r][l]);
+          const size_t upper = static_cast<size_t>(HalfOf(h[r]));
+          bucket[upper ? hi - 1 : lo] = static_cast<uint32_t>(k0 + r);
+          lo += 1 - upper;
+          hi -= upper;
+        }
+      }
+    }
+    split[part] = lo;
+  });
   // 2. Vertex ids: each half of the keys (by hash) gets its own table and thread; within a half,
   // ids follow the first occurrence in point order. A key met a few points before (most are, in
   // Morton order) is found in a small direct-mapped cache of recent vertices without a probe.
@@ -926,16 +923,14 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   // Which successors the simplex edges gave, by vertex (d+1 bytes each): step 4 reads them in
   // one stream (reading `next`'s d+1 direction rows instead, the step took 1.4x as long).
   LargeArray<uint8_t> linked(static_cast<size_t>(d1) * m_);
-  ParallelFor(
-      static_cast<long long>(entries),
-      [&](long long begin, long long end, int) {
-        for (long long k = begin; k < end; ++k) point_vertex_[k] += HalfOf(hash[k]) * m0;
-        const size_t b0 = next.size() * begin / entries, b1 = next.size() * end / entries;
-        std::fill(next.data() + b0, next.data() + b1, m_);
-        std::fill(has_prev.data() + b0, has_prev.data() + b1, uint8_t{0});
-        std::fill(linked.data() + b0, linked.data() + b1, uint8_t{0});
-      },
-      4096);
+  ParallelFor(static_cast<long long>(entries), kThreads, 4096,
+              [&](long long begin, long long end, int) {
+                for (long long k = begin; k < end; ++k) point_vertex_[k] += HalfOf(hash[k]) * m0;
+                const size_t b0 = next.size() * begin / entries, b1 = next.size() * end / entries;
+                std::fill(next.data() + b0, next.data() + b1, m_);
+                std::fill(has_prev.data() + b0, has_prev.data() + b1, uint8_t{0});
+                std::fill(linked.data() + b0, linked.data() + b1, uint8_t{0});
+              });
   // Each thread the edges of half of the points. A link can be written by both (a vertex shared
   // by points of both halves): the same value, by relaxed atomic stores (plain stores on x86).
   // Writing only the links of one's own half of the vertices, from all the points, was a
@@ -1254,8 +1249,8 @@ void PermutohedralLattice::Filter(const Matrix& in, float* out) const {
   if (n_ == 0 || c == 0) return;
   SplatBlur(in.data(), c, c, false);
   // Both threads slice half of the points each.
-  ParallelFor(
-      n_, [&](long long begin, long long end, int) { SliceRange(begin, end, true, out, c); }, 4096);
+  ParallelFor(n_, kThreads, 4096,
+              [&](long long begin, long long end, int) { SliceRange(begin, end, true, out, c); });
 }
 
 }  // namespace semmap::classifier::internal

@@ -82,7 +82,7 @@ ReferencePermutohedralLattice::ReferencePermutohedralLattice(const Matrix& featu
   // computed in parallel; vertex ids are assigned sequentially afterwards (deterministic).
   std::vector<int> keys(static_cast<size_t>(n_) * d1 * d);
   point_weight_.assign(static_cast<size_t>(n_) * d1, 0.0f);
-  ParallelFor(n_, [&](long long b, long long e, int) {
+  ParallelFor(n_, kThreads, kMinParallel, [&](long long b, long long e, int) {
     std::vector<float> elevated(d1), bary(d + 2);
     std::vector<int> greedy(d1), rank(d1);
     for (long long p = b; p < e; ++p) {
@@ -159,27 +159,24 @@ ReferencePermutohedralLattice::ReferencePermutohedralLattice(const Matrix& featu
   }
   // Blur neighbours along each of the d+1 directions.
   neighbours_.assign(static_cast<size_t>(m_) * d1 * 2, -1);
-  ParallelFor(
-      m_,
-      [&](long long b, long long e, int) {
-        std::vector<int> n1(d), n2(d);
-        for (long long v = b; v < e; ++v) {
-          const int* key = table.key(static_cast<int>(v));
-          for (int j = 0; j <= d; ++j) {
-            for (int k = 0; k < d; ++k) {
-              n1[k] = key[k] - 1;
-              n2[k] = key[k] + 1;
-            }
-            if (j < d) {
-              n1[j] = key[j] + d;
-              n2[j] = key[j] - d;
-            }
-            neighbours_[(static_cast<size_t>(v) * d1 + j) * 2] = table.Find(n1.data());
-            neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1] = table.Find(n2.data());
-          }
+  ParallelFor(m_, kThreads, 1024, [&](long long b, long long e, int) {
+    std::vector<int> n1(d), n2(d);
+    for (long long v = b; v < e; ++v) {
+      const int* key = table.key(static_cast<int>(v));
+      for (int j = 0; j <= d; ++j) {
+        for (int k = 0; k < d; ++k) {
+          n1[k] = key[k] - 1;
+          n2[k] = key[k] + 1;
         }
-      },
-      1024);
+        if (j < d) {
+          n1[j] = key[j] + d;
+          n2[j] = key[j] - d;
+        }
+        neighbours_[(static_cast<size_t>(v) * d1 + j) * 2] = table.Find(n1.data());
+        neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1] = table.Find(n2.data());
+      }
+    }
+  });
 }
 
 void ReferencePermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {
@@ -190,64 +187,55 @@ void ReferencePermutohedralLattice::Filter(const Matrix& in, Matrix* out) const 
   Matrix& a = a_;
   Matrix& b = b_;
   // Splat (gathered per vertex, so both threads write disjoint rows).
-  ParallelFor(
-      m_,
-      [&](long long s, long long e, int) {
-        for (long long v = s; v < e; ++v) {
-          float* row = a.row(v).data();
-          std::fill(row, row + c, 0.0f);
-          for (int k = vertex_begin_[v]; k < vertex_begin_[v + 1]; ++k) {
-            const int entry = vertex_entries_[k];
-            const float w = point_weight_[entry];
-            const float* src = in.row(entry / d1).data();
-            for (int q = 0; q < c; ++q) row[q] += w * src[q];
-          }
-        }
-      },
-      1024);
+  ParallelFor(m_, kThreads, 1024, [&](long long s, long long e, int) {
+    for (long long v = s; v < e; ++v) {
+      float* row = a.row(v).data();
+      std::fill(row, row + c, 0.0f);
+      for (int k = vertex_begin_[v]; k < vertex_begin_[v + 1]; ++k) {
+        const int entry = vertex_entries_[k];
+        const float w = point_weight_[entry];
+        const float* src = in.row(entry / d1).data();
+        for (int q = 0; q < c; ++q) row[q] += w * src[q];
+      }
+    }
+  });
   // Blur along each direction, ping-ponging between a and b.
   Matrix* src = &a;
   Matrix* dst = &b;
   for (int j = 0; j < d1; ++j) {
-    ParallelFor(
-        m_,
-        [&](long long s, long long e, int) {
-          for (long long v = s; v < e; ++v) {
-            const int n1 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2];
-            const int n2 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1];
-            const float* x = src->row(v).data();
-            float* y = dst->row(v).data();
-            for (int q = 0; q < c; ++q) y[q] = 0.5f * x[q];
-            if (n1 >= 0) {
-              const float* x1 = src->row(n1).data();
-              for (int q = 0; q < c; ++q) y[q] += 0.25f * x1[q];
-            }
-            if (n2 >= 0) {
-              const float* x2 = src->row(n2).data();
-              for (int q = 0; q < c; ++q) y[q] += 0.25f * x2[q];
-            }
-          }
-        },
-        1024);
+    ParallelFor(m_, kThreads, 1024, [&](long long s, long long e, int) {
+      for (long long v = s; v < e; ++v) {
+        const int n1 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2];
+        const int n2 = neighbours_[(static_cast<size_t>(v) * d1 + j) * 2 + 1];
+        const float* x = src->row(v).data();
+        float* y = dst->row(v).data();
+        for (int q = 0; q < c; ++q) y[q] = 0.5f * x[q];
+        if (n1 >= 0) {
+          const float* x1 = src->row(n1).data();
+          for (int q = 0; q < c; ++q) y[q] += 0.25f * x1[q];
+        }
+        if (n2 >= 0) {
+          const float* x2 = src->row(n2).data();
+          for (int q = 0; q < c; ++q) y[q] += 0.25f * x2[q];
+        }
+      }
+    });
     std::swap(src, dst);
   }
   // Slice.
   out->resize(n_, c);
-  ParallelFor(
-      n_,
-      [&](long long s, long long e, int) {
-        for (long long p = s; p < e; ++p) {
-          float* y = out->row(p).data();
-          std::fill(y, y + c, 0.0f);
-          for (int r = 0; r < d1; ++r) {
-            const size_t k = static_cast<size_t>(p) * d1 + r;
-            const float w = point_weight_[k];
-            const float* x = src->row(point_vertex_[k]).data();
-            for (int q = 0; q < c; ++q) y[q] += w * x[q];
-          }
-        }
-      },
-      1024);
+  ParallelFor(n_, kThreads, 1024, [&](long long s, long long e, int) {
+    for (long long p = s; p < e; ++p) {
+      float* y = out->row(p).data();
+      std::fill(y, y + c, 0.0f);
+      for (int r = 0; r < d1; ++r) {
+        const size_t k = static_cast<size_t>(p) * d1 + r;
+        const float w = point_weight_[k];
+        const float* x = src->row(point_vertex_[k]).data();
+        for (int q = 0; q < c; ++q) y[q] += w * x[q];
+      }
+    }
+  });
 }
 
 }  // namespace semmap::classifier::internal

@@ -13,10 +13,13 @@
 #include "semmap/classifier/backend.h"
 
 namespace semmap::classifier {
+
+using internal::kMinParallel;
+using internal::kThreads;
 namespace {
 
-using internal::ByteReader;
-using internal::ByteWriter;
+using internal::ModelReader;
+using internal::ModelWriter;
 
 // What a stored model may claim before anything is sized from it (a model of semmap's has at
 // most LabelSchema::kMaxClasses classes and a few hundred features).
@@ -277,43 +280,40 @@ class RandomForest : public UnaryModel {
     // Samples are wrapped, not copied: Matrix is row-major float, like CV_32F ROW_SAMPLE.
     const cv::Mat all(n, d, CV_32F, const_cast<float*>(features.data()));
     const float floor = std::max(0.0f, p_.probability_floor);
-    internal::ParallelFor(
-        n,
-        [&](long long begin, long long end, int) {
-          // Chunks bound the vote matrix's memory.
-          for (long long b = begin; b < end; b += 8192) {
-            const int e = static_cast<int>(std::min<long long>(end, b + 8192));
-            cv::Mat votes;
-            model_->getVotes(all.rowRange(static_cast<int>(b), e), votes, 0);
-            for (int r = 0; r < e - b; ++r) {
-              float* row = out.row(b + r).data();
-              float total = 0;
-              for (int k = 0; k < votes.cols; ++k) {
-                const int cls = votes.at<int>(0, k);
-                const float v = static_cast<float>(votes.at<int>(r + 1, k));
-                if (cls >= 0 && cls < num_classes_) row[cls] += v;
-                total += v;
-              }
-              float sum = 0;
-              for (int c = 0; c < num_classes_; ++c) {
-                row[c] = vote_weights_[c] * (total > 0 ? row[c] / total : 1.0f / num_classes_);
-                sum += row[c];
-              }
-              if (sum <= 0) {  // only absent classes voted: fall back to uniform
-                for (int c = 0; c < num_classes_; ++c) row[c] = 1.0f;
-                sum = static_cast<float>(num_classes_);
-              }
-              for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
-              sum = 0;
-              for (int c = 0; c < num_classes_; ++c) {
-                row[c] = std::max(row[c], floor);
-                sum += row[c];
-              }
-              for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
-            }
+    ParallelFor(n, kThreads, 4096, [&](long long begin, long long end, int) {
+      // Chunks bound the vote matrix's memory.
+      for (long long b = begin; b < end; b += 8192) {
+        const int e = static_cast<int>(std::min<long long>(end, b + 8192));
+        cv::Mat votes;
+        model_->getVotes(all.rowRange(static_cast<int>(b), e), votes, 0);
+        for (int r = 0; r < e - b; ++r) {
+          float* row = out.row(b + r).data();
+          float total = 0;
+          for (int k = 0; k < votes.cols; ++k) {
+            const int cls = votes.at<int>(0, k);
+            const float v = static_cast<float>(votes.at<int>(r + 1, k));
+            if (cls >= 0 && cls < num_classes_) row[cls] += v;
+            total += v;
           }
-        },
-        4096);
+          float sum = 0;
+          for (int c = 0; c < num_classes_; ++c) {
+            row[c] = vote_weights_[c] * (total > 0 ? row[c] / total : 1.0f / num_classes_);
+            sum += row[c];
+          }
+          if (sum <= 0) {  // only absent classes voted: fall back to uniform
+            for (int c = 0; c < num_classes_; ++c) row[c] = 1.0f;
+            sum = static_cast<float>(num_classes_);
+          }
+          for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
+          sum = 0;
+          for (int c = 0; c < num_classes_; ++c) {
+            row[c] = std::max(row[c], floor);
+            sum += row[c];
+          }
+          for (int c = 0; c < num_classes_; ++c) row[c] /= sum;
+        }
+      }
+    });
     return out;
   }
 
@@ -324,17 +324,17 @@ class RandomForest : public UnaryModel {
        << "{";
     model_->write(fs);
     fs << "}";
-    ByteWriter w("SMRF", 1);
+    ModelWriter w("SMRF", 1);
     w.I32(num_classes_);
     w.I32(num_features_);
     w.F32(p_.probability_floor);
     w.Floats(vote_weights_);
     w.Str(fs.releaseAndGetString());
-    return w.Take();
+    return std::move(w).Take();
   }
 
   Status Load(const std::string& bytes) override {
-    ByteReader r(bytes, "unary.rf");
+    ModelReader r(bytes, "unary.rf");
     uint32_t version;
     SEMMAP_RETURN_IF_ERROR(r.Header("SMRF", 1, &version));
     int32_t c = 0, d = 0;
@@ -426,23 +426,21 @@ class Logistic : public UnaryModel {
           theta.data(), c, d + 1);
       Eigen::MatrixXd g[2] = {Eigen::MatrixXd::Zero(c, d + 1), Eigen::MatrixXd::Zero(c, d + 1)};
       double f[2] = {0, 0};
-      internal::ParallelFor(
-          static_cast<long long>(rows.size()),
-          [&](long long b, long long e, int part) {
-            Eigen::VectorXd z(c);
-            for (long long r = b; r < e; ++r) {
-              z.noalias() = w * x.row(r).transpose();
-              const double m = z.maxCoeff();
-              const double lse = m + std::log((z.array() - m).exp().sum());
-              const int y = row_labels[r];
-              const double wt = cw[y];
-              f[part] += wt * (lse - z[y]);
-              Eigen::VectorXd p = (z.array() - lse).exp();
-              p[y] -= 1.0;
-              g[part].noalias() += wt * p * x.row(r);
-            }
-          },
-          4096);
+      ParallelFor(static_cast<long long>(rows.size()), kThreads, 4096,
+                  [&](long long b, long long e, int part) {
+                    Eigen::VectorXd z(c);
+                    for (long long r = b; r < e; ++r) {
+                      z.noalias() = w * x.row(r).transpose();
+                      const double m = z.maxCoeff();
+                      const double lse = m + std::log((z.array() - m).exp().sum());
+                      const int y = row_labels[r];
+                      const double wt = cw[y];
+                      f[part] += wt * (lse - z[y]);
+                      Eigen::VectorXd p = (z.array() - lse).exp();
+                      p[y] -= 1.0;
+                      g[part].noalias() += wt * p * x.row(r);
+                    }
+                  });
       Eigen::MatrixXd gm = (g[0] + g[1]) / total_w;
       double fx = (f[0] + f[1]) / total_w;
       for (int a = 0; a < c; ++a)
@@ -481,7 +479,7 @@ class Logistic : public UnaryModel {
     const int n = static_cast<int>(features.rows());
     const int d = num_features_;
     Matrix out(n, num_classes_);
-    internal::ParallelFor(n, [&](long long b, long long e, int) {
+    ParallelFor(n, kThreads, kMinParallel, [&](long long b, long long e, int) {
       Eigen::VectorXf x(d + 1), z(num_classes_);
       for (long long i = b; i < e; ++i) {
         x.head(d) = (features.row(i).transpose() - mean_).cwiseProduct(scale_);
@@ -497,17 +495,17 @@ class Logistic : public UnaryModel {
 
   StatusOr<std::string> Save() const override {
     if (num_features_ == 0) return Status::FailedPrecondition("unary.logistic: not trained");
-    ByteWriter w("SMLR", 1);
+    ModelWriter w("SMLR", 1);
     w.I32(num_classes_);
     w.I32(num_features_);
     w.Floats(std::vector<float>(mean_.data(), mean_.data() + mean_.size()));
     w.Floats(std::vector<float>(scale_.data(), scale_.data() + scale_.size()));
     w.Mat(weights_);
-    return w.Take();
+    return std::move(w).Take();
   }
 
   Status Load(const std::string& bytes) override {
-    ByteReader r(bytes, "unary.logistic");
+    ModelReader r(bytes, "unary.logistic");
     uint32_t version;
     SEMMAP_RETURN_IF_ERROR(r.Header("SMLR", 1, &version));
     int32_t c = 0, d = 0;

@@ -9,6 +9,7 @@
 #include "model.pb.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/mapstore/fnv1a.h"
 
 namespace semmap::classifier {
 
@@ -44,17 +45,6 @@ constexpr uint32_t kMagic = 0x4C444D53;  // "SMDL"
 // Version 2: the checksum is FNV-1a 64 with its standard offset basis. Version 1 files (whose
 // checksum used 1469598103934665603, the basis with a digit missing) are still read.
 constexpr uint32_t kFormatVersion = 2;
-constexpr uint64_t kFnvOffsetBasis = 14695981039346656037ull;
-constexpr uint64_t kFnvOffsetBasisV1 = 1469598103934665603ull;
-
-uint64_t Fnv1a64(const std::string& bytes, uint64_t basis = kFnvOffsetBasis) {
-  uint64_t h = basis;
-  for (unsigned char c : bytes) {
-    h ^= c;
-    h *= 1099511628211ull;
-  }
-  return h;
-}
 
 nlohmann::json GraphToJson(const GraphConfig& g) {
   return {{"kind", GraphKindName(g.kind)}, {"knn_k", g.knn_k},
@@ -180,7 +170,7 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
                                       std::to_string(file.format_version()) +
                                       " is not supported (this build reads versions 1 and " +
                                       std::to_string(kFormatVersion) + ")");
-  const uint64_t basis = file.format_version() == 1 ? kFnvOffsetBasisV1 : kFnvOffsetBasis;
+  const uint64_t basis = file.format_version() == 1 ? kFnv1aShortBasis : kFnv1aOffsetBasis;
   if (Fnv1a64(file.payload(), basis) != file.checksum())
     return Status::DataLoss(source +
                             ": checksum mismatch (the model file is corrupt or truncated)");

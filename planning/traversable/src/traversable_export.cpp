@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <limits>
 
+#include "semmap/mapstore/byte_io.h"
 #include "semmap/planning/traversable.h"
 
 namespace semmap::planning {
@@ -19,22 +20,6 @@ void AppendNumber(T v, std::string* out) {
   auto r = std::to_chars(buf, buf + sizeof(buf), v);  // shortest text that reads back exactly
   out->append(buf, r.ptr);
 }
-
-// Little-endian by construction (byte by byte), whatever the host.
-void PutLe(uint64_t bits, int bytes, std::string* out) {
-  for (int i = 0; i < bytes; ++i) out->push_back(static_cast<char>((bits >> (8 * i)) & 0xFF));
-}
-void PutF64(double v, std::string* out) {
-  uint64_t b;
-  std::memcpy(&b, &v, 8);
-  PutLe(b, 8, out);
-}
-void PutF32(float v, std::string* out) {
-  uint32_t b;
-  std::memcpy(&b, &v, 4);
-  PutLe(b, 4, out);
-}
-void PutI32(int32_t v, std::string* out) { PutLe(static_cast<uint32_t>(v), 4, out); }
 
 std::string CellsDescription(const TraversableGrid& grid, bool traversable_only) {
   const TraversableRequest& r = grid.request();
@@ -171,17 +156,17 @@ namespace {
 
 // The fields the PLY and PCD cell files share, binary little-endian: x y z (float64), class
 // (int32), traversable, flags (uint8), slope (float32), component (int32).
-void AppendCellFields(const TraversableGrid& grid, CellIndex i, std::string* out) {
+void AppendCellFields(const TraversableGrid& grid, CellIndex i, ByteWriter* out) {
   const TraversableCell& c = grid.cell(i);
   const Eigen::Vector3d p = grid.Position(i);
-  PutF64(p.x(), out);
-  PutF64(p.y(), out);
-  PutF64(p.z(), out);
-  PutI32(ClassField(c.class_id), out);
-  out->push_back(c.traversable() ? 1 : 0);
-  out->push_back(static_cast<char>(c.flags));
-  PutF32(c.slope_deg, out);
-  PutI32(c.component, out);
+  out->F64(p.x());
+  out->F64(p.y());
+  out->F64(p.z());
+  out->I32(ClassField(c.class_id));
+  out->U8(c.traversable() ? 1 : 0);
+  out->U8(static_cast<uint8_t>(c.flags));
+  out->F32(c.slope_deg);
+  out->I32(c.component);
 }
 
 }  // namespace
@@ -190,25 +175,27 @@ StatusOr<size_t> WriteCellsPly(const TraversableGrid& grid, const std::string& p
                                bool traversable_only, FileEnv* env) {
   const std::vector<CellIndex> sel = Selected(grid, traversable_only);
   const LabelSchema& schema = grid.schema();
-  std::string out = "ply\nformat binary_little_endian 1.0\n";
-  out += "comment " + CellsDescription(grid, traversable_only) + "\n";
-  out += "comment semmap class -1 unlabelled 128 128 128\n";
+  std::string header = "ply\nformat binary_little_endian 1.0\n";
+  header += "comment " + CellsDescription(grid, traversable_only) + "\n";
+  header += "comment semmap class -1 unlabelled 128 128 128\n";
   for (const LabelClass& c : schema.classes()) {
-    out += "comment semmap class " + std::to_string(c.id) + " " + c.name + " " +
-           std::to_string(c.rgb[0]) + " " + std::to_string(c.rgb[1]) + " " +
-           std::to_string(c.rgb[2]) + "\n";
+    header += "comment semmap class " + std::to_string(c.id) + " " + c.name + " " +
+              std::to_string(c.rgb[0]) + " " + std::to_string(c.rgb[1]) + " " +
+              std::to_string(c.rgb[2]) + "\n";
   }
-  out += "element vertex " + std::to_string(sel.size()) + "\n";
-  out += "property double x\nproperty double y\nproperty double z\n";
-  out += "property int class\nproperty uchar traversable\nproperty uchar flags\n";
-  out += "property float slope\nproperty int component\n";
-  out += "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n";
+  header += "element vertex " + std::to_string(sel.size()) + "\n";
+  header += "property double x\nproperty double y\nproperty double z\n";
+  header += "property int class\nproperty uchar traversable\nproperty uchar flags\n";
+  header += "property float slope\nproperty int component\n";
+  header += "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n";
+  ByteWriter out;
+  out.Bytes(header);
   for (CellIndex i : sel) {
     const TraversableCell& c = grid.cell(i);
     AppendCellFields(grid, i, &out);
-    for (uint8_t v : ClassRgb(schema, c.class_id)) out.push_back(static_cast<char>(v));
+    for (uint8_t v : ClassRgb(schema, c.class_id)) out.U8(v);
   }
-  SEMMAP_RETURN_IF_ERROR(env->WriteFileAtomic(path, out));
+  SEMMAP_RETURN_IF_ERROR(env->WriteFileAtomic(path, out.data()));
   return sel.size();
 }
 
@@ -216,25 +203,27 @@ StatusOr<size_t> WriteCellsPcd(const TraversableGrid& grid, const std::string& p
                                bool traversable_only, FileEnv* env) {
   const std::vector<CellIndex> sel = Selected(grid, traversable_only);
   const LabelSchema& schema = grid.schema();
-  std::string out = "# .PCD v0.7 - Point Cloud Data file format\n";
-  out += "# " + CellsDescription(grid, traversable_only) + "\n";
-  out += "# semmap class: index into the schema's classes, -1 unlabelled; classes";
-  for (const LabelClass& c : schema.classes()) out += " " + std::to_string(c.id) + "=" + c.name;
-  out += "\nVERSION 0.7\n";
-  out += "FIELDS x y z class traversable flags slope component rgb\n";
-  out += "SIZE 8 8 8 4 1 1 4 4 4\n";
-  out += "TYPE F F F I U U F I F\n";
-  out += "COUNT 1 1 1 1 1 1 1 1 1\n";
-  out += "WIDTH " + std::to_string(sel.size()) + "\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n";
-  out += "POINTS " + std::to_string(sel.size()) + "\nDATA binary\n";
+  std::string header = "# .PCD v0.7 - Point Cloud Data file format\n";
+  header += "# " + CellsDescription(grid, traversable_only) + "\n";
+  header += "# semmap class: index into the schema's classes, -1 unlabelled; classes";
+  for (const LabelClass& c : schema.classes()) header += " " + std::to_string(c.id) + "=" + c.name;
+  header += "\nVERSION 0.7\n";
+  header += "FIELDS x y z class traversable flags slope component rgb\n";
+  header += "SIZE 8 8 8 4 1 1 4 4 4\n";
+  header += "TYPE F F F I U U F I F\n";
+  header += "COUNT 1 1 1 1 1 1 1 1 1\n";
+  header += "WIDTH " + std::to_string(sel.size()) + "\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n";
+  header += "POINTS " + std::to_string(sel.size()) + "\nDATA binary\n";
+  ByteWriter out;
+  out.Bytes(header);
   for (CellIndex i : sel) {
     const TraversableCell& c = grid.cell(i);
     AppendCellFields(grid, i, &out);
     // PCL's packed colour: 0x00RRGGBB in the bytes of a float.
     const auto rgb = ClassRgb(schema, c.class_id);
-    PutLe((uint32_t{rgb[0]} << 16) | (uint32_t{rgb[1]} << 8) | rgb[2], 4, &out);
+    out.U32((uint32_t{rgb[0]} << 16) | (uint32_t{rgb[1]} << 8) | rgb[2]);
   }
-  SEMMAP_RETURN_IF_ERROR(env->WriteFileAtomic(path, out));
+  SEMMAP_RETURN_IF_ERROR(env->WriteFileAtomic(path, out.data()));
   return sel.size();
 }
 

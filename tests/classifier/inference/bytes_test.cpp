@@ -13,15 +13,15 @@ constexpr char kMagic[4] = {'T', 'E', 'S', 'T'};
 
 // A record with the header, then `rows` and `cols` of a matrix and `payload_floats` floats.
 std::string MatRecord(uint32_t rows, uint32_t cols, size_t payload_floats) {
-  ByteWriter w(kMagic, 1);
+  ModelWriter w(kMagic, 1);
   w.U32(rows);
   w.U32(cols);
   for (size_t i = 0; i < payload_floats; ++i) w.F32(static_cast<float>(i));
-  return w.Take();
+  return std::move(w).Take();
 }
 
 Status ReadMat(const std::string& bytes, Matrix* m) {
-  ByteReader r(bytes, "crafted model");
+  ModelReader r(bytes, "crafted model");
   uint32_t version = 0;
   SEMMAP_RETURN_IF_ERROR(r.Header(kMagic, 1, &version));
   SEMMAP_RETURN_IF_ERROR(r.Mat(m));

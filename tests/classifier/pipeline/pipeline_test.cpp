@@ -15,6 +15,7 @@
 
 #include "demo_samples.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/sim/demo_scene.h"
 
 namespace semmap::classifier {
@@ -375,12 +376,6 @@ TEST(ModelFileTest, WrongSchemaIsRejected) {
   EXPECT_TRUE(CheckSameClasses(c.schema(), sim::DemoScene::Schema()).ok());
 }
 
-// FNV-1a 64 with a given offset basis.
-uint64_t Fnv1a(const std::string& bytes, uint64_t basis) {
-  for (unsigned char c : bytes) basis = (basis ^ c) * 1099511628211ull;
-  return basis;
-}
-
 TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
   auto bytes = TrainedRf().SaveToBytes();
   ASSERT_TRUE(bytes.ok());
@@ -399,12 +394,12 @@ TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
   uint64_t stored = 0;
   for (int i = 7; i >= 0; --i)
     stored = (stored << 8) | static_cast<unsigned char>(b[at + length + 1 + i]);
-  EXPECT_EQ(stored, Fnv1a(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
+  EXPECT_EQ(stored, Fnv1a64(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
   // A version-1 file (checksum with the old basis, 1469598103934665603) loads; with the new
   // basis at version 1 it is corrupt.
   std::string v1 = b;
   v1[6] = 0x01;
-  const uint64_t old_sum = Fnv1a(payload, 1469598103934665603ull);
+  const uint64_t old_sum = Fnv1a64(payload, 1469598103934665603ull);
   for (int i = 0; i < 8; ++i)
     v1[at + length + 1 + i] = static_cast<char>((old_sum >> (8 * i)) & 0xFF);
   EXPECT_TRUE(Classifier::LoadFromBytes(v1, "v1.model").ok());
