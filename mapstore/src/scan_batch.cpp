@@ -5,8 +5,8 @@
 #include <cstring>
 #include <limits>
 #include <string>
-#include <thread>
 #include <unordered_map>
+#include "semmap/mapstore/parallel.h"
 
 namespace semmap::internal {
 namespace {
@@ -359,17 +359,14 @@ ScanScratch::Lease::~Lease() {
   if (pool.idle.size() < kIdle) pool.idle.push_back(std::move(scratch_));
 }
 
-Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const Scan& scan,
-                      const IntegrateOptions& opts, ScanScratch* scratch, IntegrationStats* stats) {
-  ScanBatch* batch = &scratch->batch();
-  const size_t n = scan.points.size();
-  const int nc = codec.num_classes();
-  const double res = options.resolution_m;
-  const double inv_res = 1.0 / res;
-  const double bound_m = static_cast<double>(kMaxGlobalIndex) * res;
+namespace {
 
-  // ---- labels: validate before anything else happens
-  enum class Source { kNone, kProbs, kIds, kRaw } source = Source::kNone;
+// Where the label observations of a scan come from (at most one of its label fields is set).
+enum class LabelSource { kNone, kProbs, kIds, kRaw };
+
+// Step 1: the labels, validated before anything else happens.
+StatusOr<LabelSource> CheckLabels(const MapOptions& options, int nc, const Scan& scan) {
+  const size_t n = scan.points.size();
   if (!scan.label_probs.empty()) {
     if (scan.num_classes != nc) {
       return Status::InvalidArgument("label_probs has " + std::to_string(scan.num_classes) +
@@ -395,8 +392,9 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
         return Status::InvalidArgument("label_probs of point " + std::to_string(i) + " sums to 0");
       }
     }
-    source = Source::kProbs;
-  } else if (!scan.labels.empty()) {
+    return LabelSource::kProbs;
+  }
+  if (!scan.labels.empty()) {
     if (scan.labels.size() != n) {
       return Status::InvalidArgument("labels has " + std::to_string(scan.labels.size()) +
                                      " entries for " + std::to_string(n) + " points");
@@ -409,35 +407,37 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
                                        std::to_string(nc - 1) + ")");
       }
     }
-    source = Source::kIds;
-  } else if (!scan.raw_labels.empty()) {
+    return LabelSource::kIds;
+  }
+  if (!scan.raw_labels.empty()) {
     if (scan.raw_labels.size() != n) {
       return Status::InvalidArgument("raw_labels has " + std::to_string(scan.raw_labels.size()) +
                                      " entries for " + std::to_string(n) + " points");
     }
-    source = Source::kRaw;
+    return LabelSource::kRaw;
   }
+  return LabelSource::kNone;
+}
 
-  // ---- origin
-  std::optional<Eigen::Vector3d> origin = scan.SensorOrigin();
-  if (origin) {
-    if (!Finite(*origin)) return Status::InvalidArgument("sensor origin is NaN or Inf");
-    if (!InRange(*origin, inv_res)) {
-      return Status::OutOfRange("sensor origin is beyond the supported extent of +-" +
-                                std::to_string(bound_m) + " m per axis at this resolution");
-    }
+// Step 2: the sensor origin, when the scan has one: finite and inside the extent.
+Status CheckOrigin(const std::optional<Eigen::Vector3d>& origin, double inv_res, double bound_m) {
+  if (!origin) return Status::Ok();
+  if (!Finite(*origin)) return Status::InvalidArgument("sensor origin is NaN or Inf");
+  if (!InRange(*origin, inv_res)) {
+    return Status::OutOfRange("sensor origin is beyond the supported extent of +-" +
+                              std::to_string(bound_m) + " m per axis at this resolution");
   }
-  const bool raycast = opts.raycast && origin.has_value();
-  const double max_range = options.max_range_m > 0 ? options.max_range_m : -1.0;
-  const double ray_cap = kMaxRayVoxels * res;
+  return Status::Ok();
+}
 
-  stats->points_in = n;
-  stats->dropped_nonfinite = scan.dropped_nonfinite;
-
-  // ---- world points, range check (OUT_OF_RANGE before anything is integrated)
-  ScanScratch::Buffers& buf = scratch->buffers();
-  std::vector<Eigen::Vector3d>& world = buf.world;
-  std::vector<uint8_t>& valid = buf.valid;
+// Step 3: the world points into buf->world, and buf->valid[i] = 1 for the finite ones (the rest
+// are counted as dropped). OUT_OF_RANGE for a point beyond the extent, before anything is
+// integrated.
+Status ToWorld(const Scan& scan, double inv_res, double bound_m, ScanScratch::Buffers* buf,
+               IntegrationStats* stats) {
+  const size_t n = scan.points.size();
+  std::vector<Eigen::Vector3d>& world = buf->world;
+  std::vector<uint8_t>& valid = buf->valid;
   world.resize(n);
   valid.assign(n, 0);
   for (size_t i = 0; i < n; ++i) {
@@ -455,92 +455,111 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
     }
     valid[i] = 1;
   }
-  if (source == Source::kRaw) {
-    // Over every finite point, used or not (as the readers and the server count at ingest), so
-    // that the count says how well the file fits the schema, not how far the sensor reached.
-    const LabelSchema& schema = options.schema;
-    for (size_t i = 0; i < n; ++i) {
-      const int32_t code = scan.raw_labels[i];
-      if (valid[i] && code != kNoRawLabel && !schema.IgnoresRawCode(code) &&
-          !schema.MapRawCode(code)) {
-        ++stats->unmapped_labels;
-      }
+  return Status::Ok();
+}
+
+// Step 4, for raw label codes: the codes the schema neither maps nor ignores. Over every finite
+// point, used or not (as the readers and the server count at ingest), so that the count says how
+// well the file fits the schema, not how far the sensor reached.
+void CountUnmappedRawLabels(const LabelSchema& schema, const Scan& scan,
+                            const std::vector<uint8_t>& valid, IntegrationStats* stats) {
+  for (size_t i = 0; i < scan.raw_labels.size(); ++i) {
+    const int32_t code = scan.raw_labels[i];
+    if (valid[i] && code != kNoRawLabel && !schema.IgnoresRawCode(code) &&
+        !schema.MapRawCode(code)) {
+      ++stats->unmapped_labels;
     }
   }
+}
 
-  // ---- rays and endpoints
-  const double octomap_half_extent = static_cast<double>(kTileKeyOffset) * res;
-  auto in_octomap_range = [octomap_half_extent](const Eigen::Vector3d& p) {
+// How the rays of one scan are cast.
+struct RayCasting {
+  std::optional<Eigen::Vector3d> origin;
+  bool raycast = false;     // free space along the rays (needs an origin)
+  double max_range = -1.0;  // > 0: longer rays are cut there and end in no voxel
+  double ray_cap = 0.0;     // the longest ray cast, in metres (kMaxRayVoxels)
+  double res = 0.0, inv_res = 0.0;
+  double octomap_half_extent = 0.0;  // OctoMap's key range, in metres
+
+  bool InOctoMapRange(const Eigen::Vector3d& p) const {
     return std::fabs(p.x()) < octomap_half_extent && std::fabs(p.y()) < octomap_half_extent &&
            std::fabs(p.z()) < octomap_half_extent;
-  };
-  // Rays are cast by up to opts.threads workers, each over its own slice of the points into its
-  // own block set; the sets are merged (OR) afterwards, so the result does not depend on the
-  // number of threads.
-  const size_t workers = std::max<size_t>(1, std::min<size_t>(opts.threads, n / 4096 + 1));
-  std::vector<BlockSet>& free_sets = buf.free_sets;
-  std::vector<std::vector<Endpoint>>& worker_endpoints = buf.worker_endpoints;
+  }
+};
+
+// Step 5, one worker's share: the rays of the valid points [begin, end) into `free_set`, their
+// endpoint voxels into `endpoints`; returns the rays cut at the maximum range.
+uint64_t CastSlice(const RayCasting& rc, const std::vector<Eigen::Vector3d>& world,
+                   const std::vector<uint8_t>& valid, size_t begin, size_t end, BlockSet* free_set,
+                   std::vector<Endpoint>* endpoints) {
+  const std::optional<Eigen::Vector3d>& origin = rc.origin;
+  uint64_t max_range_rays = 0;
+  for (size_t i = begin; i < end; ++i) {
+    if (!valid[i]) continue;
+    const Eigen::Vector3d& p = world[i];
+    bool endpoint = true;
+    Eigen::Vector3d ray_end = p;
+    if (rc.raycast) {
+      const double limit = rc.max_range > 0 ? std::min(rc.max_range, rc.ray_cap) : rc.ray_cap;
+      if (rc.InOctoMapRange(*origin) && rc.InOctoMapRange(p)) {
+        // OctoMap's insertPointCloud arithmetic: float distance, float direction.
+        const Eigen::Vector3f of = origin->cast<float>(), pf = p.cast<float>();
+        const double dist = OctoMapNorm(pf - of);
+        if (dist > limit) {
+          endpoint = false;
+          const Eigen::Vector3f dir = (pf - of) / static_cast<float>(dist);
+          ray_end = (of + dir * static_cast<float>(limit)).cast<double>();
+        }
+        if (endpoint || rc.InOctoMapRange(ray_end)) {
+          CastRay<float>(*origin, ray_end, rc.res, rc.inv_res, free_set);
+        } else {
+          CastRay<double>(*origin, ray_end, rc.res, rc.inv_res, free_set);
+        }
+      } else {
+        const double dist = (p - *origin).norm();
+        if (dist > limit) {
+          endpoint = false;
+          ray_end = *origin + (p - *origin) * (limit / dist);
+        }
+        CastRay<double>(*origin, ray_end, rc.res, rc.inv_res, free_set);
+      }
+      if (!endpoint) ++max_range_rays;
+    } else if (rc.max_range > 0 && origin && (p - *origin).norm() > rc.max_range) {
+      endpoint = false;
+      ++max_range_rays;
+    }
+    if (endpoint) {
+      // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
+      const GlobalKey g =
+          rc.InOctoMapRange(p) ? KeyOf(RoundToFloat(p), rc.inv_res) : KeyOf(p, rc.inv_res);
+      const TileKey t = TileOf(g);
+      endpoints->push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
+    }
+  }
+  return max_range_rays;
+}
+
+// Step 5: every ray, cast by up to `threads` workers, each over its own slice of the points into
+// its own block set; the sets are merged (OR) afterwards and the endpoints concatenated in point
+// order, so the result does not depend on the number of threads. Leaves the free voxels in
+// buf->free_sets[0] and the endpoints in buf->worker_endpoints[0].
+void CastRays(const RayCasting& rc, size_t n, size_t threads, ScanScratch::Buffers* buf,
+              IntegrationStats* stats) {
+  const size_t workers = std::max<size_t>(1, std::min<size_t>(threads, n / 4096 + 1));
+  std::vector<BlockSet>& free_sets = buf->free_sets;
+  std::vector<std::vector<Endpoint>>& worker_endpoints = buf->worker_endpoints;
   if (free_sets.size() < workers) free_sets.resize(workers);
   if (worker_endpoints.size() < workers) worker_endpoints.resize(workers);
   std::vector<uint64_t> worker_max_range(workers, 0);
-  auto cast_slice = [&](size_t w) {
+  // Worker w casts the points [n * w / workers, n * (w + 1) / workers).
+  ParallelFor(n, static_cast<int>(workers), [&](size_t begin, size_t end, int w) {
     BlockSet& free_set = free_sets[w];
     std::vector<Endpoint>& endpoints = worker_endpoints[w];
     free_set.Clear();
     endpoints.clear();
     endpoints.reserve(n / workers + 1);
-    const size_t begin = n * w / workers, end = n * (w + 1) / workers;
-    for (size_t i = begin; i < end; ++i) {
-      if (!valid[i]) continue;
-      const Eigen::Vector3d& p = world[i];
-      bool endpoint = true;
-      Eigen::Vector3d ray_end = p;
-      if (raycast) {
-        const double limit = max_range > 0 ? std::min(max_range, ray_cap) : ray_cap;
-        if (in_octomap_range(*origin) && in_octomap_range(p)) {
-          // OctoMap's insertPointCloud arithmetic: float distance, float direction.
-          const Eigen::Vector3f of = origin->cast<float>(), pf = p.cast<float>();
-          const double dist = OctoMapNorm(pf - of);
-          if (dist > limit) {
-            endpoint = false;
-            const Eigen::Vector3f dir = (pf - of) / static_cast<float>(dist);
-            ray_end = (of + dir * static_cast<float>(limit)).cast<double>();
-          }
-          if (endpoint || in_octomap_range(ray_end)) {
-            CastRay<float>(*origin, ray_end, res, inv_res, &free_set);
-          } else {
-            CastRay<double>(*origin, ray_end, res, inv_res, &free_set);
-          }
-        } else {
-          const double dist = (p - *origin).norm();
-          if (dist > limit) {
-            endpoint = false;
-            ray_end = *origin + (p - *origin) * (limit / dist);
-          }
-          CastRay<double>(*origin, ray_end, res, inv_res, &free_set);
-        }
-        if (!endpoint) ++worker_max_range[w];
-      } else if (max_range > 0 && origin && (p - *origin).norm() > max_range) {
-        endpoint = false;
-        ++worker_max_range[w];
-      }
-      if (endpoint) {
-        // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
-        const GlobalKey g =
-            in_octomap_range(p) ? KeyOf(RoundToFloat(p), inv_res) : KeyOf(p, inv_res);
-        const TileKey t = TileOf(g);
-        endpoints.push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
-      }
-    }
-  };
-  if (workers == 1) {
-    cast_slice(0);
-  } else {
-    std::vector<std::thread> threads;
-    for (size_t w = 1; w < workers; ++w) threads.emplace_back(cast_slice, w);
-    cast_slice(0);
-    for (auto& t : threads) t.join();
-  }
+    worker_max_range[w] = CastSlice(rc, buf->world, buf->valid, begin, end, &free_set, &endpoints);
+  });
   BlockSet& free_set = free_sets[0];
   for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
   std::vector<Endpoint>& endpoints = worker_endpoints[0];
@@ -549,57 +568,124 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   }
   for (uint64_t m : worker_max_range) stats->max_range_rays += m;
   stats->points_used = endpoints.size();
+}
 
-  // ---- tiles: ranks in TileKey order, so that (rank, Morton) orders like (TileKey, Morton)
-  auto& blocks = free_set.blocks();
-  std::vector<TileKey>& tiles = buf.tiles;
-  tiles.clear();
-  {
-    std::unordered_map<TileKey, uint32_t, TileKeyHash> seen;
-    auto note = [&](const TileKey& t) {
-      if (tiles.empty() || tiles.back() != t) {
-        if (seen.emplace(t, 0).second) tiles.push_back(t);
-      }
-    };
-    for (const Endpoint& e : endpoints) note(e.tile);
-    for (const auto& b : blocks) {
-      note(TileOf(GlobalKey{int64_t{b.bx} * 8, int64_t{b.by} * 8, int64_t{b.bz} * 8}));
+// Step 6: the scan's tiles in TileKey order, so that (rank, Morton) orders like (TileKey, Morton).
+void SortTiles(const std::vector<Endpoint>& endpoints, const std::vector<BlockSet::Block>& blocks,
+               std::vector<TileKey>* tiles) {
+  tiles->clear();
+  std::unordered_map<TileKey, uint32_t, TileKeyHash> seen;
+  auto note = [&](const TileKey& t) {
+    if (tiles->empty() || tiles->back() != t) {
+      if (seen.emplace(t, 0).second) tiles->push_back(t);
     }
-  }
-  std::sort(tiles.begin(), tiles.end());
-  auto rank_of = [&tiles, last = size_t{0}](const TileKey& t) mutable {
-    if (tiles[last] != t) last = std::lower_bound(tiles.begin(), tiles.end(), t) - tiles.begin();
-    return static_cast<uint32_t>(last);
   };
-
-  // ---- occupied voxels: sort the endpoints
-  // The points of one voxel fuse their labels in the order this sort leaves them (float sums),
-  // so the sort must stay std::sort over the points in scan order with this ordering.
-  std::vector<SortedEndpoint>& sorted = buf.sorted;
-  sorted.resize(endpoints.size());
-  for (size_t i = 0; i < endpoints.size(); ++i) {
-    sorted[i] = SortedEndpoint{endpoints[i].morton, rank_of(endpoints[i].tile), endpoints[i].point};
+  for (const Endpoint& e : endpoints) note(e.tile);
+  for (const auto& b : blocks) {
+    note(TileOf(GlobalKey{int64_t{b.bx} * 8, int64_t{b.by} * 8, int64_t{b.bz} * 8}));
   }
-  std::sort(sorted.begin(), sorted.end(), [](const SortedEndpoint& a, const SortedEndpoint& b) {
+  std::sort(tiles->begin(), tiles->end());
+}
+
+// A tile's rank among the sorted tiles, remembering the last answer (runs of one tile are the
+// common case).
+class TileRanks {
+ public:
+  explicit TileRanks(const std::vector<TileKey>& tiles) : tiles_(tiles) {}
+  uint32_t operator()(const TileKey& t) {
+    if (tiles_[last_] != t)
+      last_ = std::lower_bound(tiles_.begin(), tiles_.end(), t) - tiles_.begin();
+    return static_cast<uint32_t>(last_);
+  }
+
+ private:
+  const std::vector<TileKey>& tiles_;
+  size_t last_ = 0;
+};
+
+// Step 7: the occupied voxels, the endpoints sorted by (tile rank, Morton). The points of one
+// voxel fuse their labels in the order this sort leaves them (float sums), so the sort must stay
+// std::sort over the points in scan order with this ordering.
+void SortEndpoints(const std::vector<Endpoint>& endpoints, const std::vector<TileKey>& tiles,
+                   std::vector<SortedEndpoint>* sorted) {
+  TileRanks rank_of(tiles);
+  sorted->resize(endpoints.size());
+  for (size_t i = 0; i < endpoints.size(); ++i) {
+    (*sorted)[i] =
+        SortedEndpoint{endpoints[i].morton, rank_of(endpoints[i].tile), endpoints[i].point};
+  }
+  std::sort(sorted->begin(), sorted->end(), [](const SortedEndpoint& a, const SortedEndpoint& b) {
     return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
   });
+}
 
-  // ---- free voxels: blocks in (tile, Morton) order
-  std::vector<BlockRef>& refs = buf.refs;
-  refs.clear();
-  refs.reserve(blocks.size());
+// Step 8: the blocks of free voxels in (tile rank, Morton) order.
+void SortFreeBlocks(const std::vector<BlockSet::Block>& blocks, const std::vector<TileKey>& tiles,
+                    std::vector<BlockRef>* refs) {
+  TileRanks rank_of(tiles);
+  refs->clear();
+  refs->reserve(blocks.size());
   for (uint32_t i = 0; i < blocks.size(); ++i) {
     const GlobalKey g{int64_t{blocks[i].bx} * 8, int64_t{blocks[i].by} * 8,
                       int64_t{blocks[i].bz} * 8};
     const TileKey t = TileOf(g);
-    refs.push_back(BlockRef{Morton(LocalOf(g, t)), rank_of(t), i});
+    refs->push_back(BlockRef{Morton(LocalOf(g, t)), rank_of(t), i});
   }
-  std::sort(refs.begin(), refs.end(), [](const BlockRef& a, const BlockRef& b) {
+  std::sort(refs->begin(), refs->end(), [](const BlockRef& a, const BlockRef& b) {
     return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
   });
+}
 
-  // ---- one BlockUpdate per block with free or occupied voxels: merge the free blocks with the
-  // blocks of the occupied voxels, accumulating each occupied voxel's label observation.
+// What step 9 reads while it builds the batch.
+struct LabelInput {
+  LabelSource source;
+  const MapOptions& options;
+  const LabelCodec& codec;
+  const Scan& scan;
+  int nc;
+};
+
+// Step 9, one occupied voxel: the label observation of its points sorted[begin, end), appended to
+// batch->observations; returns its index, or -1 when none of the points has a label.
+int32_t ObserveVoxel(const LabelInput& in, const std::vector<SortedEndpoint>& sorted, size_t begin,
+                     size_t end, ScanBatch* batch, IntegrationStats* stats) {
+  const int nc = in.nc;
+  int32_t obs = -1;
+  for (size_t j = begin; j < end; ++j) {
+    const uint32_t i = sorted[j].point;
+    int cls = -1;
+    const float* probs = nullptr;
+    if (in.source == LabelSource::kProbs) {
+      probs = &in.scan.label_probs[static_cast<size_t>(i) * nc];
+    } else if (in.source == LabelSource::kIds) {
+      if (in.scan.labels[i] != kNoLabel) cls = in.scan.labels[i];
+    } else if (in.source == LabelSource::kRaw) {
+      if (auto c = in.options.schema.MapRawCode(in.scan.raw_labels[i])) cls = *c;
+    }
+    if (probs == nullptr && cls < 0) {
+      if (in.source != LabelSource::kNone) ++stats->dropped_unlabelled;
+      continue;
+    }
+    if (obs < 0) {
+      obs = static_cast<int32_t>(batch->observations.size() / nc);
+      batch->observations.resize(batch->observations.size() + nc, 0.0f);
+    }
+    float* acc = &batch->observations[static_cast<size_t>(obs) * nc];
+    if (probs) {
+      in.codec.AccumulateProbs(probs, acc);
+    } else {
+      in.codec.AccumulateHard(static_cast<uint16_t>(cls), acc);
+    }
+  }
+  return obs;
+}
+
+// Step 9: one BlockUpdate per block with free or occupied voxels, merging the free blocks with
+// the blocks of the occupied voxels and accumulating each occupied voxel's label observation.
+void BuildBlocks(const LabelInput& in, const std::vector<TileKey>& tiles,
+                 const std::vector<BlockSet::Block>& blocks, const std::vector<BlockRef>& refs,
+                 const std::vector<SortedEndpoint>& sorted, ScanBatch* batch,
+                 IntegrationStats* stats) {
   batch->tiles.clear();
   batch->blocks.clear();
   batch->observations.clear();
@@ -612,7 +698,7 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
       if (new_tile || (sorted[j].morton ^ sorted[j - 1].morton) > 511) ++occupied_blocks;
     }
     batch->blocks.reserve(refs.size() + occupied_blocks);
-    if (source != Source::kNone) batch->observations.reserve(occupied_voxels * nc);
+    if (in.source != LabelSource::kNone) batch->observations.reserve(occupied_voxels * in.nc);
   }
   constexpr uint64_t kInBlock = 511;  // Morton bits of a voxel inside its block
   size_t fi = 0, ei = 0;
@@ -646,33 +732,7 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
       const uint64_t voxel = sorted[ei].morton;
       size_t e = ei + 1;
       while (e < sorted.size() && sorted[e].rank == rank && sorted[e].morton == voxel) ++e;
-      int32_t obs = -1;
-      for (size_t j = ei; j < e; ++j) {
-        const uint32_t i = sorted[j].point;
-        int cls = -1;
-        const float* probs = nullptr;
-        if (source == Source::kProbs) {
-          probs = &scan.label_probs[static_cast<size_t>(i) * nc];
-        } else if (source == Source::kIds) {
-          if (scan.labels[i] != kNoLabel) cls = scan.labels[i];
-        } else if (source == Source::kRaw) {
-          if (auto c = options.schema.MapRawCode(scan.raw_labels[i])) cls = *c;
-        }
-        if (probs == nullptr && cls < 0) {
-          if (source != Source::kNone) ++stats->dropped_unlabelled;
-          continue;
-        }
-        if (obs < 0) {
-          obs = static_cast<int32_t>(batch->observations.size() / nc);
-          batch->observations.resize(batch->observations.size() + nc, 0.0f);
-        }
-        float* acc = &batch->observations[static_cast<size_t>(obs) * nc];
-        if (probs) {
-          codec.AccumulateProbs(probs, acc);
-        } else {
-          codec.AccumulateHard(static_cast<uint16_t>(cls), acc);
-        }
-      }
+      const int32_t obs = ObserveVoxel(in, sorted, ei, e, batch, stats);
       const unsigned bit = static_cast<unsigned>(voxel & kInBlock);
       u.hit[bit / 64] |= uint64_t{1} << (bit % 64);
       ++stats->occupied_updates;
@@ -689,6 +749,46 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
     }
   }
   if (!batch->tiles.empty()) batch->tiles.back().end = batch->blocks.size();
+}
+
+}  // namespace
+
+Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const Scan& scan,
+                      const IntegrateOptions& opts, ScanScratch* scratch, IntegrationStats* stats) {
+  const size_t n = scan.points.size();
+  const int nc = codec.num_classes();
+  const double res = options.resolution_m;
+  const double inv_res = 1.0 / res;
+  const double bound_m = static_cast<double>(kMaxGlobalIndex) * res;
+
+  // Everything that can refuse the scan comes first: nothing is built for a refused scan.
+  SEMMAP_ASSIGN_OR_RETURN(const LabelSource source, CheckLabels(options, nc, scan));
+  RayCasting rc;
+  rc.origin = scan.SensorOrigin();
+  SEMMAP_RETURN_IF_ERROR(CheckOrigin(rc.origin, inv_res, bound_m));
+  rc.raycast = opts.raycast && rc.origin.has_value();
+  rc.max_range = options.max_range_m > 0 ? options.max_range_m : -1.0;
+  rc.ray_cap = kMaxRayVoxels * res;
+  rc.res = res;
+  rc.inv_res = inv_res;
+  rc.octomap_half_extent = static_cast<double>(kTileKeyOffset) * res;
+
+  stats->points_in = n;
+  stats->dropped_nonfinite = scan.dropped_nonfinite;
+  ScanScratch::Buffers& buf = scratch->buffers();
+  SEMMAP_RETURN_IF_ERROR(ToWorld(scan, inv_res, bound_m, &buf, stats));
+  if (source == LabelSource::kRaw) CountUnmappedRawLabels(options.schema, scan, buf.valid, stats);
+
+  CastRays(rc, n, opts.threads, &buf, stats);
+  const std::vector<Endpoint>& endpoints = buf.worker_endpoints[0];
+  const std::vector<BlockSet::Block>& blocks = buf.free_sets[0].blocks();
+  SortTiles(endpoints, blocks, &buf.tiles);
+  SortEndpoints(endpoints, buf.tiles, &buf.sorted);
+  SortFreeBlocks(blocks, buf.tiles, &buf.refs);
+
+  ScanBatch* batch = &scratch->batch();
+  BuildBlocks(LabelInput{source, options, codec, scan, nc}, buf.tiles, blocks, buf.refs, buf.sorted,
+              batch, stats);
   for (const TileBatch& tb : batch->tiles) stats->tiles_touched.push_back(tb.tile);
   return Status::Ok();
 }
