@@ -24,7 +24,7 @@ namespace {
 constexpr double kMaxRangeM = 30.0;
 
 StatusOr<LabelSchema> SchemaFor(const std::string& name) {
-  if (name == "demo") return DemoScene::Schema();
+  if (name == "demo") return sim::DemoScene::Schema();
   return LabelSchema::Builtin(name);
 }
 

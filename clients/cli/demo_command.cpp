@@ -87,7 +87,7 @@ grpc::Status LabelledVoxels(ServerClient& client, const std::string& map, const 
 }
 
 // Does `cls` occur in the scene's solids at any of 27 points spread over the voxel?
-bool ClassInVoxel(const DemoScene& scene, const Eigen::Vector3d& center, double size,
+bool ClassInVoxel(const sim::DemoScene& scene, const Eigen::Vector3d& center, double size,
                   uint16_t cls) {
   const double h = size / 2;
   for (int i = -1; i <= 1; ++i) {
@@ -116,7 +116,7 @@ struct DemoRun {
   const std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
   MapOptions options;                    ///< the demo map's, also the offline map's
   std::unique_ptr<SemanticMap> offline;  ///< built from the same sweeps (CompareWithOffline)
-  std::optional<DemoScene> scene;
+  std::optional<sim::DemoScene> scene;
   std::vector<Scan> scans;  ///< the labelled LIDAR sweeps
   size_t points = 0;        ///< in all of `scans`
   std::unique_ptr<server::Server> server;
@@ -164,20 +164,20 @@ int WaitIntegrated(ServerClient& client, const std::string& address, const std::
 // scene's geometry as above; ClassifyScan scores the model point by point on one sweep.
 // Returns 0 or the exit code of a failure.
 int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::string& address,
-                       const DemoScene& scene, const std::function<void(const std::string&)>& say,
-                       nlohmann::json* out) {
-  const LabelSchema& schema = DemoScene::Schema();
+                       const sim::DemoScene& scene,
+                       const std::function<void(const std::string&)>& say, nlohmann::json* out) {
+  const LabelSchema& schema = sim::DemoScene::Schema();
   if (a.scans == 0) {
     say("[classifier] skipped: no sweeps (--scans 0)");
     return 0;
   }
   // 1. Train on another street: 3 sweeps of the scene with seed + 1000.
   auto t0 = std::chrono::steady_clock::now();
-  DemoSceneOptions train_options;
+  sim::DemoSceneOptions train_options;
   train_options.seed = a.seed + 1000;
-  auto train_scene = DemoScene::Generate(train_options);
+  auto train_scene = sim::DemoScene::Generate(train_options);
   if (!train_scene.ok()) return Fail(train_scene.status());
-  LidarOptions lidar;
+  sim::LidarOptions lidar;
   lidar.azimuth_step_deg = 1.0;
   auto train_scans = train_scene->ScanAlong(3, 20.0, lidar);
   if (!train_scans.ok()) return Fail(train_scans.status());
@@ -352,7 +352,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
 // created. The same options build the offline map the server's map is compared with.
 int MakeOfflineMap(DemoRun& run) {
   run.options.resolution_m = run.args.resolution;
-  run.options.schema = DemoScene::Schema();
+  run.options.schema = sim::DemoScene::Schema();
   run.options.max_range_m = run.args.max_range;
   auto map = SemanticMap::Create(run.options);
   if (!map.ok()) return Fail(map.status());
@@ -363,12 +363,12 @@ int MakeOfflineMap(DemoRun& run) {
 // 1. Scene and scans (pure computation: bad --scans / --spacing fail here, before any output).
 int MakeScene(DemoRun& run) {
   const DemoArgs& a = run.args;
-  DemoSceneOptions so;
+  sim::DemoSceneOptions so;
   so.seed = a.seed;
-  auto scene = DemoScene::Generate(so);
+  auto scene = sim::DemoScene::Generate(so);
   if (!scene.ok()) return Fail(scene.status());
   run.scene.emplace(std::move(*scene));
-  LidarOptions lidar;
+  sim::LidarOptions lidar;
   const auto t0 = std::chrono::steady_clock::now();
   auto scans = run.scene->ScanAlong(a.scans, a.spacing, lidar);
   if (!scans.ok()) return Fail(scans.status());
@@ -470,9 +470,9 @@ int IngestSweeps(DemoRun& run) {
 // the air above the road, and every labelled occupied voxel against the scene's solids.
 int QueryMap(DemoRun& run) {
   ServerClient& client = *run.client;
-  const DemoScene& scene = *run.scene;
+  const sim::DemoScene& scene = *run.scene;
   const auto& layout = scene.layout();
-  const LabelSchema& schema = DemoScene::Schema();
+  const LabelSchema& schema = sim::DemoScene::Schema();
   auto cname = [&schema](int id) { return id >= 0 ? schema.at(id).name : std::string("none"); };
   struct Probe {
     std::string what;
@@ -629,9 +629,9 @@ int ClassifierStep(DemoRun& run) {
 // 9. The traversable region of the scene and a path through the API that avoids a forbidden
 // class. At the map's resolution the simulated LIDAR's rings leave the ground full of gaps, and
 // a ground robot cannot cross a column the map has never seen, so planning uses a second map:
-// a dense labelled survey of the scene's surfaces (DemoScene::SampleSurfaces, no sensor origin:
-// endpoints only, unknown space counts as free), ingested through IngestScan like any scan, and
-// the same survey integrated offline for the traversable extraction.
+// a dense labelled survey of the scene's surfaces (sim::DemoScene::SampleSurfaces, no sensor
+// origin: endpoints only, unknown space counts as free), ingested through IngestScan like any scan,
+// and the same survey integrated offline for the traversable extraction.
 int IngestSurvey(DemoRun& run) {
   const DemoArgs& a = run.args;
   ServerClient& client = *run.client;
@@ -736,11 +736,11 @@ int PlanAlongWalkway(DemoRun& run) {
   if (!s.ok()) return FailRpc(s, run.address);
   const planning::PlanResult r = convert::PlanResultFromProto(resp);
   std::vector<std::string> names;
-  for (const auto& c : DemoScene::Schema().classes()) names.push_back(c.name);
+  for (const auto& c : sim::DemoScene::Schema().classes()) names.push_back(c.name);
   size_t on_walkway = 0;
   for (const auto& p : r.waypoints) {
     auto truth = run.scene->SurfaceClassAt(p.x(), p.y());
-    if (truth && truth->cls == demo_class::kWalkway) ++on_walkway;
+    if (truth && truth->cls == sim::demo_class::kWalkway) ++on_walkway;
   }
   const std::string path_file = run.args.out + "/path.json";
   nlohmann::json jp = PlanResultToJson(r, names);

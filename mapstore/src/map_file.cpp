@@ -7,14 +7,12 @@
 #include <cstdio>
 #include <cstring>
 
-#include "byte_io.h"
 #include "options_codec.h"
+#include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
 namespace {
 
-using internal::ByteReader;
-using internal::ByteWriter;
 using internal::EncodedMapOptions;
 using internal::EncodeMapOptions;
 using internal::ReadMapOptions;

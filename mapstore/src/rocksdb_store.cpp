@@ -51,11 +51,30 @@
 #include <shared_mutex>
 #include <unordered_map>
 
-#include "byte_io.h"
 #include "journal_retention.h"
+#include "semmap/mapstore/byte_io.h"
+#include "store_internal.h"
 
 namespace semmap {
 namespace {
+
+using internal::DecodeMapProgressRecord;
+using internal::DecodeMapRecord;
+using internal::DecodeScanRecord;
+using internal::DecodeScanStateRecord;
+using internal::DecodeSeqRecord;
+using internal::DecodeTileRecord;
+using internal::EncodeMapProgressRecord;
+using internal::EncodeMapRecord;
+using internal::EncodeScanRecord;
+using internal::EncodeScanStateRecord;
+using internal::EncodeSeqRecord;
+using internal::EncodeTileRecord;
+using internal::IndexEntryBytes;
+using internal::MapProgress;
+using internal::ScanRecord;
+using internal::ScanRecordAppendedUnixMs;
+using internal::TileRecordBytes;
 
 // --- Keys --------------------------------------------------------------------------------------
 
@@ -359,7 +378,7 @@ class Catalog {
     size_t pos = sizeof(kCatalogMagic);
     while (pos < bytes.size()) {
       const size_t start = pos;
-      internal::ByteReader frame(std::string_view(bytes).substr(pos));
+      ByteReader frame(std::string_view(bytes).substr(pos));
       uint32_t len = 0, crc = 0;
       std::string_view body;
       if (!frame.U32(&len).ok() || !frame.Bytes(len, &body).ok() || !frame.U32(&crc).ok() ||
@@ -421,7 +440,7 @@ class Catalog {
  private:
   static std::string Record(uint8_t type, const std::string& map, uint64_t generation,
                             uint64_t seq = 0, const std::string& id = "") {
-    internal::ByteWriter body;
+    ByteWriter body;
     body.U8(type);
     body.Str(map);
     body.U64(generation);
@@ -429,7 +448,7 @@ class Catalog {
       body.U64(seq);
       body.Str(id);
     }
-    internal::ByteWriter frame;
+    ByteWriter frame;
     frame.U32(static_cast<uint32_t>(body.size()));
     frame.Bytes(body.data());
     frame.U32(Crc32(body.data()));
@@ -448,7 +467,7 @@ class Catalog {
 
   // False for a record that does not decode.
   static bool Apply(std::string_view body, std::map<std::string, CatalogMap>* maps) {
-    internal::ByteReader r(body);
+    ByteReader r(body);
     uint8_t type = 0;
     std::string map;
     uint64_t generation = 0;
@@ -542,7 +561,7 @@ constexpr uint8_t kLossRecordType = 'L';
 
 std::string EncodeLossRecord(uint64_t generation, const std::vector<LostScan>& lost,
                              const std::string& reason) {
-  internal::ByteWriter w;
+  ByteWriter w;
   w.U8(kLossRecordType);
   w.U8(1);
   w.U64(generation);
@@ -563,14 +582,14 @@ Status DecodeLossRecord(std::string_view bytes, uint64_t* generation, std::vecto
   if (bytes.size() < 4 + 2) {
     return Status::DataLoss("loss record truncated: " + std::to_string(bytes.size()) + " bytes");
   }
-  internal::ByteReader crc_reader(bytes.substr(bytes.size() - 4));
+  ByteReader crc_reader(bytes.substr(bytes.size() - 4));
   uint32_t stored = 0;
   SEMMAP_RETURN_IF_ERROR(crc_reader.U32(&stored));
   if (stored != Crc32(bytes.substr(0, bytes.size() - 4))) {
     return Status::DataLoss("loss record checksum mismatch over " + std::to_string(bytes.size()) +
                             " bytes");
   }
-  internal::ByteReader r(bytes.substr(0, bytes.size() - 4));
+  ByteReader r(bytes.substr(0, bytes.size() - 4));
   uint8_t type = 0, version = 0;
   uint32_t count = 0;
   SEMMAP_RETURN_IF_ERROR(r.U8(&type));
@@ -620,7 +639,7 @@ constexpr uint8_t kRetainedRecordType = 'R';
 constexpr uint8_t kObjectUsageRecordType = 'U';
 
 std::string EncodeTwoU64Record(uint8_t type, uint64_t a, uint64_t b) {
-  internal::ByteWriter w;
+  ByteWriter w;
   w.U8(type);
   w.U8(1);
   w.U64(a);
@@ -636,7 +655,7 @@ Status DecodeTwoU64Record(std::string_view bytes, uint8_t type, uint64_t* a, uin
   if (bytes.size() != 2 + 16 + 4) {
     return Status::DataLoss(what + " has " + std::to_string(bytes.size()) + " bytes, 22 expected");
   }
-  internal::ByteReader r(bytes);
+  ByteReader r(bytes);
   uint8_t got_type = 0, version = 0;
   uint32_t crc = 0;
   SEMMAP_RETURN_IF_ERROR(r.U8(&got_type));
@@ -1988,23 +2007,8 @@ Status RocksDbStore::SetScanState(const std::string& map, uint64_t seq, const Sc
 
 Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                                  const std::vector<ScanStateUpdate>& journal_updates) {
-  SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-  SEMMAP_RETURN_IF_ERROR(ValidateTileWrites(tiles));
-  std::set<uint64_t> seqs;
-  uint64_t max_integrated = 0;
-  for (const ScanStateUpdate& u : journal_updates) {
-    if (!seqs.insert(u.seq).second) {
-      return Status::InvalidArgument("scan " + std::to_string(u.seq) +
-                                     " appears twice in one commit");
-    }
-    if (u.state.status != ScanStatus::kIntegrated && u.state.status != ScanStatus::kFailed) {
-      return Status::InvalidArgument("a tile commit marks scans integrated or failed, not " +
-                                     std::string(ScanStatusName(u.state.status)) + " (scan " +
-                                     std::to_string(u.seq) + ")");
-    }
-    SEMMAP_RETURN_IF_ERROR(ValidateScanState(u.state));
-    if (u.state.status == ScanStatus::kIntegrated) max_integrated = std::max(max_integrated, u.seq);
-  }
+  SEMMAP_ASSIGN_OR_RETURN(const uint64_t max_integrated,
+                          internal::ValidateCommitTiles(map, tiles, journal_updates));
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
   if (tiles.empty() && journal_updates.empty()) return Status::Ok();
   SEMMAP_RETURN_IF_ERROR(ReadyToWrite());

@@ -236,8 +236,8 @@ inline std::vector<Scan> KittiScans(int n) {
 /// `n` scans of the demo street (class ids of the "demo" schema), `spacing_m` apart along its
 /// road.
 inline std::vector<Scan> DemoScans(int n, double azimuth_step_deg = 1.0, double spacing_m = 8.0) {
-  auto scene = DemoScene::Generate(DemoSceneOptions{});
-  LidarOptions lidar;
+  auto scene = sim::DemoScene::Generate(sim::DemoSceneOptions{});
+  sim::LidarOptions lidar;
   lidar.azimuth_step_deg = azimuth_step_deg;
   auto scans = scene->ScanAlong(n, spacing_m, lidar);
   EXPECT_TRUE(scans.ok()) << scans.status().ToString();

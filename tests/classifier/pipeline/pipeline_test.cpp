@@ -15,6 +15,7 @@
 
 #include "demo_samples.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/sim/demo_scene.h"
 
 namespace semmap::classifier {
@@ -58,7 +59,7 @@ double Accuracy(const std::vector<int>& truth, const std::vector<int>& pred) {
 }
 
 Classifier TrainedRf() {
-  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
   EXPECT_TRUE(c.ok()) << c.status().ToString();
   const Status st = c->Train({TrainScan()});
   EXPECT_TRUE(st.ok()) << st.ToString();
@@ -133,11 +134,12 @@ TEST(ClassifierConfigTest, BadValuesNameTheField) {
 
 TEST(ClassifierConfigTest, CoarseAndColumnFeaturesAddNamedColumns) {
   ClassifierConfig c = SmallConfig("unary.rf");
-  const size_t base = Classifier::Create(c, DemoScene::Schema())->FeatureNamesForNodes().size();
+  const size_t base =
+      Classifier::Create(c, sim::DemoScene::Schema())->FeatureNamesForNodes().size();
   c.coarse_voxels_m = {0.5f, 1.5f};
   c.coarse_knn_scales = {10, 20};
   c.column_cells_m = {1.0f};
-  auto cl = Classifier::Create(c, DemoScene::Schema());
+  auto cl = Classifier::Create(c, sim::DemoScene::Schema());
   ASSERT_TRUE(cl.ok()) << cl.status().ToString();
   const auto names = cl->FeatureNamesForNodes();
   // 2 voxel sizes x 2 scales x (8 eigen + 2 height) + 3 column values.
@@ -234,7 +236,7 @@ TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
     cfg.graph.kind = k.graph;
     cfg.graph.voxel.voxel_size_m = 1.0f;
     cfg.graph.radius_m = 1.0f;
-    auto c = Classifier::Create(cfg, DemoScene::Schema());
+    auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
     ASSERT_TRUE(c.ok()) << c.status().ToString();
     auto prepared = c->Prepare(small, true);
     ASSERT_TRUE(prepared.ok()) << prepared.status().ToString();
@@ -252,7 +254,7 @@ TEST(PipelineTest, GraphBackendsTrainAndMapNodesBackToPoints) {
 }
 
 TEST(PipelineTest, UntrainedAndUnlabelledInputsFailClearly) {
-  auto c = Classifier::Create(SmallConfig("unary.rf"), DemoScene::Schema());
+  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
   ASSERT_TRUE(c.ok());
   auto r = c->Classify(TestScan());
   ASSERT_FALSE(r.ok());
@@ -348,7 +350,7 @@ TEST(ModelFileTest, SaveReplacesTheFileAtomicallyAndDurablyThroughFileEnv) {
 TEST(ModelFileTest, GraphBackendRoundTrip) {
   const Scan small = DemoPoints(3, 0.6);
   ClassifierConfig cfg = SmallConfig("crf.lbp");
-  auto c = Classifier::Create(cfg, DemoScene::Schema());
+  auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
   ASSERT_TRUE(c.ok());
   ASSERT_TRUE(c->Train({small}).ok());
   auto bytes = c->SaveToBytes();
@@ -371,13 +373,7 @@ TEST(ModelFileTest, WrongSchemaIsRejected) {
   EXPECT_EQ(st.code(), StatusCode::kFailedPrecondition);
   EXPECT_NE(st.message().find("oakland5"), std::string::npos) << st.message();
   EXPECT_NE(st.message().find("demo"), std::string::npos) << st.message();
-  EXPECT_TRUE(CheckSameClasses(c.schema(), DemoScene::Schema()).ok());
-}
-
-// FNV-1a 64 with a given offset basis.
-uint64_t Fnv1a(const std::string& bytes, uint64_t basis) {
-  for (unsigned char c : bytes) basis = (basis ^ c) * 1099511628211ull;
-  return basis;
+  EXPECT_TRUE(CheckSameClasses(c.schema(), sim::DemoScene::Schema()).ok());
 }
 
 TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
@@ -398,12 +394,12 @@ TEST(ModelFileTest, ChecksumIsStandardFnv1aAndVersionOneFilesStillLoad) {
   uint64_t stored = 0;
   for (int i = 7; i >= 0; --i)
     stored = (stored << 8) | static_cast<unsigned char>(b[at + length + 1 + i]);
-  EXPECT_EQ(stored, Fnv1a(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
+  EXPECT_EQ(stored, Fnv1a64(payload, 14695981039346656037ull)) << "FNV-1a's standard offset basis";
   // A version-1 file (checksum with the old basis, 1469598103934665603) loads; with the new
   // basis at version 1 it is corrupt.
   std::string v1 = b;
   v1[6] = 0x01;
-  const uint64_t old_sum = Fnv1a(payload, 1469598103934665603ull);
+  const uint64_t old_sum = Fnv1a64(payload, 1469598103934665603ull);
   for (int i = 0; i < 8; ++i)
     v1[at + length + 1 + i] = static_cast<char>((old_sum >> (8 * i)) & 0xFF);
   EXPECT_TRUE(Classifier::LoadFromBytes(v1, "v1.model").ok());
