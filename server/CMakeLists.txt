@@ -12,6 +12,7 @@ add_library(semmap_server
   src/plan_service.cpp
   src/model_store.cpp
   src/classify_service.cpp
+  src/labeling.cpp
   src/retry_after.cpp
   src/admission.cpp
   src/server_params.cpp

@@ -53,6 +53,8 @@ PARTS = {
     "server/src/map_registry.cpp": "server/src[registry]",
     "server/src/model_store.h": "server/src[registry]",
     "server/src/model_store.cpp": "server/src[registry]",
+    "server/src/labeling.h": "server/src[registry]",
+    "server/src/labeling.cpp": "server/src[registry]",
     "server/src/writer_first_mutex.h": "server/src[registry]",
     "clients/sim/include/": "semmap_sim",
     "clients/sim/src/": "clients/sim/src",
@@ -170,9 +172,6 @@ EXCEPTIONS = [
      "issue 15 item 2 (one public conversion library; the CLI no longer sees server/src)"),
     ("clients/cli/online_commands.cpp", "server_flags.h",
      "issue 15 item 2 (the CLI no longer sees server/src; CLI11 private to what parses flags)"),
-    ("server/src/map_registry.cpp", "classify_service.h",
-     "named in issue 15's description (the ingest worker includes an RPC handler's header for "
-     "LabelWithModel); none of its items removes it yet"),
 ]
 
 INCLUDE_RE = re.compile(r'^\s*#\s*include\s*(?:"([^"]+)"|<(semmap/[^>]+)>)')

@@ -1,6 +1,6 @@
-// Classification in the server: labelling the unlabelled scans of a map with its model before
-// they are fused (the ingest pipeline), the ClassifyScan RPC (classify, fuse nothing), and the
-// model upload stream.
+// The classification RPCs of the server: ClassifyScan (classify, fuse nothing) and the model
+// upload stream. Labelling a scan with a model (also what the ingest pipeline does to the
+// unlabelled scans of a map before they are fused) is in labeling.h.
 #pragma once
 
 #include <grpcpp/grpcpp.h>
@@ -11,6 +11,7 @@
 #include <string>
 
 #include "admission.h"
+#include "labeling.h"
 #include "model_store.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/scan.h"
@@ -19,16 +20,6 @@
 namespace semmap::server {
 
 namespace v1 = ::semmap::v1;
-
-/// True when `scan` carries no labels of any kind (a map with a model classifies it).
-bool NeedsClassification(const Scan& scan);
-
-/// `scan` with the class distributions of `model` as its per-point label probabilities (the
-/// schema's classes, in order), ready to be fused. Deterministic: the same scan and model give
-/// the same bytes.
-StatusOr<Scan> LabelScan(const classifier::Classifier& model, const Scan& scan);
-/// The same with the model loaded from `models`.
-StatusOr<Scan> LabelWithModel(ModelStore* models, const std::string& model, const Scan& scan);
 
 struct ClassifyLimits {
   size_t max_points_per_block = 1 << 18;

@@ -5,7 +5,7 @@
 #include <algorithm>
 #include <chrono>
 
-#include "classify_service.h"
+#include "labeling.h"
 
 namespace semmap::server {
 namespace {
