@@ -762,43 +762,91 @@ std::vector<int> MortonOrder(const Matrix& features) {
 PermutohedralLattice::PermutohedralLattice(const Matrix& features)
     : PermutohedralLattice(features, MortonOrder(features)) {}
 
+// What the steps of the constructor share: the simplex of every point, the hashes of its
+// vertex keys, the two vertex tables and the blur links. Freed when the constructor returns.
+struct PermutohedralLattice::Build {
+  Build(int dims, size_t points)
+      : d(dims),
+        d1(dims + 1),
+        n(points),
+        entries(points * (dims + 1)),
+        steps(dims),
+        tables{VertexTable(dims, points / 2 + 1), VertexTable(dims, points / 2 + 1)} {}
+
+  const int d, d1;
+  const size_t n, entries;
+  std::array<float, kMaxDim> scale{};  // of the elevated coordinates (Adams et al.)
+  const LinearSteps steps;
+  // Step 1, per point p (point order): the remainder-0 point (d ints) and the ranks of the
+  // simplex, the lattice direction of each simplex edge, the hashes of the d+1 vertex keys.
+  LargeArray<int> greedy;
+  LargeArray<uint8_t> rank_of, edge_dir;
+  // 1 where a point's simplex is the previous point's (in the same part): its vertex ids are then
+  // the previous point's (step 2 copies them).
+  LargeArray<uint8_t> same_as_prev;
+  LargeArray<uint64_t> hash;
+  // The entries of each half of the keys, bucketed per part of the points (see step 1).
+  LargeArray<uint32_t> bucket;
+  size_t region[3] = {}, split[2] = {};
+  // Step 2: one table per half of the keys; half 0's vertices come first (m0 of them).
+  VertexTable tables[2];
+  int m0 = 0;
+  // Step 3, per direction j and vertex v (j * m + v): the successor (m: none) and whether v has a
+  // predecessor; per vertex and direction (v * (d+1) + j): whether a simplex edge gave the link.
+  LargeArray<int> next;
+  LargeArray<uint8_t> has_prev, linked;
+};
+
 PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<int> order)
     : order_(std::move(order)) {
   n_ = static_cast<int>(features.rows());
   d_ = static_cast<int>(features.cols());
   if (order_.size() != static_cast<size_t>(n_))
     throw std::invalid_argument("PermutohedralLattice: order must have one entry per point");
-  const int d = d_, d1 = d + 1;
-  const size_t n = static_cast<size_t>(n_), entries = n * d1;
-  std::array<float, kMaxDim> scale{};
-  const float inv_std = std::sqrt(2.0f / 3.0f) * d1;
-  for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
-  point_vertex_.Reset(entries);
-  point_weight_.Reset(entries);
+  Build build(d_, static_cast<size_t>(n_));
+  if (build.entries >= (size_t{1} << 32))
+    throw std::length_error("PermutohedralLattice: more than 2^32 point-vertex entries");
+  FindSimplices(features, &build);
+  AssignVertexIds(&build);
+  LinkSimplexEdges(&build);
+  LookUpSuccessors(&build);
+  WalkChains(build);
+}
+
+void PermutohedralLattice::FindSimplices(const Matrix& features, Build* build) {
   // 1. Per point (in parallel): the enclosing simplex (Adams et al.; the same arithmetic as the
   // reference), kept as the remainder-0 point `greedy` and the ranks (vertex r's key is
   // greedy + r, minus d+1 where rank > d - r), the barycentric weights, the hash of every vertex
   // key, and the lattice direction of every simplex edge r -> r+1 (mod d+1).
-  LargeArray<int> greedy(n * d);
-  LargeArray<uint8_t> rank_of(entries), edge_dir(entries);
-  // 1 where a point's simplex is the previous point's (in the same part): its vertex ids are then
-  // the previous point's (step 2 copies them).
-  LargeArray<uint8_t> same_as_prev(n);
-  LargeArray<uint64_t> hash(entries);
+  const int d = build->d, d1 = build->d1;
+  const size_t n = build->n, entries = build->entries;
+  std::array<float, kMaxDim>& scale = build->scale;
+  const float inv_std = std::sqrt(2.0f / 3.0f) * d1;
+  for (int i = 0; i < d; ++i) scale[i] = inv_std / std::sqrt(static_cast<float>((i + 1) * (i + 2)));
+  point_vertex_.Reset(entries);
+  point_weight_.Reset(entries);
+  LargeArray<int>& greedy = build->greedy;
+  LargeArray<uint8_t>& rank_of = build->rank_of;
+  LargeArray<uint8_t>& edge_dir = build->edge_dir;
+  LargeArray<uint8_t>& same_as_prev = build->same_as_prev;
+  LargeArray<uint64_t>& hash = build->hash;
+  LargeArray<uint32_t>& bucket = build->bucket;
+  greedy.Reset(n * d);
+  rank_of.Reset(entries);
+  edge_dir.Reset(entries);
+  same_as_prev.Reset(n);
+  hash.Reset(entries);
   // The entries of each half of the keys, bucketed per part of the points as they are hashed:
   // part q's region of `bucket` (entries [q n/2 (d+1), ...) for two parts) holds its half-0
   // entries from the front and its half-1 entries from the back, both in point order read
   // outwards from its `split`, so step 2 visits only its own half without a branch per entry.
-  if (entries >= (size_t{1} << 32))
-    throw std::length_error("PermutohedralLattice: more than 2^32 point-vertex entries");
-  LargeArray<uint32_t> bucket(entries);
-  size_t region[3] = {0, entries, entries}, split[2] = {0, entries};
-  auto key_of = [&](size_t p, int r, int* key) {
-    const int* g = &greedy[p * d];
-    const uint8_t* rk = &rank_of[p * d1];
-    for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
-  };
-  const LinearSteps steps(d);
+  bucket.Reset(entries);
+  size_t* region = build->region;
+  size_t* split = build->split;
+  region[0] = 0;
+  region[1] = region[2] = split[1] = entries;
+  split[0] = 0;
+  const LinearSteps& steps = build->steps;
   // The simplices of blocks of 8 points on AVX2 lanes (half the time of this step one by one)
   // when the CPU has them and the rows' offsets fit the gathers' 32-bit indices.
   const bool avx2 = CpuHasAvx2Fma() && n * d < (size_t{1} << 31);
@@ -854,11 +902,26 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
         split[part] = lo;
       },
       4096);
+}
+
+void PermutohedralLattice::AssignVertexIds(Build* build) {
+  const int d = build->d, d1 = build->d1;
+  const LargeArray<int>& greedy = build->greedy;
+  const LargeArray<uint8_t>& rank_of = build->rank_of;
+  const LargeArray<uint8_t>& same_as_prev = build->same_as_prev;
+  const LargeArray<uint64_t>& hash = build->hash;
+  const LargeArray<uint32_t>& bucket = build->bucket;
+  const size_t* region = build->region;
+  const size_t* split = build->split;
+  VertexTable(&tables)[2] = build->tables;
   // 2. Vertex ids: each half of the keys (by hash) gets its own table and thread; within a half,
   // ids follow the first occurrence in point order. A key met a few points before (most are, in
   // Morton order) is found in a small direct-mapped cache of recent vertices without a probe.
-  const size_t expected = n / 2 + 1;
-  VertexTable tables[2] = {VertexTable(d, expected), VertexTable(d, expected)};
+  auto key_of = [&](size_t p, int r, int* key) {
+    const int* g = &greedy[p * d];
+    const uint8_t* rk = &rank_of[p * d1];
+    for (int i = 0; i < d; ++i) key[i] = g[i] + (rk[i] <= d - r ? r : r - d1);
+  };
   // p = k / (d+1) by the high half of a 128-bit multiply (exact for k < 2^64 / (d+1)).
   const uint64_t magic = ~uint64_t{0} / d1 + 1;
   auto assign = [&](int half) {
@@ -914,18 +977,30 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
     assign(0);
     worker.join();
   }
-  const int m0 = tables[0].size();
-  m_ = m0 + tables[1].size();
+  build->m0 = tables[0].size();
+  m_ = build->m0 + tables[1].size();
+}
+
+void PermutohedralLattice::LinkSimplexEdges(Build* build) {
+  const int d = build->d, d1 = build->d1;
+  const size_t n = build->n, entries = build->entries;
+  const LargeArray<uint8_t>& edge_dir = build->edge_dir;
+  const LargeArray<uint8_t>& same_as_prev = build->same_as_prev;
+  const LargeArray<uint64_t>& hash = build->hash;
+  const int m0 = build->m0;
+  LargeArray<int>& next = build->next;
+  LargeArray<uint8_t>& has_prev = build->has_prev;
+  LargeArray<uint8_t>& linked = build->linked;
   // 3. Global ids (half 1 after half 0), and the blur links that simplex edges give: vertex
   // r+1 = vertex r - u_j (j = edge_dir), and vertex 0 = vertex d - u_j, so the successor
   // (key - u_j) of r along j is r+1 and r+1 has a predecessor (key + u_j). Only successors are
   // stored (m_: none, until found); predecessors are flags. A point whose simplex is the
   // previous point's (common in Morton order) adds nothing new.
-  LargeArray<int> next(static_cast<size_t>(d1) * m_);
-  LargeArray<uint8_t> has_prev(static_cast<size_t>(d1) * m_);
+  next.Reset(static_cast<size_t>(d1) * m_);
+  has_prev.Reset(static_cast<size_t>(d1) * m_);
   // Which successors the simplex edges gave, by vertex (d+1 bytes each): step 4 reads them in
   // one stream (reading `next`'s d+1 direction rows instead, the step took 1.4x as long).
-  LargeArray<uint8_t> linked(static_cast<size_t>(d1) * m_);
+  linked.Reset(static_cast<size_t>(d1) * m_);
   ParallelFor(
       static_cast<long long>(entries),
       [&](long long begin, long long end, int) {
@@ -962,6 +1037,16 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   } else {
     edges(0, n);
   }
+}
+
+void PermutohedralLattice::LookUpSuccessors(Build* build) {
+  const int d = build->d, d1 = build->d1;
+  const LinearSteps& steps = build->steps;
+  const VertexTable(&tables)[2] = build->tables;
+  const int m0 = build->m0;
+  LargeArray<int>& next = build->next;
+  LargeArray<uint8_t>& has_prev = build->has_prev;
+  const LargeArray<uint8_t>& linked = build->linked;
   // 4. The remaining successors key - u_j = key + 1 - (d+1) e_j by hash lookup (read-only
   // tables; the two halves of the vertices on two threads); absent ones stay m_.
   auto vertex_key = [&](int v) { return v < m0 ? tables[0].key(v) : tables[1].key(v - m0); };
@@ -1038,6 +1123,12 @@ PermutohedralLattice::PermutohedralLattice(const Matrix& features, std::vector<i
   } else {
     lookups(0, m_);
   }
+}
+
+void PermutohedralLattice::WalkChains(const Build& build) {
+  const int d1 = build.d1;
+  const LargeArray<int>& next = build.next;
+  const LargeArray<uint8_t>& has_prev = build.has_prev;
   // 5. The chains: per direction, the lattice lines of two or more vertices, each from its vertex
   // without a predecessor along the successors (all predecessor flags are set by now: the
   // simplex edges' in step 3, the looked-up successors' in step 4). Each thread walks the chains

@@ -73,6 +73,20 @@ class PermutohedralLattice {
   int num_vertices() const { return m_; }
 
  private:
+  // The constructor's steps and what they share (permutohedral.cpp).
+  struct Build;
+  // 1. Per point (in parallel): the enclosing simplex, its barycentric weights, the hashes of
+  // its vertex keys and the direction of each simplex edge; the entries bucketed by key half.
+  void FindSimplices(const Matrix& features, Build* build);
+  // 2. Vertex ids: each half of the keys its own table and thread (sets m_).
+  void AssignVertexIds(Build* build);
+  // 3. Global ids and the blur links the simplex edges give.
+  void LinkSimplexEdges(Build* build);
+  // 4. The remaining blur successors by hash lookup.
+  void LookUpSuccessors(Build* build);
+  // 5. The blur chains of every direction (chains_, chain_begin_).
+  void WalkChains(const Build& build);
+
   // Splats and blurs channels [c0, c0 + cw) of the rows at `in` (lattice order when `ordered`)
   // with the buffers of `part`; returns the blurred vertex values (4 ceil(cw / 4) floats per
   // vertex).
