@@ -292,10 +292,114 @@ Status ApplySets(const std::vector<std::string>& sets, cls::ClassifierConfig* co
 
 // ---- train -------------------------------------------------------------------------------
 
+// One backend parameter given as a flag, applied once the backend is known.
+struct BackendParamArg {
+  std::string param;  // the declared name
+  std::string flag;   // as typed, for messages
+  std::string text;
+  bool deprecated = false;  // given under a deprecated name (--trees)
+};
+
+// A flag for every parameter the registered backends declare (--forest-trees, --crf-form, ...),
+// with the declaration's doc, choices or range and the backends that have it as its help; a
+// parameter several backends declare (the forest's) is one flag. Deprecated names (--trees) stay
+// flags that work and say so on stderr. Values are recorded in `out`, in order.
+void AddBackendParamFlags(CLI::App* app, std::vector<BackendParamArg>* out) {
+  std::vector<std::pair<cls::BackendParamInfo, std::string>> params;  // with the backends' names
+  for (const auto& e : cls::BuiltinBackends().entries()) {
+    for (cls::BackendParamInfo& p : e.defaults.Describe()) {
+      auto it = std::find_if(params.begin(), params.end(),
+                             [&p](const auto& q) { return q.first.name == p.name; });
+      if (it == params.end()) {
+        params.emplace_back(std::move(p), e.name);
+      } else {
+        it->second += ", " + e.name;
+      }
+    }
+  }
+  using Type = cls::BackendParamInfo::Type;
+  for (const auto& [p, backends] : params) {
+    std::string help = p.doc, type;
+    for (const std::string& c : p.choices) type += (type.empty() ? "" : "|") + c;
+    if (p.type == Type::kEnum) help += " (" + type + ")";
+    const std::string range = p.range.Text();
+    if (!range.empty()) help += " (" + range + ")";
+    help += " [" + backends + "]";
+    if (p.type == Type::kInt) type = "INT";
+    if (p.type == Type::kDouble) type = "NUMBER";
+    if (p.type == Type::kString) type = "TEXT";
+    const std::string flag = "--" + p.flag_name();
+    const std::string name = p.name;
+    CLI::Option* own = nullptr;
+    if (p.type == Type::kBool) {
+      own = app->add_flag_function(
+          flag + ",!--no-" + p.flag_name(),
+          [out, name, flag](std::int64_t count) {
+            out->push_back({name, flag, count > 0 ? "true" : "false"});
+          },
+          help);
+    } else {
+      own = app->add_option_function<std::string>(
+                   flag,
+                   [out, name, flag](const std::string& text) {
+                     out->push_back({name, flag, text});
+                   },
+                   help)
+                ->type_name(type);
+    }
+    own->group("Backend parameters");
+    for (const ParamAlias& alias : p.aliases) {
+      if ((alias.where & ParamAlias::kFlag) == 0) continue;
+      const std::string old_flag = "--" + alias.flag_name();
+      const std::string note = "warning: " + old_flag + " is deprecated, use " + flag + "\n";
+      app->add_option_function<std::string>(
+             old_flag,
+             [out, name, old_flag, note](const std::string& text) {
+               std::cerr << note;
+               out->push_back({name, old_flag, text, true});
+             },
+             "Deprecated: use " + flag)
+          ->type_name(type)
+          ->group("Deprecated")
+          ->excludes(own);
+    }
+  }
+}
+
+// Applies the backend parameters given as flags to the config's backend. INVALID_ARGUMENT naming
+// the flag for a parameter the backend does not declare or a bad value. A deprecated flag of a
+// parameter the backend does not have is ignored with a note, as it always was (--trees with
+// unary.logistic).
+Status ApplyBackendParams(const std::vector<BackendParamArg>& args, cls::ClassifierConfig* config) {
+  for (const BackendParamArg& a : args) {
+    if (!config->options.Has(a.param) && a.deprecated) {
+      std::cerr << "warning: " << a.flag << " ignored: backend " << config->backend
+                << " has no parameter " << a.param << "\n";
+      continue;
+    }
+    if (!config->options.Has(a.param)) {
+      std::string known;
+      for (const auto& p : config->options.Describe())
+        known += (known.empty() ? "" : ", ") + p.name;
+      return Status::InvalidArgument(a.flag + ": backend " + config->backend +
+                                     " has no parameter " + a.param +
+                                     " (its parameters: " + (known.empty() ? "none" : known) + ")");
+    }
+    const Status s = config->options.Set(a.param, a.text);
+    if (!s.ok()) {
+      // The messages of a parameter start with its name: name the flag as typed instead.
+      std::string m = s.message();
+      if (m.rfind(a.param, 0) == 0) m = a.flag + m.substr(a.param.size());
+      return Status(s.code(), m);
+    }
+  }
+  return Status::Ok();
+}
+
 struct TrainArgs {
   std::string backend, labels, out, graph, config_file, format = "auto", cache, pose;
   std::vector<std::string> validate, files, set;
-  int trees = -1;
+  std::vector<BackendParamArg> params;  // --forest-trees, --crf-form, ... in the order given
   int threads = -1;
   double voxel = -1;
   double subsample = 1.0;
@@ -337,7 +441,7 @@ int RunTrain(const TrainArgs& a) {
   if (!a.set.empty()) {
     if (Status st = ApplySets(a.set, &*config); !st.ok()) return Fail(st);
   }
-  if (a.trees > 0) config->options.forest_trees = a.trees;
+  if (Status st = ApplyBackendParams(a.params, &*config); !st.ok()) return Fail(st);
   if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
   if (a.threads > 0) config->threads = a.threads;
   auto classifier = cls::Classifier::Create(*config, *schema);
@@ -623,8 +727,11 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
   {
     auto a = std::make_shared<TrainArgs>();
     CLI::App* t = app.add_subcommand("train", "Train a point classifier on labelled files");
-    t->add_option("--backend", a->backend,
-                  "crf.lbp, crf.dense, mrf.greedy, unary.rf or unary.logistic");
+    std::string backends;
+    for (const std::string& n : cls::BuiltinBackends().Names()) {
+      backends += (backends.empty() ? "" : ", ") + n;
+    }
+    t->add_option("--backend", a->backend, "Inference backend: " + backends);
     t->add_option("--labels", a->labels, "Label schema (built-in name or file)")->required();
     t->add_option("--out", a->out, "Model file to write")->required();
     t->add_option("--validate", a->validate, "Labelled files scored after training");
@@ -632,7 +739,6 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
                   "Override the graph: none, knn, radius, voxel, "
                   "supervoxel, segments");
     t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
-    t->add_option("--trees", a->trees, "Random-forest trees");
     t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
     t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
     t->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
@@ -653,6 +759,7 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     t->add_option("--cache", a->cache,
                   "Directory caching each file's features and graph (reused when only the "
                   "backend options change)");
+    AddBackendParamFlags(t, &a->params);
     t->add_option("files", a->files, "Labelled training files")->required();
     t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
   }

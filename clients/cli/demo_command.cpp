@@ -22,12 +22,12 @@
 #include "plan_output.h"
 #include "plan_service.h"
 #include "semmap/classifier/pipeline.h"
-#include "semmap/sim/demo_scene.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/server/server.h"
+#include "semmap/sim/demo_scene.h"
 #include "server_client.h"
 
 namespace semmap::cli {
@@ -128,7 +128,9 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   const std::vector<Scan>& scans = *sweeps;
   auto config = classifier::DefaultClassifierConfig("unary.rf");
   if (!config.ok()) return Fail(config.status());
-  config->options.forest_trees = 10;
+  constexpr int kTrees = 10;
+  if (Status s = config->options.Set("forest_trees", std::to_string(kTrees)); !s.ok())
+    return Fail(s);
   auto model = classifier::Classifier::Create(*config, schema);
   if (!model.ok()) return Fail(model.status());
   if (Status s = model->Train(*train_scans); !s.ok()) return Fail(s);
@@ -136,7 +138,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   if (!bytes.ok()) return Fail(bytes.status());
   size_t train_points = 0;
   for (const Scan& s : *train_scans) train_points += s.size();
-  say("[classifier] unary.rf (" + std::to_string(config->options.forest_trees) +
+  say("[classifier] unary.rf (" + std::to_string(kTrees) +
       " trees) trained on another street (seed " + std::to_string(train_options.seed) + ", " +
       std::to_string(train_points) + " labelled points) in " + fmt(Seconds(t0), 1) + " s");
 
@@ -285,7 +287,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
       fmt(point_acc, 1) + " %");
   (*out)["model"] = {{"name", model_name},
                      {"backend", uploaded.backend()},
-                     {"trees", config->options.forest_trees},
+                     {"trees", kTrees},
                      {"train_seed", train_options.seed},
                      {"train_points", train_points},
                      {"bytes", uploaded.size_bytes()}};

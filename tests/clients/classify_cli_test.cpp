@@ -11,6 +11,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <set>
 #include <sstream>
 #include <string>
@@ -125,6 +126,43 @@ TEST_F(ClassifyCliTest, CacheReusesPreparedScenesAndSetOverridesTheConfig) {
   bad = Run(
       {"eval", "--model", "m1.smdl", "--labels", "demo", "--set", "backend=crf.dense", "test.xyz"});
   EXPECT_EQ(bad.exit_code, 2) << bad.err;
+}
+
+// Every parameter a backend declares is a flag of `semmap train`: its value reaches the model
+// (the old --trees is the same flag and says it is deprecated), a value outside the declared
+// range or a parameter the backend does not have exits 2 naming the flag.
+TEST_F(ClassifyCliTest, BackendParameterFlagsComeFromTheDeclarations) {
+  auto train = [this](const std::vector<std::string>& flags, const std::string& out) {
+    std::vector<std::string> args = {"train", "--backend", "unary.rf", "--labels",
+                                     "demo",  "--out",     out};
+    args.insert(args.end(), flags.begin(), flags.end());
+    args.push_back("train.xyz");
+    return Run(args);
+  };
+  auto bytes = [this](const std::string& name) {
+    std::ifstream in(Path(name), std::ios::binary);
+    return std::string(std::istreambuf_iterator<char>(in), {});
+  };
+  RunResult r = train({"--forest-trees", "3", "--forest-depth", "6"}, "a.smdl");
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  r = train({"--trees", "3", "--forest-depth", "6"}, "b.smdl");
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_NE(r.err.find("--trees is deprecated, use --forest-trees"), std::string::npos) << r.err;
+  r = train({"--forest-trees", "4", "--forest-depth", "6"}, "c.smdl");
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_EQ(bytes("a.smdl"), bytes("b.smdl"));
+  EXPECT_NE(bytes("a.smdl"), bytes("c.smdl"));
+
+  r = train({"--forest-trees", "0"}, "d.smdl");
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_NE(r.err.find("--forest-trees must be in [1, 1000] (got 0)"), std::string::npos) << r.err;
+  r = train({"--crf-form", "potts"}, "d.smdl");
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_NE(r.err.find("--crf-form: backend unary.rf has no parameter crf_form"), std::string::npos)
+      << r.err;
+  r = Run({"train", "--help"});
+  EXPECT_NE(r.out.find("--mrf-neighbourhood-weight"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("Trees of the random forest (in [1, 1000])"), std::string::npos) << r.out;
 }
 
 TEST_F(ClassifyCliTest, SubsampleScoresASeededFraction) {

@@ -15,10 +15,12 @@ namespace semmap::fuzz {
 inline std::string TinyModelBytes(const std::string& backend) {
   auto config = classifier::DefaultClassifierConfig(backend);
   Check(config.ok(), "a built-in backend has a default config");
-  config->options.forest_trees = 2;
-  config->options.forest_depth = 3;
-  config->options.lbp_iterations = 2;
-  config->options.mean_field_iterations = 1;
+  for (const auto& [name, value] : {std::pair<const char*, const char*>{"forest_trees", "2"},
+                                    {"forest_depth", "3"},
+                                    {"lbp_iterations", "2"},
+                                    {"mean_field_iterations", "1"}}) {
+    if (config->options.Has(name)) Check(config->options.Set(name, value).ok(), name);
+  }
   config->threads = 1;
   config->features.threads = 1;
   auto schema = LabelSchema::Builtin("ground");

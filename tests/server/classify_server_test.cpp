@@ -61,8 +61,8 @@ const std::string& ModelBytes() {
   static const std::string bytes = [] {
     auto config = classifier::DefaultClassifierConfig("unary.rf");
     EXPECT_TRUE(config.ok());
-    config->options.forest_trees = 4;
-    config->options.forest_depth = 10;
+    EXPECT_TRUE(config->options.Set("forest_trees", "4").ok());
+    EXPECT_TRUE(config->options.Set("forest_depth", "10").ok());
     auto c = Classifier::Create(*config, DemoScene::Schema());
     EXPECT_TRUE(c.ok()) << c.status().ToString();
     Status trained = c->Train(StreetScans(7, 2));

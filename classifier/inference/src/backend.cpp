@@ -10,22 +10,48 @@
 
 namespace semmap::classifier {
 
-Status BackendRegistry::Register(std::string name, std::string description, Factory factory) {
+Status BackendRegistry::Add(Entry entry) {
   for (const auto& e : entries_)
-    if (e.name == name)
-      return Status::AlreadyExists("backend '" + name + "' is already registered");
-  if (!factory) return Status::InvalidArgument("backend '" + name + "': empty factory");
-  entries_.push_back({std::move(name), std::move(description), std::move(factory)});
+    if (e.name == entry.name)
+      return Status::AlreadyExists("backend '" + entry.name + "' is already registered");
+  if (!entry.factory) return Status::InvalidArgument("backend '" + entry.name + "': empty factory");
+  entries_.push_back(std::move(entry));
   return Status::Ok();
 }
 
-StatusOr<std::unique_ptr<Backend>> BackendRegistry::Make(const std::string& name) const {
+Status BackendRegistry::Register(std::string name, std::string description,
+                                 std::function<std::unique_ptr<Backend>()> make) {
+  if (!make) return Status::InvalidArgument("backend '" + name + "': empty factory");
+  return Add({std::move(name), std::move(description), BackendParams(),
+              [make = std::move(make)](const BackendParams&) { return make(); }});
+}
+
+StatusOr<const BackendRegistry::Entry*> BackendRegistry::Find(const std::string& name) const {
   for (const auto& e : entries_)
-    if (e.name == name) return e.factory();
+    if (e.name == name) return &e;
   std::string known;
   for (const auto& e : entries_) known += (known.empty() ? "" : ", ") + e.name;
   return Status::NotFound("unknown inference backend '" + name +
                           "'; known backends: " + (known.empty() ? "(none)" : known));
+}
+
+StatusOr<std::unique_ptr<Backend>> BackendRegistry::Make(const std::string& name) const {
+  SEMMAP_ASSIGN_OR_RETURN(const Entry* e, Find(name));
+  return e->factory(e->defaults);
+}
+
+StatusOr<std::unique_ptr<Backend>> BackendRegistry::Make(const std::string& name,
+                                                         const BackendParams& params) const {
+  SEMMAP_ASSIGN_OR_RETURN(const Entry* e, Find(name));
+  if (params.declaration() != e->defaults.declaration())
+    return Status::InvalidArgument("the parameters given are not those of backend '" + name + "'");
+  SEMMAP_RETURN_IF_ERROR(params.Validate());
+  return e->factory(params);
+}
+
+StatusOr<BackendParams> BackendRegistry::Params(const std::string& name) const {
+  SEMMAP_ASSIGN_OR_RETURN(const Entry* e, Find(name));
+  return e->defaults;
 }
 
 std::vector<std::string> BackendRegistry::Names() const {
@@ -35,22 +61,32 @@ std::vector<std::string> BackendRegistry::Names() const {
 }
 
 void RegisterBuiltinBackends(BackendRegistry& registry) {
+  // One line a backend: its name, what it is, its declared parameters and its factory.
   (void)registry.Register("crf.lbp",
                           "pairwise CRF, residual loopy belief propagation, pseudo-likelihood "
                           "L-BFGS or SGD-on-LBP training",
-                          [] { return MakePairwiseCrf(); });
+                          CrfLbpParamSet(), [](const CrfLbpOptions& o) {
+                            return MakePairwiseCrf(ToPairwiseCrfParams(o));
+                          });
   (void)registry.Register("crf.dense",
                           "fully connected CRF (smoothness + appearance kernels), permutohedral "
                           "mean field, learned compatibility",
-                          [] { return MakeDenseCrf(); });
+                          DenseCrfParamSet(), [](const DenseCrfOptions& o) {
+                            return MakeDenseCrf(ToDenseCrfParams(o));
+                          });
   (void)registry.Register("mrf.greedy",
                           "random-forest vertex and Naive-Bayes neighbourhood potentials, greedy "
                           "hill climbing",
-                          [] { return MakeMrfGreedy(); });
-  (void)registry.Register("unary.rf", "random forest alone (OpenCV RTrees, class weighted)",
-                          [] { return MakeUnaryRandomForestBackend(); });
-  (void)registry.Register("unary.logistic", "multinomial logistic regression alone (L-BFGS)",
-                          [] { return MakeUnaryLogisticBackend(); });
+                          MrfGreedyParamSet(),
+                          [](const MrfGreedyOptions& o) -> std::unique_ptr<Backend> {
+                            return MakeMrfGreedy(ToMrfGreedyParams(o));
+                          });
+  (void)registry.Register(
+      "unary.rf", "random forest alone (OpenCV RTrees, class weighted)", UnaryRfParamSet(),
+      [](const ForestOptions& o) { return MakeUnaryRandomForestBackend(ToRandomForestParams(o)); });
+  (void)registry.Register(
+      "unary.logistic", "multinomial logistic regression alone (L-BFGS)", UnaryLogisticParamSet(),
+      [](const UnaryLogisticOptions& o) { return MakeUnaryLogisticBackend(ToLogisticParams(o)); });
 }
 
 const BackendRegistry& BuiltinBackends() {
@@ -64,6 +100,11 @@ const BackendRegistry& BuiltinBackends() {
 
 StatusOr<std::unique_ptr<Backend>> MakeBackend(const std::string& name) {
   return BuiltinBackends().Make(name);
+}
+
+StatusOr<std::unique_ptr<Backend>> MakeBackend(const std::string& name,
+                                               const BackendParams& params) {
+  return BuiltinBackends().Make(name, params);
 }
 
 namespace {

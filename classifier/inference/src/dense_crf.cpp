@@ -982,4 +982,34 @@ std::unique_ptr<Backend> MakeDenseCrf(const DenseCrfParams& params) {
   return std::make_unique<DenseCrf>(params);
 }
 
+const ParamSet<DenseCrfOptions>& DenseCrfParamSet() {
+  static const ParamSet<DenseCrfOptions>* params = [] {
+    using O = DenseCrfOptions;
+    auto* p = new ParamSet<O>();
+    p->Add("mean_field_iterations", &O::mean_field_iterations, "Mean-field iterations",
+           ParamRange::Between(0, 100))
+        .Add("dense_learn", &O::dense_learn,
+             "Learn the kernel weights and the appearance compatibility from the training data")
+        .Add("dense_forest_stride", &O::dense_forest_stride,
+             "Every k-th labelled node trains the forest (1: every node)", ParamRange::AtLeast(1))
+        .Add("dense_normals", &O::dense_normals,
+             "Smoothness kernel over position and normal (false: position only)");
+    DeclareLearnClassWeightParam(p);
+    DeclareForestParams(p);
+    return p;
+  }();
+  return *params;
+}
+
+DenseCrfParams ToDenseCrfParams(const DenseCrfOptions& o) {
+  DenseCrfParams p;
+  p.forest = ToRandomForestParams(o);
+  p.mean_field.iterations = o.mean_field_iterations;
+  p.learn = o.dense_learn;
+  p.forest_stride = o.dense_forest_stride;
+  p.smoothness_normals = o.dense_normals;
+  p.class_weight_power = static_cast<float>(o.learn_class_weight_power);
+  return p;
+}
+
 }  // namespace semmap::classifier

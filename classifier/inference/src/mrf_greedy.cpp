@@ -396,4 +396,27 @@ std::unique_ptr<MrfGreedyBackend> MakeMrfGreedy(const MrfGreedyParams& params) {
   return std::make_unique<MrfGreedy>(params);
 }
 
+const ParamSet<MrfGreedyOptions>& MrfGreedyParamSet() {
+  static const ParamSet<MrfGreedyOptions>* params = [] {
+    using O = MrfGreedyOptions;
+    auto* p = new ParamSet<O>();
+    p->Add("mrf_bins", &O::mrf_bins, "Histogram bins per neighbourhood feature",
+           ParamRange::Between(2, 256))
+        .Add("mrf_neighbourhood_weight", &O::mrf_neighbourhood_weight,
+             "Exponent of the neighbourhood potentials (1: the paper's product)",
+             ParamRange::Between(0, 10));
+    DeclareForestParams(p);
+    return p;
+  }();
+  return *params;
+}
+
+MrfGreedyParams ToMrfGreedyParams(const MrfGreedyOptions& o) {
+  MrfGreedyParams p;
+  p.forest = ToRandomForestParams(o);
+  p.bins = o.mrf_bins;
+  p.neighbourhood_weight = static_cast<float>(o.mrf_neighbourhood_weight);
+  return p;
+}
+
 }  // namespace semmap::classifier

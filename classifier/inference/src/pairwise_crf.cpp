@@ -514,4 +514,59 @@ std::unique_ptr<Backend> MakePairwiseCrf(const PairwiseCrfParams& params) {
   return std::make_unique<PairwiseCrf>(params);
 }
 
+const ParamSet<CrfLbpOptions>& CrfLbpParamSet() {
+  static const ParamSet<CrfLbpOptions>* params = [] {
+    using O = CrfLbpOptions;
+    auto* p = new ParamSet<O>();
+    p->AddEnum(
+         "crf_form", &O::crf_form,
+         {{"associative", PairwiseForm::kAssociative},
+          {"potts", PairwiseForm::kPotts},
+          {"full", PairwiseForm::kFull}},
+         "Edge potentials: one equal-label weight vector per label (associative, Lang eq. 4), "
+         "one for all labels (potts) or one per label pair (full, RPC eq. 1)")
+        .AddEnum("crf_training", &O::crf_training,
+                 {{"pl", CrfTraining::kPseudoLikelihood}, {"sgd", CrfTraining::kSgdLbp}},
+                 "Training: pseudo-likelihood with L-BFGS (pl) or SGD on LBP marginals (sgd)")
+        .Add("crf_l2", &O::crf_l2,
+             "Weight of the L2 penalty on the CRF weights (per-node mean loss)",
+             ParamRange::AtLeast(0))
+        .Add("lbp_iterations", &O::lbp_iterations,
+             "Most message updates of loopy belief propagation at inference, in sweeps",
+             ParamRange::Between(1, 1000))
+        .AddEnum(
+            "crf_unary", &O::crf_unary,
+            {{"features", CrfNodePotential::kFeatures},
+             {"forest", CrfNodePotential::kForest},
+             {"forest_fixed", CrfNodePotential::kForestFixed}},
+            "Node potentials: log-linear in the node features (features), in a forest's "
+            "log-probabilities (forest), or those log-probabilities as they are (forest_fixed)")
+        .Add("crf_pairwise_scale", &O::crf_pairwise_scale,
+             "Factor on the learned edge potentials at inference (1: as learned)",
+             ParamRange::Between(0, 100))
+        .AddEnum("lbp_mode", &O::lbp_mode,
+                 {{"sum", LbpMode::kSumProduct}, {"max", LbpMode::kMaxProduct}},
+                 "Inference: sum-product (marginals) or max-product (MAP labelling)");
+    DeclareLearnClassWeightParam(p);
+    DeclareForestParams(p);
+    return p;
+  }();
+  return *params;
+}
+
+PairwiseCrfParams ToPairwiseCrfParams(const CrfLbpOptions& o) {
+  PairwiseCrfParams p;
+  p.form = o.crf_form;
+  p.training = o.crf_training;
+  p.l2 = static_cast<float>(o.crf_l2);
+  p.class_weight_power = static_cast<float>(o.learn_class_weight_power);
+  p.lbp.max_iterations = o.lbp_iterations;
+  p.lbp.mode = o.lbp_mode;
+  p.unary = o.crf_unary == CrfNodePotential::kFeatures ? CrfUnary::kFeatures : CrfUnary::kForest;
+  p.unit_unary = o.crf_unary == CrfNodePotential::kForestFixed;
+  p.forest = ToRandomForestParams(o);
+  p.pairwise_scale = static_cast<float>(o.crf_pairwise_scale);
+  return p;
+}
+
 }  // namespace semmap::classifier

@@ -552,4 +552,14 @@ std::unique_ptr<UnaryModel> MakeLogistic(const LogisticParams& params) {
   return std::make_unique<Logistic>(params);
 }
 
+RandomForestParams ToRandomForestParams(const ForestOptions& o) {
+  RandomForestParams p;
+  p.num_trees = o.forest_trees;
+  p.max_depth = o.forest_depth;
+  p.min_sample_count = o.forest_min_samples;
+  p.class_weight_power = static_cast<float>(o.forest_class_weight_power);
+  p.max_samples_per_class = o.forest_samples_per_class;
+  return p;
+}
+
 }  // namespace semmap::classifier

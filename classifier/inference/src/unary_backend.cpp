@@ -68,4 +68,32 @@ std::unique_ptr<Backend> MakeUnaryLogisticBackend(const LogisticParams& params) 
   return std::make_unique<UnaryBackend>("unary.logistic", MakeLogistic(params));
 }
 
+const ParamSet<ForestOptions>& UnaryRfParamSet() {
+  static const ParamSet<ForestOptions>* params = [] {
+    auto* p = new ParamSet<ForestOptions>();
+    DeclareForestParams(p);
+    return p;
+  }();
+  return *params;
+}
+
+const ParamSet<UnaryLogisticOptions>& UnaryLogisticParamSet() {
+  static const ParamSet<UnaryLogisticOptions>* params = [] {
+    auto* p = new ParamSet<UnaryLogisticOptions>();
+    p->Add("logistic_l2", &UnaryLogisticOptions::logistic_l2,
+           "Weight of the L2 penalty 0.5 * ||W||^2 on the weights (bias excluded)",
+           ParamRange::AtLeast(0));
+    DeclareLearnClassWeightParam(p);
+    return p;
+  }();
+  return *params;
+}
+
+LogisticParams ToLogisticParams(const UnaryLogisticOptions& o) {
+  LogisticParams p;
+  p.l2 = static_cast<float>(o.logistic_l2);
+  p.class_weight_power = static_cast<float>(o.learn_class_weight_power);
+  return p;
+}
+
 }  // namespace semmap::classifier

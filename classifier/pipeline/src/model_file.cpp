@@ -32,12 +32,6 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(RegionGrowingConfig, normal_k, n
                                                 threads)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(EdgeFeatureConfig, geometry, feature_difference,
                                                 feature_concat)
-NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(
-    BackendOptions, forest_trees, forest_depth, forest_min_samples, forest_class_weight_power,
-    logistic_l2, crf_form, crf_training, crf_l2, lbp_iterations, mean_field_iterations, dense_learn,
-    dense_forest_stride, mrf_bins, forest_samples_per_class, learn_class_weight_power, crf_unary,
-    crf_pairwise_scale, lbp_mode, mrf_neighbourhood_weight, dense_normals)
-
 namespace {
 
 constexpr uint32_t kMagic = 0x4C444D53;  // "SMDL"
@@ -77,6 +71,53 @@ Status GraphFromJson(const nlohmann::json& j, GraphConfig* g) {
   return Status::Ok();
 }
 
+// The backend's declared parameters as a JSON object: numbers, bools and strings (enums by name).
+nlohmann::json OptionsToJson(const BackendParams& options) {
+  nlohmann::json j = nlohmann::json::object();
+  for (const BackendParamInfo& p : options.Describe()) {
+    using Type = BackendParamInfo::Type;
+    const double number = options.Number(p.name).value_or(0.0);
+    switch (p.type) {
+      case Type::kInt:
+        j[p.name] = static_cast<int64_t>(number);
+        break;
+      case Type::kDouble:
+        j[p.name] = number;
+        break;
+      case Type::kBool:
+        j[p.name] = number != 0.0;
+        break;
+      case Type::kString:
+      case Type::kEnum:
+        j[p.name] = options.Get(p.name).value();
+        break;
+    }
+  }
+  return j;
+}
+
+// Overrides the parameters of `options` named in the JSON object `j`. Keys the backend does not
+// declare are skipped: configs of earlier versions listed the options of every backend.
+Status OptionsFromJson(const nlohmann::json& j, BackendParams* options) {
+  if (!j.is_object()) return Status::InvalidArgument("options: must be a JSON object");
+  for (const auto& [key, value] : j.items()) {
+    if (!options->Has(key)) continue;
+    std::string text;
+    if (value.is_string()) {
+      text = value.get<std::string>();
+    } else if (value.is_boolean()) {
+      text = value.get<bool>() ? "true" : "false";
+    } else if (value.is_number()) {
+      text = value.dump();  // the shortest text that reads back as the same number
+    } else {
+      return Status::InvalidArgument("options." + key + " must be a number, a bool or a string");
+    }
+    const Status s = options->Set(key, text);
+    if (!s.ok()) return Status(s.code(), "options." + s.message());
+  }
+  return Status::Ok();
+}
+
 }  // namespace
 
 std::string ClassifierConfigToJson(const ClassifierConfig& c) {
@@ -85,7 +126,7 @@ std::string ClassifierConfigToJson(const ClassifierConfig& c) {
                             {"segment", c.segment},
                             {"graph", GraphToJson(c.graph)},
                             {"edges", c.edges},
-                            {"options", c.options},
+                            {"options", OptionsToJson(c.options)},
                             {"elevation_cell_m", c.elevation_cell_m},
                             {"coarse_voxels_m", c.coarse_voxels_m},
                             {"coarse_knn_scales", c.coarse_knn_scales},
@@ -105,7 +146,12 @@ StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& text) {
     if (j.contains("segment")) c.segment = j.at("segment").get<SegmentFeatureConfig>();
     if (j.contains("graph")) SEMMAP_RETURN_IF_ERROR(GraphFromJson(j.at("graph"), &c.graph));
     if (j.contains("edges")) c.edges = j.at("edges").get<EdgeFeatureConfig>();
-    if (j.contains("options")) c.options = j.at("options").get<BackendOptions>();
+    if (j.contains("options")) {
+      // Absent keys take the pipeline's defaults, not the backend's tuned ones (as since the
+      // first model file).
+      SEMMAP_ASSIGN_OR_RETURN(c.options, PipelineBackendOptions(c.backend));
+      SEMMAP_RETURN_IF_ERROR(OptionsFromJson(j.at("options"), &c.options));
+    }
     c.elevation_cell_m = j.value("elevation_cell_m", c.elevation_cell_m);
     // Absent in configs written before these features existed: off, as they were trained.
     c.coarse_voxels_m = j.value("coarse_voxels_m", std::vector<float>{});

@@ -9,10 +9,6 @@
 #include <utility>
 
 #include "semmap/classifier/cloud_from_scan.h"
-#include "semmap/classifier/dense_crf.h"
-#include "semmap/classifier/mrf_greedy.h"
-#include "semmap/classifier/pairwise_crf.h"
-#include "semmap/classifier/unary_backend.h"
 
 namespace semmap::classifier {
 namespace {
@@ -194,15 +190,42 @@ StatusOr<GraphKind> GraphKindFromName(const std::string& name) {
   return Status::InvalidArgument("unknown graph kind '" + name + "'; known: " + known);
 }
 
-// Inference parameters chosen on part3_am (docs/results.md, "Tuning on part3_am").
-constexpr float kMrfNeighbourhoodWeight = 0.0625f;
+namespace {
+
+// Where the pipeline's defaults differ from the backends' own (see PipelineBackendOptions).
+constexpr std::pair<const char*, const char*> kPipelineOptionDefaults[] = {
+    {"forest_class_weight_power", "0"},  // unweighted votes, as CGAL's forest
+    {"crf_form", "associative"},         // Lang et al. eq. 4
+    {"dense_forest_stride", "2"},        // half the labelled nodes train the forest
+    {"dense_normals", "false"},          // the smoothness kernel of models saved before it
+};
+
+// Sets the parameter `name` when the backend declares it (a value that applies to every backend
+// that has the parameter, e.g. the forest's).
+Status SetIfDeclared(BackendParams* options, const char* name, const char* text) {
+  return options->Has(name) ? options->Set(name, text) : Status::Ok();
+}
+
+// "options." before a parameter's message: the field's path in the config.
+Status InOptions(const Status& s) {
+  return s.ok() ? s : Status(s.code(), "options." + s.message());
+}
+
+}  // namespace
+
+StatusOr<BackendParams> PipelineBackendOptions(const std::string& backend) {
+  SEMMAP_ASSIGN_OR_RETURN(BackendParams p, BuiltinBackends().Params(backend));
+  for (const auto& [name, text] : kPipelineOptionDefaults) {
+    SEMMAP_RETURN_IF_ERROR(SetIfDeclared(&p, name, text));
+  }
+  return p;
+}
 
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
-  // The name must be a registered backend.
-  SEMMAP_ASSIGN_OR_RETURN(auto probe, MakeBackend(backend));
-  (void)probe;
   ClassifierConfig c;
   c.backend = backend;
+  // The name must be a registered backend.
+  SEMMAP_ASSIGN_OR_RETURN(c.options, PipelineBackendOptions(backend));
   // Multi-scale eigen / height / normal features plus Lang et al.'s HOR (2.5 m, 15 bins).
   c.features.knn_scales = {10, 25, 50};
   c.features.hor = true;
@@ -216,11 +239,13 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   c.edges.feature_difference = true;
   // Every value below that is not from a paper was chosen on the validation file part3_am
   // (trained on part3_an), never on the test files (docs/results.md, "Tuning on part3_am").
-  // Forests: unweighted votes, class-balanced sampling of at most 4000 rows per class.
-  c.options.forest_class_weight_power = 0.0f;
-  c.options.forest_samples_per_class = 4000;
+  // Forests: unweighted votes (PipelineBackendOptions), class-balanced sampling of at most 4000
+  // rows per class.
+  BackendParams& o = c.options;
+  SEMMAP_RETURN_IF_ERROR(SetIfDeclared(&o, "forest_samples_per_class", "4000"));
   // Class weights of the other learners: unweighted (crf.dense, crf.lbp), (1/f)^0.5 (logistic).
-  c.options.learn_class_weight_power = backend == "unary.logistic" ? 0.5f : 0.0f;
+  SEMMAP_RETURN_IF_ERROR(
+      SetIfDeclared(&o, "learn_class_weight_power", backend == "unary.logistic" ? "0.5" : "0"));
   if (backend == "crf.lbp") {
     // Lang et al.: Markov blanket of the 6 nearest neighbours, Kronecker-delta edge potentials
     // on |f_i - f_j| and the geometry, pseudo-likelihood training. Chosen on part3_am: node
@@ -228,29 +253,34 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
     // labels (Potts) instead of one per label, used as learned (docs/results.md, "Round 3").
     c.graph.kind = GraphKind::kKnn;
     c.graph.knn_k = 6;
-    c.options.crf_form = "potts";
-    c.options.crf_training = "pl";
-    c.options.crf_unary = "forest_fixed";
-    c.options.crf_pairwise_scale = 1.0f;
+    SEMMAP_RETURN_IF_ERROR(o.Set("crf_form", "potts"));
+    SEMMAP_RETURN_IF_ERROR(o.Set("crf_training", "pl"));
+    SEMMAP_RETURN_IF_ERROR(o.Set("crf_unary", "forest_fixed"));
+    SEMMAP_RETURN_IF_ERROR(o.Set("crf_pairwise_scale", "1"));
   } else if (backend == "mrf.greedy") {
     // Support Surfaces: a radius graph (their R); neighbourhood label fractions, degree and shape.
     c.graph.kind = GraphKind::kRadius;
     c.graph.radius_m = 0.5f;
     c.graph.radius_max_neighbors = 8;
-    c.options.mrf_neighbourhood_weight = kMrfNeighbourhoodWeight;
+    // Chosen on part3_am (docs/results.md, "Tuning on part3_am").
+    SEMMAP_RETURN_IF_ERROR(o.Set("mrf_neighbourhood_weight", "0.0625"));
   } else {
     // unary.rf, unary.logistic and crf.dense work on the points (the dense CRF connects all).
     c.graph.kind = GraphKind::kNone;
     // Wolf et al.'s smoothness kernel over position and normal (on part3_am as good as position
     // only: 0.8175 against 0.817 macro F1, docs/results.md "Round 3").
-    if (backend == "crf.dense") c.options.dense_normals = true;
+    if (backend == "crf.dense") SEMMAP_RETURN_IF_ERROR(o.Set("dense_normals", "true"));
   }
   c.threads = 2;
   return c;
 }
 
 Status ValidateClassifierConfig(const ClassifierConfig& c) {
-  SEMMAP_RETURN_IF_ERROR(MakeBackend(c.backend).status());
+  SEMMAP_ASSIGN_OR_RETURN(const BackendParams declared, BuiltinBackends().Params(c.backend));
+  if (c.options.declaration() != declared.declaration())
+    return Status::InvalidArgument("options: not the parameters of backend '" + c.backend +
+                                   "' (start from PipelineBackendOptions)");
+  SEMMAP_RETURN_IF_ERROR(InOptions(c.options.Validate()));
   SEMMAP_RETURN_IF_ERROR(ValidateFeatureConfig(c.features).WithContext("features"));
   const GraphConfig& g = c.graph;
   if (g.knn_k < 1 || g.knn_k > 64)
@@ -269,45 +299,6 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
       !(g.supervoxel.seed_resolution_m > g.supervoxel.voxel_resolution_m))
     return Status::InvalidArgument(
         "graph.supervoxel needs 0 < voxel_resolution_m < seed_resolution_m");
-  const BackendOptions& o = c.options;
-  if (o.forest_trees < 1 || o.forest_trees > 1000)
-    return Status::InvalidArgument("options.forest_trees must be in [1, 1000] (got " +
-                                   std::to_string(o.forest_trees) + ")");
-  if (o.forest_depth < 1 || o.forest_depth > 64)
-    return Status::InvalidArgument("options.forest_depth must be in [1, 64]");
-  if (o.forest_min_samples < 1)
-    return Status::InvalidArgument("options.forest_min_samples must be >= 1");
-  if (o.crf_form != "associative" && o.crf_form != "full" && o.crf_form != "potts")
-    return Status::InvalidArgument(
-        "options.crf_form must be 'associative', 'potts' or 'full' (got '" + o.crf_form + "')");
-  if (o.crf_training != "pl" && o.crf_training != "sgd")
-    return Status::InvalidArgument("options.crf_training must be 'pl' or 'sgd' (got '" +
-                                   o.crf_training + "')");
-  if (o.lbp_iterations < 1 || o.lbp_iterations > 1000)
-    return Status::InvalidArgument("options.lbp_iterations must be in [1, 1000]");
-  if (o.mean_field_iterations < 0 || o.mean_field_iterations > 100)
-    return Status::InvalidArgument("options.mean_field_iterations must be in [0, 100]");
-  if (o.dense_forest_stride < 1)
-    return Status::InvalidArgument("options.dense_forest_stride must be >= 1");
-  if (o.mrf_bins < 2 || o.mrf_bins > 256)
-    return Status::InvalidArgument("options.mrf_bins must be in [2, 256]");
-  if (!(o.forest_class_weight_power >= 0.0f) || o.forest_class_weight_power > 4.0f)
-    return Status::InvalidArgument("options.forest_class_weight_power must be in [0, 4]");
-  if (o.forest_samples_per_class < 0)
-    return Status::InvalidArgument("options.forest_samples_per_class must be >= 0 (0 = all)");
-  if (!(o.learn_class_weight_power >= 0.0f) || o.learn_class_weight_power > 4.0f)
-    return Status::InvalidArgument("options.learn_class_weight_power must be in [0, 4]");
-  if (o.crf_unary != "features" && o.crf_unary != "forest" && o.crf_unary != "forest_fixed")
-    return Status::InvalidArgument(
-        "options.crf_unary must be 'features', 'forest' or 'forest_fixed' (got '" + o.crf_unary +
-        "')");
-  if (!(o.crf_pairwise_scale >= 0.0f) || o.crf_pairwise_scale > 100.0f)
-    return Status::InvalidArgument("options.crf_pairwise_scale must be in [0, 100]");
-  if (o.lbp_mode != "sum" && o.lbp_mode != "max")
-    return Status::InvalidArgument("options.lbp_mode must be 'sum' or 'max' (got '" + o.lbp_mode +
-                                   "')");
-  if (!(o.mrf_neighbourhood_weight >= 0.0f) || o.mrf_neighbourhood_weight > 10.0f)
-    return Status::InvalidArgument("options.mrf_neighbourhood_weight must be in [0, 10]");
   if (!(c.elevation_cell_m >= 0.0f) || c.elevation_cell_m > 1000.0f)
     return Status::InvalidArgument("elevation_cell_m must be in [0, 1000] (0 = off)");
   for (float v : c.coarse_voxels_m)
@@ -326,55 +317,7 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
 
 StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig& c) {
   SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(c));
-  const BackendOptions& o = c.options;
-  RandomForestParams forest;
-  forest.num_trees = o.forest_trees;
-  forest.max_depth = o.forest_depth;
-  forest.min_sample_count = o.forest_min_samples;
-  forest.class_weight_power = o.forest_class_weight_power;
-  forest.max_samples_per_class = o.forest_samples_per_class;
-  if (c.backend == "unary.rf") return MakeUnaryRandomForestBackend(forest);
-  if (c.backend == "unary.logistic") {
-    LogisticParams p;
-    p.l2 = o.logistic_l2;
-    p.class_weight_power = o.learn_class_weight_power;
-    return MakeUnaryLogisticBackend(p);
-  }
-  if (c.backend == "crf.lbp") {
-    PairwiseCrfParams p;
-    p.form = o.crf_form == "full"    ? PairwiseForm::kFull
-             : o.crf_form == "potts" ? PairwiseForm::kPotts
-                                     : PairwiseForm::kAssociative;
-    p.training = o.crf_training == "sgd" ? CrfTraining::kSgdLbp : CrfTraining::kPseudoLikelihood;
-    p.l2 = o.crf_l2;
-    p.class_weight_power = o.learn_class_weight_power;
-    p.lbp.max_iterations = o.lbp_iterations;
-    p.lbp.mode = o.lbp_mode == "max" ? LbpMode::kMaxProduct : LbpMode::kSumProduct;
-    p.unary = o.crf_unary == "features" ? CrfUnary::kFeatures : CrfUnary::kForest;
-    p.unit_unary = o.crf_unary == "forest_fixed";
-    p.forest = forest;
-    p.pairwise_scale = o.crf_pairwise_scale;
-    return MakePairwiseCrf(p);
-  }
-  if (c.backend == "crf.dense") {
-    DenseCrfParams p;
-    p.forest = forest;
-    p.mean_field.iterations = o.mean_field_iterations;
-    p.learn = o.dense_learn;
-    p.forest_stride = o.dense_forest_stride;
-    p.smoothness_normals = o.dense_normals;
-    p.class_weight_power = o.learn_class_weight_power;
-    return MakeDenseCrf(p);
-  }
-  if (c.backend == "mrf.greedy") {
-    MrfGreedyParams p;
-    p.forest = forest;
-    p.bins = o.mrf_bins;
-    p.neighbourhood_weight = o.mrf_neighbourhood_weight;
-    return std::unique_ptr<Backend>(MakeMrfGreedy(p));
-  }
-  // A backend registered by someone else: its defaults.
-  return MakeBackend(c.backend);
+  return MakeBackend(c.backend, c.options);
 }
 
 StatusOr<std::vector<int>> PointLabels(const Scan& scan, const LabelSchema& schema) {

@@ -4,6 +4,8 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <set>
+#include <string>
 
 #include <gtest/gtest.h>
 
@@ -47,6 +49,178 @@ TEST(Registry, DuplicateRegistrationIsRejected) {
   RegisterBuiltinBackends(r);
   const Status s = r.Register("crf.lbp", "again", [] { return MakePairwiseCrf(); });
   EXPECT_EQ(s.code(), StatusCode::kAlreadyExists);
+}
+
+// The declared defaults of each backend's options build the backend's own params structs, so
+// that a backend made by name alone is the backend as its header describes it.
+TEST(Registry, DeclaredDefaultsAreTheBackendsOwnParams) {
+  const RandomForestParams rf = ToRandomForestParams(ForestOptions{}), rf0;
+  EXPECT_EQ(rf.num_trees, rf0.num_trees);
+  EXPECT_EQ(rf.max_depth, rf0.max_depth);
+  EXPECT_EQ(rf.min_sample_count, rf0.min_sample_count);
+  EXPECT_EQ(rf.class_weight_power, rf0.class_weight_power);
+  EXPECT_EQ(rf.max_samples_per_class, rf0.max_samples_per_class);
+  const LogisticParams lo = ToLogisticParams(UnaryLogisticOptions{}), lo0;
+  EXPECT_EQ(lo.l2, lo0.l2);
+  EXPECT_EQ(lo.class_weight_power, lo0.class_weight_power);
+  const PairwiseCrfParams crf = ToPairwiseCrfParams(CrfLbpOptions{}), crf0;
+  EXPECT_EQ(crf.form, crf0.form);
+  EXPECT_EQ(crf.training, crf0.training);
+  EXPECT_EQ(crf.l2, crf0.l2);
+  EXPECT_EQ(crf.class_weight_power, crf0.class_weight_power);
+  EXPECT_EQ(crf.lbp.max_iterations, crf0.lbp.max_iterations);
+  EXPECT_EQ(crf.lbp.mode, crf0.lbp.mode);
+  EXPECT_EQ(crf.unary, crf0.unary);
+  EXPECT_EQ(crf.unit_unary, crf0.unit_unary);
+  EXPECT_EQ(crf.pairwise_scale, crf0.pairwise_scale);
+  EXPECT_EQ(crf.forest.class_weight_power, crf0.forest.class_weight_power);
+  const DenseCrfParams dense = ToDenseCrfParams(DenseCrfOptions{}), dense0;
+  EXPECT_EQ(dense.mean_field.iterations, dense0.mean_field.iterations);
+  EXPECT_EQ(dense.learn, dense0.learn);
+  EXPECT_EQ(dense.forest_stride, dense0.forest_stride);
+  EXPECT_EQ(dense.smoothness_normals, dense0.smoothness_normals);
+  EXPECT_EQ(dense.class_weight_power, dense0.class_weight_power);
+  EXPECT_EQ(dense.forest.num_trees, dense0.forest.num_trees);
+  const MrfGreedyParams mrf = ToMrfGreedyParams(MrfGreedyOptions{}), mrf0;
+  EXPECT_EQ(mrf.bins, mrf0.bins);
+  EXPECT_EQ(mrf.neighbourhood_weight, mrf0.neighbourhood_weight);
+  EXPECT_EQ(mrf.forest.max_depth, mrf0.forest.max_depth);
+}
+
+// crf.lbp's one choice of node potentials maps onto the two fields of PairwiseCrfParams.
+TEST(Registry, CrfUnaryChoiceSetsTheNodePotentialFields) {
+  CrfLbpOptions o;
+  o.crf_unary = CrfNodePotential::kForestFixed;
+  PairwiseCrfParams p = ToPairwiseCrfParams(o);
+  EXPECT_EQ(p.unary, CrfUnary::kForest);
+  EXPECT_TRUE(p.unit_unary);
+  o.crf_unary = CrfNodePotential::kForest;
+  p = ToPairwiseCrfParams(o);
+  EXPECT_EQ(p.unary, CrfUnary::kForest);
+  EXPECT_FALSE(p.unit_unary);
+}
+
+// The declared names are the keys of a config's "options" in every model file written so far
+// (the pipeline's options bag of earlier versions), each declared once per backend, each on its
+// own field.
+TEST(Registry, DeclaredNamesAreTheConfigKeysOfEarlierVersions) {
+  std::set<std::string> names;
+  for (const auto& e : BuiltinBackends().entries()) {
+    std::set<std::string> own;
+    for (const BackendParamInfo& p : e.defaults.Describe()) {
+      EXPECT_TRUE(own.insert(p.name).second) << e.name << " declares " << p.name << " twice";
+      names.insert(p.name);
+    }
+  }
+  auto distinct_fields = [](const auto& set, const auto& value) {
+    std::set<const void*> fields;
+    for (const auto& p : set.params()) fields.insert(p.address(value));
+    return fields.size() == set.params().size();
+  };
+  EXPECT_TRUE(distinct_fields(UnaryRfParamSet(), ForestOptions{}));
+  EXPECT_TRUE(distinct_fields(UnaryLogisticParamSet(), UnaryLogisticOptions{}));
+  EXPECT_TRUE(distinct_fields(CrfLbpParamSet(), CrfLbpOptions{}));
+  EXPECT_TRUE(distinct_fields(DenseCrfParamSet(), DenseCrfOptions{}));
+  EXPECT_TRUE(distinct_fields(MrfGreedyParamSet(), MrfGreedyOptions{}));
+  const std::set<std::string> keys = {"forest_trees",
+                                      "forest_depth",
+                                      "forest_min_samples",
+                                      "forest_class_weight_power",
+                                      "logistic_l2",
+                                      "crf_form",
+                                      "crf_training",
+                                      "crf_l2",
+                                      "lbp_iterations",
+                                      "mean_field_iterations",
+                                      "dense_learn",
+                                      "dense_forest_stride",
+                                      "mrf_bins",
+                                      "forest_samples_per_class",
+                                      "learn_class_weight_power",
+                                      "crf_unary",
+                                      "crf_pairwise_scale",
+                                      "lbp_mode",
+                                      "mrf_neighbourhood_weight",
+                                      "dense_normals"};
+  EXPECT_EQ(names, keys);
+}
+
+TEST(Registry, MakeTakesTheBackendsDeclaredParameters) {
+  auto params = BuiltinBackends().Params("crf.lbp");
+  ASSERT_TRUE(params.ok()) << params.status().ToString();
+  ASSERT_TRUE(params->Set("crf_form", "potts").ok());
+  ASSERT_TRUE(params->Set("lbp-iterations", "7").ok());  // the flag spelling is accepted too
+  EXPECT_EQ(params->As<CrfLbpOptions>()->crf_form, PairwiseForm::kPotts);
+  EXPECT_EQ(params->As<CrfLbpOptions>()->lbp_iterations, 7);
+  EXPECT_EQ(params->As<ForestOptions>(), nullptr);  // not unary.rf's
+  auto made = BuiltinBackends().Make("crf.lbp", *params);
+  ASSERT_TRUE(made.ok()) << made.status().ToString();
+  EXPECT_EQ((*made)->name(), "crf.lbp");
+
+  // A bad value is refused by the declaration, naming the parameter and its range.
+  Status s = params->Set("lbp_iterations", "0");
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("lbp_iterations must be in [1, 1000]"), std::string::npos)
+      << s.message();
+  EXPECT_EQ(params->As<CrfLbpOptions>()->lbp_iterations, 7);  // unchanged
+  s = params->Set("crf_form", "diagonal");
+  EXPECT_NE(s.message().find("associative, potts, full"), std::string::npos) << s.message();
+  s = params->Set("mrf_bins", "4");
+  EXPECT_NE(s.message().find("unknown parameter 'mrf_bins'"), std::string::npos) << s.message();
+  // A value put into the struct directly is checked when the backend is made.
+  params->As<CrfLbpOptions>()->crf_pairwise_scale = -1;
+  made = BuiltinBackends().Make("crf.lbp", *params);
+  ASSERT_FALSE(made.ok());
+  EXPECT_NE(made.status().message().find("crf_pairwise_scale"), std::string::npos);
+  // Another backend's parameters are refused.
+  made = BuiltinBackends().Make("unary.rf", *params);
+  EXPECT_EQ(made.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(BuiltinBackends().Params("crf.magic").status().code(), StatusCode::kNotFound);
+}
+
+TEST(Registry, CopiedParametersAreIndependent) {
+  auto a = BuiltinBackends().Params("unary.rf");
+  ASSERT_TRUE(a.ok());
+  BackendParams b = *a;
+  ASSERT_TRUE(b.Set("forest_trees", "3").ok());
+  EXPECT_EQ(a->Get("forest_trees").value(), "50");
+  EXPECT_EQ(b.Get("forest_trees").value(), "3");
+  EXPECT_EQ(a->declaration(), b.declaration());
+}
+
+// A backend added outside the built-in list: its options struct, its declaration and one
+// Register call, and the registry builds it by name with the parameters set by name.
+struct ScaledForestOptions {
+  int trees = 4;
+  double scale = 1.0;
+};
+
+TEST(Registry, ANewBackendIsOneRegistration) {
+  static const ParamSet<ScaledForestOptions>* declaration = [] {
+    auto* p = new ParamSet<ScaledForestOptions>();
+    p->Add("trees", &ScaledForestOptions::trees, "Trees", ParamRange::Between(1, 10))
+        .Add("scale", &ScaledForestOptions::scale, "Scale", ParamRange::Above(0));
+    return p;
+  }();
+  BackendRegistry r;
+  int built_with_trees = 0;
+  ASSERT_TRUE(r.Register("test.rf", "a forest", *declaration,
+                         [&built_with_trees](const ScaledForestOptions& o) {
+                           built_with_trees = o.trees;
+                           RandomForestParams f;
+                           f.num_trees = o.trees;
+                           return MakeUnaryRandomForestBackend(f);
+                         })
+                  .ok());
+  auto params = r.Params("test.rf");
+  ASSERT_TRUE(params.ok());
+  ASSERT_TRUE(params->Set("trees", "6").ok());
+  EXPECT_FALSE(params->Set("trees", "11").ok());
+  auto b = r.Make("test.rf", *params);
+  ASSERT_TRUE(b.ok()) << b.status().ToString();
+  EXPECT_EQ(built_with_trees, 6);
+  ASSERT_TRUE(r.Make("test.rf").ok());
+  EXPECT_EQ(built_with_trees, 4);  // the declared default
 }
 
 class TrainedBackend : public ::testing::TestWithParam<std::string> {};

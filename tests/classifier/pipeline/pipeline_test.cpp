@@ -14,8 +14,9 @@
 #include <nlohmann/json.hpp>
 
 #include "demo_samples.h"
-#include "semmap/sim/demo_scene.h"
+#include "semmap/classifier/unary.h"
 #include "semmap/mapstore/file_env.h"
+#include "semmap/sim/demo_scene.h"
 
 namespace semmap::classifier {
 namespace {
@@ -42,8 +43,11 @@ ClassifierConfig SmallConfig(const std::string& backend) {
   EXPECT_TRUE(c.ok()) << c.status().ToString();
   c->features.knn_scales = {10, 20};
   c->features.hor = false;
-  c->options.forest_trees = 10;
-  c->options.forest_depth = 10;
+  // A smaller forest for the backends that train one.
+  if (c->options.Has("forest_trees")) {
+    EXPECT_TRUE(c->options.Set("forest_trees", "10").ok());
+    EXPECT_TRUE(c->options.Set("forest_depth", "10").ok());
+  }
   return *c;
 }
 
@@ -73,17 +77,17 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   EXPECT_TRUE(lbp->features.hor);
   // Chosen on the validation file part3_am (docs/results.md): forest unaries, Potts edges as
   // learned.
-  EXPECT_EQ(lbp->options.crf_unary, "forest_fixed");
-  EXPECT_EQ(lbp->options.crf_form, "potts");
-  EXPECT_EQ(lbp->options.crf_pairwise_scale, 1.0f);
+  EXPECT_EQ(lbp->options.Get("crf_unary").value(), "forest_fixed");
+  EXPECT_EQ(lbp->options.Get("crf_form").value(), "potts");
+  EXPECT_EQ(lbp->options.Number("crf_pairwise_scale"), 1.0);
   auto mrf = DefaultClassifierConfig("mrf.greedy");
   ASSERT_TRUE(mrf.ok());
   EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);
-  EXPECT_GT(mrf->options.forest_samples_per_class, 0);
-  EXPECT_LT(mrf->options.mrf_neighbourhood_weight, 1.0f);
+  EXPECT_GT(mrf->options.Number("forest_samples_per_class").value(), 0);
+  EXPECT_LT(mrf->options.Number("mrf_neighbourhood_weight").value(), 1.0);
   auto dense = DefaultClassifierConfig("crf.dense");
   ASSERT_TRUE(dense.ok());
-  EXPECT_TRUE(dense->options.dense_normals);  // smoothness over position and normal
+  EXPECT_EQ(dense->options.Get("dense_normals").value(), "true");  // position and normal
   auto rf = DefaultClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
@@ -101,27 +105,46 @@ TEST(ClassifierConfigTest, JsonRoundTripForEveryBackend) {
     c->graph.kind = GraphKind::kVoxel;
     c->graph.voxel.voxel_size_m = 0.3f;
     c->features.knn_scales = {8, 16};
-    c->options.forest_trees = 7;
+    // The first declared number parameter of each backend, off its default.
+    std::string first;
+    for (const BackendParamInfo& p : c->options.Describe()) {
+      if (first.empty() &&
+          (p.type == BackendParamInfo::Type::kInt || p.type == BackendParamInfo::Type::kDouble))
+        first = p.name;
+    }
+    ASSERT_FALSE(first.empty()) << name;
+    const double was = c->options.Number(first).value();
+    ASSERT_TRUE(c->options.Set(first, was == 7 ? "8" : "7").ok()) << name;
     const std::string json = ClassifierConfigToJson(*c);
     auto back = ClassifierConfigFromJson(json);
     ASSERT_TRUE(back.ok()) << back.status().ToString();
     EXPECT_EQ(ClassifierConfigToJson(*back), json) << name;
     EXPECT_EQ(back->graph.kind, GraphKind::kVoxel);
     EXPECT_FLOAT_EQ(back->graph.voxel.voxel_size_m, 0.3f);
-    EXPECT_EQ(back->options.forest_trees, 7);
+    EXPECT_EQ(back->options.Number(first), was == 7 ? 8 : 7) << name;
   }
 }
 
 TEST(ClassifierConfigTest, BadValuesNameTheField) {
   ClassifierConfig c = SmallConfig("crf.lbp");
-  c.options.crf_form = "diagonal";
-  Status st = ValidateClassifierConfig(c);
-  ASSERT_FALSE(st.ok());
-  EXPECT_NE(st.message().find("options.crf_form"), std::string::npos) << st.message();
+  nlohmann::json bad_form = nlohmann::json::parse(ClassifierConfigToJson(c));
+  bad_form["options"]["crf_form"] = "diagonal";
+  auto parsed = ClassifierConfigFromJson(bad_form.dump());
+  ASSERT_FALSE(parsed.ok());
+  EXPECT_EQ(parsed.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(parsed.status().message().find("options.crf_form"), std::string::npos)
+      << parsed.status().message();
+  EXPECT_FALSE(c.options.Set("crf_form", "diagonal").ok());
   c = SmallConfig("unary.rf");
-  c.options.forest_trees = 0;
-  st = ValidateClassifierConfig(c);
+  c.options.As<ForestOptions>()->forest_trees = 0;
+  Status st = ValidateClassifierConfig(c);
   EXPECT_NE(st.message().find("options.forest_trees"), std::string::npos) << st.message();
+  // The options of another backend are refused.
+  c = SmallConfig("unary.rf");
+  c.options = *PipelineBackendOptions("crf.lbp");
+  st = ValidateClassifierConfig(c);
+  EXPECT_EQ(st.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(st.message().find("unary.rf"), std::string::npos) << st.message();
   auto g = GraphKindFromName("grid");
   ASSERT_FALSE(g.ok());
   EXPECT_NE(g.status().message().find("supervoxel"), std::string::npos);
@@ -159,8 +182,10 @@ TEST(ClassifierConfigTest, CoarseAndColumnFeaturesAddNamedColumns) {
   const Status st = ValidateClassifierConfig(c);
   EXPECT_NE(st.message().find("column_cells_m"), std::string::npos) << st.message();
   c = SmallConfig("crf.lbp");
-  c.options.crf_unary = "svm";
-  EXPECT_NE(ValidateClassifierConfig(c).message().find("options.crf_unary"), std::string::npos);
+  nlohmann::json bad_unary = nlohmann::json::parse(ClassifierConfigToJson(c));
+  bad_unary["options"]["crf_unary"] = "svm";
+  EXPECT_NE(ClassifierConfigFromJson(bad_unary.dump()).status().message().find("options.crf_unary"),
+            std::string::npos);
 }
 
 TEST(PointLabelsTest, RawCodesThroughTheSchemaUnmappedIgnored) {

@@ -73,4 +73,19 @@ struct DenseCrfParams {
 
 std::unique_ptr<Backend> MakeDenseCrf(const DenseCrfParams& params = {});
 
+/// crf.dense's tunable parameters: the forest's (the unaries) and these; the defaults are
+/// DenseCrfParams's.
+struct DenseCrfOptions : ForestOptions {
+  int mean_field_iterations = MeanFieldParams{}.iterations;
+  bool dense_learn = DenseCrfParams{}.learn;
+  int dense_forest_stride = DenseCrfParams{}.forest_stride;
+  bool dense_normals = DenseCrfParams{}.smoothness_normals;
+  double learn_class_weight_power = DenseCrfParams{}.class_weight_power;
+};
+/// DeclareForestParams, DeclareLearnClassWeightParam and mean_field_iterations in [0, 100],
+/// dense_learn, dense_forest_stride >= 1, dense_normals.
+const ParamSet<DenseCrfOptions>& DenseCrfParamSet();
+/// DenseCrfParams{} with the fields of `options`.
+DenseCrfParams ToDenseCrfParams(const DenseCrfOptions& options);
+
 }  // namespace semmap::classifier

@@ -40,4 +40,15 @@ class MrfGreedyBackend : public Backend {
 
 std::unique_ptr<MrfGreedyBackend> MakeMrfGreedy(const MrfGreedyParams& params = {});
 
+/// mrf.greedy's tunable parameters: the forest's (the vertex potentials) and these; the defaults
+/// are MrfGreedyParams's.
+struct MrfGreedyOptions : ForestOptions {
+  int mrf_bins = MrfGreedyParams{}.bins;
+  double mrf_neighbourhood_weight = MrfGreedyParams{}.neighbourhood_weight;
+};
+/// DeclareForestParams and mrf_bins in [2, 256], mrf_neighbourhood_weight in [0, 10].
+const ParamSet<MrfGreedyOptions>& MrfGreedyParamSet();
+/// MrfGreedyParams{} with the fields of `options`.
+MrfGreedyParams ToMrfGreedyParams(const MrfGreedyOptions& options);
+
 }  // namespace semmap::classifier

@@ -68,4 +68,31 @@ struct PairwiseCrfParams {
 
 std::unique_ptr<Backend> MakePairwiseCrf(const PairwiseCrfParams& params = {});
 
+/// crf.lbp's node potentials as one choice: PairwiseCrfParams::unary, and unit_unary for
+/// kForestFixed.
+enum class CrfNodePotential {
+  kFeatures,     ///< CrfUnary::kFeatures
+  kForest,       ///< CrfUnary::kForest, U learned
+  kForestFixed,  ///< CrfUnary::kForest with unit_unary: only the edge weights learned
+};
+
+/// crf.lbp's tunable parameters: the forest's (used by the forest node potentials) and these;
+/// the defaults are PairwiseCrfParams's.
+struct CrfLbpOptions : ForestOptions {
+  PairwiseForm crf_form = PairwiseCrfParams{}.form;
+  CrfTraining crf_training = PairwiseCrfParams{}.training;
+  double crf_l2 = 1e-3;  ///< PairwiseCrfParams::l2 (as a float)
+  int lbp_iterations = PairwiseCrfParams{}.lbp.max_iterations;
+  CrfNodePotential crf_unary = CrfNodePotential::kFeatures;
+  double crf_pairwise_scale = PairwiseCrfParams{}.pairwise_scale;
+  LbpMode lbp_mode = PairwiseCrfParams{}.lbp.mode;
+  double learn_class_weight_power = PairwiseCrfParams{}.class_weight_power;
+};
+/// DeclareForestParams, DeclareLearnClassWeightParam and crf_form (associative, potts, full),
+/// crf_training (pl, sgd), crf_l2 >= 0, lbp_iterations in [1, 1000], crf_unary (features, forest,
+/// forest_fixed), crf_pairwise_scale in [0, 100], lbp_mode (sum, max).
+const ParamSet<CrfLbpOptions>& CrfLbpParamSet();
+/// PairwiseCrfParams{} with the fields of `options`.
+PairwiseCrfParams ToPairwiseCrfParams(const CrfLbpOptions& options);
+
 }  // namespace semmap::classifier

@@ -5,9 +5,11 @@
 
 #include <memory>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "semmap/classifier/types.h"
+#include "semmap/mapstore/params.h"
 #include "semmap/mapstore/status.h"
 
 namespace semmap::classifier {
@@ -51,6 +53,50 @@ struct LogisticParams {
   bool class_weighted = true;  ///< inverse-frequency weights per sample
   float class_weight_power = 1.0f;
 };
+
+/// The random forest's tunable parameters, declared once (DeclareForestParams) for every backend
+/// that trains a forest: unary.rf's whole options, and the base of crf.lbp's, crf.dense's and
+/// mrf.greedy's. The defaults are RandomForestParams's.
+struct ForestOptions {
+  int forest_trees = RandomForestParams{}.num_trees;
+  int forest_depth = RandomForestParams{}.max_depth;
+  int forest_min_samples = RandomForestParams{}.min_sample_count;
+  double forest_class_weight_power = RandomForestParams{}.class_weight_power;
+  int forest_samples_per_class = RandomForestParams{}.max_samples_per_class;
+};
+
+/// RandomForestParams{} with the fields of `options`.
+RandomForestParams ToRandomForestParams(const ForestOptions& options);
+
+/// Declares the ForestOptions fields of T (T is ForestOptions or derives from it): forest_trees
+/// in [1, 1000] (the old flag --trees an alias), forest_depth in [1, 64], forest_min_samples >= 1,
+/// forest_class_weight_power in [0, 4], forest_samples_per_class >= 0.
+template <class T>
+void DeclareForestParams(ParamSet<T>* s) {
+  static_assert(std::is_base_of_v<ForestOptions, T>);
+  s->Add("forest_trees", static_cast<int T::*>(&T::forest_trees), "Trees of the random forest",
+         ParamRange::Between(1, 1000))
+      .Add("forest_depth", static_cast<int T::*>(&T::forest_depth), "Deepest level of a tree",
+           ParamRange::Between(1, 64))
+      .Add("forest_min_samples", static_cast<int T::*>(&T::forest_min_samples),
+           "Fewest training rows of a tree node that is split further", ParamRange::AtLeast(1))
+      .Add("forest_class_weight_power", static_cast<double T::*>(&T::forest_class_weight_power),
+           "Class weights of the forest's training rows ~ (1 / frequency)^power (0: unweighted)",
+           ParamRange::Between(0, 4))
+      .Add("forest_samples_per_class", static_cast<int T::*>(&T::forest_samples_per_class),
+           "Most training rows of one class for the forest, subsampled evenly (0: every row)",
+           ParamRange::AtLeast(0));
+  s->Alias("forest_trees", {"trees", ParamAlias::kFlag});
+}
+
+/// Declares T::learn_class_weight_power, the class weights of a learner other than the forest
+/// (unary.logistic's loss, crf.lbp's training, crf.dense's kernel learning), in [0, 4].
+template <class T>
+void DeclareLearnClassWeightParam(ParamSet<T>* s) {
+  s->Add("learn_class_weight_power", &T::learn_class_weight_power,
+         "Class weights of the learner's loss ~ (1 / frequency)^power (0: unweighted)",
+         ParamRange::Between(0, 4));
+}
 
 /// cv::ml::RTrees with inverse-frequency class priors; the distribution is the fraction of
 /// tree votes (Support Surfaces III-B, Wolf et al. III-C), floored and renormalized.

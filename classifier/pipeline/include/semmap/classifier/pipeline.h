@@ -52,52 +52,6 @@ struct GraphConfig {
   RegionGrowingConfig region;
 };
 
-/// Parameters of the backend beyond its learned weights. Only the fields of the configured
-/// backend are used.
-struct BackendOptions {
-  // Random forest (unary.rf, and the unaries of crf.dense and mrf.greedy).
-  int forest_trees = 50;
-  int forest_depth = 16;
-  int forest_min_samples = 5;
-  /// Inverse-frequency class weights ~ (1 / frequency)^power. 0 (unweighted, as CGAL's forest)
-  /// scored best on Oakland; 1 makes a class of 0.5 % weigh as much as one of 60 % and floods
-  /// the prediction with the rare classes (docs/results.md).
-  float forest_class_weight_power = 0.0f;
-  /// Class-balanced sampling of the forest's training rows: at most this many per class
-  /// (0 = all rows).
-  int forest_samples_per_class = 0;
-  /// Inverse-frequency class-weight power of the other learners: unary.logistic's loss, crf.lbp's
-  /// pseudo-likelihood / SGD, crf.dense's kernel learning. 1 = 1/frequency.
-  float learn_class_weight_power = 1.0f;
-  // unary.logistic
-  float logistic_l2 = 1e-3f;
-  // crf.lbp
-  /// "associative" (Lang eq. 4), "potts" (one equal-label weight vector for all labels) or
-  /// "full" (RPC eq. 1).
-  std::string crf_form = "associative";
-  std::string crf_training = "pl";  ///< "pl" (pseudo-likelihood) or "sgd" (SGD on LBP)
-  float crf_l2 = 1e-3f;
-  int lbp_iterations = 50;
-  /// Node potentials of crf.lbp: "features" (log-linear in the node features, Lang eq. 4) or
-  /// "forest" (log-linear in the log-probabilities of a random forest trained as unary.rf) or
-  /// "forest_fixed" (the forest's log-probability itself, only the edge weights learned).
-  std::string crf_unary = "features";
-  /// Multiplies the learned edge potentials at inference (1 = as learned).
-  float crf_pairwise_scale = 1.0f;
-  /// "sum" (marginals) or "max" (MAP labelling) product LBP at inference.
-  std::string lbp_mode = "sum";
-  // crf.dense
-  int mean_field_iterations = 5;
-  bool dense_learn = true;
-  int dense_forest_stride = 2;
-  /// The smoothness kernel over position and the nodes' normals (Wolf et al.); false: position
-  /// only (models saved before the option existed).
-  bool dense_normals = false;
-  // mrf.greedy
-  int mrf_bins = 10;
-  float mrf_neighbourhood_weight = 1.0f;  ///< exponent of the neighbourhood potentials
-};
-
 struct ClassifierConfig {
   std::string backend = "unary.rf";
   /// Point features; for voxel nodes they are evaluated at the node centroids (with the HOR
@@ -108,7 +62,11 @@ struct ClassifierConfig {
   GraphConfig graph;
   /// Edge features, for backends that need them (crf.lbp).
   EdgeFeatureConfig edges;
-  BackendOptions options;
+  /// The parameters of the backend beyond its learned weights: those the backend declares
+  /// (BuiltinBackends().Params(backend), e.g. CrfLbpParamSet()), set and read by name
+  /// (options.Set("forest_trees", "10")); in JSON the object "options". Must be the parameters
+  /// of `backend` (PipelineBackendOptions gives them).
+  BackendParams options;
   /// Height above the local ground, one extra node-feature column "elevation": z minus the
   /// lowest z in the 3 x 3 cells (of this size, metres) of a horizontal grid around the node.
   /// 0 turns it off. (The relative height features of FeatureConfig do not see how far a point
@@ -126,20 +84,31 @@ struct ClassifierConfig {
   int threads = 2;
 };
 
+/// The parameters of `backend` that a config starts from: its declared defaults, except where the
+/// pipeline's default differs from the backend's own (forest_class_weight_power 0: unweighted
+/// votes; crf_form associative; dense_forest_stride 2; dense_normals false). Those are the
+/// defaults of the pipeline's options since the first model file, so that a config or model file
+/// that omits one reads as it always has. NOT_FOUND for an unknown backend name.
+StatusOr<BackendParams> PipelineBackendOptions(const std::string& backend);
+
 /// Per-backend defaults (see docs/classifier.md): unary.* and crf.dense on points with the
 /// multi-scale features plus HOR; crf.lbp on Lang et al.'s kNN-6 graph; mrf.greedy on a radius
 /// graph (Support Surfaces). NOT_FOUND for an unknown backend name.
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend);
 
-/// Range checks of every field (the message names the field).
+/// Range checks of every field (the message names the field); those of `options` come from the
+/// backend's declaration ("options.forest_trees must be in [1, 1000] (got 0)").
 Status ValidateClassifierConfig(const ClassifierConfig& config);
 
-/// JSON text of a config (every field), and back. FromJson starts from
-/// DefaultClassifierConfig(backend) and overrides the fields present.
+/// JSON text of a config (every field; "options" holds the backend's declared parameters by name),
+/// and back. FromJson starts from DefaultClassifierConfig(backend) and overrides the fields
+/// present; an "options" object starts from PipelineBackendOptions(backend) and ignores the keys
+/// the backend does not declare (configs of earlier versions listed every backend's).
 std::string ClassifierConfigToJson(const ClassifierConfig& config);
 StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& json_text);
 
-/// The backend of `config` with its options applied.
+/// The backend of `config` built by the registry from its options (after
+/// ValidateClassifierConfig).
 StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig& config);
 
 /// Per-point class ids of a labelled scan: raw_labels mapped through `schema` (unmapped codes
