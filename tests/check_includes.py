@@ -59,6 +59,8 @@ PARTS = {
     "server/src/map_registry.cpp": "server/src[registry]",
     "server/src/model_store.h": "server/src[registry]",
     "server/src/model_store.cpp": "server/src[registry]",
+    "server/src/labeling.h": "server/src[registry]",
+    "server/src/labeling.cpp": "server/src[registry]",
     "server/src/writer_first_mutex.h": "server/src[registry]",
     "clients/sim/include/": "semmap_sim",
     "clients/sim/src/": "clients/sim/src",
@@ -182,9 +184,6 @@ RULES = {
 # occurs fails the check: delete it in the change that removes the include.
 EXCEPTIONS = [
     # (including file, the include as written, what removes it)
-    ("server/src/map_registry.cpp", "classify_service.h",
-     "named in issue 15's description (the ingest worker includes an RPC handler's header for "
-     "LabelWithModel); none of its items removes it yet"),
 ]
 
 INCLUDE_RE = re.compile(r'^\s*#\s*include\s*(?:"([^"]+)"|<(semmap/[^>]+)>)')

@@ -186,7 +186,9 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   const std::vector<Scan>& scans = *sweeps;
   auto config = classifier::DefaultClassifierConfig("unary.rf");
   if (!config.ok()) return Fail(config.status());
-  config->options.forest_trees = 10;
+  constexpr int kTrees = 10;
+  if (Status s = config->options.Set("forest_trees", std::to_string(kTrees)); !s.ok())
+    return Fail(s);
   auto model = classifier::Classifier::Create(*config, schema);
   if (!model.ok()) return Fail(model.status());
   if (Status s = model->Train(*train_scans); !s.ok()) return Fail(s);
@@ -194,7 +196,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
   if (!bytes.ok()) return Fail(bytes.status());
   size_t train_points = 0;
   for (const Scan& s : *train_scans) train_points += s.size();
-  say("[classifier] unary.rf (" + std::to_string(config->options.forest_trees) +
+  say("[classifier] unary.rf (" + std::to_string(kTrees) +
       " trees) trained on another street (seed " + std::to_string(train_options.seed) + ", " +
       std::to_string(train_points) + " labelled points) in " + Fixed(Seconds(t0), 1) + " s");
 
@@ -334,7 +336,7 @@ int RunClassifierStage(const DemoArgs& a, ServerClient& client, const std::strin
       Fixed(point_acc, 1) + " %");
   (*out)["model"] = {{"name", model_name},
                      {"backend", uploaded.backend()},
-                     {"trees", config->options.forest_trees},
+                     {"trees", kTrees},
                      {"train_seed", train_options.seed},
                      {"train_points", train_points},
                      {"bytes", uploaded.size_bytes()}};
