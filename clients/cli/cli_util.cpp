@@ -41,6 +41,16 @@ int Fail(const Status& s) {
   return ExitCodeFor(s);
 }
 
+StatusOr<ExportFormat> ParseExportFormatFlag(const std::string& format) {
+  std::string now;
+  auto f = ParseExportFormat(format, &now);
+  if (f.ok() && !now.empty()) {
+    std::cerr << "semmap: warning: --format " << format << " is deprecated, use --format " << now
+              << "\n";
+  }
+  return f;
+}
+
 StatusOr<LabelSchema> ResolveSchema(const std::string& name_or_path) {
   StatusOr<LabelSchema> schema = LabelSchema::FromNameOrFile(name_or_path);
   // The library says NOT_FOUND for a name that is neither a built-in nor a file; for the CLI that

@@ -8,6 +8,7 @@
 #include <Eigen/Geometry>
 #include <nlohmann/json.hpp>
 
+#include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_options.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
@@ -19,6 +20,9 @@ namespace semmap::cli {
 int ExitCodeFor(const Status& s);
 /// Prints "semmap: <message>" on stderr and returns the exit code for `s`.
 int Fail(const Status& s);
+/// ParseExportFormat for the --format flag: the deprecated spelling ("color-ot") prints
+/// "semmap: warning: --format color-ot is deprecated, use --format color_ot" on stderr.
+StatusOr<ExportFormat> ParseExportFormatFlag(const std::string& format);
 
 /// A label schema by name: the built-ins, "demo" (the generated scene's), or a schema file.
 /// An unknown name that is not a file either is INVALID_ARGUMENT (exit 2).

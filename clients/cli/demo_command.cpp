@@ -577,7 +577,7 @@ int ExportFiles(DemoRun& run) {
   nlohmann::json jfiles = nlohmann::json::array();
   for (const auto& [format, file] :
        std::vector<std::pair<std::string, std::string>>{{"bt", "demo.bt"},
-                                                        {"color-ot", "demo.ot"},
+                                                        {"color_ot", "demo.ot"},
                                                         {"ply", "demo.ply"},
                                                         {"pcd", "demo.pcd"},
                                                         {"smap", "demo.smap"}}) {

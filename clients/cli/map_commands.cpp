@@ -205,7 +205,7 @@ int RunQuery(const std::string& path, const std::string& point, int depth, bool 
 
 int RunExport(const std::string& path, const std::string& format, const std::string& out, int depth,
               bool ascii, bool all, bool json) {
-  auto f = ParseExportFormat(format);
+  auto f = ParseExportFormatFlag(format);
   if (!f.ok()) return Fail(f.status().WithContext("--format"));
   auto map = LoadMapFile(path);
   if (!map.ok()) return Fail(map.status());
@@ -315,11 +315,11 @@ void AddExportCommand(CLI::App& app, int* exit_code) {
                 "127.0.0.1:50051)");
   e->add_option("--map", a->server_map, "Map name on the server");
   AddConnectionOptions(e);
-  e->add_option("--format", a->format, "bt, color-ot, ply, pcd (and smap with --server)")
+  e->add_option("--format", a->format, "bt, color_ot, ply, pcd (and smap with --server)")
       ->required();
   e->add_option("--out", a->out, "Output file")->required();
   e->add_option("--depth", a->depth,
-                "Tree depth 0..16 (16 = finest): bt/color-ot cut the tree there, "
+                "Tree depth 0..16 (16 = finest): bt/color_ot cut the tree there, "
                 "ply/pcd write voxels of that depth");
   e->add_flag("--ascii", a->ascii, "ply/pcd: write ASCII instead of binary (offline only)");
   e->add_flag("--all", a->all, "ply/pcd: free voxels too (offline only)");

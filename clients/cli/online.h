@@ -20,7 +20,7 @@ int RunOnlineQuery(const std::string& server, const std::string& map, const std:
 int RunOnlineExport(const std::string& server, const std::string& map, const std::string& format,
                     const std::string& out, int depth, bool json);
 
-/// ExportMap into files named after `out` (see docs/cli.md); `format` is bt, color-ot, ply, pcd or
+/// ExportMap into files named after `out` (see docs/cli.md); `format` is bt, color_ot, ply, pcd or
 /// smap. `local` holds an argument or file error, `rpc` the call's status.
 struct ExportOutcome {
   Status local;

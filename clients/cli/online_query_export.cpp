@@ -109,7 +109,7 @@ ExportOutcome ExportFromServer(ServerClient& client, const std::string& map,
     req.set_format(v1::EXPORT_FORMAT_SMAP);
     ext = ".smap";
   } else {
-    auto f = ParseExportFormat(format);
+    auto f = ParseExportFormatFlag(format);
     if (!f.ok()) {
       o.local = Status::InvalidArgument(f.status().message() + " (or smap with --server)")
                     .WithContext("--format");

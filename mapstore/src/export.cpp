@@ -418,7 +418,7 @@ const char* ExportFormatName(ExportFormat f) {
     case ExportFormat::kBt:
       return "bt";
     case ExportFormat::kColorOt:
-      return "color-ot";
+      return "color_ot";
     case ExportFormat::kPly:
       return "ply";
     case ExportFormat::kPcd:
@@ -427,13 +427,18 @@ const char* ExportFormatName(ExportFormat f) {
   return "?";
 }
 
-StatusOr<ExportFormat> ParseExportFormat(const std::string& name) {
+StatusOr<ExportFormat> ParseExportFormat(const std::string& name, std::string* deprecated) {
+  if (deprecated) deprecated->clear();
+  if (name == "color-ot") {
+    if (deprecated) *deprecated = ExportFormatName(ExportFormat::kColorOt);
+    return ExportFormat::kColorOt;
+  }
   for (ExportFormat f :
        {ExportFormat::kBt, ExportFormat::kColorOt, ExportFormat::kPly, ExportFormat::kPcd}) {
     if (name == ExportFormatName(f)) return f;
   }
   return Status::InvalidArgument("unknown export format '" + name +
-                                 "' (expected bt, color-ot, ply or pcd)");
+                                 "' (expected bt, color_ot, ply or pcd)");
 }
 
 StatusOr<ExportResult> ExportMap(const SemanticMap& map, ExportFormat format,

@@ -11,6 +11,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <map>
 #include <regex>
 #include <set>
@@ -368,13 +369,24 @@ TEST_F(CliTest, ExportsWriteNonEmptyFilesAndTheBtReadsBackInOctoMap) {
   ASSERT_NO_FATAL_FAILURE(BuildGroundMap("m.smap", {"--origin", kOrigin}));
   const json info = RunJson({"map", "info", Path("m.smap"), "--json"});
   for (const auto& [format, file] : std::vector<std::pair<std::string, std::string>>{
-           {"bt", "m.bt"}, {"color-ot", "m.ot"}, {"ply", "m.ply"}, {"pcd", "m.pcd"}}) {
+           {"bt", "m.bt"}, {"color_ot", "m.ot"}, {"ply", "m.ply"}, {"pcd", "m.pcd"}}) {
     const RunResult r = Run({"export", Path("m.smap"), "--format", format, "--out", Path(file)});
     ASSERT_EQ(r.exit_code, 0) << format << ": " << r.err;
+    EXPECT_EQ(r.err, "") << format;
     EXPECT_NE(r.out.find("wrote " + Path(file)), std::string::npos) << r.out;
     ASSERT_TRUE(fs::exists(Path(file))) << file;
     EXPECT_GT(fs::file_size(Path(file)), 0u) << file;
   }
+  // The spelling used before still writes the same file, with a warning naming the new one.
+  const RunResult old =
+      Run({"export", Path("m.smap"), "--format", "color-ot", "--out", Path("old.ot")});
+  ASSERT_EQ(old.exit_code, 0) << old.err;
+  EXPECT_NE(old.err.find("semmap: warning: --format color-ot is deprecated, use --format color_ot"),
+            std::string::npos)
+      << old.err;
+  std::ifstream a(Path("m.ot"), std::ios::binary), b(Path("old.ot"), std::ios::binary);
+  EXPECT_EQ(std::string(std::istreambuf_iterator<char>(a), {}),
+            std::string(std::istreambuf_iterator<char>(b), {}));
 
   // The .bt through liboctomap: the same leaves as the map, the floor and wall occupied, the
   // space the rays crossed free (tile (0,0,0) is OctoMap's own frame).

@@ -729,17 +729,24 @@ TEST(ExportTest, BadDepthIsInvalidArgument) {
   EXPECT_TRUE(env.ListFiles().empty());
 }
 
-TEST(ExportTest, ParseExportFormatAcceptsTheFourNamesOnly) {
+TEST(ExportTest, ParseExportFormatAcceptsTheFourNamesAndTheDeprecatedSpellingOnly) {
   for (ExportFormat f :
        {ExportFormat::kBt, ExportFormat::kColorOt, ExportFormat::kPly, ExportFormat::kPcd}) {
-    auto p = ParseExportFormat(ExportFormatName(f));
+    std::string deprecated = "stale";
+    auto p = ParseExportFormat(ExportFormatName(f), &deprecated);
     ASSERT_TRUE(p.ok());
     EXPECT_EQ(*p, f);
+    EXPECT_EQ(deprecated, "");
   }
-  EXPECT_EQ(*ParseExportFormat("color-ot"), ExportFormat::kColorOt);
+  // The API's EXPORT_FORMAT_COLOR_OT in lower case; the spelling used before still reads, and
+  // says what to use instead.
+  EXPECT_STREQ(ExportFormatName(ExportFormat::kColorOt), "color_ot");
+  std::string deprecated;
+  EXPECT_EQ(*ParseExportFormat("color-ot", &deprecated), ExportFormat::kColorOt);
+  EXPECT_EQ(deprecated, "color_ot");
   auto bad = ParseExportFormat("ot");
   EXPECT_EQ(bad.status().code(), StatusCode::kInvalidArgument);
-  EXPECT_NE(bad.status().message().find("color-ot"), std::string::npos);
+  EXPECT_NE(bad.status().message().find("color_ot"), std::string::npos);
 }
 
 }  // namespace

@@ -323,6 +323,14 @@ class IngestQueryTest(ClientTestBase):
             np.testing.assert_array_equal(rows["cls"], r.argmax)
             self.assertEqual(n, len({tuple(k) for k in np.floor(points / RES).astype(int)}))
 
+            # color_ot, the one spelling; "ot" (the spelling used before) warns and writes the
+            # same file.
+            ot = self.client.export(self.map, "color_ot", os.path.join(d, "street.ot"))
+            with self.assertWarns(DeprecationWarning):
+                old = self.client.export(self.map, "ot", os.path.join(d, "old.ot"))
+            with open(ot[0], "rb") as f, open(old[0], "rb") as g:
+                self.assertEqual(f.read(), g.read())
+
             # An existing folder: the server's names inside it.
             sub = os.path.join(d, "sub")
             os.mkdir(sub)

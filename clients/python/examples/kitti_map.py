@@ -102,7 +102,7 @@ def main(argv=None):
             print(f"  {names[k] if k >= 0 else 'unlabelled':>14}  {n}")
         if args.out:
             os.makedirs(args.out, exist_ok=True)
-            for fmt, ext in (("ot", ".ot"), ("ply", ".ply")):
+            for fmt, ext in (("color_ot", ".ot"), ("ply", ".ply")):
                 files = c.export(args.map, fmt, os.path.join(args.out, args.map + ext))
                 print("wrote", ", ".join(files))
     return 0

@@ -53,10 +53,10 @@ _INNER_LABELS = {"product": pb.INNER_LABEL_RULE_PRODUCT, "max": pb.INNER_LABEL_R
 _DEPRECATED_SPELLINGS = {
     "fusion": {"max": "max_confidence", "max-confidence": "max_confidence"},
     "layout": {"topk": "top_k"},
+    "format": {"ot": "color_ot", "color-ot": "color_ot"},
 }
 _EXPORT = {
     "bt": (pb.EXPORT_FORMAT_BT, ".bt"),
-    "ot": (pb.EXPORT_FORMAT_COLOR_OT, ".ot"),
     "color_ot": (pb.EXPORT_FORMAT_COLOR_OT, ".ot"),
     "ply": (pb.EXPORT_FORMAT_PLY, ".ply"),
     "pcd": (pb.EXPORT_FORMAT_PCD, ".pcd"),
@@ -742,7 +742,8 @@ class Client:
                timeout_s: Optional[float] = None) -> List[str]:
         """Exports the map and writes the streamed files; returns their paths, main file first.
 
-        ``format``: ``bt``, ``ot`` (ColorOcTree), ``ply``, ``pcd`` or ``smap``. ``path`` is the
+        ``format``: ``bt``, ``color_ot`` (ColorOcTree), ``ply``, ``pcd`` or ``smap`` (``ot`` and
+        ``color-ot`` are deprecated spellings of ``color_ot``). ``path`` is the
         main file (``out/street.bt``); the other files of the export (one per tile beyond the
         first, the ``.origin.json`` sidecar of .bt/.ot) go beside it, named after it the way the
         server names them after the map (``out/street.bt.origin.json``). When ``path`` is an
@@ -752,6 +753,11 @@ class Client:
         """
         if isinstance(format, str):
             key = format.lower().lstrip(".")
+            now = _DEPRECATED_SPELLINGS["format"].get(key)
+            if now is not None:
+                warnings.warn(f"format={format!r} is deprecated, use {now!r}", DeprecationWarning,
+                              stacklevel=2)
+                key = now
             if key not in _EXPORT:
                 raise ValueError(f"format must be one of {sorted(_EXPORT)} (got {format!r})")
             fmt, ext = _EXPORT[key]

@@ -22,10 +22,14 @@ enum class ExportFormat {
   kPcd,      ///< PCD v0.7 point cloud of voxel centres in world coordinates
 };
 
-/// "bt", "color-ot", "ply", "pcd".
+/// "bt", "color_ot", "ply", "pcd": the API's EXPORT_FORMAT_* names in lower case, the one
+/// spelling of the C++ code, the CLI, JSON and Python (docs/api.md, "Spellings").
 const char* ExportFormatName(ExportFormat f);
-/// Parses one of the names above; INVALID_ARGUMENT (listing them) for anything else.
-StatusOr<ExportFormat> ParseExportFormat(const std::string& name);
+/// Parses one of the names above; INVALID_ARGUMENT (listing them) for anything else. The
+/// spelling used before, "color-ot", is still accepted as deprecated: `*deprecated` (optional)
+/// is then set to the name to use instead, so the caller can say so; else it is cleared.
+StatusOr<ExportFormat> ParseExportFormat(const std::string& name,
+                                         std::string* deprecated = nullptr);
 
 struct ExportOptions {
   /// Tree depth to export at, 0..16 (16 = the map's resolution). .bt / .ot: nodes below it are
