@@ -33,6 +33,9 @@ ExportOutcome ExportFromServer(ServerClient& client, const std::string& map,
 
 /// The JSON of a map as `maps info --json` prints it (keys in docs/cli.md).
 nlohmann::json MapInfoToJson(const v1::MapInfo& info);
+/// Its name, counts, state and store usage: a map's entry in `status --json`, and part of
+/// MapInfoToJson.
+nlohmann::json MapCountsToJson(const v1::MapInfo& info);
 
 /// Adds --server (default: $SEMMAP_SERVER, else 127.0.0.1:50051, stored in `*server` now) and
 /// the connection options to `cmd`. `server` must outlive the parse.

@@ -145,25 +145,8 @@ nlohmann::json ProtoSchemaToJson(const v1::LabelSchema& s) {
 
 }  // namespace
 
-nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
-  const v1::MapConfig& c = m.config();
-  const bool topk = c.layout() != v1::PAYLOAD_LAYOUT_FULL;
+nlohmann::json MapCountsToJson(const v1::MapInfo& m) {
   return {{"name", m.name()},
-          {"resolution", c.resolution_m()},
-          {"schema", ProtoSchemaToJson(m.schema())},
-          {"fusion", FusionName(c.fusion())},
-          {"layout", PayloadLayoutName(topk ? PayloadLayout::kTopK : PayloadLayout::kFull)},
-          {"top_k", topk ? (c.top_k() == 0 ? 4u : c.top_k()) : 0u},
-          {"inner_occupancy",
-           InnerOccupancyRuleName(c.inner_occupancy() == v1::INNER_OCCUPANCY_RULE_MEAN
-                                      ? InnerOccupancyRule::kMean
-                                      : InnerOccupancyRule::kMax)},
-          {"inner_labels", InnerLabelRuleName(c.inner_labels() == v1::INNER_LABEL_RULE_MAX
-                                                  ? InnerLabelRule::kMax
-                                                  : InnerLabelRule::kProduct)},
-          {"max_range", c.max_range_m()},
-          {"model", c.model()},
-          {"model_backend", m.model().backend()},
           {"scans_acknowledged", m.scans_acknowledged()},
           {"scans_integrated", m.scans_integrated()},
           {"scans_failed", m.scans_failed()},
@@ -171,13 +154,36 @@ nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
           {"tiles", m.tiles()},
           {"nodes", m.nodes()},
           {"memory_bytes", m.memory_bytes()},
-          {"created_unix_s", m.created_unix_s()},
           {"unavailable", m.unavailable()},
           {"unavailable_reason", m.unavailable_reason()},
           {"scans_lost", m.scans_lost()},
           {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
           {"loss_reason", m.loss_reason()},
           {"store", StoreUsageToJson(m.store(), false)}};
+}
+
+nlohmann::json MapInfoToJson(const v1::MapInfo& m) {
+  const v1::MapConfig& c = m.config();
+  const bool topk = c.layout() != v1::PAYLOAD_LAYOUT_FULL;
+  nlohmann::json j = MapCountsToJson(m);
+  j.update(nlohmann::json{
+      {"resolution", c.resolution_m()},
+      {"schema", ProtoSchemaToJson(m.schema())},
+      {"fusion", FusionName(c.fusion())},
+      {"layout", PayloadLayoutName(topk ? PayloadLayout::kTopK : PayloadLayout::kFull)},
+      {"top_k", topk ? (c.top_k() == 0 ? 4u : c.top_k()) : 0u},
+      {"inner_occupancy",
+       InnerOccupancyRuleName(c.inner_occupancy() == v1::INNER_OCCUPANCY_RULE_MEAN
+                                  ? InnerOccupancyRule::kMean
+                                  : InnerOccupancyRule::kMax)},
+      {"inner_labels",
+       InnerLabelRuleName(c.inner_labels() == v1::INNER_LABEL_RULE_MAX ? InnerLabelRule::kMax
+                                                                       : InnerLabelRule::kProduct)},
+      {"max_range", c.max_range_m()},
+      {"model", c.model()},
+      {"model_backend", m.model().backend()},
+      {"created_unix_s", m.created_unix_s()}});
+  return j;
 }
 
 namespace {

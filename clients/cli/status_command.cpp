@@ -29,20 +29,7 @@ int RunStatus(const std::string& server, bool json) {
   for (const auto& m : maps.maps()) {
     queued += Queued(m);
     damaged = damaged || m.unavailable() || m.scans_lost() > 0;
-    arr.push_back({{"name", m.name()},
-                   {"scans_acknowledged", m.scans_acknowledged()},
-                   {"scans_integrated", m.scans_integrated()},
-                   {"scans_failed", m.scans_failed()},
-                   {"scans_queued", Queued(m)},
-                   {"tiles", m.tiles()},
-                   {"nodes", m.nodes()},
-                   {"memory_bytes", m.memory_bytes()},
-                   {"unavailable", m.unavailable()},
-                   {"unavailable_reason", m.unavailable_reason()},
-                   {"scans_lost", m.scans_lost()},
-                   {"lost_seqs", std::vector<uint64_t>(m.lost_seqs().begin(), m.lost_seqs().end())},
-                   {"loss_reason", m.loss_reason()},
-                   {"store", StoreUsageToJson(m.store(), false)}});
+    arr.push_back(MapCountsToJson(m));
   }
   if (json) {
     nlohmann::json out = {
