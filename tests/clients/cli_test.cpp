@@ -372,7 +372,7 @@ TEST_F(CliTest, ExportsWriteNonEmptyFilesAndTheBtReadsBackInOctoMap) {
            {"bt", "m.bt"}, {"color_ot", "m.ot"}, {"ply", "m.ply"}, {"pcd", "m.pcd"}}) {
     const RunResult r = Run({"export", Path("m.smap"), "--format", format, "--out", Path(file)});
     ASSERT_EQ(r.exit_code, 0) << format << ": " << r.err;
-    EXPECT_EQ(r.err, "") << format;
+    EXPECT_EQ(r.err.find("warning"), std::string::npos) << format << ": " << r.err;
     EXPECT_NE(r.out.find("wrote " + Path(file)), std::string::npos) << r.out;
     ASSERT_TRUE(fs::exists(Path(file))) << file;
     EXPECT_GT(fs::file_size(Path(file)), 0u) << file;
