@@ -117,7 +117,7 @@ if(SEMMAP_BUILD_FUZZERS)
 endif()
 
 # Sanitizer Debug builds: the targets whose tests spend their time in arithmetic (Eigen, ray
-# casting) are compiled with SEMMAP_SANITIZE_DEBUG_FLAGS (ASan's recommended -O1;
+# casting, the simulated LIDAR) are compiled with SEMMAP_SANITIZE_DEBUG_FLAGS (ASan's recommended -O1;
 # -fno-optimize-sibling-calls keeps every frame in the reports' stack traces). At -O0
 # classifier_permutohedral_test needs 10 times the CPU time it needs at -O1; but -O1 doubles the
 # compile time of a file, which a CI run from a cold compiler cache pays in full, so the rest
@@ -127,7 +127,7 @@ set(SEMMAP_SANITIZE_DEBUG_FLAGS "-O1;-fno-optimize-sibling-calls" CACHE STRING
     "Extra compile flags of the SEMMAP_SANITIZE_OPTIMIZED targets in sanitizer Debug builds")
 set(SEMMAP_SANITIZE_OPTIMIZED
     "semmap_inference;semmap_features;semmap_classifier;semmap_mapstore;semmap_traversable;\
-semmap_planner;classifier_permutohedral_test"
+semmap_planner;semmap_sim;classifier_permutohedral_test"
     CACHE STRING "Targets built with SEMMAP_SANITIZE_DEBUG_FLAGS in sanitizer Debug builds")
 if(NOT SEMMAP_SANITIZE STREQUAL "" AND CMAKE_BUILD_TYPE STREQUAL "Debug")
   foreach(target IN LISTS SEMMAP_SANITIZE_OPTIMIZED)
