@@ -32,7 +32,7 @@ std::vector<Eigen::Vector3f> EstimateNormals(const std::vector<Eigen::Vector3f>&
                                              int threads, std::vector<float>* curvature) {
   std::vector<Eigen::Vector3f> normals(queries.size(), Eigen::Vector3f::UnitZ());
   if (curvature != nullptr) curvature->assign(queries.size(), 0.0f);
-  ParallelFor(queries.size(), threads, [&](size_t begin, size_t end, int) {
+  ParallelFor(queries.size(), threads, kMinParallelQueries, [&](size_t begin, size_t end, int) {
     std::vector<uint32_t> idx(k);
     std::vector<float> d2(k);
     for (size_t q = begin; q < end; ++q) {

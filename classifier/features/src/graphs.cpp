@@ -85,7 +85,7 @@ NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree
 std::vector<std::pair<int, int>> KnnEdges(const std::vector<Eigen::Vector3f>& pts,
                                           const KdTree& tree, int k, int threads) {
   std::vector<std::vector<std::pair<int, int>>> per_thread(std::max(1, threads));
-  ParallelFor(pts.size(), threads, [&](size_t begin, size_t end, int t) {
+  ParallelFor(pts.size(), threads, kMinParallelQueries, [&](size_t begin, size_t end, int t) {
     std::vector<uint32_t> idx(k + 1);
     std::vector<float> d2(k + 1);
     auto& out = per_thread[t];
@@ -164,22 +164,24 @@ StatusOr<NodeGraph> BuildRadiusGraph(const Cloud& cloud, float radius_m, int max
   SEMMAP_RETURN_IF_ERROR(CheckThreads(threads, "threads"));
   const internal::KdTree tree(cloud.points);
   std::vector<std::vector<std::pair<int, int>>> per_thread(threads);
-  ParallelFor(cloud.size(), threads, [&](size_t begin, size_t end, int t) {
-    std::vector<std::pair<uint32_t, float>> ball;
-    auto& out = per_thread[t];
-    for (size_t i = begin; i < end; ++i) {
-      tree.Radius(cloud.points[i], radius_m, &ball, /*sorted=*/max_neighbors > 0);
-      int taken = 0;
-      for (const auto& [j, d2] : ball) {
-        if (j == i) continue;
-        if (max_neighbors > 0 && taken >= max_neighbors) break;
-        // Without a cap the relation is symmetric: keep each pair once, from its smaller end.
-        if (max_neighbors == 0 && j < i) continue;
-        out.emplace_back(static_cast<int>(i), static_cast<int>(j));
-        ++taken;
-      }
-    }
-  });
+  ParallelFor(cloud.size(), threads, internal::kMinParallelQueries,
+              [&](size_t begin, size_t end, int t) {
+                std::vector<std::pair<uint32_t, float>> ball;
+                auto& out = per_thread[t];
+                for (size_t i = begin; i < end; ++i) {
+                  tree.Radius(cloud.points[i], radius_m, &ball, /*sorted=*/max_neighbors > 0);
+                  int taken = 0;
+                  for (const auto& [j, d2] : ball) {
+                    if (j == i) continue;
+                    if (max_neighbors > 0 && taken >= max_neighbors) break;
+                    // Without a cap the relation is symmetric: keep each pair once, from its
+                    // smaller end.
+                    if (max_neighbors == 0 && j < i) continue;
+                    out.emplace_back(static_cast<int>(i), static_cast<int>(j));
+                    ++taken;
+                  }
+                }
+              });
   NodeGraph g;
   g.nodes = IdentityMap(cloud.size());
   g.graph.num_nodes = g.nodes.num_nodes;

@@ -17,6 +17,10 @@
 
 namespace semmap::classifier::internal {
 
+/// The features' and graphs' loops over fewer queries run on the calling thread (ParallelFor's
+/// min_parallel): a thread costs more than such a loop.
+inline constexpr size_t kMinParallelQueries = 64;
+
 /// nanoflann dataset adaptor over a caller-owned point vector (the vector must outlive the tree).
 struct PointVectorAdaptor {
   const std::vector<Eigen::Vector3f>* pts;

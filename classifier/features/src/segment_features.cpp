@@ -106,77 +106,78 @@ StatusOr<Matrix> ComputeSegmentFeatures(const Cloud& cloud, const NodeMap& nodes
   }
   const SegmentLayout layout = MakeSegmentLayout(config);
   Matrix out = Matrix::Zero(nodes.num_nodes, layout.total);
-  ParallelFor(nodes.num_nodes, config.threads, [&](size_t begin, size_t end, int) {
-    std::vector<Eigen::Vector3f> pts, nrm;
-    for (size_t node = begin; node < end; ++node) {
-      const int b = start[node], e = start[node + 1];
-      if (e == b) continue;
-      float* row = out.row(static_cast<Eigen::Index>(node)).data();
-      pts.clear();
-      for (int j = b; j < e; ++j) pts.push_back(cloud.points[members[j]]);
-      internal::Moments m;
-      m.ref = pts.front().cast<double>();
-      for (const auto& p : pts) m.Add(p);
-      if (layout.spectral >= 0) {
-        const internal::Pca pca = internal::ComputePca(m.Covariance());
-        const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
-        if (l2 > 1e-12) {
-          row[layout.spectral] = static_cast<float>((l2 - l1) / l2);
-          row[layout.spectral + 1] = static_cast<float>((l1 - l0) / l2);
-          row[layout.spectral + 2] = static_cast<float>(l0 / l2);
-          row[layout.spectral + 3] = static_cast<float>(l0);
-          row[layout.spectral + 4] = 1.0f - std::abs(pca.normal.z());
-        }
-      }
-      if (layout.hull >= 0) {
-        row[layout.hull] = static_cast<float>(internal::ConvexHullVolume(pts));
-      }
-      if (layout.pfh >= 0) {
-        const int n = e - b;
-        const int step = (n + config.pfh_max_points - 1) / config.pfh_max_points;
-        std::vector<Eigen::Vector3f> sp, sn;
-        for (int j = b; j < e; j += step) {
-          sp.push_back(cloud.points[members[j]]);
-          sn.push_back(normals[members[j]]);
-        }
-        internal::ComputePfh27(sp, sn, row + layout.pfh);
-      }
-      if (layout.shape >= 0) {
-        double s1 = 0.0, s2 = 0.0;
-        float zmin = pts.front().z(), zmax = zmin;
-        for (int j = b; j < e; ++j) {
-          const double a = std::asin(std::min(1.0f, std::abs(normals[members[j]].z())));
-          s1 += a;
-          s2 += a * a;
-          zmin = std::min(zmin, cloud.points[members[j]].z());
-          zmax = std::max(zmax, cloud.points[members[j]].z());
-        }
-        const int n = e - b;
-        row[layout.shape] = static_cast<float>(s1 / n);
-        row[layout.shape + 1] =
-            static_cast<float>(std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))));
-        row[layout.shape + 2] = zmax;
-        row[layout.shape + 3] = static_cast<float>(m.Mean().z());
-        row[layout.shape + 4] = zmin;
-        row[layout.shape + 5] = static_cast<float>(n);
-      }
-      if (layout.color >= 0) {
-        Eigen::Vector3d s1 = Eigen::Vector3d::Zero(), s2 = s1;
-        for (int j = b; j < e; ++j) {
-          const Eigen::Vector3d lab = RgbToLab(cloud.colors[members[j]]).cast<double>();
-          s1 += lab;
-          s2 += lab.cwiseProduct(lab);
-        }
-        const int n = e - b;
-        for (int d = 0; d < 3; ++d) {
-          const double mean = s1[d] / n;
-          row[layout.color + d] = static_cast<float>(mean);
-          row[layout.color + 3 + d] =
-              static_cast<float>(std::sqrt(std::max(0.0, s2[d] / n - mean * mean)));
-        }
-      }
-    }
-  });
+  ParallelFor(nodes.num_nodes, config.threads, internal::kMinParallelQueries,
+              [&](size_t begin, size_t end, int) {
+                std::vector<Eigen::Vector3f> pts, nrm;
+                for (size_t node = begin; node < end; ++node) {
+                  const int b = start[node], e = start[node + 1];
+                  if (e == b) continue;
+                  float* row = out.row(static_cast<Eigen::Index>(node)).data();
+                  pts.clear();
+                  for (int j = b; j < e; ++j) pts.push_back(cloud.points[members[j]]);
+                  internal::Moments m;
+                  m.ref = pts.front().cast<double>();
+                  for (const auto& p : pts) m.Add(p);
+                  if (layout.spectral >= 0) {
+                    const internal::Pca pca = internal::ComputePca(m.Covariance());
+                    const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
+                    if (l2 > 1e-12) {
+                      row[layout.spectral] = static_cast<float>((l2 - l1) / l2);
+                      row[layout.spectral + 1] = static_cast<float>((l1 - l0) / l2);
+                      row[layout.spectral + 2] = static_cast<float>(l0 / l2);
+                      row[layout.spectral + 3] = static_cast<float>(l0);
+                      row[layout.spectral + 4] = 1.0f - std::abs(pca.normal.z());
+                    }
+                  }
+                  if (layout.hull >= 0) {
+                    row[layout.hull] = static_cast<float>(internal::ConvexHullVolume(pts));
+                  }
+                  if (layout.pfh >= 0) {
+                    const int n = e - b;
+                    const int step = (n + config.pfh_max_points - 1) / config.pfh_max_points;
+                    std::vector<Eigen::Vector3f> sp, sn;
+                    for (int j = b; j < e; j += step) {
+                      sp.push_back(cloud.points[members[j]]);
+                      sn.push_back(normals[members[j]]);
+                    }
+                    internal::ComputePfh27(sp, sn, row + layout.pfh);
+                  }
+                  if (layout.shape >= 0) {
+                    double s1 = 0.0, s2 = 0.0;
+                    float zmin = pts.front().z(), zmax = zmin;
+                    for (int j = b; j < e; ++j) {
+                      const double a = std::asin(std::min(1.0f, std::abs(normals[members[j]].z())));
+                      s1 += a;
+                      s2 += a * a;
+                      zmin = std::min(zmin, cloud.points[members[j]].z());
+                      zmax = std::max(zmax, cloud.points[members[j]].z());
+                    }
+                    const int n = e - b;
+                    row[layout.shape] = static_cast<float>(s1 / n);
+                    row[layout.shape + 1] =
+                        static_cast<float>(std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))));
+                    row[layout.shape + 2] = zmax;
+                    row[layout.shape + 3] = static_cast<float>(m.Mean().z());
+                    row[layout.shape + 4] = zmin;
+                    row[layout.shape + 5] = static_cast<float>(n);
+                  }
+                  if (layout.color >= 0) {
+                    Eigen::Vector3d s1 = Eigen::Vector3d::Zero(), s2 = s1;
+                    for (int j = b; j < e; ++j) {
+                      const Eigen::Vector3d lab = RgbToLab(cloud.colors[members[j]]).cast<double>();
+                      s1 += lab;
+                      s2 += lab.cwiseProduct(lab);
+                    }
+                    const int n = e - b;
+                    for (int d = 0; d < 3; ++d) {
+                      const double mean = s1[d] / n;
+                      row[layout.color + d] = static_cast<float>(mean);
+                      row[layout.color + 3 + d] =
+                          static_cast<float>(std::sqrt(std::max(0.0, s2[d] / n - mean * mean)));
+                    }
+                  }
+                }
+              });
   return out;
 }
 
