@@ -1,8 +1,10 @@
 // Offline commands on map files: map build, map info, query, export.
 #include <algorithm>
+#include <chrono>
 #include <iostream>
 #include <map>
 #include <memory>
+#include <thread>
 
 #include "cli_util.h"
 #include "commands.h"
@@ -23,8 +25,22 @@ struct BuildArgs {
   /// The map's options but the schema, set by their flags (MapOptionsParams).
   MapOptions options;
   bool no_raycast = false, json = false;
+  /// Ray-casting threads (IntegrateOptions::threads); 0: every core. The map is the same for any
+  /// number.
+  int threads = 0;
   ScanInputArgs input;
 };
+
+// Wall-clock seconds of the build's three phases, so that the integration alone can be timed
+// from the command line against OctoMap (reading files and writing the map are not the map's
+// work).
+struct BuildSeconds {
+  double read = 0, integrate = 0, write = 0;
+};
+
+double SecondsSince(std::chrono::steady_clock::time_point start) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+}
 
 int RunBuild(const BuildArgs& a) {
   MapOptions o = a.options;
@@ -42,19 +58,26 @@ int RunBuild(const BuildArgs& a) {
 
   IntegrateOptions io;
   io.raycast = !a.no_raycast;
+  io.threads = a.threads > 0 ? a.threads
+                             : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  BuildSeconds seconds;
   IntegrationStats total;
   Progress progress("integrating");
   nlohmann::json per_scan = nlohmann::json::array();
   for (size_t i = 0; i < input->size(); ++i) {
     const std::string& path = input->path(i);
     progress.Update(i, input->size(), path);
+    auto phase_start = std::chrono::steady_clock::now();
     StatusOr<Scan> scan = input->Read(i);
+    seconds.read += SecondsSince(phase_start);
     if (!scan.ok()) return Fail(scan.status());
     if (Status fit = CheckScanLabels(*scan, map->schema(), "--labels"); !fit.ok()) {
       progress.Done();
       return Fail(fit);
     }
+    phase_start = std::chrono::steady_clock::now();
     auto st = map->Integrate(*scan, io);
+    seconds.integrate += SecondsSince(phase_start);
     if (!st.ok()) return Fail(st.status().WithContext(path));
     total.points_in += st->points_in;
     total.points_used += st->points_used;
@@ -71,7 +94,9 @@ int RunBuild(const BuildArgs& a) {
     per_scan.push_back(js);
   }
   progress.Done();
+  const auto write_start = std::chrono::steady_clock::now();
   Status s = SaveMap(*map, a.out);
+  seconds.write = SecondsSince(write_start);
   if (!s.ok()) return Fail(s);
   const MemoryUsage mem = map->Memory();
   if (a.json) {
@@ -81,6 +106,11 @@ int RunBuild(const BuildArgs& a) {
     j["tiles"] = map->NumTiles();
     j["nodes"] = mem.num_nodes;
     j["memory_bytes"] = mem.bytes;
+    j["threads"] = io.threads;
+    j["seconds"] = {{"read", seconds.read},
+                    {"integrate", seconds.integrate},
+                    {"write", seconds.write},
+                    {"total", seconds.read + seconds.integrate + seconds.write}};
     std::cout << j.dump(2) << "\n";
   } else {
     std::cout << "wrote " << a.out << ": " << input->size() << " scans, " << total.points_used
@@ -245,6 +275,11 @@ void AddMapCommands(CLI::App& app, int* exit_code) {
   AddParamFlags(*build, MapOptionsParams(), &a->options, MapOptions{},
                 {{}, {}, "semmap: warning: "});
   build->add_flag("--no-raycast", a->no_raycast, "Integrate endpoints only");
+  build
+      ->add_option("--threads", a->threads,
+                   "Ray-casting threads (0: every core); the map is the same for any number")
+      ->check(CLI::Range(0, 256))
+      ->default_val(0);
   build->add_flag("--json", a->json, "Print the summary as JSON");
   AddScanInputOptions(build, &a->input);
   build->callback([a, exit_code] { *exit_code = RunBuild(*a); });

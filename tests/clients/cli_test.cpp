@@ -158,11 +158,20 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   WriteAll(Path("scan.xyz"), FloorAndWallScan(0, 1));
   const json b = RunJson({"map", "build", "--out", Path("m.smap"), "--resolution", "0.2",
                           "--labels", "ground", "--origin", kOrigin, "--json", Path("scan.xyz")});
-  EXPECT_EQ(Keys(b),
-            (std::set<std::string>{"points_in", "points_used", "dropped_nonfinite",
-                                   "dropped_unlabelled", "points_unmapped_label", "max_range_rays",
-                                   "free_updates", "occupied_updates", "labelled_voxels", "map",
-                                   "scans", "tiles", "nodes", "memory_bytes"}));
+  EXPECT_EQ(Keys(b), (std::set<std::string>{"points_in", "points_used", "dropped_nonfinite",
+                                            "dropped_unlabelled", "points_unmapped_label",
+                                            "max_range_rays", "free_updates", "occupied_updates",
+                                            "labelled_voxels", "map", "scans", "tiles", "nodes",
+                                            "memory_bytes", "threads", "seconds"}));
+  EXPECT_EQ(Keys(b["seconds"]), (std::set<std::string>{"read", "integrate", "write", "total"}));
+  for (const char* phase : {"read", "integrate", "write"}) {
+    EXPECT_GE(b["seconds"][phase].get<double>(), 0.0) << phase;
+  }
+  EXPECT_NEAR(b["seconds"]["total"].get<double>(),
+              b["seconds"]["read"].get<double>() + b["seconds"]["integrate"].get<double>() +
+                  b["seconds"]["write"].get<double>(),
+              1e-9);
+  EXPECT_GE(b["threads"].get<int>(), 1);  // 0 (the default) is every core
   EXPECT_EQ(b["points_in"], 40 * 20 + 20 * 19);
   EXPECT_EQ(b["points_unmapped_label"], 0);
   EXPECT_EQ(b["points_used"], b["points_in"]);
@@ -267,6 +276,29 @@ TEST_F(CliTest, BuildJsonReportsNoRaycastPerScan) {
   EXPECT_EQ(b["free_updates"], 0);
   ASSERT_EQ(b["scans"].size(), 1u);
   EXPECT_EQ(b["scans"][0]["raycast"], false);
+}
+
+TEST_F(CliTest, BuildGivesTheSameMapFileForAnyNumberOfThreads) {
+  WriteAll(Path("scan.xyz"), FloorAndWallScan(0, 1));
+  std::string first;
+  for (const char* threads : {"1", "3"}) {
+    const std::string out = Path(std::string("m") + threads + ".smap");
+    const json b =
+        RunJson({"map", "build", "--out", out, "--resolution", "0.2", "--labels", "ground",
+                 "--origin", kOrigin, "--threads", threads, "--json", Path("scan.xyz")});
+    EXPECT_EQ(b["threads"], std::stoi(threads));
+    const std::string bytes = ReadAll(out);
+    ASSERT_FALSE(bytes.empty());
+    if (first.empty()) {
+      first = bytes;
+    } else {
+      EXPECT_TRUE(bytes == first) << "--threads " << threads << " wrote a different map file";
+    }
+  }
+  const RunResult bad = ExpectFailure({"map", "build", "--out", Path("x.smap"), "--threads", "-1",
+                                       "--labels", "ground", Path("scan.xyz")},
+                                      2);
+  EXPECT_NE(bad.err.find("--threads"), std::string::npos) << bad.err;
 }
 
 TEST_F(CliTest, BuildJsonCountsNonFiniteAndUnmappedPoints) {
