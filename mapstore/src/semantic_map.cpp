@@ -14,6 +14,23 @@
 #include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
+
+struct PreparedScan::Impl {
+  const SemanticMap* owner = nullptr;  // the map that prepared it (and may apply it)
+  internal::ScanScratch::Lease scratch;
+  IntegrationStats stats;
+};
+
+PreparedScan::PreparedScan() = default;
+PreparedScan::~PreparedScan() = default;
+PreparedScan::PreparedScan(PreparedScan&&) noexcept = default;
+PreparedScan& PreparedScan::operator=(PreparedScan&&) noexcept = default;
+
+const IntegrationStats& PreparedScan::stats() const {
+  static const IntegrationStats kNone;
+  return impl_ ? impl_->stats : kNone;
+}
+
 namespace internal {
 namespace {
 
@@ -59,18 +76,19 @@ class MapImpl final : public SemanticMap {
   }
 
  private:
-  StatusOr<IntegrationStats> DoIntegrate(const Scan& scan, const IntegrateOptions& o) override {
-    IntegrationStats stats;
-    ScanScratch::Lease scratch;
-    SEMMAP_RETURN_IF_ERROR(BuildScanBatch(options(), codec_, scan, o, scratch.get(), &stats));
-    const ScanBatch& batch = scratch->batch();
+  Status DoPrepare(const Scan& scan, const IntegrateOptions& o,
+                   PreparedScan::Impl* prepared) const override {
+    return BuildScanBatch(options(), codec_, scan, o, prepared->scratch.get(), &prepared->stats);
+  }
+
+  void DoApply(const PreparedScan::Impl& prepared) override {
+    const ScanBatch& batch = prepared.scratch->batch();
     ctx_.observations = batch.observations.data();
     for (const TileBatch& tb : batch.tiles) {
       Tile& tile = GetOrCreateTile(tb.tile);
       tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
     }
     ctx_.observations = nullptr;
-    return stats;
   }
 
   Tile& GetOrCreateTile(const TileKey& k) {
@@ -419,7 +437,27 @@ StatusOr<std::unique_ptr<SemanticMap>> SemanticMap::Create(const MapOptions& opt
 }
 
 StatusOr<IntegrationStats> SemanticMap::Integrate(const Scan& scan, const IntegrateOptions& opts) {
-  return DoIntegrate(scan, opts);
+  SEMMAP_ASSIGN_OR_RETURN(PreparedScan prepared, Prepare(scan, opts));
+  return Apply(std::move(prepared));
+}
+
+StatusOr<PreparedScan> SemanticMap::Prepare(const Scan& scan, const IntegrateOptions& opts) const {
+  PreparedScan prepared;
+  prepared.impl_ = std::make_unique<PreparedScan::Impl>();
+  prepared.impl_->owner = this;
+  SEMMAP_RETURN_IF_ERROR(DoPrepare(scan, opts, prepared.impl_.get()));
+  return prepared;
+}
+
+StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
+  if (prepared.impl_ == nullptr) {
+    return Status::InvalidArgument("the prepared scan is empty (already applied, or moved from)");
+  }
+  if (prepared.impl_->owner != this) {
+    return Status::InvalidArgument("the scan was prepared by another map");
+  }
+  DoApply(*prepared.impl_);
+  return std::move(prepared.impl_->stats);
 }
 
 StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {

@@ -432,12 +432,25 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool labelled_by_model = false;
   try {
     auto scan = PrepareScan(*entry, item, &labelled_by_model);
+    // Ray casting, most of an integration, reads only the scan and the map's options: it runs
+    // under the shared lock, beside queries; only applying its updates takes the map
+    // exclusively (docs/server.md, "Concurrency").
+    StatusOr<PreparedScan> prepared = Status::Internal("not prepared");
+    if (scan.ok()) {
+      std::shared_lock shared(entry->map_mu);
+      prepared = entry->map->Prepare(**scan);
+    }
+    if (scan.ok() && prepared.ok() && options_.after_prepare_for_testing) {
+      options_.after_prepare_for_testing(**scan);
+    }
     std::unique_lock lock(entry->map_mu);
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
+    } else if (!prepared.ok()) {
+      state = FailedState(prepared.status().ToString());  // refused before the map changed
     } else {
       map_touched = true;
-      auto r = entry->map->Integrate(**scan);
+      auto r = entry->map->Apply(std::move(*prepared));
       if (r.ok() && options_.after_integrate_for_testing) {
         options_.after_integrate_for_testing(**scan);
       }

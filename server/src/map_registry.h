@@ -102,6 +102,9 @@ struct RegistryOptions {
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
+  /// Tests only (no flag): called by the ingest worker after a scan was cast into its voxel
+  /// updates (SemanticMap::Prepare) and before they are applied, holding no lock on the map.
+  std::function<void(const Scan&)> after_prepare_for_testing;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
   std::function<void(const std::string&)> after_store_delete_for_testing;

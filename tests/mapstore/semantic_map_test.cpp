@@ -202,6 +202,42 @@ TEST_P(SemanticMapLayoutTest, ResultDoesNotDependOnTheNumberOfRayThreads) {
   EXPECT_TRUE(one->SameContent(*two));
 }
 
+TEST_P(SemanticMapLayoutTest, PrepareReadsNothingOfTheMapAndApplyGivesIntegratesMap) {
+  auto integrated = NewMap(LayoutOptions());
+  auto split = NewMap(LayoutOptions());
+  const Scan first = RandomScan(30, Eigen::Vector3d(0, 0, 0), 5000);
+  const Scan second = RandomScan(31, Eigen::Vector3d(0.3, 0, 0), 5000);
+  ASSERT_TRUE(integrated->Integrate(first).ok());
+  ASSERT_TRUE(integrated->Integrate(second).ok());
+  // Both scans prepared before either is applied: a prepared scan does not depend on the map's
+  // contents, so the order of preparing and applying does not matter.
+  auto p1 = split->Prepare(first);
+  auto p2 = split->Prepare(second);
+  ASSERT_TRUE(p1.ok() && p2.ok());
+  EXPECT_EQ(split->NumTiles(), 0u);  // preparing changed nothing
+  EXPECT_FALSE(p2->stats().tiles_touched.empty());
+  const IntegrationStats expected = p1->stats();
+  auto s1 = split->Apply(std::move(*p1));
+  ASSERT_TRUE(s1.ok());
+  EXPECT_EQ(s1->occupied_updates, expected.occupied_updates);
+  EXPECT_EQ(s1->free_updates, expected.free_updates);
+  ASSERT_TRUE(split->Apply(std::move(*p2)).ok());
+  EXPECT_TRUE(split->SameContent(*integrated));
+
+  // A prepared scan belongs to its map and applies once.
+  auto other = NewMap(LayoutOptions());
+  auto foreign = split->Prepare(first);
+  ASSERT_TRUE(foreign.ok());
+  EXPECT_EQ(other->Apply(std::move(*foreign)).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(other->NumTiles(), 0u);
+  EXPECT_EQ(split->Apply(PreparedScan()).status().code(), StatusCode::kInvalidArgument);
+  // Prepare refuses what Integrate refuses.
+  Scan bad;
+  bad.points = {{1, 1, 1}};
+  bad.labels = {7};
+  EXPECT_EQ(split->Prepare(bad).status().code(), StatusCode::kInvalidArgument);
+}
+
 TEST_P(SemanticMapLayoutTest, ExportedOcTreeEqualsOctoMapsOwnTree) {
   auto map = NewMap(LayoutOptions());
   octomap::OcTree ref(0.1);

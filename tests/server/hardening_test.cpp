@@ -434,6 +434,60 @@ TEST_F(HardeningTest, FullQueueIsAnsweredAfterTheHeaderBeforeThePointsAreSent) {
 
 // ---- Answers and concurrency -------------------------------------------------------------------
 
+TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
+  // Between casting a scan's rays (SemanticMap::Prepare) and applying them, the worker holds no
+  // lock on the map: a query made from that very moment is answered, from the map before the
+  // scan. (Were the rays cast under the exclusive lock, or the lock still held here, the query
+  // would wait for the worker, which waits for the query: the deadline would expire.)
+  const Scan scan = test_client::DemoScans(1)[0];
+  const Eigen::Vector3d probe = scan.WorldPoint(0);
+  struct Seen {
+    std::mutex mu;
+    bool called = false;
+    grpc::Status status;
+    v1::QueryPointsResponse resp;
+  };
+  auto seen = std::make_shared<Seen>();
+  srv.options.workers = 1;
+  srv.options.after_prepare_for_testing = [this, seen, probe](const Scan&) {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    if (seen->called) return;
+    seen->called = true;
+    v1::QueryPointsRequest req;
+    req.set_map("m");
+    req.add_xyz(probe.x());
+    req.add_xyz(probe.y());
+    req.add_xyz(probe.z());
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+    seen->status = stub()->QueryPoints(&ctx, req, &seen->resp);
+  };
+  srv.Start();
+  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+  v1::IngestScanResponse ingest;
+  ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
+  srv.server()->WaitIdle();
+  {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    ASSERT_TRUE(seen->called);
+    ASSERT_TRUE(seen->status.ok()) << seen->status.error_message();
+    EXPECT_EQ(seen->resp.integrated_seq(), 0u);
+    ASSERT_EQ(seen->resp.state_size(), 1);
+    EXPECT_EQ(seen->resp.state(0), v1::VOXEL_STATE_UNKNOWN);
+  }
+  // Applied afterwards: the scan is in.
+  v1::QueryPointsRequest req;
+  req.set_map("m");
+  req.add_xyz(probe.x());
+  req.add_xyz(probe.y());
+  req.add_xyz(probe.z());
+  v1::QueryPointsResponse after;
+  grpc::ClientContext ctx;
+  ASSERT_TRUE(stub()->QueryPoints(&ctx, req, &after).ok());
+  EXPECT_EQ(after.integrated_seq(), 1u);
+  EXPECT_EQ(after.state(0), v1::VOXEL_STATE_OCCUPIED);
+}
+
 TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
   srv.options.max_answer_bytes = 1 << 20;
   srv.Start();

@@ -131,10 +131,34 @@ struct TileNodeView {
   const float* probs = nullptr;  ///< schema-sized distribution, nullptr without labels
 };
 
+/// A scan cast into the voxel updates of one map (SemanticMap::Prepare), waiting to be applied
+/// (SemanticMap::Apply). Preparing (ray casting, the per-voxel label observations) is most of an
+/// integration and reads only the scan and the map's options, never its voxels, so it runs
+/// beside queries; only Apply changes the map. Holds the scan's working memory until applied or
+/// destroyed. Movable, not copyable; used by one thread at a time.
+class PreparedScan {
+ public:
+  PreparedScan();
+  ~PreparedScan();
+  PreparedScan(PreparedScan&&) noexcept;
+  PreparedScan& operator=(PreparedScan&&) noexcept;
+
+  /// What Apply will report (the tiles it touches included).
+  const IntegrationStats& stats() const;
+
+  struct Impl;  // defined in semantic_map.cpp
+  Impl* impl() const { return impl_.get(); }
+
+ private:
+  friend class SemanticMap;
+  std::unique_ptr<Impl> impl_;
+};
+
 /// The semantic octree map.
 ///
-/// Thread safety: const methods may run concurrently with each other; anything that modifies
-/// the map (Integrate, Clear, SetTileData) needs exclusive access. The server provides the lock.
+/// Thread safety: const methods (Prepare included) may run concurrently with each other;
+/// anything that modifies the map (Integrate, Apply, Clear, SetTileData) needs exclusive access.
+/// The server provides the lock.
 class SemanticMap {
  public:
   virtual ~SemanticMap();
@@ -155,7 +179,16 @@ class SemanticMap {
   /// Errors (nothing is changed): INVALID_ARGUMENT for label arrays of the wrong size, a class id
   /// beyond the schema or a distribution that is negative or NaN; OUT_OF_RANGE for a point or
   /// origin beyond +-kMaxGlobalIndex voxels.
+  /// Prepare then Apply.
   StatusOr<IntegrationStats> Integrate(const Scan& scan, const IntegrateOptions& opts = {});
+
+  /// The first half of Integrate: validates the scan and casts it into this map's voxel updates
+  /// without reading or changing the map (the errors of Integrate; nothing is changed). Apply
+  /// gives the map Integrate would have given, whatever ran on the map in between.
+  StatusOr<PreparedScan> Prepare(const Scan& scan, const IntegrateOptions& opts = {}) const;
+  /// The second half: applies a scan prepared by this map (INVALID_ARGUMENT for one prepared by
+  /// another map, or one already applied), returns its statistics and consumes it.
+  StatusOr<IntegrationStats> Apply(PreparedScan prepared);
 
   /// The voxel containing `p_world`, read at `depth` (16 = finest; coarser depths answer with
   /// the inner node's summary). OUT_OF_RANGE for a point beyond the supported extent,
@@ -196,7 +229,9 @@ class SemanticMap {
 
  private:
   // Implemented per payload layout in semantic_map.cpp.
-  virtual StatusOr<IntegrationStats> DoIntegrate(const Scan& scan, const IntegrateOptions& o) = 0;
+  virtual Status DoPrepare(const Scan& scan, const IntegrateOptions& o,
+                           PreparedScan::Impl* prepared) const = 0;
+  virtual void DoApply(const PreparedScan::Impl& prepared) = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
   virtual Status DoForEachVoxel(const BoxQuery& q,
                                 const std::function<bool(const VoxelInfo&)>& fn) const = 0;
