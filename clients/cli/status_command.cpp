@@ -1,4 +1,6 @@
 // `semmap status`: the server's health and, per map, its scan counts, losses and store usage.
+// `semmap health`: the health alone (grpc.health.v1, no token needed), for container health
+// checks and scripts.
 
 #include <algorithm>
 #include <cmath>
@@ -74,6 +76,17 @@ int RunStatus(const std::string& server, bool json) {
   return damaged ? 4 : 0;
 }
 
+// Prints SERVING (exit 0) or the status the server reports (exit 7); a server that cannot be
+// reached fails like every online command.
+int RunHealth(const std::string& server, double timeout_s) {
+  ServerClient client(server, timeout_s);
+  std::string health;
+  const grpc::Status s = client.Health(&health);
+  if (!s.ok()) return FailRpc(s, server);
+  std::cout << health << "\n";
+  return health == "SERVING" ? 0 : 7;
+}
+
 }  // namespace
 
 void AddStatusCommand(CLI::App& app, int* exit_code) {
@@ -83,6 +96,16 @@ void AddStatusCommand(CLI::App& app, int* exit_code) {
   AddServerOption(st, server.get());
   st->add_flag("--json", *json, "Print JSON");
   st->callback([=] { *exit_code = RunStatus(*server, *json); });
+
+  auto health_server = std::make_shared<std::string>();
+  auto timeout_s = std::make_shared<double>(5.0);
+  CLI::App* h = app.add_subcommand(
+      "health", "The server's grpc.health.v1 status: SERVING exits 0, anything else 7");
+  AddServerOption(h, health_server.get());
+  h->add_option("--timeout-s", *timeout_s, "Give up after this long")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  h->callback([=] { *exit_code = RunHealth(*health_server, *timeout_s); });
 }
 
 }  // namespace semmap::cli
