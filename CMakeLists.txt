@@ -97,6 +97,7 @@ add_subdirectory(server)
 add_subdirectory(classifier)
 add_subdirectory(planning)
 add_subdirectory(clients)
+add_subdirectory(deploy)
 
 if(SEMMAP_BUILD_TESTS)
   find_package(GTest REQUIRED)

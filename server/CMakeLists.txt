@@ -28,11 +28,15 @@ target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
 
 # semmap_server_flags: the flags and TOML config file of semmapd and the run until a signal
 # (semmap/server/server_flags.h), shared by semmapd and `semmap serve`. The server's only part
-# that parses flags, so CLI11 is its dependency and not semmap_server's.
-add_library(semmap_server_flags src/server_flags.cpp)
+# that parses flags, so CLI11 is its dependency and not semmap_server's; and the process part,
+# so the service manager's notifications (src/notify.cpp, Debian's libsystemd) live here and not
+# in the library the tests run in-process.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
+add_library(semmap_server_flags src/server_flags.cpp src/notify.cpp)
 target_link_libraries(semmap_server_flags
   PUBLIC semmap_server CLI11::CLI11
-  PRIVATE semmap_params_cli spdlog::spdlog)
+  PRIVATE semmap_params_cli spdlog::spdlog PkgConfig::SYSTEMD)
 target_compile_options(semmap_server_flags PRIVATE ${SEMMAP_WARNINGS})
 
 add_executable(semmapd src/semmapd_main.cpp)

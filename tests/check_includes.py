@@ -50,8 +50,11 @@ PARTS = {
     "server/include/": "semmap_server",
     "server/include/semmap/server/server_flags.h": "semmap_server_flags",
     "server/src/": "server/src",
-    # semmap_server_flags' source (it parses flags, with CLI11) and semmapd's main, which links it.
+    # semmap_server_flags' sources (it parses flags, with CLI11, and talks to systemd: notify.*)
+    # and semmapd's main, which links it.
     "server/src/server_flags.cpp": "server/src[flags]",
+    "server/src/notify.h": "server/src[flags]",
+    "server/src/notify.cpp": "server/src[flags]",
     "server/src/semmapd_main.cpp": "semmapd",
     # The ingest pipeline inside server/src (the maps, their journals, the workers, the models):
     # it speaks domain types only, so it includes neither protobuf nor an RPC handler's header.
@@ -165,7 +168,7 @@ RULES = {
     "server/src": _closure(SERVER, CLASSIFIER, PROTO, CONVERT, SERVER_PRIVATE),
     "server/src[registry]": _closure(SERVER, CLASSIFIER, "server/src[registry]"),
     "semmap_server_flags": SERVER_FLAGS,
-    "server/src[flags]": _closure(SERVER_FLAGS, PARAMS_CLI),
+    "server/src[flags]": _closure(SERVER_FLAGS, PARAMS_CLI, "server/src[flags]"),
     "semmapd": SERVER_FLAGS,
     # The semmap CLI links the libraries, semmap_server and semmap_proto; not server/src.
     "clients": _closure(EVERY_PUBLIC, "clients"),

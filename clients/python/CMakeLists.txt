@@ -41,14 +41,29 @@ add_custom_target(semmap_python ALL DEPENDS ${outs})
 
 
 # `cmake --install build --component python` puts the package and its generated modules into one
-# site folder of Debian's python3 (for the default prefix /usr/local:
-# /usr/local/lib/python3.X/dist-packages, which that interpreter searches).
+# site folder of Debian's python3, chosen at install time from the prefix: under /usr (a Debian
+# package's layout, `cmake --install build --prefix /usr`) /usr/lib/python3/dist-packages, where
+# Debian's python3 finds its packages; under any other prefix <prefix>/lib/python3.X/dist-packages
+# (for the default /usr/local: /usr/local/lib/python3.X/dist-packages, which it searches too).
 execute_process(
   COMMAND ${SEMMAP_PYTHON3} -c
     "import sys; print(f'lib/python3.{sys.version_info.minor}/dist-packages')"
   OUTPUT_VARIABLE semmap_python_site OUTPUT_STRIP_TRAILING_WHITESPACE)
-set(SEMMAP_PYTHON_INSTALL_DIR ${semmap_python_site} CACHE STRING
-    "Where `cmake --install --component python` puts the semmap package (relative to the prefix)")
+set(SEMMAP_PYTHON_INSTALL_DIR "" CACHE STRING
+    "Where `cmake --install` puts the semmap package, relative to the prefix (empty: Debian's)")
+# A build tree configured before the choice moved to install time caches the old default (the
+# versioned folder): it stands for the default too.
+if(SEMMAP_PYTHON_INSTALL_DIR STREQUAL "" OR SEMMAP_PYTHON_INSTALL_DIR STREQUAL semmap_python_site)
+  install(CODE "
+    if(CMAKE_INSTALL_PREFIX STREQUAL \"/usr\")
+      set(semmap_python_dir lib/python3/dist-packages)
+    else()
+      set(semmap_python_dir ${semmap_python_site})
+    endif()" COMPONENT python)
+  set(semmap_python_dest "\${semmap_python_dir}")  # expanded by cmake --install
+else()
+  set(semmap_python_dest ${SEMMAP_PYTHON_INSTALL_DIR})
+endif()
 install(FILES semmap/__init__.py semmap/_wire.py semmap/client.py semmap/errors.py
-        DESTINATION ${SEMMAP_PYTHON_INSTALL_DIR}/semmap COMPONENT python)
-install(FILES ${outs} DESTINATION ${SEMMAP_PYTHON_INSTALL_DIR}/semmap/v1 COMPONENT python)
+        DESTINATION ${semmap_python_dest}/semmap COMPONENT python)
+install(FILES ${outs} DESTINATION ${semmap_python_dest}/semmap/v1 COMPONENT python)

@@ -1,6 +1,7 @@
 #include "semmap/server/server.h"
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 #include <grpcpp/server.h>
@@ -10,6 +11,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <future>
 #include <mutex>
 #include <utility>
 
@@ -210,6 +212,37 @@ class ServerImpl final : public Server {
   }
 
   void WaitIdle() override { registry_->WaitIdle(); }
+
+  StatusOr<ServerProbe> Probe(double timeout_s) override {
+    // grpc.health.v1.Health/Check as a client would call it, minus the network: the request is
+    // an empty HealthCheckRequest (the whole server), the answer's field 1 its ServingStatus.
+    grpc::GenericStub stub(grpc_->InProcessChannel(grpc::ChannelArguments()));
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() +
+                     std::chrono::milliseconds(static_cast<int64_t>(timeout_s * 1000)));
+    grpc::Slice empty;
+    grpc::ByteBuffer request(&empty, 1), response;
+    std::promise<grpc::Status> done;
+    stub.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response,
+                   [&done](grpc::Status s) { done.set_value(std::move(s)); });
+    const grpc::Status s = done.get_future().get();
+    if (s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) {
+      return Status(StatusCode::kDeadlineExceeded,
+                    "the health service did not answer within " + std::to_string(timeout_s) + " s");
+    }
+    if (!s.ok()) return Status::Internal("the health check failed: " + s.error_message());
+    std::vector<grpc::Slice> slices;
+    std::string bytes;
+    if (response.Dump(&slices).ok()) {
+      for (const auto& slice : slices) {
+        bytes.append(reinterpret_cast<const char*>(slice.begin()), slice.size());
+      }
+    }
+    ServerProbe probe;
+    probe.serving = bytes.size() == 2 && bytes[0] == 0x08 && bytes[1] == 1;
+    probe.scans_queued = registry_->queued();
+    return probe;
+  }
 
   // The store's write health changed (called from the writing thread).
   void OnStoreHealth(const StoreHealth& h) {

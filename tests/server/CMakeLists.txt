@@ -76,3 +76,11 @@ if(SEMMAP_BUILD_BENCH)
                                                LOAD_GEN_PATH="$<TARGET_FILE:load_gen>")
   add_dependencies(load_test semmapd load_gen)
 endif()
+
+# semmapd as a service: the systemd notifications through a socket the test binds (the real
+# semmapd, SIGKILL and replay), and deploy/semmapd.toml against the options' declarations.
+semmap_add_test(service_test
+  SOURCES service_test.cpp
+  LIBS semmap_server_flags semmap_server semmap_convert semmap_proto)
+target_compile_definitions(service_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
+add_dependencies(service_test semmapd)

@@ -17,6 +17,7 @@
 #include <regex>
 #include <sstream>
 #include <string>
+#include <string_view>
 #include <thread>
 #include <vector>
 
@@ -50,6 +51,10 @@ class Semmapd {
     }
   }
 
+  // Environment variables of the next Start ("NAME=VALUE"), replacing the test's own of the same
+  // names.
+  void SetEnvironment(std::vector<std::string> env) { env_ = std::move(env); }
+
   // Spawns the server and waits until it serves. Empty on success, else what went wrong.
   std::string Start() {
     std::vector<std::string> args = {SEMMAPD_PATH, "--listen", "127.0.0.1:0", "--data-dir",
@@ -58,6 +63,18 @@ class Semmapd {
     std::vector<char*> argv;
     for (auto& a : args) argv.push_back(a.data());
     argv.push_back(nullptr);
+    std::vector<char*> envp;
+    for (char** e = environ; *e != nullptr; ++e) {
+      const std::string_view entry(*e);
+      bool replaced = false;
+      for (const std::string& own : env_) {
+        const std::string_view name = std::string_view(own).substr(0, own.find('=') + 1);
+        replaced = replaced || entry.substr(0, name.size()) == name;
+      }
+      if (!replaced) envp.push_back(*e);
+    }
+    for (auto& e : env_) envp.push_back(e.data());
+    envp.push_back(nullptr);
     const int log_fd = ::open(log_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
     if (log_fd < 0) return "cannot create " + log_.string();
     const pid_t parent = ::getpid();
@@ -68,7 +85,7 @@ class Semmapd {
       if (::getppid() != parent) ::_exit(127);
       ::dup2(log_fd, 1);
       ::dup2(log_fd, 2);
-      ::execv(argv[0], argv.data());
+      ::execve(argv[0], argv.data(), envp.data());
       ::_exit(127);
     }
     ::close(log_fd);
@@ -113,6 +130,7 @@ class Semmapd {
   std::string data_dir_;
   std::filesystem::path log_;
   std::vector<std::string> flags_;
+  std::vector<std::string> env_;
   pid_t pid_ = -1;
   int port_ = 0;
   std::shared_ptr<grpc::Channel> channel_;

@@ -91,6 +91,15 @@ struct ServerOptions {
 /// The declaration of every ServerOptions field that has a flag: its name, doc and range.
 const ParamSet<ServerOptions>& ServerParams();
 
+/// What Server::Probe learns of a running server.
+struct ServerProbe {
+  /// The health service's answer: true for SERVING (false from shutdown on, and once the store
+  /// stopped taking writes).
+  bool serving = false;
+  /// Acknowledged scans not integrated yet, over all maps: at start, the journal's replay.
+  int scans_queued = 0;
+};
+
 /// A running server: the gRPC MapService, health checking and reflection on `listen` (over TLS
 /// when configured; health and reflection answer without a token), the store in `data_dir`, the
 /// ingest workers. Thread-safe.
@@ -119,6 +128,13 @@ class Server {
   virtual void Wait() = 0;
   /// Blocks until every acknowledged scan has been integrated (for tests and the demo).
   virtual void WaitIdle() = 0;
+  /// Whether the server still works, for a service manager's watchdog: a grpc.health.v1 Check
+  /// through an in-process channel (so gRPC's threads answer, whatever the listen address, TLS or
+  /// tokens) within `timeout_s`, then the ingest queue's count under the pipeline's lock (a
+  /// pipeline stuck holding it blocks the probe, and so stops the watchdog's pings).
+  /// DEADLINE_EXCEEDED when the health call gets no answer in time, INTERNAL when it fails.
+  /// Thread-safe; not during or after Shutdown.
+  virtual StatusOr<ServerProbe> Probe(double timeout_s) = 0;
 };
 
 }  // namespace semmap::server
