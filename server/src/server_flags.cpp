@@ -29,7 +29,8 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
          },
          "Print a TOML config file of every option with its default (deploy/semmapd.toml) and "
          "exit")
-      ->trigger_on_parse();
+      ->trigger_on_parse()
+      ->configurable(false);  // a command, not a setting: no config key
 }
 
 std::string ConfigFileText(const ServerOptions& options) {

@@ -24,3 +24,10 @@ set_tests_properties(
   Deploy.ContainerRuntimePackagesCoverEveryLibrary Deploy.InstallLaysOutTheDebianTree
   PROPERTIES LABELS deploy TIMEOUT 300 SKIP_RETURN_CODE 77
              ENVIRONMENT PYTHONDONTWRITEBYTECODE=1)
+# These four check files, scripts and the install layout, nothing a sanitizer could find in the
+# C++: the label slow keeps them out of the sanitizer phase of scripts/test (about 25 s there).
+# The health test runs semmapd and semmap, so it stays in every phase.
+set_tests_properties(
+  Deploy.SystemdUnitVerifies Deploy.ManifestsAndDockerfileAgreeWithTheConfig
+  Deploy.ContainerRuntimePackagesCoverEveryLibrary Deploy.InstallLaysOutTheDebianTree
+  PROPERTIES LABELS "deploy;slow")
