@@ -13,6 +13,7 @@
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <random>
 #include <string>
 #include <vector>
@@ -180,6 +181,28 @@ TEST(ServiceTest, SemmapdSendsReadyAfterTheReplayThenWatchdogPingsThenStoppingOn
       lines.end())
       << notify.Text();
   EXPECT_EQ(lines.back().rfind("STATUS=stopping", 0), 0u) << notify.Text();
+  std::filesystem::remove_all(dir);
+}
+
+// The watchdog's probe answers through the in-process channel, so a port that wants tokens for
+// every MapService call does not stop it, and it reports the ingest queue.
+TEST(ServiceTest, ProbeAnswersServingWithTheQueueCountWhileTheServerRuns) {
+  const auto dir = FreshDir("semmapd-probe");
+  std::ofstream(dir / "tokens")
+      << "ops admin * "
+      << "2d711642b726b04401627ca9fbac32f5c8530fb1903cc4db02258717921a4881"
+      << "\n";
+  ServerOptions o;
+  o.listen = "127.0.0.1:0";
+  o.data_dir = (dir / "data").string();
+  o.auth_tokens_file = (dir / "tokens").string();
+  auto server = Server::Start(o);
+  ASSERT_TRUE(server.ok()) << server.status().ToString();
+  const StatusOr<ServerProbe> probe = (*server)->Probe(/*timeout_s=*/10);
+  ASSERT_TRUE(probe.ok()) << probe.status().ToString();
+  EXPECT_TRUE(probe->serving);
+  EXPECT_EQ(probe->scans_queued, 0);
+  (*server)->Shutdown();
   std::filesystem::remove_all(dir);
 }
 
