@@ -179,6 +179,9 @@ TEST_F(CliServerTest, ServeReportsItsPortAndStopsCleanlyOnSigterm) {
   // The data folder is in use by nobody now: a second server opens it.
   StartServer();
   EXPECT_EQ(RunJson({"status", "--server", server_, "--json"})["health"], "SERVING");
+  const RunResult health = Run({"health", "--server", server_});
+  EXPECT_EQ(health.exit_code, 0) << health.err;
+  EXPECT_EQ(health.out, "SERVING\n");
 }
 
 TEST_F(CliServerTest, MapsCreateListInfoDeleteAndTheirErrors) {
@@ -289,6 +292,7 @@ TEST_F(CliServerTest, EveryOnlineCommandExitsSevenWhenTheServerIsUnreachable) {
   const std::string dead = "127.0.0.1:" + std::to_string(ClosedPort());
   const std::vector<std::vector<std::string>> cmds = {
       {"status", "--server", dead},
+      {"health", "--server", dead},
       {"maps", "list", "--server", dead},
       {"maps", "info", "--server", dead, "m"},
       {"maps", "delete", "--server", dead, "m"},
