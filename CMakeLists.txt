@@ -83,6 +83,9 @@ find_package(gRPC CONFIG REQUIRED)
 find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 find_package(ompl REQUIRED)
 find_package(RocksDB CONFIG REQUIRED)
+# The PostgreSQL store's client library (libpq-dev): Debian ships its pkg-config file.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(LIBPQ REQUIRED IMPORTED_TARGET libpq)
 
 # liboctomap's exported target does not carry its include directory.
 add_library(semmap_octomap INTERFACE)

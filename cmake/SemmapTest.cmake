@@ -9,7 +9,7 @@
 # Tests find the shared data folder through SEMMAP_DATA_DIR (default: ../shared/data beside the
 # checkout) and skip with a message when it is absent.
 function(semmap_add_test name)
-  cmake_parse_arguments(ARG "" "" "SOURCES;LIBS;LABELS;COSTS" ${ARGN})
+  cmake_parse_arguments(ARG "" "" "SOURCES;LIBS;LABELS;COSTS;PROPERTIES" ${ARGN})
   set(skip FALSE)
   if("slow" IN_LIST ARG_LABELS AND NOT SEMMAP_BUILD_SLOW_TESTS)
     set(skip TRUE)
@@ -33,7 +33,8 @@ function(semmap_add_test name)
   if(skip)
     return()
   endif()
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600 LABELS "${ARG_LABELS}")
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
+    PROPERTIES TIMEOUT 600 ${ARG_PROPERTIES} LABELS "${ARG_LABELS}")
   if(ARG_COSTS)
     # Read by CTest after the discovered tests' own include file (appended after it).
     set(lines "")

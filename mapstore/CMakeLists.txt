@@ -18,12 +18,14 @@ add_library(semmap_mapstore
   src/store.cpp
   src/rocksdb_store.cpp
   src/memory_store.cpp
+  src/postgres_store.cpp
+  src/store_uri.cpp
 )
 target_include_directories(semmap_mapstore PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 # Threads is PUBLIC: semmap/mapstore/parallel.h (ParallelFor) starts threads in its users' code.
 target_link_libraries(semmap_mapstore
   PUBLIC Eigen3::Eigen semmap_octomap Threads::Threads
-  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} RocksDB::rocksdb)
+  PRIVATE nlohmann_json::nlohmann_json ZLIB::ZLIB ${PCL_LIBRARIES} RocksDB::rocksdb PkgConfig::LIBPQ)
 target_compile_options(semmap_mapstore PRIVATE ${SEMMAP_WARNINGS})
 # PCL headers are slow to compile: only src/readers_pcl.cpp includes them.
 

@@ -19,6 +19,27 @@ semmap_add_test(mapstore_test
 # (mapstore/src/store_internal.h).
 target_include_directories(mapstore_test PRIVATE ${PROJECT_SOURCE_DIR}/mapstore/src)
 
+# The PostgreSQL store's tests run against one cluster per CTest run (tests/pg_test_cluster.h):
+# the fixture PostgresCluster starts it (initdb once, about 2 s) before the first test that needs
+# it and stops it after the last one, also when tests fail. Without PostgreSQL 15 installed there
+# is no fixture and the tests skip, saying why.
+set(SEMMAP_PG_TEST_PROPERTIES "")
+if(EXISTS /usr/lib/postgresql/15/bin/initdb)
+  set(SEMMAP_PG_TEST_CLUSTER ${PROJECT_BINARY_DIR}/pg-test-cluster)
+  add_test(NAME PostgresCluster.Start
+           COMMAND ${PROJECT_SOURCE_DIR}/scripts/pg-cluster start ${SEMMAP_PG_TEST_CLUSTER})
+  add_test(NAME PostgresCluster.Stop
+           COMMAND ${PROJECT_SOURCE_DIR}/scripts/pg-cluster stop ${SEMMAP_PG_TEST_CLUSTER})
+  set_tests_properties(PostgresCluster.Start PROPERTIES FIXTURES_SETUP postgres TIMEOUT 120)
+  set_tests_properties(PostgresCluster.Stop PROPERTIES FIXTURES_CLEANUP postgres TIMEOUT 120)
+  set(SEMMAP_PG_TEST_PROPERTIES FIXTURES_REQUIRED postgres
+      ENVIRONMENT SEMMAP_TEST_POSTGRES_CLUSTER=${SEMMAP_PG_TEST_CLUSTER})
+endif()
+semmap_add_test(postgres_store_test
+  SOURCES mapstore/postgres_store_test.cpp
+  LIBS semmap_mapstore PkgConfig::LIBPQ
+  PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES})
+target_include_directories(postgres_store_test PRIVATE ${PROJECT_SOURCE_DIR}/mapstore/src)
 add_subdirectory(support)
 add_subdirectory(clients)
 add_subdirectory(server)
