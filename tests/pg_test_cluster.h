@@ -38,18 +38,20 @@ class PgTestCluster {
   /// A new, empty schema; returns its name. Empty, with `*error` set, on failure.
   std::string NewSchema(const std::string& tag, std::string* error) {
     static std::atomic<int> counter{0};
-    const std::string name = "t_" + tag + "_" + std::to_string(::getpid()) + "_" +
-                             std::to_string(counter++);
+    const std::string name =
+        "t_" + tag + "_" + std::to_string(::getpid()) + "_" + std::to_string(counter++);
     *error = Sql("DROP SCHEMA IF EXISTS " + name + " CASCADE; CREATE SCHEMA " + name);
     return error->empty() ? name : "";
   }
   /// Drops `schema` and everything in it.
-  void DropSchema(const std::string& schema) { (void)Sql("DROP SCHEMA IF EXISTS " + schema + " CASCADE"); }
+  void DropSchema(const std::string& schema) {
+    (void)Sql("DROP SCHEMA IF EXISTS " + schema + " CASCADE");
+  }
 
   /// `uri()` with `schema` as the connection's search_path: the store's tables live there.
   std::string SchemaUri(const std::string& schema) const {
-    return uri_ + (uri_.find('?') == std::string::npos ? "?" : "&") +
-           "options=-csearch_path%3D" + schema;
+    return uri_ + (uri_.find('?') == std::string::npos ? "?" : "&") + "options=-csearch_path%3D" +
+           schema;
   }
 
   /// Runs `sql` (one or more statements) on the database; returns "" or the error.
@@ -103,14 +105,14 @@ class PgTestCluster {
     if (const char* d = std::getenv("SEMMAP_TEST_POSTGRES_CLUSTER"); d != nullptr && *d != '\0') {
       dir = d;
     } else {
-      own_dir_ = (std::filesystem::temp_directory_path() /
-                  ("semmap-pg-" + std::to_string(::getpid())))
-                     .string();
+      own_dir_ =
+          (std::filesystem::temp_directory_path() / ("semmap-pg-" + std::to_string(::getpid())))
+              .string();
       dir = own_dir_;
       std::atexit([] { Get().StopOwn(); });
     }
-    const std::string cmd = std::string(SEMMAP_SOURCE_DIR) + "/scripts/pg-cluster start '" + dir +
-                            "' 2>&1";
+    const std::string cmd =
+        std::string(SEMMAP_SOURCE_DIR) + "/scripts/pg-cluster start '" + dir + "' 2>&1";
     std::string out;
     if (FILE* p = ::popen(cmd.c_str(), "r")) {
       std::array<char, 512> buf{};
@@ -127,8 +129,8 @@ class PgTestCluster {
 
   void StopOwn() {
     if (own_dir_.empty()) return;
-    const std::string cmd =
-        std::string(SEMMAP_SOURCE_DIR) + "/scripts/pg-cluster stop '" + own_dir_ + "' >/dev/null 2>&1";
+    const std::string cmd = std::string(SEMMAP_SOURCE_DIR) + "/scripts/pg-cluster stop '" +
+                            own_dir_ + "' >/dev/null 2>&1";
     (void)std::system(cmd.c_str());
     std::error_code ec;
     std::filesystem::remove_all(own_dir_, ec);

@@ -196,7 +196,8 @@ struct Conn {
       retry = true;
       return Status::IoError("PostgreSQL transaction conflict in " + tail);
     }
-    if (StartsWith(sqlstate, "53")) return Status::IoError("PostgreSQL is out of resources in " + tail);
+    if (StartsWith(sqlstate, "53"))
+      return Status::IoError("PostgreSQL is out of resources in " + tail);
     if (StartsWith(sqlstate, "28")) return Status::PermissionDenied("PostgreSQL refused " + tail);
     return Status::Internal("PostgreSQL failed " + tail);
   }
@@ -243,9 +244,10 @@ class Pool {
         --open_;
       }
       cv_.notify_one();
-      Status s = auth ? Status::PermissionDenied("PostgreSQL at " + redacted_ +
-                                                 " refused the connection: " + why)
-                      : Status::IoError("cannot connect to PostgreSQL at " + redacted_ + ": " + why);
+      Status s = auth
+                     ? Status::PermissionDenied("PostgreSQL at " + redacted_ +
+                                                " refused the connection: " + why)
+                     : Status::IoError("cannot connect to PostgreSQL at " + redacted_ + ": " + why);
       NoteFailure(s);
       return s;
     }
@@ -257,8 +259,8 @@ class Pool {
   void Release(Conn* c) {
     if (c->pg == nullptr) return;
     // A connection left inside a transaction (a failed ROLLBACK) or lost is closed, not reused.
-    const bool reusable = !c->lost && PQstatus(c->pg) == CONNECTION_OK &&
-                          PQtransactionStatus(c->pg) == PQTRANS_IDLE;
+    const bool reusable =
+        !c->lost && PQstatus(c->pg) == CONNECTION_OK && PQtransactionStatus(c->pg) == PQTRANS_IDLE;
     {
       std::lock_guard<std::mutex> lock(mu_);
       if (reusable) {
@@ -310,7 +312,8 @@ class Pool {
   std::atomic<bool> recovering_{false};
 };
 
-// --- The store ------------------------------------------------------------------------------------
+// --- The store
+// ------------------------------------------------------------------------------------
 
 // The columns of semmap_maps that make a StoredMapInfo, in this order.
 constexpr const char* kMapColumns =
@@ -326,10 +329,11 @@ class PostgresStore final : public MapStore {
     return Transact("schema migration", [&](Conn& c, bool*) -> Status {
       // Serializes two servers that start on an empty database at once; the second one finds
       // the tables made when it gets the lock.
-      SEMMAP_RETURN_IF_ERROR(c.Exec("create the schema version table",
-                                    "CREATE TABLE IF NOT EXISTS semmap_schema_version ("
-                                    " version integer PRIMARY KEY, applied_unix_ms bigint NOT NULL)")
-                                 .status());
+      SEMMAP_RETURN_IF_ERROR(
+          c.Exec("create the schema version table",
+                 "CREATE TABLE IF NOT EXISTS semmap_schema_version ("
+                 " version integer PRIMARY KEY, applied_unix_ms bigint NOT NULL)")
+              .status());
       SEMMAP_RETURN_IF_ERROR(
           c.Exec("lock the schema", "LOCK TABLE semmap_schema_version IN EXCLUSIVE MODE").status());
       SEMMAP_ASSIGN_OR_RETURN(
@@ -367,18 +371,18 @@ class PostgresStore final : public MapStore {
     info.options = options;
     info.created_unix_ms = StoreNowUnixMs();
     SEMMAP_RETURN_IF_ERROR(Transact("CreateMap", [&](Conn& c, bool*) -> Status {
-      SEMMAP_ASSIGN_OR_RETURN(
-          Rows g, c.Exec("CreateMap", "UPDATE semmap_counters SET value = value + 1"
-                                      " WHERE name = 'generation' RETURNING value"));
+      SEMMAP_ASSIGN_OR_RETURN(Rows g, c.Exec("CreateMap",
+                                             "UPDATE semmap_counters SET value = value + 1"
+                                             " WHERE name = 'generation' RETURNING value"));
       if (g.size() != 1) return Status::Internal("the generation counter row is missing");
       info.generation = g.U64(0, 0);
       const std::string record = EncodeMapRecord(info);
       SEMMAP_ASSIGN_OR_RETURN(
-          Rows ins, c.Exec("CreateMap",
-                           "INSERT INTO semmap_maps (map, record, generation) VALUES ($1, $2, $3)"
-                           " ON CONFLICT (map) DO NOTHING",
-                           Params().Text(name).Bytes(record).Int(
-                               static_cast<int64_t>(info.generation))));
+          Rows ins,
+          c.Exec("CreateMap",
+                 "INSERT INTO semmap_maps (map, record, generation) VALUES ($1, $2, $3)"
+                 " ON CONFLICT (map) DO NOTHING",
+                 Params().Text(name).Bytes(record).Int(static_cast<int64_t>(info.generation))));
       if (ins.Affected() == 0) return Status::AlreadyExists("map " + Quote(name) + " exists");
       return Status::Ok();
     }));
@@ -410,8 +414,8 @@ class PostgresStore final : public MapStore {
     return Transact("DeleteMap", [&](Conn& c, bool*) -> Status {
       // The map row first: its lock waits for the writes in flight on the map, and the writes
       // after it find no map.
-      SEMMAP_ASSIGN_OR_RETURN(
-          Rows d, c.Exec("DeleteMap", "DELETE FROM semmap_maps WHERE map = $1", Params().Text(name)));
+      SEMMAP_ASSIGN_OR_RETURN(Rows d, c.Exec("DeleteMap", "DELETE FROM semmap_maps WHERE map = $1",
+                                             Params().Text(name)));
       if (d.Affected() == 0) return NoMap(name);
       SEMMAP_RETURN_IF_ERROR(
           c.Exec("DeleteMap", "DELETE FROM semmap_journal WHERE map = $1", Params().Text(name))
@@ -447,15 +451,16 @@ class PostgresStore final : public MapStore {
       // (a rolled back append gives its number back with its row).
       SEMMAP_ASSIGN_OR_RETURN(
           Rows n,
-          c.Exec("AppendScan",
-                 "UPDATE semmap_maps SET last_seq = last_seq + 1, journal_scans = journal_scans + 1,"
-                 " journal_bytes = journal_bytes + $3, other_bytes = other_bytes + $4"
-                 " WHERE map = $1 AND ($2 = 0 OR generation = $2) RETURNING last_seq",
-                 Params()
-                     .Text(map)
-                     .Int(static_cast<int64_t>(generation))
-                     .Int(static_cast<int64_t>(record.size()))
-                     .Int(static_cast<int64_t>(state.size() + IndexEntryBytes(client_scan_id)))));
+          c.Exec(
+              "AppendScan",
+              "UPDATE semmap_maps SET last_seq = last_seq + 1, journal_scans = journal_scans + 1,"
+              " journal_bytes = journal_bytes + $3, other_bytes = other_bytes + $4"
+              " WHERE map = $1 AND ($2 = 0 OR generation = $2) RETURNING last_seq",
+              Params()
+                  .Text(map)
+                  .Int(static_cast<int64_t>(generation))
+                  .Int(static_cast<int64_t>(record.size()))
+                  .Int(static_cast<int64_t>(state.size() + IndexEntryBytes(client_scan_id)))));
       if (n.size() == 0) return generation != 0 ? OtherGeneration(map) : NoMap(map);
       // Looked up again under the lock: a concurrent append of the same id may have committed.
       SEMMAP_ASSIGN_OR_RETURN(
@@ -486,12 +491,12 @@ class PostgresStore final : public MapStore {
 
   StatusOr<JournalEntry> GetScan(const std::string& map, uint64_t seq) override {
     SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
-    SEMMAP_ASSIGN_OR_RETURN(
-        Rows r, Query("GetScan",
-                      "SELECT m.pruned_seq, j.seq IS NOT NULL, j.scan, j.state_record"
-                      " FROM semmap_maps m LEFT JOIN semmap_journal j ON j.map = m.map"
-                      " AND j.seq = $2 WHERE m.map = $1",
-                      Params().Text(map).Seq(seq)));
+    SEMMAP_ASSIGN_OR_RETURN(Rows r,
+                            Query("GetScan",
+                                  "SELECT m.pruned_seq, j.seq IS NOT NULL, j.scan, j.state_record"
+                                  " FROM semmap_maps m LEFT JOIN semmap_journal j ON j.map = m.map"
+                                  " AND j.seq = $2 WHERE m.map = $1",
+                                  Params().Text(map).Seq(seq)));
     if (r.size() == 0) return NoMap(map);
     if (!r.Bool(0, 1)) return NoScan(map, seq);
     if (r.Null(0, 2)) return Pruned(map, seq, r.U64(0, 0));
@@ -524,11 +529,11 @@ class PostgresStore final : public MapStore {
                                                const std::string& client_scan_id) override {
     SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
     SEMMAP_RETURN_IF_ERROR(ValidateClientScanId(client_scan_id));
-    SEMMAP_ASSIGN_OR_RETURN(
-        Rows r, Query("FindScanId",
-                      "SELECT j.seq FROM semmap_maps m LEFT JOIN semmap_journal j"
-                      " ON j.map = m.map AND j.client_scan_id = $2 WHERE m.map = $1",
-                      Params().Text(map).Text(client_scan_id)));
+    SEMMAP_ASSIGN_OR_RETURN(Rows r,
+                            Query("FindScanId",
+                                  "SELECT j.seq FROM semmap_maps m LEFT JOIN semmap_journal j"
+                                  " ON j.map = m.map AND j.client_scan_id = $2 WHERE m.map = $1",
+                                  Params().Text(map).Text(client_scan_id)));
     if (r.size() == 0) return NoMap(map);
     if (r.Null(0, 0)) return std::optional<uint64_t>();
     return std::optional<uint64_t>(r.U64(0, 0));
@@ -555,11 +560,11 @@ class PostgresStore final : public MapStore {
     const std::string record = EncodeScanStateRecord(state);
     return Transact("SetScanState", [&](Conn& c, bool*) -> Status {
       SEMMAP_ASSIGN_OR_RETURN(uint64_t pruned_seq, LockMap(c, map));
-      SEMMAP_ASSIGN_OR_RETURN(
-          Rows old, c.Exec("SetScanState",
-                           "SELECT state, octet_length(state_record)::int8, scan IS NULL"
-                           " FROM semmap_journal WHERE map = $1 AND seq = $2",
-                           Params().Text(map).Seq(seq)));
+      SEMMAP_ASSIGN_OR_RETURN(Rows old,
+                              c.Exec("SetScanState",
+                                     "SELECT state, octet_length(state_record)::int8, scan IS NULL"
+                                     " FROM semmap_journal WHERE map = $1 AND seq = $2",
+                                     Params().Text(map).Seq(seq)));
       if (old.size() == 0) return NoScan(map, seq);
       if (state.status == ScanStatus::kQueued && old.Bool(0, 2)) {
         return Status::FailedPrecondition(Pruned(map, seq, pruned_seq).message() +
@@ -590,9 +595,9 @@ class PostgresStore final : public MapStore {
                          Params().Text(map)));
       if (m.size() == 0) return NoMap(map);
       SEMMAP_ASSIGN_OR_RETURN(
-          Rows q, c.Exec("PruneJournal",
-                         "SELECT min(seq) FROM semmap_journal WHERE map = $1 AND state = 0",
-                         Params().Text(map)));
+          Rows q,
+          c.Exec("PruneJournal", "SELECT min(seq) FROM semmap_journal WHERE map = $1 AND state = 0",
+                 Params().Text(map)));
       internal::RetentionCut cut(retention, m.U64(0, 1), q.Null(0, 0) ? UINT64_MAX : q.U64(0, 0));
       // Oldest first, and only as far as the cut goes: after the first scan it keeps, every
       // later one stays too, so the rows are read in pages.
@@ -647,12 +652,13 @@ class PostgresStore final : public MapStore {
                             internal::ValidateCommitTiles(map, tiles, journal_updates));
     std::vector<std::string> states;
     states.reserve(journal_updates.size());
-    for (const ScanStateUpdate& u : journal_updates) states.push_back(EncodeScanStateRecord(u.state));
+    for (const ScanStateUpdate& u : journal_updates)
+      states.push_back(EncodeScanStateRecord(u.state));
     return Transact("CommitTiles", [&](Conn& c, bool* commit) -> Status {
       SEMMAP_ASSIGN_OR_RETURN(
-          Rows m, c.Exec("CommitTiles",
-                         "SELECT applied_seq FROM semmap_maps WHERE map = $1 FOR UPDATE",
-                         Params().Text(map)));
+          Rows m,
+          c.Exec("CommitTiles", "SELECT applied_seq FROM semmap_maps WHERE map = $1 FOR UPDATE",
+                 Params().Text(map)));
       if (m.size() == 0) return NoMap(map);
       if (tiles.empty() && journal_updates.empty()) {
         *commit = false;
@@ -664,15 +670,15 @@ class PostgresStore final : public MapStore {
         std::string seqs = "{";
         for (const ScanStateUpdate& u : journal_updates) {
           if (seqs.size() > 1) seqs += ",";
-          seqs += std::to_string(u.seq > static_cast<uint64_t>(INT64_MAX) ? -1
-                                                                          : static_cast<int64_t>(u.seq));
+          seqs += std::to_string(
+              u.seq > static_cast<uint64_t>(INT64_MAX) ? -1 : static_cast<int64_t>(u.seq));
         }
         seqs += "}";
-        SEMMAP_ASSIGN_OR_RETURN(
-            Rows old, c.Exec("CommitTiles",
-                             "SELECT seq, state, octet_length(state_record)::int8 FROM"
-                             " semmap_journal WHERE map = $1 AND seq = ANY($2::int8[])",
-                             Params().Text(map).Text(seqs)));
+        SEMMAP_ASSIGN_OR_RETURN(Rows old,
+                                c.Exec("CommitTiles",
+                                       "SELECT seq, state, octet_length(state_record)::int8 FROM"
+                                       " semmap_journal WHERE map = $1 AND seq = ANY($2::int8[])",
+                                       Params().Text(map).Text(seqs)));
         std::vector<std::pair<uint64_t, std::pair<int64_t, int64_t>>> before;
         for (int i = 0; i < old.size(); ++i) {
           before.push_back({old.U64(i, 0), {old.Int(i, 1), old.Int(i, 2)}});
@@ -680,16 +686,15 @@ class PostgresStore final : public MapStore {
         std::sort(before.begin(), before.end());
         for (size_t i = 0; i < journal_updates.size(); ++i) {
           const ScanStateUpdate& u = journal_updates[i];
-          auto it = std::lower_bound(
-              before.begin(), before.end(), u.seq,
-              [](const auto& e, uint64_t seq) { return e.first < seq; });
+          auto it = std::lower_bound(before.begin(), before.end(), u.seq,
+                                     [](const auto& e, uint64_t seq) { return e.first < seq; });
           if (it == before.end() || it->first != u.seq) return NoScan(map, u.seq);
           failed += FailedDelta(it->second.first, u.state.status);
           other += static_cast<int64_t>(states[i].size()) - it->second.second;
         }
         for (size_t i = 0; i < journal_updates.size(); ++i) {
-          SEMMAP_RETURN_IF_ERROR(
-              WriteState(c, map, journal_updates[i].seq, journal_updates[i].state.status, states[i]));
+          SEMMAP_RETURN_IF_ERROR(WriteState(c, map, journal_updates[i].seq,
+                                            journal_updates[i].state.status, states[i]));
         }
       }
       int64_t added_tiles = 0, tile_bytes = 0;
@@ -849,10 +854,10 @@ class PostgresStore final : public MapStore {
                      Params().Text(w.kind).Text(w.name).Bytes(*w.value))
                   .status());
         } else {
-          SEMMAP_RETURN_IF_ERROR(
-              c.Exec("WriteObjects", "DELETE FROM semmap_objects WHERE kind = $1 AND name = $2",
-                     Params().Text(w.kind).Text(w.name))
-                  .status());
+          SEMMAP_RETURN_IF_ERROR(c.Exec("WriteObjects",
+                                        "DELETE FROM semmap_objects WHERE kind = $1 AND name = $2",
+                                        Params().Text(w.kind).Text(w.name))
+                                     .status());
         }
       }
       return Status::Ok();
@@ -928,8 +933,9 @@ class PostgresStore final : public MapStore {
   // Locks the map's row for the rest of the transaction and returns its pruned_seq.
   StatusOr<uint64_t> LockMap(Conn& c, const std::string& map) {
     SEMMAP_ASSIGN_OR_RETURN(
-        Rows r, c.Exec("lock the map", "SELECT pruned_seq FROM semmap_maps WHERE map = $1 FOR UPDATE",
-                       Params().Text(map)));
+        Rows r,
+        c.Exec("lock the map", "SELECT pruned_seq FROM semmap_maps WHERE map = $1 FOR UPDATE",
+               Params().Text(map)));
     if (r.size() == 0) return NoMap(map);
     return r.U64(0, 0);
   }
@@ -1004,10 +1010,10 @@ class PostgresStore final : public MapStore {
                             std::to_string(seq));
   }
   static Status Pruned(const std::string& map, uint64_t seq, uint64_t pruned_seq) {
-    return Status::NotFound("the raw scan of entry " + std::to_string(seq) + " of map " +
-                            Quote(map) +
-                            " was removed by journal retention (raw scans are kept after " +
-                            std::to_string(pruned_seq) + "); its state and client scan id are kept");
+    return Status::NotFound(
+        "the raw scan of entry " + std::to_string(seq) + " of map " + Quote(map) +
+        " was removed by journal retention (raw scans are kept after " +
+        std::to_string(pruned_seq) + "); its state and client scan id are kept");
   }
 
   const PostgresStoreOptions options_;
@@ -1044,9 +1050,10 @@ int PostgresSchemaVersion() { return Migrations().back().version; }
 StatusOr<std::unique_ptr<MapStore>> OpenPostgresStore(const std::string& uri,
                                                       const PostgresStoreOptions& options) {
   if (!IsPostgresUri(uri)) {
-    return Status::InvalidArgument("a PostgreSQL store URI starts with postgresql:// or "
-                                   "postgres:// (got '" +
-                                   RedactPostgresUri(uri) + "')");
+    return Status::InvalidArgument(
+        "a PostgreSQL store URI starts with postgresql:// or "
+        "postgres:// (got '" +
+        RedactPostgresUri(uri) + "')");
   }
   if (options.max_connections < 1) {
     return Status::InvalidArgument("max_connections must be >= 1 (got " +

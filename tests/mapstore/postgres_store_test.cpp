@@ -51,11 +51,10 @@ class PostgresBackend : public StoreBackend {
   ScopedSchema schema_{"conformance"};
 };
 
-INSTANTIATE_TEST_SUITE_P(
-    Backends, StoreConformanceTest,
-    ::testing::Values(
-        StoreBackendParam{"postgres", [] { return std::make_unique<PostgresBackend>(); }}),
-    StoreBackendParamName);
+INSTANTIATE_TEST_SUITE_P(Backends, StoreConformanceTest,
+                         ::testing::Values(StoreBackendParam{
+                             "postgres", [] { return std::make_unique<PostgresBackend>(); }}),
+                         StoreBackendParamName);
 
 #define SKIP_WITHOUT_POSTGRES(schema) \
   if (!(schema).unavailable().empty()) GTEST_SKIP() << (schema).unavailable()
@@ -92,8 +91,7 @@ TEST(PostgresStoreTest, TablesOfANewerSchemaVersionAreRefusedNamingBothVersions)
   const Status s = OpenPostgresStore(schema.uri()).status();
   EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition) << s.ToString();
   EXPECT_NE(s.message().find("999"), std::string::npos) << s.ToString();
-  EXPECT_NE(s.message().find("up to " + std::to_string(PostgresSchemaVersion())),
-            std::string::npos)
+  EXPECT_NE(s.message().find("up to " + std::to_string(PostgresSchemaVersion())), std::string::npos)
       << s.ToString();
 }
 
@@ -144,8 +142,9 @@ TEST(PostgresStoreTest, TwoStoresOnOneDatabaseWritingOneTileLoseNoUpdate) {
   auto writer = [&](MapStore* s, int w) {
     for (int i = 0; i < kCommits; ++i) {
       Status st = s->CommitTiles(
-          "m", {{TileKey{0, 0, 0}, TestTileBytes("w" + std::to_string(w) + "-" + std::to_string(i))},
-                {TileKey{w, 1, 0}, TestTileBytes("own")}},
+          "m",
+          {{TileKey{0, 0, 0}, TestTileBytes("w" + std::to_string(w) + "-" + std::to_string(i))},
+           {TileKey{w, 1, 0}, TestTileBytes("own")}},
           {});
       if (!st.ok()) {
         errors[w] = st.ToString();
