@@ -455,7 +455,7 @@ class PostgresStore final : public MapStore {
               "AppendScan",
               "UPDATE semmap_maps SET last_seq = last_seq + 1, journal_scans = journal_scans + 1,"
               " journal_bytes = journal_bytes + $3, other_bytes = other_bytes + $4"
-              " WHERE map = $1 AND ($2 = 0 OR generation = $2) RETURNING last_seq",
+              " WHERE map = $1 AND ($2::int8 = 0 OR generation = $2::int8) RETURNING last_seq",
               Params()
                   .Text(map)
                   .Int(static_cast<int64_t>(generation))

@@ -22,7 +22,8 @@ StatusOr<std::unique_ptr<MapStore>> OpenStore(const std::string& uri,
 }
 
 std::string StoreUriForDisplay(const std::string& uri) {
-  return IsPostgresUri(uri) ? RedactPostgresUri(uri) : uri;
+  // Any URL-like form may carry a password (also a wrong scheme): redacted alike.
+  return uri.find("://") != std::string::npos ? RedactPostgresUri(uri) : uri;
 }
 
 }  // namespace semmap

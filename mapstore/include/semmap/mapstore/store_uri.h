@@ -26,7 +26,8 @@ struct OpenStoreOptions {
 StatusOr<std::unique_ptr<MapStore>> OpenStore(const std::string& uri,
                                               const OpenStoreOptions& options = {});
 
-/// `uri` as messages and logs may show it (a PostgreSQL password replaced by ***).
+/// `uri` as messages and logs may show it (the password of any `scheme://user:password@` form
+/// replaced by ***).
 std::string StoreUriForDisplay(const std::string& uri);
 
 }  // namespace semmap
