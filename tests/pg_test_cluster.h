@@ -45,7 +45,7 @@ class PgTestCluster {
   }
   /// Drops `schema` and everything in it.
   void DropSchema(const std::string& schema) {
-    (void)Sql("DROP SCHEMA IF EXISTS " + schema + " CASCADE");
+    (void)Sql("SET client_min_messages TO warning; DROP SCHEMA IF EXISTS " + schema + " CASCADE");
   }
 
   /// `uri()` with `schema` as the connection's search_path: the store's tables live there.

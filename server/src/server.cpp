@@ -16,13 +16,21 @@
 #include "auth.h"
 #include "map_registry.h"
 #include "map_service.h"
-#include "semmap/mapstore/rocksdb_store.h"
+#include "semmap/mapstore/store_uri.h"
 #include "tls.h"
 
 namespace semmap::server {
 
 Status ServerOptions::Validate() const {
-  if (data_dir.empty()) return Status::InvalidArgument("--data-dir is required");
+  if (store.empty() && data_dir.empty()) {
+    return Status::InvalidArgument("--data-dir is required (or --store names the store)");
+  }
+  if (!store.empty() && !IsPostgresUri(store) && store.rfind("rocksdb:", 0) != 0) {
+    return Status::InvalidArgument(
+        "--store must be rocksdb:DIR or a PostgreSQL URI "
+        "(postgresql://USER@HOST:PORT/DB or postgres://...), got '" +
+        StoreUriForDisplay(store) + "'");
+  }
   if (listen.empty() || listen.find(':') == std::string::npos) {
     return Status::InvalidArgument("--listen must be HOST:PORT (got '" + listen + "')");
   }
@@ -100,12 +108,24 @@ class ServerImpl final : public Server {
                    o.auth_tokens_file.empty() ? "read, change and delete every map"
                                               : "read the traffic, tokens included");
     }
-    RocksDbStoreOptions so;
-    so.file_system = o.test_file_system;
-    so.on_health_change = [raw = self.get()](const StoreHealth& h) { raw->OnStoreHealth(h); };
-    so.on_warning = [](const std::string& m) { spdlog::warn("{}", m); };
-    auto store = OpenRocksDbStore(o.data_dir, so);
-    if (!store.ok()) return store.status().WithContext("data dir " + o.data_dir);
+    OpenStoreOptions so;
+    so.rocksdb.file_system = o.test_file_system;
+    so.rocksdb.on_health_change = [raw = self.get()](const StoreHealth& h) {
+      raw->OnStoreHealth(h);
+    };
+    so.rocksdb.on_warning = [](const std::string& m) { spdlog::warn("{}", m); };
+    so.postgres.on_health_change = so.rocksdb.on_health_change;
+    // Every call holds one connection: the workers, the checkpoints and the RPC handlers that
+    // read the store at once.
+    so.postgres.max_connections = std::max(8, 2 * o.workers + 4);
+    const std::string uri = o.store.empty() ? "rocksdb:" + o.data_dir : o.store;
+    self->store_name_ =
+        o.store.empty() ? "data in " + o.data_dir : "store " + StoreUriForDisplay(uri);
+    auto store = OpenStore(uri, so);
+    if (!store.ok()) {
+      return store.status().WithContext(o.store.empty() ? "data dir " + o.data_dir
+                                                        : "store " + StoreUriForDisplay(uri));
+    }
     self->store_ = std::move(*store);
     RegistryOptions ro;
     ro.workers = o.workers;
@@ -160,7 +180,7 @@ class ServerImpl final : public Server {
       self->health_ready_ = true;
       self->grpc_->GetHealthCheckService()->SetServingStatus(!self->store_stopped_);
     }
-    spdlog::info("semmapd serving on port {} (data in {})", self->port_, o.data_dir);
+    spdlog::info("semmapd serving on port {} ({})", self->port_, self->store_name_);
     return std::unique_ptr<Server>(std::move(self));
   }
 
@@ -241,6 +261,7 @@ class ServerImpl final : public Server {
   ServerOptions options_;
   std::unique_ptr<Authorizer> auth_;  // null: no tokens; outlives service_
   std::unique_ptr<MapStore> store_;
+  std::string store_name_;  // "data in DIR" or "store URI" (no password), for the log
   std::unique_ptr<ModelStore> models_;
   std::unique_ptr<MapRegistry> registry_;
   std::unique_ptr<MapServiceImpl> service_;

@@ -16,7 +16,8 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
                  "TOML config file: the flags' long names as keys (data-dir = \"...\")");
   app.config_formatter(std::make_shared<CLI::ConfigTOML>());
   AddParamFlags(app, ServerParams(), o);
-  app.get_option("--data-dir")->required();
+  // One of --data-dir and --store is required; ServerOptions::Validate says so (CLI11 cannot
+  // express "this one unless that one" in its help).
 }
 
 int RunServerUntilSignal(const ServerOptions& options) {

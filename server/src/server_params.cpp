@@ -13,7 +13,11 @@ const ParamSet<ServerOptions>& ServerParams() {
     auto* p = new ParamSet<O>();
     const double kMiB = 1 << 20;
     p->Add("listen", &O::listen, "HOST:PORT to serve on (port 0: any free port)")
-        .Add("data_dir", &O::data_dir, "Folder of the embedded store")
+        .Add("data_dir", &O::data_dir,
+             "Folder of the embedded store (unless --store says otherwise)")
+        .Add("store", &O::store,
+             "The store: rocksdb:DIR, or a PostgreSQL URI postgresql://USER@HOST:PORT/DB "
+             "(docs/scale-out.md); empty: RocksDB in --data-dir")
         // The pipeline.
         .Add("workers", &O::workers, "Scan integration threads (maps in parallel)",
              R::Between(1, 64))

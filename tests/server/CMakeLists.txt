@@ -1,7 +1,8 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
   SOURCES server_test.cpp
-  LIBS semmap_server semmap_convert semmap_proto
+  LIBS semmap_server semmap_convert semmap_proto PkgConfig::LIBPQ
+  PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
 # WriterFirstSharedMutexTest tests the map lock, a header of the server's own sources.
 target_include_directories(server_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
@@ -12,14 +13,17 @@ semmap_add_test(hardening_test
   SOURCES hardening_test.cpp
   LIBS semmap_server semmap_convert semmap_proto)
 
-# The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
-# restarts over real scans (a minute or two in release).
+# The real semmapd binary as a child process, killed with SIGKILL and SIGTERM, on RocksDB and on
+# the PostgreSQL store (CTest's PostgresCluster fixture). Slow: dozens of restarts over real
+# scans (a minute or two in release).
 semmap_add_test(crash_test
   SOURCES crash_test.cpp
-  LIBS semmap_mapstore semmap_convert semmap_proto
+  LIBS semmap_mapstore semmap_convert semmap_proto PkgConfig::LIBPQ
   LABELS slow
+  PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS CrashTest.SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice=190
-        CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26)
+        CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26
+        CrashTest.SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice=40)
 target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(crash_test semmapd)
 

@@ -5,7 +5,8 @@
 // cancelled within the grace period, exit code 0, nothing acknowledged lost.
 //
 // Environment: SEMMAP_CRASH_SEED (the random delays; printed), SEMMAP_CRASH_SCANS (default 40),
-// SEMMAP_CRASH_KILLS (default 20).
+// SEMMAP_CRASH_KILLS (default 20); for the run on the PostgreSQL store SEMMAP_CRASH_PG_SCANS
+// (default 16) and SEMMAP_CRASH_PG_KILLS (default 6).
 #include <fcntl.h>
 #include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
@@ -27,6 +28,7 @@
 #include <sstream>
 #include <thread>
 
+#include "pg_test_cluster.h"
 #include "semmapd_process.h"
 #include "server_testing.h"
 
@@ -181,9 +183,10 @@ void ExpectJournalExactlyOnce(v1::MapService::Stub* stub, const std::string& map
   }
 }
 
-TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice) {
-  const int num_scans = EnvInt("SEMMAP_CRASH_SCANS", 40);
-  const int min_kills = EnvInt("SEMMAP_CRASH_KILLS", 20);
+// The SIGKILL loop: semmapd with `store_flags` (none: RocksDB in dir/data) killed at random
+// moments while `num_scans` scans stream in, at least `min_kills` times.
+void SigkillLoop(const std::filesystem::path& dir_, const std::vector<std::string>& store_flags,
+                 int num_scans, int min_kills) {
   const uint32_t seed = static_cast<uint32_t>(EnvInt("SEMMAP_CRASH_SEED", 0)) != 0
                             ? static_cast<uint32_t>(EnvInt("SEMMAP_CRASH_SEED", 0))
                             : std::random_device{}();
@@ -200,8 +203,9 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
 
   const std::string data = (dir_ / "data").string();
   // Checkpoints often, so that kills land before, during and after them.
-  const std::vector<std::string> flags = {
+  std::vector<std::string> flags = {
       "--checkpoint-every-scans", "3", "--checkpoint-interval-s", "0.3", "--queue-capacity", "16"};
+  flags.insert(flags.end(), store_flags.begin(), store_flags.end());
   const std::string map = "drive";
   size_t acked = 0;  // scans 0..acked-1 are acknowledged (one client, in order)
   int kills = 0, resent = 0, lives = 0, busy = 0;
@@ -236,7 +240,7 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
                 << "uniform in [0, " << max_delay_ms << "] ms" << std::endl;
     }
     ExpectJournalExactlyOnce(server.stub(), map, acked, lives);
-    if (HasFatalFailure()) return;
+    if (::testing::Test::HasFatalFailure()) return;
     // Now and then, let the replay finish and compare with the offline map of the same prefix.
     if (lives % 6 == 0) {
       const v1::MapInfo info = WaitIntegrated(server.stub(), map);
@@ -335,6 +339,24 @@ TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice
             << " RESOURCE_EXHAUSTED retries; delay:scans acknowledged per life:" << timeline.str()
             << std::endl;
   EXPECT_GE(kills, min_kills);
+}
+
+TEST_F(CrashTest, SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice) {
+  SigkillLoop(dir_, {}, EnvInt("SEMMAP_CRASH_SCANS", 40), EnvInt("SEMMAP_CRASH_KILLS", 20));
+}
+
+// The same on the PostgreSQL store (tests/pg_test_cluster.h): the database outlives every
+// semmapd, which finds its journal and tiles there after each SIGKILL. Fewer scans and kills:
+// the recovery code is the server's, tested at length above; what this adds is the store.
+TEST_F(CrashTest, SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice) {
+  testing_util::PgTestCluster& c = testing_util::PgTestCluster::Get();
+  if (!c.unavailable().empty()) GTEST_SKIP() << c.unavailable();
+  std::string error;
+  const std::string schema = c.NewSchema("crash", &error);
+  ASSERT_EQ(error, "");
+  SigkillLoop(dir_, {"--store", c.SchemaUri(schema)}, EnvInt("SEMMAP_CRASH_PG_SCANS", 16),
+              EnvInt("SEMMAP_CRASH_PG_KILLS", 6));
+  if (!HasFailure()) c.DropSchema(schema);
 }
 
 TEST_F(CrashTest, SigtermReportsNotServingFinishesInFlightCallsAndExitsZero) {

@@ -23,6 +23,7 @@
 #include <octomap/OcTree.h>
 
 #include "mapstore/temp_dir.h"
+#include "pg_test_cluster.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "server_testing.h"
@@ -121,6 +122,7 @@ class ServerTest : public ::testing::Test {
     ServerOptions o;
     o.listen = "127.0.0.1:0";
     o.data_dir = dir_.File("data");
+    o.store = store_;
     o.queue_capacity = 8;
     o.checkpoint_every_scans = 2;
     auto s = Server::Start(o);
@@ -190,10 +192,35 @@ class ServerTest : public ::testing::Test {
     return stub_->GetScanStatus(&ctx, req, out);
   }
 
+  // The bodies of the tests that run on both stores (ServerOnPostgresTest below).
+  void ExpectIngestedScansQueryableAndTheOfflineMap();
+  void ExpectMapsToSurviveARestartWithTheJournalContinuing();
+
   testing_util::TempDir dir_{"semmapd"};
+  std::string store_;  // --store; empty: RocksDB in dir_
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
+};
+
+// The server on the PostgreSQL store (tests/pg_test_cluster.h), in a schema of its own: the map
+// it serves must not depend on where its store is.
+class ServerOnPostgresTest : public ServerTest {
+ protected:
+  void SetUp() override {
+    testing_util::PgTestCluster& c = testing_util::PgTestCluster::Get();
+    if (!c.unavailable().empty()) GTEST_SKIP() << c.unavailable();
+    std::string error;
+    schema_ = c.NewSchema("server", &error);
+    ASSERT_EQ(error, "");
+    store_ = c.SchemaUri(schema_);
+    ServerTest::SetUp();
+  }
+  void TearDown() override {
+    ServerTest::TearDown();
+    if (!schema_.empty()) testing_util::PgTestCluster::Get().DropSchema(schema_);
+  }
+  std::string schema_;
 };
 
 TEST_F(ServerTest, CreateGetListDeleteMaps) {
@@ -306,6 +333,12 @@ TEST_F(ServerTest, CreateMapWithAnOverflowingNumberInItsSchemaIsInvalidAndTheSer
 }
 
 TEST_F(ServerTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
+  ExpectIngestedScansQueryableAndTheOfflineMap();
+}
+TEST_F(ServerOnPostgresTest, IngestedScansAreQueryableAndEqualTheOfflineMap) {
+  ExpectIngestedScansQueryableAndTheOfflineMap();
+}
+void ServerTest::ExpectIngestedScansQueryableAndTheOfflineMap() {
   ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
   const std::vector<Scan> scans = DemoScans(3);
   for (size_t i = 0; i < scans.size(); ++i) {
@@ -368,6 +401,12 @@ TEST_F(ServerTest, DuplicateScanIdIsAcknowledgedOnceAndNeverFusedTwice) {
 }
 
 TEST_F(ServerTest, MapsSurviveARestartAndTheJournalContinues) {
+  ExpectMapsToSurviveARestartWithTheJournalContinuing();
+}
+TEST_F(ServerOnPostgresTest, MapsSurviveARestartAndTheJournalContinues) {
+  ExpectMapsToSurviveARestartWithTheJournalContinuing();
+}
+void ServerTest::ExpectMapsToSurviveARestartWithTheJournalContinuing() {
   ASSERT_TRUE(CreateMap("street", 0.2, "demo").ok());
   const std::vector<Scan> scans = DemoScans(3);
   v1::IngestScanResponse resp;
@@ -1060,6 +1099,24 @@ TEST_F(ServerTest, RegionQueriesBackToBackDoNotKeepScansFromBeingIntegrated) {
                           << " clients queried regions (" << region_calls.load() << " calls)";
   std::cout << "scan integrated after " << region_calls.load() << " region calls of " << kReaders
             << " clients" << std::endl;
+}
+
+TEST(ServerOptionsTest, DataDirOrStoreIsRequiredAndTheStoreIsRocksDbOrPostgres) {
+  ServerOptions o;
+  Status none = o.Validate();
+  EXPECT_EQ(none.code(), StatusCode::kInvalidArgument) << none.ToString();
+  EXPECT_NE(none.message().find("--data-dir"), std::string::npos) << none.ToString();
+  EXPECT_NE(none.message().find("--store"), std::string::npos) << none.ToString();
+  for (const std::string ok :
+       {"postgresql://u@127.0.0.1:5432/maps", "postgres://h/db", "rocksdb:d"}) {
+    o.store = ok;
+    EXPECT_TRUE(o.Validate().ok()) << ok << ": " << o.Validate().ToString();
+  }
+  o.store = "mysql://u:secret@h/db";
+  Status bad = o.Validate();
+  EXPECT_EQ(bad.code(), StatusCode::kInvalidArgument) << bad.ToString();
+  EXPECT_NE(bad.message().find("rocksdb:DIR"), std::string::npos) << bad.ToString();
+  EXPECT_EQ(bad.message().find("secret"), std::string::npos) << bad.ToString();
 }
 
 TEST(WriterFirstSharedMutexTest, AWaitingWriterGoesBeforeReadersThatComeAfterIt) {

@@ -21,7 +21,11 @@ namespace semmap::server {
 /// ServerParams() (server/src/server_params.cpp); the defaults are the initializers here.
 struct ServerOptions {
   std::string listen = "127.0.0.1:50051";
-  std::string data_dir;  // required
+  std::string data_dir;  // required unless `store` names another store
+  /// The store (semmap/mapstore/store_uri.h): `rocksdb:DIR`, or a PostgreSQL URI
+  /// (`postgresql://USER@HOST:PORT/DB`) that several semmapd may share; empty: RocksDB in
+  /// `data_dir`.
+  std::string store;
   int workers = 2;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
