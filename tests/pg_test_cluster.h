@@ -45,7 +45,7 @@ class PgTestCluster {
   }
   /// Drops `schema` and everything in it.
   void DropSchema(const std::string& schema) {
-    (void)Sql("SET client_min_messages TO warning; DROP SCHEMA IF EXISTS " + schema + " CASCADE");
+    (void)Sql("DROP SCHEMA IF EXISTS " + schema + " CASCADE");
   }
 
   /// `uri()` with `schema` as the connection's search_path: the store's tables live there.
@@ -56,7 +56,7 @@ class PgTestCluster {
 
   /// Runs `sql` (one or more statements) on the database; returns "" or the error.
   std::string Sql(const std::string& sql, const std::string& uri = "") const {
-    PGconn* c = PQconnectdb((uri.empty() ? uri_ : uri).c_str());
+    PGconn* c = Connect(uri);
     std::string err;
     if (PQstatus(c) != CONNECTION_OK) {
       err = PQerrorMessage(c);
@@ -72,7 +72,7 @@ class PgTestCluster {
 
   /// The first column of the first row of `sql`'s result ("" when none, "ERROR: ..." on error).
   std::string Value(const std::string& sql, const std::string& uri = "") const {
-    PGconn* c = PQconnectdb((uri.empty() ? uri_ : uri).c_str());
+    PGconn* c = Connect(uri);
     std::string out;
     if (PQstatus(c) != CONNECTION_OK) {
       out = std::string("ERROR: ") + PQerrorMessage(c);
@@ -90,6 +90,14 @@ class PgTestCluster {
   }
 
  private:
+  // A connection whose notices ("schema ... does not exist, skipping") are not printed.
+  PGconn* Connect(const std::string& uri) const {
+    PGconn* c = PQconnectdb((uri.empty() ? uri_ : uri).c_str());
+    PQsetNoticeProcessor(
+        c, [](void*, const char*) {}, nullptr);
+    return c;
+  }
+
   PgTestCluster() {
     if (const char* u = std::getenv("SEMMAP_TEST_POSTGRES_URI"); u != nullptr && *u != '\0') {
       uri_ = u;

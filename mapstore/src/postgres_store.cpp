@@ -251,6 +251,10 @@ class Pool {
       NoteFailure(s);
       return s;
     }
+    // libpq prints the server's notices (e.g. "relation ... already exists, skipping" of the
+    // migration's CREATE TABLE IF NOT EXISTS) to stderr; they are informational only.
+    PQsetNoticeProcessor(
+        pg, [](void*, const char*) {}, nullptr);
     Conn c;
     c.pg = pg;
     return c;

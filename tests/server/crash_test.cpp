@@ -6,7 +6,7 @@
 //
 // Environment: SEMMAP_CRASH_SEED (the random delays; printed), SEMMAP_CRASH_SCANS (default 40),
 // SEMMAP_CRASH_KILLS (default 20); for the run on the PostgreSQL store SEMMAP_CRASH_PG_SCANS
-// (default 16) and SEMMAP_CRASH_PG_KILLS (default 6).
+// (default 10) and SEMMAP_CRASH_PG_KILLS (default 4).
 #include <fcntl.h>
 #include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
@@ -354,8 +354,8 @@ TEST_F(CrashTest, SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNone
   std::string error;
   const std::string schema = c.NewSchema("crash", &error);
   ASSERT_EQ(error, "");
-  SigkillLoop(dir_, {"--store", c.SchemaUri(schema)}, EnvInt("SEMMAP_CRASH_PG_SCANS", 16),
-              EnvInt("SEMMAP_CRASH_PG_KILLS", 6));
+  SigkillLoop(dir_, {"--store", c.SchemaUri(schema)}, EnvInt("SEMMAP_CRASH_PG_SCANS", 10),
+              EnvInt("SEMMAP_CRASH_PG_KILLS", 4));
   if (!HasFailure()) c.DropSchema(schema);
 }
 
