@@ -19,7 +19,8 @@
 // Flags (all --name=value): --sequence=kitti|generated (default kitti when the shared data is
 // present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
 // --resolution=0.1, --work_dir=DIR (default $TMPDIR or /tmp; an fsync-honest file system),
-// --phases=ingest,query,latency,restart, --out=FILE (default stdout).
+// --phases=ingest,query,latency,restart, --out=FILE (default stdout), --store=URI (the ingest
+// phase on that store, e.g. a PostgreSQL URI; default RocksDB in --work_dir).
 #include <grpcpp/grpcpp.h>
 #include <signal.h>
 #include <spawn.h>
@@ -80,6 +81,9 @@ struct Flags {
   std::string work_dir;
   std::string phases = "ingest,query,latency,restart";
   std::string out;
+  // The ingest phase's store (semmapd --store): empty, RocksDB in a fresh folder per repetition;
+  // a PostgreSQL URI, a map of its own per repetition there (deleted after it).
+  std::string store;
   // Internal: build a restart data directory in a child process.
   std::string child_build;
   int child_checkpoint_every = 16;
@@ -120,6 +124,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.phases = v;
       else if (k == "out")
         f.out = v;
+      else if (k == "store")
+        f.store = v;
       else if (k == "child_build")
         f.child_build = v;
       else if (k == "child_checkpoint_every")
@@ -229,6 +235,14 @@ class Client {
     v1::MapInfo info;
     grpc::ClientContext ctx;
     return Check(stub_->CreateMap(&ctx, req, &info), "CreateMap");
+  }
+
+  Status DeleteMap(const std::string& name) {
+    v1::DeleteMapRequest req;
+    req.set_name(name);
+    v1::DeleteMapResponse resp;
+    grpc::ClientContext ctx;
+    return Check(stub_->DeleteMap(&ctx, req, &resp), "DeleteMap");
   }
 
   StatusOr<v1::MapInfo> GetMap(const std::string& name) {
@@ -408,24 +422,31 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
   for (int rep = 0; rep < f.reps; ++rep) {
     {
       TempDir dir(f.work_dir, "ingest");
-      auto server = BenchValue(server::Server::Start(BaseServerOptions(dir.str())), "Start");
+      ServerOptions o = BaseServerOptions(dir.str());
+      o.store = f.store;
+      auto server = BenchValue(server::Server::Start(o), "Start");
+      // A shared store may hold the maps of earlier runs: a name of this run and repetition.
+      const std::string map =
+          f.store.empty() ? std::string(kMapName)
+                          : "ingest-" + std::to_string(getpid()) + "-" + std::to_string(rep);
       Client c(server->port());
-      BENCH_CHECK(c.CreateMap(kMapName, d, f.resolution));
+      BENCH_CHECK(c.CreateMap(map, d, f.resolution));
       const auto t0 = Clock::now();
       for (int i = 0; i < f.scans; ++i) {
         double ack = 0;
-        BENCH_CHECK(c.Ingest(kMapName, "scan-" + std::to_string(i), ScanAt(d, i), &ack));
+        BENCH_CHECK(c.Ingest(map, "scan-" + std::to_string(i), ScanAt(d, i), &ack));
         acks.push_back(ack);
       }
       server->WaitIdle();
       grpc_s.push_back(Seconds(t0, Clock::now()));
-      auto info = BenchValue(c.GetMap(kMapName), "GetMap");
+      auto info = BenchValue(c.GetMap(map), "GetMap");
       if (info.scans_integrated() != static_cast<uint64_t>(f.scans) || info.scans_failed() != 0) {
         std::cerr << "server_bench: " << info.scans_integrated() << " scans integrated, "
                   << info.scans_failed() << " failed, of " << f.scans << "\n";
         std::exit(1);
       }
       grpc_nodes = info.nodes();
+      if (!f.store.empty()) BENCH_CHECK(c.DeleteMap(map));
       server->Shutdown();
     }
     {
@@ -440,6 +461,7 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
   }
   Json j;
   j.Add("phase", "ingest").Add("sequence", d.name).Add("resolution", f.resolution);
+  j.Add("store", f.store.empty() ? "rocksdb" : "postgresql");
   j.Add("scans", f.scans).Add("distinct_frames", d.distinct_frames).Add("points", points);
   j.Add("reps", f.reps);
   j.Add("grpc_s", Median(grpc_s)).Add("inprocess_s", Median(local_s));
