@@ -19,8 +19,10 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
                  "TOML config file: the flags' long names as keys (data-dir = \"...\")");
   app.config_formatter(std::make_shared<CLI::ConfigTOML>());
   AddParamFlags(app, ServerParams(), o);
-  app.get_option("--data-dir")->required();
-  // Handled as soon as it is parsed, like --help, so that it needs no --data-dir.
+  // One of --data-dir and --store is required; ServerOptions::Validate says so (CLI11 cannot
+  // express "this one unless that one" in its help).
+  //
+  // --print-config is handled as soon as it is parsed, like --help, so that it needs no --data-dir or --store.
   app.add_flag_callback(
          "--print-config",
          [] {
