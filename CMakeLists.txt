@@ -83,6 +83,7 @@ find_package(gRPC CONFIG REQUIRED)
 find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 find_package(ompl REQUIRED)
 find_package(RocksDB CONFIG REQUIRED)
+find_package(prometheus-cpp CONFIG REQUIRED)
 
 # liboctomap's exported target does not carry its include directory.
 add_library(semmap_octomap INTERFACE)

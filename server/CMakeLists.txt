@@ -15,6 +15,9 @@ add_library(semmap_server
   src/admission.cpp
   src/server_params.cpp
   src/tls.cpp
+  src/call_tracker.cpp
+  src/logging.cpp
+  src/metrics.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -24,6 +27,9 @@ target_link_libraries(semmap_server
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)
 target_link_libraries(semmap_server PRIVATE semmap_traversable)
+# The Prometheus endpoint (metrics.cpp, the only file that includes prometheus-cpp).
+target_link_libraries(semmap_server PRIVATE prometheus-cpp::core prometheus-cpp::pull)
+target_compile_definitions(semmap_server PRIVATE SEMMAP_VERSION="${PROJECT_VERSION}")
 target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
 
 # semmap_server_flags: the flags and TOML config file of semmapd and the run until a signal

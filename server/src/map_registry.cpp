@@ -17,6 +17,10 @@ uint64_t ScanMemoryBytes(const Scan& s) {
          s.intensity.size() * sizeof(float) + s.rgb.size();
 }
 
+double SecondsSince(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
 }  // namespace
 
 namespace {
@@ -399,7 +403,11 @@ StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& e
   // from the same journaled points with the same (immutable) model, so they are the same.
   if (!entry.model.empty() && NeedsClassification(*scan)) {
     if (labelled_by_model != nullptr) *labelled_by_model = true;
+    const auto t0 = std::chrono::steady_clock::now();
     auto labelled = LabelWithModel(models_, entry.model, *scan);
+    if (labelled.ok() && options_.observer != nullptr) {
+      options_.observer->OnClassified(SecondsSince(t0));
+    }
     if (!labelled.ok()) {
       return labelled.status().WithContext("classification with model '" + entry.model + "'");
     }
@@ -437,7 +445,11 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       state = FailedState(scan.status().ToString());
     } else {
       map_touched = true;
+      const auto t0 = std::chrono::steady_clock::now();
       auto r = entry->map->Integrate(**scan);
+      if (r.ok() && options_.observer != nullptr) {
+        options_.observer->OnIntegrated(SecondsSince(t0));
+      }
       if (r.ok() && options_.after_integrate_for_testing) {
         options_.after_integrate_for_testing(**scan);
       }
@@ -541,6 +553,7 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
     updates = entry->uncheckpointed;
     dirty = entry->dirty_tiles;
   }
+  const auto t0 = std::chrono::steady_clock::now();
   std::vector<TileWrite> tiles;
   {
     std::shared_lock lock(entry->map_mu);
@@ -551,6 +564,7 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
     }
   }
   SEMMAP_RETURN_IF_ERROR(store_->CommitTiles(entry->name, tiles, updates));
+  if (options_.observer != nullptr) options_.observer->OnCheckpoint(SecondsSince(t0));
   {
     std::lock_guard<std::mutex> s(entry->state_mu);
     // Only what this checkpoint wrote is done. The caller holds the map (`busy`), so no scan

@@ -91,6 +91,20 @@ struct MapEntry {
   std::mutex ingest_mu;  // orders AppendScan + enqueue, so the queue is in journal order
 };
 
+/// What the ingest pipeline reports about its work (the server's metrics, metrics.h). Called on
+/// the worker threads, holding none of the registry's locks: an implementation must be
+/// thread-safe and quick.
+class PipelineObserver {
+ public:
+  virtual ~PipelineObserver() = default;
+  /// A scan was labelled by its map's model, in `seconds`.
+  virtual void OnClassified(double seconds) = 0;
+  /// A scan was fused into its map (SemanticMap::Integrate succeeded), in `seconds`.
+  virtual void OnIntegrated(double seconds) = 0;
+  /// A checkpoint wrote a map's changed tiles and scan states, in `seconds`.
+  virtual void OnCheckpoint(double seconds) = 0;
+};
+
 struct RegistryOptions {
   int workers = 2;
   int queue_capacity = 32;
@@ -112,6 +126,8 @@ struct RegistryOptions {
   /// Tests only: the clock journal retention measures ages against (Unix ms); empty: the
   /// system clock.
   std::function<int64_t()> retention_clock_for_testing;
+  /// Told about the pipeline's work; not owned, may be null, must outlive the registry.
+  PipelineObserver* observer = nullptr;
 };
 
 class MapRegistry {

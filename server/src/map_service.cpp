@@ -62,12 +62,17 @@ ServiceLimits ServiceLimitsOf(const ServerOptions& o) {
   return limits;
 }
 
-MapServiceImpl::CallScope::CallScope(MapServiceImpl* s) : s_(s) {
-  std::lock_guard<std::mutex> lock(s_->calls_mu_);
-  ++s_->calls_;
+MapServiceImpl::CallScope::CallScope(MapServiceImpl* s, const grpc::ServerContext* ctx) : s_(s) {
+  {
+    std::lock_guard<std::mutex> lock(s_->calls_mu_);
+    ++s_->calls_;
+  }
+  if (s_->calls_tracker_ != nullptr) call_ = s_->calls_tracker_->Find(ctx);
+  if (call_) log_.emplace(&call_->fields);
 }
 
 MapServiceImpl::CallScope::~CallScope() {
+  log_.reset();
   std::lock_guard<std::mutex> lock(s_->calls_mu_);
   if (--s_->calls_ == 0) s_->calls_cv_.notify_all();
 }
@@ -84,6 +89,9 @@ grpc::Status MapServiceImpl::Refuse() const {
 grpc::Status MapServiceImpl::Authorize(grpc::ServerContext* ctx, Rpc rpc, std::string_view subject,
                                        Caller* caller) const {
   const RpcRule& rule = RuleFor(rpc);
+  if (calls_tracker_ != nullptr && rule.target == MapTarget::kNamed) {
+    calls_tracker_->NoteMap(ctx, subject);
+  }
   StatusOr<Caller> who = Caller::Unrestricted();
   if (auth_ != nullptr) {
     const auto range = ctx->client_metadata().equal_range("authorization");
@@ -180,7 +188,7 @@ void MapServiceImpl::FillInfo(const MapEntry& e, v1::MapInfo* out) const {
 
 grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext* ctx, const v1::CreateMapRequest* req,
                                        v1::MapInfo* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kCreateMap, req->name()); !denied.ok()) return denied;
   Status s = ValidateNewMapName(req->name());
@@ -199,7 +207,7 @@ grpc::Status MapServiceImpl::CreateMap(grpc::ServerContext* ctx, const v1::Creat
 
 grpc::Status MapServiceImpl::GetMap(grpc::ServerContext* ctx, const v1::GetMapRequest* req,
                                     v1::MapInfo* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kGetMap, req->name(), &caller); !denied.ok()) return denied;
@@ -213,7 +221,7 @@ grpc::Status MapServiceImpl::GetMap(grpc::ServerContext* ctx, const v1::GetMapRe
 
 grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMapsRequest*,
                                       v1::ListMapsResponse* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kListMaps, "", &caller); !denied.ok()) return denied;
@@ -235,7 +243,7 @@ grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMa
 
 grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext* ctx, const v1::DeleteMapRequest* req,
                                        v1::DeleteMapResponse*) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kDeleteMap, req->name()); !denied.ok()) return denied;
   Status s = registry_->DeleteMap(req->name());
@@ -246,7 +254,7 @@ grpc::Status MapServiceImpl::DeleteMap(grpc::ServerContext* ctx, const v1::Delet
 grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
                                         grpc::ServerReader<v1::IngestScanChunk>* reader,
                                         v1::IngestScanResponse* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   // The token is checked before anything is read, the map as soon as the header names it.
   Caller caller = Caller::Unrestricted();
@@ -263,6 +271,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
   }
   watch->Touch();
   if (!chunk.has_header()) return Invalid("the first message must be the scan header");
+  if (calls_tracker_ != nullptr) calls_tracker_->NoteMap(ctx, chunk.header().map());
   Status permit = caller.PermitMap("IngestScan", chunk.header().map());
   if (!permit.ok()) return ToGrpcStatus(permit.WithContext("header.map"));
   auto entry = registry_->Get(chunk.header().map());
@@ -321,6 +330,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
     }
     return ToGrpcStatus(r.status());
   }
+  if (calls_tracker_ != nullptr) calls_tracker_->Note(ctx, "seq", static_cast<int64_t>(r->seq));
   resp->set_seq(r->seq);
   resp->set_duplicate(r->duplicate);
   resp->set_points_received(assembler.points_received());
@@ -332,7 +342,7 @@ grpc::Status MapServiceImpl::IngestScan(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
                                            const v1::GetScanStatusRequest* req,
                                            v1::ScanStatus* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kGetScanStatus, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
@@ -399,7 +409,7 @@ grpc::Status MapServiceImpl::GetScanStatus(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
                                          const v1::QueryPointsRequest* req,
                                          v1::QueryPointsResponse* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kQueryPoints, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
@@ -475,7 +485,7 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
                                          const v1::QueryRegionRequest* req,
                                          grpc::ServerWriter<v1::QueryRegionPage>* writer) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kQueryRegion, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&region_slots_);
@@ -539,7 +549,7 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
 
 grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::ExportMapRequest* req,
                                        grpc::ServerWriter<v1::ExportChunk>* writer) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kExportMap, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&export_slots_);
@@ -622,7 +632,7 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
 
 grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchMapRequest* req,
                                       grpc::ServerWriter<v1::MapEvent>* writer) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kWatchMap, req->map()); !denied.ok()) return denied;
   auto entry = registry_->Get(req->map());
@@ -709,7 +719,7 @@ grpc::Status MapServiceImpl::WatchMap(grpc::ServerContext* ctx, const v1::WatchM
 grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
                                                 const v1::ExtractTraversableRequest* req,
                                                 grpc::ServerWriter<v1::TraversablePage>* writer) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kExtractTraversable, req->map()); !denied.ok()) {
     return denied;
@@ -726,7 +736,7 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
 
 grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPathRequest* req,
                                       v1::PlanPathResponse* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kPlanPath, req->map()); !denied.ok()) return denied;
   const SlotHold slot(&plan_slots_);
@@ -750,7 +760,7 @@ void MapServiceImpl::FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) co
 grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
                                          grpc::ServerReader<v1::UploadModelChunk>* reader,
                                          v1::ModelInfo* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kUploadModel, ""); !denied.ok()) return denied;
   const SlotHold slot(&upload_slots_);
@@ -766,7 +776,7 @@ grpc::Status MapServiceImpl::UploadModel(grpc::ServerContext* ctx,
 
 grpc::Status MapServiceImpl::ListModels(grpc::ServerContext* ctx, const v1::ListModelsRequest*,
                                         v1::ListModelsResponse* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kListModels, "", &caller); !denied.ok()) return denied;
@@ -779,7 +789,7 @@ grpc::Status MapServiceImpl::ListModels(grpc::ServerContext* ctx, const v1::List
 
 grpc::Status MapServiceImpl::GetModel(grpc::ServerContext* ctx, const v1::GetModelRequest* req,
                                       v1::ModelInfo* resp) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kGetModel, req->name(), &caller); !denied.ok()) {
@@ -795,7 +805,7 @@ grpc::Status MapServiceImpl::GetModel(grpc::ServerContext* ctx, const v1::GetMod
 grpc::Status MapServiceImpl::DeleteModel(grpc::ServerContext* ctx,
                                          const v1::DeleteModelRequest* req,
                                          v1::DeleteModelResponse*) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kDeleteModel, req->name()); !denied.ok()) return denied;
   Status s = registry_->DeleteModel(req->name());
@@ -806,7 +816,7 @@ grpc::Status MapServiceImpl::DeleteModel(grpc::ServerContext* ctx,
 grpc::Status MapServiceImpl::ClassifyScan(
     grpc::ServerContext* ctx,
     grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>* stream) {
-  const CallScope scope(this);
+  const CallScope scope(this, ctx);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kClassifyScan, ""); !denied.ok()) return denied;
   return ServeClassifyScan(registry_->models(), limits_.classify, &classify_slots_, Admission(),

@@ -6,9 +6,11 @@
 #include <chrono>
 #include <condition_variable>
 #include <mutex>
+#include <optional>
 
 #include "admission.h"
 #include "auth.h"
+#include "call_tracker.h"
 #include "classify_service.h"
 #include "map_registry.h"
 #include "scan_assembler.h"
@@ -40,13 +42,15 @@ ServiceLimits ServiceLimitsOf(const ServerOptions& o);
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:
-  /// `registry` and `auth` must outlive the service; a null `auth` (no token file) allows every
-  /// call.
+  /// `registry`, `auth` and `calls` must outlive the service; a null `auth` (no token file)
+  /// allows every call; a null `calls` (no call interceptor) leaves the handlers' log lines
+  /// without the call's request id.
   MapServiceImpl(MapRegistry* registry, const ServiceLimits& limits,
-                 const Authorizer* auth = nullptr)
+                 const Authorizer* auth = nullptr, const CallTracker* calls = nullptr)
       : registry_(registry),
         limits_(limits),
         auth_(auth),
+        calls_tracker_(calls),
         inflight_(limits.max_inflight_bytes),
         watchdog_(limits.stream_idle_timeout_s, limits.stream_timeout_s),
         classify_slots_(limits.classify.max_concurrent),
@@ -96,14 +100,17 @@ class MapServiceImpl final : public v1::MapService::Service {
       grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>*) override;
 
  private:
-  // Counts a handler in flight for its lifetime.
+  // Counts a handler in flight for its lifetime, and makes the log lines of its thread carry
+  // the call's fields (its request id, and its map once Authorize or the handler names it).
   class CallScope {
    public:
-    explicit CallScope(MapServiceImpl* s);
+    CallScope(MapServiceImpl* s, const grpc::ServerContext* ctx);
     ~CallScope();
 
    private:
     MapServiceImpl* s_;
+    std::shared_ptr<CallInfo> call_;  // null: no interceptor saw the call
+    std::optional<ScopedLogFields> log_;
   };
 
   void FillInfo(const MapEntry& e, v1::MapInfo* out) const;
@@ -124,7 +131,8 @@ class MapServiceImpl final : public v1::MapService::Service {
 
   MapRegistry* registry_;  // not owned
   ServiceLimits limits_;
-  const Authorizer* auth_;  // not owned; null: every call allowed
+  const Authorizer* auth_;            // not owned; null: every call allowed
+  const CallTracker* calls_tracker_;  // not owned; null: calls not tracked
   std::atomic<bool> shutting_down_{false};
   std::mutex calls_mu_;
   std::condition_variable calls_cv_;

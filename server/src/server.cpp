@@ -10,12 +10,18 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <map>
 #include <mutex>
+#include <optional>
+#include <shared_mutex>
 #include <utility>
 
 #include "auth.h"
+#include "call_tracker.h"
+#include "logging.h"
 #include "map_registry.h"
 #include "map_service.h"
+#include "metrics.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "tls.h"
 
@@ -73,6 +79,7 @@ class ServerImpl final : public Server {
 
   static StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& o) {
     SEMMAP_RETURN_IF_ERROR(o.Validate());
+    SetLogFormat(o.log_format);
     auto self = std::make_unique<ServerImpl>();
     self->options_ = o;
     // The credentials first: a bad file stops the start before the store is opened.
@@ -100,6 +107,14 @@ class ServerImpl final : public Server {
                    o.auth_tokens_file.empty() ? "read, change and delete every map"
                                               : "read the traffic, tokens included");
     }
+    // The metrics endpoint next: a port in use stops the start before the store is opened.
+    self->metrics_ = std::make_unique<Metrics>();
+    if (!o.metrics_listen.empty()) {
+      SEMMAP_RETURN_IF_ERROR(self->metrics_->Serve(o.metrics_listen));
+      spdlog::info("metrics on http://{}:{}/metrics",
+                   o.metrics_listen.substr(0, o.metrics_listen.rfind(':')), self->metrics_->port());
+    }
+    self->calls_ = std::make_shared<CallTracker>(self->metrics_.get());
     RocksDbStoreOptions so;
     so.file_system = o.test_file_system;
     so.on_health_change = [raw = self.get()](const StoreHealth& h) { raw->OnStoreHealth(h); };
@@ -118,11 +133,13 @@ class ServerImpl final : public Server {
     ro.journal_retention_bytes = static_cast<uint64_t>(o.journal_retention_bytes);
     ro.journal_retention_age_s = o.journal_retention_age_s;
     ro.retention_clock_for_testing = o.retention_clock_for_testing;
+    ro.observer = self->metrics_.get();
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));
     self->service_ = std::make_unique<MapServiceImpl>(self->registry_.get(), ServiceLimitsOf(o),
-                                                      self->auth_.get());
+                                                      self->auth_.get(), self->calls_.get());
+    self->metrics_->SetSource(self->MetricsSourceOf());
 
     grpc::EnableDefaultHealthCheckService(true);
     grpc::reflection::InitProtoReflectionServerBuilderPlugin();
@@ -151,6 +168,9 @@ class ServerImpl final : public Server {
       builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_GRACE_MS, ms(o.shutdown_grace_s));
     }
     builder.RegisterService(self->service_.get());
+    std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> hooks;
+    hooks.push_back(self->calls_->InterceptorFactory());
+    builder.experimental().SetInterceptorCreators(std::move(hooks));
     self->grpc_ = builder.BuildAndStart();
     if (!self->grpc_ || self->port_ == 0) {
       return Status::IoError("cannot listen on " + o.listen);
@@ -165,11 +185,13 @@ class ServerImpl final : public Server {
   }
 
   int port() const override { return port_; }
+  int metrics_port() const override { return metrics_ ? metrics_->port() : 0; }
 
   void Shutdown() override {
     std::lock_guard<std::mutex> lock(shutdown_mu_);
     if (done_) return;
     if (!grpc_) {  // Start failed part way: nothing serves yet
+      if (metrics_) metrics_->SetSource({});
       if (registry_) registry_->Stop();
       done_ = true;
       done_cv_.notify_all();
@@ -195,6 +217,7 @@ class ServerImpl final : public Server {
     // Once no handler runs, nothing is left to wait for: gRPC's own shutdown would otherwise
     // wait, up to the deadline, for idle client connections to go away.
     grpc_->Shutdown(std::chrono::system_clock::now());
+    metrics_->SetSource({});  // scrapes stop reading the maps and the store before they go
     registry_->Stop();
     registry_.reset();
     models_.reset();
@@ -238,7 +261,72 @@ class ServerImpl final : public Server {
   }
 
  private:
+  // What a scrape reads: every map's counters and gauges, the store's size. The voxel count and
+  // memory walk the whole octree, so they are computed again only when the map changed.
+  MetricsSource MetricsSourceOf() {
+    MetricsSource source;
+    source.maps = [this] {
+      std::vector<MapMetricsSample> out;
+      std::lock_guard<std::mutex> lock(memory_cache_mu_);
+      std::map<std::string, MemoryCacheEntry> still;
+      for (const std::shared_ptr<MapEntry>& e : registry_->List()) {
+        MapMetricsSample s;
+        s.map = e->name;
+        uint64_t lost = 0;
+        {
+          std::lock_guard<std::mutex> st(e->state_mu);
+          for (const LostScan& l : e->lost_scans) lost += l.seq <= e->integrated_seq ? 1 : 0;
+          s.scans_acknowledged = e->acked_seq;
+          s.scans_failed = e->failed;
+          // integrated_seq counts every scan applied or failed, and passes over lost ones.
+          s.scans_integrated = e->integrated_seq - std::min(e->integrated_seq, e->failed + lost);
+          s.queue_depth = e->acked_seq > e->integrated_seq ? e->acked_seq - e->integrated_seq : 0;
+        }
+        if (!e->unavailable.ok()) {  // no map in memory
+          out.push_back(std::move(s));
+          continue;
+        }
+        std::shared_lock map_lock(e->map_mu);
+        if (e->map) {
+          MemoryCacheEntry& c = still[e->name];
+          const auto old = memory_cache_.find(e->name);
+          // A rebuilt map (after a failed scan) is another object at the same map_seq.
+          if (old != memory_cache_.end() && old->second.map == e->map.get() &&
+              old->second.generation == e->generation && old->second.map_seq == e->map_seq) {
+            c = old->second;
+          } else {
+            const MemoryUsage m = e->map->Memory();
+            c = {e->map.get(), e->generation, e->map_seq, m.num_leaves, m.bytes};
+          }
+          s.has_map = true;
+          s.voxels = c.voxels;
+          s.memory_bytes = c.bytes;
+        }
+        out.push_back(std::move(s));
+      }
+      memory_cache_ = std::move(still);
+      return out;
+    };
+    source.store_bytes = [this]() -> std::optional<uint64_t> {
+      auto usage = store_->Usage();
+      if (!usage.ok() || usage->disk_bytes == 0) return std::nullopt;
+      return usage->disk_bytes;
+    };
+    return source;
+  }
+
+  struct MemoryCacheEntry {
+    const SemanticMap* map = nullptr;  // compared only, never followed
+    uint64_t generation = 0, map_seq = 0;
+    uint64_t voxels = 0, bytes = 0;
+  };
+
   ServerOptions options_;
+  // Before everything the calls and the pipeline report to, so that it goes last.
+  std::unique_ptr<Metrics> metrics_;
+  std::shared_ptr<CallTracker> calls_;
+  std::mutex memory_cache_mu_;  // memory_cache_, one scrape at a time
+  std::map<std::string, MemoryCacheEntry> memory_cache_;
   std::unique_ptr<Authorizer> auth_;  // null: no tokens; outlives service_
   std::unique_ptr<MapStore> store_;
   std::unique_ptr<ModelStore> models_;

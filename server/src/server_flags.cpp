@@ -32,6 +32,9 @@ int RunServerUntilSignal(const ServerOptions& options) {
     return 1;
   }
   std::cout << "listening on port " << (*server)->port() << std::endl;
+  if ((*server)->metrics_port() != 0) {
+    std::cout << "metrics on port " << (*server)->metrics_port() << std::endl;
+  }
   int sig = 0;
   sigwait(&set, &sig);
   spdlog::info("received signal {}", sig);

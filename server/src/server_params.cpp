@@ -111,7 +111,14 @@ const ParamSet<ServerOptions>& ServerParams() {
              "Token file, 'NAME SCOPE MAPS SHA256' a line: every call needs 'authorization: "
              "Bearer TOKEN' allowed by its scope and map patterns")
         .Add("insecure", &O::insecure,
-             "Allow a non-loopback --listen without TLS and tokens (warns at start)");
+             "Allow a non-loopback --listen without TLS and tokens (warns at start)")
+        // Operations (docs/server.md, "Metrics" and "Logs and request ids").
+        .Add("metrics_listen", &O::metrics_listen,
+             "HOST:PORT serving Prometheus metrics at /metrics (empty: off; port 0: any free "
+             "port)")
+        .AddEnum("log_format", &O::log_format,
+                 {{"text", LogFormat::kText}, {"json", LogFormat::kJson}},
+                 "Log lines as text or as one JSON object a line (ts, level, msg, fields)");
     return p;
   }();
   return *params;

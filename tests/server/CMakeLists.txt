@@ -76,3 +76,10 @@ if(SEMMAP_BUILD_BENCH)
                                                LOAD_GEN_PATH="$<TARGET_FILE:load_gen>")
   add_dependencies(load_test semmapd load_gen)
 endif()
+
+# Metrics and logs (docs/server.md, "Metrics", "Logs and request ids"): the Prometheus endpoint
+# scraped over loopback HTTP around an ingest, request ids in metadata and in JSON log lines.
+semmap_add_test(observability_test
+  SOURCES observability_test.cpp
+  LIBS semmap_server semmap_convert semmap_proto spdlog::spdlog nlohmann_json::nlohmann_json)
+target_include_directories(observability_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)

@@ -17,6 +17,12 @@ class FileSystem;
 
 namespace semmap::server {
 
+/// How semmapd writes its log lines (docs/server.md, "Logs and request ids").
+enum class LogFormat {
+  kText,  // "[time] [level] message key=value ..."
+  kJson,  // one JSON object a line: ts, level, msg and the event's fields
+};
+
 /// semmapd's options. Each one's meaning, range, flag and config key are declared once, in
 /// ServerParams() (server/src/server_params.cpp); the defaults are the initializers here.
 struct ServerOptions {
@@ -58,6 +64,10 @@ struct ServerOptions {
   std::string tls_cert, tls_key, tls_client_ca;  // docs/server.md, "TLS and tokens"
   std::string auth_tokens_file;
   bool insecure = false;
+  /// HOST:PORT of the Prometheus endpoint (`/metrics`); empty: none. Port 0 picks a free port
+  /// (Server::metrics_port tells which). docs/server.md, "Metrics".
+  std::string metrics_listen;
+  LogFormat log_format = LogFormat::kText;
 
   /// Journal retention (docs/server.md, "Journal retention and store sizes"): per map, the raw
   /// scans the journal keeps, by their bytes and by their age since they were journaled; the
@@ -111,6 +121,8 @@ class Server {
 
   /// The bound port.
   virtual int port() const = 0;
+  /// The bound port of the metrics endpoint (`metrics_listen`); 0 when there is none.
+  virtual int metrics_port() const = 0;
   /// Stops accepting calls, reports NOT_SERVING, lets in-flight calls finish within the grace
   /// period (then cancels them), finishes the scan being integrated, checkpoints, closes the
   /// store. Idempotent.
