@@ -2,6 +2,7 @@
 #include <CLI/CLI.hpp>
 
 #include "commands.h"
+#include "server_client.h"
 
 #include <cstring>
 
@@ -12,6 +13,7 @@ int main(int argc, char** argv) {
   CLI::App app{"semmap: semantic 3-D octree maps for robots"};
   app.require_subcommand(1);
   int exit_code = 0;
+  semmap::cli::AddRequestIdOption(app);
   semmap::cli::AddMapCommands(app, &exit_code);
   semmap::cli::AddQueryCommand(app, &exit_code);
   semmap::cli::AddExportCommand(app, &exit_code);

@@ -28,14 +28,14 @@ int RunServe(const server::ServerOptions& options, bool json) {
   auto server = server::Server::Start(options);
   if (!server.ok()) return Fail(server.status().WithContext("cannot start the server"));
   const int port = (*server)->port();
+  const int metrics_port = (*server)->metrics_port();
   if (json) {
-    std::cout << nlohmann::json{{"port", port},
-                                {"listen", options.listen},
-                                {"data_dir", options.data_dir}}
-                     .dump()
-              << std::endl;
+    nlohmann::json j{{"port", port}, {"listen", options.listen}, {"data_dir", options.data_dir}};
+    if (metrics_port != 0) j["metrics_port"] = metrics_port;
+    std::cout << j.dump() << std::endl;
   } else {
     std::cout << "listening on port " << port << std::endl;
+    if (metrics_port != 0) std::cout << "metrics on port " << metrics_port << std::endl;
   }
   int sig = 0;
   sigwait(&set, &sig);

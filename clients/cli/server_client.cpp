@@ -9,6 +9,8 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <map>
+#include <mutex>
 #include <regex>
 #include <sstream>
 #include <thread>
@@ -94,7 +96,9 @@ int FailRpc(const grpc::Status& s, const std::string& server) {
   } else if (s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) {
     text = "the server at " + server + " did not answer in time: " + text;
   }
-  std::cerr << "semmap: " << GrpcCodeName(s.error_code()) << ": " << text << "\n";
+  const std::string id = LastRequestId();
+  std::cerr << "semmap: " << GrpcCodeName(s.error_code()) << ": " << text
+            << (id.empty() ? "" : " (request id " + id + ")") << "\n";
   return ExitCodeForGrpc(s.error_code());
 }
 
@@ -106,6 +110,47 @@ std::string DefaultServerAddress() {
 ClientConnection& DefaultConnection() {
   static ClientConnection connection;
   return connection;
+}
+
+namespace {
+
+std::mutex& LastRequestIdMutex() {
+  static std::mutex mu;
+  return mu;
+}
+
+std::string& LastRequestIdValue() {
+  static std::string id;
+  return id;
+}
+
+void SetLastRequestId(std::string id) {
+  std::lock_guard<std::mutex> lock(LastRequestIdMutex());
+  LastRequestIdValue() = std::move(id);
+}
+
+}  // namespace
+
+std::string LastRequestId() {
+  std::lock_guard<std::mutex> lock(LastRequestIdMutex());
+  return LastRequestIdValue();
+}
+
+void AddRequestIdOption(CLI::App& app) {
+  app.add_option("--request-id", DefaultConnection().request_id,
+                 "Sent as x-request-id on every call to the server, and in its log lines "
+                 "(default: the server makes one per call); printable ASCII, at most 128 "
+                 "characters")
+      ->type_name("ID")
+      ->check([](const std::string& id) -> std::string {
+        if (id.empty() || id.size() > 128) return "must be 1 to 128 characters";
+        for (char c : id) {
+          if (c < 0x20 || c > 0x7e) return "must be printable ASCII";
+        }
+        return "";
+      });
+  // Accepted after the subcommand too (`semmap maps list --request-id X`).
+  app.fallthrough();
 }
 
 namespace {
@@ -204,6 +249,45 @@ class BearerTokenFactory final : public grpc::experimental::ClientInterceptorFac
   const std::string header_;
 };
 
+// Sends `x-request-id` when one is set (--request-id) and keeps the id the server returns,
+// for FailRpc's message (LastRequestId).
+class RequestIdInterceptor final : public grpc::experimental::Interceptor {
+ public:
+  explicit RequestIdInterceptor(const std::string* id) : id_(id) {}
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    using grpc::experimental::InterceptionHookPoints;
+    if (methods->QueryInterceptionHookPoint(InterceptionHookPoints::PRE_SEND_INITIAL_METADATA)) {
+      if (!id_->empty()) methods->GetSendInitialMetadata()->emplace("x-request-id", *id_);
+    }
+    if (methods->QueryInterceptionHookPoint(InterceptionHookPoints::POST_RECV_INITIAL_METADATA)) {
+      Keep(methods->GetRecvInitialMetadata());
+    }
+    if (methods->QueryInterceptionHookPoint(InterceptionHookPoints::POST_RECV_STATUS)) {
+      Keep(methods->GetRecvTrailingMetadata());
+      SetLastRequestId(returned_.empty() ? *id_ : returned_);
+    }
+    methods->Proceed();
+  }
+
+ private:
+  void Keep(std::multimap<grpc::string_ref, grpc::string_ref>* md) {
+    if (md == nullptr || !returned_.empty()) return;
+    const auto it = md->find("x-request-id");
+    if (it != md->end()) returned_.assign(it->second.data(), it->second.size());
+  }
+
+  const std::string* id_;  // DefaultConnection()'s, which lives as long as the process
+  std::string returned_;
+};
+
+class RequestIdFactory final : public grpc::experimental::ClientInterceptorFactoryInterface {
+ public:
+  grpc::experimental::Interceptor* CreateClientInterceptor(
+      grpc::experimental::ClientRpcInfo*) override {
+    return new RequestIdInterceptor(&DefaultConnection().request_id);
+  }
+};
+
 // A vector's element count and then its elements, in the host's byte order (the id is a name the
 // client keeps for retries, not a stored format).
 template <typename T>
@@ -249,6 +333,7 @@ ServerClient::ServerClient(std::string address, double timeout_s, double stream_
   }
   std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> hooks;
   if (!c.token.empty()) hooks.push_back(std::make_unique<BearerTokenFactory>(c.token));
+  hooks.push_back(std::make_unique<RequestIdFactory>());
   channel_ = grpc::experimental::CreateCustomChannelWithInterceptors(address_, credentials, args,
                                                                      std::move(hooks));
   stub_ = v1::MapService::NewStub(channel_);

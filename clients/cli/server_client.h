@@ -19,13 +19,23 @@ namespace semmap::cli {
 
 namespace v1 = ::semmap::v1;
 
-/// What an online command prints and returns for a failed call: "semmap: <GRPC_CODE>: <text>" on
-/// stderr, and the exit code of docs/cli.md (2 bad argument / exists, 3 not found, 4 data loss,
-/// 5 out of range, 7 unreachable / unavailable / deadline, 8 unauthenticated / permission
-/// denied, 1 anything else).
+/// What an online command prints and returns for a failed call: "semmap: <GRPC_CODE>: <text>
+/// (request id <ID>)" on stderr (the id of LastRequestId(), when there is one), and the exit code
+/// of docs/cli.md (2 bad argument / exists, 3 not found, 4 data loss, 5 out of range, 7 unreachable
+/// / unavailable / deadline, 8 unauthenticated / permission denied, 1 anything else).
 int ExitCodeForGrpc(grpc::StatusCode code);
 const char* GrpcCodeName(grpc::StatusCode code);
 int FailRpc(const grpc::Status& s, const std::string& server);
+
+/// Registers the global `--request-id ID` on the top-level app (allowed before or after the
+/// subcommand): printable ASCII, at most 128 characters (else a usage error), stored in
+/// DefaultConnection().request_id.
+void AddRequestIdOption(CLI::App& app);
+
+/// The request id of the last call that finished: the one the server returned in its
+/// `x-request-id` metadata, else the one sent (--request-id); empty when neither. FailRpc names
+/// it. Thread-safe.
+std::string LastRequestId();
 
 /// The server address the online commands use when --server is not given: $SEMMAP_SERVER, else
 /// 127.0.0.1:50051.
@@ -35,6 +45,9 @@ std::string DefaultServerAddress();
 /// `authorization: Bearer TOKEN` on every call, and TLS. Empty fields: no token, plaintext.
 struct ClientConnection {
   std::string token;
+  /// Sent as `x-request-id` on every call (the global --request-id); empty: the server makes one
+  /// per call.
+  std::string request_id;
   std::string tls_ca_pem;    // CA certificates that verify the server: TLS when set
   std::string tls_cert_pem;  // a client certificate and its key, for a server that wants one
   std::string tls_key_pem;

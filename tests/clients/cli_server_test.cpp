@@ -416,6 +416,40 @@ TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent
   EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"], map_store);
 }
 
+TEST_F(CliServerTest, RequestIdIsSentOnEveryCallAndAFailedCallsMessageNamesIt) {
+  StartServer({"--log-format", "json"});
+  CreateGroundMap("room");
+  // Given: the server logs the call under it and the error names it (before or after the
+  // subcommand).
+  RunResult r = ExpectFailure(
+      {"--request-id", "cli-run-9", "maps", "info", "--server", server_, "nope"}, 3, "NOT_FOUND");
+  EXPECT_NE(r.err.find("(request id cli-run-9)"), std::string::npos) << r.err;
+  r = ExpectFailure({"maps", "info", "--server", server_, "nope", "--request-id", "cli-run-10"}, 3,
+                    "NOT_FOUND");
+  EXPECT_NE(r.err.find("(request id cli-run-10)"), std::string::npos) << r.err;
+  // Not given: the one the server made for the call.
+  r = ExpectFailure({"maps", "info", "--server", server_, "nope"}, 3, "NOT_FOUND");
+  EXPECT_TRUE(std::regex_search(r.err, std::regex(R"(\(request id [0-9a-f]{32}\))"))) << r.err;
+  // Not printable ASCII or too long: a usage error before any call.
+  EXPECT_EQ(
+      Run({"--request-id", std::string(129, 'x'), "maps", "list", "--server", server_}).exit_code,
+      2);
+  ASSERT_EQ(StopServer(), 0);
+  bool logged = false;
+  std::istringstream log(ReadAll(Path(".serve.err")));
+  for (std::string line; std::getline(log, line);) {
+    if (line.empty() || line[0] != '{') continue;  // gRPC's own messages, if any
+    const json j = json::parse(line, nullptr, false);
+    ASSERT_TRUE(j.is_object()) << "not one JSON object: " << line;
+    if (j.value("request_id", "") == "cli-run-9" && j.value("msg", "") == "call") {
+      logged = true;
+      EXPECT_EQ(j.value("rpc", ""), "GetMap");
+      EXPECT_EQ(j.value("code", ""), "NOT_FOUND");
+    }
+  }
+  EXPECT_TRUE(logged) << "no access log line with request_id cli-run-9";
+}
+
 TEST_F(CliServerTest, UnknownMapAndBadArgumentsFailWithTheRightCode) {
   StartServer();
   WriteFile("scan.xyz", FloorAndWall());
