@@ -405,5 +405,39 @@ class IngestQueryTest(ClientTestBase):
             next(iter(self.client.watch("nope")))
 
 
+class RequestIdTest(ClientTestBase):
+    """x-request-id both ways: the client's id reaches the server and comes back; without one the
+    server makes one per call; a failed call's exception names its id."""
+
+    def test_request_id_round_trips_and_names_a_failed_call(self):
+        with semmap.Client(self.client.address, request_id="notebook-7/run 3") as c:
+            c.get_map(self.map)
+            self.assertEqual(c.last_request_id, "notebook-7/run 3")
+            points, labels = street_scene()
+            c.ingest(self.map, points, origin=SENSOR, labels=labels, scan_id="rid/1",
+                     block_size=1000)
+            self.assertEqual(c.last_request_id, "notebook-7/run 3")
+            with self.assertRaises(semmap.NotFoundError) as caught:
+                c.get_map("no-such-map")
+            self.assertEqual(caught.exception.request_id, "notebook-7/run 3")
+            self.assertIn("(request id notebook-7/run 3)", str(caught.exception))
+            c.request_id = "second"
+            with self.assertRaises(semmap.NotFoundError) as caught:
+                c.get_map("no-such-map")
+            self.assertEqual(caught.exception.request_id, "second")
+
+        self.client.get_map(self.map)
+        made = self.client.last_request_id
+        self.assertRegex(made or "", r"^[0-9a-f]{32}$")
+        self.client.list_maps()
+        self.assertNotEqual(self.client.last_request_id, made)
+        with self.assertRaises(semmap.NotFoundError) as caught:
+            self.client.get_map("no-such-map")
+        self.assertRegex(caught.exception.request_id or "", r"^[0-9a-f]{32}$")
+
+        with self.assertRaisesRegex(ValueError, "request_id must be printable ASCII"):
+            semmap.Client(self.client.address, request_id="x" * 129)
+
+
 if __name__ == "__main__":
     unittest.main()

@@ -391,6 +391,71 @@ class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInter
         return continuation(self._with_token(details), request_iterator)
 
 
+def _request_id_of(call) -> Optional[str]:
+    """The ``x-request-id`` the server returned in the trailers of the finished ``call``.
+
+    Only the trailers: the server sends the id there too, and a finished call's
+    ``initial_metadata()`` blocks forever when none arrived (a watch cancelled before its first
+    event)."""
+    try:
+        metadata = call.trailing_metadata()
+    except Exception:  # a call that never reached the server has none
+        metadata = None
+    for key, value in metadata or ():
+        if key == "x-request-id":
+            return value
+    return None
+
+
+def _check_request_id(request_id: Optional[str]) -> Optional[str]:
+    if request_id is None or request_id == "":
+        return None
+    if (not isinstance(request_id, str) or len(request_id) > 128
+            or any(not " " <= c <= "~" for c in request_id)):
+        raise ValueError("request_id must be printable ASCII of 1 to 128 characters, got "
+                         f"{request_id!r:.80}")
+    return request_id
+
+
+class _RequestId(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                 grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Sends the client's ``request_id`` (when set) as ``x-request-id`` and keeps the id the
+    server returned for each call as the client's ``last_request_id``."""
+
+    def __init__(self, client: "Client"):
+        self._client = client
+
+    def _details(self, d):
+        rid = self._client.request_id
+        if not rid:
+            return d
+        return _CallDetails(d.method, d.timeout, list(d.metadata or ()) + [("x-request-id", rid)],
+                            d.credentials, d.wait_for_ready, d.compression)
+
+    def _watch(self, call):
+        sent = self._client.request_id
+
+        def done(c):
+            self._client.last_request_id = _request_id_of(c) or sent
+
+        add = getattr(call, "add_done_callback", None)
+        if add is not None:
+            add(done)
+        return call
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return self._watch(continuation(self._details(details), request))
+
+    def intercept_unary_stream(self, continuation, details, request):
+        return self._watch(continuation(self._details(details), request))
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return self._watch(continuation(self._details(details), request_iterator))
+
+    def intercept_stream_stream(self, continuation, details, request_iterator):
+        return self._watch(continuation(self._details(details), request_iterator))
+
+
 def _pem(value, what: str) -> Optional[bytes]:
     """PEM bytes from bytes (the PEM itself) or a path; None stays None."""
     if value is None:
@@ -433,6 +498,12 @@ class Client:
         host of ``address``.
       tls_cert, tls_key: a client certificate and its key (paths or PEM bytes), for a server
         started with ``--tls-client-ca``; need ``tls_ca``.
+      request_id: sent as ``x-request-id`` on every call (printable ASCII, at most 128
+        characters), so that the server's log lines of these calls name it; None: the server
+        makes one per call. The attribute ``request_id`` may be changed between calls.
+
+    After each call, ``last_request_id`` is the id the server returned for it (the one it logged
+    the call under); a ``SemmapError`` carries the id of its call as ``request_id``.
 
     The client is thread-safe as far as gRPC channels are (calls may run concurrently). Use it as
     a context manager or call ``close()``.
@@ -440,9 +511,11 @@ class Client:
 
     def __init__(self, address: str, timeout_s: Optional[float] = 60.0,
                  channel: Optional[grpc.Channel] = None, token: Optional[str] = None,
-                 tls_ca=None, tls_cert=None, tls_key=None):
+                 tls_ca=None, tls_cert=None, tls_key=None, request_id: Optional[str] = None):
         self.address = address
         self.timeout_s = timeout_s
+        self.request_id = _check_request_id(request_id)
+        self.last_request_id: Optional[str] = None
         if (tls_cert is None) != (tls_key is None):
             raise ValueError("tls_cert and tls_key go together")
         if tls_cert is not None and tls_ca is None:
@@ -464,6 +537,7 @@ class Client:
         self._raw_channel = channel
         if token:
             channel = grpc.intercept_channel(channel, _BearerToken(token))
+        channel = grpc.intercept_channel(channel, _RequestId(self))
         self._channel = channel
         self._stub = pb_grpc.MapServiceStub(self._channel)
         # The bulk answers arrive as bytes and are decoded into numpy arrays (_wire.decode).
@@ -501,7 +575,7 @@ class Client:
             return getattr(self._stub, method)(
                 request, timeout=self.timeout_s if timeout_s is None else timeout_s)
         except grpc.RpcError as e:
-            raise from_rpc_error(e, method) from None
+            raise from_rpc_error(e, method, self.request_id) from None
 
     # ---- maps ----------------------------------------------------------------------------
 
@@ -632,7 +706,7 @@ class Client:
                                     points_unmapped_label=resp.points_unmapped_label)
             except grpc.RpcError as e:
                 if (e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or attempt > max_retries):
-                    raise from_rpc_error(e, "IngestScan") from None
+                    raise from_rpc_error(e, "IngestScan", self.request_id) from None
                 wait_ms = retry_after_ms(e)
                 time.sleep((wait_ms if wait_ms is not None else 500) / 1000.0)
 
@@ -693,7 +767,7 @@ class Client:
             try:
                 raw = self._query_points_raw(req, timeout=self.timeout_s)
             except grpc.RpcError as e:
-                raise from_rpc_error(e, "QueryPoints") from None
+                raise from_rpc_error(e, "QueryPoints", self.request_id) from None
             parts.append(_points_result(raw, len(part)))
         if len(parts) == 1:
             return parts[0]
@@ -728,7 +802,7 @@ class Client:
             for raw in call:
                 yield _region_page(raw)
         except grpc.RpcError as e:
-            raise from_rpc_error(e, "QueryRegion") from None
+            raise from_rpc_error(e, "QueryRegion", self.request_id) from None
         finally:
             call.cancel()  # no-op once the stream has finished
 
@@ -808,7 +882,7 @@ class Client:
                     written.append(current[1])
                     current = None
         except grpc.RpcError as e:
-            raise from_rpc_error(e, "ExportMap") from None
+            raise from_rpc_error(e, "ExportMap", self.request_id) from None
         finally:
             call.cancel()
             if current is not None:
@@ -845,7 +919,7 @@ class Client:
             return self._stub.UploadModel(
                 chunks(), timeout=self.timeout_s if timeout_s is None else timeout_s)
         except grpc.RpcError as e:
-            raise from_rpc_error(e, "UploadModel") from None
+            raise from_rpc_error(e, "UploadModel", self.request_id) from None
 
     def list_models(self) -> List["pb.ModelInfo"]:
         """Every model of the server: name, backend, schema (classes), size, creation time and
@@ -905,7 +979,7 @@ class Client:
                 conf.append(f[3])
                 probs.append(f[4])
         except grpc.RpcError as e:
-            raise from_rpc_error(e, "ClassifyScan") from None
+            raise from_rpc_error(e, "ClassifyScan", self.request_id) from None
         labels = np.concatenate(ids) if ids else np.zeros(0, dtype=np.uint64)
         if len(labels) != n:
             raise SemmapError(grpc.StatusCode.DATA_LOSS,

@@ -13,15 +13,19 @@ class SemmapError(Exception):
       details: the server's message; it names the field and the limit.
       method: the RPC that failed (``"CreateMap"``, ...).
       retry_after_ms: the server's ``retry-after-ms`` trailing metadata, when it sent one.
+      request_id: the call's ``x-request-id`` as the server returned it (the id its log lines
+        name), or the one sent; None when neither.
     """
 
     def __init__(self, code: grpc.StatusCode, details: str, method: str,
-                 retry_after_ms: Optional[int] = None):
+                 retry_after_ms: Optional[int] = None, request_id: Optional[str] = None):
         self.code = code
         self.details = details
         self.method = method
         self.retry_after_ms = retry_after_ms
-        super().__init__(f"{method}: {code.name}: {details}")
+        self.request_id = request_id
+        suffix = f" (request id {request_id})" if request_id else ""
+        super().__init__(f"{method}: {code.name}: {details}{suffix}")
 
 
 class InvalidArgumentError(SemmapError):
@@ -82,9 +86,25 @@ def retry_after_ms(error: grpc.RpcError) -> Optional[int]:
     return None
 
 
-def from_rpc_error(error: grpc.RpcError, method: str) -> SemmapError:
+def request_id(error: grpc.RpcError) -> Optional[str]:
+    """The ``x-request-id`` trailing metadata of a failed call, if any (the server sends the id
+    in the trailers too; a streaming call's ``initial_metadata()`` would block when none came)."""
+    trailing = getattr(error, "trailing_metadata", None)
+    try:
+        metadata = trailing() if trailing is not None else None
+    except Exception:  # a call that never reached the server has none
+        metadata = None
+    for key, value in metadata or ():
+        if key == "x-request-id":
+            return value
+    return None
+
+
+def from_rpc_error(error: grpc.RpcError, method: str,
+                   sent_request_id: Optional[str] = None) -> SemmapError:
     """The SemmapError (subclass by status code) for a failed gRPC call."""
     code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN
     details = (error.details() if hasattr(error, "details") else None) or str(error)
     cls = _BY_CODE.get(code, SemmapError)
-    return cls(code, details, method, retry_after_ms(error))
+    return cls(code, details, method, retry_after_ms(error),
+               request_id(error) or sent_request_id)
