@@ -32,6 +32,11 @@ Status ServerOptions::Validate() const {
   if (listen.empty() || listen.find(':') == std::string::npos) {
     return Status::InvalidArgument("--listen must be HOST:PORT (got '" + listen + "')");
   }
+  if (!metrics_listen.empty() &&
+      (metrics_listen.rfind(':') == std::string::npos || metrics_listen.back() == ':')) {
+    return Status::InvalidArgument("--metrics-listen must be HOST:PORT (got '" + metrics_listen +
+                                   "')");
+  }
   // Every option's own range (server_params.cpp), then what relates options to each other.
   SEMMAP_RETURN_IF_ERROR(ServerParams().Validate(*this));
   if (max_points_per_scan < max_points_per_block) {

@@ -193,7 +193,15 @@ TEST_F(ObservabilityTest, ScrapedCountersHistogramsAndGaugesFollowAnIngest) {
       1);
 }
 
-TEST_F(ObservabilityTest, AMetricsPortInUseStopsTheStartNamingTheFlag) {
+TEST_F(ObservabilityTest, AMetricsAddressWithoutPortOrInUseStopsTheStartNamingTheFlag) {
+  ServerOptions bad = server_.options;
+  bad.metrics_listen = "127.0.0.1";
+  auto refused = Server::Start(bad);
+  ASSERT_FALSE(refused.ok());
+  EXPECT_EQ(refused.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(refused.status().message().find("--metrics-listen must be HOST:PORT"),
+            std::string::npos)
+      << refused.status().ToString();
   server_.options.metrics_listen = "127.0.0.1:0";
   server_.Start();
   ServerOptions second;
