@@ -86,6 +86,7 @@ find_package(RocksDB CONFIG REQUIRED)
 # The PostgreSQL store's client library (libpq-dev): Debian ships its pkg-config file.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(LIBPQ REQUIRED IMPORTED_TARGET libpq)
+find_package(prometheus-cpp CONFIG REQUIRED)
 
 # liboctomap's exported target does not carry its include directory.
 add_library(semmap_octomap INTERFACE)

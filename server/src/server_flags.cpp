@@ -92,6 +92,9 @@ int RunServerUntilSignal(const ServerOptions& options) {
   }
   const int port = (*server)->port();
   std::cout << "listening on port " << port << std::endl;
+  if ((*server)->metrics_port() != 0) {
+    std::cout << "metrics on port " << (*server)->metrics_port() << std::endl;
+  }
   int sig = 0;
   if (notifier.active()) {
     // Start returns once the store is open, every map's tiles are loaded, the journaled scans

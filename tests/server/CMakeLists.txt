@@ -88,3 +88,10 @@ semmap_add_test(service_test
   LIBS semmap_server_flags semmap_server semmap_convert semmap_proto)
 target_compile_definitions(service_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(service_test semmapd)
+
+# Metrics and logs (docs/server.md, "Metrics", "Logs and request ids"): the Prometheus endpoint
+# scraped over loopback HTTP around an ingest, request ids in metadata and in JSON log lines.
+semmap_add_test(observability_test
+  SOURCES observability_test.cpp
+  LIBS semmap_server semmap_convert semmap_proto spdlog::spdlog nlohmann_json::nlohmann_json)
+target_include_directories(observability_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
