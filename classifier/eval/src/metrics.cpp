@@ -1,5 +1,6 @@
 #include "semmap/classifier/metrics.h"
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <numeric>
@@ -206,6 +207,135 @@ StatusOr<std::string> MetricsToJson(const Metrics& metrics, const ConfusionMatri
     rows.push_back(std::move(row));
   }
   j["confusion"] = {{"classes", class_names}, {"rows", std::move(rows)}};
+  return j.dump(indent);
+}
+
+CalibrationAccumulator::CalibrationAccumulator(int num_classes, int bins)
+    : num_classes_(num_classes < 1 ? 1 : num_classes),
+      count_(static_cast<size_t>(bins < 1 ? 1 : bins), 0),
+      correct_(count_.size(), 0),
+      confidence_sum_(count_.size(), 0.0) {}
+
+namespace {
+
+// The row's bad value, or -1 when every value is finite and non-negative.
+int BadValue(std::span<const float> p) {
+  for (size_t c = 0; c < p.size(); ++c)
+    if (!std::isfinite(p[c]) || p[c] < 0.0f) return static_cast<int>(c);
+  return -1;
+}
+
+}  // namespace
+
+Status CalibrationAccumulator::Add(std::span<const float> p, int truth) {
+  if (static_cast<int>(p.size()) != num_classes_)
+    return Status::InvalidArgument("probabilities: the row has " + std::to_string(p.size()) +
+                                   " values, the classes are " + std::to_string(num_classes_));
+  if (truth >= num_classes_)
+    return Status::InvalidArgument("truth class " + std::to_string(truth) + " must be < " +
+                                   std::to_string(num_classes_) + " (negative = ignored)");
+  if (const int bad = BadValue(p); bad >= 0)
+    return Status::InvalidArgument("probabilities: value " + std::to_string(bad) + " is " +
+                                   std::to_string(p[bad]) + " (must be finite and >= 0)");
+  if (truth < 0) return Status::Ok();
+  int arg = 0;
+  for (int c = 1; c < num_classes_; ++c)
+    if (p[c] > p[arg]) arg = c;
+  const double conf = std::min(1.0, static_cast<double>(p[arg]));
+  const int nb = bins();
+  const int b = std::min(nb - 1, static_cast<int>(conf * nb));
+  ++count_[b];
+  confidence_sum_[b] += conf;
+  if (arg == truth) ++correct_[b];
+  const double pt = p[truth];
+  if (pt < kNllEpsilon) ++nll_floored_;
+  nll_sum_ -= std::log(std::max(pt, kNllEpsilon));
+  return Status::Ok();
+}
+
+Status CalibrationAccumulator::AddAll(const Matrix& probabilities, std::span<const int> truth) {
+  if (static_cast<size_t>(probabilities.rows()) != truth.size() ||
+      probabilities.cols() != num_classes_)
+    return Status::InvalidArgument("probabilities are " + std::to_string(probabilities.rows()) +
+                                   " x " + std::to_string(probabilities.cols()) + ", expected " +
+                                   std::to_string(truth.size()) + " points x " +
+                                   std::to_string(num_classes_) + " classes");
+  for (size_t i = 0; i < truth.size(); ++i) {
+    const std::span<const float> row(probabilities.row(static_cast<Eigen::Index>(i)).data(),
+                                     static_cast<size_t>(num_classes_));
+    if (truth[i] >= num_classes_ || BadValue(row) >= 0)
+      return Status::InvalidArgument("point " + std::to_string(i) + ": truth " +
+                                     std::to_string(truth[i]) +
+                                     " or its probabilities are out of range");
+  }
+  for (size_t i = 0; i < truth.size(); ++i) {
+    const std::span<const float> row(probabilities.row(static_cast<Eigen::Index>(i)).data(),
+                                     static_cast<size_t>(num_classes_));
+    SEMMAP_RETURN_IF_ERROR(Add(row, truth[i]));
+  }
+  return Status::Ok();
+}
+
+Status CalibrationAccumulator::Merge(const CalibrationAccumulator& other) {
+  if (other.num_classes_ != num_classes_ || other.bins() != bins())
+    return Status::InvalidArgument("cannot merge calibration tallies of " +
+                                   std::to_string(other.num_classes_) + " classes / " +
+                                   std::to_string(other.bins()) + " bins into " +
+                                   std::to_string(num_classes_) + " / " + std::to_string(bins()));
+  for (size_t b = 0; b < count_.size(); ++b) {
+    count_[b] += other.count_[b];
+    correct_[b] += other.correct_[b];
+    confidence_sum_[b] += other.confidence_sum_[b];
+  }
+  nll_sum_ += other.nll_sum_;
+  nll_floored_ += other.nll_floored_;
+  return Status::Ok();
+}
+
+CalibrationMetrics CalibrationAccumulator::Compute() const {
+  CalibrationMetrics out;
+  const int nb = bins();
+  out.points = std::accumulate(count_.begin(), count_.end(), uint64_t{0});
+  out.nll_floored = nll_floored_;
+  uint64_t correct = 0;
+  double conf_sum = 0.0, gap = 0.0;
+  for (int b = 0; b < nb; ++b) {
+    ReliabilityBin r;
+    r.lower = static_cast<double>(b) / nb;
+    r.upper = static_cast<double>(b + 1) / nb;
+    r.count = count_[b];
+    r.mean_confidence = r.count ? confidence_sum_[b] / static_cast<double>(r.count) : kNaN;
+    r.accuracy = Ratio(correct_[b], r.count, kNaN);
+    if (r.count) gap += static_cast<double>(r.count) * std::abs(r.accuracy - r.mean_confidence);
+    correct += correct_[b];
+    conf_sum += confidence_sum_[b];
+    out.bins.push_back(r);
+  }
+  const double n = static_cast<double>(out.points);
+  out.ece = out.points ? gap / n : kNaN;
+  out.nll = out.points ? nll_sum_ / n : kNaN;
+  out.argmax_accuracy = Ratio(correct, out.points, kNaN);
+  out.mean_confidence = out.points ? conf_sum / n : kNaN;
+  return out;
+}
+
+std::string CalibrationToJson(const CalibrationMetrics& c, int indent) {
+  nlohmann::json j;
+  j["ece"] = Number(c.ece);
+  j["nll"] = Number(c.nll);
+  j["nll_epsilon"] = kNllEpsilon;
+  j["nll_floored"] = c.nll_floored;
+  j["argmax_accuracy"] = Number(c.argmax_accuracy);
+  j["mean_confidence"] = Number(c.mean_confidence);
+  j["calibration_points"] = c.points;
+  nlohmann::json bins = nlohmann::json::array();
+  for (const ReliabilityBin& b : c.bins)
+    bins.push_back({{"lower", b.lower},
+                    {"upper", b.upper},
+                    {"count", b.count},
+                    {"mean_confidence", Number(b.mean_confidence)},
+                    {"accuracy", Number(b.accuracy)}});
+  j["reliability"] = std::move(bins);
   return j.dump(indent);
 }
 

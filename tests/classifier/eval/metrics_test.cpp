@@ -186,5 +186,116 @@ TEST(MetricsJsonTest, UndefinedValuesAreNull) {
   EXPECT_DOUBLE_EQ(j["macro_f1"].get<double>(), 1.0);
 }
 
+// ---- calibration ----
+
+// `n` rows of the two-class distribution (p, 1 - p), the first `class0` with truth 0, the rest 1.
+void AddTwoClass(CalibrationAccumulator* acc, float p, int n, int class0) {
+  const float row[2] = {p, 1.0f - p};
+  for (int i = 0; i < n; ++i) ASSERT_TRUE(acc->Add(row, i < class0 ? 0 : 1).ok());
+}
+
+TEST(CalibrationTest, PerfectlyCalibratedPredictionsHaveZeroEce) {
+  // Confidence 0.8 right 8 times in 10, confidence 0.6 (class 1 at 0.6) right 3 times in 5.
+  CalibrationAccumulator acc(2);
+  AddTwoClass(&acc, 0.8f, 10, 8);
+  AddTwoClass(&acc, 0.4f, 5, 2);  // argmax class 1 at 0.6; truth 1 for 3 of 5
+  const CalibrationMetrics c = acc.Compute();
+  EXPECT_EQ(c.points, 15u);
+  EXPECT_NEAR(c.ece, 0.0, 1e-7);
+  EXPECT_NEAR(c.argmax_accuracy, 11.0 / 15.0, 1e-12);
+  // NLL by hand: 8 x -log 0.8, 2 x -log 0.2, 2 x -log 0.4, 3 x -log 0.6.
+  const double nll =
+      -(8 * std::log(0.8) + 2 * std::log(0.2) + 2 * std::log(0.4) + 3 * std::log(0.6)) / 15.0;
+  EXPECT_NEAR(c.nll, nll, 1e-6);
+  EXPECT_EQ(c.nll_floored, 0u);
+  // 0.8 falls in bin 12 of 15 ([0.8, 0.867)), 0.6 in bin 9 ([0.6, 0.667)).
+  ASSERT_EQ(c.bins.size(), 15u);
+  EXPECT_EQ(c.bins[12].count, 10u);
+  EXPECT_EQ(c.bins[9].count, 5u);
+  EXPECT_NEAR(c.bins[12].accuracy, 0.8, 1e-12);
+  EXPECT_NEAR(c.bins[9].mean_confidence, 0.6, 1e-6);
+  EXPECT_TRUE(std::isnan(c.bins[0].accuracy));
+}
+
+TEST(CalibrationTest, OverconfidentPredictionsGiveTheHandComputedEce) {
+  // 4 points at 0.95, half right (gap 0.45); 6 at 0.55, half right (gap 0.05):
+  // ECE = (4 * 0.45 + 6 * 0.05) / 10 = 0.21.
+  CalibrationAccumulator acc(2);
+  AddTwoClass(&acc, 0.95f, 4, 2);
+  AddTwoClass(&acc, 0.55f, 6, 3);
+  const CalibrationMetrics c = acc.Compute();
+  EXPECT_NEAR(c.ece, 0.21, 1e-6);
+  EXPECT_NEAR(c.mean_confidence, (4 * 0.95 + 6 * 0.55) / 10, 1e-6);
+  EXPECT_EQ(c.bins[14].count, 4u);
+  EXPECT_EQ(c.bins[8].count, 6u);  // 0.55 * 15 = 8.25
+}
+
+TEST(CalibrationTest, ZeroProbabilityOfTheTruthIsFlooredAndCounted) {
+  CalibrationAccumulator acc(3);
+  const float sure[3] = {1.0f, 0.0f, 0.0f};
+  ASSERT_TRUE(acc.Add(sure, 0).ok());
+  ASSERT_TRUE(acc.Add(sure, 2).ok());
+  ASSERT_TRUE(acc.Add(sure, -1).ok());  // ignored: not counted
+  const CalibrationMetrics c = acc.Compute();
+  EXPECT_EQ(c.points, 2u);
+  EXPECT_EQ(c.nll_floored, 1u);
+  EXPECT_NEAR(c.nll, -std::log(kNllEpsilon) / 2.0, 1e-9);
+  EXPECT_TRUE(std::isfinite(c.nll));
+  // Confidence 1 goes to the last bin; half right.
+  EXPECT_EQ(c.bins[14].count, 2u);
+  EXPECT_NEAR(c.ece, 0.5, 1e-12);
+}
+
+TEST(CalibrationTest, MergingFilesEqualsAddingEveryPointOnce) {
+  Matrix p(4, 2);
+  p << 0.9f, 0.1f, 0.3f, 0.7f, 0.6f, 0.4f, 0.2f, 0.8f;
+  const std::vector<int> a = {0, 1, 1, 0};
+  CalibrationAccumulator all(2), first(2), second(2);
+  ASSERT_TRUE(all.AddAll(p, a).ok());
+  ASSERT_TRUE(all.AddAll(p, a).ok());
+  ASSERT_TRUE(first.AddAll(p, a).ok());
+  ASSERT_TRUE(second.AddAll(p, a).ok());
+  ASSERT_TRUE(first.Merge(second).ok());
+  const CalibrationMetrics x = all.Compute(), y = first.Compute();
+  EXPECT_EQ(x.points, y.points);
+  EXPECT_DOUBLE_EQ(x.ece, y.ece);
+  EXPECT_DOUBLE_EQ(x.nll, y.nll);
+  EXPECT_FALSE(first.Merge(CalibrationAccumulator(3)).ok());
+  EXPECT_FALSE(first.Merge(CalibrationAccumulator(2, 10)).ok());
+}
+
+TEST(CalibrationTest, BadRowsAreRefusedAndNothingIsAdded) {
+  CalibrationAccumulator acc(2);
+  Matrix p(2, 2);
+  p << 0.5f, 0.5f, std::nanf(""), 1.0f;
+  const std::vector<int> truth = {0, 1};
+  const Status st = acc.AddAll(p, truth);
+  EXPECT_EQ(st.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(st.message().find("point 1"), std::string::npos) << st.message();
+  EXPECT_EQ(acc.Compute().points, 0u);
+  EXPECT_FALSE(acc.AddAll(p, std::vector<int>{0}).ok());
+  const float three[3] = {0.2f, 0.3f, 0.5f};
+  EXPECT_FALSE(acc.Add(three, 0).ok());
+  const float neg[2] = {-0.1f, 1.1f};
+  EXPECT_FALSE(acc.Add(neg, 0).ok());
+  const float fine[2] = {0.5f, 0.5f};
+  EXPECT_FALSE(acc.Add(fine, 2).ok());
+  EXPECT_TRUE(std::isnan(acc.Compute().ece));
+}
+
+TEST(CalibrationTest, JsonHasEceNllAndTheReliabilityBins) {
+  CalibrationAccumulator acc(2);
+  AddTwoClass(&acc, 0.95f, 4, 2);
+  const auto j = nlohmann::json::parse(CalibrationToJson(acc.Compute()));
+  EXPECT_NEAR(j["ece"].get<double>(), 0.45, 1e-6);
+  EXPECT_GT(j["nll"].get<double>(), 0.0);
+  EXPECT_EQ(j["nll_floored"].get<uint64_t>(), 0u);
+  EXPECT_DOUBLE_EQ(j["nll_epsilon"].get<double>(), kNllEpsilon);
+  ASSERT_EQ(j["reliability"].size(), 15u);
+  EXPECT_EQ(j["reliability"][14]["count"].get<uint64_t>(), 4u);
+  EXPECT_NEAR(j["reliability"][14]["accuracy"].get<double>(), 0.5, 1e-12);
+  EXPECT_TRUE(j["reliability"][0]["accuracy"].is_null());
+}
+
 }  // namespace
 }  // namespace semmap::classifier

@@ -25,6 +25,7 @@
 #include <string>
 #include <vector>
 
+#include "semmap/classifier/types.h"
 #include "semmap/mapstore/status.h"
 
 namespace semmap::classifier {
@@ -100,5 +101,77 @@ Metrics ComputeMetrics(const ConfusionMatrix& confusion);
 /// INVALID_ARGUMENT if class_names.size() differs from the matrix's class count.
 StatusOr<std::string> MetricsToJson(const Metrics& metrics, const ConfusionMatrix& confusion,
                                     const std::vector<std::string>& class_names, int indent = 2);
+
+// ---- Calibration of the predicted distributions ------------------------------------------
+//
+// How well the per-point probabilities (the distributions a map fuses) match the frequencies
+// with which they are right:
+// - Confidence of a point = the largest probability of its distribution; the point is correct
+//   when the class of that probability (the distribution's argmax, lowest id on ties) is its
+//   ground truth. This is the distribution's own argmax, not the backend's label (crf.lbp
+//   max-product and mrf.greedy give labels that may differ from it).
+// - Reliability bins: `bins` equal-width intervals of [0, 1]; bin b holds the confidences in
+//   [b / bins, (b + 1) / bins), the last one also 1. Per bin: count, mean confidence, accuracy.
+// - ECE (expected calibration error) = sum over bins of count / N * |accuracy - mean confidence|
+//   (Guo et al. 2017, 15 bins by default); 0 for a perfectly calibrated predictor, e.g. every
+//   point at confidence 0.8 with 80 % of them right.
+// - NLL = mean over points of -log max(p_truth, kNllEpsilon): the floor keeps one zero
+//   probability from making the mean infinite; the points floored are counted (nll_floored).
+// - Points with ignored ground truth (negative ids) are skipped, as in ConfusionMatrix.
+
+/// The floor of the true class's probability in the NLL (-log 1e-6 = 13.8).
+inline constexpr double kNllEpsilon = 1e-6;
+/// The bin count of `semmap eval`'s ECE.
+inline constexpr int kCalibrationBins = 15;
+
+struct ReliabilityBin {
+  double lower = 0.0, upper = 0.0;  // confidence interval [lower, upper)
+  uint64_t count = 0;
+  double mean_confidence = 0.0;  // NaN when empty
+  double accuracy = 0.0;         // NaN when empty
+};
+
+struct CalibrationMetrics {
+  double ece = 0.0;              // NaN with no point
+  double nll = 0.0;              // NaN with no point
+  double argmax_accuracy = 0.0;  // accuracy of the distributions' argmax; NaN with no point
+  double mean_confidence = 0.0;
+  uint64_t points = 0;
+  uint64_t nll_floored = 0;  // points whose true-class probability was below kNllEpsilon
+  std::vector<ReliabilityBin> bins;
+};
+
+/// Tallies (distribution, truth) pairs into reliability bins and the NLL; several files merge.
+class CalibrationAccumulator {
+ public:
+  /// Over `num_classes` classes (at least 1) with `bins` bins (at least 1).
+  explicit CalibrationAccumulator(int num_classes = 1, int bins = kCalibrationBins);
+
+  /// One point: `probabilities` (num_classes values, assumed to sum to 1) and its truth (negative
+  /// = ignored, skipped). INVALID_ARGUMENT for a row of another length, a truth >= num_classes or
+  /// a value that is negative or not finite.
+  Status Add(std::span<const float> probabilities, int truth);
+  /// Every row of `probabilities` (points x num_classes) with its truth; INVALID_ARGUMENT (and
+  /// nothing added) if the sizes disagree or a row or truth is bad, naming the point.
+  Status AddAll(const Matrix& probabilities, std::span<const int> truth);
+  /// INVALID_ARGUMENT if the class or bin counts differ.
+  Status Merge(const CalibrationAccumulator& other);
+
+  CalibrationMetrics Compute() const;
+  int num_classes() const { return num_classes_; }
+  int bins() const { return static_cast<int>(count_.size()); }
+
+ private:
+  int num_classes_ = 1;
+  std::vector<uint64_t> count_, correct_;
+  std::vector<double> confidence_sum_;
+  double nll_sum_ = 0.0;
+  uint64_t nll_floored_ = 0;
+};
+
+/// JSON object text with `ece`, `nll`, `nll_epsilon`, `nll_floored`, `argmax_accuracy`,
+/// `mean_confidence`, `calibration_points` and `reliability` (an array of bins: `lower`, `upper`,
+/// `count`, `mean_confidence`, `accuracy`; empty bins have null means). NaN is written as null.
+std::string CalibrationToJson(const CalibrationMetrics& calibration, int indent = 2);
 
 }  // namespace semmap::classifier
