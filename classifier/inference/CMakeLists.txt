@@ -18,6 +18,7 @@ add_library(semmap_inference
   src/permutohedral_reference.cpp
   src/dense_crf.cpp
   src/mrf_greedy.cpp
+  src/calibration.cpp
 )
 target_include_directories(semmap_inference PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(semmap_inference SYSTEM PRIVATE ${SEMMAP_OPENCV_INCLUDE} ${SEMMAP_LBFGSPP_INCLUDE})

@@ -18,6 +18,7 @@
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/fnv1a.h"
+#include "semmap/mapstore/params_cli.h"
 #include "semmap/mapstore/readers.h"
 #include "server_client.h"
 
@@ -101,6 +102,15 @@ nlohmann::json MetricsJson(const cls::ConfusionMatrix& m, const LabelSchema& sch
   return text.ok() ? nlohmann::json::parse(*text) : nlohmann::json();
 }
 
+// The metrics JSON with the calibration figures (ece, nll, reliability, ...) beside accuracy.
+nlohmann::json MetricsJson(const cls::ConfusionMatrix& m, const cls::CalibrationAccumulator& cal,
+                           const LabelSchema& schema) {
+  nlohmann::json j = MetricsJson(m, schema);
+  const nlohmann::json calibration = nlohmann::json::parse(cls::CalibrationToJson(cal.Compute()));
+  j.update(calibration);
+  return j;
+}
+
 std::string Fmt(double v) {
   if (std::isnan(v)) return "-";
   char b[32];
@@ -108,10 +118,17 @@ std::string Fmt(double v) {
   return b;
 }
 
-void PrintMetrics(const cls::ConfusionMatrix& m, const LabelSchema& schema, std::ostream& os) {
+void PrintMetrics(const cls::ConfusionMatrix& m, const cls::CalibrationAccumulator* cal,
+                  const LabelSchema& schema, std::ostream& os) {
   const cls::Metrics r = cls::ComputeMetrics(m);
   os << "points scored " << r.points << ", ignored " << r.ignored << "\n";
   os << "overall accuracy " << Fmt(r.overall_accuracy) << "\n";
+  if (cal != nullptr) {
+    const cls::CalibrationMetrics k = cal->Compute();
+    os << "calibration: ECE " << Fmt(k.ece) << " (" << cal->bins() << " bins)  NLL " << Fmt(k.nll)
+       << " (" << k.nll_floored << " floored at " << cls::kNllEpsilon << ")  mean confidence "
+       << Fmt(k.mean_confidence) << "\n";
+  }
   os << "macro precision " << Fmt(r.macro_precision) << "  recall " << Fmt(r.macro_recall)
      << "  F1 " << Fmt(r.macro_f1) << "  mean IoU " << Fmt(r.mean_iou) << "\n";
   os << "micro precision " << Fmt(r.micro_precision) << "  recall " << Fmt(r.micro_recall)
@@ -401,6 +418,8 @@ struct TrainArgs {
   double subsample = 1.0;
   uint64_t seed = 1;
   cls::AugmentOptions augment;
+  cls::CalibrationOptions calibration;
+  std::vector<std::string> calibration_files;
   bool json = false;
 };
 
@@ -442,10 +461,29 @@ int RunTrain(const TrainArgs& a) {
   if (a.threads > 0) config->threads = a.threads;
   auto classifier = cls::Classifier::Create(*config, *schema);
   if (!classifier.ok()) return Fail(classifier.status());
+  const cls::CalibrationKind calibration = a.calibration.calibration;
+  if (calibration == cls::CalibrationKind::kNone && !a.calibration_files.empty())
+    return Fail(
+        Status::InvalidArgument("--calibration-files needs --calibration temperature or "
+                                "vector (got --calibration none)"));
+  for (const auto& f : a.calibration_files) {
+    std::error_code ec;
+    for (const auto& t : a.files)
+      if (std::filesystem::equivalent(f, t, ec))
+        return Fail(Status::InvalidArgument("--calibration-files: " + f +
+                                            " is also a training file (calibration must be "
+                                            "fitted on held-out data)"));
+  }
+  // Without --calibration-files, spatial blocks of the training files are held out: their nodes
+  // are not trained on, and the file's own scene (not the augmented copies) calibrates.
+  const bool block_split =
+      calibration != cls::CalibrationKind::kNone && a.calibration_files.empty();
 
   const auto t0 = std::chrono::steady_clock::now();
   std::vector<cls::PreparedScan> prepared;
-  uint64_t points = 0;
+  std::vector<size_t> calibration_scans;            // indices into `prepared`
+  std::vector<std::vector<int>> calibration_truth;  // per calibration scan, per point
+  uint64_t points = 0, held_out_points = 0;
   for (size_t k = 0; k < a.files.size(); ++k) {
     const std::string& f = a.files[k];
     auto read = ReadDataFile(f, a.format, &*schema, a.pose);
@@ -455,6 +493,10 @@ int RunTrain(const TrainArgs& a) {
     // The file itself, then its rotated and mirrored copies (--augment-*), each its own scene.
     auto copies = cls::AugmentScan(scan, a.augment, k);
     if (!copies.ok()) return Fail(copies.status());
+    std::vector<bool> held;
+    if (block_split)
+      held = cls::HeldOutBlockMask(scan, a.calibration.calibration_block_m,
+                                   a.calibration.calibration_held_out);
     for (size_t c = 0; c < copies->size(); ++c) {
       const Scan& copy = (*copies)[c];
       // The cache key names everything that changes the points: pose, subsample, copy.
@@ -467,14 +509,72 @@ int RunTrain(const TrainArgs& a) {
       auto p = PrepareCached(*classifier, copy, f, true, a.cache, extra);
       if (!p.ok()) return Fail(p.status());
       points += copy.size();
+      if (block_split) {
+        // The copies keep the points in order, so the file's mask holds out the same points.
+        auto truth = cls::HoldOutNodes(&*p, held);
+        if (!truth.ok()) return Fail(truth.status().WithContext(f));
+        if (c == 0) {
+          for (int y : *truth) held_out_points += y >= 0;
+          calibration_scans.push_back(prepared.size());
+          calibration_truth.push_back(std::move(truth).value());
+        }
+      }
       prepared.push_back(std::move(p).value());
     }
   }
+  if (block_split && held_out_points == 0)
+    return Fail(Status::InvalidArgument(
+        "calibration: no labelled point lies in a held-out block of --calibration-block-m " +
+        Fmt(a.calibration.calibration_block_m) +
+        " m; give --calibration-files, a smaller block or --calibration none"));
   const double prepare_s = Seconds(t0);
   const auto t1 = std::chrono::steady_clock::now();
   if (Status st = classifier->TrainPrepared(prepared); !st.ok()) return Fail(st);
   const double train_s = Seconds(t1);
   const size_t training_scans = prepared.size();
+
+  nlohmann::json cal_json = {{"kind", cls::CalibrationKindName(calibration)}};
+  if (calibration != cls::CalibrationKind::kNone) {
+    const auto t2 = std::chrono::steady_clock::now();
+    std::vector<cls::PreparedScan> files;  // --calibration-files, prepared
+    std::vector<const cls::PreparedScan*> scenes;
+    if (!block_split) {
+      calibration_truth.clear();
+      for (const auto& f : a.calibration_files) {
+        auto scan = ReadDataFile(f, a.format, &*schema, a.pose);
+        if (!scan.ok()) return Fail(scan.status().WithContext("--calibration-files"));
+        auto truth = cls::PointLabels(*scan, *schema);
+        if (!truth.ok()) return Fail(truth.status().WithContext("--calibration-files"));
+        for (int y : *truth) held_out_points += y >= 0;
+        auto p = PrepareCached(*classifier, *scan, f, false, a.cache, "pose " + a.pose);
+        if (!p.ok()) return Fail(p.status().WithContext("--calibration-files"));
+        files.push_back(std::move(p).value());
+        calibration_truth.push_back(std::move(truth).value());
+      }
+      for (const auto& p : files) scenes.push_back(&p);
+    } else {
+      for (size_t i : calibration_scans) scenes.push_back(&prepared[i]);
+    }
+    auto fit = classifier->Calibrate(scenes, calibration_truth, calibration);
+    if (!fit.ok()) return Fail(fit.status().WithContext("calibration"));
+    const cls::Calibration& k = fit->calibration;
+    cal_json["fitted_on"] = block_split ? nlohmann::json("spatial blocks of the training files")
+                                        : nlohmann::json(a.calibration_files);
+    if (block_split) {
+      cal_json["block_m"] = a.calibration.calibration_block_m;
+      cal_json["held_out"] = a.calibration.calibration_held_out;
+    }
+    cal_json["held_out_points"] = held_out_points;
+    cal_json["rows"] = fit->rows;
+    cal_json["temperature"] = k.temperature;
+    if (k.kind == cls::CalibrationKind::kVector) {
+      cal_json["scale"] = k.scale;
+      cal_json["bias"] = k.bias;
+    }
+    cal_json["nll_before"] = fit->nll_before;
+    cal_json["nll_after"] = fit->nll_after;
+    cal_json["calibrate_s"] = Seconds(t2);
+  }
   prepared.clear();
   if (Status st = classifier->Save(a.out); !st.ok()) return Fail(st);
 
@@ -491,9 +591,11 @@ int RunTrain(const TrainArgs& a) {
                         {"mirror", a.augment.mirror},
                         {"seed", a.augment.seed}}},
                       {"prepare_s", prepare_s},
-                      {"train_s", train_s}};
+                      {"train_s", train_s},
+                      {"calibration", cal_json}};
   if (!a.validate.empty()) {
     cls::ConfusionMatrix m(static_cast<int>(schema->size()));
+    cls::CalibrationAccumulator cal(static_cast<int>(schema->size()));
     for (const auto& f : a.validate) {
       auto scan = ReadDataFile(f, a.format, &*schema, a.pose);
       if (!scan.ok()) return Fail(scan.status().WithContext("--validate"));
@@ -504,12 +606,14 @@ int RunTrain(const TrainArgs& a) {
       auto r = classifier->ClassifyPrepared(*p);
       if (!r.ok()) return Fail(r.status().WithContext("--validate"));
       if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
+      if (Status st = cal.AddAll(r->probabilities, *truth); !st.ok())
+        return Fail(st.WithContext(f));
     }
     j["validation_files"] = a.validate;
-    j["validation"] = MetricsJson(m, *schema);
+    j["validation"] = MetricsJson(m, cal, *schema);
     if (!a.json) {
       std::cout << "validation on " << a.validate.size() << " file(s):\n";
-      PrintMetrics(m, *schema, std::cout);
+      PrintMetrics(m, &cal, *schema, std::cout);
     }
   }
   if (a.json) {
@@ -519,6 +623,12 @@ int RunTrain(const TrainArgs& a) {
               << cls::GraphKindName(config->graph.kind) << ") on " << points << " points of "
               << a.files.size() << " file(s) in " << Fmt(prepare_s + train_s)
               << " s; model written to " << a.out << "\n";
+    if (calibration != cls::CalibrationKind::kNone)
+      std::cout << "calibration " << cal_json["kind"].get<std::string>() << " (T "
+                << Fmt(cal_json["temperature"].get<double>()) << ") on "
+                << cal_json["rows"].get<uint64_t>() << " held-out points: NLL "
+                << Fmt(cal_json["nll_before"].get<double>()) << " -> "
+                << Fmt(cal_json["nll_after"].get<double>()) << "\n";
   }
   return 0;
 }
@@ -647,8 +757,18 @@ struct EvalArgs {
   std::vector<std::string> files, set;
   double subsample = 1.0;
   uint64_t seed = 1;
-  bool json = false, per_file = false;
+  bool json = false, per_file = false, uncalibrated = false;
 };
+
+nlohmann::json CalibrationJson(const cls::Calibration& k) {
+  nlohmann::json j = {{"kind", cls::CalibrationKindName(k.kind)}};
+  if (k.kind == cls::CalibrationKind::kTemperature) j["temperature"] = k.temperature;
+  if (k.kind == cls::CalibrationKind::kVector) {
+    j["scale"] = k.scale;
+    j["bias"] = k.bias;
+  }
+  return j;
+}
 
 int RunEval(const EvalArgs& a) {
   if (!(a.subsample > 0.0 && a.subsample <= 1.0))
@@ -662,8 +782,10 @@ int RunEval(const EvalArgs& a) {
   if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
   if (Status st = cls::CheckSameClasses(classifier->schema(), *schema); !st.ok())
     return Fail(st.WithContext("--labels"));
+  if (a.uncalibrated) (void)classifier->SetCalibration(cls::Calibration{});
   const int c = static_cast<int>(schema->size());
   cls::ConfusionMatrix pooled(c);
+  cls::CalibrationAccumulator pooled_cal(c);
   nlohmann::json files = nlohmann::json::array();
   std::ostringstream report;  // printed only when every file succeeded
   double total_s = 0;
@@ -690,20 +812,24 @@ int RunEval(const EvalArgs& a) {
     cls::ConfusionMatrix m(c);
     if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
     if (Status st = pooled.Merge(m); !st.ok()) return Fail(st);
-    nlohmann::json fj = MetricsJson(m, *schema);
+    cls::CalibrationAccumulator cal(c);
+    if (Status st = cal.AddAll(r->probabilities, *truth); !st.ok()) return Fail(st.WithContext(f));
+    if (Status st = pooled_cal.Merge(cal); !st.ok()) return Fail(st);
+    nlohmann::json fj = MetricsJson(m, cal, *schema);
     fj["file"] = f;
     fj["classify_s"] = s;
     files.push_back(std::move(fj));
     if (!a.json && a.per_file) {
       report << "== " << f << " (" << Fmt(s) << " s)\n";
-      PrintMetrics(m, *schema, report);
+      PrintMetrics(m, &cal, *schema, report);
     }
   }
   if (a.json) {
-    nlohmann::json j = MetricsJson(pooled, *schema);
+    nlohmann::json j = MetricsJson(pooled, pooled_cal, *schema);
     j["backend"] = classifier->config().backend;
     j["graph"] = cls::GraphKindName(classifier->config().graph.kind);
     j["model"] = a.model;
+    j["calibration"] = CalibrationJson(classifier->calibration());
     j["subsample"] = a.subsample;
     j["classify_s"] = total_s;
     j["files"] = std::move(files);
@@ -712,7 +838,7 @@ int RunEval(const EvalArgs& a) {
     std::cout << report.str();
     std::cout << "== pooled over " << a.files.size() << " file(s), backend "
               << classifier->config().backend << " (" << Fmt(total_s) << " s)\n";
-    PrintMetrics(pooled, *schema, std::cout);
+    PrintMetrics(pooled, &pooled_cal, *schema, std::cout);
   }
   return 0;
 }
@@ -756,6 +882,10 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
                   "Directory caching each file's features and graph (reused when only the "
                   "backend options change)");
     AddBackendParamFlags(t, &a->params);
+    AddParamFlags(*t, cls::CalibrationParams(), &a->calibration, cls::CalibrationOptions{});
+    t->add_option("--calibration-files", a->calibration_files,
+                  "Labelled held-out files the calibration is fitted on (never a training or test "
+                  "file); without them spatial blocks of the training files are held out");
     t->add_option("files", a->files, "Labelled training files")->required();
     t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
   }
@@ -785,6 +915,8 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     e->add_option("--format", a->format, "Input format");
     e->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
     e->add_flag("--per-file", a->per_file, "Also print each file's figures");
+    e->add_flag("--uncalibrated", a->uncalibrated,
+                "Score the backend's distributions without the model's calibration");
     e->add_flag("--json", a->json, "Print JSON (pooled figures plus a `files` array)");
     e->add_option("--cache", a->cache, "Directory caching each file's features and graph");
     e->add_option("--set", a->set,

@@ -183,6 +183,65 @@ TEST_F(ClassifyCliTest, SubsampleScoresASeededFraction) {
   EXPECT_NE(bad.err.find("--subsample"), std::string::npos) << bad.err;
 }
 
+// `semmap train` fits a temperature by default on held-out spatial blocks of the training file,
+// or on --calibration-files; `eval --json` reports ece, nll and the reliability bins beside the
+// accuracy, and --uncalibrated scores the same weights without the calibration.
+TEST_F(ClassifyCliTest, CalibrationIsFittedOnHeldOutDataAndEvalReportsEceAndNll) {
+  const json t = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "10",
+                          "--out", "blocks.smdl", "--json", "train.xyz"});
+  ASSERT_TRUE(t.contains("calibration"));
+  EXPECT_EQ(t["calibration"]["kind"], "temperature");
+  EXPECT_EQ(t["calibration"]["fitted_on"], "spatial blocks of the training files");
+  EXPECT_GT(t["calibration"]["held_out_points"].get<uint64_t>(), 0u);
+  EXPECT_LE(t["calibration"]["nll_after"].get<double>(),
+            t["calibration"]["nll_before"].get<double>());
+
+  const json e =
+      RunJson({"eval", "--model", "blocks.smdl", "--labels", "demo", "--json", "test.xyz"});
+  for (const char* k : {"ece", "nll", "nll_floored", "nll_epsilon", "reliability",
+                        "argmax_accuracy", "mean_confidence", "calibration"})
+    EXPECT_TRUE(e.contains(k)) << k;
+  EXPECT_EQ(e["reliability"].size(), 15u);
+  EXPECT_EQ(e["calibration"]["kind"], "temperature");
+  EXPECT_TRUE(e["files"][0].contains("ece"));
+  uint64_t binned = 0;
+  for (const auto& b : e["reliability"]) binned += b["count"].get<uint64_t>();
+  EXPECT_EQ(binned, e["points"].get<uint64_t>());
+  const json raw = RunJson({"eval", "--model", "blocks.smdl", "--labels", "demo", "--json",
+                            "--uncalibrated", "test.xyz"});
+  EXPECT_EQ(raw["calibration"]["kind"], "none");
+  EXPECT_EQ(raw["confusion"], e["confusion"]);  // a temperature keeps every label
+  EXPECT_NE(raw["nll"].get<double>(), e["nll"].get<double>());
+
+  // On a held-out file; --calibration none writes none.
+  WriteDemoPoints(Path("held.xyz"), 3);
+  const json f = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "10",
+                          "--out", "file.smdl", "--json", "--calibration", "vector",
+                          "--calibration-files", "held.xyz", "--", "train.xyz"});
+  EXPECT_EQ(f["calibration"]["kind"], "vector");
+  EXPECT_EQ(f["calibration"]["scale"].size(), 9u);
+  const json n = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "10",
+                          "--out", "none.smdl", "--json", "--calibration", "none", "train.xyz"});
+  EXPECT_EQ(n["calibration"]["kind"], "none");
+  const json ne =
+      RunJson({"eval", "--model", "none.smdl", "--labels", "demo", "--json", "test.xyz"});
+  EXPECT_EQ(ne["calibration"]["kind"], "none");
+
+  // Never on a training file; options out of their range name the flag.
+  RunResult bad = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--out", "x.smdl",
+                       "--calibration-files", "train.xyz", "--", "train.xyz"});
+  EXPECT_EQ(bad.exit_code, 2);
+  EXPECT_NE(bad.err.find("also a training file"), std::string::npos) << bad.err;
+  bad = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--out", "x.smdl",
+             "--calibration-held-out", "0.9", "train.xyz"});
+  EXPECT_NE(bad.exit_code, 0);
+  EXPECT_NE(bad.err.find("--calibration-held-out"), std::string::npos) << bad.err;
+  bad = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--out", "x.smdl",
+             "--calibration", "platt", "train.xyz"});
+  EXPECT_NE(bad.exit_code, 0);
+  EXPECT_NE(bad.err.find("--calibration"), std::string::npos) << bad.err;
+}
+
 TEST_F(ClassifyCliTest, ClassifyWritesEveryPointWithClassAndProbability) {
   TrainRf();
   for (const std::string out : {"out.ply", "out.pcd"}) {

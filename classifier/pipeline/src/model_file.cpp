@@ -176,6 +176,13 @@ StatusOr<std::string> Classifier::SaveToBytes() const {
   SEMMAP_ASSIGN_OR_RETURN(std::string weights, backend_->Save());
   payload.set_backend_bytes(std::move(weights));
   payload.set_created_by("semmap classifier");
+  if (calibration_.active()) {
+    auto* cal = payload.mutable_calibration();
+    cal->set_kind(CalibrationKindName(calibration_.kind));
+    cal->set_temperature(calibration_.temperature);
+    for (double a : calibration_.scale) cal->add_scale(a);
+    for (double b : calibration_.bias) cal->add_bias(b);
+  }
   modelfile::ModelFile file;
   file.set_magic(kMagic);
   file.set_format_version(kFormatVersion);
@@ -260,6 +267,18 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
     return Status::DataLoss(source + ": the weights are for " +
                             std::to_string(c.backend_->num_classes()) +
                             " classes, the schema has " + std::to_string(c.schema_.size()));
+  if (payload.has_calibration()) {
+    const auto& cal = payload.calibration();
+    auto kind = CalibrationKindFromName(cal.kind());
+    if (!kind.ok()) return Status::DataLoss(source + ": " + kind.status().message());
+    Calibration k;
+    k.kind = *kind;
+    k.temperature = cal.temperature();
+    k.scale.assign(cal.scale().begin(), cal.scale().end());
+    k.bias.assign(cal.bias().begin(), cal.bias().end());
+    if (Status st = c.SetCalibration(std::move(k)); !st.ok())
+      return Status::DataLoss(source + ": " + st.message());
+  }
   c.trained_ = true;
   return c;
 }

@@ -5,6 +5,7 @@
 #include <cstdint>
 #include <cstdio>
 #include <ctime>
+#include <map>
 #include <unordered_map>
 #include <utility>
 
@@ -626,6 +627,7 @@ Status Classifier::TrainPrepared(const std::vector<PreparedScan>& prepared) {
   SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> fresh, MakeConfiguredBackend(config_));
   SEMMAP_RETURN_IF_ERROR(fresh->Train(scenes, static_cast<int>(schema_.size())));
   backend_ = std::move(fresh);
+  calibration_ = Calibration{};  // fitted for the previous weights, if any
   trained_ = true;
   return Status::Ok();
 }
@@ -637,8 +639,15 @@ StatusOr<PointClassification> Classifier::Classify(const Scan& scan) const {
 }
 
 StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p) const {
+  return ClassifyPrepared(p, true);
+}
+
+StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p,
+                                                           bool calibrated) const {
   if (!trained_) return Status::FailedPrecondition("the classifier is not trained");
   SEMMAP_ASSIGN_OR_RETURN(Inference inf, backend_->Infer(p.scene));
+  // On the node distributions, before they are copied to the points (one row per voxel node).
+  if (calibrated) calibration_.Apply(&inf.probabilities);
   PointClassification out;
   SEMMAP_ASSIGN_OR_RETURN(out.probabilities, MapRowsToPoints(p.nodes, inf.probabilities));
   SEMMAP_ASSIGN_OR_RETURN(out.labels, MapLabelsToPoints(p.nodes, inf.labels));
@@ -646,6 +655,135 @@ StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p
   for (size_t i = 0; i < out.labels.size(); ++i)
     out.confidence[i] = out.probabilities(static_cast<Eigen::Index>(i), out.labels[i]);
   return out;
+}
+
+const ParamSet<CalibrationOptions>& CalibrationParams() {
+  static const ParamSet<CalibrationOptions>* set = [] {
+    auto* s = new ParamSet<CalibrationOptions>();
+    s->AddEnum("calibration", &CalibrationOptions::calibration,
+               {{"none", CalibrationKind::kNone},
+                {"temperature", CalibrationKind::kTemperature},
+                {"vector", CalibrationKind::kVector}},
+               "calibration of the output distributions, fitted on held-out data");
+    s->Add("calibration_block_m", &CalibrationOptions::calibration_block_m,
+           "side of the held-out spatial blocks (without --calibration-files), metres",
+           ParamRange::Above(0.0));
+    s->Add("calibration_held_out", &CalibrationOptions::calibration_held_out,
+           "fraction of the spatial blocks held out for calibration",
+           ParamRange::AboveAtMost(0.0, 0.5));
+    return s;
+  }();
+  return *set;
+}
+
+std::vector<bool> HeldOutBlockMask(const Scan& scan, double block_m, double held_out) {
+  // Each occupied block's hash (SplitMix64 of its cell) as a number in [0, 1): neighbouring
+  // blocks are held out independently.
+  std::vector<std::pair<int64_t, int64_t>> cell(scan.size());
+  std::map<std::pair<int64_t, int64_t>, double> draw;
+  for (size_t i = 0; i < scan.size(); ++i) {
+    const Eigen::Vector3d p = scan.WorldPoint(i);
+    cell[i] = {static_cast<int64_t>(std::floor(p.x() / block_m)),
+               static_cast<int64_t>(std::floor(p.y() / block_m))};
+    if (draw.count(cell[i])) continue;
+    uint64_t h = static_cast<uint64_t>(cell[i].first) * 0x9E3779B97F4A7C15ull ^
+                 (static_cast<uint64_t>(cell[i].second) + 0x632BE59BD9B4E019ull);
+    h ^= h >> 30;
+    h *= 0xBF58476D1CE4E5B9ull;
+    h ^= h >> 27;
+    h *= 0x94D049BB133111EBull;
+    h ^= h >> 31;
+    draw[cell[i]] = static_cast<double>(h >> 11) * 0x1.0p-53;
+  }
+  // With two or more blocks at least one is held out and one kept, whatever the draws say (a
+  // small file would otherwise give nothing to calibrate on, or nothing to train on).
+  double threshold = held_out;
+  if (draw.size() >= 2) {
+    std::vector<double> d;
+    for (const auto& [k, v] : draw) d.push_back(v);
+    std::sort(d.begin(), d.end());
+    if (d.front() >= threshold) threshold = std::nextafter(d.front(), 2.0);
+    if (d.back() < threshold) threshold = d.back();
+  }
+  std::vector<bool> mask(scan.size(), false);
+  for (size_t i = 0; i < scan.size(); ++i) mask[i] = draw[cell[i]] < threshold;
+  return mask;
+}
+
+StatusOr<std::vector<int>> HoldOutNodes(PreparedScan* prepared,
+                                        const std::vector<bool>& point_mask) {
+  const std::vector<int>& node_of = prepared->nodes.node_of_point;
+  if (point_mask.size() != node_of.size())
+    return Status::InvalidArgument("hold-out mask has " + std::to_string(point_mask.size()) +
+                                   " entries, the scan " + std::to_string(node_of.size()) +
+                                   " points");
+  if (prepared->scene.labels.empty() || prepared->point_labels.size() != node_of.size())
+    return Status::InvalidArgument("hold-out: the scan was prepared without labels");
+  const size_t nodes = prepared->scene.labels.size();
+  std::vector<int8_t> held(nodes, -1);  // -1: no point seen yet
+  for (size_t i = 0; i < node_of.size(); ++i) {
+    const int v = node_of[i];
+    if (v >= 0 && static_cast<size_t>(v) < nodes && held[v] < 0) held[v] = point_mask[i] ? 1 : 0;
+  }
+  std::vector<int> truth(node_of.size(), -1);
+  for (size_t i = 0; i < node_of.size(); ++i) {
+    const int v = node_of[i];
+    if (v >= 0 && static_cast<size_t>(v) < nodes && held[v] == 1)
+      truth[i] = prepared->point_labels[i];
+  }
+  for (size_t v = 0; v < nodes; ++v)
+    if (held[v] == 1) prepared->scene.labels[v] = -1;
+  return truth;
+}
+
+StatusOr<CalibrationFit> Classifier::Calibrate(const std::vector<const PreparedScan*>& held_out,
+                                               const std::vector<std::vector<int>>& truth,
+                                               CalibrationKind kind) {
+  if (!trained_) return Status::FailedPrecondition("the classifier is not trained");
+  if (held_out.size() != truth.size())
+    return Status::InvalidArgument("calibration: " + std::to_string(held_out.size()) +
+                                   " scans but " + std::to_string(truth.size()) + " truths");
+  const int c = static_cast<int>(schema_.size());
+  std::vector<Matrix> parts;
+  std::vector<int> labels;
+  size_t rows = 0;
+  for (size_t s = 0; s < held_out.size(); ++s) {
+    SEMMAP_ASSIGN_OR_RETURN(PointClassification r, ClassifyPrepared(*held_out[s], false));
+    const std::vector<int>& t = truth[s];
+    if (t.size() != r.labels.size())
+      return Status::InvalidArgument("calibration: scan " + std::to_string(s) + " has " +
+                                     std::to_string(r.labels.size()) + " points but " +
+                                     std::to_string(t.size()) + " truths");
+    size_t used = 0;
+    for (int y : t) used += y >= 0;
+    Matrix m(static_cast<Eigen::Index>(used), c);
+    size_t k = 0;
+    for (size_t i = 0; i < t.size(); ++i) {
+      if (t[i] < 0) continue;
+      if (t[i] >= c)
+        return Status::InvalidArgument("calibration: class " + std::to_string(t[i]) +
+                                       " outside the schema's " + std::to_string(c));
+      m.row(static_cast<Eigen::Index>(k++)) = r.probabilities.row(static_cast<Eigen::Index>(i));
+      labels.push_back(t[i]);
+    }
+    rows += used;
+    parts.push_back(std::move(m));
+  }
+  Matrix all(static_cast<Eigen::Index>(rows), c);
+  Eigen::Index at = 0;
+  for (const Matrix& m : parts) {
+    all.middleRows(at, m.rows()) = m;
+    at += m.rows();
+  }
+  SEMMAP_ASSIGN_OR_RETURN(CalibrationFit fit, FitCalibration(all, labels, kind));
+  calibration_ = fit.calibration;
+  return fit;
+}
+
+Status Classifier::SetCalibration(Calibration calibration) {
+  SEMMAP_RETURN_IF_ERROR(calibration.Validate(static_cast<int>(schema_.size())));
+  calibration_ = std::move(calibration);
+  return Status::Ok();
 }
 
 Status Classifier::Evaluate(const Scan& scan, ConfusionMatrix* confusion,

@@ -1,7 +1,7 @@
 # Tests of semmap_inference: the backend conformance suite, training/serialization/validation
 # tests, and the (slower) accuracy comparison of pairwise models against the unaries.
 semmap_add_test(classifier_inference_test
-  SOURCES conformance_test.cpp backends_test.cpp
+  SOURCES conformance_test.cpp backends_test.cpp calibration_test.cpp
   LIBS semmap_inference)
 semmap_add_test(classifier_inference_accuracy_test
   SOURCES accuracy_test.cpp

@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <string>
 #include <thread>
 #include <vector>
@@ -476,6 +477,99 @@ TEST(ModelFileTest, WrongVersionBadMagicCorruptAndTruncatedFilesFail) {
   r = Classifier::Load("/nonexistent/semmap.model");
   ASSERT_FALSE(r.ok());
   EXPECT_EQ(r.status().code(), StatusCode::kNotFound);
+}
+
+// ---- calibration ------------------------------------------------------------------------------
+
+TEST(CalibrationPipelineTest, BlocksAreHeldOutWholeAndTheirNodesAreNotTrainedOn) {
+  const Scan& scan = TrainScan();
+  const std::vector<bool> mask = HeldOutBlockMask(scan, 5.0, 0.2);
+  ASSERT_EQ(mask.size(), scan.size());
+  const size_t held = static_cast<size_t>(std::count(mask.begin(), mask.end(), true));
+  EXPECT_GT(held, 0u);
+  EXPECT_LT(held, scan.size());
+  // Whole blocks: two points of one 5 m cell share their mask.
+  std::map<std::pair<long, long>, bool> block;
+  for (size_t i = 0; i < scan.size(); ++i) {
+    const Eigen::Vector3d p = scan.WorldPoint(i);
+    const std::pair<long, long> key{static_cast<long>(std::floor(p.x() / 5.0)),
+                                    static_cast<long>(std::floor(p.y() / 5.0))};
+    auto [it, fresh] = block.emplace(key, mask[i]);
+    if (!fresh) {
+      ASSERT_EQ(it->second, mask[i]) << "point " << i;
+    }
+  }
+  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
+  ASSERT_TRUE(c.ok());
+  auto p = c->Prepare(scan, true);
+  ASSERT_TRUE(p.ok());
+  const std::vector<int> labels_before = p->scene.labels;
+  auto truth = HoldOutNodes(&*p, mask);
+  ASSERT_TRUE(truth.ok()) << truth.status().ToString();
+  for (size_t i = 0; i < scan.size(); ++i) {
+    const int v = p->nodes.node_of_point[i];
+    if (mask[i]) {
+      EXPECT_EQ(p->scene.labels[v], -1) << "held-out point " << i << " is still trained on";
+      EXPECT_EQ((*truth)[i], p->point_labels[i]);
+    } else {
+      EXPECT_EQ(p->scene.labels[v], labels_before[v]);
+      EXPECT_EQ((*truth)[i], -1);
+    }
+  }
+  EXPECT_FALSE(HoldOutNodes(&*p, std::vector<bool>(3, true)).ok());
+}
+
+// A model file written without calibration (every file before it existed) loads with none and
+// classifies bit for bit as the backend does; a calibrated one round-trips its calibration.
+TEST(CalibrationPipelineTest, FilesWithoutCalibrationClassifyExactlyAsBefore) {
+  Classifier c = TrainedRf();
+  auto raw = c.Classify(TestScan());
+  ASSERT_TRUE(raw.ok());
+  auto old_bytes = c.SaveToBytes();
+  ASSERT_TRUE(old_bytes.ok());
+
+  // Held-out data: a third street (neither the training nor the test street).
+  const Scan held = DemoPoints(3);
+  auto prepared = c.Prepare(held, true);
+  ASSERT_TRUE(prepared.ok());
+  auto fit = c.Calibrate({&*prepared}, {prepared->point_labels}, CalibrationKind::kTemperature);
+  ASSERT_TRUE(fit.ok()) << fit.status().ToString();
+  EXPECT_EQ(c.calibration().kind, CalibrationKind::kTemperature);
+  EXPECT_LE(fit->nll_after, fit->nll_before);
+  EXPECT_NE(fit->calibration.temperature, 1.0);
+  auto calibrated = c.Classify(TestScan());
+  ASSERT_TRUE(calibrated.ok());
+  EXPECT_EQ(calibrated->labels, raw->labels);  // a temperature keeps every argmax
+  EXPECT_NE(calibrated->probabilities, raw->probabilities);
+
+  auto old_model = Classifier::LoadFromBytes(*old_bytes);
+  ASSERT_TRUE(old_model.ok()) << old_model.status().ToString();
+  EXPECT_FALSE(old_model->calibration().active());
+  auto old_out = old_model->Classify(TestScan());
+  ASSERT_TRUE(old_out.ok());
+  EXPECT_EQ(old_out->labels, raw->labels);
+  EXPECT_EQ(old_out->probabilities, raw->probabilities);
+  EXPECT_EQ(old_out->confidence, raw->confidence);
+
+  auto new_bytes = c.SaveToBytes();
+  ASSERT_TRUE(new_bytes.ok());
+  auto new_model = Classifier::LoadFromBytes(*new_bytes);
+  ASSERT_TRUE(new_model.ok()) << new_model.status().ToString();
+  EXPECT_EQ(new_model->calibration().kind, CalibrationKind::kTemperature);
+  EXPECT_EQ(new_model->calibration().temperature, c.calibration().temperature);
+  auto new_out = new_model->Classify(TestScan());
+  ASSERT_TRUE(new_out.ok());
+  EXPECT_EQ(new_out->probabilities, calibrated->probabilities);
+
+  // Removing the calibration writes the file without the field: the old bytes exactly.
+  ASSERT_TRUE(c.SetCalibration(Calibration{}).ok());
+  EXPECT_EQ(c.SaveToBytes().value(), *old_bytes);
+  // A calibration that does not fit the schema is refused.
+  Calibration bad;
+  bad.kind = CalibrationKind::kVector;
+  bad.scale = {1.0};
+  bad.bias = {0.0};
+  EXPECT_EQ(c.SetCalibration(bad).code(), StatusCode::kInvalidArgument);
 }
 
 }  // namespace

@@ -12,11 +12,13 @@
 #include <vector>
 
 #include "semmap/classifier/backend.h"
+#include "semmap/classifier/calibration.h"
 #include "semmap/classifier/features.h"
 #include "semmap/classifier/graphs.h"
 #include "semmap/classifier/metrics.h"
 #include "semmap/classifier/types.h"
 #include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/params.h"
 #include "semmap/mapstore/scan.h"
 #include "semmap/mapstore/status.h"
 
@@ -137,6 +139,34 @@ struct PrepareTimes {
   StageTime scene;     ///< geometry, edge features and labels of the scene
 };
 
+/// How `semmap train` calibrates a model's output distributions (docs/classifier.md,
+/// "Calibration"): on held-out files when it is given some, else on held-out spatial blocks of
+/// the training files (their labels are then not trained on).
+struct CalibrationOptions {
+  CalibrationKind calibration = CalibrationKind::kTemperature;
+  /// Side of the square horizontal blocks (world x, y) of the block split, metres.
+  double calibration_block_m = 10.0;
+  /// Fraction of the blocks held out for calibration (a block is held out when a hash of its
+  /// cell coordinates says so; deterministic).
+  double calibration_held_out = 0.2;
+};
+
+/// The declaration of CalibrationOptions: flags --calibration, --calibration-block-m,
+/// --calibration-held-out.
+const ParamSet<CalibrationOptions>& CalibrationParams();
+
+/// Per point of `scan`: true when its world (x, y) lies in a held-out block of `block_m` metres
+/// (about `held_out` of the blocks). Rotating or mirroring the points keeps the mask point for
+/// point, so AugmentScan's copies take the mask of their file.
+std::vector<bool> HeldOutBlockMask(const Scan& scan, double block_m, double held_out);
+
+/// Holds the nodes of `prepared` (a labelled training scan) out of training: a node is held out
+/// when its first point is in `point_mask`; its label becomes -1 (ignored by every backend's
+/// training). Returns the ground truth of the held-out nodes' points (-1 for every other point),
+/// the calibration targets. INVALID_ARGUMENT if the sizes disagree or the scan has no labels.
+StatusOr<std::vector<int>> HoldOutNodes(PreparedScan* prepared,
+                                        const std::vector<bool>& point_mask);
+
 /// Per-point result of Classify().
 struct PointClassification {
   std::vector<int> labels;        ///< class id per original point
@@ -166,7 +196,21 @@ class Classifier {
   Status TrainPrepared(const std::vector<PreparedScan>& scans);
 
   StatusOr<PointClassification> Classify(const Scan& scan) const;
+  /// The distributions are calibrated (calibration()); the labels are the backend's.
   StatusOr<PointClassification> ClassifyPrepared(const PreparedScan& prepared) const;
+
+  /// Fits the calibration of the output distributions (`kind`) on held-out scans: each scan's
+  /// points are classified uncalibrated and every point with a class in `truth` (one vector of
+  /// per-point classes per scan, -1 = not used) is a fitting row. Replaces the current
+  /// calibration; kNone removes it. The scans must not have been trained on. INVALID_ARGUMENT if
+  /// the sizes disagree or no point is labelled.
+  StatusOr<CalibrationFit> Calibrate(const std::vector<const PreparedScan*>& held_out,
+                                     const std::vector<std::vector<int>>& truth,
+                                     CalibrationKind kind);
+  /// The calibration Classify applies to the backend's distributions (kNone: none).
+  const Calibration& calibration() const { return calibration_; }
+  /// INVALID_ARGUMENT when it does not fit the schema's classes.
+  Status SetCalibration(Calibration calibration);
 
   /// Classifies a labelled scan and tallies its labelled points into `confusion` (class count
   /// of the schema). `point_mask`, when non-empty, selects the scored points.
@@ -203,7 +247,11 @@ class Classifier {
   Classifier() = default;
   ClassifierConfig config_;
   LabelSchema schema_;
+  StatusOr<PointClassification> ClassifyPrepared(const PreparedScan& prepared,
+                                                 bool calibrated) const;
+
   std::shared_ptr<Backend> backend_;
+  Calibration calibration_;
   bool trained_ = false;
 };
 
