@@ -79,6 +79,10 @@ TEST_F(ClassifyDataCliTest, OaklandWithBothSchemas) {
   EXPECT_EQ(Present(five), 5);
   EXPECT_GT(five.value("ignored", 0), 0);  // vehicles, guardrails, ...: not in oakland5
   EXPECT_GT(five.value("overall_accuracy", 0.0), 0.7);
+  // Calibrated on held-out spatial blocks of the training file (the default): the distributions
+  // of another file are calibrated to within a few points (docs/results.md, "Calibration").
+  EXPECT_EQ(five["calibration"]["kind"], "temperature");
+  EXPECT_LT(five.value("ece", 1.0), 0.05);
   const json terrain = TrainAndEval("oakland-terrain", train, test, 0.05, 0.05);
   EXPECT_GE(Present(terrain), 5);
   EXPECT_EQ(terrain["confusion"]["classes"].size(), 9u);

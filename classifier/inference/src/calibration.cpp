@@ -88,8 +88,8 @@ Status Calibration::Validate(int num_classes) const {
             std::to_string(bias.size()) + ")");
       for (size_t k = 0; k < scale.size(); ++k)
         if (!std::isfinite(scale[k]) || !std::isfinite(bias[k]))
-          return Status::InvalidArgument("calibration.scale / bias of class " +
-                                         std::to_string(k) + " must be finite");
+          return Status::InvalidArgument("calibration.scale / bias of class " + std::to_string(k) +
+                                         " must be finite");
       return Status::Ok();
   }
   return Status::InvalidArgument("calibration: unknown kind");
@@ -149,9 +149,9 @@ StatusOr<CalibrationFit> FitCalibration(const Matrix& probabilities, std::span<c
     // Even stride over the labelled rows (all of them when they fit).
     const size_t i = labelled[r * labelled.size() / n];
     for (Eigen::Index k = 0; k < c; ++k)
-      d.z(static_cast<Eigen::Index>(r), k) = std::log(std::max(
-          static_cast<double>(probabilities(static_cast<Eigen::Index>(i), k)),
-          kCalibrationLogFloor));
+      d.z(static_cast<Eigen::Index>(r), k) =
+          std::log(std::max(static_cast<double>(probabilities(static_cast<Eigen::Index>(i), k)),
+                            kCalibrationLogFloor));
     d.y[r] = labels[i];
   }
   CalibrationFit fit;
