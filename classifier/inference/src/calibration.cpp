@@ -7,6 +7,9 @@
 
 #include <LBFGS.h>
 
+#include "fast_exp.h"
+#include "parallel.h"
+
 namespace semmap::classifier {
 namespace {
 
@@ -98,30 +101,34 @@ Status Calibration::Validate(int num_classes) const {
 void Calibration::Apply(Matrix* p) const {
   if (kind == CalibrationKind::kNone) return;
   const Eigen::Index c = p->cols();
-  std::vector<float> a(static_cast<size_t>(c)), b(static_cast<size_t>(c), 0.0f), s(a.size());
+  Eigen::ArrayXf a(c), b = Eigen::ArrayXf::Zero(c);
   for (Eigen::Index k = 0; k < c; ++k) {
     const size_t u = static_cast<size_t>(k);
-    a[u] = kind == CalibrationKind::kTemperature ? static_cast<float>(1.0 / temperature)
+    a[k] = kind == CalibrationKind::kTemperature ? static_cast<float>(1.0 / temperature)
                                                  : static_cast<float>(scale[u]);
-    if (kind == CalibrationKind::kVector) b[u] = static_cast<float>(bias[u]);
+    if (kind == CalibrationKind::kVector) b[k] = static_cast<float>(bias[u]);
   }
   const float floor = static_cast<float>(kCalibrationLogFloor);
-  for (Eigen::Index i = 0; i < p->rows(); ++i) {
-    float* row = p->row(i).data();
-    float mx = -std::numeric_limits<float>::infinity();
-    for (Eigen::Index k = 0; k < c; ++k) {
-      const size_t u = static_cast<size_t>(k);
-      s[u] = a[u] * std::log(std::max(row[k], floor)) + b[u];
-      mx = std::max(mx, s[u]);
-    }
-    float z = 0;
-    for (Eigen::Index k = 0; k < c; ++k) {
-      const size_t u = static_cast<size_t>(k);
-      s[u] = std::exp(s[u] - mx);
-      z += s[u];
-    }
-    for (Eigen::Index k = 0; k < c; ++k) row[k] = s[static_cast<size_t>(k)] / z;
-  }
+  // Rows in two fixed halves (each row's result depends on that row only). Per half: the log of
+  // the whole block (Eigen's vectorized log), the affine map and each row's maximum subtracted
+  // (so that exp cannot overflow or underflow the largest term), one vectorized exp over the
+  // block, and the normalization.
+  ParallelFor(
+      static_cast<long long>(p->rows()), internal::kThreads, internal::kMinParallel,
+      [&](long long r0, long long r1, int /*part*/) {
+        const Eigen::Index rows = static_cast<Eigen::Index>(r1 - r0);
+        float* data = p->data() + static_cast<Eigen::Index>(r0) * c;
+        Eigen::Map<Eigen::Array<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>> block(
+            data, rows, c);
+        block = block.max(floor).log();
+        for (Eigen::Index i = 0; i < rows; ++i) {
+          auto row = block.row(i);
+          row = row * a.transpose() + b.transpose();
+          row -= row.maxCoeff();
+        }
+        internal::ExpInPlace(data, static_cast<size_t>(rows * c));
+        for (Eigen::Index i = 0; i < rows; ++i) block.row(i) /= block.row(i).sum();
+      });
 }
 
 StatusOr<CalibrationFit> FitCalibration(const Matrix& probabilities, std::span<const int> labels,
