@@ -83,6 +83,11 @@ find_package(gRPC CONFIG REQUIRED)
 find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 find_package(ompl REQUIRED)
 find_package(RocksDB CONFIG REQUIRED)
+# The web viewer's HTTP server: Debian's libcpp-httplib-dev, a compiled library whose pkg-config
+# file carries the feature macros (OpenSSL, zlib, brotli) its header must be read with.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(CPPHTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+include(GNUInstallDirs)
 
 # liboctomap's exported target does not carry its include directory.
 add_library(semmap_octomap INTERFACE)

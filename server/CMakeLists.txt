@@ -15,6 +15,7 @@ add_library(semmap_server
   src/admission.cpp
   src/server_params.cpp
   src/tls.cpp
+  src/http_service.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -23,7 +24,11 @@ target_link_libraries(semmap_server
   PRIVATE semmap_classifier semmap_convert
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)
-target_link_libraries(semmap_server PRIVATE semmap_traversable)
+target_link_libraries(semmap_server PRIVATE semmap_traversable PkgConfig::CPPHTTPLIB)
+# Where the viewer's page is looked for when --http-assets is not given (clients/web builds it).
+target_compile_definitions(semmap_server PRIVATE
+  SEMMAP_WEB_BUILD_DIR="${PROJECT_BINARY_DIR}/clients/web/dist"
+  SEMMAP_WEB_INSTALL_DIR="${CMAKE_INSTALL_FULL_DATADIR}/semmap/web")
 target_compile_options(semmap_server PRIVATE ${SEMMAP_WARNINGS})
 
 # semmap_server_flags: the flags and TOML config file of semmapd and the run until a signal

@@ -87,7 +87,7 @@ int CallSlots::in_use() const {
 }
 
 grpc::Status Refused(grpc::ServerContext* ctx, const Status& s, bool retryable) {
-  if (retryable) ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
+  if (retryable && ctx != nullptr) ctx->AddTrailingMetadata(kRetryAfterMsKey, "500");
   return ToGrpcStatus(s);
 }
 

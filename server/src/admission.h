@@ -100,7 +100,8 @@ class SlotHold {
 };
 
 /// `s` as the call's gRPC status, with the retry hint (kRetryAfterMsKey, 500 ms) in the trailing
-/// metadata when `retryable`: only where a retry can succeed.
+/// metadata when `retryable`: only where a retry can succeed. A null `ctx` (a call of the viewer's
+/// HTTP API, which sends its own Retry-After) gets no metadata.
 grpc::Status Refused(grpc::ServerContext* ctx, const Status& s, bool retryable);
 
 /// RESOURCE_EXHAUSTED for an RPC whose slots are all in use (the retry hint is added by the

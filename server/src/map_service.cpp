@@ -217,6 +217,12 @@ grpc::Status MapServiceImpl::ListMaps(grpc::ServerContext* ctx, const v1::ListMa
   if (shutting_down_) return Refuse();
   Caller caller = Caller::Unrestricted();
   if (auto denied = Authorize(ctx, Rpc::kListMaps, "", &caller); !denied.ok()) return denied;
+  return ListMapsAs(caller, resp);
+}
+
+grpc::Status MapServiceImpl::ListMapsAs(const Caller& caller, v1::ListMapsResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   for (const auto& e : registry_->List()) {
     if (!caller.MayRead(e->name)) continue;  // a map it may not read is not listed at all
     FillInfo(*e, resp->add_maps());
@@ -402,6 +408,14 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kQueryPoints, req->map()); !denied.ok()) return denied;
+  return QueryPointsOn(*req, {ctx, [ctx] { return ctx->IsCancelled(); }}, resp);
+}
+
+grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request,
+                                           const CallContext& call, v1::QueryPointsResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  const v1::QueryPointsRequest* req = &request;
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->xyz_size() % 3 != 0) return Invalid("xyz must hold x,y,z triples");
@@ -440,7 +454,7 @@ grpc::Status MapServiceImpl::QueryPoints(grpc::ServerContext* ctx,
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   for (size_t i = 0; i < n; ++i) {
     if ((i & 1023) == 0) {
-      if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+      if (call.cancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
       const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
       if (bytes > max_answer) return too_big(bytes);
     }
@@ -478,15 +492,56 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kQueryRegion, req->map()); !denied.ok()) return denied;
+  v1::QueryRegionPage p;
+  bool broken = false;
+  int in_page = 0, page = 0;
+  uint64_t seq = 0;
+  auto flush = [&](bool last) {
+    p.set_last(last);
+    p.set_integrated_seq(seq);
+    if (!writer->Write(p)) broken = true;
+    p.Clear();
+    in_page = 0;
+  };
+  grpc::Status s = QueryRegionOn(
+      *req, {ctx, [ctx] { return ctx->IsCancelled(); }},
+      [&](const VoxelInfo& v) {
+        p.add_center(v.center_m.x());
+        p.add_center(v.center_m.y());
+        p.add_center(v.center_m.z());
+        p.add_size(static_cast<float>(v.size_m));
+        p.add_state(VoxelStateToProto(v.state));
+        p.add_occupancy(static_cast<float>(v.occupancy));
+        p.add_argmax(v.argmax);
+        p.add_argmax_prob(v.argmax >= 0 ? v.probs[v.argmax] : 0.0f);
+        if (++in_page == page) flush(false);
+        return !broken;
+      },
+      &page, &seq);
+  if (!s.ok()) return s;
+  if (broken) return grpc::Status(grpc::StatusCode::CANCELLED, "the region query was cancelled");
+  flush(true);
+  return grpc::Status::OK;
+}
+
+grpc::Status MapServiceImpl::QueryRegionOn(const v1::QueryRegionRequest& request,
+                                           const CallContext& call,
+                                           const std::function<bool(const VoxelInfo&)>& visit,
+                                           int* page_size_out, uint64_t* seq) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
+  const v1::QueryRegionRequest* req = &request;
   const SlotHold slot(&region_slots_);
-  if (!slot.held())
-    return Refused(ctx, NoFreeSlot("QueryRegion", region_slots_, "--max-concurrent-region"), true);
+  if (!slot.held()) {
+    return Refused(call.grpc, NoFreeSlot("QueryRegion", region_slots_, "--max-concurrent-region"),
+                   true);
+  }
   auto entry = registry_->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   if (req->depth() > static_cast<uint32_t>(kTreeDepth)) return Invalid("depth must be 0..16");
   auto page_size = SizeField(req->page_size(), 10'000, limits_.max_region_page, "page_size");
   if (!page_size.ok()) return ToGrpcStatus(page_size.status());
-  const int page = static_cast<int>(*page_size);
+  *page_size_out = static_cast<int>(*page_size);
   BoxQuery q;
   q.min_m = Eigen::Vector3d(req->min().x(), req->min().y(), req->min().z());
   q.max_m = Eigen::Vector3d(req->max().x(), req->max().y(), req->max().z());
@@ -499,41 +554,22 @@ grpc::Status MapServiceImpl::QueryRegion(grpc::ServerContext* ctx,
   q.class_id = req->has_class_id() ? req->class_id() : -1;
   q.min_class_prob = req->min_class_prob();
   const MapEntry& e = **entry;
-  // One consistent snapshot: pages are built under one shared lock and sent as they fill.
+  // One consistent snapshot: the voxels are visited (and pages built) under one shared lock.
   std::shared_lock lock(e.map_mu);
-  const uint64_t seq = e.map_seq;
-  v1::QueryRegionPage p;
-  bool broken = false;
-  int in_page = 0;
-  auto flush = [&](bool last) {
-    p.set_last(last);
-    p.set_integrated_seq(seq);
-    if (!writer->Write(p)) broken = true;
-    p.Clear();
-    in_page = 0;
-  };
+  *seq = e.map_seq;
+  bool cancelled = false;
   uint64_t visited = 0;
   Status s = e.map->ForEachVoxel(q, [&](const VoxelInfo& v) {
     // IsCancelled polls the completion queue (a system call or more): once a voxel made the
     // walk spend most of its time in the kernel and hold the shared lock many times longer.
-    if ((visited++ & 1023) == 0 && (ctx->IsCancelled() || shutting_down_)) {
-      broken = true;
+    if ((visited++ & 1023) == 0 && (call.cancelled() || shutting_down_)) {
+      cancelled = true;
       return false;
     }
-    p.add_center(v.center_m.x());
-    p.add_center(v.center_m.y());
-    p.add_center(v.center_m.z());
-    p.add_size(static_cast<float>(v.size_m));
-    p.add_state(VoxelStateToProto(v.state));
-    p.add_occupancy(static_cast<float>(v.occupancy));
-    p.add_argmax(v.argmax);
-    p.add_argmax_prob(v.argmax >= 0 ? v.probs[v.argmax] : 0.0f);
-    if (++in_page == page) flush(false);
-    return !broken;
+    return visit(v);
   });
   if (!s.ok()) return ToGrpcStatus(s);
-  if (broken) return grpc::Status(grpc::StatusCode::CANCELLED, "the region query was cancelled");
-  flush(true);
+  if (cancelled) return grpc::Status(grpc::StatusCode::CANCELLED, "the region query was cancelled");
   return grpc::Status::OK;
 }
 
@@ -714,14 +750,24 @@ grpc::Status MapServiceImpl::ExtractTraversable(grpc::ServerContext* ctx,
   if (auto denied = Authorize(ctx, Rpc::kExtractTraversable, req->map()); !denied.ok()) {
     return denied;
   }
+  return ExtractTraversableOn(*req, {ctx, [ctx] { return ctx->IsCancelled(); }},
+                              [writer](const v1::TraversablePage& p) { return writer->Write(p); });
+}
+
+grpc::Status MapServiceImpl::ExtractTraversableOn(
+    const v1::ExtractTraversableRequest& req, const CallContext& call,
+    const std::function<bool(const v1::TraversablePage&)>& write) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   const SlotHold slot(&traversable_slots_);
-  if (!slot.held())
+  if (!slot.held()) {
     return Refused(
-        ctx, NoFreeSlot("ExtractTraversable", traversable_slots_, "--max-concurrent-traversable"),
-        true);
+        call.grpc,
+        NoFreeSlot("ExtractTraversable", traversable_slots_, "--max-concurrent-traversable"), true);
+  }
   return ServeExtractTraversable(
-      registry_, limits_.max_region_page, [this] { return shutting_down_.load(); }, ctx, req,
-      writer);
+      registry_, limits_.max_region_page,
+      [this, &call] { return call.cancelled() || shutting_down_.load(); }, req, write);
 }
 
 grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPathRequest* req,
@@ -729,12 +775,21 @@ grpc::Status MapServiceImpl::PlanPath(grpc::ServerContext* ctx, const v1::PlanPa
   const CallScope scope(this);
   if (shutting_down_) return Refuse();
   if (auto denied = Authorize(ctx, Rpc::kPlanPath, req->map()); !denied.ok()) return denied;
+  return PlanPathOn(*req, {ctx, [ctx] { return ctx->IsCancelled(); }}, resp);
+}
+
+grpc::Status MapServiceImpl::PlanPathOn(const v1::PlanPathRequest& req, const CallContext& call,
+                                        v1::PlanPathResponse* resp) {
+  const CallScope scope(this);
+  if (shutting_down_) return Refuse();
   const SlotHold slot(&plan_slots_);
-  if (!slot.held())
-    return Refused(ctx, NoFreeSlot("PlanPath", plan_slots_, "--max-concurrent-plan"), true);
-  auto entry = registry_->Get(req->map());
+  if (!slot.held()) {
+    return Refused(call.grpc, NoFreeSlot("PlanPath", plan_slots_, "--max-concurrent-plan"), true);
+  }
+  auto entry = registry_->Get(req.map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
-  return PlanOnMap(**entry, *req, ctx, shutting_down_, resp);
+  return PlanOnMap(
+      **entry, req, [this, &call] { return call.cancelled() || shutting_down_.load(); }, resp);
 }
 
 void MapServiceImpl::FillModelInfo(const ModelSummary& m, v1::ModelInfo* out) const {

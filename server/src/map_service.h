@@ -5,6 +5,7 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <functional>
 #include <mutex>
 
 #include "admission.h"
@@ -37,6 +38,13 @@ struct ServiceLimits {
 
 /// The limits of semmapd's options `o` (Server::Start and the fuzz harness serve with them).
 ServiceLimits ServiceLimitsOf(const ServerOptions& o);
+
+/// Who serves a call: a gRPC handler (its context, for the retry hint in the trailing metadata)
+/// or the viewer's HTTP API (no context). `cancelled` says the client went away.
+struct CallContext {
+  grpc::ServerContext* grpc = nullptr;
+  std::function<bool()> cancelled;
+};
 
 class MapServiceImpl final : public v1::MapService::Service {
  public:
@@ -94,6 +102,37 @@ class MapServiceImpl final : public v1::MapService::Service {
   grpc::Status ClassifyScan(
       grpc::ServerContext*,
       grpc::ServerReaderWriter<v1::ClassifyScanPage, v1::ClassifyScanChunk>*) override;
+
+  // The work of the read RPCs the web viewer uses, after the caller was authorized: the gRPC
+  // handlers above are Authorize plus these, and the HTTP API (http_service.h) calls them after
+  // its own check with the same Authorizer, so both answer with the same validation, limits
+  // (slots, page sizes, answer bytes) and statuses. Each counts as a call in flight and refuses
+  // with UNAVAILABLE once shutdown began. Thread-safe.
+
+  /// ListMaps for `caller`: the maps it may read, the store's totals when it may read them all.
+  grpc::Status ListMapsAs(const Caller& caller, v1::ListMapsResponse* resp);
+  /// QueryPoints (under --max-answer-bytes).
+  grpc::Status QueryPointsOn(const v1::QueryPointsRequest& req, const CallContext& call,
+                             v1::QueryPointsResponse* resp);
+  /// QueryRegion's validation (depth, page_size up to --max-region-page, the box) and walk under
+  /// one shared lock of the map: `visit` gets each voxel in the walk's order (deterministic for
+  /// one map state) and returns false to stop early (not an error). `*page_size` gets the
+  /// validated page size, `*seq` the map state walked. CANCELLED when `call.cancelled` says so.
+  grpc::Status QueryRegionOn(const v1::QueryRegionRequest& req, const CallContext& call,
+                             const std::function<bool(const VoxelInfo&)>& visit, int* page_size,
+                             uint64_t* seq);
+  /// ExtractTraversable; `write` gets each page (false: the client went away).
+  grpc::Status ExtractTraversableOn(const v1::ExtractTraversableRequest& req,
+                                    const CallContext& call,
+                                    const std::function<bool(const v1::TraversablePage&)>& write);
+  /// PlanPath.
+  grpc::Status PlanPathOn(const v1::PlanPathRequest& req, const CallContext& call,
+                          v1::PlanPathResponse* resp);
+  /// The tokens' rules (null: no token file), for the HTTP API's own check of a request.
+  const Authorizer* authorizer() const { return auth_; }
+  bool shutting_down() const { return shutting_down_; }
+  MapRegistry* registry() const { return registry_; }
+  const ServiceLimits& limits() const { return limits_; }
 
  private:
   // Counts a handler in flight for its lifetime.

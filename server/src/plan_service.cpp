@@ -8,8 +8,7 @@
 namespace semmap::server {
 
 grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request,
-                       grpc::ServerContext* ctx, const std::atomic<bool>& shutting_down,
-                       v1::PlanPathResponse* response) {
+                       const std::function<bool()>& cancelled, v1::PlanPathResponse* response) {
   auto req = convert::PlanRequestFromProto(request);
   if (!req.ok()) return ToGrpcStatus(req.status());
   std::unique_ptr<planning::PlanningSnapshot> snapshot;
@@ -22,7 +21,7 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
     if (!s.ok()) return ToGrpcStatus(s.status());
     snapshot = std::move(*s);
   }
-  auto result = planning::Plan(*snapshot, [&] { return ctx->IsCancelled() || shutting_down; });
+  auto result = planning::Plan(*snapshot, cancelled);
   if (!result.ok()) return ToGrpcStatus(result.status());
   convert::PlanResultToProto(*result, response);
   return grpc::Status::OK;

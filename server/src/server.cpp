@@ -14,6 +14,7 @@
 #include <utility>
 
 #include "auth.h"
+#include "http_service.h"
 #include "map_registry.h"
 #include "map_service.h"
 #include "semmap/mapstore/rocksdb_store.h"
@@ -47,16 +48,25 @@ Status ServerOptions::Validate() const {
   if (!tls_client_ca.empty() && tls_cert.empty()) {
     return Status::InvalidArgument("--tls-client-ca needs --tls-cert and --tls-key");
   }
+  if (!http_listen.empty() &&
+      (http_listen.find(':') == std::string::npos || http_listen.rfind("unix", 0) == 0)) {
+    return Status::InvalidArgument("--http-listen must be HOST:PORT (got '" + http_listen + "')");
+  }
   // Secure by default: loopback is reachable from this machine only, so a developer needs no
-  // credentials there; anywhere else the port is open to a network.
-  if (!insecure && !IsLoopbackListenAddress(listen) &&
-      (tls_cert.empty() || auth_tokens_file.empty())) {
+  // credentials there; anywhere else the port is open to a network. The viewer's port serves
+  // the same maps, so the same rule holds for it.
+  for (const std::string* address : {&listen, &http_listen}) {
+    if (address->empty() || insecure || IsLoopbackListenAddress(*address) ||
+        (!tls_cert.empty() && !auth_tokens_file.empty())) {
+      continue;
+    }
+    const char* flag = address == &listen ? "--listen " : "--http-listen ";
     std::string missing = tls_cert.empty() ? "TLS (--tls-cert, --tls-key)" : "";
     if (auth_tokens_file.empty()) {
       missing += std::string(missing.empty() ? "" : " and ") + "tokens (--auth-tokens)";
     }
     return Status::InvalidArgument(
-        "--listen " + listen + " is not a loopback address (127.0.0.0/8, [::1], localhost) and " +
+        flag + *address + " is not a loopback address (127.0.0.0/8, [::1], localhost) and " +
         missing + " are not configured: anyone who reaches it could read, change and delete " +
         "every map. Configure them, listen on loopback, or pass --insecure to accept that");
   }
@@ -155,6 +165,18 @@ class ServerImpl final : public Server {
     if (!self->grpc_ || self->port_ == 0) {
       return Status::IoError("cannot listen on " + o.listen);
     }
+    if (!o.http_listen.empty()) {
+      HttpOptions ho;
+      ho.listen = o.http_listen;
+      ho.assets_dir = FindViewerAssets(o.http_assets_dir);
+      ho.tls_cert = o.tls_cert;
+      ho.tls_key = o.tls_key;
+      ho.tls_client_ca = o.tls_client_ca;
+      SEMMAP_ASSIGN_OR_RETURN(self->http_, HttpService::Start(self->service_.get(), ho));
+      spdlog::info("viewer on {}://{}:{}/{}", o.tls_cert.empty() ? "http" : "https",
+                   o.http_listen.substr(0, o.http_listen.rfind(':')), self->http_->port(),
+                   ho.assets_dir.empty() ? " (API only: the page was not built)" : "");
+    }
     {
       std::lock_guard<std::mutex> lock(self->health_mu_);
       self->health_ready_ = true;
@@ -165,6 +187,7 @@ class ServerImpl final : public Server {
   }
 
   int port() const override { return port_; }
+  int http_port() const override { return http_ ? http_->port() : 0; }
 
   void Shutdown() override {
     std::lock_guard<std::mutex> lock(shutdown_mu_);
@@ -178,6 +201,8 @@ class ServerImpl final : public Server {
     spdlog::info("shutting down: {} s grace for in-flight calls", options_.shutdown_grace_s);
     // Refuse new calls first, so that a client that has seen NOT_SERVING is refused too.
     service_->BeginShutdown();
+    // The viewer's requests see the shutdown too; its long polls end within a step.
+    if (http_) http_->Stop();
     {
       std::lock_guard<std::mutex> lock(health_mu_);
       health_ready_ = false;  // NOT_SERVING from here on, whatever the store reports
@@ -245,6 +270,7 @@ class ServerImpl final : public Server {
   std::unique_ptr<MapRegistry> registry_;
   std::unique_ptr<MapServiceImpl> service_;
   std::unique_ptr<grpc::Server> grpc_;
+  std::unique_ptr<HttpService> http_;  // null without --http-listen; stopped before service_ goes
   int port_ = 0;
   std::mutex health_mu_;       // health_ready_, store_stopped_, the serving status
   bool health_ready_ = false;  // serving, not yet shutting down

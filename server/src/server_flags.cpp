@@ -32,6 +32,9 @@ int RunServerUntilSignal(const ServerOptions& options) {
     return 1;
   }
   std::cout << "listening on port " << (*server)->port() << std::endl;
+  if ((*server)->http_port() != 0) {
+    std::cout << "http listening on port " << (*server)->http_port() << std::endl;
+  }
   int sig = 0;
   sigwait(&set, &sig);
   spdlog::info("received signal {}", sig);

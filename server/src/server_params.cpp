@@ -111,7 +111,13 @@ const ParamSet<ServerOptions>& ServerParams() {
              "Token file, 'NAME SCOPE MAPS SHA256' a line: every call needs 'authorization: "
              "Bearer TOKEN' allowed by its scope and map patterns")
         .Add("insecure", &O::insecure,
-             "Allow a non-loopback --listen without TLS and tokens (warns at start)");
+             "Allow a non-loopback --listen without TLS and tokens (warns at start)")
+        // The web viewer (docs/api.md, "HTTP API").
+        .Add("http_listen", &O::http_listen,
+             "HOST:PORT of the web viewer and its HTTP API, with the TLS, tokens and limits of "
+             "--listen (empty: off; port 0: any free port)")
+        .Add("http_assets", &O::http_assets_dir,
+             "Folder of the viewer's page (empty: the build tree's, then share/semmap/web)");
     return p;
   }();
   return *params;

@@ -14,9 +14,10 @@
 namespace semmap::server {
 
 grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
-                                     const std::function<bool()>& stop, grpc::ServerContext* ctx,
-                                     const v1::ExtractTraversableRequest* req,
-                                     grpc::ServerWriter<v1::TraversablePage>* writer) {
+                                     const std::function<bool()>& cancelled,
+                                     const v1::ExtractTraversableRequest& request_proto,
+                                     const std::function<bool(const v1::TraversablePage&)>& write) {
+  const v1::ExtractTraversableRequest* req = &request_proto;
   auto entry = registry->Get(req->map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
   auto page_size =
@@ -26,7 +27,6 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   auto request = convert::TraversableRequestFromProto(*req);
   if (!request.ok()) return ToGrpcStatus(request.status());
   const MapEntry& e = **entry;
-  auto cancelled = [&] { return ctx->IsCancelled() || stop(); };
 
   // One consistent state of the map: the extraction runs under the shared lock (ingest waits
   // for it, readers do not); the pages are written after it is released.
@@ -76,7 +76,7 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   auto flush = [&](bool last) {
     p.set_last(last);
     p.set_integrated_seq(seq);
-    const bool ok = writer->Write(p);
+    const bool ok = write(p);
     p.Clear();
     in_page = 0;
     return ok;

@@ -15,11 +15,12 @@ namespace semmap::server {
 
 /// Serves one call: NOT_FOUND for an unknown map, INVALID_ARGUMENT for bad input (also checked
 /// against the map's schema), the extraction under the map's shared lock (released before the
-/// pages are written), then pages of at most `max_page` cells. `stop` (server shutdown) and the
-/// client's cancellation end the extraction and the stream with CANCELLED.
+/// pages are written), then pages of at most `max_page` cells, each given to `write` (false: the
+/// client went away). `cancelled` (the client went away, the server shuts down) ends the
+/// extraction and the stream with CANCELLED. The gRPC handler and the viewer's HTTP API share it.
 grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
-                                     const std::function<bool()>& stop, grpc::ServerContext* ctx,
-                                     const v1::ExtractTraversableRequest* req,
-                                     grpc::ServerWriter<v1::TraversablePage>* writer);
+                                     const std::function<bool()>& cancelled,
+                                     const v1::ExtractTraversableRequest& req,
+                                     const std::function<bool(const v1::TraversablePage&)>& write);
 
 }  // namespace semmap::server

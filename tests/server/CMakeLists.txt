@@ -12,6 +12,13 @@ semmap_add_test(hardening_test
   SOURCES hardening_test.cpp
   LIBS semmap_server semmap_convert semmap_proto)
 
+# The web viewer's HTTP API through the in-process server (cpp-httplib's client): JSON and binary
+# answers against the RPCs', the same validation and token rules.
+semmap_add_test(http_test
+  SOURCES http_test.cpp
+  LIBS semmap_server semmap_convert semmap_proto PkgConfig::CPPHTTPLIB nlohmann_json::nlohmann_json)
+target_include_directories(http_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
+
 # The real semmapd binary as a child process, killed with SIGKILL and SIGTERM. Slow: dozens of
 # restarts over real scans (a minute or two in release).
 semmap_add_test(crash_test

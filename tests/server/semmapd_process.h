@@ -10,6 +10,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstring>
 #include <filesystem>
@@ -38,7 +39,7 @@ inline std::string Tail(const std::string& s, size_t n = 3000) {
 }
 
 // One semmapd process: stdout and stderr go to a log file, the bound port is read from its
-// "listening on port N" line.
+// "listening on port N" line (and with --http-listen the viewer's from "http listening on port N").
 class Semmapd {
  public:
   Semmapd(std::string data_dir, std::filesystem::path log, std::vector<std::string> flags)
@@ -73,13 +74,19 @@ class Semmapd {
     }
     ::close(log_fd);
     if (pid_ < 0) return "fork failed: " + std::string(strerror(errno));
-    const std::regex port_re("listening on port ([0-9]+)");
+    const std::regex port_re("(^|\n)listening on port ([0-9]+)");
+    const std::regex http_re("http listening on port ([0-9]+)");
+    const bool wants_http =
+        std::find(flags_.begin(), flags_.end(), "--http-listen") != flags_.end();
     const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(120);
     while (std::chrono::steady_clock::now() < deadline) {
       std::smatch m;
       const std::string log = ReadFile(log_);
-      if (std::regex_search(log, m, port_re)) {
-        port_ = std::stoi(m[1]);
+      std::smatch h;
+      if (std::regex_search(log, m, port_re) &&
+          (!wants_http || std::regex_search(log, h, http_re))) {
+        port_ = std::stoi(m[2]);
+        if (wants_http) http_port_ = std::stoi(h[1]);
         channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(port_),
                                        grpc::InsecureChannelCredentials());
         stub_ = v1::MapService::NewStub(channel_);
@@ -105,6 +112,7 @@ class Semmapd {
   }
   pid_t pid() const { return pid_; }
   int port() const { return port_; }
+  int http_port() const { return http_port_; }
   v1::MapService::Stub* stub() const { return stub_.get(); }
   std::shared_ptr<grpc::Channel> channel() const { return channel_; }
   std::string log() const { return ReadFile(log_); }
@@ -115,6 +123,7 @@ class Semmapd {
   std::vector<std::string> flags_;
   pid_t pid_ = -1;
   int port_ = 0;
+  int http_port_ = 0;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
 };

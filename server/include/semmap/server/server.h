@@ -58,6 +58,11 @@ struct ServerOptions {
   std::string tls_cert, tls_key, tls_client_ca;  // docs/server.md, "TLS and tokens"
   std::string auth_tokens_file;
   bool insecure = false;
+  /// The web viewer and its HTTP API (docs/api.md, "HTTP API"): HOST:PORT, empty: off. Under the
+  /// same TLS, tokens and loopback rule as `listen`.
+  std::string http_listen;
+  /// The viewer's page; empty: the build tree's, then the installed share/semmap/web.
+  std::string http_assets_dir;
 
   /// Journal retention (docs/server.md, "Journal retention and store sizes"): per map, the raw
   /// scans the journal keeps, by their bytes and by their age since they were journaled; the
@@ -111,6 +116,8 @@ class Server {
 
   /// The bound port.
   virtual int port() const = 0;
+  /// The bound port of --http-listen; 0 when it is off.
+  virtual int http_port() const = 0;
   /// Stops accepting calls, reports NOT_SERVING, lets in-flight calls finish within the grace
   /// period (then cancels them), finishes the scan being integrated, checkpoints, closes the
   /// store. Idempotent.
