@@ -29,3 +29,4 @@ target_link_libraries(semmap PRIVATE semmap_mapstore semmap_server semmap_server
 target_link_libraries(semmap PRIVATE semmap_traversable semmap_sim)
 target_compile_options(semmap PRIVATE ${SEMMAP_WARNINGS})
 add_subdirectory(python)
+add_subdirectory(web)

@@ -25,6 +25,7 @@ add_subdirectory(server)
 add_subdirectory(classifier)
 add_subdirectory(planning)
 add_subdirectory(python)
+add_subdirectory(web)
 
 # The include rules between the folders (docs/architecture.md, "Include rules"): a python3 script
 # over the source tree, and its own test on small fake trees. Both take well under a second, so

@@ -1,0 +1,22 @@
+# The web viewer's page (docs/viewer.md): three.js from the npm registry, installed into the build
+# tree by `npm ci` (package-lock.json pins every package) and copied with the page into
+# <build>/clients/web/dist, the folder semmapd serves at --http-listen. Without npm, or when
+# `npm ci` fails (no network and nothing in npm's cache), the page is skipped with a message and
+# semmapd serves the HTTP API alone. node_modules stays in the build tree.
+find_program(SEMMAP_NPM npm)
+set(SEMMAP_WEB_DIST ${CMAKE_CURRENT_BINARY_DIR}/dist PARENT_SCOPE)
+if(SEMMAP_NPM)
+  set(stamp ${CMAKE_CURRENT_BINARY_DIR}/web.stamp)
+  add_custom_command(OUTPUT ${stamp}
+    COMMAND ${CMAKE_COMMAND} -DSRC=${CMAKE_CURRENT_SOURCE_DIR} -DOUT=${CMAKE_CURRENT_BINARY_DIR}
+            -DNPM=${SEMMAP_NPM} -P ${CMAKE_CURRENT_SOURCE_DIR}/build_web.cmake
+    DEPENDS package.json package-lock.json index.html viewer.js viewer.css build_web.cmake
+    COMMENT "Web viewer: npm ci (three, puppeteer-core) and the page into clients/web/dist"
+    VERBATIM)
+  add_custom_target(semmap_web ALL DEPENDS ${stamp})
+else()
+  message(STATUS "npm not found: the web viewer's page is not built (semmapd serves its HTTP API "
+                 "only; scripts/install-deps installs npm)")
+endif()
+install(DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/dist/ DESTINATION ${CMAKE_INSTALL_DATADIR}/semmap/web
+        OPTIONAL)
