@@ -92,7 +92,7 @@ class HttpTest : public ::testing::Test {
     server_.server()->WaitIdle();
   }
   void Ingest(int i) {
-    static const std::vector<Scan> demo = DemoScans(2, 2.0);
+    static const std::vector<Scan> demo = DemoScans(4, 2.0);
     v1::IngestScanResponse r;
     const grpc::Status s = SendScan(server_.stub(), "street", "sweep-" + std::to_string(i),
                                     demo[static_cast<size_t>(i)], &r);
