@@ -4,6 +4,10 @@
 // the map through the API, and check the exported map file equals one built offline from the same
 // scans; classify another drive's unlabelled scans with a model trained on another street;
 // extract the traversable region and plan a path through the API that avoids a forbidden class.
+#include <pthread.h>
+#include <signal.h>
+#include <unistd.h>
+
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -42,6 +46,11 @@ struct DemoArgs {
   double max_range = 20.0;
   double resolution = 0.1;
   bool json = false;
+  // The embedded server's web viewer (docs/viewer.md), served while the demo keeps serving.
+  std::string http_listen = "127.0.0.1:0";
+  // Keep serving the map (and the viewer) until Ctrl-C: 1 yes, 0 no, -1 when stdout is a
+  // terminal.
+  int keep_serving = -1;
 };
 
 double Seconds(std::chrono::steady_clock::time_point t0) {
@@ -398,6 +407,7 @@ int StartServer(DemoRun& run) {
   server::ServerOptions srv;
   srv.listen = "127.0.0.1:0";
   srv.data_dir = a.out + "/server-data";
+  if (a.keep_serving == 1) srv.http_listen = a.http_listen;
   auto server = server::Server::Start(srv);
   if (!server.ok()) return Fail(server.status().WithContext("cannot start the embedded server"));
   run.server = std::move(*server);
@@ -766,6 +776,20 @@ int PlanAlongWalkway(DemoRun& run) {
   return 0;
 }
 
+// On a terminal (or with --keep-serving): the viewer's address, then serving until Ctrl-C.
+// The signals were blocked in every thread before the server started (RunDemo), so they wait here.
+void ServeUntilInterrupted(DemoRun& run, const sigset_t& signals) {
+  if (run.server->http_port() != 0) {
+    const std::string& l = run.args.http_listen;
+    std::cout << "[viewer] http://" << l.substr(0, l.rfind(':')) << ":" << run.server->http_port()
+              << "/?map=" << run.map << " shows the map; Ctrl-C stops the server" << std::endl;
+  } else {
+    std::cout << "[server] serving on " << run.address << "; Ctrl-C stops it" << std::endl;
+  }
+  int sig = 0;
+  sigwait(&signals, &sig);
+}
+
 // The server shut down, then the summary: one JSON object with --json, else the closing line.
 int Finish(DemoRun& run) {
   run.server->Shutdown();
@@ -779,14 +803,23 @@ int Finish(DemoRun& run) {
   return 0;
 }
 
-int RunDemo(const DemoArgs& a) {
+int RunDemo(DemoArgs a) {
+  const bool keep_serving = a.keep_serving == 1 || (a.keep_serving < 0 && ::isatty(STDOUT_FILENO));
+  a.keep_serving = keep_serving ? 1 : 0;
   DemoRun run(a);
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGTERM);
+  // Before any thread starts, so that every one inherits the mask and Ctrl-C waits for sigwait.
+  if (keep_serving) pthread_sigmask(SIG_BLOCK, &signals, nullptr);
   for (int (*step)(DemoRun&) : {MakeOfflineMap, MakeScene, StartServer, IngestSweeps, QueryMap,
                                 ExportFiles, CompareWithOffline, ClassifierStep, IngestSurvey,
-                                ExtractTraversableRegion, PlanAlongWalkway, Finish}) {
+                                ExtractTraversableRegion, PlanAlongWalkway}) {
     if (int rc = step(run); rc != 0) return rc;
   }
-  return 0;
+  if (keep_serving) ServeUntilInterrupted(run, signals);
+  return Finish(run);
 }
 
 }  // namespace
@@ -801,6 +834,11 @@ void AddDemoCommand(CLI::App& app, int* exit_code) {
   d->add_option("--resolution", a->resolution, "Voxel edge length in metres");
   d->add_option("--max-range", a->max_range, "Cut rays at this range in metres");
   d->add_flag("--json", a->json, "Print the summary as one JSON object instead of lines");
+  d->add_option("--http-listen", a->http_listen,
+                "HOST:PORT of the embedded server's web viewer (empty: none; port 0: any free)");
+  d->add_flag("--keep-serving{1},--no-keep-serving{0}", a->keep_serving,
+              "Keep serving the map and its viewer until Ctrl-C (default: when stdout is a "
+              "terminal)");
   d->callback([a, exit_code] { *exit_code = RunDemo(*a); });
 }
 
