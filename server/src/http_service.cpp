@@ -38,6 +38,9 @@ using nlohmann::json;
 // node, so the walk visits few nodes even for a large map.
 constexpr uint32_t kExtentDepth = 10;
 
+// See Routes(): with the parameter, cpp-httplib leaves the answer uncompressed.
+constexpr const char* kJson = "application/json; charset=utf-8";
+
 const char* CodeName(grpc::StatusCode c) {
   switch (c) {
     case grpc::StatusCode::OK:
@@ -109,7 +112,7 @@ void SendError(httplib::Response& res, const grpc::Status& s) {
   if (res.status == 429) res.set_header("Retry-After", "1");
   const json body = {
       {"error", {{"code", CodeName(s.error_code())}, {"message", s.error_message()}}}};
-  res.set_content(body.dump(), "application/json");
+  res.set_content(body.dump(), kJson);
 }
 
 void SendError(httplib::Response& res, const Status& s) { SendError(res, ToGrpcStatus(s)); }
@@ -328,6 +331,12 @@ class HttpServiceImpl final : public HttpService {
   void Routes() {
     httplib::Server& s = *server_;
     const std::string assets = options_.assets_dir;
+    // cpp-httplib 0.11 compresses every answer whose type is text/*, application/javascript or
+    // application/json with brotli at quality 11 when the browser accepts it: 5.5 s for three's
+    // 1.3 MB module on this machine. The exact type strings are all it checks, so the scripts
+    // and the JSON answers carry a charset parameter and go out as they are (loopback and LAN
+    // do not need the compression; the voxel pages are binary anyway).
+    s.set_file_extension_and_mimetype_mapping("js", "application/javascript; charset=utf-8");
     if (!assets.empty() && s.set_mount_point("/", assets)) {
       spdlog::info("viewer page from {}", assets);
     } else {
@@ -368,7 +377,7 @@ class HttpServiceImpl final : public HttpService {
       const std::string name = m["name"];
       if (auto extent = Extent(name); extent.is_object()) m["extent"] = extent;
     }
-    res.set_content(out.dump(), "application/json");
+    res.set_content(out.dump(), kJson);
   }
 
   // The box of a map's occupied voxels, from a coarse walk through QueryRegion's own code (the
@@ -533,7 +542,7 @@ class HttpServiceImpl final : public HttpService {
                       {"depth", r.depth(0)},
                       {"labels", labels},
                       {"integrated_seq", r.integrated_seq()}};
-    res.set_content(out.dump(), "application/json");
+    res.set_content(out.dump(), kJson);
   }
 
   // A POST body in the proto's JSON mapping, naming the path's map or none.
@@ -581,7 +590,7 @@ class HttpServiceImpl final : public HttpService {
         });
     if (!too_many.ok()) return SendError(res, too_many);
     if (!s.ok()) return SendError(res, s);
-    res.set_content(ProtoToJson(all), "application/json");
+    res.set_content(ProtoToJson(all), kJson);
   }
 
   // POST /api/v1/maps/NAME/plan: PlanPath, request and answer in the proto's JSON mapping.
@@ -593,7 +602,7 @@ class HttpServiceImpl final : public HttpService {
     if (!caller.ok()) return SendError(res, caller.status());
     v1::PlanPathResponse r;
     if (auto s = service_->PlanPathOn(q, Call(), &r); !s.ok()) return SendError(res, s);
-    res.set_content(ProtoToJson(r), "application/json");
+    res.set_content(ProtoToJson(r), kJson);
   }
 
   // GET /api/v1/maps/NAME/changes?after_seq=N&timeout_s=T: a long poll on the map's change
@@ -644,7 +653,7 @@ class HttpServiceImpl final : public HttpService {
                       {"integrated_seq", integrated},
                       {"tiles_unknown", tiles_unknown},
                       {"events", events}};
-    res.set_content(out.dump(), "application/json");
+    res.set_content(out.dump(), kJson);
   }
 
   MapServiceImpl* service_;  // not owned; outlives this
