@@ -13,6 +13,8 @@
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
+// When this module started, since the page's navigation (the first picture's breakdown).
+const moduleStartMs = performance.now();
 const kTreeDepth = 16;
 const kCoarseDepth = 13;
 const kChunkVoxels = 256;
@@ -113,6 +115,16 @@ const statusEl = document.getElementById('status');
 const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
 viewEl.appendChild(renderer.domElement);
+const rendererReadyMs = performance.now();
+// A software renderer (SwiftShader, llvmpipe: no GPU) draws a splat in CPU time, so it gets
+// coarser detail: chunks are read at the depth whose voxels cover 4 pixels rather than 2.
+const softwareGl = (() => {
+  const gl = renderer.getContext();
+  const info = gl.getExtension('WEBGL_debug_renderer_info');
+  const name = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : '';
+  return /swiftshader|llvmpipe|software/i.test(String(name));
+})();
+const kMinSplatPx = softwareGl ? 4 : 2;
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x1c1f24);
 const camera = new THREE.PerspectiveCamera(50, 1, 0.1, 20000);
@@ -374,13 +386,18 @@ function frame(extent) {
   controls.update();
 }
 
-// The whole map at the coarse depth, bucketed into chunks.
+// The whole map at the coarse depth (one level coarser for maps of more than a million nodes,
+// so that the first picture stays a few ten thousand voxels), bucketed into chunks.
+function coarseDepth() {
+  return Number(state.map.nodes) > 1000000 ? kCoarseDepth - 1 : kCoarseDepth;
+}
+
 async function loadCoarse(generation) {
   const ext = state.map.extent;
   state.coarseLoading = true;
   setStatus();
   const d = await fetchVoxels(state.map.name, [ext.min[0] - 1, ext.min[1] - 1, ext.min[2] - 1],
-                              [ext.max[0] + 1, ext.max[1] + 1, ext.max[2] + 1], kCoarseDepth);
+                              [ext.max[0] + 1, ext.max[1] + 1, ext.max[2] + 1], coarseDepth());
   if (generation !== state.generation) return;
   state.coarseLoading = false;
   state.seq = Math.max(state.seq, d.seq);
@@ -415,15 +432,15 @@ async function loadCoarse(generation) {
 // chunk's distance, or the coarse pass outside the view.
 const frustum = new THREE.Frustum();
 function wantedDepth(c) {
-  if (!frustum.intersectsBox(c.box)) return kCoarseDepth;
+  if (!frustum.intersectsBox(c.box)) return coarseDepth();
   const distance = Math.max(c.box.distanceToPoint(camera.position), camera.near);
   const focalPx = viewEl.clientHeight / (2 * Math.tan(THREE.MathUtils.degToRad(camera.fov) / 2));
   const res = state.map.config.resolution_m;
-  for (let depth = kTreeDepth; depth > kCoarseDepth; --depth) {
+  for (let depth = kTreeDepth; depth > coarseDepth(); --depth) {
     const size = res * Math.pow(2, kTreeDepth - depth);
-    if (size * focalPx / distance >= 2) return depth;
+    if (size * focalPx / distance >= kMinSplatPx) return depth;
   }
-  return kCoarseDepth;
+  return coarseDepth();
 }
 
 let lodTimer = null;
@@ -439,7 +456,7 @@ function updateLod() {
   const todo = [];
   for (const c of state.chunks.values()) {
     const want = wantedDepth(c);
-    if (want === kCoarseDepth) {
+    if (want === coarseDepth()) {
       // Out of view or far: back to the coarse voxels when memory is short.
       if (c.fine && state.inMemory > kVoxelBudget / 2 && !frustum.intersectsBox(c.box)) {
         state.inMemory -= c.fine.n;
@@ -712,7 +729,7 @@ function idle() {
       camera.projectionMatrix, camera.matrixWorldInverse));
   for (const c of state.chunks.values()) {
     const want = wantedDepth(c);
-    if (want !== kCoarseDepth && (c.fineDepth !== want || c.stale) &&
+    if (want !== coarseDepth() && (c.fineDepth !== want || c.stale) &&
         !(state.inMemory > kVoxelBudget && want > c.fineDepth)) {
       return false;
     }
@@ -731,6 +748,10 @@ window.semmapViewer = {
   get seq() { return state.seq; },
   get firstPictureMs() { return state.firstPictureMs; },
   get firstPictureSinceNavigationMs() { return state.firstPictureAt; },
+  // Since navigation: the module started, the renderer was made, the map was opened.
+  get timings() {
+    return { moduleStartMs, rendererMs: rendererReadyMs, openedMs: state.openedAt };
+  },
   // Turns the camera about the target by `degrees` over `frames` frames, each rendered; the
   // frame intervals in ms (what interactivity feels like while orbiting).
   async orbitFrames(frames, degrees) {
