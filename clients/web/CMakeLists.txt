@@ -5,7 +5,8 @@
 # semmapd serves the HTTP API alone. node_modules stays in the build tree.
 find_program(SEMMAP_NPM npm)
 set(SEMMAP_WEB_DIST ${CMAKE_CURRENT_BINARY_DIR}/dist PARENT_SCOPE)
-if(SEMMAP_NPM)
+# The sanitizer builds run no browser test (it is labelled slow), so they skip npm's minute.
+if(SEMMAP_NPM AND SEMMAP_SANITIZE STREQUAL "")
   set(stamp ${CMAKE_CURRENT_BINARY_DIR}/web.stamp)
   add_custom_command(OUTPUT ${stamp}
     COMMAND ${CMAKE_COMMAND} -DSRC=${CMAKE_CURRENT_SOURCE_DIR} -DOUT=${CMAKE_CURRENT_BINARY_DIR}
@@ -14,7 +15,7 @@ if(SEMMAP_NPM)
     COMMENT "Web viewer: npm ci (three, puppeteer-core) and the page into clients/web/dist"
     VERBATIM)
   add_custom_target(semmap_web ALL DEPENDS ${stamp})
-else()
+elseif(NOT SEMMAP_NPM)
   message(STATUS "npm not found: the web viewer's page is not built (semmapd serves its HTTP API "
                  "only; scripts/install-deps installs npm)")
 endif()
