@@ -87,6 +87,10 @@ find_package(RocksDB CONFIG REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(LIBPQ REQUIRED IMPORTED_TARGET libpq)
 find_package(prometheus-cpp CONFIG REQUIRED)
+# The web viewer's HTTP server: Debian's libcpp-httplib-dev, a compiled library whose pkg-config
+# file carries the feature macros (OpenSSL, zlib, brotli) its header must be read with.
+pkg_check_modules(CPPHTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+include(GNUInstallDirs)
 
 # liboctomap's exported target does not carry its include directory.
 add_library(semmap_octomap INTERFACE)

@@ -95,6 +95,9 @@ int RunServerUntilSignal(const ServerOptions& options) {
   if ((*server)->metrics_port() != 0) {
     std::cout << "metrics on port " << (*server)->metrics_port() << std::endl;
   }
+  if ((*server)->http_port() != 0) {
+    std::cout << "http listening on port " << (*server)->http_port() << std::endl;
+  }
   int sig = 0;
   if (notifier.active()) {
     // Start returns once the store is open, every map's tiles are loaded, the journaled scans

@@ -122,7 +122,13 @@ const ParamSet<ServerOptions>& ServerParams() {
              "port)")
         .AddEnum("log_format", &O::log_format,
                  {{"text", LogFormat::kText}, {"json", LogFormat::kJson}},
-                 "Log lines as text or as one JSON object a line (ts, level, msg, fields)");
+                 "Log lines as text or as one JSON object a line (ts, level, msg, fields)")
+        // The web viewer (docs/api.md, "HTTP API").
+        .Add("http_listen", &O::http_listen,
+             "HOST:PORT of the web viewer and its HTTP API, with the TLS, tokens and limits of "
+             "--listen (empty: off; port 0: any free port)")
+        .Add("http_assets", &O::http_assets_dir,
+             "Folder of the viewer's page (empty: the build tree's, then share/semmap/web)");
     return p;
   }();
   return *params;
