@@ -481,6 +481,7 @@ int RunTrain(const TrainArgs& a) {
 
   const auto t0 = std::chrono::steady_clock::now();
   std::vector<cls::PreparedScan> prepared;
+  std::vector<std::vector<int>> trained_labels;     // node labels before the hold-out
   std::vector<size_t> calibration_scans;            // indices into `prepared`
   std::vector<std::vector<int>> calibration_truth;  // per calibration scan, per point
   uint64_t points = 0, held_out_points = 0;
@@ -511,6 +512,7 @@ int RunTrain(const TrainArgs& a) {
       points += copy.size();
       if (block_split) {
         // The copies keep the points in order, so the file's mask holds out the same points.
+        trained_labels.push_back(p->scene.labels);
         auto truth = cls::HoldOutNodes(&*p, held);
         if (!truth.ok()) return Fail(truth.status().WithContext(f));
         if (c == 0) {
@@ -574,6 +576,19 @@ int RunTrain(const TrainArgs& a) {
     cal_json["nll_before"] = fit->nll_before;
     cal_json["nll_after"] = fit->nll_after;
     cal_json["calibrate_s"] = Seconds(t2);
+    if (block_split && a.calibration.calibration_refit) {
+      // The calibration was fitted for the model without the held-out blocks; the final model
+      // is trained on every point and keeps it (the held-out blocks would otherwise cost the
+      // model their labels: Oakland's rare classes, docs/results.md "Calibration").
+      const auto t3 = std::chrono::steady_clock::now();
+      for (size_t i = 0; i < prepared.size(); ++i) prepared[i].scene.labels = trained_labels[i];
+      const cls::Calibration kept = classifier->calibration();
+      if (Status st = classifier->TrainPrepared(prepared); !st.ok())
+        return Fail(st.WithContext("calibration refit"));
+      if (Status st = classifier->SetCalibration(kept); !st.ok()) return Fail(st);
+      cal_json["refit_s"] = Seconds(t3);
+    }
+    cal_json["refit"] = block_split && a.calibration.calibration_refit;
   }
   prepared.clear();
   if (Status st = classifier->Save(a.out); !st.ok()) return Fail(st);

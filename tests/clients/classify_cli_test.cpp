@@ -193,6 +193,7 @@ TEST_F(ClassifyCliTest, CalibrationIsFittedOnHeldOutDataAndEvalReportsEceAndNll)
   EXPECT_EQ(t["calibration"]["kind"], "temperature");
   EXPECT_EQ(t["calibration"]["fitted_on"], "spatial blocks of the training files");
   EXPECT_GT(t["calibration"]["held_out_points"].get<uint64_t>(), 0u);
+  EXPECT_TRUE(t["calibration"]["refit"].get<bool>());
   EXPECT_LE(t["calibration"]["nll_after"].get<double>(),
             t["calibration"]["nll_before"].get<double>());
 

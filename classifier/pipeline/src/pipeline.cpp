@@ -671,6 +671,8 @@ const ParamSet<CalibrationOptions>& CalibrationParams() {
     s->Add("calibration_held_out", &CalibrationOptions::calibration_held_out,
            "fraction of the spatial blocks held out for calibration",
            ParamRange::AboveAtMost(0.0, 0.5));
+    s->Add("calibration_refit", &CalibrationOptions::calibration_refit,
+           "after a block-split calibration, retrain on all training points and keep it");
     return s;
   }();
   return *set;

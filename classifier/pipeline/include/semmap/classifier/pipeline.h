@@ -149,10 +149,13 @@ struct CalibrationOptions {
   /// Fraction of the blocks held out for calibration (a block is held out when a hash of its
   /// cell coordinates says so; deterministic).
   double calibration_held_out = 0.2;
+  /// With the block split: after the calibration is fitted, train again on every training point
+  /// and keep the calibration (the held-out blocks otherwise cost the model their labels).
+  bool calibration_refit = true;
 };
 
 /// The declaration of CalibrationOptions: flags --calibration, --calibration-block-m,
-/// --calibration-held-out.
+/// --calibration-held-out, --calibration-refit / --no-calibration-refit.
 const ParamSet<CalibrationOptions>& CalibrationParams();
 
 /// Per point of `scan`: true when its world (x, y) lies in a held-out block of `block_m` metres
