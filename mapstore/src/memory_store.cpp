@@ -20,6 +20,7 @@ using internal::EncodeScanStateRecord;
 using internal::IndexEntryBytes;
 using internal::ScanRecord;
 using internal::TileRecordBytes;
+using internal::ToJournalEntry;
 
 std::string Quote(const std::string& s) { return "'" + s + "'"; }
 
@@ -133,14 +134,7 @@ class MemoryStoreImpl final : public MemoryStore {
     // Decoded without the lock; the record is immutable and kept alive by `record`.
     StatusOr<ScanRecord> rec = DecodeScanRecord(*record);
     if (!rec.ok()) return rec.status().WithContext(RecordName(map, seq));
-    JournalEntry e;
-    e.map = map;
-    e.seq = seq;
-    e.client_scan_id = std::move(rec->client_scan_id);
-    e.appended_unix_ms = rec->appended_unix_ms;
-    e.scan = std::move(rec->scan);
-    e.state = std::move(state);
-    return e;
+    return ToJournalEntry(map, seq, std::move(*rec), std::move(state));
   }
 
   StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) override {

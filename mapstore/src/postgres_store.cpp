@@ -507,14 +507,7 @@ class PostgresStore final : public MapStore {
     StatusOr<internal::ScanRecord> rec = DecodeScanRecord(r.Bytes(0, 2));
     if (!rec.ok()) return rec.status().WithContext(RowName("journal scan", map, seq));
     SEMMAP_ASSIGN_OR_RETURN(ScanState state, DecodeState(r.Bytes(0, 3), map, seq));
-    JournalEntry e;
-    e.map = map;
-    e.seq = seq;
-    e.client_scan_id = std::move(rec->client_scan_id);
-    e.appended_unix_ms = rec->appended_unix_ms;
-    e.scan = std::move(rec->scan);
-    e.state = std::move(state);
-    return e;
+    return internal::ToJournalEntry(map, seq, std::move(*rec), std::move(state));
   }
 
   StatusOr<ScanState> GetScanState(const std::string& map, uint64_t seq) override {

@@ -75,6 +75,7 @@ using internal::MapProgress;
 using internal::ScanRecord;
 using internal::ScanRecordAppendedUnixMs;
 using internal::TileRecordBytes;
+using internal::ToJournalEntry;
 
 // --- Keys --------------------------------------------------------------------------------------
 
@@ -1901,21 +1902,16 @@ StatusOr<JournalEntry> RocksDbStore::GetScan(const std::string& map, uint64_t se
   rocksdb::ManagedSnapshot snapshot(db.get());
   rocksdb::ReadOptions ro;
   ro.snapshot = snapshot.snapshot();
-  JournalEntry e;
+  StatusOr<ScanRecord> rec = Status::Internal("unread");
   {
     rocksdb::PinnableSlice v;
     SEMMAP_ASSIGN_OR_RETURN(bool found, Get(db.get(), ro, SeqKey('j', map, seq), &v));
     if (!found) return MissingScan(map, seq);
-    StatusOr<ScanRecord> rec = DecodeScanRecord(v.ToStringView());
+    rec = DecodeScanRecord(v.ToStringView());
     if (!rec.ok()) return rec.status().WithContext(SeqRecordName('j', map, seq));
-    e.client_scan_id = std::move(rec->client_scan_id);
-    e.appended_unix_ms = rec->appended_unix_ms;
-    e.scan = std::move(rec->scan);
   }
-  SEMMAP_ASSIGN_OR_RETURN(e.state, ReadState(db.get(), ro, map, seq));
-  e.map = map;
-  e.seq = seq;
-  return e;
+  SEMMAP_ASSIGN_OR_RETURN(ScanState state, ReadState(db.get(), ro, map, seq));
+  return ToJournalEntry(map, seq, std::move(*rec), std::move(state));
 }
 
 StatusOr<ScanState> RocksDbStore::GetScanState(const std::string& map, uint64_t seq) {

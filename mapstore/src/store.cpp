@@ -423,6 +423,18 @@ StatusOr<std::string> EncodeScanRecord(const std::string& client_scan_id, int64_
   return std::move(w).Finish();
 }
 
+JournalEntry ToJournalEntry(const std::string& map, uint64_t seq, ScanRecord&& record,
+                            ScanState state) {
+  JournalEntry e;
+  e.map = map;
+  e.seq = seq;
+  e.client_scan_id = std::move(record.client_scan_id);
+  e.appended_unix_ms = record.appended_unix_ms;
+  e.scan = std::move(record.scan);
+  e.state = std::move(state);
+  return e;
+}
+
 StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes) {
   SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kScanRecordType));
   ByteReader r(body);

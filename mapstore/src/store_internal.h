@@ -32,6 +32,10 @@ struct ScanRecord {
   Scan scan;
 };
 StatusOr<ScanRecord> DecodeScanRecord(std::string_view bytes);
+/// The journal entry `seq` of `map` from its decoded record and its state (GetScan of every
+/// backend).
+JournalEntry ToJournalEntry(const std::string& map, uint64_t seq, ScanRecord&& record,
+                            ScanState state);
 
 std::string EncodeScanStateRecord(const ScanState& state);
 StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes);

@@ -20,6 +20,7 @@
 #include <thread>
 
 #include "auth.h"
+#include "call_tracker.h"
 #include "grpc_status.h"
 #include "map_service.h"
 #include "semmap/mapstore/byte_io.h"
@@ -40,41 +41,6 @@ constexpr uint32_t kExtentDepth = 10;
 
 // See Routes(): with the parameter, cpp-httplib leaves the answer uncompressed.
 constexpr const char* kJson = "application/json; charset=utf-8";
-
-const char* CodeName(grpc::StatusCode c) {
-  switch (c) {
-    case grpc::StatusCode::OK:
-      return "OK";
-    case grpc::StatusCode::CANCELLED:
-      return "CANCELLED";
-    case grpc::StatusCode::INVALID_ARGUMENT:
-      return "INVALID_ARGUMENT";
-    case grpc::StatusCode::DEADLINE_EXCEEDED:
-      return "DEADLINE_EXCEEDED";
-    case grpc::StatusCode::NOT_FOUND:
-      return "NOT_FOUND";
-    case grpc::StatusCode::ALREADY_EXISTS:
-      return "ALREADY_EXISTS";
-    case grpc::StatusCode::PERMISSION_DENIED:
-      return "PERMISSION_DENIED";
-    case grpc::StatusCode::RESOURCE_EXHAUSTED:
-      return "RESOURCE_EXHAUSTED";
-    case grpc::StatusCode::FAILED_PRECONDITION:
-      return "FAILED_PRECONDITION";
-    case grpc::StatusCode::OUT_OF_RANGE:
-      return "OUT_OF_RANGE";
-    case grpc::StatusCode::UNIMPLEMENTED:
-      return "UNIMPLEMENTED";
-    case grpc::StatusCode::UNAVAILABLE:
-      return "UNAVAILABLE";
-    case grpc::StatusCode::DATA_LOSS:
-      return "DATA_LOSS";
-    case grpc::StatusCode::UNAUTHENTICATED:
-      return "UNAUTHENTICATED";
-    default:
-      return "INTERNAL";
-  }
-}
 
 // The HTTP status of a gRPC status: the mapping of gRPC's own HTTP guidance, with 429 for a
 // refusal that a retry can cure (no free slot).
@@ -111,7 +77,7 @@ void SendError(httplib::Response& res, const grpc::Status& s) {
   if (res.status == 401) res.set_header("WWW-Authenticate", "Bearer realm=\"semmap\"");
   if (res.status == 429) res.set_header("Retry-After", "1");
   const json body = {
-      {"error", {{"code", CodeName(s.error_code())}, {"message", s.error_message()}}}};
+      {"error", {{"code", GrpcCodeName(s.error_code())}, {"message", s.error_message()}}}};
   res.set_content(body.dump(), kJson);
 }
 

@@ -67,7 +67,7 @@ MapServiceImpl::CallScope::CallScope(MapServiceImpl* s, const grpc::ServerContex
     std::lock_guard<std::mutex> lock(s_->calls_mu_);
     ++s_->calls_;
   }
-  if (s_->calls_tracker_ != nullptr) call_ = s_->calls_tracker_->Find(ctx);
+  if (s_->calls_tracker_ != nullptr && ctx != nullptr) call_ = s_->calls_tracker_->Find(ctx);
   if (call_) log_.emplace(&call_->fields);
 }
 

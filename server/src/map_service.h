@@ -143,7 +143,9 @@ class MapServiceImpl final : public v1::MapService::Service {
   // the call's fields (its request id, and its map once Authorize or the handler names it).
   class CallScope {
    public:
-    CallScope(MapServiceImpl* s, const grpc::ServerContext* ctx);
+    // `ctx` null: a call that came another way than gRPC (the HTTP API's, through the `...On` /
+    // `...As` bodies), which no interceptor saw; it is still counted for shutdown.
+    explicit CallScope(MapServiceImpl* s, const grpc::ServerContext* ctx = nullptr);
     ~CallScope();
 
    private:

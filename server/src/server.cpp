@@ -20,12 +20,12 @@
 
 #include "auth.h"
 #include "call_tracker.h"
-#include "logging.h"
 #include "http_service.h"
+#include "logging.h"
 #include "map_registry.h"
 #include "map_service.h"
-#include "semmap/mapstore/store_uri.h"
 #include "metrics.h"
+#include "semmap/mapstore/store_uri.h"
 #include "tls.h"
 
 namespace semmap::server {

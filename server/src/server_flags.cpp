@@ -22,7 +22,8 @@ void AddServerFlags(CLI::App& app, ServerOptions* o) {
   // One of --data-dir and --store is required; ServerOptions::Validate says so (CLI11 cannot
   // express "this one unless that one" in its help).
   //
-  // --print-config is handled as soon as it is parsed, like --help, so that it needs no --data-dir or --store.
+  // --print-config is handled as soon as it is parsed, like --help, so that it needs no --data-dir
+  // or --store.
   app.add_flag_callback(
          "--print-config",
          [] {

@@ -19,6 +19,7 @@ import numpy as np
 
 from semmap import _wire
 from semmap.errors import SemmapError, UnavailableError, from_rpc_error, retry_after_ms
+from semmap.errors import request_id as _trailing_request_id
 
 try:
     from semmap.v1 import map_service_pb2 as pb
@@ -396,15 +397,8 @@ def _request_id_of(call) -> Optional[str]:
 
     Only the trailers: the server sends the id there too, and a finished call's
     ``initial_metadata()`` blocks forever when none arrived (a watch cancelled before its first
-    event)."""
-    try:
-        metadata = call.trailing_metadata()
-    except Exception:  # a call that never reached the server has none
-        metadata = None
-    for key, value in metadata or ():
-        if key == "x-request-id":
-            return value
-    return None
+    event). A call and an RpcError read theirs alike."""
+    return _trailing_request_id(call)
 
 
 def _check_request_id(request_id: Optional[str]) -> Optional[str]:
