@@ -465,6 +465,21 @@ StatusOr<LabelSchema> ParseText(const std::string& text, const std::string& wher
   };
   while (std::getline(in, raw_line)) {
     ++line_no;
+    // A schema name that is not one plain token (it has whitespace, '#' or starts with a quote)
+    // is written as a JSON string (ToText), read here before '#' starts a comment.
+    if (const size_t at = raw_line.find_first_not_of(" \t");
+        at != std::string::npos && raw_line.compare(at, 5, "name:") == 0) {
+      const size_t value = raw_line.find_first_not_of(" \t", at + 5);
+      if (value != std::string::npos && raw_line[value] == '"') {
+        if (!name.empty()) return error("second 'name:' line");
+        nlohmann::json parsed = nlohmann::json::parse(raw_line.substr(value), nullptr, false);
+        if (parsed.is_discarded() || !parsed.is_string() || parsed.get<std::string>().empty()) {
+          return error("a quoted 'name:' must be one JSON string and nothing else");
+        }
+        name = parsed.get<std::string>();
+        continue;
+      }
+    }
     const size_t hash = raw_line.find('#');
     const std::string line = hash == std::string::npos ? raw_line : raw_line.substr(0, hash);
     std::vector<std::string> tok = SplitWhitespace(line);
@@ -759,7 +774,9 @@ std::string LabelSchema::ToText() const {
   for (const auto& [code, id] : raw_codes_) codes[id].push_back(code);
   std::ostringstream out;
   out << "# semmap label schema: name r g b [asprs=N] [codes=a,b,c]\n";
-  out << "name: " << name_ << "\n";
+  const bool plain =
+      !name_.empty() && name_[0] != '"' && name_.find_first_of(" \t\r\n#") == std::string::npos;
+  out << "name: " << (plain ? name_ : nlohmann::json(name_).dump()) << "\n";
   for (const LabelClass& c : classes_) {
     out << c.name << ' ' << int{c.rgb[0]} << ' ' << int{c.rgb[1]} << ' ' << int{c.rgb[2]};
     if (c.asprs_code) out << " asprs=" << *c.asprs_code;

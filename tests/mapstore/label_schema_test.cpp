@@ -267,6 +267,23 @@ TEST(LabelSchemaTest, EveryBuiltinRoundTripsThroughJsonAndText) {
   }
 }
 
+TEST(LabelSchemaTest, NamesWithSpacesHashesOrQuotesRoundTripThroughText) {
+  // The text form's '#' starts a comment and a name is one token, so such names are written as a
+  // JSON string (a fuzzer finding: "se#antickitti" came back as "se").
+  const LabelSchema ground = BuiltinOrDie("ground");
+  for (const std::string name : {"se#antickitti", "two words", "\"quoted", "plain"}) {
+    SCOPED_TRACE(name);
+    auto s = LabelSchema::Create(name, ground.classes(), {}, {});
+    ASSERT_TRUE(s.ok()) << s.status().ToString();
+    auto back = LabelSchema::FromText(s->ToText(), "unused");
+    ASSERT_TRUE(back.ok()) << back.status().ToString() << "\n" << s->ToText();
+    EXPECT_EQ(back->name(), name);
+    EXPECT_TRUE(*back == *s);
+  }
+  EXPECT_TRUE(Contains(BuiltinOrDie("ground").ToText(), "name: ground\n"));  // plain stays plain
+  EXPECT_FALSE(LabelSchema::FromText("name: \"unterminated\nground 0 0 0\n", "x").ok());
+}
+
 TEST(LabelSchemaTest, EqualityNoticesAChangedColourCodeOrName) {
   const LabelSchema s = BuiltinOrDie("ground");
   std::vector<LabelClass> classes = s.classes();
