@@ -39,6 +39,10 @@ class CallInterceptor final : public grpc::experimental::Interceptor {
  public:
   CallInterceptor(std::shared_ptr<CallTracker> tracker, grpc::experimental::ServerRpcInfo* info)
       : tracker_(std::move(tracker)), info_(info), call_(std::make_shared<CallInfo>()) {
+    // gRPC runs a call's hook points on whichever of its threads completes the batch, ordered by
+    // its completion queue; the lock makes that order one ThreadSanitizer sees too (and costs
+    // an uncontended lock a hook point).
+    std::lock_guard<std::mutex> lock(mu_);
     call_->start = std::chrono::steady_clock::now();
     auto [service, method] = MethodLabels(info->method() ? info->method() : "");
     call_->service = std::move(service);
@@ -47,10 +51,20 @@ class CallInterceptor final : public grpc::experimental::Interceptor {
 
   ~CallInterceptor() override {
     // A call whose status never went out (the client left first) ends here.
+    std::lock_guard<std::mutex> lock(mu_);
     if (begun_ && !ended_) tracker_->End(info_->server_context(), *call_, grpc::Status(), false);
   }
 
   void Intercept(grpc::experimental::InterceptorBatchMethods* m) override {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      Observe(m);
+    }
+    m->Proceed();  // outside the lock: it may run the next hook point of this call at once
+  }
+
+ private:
+  void Observe(grpc::experimental::InterceptorBatchMethods* m) {
     if (m->QueryInterceptionHookPoint(InterceptionHookPoints::POST_RECV_INITIAL_METADATA)) {
       std::string id;
       bool sent = false;
@@ -90,10 +104,9 @@ class CallInterceptor final : public grpc::experimental::Interceptor {
         tracker_->End(info_->server_context(), *call_, m->GetSendStatus(), true);
       ended_ = true;
     }
-    m->Proceed();
   }
 
- private:
+  std::mutex mu_;  // everything below, across gRPC's threads
   std::shared_ptr<CallTracker> tracker_;
   grpc::experimental::ServerRpcInfo* info_;  // gRPC's, outlives the interceptor
   std::shared_ptr<CallInfo> call_;

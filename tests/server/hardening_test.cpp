@@ -448,10 +448,14 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
     v1::QueryPointsResponse resp;
   };
   auto seen = std::make_shared<Seen>();
+  // The worker's hook reads the stub through an atomic: the stub is made after the server
+  // started, and only gRPC (which ThreadSanitizer does not see) orders it before the scan.
+  auto stub_for_hook = std::make_shared<std::atomic<v1::MapService::Stub*>>(nullptr);
   srv.options.workers = 1;
-  srv.options.after_prepare_for_testing = [this, seen, probe](const Scan&) {
+  srv.options.after_prepare_for_testing = [stub_for_hook, seen, probe](const Scan&) {
     std::lock_guard<std::mutex> lock(seen->mu);
-    if (seen->called) return;
+    v1::MapService::Stub* const stub = stub_for_hook->load();
+    if (seen->called || stub == nullptr) return;
     seen->called = true;
     v1::QueryPointsRequest req;
     req.set_map("m");
@@ -460,9 +464,10 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
     req.add_xyz(probe.z());
     grpc::ClientContext ctx;
     ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
-    seen->status = stub()->QueryPoints(&ctx, req, &seen->resp);
+    seen->status = stub->QueryPoints(&ctx, req, &seen->resp);
   };
   srv.Start();
+  stub_for_hook->store(stub());
   ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
   v1::IngestScanResponse ingest;
   ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
