@@ -452,16 +452,16 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
   // started, and only gRPC (which ThreadSanitizer does not see) orders it before the scan.
   auto stub_for_hook = std::make_shared<std::atomic<v1::MapService::Stub*>>(nullptr);
   srv.options.workers = 1;
-  srv.options.after_prepare_for_testing = [stub_for_hook, seen, probe](const Scan&) {
+  v1::QueryPointsRequest req;  // the probe, asked during and after the scan's integration
+  req.set_map("m");
+  req.add_xyz(probe.x());
+  req.add_xyz(probe.y());
+  req.add_xyz(probe.z());
+  srv.options.after_prepare_for_testing = [stub_for_hook, seen, req](const Scan&) {
     std::lock_guard<std::mutex> lock(seen->mu);
     v1::MapService::Stub* const stub = stub_for_hook->load();
     if (seen->called || stub == nullptr) return;
     seen->called = true;
-    v1::QueryPointsRequest req;
-    req.set_map("m");
-    req.add_xyz(probe.x());
-    req.add_xyz(probe.y());
-    req.add_xyz(probe.z());
     grpc::ClientContext ctx;
     ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
     seen->status = stub->QueryPoints(&ctx, req, &seen->resp);
@@ -481,11 +481,6 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
     EXPECT_EQ(seen->resp.state(0), v1::VOXEL_STATE_UNKNOWN);
   }
   // Applied afterwards: the scan is in.
-  v1::QueryPointsRequest req;
-  req.set_map("m");
-  req.add_xyz(probe.x());
-  req.add_xyz(probe.y());
-  req.add_xyz(probe.z());
   v1::QueryPointsResponse after;
   grpc::ClientContext ctx;
   ASSERT_TRUE(stub()->QueryPoints(&ctx, req, &after).ok());
