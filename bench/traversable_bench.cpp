@@ -56,7 +56,7 @@ const Data* Oakland() {
       if (!d->map->Integrate(*scan).ok()) return std::unique_ptr<Data>();
     }
     if (d->points == 0 || d->map->NumTiles() != 1) return std::unique_ptr<Data>();
-    d->tree = std::move(d->map->TileToOcTree(d->map->Tiles().front())).value();
+    d->tree = std::move(d->map->TileToOcTree(d->map->SuperTiles().front())).value();
     d->tree->expand();  // the peer reads leaves at the finest depth
     return d;
   }();

@@ -101,7 +101,7 @@ nlohmann::json Summarize(const SemanticMap& map) {
   std::vector<size_t> per_class(map.schema().size(), 0);
   Eigen::AlignedBox3d box;
   const double tile_m = static_cast<double>(kTileVoxels) * map.resolution();
-  for (const TileKey& t : map.Tiles()) {
+  for (const TileKey& t : map.SuperTiles()) {
     BoxQuery q;
     q.min_m = TileOrigin(t, map.resolution()) - Eigen::Vector3d::Constant(tile_m / 2);
     q.max_m = q.min_m + Eigen::Vector3d::Constant(tile_m - map.resolution() / 2);
@@ -149,6 +149,7 @@ int RunInfo(const std::string& path, bool json) {
                       {"inner_occupancy", InnerOccupancyRuleName(o.inner_occupancy)},
                       {"inner_labels", InnerLabelRuleName(o.inner_labels)},
                       {"max_range", o.max_range_m},
+                      {"tile_depth", o.tile_depth},
                       {"tiles", tiles},
                       {"nodes", mem.num_nodes},
                       {"leaves", mem.num_leaves},
@@ -164,7 +165,8 @@ int RunInfo(const std::string& path, bool json) {
             << "  fusion       " << FusionRuleName(o.fusion) << ", layout "
             << PayloadLayoutName(o.layout);
   if (o.layout == PayloadLayout::kTopK) std::cout << " K=" << o.top_k;
-  std::cout << "\n  tiles        " << tiles.size() << "\n"
+  std::cout << "\n  tiles        " << tiles.size() << " of " << (int64_t{1} << o.tile_depth)
+            << " voxels per side\n"
             << "  nodes        " << mem.num_nodes << " (" << mem.num_leaves << " leaves, "
             << mem.bytes / 1024 << " KiB)\n"
             << "  occupied     " << j["occupied_leaves"] << " leaves, " << j["labelled_leaves"]

@@ -133,7 +133,7 @@ StatusOr<ExportResult> ExportTrees(const SemanticMap& map, const std::string& ou
                                    const char* default_ext) {
   ExportResult result;
   const double res = map.resolution();
-  std::vector<TileKey> tiles = map.Tiles();
+  std::vector<TileKey> tiles = map.SuperTiles();
   const bool empty = tiles.empty();
   if (empty) tiles.push_back(TileKey{0, 0, 0});
   auto [stem, ext] = SplitExtension(out_path);
@@ -220,7 +220,7 @@ Status CollectPoints(const SemanticMap& map, const ExportOptions& opts,
   const int n = static_cast<int>(map.schema().size());
   const int64_t cell = int64_t{1} << (kTreeDepth - opts.depth);
   Status limit = Status::Ok();
-  for (const TileKey& t : map.Tiles()) {
+  for (const TileKey& t : map.SuperTiles()) {
     Status s = map.TraverseTile(t, [&](const TileNodeView& v) {
       if (!limit.ok()) return;
       const bool leaf = v.child_mask == 0;

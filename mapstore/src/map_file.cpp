@@ -26,8 +26,8 @@ constexpr size_t kMaxSchemaJson = 16u << 20;
 constexpr size_t kMaxCreator = 4096;
 constexpr uint32_t kMaxHeaderSize = 32u << 20;
 constexpr size_t kInfoFirstRead = 64u << 10;
-// The largest |tile coordinate| a map can hold: TileOf(+-kMaxGlobalIndex).
-constexpr int64_t kMaxTileCoord = (kMaxGlobalIndex + kTileKeyOffset) / kTileVoxels;
+// The largest |tile coordinate| a map of `tile_depth` can hold: TileOf(+-kMaxGlobalIndex).
+int64_t MaxTileCoord(int tile_depth) { return (kMaxGlobalIndex + kTileKeyOffset) >> tile_depth; }
 
 uint32_t Crc32(std::string_view bytes) {
   return static_cast<uint32_t>(
@@ -51,6 +51,7 @@ Status ParseHeaderPayload(ByteReader* r, size_t payload_end, MapFileInfo* info) 
   EncodedMapOptions encoded;
   SEMMAP_RETURN_IF_ERROR(ReadMapOptions(r, TopKWidth::kU8, kMaxSchemaJson, &encoded));
   SEMMAP_RETURN_IF_ERROR(r->Str(&info->creator, kMaxCreator));
+  SEMMAP_RETURN_IF_ERROR(internal::ReadTileDepth(r, r->offset() < payload_end, &encoded));
   if (r->offset() != payload_end) {
     return r->Corrupt("header section has " + std::to_string(payload_end - r->offset()) +
                       " bytes after its last field");
@@ -164,6 +165,7 @@ Status ParseLayout(std::string_view prefix, uint64_t file_size, MapFileInfo* inf
     }
   }
   uint64_t expected_offset = index_end + 4;
+  const int64_t max_tile_coord = MaxTileCoord(info->options.tile_depth);
   info->tiles.clear();
   info->tiles.reserve(count);
   for (uint32_t i = 0; i < count; ++i) {
@@ -176,9 +178,9 @@ Status ParseLayout(std::string_view prefix, uint64_t file_size, MapFileInfo* inf
     SEMMAP_RETURN_IF_ERROR(ir.U32(&t.crc32));
     const std::string which = "tile index entry " + std::to_string(i) + " " + KeyString(t.key);
     for (int32_t c : {t.key.x, t.key.y, t.key.z}) {
-      if (c > kMaxTileCoord || c < -kMaxTileCoord) {
+      if (c > max_tile_coord || c < -max_tile_coord) {
         return Status::DataLoss(which + ": tile coordinate beyond +-" +
-                                std::to_string(kMaxTileCoord));
+                                std::to_string(max_tile_coord));
       }
     }
     if (i > 0 && !(info->tiles.back().key < t.key)) {
@@ -220,6 +222,7 @@ StatusOr<std::string> EncodeMapFile(const SemanticMap& map, const std::string& c
   ByteWriter header;
   EncodeMapOptions(o, schema_json, TopKWidth::kU8, &header);
   header.Str(creator);
+  internal::EncodeTileDepth(o, &header);
 
   ByteWriter w;
   w.Bytes(std::string_view(kMapFileMagic, kMagicSize));

@@ -67,7 +67,11 @@ const ParamSet<MapOptions>& MapOptionsParams() {
         .Add("label_min_prob", &O::label_min_prob,
              "Least probability of a class in a voxel, below 1/classes (so it can still change "
              "its mind)",
-             R::Open(0, 1));
+             R::Open(0, 1))
+        .Add("tile_depth", &O::tile_depth,
+             "Tiles are cubes of 2^tile_depth voxels per axis: the unit a checkpoint writes "
+             "(16: one tile per 65,536 voxels, as maps before this option)",
+             R::Between(kMinTileDepth, kMaxTileDepth));
     // Parsed as they were before the declaration: --resolution and --max-range (metres).
     p->Alias("resolution_m", {"resolution", ParamAlias::kFlag})
         .Alias("max_range_m", {"max_range", ParamAlias::kFlag});

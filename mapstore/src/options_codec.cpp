@@ -69,6 +69,7 @@ void EncodeMapOptions(const MapOptions& o, std::string_view schema_json, TopKWid
 Status ReadMapOptions(ByteReader* r, TopKWidth top_k_width, size_t max_schema_json,
                       EncodedMapOptions* out) {
   MapOptions& o = out->options;
+  o.tile_depth = kMaxTileDepth;
   SEMMAP_RETURN_IF_ERROR(r->F64(&o.resolution_m));
   SEMMAP_RETURN_IF_ERROR(r->U8(&out->fusion));
   SEMMAP_RETURN_IF_ERROR(r->U8(&out->layout));
@@ -88,6 +89,18 @@ Status ReadMapOptions(ByteReader* r, TopKWidth top_k_width, size_t max_schema_js
     SEMMAP_RETURN_IF_ERROR(r->F64(d));
   }
   return r->Str(&out->schema_json, max_schema_json);
+}
+
+void EncodeTileDepth(const MapOptions& o, ByteWriter* out) {
+  if (o.tile_depth != kMaxTileDepth) out->U8(static_cast<uint8_t>(o.tile_depth));
+}
+
+Status ReadTileDepth(ByteReader* r, bool present, EncodedMapOptions* out) {
+  if (!present) return Status::Ok();
+  uint8_t depth = 0;
+  SEMMAP_RETURN_IF_ERROR(r->U8(&depth));
+  out->options.tile_depth = depth;
+  return Status::Ok();
 }
 
 Status ResolveMapOptions(EncodedMapOptions* encoded, MapOptions* out) {

@@ -36,9 +36,18 @@ void EncodeMapOptions(const MapOptions& o, std::string_view schema_json, TopKWid
                       ByteWriter* out);
 
 /// Reads what EncodeMapOptions wrote. Fails only when the bytes end early or the schema JSON is
-/// longer than `max_schema_json`; nothing is checked beyond that.
+/// longer than `max_schema_json`; nothing is checked beyond that. Sets tile_depth to 16, the
+/// value of everything written before the field existed (ReadTileDepth reads the field).
 Status ReadMapOptions(ByteReader* r, TopKWidth top_k_width, size_t max_schema_json,
                       EncodedMapOptions* out);
+
+/// The optional last field of both formats: tile_depth as a u8, written only when it is not 16,
+/// so that a map of one tile per super-tile keeps the bytes (and the readability by older
+/// builds) of the files and records written before the field existed.
+void EncodeTileDepth(const MapOptions& o, ByteWriter* out);
+/// Reads the field where the format has bytes left for it (`present`); else leaves 16. The value
+/// is checked by ResolveMapOptions.
+Status ReadTileDepth(ByteReader* r, bool present, EncodedMapOptions* out);
 
 /// Checks the enum codes, parses the schema and runs MapOptions::Validate: DATA_LOSS (without
 /// a prefix naming the format; callers add one) unless all pass. Moves from `encoded`.

@@ -701,6 +701,13 @@ void BuildBlocks(const LabelInput& in, const std::vector<TileKey>& tiles,
     if (in.source != LabelSource::kNone) batch->observations.reserve(occupied_voxels * in.nc);
   }
   constexpr uint64_t kInBlock = 511;  // Morton bits of a voxel inside its block
+  // The super-tiles are sorted; inside one, a tile is an aligned cube, so its blocks are a run of
+  // Morton codes with the same prefix above the tile's 3 x tile_depth bits. Splitting there keeps
+  // the order (and so the label sums) of every tile depth the same.
+  const int tile_depth = in.options.tile_depth;
+  const int tile_shift = 3 * tile_depth;
+  uint32_t tile_rank = 0;
+  uint64_t tile_prefix = 0;
   size_t fi = 0, ei = 0;
   while (fi < refs.size() || ei < sorted.size()) {
     uint32_t rank;
@@ -715,9 +722,12 @@ void BuildBlocks(const LabelInput& in, const std::vector<TileKey>& tiles,
       rank = sorted[ei].rank;
       morton = sorted[ei].morton & ~kInBlock;
     }
-    if (batch->tiles.empty() || batch->tiles.back().tile != tiles[rank]) {
+    if (batch->tiles.empty() || rank != tile_rank || (morton >> tile_shift) != tile_prefix) {
       if (!batch->tiles.empty()) batch->tiles.back().end = batch->blocks.size();
-      batch->tiles.push_back(TileBatch{tiles[rank], batch->blocks.size(), 0});
+      tile_rank = rank;
+      tile_prefix = morton >> tile_shift;
+      const TileKey tile = TileOf(GlobalOf(tiles[rank], FromMorton(morton)), tile_depth);
+      batch->tiles.push_back(TileBatch{tile, batch->blocks.size(), 0});
     }
     BlockUpdate& u = batch->blocks.emplace_back();
     std::memset(&u, 0, sizeof(u));

@@ -15,13 +15,13 @@
 namespace semmap::internal {
 
 struct TileBatch {
-  TileKey tile;
+  TileKey tile;               // of the map's tile_depth
   size_t begin = 0, end = 0;  // its blocks in ScanBatch::blocks
 };
 
 struct ScanBatch {
-  std::vector<TileBatch> tiles;     // ascending TileKey
-  std::vector<BlockUpdate> blocks;  // per tile, ascending Morton code, one per block
+  std::vector<TileBatch> tiles;     // by super-tile in ascending TileKey, inside by Morton code
+  std::vector<BlockUpdate> blocks;  // per tile, ascending Morton code (in its super-tile)
   std::vector<float> observations;  // rows of num_classes, indexed by BlockUpdate::obs
 };
 

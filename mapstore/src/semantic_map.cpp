@@ -6,7 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
-#include <map>
+#include <unordered_map>
 
 #include "label_codec.h"
 #include "scan_batch.h"
@@ -29,13 +29,6 @@ LocalKey NodeKey(const LocalKey& min_corner, int depth) {
                   static_cast<uint16_t>(min_corner.z + half)};
 }
 
-LocalKey ChildMinCorner(const LocalKey& parent_min, int parent_depth, unsigned child) {
-  const uint16_t span = static_cast<uint16_t>(1u << (kTreeDepth - parent_depth - 1));
-  return LocalKey{static_cast<uint16_t>(parent_min.x + ((child & 1) ? span : 0)),
-                  static_cast<uint16_t>(parent_min.y + ((child & 2) ? span : 0)),
-                  static_cast<uint16_t>(parent_min.z + ((child & 4) ? span : 0))};
-}
-
 double Entropy(const std::vector<float>& p) {
   double h = 0;
   for (float v : p) {
@@ -45,20 +38,48 @@ double Entropy(const std::vector<float>& p) {
 }
 
 // The map for one payload layout.
+//
+// Tiles (tiles_) are cubes of 2^tile_depth voxels; each is a SemanticTile, a depth-16 OctoMap
+// tree in its super-tile's keys holding only its cube below a chain of single-child nodes. The
+// nodes of the map's octree at depth >= cube_depth_ (= 16 - tile_depth) are the tiles' own;
+// those above (upper_) are computed from the tiles' cube roots with the inner-node rules a single
+// OctoMap tree applies (SummarizeChildren, and pruning of 8 equal leaves), so every view through
+// Ref (queries, traversal, exports) sees one OctoMap tree per super-tile.
 template <class P>
 class MapImpl final : public SemanticMap {
  public:
   using Tile = SemanticTile<P>;
   using Node = typename Tile::Node;
 
-  explicit MapImpl(const MapOptions& o) : SemanticMap(o), codec_(o) {
+  explicit MapImpl(const MapOptions& o)
+      : SemanticMap(o), codec_(o), cube_depth_(kTreeDepth - o.tile_depth), upper_(cube_depth_) {
     ctx_.codec = &codec_;
     ctx_.inner_occupancy = o.inner_occupancy;
     ctx_.inner_labels = o.inner_labels;
     occ_thres_log_ = octomap::logodds(o.occupancy_threshold);
+    rows_.resize(static_cast<size_t>(codec_.num_classes()) * 9);
   }
 
  private:
+  // A node of the map's octree above tile level: its summary, whether it is a pruned leaf (its
+  // 8 children are equal leaves, as OctoMap prunes them) and which children exist.
+  struct UpperNode {
+    Node value;
+    bool leaf = false;
+    uint8_t mask = 0;
+  };
+
+  // A node of the map's octree as the views walk it: above tile level an UpperNode's value, at
+  // and below it a tile's node.
+  struct Ref {
+    const Node* node = nullptr;
+    const Tile* tile = nullptr;        // the tile owning `node` (depth >= cube_depth_)
+    const UpperNode* upper = nullptr;  // the node above tile level (depth < cube_depth_)
+    bool has_children = false;
+    int depth = 0;
+    GlobalKey corner;  // the node's first voxel
+  };
+
   StatusOr<IntegrationStats> DoIntegrate(const Scan& scan, const IntegrateOptions& o) override {
     IntegrationStats stats;
     ScanScratch::Lease scratch;
@@ -70,6 +91,7 @@ class MapImpl final : public SemanticMap {
       tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
     }
     ctx_.observations = nullptr;
+    RefreshUpper(stats.tiles_touched);
     return stats;
   }
 
@@ -79,34 +101,146 @@ class MapImpl final : public SemanticMap {
     return *it->second;
   }
 
-  const Node* Search(const Tile& tile, const LocalKey& key, int depth, int* found_depth,
-                     LocalKey* min_corner) const {
+  const Tile* FindTile(const TileKey& k) const {
+    auto it = tiles_.find(k);
+    return it == tiles_.end() || it->second->root_node() == nullptr ? nullptr : it->second.get();
+  }
+
+  // The root of a tile's cube: the end of the chain of single children above it.
+  const Node* CubeRoot(const Tile& tile) const {
     const Node* node = tile.root_node();
-    if (node == nullptr) return nullptr;
-    LocalKey corner{0, 0, 0};
-    int d = 0;
-    while (d < depth && tile.nodeHasChildren(node)) {
-      const int bit = kTreeDepth - 1 - d;
-      const unsigned child =
-          ((key.x >> bit) & 1u) | (((key.y >> bit) & 1u) << 1) | (((key.z >> bit) & 1u) << 2);
-      if (!tile.nodeChildExists(node, child)) return nullptr;
-      corner = ChildMinCorner(corner, d, child);
-      node = tile.getNodeChild(node, child);
-      ++d;
+    for (int d = 0; d < cube_depth_; ++d) {
+      unsigned c = 0;
+      while (!tile.nodeChildExists(node, c)) ++c;
+      node = tile.getNodeChild(node, c);
     }
-    *found_depth = d;
-    *min_corner = corner;
     return node;
   }
 
-  VoxelInfo Describe(const TileKey& tk, const Node* node, int depth, const LocalKey& corner) const {
+  Ref TileRef(const Tile& tile, const TileKey& tk) const {
+    Ref r;
+    r.node = CubeRoot(tile);
+    r.tile = &tile;
+    r.has_children = tile.nodeHasChildren(r.node);
+    r.depth = cube_depth_;
+    r.corner = NodeMinCorner(tk, cube_depth_);
+    return r;
+  }
+
+  // The root of super-tile `s`; false when it holds no data.
+  bool Root(const TileKey& s, Ref* out) const {
+    if (cube_depth_ == 0) {
+      const Tile* tile = FindTile(s);
+      if (tile == nullptr) return false;
+      *out = TileRef(*tile, s);
+      return true;
+    }
+    auto it = upper_[0].find(s);
+    if (it == upper_[0].end()) return false;
+    *out = UpperRef(it->second, 0, s);
+    return true;
+  }
+
+  Ref UpperRef(const UpperNode& u, int depth, const TileKey& index) const {
+    Ref r;
+    r.node = &u.value;
+    r.upper = &u;
+    r.has_children = !u.leaf;
+    r.depth = depth;
+    r.corner = NodeMinCorner(index, depth);
+    return r;
+  }
+
+  // Child `i` of `r` (which has children); false when absent. `r` is a copy: `out` may be it.
+  bool Child(const Ref r, unsigned i, Ref* out) const {
+    const int64_t half = int64_t{1} << (kTreeDepth - r.depth - 1);
+    const GlobalKey corner{r.corner.x + ((i & 1) ? half : 0), r.corner.y + ((i & 2) ? half : 0),
+                           r.corner.z + ((i & 4) ? half : 0)};
+    if (r.depth >= cube_depth_) {
+      if (!r.tile->nodeChildExists(r.node, i)) return false;
+      out->node = r.tile->getNodeChild(r.node, i);
+      out->tile = r.tile;
+      out->has_children = r.tile->nodeHasChildren(out->node);
+      out->depth = r.depth + 1;
+      out->corner = corner;
+      return true;
+    }
+    if (!(r.upper->mask & (1u << i))) return false;
+    const TileKey index = NodeIndexOf(corner, r.depth + 1);
+    if (r.depth + 1 == cube_depth_) {
+      *out = TileRef(*FindTile(index), index);
+    } else {
+      *out = UpperRef(upper_[r.depth + 1].at(index), r.depth + 1, index);
+    }
+    return true;
+  }
+
+  // The child index of voxel `g` under a node at `depth` (OctoMap's computeChildIdx).
+  static unsigned ChildIndex(const GlobalKey& g, int depth) {
+    const int bit = kTreeDepth - 1 - depth;
+    const int64_t x = g.x + kTileKeyOffset, y = g.y + kTileKeyOffset, z = g.z + kTileKeyOffset;
+    return static_cast<unsigned>(((x >> bit) & 1) | (((y >> bit) & 1) << 1) |
+                                 (((z >> bit) & 1) << 2));
+  }
+
+  // Recomputes the nodes above tile level over the tiles `changed` (after they changed or
+  // appeared), level by level up to the super-tiles' roots.
+  void RefreshUpper(const std::vector<TileKey>& changed) {
+    if (cube_depth_ == 0 || changed.empty()) return;
+    std::vector<TileKey> level(changed), parents;
+    const Node* children[8];
+    for (int d = cube_depth_ - 1; d >= 0; --d) {
+      parents.clear();
+      for (const TileKey& c : level) parents.push_back(TileKey{c.x >> 1, c.y >> 1, c.z >> 1});
+      std::sort(parents.begin(), parents.end());
+      parents.erase(std::unique(parents.begin(), parents.end()), parents.end());
+      for (const TileKey& p : parents) {
+        uint8_t mask = 0;
+        bool all_leaves = true;
+        for (unsigned i = 0; i < 8; ++i) {
+          const TileKey c{2 * p.x + static_cast<int32_t>(i & 1),
+                          2 * p.y + static_cast<int32_t>((i >> 1) & 1),
+                          2 * p.z + static_cast<int32_t>((i >> 2) & 1)};
+          children[i] = nullptr;
+          if (d + 1 == cube_depth_) {
+            if (const Tile* tile = FindTile(c)) {
+              children[i] = CubeRoot(*tile);
+              all_leaves &= !tile->nodeHasChildren(children[i]);
+            }
+          } else if (auto it = upper_[d + 1].find(c); it != upper_[d + 1].end()) {
+            children[i] = &it->second.value;
+            all_leaves &= it->second.leaf;
+          }
+          if (children[i] != nullptr) mask |= static_cast<uint8_t>(1u << i);
+        }
+        if (mask == 0) {
+          upper_[d].erase(p);
+          continue;
+        }
+        UpperNode& u = upper_[d][p];
+        u.mask = mask;
+        // OctoMap's isNodeCollapsible: 8 children, all leaves, all equal.
+        u.leaf = mask == 0xFF && all_leaves;
+        for (unsigned i = 1; u.leaf && i < 8; ++i) u.leaf = *children[i] == *children[0];
+        if (u.leaf) {
+          u.value.copyData(*children[0]);
+        } else {
+          SummarizeChildren(children, true, ctx_, rows_.data(), &u.value);
+        }
+      }
+      level.swap(parents);
+    }
+  }
+
+  VoxelInfo Describe(const Ref& r) const {
+    const Node* node = r.node;
     VoxelInfo info;
     info.log_odds = node->getLogOdds();
     info.occupancy = octomap::probability(info.log_odds);
     info.state = info.log_odds >= occ_thres_log_ ? VoxelState::kOccupied : VoxelState::kFree;
-    info.depth = depth;
-    const int64_t span = int64_t{1} << (kTreeDepth - depth);
-    const GlobalKey g = GlobalOf(tk, corner);
+    info.depth = r.depth;
+    const int64_t span = int64_t{1} << (kTreeDepth - r.depth);
+    const GlobalKey& g = r.corner;
     const double res = resolution();
     info.size_m = static_cast<double>(span) * res;
     info.center_m = Eigen::Vector3d((g.x + span * 0.5) * res, (g.y + span * 0.5) * res,
@@ -125,8 +259,6 @@ class MapImpl final : public SemanticMap {
   }
 
   StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const override {
-    const TileKey tk = TileOf(key);
-    auto it = tiles_.find(tk);
     VoxelInfo unknown;
     const double res = resolution();
     unknown.depth = depth;
@@ -136,12 +268,27 @@ class MapImpl final : public SemanticMap {
     unknown.center_m =
         Eigen::Vector3d((floor_to(key.x) + span * 0.5) * res, (floor_to(key.y) + span * 0.5) * res,
                         (floor_to(key.z) + span * 0.5) * res);
-    if (it == tiles_.end()) return unknown;
-    int found = 0;
-    LocalKey corner;
-    const Node* node = Search(*it->second, LocalOf(key, tk), depth, &found, &corner);
-    if (node == nullptr) return unknown;
-    return Describe(tk, node, found, corner);
+    Ref r;
+    if (depth >= cube_depth_) {
+      // The common case: straight to the voxel's tile. A leaf at its cube's root may be part of
+      // a node pruned above tile level, which then answers.
+      const TileKey tk = TileOf(key, options().tile_depth);
+      const Tile* tile = FindTile(tk);
+      if (tile == nullptr) return unknown;
+      r = TileRef(*tile, tk);
+      if (!r.has_children && cube_depth_ > 0) {
+        Ref top;
+        bool found = Root(TileOf(key), &top);
+        while (found && top.has_children) found = Child(top, ChildIndex(key, top.depth), &top);
+        return Describe(top);
+      }
+    } else if (!Root(TileOf(key), &r)) {
+      return unknown;
+    }
+    while (r.depth < depth && r.has_children) {
+      if (!Child(r, ChildIndex(key, r.depth), &r)) return unknown;
+    }
+    return Describe(r);
   }
 
   Status DoForEachVoxel(const BoxQuery& q,
@@ -152,36 +299,36 @@ class MapImpl final : public SemanticMap {
     const GlobalKey gmax{CoordToIndex(q.max_m.x(), inv), CoordToIndex(q.max_m.y(), inv),
                          CoordToIndex(q.max_m.z(), inv)};
     const TileKey tmin = TileOf(gmin), tmax = TileOf(gmax);
-    for (const auto& [tk, tile] : tiles_) {
-      if (tk.x < tmin.x || tk.x > tmax.x || tk.y < tmin.y || tk.y > tmax.y || tk.z < tmin.z ||
-          tk.z > tmax.z) {
+    for (const TileKey& sk : DoSuperTiles()) {
+      if (sk.x < tmin.x || sk.x > tmax.x || sk.y < tmin.y || sk.y > tmax.y || sk.z < tmin.z ||
+          sk.z > tmax.z) {
         continue;
       }
-      if (tile->root_node() == nullptr) continue;
+      Ref root;
+      if (!Root(sk, &root)) continue;
       bool go_on = true;
-      VisitBox(*tile, tk, tile->root_node(), 0, LocalKey{0, 0, 0}, gmin, gmax, q, fn, &go_on);
+      VisitBox(root, gmin, gmax, q, fn, &go_on);
       if (!go_on) break;
     }
     return Status::Ok();
   }
 
-  void VisitBox(const Tile& tile, const TileKey& tk, const Node* node, int depth,
-                const LocalKey& corner, const GlobalKey& gmin, const GlobalKey& gmax,
-                const BoxQuery& q, const std::function<bool(const VoxelInfo&)>& fn,
-                bool* go_on) const {
-    const int64_t span = int64_t{1} << (kTreeDepth - depth);
-    const GlobalKey g = GlobalOf(tk, corner);
+  void VisitBox(const Ref& r, const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
+                const std::function<bool(const VoxelInfo&)>& fn, bool* go_on) const {
+    const int64_t span = int64_t{1} << (kTreeDepth - r.depth);
+    const GlobalKey& g = r.corner;
     if (g.x > gmax.x || g.x + span - 1 < gmin.x || g.y > gmax.y || g.y + span - 1 < gmin.y ||
         g.z > gmax.z || g.z + span - 1 < gmin.z) {
       return;
     }
-    if (depth == q.depth || !tile.nodeHasChildren(node)) {
+    const Node* node = r.node;
+    if (r.depth == q.depth || !r.has_children) {
       const bool occupied = node->getLogOdds() >= occ_thres_log_;
       if (occupied ? !q.want_occupied : !q.want_free) return;
       if (q.class_id >= 0 || q.min_class_prob > 0) {
         if (node->payload.empty()) return;
       }
-      VoxelInfo info = Describe(tk, node, depth, corner);
+      VoxelInfo info = Describe(r);
       if (q.class_id >= 0) {
         if (q.class_id >= static_cast<int>(info.probs.size()) ||
             info.probs[q.class_id] < q.min_class_prob || info.probs[q.class_id] <= 0) {
@@ -193,61 +340,84 @@ class MapImpl final : public SemanticMap {
       if (!fn(info)) *go_on = false;
       return;
     }
-    for (unsigned c = 0; c < 8 && *go_on; ++c) {
-      if (!tile.nodeChildExists(node, c)) continue;
-      VisitBox(tile, tk, tile.getNodeChild(node, c), depth + 1, ChildMinCorner(corner, depth, c),
-               gmin, gmax, q, fn, go_on);
+    Ref c;
+    for (unsigned i = 0; i < 8 && *go_on; ++i) {
+      if (Child(r, i, &c)) VisitBox(c, gmin, gmax, q, fn, go_on);
     }
   }
 
   std::vector<TileKey> DoTiles() const override {
     std::vector<TileKey> out;
+    out.reserve(tiles_.size());
     for (const auto& [k, t] : tiles_) {
       if (t->root_node() != nullptr) out.push_back(k);
     }
+    std::sort(out.begin(), out.end());
     return out;
   }
 
+  std::vector<TileKey> DoSuperTiles() const override {
+    if (cube_depth_ == 0) return DoTiles();
+    std::vector<TileKey> out;
+    out.reserve(upper_[0].size());
+    for (const auto& [k, u] : upper_[0]) out.push_back(k);
+    std::sort(out.begin(), out.end());
+    return out;
+  }
+
+  // Pre-order over one tile's own tree (its chain included): what its bytes hold.
   template <class Fn>
-  void Preorder(const Tile& tile, const Node* node, int depth, const LocalKey& corner,
-                Fn&& fn) const {
+  void Preorder(const Tile& tile, const Node* node, int depth, Fn&& fn) const {
     uint8_t mask = 0;
     if (tile.nodeHasChildren(node)) {
       for (unsigned c = 0; c < 8; ++c) {
         if (tile.nodeChildExists(node, c)) mask |= static_cast<uint8_t>(1u << c);
       }
     }
-    fn(node, depth, corner, mask);
+    fn(node, depth, mask);
     for (unsigned c = 0; c < 8; ++c) {
-      if (mask & (1u << c)) {
-        Preorder(tile, tile.getNodeChild(node, c), depth + 1, ChildMinCorner(corner, depth, c), fn);
-      }
+      if (mask & (1u << c)) Preorder(tile, tile.getNodeChild(node, c), depth + 1, fn);
     }
   }
 
-  Status DoTraverseTile(const TileKey& tk,
+  // Pre-order over the map's octree below `r`: fn(ref, child mask).
+  template <class Fn>
+  void PreorderMerged(const Ref& r, Fn&& fn) const {
+    Ref children[8];
+    uint8_t mask = 0;
+    if (r.has_children) {
+      for (unsigned c = 0; c < 8; ++c) {
+        if (Child(r, c, &children[c])) mask |= static_cast<uint8_t>(1u << c);
+      }
+    }
+    fn(r, mask);
+    for (unsigned c = 0; c < 8; ++c) {
+      if (mask & (1u << c)) PreorderMerged(children[c], fn);
+    }
+  }
+
+  Status DoTraverseTile(const TileKey& sk,
                         const std::function<void(const TileNodeView&)>& fn) const override {
-    auto it = tiles_.find(tk);
-    if (it == tiles_.end() || it->second->root_node() == nullptr) {
-      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
-                              ", " + std::to_string(tk.z) + ") in the map");
+    Ref root;
+    if (!Root(sk, &root)) {
+      return Status::NotFound("no super-tile (" + std::to_string(sk.x) + ", " +
+                              std::to_string(sk.y) + ", " + std::to_string(sk.z) + ") in the map");
     }
     const int n = codec_.num_classes();
     std::vector<float> values(n), probs(n);
-    Preorder(*it->second, it->second->root_node(), 0, LocalKey{0, 0, 0},
-             [&](const Node* node, int depth, const LocalKey& corner, uint8_t mask) {
-               TileNodeView v;
-               v.depth = depth;
-               v.key = NodeKey(corner, depth);
-               v.child_mask = mask;
-               v.log_odds = node->getLogOdds();
-               if (!node->payload.empty()) {
-                 node->payload.Decode(codec_, values.data());
-                 codec_.ToProbs(values.data(), probs.data());
-                 v.probs = probs.data();
-               }
-               fn(v);
-             });
+    PreorderMerged(root, [&](const Ref& r, uint8_t mask) {
+      TileNodeView v;
+      v.depth = r.depth;
+      v.key = NodeKey(LocalOf(r.corner, sk), r.depth);
+      v.child_mask = mask;
+      v.log_odds = r.node->getLogOdds();
+      if (!r.node->payload.empty()) {
+        r.node->payload.Decode(codec_, values.data());
+        codec_.ToProbs(values.data(), probs.data());
+        v.probs = probs.data();
+      }
+      fn(v);
+    });
     return Status::Ok();
   }
 
@@ -261,20 +431,19 @@ class MapImpl final : public SemanticMap {
   }
 
   StatusOr<std::string> DoTileData(const TileKey& tk) const override {
-    auto it = tiles_.find(tk);
-    if (it == tiles_.end() || it->second->root_node() == nullptr) {
+    const Tile* found = FindTile(tk);
+    if (found == nullptr) {
       return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
                               ", " + std::to_string(tk.z) + ") in the map");
     }
-    const Tile& tile = *it->second;
+    const Tile& tile = *found;
     ByteWriter w;
     WriteHeader(&w, tile.size());
-    Preorder(tile, tile.root_node(), 0, LocalKey{0, 0, 0},
-             [&](const Node* node, int, const LocalKey&, uint8_t mask) {
-               w.U8(mask);
-               w.F32(node->getLogOdds());
-               WritePayload(node->payload, &w);
-             });
+    Preorder(tile, tile.root_node(), 0, [&](const Node* node, int, uint8_t mask) {
+      w.U8(mask);
+      w.F32(node->getLogOdds());
+      WritePayload(node->payload, &w);
+    });
     return std::move(w).Take();
   }
 
@@ -317,20 +486,27 @@ class MapImpl final : public SemanticMap {
     return r->U16(&p->rest);
   }
 
-  Status ReadNode(ByteReader* r, Tile* tile, Node* node, int depth, uint64_t* count) const {
+  // `cube` is the first voxel of the tile's cube (super-tile keys): above it, every node has
+  // exactly the one child towards it.
+  Status ReadNode(ByteReader* r, Tile* tile, Node* node, int depth, const GlobalKey& cube,
+                  uint64_t* count) const {
     uint8_t mask = 0;
     float l;
     SEMMAP_RETURN_IF_ERROR(r->U8(&mask));
     SEMMAP_RETURN_IF_ERROR(r->F32(&l));
     if (!std::isfinite(l)) return r->Corrupt("log-odds is not finite");
     if (depth == kTreeDepth && mask != 0) return r->Corrupt("a leaf at depth 16 has children");
+    if (depth < cube_depth_ && mask != (1u << ChildIndex(cube, depth))) {
+      return r->Corrupt("node at depth " + std::to_string(depth) + " has children outside the " +
+                        "tile's cube (tile_depth " + std::to_string(options().tile_depth) + ")");
+    }
     node->setLogOdds(l);
     SEMMAP_RETURN_IF_ERROR(ReadPayload(r, &node->payload));
     ++*count;
     for (unsigned c = 0; c < 8; ++c) {
       if (!(mask & (1u << c))) continue;
       Node* child = tile->CreateChild(node, c);
-      SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, child, depth + 1, count));
+      SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, child, depth + 1, cube, count));
     }
     return Status::Ok();
   }
@@ -360,23 +536,26 @@ class MapImpl final : public SemanticMap {
     auto tile = std::make_unique<Tile>(options());
     Node* root = tile->CreateRoot();
     uint64_t count = 0;
-    SEMMAP_RETURN_IF_ERROR(ReadNode(&r, tile.get(), root, 0, &count));
+    SEMMAP_RETURN_IF_ERROR(
+        ReadNode(&r, tile.get(), root, 0, NodeMinCorner(tk, cube_depth_), &count));
     if (count != nodes) return r.Corrupt("node count does not match the header");
     if (!r.AtEnd()) return r.Corrupt("trailing bytes after the tree");
     tiles_[tk] = std::move(tile);
+    RefreshUpper({tk});
     return Status::Ok();
   }
 
+  // The map's octree as one OctoMap tree per super-tile would count it.
   MemoryUsage DoMemory() const override {
     MemoryUsage m;
-    for (const auto& [k, tile] : tiles_) {
-      if (tile->root_node() == nullptr) continue;
+    for (const TileKey& sk : DoSuperTiles()) {
+      Ref root;
+      if (!Root(sk, &root)) continue;
       size_t inner = 0, leaves = 0, heap = 0;
-      Preorder(*tile, tile->root_node(), 0, LocalKey{0, 0, 0},
-               [&](const Node* node, int, const LocalKey&, uint8_t mask) {
-                 (mask ? inner : leaves)++;
-                 heap += node->payload.HeapBytes();
-               });
+      PreorderMerged(root, [&](const Ref& r, uint8_t mask) {
+        (mask ? inner : leaves)++;
+        heap += r.node->payload.HeapBytes();
+      });
       m.num_nodes += inner + leaves;
       m.num_leaves += leaves;
       // OctoMap's own accounting: every node, plus an array of 8 child pointers per inner node.
@@ -385,12 +564,19 @@ class MapImpl final : public SemanticMap {
     return m;
   }
 
-  void DoClear() override { tiles_.clear(); }
+  void DoClear() override {
+    tiles_.clear();
+    for (auto& level : upper_) level.clear();
+  }
 
   LabelCodec codec_;
   TileContext ctx_;
   float occ_thres_log_;
-  std::map<TileKey, std::unique_ptr<Tile>> tiles_;
+  const int cube_depth_;  // octree depth of a tile's cube: 16 - tile_depth
+  std::unordered_map<TileKey, std::unique_ptr<Tile>, TileKeyHash> tiles_;
+  // Per depth 0..cube_depth_ - 1, the nodes above tile level by node index (keys.h).
+  std::vector<std::unordered_map<TileKey, UpperNode, TileKeyHash>> upper_;
+  std::vector<float> rows_;  // RefreshUpper's label rows
 };
 
 }  // namespace
@@ -475,6 +661,7 @@ Status SemanticMap::ForEachVoxel(const BoxQuery& q,
 
 std::vector<TileKey> SemanticMap::Tiles() const { return DoTiles(); }
 size_t SemanticMap::NumTiles() const { return DoTiles().size(); }
+std::vector<TileKey> SemanticMap::SuperTiles() const { return DoSuperTiles(); }
 
 Status SemanticMap::TraverseTile(const TileKey& tile,
                                  const std::function<void(const TileNodeView&)>& fn) const {
@@ -492,13 +679,46 @@ Status SemanticMap::SetTileData(const TileKey& tile, const std::string& bytes) {
 MemoryUsage SemanticMap::Memory() const { return DoMemory(); }
 void SemanticMap::Clear() { DoClear(); }
 
+namespace {
+
+// A super-tile's octree as bytes, node by node (TraverseTile's view), for comparing maps.
+std::string OctreeBytes(const SemanticMap& map, const TileKey& super_tile) {
+  ByteWriter w;
+  const size_t n = map.schema().size();
+  (void)map.TraverseTile(super_tile, [&](const TileNodeView& v) {
+    w.U8(static_cast<uint8_t>(v.depth));
+    w.U16(v.key.x);
+    w.U16(v.key.y);
+    w.U16(v.key.z);
+    w.U8(v.child_mask);
+    w.F32(v.log_odds);
+    w.U8(v.probs != nullptr ? 1 : 0);
+    if (v.probs != nullptr) {
+      for (size_t i = 0; i < n; ++i) w.F32(v.probs[i]);
+    }
+  });
+  return std::move(w).Take();
+}
+
+}  // namespace
+
 bool SemanticMap::SameContent(const SemanticMap& other) const {
-  const auto tiles = Tiles();
-  if (tiles != other.Tiles()) return false;
-  for (const TileKey& t : tiles) {
-    auto a = TileData(t);
-    auto b = other.TileData(t);
-    if (!a.ok() || !b.ok() || *a != *b) return false;
+  if (tile_depth() == other.tile_depth()) {
+    // The same tiling: the tiles' bytes are equal exactly when their octrees are.
+    const auto tiles = Tiles();
+    if (tiles != other.Tiles()) return false;
+    for (const TileKey& t : tiles) {
+      auto a = TileData(t);
+      auto b = other.TileData(t);
+      if (!a.ok() || !b.ok() || *a != *b) return false;
+    }
+    return true;
+  }
+  if (schema().size() != other.schema().size()) return false;
+  const auto supers = SuperTiles();
+  if (supers != other.SuperTiles()) return false;
+  for (const TileKey& t : supers) {
+    if (OctreeBytes(*this, t) != OctreeBytes(other, t)) return false;
   }
   return true;
 }

@@ -195,8 +195,10 @@ class CellPool {
   struct FreeCell {
     FreeCell* next;
   };
-  // Slabs double from 64 KiB to SlabCache's 2 MiB, so that a small tile stays small.
-  static constexpr size_t kFirstSlab = size_t{64} << 10, kLastSlab = SlabCache::kSlabBytes;
+  // Slabs start at 4 KiB and grow by half of what the pool holds, up to SlabCache's 2 MiB: a map
+  // of small tiles has thousands of pools, and a tile's unused tail stays under a third of its
+  // pool (doubling left up to half of it unused).
+  static constexpr size_t kFirstSlab = size_t{4} << 10, kLastSlab = SlabCache::kSlabBytes;
   void Grow() {
     const size_t bytes = slab_bytes_;
     slabs_.reserve(slabs_.size() + 1);  // so that a slab is never allocated and then lost
@@ -206,17 +208,57 @@ class CellPool {
     slabs_.emplace_back(slab, bytes);
     next_ = static_cast<char*>(slab);
     end_ = next_ + bytes / kCellBytes * kCellBytes;
-    slab_bytes_ = std::min(bytes * 2, kLastSlab);
+    total_bytes_ += bytes;
+    slab_bytes_ =
+        std::min(kLastSlab, std::max(kFirstSlab, total_bytes_ / 2 / kFirstSlab * kFirstSlab));
   }
 
   char* next_ = nullptr;
   char* end_ = nullptr;
   FreeCell* free_ = nullptr;
   size_t slab_bytes_ = kFirstSlab;
+  size_t total_bytes_ = 0;
   std::vector<std::pair<void*, size_t>> slabs_;  // slab, bytes
 };
 
-/// One tile: a depth-16 OctoMap octree in local keys.
+/// The inner-node rules over `children` (nullptr: absent): `node`'s occupancy (OctoMap's
+/// updateInnerOccupancy, max or mean of the children), and its label summary (the map's inner
+/// label rule) if `labels`. `rows` holds 9 rows of num_classes floats. The one definition for a
+/// tile's inner nodes and for the nodes above tile level (semantic_map.cpp), so that both are
+/// what a single OctoMap tree would hold.
+template <class Node>
+void SummarizeChildren(const Node* const* children, bool labels, const TileContext& ctx,
+                       float* rows, Node* node) {
+  const int n = ctx.codec->num_classes();
+  int labelled = 0;
+  double max_l = -1e30, sum_l = 0;
+  int count = 0;
+  for (unsigned i = 0; i < 8; ++i) {
+    const Node* c = children[i];
+    if (c == nullptr) continue;
+    const float l = c->getLogOdds();
+    max_l = std::max<double>(max_l, l);
+    sum_l += l;
+    ++count;
+    if (labels && !c->payload.empty()) c->payload.Decode(*ctx.codec, rows + n * labelled++);
+  }
+  if (count > 0) {
+    node->setLogOdds(static_cast<float>(
+        ctx.inner_occupancy == InnerOccupancyRule::kMax ? max_l : sum_l / count));
+  }
+  if (!labels) return;
+  if (labelled == 0) {
+    node->payload.clear();
+  } else {
+    float* out = rows + 8 * n;
+    ctx.codec->Summarize(rows, labelled, ctx.inner_labels, out);
+    node->payload.Encode(*ctx.codec, out);
+  }
+}
+
+/// One tile: a depth-16 OctoMap octree in the local keys of its super-tile. A tile of
+/// tile_depth < 16 holds only its cube: the nodes above the cube's root are a chain of single
+/// children (the map computes the real nodes above tile level across tiles).
 ///
 /// The tile allocates its nodes and child arrays from its own pools, so it hides the OctoMap tree
 /// it derives from (protected inheritance): OctoMap's own mutators (createNodeChild, expandNode,
@@ -234,6 +276,10 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
     this->setClampingThresMin(o.clamp_min);
     this->setClampingThresMax(o.clamp_max);
     this->setOccupancyThres(o.occupancy_threshold);
+    // OctoMap gives every tree a ray buffer of 100,000 keys (600 KB) for its own ray casting,
+    // which a tile never does (scan_batch.cpp casts the rays): a map of thousands of small tiles
+    // would hold a buffer per tile.
+    std::vector<octomap::KeyRay>().swap(this->keyrays);
   }
   SemanticTile(const SemanticTile&) = delete;
   SemanticTile& operator=(const SemanticTile&) = delete;
@@ -547,34 +593,10 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
 
   // Recomputes `node`'s occupancy from its children, and its label summary if `labels`.
   void Summarize(Node* node, bool labels) {
-    const TileContext& ctx = *ctx_;
-    const int n = ctx.codec->num_classes();
-    float* rows = scratch_.data();
-    int labelled = 0;
-    double max_l = -1e30, sum_l = 0;
-    int count = 0;
     auto* const* children = node->child_array();
-    for (unsigned i = 0; i < 8; ++i) {
-      if (children[i] == nullptr) continue;
-      const Node* c = static_cast<const Node*>(children[i]);
-      const float l = c->getLogOdds();
-      max_l = std::max<double>(max_l, l);
-      sum_l += l;
-      ++count;
-      if (labels && !c->payload.empty()) c->payload.Decode(*ctx.codec, rows + n * labelled++);
-    }
-    if (count > 0) {
-      node->setLogOdds(static_cast<float>(
-          ctx.inner_occupancy == InnerOccupancyRule::kMax ? max_l : sum_l / count));
-    }
-    if (!labels) return;
-    if (labelled == 0) {
-      node->payload.clear();
-    } else {
-      float* out = rows + 8 * n;
-      ctx.codec->Summarize(rows, labelled, ctx.inner_labels, out);
-      node->payload.Encode(*ctx.codec, out);
-    }
+    const Node* c[8];
+    for (unsigned i = 0; i < 8; ++i) c[i] = static_cast<const Node*>(children[i]);
+    SummarizeChildren(c, labels, *ctx_, scratch_.data(), node);
   }
 
   static_assert(alignof(Node) <= alignof(void*));

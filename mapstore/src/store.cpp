@@ -515,6 +515,7 @@ StatusOr<ScanState> DecodeScanStateRecord(std::string_view bytes) {
 std::string EncodeMapRecord(const StoredMapInfo& info) {
   ByteWriter options;
   EncodeMapOptions(info.options, info.options.schema.ToJson(), TopKWidth::kI32, &options);
+  internal::EncodeTileDepth(info.options, &options);
   RecordWriter w(kMapRecordType, 4 + info.name.size() + 16 + options.size());
   w.Str(info.name);
   w.U64(static_cast<uint64_t>(info.created_unix_ms));
@@ -534,6 +535,7 @@ StatusOr<StoredMapInfo> DecodeMapRecord(std::string_view bytes) {
   SEMMAP_RETURN_IF_ERROR(r.U64(&info.generation));
   EncodedMapOptions encoded;
   SEMMAP_RETURN_IF_ERROR(ReadMapOptions(&r, TopKWidth::kI32, kMaxStoreRecordBytes, &encoded));
+  SEMMAP_RETURN_IF_ERROR(internal::ReadTileDepth(&r, !r.AtEnd(), &encoded));
   SEMMAP_RETURN_IF_ERROR(ExpectEnd(r, kMapRecordType));
   SEMMAP_RETURN_IF_ERROR(ResolveMapOptions(&encoded, &info.options).WithContext("map record"));
   Status name_ok = ValidateMapName(info.name);

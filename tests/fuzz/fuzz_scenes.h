@@ -41,6 +41,10 @@ inline Scan GroundScene(int n, uint32_t seed) {
 inline MapOptions TileMapOptions(int which) {
   MapOptions o;
   o.resolution_m = 0.2;
+  // One tile per super-tile: the fuzzers load tile bytes under a fixed key, and a small tile's
+  // tree (a chain towards its own cube) loads under its own key only (SemanticMapTest covers
+  // that check).
+  o.tile_depth = kMaxTileDepth;
   switch (which) {
     case 1:
       o.schema = *LabelSchema::Builtin("semantickitti");

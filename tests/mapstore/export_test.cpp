@@ -371,7 +371,7 @@ size_t CheckBtFiles(const SemanticMap& map, const ExportResult& r) {
 TEST(ExportTest, BtReadsBackWithLibOctomapLeafForLeafAndStatesItsOrigin) {
   TempDir dir;
   auto map = OneTileMap();
-  ASSERT_EQ(map->Tiles(), (std::vector<TileKey>{TileKey{0, 0, 0}}));
+  ASSERT_EQ(map->SuperTiles(), (std::vector<TileKey>{TileKey{0, 0, 0}}));
   auto r = ExportMap(*map, ExportFormat::kBt, dir.File("m.bt"));
   ASSERT_TRUE(r.ok()) << r.status().ToString();
   EXPECT_EQ(r->files, std::vector<std::string>{dir.File("m.bt")});
@@ -394,7 +394,7 @@ TEST(ExportTest, SingleTileAwayFromTheOriginWritesItsWorldOrigin) {
   TempDir dir;
   // x = 10 km: global index ~100000, which is tile 2 (tiles span 65536 voxels, centred on 0).
   auto map = OneTileMap(Eigen::Vector3d(10000.0, 0, 0));
-  ASSERT_EQ(map->Tiles(), (std::vector<TileKey>{TileKey{2, 0, 0}}));
+  ASSERT_EQ(map->SuperTiles(), (std::vector<TileKey>{TileKey{2, 0, 0}}));
   auto r = ExportMap(*map, ExportFormat::kBt, dir.File("far.bt"));
   ASSERT_TRUE(r.ok()) << r.status().ToString();
   ASSERT_EQ(r->origins.size(), 1u);
@@ -411,7 +411,7 @@ TEST(ExportTest, SingleTileAwayFromTheOriginWritesItsWorldOrigin) {
 TEST(ExportTest, MultiTileExportWritesOneFilePerTileWithOriginsAndClipsNothing) {
   TempDir dir;
   auto map = MultiTileMap();
-  const std::vector<TileKey> tiles = map->Tiles();
+  const std::vector<TileKey> tiles = map->SuperTiles();
   ASSERT_GE(tiles.size(), 3u);
   auto r = ExportMap(*map, ExportFormat::kBt, dir.File("world.bt"));
   ASSERT_TRUE(r.ok()) << r.status().ToString();
@@ -499,7 +499,7 @@ TEST(ExportTest, MultiTileColorOtWritesOneReadableFilePerTile) {
   auto map = MultiTileMap();
   auto r = ExportMap(*map, ExportFormat::kColorOt, dir.File("w.ot"));
   ASSERT_TRUE(r.ok()) << r.status().ToString();
-  ASSERT_EQ(r->files.size(), map->NumTiles());
+  ASSERT_EQ(r->files.size(), map->SuperTiles().size());
   size_t leaves = 0;
   for (size_t i = 0; i < r->files.size(); ++i) {
     std::unique_ptr<octomap::AbstractOcTree> tree(octomap::AbstractOcTree::read(r->files[i]));
@@ -679,7 +679,7 @@ TEST(ExportTest, ExportNeverChangesTheMap) {
 
 TEST(ExportTest, SidecarIsWrittenLastSoAFailedExportHasNone) {
   auto map = MultiTileMap();
-  const size_t n = map->NumTiles();
+  const size_t n = map->SuperTiles().size();
   for (size_t fail_at = 1; fail_at <= n + 1; ++fail_at) {
     MemFileEnv env;
     env.FailNthWrite(static_cast<int>(fail_at));

@@ -136,6 +136,7 @@ void ExpectSameOptions(const MapOptions& a, const MapOptions& b) {
   EXPECT_EQ(a.max_range_m, b.max_range_m);
   EXPECT_EQ(a.hard_label_confidence, b.hard_label_confidence);
   EXPECT_EQ(a.label_min_prob, b.label_min_prob);
+  EXPECT_EQ(a.tile_depth, b.tile_depth);
 }
 
 // --- The documented byte layout, re-implemented independently (docs/formats.md) -------------
@@ -224,6 +225,37 @@ TEST(MapFileTest, RoundTripPreservesContentForEveryLayoutAndFusionRule) {
       }
     }
   }
+}
+
+TEST(MapFileTest, TileDepthRoundTripsAndFilesWithoutItReadAsOneTilePerSuperTile) {
+  MapOptions o = Options(PayloadLayout::kTopK, 4, FusionRule::kBayesian);
+  std::string bytes_of[17];
+  for (int tile_depth : {16, 8, 4}) {
+    SCOPED_TRACE(tile_depth);
+    o.tile_depth = tile_depth;
+    auto map = NewMap(o);
+    Integrate(map.get(), RandomScan(11, Eigen::Vector3d(0, 0, 0), 600));
+    auto bytes = EncodeMapFile(*map);
+    ASSERT_TRUE(bytes.ok());
+    bytes_of[tile_depth] = *bytes;
+    auto loaded = DecodeMapFile(*bytes);
+    ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+    EXPECT_EQ((*loaded)->options().tile_depth, tile_depth);
+    EXPECT_EQ((*loaded)->Tiles(), map->Tiles());
+    EXPECT_TRUE((*loaded)->SameContent(*map));
+  }
+  // tile_depth 16 writes no field: the header of a file from before the field, which reads as 16.
+  // Any other value is one u8 after the creator.
+  EXPECT_EQ(GetU32(bytes_of[8], 16), GetU32(bytes_of[16], 16) + 1);
+  EXPECT_EQ(bytes_of[8][HeaderEnd(bytes_of[8]) - 1], 8);
+  // A value outside 4..16 in a file is DATA_LOSS naming the field.
+  std::string bad = bytes_of[8];
+  bad[HeaderEnd(bad) - 1] = 3;
+  FixHeaderCrc(&bad);
+  auto refused = DecodeMapFile(bad, "test");
+  EXPECT_EQ(refused.status().code(), StatusCode::kDataLoss);
+  EXPECT_NE(refused.status().message().find("tile_depth"), std::string::npos)
+      << refused.status().ToString();
 }
 
 TEST(MapFileTest, MultiTileMapWithPointsFiveHundredKilometresApartRoundTrips) {

@@ -36,7 +36,8 @@ TEST(MapOptionsTest, EveryFieldButTheSchemaIsDeclaredOnce) {
                                            &o.occupancy_threshold,
                                            &o.max_range_m,
                                            &o.hard_label_confidence,
-                                           &o.label_min_prob};
+                                           &o.label_min_prob,
+                                           &o.tile_depth};
   for (const void* f : fields) EXPECT_EQ(declared.count(f), 1u);
   EXPECT_EQ(declared.size(), fields.size());
   EXPECT_EQ(declared.count(&o.schema), 0u);

@@ -1,5 +1,7 @@
 // The semantic map on real data: agreement with OctoMap on a KITTI frame, UTM-sized coordinates
 // on the ISPRS tiles. Skips when the shared data folder is absent.
+#include <memory>
+#include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -48,18 +50,48 @@ MapOptions KittiOptions() {
   return o;
 }
 
+// With small tiles (the default, 25.6 m) and with one tile per super-tile.
 TEST(RealDataMapTest, KittiFrameWithoutLabelsIsOctoMapsTreeExactly) {
   SEMMAP_REQUIRE_DATA(kFrame20);
   Scan scan = ReadKittiFrame(kFrame20);
   scan.raw_labels.clear();
   octomap::OcTree ref = OctoMapOf(scan, 0.1, 30.0);
-  auto map = SemanticMap::Create(KittiOptions());
-  ASSERT_TRUE(map.ok());
-  ASSERT_TRUE((*map)->Integrate(scan).ok());
-  auto tree = (*map)->TileToOcTree(TileKey{0, 0, 0});
-  ASSERT_TRUE(tree.ok());
-  EXPECT_EQ((*tree)->size(), ref.size());
-  EXPECT_TRUE(**tree == ref) << "same structure and log-odds, node for node";
+  for (int tile_depth : {8, 16}) {
+    SCOPED_TRACE("tile_depth " + std::to_string(tile_depth));
+    MapOptions o = KittiOptions();
+    o.tile_depth = tile_depth;
+    auto map = SemanticMap::Create(o);
+    ASSERT_TRUE(map.ok());
+    ASSERT_TRUE((*map)->Integrate(scan).ok());
+    auto tree = (*map)->TileToOcTree(TileKey{0, 0, 0});
+    ASSERT_TRUE(tree.ok());
+    EXPECT_EQ((*tree)->size(), ref.size());
+    EXPECT_TRUE(**tree == ref) << "same structure and log-odds, node for node";
+  }
+}
+
+// Labels included: the octree of two labelled frames is the same, node for node, whatever the
+// size of the tiles it is kept in.
+TEST(RealDataMapTest, LabelledKittiFramesBuildTheSameOctreeAtEveryTileDepth) {
+  SEMMAP_REQUIRE_DATA(kFrame20);
+  const std::vector<Scan> scans = {ReadKittiFrame(kFrame20),
+                                   ReadKittiFrame("semantickitti-seq00-near-gt/000030.bin")};
+  std::unique_ptr<SemanticMap> one_tile;
+  for (int tile_depth : {16, 8, 5}) {
+    SCOPED_TRACE("tile_depth " + std::to_string(tile_depth));
+    MapOptions o = KittiOptions();
+    o.tile_depth = tile_depth;
+    auto map = SemanticMap::Create(o);
+    ASSERT_TRUE(map.ok());
+    for (const Scan& scan : scans) ASSERT_TRUE((*map)->Integrate(scan).ok());
+    if (one_tile == nullptr) {
+      one_tile = std::move(map).value();
+      continue;
+    }
+    EXPECT_GT((*map)->NumTiles(), 10u);
+    EXPECT_TRUE((*map)->SameContent(*one_tile));
+    EXPECT_EQ((*map)->Memory().num_nodes, one_tile->Memory().num_nodes);
+  }
 }
 
 // Frame 004413 revisits the start of the sequence: its rays cross voxels the first frames set.

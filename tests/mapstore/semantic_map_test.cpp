@@ -4,7 +4,9 @@
 #include <octomap/ColorOcTree.h>
 #include <octomap/OcTree.h>
 
+#include <algorithm>
 #include <cstring>
+#include <iterator>
 #include <random>
 
 namespace semmap {
@@ -26,27 +28,37 @@ MapOptions Options(PayloadLayout layout = PayloadLayout::kTopK, int k = 4) {
   return o;
 }
 
-// Every behaviour test runs on every payload layout: full, and top-K with K = 2, 4, 8.
+// Every behaviour test runs on every payload layout: full, and top-K with K = 2, 4, 8, with
+// small tiles (the default tile_depth 8) and with one tile per super-tile (16, the layout of maps
+// before tile_depth); the full and top-4 layouts also with the smallest tiles (4), whose cubes
+// are pruned above tile level.
 struct Layout {
   PayloadLayout layout;
   int k;
+  int tile_depth;
 };
 
 class SemanticMapLayoutTest : public ::testing::TestWithParam<Layout> {
  protected:
-  MapOptions LayoutOptions() const { return Options(GetParam().layout, GetParam().k); }
+  MapOptions LayoutOptions() const {
+    MapOptions o = Options(GetParam().layout, GetParam().k);
+    o.tile_depth = GetParam().tile_depth;
+    return o;
+  }
 };
 
-INSTANTIATE_TEST_SUITE_P(Layouts, SemanticMapLayoutTest,
-                         ::testing::Values(Layout{PayloadLayout::kFull, 0},
-                                           Layout{PayloadLayout::kTopK, 2},
-                                           Layout{PayloadLayout::kTopK, 4},
-                                           Layout{PayloadLayout::kTopK, 8}),
-                         [](const ::testing::TestParamInfo<Layout>& info) {
-                           return info.param.layout == PayloadLayout::kFull
-                                      ? std::string("Full")
-                                      : "Top" + std::to_string(info.param.k);
-                         });
+INSTANTIATE_TEST_SUITE_P(
+    Layouts, SemanticMapLayoutTest,
+    ::testing::Values(Layout{PayloadLayout::kFull, 0, 8}, Layout{PayloadLayout::kTopK, 2, 8},
+                      Layout{PayloadLayout::kTopK, 4, 8}, Layout{PayloadLayout::kTopK, 8, 8},
+                      Layout{PayloadLayout::kFull, 0, 16}, Layout{PayloadLayout::kTopK, 2, 16},
+                      Layout{PayloadLayout::kTopK, 4, 16}, Layout{PayloadLayout::kTopK, 8, 16},
+                      Layout{PayloadLayout::kFull, 0, 4}, Layout{PayloadLayout::kTopK, 4, 4}),
+    [](const ::testing::TestParamInfo<Layout>& info) {
+      return (info.param.layout == PayloadLayout::kFull ? std::string("Full")
+                                                        : "Top" + std::to_string(info.param.k)) +
+             "Tiles" + std::to_string(info.param.tile_depth);
+    });
 
 std::unique_ptr<SemanticMap> NewMap(const MapOptions& o) {
   auto m = SemanticMap::Create(o);
@@ -286,7 +298,7 @@ TEST_P(SemanticMapLayoutTest, RayCrossingATileBorderMarksBothTiles) {
   s.origin_world = Eigen::Vector3d(border - 2.0, 0.05, 0.05);
   s.points = {{border + 2.0, 0.05, 0.05}};
   ASSERT_TRUE(map->Integrate(s).ok());
-  EXPECT_EQ(map->NumTiles(), 2u);
+  EXPECT_EQ(map->SuperTiles().size(), 2u);
   auto before = map->Query({border - 0.05, 0.05, 0.05});
   auto after = map->Query({border + 0.05, 0.05, 0.05});
   auto end = map->Query({border + 2.0, 0.05, 0.05});
@@ -391,14 +403,18 @@ TEST_P(SemanticMapLayoutTest, TileDataRoundTripsAndCorruptionIsRejected) {
   {
     auto map = NewMap(LayoutOptions());
     ASSERT_TRUE(map->Integrate(RandomScan(5, Eigen::Vector3d(0.5, 0.5, 0.5))).ok());
-    auto bytes = map->TileData(TileKey{0, 0, 0});
-    ASSERT_TRUE(bytes.ok());
     auto copy = NewMap(LayoutOptions());
-    ASSERT_TRUE(copy->SetTileData(TileKey{0, 0, 0}, *bytes).ok());
+    std::string first;
+    for (const TileKey& t : map->Tiles()) {
+      auto bytes = map->TileData(t);
+      ASSERT_TRUE(bytes.ok());
+      if (first.empty()) first = *bytes;
+      ASSERT_TRUE(copy->SetTileData(t, *bytes).ok());
+    }
     EXPECT_TRUE(copy->SameContent(*map));
     auto bad = NewMap(LayoutOptions());
-    std::string truncated = bytes->substr(0, bytes->size() / 2);
-    EXPECT_EQ(bad->SetTileData(TileKey{0, 0, 0}, truncated).code(), StatusCode::kDataLoss);
+    std::string truncated = first.substr(0, first.size() / 2);
+    EXPECT_EQ(bad->SetTileData(map->Tiles().front(), truncated).code(), StatusCode::kDataLoss);
     EXPECT_EQ(bad->NumTiles(), 0u);
   }
 }
@@ -559,7 +575,7 @@ TEST_P(SemanticMapLayoutTest, BoxQueryCrossesTileBorders) {
   s.points = {{border - 0.05, 0.05, 0.05}, {border + 0.05, 0.05, 0.05}};
   s.labels = {0, 1};
   ASSERT_TRUE(map->Integrate(s).ok());
-  ASSERT_EQ(map->NumTiles(), 2u);
+  ASSERT_EQ(map->SuperTiles().size(), 2u);
   BoxQuery q;
   q.min_m = Eigen::Vector3d(border - 1, -1, -1);
   q.max_m = Eigen::Vector3d(border + 1, 1, 1);
@@ -600,6 +616,215 @@ TEST(SemanticMapTest, TopKKeepsTheLikeliestClassesOfALargeSchema) {
   double sum = 0;
   for (float x : v->probs) sum += x;
   EXPECT_NEAR(sum, 1.0, 1e-4);
+}
+
+// --- Tiles of every size hold the one octree --------------------------------------------------
+
+// Four scans of a room from nearby origins.
+std::vector<Scan> RoomScans(bool labels) {
+  std::vector<Scan> scans;
+  for (int i = 0; i < 4; ++i) {
+    scans.push_back(RandomScan(100 + i, Eigen::Vector3d(0.05 * i, -0.03 * i, 0.02 * i), 5000));
+    if (!labels) scans.back().labels.clear();
+  }
+  return scans;
+}
+
+// Five endpoint-only scans of every voxel of a solid 3.2 m cube: it clamps occupied, so that
+// whole tiles of 2^4 voxels collapse into one leaf and OctoMap prunes the nodes above them.
+std::vector<Scan> SolidCubeScans() {
+  Scan s;
+  for (int i = 0; i < 32; ++i) {
+    for (int j = 0; j < 32; ++j) {
+      for (int k = 0; k < 32; ++k)
+        s.points.emplace_back(0.05 + 0.1 * i, 0.05 + 0.1 * j, 0.05 + 0.1 * k);
+    }
+  }
+  return std::vector<Scan>(5, s);
+}
+
+// Every node the two maps answer at `depth` along a line through the room, as text.
+std::string QueriesAtDepth(const SemanticMap& map, int depth) {
+  std::string out;
+  for (double x = -6.0; x <= 6.0; x += 0.37) {
+    auto v = map.Query(Eigen::Vector3d(x, 0.3 * x + 0.01, -0.2 * x + 0.02), depth);
+    EXPECT_TRUE(v.ok());
+    out += std::to_string(v->depth) + " " + VoxelStateName(v->state) + " " +
+           std::to_string(v->log_odds) + " " + std::to_string(v->center_m.x()) + " " +
+           std::to_string(v->size_m) + " " + std::to_string(v->argmax);
+    for (float p : v->probs) out += " " + std::to_string(p);
+    out += "\n";
+  }
+  return out;
+}
+
+TEST(TileDepthTest, EveryTileDepthHoldsOctoMapsTreeNodeForNode) {
+  // A room (rays and free space), and a solid cube that OctoMap prunes above tile level.
+  octomap::OcTree room(0.1), cube(0.1);
+  const std::vector<Scan> room_scans = RoomScans(false), cube_scans = SolidCubeScans();
+  for (const Scan& scan : room_scans) {
+    octomap::Pointcloud pc;
+    for (const auto& p : scan.points) pc.push_back(p.x(), p.y(), p.z());
+    room.insertPointCloud(pc, octomap::point3d(scan.origin_world->x(), scan.origin_world->y(),
+                                               scan.origin_world->z()));
+  }
+  for (const Scan& scan : cube_scans) {
+    for (const auto& p : scan.points) cube.updateNode(p.x(), p.y(), p.z(), true);
+  }
+  for (int tile_depth : {16, 8, 4}) {
+    SCOPED_TRACE("tile_depth " + std::to_string(tile_depth));
+    MapOptions o = Options();
+    o.tile_depth = tile_depth;
+    for (bool solid : {false, true}) {
+      const octomap::OcTree& ref = solid ? cube : room;
+      auto map = NewMap(o);
+      for (const Scan& scan : solid ? cube_scans : room_scans) {
+        ASSERT_TRUE(map->Integrate(scan).ok());
+      }
+      ASSERT_EQ(map->SuperTiles(), std::vector<TileKey>{TileKey{}});
+      auto tree = map->TileToOcTree(TileKey{0, 0, 0});
+      ASSERT_TRUE(tree.ok()) << tree.status().ToString();
+      EXPECT_TRUE(**tree == ref) << solid;
+      EXPECT_EQ(map->Memory().num_nodes, ref.size()) << solid;
+      EXPECT_EQ(map->Memory().num_leaves, ref.getNumLeafNodes()) << solid;
+      if (!solid || tile_depth == 16) continue;
+      // The nodes above tile level are not only summaries: the cube's are leaves OctoMap pruned,
+      // 8 tiles of 16^3 voxels in one node of 32^3.
+      size_t pruned_above_tiles = 0;
+      ASSERT_TRUE(map->TraverseTile(TileKey{},
+                                    [&](const TileNodeView& v) {
+                                      if (v.child_mask == 0 && v.depth < kTreeDepth - tile_depth) {
+                                        ++pruned_above_tiles;
+                                      }
+                                    })
+                      .ok());
+      EXPECT_EQ(pruned_above_tiles, tile_depth == 4 ? 1u : 0u);
+      EXPECT_EQ(map->NumTiles(), tile_depth == 4 ? 8u : 1u);
+      auto whole = map->Query(Eigen::Vector3d(1.65, 1.65, 1.65), 16);
+      ASSERT_TRUE(whole.ok());
+      EXPECT_EQ(whole->depth, 11);
+      EXPECT_NEAR(whole->size_m, 3.2, 1e-9);
+      EXPECT_EQ(whole->state, VoxelState::kOccupied);
+    }
+  }
+}
+
+TEST(TileDepthTest, LabelledMapsOfEveryTileDepthAnswerTheSame) {
+  const std::vector<Scan> scans = RoomScans(true);
+  std::unique_ptr<SemanticMap> one_tile;
+  for (int tile_depth : {16, 8, 4}) {
+    SCOPED_TRACE("tile_depth " + std::to_string(tile_depth));
+    MapOptions o = Options();
+    o.tile_depth = tile_depth;
+    auto map = NewMap(o);
+    for (const Scan& scan : scans) ASSERT_TRUE(map->Integrate(scan).ok());
+    if (one_tile == nullptr) {
+      EXPECT_EQ(map->NumTiles(), 1u);
+      one_tile = std::move(map);
+      continue;
+    }
+    EXPECT_GE(map->NumTiles(), 8u);
+    // The same octree, labels too, and the same answers at every depth.
+    EXPECT_TRUE(map->SameContent(*one_tile));
+    EXPECT_TRUE(one_tile->SameContent(*map));
+    EXPECT_EQ(map->Memory().num_nodes, one_tile->Memory().num_nodes);
+    for (int depth = 0; depth <= kTreeDepth; ++depth) {
+      EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*one_tile, depth)) << depth;
+    }
+    for (int depth : {16, 11, 6}) {
+      BoxQuery q;
+      q.min_m = Eigen::Vector3d(-2, -3, -1);
+      q.max_m = Eigen::Vector3d(4, 1, 2);
+      q.depth = depth;
+      auto collect = [&q](const SemanticMap& m) {
+        std::vector<std::pair<double, double>> out;
+        EXPECT_TRUE(m.ForEachVoxel(q, [&](const VoxelInfo& v) {
+                       out.emplace_back(
+                           v.center_m.x() + 1e3 * v.center_m.y() + 1e6 * v.center_m.z(),
+                           v.log_odds + 10.0 * v.depth);
+                       return true;
+                     }).ok());
+        std::sort(out.begin(), out.end());
+        return out;
+      };
+      EXPECT_EQ(collect(*map), collect(*one_tile)) << depth;
+    }
+  }
+  // A map that differs in one voxel is not the same, across tile depths too.
+  MapOptions o = Options();
+  o.tile_depth = 4;
+  auto other = NewMap(o);
+  for (const Scan& scan : scans) ASSERT_TRUE(other->Integrate(scan).ok());
+  ASSERT_TRUE(other->Integrate(OnePoint(Eigen::Vector3d(0.55, 0.55, 0.55), 2)).ok());
+  EXPECT_FALSE(other->SameContent(*one_tile));
+}
+
+TEST(TileDepthTest, AScanTouchesOnlyTheTilesItsRaysCross) {
+  for (int tile_depth : {16, 8}) {
+    MapOptions o = Options();
+    o.tile_depth = tile_depth;
+    auto map = NewMap(o);
+    auto first = map->Integrate(RandomScan(1, Eigen::Vector3d(0, 0, 0)));
+    ASSERT_TRUE(first.ok());
+    // 100 m away: with 25.6 m tiles it shares none of the first scan's tiles.
+    auto second = map->Integrate(RandomScan(2, Eigen::Vector3d(100, 0, 0)));
+    ASSERT_TRUE(second.ok());
+    std::vector<TileKey> a = first->tiles_touched, b = second->tiles_touched;
+    std::sort(a.begin(), a.end());
+    std::sort(b.begin(), b.end());
+    std::vector<TileKey> shared;
+    std::set_intersection(a.begin(), a.end(), b.begin(), b.end(), std::back_inserter(shared));
+    if (tile_depth == 16) {
+      EXPECT_EQ(shared.size(), 1u);
+    } else {
+      EXPECT_TRUE(shared.empty());
+      EXPECT_EQ(a.size() + b.size(), map->NumTiles());
+    }
+    // Every touched tile is one of the map's, keyed at its tile_depth.
+    const std::vector<TileKey> tiles = map->Tiles();
+    for (const TileKey& t : b) EXPECT_TRUE(std::binary_search(tiles.begin(), tiles.end(), t));
+    for (const TileKey& t : b) {
+      EXPECT_EQ(SuperTileOf(t, tile_depth), TileKey{});
+      EXPECT_TRUE(map->TileData(t).ok());
+    }
+  }
+}
+
+TEST(TileDepthTest, TileDataOutsideItsCubeIsDataLoss) {
+  MapOptions o = Options();
+  o.tile_depth = 8;
+  auto map = NewMap(o);
+  ASSERT_TRUE(map->Integrate(RandomScan(3, Eigen::Vector3d(0.5, 0.5, 0.5))).ok());
+  const TileKey t = map->Tiles().front();
+  auto bytes = map->TileData(t);
+  ASSERT_TRUE(bytes.ok());
+  auto copy = NewMap(o);
+  // The same bytes under the neighbouring key hold a tree outside that tile's cube.
+  Status moved = copy->SetTileData(TileKey{t.x + 1, t.y, t.z}, *bytes);
+  EXPECT_EQ(moved.code(), StatusCode::kDataLoss);
+  EXPECT_NE(moved.message().find("outside the tile's cube"), std::string::npos) << moved.ToString();
+  EXPECT_EQ(copy->NumTiles(), 0u);
+  // A whole super-tile's tree does not load as one small tile either.
+  MapOptions big = o;
+  big.tile_depth = 16;
+  auto whole = NewMap(big);
+  ASSERT_TRUE(whole->Integrate(RandomScan(3, Eigen::Vector3d(0.5, 0.5, 0.5))).ok());
+  auto whole_bytes = whole->TileData(TileKey{});
+  ASSERT_TRUE(whole_bytes.ok());
+  EXPECT_EQ(copy->SetTileData(t, *whole_bytes).code(), StatusCode::kDataLoss);
+  EXPECT_TRUE(copy->SetTileData(t, *bytes).ok());
+  EXPECT_EQ(copy->Tiles(), std::vector<TileKey>{t});
+}
+
+TEST(TileDepthTest, TileDepthOutsideItsRangeIsRefusedNamingTheField) {
+  for (int bad : {3, 17, 0}) {
+    MapOptions o = Options();
+    o.tile_depth = bad;
+    Status s = SemanticMap::Create(o).status();
+    EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << bad;
+    EXPECT_NE(s.message().find("tile_depth"), std::string::npos) << s.ToString();
+  }
+  EXPECT_EQ(MapOptions{}.tile_depth, 8);
 }
 
 }  // namespace

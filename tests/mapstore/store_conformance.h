@@ -130,6 +130,7 @@ inline void ExpectSameOptions(const MapOptions& want, const MapOptions& got) {
   EXPECT_EQ(want.max_range_m, got.max_range_m);
   EXPECT_EQ(want.hard_label_confidence, got.hard_label_confidence);
   EXPECT_EQ(want.label_min_prob, got.label_min_prob);
+  EXPECT_EQ(want.tile_depth, got.tile_depth);
 }
 
 /// A scan with every field set (pose, labels of all three kinds, intensity, colour), derived

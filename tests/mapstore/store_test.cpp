@@ -1036,5 +1036,24 @@ TEST(StoreRecordTest, MapRecordRoundTripsTheOptionsAndIdentity) {
   ExpectSameOptions(info.options, back->options);
 }
 
+TEST(StoreRecordTest, MapRecordKeepsTheTileDepthAndOldRecordsReadAsSixteen) {
+  StoredMapInfo info;
+  info.name = "m";
+  info.options = StoreTestOptions();
+  info.options.tile_depth = 6;
+  auto back = internal::DecodeMapRecord(internal::EncodeMapRecord(info));
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(back->options.tile_depth, 6);
+  // A record of tile_depth 16 is the record of before the field (one byte shorter), and a record
+  // without the field reads as 16.
+  info.options.tile_depth = 16;
+  const std::string old_record = internal::EncodeMapRecord(info);
+  info.options.tile_depth = 6;
+  EXPECT_EQ(internal::EncodeMapRecord(info).size(), old_record.size() + 1);
+  back = internal::DecodeMapRecord(old_record);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  EXPECT_EQ(back->options.tile_depth, 16);
+}
+
 }  // namespace
 }  // namespace semmap::testing_util

@@ -580,7 +580,7 @@ TEST_F(ServerTest, KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree) {
   }
   const Eigen::Vector3d o = *plain.SensorOrigin();
   ref.insertPointCloud(pc, octomap::point3d(o.x(), o.y(), o.z()), 30.0);
-  ASSERT_EQ(served_plain->Tiles(), (std::vector<TileKey>{TileKey{0, 0, 0}}));
+  ASSERT_EQ(served_plain->SuperTiles(), (std::vector<TileKey>{TileKey{0, 0, 0}}));
   auto tree = served_plain->TileToOcTree(TileKey{0, 0, 0});
   ASSERT_TRUE(tree.ok()) << tree.status().ToString();
   EXPECT_EQ((*tree)->size(), ref.size());

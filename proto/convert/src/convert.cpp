@@ -122,8 +122,9 @@ StatusOr<MapOptions> MapOptionsFromProto(const v1::MapConfig& c) {
   }
   o.resolution_m = c.resolution_m();
   SEMMAP_ASSIGN_OR_RETURN(o.schema, SchemaFromConfigString(c.label_schema()));
-  // The other fields of MapOptionsParams' names (fusion, layout, top_k, max_range_m, inner_*),
-  // range-checked by that declaration; unset (0) fields keep MapOptions' defaults (top_k 4).
+  // The other fields of MapOptionsParams' names (fusion, layout, top_k, max_range_m, inner_*,
+  // tile_depth), range-checked by that declaration; unset (0) fields keep MapOptions' defaults
+  // (top_k 4, tile_depth 8).
   // The resolution, set above, is checked by Validate: a size outside the supported ones stays
   // OUT_OF_RANGE.
   v1::MapConfig rest = c;
@@ -153,6 +154,7 @@ void MapOptionsToProto(const MapOptions& o, v1::MapConfig* c) {
                              : v1::INNER_OCCUPANCY_RULE_MEAN);
   c->set_inner_labels(o.inner_labels == InnerLabelRule::kProduct ? v1::INNER_LABEL_RULE_PRODUCT
                                                                  : v1::INNER_LABEL_RULE_MAX);
+  c->set_tile_depth(static_cast<uint32_t>(o.tile_depth));
 }
 
 void SchemaToProto(const LabelSchema& schema, v1::LabelSchema* out) {

@@ -1,10 +1,18 @@
 // Integer voxel keys and tile keys, kept apart from metric points (STYLE: separate types,
 // explicit conversions).
 //
-// A map is a set of tiles. Each tile is one OctoMap-compatible octree of depth 16, so it spans
-// 2^16 voxels per axis. Global voxel index g along an axis is floor(x / resolution); tile t and
-// local OctoMap key k satisfy g + 32768 = t * 65536 + k, so tile (0, 0, 0) is exactly OctoMap's
-// own key space (k = g + 32768) and coordinates beyond +-2^15 * resolution land in other tiles.
+// The map's grid is cut into super-tiles of 2^16 voxels per axis, each the key space of one
+// OctoMap octree of depth 16. Global voxel index g along an axis is floor(x / resolution);
+// super-tile s and local OctoMap key k satisfy g + 32768 = s * 65536 + k, so super-tile (0, 0, 0)
+// is exactly OctoMap's own key space (k = g + 32768) and coordinates beyond +-2^15 * resolution
+// land in other super-tiles.
+//
+// A map stores, loads and checkpoints its data in tiles: cubes of 2^tile_depth voxels per axis
+// (MapOptions::tile_depth), tile t = floor((g + 32768) / 2^tile_depth) per axis. With
+// tile_depth 16 a tile is a super-tile (the layout of maps written before tile_depth existed).
+// A tile's key is also the index of its cube's node at octree depth 16 - tile_depth, so the
+// node at depth d of the map's octree has index floor((g + 32768) / 2^(16 - d)): "node
+// indices" below.
 #pragma once
 
 #include <cmath>
@@ -19,6 +27,10 @@ namespace semmap {
 inline constexpr int kTreeDepth = 16;                             // OctoMap's depth
 inline constexpr int64_t kTileVoxels = int64_t{1} << kTreeDepth;  // voxels per tile and axis
 inline constexpr int64_t kTileKeyOffset = kTileVoxels / 2;        // OctoMap's tree_max_val
+/// The smallest and largest tile_depth (docs/map.md, "Tiles"): a tile holds whole 8x8x8 blocks
+/// of the batched update and stays large against its fixed cost (its record, its pools).
+inline constexpr int kMinTileDepth = 4;
+inline constexpr int kMaxTileDepth = kTreeDepth;
 /// Global voxel indices are bounded so that every derived quantity fits comfortably in 64 bits
 /// and in int32 tile coordinates; a point beyond +-kMaxGlobalIndex voxels is OUT_OF_RANGE.
 inline constexpr int64_t kMaxGlobalIndex = int64_t{1} << 30;
@@ -30,7 +42,7 @@ struct GlobalKey {
   bool operator!=(const GlobalKey& o) const { return !(*this == o); }
 };
 
-/// Integer coordinates of a tile.
+/// Integer coordinates of a tile, a super-tile or a node index (see above).
 struct TileKey {
   int32_t x = 0, y = 0, z = 0;
   bool operator==(const TileKey& o) const { return x == o.x && y == o.y && z == o.z; }
@@ -51,7 +63,7 @@ struct TileKeyHash {
   }
 };
 
-/// A local OctoMap key (each component in [0, 65536)) inside a tile.
+/// A local OctoMap key (each component in [0, 65536)) inside a super-tile.
 struct LocalKey {
   uint16_t x = 0, y = 0, z = 0;
   bool operator==(const LocalKey& o) const { return x == o.x && y == o.y && z == o.z; }
@@ -72,12 +84,14 @@ inline double IndexToCoord(int64_t g, double resolution_m) {
   return (static_cast<double>(g) + 0.5) * resolution_m;
 }
 
+/// The super-tile holding voxel `g` (the tile of tile_depth 16).
 inline TileKey TileOf(const GlobalKey& g) {
   return TileKey{static_cast<int32_t>(FloorDiv(g.x + kTileKeyOffset, kTileVoxels)),
                  static_cast<int32_t>(FloorDiv(g.y + kTileKeyOffset, kTileVoxels)),
                  static_cast<int32_t>(FloorDiv(g.z + kTileKeyOffset, kTileVoxels))};
 }
 
+/// The OctoMap key of voxel `g` in super-tile `t`, and back.
 inline LocalKey LocalOf(const GlobalKey& g, const TileKey& t) {
   return LocalKey{static_cast<uint16_t>(g.x + kTileKeyOffset - int64_t{t.x} * kTileVoxels),
                   static_cast<uint16_t>(g.y + kTileKeyOffset - int64_t{t.y} * kTileVoxels),
@@ -90,8 +104,33 @@ inline GlobalKey GlobalOf(const TileKey& t, const LocalKey& k) {
                    int64_t{t.z} * kTileVoxels + k.z - kTileKeyOffset};
 }
 
-/// The world coordinates of a tile's OctoMap origin: an octree exported from tile t has
-/// world = tile_origin + octomap coordinates.
+/// The index of the node at octree depth `depth` (0..16) containing voxel `g` (depth 0: its
+/// super-tile; depth 16 - tile_depth: its tile).
+inline TileKey NodeIndexOf(const GlobalKey& g, int depth) {
+  const int shift = kTreeDepth - depth;
+  return TileKey{static_cast<int32_t>((g.x + kTileKeyOffset) >> shift),
+                 static_cast<int32_t>((g.y + kTileKeyOffset) >> shift),
+                 static_cast<int32_t>((g.z + kTileKeyOffset) >> shift)};
+}
+/// The tile of `tile_depth` holding voxel `g`.
+inline TileKey TileOf(const GlobalKey& g, int tile_depth) {
+  return NodeIndexOf(g, kTreeDepth - tile_depth);
+}
+/// The super-tile holding the tile `t` of `tile_depth`.
+inline TileKey SuperTileOf(const TileKey& t, int tile_depth) {
+  const int shift = kTreeDepth - tile_depth;
+  return TileKey{t.x >> shift, t.y >> shift, t.z >> shift};
+}
+/// The first voxel of the node with index `n` at octree depth `depth`.
+inline GlobalKey NodeMinCorner(const TileKey& n, int depth) {
+  const int shift = kTreeDepth - depth;
+  return GlobalKey{(int64_t{n.x} << shift) - kTileKeyOffset,
+                   (int64_t{n.y} << shift) - kTileKeyOffset,
+                   (int64_t{n.z} << shift) - kTileKeyOffset};
+}
+
+/// The world coordinates of a super-tile's OctoMap origin: an octree exported from super-tile t
+/// has world = tile_origin + octomap coordinates.
 inline Eigen::Vector3d TileOrigin(const TileKey& t, double resolution_m) {
   return Eigen::Vector3d(t.x, t.y, t.z) * (static_cast<double>(kTileVoxels) * resolution_m);
 }

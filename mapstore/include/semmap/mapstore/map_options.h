@@ -6,6 +6,8 @@
 
 #include <string>
 
+#include "semmap/mapstore/keys.h"
+
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/params.h"
 #include "semmap/mapstore/status.h"
@@ -76,6 +78,12 @@ struct MapOptions {
   /// Label probabilities are clamped from below at this value so a voxel can still change its
   /// mind (the label analogue of OctoMap's occupancy clamping).
   double label_min_prob = 1e-4;
+  /// Tiles are cubes of 2^tile_depth voxels per axis (kMinTileDepth..kMaxTileDepth): the unit
+  /// the map stores, checkpoints and loads. The octree and every answer are the same for any
+  /// value; it decides what a checkpoint writes (the tiles a scan changed) and the cost of a
+  /// tile. 16: one tile per 65,536-voxel super-tile, the layout of maps written before this
+  /// option (their files and store records read as 16).
+  int tile_depth = 8;
 
   /// Checks every field: the declared ranges (MapOptionsParams) and the rules that relate
   /// several fields (clamp_min < clamp_max, top_k 2, 4 or 8 with the top_k layout,

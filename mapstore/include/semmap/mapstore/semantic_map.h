@@ -121,10 +121,10 @@ struct MemoryUsage {
   size_t bytes = 0;
 };
 
-/// One node of a tile's octree, as `TraverseTile` presents it (pre-order, children in OctoMap's
-/// child index order).
+/// One node of a super-tile's octree, as `TraverseTile` presents it (pre-order, children in
+/// OctoMap's child index order).
 struct TileNodeView {
-  int depth = 0;           ///< 0 = the tile's root, 16 = finest
+  int depth = 0;           ///< 0 = the super-tile's root, 16 = finest
   LocalKey key;            ///< OctoMap key of the node (as OctoMap's iterators report it)
   uint8_t child_mask = 0;  ///< bit i set when child i exists
   float log_odds = 0.0f;
@@ -166,21 +166,31 @@ class SemanticMap {
   /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth.
   Status ForEachVoxel(const BoxQuery& query, const std::function<bool(const VoxelInfo&)>& fn) const;
 
-  /// The tiles that hold data, in ascending TileKey order.
+  /// The map's tile_depth (MapOptions::tile_depth): its tiles are cubes of 2^tile_depth voxels.
+  int tile_depth() const { return options_.tile_depth; }
+  /// The tiles that hold data (keys of the map's tile_depth, keys.h), in ascending TileKey
+  /// order: the units of TileData / SetTileData, of map files and of the store.
   std::vector<TileKey> Tiles() const;
   size_t NumTiles() const;
-  /// Pre-order traversal of one tile's octree. NOT_FOUND for an absent tile.
-  Status TraverseTile(const TileKey& tile,
+  /// The super-tiles (65,536 voxels per axis, keys.h) that hold data, in ascending order: the
+  /// units of TraverseTile and of the OctoMap views, whatever the tile_depth.
+  std::vector<TileKey> SuperTiles() const;
+  /// Pre-order traversal of the map's octree in one super-tile: one OctoMap tree, node for node
+  /// the same for every tile_depth (the nodes above tile level summarize the tiles under them
+  /// with the map's inner rules). NOT_FOUND for a super-tile without data.
+  Status TraverseTile(const TileKey& super_tile,
                       const std::function<void(const TileNodeView&)>& fn) const;
-  /// The tile as OctoMap's own OcTree (occupancy only) / ColorOcTree (argmax class colour;
-  /// unlabelled occupied voxels grey), same structure and log-odds, tile-local coordinates
-  /// (world = TileOrigin(tile) + octree coordinates).
-  StatusOr<std::unique_ptr<octomap::OcTree>> TileToOcTree(const TileKey& tile) const;
-  StatusOr<std::unique_ptr<octomap::ColorOcTree>> TileToColorOcTree(const TileKey& tile) const;
+  /// The super-tile as OctoMap's own OcTree (occupancy only) / ColorOcTree (argmax class
+  /// colour; unlabelled occupied voxels grey), same structure and log-odds, local coordinates
+  /// (world = TileOrigin(super_tile) + octree coordinates).
+  StatusOr<std::unique_ptr<octomap::OcTree>> TileToOcTree(const TileKey& super_tile) const;
+  StatusOr<std::unique_ptr<octomap::ColorOcTree>> TileToColorOcTree(
+      const TileKey& super_tile) const;
 
-  /// A tile's octree as bytes (the payload of map files and of the store), and back. The
-  /// encoding is in docs/formats.md. SetTileData validates everything and leaves the map
-  /// unchanged on error (DATA_LOSS naming the offset).
+  /// A tile's octree as bytes (the payload of map files and of the store), and back; `tile` is a
+  /// key of the map's tile_depth. The encoding is in docs/formats.md. SetTileData validates
+  /// everything (a tree reaching outside the tile's cube too) and leaves the map unchanged on
+  /// error (DATA_LOSS naming the offset).
   StatusOr<std::string> TileData(const TileKey& tile) const;
   Status SetTileData(const TileKey& tile, const std::string& bytes);
 
@@ -188,7 +198,8 @@ class SemanticMap {
   /// Removes everything.
   void Clear();
 
-  /// True when both maps hold the same tiles with the same structure, log-odds and labels.
+  /// True when both maps hold the same octree: the same super-tiles with the same structure,
+  /// log-odds and labels (maps of different tile_depth compare by their octrees).
   bool SameContent(const SemanticMap& other) const;
 
  protected:
@@ -201,6 +212,7 @@ class SemanticMap {
   virtual Status DoForEachVoxel(const BoxQuery& q,
                                 const std::function<bool(const VoxelInfo&)>& fn) const = 0;
   virtual std::vector<TileKey> DoTiles() const = 0;
+  virtual std::vector<TileKey> DoSuperTiles() const = 0;
   virtual Status DoTraverseTile(const TileKey& tile,
                                 const std::function<void(const TileNodeView&)>& fn) const = 0;
   virtual StatusOr<std::string> DoTileData(const TileKey& tile) const = 0;
