@@ -6,6 +6,8 @@
 //   semmap/<seq>/<res>         SemanticMap::Integrate, top-K=4 labels when the data has them
 //   semmap_nolabels/<seq>/<res> the same without labels
 //   semmap_2threads/<seq>/<res> with labels, rays cast by 2 threads
+//   semmap_tiles16/<seq>/<res> with labels, one tile per super-tile (tile_depth 16, the layout
+//                              before small tiles; the others use the default tile_depth)
 // Counters: s_per_scan, points_per_s, memory_bytes (OctoMap's memoryUsage() accounting for both).
 // bench/run_integration_bench runs it with repetitions and prints medians and ratios.
 #include <benchmark/benchmark.h>
@@ -47,11 +49,12 @@ void BM_OctoMap(benchmark::State& state, const BenchSequence* seq, double res) {
 }
 
 void BM_Semmap(benchmark::State& state, const BenchSequence* seq, double res, bool labels,
-               int threads) {
+               int threads, int tile_depth) {
   MapOptions o;
   o.resolution_m = res;
   o.schema = *SchemaFor(seq->schema);
   o.max_range_m = kMaxRangeM;
+  if (tile_depth > 0) o.tile_depth = tile_depth;  // 0: the default
   std::vector<Scan> scans = seq->scans;
   if (!labels) {
     for (Scan& s : scans) {
@@ -112,16 +115,22 @@ int main(int argc, char** argv) {
           ->Unit(benchmark::kMillisecond)
           ->Iterations(1)
           ->UseRealTime();
-      benchmark::RegisterBenchmark(("semmap" + suffix).c_str(), BM_Semmap, s, res, true, 1)
+      benchmark::RegisterBenchmark(("semmap" + suffix).c_str(), BM_Semmap, s, res, true, 1, 0)
           ->Unit(benchmark::kMillisecond)
           ->Iterations(1)
           ->UseRealTime();
       benchmark::RegisterBenchmark(("semmap_nolabels" + suffix).c_str(), BM_Semmap, s, res, false,
-                                   1)
+                                   1, 0)
           ->Unit(benchmark::kMillisecond)
           ->Iterations(1)
           ->UseRealTime();
-      benchmark::RegisterBenchmark(("semmap_2threads" + suffix).c_str(), BM_Semmap, s, res, true, 2)
+      benchmark::RegisterBenchmark(("semmap_2threads" + suffix).c_str(), BM_Semmap, s, res, true, 2,
+                                   0)
+          ->Unit(benchmark::kMillisecond)
+          ->Iterations(1)
+          ->UseRealTime();
+      benchmark::RegisterBenchmark(("semmap_tiles16" + suffix).c_str(), BM_Semmap, s, res, true, 1,
+                                   semmap::kMaxTileDepth)
           ->Unit(benchmark::kMillisecond)
           ->Iterations(1)
           ->UseRealTime();

@@ -10,6 +10,13 @@
 //             the map of those N scans; and SemanticMap::Query of the same points in-process.
 //   latency   single-point QueryPoints one call after the other, idle and while another thread
 //             keeps streaming scans into the same map: p50/p90/p99/max.
+//   drive     in-process, no server: a generated drive of --drive_scans scans (the simulator's
+//             default 32-beam LIDAR, about 28 k points each) over --drive_m metres, integrated
+//             into one map of --tile_depth; every --checkpoint_every scans the tiles the scans
+//             changed are encoded as the server's checkpoint writes them (SemanticMap::TileData
+//             of each dirty tile). One row per 100 scans: integration seconds, checkpoints and
+//             their bytes, tiles, the map's bytes and the process's RSS (run one tile depth per
+//             process, so that the RSS is that map's).
 //   restart   a data directory with a map of >= 50 scans (built by a child process of this
 //             binary), then Server::Start on a fresh copy of it until a query is answered:
 //             "checkpointed" (clean shutdown, everything in tiles) and "replay" (the child is
@@ -19,7 +26,9 @@
 // Flags (all --name=value): --sequence=kitti|generated (default kitti when the shared data is
 // present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
 // --resolution=0.1, --work_dir=DIR (default $TMPDIR or /tmp; an fsync-honest file system),
-// --phases=ingest,query,latency,restart, --out=FILE (default stdout).
+// --phases=ingest,query,latency,restart (drive only when named), --out=FILE (default stdout),
+// --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000, --drive_scans=400,
+// --checkpoint_every=16.
 #include <grpcpp/grpcpp.h>
 #include <signal.h>
 #include <spawn.h>
@@ -37,6 +46,7 @@
 #include <iostream>
 #include <map>
 #include <random>
+#include <set>
 #include <sstream>
 #include <string>
 #include <thread>
@@ -80,6 +90,10 @@ struct Flags {
   std::string work_dir;
   std::string phases = "ingest,query,latency,restart";
   std::string out;
+  int tile_depth = 0;
+  double drive_m = 2000;
+  int drive_scans = 400;
+  int checkpoint_every = 16;
   // Internal: build a restart data directory in a child process.
   std::string child_build;
   int child_checkpoint_every = 16;
@@ -120,6 +134,14 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.phases = v;
       else if (k == "out")
         f.out = v;
+      else if (k == "tile_depth")
+        f.tile_depth = std::stoi(v);
+      else if (k == "drive_m")
+        f.drive_m = std::stod(v);
+      else if (k == "drive_scans")
+        f.drive_scans = std::stoi(v);
+      else if (k == "checkpoint_every")
+        f.checkpoint_every = std::stoi(v);
       else if (k == "child_build")
         f.child_build = v;
       else if (k == "child_checkpoint_every")
@@ -141,6 +163,10 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         "need --restart_scans >= 2 and 1 <= --replay_scans <= restart_scans / 2");
   }
   if (!(f.resolution > 0)) return Status::InvalidArgument("--resolution must be > 0");
+  if (f.drive_scans < 1 || !(f.drive_m > 0) || f.checkpoint_every < 1) {
+    return Status::InvalidArgument(
+        "--drive_scans and --checkpoint_every must be >= 1, --drive_m > 0");
+  }
   if (f.work_dir.empty()) {
     const char* t = std::getenv("TMPDIR");
     f.work_dir = t ? t : "/tmp";
@@ -189,6 +215,8 @@ const Scan& ScanAt(const Data& d, int i) {
   return d.distinct[static_cast<size_t>(i) % d.distinct.size()];
 }
 
+int tile_depth_flag = 0;  // --tile_depth, for every map the benchmark creates
+
 StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
   MapOptions o;
   o.resolution_m = res;
@@ -198,6 +226,7 @@ StatusOr<MapOptions> InProcessOptions(const Data& d, double res) {
     SEMMAP_ASSIGN_OR_RETURN(o.schema, LabelSchema::Builtin(d.schema));
   }
   o.max_range_m = kMaxRangeM;
+  if (tile_depth_flag > 0) o.tile_depth = tile_depth_flag;
   return o;
 }
 
@@ -226,6 +255,7 @@ class Client {
     req.mutable_config()->set_resolution_m(res);
     req.mutable_config()->set_label_schema(d.schema);
     req.mutable_config()->set_max_range_m(kMaxRangeM);
+    if (tile_depth_flag > 0) req.mutable_config()->set_tile_depth(tile_depth_flag);
     v1::MapInfo info;
     grpc::ClientContext ctx;
     return Check(stub_->CreateMap(&ctx, req, &info), "CreateMap");
@@ -617,6 +647,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
 // itself, leaving the scans since the last checkpoint only in the journal.
 int ChildBuild(const Flags& f) {
   spdlog::set_level(spdlog::level::warn);
+  tile_depth_flag = f.tile_depth;
   const Data d = BenchValue(LoadData(f.sequence, f.restart_scans), "data");
   ServerOptions o = BaseServerOptions(f.child_build);
   o.checkpoint_every_scans = f.child_checkpoint_every;
@@ -750,6 +781,75 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
   }
 }
 
+// The process's resident set, from /proc/self/status (0 where it does not exist).
+double RssBytes() {
+  std::ifstream in("/proc/self/status");
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::stod(line.substr(6)) * 1024.0;
+  }
+  return 0;
+}
+
+void DrivePhase(const Flags& f, Output* out) {
+  sim::DemoSceneOptions so;
+  so.length_m = f.drive_m + 100;  // the drive plus the LIDAR's reach at both ends
+  const sim::DemoScene scene = BenchValue(sim::DemoScene::Generate(so), "scene");
+  const sim::LidarOptions lidar;
+  const auto poses =
+      BenchValue(scene.Trajectory(f.drive_scans, f.drive_m / f.drive_scans, lidar.mount_height_m),
+                 "trajectory");
+  MapOptions mo;
+  mo.resolution_m = f.resolution;
+  mo.schema = sim::DemoScene::Schema();
+  mo.max_range_m = kMaxRangeM;
+  if (f.tile_depth > 0) mo.tile_depth = f.tile_depth;
+  auto map = BenchValue(SemanticMap::Create(mo), "map");
+  std::set<TileKey> dirty;
+  double integrate_s = 0, encode_s = 0, block_bytes = 0, block_max = 0;
+  int block_checkpoints = 0, block_start = 0;
+  size_t block_points = 0;
+  const std::string load0 = LoadAvg();
+  for (int i = 0; i < f.drive_scans; ++i) {
+    Scan scan = BenchValue(scene.ScanFrom(poses[i], lidar, 1000 + i), "scan");
+    block_points += scan.size();
+    const auto t0 = Clock::now();
+    auto stats = BenchValue(map->Integrate(scan), "Integrate");
+    integrate_s += Seconds(t0, Clock::now());
+    dirty.insert(stats.tiles_touched.begin(), stats.tiles_touched.end());
+    const bool last = i + 1 == f.drive_scans;
+    if ((i + 1) % f.checkpoint_every == 0 || last) {
+      const auto c0 = Clock::now();
+      double bytes = 0;
+      for (const TileKey& t : dirty) bytes += BenchValue(map->TileData(t), "TileData").size();
+      encode_s += Seconds(c0, Clock::now());
+      dirty.clear();
+      block_bytes += bytes;
+      block_max = std::max(block_max, bytes);
+      ++block_checkpoints;
+    }
+    if ((i + 1) % 100 == 0 || last) {
+      const MemoryUsage mem = map->Memory();
+      Json j;
+      j.Add("phase", "drive").Add("tile_depth", mo.tile_depth).Add("resolution", f.resolution);
+      j.Add("first_scan", block_start).Add("scans", i + 1 - block_start);
+      j.Add("points", static_cast<double>(block_points));
+      j.Add("integrate_s", integrate_s).Add("checkpoints", block_checkpoints);
+      j.Add("checkpoint_mib_mean", block_bytes / block_checkpoints / (1 << 20));
+      j.Add("checkpoint_mib_max", block_max / (1 << 20)).Add("encode_s", encode_s);
+      j.Add("tiles", static_cast<double>(map->NumTiles()));
+      j.Add("map_mib", static_cast<double>(mem.bytes) / (1 << 20));
+      j.Add("rss_mib", RssBytes() / (1 << 20));
+      j.Add("load_before", load0).Add("load_after", LoadAvg());
+      out->Row(j.Str());
+      integrate_s = encode_s = block_bytes = block_max = 0;
+      block_checkpoints = 0;
+      block_points = 0;
+      block_start = i + 1;
+    }
+  }
+}
+
 }  // namespace
 }  // namespace semmap::bench
 
@@ -758,11 +858,17 @@ int main(int argc, char** argv) {
   const Flags f = BenchValue(ParseFlags(argc, argv), "flags");
   if (!f.child_build.empty()) return ChildBuild(f);
   spdlog::set_level(spdlog::level::warn);
-  const Data d = BenchValue(LoadData(f.sequence, std::max(f.scans, 3)), "data");
+  tile_depth_flag = f.tile_depth;
   Output out(f.out);
+  if (f.phases == "drive") {  // needs none of the other phases' data
+    DrivePhase(f, &out);
+    return 0;
+  }
+  const Data d = BenchValue(LoadData(f.sequence, std::max(f.scans, 3)), "data");
   if (f.Has("ingest")) IngestPhase(f, d, &out);
   if (f.Has("query")) QueryPhase(f, d, &out);
   if (f.Has("latency")) LatencyPhase(f, d, &out);
   if (f.Has("restart")) RestartPhase(f, d, &out);
+  if (f.Has("drive")) DrivePhase(f, &out);
   return 0;
 }
