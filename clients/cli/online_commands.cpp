@@ -198,8 +198,9 @@ struct CreateArgs {
 };
 
 // The map options a CreateMap request carries (MapConfig's fields of the same names).
-const std::vector<std::string> kCreateMapParams = {
-    "resolution_m", "fusion", "layout", "top_k", "max_range_m", "inner_occupancy", "inner_labels"};
+const std::vector<std::string> kCreateMapParams = {"resolution_m", "fusion",      "layout",
+                                                   "top_k",        "max_range_m", "inner_occupancy",
+                                                   "inner_labels", "tile_depth"};
 
 void PrintMapText(const v1::MapInfo& m) {
   std::cout << m.name() << "\n"
@@ -215,7 +216,8 @@ void PrintMapText(const v1::MapInfo& m) {
             << "  scans        " << m.scans_acknowledged() << " acknowledged, "
             << m.scans_integrated() << " integrated, " << m.scans_failed() << " failed, "
             << Queued(m) << " queued\n"
-            << "  tiles        " << m.tiles() << "\n"
+            << "  tiles        " << m.tiles() << " of " << (1u << m.config().tile_depth())
+            << " voxels per side\n"
             << "  nodes        " << m.nodes() << " (" << m.memory_bytes() / 1024 << " KiB)\n"
             << "  store        " << MapStoreText(m.store()) << "\n";
   if (m.unavailable()) std::cout << "  UNAVAILABLE  " << m.unavailable_reason() << "\n";
@@ -319,7 +321,8 @@ void AddMapsCommands(CLI::App& app, int* exit_code) {
                    "demo, or a schema file")
       ->required();
   // --resolution-m (required), --fusion, --layout, --top-k, --max-range-m, --inner-occupancy,
-  // --inner-labels, and the first flags (--resolution, --max-range) as deprecated aliases.
+  // --inner-labels, --tile-depth, and the first flags (--resolution, --max-range) as deprecated
+  // aliases.
   AddParamFlags(*create, MapOptionsParams(), &c->options, MapOptions{},
                 {kCreateMapParams, {}, "semmap: warning: "});
   CLI::Option* resolution = create->get_option("--resolution-m");

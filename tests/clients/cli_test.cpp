@@ -170,7 +170,9 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   EXPECT_GT(b["free_updates"].get<int64_t>(), 0);
   EXPECT_GT(b["occupied_updates"].get<int64_t>(), 0);
   EXPECT_EQ(b["map"], Path("m.smap"));
-  EXPECT_EQ(b["tiles"], 1);
+  // The default tiles of 2^8 voxels meet at the origin: the scan (x, z >= 0) lies in the two on
+  // either side of y = 0.
+  EXPECT_EQ(b["tiles"], 2);
   ASSERT_EQ(b["scans"].size(), 1u);
   EXPECT_EQ(b["scans"][0]["file"], Path("scan.xyz"));
   EXPECT_EQ(b["scans"][0]["raycast"], true);
@@ -188,7 +190,8 @@ TEST_F(CliTest, BuildWithOriginRaycastsFreeSpaceAndLabelsTheSurfaces) {
   EXPECT_EQ(info["fusion"], "bayesian");
   EXPECT_EQ(info["layout"], "top_k");
   EXPECT_EQ(info["top_k"], 4);
-  EXPECT_EQ(info["tiles"], json::parse("[[0,0,0]]"));
+  EXPECT_EQ(info["tile_depth"], 8);
+  EXPECT_EQ(info["tiles"], json::parse("[[128,127,128],[128,128,128]]"));
   EXPECT_GT(info["free_leaves"].get<int64_t>(), 0);
   EXPECT_GT(info["occupied_leaves"].get<int64_t>(), 0);
   EXPECT_EQ(info["occupied_leaves"].get<int64_t>() + info["free_leaves"].get<int64_t>(),
