@@ -355,7 +355,7 @@ class HttpServiceImpl final : public HttpService {
     double res_m = 0;
     {
       std::shared_lock lock((*entry)->map_mu);
-      tiles = (*entry)->map->Tiles();
+      tiles = (*entry)->map->SuperTiles();  // TileOrigin and kTileVoxels are in super-tiles
       res_m = (*entry)->map->resolution();
     }
     if (tiles.empty()) return nullptr;
