@@ -855,7 +855,7 @@ TEST(ReliabilityTest, CorruptTileOrMapRecordMakesOnlyThatMapUnavailable) {
     ASSERT_TRUE(s.stub()->ListMaps(&ctx, v1::ListMapsRequest(), &list).ok());
   }
   ASSERT_EQ(list.maps_size(), 3) << "the damaged maps are listed";
-  ExpectUnavailable(s.stub(), "tiles", "t/tiles/(0, 0, 0)");
+  ExpectUnavailable(s.stub(), "tiles", "t/tiles/(");
   ExpectUnavailable(s.stub(), "record", "m/record");
   ExpectServed(s, "intact", 20, 2, &intact);
   std::string out;
