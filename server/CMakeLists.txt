@@ -19,6 +19,7 @@ add_library(semmap_server
   src/logging.cpp
   src/metrics.cpp
   src/http_service.cpp
+  src/static_assets.cpp
 )
 target_include_directories(semmap_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -27,7 +28,7 @@ target_link_libraries(semmap_server
   PRIVATE semmap_classifier semmap_convert
   PRIVATE semmap_proto gRPC::grpc++_reflection spdlog::spdlog nlohmann_json::nlohmann_json
           Threads::Threads OpenSSL::Crypto)
-target_link_libraries(semmap_server PRIVATE semmap_traversable PkgConfig::CPPHTTPLIB)
+target_link_libraries(semmap_server PRIVATE semmap_traversable PkgConfig::CPPHTTPLIB ZLIB::ZLIB)
 # The Prometheus endpoint (metrics.cpp, the only file that includes prometheus-cpp).
 target_link_libraries(semmap_server PRIVATE prometheus-cpp::core prometheus-cpp::pull)
 # Where the viewer's page is looked for when --http-assets is not given (clients/web builds it).

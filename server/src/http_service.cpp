@@ -25,6 +25,7 @@
 #include "map_service.h"
 #include "semmap/mapstore/byte_io.h"
 #include "semmap/mapstore/keys.h"
+#include "static_assets.h"
 
 // Last: httplib.h includes <resolv.h>, whose macro `_res` breaks Eigen's headers included after it.
 #include <httplib.h>
@@ -39,7 +40,7 @@ using nlohmann::json;
 // node, so the walk visits few nodes even for a large map.
 constexpr uint32_t kExtentDepth = 10;
 
-// See Routes(): with the parameter, cpp-httplib leaves the answer uncompressed.
+// With the parameter, cpp-httplib leaves the answer uncompressed (StaticAssets::ContentType).
 constexpr const char* kJson = "application/json; charset=utf-8";
 
 // The HTTP status of a gRPC status: the mapping of gRPC's own HTTP guidance, with 429 for a
@@ -214,6 +215,14 @@ StatusOr<std::pair<std::string, int>> SplitListen(const std::string& listen) {
   return std::make_pair(host, port);
 }
 
+// The world box [min, max) of tile `t` of a map at `res_m`: the one place here that knows a
+// tile's extent (the change feed's boxes and the listing's extent walk).
+std::pair<Eigen::Vector3d, Eigen::Vector3d> TileBox(const TileKey& t, double res_m) {
+  const double edge = static_cast<double>(kTileVoxels) * res_m;
+  const Eigen::Vector3d lo = TileOrigin(t, res_m) - Eigen::Vector3d::Constant(edge / 2);
+  return {lo, lo + Eigen::Vector3d::Constant(edge)};
+}
+
 std::string ProtoToJson(const google::protobuf::Message& m) {
   google::protobuf::util::JsonPrintOptions o;
   o.preserve_proto_field_names = true;
@@ -297,13 +306,12 @@ class HttpServiceImpl final : public HttpService {
   void Routes() {
     httplib::Server& s = *server_;
     const std::string assets = options_.assets_dir;
-    // cpp-httplib 0.11 compresses every answer whose type is text/*, application/javascript or
-    // application/json with brotli at quality 11 when the browser accepts it: 5.5 s for three's
-    // 1.3 MB module on this machine. The exact type strings are all it checks, so the scripts
-    // and the JSON answers carry a charset parameter and go out as they are (loopback and LAN
-    // do not need the compression; the voxel pages are binary anyway).
-    s.set_file_extension_and_mimetype_mapping("js", "application/javascript; charset=utf-8");
-    if (!assets.empty() && s.set_mount_point("/", assets)) {
+    // The page and its bundle from memory, gzip-compressed and with ETags (static_assets.h);
+    // registered after the API's routes (below), which cpp-httplib tries first.
+    const bool have_page =
+        !assets.empty() && std::filesystem::exists(std::filesystem::path(assets) / "index.html");
+    if (have_page) {
+      assets_ = std::make_unique<StaticAssets>(assets);
       spdlog::info("viewer page from {}", assets);
     } else {
       s.Get("/", [](const httplib::Request&, httplib::Response& res) {
@@ -327,6 +335,28 @@ class HttpServiceImpl final : public HttpService {
            [this](const httplib::Request& req, httplib::Response& res) { Traversable(req, res); });
     s.Post(R"(/api/v1/maps/([^/]+)/plan)",
            [this](const httplib::Request& req, httplib::Response& res) { Plan(req, res); });
+    if (assets_) {
+      s.Get(R"(/(?!api/).*)",
+            [this](const httplib::Request& req, httplib::Response& res) { Asset(req, res); });
+    }
+  }
+
+  // GET of a file of the page (StaticAssets: gzip when the browser takes it, ETag, 304).
+  void Asset(const httplib::Request& req, httplib::Response& res) {
+    const std::string accept = req.get_header_value("Accept-Encoding");
+    const AssetAnswer a = assets_->Get(req.path, req.get_header_value("If-None-Match"),
+                                       accept.find("gzip") != std::string::npos);
+    res.status = a.status;
+    if (a.status == 404) {
+      res.set_content("not found\n", "text/plain");
+      return;
+    }
+    res.set_header("ETag", a.etag);
+    res.set_header("Cache-Control", a.cache_control);
+    res.set_header("Vary", "Accept-Encoding");
+    if (!a.body) return;  // 304
+    if (!a.content_encoding.empty()) res.set_header("Content-Encoding", a.content_encoding);
+    res.set_content(*a.body, a.content_type);
   }
 
   // GET /api/v1/maps: ListMaps as JSON, each map with its extent.
@@ -361,12 +391,11 @@ class HttpServiceImpl final : public HttpService {
     if (tiles.empty()) return nullptr;
     v1::QueryRegionRequest q;
     q.set_map(name);
-    Eigen::Vector3d lo = TileOrigin(tiles.front(), res_m), hi = lo;
-    const double edge = static_cast<double>(kTileVoxels) * res_m;
+    auto [lo, hi] = TileBox(tiles.front(), res_m);
     for (const TileKey& t : tiles) {
-      const Eigen::Vector3d o = TileOrigin(t, res_m) - Eigen::Vector3d::Constant(edge / 2);
-      lo = lo.cwiseMin(o);
-      hi = hi.cwiseMax(o + Eigen::Vector3d::Constant(edge));
+      const auto [tlo, thi] = TileBox(t, res_m);
+      lo = lo.cwiseMin(tlo);
+      hi = hi.cwiseMax(thi);
     }
     q.mutable_min()->set_x(lo.x());
     q.mutable_min()->set_y(lo.y());
@@ -605,14 +634,22 @@ class HttpServiceImpl final : public HttpService {
       // learns that some tiles are unknown and reads its view again.
       tiles_unknown = integrated > after &&
                       (e.recent_changes.empty() || e.recent_changes.front().seq > after + 1);
+      // Each tile also as its box in metres, so that a client needs no knowledge of the tile
+      // size to re-read only what intersects a change.
+      const double res_m = e.options.resolution_m;
       for (const MapEntry::Change& c : e.recent_changes) {
         if (c.seq <= after) continue;
-        json tiles = json::array();
-        for (const TileKey& t : c.tiles) tiles.push_back({t.x, t.y, t.z});
+        json tiles = json::array(), boxes = json::array();
+        for (const TileKey& t : c.tiles) {
+          tiles.push_back({t.x, t.y, t.z});
+          const auto [lo, hi] = TileBox(t, res_m);
+          boxes.push_back({lo.x(), lo.y(), lo.z(), hi.x(), hi.y(), hi.z()});
+        }
         events.push_back(
             {{"seq", c.seq},
              {"state", c.state.status == ScanStatus::kIntegrated ? "integrated" : "failed"},
-             {"tiles", tiles}});
+             {"tiles", tiles},
+             {"boxes", boxes}});
       }
     }
     const json out = {{"map", map},
@@ -625,6 +662,7 @@ class HttpServiceImpl final : public HttpService {
   MapServiceImpl* service_;  // not owned; outlives this
   HttpOptions options_;
   std::unique_ptr<httplib::Server> server_;
+  std::unique_ptr<StaticAssets> assets_;  // null: no page to serve
   std::thread thread_;
   int port_ = 0;
   std::mutex stop_mu_;

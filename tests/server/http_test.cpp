@@ -5,6 +5,8 @@
 
 #include <nlohmann/json.hpp>
 
+#include <algorithm>
+#include <array>
 #include <cstring>
 #include <fstream>
 #include <future>
@@ -306,7 +308,31 @@ TEST_F(HttpTest, ChangeFeedAnswersWhenAScanIntegratesAndNamesItsTiles) {
   // From the start: both scans.
   r = c.Get("/api/v1/maps/street/changes?after_seq=0&timeout_s=0");
   ASSERT_TRUE(r);
-  EXPECT_EQ(json::parse(r->body)["events"].size(), 2u);
+  j = json::parse(r->body);
+  ASSERT_EQ(j["events"].size(), 2u);
+  // Each tile also as its box in metres (a cube of the map's tile edge): together they hold
+  // every voxel the two scans made, so a client that re-reads them misses no change.
+  std::vector<std::array<double, 6>> boxes;
+  for (const json& ev : j["events"]) {
+    ASSERT_EQ(ev["boxes"].size(), ev["tiles"].size());
+    for (const json& b : ev["boxes"]) {
+      ASSERT_EQ(b.size(), 6u);
+      const std::array<double, 6> box = b.get<std::array<double, 6>>();
+      const double edge = box[3] - box[0];
+      EXPECT_GT(edge, 0);
+      EXPECT_DOUBLE_EQ(box[4] - box[1], edge);
+      EXPECT_DOUBLE_EQ(box[5] - box[2], edge);
+      boxes.push_back(box);
+    }
+  }
+  const auto voxels = GrpcRegion("-500,-500,-100", "500,500,100");
+  ASSERT_FALSE(voxels.empty());
+  for (const auto& [x, y, z, cls] : voxels) {
+    const bool inside = std::any_of(boxes.begin(), boxes.end(), [&](const auto& b) {
+      return x >= b[0] && x < b[3] && y >= b[1] && y < b[4] && z >= b[2] && z < b[5];
+    });
+    ASSERT_TRUE(inside) << "voxel at " << x << "," << y << "," << z << " is in no changed tile";
+  }
 }
 
 TEST_F(HttpTest, TraversableSurfaceAndPlannedPathAreExtractTraversableAndPlanPath) {
@@ -410,6 +436,69 @@ TEST_F(HttpTest, PageIsServedFromTheAssetsFolderAndItsAbsenceIsSaid) {
   ASSERT_TRUE(r);
   EXPECT_EQ(r->status, 200);
   EXPECT_NE(r->get_header_value("Content-Type").find("javascript"), std::string::npos);
+  r = c2.Get("/../web/index.html");
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 404);
+}
+
+// The bundle goes out gzip-compressed to a browser that takes gzip (and as it is to one that
+// does not), with an ETag that a conditional request turns into a 304 without a body, and a
+// rebuilt file is served at once under a new ETag.
+TEST_F(HttpTest, PageFilesAreGzipCompressedWithAnEtagAndRevalidatedWithA304) {
+  InProcessServer with_page;
+  testing_util::TempDir page{"http-page"};
+  std::filesystem::create_directories(page.File("web"));
+  std::ofstream(page.File("web/index.html")) << "<!doctype html><title>semmap</title>";
+  std::string script;
+  for (int i = 0; i < 2000; ++i)
+    script += "export const v" + std::to_string(i) + " = " + std::to_string(i % 7) + ";\n";
+  std::ofstream(page.File("web/viewer.js")) << script;
+  with_page.options.http_listen = "127.0.0.1:0";
+  with_page.options.http_assets_dir = page.File("web");
+  with_page.Start();
+  httplib::Client c("127.0.0.1", with_page.server()->http_port());
+  // cpp-httplib's client would decompress by itself; the raw answer is what is checked.
+  c.set_decompress(false);
+
+  auto r = c.Get("/viewer.js", {{"Accept-Encoding", "gzip, deflate"}});
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 200);
+  EXPECT_EQ(r->get_header_value("Content-Encoding"), "gzip");
+  EXPECT_EQ(r->get_header_value("Cache-Control"), "no-cache");
+  const std::string etag = r->get_header_value("ETag");
+  ASSERT_GE(etag.size(), 3u);
+  EXPECT_EQ(etag.front(), '"');
+  ASSERT_GE(r->body.size(), 2u);
+  EXPECT_EQ(static_cast<unsigned char>(r->body[0]), 0x1f);  // gzip's magic
+  EXPECT_EQ(static_cast<unsigned char>(r->body[1]), 0x8b);
+  EXPECT_LT(r->body.size(), script.size() / 4);
+
+  r = c.Get("/viewer.js");  // no Accept-Encoding: the file as it is
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->get_header_value("Content-Encoding"), "");
+  EXPECT_EQ(r->body, script);
+  EXPECT_EQ(r->get_header_value("ETag"), etag);
+
+  r = c.Get("/viewer.js", {{"Accept-Encoding", "gzip"}, {"If-None-Match", etag}});
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 304);
+  EXPECT_TRUE(r->body.empty());
+
+  // Rebuilt (another size): the new content, a new ETag, the old one no longer a 304.
+  std::ofstream(page.File("web/viewer.js")) << script << "export const w = 1;\n";
+  r = c.Get("/viewer.js", {{"If-None-Match", etag}});
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 200);
+  EXPECT_NE(r->get_header_value("ETag"), etag);
+  EXPECT_NE(r->body.find("export const w = 1;"), std::string::npos);
+
+  // The API is not a file: its routes keep answering.
+  r = c.Get("/api/v1/maps");
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 200);
+  r = c.Get("/nothing-here.js");
+  ASSERT_TRUE(r);
+  EXPECT_EQ(r->status, 404);
 }
 
 // The token file of auth_server_test's shape: a reader of the street maps, a reader of others.
