@@ -35,10 +35,24 @@ if (token !== null) {
   history.replaceState(null, '', location.pathname + (rest ? '?' + rest : ''));
 }
 
+// The answers index.html's inline script asked for before this module arrived, each taken once.
+const prefetch = window.semmapPrefetch || { list: null, pages: new Map() };
+function takePrefetched(path) {
+  if (path === '/api/v1/maps' && prefetch.list) {
+    const p = prefetch.list;
+    prefetch.list = null;
+    return p;
+  }
+  const p = prefetch.pages.get(path);
+  if (p) prefetch.pages.delete(path);
+  return p || null;
+}
+
 async function api(path, options = {}) {
   const headers = Object.assign({}, options.headers || {});
   if (token) headers['Authorization'] = 'Bearer ' + token;
-  const response = await fetch(path, Object.assign({}, options, { headers }));
+  const early = !options.method ? takePrefetched(path) : null;
+  const response = await (early || fetch(path, Object.assign({}, options, { headers })));
   if (!response.ok) {
     let message = 'HTTP ' + response.status;
     try {
@@ -180,6 +194,7 @@ const state = {
   lastVoxel: null,
   error: null,
   generation: 0,     // bumped when another map is opened: late answers of the old one are dropped
+  refreshes: [],     // per refresh from the change feed: boxes changed, chunks read again
 };
 
 function setStatus(extra) {
@@ -498,10 +513,13 @@ function updateLod() {
 
 // ---- The change feed -------------------------------------------------------------------------
 
-// Long polls of GET .../changes: when scans integrate, the coarse pass and the chunks drawn
-// are read again (at most every 1.5 s).
+// Long polls of GET .../changes: when scans integrate, the chunks that intersect the boxes of
+// the tiles they changed are read again (at most every 1.5 s), coarse and fine; the rest stay as
+// drawn. A client too far behind the feed's window (tiles_unknown) reads its whole view again.
 async function watchChanges(generation) {
   let lastRefresh = 0;
+  let boxes = [];
+  let everything = false;
   while (generation === state.generation) {
     try {
       const r = await api(`/api/v1/maps/${enc(state.map.name)}/changes?after_seq=${state.seq}` +
@@ -509,11 +527,16 @@ async function watchChanges(generation) {
       const feed = await r.json();
       if (generation !== state.generation) return;
       if (feed.events.length === 0 && !feed.tiles_unknown) continue;
+      everything = everything || feed.tiles_unknown;
+      for (const ev of feed.events) boxes.push(...(ev.boxes || []));
       const wait = lastRefresh + 1500 - performance.now();
       if (wait > 0) await new Promise((ok) => setTimeout(ok, wait));
       lastRefresh = performance.now();
       state.seq = Math.max(state.seq, feed.integrated_seq);
-      await refreshMap(generation);
+      const changed = everything ? null : boxes;
+      boxes = [];
+      everything = false;
+      await refreshMap(generation, changed);
     } catch (e) {
       if (generation !== state.generation) return;
       showError(e);
@@ -522,14 +545,117 @@ async function watchChanges(generation) {
   }
 }
 
-async function refreshMap(generation) {
+// Whether a chunk's column meets a box [x0, y0, z0, x1, y1, z1].
+function chunkMeets(c, b) {
+  return c.min[0] < b[3] && b[0] < c.max[0] && c.min[1] < b[4] && b[1] < c.max[1];
+}
+
+// Whether voxel i of `d` has its centre in the half-open box b.
+function centreIn(d, i, b) {
+  const x = d.centres[3 * i], y = d.centres[3 * i + 1], z = d.centres[3 * i + 2];
+  return x >= b[0] && x < b[3] && y >= b[1] && y < b[4] && z >= b[2] && z < b[5];
+}
+
+// The voxels of `d` whose index passes `keep`, as a new voxel set.
+function selectVoxels(d, keep) {
+  const idx = [];
+  for (let i = 0; i < d.n; ++i) if (keep(i)) idx.push(i);
+  const n = idx.length;
+  const out = { n, seq: d.seq, centres: new Float32Array(3 * n), sizes: new Float32Array(n),
+                classes: new Uint16Array(n), occupancy: new Uint8Array(n) };
+  idx.forEach((i, k) => {
+    out.centres.set(d.centres.subarray(3 * i, 3 * i + 3), 3 * k);
+    out.sizes[k] = d.sizes[i];
+    out.classes[k] = d.classes[i];
+    out.occupancy[k] = d.occupancy[i];
+  });
+  return out;
+}
+
+function concatVoxels(a, b) {
+  const n = a.n + b.n;
+  const out = { n, seq: Math.max(a.seq || 0, b.seq || 0), centres: new Float32Array(3 * n),
+                sizes: new Float32Array(n), classes: new Uint16Array(n),
+                occupancy: new Uint8Array(n) };
+  let at = 0;
+  for (const d of [a, b]) {
+    out.centres.set(d.centres, 3 * at);
+    out.sizes.set(d.sizes, at);
+    out.classes.set(d.classes, at);
+    out.occupancy.set(d.occupancy, at);
+    at += d.n;
+  }
+  return out;
+}
+
+// After a change: the listing again (nodes, extent), then the coarse voxels inside each changed
+// box (`changed`; null: everything, one coarse pass) read again and put in place of the chunks'
+// old ones there, and the fine voxels of the chunks they meet marked stale, so that the level of
+// detail reads those again when they are in view. Chunks no box meets are not read at all.
+async function refreshMap(generation, changed) {
   const r = await api('/api/v1/maps');
   const maps = (await r.json()).maps;
   const info = maps.find((m) => m.name === state.map.name);
   if (!info || generation !== state.generation) return;
   state.map = Object.assign(info, { extent: info.extent || state.map.extent });
-  for (const c of state.chunks.values()) c.stale = c.fine !== null;
-  await loadCoarse(generation);
+  const ext = state.map.extent;
+  if (!ext) return;
+  // Chunks span the map's height, which a scan may have grown.
+  for (const c of state.chunks.values()) {
+    c.min[2] = ext.min[2] - 1;
+    c.max[2] = ext.max[2] + 1;
+    c.box.min.z = c.min[2];
+    c.box.max.z = c.max[2];
+  }
+  if (changed === null) {
+    for (const c of state.chunks.values()) c.stale = c.fine !== null;
+    await loadCoarse(generation);
+    return;
+  }
+  // Each distinct box, cut to the map's extent (a tile may be far larger than the map).
+  const boxes = new Map();
+  for (const b of changed) {
+    const lo = [0, 1, 2].map((a) => Math.max(b[a], ext.min[a] - 1));
+    const hi = [0, 1, 2].map((a) => Math.min(b[a + 3], ext.max[a] + 1));
+    if (lo.some((v, a) => v >= hi[a])) continue;
+    const box = [...lo, ...hi];
+    boxes.set(box.join(','), box);
+  }
+  state.coarseLoading = true;
+  setStatus();
+  let chunksRead = 0;
+  try {
+    const reads = await Promise.all([...boxes.values()].map(async (b) =>
+      [b, await fetchVoxels(state.map.name, b.slice(0, 3), b.slice(3), coarseDepth())]));
+    if (generation !== state.generation) return;
+    for (const [b, d] of reads) {
+      state.seq = Math.max(state.seq, d.seq);
+      const inside = selectVoxels(d, (i) => centreIn(d, i, b));
+      const buckets = new Map();
+      for (let i = 0; i < inside.n; ++i) {
+        const key = chunkKey(inside.centres[3 * i], inside.centres[3 * i + 1]);
+        if (!buckets.has(key)) buckets.set(key, []);
+        buckets.get(key).push(i);
+      }
+      for (const key of buckets.keys()) chunkAt(key);
+      for (const c of state.chunks.values()) {
+        if (!chunkMeets(c, b)) continue;
+        const idx = new Set(buckets.get(c.key) || []);
+        const kept = c.coarse ? selectVoxels(c.coarse, (i) => !centreIn(c.coarse, i, b)) : null;
+        const fresh = selectVoxels(inside, (i) => idx.has(i));
+        c.coarse = kept ? concatVoxels(kept, fresh) : fresh;
+        c.stale = c.fine !== null;
+        if (!c.fine) rebuildChunk(c);
+        ++chunksRead;
+      }
+    }
+  } finally {
+    if (generation === state.generation) state.coarseLoading = false;
+  }
+  state.refreshes.push({ boxes: boxes.size, chunks: chunksRead });
+  setStatus();
+  requestRender();
+  scheduleLod();
 }
 
 // ---- Picking a voxel -------------------------------------------------------------------------
@@ -746,6 +872,7 @@ window.semmapViewer = {
   get classes() { return state.classes; },
   get shown() { return state.shown; },
   get seq() { return state.seq; },
+  get refreshes() { return state.refreshes; },
   get firstPictureMs() { return state.firstPictureMs; },
   get firstPictureSinceNavigationMs() { return state.firstPictureAt; },
   // Since navigation: the module started, the renderer was made, the map was opened.

@@ -3,8 +3,9 @@
 // chromium, headless, through puppeteer-core (the build tree's node_modules). Asserted here, on
 // what the browser half reports: the screenshot shows the classes' colours, hiding a class from
 // the legend removes its colour, a click on a known voxel shows its label, the traversable
-// surface is drawn, and the page's console has no errors. Skips when chromium, node or the npm
-// packages are absent.
+// surface is drawn, the bundle comes gzip-compressed with an ETag, a scan far from the view makes
+// the page read only the boxes it changed, and the page's console has no errors. Skips when
+// chromium, node or the npm packages are absent.
 #include <gtest/gtest.h>
 
 #include <nlohmann/json.hpp>
@@ -12,7 +13,9 @@
 #include <array>
 #include <cstdio>
 #include <filesystem>
+#include <future>
 #include <map>
+#include <thread>
 #include <tuple>
 
 #include "mapstore/temp_dir.h"
@@ -137,13 +140,42 @@ TEST(ViewerBrowserTest, DemoMapShowsClassColoursTogglesClassesAndAClickShowsTheL
       {"modules", (web / "node_modules").string()},
       {"classes", classes},
       {"candidates", candidates},
-      {"screenshot", dir.File("viewer.png")}};
-  // Bounded: the browser half gets 50 s, then it and its chromium are killed.
+      {"screenshot", dir.File("viewer.png")},
+      {"readyFile", dir.File("ready.json")}};
+  // Bounded: the browser half gets 60 s, then it and its chromium are killed.
   const std::string command =
-      "timeout -k 5 50 node " +
+      "timeout -k 5 60 node " +
       ShellQuoted(std::string(SEMMAP_SOURCE_DIR) + "/tests/web/viewer_test.mjs") + " " +
       ShellQuoted(args.dump()) + " 2>" + ShellQuoted(dir.File("node.log"));
-  const std::string output = RunCommand(command, &rc);
+  auto browser = std::async(std::launch::async, [&] {
+    int code = 0;
+    std::string out = RunCommand(command, &code);
+    return std::make_pair(code, out);
+  });
+  // When the page has shown the map, the browser half asks for a scan far from it (past the
+  // map's extent by whole tiles): the first sweep moved along x by shift_m.
+  while (browser.wait_for(std::chrono::milliseconds(50)) != std::future_status::ready &&
+         !fs::exists(dir.File("ready.json"))) {
+  }
+  double shift_m = 0;
+  if (fs::exists(dir.File("ready.json"))) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));  // written whole by then
+    shift_m = json::parse(test_client::ReadFile(dir.File("ready.json")))["shift_m"].get<double>();
+    Scan far = scans[0];
+    const Eigen::Vector3d by(shift_m, 0, 0);
+    // Points in the sensor frame move with the pose; world points move themselves.
+    if (far.T_world_sensor) {
+      far.T_world_sensor->pretranslate(by);
+    } else {
+      for (Eigen::Vector3d& p : far.points) p += by;
+      if (far.origin_world) *far.origin_world += by;
+    }
+    v1::IngestScanResponse ir;
+    const grpc::Status s = test_client::SendScan(semmapd.stub(), "street", "far-sweep", far, &ir);
+    EXPECT_TRUE(s.ok()) << s.error_message();
+  }
+  const auto [node_rc, output] = browser.get();
+  rc = node_rc;
   ASSERT_EQ(rc, 0) << "the browser half failed:\n"
                    << test_client::ReadFile(dir.File("node.log")) << "\n"
                    << output << "\nsemmapd:\n"
@@ -188,6 +220,30 @@ TEST(ViewerBrowserTest, DemoMapShowsClassColoursTogglesClassesAndAClickShowsTheL
       << r["clickedPanel"];
   EXPECT_EQ(r["clickedVoxel"]["state"], "occupied");
   EXPECT_GT(r["traversableCells"].get<int>(), 100);
+
+  // The bundle came gzip-compressed, with an ETag, to be revalidated on each use.
+  EXPECT_EQ(r["bundle"]["status"], 200) << r["bundle"].dump();
+  EXPECT_EQ(r["bundle"]["contentEncoding"], "gzip") << r["bundle"].dump();
+  EXPECT_FALSE(r["bundle"]["etag"].get<std::string>().empty()) << r["bundle"].dump();
+  EXPECT_EQ(r["bundle"]["cacheControl"], "no-cache") << r["bundle"].dump();
+  // The first coarse page was read once: the inline script's early request was used.
+  EXPECT_EQ(r["firstVoxelRequestCount"], 1) << r["firstVoxelRequest"];
+
+  // After the far scan, the page refreshed from the change feed and read only the pages of the
+  // boxes that scan changed: none of them reaches the part of the map drawn before.
+  ASSERT_GT(shift_m, 0);
+  EXPECT_GT(r["seqAfter"].get<int>(), static_cast<int>(scans.size()));
+  ASSERT_FALSE(r["refreshes"].empty());
+  EXPECT_GT(r["refreshes"][0]["boxes"].get<int>(), 0) << r["refreshes"].dump();
+  const json& after = r["voxelRequestsAfter"];
+  EXPECT_FALSE(after.empty());
+  const double drawn_max_x = r["extentBefore"]["max"][0].get<double>();
+  for (const json& q : after) {
+    EXPECT_GT(q["min"][0].get<double>(), drawn_max_x)
+        << "a page of the unchanged map was read again: " << q.dump();
+  }
+  std::printf("viewer: %d voxel pages before the far scan, %zu after it (tile edge %.1f m)\n",
+              r["voxelRequestsBefore"].get<int>(), after.size(), r["tileEdgeM"].get<double>());
   std::printf("viewer: first picture %.0f ms, loaded and idle %d ms, %d voxels drawn\n",
               r["firstPictureMs"].get<double>(), r["loadedMs"].get<int>(), r["shown"].get<int>());
 }

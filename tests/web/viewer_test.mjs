@@ -1,7 +1,8 @@
 // The browser half of ViewerBrowserTest (viewer_browser_test.cpp): opens the viewer in Debian's
 // chromium, headless, through puppeteer-core, and prints one JSON object of what it saw for the
 // C++ half to assert on. Argument: a JSON object {url, chromium, modules, classes:[{id, rgb}],
-// candidates:[[x,y,z]...], screenshot}. Exit 0 with the JSON on stdout; 1 with a message.
+// candidates:[[x,y,z]...], screenshot, readyFile}; readyFile is written when the C++ half
+// should ingest a far scan ({shift_m}). Exit 0 with the JSON on stdout; 1 with a message.
 import { createRequire } from 'node:module';
 import { resolve } from 'node:path';
 import { writeFileSync } from 'node:fs';
@@ -69,6 +70,15 @@ try {
   page.on('console', (m) => { if (m.type() === 'error') out.consoleErrors.push(m.text()); });
   page.on('pageerror', (e) => out.consoleErrors.push('page error: ' + e.message));
   page.on('requestfailed', (r) => out.consoleErrors.push('request failed: ' + r.url()));
+  // Every voxel page asked for, in order, and how the bundle came (its compression and caching).
+  const voxelRequests = [];
+  page.on('request', (r) => { if (r.url().includes('/voxels?')) voxelRequests.push(r.url()); });
+  page.on('response', (r) => {
+    if (new URL(r.url()).pathname !== '/viewer.js' || out.bundle) return;
+    const h = r.headers();
+    out.bundle = { status: r.status(), contentEncoding: h['content-encoding'] || '',
+                   etag: h['etag'] || '', cacheControl: h['cache-control'] || '' };
+  });
 
   const t0 = Date.now();
   await page.goto(args.url, { waitUntil: 'load', timeout: 15000 });
@@ -78,6 +88,10 @@ try {
   out.map = await page.evaluate(() => window.semmapViewer.map);
   out.shown = await page.evaluate(() => window.semmapViewer.shown);
   out.viewerError = await page.evaluate(() => window.semmapViewer.error);
+  // The first coarse page was asked for once: by the page's inline script, while the bundle
+  // came, and taken from there by viewer.js.
+  out.firstVoxelRequest = voxelRequests[0];
+  out.firstVoxelRequestCount = voxelRequests.filter((u) => u === voxelRequests[0]).length;
   step('loaded');
 
   // The overview: every class's colour counted, then the screenshot kept for the docs.
@@ -125,6 +139,38 @@ try {
   // The traversable surface around the clicked voxel, drawn.
   out.traversableCells = await page.evaluate(() => window.semmapViewer.showTraversable());
   step('traversable');
+
+  // A scan far from everything drawn: the C++ half ingests it once told how far (whole tiles
+  // of the map past its extent, from the feed's boxes), and only the voxel pages of the boxes
+  // it changed are read again.
+  const base = new URL(args.url).origin;
+  const feed = await (await fetch(`${base}/api/v1/maps/street/changes?after_seq=0&timeout_s=0`))
+      .json();
+  const b0 = feed.events[0].boxes[0];
+  const edge = b0[3] - b0[0];
+  const listing = await (await fetch(`${base}/api/v1/maps`)).json();
+  const ext = listing.maps.find((m) => m.name === 'street').extent;
+  const shift = Math.ceil((ext.max[0] - ext.min[0] + 100) / edge) * edge;
+  out.tileEdgeM = edge;
+  out.shiftM = shift;
+  out.extentBefore = ext;
+  const seqBefore = await page.evaluate(() => window.semmapViewer.seq);
+  const requestsBefore = voxelRequests.length;
+  writeFileSync(args.readyFile, JSON.stringify({ shift_m: shift }));
+  await page.waitForFunction((seq) => window.semmapViewer.seq > seq &&
+                                 window.semmapViewer.refreshes.length > 0 &&
+                                 window.semmapViewer.idle(),
+                             { timeout: 20000, polling: 50 }, seqBefore);
+  out.seqAfter = await page.evaluate(() => window.semmapViewer.seq);
+  out.refreshes = await page.evaluate(() => window.semmapViewer.refreshes);
+  out.voxelRequestsBefore = requestsBefore;
+  out.voxelRequestsAfter = voxelRequests.slice(requestsBefore).map((u) => {
+    const q = new URL(u).searchParams;
+    return { min: q.get('min').split(',').map(Number), max: q.get('max').split(',').map(Number),
+             depth: Number(q.get('depth')) };
+  });
+  out.consoleErrorsAfterIngest = out.consoleErrors.length;
+  step('refreshed');
 } finally {
   await browser.close();
 }
