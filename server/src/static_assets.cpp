@@ -126,8 +126,7 @@ AssetAnswer StaticAssets::Get(std::string_view path, std::string_view if_none_ma
     auto body = std::make_shared<const std::string>(std::move(bytes).str());
     loaded->etag = EtagOf(*body);
     const bool text_like = loaded->content_type.find("charset") != std::string::npos;
-    if (text_like && !CompressedByHttplib(loaded->content_type) &&
-        body->size() >= kMinGzipBytes) {
+    if (text_like && !CompressedByHttplib(loaded->content_type) && body->size() >= kMinGzipBytes) {
       std::string z = Gzip(*body);
       if (!z.empty() && z.size() < body->size()) {
         loaded->gzip = std::make_shared<const std::string>(std::move(z));

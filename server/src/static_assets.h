@@ -16,11 +16,11 @@
 namespace semmap::server {
 
 struct AssetAnswer {
-  int status = 404;           // 200, 304 or 404
-  std::string content_type;   // empty for a 304 or a 404
-  std::string content_encoding;  // "gzip" or empty (identity)
-  std::string etag;           // a strong ETag of the file's content, quoted
-  std::string cache_control;  // what the browser may keep
+  int status = 404;                         // 200, 304 or 404
+  std::string content_type;                 // empty for a 304 or a 404
+  std::string content_encoding;             // "gzip" or empty (identity)
+  std::string etag;                         // a strong ETag of the file's content, quoted
+  std::string cache_control;                // what the browser may keep
   std::shared_ptr<const std::string> body;  // null for a 304
 };
 
