@@ -61,16 +61,21 @@ try {
   out.warm_median_ms = median(out.warm_first_picture_since_navigation_ms);
   out.warm_since_open_ms = warm.map((r) => Math.round(r.since_open_ms));
   out.warm_module_start_ms = warm.map((r) => Math.round(r.timings.moduleStartMs));
+  out.warm_renderer_ms = warm.map((r) => Math.round(r.timings.rendererMs));
   out.warm_opened_ms = warm.map((r) => Math.round(r.timings.openedMs));
   out.first_picture_voxels = warm[warm.length - 1].voxels;
   const t0 = Date.now();
   await page.waitForFunction(() => window.semmapViewer.idle(), { timeout: 120000, polling: 50 });
   out.lod_done_after_first_picture_ms = Date.now() - t0;
   out.voxels_drawn = await page.evaluate(() => window.semmapViewer.shown);
-  const frames = await page.evaluate(() => window.semmapViewer.orbitFrames(5, 20));
+  // As a drag of the view draws them (a software renderer: at most 16,000 splats, half the
+  // resolution), then the same turn drawn in full, as a still view is.
+  const frames = await page.evaluate(() => window.semmapViewer.orbitFrames(7, 28));
   frames.sort((a, b) => a - b);
   out.orbit_frame_ms_median = frames[Math.floor(frames.length / 2)];
   out.orbit_frame_ms_max = frames[frames.length - 1];
+  const still = await page.evaluate(() => window.semmapViewer.orbitFrames(7, 28, false));
+  out.full_frame_ms_median = median(still);
   out.map = await page.evaluate(() => window.semmapViewer.map);
   out.errors = errors;
 } finally {

@@ -173,6 +173,27 @@ function requestRender() {
 }
 controls.addEventListener('change', () => { requestRender(); scheduleLod(); });
 
+// While the view moves, a software renderer draws at half the resolution in each direction (a
+// quarter of the pixels: its frame time is the splats' pixels, rasterized on the CPU), and the
+// full picture comes back once the view has been still for 200 ms. A GPU keeps full resolution.
+const kMovingPixelScale = softwareGl ? 0.5 : 1;
+let moving = false;
+let stillTimer = null;
+function setMoving(on) {
+  clearTimeout(stillTimer);
+  stillTimer = null;
+  if (on === moving) return;
+  moving = on;
+  renderer.setPixelRatio(window.devicePixelRatio * (on ? kMovingPixelScale : 1));
+  applyMovingBudget();
+  requestRender();
+}
+controls.addEventListener('start', () => setMoving(true));
+controls.addEventListener('end', () => {
+  clearTimeout(stillTimer);
+  stillTimer = setTimeout(() => setMoving(false), 200);
+});
+
 // ---- The state of the open map ---------------------------------------------------------------
 
 const state = {
@@ -274,6 +295,7 @@ function rebuildChunk(c) {
     if (!state.hidden.has(k === kNoClass ? -1 : k)) index[count++] = i;
   }
   if (count === 0) return;
+  shuffleForPrefixes(index, count);
   const positions = new Float32Array(3 * count);
   const colours = new Float32Array(3 * count);
   const unlabelled = new THREE.Color(kUnlabelledRgb);
@@ -300,6 +322,38 @@ function rebuildChunk(c) {
   c.index = index;
   scene.add(mesh);
   state.shown += count;
+  if (moving) applyMovingBudget();
+}
+
+// Reorders index[0, count) so that a prefix of a half, a quarter, ... a sixteenth is an even
+// sample of the whole: every 2nd, 4th, ... 16th voxel of the walk, whose octree order keeps
+// neighbours together, so each kept voxel stands for the few beside it. The residues mod 16 in
+// bit-reversed order (0, 8, 4, 12, 2, ...), each with its voxels in walk order. A moving view
+// draws a prefix of each chunk (applyMovingBudget).
+const kResidueOrder = [0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15];
+function shuffleForPrefixes(index, count) {
+  if (count < 2) return;
+  const copy = index.slice(0, count);
+  let n = 0;
+  for (const r of kResidueOrder) {
+    for (let i = r; i < count; i += 16) index[n++] = copy[i];
+  }
+}
+
+// While the view moves on a software renderer, at most kMovingVoxels splats are drawn: the same
+// fraction of every chunk (an even sample, shuffleForPrefixes), each splat larger by the square
+// root of what was left out so that surfaces stay closed. The full set comes back when still.
+// A software renderer's frame time grows with the splats drawn, their vertices and setup as much
+// as their pixels (docs/viewer.md, "Speed").
+const kMovingVoxels = softwareGl ? 16000 : Infinity;
+function applyMovingBudget() {
+  const fraction = moving && state.shown > kMovingVoxels ? kMovingVoxels / state.shown : 1;
+  for (const c of state.chunks.values()) {
+    if (!c.mesh) continue;
+    const { count, size } = c.mesh.userData;
+    c.mesh.geometry.setDrawRange(0, fraction < 1 ? Math.ceil(count * fraction) : Infinity);
+    c.mesh.material.size = splatSize(size) / Math.sqrt(fraction);
+  }
 }
 
 function overlayRemove(obj) {
@@ -880,8 +934,10 @@ window.semmapViewer = {
     return { moduleStartMs, rendererMs: rendererReadyMs, openedMs: state.openedAt };
   },
   // Turns the camera about the target by `degrees` over `frames` frames, each rendered; the
-  // frame intervals in ms (what interactivity feels like while orbiting).
-  async orbitFrames(frames, degrees) {
+  // frame intervals in ms (what interactivity feels like while orbiting). `movingView` (default
+  // true) draws them as a drag of the view does (setMoving); false at full resolution.
+  async orbitFrames(frames, degrees, movingView = true) {
+    setMoving(movingView);
     const times = [];
     let last = performance.now();
     for (let i = 0; i < frames; ++i) {
@@ -898,6 +954,7 @@ window.semmapViewer = {
       times.push(now - last);
       last = now;
     }
+    setMoving(false);
     return times;
   },
   get lastVoxel() { return state.lastVoxel; },
