@@ -36,7 +36,7 @@ if (token !== null) {
 }
 
 // The answers index.html's inline script asked for before this module arrived, each taken once.
-const prefetch = window.semmapPrefetch || { list: null, pages: new Map() };
+const prefetch = window.semmapPrefetch || { list: null, pages: new Map(), ready: null };
 function takePrefetched(path) {
   if (path === '/api/v1/maps' && prefetch.list) {
     const p = prefetch.list;
@@ -439,6 +439,10 @@ async function openMap(name) {
     return;
   }
   frame(info.extent);
+  // The inline script may be about to ask for the same coarse page: wait for it rather than ask
+  // twice (it settles as soon as the map list it read is parsed).
+  if (prefetch.ready) await prefetch.ready;
+  prefetch.ready = null;
   await loadCoarse(state.generation);
   watchChanges(state.generation);
 }
