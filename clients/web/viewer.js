@@ -35,10 +35,24 @@ if (token !== null) {
   history.replaceState(null, '', location.pathname + (rest ? '?' + rest : ''));
 }
 
+// The answers index.html's inline script asked for before this module arrived, each taken once.
+const prefetch = window.semmapPrefetch || { list: null, pages: new Map(), ready: null };
+function takePrefetched(path) {
+  if (path === '/api/v1/maps' && prefetch.list) {
+    const p = prefetch.list;
+    prefetch.list = null;
+    return p;
+  }
+  const p = prefetch.pages.get(path);
+  if (p) prefetch.pages.delete(path);
+  return p || null;
+}
+
 async function api(path, options = {}) {
   const headers = Object.assign({}, options.headers || {});
   if (token) headers['Authorization'] = 'Bearer ' + token;
-  const response = await fetch(path, Object.assign({}, options, { headers }));
+  const early = !options.method ? takePrefetched(path) : null;
+  const response = await (early || fetch(path, Object.assign({}, options, { headers })));
   if (!response.ok) {
     let message = 'HTTP ' + response.status;
     try {
@@ -159,6 +173,27 @@ function requestRender() {
 }
 controls.addEventListener('change', () => { requestRender(); scheduleLod(); });
 
+// While the view moves, a software renderer draws at half the resolution in each direction (a
+// quarter of the pixels: its frame time is the splats' pixels, rasterized on the CPU), and the
+// full picture comes back once the view has been still for 200 ms. A GPU keeps full resolution.
+const kMovingPixelScale = softwareGl ? 0.5 : 1;
+let moving = false;
+let stillTimer = null;
+function setMoving(on) {
+  clearTimeout(stillTimer);
+  stillTimer = null;
+  if (on === moving) return;
+  moving = on;
+  renderer.setPixelRatio(window.devicePixelRatio * (on ? kMovingPixelScale : 1));
+  applyMovingBudget();
+  requestRender();
+}
+controls.addEventListener('start', () => setMoving(true));
+controls.addEventListener('end', () => {
+  clearTimeout(stillTimer);
+  stillTimer = setTimeout(() => setMoving(false), 200);
+});
+
 // ---- The state of the open map ---------------------------------------------------------------
 
 const state = {
@@ -180,6 +215,7 @@ const state = {
   lastVoxel: null,
   error: null,
   generation: 0,     // bumped when another map is opened: late answers of the old one are dropped
+  refreshes: [],     // per refresh from the change feed: boxes changed, chunks read again
 };
 
 function setStatus(extra) {
@@ -259,6 +295,7 @@ function rebuildChunk(c) {
     if (!state.hidden.has(k === kNoClass ? -1 : k)) index[count++] = i;
   }
   if (count === 0) return;
+  shuffleForPrefixes(index, count);
   const positions = new Float32Array(3 * count);
   const colours = new Float32Array(3 * count);
   const unlabelled = new THREE.Color(kUnlabelledRgb);
@@ -285,6 +322,38 @@ function rebuildChunk(c) {
   c.index = index;
   scene.add(mesh);
   state.shown += count;
+  if (moving) applyMovingBudget();
+}
+
+// Reorders index[0, count) so that a prefix of a half, a quarter, ... a sixteenth is an even
+// sample of the whole: every 2nd, 4th, ... 16th voxel of the walk, whose octree order keeps
+// neighbours together, so each kept voxel stands for the few beside it. The residues mod 16 in
+// bit-reversed order (0, 8, 4, 12, 2, ...), each with its voxels in walk order. A moving view
+// draws a prefix of each chunk (applyMovingBudget).
+const kResidueOrder = [0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15];
+function shuffleForPrefixes(index, count) {
+  if (count < 2) return;
+  const copy = index.slice(0, count);
+  let n = 0;
+  for (const r of kResidueOrder) {
+    for (let i = r; i < count; i += 16) index[n++] = copy[i];
+  }
+}
+
+// While the view moves on a software renderer, at most kMovingVoxels splats are drawn: the same
+// fraction of every chunk (an even sample, shuffleForPrefixes), each splat larger by the square
+// root of what was left out so that surfaces stay closed. The full set comes back when still.
+// A software renderer's frame time grows with the splats drawn, their vertices and setup as much
+// as their pixels (docs/viewer.md, "Speed").
+const kMovingVoxels = softwareGl ? 16000 : Infinity;
+function applyMovingBudget() {
+  const fraction = moving && state.shown > kMovingVoxels ? kMovingVoxels / state.shown : 1;
+  for (const c of state.chunks.values()) {
+    if (!c.mesh) continue;
+    const { count, size } = c.mesh.userData;
+    c.mesh.geometry.setDrawRange(0, fraction < 1 ? Math.ceil(count * fraction) : Infinity);
+    c.mesh.material.size = splatSize(size) / Math.sqrt(fraction);
+  }
 }
 
 function overlayRemove(obj) {
@@ -370,6 +439,10 @@ async function openMap(name) {
     return;
   }
   frame(info.extent);
+  // The inline script may be about to ask for the same coarse page: wait for it rather than ask
+  // twice (it settles as soon as the map list it read is parsed).
+  if (prefetch.ready) await prefetch.ready;
+  prefetch.ready = null;
   await loadCoarse(state.generation);
   watchChanges(state.generation);
 }
@@ -498,10 +571,13 @@ function updateLod() {
 
 // ---- The change feed -------------------------------------------------------------------------
 
-// Long polls of GET .../changes: when scans integrate, the coarse pass and the chunks drawn
-// are read again (at most every 1.5 s).
+// Long polls of GET .../changes: when scans integrate, the chunks that intersect the boxes of
+// the tiles they changed are read again (at most every 1.5 s), coarse and fine; the rest stay as
+// drawn. A client too far behind the feed's window (tiles_unknown) reads its whole view again.
 async function watchChanges(generation) {
   let lastRefresh = 0;
+  let boxes = [];
+  let everything = false;
   while (generation === state.generation) {
     try {
       const r = await api(`/api/v1/maps/${enc(state.map.name)}/changes?after_seq=${state.seq}` +
@@ -509,11 +585,16 @@ async function watchChanges(generation) {
       const feed = await r.json();
       if (generation !== state.generation) return;
       if (feed.events.length === 0 && !feed.tiles_unknown) continue;
+      everything = everything || feed.tiles_unknown;
+      for (const ev of feed.events) boxes.push(...(ev.boxes || []));
       const wait = lastRefresh + 1500 - performance.now();
       if (wait > 0) await new Promise((ok) => setTimeout(ok, wait));
       lastRefresh = performance.now();
       state.seq = Math.max(state.seq, feed.integrated_seq);
-      await refreshMap(generation);
+      const changed = everything ? null : boxes;
+      boxes = [];
+      everything = false;
+      await refreshMap(generation, changed);
     } catch (e) {
       if (generation !== state.generation) return;
       showError(e);
@@ -522,14 +603,117 @@ async function watchChanges(generation) {
   }
 }
 
-async function refreshMap(generation) {
+// Whether a chunk's column meets a box [x0, y0, z0, x1, y1, z1].
+function chunkMeets(c, b) {
+  return c.min[0] < b[3] && b[0] < c.max[0] && c.min[1] < b[4] && b[1] < c.max[1];
+}
+
+// Whether voxel i of `d` has its centre in the half-open box b.
+function centreIn(d, i, b) {
+  const x = d.centres[3 * i], y = d.centres[3 * i + 1], z = d.centres[3 * i + 2];
+  return x >= b[0] && x < b[3] && y >= b[1] && y < b[4] && z >= b[2] && z < b[5];
+}
+
+// The voxels of `d` whose index passes `keep`, as a new voxel set.
+function selectVoxels(d, keep) {
+  const idx = [];
+  for (let i = 0; i < d.n; ++i) if (keep(i)) idx.push(i);
+  const n = idx.length;
+  const out = { n, seq: d.seq, centres: new Float32Array(3 * n), sizes: new Float32Array(n),
+                classes: new Uint16Array(n), occupancy: new Uint8Array(n) };
+  idx.forEach((i, k) => {
+    out.centres.set(d.centres.subarray(3 * i, 3 * i + 3), 3 * k);
+    out.sizes[k] = d.sizes[i];
+    out.classes[k] = d.classes[i];
+    out.occupancy[k] = d.occupancy[i];
+  });
+  return out;
+}
+
+function concatVoxels(a, b) {
+  const n = a.n + b.n;
+  const out = { n, seq: Math.max(a.seq || 0, b.seq || 0), centres: new Float32Array(3 * n),
+                sizes: new Float32Array(n), classes: new Uint16Array(n),
+                occupancy: new Uint8Array(n) };
+  let at = 0;
+  for (const d of [a, b]) {
+    out.centres.set(d.centres, 3 * at);
+    out.sizes.set(d.sizes, at);
+    out.classes.set(d.classes, at);
+    out.occupancy.set(d.occupancy, at);
+    at += d.n;
+  }
+  return out;
+}
+
+// After a change: the listing again (nodes, extent), then the coarse voxels inside each changed
+// box (`changed`; null: everything, one coarse pass) read again and put in place of the chunks'
+// old ones there, and the fine voxels of the chunks they meet marked stale, so that the level of
+// detail reads those again when they are in view. Chunks no box meets are not read at all.
+async function refreshMap(generation, changed) {
   const r = await api('/api/v1/maps');
   const maps = (await r.json()).maps;
   const info = maps.find((m) => m.name === state.map.name);
   if (!info || generation !== state.generation) return;
   state.map = Object.assign(info, { extent: info.extent || state.map.extent });
-  for (const c of state.chunks.values()) c.stale = c.fine !== null;
-  await loadCoarse(generation);
+  const ext = state.map.extent;
+  if (!ext) return;
+  // Chunks span the map's height, which a scan may have grown.
+  for (const c of state.chunks.values()) {
+    c.min[2] = ext.min[2] - 1;
+    c.max[2] = ext.max[2] + 1;
+    c.box.min.z = c.min[2];
+    c.box.max.z = c.max[2];
+  }
+  if (changed === null) {
+    for (const c of state.chunks.values()) c.stale = c.fine !== null;
+    await loadCoarse(generation);
+    return;
+  }
+  // Each distinct box, cut to the map's extent (a tile may be far larger than the map).
+  const boxes = new Map();
+  for (const b of changed) {
+    const lo = [0, 1, 2].map((a) => Math.max(b[a], ext.min[a] - 1));
+    const hi = [0, 1, 2].map((a) => Math.min(b[a + 3], ext.max[a] + 1));
+    if (lo.some((v, a) => v >= hi[a])) continue;
+    const box = [...lo, ...hi];
+    boxes.set(box.join(','), box);
+  }
+  state.coarseLoading = true;
+  setStatus();
+  let chunksRead = 0;
+  try {
+    const reads = await Promise.all([...boxes.values()].map(async (b) =>
+      [b, await fetchVoxels(state.map.name, b.slice(0, 3), b.slice(3), coarseDepth())]));
+    if (generation !== state.generation) return;
+    for (const [b, d] of reads) {
+      state.seq = Math.max(state.seq, d.seq);
+      const inside = selectVoxels(d, (i) => centreIn(d, i, b));
+      const buckets = new Map();
+      for (let i = 0; i < inside.n; ++i) {
+        const key = chunkKey(inside.centres[3 * i], inside.centres[3 * i + 1]);
+        if (!buckets.has(key)) buckets.set(key, []);
+        buckets.get(key).push(i);
+      }
+      for (const key of buckets.keys()) chunkAt(key);
+      for (const c of state.chunks.values()) {
+        if (!chunkMeets(c, b)) continue;
+        const idx = new Set(buckets.get(c.key) || []);
+        const kept = c.coarse ? selectVoxels(c.coarse, (i) => !centreIn(c.coarse, i, b)) : null;
+        const fresh = selectVoxels(inside, (i) => idx.has(i));
+        c.coarse = kept ? concatVoxels(kept, fresh) : fresh;
+        c.stale = c.fine !== null;
+        if (!c.fine) rebuildChunk(c);
+        ++chunksRead;
+      }
+    }
+  } finally {
+    if (generation === state.generation) state.coarseLoading = false;
+  }
+  state.refreshes.push({ boxes: boxes.size, chunks: chunksRead });
+  setStatus();
+  requestRender();
+  scheduleLod();
 }
 
 // ---- Picking a voxel -------------------------------------------------------------------------
@@ -746,6 +930,7 @@ window.semmapViewer = {
   get classes() { return state.classes; },
   get shown() { return state.shown; },
   get seq() { return state.seq; },
+  get refreshes() { return state.refreshes; },
   get firstPictureMs() { return state.firstPictureMs; },
   get firstPictureSinceNavigationMs() { return state.firstPictureAt; },
   // Since navigation: the module started, the renderer was made, the map was opened.
@@ -753,8 +938,10 @@ window.semmapViewer = {
     return { moduleStartMs, rendererMs: rendererReadyMs, openedMs: state.openedAt };
   },
   // Turns the camera about the target by `degrees` over `frames` frames, each rendered; the
-  // frame intervals in ms (what interactivity feels like while orbiting).
-  async orbitFrames(frames, degrees) {
+  // frame intervals in ms (what interactivity feels like while orbiting). `movingView` (default
+  // true) draws them as a drag of the view does (setMoving); false at full resolution.
+  async orbitFrames(frames, degrees, movingView = true) {
+    setMoving(movingView);
     const times = [];
     let last = performance.now();
     for (let i = 0; i < frames; ++i) {
@@ -771,6 +958,7 @@ window.semmapViewer = {
       times.push(now - last);
       last = now;
     }
+    setMoving(false);
     return times;
   },
   get lastVoxel() { return state.lastVoxel; },
