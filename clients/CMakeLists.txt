@@ -16,6 +16,7 @@ add_executable(semmap
   cli/status_command.cpp
   cli/store_commands.cpp
   cli/classify_commands.cpp
+  cli/map_effect.cpp
   cli/traversable_command.cpp
   cli/plan_command.cpp
   cli/model_commands.cpp

@@ -6,6 +6,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <optional>
 #include <random>
 #include <sstream>
 
@@ -13,6 +14,7 @@
 
 #include "cli_util.h"
 #include "commands.h"
+#include "map_effect.h"
 #include "scan_input.h"
 #include "semmap/classifier/augment.h"
 #include "semmap/classifier/metrics.h"
@@ -772,6 +774,7 @@ struct EvalArgs {
   std::vector<std::string> files, set;
   double subsample = 1.0;
   uint64_t seed = 1;
+  double map_resolution_m = 0;  // > 0: also the voxel figures of the maps (map_effect.h)
   bool json = false, per_file = false, uncalibrated = false;
 };
 
@@ -798,6 +801,12 @@ int RunEval(const EvalArgs& a) {
   if (Status st = cls::CheckSameClasses(classifier->schema(), *schema); !st.ok())
     return Fail(st.WithContext("--labels"));
   if (a.uncalibrated) (void)classifier->SetCalibration(cls::Calibration{});
+  std::optional<MapEffect> effect;
+  if (a.map_resolution_m != 0) {
+    auto e = MapEffect::Create(*schema, a.map_resolution_m);
+    if (!e.ok()) return Fail(e.status());
+    effect.emplace(std::move(*e));
+  }
   const int c = static_cast<int>(schema->size());
   cls::ConfusionMatrix pooled(c);
   cls::CalibrationAccumulator pooled_cal(c);
@@ -827,6 +836,11 @@ int RunEval(const EvalArgs& a) {
     cls::ConfusionMatrix m(c);
     if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
     if (Status st = pooled.Merge(m); !st.ok()) return Fail(st);
+    if (effect) {
+      if (Status st = effect->Add(scan, r->probabilities, *truth); !st.ok()) {
+        return Fail(st.WithContext(f));
+      }
+    }
     cls::CalibrationAccumulator cal(c);
     if (Status st = cal.AddAll(r->probabilities, *truth); !st.ok()) return Fail(st.WithContext(f));
     if (Status st = pooled_cal.Merge(cal); !st.ok()) return Fail(st);
@@ -839,8 +853,20 @@ int RunEval(const EvalArgs& a) {
       PrintMetrics(m, &cal, *schema, report);
     }
   }
+  std::optional<MapEffect::Result> voxels;
+  if (effect) {
+    auto v = effect->Score();
+    if (!v.ok()) return Fail(v.status());
+    voxels = std::move(*v);
+  }
   if (a.json) {
     nlohmann::json j = MetricsJson(pooled, pooled_cal, *schema);
+    if (voxels) {
+      nlohmann::json m = MetricsJson(voxels->voxels, *schema);
+      m["resolution_m"] = a.map_resolution_m;
+      m["unlabelled"] = voxels->unlabelled;
+      j["map"] = std::move(m);
+    }
     j["backend"] = classifier->config().backend;
     j["graph"] = cls::GraphKindName(classifier->config().graph.kind);
     j["model"] = a.model;
@@ -854,6 +880,12 @@ int RunEval(const EvalArgs& a) {
     std::cout << "== pooled over " << a.files.size() << " file(s), backend "
               << classifier->config().backend << " (" << Fmt(total_s) << " s)\n";
     PrintMetrics(pooled, &pooled_cal, *schema, std::cout);
+    if (voxels) {
+      std::cout << "== map voxels at " << a.map_resolution_m
+                << " m: the classified map's argmax against the map fused from the ground truth ("
+                << voxels->unlabelled << " voxel(s) the classified map leaves unlabelled)\n";
+      PrintMetrics(voxels->voxels, nullptr, *schema, std::cout);
+    }
   }
   return 0;
 }
@@ -930,6 +962,10 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
     e->add_option("--format", a->format, "Input format");
     e->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
     e->add_flag("--per-file", a->per_file, "Also print each file's figures");
+    e->add_option("--map-resolution-m", a->map_resolution_m,
+                  "Also fuse the files into a map from the classified distributions and one from "
+                  "the ground truth at this resolution, and score the first's voxels against the "
+                  "second's (the \"map\" figures)");
     e->add_flag("--uncalibrated", a->uncalibrated,
                 "Score the backend's distributions without the model's calibration");
     e->add_flag("--json", a->json, "Print JSON (pooled figures plus a `files` array)");

@@ -215,12 +215,17 @@ StatusOr<std::pair<std::string, int>> SplitListen(const std::string& listen) {
   return std::make_pair(host, port);
 }
 
-// The world box [min, max) of tile `t` of a map at `res_m`: the one place here that knows a
-// tile's extent (the change feed's boxes and the listing's extent walk).
-std::pair<Eigen::Vector3d, Eigen::Vector3d> TileBox(const TileKey& t, double res_m) {
-  const double edge = static_cast<double>(kTileVoxels) * res_m;
-  const Eigen::Vector3d lo = TileOrigin(t, res_m) - Eigen::Vector3d::Constant(edge / 2);
-  return {lo, lo + Eigen::Vector3d::Constant(edge)};
+// The world box [min, max) of tile `t` (a key of the map's `tile_depth`, keys.h) at `res_m`: the
+// one place here that knows a tile's extent (the change feed's boxes, the listing's extent).
+std::pair<Eigen::Vector3d, Eigen::Vector3d> TileBox(const TileKey& t, int tile_depth,
+                                                    double res_m) {
+  const GlobalKey first = NodeMinCorner(t, kTreeDepth - tile_depth);
+  const Eigen::Vector3d lo =
+      Eigen::Vector3d(static_cast<double>(first.x), static_cast<double>(first.y),
+                      static_cast<double>(first.z)) *
+      res_m;
+  return {lo,
+          lo + Eigen::Vector3d::Constant(static_cast<double>(int64_t{1} << tile_depth) * res_m)};
 }
 
 std::string ProtoToJson(const google::protobuf::Message& m) {
@@ -383,17 +388,19 @@ class HttpServiceImpl final : public HttpService {
     if (!entry.ok()) return nullptr;
     std::vector<TileKey> tiles;
     double res_m = 0;
+    int tile_depth = 0;
     {
       std::shared_lock lock((*entry)->map_mu);
-      tiles = (*entry)->map->SuperTiles();  // TileOrigin and kTileVoxels are in super-tiles
+      tiles = (*entry)->map->Tiles();
       res_m = (*entry)->map->resolution();
+      tile_depth = (*entry)->map->tile_depth();
     }
     if (tiles.empty()) return nullptr;
     v1::QueryRegionRequest q;
     q.set_map(name);
-    auto [lo, hi] = TileBox(tiles.front(), res_m);
+    auto [lo, hi] = TileBox(tiles.front(), tile_depth, res_m);
     for (const TileKey& t : tiles) {
-      const auto [tlo, thi] = TileBox(t, res_m);
+      const auto [tlo, thi] = TileBox(t, tile_depth, res_m);
       lo = lo.cwiseMin(tlo);
       hi = hi.cwiseMax(thi);
     }
@@ -642,7 +649,7 @@ class HttpServiceImpl final : public HttpService {
         json tiles = json::array(), boxes = json::array();
         for (const TileKey& t : c.tiles) {
           tiles.push_back({t.x, t.y, t.z});
-          const auto [lo, hi] = TileBox(t, res_m);
+          const auto [lo, hi] = TileBox(t, e.options.tile_depth, res_m);
           boxes.push_back({lo.x(), lo.y(), lo.z(), hi.x(), hi.y(), hi.z()});
         }
         events.push_back(

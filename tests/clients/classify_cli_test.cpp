@@ -88,6 +88,35 @@ TEST_F(ClassifyCliTest, TrainEvalJsonHasThePromisedKeys) {
   EXPECT_NE(text.out.find("confusion"), std::string::npos);
 }
 
+// --map-resolution-m fuses the classified distributions into one map and the ground truth into
+// another and scores the first's voxels against the second's: every labelled voxel is scored
+// once (fewer than the points), a good model's map is as right as its points, and a bad
+// resolution is a usage error naming the flag.
+TEST_F(ClassifyCliTest, EvalScoresTheMapFusedFromTheClassifiedScansAgainstTheTruthMap) {
+  TrainRf();
+  const json e = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
+                          "--map-resolution-m", "0.2", "test.xyz"});
+  ASSERT_TRUE(e.contains("map")) << e.dump();
+  const json& m = e["map"];
+  EXPECT_EQ(m.value("resolution_m", 0.0), 0.2);
+  EXPECT_EQ(m.value("unlabelled", 1u), 0u);
+  const uint64_t voxels = m["points"], points = e["points"];
+  EXPECT_GT(voxels, 100u);
+  EXPECT_LT(voxels, points) << "several points per 0.2 m voxel";
+  EXPECT_GT(m["overall_accuracy"].get<double>(), 0.8);
+  EXPECT_TRUE(m.contains("per_class") && m.contains("macro_f1"));
+  // A coarser map holds fewer voxels.
+  const json coarse = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
+                               "--map-resolution-m", "0.8", "test.xyz"});
+  EXPECT_LT(coarse["map"]["points"].get<uint64_t>(), voxels);
+  EXPECT_FALSE(RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json", "test.xyz"})
+                   .contains("map"));
+  const RunResult bad = Run({"eval", "--model", "model.smdl", "--labels", "demo",
+                             "--map-resolution-m", "-1", "test.xyz"});
+  EXPECT_EQ(bad.exit_code, 2) << bad.err;
+  EXPECT_NE(bad.err.find("--map-resolution-m"), std::string::npos) << bad.err;
+}
+
 // --cache stores each file's prepared scene and gives the same figures when reused; --set
 // overrides config fields at training (a model option) and at scoring (an inference
 // parameter), and an unknown key is a usage error naming it.
