@@ -4,6 +4,7 @@
 #include "semmap/mapstore/postgres_store.h"
 
 #include <libpq-fe.h>
+#include <poll.h>
 
 #include <algorithm>
 #include <atomic>
@@ -85,6 +86,22 @@ const std::vector<Migration>& Migrations() {
            "CREATE TABLE semmap_objects ("
            " kind text NOT NULL, name text NOT NULL, value bytea NOT NULL,"
            " PRIMARY KEY (kind, name))",
+       }},
+      {2,
+       {
+           // Replicas (docs/scale-out.md, "Replicas"). The map's integration lease: who may
+           // claim and fuse its scans until when (the database's clock, Unix ms), and who
+           // committed last.
+           "ALTER TABLE semmap_maps ADD COLUMN claimed_by text,"
+           " ADD COLUMN lease_until_ms bigint NOT NULL DEFAULT 0, ADD COLUMN integrated_by text",
+           // The claim of each queued entry (who fuses it, until when).
+           "ALTER TABLE semmap_journal ADD COLUMN claimed_by text,"
+           " ADD COLUMN lease_until_ms bigint NOT NULL DEFAULT 0",
+           // The map's tiles_version of the commit that last wrote the tile, so that a replica
+           // that has seen version V reloads only the tiles written after it (0: written before
+           // this migration, reloaded by a full load only).
+           "ALTER TABLE semmap_tiles ADD COLUMN tiles_version bigint NOT NULL DEFAULT 0",
+           "CREATE INDEX semmap_tiles_changed ON semmap_tiles (map, tiles_version)",
        }},
   };
   return m;
@@ -327,7 +344,10 @@ constexpr const char* kMapColumns =
 class PostgresStore final : public MapStore {
  public:
   PostgresStore(const std::string& uri, const PostgresStoreOptions& o)
-      : options_(o), pool_(uri, o) {}
+      : uri_(uri), options_(o), pool_(uri, o) {}
+  ~PostgresStore() override {
+    if (feed_ != nullptr) PQfinish(feed_);
+  }
 
   Status Migrate() {
     return Transact("schema migration", [&](Conn& c, bool*) -> Status {
@@ -388,7 +408,7 @@ class PostgresStore final : public MapStore {
                  " ON CONFLICT (map) DO NOTHING",
                  Params().Text(name).Bytes(record).Int(static_cast<int64_t>(info.generation))));
       if (ins.Affected() == 0) return Status::AlreadyExists("map " + Quote(name) + " exists");
-      return Status::Ok();
+      return NotifyChange(c, name);
     }));
     return info;
   }
@@ -424,8 +444,10 @@ class PostgresStore final : public MapStore {
       SEMMAP_RETURN_IF_ERROR(
           c.Exec("DeleteMap", "DELETE FROM semmap_journal WHERE map = $1", Params().Text(name))
               .status());
-      return c.Exec("DeleteMap", "DELETE FROM semmap_tiles WHERE map = $1", Params().Text(name))
-          .status();
+      SEMMAP_RETURN_IF_ERROR(
+          c.Exec("DeleteMap", "DELETE FROM semmap_tiles WHERE map = $1", Params().Text(name))
+              .status());
+      return NotifyChange(c, name);
     });
   }
 
@@ -477,18 +499,20 @@ class PostgresStore final : public MapStore {
         return Status::Ok();
       }
       result = AppendResult{n.U64(0, 0), false};
-      return c
-          .Exec("AppendScan",
-                "INSERT INTO semmap_journal (map, seq, client_scan_id, appended_unix_ms, state,"
-                " state_record, scan) VALUES ($1, $2, $3, $4, 0, $5, $6)",
-                Params()
-                    .Text(map)
-                    .Seq(result.seq)
-                    .Text(client_scan_id)
-                    .Int(appended_ms)
-                    .Bytes(state)
-                    .Bytes(record))
-          .status();
+      SEMMAP_RETURN_IF_ERROR(
+          c.Exec("AppendScan",
+                 "INSERT INTO semmap_journal (map, seq, client_scan_id, appended_unix_ms, state,"
+                 " state_record, scan) VALUES ($1, $2, $3, $4, 0, $5, $6)",
+                 Params()
+                     .Text(map)
+                     .Seq(result.seq)
+                     .Text(client_scan_id)
+                     .Int(appended_ms)
+                     .Bytes(state)
+                     .Bytes(record))
+              .status());
+      // The lease holder (maybe another replica) learns of the new scan at the commit.
+      return NotifyChange(c, map);
     }));
     return result;
   }
@@ -645,6 +669,162 @@ class PostgresStore final : public MapStore {
 
   Status CommitTiles(const std::string& map, const std::vector<TileWrite>& tiles,
                      const std::vector<ScanStateUpdate>& journal_updates) override {
+    return Commit(map, tiles, journal_updates, nullptr, 0);
+  }
+
+  Status CommitClaimedTiles(const std::string& map, const std::string& owner,
+                            uint64_t base_tiles_version, const std::vector<TileWrite>& tiles,
+                            const std::vector<ScanStateUpdate>& journal_updates) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateOwner(owner));
+    return Commit(map, tiles, journal_updates, &owner, base_tiles_version);
+  }
+
+  StatusOr<ScanClaim> ClaimScans(const std::string& map, const std::string& owner, size_t max_scans,
+                                 double lease_s) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    SEMMAP_RETURN_IF_ERROR(ValidateOwner(owner));
+    if (!(lease_s >= 0) || lease_s > 86400.0) {
+      return Status::InvalidArgument("lease_s must be 0 to 86400 s (got " +
+                                     std::to_string(lease_s) + ")");
+    }
+    const int64_t lease_ms = static_cast<int64_t>(lease_s * 1000.0);
+    ScanClaim claim;
+    SEMMAP_RETURN_IF_ERROR(Transact("ClaimScans", [&](Conn& c, bool* commit) -> Status {
+      claim = ScanClaim{};
+      // The map row's lock makes one claimer at a time decide, and orders the claim after the
+      // appends and commits before it; the lease times are the database's clock, so replicas'
+      // clocks need not agree.
+      SEMMAP_ASSIGN_OR_RETURN(Rows m, c.Exec("ClaimScans",
+                                             "SELECT claimed_by, lease_until_ms, tiles_version,"
+                                             " (extract(epoch from clock_timestamp()) * 1000)::int8"
+                                             " FROM semmap_maps WHERE map = $1 FOR UPDATE",
+                                             Params().Text(map)));
+      if (m.size() == 0) return NoMap(map);
+      const std::string holder = m.Null(0, 0) ? "" : std::string(m.Bytes(0, 0));
+      const int64_t until = m.Int(0, 1);
+      const int64_t now = m.Int(0, 3);
+      claim.tiles_version = m.U64(0, 2);
+      if (!holder.empty() && holder != owner && until > now) {
+        claim.holder = holder;
+        claim.lease_until_unix_ms = until;
+        *commit = false;
+        return Status::Ok();
+      }
+      claim.granted = true;
+      claim.holder = owner;
+      if (!holder.empty() && holder != owner) claim.taken_over_from = holder;
+      claim.lease_until_unix_ms = now + lease_ms;
+      SEMMAP_RETURN_IF_ERROR(
+          c.Exec("ClaimScans",
+                 "UPDATE semmap_maps SET claimed_by = $2, lease_until_ms = $3 WHERE map = $1",
+                 Params().Text(map).Text(owner).Int(claim.lease_until_unix_ms))
+              .status());
+      if (max_scans == 0) return Status::Ok();
+      // SKIP LOCKED: a claim never waits on a journal row another transaction holds. Every
+      // writer of journal states locks the map row first, which this transaction holds, so no
+      // queued row is skipped in practice and the claimed ones are the oldest, in order.
+      SEMMAP_ASSIGN_OR_RETURN(
+          Rows q, c.Exec("ClaimScans",
+                         "SELECT seq FROM semmap_journal WHERE map = $1 AND state = 0"
+                         " ORDER BY seq LIMIT $2 FOR UPDATE SKIP LOCKED",
+                         Params().Text(map).Int(
+                             static_cast<int64_t>(std::min<size_t>(max_scans, size_t{1} << 30)))));
+      if (q.size() == 0) return Status::Ok();
+      for (int i = 0; i < q.size(); ++i) claim.seqs.push_back(q.U64(i, 0));
+      return c
+          .Exec("ClaimScans",
+                "UPDATE semmap_journal SET claimed_by = $2, lease_until_ms = $3"
+                " WHERE map = $1 AND seq BETWEEN $4 AND $5 AND state = 0",
+                Params()
+                    .Text(map)
+                    .Text(owner)
+                    .Int(claim.lease_until_unix_ms)
+                    .Seq(claim.seqs.front())
+                    .Seq(claim.seqs.back()))
+          .status();
+    }));
+    return claim;
+  }
+
+  StatusOr<TileChanges> TilesChangedSince(const std::string& map,
+                                          uint64_t since_tiles_version) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    // One statement, so one snapshot: the tiles and the progress they contain agree.
+    SEMMAP_ASSIGN_OR_RETURN(
+        Rows r,
+        Query("TilesChangedSince",
+              "SELECT m.tiles_version, m.last_seq, m.scans_failed,"
+              " (SELECT min(j.seq) FROM semmap_journal j WHERE j.map = m.map AND j.state = 0),"
+              " t.tx, t.ty, t.tz, t.data FROM semmap_maps m LEFT JOIN semmap_tiles t"
+              " ON t.map = m.map AND ($2::int8 = 0 OR t.tiles_version > $2::int8)"
+              " WHERE m.map = $1 ORDER BY t.tx, t.ty, t.tz",
+              Params().Text(map).Seq(since_tiles_version)));
+    if (r.size() == 0) return NoMap(map);
+    TileChanges out;
+    out.tiles_version = r.U64(0, 0);
+    out.last_seq = r.U64(0, 1);
+    out.scans_failed = r.U64(0, 2);
+    out.integrated_through = r.Null(0, 3) ? out.last_seq : r.U64(0, 3) - 1;
+    for (int i = 0; i < r.size(); ++i) {
+      if (r.Null(i, 4)) continue;
+      SEMMAP_ASSIGN_OR_RETURN(StoredTile t, TileAt(r, i, map, 4));
+      out.tiles.push_back(std::move(t));
+    }
+    return out;
+  }
+
+  StatusOr<std::vector<std::string>> WaitForChanges(double timeout_s) override {
+    std::lock_guard<std::mutex> lock(feed_mu_);
+    if (feed_ != nullptr && PQstatus(feed_) != CONNECTION_OK) {
+      PQfinish(feed_);
+      feed_ = nullptr;
+    }
+    if (feed_ == nullptr) {
+      // A connection of its own, outside the pool: it stays in LISTEN for the store's life.
+      PGconn* pg = PQconnectdb(uri_.c_str());
+      if (pg == nullptr || PQstatus(pg) != CONNECTION_OK) {
+        const std::string why = Trim(pg != nullptr ? PQerrorMessage(pg) : "out of memory");
+        if (pg != nullptr) PQfinish(pg);
+        return Status::IoError("change feed: cannot connect to PostgreSQL at " + pool_.redacted() +
+                               ": " + why);
+      }
+      PQsetNoticeProcessor(
+          pg, [](void*, const char*) {}, nullptr);
+      ResultPtr r(PQexec(pg, "LISTEN semmap_changes"));
+      if (!r || PQresultStatus(r.get()) != PGRES_COMMAND_OK) {
+        const std::string why = Trim(PQerrorMessage(pg));
+        PQfinish(pg);
+        return Status::IoError("change feed: LISTEN failed: " + why);
+      }
+      feed_ = pg;
+    }
+    std::vector<std::string> out;
+    auto drain = [&]() -> Status {
+      if (PQconsumeInput(feed_) == 0) {
+        const std::string why = Trim(PQerrorMessage(feed_));
+        PQfinish(feed_);
+        feed_ = nullptr;
+        return Status::IoError("change feed: PostgreSQL connection lost: " + why);
+      }
+      while (PGnotify* n = PQnotifies(feed_)) {
+        out.emplace_back(n->extra != nullptr ? n->extra : "");
+        PQfreemem(n);
+      }
+      return Status::Ok();
+    };
+    SEMMAP_RETURN_IF_ERROR(drain());
+    if (!out.empty()) return out;
+    pollfd fd{PQsocket(feed_), POLLIN, 0};
+    const int ms = static_cast<int>(std::clamp(timeout_s, 0.0, 3600.0) * 1000.0);
+    if (::poll(&fd, 1, ms) > 0) SEMMAP_RETURN_IF_ERROR(drain());
+    return out;
+  }
+
+  // CommitTiles, and with `owner` CommitClaimedTiles: the same transaction, which then also
+  // checks the base the owner fused onto.
+  Status Commit(const std::string& map, const std::vector<TileWrite>& tiles,
+                const std::vector<ScanStateUpdate>& journal_updates, const std::string* owner,
+                uint64_t base_tiles_version) {
     SEMMAP_ASSIGN_OR_RETURN(const uint64_t max_integrated,
                             internal::ValidateCommitTiles(map, tiles, journal_updates));
     std::vector<std::string> states;
@@ -653,15 +833,23 @@ class PostgresStore final : public MapStore {
       states.push_back(EncodeScanStateRecord(u.state));
     return Transact("CommitTiles", [&](Conn& c, bool* commit) -> Status {
       SEMMAP_ASSIGN_OR_RETURN(
-          Rows m,
-          c.Exec("CommitTiles", "SELECT applied_seq FROM semmap_maps WHERE map = $1 FOR UPDATE",
-                 Params().Text(map)));
+          Rows m, c.Exec("CommitTiles",
+                         "SELECT applied_seq, tiles_version FROM semmap_maps WHERE map = $1"
+                         " FOR UPDATE",
+                         Params().Text(map)));
       if (m.size() == 0) return NoMap(map);
+      if (owner != nullptr && m.U64(0, 1) != base_tiles_version) {
+        return Status::FailedPrecondition(
+            "map " + Quote(map) + " changed since the claim (tiles_version " +
+            std::to_string(m.U64(0, 1)) + ", fused onto " + std::to_string(base_tiles_version) +
+            "): another replica committed; nothing written");
+      }
       if (tiles.empty() && journal_updates.empty()) {
         *commit = false;
         return Status::Ok();
       }
       const uint64_t applied = std::max(m.U64(0, 0), max_integrated);
+      const int64_t new_version = m.Int(0, 1) + 1;
       int64_t failed = 0, other = 0;
       if (!journal_updates.empty()) {
         std::string seqs = "{";
@@ -686,6 +874,12 @@ class PostgresStore final : public MapStore {
           auto it = std::lower_bound(before.begin(), before.end(), u.seq,
                                      [](const auto& e, uint64_t seq) { return e.first < seq; });
           if (it == before.end() || it->first != u.seq) return NoScan(map, u.seq);
+          if (owner != nullptr && it->second.first != static_cast<int64_t>(ScanStatus::kQueued)) {
+            return Status::FailedPrecondition("entry " + std::to_string(u.seq) + " of map " +
+                                              Quote(map) +
+                                              " is no longer queued: another replica "
+                                              "committed it; nothing written");
+          }
           failed += FailedDelta(it->second.first, u.state.status);
           other += static_cast<int64_t>(states[i].size()) - it->second.second;
         }
@@ -731,7 +925,7 @@ class PostgresStore final : public MapStore {
           auto it = std::lower_bound(before.begin(), before.end(), t.key,
                                      [](const auto& e, const TileKey& k) { return e.first < k; });
           Params p;
-          p.Text(map).Int(t.key.x).Int(t.key.y).Int(t.key.z).Bytes(record);
+          p.Text(map).Int(t.key.x).Int(t.key.y).Int(t.key.z).Bytes(record).Int(new_version);
           const bool fresh = it == before.end() || it->first != t.key;
           if (fresh) {
             ++added_tiles;
@@ -743,10 +937,11 @@ class PostgresStore final : public MapStore {
           // stored one written only if its version is still the one read above.
           StatusOr<Rows> w = c.Exec(
               "CommitTiles",
-              fresh ? "INSERT INTO semmap_tiles (map, tx, ty, tz, version, data)"
-                      " VALUES ($1, $2, $3, $4, 1, $5) ON CONFLICT DO NOTHING"
-                    : "UPDATE semmap_tiles SET version = version + 1, data = $5 WHERE map = $1"
-                      " AND tx = $2 AND ty = $3 AND tz = $4 AND version = $6",
+              fresh ? "INSERT INTO semmap_tiles (map, tx, ty, tz, version, data, tiles_version)"
+                      " VALUES ($1, $2, $3, $4, 1, $5, $6) ON CONFLICT DO NOTHING"
+                    : "UPDATE semmap_tiles SET version = version + 1, data = $5,"
+                      " tiles_version = $6 WHERE map = $1"
+                      " AND tx = $2 AND ty = $3 AND tz = $4 AND version = $7",
               p);
           if (!w.ok()) return w.status();
           if (w->Affected() != 1) {
@@ -756,19 +951,23 @@ class PostgresStore final : public MapStore {
           }
         }
       }
-      return c
-          .Exec("CommitTiles",
-                "UPDATE semmap_maps SET applied_seq = $2, tiles_version = tiles_version + 1,"
-                " scans_failed = scans_failed + $3, other_bytes = other_bytes + $4,"
-                " tiles = tiles + $5, tile_bytes = tile_bytes + $6 WHERE map = $1",
-                Params()
-                    .Text(map)
-                    .Seq(applied)
-                    .Int(failed)
-                    .Int(other)
-                    .Int(added_tiles)
-                    .Int(tile_bytes))
-          .status();
+      Params done;
+      done.Text(map).Seq(applied).Int(failed).Int(other).Int(added_tiles).Int(tile_bytes);
+      if (owner != nullptr) done.Text(*owner);
+      SEMMAP_RETURN_IF_ERROR(
+          c.Exec("CommitTiles",
+                 owner != nullptr
+                     ? "UPDATE semmap_maps SET applied_seq = $2, tiles_version = tiles_version + 1,"
+                       " scans_failed = scans_failed + $3, other_bytes = other_bytes + $4,"
+                       " tiles = tiles + $5, tile_bytes = tile_bytes + $6, integrated_by = $7"
+                       " WHERE map = $1"
+                     : "UPDATE semmap_maps SET applied_seq = $2, tiles_version = tiles_version + 1,"
+                       " scans_failed = scans_failed + $3, other_bytes = other_bytes + $4,"
+                       " tiles = tiles + $5, tile_bytes = tile_bytes + $6 WHERE map = $1",
+                 done)
+              .status());
+      // The other replicas reload the changed tiles when this commits.
+      return NotifyChange(c, map);
     });
   }
 
@@ -834,7 +1033,7 @@ class PostgresStore final : public MapStore {
   }
 
   StoreCapabilities capabilities() const override {
-    return StoreCapabilities{.shared = true, .durable = true};
+    return StoreCapabilities{.shared = true, .durable = true, .change_feed = true};
   }
   StoreHealth Health() const override { return pool_.Health(); }
 
@@ -976,11 +1175,12 @@ class PostgresStore final : public MapStore {
     return info;
   }
 
-  static StatusOr<StoredTile> TileAt(const Rows& r, int i, const std::string& map) {
+  // The tile of row `i`: its key in columns `col` to `col + 2`, its record in `col + 3`.
+  static StatusOr<StoredTile> TileAt(const Rows& r, int i, const std::string& map, int col = 0) {
     StoredTile t;
-    t.key = TileKey{static_cast<int32_t>(r.Int(i, 0)), static_cast<int32_t>(r.Int(i, 1)),
-                    static_cast<int32_t>(r.Int(i, 2))};
-    Status s = DecodeTileRecord(r.Bytes(i, 3), &t.applied_seq, &t.data);
+    t.key = TileKey{static_cast<int32_t>(r.Int(i, col)), static_cast<int32_t>(r.Int(i, col + 1)),
+                    static_cast<int32_t>(r.Int(i, col + 2))};
+    Status s = DecodeTileRecord(r.Bytes(i, col + 3), &t.applied_seq, &t.data);
     if (!s.ok()) return s.WithContext("tile " + TileKeyName(t.key) + " of map " + Quote(map));
     return t;
   }
@@ -990,6 +1190,21 @@ class PostgresStore final : public MapStore {
     StatusOr<ScanState> st = DecodeScanStateRecord(bytes);
     if (!st.ok()) return st.status().WithContext(RowName("journal state", map, seq));
     return st;
+  }
+
+  // One notification on the channel every replica listens to (WaitForChanges), sent when the
+  // transaction commits (and not at all when it rolls back); PostgreSQL folds repeats of one
+  // payload within a transaction.
+  static Status NotifyChange(Conn& c, const std::string& map) {
+    return c.Exec("notify", "SELECT pg_notify('semmap_changes', $1)", Params().Text(map)).status();
+  }
+  static Status ValidateOwner(const std::string& owner) {
+    if (owner.empty() || owner.size() > 128 ||
+        !std::all_of(owner.begin(), owner.end(), [](char ch) { return ch >= 0x20 && ch < 0x7f; })) {
+      return Status::InvalidArgument(
+          "a replica id (the lease owner) must be 1 to 128 printable ASCII characters");
+    }
+    return Status::Ok();
   }
 
   static std::string RowName(const char* what, const std::string& map, uint64_t seq) {
@@ -1013,8 +1228,11 @@ class PostgresStore final : public MapStore {
         std::to_string(pruned_seq) + "); its state and client scan id are kept");
   }
 
+  const std::string uri_;
   const PostgresStoreOptions options_;
   Pool pool_;
+  std::mutex feed_mu_;      // WaitForChanges: one caller at a time
+  PGconn* feed_ = nullptr;  // guarded by feed_mu_: the LISTEN connection, opened on first use
 };
 
 }  // namespace

@@ -38,6 +38,48 @@ void AddSizes(const MapStoreSizes& add, MapStoreSizes* to) {
 }
 StoreHealth MapStore::Health() const { return StoreHealth{}; }
 
+StatusOr<ScanClaim> MapStore::ClaimScans(const std::string& map, const std::string& owner,
+                                         size_t max_scans, double) {
+  SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, GetMap(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<uint64_t> pending, PendingScans(map));
+  ScanClaim c;
+  c.granted = true;
+  c.holder = owner;
+  c.tiles_version = info.tiles_version;
+  if (pending.size() > max_scans) pending.resize(max_scans);
+  c.seqs = std::move(pending);
+  return c;
+}
+
+Status MapStore::CommitClaimedTiles(const std::string& map, const std::string&,
+                                    uint64_t base_tiles_version,
+                                    const std::vector<TileWrite>& tiles,
+                                    const std::vector<ScanStateUpdate>& journal_updates) {
+  SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, GetMap(map));
+  if (info.tiles_version != base_tiles_version) {
+    return Status::FailedPrecondition("map '" + map + "' changed since the claim (tiles_version " +
+                                      std::to_string(info.tiles_version) + ", claimed at " +
+                                      std::to_string(base_tiles_version) + ")");
+  }
+  return CommitTiles(map, tiles, journal_updates);
+}
+
+StatusOr<TileChanges> MapStore::TilesChangedSince(const std::string& map, uint64_t) {
+  SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, GetMap(map));
+  TileChanges out;
+  SEMMAP_ASSIGN_OR_RETURN(out.tiles, LoadTiles(map));
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<uint64_t> pending, PendingScans(map));
+  out.tiles_version = info.tiles_version;
+  out.last_seq = info.last_seq;
+  out.scans_failed = info.scans_failed;
+  out.integrated_through = pending.empty() ? info.last_seq : pending.front() - 1;
+  return out;
+}
+
+StatusOr<std::vector<std::string>> MapStore::WaitForChanges(double) {
+  return Status::Unimplemented("this store backend has no change feed (one server owns it)");
+}
+
 const char* StoreWritesName(StoreWrites w) {
   switch (w) {
     case StoreWrites::kOk:

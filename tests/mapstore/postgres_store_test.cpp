@@ -3,7 +3,10 @@
 // Runs against the test cluster (tests/pg_test_cluster.h), each test in a schema of its own.
 #include <unistd.h>
 
+#include <algorithm>
 #include <filesystem>
+#include <iostream>
+#include <thread>
 
 #include "mapstore/store_conformance.h"
 #include "pg_test_cluster.h"
@@ -67,10 +70,16 @@ TEST(PostgresStoreTest, EmptySchemaIsMigratedOnceAndReopensAtTheSameVersion) {
   std::string applied_at;
   {
     STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> store, OpenPostgresStore(schema.uri()));
+    std::string versions;
+    for (int v = 1; v <= PostgresSchemaVersion(); ++v) {
+      versions += (v > 1 ? "," : "") + std::to_string(v);
+    }
     EXPECT_EQ(schema.Value("SELECT string_agg(version::text, ',' ORDER BY version) FROM "
                            "semmap_schema_version"),
-              std::to_string(PostgresSchemaVersion()));
-    applied_at = schema.Value("SELECT applied_unix_ms FROM semmap_schema_version");
+              versions);
+    applied_at = schema.Value(
+        "SELECT string_agg(applied_unix_ms::text, ',' ORDER BY version) FROM "
+        "semmap_schema_version");
     STORE_ASSERT_OK(store->CreateMap("m", StoreTestOptions()).status());
     ASSERT_EQ(store->AppendScan("m", "a", SmallTestScan(1))->seq, 1u);
   }
@@ -78,7 +87,9 @@ TEST(PostgresStoreTest, EmptySchemaIsMigratedOnceAndReopensAtTheSameVersion) {
   EXPECT_EQ(schema.Value("SELECT count(*) FROM semmap_schema_version"),
             std::to_string(PostgresSchemaVersion()))
       << "no migration ran twice";
-  EXPECT_EQ(schema.Value("SELECT applied_unix_ms FROM semmap_schema_version"), applied_at);
+  EXPECT_EQ(schema.Value("SELECT string_agg(applied_unix_ms::text, ',' ORDER BY version) FROM "
+                         "semmap_schema_version"),
+            applied_at);
   STORE_ASSIGN_OR_FAIL(StoredMapInfo info, again->GetMap("m"));
   EXPECT_EQ(info.last_seq, 1u);
 }
@@ -166,6 +177,176 @@ TEST(PostgresStoreTest, TwoStoresOnOneDatabaseWritingOneTileLoseNoUpdate) {
   STORE_ASSIGN_OR_FAIL(StoredTile last, a->GetTile("m", TileKey{0, 0, 0}));
   EXPECT_TRUE(last.data == TestTileBytes("w0-" + std::to_string(kCommits - 1)) ||
               last.data == TestTileBytes("w1-" + std::to_string(kCommits - 1)));
+}
+
+// --- Replicas: leases, claims, commits onto a base, the change feed ------------------------------
+
+TEST(PostgresStoreTest, LiveLeaseOfAnotherOwnerGrantsNothingAndAnExpiredOneIsTakenOver) {
+  ScopedSchema schema("lease");
+  SKIP_WITHOUT_POSTGRES(schema);
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> a, OpenPostgresStore(schema.uri()));
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> b, OpenPostgresStore(schema.uri()));
+  STORE_ASSERT_OK(a->CreateMap("m", StoreTestOptions()).status());
+  for (int i = 1; i <= 5; ++i) {
+    STORE_ASSERT_OK(b->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).status());
+  }
+  STORE_ASSIGN_OR_FAIL(ScanClaim first, a->ClaimScans("m", "replica-a", 3, 60.0));
+  EXPECT_TRUE(first.granted);
+  EXPECT_EQ(first.seqs, (std::vector<uint64_t>{1, 2, 3})) << "the oldest queued, in order";
+  EXPECT_EQ(schema.Value("SELECT string_agg(seq::text, ',' ORDER BY seq) FROM semmap_journal"
+                         " WHERE claimed_by = 'replica-a'"),
+            "1,2,3");
+  STORE_ASSIGN_OR_FAIL(ScanClaim refused, b->ClaimScans("m", "replica-b", 3, 60.0));
+  EXPECT_FALSE(refused.granted);
+  EXPECT_EQ(refused.holder, "replica-a");
+  EXPECT_TRUE(refused.seqs.empty());
+  // The holder renews (0 scans) and claims again: the same oldest queued ones.
+  STORE_ASSIGN_OR_FAIL(ScanClaim renewed, a->ClaimScans("m", "replica-a", 0, 60.0));
+  EXPECT_TRUE(renewed.granted);
+  EXPECT_TRUE(renewed.seqs.empty());
+  // A lease of 0 s releases it; so does one that ran out (set in the past here).
+  ASSERT_EQ(schema.Sql("UPDATE semmap_maps SET lease_until_ms = 0"), "");
+  STORE_ASSIGN_OR_FAIL(ScanClaim taken, b->ClaimScans("m", "replica-b", 10, 60.0));
+  EXPECT_TRUE(taken.granted);
+  EXPECT_EQ(taken.taken_over_from, "replica-a");
+  EXPECT_EQ(taken.seqs, (std::vector<uint64_t>{1, 2, 3, 4, 5}));
+  STORE_ASSERT_OK(b->ClaimScans("m", "replica-b", 0, 0.0).status());
+  STORE_ASSIGN_OR_FAIL(ScanClaim back, a->ClaimScans("m", "replica-a", 1, 60.0));
+  EXPECT_TRUE(back.granted) << "a released lease is free at once";
+  EXPECT_EQ(back.taken_over_from, "replica-b");
+  EXPECT_EQ(a->ClaimScans("m", "", 1, 1.0).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(a->ClaimScans("nope", "replica-a", 1, 1.0).status().code(), StatusCode::kNotFound);
+}
+
+TEST(PostgresStoreTest, CommitOntoAStaleBaseIsRefusedAndWritesNothing) {
+  ScopedSchema schema("stale");
+  SKIP_WITHOUT_POSTGRES(schema);
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> a, OpenPostgresStore(schema.uri()));
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> b, OpenPostgresStore(schema.uri()));
+  STORE_ASSERT_OK(a->CreateMap("m", StoreTestOptions()).status());
+  STORE_ASSERT_OK(a->AppendScan("m", "s1", SmallTestScan(1)).status());
+  // Both fused scan 1 onto tiles_version 0 (a's lease ran out meanwhile); b commits first.
+  ScanState done;
+  done.status = ScanStatus::kIntegrated;
+  STORE_ASSERT_OK(
+      b->CommitClaimedTiles("m", "replica-b", 0, {{TileKey{0, 0, 0}, "b:1"}}, {{1, done}}));
+  const Status late =
+      a->CommitClaimedTiles("m", "replica-a", 0, {{TileKey{0, 0, 0}, "a:1"}}, {{1, done}});
+  EXPECT_EQ(late.code(), StatusCode::kFailedPrecondition) << late.ToString();
+  EXPECT_NE(late.message().find("tiles_version 1"), std::string::npos) << late.ToString();
+  // An entry that is no longer queued is refused even on the right base.
+  const Status twice =
+      a->CommitClaimedTiles("m", "replica-a", 1, {{TileKey{0, 0, 0}, "a:1"}}, {{1, done}});
+  EXPECT_EQ(twice.code(), StatusCode::kFailedPrecondition) << twice.ToString();
+  STORE_ASSIGN_OR_FAIL(StoredTile t, a->GetTile("m", TileKey{0, 0, 0}));
+  EXPECT_EQ(t.data, "b:1");
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, a->GetMap("m"));
+  EXPECT_EQ(info.tiles_version, 1u);
+  EXPECT_EQ(schema.Value("SELECT integrated_by FROM semmap_maps"), "replica-b");
+  // What changed since version 0 is that tile, with the progress of the same snapshot.
+  STORE_ASSIGN_OR_FAIL(TileChanges changes, a->TilesChangedSince("m", 0));
+  ASSERT_EQ(changes.tiles.size(), 1u);
+  EXPECT_EQ(changes.tiles_version, 1u);
+  EXPECT_EQ(changes.integrated_through, 1u);
+  STORE_ASSIGN_OR_FAIL(TileChanges none, a->TilesChangedSince("m", 1));
+  EXPECT_TRUE(none.tiles.empty());
+}
+
+// Two owners taking the lease from each other after every scan (a lease of 1 ms), each fusing
+// the next claimed scan into one shared tile (its data: the list of scans fused into it) and
+// committing onto the base it read: every scan is in the tile exactly once, in journal order,
+// and no commit overwrote another's update.
+TEST(PostgresStoreTest, TwoOwnersTakingTurnsFuseEveryScanOnceInOrderAndLoseNoTileUpdate) {
+  ScopedSchema schema("turns");
+  SKIP_WITHOUT_POSTGRES(schema);
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> a, OpenPostgresStore(schema.uri()));
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> b, OpenPostgresStore(schema.uri()));
+  STORE_ASSERT_OK(a->CreateMap("m", StoreTestOptions()).status());
+  constexpr int kScans = 24;
+  for (int i = 1; i <= kScans; ++i) {
+    STORE_ASSERT_OK(
+        (i % 2 ? a : b)->AppendScan("m", "s" + std::to_string(i), SmallTestScan(i)).status());
+  }
+  std::vector<std::string> errors(2);
+  std::vector<int> commits(2, 0), refused(2, 0);
+  auto owner = [&](MapStore* s, int w) {
+    const std::string me = "replica-" + std::to_string(w);
+    for (int round = 0; round < 1000; ++round) {
+      auto claim = s->ClaimScans("m", me, 1, 0.001);
+      if (!claim.ok()) {
+        errors[w] = claim.status().ToString();
+        return;
+      }
+      if (!claim->granted) continue;
+      if (claim->seqs.empty()) return;  // everything is fused
+      auto tile = s->GetTile("m", TileKey{0, 0, 0});
+      std::string fused = tile.ok() ? tile->data : "";
+      fused += "," + std::to_string(claim->seqs[0]);
+      ScanState done;
+      done.status = ScanStatus::kIntegrated;
+      Status st = s->CommitClaimedTiles("m", me, claim->tiles_version, {{TileKey{0, 0, 0}, fused}},
+                                        {{claim->seqs[0], done}});
+      if (st.ok()) {
+        ++commits[w];
+      } else if (st.code() == StatusCode::kFailedPrecondition) {
+        ++refused[w];  // the other owner committed first: claim again
+      } else {
+        errors[w] = st.ToString();
+        return;
+      }
+    }
+    errors[w] = "did not finish in 1000 rounds";
+  };
+  std::thread ta(owner, a.get(), 0), tb(owner, b.get(), 1);
+  ta.join();
+  tb.join();
+  EXPECT_EQ(errors[0], "");
+  EXPECT_EQ(errors[1], "");
+  EXPECT_EQ(commits[0] + commits[1], kScans);
+  std::string expected;
+  for (int i = 1; i <= kScans; ++i) expected += "," + std::to_string(i);
+  STORE_ASSIGN_OR_FAIL(StoredTile t, a->GetTile("m", TileKey{0, 0, 0}));
+  EXPECT_EQ(t.data, expected);
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo info, a->GetMap("m"));
+  EXPECT_EQ(info.tiles_version, static_cast<uint64_t>(kScans));
+  EXPECT_EQ(info.applied_seq, static_cast<uint64_t>(kScans));
+  STORE_ASSIGN_OR_FAIL(std::vector<uint64_t> pending, a->PendingScans("m"));
+  EXPECT_TRUE(pending.empty());
+  std::cout << "commits by owner: " << commits[0] << " / " << commits[1] << ", refused "
+            << refused[0] << " / " << refused[1] << std::endl;
+}
+
+TEST(PostgresStoreTest, ChangeFeedReportsAnotherStoresAppendCommitAndDeletion) {
+  ScopedSchema schema("feed");
+  SKIP_WITHOUT_POSTGRES(schema);
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> a, OpenPostgresStore(schema.uri()));
+  STORE_ASSIGN_OR_FAIL(std::unique_ptr<MapStore> b, OpenPostgresStore(schema.uri()));
+  EXPECT_TRUE(a->capabilities().change_feed);
+  // The first call starts listening (nothing before it is reported).
+  STORE_ASSERT_OK(a->WaitForChanges(0).status());
+  // Another test's schema on the same cluster may notify too: wait for our map by name.
+  auto wait_for = [&](const std::string& name) {
+    for (int i = 0; i < 50; ++i) {
+      auto got = a->WaitForChanges(0.2);
+      if (!got.ok()) return got.status().ToString();
+      if (std::find(got->begin(), got->end(), name) != got->end()) return std::string();
+    }
+    return "no notification for '" + name + "' within 10 s";
+  };
+  STORE_ASSERT_OK(b->CreateMap("feedmap", StoreTestOptions()).status());
+  EXPECT_EQ(wait_for("feedmap"), "") << "CreateMap";
+  STORE_ASSERT_OK(b->AppendScan("feedmap", "s1", SmallTestScan(1)).status());
+  EXPECT_EQ(wait_for("feedmap"), "") << "AppendScan";
+  STORE_ASSERT_OK(b->CommitTiles("feedmap", {{TileKey{0, 0, 0}, "t"}}, {}));
+  EXPECT_EQ(wait_for("feedmap"), "") << "CommitTiles";
+  STORE_ASSERT_OK(b->DeleteMap("feedmap"));
+  EXPECT_EQ(wait_for("feedmap"), "") << "DeleteMap";
+  // Nothing else happens: an empty answer after the timeout.
+  for (int i = 0; i < 3; ++i) {
+    auto quiet = a->WaitForChanges(0.05);
+    STORE_ASSERT_OK(quiet.status());
+    if (quiet->empty()) break;
+  }
 }
 
 TEST(PostgresStoreTest, UnreachableDatabaseIsIoErrorNamingTheHostButNotThePassword) {

@@ -281,6 +281,39 @@ struct StoreCapabilities {
   bool shared = false;
   /// The data outlives the store object and the process (false for the memory store).
   bool durable = false;
+  /// WaitForChanges reports the changes other servers make (PostgreSQL's LISTEN/NOTIFY).
+  bool change_feed = false;
+};
+
+/// What ClaimScans did (replicas: docs/scale-out.md, "Replicas").
+struct ScanClaim {
+  /// The caller holds the map's integration lease now (until `lease_until_unix_ms`, the
+  /// database's clock). False: another replica's lease is live (`holder`), nothing was claimed.
+  bool granted = false;
+  std::string holder;  ///< who holds the lease (the caller when granted)
+  /// The holder before this call when the caller took over an expired lease of another owner.
+  std::string taken_over_from;
+  int64_t lease_until_unix_ms = 0;
+  /// The map's tiles_version at the claim: the base the caller fuses the claimed scans onto, and
+  /// what CommitClaimedTiles checks (StoredMapInfo::tiles_version).
+  uint64_t tiles_version = 0;
+  /// The queued entries claimed, ascending, the oldest queued ones of the map: at most
+  /// `max_scans` of them.
+  std::vector<uint64_t> seqs;
+};
+
+/// What the tiles of a map look like after some commits (TilesChangedSince), all as of one
+/// moment.
+struct TileChanges {
+  /// The tiles written by the commits after `since_tiles_version`, ascending by key.
+  std::vector<StoredTile> tiles;
+  /// The map's tiles_version and progress in the same snapshot.
+  uint64_t tiles_version = 0;
+  uint64_t last_seq = 0;
+  uint64_t scans_failed = 0;
+  /// Every entry up to this sequence number is integrated or failed (the one after it is queued,
+  /// or it is last_seq): what tiles of this snapshot contain.
+  uint64_t integrated_through = 0;
 };
 
 // --- The interface -------------------------------------------------------------------------------
@@ -378,6 +411,47 @@ class MapStore {
   virtual StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) = 0;
   /// One tile, for paging tiles in. NOT_FOUND when the map has no such tile.
   virtual StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) = 0;
+
+  // --- Replicas: several servers on one shared store (capabilities().shared) -------------------
+  //
+  // The journal stays the source of truth: any server appends (AppendScan); one server at a
+  // time, the holder of the map's integration lease, claims the oldest queued scans, fuses them
+  // in sequence order and commits them with CommitClaimedTiles, which refuses a commit whose
+  // base changed (so a scan is fused once even if the lease expired mid-write); the others
+  // follow the commits (WaitForChanges, TilesChangedSince). The defaults are what one process
+  // that owns the store needs, so RocksDB and the memory store behave as before.
+
+  /// Takes (or renews) the integration lease of `map` for `owner` (a server's replica id, 1 to
+  /// 128 printable characters) for `lease_s` seconds of the database's clock, and claims the
+  /// oldest queued entries, at most `max_scans` (0: renews only). A live lease of another owner
+  /// grants nothing (`granted` false, `holder` says who); an expired one is taken over. A lease
+  /// of 0 s releases it (the next claimer of any owner gets it at once). The claim marks the
+  /// entries' claimed_by and lease in the journal, in one short transaction.
+  /// The default (a store one process owns): always granted, the oldest `max_scans` of
+  /// PendingScans and the map's tiles_version.
+  virtual StatusOr<ScanClaim> ClaimScans(const std::string& map, const std::string& owner,
+                                         size_t max_scans, double lease_s);
+  /// CommitTiles, but only onto the base the caller fused on: FAILED_PRECONDITION (nothing
+  /// written) when the map's tiles_version is no longer `base_tiles_version` or an entry of
+  /// `journal_updates` is no longer queued (another server committed in between: the caller's
+  /// in-memory map must be reloaded). `owner` is recorded as the last integrator. The default
+  /// checks the base and calls CommitTiles (one process: nothing else commits in between).
+  virtual Status CommitClaimedTiles(const std::string& map, const std::string& owner,
+                                    uint64_t base_tiles_version,
+                                    const std::vector<TileWrite>& tiles,
+                                    const std::vector<ScanStateUpdate>& journal_updates);
+  /// The tiles written by the commits after the map's tiles_version was `since_tiles_version`
+  /// (0: every tile), with the map's progress, as of one moment. The default reads every tile
+  /// and the map (LoadTiles, GetMap, PendingScans).
+  virtual StatusOr<TileChanges> TilesChangedSince(const std::string& map,
+                                                  uint64_t since_tiles_version);
+  /// Waits up to `timeout_s` for another change to any map of the store (an append, a commit, a
+  /// map created or deleted, by any server, this one included) and returns the names of the maps
+  /// that changed, possibly with repeats or spurious names; empty when nothing came in time.
+  /// Call it from one thread at a time. IO_ERROR when the feed's connection is lost (the next
+  /// call connects again; changes in between are not reported, so a caller also polls).
+  /// The default (no change_feed): UNIMPLEMENTED at once.
+  virtual StatusOr<std::vector<std::string>> WaitForChanges(double timeout_s);
 
   /// The store's size by kind: the maps' sizes summed (ListMaps), the objects, and the files on
   /// disk. The default sums ListMaps and reports no objects and no files.
