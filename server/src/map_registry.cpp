@@ -43,6 +43,10 @@ uint64_t PastLostScans(const MapEntry& e, uint64_t seq) {
 StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelStore* models,
                                                          const RegistryOptions& o) {
   std::unique_ptr<MapRegistry> r(new MapRegistry(store, models, o));
+  r->replicated_ = store->capabilities().shared;
+  if (r->replicated_ && r->options_.replica_id.empty()) {
+    return Status::InvalidArgument("a shared store needs a replica id");
+  }
   SEMMAP_ASSIGN_OR_RETURN(auto infos, store->ListMaps());
   SEMMAP_ASSIGN_OR_RETURN(auto bindings, models->Bindings());
   for (const StoredMapInfo& info : infos) {
@@ -101,6 +105,14 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     if (!s.ok())
       spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
   }
+  if (r->replicated_) {
+    // One thread claims, fuses and follows every map: integration of one map is serial anyway,
+    // and on a shared store the maps' work spreads over the replicas instead.
+    spdlog::info("replica '{}' on a shared store: integration lease {} s", r->options_.replica_id,
+                 r->options_.replica_lease_s);
+    r->workers_.emplace_back([raw = r.get()] { raw->ReplicaLoop(); });
+    return r;
+  }
   for (int i = 0; i < std::max(1, o.workers); ++i) {
     r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
   }
@@ -109,6 +121,23 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
 
 Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles) {
   SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
+  if (replicated_) {
+    // The tiles and the progress they contain from one snapshot; the queued scans are claimed
+    // by whichever replica holds the map's lease, so none are queued here.
+    SEMMAP_ASSIGN_OR_RETURN(TileChanges all, store_->TilesChangedSince(info.name, 0));
+    for (const StoredTile& t : all.tiles) {
+      SEMMAP_RETURN_IF_ERROR(
+          entry->map->SetTileData(t.key, t.data)
+              .WithContext("tile record t/" + info.name + "/" + TileKeyName(t.key)));
+    }
+    *num_tiles = all.tiles.size();
+    entry->acked_seq = all.last_seq;
+    entry->integrated_seq = all.integrated_through;
+    entry->map_seq = all.integrated_through;
+    entry->failed = all.scans_failed;
+    entry->store_tiles_version = all.tiles_version;
+    return Status::Ok();
+  }
   SEMMAP_ASSIGN_OR_RETURN(auto tiles, store_->LoadTiles(info.name));
   for (const StoredTile& t : tiles) {
     SEMMAP_RETURN_IF_ERROR(
@@ -239,17 +268,71 @@ std::vector<std::string> MapRegistry::MapsUsingModel(const std::string& model) c
   return out;
 }
 
-StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Get(const std::string& name) const {
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Get(const std::string& name) {
   SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapEntry> entry, GetAny(name));
   if (!entry->unavailable.ok()) return entry->unavailable;
   return entry;
 }
 
-StatusOr<std::shared_ptr<MapEntry>> MapRegistry::GetAny(const std::string& name) const {
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::GetAny(const std::string& name) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = maps_.find(name);
+    if (it != maps_.end()) return it->second;
+  }
+  if (replicated_ && ValidateMapName(name).ok()) {
+    // Created by another replica since this one started.
+    SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapEntry> found, Discover(name));
+    if (found) return found;
+  }
+  return Status::NotFound("no map '" + name + "'");
+}
+
+StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Discover(const std::string& name) {
+  auto info = store_->GetMap(name);
+  if (!info.ok() && info.status().code() == StatusCode::kNotFound) {
+    return std::shared_ptr<MapEntry>();
+  }
+  if (!info.ok()) return info.status();
+  auto entry = std::make_shared<MapEntry>();
+  entry->name = info->name;
+  entry->options = info->options;
+  entry->created_unix_ms = info->created_unix_ms;
+  entry->generation = info->generation;
+  SEMMAP_ASSIGN_OR_RETURN(auto bindings, models_->Bindings());
+  if (auto b = bindings.find(name); b != bindings.end()) entry->model = b->second;
+  size_t num_tiles = 0;
+  Status loaded = info->damage;
+  if (loaded.ok()) loaded = LoadEntry(*info, entry.get(), &num_tiles);
+  if (!loaded.ok()) {
+    entry->map.reset();
+    entry->unavailable =
+        loaded.code() == StatusCode::kIoError
+            ? loaded.WithContext("map '" + name + "' is unavailable")
+            : Status::DataLoss("map '" + name + "' is unavailable: " + loaded.message());
+  }
   std::lock_guard<std::mutex> lock(mu_);
-  auto it = maps_.find(name);
-  if (it == maps_.end()) return Status::NotFound("no map '" + name + "'");
+  if (stopping_ || deleting_.count(name)) return std::shared_ptr<MapEntry>();
+  auto [it, inserted] = maps_.emplace(name, entry);
+  if (inserted) {
+    spdlog::info("map '{}' (created by another replica): {} tile(s) loaded, integrated through {}",
+                 name, num_tiles, entry->integrated_seq);
+  }
   return it->second;
+}
+
+void MapRegistry::Forget(const std::shared_ptr<MapEntry>& entry) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = maps_.find(entry->name);
+    if (it != maps_.end() && it->second == entry) maps_.erase(it);
+  }
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    entry->deleted = true;
+  }
+  entry->changed.notify_all();
+  spdlog::info("map '{}' was deleted (by another replica)", entry->name);
 }
 
 std::vector<std::shared_ptr<MapEntry>> MapRegistry::List() const {
@@ -287,6 +370,21 @@ StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entr
   // A duplicate is acknowledged even when the queue is full: it costs nothing.
   SEMMAP_ASSIGN_OR_RETURN(auto existing, store_->FindScanId(entry->name, client_scan_id));
   if (existing) return AppendResult{*existing, true};
+  if (replicated_) {
+    // Journaled is all a replica does: the lease holder claims it from the journal (woken by
+    // the append's notification), whichever replica that is.
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (stopping_) return Status::Cancelled("the server is shutting down");
+    }
+    StatusOr<AppendResult> r =
+        store_->AppendScan(entry->name, client_scan_id, scan, entry->generation);
+    if (r.ok() && !r->duplicate) {
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      entry->acked_seq = std::max(entry->acked_seq, r->seq);
+    }
+    return r;
+  }
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (stopping_) return Status::Cancelled("the server is shutting down");
@@ -332,7 +430,14 @@ StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& en
     auto it = entry->recent_states.find(seq);
     if (it != entry->recent_states.end()) return it->second;
   }
-  return store_->GetScanState(entry->name, seq);
+  SEMMAP_ASSIGN_OR_RETURN(ScanState state, store_->GetScanState(entry->name, seq));
+  if (replicated_ && state.status != ScanStatus::kQueued) {
+    // Another replica fused it; until this one's map reflects it, here it is still queued (so
+    // that waiting for a scan on any replica means that replica's answers contain it).
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    if (seq > entry->integrated_seq) return ScanState{};
+  }
+  return state;
 }
 
 void MapRegistry::WorkerLoop() {
@@ -531,7 +636,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
         static_cast<int>(entry->uncheckpointed.size()) >= options_.checkpoint_every_scans ||
         age >= options_.checkpoint_interval_s;
   }
-  if (checkpoint) {
+  // A replica commits its claimed batch as a whole (ReplicaStep).
+  if (checkpoint && !replicated_) {
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': checkpoint failed: {}", entry->name, s.ToString());
   }
@@ -576,7 +682,21 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
       tiles.push_back({t, std::move(*data)});
     }
   }
-  SEMMAP_RETURN_IF_ERROR(store_->CommitTiles(entry->name, tiles, updates));
+  if (replicated_) {
+    // Onto the base this replica fused on: refused (FAILED_PRECONDITION) when another replica
+    // committed meanwhile, so no scan is fused twice even when the lease ran out mid-batch.
+    uint64_t base = 0;
+    {
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      base = entry->store_tiles_version;
+    }
+    SEMMAP_RETURN_IF_ERROR(
+        store_->CommitClaimedTiles(entry->name, options_.replica_id, base, tiles, updates));
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    entry->store_tiles_version = base + 1;
+  } else {
+    SEMMAP_RETURN_IF_ERROR(store_->CommitTiles(entry->name, tiles, updates));
+  }
   if (options_.observer != nullptr) options_.observer->OnCheckpoint(SecondsSince(t0));
   {
     std::lock_guard<std::mutex> s(entry->state_mu);
@@ -620,8 +740,196 @@ void MapRegistry::ApplyRetention(const MapEntry& entry) {
 }
 
 void MapRegistry::WaitIdle() {
+  if (replicated_) {
+    // Until this replica's maps reflect every scan journaled when the call began (by any
+    // replica).
+    for (const auto& e : List()) {
+      if (!e->unavailable.ok()) continue;
+      auto info = store_->GetMap(e->name);
+      if (!info.ok()) continue;
+      std::unique_lock<std::mutex> s(e->state_mu);
+      while (e->integrated_seq < info->last_seq && !e->deleted && !replica_stop_) {
+        e->changed.wait_for(s, std::chrono::milliseconds(100));
+      }
+    }
+    return;
+  }
   std::unique_lock<std::mutex> lock(mu_);
   idle_cv_.wait(lock, [&] { return queued_ == 0 || stopping_; });
+}
+
+void MapRegistry::ReplicaLoop() {
+  const double poll_s = std::max(0.01, options_.replica_poll_s);
+  const auto poll = std::chrono::duration<double>(poll_s);
+  bool feed = store_->capabilities().change_feed;
+  auto listed = std::chrono::steady_clock::now();
+  while (!replica_stop_) {
+    bool worked = false;
+    for (const auto& e : List()) {
+      if (replica_stop_) break;
+      if (!e->unavailable.ok()) continue;
+      worked = ReplicaStep(e) || worked;
+    }
+    if (replica_stop_) break;
+    if (std::chrono::steady_clock::now() - listed >= poll) {
+      // Maps created by other replicas, when the feed missed them.
+      listed = std::chrono::steady_clock::now();
+      auto maps = store_->ListMaps();
+      if (maps.ok()) {
+        for (const StoredMapInfo& m : *maps) (void)GetAny(m.name);
+      }
+    }
+    if (worked) continue;
+    if (feed) {
+      auto changed = store_->WaitForChanges(poll_s);
+      if (changed.ok()) {
+        for (const std::string& name : *changed) {
+          if (ValidateMapName(name).ok()) (void)GetAny(name);
+        }
+        continue;
+      }
+      if (changed.status().code() == StatusCode::kUnimplemented) feed = false;
+      spdlog::debug("replica '{}': change feed: {}", options_.replica_id,
+                    changed.status().ToString());
+    }
+    std::unique_lock<std::mutex> lock(mu_);
+    work_cv_.wait_for(lock, poll, [&] { return replica_stop_.load(); });
+  }
+}
+
+bool MapRegistry::ReplicaStep(const std::shared_ptr<MapEntry>& entry) {
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    if (entry->deleted || entry->busy) return false;
+    entry->busy = true;  // DeleteMap waits for it
+  }
+  struct Release {
+    MapEntry* e;
+    ~Release() {
+      {
+        std::lock_guard<std::mutex> s(e->state_mu);
+        e->busy = false;
+      }
+      e->changed.notify_all();
+    }
+  } release{entry.get()};
+  const double lease_s = options_.replica_lease_s;
+  const size_t batch = static_cast<size_t>(std::max(1, options_.checkpoint_every_scans));
+  auto claim = store_->ClaimScans(entry->name, options_.replica_id, batch, lease_s);
+  if (!claim.ok()) {
+    if (claim.status().code() == StatusCode::kNotFound) {
+      Forget(entry);
+    } else {
+      spdlog::warn("map '{}': claiming its scans failed: {}", entry->name,
+                   claim.status().ToString());
+    }
+    return false;
+  }
+  bool worked = false;
+  uint64_t have = 0;
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    have = entry->store_tiles_version;
+  }
+  if (claim->tiles_version != have) {
+    // Another replica committed: reload what it wrote, so that this map is the store's again
+    // (also the base this replica fuses its claim onto).
+    Status followed = FollowStore(entry, false);
+    if (!followed.ok()) {
+      spdlog::warn("map '{}': reloading the changed tiles failed ({}); reloading every tile",
+                   entry->name, followed.ToString());
+      followed = FollowStore(entry, true);
+    }
+    if (!followed.ok()) {
+      spdlog::error("map '{}': cannot reload its tiles: {}", entry->name, followed.ToString());
+      return false;
+    }
+    worked = true;
+  }
+  if (!claim->granted || claim->seqs.empty()) return worked;
+  if (!claim->taken_over_from.empty()) {
+    spdlog::warn(
+        "map '{}': the integration lease of replica '{}' expired; replica '{}' takes its scans "
+        "over from sequence number {}",
+        entry->name, claim->taken_over_from, options_.replica_id, claim->seqs.front());
+  }
+  auto renewed = std::chrono::steady_clock::now();
+  for (uint64_t seq : claim->seqs) {
+    if (replica_stop_) break;  // the rest stays queued, claimed by no live lease after Stop
+    {
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      if (seq <= entry->integrated_seq) continue;
+    }
+    IntegrateOne(entry, MapEntry::Pending{seq, nullptr, 0});
+    entry->changed.notify_all();
+    if (SecondsSince(renewed) >= lease_s / 3) {
+      renewed = std::chrono::steady_clock::now();
+      auto renewal = store_->ClaimScans(entry->name, options_.replica_id, 0, lease_s);
+      // Lost to another replica (this one stalled past its lease): its commit below decides
+      // which of the two fused the scans; the loser reloads.
+      if (renewal.ok() && !renewal->granted) break;
+    }
+  }
+  Status committed = Checkpoint(entry);
+  if (!committed.ok()) {
+    if (committed.code() == StatusCode::kFailedPrecondition) {
+      spdlog::info("map '{}': {}; reloading its tiles", entry->name, committed.message());
+    } else {
+      spdlog::error("map '{}': committing the claimed scans failed ({}); reloading its tiles",
+                    entry->name, committed.ToString());
+    }
+    // What this replica fused is not in the store: the map is the store's again, and the scans
+    // stay queued for the next claim (this replica's or another's).
+    {
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      entry->uncheckpointed.clear();
+      entry->dirty_tiles.clear();
+      entry->recent_states.clear();
+    }
+    Status followed = FollowStore(entry, true);
+    if (!followed.ok()) {
+      spdlog::error("map '{}': cannot reload its tiles: {}", entry->name, followed.ToString());
+    }
+  }
+  return true;
+}
+
+Status MapRegistry::FollowStore(const std::shared_ptr<MapEntry>& entry, bool full) {
+  uint64_t since = 0;
+  if (!full) {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    since = entry->store_tiles_version;
+  }
+  SEMMAP_ASSIGN_OR_RETURN(TileChanges changes, store_->TilesChangedSince(entry->name, since));
+  std::unique_ptr<SemanticMap> fresh;
+  if (full) {
+    // Built beside the served map, so that queries go on meanwhile.
+    SEMMAP_ASSIGN_OR_RETURN(fresh, SemanticMap::Create(entry->options));
+    for (const StoredTile& t : changes.tiles) {
+      SEMMAP_RETURN_IF_ERROR(fresh->SetTileData(t.key, t.data));
+    }
+  }
+  {
+    std::unique_lock lock(entry->map_mu);
+    if (full) {
+      entry->map = std::move(fresh);
+    } else {
+      // A failure here leaves the map partly updated: the caller reloads in full.
+      for (const StoredTile& t : changes.tiles) {
+        SEMMAP_RETURN_IF_ERROR(entry->map->SetTileData(t.key, t.data));
+      }
+    }
+    entry->map_seq = changes.integrated_through;
+  }
+  {
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    entry->integrated_seq = changes.integrated_through;
+    entry->acked_seq = std::max(entry->acked_seq, changes.last_seq);
+    entry->failed = changes.scans_failed;
+    entry->store_tiles_version = changes.tiles_version;
+  }
+  entry->changed.notify_all();
+  return Status::Ok();
 }
 
 void MapRegistry::Stop() {
@@ -629,11 +937,24 @@ void MapRegistry::Stop() {
     std::lock_guard<std::mutex> lock(mu_);
     if (stopping_ && workers_.empty()) return;
     stopping_ = true;
+    replica_stop_ = true;
   }
   work_cv_.notify_all();
   idle_cv_.notify_all();
+  const bool joined = !workers_.empty();
   for (auto& t : workers_) t.join();
   workers_.clear();
+  if (replicated_ && joined) {
+    // Gives the leases back, so that another replica claims the maps' next scans at once
+    // instead of after the lease.
+    for (const auto& entry : List()) {
+      auto released = store_->ClaimScans(entry->name, options_.replica_id, 0, 0.0);
+      if (!released.ok() && released.status().code() != StatusCode::kNotFound) {
+        spdlog::warn("map '{}': releasing the integration lease failed: {}", entry->name,
+                     released.status().ToString());
+      }
+    }
+  }
   for (const auto& entry : List()) {
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': final checkpoint failed: {}", entry->name, s.ToString());

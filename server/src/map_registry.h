@@ -9,7 +9,17 @@
 // had happened. After each checkpoint (and at Open) journal retention removes the raw scans the
 // policy no longer keeps (MapStore::PruneJournal): only integrated or failed ones, which the
 // checkpointed tiles already contain.
+//
+// On a shared store (MapStore::capabilities().shared: PostgreSQL) the registry is one replica of
+// several (docs/scale-out.md, "Replicas"): Ingest only journals; one replica thread claims a
+// map's oldest queued scans under the map's integration lease (MapStore::ClaimScans), fuses them
+// and commits them onto the base it claimed (MapStore::CommitClaimedTiles); the maps it does not
+// hold it follows, reloading the tiles other replicas committed (MapStore::TilesChangedSince)
+// when the change feed (MapStore::WaitForChanges) or its poll tells it. `integrated_seq` is then
+// what THIS replica's map reflects, and ScanStateOf reports a scan queued until it does.
 #pragma once
+
+#include <atomic>
 
 #include <chrono>
 #include <condition_variable>
@@ -89,6 +99,10 @@ struct MapEntry {
   std::chrono::steady_clock::time_point first_uncheckpointed{};
 
   std::mutex ingest_mu;  // orders AppendScan + enqueue, so the queue is in journal order
+
+  // Replicas only (guarded by state_mu): the store's tiles_version that `map` equals, the base
+  // of the next claim's commit.
+  uint64_t store_tiles_version = 0;
 };
 
 /// What the ingest pipeline reports about its work (the server's metrics, metrics.h). Called on
@@ -131,6 +145,14 @@ struct RegistryOptions {
   std::function<int64_t()> retention_clock_for_testing;
   /// Told about the pipeline's work; not owned, may be null, must outlive the registry.
   PipelineObserver* observer = nullptr;
+  /// On a shared store: this replica's id, the owner of its leases (ServerOptions::replica_id;
+  /// empty: "<host>-<pid>-<random>"), and how long a claim lasts without renewal
+  /// (ServerOptions::replica_lease_s). The lease is renewed while a batch is fused.
+  std::string replica_id;
+  double replica_lease_s = 10.0;
+  /// On a shared store: how often the maps are polled when the change feed is silent (a missed
+  /// notification costs at most this long), seconds.
+  double replica_poll_s = 0.5;
 };
 
 class MapRegistry {
@@ -157,9 +179,14 @@ class MapRegistry {
   Status DeleteMap(const std::string& name);
   /// The map, ready to serve: NOT_FOUND for an unknown one, its `unavailable` status for one
   /// that cannot be served.
-  StatusOr<std::shared_ptr<MapEntry>> Get(const std::string& name) const;
+  /// On a shared store a map another replica created is loaded from the store on first use.
+  StatusOr<std::shared_ptr<MapEntry>> Get(const std::string& name);
   /// The map, also when it is unavailable (for GetMap).
-  StatusOr<std::shared_ptr<MapEntry>> GetAny(const std::string& name) const;
+  StatusOr<std::shared_ptr<MapEntry>> GetAny(const std::string& name);
+  /// Whether this registry is one replica of several on a shared store.
+  bool replicated() const { return replicated_; }
+  /// This replica's id (the owner of its leases); empty unless replicated().
+  const std::string& replica_id() const { return options_.replica_id; }
   /// Every map, unavailable ones included.
   std::vector<std::shared_ptr<MapEntry>> List() const;
 
@@ -205,6 +232,19 @@ class MapRegistry {
   Status RebuildMap(MapEntry& entry);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
 
+  // Replicas. The replica thread: claims, fuses and commits the maps whose lease it gets, and
+  // follows the others, until Stop.
+  void ReplicaLoop();
+  // One map's turn: true when it did something (fused scans or reloaded tiles).
+  bool ReplicaStep(const std::shared_ptr<MapEntry>& entry);
+  // Brings entry->map to the store's current tiles (only those changed since the version it
+  // has; all of them into a new map with `full`). Takes the map's lock itself.
+  Status FollowStore(const std::shared_ptr<MapEntry>& entry, bool full);
+  // Loads a map another replica created (nullptr when the store has no such map).
+  StatusOr<std::shared_ptr<MapEntry>> Discover(const std::string& name);
+  // Drops a map another replica deleted.
+  void Forget(const std::shared_ptr<MapEntry>& entry);
+
   MapStore* store_;     // not owned
   ModelStore* models_;  // not owned
   RegistryOptions options_;
@@ -221,6 +261,9 @@ class MapRegistry {
   uint64_t queued_bytes_ = 0;  // of the queued scans kept in memory
   bool stopping_ = false;
   std::vector<std::thread> workers_;
+  // Set at Open: the store is shared, so the replica thread replaces the workers.
+  bool replicated_ = false;
+  std::atomic<bool> replica_stop_{false};
 };
 
 }  // namespace semmap::server

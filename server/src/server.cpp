@@ -7,14 +7,17 @@
 #include <grpcpp/server.h>
 #include <grpcpp/server_builder.h>
 #include <spdlog/spdlog.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <future>
 #include <map>
 #include <mutex>
 #include <optional>
+#include <random>
 #include <shared_mutex>
 #include <utility>
 
@@ -66,6 +69,10 @@ Status ServerOptions::Validate() const {
                                    std::string(tls_cert.empty() ? "--tls-key" : "--tls-cert") +
                                    ")");
   }
+  if (replica_id.size() > 128 || std::any_of(replica_id.begin(), replica_id.end(),
+                                             [](char c) { return c < 0x20 || c >= 0x7f; })) {
+    return Status::InvalidArgument("--replica-id must be at most 128 printable ASCII characters");
+  }
   if (!tls_client_ca.empty() && tls_cert.empty()) {
     return Status::InvalidArgument("--tls-client-ca needs --tls-cert and --tls-key");
   }
@@ -97,6 +104,22 @@ Status ServerOptions::Validate() const {
 Server::~Server() = default;
 
 namespace {
+
+// A replica's id when none is configured: the host (so an operator can tell replicas apart in
+// the database's lease columns), the process, and randomness, so that a restarted replica is a
+// new owner and never mistakes a dead process's claims for its own.
+std::string DefaultReplicaId() {
+  char host[256] = {};
+  if (::gethostname(host, sizeof(host) - 1) != 0 || host[0] == '\0') std::snprintf(host, 5, "host");
+  std::random_device rd;
+  char tail[32];
+  std::snprintf(tail, sizeof(tail), "-%d-%08x", static_cast<int>(::getpid()), rd());
+  std::string id = std::string(host).substr(0, 96) + tail;
+  for (char& c : id) {
+    if (c < 0x20 || c >= 0x7f) c = '_';
+  }
+  return id;
+}
 
 class ServerImpl final : public Server {
  public:
@@ -172,6 +195,8 @@ class ServerImpl final : public Server {
     ro.journal_retention_age_s = o.journal_retention_age_s;
     ro.retention_clock_for_testing = o.retention_clock_for_testing;
     ro.observer = self->metrics_.get();
+    ro.replica_lease_s = o.replica_lease_s;
+    ro.replica_id = o.replica_id.empty() ? DefaultReplicaId() : o.replica_id;
     self->models_ = std::make_unique<ModelStore>(self->store_.get());
     SEMMAP_ASSIGN_OR_RETURN(self->registry_,
                             MapRegistry::Open(self->store_.get(), self->models_.get(), ro));

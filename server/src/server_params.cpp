@@ -18,6 +18,14 @@ const ParamSet<ServerOptions>& ServerParams() {
         .Add("store", &O::store,
              "The store: rocksdb:DIR, or a PostgreSQL URI postgresql://USER@HOST:PORT/DB "
              "(docs/scale-out.md); empty: RocksDB in --data-dir")
+        // Replicas on a shared store (docs/scale-out.md, "Replicas").
+        .Add("replica_id", &O::replica_id,
+             "This replica's id on a shared store, the owner of its integration leases (empty: "
+             "<host>-<pid>-<random>, new at every start)")
+        .Add("replica_lease_s", &O::replica_lease_s,
+             "How long a replica's claim of a map's scans lasts unrenewed; a replica that dies "
+             "holding one is taken over after it",
+             R::Between(0.5, 3600))
         // The pipeline.
         .Add("workers", &O::workers, "Scan integration threads (maps in parallel)",
              R::Between(1, 64))

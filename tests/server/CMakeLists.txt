@@ -102,3 +102,14 @@ semmap_add_test(observability_test
   SOURCES observability_test.cpp
   LIBS semmap_server semmap_convert semmap_proto spdlog::spdlog nlohmann_json::nlohmann_json)
 target_include_directories(observability_test PRIVATE ${PROJECT_SOURCE_DIR}/server/src)
+
+# Replicas: two or three real semmapd on one PostgreSQL store (CTest's PostgresCluster fixture),
+# the lease holder killed with SIGKILL, every replica's export against the offline map. Slow
+# (processes, leases of 1 s), so release only like the other PostgreSQL process tests.
+semmap_add_test(replica_test
+  SOURCES replica_test.cpp
+  LIBS semmap_mapstore semmap_convert semmap_proto PkgConfig::LIBPQ
+  LABELS slow
+  PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES})
+target_compile_definitions(replica_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
+add_dependencies(replica_test semmapd)

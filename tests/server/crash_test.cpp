@@ -354,8 +354,10 @@ TEST_F(CrashTest, SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNone
   std::string error;
   const std::string schema = c.NewSchema("crash", &error);
   ASSERT_EQ(error, "");
-  SigkillLoop(dir_, {"--store", c.SchemaUri(schema)}, EnvInt("SEMMAP_CRASH_PG_SCANS", 10),
-              EnvInt("SEMMAP_CRASH_PG_KILLS", 4));
+  // Every life is a new replica (a new replica id): its predecessor's integration lease must
+  // expire before it fuses, so a short lease keeps the lives short.
+  SigkillLoop(dir_, {"--store", c.SchemaUri(schema), "--replica-lease-s", "1"},
+              EnvInt("SEMMAP_CRASH_PG_SCANS", 10), EnvInt("SEMMAP_CRASH_PG_KILLS", 4));
   if (!HasFailure()) c.DropSchema(schema);
 }
 

@@ -32,6 +32,11 @@ struct ServerOptions {
   /// (`postgresql://USER@HOST:PORT/DB`) that several semmapd may share; empty: RocksDB in
   /// `data_dir`.
   std::string store;
+  /// Replicas on a shared store (docs/scale-out.md, "Replicas"): this server's id as the owner
+  /// of its integration leases (empty: "<host>-<pid>-<random>", new at every start), and how
+  /// long a lease lasts unrenewed: a replica that dies holding one is taken over after it.
+  std::string replica_id;
+  double replica_lease_s = 10.0;
   int workers = 2;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
