@@ -20,7 +20,10 @@
 // present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
 // --resolution=0.1, --work_dir=DIR (default $TMPDIR or /tmp; an fsync-honest file system),
 // --phases=ingest,query,latency,restart, --out=FILE (default stdout), --store=URI (the ingest
-// phase on that store, e.g. a PostgreSQL URI; default RocksDB in --work_dir).
+// phase on that store, e.g. a PostgreSQL URI; default RocksDB in --work_dir), --replicas=N (the
+// ingest phase on N in-process servers sharing --store, which must then be PostgreSQL: scan i
+// goes to replica i mod N, the time runs until every replica's map holds every scan, then
+// --replica_queries single-point QueryPoints calls on each replica; default 1).
 #include <grpcpp/grpcpp.h>
 #include <signal.h>
 #include <spawn.h>
@@ -84,6 +87,9 @@ struct Flags {
   // The ingest phase's store (semmapd --store): empty, RocksDB in a fresh folder per repetition;
   // a PostgreSQL URI, a map of its own per repetition there (deleted after it).
   std::string store;
+  // The ingest phase on this many replicas of --store (docs/scale-out.md, "Figures").
+  int replicas = 1;
+  int replica_queries = 300;
   // Internal: build a restart data directory in a child process.
   std::string child_build;
   int child_checkpoint_every = 16;
@@ -126,6 +132,10 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.out = v;
       else if (k == "store")
         f.store = v;
+      else if (k == "replicas")
+        f.replicas = std::stoi(v);
+      else if (k == "replica_queries")
+        f.replica_queries = std::stoi(v);
       else if (k == "child_build")
         f.child_build = v;
       else if (k == "child_checkpoint_every")
@@ -147,6 +157,12 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         "need --restart_scans >= 2 and 1 <= --replay_scans <= restart_scans / 2");
   }
   if (!(f.resolution > 0)) return Status::InvalidArgument("--resolution must be > 0");
+  if (f.replicas < 1 || f.replicas > 8 || f.replica_queries < 1) {
+    return Status::InvalidArgument("--replicas must be 1 to 8 and --replica_queries >= 1");
+  }
+  if (f.replicas > 1 && f.store.rfind("postgres", 0) != 0) {
+    return Status::InvalidArgument("--replicas > 1 needs a shared --store (postgresql://...)");
+  }
   if (f.work_dir.empty()) {
     const char* t = std::getenv("TMPDIR");
     f.work_dir = t ? t : "/tmp";
@@ -347,6 +363,16 @@ struct Json {
   std::string Str() const { return s.str() + "}"; }
 };
 
+// This process's resident set (VmRSS of /proc/self/status), bytes; 0 when it cannot be read.
+uint64_t ResidentBytes() {
+  std::ifstream f("/proc/self/status");
+  std::string line;
+  while (std::getline(f, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::stoull(line.substr(6)) * 1024;
+  }
+  return 0;
+}
+
 ServerOptions BaseServerOptions(const std::string& data_dir) {
   ServerOptions o;
   o.listen = "127.0.0.1:0";
@@ -414,40 +440,68 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
 
 void IngestPhase(const Flags& f, const Data& d, Output* out) {
   const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
-  std::vector<double> grpc_s, local_s, acks;
+  std::vector<double> grpc_s, local_s, acks, query_p50, query_p50_max, memory, rss;
   uint64_t grpc_nodes = 0, local_nodes = 0;
   size_t points = 0;
   for (int i = 0; i < f.scans; ++i) points += ScanAt(d, i).size();
+  const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 10'000);
   const std::string load0 = LoadAvg();
   for (int rep = 0; rep < f.reps; ++rep) {
     {
       TempDir dir(f.work_dir, "ingest");
-      ServerOptions o = BaseServerOptions(dir.str());
-      o.store = f.store;
-      auto server = BenchValue(server::Server::Start(o), "Start");
+      // Every replica its own server (its own store connections, map and replica thread), as
+      // separate semmapd processes would be; they share this process's cores.
+      std::vector<std::unique_ptr<server::Server>> servers;
+      std::vector<std::unique_ptr<Client>> clients;
+      for (int r = 0; r < f.replicas; ++r) {
+        ServerOptions o = BaseServerOptions(dir.str());
+        o.store = f.store;
+        servers.push_back(BenchValue(server::Server::Start(o), "Start"));
+        clients.push_back(std::make_unique<Client>(servers.back()->port()));
+      }
       // A shared store may hold the maps of earlier runs: a name of this run and repetition.
       const std::string map =
           f.store.empty() ? std::string(kMapName)
                           : "ingest-" + std::to_string(getpid()) + "-" + std::to_string(rep);
-      Client c(server->port());
-      BENCH_CHECK(c.CreateMap(map, d, f.resolution));
+      BENCH_CHECK(clients[0]->CreateMap(map, d, f.resolution));
+      // Every replica knows the map before the clock starts (a replica loads a map another one
+      // created on first use).
+      for (auto& c : clients) BenchValue(c->GetMap(map), "GetMap");
       const auto t0 = Clock::now();
       for (int i = 0; i < f.scans; ++i) {
         double ack = 0;
-        BENCH_CHECK(c.Ingest(map, "scan-" + std::to_string(i), ScanAt(d, i), &ack));
+        BENCH_CHECK(clients[static_cast<size_t>(i % f.replicas)]->Ingest(
+            map, "scan-" + std::to_string(i), ScanAt(d, i), &ack));
         acks.push_back(ack);
       }
-      server->WaitIdle();
+      for (auto& server : servers) server->WaitIdle();
       grpc_s.push_back(Seconds(t0, Clock::now()));
-      auto info = BenchValue(c.GetMap(map), "GetMap");
-      if (info.scans_integrated() != static_cast<uint64_t>(f.scans) || info.scans_failed() != 0) {
-        std::cerr << "server_bench: " << info.scans_integrated() << " scans integrated, "
-                  << info.scans_failed() << " failed, of " << f.scans << "\n";
-        std::exit(1);
+      std::vector<double> p50s;
+      for (auto& c : clients) {
+        auto info = BenchValue(c->GetMap(map), "GetMap");
+        if (info.scans_integrated() != static_cast<uint64_t>(f.scans) || info.scans_failed() != 0) {
+          std::cerr << "server_bench: " << info.scans_integrated() << " scans integrated, "
+                    << info.scans_failed() << " failed, of " << f.scans << "\n";
+          std::exit(1);
+        }
+        grpc_nodes = info.nodes();
+        memory.push_back(static_cast<double>(info.memory_bytes()));
+        // Single-point queries on this replica's map (served from its memory).
+        std::vector<double> lat;
+        v1::QueryPointsResponse resp;
+        for (int q = 0; q < f.replica_queries; ++q) {
+          resp.Clear();
+          const auto q0 = Clock::now();
+          BENCH_CHECK(c->Query(map, pool, static_cast<size_t>(q), 1, &resp));
+          lat.push_back(Seconds(q0, Clock::now()));
+        }
+        p50s.push_back(Percentile(lat, 0.5));
       }
-      grpc_nodes = info.nodes();
-      if (!f.store.empty()) BENCH_CHECK(c.DeleteMap(map));
-      server->Shutdown();
+      rss.push_back(static_cast<double>(ResidentBytes()));
+      query_p50.push_back(Median(p50s));
+      query_p50_max.push_back(*std::max_element(p50s.begin(), p50s.end()));
+      if (!f.store.empty()) BENCH_CHECK(clients[0]->DeleteMap(map));
+      for (auto& server : servers) server->Shutdown();
     }
     {
       auto map = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
@@ -461,13 +515,18 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
   }
   Json j;
   j.Add("phase", "ingest").Add("sequence", d.name).Add("resolution", f.resolution);
-  j.Add("store", f.store.empty() ? "rocksdb" : "postgresql");
+  j.Add("store", f.store.empty() ? "rocksdb" : "postgresql").Add("replicas", f.replicas);
   j.Add("scans", f.scans).Add("distinct_frames", d.distinct_frames).Add("points", points);
   j.Add("reps", f.reps);
   j.Add("grpc_s", Median(grpc_s)).Add("inprocess_s", Median(local_s));
   j.Add("ratio", Median(grpc_s) / Median(local_s));
   j.Add("ack_p50_s", Percentile(acks, 0.5)).Add("ack_p90_s", Percentile(acks, 0.9));
   j.Add("ack_max_s", Percentile(acks, 1.0));
+  j.Add("scans_per_s", f.scans / Median(grpc_s));
+  j.Add("query_p50_ms", 1000 * Median(query_p50));
+  j.Add("query_p50_ms_worst_replica", 1000 * Median(query_p50_max));
+  j.Add("map_memory_bytes", Median(memory));
+  j.Add("process_rss_bytes", Median(rss));
   j.Add("grpc_nodes", static_cast<double>(grpc_nodes));
   j.Add("inprocess_nodes", static_cast<double>(local_nodes));
   j.Add("load_before", load0).Add("load_after", LoadAvg());
