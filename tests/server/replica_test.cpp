@@ -75,7 +75,8 @@ std::string WaitForSeq(v1::MapService::Stub* stub, const std::string& map, uint6
     v1::ScanStatus s;
     const grpc::Status st = StatusOfSeq(stub, map, seq, &s);
     if (st.ok() && s.state() == v1::ScanStatus::STATE_INTEGRATED) return "";
-    if (st.ok() && s.state() == v1::ScanStatus::STATE_FAILED) return "failed: " + s.failure_reason();
+    if (st.ok() && s.state() == v1::ScanStatus::STATE_FAILED)
+      return "failed: " + s.failure_reason();
     last = st.ok() ? "queued" : st.error_message();
     std::this_thread::sleep_for(20ms);
   }
@@ -146,8 +147,8 @@ class ReplicaTest : public ::testing::Test {
     for (size_t i = 0; i < seq.scans.size(); ++i) {
       if (kill && killed < 0 && i == half) {
         const std::string holder = Sql("SELECT claimed_by FROM semmap_maps WHERE map = 'drive'");
-        ASSERT_EQ(holder.size(), 2u) << "no lease holder after " << i << " scans: '" << holder
-                                     << "'";
+        ASSERT_EQ(holder.size(), 2u)
+            << "no lease holder after " << i << " scans: '" << holder << "'";
         killed = holder[1] - '0';
         ASSERT_GE(killed, 0);
         ASSERT_LT(killed, n);
@@ -157,10 +158,10 @@ class ReplicaTest : public ::testing::Test {
             SendScan(replicas[killed]->stub(), map, ScanId(i), seq.scans[i], &resp, 65536);
         ASSERT_TRUE(st.ok()) << st.error_message();
         ASSERT_EQ(resp.seq(), i + 1);
-        claimed_at_kill = Sql(
-            "SELECT count(*) FROM semmap_journal WHERE map = 'drive' AND state = 0 AND "
-            "claimed_by = 'r" +
-            std::to_string(killed) + "'");
+        claimed_at_kill =
+            Sql("SELECT count(*) FROM semmap_journal WHERE map = 'drive' AND state = 0 AND "
+                "claimed_by = 'r" +
+                std::to_string(killed) + "'");
         replicas[killed]->Signal(SIGKILL);
         const int status = replicas[killed]->Wait();
         ASSERT_TRUE(WIFSIGNALED(status)) << Tail(replicas[killed]->log());
@@ -185,8 +186,7 @@ class ReplicaTest : public ::testing::Test {
     ASSERT_NE(offline, nullptr);
     for (int i : alive) {
       Semmapd& r = *replicas[i];
-      ASSERT_EQ(WaitForSeq(r.stub(), map, total), "") << "replica r" << i << "\n"
-                                                      << Tail(r.log());
+      ASSERT_EQ(WaitForSeq(r.stub(), map, total), "") << "replica r" << i << "\n" << Tail(r.log());
       for (uint64_t s = 1; s <= total; ++s) {
         v1::ScanStatus st;
         ASSERT_TRUE(StatusOfSeq(r.stub(), map, s, &st).ok());
@@ -211,10 +211,9 @@ class ReplicaTest : public ::testing::Test {
       // Someone took the dead replica's scans over, after its lease.
       bool taken_over = false;
       for (int i : alive) {
-        taken_over = taken_over ||
-                     replicas[i]->log().find("the integration lease of replica 'r" +
-                                             std::to_string(killed) + "' expired") !=
-                         std::string::npos;
+        taken_over = taken_over || replicas[i]->log().find("the integration lease of replica 'r" +
+                                                           std::to_string(killed) + "' expired") !=
+                                       std::string::npos;
       }
       EXPECT_TRUE(taken_over) << "no survivor logged the takeover from r" << killed;
       const std::string last = Sql("SELECT integrated_by FROM semmap_maps WHERE map = 'drive'");
