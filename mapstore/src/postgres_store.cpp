@@ -694,16 +694,19 @@ class PostgresStore final : public MapStore {
       // The map row's lock makes one claimer at a time decide, and orders the claim after the
       // appends and commits before it; the lease times are the database's clock, so replicas'
       // clocks need not agree.
-      SEMMAP_ASSIGN_OR_RETURN(Rows m, c.Exec("ClaimScans",
-                                             "SELECT claimed_by, lease_until_ms, tiles_version,"
-                                             " (extract(epoch from clock_timestamp()) * 1000)::int8"
-                                             " FROM semmap_maps WHERE map = $1 FOR UPDATE",
-                                             Params().Text(map)));
+      SEMMAP_ASSIGN_OR_RETURN(Rows m,
+                              c.Exec("ClaimScans",
+                                     "SELECT claimed_by, lease_until_ms, tiles_version,"
+                                     " (extract(epoch from clock_timestamp()) * 1000)::int8,"
+                                     " generation FROM semmap_maps WHERE map = $1"
+                                     " FOR UPDATE",
+                                     Params().Text(map)));
       if (m.size() == 0) return NoMap(map);
       const std::string holder = m.Null(0, 0) ? "" : std::string(m.Bytes(0, 0));
       const int64_t until = m.Int(0, 1);
       const int64_t now = m.Int(0, 3);
       claim.tiles_version = m.U64(0, 2);
+      claim.generation = m.U64(0, 4);
       if (!holder.empty() && holder != owner && until > now) {
         claim.holder = holder;
         claim.lease_until_unix_ms = until;

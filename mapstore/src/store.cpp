@@ -46,6 +46,7 @@ StatusOr<ScanClaim> MapStore::ClaimScans(const std::string& map, const std::stri
   c.granted = true;
   c.holder = owner;
   c.tiles_version = info.tiles_version;
+  c.generation = info.generation;
   if (pending.size() > max_scans) pending.resize(max_scans);
   c.seqs = std::move(pending);
   return c;

@@ -776,7 +776,13 @@ void MapRegistry::ReplicaLoop() {
       listed = std::chrono::steady_clock::now();
       auto maps = store_->ListMaps();
       if (maps.ok()) {
-        for (const StoredMapInfo& m : *maps) (void)GetAny(m.name);
+        for (const StoredMapInfo& m : *maps) {
+          auto known = GetAny(m.name);
+          if (known.ok() && (*known)->generation != m.generation) {
+            Forget(*known);  // another map of the same name now
+            (void)GetAny(m.name);
+          }
+        }
       }
     }
     if (worked) continue;
@@ -823,6 +829,13 @@ bool MapRegistry::ReplicaStep(const std::shared_ptr<MapEntry>& entry) {
       spdlog::warn("map '{}': claiming its scans failed: {}", entry->name,
                    claim.status().ToString());
     }
+    return false;
+  }
+  if (claim->generation != entry->generation) {
+    // Deleted and created again under its name by another replica: this entry is the old map.
+    // The new one is loaded afresh (with its own options) on its next use or poll.
+    if (claim->granted) (void)store_->ClaimScans(entry->name, options_.replica_id, 0, 0.0);
+    Forget(entry);
     return false;
   }
   bool worked = false;

@@ -193,6 +193,8 @@ TEST(PostgresStoreTest, LiveLeaseOfAnotherOwnerGrantsNothingAndAnExpiredOneIsTak
   STORE_ASSIGN_OR_FAIL(ScanClaim first, a->ClaimScans("m", "replica-a", 3, 60.0));
   EXPECT_TRUE(first.granted);
   EXPECT_EQ(first.seqs, (std::vector<uint64_t>{1, 2, 3})) << "the oldest queued, in order";
+  STORE_ASSIGN_OR_FAIL(StoredMapInfo created, a->GetMap("m"));
+  EXPECT_EQ(first.generation, created.generation);
   EXPECT_EQ(schema.Value("SELECT string_agg(seq::text, ',' ORDER BY seq) FROM semmap_journal"
                          " WHERE claimed_by = 'replica-a'"),
             "1,2,3");

@@ -300,6 +300,9 @@ struct ScanClaim {
   /// The queued entries claimed, ascending, the oldest queued ones of the map: at most
   /// `max_scans` of them.
   std::vector<uint64_t> seqs;
+  /// The map's generation (StoredMapInfo::generation): a caller holding an older one of the
+  /// name sees that the map was deleted and created again.
+  uint64_t generation = 0;
 };
 
 /// What the tiles of a map look like after some commits (TilesChangedSince), all as of one
