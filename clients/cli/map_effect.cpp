@@ -24,11 +24,11 @@ Status MapEffect::Add(const Scan& scan, const classifier::Matrix& probabilities,
   const auto nc = static_cast<size_t>(classified_->schema().size());
   if (static_cast<size_t>(probabilities.rows()) != n ||
       static_cast<size_t>(probabilities.cols()) != nc || truth.size() != n) {
-    return Status::InvalidArgument(
-        "map effect: " + std::to_string(probabilities.rows()) + " x " +
-        std::to_string(probabilities.cols()) + " probabilities and " +
-        std::to_string(truth.size()) + " labels for " + std::to_string(n) + " points and " +
-        std::to_string(nc) + " classes");
+    return Status::InvalidArgument("map effect: " + std::to_string(probabilities.rows()) + " x " +
+                                   std::to_string(probabilities.cols()) + " probabilities and " +
+                                   std::to_string(truth.size()) + " labels for " +
+                                   std::to_string(n) + " points and " + std::to_string(nc) +
+                                   " classes");
   }
   const IntegrateOptions endpoints{.raycast = false, .threads = 1};
   Scan c;
