@@ -141,6 +141,116 @@ Status CheckForestTrees(const cv::ml::RTrees& model, int d, int num_labels) {
   return Status::Ok();
 }
 
+// A trained OpenCV forest as flat arrays, walked per row without OpenCV's per-sample overhead
+// (getVotes builds a matrix header and dispatches per sample and tree). The walk is OpenCV's
+// for ordered variables (left when x <= c; `inversed` only matters for categorical splits, which
+// the header check rejects); inputs are finite (CheckPredictInput), so the surrogate splits that
+// OpenCV takes only for missing values are never needed. CheckAgainst() compares the votes with
+// OpenCV's own on sample rows whenever a forest is trained or loaded.
+struct FlatForest {
+  struct Node {
+    int32_t feature;  ///< -1: a leaf
+    float threshold;  ///< go left when x[feature] <= threshold
+    int32_t left;     ///< leaf: the class id voted for (-1: outside the model's classes)
+    int32_t right;
+  };
+  std::vector<Node> nodes;
+  std::vector<int32_t> roots;
+
+  /// `class_of_index`: the class id of each of OpenCV's class indices (its vote columns).
+  static FlatForest From(const cv::ml::RTrees& model, const std::vector<int>& class_of_index) {
+    FlatForest f;
+    const std::vector<cv::ml::DTrees::Node>& nodes = model.getNodes();
+    const std::vector<cv::ml::DTrees::Split>& splits = model.getSplits();
+    f.nodes.resize(nodes.size());
+    for (size_t i = 0; i < nodes.size(); ++i) {
+      const cv::ml::DTrees::Node& n = nodes[i];
+      Node& out = f.nodes[i];
+      if (n.split < 0) {
+        out = {-1, 0.0f, -1, -1};
+        if (n.classIdx >= 0 && n.classIdx < static_cast<int>(class_of_index.size()))
+          out.left = class_of_index[n.classIdx];
+        continue;
+      }
+      const cv::ml::DTrees::Split& s = splits[n.split];
+      out = {s.varIdx, s.c, n.left, n.right};
+    }
+    f.roots = model.getRoots();
+    return f;
+  }
+
+  /// The class id of each of OpenCV's vote columns (the header row of getVotes).
+  static std::vector<int> ClassOfIndex(const cv::ml::RTrees& model, int num_features) {
+    const cv::Mat probe = cv::Mat::zeros(1, num_features, CV_32F);
+    cv::Mat votes;
+    model.getVotes(probe, votes, 0);
+    std::vector<int> out(votes.cols);
+    for (int k = 0; k < votes.cols; ++k) out[k] = votes.at<int>(0, k);
+    return out;
+  }
+
+  /// INTERNAL unless the votes equal OpenCV's getVotes on up to 64 rows of `features` spread
+  /// evenly through it.
+  Status CheckAgainst(const cv::ml::RTrees& model, const Matrix& features, int classes) const {
+    const int n = static_cast<int>(features.rows()), d = static_cast<int>(features.cols());
+    const int step = std::max(1, n / 64);
+    std::vector<float> mine(classes);
+    for (int r = 0; r < n; r += step) {
+      const cv::Mat row(1, d, CV_32F, const_cast<float*>(features.row(r).data()));
+      cv::Mat votes;
+      model.getVotes(row, votes, 0);
+      std::fill(mine.begin(), mine.end(), 0.0f);
+      Vote(features.row(r).data(), classes, mine.data());
+      std::vector<float> theirs(classes, 0.0f);
+      for (int k = 0; k < votes.cols; ++k) {
+        const int c = votes.at<int>(0, k);
+        if (c >= 0 && c < classes) theirs[c] += static_cast<float>(votes.at<int>(1, k));
+      }
+      if (mine != theirs)
+        return Status::Internal("unary.rf: the flat forest's votes differ from OpenCV's at row " +
+                                std::to_string(r));
+    }
+    return Status::Ok();
+  }
+
+  /// Adds one vote per tree for row `x` into `votes` (per class id in [0, classes)).
+  void Vote(const float* x, int classes, float* votes) const {
+    for (const int32_t root : roots) {
+      int32_t i = root;
+      while (nodes[i].feature >= 0) {
+        const Node& n = nodes[i];
+        i = x[n.feature] <= n.threshold ? n.left : n.right;
+      }
+      const int32_t c = nodes[i].left;
+      if (c >= 0 && c < classes) votes[c] += 1.0f;
+    }
+  }
+};
+
+// Rows to compare a loaded forest's flat votes with OpenCV's: each feature drawn (a fixed LCG)
+// between the smallest and largest threshold the forest splits it at, so that both sides of the
+// splits are taken.
+Matrix ProbeRows(const cv::ml::RTrees& model, int d) {
+  std::vector<float> lo(d, 0.0f), hi(d, 0.0f);
+  std::vector<bool> seen(d, false);
+  for (const cv::ml::DTrees::Split& s : model.getSplits()) {
+    if (s.varIdx < 0 || s.varIdx >= d) continue;
+    lo[s.varIdx] = seen[s.varIdx] ? std::min(lo[s.varIdx], s.c) : s.c;
+    hi[s.varIdx] = seen[s.varIdx] ? std::max(hi[s.varIdx], s.c) : s.c;
+    seen[s.varIdx] = true;
+  }
+  Matrix rows(64, d);
+  uint64_t state = 0x9E3779B97F4A7C15ull;
+  for (int r = 0; r < rows.rows(); ++r)
+    for (int c = 0; c < d; ++c) {
+      state = state * 6364136223846793005ull + 1442695040888963407ull;
+      const float u = static_cast<float>(state >> 40) / static_cast<float>(1 << 24);
+      const float span = hi[c] - lo[c];
+      rows(r, c) = lo[c] - 0.1f * span + 1.2f * span * u;
+    }
+  return rows;
+}
+
 Status CheckTrainingInput(const Matrix& features, const std::vector<int>& labels, int num_classes,
                           const char* what) {
   if (num_classes < 2 || num_classes > 1000)
@@ -266,6 +376,8 @@ class RandomForest : public UnaryModel {
     vote_weights_.assign(num_classes, 1.0f);
     if (p_.class_weighted)
       vote_weights_ = InverseFrequencyWeights(row_labels, num_classes, p_.class_weight_power);
+    flat_ = FlatForest::From(*model, FlatForest::ClassOfIndex(*model, d));
+    SEMMAP_RETURN_IF_ERROR(flat_.CheckAgainst(*model, features, num_classes));
     model_ = model;
     num_classes_ = num_classes;
     num_features_ = d;
@@ -275,26 +387,16 @@ class RandomForest : public UnaryModel {
   StatusOr<Matrix> Predict(const Matrix& features) const override {
     SEMMAP_RETURN_IF_ERROR(CheckPredictInput(features, num_features_, "unary.rf"));
     const int n = static_cast<int>(features.rows());
-    const int d = num_features_;
     Matrix out = Matrix::Zero(n, num_classes_);
-    // Samples are wrapped, not copied: Matrix is row-major float, like CV_32F ROW_SAMPLE.
-    const cv::Mat all(n, d, CV_32F, const_cast<float*>(features.data()));
     const float floor = std::max(0.0f, p_.probability_floor);
+    // Every tree votes once per row (votes for classes outside the model count in the total).
+    const float total = static_cast<float>(flat_.roots.size());
+    // The rows are contiguous (row-major Matrix): each is walked through every tree in turn.
     ParallelFor(n, kThreads, 4096, [&](long long begin, long long end, int) {
-      // Chunks bound the vote matrix's memory.
-      for (long long b = begin; b < end; b += 8192) {
-        const int e = static_cast<int>(std::min<long long>(end, b + 8192));
-        cv::Mat votes;
-        model_->getVotes(all.rowRange(static_cast<int>(b), e), votes, 0);
-        for (int r = 0; r < e - b; ++r) {
-          float* row = out.row(b + r).data();
-          float total = 0;
-          for (int k = 0; k < votes.cols; ++k) {
-            const int cls = votes.at<int>(0, k);
-            const float v = static_cast<float>(votes.at<int>(r + 1, k));
-            if (cls >= 0 && cls < num_classes_) row[cls] += v;
-            total += v;
-          }
+      {
+        for (long long r = begin; r < end; ++r) {
+          float* row = out.row(r).data();
+          flat_.Vote(features.row(r).data(), num_classes_, row);
           float sum = 0;
           for (int c = 0; c < num_classes_; ++c) {
             row[c] = vote_weights_[c] * (total > 0 ? row[c] / total : 1.0f / num_classes_);
@@ -364,6 +466,8 @@ class RandomForest : public UnaryModel {
     if (!model->isTrained() || model->getVarCount() != d)
       return Status::DataLoss("unary.rf: the stored forest is empty or has the wrong width");
     SEMMAP_RETURN_IF_ERROR(CheckForestTrees(*model, d, num_labels));
+    flat_ = FlatForest::From(*model, FlatForest::ClassOfIndex(*model, d));
+    SEMMAP_RETURN_IF_ERROR(flat_.CheckAgainst(*model, ProbeRows(*model, d), c));
     model_ = model;
     num_classes_ = c;
     num_features_ = d;
@@ -378,6 +482,7 @@ class RandomForest : public UnaryModel {
  private:
   RandomForestParams p_;
   cv::Ptr<cv::ml::RTrees> model_;
+  FlatForest flat_;                  // model_ for Predict
   std::vector<float> vote_weights_;  // per class; absent classes 0
   int num_classes_ = 0;
   int num_features_ = 0;
