@@ -804,6 +804,7 @@ int RunEval(const EvalArgs& a) {
   nlohmann::json files = nlohmann::json::array();
   std::ostringstream report;  // printed only when every file succeeded
   double total_s = 0;
+  size_t range_image_files = 0;  // files whose features used range-image neighbourhoods
   // Scored against the schema given on the command line: its code table decides what is ignored.
   for (size_t k = 0; k < a.files.size(); ++k) {
     const auto& f = a.files[k];
@@ -833,6 +834,11 @@ int RunEval(const EvalArgs& a) {
     nlohmann::json fj = MetricsJson(m, cal, *schema);
     fj["file"] = f;
     fj["classify_s"] = s;
+    // Which neighbourhood the features used on this file (features.neighbourhood "auto" decides
+    // per scan): never a silent switch.
+    const cls::Neighbourhood used = classifier->NeighbourhoodFor(scan);
+    range_image_files += used == cls::Neighbourhood::kRangeImage;
+    fj["neighbourhood"] = cls::NeighbourhoodName(used);
     files.push_back(std::move(fj));
     if (!a.json && a.per_file) {
       report << "== " << f << " (" << Fmt(s) << " s)\n";
@@ -847,12 +853,19 @@ int RunEval(const EvalArgs& a) {
     j["calibration"] = CalibrationJson(classifier->calibration());
     j["subsample"] = a.subsample;
     j["classify_s"] = total_s;
+    j["neighbourhood"] = {
+        {"configured", cls::NeighbourhoodName(classifier->config().features.neighbourhood)},
+        {"range_image_files", range_image_files},
+        {"kdtree_files", a.files.size() - range_image_files}};
     j["files"] = std::move(files);
     std::cout << j.dump(2) << "\n";
   } else {
     std::cout << report.str();
     std::cout << "== pooled over " << a.files.size() << " file(s), backend "
-              << classifier->config().backend << " (" << Fmt(total_s) << " s)\n";
+              << classifier->config().backend << " (" << Fmt(total_s) << " s), neighbourhood "
+              << cls::NeighbourhoodName(classifier->config().features.neighbourhood)
+              << " (range image on " << range_image_files << " of " << a.files.size()
+              << " file(s))\n";
     PrintMetrics(pooled, &pooled_cal, *schema, std::cout);
   }
   return 0;

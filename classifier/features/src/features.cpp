@@ -12,6 +12,7 @@
 #include "geometry.h"
 #include "kdtree.h"
 #include "pcl_features.h"
+#include "semmap/classifier/range_image.h"
 
 namespace semmap::classifier {
 namespace {
@@ -21,6 +22,8 @@ constexpr int kHeightColumns = 2;
 constexpr int kExtentColumns = 2;
 constexpr int kColorColumns = 12;
 constexpr double kPi = 3.14159265358979323846;
+// Range-image HOR: at most this many window samples per allowed support point.
+constexpr double kHorWindowSamplesPerNeighbor = 8.0;
 
 std::string Fmt(const char* fmt, double v) {
   char buf[64];
@@ -29,6 +32,13 @@ std::string Fmt(const char* fmt, double v) {
 }
 
 std::string Num(int v) { return std::to_string(v); }
+
+constexpr struct {
+  Neighbourhood kind;
+  const char* name;
+} kNeighbourhoodNames[] = {{Neighbourhood::kKdTree, "kdtree"},
+                           {Neighbourhood::kRangeImage, "range_image"},
+                           {Neighbourhood::kAuto, "auto"}};
 
 /// The 3 x bins plane normals of HOR: rotation of e_x about z, e_y about x and e_z about y by
 /// angles i * pi / bins.
@@ -91,6 +101,67 @@ size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::V
   return used;
 }
 
+/// The HOR support of point `i` from its range image (see ComputeFeatures): every row and the
+/// columns of a window enclosing the ball of `radius` around it, the columns strided so that
+/// samples are about `support_m` apart at its range and at most about
+/// kHorWindowSamplesPerNeighbor * max_neighbors samples are tested (0 = no cap); those within
+/// `radius` are returned in `ball` as (index, squared distance).
+void RangeHorBall(const RangeImage& img, const std::vector<Eigen::Vector3f>& points, uint32_t i,
+                  float radius, float support_m, int max_neighbors,
+                  std::vector<std::pair<uint32_t, float>>* ball) {
+  ball->clear();
+  const Eigen::Vector3f p = points[i];
+  const float range = img.range_of_point[i];
+  const int r0 = img.row_of_point[i], c0 = img.col_of_point[i];
+  // Any point within `radius` is seen from the sensor within this angle of point i.
+  const double angle = radius < range ? std::asin(radius / range) : kPi;
+  // Azimuth differences grow as 1 / cos(elevation) towards the spin axis.
+  const double elevation =
+      std::min(kPi / 2 - 0.05, std::abs(static_cast<double>(img.row_elevation_rad[r0])) + angle);
+  const int half_rows =
+      img.row_angle_rad > 0.0f ? static_cast<int>(std::ceil(angle / img.row_angle_rad)) : img.rows;
+  // One column more: a point's azimuth lies anywhere within its column.
+  const int half_cols =
+      static_cast<int>(std::ceil(angle / std::cos(elevation) / img.col_angle_rad)) + 1;
+  auto stride_for = [&](float step_rad) {
+    const double spacing = static_cast<double>(range) * step_rad;
+    return spacing > 0.0 ? std::max(1, static_cast<int>(support_m / spacing + 0.5)) : 1;
+  };
+  // Every row: rings are far sparser than the columns, and on the ground they lie much farther
+  // apart than range * row angle (grazing incidence); only the columns are thinned.
+  const int row_stride = 1;
+  int col_stride = stride_for(img.col_angle_rad);
+  const bool all_cols = 2 * static_cast<int64_t>(half_cols) + 1 >= img.cols;
+  const int cols_spanned = all_cols ? img.cols : 2 * half_cols + 1;
+  const int rows_spanned = std::min(img.rows, 2 * half_rows + 1);
+  if (max_neighbors > 0) {
+    const double samples = static_cast<double>((rows_spanned + row_stride - 1) / row_stride) *
+                           ((cols_spanned + col_stride - 1) / col_stride);
+    // The window is mostly outside the ball (a distance test each); AccumulateHor then keeps
+    // at most max_neighbors of those inside.
+    const double excess = samples / (kHorWindowSamplesPerNeighbor * max_neighbors);
+    if (excess > 1.0) col_stride = static_cast<int>(std::ceil(col_stride * excess));
+  }
+  const float r2 = radius * radius;
+  const size_t stride = static_cast<size_t>(img.cols) + 1;
+  // Rows and columns on the strided lattice through the point itself.
+  const int r_first = r0 - ((r0 - std::max(0, r0 - half_rows)) / row_stride) * row_stride;
+  const int r_last = std::min(img.rows - 1, r0 + half_rows);
+  const int c_first = all_cols ? 0 : c0 - (half_cols / col_stride) * col_stride;
+  const int c_last = all_cols ? img.cols - 1 : c0 + half_cols;
+  for (int r = r_first; r <= r_last; r += row_stride) {
+    const uint32_t* cell = img.cell_start.data() + r * stride;
+    for (int cc = c_first; cc <= c_last; cc += col_stride) {
+      int c = cc % img.cols;
+      if (c < 0) c += img.cols;
+      if (cell[c] == cell[c + 1]) continue;
+      const uint32_t j = img.order[cell[c]];  // the first point of the cell
+      const float d2 = (points[j] - p).squaredNorm();
+      if (d2 <= r2) ball->emplace_back(j, d2);
+    }
+  }
+}
+
 /// Column layout of one config.
 struct Layout {
   int eigen = -1, normals = -1, height = -1, principal = -1, extent = -1, above_sensor = -1,
@@ -129,7 +200,40 @@ void AddMeanStd(const Eigen::Vector3d& s1, const Eigen::Vector3d& s2, int n, flo
 
 }  // namespace
 
+const char* NeighbourhoodName(Neighbourhood n) {
+  for (const auto& e : kNeighbourhoodNames)
+    if (e.kind == n) return e.name;
+  return "?";
+}
+
+StatusOr<Neighbourhood> NeighbourhoodFromName(const std::string& name) {
+  std::string known;
+  for (const auto& e : kNeighbourhoodNames) {
+    if (name == e.name) return e.kind;
+    known += (known.empty() ? "" : ", ") + std::string(e.name);
+  }
+  return Status::InvalidArgument("unknown neighbourhood '" + name + "'; known: " + known);
+}
+
+Neighbourhood ResolveNeighbourhood(Neighbourhood configured, const Cloud& cloud) {
+  if (configured != Neighbourhood::kAuto) return configured;
+  return cloud.range_image && cloud.range_image->size() == cloud.size() ? Neighbourhood::kRangeImage
+                                                                        : Neighbourhood::kKdTree;
+}
+
 Status ValidateFeatureConfig(const FeatureConfig& c) {
+  if (c.range_half_rows < 0 || c.range_half_rows > 64) {
+    return Status::InvalidArgument("FeatureConfig.range_half_rows must be in [0, 64] (got " +
+                                   Num(c.range_half_rows) + ")");
+  }
+  if (c.range_half_cols < 1 || c.range_half_cols > 1024) {
+    return Status::InvalidArgument("FeatureConfig.range_half_cols must be in [1, 1024] (got " +
+                                   Num(c.range_half_cols) + ")");
+  }
+  if (!(c.range_max_distance_m > 0.0f && std::isfinite(c.range_max_distance_m))) {
+    return Status::InvalidArgument("FeatureConfig.range_max_distance_m must be > 0 (got " +
+                                   Fmt("%g", c.range_max_distance_m) + ")");
+  }
   if (c.knn_scales.empty() && (c.eigen || c.normals || c.height || c.principal_verticality ||
                                c.extent || c.color || c.fpfh)) {
     return Status::InvalidArgument("FeatureConfig.knn_scales must not be empty");
@@ -291,9 +395,13 @@ Eigen::Vector3f RgbToLab(const Eigen::Vector3f& rgb) {
   return {116.0f * fy - 16.0f, 500.0f * (fx - fy), 200.0f * (fy - fz)};
 }
 
-StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
-                                   const FeatureConfig& config,
-                                   const std::vector<float>& hor_radii_m) {
+namespace {
+
+// ComputeFeaturesAt, with the neighbours of query q taken from `range` (queries are then the
+// cloud's points) instead of the kd-trees when it is non-null.
+StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
+                              const FeatureConfig& config, const std::vector<float>& hor_radii_m,
+                              const RangeImage* range) {
   SEMMAP_RETURN_IF_ERROR(ValidateCloud(cloud));
   SEMMAP_RETURN_IF_ERROR(ValidateFeatureConfig(config));
   if (config.color && !cloud.has_colors()) {
@@ -320,16 +428,19 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   Matrix out = Matrix::Zero(static_cast<Eigen::Index>(queries.size()), layout.total);
   if (queries.empty() || layout.total == 0) return out;
 
-  const internal::KdTree tree(cloud.points);
+  // The trees are built only for the kd-tree neighbourhood (range images need none).
+  std::unique_ptr<internal::KdTree> tree_ptr;
+  if (!range) tree_ptr = std::make_unique<internal::KdTree>(cloud.points);
+  const internal::KdTree* tree = tree_ptr.get();
   // kNN support: voxel centroids (or the points themselves) in their own tree.
   std::vector<Eigen::Vector3f> knn_support;
   std::unique_ptr<internal::KdTree> knn_tree;
-  if (config.knn_support_voxel_m > 0.0f) {
+  if (!range && config.knn_support_voxel_m > 0.0f) {
     knn_support = internal::VoxelCentroids(cloud.points, config.knn_support_voxel_m);
     knn_tree = std::make_unique<internal::KdTree>(knn_support);
   }
   const std::vector<Eigen::Vector3f>& knn_points = knn_tree ? knn_support : cloud.points;
-  const internal::KdTree& knn_search = knn_tree ? *knn_tree : tree;
+  const internal::KdTree* knn_search = knn_tree ? knn_tree.get() : tree;
   const int kmax = config.knn_scales.empty() ? 0 : config.knn_scales.back();
   const bool need_knn = config.eigen || config.normals || config.height ||
                         config.principal_verticality || config.extent || config.color ||
@@ -338,116 +449,138 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   // HOR support: voxel centroids (or the points themselves) in their own tree.
   std::vector<Eigen::Vector3f> hor_support;
   std::unique_ptr<internal::KdTree> hor_tree;
-  if (config.hor && config.hor_support_voxel_m > 0.0f) {
+  if (!range && config.hor && config.hor_support_voxel_m > 0.0f) {
     hor_support = internal::VoxelCentroids(cloud.points, config.hor_support_voxel_m);
     hor_tree = std::make_unique<internal::KdTree>(hor_support);
   }
   const std::vector<Eigen::Vector3f>& hor_points = hor_tree ? hor_support : cloud.points;
-  const internal::KdTree& hor_search = hor_tree ? *hor_tree : tree;
+  const internal::KdTree* hor_search = hor_tree ? hor_tree.get() : tree;
   // Normals of the smallest scale at the queries, for FPFH (also written as columns).
   std::vector<Eigen::Vector3f> query_normals(config.fpfh ? queries.size() : 0);
   const int bins = config.hor_bins;
 
-  ParallelFor(queries.size(), config.threads, internal::kMinParallelQueries,
-              [&](size_t begin, size_t end, int) {
-                std::vector<uint32_t> idx(std::max(kmax, 1));
-                std::vector<float> d2(std::max(kmax, 1));
-                std::vector<std::pair<uint32_t, float>> ball;
-                Eigen::ArrayXd hor_sum(3 * bins);
-                std::vector<uint32_t> ball_ids;
-                for (size_t q = begin; q < end; ++q) {
-                  const Eigen::Vector3f& p = queries[q];
-                  float* row = out.row(static_cast<Eigen::Index>(q)).data();
-                  if (need_knn) {
-                    const size_t found = knn_search.Knn(p, kmax, idx.data(), d2.data());
-                    internal::Moments m;
-                    m.ref = p.cast<double>();
-                    float zmin = p.z(), zmax = p.z();
-                    size_t next = 0;
-                    for (size_t s = 0; s < config.knn_scales.size(); ++s) {
-                      const size_t k = std::min<size_t>(config.knn_scales[s], found);
-                      for (; next < k; ++next) {
-                        const Eigen::Vector3f& x = knn_points[idx[next]];
-                        m.Add(x);
-                        zmin = std::min(zmin, x.z());
-                        zmax = std::max(zmax, x.z());
-                      }
-                      if (layout.height >= 0) {
-                        row[layout.height + kHeightColumns * s] = p.z() - zmin;
-                        row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
-                      }
-                      if (layout.eigen < 0 && layout.principal < 0 && layout.extent < 0 &&
-                          !(s == 0 && (layout.normals >= 0 || config.fpfh)))
-                        continue;
-                      const internal::Pca pca = internal::ComputePca(m.Covariance());
-                      if (layout.principal >= 0)
-                        row[layout.principal + s] = std::abs(pca.direction.z());
-                      if (layout.extent >= 0 && k > 0) {
-                        float* x = row + layout.extent + kExtentColumns * s;
-                        x[0] = static_cast<float>(std::sqrt(std::max(0.0, pca.values[2])));
-                        x[1] = std::sqrt(d2[k - 1]);
-                      }
-                      if (s == 0) {
-                        const Eigen::Vector3f n =
-                            internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
-                        if (layout.normals >= 0) {
-                          row[layout.normals] = n.x();
-                          row[layout.normals + 1] = n.y();
-                          row[layout.normals + 2] = n.z();
-                        }
-                        if (config.fpfh) query_normals[q] = n;
-                      }
-                      if (layout.eigen < 0) continue;
-                      float* e = row + layout.eigen + kEigenColumns * s;
-                      const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
-                      const double sum = l0 + l1 + l2;
-                      if (l2 <= 1e-12 || sum <= 0.0) continue;  // all neighbours coincide: zeros
-                      const double e0 = l0 / sum, e1 = l1 / sum, e2 = l2 / sum;
-                      auto xlogx = [](double v) { return v > 0.0 ? v * std::log(v) : 0.0; };
-                      e[0] = static_cast<float>((l2 - l1) / l2);
-                      e[1] = static_cast<float>((l1 - l0) / l2);
-                      e[2] = static_cast<float>(l0 / l2);
-                      e[3] = static_cast<float>(std::cbrt(e0 * e1 * e2));
-                      e[4] = static_cast<float>((l2 - l0) / l2);
-                      e[5] = static_cast<float>(-(xlogx(e0) + xlogx(e1) + xlogx(e2)));
-                      e[6] = static_cast<float>(e0);
-                      e[7] = 1.0f - std::abs(pca.normal.z());
-                    }
-                    if (layout.color >= 0) {
-                      // Over the raw points: with a voxel support, idx holds support indices.
-                      const size_t k =
-                          knn_tree ? tree.Knn(p, config.knn_scales.front(), idx.data(), d2.data())
-                                   : std::min<size_t>(config.knn_scales.front(), found);
-                      Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1,
-                                      ls2 = hs1;
-                      for (size_t j = 0; j < k; ++j) {
-                        const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
-                        const Eigen::Vector3d lab = RgbToLab(cloud.colors[idx[j]]).cast<double>();
-                        hs1 += hsv;
-                        hs2 += hsv.cwiseProduct(hsv);
-                        ls1 += lab;
-                        ls2 += lab.cwiseProduct(lab);
-                      }
-                      const int n = static_cast<int>(std::max<size_t>(k, 1));
-                      AddMeanStd(hs1, hs2, n, row + layout.color, row + layout.color + 3);
-                      AddMeanStd(ls1, ls2, n, row + layout.color + 6, row + layout.color + 9);
-                    }
-                  }
-                  if (layout.above_sensor >= 0)
-                    row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
-                  if (layout.hor >= 0) {
-                    const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
-                    hor_search.Radius(p, r, &ball, /*sorted=*/false);
-                    const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors,
-                                                      hor_basis, &ball, &ball_ids, &hor_sum);
-                    float* h = row + layout.hor;
-                    if (used > 0) {
-                      for (int b = 0; b < 3 * bins; ++b)
-                        h[b] = static_cast<float>(hor_sum[b] / (used * r));
-                    }
-                  }
+  ParallelFor(
+      queries.size(), config.threads, internal::kMinParallelQueries,
+      [&](size_t begin, size_t end, int) {
+        std::vector<uint32_t> idx(std::max(kmax, 1));
+        std::vector<float> d2(std::max(kmax, 1));
+        std::vector<std::pair<uint32_t, float>> ball;
+        Eigen::ArrayXd hor_sum(3 * bins);
+        std::vector<uint32_t> ball_ids;
+        std::vector<std::pair<float, uint32_t>> window;
+        RangeWindow range_window;
+        range_window.half_rows = config.range_half_rows;
+        range_window.half_cols = config.range_half_cols;
+        range_window.max_distance_m = config.range_max_distance_m;
+        for (size_t q = begin; q < end; ++q) {
+          const Eigen::Vector3f& p = queries[q];
+          float* row = out.row(static_cast<Eigen::Index>(q)).data();
+          if (need_knn) {
+            size_t found = 0;
+            if (range) {
+              // Adjacent window columns about knn_support_voxel_m apart at this range
+              // (the role of the kd-tree's voxel-centroid support).
+              const double spacing =
+                  static_cast<double>(range->range_of_point[q]) * range->col_angle_rad;
+              range_window.col_stride =
+                  spacing > 0.0
+                      ? std::clamp(static_cast<int>(config.knn_support_voxel_m / spacing + 0.5), 1,
+                                   16)
+                      : 1;
+              found = RangeImageKnn(*range, cloud.points, static_cast<uint32_t>(q), range_window,
+                                    config.knn_scales, &window, idx.data(), d2.data());
+            } else {
+              found = knn_search->Knn(p, kmax, idx.data(), d2.data());
+            }
+            internal::Moments m;
+            m.ref = p.cast<double>();
+            float zmin = p.z(), zmax = p.z();
+            size_t next = 0;
+            for (size_t s = 0; s < config.knn_scales.size(); ++s) {
+              const size_t k = std::min<size_t>(config.knn_scales[s], found);
+              for (; next < k; ++next) {
+                const Eigen::Vector3f& x = knn_points[idx[next]];
+                m.Add(x);
+                zmin = std::min(zmin, x.z());
+                zmax = std::max(zmax, x.z());
+              }
+              if (layout.height >= 0) {
+                row[layout.height + kHeightColumns * s] = p.z() - zmin;
+                row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
+              }
+              if (layout.eigen < 0 && layout.principal < 0 && layout.extent < 0 &&
+                  !(s == 0 && (layout.normals >= 0 || config.fpfh)))
+                continue;
+              const internal::Pca pca = internal::ComputePca(m.Covariance());
+              if (layout.principal >= 0) row[layout.principal + s] = std::abs(pca.direction.z());
+              if (layout.extent >= 0 && k > 0) {
+                float* x = row + layout.extent + kExtentColumns * s;
+                x[0] = static_cast<float>(std::sqrt(std::max(0.0, pca.values[2])));
+                x[1] = std::sqrt(d2[k - 1]);
+              }
+              if (s == 0) {
+                const Eigen::Vector3f n =
+                    internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
+                if (layout.normals >= 0) {
+                  row[layout.normals] = n.x();
+                  row[layout.normals + 1] = n.y();
+                  row[layout.normals + 2] = n.z();
                 }
-              });
+                if (config.fpfh) query_normals[q] = n;
+              }
+              if (layout.eigen < 0) continue;
+              float* e = row + layout.eigen + kEigenColumns * s;
+              const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
+              const double sum = l0 + l1 + l2;
+              if (l2 <= 1e-12 || sum <= 0.0) continue;  // all neighbours coincide: zeros
+              const double e0 = l0 / sum, e1 = l1 / sum, e2 = l2 / sum;
+              auto xlogx = [](double v) { return v > 0.0 ? v * std::log(v) : 0.0; };
+              e[0] = static_cast<float>((l2 - l1) / l2);
+              e[1] = static_cast<float>((l1 - l0) / l2);
+              e[2] = static_cast<float>(l0 / l2);
+              e[3] = static_cast<float>(std::cbrt(e0 * e1 * e2));
+              e[4] = static_cast<float>((l2 - l0) / l2);
+              e[5] = static_cast<float>(-(xlogx(e0) + xlogx(e1) + xlogx(e2)));
+              e[6] = static_cast<float>(e0);
+              e[7] = 1.0f - std::abs(pca.normal.z());
+            }
+            if (layout.color >= 0) {
+              // Over the raw points: with a voxel support, idx holds support indices.
+              const size_t k = knn_tree
+                                   ? tree->Knn(p, config.knn_scales.front(), idx.data(), d2.data())
+                                   : std::min<size_t>(config.knn_scales.front(), found);
+              Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
+              for (size_t j = 0; j < k; ++j) {
+                const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
+                const Eigen::Vector3d lab = RgbToLab(cloud.colors[idx[j]]).cast<double>();
+                hs1 += hsv;
+                hs2 += hsv.cwiseProduct(hsv);
+                ls1 += lab;
+                ls2 += lab.cwiseProduct(lab);
+              }
+              const int n = static_cast<int>(std::max<size_t>(k, 1));
+              AddMeanStd(hs1, hs2, n, row + layout.color, row + layout.color + 3);
+              AddMeanStd(ls1, ls2, n, row + layout.color + 6, row + layout.color + 9);
+            }
+          }
+          if (layout.above_sensor >= 0) row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
+          if (layout.hor >= 0) {
+            const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
+            if (range) {
+              RangeHorBall(*range, cloud.points, static_cast<uint32_t>(q), r,
+                           config.hor_support_voxel_m, config.hor_max_neighbors, &ball);
+            } else {
+              hor_search->Radius(p, r, &ball, /*sorted=*/false);
+            }
+            const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis,
+                                              &ball, &ball_ids, &hor_sum);
+            float* h = row + layout.hor;
+            if (used > 0) {
+              for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));
+            }
+          }
+        }
+      });
 
   if (config.fpfh) {
     Matrix fpfh;
@@ -459,8 +592,24 @@ StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::
   return out;
 }
 
+}  // namespace
+
+StatusOr<Matrix> ComputeFeaturesAt(const Cloud& cloud, const std::vector<Eigen::Vector3f>& queries,
+                                   const FeatureConfig& config,
+                                   const std::vector<float>& hor_radii_m) {
+  return FeaturesImpl(cloud, queries, config, hor_radii_m, nullptr);
+}
+
 StatusOr<Matrix> ComputeFeatures(const Cloud& cloud, const FeatureConfig& config) {
-  return ComputeFeaturesAt(cloud, cloud.points, config);
+  const Neighbourhood n = ResolveNeighbourhood(config.neighbourhood, cloud);
+  if (n == Neighbourhood::kRangeImage) {
+    if (!cloud.range_image || cloud.range_image->size() != cloud.size())
+      return Status::InvalidArgument(
+          "FeatureConfig.neighbourhood is range_image but the cloud has no range image of its "
+          "size");
+    return FeaturesImpl(cloud, cloud.points, config, {}, cloud.range_image.get());
+  }
+  return FeaturesImpl(cloud, cloud.points, config, {}, nullptr);
 }
 
 StatusOr<Matrix> AggregateMean(const Matrix& point_features, const NodeMap& nodes) {

@@ -13,12 +13,23 @@
 
 namespace semmap::classifier {
 
-// nlohmann/json (de)serializers of the config structs; missing keys keep their defaults.
+// Neighbourhood by name; an unknown name is an error (not silently the kd-tree).
+void to_json(nlohmann::json& j, const Neighbourhood& n) { j = NeighbourhoodName(n); }
+void from_json(const nlohmann::json& j, Neighbourhood& n) {
+  auto parsed = NeighbourhoodFromName(j.get<std::string>());
+  if (!parsed.ok()) throw nlohmann::json::other_error::create(501, parsed.status().message(), &j);
+  n = *parsed;
+}
+
+// nlohmann/json (de)serializers of the config structs; missing keys keep their defaults (the
+// kd-tree neighbourhood for configs written before range images).
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(FeatureConfig, knn_scales, eigen, normals, height,
                                                 height_above_sensor, hor, hor_radius_m, hor_bins,
                                                 hor_support_voxel_m, hor_max_neighbors, fpfh,
                                                 fpfh_radius_m, color, threads,
-                                                principal_verticality, extent, knn_support_voxel_m)
+                                                principal_verticality, extent, knn_support_voxel_m,
+                                                neighbourhood, range_half_rows, range_half_cols,
+                                                range_max_distance_m)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SegmentFeatureConfig, spectral, convex_hull, pfh,
                                                 pfh_max_points, shape, color, normal_k, threads)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VoxelGraphConfig, voxel_size_m, k, merge,

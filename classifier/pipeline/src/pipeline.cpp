@@ -10,6 +10,7 @@
 #include <utility>
 
 #include "semmap/classifier/cloud_from_scan.h"
+#include "semmap/classifier/range_image.h"
 
 namespace semmap::classifier {
 namespace {
@@ -105,6 +106,22 @@ Cloud VoxelCentroids(const Cloud& cloud, float voxel) {
   return out;
 }
 
+// The scan's points as the sensor saw them (sensor at the origin), in the scan's order: the
+// sensor-frame points when the scan has a pose, else the points minus the sensor origin.
+std::vector<Eigen::Vector3f> SensorFramePoints(const Scan& scan) {
+  std::vector<Eigen::Vector3f> out(scan.size());
+  const Eigen::Vector3d origin =
+      !scan.T_world_sensor && scan.origin_world ? *scan.origin_world : Eigen::Vector3d::Zero();
+  for (size_t i = 0; i < scan.size(); ++i) out[i] = (scan.points[i] - origin).cast<float>();
+  return out;
+}
+
+// Whether Prepare looks for a range image: the configured neighbourhood may use one and the
+// features are computed at the points (voxel nodes evaluate them at centroids, in a kd-tree).
+bool WantsRangeImage(const ClassifierConfig& c) {
+  return c.features.neighbourhood != Neighbourhood::kKdTree && c.graph.kind != GraphKind::kVoxel;
+}
+
 FeatureConfig CoarseFeatureConfig(const ClassifierConfig& c) {
   FeatureConfig f;
   f.knn_scales = c.coarse_knn_scales;
@@ -114,6 +131,7 @@ FeatureConfig CoarseFeatureConfig(const ClassifierConfig& c) {
   f.hor = false;
   f.fpfh = false;
   f.color = false;
+  f.neighbourhood = Neighbourhood::kKdTree;  // over voxel centroids: no range image
   f.threads = c.threads;
   return f;
 }
@@ -236,6 +254,10 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   // facades without thinning its wires.
   c.features.principal_verticality = true;
   c.features.knn_support_voxel_m = 0.1f;
+  // The kd-tree neighbourhoods (features.neighbourhood "auto" takes range-image windows on
+  // spinning LIDAR scans: 4x faster features on a KITTI frame, but below the kd-tree's accuracy
+  // there so far, pole F1 above all; docs/results.md, "Range-image neighbourhoods").
+  c.features.neighbourhood = Neighbourhood::kKdTree;
   c.edges.geometry = true;
   c.edges.feature_difference = true;
   // Every value below that is not from a paper was chosen on the validation file part3_am
@@ -398,6 +420,14 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels) c
   return Prepare(scan, with_labels, nullptr);
 }
 
+Neighbourhood Classifier::NeighbourhoodFor(const Scan& scan) const {
+  if (!WantsRangeImage(config_) || scan.size() == 0) return Neighbourhood::kKdTree;
+  if (config_.features.neighbourhood == Neighbourhood::kRangeImage)
+    return Neighbourhood::kRangeImage;
+  return DetectRangeImage(SensorFramePoints(scan)) ? Neighbourhood::kRangeImage
+                                                   : Neighbourhood::kKdTree;
+}
+
 namespace {
 
 // Wall and process CPU clocks for PrepareTimes.
@@ -453,6 +483,16 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels,
                               " m from the scan's first point (or is not finite)");
   }
   Cloud cloud = CloudFromScan(scan, offset);
+  if (WantsRangeImage(config_)) {
+    cloud.range_image = DetectRangeImage(SensorFramePoints(scan));
+    if (!cloud.range_image && config_.features.neighbourhood == Neighbourhood::kRangeImage)
+      return Status::InvalidArgument(
+          scan.source +
+          ": features.neighbourhood is range_image but the scan is not a range image (its "
+          "points do not sweep the azimuth ring by ring; use auto or kdtree)");
+  }
+  const Neighbourhood neighbourhood = ResolveNeighbourhood(
+      WantsRangeImage(config_) ? config_.features.neighbourhood : Neighbourhood::kKdTree, cloud);
   if (config_.features.color && !cloud.has_colors())
     return Status::InvalidArgument(scan.source +
                                    ": features.color is on but the scan has no colours");
@@ -533,6 +573,7 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels,
 
   clock.Mark(times ? &times->features : nullptr);
   PreparedScan out;
+  out.neighbourhood = neighbourhood;
   Scene& scene = out.scene;
   scene.features = std::move(features);
   scene.graph = std::move(ng.graph);

@@ -3,6 +3,7 @@ semmap_add_test(classifier_features_test
   SOURCES
     features_test.cpp
     graphs_test.cpp
+    range_image_test.cpp
   LIBS semmap_features)
 target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 

@@ -9,3 +9,8 @@ semmap_add_test(classifier_pipeline_test
 semmap_add_test(classifier_augment_test
   SOURCES augment_test.cpp
   LIBS semmap_classifier)
+
+# The default (range-image) neighbourhoods on simulated spinning-LIDAR sweeps: a few seconds.
+semmap_add_test(classifier_range_pipeline_test
+  SOURCES range_pipeline_test.cpp
+  LIBS semmap_classifier nlohmann_json::nlohmann_json)

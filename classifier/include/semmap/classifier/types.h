@@ -2,6 +2,8 @@
 // the neighbourhood graph the CRF/MRF backends run on.
 #pragma once
 
+#include <cstdint>
+#include <memory>
 #include <optional>
 #include <utility>
 #include <vector>
@@ -13,11 +15,32 @@ namespace semmap::classifier {
 /// Row-major float matrix: one row per node (point or segment), one column per value.
 using Matrix = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
+/// A spinning LIDAR scan seen as an image: each point's row (laser ring, ranked by elevation)
+/// and column (azimuth bin). Built by DetectRangeImage() (range_image.h) from the point order.
+struct RangeImage {
+  int rows = 0;
+  int cols = 0;
+  /// Mean angle between adjacent rows and adjacent columns, radians.
+  float row_angle_rad = 0.0f;
+  float col_angle_rad = 0.0f;
+  std::vector<int32_t> row_of_point;     ///< [0, rows)
+  std::vector<int32_t> col_of_point;     ///< [0, cols)
+  std::vector<float> range_of_point;     ///< distance to the sensor, metres
+  std::vector<float> row_elevation_rad;  ///< median elevation of each row, descending
+  /// The points of row r sorted by column are order[cell_start[r * (cols + 1) + c] ..
+  /// cell_start[r * (cols + 1) + c + 1]) for column c (several points may share a cell).
+  std::vector<uint32_t> order;
+  std::vector<uint32_t> cell_start;
+  size_t size() const { return row_of_point.size(); }
+};
+
 /// The points of one scan (or one labelled file) in a common frame, z up.
 struct Cloud {
   std::vector<Eigen::Vector3f> points;
   std::vector<Eigen::Vector3f> colors;  ///< RGB in [0, 1], one per point, or empty
   std::optional<Eigen::Vector3f> sensor_origin;
+  /// Set when the scan is a range image (one entry per point); shared, never modified.
+  std::shared_ptr<const RangeImage> range_image;
   bool has_colors() const { return !colors.empty() && colors.size() == points.size(); }
   size_t size() const { return points.size(); }
 };

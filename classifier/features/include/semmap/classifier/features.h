@@ -17,8 +17,33 @@
 
 namespace semmap::classifier {
 
+/// How ComputeFeatures() finds each point's neighbours.
+enum class Neighbourhood {
+  kKdTree,      ///< kNN and radius searches in a kd-tree (every cloud)
+  kRangeImage,  ///< windows of rows and columns of the scan's range image (Cloud::range_image)
+  kAuto,        ///< the range image when the cloud has one, else the kd-tree
+};
+/// "kdtree", "range_image", "auto".
+const char* NeighbourhoodName(Neighbourhood n);
+/// INVALID_ARGUMENT listing the known names otherwise.
+StatusOr<Neighbourhood> NeighbourhoodFromName(const std::string& name);
+/// What `config` uses on `cloud`: kKdTree or kRangeImage (kAuto resolved).
+Neighbourhood ResolveNeighbourhood(Neighbourhood configured, const Cloud& cloud);
+
 /// Which feature groups to compute and at which neighbourhood scales.
 struct FeatureConfig {
+  /// Where neighbours come from. The kd-tree by default (and for model files written before
+  /// range images, which do not name it).
+  Neighbourhood neighbourhood = Neighbourhood::kKdTree;
+  /// The range-image window of the kNN scales: rows row + i * row stride for |i| <=
+  /// range_half_rows and columns col + j * column stride for |j| <= range_half_cols, the strides
+  /// making adjacent samples about knn_support_voxel_m apart at the point's range (1 without a
+  /// support voxel). The k nearest of the window's points within range_max_distance_m are the
+  /// scale-k neighbourhood.
+  int range_half_rows = 8;
+  int range_half_cols = 8;
+  float range_max_distance_m = 2.0f;
+
   /// Neighbourhood scales as k nearest neighbours (the point itself included), ascending, each
   /// in [3, 256]. One kNN query with the largest k serves every scale.
   std::vector<int> knn_scales = {10, 25, 50};
@@ -83,7 +108,14 @@ Status ValidateCloud(const Cloud& cloud);
 std::vector<std::string> FeatureNames(const FeatureConfig& config);
 
 /// One row per point of `cloud`. INVALID_ARGUMENT for an empty cloud, a non-finite point, a bad
-/// config, colour features on an uncoloured cloud, or height_above_sensor without an origin.
+/// config, colour features on an uncoloured cloud, height_above_sensor without an origin, or
+/// neighbourhood kRangeImage on a cloud without a range image (of its size).
+///
+/// With range-image neighbourhoods the HOR support is the points of a window enclosing the
+/// hor_radius_m ball: every row, and columns strided so that samples are about
+/// hor_support_voxel_m apart at the point's range (coarser when more than 8 * hor_max_neighbors
+/// samples would be tested); of those within hor_radius_m, at most hor_max_neighbors enter (an
+/// even stride by index, as with the kd-tree).
 StatusOr<Matrix> ComputeFeatures(const Cloud& cloud, const FeatureConfig& config);
 
 /// The same features evaluated at arbitrary query positions (graph nodes: voxel or segment

@@ -123,6 +123,8 @@ struct PreparedScan {
   Scene scene;
   NodeMap nodes;
   std::vector<int> point_labels;  ///< empty unless built for training or scoring
+  /// The neighbourhood the point features used (kKdTree or kRangeImage).
+  Neighbourhood neighbourhood = Neighbourhood::kKdTree;
 };
 
 /// Wall and process CPU seconds (all threads) of one stage; see Classifier::Prepare.
@@ -193,6 +195,11 @@ class Classifier {
   StatusOr<PreparedScan> Prepare(const Scan& scan, bool with_labels) const;
   /// The same, filling `times` (may be null) with the time of each stage.
   StatusOr<PreparedScan> Prepare(const Scan& scan, bool with_labels, PrepareTimes* times) const;
+
+  /// The neighbourhood Prepare() uses for `scan` (kKdTree or kRangeImage): features.neighbourhood,
+  /// with kAuto resolved by DetectRangeImage() on the scan's sensor-frame points; always the
+  /// kd-tree for voxel nodes (their features are evaluated at centroids).
+  Neighbourhood NeighbourhoodFor(const Scan& scan) const;
 
   /// Trains on labelled scans (ignored codes are not trained on).
   Status Train(const std::vector<Scan>& scans);
