@@ -23,7 +23,10 @@
 //          [--backends unary.rf,crf.dense,...] [--variants default,voxel]
 // The "voxel" variant switches the backend to Lang et al.'s voxel nodes (1 m adaptive voxels,
 // features at the voxel centroids, labels mapped back to the points); "voxelS" uses voxels of
-// S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size.
+// S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size. "default" is
+// DefaultClassifierConfig (kd-tree neighbourhoods); "range" is the same with
+// features.neighbourhood "auto": range-image windows on the KITTI frame (recognised from its
+// point order), the kd-tree on Oakland. The range-image detection is part of "cloud".
 #include <algorithm>
 #include <cstdio>
 #include <cstdlib>
@@ -92,6 +95,8 @@ const char* kStages[] = {"cloud", "graph", "features", "scene", "unary", "infer"
 struct Result {
   std::map<std::string, std::vector<StageTime>> runs;  // stage -> per run
   double accuracy = 0;
+  double macro_f1 = 0;
+  const char* neighbourhood = "?";
   int nodes = 0;
   double train_s = 0;
   StageTime Median(const std::string& stage) const {
@@ -169,7 +174,9 @@ int Run(int argc, char** argv) {
           std::fprintf(stderr, "%s\n", config.status().ToString().c_str());
           return 1;
         }
-        if (variant.rfind("voxel", 0) == 0) {
+        if (variant == "range") {
+          config->features.neighbourhood = Neighbourhood::kAuto;
+        } else if (variant.rfind("voxel", 0) == 0) {
           config->graph.kind = GraphKind::kVoxel;
           if (variant.size() > 5) {
             const float size = std::strtof(variant.c_str() + 5, nullptr);
@@ -241,11 +248,14 @@ int Run(int argc, char** argv) {
           res.runs["total"].push_back(total);
           if (r == 0) {
             res.nodes = p->nodes.num_nodes;
+            res.neighbourhood = NeighbourhoodName(p->neighbourhood);
             auto truth = PointLabels(*test, *schema);
             if (truth.ok()) {
               ConfusionMatrix cm(static_cast<int>(schema->size()));
               (void)cm.AddAll(*truth, *labels);
-              res.accuracy = ComputeMetrics(cm).overall_accuracy;
+              const Metrics metrics = ComputeMetrics(cm);
+              res.accuracy = metrics.overall_accuracy;
+              res.macro_f1 = metrics.macro_f1;
             }
           }
         }
@@ -261,8 +271,11 @@ int Run(int argc, char** argv) {
           std::printf("%-8s %-22s %-9s %10.1f %10.1f %8s\n", dname.c_str(), label.c_str(), s,
                       1e3 * m.wall_s, 1e3 * m.cpu_s, ratio);
         }
-        std::printf("%-8s %-22s nodes %d, overall accuracy %.3f, training %.1f s wall\n",
-                    dname.c_str(), label.c_str(), res.nodes, res.accuracy, res.train_s);
+        std::printf(
+            "%-8s %-22s nodes %d, neighbourhood %s, overall accuracy %.3f, macro F1 %.3f, "
+            "training %.1f s wall\n",
+            dname.c_str(), label.c_str(), res.nodes, res.neighbourhood, res.accuracy, res.macro_f1,
+            res.train_s);
         std::fflush(stdout);
       }
     }
