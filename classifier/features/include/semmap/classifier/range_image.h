@@ -25,7 +25,8 @@ namespace semmap::classifier {
 /// (fewer than 1000 points, fewer than 8 or more than 1024 rings, fewer than 90 % of the steps
 /// within a ring forward and small, or fewer than 32 points per ring on average). Clockwise and
 /// counter-clockwise sweeps are both recognised.
-std::shared_ptr<const RangeImage> DetectRangeImage(const std::vector<Eigen::Vector3f>& sensor_points);
+std::shared_ptr<const RangeImage> DetectRangeImage(
+    const std::vector<Eigen::Vector3f>& sensor_points);
 
 /// A range image with the given rows (`row_of_point`, one entry per point, any integer labels:
 /// they are ranked by median elevation) and `cols` azimuth bins. INVALID_ARGUMENT when the sizes
