@@ -10,7 +10,10 @@ semmap_add_test(classifier_augment_test
   SOURCES augment_test.cpp
   LIBS semmap_classifier)
 
-# The default (range-image) neighbourhoods on simulated spinning-LIDAR sweeps: a few seconds.
+# Range-image neighbourhoods (features.neighbourhood auto) on simulated spinning-LIDAR sweeps:
+# about 3 s of CPU in Release, but it trains forests and a dense CRF, far slower under the
+# sanitizers.
 semmap_add_test(classifier_range_pipeline_test
   SOURCES range_pipeline_test.cpp
-  LIBS semmap_classifier nlohmann_json::nlohmann_json)
+  LIBS semmap_classifier nlohmann_json::nlohmann_json
+  LABELS slow)
