@@ -46,12 +46,63 @@ LocalKey NodeKey(const LocalKey& min_corner, int depth) {
                   static_cast<uint16_t>(min_corner.z + half)};
 }
 
-double Entropy(const std::vector<float>& p) {
+double Entropy(const float* p, size_t n) {
   double h = 0;
-  for (float v : p) {
+  for (size_t i = 0; i < n; ++i) {
+    const float v = p[i];
     if (v > 0) h -= v * std::log(static_cast<double>(v));
   }
   return h;
+}
+
+// The Morton code of voxel `g`'s low 21 bits per axis (bit 3b + axis, x first: OctoMap's child
+// order). Points closer than 2^21 voxels sort into tree order; farther ones merely sort apart.
+uint64_t SpreadBits21(uint64_t v) {
+  v &= 0x1FFFFF;
+  v = (v | v << 32) & 0x1F00000000FFFFull;
+  v = (v | v << 16) & 0x1F0000FF0000FFull;
+  v = (v | v << 8) & 0x100F00F00F00F00Full;
+  v = (v | v << 4) & 0x10C30C30C30C30C3ull;
+  v = (v | v << 2) & 0x1249249249249249ull;
+  return v;
+}
+uint64_t MortonOf(const GlobalKey& g) {
+  return SpreadBits21(static_cast<uint64_t>(g.x + kTileKeyOffset)) |
+         SpreadBits21(static_cast<uint64_t>(g.y + kTileKeyOffset)) << 1 |
+         SpreadBits21(static_cast<uint64_t>(g.z + kTileKeyOffset)) << 2;
+}
+
+struct Coded {
+  uint64_t code;
+  uint32_t index;
+};
+
+// Sorts by code: LSD radix sort on bytes, skipping the bytes all codes share (points of one
+// neighbourhood differ in their low bytes only); std::sort for small batches.
+void SortByCode(std::vector<Coded>* items) {
+  std::vector<Coded>& a = *items;
+  const size_t n = a.size();
+  if (n <= 256) {
+    std::sort(a.begin(), a.end(), [](const Coded& x, const Coded& y) { return x.code < y.code; });
+    return;
+  }
+  std::vector<uint32_t> count(8 * 256, 0);
+  for (const Coded& c : a) {
+    for (int b = 0; b < 8; ++b) ++count[b * 256 + ((c.code >> (8 * b)) & 0xFF)];
+  }
+  std::vector<Coded> tmp(n);
+  for (int b = 0; b < 8; ++b) {
+    uint32_t* hist = &count[b * 256];
+    if (hist[(a[0].code >> (8 * b)) & 0xFF] == n) continue;  // every code has this byte
+    uint32_t sum = 0;
+    for (int v = 0; v < 256; ++v) {
+      const uint32_t c = hist[v];
+      hist[v] = sum;
+      sum += c;
+    }
+    for (const Coded& c : a) tmp[hist[(c.code >> (8 * b)) & 0xFF]++] = c;
+    a.swap(tmp);
+  }
 }
 
 // The map for one payload layout.
@@ -271,12 +322,41 @@ class MapImpl final : public SemanticMap {
       codec_.ToProbs(values.data(), info.probs.data());
       info.argmax = static_cast<int>(std::max_element(info.probs.begin(), info.probs.end()) -
                                      info.probs.begin());
-      info.entropy = Entropy(info.probs);
+      info.entropy = Entropy(info.probs.data(), info.probs.size());
     }
     return info;
   }
 
+  // The node that answers for voxel `key` at `depth` (the deepest node on its path down to
+  // `depth`, or a pruned leaf above it); false when the voxel is unknown.
+  bool Locate(const GlobalKey& key, int depth, Ref* out) const {
+    Ref r;
+    if (depth >= cube_depth_) {
+      // The common case: straight to the voxel's tile. A leaf at its cube's root may be part of
+      // a node pruned above tile level, which then answers.
+      const TileKey tk = TileOf(key, options().tile_depth);
+      const Tile* tile = FindTile(tk);
+      if (tile == nullptr) return false;
+      r = TileRef(*tile, tk);
+      if (!r.has_children && cube_depth_ > 0) {
+        bool found = Root(TileOf(key), &r);
+        while (found && r.has_children) found = Child(r, ChildIndex(key, r.depth), &r);
+        *out = r;
+        return true;
+      }
+    } else if (!Root(TileOf(key), &r)) {
+      return false;
+    }
+    while (r.depth < depth && r.has_children) {
+      if (!Child(r, ChildIndex(key, r.depth), &r)) return false;
+    }
+    *out = r;
+    return true;
+  }
+
   StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const override {
+    Ref r;
+    if (Locate(key, depth, &r)) return Describe(r);
     VoxelInfo unknown;
     const double res = resolution();
     unknown.depth = depth;
@@ -286,27 +366,114 @@ class MapImpl final : public SemanticMap {
     unknown.center_m =
         Eigen::Vector3d((floor_to(key.x) + span * 0.5) * res, (floor_to(key.y) + span * 0.5) * res,
                         (floor_to(key.z) + span * 0.5) * res);
-    Ref r;
-    if (depth >= cube_depth_) {
-      // The common case: straight to the voxel's tile. A leaf at its cube's root may be part of
-      // a node pruned above tile level, which then answers.
-      const TileKey tk = TileOf(key, options().tile_depth);
-      const Tile* tile = FindTile(tk);
-      if (tile == nullptr) return unknown;
-      r = TileRef(*tile, tk);
-      if (!r.has_children && cube_depth_ > 0) {
-        Ref top;
-        bool found = Root(TileOf(key), &top);
-        while (found && top.has_children) found = Child(top, ChildIndex(key, top.depth), &top);
-        return Describe(top);
+    return unknown;
+  }
+
+  // Locate for every key, in Morton order: a run of points in one tile finds the tile once
+  // (FindTile, the one place a tile is looked up by key), and each descent starts from the
+  // deepest node the point shares with the previous one (`path`, valid down to `reached`).
+  // Then the answers in input order, a node's labels decoded once per run of equal nodes.
+  void DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
+                    const std::function<bool(size_t, const PointAnswer&)>& fn) const override {
+    const size_t n = keys.size();
+    std::vector<Coded> order(n);
+    for (size_t i = 0; i < n; ++i) order[i] = Coded{MortonOf(keys[i]), static_cast<uint32_t>(i)};
+    SortByCode(&order);
+    std::vector<const Node*> found(n);
+    std::vector<int8_t> found_depth(n);
+    const int tile_depth = options().tile_depth;
+    const Node* path[kTreeDepth + 1] = {};
+    const Tile* tile = nullptr;
+    TileKey tile_key;
+    bool have_tile = false, tile_is_leaf = false;
+    int reached = cube_depth_;
+    GlobalKey last;
+    for (const Coded& c : order) {
+      const GlobalKey& g = keys[c.index];
+      Ref r;
+      if (depth < cube_depth_) {
+        found[c.index] = Locate(g, depth, &r) ? r.node : nullptr;
+        found_depth[c.index] = static_cast<int8_t>(r.depth);
+        continue;
       }
-    } else if (!Root(TileOf(key), &r)) {
-      return unknown;
+      const TileKey tk = TileOf(g, tile_depth);
+      if (!have_tile || tk != tile_key) {
+        have_tile = true;
+        tile_key = tk;
+        tile = FindTile(tk);
+        if (tile != nullptr) {
+          path[cube_depth_] = CubeRoot(*tile);
+          tile_is_leaf = !tile->nodeHasChildren(path[cube_depth_]);
+        }
+        reached = cube_depth_;
+        last = g;
+      }
+      if (tile == nullptr) {
+        found[c.index] = nullptr;
+        continue;
+      }
+      if (tile_is_leaf && cube_depth_ > 0) {  // pruned above tile level: Locate's slow path
+        found[c.index] = Locate(g, depth, &r) ? r.node : nullptr;
+        found_depth[c.index] = static_cast<int8_t>(r.depth);
+        continue;
+      }
+      // The deepest node shared with `last`: the depth above the highest differing key bit.
+      // (Keys in OctoMap's offset, as ChildIndex reads them.)
+      const uint64_t diff =
+          static_cast<uint64_t>(((g.x + kTileKeyOffset) ^ (last.x + kTileKeyOffset)) |
+                                ((g.y + kTileKeyOffset) ^ (last.y + kTileKeyOffset)) |
+                                ((g.z + kTileKeyOffset) ^ (last.z + kTileKeyOffset)));
+      const int shared = diff == 0 ? kTreeDepth : kTreeDepth - 64 + __builtin_clzll(diff);
+      int d = std::max(cube_depth_, std::min(shared, reached));
+      const Node* node = path[d];
+      bool missing = false;
+      while (d < depth && tile->nodeHasChildren(node)) {
+        const unsigned child = ChildIndex(g, d);
+        if (!tile->nodeChildExists(node, child)) {
+          missing = true;
+          break;
+        }
+        node = tile->getNodeChild(node, child);
+        path[++d] = node;
+      }
+      reached = d;
+      last = g;
+      found[c.index] = missing ? nullptr : node;
+      found_depth[c.index] = static_cast<int8_t>(d);
     }
-    while (r.depth < depth && r.has_children) {
-      if (!Child(r, ChildIndex(key, r.depth), &r)) return unknown;
+
+    const size_t classes = static_cast<size_t>(codec_.num_classes());
+    std::vector<float> values(classes), probs(classes);
+    PointAnswer unknown;
+    unknown.depth = depth;
+    PointAnswer a;
+    const Node* described = nullptr;
+    for (size_t i = 0; i < n; ++i) {
+      const Node* node = found[i];
+      if (node == nullptr) {
+        if (!fn(i, unknown)) return;
+        continue;
+      }
+      if (node != described) {
+        described = node;
+        a.log_odds = node->getLogOdds();
+        a.occupancy = octomap::probability(a.log_odds);
+        a.state = a.log_odds >= occ_thres_log_ ? VoxelState::kOccupied : VoxelState::kFree;
+        a.depth = found_depth[i];
+        if (node->payload.empty()) {
+          a.probs = nullptr;
+          a.argmax = -1;
+          a.entropy = 0.0;
+        } else {
+          node->payload.Decode(codec_, values.data());
+          codec_.ToProbs(values.data(), probs.data());
+          a.probs = probs.data();
+          a.argmax = static_cast<int>(std::max_element(probs.begin(), probs.end()) - probs.begin());
+          a.entropy = Entropy(probs.data(), classes);
+        }
+      }
+      if (!fn(i, a)) return;
     }
-    return Describe(r);
   }
 
   Status DoForEachVoxel(const BoxQuery& q,
@@ -646,23 +813,49 @@ StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
   return std::move(prepared.impl_->stats);
 }
 
-StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {
+namespace {
+
+Status CheckDepth(int depth) {
   if (depth < 0 || depth > kTreeDepth) {
     return Status::InvalidArgument("depth must be in 0..16 (got " + std::to_string(depth) + ")");
   }
-  if (!std::isfinite(p.x()) || !std::isfinite(p.y()) || !std::isfinite(p.z())) {
+  return Status::Ok();
+}
+
+// Query's checks of one point, and its voxel.
+Status KeyOfQueryPoint(double x, double y, double z, double resolution_m, GlobalKey* key) {
+  if (!std::isfinite(x) || !std::isfinite(y) || !std::isfinite(z)) {
     return Status::InvalidArgument("query point is NaN or Inf");
   }
-  const double inv = 1.0 / resolution();
+  const double inv = 1.0 / resolution_m;
   const double bound = static_cast<double>(kMaxGlobalIndex);
-  if (std::fabs(p.x() * inv) >= bound || std::fabs(p.y() * inv) >= bound ||
-      std::fabs(p.z() * inv) >= bound) {
+  if (std::fabs(x * inv) >= bound || std::fabs(y * inv) >= bound || std::fabs(z * inv) >= bound) {
     return Status::OutOfRange("query point is beyond the supported extent of +-" +
-                              std::to_string(bound * resolution()) + " m per axis");
+                              std::to_string(bound * resolution_m) + " m per axis");
   }
-  return DoQuery(
-      GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
-      depth);
+  *key = GlobalKey{CoordToIndex(x, inv), CoordToIndex(y, inv), CoordToIndex(z, inv)};
+  return Status::Ok();
+}
+
+}  // namespace
+
+StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {
+  SEMMAP_RETURN_IF_ERROR(CheckDepth(depth));
+  GlobalKey key;
+  SEMMAP_RETURN_IF_ERROR(KeyOfQueryPoint(p.x(), p.y(), p.z(), resolution(), &key));
+  return DoQuery(key, depth);
+}
+
+Status SemanticMap::QueryBatch(const double* xyz, size_t n, int depth,
+                               const std::function<bool(size_t, const PointAnswer&)>& fn) const {
+  SEMMAP_RETURN_IF_ERROR(CheckDepth(depth));
+  std::vector<GlobalKey> keys(n);
+  for (size_t i = 0; i < n; ++i) {
+    Status s = KeyOfQueryPoint(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], resolution(), &keys[i]);
+    if (!s.ok()) return s.WithContext("point " + std::to_string(i));
+  }
+  DoQueryBatch(keys, depth, fn);
+  return Status::Ok();
 }
 
 Status SemanticMap::ForEachVoxel(const BoxQuery& q,

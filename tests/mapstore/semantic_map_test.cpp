@@ -863,5 +863,109 @@ TEST(TileDepthTest, TileDepthOutsideItsRangeIsRefusedNamingTheField) {
   EXPECT_EQ(MapOptions{}.tile_depth, 8);
 }
 
+// --- Batched lookups ---------------------------------------------------------------------------
+
+// QueryBatch against Query, point by point: every field, exactly.
+void ExpectBatchEqualsSingleQueries(const SemanticMap& map, const std::vector<double>& xyz,
+                                    int depth) {
+  const size_t n = xyz.size() / 3;
+  size_t calls = 0, known = 0;
+  Status s = map.QueryBatch(xyz.data(), n, depth, [&](size_t i, const PointAnswer& a) {
+    EXPECT_EQ(i, calls) << "answers come in input order";
+    ++calls;
+    auto v = map.Query(Eigen::Vector3d(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]), depth);
+    EXPECT_TRUE(v.ok()) << v.status().ToString();
+    if (!v.ok()) return false;
+    known += v->state != VoxelState::kUnknown;
+    EXPECT_EQ(a.state, v->state) << i;
+    EXPECT_EQ(a.occupancy, v->occupancy) << i;
+    EXPECT_EQ(a.log_odds, v->log_odds) << i;
+    EXPECT_EQ(a.depth, v->depth) << i;
+    EXPECT_EQ(a.argmax, v->argmax) << i;
+    EXPECT_EQ(a.entropy, v->entropy) << i;
+    EXPECT_EQ(a.probs != nullptr, v->has_labels()) << i;
+    if (a.probs != nullptr && v->has_labels()) {
+      EXPECT_TRUE(std::equal(v->probs.begin(), v->probs.end(), a.probs)) << i;
+    }
+    return true;
+  });
+  EXPECT_TRUE(s.ok()) << s.ToString();
+  EXPECT_EQ(calls, n);
+  // The points reach known voxels too, not only unknown space.
+  EXPECT_GT(known, 0u) << "depth " << depth;
+}
+
+TEST_P(SemanticMapLayoutTest, BatchQueryAnswersLikeSingleQueriesAtEveryDepth) {
+  const MapOptions o = LayoutOptions();
+  auto map = NewMap(o);
+  // Rooms at the origin, across the border of super-tiles (3276.8 m at 0.1 m) and at negative
+  // coordinates, plus a solid cube that prunes above tile level.
+  const double border = 0.1 * kTileKeyOffset;
+  for (const Eigen::Vector3d& origin :
+       {Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(border, 1, -1), Eigen::Vector3d(-37, -80, 4)}) {
+    ASSERT_TRUE(map->Integrate(RandomScan(7, origin)).ok());
+  }
+  for (const Scan& scan : SolidCubeScans()) ASSERT_TRUE(map->Integrate(scan).ok());
+  std::mt19937_64 rng(11);
+  std::uniform_real_distribution<double> near(-6.0, 6.0), tiny(-1e-9, 1e-9);
+  std::vector<double> xyz;
+  auto add = [&xyz](double x, double y, double z) { xyz.insert(xyz.end(), {x, y, z}); };
+  for (const Eigen::Vector3d& c : {Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(border, 1, -1),
+                                   Eigen::Vector3d(-37, -80, 4), Eigen::Vector3d(1.6, 1.6, 1.6)}) {
+    for (int i = 0; i < 1500; ++i) add(c.x() + near(rng), c.y() + near(rng), c.z() + near(rng));
+  }
+  // On and next to the borders of tiles (2^tile_depth voxels) and super-tiles.
+  const double tile_m = 0.1 * static_cast<double>(int64_t{1} << o.tile_depth);
+  for (int i = -3; i <= 3; ++i) {
+    for (double t : {i * tile_m, border + i * tile_m}) {
+      add(t + tiny(rng), 0.05, 0.05);
+      add(t - 0.05, t + 0.05, 4.95);
+      add(t, t, t);
+    }
+  }
+  // Far outside every tile, and the same point twice in a row.
+  add(1e6, -1e6, 3e5);
+  add(-5e4, 2, 2);
+  add(0.35, 0.35, 0.35);
+  add(0.35, 0.35, 0.35);
+  for (int depth : {16, 15, 12, kTreeDepth - o.tile_depth, 3, 0}) {
+    SCOPED_TRACE("depth " + std::to_string(depth));
+    ExpectBatchEqualsSingleQueries(*map, xyz, depth);
+  }
+  // One point, and a batch in reverse (another input order, the same answers).
+  ExpectBatchEqualsSingleQueries(*map, {0.35, 0.35, 0.35}, 16);
+  std::vector<double> reversed;
+  for (size_t i = xyz.size() / 3; i-- > 0;) {
+    reversed.insert(reversed.end(), {xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]});
+  }
+  ExpectBatchEqualsSingleQueries(*map, reversed, 16);
+}
+
+TEST(BatchQueryTest, BadPointIsRefusedNamingItBeforeAnyAnswerAndStopEndsTheBatch) {
+  auto map = NewMap(Options());
+  ASSERT_TRUE(map->Integrate(RandomScan(1, Eigen::Vector3d::Zero())).ok());
+  std::vector<double> xyz(3 * 10, 0.25);
+  xyz[3 * 6 + 1] = std::nan("");
+  size_t calls = 0;
+  auto count = [&calls](size_t, const PointAnswer&) { return ++calls > 0; };
+  Status s = map->QueryBatch(xyz.data(), 10, 16, count);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("point 6: query point is NaN or Inf"), std::string::npos)
+      << s.ToString();
+  xyz[3 * 6 + 1] = 0.25;
+  xyz[3 * 8] = 1e9;
+  s = map->QueryBatch(xyz.data(), 10, 16, count);
+  EXPECT_EQ(s.code(), StatusCode::kOutOfRange);
+  EXPECT_NE(s.message().find("point 8: "), std::string::npos) << s.ToString();
+  EXPECT_EQ(map->QueryBatch(xyz.data(), 10, 17, count).code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(calls, 0u);
+  // fn returning false stops the batch, which then succeeds.
+  s = map->QueryBatch(xyz.data(), 5, 16,
+                      [&calls](size_t, const PointAnswer&) { return ++calls < 3; });
+  EXPECT_TRUE(s.ok()) << s.ToString();
+  EXPECT_EQ(calls, 3u);
+  EXPECT_TRUE(map->QueryBatch(nullptr, 0, 16, count).ok());
+}
+
 }  // namespace
 }  // namespace semmap

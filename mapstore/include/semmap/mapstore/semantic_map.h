@@ -41,6 +41,20 @@ struct VoxelInfo {
   bool has_labels() const { return !probs.empty(); }
 };
 
+/// One point's answer of SemanticMap::QueryBatch: the fields of the VoxelInfo that Query gives
+/// for it (without the node's centre and size), built without an allocation.
+struct PointAnswer {
+  VoxelState state = VoxelState::kUnknown;
+  double occupancy = 0.5;
+  float log_odds = 0.0f;
+  int depth = 0;
+  int argmax = -1;
+  double entropy = 0.0;
+  /// The class probabilities (schema().size() of them), nullptr without labels. Points into the
+  /// batch's own buffer: valid only during the callback that receives it.
+  const float* probs = nullptr;
+};
+
 /// Options of one Integrate call.
 struct IntegrateOptions {
   /// Cast rays from the sensor origin (when the scan has one). False: endpoints only.
@@ -195,6 +209,17 @@ class SemanticMap {
   /// INVALID_ARGUMENT for a depth outside 0..16.
   StatusOr<VoxelInfo> Query(const Eigen::Vector3d& p_world, int depth = kTreeDepth) const;
 
+  /// Query for many points at once, answer for answer the same as Query(p, depth) one point
+  /// after the other, at memory speed: the points are visited in Morton order, each tile found
+  /// once per run of its points and each descent started from the node the previous point
+  /// shares, with no allocation per point. `xyz` holds `n` points as x,y,z triples (world frame,
+  /// metres). Calls `fn(i, answer)` for i = 0..n-1 in input order; `fn` returns false to stop
+  /// (QueryBatch then returns OK). Errors, before any call of `fn`: the first point Query would
+  /// refuse, with Query's code and "point i: " before its message; INVALID_ARGUMENT for a depth
+  /// outside 0..16. Const: runs concurrently with other const methods.
+  Status QueryBatch(const double* xyz, size_t n, int depth,
+                    const std::function<bool(size_t, const PointAnswer&)>& fn) const;
+
   /// Calls `fn` for every known voxel of the box that passes the filters, tile by tile; `fn`
   /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth.
   Status ForEachVoxel(const BoxQuery& query, const std::function<bool(const VoxelInfo&)>& fn) const;
@@ -244,6 +269,9 @@ class SemanticMap {
                            PreparedScan::Impl* prepared) const = 0;
   virtual void DoApply(const PreparedScan::Impl& prepared) = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
+  // `keys` are valid (Query's checks passed).
+  virtual void DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
+                            const std::function<bool(size_t, const PointAnswer&)>& fn) const = 0;
   virtual Status DoForEachVoxel(const BoxQuery& q,
                                 const std::function<bool(const VoxelInfo&)>& fn) const = 0;
   virtual std::vector<TileKey> DoTiles() const = 0;
