@@ -25,11 +25,25 @@ void LabelCodec::ToProbs(const float* values, float* probs) const {
   }
   float mx = -std::numeric_limits<float>::infinity();
   for (int k = 0; k < n_; ++k) mx = std::max(mx, values[k]);
-  double sum = 0;
-  for (int k = 0; k < n_; ++k) sum += std::exp(static_cast<double>(values[k] - mx));
-  for (int k = 0; k < n_; ++k) {
-    probs[k] = static_cast<float>(std::exp(static_cast<double>(values[k] - mx)) / sum);
+  // Each exp once per distinct value (the numbers are the same as computing every one: the
+  // lookups are at memory speed only without 2n exps a labelled voxel, docs/map.md).
+  constexpr int kMaxBuffered = 256;
+  double e[kMaxBuffered];
+  if (n_ > kMaxBuffered) {
+    double sum = 0;
+    for (int k = 0; k < n_; ++k) sum += std::exp(static_cast<double>(values[k] - mx));
+    for (int k = 0; k < n_; ++k) {
+      probs[k] = static_cast<float>(std::exp(static_cast<double>(values[k] - mx)) / sum);
+    }
+    return;
   }
+  RecentTwo exp([](double x) { return std::exp(x); });
+  double sum = 0;
+  for (int k = 0; k < n_; ++k) {
+    e[k] = exp(static_cast<double>(values[k] - mx));
+    sum += e[k];
+  }
+  for (int k = 0; k < n_; ++k) probs[k] = static_cast<float>(e[k] / sum);
 }
 
 void LabelCodec::NormalizeLog(float* values) const {

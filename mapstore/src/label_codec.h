@@ -33,6 +33,34 @@ class RepeatingExp {
   double last_ = 0;
 };
 
+/// A function over a run of arguments among which a few values keep coming back (a top-K
+/// payload's classes outside the top K share one value, interleaved with the K others): the last
+/// two results are kept, and a repeat of either argument returns that same number.
+template <class Fn>
+class RecentTwo {
+ public:
+  explicit RecentTwo(Fn fn) : fn_(fn) {}
+  double operator()(double x) {
+    if (x == x_[0]) return y_[0];  // NaN never equals: it is always computed
+    if (x == x_[1]) {
+      std::swap(x_[0], x_[1]);
+      std::swap(y_[0], y_[1]);
+      return y_[0];
+    }
+    x_[1] = x_[0];
+    y_[1] = y_[0];
+    x_[0] = x;
+    y_[0] = fn_(x);
+    return y_[0];
+  }
+
+ private:
+  Fn fn_;
+  double x_[2] = {std::numeric_limits<double>::quiet_NaN(),
+                  std::numeric_limits<double>::quiet_NaN()};
+  double y_[2] = {0, 0};
+};
+
 /// Per-map label arithmetic. Immutable; shared by all tiles of a map.
 class LabelCodec {
  public:

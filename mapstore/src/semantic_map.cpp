@@ -47,10 +47,12 @@ LocalKey NodeKey(const LocalKey& min_corner, int depth) {
 }
 
 double Entropy(const float* p, size_t n) {
+  // One log per distinct probability (a top-K voxel's other classes share one); the same sum.
+  RecentTwo log([](double x) { return std::log(x); });
   double h = 0;
   for (size_t i = 0; i < n; ++i) {
     const float v = p[i];
-    if (v > 0) h -= v * std::log(static_cast<double>(v));
+    if (v > 0) h -= v * log(static_cast<double>(v));
   }
   return h;
 }
@@ -372,15 +374,49 @@ class MapImpl final : public SemanticMap {
   // Locate for every key, in Morton order: a run of points in one tile finds the tile once
   // (FindTile, the one place a tile is looked up by key), and each descent starts from the
   // deepest node the point shares with the previous one (`path`, valid down to `reached`).
-  // Then the answers in input order, a node's labels decoded once per run of equal nodes.
+  // Each answer is described once per run of points in one node (in that order), then given in
+  // input order.
   void DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
                     const std::function<bool(size_t, const PointAnswer&)>& fn) const override {
     const size_t n = keys.size();
     std::vector<Coded> order(n);
     for (size_t i = 0; i < n; ++i) order[i] = Coded{MortonOf(keys[i]), static_cast<uint32_t>(i)};
     SortByCode(&order);
-    std::vector<const Node*> found(n);
-    std::vector<int8_t> found_depth(n);
+    // The answers, described in Morton order so that the points of one voxel (adjacent there)
+    // share one: answers[0] is the unknown voxel's, labels in `arena` (offsets until it stops
+    // growing).
+    const size_t classes = static_cast<size_t>(codec_.num_classes());
+    std::vector<PointAnswer> answers(1);
+    std::vector<size_t> probs_at(1, 0);
+    answers[0].depth = depth;
+    std::vector<float> arena, values(classes);
+    std::vector<uint32_t> answer_of(n, 0);
+    const Node* described = nullptr;
+    auto record = [&](uint32_t i, const Node* node, int node_depth) {
+      if (node == nullptr) return;  // answer 0
+      if (node != described) {
+        described = node;
+        PointAnswer a;
+        a.log_odds = node->getLogOdds();
+        a.occupancy = octomap::probability(a.log_odds);
+        a.state = a.log_odds >= occ_thres_log_ ? VoxelState::kOccupied : VoxelState::kFree;
+        a.depth = node_depth;
+        size_t at = 0;
+        if (!node->payload.empty()) {
+          at = arena.size();
+          arena.resize(at + classes);
+          float* probs = arena.data() + at;
+          node->payload.Decode(codec_, values.data());
+          codec_.ToProbs(values.data(), probs);
+          a.argmax = static_cast<int>(std::max_element(probs, probs + classes) - probs);
+          a.entropy = Entropy(probs, classes);
+          a.probs = probs;  // a marker until the arena is complete
+        }
+        answers.push_back(a);
+        probs_at.push_back(at);
+      }
+      answer_of[i] = static_cast<uint32_t>(answers.size() - 1);
+    };
     const int tile_depth = options().tile_depth;
     const Node* path[kTreeDepth + 1] = {};
     const Tile* tile = nullptr;
@@ -392,8 +428,7 @@ class MapImpl final : public SemanticMap {
       const GlobalKey& g = keys[c.index];
       Ref r;
       if (depth < cube_depth_) {
-        found[c.index] = Locate(g, depth, &r) ? r.node : nullptr;
-        found_depth[c.index] = static_cast<int8_t>(r.depth);
+        if (Locate(g, depth, &r)) record(c.index, r.node, r.depth);
         continue;
       }
       const TileKey tk = TileOf(g, tile_depth);
@@ -408,17 +443,13 @@ class MapImpl final : public SemanticMap {
         reached = cube_depth_;
         last = g;
       }
-      if (tile == nullptr) {
-        found[c.index] = nullptr;
-        continue;
-      }
+      if (tile == nullptr) continue;
       if (tile_is_leaf && cube_depth_ > 0) {  // pruned above tile level: Locate's slow path
-        found[c.index] = Locate(g, depth, &r) ? r.node : nullptr;
-        found_depth[c.index] = static_cast<int8_t>(r.depth);
+        if (Locate(g, depth, &r)) record(c.index, r.node, r.depth);
         continue;
       }
-      // The deepest node shared with `last`: the depth above the highest differing key bit.
-      // (Keys in OctoMap's offset, as ChildIndex reads them.)
+      // The deepest node shared with `last`: the depth above the highest differing key bit
+      // (keys in OctoMap's offset, as ChildIndex reads them).
       const uint64_t diff =
           static_cast<uint64_t>(((g.x + kTileKeyOffset) ^ (last.x + kTileKeyOffset)) |
                                 ((g.y + kTileKeyOffset) ^ (last.y + kTileKeyOffset)) |
@@ -438,41 +469,13 @@ class MapImpl final : public SemanticMap {
       }
       reached = d;
       last = g;
-      found[c.index] = missing ? nullptr : node;
-      found_depth[c.index] = static_cast<int8_t>(d);
+      if (!missing) record(c.index, node, d);
     }
-
-    const size_t classes = static_cast<size_t>(codec_.num_classes());
-    std::vector<float> values(classes), probs(classes);
-    PointAnswer unknown;
-    unknown.depth = depth;
-    PointAnswer a;
-    const Node* described = nullptr;
+    for (size_t k = 1; k < answers.size(); ++k) {
+      if (answers[k].probs != nullptr) answers[k].probs = arena.data() + probs_at[k];
+    }
     for (size_t i = 0; i < n; ++i) {
-      const Node* node = found[i];
-      if (node == nullptr) {
-        if (!fn(i, unknown)) return;
-        continue;
-      }
-      if (node != described) {
-        described = node;
-        a.log_odds = node->getLogOdds();
-        a.occupancy = octomap::probability(a.log_odds);
-        a.state = a.log_odds >= occ_thres_log_ ? VoxelState::kOccupied : VoxelState::kFree;
-        a.depth = found_depth[i];
-        if (node->payload.empty()) {
-          a.probs = nullptr;
-          a.argmax = -1;
-          a.entropy = 0.0;
-        } else {
-          node->payload.Decode(codec_, values.data());
-          codec_.ToProbs(values.data(), probs.data());
-          a.probs = probs.data();
-          a.argmax = static_cast<int>(std::max_element(probs.begin(), probs.end()) - probs.begin());
-          a.entropy = Entropy(probs.data(), classes);
-        }
-      }
-      if (!fn(i, a)) return;
+      if (!fn(i, answers[answer_of[i]])) return;
     }
   }
 
