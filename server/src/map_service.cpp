@@ -451,46 +451,70 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
   constexpr uint64_t kFixedBytesPerPoint = 12, kBytesPerLabel = 6;
   if (n * kFixedBytesPerPoint > max_answer) return too_big(n * kFixedBytesPerPoint);
   resp->set_top_labels(top);
-  resp->mutable_state()->Reserve(static_cast<int>(n));
-  resp->mutable_occupancy()->Reserve(static_cast<int>(n));
-  resp->mutable_argmax()->Reserve(static_cast<int>(n));
-  resp->mutable_entropy()->Reserve(static_cast<int>(n));
-  resp->mutable_depth()->Reserve(static_cast<int>(n));
-  resp->mutable_label_counts()->Reserve(static_cast<int>(n));
+  // The fixed fields are written in place (one resize each, no per-point growth); the labels
+  // are appended, about `top` per labelled point.
+  const int count = static_cast<int>(n);
+  resp->mutable_state()->Resize(count, v1::VOXEL_STATE_UNKNOWN);
+  resp->mutable_occupancy()->Resize(count, 0.0f);
+  resp->mutable_argmax()->Resize(count, -1);
+  resp->mutable_entropy()->Resize(count, 0.0f);
+  resp->mutable_depth()->Resize(count, 0);
+  resp->mutable_label_counts()->Resize(count, 0);
+  int* state_out = resp->mutable_state()->mutable_data();
+  float* occupancy_out = resp->mutable_occupancy()->mutable_data();
+  int32_t* argmax_out = resp->mutable_argmax()->mutable_data();
+  float* entropy_out = resp->mutable_entropy()->mutable_data();
+  uint32_t* depth_out = resp->mutable_depth()->mutable_data();
+  uint32_t* counts_out = resp->mutable_label_counts()->mutable_data();
+  auto* label_ids = resp->mutable_label_ids();
+  auto* label_probs = resp->mutable_label_probs();
+  label_ids->Reserve(std::min(count, 1 << 16) * top);
+  label_probs->Reserve(std::min(count, 1 << 16) * top);
   uint64_t labels = 0;
-  std::vector<int> order;
+  grpc::Status stopped = grpc::Status::OK;
   const MapEntry& e = **entry;
   std::shared_lock lock(e.map_mu);
+  const int classes = static_cast<int>(e.map->schema().size());
+  std::vector<int> order;
+  order.reserve(static_cast<size_t>(classes));
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
-  for (size_t i = 0; i < n; ++i) {
-    if ((i & 1023) == 0) {
-      if (call.cancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
-      const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
-      if (bytes > max_answer) return too_big(bytes);
-    }
-    const Eigen::Vector3d p(req->xyz(3 * i), req->xyz(3 * i + 1), req->xyz(3 * i + 2));
-    auto v = e.map->Query(p, depth);
-    if (!v.ok()) return ToGrpcStatus(v.status().WithContext("point " + std::to_string(i)));
-    resp->add_state(VoxelStateToProto(v->state));
-    resp->add_occupancy(static_cast<float>(v->occupancy));
-    resp->add_argmax(v->argmax);
-    resp->add_entropy(static_cast<float>(v->entropy));
-    resp->add_depth(v->depth);
-    order.clear();
-    for (size_t k = 0; k < v->probs.size(); ++k) {
-      if (v->probs[k] > 0) order.push_back(static_cast<int>(k));
-    }
-    const int kept = std::min<int>(top, static_cast<int>(order.size()));
-    std::partial_sort(order.begin(), order.begin() + kept, order.end(), [&](int a, int b) {
-      return v->probs[a] > v->probs[b] || (v->probs[a] == v->probs[b] && a < b);
-    });
-    resp->add_label_counts(static_cast<uint32_t>(kept));
-    for (int k = 0; k < kept; ++k) {
-      resp->add_label_ids(static_cast<uint32_t>(order[k]));
-      resp->add_label_probs(v->probs[order[k]]);
-    }
-    labels += static_cast<uint64_t>(kept);
-  }
+  const Status looked_up =
+      e.map->QueryBatch(req->xyz().data(), n, depth, [&](size_t i, const PointAnswer& v) {
+        if ((i & 1023) == 0) {
+          if (call.cancelled()) {
+            stopped = grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+            return false;
+          }
+          const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
+          if (bytes > max_answer) {
+            stopped = too_big(bytes);
+            return false;
+          }
+        }
+        state_out[i] = VoxelStateToProto(v.state);
+        occupancy_out[i] = static_cast<float>(v.occupancy);
+        argmax_out[i] = v.argmax;
+        entropy_out[i] = static_cast<float>(v.entropy);
+        depth_out[i] = static_cast<uint32_t>(v.depth);
+        if (v.probs == nullptr) return true;
+        order.clear();
+        for (int k = 0; k < classes; ++k) {
+          if (v.probs[k] > 0) order.push_back(k);
+        }
+        const int kept = std::min<int>(top, static_cast<int>(order.size()));
+        std::partial_sort(order.begin(), order.begin() + kept, order.end(), [&](int a, int b) {
+          return v.probs[a] > v.probs[b] || (v.probs[a] == v.probs[b] && a < b);
+        });
+        counts_out[i] = static_cast<uint32_t>(kept);
+        for (int k = 0; k < kept; ++k) {
+          label_ids->Add(static_cast<uint32_t>(order[k]));
+          label_probs->Add(v.probs[order[k]]);
+        }
+        labels += static_cast<uint64_t>(kept);
+        return true;
+      });
+  if (!looked_up.ok()) return ToGrpcStatus(looked_up);
+  if (!stopped.ok()) return stopped;
   const uint64_t bytes = n * kFixedBytesPerPoint + labels * kBytesPerLabel;
   if (bytes > max_answer) return too_big(bytes);
   return grpc::Status::OK;
