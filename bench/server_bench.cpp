@@ -7,9 +7,15 @@
 //             checkpoint the server takes every 16 scans), against SemanticMap::Integrate of the
 //             same scans in-process; plus the time to acknowledgement of every scan.
 //   query     QueryPoints calls of 1, 100 and 10,000 points drawn from the scans' hit points, on
-//             the map of those N scans; and SemanticMap::Query of the same points in-process.
+//             the map of those N scans; against the gRPC floor (an echo service on its own
+//             loopback server answering each call's request bytes with as many bytes as the
+//             QueryPoints answer, so the round trip moves the same messages and does no work),
+//             SemanticMap::QueryBatch of the same batches in-process and SemanticMap::Query of
+//             the same points one at a time.
 //   latency   single-point QueryPoints one call after the other, idle and while another thread
-//             keeps streaming scans into the same map: p50/p90/p99/max.
+//             keeps streaming scans into the same map, back to back and every 10 ms (then also
+//             how late each call is against when it was due): p50/p90/p99/max; the same for
+//             QueryRegion of a 1 m box around a hit point.
 //   drive     in-process, no server: a generated drive of --drive_scans scans (the simulator's
 //             default 32-beam LIDAR, about 28 k points each) over --drive_m metres, integrated
 //             into one map of --tile_depth; every --checkpoint_every scans the tiles the scans
@@ -30,6 +36,8 @@
 // --store=URI (the ingest phase on that store, e.g. a PostgreSQL URI; default RocksDB in
 // --work_dir), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
 // --drive_scans=400, --checkpoint_every=16.
+#include <grpcpp/generic/async_generic_service.h>
+#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <signal.h>
 #include <spawn.h>
@@ -42,10 +50,12 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <ctime>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <map>
+#include <mutex>
 #include <random>
 #include <set>
 #include <sstream>
@@ -74,6 +84,9 @@ using server::ServerOptions;
 
 constexpr double kMaxRangeM = 30.0;
 constexpr size_t kBlockPoints = 65536;
+// The latency phase's QueryRegion box: +-0.5 m around a hit point (1,000 voxels at 0.1 m, the
+// known ones answered: a robot's look at its surroundings).
+constexpr double kRegionHalfM = 0.5;
 constexpr const char* kMapName = "bench";
 
 double Seconds(Clock::time_point a, Clock::time_point b) {
@@ -330,6 +343,29 @@ class Client {
     return Status::Ok();
   }
 
+  // One QueryRegion call of the box of +-half_m around `center` (all pages read); the voxels.
+  StatusOr<size_t> Region(const std::string& map, const Eigen::Vector3d& center, double half_m,
+                          uint64_t* seq) {
+    v1::QueryRegionRequest req;
+    req.set_map(map);
+    req.mutable_min()->set_x(center.x() - half_m);
+    req.mutable_min()->set_y(center.y() - half_m);
+    req.mutable_min()->set_z(center.z() - half_m);
+    req.mutable_max()->set_x(center.x() + half_m);
+    req.mutable_max()->set_y(center.y() + half_m);
+    req.mutable_max()->set_z(center.z() + half_m);
+    grpc::ClientContext ctx;
+    auto reader = stub_->QueryRegion(&ctx, req);
+    v1::QueryRegionPage page;
+    size_t voxels = 0;
+    while (reader->Read(&page)) {
+      voxels += static_cast<size_t>(page.state_size());
+      *seq = page.integrated_seq();
+    }
+    SEMMAP_RETURN_IF_ERROR(Check(reader->Finish(), "QueryRegion"));
+    return voxels;
+  }
+
  private:
   static Status Check(const grpc::Status& s, const std::string& what) {
     if (s.ok()) return Status::Ok();
@@ -440,6 +476,111 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
   return s;
 }
 
+// The CPU time the calling thread has used.
+double ThreadCpuSeconds() {
+  timespec ts{};
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+
+// ---- the gRPC floor -------------------------------------------------------------------------
+
+// A generic service that answers every call, whatever its method and request, with `answer`
+// bytes: a round trip of the messages of a real call without its work.
+class EchoService final : public grpc::CallbackGenericService {
+ public:
+  void SetAnswer(std::string bytes) {
+    std::lock_guard<std::mutex> lock(mu_);
+    answer_ = std::move(bytes);
+  }
+
+ private:
+  class Reactor final : public grpc::ServerGenericBidiReactor {
+   public:
+    explicit Reactor(std::string answer) {
+      grpc::Slice slice(answer);
+      answer_ = grpc::ByteBuffer(&slice, 1);
+      StartRead(&request_);
+    }
+    void OnReadDone(bool ok) override {
+      if (!ok) {
+        Finish(grpc::Status::OK);
+        return;
+      }
+      StartWriteAndFinish(&answer_, grpc::WriteOptions(), grpc::Status::OK);
+    }
+    void OnWriteDone(bool) override {}
+    void OnDone() override { delete this; }
+
+   private:
+    grpc::ByteBuffer request_, answer_;
+  };
+
+  grpc::ServerGenericBidiReactor* CreateReactor(grpc::GenericCallbackServerContext*) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    return new Reactor(answer_);
+  }
+
+  std::mutex mu_;
+  std::string answer_;
+};
+
+// The echo service on 127.0.0.1 and a client calling it as the QueryPoints client does (one
+// blocking call at a time, the request serialized per call, the answer received whole).
+class EchoFloor {
+ public:
+  EchoFloor() {
+    grpc::ServerBuilder b;
+    b.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
+    b.SetMaxReceiveMessageSize(64 << 20);
+    b.RegisterCallbackGenericService(&service_);
+    server_ = b.BuildAndStart();
+    if (server_ == nullptr || port_ == 0) {
+      std::cerr << "server_bench: the echo server did not start\n";
+      std::exit(1);
+    }
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(64 << 20);
+    channel_ = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port_),
+                                         grpc::InsecureChannelCredentials(), args);
+    stub_ = std::make_unique<grpc::GenericStub>(channel_);
+  }
+  ~EchoFloor() { server_->Shutdown(); }
+
+  void SetAnswer(std::string bytes) { service_.SetAnswer(std::move(bytes)); }
+
+  // One call with `request` (a serialized message); the answer's size.
+  size_t Call(const google::protobuf::Message& request) {
+    grpc::Slice bytes_out(request.SerializeAsString());
+    grpc::ByteBuffer req(&bytes_out, 1), resp;
+    grpc::ClientContext ctx;
+    grpc::CompletionQueue cq;
+    auto rpc = stub_->PrepareUnaryCall(&ctx, "/semmap.bench.Echo/Call", req, &cq);
+    rpc->StartCall();
+    grpc::Status st;
+    int tag = 0;
+    rpc->Finish(&resp, &st, &tag);
+    void* got = nullptr;
+    bool ok = false;
+    if (!cq.Next(&got, &ok) || !ok || !st.ok()) {
+      std::cerr << "server_bench: echo call failed: " << st.error_message() << "\n";
+      std::exit(1);
+    }
+    std::vector<grpc::Slice> slices;
+    (void)resp.Dump(&slices);
+    size_t bytes = 0;
+    for (const grpc::Slice& sl : slices) bytes += sl.size();
+    return bytes;
+  }
+
+ private:
+  EchoService service_;
+  int port_ = 0;
+  std::unique_ptr<grpc::Server> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<grpc::GenericStub> stub_;
+};
+
 // ---- phases ---------------------------------------------------------------------------------
 
 void IngestPhase(const Flags& f, const Data& d, Output* out) {
@@ -512,12 +653,30 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
   auto local = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
   for (int i = 0; i < f.scans; ++i) BenchValue(local->Integrate(ScanAt(d, i)), "Integrate");
   const std::string load0 = LoadAvg();
+  EchoFloor floor;
   for (size_t batch : {size_t{1}, size_t{100}, size_t{10'000}}) {
     // About 1 M points or 3000 calls per repetition, whichever is fewer calls.
     const size_t calls = std::max<size_t>(10, std::min<size_t>(3000, 1'000'000 / batch));
-    std::vector<double> calls_per_s, local_pts_per_s;
+    std::vector<double> calls_per_s, floor_calls_per_s, local_pts_per_s, single_pts_per_s;
+    std::vector<double> local_cpu_pts_per_s;
     size_t occupied = 0, answered = 0;
     size_t cursor = 0;
+    // The floor's messages: a real request of `batch` points and its real answer.
+    v1::QueryPointsResponse sample;
+    BENCH_CHECK(s.client->Query(kMapName, pool, 0, batch, &sample));
+    floor.SetAnswer(sample.SerializeAsString());
+    v1::QueryPointsRequest floor_request;
+    floor_request.set_map(kMapName);
+    for (size_t i = 0; i < batch; ++i) {
+      const Eigen::Vector3d& p = pool[i % pool.size()];
+      floor_request.add_xyz(p.x());
+      floor_request.add_xyz(p.y());
+      floor_request.add_xyz(p.z());
+    }
+    // The in-process batches: the same points as flat x,y,z.
+    std::vector<double> flat;
+    flat.reserve(3 * pool.size());
+    for (const Eigen::Vector3d& p : pool) flat.insert(flat.end(), {p.x(), p.y(), p.z()});
     for (int rep = 0; rep < f.reps; ++rep) {
       v1::QueryPointsResponse resp;
       const auto t0 = Clock::now();
@@ -531,25 +690,55 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
         answered += static_cast<size_t>(resp.state_size());
       }
       calls_per_s.push_back(static_cast<double>(calls) / Seconds(t0, Clock::now()));
-      // In-process: SemanticMap::Query of the same number of points.
+      const auto tf = Clock::now();
+      size_t echoed = 0;
+      for (size_t c = 0; c < calls; ++c) echoed += floor.Call(floor_request);
+      floor_calls_per_s.push_back(static_cast<double>(calls) / Seconds(tf, Clock::now()));
+      if (echoed != calls * sample.ByteSizeLong()) {
+        std::cerr << "server_bench: the echo answered " << echoed << " bytes\n";
+        std::exit(1);
+      }
+      // In-process: SemanticMap::QueryBatch of the same batches, and SemanticMap::Query of the
+      // same points one at a time.
       const size_t n = calls * batch;
       size_t sink = 0;
+      const double cpu1 = ThreadCpuSeconds();
       const auto t1 = Clock::now();
+      for (size_t c = 0; c < calls; ++c) {
+        size_t begin = (c * batch) % pool.size();
+        const size_t m = std::min(batch, pool.size() - begin);
+        BENCH_CHECK(local->QueryBatch(flat.data() + 3 * begin, m, kTreeDepth,
+                                      [&sink](size_t, const PointAnswer& a) {
+                                        sink += a.state == VoxelState::kOccupied;
+                                        return true;
+                                      }));
+      }
+      local_pts_per_s.push_back(static_cast<double>(n) / Seconds(t1, Clock::now()));
+      local_cpu_pts_per_s.push_back(static_cast<double>(n) / (ThreadCpuSeconds() - cpu1));
+      const auto t2 = Clock::now();
       for (size_t i = 0; i < n; ++i) {
         auto v = local->Query(pool[i % pool.size()]);
         sink += v.ok() && v->state == VoxelState::kOccupied;
       }
-      local_pts_per_s.push_back(static_cast<double>(n) / Seconds(t1, Clock::now()));
+      single_pts_per_s.push_back(static_cast<double>(n) / Seconds(t2, Clock::now()));
       if (sink == 0) std::cerr << "server_bench: no occupied voxel in-process\n";
     }
-    const double cps = Median(calls_per_s);
+    const double cps = Median(calls_per_s), fcps = Median(floor_calls_per_s);
     Json j;
     j.Add("phase", "query").Add("sequence", d.name).Add("resolution", f.resolution);
     j.Add("scans", f.scans).Add("batch", static_cast<double>(batch));
     j.Add("calls", static_cast<double>(calls)).Add("reps", f.reps);
     j.Add("calls_per_s", cps).Add("points_per_s", cps * static_cast<double>(batch));
     j.Add("call_ms", 1000.0 / cps);
+    j.Add("floor_call_ms", 1000.0 / fcps);
+    j.Add("floor_points_per_s", fcps * static_cast<double>(batch));
+    j.Add("call_vs_floor", fcps / cps);
+    j.Add("request_bytes", static_cast<double>(floor_request.ByteSizeLong()));
+    j.Add("answer_bytes", static_cast<double>(sample.ByteSizeLong()));
     j.Add("inprocess_points_per_s", Median(local_pts_per_s));
+    j.Add("inprocess_single_points_per_s", Median(single_pts_per_s));
+    // Per second of the calling thread's CPU time: the rate without the machine's other load.
+    j.Add("inprocess_cpu_points_per_s", Median(local_cpu_pts_per_s));
     j.Add("occupied_fraction", static_cast<double>(occupied) / static_cast<double>(answered));
     j.Add("load_before", load0).Add("load_after", LoadAvg());
     out->Row(j.Str());
@@ -566,11 +755,13 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   // start + i * period and is sent at once when the previous one came back late.
   constexpr uint64_t kMinScans = 8;
   std::vector<double> due_lat;
-  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, size_t calls,
+  size_t region_voxels = 0;
+  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, bool region, size_t calls,
                      double period_s, double max_s) {
     std::vector<double> lat;
     lat.reserve(calls);
     due_lat.clear();
+    region_voxels = 0;
     v1::QueryPointsResponse resp;
     const uint64_t first = BenchValue(s.client->GetMap(kMapName), "GetMap").scans_integrated();
     const auto start = Clock::now();
@@ -581,14 +772,21 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       if (period_s > 0) std::this_thread::sleep_until(due);
       resp.Clear();
       const auto t0 = Clock::now();
-      BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
+      uint64_t seq = 0;
+      if (region) {
+        region_voxels += BenchValue(
+            s.client->Region(kMapName, pool[c % pool.size()], kRegionHalfM, &seq), "QueryRegion");
+      } else {
+        BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
+        seq = resp.integrated_seq();
+      }
       const auto t1 = Clock::now();
       lat.push_back(Seconds(t0, t1));
       // From when the call was due: what a client at a fixed rate sees (a stalled call delays
       // the ones after it).
       if (period_s > 0) due_lat.push_back(Seconds(due, t1));
       if ((stop_early && stop_early->load()) || Seconds(start, t1) > max_s) break;
-      if (lat.size() >= calls && (!ingest || resp.integrated_seq() >= first + kMinScans)) break;
+      if (lat.size() >= calls && (!ingest || seq >= first + kMinScans)) break;
     }
     return lat;
   };
@@ -596,9 +794,12 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     const char* name;
     bool ingest;
     double period_s;
+    bool region = false;  // QueryRegion of a small box instead of a single-point QueryPoints
   };
-  for (const Mode mode : {Mode{"idle", false, 0.0}, Mode{"ingest", true, 0.0},
-                          Mode{"idle_paced", false, 0.01}, Mode{"ingest_paced", true, 0.01}}) {
+  for (const Mode mode :
+       {Mode{"idle", false, 0.0}, Mode{"ingest", true, 0.0}, Mode{"idle_paced", false, 0.01},
+        Mode{"ingest_paced", true, 0.01}, Mode{"region_idle", false, 0.0, true},
+        Mode{"region_ingest", true, 0.0, true}, Mode{"region_ingest_paced", true, 0.01, true}}) {
     const bool ingest = mode.ingest;
     const size_t calls = mode.period_s > 0 ? static_cast<size_t>(std::max(1, f.latency_calls / 3))
                                            : static_cast<size_t>(f.latency_calls);
@@ -633,7 +834,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     }
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
     const auto t0 = Clock::now();
-    std::vector<double> lat = measure(&failed, ingest, calls, mode.period_s, 180.0);
+    std::vector<double> lat = measure(&failed, ingest, mode.region, calls, mode.period_s, 180.0);
     const double wall = Seconds(t0, Clock::now());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
     stop = true;
@@ -642,6 +843,11 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     Json j;
     j.Add("phase", "latency").Add("sequence", d.name).Add("resolution", f.resolution);
     j.Add("mode", mode.name).Add("period_ms", 1000 * mode.period_s);
+    j.Add("rpc", mode.region ? "QueryRegion" : "QueryPoints");
+    if (mode.region) {
+      j.Add("voxels_per_call",
+            static_cast<double>(region_voxels) / static_cast<double>(lat.size()));
+    }
     j.Add("calls", static_cast<double>(lat.size()));
     j.Add("p50_ms", 1000 * Percentile(lat, 0.5)).Add("p90_ms", 1000 * Percentile(lat, 0.9));
     j.Add("p99_ms", 1000 * Percentile(lat, 0.99)).Add("max_ms", 1000 * Percentile(lat, 1.0));
@@ -653,6 +859,10 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       const auto late =
           std::count_if(due_lat.begin(), due_lat.end(), [](double v) { return v > 0.05; });
       j.Add("due_over_50ms", static_cast<double>(late) / static_cast<double>(due_lat.size()));
+      j.Add("due_max_ms", 1000 * Percentile(due_lat, 1.0));
+      const auto late20 =
+          std::count_if(due_lat.begin(), due_lat.end(), [](double v) { return v > 0.02; });
+      j.Add("due_over_20ms", static_cast<double>(late20) / static_cast<double>(due_lat.size()));
     }
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",

@@ -35,19 +35,29 @@ def main(paths):
                for r in by("ingest")])
     if by("query"):
         table(["sequence", "batch (points)", "calls/s", "ms/call", "points/s",
-               "in-process points/s", "gRPC / in-process", "occupied", "load"],
+               "gRPC floor ms/call", "ms/call / floor", "floor points/s",
+               "in-process points/s (QueryBatch)", "QueryBatch points per CPU s",
+               "in-process points/s (Query)",
+               "gRPC / in-process", "occupied", "load"],
               [[r["sequence"], f"{r['batch']:.0f}", f"{r['calls_per_s']:.0f}",
                 f"{r['call_ms']:.3f}", f"{r['points_per_s']:.3g}",
+                f"{r['floor_call_ms']:.3f}", f"{r['call_vs_floor']:.2f}x",
+                f"{r['floor_points_per_s']:.3g}",
                 f"{r['inprocess_points_per_s']:.3g}",
+                f"{r.get('inprocess_cpu_points_per_s', float('nan')):.3g}",
+                f"{r['inprocess_single_points_per_s']:.3g}",
                 f"{r['points_per_s'] / r['inprocess_points_per_s']:.3f}",
                 f"{100 * r['occupied_fraction']:.0f} %", load(r)]
                for r in by("query")])
     if by("latency"):
         modes = {"idle": "idle, back to back", "ingest": "while ingesting, back to back",
                  "idle_paced": "idle, every 10 ms", "ingest_paced": "while ingesting, every 10 ms"}
-        table(["sequence", "single-point QueryPoints", "calls", "p50 ms", "p90 ms", "p99 ms",
+        rpc = lambda r: r.get("rpc", "QueryPoints") + (
+            f" ({r['voxels_per_call']:.0f} voxels)" if "voxels_per_call" in r else "")
+        table(["sequence", "call", "when", "calls", "p50 ms", "p90 ms", "p99 ms",
                "max ms", "calls > 50 ms", "scans integrated meanwhile", "load"],
-              [[r["sequence"], modes.get(r["mode"], r["mode"]), f"{r['calls']:.0f}",
+              [[r["sequence"], rpc(r), modes.get(r["mode"].replace("region_", ""), r["mode"]),
+                f"{r['calls']:.0f}",
                 f"{r['p50_ms']:.3f}", f"{r['p90_ms']:.3f}", f"{r['p99_ms']:.3f}",
                 f"{r['max_ms']:.1f}", f"{100 * r.get('over_50ms', 0):.1f} %",
                 f"{r['scans_integrated_during']:.0f} in {r['wall_s']:.1f} s", load(r)]
@@ -56,10 +66,12 @@ def main(paths):
         if paced:
             print("Paced calls measured from when they were due (a call stalled behind an integration delays the ones after it):")
             print()
-            table(["sequence", "single-point QueryPoints every 10 ms", "calls", "p50 ms",
-                   "p99 ms", "calls > 50 ms late"],
-                  [[r["sequence"], "while ingesting" if r["mode"].startswith("ingest") else "idle",
+            table(["sequence", "call every 10 ms", "when", "calls", "p50 ms late", "p99 ms late",
+                   "max ms late", "calls > 20 ms late", "calls > 50 ms late"],
+                  [[r["sequence"], rpc(r), "while ingesting" if "ingest" in r["mode"] else "idle",
                     f"{r['calls']:.0f}", f"{r['due_p50_ms']:.3f}", f"{r['due_p99_ms']:.1f}",
+                    f"{r.get('due_max_ms', float('nan')):.1f}",
+                    f"{100 * r.get('due_over_20ms', float('nan')):.1f} %",
                     f"{100 * r['due_over_50ms']:.1f} %"]
                    for r in paced])
     if by("restart"):
