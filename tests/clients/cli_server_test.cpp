@@ -417,7 +417,12 @@ TEST_F(CliServerTest, IngestQueryExportMatchTheOfflineMapAndReIngestIsIdempotent
   ASSERT_EQ(info_text.exit_code, 0) << info_text.err;
   EXPECT_NE(info_text.out.find("store        journal 1 raw scan(s)"), std::string::npos)
       << info_text.out;
-  EXPECT_EQ(RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"], map_store);
+  // The same figures as status's, but for the tiles: the server's timed checkpoint may write
+  // them between the two calls.
+  const json info_store = RunJson({"maps", "info", "--server", server_, "room", "--json"})["store"];
+  for (const char* k : {"journal_bytes", "journal_first_seq", "journal_last_seq", "journal_scans"})
+    EXPECT_EQ(info_store[k], map_store[k]) << k;
+  EXPECT_TRUE(info_store.contains("tiles") && info_store.contains("tile_bytes")) << info_store;
 }
 
 TEST_F(CliServerTest, RequestIdIsSentOnEveryCallAndAFailedCallsMessageNamesIt) {
