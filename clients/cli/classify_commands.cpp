@@ -868,7 +868,7 @@ int RunEval(const EvalArgs& a) {
   if (a.json) {
     nlohmann::json j = MetricsJson(pooled, pooled_cal, *schema);
     if (voxels) {
-      nlohmann::json m = MetricsJson(voxels->voxels, *schema);
+      nlohmann::json m = MetricsJson(voxels->voxels, voxels->calibration, *schema);
       m["resolution_m"] = a.map_resolution_m;
       m["unlabelled"] = voxels->unlabelled;
       j["map"] = std::move(m);
@@ -897,7 +897,7 @@ int RunEval(const EvalArgs& a) {
       std::cout << "== map voxels at " << a.map_resolution_m
                 << " m: the classified map's argmax against the map fused from the ground truth ("
                 << voxels->unlabelled << " voxel(s) the classified map leaves unlabelled)\n";
-      PrintMetrics(voxels->voxels, nullptr, *schema, std::cout);
+      PrintMetrics(voxels->voxels, &voxels->calibration, *schema, std::cout);
     }
   }
   return 0;

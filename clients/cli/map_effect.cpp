@@ -61,7 +61,8 @@ Status MapEffect::Add(const Scan& scan, const classifier::Matrix& probabilities,
 }
 
 StatusOr<MapEffect::Result> MapEffect::Score() const {
-  Result r{classifier::ConfusionMatrix(static_cast<int>(truth_->schema().size())), 0};
+  const int classes = static_cast<int>(truth_->schema().size());
+  Result r{classifier::ConfusionMatrix(classes), classifier::CalibrationAccumulator(classes), 0};
   const double res = truth_->resolution();
   const double edge = static_cast<double>(kTileVoxels) * res;
   Status failed;
@@ -89,6 +90,7 @@ StatusOr<MapEffect::Result> MapEffect::Score() const {
               continue;
             }
             failed = r.voxels.Add(v.argmax, c->argmax);
+            if (failed.ok()) failed = r.calibration.Add(c->probs, v.argmax);
             if (!failed.ok()) return false;
           }
         }

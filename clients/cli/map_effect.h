@@ -31,8 +31,12 @@ class MapEffect {
   /// Voxel figures: rows the truth map's argmax, columns the classified map's, over the occupied
   /// leaves the truth map labels (a voxel the classified map leaves unlabelled is counted in
   /// `unlabelled`, never scored as right).
+  /// `calibration`: the classified voxels' distributions against the truth map's argmax (how
+  /// confident the map is where it is right: with Bayesian fusion a global temperature cannot
+  /// move a voxel's argmax, only its probabilities).
   struct Result {
     classifier::ConfusionMatrix voxels;
+    classifier::CalibrationAccumulator calibration;
     uint64_t unlabelled = 0;
   };
   StatusOr<Result> Score() const;

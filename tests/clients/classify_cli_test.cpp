@@ -104,7 +104,14 @@ TEST_F(ClassifyCliTest, EvalScoresTheMapFusedFromTheClassifiedScansAgainstTheTru
   EXPECT_GT(voxels, 100u);
   EXPECT_LT(voxels, points) << "several points per 0.2 m voxel";
   EXPECT_GT(m["overall_accuracy"].get<double>(), 0.8);
-  EXPECT_TRUE(m.contains("per_class") && m.contains("macro_f1"));
+  EXPECT_TRUE(m.contains("per_class") && m.contains("macro_f1") && m.contains("ece"));
+  // Bayesian fusion multiplies the distributions, so the model's temperature (its default
+  // calibration) cannot move a voxel's argmax, only how sure the map is.
+  ASSERT_EQ(e["calibration"].value("kind", ""), "temperature");
+  const json raw = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
+                            "--map-resolution-m", "0.2", "--uncalibrated", "test.xyz"});
+  EXPECT_EQ(raw["map"]["confusion"], m["confusion"]);
+  EXPECT_NE(raw["map"]["ece"], m["ece"]);
   // A coarser map holds fewer voxels.
   const json coarse = RunJson({"eval", "--model", "model.smdl", "--labels", "demo", "--json",
                                "--map-resolution-m", "0.8", "test.xyz"});

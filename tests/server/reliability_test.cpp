@@ -94,9 +94,11 @@ class OfflineBuild {
   std::unique_ptr<SemanticMap> map_;
 };
 
-grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name) {
+// `tile_depth` 0: the default.
+grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name, int tile_depth = 0) {
   v1::CreateMapRequest req;
   req.set_name(name);
+  if (tile_depth > 0) req.mutable_config()->set_tile_depth(tile_depth);
   req.mutable_config()->set_resolution_m(kResolution);
   req.mutable_config()->set_label_schema("demo");
   req.mutable_config()->set_max_range_m(kMaxRange);
@@ -908,8 +910,12 @@ TEST(ReliabilityTest, DamagedBlobFileMakesOnlyTheMapWhoseRecordItHoldsUnavailabl
   {
     PlainServer s(data);
     ASSERT_EQ(s.Start(), "");
-    Fill(s, "damaged", 0, 3, true, nullptr);
-    Fill(s, "intact", 20, 3, true, &intact);
+    // Tiles of 65,536 voxels (tile_depth 16): a few scans make them larger than the store's
+    // min_blob_bytes, so they go to a blob file (small tiles stay in the SST files).
+    ASSERT_TRUE(CreateMap(s.stub(), "damaged", 16).ok());
+    ASSERT_TRUE(CreateMap(s.stub(), "intact", 16).ok());
+    Fill(s, "damaged", 0, 3, false, nullptr);
+    Fill(s, "intact", 20, 3, false, &intact);
     s.server()->WaitIdle();
   }
   // The damaged map's tile: its key is stored in its blob record, right before the value.
