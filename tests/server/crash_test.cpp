@@ -37,6 +37,7 @@ namespace {
 
 using namespace std::chrono_literals;
 using test_client::DownloadMap;
+using test_client::EnvInt;
 using test_client::MapDifference;
 using test_client::OfflineMap;
 using test_client::ScanSequence;
@@ -44,11 +45,6 @@ using test_client::Semmapd;
 using test_client::SendScan;
 using test_client::Tail;
 namespace v1 = ::semmap::v1;
-
-int EnvInt(const char* name, int fallback) {
-  const char* v = std::getenv(name);
-  return v != nullptr && *v != '\0' ? std::atoi(v) : fallback;
-}
 
 // grpc.health.v1.Health/Watch through the generic stub (no generated health code is needed:
 // the request is an empty message, a response is field 1 = the serving status).

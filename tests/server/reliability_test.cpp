@@ -43,11 +43,6 @@ using namespace std::chrono_literals;
 using testing_util::FaultFs;
 using testing_util::TempDir;
 
-int EnvInt(const char* name, int fallback) {
-  const char* v = std::getenv(name);
-  return v != nullptr && *v != '\0' ? std::atoi(v) : fallback;
-}
-
 // --- scans and maps ------------------------------------------------------------------------------
 
 constexpr double kResolution = 0.4;
@@ -108,23 +103,15 @@ grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name, int 
   return stub->CreateMap(&ctx, req, &info);
 }
 
+using test_client::EnvInt;
 using test_client::GetMap;
+using test_client::ScanStatusBySeq;
 
 grpc::Status ScanStatusById(v1::MapService::Stub* stub, const std::string& map,
                             const std::string& id, v1::ScanStatus* out) {
   v1::GetScanStatusRequest req;
   req.set_map(map);
   req.set_client_scan_id(id);
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
-  return stub->GetScanStatus(&ctx, req, out);
-}
-
-grpc::Status ScanStatusBySeq(v1::MapService::Stub* stub, const std::string& map, uint64_t seq,
-                             v1::ScanStatus* out) {
-  v1::GetScanStatusRequest req;
-  req.set_map(map);
-  req.set_seq(seq);
   grpc::ClientContext ctx;
   ctx.set_deadline(std::chrono::system_clock::now() + 30s);
   return stub->GetScanStatus(&ctx, req, out);

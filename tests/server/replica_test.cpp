@@ -26,19 +26,16 @@ namespace {
 
 using namespace std::chrono_literals;
 using test_client::DownloadMap;
+using test_client::EnvInt;
 using test_client::GetMap;
 using test_client::MapDifference;
 using test_client::OfflineMap;
 using test_client::ScanSequence;
+using test_client::ScanStatusBySeq;
 using test_client::Semmapd;
 using test_client::SendScan;
 using test_client::Tail;
 namespace v1 = ::semmap::v1;
-
-int EnvInt(const char* name, int fallback) {
-  const char* v = std::getenv(name);
-  return v != nullptr && *v != '\0' ? std::atoi(v) : fallback;
-}
 
 std::string ScanId(size_t i) { return "drive/" + std::to_string(i); }
 
@@ -55,16 +52,6 @@ grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name,
   return stub->CreateMap(&ctx, req, &info);
 }
 
-grpc::Status StatusOfSeq(v1::MapService::Stub* stub, const std::string& map, uint64_t seq,
-                         v1::ScanStatus* out) {
-  v1::GetScanStatusRequest req;
-  req.set_map(map);
-  req.set_seq(seq);
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
-  return stub->GetScanStatus(&ctx, req, out);
-}
-
 // What a client does to wait for sequence number `seq` on one replica: polls GetScanStatus until
 // it says integrated (or `timeout` passes). Empty on success, else why not.
 std::string WaitForSeq(v1::MapService::Stub* stub, const std::string& map, uint64_t seq,
@@ -73,7 +60,7 @@ std::string WaitForSeq(v1::MapService::Stub* stub, const std::string& map, uint6
   std::string last;
   while (std::chrono::steady_clock::now() < deadline) {
     v1::ScanStatus s;
-    const grpc::Status st = StatusOfSeq(stub, map, seq, &s);
+    const grpc::Status st = ScanStatusBySeq(stub, map, seq, &s);
     if (st.ok() && s.state() == v1::ScanStatus::STATE_INTEGRATED) return "";
     if (st.ok() && s.state() == v1::ScanStatus::STATE_FAILED)
       return "failed: " + s.failure_reason();
@@ -189,7 +176,7 @@ class ReplicaTest : public ::testing::Test {
       ASSERT_EQ(WaitForSeq(r.stub(), map, total), "") << "replica r" << i << "\n" << Tail(r.log());
       for (uint64_t s = 1; s <= total; ++s) {
         v1::ScanStatus st;
-        ASSERT_TRUE(StatusOfSeq(r.stub(), map, s, &st).ok());
+        ASSERT_TRUE(ScanStatusBySeq(r.stub(), map, s, &st).ok());
         EXPECT_EQ(st.state(), v1::ScanStatus::STATE_INTEGRATED) << "r" << i << " seq " << s;
       }
       v1::MapInfo info;

@@ -8,6 +8,8 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <chrono>
+#include <cstdlib>
 #include <functional>
 #include <iterator>
 #include <sstream>
@@ -30,6 +32,23 @@ namespace v1 = ::semmap::v1;
 
 /// The pose as the clients send it: the row-major 3x4 matrix, which the server applies exactly.
 using convert::PoseToProto;
+
+// An integer from the environment (a test's size or seed), `fallback` when unset or empty.
+inline int EnvInt(const char* name, int fallback) {
+  const char* v = std::getenv(name);
+  return v != nullptr && *v != '\0' ? std::atoi(v) : fallback;
+}
+
+// GetScanStatus of the scan with sequence number `seq` (30 s deadline).
+inline grpc::Status ScanStatusBySeq(v1::MapService::Stub* stub, const std::string& map,
+                                    uint64_t seq, v1::ScanStatus* out) {
+  v1::GetScanStatusRequest req;
+  req.set_map(map);
+  req.set_seq(seq);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+  return stub->GetScanStatus(&ctx, req, out);
+}
 
 /// The older form, translation + quaternion, for the tests of clients that only have one; the
 /// server rebuilds the rotation from the normalized quaternion.
