@@ -103,23 +103,7 @@ async function fetchVoxels(map, min, max, depth) {
     offset = page.nextOffset;
     if (!page.more) break;
   }
-  const n = parts.reduce((s, p) => s + p.n, 0);
-  const out = {
-    n, seq,
-    centres: new Float32Array(3 * n),
-    sizes: new Float32Array(n),
-    classes: new Uint16Array(n),
-    occupancy: new Uint8Array(n),
-  };
-  let i = 0;
-  for (const p of parts) {
-    out.centres.set(p.centres, 3 * i);
-    out.sizes.set(p.sizes, i);
-    out.classes.set(p.classes, i);
-    out.occupancy.set(p.occupancy, i);
-    i += p.n;
-  }
-  return out;
+  return joinVoxels(parts, seq);
 }
 
 // ---- The scene -------------------------------------------------------------------------------
@@ -630,18 +614,18 @@ function selectVoxels(d, keep) {
   return out;
 }
 
-function concatVoxels(a, b) {
-  const n = a.n + b.n;
-  const out = { n, seq: Math.max(a.seq || 0, b.seq || 0), centres: new Float32Array(3 * n),
-                sizes: new Float32Array(n), classes: new Uint16Array(n),
-                occupancy: new Uint8Array(n) };
+// The voxels of several decoded pages (or chunks) as one, in order, with sequence number `seq`.
+function joinVoxels(parts, seq) {
+  const n = parts.reduce((s, p) => s + p.n, 0);
+  const out = { n, seq, centres: new Float32Array(3 * n), sizes: new Float32Array(n),
+                classes: new Uint16Array(n), occupancy: new Uint8Array(n) };
   let at = 0;
-  for (const d of [a, b]) {
-    out.centres.set(d.centres, 3 * at);
-    out.sizes.set(d.sizes, at);
-    out.classes.set(d.classes, at);
-    out.occupancy.set(d.occupancy, at);
-    at += d.n;
+  for (const p of parts) {
+    out.centres.set(p.centres, 3 * at);
+    out.sizes.set(p.sizes, at);
+    out.classes.set(p.classes, at);
+    out.occupancy.set(p.occupancy, at);
+    at += p.n;
   }
   return out;
 }
@@ -701,7 +685,8 @@ async function refreshMap(generation, changed) {
         const idx = new Set(buckets.get(c.key) || []);
         const kept = c.coarse ? selectVoxels(c.coarse, (i) => !centreIn(c.coarse, i, b)) : null;
         const fresh = selectVoxels(inside, (i) => idx.has(i));
-        c.coarse = kept ? concatVoxels(kept, fresh) : fresh;
+        c.coarse = kept ? joinVoxels([kept, fresh], Math.max(kept.seq || 0, fresh.seq || 0))
+                        : fresh;
         c.stale = c.fine !== null;
         if (!c.fine) rebuildChunk(c);
         ++chunksRead;
