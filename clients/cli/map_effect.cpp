@@ -1,10 +1,10 @@
 #include "map_effect.h"
 
 #include <algorithm>
-#include <cmath>
 #include <string>
 
 #include "semmap/mapstore/keys.h"
+#include "semmap/mapstore/label_rows.h"
 
 namespace semmap::cli {
 
@@ -36,19 +36,9 @@ Status MapEffect::Add(const Scan& scan, const classifier::Matrix& probabilities,
   c.T_world_sensor = scan.T_world_sensor;
   c.origin_world = scan.origin_world;
   c.source = scan.source;
-  c.num_classes = static_cast<int>(nc);
-  c.label_probs.assign(probabilities.data(), probabilities.data() + n * nc);
-  // As the server does with a model's output: a row the classifier could not place at all
-  // (every probability 0) becomes uniform, so it changes nothing.
-  for (size_t i = 0; i < n; ++i) {
-    float* row = c.label_probs.data() + i * nc;
-    float sum = 0.0f;
-    for (size_t k = 0; k < nc; ++k) {
-      if (!std::isfinite(row[k]) || row[k] < 0.0f) row[k] = 0.0f;
-      sum += row[k];
-    }
-    if (!(sum > 0.0f)) std::fill(row, row + nc, 1.0f / static_cast<float>(nc));
-  }
+  // As the server fuses a model's output (SetLabelRows: a row the classifier could not place
+  // becomes uniform).
+  SetLabelRows(probabilities.data(), static_cast<int>(nc), &c);
   SEMMAP_RETURN_IF_ERROR(classified_->Integrate(c, endpoints).status());
   Scan t;
   t.points = scan.points;

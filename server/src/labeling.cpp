@@ -1,7 +1,6 @@
 #include "labeling.h"
 
-#include <algorithm>
-#include <cmath>
+#include "semmap/mapstore/label_rows.h"
 
 namespace semmap::server {
 
@@ -20,19 +19,7 @@ StatusOr<Scan> LabelScan(const classifier::Classifier& model, const Scan& scan) 
                             std::to_string(n) + " points and " + std::to_string(nc) + " classes");
   }
   Scan out = scan;
-  out.num_classes = static_cast<int>(nc);
-  out.label_probs.assign(c.probabilities.data(), c.probabilities.data() + n * nc);
-  // A point the classifier could not place at all (every probability 0) carries no label, as a
-  // client's all-zero distribution would be refused: it becomes uniform, so it changes nothing.
-  for (size_t i = 0; i < n; ++i) {
-    float* row = out.label_probs.data() + i * nc;
-    float sum = 0.0f;
-    for (size_t k = 0; k < nc; ++k) {
-      if (!std::isfinite(row[k]) || row[k] < 0.0f) row[k] = 0.0f;
-      sum += row[k];
-    }
-    if (!(sum > 0.0f)) std::fill(row, row + nc, 1.0f / static_cast<float>(nc));
-  }
+  SetLabelRows(c.probabilities.data(), static_cast<int>(nc), &out);
   return out;
 }
 
