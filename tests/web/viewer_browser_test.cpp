@@ -83,13 +83,15 @@ TEST(ViewerBrowserTest, DemoMapShowsClassColoursTogglesClassesAndAClickShowsTheL
         test_client::SendScan(semmapd.stub(), "street", "sweep-" + std::to_string(i), scans[i], &r);
     ASSERT_TRUE(s.ok()) << s.error_message();
   }
-  // Integrated: GetMap reports the last scan.
-  for (int tries = 0; tries < 600; ++tries) {
+  // Integrated: GetMap reports the last scan (bounded: 60 s).
+  uint64_t integrated = 0;
+  for (int tries = 0; tries < 1200 && integrated < scans.size(); ++tries) {
     v1::MapInfo info;
     ASSERT_TRUE(test_client::GetMap(semmapd.stub(), "street", &info).ok());
-    if (info.scans_integrated() == scans.size()) break;
-    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    integrated = info.scans_integrated();
+    if (integrated < scans.size()) std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
+  ASSERT_EQ(integrated, scans.size()) << test_client::Tail(semmapd.log());
 
   // Known voxels: the tops of the map's columns of road, walkway and grass (nothing above them,
   // so a camera above sees them), every 40th, with their class.
@@ -142,9 +144,10 @@ TEST(ViewerBrowserTest, DemoMapShowsClassColoursTogglesClassesAndAClickShowsTheL
       {"candidates", candidates},
       {"screenshot", dir.File("viewer.png")},
       {"readyFile", dir.File("ready.json")}};
-  // Bounded: the browser half gets 60 s, then it and its chromium are killed.
+  // Bounded: the browser half gets 240 s (about 15 s on a warm machine; its own waits are bounded
+  // shorter), then it and its chromium are killed.
   const std::string command =
-      "timeout -k 5 60 node " +
+      "timeout -k 5 240 node " +
       ShellQuoted(std::string(SEMMAP_SOURCE_DIR) + "/tests/web/viewer_test.mjs") + " " +
       ShellQuoted(args.dump()) + " 2>" + ShellQuoted(dir.File("node.log"));
   auto browser = std::async(std::launch::async, [&] {

@@ -13,6 +13,7 @@ const require = createRequire(resolve(args.modules) + '/');
 const puppeteer = require('puppeteer-core');
 
 const out = { consoleErrors: [], steps: [] };
+let closing = false;
 const step = (s) => out.steps.push(s);
 
 // Pixels of a PNG screenshot within `tol` of each colour, counted in the page itself (a canvas
@@ -44,10 +45,13 @@ async function countColours(page, png, classes, tol) {
   }, png, classes, tol);
 }
 
+// The bounds below are generous on purpose: on a cold machine (a first chromium start from disk,
+// the other tests of the run beside it on two cores) a launch or the first page load can take
+// tens of seconds; they only bound a hang, and the C++ half bounds the whole run.
 async function waitIdle(page) {
   await page.waitForFunction(
       () => window.semmapViewer && window.semmapViewer.map && window.semmapViewer.idle(),
-      { timeout: 20000, polling: 50 });
+      { timeout: 60000, polling: 50 });
   // Two frames, so that what was built is on the canvas.
   await page.evaluate(() => new Promise((ok) => requestAnimationFrame(() =>
       requestAnimationFrame(ok))));
@@ -61,15 +65,22 @@ async function viewShot(page) {
 const browser = await puppeteer.launch({
   executablePath: args.chromium,
   headless: true,
+  timeout: 90000,
+  // --disable-dev-shm-usage: a container's /dev/shm is often 64 MiB, too small for the GPU
+  // process's shared buffers; chromium then uses files under /tmp instead.
   args: ['--headless=new', '--no-sandbox', '--use-gl=swiftshader', '--enable-unsafe-swiftshader',
-         '--window-size=1100,720'],
+         '--disable-dev-shm-usage', '--window-size=1100,720'],
+  protocolTimeout: 120000,
 });
 try {
   const page = await browser.newPage();
   await page.setViewport({ width: 1100, height: 720 });
-  page.on('console', (m) => { if (m.type() === 'error') out.consoleErrors.push(m.text()); });
-  page.on('pageerror', (e) => out.consoleErrors.push('page error: ' + e.message));
-  page.on('requestfailed', (r) => out.consoleErrors.push('request failed: ' + r.url()));
+  // Errors until the test is done: closing the browser aborts the page's long poll of the change
+  // feed, and that request's failure (reported or not, depending on timing) is no error of it.
+  const error = (text) => { if (!closing) out.consoleErrors.push(text); };
+  page.on('console', (m) => { if (m.type() === 'error') error(m.text()); });
+  page.on('pageerror', (e) => error('page error: ' + e.message));
+  page.on('requestfailed', (r) => error('request failed: ' + r.url()));
   // Every voxel page asked for, in order, and how the bundle came (its compression and caching).
   const voxelRequests = [];
   page.on('request', (r) => { if (r.url().includes('/voxels?')) voxelRequests.push(r.url()); });
@@ -81,7 +92,7 @@ try {
   });
 
   const t0 = Date.now();
-  await page.goto(args.url, { waitUntil: 'load', timeout: 15000 });
+  await page.goto(args.url, { waitUntil: 'load', timeout: 60000 });
   await waitIdle(page);
   out.loadedMs = Date.now() - t0;
   out.firstPictureMs = await page.evaluate(() => window.semmapViewer.firstPictureMs);
@@ -127,7 +138,7 @@ try {
     }
     await page.mouse.click(p.x, p.y);
     await page.waitForFunction(() => document.getElementById('voxel').dataset.label !== undefined,
-                               { timeout: 10000, polling: 50 });
+                               { timeout: 30000, polling: 50 });
     out.clicked = c;
     out.clickedLabel = await page.$eval('#voxel', (el) => el.dataset.label);
     out.clickedPanel = await page.$eval('#voxel', (el) => el.textContent);
@@ -160,7 +171,7 @@ try {
   await page.waitForFunction((seq) => window.semmapViewer.seq > seq &&
                                  window.semmapViewer.refreshes.length > 0 &&
                                  window.semmapViewer.idle(),
-                             { timeout: 20000, polling: 50 }, seqBefore);
+                             { timeout: 60000, polling: 50 }, seqBefore);
   out.seqAfter = await page.evaluate(() => window.semmapViewer.seq);
   out.refreshes = await page.evaluate(() => window.semmapViewer.refreshes);
   out.voxelRequestsBefore = requestsBefore;
@@ -172,6 +183,7 @@ try {
   out.consoleErrorsAfterIngest = out.consoleErrors.length;
   step('refreshed');
 } finally {
+  closing = true;
   await browser.close();
 }
 process.stdout.write(JSON.stringify(out) + '\n');
