@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <memory>
 #include <numeric>
+#include <thread>
 
 #include "geometry.h"
 #include "kdtree.h"
@@ -76,10 +77,15 @@ struct HorBasis {
 /// Sums |<s - p, n_b>| over the HOR support points `ball` (unsorted, from the tree) into `sum`
 /// and returns how many points entered. With more than `max_neighbors` (> 0) points an even
 /// stride through the ball sorted by point index is taken, so that the subsample does not depend
-/// on the tree layout; below the cap every point enters and no sort is needed.
+/// on the tree layout; below the cap every point enters and no sort is needed. The sorted order
+/// comes from `bits`, a bitmap over the support's indices that is all zero on entry and is left
+/// all zero: a ball's indices span a small part of the support (the support is in voxel-key
+/// order), so walking that part of the bitmap costs less than sorting the ball (profiled on a
+/// KITTI frame's voxel nodes, the sort was a quarter of the HOR samples). The same points enter in
+/// the same order as with a sort, so the sums are the same floats.
 size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::Vector3f& p,
                      int max_neighbors, const HorBasis& basis,
-                     std::vector<std::pair<uint32_t, float>>* ball, std::vector<uint32_t>* ids,
+                     std::vector<std::pair<uint32_t, float>>* ball, std::vector<uint64_t>* bits,
                      Eigen::ArrayXd* sum) {
   sum->setZero();
   const size_t n = ball->size();
@@ -92,12 +98,27 @@ size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::V
     for (const auto& e : *ball) add(e.first);
     return n;
   }
-  ids->resize(n);
-  for (size_t j = 0; j < n; ++j) (*ids)[j] = (*ball)[j].first;
-  std::sort(ids->begin(), ids->end());
+  bits->resize((support.size() + 63) / 64, 0);
+  uint32_t lo = UINT32_MAX, hi = 0;
+  for (const auto& e : *ball) {
+    (*bits)[e.first >> 6] |= uint64_t{1} << (e.first & 63);
+    lo = std::min(lo, e.first);
+    hi = std::max(hi, e.first);
+  }
   const size_t step = (n + cap - 1) / cap;
-  size_t used = 0;
-  for (size_t j = 0; j < n; j += step, ++used) add((*ids)[j]);
+  size_t used = 0, rank = 0;
+  for (size_t w = lo >> 6; w <= (hi >> 6); ++w) {
+    uint64_t word = (*bits)[w];
+    (*bits)[w] = 0;
+    while (word) {
+      const int b = __builtin_ctzll(word);
+      word &= word - 1;
+      if (rank++ % step == 0) {
+        add(static_cast<uint32_t>(w * 64 + static_cast<size_t>(b)));
+        ++used;
+      }
+    }
+  }
   return used;
 }
 
@@ -428,31 +449,44 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
   Matrix out = Matrix::Zero(static_cast<Eigen::Index>(queries.size()), layout.total);
   if (queries.empty() || layout.total == 0) return out;
 
-  // The trees are built only for the kd-tree neighbourhood (range images need none).
-  std::unique_ptr<internal::KdTree> tree_ptr;
-  if (!range) tree_ptr = std::make_unique<internal::KdTree>(cloud.points);
-  const internal::KdTree* tree = tree_ptr.get();
-  // kNN support: voxel centroids (or the points themselves) in their own tree.
-  std::vector<Eigen::Vector3f> knn_support;
-  std::unique_ptr<internal::KdTree> knn_tree;
-  if (!range && config.knn_support_voxel_m > 0.0f) {
-    knn_support = internal::VoxelCentroids(cloud.points, config.knn_support_voxel_m);
-    knn_tree = std::make_unique<internal::KdTree>(knn_support);
-  }
-  const std::vector<Eigen::Vector3f>& knn_points = knn_tree ? knn_support : cloud.points;
-  const internal::KdTree* knn_search = knn_tree ? knn_tree.get() : tree;
   const int kmax = config.knn_scales.empty() ? 0 : config.knn_scales.back();
   const bool need_knn = config.eigen || config.normals || config.height ||
                         config.principal_verticality || config.extent || config.color ||
                         config.fpfh;
-  const HorBasis hor_basis(HorNormals(config.hor_bins));
-  // HOR support: voxel centroids (or the points themselves) in their own tree.
-  std::vector<Eigen::Vector3f> hor_support;
-  std::unique_ptr<internal::KdTree> hor_tree;
-  if (!range && config.hor && config.hor_support_voxel_m > 0.0f) {
+  // kNN and HOR supports: voxel centroids (or the points themselves) in trees of their own.
+  // The two are independent, so with two threads they are built side by side (each is a sort
+  // of the cloud's points and a tree build, both single-threaded).
+  const bool knn_on_support = !range && need_knn && config.knn_support_voxel_m > 0.0f;
+  const bool hor_on_support = !range && config.hor && config.hor_support_voxel_m > 0.0f;
+  std::vector<Eigen::Vector3f> knn_support, hor_support;
+  std::unique_ptr<internal::KdTree> knn_tree, hor_tree;
+  auto build_knn = [&] {
+    knn_support = internal::VoxelCentroids(cloud.points, config.knn_support_voxel_m);
+    knn_tree = std::make_unique<internal::KdTree>(knn_support);
+  };
+  auto build_hor = [&] {
     hor_support = internal::VoxelCentroids(cloud.points, config.hor_support_voxel_m);
     hor_tree = std::make_unique<internal::KdTree>(hor_support);
+  };
+  if (knn_on_support && hor_on_support && config.threads >= 2) {
+    std::thread knn_thread(build_knn);
+    build_hor();
+    knn_thread.join();
+  } else {
+    if (knn_on_support) build_knn();
+    if (hor_on_support) build_hor();
   }
+  // The tree over the raw points, only when a search runs over them (range images need none):
+  // a neighbourhood without a support, or colours (always over the raw points). At voxel nodes
+  // with both supports it was built and never searched.
+  const bool raw_search = !range && ((need_knn && !knn_tree) || (config.hor && !hor_tree) ||
+                                     (layout.color >= 0 && knn_tree));
+  std::unique_ptr<internal::KdTree> tree_ptr;
+  if (raw_search) tree_ptr = std::make_unique<internal::KdTree>(cloud.points);
+  const internal::KdTree* tree = tree_ptr.get();
+  const std::vector<Eigen::Vector3f>& knn_points = knn_tree ? knn_support : cloud.points;
+  const internal::KdTree* knn_search = knn_tree ? knn_tree.get() : tree;
+  const HorBasis hor_basis(HorNormals(config.hor_bins));
   const std::vector<Eigen::Vector3f>& hor_points = hor_tree ? hor_support : cloud.points;
   const internal::KdTree* hor_search = hor_tree ? hor_tree.get() : tree;
   // Normals of the smallest scale at the queries, for FPFH (also written as columns).
@@ -466,7 +500,7 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
         std::vector<float> d2(std::max(kmax, 1));
         std::vector<std::pair<uint32_t, float>> ball;
         Eigen::ArrayXd hor_sum(3 * bins);
-        std::vector<uint32_t> ball_ids;
+        std::vector<uint64_t> ball_bits;
         std::vector<std::pair<float, uint32_t>> window;
         RangeWindow range_window;
         range_window.half_rows = config.range_half_rows;
@@ -573,7 +607,7 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
               hor_search->Radius(p, r, &ball, /*sorted=*/false);
             }
             const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis,
-                                              &ball, &ball_ids, &hor_sum);
+                                              &ball, &ball_bits, &hor_sum);
             float* h = row + layout.hor;
             if (used > 0) {
               for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));

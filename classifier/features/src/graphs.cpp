@@ -5,7 +5,9 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <memory>
 #include <numeric>
+#include <thread>
 #include <unordered_map>
 
 #include "geometry.h"
@@ -206,6 +208,21 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
   SEMMAP_RETURN_IF_ERROR(CheckK(config.normal_k, "VoxelGraphConfig.normal_k"));
   SEMMAP_RETURN_IF_ERROR(CheckThreads(config.threads, "VoxelGraphConfig.threads"));
 
+  // The tree over the points (for the nodes' normals) does not depend on the voxels: with two
+  // threads it is built while the voxels are sorted and merged (both are single-threaded).
+  std::unique_ptr<internal::KdTree> tree;
+  std::thread tree_thread;
+  if (config.threads >= 2) {
+    tree_thread = std::thread([&] { tree = std::make_unique<internal::KdTree>(cloud.points); });
+  }
+  // Joins the tree's thread on every return below, the early error included.
+  struct Joiner {
+    std::thread* t;
+    ~Joiner() {
+      if (t->joinable()) t->join();
+    }
+  } joiner{&tree_thread};
+
   // 1. Voxel keys relative to the cloud's minimum corner, 21 bits per axis.
   Eigen::Vector3f lo = cloud.points.front();
   for (const auto& p : cloud.points) lo = lo.cwiseMin(p);
@@ -301,8 +318,13 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
   g.nodes.num_nodes = nodes;
   g.nodes.node_of_point.resize(n);
   for (size_t i = 0; i < n; ++i) g.nodes.node_of_point[i] = node_of_voxel[voxel_of_point[i]];
-  const internal::KdTree tree(cloud.points);
-  g.geometry = internal::MakeGeometry(cloud, g.nodes, tree, config.normal_k, config.threads, false);
+  if (tree_thread.joinable()) {
+    tree_thread.join();
+  } else {
+    tree = std::make_unique<internal::KdTree>(cloud.points);
+  }
+  g.geometry =
+      internal::MakeGeometry(cloud, g.nodes, *tree, config.normal_k, config.threads, false);
   // Extent: the ball around the node's centre of mass that encloses its voxel(s).
   const double half_diag = 0.5 * std::sqrt(3.0) * config.voxel_size_m;
   for (int v = 0; v < nv; ++v) {
