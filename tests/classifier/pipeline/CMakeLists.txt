@@ -17,3 +17,11 @@ semmap_add_test(classifier_range_pipeline_test
   SOURCES range_pipeline_test.cpp
   LIBS semmap_classifier nlohmann_json::nlohmann_json
   LABELS slow)
+
+# Voxel nodes against the per-point pipeline, trained and scored on quarter-density real KITTI
+# frames (skips without the shared data): about 3 s of CPU in Release (per-point features and a
+# forest over 31 k points), far slower under the sanitizers.
+semmap_add_test(classifier_node_pipeline_test
+  SOURCES node_pipeline_test.cpp
+  LIBS semmap_classifier
+  LABELS slow)

@@ -1,0 +1,157 @@
+// Lang et al.'s voxel nodes against the per-point pipeline on real data: both trained on the
+// same small real frame and scored on another, so that the fast path (features, forest and CRF at
+// the voxel centroids, each point given its node's distribution) cannot drift away from the
+// per-point one unnoticed, and so that its per-point outputs stay complete. Skips without the
+// shared data.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "semmap/classifier/metrics.h"
+#include "semmap/classifier/pipeline.h"
+#include "semmap/mapstore/label_schema.h"
+#include "semmap/mapstore/readers.h"
+#include "test_data.h"
+
+namespace semmap::classifier {
+namespace {
+
+constexpr const char* kTrainFrame = "semantickitti-seq00-near-gt/000020.bin";
+constexpr const char* kTestFrame = "semantickitti-seq00-near-gt/000030.bin";
+// Every kStride-th point of a frame (about 16 k of its 125 k): small enough for a test, dense
+// enough that the 0.1 m kNN support and the 0.5 m voxels still see surfaces.
+constexpr size_t kStride = 8;
+
+Scan EveryNth(const Scan& in, size_t stride, size_t first) {
+  Scan out;
+  out.T_world_sensor = in.T_world_sensor;
+  out.origin_world = in.origin_world;
+  out.source = in.source;
+  for (size_t i = first; i < in.size(); i += stride) {
+    out.points.push_back(in.points[i]);
+    if (!in.raw_labels.empty()) out.raw_labels.push_back(in.raw_labels[i]);
+    if (!in.intensity.empty()) out.intensity.push_back(in.intensity[i]);
+  }
+  return out;
+}
+
+struct Scored {
+  Metrics metrics;
+  PointClassification result;
+};
+
+// Trains `config` on `train`, classifies `test` and scores it against its labels.
+Scored TrainAndScore(const ClassifierConfig& config, const LabelSchema& schema, const Scan& train,
+                     const Scan& test) {
+  auto clf = Classifier::Create(config, schema);
+  EXPECT_TRUE(clf.ok()) << clf.status().ToString();
+  if (!clf.ok()) return {};
+  const Status st = clf->Train({train});
+  EXPECT_TRUE(st.ok()) << st.ToString();
+  auto out = clf->Classify(test);
+  EXPECT_TRUE(out.ok()) << out.status().ToString();
+  if (!out.ok()) return {};
+  auto truth = PointLabels(test, schema);
+  EXPECT_TRUE(truth.ok());
+  ConfusionMatrix cm(static_cast<int>(schema.size()));
+  EXPECT_TRUE(cm.AddAll(*truth, out->labels).ok());
+  return {ComputeMetrics(cm), std::move(out).value()};
+}
+
+// Every point has a label in [0, C), a distribution over the C classes that sums to 1 and the
+// confidence of its label.
+void ExpectCompleteOutputs(const PointClassification& out, size_t points, int classes) {
+  ASSERT_EQ(out.labels.size(), points);
+  ASSERT_EQ(out.confidence.size(), points);
+  ASSERT_EQ(static_cast<size_t>(out.probabilities.rows()), points);
+  ASSERT_EQ(out.probabilities.cols(), classes);
+  size_t bad = 0;
+  for (size_t i = 0; i < points; ++i) {
+    const auto row = out.probabilities.row(static_cast<Eigen::Index>(i));
+    const int label = out.labels[i];
+    const bool ok = label >= 0 && label < classes && row.minCoeff() >= 0.0f &&
+                    std::abs(row.sum() - 1.0f) <= 1e-4f &&
+                    std::abs(out.confidence[i] - row(label)) <= 1e-6f && row(label) >= row.maxCoeff();
+    if (!ok) ++bad;
+  }
+  EXPECT_EQ(bad, 0u) << "points without a label, a normalised distribution or its confidence";
+}
+
+// The two frames, read once for the suite (reading a frame costs more than classifying it).
+class NodePipeline : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    if (testing_util::DataPath(kTrainFrame).empty() || testing_util::DataPath(kTestFrame).empty())
+      return;
+    auto train = ReadScan(testing_util::DataPath(kTrainFrame));
+    auto test = ReadScan(testing_util::DataPath(kTestFrame));
+    if (!train.ok() || !test.ok()) return;
+    train_ = new Scan(EveryNth(*train, kStride, 0));
+    test_ = new Scan(EveryNth(*test, kStride, 1));  // other points than the training frame's
+  }
+  static void TearDownTestSuite() {
+    delete train_;
+    delete test_;
+    train_ = test_ = nullptr;
+  }
+  void SetUp() override {
+    SEMMAP_REQUIRE_DATA(kTrainFrame);
+    SEMMAP_REQUIRE_DATA(kTestFrame);
+    ASSERT_TRUE(train_ != nullptr && test_ != nullptr) << "the KITTI frames did not read";
+    auto schema = LabelSchema::Builtin("semantickitti-train");
+    ASSERT_TRUE(schema.ok());
+    schema_ = *schema;
+  }
+  // The backend's defaults with 20 trees instead of 50 (the same for both node kinds; the
+  // comparison is of the nodes, and training a forest is most of this test's time).
+  static ClassifierConfig Small(ClassifierConfig c) {
+    EXPECT_TRUE(c.options.Set("forest_trees", "20").ok());
+    return c;
+  }
+  static ClassifierConfig OnVoxels(ClassifierConfig c) {
+    c.graph.kind = GraphKind::kVoxel;
+    c.graph.voxel.voxel_size_m = 0.5f;
+    return c;
+  }
+  static Scan* train_;
+  static Scan* test_;
+  LabelSchema schema_;
+};
+Scan* NodePipeline::train_ = nullptr;
+Scan* NodePipeline::test_ = nullptr;
+
+TEST_F(NodePipeline, VoxelNodesScoreWithinMarginOfPerPointOnARealFrame) {
+  auto per_point = DefaultClassifierConfig("unary.rf");
+  ASSERT_TRUE(per_point.ok());
+  const Scored p = TrainAndScore(Small(*per_point), schema_, *train_, *test_);
+  const Scored v = TrainAndScore(OnVoxels(Small(*per_point)), schema_, *train_, *test_);
+  ExpectCompleteOutputs(v.result, test_->size(), static_cast<int>(schema_.size()));
+  // Both are real models (far above the 0.32 of always answering the frame's largest class)...
+  EXPECT_GT(p.metrics.overall_accuracy, 0.6);
+  EXPECT_GT(v.metrics.overall_accuracy, 0.6);
+  // ...and the voxel nodes stay within kMargin overall accuracy of the per-point pipeline.
+  // Measured: 0.744 against 0.782 per point here (0.748 / 0.791 with 50 trees, 0.741 / 0.803
+  // on every 4th point); on the whole frames of docs/results.md ("Voxel nodes against the
+  // per-point pipeline") the voxel nodes are below too, which is why they are not the default.
+  constexpr double kMargin = 0.07;
+  EXPECT_NEAR(v.metrics.overall_accuracy, p.metrics.overall_accuracy, kMargin)
+      << "per point " << p.metrics.overall_accuracy << ", voxel nodes "
+      << v.metrics.overall_accuracy;
+  std::printf("overall accuracy: per point %.3f, voxel nodes %.3f\n", p.metrics.overall_accuracy,
+              v.metrics.overall_accuracy);
+}
+
+TEST_F(NodePipeline, DenseCrfOnVoxelNodesGivesEveryPointALabelAndADistribution) {
+  auto config = DefaultClassifierConfig("crf.dense");
+  ASSERT_TRUE(config.ok());
+  const Scored v = TrainAndScore(OnVoxels(Small(*config)), schema_, *train_, *test_);
+  ExpectCompleteOutputs(v.result, test_->size(), static_cast<int>(schema_.size()));
+  EXPECT_GT(v.metrics.overall_accuracy, 0.6);
+}
+
+}  // namespace
+}  // namespace semmap::classifier
