@@ -75,7 +75,8 @@ void ExpectCompleteOutputs(const PointClassification& out, size_t points, int cl
     const int label = out.labels[i];
     const bool ok = label >= 0 && label < classes && row.minCoeff() >= 0.0f &&
                     std::abs(row.sum() - 1.0f) <= 1e-4f &&
-                    std::abs(out.confidence[i] - row(label)) <= 1e-6f && row(label) >= row.maxCoeff();
+                    std::abs(out.confidence[i] - row(label)) <= 1e-6f &&
+                    row(label) >= row.maxCoeff();
     if (!ok) ++bad;
   }
   EXPECT_EQ(bad, 0u) << "points without a label, a normalised distribution or its confidence";
