@@ -28,7 +28,7 @@ endif()
 
 # The map server on loopback against in-process integration and queries (bench/run_server_bench).
 add_executable(server_bench server_bench.cpp bench_data.cpp server_calls.cpp)
-target_link_libraries(server_bench PRIVATE semmap_server semmap_proto semmap_mapstore gRPC::grpc++
+target_link_libraries(server_bench PRIVATE semmap_server semmap_classifier semmap_proto semmap_mapstore gRPC::grpc++
                                            spdlog::spdlog)
 target_compile_definitions(server_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(server_bench PRIVATE ${SEMMAP_WARNINGS})

@@ -23,6 +23,13 @@
 //             of each dirty tile). One row per 100 scans: integration seconds, checkpoints and
 //             their bytes, tiles, the map's bytes and the process's RSS (run one tile depth per
 //             process, so that the RSS is that map's).
+//   classify  a --classify_backend model (DefaultClassifierConfig, as `semmap train` builds it)
+//             trained in-process on the sequence's first frame and uploaded; then
+//             --classify_scans of the frames without labels streamed into a map naming it, one
+//             call after the other, until WaitIdle: with the classify stage of
+//             --classify_workers=0 (the integration worker labels each scan before fusing it), 1
+//             and 2; against Classifier::Classify then SemanticMap::Integrate of the same scans
+//             in-process, one after the other. Sustained scans per second of each.
 //   restart   a data directory with a map of >= 50 scans (built by a child process of this
 //             binary), then Server::Start on a fresh copy of it until a query is answered:
 //             "checkpointed" (clean shutdown, everything in tiles) and "replay" (the child is
@@ -38,7 +45,9 @@
 // must then be PostgreSQL: scan i goes to replica i mod N, the time runs until every replica's
 // map holds every scan, then --replica_queries single-point QueryPoints calls on each replica;
 // default 1), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
-// --drive_scans=400, --checkpoint_every=16.
+// --drive_scans=400, --checkpoint_every=16, --classify_backend=crf.dense, --classify_graph=NAME
+// (the model's graph.kind, e.g. voxel for Lang et al.'s voxel nodes; default the backend's),
+// --classify_scans=12.
 #include <grpcpp/generic/async_generic_service.h>
 #include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
@@ -67,6 +76,7 @@
 #include <vector>
 
 #include "bench_data.h"
+#include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/rocksdb_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/server/retry_after.h"
@@ -117,6 +127,9 @@ struct Flags {
   // The ingest phase on this many replicas of --store (docs/scale-out.md, "Figures").
   int replicas = 1;
   int replica_queries = 300;
+  std::string classify_backend = "crf.dense";
+  std::string classify_graph;  // empty: the backend's default graph
+  int classify_scans = 12;
   // Internal: build a restart data directory in a child process.
   std::string child_build;
   int child_checkpoint_every = 16;
@@ -167,6 +180,12 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.drive_scans = std::stoi(v);
       else if (k == "checkpoint_every")
         f.checkpoint_every = std::stoi(v);
+      else if (k == "classify_backend")
+        f.classify_backend = v;
+      else if (k == "classify_graph")
+        f.classify_graph = v;
+      else if (k == "classify_scans")
+        f.classify_scans = std::stoi(v);
       else if (k == "replicas")
         f.replicas = std::stoi(v);
       else if (k == "replica_queries")
@@ -302,6 +321,39 @@ class Client {
     v1::DeleteMapResponse resp;
     grpc::ClientContext ctx;
     return Check(stub_->DeleteMap(&ctx, req, &resp), "DeleteMap");
+  }
+
+  // A map labelled by `model` (CreateMap with config.model).
+  Status CreateMapWithModel(const std::string& name, const Data& d, double res,
+                            const std::string& model) {
+    v1::CreateMapRequest req;
+    req.set_name(name);
+    req.mutable_config()->set_resolution_m(res);
+    req.mutable_config()->set_label_schema(d.schema);
+    req.mutable_config()->set_max_range_m(kMaxRangeM);
+    req.mutable_config()->set_model(model);
+    if (tile_depth_flag > 0) req.mutable_config()->set_tile_depth(tile_depth_flag);
+    v1::MapInfo info;
+    grpc::ClientContext ctx;
+    return Check(stub_->CreateMap(&ctx, req, &info), "CreateMap");
+  }
+
+  // UploadModel in 1 MiB chunks.
+  Status UploadModel(const std::string& name, const std::string& bytes) {
+    grpc::ClientContext ctx;
+    v1::ModelInfo info;
+    auto w = stub_->UploadModel(&ctx, &info);
+    v1::UploadModelChunk head;
+    head.mutable_header()->set_name(name);
+    head.mutable_header()->set_size_bytes(bytes.size());
+    bool open = w->Write(head);
+    for (size_t off = 0; open && off < bytes.size(); off += 1 << 20) {
+      v1::UploadModelChunk c;
+      c.set_data(bytes.substr(off, 1 << 20));
+      open = w->Write(c);
+    }
+    if (open) w->WritesDone();
+    return Check(w->Finish(), "UploadModel");
   }
 
   StatusOr<v1::MapInfo> GetMap(const std::string& name) {
@@ -700,6 +752,90 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
   j.Add("process_rss_bytes", Median(rss));
   j.Add("grpc_nodes", static_cast<double>(grpc_nodes));
   j.Add("inprocess_nodes", static_cast<double>(local_nodes));
+  j.Add("load_before", load0).Add("load_after", LoadAvg());
+  out->Row(j.Str());
+}
+
+// A scan as a robot without a classifier sends it: no labels of any kind.
+Scan Unlabelled(Scan s) {
+  s.labels.clear();
+  s.label_probs.clear();
+  s.raw_labels.clear();
+  s.num_classes = 0;
+  return s;
+}
+
+void ClassifyPhase(const Flags& f, const Data& d, Output* out) {
+  const MapOptions mo = BenchValue(InProcessOptions(d, f.resolution), "map options");
+  auto config = BenchValue(classifier::DefaultClassifierConfig(f.classify_backend), "config");
+  if (!f.classify_graph.empty()) {
+    config.graph.kind = BenchValue(classifier::GraphKindFromName(f.classify_graph), "graph");
+  }
+  auto model = BenchValue(classifier::Classifier::Create(config, mo.schema), "Classifier::Create");
+  const auto train0 = Clock::now();
+  BENCH_CHECK(model.Train({ScanAt(d, 0)}));
+  const double train_s = Seconds(train0, Clock::now());
+  const std::string bytes = BenchValue(model.SaveToBytes(), "SaveToBytes");
+  std::vector<Scan> scans;
+  for (int i = 0; i < f.classify_scans; ++i) scans.push_back(Unlabelled(ScanAt(d, i)));
+  const std::vector<int> stages = {0, 1, 2};
+  std::map<int, std::vector<double>> server_s;
+  std::vector<double> local_s, classify_s;
+  const std::string load0 = LoadAvg();
+  for (int rep = 0; rep < f.reps; ++rep) {
+    for (int workers : stages) {
+      TempDir dir(f.work_dir, "classify");
+      ServerOptions o = BaseServerOptions(dir.str());
+      o.classify_workers = workers;
+      auto srv = BenchValue(server::Server::Start(o), "Start");
+      Client c(srv->port());
+      BENCH_CHECK(c.UploadModel("bench-model", bytes));
+      BENCH_CHECK(c.CreateMapWithModel(kMapName, d, f.resolution, "bench-model"));
+      const auto t0 = Clock::now();
+      for (size_t i = 0; i < scans.size(); ++i) {
+        BENCH_CHECK(c.Ingest(kMapName, "scan-" + std::to_string(i), scans[i], nullptr));
+      }
+      srv->WaitIdle();
+      server_s[workers].push_back(Seconds(t0, Clock::now()));
+      auto info = BenchValue(c.GetMap(kMapName), "GetMap");
+      if (info.scans_integrated() != scans.size() || info.scans_failed() != 0) {
+        std::cerr << "server_bench: " << info.scans_integrated() << " scans integrated, "
+                  << info.scans_failed() << " failed, of " << scans.size() << "\n";
+        std::exit(1);
+      }
+      srv->Shutdown();
+    }
+    {
+      auto map = BenchValue(SemanticMap::Create(mo), "SemanticMap::Create");
+      double cls = 0;
+      const auto t0 = Clock::now();
+      for (const Scan& s : scans) {
+        const auto c0 = Clock::now();
+        auto labels = BenchValue(model.Classify(s), "Classify");
+        cls += Seconds(c0, Clock::now());
+        Scan fused = s;
+        fused.num_classes = static_cast<int>(mo.schema.size());
+        fused.label_probs.assign(labels.probabilities.data(),
+                                 labels.probabilities.data() + labels.probabilities.size());
+        BenchValue(map->Integrate(fused), "Integrate");
+      }
+      local_s.push_back(Seconds(t0, Clock::now()));
+      classify_s.push_back(cls);
+    }
+  }
+  Json j;
+  j.Add("phase", "classify").Add("sequence", d.name).Add("resolution", f.resolution);
+  j.Add("backend", f.classify_backend).Add("scans", f.classify_scans).Add("reps", f.reps);
+  j.Add("graph", classifier::GraphKindName(config.graph.kind));
+  j.Add("train_s", train_s);
+  j.Add("inprocess_s", Median(local_s)).Add("inprocess_classify_s", Median(classify_s));
+  j.Add("inprocess_scans_per_s", f.classify_scans / Median(local_s));
+  for (int workers : stages) {
+    const std::string k = "stage" + std::to_string(workers);
+    j.Add(k + "_s", Median(server_s[workers]));
+    j.Add(k + "_scans_per_s", f.classify_scans / Median(server_s[workers]));
+  }
+  j.Add("stage1_vs_stage0", Median(server_s[0]) / Median(server_s[1]));
   j.Add("load_before", load0).Add("load_after", LoadAvg());
   out->Row(j.Str());
 }
@@ -1158,6 +1294,7 @@ int main(int argc, char** argv) {
   const Data d = BenchValue(LoadData(f.sequence, std::max(f.scans, 3)), "data");
   if (f.Has("ingest")) IngestPhase(f, d, &out);
   if (f.Has("query")) QueryPhase(f, d, &out);
+  if (f.Has("classify")) ClassifyPhase(f, d, &out);
   if (f.Has("latency")) LatencyPhase(f, d, &out);
   if (f.Has("restart")) RestartPhase(f, d, &out);
   if (f.Has("drive")) DrivePhase(f, &out);

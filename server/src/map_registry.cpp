@@ -116,6 +116,9 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
   for (int i = 0; i < std::max(1, o.workers); ++i) {
     r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
   }
+  for (int i = 0; i < o.classify_workers; ++i) {
+    r->classifiers_.emplace_back([raw = r.get()] { raw->ClassifyLoop(); });
+  }
   return r;
 }
 
@@ -230,8 +233,17 @@ Status MapRegistry::DeleteMap(const std::string& name) {
     queued_ -= static_cast<int>(entry->queue.size());
     for (const MapEntry::Pending& p : entry->queue) queued_bytes_ -= p.bytes;
     entry->queue.clear();
+    // Labelled ahead and never to be fused; a slot still being labelled is released by its
+    // classify worker when it sees the map deleted.
+    for (auto it = entry->labelled_ahead.begin(); it != entry->labelled_ahead.end();) {
+      const uint64_t seq = it->first;
+      const bool done = it->second->done;
+      ++it;
+      if (done) ReleaseLabelled(*entry, seq);
+    }
     idle_cv_.notify_all();
   }
+  classify_cv_.notify_all();
   entry->changed.notify_all();
   SEMMAP_RETURN_IF_ERROR(store_->DeleteMap(name));
   if (options_.after_store_delete_for_testing) options_.after_store_delete_for_testing(name);
@@ -421,6 +433,7 @@ StatusOr<AppendResult> MapRegistry::Ingest(const std::shared_ptr<MapEntry>& entr
     if (!entry->busy && entry->queue.size() == 1) ready_.push_back(entry);
   }
   work_cv_.notify_one();
+  if (!entry->model.empty()) classify_cv_.notify_one();
   return r;
 }
 
@@ -521,6 +534,98 @@ StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& e
   return scan;
 }
 
+void MapRegistry::ClassifyLoop() {
+  while (true) {
+    std::shared_ptr<MapEntry> entry;
+    MapEntry::Pending item;
+    std::shared_ptr<MapEntry::LabelledAhead> slot;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      classify_cv_.wait(lock, [&] { return stopping_ || TakeClassifyWork(&entry, &item, &slot); });
+      if (stopping_) return;  // nothing taken: the predicate looked at stopping_ first
+    }
+    // Outside every lock, beside the integration of the map's earlier scans. The exception
+    // barrier of IntegrateOne, here: the scan then fails with the reason when its turn comes.
+    MapEntry::LabelledAhead result;
+    try {
+      auto scan = PrepareScan(*entry, item, &result.by_model);
+      if (scan.ok()) {
+        result.scan = *std::move(scan);
+      } else {
+        result.status = scan.status();
+      }
+    } catch (const std::exception& e) {
+      result.status = Status::Internal(std::string("the classification failed: ") + e.what());
+    } catch (...) {
+      result.status = Status::Internal("the classification failed with an unknown exception");
+    }
+    result.done = true;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      std::lock_guard<std::mutex> s(entry->state_mu);
+      *slot = std::move(result);
+      if (entry->deleted) ReleaseLabelled(*entry, item.seq);
+    }
+    entry->changed.notify_all();
+  }
+}
+
+bool MapRegistry::TakeClassifyWork(std::shared_ptr<MapEntry>* entry, MapEntry::Pending* item,
+                                   std::shared_ptr<MapEntry::LabelledAhead>* slot) {
+  if (labelled_ahead_ >= options_.classify_ahead_scans) return false;
+  // The maps in turn, starting after the one served last, so that one busy map does not keep
+  // the others' scans waiting.
+  auto start = maps_.upper_bound(classify_cursor_);
+  for (size_t n = 0; n < maps_.size(); ++n, ++start) {
+    if (start == maps_.end()) start = maps_.begin();
+    const std::shared_ptr<MapEntry>& e = start->second;
+    if (e->model.empty()) continue;
+    std::lock_guard<std::mutex> s(e->state_mu);
+    if (e->deleted) continue;
+    for (const MapEntry::Pending& p : e->queue) {
+      if (e->labelled_ahead.count(p.seq) != 0) continue;
+      *slot = std::make_shared<MapEntry::LabelledAhead>();
+      e->labelled_ahead.emplace(p.seq, *slot);
+      ++labelled_ahead_;
+      *entry = e;
+      *item = p;
+      classify_cursor_ = start->first;
+      return true;
+    }
+  }
+  return false;
+}
+
+void MapRegistry::ReleaseLabelled(MapEntry& entry, uint64_t seq) {
+  if (entry.labelled_ahead.erase(seq) != 0) --labelled_ahead_;
+}
+
+bool MapRegistry::TakeLabelledAhead(MapEntry& entry, const MapEntry::Pending& item,
+                                    StatusOr<std::shared_ptr<const Scan>>* scan,
+                                    bool* labelled_by_model) {
+  std::shared_ptr<MapEntry::LabelledAhead> slot;
+  {
+    std::unique_lock<std::mutex> s(entry.state_mu);
+    auto it = entry.labelled_ahead.find(item.seq);
+    if (it == entry.labelled_ahead.end()) return false;
+    slot = it->second;
+    entry.changed.wait(s, [&] { return slot->done; });
+  }
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::lock_guard<std::mutex> s(entry.state_mu);
+    ReleaseLabelled(entry, item.seq);
+  }
+  classify_cv_.notify_one();  // room in the stage
+  if (slot->status.ok()) {
+    *scan = slot->scan;
+  } else {
+    *scan = slot->status;
+  }
+  *labelled_by_model = slot->by_model;
+  return true;
+}
+
 namespace {
 
 ScanState FailedState(std::string reason) {
@@ -544,7 +649,10 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool map_touched = false;
   bool labelled_by_model = false;
   try {
-    auto scan = PrepareScan(*entry, item, &labelled_by_model);
+    StatusOr<std::shared_ptr<const Scan>> scan = Status::Internal("not labelled");
+    if (!TakeLabelledAhead(*entry, item, &scan, &labelled_by_model)) {
+      scan = PrepareScan(*entry, item, &labelled_by_model);
+    }
     // Ray casting, most of an integration, reads only the scan and the map's options: it runs
     // under the shared lock, beside queries; only applying its updates takes the map
     // exclusively (docs/server.md, "Concurrency").
@@ -954,9 +1062,12 @@ void MapRegistry::Stop() {
   }
   work_cv_.notify_all();
   idle_cv_.notify_all();
+  classify_cv_.notify_all();
   const bool joined = !workers_.empty();
   for (auto& t : workers_) t.join();
   workers_.clear();
+  for (auto& t : classifiers_) t.join();
+  classifiers_.clear();
   if (replicated_ && joined) {
     // Gives the leases back, so that another replica claims the maps' next scans at once
     // instead of after the lease.

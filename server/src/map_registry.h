@@ -99,6 +99,17 @@ struct MapEntry {
   std::chrono::steady_clock::time_point first_uncheckpointed{};
 
   std::mutex ingest_mu;  // orders AppendScan + enqueue, so the queue is in journal order
+  // The classify stage (MapRegistry::ClassifyLoop; guarded by state_mu): the queued scans a
+  // classify worker took to label ahead of integration, by sequence number. A slot is done once
+  // its worker finished; the integration worker then takes its scan (or error) instead of
+  // labelling the scan itself, waiting on `changed` for a slot still in progress.
+  struct LabelledAhead {
+    bool done = false;
+    Status status;                     // why the scan cannot be fused (not ok) ...
+    std::shared_ptr<const Scan> scan;  // ... or the scan ready to be fused
+    bool by_model = false;             // the map's model labelled it
+  };
+  std::map<uint64_t, std::shared_ptr<LabelledAhead>> labelled_ahead;
 
   // Replicas only (guarded by state_mu): the store's tiles_version that `map` equals, the base
   // of the next claim's commit.
@@ -127,6 +138,13 @@ struct RegistryOptions {
   /// Bytes of queued scans kept in memory; past it a queued scan is read back from the journal
   /// when its turn comes.
   uint64_t max_queued_scan_bytes = uint64_t{256} << 20;
+  /// The classify stage: threads that label queued scans with their map's model ahead of
+  /// integration, so that classifying the next scans overlaps fusing this one (0: the
+  /// integration worker labels each scan itself, as a replica always does), and how many scans
+  /// the stage holds at once over all maps (labelled or being labelled; each is a copy of the
+  /// scan with its labels).
+  int classify_workers = 1;
+  int classify_ahead_scans = 4;
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
@@ -208,6 +226,11 @@ class MapRegistry {
 
   /// Scans queued over all maps (for the retry hint).
   int queued() const;
+  /// Scans the classify stage holds (labelled or being labelled ahead of integration).
+  uint64_t classify_stage_scans() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return static_cast<uint64_t>(labelled_ahead_);
+  }
   /// RESOURCE_EXHAUSTED (naming the queue's capacity and the flag) when the queue is full: what
   /// Ingest would answer now, checked when a scan's stream starts.
   Status CheckQueueRoom() const;
@@ -225,6 +248,20 @@ class MapRegistry {
   StatusOr<std::shared_ptr<const Scan>> PrepareScan(const MapEntry& entry,
                                                     const MapEntry::Pending& item,
                                                     bool* labelled_by_model = nullptr);
+  // The classify stage (RegistryOptions::classify_workers): a thread labelling the queued scans
+  // of maps with a model ahead of their integration, until Stop.
+  void ClassifyLoop();
+  // Needs mu_: the oldest queued scan of a map with a model that no classify worker took yet,
+  // with a new slot for it in the map's labelled_ahead; false when there is none or the stage
+  // holds classify_ahead_scans already.
+  bool TakeClassifyWork(std::shared_ptr<MapEntry>* entry, MapEntry::Pending* item,
+                        std::shared_ptr<MapEntry::LabelledAhead>* slot);
+  // Removes the slot of `seq` from the stage (needs mu_ and entry.state_mu).
+  void ReleaseLabelled(MapEntry& entry, uint64_t seq);
+  // The scan of `item` as the classify stage labelled it, waiting for a worker still at it;
+  // false when the stage never took it (PrepareScan then labels it).
+  bool TakeLabelledAhead(MapEntry& entry, const MapEntry::Pending& item,
+                         StatusOr<std::shared_ptr<const Scan>>* scan, bool* labelled_by_model);
   // Journal retention for one map (a failure is logged: the raw scans stay until next time).
   void ApplyRetention(const MapEntry& entry);
   // Rebuilds entry->map from the stored tiles and the scans integrated since the last checkpoint
@@ -261,6 +298,10 @@ class MapRegistry {
   uint64_t queued_bytes_ = 0;  // of the queued scans kept in memory
   bool stopping_ = false;
   std::vector<std::thread> workers_;
+  std::vector<std::thread> classifiers_;  // the classify stage's threads
+  std::condition_variable classify_cv_;   // a scan queued, or room in the stage
+  int labelled_ahead_ = 0;                // slots in every map's labelled_ahead (needs mu_)
+  std::string classify_cursor_;           // the map the stage took a scan of last (needs mu_)
   // Set at Open: the store is shared, so the replica thread replaces the workers.
   bool replicated_ = false;
   std::atomic<bool> replica_stop_{false};

@@ -111,6 +111,16 @@ class SourceCollectable final : public prometheus::Collectable {
         out.push_back(std::move(store));
       }
     }
+    if (source_.classify_stage_scans) {
+      MetricFamily stage = Family("semmap_classify_stage_scans",
+                                  "Scans labelled by their map's model (or being labelled) "
+                                  "ahead of integration",
+                                  MetricType::Gauge);
+      ClientMetric m;
+      m.gauge.value = static_cast<double>(source_.classify_stage_scans());
+      stage.metric.push_back(std::move(m));
+      out.push_back(std::move(stage));
+    }
     return out;
   }
 

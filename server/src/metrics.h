@@ -39,6 +39,8 @@ struct MapMetricsSample {
 struct MetricsSource {
   std::function<std::vector<MapMetricsSample>()> maps;
   std::function<std::optional<uint64_t>()> store_bytes;
+  /// Scans the classify stage holds (labelled or being labelled, ahead of integration).
+  std::function<uint64_t()> classify_stage_scans;
 };
 
 /// Thread-safe: calls come from gRPC's threads, the ingest workers and the endpoint's threads.

@@ -184,6 +184,8 @@ class ServerImpl final : public Server {
     self->store_ = std::move(*store);
     RegistryOptions ro;
     ro.workers = o.workers;
+    ro.classify_workers = o.classify_workers;
+    ro.classify_ahead_scans = o.classify_ahead_scans;
     ro.queue_capacity = o.queue_capacity;
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
@@ -340,6 +342,7 @@ class ServerImpl final : public Server {
     ServerProbe probe;
     probe.serving = bytes.size() == 2 && bytes[0] == 0x08 && bytes[1] == 1;
     probe.scans_queued = registry_->queued();
+    probe.classify_stage_scans = static_cast<int>(registry_->classify_stage_scans());
     return probe;
   }
 
@@ -421,6 +424,7 @@ class ServerImpl final : public Server {
       if (!usage.ok() || usage->disk_bytes == 0) return std::nullopt;
       return usage->disk_bytes;
     };
+    source.classify_stage_scans = [this] { return registry_->classify_stage_scans(); };
     return source;
   }
 

@@ -29,6 +29,13 @@ const ParamSet<ServerOptions>& ServerParams() {
         // The pipeline.
         .Add("workers", &O::workers, "Scan integration threads (maps in parallel)",
              R::Between(1, 64))
+        .Add("classify_workers", &O::classify_workers,
+             "Threads labelling queued scans with their map's model ahead of integration, so "
+             "that classification overlaps fusing (0: the integration worker labels each scan)",
+             R::Between(0, 64))
+        .Add("classify_ahead_scans", &O::classify_ahead_scans,
+             "Scans the classify stage holds labelled (or being labelled) at once, over all maps",
+             R::Between(1, 1024))
         .Add("queue_capacity", &O::queue_capacity,
              "Scans acknowledged and not integrated, over all maps; when full IngestScan answers "
              "RESOURCE_EXHAUSTED with a retry hint",

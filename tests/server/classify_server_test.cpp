@@ -424,6 +424,91 @@ TEST_F(ClassifyServerTest, UnlabelledScansAreClassifiedBeforeFusionAsOfflineAndL
   EXPECT_EQ(MapDifference(*served, *offline), "");
 }
 
+// The classify stage (ServerOptions::classify_workers, classify_ahead_scans): whether scans are
+// labelled ahead of integration by several threads, by one, or by the integration worker
+// itself, each map equals the offline map of its scans, every scan reports its model, and the
+// stage holds nothing once the queue is drained, also after a map was deleted with scans in it.
+class ClassifyStageTest : public ::testing::TestWithParam<std::pair<int, int>> {};
+
+TEST_P(ClassifyStageTest, EveryStageSizeFusesTheOfflineMapsAndDrainsAfterADeletion) {
+  const auto [workers, ahead] = GetParam();
+  testing_util::TempDir dir{"semmapd-stage"};
+  ServerOptions o;
+  o.listen = "127.0.0.1:0";
+  o.data_dir = dir.File("data");
+  o.classify_workers = workers;
+  o.classify_ahead_scans = ahead;
+  auto server = Server::Start(o);
+  ASSERT_TRUE(server.ok()) << server.status().ToString();
+  auto channel = grpc::CreateChannel("127.0.0.1:" + std::to_string((*server)->port()),
+                                     grpc::InsecureChannelCredentials());
+  auto stub = v1::MapService::NewStub(channel);
+  v1::ModelInfo model;
+  ASSERT_TRUE(Upload(stub.get(), "street-rf", ModelBytes(), &model).ok());
+  const std::vector<std::string> maps = {"a", "b", "gone"};
+  for (const std::string& m : maps) ASSERT_TRUE(CreateMap(stub.get(), m, "demo", "street-rf").ok());
+  std::vector<Scan> sent;
+  for (const Scan& s : StreetScans(1, 4)) sent.push_back(WithoutLabels(s));
+  // Interleaved over the maps, so that the stage labels scans of several maps at once; the
+  // third map is deleted while its scans may be queued or in the stage.
+  for (size_t i = 0; i < sent.size(); ++i) {
+    for (const std::string& m : maps) {
+      v1::IngestScanResponse ack;
+      ASSERT_TRUE(
+          test_client::SendScan(stub.get(), m, "s" + std::to_string(i), sent[i], &ack).ok());
+      EXPECT_EQ(ack.classified_by(), "street-rf");
+    }
+  }
+  {
+    grpc::ClientContext ctx;
+    v1::DeleteMapRequest req;
+    req.set_name("gone");
+    v1::DeleteMapResponse resp;
+    ASSERT_TRUE(stub->DeleteMap(&ctx, req, &resp).ok());
+  }
+  (*server)->WaitIdle();
+  const auto offline = OfflineMap(sent);
+  for (const char* m : {"a", "b"}) {
+    for (size_t i = 0; i < sent.size(); ++i) {
+      grpc::ClientContext ctx;
+      v1::GetScanStatusRequest req;
+      req.set_map(m);
+      req.set_client_scan_id("s" + std::to_string(i));
+      v1::ScanStatus st;
+      ASSERT_TRUE(stub->GetScanStatus(&ctx, req, &st).ok());
+      EXPECT_EQ(st.state(), v1::ScanStatus::STATE_INTEGRATED) << m << i << st.failure_reason();
+      EXPECT_EQ(st.classified_by(), "street-rf") << m << i;
+    }
+    auto served = test_client::DownloadMap(stub.get(), m);
+    ASSERT_NE(served, nullptr) << m;
+    EXPECT_EQ(MapDifference(*served, *offline), "") << m;
+  }
+  auto probe = (*server)->Probe(10);
+  ASSERT_TRUE(probe.ok()) << probe.status().ToString();
+  EXPECT_EQ(probe->scans_queued, 0);
+  EXPECT_EQ(probe->classify_stage_scans, 0) << "the stage kept slots of a deleted map's scans";
+  // The stage still takes work: a new map's scans are labelled and fused as offline.
+  ASSERT_TRUE(CreateMap(stub.get(), "later", "demo", "street-rf").ok());
+  for (size_t i = 0; i < 2; ++i) {
+    v1::IngestScanResponse ack;
+    ASSERT_TRUE(
+        test_client::SendScan(stub.get(), "later", "s" + std::to_string(i), sent[i], &ack).ok());
+  }
+  (*server)->WaitIdle();
+  auto later = test_client::DownloadMap(stub.get(), "later");
+  ASSERT_NE(later, nullptr);
+  EXPECT_EQ(MapDifference(*later, *OfflineMap({sent[0], sent[1]})), "");
+  (*server)->Shutdown();
+}
+
+INSTANTIATE_TEST_SUITE_P(Stages, ClassifyStageTest,
+                         ::testing::Values(std::make_pair(0, 4), std::make_pair(1, 1),
+                                           std::make_pair(2, 3)),
+                         [](const auto& info) {
+                           return "workers" + std::to_string(info.param.first) + "_ahead" +
+                                  std::to_string(info.param.second);
+                         });
+
 TEST_F(ClassifyServerTest, ClassifyScanEqualsOfflineClassifyAndFusesNothing) {
   v1::ModelInfo model;
   ASSERT_TRUE(Upload(stub_.get(), "street-rf", ModelBytes(), &model).ok());

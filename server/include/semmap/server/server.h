@@ -38,6 +38,11 @@ struct ServerOptions {
   std::string replica_id;
   double replica_lease_s = 10.0;
   int workers = 2;
+  /// The classify stage (docs/server.md, "Classification"): threads labelling queued scans with
+  /// their map's model ahead of integration (0: the integration worker labels each scan), and
+  /// how many labelled scans it holds at once over all maps.
+  int classify_workers = 1;
+  int classify_ahead_scans = 4;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
@@ -125,6 +130,9 @@ struct ServerProbe {
   bool serving = false;
   /// Acknowledged scans not integrated yet, over all maps: at start, the journal's replay.
   int scans_queued = 0;
+  /// Scans the classify stage holds, labelled or being labelled ahead of integration (0 once
+  /// the queue is drained).
+  int classify_stage_scans = 0;
 };
 
 /// A running server: the gRPC MapService, health checking and reflection on `listen` (over TLS
