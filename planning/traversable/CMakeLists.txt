@@ -3,6 +3,7 @@
 # occupancy grid for Nav2 and labelled PLY / PCD of the cells.
 add_library(semmap_traversable
   src/traversable.cpp
+  src/traversable_cache.cpp
   src/traversable_export.cpp
 )
 target_include_directories(semmap_traversable PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

@@ -11,6 +11,7 @@
 #include <sstream>
 
 #include "column_map.h"
+#include "traversable_block.h"
 
 namespace semmap::planning {
 
@@ -306,6 +307,11 @@ class TraversableBuilder {
       : map_(map), req_(req), cancelled_(cancelled), res_(map.resolution()) {}
 
   StatusOr<TraversableGrid> Run();
+  // The cached path (traversable_block.h): the surfaces of one column block at every height, and
+  // a grid finished from cells assembled elsewhere.
+  StatusOr<internal::BlockCells> RunBlock(int64_t x0, int64_t y0, int64_t x1, int64_t y1);
+  StatusOr<internal::BoxColumns> RunBoxColumns();
+  StatusOr<TraversableGrid> RunFinish(std::vector<TraversableCell> cells);
 
  private:
   bool Cancelled() {
@@ -339,8 +345,14 @@ class TraversableBuilder {
   // The slope of surface voxel v: the least-squares plane over its window, in degrees.
   float SlopeDeg(const OccVoxel& v) const;
   // The flags of a cell of a traversable class: clearance, footprint, slope and step.
+  // In block mode `*step_low` receives the highest neighbour surface below the step band of a
+  // column that has none in the band and none above it (INT64_MIN: none such), and the flag
+  // is left to the assembly, which knows how far down the box's read region reaches.
   void CheckRobotFits(const ReadColumn& col, const OccVoxel& v,
-                      const std::vector<std::pair<int, int>>& disc, TraversableCell* c) const;
+                      const std::vector<std::pair<int, int>>& disc, TraversableCell* c,
+                      int64_t* step_low = nullptr) const;
+  // Block mode's step rule for one neighbouring column (see CheckRobotFits).
+  void StepInBlock(const ReadColumn* nc, int64_t iz, TraversableCell* c, int64_t* step_low) const;
   bool UnknownBlocks() const { return req_.unknown == UnknownSpace::kBlocked; }
   // True when column c holds an occupied voxel with z in [z0, z1].
   bool AnyOccupied(const ReadColumn& c, int64_t z0, int64_t z1) const {
@@ -415,6 +427,12 @@ class TraversableBuilder {
   const double res_;
   uint64_t poll_ = 0;
   bool cancelled_seen_ = false;
+  // Block mode (RunBlock): the cells' columns are this rectangle at every height, and the step
+  // rule's only box-dependent part (a lower neighbour surface, visible only when the read
+  // region reaches down to it) goes to step_low_ instead of the flags.
+  bool block_mode_ = false;
+  int64_t block_x0_ = 0, block_y0_ = 0, block_x1_ = 0, block_y1_ = 0;
+  std::vector<int64_t> step_low_;
 
   std::vector<bool> is_traversable_class_;
   // The robot in voxels (PlanReadRegion): height, step, radius, the slope window's half-width,
@@ -695,6 +713,12 @@ Status TraversableBuilder::PlanReadRegion() {
     cmin_ = {-kMaxGlobalIndex + kRoom, -kMaxGlobalIndex + kRoom, -kMaxGlobalIndex + kRoom};
     cmax_ = {kMaxGlobalIndex - kRoom, kMaxGlobalIndex - kRoom, kMaxGlobalIndex - kRoom};
   }
+  if (block_mode_) {
+    cmin_.x = block_x0_;
+    cmin_.y = block_y0_;
+    cmax_.x = block_x1_;
+    cmax_.y = block_y1_;
+  }
   rmin_ = {cmin_.x - margin_xy_, cmin_.y - margin_xy_, cmin_.z - margin_below};
   rmax_ = {cmax_.x + margin_xy_, cmax_.y + margin_xy_, cmax_.z + n_height_ + 2};
   read_min_m_ = Eigen::Vector3d(IndexToCoord(rmin_.x, res_), IndexToCoord(rmin_.y, res_),
@@ -791,7 +815,7 @@ float TraversableBuilder::SlopeDeg(const OccVoxel& v) const {
 
 void TraversableBuilder::CheckRobotFits(const ReadColumn& col, const OccVoxel& v,
                                         const std::vector<std::pair<int, int>>& disc,
-                                        TraversableCell* c) const {
+                                        TraversableCell* c, int64_t* step_low) const {
   const bool unknown_blocks = UnknownBlocks();
   // Own column: nothing occupied up to robot height above the surface.
   if (AnyOccupied(col, v.z + 2, v.z + n_height_)) c->flags |= kCellNoClearance;
@@ -814,10 +838,41 @@ void TraversableBuilder::CheckRobotFits(const ReadColumn& col, const OccVoxel& v
   for (int dy = -1; dy <= 1; ++dy) {
     for (int dx = -1; dx <= 1; ++dx) {
       if (dx == 0 && dy == 0) continue;
+      if (step_low != nullptr) {
+        StepInBlock(Col(v.x + dx, v.y + dy), v.z, c, step_low);
+        continue;
+      }
       const auto z = NearestSurface(Col(v.x + dx, v.y + dy), v.z, n_height_,
                                     std::numeric_limits<int32_t>::max());
       if (z && std::abs(*z - v.z) > n_step_) c->flags |= kCellStepTooHigh;
     }
+  }
+}
+
+void TraversableBuilder::StepInBlock(const ReadColumn* nc, int64_t iz, TraversableCell* c,
+                                     int64_t* step_low) const {
+  // The nearest surface is within a step exactly when one lies in the band; without one, a
+  // surface above (up to robot height) is always in any box's read region and flags the cell,
+  // and the highest one below flags it only where the read region reaches down to it.
+  if (nc == nullptr) return;
+  bool in_band = false, above = false;
+  int64_t below = std::numeric_limits<int64_t>::min();
+  for (uint32_t s = nc->surf_begin; s < nc->surf_end; ++s) {
+    const int64_t z = occ_[surf_occ_[s]].z;
+    if (z > iz + n_height_) break;
+    if (std::abs(z - iz) <= n_step_) {
+      in_band = true;
+    } else if (z > iz) {
+      above = true;
+    } else {
+      below = std::max(below, z);
+    }
+  }
+  if (in_band) return;
+  if (above) {
+    c->flags |= kCellStepTooHigh;
+  } else {
+    *step_low = std::max(*step_low, below);
   }
 }
 
@@ -849,8 +904,10 @@ Status TraversableBuilder::ExtractCells(TraversableGrid* grid) {
         c.flags |= kCellWrongClass;
       }
       c.slope_deg = SlopeDeg(v);
-      if (class_ok) CheckRobotFits(col, v, disc, &c);
+      int64_t step_low = std::numeric_limits<int64_t>::min();
+      if (class_ok) CheckRobotFits(col, v, disc, &c, block_mode_ ? &step_low : nullptr);
       cells.push_back(c);
+      if (block_mode_) step_low_.push_back(step_low);
     }
   }
   return Status::Ok();
@@ -934,6 +991,83 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   ComputeStats(&grid);
   return grid;
 }
+
+StatusOr<internal::BlockCells> TraversableBuilder::RunBlock(int64_t x0, int64_t y0, int64_t x1,
+                                                            int64_t y1) {
+  block_mode_ = true;
+  block_x0_ = x0;
+  block_y0_ = y0;
+  block_x1_ = x1;
+  block_y1_ = y1;
+  TraversableGrid grid;
+  grid.resolution_m_ = res_;
+  ResolveClasses(&grid);
+  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
+  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
+  IndexColumns();
+  if (UnknownBlocks() && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
+  SEMMAP_RETURN_IF_ERROR(ExtractCells(&grid));
+  internal::BlockCells out;
+  out.cells = std::move(grid.cells_);
+  out.step_low_z = std::move(step_low_);
+  return out;
+}
+
+StatusOr<internal::BoxColumns> TraversableBuilder::RunBoxColumns() {
+  SEMMAP_RETURN_IF_ERROR(ValidateTraversableRequest(req_, map_.schema()));
+  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
+  internal::BoxColumns b;
+  b.cells_min = cmin_;
+  b.cells_max = cmax_;
+  b.read_min_z = rmin_.z;
+  b.read_max_z = rmax_.z;
+  b.margin_xy = margin_xy_;
+  b.slope_reach_z = int64_t{window_} * std::max(n_step_, 1);
+  b.height_voxels = n_height_;
+  return b;
+}
+
+StatusOr<TraversableGrid> TraversableBuilder::RunFinish(std::vector<TraversableCell> cells) {
+  TraversableGrid grid;
+  grid.resolution_m_ = res_;
+  grid.schema_ = map_.schema();
+  grid.request_ = req_;
+  ResolveClasses(&grid);
+  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
+  grid.cells_ = std::move(cells);
+  BuildIndex(&grid, n_step_);
+  SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
+  SEMMAP_RETURN_IF_ERROR(FindSeed(&grid));
+  ComputeStats(&grid);
+  return grid;
+}
+
+namespace internal {
+
+StatusOr<BlockCells> ExtractBlock(const SemanticMap& map, const TraversableRequest& profile,
+                                  int64_t x0, int64_t y0, int64_t x1, int64_t y1,
+                                  const std::function<bool()>& cancelled) {
+  TraversableRequest r = profile;
+  r.box_m.reset();
+  r.seed_m.reset();
+  r.max_cells = TraversableRequest{}.max_cells;
+  TraversableBuilder b(map, r, cancelled);
+  return b.RunBlock(x0, y0, x1, y1);
+}
+
+StatusOr<BoxColumns> PlanBoxColumns(const SemanticMap& map, const TraversableRequest& request) {
+  TraversableBuilder b(map, request, {});
+  return b.RunBoxColumns();
+}
+
+StatusOr<TraversableGrid> FinishGrid(const SemanticMap& map, const TraversableRequest& request,
+                                     std::vector<TraversableCell> cells,
+                                     const std::function<bool()>& cancelled) {
+  TraversableBuilder b(map, request, cancelled);
+  return b.RunFinish(std::move(cells));
+}
+
+}  // namespace internal
 
 StatusOr<TraversableGrid> TraversableGrid::FromCells(double resolution_m, const LabelSchema& schema,
                                                      const TraversableRequest& request,

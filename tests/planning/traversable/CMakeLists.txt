@@ -2,6 +2,7 @@
 semmap_add_test(traversable_test
   SOURCES
     traversable_test.cpp
+    traversable_cache_test.cpp
     traversable_export_test.cpp
   LIBS semmap_traversable semmap_mapstore)
 

@@ -12,6 +12,7 @@
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/planning/traversable.h"
+#include "semmap/planning/traversable_cache.h"
 #include "test_data.h"
 
 namespace semmap::planning {
@@ -107,6 +108,34 @@ TEST(OaklandTraversableTest, TraversableAreaAgreesWithTheLabelledGroundPoints) {
       ASSERT_TRUE(is_ground[c.class_id]);
     }
   }
+
+  // The cached surface (traversable_cache.h) gives the same grid, for the whole map and for boxes
+  // across tile borders, cold and warm.
+  TraversableCache cache;
+  std::vector<TraversableRequest> boxes = {r};
+  Eigen::AlignedBox3d all;
+  for (CellIndex k = 0; k < g->size(); ++k) all.extend(g->Position(k));
+  for (int i = 0; i < 4; ++i) {
+    TraversableRequest b = r;
+    const Eigen::Vector3d lo = all.min() + (all.max() - all.min()) * (0.15 * i);
+    b.box_m = Eigen::AlignedBox3d(lo, lo + Eigen::Vector3d(40, 30, i % 2 == 0 ? 100 : 3));
+    boxes.push_back(b);
+  }
+  for (int round = 0; round < 2; ++round) {
+    for (size_t i = 0; i < boxes.size(); ++i) {
+      auto want = ExtractTraversable(**map, boxes[i]);
+      auto got = cache.Extract(**map, boxes[i]);
+      ASSERT_TRUE(want.ok() && got.ok()) << i;
+      ASSERT_EQ(want->size(), got->size()) << i;
+      for (CellIndex k = 0; k < want->size(); ++k) {
+        ASSERT_TRUE(want->cell(k).key == got->cell(k).key) << i;
+        ASSERT_EQ(want->cell(k).flags, got->cell(k).flags) << i;
+        ASSERT_EQ(want->cell(k).component, got->cell(k).component) << i;
+        ASSERT_EQ(want->cell(k).slope_deg, got->cell(k).slope_deg) << i;
+      }
+    }
+  }
+  EXPECT_GT(cache.stats().block_hits, 0u);
 }
 
 }  // namespace

@@ -1,0 +1,98 @@
+// TraversableCache: the traversable surface of one map kept per column block and robot profile,
+// so that an extraction (and a ground robot's plan) reads only the blocks that changed.
+//
+// A block is the columns of one tile (2^tile_depth voxels square, aligned with the map's tiles)
+// at every height. Its cells are computed on first use for a profile (the request's parameters
+// that change the surface: the resolved classes, min_class_prob, the robot's sizes, slope, step,
+// unknown and slope_window_cells) and kept until an integration touches a tile within the
+// profile's margin (footprint radius, slope window, step neighbours) of the block's columns. A
+// box's grid is assembled from its blocks and is the same, cell for cell and component for
+// component, as ExtractTraversable's for the same map and box (docs/planning.md, "Cached
+// surface").
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <list>
+#include <memory>
+#include <mutex>
+#include <vector>
+
+#include "semmap/mapstore/keys.h"
+#include "semmap/mapstore/semantic_map.h"
+#include "semmap/mapstore/status.h"
+#include "semmap/planning/traversable.h"
+
+namespace semmap::planning {
+
+struct TraversableCacheOptions {
+  /// The most robot profiles kept; the least recently used one goes first (with its blocks).
+  size_t max_profiles = 8;
+  /// The most bytes of cached cells over all profiles; past it the least recently used blocks go.
+  uint64_t max_bytes = uint64_t{256} << 20;
+};
+
+/// Counters since the cache was made (blocks, bytes and profiles: now).
+struct TraversableCacheStats {
+  uint64_t block_hits = 0;      ///< blocks an extraction found cached
+  uint64_t block_misses = 0;    ///< blocks an extraction computed
+  uint64_t blocks_invalidated = 0;  ///< dropped because an integration touched them
+  uint64_t blocks_evicted = 0;      ///< dropped for max_bytes or with an evicted profile
+  uint64_t profiles_evicted = 0;    ///< dropped for max_profiles
+  uint64_t bypassed = 0;  ///< extractions the cache cannot answer exactly, run uncached
+  size_t blocks = 0;
+  uint64_t bytes = 0;
+  size_t profiles = 0;
+};
+
+/// The profile of `request` for `schema` (classes resolved as ExtractTraversable resolves them):
+/// equal for two requests exactly when their surfaces are the same cells with the same flags.
+/// `request` must be valid (ValidateTraversableRequest).
+uint64_t TraversableProfileHash(const TraversableRequest& request, const LabelSchema& schema);
+
+/// Thread safety: Extract may run on several threads at once while the map is unchanged (the
+/// server: under the map's shared lock); Invalidate and Clear must run while no Extract of the
+/// same map runs and before the changed map is read again (the server: under the exclusive lock
+/// that applied the change). stats() is safe at any time.
+class TraversableCache {
+ public:
+  explicit TraversableCache(TraversableCacheOptions options = {});
+  ~TraversableCache();
+  TraversableCache(const TraversableCache&) = delete;
+  TraversableCache& operator=(const TraversableCache&) = delete;
+
+  /// ExtractTraversable(map, request, cancelled), from cached blocks where they are, computing
+  /// (and keeping) the missing ones. The same answer and the same errors, except that the limit
+  /// on occupied voxels read (16 x max_cells) applies per block. A cache serves one map: a call
+  /// with another `map` than the last one clears it first.
+  StatusOr<TraversableGrid> Extract(const SemanticMap& map, const TraversableRequest& request,
+                                    const std::function<bool()>& cancelled = {});
+
+  /// The voxels of `tiles` (keys of the map's `tile_depth`, e.g. IntegrationStats::tiles_touched)
+  /// changed: drops every block whose cells can depend on them, for each profile.
+  void Invalidate(const std::vector<TileKey>& tiles, int tile_depth);
+  /// The map changed in ways not told by tiles (rebuilt, replaced): drops everything.
+  void Clear();
+
+  TraversableCacheStats stats() const;
+
+ private:
+  struct Block;
+  struct Profile;
+
+  // Drops least recently used blocks until the budget holds. Needs mu_.
+  void EvictForBudget();
+  // Drops one profile with its blocks. Needs mu_.
+  void DropProfile(std::list<Profile>::iterator p, bool evicted);
+
+  const TraversableCacheOptions options_;
+  mutable std::mutex mu_;
+  const SemanticMap* map_ = nullptr;  // the map the blocks came from; identity only
+  std::list<Profile> profiles_;       // most recently used first
+  uint64_t bytes_ = 0;
+  uint64_t clock_ = 0;  // use counter for the blocks' LRU order
+  TraversableCacheStats counters_;
+};
+
+}  // namespace semmap::planning

@@ -1,0 +1,346 @@
+// TraversableCache: blocks of traversable cells per profile, assembled into a box's grid.
+#include "semmap/planning/traversable_cache.h"
+
+#include <algorithm>
+#include <cstring>
+#include <limits>
+#include <string>
+#include <unordered_map>
+#include <utility>
+
+#include "traversable_block.h"
+
+namespace semmap::planning {
+
+namespace {
+
+// The request's fields that decide a surface, with the classes as sorted ids.
+struct ProfileKey {
+  std::vector<uint16_t> class_ids;
+  double min_class_prob = 0, robot_height_m = 0, robot_radius_m = 0, max_slope_deg = 0,
+         max_step_m = 0;
+  UnknownSpace unknown = UnknownSpace::kBlocked;
+  int slope_window_cells = 0;
+
+  bool operator==(const ProfileKey& o) const {
+    // Bit-exact: two profiles share blocks only when every check computes the same thing.
+    auto same = [](double a, double b) { return std::memcmp(&a, &b, sizeof a) == 0; };
+    return class_ids == o.class_ids && same(min_class_prob, o.min_class_prob) &&
+           same(robot_height_m, o.robot_height_m) && same(robot_radius_m, o.robot_radius_m) &&
+           same(max_slope_deg, o.max_slope_deg) && same(max_step_m, o.max_step_m) &&
+           unknown == o.unknown && slope_window_cells == o.slope_window_cells;
+  }
+};
+
+ProfileKey KeyOf(const TraversableRequest& r, const LabelSchema& schema) {
+  ProfileKey k;
+  if (r.classes.empty()) {
+    k.class_ids = DefaultTraversableClasses(schema);
+  } else {
+    for (const std::string& n : r.classes) {
+      if (auto id = schema.FindByName(n)) k.class_ids.push_back(*id);
+    }
+  }
+  std::sort(k.class_ids.begin(), k.class_ids.end());
+  k.class_ids.erase(std::unique(k.class_ids.begin(), k.class_ids.end()), k.class_ids.end());
+  k.min_class_prob = r.min_class_prob;
+  k.robot_height_m = r.robot_height_m;
+  k.robot_radius_m = r.robot_radius_m;
+  k.max_slope_deg = r.max_slope_deg;
+  k.max_step_m = r.max_step_m;
+  k.unknown = r.unknown;
+  k.slope_window_cells = r.slope_window_cells;
+  return k;
+}
+
+// FNV-1a over the key's fields.
+uint64_t HashOf(const ProfileKey& k) {
+  uint64_t h = 1469598103934665603ull;
+  auto mix = [&](const void* p, size_t n) {
+    const auto* b = static_cast<const unsigned char*>(p);
+    for (size_t i = 0; i < n; ++i) {
+      h ^= b[i];
+      h *= 1099511628211ull;
+    }
+  };
+  for (uint16_t id : k.class_ids) mix(&id, sizeof id);
+  for (double v : {k.min_class_prob, k.robot_height_m, k.robot_radius_m, k.max_slope_deg,
+                   k.max_step_m}) {
+    mix(&v, sizeof v);
+  }
+  const int u = static_cast<int>(k.unknown);
+  mix(&u, sizeof u);
+  mix(&k.slope_window_cells, sizeof k.slope_window_cells);
+  return h;
+}
+
+uint64_t PackBlock(int64_t bx, int64_t by) {
+  return (static_cast<uint64_t>(static_cast<uint32_t>(bx)) << 32) |
+         static_cast<uint32_t>(by);
+}
+
+}  // namespace
+
+uint64_t TraversableProfileHash(const TraversableRequest& request, const LabelSchema& schema) {
+  return HashOf(KeyOf(request, schema));
+}
+
+// The cells of one block for one profile; immutable once made (extractions share it).
+struct TraversableCache::Block {
+  internal::BlockCells data;
+  // data.cells of local column row x (block x0 + i): [row_begin[i], row_begin[i + 1]).
+  std::vector<uint32_t> row_begin;
+  uint64_t bytes = 0;
+};
+
+struct TraversableCache::Profile {
+  ProfileKey key;
+  uint64_t hash = 0;
+  TraversableRequest request;  // the profile as a request (no box, no seed)
+  int margin_xy = 1;           // columns around a cell that decide it
+  struct Slot {
+    std::shared_ptr<const Block> block;
+    uint64_t last_use = 0;
+  };
+  std::unordered_map<uint64_t, Slot> blocks;  // by PackBlock(bx, by)
+};
+
+TraversableCache::TraversableCache(TraversableCacheOptions options) : options_(options) {}
+TraversableCache::~TraversableCache() = default;
+
+void TraversableCache::DropProfile(std::list<Profile>::iterator p, bool evicted) {
+  for (const auto& [k, slot] : p->blocks) {
+    bytes_ -= slot.block->bytes;
+    if (evicted) ++counters_.blocks_evicted;
+  }
+  profiles_.erase(p);
+}
+
+void TraversableCache::EvictForBudget() {
+  while (bytes_ > options_.max_bytes) {
+    // The least recently used block over all profiles. Linear in the blocks, which the budget
+    // keeps to a few thousand; eviction is rare next to lookups.
+    Profile* victim_p = nullptr;
+    uint64_t victim_k = 0, oldest = std::numeric_limits<uint64_t>::max();
+    for (Profile& p : profiles_) {
+      for (const auto& [k, slot] : p.blocks) {
+        if (slot.last_use < oldest) {
+          oldest = slot.last_use;
+          victim_p = &p;
+          victim_k = k;
+        }
+      }
+    }
+    if (victim_p == nullptr) return;
+    auto it = victim_p->blocks.find(victim_k);
+    bytes_ -= it->second.block->bytes;
+    victim_p->blocks.erase(it);
+    ++counters_.blocks_evicted;
+  }
+}
+
+void TraversableCache::Clear() {
+  std::lock_guard<std::mutex> lock(mu_);
+  for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
+  profiles_.clear();
+  bytes_ = 0;
+}
+
+void TraversableCache::Invalidate(const std::vector<TileKey>& tiles, int tile_depth) {
+  if (tiles.empty()) return;
+  std::lock_guard<std::mutex> lock(mu_);
+  const int shift = tile_depth;
+  const int node_depth = kTreeDepth - tile_depth;
+  const int64_t side = int64_t{1} << shift;
+  for (Profile& p : profiles_) {
+    if (p.blocks.empty()) continue;
+    for (const TileKey& t : tiles) {
+      // The tile's columns change the cells within margin_xy of them: every block whose columns
+      // come that close (blocks are the tiles' columns, so at least the tile's own).
+      const GlobalKey lo = NodeMinCorner(t, node_depth);
+      const int64_t bx0 = (lo.x - p.margin_xy + kTileKeyOffset) >> shift;
+      const int64_t bx1 = (lo.x + side - 1 + p.margin_xy + kTileKeyOffset) >> shift;
+      const int64_t by0 = (lo.y - p.margin_xy + kTileKeyOffset) >> shift;
+      const int64_t by1 = (lo.y + side - 1 + p.margin_xy + kTileKeyOffset) >> shift;
+      for (int64_t bx = bx0; bx <= bx1; ++bx) {
+        for (int64_t by = by0; by <= by1; ++by) {
+          auto it = p.blocks.find(PackBlock(bx, by));
+          if (it == p.blocks.end()) continue;
+          bytes_ -= it->second.block->bytes;
+          p.blocks.erase(it);
+          ++counters_.blocks_invalidated;
+        }
+      }
+    }
+  }
+}
+
+TraversableCacheStats TraversableCache::stats() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  TraversableCacheStats s = counters_;
+  s.profiles = profiles_.size();
+  s.bytes = bytes_;
+  s.blocks = 0;
+  for (const Profile& p : profiles_) s.blocks += p.blocks.size();
+  return s;
+}
+
+StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
+                                                    const TraversableRequest& request,
+                                                    const std::function<bool()>& cancelled) {
+  SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box,
+                          internal::PlanBoxColumns(map, request));
+  // The slope window reads surfaces up to slope_reach_z above a cell and a box reads robot
+  // height + 2 above its top: a window reaching higher than that sees, in a box with a ceiling,
+  // a voxel cut by the ceiling as a surface, which a block read at every height does not.
+  // Such profiles (a step almost as high as the robot and a wide window) are answered uncached.
+  if (request.box_m && box.slope_reach_z > box.height_voxels + 1) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      ++counters_.bypassed;
+    }
+    return ExtractTraversable(map, request, cancelled);
+  }
+  const ProfileKey key = KeyOf(request, map.schema());
+  const uint64_t hash = HashOf(key);
+  const int shift = map.tile_depth();
+  const int node_depth = kTreeDepth - shift;
+  const int64_t side = int64_t{1} << shift;
+  auto block_of = [&](int64_t v) { return (v + kTileKeyOffset) >> shift; };
+
+  // The blocks under the box that hold data, in (bx, by) order.
+  std::vector<std::pair<int64_t, int64_t>> wanted;
+  {
+    const int64_t bx0 = block_of(box.cells_min.x), bx1 = block_of(box.cells_max.x);
+    const int64_t by0 = block_of(box.cells_min.y), by1 = block_of(box.cells_max.y);
+    for (const TileKey& t : map.Tiles()) {
+      if (t.x < bx0 || t.x > bx1 || t.y < by0 || t.y > by1) continue;
+      if (wanted.empty() || wanted.back() != std::pair<int64_t, int64_t>{t.x, t.y}) {
+        wanted.emplace_back(t.x, t.y);
+      }
+    }
+    std::sort(wanted.begin(), wanted.end());
+    wanted.erase(std::unique(wanted.begin(), wanted.end()), wanted.end());
+  }
+
+  std::vector<std::shared_ptr<const Block>> blocks(wanted.size());
+  std::vector<size_t> missing;
+  TraversableRequest profile_request;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (map_ != &map) {
+      for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
+      profiles_.clear();
+      bytes_ = 0;
+      map_ = &map;
+    }
+    auto p = std::find_if(profiles_.begin(), profiles_.end(),
+                          [&](const Profile& q) { return q.hash == hash && q.key == key; });
+    if (p == profiles_.end()) {
+      Profile np;
+      np.key = key;
+      np.hash = hash;
+      np.request = request;
+      np.request.box_m.reset();
+      np.request.seed_m.reset();
+      np.margin_xy = box.margin_xy;
+      profiles_.push_front(std::move(np));
+      while (profiles_.size() > options_.max_profiles) {
+        DropProfile(std::prev(profiles_.end()), /*evicted=*/true);
+        ++counters_.profiles_evicted;
+      }
+      p = profiles_.begin();
+    } else if (p != profiles_.begin()) {
+      profiles_.splice(profiles_.begin(), profiles_, p);
+      p = profiles_.begin();
+    }
+    profile_request = p->request;
+    for (size_t i = 0; i < wanted.size(); ++i) {
+      auto it = p->blocks.find(PackBlock(wanted[i].first, wanted[i].second));
+      if (it == p->blocks.end()) {
+        missing.push_back(i);
+        continue;
+      }
+      it->second.last_use = ++clock_;
+      blocks[i] = it->second.block;
+      ++counters_.block_hits;
+    }
+  }
+
+  // The missing blocks, computed without the cache's lock (the map cannot change meanwhile: the
+  // caller holds it unmodified, see the class comment).
+  for (size_t i : missing) {
+    const GlobalKey lo = NodeMinCorner(TileKey{static_cast<int32_t>(wanted[i].first),
+                                               static_cast<int32_t>(wanted[i].second), 0},
+                                       node_depth);
+    SEMMAP_ASSIGN_OR_RETURN(
+        internal::BlockCells cells,
+        internal::ExtractBlock(map, profile_request, lo.x, lo.y, lo.x + side - 1, lo.y + side - 1,
+                               cancelled));
+    auto b = std::make_shared<Block>();
+    b->row_begin.assign(static_cast<size_t>(side) + 1, 0);
+    for (const TraversableCell& c : cells.cells) ++b->row_begin[static_cast<size_t>(c.key.x - lo.x) + 1];
+    for (size_t r = 1; r < b->row_begin.size(); ++r) b->row_begin[r] += b->row_begin[r - 1];
+    b->data = std::move(cells);
+    b->bytes = sizeof(Block) + b->data.cells.capacity() * sizeof(TraversableCell) +
+               b->data.step_low_z.capacity() * sizeof(int64_t) +
+               b->row_begin.capacity() * sizeof(uint32_t);
+    blocks[i] = std::move(b);
+  }
+  if (!missing.empty()) {
+    std::lock_guard<std::mutex> lock(mu_);
+    counters_.block_misses += missing.size();
+    auto p = std::find_if(profiles_.begin(), profiles_.end(),
+                          [&](const Profile& q) { return q.hash == hash && q.key == key; });
+    // The profile may have been evicted by other requests meanwhile: the blocks still answer
+    // this one.
+    if (p != profiles_.end() && map_ == &map) {
+      for (size_t i : missing) {
+        Profile::Slot& slot = p->blocks[PackBlock(wanted[i].first, wanted[i].second)];
+        if (slot.block) bytes_ -= slot.block->bytes;  // computed twice by concurrent calls
+        slot.block = blocks[i];
+        slot.last_use = ++clock_;
+        bytes_ += blocks[i]->bytes;
+      }
+      EvictForBudget();
+    }
+  }
+
+  // Assembly in ExtractTraversable's order (x, then y, then z): for each row of columns, the
+  // blocks of that x in ascending y.
+  std::vector<TraversableCell> out;
+  for (size_t g = 0; g < wanted.size();) {
+    size_t h = g;
+    while (h < wanted.size() && wanted[h].first == wanted[g].first) ++h;
+    const int64_t x_lo = NodeMinCorner(TileKey{static_cast<int32_t>(wanted[g].first), 0, 0},
+                                       node_depth)
+                             .x;
+    const int64_t xa = std::max(x_lo, box.cells_min.x);
+    const int64_t xb = std::min(x_lo + side - 1, box.cells_max.x);
+    for (int64_t x = xa; x <= xb; ++x) {
+      if (cancelled && cancelled()) return Status::Cancelled("traversable extraction cancelled");
+      const size_t r = static_cast<size_t>(x - x_lo);
+      for (size_t k = g; k < h; ++k) {
+        const Block& b = *blocks[k];
+        for (uint32_t i = b.row_begin[r]; i < b.row_begin[r + 1]; ++i) {
+          const TraversableCell& c = b.data.cells[i];
+          if (c.key.y < box.cells_min.y || c.key.y > box.cells_max.y ||
+              c.key.z < box.cells_min.z || c.key.z > box.cells_max.z) {
+            continue;
+          }
+          if (out.size() >= request.max_cells) {
+            return Status::ResourceExhausted("more than max_cells = " +
+                                             std::to_string(request.max_cells) +
+                                             " surface cells; restrict box_m or raise max_cells");
+          }
+          out.push_back(c);
+          if (b.data.step_low_z[i] >= box.read_min_z) out.back().flags |= kCellStepTooHigh;
+        }
+      }
+    }
+    g = h;
+  }
+  return internal::FinishGrid(map, request, std::move(out), cancelled);
+}
+
+}  // namespace semmap::planning
