@@ -64,8 +64,8 @@ uint64_t HashOf(const ProfileKey& k) {
     }
   };
   for (uint16_t id : k.class_ids) mix(&id, sizeof id);
-  for (double v : {k.min_class_prob, k.robot_height_m, k.robot_radius_m, k.max_slope_deg,
-                   k.max_step_m}) {
+  for (double v :
+       {k.min_class_prob, k.robot_height_m, k.robot_radius_m, k.max_slope_deg, k.max_step_m}) {
     mix(&v, sizeof v);
   }
   const int u = static_cast<int>(k.unknown);
@@ -75,8 +75,7 @@ uint64_t HashOf(const ProfileKey& k) {
 }
 
 uint64_t PackBlock(int64_t bx, int64_t by) {
-  return (static_cast<uint64_t>(static_cast<uint32_t>(bx)) << 32) |
-         static_cast<uint32_t>(by);
+  return (static_cast<uint64_t>(static_cast<uint32_t>(bx)) << 32) | static_cast<uint32_t>(by);
 }
 
 }  // namespace
@@ -188,8 +187,7 @@ TraversableCacheStats TraversableCache::stats() const {
 StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
                                                     const TraversableRequest& request,
                                                     const std::function<bool()>& cancelled) {
-  SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box,
-                          internal::PlanBoxColumns(map, request));
+  SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
   // The slope window reads surfaces up to slope_reach_z above a cell and a box reads robot
   // height + 2 above its top: a window reaching higher than that sees, in a box with a ceiling,
   // a voxel cut by the ceiling as a surface, which a block read at every height does not.
@@ -270,16 +268,16 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   // The missing blocks, computed without the cache's lock (the map cannot change meanwhile: the
   // caller holds it unmodified, see the class comment).
   for (size_t i : missing) {
-    const GlobalKey lo = NodeMinCorner(TileKey{static_cast<int32_t>(wanted[i].first),
-                                               static_cast<int32_t>(wanted[i].second), 0},
-                                       node_depth);
-    SEMMAP_ASSIGN_OR_RETURN(
-        internal::BlockCells cells,
-        internal::ExtractBlock(map, profile_request, lo.x, lo.y, lo.x + side - 1, lo.y + side - 1,
-                               cancelled));
+    const GlobalKey lo = NodeMinCorner(
+        TileKey{static_cast<int32_t>(wanted[i].first), static_cast<int32_t>(wanted[i].second), 0},
+        node_depth);
+    SEMMAP_ASSIGN_OR_RETURN(internal::BlockCells cells,
+                            internal::ExtractBlock(map, profile_request, lo.x, lo.y,
+                                                   lo.x + side - 1, lo.y + side - 1, cancelled));
     auto b = std::make_shared<Block>();
     b->row_begin.assign(static_cast<size_t>(side) + 1, 0);
-    for (const TraversableCell& c : cells.cells) ++b->row_begin[static_cast<size_t>(c.key.x - lo.x) + 1];
+    for (const TraversableCell& c : cells.cells)
+      ++b->row_begin[static_cast<size_t>(c.key.x - lo.x) + 1];
     for (size_t r = 1; r < b->row_begin.size(); ++r) b->row_begin[r] += b->row_begin[r - 1];
     b->data = std::move(cells);
     b->bytes = sizeof(Block) + b->data.cells.capacity() * sizeof(TraversableCell) +
@@ -312,9 +310,8 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   for (size_t g = 0; g < wanted.size();) {
     size_t h = g;
     while (h < wanted.size() && wanted[h].first == wanted[g].first) ++h;
-    const int64_t x_lo = NodeMinCorner(TileKey{static_cast<int32_t>(wanted[g].first), 0, 0},
-                                       node_depth)
-                             .x;
+    const int64_t x_lo =
+        NodeMinCorner(TileKey{static_cast<int32_t>(wanted[g].first), 0, 0}, node_depth).x;
     const int64_t xa = std::max(x_lo, box.cells_min.x);
     const int64_t xb = std::min(x_lo + side - 1, box.cells_max.x);
     for (int64_t x = xa; x <= xb; ++x) {
@@ -324,14 +321,14 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
         const Block& b = *blocks[k];
         for (uint32_t i = b.row_begin[r]; i < b.row_begin[r + 1]; ++i) {
           const TraversableCell& c = b.data.cells[i];
-          if (c.key.y < box.cells_min.y || c.key.y > box.cells_max.y ||
-              c.key.z < box.cells_min.z || c.key.z > box.cells_max.z) {
+          if (c.key.y < box.cells_min.y || c.key.y > box.cells_max.y || c.key.z < box.cells_min.z ||
+              c.key.z > box.cells_max.z) {
             continue;
           }
           if (out.size() >= request.max_cells) {
-            return Status::ResourceExhausted("more than max_cells = " +
-                                             std::to_string(request.max_cells) +
-                                             " surface cells; restrict box_m or raise max_cells");
+            return Status::ResourceExhausted(
+                "more than max_cells = " + std::to_string(request.max_cells) +
+                " surface cells; restrict box_m or raise max_cells");
           }
           out.push_back(c);
           if (b.data.step_low_z[i] >= box.read_min_z) out.back().flags |= kCellStepTooHigh;

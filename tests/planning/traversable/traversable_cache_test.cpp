@@ -76,7 +76,8 @@ Scan RandomTerrain(uint32_t seed, int n, int64_t x_off = 0) {
   return s;
 }
 
-void ExpectSameGrid(const TraversableGrid& want, const TraversableGrid& got, const std::string& what) {
+void ExpectSameGrid(const TraversableGrid& want, const TraversableGrid& got,
+                    const std::string& what) {
   ASSERT_EQ(want.size(), got.size()) << what;
   for (CellIndex i = 0; i < want.size(); ++i) {
     const TraversableCell& a = want.cell(i);
@@ -122,10 +123,12 @@ std::vector<TraversableRequest> Profiles() {
 
 // Random boxes over the scene, some without a z limit, some cutting between levels, one the
 // whole map, some with a seed.
-std::vector<TraversableRequest> RandomBoxes(const TraversableRequest& profile, uint32_t seed,
-                                            int n, int count) {
+std::vector<TraversableRequest> RandomBoxes(const TraversableRequest& profile, uint32_t seed, int n,
+                                            int count) {
   std::mt19937 rng(seed);
-  auto u = [&](double lo, double hi) { return std::uniform_real_distribution<double>(lo, hi)(rng); };
+  auto u = [&](double lo, double hi) {
+    return std::uniform_real_distribution<double>(lo, hi)(rng);
+  };
   std::vector<TraversableRequest> out;
   TraversableRequest whole = profile;
   out.push_back(whole);
@@ -183,7 +186,8 @@ TEST(TraversableCacheTest, AfterMoreScansTheTouchedBlocksAreRecomputed) {
   ASSERT_TRUE(map->Integrate(RandomTerrain(11, kN)).ok());
   TraversableCache cache;
   const auto profiles = Profiles();
-  for (const auto& p : profiles) ExpectCacheMatches(*map, &cache, RandomBoxes(p, 5, kN, 4), "before");
+  for (const auto& p : profiles)
+    ExpectCacheMatches(*map, &cache, RandomBoxes(p, 5, kN, 4), "before");
   // A second scan over part of the scene (a different terrain on the columns of x in [20, 45)).
   Scan more = RandomTerrain(12, 25, 20);
   auto st = map->Integrate(more);
@@ -280,7 +284,8 @@ TEST(TraversableCacheTest, ProfilesAndBytesStayWithinTheirLimitsAndAnswersStayEx
   o.max_bytes = 64 << 10;
   TraversableCache cache(o);
   for (int round = 0; round < 2; ++round) {
-    for (const auto& p : Profiles()) ExpectCacheMatches(*map, &cache, RandomBoxes(p, 9, kN, 3), "lru");
+    for (const auto& p : Profiles())
+      ExpectCacheMatches(*map, &cache, RandomBoxes(p, 9, kN, 3), "lru");
   }
   const TraversableCacheStats s = cache.stats();
   EXPECT_LE(s.profiles, 2u);

@@ -35,12 +35,12 @@ struct TraversableCacheOptions {
 
 /// Counters since the cache was made (blocks, bytes and profiles: now).
 struct TraversableCacheStats {
-  uint64_t block_hits = 0;      ///< blocks an extraction found cached
-  uint64_t block_misses = 0;    ///< blocks an extraction computed
+  uint64_t block_hits = 0;          ///< blocks an extraction found cached
+  uint64_t block_misses = 0;        ///< blocks an extraction computed
   uint64_t blocks_invalidated = 0;  ///< dropped because an integration touched them
   uint64_t blocks_evicted = 0;      ///< dropped for max_bytes or with an evicted profile
   uint64_t profiles_evicted = 0;    ///< dropped for max_profiles
-  uint64_t bypassed = 0;  ///< extractions the cache cannot answer exactly, run uncached
+  uint64_t bypassed = 0;            ///< extractions the cache cannot answer exactly, run uncached
   size_t blocks = 0;
   uint64_t bytes = 0;
   size_t profiles = 0;
