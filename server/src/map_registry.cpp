@@ -51,6 +51,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
   SEMMAP_ASSIGN_OR_RETURN(auto bindings, models->Bindings());
   for (const StoredMapInfo& info : infos) {
     auto entry = std::make_shared<MapEntry>();
+    r->AttachCaches(entry.get());
     entry->name = info.name;
     entry->options = info.options;
     entry->created_unix_ms = info.created_unix_ms;
@@ -190,6 +191,7 @@ StatusOr<std::shared_ptr<MapEntry>> MapRegistry::CreateMap(const std::string& na
   }
   const StoredMapInfo& info = *created;
   auto entry = std::make_shared<MapEntry>();
+  AttachCaches(entry.get());
   entry->name = name;
   entry->options = o;
   entry->model = model;
@@ -295,6 +297,7 @@ StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Discover(const std::string& nam
   }
   if (!info.ok()) return info.status();
   auto entry = std::make_shared<MapEntry>();
+  AttachCaches(entry.get());
   entry->name = info->name;
   entry->options = info->options;
   entry->created_unix_ms = info->created_unix_ms;
@@ -573,6 +576,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       }
       if (r.ok()) {
         stats = std::move(*r);
+        NoteMapChanged(*entry, &stats.tiles_touched);
         state.status = ScanStatus::kIntegrated;
         state.points_used = stats.points_used;
         // Points without a usable label still update occupancy: only non-finite ones are
@@ -603,6 +607,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     std::unique_lock lock(entry->map_mu);
     Status rebuilt;
     try {
+      NoteMapChanged(*entry, nullptr);
       rebuilt = RebuildMap(*entry);
     } catch (const std::exception& e) {
       rebuilt = Status::Internal(std::string("rebuilding threw: ") + e.what());
@@ -926,7 +931,11 @@ Status MapRegistry::FollowStore(const std::shared_ptr<MapEntry>& entry, bool ful
     std::unique_lock lock(entry->map_mu);
     if (full) {
       entry->map = std::move(fresh);
+      NoteMapChanged(*entry, nullptr);
     } else {
+      std::vector<TileKey> keys;
+      for (const StoredTile& t : changes.tiles) keys.push_back(t.key);
+      NoteMapChanged(*entry, &keys);
       // A failure here leaves the map partly updated: the caller reloads in full.
       for (const StoredTile& t : changes.tiles) {
         SEMMAP_RETURN_IF_ERROR(entry->map->SetTileData(t.key, t.data));
@@ -972,6 +981,19 @@ void MapRegistry::Stop() {
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': final checkpoint failed: {}", entry->name, s.ToString());
   }
+}
+
+void MapRegistry::NoteMapChanged(MapEntry& entry, const std::vector<TileKey>* tiles) {
+  if (tiles == nullptr) {
+    entry.traversable_cache->Clear();
+  } else {
+    entry.traversable_cache->Invalidate(*tiles, entry.map->tile_depth());
+  }
+}
+
+void MapRegistry::AttachCaches(MapEntry* entry) const {
+  entry->traversable_cache =
+      std::make_unique<planning::TraversableCache>(options_.traversable_cache);
 }
 
 }  // namespace semmap::server

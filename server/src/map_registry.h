@@ -37,6 +37,7 @@
 #include "model_store.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/store.h"
+#include "semmap/planning/traversable_cache.h"
 #include "writer_first_mutex.h"
 
 namespace semmap::server {
@@ -65,6 +66,11 @@ struct MapEntry {
 
   mutable WriterFirstSharedMutex map_mu;  // a waiting worker goes before later readers
   std::unique_ptr<SemanticMap> map;
+  // The traversable surface of `map` per tile block and robot profile: read under `map_mu`
+  // shared (ExtractTraversable, PlanPath), told of changes under `map_mu` exclusive
+  // (MapRegistry::NoteMapChanged). Never null.
+  std::unique_ptr<planning::TraversableCache> traversable_cache =
+      std::make_unique<planning::TraversableCache>();
   // The highest sequence number applied to `map` (or failed): what a reader holding `map_mu`
   // sees, exactly. `integrated_seq` follows it after the lock is released.
   uint64_t map_seq = 0;
@@ -127,6 +133,8 @@ struct RegistryOptions {
   /// Bytes of queued scans kept in memory; past it a queued scan is read back from the journal
   /// when its turn comes.
   uint64_t max_queued_scan_bytes = uint64_t{256} << 20;
+  /// Each map's traversable cache (ServerOptions::traversable_cache_bytes, _profiles).
+  planning::TraversableCacheOptions traversable_cache;
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
@@ -231,6 +239,12 @@ class MapRegistry {
   // (after a failure left it half-updated). Needs entry->map_mu exclusively.
   Status RebuildMap(MapEntry& entry);
   Status Checkpoint(const std::shared_ptr<MapEntry>& entry);
+  // What depends on the map's content (its traversable cache) learns that `tiles` changed, or,
+  // with nullptr, that anything may have. Needs entry.map_mu exclusively, taken before the
+  // changed map is read again.
+  static void NoteMapChanged(MapEntry& entry, const std::vector<TileKey>* tiles);
+  // A new entry's per-map caches, sized from the options.
+  void AttachCaches(MapEntry* entry) const;
 
   // Replicas. The replica thread: claims, fuses and commits the maps whose lease it gets, and
   // follows the others, until Stop.

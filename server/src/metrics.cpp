@@ -87,7 +87,36 @@ class SourceCollectable final : public prometheus::Collectable {
       MetricFamily memory =
           Family("semmap_map_memory_bytes",
                  "Bytes of the map's octree nodes and label payloads in memory", MetricType::Gauge);
+      // The traversable surface cache (docs/planning.md, "Cached surface").
+      MetricFamily t_hits = Family("semmap_traversable_cache_block_hits_total",
+                                   "Tile blocks of the traversable surface found cached, per map",
+                                   MetricType::Counter);
+      MetricFamily t_misses =
+          Family("semmap_traversable_cache_block_misses_total",
+                 "Tile blocks of the traversable surface computed, per map", MetricType::Counter);
+      MetricFamily t_inval = Family(
+          "semmap_traversable_cache_blocks_invalidated_total",
+          "Cached blocks dropped because the map changed under them, per map", MetricType::Counter);
+      MetricFamily t_evicted = Family(
+          "semmap_traversable_cache_blocks_evicted_total",
+          "Cached blocks dropped for the byte or profile budget, per map", MetricType::Counter);
+      MetricFamily t_bypassed =
+          Family("semmap_traversable_cache_bypassed_total",
+                 "Extractions answered without the cache (profiles it cannot answer exactly)",
+                 MetricType::Counter);
+      MetricFamily t_blocks = Family("semmap_traversable_cache_blocks",
+                                     "Blocks in the traversable cache, per map", MetricType::Gauge);
+      MetricFamily t_bytes = Family("semmap_traversable_cache_bytes",
+                                    "Bytes of the traversable cache, per map", MetricType::Gauge);
       for (const MapMetricsSample& s : source_.maps()) {
+        const planning::TraversableCacheStats& t = s.traversable_cache;
+        AddSample(&t_hits, s.map, static_cast<double>(t.block_hits));
+        AddSample(&t_misses, s.map, static_cast<double>(t.block_misses));
+        AddSample(&t_inval, s.map, static_cast<double>(t.blocks_invalidated));
+        AddSample(&t_evicted, s.map, static_cast<double>(t.blocks_evicted));
+        AddSample(&t_bypassed, s.map, static_cast<double>(t.bypassed));
+        AddSample(&t_blocks, s.map, static_cast<double>(t.blocks));
+        AddSample(&t_bytes, s.map, static_cast<double>(t.bytes));
         AddSample(&acked, s.map, static_cast<double>(s.scans_acknowledged));
         AddSample(&integrated, s.map, static_cast<double>(s.scans_integrated));
         AddSample(&failed, s.map, static_cast<double>(s.scans_failed));
@@ -97,7 +126,8 @@ class SourceCollectable final : public prometheus::Collectable {
           AddSample(&memory, s.map, static_cast<double>(s.memory_bytes));
         }
       }
-      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory}) {
+      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &t_hits, &t_misses,
+                      &t_inval, &t_evicted, &t_bypassed, &t_blocks, &t_bytes}) {
         out.push_back(std::move(*f));
       }
     }

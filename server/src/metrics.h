@@ -32,6 +32,7 @@ struct MapMetricsSample {
   bool has_map = false;      // false for a map that cannot be served: no voxels or memory
   uint64_t voxels = 0;       // leaf voxels of every tile
   uint64_t memory_bytes = 0;
+  planning::TraversableCacheStats traversable_cache;  // the map's (MapEntry::traversable_cache)
 };
 
 /// What a scrape reads besides the counters: every map's sample, and the store's bytes on disk

@@ -17,7 +17,7 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
     // while the planner works.
     std::shared_lock lock(entry.map_mu);
     response->set_integrated_seq(entry.map_seq);
-    auto s = planning::PlanningSnapshot::Prepare(*entry.map, *req);
+    auto s = planning::PlanningSnapshot::Prepare(*entry.map, *req, entry.traversable_cache.get());
     if (!s.ok()) return ToGrpcStatus(s.status());
     snapshot = std::move(*s);
   }

@@ -188,6 +188,8 @@ class ServerImpl final : public Server {
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
     ro.max_queued_scan_bytes = static_cast<uint64_t>(o.max_queued_scan_bytes);
+    ro.traversable_cache.max_bytes = static_cast<uint64_t>(o.traversable_cache_bytes);
+    ro.traversable_cache.max_profiles = static_cast<size_t>(o.traversable_cache_profiles);
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
     ro.after_prepare_for_testing = o.after_prepare_for_testing;
     ro.after_store_delete_for_testing = o.after_store_delete_for_testing;
@@ -391,6 +393,7 @@ class ServerImpl final : public Server {
           s.scans_integrated = e->integrated_seq - std::min(e->integrated_seq, e->failed + lost);
           s.queue_depth = e->acked_seq > e->integrated_seq ? e->acked_seq - e->integrated_seq : 0;
         }
+        s.traversable_cache = e->traversable_cache->stats();
         if (!e->unavailable.ok()) {  // no map in memory
           out.push_back(std::move(s));
           continue;

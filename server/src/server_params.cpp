@@ -41,6 +41,12 @@ const ParamSet<ServerOptions>& ServerParams() {
              "Queued scans kept in memory for the workers; beyond it they are read back from the "
              "journal",
              R::AtLeast(0))
+        .Add("traversable_cache_bytes", &O::traversable_cache_bytes,
+             "Traversable surface kept per map for ExtractTraversable and ground PlanPath, in "
+             "bytes (tile blocks per robot profile; least recently used go first)",
+             R::AtLeast(0))
+        .Add("traversable_cache_profiles", &O::traversable_cache_profiles,
+             "Robot profiles whose traversable surface is kept per map", R::Between(1, 1024))
         .Add("shutdown_grace_s", &O::shutdown_grace_s,
              "Time in-flight calls get to finish on SIGTERM before they are cancelled",
              R::AtLeast(0))

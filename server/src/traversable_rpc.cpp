@@ -35,7 +35,9 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   {
     std::shared_lock lock(e.map_mu);
     seq = e.map_seq;
-    grid = planning::ExtractTraversable(*e.map, *request, cancelled);
+    // From the map's cache: the blocks of the box that no integration touched since they were
+    // computed are reused (the cache is told of changes under the exclusive lock).
+    grid = e.traversable_cache->Extract(*e.map, *request, cancelled);
   }
   if (!grid.ok()) return ToGrpcStatus(grid.status());
   const planning::TraversableGrid& g = *grid;

@@ -179,6 +179,28 @@ TEST_F(ObservabilityTest, ScrapedCountersHistogramsAndGaugesFollowAnIngest) {
             static_cast<double>(info.memory_bytes()));
   EXPECT_GT(Sample(after, "semmap_store_bytes"), 0);
 
+  // The traversable cache: the first extraction computes the map's blocks, the second finds them.
+  EXPECT_EQ(Sample(after, "semmap_traversable_cache_block_misses_total", {"map=\"street\""}), 0);
+  for (int i = 0; i < 2; ++i) {
+    v1::ExtractTraversableRequest tr;
+    tr.set_map("street");
+    tr.set_unknown(v1::UNKNOWN_SPACE_FREE);
+    grpc::ClientContext tctx;
+    auto reader = server_.stub()->ExtractTraversable(&tctx, tr);
+    v1::TraversablePage page;
+    while (reader->Read(&page)) {
+    }
+    ASSERT_TRUE(reader->Finish().ok());
+  }
+  const auto extracted = Scrape();
+  const double misses =
+      Sample(extracted, "semmap_traversable_cache_block_misses_total", {"map=\"street\""});
+  EXPECT_GT(misses, 0);
+  EXPECT_EQ(Sample(extracted, "semmap_traversable_cache_block_hits_total", {"map=\"street\""}),
+            misses);
+  EXPECT_EQ(Sample(extracted, "semmap_traversable_cache_blocks", {"map=\"street\""}), misses);
+  EXPECT_GT(Sample(extracted, "semmap_traversable_cache_bytes", {"map=\"street\""}), 0);
+
   // A deleted map's series go with it.
   grpc::ClientContext ctx;
   v1::DeleteMapRequest del;

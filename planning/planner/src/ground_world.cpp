@@ -220,7 +220,8 @@ class GroundWorld final : public PlanningSnapshot::World {
 
 StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const SemanticMap& map,
                                                                    const PlanRequest& req,
-                                                                   ClassRules rules) {
+                                                                   ClassRules rules,
+                                                                   TraversableCache* cache) {
   const LabelSchema& schema = map.schema();
   const double res = map.resolution();
   TraversableRequest tr;
@@ -246,7 +247,8 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   tr.max_slope_deg = req.max_slope_deg;
   tr.max_step_m = req.max_step_m;
   tr.unknown = req.unknown;
-  SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid, ExtractTraversable(map, tr));
+  SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid,
+                          cache != nullptr ? cache->Extract(map, tr) : ExtractTraversable(map, tr));
 
   auto world = std::make_unique<GroundWorld>(res, std::move(rules), std::move(grid), req);
   const TraversableGrid& g = world->grid_;

@@ -274,8 +274,8 @@ Status PlanningSnapshot::Complete() const {
   return complete_status_;
 }
 
-StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const SemanticMap& map,
-                                                                      const PlanRequest& request) {
+StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(
+    const SemanticMap& map, const PlanRequest& request, TraversableCache* traversable_cache) {
   const auto t0 = std::chrono::steady_clock::now();
   SEMMAP_RETURN_IF_ERROR(ValidatePlanRequest(request, map.schema()));
   // The worlds turn start, goal and bounds into voxel indices; beyond the map's extent that is
@@ -302,7 +302,8 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(const Sema
   if (request.mode == RobotMode::kFlying) {
     SEMMAP_ASSIGN_OR_RETURN(world, internal::MakeFlyingWorld(map, request, std::move(rules)));
   } else {
-    SEMMAP_ASSIGN_OR_RETURN(world, internal::MakeGroundWorld(map, request, std::move(rules)));
+    SEMMAP_ASSIGN_OR_RETURN(
+        world, internal::MakeGroundWorld(map, request, std::move(rules), traversable_cache));
   }
   const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return std::unique_ptr<PlanningSnapshot>(new PlanningSnapshot(request, std::move(world), s));

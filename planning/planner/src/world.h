@@ -88,10 +88,10 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const Semanti
                                                                    const PlanRequest& request,
                                                                    ClassRules rules);
 
-/// The ground robot's world on the traversable surface.
-StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const SemanticMap& map,
-                                                                   const PlanRequest& request,
-                                                                   ClassRules rules);
+/// The ground robot's world on the traversable surface (from `cache` when not null).
+StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(
+    const SemanticMap& map, const PlanRequest& request, ClassRules rules,
+    TraversableCache* cache = nullptr);
 
 /// Exact squared Euclidean distance transform of a 3-D grid (Felzenszwalb and Huttenlocher's
 /// lower-envelope method, one axis at a time): `f` holds 0 at feature cells and a large value

@@ -115,6 +115,22 @@ TEST_F(PlanServerTest, PlansOnTheIngestedMapAndKeepsOffTheForbiddenClass) {
   EXPECT_EQ(r.planner(), "rrtconnect");
 }
 
+TEST_F(PlanServerTest, AWallIngestedAfterAPlanIsSeenByTheNextPlan) {
+  // The first plan fills the map's traversable cache; the wall's scan must reach it.
+  v1::PlanPathResponse r;
+  ASSERT_TRUE(Plan(WalkwayRequest(), &r).ok());
+  ASSERT_EQ(r.status(), v1::PlanPathResponse::STATUS_EXACT) << r.explanation();
+  ASSERT_TRUE(Plan(WalkwayRequest(), &r).ok());
+  ASSERT_EQ(r.status(), v1::PlanPathResponse::STATUS_EXACT) << r.explanation();
+  SceneBuilder wall;
+  wall.Fill(5.0, 5.2, -3.0, 3.0, 0.1, 2.0, sim::demo_class::kFacade);
+  IngestAndWait(wall.scan(), "wall");
+  ASSERT_TRUE(Plan(WalkwayRequest(), &r).ok());
+  EXPECT_EQ(r.integrated_seq(), 2u);
+  EXPECT_EQ(r.status(), v1::PlanPathResponse::STATUS_INFEASIBLE) << r.explanation();
+  EXPECT_EQ(r.waypoints_size(), 0);
+}
+
 TEST_F(PlanServerTest, InvalidStartIsAStatusNotAnError) {
   v1::PlanPathRequest q = WalkwayRequest();
   q.mutable_start()->set_y(-2.0);  // on the lawn

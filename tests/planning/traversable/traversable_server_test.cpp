@@ -158,6 +158,47 @@ TEST_F(TraversableServerTest, StreamedCellsEqualTheLibraryOnTheServedMap) {
   EXPECT_EQ(pages[0].summary().cells_sent(), sent);
 }
 
+TEST_F(TraversableServerTest, ADoorClosedByALaterScanSplitsTheSurfaceOnTheNextExtraction) {
+  CreateMap("walls");
+  Ingest("walls", "s0", WallScene().ToScan());
+  server_->WaitIdle();
+  v1::ExtractTraversableRequest req;
+  req.set_map("walls");
+  req.set_unknown(v1::UNKNOWN_SPACE_FREE);
+  req.set_robot_radius_m(0.2);
+  std::vector<v1::TraversablePage> pages;
+  for (int i = 0; i < 2; ++i) {  // the second one from the cache
+    ASSERT_TRUE(Extract(req, &pages).ok());
+    EXPECT_EQ(pages[0].summary().num_components(), 1u);
+  }
+  VoxelSceneBuilder door;
+  door.Solid(2.9, 3.1, -0.5, 0.5, 0.1, 2.1, dc::kFacade);
+  Ingest("walls", "door", door.ToScan());
+  server_->WaitIdle();
+  ASSERT_TRUE(Extract(req, &pages).ok());
+  EXPECT_EQ(pages[0].integrated_seq(), 2u);
+  auto map = server::test_client::DownloadMap(stub_.get(), "walls");
+  ASSERT_NE(map, nullptr);
+  TraversableRequest r;
+  r.unknown = UnknownSpace::kFree;
+  r.robot_radius_m = 0.2;
+  auto g = ExtractTraversable(*map, r);
+  ASSERT_TRUE(g.ok());
+  EXPECT_EQ(g->num_components(), 2u);
+  EXPECT_EQ(pages[0].summary().num_components(), g->num_components());
+  EXPECT_EQ(pages[0].summary().surface_cells(), g->size());
+  EXPECT_EQ(pages[0].summary().footprint(), g->stats().footprint);
+  size_t k = 0;
+  for (const auto& p : pages) {
+    for (int j = 0; j < p.class_id_size(); ++j, ++k) {
+      ASSERT_LT(k, g->size());
+      EXPECT_EQ(p.flags(j), g->cell(static_cast<CellIndex>(k)).flags);
+      EXPECT_EQ(p.component(j), g->cell(static_cast<CellIndex>(k)).component);
+    }
+  }
+  EXPECT_EQ(k, g->size());
+}
+
 TEST_F(TraversableServerTest, BadRequestsAreInvalidArgumentNamingTheFieldUnknownMapNotFound) {
   CreateMap("m");
   Ingest("m", "s0", WallScene().ToScan());

@@ -42,6 +42,8 @@ struct ServerOptions {
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
   int64_t max_queued_scan_bytes = int64_t{256} << 20;
+  int64_t traversable_cache_bytes = int64_t{256} << 20;
+  int traversable_cache_profiles = 8;
   double shutdown_grace_s = 5.0;
   int max_receive_message_bytes = 32 << 20;
   int max_points_per_block = 1 << 18;

@@ -28,6 +28,7 @@
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
 #include "semmap/planning/traversable.h"  // UnknownSpace, the ground robot's surface
+#include "semmap/planning/traversable_cache.h"
 
 namespace semmap::planning {
 
@@ -163,8 +164,11 @@ class PlanningSnapshot {
   /// Validates the request first. What needs no map (the flying robot's distance fields over
   /// its whole box, seconds for millions of voxels) is left to Complete, so that the caller's
   /// lock is held only while the map is read.
-  static StatusOr<std::unique_ptr<PlanningSnapshot>> Prepare(const SemanticMap& map,
-                                                             const PlanRequest& request);
+  /// A ground robot's surface comes from `traversable_cache` when given (the same cells, the
+  /// blocks kept for the next plan; not owned, may be null; its thread-safety rules apply).
+  static StatusOr<std::unique_ptr<PlanningSnapshot>> Prepare(
+      const SemanticMap& map, const PlanRequest& request,
+      TraversableCache* traversable_cache = nullptr);
   /// Builds what Prepare left (once; later calls return the first call's status). Plan calls
   /// it; call it first to time it apart, or off a lock. Thread-safe.
   Status Complete() const;
