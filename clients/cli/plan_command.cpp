@@ -1,7 +1,9 @@
 // semmap plan: path planning constrained by class, on a map file or against a server.
 #include <grpcpp/grpcpp.h>
 
+#include <chrono>
 #include <cmath>
+#include <filesystem>
 #include <iomanip>
 #include <iostream>
 #include <memory>
@@ -95,11 +97,53 @@ int RunOffline(const PlanArgs& a) {
   auto map = LoadMapFile(a.map_file);
   if (!map.ok()) return Fail(map.status());
   planning::SeedPlannerRng(a.seed);
-  auto r = planning::PlanPath(**map, *req);
+  nlohmann::json extra = {{"map", a.map_file}};
+  StatusOr<planning::PlanResult> r = Status::Internal("not planned");
+  if (req->mode == planning::RobotMode::kGround) {
+    // A ground plan's surface is kept beside the map file, per robot profile, for the next plan
+    // on the same file (docs/planning.md, "Cached surface"); a file made from another version of
+    // the map is stale and computed again.
+    std::error_code ec;
+    planning::MapFileStamp stamp;
+    stamp.size_bytes = std::filesystem::file_size(a.map_file, ec);
+    const auto mtime = std::filesystem::last_write_time(a.map_file, ec);
+    stamp.mtime_ns =
+        std::chrono::duration_cast<std::chrono::nanoseconds>(mtime.time_since_epoch()).count();
+    const planning::TraversableRequest tr =
+        planning::GroundTraversableRequest(*req, (*map)->schema());
+    const std::string cache_path = planning::TraversableCachePath(
+        a.map_file, planning::TraversableProfileHash(tr, (*map)->schema()));
+    planning::TraversableCache cache;
+    planning::CacheFileState state = planning::CacheFileState::kAbsent;
+    if (planning::ValidateTraversableRequest(tr, (*map)->schema()).ok()) {
+      auto loaded = cache.LoadProfile(cache_path, **map, tr, stamp);
+      // A corrupt cache is only a slower plan: computed again and rewritten.
+      if (!loaded.ok()) {
+        std::cerr << "warning: " << loaded.status().ToString() << "; computing it again\n";
+        state = planning::CacheFileState::kStale;
+      } else {
+        state = *loaded;
+      }
+    }
+    auto snapshot = planning::PlanningSnapshot::Prepare(**map, *req, &cache);
+    if (!snapshot.ok()) return Fail(snapshot.status());
+    r = planning::Plan(**snapshot);
+    const planning::TraversableCacheStats cs = cache.stats();
+    extra["traversable_cache"] = {{"file", cache_path},
+                                  {"state", planning::CacheFileStateName(state)},
+                                  {"blocks_loaded", cs.block_hits},
+                                  {"blocks_computed", cs.block_misses}};
+    if (cs.block_misses > 0 && !ec) {
+      const Status saved = cache.SaveProfile(cache_path, **map, tr, stamp);
+      if (!saved.ok()) std::cerr << "warning: " << saved.ToString() << "\n";
+    }
+  } else {
+    r = planning::PlanPath(**map, *req);
+  }
   if (!r.ok()) return Fail(r.status());
   std::vector<std::string> names;
   for (const auto& c : (*map)->schema().classes()) names.push_back(c.name);
-  return Print(*r, names, a.json, {{"map", a.map_file}});
+  return Print(*r, names, a.json, extra);
 }
 
 int RunOnline(const PlanArgs& a) {

@@ -218,12 +218,11 @@ class GroundWorld final : public PlanningSnapshot::World {
 
 }  // namespace
 
-StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const SemanticMap& map,
-                                                                   const PlanRequest& req,
-                                                                   ClassRules rules,
-                                                                   TraversableCache* cache) {
-  const LabelSchema& schema = map.schema();
-  const double res = map.resolution();
+}  // namespace semmap::planning::internal
+
+namespace semmap::planning {
+
+TraversableRequest GroundTraversableRequest(const PlanRequest& req, const LabelSchema& schema) {
   TraversableRequest tr;
   if (req.bounds_m) {
     tr.box_m = *req.bounds_m;
@@ -247,6 +246,19 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   tr.max_slope_deg = req.max_slope_deg;
   tr.max_step_m = req.max_step_m;
   tr.unknown = req.unknown;
+  return tr;
+}
+
+}  // namespace semmap::planning
+
+namespace semmap::planning::internal {
+
+StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const SemanticMap& map,
+                                                                   const PlanRequest& req,
+                                                                   ClassRules rules,
+                                                                   TraversableCache* cache) {
+  const double res = map.resolution();
+  const TraversableRequest tr = GroundTraversableRequest(req, map.schema());
   SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid,
                           cache != nullptr ? cache->Extract(map, tr) : ExtractTraversable(map, tr));
 

@@ -2,9 +2,11 @@
 #include "semmap/planning/traversable_cache.h"
 
 #include <algorithm>
+#include <cstdio>
 #include <cstring>
 #include <limits>
 #include <string>
+#include <tuple>
 #include <unordered_map>
 #include <utility>
 
@@ -105,6 +107,20 @@ struct TraversableCache::Profile {
 };
 
 TraversableCache::TraversableCache(TraversableCacheOptions options) : options_(options) {}
+
+std::shared_ptr<TraversableCache::Block> TraversableCache::MakeBlock(internal::BlockCells cells,
+                                                                     int64_t x0, int64_t side) {
+  auto b = std::make_shared<Block>();
+  b->row_begin.assign(static_cast<size_t>(side) + 1, 0);
+  for (const TraversableCell& c : cells.cells)
+    ++b->row_begin[static_cast<size_t>(c.key.x - x0) + 1];
+  for (size_t r = 1; r < b->row_begin.size(); ++r) b->row_begin[r] += b->row_begin[r - 1];
+  b->data = std::move(cells);
+  b->bytes = sizeof(Block) + b->data.cells.capacity() * sizeof(TraversableCell) +
+             b->data.step_low_z.capacity() * sizeof(int64_t) +
+             b->row_begin.capacity() * sizeof(uint32_t);
+  return b;
+}
 TraversableCache::~TraversableCache() = default;
 
 void TraversableCache::DropProfile(std::list<Profile>::iterator p, bool evicted) {
@@ -184,6 +200,38 @@ TraversableCacheStats TraversableCache::stats() const {
   return s;
 }
 
+TraversableCache::Profile& TraversableCache::UseProfile(const SemanticMap& map,
+                                                        const TraversableRequest& request,
+                                                        int margin_xy) {
+  if (map_ != &map) {
+    for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
+    profiles_.clear();
+    bytes_ = 0;
+    map_ = &map;
+  }
+  const ProfileKey key = KeyOf(request, map.schema());
+  const uint64_t hash = HashOf(key);
+  auto p = std::find_if(profiles_.begin(), profiles_.end(),
+                        [&](const Profile& q) { return q.hash == hash && q.key == key; });
+  if (p == profiles_.end()) {
+    Profile np;
+    np.key = key;
+    np.hash = hash;
+    np.request = request;
+    np.request.box_m.reset();
+    np.request.seed_m.reset();
+    np.margin_xy = margin_xy;
+    profiles_.push_front(std::move(np));
+    while (profiles_.size() > options_.max_profiles) {
+      DropProfile(std::prev(profiles_.end()), /*evicted=*/true);
+      ++counters_.profiles_evicted;
+    }
+  } else if (p != profiles_.begin()) {
+    profiles_.splice(profiles_.begin(), profiles_, p);
+  }
+  return profiles_.front();
+}
+
 StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
                                                     const TraversableRequest& request,
                                                     const std::function<bool()>& cancelled) {
@@ -226,32 +274,7 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   TraversableRequest profile_request;
   {
     std::lock_guard<std::mutex> lock(mu_);
-    if (map_ != &map) {
-      for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
-      profiles_.clear();
-      bytes_ = 0;
-      map_ = &map;
-    }
-    auto p = std::find_if(profiles_.begin(), profiles_.end(),
-                          [&](const Profile& q) { return q.hash == hash && q.key == key; });
-    if (p == profiles_.end()) {
-      Profile np;
-      np.key = key;
-      np.hash = hash;
-      np.request = request;
-      np.request.box_m.reset();
-      np.request.seed_m.reset();
-      np.margin_xy = box.margin_xy;
-      profiles_.push_front(std::move(np));
-      while (profiles_.size() > options_.max_profiles) {
-        DropProfile(std::prev(profiles_.end()), /*evicted=*/true);
-        ++counters_.profiles_evicted;
-      }
-      p = profiles_.begin();
-    } else if (p != profiles_.begin()) {
-      profiles_.splice(profiles_.begin(), profiles_, p);
-      p = profiles_.begin();
-    }
+    Profile* p = &UseProfile(map, request, box.margin_xy);
     profile_request = p->request;
     for (size_t i = 0; i < wanted.size(); ++i) {
       auto it = p->blocks.find(PackBlock(wanted[i].first, wanted[i].second));
@@ -274,15 +297,7 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
     SEMMAP_ASSIGN_OR_RETURN(internal::BlockCells cells,
                             internal::ExtractBlock(map, profile_request, lo.x, lo.y,
                                                    lo.x + side - 1, lo.y + side - 1, cancelled));
-    auto b = std::make_shared<Block>();
-    b->row_begin.assign(static_cast<size_t>(side) + 1, 0);
-    for (const TraversableCell& c : cells.cells)
-      ++b->row_begin[static_cast<size_t>(c.key.x - lo.x) + 1];
-    for (size_t r = 1; r < b->row_begin.size(); ++r) b->row_begin[r] += b->row_begin[r - 1];
-    b->data = std::move(cells);
-    b->bytes = sizeof(Block) + b->data.cells.capacity() * sizeof(TraversableCell) +
-               b->data.step_low_z.capacity() * sizeof(int64_t) +
-               b->row_begin.capacity() * sizeof(uint32_t);
+    auto b = MakeBlock(std::move(cells), lo.x, side);
     blocks[i] = std::move(b);
   }
   if (!missing.empty()) {
@@ -338,6 +353,246 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
     g = h;
   }
   return internal::FinishGrid(map, request, std::move(out), cancelled);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cache files (docs/formats.md, "Traversable cache file"): little-endian, checksummed.
+
+namespace {
+
+constexpr char kCacheMagic[8] = {'S', 'M', 'T', 'R', 'A', 'V', 'C', '\0'};
+constexpr uint32_t kCacheVersion = 1;
+constexpr size_t kCellBytes = 3 * 8 + 8 + 4 + 2 + 4 + 4 + 1 + 8;
+
+class Writer {
+ public:
+  template <class T>
+  void Put(T v) {
+    unsigned char b[sizeof(T)];
+    std::memcpy(b, &v, sizeof(T));
+    // Explicit little-endian, whatever the host.
+    if constexpr (sizeof(T) > 1) {
+      if (!IsLittleEndian()) std::reverse(b, b + sizeof(T));
+    }
+    out_.append(reinterpret_cast<const char*>(b), sizeof(T));
+  }
+  void Raw(const char* p, size_t n) { out_.append(p, n); }
+  std::string& str() { return out_; }
+  static bool IsLittleEndian() {
+    const uint16_t one = 1;
+    unsigned char c;
+    std::memcpy(&c, &one, 1);
+    return c == 1;
+  }
+
+ private:
+  std::string out_;
+};
+
+class Reader {
+ public:
+  Reader(const std::string& s, size_t end) : s_(s), end_(end) {}
+  template <class T>
+  bool Get(T* v) {
+    if (end_ - pos_ < sizeof(T)) return false;
+    unsigned char b[sizeof(T)];
+    std::memcpy(b, s_.data() + pos_, sizeof(T));
+    if constexpr (sizeof(T) > 1) {
+      if (!Writer::IsLittleEndian()) std::reverse(b, b + sizeof(T));
+    }
+    std::memcpy(v, b, sizeof(T));
+    pos_ += sizeof(T);
+    return true;
+  }
+  size_t pos() const { return pos_; }
+  size_t left() const { return end_ - pos_; }
+
+ private:
+  const std::string& s_;
+  size_t end_;
+  size_t pos_ = 0;
+};
+
+uint64_t Fnv1a(const char* p, size_t n) {
+  uint64_t h = 1469598103934665603ull;
+  for (size_t i = 0; i < n; ++i) {
+    h ^= static_cast<unsigned char>(p[i]);
+    h *= 1099511628211ull;
+  }
+  return h;
+}
+
+Status Corrupt(const std::string& path, size_t offset, const std::string& what) {
+  return Status::DataLoss("traversable cache file " + path + ": " + what + " at offset " +
+                          std::to_string(offset));
+}
+
+}  // namespace
+
+const char* CacheFileStateName(CacheFileState s) {
+  switch (s) {
+    case CacheFileState::kAbsent:
+      return "absent";
+    case CacheFileState::kStale:
+      return "stale";
+    case CacheFileState::kLoaded:
+      return "loaded";
+  }
+  return "absent";
+}
+
+std::string TraversableCachePath(const std::string& map_path, uint64_t profile_hash) {
+  char hex[17];
+  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(profile_hash));
+  return map_path + ".trav-" + hex;
+}
+
+Status TraversableCache::SaveProfile(const std::string& path, const SemanticMap& map,
+                                     const TraversableRequest& request, const MapFileStamp& stamp,
+                                     FileEnv* env) const {
+  const ProfileKey key = KeyOf(request, map.schema());
+  const uint64_t hash = HashOf(key);
+  Writer w;
+  w.Raw(kCacheMagic, sizeof kCacheMagic);
+  w.Put<uint32_t>(kCacheVersion);
+  w.Put<uint64_t>(stamp.size_bytes);
+  w.Put<int64_t>(stamp.mtime_ns);
+  w.Put<uint64_t>(hash);
+  w.Put<double>(map.resolution());
+  w.Put<uint32_t>(static_cast<uint32_t>(map.tile_depth()));
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    const Profile* p = nullptr;
+    if (map_ == &map) {
+      for (const Profile& q : profiles_) {
+        if (q.hash == hash && q.key == key) p = &q;
+      }
+    }
+    // Blocks in key order, so that the same cache writes the same bytes.
+    std::vector<std::pair<uint64_t, const Block*>> blocks;
+    if (p != nullptr) {
+      for (const auto& [k, slot] : p->blocks) blocks.emplace_back(k, slot.block.get());
+    }
+    std::sort(blocks.begin(), blocks.end(),
+              [](const auto& a, const auto& b) { return a.first < b.first; });
+    w.Put<uint32_t>(static_cast<uint32_t>(blocks.size()));
+    for (const auto& [k, b] : blocks) {
+      w.Put<int32_t>(static_cast<int32_t>(k >> 32));
+      w.Put<int32_t>(static_cast<int32_t>(k & 0xFFFFFFFFu));
+      w.Put<uint32_t>(static_cast<uint32_t>(b->data.cells.size()));
+      for (size_t i = 0; i < b->data.cells.size(); ++i) {
+        const TraversableCell& c = b->data.cells[i];
+        w.Put<int64_t>(c.key.x);
+        w.Put<int64_t>(c.key.y);
+        w.Put<int64_t>(c.key.z);
+        w.Put<double>(c.height_m);
+        w.Put<float>(c.slope_deg);
+        w.Put<uint16_t>(c.class_id);
+        w.Put<float>(c.class_prob);
+        w.Put<float>(c.traversable_prob);
+        w.Put<uint8_t>(c.flags);
+        w.Put<int64_t>(b->data.step_low_z[i]);
+      }
+    }
+  }
+  w.Put<uint64_t>(Fnv1a(w.str().data(), w.str().size()));
+  return env->WriteFileAtomic(path, w.str());
+}
+
+StatusOr<CacheFileState> TraversableCache::LoadProfile(const std::string& path,
+                                                       const SemanticMap& map,
+                                                       const TraversableRequest& request,
+                                                       const MapFileStamp& stamp, FileEnv* env) {
+  if (!env->FileExists(path)) return CacheFileState::kAbsent;
+  SEMMAP_ASSIGN_OR_RETURN(const std::string bytes, env->ReadFile(path));
+  constexpr size_t kHeader = sizeof kCacheMagic + 4 + 8 + 8 + 8 + 8 + 4 + 4;
+  if (bytes.size() < kHeader + 8) return Corrupt(path, bytes.size(), "file too short");
+  if (std::memcmp(bytes.data(), kCacheMagic, sizeof kCacheMagic) != 0) {
+    return Corrupt(path, 0, "bad magic");
+  }
+  uint64_t stored_sum = 0;
+  {
+    // The checksum is the file's last 8 bytes.
+    unsigned char b[8];
+    std::memcpy(b, bytes.data() + bytes.size() - 8, 8);
+    if (!Writer::IsLittleEndian()) std::reverse(b, b + 8);
+    std::memcpy(&stored_sum, b, 8);
+  }
+  if (Fnv1a(bytes.data(), bytes.size() - 8) != stored_sum) {
+    return Corrupt(path, bytes.size() - 8, "checksum mismatch");
+  }
+  Reader r(bytes, bytes.size() - 8);
+  char magic[8];
+  for (char& c : magic) r.Get(&c);
+  uint32_t version = 0, tile_depth = 0, num_blocks = 0;
+  uint64_t size_bytes = 0, hash = 0;
+  int64_t mtime_ns = 0;
+  double resolution = 0;
+  r.Get(&version);
+  if (version != kCacheVersion) {
+    return Corrupt(
+        path, sizeof kCacheMagic,
+        "version " + std::to_string(version) + " (expected " + std::to_string(kCacheVersion) + ")");
+  }
+  r.Get(&size_bytes);
+  r.Get(&mtime_ns);
+  r.Get(&hash);
+  r.Get(&resolution);
+  r.Get(&tile_depth);
+  r.Get(&num_blocks);
+  const uint64_t want_hash = TraversableProfileHash(request, map.schema());
+  if (!(MapFileStamp{size_bytes, mtime_ns} == stamp) || hash != want_hash ||
+      resolution != map.resolution() || tile_depth != static_cast<uint32_t>(map.tile_depth())) {
+    return CacheFileState::kStale;
+  }
+  SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
+  const int shift = map.tile_depth();
+  const int64_t side = int64_t{1} << shift;
+  std::vector<std::pair<uint64_t, std::shared_ptr<Block>>> loaded;
+  for (uint32_t n = 0; n < num_blocks; ++n) {
+    const size_t at = r.pos();
+    int32_t bx = 0, by = 0;
+    uint32_t count = 0;
+    if (!r.Get(&bx) || !r.Get(&by) || !r.Get(&count)) return Corrupt(path, at, "truncated block");
+    if (r.left() / kCellBytes < count) return Corrupt(path, at, "block longer than the file");
+    const GlobalKey lo = NodeMinCorner(TileKey{bx, by, 0}, kTreeDepth - shift);
+    internal::BlockCells cells;
+    cells.cells.resize(count);
+    cells.step_low_z.resize(count);
+    for (uint32_t i = 0; i < count; ++i) {
+      TraversableCell& c = cells.cells[i];
+      const size_t cell_at = r.pos();
+      r.Get(&c.key.x);
+      r.Get(&c.key.y);
+      r.Get(&c.key.z);
+      r.Get(&c.height_m);
+      r.Get(&c.slope_deg);
+      r.Get(&c.class_id);
+      r.Get(&c.class_prob);
+      r.Get(&c.traversable_prob);
+      r.Get(&c.flags);
+      r.Get(&cells.step_low_z[i]);
+      const bool inside =
+          c.key.x >= lo.x && c.key.x < lo.x + side && c.key.y >= lo.y && c.key.y < lo.y + side;
+      const bool ordered =
+          i == 0 || std::tie(cells.cells[i - 1].key.x, cells.cells[i - 1].key.y,
+                             cells.cells[i - 1].key.z) < std::tie(c.key.x, c.key.y, c.key.z);
+      if (!inside || !ordered) return Corrupt(path, cell_at, "cell outside its block or order");
+    }
+    loaded.emplace_back(PackBlock(bx, by), MakeBlock(std::move(cells), lo.x, side));
+  }
+  if (r.left() != 0) return Corrupt(path, r.pos(), "bytes after the last block");
+  std::lock_guard<std::mutex> lock(mu_);
+  Profile& p = UseProfile(map, request, box.margin_xy);
+  for (auto& [k, b] : loaded) {
+    Profile::Slot& slot = p.blocks[k];
+    if (slot.block) bytes_ -= slot.block->bytes;
+    bytes_ += b->bytes;
+    slot.block = std::move(b);
+    slot.last_use = ++clock_;
+  }
+  EvictForBudget();
+  return CacheFileState::kLoaded;
 }
 
 }  // namespace semmap::planning

@@ -76,6 +76,60 @@ TEST_F(PlanCliTest, OfflineGroundPathGoesThroughTheDoor) {
   ExpectThroughTheDoor(j);
 }
 
+TEST_F(PlanCliTest, OfflineSurfaceIsCachedBesideTheMapAndAStaleCacheIsComputedAgain) {
+  // First plan: no cache file yet; the surface is computed and written beside the map.
+  RunResult r = Run(Args({"plan", "m.smap"}, kQuery));
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  json j = json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  EXPECT_EQ(j["traversable_cache"]["state"], "absent");
+  EXPECT_GT(j["traversable_cache"]["blocks_computed"].get<int>(), 0);
+  const std::string file = j["traversable_cache"]["file"];
+  EXPECT_EQ(fs::path(file).filename().string().rfind("m.smap.trav-", 0), 0u) << file;
+  ASSERT_TRUE(fs::exists(Path(fs::path(file).filename().string())));
+  const json first_path = j["waypoints"];
+
+  // Second plan: every block from the file, the same path (the planner is seeded).
+  r = Run(Args({"plan", "m.smap"}, kQuery));
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  j = json::parse(r.out, nullptr, false);
+  EXPECT_EQ(j["traversable_cache"]["state"], "loaded");
+  EXPECT_EQ(j["traversable_cache"]["blocks_computed"].get<int>(), 0);
+  EXPECT_GT(j["traversable_cache"]["blocks_loaded"].get<int>(), 0);
+  EXPECT_EQ(j["waypoints"], first_path);
+
+  // The map rebuilt with the door walled up: the cache is stale, computed again, and the plan
+  // sees the wall.
+  {
+    std::ofstream(Path("scene.xyz"), std::ios::app) << [] {
+      std::ostringstream s;
+      for (int i = 29; i <= 30; ++i) {
+        for (int jj = -5; jj < 5; ++jj) {
+          for (int k = 1; k <= 20; ++k) {
+            s << 0.05 + 0.1 * i << " " << 0.05 + 0.1 * jj << " " << 0.05 + 0.1 * k << " 4\n";
+          }
+        }
+      }
+      return s.str();
+    }();
+  }
+  BuildMap();
+  r = Run(Args({"plan", "m.smap"}, kQuery));
+  j = json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out << r.err;
+  EXPECT_EQ(j["traversable_cache"]["state"], "stale");
+  EXPECT_GT(j["traversable_cache"]["blocks_computed"].get<int>(), 0);
+  EXPECT_NE(j["status"], "exact") << "the door is walled up";
+
+  // A corrupt cache file is a warning and a recomputation, not a failure.
+  std::ofstream(Path(fs::path(file).filename().string()), std::ios::trunc) << "garbage";
+  r = Run(Args({"plan", "m.smap"}, kQuery));
+  j = json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out << r.err;
+  EXPECT_EQ(j["traversable_cache"]["state"], "stale");
+  EXPECT_NE(r.err.find("traversable cache file"), std::string::npos) << r.err;
+}
+
 TEST_F(PlanCliTest, NoExactPathExitsEightAndSaysWhy) {
   // The goal inside the wall: a status with the reason, not an argument error.
   RunResult r =

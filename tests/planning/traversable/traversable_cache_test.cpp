@@ -327,5 +327,50 @@ TEST(TraversableCacheTest, ErrorsAreTheExtractionsErrors) {
             StatusCode::kCancelled);
 }
 
+TEST(TraversableCacheTest, SavedProfileLoadsBackTheSameGridAndAnotherStampIsStale) {
+  auto map = EmptyMap();
+  constexpr int kN = 50;
+  ASSERT_TRUE(map->Integrate(RandomTerrain(21, kN)).ok());
+  MemFileEnv env;
+  const TraversableRequest r = Profiles()[0];
+  const MapFileStamp stamp{12345, 678};
+  const std::string path =
+      TraversableCachePath("/maps/m.smap", TraversableProfileHash(r, map->schema()));
+  TraversableCache first;
+  auto want = first.Extract(*map, r);
+  ASSERT_TRUE(want.ok());
+  ASSERT_TRUE(first.SaveProfile(path, *map, r, stamp, &env).ok());
+
+  TraversableCache second;
+  auto state = second.LoadProfile(path, *map, r, stamp, &env);
+  ASSERT_TRUE(state.ok()) << state.status().ToString();
+  EXPECT_EQ(*state, CacheFileState::kLoaded);
+  auto got = second.Extract(*map, r);
+  ASSERT_TRUE(got.ok());
+  ExpectSameGrid(*want, *got, "loaded");
+  EXPECT_EQ(second.stats().block_misses, 0u);
+  EXPECT_EQ(second.stats().block_hits, first.stats().block_misses);
+
+  // Another map file (size or mtime), another profile: stale, nothing loaded.
+  TraversableCache third;
+  EXPECT_EQ(*third.LoadProfile(path, *map, r, MapFileStamp{12345, 679}, &env),
+            CacheFileState::kStale);
+  TraversableRequest other = r;
+  other.robot_radius_m = 0.2;
+  EXPECT_EQ(*third.LoadProfile(path, *map, other, stamp, &env), CacheFileState::kStale);
+  EXPECT_EQ(third.stats().blocks, 0u);
+  EXPECT_EQ(*third.LoadProfile(path + "-none", *map, r, stamp, &env), CacheFileState::kAbsent);
+
+  // One flipped byte: DATA_LOSS naming the file, nothing loaded.
+  std::string bytes = *env.ReadFile(path);
+  bytes[bytes.size() / 2] ^= 0x10;
+  ASSERT_TRUE(env.WriteFileAtomic(path, bytes).ok());
+  auto bad = third.LoadProfile(path, *map, r, stamp, &env);
+  ASSERT_FALSE(bad.ok());
+  EXPECT_EQ(bad.status().code(), StatusCode::kDataLoss);
+  EXPECT_NE(bad.status().message().find("traversable cache file"), std::string::npos);
+  EXPECT_EQ(third.stats().blocks, 0u);
+}
+
 }  // namespace
 }  // namespace semmap::planning

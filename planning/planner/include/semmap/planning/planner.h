@@ -197,6 +197,11 @@ using CancelFn = std::function<bool()>;
 /// error; errors are only for a request that does not validate.
 StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& cancelled = nullptr);
 
+/// The traversable extraction a ground robot's plan runs for `request`: its box (bounds_m, or
+/// start and goal with margin_m around them), robot and classes (every class at probability 0
+/// with ignore_classes). What a TraversableCache keys its profile on (TraversableProfileHash).
+TraversableRequest GroundTraversableRequest(const PlanRequest& request, const LabelSchema& schema);
+
 /// Prepare + Plan.
 StatusOr<PlanResult> PlanPath(const SemanticMap& map, const PlanRequest& request,
                               const CancelFn& cancelled = nullptr);

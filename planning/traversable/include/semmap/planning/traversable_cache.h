@@ -19,12 +19,17 @@
 #include <mutex>
 #include <vector>
 
+#include "semmap/mapstore/file_env.h"
 #include "semmap/mapstore/keys.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
 #include "semmap/planning/traversable.h"
 
 namespace semmap::planning {
+
+namespace internal {
+struct BlockCells;
+}
 
 struct TraversableCacheOptions {
   /// The most robot profiles kept; the least recently used one goes first (with its blocks).
@@ -50,6 +55,27 @@ struct TraversableCacheStats {
 /// equal for two requests exactly when their surfaces are the same cells with the same flags.
 /// `request` must be valid (ValidateTraversableRequest).
 uint64_t TraversableProfileHash(const TraversableRequest& request, const LabelSchema& schema);
+
+/// What a cache file was made from: the map file's size and modification time. A cache file
+/// whose stamp differs from the map file's now is stale.
+struct MapFileStamp {
+  uint64_t size_bytes = 0;
+  int64_t mtime_ns = 0;
+  bool operator==(const MapFileStamp& o) const {
+    return size_bytes == o.size_bytes && mtime_ns == o.mtime_ns;
+  }
+};
+
+/// The cache file of a map file for one profile: "<map_path>.trav-<16 hex digits of the hash>".
+std::string TraversableCachePath(const std::string& map_path, uint64_t profile_hash);
+
+/// What LoadProfile found.
+enum class CacheFileState {
+  kAbsent,  ///< no such file
+  kStale,   ///< made from another map file (stamp), resolution, tile_depth or profile
+  kLoaded,  ///< its blocks are now in the cache
+};
+const char* CacheFileStateName(CacheFileState s);  // "absent", "stale", "loaded"
 
 /// Thread safety: Extract may run on several threads at once while the map is unchanged (the
 /// server: under the map's shared lock); Invalidate and Clear must run while no Extract of the
@@ -77,9 +103,28 @@ class TraversableCache {
 
   TraversableCacheStats stats() const;
 
+  /// Writes the cached blocks of `request`'s profile for `map` to `path` (docs/formats.md,
+  /// "Traversable cache file"), atomically through `env`, stamped with `stamp`.
+  Status SaveProfile(const std::string& path, const SemanticMap& map,
+                     const TraversableRequest& request, const MapFileStamp& stamp,
+                     FileEnv* env = DefaultFileEnv()) const;
+  /// Reads what SaveProfile wrote into the cache, when `path` exists and was made with `stamp`
+  /// from a map of `map`'s resolution and tile_depth for `request`'s profile; else loads
+  /// nothing. DATA_LOSS naming the offset for a corrupt file (bad magic, version, checksum or
+  /// length).
+  StatusOr<CacheFileState> LoadProfile(const std::string& path, const SemanticMap& map,
+                                       const TraversableRequest& request, const MapFileStamp& stamp,
+                                       FileEnv* env = DefaultFileEnv());
+
  private:
   struct Block;
   struct Profile;
+
+  // A block of `cells` (columns from x0, `side` wide): its row index and bytes.
+  static std::shared_ptr<Block> MakeBlock(internal::BlockCells cells, int64_t x0, int64_t side);
+  // The profile of `key`, made (and the least recently used dropped) when absent, moved to the
+  // front. Clears the cache first for another map. Needs mu_.
+  Profile& UseProfile(const SemanticMap& map, const TraversableRequest& request, int margin_xy);
 
   // Drops least recently used blocks until the budget holds. Needs mu_.
   void EvictForBudget();
