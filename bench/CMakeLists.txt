@@ -61,8 +61,8 @@ target_compile_options(classifier_features_bench PRIVATE ${SEMMAP_WARNINGS})
 # Traversable extraction on the whole Oakland part3 map against an OctoMap OcTree::search peer
 # (bench/run_traversable_bench).
 add_executable(traversable_bench traversable_bench.cpp)
-target_link_libraries(traversable_bench PRIVATE semmap_traversable semmap_mapstore semmap_octomap
-                                                benchmark::benchmark)
+target_link_libraries(traversable_bench PRIVATE semmap_planner semmap_traversable semmap_mapstore
+                                                semmap_octomap benchmark::benchmark)
 target_compile_definitions(traversable_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(traversable_bench PRIVATE ${SEMMAP_WARNINGS})
 # Path planning on the Oakland map, class-aware against plain collision checking

@@ -8,17 +8,21 @@
 #include <octomap/OcTree.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
+#include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
+#include "semmap/planning/traversable_cache.h"
 
 namespace semmap::bench {
 namespace {
@@ -32,6 +36,7 @@ std::string OaklandDir() {
 
 struct Data {
   std::unique_ptr<SemanticMap> map;
+  std::vector<Scan> scans;  // the files, for the per-scan cost of the traversable cache
   std::unique_ptr<octomap::OcTree> tree;  // tile (0, 0, 0) as OctoMap's tree
   size_t points = 0;
 };
@@ -54,6 +59,7 @@ const Data* Oakland() {
       if (!scan.ok()) continue;
       d->points += scan->size();
       if (!d->map->Integrate(*scan).ok()) return std::unique_ptr<Data>();
+      d->scans.push_back(std::move(*scan));
     }
     if (d->points == 0 || d->map->SuperTiles().size() != 1) return std::unique_ptr<Data>();
     d->tree = std::move(d->map->TileToOcTree(d->map->SuperTiles().front())).value();
@@ -137,6 +143,156 @@ void BM_OctomapSearchPeer(benchmark::State& state) {
   state.counters["clear"] = static_cast<double>(clear);
 }
 BENCHMARK(BM_OctomapSearchPeer)->Unit(benchmark::kMillisecond);
+
+// ---------------------------------------------------------------------------------------------
+// A ground robot's PlanPath before its solve (PlanningSnapshot::Prepare + Complete: the
+// traversable surface of the box, the valid cells and their components, the samples) without the
+// cache, with a cold cache (first call) and a warm one (every block cached), for a 70 m plan and
+// for a box spanning the whole map (docs/planning.md, "Cached surface").
+
+struct PlanCase {
+  planning::PlanRequest request;
+  double distance_m = 0;
+};
+
+// Start and goal on the largest traversable component, about 70 m apart (x, y); or the whole
+// map's box as bounds.
+const PlanCase* Case(bool whole_map) {
+  static std::unique_ptr<PlanCase> cases[2];
+  static std::once_flag once;
+  std::call_once(once, [] {
+    const Data* d = Oakland();
+    if (d == nullptr) return;
+    const planning::TraversableRequest tr = Request();
+    auto g = planning::ExtractTraversable(*d->map, tr);
+    if (!g.ok() || g->num_components() == 0) return;
+    std::vector<planning::CellIndex> big;
+    Eigen::AlignedBox3d all;
+    for (planning::CellIndex i = 0; i < g->size(); ++i) {
+      all.extend(g->Position(i));
+      if (g->cell(i).component == 0) big.push_back(i);
+    }
+    const Eigen::Vector3d a = g->Position(big.front());
+    planning::CellIndex best = big.front();
+    double best_err = 1e300;
+    for (planning::CellIndex i : big) {
+      const double dxy = (g->Position(i) - a).head<2>().norm();
+      if (std::abs(dxy - 70.0) < best_err) {
+        best_err = std::abs(dxy - 70.0);
+        best = i;
+      }
+    }
+    for (int k = 0; k < 2; ++k) {
+      auto c = std::make_unique<PlanCase>();
+      planning::PlanRequest& r = c->request;
+      r.mode = planning::RobotMode::kGround;
+      for (uint16_t id : g->class_ids())
+        r.traversable_classes.push_back(d->map->schema().at(id).name);
+      r.unknown = planning::UnknownSpace::kFree;
+      r.start_m = a + Eigen::Vector3d(0, 0, 0.5);
+      r.goal_m = g->Position(best) + Eigen::Vector3d(0, 0, 0.5);
+      if (k == 1) {
+        r.bounds_m = Eigen::AlignedBox3d(all.min() - Eigen::Vector3d(1, 1, 5),
+                                         all.max() + Eigen::Vector3d(1, 1, 5));
+      }
+      c->distance_m = (r.goal_m - r.start_m).head<2>().norm();
+      cases[k] = std::move(c);
+    }
+  });
+  return cases[whole_map ? 1 : 0].get();
+}
+
+// range(0): 0 = 70 m plan, 1 = whole map; range(1): 0 = no cache, 1 = cold cache, 2 = warm cache,
+// 3 = warm cache and the surface alone (TraversableCache::Extract, without the planner's world).
+void BM_GroundPlanPrepare(benchmark::State& state) {
+  const Data* d = Oakland();
+  const PlanCase* c = Case(state.range(0) == 1);
+  if (d == nullptr || c == nullptr) {
+    state.SkipWithError("Oakland part3 files not found (set SEMMAP_DATA_DIR)");
+    return;
+  }
+  const int mode = static_cast<int>(state.range(1));
+  planning::TraversableCache warm;
+  if (mode >= 2) {
+    auto s = planning::PlanningSnapshot::Prepare(*d->map, c->request, &warm);
+    if (!s.ok()) {
+      state.SkipWithError(s.status().ToString().c_str());
+      return;
+    }
+  }
+  size_t blocks = 0;
+  for (auto _ : state) {
+    std::unique_ptr<planning::TraversableCache> cold;
+    planning::TraversableCache* cache = nullptr;
+    if (mode == 1) {
+      cold = std::make_unique<planning::TraversableCache>();
+      cache = cold.get();
+    } else if (mode >= 2) {
+      cache = &warm;
+    }
+    if (mode == 3) {
+      auto g =
+          warm.Extract(*d->map, planning::GroundTraversableRequest(c->request, d->map->schema()));
+      benchmark::DoNotOptimize(g.ok());
+      blocks = warm.stats().blocks;
+      continue;
+    }
+    auto s = planning::PlanningSnapshot::Prepare(*d->map, c->request, cache);
+    if (!s.ok() || !(*s)->Complete().ok()) {
+      state.SkipWithError("prepare failed");
+      return;
+    }
+    if (cache != nullptr) blocks = cache->stats().blocks;
+    benchmark::DoNotOptimize(s->get());
+  }
+  state.counters["distance_m"] = c->distance_m;
+  state.counters["blocks"] = static_cast<double>(blocks);
+}
+BENCHMARK(BM_GroundPlanPrepare)
+    ->ArgsProduct({{0, 1}, {0, 1, 2, 3}})
+    ->ArgNames({"whole_map", "cache"})
+    ->Unit(benchmark::kMillisecond);
+
+// What the cache adds per integrated scan: Invalidate with the scan's tiles_touched (under the
+// map's exclusive lock in the server), and the next 70 m plan's prepare, which recomputes the
+// blocks the scan touched. The scans are the Oakland files integrated again into a copy of the
+// map (each covers part of it); the integration itself is not timed.
+void BM_CachePerScan(benchmark::State& state) {
+  const Data* d = Oakland();
+  const PlanCase* c = Case(false);
+  if (d == nullptr || c == nullptr) {
+    state.SkipWithError("Oakland part3 files not found (set SEMMAP_DATA_DIR)");
+    return;
+  }
+  auto map = SemanticMap::Create(d->map->options());
+  if (!map.ok()) return;
+  for (const TileKey& t : d->map->Tiles()) (void)(*map)->SetTileData(t, *d->map->TileData(t));
+  planning::TraversableCache cache;
+  (void)planning::PlanningSnapshot::Prepare(**map, c->request, &cache);
+  size_t k = 0;
+  double invalidate_s = 0, prepare_s = 0, invalidated = 0;
+  for (auto _ : state) {
+    state.PauseTiming();
+    const Scan& scan = d->scans[k++ % d->scans.size()];
+    auto st = (*map)->Integrate(scan);
+    const uint64_t before = cache.stats().blocks_invalidated;
+    state.ResumeTiming();
+    auto t0 = std::chrono::steady_clock::now();
+    cache.Invalidate(st->tiles_touched, (*map)->tile_depth());
+    auto t1 = std::chrono::steady_clock::now();
+    auto s = planning::PlanningSnapshot::Prepare(**map, c->request, &cache);
+    auto t2 = std::chrono::steady_clock::now();
+    benchmark::DoNotOptimize(s.ok());
+    invalidate_s += std::chrono::duration<double>(t1 - t0).count();
+    prepare_s += std::chrono::duration<double>(t2 - t1).count();
+    invalidated += static_cast<double>(cache.stats().blocks_invalidated - before);
+  }
+  const double n = static_cast<double>(state.iterations());
+  state.counters["invalidate_us"] = 1e6 * invalidate_s / n;
+  state.counters["next_prepare_ms"] = 1e3 * prepare_s / n;
+  state.counters["blocks_invalidated"] = invalidated / n;
+}
+BENCHMARK(BM_CachePerScan)->Iterations(7)->Unit(benchmark::kMillisecond);
 
 }  // namespace
 }  // namespace semmap::bench
