@@ -28,6 +28,7 @@
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/mapstore/status.h"
 #include "semmap/planning/traversable.h"  // UnknownSpace, the ground robot's surface
+#include "semmap/planning/traversable_cache.h"
 
 namespace semmap::planning {
 
@@ -163,8 +164,11 @@ class PlanningSnapshot {
   /// Validates the request first. What needs no map (the flying robot's distance fields over
   /// its whole box, seconds for millions of voxels) is left to Complete, so that the caller's
   /// lock is held only while the map is read.
-  static StatusOr<std::unique_ptr<PlanningSnapshot>> Prepare(const SemanticMap& map,
-                                                             const PlanRequest& request);
+  /// A ground robot's surface comes from `traversable_cache` when given (the same cells, the
+  /// blocks kept for the next plan; not owned, may be null; its thread-safety rules apply).
+  static StatusOr<std::unique_ptr<PlanningSnapshot>> Prepare(
+      const SemanticMap& map, const PlanRequest& request,
+      TraversableCache* traversable_cache = nullptr);
   /// Builds what Prepare left (once; later calls return the first call's status). Plan calls
   /// it; call it first to time it apart, or off a lock. Thread-safe.
   Status Complete() const;
@@ -192,6 +196,11 @@ using CancelFn = std::function<bool()>;
 /// Plans on a snapshot. A start or goal that is not valid is a result (kInfeasible), not an
 /// error; errors are only for a request that does not validate.
 StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& cancelled = nullptr);
+
+/// The traversable extraction a ground robot's plan runs for `request`: its box (bounds_m, or
+/// start and goal with margin_m around them), robot and classes (every class at probability 0
+/// with ignore_classes). What a TraversableCache keys its profile on (TraversableProfileHash).
+TraversableRequest GroundTraversableRequest(const PlanRequest& request, const LabelSchema& schema);
 
 /// Prepare + Plan.
 StatusOr<PlanResult> PlanPath(const SemanticMap& map, const PlanRequest& request,
