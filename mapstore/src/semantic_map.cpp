@@ -4,6 +4,7 @@
 #include <octomap/OcTree.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <unordered_map>
@@ -35,6 +36,11 @@ namespace internal {
 namespace {
 
 constexpr uint8_t kTileDataVersion = 1;
+
+// The use clock of TileResidency::last_used, one for the process: stamps of different maps
+// compare, so that a server can evict the least recently used tiles over all its maps.
+std::atomic<uint64_t> use_clock{0};
+uint64_t NextUse() { return use_clock.fetch_add(1, std::memory_order_relaxed) + 1; }
 
 // Centre-of-node key as OctoMap's iterators report it: min corner + half the node's key span
 // (the min corner itself at the finest depth).
@@ -105,12 +111,110 @@ class MapImpl final : public SemanticMap {
   void DoApply(const PreparedScan::Impl& prepared) override {
     const ScanBatch& batch = prepared.scratch->batch();
     ctx_.observations = batch.observations.data();
+    const uint64_t now = NextUse();
     for (const TileBatch& tb : batch.tiles) {
       Tile& tile = GetOrCreateTile(tb.tile);
       tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
+      TileMeta& meta = meta_[tb.tile];
+      meta.bytes = tile.PoolBytes();
+      meta.last_used.store(now, std::memory_order_relaxed);
     }
     ctx_.observations = nullptr;
     RefreshUpper(prepared.stats.tiles_touched);
+  }
+
+  // What the map keeps of every tile holding data, resident or not.
+  struct TileMeta {
+    mutable std::atomic<uint64_t> last_used{0};
+    size_t bytes = 0;  // the resident tile's PoolBytes, as of its last change or load
+    bool evicted = false;
+    // An evicted tile's cube root (its value, no children) and whether it had children: what
+    // the nodes above tile level and the answers at tile level read.
+    Node summary;
+    bool summary_has_children = false;
+  };
+
+  const TileMeta* Evicted(const TileKey& k) const {
+    auto it = meta_.find(k);
+    return it == meta_.end() || !it->second.evicted ? nullptr : &it->second;
+  }
+
+  Ref EvictedRef(const TileMeta& meta, const TileKey& tk) const {
+    Ref r;
+    r.node = &meta.summary;
+    r.has_children = meta.summary_has_children;
+    r.depth = cube_depth_;
+    r.corner = NodeMinCorner(tk, cube_depth_);
+    return r;
+  }
+
+  // The cube root of tile `tk` (resident or evicted); false when it holds no data.
+  bool CubeRef(const TileKey& tk, Ref* out) const {
+    if (const Tile* tile = FindTile(tk)) {
+      *out = TileRef(*tile, tk);
+      return true;
+    }
+    if (const TileMeta* meta = Evicted(tk)) {
+      *out = EvictedRef(*meta, tk);
+      return true;
+    }
+    return false;
+  }
+
+  // True at an evicted tile's cube root with children: what lies below is not in memory.
+  bool Blocked(const Ref& r) const {
+    return r.tile == nullptr && r.upper == nullptr && r.has_children;
+  }
+
+  static Status NotResident(const TileKey& tk) {
+    return Status::FailedPrecondition("tile (" + std::to_string(tk.x) + ", " +
+                                      std::to_string(tk.y) + ", " + std::to_string(tk.z) +
+                                      ") is evicted: load it (SemanticMap::Load) first");
+  }
+  Status NotResident(const Ref& r) const { return NotResident(NodeIndexOf(r.corner, cube_depth_)); }
+
+  Status DoEvict(const TileKey& tk) override {
+    const Tile* tile = FindTile(tk);
+    if (tile == nullptr) {
+      if (Evicted(tk) != nullptr) return Status::Ok();
+      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
+                              ", " + std::to_string(tk.z) + ") in the map");
+    }
+    TileMeta& meta = meta_[tk];
+    const Node* root = CubeRoot(*tile);
+    meta.summary.copyData(*root);
+    meta.summary_has_children = tile->nodeHasChildren(root);
+    meta.evicted = true;
+    meta.bytes = 0;
+    tiles_.erase(tk);
+    return Status::Ok();
+  }
+
+  std::vector<TileResidency> DoResidency() const override {
+    std::vector<TileResidency> out;
+    out.reserve(meta_.size());
+    for (const auto& [k, meta] : meta_) {
+      if (!meta.evicted && FindTile(k) == nullptr) continue;  // no data
+      out.push_back({k, !meta.evicted, meta.bytes, meta.last_used.load(std::memory_order_relaxed)});
+    }
+    std::sort(out.begin(), out.end(),
+              [](const TileResidency& a, const TileResidency& b) { return a.key < b.key; });
+    return out;
+  }
+
+  void DoTouch(const std::vector<TileKey>& tiles) const override {
+    const uint64_t now = NextUse();
+    for (const TileKey& k : tiles) {
+      auto it = meta_.find(k);
+      if (it != meta_.end()) it->second.last_used.store(now, std::memory_order_relaxed);
+    }
+  }
+
+  Status DoCheckResident(const std::vector<TileKey>& tiles) const override {
+    for (const TileKey& k : tiles) {
+      if (Evicted(k) != nullptr) return NotResident(k);
+    }
+    return Status::Ok();
   }
 
   Tile& GetOrCreateTile(const TileKey& k) {
@@ -147,12 +251,7 @@ class MapImpl final : public SemanticMap {
 
   // The root of super-tile `s`; false when it holds no data.
   bool Root(const TileKey& s, Ref* out) const {
-    if (cube_depth_ == 0) {
-      const Tile* tile = FindTile(s);
-      if (tile == nullptr) return false;
-      *out = TileRef(*tile, s);
-      return true;
-    }
+    if (cube_depth_ == 0) return CubeRef(s, out);
     auto it = upper_[0].find(s);
     if (it == upper_[0].end()) return false;
     *out = UpperRef(it->second, 0, s);
@@ -175,7 +274,8 @@ class MapImpl final : public SemanticMap {
     const GlobalKey corner{r.corner.x + ((i & 1) ? half : 0), r.corner.y + ((i & 2) ? half : 0),
                            r.corner.z + ((i & 4) ? half : 0)};
     if (r.depth >= cube_depth_) {
-      if (!r.tile->nodeChildExists(r.node, i)) return false;
+      // Below an evicted tile's cube root nothing is in memory (callers check Blocked).
+      if (r.tile == nullptr || !r.tile->nodeChildExists(r.node, i)) return false;
       out->node = r.tile->getNodeChild(r.node, i);
       out->tile = r.tile;
       out->has_children = r.tile->nodeHasChildren(out->node);
@@ -186,7 +286,7 @@ class MapImpl final : public SemanticMap {
     if (!(r.upper->mask & (1u << i))) return false;
     const TileKey index = NodeIndexOf(corner, r.depth + 1);
     if (r.depth + 1 == cube_depth_) {
-      *out = TileRef(*FindTile(index), index);
+      CubeRef(index, out);
     } else {
       *out = UpperRef(upper_[r.depth + 1].at(index), r.depth + 1, index);
     }
@@ -224,6 +324,9 @@ class MapImpl final : public SemanticMap {
             if (const Tile* tile = FindTile(c)) {
               children[i] = CubeRoot(*tile);
               all_leaves &= !tile->nodeHasChildren(children[i]);
+            } else if (const TileMeta* meta = Evicted(c)) {
+              children[i] = &meta->summary;
+              all_leaves &= !meta->summary_has_children;
             }
           } else if (auto it = upper_[d + 1].find(c); it != upper_[d + 1].end()) {
             children[i] = &it->second.value;
@@ -291,9 +394,7 @@ class MapImpl final : public SemanticMap {
       // The common case: straight to the voxel's tile. A leaf at its cube's root may be part of
       // a node pruned above tile level, which then answers.
       const TileKey tk = TileOf(key, options().tile_depth);
-      const Tile* tile = FindTile(tk);
-      if (tile == nullptr) return unknown;
-      r = TileRef(*tile, tk);
+      if (!CubeRef(tk, &r)) return unknown;
       if (!r.has_children && cube_depth_ > 0) {
         Ref top;
         bool found = Root(TileOf(key), &top);
@@ -304,6 +405,7 @@ class MapImpl final : public SemanticMap {
       return unknown;
     }
     while (r.depth < depth && r.has_children) {
+      if (Blocked(r)) return NotResident(r);
       if (!Child(r, ChildIndex(key, r.depth), &r)) return unknown;
     }
     return Describe(r);
@@ -325,14 +427,16 @@ class MapImpl final : public SemanticMap {
       Ref root;
       if (!Root(sk, &root)) continue;
       bool go_on = true;
-      VisitBox(root, gmin, gmax, q, fn, &go_on);
+      Status error;
+      VisitBox(root, gmin, gmax, q, fn, &go_on, &error);
+      if (!error.ok()) return error;
       if (!go_on) break;
     }
     return Status::Ok();
   }
 
   void VisitBox(const Ref& r, const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
-                const std::function<bool(const VoxelInfo&)>& fn, bool* go_on) const {
+                const std::function<bool(const VoxelInfo&)>& fn, bool* go_on, Status* error) const {
     const int64_t span = int64_t{1} << (kTreeDepth - r.depth);
     const GlobalKey& g = r.corner;
     if (g.x > gmax.x || g.x + span - 1 < gmin.x || g.y > gmax.y || g.y + span - 1 < gmin.y ||
@@ -358,9 +462,14 @@ class MapImpl final : public SemanticMap {
       if (!fn(info)) *go_on = false;
       return;
     }
+    if (Blocked(r)) {
+      *error = NotResident(r);
+      *go_on = false;
+      return;
+    }
     Ref c;
     for (unsigned i = 0; i < 8 && *go_on; ++i) {
-      if (Child(r, i, &c)) VisitBox(c, gmin, gmax, q, fn, go_on);
+      if (Child(r, i, &c)) VisitBox(c, gmin, gmax, q, fn, go_on, error);
     }
   }
 
@@ -369,6 +478,9 @@ class MapImpl final : public SemanticMap {
     out.reserve(tiles_.size());
     for (const auto& [k, t] : tiles_) {
       if (t->root_node() != nullptr) out.push_back(k);
+    }
+    for (const auto& [k, meta] : meta_) {
+      if (meta.evicted) out.push_back(k);
     }
     std::sort(out.begin(), out.end());
     return out;
@@ -421,6 +533,12 @@ class MapImpl final : public SemanticMap {
       return Status::NotFound("no super-tile (" + std::to_string(sk.x) + ", " +
                               std::to_string(sk.y) + ", " + std::to_string(sk.z) + ") in the map");
     }
+    // Checked first, so that `fn` never sees a partial tree.
+    for (const auto& [k, meta] : meta_) {
+      if (meta.evicted && meta.summary_has_children && SuperTileOf(k, options().tile_depth) == sk) {
+        return NotResident(k);
+      }
+    }
     const int n = codec_.num_classes();
     std::vector<float> values(n), probs(n);
     PreorderMerged(root, [&](const Ref& r, uint8_t mask) {
@@ -450,6 +568,7 @@ class MapImpl final : public SemanticMap {
 
   StatusOr<std::string> DoTileData(const TileKey& tk) const override {
     const Tile* found = FindTile(tk);
+    if (found == nullptr && Evicted(tk) != nullptr) return NotResident(tk);
     if (found == nullptr) {
       return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
                               ", " + std::to_string(tk.z) + ") in the map");
@@ -558,6 +677,10 @@ class MapImpl final : public SemanticMap {
         ReadNode(&r, tile.get(), root, 0, NodeMinCorner(tk, cube_depth_), &count));
     if (count != nodes) return r.Corrupt("node count does not match the header");
     if (!r.AtEnd()) return r.Corrupt("trailing bytes after the tree");
+    TileMeta& meta = meta_[tk];
+    meta.bytes = tile->PoolBytes();
+    meta.evicted = false;
+    meta.last_used.store(NextUse(), std::memory_order_relaxed);
     tiles_[tk] = std::move(tile);
     RefreshUpper({tk});
     return Status::Ok();
@@ -584,6 +707,7 @@ class MapImpl final : public SemanticMap {
 
   void DoClear() override {
     tiles_.clear();
+    meta_.clear();
     for (auto& level : upper_) level.clear();
   }
 
@@ -595,6 +719,9 @@ class MapImpl final : public SemanticMap {
   // Per depth 0..cube_depth_ - 1, the nodes above tile level by node index (keys.h).
   std::vector<std::unordered_map<TileKey, UpperNode, TileKeyHash>> upper_;
   std::vector<float> rows_;  // RefreshUpper's label rows
+  // Every tile that was applied to, loaded or evicted (entries whose tile is gone from tiles_
+  // without being evicted hold no data: DoResidency skips them).
+  std::unordered_map<TileKey, TileMeta, TileKeyHash> meta_;
 };
 
 }  // namespace
@@ -642,6 +769,7 @@ StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
   if (prepared.impl_->owner != this) {
     return Status::InvalidArgument("the scan was prepared by another map");
   }
+  SEMMAP_RETURN_IF_ERROR(DoCheckResident(prepared.impl_->stats.tiles_touched));
   DoApply(*prepared.impl_);
   return std::move(prepared.impl_->stats);
 }
@@ -715,6 +843,70 @@ Status SemanticMap::SetTileData(const TileKey& tile, const std::string& bytes) {
 }
 
 MemoryUsage SemanticMap::Memory() const { return DoMemory(); }
+
+Status SemanticMap::Evict(const TileKey& tile) { return DoEvict(tile); }
+Status SemanticMap::Load(const TileKey& tile, const std::string& bytes) {
+  return SetTileData(tile, bytes);
+}
+bool SemanticMap::IsResident(const TileKey& tile) const { return DoCheckResident({tile}).ok(); }
+std::vector<TileResidency> SemanticMap::Residency() const { return DoResidency(); }
+size_t SemanticMap::ResidentBytes() const {
+  size_t bytes = 0;
+  for (const TileResidency& t : DoResidency()) bytes += t.bytes;
+  return bytes;
+}
+void SemanticMap::Touch(const std::vector<TileKey>& tiles) const { DoTouch(tiles); }
+
+std::vector<TileKey> SemanticMap::TilesInBox(const Eigen::Vector3d& min_m,
+                                             const Eigen::Vector3d& max_m) const {
+  std::vector<TileKey> out;
+  if (min_m.hasNaN() || max_m.hasNaN()) return out;
+  const double inv = 1.0 / resolution();
+  const double bound = static_cast<double>(kMaxGlobalIndex);
+  // Clamped to the extent: tiles hold data only inside it.
+  auto index = [&](double v) {
+    return static_cast<int64_t>(std::floor(std::clamp(v * inv, -bound, bound)));
+  };
+  const TileKey lo =
+      TileOf(GlobalKey{index(min_m.x()), index(min_m.y()), index(min_m.z())}, tile_depth());
+  const TileKey hi =
+      TileOf(GlobalKey{index(max_m.x()), index(max_m.y()), index(max_m.z())}, tile_depth());
+  for (const TileKey& t : DoTiles()) {
+    if (t.x >= lo.x && t.x <= hi.x && t.y >= lo.y && t.y <= hi.y && t.z >= lo.z && t.z <= hi.z) {
+      out.push_back(t);
+    }
+  }
+  return out;
+}
+
+std::vector<TileKey> SemanticMap::TilesOfPoints(const std::vector<Eigen::Vector3d>& points) const {
+  const double inv = 1.0 / resolution();
+  const double bound = static_cast<double>(kMaxGlobalIndex);
+  std::vector<TileKey> keys;
+  for (const Eigen::Vector3d& p : points) {
+    if (!p.allFinite() || std::fabs(p.x() * inv) >= bound || std::fabs(p.y() * inv) >= bound ||
+        std::fabs(p.z() * inv) >= bound) {
+      continue;
+    }
+    keys.push_back(TileOf(
+        GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
+        tile_depth()));
+  }
+  std::sort(keys.begin(), keys.end());
+  keys.erase(std::unique(keys.begin(), keys.end()), keys.end());
+  const std::vector<TileKey> all = DoTiles();
+  std::vector<TileKey> out;
+  std::set_intersection(keys.begin(), keys.end(), all.begin(), all.end(), std::back_inserter(out));
+  return out;
+}
+
+std::vector<TileKey> SemanticMap::NonResident(const std::vector<TileKey>& tiles) const {
+  std::vector<TileKey> out;
+  for (const TileKey& t : tiles) {
+    if (!IsResident(t)) out.push_back(t);
+  }
+  return out;
+}
 void SemanticMap::Clear() { DoClear(); }
 
 namespace {

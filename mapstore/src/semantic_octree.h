@@ -190,6 +190,8 @@ class CellPool {
     return cell;
   }
   void Free(void* cell) { free_ = new (cell) FreeCell{free_}; }
+  /// The bytes of the pool's slabs: what the pool holds in memory, used cells or not.
+  size_t bytes() const { return total_bytes_; }
 
  private:
   struct FreeCell {
@@ -305,6 +307,9 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
   using Base::size;
 
   Node* root_node() const { return this->root; }
+  /// The bytes of the tile's node and child-array pools (payloads held on the heap, the full
+  /// layout's, not included): what evicting the tile frees, known without walking it.
+  size_t PoolBytes() const { return nodes_.bytes() + arrays_.bytes(); }
   /// Gives an empty tile a root node (for loading from bytes).
   Node* CreateRoot() {
     assert(this->root == nullptr);

@@ -7,6 +7,8 @@
 #include <algorithm>
 #include <cstring>
 #include <iterator>
+#include <limits>
+#include <map>
 #include <random>
 
 namespace semmap {
@@ -861,6 +863,172 @@ TEST(TileDepthTest, TileDepthOutsideItsRangeIsRefusedNamingTheField) {
     EXPECT_NE(s.message().find("tile_depth"), std::string::npos) << s.ToString();
   }
   EXPECT_EQ(MapOptions{}.tile_depth, 8);
+}
+
+// Residency: every answer that stops at or above tile level is the same with tiles evicted; the
+// nodes above tile level stay exact when other tiles change; a deeper read of an evicted tile is
+// FAILED_PRECONDITION; after loading the tiles back the map is the same, node for node.
+TEST_P(SemanticMapLayoutTest, EvictedTilesAnswerAtTileLevelAndLoadBackExactly) {
+  const MapOptions o = LayoutOptions();
+  const int cube_depth = kTreeDepth - o.tile_depth;
+  auto map = NewMap(o), reference = NewMap(o);
+  // Two of the room's scans, and at the smallest tiles the solid cube whose tiles are one leaf
+  // each (pruned above tile level).
+  std::vector<Scan> scans = RoomScans(true);
+  scans.resize(2);
+  if (o.tile_depth == kMinTileDepth) {
+    for (Scan& s : SolidCubeScans()) scans.push_back(std::move(s));
+  }
+  for (const Scan& scan : scans) {
+    ASSERT_TRUE(map->Integrate(scan).ok());
+    ASSERT_TRUE(reference->Integrate(scan).ok());
+  }
+  // A later scan away from the room (in the same super-tile, but for tile_depth 16 where a tile
+  // is a super-tile): its tiles stay resident, all others are evicted.
+  const Scan later = RandomScan(
+      7, o.tile_depth == kTreeDepth ? Eigen::Vector3d(7000, 0, 0) : Eigen::Vector3d(15, 15, 15),
+      300);
+  std::vector<TileKey> later_tiles;
+  {
+    auto probe = NewMap(o);
+    later_tiles = probe->Integrate(later)->tiles_touched;
+    std::sort(later_tiles.begin(), later_tiles.end());
+  }
+  std::map<TileKey, std::string> bytes;
+  const size_t resident_before = map->ResidentBytes();
+  size_t evicted = 0;
+  for (const TileKey& t : map->Tiles()) {
+    ASSERT_TRUE(map->IsResident(t));
+    if (std::binary_search(later_tiles.begin(), later_tiles.end(), t)) continue;
+    bytes[t] = *map->TileData(t);
+    ASSERT_TRUE(map->Evict(t).ok());
+    ASSERT_TRUE(map->Evict(t).ok());  // evicted already: nothing to do
+    EXPECT_FALSE(map->IsResident(t));
+    EXPECT_EQ(map->TileData(t).status().code(), StatusCode::kFailedPrecondition);
+    ++evicted;
+  }
+  ASSERT_GT(evicted, 0u);
+  EXPECT_EQ(map->Evict(TileKey{1000, 1000, 1000}).code(), StatusCode::kNotFound);
+  // Every tile is still the map's, and counted as evicted.
+  EXPECT_EQ(map->Tiles(), reference->Tiles());
+  EXPECT_EQ(map->SuperTiles(), reference->SuperTiles());
+  size_t listed_evicted = 0;
+  for (const TileResidency& r : map->Residency()) {
+    if (!r.resident) {
+      ++listed_evicted;
+      EXPECT_EQ(r.bytes, 0u);
+    }
+  }
+  EXPECT_EQ(listed_evicted, evicted);
+  EXPECT_LT(map->ResidentBytes(), resident_before);
+  EXPECT_LT(map->Memory().num_nodes, reference->Memory().num_nodes);
+
+  for (int depth = 0; depth <= cube_depth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+  // Deeper: the same answer, or FAILED_PRECONDITION where the voxel's tile is evicted.
+  size_t refused = 0;
+  for (double x = -6.0; x <= 6.0; x += 0.37) {
+    const Eigen::Vector3d p(x, 0.3 * x + 0.01, -0.2 * x + 0.02);
+    auto a = map->Query(p, kTreeDepth);
+    auto b = reference->Query(p, kTreeDepth);
+    ASSERT_TRUE(b.ok());
+    if (!a.ok()) {
+      EXPECT_EQ(a.status().code(), StatusCode::kFailedPrecondition) << a.status().ToString();
+      ++refused;
+      continue;
+    }
+    EXPECT_EQ(a->log_odds, b->log_odds);
+    EXPECT_EQ(a->depth, b->depth);
+  }
+  EXPECT_GT(refused, 0u);
+  BoxQuery coarse;
+  coarse.min_m = Eigen::Vector3d(-6, -6, -6);
+  coarse.max_m = Eigen::Vector3d(6, 6, 6);
+  coarse.depth = cube_depth;
+  auto collect = [](const SemanticMap& m, const BoxQuery& q, Status* status) {
+    std::vector<std::pair<double, double>> out;
+    *status = m.ForEachVoxel(q, [&](const VoxelInfo& v) {
+      out.emplace_back(v.center_m.x() + 1e3 * v.center_m.y() + 1e6 * v.center_m.z(),
+                       v.log_odds + 10.0 * v.depth);
+      return true;
+    });
+    std::sort(out.begin(), out.end());
+    return out;
+  };
+  Status s1, s2;
+  EXPECT_EQ(collect(*map, coarse, &s1), collect(*reference, coarse, &s2));
+  EXPECT_TRUE(s1.ok() && s2.ok()) << s1.ToString();
+  BoxQuery fine = coarse;
+  fine.depth = kTreeDepth;
+  collect(*map, fine, &s1);
+  EXPECT_EQ(s1.code(), StatusCode::kFailedPrecondition) << s1.ToString();
+  EXPECT_EQ(map->TileToOcTree(map->SuperTiles().front()).status().code(),
+            StatusCode::kFailedPrecondition);
+
+  // A scan over resident tiles refreshes the nodes above them from the evicted tiles' summaries.
+  ASSERT_TRUE(map->Integrate(later).ok());
+  ASSERT_TRUE(reference->Integrate(later).ok());
+  for (int depth = 0; depth <= cube_depth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+  // A scan that touches an evicted tile is refused, and changes nothing.
+  const Scan room = RandomScan(11, Eigen::Vector3d(0.1, 0.2, 0.3), 500);
+  auto refused_apply = map->Integrate(room);
+  EXPECT_EQ(refused_apply.status().code(), StatusCode::kFailedPrecondition);
+
+  // Loaded back (resident again, with a fresh use stamp): the same octree, node for node.
+  uint64_t newest = 0;
+  for (const TileResidency& r : map->Residency()) newest = std::max(newest, r.last_used);
+  for (const auto& [t, b] : bytes) ASSERT_TRUE(map->Load(t, b).ok());
+  for (const TileResidency& r : map->Residency()) {
+    EXPECT_TRUE(r.resident);
+    EXPECT_GT(r.bytes, 0u);
+    if (bytes.count(r.key)) {
+      EXPECT_GT(r.last_used, newest);
+    }
+  }
+  EXPECT_TRUE(map->SameContent(*reference));
+  EXPECT_EQ(map->Memory().num_nodes, reference->Memory().num_nodes);
+  for (int depth = 0; depth <= kTreeDepth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+  EXPECT_EQ(collect(*map, fine, &s1), collect(*reference, fine, &s2));
+  EXPECT_TRUE(s1.ok()) << s1.ToString();
+  ASSERT_TRUE(map->Integrate(room).ok());
+  ASSERT_TRUE(reference->Integrate(room).ok());
+  EXPECT_TRUE(map->SameContent(*reference));
+}
+
+TEST(ResidencyTest, TilesOfBoxesAndPointsAreTheMapsTilesThere) {
+  MapOptions o = Options();
+  o.tile_depth = 4;  // 1.6 m tiles
+  auto map = NewMap(o);
+  ASSERT_TRUE(map->Integrate(OnePoint(Eigen::Vector3d(0.05, 0.05, 0.05), 0)).ok());
+  ASSERT_TRUE(map->Integrate(OnePoint(Eigen::Vector3d(5.05, 0.05, 0.05), 1)).ok());
+  ASSERT_EQ(map->NumTiles(), 2u);
+  const TileKey a = map->Tiles()[0], b = map->Tiles()[1];
+  EXPECT_EQ(map->TilesInBox(Eigen::Vector3d(-1, -1, -1), Eigen::Vector3d(1, 1, 1)),
+            std::vector<TileKey>{a});
+  EXPECT_EQ(map->TilesInBox(Eigen::Vector3d(-1, -1, -1), Eigen::Vector3d(6, 1, 1)),
+            (std::vector<TileKey>{a, b}));
+  EXPECT_TRUE(map->TilesInBox(Eigen::Vector3d(20, 20, 20), Eigen::Vector3d(30, 30, 30)).empty());
+  const double inf = std::numeric_limits<double>::infinity();
+  EXPECT_EQ(
+      map->TilesInBox(Eigen::Vector3d(-inf, -inf, -inf), Eigen::Vector3d(inf, inf, inf)).size(),
+      2u);
+  EXPECT_EQ(map->TilesOfPoints({Eigen::Vector3d(5.1, 0.1, 0.1), Eigen::Vector3d(5.2, 0.2, 0.2),
+                                Eigen::Vector3d(50, 0, 0), Eigen::Vector3d(std::nan(""), 0, 0)}),
+            std::vector<TileKey>{b});
+  ASSERT_TRUE(map->Evict(b).ok());
+  EXPECT_EQ(map->NonResident({a, b}), std::vector<TileKey>{b});
+  // Touch moves a tile's stamp past every other.
+  map->Touch({a});
+  const auto r = map->Residency();
+  ASSERT_EQ(r.size(), 2u);
+  EXPECT_GT(r[0].last_used, r[1].last_used);
+  // Evicted tiles are still what the box and points find (to be loaded).
+  EXPECT_EQ(map->TilesOfPoints({Eigen::Vector3d(5.1, 0.1, 0.1)}), std::vector<TileKey>{b});
 }
 
 }  // namespace

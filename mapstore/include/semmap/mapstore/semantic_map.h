@@ -121,6 +121,17 @@ struct MemoryUsage {
   size_t bytes = 0;
 };
 
+/// One tile of the map and whether its octree is in memory (SemanticMap::Residency).
+struct TileResidency {
+  TileKey key;  ///< of the map's tile_depth
+  bool resident = false;
+  /// Memory of the tile's octree while resident (its node pools), 0 when evicted.
+  size_t bytes = 0;
+  /// The use clock when the tile was last loaded, changed or touched (Touch): higher is more
+  /// recent. One clock for the process, so stamps of different maps compare.
+  uint64_t last_used = 0;
+};
+
 /// One node of a super-tile's octree, as `TraverseTile` presents it (pre-order, children in
 /// OctoMap's child index order).
 struct TileNodeView {
@@ -227,6 +238,39 @@ class SemanticMap {
   StatusOr<std::string> TileData(const TileKey& tile) const;
   Status SetTileData(const TileKey& tile, const std::string& bytes);
 
+  /// Residency (docs/map.md, "Residency"): a tile can be evicted, its octree dropped from memory
+  /// (its bytes are the caller's to keep, in the store), while the map keeps the summary of its
+  /// cube's root. The nodes above tile level and every answer that stops at or above tile level
+  /// (Query and ForEachVoxel at depth <= 16 - tile_depth, a tile whose cube is one leaf at any
+  /// depth) stay exact without it; whatever reads below an evicted tile's cube root (a deeper
+  /// Query or ForEachVoxel, TraverseTile, the OctoMap views, TileData, Apply of a scan touching
+  /// it) fails with FAILED_PRECONDITION naming the tile, and changes nothing: Load it first.
+  ///
+  /// Drops `tile`'s octree. The caller writes a changed tile first (the map does not know what
+  /// the store holds). NOT_FOUND for a tile without data; OK when it is evicted already.
+  Status Evict(const TileKey& tile);
+  /// Installs an evicted (or any) tile's bytes: SetTileData, and the tile is resident.
+  Status Load(const TileKey& tile, const std::string& bytes);
+  /// False only for an evicted tile (a key without data is not evicted).
+  bool IsResident(const TileKey& tile) const;
+  /// Every tile, resident or not, in ascending key order.
+  std::vector<TileResidency> Residency() const;
+  /// The sum of the resident tiles' bytes (TileResidency::bytes), in time linear in the number
+  /// of tiles.
+  size_t ResidentBytes() const;
+  /// Stamps `tiles` as used now (for least-recently-used eviction); keys without data are
+  /// ignored. Thread-safe with the other const methods.
+  void Touch(const std::vector<TileKey>& tiles) const;
+  /// The tiles holding data (resident or not) whose cubes meet the box [min_m, max_m], ascending.
+  std::vector<TileKey> TilesInBox(const Eigen::Vector3d& min_m, const Eigen::Vector3d& max_m) const;
+  /// The tiles holding data that contain one of `points` (non-finite ones and those beyond the
+  /// extent skipped), ascending, without duplicates.
+  std::vector<TileKey> TilesOfPoints(const std::vector<Eigen::Vector3d>& points) const;
+  /// The evicted ones of `tiles`, in the given order.
+  std::vector<TileKey> NonResident(const std::vector<TileKey>& tiles) const;
+
+  /// The map's octree as one OctoMap tree per super-tile would count it (resident tiles only:
+  /// an evicted tile counts as its cube root's node).
   MemoryUsage Memory() const;
   /// Removes everything.
   void Clear();
@@ -253,6 +297,11 @@ class SemanticMap {
   virtual StatusOr<std::string> DoTileData(const TileKey& tile) const = 0;
   virtual Status DoSetTileData(const TileKey& tile, const std::string& bytes) = 0;
   virtual MemoryUsage DoMemory() const = 0;
+  virtual Status DoEvict(const TileKey& tile) = 0;
+  virtual std::vector<TileResidency> DoResidency() const = 0;
+  virtual void DoTouch(const std::vector<TileKey>& tiles) const = 0;
+  // FAILED_PRECONDITION naming the first of `tiles` that is evicted.
+  virtual Status DoCheckResident(const std::vector<TileKey>& tiles) const = 0;
   virtual void DoClear() = 0;
 
   MapOptions options_;
