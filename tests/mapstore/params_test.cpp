@@ -49,6 +49,30 @@ TEST(ParamSetTest, ValidateNamesTheFirstParameterOutOfItsRange) {
   EXPECT_EQ(s.message(), "height_m must be > 0 (got nan)");
 }
 
+TEST(ParamSetTest, ByteCountsTakeBinaryUnitSuffixesAndOtherIntegersDoNot) {
+  Robot r;
+  const auto& ps = RobotParams();
+  EXPECT_TRUE(ps.Set(&r, "max_bytes", "256MiB").ok());
+  EXPECT_EQ(r.max_bytes, int64_t{256} << 20);
+  EXPECT_TRUE(ps.Set(&r, "max_bytes", "2GiB").ok());
+  EXPECT_EQ(r.max_bytes, int64_t{2} << 30);
+  EXPECT_TRUE(ps.Set(&r, "max_bytes", "1.5MiB").ok());
+  EXPECT_EQ(r.max_bytes, int64_t{3} << 19);
+  EXPECT_TRUE(ps.Set(&r, "max_bytes", "4096KiB").ok());
+  EXPECT_EQ(r.max_bytes, int64_t{4} << 20);
+  const Robot before = r;
+  for (const std::string& text : {"256MB", "256 MiB", "MiB", "2GiBs"}) {
+    const Status s = ps.Set(&r, "max_bytes", text);
+    EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << text;
+    EXPECT_NE(s.message().find("suffixes KiB, MiB, GiB, TiB"), std::string::npos) << s.message();
+  }
+  // Still range-checked after scaling: 512 KiB is below the limit of 1 MiB.
+  EXPECT_EQ(ps.Set(&r, "max_bytes", "512KiB").message(),
+            "max_bytes must be >= 1048576 (got 524288)");
+  EXPECT_EQ(r.max_bytes, before.max_bytes);
+  EXPECT_EQ(ps.Set(&r, "window_cells", "1KiB").code(), StatusCode::kInvalidArgument);
+}
+
 TEST(ParamSetTest, SetParsesEveryTypeAndRefusesBadTextLeavingTheFieldAlone) {
   Robot r;
   const auto& ps = RobotParams();

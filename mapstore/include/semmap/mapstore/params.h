@@ -184,6 +184,22 @@ class ParamSet {
     }
   };
 
+  static bool EndsWith(const std::string& s, std::string_view end) {
+    return s.size() >= end.size() && s.compare(s.size() - end.size(), end.size(), end) == 0;
+  }
+  /// The factor of a binary unit suffix (KiB, MiB, GiB, TiB) after the number of a byte-count
+  /// parameter (its name ends in _bytes); 0 when `rest` is none of them or the name is another's.
+  static long double ByteUnit(const std::string& name, std::string_view rest) {
+    if (!EndsWith(name, "_bytes")) return 0;
+    const std::string_view units[] = {"KiB", "MiB", "GiB", "TiB"};
+    long double factor = 1;
+    for (std::string_view u : units) {
+      factor *= 1024;
+      if (rest == u) return factor;
+    }
+    return 0;
+  }
+
   /// `s` with the parameter name `from` at the start of its message replaced by `to` (the flag
   /// or field the user wrote): the messages of a Param start with its name.
   static Status RenameParam(const Status& s, const std::string& from, const std::string& to) {
@@ -226,9 +242,16 @@ class ParamSet {
       } catch (...) {
         used = 0;
       }
+      // A byte count (a name ending in _bytes) may be given in binary units: 256MiB, 2GiB.
+      const long double unit = used > 0 ? ByteUnit(n, std::string_view(s).substr(used)) : 0;
+      if (unit > 0) {
+        v *= unit;
+        used = s.size();
+      }
       if (used == 0 || used != s.size()) {
-        return Status::InvalidArgument(n + " must be a whole number" + Suffix(range) + " (got '" +
-                                       s + "')");
+        return Status::InvalidArgument(
+            n + " must be a whole number" + Suffix(range) +
+            (EndsWith(n, "_bytes") ? " (suffixes KiB, MiB, GiB, TiB)" : "") + " (got '" + s + "')");
       }
       return setn(t, static_cast<double>(v));
     };
