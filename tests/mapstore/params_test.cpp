@@ -61,7 +61,7 @@ TEST(ParamSetTest, ByteCountsTakeBinaryUnitSuffixesAndOtherIntegersDoNot) {
   EXPECT_TRUE(ps.Set(&r, "max_bytes", "4096KiB").ok());
   EXPECT_EQ(r.max_bytes, int64_t{4} << 20);
   const Robot before = r;
-  for (const std::string& text : {"256MB", "256 MiB", "MiB", "2GiBs"}) {
+  for (const char* text : {"256MB", "256 MiB", "MiB", "2GiBs"}) {
     const Status s = ps.Set(&r, "max_bytes", text);
     EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << text;
     EXPECT_NE(s.message().find("suffixes KiB, MiB, GiB, TiB"), std::string::npos) << s.message();
