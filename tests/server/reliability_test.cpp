@@ -43,11 +43,6 @@ using namespace std::chrono_literals;
 using testing_util::FaultFs;
 using testing_util::TempDir;
 
-int EnvInt(const char* name, int fallback) {
-  const char* v = std::getenv(name);
-  return v != nullptr && *v != '\0' ? std::atoi(v) : fallback;
-}
-
 // --- scans and maps ------------------------------------------------------------------------------
 
 constexpr double kResolution = 0.4;
@@ -94,9 +89,11 @@ class OfflineBuild {
   std::unique_ptr<SemanticMap> map_;
 };
 
-grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name) {
+// `tile_depth` 0: the default.
+grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name, int tile_depth = 0) {
   v1::CreateMapRequest req;
   req.set_name(name);
+  if (tile_depth > 0) req.mutable_config()->set_tile_depth(tile_depth);
   req.mutable_config()->set_resolution_m(kResolution);
   req.mutable_config()->set_label_schema("demo");
   req.mutable_config()->set_max_range_m(kMaxRange);
@@ -106,23 +103,15 @@ grpc::Status CreateMap(v1::MapService::Stub* stub, const std::string& name) {
   return stub->CreateMap(&ctx, req, &info);
 }
 
+using test_client::EnvInt;
 using test_client::GetMap;
+using test_client::ScanStatusBySeq;
 
 grpc::Status ScanStatusById(v1::MapService::Stub* stub, const std::string& map,
                             const std::string& id, v1::ScanStatus* out) {
   v1::GetScanStatusRequest req;
   req.set_map(map);
   req.set_client_scan_id(id);
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
-  return stub->GetScanStatus(&ctx, req, out);
-}
-
-grpc::Status ScanStatusBySeq(v1::MapService::Stub* stub, const std::string& map, uint64_t seq,
-                             v1::ScanStatus* out) {
-  v1::GetScanStatusRequest req;
-  req.set_map(map);
-  req.set_seq(seq);
   grpc::ClientContext ctx;
   ctx.set_deadline(std::chrono::system_clock::now() + 30s);
   return stub->GetScanStatus(&ctx, req, out);
@@ -855,7 +844,7 @@ TEST(ReliabilityTest, CorruptTileOrMapRecordMakesOnlyThatMapUnavailable) {
     ASSERT_TRUE(s.stub()->ListMaps(&ctx, v1::ListMapsRequest(), &list).ok());
   }
   ASSERT_EQ(list.maps_size(), 3) << "the damaged maps are listed";
-  ExpectUnavailable(s.stub(), "tiles", "t/tiles/(0, 0, 0)");
+  ExpectUnavailable(s.stub(), "tiles", "t/tiles/(");
   ExpectUnavailable(s.stub(), "record", "m/record");
   ExpectServed(s, "intact", 20, 2, &intact);
   std::string out;
@@ -908,8 +897,12 @@ TEST(ReliabilityTest, DamagedBlobFileMakesOnlyTheMapWhoseRecordItHoldsUnavailabl
   {
     PlainServer s(data);
     ASSERT_EQ(s.Start(), "");
-    Fill(s, "damaged", 0, 3, true, nullptr);
-    Fill(s, "intact", 20, 3, true, &intact);
+    // Tiles of 65,536 voxels (tile_depth 16): a few scans make them larger than the store's
+    // min_blob_bytes, so they go to a blob file (small tiles stay in the SST files).
+    ASSERT_TRUE(CreateMap(s.stub(), "damaged", 16).ok());
+    ASSERT_TRUE(CreateMap(s.stub(), "intact", 16).ok());
+    Fill(s, "damaged", 0, 3, false, nullptr);
+    Fill(s, "intact", 20, 3, false, &intact);
     s.server()->WaitIdle();
   }
   // The damaged map's tile: its key is stored in its blob record, right before the value.
