@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <utility>
 
 #include "labeling.h"
 
@@ -22,6 +23,10 @@ double SecondsSince(std::chrono::steady_clock::time_point t0) {
 }
 
 }  // namespace
+
+// Installs tiles another replica committed (FollowStore): resident ones are replaced, evicted
+// ones refresh their summary and stay evicted.
+Status ReloadChangedTiles(SemanticMap* map, const std::vector<StoredTile>& tiles);
 
 namespace {
 
@@ -105,6 +110,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     if (!s.ok())
       spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
   }
+  r->EnforceBudget(nullptr);  // the maps were loaded whole
   if (r->replicated_) {
     // One thread claims, fuses and follows every map: integration of one map is serial anyway,
     // and on a shared store the maps' work spreads over the replicas instead.
@@ -543,6 +549,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   IntegrationStats stats;
   bool map_touched = false;
   bool labelled_by_model = false;
+  TilePin pin;  // the prepared scan's tiles, resident until applied
   try {
     auto scan = PrepareScan(*entry, item, &labelled_by_model);
     // Ray casting, most of an integration, reads only the scan and the map's options: it runs
@@ -556,6 +563,16 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     }
     if (scan.ok() && prepared.ok() && options_.after_prepare_for_testing) {
       options_.after_prepare_for_testing(**scan);
+    }
+    if (scan.ok() && prepared.ok() && options_.memory_budget_bytes > 0) {
+      const std::vector<TileKey>& touched = prepared->stats().tiles_touched;
+      auto pinned = PinResident(
+          entry, [&touched](const SemanticMap&) { return touched; }, entry.get());
+      if (pinned.ok()) {
+        pin = std::move(*pinned);
+      } else {
+        prepared = pinned.status();  // the scan fails; the map is unchanged
+      }
     }
     std::unique_lock lock(entry->map_mu);
     if (!scan.ok()) {
@@ -641,6 +658,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': checkpoint failed: {}", entry->name, s.ToString());
   }
+  pin = TilePin();
+  EnforceBudget(entry.get());
 }
 
 Status MapRegistry::RebuildMap(MapEntry& entry) {
@@ -928,9 +947,7 @@ Status MapRegistry::FollowStore(const std::shared_ptr<MapEntry>& entry, bool ful
       entry->map = std::move(fresh);
     } else {
       // A failure here leaves the map partly updated: the caller reloads in full.
-      for (const StoredTile& t : changes.tiles) {
-        SEMMAP_RETURN_IF_ERROR(entry->map->SetTileData(t.key, t.data));
-      }
+      SEMMAP_RETURN_IF_ERROR(ReloadChangedTiles(entry->map.get(), changes.tiles));
     }
     entry->map_seq = changes.integrated_through;
   }
@@ -971,6 +988,215 @@ void MapRegistry::Stop() {
   for (const auto& entry : List()) {
     Status s = Checkpoint(entry);
     if (!s.ok()) spdlog::error("map '{}': final checkpoint failed: {}", entry->name, s.ToString());
+  }
+}
+
+}  // namespace semmap::server
+
+namespace semmap::server {
+
+// --- The memory budget ---------------------------------------------------------------------
+
+std::vector<TileKey> TilesToReadInBox(const SemanticMap& map, const Eigen::Vector3d& min_m,
+                                      const Eigen::Vector3d& max_m, int depth) {
+  if (depth <= kTreeDepth - map.tile_depth()) return {};
+  return map.TilesInBox(min_m, max_m);
+}
+
+std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* xyz, size_t n,
+                                         int depth) {
+  if (depth <= kTreeDepth - map.tile_depth()) return {};
+  std::vector<Eigen::Vector3d> points(n);
+  for (size_t i = 0; i < n; ++i)
+    points[i] = Eigen::Vector3d(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]);
+  return map.TilesOfPoints(points);
+}
+
+TilePin::TilePin(TilePin&& other) noexcept
+    : entry_(std::move(other.entry_)),
+      tiles_(std::move(other.tiles_)),
+      enforce_(std::exchange(other.enforce_, nullptr)) {}
+
+TilePin::TilePin(std::shared_ptr<MapEntry> entry, std::vector<TileKey> tiles)
+    : entry_(std::move(entry)), tiles_(std::move(tiles)) {
+  if (!entry_) return;
+  std::lock_guard<std::mutex> s(entry_->state_mu);
+  for (const TileKey& t : tiles_) ++entry_->pinned[t];
+}
+
+TilePin& TilePin::operator=(TilePin&& other) noexcept {
+  if (this != &other) {
+    Release();
+    entry_ = std::move(other.entry_);
+    tiles_ = std::move(other.tiles_);
+    enforce_ = std::exchange(other.enforce_, nullptr);
+  }
+  return *this;
+}
+
+TilePin::~TilePin() { Release(); }
+
+void TilePin::Release() {
+  if (!entry_) return;
+  {
+    std::lock_guard<std::mutex> s(entry_->state_mu);
+    for (const TileKey& t : tiles_) {
+      auto it = entry_->pinned.find(t);
+      if (it != entry_->pinned.end() && --it->second == 0) entry_->pinned.erase(it);
+    }
+  }
+  entry_.reset();
+  tiles_.clear();
+  if (MapRegistry* r = std::exchange(enforce_, nullptr)) r->EnforceBudget(nullptr);
+}
+
+Status ReloadChangedTiles(SemanticMap* map, const std::vector<StoredTile>& tiles) {
+  for (const StoredTile& t : tiles) {
+    const bool resident = map->IsResident(t.key);
+    SEMMAP_RETURN_IF_ERROR(map->SetTileData(t.key, t.data));
+    // An evicted tile stays evicted: loaded only to refresh the summary above it, which the
+    // nodes above tile level read, then dropped again (the store holds these bytes).
+    if (!resident) SEMMAP_RETURN_IF_ERROR(map->Evict(t.key));
+  }
+  return Status::Ok();
+}
+
+StatusOr<TilePin> MapRegistry::PinResident(
+    const std::shared_ptr<MapEntry>& entry,
+    const std::function<std::vector<TileKey>(const SemanticMap&)>& tiles_of,
+    const MapEntry* holding) {
+  if (options_.memory_budget_bytes == 0) return TilePin();
+  std::vector<TileKey> tiles;
+  {
+    std::shared_lock lock(entry->map_mu);
+    tiles = tiles_of(*entry->map);
+  }
+  // Pinned before residency is checked: an eviction after this sees the pin and leaves them.
+  TilePin pin(entry, tiles);
+  std::vector<TileKey> missing;
+  {
+    std::shared_lock lock(entry->map_mu);
+    missing = entry->map->NonResident(tiles);
+    entry->map->Touch(tiles);
+  }
+  if (missing.empty()) return pin;
+  // Read without the map's lock (queries and the worker go on), installed under it.
+  const auto t0 = std::chrono::steady_clock::now();
+  std::vector<StoredTile> read;
+  read.reserve(missing.size());
+  for (const TileKey& t : missing) {
+    auto stored = store_->GetTile(entry->name, t);
+    if (!stored.ok()) {
+      return Status::DataLoss("map '" + entry->name + "': evicted tile " + TileKeyName(t) +
+                              " does not read from the store: " + stored.status().message());
+    }
+    read.push_back(std::move(*stored));
+  }
+  size_t loaded = 0;
+  {
+    std::unique_lock lock(entry->map_mu);
+    for (const StoredTile& t : read) {
+      if (entry->map->IsResident(t.key)) continue;  // loaded by another reader meanwhile
+      SEMMAP_RETURN_IF_ERROR(entry->map->Load(t.key, t.data)
+                                 .WithContext("map '" + entry->name + "': tile record t/" +
+                                              entry->name + "/" + TileKeyName(t.key)));
+      ++loaded;
+    }
+  }
+  if (loaded > 0) {
+    entry->tile_loads += loaded;
+    if (options_.observer != nullptr) {
+      const double each = SecondsSince(t0) / static_cast<double>(loaded);
+      for (size_t i = 0; i < loaded; ++i) options_.observer->OnTileLoaded(each);
+    }
+    EnforceBudget(holding);
+    // A reader's tiles go again once it is done; the worker enforces after its Apply.
+    if (holding == nullptr) pin.EnforceOnRelease(this);
+  }
+  return pin;
+}
+
+void MapRegistry::EnforceBudget(const MapEntry* holding) {
+  const uint64_t budget = options_.memory_budget_bytes;
+  if (budget == 0) return;
+  std::unique_lock<std::mutex> one(budget_mu_, std::try_to_lock);
+  if (!one.owns_lock()) return;  // another call is evicting
+  struct Candidate {
+    std::shared_ptr<MapEntry> entry;
+    TileResidency tile;
+  };
+  std::vector<Candidate> resident;
+  uint64_t total = 0;
+  for (const std::shared_ptr<MapEntry>& e : List()) {
+    if (!e->unavailable.ok()) continue;
+    std::shared_lock lock(e->map_mu);
+    if (!e->map) continue;
+    for (const TileResidency& t : e->map->Residency()) {
+      if (!t.resident) continue;
+      total += t.bytes;
+      resident.push_back({e, t});
+    }
+  }
+  if (total <= budget) return;
+  // Least recently used first (one use clock for all maps).
+  std::sort(resident.begin(), resident.end(), [](const Candidate& a, const Candidate& b) {
+    return a.tile.last_used < b.tile.last_used;
+  });
+  std::map<MapEntry*, std::vector<TileKey>> victims;
+  std::map<MapEntry*, std::shared_ptr<MapEntry>> entries;
+  uint64_t freed = 0;
+  for (const Candidate& c : resident) {
+    if (total - freed <= budget) break;
+    {
+      std::lock_guard<std::mutex> s(c.entry->state_mu);
+      if (c.entry->pinned.count(c.tile.key)) continue;
+    }
+    victims[c.entry.get()].push_back(c.tile.key);
+    entries[c.entry.get()] = c.entry;
+    freed += c.tile.bytes;
+  }
+  for (auto& [raw, keys] : victims) {
+    const std::shared_ptr<MapEntry>& e = entries[raw];
+    bool dirty = false;
+    {
+      std::lock_guard<std::mutex> s(e->state_mu);
+      for (const TileKey& k : keys) dirty = dirty || e->dirty_tiles.count(k) > 0;
+    }
+    if (dirty && !replicated_) {
+      // Written first, through the checkpoint (tiles and scan states in one atomic step), by
+      // whoever holds the map: the caller, or this call when the map is free.
+      bool took = false;
+      if (raw != holding) {
+        std::lock_guard<std::mutex> s(e->state_mu);
+        if (!e->busy && !e->deleted) took = e->busy = true;
+      }
+      if (raw == holding || took) {
+        Status s = Checkpoint(e);
+        if (!s.ok()) {
+          spdlog::error("map '{}': checkpoint before eviction failed (its dirty tiles stay): {}",
+                        e->name, s.ToString());
+        }
+      }
+      if (took) {
+        {
+          std::lock_guard<std::mutex> s(e->state_mu);
+          e->busy = false;
+        }
+        e->changed.notify_all();
+      }
+    }
+    size_t evicted = 0;
+    {
+      std::unique_lock lock(e->map_mu);
+      std::lock_guard<std::mutex> s(e->state_mu);
+      if (e->deleted || !e->map) continue;
+      for (const TileKey& k : keys) {
+        // Still dirty (not written) or pinned since: kept.
+        if (e->dirty_tiles.count(k) || e->pinned.count(k)) continue;
+        if (e->map->Evict(k).ok()) ++evicted;
+      }
+    }
+    e->tile_evictions += evicted;
   }
 }
 

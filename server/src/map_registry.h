@@ -103,6 +103,44 @@ struct MapEntry {
   // Replicas only (guarded by state_mu): the store's tiles_version that `map` equals, the base
   // of the next claim's commit.
   uint64_t store_tiles_version = 0;
+
+  // The memory budget (MapRegistry::PinResident, EnforceBudget). `pinned` (guarded by
+  // state_mu): tiles a reader or the worker needs resident, with how many need each; the
+  // budget never evicts them. The counters are what the metrics report.
+  std::map<TileKey, int> pinned;
+  std::atomic<uint64_t> tile_loads{0};
+  std::atomic<uint64_t> tile_evictions{0};
+};
+
+class MapRegistry;
+
+/// The tiles holding data that a read of the box [min_m, max_m] at `depth` reaches below their
+/// cube roots, what it needs resident: none at or above tile level (the evicted tiles' summaries
+/// answer there), else the box's tiles.
+std::vector<TileKey> TilesToReadInBox(const SemanticMap& map, const Eigen::Vector3d& min_m,
+                                      const Eigen::Vector3d& max_m, int depth);
+/// The same for `n` points (x,y,z triples) read at `depth`.
+std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* xyz, size_t n,
+                                         int depth);
+
+/// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
+/// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)
+/// enforces the budget again, so that what a read loaded goes once it is done.
+class TilePin {
+ public:
+  TilePin() = default;
+  TilePin(std::shared_ptr<MapEntry> entry, std::vector<TileKey> tiles);
+  /// Makes the release call `registry->EnforceBudget(nullptr)`.
+  void EnforceOnRelease(MapRegistry* registry) { enforce_ = registry; }
+  TilePin(TilePin&& other) noexcept;
+  TilePin& operator=(TilePin&& other) noexcept;
+  ~TilePin();
+
+ private:
+  void Release();
+  std::shared_ptr<MapEntry> entry_;
+  std::vector<TileKey> tiles_;
+  MapRegistry* enforce_ = nullptr;
 };
 
 /// What the ingest pipeline reports about its work (the server's metrics, metrics.h). Called on
@@ -117,6 +155,8 @@ class PipelineObserver {
   virtual void OnIntegrated(double seconds) = 0;
   /// A checkpoint wrote a map's changed tiles and scan states, in `seconds`.
   virtual void OnCheckpoint(double seconds) = 0;
+  /// An evicted tile was read from the store and installed, in `seconds`.
+  virtual void OnTileLoaded(double seconds) { (void)seconds; }
 };
 
 struct RegistryOptions {
@@ -127,6 +167,9 @@ struct RegistryOptions {
   /// Bytes of queued scans kept in memory; past it a queued scan is read back from the journal
   /// when its turn comes.
   uint64_t max_queued_scan_bytes = uint64_t{256} << 20;
+  /// The resident tiles' bytes over all maps (ServerOptions::memory_budget_bytes); past it the
+  /// least recently used tiles are evicted (EnforceBudget). 0: no limit, nothing is evicted.
+  uint64_t memory_budget_bytes = 0;
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
@@ -208,6 +251,24 @@ class MapRegistry {
 
   /// Scans queued over all maps (for the retry hint).
   int queued() const;
+
+  /// The memory budget (docs/server.md, "Memory budget"). Pins the tiles `tiles_of(map)` names
+  /// (called under the map's shared lock) and loads those that are evicted from the store
+  /// (MapStore::GetTile, outside the map's exclusive lock, which only installs them); then
+  /// enforces the budget on the other tiles. Hold the pin while reading them. Without a budget
+  /// nothing is ever evicted, and this returns an empty pin at once. A tile that does not read
+  /// from the store is DATA_LOSS naming it; the map is left as it was.
+  /// `holding`: the map the caller holds (`busy`), for EnforceBudget.
+  StatusOr<TilePin> PinResident(
+      const std::shared_ptr<MapEntry>& entry,
+      const std::function<std::vector<TileKey>(const SemanticMap&)>& tiles_of,
+      const MapEntry* holding = nullptr);
+  /// While the resident tiles of all maps exceed the budget, evicts the least recently used
+  /// ones that are not pinned; a dirty one is checkpointed first (through Checkpoint, so nothing
+  /// acknowledged is lost), which needs its map held (`busy`): `holding` is the map the caller
+  /// holds, others are taken only when free. On a replica dirty tiles wait for the claim's
+  /// commit. One call at a time; a concurrent call returns at once.
+  void EnforceBudget(const MapEntry* holding);
   /// RESOURCE_EXHAUSTED (naming the queue's capacity and the flag) when the queue is full: what
   /// Ingest would answer now, checked when a scan's stream starts.
   Status CheckQueueRoom() const;
@@ -264,6 +325,7 @@ class MapRegistry {
   // Set at Open: the store is shared, so the replica thread replaces the workers.
   bool replicated_ = false;
   std::atomic<bool> replica_stop_{false};
+  std::mutex budget_mu_;  // one EnforceBudget at a time
 };
 
 }  // namespace semmap::server

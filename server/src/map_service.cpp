@@ -11,6 +11,7 @@
 #include "grpc_status.h"
 #include "plan_service.h"
 #include "semmap/convert/convert.h"
+#include "semmap/convert/plan.h"
 #include "semmap/mapstore/export.h"
 #include "semmap/mapstore/map_file.h"
 #include "semmap/server/retry_after.h"
@@ -472,6 +473,11 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
   label_probs->Reserve(std::min(count, 1 << 16) * top);
   uint64_t labels = 0;
   grpc::Status stopped = grpc::Status::OK;
+  // The points' tiles resident while they are read (a no-op without a memory budget).
+  auto pin = registry_->PinResident(*entry, [&](const SemanticMap& m) {
+    return TilesToReadAtPoints(m, req->xyz().data(), n, depth);
+  });
+  if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
   std::shared_lock lock(e.map_mu);
   const int classes = static_cast<int>(e.map->schema().size());
@@ -587,6 +593,10 @@ grpc::Status MapServiceImpl::QueryRegionOn(const v1::QueryRegionRequest& request
   q.want_occupied = !req->exclude_occupied();
   q.class_id = req->has_class_id() ? req->class_id() : -1;
   q.min_class_prob = req->min_class_prob();
+  auto pin = registry_->PinResident(*entry, [&q](const SemanticMap& m) {
+    return TilesToReadInBox(m, q.min_m, q.max_m, q.depth);
+  });
+  if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
   // One consistent snapshot: the voxels are visited (and pages built) under one shared lock.
   std::shared_lock lock(e.map_mu);
@@ -632,6 +642,10 @@ grpc::Status MapServiceImpl::ExportMap(grpc::ServerContext* ctx, const v1::Expor
     }
   } cleanup{dir};
   std::vector<std::string> files;
+  // An export reads every tile: all of them resident while it is written (beyond the memory
+  // budget for that time).
+  auto pin = registry_->PinResident(*entry, [](const SemanticMap& m) { return m.Tiles(); });
+  if (!pin.ok()) return ToGrpcStatus(pin.status());
   {
     std::shared_lock lock((*entry)->map_mu);
     const SemanticMap& map = *(*entry)->map;
@@ -822,6 +836,25 @@ grpc::Status MapServiceImpl::PlanPathOn(const v1::PlanPathRequest& req, const Ca
   }
   auto entry = registry_->Get(req.map());
   if (!entry.ok()) return ToGrpcStatus(entry.status().WithContext("map"));
+  // The tiles the planner reads resident (PlanOnMap refuses a request that does not convert).
+  TilePin pin;
+  if (auto plan = convert::PlanRequestFromProto(req); plan.ok()) {
+    Eigen::AlignedBox3d box;
+    if (plan->bounds_m) {
+      box = *plan->bounds_m;
+    } else {
+      box.extend(plan->start_m);
+      box.extend(plan->goal_m);
+      box.min().array() -= plan->margin_m;
+      box.max().array() += plan->margin_m;
+    }
+    const double grow = plan->robot_height_m + plan->robot_radius_m + 1.0;
+    auto pinned = registry_->PinResident(*entry, [&](const SemanticMap& m) {
+      return m.TilesInBox((box.min().array() - grow).matrix(), (box.max().array() + grow).matrix());
+    });
+    if (!pinned.ok()) return ToGrpcStatus(pinned.status());
+    pin = std::move(*pinned);
+  }
   return PlanOnMap(
       **entry, req, [this, &call] { return call.cancelled() || shutting_down_.load(); }, resp);
 }

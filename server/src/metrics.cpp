@@ -87,6 +87,16 @@ class SourceCollectable final : public prometheus::Collectable {
       MetricFamily memory =
           Family("semmap_map_memory_bytes",
                  "Bytes of the map's octree nodes and label payloads in memory", MetricType::Gauge);
+      MetricFamily resident =
+          Family("semmap_map_resident_bytes",
+                 "Bytes of the map's resident tiles, what --memory-budget-bytes counts",
+                 MetricType::Gauge);
+      MetricFamily evictions = Family(
+          "semmap_tile_evictions_total",
+          "Tiles evicted from memory under --memory-budget-bytes, per map", MetricType::Counter);
+      MetricFamily loads =
+          Family("semmap_tile_loads_total", "Evicted tiles loaded back from the store, per map",
+                 MetricType::Counter);
       for (const MapMetricsSample& s : source_.maps()) {
         AddSample(&acked, s.map, static_cast<double>(s.scans_acknowledged));
         AddSample(&integrated, s.map, static_cast<double>(s.scans_integrated));
@@ -95,9 +105,13 @@ class SourceCollectable final : public prometheus::Collectable {
         if (s.has_map) {
           AddSample(&voxels, s.map, static_cast<double>(s.voxels));
           AddSample(&memory, s.map, static_cast<double>(s.memory_bytes));
+          AddSample(&resident, s.map, static_cast<double>(s.resident_bytes));
+          AddSample(&evictions, s.map, static_cast<double>(s.tile_evictions));
+          AddSample(&loads, s.map, static_cast<double>(s.tile_loads));
         }
       }
-      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory}) {
+      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions,
+                      &loads}) {
         out.push_back(std::move(*f));
       }
     }
@@ -162,6 +176,14 @@ struct Metrics::Impl {
           .Help("Time of one checkpoint: the changed tiles and scan states in one atomic write")
           .Register(*registry)
           .Add({}, WorkBuckets());
+  prometheus::Histogram& tile_load =
+      prometheus::BuildHistogram()
+          .Name("semmap_tile_load_seconds")
+          .Help(
+              "Time to load one evicted tile back from the store (read outside the map's lock, "
+              "installed under it)")
+          .Register(*registry)
+          .Add({}, WorkBuckets());
   std::unique_ptr<prometheus::Exposer> exposer;
 
   Impl() {
@@ -219,6 +241,7 @@ void Metrics::CountRequestIdReplaced() { impl_->request_ids_replaced.Increment()
 void Metrics::OnClassified(double seconds) { impl_->classification.Observe(seconds); }
 void Metrics::OnIntegrated(double seconds) { impl_->integration.Observe(seconds); }
 void Metrics::OnCheckpoint(double seconds) { impl_->checkpoint.Observe(seconds); }
+void Metrics::OnTileLoaded(double seconds) { impl_->tile_load.Observe(seconds); }
 
 std::string Metrics::Text() const {
   std::vector<MetricFamily> families = impl_->registry->Collect();

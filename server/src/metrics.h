@@ -32,6 +32,9 @@ struct MapMetricsSample {
   bool has_map = false;      // false for a map that cannot be served: no voxels or memory
   uint64_t voxels = 0;       // leaf voxels of every tile
   uint64_t memory_bytes = 0;
+  uint64_t resident_bytes = 0;  // of the resident tiles, what the memory budget counts
+  uint64_t tile_loads = 0;      // evicted tiles loaded back from the store
+  uint64_t tile_evictions = 0;  // tiles evicted under the memory budget
 };
 
 /// What a scrape reads besides the counters: every map's sample, and the store's bytes on disk
@@ -69,6 +72,7 @@ class Metrics final : public PipelineObserver {
   void OnClassified(double seconds) override;
   void OnIntegrated(double seconds) override;
   void OnCheckpoint(double seconds) override;
+  void OnTileLoaded(double seconds) override;
 
   /// The exposition text a scrape of /metrics gets now (for tests and `semmap status`-like
   /// tools that run the server in-process).

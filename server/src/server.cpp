@@ -188,6 +188,7 @@ class ServerImpl final : public Server {
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
     ro.max_queued_scan_bytes = static_cast<uint64_t>(o.max_queued_scan_bytes);
+    ro.memory_budget_bytes = static_cast<uint64_t>(o.memory_budget_bytes);
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
     ro.after_prepare_for_testing = o.after_prepare_for_testing;
     ro.after_store_delete_for_testing = o.after_store_delete_for_testing;
@@ -399,17 +400,24 @@ class ServerImpl final : public Server {
         if (e->map) {
           MemoryCacheEntry& c = still[e->name];
           const auto old = memory_cache_.find(e->name);
-          // A rebuilt map (after a failed scan) is another object at the same map_seq.
+          // A rebuilt map (after a failed scan) is another object at the same map_seq; a load
+          // or an eviction changes its memory at the same map_seq.
+          const uint64_t residency = e->tile_loads + e->tile_evictions;
           if (old != memory_cache_.end() && old->second.map == e->map.get() &&
-              old->second.generation == e->generation && old->second.map_seq == e->map_seq) {
+              old->second.generation == e->generation && old->second.map_seq == e->map_seq &&
+              old->second.residency == residency) {
             c = old->second;
           } else {
             const MemoryUsage m = e->map->Memory();
-            c = {e->map.get(), e->generation, e->map_seq, m.num_leaves, m.bytes};
+            c = {e->map.get(), e->generation,          e->map_seq, residency, m.num_leaves,
+                 m.bytes,      e->map->ResidentBytes()};
           }
           s.has_map = true;
           s.voxels = c.voxels;
           s.memory_bytes = c.bytes;
+          s.resident_bytes = c.resident_bytes;
+          s.tile_loads = e->tile_loads;
+          s.tile_evictions = e->tile_evictions;
         }
         out.push_back(std::move(s));
       }
@@ -426,8 +434,8 @@ class ServerImpl final : public Server {
 
   struct MemoryCacheEntry {
     const SemanticMap* map = nullptr;  // compared only, never followed
-    uint64_t generation = 0, map_seq = 0;
-    uint64_t voxels = 0, bytes = 0;
+    uint64_t generation = 0, map_seq = 0, residency = 0;
+    uint64_t voxels = 0, bytes = 0, resident_bytes = 0;
   };
 
   ServerOptions options_;

@@ -41,6 +41,11 @@ const ParamSet<ServerOptions>& ServerParams() {
              "Queued scans kept in memory for the workers; beyond it they are read back from the "
              "journal",
              R::AtLeast(0))
+        .Add("memory_budget_bytes", &O::memory_budget_bytes,
+             "Resident tiles' bytes over all maps; beyond it the least recently used tiles are "
+             "evicted (written first if changed) and loaded back from the store when a call or "
+             "a scan touches them (0: no limit)",
+             R::AtLeast(0))
         .Add("shutdown_grace_s", &O::shutdown_grace_s,
              "Time in-flight calls get to finish on SIGTERM before they are cancelled",
              R::AtLeast(0))

@@ -26,6 +26,15 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   const int page = static_cast<int>(*page_size);
   auto request = convert::TraversableRequestFromProto(*req);
   if (!request.ok()) return ToGrpcStatus(request.status());
+  // The tiles the extraction reads resident: its box grown by what a cell's checks see around
+  // it (the robot's footprint and height), or the whole map.
+  auto pin = registry->PinResident(*entry, [&request](const SemanticMap& m) {
+    if (!request->box_m) return m.Tiles();
+    const double grow = request->robot_height_m + request->robot_radius_m + 1.0;
+    return m.TilesInBox((request->box_m->min().array() - grow).matrix(),
+                        (request->box_m->max().array() + grow).matrix());
+  });
+  if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
 
   // One consistent state of the map: the extraction runs under the shared lock (ingest waits

@@ -1,6 +1,6 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
-  SOURCES server_test.cpp
+  SOURCES server_test.cpp budget_test.cpp
   LIBS semmap_server semmap_convert semmap_proto PkgConfig::LIBPQ
   PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)

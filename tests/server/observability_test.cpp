@@ -313,5 +313,56 @@ TEST_F(ObservabilityTest, RequestIdComesBackAndNamesTheCallsJsonLogLines) {
   EXPECT_TRUE(created);
 }
 
+TEST_F(ObservabilityTest, TileEvictionsAndLoadsUnderAMemoryBudgetAreCounted) {
+  server_.options.metrics_listen = "127.0.0.1:0";
+  server_.options.memory_budget_bytes = 1;  // every tile nothing holds is evicted
+  server_.Start();
+  v1::CreateMapRequest create;
+  create.set_name("street");
+  create.mutable_config()->set_resolution_m(0.2);
+  create.mutable_config()->set_label_schema("demo");
+  create.mutable_config()->set_max_range_m(20.0);
+  create.mutable_config()->set_tile_depth(5);
+  v1::MapInfo info;
+  {
+    grpc::ClientContext ctx;
+    ASSERT_TRUE(server_.stub()->CreateMap(&ctx, create, &info).ok());
+  }
+  const std::vector<Scan> scans = DemoScans(2);
+  for (size_t i = 0; i < scans.size(); ++i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(
+        SendScan(server_.stub(), "street", "scan-" + std::to_string(i), scans[i], &resp).ok());
+  }
+  server_.server()->WaitIdle();
+  const auto ingested = Scrape();
+  const double evicted = Sample(ingested, "semmap_tile_evictions_total", {"map=\"street\""});
+  EXPECT_GT(evicted, 0);
+  EXPECT_EQ(Sample(ingested, "semmap_map_resident_bytes", {"map=\"street\""}), 0);
+  const double loads = Sample(ingested, "semmap_tile_loads_total", {"map=\"street\""});
+  EXPECT_GE(loads, 0);
+
+  // A finest-depth query of a scanned point loads its tile back; the budget evicts it after.
+  size_t near = 0;
+  while (scans[0].points[near].norm() > 15.0) ++near;  // within max_range_m
+  const Eigen::Vector3d p = scans[0].WorldPoint(near);
+  v1::QueryPointsRequest q;
+  q.set_map("street");
+  q.add_xyz(p.x());
+  q.add_xyz(p.y());
+  q.add_xyz(p.z());
+  v1::QueryPointsResponse answer;
+  {
+    grpc::ClientContext ctx;
+    ASSERT_TRUE(server_.stub()->QueryPoints(&ctx, q, &answer).ok());
+  }
+  ASSERT_EQ(answer.state_size(), 1);
+  EXPECT_NE(answer.state(0), v1::VOXEL_STATE_UNKNOWN);
+  const auto queried = Scrape();
+  EXPECT_EQ(Sample(queried, "semmap_tile_loads_total", {"map=\"street\""}), loads + 1);
+  EXPECT_EQ(Sample(queried, "semmap_tile_evictions_total", {"map=\"street\""}), evicted + 1);
+  EXPECT_EQ(Sample(queried, "semmap_tile_load_seconds_count"), loads + 1);
+}
+
 }  // namespace
 }  // namespace semmap::server

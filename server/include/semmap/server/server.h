@@ -42,6 +42,8 @@ struct ServerOptions {
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
   int64_t max_queued_scan_bytes = int64_t{256} << 20;
+  /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
+  int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;
   int max_receive_message_bytes = 32 << 20;
   int max_points_per_block = 1 << 18;
