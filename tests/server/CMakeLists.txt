@@ -30,7 +30,8 @@ semmap_add_test(crash_test
   PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS CrashTest.SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice=190
         CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26
-        CrashTest.SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice=40)
+        CrashTest.SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice=40
+        CrashTest.SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNothing=9)
 target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(crash_test semmapd)
 

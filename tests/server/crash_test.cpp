@@ -357,6 +357,49 @@ TEST_F(CrashTest, SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNone
   if (!HasFailure()) c.DropSchema(schema);
 }
 
+// The memory budget writes a dirty tile before it evicts it: with checkpoints by count and time
+// out of reach, a 1-byte budget evicts (and so checkpoints) after every scan. A SIGKILL then
+// loses nothing, and the next start finds every scan in the tiles already: none to replay.
+TEST_F(CrashTest, SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNothing) {
+  ScanSequence seq = test_client::RealOrDemoScans(6);
+  seq.resolution_m = 0.4;
+  seq.max_range_m = 25.0;
+  const std::string data = (dir_ / "data").string();
+  const std::string map = "drive";
+  {
+    Semmapd server(data, dir_ / "budget.log",
+                   {"--memory-budget-bytes", "1", "--checkpoint-every-scans", "100000",
+                    "--checkpoint-interval-s", "100000"});
+    const std::string err = server.Start();
+    ASSERT_EQ(err, "") << err;
+    ASSERT_TRUE(CreateMap(server.stub(), map, seq).ok());
+    for (size_t i = 0; i < seq.scans.size(); ++i) {
+      v1::IngestScanResponse resp;
+      const grpc::Status r = SendScan(server.stub(), map, ScanId(i), seq.scans[i], &resp, 65536);
+      ASSERT_TRUE(r.ok()) << r.error_message();
+    }
+    const v1::MapInfo info = WaitIntegrated(server.stub(), map);
+    ASSERT_EQ(info.scans_integrated(), seq.scans.size());
+    server.Signal(SIGKILL);
+    const int status = server.Wait();
+    ASSERT_TRUE(WIFSIGNALED(status) && WTERMSIG(status) == SIGKILL) << Tail(server.log());
+  }
+  Semmapd server(data, dir_ / "after.log", {});
+  const std::string err = server.Start();
+  ASSERT_EQ(err, "") << err;
+  EXPECT_NE(server.log().find("tile(s) loaded, 0 scan(s) to replay"), std::string::npos)
+      << "the evicted tiles were not written before they went:\n"
+      << Tail(server.log());
+  ExpectJournalExactlyOnce(server.stub(), map, seq.scans.size(), 1);
+  const v1::MapInfo info = WaitIntegrated(server.stub(), map);
+  EXPECT_EQ(info.scans_integrated(), seq.scans.size());
+  auto served = DownloadMap(server.stub(), map);
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(MapDifference(*served, *OfflineMap(seq, seq.scans.size())), "");
+  server.Signal(SIGTERM);
+  EXPECT_EQ(server.Wait(), 0) << Tail(server.log());
+}
+
 TEST_F(CrashTest, SigtermReportsNotServingFinishesInFlightCallsAndExitsZero) {
   const ScanSequence seq = test_client::RealOrDemoScans(6);
   const std::string data = (dir_ / "data").string();
