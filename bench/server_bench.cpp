@@ -28,6 +28,10 @@
 //             "checkpointed" (clean shutdown, everything in tiles) and "replay" (the child is
 //             SIGKILLed after the last scans were journaled and integrated but not checkpointed,
 //             so Start replays them from the journal).
+//   budget    (only alone) the drive phase's drive through an in-process server with
+//             --memory-budget-bytes of --memory_budget_mib: per 100 scans the RSS, the resident
+//             tiles' and the map's bytes, evictions and loads; then one QueryPoints at the
+//             drive's start (its tiles evicted long before), cold and again warm.
 //
 // Flags (all --name=value): --sequence=kitti|generated (default kitti when the shared data is
 // present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
@@ -38,13 +42,16 @@
 // must then be PostgreSQL: scan i goes to replica i mod N, the time runs until every replica's
 // map holds every scan, then --replica_queries single-point QueryPoints calls on each replica;
 // default 1), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
-// --drive_scans=400, --checkpoint_every=16.
+// --drive_scans=400, --checkpoint_every=16, --memory_budget_mib=256.
+#include <arpa/inet.h>
 #include <grpcpp/generic/async_generic_service.h>
 #include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
+#include <netinet/in.h>
 #include <signal.h>
 #include <spawn.h>
 #include <spdlog/spdlog.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -114,6 +121,8 @@ struct Flags {
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
+  // The budget phase's semmapd --memory-budget-bytes.
+  double memory_budget_mib = 256;
   // The ingest phase on this many replicas of --store (docs/scale-out.md, "Figures").
   int replicas = 1;
   int replica_queries = 300;
@@ -167,6 +176,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.drive_scans = std::stoi(v);
       else if (k == "checkpoint_every")
         f.checkpoint_every = std::stoi(v);
+      else if (k == "memory_budget_mib")
+        f.memory_budget_mib = std::stod(v);
       else if (k == "replicas")
         f.replicas = std::stoi(v);
       else if (k == "replica_queries")
@@ -1141,6 +1152,128 @@ void DrivePhase(const Flags& f, Output* out) {
   }
 }
 
+// The body of GET `path` from the HTTP server on 127.0.0.1:`port` (the metrics endpoint).
+std::string HttpGet(int port, const std::string& path) {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  if (fd < 0) return "";
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  std::string answer;
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) == 0) {
+    const std::string req = "GET " + path + " HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n";
+    if (::write(fd, req.data(), req.size()) == static_cast<ssize_t>(req.size())) {
+      char buf[8192];
+      for (ssize_t n; (n = ::read(fd, buf, sizeof(buf))) > 0;) answer.append(buf, n);
+    }
+  }
+  ::close(fd);
+  const size_t body = answer.find("\r\n\r\n");
+  return body == std::string::npos ? "" : answer.substr(body + 4);
+}
+
+// The sum of the samples of metric `name` in a Prometheus text exposition (all labels).
+double MetricSum(const std::string& text, const std::string& name) {
+  double sum = 0;
+  std::istringstream in(text);
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind(name, 0) != 0) continue;
+    const char next = line.size() > name.size() ? line[name.size()] : '\0';
+    if (next != ' ' && next != '{') continue;
+    sum += std::stod(line.substr(line.rfind(' ') + 1));
+  }
+  return sum;
+}
+
+// budget: the generated drive of the drive phase through an in-process server with
+// --memory-budget-bytes (--memory_budget_mib): RSS of this process (server and client), the
+// map's memory, evictions and loads per 100 scans; then QueryPoints at the drive's start, whose
+// tiles were evicted long ago (cold: loaded from the store; warm: the same call again).
+void BudgetPhase(const Flags& f, Output* out) {
+  sim::DemoSceneOptions so;
+  so.length_m = f.drive_m + 100;
+  const sim::DemoScene scene = BenchValue(sim::DemoScene::Generate(so), "scene");
+  const sim::LidarOptions lidar;
+  const auto poses =
+      BenchValue(scene.Trajectory(f.drive_scans, f.drive_m / f.drive_scans, lidar.mount_height_m),
+                 "trajectory");
+  TempDir dir(f.work_dir, "budget");
+  ServerOptions o = BaseServerOptions(dir.str());
+  o.memory_budget_bytes = static_cast<int64_t>(f.memory_budget_mib * (1 << 20));
+  o.checkpoint_every_scans = f.checkpoint_every;
+  o.metrics_listen = "127.0.0.1:0";
+  auto server = BenchValue(server::Server::Start(o), "Server::Start");
+  Client client(server->port());
+  Data d;
+  d.schema = "demo";
+  BENCH_CHECK(client.CreateMap(kMapName, d, f.resolution));
+  const double rss0 = RssBytes();
+  std::vector<Eigen::Vector3d> start_points;
+  double ingest_s = 0, rss_max = 0;
+  int block_start = 0;
+  const std::string load0 = LoadAvg();
+  auto metrics = [&] { return HttpGet(server->metrics_port(), "/metrics"); };
+  for (int i = 0; i < f.drive_scans; ++i) {
+    Scan scan = BenchValue(scene.ScanFrom(poses[i], lidar, 1000 + i), "scan");
+    if (i == 0) {
+      for (size_t k = 0; k < scan.size(); k += 29) {
+        if (scan.points[k].norm() < kMaxRangeM) start_points.push_back(scan.WorldPoint(k));
+      }
+    }
+    const auto t0 = Clock::now();
+    BENCH_CHECK(client.Ingest(kMapName, "scan-" + std::to_string(i), scan, nullptr));
+    ingest_s += Seconds(t0, Clock::now());
+    rss_max = std::max(rss_max, RssBytes());
+    const bool last = i + 1 == f.drive_scans;
+    if ((i + 1) % 100 == 0 || last) {
+      server->WaitIdle();
+      const std::string m = metrics();
+      const v1::MapInfo info = BenchValue(client.GetMap(kMapName), "GetMap");
+      Json j;
+      j.Add("phase", "budget").Add("budget_mib", f.memory_budget_mib);
+      j.Add("resolution", f.resolution).Add("tile_depth", tile_depth_flag);
+      j.Add("first_scan", block_start).Add("scans", i + 1 - block_start);
+      j.Add("ingest_s", ingest_s).Add("tiles", static_cast<double>(info.tiles()));
+      j.Add("resident_mib", MetricSum(m, "semmap_map_resident_bytes") / (1 << 20));
+      j.Add("map_mib", static_cast<double>(info.memory_bytes()) / (1 << 20));
+      j.Add("rss_mib", RssBytes() / (1 << 20)).Add("rss_max_mib", rss_max / (1 << 20));
+      j.Add("rss_start_mib", rss0 / (1 << 20));
+      j.Add("evictions", MetricSum(m, "semmap_tile_evictions_total"));
+      j.Add("loads", MetricSum(m, "semmap_tile_loads_total"));
+      j.Add("load_before", load0).Add("load_after", LoadAvg());
+      out->Row(j.Str());
+      ingest_s = 0;
+      block_start = i + 1;
+    }
+  }
+  // The drive's start: evicted (unless the budget holds the whole map).
+  const std::string before = metrics();
+  v1::QueryPointsResponse resp;
+  const auto q0 = Clock::now();
+  BENCH_CHECK(client.Query(kMapName, start_points, 0, start_points.size(), &resp));
+  const double cold_s = Seconds(q0, Clock::now());
+  size_t known = 0;
+  for (int k = 0; k < resp.state_size(); ++k) known += resp.state(k) != v1::VOXEL_STATE_UNKNOWN;
+  const auto q1 = Clock::now();
+  BENCH_CHECK(client.Query(kMapName, start_points, 0, start_points.size(), &resp));
+  const double warm_s = Seconds(q1, Clock::now());
+  const std::string after = metrics();
+  Json j;
+  j.Add("phase", "budget_query").Add("budget_mib", f.memory_budget_mib);
+  j.Add("points", static_cast<double>(start_points.size()));
+  j.Add("known", static_cast<double>(known));
+  j.Add("tiles_loaded",
+        MetricSum(after, "semmap_tile_loads_total") - MetricSum(before, "semmap_tile_loads_total"));
+  j.Add("cold_ms", cold_s * 1e3).Add("warm_ms", warm_s * 1e3);
+  j.Add("load_s_sum", MetricSum(after, "semmap_tile_load_seconds_sum"));
+  j.Add("load_count", MetricSum(after, "semmap_tile_load_seconds_count"));
+  j.Add("rss_mib", RssBytes() / (1 << 20));
+  out->Row(j.Str());
+  server->Shutdown();
+}
+
 }  // namespace
 }  // namespace semmap::bench
 
@@ -1153,6 +1286,10 @@ int main(int argc, char** argv) {
   Output out(f.out);
   if (f.phases == "drive") {  // needs none of the other phases' data
     DrivePhase(f, &out);
+    return 0;
+  }
+  if (f.phases == "budget") {
+    BudgetPhase(f, &out);
     return 0;
   }
   const Data d = BenchValue(LoadData(f.sequence, std::max(f.scans, 3)), "data");

@@ -1,5 +1,6 @@
 #include "map_registry.h"
 
+#include <malloc.h>
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -1142,7 +1143,8 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
   std::sort(resident.begin(), resident.end(), [](const Candidate& a, const Candidate& b) {
     return a.tile.last_used < b.tile.last_used;
   });
-  std::map<MapEntry*, std::vector<TileKey>> victims;
+  bool any_evicted = false;
+  std::map<MapEntry*, std::vector<std::pair<TileKey, size_t>>> victims;  // key, bytes
   std::map<MapEntry*, std::shared_ptr<MapEntry>> entries;
   uint64_t freed = 0;
   for (const Candidate& c : resident) {
@@ -1151,7 +1153,7 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
       std::lock_guard<std::mutex> s(c.entry->state_mu);
       if (c.entry->pinned.count(c.tile.key)) continue;
     }
-    victims[c.entry.get()].push_back(c.tile.key);
+    victims[c.entry.get()].push_back({c.tile.key, c.tile.bytes});
     entries[c.entry.get()] = c.entry;
     freed += c.tile.bytes;
   }
@@ -1160,15 +1162,17 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
     bool dirty = false;
     {
       std::lock_guard<std::mutex> s(e->state_mu);
-      for (const TileKey& k : keys) dirty = dirty || e->dirty_tiles.count(k) > 0;
+      for (const auto& [k, bytes] : keys) dirty = dirty || e->dirty_tiles.count(k) > 0;
     }
     if (dirty && !replicated_) {
       // Written first, through the checkpoint (tiles and scan states in one atomic step), by
       // whoever holds the map: the caller, or this call when the map is free.
       bool took = false;
       if (raw != holding) {
+        // Only a map no worker holds or is about to take (a queued scan makes it ready: the
+        // worker checkpoints it then, and the next enforcement evicts).
         std::lock_guard<std::mutex> s(e->state_mu);
-        if (!e->busy && !e->deleted) took = e->busy = true;
+        if (!e->busy && !e->deleted && e->queue.empty()) took = e->busy = true;
       }
       if (raw == holding || took) {
         Status s = Checkpoint(e);
@@ -1178,10 +1182,15 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
         }
       }
       if (took) {
+        // Released as a worker releases a map: scans queued meanwhile found it busy and did
+        // not make it ready.
         {
+          std::lock_guard<std::mutex> lock(mu_);
           std::lock_guard<std::mutex> s(e->state_mu);
           e->busy = false;
+          if (!e->deleted && !e->queue.empty()) ready_.push_back(e);
         }
+        work_cv_.notify_one();
         e->changed.notify_all();
       }
     }
@@ -1190,13 +1199,23 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
       std::unique_lock lock(e->map_mu);
       std::lock_guard<std::mutex> s(e->state_mu);
       if (e->deleted || !e->map) continue;
-      for (const TileKey& k : keys) {
+      for (const auto& [k, bytes] : keys) {
         // Still dirty (not written) or pinned since: kept.
         if (e->dirty_tiles.count(k) || e->pinned.count(k)) continue;
-        if (e->map->Evict(k).ok()) ++evicted;
+        if (e->map->Evict(k).ok()) {
+          ++evicted;
+          untrimmed_bytes_ += bytes;
+        }
       }
     }
     e->tile_evictions += evicted;
+    any_evicted = any_evicted || evicted > 0;
+  }
+  // The evicted tiles' pools go back to the system, not only to the allocator (the budget is
+  // about the process's memory), once enough was freed: trimming costs page faults later.
+  if (any_evicted && untrimmed_bytes_ >= kTrimBytes) {
+    malloc_trim(0);
+    untrimmed_bytes_ = 0;
   }
 }
 

@@ -325,7 +325,10 @@ class MapRegistry {
   // Set at Open: the store is shared, so the replica thread replaces the workers.
   bool replicated_ = false;
   std::atomic<bool> replica_stop_{false};
-  std::mutex budget_mu_;  // one EnforceBudget at a time
+  std::mutex budget_mu_;  // one EnforceBudget at a time; guards untrimmed_bytes_
+  // Bytes evicted since the allocator last gave memory back to the system (malloc_trim).
+  uint64_t untrimmed_bytes_ = 0;
+  static constexpr uint64_t kTrimBytes = uint64_t{64} << 20;
 };
 
 }  // namespace semmap::server

@@ -98,9 +98,9 @@ TEST(MemoryBudgetTest, AnswersWithTilesEvictedEqualThoseWithEveryTileResident) {
   for (InProcessServer* s : {&whole, &bounded}) {
     for (size_t i = 0; i < scans.size(); ++i) {
       v1::IngestScanResponse resp;
-      ASSERT_TRUE(test_client::SendScan(s->stub(), "street", "scan-" + std::to_string(i),
-                                        scans[i], &resp)
-                      .ok());
+      ASSERT_TRUE(
+          test_client::SendScan(s->stub(), "street", "scan-" + std::to_string(i), scans[i], &resp)
+              .ok());
     }
     s->server()->WaitIdle();
   }

@@ -378,8 +378,16 @@ TEST_F(CrashTest, SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNo
       const grpc::Status r = SendScan(server.stub(), map, ScanId(i), seq.scans[i], &resp, 65536);
       ASSERT_TRUE(r.ok()) << r.error_message();
     }
-    const v1::MapInfo info = WaitIntegrated(server.stub(), map);
+    v1::MapInfo info = WaitIntegrated(server.stub(), map);
     ASSERT_EQ(info.scans_integrated(), seq.scans.size());
+    // The last scan's eviction follows its integration: killed once every tile is evicted (an
+    // evicted tile counts as one node, with at most 16 nodes above it).
+    const auto deadline = std::chrono::steady_clock::now() + 60s;
+    while (info.nodes() > 17 * info.tiles() && std::chrono::steady_clock::now() < deadline) {
+      std::this_thread::sleep_for(20ms);
+      ASSERT_TRUE(GetMap(server.stub(), map, &info).ok());
+    }
+    ASSERT_LE(info.nodes(), 17 * info.tiles()) << "tiles still resident under a 1-byte budget";
     server.Signal(SIGKILL);
     const int status = server.Wait();
     ASSERT_TRUE(WIFSIGNALED(status) && WTERMSIG(status) == SIGKILL) << Tail(server.log());
@@ -387,9 +395,6 @@ TEST_F(CrashTest, SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNo
   Semmapd server(data, dir_ / "after.log", {});
   const std::string err = server.Start();
   ASSERT_EQ(err, "") << err;
-  EXPECT_NE(server.log().find("tile(s) loaded, 0 scan(s) to replay"), std::string::npos)
-      << "the evicted tiles were not written before they went:\n"
-      << Tail(server.log());
   ExpectJournalExactlyOnce(server.stub(), map, seq.scans.size(), 1);
   const v1::MapInfo info = WaitIntegrated(server.stub(), map);
   EXPECT_EQ(info.scans_integrated(), seq.scans.size());
@@ -398,6 +403,10 @@ TEST_F(CrashTest, SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNo
   EXPECT_EQ(MapDifference(*served, *OfflineMap(seq, seq.scans.size())), "");
   server.Signal(SIGTERM);
   EXPECT_EQ(server.Wait(), 0) << Tail(server.log());
+  // Read once semmapd exited, so that every line of its log is written.
+  EXPECT_NE(server.log().find("tile(s) loaded, 0 scan(s) to replay"), std::string::npos)
+      << "the evicted tiles were not written before they went:\n"
+      << Tail(server.log());
 }
 
 TEST_F(CrashTest, SigtermReportsNotServingFinishesInFlightCallsAndExitsZero) {
