@@ -103,13 +103,19 @@ class ReplicaTest : public ::testing::Test {
   std::string Sql(const std::string& sql) const {
     return testing_util::PgTestCluster::Get().Value(sql, Uri());
   }
-  // Replica `i`: id "r<i>", a lease of 1 s, commits of two scans.
-  std::unique_ptr<Semmapd> Replica(int i) {
-    auto r = std::make_unique<Semmapd>(
-        (dir_ / ("unused-" + std::to_string(i))).string(),
-        dir_ / ("replica-" + std::to_string(i) + ".log"),
-        std::vector<std::string>{"--store", Uri(), "--replica-id", "r" + std::to_string(i),
-                                 "--replica-lease-s", "1", "--checkpoint-every-scans", "2"});
+  // Replica `i`: id "r<i>", a lease of 1 s, commits of two scans, and `extra` flags.
+  std::unique_ptr<Semmapd> Replica(int i, const std::vector<std::string>& extra = {}) {
+    std::vector<std::string> flags{"--store",
+                                   Uri(),
+                                   "--replica-id",
+                                   "r" + std::to_string(i),
+                                   "--replica-lease-s",
+                                   "1",
+                                   "--checkpoint-every-scans",
+                                   "2"};
+    flags.insert(flags.end(), extra.begin(), extra.end());
+    auto r = std::make_unique<Semmapd>((dir_ / ("unused-" + std::to_string(i))).string(),
+                                       dir_ / ("replica-" + std::to_string(i) + ".log"), flags);
     const std::string err = r->Start();
     EXPECT_EQ(err, "") << err;
     return err.empty() ? std::move(r) : nullptr;
@@ -252,6 +258,49 @@ TEST_F(ReplicaTest, WaitForASequenceNumberOnAFollowerMeansItsMapContainsThoseSca
   // followed.
   const std::string holder = Sql("SELECT integrated_by FROM semmap_maps WHERE map = 'drive'");
   EXPECT_TRUE(holder == "r0" || holder == "r1") << holder;
+}
+
+// A replica under a 1-byte memory budget (every tile it does not hold is evicted) follows the
+// other's commits and fuses its own claims: its tiles reload when touched, the summaries of
+// evicted ones refresh, and it answers and exports exactly what the replica without a budget does.
+TEST_F(ReplicaTest, ReplicaUnderAMemoryBudgetFollowsAndAnswersLikeOneWithout) {
+  const ScanSequence seq = GeneratedDrive(6);
+  auto a = Replica(0);
+  ASSERT_NE(a, nullptr);
+  auto b = Replica(1, {"--memory-budget-bytes", "1"});
+  ASSERT_NE(b, nullptr);
+  const std::string map = "drive";
+  ASSERT_TRUE(CreateMap(a->stub(), map, seq).ok());
+  for (size_t i = 0; i < seq.scans.size(); ++i) {
+    Semmapd& to = i % 2 == 0 ? *a : *b;
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(SendScan(to.stub(), map, ScanId(i), seq.scans[i], &resp, 65536).ok());
+    if (i == 2 || i + 1 == seq.scans.size()) {
+      auto offline = OfflineMap(seq, i + 1);
+      std::string answers[2];
+      for (int k = 0; k < 2; ++k) {
+        Semmapd* r = k == 0 ? a.get() : b.get();
+        ASSERT_EQ(WaitForSeq(r->stub(), map, i + 1), "") << Tail(r->log());
+        v1::QueryPointsRequest q;
+        q.set_map(map);
+        for (size_t p = 0; p < seq.scans[0].size(); p += 101) {
+          const Eigen::Vector3d w = seq.scans[0].WorldPoint(p);
+          q.add_xyz(w.x());
+          q.add_xyz(w.y());
+          q.add_xyz(w.z());
+        }
+        v1::QueryPointsResponse resp_q;
+        grpc::ClientContext ctx;
+        ASSERT_TRUE(r->stub()->QueryPoints(&ctx, q, &resp_q).ok());
+        answers[k] = resp_q.SerializeAsString();
+        auto served = DownloadMap(r->stub(), map);
+        ASSERT_NE(served, nullptr);
+        EXPECT_EQ(MapDifference(*served, *offline), "")
+            << "replica " << k << " after " << (i + 1) << " scans";
+      }
+      EXPECT_EQ(answers[0], answers[1]) << "after " << (i + 1) << " scans";
+    }
+  }
 }
 
 TEST_F(ReplicaTest, LeaseHolderKilledMidIngestIsTakenOverLosingNothingAndFusingNothingTwice) {
