@@ -33,6 +33,9 @@ struct MapMetricsSample {
   uint64_t voxels = 0;       // leaf voxels of every tile
   uint64_t memory_bytes = 0;
   planning::TraversableCacheStats traversable_cache;  // the map's (MapEntry::traversable_cache)
+  uint64_t resident_bytes = 0;  // of the resident tiles, what the memory budget counts
+  uint64_t tile_loads = 0;      // evicted tiles loaded back from the store
+  uint64_t tile_evictions = 0;  // tiles evicted under the memory budget
 };
 
 /// What a scrape reads besides the counters: every map's sample, and the store's bytes on disk
@@ -72,6 +75,7 @@ class Metrics final : public PipelineObserver {
   void OnClassified(double seconds) override;
   void OnIntegrated(double seconds) override;
   void OnCheckpoint(double seconds) override;
+  void OnTileLoaded(double seconds) override;
 
   /// The exposition text a scrape of /metrics gets now (for tests and `semmap status`-like
   /// tools that run the server in-process).

@@ -54,6 +54,11 @@ const ParamSet<ServerOptions>& ServerParams() {
              R::AtLeast(0))
         .Add("traversable_cache_profiles", &O::traversable_cache_profiles,
              "Robot profiles whose traversable surface is kept per map", R::Between(1, 1024))
+        .Add("memory_budget_bytes", &O::memory_budget_bytes,
+             "Resident tiles' bytes over all maps; beyond it the least recently used tiles are "
+             "evicted (written first if changed) and loaded back from the store when a call or "
+             "a scan touches them (0: no limit)",
+             R::AtLeast(0))
         .Add("shutdown_grace_s", &O::shutdown_grace_s,
              "Time in-flight calls get to finish on SIGTERM before they are cancelled",
              R::AtLeast(0))

@@ -1,6 +1,6 @@
 # Tests of the map server, through a real gRPC server on loopback.
 semmap_add_test(server_test
-  SOURCES server_test.cpp
+  SOURCES server_test.cpp budget_test.cpp
   LIBS semmap_server semmap_convert semmap_proto PkgConfig::LIBPQ
   PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS ServerTest.KittiFrameThroughTheServerIsTheOfflineMapAndOctoMapsTree=16)
@@ -30,7 +30,8 @@ semmap_add_test(crash_test
   PROPERTIES ${SEMMAP_PG_TEST_PROPERTIES}
   COSTS CrashTest.SigkillAtRandomMomentsLosesNoAcknowledgedScanAndFusesNoneTwice=190
         CrashTest.SigtermReportsNotServingFinishesInFlightCallsAndExitsZero=26
-        CrashTest.SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice=40)
+        CrashTest.SigkillWithThePostgresStoreLosesNoAcknowledgedScanAndFusesNoneTwice=40
+        CrashTest.SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNothing=9)
 target_compile_definitions(crash_test PRIVATE SEMMAPD_PATH="$<TARGET_FILE:semmapd>")
 add_dependencies(crash_test semmapd)
 

@@ -49,6 +49,8 @@ struct ServerOptions {
   int64_t max_queued_scan_bytes = int64_t{256} << 20;
   int64_t traversable_cache_bytes = int64_t{256} << 20;
   int traversable_cache_profiles = 8;
+  /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
+  int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;
   int max_receive_message_bytes = 32 << 20;
   int max_points_per_block = 1 << 18;
