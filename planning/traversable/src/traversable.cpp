@@ -319,7 +319,8 @@ class TraversableBuilder {
     if (++poll_ % 4096 != 0) return false;
     return cancelled_();
   }
-  // The steps of Run, in order.
+  // The steps of Run, in order; the first five (ResolveClasses to ExtractCells) are
+  // SurfaceCells, which RunBlock shares.
   // The traversable classes, sorted and unique, into the grid and is_traversable_class_.
   void ResolveClasses(TraversableGrid* grid);
   // The robot's sizes in voxels, the cells' box and the read region around it; OUT_OF_RANGE for
@@ -335,6 +336,9 @@ class TraversableBuilder {
   Status LabelComponents(TraversableGrid* grid);
   // The seed's cell, when the request has a seed.
   Status FindSeed(TraversableGrid* grid);
+  // From the request to the grid's cells: the classes, the read region, the occupied and (when
+  // unknown space blocks) the free voxels read, the cells extracted.
+  Status SurfaceCells(TraversableGrid* grid);
 
   // Columns whose centre is within the robot's radius (the own column excluded).
   std::vector<std::pair<int, int>> FootprintDisc() const;
@@ -975,12 +979,7 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   grid.resolution_m_ = res_;
   grid.schema_ = map_.schema();
   grid.request_ = req_;
-  ResolveClasses(&grid);
-  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
-  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
-  IndexColumns();
-  if (UnknownBlocks() && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
-  SEMMAP_RETURN_IF_ERROR(ExtractCells(&grid));
+  SEMMAP_RETURN_IF_ERROR(SurfaceCells(&grid));
   BuildIndex(&grid, n_step_);
   // Free the read region before the component search.
   occ_ = {};
@@ -992,6 +991,15 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   return grid;
 }
 
+Status TraversableBuilder::SurfaceCells(TraversableGrid* grid) {
+  ResolveClasses(grid);
+  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
+  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
+  IndexColumns();
+  if (UnknownBlocks() && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
+  return ExtractCells(grid);
+}
+
 StatusOr<internal::BlockCells> TraversableBuilder::RunBlock(int64_t x0, int64_t y0, int64_t x1,
                                                             int64_t y1) {
   block_mode_ = true;
@@ -1001,12 +1009,7 @@ StatusOr<internal::BlockCells> TraversableBuilder::RunBlock(int64_t x0, int64_t 
   block_y1_ = y1;
   TraversableGrid grid;
   grid.resolution_m_ = res_;
-  ResolveClasses(&grid);
-  SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
-  SEMMAP_RETURN_IF_ERROR(ReadOccupied());
-  IndexColumns();
-  if (UnknownBlocks() && !cols_.empty()) SEMMAP_RETURN_IF_ERROR(ReadFree());
-  SEMMAP_RETURN_IF_ERROR(ExtractCells(&grid));
+  SEMMAP_RETURN_IF_ERROR(SurfaceCells(&grid));
   internal::BlockCells out;
   out.cells = std::move(grid.cells_);
   out.step_low_z = std::move(step_low_);
