@@ -1118,17 +1118,12 @@ std::vector<TileKey> SemanticMap::TilesInBox(const Eigen::Vector3d& min_m,
 }
 
 std::vector<TileKey> SemanticMap::TilesOfPoints(const std::vector<Eigen::Vector3d>& points) const {
-  const double inv = 1.0 / resolution();
-  const double bound = static_cast<double>(kMaxGlobalIndex);
   std::vector<TileKey> keys;
   for (const Eigen::Vector3d& p : points) {
-    if (!p.allFinite() || std::fabs(p.x() * inv) >= bound || std::fabs(p.y() * inv) >= bound ||
-        std::fabs(p.z() * inv) >= bound) {
-      continue;
-    }
-    keys.push_back(TileOf(
-        GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
-        tile_depth()));
+    GlobalKey g;
+    // A point Query refuses (non-finite, beyond the extent) reads no tile.
+    if (!KeyOfQueryPoint(p.x(), p.y(), p.z(), resolution(), &g).ok()) continue;
+    keys.push_back(TileOf(g, tile_depth()));
   }
   std::sort(keys.begin(), keys.end());
   keys.erase(std::unique(keys.begin(), keys.end()), keys.end());
