@@ -504,17 +504,22 @@ void MapRegistry::WorkerLoop() {
     } else {
       IntegrateOne(entry, item);
     }
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (!checkpoint_only) --queued_;
-      std::lock_guard<std::mutex> s(entry->state_mu);
-      entry->busy = false;
-      if (!entry->deleted && !entry->queue.empty()) ready_.push_back(entry);
-      work_cv_.notify_one();
-      idle_cv_.notify_all();
-    }
-    entry->changed.notify_all();
+    ReleaseHeld(entry, /*scan_done=*/!checkpoint_only);
   }
+}
+
+void MapRegistry::ReleaseHeld(const std::shared_ptr<MapEntry>& entry, bool scan_done) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (scan_done) --queued_;
+    std::lock_guard<std::mutex> s(entry->state_mu);
+    entry->busy = false;
+    // Scans queued while it was held found it busy and did not make it ready.
+    if (!entry->deleted && !entry->queue.empty()) ready_.push_back(entry);
+    work_cv_.notify_one();
+    idle_cv_.notify_all();
+  }
+  entry->changed.notify_all();
 }
 
 StatusOr<std::shared_ptr<const Scan>> MapRegistry::PrepareScan(const MapEntry& entry,
@@ -1322,18 +1327,7 @@ void MapRegistry::EnforceBudget(const MapEntry* holding) {
                         e->name, s.ToString());
         }
       }
-      if (took) {
-        // Released as a worker releases a map: scans queued meanwhile found it busy and did
-        // not make it ready.
-        {
-          std::lock_guard<std::mutex> lock(mu_);
-          std::lock_guard<std::mutex> s(e->state_mu);
-          e->busy = false;
-          if (!e->deleted && !e->queue.empty()) ready_.push_back(e);
-        }
-        work_cv_.notify_one();
-        e->changed.notify_all();
-      }
+      if (took) ReleaseHeld(e, /*scan_done=*/false);  // as a worker releases a map
     }
     size_t evicted = 0;
     {

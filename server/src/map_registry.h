@@ -316,6 +316,9 @@ class MapRegistry {
   // Builds the map of a loaded entry: its tiles, then its queue of scans to replay.
   Status LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles);
   void WorkerLoop();
+  // Gives back a map a worker (or EnforceBudget) held (`busy`): ready again when scans were
+  // queued meanwhile; `scan_done`: one queued scan was integrated or failed.
+  void ReleaseHeld(const std::shared_ptr<MapEntry>& entry, bool scan_done);
   void IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry::Pending item);
   // The scan of `item` ready to be fused (read from the journal, classified), or the reason it
   // cannot be. `*labelled_by_model` (optional) tells whether the map's model labels it.
