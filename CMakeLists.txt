@@ -37,10 +37,13 @@ if(SEMMAP_USE_LLD)
   endif()
 endif()
 
-# Sanitizer builds keep line tables only (-g1, after the build type's -g): their reports name
-# functions, files and lines all the same, and a heavy test file compiles about 12 % faster with
-# a third smaller object (server_test.cpp under ASan: 27.0 -> 23.7 s, 17 -> 11.5 MB).
-if(NOT SEMMAP_SANITIZE STREQUAL "")
+# Sanitizer builds and the default RelWithDebInfo build keep line tables only (-g1, after the
+# build type's -g): backtraces, sanitizer reports and profiles name functions, files and lines
+# all the same, and a heavy test file compiles about 12 % faster with a third smaller object
+# (server_test.cpp under ASan: 27.0 -> 23.7 s, 17 -> 11.5 MB). With full debug info each of the
+# ~50 statically linked executables of a release build was about 200 MB, 93 % of it DWARF (a
+# 7 GB build tree); a Debug build keeps full debug info for the debugger.
+if(NOT SEMMAP_SANITIZE STREQUAL "" OR CMAKE_BUILD_TYPE STREQUAL "RelWithDebInfo")
   add_compile_options(-g1)
 endif()
 if(SEMMAP_SANITIZE STREQUAL "address")
