@@ -35,10 +35,13 @@
 //             "checkpointed" (clean shutdown, everything in tiles) and "replay" (the child is
 //             SIGKILLed after the last scans were journaled and integrated but not checkpointed,
 //             so Start replays them from the journal).
-//   budget    (only alone) the drive phase's drive through an in-process server with
-//             --memory-budget-bytes of --memory_budget_mib: per 100 scans the RSS, the resident
-//             tiles' and the map's bytes, evictions and loads; then one QueryPoints at the
-//             drive's start (its tiles evicted long before), cold and again warm.
+//   budget    (only alone) the drive phase's drive through a server with --memory-budget-bytes
+//             of --memory_budget_mib, in a child process of this binary (--budget_server=child,
+//             the default: Server::Start, what semmapd runs, so that its RSS is the server's
+//             alone) or in this process (inprocess: the RSS includes the client): per 100 scans
+//             the server's RSS and peak RSS, the resident tiles' and the map's bytes, evictions
+//             and loads; then one QueryPoints at the drive's start (its tiles evicted long
+//             before), cold and again warm.
 //
 // Flags (all --name=value): --sequence=kitti|generated (default kitti when the shared data is
 // present), --scans=16, --reps=5, --restart_scans=50, --replay_scans=10, --latency_calls=3000,
@@ -51,7 +54,7 @@
 // default 1), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
 // --drive_scans=400, --checkpoint_every=16, --classify_backend=crf.dense, --classify_graph=NAME
 // (the model's graph.kind, e.g. voxel for Lang et al.'s voxel nodes; default the backend's),
-// --classify_scans=12, --memory_budget_mib=256.
+// --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
 #include <arpa/inet.h>
 #include <grpcpp/generic/async_generic_service.h>
 #include <grpcpp/generic/generic_stub.h>
@@ -133,6 +136,7 @@ struct Flags {
   int checkpoint_every = 16;
   // The budget phase's semmapd --memory-budget-bytes.
   double memory_budget_mib = 256;
+  std::string budget_server = "child";
   // The ingest phase on this many replicas of --store (docs/scale-out.md, "Figures").
   int replicas = 1;
   int replica_queries = 300;
@@ -141,6 +145,8 @@ struct Flags {
   int classify_scans = 12;
   // Internal: build a restart data directory in a child process.
   std::string child_build;
+  // Internal: serve a budget phase's data directory in a child process.
+  std::string child_serve;
   int child_checkpoint_every = 16;
   bool child_kill = false;
 
@@ -203,6 +209,10 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.replica_queries = std::stoi(v);
       else if (k == "child_build")
         f.child_build = v;
+      else if (k == "child_serve")
+        f.child_serve = v;
+      else if (k == "budget_server")
+        f.budget_server = v;
       else if (k == "child_checkpoint_every")
         f.child_checkpoint_every = std::stoi(v);
       else if (k == "child_kill")
@@ -225,6 +235,9 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
   if (f.drive_scans < 1 || !(f.drive_m > 0) || f.checkpoint_every < 1) {
     return Status::InvalidArgument(
         "--drive_scans and --checkpoint_every must be >= 1, --drive_m > 0");
+  }
+  if (f.budget_server != "child" && f.budget_server != "inprocess") {
+    return Status::InvalidArgument("--budget_server must be child or inprocess");
   }
   if (f.replicas < 1 || f.replicas > 8 || f.replica_queries < 1) {
     return Status::InvalidArgument("--replicas must be 1 to 8 and --replica_queries >= 1");
@@ -1220,14 +1233,18 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
 }
 
 // The process's resident set, from /proc/self/status (0 where it does not exist).
-double RssBytes() {
-  std::ifstream in("/proc/self/status");
+// A field of /proc/PID/status in bytes: VmRSS (resident now) or VmHWM (the peak resident size,
+// as the kernel tracks it).
+double StatusBytes(const std::string& pid, const std::string& field = "VmRSS") {
+  std::ifstream in("/proc/" + pid + "/status");
   std::string line;
   while (std::getline(in, line)) {
-    if (line.rfind("VmRSS:", 0) == 0) return std::stod(line.substr(6)) * 1024.0;
+    if (line.rfind(field + ":", 0) == 0) return std::stod(line.substr(field.size() + 1)) * 1024.0;
   }
   return 0;
 }
+
+double RssBytes() { return StatusBytes("self"); }
 
 void DrivePhase(const Flags& f, Output* out) {
   sim::DemoSceneOptions so;
@@ -1323,10 +1340,106 @@ double MetricSum(const std::string& text, const std::string& name) {
   return sum;
 }
 
-// budget: the generated drive of the drive phase through an in-process server with
-// --memory-budget-bytes (--memory_budget_mib): RSS of this process (server and client), the
-// map's memory, evictions and loads per 100 scans; then QueryPoints at the drive's start, whose
-// tiles were evicted long ago (cold: loaded from the store; warm: the same call again).
+ServerOptions BudgetServerOptions(const Flags& f, const std::string& dir) {
+  ServerOptions o = BaseServerOptions(dir);
+  o.memory_budget_bytes = static_cast<int64_t>(f.memory_budget_mib * (1 << 20));
+  o.checkpoint_every_scans = f.checkpoint_every;
+  o.metrics_listen = "127.0.0.1:0";
+  return o;
+}
+
+// Child mode of the budget phase: only the server in this process, started as semmapd starts
+// it; prints "PORT METRICS_PORT" on its standard output and serves until its standard input
+// closes.
+int ChildServe(const Flags& f) {
+  spdlog::set_level(spdlog::level::warn);
+  tile_depth_flag = f.tile_depth;
+  auto server =
+      BenchValue(server::Server::Start(BudgetServerOptions(f, f.child_serve)), "Server::Start");
+  std::cout << server->port() << " " << server->metrics_port() << std::endl;
+  char c;
+  while (std::cin.get(c)) {
+  }
+  server->Shutdown();
+  return 0;
+}
+
+// The budget phase's server: in a child process (its RSS the server's alone) or in this one.
+class BudgetServer {
+ public:
+  BudgetServer(const Flags& f, const std::string& dir) {
+    if (f.budget_server == "inprocess") {
+      server_ = BenchValue(server::Server::Start(BudgetServerOptions(f, dir)), "Server::Start");
+      port = server_->port();
+      metrics_port = server_->metrics_port();
+      return;
+    }
+    int to_child[2], from_child[2];
+    BENCH_CHECK(::pipe(to_child) == 0 && ::pipe(from_child) == 0 ? Status::Ok()
+                                                                 : Status::Internal("pipe failed"));
+    std::vector<std::string> args = {"/proc/self/exe", "--child_serve=" + dir,
+                                     "--memory_budget_mib=" + Num(f.memory_budget_mib),
+                                     "--checkpoint_every=" + std::to_string(f.checkpoint_every),
+                                     "--tile_depth=" + std::to_string(f.tile_depth)};
+    std::vector<char*> argv;
+    for (std::string& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    posix_spawn_file_actions_t actions;
+    posix_spawn_file_actions_init(&actions);
+    posix_spawn_file_actions_adddup2(&actions, to_child[0], 0);
+    posix_spawn_file_actions_adddup2(&actions, from_child[1], 1);
+    posix_spawn_file_actions_addclose(&actions, to_child[1]);
+    posix_spawn_file_actions_addclose(&actions, from_child[0]);
+    const int spawned =
+        posix_spawn(&pid_, "/proc/self/exe", &actions, nullptr, argv.data(), environ);
+    posix_spawn_file_actions_destroy(&actions);
+    ::close(to_child[0]);
+    ::close(from_child[1]);
+    BENCH_CHECK(spawned == 0 ? Status::Ok() : Status::Internal("cannot spawn the server child"));
+    stdin_fd_ = to_child[1];
+    std::string line;
+    for (char c; ::read(from_child[0], &c, 1) == 1 && c != '\n';) line += c;
+    ::close(from_child[0]);
+    std::istringstream in(line);
+    BENCH_CHECK(in >> port >> metrics_port ? Status::Ok()
+                                           : Status::Internal("the server child did not start"));
+  }
+  ~BudgetServer() {
+    if (server_) server_->Shutdown();
+    if (pid_ > 0) {
+      ::close(stdin_fd_);  // the child shuts down cleanly
+      ::waitpid(pid_, nullptr, 0);
+    }
+  }
+  /// Until `scans` scans of the map are integrated or failed.
+  void WaitIntegrated(Client* client, uint64_t scans) {
+    if (server_) {
+      server_->WaitIdle();
+      return;
+    }
+    for (;;) {
+      const v1::MapInfo info = BenchValue(client->GetMap(kMapName), "GetMap");
+      if (info.scans_integrated() + info.scans_failed() >= scans) return;
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
+  }
+  double Rss() const { return StatusBytes(pid_str()); }
+  double Peak() const { return StatusBytes(pid_str(), "VmHWM"); }
+
+  int port = 0;
+  int metrics_port = 0;
+
+ private:
+  std::string pid_str() const { return server_ ? "self" : std::to_string(pid_); }
+  std::unique_ptr<server::Server> server_;
+  pid_t pid_ = 0;
+  int stdin_fd_ = -1;
+};
+
+// budget: the generated drive of the drive phase through a server with
+// --memory-budget-bytes (--memory_budget_mib): the server's RSS (BudgetServer), the map's memory,
+// evictions and loads per 100 scans; then QueryPoints at the drive's start, whose tiles were
+// evicted long ago (cold: loaded from the store; warm: the same call again).
 void BudgetPhase(const Flags& f, Output* out) {
   sim::DemoSceneOptions so;
   so.length_m = f.drive_m + 100;
@@ -1336,21 +1449,17 @@ void BudgetPhase(const Flags& f, Output* out) {
       BenchValue(scene.Trajectory(f.drive_scans, f.drive_m / f.drive_scans, lidar.mount_height_m),
                  "trajectory");
   TempDir dir(f.work_dir, "budget");
-  ServerOptions o = BaseServerOptions(dir.str());
-  o.memory_budget_bytes = static_cast<int64_t>(f.memory_budget_mib * (1 << 20));
-  o.checkpoint_every_scans = f.checkpoint_every;
-  o.metrics_listen = "127.0.0.1:0";
-  auto server = BenchValue(server::Server::Start(o), "Server::Start");
-  Client client(server->port());
+  BudgetServer server(f, dir.str());
+  Client client(server.port);
   Data d;
   d.schema = "demo";
   BENCH_CHECK(client.CreateMap(kMapName, d, f.resolution));
-  const double rss0 = RssBytes();
+  const double rss0 = server.Rss();
   std::vector<Eigen::Vector3d> start_points;
   double ingest_s = 0, rss_max = 0;
   int block_start = 0;
   const std::string load0 = LoadAvg();
-  auto metrics = [&] { return HttpGet(server->metrics_port(), "/metrics"); };
+  auto metrics = [&] { return HttpGet(server.metrics_port, "/metrics"); };
   for (int i = 0; i < f.drive_scans; ++i) {
     Scan scan = BenchValue(scene.ScanFrom(poses[i], lidar, 1000 + i), "scan");
     if (i == 0) {
@@ -1361,10 +1470,10 @@ void BudgetPhase(const Flags& f, Output* out) {
     const auto t0 = Clock::now();
     BENCH_CHECK(client.Ingest(kMapName, "scan-" + std::to_string(i), scan, nullptr));
     ingest_s += Seconds(t0, Clock::now());
-    rss_max = std::max(rss_max, RssBytes());
+    rss_max = std::max(rss_max, server.Rss());
     const bool last = i + 1 == f.drive_scans;
     if ((i + 1) % 100 == 0 || last) {
-      server->WaitIdle();
+      server.WaitIntegrated(&client, i + 1);
       const std::string m = metrics();
       const v1::MapInfo info = BenchValue(client.GetMap(kMapName), "GetMap");
       Json j;
@@ -1374,8 +1483,9 @@ void BudgetPhase(const Flags& f, Output* out) {
       j.Add("ingest_s", ingest_s).Add("tiles", static_cast<double>(info.tiles()));
       j.Add("resident_mib", MetricSum(m, "semmap_map_resident_bytes") / (1 << 20));
       j.Add("map_mib", static_cast<double>(info.memory_bytes()) / (1 << 20));
-      j.Add("rss_mib", RssBytes() / (1 << 20)).Add("rss_max_mib", rss_max / (1 << 20));
-      j.Add("rss_start_mib", rss0 / (1 << 20));
+      j.Add("server", f.budget_server);
+      j.Add("rss_mib", server.Rss() / (1 << 20)).Add("rss_max_mib", rss_max / (1 << 20));
+      j.Add("rss_peak_mib", server.Peak() / (1 << 20)).Add("rss_start_mib", rss0 / (1 << 20));
       j.Add("evictions", MetricSum(m, "semmap_tile_evictions_total"));
       j.Add("loads", MetricSum(m, "semmap_tile_loads_total"));
       j.Add("load_before", load0).Add("load_after", LoadAvg());
@@ -1405,9 +1515,8 @@ void BudgetPhase(const Flags& f, Output* out) {
   j.Add("cold_ms", cold_s * 1e3).Add("warm_ms", warm_s * 1e3);
   j.Add("load_s_sum", MetricSum(after, "semmap_tile_load_seconds_sum"));
   j.Add("load_count", MetricSum(after, "semmap_tile_load_seconds_count"));
-  j.Add("rss_mib", RssBytes() / (1 << 20));
+  j.Add("rss_mib", server.Rss() / (1 << 20)).Add("rss_peak_mib", server.Peak() / (1 << 20));
   out->Row(j.Str());
-  server->Shutdown();
 }
 
 }  // namespace
@@ -1417,6 +1526,7 @@ int main(int argc, char** argv) {
   using namespace semmap::bench;
   const Flags f = BenchValue(ParseFlags(argc, argv), "flags");
   if (!f.child_build.empty()) return ChildBuild(f);
+  if (!f.child_serve.empty()) return ChildServe(f);
   spdlog::set_level(spdlog::level::warn);
   tile_depth_flag = f.tile_depth;
   Output out(f.out);
