@@ -569,6 +569,25 @@ void MapRegistry::ClassifyLoop() {
       } else {
         result.status = scan.status();
       }
+      if (result.scan) {
+        // The ray casting too, most of an integration: it reads only the map's options, so it
+        // needs the map object alive, not its lock, and runs while the worker applies the
+        // map's earlier scans. The integration worker then only applies.
+        std::shared_ptr<const SemanticMap> map;
+        {
+          std::lock_guard<std::mutex> s(entry->state_mu);
+          map = entry->map;
+        }
+        if (map) {
+          const auto t0 = std::chrono::steady_clock::now();
+          result.prepared = map->Prepare(*result.scan);
+          result.prepare_s = SecondsSince(t0);
+          result.prepared_for = map;
+          if (result.prepared->ok() && options_.after_prepare_for_testing) {
+            options_.after_prepare_for_testing(*result.scan);
+          }
+        }
+      }
     } catch (const std::exception& e) {
       result.status = Status::Internal(std::string("the classification failed: ") + e.what());
     } catch (...) {
@@ -615,14 +634,13 @@ void MapRegistry::ReleaseLabelled(MapEntry& entry, uint64_t seq) {
   if (entry.labelled_ahead.erase(seq) != 0) --labelled_ahead_;
 }
 
-bool MapRegistry::TakeLabelledAhead(MapEntry& entry, const MapEntry::Pending& item,
-                                    StatusOr<std::shared_ptr<const Scan>>* scan,
-                                    bool* labelled_by_model) {
+std::shared_ptr<MapEntry::LabelledAhead> MapRegistry::TakeLabelledAhead(
+    MapEntry& entry, const MapEntry::Pending& item) {
   std::shared_ptr<MapEntry::LabelledAhead> slot;
   {
     std::unique_lock<std::mutex> s(entry.state_mu);
     auto it = entry.labelled_ahead.find(item.seq);
-    if (it == entry.labelled_ahead.end()) return false;
+    if (it == entry.labelled_ahead.end()) return nullptr;
     slot = it->second;
     entry.changed.wait(s, [&] { return slot->done; });
   }
@@ -632,13 +650,7 @@ bool MapRegistry::TakeLabelledAhead(MapEntry& entry, const MapEntry::Pending& it
     ReleaseLabelled(entry, item.seq);
   }
   classify_cv_.notify_one();  // room in the stage
-  if (slot->status.ok()) {
-    *scan = slot->scan;
-  } else {
-    *scan = slot->status;
-  }
-  *labelled_by_model = slot->by_model;
-  return true;
+  return slot;
 }
 
 namespace {
@@ -666,20 +678,40 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   TilePin pin;  // the prepared scan's tiles, resident until applied
   try {
     StatusOr<std::shared_ptr<const Scan>> scan = Status::Internal("not labelled");
-    if (!TakeLabelledAhead(*entry, item, &scan, &labelled_by_model)) {
+    StatusOr<PreparedScan> prepared = Status::Internal("not prepared");
+    bool cast_ahead = false;
+    double cast_ahead_s = 0;
+    if (auto slot = TakeLabelledAhead(*entry, item)) {
+      scan = slot->status.ok() ? StatusOr<std::shared_ptr<const Scan>>(slot->scan) : slot->status;
+      labelled_by_model = slot->by_model;
+      if (scan.ok() && slot->prepared.has_value()) {
+        // Only this worker (which holds the map) replaces it, so what holds here holds at the
+        // Apply below.
+        std::shared_lock shared(entry->map_mu);
+        if (slot->prepared_for.lock() == entry->map) {
+          prepared = std::move(*slot->prepared);
+          cast_ahead = true;
+          cast_ahead_s = slot->prepare_s;
+        } else {
+          spdlog::info("map '{}': scan {} was cast for a map since rebuilt; casting it again",
+                       entry->name, item.seq);
+        }
+      }
+    } else {
       scan = PrepareScan(*entry, item, &labelled_by_model);
     }
     // Ray casting, most of an integration, reads only the scan and the map's options: it runs
-    // under the shared lock, beside queries; only applying its updates takes the map
-    // exclusively (docs/server.md, "Concurrency").
+    // in the classify stage or here under the shared lock, beside queries; only applying its
+    // updates takes the map exclusively (docs/server.md, "Concurrency").
     const auto t0 = std::chrono::steady_clock::now();
-    StatusOr<PreparedScan> prepared = Status::Internal("not prepared");
-    if (scan.ok()) {
-      std::shared_lock shared(entry->map_mu);
-      prepared = entry->map->Prepare(**scan);
-    }
-    if (scan.ok() && prepared.ok() && options_.after_prepare_for_testing) {
-      options_.after_prepare_for_testing(**scan);
+    if (scan.ok() && !cast_ahead) {
+      {
+        std::shared_lock shared(entry->map_mu);
+        prepared = entry->map->Prepare(**scan);
+      }
+      if (prepared.ok() && options_.after_prepare_for_testing) {
+        options_.after_prepare_for_testing(**scan);
+      }
     }
     if (scan.ok() && prepared.ok() && options_.memory_budget_bytes > 0) {
       const std::vector<TileKey>& touched = prepared->stats().tiles_touched;
@@ -700,7 +732,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       map_touched = true;
       auto r = entry->map->Apply(std::move(*prepared));
       if (r.ok() && options_.observer != nullptr) {
-        options_.observer->OnIntegrated(SecondsSince(t0));  // casting and applying
+        options_.observer->OnIntegrated(cast_ahead_s + SecondsSince(t0));  // casting, applying
       }
       if (r.ok() && options_.after_integrate_for_testing) {
         options_.after_integrate_for_testing(**scan);
@@ -797,6 +829,7 @@ Status MapRegistry::RebuildMap(MapEntry& entry) {
     SEMMAP_RETURN_IF_ERROR(map->Integrate(*scan).status().WithContext(
         "scan " + std::to_string(seq) + " integrated again"));
   }
+  std::lock_guard<std::mutex> s(entry.state_mu);  // the classify stage reads it under either
   entry.map = std::move(map);
   return Status::Ok();
 }
@@ -1063,6 +1096,7 @@ Status MapRegistry::FollowStore(const std::shared_ptr<MapEntry>& entry, bool ful
   {
     std::unique_lock lock(entry->map_mu);
     if (full) {
+      std::lock_guard<std::mutex> s(entry->state_mu);  // as RebuildMap
       entry->map = std::move(fresh);
       NoteMapChanged(*entry, nullptr);
     } else {

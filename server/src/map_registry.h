@@ -28,6 +28,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <set>
 #include <shared_mutex>
 #include <string>
@@ -43,8 +44,10 @@
 namespace semmap::server {
 
 /// One map. `map` and `map_seq` are guarded by `map_mu` (shared for readers, exclusive while a
-/// scan is applied); everything else by `state_mu`. Lock order: `map_mu` before `state_mu`
-/// (nothing holds `state_mu` while it waits for `map_mu`).
+/// scan is applied); everything else by `state_mu`. `map` is replaced (RebuildMap, a replica's
+/// full reload) holding both, so that the classify stage may take the pointer under `state_mu`
+/// alone. Lock order: `map_mu` before `state_mu` (nothing holds `state_mu` while it waits for
+/// `map_mu`).
 struct MapEntry {
   std::string name;
   MapOptions options;
@@ -65,7 +68,10 @@ struct MapEntry {
   std::string loss_reason;
 
   mutable WriterFirstSharedMutex map_mu;  // a waiting worker goes before later readers
-  std::unique_ptr<SemanticMap> map;
+  // Shared, so that the classify stage can cast a scan for it (SemanticMap::Prepare reads only
+  // the map's immutable options) holding no lock while the worker applies earlier scans, and
+  // tell afterwards whether it is still the map (MapEntry::LabelledAhead::prepared_for).
+  std::shared_ptr<SemanticMap> map;
   // The traversable surface of `map` per tile block and robot profile: read under `map_mu`
   // shared (ExtractTraversable, PlanPath), told of changes under `map_mu` exclusive
   // (MapRegistry::NoteMapChanged). Never null.
@@ -106,14 +112,22 @@ struct MapEntry {
 
   std::mutex ingest_mu;  // orders AppendScan + enqueue, so the queue is in journal order
   // The classify stage (MapRegistry::ClassifyLoop; guarded by state_mu): the queued scans a
-  // classify worker took to label ahead of integration, by sequence number. A slot is done once
-  // its worker finished; the integration worker then takes its scan (or error) instead of
-  // labelling the scan itself, waiting on `changed` for a slot still in progress.
+  // classify worker took to label and cast ahead of integration, by sequence number. A slot is
+  // done once its worker finished; the integration worker then takes its scan (or error) and its
+  // voxel updates instead of labelling and casting the scan itself, waiting on `changed` for a
+  // slot still in progress.
   struct LabelledAhead {
     bool done = false;
     Status status;                     // why the scan cannot be fused (not ok) ...
     std::shared_ptr<const Scan> scan;  // ... or the scan ready to be fused
     bool by_model = false;             // the map's model labelled it
+    // The scan cast into the voxel updates of the map `prepared_for` (SemanticMap::Prepare), or
+    // why it cannot be; empty when the stage did not cast it. Applied only while `prepared_for`
+    // is still the entry's map: a map replaced meanwhile (RebuildMap) gets the scan cast again.
+    // Weak, so that a slot does not keep a replaced map's memory.
+    std::optional<StatusOr<PreparedScan>> prepared;
+    std::weak_ptr<const SemanticMap> prepared_for;
+    double prepare_s = 0;  // the casting's seconds, counted in the integration's time
   };
   std::map<uint64_t, std::shared_ptr<LabelledAhead>> labelled_ahead;
 
@@ -204,8 +218,9 @@ struct RegistryOptions {
   /// Tests only: called by the worker right after a scan was fused into the map, under the map's
   /// lock; whatever it throws is handled like a failure inside the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
-  /// Tests only (no flag): called by the ingest worker after a scan was cast into its voxel
-  /// updates (SemanticMap::Prepare) and before they are applied, holding no lock on the map.
+  /// Tests only (no flag): called by the ingest worker or the classify stage after a scan was
+  /// cast into its voxel updates (SemanticMap::Prepare) and before they are applied, holding no
+  /// lock on the map.
   std::function<void(const Scan&)> after_prepare_for_testing;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
@@ -335,10 +350,11 @@ class MapRegistry {
                         std::shared_ptr<MapEntry::LabelledAhead>* slot);
   // Removes the slot of `seq` from the stage (needs mu_ and entry.state_mu).
   void ReleaseLabelled(MapEntry& entry, uint64_t seq);
-  // The scan of `item` as the classify stage labelled it, waiting for a worker still at it;
-  // false when the stage never took it (PrepareScan then labels it).
-  bool TakeLabelledAhead(MapEntry& entry, const MapEntry::Pending& item,
-                         StatusOr<std::shared_ptr<const Scan>>* scan, bool* labelled_by_model);
+  // The slot of `item` as the classify stage labelled (and cast) it, removed from the stage,
+  // waiting for a worker still at it; null when the stage never took it (PrepareScan then
+  // labels it).
+  std::shared_ptr<MapEntry::LabelledAhead> TakeLabelledAhead(MapEntry& entry,
+                                                             const MapEntry::Pending& item);
   // Journal retention for one map (a failure is logged: the raw scans stay until next time).
   void ApplyRetention(const MapEntry& entry);
   // Rebuilds entry->map from the stored tiles and the scans integrated since the last checkpoint

@@ -5,6 +5,7 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <functional>
@@ -508,6 +509,70 @@ INSTANTIATE_TEST_SUITE_P(Stages, ClassifyStageTest,
                            return "workers" + std::to_string(info.param.first) + "_ahead" +
                                   std::to_string(info.param.second);
                          });
+
+// The classify stage casts scans into the voxel updates of the map object they were prepared
+// for. A failure inside an integration rebuilds the map (a new object) while the next scans sit
+// cast in the stage: those are cast again for the new map (Apply refuses another map's updates)
+// and fused in order, so the map equals the offline map of every scan but the failed one.
+TEST(ClassifyStageRebuildTest, ScansCastAheadForAMapRebuiltMeanwhileAreCastAgainAndFusedAsOffline) {
+  testing_util::TempDir dir{"semmapd-stage-rebuild"};
+  ServerOptions o;
+  o.listen = "127.0.0.1:0";
+  o.data_dir = dir.File("data");
+  o.classify_workers = 1;
+  o.classify_ahead_scans = 4;
+  struct Counts {
+    std::atomic<int> cast{0};
+    std::atomic<int> fused{0};
+    std::atomic<int> cast_when_failed{0};
+  };
+  auto counts = std::make_shared<Counts>();
+  o.after_prepare_for_testing = [counts](const Scan&) { ++counts->cast; };
+  o.after_integrate_for_testing = [counts](const Scan&) {
+    if (counts->fused.fetch_add(1) != 0) return;
+    // The first scan, under the map's lock: wait (bounded) until the stage cast the next three
+    // for this map object, then fail, so that the map is rebuilt under them.
+    for (int i = 0; i < 6000 && counts->cast.load() < 4; ++i) std::this_thread::sleep_for(10ms);
+    counts->cast_when_failed = counts->cast.load();
+    throw std::runtime_error("injected failure after the next scans were cast");
+  };
+  auto server = Server::Start(o);
+  ASSERT_TRUE(server.ok()) << server.status().ToString();
+  auto channel = grpc::CreateChannel("127.0.0.1:" + std::to_string((*server)->port()),
+                                     grpc::InsecureChannelCredentials());
+  auto stub = v1::MapService::NewStub(channel);
+  v1::ModelInfo model;
+  ASSERT_TRUE(Upload(stub.get(), "street-rf", ModelBytes(), &model).ok());
+  ASSERT_TRUE(CreateMap(stub.get(), "m", "demo", "street-rf").ok());
+  std::vector<Scan> sent;
+  for (const Scan& s : StreetScans(1, 5)) sent.push_back(WithoutLabels(s));
+  for (size_t i = 0; i < sent.size(); ++i) {
+    v1::IngestScanResponse ack;
+    ASSERT_TRUE(
+        test_client::SendScan(stub.get(), "m", "s" + std::to_string(i), sent[i], &ack).ok());
+  }
+  (*server)->WaitIdle();
+  EXPECT_GE(counts->cast_when_failed.load(), 4) << "the next scans were not cast when it failed";
+  // Every scan after the failed one cast once more, for the rebuilt map.
+  EXPECT_GE(counts->cast.load(), counts->cast_when_failed.load() + 3);
+  for (size_t i = 0; i < sent.size(); ++i) {
+    grpc::ClientContext ctx;
+    v1::GetScanStatusRequest req;
+    req.set_map("m");
+    req.set_client_scan_id("s" + std::to_string(i));
+    v1::ScanStatus st;
+    ASSERT_TRUE(stub->GetScanStatus(&ctx, req, &st).ok());
+    EXPECT_EQ(st.state(), i == 0 ? v1::ScanStatus::STATE_FAILED : v1::ScanStatus::STATE_INTEGRATED)
+        << i << " " << st.failure_reason();
+  }
+  auto served = test_client::DownloadMap(stub.get(), "m");
+  ASSERT_NE(served, nullptr);
+  EXPECT_EQ(MapDifference(*served, *OfflineMap({sent.begin() + 1, sent.end()})), "");
+  auto probe = (*server)->Probe(10);
+  ASSERT_TRUE(probe.ok()) << probe.status().ToString();
+  EXPECT_EQ(probe->classify_stage_scans, 0);
+  (*server)->Shutdown();
+}
 
 TEST_F(ClassifyServerTest, ClassifyScanEqualsOfflineClassifyAndFusesNothing) {
   v1::ModelInfo model;

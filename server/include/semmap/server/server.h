@@ -108,8 +108,9 @@ struct ServerOptions {
   /// Tests only (no flag): called by the ingest worker right after each scan was fused into the
   /// map, under the map's lock; what it throws is handled like a failure of the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
-  /// Tests only (no flag): called by the ingest worker after a scan was cast into its voxel
-  /// updates (SemanticMap::Prepare) and before they are applied, holding no lock on the map.
+  /// Tests only (no flag): called by the ingest worker or the classify stage after a scan was
+  /// cast into its voxel updates (SemanticMap::Prepare) and before they are applied, holding no
+  /// lock on the map.
   std::function<void(const Scan&)> after_prepare_for_testing;
   /// Tests only (no flag): called by DeleteMap after the store deleted the map and before its
   /// model binding is removed, with the map's name.
