@@ -203,11 +203,12 @@ struct RegistryOptions {
   /// Bytes of queued scans kept in memory; past it a queued scan is read back from the journal
   /// when its turn comes.
   uint64_t max_queued_scan_bytes = uint64_t{256} << 20;
-  /// The classify stage: threads that label queued scans with their map's model ahead of
-  /// integration, so that classifying the next scans overlaps fusing this one (0: the
-  /// integration worker labels each scan itself, as a replica always does), and how many scans
-  /// the stage holds at once over all maps (labelled or being labelled; each is a copy of the
-  /// scan with its labels).
+  /// The classify stage: threads that label queued scans with their map's model and cast them
+  /// into the map's voxel updates ahead of integration, so that classifying and casting the
+  /// next scans overlaps applying this one (0: the integration worker labels and casts each scan
+  /// itself, as a replica always does), and how many scans the stage holds at once over all
+  /// maps (done or in progress; each is a copy of the scan with its labels and its voxel
+  /// updates).
   int classify_workers = 1;
   int classify_ahead_scans = 4;
   /// Each map's traversable cache (ServerOptions::traversable_cache_bytes, _profiles).

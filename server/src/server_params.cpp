@@ -30,11 +30,13 @@ const ParamSet<ServerOptions>& ServerParams() {
         .Add("workers", &O::workers, "Scan integration threads (maps in parallel)",
              R::Between(1, 64))
         .Add("classify_workers", &O::classify_workers,
-             "Threads labelling queued scans with their map's model ahead of integration, so "
-             "that classification overlaps fusing (0: the integration worker labels each scan)",
+             "Threads labelling queued scans with their map's model and casting their rays "
+             "ahead of integration, so that both overlap fusing (0: the integration worker labels "
+             "and casts each scan)",
              R::Between(0, 64))
         .Add("classify_ahead_scans", &O::classify_ahead_scans,
-             "Scans the classify stage holds labelled (or being labelled) at once, over all maps",
+             "Scans the classify stage holds labelled and cast (or being so) at once, over all "
+             "maps",
              R::Between(1, 1024))
         .Add("queue_capacity", &O::queue_capacity,
              "Scans acknowledged and not integrated, over all maps; when full IngestScan answers "

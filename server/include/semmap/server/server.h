@@ -39,8 +39,8 @@ struct ServerOptions {
   double replica_lease_s = 10.0;
   int workers = 2;
   /// The classify stage (docs/server.md, "Classification"): threads labelling queued scans with
-  /// their map's model ahead of integration (0: the integration worker labels each scan), and
-  /// how many labelled scans it holds at once over all maps.
+  /// their map's model and casting their rays ahead of integration (0: the integration worker
+  /// labels and casts each scan), and how many such scans it holds at once over all maps.
   int classify_workers = 1;
   int classify_ahead_scans = 4;
   int queue_capacity = 32;
