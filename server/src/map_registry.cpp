@@ -562,6 +562,7 @@ void MapRegistry::ClassifyLoop() {
     // Outside every lock, beside the integration of the map's earlier scans. The exception
     // barrier of IntegrateOne, here: the scan then fails with the reason when its turn comes.
     MapEntry::LabelledAhead result;
+    const char* stage = "the classification";  // what a throw interrupted
     try {
       auto scan = PrepareScan(*entry, item, &result.by_model);
       if (scan.ok()) {
@@ -570,6 +571,7 @@ void MapRegistry::ClassifyLoop() {
         result.status = scan.status();
       }
       if (result.scan) {
+        stage = "the ray casting";
         // The ray casting too, most of an integration: it reads only the map's options, so it
         // needs the map object alive, not its lock, and runs while the worker applies the
         // map's earlier scans. The integration worker then only applies.
@@ -589,9 +591,9 @@ void MapRegistry::ClassifyLoop() {
         }
       }
     } catch (const std::exception& e) {
-      result.status = Status::Internal(std::string("the classification failed: ") + e.what());
+      result.status = Status::Internal(std::string(stage) + " failed: " + e.what());
     } catch (...) {
-      result.status = Status::Internal("the classification failed with an unknown exception");
+      result.status = Status::Internal(std::string(stage) + " failed with an unknown exception");
     }
     result.done = true;
     {
@@ -829,8 +831,11 @@ Status MapRegistry::RebuildMap(MapEntry& entry) {
     SEMMAP_RETURN_IF_ERROR(map->Integrate(*scan).status().WithContext(
         "scan " + std::to_string(seq) + " integrated again"));
   }
-  std::lock_guard<std::mutex> s(entry.state_mu);  // the classify stage reads it under either
-  entry.map = std::move(map);
+  std::shared_ptr<SemanticMap> old;  // freed below, not under state_mu
+  {
+    std::lock_guard<std::mutex> s(entry.state_mu);  // the classify stage reads it under either
+    old = std::exchange(entry.map, std::move(map));
+  }
   return Status::Ok();
 }
 
@@ -1096,8 +1101,11 @@ Status MapRegistry::FollowStore(const std::shared_ptr<MapEntry>& entry, bool ful
   {
     std::unique_lock lock(entry->map_mu);
     if (full) {
-      std::lock_guard<std::mutex> s(entry->state_mu);  // as RebuildMap
-      entry->map = std::move(fresh);
+      std::shared_ptr<SemanticMap> old;  // freed at the end of the block, not under state_mu
+      {
+        std::lock_guard<std::mutex> s(entry->state_mu);  // as RebuildMap
+        old = std::exchange(entry->map, std::move(fresh));
+      }
       NoteMapChanged(*entry, nullptr);
     } else {
       std::vector<TileKey> keys;
