@@ -39,8 +39,8 @@ struct ServerOptions {
   double replica_lease_s = 10.0;
   int workers = 2;
   /// The classify stage (docs/server.md, "Classification"): threads labelling queued scans with
-  /// their map's model ahead of integration (0: the integration worker labels each scan), and
-  /// how many labelled scans it holds at once over all maps.
+  /// their map's model and casting their rays ahead of integration (0: the integration worker
+  /// labels and casts each scan), and how many such scans it holds at once over all maps.
   int classify_workers = 1;
   int classify_ahead_scans = 4;
   int queue_capacity = 32;
@@ -108,8 +108,9 @@ struct ServerOptions {
   /// Tests only (no flag): called by the ingest worker right after each scan was fused into the
   /// map, under the map's lock; what it throws is handled like a failure of the integration.
   std::function<void(const Scan&)> after_integrate_for_testing;
-  /// Tests only (no flag): called by the ingest worker after a scan was cast into its voxel
-  /// updates (SemanticMap::Prepare) and before they are applied, holding no lock on the map.
+  /// Tests only (no flag): called by the ingest worker or the classify stage after a scan was
+  /// cast into its voxel updates (SemanticMap::Prepare) and before they are applied, holding no
+  /// lock on the map.
   std::function<void(const Scan&)> after_prepare_for_testing;
   /// Tests only (no flag): called by DeleteMap after the store deleted the map and before its
   /// model binding is removed, with the map's name.
