@@ -77,6 +77,8 @@ PARTS = {
     "tests/server/": "tests/server",
     "tests/fuzz/": "tests/fuzz",
     "tests/classifier/inference/": "tests/classifier/inference",
+    # The ground planner's world against its cached block links.
+    "tests/planning/planner/ground_world_cache_test.cpp": "tests/planning/planner[world]",
     "bench/": "bench",
 }
 
@@ -179,6 +181,7 @@ RULES = {
     "tests/mapstore": _closure(EVERY_PUBLIC, TESTS, "mapstore/src"),
     "tests/fuzz": _closure(EVERY_PUBLIC, TESTS, SERVER_PRIVATE, "mapstore/src"),
     "tests/classifier/inference": _closure(EVERY_PUBLIC, TESTS, "classifier/inference/src"),
+    "tests/planning/planner[world]": _closure(EVERY_PUBLIC, TESTS, "planning/planner/src"),
     # The k-d tree and the lattice measured against their peers (bench/CMakeLists.txt).
     "bench": _closure(EVERY_PUBLIC, "bench", "classifier/features/src", "classifier/inference/src"),
 }

@@ -6,9 +6,15 @@
 // could reach: within robot_height of the cell). A motion is valid when the surface walk of
 // TraversableGrid::Segment reaches its end and every cell it crosses is valid.
 #include <algorithm>
+#include <array>
 #include <cmath>
+#include <cstring>
+#include <memory>
+#include <numeric>
+#include <tuple>
 
 #include "semmap/planning/traversable.h"
+#include "semmap/planning/traversable_cache.h"
 #include "world.h"
 
 namespace semmap::planning::internal {
@@ -216,6 +222,183 @@ class GroundWorld final : public PlanningSnapshot::World {
   double hole_limit_m_ = 0.0;  // unknown free: longest unobserved run a motion may cross
 };
 
+// Union-find whose root is the smallest index of its set, so that a set's label does not depend
+// on the order of the unions (a component's label is the same however its links were found).
+class UnionFind {
+ public:
+  explicit UnionFind(size_t n) : parent_(n) { std::iota(parent_.begin(), parent_.end(), 0u); }
+  CellIndex Find(CellIndex x) {
+    while (parent_[x] != x) {
+      parent_[x] = parent_[parent_[x]];
+      x = parent_[x];
+    }
+    return x;
+  }
+  void Unite(CellIndex a, CellIndex b) {
+    a = Find(a);
+    b = Find(b);
+    if (a != b) parent_[std::max(a, b)] = std::min(a, b);
+  }
+
+ private:
+  std::vector<CellIndex> parent_;
+};
+
+// The links of the components pass: from a valid cell, its valid one-step neighbours and, when
+// motions may cross unobserved columns and the cell is next to one, every valid cell within
+// `bridge` columns whose height is within max_step of it.
+struct LinkRule {
+  const TraversableGrid* grid;
+  const std::vector<uint8_t>* valid;
+  int bridge;
+  double max_step_m;
+  mutable std::vector<CellIndex> nb;  // scratch; a rule serves one thread
+
+  template <class F>
+  void ForEachLink(CellIndex c, F&& f) const {
+    const TraversableGrid& g = *grid;
+    const std::vector<uint8_t>& v = *valid;
+    if (!v[c]) return;
+    g.Neighbours(c, &nb, /*traversable_only=*/true);
+    for (CellIndex m : nb) {
+      if (v[m]) f(m);
+    }
+    if (bridge == 0) return;
+    const GlobalKey& k = g.cell(c).key;
+    bool next_to_hole = false;
+    for (int dy = -1; dy <= 1 && !next_to_hole; ++dy) {
+      for (int dx = -1; dx <= 1 && !next_to_hole; ++dx) {
+        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        next_to_hole = first == last;
+      }
+    }
+    if (!next_to_hole) return;
+    for (int dy = -bridge; dy <= bridge; ++dy) {
+      for (int dx = -bridge; dx <= bridge; ++dx) {
+        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        for (CellIndex m = first; m < last; ++m) {
+          if (v[m] && std::abs(g.cell(m).height_m - g.cell(c).height_m) <= max_step_m + 1e-9) f(m);
+        }
+      }
+    }
+  }
+};
+
+// What the components pass found from one block's cells, kept with the block in the
+// TraversableCache: valid for every box that holds the block and its neighbours whole
+// (GridBlock::context_whole), as long as the block and its 8 neighbours are the same cached
+// cells (the links of a cell reach bridge + 1 columns, its validity forbidden cells within
+// robot_radius + forbidden_clearance of the linked cells: well within a neighbouring block).
+struct BlockLinks {
+  // Slot (dx + 1) * 3 + (dy + 1): the block at (bx + dx, by + dy) the links were found with.
+  std::array<std::weak_ptr<const void>, 9> tokens;
+  std::array<bool, 9> present{};
+  // (cell, the smallest cell of the block it is linked to within the block), block-local.
+  std::vector<std::pair<uint32_t, uint32_t>> local;
+  // A link from a block cell (its local root) to a cell of the neighbouring block `slot`.
+  struct Cross {
+    uint32_t from;
+    uint32_t to;
+    uint8_t slot;
+  };
+  std::vector<Cross> cross;
+
+  bool SameSurroundings(const GridLayout& layout, const GridBlock& gb) const {
+    for (int slot = 0; slot < 9; ++slot) {
+      const GridBlock* nb = layout.Find(gb.bx + slot / 3 - 1, gb.by + slot % 3 - 1);
+      if ((nb != nullptr) != present[static_cast<size_t>(slot)]) return false;
+      if (nb == nullptr) continue;
+      const std::weak_ptr<const void>& t = tokens[static_cast<size_t>(slot)];
+      if (t.owner_before(nb->token) || nb->token.owner_before(t)) return false;
+    }
+    return true;
+  }
+  uint64_t Bytes() const {
+    return sizeof(BlockLinks) + local.capacity() * sizeof(local[0]) +
+           cross.capacity() * sizeof(Cross);
+  }
+};
+
+// The kind BlockLinks are kept under: everything besides the profile's surface that the valid
+// cells and the links depend on.
+uint64_t LinkKind(const PlanRequest& req, const ClassRules& rules, double keep_m, double reach_dz,
+                  int bridge) {
+  uint64_t h = 1469598103934665603ull;
+  auto mix = [&](const void* p, size_t n) {
+    const auto* b = static_cast<const unsigned char*>(p);
+    for (size_t i = 0; i < n; ++i) {
+      h ^= b[i];
+      h *= 1099511628211ull;
+    }
+  };
+  for (double v : {keep_m, reach_dz, req.min_class_prob, req.max_step_m}) mix(&v, sizeof v);
+  mix(&bridge, sizeof bridge);
+  for (bool f : rules.forbidden) {
+    const uint8_t b = f ? 1 : 0;
+    mix(&b, 1);
+  }
+  return h;
+}
+
+// A whole block's grid index of each of its cells (block-local order).
+std::vector<uint32_t> LocalToGrid(const GridBlock& gb) {
+  std::vector<uint32_t> out(gb.row_begin.back());
+  for (size_t r = 0; r + 1 < gb.row_begin.size(); ++r) {
+    for (uint32_t i = gb.row_begin[r]; i < gb.row_begin[r + 1]; ++i) {
+      out[i] = gb.row_first[r] + (i - gb.row_begin[r]);
+    }
+  }
+  return out;
+}
+
+// The links from the cells of layout.blocks[b] (context_whole), found on the grid.
+std::shared_ptr<BlockLinks> ComputeBlockLinks(const LinkRule& rule, const GridLayout& layout,
+                                              size_t b,
+                                              const std::vector<std::vector<uint32_t>>& l2g) {
+  const GridBlock& gb = layout.blocks[b];
+  const TraversableGrid& g = *rule.grid;
+  auto out = std::make_shared<BlockLinks>();
+  std::array<const GridBlock*, 9> around{};
+  for (int slot = 0; slot < 9; ++slot) {
+    around[static_cast<size_t>(slot)] = layout.Find(gb.bx + slot / 3 - 1, gb.by + slot % 3 - 1);
+    if (around[static_cast<size_t>(slot)] != nullptr) {
+      out->present[static_cast<size_t>(slot)] = true;
+      out->tokens[static_cast<size_t>(slot)] = around[static_cast<size_t>(slot)]->token;
+    }
+  }
+  const int64_t side = static_cast<int64_t>(gb.row_begin.size()) - 1;
+  const std::vector<uint32_t>& own = l2g[b];
+  UnionFind local(own.size());
+  std::vector<std::tuple<uint8_t, uint32_t, uint32_t>> cross;  // (slot, to, from)
+  for (uint32_t i = 0; i < own.size(); ++i) {
+    rule.ForEachLink(own[i], [&](CellIndex m) {
+      const GlobalKey& k = g.cell(m).key;
+      const int dx = k.x < gb.x0 ? -1 : (k.x >= gb.x0 + side ? 1 : 0);
+      const int dy = k.y < gb.y0 ? -1 : (k.y >= gb.y0 + side ? 1 : 0);
+      const int slot = (dx + 1) * 3 + (dy + 1);
+      const GridBlock& nb = *around[static_cast<size_t>(slot)];
+      const size_t r = static_cast<size_t>(k.x - nb.x0);
+      const uint32_t to = m - nb.row_first[r] + nb.row_begin[r];
+      if (slot == 4) {
+        local.Unite(i, to);
+      } else {
+        cross.emplace_back(static_cast<uint8_t>(slot), to, i);
+      }
+    });
+  }
+  for (uint32_t i = 0; i < own.size(); ++i) {
+    const uint32_t root = local.Find(i);
+    if (root != i) out->local.emplace_back(i, root);
+  }
+  for (auto& [slot, to, from] : cross) from = local.Find(from);
+  std::sort(cross.begin(), cross.end());
+  cross.erase(std::unique(cross.begin(), cross.end()), cross.end());
+  out->cross.reserve(cross.size());
+  for (const auto& [slot, to, from] : cross) out->cross.push_back({from, to, slot});
+  out->local.shrink_to_fit();
+  return out;
+}
+
 }  // namespace
 
 }  // namespace semmap::planning::internal
@@ -259,8 +442,10 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
                                                                    TraversableCache* cache) {
   const double res = map.resolution();
   const TraversableRequest tr = GroundTraversableRequest(req, map.schema());
-  SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid,
-                          cache != nullptr ? cache->Extract(map, tr) : ExtractTraversable(map, tr));
+  GridLayout layout;
+  SEMMAP_ASSIGN_OR_RETURN(TraversableGrid grid, cache != nullptr
+                                                    ? cache->Extract(map, tr, {}, &layout)
+                                                    : ExtractTraversable(map, tr));
 
   auto world = std::make_unique<GroundWorld>(res, std::move(rules), std::move(grid), req);
   const TraversableGrid& g = world->grid_;
@@ -302,54 +487,49 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   // may cross unobserved columns, between a valid cell next to an empty column and every valid
   // cell within the hole limit (plus a column) whose height is within max_step of it: a
   // superset of what motions can connect, so "not connected" proves infeasibility.
-  std::vector<CellIndex> parent(n);
-  for (CellIndex i = 0; i < n; ++i) parent[i] = i;
-  auto find = [&](CellIndex x) {
-    while (parent[x] != x) {
-      parent[x] = parent[parent[x]];
-      x = parent[x];
-    }
-    return x;
-  };
-  auto unite = [&](CellIndex a, CellIndex b) {
-    a = find(a);
-    b = find(b);
-    if (a != b) parent[std::max(a, b)] = std::min(a, b);
-  };
-  std::vector<CellIndex> nb;
   const int bridge =
       world->hole_limit_m_ > 0 ? static_cast<int>(std::ceil(world->hole_limit_m_ / res)) + 1 : 0;
-  for (CellIndex c = 0; c < n; ++c) {
-    if (!world->valid_[c]) continue;
-    g.Neighbours(c, &nb, /*traversable_only=*/true);
-    for (CellIndex m : nb) {
-      if (world->valid_[m]) unite(c, m);
+  const LinkRule rule{&g, &world->valid_, bridge, req.max_step_m, {}};
+  UnionFind uf(n);
+  // A block's links depend on the grid within max(bridge, 1) + reach + 1 columns of it (links,
+  // the linked cells' forbidden neighbours, the hole test): kept per block while that stays
+  // within the neighbouring blocks.
+  const int64_t side = int64_t{1} << map.tile_depth();
+  if (cache != nullptr && !layout.blocks.empty() && std::max(bridge, 1) + reach + 2 <= side) {
+    // Blocks whose surroundings every box holding them whole shares: their links come from the
+    // cache (computed here once per block and kind), the other cells' links are found below.
+    const uint64_t kind = LinkKind(req, r, keep_m, reach_dz, bridge);
+    std::vector<uint8_t> done(n, 0);
+    std::vector<std::vector<uint32_t>> local_to_grid(layout.blocks.size());
+    for (size_t b = 0; b < layout.blocks.size(); ++b) {
+      if (layout.blocks[b].whole) local_to_grid[b] = LocalToGrid(layout.blocks[b]);
     }
-    if (bridge == 0) continue;
-    const GlobalKey& k = g.cell(c).key;
-    bool next_to_hole = false;
-    for (int dy = -1; dy <= 1 && !next_to_hole; ++dy) {
-      for (int dx = -1; dx <= 1 && !next_to_hole; ++dx) {
-        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
-        next_to_hole = first == last;
+    for (size_t b = 0; b < layout.blocks.size(); ++b) {
+      const GridBlock& gb = layout.blocks[b];
+      if (!gb.context_whole) continue;
+      auto links = std::static_pointer_cast<const BlockLinks>(cache->Derived(gb, kind));
+      if (links == nullptr || !links->SameSurroundings(layout, gb)) {
+        auto made = ComputeBlockLinks(rule, layout, b, local_to_grid);
+        cache->SetDerived(gb, kind, made, made->Bytes());
+        links = std::move(made);
       }
-    }
-    if (!next_to_hole) continue;
-    for (int dy = -bridge; dy <= bridge; ++dy) {
-      for (int dx = -bridge; dx <= bridge; ++dx) {
-        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
-        for (CellIndex m = first; m < last; ++m) {
-          if (world->valid_[m] &&
-              std::abs(g.cell(m).height_m - g.cell(c).height_m) <= req.max_step_m + 1e-9) {
-            unite(c, m);
-          }
-        }
+      const std::vector<uint32_t>& own = local_to_grid[b];
+      for (const auto& [c, root] : links->local) uf.Unite(own[c], own[root]);
+      for (const BlockLinks::Cross& e : links->cross) {
+        const GridBlock* nb = layout.Find(gb.bx + e.slot / 3 - 1, gb.by + e.slot % 3 - 1);
+        uf.Unite(own[e.from], local_to_grid[static_cast<size_t>(nb - layout.blocks.data())][e.to]);
       }
+      for (uint32_t c : own) done[c] = 1;
     }
+    for (CellIndex c = 0; c < n; ++c) {
+      if (!done[c]) rule.ForEachLink(c, [&](CellIndex m) { uf.Unite(c, m); });
+    }
+  } else {
+    for (CellIndex c = 0; c < n; ++c) rule.ForEachLink(c, [&](CellIndex m) { uf.Unite(c, m); });
   }
   world->component_.assign(n, -1);
   for (CellIndex c = 0; c < n; ++c) {
-    if (world->valid_[c]) world->component_[c] = static_cast<int32_t>(find(c));
+    if (world->valid_[c]) world->component_[c] = static_cast<int32_t>(uf.Find(c));
   }
   // Samples: the valid cells connected to the start (all valid cells when the start is not on
   // one, so that a query whose start is invalid still has a sampler).

@@ -91,7 +91,15 @@ struct TraversableCache::Block {
   internal::BlockCells data;
   // data.cells of local column row x (block x0 + i): [row_begin[i], row_begin[i + 1]).
   std::vector<uint32_t> row_begin;
-  uint64_t bytes = 0;
+  // The cells' key bounds and the lowest step_low_z that flags a step (INT64_MAX: none), so that
+  // an assembly tells at once whether a box holds the block whole.
+  GlobalKey key_min{INT64_MAX, INT64_MAX, INT64_MAX}, key_max{INT64_MIN, INT64_MIN, INT64_MIN};
+  int64_t min_step_low_z = INT64_MAX;
+  // What callers derived from the block (SetDerived), by kind, most recently set last; and the
+  // bytes of the block with them. Both guarded by the cache's mu_.
+  mutable std::vector<std::pair<uint64_t, std::shared_ptr<const void>>> derived;
+  mutable std::vector<uint64_t> derived_bytes;
+  mutable uint64_t bytes = 0;
 };
 
 struct TraversableCache::Profile {
@@ -115,6 +123,16 @@ std::shared_ptr<TraversableCache::Block> TraversableCache::MakeBlock(internal::B
   for (const TraversableCell& c : cells.cells)
     ++b->row_begin[static_cast<size_t>(c.key.x - x0) + 1];
   for (size_t r = 1; r < b->row_begin.size(); ++r) b->row_begin[r] += b->row_begin[r - 1];
+  for (size_t i = 0; i < cells.cells.size(); ++i) {
+    const GlobalKey& k = cells.cells[i].key;
+    b->key_min = GlobalKey{std::min(b->key_min.x, k.x), std::min(b->key_min.y, k.y),
+                           std::min(b->key_min.z, k.z)};
+    b->key_max = GlobalKey{std::max(b->key_max.x, k.x), std::max(b->key_max.y, k.y),
+                           std::max(b->key_max.z, k.z)};
+    if (cells.step_low_z[i] != std::numeric_limits<int64_t>::min()) {
+      b->min_step_low_z = std::min(b->min_step_low_z, cells.step_low_z[i]);
+    }
+  }
   b->data = std::move(cells);
   b->bytes = sizeof(Block) + b->data.cells.capacity() * sizeof(TraversableCell) +
              b->data.step_low_z.capacity() * sizeof(int64_t) +
@@ -232,9 +250,64 @@ TraversableCache::Profile& TraversableCache::UseProfile(const SemanticMap& map,
   return profiles_.front();
 }
 
+const GridBlock* GridLayout::Find(int64_t bx, int64_t by) const {
+  auto it = std::lower_bound(blocks.begin(), blocks.end(), std::make_pair(bx, by),
+                             [](const GridBlock& b, const std::pair<int64_t, int64_t>& k) {
+                               return std::make_pair(b.bx, b.by) < k;
+                             });
+  return it != blocks.end() && it->bx == bx && it->by == by ? &*it : nullptr;
+}
+
+std::shared_ptr<const void> TraversableCache::Derived(const GridBlock& b, uint64_t kind) {
+  const auto* block = static_cast<const Block*>(b.token.get());
+  if (block == nullptr) return nullptr;
+  std::lock_guard<std::mutex> lock(mu_);
+  for (const auto& [k, d] : block->derived) {
+    if (k == kind) {
+      ++counters_.derived_hits;
+      return d;
+    }
+  }
+  return nullptr;
+}
+
+void TraversableCache::SetDerived(const GridBlock& b, uint64_t kind,
+                                  std::shared_ptr<const void> data, uint64_t bytes) {
+  const auto* block = static_cast<const Block*>(b.token.get());
+  if (block == nullptr) return;
+  std::lock_guard<std::mutex> lock(mu_);
+  // Only a block still cached keeps data (its bytes then leave with it).
+  bool cached = false;
+  for (const Profile& p : profiles_) {
+    auto it = p.blocks.find(PackBlock(b.bx, b.by));
+    if (it != p.blocks.end() && it->second.block.get() == block) cached = true;
+  }
+  if (!cached) return;
+  constexpr size_t kMaxKinds = 4;
+  for (size_t i = 0; i < block->derived.size(); ++i) {
+    if (block->derived[i].first == kind || block->derived.size() >= kMaxKinds) {
+      // Replaced, or the least recently set kind makes room.
+      const size_t drop = block->derived[i].first == kind ? i : 0;
+      block->bytes -= block->derived_bytes[drop];
+      bytes_ -= block->derived_bytes[drop];
+      block->derived.erase(block->derived.begin() + static_cast<std::ptrdiff_t>(drop));
+      block->derived_bytes.erase(block->derived_bytes.begin() + static_cast<std::ptrdiff_t>(drop));
+      break;
+    }
+  }
+  block->derived.emplace_back(kind, std::move(data));
+  block->derived_bytes.push_back(bytes);
+  block->bytes += bytes;
+  bytes_ += bytes;
+  ++counters_.derived_sets;
+  EvictForBudget();
+}
+
 StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
                                                     const TraversableRequest& request,
-                                                    const std::function<bool()>& cancelled) {
+                                                    const std::function<bool()>& cancelled,
+                                                    GridLayout* layout) {
+  if (layout != nullptr) layout->blocks.clear();
   SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
   // The slope window reads surfaces up to slope_reach_z above a cell and a box reads robot
   // height + 2 above its top: a window reaching higher than that sees, in a box with a ceiling,
@@ -254,12 +327,14 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   const int64_t side = int64_t{1} << shift;
   auto block_of = [&](int64_t v) { return (v + kTileKeyOffset) >> shift; };
 
-  // The blocks under the box that hold data, in (bx, by) order.
-  std::vector<std::pair<int64_t, int64_t>> wanted;
+  // The blocks under the box that hold data, in (bx, by) order; and (for the layout) every
+  // block of the map that holds data.
+  std::vector<std::pair<int64_t, int64_t>> wanted, with_data;
   {
     const int64_t bx0 = block_of(box.cells_min.x), bx1 = block_of(box.cells_max.x);
     const int64_t by0 = block_of(box.cells_min.y), by1 = block_of(box.cells_max.y);
     for (const TileKey& t : map.Tiles()) {
+      if (layout != nullptr) with_data.emplace_back(t.x, t.y);
       if (t.x < bx0 || t.x > bx1 || t.y < by0 || t.y > by1) continue;
       if (wanted.empty() || wanted.back() != std::pair<int64_t, int64_t>{t.x, t.y}) {
         wanted.emplace_back(t.x, t.y);
@@ -319,6 +394,41 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
     }
   }
 
+  if (layout != nullptr) {
+    std::sort(with_data.begin(), with_data.end());
+    with_data.erase(std::unique(with_data.begin(), with_data.end()), with_data.end());
+    layout->blocks.resize(wanted.size());
+    for (size_t i = 0; i < wanted.size(); ++i) {
+      const Block& b = *blocks[i];
+      GridBlock& gb = layout->blocks[i];
+      gb.bx = wanted[i].first;
+      gb.by = wanted[i].second;
+      const GlobalKey lo = NodeMinCorner(
+          TileKey{static_cast<int32_t>(gb.bx), static_cast<int32_t>(gb.by), 0}, node_depth);
+      gb.x0 = lo.x;
+      gb.y0 = lo.y;
+      gb.token = std::shared_ptr<const void>(blocks[i], &b);
+      gb.whole = b.key_min.x >= box.cells_min.x && b.key_max.x <= box.cells_max.x &&
+                 b.key_min.y >= box.cells_min.y && b.key_max.y <= box.cells_max.y &&
+                 b.key_min.z >= box.cells_min.z && b.key_max.z <= box.cells_max.z &&
+                 b.min_step_low_z >= box.read_min_z;
+      gb.row_begin = b.row_begin;
+      if (gb.whole) gb.row_first.assign(b.row_begin.size() - 1, 0);
+    }
+    for (GridBlock& gb : layout->blocks) {
+      gb.context_whole = gb.whole;
+      for (int dx = -1; dx <= 1 && gb.context_whole; ++dx) {
+        for (int dy = -1; dy <= 1 && gb.context_whole; ++dy) {
+          if (dx == 0 && dy == 0) continue;
+          const std::pair<int64_t, int64_t> n{gb.bx + dx, gb.by + dy};
+          if (!std::binary_search(with_data.begin(), with_data.end(), n)) continue;
+          const GridBlock* nb = layout->Find(n.first, n.second);
+          gb.context_whole = nb != nullptr && nb->whole;
+        }
+      }
+    }
+  }
+
   // Assembly in ExtractTraversable's order (x, then y, then z): for each row of columns, the
   // blocks of that x in ascending y.
   std::vector<TraversableCell> out;
@@ -334,6 +444,9 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
       const size_t r = static_cast<size_t>(x - x_lo);
       for (size_t k = g; k < h; ++k) {
         const Block& b = *blocks[k];
+        if (layout != nullptr && layout->blocks[k].whole) {
+          layout->blocks[k].row_first[r] = static_cast<uint32_t>(out.size());
+        }
         for (uint32_t i = b.row_begin[r]; i < b.row_begin[r + 1]; ++i) {
           const TraversableCell& c = b.data.cells[i];
           if (c.key.y < box.cells_min.y || c.key.y > box.cells_max.y || c.key.z < box.cells_min.z ||

@@ -3,6 +3,13 @@ semmap_add_test(planner_test
   SOURCES planner_test.cpp
   LIBS semmap_planner semmap_mapstore)
 
+# The ground world from the traversable cache's block links against the world without it
+# (white-box: it asks the world, planning/planner/src/world.h).
+semmap_add_test(ground_world_cache_test
+  SOURCES ground_world_cache_test.cpp
+  LIBS semmap_planner semmap_mapstore semmap_sim)
+target_include_directories(ground_world_cache_test PRIVATE ${PROJECT_SOURCE_DIR}/planning/planner/src)
+
 # PlanPath through a real server on loopback.
 semmap_add_test(plan_server_test
   SOURCES plan_server_test.cpp

@@ -38,6 +38,33 @@ struct TraversableCacheOptions {
   uint64_t max_bytes = uint64_t{256} << 20;
 };
 
+/// One block of a grid TraversableCache::Extract put together (GridLayout), for callers that keep
+/// per block what they derive from the surface (TraversableCache::Derived).
+struct GridBlock {
+  int64_t bx = 0, by = 0;  ///< the block's tile x, y (TileKey at the map's tile_depth)
+  int64_t x0 = 0, y0 = 0;  ///< its first column (local row r is column x = x0 + r)
+  /// The cached cells the block came from: two blocks with owner-equal tokens hold the same cells.
+  std::shared_ptr<const void> token;
+  /// Every cell of the block is in the grid, with the flags it has in every box that holds the
+  /// block whole (the box's floor does not change a step flag).
+  bool whole = false;
+  /// whole, and so is each of the 8 neighbouring blocks that holds data: the grid around the
+  /// block (up to a block's side beyond it) is what it is in every box that holds them whole.
+  bool context_whole = false;
+  /// The block's cells of local row r: [row_begin[r], row_begin[r + 1]) (block-local indices, in
+  /// the grid's order).
+  std::vector<uint32_t> row_begin;
+  /// Whole blocks: the grid index of local row r's first cell. Empty otherwise.
+  std::vector<uint32_t> row_first;
+};
+
+/// The blocks of one grid, sorted by (bx, by). Empty when the extraction ran uncached.
+struct GridLayout {
+  std::vector<GridBlock> blocks;
+  /// The block at (bx, by), or nullptr when the grid has none there.
+  const GridBlock* Find(int64_t bx, int64_t by) const;
+};
+
 /// Counters since the cache was made (blocks, bytes and profiles: now).
 struct TraversableCacheStats {
   uint64_t block_hits = 0;          ///< blocks an extraction found cached
@@ -46,6 +73,8 @@ struct TraversableCacheStats {
   uint64_t blocks_evicted = 0;      ///< dropped for max_bytes or with an evicted profile
   uint64_t profiles_evicted = 0;    ///< dropped for max_profiles
   uint64_t bypassed = 0;            ///< extractions the cache cannot answer exactly, run uncached
+  uint64_t derived_hits = 0;        ///< Derived calls that found data
+  uint64_t derived_sets = 0;        ///< SetDerived calls that kept data
   size_t blocks = 0;
   uint64_t bytes = 0;
   size_t profiles = 0;
@@ -92,8 +121,20 @@ class TraversableCache {
   /// (and keeping) the missing ones. The same answer and the same errors, except that the limit
   /// on occupied voxels read (16 x max_cells) applies per block. A cache serves one map: a call
   /// with another `map` than the last one clears it first.
+  /// `layout`, when not nullptr, receives the blocks the grid was put together from.
   StatusOr<TraversableGrid> Extract(const SemanticMap& map, const TraversableRequest& request,
-                                    const std::function<bool()>& cancelled = {});
+                                    const std::function<bool()>& cancelled = {},
+                                    GridLayout* layout = nullptr);
+
+  /// What a caller derived from block `b` (of a GridLayout from this cache) under `kind`, kept
+  /// with the block by SetDerived and dropped with it (invalidation, eviction); nullptr when none.
+  /// The caller checks whatever else its data depends on (e.g. the neighbours' tokens).
+  std::shared_ptr<const void> Derived(const GridBlock& b, uint64_t kind);
+  /// Keeps `data` (about `bytes` large, counted in max_bytes) with block `b` under `kind`,
+  /// replacing what was kept under it; the least recently set kind goes past 4 kinds a block.
+  /// Nothing is kept when the block is no longer cached.
+  void SetDerived(const GridBlock& b, uint64_t kind, std::shared_ptr<const void> data,
+                  uint64_t bytes);
 
   /// The voxels of `tiles` (keys of the map's `tile_depth`, e.g. IntegrationStats::tiles_touched)
   /// changed: drops every block whose cells can depend on them, for each profile.
