@@ -60,9 +60,10 @@ target_compile_options(classifier_features_bench PRIVATE ${SEMMAP_WARNINGS})
 
 # Traversable extraction on the whole Oakland part3 map against an OctoMap OcTree::search peer
 # (bench/run_traversable_bench).
-add_executable(traversable_bench traversable_bench.cpp)
+add_executable(traversable_bench traversable_bench.cpp server_calls.cpp)
 target_link_libraries(traversable_bench PRIVATE semmap_planner semmap_traversable semmap_mapstore
-                                                semmap_octomap benchmark::benchmark)
+                                                semmap_octomap semmap_server semmap_convert
+                                                semmap_proto gRPC::grpc++ benchmark::benchmark)
 target_compile_definitions(traversable_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(traversable_bench PRIVATE ${SEMMAP_WARNINGS})
 # Path planning on the Oakland map, class-aware against plain collision checking

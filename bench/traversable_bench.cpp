@@ -5,7 +5,9 @@
 // footprint free. semmap's extraction does that plus the class check, the slope fit, the step
 // rule and the connected components.
 #include <benchmark/benchmark.h>
+#include <grpcpp/grpcpp.h>
 #include <octomap/OcTree.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <chrono>
@@ -18,11 +20,16 @@
 #include <string>
 #include <vector>
 
+#include "semmap/convert/convert.h"
+#include "semmap/convert/plan.h"
 #include "semmap/mapstore/readers.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
+#include "semmap/server/server.h"
+#include "semmap/v1/map_service.grpc.pb.h"
+#include "server_calls.h"
 
 namespace semmap::bench {
 namespace {
@@ -294,7 +301,146 @@ void BM_CachePerScan(benchmark::State& state) {
 }
 BENCHMARK(BM_CachePerScan)->Iterations(7)->Unit(benchmark::kMillisecond);
 
+// ---------------------------------------------------------------------------------------------
+// The same plans through gRPC: PlanPath on a semmap::server::Server on 127.0.0.1 holding the
+// Oakland map (the files streamed through IngestScan), with the traversable cache as semmapd
+// keeps it (warm: the first call fills it) and with --traversable-cache-bytes 0 (every call
+// computes every block again: cold). The server's PlanPathResponse.prepare_s is the time before
+// the solve; the round trip includes the solve (rrtconnect, 0.25 s limit).
+
+struct LiveServer {
+  std::string dir;
+  std::unique_ptr<server::Server> server;
+  std::unique_ptr<v1::MapService::Stub> stub;
+  ~LiveServer() {
+    if (server) server->Shutdown();
+    server.reset();
+    std::error_code ec;
+    if (!dir.empty()) std::filesystem::remove_all(dir, ec);
+  }
+};
+
+// The cold and the warm server, made on first use; shut down by main before static destructors
+// run (gRPC's own statics go first at exit).
+std::unique_ptr<LiveServer>* LiveServers() {
+  static std::unique_ptr<LiveServer> servers[2];
+  return servers;
+}
+
+// A server with the Oakland map "oakland"; `cache_bytes` its traversable cache per map.
+std::unique_ptr<LiveServer> StartOakland(const Data& d, int64_t cache_bytes, std::string* err) {
+  auto s = std::make_unique<LiveServer>();
+  s->dir = (std::filesystem::temp_directory_path() /
+            ("semmap-trav-bench-" + std::to_string(getpid()) + "-" + std::to_string(cache_bytes)))
+               .string();
+  std::filesystem::remove_all(s->dir);
+  std::filesystem::create_directories(s->dir);
+  server::ServerOptions o;
+  o.listen = "127.0.0.1:0";
+  o.data_dir = s->dir;
+  o.traversable_cache_bytes = cache_bytes;
+  auto srv = server::Server::Start(o);
+  if (!srv.ok()) {
+    *err = srv.status().ToString();
+    return nullptr;
+  }
+  s->server = std::move(*srv);
+  s->stub = v1::MapService::NewStub(grpc::CreateChannel(
+      "127.0.0.1:" + std::to_string(s->server->port()), grpc::InsecureChannelCredentials()));
+  {
+    grpc::ClientContext ctx;
+    v1::CreateMapRequest req;
+    req.set_name("oakland");
+    convert::MapOptionsToProto(d.map->options(), req.mutable_config());
+    v1::MapInfo info;
+    const grpc::Status st = s->stub->CreateMap(&ctx, req, &info);
+    if (!st.ok()) {
+      *err = "CreateMap: " + st.error_message();
+      return nullptr;
+    }
+  }
+  for (size_t i = 0; i < d.scans.size(); ++i) {
+    std::vector<v1::IngestScanChunk> chunks =
+        IngestChunks("oakland", "file-" + std::to_string(i), d.scans[i]);
+    grpc::ClientContext ctx;
+    v1::IngestScanResponse resp;
+    auto writer = s->stub->IngestScan(&ctx, &resp);
+    bool open = true;
+    for (size_t k = 0; open && k < chunks.size(); ++k) open = writer->Write(chunks[k]);
+    if (open) writer->WritesDone();
+    const grpc::Status st = writer->Finish();
+    if (!st.ok()) {
+      *err = "IngestScan: " + st.error_message();
+      return nullptr;
+    }
+  }
+  s->server->WaitIdle();
+  return s;
+}
+
+// range(0): 0 = 70 m plan, 1 = whole map; range(1): 1 = cold (no blocks kept), 2 = warm.
+void BM_GroundPlanGrpc(benchmark::State& state) {
+  const Data* d = Oakland();
+  const PlanCase* c = Case(state.range(0) == 1);
+  if (d == nullptr || c == nullptr) {
+    state.SkipWithError("Oakland part3 files not found (set SEMMAP_DATA_DIR)");
+    return;
+  }
+  const bool warm = state.range(1) == 2;
+  std::unique_ptr<LiveServer>* servers = LiveServers();
+  std::string err;
+  if (!servers[warm]) servers[warm] = StartOakland(*d, warm ? int64_t{256} << 20 : 0, &err);
+  if (!servers[warm]) {
+    state.SkipWithError(err.c_str());
+    return;
+  }
+  v1::PlanPathRequest req;
+  convert::PlanRequestToProto(c->request, &req);
+  req.set_map("oakland");
+  req.set_time_limit_s(0.25);
+  auto call = [&](v1::PlanPathResponse* resp) {
+    grpc::ClientContext ctx;
+    return servers[warm]->stub->PlanPath(&ctx, req, resp);
+  };
+  if (warm) {
+    v1::PlanPathResponse resp;
+    if (!call(&resp).ok()) {
+      state.SkipWithError("PlanPath failed");
+      return;
+    }
+  }
+  double prepare_s = 0, solve_s = 0;
+  int status = 0;
+  for (auto _ : state) {
+    v1::PlanPathResponse resp;
+    const grpc::Status st = call(&resp);
+    if (!st.ok()) {
+      state.SkipWithError(st.error_message().c_str());
+      return;
+    }
+    prepare_s += resp.prepare_s();
+    solve_s += resp.solve_s();
+    status = static_cast<int>(resp.status());
+  }
+  const double n = static_cast<double>(state.iterations());
+  state.counters["server_prepare_ms"] = 1e3 * prepare_s / n;
+  state.counters["server_solve_ms"] = 1e3 * solve_s / n;
+  state.counters["plan_status"] = status;
+}
+BENCHMARK(BM_GroundPlanGrpc)
+    ->ArgsProduct({{0, 1}, {1, 2}})
+    ->ArgNames({"whole_map", "cache"})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+
 }  // namespace
 }  // namespace semmap::bench
 
-BENCHMARK_MAIN();
+int main(int argc, char** argv) {
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  for (int i = 0; i < 2; ++i) semmap::bench::LiveServers()[i].reset();
+  return 0;
+}

@@ -175,9 +175,9 @@ TEST(GroundWorldCacheTest, WorldFromCachedBlockLinksIsTheUncachedWorld) {
         for (int pass = 0; pass < 2; ++pass) {
           auto got = PlanningSnapshot::Prepare(*map, r, &cache);
           ASSERT_TRUE(got.ok()) << got.status().ToString();
-          ExpectSameWorld(*map, **want, **got,
-                          stage + " profile " + std::to_string(p) + " pass " +
-                              std::to_string(pass));
+          ExpectSameWorld(
+              *map, **want, **got,
+              stage + " profile " + std::to_string(p) + " pass " + std::to_string(pass));
           ++checked;
         }
       }
