@@ -104,6 +104,14 @@ class SourceCollectable final : public prometheus::Collectable {
           Family("semmap_traversable_cache_bypassed_total",
                  "Extractions answered without the cache (profiles it cannot answer exactly)",
                  MetricType::Counter);
+      MetricFamily t_links_hits =
+          Family("semmap_traversable_cache_link_hits_total",
+                 "Blocks whose ground-planner component links a PlanPath found kept, per map",
+                 MetricType::Counter);
+      MetricFamily t_links_sets = Family(
+          "semmap_traversable_cache_link_sets_total",
+          "Blocks whose ground-planner component links a PlanPath computed and kept, per map",
+          MetricType::Counter);
       MetricFamily t_blocks = Family("semmap_traversable_cache_blocks",
                                      "Blocks in the traversable cache, per map", MetricType::Gauge);
       MetricFamily t_bytes = Family("semmap_traversable_cache_bytes",
@@ -125,6 +133,8 @@ class SourceCollectable final : public prometheus::Collectable {
         AddSample(&t_inval, s.map, static_cast<double>(t.blocks_invalidated));
         AddSample(&t_evicted, s.map, static_cast<double>(t.blocks_evicted));
         AddSample(&t_bypassed, s.map, static_cast<double>(t.bypassed));
+        AddSample(&t_links_hits, s.map, static_cast<double>(t.derived_hits));
+        AddSample(&t_links_sets, s.map, static_cast<double>(t.derived_sets));
         AddSample(&t_blocks, s.map, static_cast<double>(t.blocks));
         AddSample(&t_bytes, s.map, static_cast<double>(t.bytes));
         AddSample(&acked, s.map, static_cast<double>(s.scans_acknowledged));
