@@ -149,9 +149,9 @@ class SourceCollectable final : public prometheus::Collectable {
           AddSample(&loads, s.map, static_cast<double>(s.tile_loads));
         }
       }
-      for (auto* f :
-           {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions, &loads,
-            &t_hits, &t_misses, &t_inval, &t_evicted, &t_bypassed, &t_blocks, &t_bytes}) {
+      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions,
+                      &loads, &t_hits, &t_misses, &t_inval, &t_evicted, &t_bypassed, &t_links_hits,
+                      &t_links_sets, &t_blocks, &t_bytes}) {
         out.push_back(std::move(*f));
       }
     }

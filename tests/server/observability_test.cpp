@@ -200,6 +200,9 @@ TEST_F(ObservabilityTest, ScrapedCountersHistogramsAndGaugesFollowAnIngest) {
             misses);
   EXPECT_EQ(Sample(extracted, "semmap_traversable_cache_blocks", {"map=\"street\""}), misses);
   EXPECT_GT(Sample(extracted, "semmap_traversable_cache_bytes", {"map=\"street\""}), 0);
+  // No PlanPath yet: the planner's links are reported, none kept (-1 would be a missing series).
+  EXPECT_EQ(Sample(extracted, "semmap_traversable_cache_link_sets_total", {"map=\"street\""}), 0);
+  EXPECT_EQ(Sample(extracted, "semmap_traversable_cache_link_hits_total", {"map=\"street\""}), 0);
 
   // A deleted map's series go with it.
   grpc::ClientContext ctx;
