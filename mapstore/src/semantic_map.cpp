@@ -36,6 +36,8 @@ namespace internal {
 namespace {
 
 constexpr uint8_t kTileDataVersion = 1;
+// The cube root summary of a tile (SemanticMap::TileSummary, docs/formats.md).
+constexpr uint8_t kTileSummaryVersion = 1;
 
 // The use clock of TileResidency::last_used, one for the process: stamps of different maps
 // compare, so that a server can evict the least recently used tiles over all its maps.
@@ -240,6 +242,58 @@ class MapImpl final : public SemanticMap {
     meta.evicted = true;
     meta.bytes = 0;
     tiles_.erase(tk);
+    return Status::Ok();
+  }
+
+  StatusOr<std::string> DoTileSummary(const TileKey& tk) const override {
+    const Node* node = nullptr;
+    bool has_children = false;
+    if (const Tile* tile = FindTile(tk)) {
+      node = CubeRoot(*tile);
+      has_children = tile->nodeHasChildren(node);
+    } else if (const TileMeta* meta = Evicted(tk)) {
+      node = &meta->summary;
+      has_children = meta->summary_has_children;
+    } else {
+      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
+                              ", " + std::to_string(tk.z) + ") in the map");
+    }
+    ByteWriter w;
+    w.U8(kTileSummaryVersion);
+    WriteLayout(&w);
+    w.U8(has_children ? 1 : 0);
+    w.F32(node->getLogOdds());
+    WritePayload(node->payload, &w);
+    return std::move(w).Take();
+  }
+
+  Status DoInstallEvicted(const TileKey& tk, const std::string& summary) override {
+    ByteReader r(summary);
+    uint8_t version = 0, flags = 0;
+    SEMMAP_RETURN_IF_ERROR(r.U8(&version));
+    if (version != kTileSummaryVersion) {
+      return r.Corrupt("tile summary version " + std::to_string(version) + " is not supported (" +
+                       std::to_string(kTileSummaryVersion) + " is)");
+    }
+    SEMMAP_RETURN_IF_ERROR(ReadLayout(&r, "tile summary"));
+    SEMMAP_RETURN_IF_ERROR(r.U8(&flags));
+    if (flags > 1) return r.Corrupt("summary flags must be 0 or 1");
+    float l = 0;
+    SEMMAP_RETURN_IF_ERROR(r.F32(&l));
+    if (!std::isfinite(l)) return r.Corrupt("log-odds is not finite");
+    Node node;
+    node.setLogOdds(l);
+    SEMMAP_RETURN_IF_ERROR(ReadPayload(&r, &node.payload));
+    if (!r.AtEnd()) return r.Corrupt("trailing bytes after the summary");
+    // Decoded completely before anything changes: a bad summary leaves the map as it was.
+    TileMeta& meta = meta_[tk];
+    meta.summary.copyData(node);
+    meta.summary_has_children = flags == 1;
+    meta.evicted = true;
+    meta.bytes = 0;
+    meta.last_used.store(NextUse(), std::memory_order_relaxed);
+    tiles_.erase(tk);
+    RefreshUpper({tk});
     return Status::Ok();
   }
 
@@ -772,11 +826,30 @@ class MapImpl final : public SemanticMap {
 
   void WriteHeader(ByteWriter* w, uint64_t nodes) const {
     w->U8(kTileDataVersion);
+    WriteLayout(w);
+    w->U64(nodes);
+  }
+  // The payload layout both tile data and tile summaries declare: layout, K, classes, fusion.
+  void WriteLayout(ByteWriter* w) const {
     w->U8(static_cast<uint8_t>(options().layout));
     w->U8(static_cast<uint8_t>(P::kTopK));
     w->U16(static_cast<uint16_t>(codec_.num_classes()));
     w->U8(static_cast<uint8_t>(options().fusion));
-    w->U64(nodes);
+  }
+  Status ReadLayout(ByteReader* r, const char* what) const {
+    uint8_t layout = 0, k = 0, fusion = 0;
+    uint16_t n = 0;
+    SEMMAP_RETURN_IF_ERROR(r->U8(&layout));
+    SEMMAP_RETURN_IF_ERROR(r->U8(&k));
+    SEMMAP_RETURN_IF_ERROR(r->U16(&n));
+    SEMMAP_RETURN_IF_ERROR(r->U8(&fusion));
+    if (layout != static_cast<uint8_t>(options().layout) || k != P::kTopK ||
+        n != codec_.num_classes() || fusion != static_cast<uint8_t>(options().fusion)) {
+      return r->Corrupt(std::string(what) + " layout/K/classes/fusion (" + std::to_string(layout) +
+                        "/" + std::to_string(k) + "/" + std::to_string(n) + "/" +
+                        std::to_string(fusion) + ") do not match the map's");
+    }
+    return Status::Ok();
   }
 
   StatusOr<std::string> DoTileData(const TileKey& tk) const override {
@@ -863,25 +936,15 @@ class MapImpl final : public SemanticMap {
 
   Status DoSetTileData(const TileKey& tk, const std::string& bytes) override {
     ByteReader r(bytes);
-    uint8_t version = 0, layout = 0, k = 0, fusion = 0;
-    uint16_t n = 0;
+    uint8_t version = 0;
     uint64_t nodes = 0;
     SEMMAP_RETURN_IF_ERROR(r.U8(&version));
     if (version != kTileDataVersion) {
       return r.Corrupt("tile data version " + std::to_string(version) + " is not supported (" +
                        std::to_string(kTileDataVersion) + " is)");
     }
-    SEMMAP_RETURN_IF_ERROR(r.U8(&layout));
-    SEMMAP_RETURN_IF_ERROR(r.U8(&k));
-    SEMMAP_RETURN_IF_ERROR(r.U16(&n));
-    SEMMAP_RETURN_IF_ERROR(r.U8(&fusion));
+    SEMMAP_RETURN_IF_ERROR(ReadLayout(&r, "tile"));
     SEMMAP_RETURN_IF_ERROR(r.U64(&nodes));
-    if (layout != static_cast<uint8_t>(options().layout) || k != P::kTopK ||
-        n != codec_.num_classes() || fusion != static_cast<uint8_t>(options().fusion)) {
-      return r.Corrupt("tile layout/K/classes/fusion (" + std::to_string(layout) + "/" +
-                       std::to_string(k) + "/" + std::to_string(n) + "/" + std::to_string(fusion) +
-                       ") do not match the map's");
-    }
     if (nodes == 0 || nodes > bytes.size()) return r.Corrupt("implausible node count");
     auto tile = std::make_unique<Tile>(options());
     Node* root = tile->CreateRoot();
@@ -1083,6 +1146,14 @@ Status SemanticMap::SetTileData(const TileKey& tile, const std::string& bytes) {
 MemoryUsage SemanticMap::Memory() const { return DoMemory(); }
 
 Status SemanticMap::Evict(const TileKey& tile) { return DoEvict(tile); }
+StatusOr<std::string> SemanticMap::TileSummary(const TileKey& tile) const {
+  return DoTileSummary(tile);
+}
+Status SemanticMap::InstallEvicted(const TileKey& tile, const std::string& summary) {
+  return DoInstallEvicted(tile, summary)
+      .WithContext("summary of tile (" + std::to_string(tile.x) + ", " + std::to_string(tile.y) +
+                   ", " + std::to_string(tile.z) + ")");
+}
 Status SemanticMap::Load(const TileKey& tile, const std::string& bytes) {
   return SetTileData(tile, bytes);
 }

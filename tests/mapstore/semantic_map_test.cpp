@@ -1112,6 +1112,74 @@ TEST_P(SemanticMapLayoutTest, BatchQueryAnswersLikeSingleQueriesAtEveryDepth) {
 // With tiles evicted, a batch answers like single queries where they answer (at and above tile
 // level, and in resident tiles at every depth), and where Query refuses a point (below an
 // evicted tile's cube root) the batch is refused before any answer, naming the first such point.
+// A restart (docs/server.md, "Restart"): a map built from the tiles' summaries alone, every
+// tile evicted, answers every read at or above tile level as the map it came from, and is that
+// map node for node once the tiles' data is loaded.
+TEST_P(SemanticMapLayoutTest, MapInstalledFromTileSummariesAnswersLikeTheOriginalAndLoadsBack) {
+  const MapOptions o = LayoutOptions();
+  const int cube_depth = kTreeDepth - o.tile_depth;
+  auto reference = NewMap(o);
+  std::vector<Scan> scans = RoomScans(true);
+  scans.resize(2);
+  if (o.tile_depth == kMinTileDepth) {
+    for (Scan& s : SolidCubeScans()) scans.push_back(std::move(s));
+  }
+  for (const Scan& scan : scans) ASSERT_TRUE(reference->Integrate(scan).ok());
+  // One tile evicted in the reference first: its summary reads from what the map kept.
+  const std::vector<TileKey> tiles = reference->Tiles();
+  ASSERT_FALSE(tiles.empty());
+  std::map<TileKey, std::string> data, summaries;
+  for (const TileKey& t : tiles) {
+    data[t] = *reference->TileData(t);
+    summaries[t] = *reference->TileSummary(t);
+  }
+  ASSERT_TRUE(reference->Evict(tiles.front()).ok());
+  EXPECT_EQ(*reference->TileSummary(tiles.front()), summaries[tiles.front()]);
+  ASSERT_TRUE(reference->Load(tiles.front(), data[tiles.front()]).ok());
+  EXPECT_EQ(reference->TileSummary(TileKey{1000, 1000, 1000}).status().code(),
+            StatusCode::kNotFound);
+
+  auto map = NewMap(o);
+  for (const auto& [t, s] : summaries) ASSERT_TRUE(map->InstallEvicted(t, s).ok());
+  EXPECT_EQ(map->Tiles(), reference->Tiles());
+  EXPECT_EQ(map->SuperTiles(), reference->SuperTiles());
+  EXPECT_EQ(map->ResidentBytes(), 0u);
+  for (const TileKey& t : tiles) EXPECT_FALSE(map->IsResident(t));
+  for (int depth = 0; depth <= cube_depth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+  // Below tile level the data is needed: refused until loaded.
+  EXPECT_EQ(map->TileData(tiles.front()).status().code(), StatusCode::kFailedPrecondition);
+
+  // Bad summaries change nothing: truncated, another payload layout, trailing bytes.
+  const TileKey t0 = tiles.front();
+  const std::string& good = summaries[t0];
+  MapOptions other = o;
+  other.layout = o.layout == PayloadLayout::kFull ? PayloadLayout::kTopK : PayloadLayout::kFull;
+  if (other.layout == PayloadLayout::kTopK) other.top_k = 4;
+  auto other_map = NewMap(other);
+  ASSERT_TRUE(other_map->Integrate(scans.front()).ok());
+  const std::string foreign = *other_map->TileSummary(other_map->Tiles().front());
+  for (const std::string& bad : {good.substr(0, good.size() - 1), foreign, good + "x",
+                                 std::string("\x09") + good.substr(1)}) {
+    Status s = map->InstallEvicted(t0, bad);
+    EXPECT_EQ(s.code(), StatusCode::kDataLoss) << s.ToString();
+    EXPECT_NE(s.message().find("summary of tile"), std::string::npos) << s.ToString();
+  }
+  for (int depth = 0; depth <= cube_depth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+
+  for (const auto& [t, b] : data) ASSERT_TRUE(map->Load(t, b).ok());
+  EXPECT_TRUE(map->SameContent(*reference));
+  for (int depth = 0; depth <= kTreeDepth; ++depth) {
+    EXPECT_EQ(QueriesAtDepth(*map, depth), QueriesAtDepth(*reference, depth)) << depth;
+  }
+  // Installing over a resident tile drops its data again.
+  ASSERT_TRUE(map->InstallEvicted(t0, good).ok());
+  EXPECT_FALSE(map->IsResident(t0));
+}
+
 TEST_P(SemanticMapLayoutTest, BatchQueryOverEvictedTilesAnswersOrRefusesLikeSingleQueries) {
   const MapOptions o = LayoutOptions();
   const int cube_depth = kTreeDepth - o.tile_depth;

@@ -276,6 +276,17 @@ class SemanticMap {
   Status Evict(const TileKey& tile);
   /// Installs an evicted (or any) tile's bytes: SetTileData, and the tile is resident.
   Status Load(const TileKey& tile, const std::string& bytes);
+  /// What an evicted tile keeps, as bytes (docs/formats.md, "Tile summary"): the value of the
+  /// tile's cube root and whether it has children. Stored beside the tile (MapStore's tile
+  /// index), so that a map can be rebuilt with every tile evicted without reading their data
+  /// (InstallEvicted). Works for resident and evicted tiles; NOT_FOUND for a tile without data.
+  StatusOr<std::string> TileSummary(const TileKey& tile) const;
+  /// Installs `tile` evicted with `summary` (as TileSummary returned it for the tile's data):
+  /// the map then answers as if the tile had been set and evicted (the nodes above tile level
+  /// and every answer at or above it the same), and Load installs its data later. Replaces a
+  /// resident tile of that key. DATA_LOSS naming the offset for a summary that does not decode
+  /// or was made for another payload layout; the map is unchanged then.
+  Status InstallEvicted(const TileKey& tile, const std::string& summary);
   /// False only for an evicted tile (a key without data is not evicted).
   bool IsResident(const TileKey& tile) const;
   /// Every tile, resident or not, in ascending key order.
@@ -326,6 +337,8 @@ class SemanticMap {
   virtual Status DoSetTileData(const TileKey& tile, const std::string& bytes) = 0;
   virtual MemoryUsage DoMemory() const = 0;
   virtual Status DoEvict(const TileKey& tile) = 0;
+  virtual StatusOr<std::string> DoTileSummary(const TileKey& tile) const = 0;
+  virtual Status DoInstallEvicted(const TileKey& tile, const std::string& summary) = 0;
   virtual std::vector<TileResidency> DoResidency() const = 0;
   virtual void DoTouch(const std::vector<TileKey>& tiles) const = 0;
   // FAILED_PRECONDITION naming the first of `tiles` that is evicted.
