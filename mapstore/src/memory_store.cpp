@@ -223,6 +223,7 @@ class MemoryStoreImpl final : public MemoryStore {
       stored.key = t.key;
       stored.data = t.data;
       stored.applied_seq = m->info.applied_seq;
+      m->summaries[t.key] = t.summary;
     }
     for (size_t i = 0; i < journal_updates.size(); ++i) {
       ApplyStateLocked(m, journal_updates[i].seq, journal_updates[i].state.status,
@@ -283,6 +284,19 @@ class MemoryStoreImpl final : public MemoryStore {
       return Status::NotFound("map " + Quote(map) + " has no tile " + TileName(key));
     }
     return it->second;
+  }
+
+  StatusOr<std::vector<TileIndexEntry>> LoadTileIndex(const std::string& map) override {
+    std::lock_guard<std::mutex> lock(mu_);
+    SEMMAP_ASSIGN_OR_RETURN(Map * m, FindLocked(map));
+    std::vector<TileIndexEntry> out;
+    out.reserve(m->tiles.size());
+    for (const auto& [key, tile] : m->tiles) {
+      auto s = m->summaries.find(key);
+      out.push_back({key, tile.applied_seq, tile.data.size(),
+                     s == m->summaries.end() ? std::string() : s->second});
+    }
+    return out;
   }
 
   StoreCapabilities capabilities() const override {
@@ -379,6 +393,9 @@ class MemoryStoreImpl final : public MemoryStore {
     std::set<uint64_t> queued;
     std::unordered_map<std::string, uint64_t> ids;
     std::map<TileKey, StoredTile> tiles;
+    // The tile index's summaries (TileWrite::summary), by tile; not counted in `bytes`, as the
+    // durable backends do not count their index in MapStoreSizes.
+    std::map<TileKey, std::string> summaries;
     uint64_t bytes = 0;  // records, states and tile data, as max_bytes counts them
   };
 

@@ -103,6 +103,17 @@ const std::vector<Migration>& Migrations() {
            "ALTER TABLE semmap_tiles ADD COLUMN tiles_version bigint NOT NULL DEFAULT 0",
            "CREATE INDEX semmap_tiles_changed ON semmap_tiles (map, tiles_version)",
        }},
+      {3,
+       {
+           // The tile index (MapStore::LoadTileIndex): the tile's applied_seq and summary
+           // (TileWrite::summary, NULL when it came without one) beside its record, so that a
+           // restart installs tiles evicted without reading their data, and the row version
+           // they were written with. They describe the row only while that equals `version`:
+           // rows written before this migration, or since by an older semmapd during a rolling
+           // upgrade (which raises `version` alone), are read from their records.
+           "ALTER TABLE semmap_tiles ADD COLUMN applied_seq bigint, ADD COLUMN summary bytea,"
+           " ADD COLUMN index_version bigint",
+       }},
   };
   return m;
 }
@@ -929,6 +940,7 @@ class PostgresStore final : public MapStore {
                                      [](const auto& e, const TileKey& k) { return e.first < k; });
           Params p;
           p.Text(map).Int(t.key.x).Int(t.key.y).Int(t.key.z).Bytes(record).Int(new_version);
+          p.Seq(applied).Bytes(t.summary);
           const bool fresh = it == before.end() || it->first != t.key;
           if (fresh) {
             ++added_tiles;
@@ -940,11 +952,14 @@ class PostgresStore final : public MapStore {
           // stored one written only if its version is still the one read above.
           StatusOr<Rows> w = c.Exec(
               "CommitTiles",
-              fresh ? "INSERT INTO semmap_tiles (map, tx, ty, tz, version, data, tiles_version)"
-                      " VALUES ($1, $2, $3, $4, 1, $5, $6) ON CONFLICT DO NOTHING"
+              fresh ? "INSERT INTO semmap_tiles (map, tx, ty, tz, version, data, tiles_version,"
+                      " applied_seq, summary, index_version)"
+                      " VALUES ($1, $2, $3, $4, 1, $5, $6, $7, nullif($8, ''::bytea), 1)"
+                      " ON CONFLICT DO NOTHING"
                     : "UPDATE semmap_tiles SET version = version + 1, data = $5,"
-                      " tiles_version = $6 WHERE map = $1"
-                      " AND tx = $2 AND ty = $3 AND tz = $4 AND version = $7",
+                      " tiles_version = $6, applied_seq = $7, summary = nullif($8, ''::bytea),"
+                      " index_version = version + 1"
+                      " WHERE map = $1 AND tx = $2 AND ty = $3 AND tz = $4 AND version = $9",
               p);
           if (!w.ok()) return w.status();
           if (w->Affected() != 1) {
@@ -989,6 +1004,49 @@ class PostgresStore final : public MapStore {
       if (r.Null(i, 0)) continue;
       SEMMAP_ASSIGN_OR_RETURN(StoredTile t, TileAt(r, i, map));
       out.push_back(std::move(t));
+    }
+    return out;
+  }
+
+  StatusOr<std::vector<TileIndexEntry>> LoadTileIndex(const std::string& map) override {
+    SEMMAP_RETURN_IF_ERROR(ValidateMapName(map));
+    // One statement, so one snapshot. The data column is only read for rows whose index
+    // columns do not describe them (migration 3); octet_length of the out-of-line,
+    // uncompressed data reads its TOAST pointer, not the data.
+    SEMMAP_ASSIGN_OR_RETURN(
+        Rows r, Query("LoadTileIndex",
+                      "SELECT t.tx, t.ty, t.tz,"
+                      " CASE WHEN t.index_version = t.version THEN t.applied_seq END,"
+                      " octet_length(t.data)::int8,"
+                      " CASE WHEN t.index_version = t.version THEN t.summary END,"
+                      " CASE WHEN t.index_version IS DISTINCT FROM t.version THEN t.data END"
+                      " FROM semmap_maps m LEFT JOIN semmap_tiles t"
+                      " ON t.map = m.map WHERE m.map = $1 ORDER BY t.tx, t.ty, t.tz",
+                      Params().Text(map)));
+    if (r.size() == 0) return NoMap(map);
+    std::vector<TileIndexEntry> out;
+    out.reserve(static_cast<size_t>(r.size()));
+    for (int i = 0; i < r.size(); ++i) {
+      if (r.Null(i, 0)) continue;
+      TileIndexEntry e;
+      e.key = TileKey{static_cast<int32_t>(r.Int(i, 0)), static_cast<int32_t>(r.Int(i, 1)),
+                      static_cast<int32_t>(r.Int(i, 2))};
+      if (r.Null(i, 3)) {
+        SEMMAP_ASSIGN_OR_RETURN(StoredTile t, TileAt(r, i, map, 0, 6));
+        e.applied_seq = t.applied_seq;
+        e.data_bytes = t.data.size();
+      } else {
+        e.applied_seq = r.U64(i, 3);
+        const uint64_t record = r.U64(i, 4);
+        const uint64_t overhead = TileRecordBytes(0);
+        if (record < overhead) {
+          return Status::DataLoss("tile " + TileKeyName(e.key) + " of map " + Quote(map) +
+                                  ": its record has " + std::to_string(record) + " bytes");
+        }
+        e.data_bytes = record - overhead;
+      }
+      if (!r.Null(i, 5)) e.summary = std::string(r.Bytes(i, 5));
+      out.push_back(std::move(e));
     }
     return out;
   }
@@ -1179,11 +1237,15 @@ class PostgresStore final : public MapStore {
   }
 
   // The tile of row `i`: its key in columns `col` to `col + 2`, its record in `col + 3`.
-  static StatusOr<StoredTile> TileAt(const Rows& r, int i, const std::string& map, int col = 0) {
+  // The tile of row `i`: its key in columns col..col+2, its record in `data_col` (default: the
+  // column after the key).
+  static StatusOr<StoredTile> TileAt(const Rows& r, int i, const std::string& map, int col = 0,
+                                     int data_col = -1) {
     StoredTile t;
     t.key = TileKey{static_cast<int32_t>(r.Int(i, col)), static_cast<int32_t>(r.Int(i, col + 1)),
                     static_cast<int32_t>(r.Int(i, col + 2))};
-    Status s = DecodeTileRecord(r.Bytes(i, col + 3), &t.applied_seq, &t.data);
+    Status s =
+        DecodeTileRecord(r.Bytes(i, data_col < 0 ? col + 3 : data_col), &t.applied_seq, &t.data);
     if (!s.ok()) return s.WithContext("tile " + TileKeyName(t.key) + " of map " + Quote(map));
     return t;
   }

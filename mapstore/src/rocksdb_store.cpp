@@ -63,12 +63,14 @@ using internal::DecodeMapRecord;
 using internal::DecodeScanRecord;
 using internal::DecodeScanStateRecord;
 using internal::DecodeSeqRecord;
+using internal::DecodeTileIndexRecord;
 using internal::DecodeTileRecord;
 using internal::EncodeMapProgressRecord;
 using internal::EncodeMapRecord;
 using internal::EncodeScanRecord;
 using internal::EncodeScanStateRecord;
 using internal::EncodeSeqRecord;
+using internal::EncodeTileIndexRecord;
 using internal::EncodeTileRecord;
 using internal::IndexEntryBytes;
 using internal::MapProgress;
@@ -83,7 +85,12 @@ constexpr char kFormatKey[] = "format";
 constexpr char kGenerationKey[] = "generation";
 // The value of kFormatKey: the layout this code reads and writes.
 constexpr char kFormatPrefix[] = "semmap-store/";
-constexpr char kFormatValue[] = "semmap-store/2";
+constexpr char kFormatValue[] = "semmap-store/3";
+// Layout 2 had no tile index (x/); it is upgraded at open by setting the format key alone: a
+// tile without an index record is listed from its tile record (LoadTileIndex), and every tile
+// committed since has one. Layout 3 exists so that an older semmap, which would write tiles
+// without index records and leave stale ones behind, refuses the store.
+constexpr char kLayout2Value[] = "semmap-store/2";
 // Layout 1 had no retention index (r/), a version 1 progress record without the counters, no
 // progress record before the first CommitTiles and no object usage record; it is upgraded at
 // open (LoadMaps).
@@ -121,8 +128,8 @@ std::string ObjectKey(const std::string& kind, const std::string& name) {
   return "o/" + kind + "/" + name;
 }
 // "<kind>/<map>/": the keys of one map's journal ('j'), states ('s'), queue ('q'), client id
-// index ('i'), retention index ('r') or tiles ('t'). Map names cannot contain '/', so one map's
-// prefix is never a prefix of another's.
+// index ('i'), retention index ('r'), tiles ('t') or tile index ('x'). Map names cannot contain
+// '/', so one map's prefix is never a prefix of another's.
 std::string Prefix(char kind, const std::string& map) {
   return std::string(1, kind) + "/" + map + "/";
 }
@@ -145,6 +152,11 @@ std::string TileKeyString(const std::string& map, const TileKey& t) {
   PutBe32(&k, static_cast<uint32_t>(t.x) ^ 0x80000000u);
   PutBe32(&k, static_cast<uint32_t>(t.y) ^ 0x80000000u);
   PutBe32(&k, static_cast<uint32_t>(t.z) ^ 0x80000000u);
+  return k;
+}
+std::string TileIndexKeyString(const std::string& map, const TileKey& t) {
+  std::string k = TileKeyString(map, t);
+  k[0] = 'x';
   return k;
 }
 TileKey ParseTileSuffix(std::string_view b) {
@@ -731,6 +743,7 @@ class RocksDbStore final : public MapStore {
                      const std::vector<ScanStateUpdate>& journal_updates) override;
   StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) override;
   StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) override;
+  StatusOr<std::vector<TileIndexEntry>> LoadTileIndex(const std::string& map) override;
   StatusOr<PruneResult> PruneJournal(const std::string& map,
                                      const JournalRetention& retention) override;
   StatusOr<StoreUsage> Usage() override;
@@ -1059,7 +1072,8 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
   }
   const std::string format = v.ToString();
   const bool store_layout1 = format == kLayout1Value;
-  if (format != kFormatValue && !store_layout1) {
+  const bool store_layout2 = format == kLayout2Value;
+  if (format != kFormatValue && !store_layout1 && !store_layout2) {
     if (format.rfind(kFormatPrefix, 0) == 0) {
       return Status::FailedPrecondition("store " + dir_ + " has layout " + format +
                                         "; this semmap reads " + kFormatValue);
@@ -1250,9 +1264,10 @@ Status RocksDbStore::LoadMaps(const std::string& wal_note) {
     batch.Put(kObjectUsageKey, EncodeTwoU64Record(kObjectUsageRecordType, objects_, object_bytes_));
     SEMMAP_RETURN_IF_ERROR(Write(&batch, "recording the object usage"));
   }
-  if (store_layout1) {
+  if (store_layout1 || store_layout2) {
     // Every map is counted and indexed now (a damaged one keeps layout 1's records, which this
-    // code reads too): the store has layout 2, which an older semmap refuses to open.
+    // code reads too), and tiles without a tile index record read as before: the store has
+    // layout 3, which an older semmap refuses to open.
     rocksdb::WriteBatch batch;
     batch.Put(kFormatKey, kFormatValue);
     SEMMAP_RETURN_IF_ERROR(Write(&batch, "upgrading the store to " + std::string(kFormatValue)));
@@ -1836,7 +1851,7 @@ Status RocksDbStore::DeleteMap(const std::string& name) {
     batch.Delete(MapKey(name));
     batch.Delete(ProgressKey(name));
     batch.Delete(LossKey(name));
-    for (char kind : {'j', 's', 'q', 'i', 'r', 't'}) {
+    for (char kind : {'j', 's', 'q', 'i', 'r', 't', 'x'}) {
       const std::string prefix = Prefix(kind, name);
       batch.DeleteRange(prefix, PrefixEnd(prefix));
     }
@@ -2041,6 +2056,8 @@ Status RocksDbStore::CommitTiles(const std::string& map, const std::vector<TileW
     rocksdb::WriteBatch batch;
     for (const TileWrite& t : tiles) {
       batch.Put(TileKeyString(map, t.key), EncodeTileRecord(p.applied_seq, t.data));
+      batch.Put(TileIndexKeyString(map, t.key),
+                EncodeTileIndexRecord(p.applied_seq, t.data.size(), t.summary));
     }
     for (size_t i = 0; i < journal_updates.size(); ++i) {
       batch.Put(SeqKey('s', map, journal_updates[i].seq), states[i]);
@@ -2099,6 +2116,71 @@ StatusOr<StoredTile> RocksDbStore::GetTile(const std::string& map, const TileKey
   Status s = DecodeTileRecord(v.ToStringView(), &t.applied_seq, &t.data);
   if (!s.ok()) return s.WithContext("record t/" + map + "/" + TileName(key));
   return t;
+}
+
+StatusOr<std::vector<TileIndexEntry>> RocksDbStore::LoadTileIndex(const std::string& map) {
+  SEMMAP_ASSIGN_OR_RETURN(std::shared_ptr<MapState> st, FindUsable(map));
+  uint64_t tiles = 0;
+  {
+    std::lock_guard<std::mutex> lock(st->mu);
+    tiles = st->info.sizes.tiles;
+  }
+  SEMMAP_ASSIGN_OR_RETURN(DbUse db, UseDb());
+  // One snapshot for both passes: all of a CommitTiles or none of it.
+  const rocksdb::Snapshot* snapshot = db->GetSnapshot();
+  struct Release {
+    rocksdb::DB* db;
+    const rocksdb::Snapshot* s;
+    ~Release() { db->ReleaseSnapshot(s); }
+  } release{db.get(), snapshot};
+  auto scan = [&](char kind, const std::function<Status(const TileKey&, rocksdb::Slice)>& fn) {
+    const std::string prefix = Prefix(kind, map);
+    const std::string end = PrefixEnd(prefix);
+    rocksdb::Slice upper(end);
+    rocksdb::ReadOptions ro;
+    ro.iterate_upper_bound = &upper;
+    ro.snapshot = snapshot;
+    std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(ro));
+    for (it->Seek(prefix); it->Valid(); it->Next()) {
+      const rocksdb::Slice k = it->key();
+      if (k.size() != prefix.size() + 12) {
+        return Status::DataLoss(std::string(1, kind) + "/ key of map " + Quote(map) + " has " +
+                                std::to_string(k.size() - prefix.size()) +
+                                " bytes after its prefix, 12 expected");
+      }
+      SEMMAP_RETURN_IF_ERROR(
+          fn(ParseTileSuffix(std::string_view(k.data() + prefix.size(), 12)), it->value()));
+    }
+    return FromRocks(it->status(), std::string("reading the records ") + kind + "/" + map + "/");
+  };
+  std::vector<TileIndexEntry> out;
+  SEMMAP_RETURN_IF_ERROR(scan('x', [&](const TileKey& key, rocksdb::Slice v) {
+    TileIndexEntry e;
+    e.key = key;
+    Status s = DecodeTileIndexRecord(v.ToStringView(), &e);
+    if (!s.ok()) return s.WithContext("record x/" + map + "/" + TileName(key));
+    out.push_back(std::move(e));
+    return Status::Ok();
+  }));
+  if (out.size() >= tiles) return out;
+  // Tiles written before layout 3 have no index record: listed from their tile records (read
+  // once, as LoadTiles would), without a summary.
+  std::map<TileKey, TileIndexEntry> all;
+  for (TileIndexEntry& e : out) all.emplace(e.key, std::move(e));
+  SEMMAP_RETURN_IF_ERROR(scan('t', [&](const TileKey& key, rocksdb::Slice v) {
+    if (all.count(key)) return Status::Ok();
+    TileIndexEntry e;
+    e.key = key;
+    std::string data;
+    Status s = DecodeTileRecord(v.ToStringView(), &e.applied_seq, &data);
+    if (!s.ok()) return s.WithContext("record t/" + map + "/" + TileName(key));
+    e.data_bytes = data.size();
+    all.emplace(key, std::move(e));
+    return Status::Ok();
+  }));
+  out.clear();
+  for (auto& [key, e] : all) out.push_back(std::move(e));
+  return out;
 }
 
 // --- Retention and sizes -----------------------------------------------------------------------

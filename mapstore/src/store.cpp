@@ -65,6 +65,14 @@ Status MapStore::CommitClaimedTiles(const std::string& map, const std::string&,
   return CommitTiles(map, tiles, journal_updates);
 }
 
+StatusOr<std::vector<TileIndexEntry>> MapStore::LoadTileIndex(const std::string& map) {
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<StoredTile> tiles, LoadTiles(map));
+  std::vector<TileIndexEntry> out;
+  out.reserve(tiles.size());
+  for (const StoredTile& t : tiles) out.push_back({t.key, t.applied_seq, t.data.size(), {}});
+  return out;
+}
+
 StatusOr<TileChanges> MapStore::TilesChangedSince(const std::string& map, uint64_t) {
   SEMMAP_ASSIGN_OR_RETURN(StoredMapInfo info, GetMap(map));
   TileChanges out;
@@ -195,6 +203,7 @@ constexpr uint8_t kMapRecordType = 'M';
 constexpr uint8_t kProgressRecordType = 'P';
 constexpr uint8_t kTileRecordType = 'T';
 constexpr uint8_t kSeqRecordType = 'I';
+constexpr uint8_t kTileIndexRecordType = 'X';
 constexpr uint8_t kRecordVersion = 1;
 // The progress record is at version 2 (it carries the store's counters); version 1 still reads.
 constexpr uint8_t kProgressRecordVersion = 2;
@@ -230,6 +239,8 @@ const char* RecordName(uint8_t type) {
       return "tile record";
     case kSeqRecordType:
       return "scan id index record";
+    case kTileIndexRecordType:
+      return "tile index record";
   }
   return "record";
 }
@@ -367,6 +378,11 @@ Status ValidateTileWrites(const std::vector<TileWrite>& tiles) {
       return Status::ResourceExhausted(
           "tile " + TileKeyName(t.key) + " has " + std::to_string(t.data.size()) +
           " bytes; the store's limit is " + std::to_string(kMaxStoreRecordBytes));
+    }
+    if (t.summary.size() > kMaxTileSummaryBytes) {
+      return Status::InvalidArgument("the summary of tile " + TileKeyName(t.key) + " has " +
+                                     std::to_string(t.summary.size()) + " bytes; the limit is " +
+                                     std::to_string(kMaxTileSummaryBytes));
     }
   }
   return Status::Ok();
@@ -679,6 +695,24 @@ Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::stri
   SEMMAP_RETURN_IF_ERROR(r.U64(applied_seq));
   SEMMAP_RETURN_IF_ERROR(r.Str(data, kMaxStoreRecordBytes));
   return ExpectEnd(r, kTileRecordType);
+}
+
+std::string EncodeTileIndexRecord(uint64_t applied_seq, uint64_t data_bytes,
+                                  std::string_view summary) {
+  RecordWriter w(kTileIndexRecordType, 8 + 8 + 4 + summary.size());
+  w.U64(applied_seq);
+  w.U64(data_bytes);
+  w.Str(summary);
+  return std::move(w).Finish();
+}
+
+Status DecodeTileIndexRecord(std::string_view bytes, TileIndexEntry* entry) {
+  SEMMAP_ASSIGN_OR_RETURN(std::string_view body, OpenRecord(bytes, kTileIndexRecordType));
+  ByteReader r(body);
+  SEMMAP_RETURN_IF_ERROR(r.U64(&entry->applied_seq));
+  SEMMAP_RETURN_IF_ERROR(r.U64(&entry->data_bytes));
+  SEMMAP_RETURN_IF_ERROR(r.Str(&entry->summary, kMaxTileSummaryBytes));
+  return ExpectEnd(r, kTileIndexRecordType);
 }
 
 std::string EncodeSeqRecord(uint64_t seq) {

@@ -76,6 +76,13 @@ std::string EncodeTileRecord(uint64_t applied_seq, std::string_view data);
 uint64_t TileRecordBytes(uint64_t data_bytes);
 Status DecodeTileRecord(std::string_view bytes, uint64_t* applied_seq, std::string* data);
 
+/// A tile's entry in the tile index (MapStore::LoadTileIndex): its applied_seq, the size of its
+/// data and its summary (the key is the record's name, not part of it). The decoder leaves
+/// `entry->key` alone.
+std::string EncodeTileIndexRecord(uint64_t applied_seq, uint64_t data_bytes,
+                                  std::string_view summary);
+Status DecodeTileIndexRecord(std::string_view bytes, TileIndexEntry* entry);
+
 /// The client-scan-id index entry: the scan's sequence number.
 std::string EncodeSeqRecord(uint64_t seq);
 /// What one journal entry's client scan id and index record add to MapStoreSizes::other_bytes.

@@ -382,6 +382,7 @@ TEST_P(StoreConformanceTest, EveryCallOnAnUnknownMapIsNotFound) {
       {"CommitTiles(empty)", store().CommitTiles(m, {}, {})},
       {"LoadTiles", store().LoadTiles(m).status()},
       {"GetTile", store().GetTile(m, TileKey{0, 0, 0}).status()},
+      {"LoadTileIndex", store().LoadTileIndex(m).status()},
   };
   for (const auto& [call, status] : calls) {
     EXPECT_EQ(status.code(), StatusCode::kNotFound) << call << ": " << status.ToString();
@@ -602,6 +603,76 @@ TEST_P(StoreConformanceTest, CommitTilesStoresTilesAndMarksScansIntegratedTogeth
   EXPECT_EQ(got.applied_seq, 2u);
   Status missing = store().GetTile("m", TileKey{9, 9, 9}).status();
   EXPECT_EQ(missing.code(), StatusCode::kNotFound) << missing.ToString();
+}
+
+TEST_P(StoreConformanceTest, TileIndexListsEveryTileWithItsSummaryAsOfTheLastCommit) {
+  Create("m");
+  for (uint64_t i = 1; i <= 2; ++i)
+    ASSERT_EQ(Append("m", "s" + std::to_string(i), SmallTestScan(i)), i);
+  STORE_ASSIGN_OR_FAIL(std::vector<TileIndexEntry> index, store().LoadTileIndex("m"));
+  EXPECT_TRUE(index.empty());
+  const TileKey a{0, 0, 0}, b{-1, 5, 2}, c{3, -2, -7};
+  STORE_ASSERT_OK(store().CommitTiles(
+      "m", {{a, TestTileBytes("a1"), "sum-a1"}, {b, TestTileBytes("b1", 5000), "sum-b1"}},
+      {{1, IntegratedState(16)}}));
+  // `c` comes without a summary: listed, with an empty one, so a reader knows to read it.
+  STORE_ASSERT_OK(store().CommitTiles(
+      "m", {{c, TestTileBytes("c1", 300)}, {a, TestTileBytes("a2", 100), "sum-a2"}},
+      {{2, IntegratedState(16)}}));
+  STORE_ASSIGN_OR_FAIL(index, store().LoadTileIndex("m"));
+  const std::vector<TileIndexEntry> want = {
+      {b, 1, TestTileBytes("b1", 5000).size(), "sum-b1"},
+      {a, 2, TestTileBytes("a2", 100).size(), "sum-a2"},
+      {c, 2, TestTileBytes("c1", 300).size(), ""},
+  };
+  EXPECT_EQ(index, want);
+  // The index agrees with the tiles it lists.
+  STORE_ASSIGN_OR_FAIL(std::vector<StoredTile> tiles, store().LoadTiles("m"));
+  ASSERT_EQ(tiles.size(), index.size());
+  for (size_t i = 0; i < tiles.size(); ++i) {
+    EXPECT_EQ(tiles[i].key, index[i].key);
+    EXPECT_EQ(tiles[i].applied_seq, index[i].applied_seq);
+    EXPECT_EQ(tiles[i].data.size(), index[i].data_bytes);
+  }
+  // A later write without a summary drops the old one: it no longer describes the tile.
+  STORE_ASSERT_OK(store().CommitTiles("m", {{b, TestTileBytes("b2")}}, {}));
+  STORE_ASSIGN_OR_FAIL(index, store().LoadTileIndex("m"));
+  ASSERT_EQ(index.size(), 3u);
+  EXPECT_EQ(index[0].key, b);
+  EXPECT_EQ(index[0].summary, "");
+  EXPECT_EQ(index[0].data_bytes, TestTileBytes("b2").size());
+
+  if (store().capabilities().durable) {
+    Reopen();
+    STORE_ASSIGN_OR_FAIL(std::vector<TileIndexEntry> reopened, store().LoadTileIndex("m"));
+    EXPECT_EQ(reopened, index);
+  }
+  // Deleted with its map: a new map of the name starts without tiles.
+  STORE_ASSERT_OK(store().DeleteMap("m"));
+  STORE_EXPECT_CODE(store().LoadTileIndex("m").status(), StatusCode::kNotFound);
+  Create("m");
+  STORE_ASSIGN_OR_FAIL(index, store().LoadTileIndex("m"));
+  EXPECT_TRUE(index.empty());
+}
+
+TEST_P(StoreConformanceTest, OversizedTileSummaryIsRejectedAndNothingIsWritten) {
+  Create("m");
+  ASSERT_EQ(Append("m", "s1", SmallTestScan(1)), 1u);
+  const TileKey k{1, 2, 3};
+  Status s = store().CommitTiles(
+      "m", {{k, TestTileBytes("k"), std::string(kMaxTileSummaryBytes + 1, 'x')}},
+      {{1, IntegratedState(1)}});
+  STORE_EXPECT_CODE(s, StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("summary"), std::string::npos) << s.ToString();
+  STORE_ASSIGN_OR_FAIL(std::vector<TileIndexEntry> index, store().LoadTileIndex("m"));
+  EXPECT_TRUE(index.empty());
+  EXPECT_EQ(Pending("m"), (std::vector<uint64_t>{1}));
+  // The largest summary allowed is kept whole.
+  const std::string largest(kMaxTileSummaryBytes, 'y');
+  STORE_ASSERT_OK(store().CommitTiles("m", {{k, TestTileBytes("k"), largest}}, {}));
+  STORE_ASSIGN_OR_FAIL(index, store().LoadTileIndex("m"));
+  ASSERT_EQ(index.size(), 1u);
+  EXPECT_EQ(index[0].summary, largest);
 }
 
 TEST_P(StoreConformanceTest, TilesAreOrderedLikeTileKeyIncludingExtremes) {

@@ -545,12 +545,84 @@ TEST(RocksDbStoreTest, StoreOfLayout1IsUpgradedAtOpenCountingWhatItHolds) {
   WithRawDb(dir.path, [&](rocksdb::DB* db) {
     ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), "format", &format).ok());
   });
-  EXPECT_EQ(format, "semmap-store/2");
+  EXPECT_EQ(format, "semmap-store/3");
   warnings.clear();
   auto again = OpenRocksDbStore(dir.path, o);
   ASSERT_TRUE(again.ok()) << again.status().ToString();
   EXPECT_EQ(warnings.find("upgraded"), std::string::npos) << "upgraded once: " << warnings;
   EXPECT_EQ((*again)->GetMap("m")->pruned_seq, 3u);
+}
+
+TEST(RocksDbStoreTest, Layout2StoreWithoutTileIndexListsItsTilesFromTheirRecords) {
+  ScopedDir dir(NewTempPath("layout2"));
+  const TileKey a{0, 0, 0}, b{-3, 1, 2};
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    ASSERT_TRUE(store->AppendScan("m", "s1", SmallTestScan(1)).ok());
+    ASSERT_TRUE(
+        store->CommitTiles("m", {{a, TestTileBytes("a", 300), "sum-a"}}, {{1, IntegratedState(16)}})
+            .ok());
+    ASSERT_TRUE(store->CommitTiles("m", {{b, TestTileBytes("b", 50), "sum-b"}}, {}).ok());
+  }
+  // What layout 2 held: the same records without the tile index.
+  WithRawDb(dir.path, [&](rocksdb::DB* db) {
+    rocksdb::WriteBatch batch;
+    batch.DeleteRange("x/m/", "x/m0");
+    batch.Put("format", "semmap-store/2");
+    ASSERT_TRUE(db->Write(rocksdb::WriteOptions(), &batch).ok());
+  });
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    auto index = store->LoadTileIndex("m");
+    ASSERT_TRUE(index.ok()) << index.status().ToString();
+    // Every tile, with what its record tells, and no summary: a reader reads them.
+    const std::vector<TileIndexEntry> want = {{b, 1, TestTileBytes("b", 50).size(), ""},
+                                              {a, 1, TestTileBytes("a", 300).size(), ""}};
+    EXPECT_EQ(*index, want);
+    // A tile written now gets its index record; the other is still listed from its record.
+    ASSERT_TRUE(store->CommitTiles("m", {{a, TestTileBytes("a2", 10), "sum-a2"}}, {}).ok());
+    index = store->LoadTileIndex("m");
+    ASSERT_TRUE(index.ok()) << index.status().ToString();
+    ASSERT_EQ(index->size(), 2u);
+    EXPECT_EQ((*index)[0], want[0]);
+    EXPECT_EQ((*index)[1].key, a);
+    EXPECT_EQ((*index)[1].summary, "sum-a2");
+  }
+  std::string format;
+  WithRawDb(dir.path, [&](rocksdb::DB* db) {
+    ASSERT_TRUE(db->Get(rocksdb::ReadOptions(), "format", &format).ok());
+  });
+  EXPECT_EQ(format, "semmap-store/3") << "an older semmap now refuses the store";
+}
+
+TEST(RocksDbStoreTest, CleanCloseLeavesNoWriteAheadLogToReplay) {
+  ScopedDir dir(NewTempPath("wal"));
+  {
+    std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+    ASSERT_NE(store, nullptr);
+    ASSERT_TRUE(store->CreateMap("m", StoreTestOptions()).ok());
+    ASSERT_TRUE(store->AppendScan("m", "s1", SmallTestScan(1)).ok());
+    ASSERT_TRUE(store
+                    ->CommitTiles("m", {{TileKey{0, 0, 0}, TestTileBytes("t", 100'000)}},
+                                  {{1, IntegratedState(16)}})
+                    .ok());
+    auto usage = store->Usage();
+    ASSERT_TRUE(usage.ok());
+    EXPECT_GT(usage->wal_bytes, 100'000u) << "the commit is in the log before the close";
+  }
+  std::unique_ptr<MapStore> store = OpenOrFail(dir.path);
+  ASSERT_NE(store, nullptr);
+  auto usage = store->Usage();
+  ASSERT_TRUE(usage.ok());
+  // The memtables were flushed at the close: what the log holds now is at most what the open
+  // itself wrote, not the tile.
+  EXPECT_LT(usage->wal_bytes, 100'000u);
+  auto tile = store->GetTile("m", TileKey{0, 0, 0});
+  ASSERT_TRUE(tile.ok()) << tile.status().ToString();
+  EXPECT_EQ(tile->data, TestTileBytes("t", 100'000));
 }
 
 TEST(RocksDbStoreTest, CapabilitiesSayDurableAndNotShared) {

@@ -49,6 +49,10 @@ inline constexpr size_t kMaxScanStateReasonLength = 4096;
 /// tile or object RESOURCE_EXHAUSTED.
 inline constexpr size_t kMaxStoreRecordBytes = size_t{1} << 30;
 
+/// The largest tile summary (TileWrite::summary) a store keeps: a summary is one node's value
+/// (under 1.1 KiB for the full layout of 255 classes), so this only catches a caller's mistake.
+inline constexpr size_t kMaxTileSummaryBytes = size_t{64} << 10;
+
 /// INVALID_ARGUMENT (naming the rule and the first bad character) unless `name` is a valid map
 /// name.
 Status ValidateMapName(std::string_view name);
@@ -243,12 +247,32 @@ struct StoreUsage {
 struct TileWrite {
   TileKey key;
   std::string data;  ///< non-empty
+  /// The tile's summary as SemanticMap::TileSummary returns it for `data`, kept in the store's
+  /// tile index (LoadTileIndex) so that a restart installs the tile evicted without reading
+  /// `data`. Empty: none (the index then tells a reader to read the tile).
+  std::string summary = {};
+};
+
+/// One tile as the tile index knows it (MapStore::LoadTileIndex): what a map needs to hold the
+/// tile evicted (SemanticMap::InstallEvicted), without the tile's data.
+struct TileIndexEntry {
+  TileKey key;
+  /// As StoredTile::applied_seq.
+  uint64_t applied_seq = 0;
+  /// The size of the tile's data (TileWrite::data), bytes.
+  uint64_t data_bytes = 0;
+  /// TileWrite::summary of the last write of the tile; empty when it came without one or was
+  /// written before the store kept an index: read the tile (GetTile) to install it.
+  std::string summary;
+
+  bool operator==(const TileIndexEntry& o) const = default;
 };
 
 /// "(x, y, z)", for messages.
 std::string TileKeyName(const TileKey& key);
 /// The checks every backend's CommitTiles makes on its tiles: INVALID_ARGUMENT for a key given
-/// twice or an empty tile, RESOURCE_EXHAUSTED for a tile over kMaxStoreRecordBytes.
+/// twice, an empty tile or a summary over kMaxTileSummaryBytes, RESOURCE_EXHAUSTED for a tile over
+/// kMaxStoreRecordBytes.
 Status ValidateTileWrites(const std::vector<TileWrite>& tiles);
 
 /// A stored tile.
@@ -414,6 +438,13 @@ class MapStore {
   virtual StatusOr<std::vector<StoredTile>> LoadTiles(const std::string& map) = 0;
   /// One tile, for paging tiles in. NOT_FOUND when the map has no such tile.
   virtual StatusOr<StoredTile> GetTile(const std::string& map, const TileKey& key) = 0;
+  /// The tile index: one entry per tile of the map, in ascending TileKey order, as of one moment
+  /// (all of a CommitTiles or none of it), written with the tiles in the same atomic step. Cheap
+  /// where the backend keeps it (every backend here): it does not read the tiles' data, except
+  /// for tiles written before the backend kept an index (a store written by an older version),
+  /// which it reads once to list them with an empty summary. The default reads every tile
+  /// (LoadTiles) and reports none with a summary.
+  virtual StatusOr<std::vector<TileIndexEntry>> LoadTileIndex(const std::string& map);
 
   // --- Replicas: several servers on one shared store (capabilities().shared) -------------------
   //
