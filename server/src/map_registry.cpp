@@ -83,8 +83,8 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     // One map at a time: a map whose records do not read is served as unavailable, and the
     // others are served.
     Status loaded = info.damage;
-    size_t num_tiles = 0;
-    if (loaded.ok()) loaded = r->LoadEntry(info, entry.get(), &num_tiles);
+    size_t num_tiles = 0, lazy_tiles = 0;
+    if (loaded.ok()) loaded = r->LoadEntry(info, entry.get(), &num_tiles, &lazy_tiles);
     if (!loaded.ok()) {
       entry->map.reset();
       entry->queue.clear();
@@ -97,8 +97,10 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
       r->maps_[info.name] = entry;
       continue;
     }
-    spdlog::info("map '{}': {} tile(s) loaded, {} scan(s) to replay", info.name, num_tiles,
-                 entry->queue.size());
+    spdlog::info(
+        "map '{}': {} tile(s), {} of them left in the store until first use; {} scan(s) "
+        "to replay",
+        info.name, num_tiles, lazy_tiles, entry->queue.size());
     // At start too: a policy that got stricter applies without waiting for new scans.
     r->ApplyRetention(*entry);
     r->queued_ += static_cast<int>(entry->queue.size());
@@ -112,7 +114,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     if (!s.ok())
       spdlog::warn("cannot remove the stale model binding of '{}': {}", map, s.ToString());
   }
-  r->EnforceBudget(nullptr);  // the maps were loaded whole
+  r->EnforceBudget(nullptr);  // the tiles read at start (those without a summary) count
   if (r->replicated_) {
     // One thread claims, fuses and follows every map: integration of one map is serial anyway,
     // and on a shared store the maps' work spreads over the replicas instead.
@@ -130,8 +132,10 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
   return r;
 }
 
-Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles) {
+Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles,
+                              size_t* lazy_tiles) {
   SEMMAP_ASSIGN_OR_RETURN(entry->map, SemanticMap::Create(info.options));
+  *lazy_tiles = 0;
   if (replicated_) {
     // The tiles and the progress they contain from one snapshot; the queued scans are claimed
     // by whichever replica holds the map's lease, so none are queued here.
@@ -149,13 +153,29 @@ Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t
     entry->store_tiles_version = all.tiles_version;
     return Status::Ok();
   }
-  SEMMAP_ASSIGN_OR_RETURN(auto tiles, store_->LoadTiles(info.name));
-  for (const StoredTile& t : tiles) {
+  // Every tile the index has a summary for is installed evicted, without reading its data:
+  // the start costs the index, not the map (docs/server.md, "Restart"). PinResident reads each
+  // when a read or a scan first reaches below its cube root. Tiles without a summary (written
+  // before the store kept one) are read now, as before.
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<TileIndexEntry> index, store_->LoadTileIndex(info.name));
+  for (const TileIndexEntry& t : index) {
+    if (!t.summary.empty()) {
+      Status s = entry->map->InstallEvicted(t.key, t.summary);
+      if (s.ok()) {
+        ++*lazy_tiles;
+        continue;
+      }
+      // The tile's data decides; a summary that does not decode costs only this read.
+      spdlog::warn("map '{}': tile index record x/{}/{} does not decode ({}): the tile is read",
+                   info.name, info.name, TileKeyName(t.key), s.ToString());
+    }
+    SEMMAP_ASSIGN_OR_RETURN(StoredTile tile, store_->GetTile(info.name, t.key));
     SEMMAP_RETURN_IF_ERROR(
-        entry->map->SetTileData(t.key, t.data)
-            .WithContext("tile record t/" + info.name + "/" + TileKeyName(t.key)));
+        entry->map->SetTileData(tile.key, tile.data)
+            .WithContext("tile record t/" + info.name + "/" + TileKeyName(tile.key)));
   }
-  *num_tiles = tiles.size();
+  *num_tiles = index.size();
+  entry->lazy_tiles = *lazy_tiles;
   SEMMAP_ASSIGN_OR_RETURN(auto pending, store_->PendingScans(info.name));
   entry->acked_seq = info.last_seq;
   // Everything up to the first pending scan is in the tiles (integrated or failed).
@@ -323,9 +343,9 @@ StatusOr<std::shared_ptr<MapEntry>> MapRegistry::Discover(const std::string& nam
   entry->generation = info->generation;
   SEMMAP_ASSIGN_OR_RETURN(auto bindings, models_->Bindings());
   if (auto b = bindings.find(name); b != bindings.end()) entry->model = b->second;
-  size_t num_tiles = 0;
+  size_t num_tiles = 0, lazy_tiles = 0;
   Status loaded = info->damage;
-  if (loaded.ok()) loaded = LoadEntry(*info, entry.get(), &num_tiles);
+  if (loaded.ok()) loaded = LoadEntry(*info, entry.get(), &num_tiles, &lazy_tiles);
   if (!loaded.ok()) {
     entry->map.reset();
     entry->unavailable =
@@ -681,7 +701,7 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
     if (scan.ok() && prepared.ok() && options_.after_prepare_for_testing) {
       options_.after_prepare_for_testing(**scan);
     }
-    if (scan.ok() && prepared.ok() && options_.memory_budget_bytes > 0) {
+    if (scan.ok() && prepared.ok() && NeedsPins(*entry)) {
       const std::vector<TileKey>& touched = prepared->stats().tiles_touched;
       auto pinned = PinResident(
           entry, [&touched](const SemanticMap&) { return touched; }, entry.get());
@@ -817,7 +837,11 @@ Status MapRegistry::Checkpoint(const std::shared_ptr<MapEntry>& entry) {
     for (const TileKey& t : dirty) {
       auto data = entry->map->TileData(t);
       if (!data.ok()) return data.status();
-      tiles.push_back({t, std::move(*data)});
+      // The summary goes into the store's tile index with the tile, so that the next start
+      // installs it evicted without reading it (LoadEntry).
+      auto summary = entry->map->TileSummary(t);
+      if (!summary.ok()) return summary.status();
+      tiles.push_back({t, std::move(*data), std::move(*summary)});
     }
   }
   if (replicated_) {
@@ -1212,7 +1236,7 @@ StatusOr<TilePin> MapRegistry::PinResident(
     const std::shared_ptr<MapEntry>& entry,
     const std::function<std::vector<TileKey>(const SemanticMap&)>& tiles_of,
     const MapEntry* holding) {
-  if (options_.memory_budget_bytes == 0) return TilePin();
+  if (!NeedsPins(*entry)) return TilePin();
   std::vector<TileKey> tiles;
   {
     std::shared_lock lock(entry->map_mu);
@@ -1252,6 +1276,12 @@ StatusOr<TilePin> MapRegistry::PinResident(
   }
   if (loaded > 0) {
     entry->tile_loads += loaded;
+    // Without a budget only tiles a start left evicted are ever missing; with one the count
+    // only decides whether pins are needed, which the budget decides anyway.
+    uint64_t lazy = entry->lazy_tiles.load();
+    while (lazy > 0 && !entry->lazy_tiles.compare_exchange_weak(
+                           lazy, lazy - std::min<uint64_t>(lazy, loaded))) {
+    }
     if (options_.observer != nullptr) {
       const double each = SecondsSince(t0) / static_cast<double>(loaded);
       for (size_t i = 0; i < loaded; ++i) options_.observer->OnTileLoaded(each);

@@ -4,11 +4,12 @@
 // only then is it acknowledged. A worker integrates each map's scans in journal order. Every
 // `checkpoint_every_scans` scans (or `checkpoint_interval_s`) the map's dirty tiles and the
 // journal states of the scans they contain are written in one atomic step
-// (MapStore::CommitTiles). After a crash, Open() loads the tiles and replays the journaled scans
-// that no checkpoint covers; integration is deterministic, so the map is the same as if nothing
-// had happened. After each checkpoint (and at Open) journal retention removes the raw scans the
-// policy no longer keeps (MapStore::PruneJournal): only integrated or failed ones, which the
-// checkpointed tiles already contain.
+// (MapStore::CommitTiles). After a crash, Open() installs the tiles (evicted, from the store's
+// tile index: each is read when a read or a scan first reaches below its cube root) and replays
+// the journaled scans that no checkpoint covers; integration is deterministic, so the map is the
+// same as if nothing had happened. After each checkpoint (and at Open) journal retention removes
+// the raw scans the policy no longer keeps (MapStore::PruneJournal): only integrated or failed
+// ones, which the checkpointed tiles already contain.
 //
 // On a shared store (MapStore::capabilities().shared: PostgreSQL) the registry is one replica of
 // several (docs/scale-out.md, "Replicas"): Ingest only journals; one replica thread claims a
@@ -127,6 +128,10 @@ struct MapEntry {
   std::map<TileKey, int> pinned;
   std::atomic<uint64_t> tile_loads{0};
   std::atomic<uint64_t> tile_evictions{0};
+  // Tiles Open installed evicted from the store's tile index and no read or scan loaded since
+  // (docs/server.md, "Restart"): while any are left, PinResident loads them on demand also
+  // without a memory budget.
+  std::atomic<uint64_t> lazy_tiles{0};
 };
 
 class MapRegistry;
@@ -292,7 +297,8 @@ class MapRegistry {
   /// (called under the map's shared lock) and loads those that are evicted from the store
   /// (MapStore::GetTile, outside the map's exclusive lock, which only installs them); then
   /// enforces the budget on the other tiles. Hold the pin while reading them. Without a budget
-  /// nothing is ever evicted, and this returns an empty pin at once. A tile that does not read
+  /// nothing is ever evicted: once the tiles a start left evicted (MapEntry::lazy_tiles) are
+  /// loaded, this returns an empty pin at once. A tile that does not read
   /// from the store is DATA_LOSS naming it; the map is left as it was.
   /// `holding`: the map the caller holds (`busy`), for EnforceBudget.
   StatusOr<TilePin> PinResident(
@@ -313,8 +319,16 @@ class MapRegistry {
   MapRegistry(MapStore* store, ModelStore* models, const RegistryOptions& o)
       : store_(store), models_(models), options_(o) {}
   Status QueueFull() const;  // needs mu_
-  // Builds the map of a loaded entry: its tiles, then its queue of scans to replay.
-  Status LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles);
+  // Builds the map of a loaded entry: its tiles, then its queue of scans to replay. Outside a
+  // replica every tile with a summary in the store's tile index is installed evicted (counted
+  // in `*lazy_tiles`) and read on first use; the others are read now.
+  Status LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t* num_tiles,
+                   size_t* lazy_tiles);
+  // Whether a read or a scan of `entry` must pin (and load) its tiles first: under a memory
+  // budget, or while tiles a start left evicted remain.
+  bool NeedsPins(const MapEntry& entry) const {
+    return options_.memory_budget_bytes > 0 || entry.lazy_tiles.load() > 0;
+  }
   void WorkerLoop();
   // Gives back a map a worker (or EnforceBudget) held (`busy`): ready again when scans were
   // queued meanwhile; `scan_done`: one queued scan was integrated or failed.

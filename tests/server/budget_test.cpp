@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <map>
 #include <random>
 #include <string>
 #include <vector>
@@ -151,6 +152,104 @@ TEST(MemoryBudgetTest, AnswersWithTilesEvictedEqualThoseWithEveryTileResident) {
   ASSERT_NE(exported, nullptr);
   EXPECT_TRUE(exported->SameContent(*reference))
       << test_client::MapDifference(*exported, *reference);
+}
+
+v1::MapInfo StreetInfo(InProcessServer* s) {
+  v1::MapInfo info;
+  EXPECT_TRUE(s->GetMap("street", &info).ok());
+  return info;
+}
+
+// A restart installs every tile evicted from the store's tile index (docs/server.md, "Restart"):
+// nothing is read at start, a read at or above tile level is answered from the summaries alone,
+// and a deeper read, a traversable extraction or an export loads what it touches (and, without
+// a budget, keeps it); every answer is the one the server gave before the restart.
+TEST(LazyStartTest, RestartedServerAnswersAsBeforeAndReadsATileOnlyWhenAReadReachesBelowIt) {
+  InProcessServer s;
+  s.Start();
+  ASSERT_TRUE(CreateStreet(&s).ok());
+  const std::vector<Scan> scans = test_client::DemoScans(3);
+  for (size_t i = 0; i < scans.size(); ++i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(
+        test_client::SendScan(s.stub(), "street", "scan-" + std::to_string(i), scans[i], &resp)
+            .ok());
+  }
+  s.server()->WaitIdle();
+  std::vector<double> xyz;
+  for (const Scan& scan : scans) {
+    for (size_t i = 0; i < scan.size(); i += 89) {
+      const Eigen::Vector3d p = scan.WorldPoint(i);
+      xyz.insert(xyz.end(), {p.x(), p.y(), p.z() + 0.05});
+    }
+  }
+  const int tile_level = kTreeDepth - static_cast<int>(kTileDepth);
+  const std::vector<int> coarse = {tile_level, 3};
+  const std::vector<int> fine = {kTreeDepth, 14, tile_level + 1};
+  std::map<int, std::string> points, regions;
+  for (const std::vector<int>* depths : {&coarse, &fine}) {
+    for (int d : *depths) {
+      points[d] = QueryPointsAnswer(&s, xyz, d);
+      regions[d] = QueryRegionAnswer(&s, d);
+    }
+  }
+  const std::string traversable = TraversableAnswer(&s);
+  EXPECT_GT(traversable.size(), 100u);
+  auto reference = test_client::DownloadMap(s.stub(), "street");
+  ASSERT_NE(reference, nullptr);
+  const v1::MapInfo before = StreetInfo(&s);
+  ASSERT_GT(before.tiles(), 4u);
+
+  s.Restart();
+  // Every tile is the map's, none read: each is its cube root's summary in memory.
+  v1::MapInfo started = StreetInfo(&s);
+  EXPECT_EQ(started.tiles(), before.tiles());
+  EXPECT_LT(started.nodes(), before.nodes() / 10) << "tiles were read at start";
+  for (int d : coarse) {
+    SCOPED_TRACE("depth " + std::to_string(d));
+    EXPECT_EQ(QueryPointsAnswer(&s, xyz, d), points[d]);
+    EXPECT_EQ(QueryRegionAnswer(&s, d), regions[d]);
+  }
+  EXPECT_EQ(StreetInfo(&s).nodes(), started.nodes()) << "a read at tile level loaded tiles";
+  for (int d : fine) {
+    SCOPED_TRACE("depth " + std::to_string(d));
+    EXPECT_EQ(QueryPointsAnswer(&s, xyz, d), points[d]);
+    EXPECT_EQ(QueryRegionAnswer(&s, d), regions[d]);
+  }
+  EXPECT_GT(StreetInfo(&s).nodes(), started.nodes());
+  EXPECT_EQ(TraversableAnswer(&s), traversable);
+  auto exported = test_client::DownloadMap(s.stub(), "street");
+  ASSERT_NE(exported, nullptr);
+  EXPECT_TRUE(exported->SameContent(*reference))
+      << test_client::MapDifference(*exported, *reference);
+  // Without a budget what was loaded stays: the whole map is in memory again.
+  EXPECT_EQ(StreetInfo(&s).nodes(), before.nodes());
+
+  // A scan fused after the restart into lazily installed tiles gives the map a server that
+  // never restarted gives.
+  InProcessServer fresh;
+  fresh.Start();
+  ASSERT_TRUE(CreateStreet(&fresh).ok());
+  const std::vector<Scan> more = test_client::DemoScans(4);
+  for (size_t i = 0; i < more.size(); ++i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(test_client::SendScan(fresh.stub(), "street", "scan-" + std::to_string(i),
+                                      i < scans.size() ? scans[i] : more[i], &resp)
+                    .ok());
+  }
+  fresh.server()->WaitIdle();
+  s.Restart();
+  {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(test_client::SendScan(s.stub(), "street", "scan-3", more[3], &resp).ok());
+  }
+  s.server()->WaitIdle();
+  EXPECT_EQ(QueryPointsAnswer(&s, xyz, kTreeDepth), QueryPointsAnswer(&fresh, xyz, kTreeDepth));
+  exported = test_client::DownloadMap(s.stub(), "street");
+  auto whole = test_client::DownloadMap(fresh.stub(), "street");
+  ASSERT_NE(exported, nullptr);
+  ASSERT_NE(whole, nullptr);
+  EXPECT_TRUE(exported->SameContent(*whole)) << test_client::MapDifference(*exported, *whole);
 }
 
 }  // namespace
