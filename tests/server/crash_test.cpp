@@ -404,7 +404,7 @@ TEST_F(CrashTest, SigkillAfterTheBudgetEvictedDirtyTilesLosesNothingAndReplaysNo
   server.Signal(SIGTERM);
   EXPECT_EQ(server.Wait(), 0) << Tail(server.log());
   // Read once semmapd exited, so that every line of its log is written.
-  EXPECT_NE(server.log().find("tile(s) loaded, 0 scan(s) to replay"), std::string::npos)
+  EXPECT_NE(server.log().find("until first use; 0 scan(s) to replay"), std::string::npos)
       << "the evicted tiles were not written before they went:\n"
       << Tail(server.log());
 }
