@@ -1153,7 +1153,7 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
     const int every = replay ? n - f.replay_scans : 16;
     BENCH_CHECK(RunChild(f, data, every, replay));
     const uint64_t bytes = DirBytes(data);
-    std::vector<double> start_s, serve_s, caught_up_s, open_s, load_s, decode_s;
+    std::vector<double> start_s, serve_s, caught_up_s, open_s, load_s, decode_s, index_s, install_s;
     uint64_t tiles = 0, memory = 0, nodes = 0;
     const std::string load0 = LoadAvg();
     for (int rep = 0; rep < f.reps; ++rep) {
@@ -1185,20 +1185,30 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
       server.reset();
       fs::remove_all(copy);
       // Where Start's time goes, on another fresh copy: opening the store (RocksDB recovers its
-      // write-ahead log), reading the tiles, decoding them into the map.
+      // write-ahead log), reading the tile index and installing every tile evicted from it (what
+      // Start does), and for comparison reading the tiles and decoding them into a map (what
+      // Start did before the index, and what loading every tile lazily costs in all).
       fs::copy(data, copy, fs::copy_options::recursive);
       {
         const auto a = Clock::now();
         auto store = BenchValue(OpenRocksDbStore(copy.string()), "OpenRocksDbStore");
         const auto b = Clock::now();
         auto infos = BenchValue(store->ListMaps(), "ListMaps");
+        auto index = BenchValue(store->LoadTileIndex(kMapName), "LoadTileIndex");
+        const auto i1 = Clock::now();
+        auto lazy = BenchValue(SemanticMap::Create(infos.at(0).options), "SemanticMap::Create");
+        for (const TileIndexEntry& t : index) BENCH_CHECK(lazy->InstallEvicted(t.key, t.summary));
+        const auto i2 = Clock::now();
+        index_s.push_back(Seconds(b, i1));
+        install_s.push_back(Seconds(i1, i2));
+        const auto l0 = Clock::now();
         auto loaded = BenchValue(store->LoadTiles(kMapName), "LoadTiles");
         const auto c2 = Clock::now();
         auto map = BenchValue(SemanticMap::Create(infos.at(0).options), "SemanticMap::Create");
         for (const StoredTile& t : loaded) BENCH_CHECK(map->SetTileData(t.key, t.data));
         const auto e = Clock::now();
         open_s.push_back(Seconds(a, b));
-        load_s.push_back(Seconds(b, c2));
+        load_s.push_back(Seconds(l0, c2));
         decode_s.push_back(Seconds(c2, e));
       }
       fs::remove_all(copy);
@@ -1211,6 +1221,7 @@ void RestartPhase(const Flags& f, const Data& d, Output* out) {
     j.Add("caught_up_s", Median(caught_up_s));
     j.Add("store_open_s", Median(open_s)).Add("load_tiles_s", Median(load_s));
     j.Add("decode_tiles_s", Median(decode_s));
+    j.Add("read_index_s", Median(index_s)).Add("install_evicted_s", Median(install_s));
     j.Add("tiles", static_cast<double>(tiles)).Add("nodes", static_cast<double>(nodes));
     j.Add("memory_mib", static_cast<double>(memory) / (1 << 20));
     j.Add("data_dir_mib", static_cast<double>(bytes) / (1 << 20));

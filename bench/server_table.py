@@ -76,12 +76,15 @@ def main(paths):
                    for r in paced])
     if by("restart"):
         table(["sequence", "restart", "scans (replayed)", "tiles", "map MiB", "data dir MiB",
-               "Start s", "first query s", "caught up s", "store open s", "read tiles s",
-               "decode tiles s", "load"],
+               "Start s", "first query s", "caught up s", "store open s", "read index ms",
+               "install evicted ms", "read tiles s", "decode tiles s", "load"],
               [[r["sequence"], r["mode"], f"{r['scans']} ({r['replayed']})", f"{r['tiles']:.0f}",
                 f"{r['memory_mib']:.1f}", f"{r['data_dir_mib']:.1f}", f"{r['start_s']:.3f}",
                 f"{r['first_query_s']:.3f}", f"{r['caught_up_s']:.3f}",
-                f"{r['store_open_s']:.3f}", f"{r['load_tiles_s']:.3f}",
+                f"{r['store_open_s']:.3f}",
+                f"{1e3 * r['read_index_s']:.2f}" if "read_index_s" in r else "-",
+                f"{1e3 * r['install_evicted_s']:.2f}" if "install_evicted_s" in r else "-",
+                f"{r['load_tiles_s']:.3f}",
                 f"{r['decode_tiles_s']:.3f}", load(r)]
                for r in by("restart")])
 
