@@ -162,6 +162,13 @@ Status MapRegistry::LoadEntry(const StoredMapInfo& info, MapEntry* entry, size_t
     if (!t.summary.empty()) {
       Status s = entry->map->InstallEvicted(t.key, t.summary);
       if (s.ok()) {
+        // The record is still read once and its checksum checked (neither decoded nor kept),
+        // so that a damaged tile makes its map unavailable now, as docs/reliability.md
+        // promises, rather than failing the first call or scan that needs it.
+        SEMMAP_RETURN_IF_ERROR(store_->GetTile(info.name, t.key)
+                                   .status()
+                                   .WithContext("checking the tile records t/" + info.name + "/ (" +
+                                                TileKeyName(t.key) + ")"));
         ++*lazy_tiles;
         continue;
       }
