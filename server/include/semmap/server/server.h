@@ -40,8 +40,10 @@ struct ServerOptions {
   int workers = 2;
   /// The classify stage (docs/server.md, "Classification"): threads labelling queued scans with
   /// their map's model and casting their rays ahead of integration (0: the integration worker
-  /// labels and casts each scan), and how many such scans it holds at once over all maps.
-  int classify_workers = 1;
+  /// labels and casts each scan), and how many such scans it holds at once over all maps. Two
+  /// by default: one worker carries a scan's classification and casting, as long as the whole
+  /// integration took before, so the gain at sensor rate needs two (docs/benchmarks.md).
+  int classify_workers = 2;
   int classify_ahead_scans = 4;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
