@@ -13,6 +13,7 @@
 #include <numeric>
 #include <tuple>
 
+#include "semmap/mapstore/fnv1a.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
 #include "world.h"
@@ -323,21 +324,15 @@ struct BlockLinks {
 // cells and the links depend on.
 uint64_t LinkKind(const PlanRequest& req, const ClassRules& rules, double keep_m, double reach_dz,
                   int bridge) {
-  uint64_t h = 1469598103934665603ull;
-  auto mix = [&](const void* p, size_t n) {
-    const auto* b = static_cast<const unsigned char*>(p);
-    for (size_t i = 0; i < n; ++i) {
-      h ^= b[i];
-      h *= 1099511628211ull;
-    }
-  };
+  Fnv1a64Hasher h(kFnv1aShortBasis);  // the short basis keeps the cached files' names
+  auto mix = [&](const void* p, size_t n) { h.Add(p, n); };
   for (double v : {keep_m, reach_dz, req.min_class_prob, req.max_step_m}) mix(&v, sizeof v);
   mix(&bridge, sizeof bridge);
   for (bool f : rules.forbidden) {
     const uint8_t b = f ? 1 : 0;
     mix(&b, 1);
   }
-  return h;
+  return h.value();
 }
 
 // A whole block's grid index of each of its cells (block-local order).

@@ -10,6 +10,7 @@
 #include <unordered_map>
 #include <utility>
 
+#include "semmap/mapstore/fnv1a.h"
 #include "traversable_block.h"
 
 namespace semmap::planning {
@@ -57,14 +58,8 @@ ProfileKey KeyOf(const TraversableRequest& r, const LabelSchema& schema) {
 
 // FNV-1a over the key's fields.
 uint64_t HashOf(const ProfileKey& k) {
-  uint64_t h = 1469598103934665603ull;
-  auto mix = [&](const void* p, size_t n) {
-    const auto* b = static_cast<const unsigned char*>(p);
-    for (size_t i = 0; i < n; ++i) {
-      h ^= b[i];
-      h *= 1099511628211ull;
-    }
-  };
+  Fnv1a64Hasher h(kFnv1aShortBasis);  // the short basis keeps the cached files' names
+  auto mix = [&](const void* p, size_t n) { h.Add(p, n); };
   for (uint16_t id : k.class_ids) mix(&id, sizeof id);
   for (double v :
        {k.min_class_prob, k.robot_height_m, k.robot_radius_m, k.max_slope_deg, k.max_step_m}) {
@@ -73,7 +68,7 @@ uint64_t HashOf(const ProfileKey& k) {
   const int u = static_cast<int>(k.unknown);
   mix(&u, sizeof u);
   mix(&k.slope_window_cells, sizeof k.slope_window_cells);
-  return h;
+  return h.value();
 }
 
 uint64_t PackBlock(int64_t bx, int64_t by) {
