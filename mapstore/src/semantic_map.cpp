@@ -35,6 +35,15 @@ const IntegrationStats& PreparedScan::stats() const {
 namespace internal {
 namespace {
 
+// A tile's key as messages name it: "(x, y, z)".
+std::string TileText(const TileKey& k) {
+  return "(" + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+}
+
+Status NoTile(const TileKey& k) {
+  return Status::NotFound("no tile " + TileText(k) + " in the map");
+}
+
 constexpr uint8_t kTileDataVersion = 1;
 // The cube root summary of a tile (SemanticMap::TileSummary, docs/formats.md).
 constexpr uint8_t kTileSummaryVersion = 1;
@@ -222,9 +231,8 @@ class MapImpl final : public SemanticMap {
   }
 
   static Status NotResident(const TileKey& tk) {
-    return Status::FailedPrecondition("tile (" + std::to_string(tk.x) + ", " +
-                                      std::to_string(tk.y) + ", " + std::to_string(tk.z) +
-                                      ") is evicted: load it (SemanticMap::Load) first");
+    return Status::FailedPrecondition("tile " + TileText(tk) +
+                                      " is evicted: load it (SemanticMap::Load) first");
   }
   Status NotResident(const Ref& r) const { return NotResident(NodeIndexOf(r.corner, cube_depth_)); }
 
@@ -232,8 +240,7 @@ class MapImpl final : public SemanticMap {
     const Tile* tile = FindTile(tk);
     if (tile == nullptr) {
       if (Evicted(tk) != nullptr) return Status::Ok();
-      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
-                              ", " + std::to_string(tk.z) + ") in the map");
+      return NoTile(tk);
     }
     TileMeta& meta = meta_[tk];
     const Node* root = CubeRoot(*tile);
@@ -255,8 +262,7 @@ class MapImpl final : public SemanticMap {
       node = &meta->summary;
       has_children = meta->summary_has_children;
     } else {
-      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
-                              ", " + std::to_string(tk.z) + ") in the map");
+      return NoTile(tk);
     }
     ByteWriter w;
     w.U8(kTileSummaryVersion);
@@ -856,8 +862,7 @@ class MapImpl final : public SemanticMap {
     const Tile* found = FindTile(tk);
     if (found == nullptr && Evicted(tk) != nullptr) return NotResident(tk);
     if (found == nullptr) {
-      return Status::NotFound("no tile (" + std::to_string(tk.x) + ", " + std::to_string(tk.y) +
-                              ", " + std::to_string(tk.z) + ") in the map");
+      return NoTile(tk);
     }
     const Tile& tile = *found;
     ByteWriter w;
@@ -1138,9 +1143,7 @@ Status SemanticMap::TraverseTile(const TileKey& tile,
 StatusOr<std::string> SemanticMap::TileData(const TileKey& tile) const { return DoTileData(tile); }
 
 Status SemanticMap::SetTileData(const TileKey& tile, const std::string& bytes) {
-  return DoSetTileData(tile, bytes)
-      .WithContext("tile (" + std::to_string(tile.x) + ", " + std::to_string(tile.y) + ", " +
-                   std::to_string(tile.z) + ")");
+  return DoSetTileData(tile, bytes).WithContext("tile " + internal::TileText(tile));
 }
 
 MemoryUsage SemanticMap::Memory() const { return DoMemory(); }
@@ -1150,9 +1153,7 @@ StatusOr<std::string> SemanticMap::TileSummary(const TileKey& tile) const {
   return DoTileSummary(tile);
 }
 Status SemanticMap::InstallEvicted(const TileKey& tile, const std::string& summary) {
-  return DoInstallEvicted(tile, summary)
-      .WithContext("summary of tile (" + std::to_string(tile.x) + ", " + std::to_string(tile.y) +
-                   ", " + std::to_string(tile.z) + ")");
+  return DoInstallEvicted(tile, summary).WithContext("summary of tile " + internal::TileText(tile));
 }
 Status SemanticMap::Load(const TileKey& tile, const std::string& bytes) {
   return SetTileData(tile, bytes);
