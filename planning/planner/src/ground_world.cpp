@@ -424,6 +424,9 @@ TraversableRequest GroundTraversableRequest(const PlanRequest& req, const LabelS
   tr.max_slope_deg = req.max_slope_deg;
   tr.max_step_m = req.max_step_m;
   tr.unknown = req.unknown;
+  // The world's components are its own (valid cells, links across holes): the grid's would be
+  // a pass over every cell that nothing reads.
+  tr.components = false;
   return tr;
 }
 

@@ -985,7 +985,7 @@ StatusOr<TraversableGrid> TraversableBuilder::Run() {
   occ_ = {};
   occ_z_ = {};
   free_ = {};
-  SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
+  if (req_.components) SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
   SEMMAP_RETURN_IF_ERROR(FindSeed(&grid));
   ComputeStats(&grid);
   return grid;
@@ -1039,7 +1039,7 @@ StatusOr<TraversableGrid> TraversableBuilder::RunFinish(std::vector<TraversableC
   SEMMAP_RETURN_IF_ERROR(PlanReadRegion());
   grid.cells_ = std::move(cells);
   BuildIndex(&grid, n_step_);
-  SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
+  if (req_.components) SEMMAP_RETURN_IF_ERROR(LabelComponents(&grid));
   SEMMAP_RETURN_IF_ERROR(FindSeed(&grid));
   ComputeStats(&grid);
   return grid;

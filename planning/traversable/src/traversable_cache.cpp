@@ -425,8 +425,23 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   }
 
   // Assembly in ExtractTraversable's order (x, then y, then z): for each row of columns, the
-  // blocks of that x in ascending y.
+  // blocks of that x in ascending y. Reserved for the cells of the box's rows of columns (an
+  // upper bound: the y and z limits cut some), so that the cells are copied once, not again at
+  // each doubling of the vector (a whole-map grid is some 20 MB).
   std::vector<TraversableCell> out;
+  {
+    size_t upper = 0;
+    for (size_t k = 0; k < wanted.size(); ++k) {
+      const int64_t x_lo =
+          NodeMinCorner(TileKey{static_cast<int32_t>(wanted[k].first), 0, 0}, node_depth).x;
+      const int64_t xa = std::max(x_lo, box.cells_min.x);
+      const int64_t xb = std::min(x_lo + side - 1, box.cells_max.x);
+      if (xa > xb) continue;
+      const std::vector<uint32_t>& rb = blocks[k]->row_begin;
+      upper += rb[static_cast<size_t>(xb - x_lo) + 1] - rb[static_cast<size_t>(xa - x_lo)];
+    }
+    out.reserve(std::min(upper, request.max_cells));
+  }
   for (size_t g = 0; g < wanted.size();) {
     size_t h = g;
     while (h < wanted.size() && wanted[h].first == wanted[g].first) ++h;

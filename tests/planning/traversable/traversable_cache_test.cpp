@@ -180,6 +180,51 @@ TEST(TraversableCacheTest, RandomBoxesAndProfilesGiveTheExtractionsAnswer) {
   EXPECT_GT(s.bytes, 0u);
 }
 
+// components = false (what the ground planner asks): the same cells with the same flags, cached
+// or not, none numbered; and the blocks are the profile's, shared with requests that number them.
+TEST(TraversableCacheTest, WithoutComponentsTheCellsAreTheSameAndNoneIsNumbered) {
+  auto map = EmptyMap();
+  constexpr int kN = 70;
+  ASSERT_TRUE(map->Integrate(RandomTerrain(11, kN)).ok());
+  TraversableCache cache;
+  size_t numbered_cells = 0;  // traversable cells that had a component: the check is not empty
+  for (const TraversableRequest& numbered : RandomBoxes(Profiles()[1], 5, kN, 9)) {
+    TraversableRequest bare = numbered;
+    bare.components = false;
+    EXPECT_EQ(TraversableProfileHash(bare, map->schema()),
+              TraversableProfileHash(numbered, map->schema()));
+    auto want = ExtractTraversable(*map, numbered);
+    auto uncached = ExtractTraversable(*map, bare);
+    auto cached = cache.Extract(*map, bare);
+    if (!want.ok()) {  // e.g. a seed without a surface below it: the same error
+      EXPECT_EQ(uncached.status().code(), want.status().code());
+      EXPECT_EQ(cached.status().code(), want.status().code());
+      continue;
+    }
+    numbered_cells += want->stats().traversable_cells;
+    ASSERT_TRUE(uncached.ok()) << uncached.status().ToString();
+    ASSERT_TRUE(cached.ok()) << cached.status().ToString();
+    for (const TraversableGrid* g : {&*uncached, &*cached}) {
+      ASSERT_EQ(g->size(), want->size());
+      EXPECT_EQ(g->num_components(), 0u);
+      EXPECT_EQ(g->seed_cell(), want->seed_cell());
+      EXPECT_EQ(g->seed_component(), -1);
+      EXPECT_EQ(g->stats().traversable_cells, want->stats().traversable_cells);
+      for (CellIndex i = 0; i < g->size(); ++i) {
+        ASSERT_TRUE(g->cell(i).key == want->cell(i).key) << "cell " << i;
+        ASSERT_EQ(g->cell(i).flags, want->cell(i).flags) << "cell " << i;
+        ASSERT_EQ(g->cell(i).component, -1) << "cell " << i;
+      }
+    }
+    // The same profile's blocks answer a request that numbers the components.
+    auto again = cache.Extract(*map, numbered);
+    ASSERT_TRUE(again.ok()) << again.status().ToString();
+    ExpectSameGrid(*want, *again, "numbered after bare");
+  }
+  EXPECT_EQ(cache.stats().profiles, 1u);
+  EXPECT_GT(numbered_cells, 0u);
+}
+
 TEST(TraversableCacheTest, AfterMoreScansTheTouchedBlocksAreRecomputed) {
   auto map = EmptyMap();
   constexpr int kN = 70;

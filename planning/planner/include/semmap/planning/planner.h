@@ -199,7 +199,8 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
 
 /// The traversable extraction a ground robot's plan runs for `request`: its box (bounds_m, or
 /// start and goal with margin_m around them), robot and classes (every class at probability 0
-/// with ignore_classes). What a TraversableCache keys its profile on (TraversableProfileHash).
+/// with ignore_classes), without the grid's components (`components` false: the planner joins
+/// its valid cells itself). What a TraversableCache keys its profile on (TraversableProfileHash).
 TraversableRequest GroundTraversableRequest(const PlanRequest& request, const LabelSchema& schema);
 
 /// Prepare + Plan.

@@ -67,6 +67,12 @@ struct TraversableRequest {
   int slope_window_cells = 2;
   /// The most surface cells to extract; more is RESOURCE_EXHAUSTED (restrict the box).
   size_t max_cells = 50'000'000;
+  /// Whether to number the connected components of the traversable cells. false leaves every
+  /// cell's component at -1, num_components() at 0 and the seed's component unset (the seed's
+  /// cell is still found): for callers that join cells by their own rule (the ground planner
+  /// joins its valid cells, which forbidden classes and unobserved columns change), to whom the
+  /// grid's components are a whole pass over the cells for nothing. The cells are the same.
+  bool components = true;
 };
 
 /// The robot's parameters, declared once (params.h) for every request that has them
