@@ -172,19 +172,65 @@ class MapImpl final : public SemanticMap {
     return BuildScanBatch(options(), codec_, scan, o, prepared->scratch.get(), &prepared->stats);
   }
 
-  void DoApply(const PreparedScan::Impl& prepared) override {
+  void DoApply(const PreparedScan::Impl& prepared,
+               const std::function<void()>& between_tiles) override {
     const ScanBatch& batch = prepared.scratch->batch();
+    const size_t n = batch.tiles.size();
+    const bool in_steps = between_tiles && n > 1;
+    // Not partly applied once this returns, or throws (the map is rebuilt then).
+    struct EndPartial {
+      MapImpl* map;
+      ~EndPartial() {
+        map->partly_applied_ = false;
+        map->scan_tiles_.clear();
+      }
+    } end_partial{this};
+    if (in_steps) {
+      for (const TileBatch& tb : batch.tiles) scan_tiles_[tb.tile] = false;
+    }
     ctx_.observations = batch.observations.data();
     const uint64_t now = NextUse();
-    for (const TileBatch& tb : batch.tiles) {
+    for (size_t i = 0; i < n; ++i) {
+      const TileBatch& tb = batch.tiles[i];
       Tile& tile = GetOrCreateTile(tb.tile);
       tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
       TileMeta& meta = meta_[tb.tile];
       meta.bytes = tile.PoolBytes();
       meta.last_used.store(now, std::memory_order_relaxed);
+      if (in_steps && i + 1 < n) {
+        scan_tiles_[tb.tile] = true;
+        partly_applied_ = true;
+        between_tiles();
+      }
     }
     ctx_.observations = nullptr;
+    partly_applied_ = false;
     RefreshUpper(prepared.stats.tiles_touched);
+  }
+
+  bool DoPartlyApplied() const override { return partly_applied_; }
+
+  ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const override {
+    if (!partly_applied_) return ScanView::kBefore;
+    // The nodes above tile level are the scan's previous state until its last tile: an answer
+    // from them (a coarse depth, a tile whose cube root is a leaf, resident or evicted) could
+    // disagree with the tiles already applied.
+    if (depth < cube_depth_) return ScanView::kMixed;
+    bool pending = false, applied = false;
+    for (const TileKey& k : tiles) {
+      if (cube_depth_ > 0) {
+        if (const Tile* tile = FindTile(k)) {
+          if (!tile->nodeHasChildren(CubeRoot(*tile))) return ScanView::kMixed;
+        } else if (const TileMeta* meta = Evicted(k)) {
+          if (!meta->summary_has_children) return ScanView::kMixed;
+        }
+      }
+      auto it = scan_tiles_.find(k);
+      if (it == scan_tiles_.end()) continue;  // the same before and after
+      (it->second ? applied : pending) = true;
+    }
+    if (applied && pending) return ScanView::kMixed;
+    return applied ? ScanView::kAfter : ScanView::kBefore;
   }
 
   // What the map keeps of every tile holding data, resident or not.
@@ -1003,6 +1049,9 @@ class MapImpl final : public SemanticMap {
   // Every tile that was applied to, loaded or evicted (entries whose tile is gone from tiles_
   // without being evicted hold no data: DoResidency skips them).
   std::unordered_map<TileKey, TileMeta, TileKeyHash> meta_;
+  // While DoApply's between_tiles runs: the scan's tiles, true for those applied.
+  bool partly_applied_ = false;
+  std::unordered_map<TileKey, bool, TileKeyHash> scan_tiles_;
 };
 
 }  // namespace
@@ -1032,7 +1081,7 @@ StatusOr<std::unique_ptr<SemanticMap>> SemanticMap::Create(const MapOptions& opt
 
 StatusOr<IntegrationStats> SemanticMap::Integrate(const Scan& scan, const IntegrateOptions& opts) {
   SEMMAP_ASSIGN_OR_RETURN(PreparedScan prepared, Prepare(scan, opts));
-  return Apply(std::move(prepared));
+  return Apply(std::move(prepared), nullptr);
 }
 
 StatusOr<PreparedScan> SemanticMap::Prepare(const Scan& scan, const IntegrateOptions& opts) const {
@@ -1044,6 +1093,11 @@ StatusOr<PreparedScan> SemanticMap::Prepare(const Scan& scan, const IntegrateOpt
 }
 
 StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
+  return Apply(std::move(prepared), nullptr);
+}
+
+StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared,
+                                              const std::function<void()>& between_tiles) {
   if (prepared.impl_ == nullptr) {
     return Status::InvalidArgument("the prepared scan is empty (already applied, or moved from)");
   }
@@ -1051,7 +1105,7 @@ StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
     return Status::InvalidArgument("the scan was prepared by another map");
   }
   SEMMAP_RETURN_IF_ERROR(DoCheckResident(prepared.impl_->stats.tiles_touched));
-  DoApply(*prepared.impl_);
+  DoApply(*prepared.impl_, between_tiles);
   return std::move(prepared.impl_->stats);
 }
 
@@ -1080,6 +1134,28 @@ Status KeyOfQueryPoint(double x, double y, double z, double resolution_m, Global
 }
 
 }  // namespace
+
+bool SemanticMap::PartlyApplied() const { return DoPartlyApplied(); }
+
+ScanView SemanticMap::ViewOf(const std::vector<TileKey>& tiles, int depth) const {
+  return DoViewOf(tiles, depth);
+}
+
+ScanView SemanticMap::ViewOfPoints(const double* xyz, size_t n, int depth) const {
+  if (!DoPartlyApplied()) return ScanView::kBefore;
+  std::vector<TileKey> tiles;
+  GlobalKey key;
+  for (size_t i = 0; i < n; ++i) {
+    if (!KeyOfQueryPoint(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], resolution(), &key).ok()) {
+      continue;
+    }
+    const TileKey t = TileOf(key, tile_depth());
+    if (tiles.empty() || tiles.back() != t) tiles.push_back(t);
+  }
+  std::sort(tiles.begin(), tiles.end());
+  tiles.erase(std::unique(tiles.begin(), tiles.end()), tiles.end());
+  return DoViewOf(tiles, depth);
+}
 
 StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {
   SEMMAP_RETURN_IF_ERROR(CheckDepth(depth));

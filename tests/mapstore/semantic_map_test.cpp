@@ -10,6 +10,7 @@
 #include <limits>
 #include <map>
 #include <random>
+#include <stdexcept>
 
 namespace semmap {
 namespace {
@@ -250,6 +251,96 @@ TEST_P(SemanticMapLayoutTest, PrepareReadsNothingOfTheMapAndApplyGivesIntegrates
   bad.points = {{1, 1, 1}};
   bad.labels = {7};
   EXPECT_EQ(split->Prepare(bad).status().code(), StatusCode::kInvalidArgument);
+}
+
+// Apply in steps: between two tiles a read of tiles all applied sees the map after the scan,
+// one of tiles all pending the map before it, and a read mixing both (or one that may answer
+// from above tile level) is refused; the result is Apply's.
+TEST_P(SemanticMapLayoutTest, ApplyInStepsShowsEachTileBeforeOrAfterTheScanNeverMixed) {
+  const MapOptions o = LayoutOptions();
+  auto before = NewMap(o);
+  auto after = NewMap(o);
+  auto stepped = NewMap(o);
+  const Scan first = RandomScan(40, Eigen::Vector3d(0, 0, 0), 3000);
+  const Scan second = RandomScan(41, Eigen::Vector3d(0.7, -0.4, 0.2), 3000);
+  for (SemanticMap* m : {before.get(), after.get(), stepped.get()}) {
+    ASSERT_TRUE(m->Integrate(first).ok());
+  }
+  ASSERT_TRUE(after->Integrate(second).ok());
+  auto prepared = stepped->Prepare(second);
+  ASSERT_TRUE(prepared.ok());
+  const std::vector<TileKey> tiles = prepared->stats().tiles_touched;  // in the order applied
+  // Probes: the second scan's endpoints and some of the first's, by tile.
+  std::map<TileKey, std::vector<Eigen::Vector3d>> probes;
+  auto tile_of = [&](const Eigen::Vector3d& p) {
+    const double inv = 1.0 / o.resolution_m;
+    return TileOf(
+        GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
+        o.tile_depth);
+  };
+  for (size_t i = 0; i < second.points.size(); i += 3) {
+    probes[tile_of(second.points[i])].push_back(second.points[i]);
+  }
+  for (size_t i = 0; i < first.points.size(); i += 7) {
+    probes[tile_of(first.points[i])].push_back(first.points[i]);
+  }
+  auto same = [](const VoxelInfo& a, const VoxelInfo& b) {
+    return a.state == b.state && a.log_odds == b.log_odds && a.depth == b.depth &&
+           a.probs == b.probs;
+  };
+  size_t calls = 0, read_after = 0, read_before = 0;
+  auto applied = stepped->Apply(std::move(*prepared), [&] {
+    ++calls;
+    ASSERT_TRUE(stepped->PartlyApplied());
+    for (size_t t = 0; t < tiles.size(); ++t) {
+      const ScanView view = stepped->ViewOf({tiles[t]}, kTreeDepth);
+      // tiles[0..calls-1] are applied; a tile may also be refused (its cube a leaf).
+      EXPECT_NE(view, t < calls ? ScanView::kBefore : ScanView::kAfter) << "tile " << t;
+      if (view == ScanView::kMixed) continue;
+      const SemanticMap& truth = view == ScanView::kAfter ? *after : *before;
+      for (const Eigen::Vector3d& p : probes[tiles[t]]) {
+        auto got = stepped->Query(p);
+        auto want = truth.Query(p);
+        ASSERT_TRUE(got.ok() && want.ok());
+        EXPECT_TRUE(same(*got, *want)) << "tile " << t << " after " << calls << " tiles";
+        ++(view == ScanView::kAfter ? read_after : read_before);
+      }
+    }
+    // Applied and pending tiles together, and reads above tile level, are refused.
+    EXPECT_EQ(stepped->ViewOf({tiles.front(), tiles.back()}, kTreeDepth), ScanView::kMixed);
+    auto corner_of = [&](const TileKey& t) {  // a point in tile t
+      const GlobalKey g = NodeMinCorner(t, kTreeDepth - o.tile_depth);
+      return Eigen::Vector3d(IndexToCoord(g.x, o.resolution_m), IndexToCoord(g.y, o.resolution_m),
+                             IndexToCoord(g.z, o.resolution_m));
+    };
+    const Eigen::Vector3d p_first = corner_of(tiles.front()), p_last = corner_of(tiles.back());
+    const double xyz[6] = {p_first.x(), p_first.y(), p_first.z(),
+                           p_last.x(),  p_last.y(),  p_last.z()};
+    EXPECT_EQ(stepped->ViewOfPoints(xyz, 2, kTreeDepth), ScanView::kMixed);
+    EXPECT_EQ(stepped->ViewOf({tiles.front()}, 0), ScanView::kMixed);
+  });
+  ASSERT_TRUE(applied.ok()) << applied.status().ToString();
+  EXPECT_FALSE(stepped->PartlyApplied());
+  EXPECT_EQ(stepped->ViewOf(tiles, 0), ScanView::kBefore);  // not partly applied: anything goes
+  EXPECT_EQ(calls, tiles.size() - 1);
+  EXPECT_TRUE(stepped->SameContent(*after));
+  if (o.tile_depth == 8) {  // 8 tiles of 25.6 m around the origin: both sides were read
+    EXPECT_GT(tiles.size(), 1u);
+    EXPECT_GT(read_after, 0u);
+    EXPECT_GT(read_before, 0u);
+  }
+}
+
+TEST(ApplyInStepsTest, AThrowBetweenTilesLeavesTheMapNoLongerPartlyApplied) {
+  MapOptions o = Options();
+  auto map = NewMap(o);
+  auto prepared = map->Prepare(RandomScan(42, Eigen::Vector3d(0, 0, 0), 2000));
+  ASSERT_TRUE(prepared.ok());
+  ASSERT_GT(prepared->stats().tiles_touched.size(), 1u);
+  EXPECT_THROW(map->Apply(std::move(*prepared), [] { throw std::runtime_error("stop"); }),
+               std::runtime_error);
+  EXPECT_FALSE(map->PartlyApplied());
+  EXPECT_EQ(map->ViewOf(map->Tiles(), kTreeDepth), ScanView::kBefore);
 }
 
 TEST_P(SemanticMapLayoutTest, ExportedOcTreeEqualsOctoMapsOwnTree) {

@@ -179,11 +179,19 @@ class PreparedScan {
   std::unique_ptr<Impl> impl_;
 };
 
+/// Which whole-scan state a read sees while a scan is partly applied (SemanticMap::ViewOf).
+enum class ScanView {
+  kBefore,  ///< the map as it was before the scan (also whenever no scan is partly applied)
+  kAfter,   ///< the map as it will be once the scan is applied
+  kMixed,   ///< neither: the read must wait until the scan is applied
+};
+
 /// The semantic octree map.
 ///
 /// Thread safety: const methods (Prepare included) may run concurrently with each other;
 /// anything that modifies the map (Integrate, Apply, Clear, SetTileData) needs exclusive access.
-/// The server provides the lock.
+/// The server provides the lock. Apply with `between_tiles` gives that access up between tiles:
+/// during its callback the map is partly applied, and only reads ViewOf allows may run.
 class SemanticMap {
  public:
   virtual ~SemanticMap();
@@ -214,6 +222,30 @@ class SemanticMap {
   /// The second half: applies a scan prepared by this map (INVALID_ARGUMENT for one prepared by
   /// another map, or one already applied), returns its statistics and consumes it.
   StatusOr<IntegrationStats> Apply(PreparedScan prepared);
+  /// Apply in steps: the scan's tiles are applied one after the other, calling `between_tiles`
+  /// after each but the last (never for a scan of one tile), and the nodes above tile level are
+  /// refreshed with the last. While `between_tiles` runs the map is partly applied: it may give
+  /// up exclusive access (the server's worker unlocks and locks again) and let in readers that
+  /// ViewOf allows; anything else, a change above all, must wait until Apply returns. The result,
+  /// and the map, are those of Apply. An exception out of a tile (bad_alloc) leaves the map
+  /// half-updated (rebuild it) but no longer partly applied.
+  StatusOr<IntegrationStats> Apply(PreparedScan prepared,
+                                   const std::function<void()>& between_tiles);
+  /// True only while Apply's `between_tiles` runs.
+  bool PartlyApplied() const;
+  /// While the map is partly applied, which whole-scan state reading the voxels of `tiles` (keys
+  /// of the map's tile_depth, holding data or not) at `depth` sees (Query, QueryBatch): kBefore
+  /// when every one of them the scan touches is still pending, kAfter when every one is applied
+  /// (tiles the scan does not touch read the same either way), kMixed when some are pending and
+  /// some applied, or when an answer may come from the nodes above tile level (a depth < 16 -
+  /// tile_depth, or a tile whose cube is one leaf: those nodes are refreshed with the last
+  /// tile). kBefore when the map is not partly applied. Reads that span tiles through those
+  /// nodes (ForEachVoxel, TraverseTile, the OctoMap views, TileData, exports) are never allowed
+  /// mid-scan.
+  ScanView ViewOf(const std::vector<TileKey>& tiles, int depth) const;
+  /// ViewOf the tiles of `n` points (x,y,z triples, world frame, metres: QueryBatch's `xyz`);
+  /// points QueryBatch would refuse are skipped.
+  ScanView ViewOfPoints(const double* xyz, size_t n, int depth) const;
 
   /// The voxel containing `p_world`, read at `depth` (16 = finest; coarser depths answer with
   /// the inner node's summary). OUT_OF_RANGE for a point beyond the supported extent,
@@ -322,7 +354,11 @@ class SemanticMap {
   // Implemented per payload layout in semantic_map.cpp.
   virtual Status DoPrepare(const Scan& scan, const IntegrateOptions& o,
                            PreparedScan::Impl* prepared) const = 0;
-  virtual void DoApply(const PreparedScan::Impl& prepared) = 0;
+  // `between_tiles` may be empty (the map's state is then never partly applied).
+  virtual void DoApply(const PreparedScan::Impl& prepared,
+                       const std::function<void()>& between_tiles) = 0;
+  virtual bool DoPartlyApplied() const = 0;
+  virtual ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
   // `keys` are valid (Query's checks passed).
   virtual Status DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
