@@ -759,7 +759,20 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       state = FailedState(prepared.status().ToString());  // refused before the map changed
     } else {
       map_touched = true;
-      auto r = entry->map->Apply(std::move(*prepared));
+      // Tile by tile, giving the lock up between tiles: point queries whose tiles are all
+      // applied or all pending read meanwhile, everything else waits for the whole scan
+      // (MapMutex; docs/server.md, "Concurrency").
+      entry->applying_seq = PastLostScans(*entry, item.seq);
+      struct EndScan {
+        MapMutex& mu;
+        ~EndScan() { mu.EndScan(); }  // the lock is held: Apply returns or throws holding it
+      } end_scan{entry->map_mu};
+      const auto& hook = options_.between_tiles_for_testing;
+      auto r = entry->map->Apply(std::move(*prepared), [&] {
+        entry->map_mu.YieldBetweenTiles([&] {
+          if (hook) hook();
+        });
+      });
       if (r.ok() && options_.observer != nullptr) {
         options_.observer->OnIntegrated(cast_ahead_s + SecondsSince(t0));  // casting, applying
       }
@@ -1223,6 +1236,17 @@ std::vector<TileKey> TilesToReadForSurface(const SemanticMap& map, const Eigen::
                         Eigen::Vector3d(max_m.x() + g, max_m.y() + g, kEveryHeight));
 }
 
+std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz, size_t n,
+                                            int depth, uint64_t* seq) {
+  ScanView view = ScanView::kBefore;
+  e.map_mu.lock_shared_if([&] {
+    view = e.map->ViewOfPoints(xyz, n, depth);
+    return view != ScanView::kMixed;
+  });
+  *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;
+  return std::shared_lock<MapMutex>(e.map_mu, std::adopt_lock);
+}
+
 std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* xyz, size_t n,
                                          int depth) {
   if (depth <= kTreeDepth - map.tile_depth()) return {};
@@ -1286,16 +1310,23 @@ StatusOr<TilePin> MapRegistry::PinResident(
     const std::function<std::vector<TileKey>(const SemanticMap&)>& tiles_of,
     const MapEntry* holding) {
   if (!NeedsPins(*entry)) return TilePin();
+  // Tile keys and residency only, which a scan partly applied does not make inconsistent (it
+  // adds resident tiles): taken between two tiles of a scan too, so that a point query's pin
+  // does not wait for the whole scan.
+  auto lock_any = [&entry] {
+    entry->map_mu.lock_shared_if([] { return true; });
+    return std::shared_lock<MapMutex>(entry->map_mu, std::adopt_lock);
+  };
   std::vector<TileKey> tiles;
   {
-    std::shared_lock lock(entry->map_mu);
+    const auto lock = lock_any();
     tiles = tiles_of(*entry->map);
   }
   // Pinned before residency is checked: an eviction after this sees the pin and leaves them.
   TilePin pin(entry, tiles);
   std::vector<TileKey> missing;
   {
-    std::shared_lock lock(entry->map_mu);
+    const auto lock = lock_any();
     missing = entry->map->NonResident(tiles);
     entry->map->Touch(tiles);
   }

@@ -68,7 +68,7 @@ struct MapEntry {
   std::vector<LostScan> lost_scans;
   std::string loss_reason;
 
-  mutable WriterFirstSharedMutex map_mu;  // a waiting worker goes before later readers
+  mutable MapMutex map_mu;  // a waiting worker goes before later readers
   // Shared, so that the classify stage can cast a scan for it (SemanticMap::Prepare reads only
   // the map's immutable options) holding no lock while the worker applies earlier scans, and
   // tell afterwards whether it is still the map (MapEntry::LabelledAhead::prepared_for).
@@ -81,6 +81,9 @@ struct MapEntry {
   // The highest sequence number applied to `map` (or failed): what a reader holding `map_mu`
   // sees, exactly. `integrated_seq` follows it after the lock is released.
   uint64_t map_seq = 0;
+  // While a scan is partly applied (MapMutex, SemanticMap::ViewOf): what map_seq becomes once it
+  // is, the sequence number of a read that sees it applied (ScanView::kAfter).
+  uint64_t applying_seq = 0;
 
   mutable std::mutex state_mu;
   std::condition_variable changed;  // signalled when a scan is integrated or fails
@@ -163,6 +166,11 @@ std::vector<TileKey> TilesToReadForSurface(const SemanticMap& map, const Eigen::
                                            const Eigen::Vector3d& max_m, double grow_m);
 std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* xyz, size_t n,
                                          int depth);
+/// `e.map_mu` shared for reading `n` points (x,y,z triples) at `depth` (QueryPoints): between two
+/// tiles of a scan too, when the points read one whole-scan state (SemanticMap::ViewOfPoints),
+/// else once the scan is applied. `*seq` gets the sequence number of the state they read.
+std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz, size_t n,
+                                            int depth, uint64_t* seq);
 
 /// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
 /// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)
@@ -228,6 +236,10 @@ struct RegistryOptions {
   /// cast into its voxel updates (SemanticMap::Prepare) and before they are applied, holding no
   /// lock on the map.
   std::function<void(const Scan&)> after_prepare_for_testing;
+  /// Tests only: called by the worker between two tiles of a scan it applies tile by tile,
+  /// holding no lock on the map (the map is partly applied: MapMutex); whatever it throws is
+  /// handled like a failure inside the integration.
+  std::function<void()> between_tiles_for_testing;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
   std::function<void(const std::string&)> after_store_delete_for_testing;

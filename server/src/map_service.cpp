@@ -479,11 +479,13 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
   });
   if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
-  std::shared_lock lock(e.map_mu);
+  // Between two tiles of a scan too, when the points read one whole-scan state.
+  uint64_t seq = 0;
+  const std::shared_lock lock = LockToReadPoints(e, req->xyz().data(), n, depth, &seq);
   const int classes = static_cast<int>(e.map->schema().size());
   std::vector<int> order;
   order.reserve(static_cast<size_t>(classes));
-  resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
+  resp->set_integrated_seq(seq);  // the state the answers come from, exactly
   const Status looked_up =
       e.map->QueryBatch(req->xyz().data(), n, depth, [&](size_t i, const PointAnswer& v) {
         if ((i & 1023) == 0) {

@@ -9,6 +9,9 @@
 
 #include <pthread.h>
 
+#include <condition_variable>
+#include <mutex>
+
 namespace semmap::server {
 
 /// A shared mutex that lets a waiting writer in before readers that come after it (glibc's
@@ -38,6 +41,93 @@ class WriterFirstSharedMutex {
 
  private:
   pthread_rwlock_t rw_;
+};
+
+/// The map's lock (MapEntry::map_mu): a WriterFirstSharedMutex that also knows when the worker
+/// applies a scan tile by tile (SemanticMap::Apply with between_tiles) and has given the lock up
+/// between two tiles: the map is then partly applied. lock() and lock_shared(), so every reader
+/// and writer that does not opt in, wait until no scan is partly applied: nothing sees half a
+/// scan by default. A point query opts in with lock_shared_if, saying which of its reads are
+/// whole-scan (SemanticMap::ViewOf). Same interface as std::shared_mutex otherwise (for
+/// std::unique_lock and std::shared_lock); not recursive. Thread-safe.
+class MapMutex {
+ public:
+  /// Exclusive, once no scan is partly applied.
+  void lock() {
+    for (;;) {
+      rw_.lock();
+      if (!partial_) return;
+      rw_.unlock();
+      WaitWhole();
+    }
+  }
+  void unlock() { rw_.unlock(); }
+  /// Shared, once no scan is partly applied.
+  void lock_shared() {
+    for (;;) {
+      rw_.lock_shared();
+      if (!partial_) return;
+      rw_.unlock_shared();
+      WaitWhole();
+    }
+  }
+  void unlock_shared() { rw_.unlock_shared(); }
+  /// Shared, and while a scan is partly applied only when `reads_whole()` (called holding the
+  /// lock shared, so the partial state cannot change under it) returns true; else it waits for
+  /// the scan to be applied and tries again. `reads_whole` is not called when no scan is partly
+  /// applied.
+  template <class F>
+  void lock_shared_if(const F& reads_whole) {
+    for (;;) {
+      rw_.lock_shared();
+      if (!partial_ || reads_whole()) return;
+      rw_.unlock_shared();
+      WaitWhole();
+    }
+  }
+
+  /// For the worker holding the lock exclusively (from lock()), between two tiles of a scan:
+  /// marks the map partly applied (the first time), gives the lock up (letting in the readers
+  /// that queued, writer-first) and takes it again. Another writer that gets it meanwhile sees
+  /// the map partly applied and waits. `while_unlocked` (tests), if given, runs without the lock;
+  /// the lock is held again when it throws.
+  template <class F>
+  void YieldBetweenTiles(const F& while_unlocked) {
+    if (!partial_) {
+      std::lock_guard<std::mutex> g(m_);
+      partial_ = true;
+    }
+    rw_.unlock();
+    try {
+      while_unlocked();
+    } catch (...) {
+      rw_.lock();
+      throw;
+    }
+    rw_.lock();
+  }
+  /// For the worker holding the lock exclusively, once the scan is applied (or failed): no scan
+  /// is partly applied any more; wakes the waiters.
+  void EndScan() {
+    if (!partial_) return;
+    {
+      std::lock_guard<std::mutex> g(m_);
+      partial_ = false;
+    }
+    whole_.notify_all();
+  }
+
+ private:
+  void WaitWhole() {
+    std::unique_lock<std::mutex> g(m_);
+    whole_.wait(g, [this] { return !partial_; });
+  }
+
+  WriterFirstSharedMutex rw_;
+  std::mutex m_;
+  std::condition_variable whole_;  // signalled when partial_ turns false
+  // Written holding rw_ exclusively and m_, read holding either.
+  bool partial_ = false;
 };
 
 }  // namespace semmap::server

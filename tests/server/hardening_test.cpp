@@ -488,6 +488,111 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
   EXPECT_EQ(after.state(0), v1::VOXEL_STATE_OCCUPIED);
 }
 
+TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheWholeScan) {
+  // The worker applies a scan tile by tile and lets readers in between tiles. A single-point
+  // query made there is answered at once (it reads one tile, applied or not: were it to wait for
+  // the whole scan, the worker would wait for it and the deadline would expire), from the map
+  // before the scan or after it, with that state's sequence number. A region query spanning
+  // tiles, started there too, waits and sees the whole scan.
+  const Scan scan = test_client::DemoScans(1)[0];
+  auto offline = test_client::EmptyOfflineMap(0.2, "demo");
+  ASSERT_TRUE(offline != nullptr && offline->Integrate(scan).ok());
+  std::vector<v1::QueryPointsRequest> probes;  // single points along the scan
+  std::vector<int> after_scan;                 // their states once the scan is in
+  for (size_t i = 0; i < scan.size(); i += std::max<size_t>(1, scan.size() / 40)) {
+    const Eigen::Vector3d p = scan.WorldPoint(i);
+    auto want = offline->Query(p);
+    ASSERT_TRUE(want.ok());
+    after_scan.push_back(static_cast<int>(want->state));  // the proto enum has the same values
+    v1::QueryPointsRequest req;
+    req.set_map("m");
+    req.add_xyz(p.x());
+    req.add_xyz(p.y());
+    req.add_xyz(p.z());
+    probes.push_back(req);
+  }
+  v1::QueryRegionRequest region;
+  region.set_map("m");
+  region.mutable_min()->set_x(-30);
+  region.mutable_min()->set_y(-30);
+  region.mutable_min()->set_z(-5);
+  region.mutable_max()->set_x(30);
+  region.mutable_max()->set_y(30);
+  region.mutable_max()->set_z(5);
+  struct Seen {
+    std::mutex mu;
+    int calls = 0, before = 0, after = 0, wrong = 0;
+    std::vector<std::string> errors;
+    std::thread region_thread;
+    uint64_t region_seq = 99;
+    grpc::Status region_status;
+  };
+  auto seen = std::make_shared<Seen>();
+  // Read through an atomic: the stub is made after the server started (see the test above).
+  auto stub_for_hook = std::make_shared<std::atomic<v1::MapService::Stub*>>(nullptr);
+  srv.options.workers = 1;
+  srv.options.between_tiles_for_testing = [stub_for_hook, seen, probes, after_scan, region] {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    v1::MapService::Stub* const stub = stub_for_hook->load();
+    if (stub == nullptr) return;
+    if (seen->calls++ == 0) {
+      seen->region_thread = std::thread([stub, seen, region] {
+        grpc::ClientContext ctx;
+        ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+        auto reader = stub->QueryRegion(&ctx, region);
+        v1::QueryRegionPage page;
+        uint64_t seq = 99;
+        while (reader->Read(&page)) seq = page.integrated_seq();
+        const grpc::Status st = reader->Finish();
+        std::lock_guard<std::mutex> l(seen->mu);
+        seen->region_seq = seq;
+        seen->region_status = st;
+      });
+      // Not a timing assertion: time for the region query to reach the map's lock while the
+      // scan is partly applied (if it came later it would see the whole scan all the same).
+      std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    }
+    for (size_t i = 0; i < probes.size(); ++i) {
+      const v1::QueryPointsRequest& req = probes[i];
+      grpc::ClientContext ctx;
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+      v1::QueryPointsResponse r;
+      const grpc::Status st = stub->QueryPoints(&ctx, req, &r);
+      if (!st.ok()) {
+        seen->errors.push_back(st.error_message());
+        continue;
+      }
+      (r.integrated_seq() == 1 ? seen->after : seen->before)++;
+      if (r.state_size() != 1) {
+        ++seen->wrong;
+      } else {
+        // Before the scan the map was empty.
+        const int want = r.integrated_seq() == 1 ? after_scan[i] : v1::VOXEL_STATE_UNKNOWN;
+        seen->wrong += static_cast<int>(r.state(0)) != want;
+      }
+    }
+  };
+  srv.Start();
+  stub_for_hook->store(stub());
+  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+  v1::IngestScanResponse ingest;
+  ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
+  srv.server()->WaitIdle();
+  std::thread region_thread;
+  {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    ASSERT_GT(seen->calls, 0) << "the scan was applied in one step";
+    region_thread = std::move(seen->region_thread);
+  }
+  region_thread.join();
+  std::lock_guard<std::mutex> lock(seen->mu);
+  EXPECT_TRUE(seen->errors.empty()) << seen->errors.front();
+  EXPECT_EQ(seen->wrong, 0);
+  EXPECT_GT(seen->after, 0);  // tiles already applied were read as after the scan
+  ASSERT_TRUE(seen->region_status.ok()) << seen->region_status.error_message();
+  EXPECT_EQ(seen->region_seq, 1u);
+}
+
 TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
   srv.options.max_answer_bytes = 1 << 20;
   srv.Start();

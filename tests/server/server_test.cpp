@@ -19,6 +19,7 @@
 #include <set>
 #include <shared_mutex>
 #include <thread>
+#include <utility>
 
 #include <octomap/OcTree.h>
 
@@ -1154,6 +1155,57 @@ TEST(WriterFirstSharedMutexTest, AWaitingWriterGoesBeforeReadersThatComeAfterIt)
   EXPECT_TRUE(mu.try_lock());
   EXPECT_FALSE(mu.try_lock_shared());
   mu.unlock();
+}
+
+TEST(MapMutexTest, BetweenTilesOnlyReadersThatOptInGetInAndEveryoneElseWaitsForTheScan) {
+  MapMutex mu;
+  mu.lock();  // the worker, applying a scan
+  std::atomic<bool> plain_read{false}, plain_wrote{false}, refused_read{false};
+  std::thread plain_reader, plain_writer, refusing_reader;
+  int asked = 0;
+  mu.YieldBetweenTiles([&] {
+    // The map is partly applied and the lock free: a reader whose reads are whole gets in (on
+    // this very thread: were it made to wait for the scan it would never return) ...
+    mu.lock_shared_if([&] {
+      ++asked;
+      return true;
+    });
+    mu.unlock_shared();
+    // ... readers and writers that do not opt in, and one whose reads are mixed, wait.
+    plain_reader = std::thread([&] {
+      std::shared_lock l(mu);
+      plain_read = true;
+    });
+    plain_writer = std::thread([&] {
+      std::unique_lock l(mu);
+      plain_wrote = true;
+    });
+    refusing_reader = std::thread([&] {
+      bool first = true;
+      mu.lock_shared_if([&] { return !std::exchange(first, false); });
+      refused_read = true;
+      mu.unlock_shared();
+    });
+  });
+  EXPECT_EQ(asked, 1);
+  // Back under the exclusive lock, a second tile: nobody may be inside.
+  mu.YieldBetweenTiles([] {});
+  EXPECT_FALSE(plain_read.load());
+  EXPECT_FALSE(plain_wrote.load());
+  EXPECT_FALSE(refused_read.load());
+  mu.EndScan();
+  mu.unlock();
+  plain_reader.join();
+  plain_writer.join();
+  refusing_reader.join();
+  EXPECT_TRUE(plain_read && plain_wrote && refused_read);
+  // Without a scan partly applied the predicate is not asked.
+  mu.lock_shared_if([&] {
+    ++asked;
+    return false;
+  });
+  mu.unlock_shared();
+  EXPECT_EQ(asked, 1);
 }
 
 TEST(RetryAfterTest, ReadsTheHintAndRejectsWhatIsNotAWholeNonNegativeNumber) {

@@ -114,6 +114,10 @@ struct ServerOptions {
   /// cast into its voxel updates (SemanticMap::Prepare) and before they are applied, holding no
   /// lock on the map.
   std::function<void(const Scan&)> after_prepare_for_testing;
+  /// Tests only (no flag): called by the ingest worker between two tiles of a scan it applies
+  /// tile by tile, holding no lock on the map (which is then partly applied); whatever it throws
+  /// is handled like a failure inside the integration.
+  std::function<void()> between_tiles_for_testing;
   /// Tests only (no flag): called by DeleteMap after the store deleted the map and before its
   /// model binding is removed, with the map's name.
   std::function<void(const std::string&)> after_store_delete_for_testing;
