@@ -93,7 +93,7 @@ struct MapEntry {
   // since.
   uint64_t failed = 0;
   struct Pending {
-    uint64_t seq;
+    uint64_t seq = 0;
     std::shared_ptr<const Scan> scan;  // null: read it from the journal when its turn comes
     uint64_t bytes = 0;                // of `scan`, counted in the registry's queued bytes
   };
