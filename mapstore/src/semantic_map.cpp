@@ -553,8 +553,8 @@ class MapImpl final : public SemanticMap {
   }
 
   // Locate for every key, in Morton order: a run of points in one tile finds the tile once
-  // (FindTile, the one place a tile is looked up by key), and each descent starts from the
-  // deepest node the point shares with the previous one (`path`, valid down to `reached`).
+  // (FindTile, the one place a tile is looked up by key), and the descents below tile level go
+  // 16 at a time in lock step (see Lane below).
   // Each answer is described once per run of points in one node (in that order), then given in
   // input order. A point whose answer lies below an evicted tile's cube root refuses the batch
   // before any answer (the first such point in input order, as Query one after the other would).
@@ -618,13 +618,71 @@ class MapImpl final : public SemanticMap {
           break;
       }
     };
-    const int tile_depth = options().tile_depth;
+    // The descents below tile level, kLanes points at a time in lock step: each step of a lane
+    // is one load (a node's child array, or the child in it) that the lane's previous step
+    // prefetched, so the cache misses of the lanes overlap instead of following each other (the
+    // tree does not fit the cache; a descent alone waits for two misses per level). A lane
+    // starts at the deepest node it shares with the last point of the previous group (`path`,
+    // valid down to `reached`, in `path_tile`), or at its tile's cube root.
+    struct Lane {
+      GlobalKey key;
+      const Node* node;                               // reached, at depth d
+      octomap::AbstractOcTreeNode* const* children;   // node's, prefetched; nullptr: at node
+      uint32_t index;
+      int d;
+      unsigned child;
+      bool done, found;
+    };
+    constexpr int kLanes = 16;
+    Lane lanes[kLanes];
+    int used = 0;
     const Node* path[kTreeDepth + 1] = {};
-    const Tile* tile = nullptr;
-    TileKey tile_key;
-    bool have_tile = false, tile_is_leaf = false, tile_evicted = false;
+    const Tile* path_tile = nullptr;
     int reached = cube_depth_;
     GlobalKey last;
+    auto run_lanes = [&] {
+      int active = used;
+      while (active > 0) {
+        for (int k = 0; k < used; ++k) {
+          Lane& l = lanes[k];
+          if (l.done) continue;
+          if (l.children == nullptr) {
+            auto* const* children = Tile::Children(l.node);
+            if (l.d >= depth || children == nullptr) {
+              l.done = l.found = true;
+              --active;
+              continue;
+            }
+            l.child = ChildIndex(l.key, l.d);
+            __builtin_prefetch(children + l.child);
+            l.children = children;
+          } else {
+            const auto* c = l.children[l.child];
+            l.children = nullptr;
+            if (c == nullptr) {
+              l.done = true;
+              --active;
+              continue;
+            }
+            l.node = static_cast<const Node*>(c);
+            ++l.d;
+            if (k == used - 1) path[l.d] = l.node;
+            __builtin_prefetch(l.node);
+          }
+        }
+      }
+      for (int k = 0; k < used; ++k) {
+        if (lanes[k].found) record(lanes[k].index, lanes[k].node, lanes[k].d);
+      }
+      reached = lanes[used - 1].d;
+      last = lanes[used - 1].key;
+      used = 0;
+    };
+    const int tile_depth = options().tile_depth;
+    const Tile* tile = nullptr;
+    const Node* tile_root = nullptr;
+    TileKey tile_key;
+    bool have_tile = false, tile_is_leaf = false, tile_evicted = false;
     for (const Coded& c : order) {
       const GlobalKey& g = keys[c.index];
       if (depth < cube_depth_) {
@@ -638,11 +696,9 @@ class MapImpl final : public SemanticMap {
         tile = FindTile(tk);
         tile_evicted = tile == nullptr && Evicted(tk) != nullptr;
         if (tile != nullptr) {
-          path[cube_depth_] = CubeRoot(*tile);
-          tile_is_leaf = !tile->nodeHasChildren(path[cube_depth_]);
+          tile_root = CubeRoot(*tile);
+          tile_is_leaf = Tile::Children(tile_root) == nullptr;
         }
-        reached = cube_depth_;
-        last = g;
       }
       // An evicted tile (its summary, or refused), or one pruned above tile level: Locate's
       // slow path.
@@ -651,29 +707,33 @@ class MapImpl final : public SemanticMap {
         continue;
       }
       if (tile == nullptr) continue;
-      // The deepest node shared with `last`: the depth above the highest differing key bit
-      // (keys in OctoMap's offset, as ChildIndex reads them).
-      const uint64_t diff =
-          static_cast<uint64_t>(((g.x + kTileKeyOffset) ^ (last.x + kTileKeyOffset)) |
-                                ((g.y + kTileKeyOffset) ^ (last.y + kTileKeyOffset)) |
-                                ((g.z + kTileKeyOffset) ^ (last.z + kTileKeyOffset)));
-      const int shared = diff == 0 ? kTreeDepth : kTreeDepth - 64 + __builtin_clzll(diff);
-      int d = std::max(cube_depth_, std::min(shared, reached));
-      const Node* node = path[d];
-      bool missing = false;
-      while (d < depth && tile->nodeHasChildren(node)) {
-        const unsigned child = ChildIndex(g, d);
-        if (!tile->nodeChildExists(node, child)) {
-          missing = true;
-          break;
-        }
-        node = tile->getNodeChild(node, child);
-        path[++d] = node;
+      Lane& l = lanes[used];
+      l.key = g;
+      l.index = c.index;
+      l.children = nullptr;
+      l.done = l.found = false;
+      l.d = cube_depth_;
+      l.node = tile_root;
+      if (tile == path_tile) {
+        // The deepest node shared with `last`: the depth above the highest differing key bit
+        // (keys in OctoMap's offset, as ChildIndex reads them).
+        const uint64_t diff =
+            static_cast<uint64_t>(((g.x + kTileKeyOffset) ^ (last.x + kTileKeyOffset)) |
+                                  ((g.y + kTileKeyOffset) ^ (last.y + kTileKeyOffset)) |
+                                  ((g.z + kTileKeyOffset) ^ (last.z + kTileKeyOffset)));
+        const int shared = diff == 0 ? kTreeDepth : kTreeDepth - 64 + __builtin_clzll(diff);
+        l.d = std::max(cube_depth_, std::min(shared, reached));
+        l.node = path[l.d];
       }
-      reached = d;
-      last = g;
-      if (!missing) record(c.index, node, d);
+      __builtin_prefetch(l.node);
+      if (++used == kLanes) {
+        // The group's last lane leaves its path for the next group's starts.
+        path[lanes[used - 1].d] = lanes[used - 1].node;
+        path_tile = tile;
+        run_lanes();
+      }
     }
+    if (used > 0) run_lanes();
     if (refused_at < n) return refused.WithContext("point " + std::to_string(refused_at));
     for (size_t k = 1; k < answers.size(); ++k) {
       if (answers[k].probs != nullptr) answers[k].probs = arena.data() + probs_at[k];

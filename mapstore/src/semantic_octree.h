@@ -307,6 +307,12 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
   using Base::size;
 
   Node* root_node() const { return this->root; }
+  /// `node`'s child array (8 entries, nullptr where a child is absent), nullptr iff the node has
+  /// no children: the tile frees the array with its last child (see HasChildren), so this answers
+  /// nodeHasChildren with one load where OctoMap's reads up to all 8 entries.
+  static octomap::AbstractOcTreeNode* const* Children(const Node* node) {
+    return node->child_array();
+  }
   /// The bytes of the tile's node and child-array pools (payloads held on the heap, the full
   /// layout's, not included): what evicting the tile frees, known without walking it.
   size_t PoolBytes() const { return nodes_.bytes() + arrays_.bytes(); }

@@ -1034,8 +1034,9 @@ TEST(ResidencyTest, TilesOfBoxesAndPointsAreTheMapsTilesThere) {
 // --- Batched lookups ---------------------------------------------------------------------------
 
 // QueryBatch against Query, point by point: every field, exactly.
+// `expect_known`: some point reaches a known voxel (so that not only unknown space is compared).
 void ExpectBatchEqualsSingleQueries(const SemanticMap& map, const std::vector<double>& xyz,
-                                    int depth) {
+                                    int depth, bool expect_known = true) {
   const size_t n = xyz.size() / 3;
   size_t calls = 0, known = 0;
   Status s = map.QueryBatch(xyz.data(), n, depth, [&](size_t i, const PointAnswer& a) {
@@ -1060,7 +1061,9 @@ void ExpectBatchEqualsSingleQueries(const SemanticMap& map, const std::vector<do
   EXPECT_TRUE(s.ok()) << s.ToString();
   EXPECT_EQ(calls, n);
   // The points reach known voxels too, not only unknown space.
-  EXPECT_GT(known, 0u) << "depth " << depth;
+  if (expect_known) {
+    EXPECT_GT(known, 0u) << "depth " << depth;
+  }
 }
 
 TEST_P(SemanticMapLayoutTest, BatchQueryAnswersLikeSingleQueriesAtEveryDepth) {
@@ -1107,6 +1110,45 @@ TEST_P(SemanticMapLayoutTest, BatchQueryAnswersLikeSingleQueriesAtEveryDepth) {
     reversed.insert(reversed.end(), {xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]});
   }
   ExpectBatchEqualsSingleQueries(*map, reversed, 16);
+}
+
+// Batches of every size around the lock-step groups of QueryBatch's descents (16 points): dense
+// points (several in one voxel, in neighbouring voxels, across a tile border, in unknown space
+// between the walls, on a pruned solid cube and far outside the map), shuffled, answer like
+// single queries at every depth below tile level.
+TEST_P(SemanticMapLayoutTest, BatchQueryOfDenseShuffledPointsAnswersLikeSingleQueriesInAnyBatch) {
+  const MapOptions o = LayoutOptions();
+  auto map = NewMap(o);
+  const double tile_m = 0.1 * static_cast<double>(int64_t{1} << o.tile_depth);
+  ASSERT_TRUE(map->Integrate(RandomScan(3, Eigen::Vector3d::Zero())).ok());
+  ASSERT_TRUE(map->Integrate(RandomScan(4, Eigen::Vector3d(tile_m, 0.5, 0))).ok());
+  for (const Scan& scan : SolidCubeScans()) ASSERT_TRUE(map->Integrate(scan).ok());
+  std::vector<Eigen::Vector3d> points;
+  // A line of points 0.03 m apart through a wall (x = 5) and a tile border (x = tile_m),
+  // 3-4 points per voxel, and a small block of the solid cube.
+  for (double x = 4.0; x <= 6.0; x += 0.03) points.emplace_back(x, 0.21, 0.33);
+  for (double x = tile_m - 0.5; x <= tile_m + 0.5; x += 0.03) points.emplace_back(x, -4.9, 0.1);
+  for (int i = 0; i < 4; ++i) {
+    for (int j = 0; j < 4; ++j) points.emplace_back(0.5 + 0.07 * i, 0.5 + 0.07 * j, 1.55);
+  }
+  points.emplace_back(1e6, 2e5, -3e5);
+  points.emplace_back(0.0, 0.0, 0.0);
+  std::mt19937_64 rng(21);
+  std::shuffle(points.begin(), points.end(), rng);
+  std::vector<double> all;
+  for (const Eigen::Vector3d& p : points) all.insert(all.end(), {p.x(), p.y(), p.z()});
+  const int cube_depth = kTreeDepth - o.tile_depth;
+  for (int depth : {kTreeDepth, kTreeDepth - 1, kTreeDepth - 3, cube_depth + 1, cube_depth}) {
+    if (depth < cube_depth || depth > kTreeDepth) continue;
+    for (size_t batch : {size_t{1}, size_t{15}, size_t{16}, size_t{17}, size_t{33}, size_t{1000}}) {
+      SCOPED_TRACE("depth " + std::to_string(depth) + ", batches of " + std::to_string(batch));
+      for (size_t begin = 0; begin < points.size(); begin += batch) {
+        const size_t m = std::min(batch, points.size() - begin);
+        std::vector<double> xyz(all.begin() + 3 * begin, all.begin() + 3 * (begin + m));
+        ExpectBatchEqualsSingleQueries(*map, xyz, depth, /*expect_known=*/batch >= points.size());
+      }
+    }
+  }
 }
 
 // With tiles evicted, a batch answers like single queries where they answer (at and above tile

@@ -222,8 +222,9 @@ class SemanticMap {
 
   /// Query for many points at once, answer for answer the same as Query(p, depth) one point
   /// after the other, at memory speed: the points are visited in Morton order, each tile found
-  /// once per run of its points and each descent started from the node the previous point
-  /// shares, with no allocation per point. `xyz` holds `n` points as x,y,z triples (world frame,
+  /// once per run of its points, and the descents of 16 points at a time go in lock step with
+  /// prefetches (so that their cache misses overlap), each started from the node it shares with
+  /// the previous group's last point, with no allocation per point. `xyz` holds `n` points as x,y,z triples (world frame,
   /// metres). Calls `fn(i, answer)` for i = 0..n-1 in input order; `fn` returns false to stop
   /// (QueryBatch then returns OK). Errors, before any call of `fn`: the first point Query would
   /// refuse, with Query's code and "point i: " before its message; INVALID_ARGUMENT for a depth
