@@ -481,8 +481,9 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
   const MapEntry& e = **entry;
   std::shared_lock lock(e.map_mu);
   const int classes = static_cast<int>(e.map->schema().size());
-  std::vector<int> order;
-  order.reserve(static_cast<size_t>(classes));
+  // The kept labels of one point, best first: a selection into `top` slots in one pass over the
+  // classes (a point's answer has one row of schema().size() probabilities).
+  std::vector<int> best(static_cast<size_t>(top));
   resp->set_integrated_seq(e.map_seq);  // the state the answers come from, exactly
   const Status looked_up =
       e.map->QueryBatch(req->xyz().data(), n, depth, [&](size_t i, const PointAnswer& v) {
@@ -502,19 +503,23 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
         argmax_out[i] = v.argmax;
         entropy_out[i] = static_cast<float>(v.entropy);
         depth_out[i] = static_cast<uint32_t>(v.depth);
-        if (v.probs == nullptr) return true;
-        order.clear();
+        if (v.probs == nullptr || top <= 0) return true;
+        // The labels of positive probability, by probability descending and class ascending
+        // among equals: classes come in ascending order, so a class goes after every kept one
+        // of at least its probability.
+        const float* probs = v.probs;
+        int kept = 0;
         for (int k = 0; k < classes; ++k) {
-          if (v.probs[k] > 0) order.push_back(k);
+          const float p = probs[k];
+          if (!(p > 0) || (kept == top && !(p > probs[best[kept - 1]]))) continue;
+          int j = kept < top ? kept++ : top - 1;
+          for (; j > 0 && p > probs[best[j - 1]]; --j) best[j] = best[j - 1];
+          best[j] = k;
         }
-        const int kept = std::min<int>(top, static_cast<int>(order.size()));
-        std::partial_sort(order.begin(), order.begin() + kept, order.end(), [&](int a, int b) {
-          return v.probs[a] > v.probs[b] || (v.probs[a] == v.probs[b] && a < b);
-        });
         counts_out[i] = static_cast<uint32_t>(kept);
         for (int k = 0; k < kept; ++k) {
-          label_ids->Add(static_cast<uint32_t>(order[k]));
-          label_probs->Add(v.probs[order[k]]);
+          label_ids->Add(static_cast<uint32_t>(best[k]));
+          label_probs->Add(probs[best[k]]);
         }
         labels += static_cast<uint64_t>(kept);
         return true;

@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -535,6 +536,33 @@ TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
   EXPECT_EQ(static_cast<size_t>(resp.label_ids_size()), labels);
   EXPECT_EQ(static_cast<size_t>(resp.label_probs_size()), labels);
   EXPECT_GT(labels, static_cast<size_t>(kKnown)) << "the labelled voxels answered their labels";
+  // Equal probabilities come in ascending class order, and fewer labels asked give the first
+  // of them, point by point.
+  req.set_top_labels(2);
+  v1::QueryPointsResponse two;
+  {
+    grpc::ClientContext ctx;
+    const grpc::Status s = stub()->QueryPoints(&ctx, req, &two);
+    ASSERT_TRUE(s.ok()) << s.error_message();
+  }
+  ASSERT_EQ(two.label_counts_size(), kPoints);
+  size_t all_at = 0, two_at = 0;
+  for (int i = 0; i < kPoints; ++i) {
+    const uint32_t count = resp.label_counts(i);
+    for (uint32_t k = 1; k < count; ++k) {
+      if (resp.label_probs(all_at + k - 1) == resp.label_probs(all_at + k)) {
+        EXPECT_LT(resp.label_ids(all_at + k - 1), resp.label_ids(all_at + k)) << i;
+      }
+    }
+    ASSERT_EQ(two.label_counts(i), std::min(count, 2u)) << i;
+    for (uint32_t k = 0; k < two.label_counts(i); ++k) {
+      EXPECT_EQ(two.label_ids(two_at + k), resp.label_ids(all_at + k)) << i;
+      EXPECT_EQ(two.label_probs(two_at + k), resp.label_probs(all_at + k)) << i;
+    }
+    all_at += count;
+    two_at += two.label_counts(i);
+  }
+  req.set_top_labels(32);
   // Unknown points cost a few bytes each, not 32 padding labels: the answer is smaller than the
   // question (20,000 x 24 bytes of coordinates).
   EXPECT_LT(resp.ByteSizeLong(), req.ByteSizeLong());
