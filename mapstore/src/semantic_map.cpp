@@ -245,7 +245,7 @@ class MapImpl final : public SemanticMap {
     TileMeta& meta = meta_[tk];
     const Node* root = CubeRoot(*tile);
     meta.summary.copyData(*root);
-    meta.summary_has_children = tile->nodeHasChildren(root);
+    meta.summary_has_children = Tile::Children(root) != nullptr;
     meta.evicted = true;
     meta.bytes = 0;
     tiles_.erase(tk);
@@ -257,7 +257,7 @@ class MapImpl final : public SemanticMap {
     bool has_children = false;
     if (const Tile* tile = FindTile(tk)) {
       node = CubeRoot(*tile);
-      has_children = tile->nodeHasChildren(node);
+      has_children = Tile::Children(node) != nullptr;
     } else if (const TileMeta* meta = Evicted(tk)) {
       node = &meta->summary;
       has_children = meta->summary_has_children;
@@ -356,7 +356,7 @@ class MapImpl final : public SemanticMap {
     Ref r;
     r.node = CubeRoot(tile);
     r.tile = &tile;
-    r.has_children = tile.nodeHasChildren(r.node);
+    r.has_children = Tile::Children(r.node) != nullptr;
     r.depth = cube_depth_;
     r.corner = NodeMinCorner(tk, cube_depth_);
     return r;
@@ -391,7 +391,7 @@ class MapImpl final : public SemanticMap {
       if (r.tile == nullptr || !r.tile->nodeChildExists(r.node, i)) return false;
       out->node = r.tile->getNodeChild(r.node, i);
       out->tile = r.tile;
-      out->has_children = r.tile->nodeHasChildren(out->node);
+      out->has_children = Tile::Children(out->node) != nullptr;
       out->depth = r.depth + 1;
       out->corner = corner;
       return true;
@@ -436,7 +436,7 @@ class MapImpl final : public SemanticMap {
           if (d + 1 == cube_depth_) {
             if (const Tile* tile = FindTile(c)) {
               children[i] = CubeRoot(*tile);
-              all_leaves &= !tile->nodeHasChildren(children[i]);
+              all_leaves &= Tile::Children(children[i]) == nullptr;
             } else if (const TileMeta* meta = Evicted(c)) {
               children[i] = &meta->summary;
               all_leaves &= !meta->summary_has_children;
@@ -832,7 +832,7 @@ class MapImpl final : public SemanticMap {
   template <class Fn>
   void Preorder(const Tile& tile, const Node* node, int depth, Fn&& fn) const {
     uint8_t mask = 0;
-    if (tile.nodeHasChildren(node)) {
+    if (Tile::Children(node) != nullptr) {
       for (unsigned c = 0; c < 8; ++c) {
         if (tile.nodeChildExists(node, c)) mask |= static_cast<uint8_t>(1u << c);
       }
