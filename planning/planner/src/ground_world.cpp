@@ -16,6 +16,7 @@
 #include "semmap/mapstore/fnv1a.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
+#include "column_table.h"
 #include "world.h"
 
 namespace semmap::planning::internal {
@@ -240,6 +241,14 @@ class UnionFind {
     b = Find(b);
     if (a != b) parent_[std::max(a, b)] = std::min(a, b);
   }
+  // Unite(root, b) for a root of this set (Find(root) == root); returns the joined set's root, so
+  // that a cell's many links look its own root up once.
+  CellIndex UniteRoot(CellIndex root, CellIndex b) {
+    b = Find(b);
+    if (root == b) return root;
+    parent_[std::max(root, b)] = std::min(root, b);
+    return std::min(root, b);
+  }
 
  private:
   std::vector<CellIndex> parent_;
@@ -250,6 +259,7 @@ class UnionFind {
 // `bridge` columns whose height is within max_step of it.
 struct LinkRule {
   const TraversableGrid* grid;
+  const ColumnTable* columns;  // grid's columns
   const std::vector<uint8_t>* valid;
   int bridge;
   double max_step_m;
@@ -269,14 +279,14 @@ struct LinkRule {
     bool next_to_hole = false;
     for (int dy = -1; dy <= 1 && !next_to_hole; ++dy) {
       for (int dx = -1; dx <= 1 && !next_to_hole; ++dx) {
-        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        const auto [first, last] = columns->Column(k.x + dx, k.y + dy);
         next_to_hole = first == last;
       }
     }
     if (!next_to_hole) return;
     for (int dy = -bridge; dy <= bridge; ++dy) {
       for (int dx = -bridge; dx <= bridge; ++dx) {
-        const auto [first, last] = g.Column(k.x + dx, k.y + dy);
+        const auto [first, last] = columns->Column(k.x + dx, k.y + dy);
         for (CellIndex m = first; m < last; ++m) {
           if (v[m] && std::abs(g.cell(m).height_m - g.cell(c).height_m) <= max_step_m + 1e-9) f(m);
         }
@@ -451,6 +461,7 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   const size_t n = g.size();
   world->valid_.assign(n, 0);
   world->forbidden_cell_.assign(n, 0);
+  const ColumnTable columns(g);
   std::vector<CellIndex> forbidden;
   for (CellIndex i = 0; i < n; ++i) {
     const TraversableCell& c = g.cell(i);
@@ -474,7 +485,7 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
     for (int dy = -reach; dy <= reach; ++dy) {
       for (int dx = -reach; dx <= reach; ++dx) {
         if (dx * dx + dy * dy > keep2) continue;
-        const auto [first, last] = g.Column(fk.x + dx, fk.y + dy);
+        const auto [first, last] = columns.Column(fk.x + dx, fk.y + dy);
         for (CellIndex c = first; c < last; ++c) {
           if (std::abs(g.cell(c).height_m - fh) <= reach_dz) world->valid_[c] = 0;
         }
@@ -487,8 +498,13 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   // superset of what motions can connect, so "not connected" proves infeasibility.
   const int bridge =
       world->hole_limit_m_ > 0 ? static_cast<int>(std::ceil(world->hole_limit_m_ / res)) + 1 : 0;
-  const LinkRule rule{&g, &world->valid_, bridge, req.max_step_m, {}};
+  const LinkRule rule{&g, &columns, &world->valid_, bridge, req.max_step_m, {}};
   UnionFind uf(n);
+  auto link = [&](CellIndex c) {
+    if (!world->valid_[c]) return;
+    CellIndex root = uf.Find(c);
+    rule.ForEachLink(c, [&](CellIndex m) { root = uf.UniteRoot(root, m); });
+  };
   // A block's links depend on the grid within max(bridge, 1) + reach + 1 columns of it (links,
   // the linked cells' forbidden neighbours, the hole test): kept per block while that stays
   // within the neighbouring blocks.
@@ -520,10 +536,10 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
       for (uint32_t c : own) done[c] = 1;
     }
     for (CellIndex c = 0; c < n; ++c) {
-      if (!done[c]) rule.ForEachLink(c, [&](CellIndex m) { uf.Unite(c, m); });
+      if (!done[c]) link(c);
     }
   } else {
-    for (CellIndex c = 0; c < n; ++c) rule.ForEachLink(c, [&](CellIndex m) { uf.Unite(c, m); });
+    for (CellIndex c = 0; c < n; ++c) link(c);
   }
   world->component_.assign(n, -1);
   for (CellIndex c = 0; c < n; ++c) {

@@ -15,6 +15,7 @@
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
 #include "semmap/sim/demo_scene.h"
+#include "column_table.h"
 #include "world.h"
 
 namespace semmap::planning {
@@ -224,6 +225,55 @@ TEST(GroundWorldCacheTest, LinksAreKeptPerForbiddenClassesAndClearance) {
     }
   }
   EXPECT_GT(cache.stats().derived_hits, 0u);
+}
+
+// The ground world's column array answers every column as the grid does (cells, empty columns
+// inside the rectangle, columns around it), for boxes cutting blocks and between heights, and a
+// grid whose rectangle is mostly empty goes to the grid itself.
+TEST(GroundWorldCacheTest, ColumnTableAnswersAsTheGrid) {
+  auto map = EmptyMap();
+  IntegrateOptions io;
+  io.raycast = false;
+  ASSERT_TRUE(map->Integrate(Terrain(5, 0, kColumns), io).ok());
+  const PlanRequest profile = Profiles()[0];
+  int dense = 0;
+  uint64_t non_empty = 0;
+  for (const PlanRequest& r : Boxes(profile, 77, 10)) {
+    auto grid = ExtractTraversable(*map, GroundTraversableRequest(r, map->schema()));
+    ASSERT_TRUE(grid.ok()) << grid.status().ToString();
+    const internal::ColumnTable table(*grid);
+    dense += table.dense() ? 1 : 0;
+    for (int64_t x = -3; x < kColumns + 3; ++x) {
+      for (int64_t y = -3; y < kColumns + 3; ++y) {
+        ASSERT_EQ(table.Column(x, y), grid->Column(x, y)) << x << ", " << y;
+        non_empty += grid->Column(x, y).first != grid->Column(x, y).second ? 1 : 0;
+      }
+    }
+  }
+  EXPECT_EQ(dense, 10);
+  EXPECT_GT(non_empty, 0u);
+  // Two patches 30 m apart: their rectangle is mostly empty, so the table keeps no array.
+  auto sparse = EmptyMap();
+  Scan s;
+  for (int x = 0; x < 4; ++x) {
+    for (int y = 0; y < 4; ++y) {
+      for (int off : {0, 300}) {
+        s.points.emplace_back(C(x + off), C(y + off), C(0));
+        s.labels.push_back(dc::kRoad);
+      }
+    }
+  }
+  ASSERT_TRUE(sparse->Integrate(s, io).ok());
+  PlanRequest all = profile;
+  all.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(31, 31, 3));
+  auto grid = ExtractTraversable(*sparse, GroundTraversableRequest(all, sparse->schema()));
+  ASSERT_TRUE(grid.ok()) << grid.status().ToString();
+  ASSERT_GT(grid->size(), 0u);
+  const internal::ColumnTable table(*grid);
+  EXPECT_FALSE(table.dense());
+  for (int64_t x = -2; x < 306; ++x) {
+    for (int64_t y = -2; y < 306; ++y) ASSERT_EQ(table.Column(x, y), grid->Column(x, y));
+  }
 }
 
 }  // namespace
