@@ -7,30 +7,28 @@
 #include <utility>
 #include <vector>
 
+#include <Eigen/Geometry>
+
 #include "semmap/planning/traversable.h"
 
 namespace semmap::planning::internal {
 
-// The grid's columns over its bounding rectangle, one array entry each, for the passes of
+// The grid's columns over its box's rectangle, one array entry each, for the passes of
 // MakeGroundWorld that look at many columns around each cell (the hole test and bridge of the
 // links, the forbidden clearance): TraversableGrid::Column answers the same from its paged index
 // but out of line, and those look-ups were most of a small box's warm prepare. Without the array
-// (every look-up goes to the grid) when the rectangle is much larger than the grid's cells.
+// (every look-up goes to the grid) when the box's rectangle of columns is much larger than the
+// grid's cells (a box spanning a sparse map, whose blocks' links are mostly kept anyway).
 class ColumnTable {
  public:
-  explicit ColumnTable(const TraversableGrid& g) : grid_(&g) {
+  // `box` holds the grid's cells (the box they were extracted in).
+  ColumnTable(const TraversableGrid& g, const Eigen::AlignedBox3d& box) : grid_(&g) {
     const size_t n = g.size();
-    if (n == 0) return;
-    int64_t x0 = g.cell(0).key.x, x1 = x0, y0 = g.cell(0).key.y, y1 = y0;
-    for (CellIndex i = 1; i < n; ++i) {
-      const GlobalKey& k = g.cell(i).key;
-      x0 = std::min(x0, k.x);
-      x1 = std::max(x1, k.x);
-      y0 = std::min(y0, k.y);
-      y1 = std::max(y1, k.y);
-    }
+    if (n == 0 || box.isEmpty()) return;
+    const auto [x0, y0] = g.ColumnOf(box.min().x(), box.min().y());
+    const auto [x1, y1] = g.ColumnOf(box.max().x(), box.max().y());
     const int64_t w = x1 - x0 + 1, h = y1 - y0 + 1;
-    if (w * h > static_cast<int64_t>(8 * n) + 65536) return;
+    if (w <= 0 || h <= 0 || w * h > static_cast<int64_t>(8 * n) + 65536) return;
     x0_ = x0;
     y0_ = y0;
     w_ = w;
@@ -39,7 +37,12 @@ class ColumnTable {
     for (CellIndex i = 0; i < n; ++i) {
       const GlobalKey& k = g.cell(i).key;
       if (i > 0 && g.cell(i - 1).key.x == k.x && g.cell(i - 1).key.y == k.y) continue;
-      cols_[static_cast<size_t>((k.y - y0_) * w_ + (k.x - x0_))] = g.Column(k.x, k.y);
+      const int64_t x = k.x - x0_, y = k.y - y0_;
+      if (x < 0 || y < 0 || x >= w_ || y >= h_) {  // not in the box after all: ask the grid
+        cols_.clear();
+        return;
+      }
+      cols_[static_cast<size_t>(y * w_ + x)] = g.Column(k.x, k.y);
     }
   }
 

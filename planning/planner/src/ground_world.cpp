@@ -461,7 +461,7 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   const size_t n = g.size();
   world->valid_.assign(n, 0);
   world->forbidden_cell_.assign(n, 0);
-  const ColumnTable columns(g);
+  const ColumnTable columns(g, tr.box_m.value_or(Eigen::AlignedBox3d()));
   std::vector<CellIndex> forbidden;
   for (CellIndex i = 0; i < n; ++i) {
     const TraversableCell& c = g.cell(i);

@@ -228,8 +228,8 @@ TEST(GroundWorldCacheTest, LinksAreKeptPerForbiddenClassesAndClearance) {
 }
 
 // The ground world's column array answers every column as the grid does (cells, empty columns
-// inside the rectangle, columns around it), for boxes cutting blocks and between heights, and a
-// grid whose rectangle is mostly empty goes to the grid itself.
+// inside the box, columns around it), for boxes cutting blocks and between heights; a box whose
+// rectangle is mostly empty, or that does not hold the grid's cells, goes to the grid itself.
 TEST(GroundWorldCacheTest, ColumnTableAnswersAsTheGrid) {
   auto map = EmptyMap();
   IntegrateOptions io;
@@ -239,9 +239,10 @@ TEST(GroundWorldCacheTest, ColumnTableAnswersAsTheGrid) {
   int dense = 0;
   uint64_t non_empty = 0;
   for (const PlanRequest& r : Boxes(profile, 77, 10)) {
-    auto grid = ExtractTraversable(*map, GroundTraversableRequest(r, map->schema()));
+    const TraversableRequest tr = GroundTraversableRequest(r, map->schema());
+    auto grid = ExtractTraversable(*map, tr);
     ASSERT_TRUE(grid.ok()) << grid.status().ToString();
-    const internal::ColumnTable table(*grid);
+    const internal::ColumnTable table(*grid, *tr.box_m);
     dense += table.dense() ? 1 : 0;
     for (int64_t x = -3; x < kColumns + 3; ++x) {
       for (int64_t y = -3; y < kColumns + 3; ++y) {
@@ -269,8 +270,16 @@ TEST(GroundWorldCacheTest, ColumnTableAnswersAsTheGrid) {
   auto grid = ExtractTraversable(*sparse, GroundTraversableRequest(all, sparse->schema()));
   ASSERT_TRUE(grid.ok()) << grid.status().ToString();
   ASSERT_GT(grid->size(), 0u);
-  const internal::ColumnTable table(*grid);
+  const internal::ColumnTable table(*grid, *all.bounds_m);
   EXPECT_FALSE(table.dense());
+  // A box that does not hold the grid's cells (not how the world builds it): the table notices
+  // and asks the grid.
+  const internal::ColumnTable small(
+      *grid, Eigen::AlignedBox3d(Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(5, 5, 3)));
+  EXPECT_FALSE(small.dense());
+  for (int64_t x = -2; x < 306; x += 3) {
+    for (int64_t y = -2; y < 306; y += 3) ASSERT_EQ(small.Column(x, y), grid->Column(x, y));
+  }
   for (int64_t x = -2; x < 306; ++x) {
     for (int64_t y = -2; y < 306; ++y) ASSERT_EQ(table.Column(x, y), grid->Column(x, y));
   }
