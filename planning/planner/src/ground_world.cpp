@@ -13,10 +13,10 @@
 #include <numeric>
 #include <tuple>
 
+#include "column_table.h"
 #include "semmap/mapstore/fnv1a.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
-#include "column_table.h"
 #include "world.h"
 
 namespace semmap::planning::internal {

@@ -10,12 +10,12 @@
 #include <string>
 #include <vector>
 
+#include "column_table.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
 #include "semmap/planning/traversable_cache.h"
 #include "semmap/sim/demo_scene.h"
-#include "column_table.h"
 #include "world.h"
 
 namespace semmap::planning {
