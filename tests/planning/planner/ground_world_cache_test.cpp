@@ -227,6 +227,44 @@ TEST(GroundWorldCacheTest, LinksAreKeptPerForbiddenClassesAndClearance) {
   EXPECT_GT(cache.stats().derived_hits, 0u);
 }
 
+// Boxes that cut blocks (edges off the 1.6 m tile borders, a 70 m plan's long thin box in
+// miniature), after a whole-scene plan has kept every block's links: their cells' links are found
+// on the box's grid (at its edge they bridge the columns the box leaves out, which the whole
+// block's links do not), and the world is the one built without the cache.
+TEST(GroundWorldCacheTest, BoxCuttingBlocksAfterAWholeScenePlanIsTheUncachedWorld) {
+  auto map = EmptyMap();
+  IntegrateOptions io;
+  io.raycast = false;
+  ASSERT_TRUE(map->Integrate(Terrain(11, 0, kColumns), io).ok());
+  TraversableCache cache;
+  int with_samples = 0;
+  for (const PlanRequest& profile : Profiles()) {
+    PlanRequest whole = profile;
+    whole.bounds_m = Eigen::AlignedBox3d(
+        Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(kColumns * kRes + 1, kColumns * kRes + 1, 3));
+    ASSERT_TRUE(PlanningSnapshot::Prepare(*map, whole, &cache).ok());
+    const Eigen::AlignedBox3d boxes[] = {
+        Eigen::AlignedBox3d(Eigen::Vector3d(0.75, 4.05, -2), Eigen::Vector3d(11.25, 5.95, 3)),
+        Eigen::AlignedBox3d(Eigen::Vector3d(2.33, 0.17, -2), Eigen::Vector3d(3.91, 11.7, 3)),
+        Eigen::AlignedBox3d(Eigen::Vector3d(1.7, 1.7, -2), Eigen::Vector3d(4.7, 4.7, 3)),
+    };
+    for (const Eigen::AlignedBox3d& box : boxes) {
+      PlanRequest r = profile;
+      r.bounds_m = box;
+      r.start_m = Eigen::Vector3d(box.center().x(), box.center().y(), 0.5);
+      r.goal_m = Eigen::Vector3d(box.min().x() + 0.3, box.min().y() + 0.3, 0.5);
+      auto want = PlanningSnapshot::Prepare(*map, r);
+      auto got = PlanningSnapshot::Prepare(*map, r, &cache);
+      ASSERT_TRUE(want.ok()) << want.status().ToString();
+      ASSERT_TRUE(got.ok()) << got.status().ToString();
+      ExpectSameWorld(*map, **want, **got, "box " + std::to_string(box.min().x()));
+      with_samples += want->get()->world().SampleSet().empty() ? 0 : 1;
+    }
+  }
+  EXPECT_GT(cache.stats().derived_sets, 0u);
+  EXPECT_GE(with_samples, 3);
+}
+
 // The ground world's column array answers every column as the grid does (cells, empty columns
 // inside the box, columns around it), for boxes cutting blocks and between heights; a box whose
 // rectangle is mostly empty, or that does not hold the grid's cells, goes to the grid itself.
