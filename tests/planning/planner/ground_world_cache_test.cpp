@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "column_table.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/planning/planner.h"
 #include "semmap/planning/traversable.h"
@@ -224,6 +225,102 @@ TEST(GroundWorldCacheTest, LinksAreKeptPerForbiddenClassesAndClearance) {
     }
   }
   EXPECT_GT(cache.stats().derived_hits, 0u);
+}
+
+// Boxes that cut blocks (edges off the 1.6 m tile borders, a 70 m plan's long thin box in
+// miniature), after a whole-scene plan has kept every block's links: their cells' links are found
+// on the box's grid (at its edge they bridge the columns the box leaves out, which the whole
+// block's links do not), and the world is the one built without the cache.
+TEST(GroundWorldCacheTest, BoxCuttingBlocksAfterAWholeScenePlanIsTheUncachedWorld) {
+  auto map = EmptyMap();
+  IntegrateOptions io;
+  io.raycast = false;
+  ASSERT_TRUE(map->Integrate(Terrain(11, 0, kColumns), io).ok());
+  TraversableCache cache;
+  int with_samples = 0;
+  for (const PlanRequest& profile : Profiles()) {
+    PlanRequest whole = profile;
+    whole.bounds_m = Eigen::AlignedBox3d(
+        Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(kColumns * kRes + 1, kColumns * kRes + 1, 3));
+    ASSERT_TRUE(PlanningSnapshot::Prepare(*map, whole, &cache).ok());
+    const Eigen::AlignedBox3d boxes[] = {
+        Eigen::AlignedBox3d(Eigen::Vector3d(0.75, 4.05, -2), Eigen::Vector3d(11.25, 5.95, 3)),
+        Eigen::AlignedBox3d(Eigen::Vector3d(2.33, 0.17, -2), Eigen::Vector3d(3.91, 11.7, 3)),
+        Eigen::AlignedBox3d(Eigen::Vector3d(1.7, 1.7, -2), Eigen::Vector3d(4.7, 4.7, 3)),
+    };
+    for (const Eigen::AlignedBox3d& box : boxes) {
+      PlanRequest r = profile;
+      r.bounds_m = box;
+      r.start_m = Eigen::Vector3d(box.center().x(), box.center().y(), 0.5);
+      r.goal_m = Eigen::Vector3d(box.min().x() + 0.3, box.min().y() + 0.3, 0.5);
+      auto want = PlanningSnapshot::Prepare(*map, r);
+      auto got = PlanningSnapshot::Prepare(*map, r, &cache);
+      ASSERT_TRUE(want.ok()) << want.status().ToString();
+      ASSERT_TRUE(got.ok()) << got.status().ToString();
+      ExpectSameWorld(*map, **want, **got, "box " + std::to_string(box.min().x()));
+      with_samples += want->get()->world().SampleSet().empty() ? 0 : 1;
+    }
+  }
+  EXPECT_GT(cache.stats().derived_sets, 0u);
+  EXPECT_GE(with_samples, 3);
+}
+
+// The ground world's column array answers every column as the grid does (cells, empty columns
+// inside the box, columns around it), for boxes cutting blocks and between heights; a box whose
+// rectangle is mostly empty, or that does not hold the grid's cells, goes to the grid itself.
+TEST(GroundWorldCacheTest, ColumnTableAnswersAsTheGrid) {
+  auto map = EmptyMap();
+  IntegrateOptions io;
+  io.raycast = false;
+  ASSERT_TRUE(map->Integrate(Terrain(5, 0, kColumns), io).ok());
+  const PlanRequest profile = Profiles()[0];
+  int dense = 0;
+  uint64_t non_empty = 0;
+  for (const PlanRequest& r : Boxes(profile, 77, 10)) {
+    const TraversableRequest tr = GroundTraversableRequest(r, map->schema());
+    auto grid = ExtractTraversable(*map, tr);
+    ASSERT_TRUE(grid.ok()) << grid.status().ToString();
+    const internal::ColumnTable table(*grid, *tr.box_m);
+    dense += table.dense() ? 1 : 0;
+    for (int64_t x = -3; x < kColumns + 3; ++x) {
+      for (int64_t y = -3; y < kColumns + 3; ++y) {
+        ASSERT_EQ(table.Column(x, y), grid->Column(x, y)) << x << ", " << y;
+        non_empty += grid->Column(x, y).first != grid->Column(x, y).second ? 1 : 0;
+      }
+    }
+  }
+  EXPECT_EQ(dense, 10);
+  EXPECT_GT(non_empty, 0u);
+  // Two patches 30 m apart: their rectangle is mostly empty, so the table keeps no array.
+  auto sparse = EmptyMap();
+  Scan s;
+  for (int x = 0; x < 4; ++x) {
+    for (int y = 0; y < 4; ++y) {
+      for (int off : {0, 300}) {
+        s.points.emplace_back(C(x + off), C(y + off), C(0));
+        s.labels.push_back(dc::kRoad);
+      }
+    }
+  }
+  ASSERT_TRUE(sparse->Integrate(s, io).ok());
+  PlanRequest all = profile;
+  all.bounds_m = Eigen::AlignedBox3d(Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(31, 31, 3));
+  auto grid = ExtractTraversable(*sparse, GroundTraversableRequest(all, sparse->schema()));
+  ASSERT_TRUE(grid.ok()) << grid.status().ToString();
+  ASSERT_GT(grid->size(), 0u);
+  const internal::ColumnTable table(*grid, *all.bounds_m);
+  EXPECT_FALSE(table.dense());
+  // A box that does not hold the grid's cells (not how the world builds it): the table notices
+  // and asks the grid.
+  const internal::ColumnTable small(
+      *grid, Eigen::AlignedBox3d(Eigen::Vector3d(-1, -1, -2), Eigen::Vector3d(5, 5, 3)));
+  EXPECT_FALSE(small.dense());
+  for (int64_t x = -2; x < 306; x += 3) {
+    for (int64_t y = -2; y < 306; y += 3) ASSERT_EQ(small.Column(x, y), grid->Column(x, y));
+  }
+  for (int64_t x = -2; x < 306; ++x) {
+    for (int64_t y = -2; y < 306; ++y) ASSERT_EQ(table.Column(x, y), grid->Column(x, y));
+  }
 }
 
 }  // namespace
