@@ -672,8 +672,8 @@ class MapImpl final : public SemanticMap {
     // valid down to `reached`, in `path_tile`), or at its tile's cube root.
     struct Lane {
       GlobalKey key;
-      const Node* node;                               // reached, at depth d
-      octomap::AbstractOcTreeNode* const* children;   // node's, prefetched; nullptr: at node
+      const Node* node;                              // reached, at depth d
+      octomap::AbstractOcTreeNode* const* children;  // node's, prefetched; nullptr: at node
       uint32_t index;
       int d;
       unsigned child;

@@ -256,11 +256,11 @@ class SemanticMap {
   /// after the other, at memory speed: the points are visited in Morton order, each tile found
   /// once per run of its points, and the descents of 16 points at a time go in lock step with
   /// prefetches (so that their cache misses overlap), each started from the node it shares with
-  /// the previous group's last point, with no allocation per point. `xyz` holds `n` points as x,y,z triples (world frame,
-  /// metres). Calls `fn(i, answer)` for i = 0..n-1 in input order; `fn` returns false to stop
-  /// (QueryBatch then returns OK). Errors, before any call of `fn`: the first point Query would
-  /// refuse, with Query's code and "point i: " before its message; INVALID_ARGUMENT for a depth
-  /// outside 0..16. Const: runs concurrently with other const methods.
+  /// the previous group's last point, with no allocation per point. `xyz` holds `n` points as x,y,z
+  /// triples (world frame, metres). Calls `fn(i, answer)` for i = 0..n-1 in input order; `fn`
+  /// returns false to stop (QueryBatch then returns OK). Errors, before any call of `fn`: the first
+  /// point Query would refuse, with Query's code and "point i: " before its message;
+  /// INVALID_ARGUMENT for a depth outside 0..16. Const: runs concurrently with other const methods.
   Status QueryBatch(const double* xyz, size_t n, int depth,
                     const std::function<bool(size_t, const PointAnswer&)>& fn) const;
 
