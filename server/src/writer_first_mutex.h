@@ -64,12 +64,7 @@ class MapMutex {
   void unlock() { rw_.unlock(); }
   /// Shared, once no scan is partly applied.
   void lock_shared() {
-    for (;;) {
-      rw_.lock_shared();
-      if (!partial_) return;
-      rw_.unlock_shared();
-      WaitWhole();
-    }
+    lock_shared_if([] { return false; });
   }
   void unlock_shared() { rw_.unlock_shared(); }
   /// Shared, and while a scan is partly applied only when `reads_whole()` (called holding the

@@ -45,6 +45,21 @@ bool Contains(const std::string& text, const std::string& part) {
   return text.find(part) != std::string::npos;
 }
 
+// A QueryRegion request of `map` for the box from (lo_xy, lo_xy, lo_z) to (hi_xy, hi_xy, hi_z),
+// metres.
+v1::QueryRegionRequest RegionRequest(const std::string& map, double lo_xy, double lo_z,
+                                     double hi_xy, double hi_z) {
+  v1::QueryRegionRequest req;
+  req.set_map(map);
+  req.mutable_min()->set_x(lo_xy);
+  req.mutable_min()->set_y(lo_xy);
+  req.mutable_min()->set_z(lo_z);
+  req.mutable_max()->set_x(hi_xy);
+  req.mutable_max()->set_y(hi_xy);
+  req.mutable_max()->set_z(hi_z);
+  return req;
+}
+
 // ---- IngestScan validation -------------------------------------------------------------------
 
 TEST_F(HardeningTest, IntensityOrRgbInSomeBlocksOnlyIsRefusedNamingTheBlockAndTheField) {
@@ -128,14 +143,7 @@ TEST_F(HardeningTest, SizeFieldsAreCheckedAsTheUnsignedValuesTheyAre) {
   for (const uint32_t huge : {uint32_t{1} << 31, std::numeric_limits<uint32_t>::max()}) {
     SCOPED_TRACE(huge);
     {
-      v1::QueryRegionRequest req;
-      req.set_map("m");
-      req.mutable_min()->set_x(-1);
-      req.mutable_min()->set_y(-1);
-      req.mutable_min()->set_z(-1);
-      req.mutable_max()->set_x(1);
-      req.mutable_max()->set_y(1);
-      req.mutable_max()->set_z(1);
+      v1::QueryRegionRequest req = RegionRequest("m", -1, -1, 1, 1);
       req.set_page_size(huge);
       grpc::ClientContext ctx;
       auto reader = stub()->QueryRegion(&ctx, req);
@@ -512,14 +520,7 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
     req.add_xyz(p.z());
     probes.push_back(req);
   }
-  v1::QueryRegionRequest region;
-  region.set_map("m");
-  region.mutable_min()->set_x(-30);
-  region.mutable_min()->set_y(-30);
-  region.mutable_min()->set_z(-5);
-  region.mutable_max()->set_x(30);
-  region.mutable_max()->set_y(30);
-  region.mutable_max()->set_z(5);
+  const v1::QueryRegionRequest region = RegionRequest("m", -30, -5, 30, 5);
   struct Seen {
     std::mutex mu;
     int calls = 0, before = 0, after = 0, wrong = 0;
@@ -690,14 +691,7 @@ TEST_F(HardeningTest, RegionQueriesBeyondTheirConcurrencyLimitAreRefusedWithARet
   ASSERT_TRUE(SendScan(stub(), "m", "s", test_client::DemoScans(1)[0], &ingest).ok());
   srv.server()->WaitIdle();
   auto region = [](uint32_t page) {
-    v1::QueryRegionRequest req;
-    req.set_map("m");
-    req.mutable_min()->set_x(-1e3);
-    req.mutable_min()->set_y(-1e3);
-    req.mutable_min()->set_z(-1e3);
-    req.mutable_max()->set_x(1e3);
-    req.mutable_max()->set_y(1e3);
-    req.mutable_max()->set_z(1e3);
+    v1::QueryRegionRequest req = RegionRequest("m", -1e3, -1e3, 1e3, 1e3);
     req.set_page_size(page);
     return req;
   };
