@@ -348,11 +348,12 @@ void AddBackendParamFlags(CLI::App* app, std::vector<BackendParamArg>* out) {
     CLI::Option* own = nullptr;
     if (p.type == Type::kBool) {
       own = app->add_flag_function(
-          flag + ",!--no-" + p.flag_name(),
-          [out, name, flag](std::int64_t count) {
-            out->push_back({name, flag, count > 0 ? "true" : "false"});
-          },
-          help);
+                   flag + ",!--no-" + p.flag_name(),
+                   [out, name, flag](std::int64_t count) {
+                     out->push_back({name, flag, count > 0 ? "true" : "false"});
+                   },
+                   help)
+                ->check(FlagValueCheck());
     } else {
       own = app->add_option_function<std::string>(
                    flag,

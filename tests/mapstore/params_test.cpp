@@ -167,6 +167,45 @@ TEST(ParamSetTest, FlagsAndConfigKeysComeFromTheDeclaration) {
   EXPECT_EQ(bad.window_cells, 2);
 }
 
+// A bool flag given a value CLI11 cannot read (`--insecure=abc`, `insecure = "abc"` in a config
+// file) is a usage error naming the flag; CLI11 alone would throw std::invalid_argument out of
+// the parse and end the program. The values it does read still work.
+TEST(ParamSetTest, BoolFlagValuesCliCannotReadAreUsageErrors) {
+  auto parse = [](const std::vector<std::string>& flags, Robot* r) -> std::string {
+    CLI::App app;
+    AddParamFlags(app, RobotParams(), r);
+    std::vector<std::string> args = {"prog"};
+    args.insert(args.end(), flags.begin(), flags.end());
+    std::vector<char*> argv;
+    for (auto& a : args) argv.push_back(a.data());
+    try {
+      app.parse(static_cast<int>(argv.size()), argv.data());
+    } catch (const CLI::ParseError& e) {
+      return e.what();
+    }
+    return "";
+  };
+  for (const std::string bad : {"abc", "12abc", "99999999999999999999", "1.5"}) {
+    Robot r;
+    const std::string error = parse({"--insecure=" + bad}, &r);
+    EXPECT_NE(error.find("--insecure"), std::string::npos) << "'" << bad << "': " << error;
+    EXPECT_NE(error.find("must be true or false"), std::string::npos) << error;
+    EXPECT_FALSE(r.insecure);
+  }
+  for (const auto& [text, want] : std::vector<std::pair<std::string, bool>>{{"true", true},
+                                                                            {"Off", false},
+                                                                            {"yes", true},
+                                                                            {"0", false},
+                                                                            {"2", true},
+                                                                            {"-3", false},
+                                                                            {"t", true},
+                                                                            {"n", false}}) {
+    Robot r;
+    EXPECT_EQ(parse({"--insecure=" + text}, &r), "") << text;
+    EXPECT_EQ(r.insecure, want) << text;
+  }
+}
+
 // A parameter renamed (the unit added, or another unit) keeps its old names as aliases: old
 // flags still parse (saying on stderr that they are deprecated), old request fields are
 // converted from their unit, and an enum keeps its old spellings.

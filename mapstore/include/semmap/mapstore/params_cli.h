@@ -10,6 +10,7 @@
 #include <CLI/CLI.hpp>
 
 #include <algorithm>
+#include <cerrno>
 #include <cstdlib>
 #include <iostream>
 #include <string>
@@ -28,6 +29,33 @@ struct ParamFlagOptions {
   /// Starts the line a deprecated flag or spelling prints on stderr when used.
   std::string note_prefix = "warning: ";
 };
+
+/// A bool flag's value as typed (`--insecure=VALUE`, `insecure = VALUE` in a config file):
+/// CLI11 reads true/false, on/off, yes/no, enable/disable, one of 0-9, t, f, y, n, + and -, or an
+/// integer (> 0 is true), and throws std::invalid_argument (ending the program) on anything else.
+/// This check refuses the rest first, as a usage error naming the flag.
+inline CLI::Validator FlagValueCheck() {
+  return CLI::Validator(
+      [](std::string& value) -> std::string {
+        const std::string v = CLI::detail::to_lower(value);
+        static const char* const kWords[] = {"true", "false", "on",     "off",
+                                             "yes",  "no",    "enable", "disable"};
+        for (const char* w : kWords) {
+          if (v == w) return "";
+        }
+        if (v.size() == 1 && std::string("0123456789tfyn+-").find(v[0]) != std::string::npos) {
+          return "";
+        }
+        if (!v.empty()) {
+          errno = 0;
+          char* end = nullptr;
+          std::strtoll(v.c_str(), &end, 10);
+          if (errno == 0 && end == v.c_str() + v.size() && end != v.c_str()) return "";
+        }
+        return "must be true or false (got '" + value + "')";
+      },
+      "", "bool value");
+}
 
 /// Adds a flag for every parameter of `set` (as `options` select) to `app`, writing into
 /// `*target` (which, like `set`, must outlive the parse). Values are parsed and range-checked by
@@ -58,12 +86,13 @@ void AddParamFlags(CLI::App& app, const ParamSet<T>& set, T* target, const T& de
     if (p.type == Type::kBool) {
       const bool default_true = p.get(defaults) == "true";
       own = app.add_flag_function(
-          default_true ? flag + ",!--no-" + p.flag_name() : flag,
-          [&p, target, flag, fail](std::int64_t count) {
-            const Status s = p.set(target, count > 0 ? "true" : "false");
-            if (!s.ok()) fail(s, p.name, flag);
-          },
-          help);
+                   default_true ? flag + ",!--no-" + p.flag_name() : flag,
+                   [&p, target, flag, fail](std::int64_t count) {
+                     const Status s = p.set(target, count > 0 ? "true" : "false");
+                     if (!s.ok()) fail(s, p.name, flag);
+                   },
+                   help)
+                ->check(FlagValueCheck());
     } else {
       type = p.type == Type::kInt ? "INT" : p.type == Type::kDouble ? "NUMBER" : "TEXT";
       if (p.type == Type::kEnum) {
@@ -92,13 +121,14 @@ void AddParamFlags(CLI::App& app, const ParamSet<T>& set, T* target, const T& de
       CLI::Option* alias = nullptr;
       if (p.type == Type::kBool) {
         alias = app.add_flag_function(
-            old_flag,
-            [&p, target, old_flag, note, fail](std::int64_t count) {
-              std::cerr << note;
-              const Status s = p.set(target, count > 0 ? "true" : "false");
-              if (!s.ok()) fail(s, p.name, old_flag);
-            },
-            old_help);
+                       old_flag,
+                       [&p, target, old_flag, note, fail](std::int64_t count) {
+                         std::cerr << note;
+                         const Status s = p.set(target, count > 0 ? "true" : "false");
+                         if (!s.ok()) fail(s, p.name, old_flag);
+                       },
+                       old_help)
+                    ->check(FlagValueCheck());
       } else {
         alias = app.add_option_function<std::string>(
                        old_flag,
