@@ -6,7 +6,8 @@
 // read); at most 64 fields, the last stream closed at the end.
 // Properties: every answer passes CheckStatus; every acknowledged scan is integrated or failed
 // once the queue is empty, and keeps that state through the crash and restart; the maps after
-// the restart's replay equal the maps before the crash, node for node.
+// the restart's replay (their checkpointed tiles loaded) equal the maps before the crash, node
+// for node.
 #include <cstddef>
 #include <cstdint>
 #include <map>
@@ -108,6 +109,11 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   for (const auto& entry : before) {
     auto now = harness.registry()->Get(entry->name);
     Check(now.ok(), "a map is gone after a restart");
+    // A restart leaves the checkpointed tiles evicted until a read needs them (docs/server.md,
+    // "Restart"): load every one, as a reader of the whole map would.
+    auto pin = harness.registry()->PinResident(
+        *now, [](const semmap::SemanticMap& m) { return m.Tiles(); });
+    Check(pin.ok(), "the restarted map's tiles do not load");
     std::shared_lock a(entry->map_mu);  // the old registry's entry, not the new one's
     std::shared_lock b((*now)->map_mu);
     Check((*now)->map->SameContent(*entry->map), "the replay after a crash built another map");
