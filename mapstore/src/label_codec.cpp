@@ -12,6 +12,9 @@ LabelCodec::LabelCodec(const MapOptions& o)
   hard_log_hit_ = static_cast<float>(std::log(conf));
   hard_log_other_ =
       n_ > 1 ? static_cast<float>(std::log(std::max(1.0 - conf, 1e-12) / (n_ - 1))) : 0.0f;
+  log_count_.resize(static_cast<size_t>(std::max(n_, 0)) + 1, 0.0f);
+  for (int k = 1; k <= n_; ++k)
+    log_count_[static_cast<size_t>(k)] = std::log(static_cast<float>(k));
 }
 
 void LabelCodec::ToProbs(const float* values, float* probs) const {

@@ -70,6 +70,9 @@ class LabelCodec {
   FusionRule rule() const { return rule_; }
   bool counts() const { return rule_ == FusionRule::kCounting; }
   float min_log_prob() const { return min_log_; }
+  /// std::log(float(k)) for k = 1..num_classes(), computed once (a top-K payload's decode
+  /// divides the rest among the classes outside its K).
+  float LogOfCount(int k) const { return log_count_[static_cast<size_t>(k)]; }
 
   /// values -> probabilities summing to 1.
   void ToProbs(const float* values, float* probs) const;
@@ -94,6 +97,7 @@ class LabelCodec {
   float min_log_;
   float hard_log_hit_;
   float hard_log_other_;
+  std::vector<float> log_count_;
 };
 
 /// Full layout: one float per class; empty vector = no labels.
@@ -106,6 +110,21 @@ struct FullPayload {
     v.shrink_to_fit();
   }
   bool operator==(const FullPayload& o) const { return v == o.v; }
+  /// Bit for bit equal (== takes -0 for 0): payloads that decode to the same bits.
+  bool Identical(const FullPayload& o) const {
+    return v.size() == o.v.size() &&
+           (v.empty() || std::memcmp(v.data(), o.v.data(), sizeof(float) * v.size()) == 0);
+  }
+  /// A hash of the bits Identical compares.
+  uint64_t Hash() const {
+    uint64_t h = v.size();
+    for (float f : v) {
+      uint32_t b;
+      std::memcpy(&b, &f, sizeof(b));
+      h = (h ^ b) * 0x100000001B3ull;
+    }
+    return h;
+  }
   void Decode(const LabelCodec& c, float* values) const {
     std::memcpy(values, v.data(), sizeof(float) * c.num_classes());
   }
@@ -142,6 +161,14 @@ struct TopKPayload {
     return std::memcmp(id, o.id, sizeof(id)) == 0 && std::memcmp(q, o.q, sizeof(q)) == 0 &&
            rest == o.rest;
   }
+  /// Bit for bit equal (the same as ==: every field is an integer).
+  bool Identical(const TopKPayload& o) const { return *this == o; }
+  /// A hash of the fields == compares.
+  uint64_t Hash() const {
+    uint64_t h = rest;
+    for (int i = 0; i < K; ++i) h = (h ^ (uint64_t{id[i]} << 16 | q[i])) * 0x100000001B3ull;
+    return h;
+  }
   size_t HeapBytes() const { return 0; }
 
   void Decode(const LabelCodec& c, float* values) const {
@@ -155,9 +182,8 @@ struct TopKPayload {
     } else {
       // rest == 0xFFFF encodes "no remaining mass"; clamp like every other value.
       float rest_log = -static_cast<float>(rest) / kScale;
-      other_value =
-          others > 0 ? std::max(rest_log - std::log(static_cast<float>(others)), c.min_log_prob())
-                     : c.min_log_prob();
+      other_value = others > 0 ? std::max(rest_log - c.LogOfCount(others), c.min_log_prob())
+                               : c.min_log_prob();
     }
     for (int k = 0; k < n; ++k) values[k] = other_value;
     for (int i = 0; i < used; ++i) {

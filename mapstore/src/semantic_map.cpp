@@ -74,6 +74,16 @@ double Entropy(const float* p, size_t n) {
   return h;
 }
 
+// MurmurHash3's 64-bit finalizer: every input bit reaches every output bit.
+uint64_t Mix64(uint64_t h) {
+  h ^= h >> 33;
+  h *= 0xFF51AFD7ED558CCDull;
+  h ^= h >> 33;
+  h *= 0xC4CEB9FE1A85EC53ull;
+  h ^= h >> 33;
+  return h;
+}
+
 // The Morton code of voxel `g`'s low 21 bits per axis (bit 3b + axis, x first: OctoMap's child
 // order). Points closer than 2^21 voxels sort into tree order; farther ones merely sort apart.
 uint64_t SpreadBits21(uint64_t v) {
@@ -620,12 +630,41 @@ class MapImpl final : public SemanticMap {
     std::vector<float> arena, values(classes);
     std::vector<uint32_t> answer_of(n, 0);
     const Node* described = nullptr;
+    uint32_t described_answer = 0;
+    // An answer is a function of its node's log-odds, payload and depth, and distinct voxels of
+    // a batch often hold the same ones (log-odds at the clamping bound, the same quantized
+    // labels): the answers described last are kept by hash, one per slot (a newer one replaces
+    // it), and a node identical to one of them, bit for bit, shares its answer instead of
+    // decoding its labels, ToProbs, the entropy and the occupancy again. Same numbers.
+    struct Memo {
+      const Node* node;
+      uint32_t answer;
+    };
+    constexpr int kMemoBits = 8;
+    const int memo_bits = n >= (size_t{1} << kMemoBits)
+                              ? kMemoBits
+                              : std::max(1, 64 - __builtin_clzll(static_cast<uint64_t>(n)));
+    Memo memo[size_t{1} << kMemoBits];
+    for (size_t k = 0; k < (size_t{1} << memo_bits); ++k) memo[k].node = nullptr;
     auto record = [&](uint32_t i, const Node* node, int node_depth) {
       if (node == nullptr) return;  // answer 0
       if (node != described) {
         described = node;
+        const float log_odds = node->getLogOdds();
+        uint32_t log_odds_bits;
+        std::memcpy(&log_odds_bits, &log_odds, sizeof(log_odds_bits));
+        const uint64_t h =
+            Mix64(node->payload.Hash() ^ (uint64_t{log_odds_bits} << 5 | node_depth));
+        Memo& m = memo[h >> (64 - memo_bits)];
+        if (m.node != nullptr && answers[m.answer].depth == node_depth &&
+            std::memcmp(&answers[m.answer].log_odds, &log_odds, sizeof(log_odds)) == 0 &&
+            m.node->payload.Identical(node->payload)) {
+          described_answer = m.answer;
+          answer_of[i] = described_answer;
+          return;
+        }
         PointAnswer a;
-        a.log_odds = node->getLogOdds();
+        a.log_odds = log_odds;
         a.occupancy = octomap::probability(a.log_odds);
         a.state = a.log_odds >= occ_thres_log_ ? VoxelState::kOccupied : VoxelState::kFree;
         a.depth = node_depth;
@@ -642,8 +681,10 @@ class MapImpl final : public SemanticMap {
         }
         answers.push_back(a);
         probs_at.push_back(at);
+        described_answer = static_cast<uint32_t>(answers.size() - 1);
+        m = Memo{node, described_answer};
       }
-      answer_of[i] = static_cast<uint32_t>(answers.size() - 1);
+      answer_of[i] = described_answer;
     };
     // Locate's answer for one point (the slow path), and the first refused point.
     size_t refused_at = n;

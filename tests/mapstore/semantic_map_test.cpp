@@ -1242,6 +1242,66 @@ TEST_P(SemanticMapLayoutTest, BatchQueryOfDenseShuffledPointsAnswersLikeSingleQu
   }
 }
 
+// Distinct voxels of the same values (log-odds, labels, depth) share one answer in a batch: the
+// same `probs` row for every point of them, one row per set of values, and every field exactly
+// Query's. Endpoints-only scans give a grid of voxels hit once with one of three hard labels,
+// some of them hit again with another label, and some across a tile border.
+TEST_P(SemanticMapLayoutTest, BatchQueryOfVoxelsOfTheSameValuesSharesTheirAnswer) {
+  const MapOptions o = LayoutOptions();
+  auto map = NewMap(o);
+  const double tile_m = 0.1 * static_cast<double>(int64_t{1} << o.tile_depth);
+  Scan first, second;
+  for (int i = 0; i < 24; ++i) {
+    for (int j = 0; j < 24; ++j) {
+      const Eigen::Vector3d p(tile_m - 1.2 + 0.1 * i + 0.05, 0.1 * j + 0.05, 0.05);
+      first.points.push_back(p);
+      first.labels.push_back(static_cast<uint16_t>((i + 2 * j) % 3));
+      if (i % 5 == 0) {
+        second.points.push_back(p);
+        second.labels.push_back(static_cast<uint16_t>(j % 2));
+      }
+    }
+  }
+  ASSERT_TRUE(map->Integrate(first).ok());
+  ASSERT_TRUE(map->Integrate(second).ok());
+  std::vector<double> xyz;
+  for (const Eigen::Vector3d& p : first.points) {
+    xyz.insert(xyz.end(), {p.x(), p.y(), p.z()});
+    xyz.insert(xyz.end(), {p.x() + 0.01, p.y() - 0.01, p.z() + 0.02});  // the same voxel
+  }
+  xyz.insert(xyz.end(), {-3.0, 7.0, 2.0});  // unknown
+  std::vector<size_t> order(xyz.size() / 3);
+  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+  std::shuffle(order.begin(), order.end(), std::mt19937_64(3));
+  std::vector<double> shuffled;
+  for (size_t i : order)
+    shuffled.insert(shuffled.end(), {xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]});
+  ExpectBatchEqualsSingleQueries(*map, shuffled, kTreeDepth);
+  // Rows are shared: a row's points all have its values, and a handful of rows answer 576
+  // voxels (one per payload: two payloads may still decode to the same numbers).
+  std::map<const float*, std::pair<float, std::vector<float>>> rows;
+  size_t labelled = 0;
+  Status s = map->QueryBatch(
+      shuffled.data(), shuffled.size() / 3, kTreeDepth, [&](size_t i, const PointAnswer& a) {
+        if (a.probs == nullptr) return true;
+        ++labelled;
+        auto v =
+            map->Query(Eigen::Vector3d(shuffled[3 * i], shuffled[3 * i + 1], shuffled[3 * i + 2]));
+        EXPECT_TRUE(v.ok());
+        if (!v.ok()) return false;
+        auto [it, added] = rows.emplace(a.probs, std::make_pair(v->log_odds, v->probs));
+        if (!added) {
+          EXPECT_EQ(it->second.first, v->log_odds) << i;
+          EXPECT_EQ(it->second.second, v->probs) << i;
+        }
+        return true;
+      });
+  ASSERT_TRUE(s.ok()) << s.ToString();
+  EXPECT_EQ(labelled, 2 * first.points.size());
+  EXPECT_LE(rows.size(), 12u);
+  EXPECT_GE(rows.size(), 3u);
+}
+
 // With tiles evicted, a batch answers like single queries where they answer (at and above tile
 // level, and in resident tiles at every depth), and where Query refuses a point (below an
 // evicted tile's cube root) the batch is refused before any answer, naming the first such point.

@@ -51,7 +51,9 @@ struct PointAnswer {
   int argmax = -1;
   double entropy = 0.0;
   /// The class probabilities (schema().size() of them), nullptr without labels. Points into the
-  /// batch's own buffer: valid only during the callback that receives it.
+  /// batch's own buffer: valid only during the callback that receives it. Within one batch,
+  /// points whose answers are the same (one voxel, or voxels of the same log-odds, labels and
+  /// depth) get the same pointer, and distinct answers' rows do not overlap.
   const float* probs = nullptr;
 };
 
