@@ -486,6 +486,18 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
   // The kept labels of one point, best first: a selection into `top` slots in one pass over the
   // classes (a point's answer has one row of schema().size() probabilities).
   std::vector<int> best(static_cast<size_t>(top));
+  // Points that share an answer (one voxel, or voxels of the same values) share its `probs`
+  // (PointAnswer): the labels kept for the last answers are remembered by that pointer, one
+  // per slot (the answers' rows of probabilities are consecutive, so a slot is a row number),
+  // and a point of one of them copies the labels written for the first instead of selecting
+  // them again.
+  struct Kept {
+    const float* probs = nullptr;
+    int first = 0;  // in label_ids / label_probs
+    int count = 0;
+  };
+  constexpr size_t kKeptSlots = 256;
+  std::vector<Kept> kept_of(std::max<size_t>(1, std::min(kKeptSlots, n)));
   resp->set_integrated_seq(seq);  // the state the answers come from, exactly
   const Status looked_up =
       e.map->QueryBatch(req->xyz().data(), n, depth, [&](size_t i, const PointAnswer& v) {
@@ -510,6 +522,19 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
         // among equals: classes come in ascending order, so a class goes after every kept one
         // of at least its probability.
         const float* probs = v.probs;
+        Kept& memo = kept_of[(reinterpret_cast<uintptr_t>(probs) / (sizeof(float) * classes)) %
+                             kept_of.size()];
+        if (memo.probs == probs) {
+          counts_out[i] = static_cast<uint32_t>(memo.count);
+          for (int k = 0; k < memo.count; ++k) {
+            const uint32_t id = label_ids->Get(memo.first + k);
+            const float p = label_probs->Get(memo.first + k);
+            label_ids->Add(id);
+            label_probs->Add(p);
+          }
+          labels += static_cast<uint64_t>(memo.count);
+          return true;
+        }
         int kept = 0;
         for (int k = 0; k < classes; ++k) {
           const float p = probs[k];
@@ -519,6 +544,7 @@ grpc::Status MapServiceImpl::QueryPointsOn(const v1::QueryPointsRequest& request
           best[j] = k;
         }
         counts_out[i] = static_cast<uint32_t>(kept);
+        memo = Kept{probs, label_ids->size(), kept};
         for (int k = 0; k < kept; ++k) {
           label_ids->Add(static_cast<uint32_t>(best[k]));
           label_probs->Add(probs[best[k]]);

@@ -11,6 +11,7 @@
 #include <future>
 #include <limits>
 #include <mutex>
+#include <random>
 #include <stdexcept>
 #include <thread>
 
@@ -593,6 +594,62 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
   EXPECT_GT(seen->after, 0);  // tiles already applied were read as after the scan
   ASSERT_TRUE(seen->region_status.ok()) << seen->region_status.error_message();
   EXPECT_EQ(seen->region_seq, 1u);
+}
+
+// Points of one batch that share an answer (the same voxel several times, voxels of the same
+// values) get the labels a call of that point alone gets, wherever they come in the batch: 900
+// points on 300 of the scan's endpoints, each three times, shuffled, against one-point calls.
+TEST_F(HardeningTest, QueryPointsOfRepeatedVoxelsAnswersEachLikeACallOfThatPointAlone) {
+  srv.Start();
+  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+  const Scan scan = test_client::DemoScans(1)[0];
+  v1::IngestScanResponse ingest;
+  ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
+  srv.server()->WaitIdle();
+  std::vector<Eigen::Vector3d> points;
+  for (int i = 0; i < 300; ++i) {
+    const Eigen::Vector3d p = scan.WorldPoint(static_cast<size_t>(i) * 7 % scan.size());
+    for (int copy = 0; copy < 3; ++copy) points.push_back(p + Eigen::Vector3d(0, 0, 0.01 * copy));
+  }
+  std::shuffle(points.begin(), points.end(), std::mt19937_64(9));
+  auto query = [this](const std::vector<Eigen::Vector3d>& pts, v1::QueryPointsResponse* resp) {
+    v1::QueryPointsRequest req;
+    req.set_map("m");
+    req.set_top_labels(3);
+    for (const Eigen::Vector3d& p : pts) {
+      req.add_xyz(p.x());
+      req.add_xyz(p.y());
+      req.add_xyz(p.z());
+    }
+    grpc::ClientContext ctx;
+    return stub()->QueryPoints(&ctx, req, resp);
+  };
+  v1::QueryPointsResponse batch;
+  const grpc::Status s = query(points, &batch);
+  ASSERT_TRUE(s.ok()) << s.error_message();
+  ASSERT_EQ(batch.state_size(), static_cast<int>(points.size()));
+  int at = 0, labelled = 0;
+  for (size_t i = 0; i < points.size(); ++i) {
+    v1::QueryPointsResponse one;
+    const grpc::Status s1 = query({points[i]}, &one);
+    ASSERT_TRUE(s1.ok()) << s1.error_message();
+    const int k = static_cast<int>(i);
+    EXPECT_EQ(batch.state(k), one.state(0)) << i;
+    EXPECT_EQ(batch.occupancy(k), one.occupancy(0)) << i;
+    EXPECT_EQ(batch.argmax(k), one.argmax(0)) << i;
+    EXPECT_EQ(batch.entropy(k), one.entropy(0)) << i;
+    EXPECT_EQ(batch.depth(k), one.depth(0)) << i;
+    ASSERT_EQ(batch.label_counts(k), one.label_counts(0)) << i;
+    for (int j = 0; j < one.label_ids_size(); ++j) {
+      EXPECT_EQ(batch.label_ids(at + j), one.label_ids(j)) << i;
+      EXPECT_EQ(batch.label_probs(at + j), one.label_probs(j)) << i;
+    }
+    at += one.label_ids_size();
+    labelled += one.label_counts(0) > 0;
+  }
+  EXPECT_EQ(batch.label_ids_size(), at);
+  EXPECT_EQ(batch.label_probs_size(), at);
+  EXPECT_GT(labelled, 450) << "most points are on labelled voxels";
 }
 
 TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
