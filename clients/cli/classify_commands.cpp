@@ -1,4 +1,4 @@
-// Classifier commands: train, classify, eval (docs/cli.md).
+// Classifier commands: train, classify, eval, cv (docs/cli.md).
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -6,9 +6,11 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <map>
 #include <optional>
 #include <random>
 #include <sstream>
+#include <tuple>
 
 #include <unistd.h>
 
@@ -426,83 +428,127 @@ struct TrainArgs {
   bool json = false;
 };
 
-int RunTrain(const TrainArgs& a) {
-  if (!(a.subsample > 0.0 && a.subsample <= 1.0))
-    return Fail(Status::InvalidArgument("--subsample must be in (0, 1] (got " +
-                                        std::to_string(a.subsample) + ")"));
-  if (Status st = cls::ValidateAugmentOptions(a.augment); !st.ok())
-    return Fail(st.WithContext("--augment-rotations"));
-  auto schema = ResolveSchema(a.labels);
-  if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+// The flags that say how a model is trained (everything of `train` but --out, --validate,
+// --json and the files): `train` and `cv` (its base flags and each --candidate's) share them.
+void AddTrainFlags(CLI::App* t, TrainArgs* a) {
+  std::string backends;
+  for (const std::string& n : cls::BuiltinBackends().Names()) {
+    backends += (backends.empty() ? "" : ", ") + n;
+  }
+  t->add_option("--backend", a->backend, "Inference backend: " + backends);
+  t->add_option("--graph", a->graph,
+                "Override the graph: none, knn, radius, voxel, "
+                "supervoxel, segments");
+  t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
+  t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
+  t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
+  t->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
+  t->add_option("--subsample", a->subsample,
+                "Train on a seeded random fraction of each file's points");
+  t->add_option("--seed", a->seed, "Seed of --subsample");
+  t->add_option("--augment-rotations", a->augment.rotations,
+                "Also train on N copies of each file rotated about the vertical axis");
+  t->add_flag("--augment-mirror", a->augment.mirror,
+              "Also train on the mirror image of each file (and of each rotated copy)");
+  t->add_option("--augment-seed", a->augment.seed, "Seed of the rotation angles");
+  t->add_option("--threads", a->threads, "Threads of features and training (default 2)");
+  t->add_option("--set", a->set,
+                "Override one config field, KEY=JSON with a dotted key (e.g. "
+                "options.forest_class_weight_power=0.5); repeatable")
+      ->allow_extra_args(false);
+  t->add_option("--cache", a->cache,
+                "Directory caching each file's features and graph (reused when only the "
+                "backend options change)");
+  AddBackendParamFlags(t, &a->params);
+  AddParamFlags(*t, cls::CalibrationParams(), &a->calibration, cls::CalibrationOptions{});
+  t->add_option("--calibration-files", a->calibration_files,
+                "Labelled held-out files the calibration is fitted on (never a training or test "
+                "file); without them spatial blocks of the training files are held out");
+}
+
+// The config the training flags describe: --config or the backend's defaults, then --graph,
+// --set, the backend parameter flags, --voxel and --threads in that order.
+StatusOr<cls::ClassifierConfig> TrainConfig(const TrainArgs& a) {
   StatusOr<cls::ClassifierConfig> config = Status::Internal("unset");
   if (!a.config_file.empty()) {
     std::ifstream in(a.config_file);
-    if (!in) return Fail(Status::NotFound("--config: cannot open " + a.config_file));
+    if (!in) return Status::NotFound("--config: cannot open " + a.config_file);
     std::stringstream ss;
     ss << in.rdbuf();
     config = cls::ClassifierConfigFromJson(ss.str());
-    if (!config.ok()) return Fail(config.status().WithContext("--config " + a.config_file));
+    if (!config.ok()) return config.status().WithContext("--config " + a.config_file);
     if (!a.backend.empty() && a.backend != config->backend)
-      return Fail(Status::InvalidArgument("--backend " + a.backend + " differs from the config's " +
-                                          config->backend));
+      return Status::InvalidArgument("--backend " + a.backend + " differs from the config's " +
+                                     config->backend);
   } else {
     if (a.backend.empty())
-      return Fail(Status::InvalidArgument("--backend is required (or --config FILE)"));
+      return Status::InvalidArgument("--backend is required (or --config FILE)");
     config = cls::DefaultClassifierConfig(a.backend);
-    if (!config.ok()) return Fail(config.status().WithContext("--backend"));
+    if (!config.ok()) return config.status().WithContext("--backend");
   }
   if (!a.graph.empty()) {
     auto g = cls::GraphKindFromName(a.graph);
-    if (!g.ok()) return Fail(g.status().WithContext("--graph"));
+    if (!g.ok()) return g.status().WithContext("--graph");
     config->graph.kind = *g;
   }
-  if (!a.set.empty()) {
-    if (Status st = ApplySets(a.set, &*config); !st.ok()) return Fail(st);
-  }
-  if (Status st = ApplyBackendParams(a.params, &*config); !st.ok()) return Fail(st);
+  if (!a.set.empty()) SEMMAP_RETURN_IF_ERROR(ApplySets(a.set, &*config));
+  SEMMAP_RETURN_IF_ERROR(ApplyBackendParams(a.params, &*config));
   if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
   if (a.threads > 0) config->threads = a.threads;
-  auto classifier = cls::Classifier::Create(*config, *schema);
-  if (!classifier.ok()) return Fail(classifier.status());
-  const cls::CalibrationKind calibration = a.calibration.calibration;
-  if (calibration == cls::CalibrationKind::kNone && !a.calibration_files.empty())
-    return Fail(
-        Status::InvalidArgument("--calibration-files needs --calibration temperature or "
-                                "vector (got --calibration none)"));
+  return config;
+}
+
+// The checks of the flags that do not need the files read.
+Status CheckTrainArgs(const TrainArgs& a) {
+  if (!(a.subsample > 0.0 && a.subsample <= 1.0))
+    return Status::InvalidArgument("--subsample must be in (0, 1] (got " +
+                                   std::to_string(a.subsample) + ")");
+  if (Status st = cls::ValidateAugmentOptions(a.augment); !st.ok())
+    return st.WithContext("--augment-rotations");
+  if (a.calibration.calibration == cls::CalibrationKind::kNone && !a.calibration_files.empty())
+    return Status::InvalidArgument(
+        "--calibration-files needs --calibration temperature or "
+        "vector (got --calibration none)");
   for (const auto& f : a.calibration_files) {
     std::error_code ec;
     for (const auto& t : a.files)
       if (std::filesystem::equivalent(f, t, ec))
-        return Fail(Status::InvalidArgument("--calibration-files: " + f +
-                                            " is also a training file (calibration must be "
-                                            "fitted on held-out data)"));
+        return Status::InvalidArgument("--calibration-files: " + f +
+                                       " is also a training file (calibration must be "
+                                       "fitted on held-out data)");
   }
-  // Without --calibration-files, spatial blocks of the training files are held out: their nodes
-  // are not trained on, and the file's own scene (not the augmented copies) calibrates.
-  const bool block_split =
-      calibration != cls::CalibrationKind::kNone && a.calibration_files.empty();
+  return Status::Ok();
+}
 
-  const auto t0 = std::chrono::steady_clock::now();
-  std::vector<cls::PreparedScan> prepared;
-  std::vector<std::vector<int>> trained_labels;     // node labels before the hold-out
-  std::vector<size_t> calibration_scans;            // indices into `prepared`
-  std::vector<std::vector<int>> calibration_truth;  // per calibration scan, per point
-  uint64_t points = 0, held_out_points = 0;
+// Each training file read, labelled-checked and subsampled (seed + its index), in order.
+StatusOr<std::vector<Scan>> ReadTrainingScans(const TrainArgs& a, const LabelSchema& schema) {
+  std::vector<Scan> scans;
   for (size_t k = 0; k < a.files.size(); ++k) {
-    const std::string& f = a.files[k];
-    auto read = ReadDataFile(f, a.format, &*schema, a.pose);
-    if (!read.ok()) return Fail(read.status());
-    const Scan scan = Subsample(*read, a.subsample, a.seed + k);
-    if (Status st = CheckLabelled(scan, *schema); !st.ok()) return Fail(st);
-    // The file itself, then its rotated and mirrored copies (--augment-*), each its own scene.
-    auto copies = cls::AugmentScan(scan, a.augment, k);
-    if (!copies.ok()) return Fail(copies.status());
-    std::vector<bool> held;
-    if (block_split)
-      held = cls::HeldOutBlockMask(scan, a.calibration.calibration_block_m,
-                                   a.calibration.calibration_held_out);
+    SEMMAP_ASSIGN_OR_RETURN(Scan read, ReadDataFile(a.files[k], a.format, &schema, a.pose));
+    Scan scan = Subsample(read, a.subsample, a.seed + k);
+    SEMMAP_RETURN_IF_ERROR(CheckLabelled(scan, schema));
+    scans.push_back(std::move(scan));
+  }
+  return scans;
+}
+
+// One scene trained on: a training file (copy 0) or one of its augmented copies.
+struct TrainScene {
+  size_t file = 0;  // index into the training files
+  size_t copy = 0;  // 0: the file itself
+  cls::PreparedScan prepared;
+};
+
+// The scenes of every training file (`scans`, of a.files): the file, then its rotated and
+// mirrored copies (--augment-*), each prepared with labels (through --cache).
+StatusOr<std::vector<TrainScene>> PrepareTrainingScenes(const TrainArgs& a,
+                                                        const cls::Classifier& classifier,
+                                                        const std::vector<Scan>& scans) {
+  std::vector<TrainScene> scenes;
+  for (size_t k = 0; k < scans.size(); ++k) {
+    auto copies = cls::AugmentScan(scans[k], a.augment, k);
+    if (!copies.ok()) return copies.status();
     for (size_t c = 0; c < copies->size(); ++c) {
-      const Scan& copy = (*copies)[c];
       // The cache key names everything that changes the points: pose, subsample, copy.
       char extra[160];
       std::snprintf(extra, sizeof(extra),
@@ -510,90 +556,168 @@ int RunTrain(const TrainArgs& a) {
                     a.pose.c_str(), a.subsample, static_cast<unsigned long long>(a.seed + k), c,
                     copies->size(), a.augment.mirror ? "mirror" : "",
                     static_cast<unsigned long long>(a.augment.seed));
-      auto p = PrepareCached(*classifier, copy, f, true, a.cache, extra);
-      if (!p.ok()) return Fail(p.status());
-      points += copy.size();
-      if (block_split) {
-        // The copies keep the points in order, so the file's mask holds out the same points.
-        trained_labels.push_back(p->scene.labels);
-        auto truth = cls::HoldOutNodes(&*p, held);
-        if (!truth.ok()) return Fail(truth.status().WithContext(f));
-        if (c == 0) {
-          for (int y : *truth) held_out_points += y >= 0;
-          calibration_scans.push_back(prepared.size());
-          calibration_truth.push_back(std::move(truth).value());
-        }
-      }
-      prepared.push_back(std::move(p).value());
+      SEMMAP_ASSIGN_OR_RETURN(cls::PreparedScan p, PrepareCached(classifier, (*copies)[c],
+                                                                 a.files[k], true, a.cache, extra));
+      scenes.push_back({k, c, std::move(p)});
     }
+  }
+  return scenes;
+}
+
+// Trains `classifier` on `scenes` and calibrates it as `a` says (--calibration-files, else held-out
+// spatial blocks of the training files, then the refit). `excluded`, when not empty, holds per
+// training file the points that must not be trained on, nor calibrated on (a cross-validation
+// fold's held-out points): their nodes are held out of training. Returns the "calibration" JSON
+// of `train`. The scenes' labels are changed.
+StatusOr<nlohmann::json> TrainAndCalibrate(const TrainArgs& a, const LabelSchema& schema,
+                                           const std::vector<Scan>& scans,
+                                           const std::vector<std::vector<bool>>& excluded,
+                                           std::vector<TrainScene>* scenes,
+                                           cls::Classifier* classifier) {
+  const cls::CalibrationKind calibration = a.calibration.calibration;
+  // Without --calibration-files, spatial blocks of the training files are held out: their nodes
+  // are not trained on, and the file's own scene (not the augmented copies) calibrates.
+  const bool block_split =
+      calibration != cls::CalibrationKind::kNone && a.calibration_files.empty();
+  std::vector<std::vector<int>> trained_labels;     // node labels before the calibration hold-out
+  std::vector<size_t> calibration_scenes;           // indices into `scenes`
+  std::vector<std::vector<int>> calibration_truth;  // per calibration scene, per point
+  uint64_t held_out_points = 0;
+  std::vector<std::vector<bool>> held(scans.size());
+  for (size_t k = 0; k < scans.size(); ++k) {
+    if (block_split)
+      held[k] = cls::HeldOutBlockMask(scans[k], a.calibration.calibration_block_m,
+                                      a.calibration.calibration_held_out);
+  }
+  for (size_t s = 0; s < scenes->size(); ++s) {
+    TrainScene& t = (*scenes)[s];
+    const std::vector<bool>* out = excluded.empty() ? nullptr : &excluded[t.file];
+    // The copies keep the points in order, so the file's masks hold out the same points.
+    if (out != nullptr) {
+      auto ignored = cls::HoldOutNodes(&t.prepared, *out);
+      if (!ignored.ok()) return ignored.status().WithContext(a.files[t.file]);
+    }
+    if (!block_split) continue;
+    trained_labels.push_back(t.prepared.scene.labels);
+    auto truth = cls::HoldOutNodes(&t.prepared, held[t.file]);
+    if (!truth.ok()) return truth.status().WithContext(a.files[t.file]);
+    if (t.copy != 0) continue;
+    if (out != nullptr) {
+      for (size_t i = 0; i < truth->size(); ++i)
+        if ((*out)[i]) (*truth)[i] = -1;
+    }
+    for (int y : *truth) held_out_points += y >= 0;
+    calibration_scenes.push_back(s);
+    calibration_truth.push_back(std::move(truth).value());
   }
   if (block_split && held_out_points == 0)
-    return Fail(Status::InvalidArgument(
+    return Status::InvalidArgument(
         "calibration: no labelled point lies in a held-out block of --calibration-block-m " +
         Fmt(a.calibration.calibration_block_m) +
-        " m; give --calibration-files, a smaller block or --calibration none"));
-  const double prepare_s = Seconds(t0);
-  const auto t1 = std::chrono::steady_clock::now();
-  if (Status st = classifier->TrainPrepared(prepared); !st.ok()) return Fail(st);
-  const double train_s = Seconds(t1);
-  const size_t training_scans = prepared.size();
+        " m; give --calibration-files, a smaller block or --calibration none");
+  std::vector<cls::PreparedScan> prepared;
+  prepared.reserve(scenes->size());
+  for (TrainScene& t : *scenes) prepared.push_back(std::move(t.prepared));
+  // Back into `scenes` on every return: the caller keeps them.
+  struct Restore {
+    std::vector<TrainScene>* scenes;
+    std::vector<cls::PreparedScan>* prepared;
+    ~Restore() {
+      for (size_t i = 0; i < prepared->size(); ++i)
+        (*scenes)[i].prepared = std::move((*prepared)[i]);
+    }
+  } restore{scenes, &prepared};
+  SEMMAP_RETURN_IF_ERROR(classifier->TrainPrepared(prepared));
 
   nlohmann::json cal_json = {{"kind", cls::CalibrationKindName(calibration)}};
-  if (calibration != cls::CalibrationKind::kNone) {
-    const auto t2 = std::chrono::steady_clock::now();
-    std::vector<cls::PreparedScan> files;  // --calibration-files, prepared
-    std::vector<const cls::PreparedScan*> scenes;
-    if (!block_split) {
-      calibration_truth.clear();
-      for (const auto& f : a.calibration_files) {
-        auto scan = ReadDataFile(f, a.format, &*schema, a.pose);
-        if (!scan.ok()) return Fail(scan.status().WithContext("--calibration-files"));
-        auto truth = cls::PointLabels(*scan, *schema);
-        if (!truth.ok()) return Fail(truth.status().WithContext("--calibration-files"));
-        for (int y : *truth) held_out_points += y >= 0;
-        auto p = PrepareCached(*classifier, *scan, f, false, a.cache, "pose " + a.pose);
-        if (!p.ok()) return Fail(p.status().WithContext("--calibration-files"));
-        files.push_back(std::move(p).value());
-        calibration_truth.push_back(std::move(truth).value());
-      }
-      for (const auto& p : files) scenes.push_back(&p);
-    } else {
-      for (size_t i : calibration_scans) scenes.push_back(&prepared[i]);
+  if (calibration == cls::CalibrationKind::kNone) return cal_json;
+  const auto t2 = std::chrono::steady_clock::now();
+  std::vector<cls::PreparedScan> files;  // --calibration-files, prepared
+  std::vector<const cls::PreparedScan*> held_scenes;
+  if (!block_split) {
+    for (const auto& f : a.calibration_files) {
+      auto scan = ReadDataFile(f, a.format, &schema, a.pose);
+      if (!scan.ok()) return scan.status().WithContext("--calibration-files");
+      auto truth = cls::PointLabels(*scan, schema);
+      if (!truth.ok()) return truth.status().WithContext("--calibration-files");
+      for (int y : *truth) held_out_points += y >= 0;
+      auto p = PrepareCached(*classifier, *scan, f, false, a.cache, "pose " + a.pose);
+      if (!p.ok()) return p.status().WithContext("--calibration-files");
+      files.push_back(std::move(p).value());
+      calibration_truth.push_back(std::move(truth).value());
     }
-    auto fit = classifier->Calibrate(scenes, calibration_truth, calibration);
-    if (!fit.ok()) return Fail(fit.status().WithContext("calibration"));
-    const cls::Calibration& k = fit->calibration;
-    cal_json["fitted_on"] = block_split ? nlohmann::json("spatial blocks of the training files")
-                                        : nlohmann::json(a.calibration_files);
-    if (block_split) {
-      cal_json["block_m"] = a.calibration.calibration_block_m;
-      cal_json["held_out"] = a.calibration.calibration_held_out;
-    }
-    cal_json["held_out_points"] = held_out_points;
-    cal_json["rows"] = fit->rows;
-    cal_json["temperature"] = k.temperature;
-    if (k.kind == cls::CalibrationKind::kVector) {
-      cal_json["scale"] = k.scale;
-      cal_json["bias"] = k.bias;
-    }
-    cal_json["nll_before"] = fit->nll_before;
-    cal_json["nll_after"] = fit->nll_after;
-    cal_json["calibrate_s"] = Seconds(t2);
-    if (block_split && a.calibration.calibration_refit) {
-      // The calibration was fitted for the model without the held-out blocks; the final model
-      // is trained on every point and keeps it (the held-out blocks would otherwise cost the
-      // model their labels: Oakland's rare classes, docs/results.md "Calibration").
-      const auto t3 = std::chrono::steady_clock::now();
-      for (size_t i = 0; i < prepared.size(); ++i) prepared[i].scene.labels = trained_labels[i];
-      const cls::Calibration kept = classifier->calibration();
-      if (Status st = classifier->TrainPrepared(prepared); !st.ok())
-        return Fail(st.WithContext("calibration refit"));
-      if (Status st = classifier->SetCalibration(kept); !st.ok()) return Fail(st);
-      cal_json["refit_s"] = Seconds(t3);
-    }
-    cal_json["refit"] = block_split && a.calibration.calibration_refit;
+    for (const auto& p : files) held_scenes.push_back(&p);
+  } else {
+    for (size_t i : calibration_scenes) held_scenes.push_back(&prepared[i]);
   }
-  prepared.clear();
+  auto fit = classifier->Calibrate(held_scenes, calibration_truth, calibration);
+  if (!fit.ok()) return fit.status().WithContext("calibration");
+  const cls::Calibration& k = fit->calibration;
+  cal_json["fitted_on"] = block_split ? nlohmann::json("spatial blocks of the training files")
+                                      : nlohmann::json(a.calibration_files);
+  if (block_split) {
+    cal_json["block_m"] = a.calibration.calibration_block_m;
+    cal_json["held_out"] = a.calibration.calibration_held_out;
+  }
+  cal_json["held_out_points"] = held_out_points;
+  cal_json["rows"] = fit->rows;
+  cal_json["temperature"] = k.temperature;
+  if (k.kind == cls::CalibrationKind::kVector) {
+    cal_json["scale"] = k.scale;
+    cal_json["bias"] = k.bias;
+  }
+  cal_json["nll_before"] = fit->nll_before;
+  cal_json["nll_after"] = fit->nll_after;
+  cal_json["calibrate_s"] = Seconds(t2);
+  if (block_split && a.calibration.calibration_refit) {
+    // The calibration was fitted for the model without the held-out blocks; the final model
+    // is trained on every point and keeps it (the held-out blocks would otherwise cost the
+    // model their labels: Oakland's rare classes, docs/results.md "Calibration").
+    const auto t3 = std::chrono::steady_clock::now();
+    for (size_t i = 0; i < prepared.size(); ++i) prepared[i].scene.labels = trained_labels[i];
+    const cls::Calibration kept = classifier->calibration();
+    if (Status st = classifier->TrainPrepared(prepared); !st.ok())
+      return st.WithContext("calibration refit");
+    SEMMAP_RETURN_IF_ERROR(classifier->SetCalibration(kept));
+    cal_json["refit_s"] = Seconds(t3);
+  }
+  cal_json["refit"] = block_split && a.calibration.calibration_refit;
+  return cal_json;
+}
+
+// Tallies one classified file's points with a class in `truth` (-1: not scored).
+Status Tally(const std::vector<int>& truth, const cls::PointClassification& r,
+             cls::ConfusionMatrix* m, cls::CalibrationAccumulator* cal) {
+  SEMMAP_RETURN_IF_ERROR(m->AddAll(truth, r.labels));
+  return cal->AddAll(r.probabilities, truth);
+}
+
+int RunTrain(const TrainArgs& a) {
+  if (Status st = CheckTrainArgs(a); !st.ok()) return Fail(st);
+  auto schema = ResolveSchema(a.labels);
+  if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+  auto config = TrainConfig(a);
+  if (!config.ok()) return Fail(config.status());
+  auto classifier = cls::Classifier::Create(*config, *schema);
+  if (!classifier.ok()) return Fail(classifier.status());
+
+  const auto t0 = std::chrono::steady_clock::now();
+  auto scans = ReadTrainingScans(a, *schema);
+  if (!scans.ok()) return Fail(scans.status());
+  auto scenes = PrepareTrainingScenes(a, *classifier, *scans);
+  if (!scenes.ok()) return Fail(scenes.status());
+  uint64_t points = 0;
+  for (const TrainScene& t : *scenes) points += t.prepared.nodes.node_of_point.size();
+  const size_t training_scans = scenes->size();
+  const double prepare_s = Seconds(t0);
+  const auto t1 = std::chrono::steady_clock::now();
+  auto cal_json = TrainAndCalibrate(a, *schema, *scans, {}, &*scenes, &*classifier);
+  if (!cal_json.ok()) return Fail(cal_json.status());
+  // Training time without the calibration's own (calibrate_s, refit_s are beside it).
+  double train_s = Seconds(t1);
+  for (const char* k : {"calibrate_s", "refit_s"})
+    if (cal_json->contains(k)) train_s -= (*cal_json)[k].get<double>();
+  scenes->clear();
   if (Status st = classifier->Save(a.out); !st.ok()) return Fail(st);
 
   nlohmann::json j = {{"model", a.out},
@@ -610,7 +734,7 @@ int RunTrain(const TrainArgs& a) {
                         {"seed", a.augment.seed}}},
                       {"prepare_s", prepare_s},
                       {"train_s", train_s},
-                      {"calibration", cal_json}};
+                      {"calibration", *cal_json}};
   if (!a.validate.empty()) {
     cls::ConfusionMatrix m(static_cast<int>(schema->size()));
     cls::CalibrationAccumulator cal(static_cast<int>(schema->size()));
@@ -623,9 +747,7 @@ int RunTrain(const TrainArgs& a) {
       if (!p.ok()) return Fail(p.status().WithContext("--validate"));
       auto r = classifier->ClassifyPrepared(*p);
       if (!r.ok()) return Fail(r.status().WithContext("--validate"));
-      if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
-      if (Status st = cal.AddAll(r->probabilities, *truth); !st.ok())
-        return Fail(st.WithContext(f));
+      if (Status st = Tally(*truth, *r, &m, &cal); !st.ok()) return Fail(st.WithContext(f));
     }
     j["validation_files"] = a.validate;
     j["validation"] = MetricsJson(m, cal, *schema);
@@ -637,16 +759,16 @@ int RunTrain(const TrainArgs& a) {
   if (a.json) {
     std::cout << j.dump(2) << "\n";
   } else {
+    const nlohmann::json& cj = *cal_json;
     std::cout << "trained " << config->backend << " (graph "
               << cls::GraphKindName(config->graph.kind) << ") on " << points << " points of "
               << a.files.size() << " file(s) in " << Fmt(prepare_s + train_s)
               << " s; model written to " << a.out << "\n";
-    if (calibration != cls::CalibrationKind::kNone)
-      std::cout << "calibration " << cal_json["kind"].get<std::string>() << " (T "
-                << Fmt(cal_json["temperature"].get<double>()) << ") on "
-                << cal_json["rows"].get<uint64_t>() << " held-out points: NLL "
-                << Fmt(cal_json["nll_before"].get<double>()) << " -> "
-                << Fmt(cal_json["nll_after"].get<double>()) << "\n";
+    if (a.calibration.calibration != cls::CalibrationKind::kNone)
+      std::cout << "calibration " << cj["kind"].get<std::string>() << " (T "
+                << Fmt(cj["temperature"].get<double>()) << ") on " << cj["rows"].get<uint64_t>()
+                << " held-out points: NLL " << Fmt(cj["nll_before"].get<double>()) << " -> "
+                << Fmt(cj["nll_after"].get<double>()) << "\n";
   }
   return 0;
 }
@@ -836,16 +958,15 @@ int RunEval(const EvalArgs& a) {
     const double s = Seconds(t0);
     total_s += s;
     cls::ConfusionMatrix m(c);
-    if (Status st = m.AddAll(*truth, r->labels); !st.ok()) return Fail(st.WithContext(f));
+    cls::CalibrationAccumulator cal(c);
+    if (Status st = Tally(*truth, *r, &m, &cal); !st.ok()) return Fail(st.WithContext(f));
     if (Status st = pooled.Merge(m); !st.ok()) return Fail(st);
+    if (Status st = pooled_cal.Merge(cal); !st.ok()) return Fail(st);
     if (effect) {
       if (Status st = effect->Add(scan, r->probabilities, *truth); !st.ok()) {
         return Fail(st.WithContext(f));
       }
     }
-    cls::CalibrationAccumulator cal(c);
-    if (Status st = cal.AddAll(r->probabilities, *truth); !st.ok()) return Fail(st.WithContext(f));
-    if (Status st = pooled_cal.Merge(cal); !st.ok()) return Fail(st);
     nlohmann::json fj = MetricsJson(m, cal, *schema);
     fj["file"] = f;
     fj["classify_s"] = s;
@@ -904,49 +1025,297 @@ int RunEval(const EvalArgs& a) {
   return 0;
 }
 
+// ---- cv ----------------------------------------------------------------------------------
+
+struct CvArgs {
+  TrainArgs train;                      // the base training flags and the files
+  std::vector<std::string> candidates;  // NAME=FLAGS
+  std::string folds = "file,blocks:4";
+  double block_m = 20.0;
+  bool json = false;
+};
+
+// One cross-validation fold: the points of each file it holds out (empty: none of the file's).
+struct CvFold {
+  std::string name;    // "file:NAME" or "blocks:I/K"
+  std::string scheme;  // "file" or "blocks"
+  std::vector<std::vector<bool>> held;
+};
+
+// The folds `spec` names over `scans`: "file" (each file held out in turn; needs two files) and
+// "blocks:K" (the horizontal blocks of `block_m` metres of every file, ordered by a hash of the
+// file and the block's cell and dealt to K folds in turn, so that each fold holds about 1/K of
+// the blocks). Every point of a scheme is in exactly one of its folds.
+StatusOr<std::vector<CvFold>> MakeFolds(const std::string& spec, double block_m,
+                                        const std::vector<std::string>& files,
+                                        const std::vector<Scan>& scans) {
+  std::vector<CvFold> folds;
+  std::stringstream ss(spec);
+  std::string part;
+  while (std::getline(ss, part, ',')) {
+    if (part == "file") {
+      if (scans.size() < 2) return Status::InvalidArgument("--folds file needs two or more files");
+      for (size_t h = 0; h < scans.size(); ++h) {
+        CvFold f{"file:" + std::filesystem::path(files[h]).filename().string(), "file", {}};
+        f.held.resize(scans.size());
+        f.held[h].assign(scans[h].size(), true);
+        folds.push_back(std::move(f));
+      }
+    } else if (part.rfind("blocks:", 0) == 0) {
+      int k = 0;
+      try {
+        k = std::stoi(part.substr(7));
+      } catch (const std::exception&) {
+        k = 0;
+      }
+      if (k < 2 || k > 100)
+        return Status::InvalidArgument("--folds blocks:K needs K in [2, 100] (got '" + part + "')");
+      if (!(block_m > 0))
+        return Status::InvalidArgument("--block-m must be > 0 (got " + Fmt(block_m) + ")");
+      // Cells of every file, keyed by (file, cx, cy), ordered by hash: a deterministic shuffle.
+      using Cell = std::tuple<uint64_t, int64_t, int64_t>;
+      std::vector<std::vector<Cell>> cell_of(scans.size());
+      std::map<Cell, uint64_t> hash;
+      for (size_t s = 0; s < scans.size(); ++s) {
+        for (size_t i = 0; i < scans[s].size(); ++i) {
+          const Eigen::Vector3d p = scans[s].WorldPoint(i);
+          const Cell c{s, static_cast<int64_t>(std::floor(p.x() / block_m)),
+                       static_cast<int64_t>(std::floor(p.y() / block_m))};
+          cell_of[s].push_back(c);
+          if (hash.count(c)) continue;
+          char key[96];
+          std::snprintf(
+              key, sizeof(key), "%llu %lld %lld", static_cast<unsigned long long>(std::get<0>(c)),
+              static_cast<long long>(std::get<1>(c)), static_cast<long long>(std::get<2>(c)));
+          hash[c] = Fnv1a64(key, kFnv1aShortBasis);
+        }
+      }
+      std::vector<std::pair<uint64_t, Cell>> order;
+      for (const auto& [c, h] : hash) order.emplace_back(h, c);
+      std::sort(order.begin(), order.end());
+      if (order.size() < static_cast<size_t>(k))
+        return Status::InvalidArgument("--folds " + part + ": the files have only " +
+                                       std::to_string(order.size()) + " block(s) of --block-m " +
+                                       Fmt(block_m) + " m");
+      std::map<Cell, int> fold_of;
+      for (size_t r = 0; r < order.size(); ++r) fold_of[order[r].second] = static_cast<int>(r % k);
+      for (int f = 0; f < k; ++f) {
+        CvFold fold{"blocks:" + std::to_string(f + 1) + "/" + std::to_string(k), "blocks", {}};
+        fold.held.resize(scans.size());
+        for (size_t s = 0; s < scans.size(); ++s) {
+          fold.held[s].resize(scans[s].size());
+          for (size_t i = 0; i < scans[s].size(); ++i)
+            fold.held[s][i] = fold_of[cell_of[s][i]] == f;
+        }
+        folds.push_back(std::move(fold));
+      }
+    } else {
+      return Status::InvalidArgument("--folds: unknown scheme '" + part +
+                                     "' (file, blocks:K; comma-separated)");
+    }
+  }
+  if (folds.empty()) return Status::InvalidArgument("--folds names no fold");
+  return folds;
+}
+
+struct CvCandidate {
+  std::string name, flags;
+  TrainArgs args;
+  int changed = 0;  // flags given on top of the base ones (the tie-break)
+};
+
+// NAME=FLAGS: the training flags of `base` with FLAGS on top (parsed as `train` parses them; a
+// --set adds to the base's --set list, a backend parameter flag overrides the base's).
+StatusOr<CvCandidate> ParseCandidate(const std::string& text, const TrainArgs& base) {
+  const size_t eq = text.find('=');
+  if (eq == std::string::npos || eq == 0)
+    return Status::InvalidArgument("--candidate expects NAME=FLAGS (got '" + text + "')");
+  CvCandidate c{text.substr(0, eq), text.substr(eq + 1), base, 0};
+  c.args.set.clear();
+  CLI::App app("candidate " + c.name);
+  AddTrainFlags(&app, &c.args);
+  try {
+    app.parse(c.flags, false);
+  } catch (const CLI::ParseError& e) {
+    return Status::InvalidArgument("--candidate " + c.name + ": " + e.what());
+  }
+  std::vector<std::string> sets = base.set;
+  sets.insert(sets.end(), c.args.set.begin(), c.args.set.end());
+  c.args.set = std::move(sets);
+  for (const CLI::Option* o : app.get_options()) c.changed += static_cast<int>(o->count());
+  return c;
+}
+
+// Trains and scores every fold of one candidate; fills `out` with its figures.
+Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::vector<Scan>& scans,
+                    const std::vector<CvFold>& folds, nlohmann::json* out,
+                    cls::ConfusionMatrix* pooled) {
+  const TrainArgs& a = c.args;
+  SEMMAP_RETURN_IF_ERROR(CheckTrainArgs(a));
+  SEMMAP_ASSIGN_OR_RETURN(cls::ClassifierConfig config, TrainConfig(a));
+  SEMMAP_ASSIGN_OR_RETURN(cls::Classifier base, cls::Classifier::Create(config, schema));
+  // Each file's scenes are prepared once for the candidate and copied into every fold.
+  const auto t0 = std::chrono::steady_clock::now();
+  SEMMAP_ASSIGN_OR_RETURN(std::vector<TrainScene> all, PrepareTrainingScenes(a, base, scans));
+  std::vector<std::vector<int>> truth(scans.size());
+  for (size_t s = 0; s < scans.size(); ++s) {
+    SEMMAP_ASSIGN_OR_RETURN(truth[s], cls::PointLabels(scans[s], schema));
+  }
+  const double prepare_s = Seconds(t0);
+  const int nc = static_cast<int>(schema.size());
+  std::map<std::string, cls::ConfusionMatrix> per_scheme;
+  *pooled = cls::ConfusionMatrix(nc);
+  nlohmann::json fold_json = nlohmann::json::array();
+  for (const CvFold& fold : folds) {
+    const auto t1 = std::chrono::steady_clock::now();
+    // Training scenes: every file that keeps points; a file held out whole is left out.
+    std::vector<TrainScene> scenes;
+    std::vector<size_t> kept;  // training file of each kept scan index
+    std::vector<Scan> kept_scans;
+    std::vector<std::vector<bool>> kept_held;
+    TrainArgs fa = a;
+    fa.files.clear();
+    std::vector<size_t> index_of(scans.size(), SIZE_MAX);
+    for (size_t s = 0; s < scans.size(); ++s) {
+      const auto& h = fold.held[s];
+      if (!h.empty() && std::all_of(h.begin(), h.end(), [](bool b) { return b; })) continue;
+      index_of[s] = kept.size();
+      kept.push_back(s);
+      fa.files.push_back(a.files[s]);
+      kept_scans.push_back(scans[s]);
+      kept_held.push_back(h.empty() ? std::vector<bool>(scans[s].size(), false) : h);
+    }
+    for (const TrainScene& t : all) {
+      if (index_of[t.file] == SIZE_MAX) continue;
+      scenes.push_back({index_of[t.file], t.copy, t.prepared});
+    }
+    if (scenes.empty())
+      return Status::InvalidArgument("fold " + fold.name + " keeps no training point");
+    SEMMAP_ASSIGN_OR_RETURN(cls::Classifier model, cls::Classifier::Create(config, schema));
+    auto cal = TrainAndCalibrate(fa, schema, kept_scans, kept_held, &scenes, &model);
+    if (!cal.ok()) return cal.status().WithContext("fold " + fold.name);
+    scenes.clear();
+    cls::ConfusionMatrix m(nc);
+    cls::CalibrationAccumulator acc(nc);
+    for (const TrainScene& t : all) {
+      const auto& h = fold.held[t.file];
+      if (t.copy != 0 || h.empty()) continue;
+      std::vector<int> y = truth[t.file];
+      for (size_t i = 0; i < y.size(); ++i)
+        if (!h[i]) y[i] = -1;
+      if (std::none_of(h.begin(), h.end(), [](bool b) { return b; })) continue;
+      auto r = model.ClassifyPrepared(t.prepared);
+      if (!r.ok()) return r.status().WithContext(a.files[t.file]);
+      SEMMAP_RETURN_IF_ERROR(Tally(y, *r, &m, &acc));
+    }
+    SEMMAP_RETURN_IF_ERROR(pooled->Merge(m));
+    auto [it, added] = per_scheme.try_emplace(fold.scheme, nc);
+    SEMMAP_RETURN_IF_ERROR(it->second.Merge(m));
+    nlohmann::json fj = MetricsJson(m, schema);
+    fj["fold"] = fold.name;
+    fj["scheme"] = fold.scheme;
+    fj["fold_s"] = Seconds(t1);
+    fold_json.push_back(std::move(fj));
+  }
+  nlohmann::json schemes;
+  for (const auto& [name, m] : per_scheme) schemes[name] = MetricsJson(m, schema);
+  *out = {{"name", c.name},
+          {"flags", c.flags},
+          {"changed", c.changed},
+          {"backend", config.backend},
+          {"graph", cls::GraphKindName(config.graph.kind)},
+          {"prepare_s", prepare_s},
+          {"folds", std::move(fold_json)},
+          {"schemes", std::move(schemes)},
+          {"pooled", MetricsJson(*pooled, schema)}};
+  return Status::Ok();
+}
+
+int RunCv(const CvArgs& a) {
+  if (Status st = CheckTrainArgs(a.train); !st.ok()) return Fail(st);
+  auto schema = ResolveSchema(a.train.labels);
+  if (!schema.ok()) return Fail(schema.status().WithContext("--labels"));
+  std::vector<CvCandidate> candidates;
+  candidates.push_back({"base", "", a.train, 0});
+  for (const std::string& text : a.candidates) {
+    auto c = ParseCandidate(text, a.train);
+    if (!c.ok()) return Fail(c.status());
+    for (const CvCandidate& d : candidates)
+      if (d.name == c->name)
+        return Fail(Status::InvalidArgument("--candidate: the name '" + c->name +
+                                            "' is given twice (base is the base flags)"));
+    candidates.push_back(std::move(c).value());
+  }
+  auto scans = ReadTrainingScans(a.train, *schema);
+  if (!scans.ok()) return Fail(scans.status());
+  auto folds = MakeFolds(a.folds, a.block_m, a.train.files, *scans);
+  if (!folds.ok()) return Fail(folds.status().WithContext("--folds"));
+  nlohmann::json results = nlohmann::json::array();
+  int best = -1;
+  double best_f1 = -1;
+  for (size_t k = 0; k < candidates.size(); ++k) {
+    const CvCandidate& c = candidates[k];
+    nlohmann::json j;
+    cls::ConfusionMatrix pooled;
+    if (Status st = RunCandidate(c, *schema, *scans, *folds, &j, &pooled); !st.ok())
+      return Fail(st.WithContext("candidate " + c.name));
+    const cls::Metrics r = cls::ComputeMetrics(pooled);
+    const double f1 = std::isnan(r.macro_f1) ? -1 : r.macro_f1;
+    if (best < 0 || f1 > best_f1 || (f1 == best_f1 && c.changed < candidates[best].changed)) {
+      best = static_cast<int>(k);
+      best_f1 = f1;
+    }
+    if (!a.json) {
+      std::cout << "== candidate " << c.name << (c.flags.empty() ? "" : " (" + c.flags + ")")
+                << ": " << j["backend"].get<std::string>() << ", graph "
+                << j["graph"].get<std::string>() << "\n";
+      std::cout << "  fold                 points     OA         macro F1   mean IoU\n";
+      auto row = [](const std::string& name, const nlohmann::json& m) {
+        char line[200];
+        std::snprintf(line, sizeof(line), "  %-20s %-10llu %-10s %-10s %-10s\n", name.c_str(),
+                      static_cast<unsigned long long>(m.value("points", uint64_t{0})),
+                      Fmt(m.value("overall_accuracy", NAN)).c_str(),
+                      Fmt(m.value("macro_f1", NAN)).c_str(), Fmt(m.value("mean_iou", NAN)).c_str());
+        return std::string(line);
+      };
+      for (const auto& f : j["folds"]) std::cout << row(f["fold"].get<std::string>(), f);
+      for (const auto& [name, m] : j["schemes"].items()) std::cout << row("pooled " + name, m);
+      std::cout << row("pooled", j["pooled"]);
+      std::cout << "  per-class F1 (pooled):";
+      for (const auto& cl : schema->classes()) {
+        const auto& pc = j["pooled"]["per_class"][cl.name];
+        std::cout << " " << cl.name << " "
+                  << Fmt(pc.value("present", false) ? pc.value("f1", NAN) : NAN);
+      }
+      std::cout << std::endl;
+    }
+    results.push_back(std::move(j));
+  }
+  if (a.json) {
+    nlohmann::json fold_names = nlohmann::json::array();
+    for (const CvFold& f : *folds) fold_names.push_back(f.name);
+    std::cout << nlohmann::json{{"files", a.train.files}, {"folds", a.folds},
+                                {"block_m", a.block_m},   {"fold_names", fold_names},
+                                {"candidates", results},  {"best", candidates[best].name}}
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << "best: " << candidates[best].name << " (pooled macro F1 " << Fmt(best_f1) << ")\n";
+  }
+  return 0;
+}
+
 }  // namespace
 
 void AddClassifyCommands(CLI::App& app, int* exit_code) {
   {
     auto a = std::make_shared<TrainArgs>();
     CLI::App* t = app.add_subcommand("train", "Train a point classifier on labelled files");
-    std::string backends;
-    for (const std::string& n : cls::BuiltinBackends().Names()) {
-      backends += (backends.empty() ? "" : ", ") + n;
-    }
-    t->add_option("--backend", a->backend, "Inference backend: " + backends);
     t->add_option("--labels", a->labels, "Label schema (built-in name or file)")->required();
     t->add_option("--out", a->out, "Model file to write")->required();
     t->add_option("--validate", a->validate, "Labelled files scored after training");
-    t->add_option("--graph", a->graph,
-                  "Override the graph: none, knn, radius, voxel, "
-                  "supervoxel, segments");
-    t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
-    t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
-    t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
-    t->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
-    t->add_option("--subsample", a->subsample,
-                  "Train on a seeded random fraction of each file's points");
-    t->add_option("--seed", a->seed, "Seed of --subsample");
-    t->add_option("--augment-rotations", a->augment.rotations,
-                  "Also train on N copies of each file rotated about the vertical axis");
-    t->add_flag("--augment-mirror", a->augment.mirror,
-                "Also train on the mirror image of each file (and of each rotated copy)");
-    t->add_option("--augment-seed", a->augment.seed, "Seed of the rotation angles");
-    t->add_option("--threads", a->threads, "Threads of features and training (default 2)");
     t->add_flag("--json", a->json, "Print JSON");
-    t->add_option("--set", a->set,
-                  "Override one config field, KEY=JSON with a dotted key (e.g. "
-                  "options.forest_class_weight_power=0.5); repeatable")
-        ->allow_extra_args(false);
-    t->add_option("--cache", a->cache,
-                  "Directory caching each file's features and graph (reused when only the "
-                  "backend options change)");
-    AddBackendParamFlags(t, &a->params);
-    AddParamFlags(*t, cls::CalibrationParams(), &a->calibration, cls::CalibrationOptions{});
-    t->add_option("--calibration-files", a->calibration_files,
-                  "Labelled held-out files the calibration is fitted on (never a training or test "
-                  "file); without them spatial blocks of the training files are held out");
+    AddTrainFlags(t, a.get());
     t->add_option("files", a->files, "Labelled training files")->required();
     t->callback([a, exit_code] { *exit_code = RunTrain(*a); });
   }
@@ -990,6 +1359,25 @@ void AddClassifyCommands(CLI::App& app, int* exit_code) {
         ->allow_extra_args(false);
     e->add_option("files", a->files, "Labelled files")->required();
     e->callback([a, exit_code] { *exit_code = RunEval(*a); });
+  }
+  {
+    auto a = std::make_shared<CvArgs>();
+    CLI::App* v = app.add_subcommand(
+        "cv", "Cross-validate training settings: train and score every fold of each candidate");
+    v->add_option("--labels", a->train.labels, "Label schema of the files")->required();
+    v->add_option("--candidate", a->candidates,
+                  "NAME=FLAGS: training flags on top of the base ones (e.g. "
+                  "voxel3='--graph voxel --voxel 0.3'); repeatable; the base flags alone are the "
+                  "candidate 'base'")
+        ->allow_extra_args(false);
+    v->add_option("--folds", a->folds,
+                  "Comma-separated fold schemes: file (each file held out in turn), blocks:K "
+                  "(spatial blocks dealt to K folds)");
+    v->add_option("--block-m", a->block_m, "Side of the spatial blocks of blocks:K, metres");
+    v->add_flag("--json", a->json, "Print JSON");
+    AddTrainFlags(v, &a->train);
+    v->add_option("files", a->train.files, "Labelled training files")->required();
+    v->callback([a, exit_code] { *exit_code = RunCv(*a); });
   }
 }
 

@@ -18,7 +18,7 @@ void AddMapsCommands(CLI::App& app, int* exit_code);        // maps create, list
 void AddIngestCommand(CLI::App& app, int* exit_code);       // ingest
 void AddStatusCommand(CLI::App& app, int* exit_code);       // status
 void AddStoreCommands(CLI::App& app, int* exit_code);       // store repair (local)
-void AddClassifyCommands(CLI::App& app, int* exit_code);    // train, classify, eval
+void AddClassifyCommands(CLI::App& app, int* exit_code);    // train, classify, eval, cv
 void AddTraversableCommand(CLI::App& app, int* exit_code);  // traversable (offline and online)
 void AddPlanCommand(CLI::App& app, int* exit_code);         // plan (a map file, or --map online)
 void AddModelsCommands(CLI::App& app, int* exit_code);      // models upload, list, info, delete

@@ -361,4 +361,72 @@ TEST_F(ClassifyCliTest, ClearErrors) {
   EXPECT_EQ(r.exit_code, 4) << r.err;
 }
 
+// `semmap cv`: the folds of each scheme are disjoint and cover every labelled point of the files
+// (their scored points add up to the files' labelled points, each block fold scores some), a
+// file fold's figures are those of `train` on the other file and `eval` on the held-out one
+// with the same flags, every candidate is reported and the best is one of them.
+TEST_F(ClassifyCliTest, CrossValidationFoldsCoverThePointsOnceAndMatchTrainPlusEval) {
+  const std::vector<std::string> flags = {"--backend", "unary.rf",       "--labels",
+                                          "demo",      "--forest-trees", "8"};
+  std::vector<std::string> args = {"cv"};
+  args.insert(args.end(), flags.begin(), flags.end());
+  for (const char* x :
+       {"--folds", "file,blocks:3", "--block-m", "8", "--candidate",
+        "deep=--forest-depth 4 --set options.forest_trees=6", "--json", "train.xyz", "test.xyz"})
+    args.push_back(x);
+  const json cv = RunJson(args);
+  ASSERT_TRUE(cv.contains("candidates")) << cv.dump();
+  ASSERT_EQ(cv["candidates"].size(), 2u);
+  EXPECT_EQ(cv["candidates"][0]["name"], "base");
+  EXPECT_EQ(cv["candidates"][1]["name"], "deep");
+  EXPECT_EQ(cv["candidates"][1]["changed"], 2);
+  EXPECT_TRUE(cv["best"] == "base" || cv["best"] == "deep") << cv["best"];
+
+  // Labelled points per file, from a model trained the way the fold is.
+  std::vector<std::string> t = {"train"};
+  t.insert(t.end(), flags.begin(), flags.end());
+  for (const char* x : {"--out", "a.smdl", "--json", "train.xyz"}) t.push_back(x);
+  ASSERT_TRUE(RunJson(t).contains("model"));
+  const json on_test =
+      RunJson({"eval", "--model", "a.smdl", "--labels", "demo", "--json", "test.xyz"});
+  const json on_train =
+      RunJson({"eval", "--model", "a.smdl", "--labels", "demo", "--json", "train.xyz"});
+  const uint64_t test_points = on_test["points"], train_points = on_train["points"];
+  ASSERT_GT(test_points, 0u);
+  ASSERT_GT(train_points, 0u);
+
+  for (const json& c : cv["candidates"]) {
+    const json& folds = c["folds"];
+    ASSERT_EQ(folds.size(), 5u) << c.dump();
+    uint64_t file_sum = 0, block_sum = 0;
+    for (const json& f : folds) {
+      const uint64_t n = f["points"];
+      EXPECT_GT(n, 0u) << f["fold"];
+      (f["scheme"] == "file" ? file_sum : block_sum) += n;
+    }
+    EXPECT_EQ(folds[0]["fold"], "file:train.xyz");
+    EXPECT_EQ(folds[0]["points"].get<uint64_t>(), train_points);
+    EXPECT_EQ(folds[1]["fold"], "file:test.xyz");
+    EXPECT_EQ(folds[1]["points"].get<uint64_t>(), test_points);
+    EXPECT_EQ(file_sum, train_points + test_points);
+    EXPECT_EQ(block_sum, train_points + test_points);
+    EXPECT_EQ(c["schemes"]["blocks"]["points"].get<uint64_t>(), block_sum);
+    EXPECT_EQ(c["pooled"]["points"].get<uint64_t>(), file_sum + block_sum);
+  }
+  // Holding test.xyz out is training on train.xyz and scoring test.xyz.
+  const json& fold = cv["candidates"][0]["folds"][1];
+  EXPECT_EQ(fold["confusion"], on_test["confusion"]);
+  EXPECT_EQ(fold["macro_f1"], on_test["macro_f1"]);
+
+  // A candidate with a flag `train` does not know, or without a name, is a usage error.
+  RunResult r = Run({"cv", "--backend", "unary.rf", "--labels", "demo", "--candidate",
+                     "bad=--no-such-flag 1", "train.xyz", "test.xyz"});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("bad"), std::string::npos) << r.err;
+  r = Run({"cv", "--backend", "unary.rf", "--labels", "demo", "--candidate", "=--forest-trees 3",
+           "train.xyz", "test.xyz"});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("NAME=FLAGS"), std::string::npos) << r.err;
+}
+
 }  // namespace
