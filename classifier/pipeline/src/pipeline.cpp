@@ -261,7 +261,8 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   c.edges.geometry = true;
   c.edges.feature_difference = true;
   // Every value below that is not from a paper was chosen on the validation file part3_am
-  // (trained on part3_an), never on the test files (docs/results.md, "Tuning on part3_am").
+  // (trained on part3_an), never on the test files (docs/results.md, "Tuning on part3_am"),
+  // and re-checked by cross-validation on both training files ("Round 4").
   // Forests: unweighted votes (PipelineBackendOptions), class-balanced sampling of at most 4000
   // rows per class.
   BackendParams& o = c.options;
@@ -285,8 +286,9 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
     c.graph.kind = GraphKind::kRadius;
     c.graph.radius_m = 0.5f;
     c.graph.radius_max_neighbors = 8;
-    // Chosen on part3_am (docs/results.md, "Tuning on part3_am").
-    SEMMAP_RETURN_IF_ERROR(o.Set("mrf_neighbourhood_weight", "0.0625"));
+    // Chosen by cross-validation on part3_an and part3_am (`semmap cv`, folds by file and by
+    // 20 m blocks; docs/results.md, "Round 4"): 0.25 over 0.0625 (part3_am alone) and 1.
+    SEMMAP_RETURN_IF_ERROR(o.Set("mrf_neighbourhood_weight", "0.25"));
   } else {
     // unary.rf, unary.logistic and crf.dense work on the points (the dense CRF connects all).
     c.graph.kind = GraphKind::kNone;
