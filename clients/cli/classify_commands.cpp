@@ -1215,6 +1215,9 @@ Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::
     fj["fold"] = fold.name;
     fj["scheme"] = fold.scheme;
     fj["fold_s"] = Seconds(t1);
+    // Progress on stderr: a sweep runs for minutes and prints its figures only at the end.
+    std::cerr << "cv: candidate " << c.name << ", fold " << fold.name << ": macro F1 "
+              << Fmt(cls::ComputeMetrics(m).macro_f1) << " (" << Fmt(Seconds(t1)) << " s)\n";
     fold_json.push_back(std::move(fj));
   }
   nlohmann::json schemes;
