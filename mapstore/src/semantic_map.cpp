@@ -172,11 +172,18 @@ class MapImpl final : public SemanticMap {
     return BuildScanBatch(options(), codec_, scan, o, prepared->scratch.get(), &prepared->stats);
   }
 
-  void DoApply(const PreparedScan::Impl& prepared,
-               const std::function<void()>& between_tiles) override {
+  void DoApply(const PreparedScan::Impl& prepared, const std::function<void()>& between_tiles,
+               size_t step_blocks) override {
     const ScanBatch& batch = prepared.scratch->batch();
     const size_t n = batch.tiles.size();
-    const bool in_steps = between_tiles && n > 1;
+    // The steps: each tile's blocks in runs of at most step_blocks (0: the whole tile).
+    auto steps_of = [step_blocks](const TileBatch& tb) -> size_t {
+      const size_t blocks = tb.end - tb.begin;
+      return step_blocks == 0 || blocks == 0 ? 1 : (blocks + step_blocks - 1) / step_blocks;
+    };
+    size_t total_steps = 0;
+    for (const TileBatch& tb : batch.tiles) total_steps += steps_of(tb);
+    const bool in_steps = between_tiles && total_steps > 1;
     // Not partly applied once this returns, or throws (the map is rebuilt then).
     struct EndPartial {
       MapImpl* map;
@@ -186,21 +193,30 @@ class MapImpl final : public SemanticMap {
       }
     } end_partial{this};
     if (in_steps) {
-      for (const TileBatch& tb : batch.tiles) scan_tiles_[tb.tile] = false;
+      for (const TileBatch& tb : batch.tiles) scan_tiles_[tb.tile] = TileStep::kPending;
     }
     ctx_.observations = batch.observations.data();
     const uint64_t now = NextUse();
+    size_t done = 0;
     for (size_t i = 0; i < n; ++i) {
       const TileBatch& tb = batch.tiles[i];
       Tile& tile = GetOrCreateTile(tb.tile);
-      tile.ApplyBatch(batch.blocks.data() + tb.begin, batch.blocks.data() + tb.end, ctx_);
-      TileMeta& meta = meta_[tb.tile];
-      meta.bytes = tile.PoolBytes();
-      meta.last_used.store(now, std::memory_order_relaxed);
-      if (in_steps && i + 1 < n) {
-        scan_tiles_[tb.tile] = true;
-        partly_applied_ = true;
-        between_tiles();
+      const size_t tile_steps = steps_of(tb);
+      const size_t per_step = tile_steps == 1 ? tb.end - tb.begin : step_blocks;
+      for (size_t s = 0; s < tile_steps; ++s) {
+        // Blocks apply in ascending Morton order whether in one batch or in runs: each run
+        // leaves the tile as OctoMap's updateNode of its voxels in that order would.
+        const size_t b = tb.begin + s * per_step;
+        const size_t e = std::min(tb.end, b + per_step);
+        tile.ApplyBatch(batch.blocks.data() + b, batch.blocks.data() + e, ctx_);
+        TileMeta& meta = meta_[tb.tile];
+        meta.bytes = tile.PoolBytes();
+        meta.last_used.store(now, std::memory_order_relaxed);
+        if (in_steps && ++done < total_steps) {
+          scan_tiles_[tb.tile] = s + 1 < tile_steps ? TileStep::kApplying : TileStep::kApplied;
+          partly_applied_ = true;
+          between_tiles();
+        }
       }
     }
     ctx_.observations = nullptr;
@@ -226,8 +242,9 @@ class MapImpl final : public SemanticMap {
         }
       }
       auto it = scan_tiles_.find(k);
-      if (it == scan_tiles_.end()) continue;  // the same before and after
-      (it->second ? applied : pending) = true;
+      if (it == scan_tiles_.end()) continue;                           // the same before and after
+      if (it->second == TileStep::kApplying) return ScanView::kMixed;  // some of its blocks
+      (it->second == TileStep::kApplied ? applied : pending) = true;
     }
     if (applied && pending) return ScanView::kMixed;
     return applied ? ScanView::kAfter : ScanView::kBefore;
@@ -1109,9 +1126,10 @@ class MapImpl final : public SemanticMap {
   // Every tile that was applied to, loaded or evicted (entries whose tile is gone from tiles_
   // without being evicted hold no data: DoResidency skips them).
   std::unordered_map<TileKey, TileMeta, TileKeyHash> meta_;
-  // While DoApply's between_tiles runs: the scan's tiles, true for those applied.
+  // While DoApply's between_tiles runs: the scan's tiles and how far each is applied.
+  enum class TileStep : uint8_t { kPending, kApplying, kApplied };
   bool partly_applied_ = false;
-  std::unordered_map<TileKey, bool, TileKeyHash> scan_tiles_;
+  std::unordered_map<TileKey, TileStep, TileKeyHash> scan_tiles_;
 };
 
 }  // namespace
@@ -1141,7 +1159,7 @@ StatusOr<std::unique_ptr<SemanticMap>> SemanticMap::Create(const MapOptions& opt
 
 StatusOr<IntegrationStats> SemanticMap::Integrate(const Scan& scan, const IntegrateOptions& opts) {
   SEMMAP_ASSIGN_OR_RETURN(PreparedScan prepared, Prepare(scan, opts));
-  return Apply(std::move(prepared), nullptr);
+  return Apply(std::move(prepared), nullptr, 0);
 }
 
 StatusOr<PreparedScan> SemanticMap::Prepare(const Scan& scan, const IntegrateOptions& opts) const {
@@ -1153,11 +1171,12 @@ StatusOr<PreparedScan> SemanticMap::Prepare(const Scan& scan, const IntegrateOpt
 }
 
 StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared) {
-  return Apply(std::move(prepared), nullptr);
+  return Apply(std::move(prepared), nullptr, 0);
 }
 
 StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared,
-                                              const std::function<void()>& between_tiles) {
+                                              const std::function<void()>& between_tiles,
+                                              size_t step_blocks) {
   if (prepared.impl_ == nullptr) {
     return Status::InvalidArgument("the prepared scan is empty (already applied, or moved from)");
   }
@@ -1165,7 +1184,7 @@ StatusOr<IntegrationStats> SemanticMap::Apply(PreparedScan prepared,
     return Status::InvalidArgument("the scan was prepared by another map");
   }
   SEMMAP_RETURN_IF_ERROR(DoCheckResident(prepared.impl_->stats.tiles_touched));
-  DoApply(*prepared.impl_, between_tiles);
+  DoApply(*prepared.impl_, between_tiles, step_blocks);
   return std::move(prepared.impl_->stats);
 }
 

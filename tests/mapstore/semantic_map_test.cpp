@@ -289,36 +289,40 @@ TEST_P(SemanticMapLayoutTest, ApplyInStepsShowsEachTileBeforeOrAfterTheScanNever
            a.probs == b.probs;
   };
   size_t calls = 0, read_after = 0, read_before = 0;
-  auto applied = stepped->Apply(std::move(*prepared), [&] {
-    ++calls;
-    ASSERT_TRUE(stepped->PartlyApplied());
-    for (size_t t = 0; t < tiles.size(); ++t) {
-      const ScanView view = stepped->ViewOf({tiles[t]}, kTreeDepth);
-      // tiles[0..calls-1] are applied; a tile may also be refused (its cube a leaf).
-      EXPECT_NE(view, t < calls ? ScanView::kBefore : ScanView::kAfter) << "tile " << t;
-      if (view == ScanView::kMixed) continue;
-      const SemanticMap& truth = view == ScanView::kAfter ? *after : *before;
-      for (const Eigen::Vector3d& p : probes[tiles[t]]) {
-        auto got = stepped->Query(p);
-        auto want = truth.Query(p);
-        ASSERT_TRUE(got.ok() && want.ok());
-        EXPECT_TRUE(same(*got, *want)) << "tile " << t << " after " << calls << " tiles";
-        ++(view == ScanView::kAfter ? read_after : read_before);
-      }
-    }
-    // Applied and pending tiles together, and reads above tile level, are refused.
-    EXPECT_EQ(stepped->ViewOf({tiles.front(), tiles.back()}, kTreeDepth), ScanView::kMixed);
-    auto corner_of = [&](const TileKey& t) {  // a point in tile t
-      const GlobalKey g = NodeMinCorner(t, kTreeDepth - o.tile_depth);
-      return Eigen::Vector3d(IndexToCoord(g.x, o.resolution_m), IndexToCoord(g.y, o.resolution_m),
-                             IndexToCoord(g.z, o.resolution_m));
-    };
-    const Eigen::Vector3d p_first = corner_of(tiles.front()), p_last = corner_of(tiles.back());
-    const double xyz[6] = {p_first.x(), p_first.y(), p_first.z(),
-                           p_last.x(),  p_last.y(),  p_last.z()};
-    EXPECT_EQ(stepped->ViewOfPoints(xyz, 2, kTreeDepth), ScanView::kMixed);
-    EXPECT_EQ(stepped->ViewOf({tiles.front()}, 0), ScanView::kMixed);
-  });
+  auto applied = stepped->Apply(
+      std::move(*prepared),
+      [&] {
+        ++calls;
+        ASSERT_TRUE(stepped->PartlyApplied());
+        for (size_t t = 0; t < tiles.size(); ++t) {
+          const ScanView view = stepped->ViewOf({tiles[t]}, kTreeDepth);
+          // tiles[0..calls-1] are applied; a tile may also be refused (its cube a leaf).
+          EXPECT_NE(view, t < calls ? ScanView::kBefore : ScanView::kAfter) << "tile " << t;
+          if (view == ScanView::kMixed) continue;
+          const SemanticMap& truth = view == ScanView::kAfter ? *after : *before;
+          for (const Eigen::Vector3d& p : probes[tiles[t]]) {
+            auto got = stepped->Query(p);
+            auto want = truth.Query(p);
+            ASSERT_TRUE(got.ok() && want.ok());
+            EXPECT_TRUE(same(*got, *want)) << "tile " << t << " after " << calls << " tiles";
+            ++(view == ScanView::kAfter ? read_after : read_before);
+          }
+        }
+        // Applied and pending tiles together, and reads above tile level, are refused.
+        EXPECT_EQ(stepped->ViewOf({tiles.front(), tiles.back()}, kTreeDepth), ScanView::kMixed);
+        auto corner_of = [&](const TileKey& t) {  // a point in tile t
+          const GlobalKey g = NodeMinCorner(t, kTreeDepth - o.tile_depth);
+          return Eigen::Vector3d(IndexToCoord(g.x, o.resolution_m),
+                                 IndexToCoord(g.y, o.resolution_m),
+                                 IndexToCoord(g.z, o.resolution_m));
+        };
+        const Eigen::Vector3d p_first = corner_of(tiles.front()), p_last = corner_of(tiles.back());
+        const double xyz[6] = {p_first.x(), p_first.y(), p_first.z(),
+                               p_last.x(),  p_last.y(),  p_last.z()};
+        EXPECT_EQ(stepped->ViewOfPoints(xyz, 2, kTreeDepth), ScanView::kMixed);
+        EXPECT_EQ(stepped->ViewOf({tiles.front()}, 0), ScanView::kMixed);
+      },
+      /*step_blocks=*/0);
   ASSERT_TRUE(applied.ok()) << applied.status().ToString();
   EXPECT_FALSE(stepped->PartlyApplied());
   EXPECT_EQ(stepped->ViewOf(tiles, 0), ScanView::kBefore);  // not partly applied: anything goes
@@ -328,6 +332,75 @@ TEST_P(SemanticMapLayoutTest, ApplyInStepsShowsEachTileBeforeOrAfterTheScanNever
     EXPECT_GT(tiles.size(), 1u);
     EXPECT_GT(read_after, 0u);
     EXPECT_GT(read_before, 0u);
+  }
+}
+
+// Apply in runs of a few blocks: a tile with some of its runs applied is refused, the tiles
+// before it read as after the scan and those after it as before, and the result is Apply's
+// (runs of blocks in Morton order update a tile as one batch of them does).
+TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGivesApplysMap) {
+  const MapOptions o = LayoutOptions();
+  auto before = NewMap(o);
+  auto after = NewMap(o);
+  const Scan first = RandomScan(50, Eigen::Vector3d(0, 0, 0), 3000);
+  const Scan second = RandomScan(51, Eigen::Vector3d(0.6, 0.3, -0.2), 3000);
+  for (SemanticMap* m : {before.get(), after.get()}) ASSERT_TRUE(m->Integrate(first).ok());
+  ASSERT_TRUE(after->Integrate(second).ok());
+  for (const size_t step : {size_t{1}, size_t{2}, size_t{5}}) {
+    auto stepped = NewMap(o);
+    ASSERT_TRUE(stepped->Integrate(first).ok());
+    auto prepared = stepped->Prepare(second);
+    ASSERT_TRUE(prepared.ok());
+    const std::vector<TileKey> tiles = prepared->stats().tiles_touched;  // in the order applied
+    auto in_tile = [&](const TileKey& t, const Eigen::Vector3d& p) {
+      const double inv = 1.0 / o.resolution_m;
+      return TileOf(GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv),
+                              CoordToIndex(p.z(), inv)},
+                    o.tile_depth) == t;
+    };
+    size_t calls = 0, refused_between = 0, wrong = 0;
+    auto applied = stepped->Apply(
+        std::move(*prepared),
+        [&] {
+          ++calls;
+          // In the order applied: tiles read as after the scan, then the one being applied
+          // (refused), then tiles read as before; a tile whose cube is one leaf is refused
+          // anywhere.
+          std::vector<ScanView> views;
+          for (const TileKey& t : tiles) views.push_back(stepped->ViewOf({t}, kTreeDepth));
+          size_t last_after = 0, first_before = tiles.size();
+          for (size_t t = 0; t < tiles.size(); ++t) {
+            if (views[t] == ScanView::kAfter) last_after = t + 1;
+            if (views[t] == ScanView::kBefore && first_before == tiles.size()) first_before = t;
+          }
+          EXPECT_LE(last_after, first_before) << "a tile read as after follows one read as before";
+          for (size_t t = last_after; t < first_before; ++t) {
+            refused_between += views[t] == ScanView::kMixed;
+          }
+          if (calls % 4 != 1) return;  // reads at every fourth run: the runs of one block are many
+          for (size_t t = 0; t < tiles.size(); ++t) {
+            const ScanView view = views[t];
+            if (view == ScanView::kMixed) continue;
+            const SemanticMap& truth = view == ScanView::kAfter ? *after : *before;
+            for (size_t i = 0; i < second.points.size(); i += 11) {
+              if (!in_tile(tiles[t], second.points[i])) continue;
+              auto got = stepped->Query(second.points[i]);
+              auto want = truth.Query(second.points[i]);
+              ASSERT_TRUE(got.ok() && want.ok());
+              wrong += !(got->state == want->state && got->log_odds == want->log_odds &&
+                         got->probs == want->probs);
+            }
+          }
+        },
+        step);
+    ASSERT_TRUE(applied.ok()) << applied.status().ToString();
+    EXPECT_EQ(wrong, 0u) << "runs of " << step;
+    if (step == 1) {  // a run per block: more runs than tiles, and some tile was caught midway
+      EXPECT_GT(calls, tiles.size());
+      EXPECT_GT(refused_between, 0u);
+    }
+    EXPECT_FALSE(stepped->PartlyApplied());
+    EXPECT_TRUE(stepped->SameContent(*after)) << "runs of " << step;
   }
 }
 

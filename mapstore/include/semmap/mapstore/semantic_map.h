@@ -179,6 +179,11 @@ class PreparedScan {
   std::unique_ptr<Impl> impl_;
 };
 
+/// Apply's default run of a tile's blocks between two calls of `between_tiles`: a first guess,
+/// not tuned by measurement yet (docs/benchmarks.md, "Lookups at memory speed, and queries
+/// during ingest").
+inline constexpr size_t kApplyStepBlocks = 1024;
+
 /// Which whole-scan state a read sees while a scan is partly applied (SemanticMap::ViewOf).
 enum class ScanView {
   kBefore,  ///< the map as it was before the scan (also whenever no scan is partly applied)
@@ -222,22 +227,26 @@ class SemanticMap {
   /// The second half: applies a scan prepared by this map (INVALID_ARGUMENT for one prepared by
   /// another map, or one already applied), returns its statistics and consumes it.
   StatusOr<IntegrationStats> Apply(PreparedScan prepared);
-  /// Apply in steps: the scan's tiles are applied one after the other, calling `between_tiles`
-  /// after each but the last (never for a scan of one tile), and the nodes above tile level are
-  /// refreshed with the last. While `between_tiles` runs the map is partly applied: it may give
-  /// up exclusive access (the server's worker unlocks and locks again) and let in readers that
-  /// ViewOf allows; anything else, a change above all, must wait until Apply returns. The result,
-  /// and the map, are those of Apply. An exception out of a tile (bad_alloc) leaves the map
-  /// half-updated (rebuild it) but no longer partly applied.
+  /// Apply in steps: the scan's tiles are applied one after the other, each in runs of at most
+  /// `step_blocks` of its 8x8x8-voxel blocks (0: a tile in one run), calling `between_tiles`
+  /// after each run but the last (never for a scan of one run), and the nodes above tile level
+  /// are refreshed with the last. While `between_tiles` runs the map is partly applied: it may
+  /// give up exclusive access (the server's worker unlocks and locks again) and let in readers
+  /// that ViewOf allows (never of a tile with some of its runs applied); anything else, a change
+  /// above all, must wait until Apply returns. The result, and the map, are those of Apply. An
+  /// exception out of a tile (bad_alloc) leaves the map half-updated (rebuild it) but no longer
+  /// partly applied.
   StatusOr<IntegrationStats> Apply(PreparedScan prepared,
-                                   const std::function<void()>& between_tiles);
+                                   const std::function<void()>& between_tiles,
+                                   size_t step_blocks = kApplyStepBlocks);
   /// True only while Apply's `between_tiles` runs.
   bool PartlyApplied() const;
   /// While the map is partly applied, which whole-scan state reading the voxels of `tiles` (keys
   /// of the map's tile_depth, holding data or not) at `depth` sees (Query, QueryBatch): kBefore
   /// when every one of them the scan touches is still pending, kAfter when every one is applied
   /// (tiles the scan does not touch read the same either way), kMixed when some are pending and
-  /// some applied, or when an answer may come from the nodes above tile level (a depth < 16 -
+  /// some applied or one of them partly applied (some of its runs), or when an answer may come
+  /// from the nodes above tile level (a depth < 16 -
   /// tile_depth, or a tile whose cube is one leaf: those nodes are refreshed with the last
   /// tile). kBefore when the map is not partly applied. Reads that span tiles through those
   /// nodes (ForEachVoxel, TraverseTile, the OctoMap views, TileData, exports) are never allowed
@@ -357,7 +366,7 @@ class SemanticMap {
                            PreparedScan::Impl* prepared) const = 0;
   // `between_tiles` may be empty (the map's state is then never partly applied).
   virtual void DoApply(const PreparedScan::Impl& prepared,
-                       const std::function<void()>& between_tiles) = 0;
+                       const std::function<void()>& between_tiles, size_t step_blocks) = 0;
   virtual bool DoPartlyApplied() const = 0;
   virtual ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
