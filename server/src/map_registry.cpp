@@ -759,20 +759,23 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       state = FailedState(prepared.status().ToString());  // refused before the map changed
     } else {
       map_touched = true;
-      // Tile by tile, giving the lock up between tiles: point queries whose tiles are all
-      // applied or all pending read meanwhile, everything else waits for the whole scan
-      // (MapMutex; docs/server.md, "Concurrency").
+      // Tile by tile in runs of blocks, giving the lock up between runs: point queries whose
+      // tiles are all applied or all pending read meanwhile, everything else waits for the whole
+      // scan (MapMutex; docs/server.md, "Concurrency").
       entry->applying_seq = PastLostScans(*entry, item.seq);
       struct EndScan {
         MapMutex& mu;
         ~EndScan() { mu.EndScan(); }  // the lock is held: Apply returns or throws holding it
       } end_scan{entry->map_mu};
       const auto& hook = options_.between_tiles_for_testing;
-      auto r = entry->map->Apply(std::move(*prepared), [&] {
-        entry->map_mu.YieldBetweenTiles([&] {
-          if (hook) hook();
-        });
-      });
+      auto r = entry->map->Apply(
+          std::move(*prepared),
+          [&] {
+            entry->map_mu.YieldBetweenTiles([&] {
+              if (hook) hook();
+            });
+          },
+          options_.apply_step_blocks);
       if (r.ok() && options_.observer != nullptr) {
         options_.observer->OnIntegrated(cast_ahead_s + SecondsSince(t0));  // casting, applying
       }

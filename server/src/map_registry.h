@@ -240,6 +240,9 @@ struct RegistryOptions {
   /// holding no lock on the map (the map is partly applied: MapMutex); whatever it throws is
   /// handled like a failure inside the integration.
   std::function<void()> between_tiles_for_testing;
+  /// The runs of a tile's 8x8x8-voxel blocks the worker applies between two hand-overs of the
+  /// map's lock (SemanticMap::Apply's step_blocks; 0: a whole tile at a time).
+  size_t apply_step_blocks = kApplyStepBlocks;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
   std::function<void(const std::string&)> after_store_delete_for_testing;

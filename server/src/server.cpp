@@ -196,6 +196,9 @@ class ServerImpl final : public Server {
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
     ro.after_prepare_for_testing = o.after_prepare_for_testing;
     ro.between_tiles_for_testing = o.between_tiles_for_testing;
+    if (o.apply_step_blocks_for_testing >= 0) {
+      ro.apply_step_blocks = static_cast<size_t>(o.apply_step_blocks_for_testing);
+    }
     ro.after_store_delete_for_testing = o.after_store_delete_for_testing;
     ro.journal_retention_bytes = static_cast<uint64_t>(o.journal_retention_bytes);
     ro.journal_retention_age_s = o.journal_retention_age_s;

@@ -9,7 +9,9 @@
 
 #include <pthread.h>
 
+#include <atomic>
 #include <condition_variable>
+#include <cstdint>
 #include <mutex>
 
 namespace semmap::server {
@@ -64,20 +66,29 @@ class MapMutex {
   void unlock() { rw_.unlock(); }
   /// Shared, once no scan is partly applied.
   void lock_shared() {
-    lock_shared_if([] { return false; });
+    // Not lock_shared_if with a read never whole: that one asks again at every step of a scan.
+    for (;;) {
+      rw_.lock_shared();
+      if (!partial_) return;
+      rw_.unlock_shared();
+      WaitWhole();
+    }
   }
   void unlock_shared() { rw_.unlock_shared(); }
   /// Shared, and while a scan is partly applied only when `reads_whole()` (called holding the
   /// lock shared, so the partial state cannot change under it) returns true; else it waits for
-  /// the scan to be applied and tries again. `reads_whole` is not called when no scan is partly
-  /// applied.
+  /// the worker's next step (YieldBetweenTiles) or the end of the scan and asks again, so a read
+  /// of a tile being applied in runs gets in once that tile is done, not only once the scan is.
+  /// `reads_whole` is not called when no scan is partly applied.
   template <class F>
   void lock_shared_if(const F& reads_whole) {
     for (;;) {
       rw_.lock_shared();
       if (!partial_ || reads_whole()) return;
+      // Read holding the lock shared: the next step's count comes after this refusal.
+      const uint64_t step = steps_.load(std::memory_order_relaxed);
       rw_.unlock_shared();
-      WaitWhole();
+      WaitStep(step);
     }
   }
 
@@ -88,10 +99,13 @@ class MapMutex {
   /// the lock is held again when it throws.
   template <class F>
   void YieldBetweenTiles(const F& while_unlocked) {
-    if (!partial_) {
+    {
       std::lock_guard<std::mutex> g(m_);
       partial_ = true;
+      steps_.fetch_add(1, std::memory_order_relaxed);
     }
+    // Readers refused at the previous step ask again (they queue for rw_ behind this unlock).
+    step_.notify_all();
     rw_.unlock();
     try {
       while_unlocked();
@@ -110,6 +124,7 @@ class MapMutex {
       partial_ = false;
     }
     whole_.notify_all();
+    step_.notify_all();
   }
 
  private:
@@ -118,11 +133,19 @@ class MapMutex {
     whole_.wait(g, [this] { return !partial_; });
   }
 
+  // Until the worker has taken another step than `step`, or the scan is applied.
+  void WaitStep(uint64_t step) {
+    std::unique_lock<std::mutex> g(m_);
+    step_.wait(g, [&] { return !partial_ || steps_.load(std::memory_order_relaxed) != step; });
+  }
+
   WriterFirstSharedMutex rw_;
   std::mutex m_;
   std::condition_variable whole_;  // signalled when partial_ turns false
+  std::condition_variable step_;   // signalled at each step and when partial_ turns false
   // Written holding rw_ exclusively and m_, read holding either.
   bool partial_ = false;
+  std::atomic<uint64_t> steps_{0};  // YieldBetweenTiles calls so far
 };
 
 }  // namespace semmap::server

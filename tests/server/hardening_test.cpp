@@ -533,6 +533,10 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
   // Read through an atomic: the stub is made after the server started (see the test above).
   auto stub_for_hook = std::make_shared<std::atomic<v1::MapService::Stub*>>(nullptr);
   srv.options.workers = 1;
+  // Whole tiles between two calls of the hook: a probe of a tile with some of its runs applied
+  // would wait for the worker's next run, which waits for this hook (the runs are tested by
+  // ServerTest.SinglePointQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansOnly).
+  srv.options.apply_step_blocks_for_testing = 0;
   srv.options.between_tiles_for_testing = [stub_for_hook, seen, probes, after_scan, region] {
     std::lock_guard<std::mutex> lock(seen->mu);
     v1::MapService::Stub* const stub = stub_for_hook->load();

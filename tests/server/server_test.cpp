@@ -8,11 +8,13 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <functional>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <mutex>
 #include <random>
@@ -119,8 +121,11 @@ class ServerTest : public ::testing::Test {
   void SetUp() override { StartServer(); }
   void TearDown() override { server_.reset(); }  // before dir_ is removed
 
+  void CheckQueriesDuringIngestSeeWholeScans(size_t per_query);
+
   void StartServer() {
     ServerOptions o;
+    o.apply_step_blocks_for_testing = apply_step_blocks_;
     o.listen = "127.0.0.1:0";
     o.data_dir = dir_.File("data");
     o.store = store_;
@@ -198,7 +203,8 @@ class ServerTest : public ::testing::Test {
   void ExpectMapsToSurviveARestartWithTheJournalContinuing();
 
   testing_util::TempDir dir_{"semmapd"};
-  std::string store_;  // --store; empty: RocksDB in dir_
+  std::string store_;               // --store; empty: RocksDB in dir_
+  int64_t apply_step_blocks_ = -1;  // ServerOptions::apply_step_blocks_for_testing
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
@@ -946,7 +952,9 @@ Scan LayeredScan(int k, std::vector<Eigen::Vector3d>* probes) {
   return s;
 }
 
-TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
+// Two clients query the probes, `per_query` of them a call (cycling through them), while 24
+// scans stream in: every answer must equal the offline map after exactly integrated_seq scans.
+void ServerTest::CheckQueriesDuringIngestSeeWholeScans(size_t per_query) {
   constexpr int kScans = 24;
   ASSERT_TRUE(CreateMap("layers", 0.1, "demo").ok());
   std::vector<Scan> scans;
@@ -978,37 +986,41 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
     }
     expected.push_back(std::move(a));
   }
-  v1::QueryPointsRequest req;
-  req.set_map("layers");
-  for (const auto& p : probes) {
-    req.add_xyz(p.x());
-    req.add_xyz(p.y());
-    req.add_xyz(p.z());
-  }
+  per_query = std::min(per_query, probes.size());
   std::atomic<bool> done{false};
   std::atomic<int> queries{0}, inconsistent{0};
   std::set<uint64_t> seen;
   std::mutex seen_mu;
-  auto reader = [&] {
+  auto reader = [&](size_t first) {
     while (!done) {
+      v1::QueryPointsRequest req;
+      req.set_map("layers");
+      for (size_t k = 0; k < per_query; ++k) {
+        const Eigen::Vector3d& p = probes[(first + k) % probes.size()];
+        req.add_xyz(p.x());
+        req.add_xyz(p.y());
+        req.add_xyz(p.z());
+      }
       v1::QueryPointsResponse r;
       grpc::ClientContext ctx;
       ASSERT_TRUE(stub_->QueryPoints(&ctx, req, &r).ok());
       const uint64_t j = r.integrated_seq();
       ASSERT_LE(j, static_cast<uint64_t>(kScans));
       const Answer& a = expected[j];
-      bool same = r.state_size() == static_cast<int>(probes.size());
+      bool same = r.state_size() == static_cast<int>(per_query);
       for (int i = 0; same && i < r.state_size(); ++i) {
-        same = static_cast<int>(r.state(i)) == a.state[i] && r.argmax(i) == a.argmax[i] &&
-               r.occupancy(i) == a.occupancy[i];
+        const size_t at = (first + static_cast<size_t>(i)) % probes.size();
+        same = static_cast<int>(r.state(i)) == a.state[at] && r.argmax(i) == a.argmax[at] &&
+               r.occupancy(i) == a.occupancy[at];
       }
+      first = (first + per_query * 7 + 1) % probes.size();
       if (!same) ++inconsistent;
       ++queries;
       std::lock_guard<std::mutex> lock(seen_mu);
       seen.insert(j);
     }
   };
-  std::thread r1(reader), r2(reader);
+  std::thread r1(reader, 0), r2(reader, probes.size() / 2);
   for (int k = 0; k < kScans; ++k) {
     v1::IngestScanResponse resp;
     while (true) {
@@ -1031,6 +1043,18 @@ TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
   EXPECT_TRUE(seen.count(kScans)) << "the last queries see every scan";
   std::cout << queries << " queries during ingest saw " << seen.size() << " distinct map states"
             << std::endl;
+}
+
+TEST_F(ServerTest, QueriesDuringIngestSeeWholeScansOnly) {
+  CheckQueriesDuringIngestSeeWholeScans(std::numeric_limits<size_t>::max());  // all probes a call
+}
+
+TEST_F(ServerTest, SinglePointQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansOnly) {
+  // Tiles applied in runs of 4 blocks, so that most single-point queries come between two runs
+  // (of the tile they read, of a tile before it or after it) and are let in or made to wait.
+  apply_step_blocks_ = 4;
+  RestartServer();
+  CheckQueriesDuringIngestSeeWholeScans(1);
 }
 
 TEST_F(ServerTest, RegionQueriesBackToBackDoNotKeepScansFromBeingIntegrated) {
@@ -1181,8 +1205,7 @@ TEST(MapMutexTest, BetweenTilesOnlyReadersThatOptInGetInAndEveryoneElseWaitsForT
       plain_wrote = true;
     });
     refusing_reader = std::thread([&] {
-      bool first = true;
-      mu.lock_shared_if([&] { return !std::exchange(first, false); });
+      mu.lock_shared_if([] { return false; });  // mixed for as long as the scan is partly applied
       refused_read = true;
       mu.unlock_shared();
     });
@@ -1206,6 +1229,34 @@ TEST(MapMutexTest, BetweenTilesOnlyReadersThatOptInGetInAndEveryoneElseWaitsForT
   });
   mu.unlock_shared();
   EXPECT_EQ(asked, 1);
+}
+
+TEST(MapMutexTest, AReaderRefusedAtOneStepAsksAgainAtTheNextAndGetsInBeforeTheScanEnds) {
+  // A point query of the tile being applied in runs is refused; once the worker has moved on (its
+  // next step) the query asks again and reads, without waiting for the rest of the scan.
+  MapMutex mu;
+  mu.lock();  // the worker, applying a scan
+  std::atomic<int> asked{0};
+  std::atomic<bool> read{false};
+  std::thread reader;
+  mu.YieldBetweenTiles([&] {
+    reader = std::thread([&] {
+      mu.lock_shared_if([&] { return ++asked >= 2; });  // mixed at this step, whole at the next
+      read = true;
+      mu.unlock_shared();
+    });
+    while (asked.load() < 1) std::this_thread::yield();
+  });
+  EXPECT_FALSE(read.load());  // back under the exclusive lock: refused, waiting for a step
+  // The next step: the reader gets in while the scan is still partly applied (were it to wait
+  // for the end of the scan, this would never return).
+  mu.YieldBetweenTiles([&] {
+    while (!read.load()) std::this_thread::yield();
+  });
+  mu.EndScan();
+  mu.unlock();
+  reader.join();
+  EXPECT_EQ(asked.load(), 2);
 }
 
 TEST(RetryAfterTest, ReadsTheHintAndRejectsWhatIsNotAWholeNonNegativeNumber) {

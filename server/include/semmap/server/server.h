@@ -118,6 +118,10 @@ struct ServerOptions {
   /// tile by tile, holding no lock on the map (which is then partly applied); whatever it throws
   /// is handled like a failure inside the integration.
   std::function<void()> between_tiles_for_testing;
+  /// Tests only (no flag): the runs of a tile's 8x8x8-voxel blocks the ingest worker applies
+  /// between two hand-overs of the map's lock; 0: a whole tile at a time, negative: the
+  /// default (1,024, SemanticMap::Apply).
+  int64_t apply_step_blocks_for_testing = -1;
   /// Tests only (no flag): called by DeleteMap after the store deleted the map and before its
   /// model binding is removed, with the map's name.
   std::function<void(const std::string&)> after_store_delete_for_testing;
