@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <bit>
 #include <cmath>
 #include <cstring>
 #include <unordered_map>
@@ -641,9 +642,10 @@ class MapImpl final : public SemanticMap {
       uint32_t answer;
     };
     constexpr int kMemoBits = 8;
-    const int memo_bits = n >= (size_t{1} << kMemoBits)
-                              ? kMemoBits
-                              : std::max(1, 64 - __builtin_clzll(static_cast<uint64_t>(n)));
+    // Fewer slots for a small batch (clearing them is per batch); bit_width(0) is 0, an empty
+    // batch gets 1 bit.
+    const int memo_bits =
+        std::clamp(static_cast<int>(std::bit_width(static_cast<uint64_t>(n))), 1, kMemoBits);
     Memo memo[size_t{1} << kMemoBits];
     for (size_t k = 0; k < (size_t{1} << memo_bits); ++k) memo[k].node = nullptr;
     auto record = [&](uint32_t i, const Node* node, int node_depth) {
