@@ -34,6 +34,17 @@ class HardeningTest : public ::testing::Test {
   InProcessServer srv;
 
   v1::MapService::Stub* stub() { return srv.stub(); }
+  // Starts the server with map "m" (0.2 m, demo schema) holding the first demo scan, integrated;
+  // the scan in `*scan` if given.
+  void StartWithOneDemoScan(Scan* scan = nullptr) {
+    srv.Start();
+    ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+    const Scan first = test_client::DemoScans(1)[0];
+    v1::IngestScanResponse ingest;
+    ASSERT_TRUE(SendScan(stub(), "m", "s", first, &ingest).ok());
+    srv.server()->WaitIdle();
+    if (scan != nullptr) *scan = first;
+  }
   v1::MapInfo Info(const std::string& map) {
     v1::MapInfo info;
     const grpc::Status s = srv.GetMap(map, &info);
@@ -604,12 +615,8 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
 // values) get the labels a call of that point alone gets, wherever they come in the batch: 900
 // points on 300 of the scan's endpoints, each three times, shuffled, against one-point calls.
 TEST_F(HardeningTest, QueryPointsOfRepeatedVoxelsAnswersEachLikeACallOfThatPointAlone) {
-  srv.Start();
-  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
-  const Scan scan = test_client::DemoScans(1)[0];
-  v1::IngestScanResponse ingest;
-  ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
-  srv.server()->WaitIdle();
+  Scan scan;
+  ASSERT_NO_FATAL_FAILURE(StartWithOneDemoScan(&scan));
   std::vector<Eigen::Vector3d> points;
   for (int i = 0; i < 300; ++i) {
     const Eigen::Vector3d p = scan.WorldPoint(static_cast<size_t>(i) * 7 % scan.size());
@@ -658,12 +665,8 @@ TEST_F(HardeningTest, QueryPointsOfRepeatedVoxelsAnswersEachLikeACallOfThatPoint
 
 TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
   srv.options.max_answer_bytes = 1 << 20;
-  srv.Start();
-  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
-  const Scan scan = test_client::DemoScans(1)[0];
-  v1::IngestScanResponse ingest;
-  ASSERT_TRUE(SendScan(stub(), "m", "s", scan, &ingest).ok());
-  srv.server()->WaitIdle();
+  Scan scan;
+  ASSERT_NO_FATAL_FAILURE(StartWithOneDemoScan(&scan));
   // 20,000 points: the first 200 on the scan's endpoints (labelled voxels), the rest far away in
   // unknown space, with 32 labels asked for each.
   v1::QueryPointsRequest req;
@@ -746,11 +749,7 @@ TEST_F(HardeningTest, QueryPointsAnswersOnlyTheLabelsThatExistAndIsCapped) {
 
 TEST_F(HardeningTest, RegionQueriesBeyondTheirConcurrencyLimitAreRefusedWithARetryHint) {
   srv.options.max_concurrent_region = 1;
-  srv.Start();
-  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
-  v1::IngestScanResponse ingest;
-  ASSERT_TRUE(SendScan(stub(), "m", "s", test_client::DemoScans(1)[0], &ingest).ok());
-  srv.server()->WaitIdle();
+  ASSERT_NO_FATAL_FAILURE(StartWithOneDemoScan());
   auto region = [](uint32_t page) {
     v1::QueryRegionRequest req = RegionRequest("m", -1e3, -1e3, 1e3, 1e3);
     req.set_page_size(page);
