@@ -5,6 +5,7 @@ semmap_add_test(mapstore_test
     mapstore/label_check_test.cpp
     mapstore/readers_test.cpp
     mapstore/semantic_map_test.cpp
+    mapstore/semantic_octree_test.cpp
     mapstore/map_file_test.cpp
     mapstore/export_test.cpp
     mapstore/real_data_map_test.cpp

@@ -247,7 +247,7 @@ class MapImpl final : public SemanticMap {
     for (const TileKey& k : tiles) {
       if (cube_depth_ > 0) {
         if (const Tile* tile = FindTile(k)) {
-          if (!tile->nodeHasChildren(CubeRoot(*tile))) return ScanView::kMixed;
+          if (!Tile::HasChildren(CubeRoot(*tile))) return ScanView::kMixed;
         } else if (const TileMeta* meta = Evicted(k)) {
           if (!meta->summary_has_children) return ScanView::kMixed;
         }
@@ -319,7 +319,7 @@ class MapImpl final : public SemanticMap {
     TileMeta& meta = meta_[tk];
     const Node* root = CubeRoot(*tile);
     meta.summary.copyData(*root);
-    meta.summary_has_children = Tile::Children(root) != nullptr;
+    meta.summary_has_children = Tile::HasChildren(root);
     meta.evicted = true;
     meta.bytes = 0;
     tiles_.erase(tk);
@@ -331,7 +331,7 @@ class MapImpl final : public SemanticMap {
     bool has_children = false;
     if (const Tile* tile = FindTile(tk)) {
       node = CubeRoot(*tile);
-      has_children = Tile::Children(node) != nullptr;
+      has_children = Tile::HasChildren(node);
     } else if (const TileMeta* meta = Evicted(tk)) {
       node = &meta->summary;
       has_children = meta->summary_has_children;
@@ -419,9 +419,7 @@ class MapImpl final : public SemanticMap {
   const Node* CubeRoot(const Tile& tile) const {
     const Node* node = tile.root_node();
     for (int d = 0; d < cube_depth_; ++d) {
-      unsigned c = 0;
-      while (!tile.nodeChildExists(node, c)) ++c;
-      node = tile.getNodeChild(node, c);
+      node = tile.Children(node);  // the chain's one child
     }
     return node;
   }
@@ -430,7 +428,7 @@ class MapImpl final : public SemanticMap {
     Ref r;
     r.node = CubeRoot(tile);
     r.tile = &tile;
-    r.has_children = Tile::Children(r.node) != nullptr;
+    r.has_children = Tile::HasChildren(r.node);
     r.depth = cube_depth_;
     r.corner = NodeMinCorner(tk, cube_depth_);
     return r;
@@ -462,10 +460,11 @@ class MapImpl final : public SemanticMap {
                            r.corner.z + ((i & 4) ? half : 0)};
     if (r.depth >= cube_depth_) {
       // Below an evicted tile's cube root nothing is in memory (callers check Blocked).
-      if (r.tile == nullptr || !r.tile->nodeChildExists(r.node, i)) return false;
-      out->node = r.tile->getNodeChild(r.node, i);
+      const Node* child = r.tile == nullptr ? nullptr : r.tile->Child(r.node, i);
+      if (child == nullptr) return false;
+      out->node = child;
       out->tile = r.tile;
-      out->has_children = Tile::Children(out->node) != nullptr;
+      out->has_children = Tile::HasChildren(out->node);
       out->depth = r.depth + 1;
       out->corner = corner;
       return true;
@@ -510,7 +509,7 @@ class MapImpl final : public SemanticMap {
           if (d + 1 == cube_depth_) {
             if (const Tile* tile = FindTile(c)) {
               children[i] = CubeRoot(*tile);
-              all_leaves &= Tile::Children(children[i]) == nullptr;
+              all_leaves &= !Tile::HasChildren(children[i]);
             } else if (const TileMeta* meta = Evicted(c)) {
               children[i] = &meta->summary;
               all_leaves &= !meta->summary_has_children;
@@ -725,18 +724,17 @@ class MapImpl final : public SemanticMap {
       }
     };
     // The descents below tile level, kLanes points at a time in lock step: each step of a lane
-    // is one load (a node's child array, or the child in it) that the lane's previous step
-    // prefetched, so the cache misses of the lanes overlap instead of following each other (the
-    // tree does not fit the cache; a descent alone waits for two misses per level). A lane
-    // starts at the deepest node it shares with the last point of the previous group (`path`,
-    // valid down to `reached`, in `path_tile`), or at its tile's cube root.
+    // is one level down, reading the node that the lane's previous step prefetched (its mask
+    // and handle name the child's address, through the tile's small slab table), so the cache
+    // misses of the lanes overlap instead of following each other (the tree does not fit the
+    // cache). A lane starts at the deepest node it shares with the last point of the previous
+    // group (`path`, valid down to `reached`, in `path_tile`), or at its tile's cube root.
     struct Lane {
       GlobalKey key;
-      const Node* node;                              // reached, at depth d
-      octomap::AbstractOcTreeNode* const* children;  // node's, prefetched; nullptr: at node
+      const Node* node;  // reached, at depth d
+      const Tile* tile;  // node's
       uint32_t index;
       int d;
-      unsigned child;
       bool done, found;
     };
     constexpr int kLanes = 16;
@@ -752,29 +750,21 @@ class MapImpl final : public SemanticMap {
         for (int k = 0; k < used; ++k) {
           Lane& l = lanes[k];
           if (l.done) continue;
-          if (l.children == nullptr) {
-            auto* const* children = Tile::Children(l.node);
-            if (l.d >= depth || children == nullptr) {
-              l.done = l.found = true;
-              --active;
-              continue;
-            }
-            l.child = ChildIndex(l.key, l.d);
-            __builtin_prefetch(children + l.child);
-            l.children = children;
-          } else {
-            const auto* c = l.children[l.child];
-            l.children = nullptr;
-            if (c == nullptr) {
-              l.done = true;
-              --active;
-              continue;
-            }
-            l.node = static_cast<const Node*>(c);
-            ++l.d;
-            if (k == used - 1) path[l.d] = l.node;
-            __builtin_prefetch(l.node);
+          if (l.d >= depth || !Tile::HasChildren(l.node)) {
+            l.done = l.found = true;
+            --active;
+            continue;
           }
+          const Node* c = l.tile->Child(l.node, ChildIndex(l.key, l.d));
+          if (c == nullptr) {
+            l.done = true;
+            --active;
+            continue;
+          }
+          l.node = c;
+          ++l.d;
+          if (k == used - 1) path[l.d] = l.node;
+          __builtin_prefetch(l.node);
         }
       }
       for (int k = 0; k < used; ++k) {
@@ -803,7 +793,7 @@ class MapImpl final : public SemanticMap {
         tile_evicted = tile == nullptr && Evicted(tk) != nullptr;
         if (tile != nullptr) {
           tile_root = CubeRoot(*tile);
-          tile_is_leaf = Tile::Children(tile_root) == nullptr;
+          tile_is_leaf = !Tile::HasChildren(tile_root);
         }
       }
       // An evicted tile (its summary, or refused), or one pruned above tile level: Locate's
@@ -816,7 +806,7 @@ class MapImpl final : public SemanticMap {
       Lane& l = lanes[used];
       l.key = g;
       l.index = c.index;
-      l.children = nullptr;
+      l.tile = tile;
       l.done = l.found = false;
       l.d = cube_depth_;
       l.node = tile_root;
@@ -937,15 +927,10 @@ class MapImpl final : public SemanticMap {
   // Pre-order over one tile's own tree (its chain included): what its bytes hold.
   template <class Fn>
   void Preorder(const Tile& tile, const Node* node, int depth, Fn&& fn) const {
-    uint8_t mask = 0;
-    if (Tile::Children(node) != nullptr) {
-      for (unsigned c = 0; c < 8; ++c) {
-        if (tile.nodeChildExists(node, c)) mask |= static_cast<uint8_t>(1u << c);
-      }
-    }
-    fn(node, depth, mask);
-    for (unsigned c = 0; c < 8; ++c) {
-      if (mask & (1u << c)) Preorder(tile, tile.getNodeChild(node, c), depth + 1, fn);
+    fn(node, depth, node->mask);
+    const Node* children = tile.Children(node);
+    for (int k = 0; k < std::popcount(node->mask); ++k) {
+      Preorder(tile, children + k, depth + 1, fn);
     }
   }
 
@@ -1097,10 +1082,10 @@ class MapImpl final : public SemanticMap {
     node->setLogOdds(l);
     SEMMAP_RETURN_IF_ERROR(ReadPayload(r, &node->payload));
     ++*count;
-    for (unsigned c = 0; c < 8; ++c) {
-      if (!(mask & (1u << c))) continue;
-      Node* child = tile->CreateChild(node, c);
-      SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, child, depth + 1, cube, count));
+    // All children at once, so that the array holding them stays where it is while they load.
+    Node* children = tile->CreateChildren(node, mask);
+    for (int k = 0; k < std::popcount(mask); ++k) {
+      SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, children + k, depth + 1, cube, count));
     }
     return Status::Ok();
   }
@@ -1133,7 +1118,7 @@ class MapImpl final : public SemanticMap {
     return Status::Ok();
   }
 
-  // The map's octree as one OctoMap tree per super-tile would count it.
+  // The map's octree, as one tree per super-tile: nodes, leaves and their bytes.
   MemoryUsage DoMemory() const override {
     MemoryUsage m;
     for (const TileKey& sk : DoSuperTiles()) {
@@ -1146,8 +1131,9 @@ class MapImpl final : public SemanticMap {
       });
       m.num_nodes += inner + leaves;
       m.num_leaves += leaves;
-      // OctoMap's own accounting: every node, plus an array of 8 child pointers per inner node.
-      m.bytes += (inner + leaves) * sizeof(Node) + inner * 8 * sizeof(void*) + heap;
+      // What the nodes take in the tile's layout (children by mask and handle, no pointer
+      // arrays): OctoMap's accounting would add 8 child pointers per inner node.
+      m.bytes += (inner + leaves) * sizeof(Node) + heap;
     }
     return m;
   }

@@ -1,20 +1,22 @@
-// Internal: one tile's octree. An OctoMap OccupancyOcTreeBase whose nodes carry a label payload,
-// updated in batches: one descent of the tree per scan instead of one root-to-leaf search per
-// voxel update, with OctoMap's own update, clamping, expansion and pruning semantics. The tile
-// allocates its nodes and child arrays itself, from pools (see SemanticTile).
+// Internal: one tile's octree, node for node OctoMap's OccupancyOcTreeBase, whose nodes carry a
+// label payload, updated in batches: one descent of the tree per scan instead of one root-to-leaf
+// search per voxel update, with OctoMap's own update, clamping, expansion and pruning semantics,
+// in a node layout of its own (children by mask and handle, no pointer arrays; see SemanticTile).
 #pragma once
 
 #include <algorithm>
+#include <bit>
 #include <cassert>
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
 #include <mutex>
 #include <new>
 #include <type_traits>
 #include <utility>
 #include <vector>
 
-#include <octomap/OccupancyOcTreeBase.h>
+#include <octomap/octomap_utils.h>
 
 #ifdef __linux__
 #include <sys/mman.h>
@@ -26,29 +28,34 @@
 
 namespace semmap::internal {
 
-/// An OcTreeNode with a label payload P (FullPayload or TopKPayload<K>).
+/// A node of a tile's octree: OctoMap's log-odds occupancy, a label payload P (FullPayload or
+/// TopKPayload<K>) and its children, as which exist (`mask`, bit i: child i) and where they lie
+/// (`children`, a handle into the tile's pool of arrays of popcount(mask) nodes, in child-index
+/// order). OctoMap's OcTreeNode holds a pointer to an array of 8 child pointers instead: 8 bytes
+/// in every node and 64 in every inner node, where a mask and a handle take 5 bytes per node.
+/// The accessors are named as OcTreeNode's, so that code reading either kind of node reads alike.
 template <class P>
-class SemanticNode : public octomap::OcTreeNode {
- public:
-  SemanticNode() = default;
-  // OctoMap's pruning compares nodes with == and copies them with copyData: both must see the
-  // payload, or labels would be lost when children collapse.
+struct SemanticNode {
+  float log_odds = 0.0f;  // OcTreeNode's value (a new node is at 0, probability 0.5)
+  uint32_t children = 0;  // handle of the child array, meaningless while mask == 0
+  P payload;
+  uint8_t mask = 0;
+
+  float getLogOdds() const { return log_odds; }
+  void setLogOdds(float l) { log_odds = l; }
+  // OctoMap's pruning compares nodes with == and copies them with copyData: both see occupancy
+  // and payload, never the children.
   bool operator==(const SemanticNode& rhs) const {
-    return rhs.value == value && rhs.payload == payload;
+    return rhs.log_odds == log_odds && rhs.payload == payload;
   }
   void copyData(const SemanticNode& from) {
-    OcTreeNode::copyData(from);
+    log_odds = from.log_odds;
     payload = from.payload;
   }
-  P payload;
-
- private:
-  template <class>
-  friend class SemanticTile;
-  // OctoMap keeps the child array protected; the tile that allocates it needs to set it.
-  octomap::AbstractOcTreeNode**& child_array() { return this->children; }
-  octomap::AbstractOcTreeNode* const* child_array() const { return this->children; }
 };
+// The layout the memory target of issue 17 counts on: 24 bytes with a top-4 payload, where
+// OctoMap's node and its share of child arrays take about 16 + 0.18 * 64 bytes.
+static_assert(sizeof(SemanticNode<TopKPayload<4>>) == 24);
 
 /// 3-D Morton code of a local key: x in bit 0, y in bit 1, z in bit 2 of each triple, so that
 /// ascending codes visit OctoMap's child indices 0..7 in order at every depth.
@@ -153,74 +160,93 @@ class SlabCache {
   }
 };
 
-/// Fixed-size cells carved from large slabs, recycled through a free list. OctoMap allocates
-/// every node and every child array with its own `new`, and a LIDAR scan creates millions of
-/// them: a pool makes that a pointer bump, wastes no allocator header per cell, and keeps the
-/// cells of one subtree close together. Memory is released when the pool is destroyed (2 MiB
-/// slabs to the SlabCache). Not thread-safe: each tile owns its pools, and tiles change only under
-/// the map's exclusive integration access.
-template <size_t kCellBytes>
-class CellPool {
-  // Cells are aligned like pointers (slabs more strictly), enough for nodes and child arrays.
-  static_assert(kCellBytes >= sizeof(void*) && kCellBytes % alignof(void*) == 0);
-
+/// Fixed-size cells (a tile's child arrays of one size) carved from slabs and named by 32-bit
+/// handles: the slab's index in the high kSlabBits, the cell's in the slab in the low
+/// kCellBits, so that a node names its children in 4 bytes where a pointer takes 8. Freed cells
+/// are recycled through a free list. OctoMap allocates every node and every child array with its
+/// own `new`, and a LIDAR scan creates millions of them: a pool makes that a bump of an index,
+/// wastes no allocator header per cell, and keeps the cells of one subtree close together.
+/// Memory is released when the pool is destroyed (2 MiB slabs to the SlabCache). Not
+/// thread-safe: each tile owns its pools, and tiles change only under the map's exclusive
+/// integration access.
+class ArrayPool {
  public:
-  CellPool() = default;
-  CellPool(const CellPool&) = delete;
-  CellPool& operator=(const CellPool&) = delete;
-  ~CellPool() {
-    for (auto [slab, bytes] : slabs_) {
-      if (bytes == SlabCache::kSlabBytes) {
-        SlabCache::Put(slab);
+  static constexpr int kCellBits = 18, kSlabBits = 32 - kCellBits;
+  static constexpr uint32_t kCellMask = (uint32_t{1} << kCellBits) - 1;
+
+  /// Cells of `cell_bytes` (a multiple of 4, at most SlabCache::kSlabBytes >> 3), aligned to
+  /// every power of two that divides cell_bytes, up to 16.
+  explicit ArrayPool(size_t cell_bytes)
+      : cell_bytes_(cell_bytes),
+        // Slabs start near 1 KiB and grow by half of what the pool holds (a map of small tiles
+        // has thousands of pools, and a tile's unused tail stays under a third of its pool), up
+        // to the cells of one SlabCache slab or of one handle's cell index.
+        first_cells_(std::max<size_t>(4, 1024 / cell_bytes)),
+        last_cells_(std::min<size_t>(size_t{1} << kCellBits, SlabCache::kSlabBytes / cell_bytes)),
+        next_cells_(first_cells_) {
+    assert(cell_bytes % 4 == 0 && cell_bytes <= SlabCache::kSlabBytes >> 3);
+  }
+  ArrayPool(const ArrayPool&) = delete;
+  ArrayPool& operator=(const ArrayPool&) = delete;
+  ~ArrayPool() {
+    for (const Slab& slab : slabs_) {
+      if (slab.bytes == SlabCache::kSlabBytes) {
+        SlabCache::Put(slab.base);
       } else {
-        std::free(slab);
+        std::free(slab.base);
       }
     }
   }
 
-  void* Allocate() {
-    if (free_ != nullptr) {
-      FreeCell* cell = free_;
-      free_ = cell->next;
-      return cell;
+  /// A free cell's handle (its bytes unspecified). Throws std::bad_alloc when out of memory.
+  uint32_t Allocate() {
+    if (free_ != kNone) {
+      const uint32_t h = free_;
+      std::memcpy(&free_, At(h), sizeof(free_));
+      return h;
     }
-    if (next_ == end_) Grow();
-    void* cell = next_;
-    next_ += kCellBytes;
-    return cell;
+    if (slabs_.empty() || used_ == slabs_.back().cells) Grow();
+    return static_cast<uint32_t>(slabs_.size() - 1) << kCellBits | used_++;
   }
-  void Free(void* cell) { free_ = new (cell) FreeCell{free_}; }
+  /// Returns cell `h` (from Allocate, its contents already destroyed) to the pool.
+  void Free(uint32_t h) {
+    std::memcpy(At(h), &free_, sizeof(free_));
+    free_ = h;
+  }
+  /// The cell of handle `h`.
+  char* At(uint32_t h) const { return slabs_[h >> kCellBits].base + (h & kCellMask) * cell_bytes_; }
   /// The bytes of the pool's slabs: what the pool holds in memory, used cells or not.
   size_t bytes() const { return total_bytes_; }
 
  private:
-  struct FreeCell {
-    FreeCell* next;
+  static constexpr uint32_t kNone = ~uint32_t{0};
+  struct Slab {
+    char* base;
+    size_t bytes;
+    uint32_t cells;
   };
-  // Slabs start at 4 KiB and grow by half of what the pool holds, up to SlabCache's 2 MiB: a map
-  // of small tiles has thousands of pools, and a tile's unused tail stays under a third of its
-  // pool (doubling left up to half of it unused).
-  static constexpr size_t kFirstSlab = size_t{4} << 10, kLastSlab = SlabCache::kSlabBytes;
   void Grow() {
-    const size_t bytes = slab_bytes_;
+    if (slabs_.size() == size_t{1} << kSlabBits) throw std::bad_alloc();
+    const size_t cells = next_cells_;
+    // A slab of last_cells_ cells fills one SlabCache slab (but where kCellBits limits it).
+    const bool cached = cells * cell_bytes_ > SlabCache::kSlabBytes - cell_bytes_;
+    const size_t bytes = cached ? SlabCache::kSlabBytes : cells * cell_bytes_;
     slabs_.reserve(slabs_.size() + 1);  // so that a slab is never allocated and then lost
-    void* slab = bytes == kLastSlab ? SlabCache::Get()
-                                    : std::aligned_alloc(alignof(std::max_align_t), bytes);
-    if (slab == nullptr) throw std::bad_alloc();
-    slabs_.emplace_back(slab, bytes);
-    next_ = static_cast<char*>(slab);
-    end_ = next_ + bytes / kCellBytes * kCellBytes;
+    void* base = cached ? SlabCache::Get() : std::malloc(bytes);
+    if (base == nullptr) throw std::bad_alloc();
+    slabs_.push_back(Slab{static_cast<char*>(base), bytes, static_cast<uint32_t>(cells)});
+    used_ = 0;
+    total_cells_ += cells;
     total_bytes_ += bytes;
-    slab_bytes_ =
-        std::min(kLastSlab, std::max(kFirstSlab, total_bytes_ / 2 / kFirstSlab * kFirstSlab));
+    next_cells_ = std::min(last_cells_, std::max(first_cells_, total_cells_ / 2));
   }
 
-  char* next_ = nullptr;
-  char* end_ = nullptr;
-  FreeCell* free_ = nullptr;
-  size_t slab_bytes_ = kFirstSlab;
-  size_t total_bytes_ = 0;
-  std::vector<std::pair<void*, size_t>> slabs_;  // slab, bytes
+  const size_t cell_bytes_, first_cells_, last_cells_;
+  size_t next_cells_;
+  size_t total_cells_ = 0, total_bytes_ = 0;
+  uint32_t used_ = 0;  // cells handed out from the last slab
+  uint32_t free_ = kNone;
+  std::vector<Slab> slabs_;
 };
 
 /// The inner-node rules over `children` (nullptr: absent): `node`'s occupancy (OctoMap's
@@ -258,85 +284,82 @@ void SummarizeChildren(const Node* const* children, bool labels, const TileConte
   }
 }
 
-/// One tile: a depth-16 OctoMap octree in the local keys of its super-tile. A tile of
-/// tile_depth < 16 holds only its cube: the nodes above the cube's root are a chain of single
-/// children (the map computes the real nodes above tile level across tiles).
+/// One tile: a depth-16 octree, node for node the tree OctoMap's OccupancyOcTreeBase would hold,
+/// in the local keys of its super-tile. A tile of tile_depth < 16 holds only its cube: the nodes
+/// above the cube's root are a chain of single children (the map computes the real nodes above
+/// tile level across tiles).
 ///
-/// The tile allocates its nodes and child arrays from its own pools, so it hides the OctoMap tree
-/// it derives from (protected inheritance): OctoMap's own mutators (createNodeChild, expandNode,
-/// pruneNode, deleteNode, updateNode, clear, ...) would `new`/`delete` them and must not run on it.
-/// Read access is re-exported.
+/// The layout is the tile's own (SemanticNode): a node's children lie side by side in an array
+/// of popcount(mask) nodes from the pool of that size (pools_[popcount - 1]), so adding a child
+/// moves the array to the next size (nothing but its parent's handle names it, and each moved
+/// child carries its own handle), pruning frees it, and expanding a pruned node takes an array of
+/// 8 at once. A node lives as long as its parent's array is not moved: the integration and
+/// loading below add a node's missing children before they descend into any of them. The root is
+/// a member of the tile.
 template <class P>
-class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P>> {
+class SemanticTile final {
  public:
   using Node = SemanticNode<P>;
-  using Base = octomap::OccupancyOcTreeBase<Node>;
 
-  explicit SemanticTile(const MapOptions& o) : Base(o.resolution_m) {
-    this->setProbHit(o.prob_hit);
-    this->setProbMiss(o.prob_miss);
-    this->setClampingThresMin(o.clamp_min);
-    this->setClampingThresMax(o.clamp_max);
-    this->setOccupancyThres(o.occupancy_threshold);
-    // OctoMap gives every tree a ray buffer of 100,000 keys (600 KB) for its own ray casting,
-    // which a tile never does (scan_batch.cpp casts the rays): a map of thousands of small tiles
-    // would hold a buffer per tile.
-    std::vector<octomap::KeyRay>().swap(this->keyrays);
-  }
+  explicit SemanticTile(const MapOptions& o)
+      : pools_{ArrayPool(1 * kCellBytes), ArrayPool(2 * kCellBytes), ArrayPool(3 * kCellBytes),
+               ArrayPool(4 * kCellBytes), ArrayPool(5 * kCellBytes), ArrayPool(6 * kCellBytes),
+               ArrayPool(7 * kCellBytes), ArrayPool(8 * kCellBytes)},
+        // OctoMap's setProbHit, setProbMiss, setClampingThresMin/Max: the same float log-odds.
+        prob_hit_log_(octomap::logodds(o.prob_hit)),
+        prob_miss_log_(octomap::logodds(o.prob_miss)),
+        clamping_thres_min_(octomap::logodds(o.clamp_min)),
+        clamping_thres_max_(octomap::logodds(o.clamp_max)) {}
   SemanticTile(const SemanticTile&) = delete;
   SemanticTile& operator=(const SemanticTile&) = delete;
-  ~SemanticTile() override {
-    // Destroy the nodes here, while the pools exist; OctoMap's destructor then finds no root.
-    // Nodes whose payload needs no destructor are simply dropped with the pools (OctoMap's node
-    // destructor does nothing but assert).
+  ~SemanticTile() {
+    // Nodes whose payload needs no destructor are simply dropped with the pools.
     if constexpr (!std::is_trivially_destructible_v<P>) {
-      if (this->root != nullptr) DestroySubtree(this->root);
+      if (has_root_) DestroyChildren(&root_);
     }
-    this->root = nullptr;
-    this->tree_size = 0;
   }
 
-  // AbstractOcTree's factory interface. Not registered with OctoMap: semmap never asks OctoMap to
-  // read its tiles (they are exported as OcTree / ColorOcTree instead).
-  SemanticTile* create() const override { return nullptr; }
-  std::string getTreeType() const override { return "SemmapSemanticTile"; }
-
-  using Base::getNodeChild;
-  using Base::nodeChildExists;
-  using Base::nodeHasChildren;
-  using Base::size;
-
-  Node* root_node() const { return this->root; }
-  /// `node`'s child array (8 entries, nullptr where a child is absent), nullptr iff the node has
-  /// no children: the tile frees the array with its last child (see HasChildren), so this answers
-  /// nodeHasChildren with one load where OctoMap's reads up to all 8 entries.
-  static octomap::AbstractOcTreeNode* const* Children(const Node* node) {
-    return node->child_array();
+  /// The root (depth 0), nullptr while the tile is empty.
+  const Node* root_node() const { return has_root_ ? &root_ : nullptr; }
+  /// The number of nodes (OctoMap's size()).
+  size_t size() const { return size_; }
+  /// Whether `node` has children (OctoMap's nodeHasChildren): one load of its mask.
+  static bool HasChildren(const Node* node) { return node->mask != 0; }
+  /// Whether child `i` of `node` exists (OctoMap's nodeChildExists).
+  static bool ChildExists(const Node* node, unsigned i) { return (node->mask >> i) & 1u; }
+  /// Child `i` of `node`, nullptr when absent (OctoMap's getNodeChild, which requires it to
+  /// exist). Valid until a child is added to `node` or `node` is pruned.
+  const Node* Child(const Node* node, unsigned i) const {
+    if (!ChildExists(node, i)) return nullptr;
+    return Children(node) + std::popcount(node->mask & ((1u << i) - 1));
   }
-  /// The bytes of the tile's node and child-array pools (payloads held on the heap, the full
-  /// layout's, not included): what evicting the tile frees, known without walking it.
-  size_t PoolBytes() const { return nodes_.bytes() + arrays_.bytes(); }
+  /// `node`'s children in child-index order (popcount(node->mask) of them), nullptr when it has
+  /// none. Valid as Child's.
+  const Node* Children(const Node* node) const {
+    if (node->mask == 0) return nullptr;
+    return ArrayOf(node->mask, node->children);
+  }
+  /// The bytes of the tile's child-array pools (payloads held on the heap, the full layout's, not
+  /// included): what evicting the tile frees, known without walking it.
+  size_t PoolBytes() const {
+    size_t bytes = sizeof(*this);
+    for (const ArrayPool& p : pools_) bytes += p.bytes();
+    return bytes;
+  }
   /// Gives an empty tile a root node (for loading from bytes).
   Node* CreateRoot() {
-    assert(this->root == nullptr);
-    this->root = NewNode();
-    this->tree_size = 1;
-    this->size_changed = true;
-    return this->root;
+    assert(!has_root_);
+    has_root_ = true;
+    size_ = 1;
+    return &root_;
   }
-  /// Adds child `i` (absent) to `node`: OctoMap's createNodeChild, from the tile's pools.
-  Node* CreateChild(Node* node, unsigned i) {
-    auto*& children = node->child_array();
-    if (children == nullptr) {
-      children = static_cast<octomap::AbstractOcTreeNode**>(arrays_.Allocate());
-      std::fill(children, children + 8, nullptr);
-    }
-    assert(children[i] == nullptr);
-    Node* child = NewNode();
-    children[i] = child;
-    ++this->tree_size;
-    this->size_changed = true;
-    return child;
+  /// Gives `node`, which has no children, the children in `mask` (OctoMap's createNodeChild for
+  /// each), as new nodes (log-odds 0, no labels). Returns the first; the others follow it in
+  /// child-index order.
+  Node* CreateChildren(Node* node, uint8_t mask) {
+    assert(node->mask == 0);
+    AddChildren(node, mask);
+    return mask == 0 ? nullptr : ArrayOf(node->mask, node->children);
   }
 
   /// Applies the blocks [begin, end) (ascending Morton code, one per block). Equivalent to calling
@@ -348,16 +371,16 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
     ctx_ = &ctx;
     const int n = ctx.codec->num_classes();
     scratch_.resize(static_cast<size_t>(n) * 10);
-    hit_ = this->prob_hit_log;
-    miss_ = this->prob_miss_log;
+    hit_ = prob_hit_log_;
+    miss_ = prob_miss_log_;
     Origin origin = Origin::kExisting;
-    if (this->root == nullptr) {
-      this->root = NewNode();
-      ++this->tree_size;
+    if (!has_root_) {
+      has_root_ = true;
+      root_ = Node();
+      ++size_;
       origin = Origin::kCreated;
     }
-    this->size_changed = true;
-    Recurse(this->root, 0, begin, end, origin);
+    Recurse(&root_, 0, begin, end, origin);
     ctx_ = nullptr;
   }
 
@@ -375,65 +398,90 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
     uint64_t free[8], hit[8], labelled[8];
   };
 
-  Node* NewNode() { return new (nodes_.Allocate()) Node(); }
-  void FreeNode(Node* node) {
-    node->~Node();
-    nodes_.Free(node);
-  }
-  void DestroySubtree(Node* node) {
-    if (auto*& children = node->child_array(); children != nullptr) {
-      for (unsigned i = 0; i < 8; ++i) {
-        if (children[i] != nullptr) DestroySubtree(static_cast<Node*>(children[i]));
-      }
-      arrays_.Free(children);
-      children = nullptr;
-    }
-    FreeNode(node);
-  }
-  // A node has children iff it has a child array: the tile frees the array with the last child
-  // (pruning is the only way children go), unlike OctoMap's deleteNodeChild.
-  static bool HasChildren(const Node* node) { return node->child_array() != nullptr; }
+  // Node cells are 4-byte multiples (ArrayPool's handles), aligned as a Node needs.
+  static_assert(sizeof(Node) % 4 == 0 && alignof(Node) <= 8 && sizeof(Node) % alignof(Node) == 0);
+  static constexpr size_t kCellBytes = sizeof(Node);
 
-  // OctoMap's expandNode: 8 children, copies of the node.
+  Node* ArrayOf(uint8_t mask, uint32_t handle) const {
+    return reinterpret_cast<Node*>(pools_[std::popcount(mask) - 1].At(handle));
+  }
+  Node* MutableChildren(Node* node) { return ArrayOf(node->mask, node->children); }
+
+  // Adds the children in `add` that `node` lacks: one new array holding the old children (moved)
+  // and the new ones (fresh nodes), in child-index order; the old array is freed.
+  void AddChildren(Node* node, uint8_t add) {
+    const unsigned old = node->mask, mask = old | add;
+    if (mask == old) return;
+    const uint32_t handle = pools_[std::popcount(mask) - 1].Allocate();
+    Node* to = ArrayOf(static_cast<uint8_t>(mask), handle);
+    Node* from = old == 0 ? nullptr : MutableChildren(node);
+    for (unsigned i = 0; i < 8; ++i) {
+      if (!((mask >> i) & 1u)) continue;
+      if ((old >> i) & 1u) {
+        new (to) Node(std::move(*from));
+        from->~Node();
+        ++from;
+      } else {
+        new (to) Node();
+      }
+      ++to;
+    }
+    if (old != 0) pools_[std::popcount(old) - 1].Free(node->children);
+    node->children = handle;
+    node->mask = static_cast<uint8_t>(mask);
+    size_ += static_cast<size_t>(std::popcount(mask & ~old));
+  }
+  // Destroys `node`'s subtree below it (payload destructors) and frees its arrays.
+  void DestroyChildren(Node* node) {
+    if (node->mask == 0) return;
+    Node* c = MutableChildren(node);
+    const int count = std::popcount(node->mask);
+    for (int k = 0; k < count; ++k) {
+      DestroyChildren(c + k);
+      c[k].~Node();
+    }
+    pools_[count - 1].Free(node->children);
+    node->mask = 0;
+  }
+
+  // OctoMap's expandNode: 8 children, copies of the node (which has none).
   void Expand(Node* node) {
-    for (unsigned i = 0; i < 8; ++i) CreateChild(node, i)->copyData(*node);
+    AddChildren(node, 0xFF);
+    Node* c = MutableChildren(node);
+    for (unsigned i = 0; i < 8; ++i) c[i].copyData(*node);
   }
   // OctoMap's isNodeCollapsible: 8 children, all leaves, all equal (occupancy and labels).
-  static bool Collapsible(const Node* node) {
-    auto* const* children = node->child_array();
-    if (children == nullptr || children[0] == nullptr) return false;
-    const Node* first = static_cast<const Node*>(children[0]);
-    if (HasChildren(first)) return false;
+  bool Collapsible(const Node* node) const {
+    if (node->mask != 0xFF) return false;
+    const Node* c = Children(node);
+    if (HasChildren(&c[0])) return false;
     for (unsigned i = 1; i < 8; ++i) {
-      const Node* c = static_cast<const Node*>(children[i]);
-      if (c == nullptr || HasChildren(c) || !(*c == *first)) return false;
+      if (HasChildren(&c[i]) || !(c[i] == c[0])) return false;
     }
     return true;
   }
   // OctoMap's pruneNode once Collapsible holds: 8 equal leaf children collapse into their
   // parent.
   void Prune(Node* node) {
-    auto*& children = node->child_array();
-    node->copyData(*static_cast<Node*>(children[0]));
-    for (unsigned i = 0; i < 8; ++i) FreeNode(static_cast<Node*>(children[i]));
-    arrays_.Free(children);
-    children = nullptr;
-    this->tree_size -= 8;
-    this->size_changed = true;
+    Node* c = MutableChildren(node);
+    node->copyData(c[0]);
+    for (unsigned i = 0; i < 8; ++i) c[i].~Node();
+    pools_[7].Free(node->children);
+    node->mask = 0;
+    size_ -= 8;
   }
 
   bool AtThreshold(const Node* node, float delta) const {
     const float l = node->getLogOdds();
-    return (delta >= 0 && l >= this->clamping_thres_max) ||
-           (delta <= 0 && l <= this->clamping_thres_min);
+    return (delta >= 0 && l >= clamping_thres_max_) || (delta <= 0 && l <= clamping_thres_min_);
   }
   // OctoMap's updateNodeLogOdds (the same float arithmetic), without its virtual call.
   void AddLogOdds(Node* node, float delta) const {
     node->setLogOdds(node->getLogOdds() + delta);
-    if (node->getLogOdds() < this->clamping_thres_min) {
-      node->setLogOdds(this->clamping_thres_min);
-    } else if (node->getLogOdds() > this->clamping_thres_max) {
-      node->setLogOdds(this->clamping_thres_max);
+    if (node->getLogOdds() < clamping_thres_min_) {
+      node->setLogOdds(clamping_thres_min_);
+    } else if (node->getLogOdds() > clamping_thres_max_) {
+      node->setLogOdds(clamping_thres_max_);
     }
   }
 
@@ -472,19 +520,24 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
       expand = true;
     }
     if (expand) Expand(node);
-    bool labels_changed = false;
     const int shift = 3 * (kTreeDepth - 1 - depth);
+    // The children with updates that do not exist yet, added at once (the array moves once),
+    // before the descent into any child (which keeps pointers into it).
+    unsigned todo = 0;
+    for (const BlockUpdate* b = begin; b != end; ++b) todo |= 1u << ((b->morton >> shift) & 7u);
+    const unsigned created = todo & ~unsigned{node->mask};
+    AddChildren(node, static_cast<uint8_t>(created));
+    Node* children = MutableChildren(node);
+    bool labels_changed = false;
     for (const BlockUpdate* b = begin; b != end;) {
       const uint64_t prefix = b->morton >> shift;
       const BlockUpdate* e = b + 1;
       while (e != end && (e->morton >> shift) == prefix) ++e;
       const unsigned child = static_cast<unsigned>(prefix & 7u);
-      Origin child_origin = expand ? Origin::kExpanded : Origin::kExisting;
-      if (!this->nodeChildExists(node, child)) {
-        CreateChild(node, child);
-        child_origin = Origin::kCreated;
-      }
-      Node* c = this->getNodeChild(node, child);
+      const Origin child_origin = ((created >> child) & 1u) ? Origin::kCreated
+                                  : expand                  ? Origin::kExpanded
+                                                            : Origin::kExisting;
+      Node* c = children + std::popcount(node->mask & ((1u << child) - 1));
       if (depth + 1 == kBlockDepth) {
         Masks m;
         std::copy(b->free, b->free + 8, m.free);
@@ -522,15 +575,17 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
     }
     if (expand) Expand(node);
     bool labels_changed = false;
-    for (unsigned todo = ChildrenWithUpdates<kDepth>(*m, first); todo != 0; todo &= todo - 1) {
+    const unsigned with_updates = ChildrenWithUpdates<kDepth>(*m, first);
+    const unsigned created = with_updates & ~unsigned{node->mask};  // see Recurse
+    AddChildren(node, static_cast<uint8_t>(created));
+    Node* children = MutableChildren(node);
+    for (unsigned todo = with_updates; todo != 0; todo &= todo - 1) {
       const unsigned i = static_cast<unsigned>(__builtin_ctz(todo));
       const unsigned child_first = first + i * kChildSpan;
-      Origin child_origin = expand ? Origin::kExpanded : Origin::kExisting;
-      if (!this->nodeChildExists(node, i)) {
-        CreateChild(node, i);
-        child_origin = Origin::kCreated;
-      }
-      Node* c = this->getNodeChild(node, i);
+      const Origin child_origin = ((created >> i) & 1u) ? Origin::kCreated
+                                  : expand              ? Origin::kExpanded
+                                                        : Origin::kExisting;
+      Node* c = children + std::popcount(node->mask & ((1u << i) - 1));
       if constexpr (kDepth + 1 == kTreeDepth) {
         labels_changed |= UpdateLeaf(c, *m, child_first, obs);
       } else {
@@ -594,7 +649,7 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
   // (may have) changed.
   bool Finish(Node* node, bool children_labels_changed) {
     if (Collapsible(node)) {
-      const bool changed = !(node->payload == static_cast<Node*>(node->child_array()[0])->payload);
+      const bool changed = !(node->payload == Children(node)[0].payload);
       Prune(node);
       return changed;
     }
@@ -604,15 +659,17 @@ class SemanticTile final : protected octomap::OccupancyOcTreeBase<SemanticNode<P
 
   // Recomputes `node`'s occupancy from its children, and its label summary if `labels`.
   void Summarize(Node* node, bool labels) {
-    auto* const* children = node->child_array();
     const Node* c[8];
-    for (unsigned i = 0; i < 8; ++i) c[i] = static_cast<const Node*>(children[i]);
+    const Node* next = Children(node);
+    for (unsigned i = 0; i < 8; ++i) c[i] = ChildExists(node, i) ? next++ : nullptr;
     SummarizeChildren(c, labels, *ctx_, scratch_.data(), node);
   }
 
-  static_assert(alignof(Node) <= alignof(void*));
-  CellPool<(sizeof(Node) + alignof(void*) - 1) / alignof(void*) * alignof(void*)> nodes_;
-  CellPool<8 * sizeof(octomap::AbstractOcTreeNode*)> arrays_;
+  ArrayPool pools_[8];  // pools_[k]: arrays of k + 1 nodes
+  Node root_;
+  bool has_root_ = false;
+  size_t size_ = 0;
+  float prob_hit_log_, prob_miss_log_, clamping_thres_min_, clamping_thres_max_;
   const TileContext* ctx_ = nullptr;
   float hit_ = 0, miss_ = 0;
   std::vector<float> scratch_;

@@ -130,7 +130,10 @@ struct BoxQuery {
   double min_class_prob = 0.0;
 };
 
-/// Memory the map uses, by OctoMap's own accounting plus label storage on the heap.
+/// Memory the map's octree uses: its nodes (num_nodes of them, as one OctoMap tree per super-tile
+/// counts them) in the map's node layout, plus label storage on the heap. OctoMap's own
+/// accounting of a tree of the same nodes adds an array of 8 child pointers per inner node, which
+/// the layout does without.
 struct MemoryUsage {
   size_t num_nodes = 0;
   size_t num_leaves = 0;
