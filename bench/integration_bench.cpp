@@ -8,13 +8,27 @@
 //   semmap_2threads/<seq>/<res> with labels, rays cast by 2 threads
 //   semmap_tiles16/<seq>/<res> with labels, one tile per super-tile (tile_depth 16, the layout
 //                              before small tiles; the others use the default tile_depth)
-// Counters: s_per_scan, points_per_s, memory_bytes (OctoMap's memoryUsage() accounting for both).
+// Counters: s_per_scan, points_per_s, memory_bytes (OctoMap's memoryUsage(); semmap's
+// Memory().bytes, the nodes in its own layout plus labels on the heap).
+//   rss_octomap/<seq>/<res>, rss_semmap/<seq>/<res>, rss_semmap_full/<seq>/<res> (the full
+//                              distribution layout): the resident memory one map built from the
+//                              whole sequence adds to a fresh process (this binary run again with
+//                              --rss_child; /proc/self/statm before and after the build, the map
+//                              alive), as rss_bytes, with memory_bytes as above; file_bytes, the
+//                              map's bytes on disk (semmap: its tiles' TileData, what .smap files
+//                              and checkpoints hold; OctoMap: its .ot stream), and
+//                              occupied_leaves. Run once each.
 // bench/run_integration_bench runs it with repetitions and prints medians and ratios.
 #include <benchmark/benchmark.h>
 #include <octomap/OcTree.h>
 
+#include <unistd.h>
+
+#include <cstdio>
+#include <fstream>
 #include <iostream>
 #include <memory>
+#include <sstream>
 
 #include "bench_data.h"
 #include "semmap/mapstore/semantic_map.h"
@@ -28,6 +42,123 @@ constexpr double kMaxRangeM = 30.0;
 StatusOr<LabelSchema> SchemaFor(const std::string& name) {
   if (name == "demo") return sim::DemoScene::Schema();
   return LabelSchema::Builtin(name);
+}
+
+MapOptions SemmapOptions(const BenchSequence& seq, double res, int tile_depth) {
+  MapOptions o;
+  o.resolution_m = res;
+  o.schema = *SchemaFor(seq.schema);
+  o.max_range_m = kMaxRangeM;
+  if (tile_depth > 0) o.tile_depth = tile_depth;  // 0: the default
+  return o;
+}
+
+// The resident bytes of this process (/proc/self/statm), 0 where there is none.
+size_t ResidentBytes() {
+  std::ifstream f("/proc/self/statm");
+  size_t pages = 0, resident = 0;
+  if (!(f >> pages >> resident)) return 0;
+  return resident * static_cast<size_t>(sysconf(_SC_PAGESIZE));
+}
+
+// --rss_child=<engine>/<seq>/<res>: builds one map from the sequence and prints the resident
+// bytes the build added and the map's own accounting. Returns the exit status.
+int RssChild(const std::string& spec) {
+  std::string engine, name, res_text;
+  std::istringstream in(spec);
+  std::getline(in, engine, '/');
+  std::getline(in, name, '/');
+  std::getline(in, res_text);
+  auto seq = LoadSequence(name);
+  if (!seq.ok()) {
+    std::cerr << seq.status().ToString() << "\n";
+    return 1;
+  }
+  const double res = std::stod(res_text);
+  size_t memory = 0;
+  const size_t before = ResidentBytes();
+  if (engine == "octomap") {
+    auto tree = std::make_unique<octomap::OcTree>(res);
+    for (size_t i = 0; i < seq->clouds.size(); ++i) {
+      tree->insertPointCloud(seq->clouds[i], seq->origins[i], kMaxRangeM);
+    }
+    memory = tree->memoryUsage();
+    const size_t rss = ResidentBytes() - before;
+    // OctoMap's own full file (.ot: every node's log-odds and child bits), for the file figures.
+    std::ostringstream ot;
+    tree->write(ot);
+    size_t occupied = 0;
+    for (auto it = tree->begin_leafs(); it != tree->end_leafs(); ++it) {
+      if (tree->isNodeOccupied(*it)) ++occupied;
+    }
+    std::cout << rss << " " << memory << " " << ot.str().size() << " " << occupied << "\n";
+    return 0;
+  }
+  MapOptions o = SemmapOptions(*seq, res, 0);
+  if (engine == "semmap_full") o.layout = PayloadLayout::kFull;
+  auto map = SemanticMap::Create(o);
+  if (!map.ok()) {
+    std::cerr << map.status().ToString() << "\n";
+    return 1;
+  }
+  for (const Scan& s : seq->scans) {
+    auto st = (*map)->Integrate(s);
+    if (!st.ok()) {
+      std::cerr << st.status().ToString() << "\n";
+      return 1;
+    }
+  }
+  memory = (*map)->Memory().bytes;
+  const size_t rss = ResidentBytes() - before;
+  // The tiles' bytes, as .smap files and checkpoints hold them (docs/formats.md).
+  size_t tile_bytes = 0, occupied = 0;
+  for (const TileKey& t : (*map)->Tiles()) {
+    auto bytes = (*map)->TileData(t);
+    if (bytes.ok()) tile_bytes += bytes->size();
+  }
+  BoxQuery q;
+  q.min_m = Eigen::Vector3d::Constant(-1e5);
+  q.max_m = Eigen::Vector3d::Constant(1e5);
+  q.want_free = false;
+  Status st = (*map)->ForEachVoxel(q, [&occupied](const VoxelInfo&) {
+    ++occupied;
+    return true;
+  });
+  if (!st.ok()) {
+    std::cerr << st.ToString() << "\n";
+    return 1;
+  }
+  std::cout << rss << " " << memory << " " << tile_bytes << " " << occupied << "\n";
+  return 0;
+}
+
+void BM_Rss(benchmark::State& state, const std::string& spec) {
+  char exe[4096];
+  const ssize_t len = readlink("/proc/self/exe", exe, sizeof(exe) - 1);
+  if (len <= 0) {
+    state.SkipWithError("no /proc/self/exe");
+    return;
+  }
+  exe[len] = 0;
+  double rss = 0, memory = 0, file = 0, occupied = 0;
+  for (auto _ : state) {
+    const std::string cmd = std::string("'") + exe + "' --rss_child=" + spec;
+    FILE* child = popen(cmd.c_str(), "r");
+    if (child == nullptr ||
+        std::fscanf(child, "%lf %lf %lf %lf", &rss, &memory, &file, &occupied) != 4) {
+      if (child != nullptr) pclose(child);
+      state.SkipWithError(("no figures from " + cmd).c_str());
+      return;
+    }
+    if (pclose(child) != 0) {
+      state.SkipWithError((cmd + " failed").c_str());
+      return;
+    }
+  }
+  state.counters["rss_bytes"] = rss;
+  state.counters["memory_bytes"] = memory;
+  state.counters["file_bytes"] = file;
+  state.counters["occupied_leaves"] = occupied;
 }
 
 void BM_OctoMap(benchmark::State& state, const BenchSequence* seq, double res) {
@@ -50,11 +181,7 @@ void BM_OctoMap(benchmark::State& state, const BenchSequence* seq, double res) {
 
 void BM_Semmap(benchmark::State& state, const BenchSequence* seq, double res, bool labels,
                int threads, int tile_depth) {
-  MapOptions o;
-  o.resolution_m = res;
-  o.schema = *SchemaFor(seq->schema);
-  o.max_range_m = kMaxRangeM;
-  if (tile_depth > 0) o.tile_depth = tile_depth;  // 0: the default
+  const MapOptions o = SemmapOptions(*seq, res, tile_depth);
   std::vector<Scan> scans = seq->scans;
   if (!labels) {
     for (Scan& s : scans) {
@@ -97,6 +224,10 @@ void BM_Semmap(benchmark::State& state, const BenchSequence* seq, double res, bo
 
 int main(int argc, char** argv) {
   using namespace semmap::bench;
+  for (int i = 1; i < argc; ++i) {
+    const std::string arg = argv[i];
+    if (arg.rfind("--rss_child=", 0) == 0) return RssChild(arg.substr(12));
+  }
   benchmark::Initialize(&argc, argv);
   static std::vector<std::unique_ptr<BenchSequence>> sequences;
   for (const char* name : {"kitti", "3dtk", "generated"}) {
@@ -134,6 +265,15 @@ int main(int argc, char** argv) {
           ->Unit(benchmark::kMillisecond)
           ->Iterations(1)
           ->UseRealTime();
+      for (const char* engine : {"rss_octomap", "rss_semmap", "rss_semmap_full"}) {
+        // "rss_semmap" runs the child "semmap".
+        const std::string spec = std::string(engine + 4) + suffix;
+        benchmark::RegisterBenchmark((engine + suffix).c_str(), BM_Rss, spec)
+            ->Unit(benchmark::kMillisecond)
+            ->Iterations(1)
+            ->Repetitions(1)
+            ->UseRealTime();
+      }
     }
   }
   benchmark::RunSpecifiedBenchmarks();

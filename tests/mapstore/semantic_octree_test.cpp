@@ -115,8 +115,8 @@ class TileVsOctoMap {
     const Node* n = tile_.root_node();
     for (int d = 0; n != nullptr && d < depth; ++d) {
       const int bit = kTreeDepth - 1 - d;
-      n = tile_.Child(n, ((key.x >> bit) & 1u) | (((key.y >> bit) & 1u) << 1) |
-                             (((key.z >> bit) & 1u) << 2));
+      n = tile_.Child(
+          n, ((key.x >> bit) & 1u) | (((key.y >> bit) & 1u) << 1) | (((key.z >> bit) & 1u) << 2));
     }
     return n;
   }
@@ -177,7 +177,8 @@ TEST(SemanticTileTest, AddingChildrenOneByOneMovesTheirArrayUpASizeAndKeepsTheSi
   }
   // The siblings lie side by side in child-index order.
   const auto* parent = t.NodeAt(corner, kTreeDepth - 1);
-  for (unsigned i = 0; i < 8; ++i) EXPECT_EQ(t.tile().Child(parent, i), t.tile().Children(parent) + i);
+  for (unsigned i = 0; i < 8; ++i)
+    EXPECT_EQ(t.tile().Child(parent, i), t.tile().Children(parent) + i);
 }
 
 TEST(SemanticTileTest, EqualLeavesPruneAndAPrunedNodeExpandsToEightReusingTheirArray) {
