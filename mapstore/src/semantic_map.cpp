@@ -45,7 +45,9 @@ Status NoTile(const TileKey& k) {
   return Status::NotFound("no tile " + TileText(k) + " in the map");
 }
 
-constexpr uint8_t kTileDataVersion = 1;
+// Tile data (docs/formats.md): version 2 writes a top-K payload without labels as one byte;
+// version 1 (always 3K + 2 bytes) is still read.
+constexpr uint8_t kTileDataVersion = 2;
 // The cube root summary of a tile (SemanticMap::TileSummary, docs/formats.md).
 constexpr uint8_t kTileSummaryVersion = 1;
 
@@ -343,7 +345,7 @@ class MapImpl final : public SemanticMap {
     WriteLayout(&w);
     w.U8(has_children ? 1 : 0);
     w.F32(node->getLogOdds());
-    WritePayload(node->payload, &w);
+    WritePayload(node->payload, /*flagged=*/false, &w);  // summaries keep version 1's payload
     return std::move(w).Take();
   }
 
@@ -363,7 +365,7 @@ class MapImpl final : public SemanticMap {
     if (!std::isfinite(l)) return r.Corrupt("log-odds is not finite");
     Node node;
     node.setLogOdds(l);
-    SEMMAP_RETURN_IF_ERROR(ReadPayload(&r, &node.payload));
+    SEMMAP_RETURN_IF_ERROR(ReadPayload(&r, /*flagged=*/false, &node.payload));
     if (!r.AtEnd()) return r.Corrupt("trailing bytes after the summary");
     // Decoded completely before anything changes: a bad summary leaves the map as it was.
     TileMeta& meta = meta_[tk];
@@ -1021,23 +1023,31 @@ class MapImpl final : public SemanticMap {
     Preorder(tile, tile.root_node(), 0, [&](const Node* node, int, uint8_t mask) {
       w.U8(mask);
       w.F32(node->getLogOdds());
-      WritePayload(node->payload, &w);
+      WritePayload(node->payload, /*flagged=*/true, &w);
     });
     return std::move(w).Take();
   }
 
-  void WritePayload(const FullPayload& p, ByteWriter* w) const {
+  // `flagged`: a top-K payload starts with a byte saying whether it has labels (tile data from
+  // version 2), and one without labels is that byte alone. The full layout always has it.
+  void WritePayload(const FullPayload& p, bool /*flagged*/, ByteWriter* w) const {
     w->U8(p.empty() ? 0 : 1);
     for (float v : p.v) w->F32(v);
   }
   template <int K>
-  void WritePayload(const TopKPayload<K>& p, ByteWriter* w) const {
+  void WritePayload(const TopKPayload<K>& p, bool flagged, ByteWriter* w) const {
+    if (flagged) {
+      // Only a payload equal to a cleared one reads back from the byte alone.
+      const bool none = p == TopKPayload<K>();
+      w->U8(none ? 0 : 1);
+      if (none) return;
+    }
     for (int i = 0; i < K; ++i) w->U8(p.id[i]);
     for (int i = 0; i < K; ++i) w->U16(p.q[i]);
     w->U16(p.rest);
   }
 
-  Status ReadPayload(ByteReader* r, FullPayload* p) const {
+  Status ReadPayload(ByteReader* r, bool /*flagged*/, FullPayload* p) const {
     uint8_t has = 0;
     SEMMAP_RETURN_IF_ERROR(r->U8(&has));
     if (has > 1) return r->Corrupt("label flag must be 0 or 1");
@@ -1050,7 +1060,16 @@ class MapImpl final : public SemanticMap {
     return Status::Ok();
   }
   template <int K>
-  Status ReadPayload(ByteReader* r, TopKPayload<K>* p) const {
+  Status ReadPayload(ByteReader* r, bool flagged, TopKPayload<K>* p) const {
+    if (flagged) {
+      uint8_t has = 0;
+      SEMMAP_RETURN_IF_ERROR(r->U8(&has));
+      if (has > 1) return r->Corrupt("label flag must be 0 or 1");
+      if (!has) {
+        p->clear();
+        return Status::Ok();
+      }
+    }
     bool ended = false;
     for (int i = 0; i < K; ++i) {
       SEMMAP_RETURN_IF_ERROR(r->U8(&p->id[i]));
@@ -1067,8 +1086,8 @@ class MapImpl final : public SemanticMap {
 
   // `cube` is the first voxel of the tile's cube (super-tile keys): above it, every node has
   // exactly the one child towards it.
-  Status ReadNode(ByteReader* r, Tile* tile, Node* node, int depth, const GlobalKey& cube,
-                  uint64_t* count) const {
+  Status ReadNode(ByteReader* r, bool flagged, Tile* tile, Node* node, int depth,
+                  const GlobalKey& cube, uint64_t* count) const {
     uint8_t mask = 0;
     float l;
     SEMMAP_RETURN_IF_ERROR(r->U8(&mask));
@@ -1080,12 +1099,12 @@ class MapImpl final : public SemanticMap {
                         "tile's cube (tile_depth " + std::to_string(options().tile_depth) + ")");
     }
     node->setLogOdds(l);
-    SEMMAP_RETURN_IF_ERROR(ReadPayload(r, &node->payload));
+    SEMMAP_RETURN_IF_ERROR(ReadPayload(r, flagged, &node->payload));
     ++*count;
     // All children at once, so that the array holding them stays where it is while they load.
     Node* children = tile->CreateChildren(node, mask);
     for (int k = 0; k < std::popcount(mask); ++k) {
-      SEMMAP_RETURN_IF_ERROR(ReadNode(r, tile, children + k, depth + 1, cube, count));
+      SEMMAP_RETURN_IF_ERROR(ReadNode(r, flagged, tile, children + k, depth + 1, cube, count));
     }
     return Status::Ok();
   }
@@ -1095,9 +1114,9 @@ class MapImpl final : public SemanticMap {
     uint8_t version = 0;
     uint64_t nodes = 0;
     SEMMAP_RETURN_IF_ERROR(r.U8(&version));
-    if (version != kTileDataVersion) {
-      return r.Corrupt("tile data version " + std::to_string(version) + " is not supported (" +
-                       std::to_string(kTileDataVersion) + " is)");
+    if (version < 1 || version > kTileDataVersion) {
+      return r.Corrupt("tile data version " + std::to_string(version) + " is not supported (1 to " +
+                       std::to_string(kTileDataVersion) + " are)");
     }
     SEMMAP_RETURN_IF_ERROR(ReadLayout(&r, "tile"));
     SEMMAP_RETURN_IF_ERROR(r.U64(&nodes));
@@ -1106,7 +1125,7 @@ class MapImpl final : public SemanticMap {
     Node* root = tile->CreateRoot();
     uint64_t count = 0;
     SEMMAP_RETURN_IF_ERROR(
-        ReadNode(&r, tile.get(), root, 0, NodeMinCorner(tk, cube_depth_), &count));
+        ReadNode(&r, version >= 2, tile.get(), root, 0, NodeMinCorner(tk, cube_depth_), &count));
     if (count != nodes) return r.Corrupt("node count does not match the header");
     if (!r.AtEnd()) return r.Corrupt("trailing bytes after the tree");
     TileMeta& meta = meta_[tk];

@@ -621,6 +621,56 @@ TEST_P(SemanticMapLayoutTest, TileDataRoundTripsAndCorruptionIsRejected) {
   }
 }
 
+// Version 2 tile data of the top-K layout rewritten as version 1 wrote it: every payload its
+// 3K + 2 bytes, without the label flag (a node record is self-delimiting, so no tree walk).
+std::string TopKTileDataAsVersion1(const std::string& v2, int k) {
+  constexpr size_t kHeader = 14;
+  std::string v1 = v2.substr(0, kHeader);
+  v1[0] = 1;
+  const size_t payload = 3 * static_cast<size_t>(k) + 2;
+  for (size_t at = kHeader; at < v2.size();) {
+    v1 += v2.substr(at, 5);  // child mask, log-odds
+    const char flag = v2.at(at + 5);
+    at += 6;
+    if (flag == 0) {
+      v1 += std::string(static_cast<size_t>(k), '\xFF') + std::string(payload - k, '\0');
+    } else {
+      v1 += v2.substr(at, payload);
+      at += payload;
+    }
+  }
+  return v1;
+}
+
+TEST(SemanticMapTest, TopKTileDataWritesNodesWithoutLabelsInOneByteAndReadsVersion1) {
+  for (int k : {2, 4, 8}) {
+    SCOPED_TRACE("K = " + std::to_string(k));
+    auto map = NewMap(Options(PayloadLayout::kTopK, k));
+    ASSERT_TRUE(map->Integrate(RandomScan(5, Eigen::Vector3d(0.5, 0.5, 0.5))).ok());
+    auto copy = NewMap(Options(PayloadLayout::kTopK, k));
+    size_t v1_bytes = 0, v2_bytes = 0;
+    for (const TileKey& t : map->Tiles()) {
+      auto v2 = map->TileData(t);
+      ASSERT_TRUE(v2.ok());
+      ASSERT_EQ((*v2)[0], 2);
+      const std::string v1 = TopKTileDataAsVersion1(*v2, k);
+      v1_bytes += v1.size();
+      v2_bytes += v2->size();
+      ASSERT_TRUE(copy->SetTileData(t, v1).ok());
+      // Read from version 1, written again as version 2: the same bytes.
+      EXPECT_EQ(*copy->TileData(t), *v2);
+    }
+    EXPECT_TRUE(copy->SameContent(*map));
+    // Most nodes of a scan are free space without labels: 1 byte instead of 3K + 2.
+    EXPECT_LT(static_cast<double>(v2_bytes), 0.7 * static_cast<double>(v1_bytes));
+    // A label flag other than 0 or 1 is corrupt.
+    std::string bad = *map->TileData(map->Tiles().front());
+    bad[14 + 5] = 2;
+    auto other = NewMap(Options(PayloadLayout::kTopK, k));
+    EXPECT_EQ(other->SetTileData(map->Tiles().front(), bad).code(), StatusCode::kDataLoss);
+  }
+}
+
 TEST(SemanticMapTest, TopKWithEnoughSlotsEqualsFullLayout) {
   auto full = NewMap(Options(PayloadLayout::kFull));
   auto topk = NewMap(Options(PayloadLayout::kTopK, 4));
