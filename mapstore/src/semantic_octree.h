@@ -339,8 +339,8 @@ class SemanticTile final {
     if (node->mask == 0) return nullptr;
     return ArrayOf(node->mask, node->children);
   }
-  /// The bytes of the tile's child-array pools (payloads held on the heap, the full layout's, not
-  /// included): what evicting the tile frees, known without walking it.
+  /// The bytes of the tile and its child-array pools (payloads held on the heap, the full
+  /// layout's, not included): what evicting the tile frees, known without walking it.
   size_t PoolBytes() const {
     size_t bytes = sizeof(*this);
     for (const ArrayPool& p : pools_) bytes += p.bytes();
