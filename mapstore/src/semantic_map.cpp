@@ -261,6 +261,35 @@ class MapImpl final : public SemanticMap {
     return applied ? ScanView::kAfter : ScanView::kBefore;
   }
 
+  ScanView DoViewOfBox(const GlobalKey& gmin, const GlobalKey& gmax, int depth) const override {
+    if (!partly_applied_) return ScanView::kBefore;
+    // The tiles holding data and those the scan touches: a tile it creates holds no data while
+    // pending, and reading the box as after the scan needs it applied all the same.
+    std::vector<TileKey> tiles = TilesInRange(gmin, gmax);
+    const TileKey lo = TileOf(gmin, tile_depth()), hi = TileOf(gmax, tile_depth());
+    for (const auto& [k, step] : scan_tiles_) {
+      if (InRange(k, lo, hi)) tiles.push_back(k);
+    }
+    return DoViewOf(tiles, depth);
+  }
+
+  static bool InRange(const TileKey& t, const TileKey& lo, const TileKey& hi) {
+    return t.x >= lo.x && t.x <= hi.x && t.y >= lo.y && t.y <= hi.y && t.z >= lo.z && t.z <= hi.z;
+  }
+
+  // The tiles holding data (resident or evicted) whose cubes meet the voxel box [gmin, gmax].
+  std::vector<TileKey> TilesInRange(const GlobalKey& gmin, const GlobalKey& gmax) const {
+    const TileKey lo = TileOf(gmin, tile_depth()), hi = TileOf(gmax, tile_depth());
+    std::vector<TileKey> out;
+    for (const auto& [k, t] : tiles_) {
+      if (t->root_node() != nullptr && InRange(k, lo, hi)) out.push_back(k);
+    }
+    for (const auto& [k, meta] : meta_) {
+      if (meta.evicted && InRange(k, lo, hi)) out.push_back(k);
+    }
+    return out;
+  }
+
   // What the map keeps of every tile holding data, resident or not.
   struct TileMeta {
     mutable std::atomic<uint64_t> last_used{0};
@@ -857,6 +886,7 @@ class MapImpl final : public SemanticMap {
                          CoordToIndex(q.min_m.z(), inv)};
     const GlobalKey gmax{CoordToIndex(q.max_m.x(), inv), CoordToIndex(q.max_m.y(), inv),
                          CoordToIndex(q.max_m.z(), inv)};
+    if (partly_applied_) return VisitBoxByTile(gmin, gmax, q, fn);
     const TileKey tmin = TileOf(gmin), tmax = TileOf(gmax);
     for (const TileKey& sk : DoSuperTiles()) {
       if (sk.x < tmin.x || sk.x > tmax.x || sk.y < tmin.y || sk.y > tmax.y || sk.z < tmin.z ||
@@ -868,6 +898,50 @@ class MapImpl final : public SemanticMap {
       bool go_on = true;
       Status error;
       VisitBox(root, gmin, gmax, q, fn, &go_on, &error);
+      if (!error.ok()) return error;
+      if (!go_on) break;
+    }
+    return Status::Ok();
+  }
+
+  // ForEachVoxel while the map is partly applied: the box's tiles one by one from their cube
+  // roots, in the order the walk from the super-tiles' roots meets them (super-tiles ascending,
+  // then OctoMap's child order level by level down to the tiles). With no tile of the box a
+  // leaf at its cube root (ViewOf refuses those) no node above tile level over the box is a
+  // pruned leaf, so that walk reaches every one of these cube roots, and reads nothing else:
+  // the same voxels in the same order.
+  Status VisitBoxByTile(const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
+                        const std::function<bool(const VoxelInfo&)>& fn) const {
+    if (DoViewOfBox(gmin, gmax, q.depth) == ScanView::kMixed) {
+      return Status::FailedPrecondition(
+          "the box reads tiles of a scan partly applied, or nodes above tile level: read it once "
+          "the scan is applied");
+    }
+    struct InOrder {
+      TileKey super;
+      uint64_t morton;  // of the tile in its super-tile, OctoMap's child bits from the top
+      TileKey tile;
+    };
+    std::vector<InOrder> order;
+    const int32_t local = (int32_t{1} << cube_depth_) - 1;
+    for (const TileKey& t : TilesInRange(gmin, gmax)) {
+      uint64_t m = 0;
+      for (int b = cube_depth_ - 1; b >= 0; --b) {
+        m = (m << 3) | static_cast<uint64_t>(((t.x & local) >> b) & 1) |
+            (static_cast<uint64_t>(((t.y & local) >> b) & 1) << 1) |
+            (static_cast<uint64_t>(((t.z & local) >> b) & 1) << 2);
+      }
+      order.push_back({SuperTileOf(t, tile_depth()), m, t});
+    }
+    std::sort(order.begin(), order.end(), [](const InOrder& a, const InOrder& b) {
+      return a.super != b.super ? a.super < b.super : a.morton < b.morton;
+    });
+    for (const InOrder& o : order) {
+      Ref cube;
+      if (!CubeRef(o.tile, &cube)) continue;
+      bool go_on = true;
+      Status error;
+      VisitBox(cube, gmin, gmax, q, fn, &go_on, &error);
       if (!error.ok()) return error;
       if (!go_on) break;
     }
@@ -1297,8 +1371,10 @@ Status SemanticMap::QueryBatch(const double* xyz, size_t n, int depth,
   return DoQueryBatch(keys, depth, fn);
 }
 
-Status SemanticMap::ForEachVoxel(const BoxQuery& q,
-                                 const std::function<bool(const VoxelInfo&)>& fn) const {
+namespace {
+
+// ForEachVoxel's checks of a box query, and its voxel keys.
+Status CheckBoxQuery(const SemanticMap& map, const BoxQuery& q, GlobalKey* gmin, GlobalKey* gmax) {
   if (q.depth < 0 || q.depth > kTreeDepth) {
     return Status::InvalidArgument("depth must be in 0..16 (got " + std::to_string(q.depth) + ")");
   }
@@ -1311,22 +1387,42 @@ Status SemanticMap::ForEachVoxel(const BoxQuery& q,
                                      std::string(1, "xyz"[i]));
     }
   }
-  if (q.class_id >= static_cast<int>(schema().size())) {
+  if (q.class_id >= static_cast<int>(map.schema().size())) {
     return Status::InvalidArgument("class_id " + std::to_string(q.class_id) +
-                                   " is not a class of schema '" + schema().name() + "'");
+                                   " is not a class of schema '" + map.schema().name() + "'");
   }
   if (!(q.min_class_prob >= 0.0 && q.min_class_prob <= 1.0)) {
     return Status::InvalidArgument("min_class_prob must be in [0, 1]");
   }
-  const double inv = 1.0 / resolution();
+  const double inv = 1.0 / map.resolution();
   const double bound = static_cast<double>(kMaxGlobalIndex);
   for (int i = 0; i < 3; ++i) {
     if (std::fabs(q.min_m[i] * inv) >= bound || std::fabs(q.max_m[i] * inv) >= bound) {
       return Status::OutOfRange("box is beyond the supported extent of +-" +
-                                std::to_string(bound * resolution()) + " m per axis");
+                                std::to_string(bound * map.resolution()) + " m per axis");
     }
   }
+  *gmin = GlobalKey{CoordToIndex(q.min_m.x(), inv), CoordToIndex(q.min_m.y(), inv),
+                    CoordToIndex(q.min_m.z(), inv)};
+  *gmax = GlobalKey{CoordToIndex(q.max_m.x(), inv), CoordToIndex(q.max_m.y(), inv),
+                    CoordToIndex(q.max_m.z(), inv)};
+  return Status::Ok();
+}
+
+}  // namespace
+
+Status SemanticMap::ForEachVoxel(const BoxQuery& q,
+                                 const std::function<bool(const VoxelInfo&)>& fn) const {
+  GlobalKey gmin, gmax;
+  SEMMAP_RETURN_IF_ERROR(CheckBoxQuery(*this, q, &gmin, &gmax));
   return DoForEachVoxel(q, fn);
+}
+
+ScanView SemanticMap::ViewOfBox(const BoxQuery& q) const {
+  if (!DoPartlyApplied()) return ScanView::kBefore;
+  GlobalKey gmin, gmax;
+  if (!CheckBoxQuery(*this, q, &gmin, &gmax).ok()) return ScanView::kBefore;
+  return DoViewOfBox(gmin, gmax, q.depth);
 }
 
 std::vector<TileKey> SemanticMap::Tiles() const { return DoTiles(); }

@@ -1250,6 +1250,16 @@ std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz
   return std::shared_lock<MapMutex>(e.map_mu, std::adopt_lock);
 }
 
+std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq) {
+  ScanView view = ScanView::kBefore;
+  e.map_mu.lock_shared_if([&] {
+    view = e.map->ViewOfBox(q);
+    return view != ScanView::kMixed;
+  });
+  *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;
+  return std::shared_lock<MapMutex>(e.map_mu, std::adopt_lock);
+}
+
 std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* xyz, size_t n,
                                          int depth) {
   if (depth <= kTreeDepth - map.tile_depth()) return {};

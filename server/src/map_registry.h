@@ -171,6 +171,9 @@ std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* x
 /// else once the scan is applied. `*seq` gets the sequence number of the state they read.
 std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz, size_t n,
                                             int depth, uint64_t* seq);
+/// The same for ForEachVoxel(q) (QueryRegion): between two runs of a scan too, when the box
+/// reads one whole-scan state (SemanticMap::ViewOfBox).
+std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq);
 
 /// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
 /// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)

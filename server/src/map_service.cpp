@@ -631,9 +631,9 @@ grpc::Status MapServiceImpl::QueryRegionOn(const v1::QueryRegionRequest& request
   });
   if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
-  // One consistent snapshot: the voxels are visited (and pages built) under one shared lock.
-  std::shared_lock lock(e.map_mu);
-  *seq = e.map_seq;
+  // One consistent snapshot: the voxels are visited (and pages built) under one shared lock,
+  // between two runs of a scan too when the box's tiles are all applied or all pending.
+  const std::shared_lock lock = LockToReadBox(e, q, seq);
   bool cancelled = false;
   uint64_t visited = 0;
   Status s = e.map->ForEachVoxel(q, [&](const VoxelInfo& v) {

@@ -404,6 +404,118 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
   }
 }
 
+// Box reads between runs: a box whose tiles are all applied or all pending is read tile by tile
+// and gives, voxel for voxel and in the same order, the map before or after the scan as
+// ViewOfBox says; a box mixing them (or read above tile level) is refused.
+TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheScan) {
+  const MapOptions o = LayoutOptions();
+  const int cube_depth = kTreeDepth - o.tile_depth;
+  auto before = NewMap(o);
+  auto after = NewMap(o);
+  const Scan first = RandomScan(60, Eigen::Vector3d(0, 0, 0), 2000);
+  // The second scan reaches past x = 25.6 m into tiles the first did not touch: the nodes above
+  // tile level do not know them until its last tile, so a walk through those nodes would miss
+  // them in a box read as after the scan.
+  const Scan second = RandomScan(61, Eigen::Vector3d(22.0, 0.5, 0.3), 2000);
+  for (SemanticMap* m : {before.get(), after.get()}) ASSERT_TRUE(m->Integrate(first).ok());
+  ASSERT_TRUE(after->Integrate(second).ok());
+  struct Voxel {
+    Eigen::Vector3d center;
+    int depth;
+    float log_odds;
+    std::vector<float> probs;
+    bool operator==(const Voxel& v) const {
+      return center == v.center && depth == v.depth && log_odds == v.log_odds && probs == v.probs;
+    }
+  };
+  auto read = [](const SemanticMap& m, const BoxQuery& q, std::vector<Voxel>* out) {
+    out->clear();
+    return m.ForEachVoxel(q, [out](const VoxelInfo& v) {
+      out->push_back({v.center_m, v.depth, v.log_odds, v.probs});
+      return true;
+    });
+  };
+  for (const size_t step : {size_t{0}, size_t{64}}) {
+    auto stepped = NewMap(o);
+    ASSERT_TRUE(stepped->Integrate(first).ok());
+    auto prepared = stepped->Prepare(second);
+    ASSERT_TRUE(prepared.ok());
+    const std::vector<TileKey> tiles = prepared->stats().tiles_touched;
+    // Boxes: each touched tile's cube (clipped to the scans' surroundings), at the finest depth
+    // and at tile level, a box across the first two tiles, and the whole scene (finest and a
+    // coarse depth above tile level).
+    std::vector<BoxQuery> boxes;
+    auto cube_box = [&](const TileKey& t, int depth) {
+      const GlobalKey g = NodeMinCorner(t, cube_depth);
+      const int64_t span = int64_t{1} << o.tile_depth;
+      BoxQuery q;
+      q.depth = depth;
+      for (int i = 0; i < 3; ++i) {
+        const int64_t c = i == 0 ? g.x : i == 1 ? g.y : g.z;
+        q.min_m[i] = std::max(IndexToCoord(c, o.resolution_m), -6.0);
+        q.max_m[i] = std::min(IndexToCoord(c + span - 1, o.resolution_m), i == 0 ? 28.0 : 6.0);
+      }
+      return q;
+    };
+    const size_t every = std::max<size_t>(1, tiles.size() / 12);  // up to 12 tiles' boxes
+    for (size_t t = 0; t < tiles.size(); t += every) {
+      boxes.push_back(cube_box(tiles[t], kTreeDepth));
+      boxes.push_back(cube_box(tiles[t], cube_depth));
+    }
+    if (tiles.size() > 1) {
+      BoxQuery q = cube_box(tiles[0], kTreeDepth);
+      const BoxQuery r = cube_box(tiles[1], kTreeDepth);
+      q.min_m = q.min_m.cwiseMin(r.min_m);
+      q.max_m = q.max_m.cwiseMax(r.max_m);
+      boxes.push_back(q);
+    }
+    BoxQuery all;
+    all.min_m = Eigen::Vector3d::Constant(-6.0);
+    all.max_m = Eigen::Vector3d(28.0, 6.0, 6.0);
+    boxes.push_back(all);
+    all.depth = std::max(0, cube_depth - 1);
+    boxes.push_back(all);
+    std::vector<std::vector<Voxel>> want_before(boxes.size()), want_after(boxes.size());
+    for (size_t b = 0; b < boxes.size(); ++b) {
+      ASSERT_TRUE(read(*before, boxes[b], &want_before[b]).ok());
+      ASSERT_TRUE(read(*after, boxes[b], &want_after[b]).ok());
+    }
+    size_t calls = 0, read_before = 0, read_after = 0, refused = 0, wrong = 0;
+    std::vector<Voxel> got;
+    auto applied = stepped->Apply(
+        std::move(*prepared),
+        [&] {
+          // Reads at some of the runs only (the small tiles' runs are many).
+          if (calls++ % (step == 0 ? every : 8 * every) != 0) return;
+          for (size_t b = 0; b < boxes.size(); ++b) {
+            const ScanView view = stepped->ViewOfBox(boxes[b]);
+            const Status s = read(*stepped, boxes[b], &got);
+            if (view == ScanView::kMixed) {
+              EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition) << "box " << b;
+              EXPECT_TRUE(got.empty());
+              ++refused;
+              continue;
+            }
+            ASSERT_TRUE(s.ok()) << s.ToString();
+            if (boxes[b].depth < cube_depth) ADD_FAILURE() << "box " << b << " above tile level";
+            const bool is_after = view == ScanView::kAfter;
+            wrong += got != (is_after ? want_after[b] : want_before[b]);
+            ++(is_after ? read_after : read_before);
+          }
+        },
+        step);
+    ASSERT_TRUE(applied.ok()) << applied.status().ToString();
+    EXPECT_EQ(wrong, 0u) << "runs of " << step;
+    EXPECT_TRUE(stepped->SameContent(*after));
+    EXPECT_EQ(stepped->ViewOfBox(all), ScanView::kBefore);  // not partly applied: anything goes
+    if (o.tile_depth == 8) {  // tiles of 25.6 m, new ones among them: both views were read
+      EXPECT_GT(read_after, 0u) << "runs of " << step;
+      EXPECT_GT(read_before, 0u) << "runs of " << step;
+      EXPECT_GT(refused, 0u) << "runs of " << step;
+    }
+  }
+}
+
 TEST(ApplyInStepsTest, AThrowBetweenTilesLeavesTheMapNoLongerPartlyApplied) {
   MapOptions o = Options();
   auto map = NewMap(o);

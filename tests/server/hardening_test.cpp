@@ -509,17 +509,21 @@ TEST_F(HardeningTest, QueriesAreAnsweredWhileAScanIsCastIntoVoxelUpdates) {
   EXPECT_EQ(after.state(0), v1::VOXEL_STATE_OCCUPIED);
 }
 
-TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheWholeScan) {
+TEST_F(HardeningTest, PointAndOneTileRegionQueriesAreAnsweredBetweenTilesAndOthersSeeTheWholeScan) {
   // The worker applies a scan tile by tile and lets readers in between tiles. A single-point
-  // query made there is answered at once (it reads one tile, applied or not: were it to wait for
-  // the whole scan, the worker would wait for it and the deadline would expire), from the map
-  // before the scan or after it, with that state's sequence number. A region query spanning
-  // tiles, started there too, waits and sees the whole scan.
+  // query, and a region query of a box within one tile, made there are answered at once (they
+  // read one tile, applied or not: were they to wait for the whole scan, the worker would wait
+  // for them and the deadline would expire), from the map before the scan or after it, with that
+  // state's sequence number. A region query spanning applied and pending tiles, started there
+  // too, waits and sees the whole scan.
   const Scan scan = test_client::DemoScans(1)[0];
   auto offline = test_client::EmptyOfflineMap(0.2, "demo");
   ASSERT_TRUE(offline != nullptr && offline->Integrate(scan).ok());
-  std::vector<v1::QueryPointsRequest> probes;  // single points along the scan
-  std::vector<int> after_scan;                 // their states once the scan is in
+  std::vector<v1::QueryPointsRequest> probes;      // single points along the scan
+  std::vector<int> after_scan;                     // their states once the scan is in
+  std::vector<v1::QueryRegionRequest> box_probes;  // 1 m boxes around some of them, in one tile
+  std::vector<std::vector<int>> box_after;         // their voxels' states once the scan is in
+  const double tile_m = 0.2 * (1 << offline->tile_depth());
   for (size_t i = 0; i < scan.size(); i += std::max<size_t>(1, scan.size() / 40)) {
     const Eigen::Vector3d p = scan.WorldPoint(i);
     auto want = offline->Query(p);
@@ -531,11 +535,37 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
     req.add_xyz(p.y());
     req.add_xyz(p.z());
     probes.push_back(req);
+    if (probes.size() % 4 != 1) continue;
+    BoxQuery q;
+    for (int a = 0; a < 3; ++a) {  // clipped to the cube of p's tile
+      const double lo = std::floor(p[a] / tile_m) * tile_m;
+      q.min_m[a] = std::max(p[a] - 0.5, lo + 0.01);
+      q.max_m[a] = std::min(p[a] + 0.5, lo + tile_m - 0.01);
+    }
+    v1::QueryRegionRequest r;
+    r.set_map("m");
+    r.mutable_min()->set_x(q.min_m.x());
+    r.mutable_min()->set_y(q.min_m.y());
+    r.mutable_min()->set_z(q.min_m.z());
+    r.mutable_max()->set_x(q.max_m.x());
+    r.mutable_max()->set_y(q.max_m.y());
+    r.mutable_max()->set_z(q.max_m.z());
+    box_probes.push_back(r);
+    std::vector<int> states;
+    ASSERT_TRUE(offline
+                    ->ForEachVoxel(q,
+                                   [&states](const VoxelInfo& v) {
+                                     states.push_back(static_cast<int>(v.state));
+                                     return true;
+                                   })
+                    .ok());
+    box_after.push_back(std::move(states));
   }
   const v1::QueryRegionRequest region = RegionRequest("m", -30, -5, 30, 5);
   struct Seen {
     std::mutex mu;
     int calls = 0, before = 0, after = 0, wrong = 0;
+    int box_before = 0, box_after = 0, box_wrong = 0;
     std::vector<std::string> errors;
     std::thread region_thread;
     uint64_t region_seq = 99;
@@ -549,7 +579,8 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
   // would wait for the worker's next run, which waits for this hook (the runs are tested by
   // ServerTest.SinglePointQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansOnly).
   srv.options.apply_step_blocks_for_testing = 0;
-  srv.options.between_tiles_for_testing = [stub_for_hook, seen, probes, after_scan, region] {
+  srv.options.between_tiles_for_testing = [stub_for_hook, seen, probes, after_scan, box_probes,
+                                           box_after, region] {
     std::lock_guard<std::mutex> lock(seen->mu);
     v1::MapService::Stub* const stub = stub_for_hook->load();
     if (stub == nullptr) return;
@@ -589,6 +620,26 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
         seen->wrong += static_cast<int>(r.state(0)) != want;
       }
     }
+    for (size_t i = 0; i < box_probes.size(); ++i) {
+      grpc::ClientContext ctx;
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+      auto reader = stub->QueryRegion(&ctx, box_probes[i]);
+      v1::QueryRegionPage page;
+      std::vector<int> states;
+      uint64_t seq = 99;
+      while (reader->Read(&page)) {
+        seq = page.integrated_seq();
+        for (int k = 0; k < page.state_size(); ++k) states.push_back(page.state(k));
+      }
+      const grpc::Status st = reader->Finish();
+      if (!st.ok()) {
+        seen->errors.push_back(st.error_message());
+        continue;
+      }
+      (seq == 1 ? seen->box_after : seen->box_before)++;
+      // Before the scan the map was empty.
+      seen->box_wrong += seq == 1 ? states != box_after[i] : !states.empty();
+    }
   };
   srv.Start();
   stub_for_hook->store(stub());
@@ -607,6 +658,9 @@ TEST_F(HardeningTest, PointQueriesAreAnsweredBetweenTilesAndRegionQueriesSeeTheW
   EXPECT_TRUE(seen->errors.empty()) << seen->errors.front();
   EXPECT_EQ(seen->wrong, 0);
   EXPECT_GT(seen->after, 0);  // tiles already applied were read as after the scan
+  EXPECT_EQ(seen->box_wrong, 0);
+  EXPECT_GT(seen->box_after, 0);
+  EXPECT_GT(seen->box_before + seen->box_after, seen->calls);  // boxes were read at every call
   ASSERT_TRUE(seen->region_status.ok()) << seen->region_status.error_message();
   EXPECT_EQ(seen->region_seq, 1u);
 }

@@ -122,6 +122,7 @@ class ServerTest : public ::testing::Test {
   void TearDown() override { server_.reset(); }  // before dir_ is removed
 
   void CheckQueriesDuringIngestSeeWholeScans(size_t per_query);
+  void CheckRegionQueriesDuringIngestSeeWholeScans();
 
   void StartServer() {
     ServerOptions o;
@@ -1055,6 +1056,132 @@ TEST_F(ServerTest, SinglePointQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansO
   apply_step_blocks_ = 4;
   RestartServer();
   CheckQueriesDuringIngestSeeWholeScans(1);
+}
+
+// Two clients query boxes (one within a tile, one across two) while 24 scans stream in: every
+// answer must equal, voxel for voxel and in order, the offline map's after exactly
+// integrated_seq scans.
+void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
+  constexpr int kScans = 24;
+  ASSERT_TRUE(CreateMap("layers", 0.1, "demo").ok());
+  std::vector<Scan> scans;
+  for (int k = 0; k < kScans; ++k) scans.push_back(LayeredScan(k, nullptr));
+  // Boxes of y < 0, whose tiles are applied before those of y >= 0 (ascending keys), so that they
+  // are also read as after a scan partly applied: the layers and the rays through them (within
+  // one tile), and a part of the wall across z = 0 (across two tiles).
+  std::vector<BoxQuery> boxes(2);
+  boxes[0].min_m = Eigen::Vector3d(2.9, -1.0, 0.0);
+  boxes[0].max_m = Eigen::Vector3d(4.1, -0.01, 5.0);
+  boxes[1].min_m = Eigen::Vector3d(11.5, -1.0, -1.0);
+  boxes[1].max_m = Eigen::Vector3d(12.5, -0.01, 1.0);
+  struct Voxel {
+    float x, y, z, occupancy;
+    int state, argmax;
+    bool operator==(const Voxel& v) const {
+      return x == v.x && y == v.y && z == v.z && occupancy == v.occupancy && state == v.state &&
+             argmax == v.argmax;
+    }
+  };
+  // expected[j][b]: box b after exactly j scans, from the map built offline.
+  std::vector<std::vector<std::vector<Voxel>>> expected;
+  MapOptions o;
+  o.resolution_m = 0.1;
+  o.schema = sim::DemoScene::Schema();
+  o.max_range_m = 20.0;
+  auto offline = SemanticMap::Create(o);
+  ASSERT_TRUE(offline.ok());
+  for (int j = 0; j <= kScans; ++j) {
+    if (j > 0) {
+      ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
+    }
+    expected.emplace_back();
+    for (const BoxQuery& q : boxes) {
+      std::vector<Voxel> voxels;
+      ASSERT_TRUE((*offline)
+                      ->ForEachVoxel(q,
+                                     [&voxels](const VoxelInfo& v) {
+                                       // As the server writes them (floats, the proto enum has
+                                       // the same values).
+                                       voxels.push_back({static_cast<float>(v.center_m.x()),
+                                                         static_cast<float>(v.center_m.y()),
+                                                         static_cast<float>(v.center_m.z()),
+                                                         static_cast<float>(v.occupancy),
+                                                         static_cast<int>(v.state), v.argmax});
+                                       return true;
+                                     })
+                      .ok());
+      expected.back().push_back(std::move(voxels));
+    }
+  }
+  std::atomic<bool> done{false};
+  std::atomic<int> queries{0}, inconsistent{0};
+  std::set<uint64_t> seen;
+  std::mutex seen_mu;
+  auto reader = [&](size_t b) {
+    while (!done) {
+      v1::QueryRegionRequest req;
+      req.set_map("layers");
+      req.mutable_min()->set_x(boxes[b].min_m.x());
+      req.mutable_min()->set_y(boxes[b].min_m.y());
+      req.mutable_min()->set_z(boxes[b].min_m.z());
+      req.mutable_max()->set_x(boxes[b].max_m.x());
+      req.mutable_max()->set_y(boxes[b].max_m.y());
+      req.mutable_max()->set_z(boxes[b].max_m.z());
+      grpc::ClientContext ctx;
+      auto stream = stub_->QueryRegion(&ctx, req);
+      v1::QueryRegionPage page;
+      std::vector<Voxel> got;
+      std::set<uint64_t> seqs;
+      while (stream->Read(&page)) {
+        seqs.insert(page.integrated_seq());
+        for (int i = 0; i < page.state_size(); ++i) {
+          got.push_back({static_cast<float>(page.center(3 * i)),
+                         static_cast<float>(page.center(3 * i + 1)),
+                         static_cast<float>(page.center(3 * i + 2)), page.occupancy(i),
+                         static_cast<int>(page.state(i)), page.argmax(i)});
+        }
+      }
+      ASSERT_TRUE(stream->Finish().ok());
+      ASSERT_EQ(seqs.size(), 1u) << "one state for the whole stream";
+      const uint64_t j = *seqs.begin();
+      ASSERT_LE(j, static_cast<uint64_t>(kScans));
+      if (got != expected[j][b]) ++inconsistent;
+      ++queries;
+      std::lock_guard<std::mutex> lock(seen_mu);
+      seen.insert(j);
+    }
+  };
+  std::thread r1(reader, 0), r2(reader, 1);
+  for (int k = 0; k < kScans; ++k) {
+    v1::IngestScanResponse resp;
+    while (true) {
+      const grpc::Status st = Ingest("layers", "k" + std::to_string(k), scans[k], &resp, 8192);
+      if (st.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) {
+        ASSERT_TRUE(st.ok()) << st.error_message();
+        break;
+      }
+      std::this_thread::sleep_for(20ms);
+    }
+  }
+  server_->WaitIdle();
+  std::this_thread::sleep_for(50ms);
+  done = true;
+  r1.join();
+  r2.join();
+  EXPECT_EQ(inconsistent, 0) << "of " << queries
+                             << " region queries, some saw a scan half-fused or an "
+                                "integrated_seq that does not match the map they read";
+  EXPECT_TRUE(seen.count(kScans)) << "the last queries see every scan";
+  std::cout << queries << " region queries during ingest saw " << seen.size()
+            << " distinct map states" << std::endl;
+}
+
+TEST_F(ServerTest, RegionQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansOnly) {
+  // Tiles applied in runs of 4 blocks, so that most region queries come between two runs (of a
+  // tile of their box, or of another) and are let in or made to wait.
+  apply_step_blocks_ = 4;
+  RestartServer();
+  CheckRegionQueriesDuringIngestSeeWholeScans();
 }
 
 TEST_F(ServerTest, RegionQueriesBackToBackDoNotKeepScansFromBeingIntegrated) {

@@ -251,12 +251,17 @@ class SemanticMap {
   /// from the nodes above tile level (a depth < 16 -
   /// tile_depth, or a tile whose cube is one leaf: those nodes are refreshed with the last
   /// tile). kBefore when the map is not partly applied. Reads that span tiles through those
-  /// nodes (ForEachVoxel, TraverseTile, the OctoMap views, TileData, exports) are never allowed
-  /// mid-scan.
+  /// nodes (TraverseTile, the OctoMap views, TileData, exports) are never allowed mid-scan;
+  /// ForEachVoxel is, when ViewOfBox allows it.
   ScanView ViewOf(const std::vector<TileKey>& tiles, int depth) const;
   /// ViewOf the tiles of `n` points (x,y,z triples, world frame, metres: QueryBatch's `xyz`);
   /// points QueryBatch would refuse are skipped.
   ScanView ViewOfPoints(const double* xyz, size_t n, int depth) const;
+  /// ViewOf the tiles ForEachVoxel(query) reads: those whose cubes meet the box and hold data or
+  /// are touched by the scan being applied (tiles it creates included), at query.depth. kBefore
+  /// when the map is not partly applied, and for a query ForEachVoxel refuses (its error comes
+  /// without reading anything).
+  ScanView ViewOfBox(const BoxQuery& query) const;
 
   /// The voxel containing `p_world`, read at `depth` (16 = finest; coarser depths answer with
   /// the inner node's summary). OUT_OF_RANGE for a point beyond the supported extent,
@@ -276,7 +281,12 @@ class SemanticMap {
                     const std::function<bool(size_t, const PointAnswer&)>& fn) const;
 
   /// Calls `fn` for every known voxel of the box that passes the filters, tile by tile; `fn`
-  /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth.
+  /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth. While the map is
+  /// partly applied (Apply's `between_tiles`) it reads the box when ViewOfBox(query) is kBefore
+  /// or kAfter, walking the box's tiles one by one from their cube roots (never through the
+  /// nodes above tile level, which are the scan's previous state until its last tile): the
+  /// voxels, and their order, are those of the map before or after the scan as a whole.
+  /// FAILED_PRECONDITION, before any call of `fn`, when it is kMixed.
   Status ForEachVoxel(const BoxQuery& query, const std::function<bool(const VoxelInfo&)>& fn) const;
 
   /// The map's tile_depth (MapOptions::tile_depth): its tiles are cubes of 2^tile_depth voxels.
@@ -371,6 +381,8 @@ class SemanticMap {
                        const std::function<void()>& between_tiles, size_t step_blocks) = 0;
   virtual bool DoPartlyApplied() const = 0;
   virtual ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const = 0;
+  // The box's voxel keys are in the extent (ForEachVoxel's checks passed).
+  virtual ScanView DoViewOfBox(const GlobalKey& gmin, const GlobalKey& gmax, int depth) const = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
   // `keys` are valid (Query's checks passed).
   virtual Status DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
