@@ -52,8 +52,10 @@
 // must then be PostgreSQL: scan i goes to replica i mod N, the time runs until every replica's
 // map holds every scan, then --replica_queries single-point QueryPoints calls on each replica;
 // default 1), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
-// --drive_scans=400, --checkpoint_every=16, --classify_backend=crf.dense, --classify_graph=NAME
-// (the model's graph.kind, e.g. voxel for Lang et al.'s voxel nodes; default the backend's),
+// --drive_scans=400, --checkpoint_every=16, --apply_step_blocks=N (the latency phase's runs of
+// blocks between two hand-overs of the map's lock; default the server's),
+// --classify_backend=crf.dense, --classify_graph=NAME (the model's graph.kind, e.g. voxel for Lang
+// et al.'s voxel nodes; default the backend's),
 // --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
 #include <arpa/inet.h>
 #include <grpcpp/generic/async_generic_service.h>
@@ -131,6 +133,7 @@ struct Flags {
   // a PostgreSQL URI, a map of its own per repetition there (deleted after it).
   std::string store;
   int tile_depth = 0;
+  int apply_step_blocks = -1;  // the latency phase's server: blocks per run of Apply (-1: default)
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
@@ -189,6 +192,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.store = v;
       else if (k == "tile_depth")
         f.tile_depth = std::stoi(v);
+      else if (k == "apply_step_blocks")
+        f.apply_step_blocks = std::stoi(v);
       else if (k == "drive_m")
         f.drive_m = std::stod(v);
       else if (k == "drive_scans")
@@ -565,10 +570,16 @@ struct LiveServer {
   std::unique_ptr<Client> client;
 };
 
-LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, int n) {
+LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, int n,
+                        bool latency = false) {
   LiveServer s;
   s.dir = std::make_unique<TempDir>(f.work_dir, tag);
-  s.server = BenchValue(server::Server::Start(BaseServerOptions(s.dir->str())), "Server::Start");
+  ServerOptions o = BaseServerOptions(s.dir->str());
+  if (latency) {  // its metrics tell the worker's exclusive holds of the map's lock
+    o.metrics_listen = "127.0.0.1:0";
+    o.apply_step_blocks_for_testing = f.apply_step_blocks;
+  }
+  s.server = BenchValue(server::Server::Start(o), "Server::Start");
   s.client = std::make_unique<Client>(s.server->port());
   BENCH_CHECK(s.client->CreateMap(kMapName, d, f.resolution));
   for (int i = 0; i < n; ++i) {
@@ -965,8 +976,33 @@ void QueryPhase(const Flags& f, const Data& d, Output* out) {
   s.server->Shutdown();
 }
 
+std::string HttpGet(int port, const std::string& path);
+
+// The cumulative count of histogram `name`'s bucket `le` ("+Inf" for all) with label `run` in a
+// Prometheus text exposition; 0 when absent.
+double BucketCount(const std::string& text, const std::string& name, const std::string& run,
+                   const std::string& le) {
+  const std::string key = name + "_bucket{run=\"" + run + "\",le=\"" + le + "\"} ";
+  const size_t at = text.find(key);
+  return at == std::string::npos ? 0 : std::stod(text.substr(at + key.size()));
+}
+
 void LatencyPhase(const Flags& f, const Data& d, Output* out) {
-  LiveServer s = StartWithMap(f, d, "latency", f.scans);
+  LiveServer s = StartWithMap(f, d, "latency", f.scans, /*latency=*/true);
+  // The worker's exclusive holds of the map's lock in each mode (docs/server.md, "Metrics").
+  const std::string kHolds = "semmap_map_exclusive_hold_seconds";
+  const std::vector<std::string> kHoldLe = {"0.001", "0.002", "0.005", "0.01", "0.02",
+                                            "0.05",  "0.1",   "0.2",   "+Inf"};
+  // Every hold's buckets, then the scans' last holds' (with the refresh above tile level).
+  auto hold_counts = [&] {
+    const std::string text = HttpGet(s.server->metrics_port(), "/metrics");
+    std::vector<double> c;
+    for (const std::string& le : kHoldLe) {
+      c.push_back(BucketCount(text, kHolds, "other", le) + BucketCount(text, kHolds, "last", le));
+    }
+    for (const std::string& le : kHoldLe) c.push_back(BucketCount(text, kHolds, "last", le));
+    return c;
+  };
   const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
   // Single-point calls: at least `calls` of them and, while ingesting, until at least kMinScans
   // scans were integrated during the calls (so that the window holds many integrations, not
@@ -1052,10 +1088,14 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       }
     }
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
+    const std::vector<double> holds0 = hold_counts();
     const auto t0 = Clock::now();
     std::vector<double> lat = measure(&failed, ingest, mode.region, calls, mode.period_s, 180.0);
     const double wall = Seconds(t0, Clock::now());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
+    // Holds of the scans integrated while measuring (and of the one under way at either end).
+    std::vector<double> holds = hold_counts();
+    for (size_t i = 0; i < holds.size(); ++i) holds[i] -= holds0[i];
     stop = true;
     if (writer.joinable()) writer.join();
     s.server->WaitIdle();
@@ -1082,6 +1122,15 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       const auto late20 =
           std::count_if(due_lat.begin(), due_lat.end(), [](double v) { return v > 0.02; });
       j.Add("due_over_20ms", static_cast<double>(late20) / static_cast<double>(due_lat.size()));
+    }
+    if (ingest) {
+      const size_t n = kHoldLe.size();
+      j.Add("holds", holds[n - 1]).Add("last_holds", holds[2 * n - 1]);
+      for (size_t i = 0; i + 1 < n; ++i) {
+        j.Add("holds_over_" + kHoldLe[i] + "s", holds[n - 1] - holds[i]);
+        j.Add("last_holds_over_" + kHoldLe[i] + "s", holds[2 * n - 1] - holds[n + i]);
+      }
+      j.Add("apply_step_blocks", f.apply_step_blocks);
     }
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",

@@ -705,6 +705,9 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool map_touched = false;
   bool labelled_by_model = false;
   TilePin pin;  // the prepared scan's tiles, resident until applied
+  // The exclusive holds of the map's lock, reported once it is released (the observer is
+  // called holding none of the registry's locks).
+  std::vector<std::pair<double, bool>> holds;  // seconds, the scan's last
   try {
     StatusOr<std::shared_ptr<const Scan>> scan = Status::Internal("not labelled");
     StatusOr<PreparedScan> prepared = Status::Internal("not prepared");
@@ -753,6 +756,13 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       }
     }
     std::unique_lock lock(entry->map_mu);
+    // Declared after `lock`: ends the last hold just before the lock is released.
+    struct HoldTimer {
+      std::vector<std::pair<double, bool>>* holds;
+      std::chrono::steady_clock::time_point since = std::chrono::steady_clock::now();
+      void End(bool last) { holds->emplace_back(SecondsSince(since), last); }
+      ~HoldTimer() { End(true); }
+    } hold{&holds};
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
     } else if (!prepared.ok()) {
@@ -771,9 +781,11 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       auto r = entry->map->Apply(
           std::move(*prepared),
           [&] {
+            hold.End(false);
             entry->map_mu.YieldBetweenTiles([&] {
               if (hook) hook();
             });
+            hold.since = std::chrono::steady_clock::now();
           },
           options_.apply_step_blocks);
       if (r.ok() && options_.observer != nullptr) {
@@ -804,6 +816,9 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   } catch (...) {
     state = FailedState("the integration failed with an unknown exception");
     stats = IntegrationStats{};
+  }
+  if (options_.observer != nullptr) {
+    for (const auto& [seconds, last] : holds) options_.observer->OnExclusiveHold(seconds, last);
   }
   // Kept with the state: journal retention may remove the raw scan that tells it.
   state.labelled_by_model = labelled_by_model;

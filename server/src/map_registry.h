@@ -209,6 +209,13 @@ class PipelineObserver {
   virtual void OnCheckpoint(double seconds) = 0;
   /// An evicted tile was read from the store and installed, in `seconds`.
   virtual void OnTileLoaded(double seconds) { (void)seconds; }
+  /// The worker held a map's lock exclusively for `seconds` without giving it up: one run of a
+  /// scan's Apply (the first from taking the lock; the `last`, with the refresh above tile level
+  /// and the bookkeeping until it is released), what a reader arriving meanwhile waits for.
+  virtual void OnExclusiveHold(double seconds, bool last) {
+    (void)seconds;
+    (void)last;
+  }
 };
 
 struct RegistryOptions {

@@ -38,6 +38,14 @@ const prometheus::Histogram::BucketBoundaries& WorkBuckets() {
   return b;
 }
 
+// Exclusive holds of a map's lock: against the 5 ms (p99) and 20 ms (max) query targets of
+// docs/benchmarks.md.
+const prometheus::Histogram::BucketBoundaries& HoldBuckets() {
+  static const prometheus::Histogram::BucketBoundaries b = {0.0005, 0.001, 0.002, 0.005, 0.01, 0.02,
+                                                            0.05,   0.1,   0.2,   0.5,   1};
+  return b;
+}
+
 MetricFamily Family(std::string name, std::string help, MetricType type) {
   MetricFamily f;
   f.name = std::move(name);
@@ -234,6 +242,18 @@ struct Metrics::Impl {
               "installed under it)")
           .Register(*registry)
           .Add({}, WorkBuckets());
+  prometheus::Family<prometheus::Histogram>& exclusive_holds =
+      prometheus::BuildHistogram()
+          .Name("semmap_map_exclusive_hold_seconds")
+          .Help(
+              "Time the integration worker held a map's lock exclusively in one go (one run of "
+              "a scan's apply; run=\"last\": the scan's last, with the refresh above tile level "
+              "and the bookkeeping): what a query arriving meanwhile waits for")
+          .Register(*registry);
+  prometheus::Histogram& exclusive_hold_run =
+      exclusive_holds.Add({{"run", "other"}}, HoldBuckets());
+  prometheus::Histogram& exclusive_hold_last =
+      exclusive_holds.Add({{"run", "last"}}, HoldBuckets());
   std::unique_ptr<prometheus::Exposer> exposer;
 
   Impl() {
@@ -292,6 +312,9 @@ void Metrics::OnClassified(double seconds) { impl_->classification.Observe(secon
 void Metrics::OnIntegrated(double seconds) { impl_->integration.Observe(seconds); }
 void Metrics::OnCheckpoint(double seconds) { impl_->checkpoint.Observe(seconds); }
 void Metrics::OnTileLoaded(double seconds) { impl_->tile_load.Observe(seconds); }
+void Metrics::OnExclusiveHold(double seconds, bool last) {
+  (last ? impl_->exclusive_hold_last : impl_->exclusive_hold_run).Observe(seconds);
+}
 
 std::string Metrics::Text() const {
   std::vector<MetricFamily> families = impl_->registry->Collect();

@@ -76,6 +76,7 @@ class Metrics final : public PipelineObserver {
   void OnIntegrated(double seconds) override;
   void OnCheckpoint(double seconds) override;
   void OnTileLoaded(double seconds) override;
+  void OnExclusiveHold(double seconds, bool last) override;
 
   /// The exposition text a scrape of /metrics gets now (for tests and `semmap status`-like
   /// tools that run the server in-process).
