@@ -170,9 +170,11 @@ TEST_F(ObservabilityTest, ScrapedCountersHistogramsAndGaugesFollowAnIngest) {
   EXPECT_EQ(Sample(after, "semmap_integration_seconds_count"), 3);
   EXPECT_GT(Sample(after, "semmap_integration_seconds_sum"), 0);
   EXPECT_GE(Sample(after, "semmap_checkpoint_seconds_count"), 3);
-  // At least one exclusive hold of the map's lock per scan applied (one per run of its blocks).
-  EXPECT_GE(Sample(after, "semmap_map_exclusive_hold_seconds_count"), 3);
-  EXPECT_GT(Sample(after, "semmap_map_exclusive_hold_seconds_sum"), 0);
+  // The exclusive holds of the map's lock: one last hold per scan applied (and one per run of
+  // its blocks before it).
+  EXPECT_EQ(Sample(after, "semmap_map_exclusive_hold_seconds_count", {"run=\"last\""}), 3);
+  EXPECT_GT(Sample(after, "semmap_map_exclusive_hold_seconds_sum", {"run=\"last\""}), 0);
+  EXPECT_GE(Sample(after, "semmap_map_exclusive_hold_seconds_count", {"run=\"other\""}), 0);
   EXPECT_EQ(Sample(after, "semmap_classification_seconds_count"), 0);  // the map has no model
   // The gauges as GetMap reports them.
   v1::MapInfo info;
