@@ -181,9 +181,9 @@ class PreparedScan {
   std::unique_ptr<Impl> impl_;
 };
 
-/// Apply's default run of a tile's blocks between two calls of `between_tiles`: a first guess,
-/// not tuned by measurement yet (docs/benchmarks.md, "Lookups at memory speed, and queries
-/// during ingest").
+/// Apply's default run of a tile's blocks between two calls of `between_tiles`: runs of 256
+/// gave no fewer long exclusive holds and runs of 4,096 more (docs/benchmarks.md, "Lookups at
+/// memory speed, and queries during ingest", "QueryRegion between runs").
 inline constexpr size_t kApplyStepBlocks = 1024;
 
 /// Which whole-scan state a read sees while a scan is partly applied (SemanticMap::ViewOf).
