@@ -761,7 +761,12 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       std::vector<std::pair<double, bool>>* holds;
       std::chrono::steady_clock::time_point since = std::chrono::steady_clock::now();
       void End(bool last) { holds->emplace_back(SecondsSince(since), last); }
-      ~HoldTimer() { End(true); }
+      ~HoldTimer() {
+        try {
+          End(true);
+        } catch (...) {  // bad_alloc while unwinding from one: the figure is lost, not the server
+        }
+      }
     } hold{&holds};
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
