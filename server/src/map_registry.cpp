@@ -705,6 +705,9 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   bool map_touched = false;
   bool labelled_by_model = false;
   TilePin pin;  // the prepared scan's tiles, resident until applied
+  // The exclusive holds of the map's lock, reported once it is released (the observer is
+  // called holding none of the registry's locks).
+  std::vector<std::pair<double, bool>> holds;  // seconds, the scan's last
   try {
     StatusOr<std::shared_ptr<const Scan>> scan = Status::Internal("not labelled");
     StatusOr<PreparedScan> prepared = Status::Internal("not prepared");
@@ -753,6 +756,18 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       }
     }
     std::unique_lock lock(entry->map_mu);
+    // Declared after `lock`: ends the last hold just before the lock is released.
+    struct HoldTimer {
+      std::vector<std::pair<double, bool>>* holds;
+      std::chrono::steady_clock::time_point since = std::chrono::steady_clock::now();
+      void End(bool last) { holds->emplace_back(SecondsSince(since), last); }
+      ~HoldTimer() {
+        try {
+          End(true);
+        } catch (...) {  // bad_alloc while unwinding from one: the figure is lost, not the server
+        }
+      }
+    } hold{&holds};
     if (!scan.ok()) {
       state = FailedState(scan.status().ToString());
     } else if (!prepared.ok()) {
@@ -771,9 +786,11 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
       auto r = entry->map->Apply(
           std::move(*prepared),
           [&] {
+            hold.End(false);
             entry->map_mu.YieldBetweenTiles([&] {
               if (hook) hook();
             });
+            hold.since = std::chrono::steady_clock::now();
           },
           options_.apply_step_blocks);
       if (r.ok() && options_.observer != nullptr) {
@@ -804,6 +821,9 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   } catch (...) {
     state = FailedState("the integration failed with an unknown exception");
     stats = IntegrationStats{};
+  }
+  if (options_.observer != nullptr) {
+    for (const auto& [seconds, last] : holds) options_.observer->OnExclusiveHold(seconds, last);
   }
   // Kept with the state: journal retention may remove the raw scan that tells it.
   state.labelled_by_model = labelled_by_model;
@@ -1244,6 +1264,16 @@ std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz
   ScanView view = ScanView::kBefore;
   e.map_mu.lock_shared_if([&] {
     view = e.map->ViewOfPoints(xyz, n, depth);
+    return view != ScanView::kMixed;
+  });
+  *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;
+  return std::shared_lock<MapMutex>(e.map_mu, std::adopt_lock);
+}
+
+std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq) {
+  ScanView view = ScanView::kBefore;
+  e.map_mu.lock_shared_if([&] {
+    view = e.map->ViewOfBox(q);
     return view != ScanView::kMixed;
   });
   *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;

@@ -171,6 +171,9 @@ std::vector<TileKey> TilesToReadAtPoints(const SemanticMap& map, const double* x
 /// else once the scan is applied. `*seq` gets the sequence number of the state they read.
 std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz, size_t n,
                                             int depth, uint64_t* seq);
+/// The same for ForEachVoxel(q) (QueryRegion): between two runs of a scan too, when the box
+/// reads one whole-scan state (SemanticMap::ViewOfBox).
+std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq);
 
 /// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
 /// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)
@@ -206,6 +209,13 @@ class PipelineObserver {
   virtual void OnCheckpoint(double seconds) = 0;
   /// An evicted tile was read from the store and installed, in `seconds`.
   virtual void OnTileLoaded(double seconds) { (void)seconds; }
+  /// The worker held a map's lock exclusively for `seconds` without giving it up: one run of a
+  /// scan's Apply (the first from taking the lock; the `last`, with the refresh above tile level
+  /// and the bookkeeping until it is released), what a reader arriving meanwhile waits for.
+  virtual void OnExclusiveHold(double seconds, bool last) {
+    (void)seconds;
+    (void)last;
+  }
 };
 
 struct RegistryOptions {
