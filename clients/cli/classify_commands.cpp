@@ -1149,7 +1149,7 @@ StatusOr<CvCandidate> ParseCandidate(const std::string& text, const TrainArgs& b
 // Trains and scores every fold of one candidate; fills `out` with its figures.
 Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::vector<Scan>& scans,
                     const std::vector<CvFold>& folds, nlohmann::json* out,
-                    cls::ConfusionMatrix* pooled) {
+                    cls::ConfusionMatrix* pooled, cls::CalibrationAccumulator* pooled_cal) {
   const TrainArgs& a = c.args;
   SEMMAP_RETURN_IF_ERROR(CheckTrainArgs(a));
   SEMMAP_ASSIGN_OR_RETURN(cls::ClassifierConfig config, TrainConfig(a));
@@ -1164,7 +1164,9 @@ Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::
   const double prepare_s = Seconds(t0);
   const int nc = static_cast<int>(schema.size());
   std::map<std::string, cls::ConfusionMatrix> per_scheme;
+  std::map<std::string, cls::CalibrationAccumulator> per_scheme_cal;
   *pooled = cls::ConfusionMatrix(nc);
+  *pooled_cal = cls::CalibrationAccumulator(nc);
   nlohmann::json fold_json = nlohmann::json::array();
   for (const CvFold& fold : folds) {
     const auto t1 = std::chrono::steady_clock::now();
@@ -1209,19 +1211,27 @@ Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::
       SEMMAP_RETURN_IF_ERROR(Tally(y, *r, &m, &acc));
     }
     SEMMAP_RETURN_IF_ERROR(pooled->Merge(m));
+    SEMMAP_RETURN_IF_ERROR(pooled_cal->Merge(acc));
     auto [it, added] = per_scheme.try_emplace(fold.scheme, nc);
     SEMMAP_RETURN_IF_ERROR(it->second.Merge(m));
-    nlohmann::json fj = MetricsJson(m, schema);
+    auto [ic, added_cal] = per_scheme_cal.try_emplace(fold.scheme, nc);
+    SEMMAP_RETURN_IF_ERROR(ic->second.Merge(acc));
+    // The calibration figures of the fold's distributions (calibrated as the candidate's
+    // --calibration says), so that candidates of --calibration can be compared too.
+    nlohmann::json fj = MetricsJson(m, acc, schema);
+    fj["calibration"] = *cal;
     fj["fold"] = fold.name;
     fj["scheme"] = fold.scheme;
     fj["fold_s"] = Seconds(t1);
     // Progress on stderr: a sweep runs for minutes and prints its figures only at the end.
     std::cerr << "cv: candidate " << c.name << ", fold " << fold.name << ": macro F1 "
-              << Fmt(cls::ComputeMetrics(m).macro_f1) << " (" << Fmt(Seconds(t1)) << " s)\n";
+              << Fmt(cls::ComputeMetrics(m).macro_f1) << ", ECE " << Fmt(acc.Compute().ece) << " ("
+              << Fmt(Seconds(t1)) << " s)\n";
     fold_json.push_back(std::move(fj));
   }
   nlohmann::json schemes;
-  for (const auto& [name, m] : per_scheme) schemes[name] = MetricsJson(m, schema);
+  for (const auto& [name, m] : per_scheme)
+    schemes[name] = MetricsJson(m, per_scheme_cal.at(name), schema);
   *out = {{"name", c.name},
           {"flags", c.flags},
           {"changed", c.changed},
@@ -1230,7 +1240,7 @@ Status RunCandidate(const CvCandidate& c, const LabelSchema& schema, const std::
           {"prepare_s", prepare_s},
           {"folds", std::move(fold_json)},
           {"schemes", std::move(schemes)},
-          {"pooled", MetricsJson(*pooled, schema)}};
+          {"pooled", MetricsJson(*pooled, *pooled_cal, schema)}};
   return Status::Ok();
 }
 
@@ -1260,7 +1270,8 @@ int RunCv(const CvArgs& a) {
     const CvCandidate& c = candidates[k];
     nlohmann::json j;
     cls::ConfusionMatrix pooled;
-    if (Status st = RunCandidate(c, *schema, *scans, *folds, &j, &pooled); !st.ok())
+    cls::CalibrationAccumulator pooled_cal;
+    if (Status st = RunCandidate(c, *schema, *scans, *folds, &j, &pooled, &pooled_cal); !st.ok())
       return Fail(st.WithContext("candidate " + c.name));
     const cls::Metrics r = cls::ComputeMetrics(pooled);
     const double f1 = std::isnan(r.macro_f1) ? -1 : r.macro_f1;
@@ -1272,13 +1283,19 @@ int RunCv(const CvArgs& a) {
       std::cout << "== candidate " << c.name << (c.flags.empty() ? "" : " (" + c.flags + ")")
                 << ": " << j["backend"].get<std::string>() << ", graph "
                 << j["graph"].get<std::string>() << "\n";
-      std::cout << "  fold                 points     OA         macro F1   mean IoU\n";
+      std::cout << "  fold                 points     OA         macro F1   mean IoU   ECE        "
+                   "NLL\n";
       auto row = [](const std::string& name, const nlohmann::json& m) {
-        char line[200];
-        std::snprintf(line, sizeof(line), "  %-20s %-10llu %-10s %-10s %-10s\n", name.c_str(),
-                      static_cast<unsigned long long>(m.value("points", uint64_t{0})),
-                      Fmt(m.value("overall_accuracy", NAN)).c_str(),
-                      Fmt(m.value("macro_f1", NAN)).c_str(), Fmt(m.value("mean_iou", NAN)).c_str());
+        // ece and nll are null (NaN) with no scored point.
+        auto num = [&m](const char* k) {
+          return m.contains(k) && m[k].is_number() ? m[k].get<double>() : NAN;
+        };
+        char line[240];
+        std::snprintf(line, sizeof(line), "  %-20s %-10llu %-10s %-10s %-10s %-10s %-10s\n",
+                      name.c_str(), static_cast<unsigned long long>(m.value("points", uint64_t{0})),
+                      Fmt(num("overall_accuracy")).c_str(), Fmt(num("macro_f1")).c_str(),
+                      Fmt(num("mean_iou")).c_str(), Fmt(num("ece")).c_str(),
+                      Fmt(num("nll")).c_str());
         return std::string(line);
       };
       for (const auto& f : j["folds"]) std::cout << row(f["fold"].get<std::string>(), f);
