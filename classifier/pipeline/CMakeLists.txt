@@ -17,6 +17,7 @@ add_library(semmap_classifier
   src/pipeline.cpp
   src/model_file.cpp
   src/augment.cpp
+  src/context.cpp
   ${SEMMAP_MODEL_PROTO_OUT}/model.pb.cc
 )
 target_include_directories(semmap_classifier PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
@@ -25,5 +26,6 @@ target_link_libraries(semmap_classifier
   PUBLIC semmap_features semmap_inference semmap_metrics semmap_mapstore
   PRIVATE protobuf::libprotobuf nlohmann_json::nlohmann_json)
 # Warnings only for the hand-written sources (the generated code is not ours).
-set_source_files_properties(src/pipeline.cpp src/model_file.cpp src/augment.cpp PROPERTIES COMPILE_OPTIONS
+set_source_files_properties(src/pipeline.cpp src/model_file.cpp src/augment.cpp src/context.cpp
+  PROPERTIES COMPILE_OPTIONS
   "${SEMMAP_WARNINGS}")

@@ -160,8 +160,9 @@ void PrintMetrics(const cls::ConfusionMatrix& m, const cls::CalibrationAccumulat
 //
 // Features and graphs dominate the cost of a training or scoring run and do not depend on the
 // backend's options; `--cache DIR` stores each file's PreparedScan under a key made of the file
-// (path, size, modification time), the config without `options` and `threads`, the parts of
-// the scene the backend needs, and the subsample. Raw native-endian bytes: a cache is local.
+// (path, size, modification time), the config without `options`, `threads` and
+// `context_radii_m`, the parts of the scene the backend needs, and the subsample. Raw
+// native-endian bytes: a cache is local.
 
 std::string CacheKey(const cls::Classifier& c, const std::string& file, bool with_labels,
                      const std::string& extra) {
@@ -169,6 +170,9 @@ std::string CacheKey(const cls::Classifier& c, const std::string& file, bool wit
   j.erase("options");
   j.erase("threads");
   j.erase("backend");
+  // The contextual pass works on the prepared scene (its positions are always there).
+  j.erase("context_radii_m");
+  j["scene_version"] = 2;  // 2: positions always (1 had them only when the backend asked)
   const cls::BackendCapabilities caps = c.backend().capabilities();
   j["caps"] = {caps.needs_graph, caps.needs_edge_features, caps.needs_positions, caps.needs_normals,
                caps.uses_colors};

@@ -6,6 +6,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "context.h"
 #include "model.pb.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/file_env.h"
@@ -132,6 +133,7 @@ std::string ClassifierConfigToJson(const ClassifierConfig& c) {
                             {"coarse_voxels_m", c.coarse_voxels_m},
                             {"coarse_knn_scales", c.coarse_knn_scales},
                             {"column_cells_m", c.column_cells_m},
+                            {"context_radii_m", c.context_radii_m},
                             {"threads", c.threads}};
   return j.dump(2);
 }
@@ -158,6 +160,7 @@ StatusOr<ClassifierConfig> ClassifierConfigFromJson(const std::string& text) {
     c.coarse_voxels_m = j.value("coarse_voxels_m", std::vector<float>{});
     c.coarse_knn_scales = j.value("coarse_knn_scales", c.coarse_knn_scales);
     c.column_cells_m = j.value("column_cells_m", std::vector<float>{});
+    c.context_radii_m = j.value("context_radii_m", std::vector<float>{});
     c.threads = j.value("threads", c.threads);
     SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(c));
     return c;
@@ -186,6 +189,10 @@ StatusOr<std::string> Classifier::SaveToBytes() const {
   for (const auto& n : FeatureNamesForNodes()) payload.add_feature_names(n);
   SEMMAP_ASSIGN_OR_RETURN(std::string weights, backend_->Save());
   payload.set_backend_bytes(std::move(weights));
+  if (context_ != nullptr) {
+    SEMMAP_ASSIGN_OR_RETURN(std::string first, context_->Save());
+    payload.set_context_bytes(std::move(first));
+  }
   payload.set_created_by("semmap classifier");
   if (calibration_.active()) {
     auto* cal = payload.mutable_calibration();
@@ -258,10 +265,15 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
   if (!config.ok()) return config.status().WithContext(source + ": model config");
   if (adjust) {
     const std::string backend = config->backend;
+    const std::vector<float> context_radii = config->context_radii_m;
     SEMMAP_RETURN_IF_ERROR(adjust(&*config).WithContext(source + ": config override"));
     SEMMAP_RETURN_IF_ERROR(ValidateClassifierConfig(*config).WithContext(source));
     if (config->backend != backend)
       return Status::InvalidArgument(source + ": a config override cannot change the backend");
+    if (config->context_radii_m != context_radii)
+      return Status::InvalidArgument(source +
+                                     ": a config override cannot change context_radii_m (the "
+                                     "weights were trained on those columns)");
   }
   if (config->backend != payload.backend())
     return Status::DataLoss(source + ": backend '" + payload.backend() +
@@ -278,6 +290,23 @@ StatusOr<Classifier> Classifier::LoadFromBytes(const std::string& bytes, const s
     return Status::DataLoss(source + ": the weights are for " +
                             std::to_string(c.backend_->num_classes()) +
                             " classes, the schema has " + std::to_string(c.schema_.size()));
+  if (c.config_.context_radii_m.empty() != payload.context_bytes().empty())
+    return Status::DataLoss(source + (payload.context_bytes().empty()
+                                          ? ": the config has context_radii_m but the file "
+                                            "has no first forest"
+                                          : ": a first forest without context_radii_m"));
+  if (!payload.context_bytes().empty()) {
+    auto rf = ContextForestOptions(c.config_);
+    if (!rf.ok()) return rf.status().WithContext(source);
+    auto first = MakeBackend("unary.rf", *rf);
+    if (!first.ok()) return first.status().WithContext(source);
+    st = (*first)->Load(payload.context_bytes());
+    if (!st.ok()) return st.WithContext(source + ": context first forest weights");
+    if ((*first)->num_classes() != static_cast<int>(c.schema_.size()))
+      return Status::DataLoss(source + ": the context first forest is for " +
+                              std::to_string((*first)->num_classes()) + " classes");
+    c.context_ = std::move(first).value();
+  }
   if (payload.has_calibration()) {
     const auto& cal = payload.calibration();
     auto kind = CalibrationKindFromName(cal.kind());

@@ -9,6 +9,7 @@
 #include <unordered_map>
 #include <utility>
 
+#include "context.h"
 #include "semmap/classifier/cloud_from_scan.h"
 #include "semmap/classifier/range_image.h"
 
@@ -336,8 +337,31 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
   for (float s : c.column_cells_m)
     if (!(s > 0.0f) || s > 1000.0f)
       return Status::InvalidArgument("column_cells_m entries must be in (0, 1000] metres");
+  for (float r : c.context_radii_m)
+    if (!(r > 0.0f) || r > 100.0f)
+      return Status::InvalidArgument("context_radii_m entries must be in (0, 100] metres");
   if (c.threads < 1 || c.threads > 64) return Status::InvalidArgument("threads must be in [1, 64]");
   return Status::Ok();
+}
+
+StatusOr<BackendParams> ContextForestOptions(const ClassifierConfig& c) {
+  SEMMAP_ASSIGN_OR_RETURN(ClassifierConfig rf, DefaultClassifierConfig("unary.rf"));
+  for (const BackendParamInfo& p : rf.options.Describe()) {
+    if (!c.options.Has(p.name)) continue;
+    SEMMAP_ASSIGN_OR_RETURN(std::string text, c.options.Get(p.name));
+    SEMMAP_RETURN_IF_ERROR(rf.options.Set(p.name, text));
+  }
+  return rf.options;
+}
+
+StatusOr<Matrix> ContextColumns(const Backend& first, const Scene& scene,
+                                const std::vector<float>& radii_m) {
+  if (scene.geometry.positions.rows() != scene.features.rows() ||
+      scene.geometry.positions.cols() != 3)
+    return Status::InvalidArgument(
+        "context_radii_m: the scene has no node positions (prepared by another config?)");
+  SEMMAP_ASSIGN_OR_RETURN(Inference inf, first.Infer(scene));
+  return ContextFeatures(scene.geometry.positions, inf.probabilities, radii_m);
 }
 
 StatusOr<std::unique_ptr<Backend>> MakeConfiguredBackend(const ClassifierConfig& c) {
@@ -414,6 +438,11 @@ std::vector<std::string> Classifier::FeatureNamesForNodes() const {
   if (IsSegmentGraph(config_.graph.kind)) {
     for (auto& n : names) n = "mean_" + n;
     for (auto& n : SegmentFeatureNames(config_.segment)) names.push_back(n);
+  }
+  for (float r : config_.context_radii_m) {
+    char prefix[32];
+    std::snprintf(prefix, sizeof(prefix), "context_%.2fm_", r);
+    for (const auto& cl : schema_.classes()) names.push_back(prefix + cl.name);
   }
   return names;
 }
@@ -580,8 +609,9 @@ StatusOr<PreparedScan> Classifier::Prepare(const Scan& scan, bool with_labels,
   scene.features = std::move(features);
   scene.graph = std::move(ng.graph);
   if (scene.graph.offsets.empty()) scene.graph.BuildAdjacency();
-  if (caps.needs_positions || caps.needs_normals || caps.needs_edge_features)
-    scene.geometry.positions = ToMatrix(ng.geometry.positions);
+  // Positions always (12 bytes a node): the contextual pass needs them, and a scene prepared
+  // once serves configs that differ only in context_radii_m (semmap's --cache).
+  scene.geometry.positions = ToMatrix(ng.geometry.positions);
   if (caps.needs_normals || caps.needs_edge_features) {
     if (ng.geometry.normals.size() == ng.geometry.positions.size()) {
       scene.geometry.normals = ToMatrix(ng.geometry.normals);
@@ -667,12 +697,69 @@ Status Classifier::TrainPrepared(const std::vector<PreparedScan>& prepared) {
   if (std::count(seen.begin(), seen.end(), true) < 2)
     return Status::InvalidArgument("the training scans contain fewer than 2 classes of schema '" +
                                    schema_.name() + "'");
+  std::shared_ptr<Backend> context;
+  if (!config_.context_radii_m.empty()) {
+    SEMMAP_ASSIGN_OR_RETURN(context, TrainContext(&scenes));
+  }
   SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> fresh, MakeConfiguredBackend(config_));
   SEMMAP_RETURN_IF_ERROR(fresh->Train(scenes, static_cast<int>(schema_.size())));
   backend_ = std::move(fresh);
+  context_ = std::move(context);
   calibration_ = Calibration{};  // fitted for the previous weights, if any
   trained_ = true;
   return Status::Ok();
+}
+
+StatusOr<std::shared_ptr<Backend>> Classifier::TrainContext(std::vector<Scene>* scenes) const {
+  const int nc = static_cast<int>(schema_.size());
+  const std::vector<float>& radii = config_.context_radii_m;
+  SEMMAP_ASSIGN_OR_RETURN(const BackendParams rf, ContextForestOptions(config_));
+  // The first forest reads the node features only: its training scenes drop the rest.
+  std::vector<Scene> plain(scenes->size());
+  std::vector<std::vector<uint8_t>> folds(scenes->size());
+  for (size_t s = 0; s < scenes->size(); ++s) {
+    const Scene& in = (*scenes)[s];
+    if (in.geometry.positions.rows() != in.features.rows() || in.geometry.positions.cols() != 3)
+      return Status::InvalidArgument(
+          "context_radii_m: a training scene has no node positions (prepared by another "
+          "config?)");
+    plain[s].features = in.features;
+    plain[s].graph = in.graph;
+    plain[s].geometry.positions = in.geometry.positions;
+    plain[s].labels = in.labels;
+    folds[s] = ContextFolds(in.geometry.positions, kContextFoldBlockM);
+  }
+  // Out of fold: the forest of fold f is trained on the other fold's nodes and classifies f's.
+  std::vector<Matrix> oof(scenes->size());
+  for (size_t s = 0; s < scenes->size(); ++s) oof[s] = Matrix::Zero(plain[s].features.rows(), nc);
+  for (uint8_t f = 0; f < 2; ++f) {
+    std::vector<Scene> train = plain;
+    std::vector<bool> seen(static_cast<size_t>(nc), false);
+    for (size_t s = 0; s < train.size(); ++s)
+      for (size_t i = 0; i < train[s].labels.size(); ++i) {
+        if (folds[s][i] == f) train[s].labels[i] = -1;
+        if (train[s].labels[i] >= 0) seen[static_cast<size_t>(train[s].labels[i])] = true;
+      }
+    if (std::count(seen.begin(), seen.end(), true) < 2)
+      return Status::InvalidArgument(
+          "context_radii_m: one of the two folds of " + std::to_string(kContextFoldBlockM) +
+          " m blocks leaves fewer than 2 classes to train the first forest on (the training "
+          "scans are too small for the contextual pass)");
+    SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> forest, MakeBackend("unary.rf", rf));
+    SEMMAP_RETURN_IF_ERROR(forest->Train(train, nc).WithContext("context first forest"));
+    for (size_t s = 0; s < plain.size(); ++s) {
+      SEMMAP_ASSIGN_OR_RETURN(Inference inf, forest->Infer(plain[s]));
+      for (Eigen::Index i = 0; i < inf.probabilities.rows(); ++i)
+        if (folds[s][static_cast<size_t>(i)] == f) oof[s].row(i) = inf.probabilities.row(i);
+    }
+  }
+  SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> forest, MakeBackend("unary.rf", rf));
+  SEMMAP_RETURN_IF_ERROR(forest->Train(plain, nc).WithContext("context first forest"));
+  for (size_t s = 0; s < scenes->size(); ++s) {
+    Scene& out = (*scenes)[s];
+    out.features = HStack(out.features, ContextFeatures(out.geometry.positions, oof[s], radii));
+  }
+  return std::shared_ptr<Backend>(std::move(forest));
 }
 
 StatusOr<PointClassification> Classifier::Classify(const Scan& scan) const {
@@ -688,7 +775,16 @@ StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p
 StatusOr<PointClassification> Classifier::ClassifyPrepared(const PreparedScan& p,
                                                            bool calibrated) const {
   if (!trained_) return Status::FailedPrecondition("the classifier is not trained");
-  SEMMAP_ASSIGN_OR_RETURN(Inference inf, backend_->Infer(p.scene));
+  const Scene* scene = &p.scene;
+  Scene with_context;
+  if (context_ != nullptr) {
+    SEMMAP_ASSIGN_OR_RETURN(Matrix columns,
+                            ContextColumns(*context_, p.scene, config_.context_radii_m));
+    with_context = p.scene;
+    with_context.features = HStack(p.scene.features, columns);
+    scene = &with_context;
+  }
+  SEMMAP_ASSIGN_OR_RETURN(Inference inf, backend_->Infer(*scene));
   // On the node distributions, before they are copied to the points (one row per voxel node).
   if (calibrated) calibration_.Apply(&inf.probabilities);
   PointClassification out;

@@ -3,10 +3,12 @@
 #include "semmap/classifier/pipeline.h"
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <random>
 #include <string>
 #include <thread>
 #include <vector>
@@ -570,6 +572,136 @@ TEST(CalibrationPipelineTest, FilesWithoutCalibrationClassifyExactlyAsBefore) {
   bad.scale = {1.0};
   bad.bias = {0.0};
   EXPECT_EQ(c.SetCalibration(bad).code(), StatusCode::kInvalidArgument);
+}
+
+// A street of small horizontal discs that only their surroundings tell apart: a disc with a pole
+// 0.6 m from its centre is "near", one without is "far"; discs and poles alike are dense enough
+// that every point's nearest neighbours lie on its own disc or pole. Sites 6 m apart on a
+// 10 x 10 grid, each with a pole or not by `seed`.
+LabelSchema NearFarSchema() {
+  auto s = LabelSchema::Create("nearfar", {{0, "pole", {200, 0, 0}, std::nullopt},
+                                           {1, "near", {0, 200, 0}, std::nullopt},
+                                           {2, "far", {0, 0, 200}, std::nullopt}});
+  EXPECT_TRUE(s.ok()) << s.status().ToString();
+  return *s;
+}
+
+Scan NearFarScan(uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<double> u(0.0, 1.0);
+  Scan s;
+  s.source = "nearfar:" + std::to_string(seed);
+  auto add = [&s](const Eigen::Vector3d& p, uint16_t label) {
+    s.points.push_back(p);
+    s.labels.push_back(label);
+  };
+  for (int gx = 0; gx < 10; ++gx)
+    for (int gy = 0; gy < 10; ++gy) {
+      const Eigen::Vector3d centre(6.0 * gx, 6.0 * gy, 1.0);
+      const bool pole = u(rng) < 0.5;
+      for (int k = 0; k < 60; ++k) {
+        const double r = 0.25 * std::sqrt(u(rng)), a = 2 * M_PI * u(rng);
+        add(centre + Eigen::Vector3d(r * std::cos(a), r * std::sin(a), 0.01 * (u(rng) - 0.5)),
+            pole ? 1 : 2);
+      }
+      if (!pole) continue;
+      for (int k = 0; k < 60; ++k)
+        add(centre + Eigen::Vector3d(0.6 + 0.01 * (u(rng) - 0.5), 0.01 * (u(rng) - 0.5),
+                                     -1.0 + 3.0 * k / 60.0),
+            0);
+    }
+  return s;
+}
+
+ClassifierConfig NearFarConfig(const std::string& backend, std::vector<float> context_radii_m) {
+  ClassifierConfig c = SmallConfig(backend);
+  c.features.knn_scales = {8};
+  c.features.knn_support_voxel_m = 0.0f;
+  c.elevation_cell_m = 0.0f;
+  c.context_radii_m = std::move(context_radii_m);
+  return c;
+}
+
+// Accuracy over the disc points (near and far) of `scan`.
+double DiscAccuracy(const Scan& scan, const std::vector<int>& labels) {
+  size_t ok = 0, n = 0;
+  for (size_t i = 0; i < scan.size(); ++i)
+    if (scan.labels[i] != 0) {
+      ++n;
+      ok += labels[i] == scan.labels[i];
+    }
+  return static_cast<double>(ok) / static_cast<double>(n);
+}
+
+TEST(ContextPassTest, ContextSeparatesClassesTheLocalFeaturesCannotAndTheModelRoundTrips) {
+  const Scan train = NearFarScan(1), test = NearFarScan(2);
+  auto plain = Classifier::Create(NearFarConfig("unary.rf", {}), NearFarSchema());
+  auto context = Classifier::Create(NearFarConfig("unary.rf", {1.0f}), NearFarSchema());
+  ASSERT_TRUE(plain.ok() && context.ok());
+  ASSERT_TRUE(plain->Train({train}).ok());
+  const Status st = context->Train({train});
+  ASSERT_TRUE(st.ok()) << st.ToString();
+  auto a = plain->Classify(test);
+  auto b = context->Classify(test);
+  ASSERT_TRUE(a.ok() && b.ok()) << b.status().ToString();
+  const double first = DiscAccuracy(test, a->labels), second = DiscAccuracy(test, b->labels);
+  // One pass sees two identical discs; the second sees the first pass's poles beside one.
+  EXPECT_LT(first, 0.8);
+  EXPECT_GT(second, 0.95);
+  EXPECT_GT(second, first + 0.15);
+  const std::vector<std::string> names = context->FeatureNamesForNodes();
+  EXPECT_EQ(names.size(), plain->FeatureNamesForNodes().size() + 3);
+  EXPECT_EQ(names.back(), "context_1.00m_far");
+
+  auto bytes = context->SaveToBytes();
+  ASSERT_TRUE(bytes.ok());
+  auto loaded = Classifier::LoadFromBytes(*bytes);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  EXPECT_EQ(loaded->config().context_radii_m, std::vector<float>{1.0f});
+  auto c = loaded->Classify(test);
+  ASSERT_TRUE(c.ok());
+  EXPECT_EQ(c->labels, b->labels);
+  EXPECT_EQ(c->probabilities, b->probabilities);
+  // The context columns were trained on: an override may not change the radii.
+  auto changed = Classifier::LoadFromBytes(*bytes, "model", [](ClassifierConfig* cfg) {
+    cfg->context_radii_m = {2.0f};
+    return Status::Ok();
+  });
+  EXPECT_EQ(changed.status().code(), StatusCode::kInvalidArgument);
+  // A model without the pass writes no first forest, and reads back without one.
+  auto plain_bytes = plain->SaveToBytes();
+  ASSERT_TRUE(plain_bytes.ok());
+  auto plain_loaded = Classifier::LoadFromBytes(*plain_bytes);
+  ASSERT_TRUE(plain_loaded.ok());
+  EXPECT_TRUE(plain_loaded->config().context_radii_m.empty());
+  EXPECT_EQ(plain_loaded->Classify(test)->labels, a->labels);
+}
+
+TEST(ContextPassTest, GraphBackendsTrainAndClassifyWithTheContextColumns) {
+  const Scan train = NearFarScan(1), test = NearFarScan(2);
+  for (const char* backend : {"crf.lbp", "mrf.greedy"}) {
+    SCOPED_TRACE(backend);
+    auto c = Classifier::Create(NearFarConfig(backend, {1.0f, 2.0f}), NearFarSchema());
+    ASSERT_TRUE(c.ok()) << c.status().ToString();
+    const Status st = c->Train({train});
+    ASSERT_TRUE(st.ok()) << st.ToString();
+    auto r = c->Classify(test);
+    ASSERT_TRUE(r.ok()) << r.status().ToString();
+    ASSERT_EQ(r->labels.size(), test.size());
+    EXPECT_GT(DiscAccuracy(test, r->labels), 0.9);
+  }
+}
+
+TEST(ContextPassTest, RadiiOutsideTheRangeAreRefused) {
+  ClassifierConfig c = NearFarConfig("unary.rf", {0.0f});
+  EXPECT_EQ(ValidateClassifierConfig(c).code(), StatusCode::kInvalidArgument);
+  c.context_radii_m = {200.0f};
+  EXPECT_EQ(ValidateClassifierConfig(c).code(), StatusCode::kInvalidArgument);
+  c.context_radii_m = {1.5f};
+  EXPECT_TRUE(ValidateClassifierConfig(c).ok());
+  auto back = ClassifierConfigFromJson(ClassifierConfigToJson(c));
+  ASSERT_TRUE(back.ok());
+  EXPECT_EQ(back->context_radii_m, std::vector<float>{1.5f});
 }
 
 }  // namespace

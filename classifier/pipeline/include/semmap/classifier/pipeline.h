@@ -83,6 +83,14 @@ struct ClassifierConfig {
   /// lowest and the highest z minus z in the node's cell, and the cell's vertical range (CGAL's
   /// height below / height above / vertical range). Empty = off.
   std::vector<float> column_cells_m;
+  /// Contextual second pass (stacked unaries; docs/classifier.md, "Contextual second pass"): a
+  /// first forest (the forest_* options of `options`, else unary.rf's defaults) classifies every
+  /// node on the features above, and for each radius r (metres) the mean of its distributions
+  /// over the other nodes in the 3 x 3 x 3 cells of side r around the node is appended, C columns
+  /// per radius, to the node features the backend is trained and run on. The training scenes'
+  /// columns come from first forests trained out of fold (two folds of 10 m blocks), so the
+  /// backend does not learn from in-sample, over-confident first-pass outputs. Empty = off.
+  std::vector<float> context_radii_m;
   int threads = 2;
 };
 
@@ -259,8 +267,14 @@ class Classifier {
   LabelSchema schema_;
   StatusOr<PointClassification> ClassifyPrepared(const PreparedScan& prepared,
                                                  bool calibrated) const;
+  /// The contextual pass's training (config_.context_radii_m): appends the out-of-fold context
+  /// columns to every scene's features and returns the first forest trained on all of them.
+  StatusOr<std::shared_ptr<Backend>> TrainContext(std::vector<Scene>* scenes) const;
 
   std::shared_ptr<Backend> backend_;
+  /// The first forest of the contextual pass (config_.context_radii_m), trained on every
+  /// training node; null when the pass is off.
+  std::shared_ptr<Backend> context_;
   Calibration calibration_;
   bool trained_ = false;
 };
