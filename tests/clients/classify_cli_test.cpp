@@ -363,8 +363,8 @@ TEST_F(ClassifyCliTest, ClearErrors) {
 
 // `semmap cv`: the folds of each scheme are disjoint and cover every labelled point of the files
 // (their scored points add up to the files' labelled points, each block fold scores some), a
-// file fold's figures are those of `train` on the other file and `eval` on the held-out one
-// with the same flags, every candidate is reported and the best is one of them.
+// file fold's figures (calibration included) are those of `train` on the other file and `eval`
+// on the held-out one with the same flags, every candidate is reported and the best is one of them.
 TEST_F(ClassifyCliTest, CrossValidationFoldsCoverThePointsOnceAndMatchTrainPlusEval) {
   const std::vector<std::string> flags = {"--backend", "unary.rf",       "--labels",
                                           "demo",      "--forest-trees", "8"};
@@ -386,7 +386,8 @@ TEST_F(ClassifyCliTest, CrossValidationFoldsCoverThePointsOnceAndMatchTrainPlusE
   std::vector<std::string> t = {"train"};
   t.insert(t.end(), flags.begin(), flags.end());
   for (const char* x : {"--out", "a.smdl", "--json", "train.xyz"}) t.push_back(x);
-  ASSERT_TRUE(RunJson(t).contains("model"));
+  const json trained = RunJson(t);
+  ASSERT_TRUE(trained.contains("model")) << trained.dump();
   const json on_test =
       RunJson({"eval", "--model", "a.smdl", "--labels", "demo", "--json", "test.xyz"});
   const json on_train =
@@ -412,11 +413,16 @@ TEST_F(ClassifyCliTest, CrossValidationFoldsCoverThePointsOnceAndMatchTrainPlusE
     EXPECT_EQ(block_sum, train_points + test_points);
     EXPECT_EQ(c["schemes"]["blocks"]["points"].get<uint64_t>(), block_sum);
     EXPECT_EQ(c["pooled"]["points"].get<uint64_t>(), file_sum + block_sum);
+    EXPECT_EQ(c["pooled"]["calibration_points"].get<uint64_t>(), file_sum + block_sum);
   }
   // Holding test.xyz out is training on train.xyz and scoring test.xyz.
   const json& fold = cv["candidates"][0]["folds"][1];
   EXPECT_EQ(fold["confusion"], on_test["confusion"]);
   EXPECT_EQ(fold["macro_f1"], on_test["macro_f1"]);
+  // ... calibrated the way `train` calibrates (held-out blocks of train.xyz, then the refit).
+  EXPECT_EQ(fold["calibration"]["temperature"], trained["calibration"]["temperature"]);
+  EXPECT_EQ(fold["ece"], on_test["ece"]);
+  EXPECT_EQ(fold["nll"], on_test["nll"]);
 
   // A candidate with a flag `train` does not know, or without a name, is a usage error.
   RunResult r = Run({"cv", "--backend", "unary.rf", "--labels", "demo", "--candidate",
