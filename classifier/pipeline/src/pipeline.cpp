@@ -729,22 +729,36 @@ StatusOr<std::shared_ptr<Backend>> Classifier::TrainContext(std::vector<Scene>* 
     plain[s].labels = in.labels;
     folds[s] = ContextFolds(in.geometry.positions, kContextFoldBlockM);
   }
+  // Each fold's first forest trains on the other fold's labelled nodes: both need 2 classes.
+  const auto trainable = [&] {
+    for (uint8_t f = 0; f < 2; ++f) {
+      std::vector<bool> seen(static_cast<size_t>(nc), false);
+      for (size_t s = 0; s < plain.size(); ++s)
+        for (size_t i = 0; i < plain[s].labels.size(); ++i)
+          if (folds[s][i] != f && plain[s].labels[i] >= 0)
+            seen[static_cast<size_t>(plain[s].labels[i])] = true;
+      if (std::count(seen.begin(), seen.end(), true) < 2) return false;
+    }
+    return true;
+  };
+  if (!trainable()) {
+    // Scans within a block or two (a test scene, a single object): alternate nodes instead,
+    // still out of fold though no longer spatially apart.
+    for (auto& fold : folds)
+      for (size_t i = 0; i < fold.size(); ++i) fold[i] = static_cast<uint8_t>(i % 2);
+    if (!trainable())
+      return Status::InvalidArgument(
+          "context_radii_m: the training scans have too few labelled nodes for two folds of "
+          "the first forest");
+  }
   // Out of fold: the forest of fold f is trained on the other fold's nodes and classifies f's.
   std::vector<Matrix> oof(scenes->size());
   for (size_t s = 0; s < scenes->size(); ++s) oof[s] = Matrix::Zero(plain[s].features.rows(), nc);
   for (uint8_t f = 0; f < 2; ++f) {
     std::vector<Scene> train = plain;
-    std::vector<bool> seen(static_cast<size_t>(nc), false);
     for (size_t s = 0; s < train.size(); ++s)
-      for (size_t i = 0; i < train[s].labels.size(); ++i) {
+      for (size_t i = 0; i < train[s].labels.size(); ++i)
         if (folds[s][i] == f) train[s].labels[i] = -1;
-        if (train[s].labels[i] >= 0) seen[static_cast<size_t>(train[s].labels[i])] = true;
-      }
-    if (std::count(seen.begin(), seen.end(), true) < 2)
-      return Status::InvalidArgument(
-          "context_radii_m: one of the two folds of " + std::to_string(kContextFoldBlockM) +
-          " m blocks leaves fewer than 2 classes to train the first forest on (the training "
-          "scans are too small for the contextual pass)");
     SEMMAP_ASSIGN_OR_RETURN(std::unique_ptr<Backend> forest, MakeBackend("unary.rf", rf));
     SEMMAP_RETURN_IF_ERROR(forest->Train(train, nc).WithContext("context first forest"));
     for (size_t s = 0; s < plain.size(); ++s) {

@@ -692,6 +692,31 @@ TEST(ContextPassTest, GraphBackendsTrainAndClassifyWithTheContextColumns) {
   }
 }
 
+TEST(ContextPassTest, ScanWithinOneBlockFallsBackToAlternateNodes) {
+  // One site with a pole, moved to 3 m from the origin: every node in one 10 m block, so one
+  // spatial fold would have nothing to train on.
+  const Scan s = NearFarScan(1);
+  size_t pole = 0;
+  while (pole < s.size() && s.labels[pole] != 0) ++pole;
+  ASSERT_LT(pole, s.size());
+  const Eigen::Vector3d centre = s.points[pole] - Eigen::Vector3d(0.6, 0.0, 0.0);
+  Scan one;
+  for (size_t i = 0; i < s.size(); ++i) {
+    if ((s.points[i] - centre).head<2>().norm() > 1.0) continue;
+    one.points.push_back(s.points[i] - centre + Eigen::Vector3d(3.0, 3.0, 1.0));
+    one.labels.push_back(s.labels[i]);
+  }
+  auto c = Classifier::Create(NearFarConfig("unary.rf", {1.0f}), NearFarSchema());
+  ASSERT_TRUE(c.ok());
+  const Status st = c->Train({one});
+  ASSERT_TRUE(st.ok()) << st.ToString();
+  auto r = c->Classify(one);
+  ASSERT_TRUE(r.ok()) << r.status().ToString();
+  auto truth = PointLabels(one, c->schema());
+  ASSERT_TRUE(truth.ok());
+  EXPECT_GT(Accuracy(*truth, r->labels), 0.9);
+}
+
 TEST(ContextPassTest, RadiiOutsideTheRangeAreRefused) {
   ClassifierConfig c = NearFarConfig("unary.rf", {0.0f});
   EXPECT_EQ(ValidateClassifierConfig(c).code(), StatusCode::kInvalidArgument);
