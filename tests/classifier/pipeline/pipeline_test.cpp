@@ -92,9 +92,18 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   auto dense = DefaultClassifierConfig("crf.dense");
   ASSERT_TRUE(dense.ok());
   EXPECT_EQ(dense->options.Get("dense_normals").value(), "true");  // position and normal
+  EXPECT_EQ(dense->context_radii_m, std::vector<float>{2.0f});
   auto rf = DefaultClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
+  // Chosen by cross-validation (docs/results.md, "Round 5").
+  EXPECT_EQ(rf->context_radii_m, (std::vector<float>{1.0f, 2.0f}));
+  // A config that does not name the radii (one written before them) reads as off.
+  nlohmann::json old = nlohmann::json::parse(ClassifierConfigToJson(*rf));
+  old.erase("context_radii_m");
+  auto read = ClassifierConfigFromJson(old.dump());
+  ASSERT_TRUE(read.ok());
+  EXPECT_TRUE(read->context_radii_m.empty());
   auto bad = DefaultClassifierConfig("crf.nope");
   ASSERT_FALSE(bad.ok());
   EXPECT_EQ(bad.status().code(), StatusCode::kNotFound);
@@ -160,6 +169,8 @@ TEST(ClassifierConfigTest, BadValuesNameTheField) {
 
 TEST(ClassifierConfigTest, CoarseAndColumnFeaturesAddNamedColumns) {
   ClassifierConfig c = SmallConfig("unary.rf");
+  // Prepare's columns only (the contextual pass appends its own when training and classifying).
+  c.context_radii_m.clear();
   const size_t base =
       Classifier::Create(c, sim::DemoScene::Schema())->FeatureNamesForNodes().size();
   c.coarse_voxels_m = {0.5f, 1.5f};
