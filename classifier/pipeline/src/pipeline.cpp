@@ -297,12 +297,12 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
     // only: 0.8175 against 0.817 macro F1, docs/results.md "Round 3").
     if (backend == "crf.dense") SEMMAP_RETURN_IF_ERROR(o.Set("dense_normals", "true"));
   }
-  // The contextual second pass (stacked unaries), its radii chosen by cross-validation on
-  // part3_an and part3_am (docs/results.md, "Round 5"): 1 m and 2 m cells for unary.rf (0.853
-  // pooled macro F1 against 0.811 without it), 2 m for crf.dense (0.879 against 0.864).
-  // Configs and model files that do not name context_radii_m read as off, as they were trained.
-  if (backend == "unary.rf") c.context_radii_m = {1.0f, 2.0f};
-  if (backend == "crf.dense") c.context_radii_m = {2.0f};
+  // The contextual second pass (context_radii_m) stays off: cross-validation on part3_an and
+  // part3_am chose it (1 m and 2 m cells for unary.rf, 2 m for crf.dense), but with it on,
+  // unary.rf trained on 5 % of part3_an with the 9 oakland-terrain classes scores 0.45 OA on
+  // part3_ak instead of 0.81 (classify_data_cli_test), calling road other_ground: the first
+  // forest's out-of-fold outputs on blocks of the training street are not what it gives on
+  // another street (docs/results.md, "Round 5").
   c.threads = 2;
   return c;
 }

@@ -92,13 +92,12 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   auto dense = DefaultClassifierConfig("crf.dense");
   ASSERT_TRUE(dense.ok());
   EXPECT_EQ(dense->options.Get("dense_normals").value(), "true");  // position and normal
-  EXPECT_EQ(dense->context_radii_m, std::vector<float>{2.0f});
   auto rf = DefaultClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
-  // Chosen by cross-validation (docs/results.md, "Round 5").
-  EXPECT_EQ(rf->context_radii_m, (std::vector<float>{1.0f, 2.0f}));
-  // A config that does not name the radii (one written before them) reads as off.
+  // Off by default (docs/results.md, "Round 5"); a config that does not name the radii (one
+  // written before them) reads as off.
+  EXPECT_TRUE(rf->context_radii_m.empty());
   nlohmann::json old = nlohmann::json::parse(ClassifierConfigToJson(*rf));
   old.erase("context_radii_m");
   auto read = ClassifierConfigFromJson(old.dump());
