@@ -897,12 +897,13 @@ TEST(ReliabilityTest, DamagedBlobFileMakesOnlyTheMapWhoseRecordItHoldsUnavailabl
   {
     PlainServer s(data);
     ASSERT_EQ(s.Start(), "");
-    // Tiles of 65,536 voxels (tile_depth 16): a few scans make them larger than the store's
-    // min_blob_bytes, so they go to a blob file (small tiles stay in the SST files).
+    // Tiles of 65,536 voxels (tile_depth 16): a dozen scans make them larger than the store's
+    // min_blob_bytes, so they go to a blob file (small tiles stay in the SST files). Three were
+    // enough before tile data version 2 wrote a node without labels in one byte.
     ASSERT_TRUE(CreateMap(s.stub(), "damaged", 16).ok());
     ASSERT_TRUE(CreateMap(s.stub(), "intact", 16).ok());
-    Fill(s, "damaged", 0, 3, false, nullptr);
-    Fill(s, "intact", 20, 3, false, &intact);
+    Fill(s, "damaged", 0, 12, false, nullptr);
+    Fill(s, "intact", 20, 12, false, &intact);
     s.server()->WaitIdle();
   }
   // The damaged map's tile: its key is stored in its blob record, right before the value.
@@ -918,7 +919,7 @@ TEST(ReliabilityTest, DamagedBlobFileMakesOnlyTheMapWhoseRecordItHoldsUnavailabl
   PlainServer s(data);
   ASSERT_EQ(s.Start(), "");
   ExpectUnavailable(s.stub(), "damaged", "tile records t/damaged/");
-  ExpectServed(s, "intact", 20, 3, &intact);
+  ExpectServed(s, "intact", 20, 12, &intact);
 }
 
 // When RocksDB itself cannot open the store (a table file's footer destroyed), the server does
