@@ -887,11 +887,8 @@ class MapImpl final : public SemanticMap {
       }
       Ref root;
       if (!Root(sk, &root)) continue;
-      bool go_on = true;
       Status error;
-      VisitBox(root, gmin, gmax, q, fn, &go_on, &error);
-      if (!error.ok()) return error;
-      if (!go_on) break;
+      if (!VisitBoxFrom(root, gmin, gmax, q, fn, &error)) return error;  // stopped, or failed
     }
     return Status::Ok();
   }
@@ -931,13 +928,18 @@ class MapImpl final : public SemanticMap {
     for (const InOrder& o : order) {
       Ref cube;
       if (!CubeRef(o.tile, &cube)) continue;
-      bool go_on = true;
       Status error;
-      VisitBox(cube, gmin, gmax, q, fn, &go_on, &error);
-      if (!error.ok()) return error;
-      if (!go_on) break;
+      if (!VisitBoxFrom(cube, gmin, gmax, q, fn, &error)) return error;  // stopped, or failed
     }
     return Status::Ok();
+  }
+
+  // VisitBox from `r`: false once `fn` stopped the walk or an error was found (in `error`).
+  bool VisitBoxFrom(const Ref& r, const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
+                    const std::function<bool(const VoxelInfo&)>& fn, Status* error) const {
+    bool go_on = true;
+    VisitBox(r, gmin, gmax, q, fn, &go_on, error);
+    return go_on && error->ok();
   }
 
   void VisitBox(const Ref& r, const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
