@@ -123,6 +123,27 @@ class ServerTest : public ::testing::Test {
 
   void CheckQueriesDuringIngestSeeWholeScans(size_t per_query);
   void CheckRegionQueriesDuringIngestSeeWholeScans();
+  // Sends `scans` to `map` one after the other (waiting out RESOURCE_EXHAUSTED), waits until the
+  // server has integrated them and the readers have seen the last one, then stops the readers.
+  void IngestWhileReading(const std::string& map, const std::vector<Scan>& scans,
+                          std::atomic<bool>* done, std::thread* r1, std::thread* r2) {
+    for (size_t k = 0; k < scans.size(); ++k) {
+      v1::IngestScanResponse resp;
+      while (true) {
+        const grpc::Status st = Ingest(map, "k" + std::to_string(k), scans[k], &resp, 8192);
+        if (st.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) {
+          ASSERT_TRUE(st.ok()) << st.error_message();
+          break;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      }
+    }
+    server_->WaitIdle();
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    *done = true;
+    r1->join();
+    r2->join();
+  }
 
   void StartServer() {
     ServerOptions o;
@@ -1022,22 +1043,7 @@ void ServerTest::CheckQueriesDuringIngestSeeWholeScans(size_t per_query) {
     }
   };
   std::thread r1(reader, 0), r2(reader, probes.size() / 2);
-  for (int k = 0; k < kScans; ++k) {
-    v1::IngestScanResponse resp;
-    while (true) {
-      const grpc::Status st = Ingest("layers", "k" + std::to_string(k), scans[k], &resp, 8192);
-      if (st.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) {
-        ASSERT_TRUE(st.ok()) << st.error_message();
-        break;
-      }
-      std::this_thread::sleep_for(20ms);
-    }
-  }
-  server_->WaitIdle();
-  std::this_thread::sleep_for(50ms);
-  done = true;
-  r1.join();
-  r2.join();
+  IngestWhileReading("layers", scans, &done, &r1, &r2);
   EXPECT_EQ(inconsistent, 0) << "of " << queries
                              << " queries, some saw a scan half-fused or an "
                                 "integrated_seq that does not match the map they read";
@@ -1152,22 +1158,7 @@ void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
     }
   };
   std::thread r1(reader, 0), r2(reader, 1);
-  for (int k = 0; k < kScans; ++k) {
-    v1::IngestScanResponse resp;
-    while (true) {
-      const grpc::Status st = Ingest("layers", "k" + std::to_string(k), scans[k], &resp, 8192);
-      if (st.error_code() != grpc::StatusCode::RESOURCE_EXHAUSTED) {
-        ASSERT_TRUE(st.ok()) << st.error_message();
-        break;
-      }
-      std::this_thread::sleep_for(20ms);
-    }
-  }
-  server_->WaitIdle();
-  std::this_thread::sleep_for(50ms);
-  done = true;
-  r1.join();
-  r2.join();
+  IngestWhileReading("layers", scans, &done, &r1, &r2);
   EXPECT_EQ(inconsistent, 0) << "of " << queries
                              << " region queries, some saw a scan half-fused or an "
                                 "integrated_seq that does not match the map they read";
