@@ -123,6 +123,23 @@ class ServerTest : public ::testing::Test {
 
   void CheckQueriesDuringIngestSeeWholeScans(size_t per_query);
   void CheckRegionQueriesDuringIngestSeeWholeScans();
+  // Builds the map of `scans` offline, as the server's layered-scan maps are configured, and
+  // calls `at` with it after 0, 1, ..., all of the scans.
+  static void ForEachOfflineState(const std::vector<Scan>& scans,
+                                  const std::function<void(const SemanticMap&)>& at) {
+    MapOptions o;
+    o.resolution_m = 0.1;
+    o.schema = sim::DemoScene::Schema();
+    o.max_range_m = 20.0;
+    auto offline = SemanticMap::Create(o);
+    ASSERT_TRUE(offline.ok());
+    for (size_t j = 0; j <= scans.size(); ++j) {
+      if (j > 0) {
+        ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
+      }
+      at(**offline);
+    }
+  }
   // Sends `scans` to `map` one after the other (waiting out RESOURCE_EXHAUSTED), waits until the
   // server has integrated them and the readers have seen the last one, then stops the readers.
   void IngestWhileReading(const std::string& map, const std::vector<Scan>& scans,
@@ -988,26 +1005,18 @@ void ServerTest::CheckQueriesDuringIngestSeeWholeScans(size_t per_query) {
     std::vector<float> occupancy;
   };
   std::vector<Answer> expected;
-  MapOptions o;
-  o.resolution_m = 0.1;
-  o.schema = sim::DemoScene::Schema();
-  o.max_range_m = 20.0;
-  auto offline = SemanticMap::Create(o);
-  ASSERT_TRUE(offline.ok());
-  for (int j = 0; j <= kScans; ++j) {
-    if (j > 0) {
-      ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
-    }
+  ForEachOfflineState(scans, [&](const SemanticMap& offline) {
     Answer a;
     for (const auto& p : probes) {
-      auto v = (*offline)->Query(p);
+      auto v = offline.Query(p);
       ASSERT_TRUE(v.ok());
       a.state.push_back(static_cast<int>(v->state));  // the proto enum has the same values
       a.argmax.push_back(v->argmax);
       a.occupancy.push_back(static_cast<float>(v->occupancy));
     }
     expected.push_back(std::move(a));
-  }
+  });
+  if (HasFatalFailure()) return;
   per_query = std::min(per_query, probes.size());
   std::atomic<bool> done{false};
   std::atomic<int> queries{0}, inconsistent{0};
@@ -1090,35 +1099,27 @@ void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
   };
   // expected[j][b]: box b after exactly j scans, from the map built offline.
   std::vector<std::vector<std::vector<Voxel>>> expected;
-  MapOptions o;
-  o.resolution_m = 0.1;
-  o.schema = sim::DemoScene::Schema();
-  o.max_range_m = 20.0;
-  auto offline = SemanticMap::Create(o);
-  ASSERT_TRUE(offline.ok());
-  for (int j = 0; j <= kScans; ++j) {
-    if (j > 0) {
-      ASSERT_TRUE((*offline)->Integrate(scans[j - 1]).ok());
-    }
+  ForEachOfflineState(scans, [&](const SemanticMap& offline) {
     expected.emplace_back();
     for (const BoxQuery& q : boxes) {
       std::vector<Voxel> voxels;
-      ASSERT_TRUE((*offline)
-                      ->ForEachVoxel(q,
-                                     [&voxels](const VoxelInfo& v) {
-                                       // As the server writes them (floats, the proto enum has
-                                       // the same values).
-                                       voxels.push_back({static_cast<float>(v.center_m.x()),
-                                                         static_cast<float>(v.center_m.y()),
-                                                         static_cast<float>(v.center_m.z()),
-                                                         static_cast<float>(v.occupancy),
-                                                         static_cast<int>(v.state), v.argmax});
-                                       return true;
-                                     })
+      ASSERT_TRUE(offline
+                      .ForEachVoxel(q,
+                                    [&voxels](const VoxelInfo& v) {
+                                      // As the server writes them (floats, the proto enum has
+                                      // the same values).
+                                      voxels.push_back({static_cast<float>(v.center_m.x()),
+                                                        static_cast<float>(v.center_m.y()),
+                                                        static_cast<float>(v.center_m.z()),
+                                                        static_cast<float>(v.occupancy),
+                                                        static_cast<int>(v.state), v.argmax});
+                                      return true;
+                                    })
                       .ok());
       expected.back().push_back(std::move(voxels));
     }
-  }
+  });
+  if (HasFatalFailure()) return;
   std::atomic<bool> done{false};
   std::atomic<int> queries{0}, inconsistent{0};
   std::set<uint64_t> seen;
