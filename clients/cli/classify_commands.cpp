@@ -424,6 +424,7 @@ struct TrainArgs {
   std::vector<BackendParamArg> params;  // --forest-trees, --crf-form, ... in the order given
   int threads = -1;
   double voxel = -1;
+  int voxel_split = -1;  // >= 0: graph.voxel.split_levels
   double subsample = 1.0;
   uint64_t seed = 1;
   cls::AugmentOptions augment;
@@ -445,6 +446,9 @@ void AddTrainFlags(CLI::App* t, TrainArgs* a) {
                 "supervoxel, segments");
   t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
   t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
+  t->add_option("--voxel-split", a->voxel_split,
+                "Halve the voxel graph's non-homogeneous voxels up to N times (0 = off; "
+                "graph.voxel.split_variation is the threshold)");
   t->add_option("--format", a->format, "Input format (auto, oakland, kitti, pcd, ply, xyz)");
   t->add_option("--pose", a->pose, "x,y,z,qx,qy,qz,qw applied to every file's points");
   t->add_option("--subsample", a->subsample,
@@ -471,7 +475,7 @@ void AddTrainFlags(CLI::App* t, TrainArgs* a) {
 }
 
 // The config the training flags describe: --config or the backend's defaults, then --graph,
-// --set, the backend parameter flags, --voxel and --threads in that order.
+// --set, the backend parameter flags, --voxel, --voxel-split and --threads in that order.
 StatusOr<cls::ClassifierConfig> TrainConfig(const TrainArgs& a) {
   StatusOr<cls::ClassifierConfig> config = Status::Internal("unset");
   if (!a.config_file.empty()) {
@@ -498,6 +502,7 @@ StatusOr<cls::ClassifierConfig> TrainConfig(const TrainArgs& a) {
   if (!a.set.empty()) SEMMAP_RETURN_IF_ERROR(ApplySets(a.set, &*config));
   SEMMAP_RETURN_IF_ERROR(ApplyBackendParams(a.params, &*config));
   if (a.voxel > 0) config->graph.voxel.voxel_size_m = static_cast<float>(a.voxel);
+  if (a.voxel_split >= 0) config->graph.voxel.split_levels = a.voxel_split;
   if (a.threads > 0) config->threads = a.threads;
   return config;
 }

@@ -10,6 +10,8 @@
 #include <thread>
 #include <unordered_map>
 
+#include <Eigen/Eigenvalues>
+
 #include "geometry.h"
 #include "graph_util.h"
 #include "kdtree.h"
@@ -135,6 +137,66 @@ NodeMap IdentityMap(size_t n) {
   return m;
 }
 
+// Surface variation lambda0 / (lambda0 + lambda1 + lambda2) of the points idx[0, m).
+double SurfaceVariation(const std::vector<Eigen::Vector3f>& points, const int* idx, int m) {
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  for (int i = 0; i < m; ++i) mean += points[idx[i]].cast<double>();
+  mean /= m;
+  Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+  for (int i = 0; i < m; ++i) {
+    const Eigen::Vector3d d = points[idx[i]].cast<double>() - mean;
+    cov += d * d.transpose();
+  }
+  const Eigen::Vector3d ev =
+      Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d>(cov, Eigen::EigenvaluesOnly)
+          .eigenvalues()
+          .cwiseMax(0.0);
+  const double total = ev.sum();
+  return total > 0.0 ? ev(0) / total : 0.0;
+}
+
+// One cell of the adaptive split: its geometric centre (relative to the grid's corner) and side.
+struct SplitLeaf {
+  Eigen::Vector3d centre;
+  double size;
+};
+
+// Cuts the cell at `origin` (relative to lo) of side `size` holding the points idx[0, m) into its
+// 8 children while it is not homogeneous and levels remain; appends the leaf cells to `leaves`
+// and writes each point's leaf. `idx` is reordered.
+void SplitCell(const std::vector<Eigen::Vector3f>& points, const Eigen::Vector3f& lo, int* idx,
+               int m, const Eigen::Vector3d& origin, double size, int levels,
+               const VoxelGraphConfig& config, std::vector<SplitLeaf>* leaves,
+               std::vector<int>* leaf_of_point) {
+  const double half = 0.5 * size;
+  if (levels > 0 && m >= config.split_min_points &&
+      SurfaceVariation(points, idx, m) > config.split_variation) {
+    std::vector<int> child(m);
+    std::array<int, 9> first{};
+    for (int i = 0; i < m; ++i) {
+      const Eigen::Vector3d q = (points[idx[i]] - lo).cast<double>() - origin;
+      child[i] = int(q.x() >= half) | (int(q.y() >= half) << 1) | (int(q.z() >= half) << 2);
+      ++first[child[i] + 1];
+    }
+    for (int c = 0; c < 8; ++c) first[c + 1] += first[c];
+    std::vector<int> sorted(m);
+    std::array<int, 8> next{};
+    for (int c = 0; c < 8; ++c) next[c] = first[c];
+    for (int i = 0; i < m; ++i) sorted[next[child[i]]++] = idx[i];
+    std::copy(sorted.begin(), sorted.end(), idx);
+    for (int c = 0; c < 8; ++c) {
+      if (first[c + 1] == first[c]) continue;
+      const Eigen::Vector3d o = origin + half * Eigen::Vector3d(c & 1, (c >> 1) & 1, (c >> 2) & 1);
+      SplitCell(points, lo, idx + first[c], first[c + 1] - first[c], o, half, levels - 1, config,
+                leaves, leaf_of_point);
+    }
+    return;
+  }
+  const int leaf = static_cast<int>(leaves->size());
+  leaves->push_back({origin + Eigen::Vector3d::Constant(half), size});
+  for (int i = 0; i < m; ++i) (*leaf_of_point)[idx[i]] = leaf;
+}
+
 }  // namespace
 
 StatusOr<NodeGraph> BuildKnnGraph(const Cloud& cloud, int k, int normal_k, int threads) {
@@ -204,6 +266,12 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     return Status::InvalidArgument("VoxelGraphConfig.merge_ratio must be > 0 (got " +
                                    std::to_string(config.merge_ratio) + ")");
   }
+  if (config.split_levels < 0 || config.split_levels > 8 || config.split_min_points < 3 ||
+      !(config.split_variation >= 0.0f) || !(config.split_variation <= 1.0f / 3.0f)) {
+    return Status::InvalidArgument(
+        "VoxelGraphConfig needs split_levels in [0, 8], split_min_points >= 3 and "
+        "split_variation in [0, 1/3]");
+  }
   SEMMAP_RETURN_IF_ERROR(CheckK(config.k, "VoxelGraphConfig.k"));
   SEMMAP_RETURN_IF_ERROR(CheckK(config.normal_k, "VoxelGraphConfig.normal_k"));
   SEMMAP_RETURN_IF_ERROR(CheckThreads(config.threads, "VoxelGraphConfig.threads"));
@@ -262,6 +330,33 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
                            config.voxel_size_m);
   };
 
+  // 1b. Adaptive split: a voxel whose points are not homogeneous becomes the non-empty leaves
+  // of its octree split (voxel v's leaves are [leaf_begin[v], leaf_begin[v + 1])).
+  std::vector<bool> split(nv, false);
+  std::vector<SplitLeaf> leaves;
+  std::vector<int> leaf_begin(nv + 1, 0);
+  std::vector<int> leaf_of_point;
+  if (config.split_levels > 0) {
+    leaf_of_point.assign(n, -1);
+    std::vector<int> idx(n);  // the points in voxel order (keyed is sorted by voxel)
+    for (size_t j = 0; j < n; ++j) idx[j] = keyed[j].second;
+    size_t j = 0;
+    for (int v = 0; v < nv; ++v) {
+      leaf_begin[v] = static_cast<int>(leaves.size());
+      const size_t b = j;
+      while (j < n && voxel_of_point[idx[j]] == v) ++j;
+      const int m = static_cast<int>(j - b);
+      if (m < config.split_min_points ||
+          SurfaceVariation(cloud.points, idx.data() + b, m) <= config.split_variation)
+        continue;
+      split[v] = true;
+      SplitCell(cloud.points, lo, idx.data() + b, m,
+                coords(voxel_key[v]).cast<double>() * config.voxel_size_m, config.voxel_size_m,
+                config.split_levels, config, &leaves, &leaf_of_point);
+    }
+    leaf_begin[nv] = static_cast<int>(leaves.size());
+  }
+
   // 2. Merge step: neighbouring voxels whose centres of mass are closer than their geometric
   // centres. Greedy by ratio, each voxel joins at most one other (no chains through a surface).
   std::vector<int> group(nv);
@@ -276,6 +371,7 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     };
     std::vector<Candidate> cand;
     for (int v = 0; v < nv; ++v) {
+      if (split[v]) continue;
       const Eigen::Vector3i c = coords(voxel_key[v]);
       const Eigen::Vector3d ma = sum[v] / count[v];
       for (int dx = -1; dx <= 1; ++dx) {
@@ -288,6 +384,7 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
             auto it = index.find(key);
             if (it == index.end() || it->second < v) continue;  // each pair once
             const int w = it->second;
+            if (split[v] || split[w]) continue;
             const double dm = (ma - sum[w] / count[w]).norm();
             const double dg = (centre(v) - centre(w)).norm();
             const double ratio = dm / dg;
@@ -307,17 +404,28 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     }
   }
   // 3. Nodes in voxel-key order of their first voxel.
+  // A split voxel's leaves are numbered where the voxel would be.
   std::vector<int> node_of_voxel(nv, -1);
+  std::vector<int> node_of_leaf(leaves.size(), -1);
   int nodes = 0;
   for (int v = 0; v < nv; ++v) {
-    if (group[v] == v) node_of_voxel[v] = nodes++;
+    if (split[v]) {
+      for (int l = leaf_begin[v]; l < leaf_begin[v + 1]; ++l) node_of_leaf[l] = nodes++;
+    } else if (group[v] == v) {
+      node_of_voxel[v] = nodes++;
+    }
   }
-  for (int v = 0; v < nv; ++v) node_of_voxel[v] = node_of_voxel[group[v]];
+  for (int v = 0; v < nv; ++v) {
+    if (!split[v]) node_of_voxel[v] = node_of_voxel[group[v]];
+  }
 
   NodeGraph g;
   g.nodes.num_nodes = nodes;
   g.nodes.node_of_point.resize(n);
-  for (size_t i = 0; i < n; ++i) g.nodes.node_of_point[i] = node_of_voxel[voxel_of_point[i]];
+  for (size_t i = 0; i < n; ++i) {
+    const int v = voxel_of_point[i];
+    g.nodes.node_of_point[i] = split[v] ? node_of_leaf[leaf_of_point[i]] : node_of_voxel[v];
+  }
   if (tree_thread.joinable()) {
     tree_thread.join();
   } else {
@@ -328,10 +436,18 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
   // Extent: the ball around the node's centre of mass that encloses its voxel(s).
   const double half_diag = 0.5 * std::sqrt(3.0) * config.voxel_size_m;
   for (int v = 0; v < nv; ++v) {
+    if (split[v]) continue;
     const int node = node_of_voxel[v];
     const Eigen::Vector3d c = centre(v) + lo.cast<double>();
     const double r = (c - g.geometry.positions[node].cast<double>()).norm() + half_diag;
     g.geometry.extents_m[node] = std::max(g.geometry.extents_m[node], static_cast<float>(r));
+  }
+  for (size_t l = 0; l < leaves.size(); ++l) {
+    const int node = node_of_leaf[l];
+    const Eigen::Vector3d c = leaves[l].centre + lo.cast<double>();
+    const double r = (c - g.geometry.positions[node].cast<double>()).norm() +
+                     0.5 * std::sqrt(3.0) * leaves[l].size;
+    g.geometry.extents_m[node] = static_cast<float>(r);
   }
   // 4. Each node connected to its k nearest nodes.
   g.graph.num_nodes = nodes;

@@ -34,7 +34,8 @@ NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(FeatureConfig, knn_scales, eigen
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SegmentFeatureConfig, spectral, convex_hull, pfh,
                                                 pfh_max_points, shape, color, normal_k, threads)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(VoxelGraphConfig, voxel_size_m, k, merge,
-                                                merge_ratio, normal_k, threads)
+                                                merge_ratio, normal_k, threads, split_levels,
+                                                split_variation, split_min_points)
 NLOHMANN_DEFINE_TYPE_NON_INTRUSIVE_WITH_DEFAULT(SupervoxelConfig, voxel_resolution_m,
                                                 seed_resolution_m, color_importance,
                                                 spatial_importance, normal_importance, normal_k,

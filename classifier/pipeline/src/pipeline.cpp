@@ -327,6 +327,12 @@ Status ValidateClassifierConfig(const ClassifierConfig& c) {
     return Status::InvalidArgument("graph.normal_k must be in [3, 256]");
   if (!(g.voxel.voxel_size_m > 0.0f))
     return Status::InvalidArgument("graph.voxel.voxel_size_m must be > 0");
+  if (g.voxel.split_levels < 0 || g.voxel.split_levels > 8)
+    return Status::InvalidArgument("graph.voxel.split_levels must be in [0, 8]");
+  if (!(g.voxel.split_variation >= 0.0f) || !(g.voxel.split_variation <= 1.0f / 3.0f))
+    return Status::InvalidArgument("graph.voxel.split_variation must be in [0, 1/3]");
+  if (g.voxel.split_min_points < 3)
+    return Status::InvalidArgument("graph.voxel.split_min_points must be >= 3");
   if (!(g.supervoxel.voxel_resolution_m > 0.0f) ||
       !(g.supervoxel.seed_resolution_m > g.supervoxel.voxel_resolution_m))
     return Status::InvalidArgument(

@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cmath>
 #include <limits>
 #include <map>
 #include <numeric>
@@ -174,6 +175,81 @@ TEST(GraphsTest, VoxelGraphOnAPlaneReducesAndConnects) {
   EXPECT_GT(g->nodes.num_nodes, 40);   // merging only pairs
   for (int i = 0; i < g->graph.num_nodes; ++i) EXPECT_GE(g->graph.degree(i), vc.k);
   for (const auto& n : g->geometry.normals) EXPECT_GT(std::abs(n.z()), 0.95f);
+}
+
+/// A 4 m x 4 m floor (5 cm grid) with a short thin post (a bollard: 3 cm radius, 0.45 m tall,
+/// 4 points a 2 cm ring) standing in one 0.5 m voxel; `post` marks the post's points.
+Cloud FloorWithPost(std::vector<bool>* post) {
+  Cloud c;
+  for (int i = 0; i < 80; ++i) {
+    for (int j = 0; j < 80; ++j) c.points.emplace_back(0.05f * i, 0.05f * j, 0.0f);
+  }
+  post->assign(c.size(), false);
+  for (int k = 1; k <= 22; ++k) {
+    for (int a = 0; a < 4; ++a) {
+      const float t = 1.5707964f * a;
+      c.points.emplace_back(2.21f + 0.03f * std::cos(t), 2.21f + 0.03f * std::sin(t), 0.02f * k);
+      post->push_back(true);
+    }
+  }
+  return c;
+}
+
+/// The fraction of the post's points whose node has a majority of post points.
+double KeptFraction(const NodeGraph& g, const std::vector<bool>& post) {
+  std::vector<int> of_post(g.nodes.num_nodes, 0), total(g.nodes.num_nodes, 0);
+  for (size_t i = 0; i < post.size(); ++i) {
+    ++total[g.nodes.node_of_point[i]];
+    of_post[g.nodes.node_of_point[i]] += post[i];
+  }
+  int kept = 0, posts = 0;
+  for (size_t i = 0; i < post.size(); ++i) {
+    if (!post[i]) continue;
+    ++posts;
+    const int n = g.nodes.node_of_point[i];
+    kept += 2 * of_post[n] > total[n];
+  }
+  return static_cast<double>(kept) / posts;
+}
+
+TEST(GraphsTest, VoxelSplitKeepsAThinPostThatHalfMetreVoxelsLose) {
+  std::vector<bool> post;
+  const Cloud c = FloorWithPost(&post);
+  VoxelGraphConfig vc;
+  vc.voxel_size_m = 0.5f;
+  auto plain = BuildVoxelGraph(c, vc);
+  ASSERT_TRUE(plain.ok()) << plain.status().ToString();
+  ExpectWellFormed(*plain);
+  // 88 post points share their 0.5 m voxel with 100 floor points: every one is outvoted.
+  EXPECT_EQ(KeptFraction(*plain, post), 0.0);
+
+  vc.split_levels = 2;  // 0.5 -> 0.25 -> 0.125 m where the points are not one surface
+  auto split = BuildVoxelGraph(c, vc);
+  ASSERT_TRUE(split.ok()) << split.status().ToString();
+  ExpectWellFormed(*split);
+  // Above the lowest 0.125 m cell the post's cells hold no floor point.
+  EXPECT_GE(KeptFraction(*split, post), 0.7);
+  // Only the post's voxel is split (the floor's voxels are planar): it becomes at most
+  // 1 + 7 + 8 cells (the 0.25 m child holding the post split again) instead of one node.
+  EXPECT_GT(split->nodes.num_nodes, plain->nodes.num_nodes);
+  EXPECT_LE(split->nodes.num_nodes, plain->nodes.num_nodes + 15);
+  // A leaf's extent encloses its own cell, not the 0.5 m voxel.
+  const int top = split->nodes.node_of_point.back();
+  EXPECT_LT(split->geometry.extents_m[top], 0.5f * std::sqrt(3.0f) * 0.5f);
+  EXPECT_GT(split->geometry.extents_m[top], 0.0f);
+
+  // The same graph with 1 and 2 threads, and every bad field refused.
+  vc.threads = 1;
+  auto one = BuildVoxelGraph(c, vc);
+  ASSERT_TRUE(one.ok());
+  EXPECT_EQ(one->nodes.node_of_point, split->nodes.node_of_point);
+  EXPECT_EQ(one->graph.edges, split->graph.edges);
+  for (auto bad : {std::pair<int, float>{-1, 0.05f}, {9, 0.05f}, {2, -0.1f}, {2, 0.5f}}) {
+    VoxelGraphConfig b = vc;
+    b.split_levels = bad.first;
+    b.split_variation = bad.second;
+    EXPECT_EQ(BuildVoxelGraph(c, b).status().code(), StatusCode::kInvalidArgument);
+  }
 }
 
 /// Floor z=0 (x in [0.3, 4]) and wall x=0 (z in [0.3, 4]), 5 cm grid; plane id per point.

@@ -401,6 +401,38 @@ TEST(ModelFileTest, GraphBackendRoundTrip) {
   EXPECT_EQ(a->labels, b->labels);
 }
 
+TEST(ModelFileTest, SplitVoxelGraphRoundTripClassifiesAsTrained) {
+  const Scan small = DemoPoints(3, 0.3);
+  ClassifierConfig cfg = SmallConfig("unary.rf");
+  cfg.graph.kind = GraphKind::kVoxel;
+  cfg.graph.voxel.voxel_size_m = 1.0f;
+  cfg.graph.voxel.split_levels = 2;
+  cfg.graph.voxel.split_variation = 0.04f;
+  auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
+  ASSERT_TRUE(c.ok());
+  ASSERT_TRUE(c->Train({small}).ok());
+  auto bytes = c->SaveToBytes();
+  ASSERT_TRUE(bytes.ok());
+  auto loaded = Classifier::LoadFromBytes(*bytes);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  EXPECT_EQ(loaded->config().graph.voxel.split_levels, 2);
+  EXPECT_FLOAT_EQ(loaded->config().graph.voxel.split_variation, 0.04f);
+  // The split changes the nodes: the loaded model builds the same ones, so the same labels.
+  auto prepared = loaded->Prepare(small, false);
+  ClassifierConfig unsplit = cfg;
+  unsplit.graph.voxel.split_levels = 0;
+  auto plain = Classifier::Create(unsplit, sim::DemoScene::Schema());
+  ASSERT_TRUE(plain.ok());
+  auto plain_prepared = plain->Prepare(small, false);
+  ASSERT_TRUE(prepared.ok() && plain_prepared.ok());
+  EXPECT_GT(prepared->scene.features.rows(), plain_prepared->scene.features.rows());
+  auto a = c->Classify(small);
+  auto b = loaded->Classify(small);
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a->labels, b->labels);
+  EXPECT_GT(Accuracy(PointLabels(small, c->schema()).value(), a->labels), 0.6);
+}
+
 TEST(ModelFileTest, WrongSchemaIsRejected) {
   Classifier c = TrainedRf();
   auto oakland = LabelSchema::Builtin("oakland5");

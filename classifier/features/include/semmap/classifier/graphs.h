@@ -53,10 +53,19 @@ struct VoxelGraphConfig {
   float merge_ratio = 1.0f;
   int normal_k = 10;
   int threads = 2;
+  /// Adaptive split (off at 0): a voxel whose points are not homogeneous, i.e. whose surface
+  /// variation lambda0 / (lambda0 + lambda1 + lambda2) exceeds split_variation (a pole or a fence
+  /// standing on the ground, a trunk inside foliage), is cut into its 8 half-size children, and
+  /// each child again, at most split_levels times (0.5 m -> 0.25 -> 0.125 m at 2). Only cells of
+  /// at least split_min_points points are split; split voxels take no part in the merge step.
+  int split_levels = 0;
+  float split_variation = 0.05f;
+  int split_min_points = 8;
 };
 
 /// Lang et al.'s adaptive voxel-grid downsampling: one node per (merged) voxel at the centre of
-/// mass of its points, connected to its k nearest voxel nodes.
+/// mass of its points, connected to its k nearest voxel nodes. With split_levels > 0 the
+/// non-homogeneous voxels become one node per non-empty leaf cell of their split.
 StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& config);
 
 struct SupervoxelConfig {
