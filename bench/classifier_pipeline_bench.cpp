@@ -23,7 +23,9 @@
 //          [--backends unary.rf,crf.dense,...] [--variants default,voxel]
 // The "voxel" variant switches the backend to Lang et al.'s voxel nodes (1 m adaptive voxels,
 // features at the voxel centroids, labels mapped back to the points); "voxelS" uses voxels of
-// S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size. "default" is
+// S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size; "voxelSsplitL"
+// and "voxelSsplitLtV" add the adaptive split of non-homogeneous voxels (graph.voxel.split_levels
+// L, split_variation V, e.g. voxel0.5split1t0.03). "default" is
 // DefaultClassifierConfig (kd-tree neighbourhoods); "range" is the same with
 // features.neighbourhood "auto": range-image windows on the KITTI frame (recognised from its
 // point order), the kd-tree on Oakland. The range-image detection is part of "cloud".
@@ -179,9 +181,17 @@ int Run(int argc, char** argv) {
         } else if (variant.rfind("voxel", 0) == 0) {
           config->graph.kind = GraphKind::kVoxel;
           if (variant.size() > 5) {
-            const float size = std::strtof(variant.c_str() + 5, nullptr);
-            if (!(size > 0.0f)) {
-              std::fprintf(stderr, "bad variant %s (voxelS, S in metres)\n", variant.c_str());
+            char* rest = nullptr;
+            const float size = std::strtof(variant.c_str() + 5, &rest);
+            bool bad = !(size > 0.0f);
+            // voxelSsplitL[tV]: the adaptive split, L levels, surface-variation threshold V.
+            if (!bad && std::strncmp(rest, "split", 5) == 0) {
+              config->graph.voxel.split_levels = static_cast<int>(std::strtol(rest + 5, &rest, 10));
+              if (*rest == 't') config->graph.voxel.split_variation = std::strtof(rest + 1, &rest);
+            }
+            if (bad || *rest != '\0') {
+              std::fprintf(stderr, "bad variant %s (voxelS[splitL[tV]], S in metres)\n",
+                           variant.c_str());
               return 2;
             }
             config->graph.voxel.voxel_size_m = size;

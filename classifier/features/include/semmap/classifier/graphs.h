@@ -59,7 +59,7 @@ struct VoxelGraphConfig {
   /// each child again, at most split_levels times (0.5 m -> 0.25 -> 0.125 m at 2). Only cells of
   /// at least split_min_points points are split; split voxels take no part in the merge step.
   int split_levels = 0;
-  float split_variation = 0.05f;
+  float split_variation = 0.03f;
   int split_min_points = 8;
 };
 
