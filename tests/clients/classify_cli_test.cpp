@@ -322,6 +322,22 @@ TEST_F(ClassifyCliTest, GraphBackendThroughTheCli) {
   EXPECT_GT(e["overall_accuracy"].get<double>(), 0.7);
 }
 
+TEST_F(ClassifyCliTest, VoxelSplitIsATrainFlagAndEvalClassifiesAsTrained) {
+  const json t = RunJson({"train", "--backend", "unary.rf", "--labels", "demo", "--trees", "8",
+                          "--graph", "voxel", "--voxel", "0.5", "--voxel-split", "1", "--out",
+                          "split.smdl", "--json", "train.xyz"});
+  EXPECT_EQ(t.value("graph", ""), "voxel");
+  // eval takes no graph flags: the split comes from the model file.
+  const json e =
+      RunJson({"eval", "--model", "split.smdl", "--labels", "demo", "--json", "test.xyz"});
+  EXPECT_EQ(e.value("graph", ""), "voxel");
+  EXPECT_GT(e["overall_accuracy"].get<double>(), 0.6);
+  const RunResult r = Run({"train", "--backend", "unary.rf", "--labels", "demo", "--graph", "voxel",
+                           "--voxel-split", "9", "--out", "bad.smdl", "train.xyz"});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("split_levels"), std::string::npos) << r.err;
+}
+
 TEST_F(ClassifyCliTest, ClearErrors) {
   // Unknown backend, unknown schema, missing file, wrong schema at eval, corrupt model.
   RunResult r =
