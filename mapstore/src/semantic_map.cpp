@@ -1007,7 +1007,7 @@ class MapImpl final : public SemanticMap {
   void Preorder(const Tile& tile, const Node* node, int depth, Fn&& fn) const {
     fn(node, depth, node->mask);
     const Node* children = tile.Children(node);
-    for (int k = 0; k < std::popcount(node->mask); ++k) {
+    for (int k = 0; k < internal::CountBits8(node->mask); ++k) {
       Preorder(tile, children + k, depth + 1, fn);
     }
   }
@@ -1179,7 +1179,7 @@ class MapImpl final : public SemanticMap {
     ++*count;
     // All children at once, so that the array holding them stays where it is while they load.
     Node* children = tile->CreateChildren(node, mask);
-    for (int k = 0; k < std::popcount(mask); ++k) {
+    for (int k = 0; k < internal::CountBits8(mask); ++k) {
       SEMMAP_RETURN_IF_ERROR(ReadNode(r, flagged, tile, children + k, depth + 1, cube, count));
     }
     return Status::Ok();

@@ -284,6 +284,17 @@ void SummarizeChildren(const Node* const* children, bool labels, const TileConte
   }
 }
 
+/// The set bits of an 8-bit child mask, as std::popcount counts them, in a few shifts and adds:
+/// std::popcount compiles to a library call (__popcountdi2) where the target may lack the POPCNT
+/// instruction (the default x86-64), and every step down the tree counts a mask twice. Always
+/// inlined: GCC at -O2 left it an out-of-line call in the tile's larger functions.
+[[gnu::always_inline]] constexpr int CountBits8(uint32_t mask) {
+  uint32_t m = mask & 0xFFu;
+  m = m - ((m >> 1) & 0x55u);
+  m = (m & 0x33u) + ((m >> 2) & 0x33u);
+  return static_cast<int>((m + (m >> 4)) & 0x0Fu);
+}
+
 /// One tile: a depth-16 octree, node for node the tree OctoMap's OccupancyOcTreeBase would hold,
 /// in the local keys of its super-tile. A tile of tile_depth < 16 holds only its cube: the nodes
 /// above the cube's root are a chain of single children (the map computes the real nodes above
@@ -331,7 +342,7 @@ class SemanticTile final {
   /// exist). Valid until a child is added to `node` or `node` is pruned.
   const Node* Child(const Node* node, unsigned i) const {
     if (!ChildExists(node, i)) return nullptr;
-    return Children(node) + std::popcount(node->mask & ((1u << i) - 1));
+    return Children(node) + CountBits8(node->mask & ((1u << i) - 1));
   }
   /// `node`'s children in child-index order (popcount(node->mask) of them), nullptr when it has
   /// none. Valid as Child's.
@@ -403,7 +414,7 @@ class SemanticTile final {
   static constexpr size_t kCellBytes = sizeof(Node);
 
   Node* ArrayOf(uint8_t mask, uint32_t handle) const {
-    return reinterpret_cast<Node*>(pools_[std::popcount(mask) - 1].At(handle));
+    return reinterpret_cast<Node*>(pools_[CountBits8(mask) - 1].At(handle));
   }
   Node* MutableChildren(Node* node) { return ArrayOf(node->mask, node->children); }
 
@@ -412,7 +423,7 @@ class SemanticTile final {
   void AddChildren(Node* node, uint8_t add) {
     const unsigned old = node->mask, mask = old | add;
     if (mask == old) return;
-    const uint32_t handle = pools_[std::popcount(mask) - 1].Allocate();
+    const uint32_t handle = pools_[CountBits8(mask) - 1].Allocate();
     Node* to = ArrayOf(static_cast<uint8_t>(mask), handle);
     Node* from = old == 0 ? nullptr : MutableChildren(node);
     for (unsigned i = 0; i < 8; ++i) {
@@ -426,16 +437,16 @@ class SemanticTile final {
       }
       ++to;
     }
-    if (old != 0) pools_[std::popcount(old) - 1].Free(node->children);
+    if (old != 0) pools_[CountBits8(old) - 1].Free(node->children);
     node->children = handle;
     node->mask = static_cast<uint8_t>(mask);
-    size_ += static_cast<size_t>(std::popcount(mask & ~old));
+    size_ += static_cast<size_t>(CountBits8(mask & ~old));
   }
   // Destroys `node`'s subtree below it (payload destructors) and frees its arrays.
   void DestroyChildren(Node* node) {
     if (node->mask == 0) return;
     Node* c = MutableChildren(node);
-    const int count = std::popcount(node->mask);
+    const int count = CountBits8(node->mask);
     for (int k = 0; k < count; ++k) {
       DestroyChildren(c + k);
       c[k].~Node();
@@ -537,7 +548,7 @@ class SemanticTile final {
       const Origin child_origin = ((created >> child) & 1u) ? Origin::kCreated
                                   : expand                  ? Origin::kExpanded
                                                             : Origin::kExisting;
-      Node* c = children + std::popcount(node->mask & ((1u << child) - 1));
+      Node* c = children + CountBits8(node->mask & ((1u << child) - 1));
       if (depth + 1 == kBlockDepth) {
         Masks m;
         std::copy(b->free, b->free + 8, m.free);
@@ -585,7 +596,7 @@ class SemanticTile final {
       const Origin child_origin = ((created >> i) & 1u) ? Origin::kCreated
                                   : expand              ? Origin::kExpanded
                                                         : Origin::kExisting;
-      Node* c = children + std::popcount(node->mask & ((1u << i) - 1));
+      Node* c = children + CountBits8(node->mask & ((1u << i) - 1));
       if constexpr (kDepth + 1 == kTreeDepth) {
         labels_changed |= UpdateLeaf(c, *m, child_first, obs);
       } else {

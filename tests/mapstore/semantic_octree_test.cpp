@@ -7,6 +7,7 @@
 #include <octomap/OcTree.h>
 
 #include <algorithm>
+#include <bit>
 #include <cstring>
 #include <map>
 #include <random>
@@ -15,6 +16,13 @@
 
 namespace semmap::internal {
 namespace {
+
+TEST(CountBits8Test, CountsTheSetBitsOfEveryMaskAsStdPopcount) {
+  for (uint32_t mask = 0; mask < 256; ++mask) {
+    EXPECT_EQ(CountBits8(mask), std::popcount(mask)) << "mask " << mask;
+  }
+  static_assert(CountBits8(0xFF) == 8 && CountBits8(0) == 0 && CountBits8(0x81) == 2);
+}
 
 TEST(ArrayPoolTest, HandlesNameDistinctCellsAcrossSlabsAndFreedCellsAreReused) {
   constexpr size_t kCell = 24;
