@@ -300,7 +300,6 @@ GlobalKey KeyOf(const Eigen::Vector3d& p, double inv_res) {
 }  // namespace
 
 struct ScanScratch::Buffers {
-  std::vector<Eigen::Vector3d> world;
   std::vector<uint8_t> valid;
   std::vector<BlockSet> free_sets;                      // per ray worker
   std::vector<std::vector<Endpoint>> worker_endpoints;  // per ray worker
@@ -309,9 +308,8 @@ struct ScanScratch::Buffers {
   std::vector<BlockRef> refs;
 
   size_t CapacityBytes() const {
-    size_t bytes = internal::CapacityBytes(world) + internal::CapacityBytes(valid) +
-                   internal::CapacityBytes(tiles) + internal::CapacityBytes(sorted) +
-                   internal::CapacityBytes(refs);
+    size_t bytes = internal::CapacityBytes(valid) + internal::CapacityBytes(tiles) +
+                   internal::CapacityBytes(sorted) + internal::CapacityBytes(refs);
     for (const BlockSet& s : free_sets) bytes += s.CapacityBytes();
     for (const auto& e : worker_endpoints) bytes += internal::CapacityBytes(e);
     return bytes;
@@ -430,26 +428,25 @@ Status CheckOrigin(const std::optional<Eigen::Vector3d>& origin, double inv_res,
   return Status::Ok();
 }
 
-// Step 3: the world points into buf->world, and buf->valid[i] = 1 for the finite ones (the rest
-// are counted as dropped). OUT_OF_RANGE for a point beyond the extent, before anything is
-// integrated.
+// Step 3: buf->valid[i] = 1 for the finite points (the rest are counted as dropped). OUT_OF_RANGE
+// for a point whose world coordinates are beyond the extent, before anything is integrated. The
+// world points are not kept: the ray casting computes them again (Scan::WorldPoint, the same
+// numbers), one transform more a point for 24 bytes a point less of scratch, which stays resident
+// between scans (ScanScratch).
 Status ToWorld(const Scan& scan, double inv_res, double bound_m, ScanScratch::Buffers* buf,
                IntegrationStats* stats) {
   const size_t n = scan.points.size();
-  std::vector<Eigen::Vector3d>& world = buf->world;
   std::vector<uint8_t>& valid = buf->valid;
-  world.resize(n);
   valid.assign(n, 0);
   for (size_t i = 0; i < n; ++i) {
     if (!Finite(scan.points[i])) {
       ++stats->dropped_nonfinite;
       continue;
     }
-    world[i] = scan.WorldPoint(i);
-    if (!InRange(world[i], inv_res)) {
-      return Status::OutOfRange("point " + std::to_string(i) + " (" + std::to_string(world[i].x()) +
-                                ", " + std::to_string(world[i].y()) + ", " +
-                                std::to_string(world[i].z()) +
+    const Eigen::Vector3d w = scan.WorldPoint(i);
+    if (!InRange(w, inv_res)) {
+      return Status::OutOfRange("point " + std::to_string(i) + " (" + std::to_string(w.x()) + ", " +
+                                std::to_string(w.y()) + ", " + std::to_string(w.z()) +
                                 ") is beyond the supported extent of +-" + std::to_string(bound_m) +
                                 " m per axis at this resolution");
     }
@@ -489,14 +486,13 @@ struct RayCasting {
 
 // Step 5, one worker's share: the rays of the valid points [begin, end) into `free_set`, their
 // endpoint voxels into `endpoints`; returns the rays cut at the maximum range.
-uint64_t CastSlice(const RayCasting& rc, const std::vector<Eigen::Vector3d>& world,
-                   const std::vector<uint8_t>& valid, size_t begin, size_t end, BlockSet* free_set,
-                   std::vector<Endpoint>* endpoints) {
+uint64_t CastSlice(const RayCasting& rc, const Scan& scan, const std::vector<uint8_t>& valid,
+                   size_t begin, size_t end, BlockSet* free_set, std::vector<Endpoint>* endpoints) {
   const std::optional<Eigen::Vector3d>& origin = rc.origin;
   uint64_t max_range_rays = 0;
   for (size_t i = begin; i < end; ++i) {
     if (!valid[i]) continue;
-    const Eigen::Vector3d& p = world[i];
+    const Eigen::Vector3d p = scan.WorldPoint(i);
     bool endpoint = true;
     Eigen::Vector3d ray_end = p;
     if (rc.raycast) {
@@ -543,8 +539,9 @@ uint64_t CastSlice(const RayCasting& rc, const std::vector<Eigen::Vector3d>& wor
 // its own block set; the sets are merged (OR) afterwards and the endpoints concatenated in point
 // order, so the result does not depend on the number of threads. Leaves the free voxels in
 // buf->free_sets[0] and the endpoints in buf->worker_endpoints[0].
-void CastRays(const RayCasting& rc, size_t n, size_t threads, ScanScratch::Buffers* buf,
+void CastRays(const RayCasting& rc, const Scan& scan, size_t threads, ScanScratch::Buffers* buf,
               IntegrationStats* stats) {
+  const size_t n = scan.points.size();
   const size_t workers = std::max<size_t>(1, std::min<size_t>(threads, n / 4096 + 1));
   std::vector<BlockSet>& free_sets = buf->free_sets;
   std::vector<std::vector<Endpoint>>& worker_endpoints = buf->worker_endpoints;
@@ -558,7 +555,7 @@ void CastRays(const RayCasting& rc, size_t n, size_t threads, ScanScratch::Buffe
     free_set.Clear();
     endpoints.clear();
     endpoints.reserve(n / workers + 1);
-    worker_max_range[w] = CastSlice(rc, buf->world, buf->valid, begin, end, &free_set, &endpoints);
+    worker_max_range[w] = CastSlice(rc, scan, buf->valid, begin, end, &free_set, &endpoints);
   });
   BlockSet& free_set = free_sets[0];
   for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
@@ -789,7 +786,7 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   SEMMAP_RETURN_IF_ERROR(ToWorld(scan, inv_res, bound_m, &buf, stats));
   if (source == LabelSource::kRaw) CountUnmappedRawLabels(options.schema, scan, buf.valid, stats);
 
-  CastRays(rc, n, opts.threads, &buf, stats);
+  CastRays(rc, scan, opts.threads, &buf, stats);
   const std::vector<Endpoint>& endpoints = buf.worker_endpoints[0];
   const std::vector<BlockSet::Block>& blocks = buf.free_sets[0].blocks();
   SortTiles(endpoints, blocks, &buf.tiles);
