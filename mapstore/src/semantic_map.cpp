@@ -227,6 +227,7 @@ class MapImpl final : public SemanticMap {
         meta.last_used.store(now, std::memory_order_relaxed);
         if (in_steps && ++done < total_steps) {
           scan_tiles_[tb.tile] = s + 1 < tile_steps ? TileStep::kApplying : TileStep::kApplied;
+          last_run_tile_ = tb.tile;
           partly_applied_ = true;
           between_tiles();
         }
@@ -238,6 +239,7 @@ class MapImpl final : public SemanticMap {
   }
 
   bool DoPartlyApplied() const override { return partly_applied_; }
+  TileKey DoLastRunTile() const override { return last_run_tile_; }
 
   ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const override {
     if (!partly_applied_) return ScanView::kBefore;
@@ -1254,6 +1256,7 @@ class MapImpl final : public SemanticMap {
   enum class TileStep : uint8_t { kPending, kApplying, kApplied };
   bool partly_applied_ = false;
   std::unordered_map<TileKey, TileStep, TileKeyHash> scan_tiles_;
+  TileKey last_run_tile_{};  // the tile of the run before between_tiles
 };
 
 }  // namespace
@@ -1339,6 +1342,7 @@ Status KeyOfQueryPoint(double x, double y, double z, double resolution_m, Global
 }  // namespace
 
 bool SemanticMap::PartlyApplied() const { return DoPartlyApplied(); }
+TileKey SemanticMap::LastRunTile() const { return DoLastRunTile(); }
 
 ScanView SemanticMap::ViewOf(const std::vector<TileKey>& tiles, int depth) const {
   return DoViewOf(tiles, depth);

@@ -787,6 +787,11 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
           std::move(*prepared),
           [&] {
             hold.End(false);
+            // The run's tile changed: the traversable blocks that depend on it go now, before a
+            // reader of the state after it comes in (LockToReadColumns); a reader of the state
+            // before it cannot come in until the scan is applied.
+            const std::vector<TileKey> run_tile{entry->map->LastRunTile()};
+            NoteMapChanged(*entry, &run_tile);
             entry->map_mu.YieldBetweenTiles([&] {
               if (hook) hook();
             });
@@ -1274,6 +1279,29 @@ std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, u
   ScanView view = ScanView::kBefore;
   e.map_mu.lock_shared_if([&] {
     view = e.map->ViewOfBox(q);
+    return view != ScanView::kMixed;
+  });
+  *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;
+  return std::shared_lock<MapMutex>(e.map_mu, std::adopt_lock);
+}
+
+std::shared_lock<MapMutex> LockToReadColumns(
+    const MapEntry& e,
+    const std::function<StatusOr<Eigen::AlignedBox2d>(const SemanticMap&)>& columns,
+    uint64_t* seq) {
+  ScanView view = ScanView::kBefore;
+  e.map_mu.lock_shared_if([&] {
+    const SemanticMap& m = *e.map;
+    StatusOr<Eigen::AlignedBox2d> c = columns(m);
+    if (!c.ok()) return false;
+    // Every height, within the extent ForEachVoxel accepts (a box it refuses would view as
+    // kBefore without looking).
+    const double lim = static_cast<double>(kMaxGlobalIndex - 2) * m.resolution();
+    BoxQuery q;
+    q.min_m = Eigen::Vector3d(std::max(c->min().x(), -lim), std::max(c->min().y(), -lim), -lim);
+    q.max_m = Eigen::Vector3d(std::min(c->max().x(), lim), std::min(c->max().y(), lim), lim);
+    if (!(q.min_m.array() <= q.max_m.array()).all()) return false;
+    view = m.ViewOfBox(q);
     return view != ScanView::kMixed;
   });
   *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;

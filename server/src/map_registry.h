@@ -174,6 +174,16 @@ std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz
 /// The same for ForEachVoxel(q) (QueryRegion): between two runs of a scan too, when the box
 /// reads one whole-scan state (SemanticMap::ViewOfBox).
 std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq);
+/// The same for a read of every height of the columns `columns(map)` returns (x, y in metres;
+/// called holding the lock, as often as the lock is asked again): ExtractTraversable of a box
+/// (planning::TraversableReadReachM) and PlanPath (planning::PlanReadColumns). Between two runs
+/// of a scan when those columns' tiles (SemanticMap::ViewOfBox) are all applied or all pending,
+/// else (an error from `columns` too: the read reports it later) once the scan is applied. The
+/// traversable cache is told of each run's tile before the next run (MapRegistry::IntegrateOne), so
+/// its blocks there are of the state read.
+std::shared_lock<MapMutex> LockToReadColumns(
+    const MapEntry& e,
+    const std::function<StatusOr<Eigen::AlignedBox2d>(const SemanticMap&)>& columns, uint64_t* seq);
 
 /// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
 /// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)

@@ -14,9 +14,12 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
   std::unique_ptr<planning::PlanningSnapshot> snapshot;
   {
     // Only the snapshot reads the map; planning itself runs on the copy, so scans integrate
-    // while the planner works.
-    std::shared_lock lock(entry.map_mu);
-    response->set_integrated_seq(entry.map_seq);
+    // while the planner works. Between two runs of a scan too, when the columns the snapshot
+    // reads are all applied or all pending (LockToReadColumns).
+    uint64_t seq = 0;
+    const std::shared_lock lock = LockToReadColumns(
+        entry, [&req](const SemanticMap& m) { return planning::PlanReadColumns(m, *req); }, &seq);
+    response->set_integrated_seq(seq);
     auto s = planning::PlanningSnapshot::Prepare(*entry.map, *req, entry.traversable_cache.get());
     if (!s.ok()) return ToGrpcStatus(s.status());
     snapshot = std::move(*s);

@@ -36,15 +36,30 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   if (!pin.ok()) return ToGrpcStatus(pin.status());
   const MapEntry& e = **entry;
 
-  // One consistent state of the map: the extraction runs under the shared lock (ingest waits
-  // for it, readers do not); the pages are written after it is released.
+  // One whole-scan state of the map: the extraction runs under the shared lock (ingest waits
+  // for it, readers do not), for a box between two runs of a scan too when the columns it reads
+  // are all applied or all pending (LockToReadColumns); the whole map once the scan is applied.
+  // The pages are written after the lock is released.
   uint64_t seq = 0;
   StatusOr<planning::TraversableGrid> grid = Status::Internal("not extracted");
   {
-    std::shared_lock lock(e.map_mu);
-    seq = e.map_seq;
+    std::shared_lock<MapMutex> lock;
+    if (request->box_m) {
+      lock = LockToReadColumns(
+          e,
+          [&request](const SemanticMap& m) -> StatusOr<Eigen::AlignedBox2d> {
+            SEMMAP_ASSIGN_OR_RETURN(const double reach,
+                                    planning::TraversableReadReachM(m, *request));
+            return Eigen::AlignedBox2d(request->box_m->min().head<2>().array() - reach,
+                                       request->box_m->max().head<2>().array() + reach);
+          },
+          &seq);
+    } else {
+      lock = std::shared_lock<MapMutex>(e.map_mu);
+      seq = e.map_seq;
+    }
     // From the map's cache: the blocks of the box that no integration touched since they were
-    // computed are reused (the cache is told of changes under the exclusive lock).
+    // computed are reused (the cache is told of each changed tile under the exclusive lock).
     grid = e.traversable_cache->Extract(*e.map, *request, cancelled);
   }
   if (!grid.ok()) return ToGrpcStatus(grid.status());

@@ -358,7 +358,7 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
                               CoordToIndex(p.z(), inv)},
                     o.tile_depth) == t;
     };
-    size_t calls = 0, refused_between = 0, wrong = 0;
+    size_t calls = 0, refused_between = 0, wrong = 0, last_run = 0;
     auto applied = stepped->Apply(
         std::move(*prepared),
         [&] {
@@ -374,6 +374,14 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
             if (views[t] == ScanView::kBefore && first_before == tiles.size()) first_before = t;
           }
           EXPECT_LE(last_after, first_before) << "a tile read as after follows one read as before";
+          // LastRunTile: the tile of the run just applied, the one of the previous call's or the
+          // next, in the order applied; never read as before the scan.
+          const size_t at = static_cast<size_t>(
+              std::find(tiles.begin(), tiles.end(), stepped->LastRunTile()) - tiles.begin());
+          ASSERT_LT(at, tiles.size()) << "LastRunTile is one of the scan's tiles";
+          EXPECT_TRUE(at == last_run || at == last_run + 1) << at << " after " << last_run;
+          EXPECT_NE(views[at], ScanView::kBefore) << "tile " << at;
+          last_run = at;
           for (size_t t = last_after; t < first_before; ++t) {
             refused_between += views[t] == ScanView::kMixed;
           }
@@ -395,6 +403,8 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
         step);
     ASSERT_TRUE(applied.ok()) << applied.status().ToString();
     EXPECT_EQ(wrong, 0u) << "runs of " << step;
+    EXPECT_GE(last_run + 2, tiles.size())
+        << "the last call came at the last tile or the one before";
     if (step == 1) {  // a run per block: more runs than tiles, and some tile was caught midway
       EXPECT_GT(calls, tiles.size());
       EXPECT_GT(refused_between, 0u);

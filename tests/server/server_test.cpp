@@ -27,6 +27,10 @@
 
 #include "mapstore/temp_dir.h"
 #include "pg_test_cluster.h"
+#include "semmap/convert/plan.h"
+#include "semmap/convert/traversable.h"
+#include "semmap/planning/planner.h"
+#include "semmap/planning/traversable.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
 #include "server_testing.h"
@@ -123,11 +127,14 @@ class ServerTest : public ::testing::Test {
 
   void CheckQueriesDuringIngestSeeWholeScans(size_t per_query);
   void CheckRegionQueriesDuringIngestSeeWholeScans();
+  void CheckSurfaceReadsDuringIngestSeeWholeScans();
   // Builds the map of `scans` offline, as the server's layered-scan maps are configured, and
   // calls `at` with it after 0, 1, ..., all of the scans.
   static void ForEachOfflineState(const std::vector<Scan>& scans,
-                                  const std::function<void(const SemanticMap&)>& at) {
+                                  const std::function<void(const SemanticMap&)>& at,
+                                  int tile_depth = MapOptions{}.tile_depth) {
     MapOptions o;
+    o.tile_depth = tile_depth;
     o.resolution_m = 0.1;
     o.schema = sim::DemoScene::Schema();
     o.max_range_m = 20.0;
@@ -1174,6 +1181,205 @@ TEST_F(ServerTest, RegionQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansOnly) 
   apply_step_blocks_ = 4;
   RestartServer();
   CheckRegionQueriesDuringIngestSeeWholeScans();
+}
+
+// Layers as LayeredScan's (one more each scan, 0.2 m above the last, at x 3..4 m, y -1..1 m)
+// and two walls far on either side (x = -8 m and x = 12 m, y 3..8 m: no ray to them crosses the
+// layers), for a map of 3.2 m tiles (tile_depth 5): the columns an extraction or a plan near the
+// layers reads (x tiles -1..2, up to 3.6 m around its box) have the scan's tiles applied after
+// those of the first wall (ascending keys) and before those of the second, so that their readers
+// come in between runs both as before the scan and as after it, and wait in between.
+Scan LayersBetweenFarWalls(int k) {
+  Scan s;
+  s.origin_world = Eigen::Vector3d(0, 0, 1);
+  auto add = [&](const Eigen::Vector3d& p, uint16_t cls) {
+    s.points.push_back(p);
+    s.labels.push_back(cls);
+  };
+  for (int i = 0; i < 10; ++i) {
+    for (int j = 0; j < 20; ++j) add({3.05 + 0.1 * i, -0.95 + 0.1 * j, 0.05 + 0.2 * k}, k % 9);
+  }
+  std::mt19937 rng(static_cast<uint32_t>(k));
+  std::uniform_real_distribution<double> u(-1.0, 1.0);
+  for (int i = 0; i < 5000; ++i) {
+    add({-8.0 + 0.3 * u(rng), 3.0 * u(rng), 1.0 + u(rng)}, 4);
+    add({12.0 + 0.3 * u(rng), 5.5 + 2.5 * u(rng), 1.0 + u(rng)}, 4);
+  }
+  return s;
+}
+
+// Two clients read the traversable surface of a box around the layers and plan a ground path
+// and a flying path there while 24 scans stream in, in runs of 4 blocks: every extraction must
+// equal, cell for cell (key, class, flags) and in order, the offline map's after exactly its
+// integrated_seq scans, and every plan the offline plan's outcome there (status, failure, and
+// the start and goal planned between: a ground robot's snapped onto the top layer).
+void ServerTest::CheckSurfaceReadsDuringIngestSeeWholeScans() {
+  constexpr int kScans = 24;
+  constexpr int kTileDepth = 5;
+  {
+    v1::CreateMapRequest req;
+    req.set_name("layers");
+    req.mutable_config()->set_resolution_m(0.1);
+    req.mutable_config()->set_label_schema("demo");
+    req.mutable_config()->set_max_range_m(20.0);
+    req.mutable_config()->set_tile_depth(kTileDepth);
+    v1::MapInfo info;
+    grpc::ClientContext ctx;
+    const grpc::Status st = stub_->CreateMap(&ctx, req, &info);
+    ASSERT_TRUE(st.ok()) << st.error_message();
+  }
+  std::vector<Scan> scans;
+  for (int k = 0; k < kScans; ++k) scans.push_back(LayersBetweenFarWalls(k));
+  auto vec = [](v1::Vec3* v, double x, double y, double z) {
+    v->set_x(x);
+    v->set_y(y);
+    v->set_z(z);
+  };
+  v1::ExtractTraversableRequest extract;
+  extract.set_map("layers");
+  vec(extract.mutable_min(), 2.9, -1.0, -1.0);
+  vec(extract.mutable_max(), 4.1, -0.01, 6.0);
+  for (const auto& c : sim::DemoScene::Schema().classes()) extract.add_classes(c.name);
+  std::vector<v1::PlanPathRequest> plans(2);
+  plans[0].set_map("layers");  // ground, on the top layer
+  vec(plans[0].mutable_start(), 3.25, -0.75, 5.4);
+  vec(plans[0].mutable_goal(), 3.85, -0.25, 5.4);
+  vec(plans[0].mutable_bounds_min(), 2.5, -1.5, -0.5);
+  vec(plans[0].mutable_bounds_max(), 4.5, -0.01, 5.5);
+  for (const auto& c : sim::DemoScene::Schema().classes()) plans[0].add_traversable_classes(c.name);
+  plans[0].set_unknown(v1::UNKNOWN_SPACE_FREE);  // nothing above the top layer is observed
+  plans[1].set_map("layers");                    // flying, from a voxel that layer 6 fills
+  plans[1].set_mode(v1::PlanPathRequest::MODE_FLYING);
+  vec(plans[1].mutable_start(), 3.45, -0.45, 1.25);
+  vec(plans[1].mutable_goal(), 2.45, -0.45, 1.25);
+  plans[1].set_robot_radius_m(0.05);
+  plans[1].set_unknown(v1::UNKNOWN_SPACE_FREE);
+  plans[1].set_margin_m(0.5);
+  struct Cell {
+    int64_t x, y, z;
+    int32_t class_id;
+    uint32_t flags;
+    bool operator==(const Cell& c) const {
+      return x == c.x && y == c.y && z == c.z && class_id == c.class_id && flags == c.flags;
+    }
+  };
+  struct Outcome {
+    int status, failure;
+    double sx, sy, sz, gx, gy, gz;
+    bool operator==(const Outcome& o) const {
+      return status == o.status && failure == o.failure && sx == o.sx && sy == o.sy && sz == o.sz &&
+             gx == o.gx && gy == o.gy && gz == o.gz;
+    }
+  };
+  auto outcome = [](const v1::PlanPathResponse& r) {
+    return Outcome{r.status(),    r.failure(),  r.start().x(), r.start().y(),
+                   r.start().z(), r.goal().x(), r.goal().y(),  r.goal().z()};
+  };
+  // expected_cells[j], expected_plans[j][p]: after exactly j scans, from the map built offline.
+  std::vector<std::vector<Cell>> expected_cells;
+  std::vector<std::vector<Outcome>> expected_plans;
+  ForEachOfflineState(
+      scans,
+      [&](const SemanticMap& offline) {
+        auto tr = convert::TraversableRequestFromProto(extract);
+        ASSERT_TRUE(tr.ok()) << tr.status().ToString();
+        auto grid = planning::ExtractTraversable(offline, *tr);
+        ASSERT_TRUE(grid.ok()) << grid.status().ToString();
+        std::vector<Cell> cells;
+        for (planning::CellIndex i = 0; i < grid->size(); ++i) {
+          const planning::TraversableCell& c = grid->cell(i);
+          cells.push_back({c.key.x, c.key.y, c.key.z,
+                           c.class_id == kNoLabel ? -1 : static_cast<int32_t>(c.class_id),
+                           c.flags});
+        }
+        expected_cells.push_back(std::move(cells));
+        expected_plans.emplace_back();
+        for (const v1::PlanPathRequest& p : plans) {
+          auto req = convert::PlanRequestFromProto(p);
+          ASSERT_TRUE(req.ok()) << req.status().ToString();
+          auto result = planning::PlanPath(offline, *req);
+          ASSERT_TRUE(result.ok()) << result.status().ToString();
+          v1::PlanPathResponse r;
+          convert::PlanResultToProto(*result, &r);
+          expected_plans.back().push_back(outcome(r));
+        }
+      },
+      kTileDepth);
+  if (HasFatalFailure()) return;
+  std::set<std::pair<int, double>> plan_states[2];  // (status, start z) over the states
+  for (const auto& e : expected_plans) {
+    for (int p = 0; p < 2; ++p) plan_states[p].insert({e[p].status, e[p].sz});
+  }
+  ASSERT_GT(plan_states[0].size(), 1u) << "the ground plan's outcome changes with the scans";
+  ASSERT_GT(plan_states[1].size(), 1u) << "the flying plan's outcome changes with the scans";
+  size_t surface_states = 0;
+  for (size_t j = 1; j < expected_cells.size(); ++j) {
+    surface_states += expected_cells[j] == expected_cells[j - 1] ? 0 : 1;
+  }
+  ASSERT_GT(surface_states, static_cast<size_t>(kScans / 2))
+      << "the surface changes with the scans";
+  std::atomic<bool> done{false};
+  std::atomic<int> extractions{0}, plan_calls{0}, inconsistent{0};
+  std::set<uint64_t> seen;
+  std::mutex seen_mu;
+  auto saw = [&](uint64_t j) {
+    std::lock_guard<std::mutex> lock(seen_mu);
+    seen.insert(j);
+  };
+  auto extractor = [&] {
+    while (!done) {
+      grpc::ClientContext ctx;
+      auto stream = stub_->ExtractTraversable(&ctx, extract);
+      v1::TraversablePage page;
+      std::vector<Cell> got;
+      std::set<uint64_t> seqs;
+      while (stream->Read(&page)) {
+        seqs.insert(page.integrated_seq());
+        for (int i = 0; i < page.class_id_size(); ++i) {
+          got.push_back({page.key(3 * i), page.key(3 * i + 1), page.key(3 * i + 2),
+                         page.class_id(i), page.flags(i)});
+        }
+      }
+      const grpc::Status st = stream->Finish();
+      ASSERT_TRUE(st.ok()) << st.error_message();
+      ASSERT_EQ(seqs.size(), 1u) << "one state for the whole stream";
+      const uint64_t j = *seqs.begin();
+      ASSERT_LE(j, static_cast<uint64_t>(kScans));
+      if (!(got == expected_cells[j])) ++inconsistent;
+      ++extractions;
+      saw(j);
+    }
+  };
+  auto planner = [&] {
+    for (size_t n = 0; !done; ++n) {
+      const size_t p = n % plans.size();
+      grpc::ClientContext ctx;
+      v1::PlanPathResponse r;
+      const grpc::Status st = stub_->PlanPath(&ctx, plans[p], &r);
+      ASSERT_TRUE(st.ok()) << st.error_message();
+      const uint64_t j = r.integrated_seq();
+      ASSERT_LE(j, static_cast<uint64_t>(kScans));
+      if (!(outcome(r) == expected_plans[j][p])) ++inconsistent;
+      ++plan_calls;
+      saw(j);
+    }
+  };
+  std::thread r1(extractor), r2(planner);
+  IngestWhileReading("layers", scans, &done, &r1, &r2);
+  EXPECT_EQ(inconsistent, 0) << "of " << extractions << " extractions and " << plan_calls
+                             << " plans, some saw a scan half-fused or an integrated_seq that "
+                                "does not match the map they read";
+  EXPECT_TRUE(seen.count(kScans)) << "the last answers see every scan";
+  std::cout << extractions << " extractions and " << plan_calls << " plans during ingest saw "
+            << seen.size() << " distinct map states" << std::endl;
+}
+
+TEST_F(ServerTest, SurfaceReadsDuringIngestInRunsOfFewBlocksSeeWholeScansOnly) {
+  // Tiles applied in runs of 4 blocks: most extractions and plans come between two runs and are
+  // let in (their columns all applied, or all pending) or made to wait.
+  apply_step_blocks_ = 4;
+  RestartServer();
+  CheckSurfaceReadsDuringIngestSeeWholeScans();
 }
 
 TEST_F(ServerTest, RegionQueriesBackToBackDoNotKeepScansFromBeingIntegrated) {

@@ -309,6 +309,28 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(
   return std::unique_ptr<PlanningSnapshot>(new PlanningSnapshot(request, std::move(world), s));
 }
 
+StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const PlanRequest& request) {
+  SEMMAP_RETURN_IF_ERROR(ValidatePlanRequest(request, map.schema()));
+  Eigen::AlignedBox3d box;
+  double grow_m = map.resolution();  // a flying robot reads its box's voxels (and those below)
+  if (request.mode == RobotMode::kFlying) {
+    if (request.bounds_m) {
+      box = *request.bounds_m;
+    } else {
+      box.extend(request.start_m);
+      box.extend(request.goal_m);
+      box.min().array() -= request.margin_m;
+      box.max().array() += request.margin_m;
+    }
+  } else {
+    const TraversableRequest tr = GroundTraversableRequest(request, map.schema());
+    box = *tr.box_m;
+    SEMMAP_ASSIGN_OR_RETURN(grow_m, TraversableReadReachM(map, tr));
+  }
+  return Eigen::AlignedBox2d(box.min().head<2>().array() - grow_m,
+                             box.max().head<2>().array() + grow_m);
+}
+
 // ---- OMPL adapters -------------------------------------------------------------------------
 
 namespace {

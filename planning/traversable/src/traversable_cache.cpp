@@ -298,6 +298,14 @@ void TraversableCache::SetDerived(const GridBlock& b, uint64_t kind,
   EvictForBudget();
 }
 
+StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request) {
+  SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
+  // A block holds every column of a tile the box's cells meet (up to a side beyond the box), and
+  // its cells depend on margin_xy columns around it; one more column for the rounding.
+  const int64_t side = int64_t{1} << map.tile_depth();
+  return static_cast<double>(side + box.margin_xy + 1) * map.resolution();
+}
+
 StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
                                                     const TraversableRequest& request,
                                                     const std::function<bool()>& cancelled,

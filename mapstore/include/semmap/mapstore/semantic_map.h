@@ -246,6 +246,10 @@ class SemanticMap {
                                    size_t step_blocks = kApplyStepBlocks);
   /// True only while Apply's `between_tiles` runs.
   bool PartlyApplied() const;
+  /// While Apply's `between_tiles` runs: the tile (key of the map's tile_depth) of the run just
+  /// applied, whose voxels changed since the previous call (the server's worker tells the
+  /// traversable cache then). Unspecified otherwise.
+  TileKey LastRunTile() const;
   /// While the map is partly applied, which whole-scan state reading the voxels of `tiles` (keys
   /// of the map's tile_depth, holding data or not) at `depth` sees (Query, QueryBatch): kBefore
   /// when every one of them the scan touches is still pending, kAfter when every one is applied
@@ -383,6 +387,7 @@ class SemanticMap {
   virtual void DoApply(const PreparedScan::Impl& prepared,
                        const std::function<void()>& between_tiles, size_t step_blocks) = 0;
   virtual bool DoPartlyApplied() const = 0;
+  virtual TileKey DoLastRunTile() const = 0;
   virtual ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const = 0;
   // The box's voxel keys are in the extent (ForEachVoxel's checks passed).
   virtual ScanView DoViewOfBox(const GlobalKey& gmin, const GlobalKey& gmax, int depth) const = 0;

@@ -85,6 +85,14 @@ struct TraversableCacheStats {
 /// `request` must be valid (ValidateTraversableRequest).
 uint64_t TraversableProfileHash(const TraversableRequest& request, const LabelSchema& schema);
 
+/// How far, horizontally, TraversableCache::Extract(map, request) and ExtractTraversable read the
+/// map beyond request.box_m (metres, the same on every side; they read every height of those
+/// columns): the box's column blocks (a tile's side) and the margin that decides a cell's flags
+/// (traversable_block.h). Validates `request` as ExtractTraversable does (same statuses). A
+/// reader that lets the extraction in while a scan is partly applied checks these columns'
+/// tiles (SemanticMap::ViewOfBox).
+StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request);
+
 /// What a cache file was made from: the map file's size and modification time. A cache file
 /// whose stamp differs from the map file's now is stale.
 struct MapFileStamp {
@@ -107,9 +115,10 @@ enum class CacheFileState {
 const char* CacheFileStateName(CacheFileState s);  // "absent", "stale", "loaded"
 
 /// Thread safety: Extract may run on several threads at once while the map is unchanged (the
-/// server: under the map's shared lock); Invalidate and Clear must run while no Extract of the
-/// same map runs and before the changed map is read again (the server: under the exclusive lock
-/// that applied the change). stats() is safe at any time.
+/// server: under the map's shared lock, also between two runs of a scan); Invalidate and Clear
+/// must run while no Extract of the same map runs and before the changed map is read again (the
+/// server: under the exclusive lock that applied the change, after each run of a scan applied in
+/// runs and once the scan is applied). stats() is safe at any time.
 class TraversableCache {
  public:
   explicit TraversableCache(TraversableCacheOptions options = {});
