@@ -15,7 +15,10 @@
 //   latency   single-point QueryPoints one call after the other, idle and while another thread
 //             keeps streaming scans into the same map, back to back and every 10 ms (then also
 //             how late each call is against when it was due): p50/p90/p99/max; the same for
-//             QueryRegion of a 1 m box around a hit point.
+//             QueryRegion of a 1 m box around a hit point, ExtractTraversable of a 2 m x 2 m x 4 m
+//             box around one (paced every 50 ms) and ground PlanPath between two 15 to 40 m
+//             apart (paced every 200 ms; a tenth of the calls for the first, a thirtieth for
+//             plans).
 //   drive     in-process, no server: a generated drive of --drive_scans scans (the simulator's
 //             default 32-beam LIDAR, about 28 k points each) over --drive_m metres, integrated
 //             into one map of --tile_depth; every --checkpoint_every scans the tiles the scans
@@ -54,6 +57,8 @@
 // default 1), --tile_depth=N (the maps' tile_depth; 0: the default), --drive_m=2000,
 // --drive_scans=400, --checkpoint_every=16, --apply_step_blocks=N (the latency phase's runs of
 // blocks between two hand-overs of the map's lock; default the server's),
+// --surface_whole_scans=1 (the latency phase's ExtractTraversable and PlanPath wait for whole
+// scans, as before they read between runs),
 // --classify_backend=crf.dense, --classify_graph=NAME (the model's graph.kind, e.g. voxel for Lang
 // et al.'s voxel nodes; default the backend's),
 // --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
@@ -112,6 +117,10 @@ constexpr size_t kBlockPoints = 65536;
 // The latency phase's QueryRegion box: +-0.5 m around a hit point (1,000 voxels at 0.1 m, the
 // known ones answered: a robot's look at its surroundings).
 constexpr double kRegionHalfM = 0.5;
+// The latency phase's ExtractTraversable box: +-1 m around a hit point horizontally, +-2 m
+// vertically (the cells under a robot standing there); its PlanPath: a ground plan between two
+// hit points 15 to 40 m apart (default robot, the schema's ground classes, 1 s limit).
+constexpr double kSurfaceHalfM = 1.0;
 constexpr const char* kMapName = "bench";
 
 double Seconds(Clock::time_point a, Clock::time_point b) {
@@ -134,6 +143,7 @@ struct Flags {
   std::string store;
   int tile_depth = 0;
   int apply_step_blocks = -1;  // the latency phase's server: blocks per run of Apply (-1: default)
+  bool surface_whole_scans = false;  // the latency phase's server: surface reads wait for scans
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
@@ -194,6 +204,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.tile_depth = std::stoi(v);
       else if (k == "apply_step_blocks")
         f.apply_step_blocks = std::stoi(v);
+      else if (k == "surface_whole_scans")
+        f.surface_whole_scans = std::stoi(v) != 0;
       else if (k == "drive_m")
         f.drive_m = std::stod(v);
       else if (k == "drive_scans")
@@ -440,6 +452,62 @@ class Client {
     return Status::Ok();
   }
 
+  // One ExtractTraversable call of the box of +-half_m (x, y) and +-2 m (z) around `center`
+  // (every surface cell's page read); the cells. `classes` gets the classes it used.
+  // With `traversable`: of the traversable cells only, their positions; the box +-half_z high.
+  StatusOr<size_t> Surface(const std::string& map, const Eigen::Vector3d& center, double half_m,
+                           uint64_t* seq, std::vector<std::string>* classes = nullptr,
+                           std::vector<Eigen::Vector3d>* traversable = nullptr,
+                           double half_z = 2.0) {
+    v1::ExtractTraversableRequest req;
+    req.set_map(map);
+    req.mutable_min()->set_x(center.x() - half_m);
+    req.mutable_min()->set_y(center.y() - half_m);
+    req.mutable_min()->set_z(center.z() - half_z);
+    req.mutable_max()->set_x(center.x() + half_m);
+    req.mutable_max()->set_y(center.y() + half_m);
+    req.mutable_max()->set_z(center.z() + half_z);
+    req.set_traversable_only(traversable != nullptr);
+    grpc::ClientContext ctx;
+    auto reader = stub_->ExtractTraversable(&ctx, req);
+    v1::TraversablePage page;
+    size_t cells = 0;
+    while (reader->Read(&page)) {
+      cells += static_cast<size_t>(page.flags_size());
+      *seq = page.integrated_seq();
+      for (int i = 0; traversable != nullptr && i < page.flags_size(); ++i) {
+        traversable->emplace_back(page.position(3 * i), page.position(3 * i + 1),
+                                  page.position(3 * i + 2));
+      }
+      if (classes != nullptr && page.has_summary()) {
+        classes->assign(page.summary().classes().begin(), page.summary().classes().end());
+      }
+    }
+    SEMMAP_RETURN_IF_ERROR(Check(reader->Finish(), "ExtractTraversable"));
+    return cells;
+  }
+
+  // One ground PlanPath from `start` to `goal` over `classes` (RRTConnect, 1 s); its status.
+  StatusOr<int> Plan(const std::string& map, const Eigen::Vector3d& start,
+                     const Eigen::Vector3d& goal, const std::vector<std::string>& classes,
+                     uint64_t* seq) {
+    v1::PlanPathRequest req;
+    req.set_map(map);
+    req.mutable_start()->set_x(start.x());
+    req.mutable_start()->set_y(start.y());
+    req.mutable_start()->set_z(start.z());
+    req.mutable_goal()->set_x(goal.x());
+    req.mutable_goal()->set_y(goal.y());
+    req.mutable_goal()->set_z(goal.z());
+    for (const std::string& c : classes) req.add_traversable_classes(c);
+    req.set_time_limit_s(1.0);
+    v1::PlanPathResponse resp;
+    grpc::ClientContext ctx;
+    SEMMAP_RETURN_IF_ERROR(Check(stub_->PlanPath(&ctx, req, &resp), "PlanPath"));
+    *seq = resp.integrated_seq();
+    return static_cast<int>(resp.status());
+  }
+
   // One QueryRegion call of the box of +-half_m around `center` (all pages read); the voxels.
   StatusOr<size_t> Region(const std::string& map, const Eigen::Vector3d& center, double half_m,
                           uint64_t* seq) {
@@ -578,6 +646,7 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
   if (latency) {  // its metrics tell the worker's exclusive holds of the map's lock
     o.metrics_listen = "127.0.0.1:0";
     o.apply_step_blocks_for_testing = f.apply_step_blocks;
+    o.surface_reads_wait_for_whole_scans_for_testing = f.surface_whole_scans;
   }
   s.server = BenchValue(server::Server::Start(o), "Server::Start");
   s.client = std::make_unique<Client>(s.server->port());
@@ -1011,7 +1080,30 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   constexpr uint64_t kMinScans = 8;
   std::vector<double> due_lat;
   size_t region_voxels = 0;
-  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, bool region, size_t calls,
+  enum class Rpc { kPoints, kRegion, kSurface, kPlan };
+  // The surface's classes, and the plans' start and goal: traversable cells (of a 60 m box
+  // around the first hit point) 15 to 40 m apart, 0.5 m above them.
+  std::vector<std::string> ground_classes;
+  std::vector<Eigen::Vector3d> cells;
+  {
+    uint64_t seq = 0;
+    BenchValue(s.client->Surface(kMapName, pool[0], 30.0, &seq, &ground_classes, &cells, 10.0),
+               "ExtractTraversable");
+  }
+  std::vector<std::pair<Eigen::Vector3d, Eigen::Vector3d>> plan_pairs;
+  const Eigen::Vector3d up(0, 0, 0.5);
+  for (size_t i = 0, j = 1; i < cells.size() && plan_pairs.size() < 1000; i += 97) {
+    for (size_t tries = 0; tries < 200; ++tries, j = (j * 7 + 13) % cells.size()) {
+      const double dist = (cells[j] - cells[i]).head<2>().norm();
+      if (dist >= 15.0 && dist <= 40.0) {
+        plan_pairs.emplace_back(cells[i] + up, cells[j] + up);
+        break;
+      }
+    }
+  }
+  if (plan_pairs.empty()) plan_pairs.emplace_back(pool[0], pool[pool.size() / 2]);
+  std::map<int, size_t> plan_statuses;
+  auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, Rpc rpc, size_t calls,
                      double period_s, double max_s) {
     std::vector<double> lat;
     lat.reserve(calls);
@@ -1028,9 +1120,17 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       resp.Clear();
       const auto t0 = Clock::now();
       uint64_t seq = 0;
-      if (region) {
+      if (rpc == Rpc::kRegion) {
         region_voxels += BenchValue(
             s.client->Region(kMapName, pool[c % pool.size()], kRegionHalfM, &seq), "QueryRegion");
+      } else if (rpc == Rpc::kSurface) {
+        region_voxels += BenchValue(
+            s.client->Surface(kMapName, pool[(c * 31) % pool.size()], kSurfaceHalfM, &seq),
+            "ExtractTraversable");
+      } else if (rpc == Rpc::kPlan) {
+        const auto& [a, b] = plan_pairs[c % plan_pairs.size()];
+        ++plan_statuses[BenchValue(s.client->Plan(kMapName, a, b, ground_classes, &seq),
+                                   "PlanPath")];
       } else {
         BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
         seq = resp.integrated_seq();
@@ -1049,15 +1149,24 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     const char* name;
     bool ingest;
     double period_s;
-    bool region = false;  // QueryRegion of a small box instead of a single-point QueryPoints
+    Rpc rpc = Rpc::kPoints;  // single-point QueryPoints, or a small box's QueryRegion, ...
   };
+  constexpr Rpc kR = Rpc::kRegion, kS = Rpc::kSurface, kP = Rpc::kPlan;
   for (const Mode mode :
        {Mode{"idle", false, 0.0}, Mode{"ingest", true, 0.0}, Mode{"idle_paced", false, 0.01},
-        Mode{"ingest_paced", true, 0.01}, Mode{"region_idle", false, 0.0, true},
-        Mode{"region_ingest", true, 0.0, true}, Mode{"region_ingest_paced", true, 0.01, true}}) {
+        Mode{"ingest_paced", true, 0.01}, Mode{"region_idle", false, 0.0, kR},
+        Mode{"region_ingest", true, 0.0, kR}, Mode{"region_ingest_paced", true, 0.01, kR},
+        Mode{"surface_idle", false, 0.0, kS}, Mode{"surface_ingest", true, 0.0, kS},
+        Mode{"surface_ingest_paced", true, 0.05, kS}, Mode{"plan_idle", false, 0.0, kP},
+        Mode{"plan_ingest", true, 0.0, kP}, Mode{"plan_ingest_paced", true, 0.2, kP}}) {
     const bool ingest = mode.ingest;
-    const size_t calls = mode.period_s > 0 ? static_cast<size_t>(std::max(1, f.latency_calls / 3))
-                                           : static_cast<size_t>(f.latency_calls);
+    // Extractions and plans cost more a call: a tenth of the calls, a thirtieth.
+    const int base_calls = mode.rpc == Rpc::kSurface ? std::max(1, f.latency_calls / 10)
+                           : mode.rpc == Rpc::kPlan  ? std::max(1, f.latency_calls / 30)
+                                                     : f.latency_calls;
+    const size_t calls = mode.period_s > 0 ? static_cast<size_t>(std::max(1, base_calls / 3))
+                                           : static_cast<size_t>(base_calls);
+    plan_statuses.clear();
     const std::string load0 = LoadAvg();
     std::atomic<bool> stop{false}, failed{false};
     std::atomic<int> ingested{0}, retries{0};
@@ -1090,7 +1199,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
     const std::vector<double> holds0 = hold_counts();
     const auto t0 = Clock::now();
-    std::vector<double> lat = measure(&failed, ingest, mode.region, calls, mode.period_s, 180.0);
+    std::vector<double> lat = measure(&failed, ingest, mode.rpc, calls, mode.period_s, 180.0);
     const double wall = Seconds(t0, Clock::now());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
     // Holds of the scans integrated while measuring (and of the one under way at either end).
@@ -1102,10 +1211,17 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     Json j;
     j.Add("phase", "latency").Add("sequence", d.name).Add("resolution", f.resolution);
     j.Add("mode", mode.name).Add("period_ms", 1000 * mode.period_s);
-    j.Add("rpc", mode.region ? "QueryRegion" : "QueryPoints");
-    if (mode.region) {
-      j.Add("voxels_per_call",
+    const char* rpc_names[] = {"QueryPoints", "QueryRegion", "ExtractTraversable", "PlanPath"};
+    j.Add("rpc", rpc_names[static_cast<int>(mode.rpc)]);
+    if (mode.rpc == Rpc::kRegion || mode.rpc == Rpc::kSurface) {
+      j.Add(mode.rpc == Rpc::kRegion ? "voxels_per_call" : "cells_per_call",
             static_cast<double>(region_voxels) / static_cast<double>(lat.size()));
+    }
+    if (mode.rpc == Rpc::kPlan) {
+      // PlanPathResponse.Status: 1 exact, 2 approximate, 3 timeout, 4 infeasible.
+      for (const auto& [st, n] : plan_statuses) {
+        j.Add("plans_status_" + std::to_string(st), static_cast<double>(n));
+      }
     }
     j.Add("calls", static_cast<double>(lat.size()));
     j.Add("p50_ms", 1000 * Percentile(lat, 0.5)).Add("p90_ms", 1000 * Percentile(lat, 0.9));
@@ -1131,6 +1247,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
         j.Add("last_holds_over_" + kHoldLe[i] + "s", holds[2 * n - 1] - holds[n + i]);
       }
       j.Add("apply_step_blocks", f.apply_step_blocks);
+      j.Add("surface_whole_scans", f.surface_whole_scans ? 1.0 : 0.0);
     }
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",

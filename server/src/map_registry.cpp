@@ -1240,6 +1240,7 @@ void MapRegistry::NoteMapChanged(MapEntry& entry, const std::vector<TileKey>* ti
 }
 
 void MapRegistry::AttachCaches(MapEntry* entry) const {
+  entry->surface_reads_wait_for_whole_scans = options_.surface_reads_wait_for_whole_scans;
   entry->traversable_cache =
       std::make_unique<planning::TraversableCache>(options_.traversable_cache);
 }
@@ -1289,6 +1290,11 @@ std::shared_lock<MapMutex> LockToReadColumns(
     const MapEntry& e,
     const std::function<StatusOr<Eigen::AlignedBox2d>(const SemanticMap&)>& columns,
     uint64_t* seq) {
+  if (e.surface_reads_wait_for_whole_scans) {
+    std::shared_lock<MapMutex> lock(e.map_mu);
+    *seq = e.map_seq;
+    return lock;
+  }
   ScanView view = ScanView::kBefore;
   e.map_mu.lock_shared_if([&] {
     const SemanticMap& m = *e.map;

@@ -84,6 +84,8 @@ struct MapEntry {
   // While a scan is partly applied (MapMutex, SemanticMap::ViewOf): what map_seq becomes once it
   // is, the sequence number of a read that sees it applied (ScanView::kAfter).
   uint64_t applying_seq = 0;
+  // RegistryOptions::surface_reads_wait_for_whole_scans (benchmarks).
+  bool surface_reads_wait_for_whole_scans = false;
 
   mutable std::mutex state_mu;
   std::condition_variable changed;  // signalled when a scan is integrated or fails
@@ -263,6 +265,9 @@ struct RegistryOptions {
   /// The runs of a tile's 8x8x8-voxel blocks the worker applies between two hand-overs of the
   /// map's lock (SemanticMap::Apply's step_blocks; 0: a whole tile at a time).
   size_t apply_step_blocks = kApplyStepBlocks;
+  /// Benchmarks only: LockToReadColumns waits for whole scans (the behaviour before it read
+  /// between runs). Copied into each MapEntry.
+  bool surface_reads_wait_for_whole_scans = false;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
   std::function<void(const std::string&)> after_store_delete_for_testing;

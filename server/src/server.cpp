@@ -196,6 +196,7 @@ class ServerImpl final : public Server {
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
     ro.after_prepare_for_testing = o.after_prepare_for_testing;
     ro.between_tiles_for_testing = o.between_tiles_for_testing;
+    ro.surface_reads_wait_for_whole_scans = o.surface_reads_wait_for_whole_scans_for_testing;
     if (o.apply_step_blocks_for_testing >= 0) {
       ro.apply_step_blocks = static_cast<size_t>(o.apply_step_blocks_for_testing);
     }

@@ -122,6 +122,9 @@ struct ServerOptions {
   /// between two hand-overs of the map's lock; 0: a whole tile at a time, negative: the
   /// default (1,024, SemanticMap::Apply).
   int64_t apply_step_blocks_for_testing = -1;
+  /// Benchmarks only (no flag): ExtractTraversable and PlanPath wait for whole scans, as before
+  /// they read between a scan's runs (server_bench's comparison with the old behaviour).
+  bool surface_reads_wait_for_whole_scans_for_testing = false;
   /// Tests only (no flag): called by DeleteMap after the store deleted the map and before its
   /// model binding is removed, with the map's name.
   std::function<void(const std::string&)> after_store_delete_for_testing;
