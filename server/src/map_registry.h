@@ -84,6 +84,8 @@ struct MapEntry {
   // While a scan is partly applied (MapMutex, SemanticMap::ViewOf): what map_seq becomes once it
   // is, the sequence number of a read that sees it applied (ScanView::kAfter).
   uint64_t applying_seq = 0;
+  // RegistryOptions::surface_reads_wait_for_whole_scans (benchmarks).
+  bool surface_reads_wait_for_whole_scans = false;
 
   mutable std::mutex state_mu;
   std::condition_variable changed;  // signalled when a scan is integrated or fails
@@ -174,6 +176,16 @@ std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz
 /// The same for ForEachVoxel(q) (QueryRegion): between two runs of a scan too, when the box
 /// reads one whole-scan state (SemanticMap::ViewOfBox).
 std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq);
+/// The same for a read of every height of the columns `columns(map)` returns (x, y in metres;
+/// called holding the lock, as often as the lock is asked again): ExtractTraversable of a box
+/// (planning::TraversableReadReachM) and PlanPath (planning::PlanReadColumns). Between two runs
+/// of a scan when those columns' tiles (SemanticMap::ViewOfBox) are all applied or all pending,
+/// else (an error from `columns` too: the read reports it later) once the scan is applied. The
+/// traversable cache is told of each run's tile before the next run (MapRegistry::IntegrateOne), so
+/// its blocks there are of the state read.
+std::shared_lock<MapMutex> LockToReadColumns(
+    const MapEntry& e,
+    const std::function<StatusOr<Eigen::AlignedBox2d>(const SemanticMap&)>& columns, uint64_t* seq);
 
 /// Tiles of one map kept resident while it lives (MapRegistry::PinResident): the budget does not
 /// evict them. Movable; unpins on destruction, then (when the pin loaded tiles for a reader)
@@ -253,6 +265,9 @@ struct RegistryOptions {
   /// The runs of a tile's 8x8x8-voxel blocks the worker applies between two hand-overs of the
   /// map's lock (SemanticMap::Apply's step_blocks; 0: a whole tile at a time).
   size_t apply_step_blocks = kApplyStepBlocks;
+  /// Benchmarks only: LockToReadColumns waits for whole scans (the behaviour before it read
+  /// between runs). Copied into each MapEntry.
+  bool surface_reads_wait_for_whole_scans = false;
   /// Tests only: called by DeleteMap after the store deleted the map and before its model
   /// binding is removed.
   std::function<void(const std::string&)> after_store_delete_for_testing;
