@@ -334,6 +334,12 @@ std::vector<Eigen::Vector3d> QueryPool(const Data& d, int n, size_t count) {
 
 // ---- the client -----------------------------------------------------------------------------
 
+void SetVec(const Eigen::Vector3d& v, v1::Vec3* out) {
+  out->set_x(v.x());
+  out->set_y(v.y());
+  out->set_z(v.z());
+}
+
 class Client {
  public:
   explicit Client(int port) {
@@ -461,12 +467,8 @@ class Client {
                            double half_z = 2.0) {
     v1::ExtractTraversableRequest req;
     req.set_map(map);
-    req.mutable_min()->set_x(center.x() - half_m);
-    req.mutable_min()->set_y(center.y() - half_m);
-    req.mutable_min()->set_z(center.z() - half_z);
-    req.mutable_max()->set_x(center.x() + half_m);
-    req.mutable_max()->set_y(center.y() + half_m);
-    req.mutable_max()->set_z(center.z() + half_z);
+    SetVec(center - Eigen::Vector3d(half_m, half_m, half_z), req.mutable_min());
+    SetVec(center + Eigen::Vector3d(half_m, half_m, half_z), req.mutable_max());
     req.set_traversable_only(traversable != nullptr);
     grpc::ClientContext ctx;
     auto reader = stub_->ExtractTraversable(&ctx, req);
@@ -493,12 +495,8 @@ class Client {
                      uint64_t* seq) {
     v1::PlanPathRequest req;
     req.set_map(map);
-    req.mutable_start()->set_x(start.x());
-    req.mutable_start()->set_y(start.y());
-    req.mutable_start()->set_z(start.z());
-    req.mutable_goal()->set_x(goal.x());
-    req.mutable_goal()->set_y(goal.y());
-    req.mutable_goal()->set_z(goal.z());
+    SetVec(start, req.mutable_start());
+    SetVec(goal, req.mutable_goal());
     for (const std::string& c : classes) req.add_traversable_classes(c);
     req.set_time_limit_s(1.0);
     v1::PlanPathResponse resp;
@@ -513,12 +511,8 @@ class Client {
                           uint64_t* seq) {
     v1::QueryRegionRequest req;
     req.set_map(map);
-    req.mutable_min()->set_x(center.x() - half_m);
-    req.mutable_min()->set_y(center.y() - half_m);
-    req.mutable_min()->set_z(center.z() - half_m);
-    req.mutable_max()->set_x(center.x() + half_m);
-    req.mutable_max()->set_y(center.y() + half_m);
-    req.mutable_max()->set_z(center.z() + half_m);
+    SetVec(center - Eigen::Vector3d::Constant(half_m), req.mutable_min());
+    SetVec(center + Eigen::Vector3d::Constant(half_m), req.mutable_max());
     grpc::ClientContext ctx;
     auto reader = stub_->QueryRegion(&ctx, req);
     v1::QueryRegionPage page;

@@ -65,11 +65,22 @@ double Accuracy(const std::vector<int>& truth, const std::vector<int>& pred) {
   return n ? static_cast<double>(ok) / n : 0.0;
 }
 
+// A classifier of `cfg` trained on `scan`.
+StatusOr<Classifier> TrainedOn(const ClassifierConfig& cfg, const Scan& scan) {
+  SEMMAP_ASSIGN_OR_RETURN(Classifier c, Classifier::Create(cfg, sim::DemoScene::Schema()));
+  SEMMAP_RETURN_IF_ERROR(c.Train({scan}));
+  return c;
+}
+
+// `c` written to a model file's bytes and read back.
+StatusOr<Classifier> Reloaded(const Classifier& c) {
+  SEMMAP_ASSIGN_OR_RETURN(const std::string bytes, c.SaveToBytes());
+  return Classifier::LoadFromBytes(bytes);
+}
+
 Classifier TrainedRf() {
-  auto c = Classifier::Create(SmallConfig("unary.rf"), sim::DemoScene::Schema());
+  auto c = TrainedOn(SmallConfig("unary.rf"), TrainScan());
   EXPECT_TRUE(c.ok()) << c.status().ToString();
-  const Status st = c->Train({TrainScan()});
-  EXPECT_TRUE(st.ok()) << st.ToString();
   return std::move(c).value();
 }
 
@@ -386,13 +397,9 @@ TEST(ModelFileTest, SaveReplacesTheFileAtomicallyAndDurablyThroughFileEnv) {
 
 TEST(ModelFileTest, GraphBackendRoundTrip) {
   const Scan small = DemoPoints(3, 0.6);
-  ClassifierConfig cfg = SmallConfig("crf.lbp");
-  auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
-  ASSERT_TRUE(c.ok());
-  ASSERT_TRUE(c->Train({small}).ok());
-  auto bytes = c->SaveToBytes();
-  ASSERT_TRUE(bytes.ok());
-  auto loaded = Classifier::LoadFromBytes(*bytes);
+  auto c = TrainedOn(SmallConfig("crf.lbp"), small);
+  ASSERT_TRUE(c.ok()) << c.status().ToString();
+  auto loaded = Reloaded(*c);
   ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
   EXPECT_EQ(loaded->config().graph.kind, GraphKind::kKnn);
   auto a = c->Classify(small);
@@ -408,12 +415,9 @@ TEST(ModelFileTest, SplitVoxelGraphRoundTripClassifiesAsTrained) {
   cfg.graph.voxel.voxel_size_m = 1.0f;
   cfg.graph.voxel.split_levels = 2;
   cfg.graph.voxel.split_variation = 0.04f;
-  auto c = Classifier::Create(cfg, sim::DemoScene::Schema());
-  ASSERT_TRUE(c.ok());
-  ASSERT_TRUE(c->Train({small}).ok());
-  auto bytes = c->SaveToBytes();
-  ASSERT_TRUE(bytes.ok());
-  auto loaded = Classifier::LoadFromBytes(*bytes);
+  auto c = TrainedOn(cfg, small);
+  ASSERT_TRUE(c.ok()) << c.status().ToString();
+  auto loaded = Reloaded(*c);
   ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
   EXPECT_EQ(loaded->config().graph.voxel.split_levels, 2);
   EXPECT_FLOAT_EQ(loaded->config().graph.voxel.split_variation, 0.04f);
