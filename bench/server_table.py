@@ -51,12 +51,16 @@ def main(paths):
                for r in by("query")])
     if by("latency"):
         modes = {"idle": "idle, back to back", "ingest": "while ingesting, back to back",
-                 "idle_paced": "idle, every 10 ms", "ingest_paced": "while ingesting, every 10 ms"}
+                 "idle_paced": "idle, paced", "ingest_paced": "while ingesting, paced"}
+        # The mode's name without its RPC's prefix (region_, surface_, plan_).
+        mode = lambda r: modes.get(r["mode"].split("_", 1)[1] if r["mode"].startswith(
+            ("region_", "surface_", "plan_")) else r["mode"], r["mode"])
+        period = lambda r: f"every {r.get('period_ms', 10):.0f} ms"
         rpc = lambda r: r.get("rpc", "QueryPoints") + (
             f" ({r['voxels_per_call']:.0f} voxels)" if "voxels_per_call" in r else "")
         table(["sequence", "call", "when", "calls", "p50 ms", "p90 ms", "p99 ms",
                "max ms", "calls > 50 ms", "scans integrated meanwhile", "load"],
-              [[r["sequence"], rpc(r), modes.get(r["mode"].replace("region_", ""), r["mode"]),
+              [[r["sequence"], rpc(r), mode(r) + (f" ({period(r)})" if "paced" in r["mode"] else ""),
                 f"{r['calls']:.0f}",
                 f"{r['p50_ms']:.3f}", f"{r['p90_ms']:.3f}", f"{r['p99_ms']:.3f}",
                 f"{r['max_ms']:.1f}", f"{100 * r.get('over_50ms', 0):.1f} %",
@@ -66,9 +70,10 @@ def main(paths):
         if paced:
             print("Paced calls measured from when they were due (a call stalled behind an integration delays the ones after it):")
             print()
-            table(["sequence", "call every 10 ms", "when", "calls", "p50 ms late", "p99 ms late",
+            table(["sequence", "call", "period", "when", "calls", "p50 ms late", "p99 ms late",
                    "max ms late", "calls > 20 ms late", "calls > 50 ms late"],
-                  [[r["sequence"], rpc(r), "while ingesting" if "ingest" in r["mode"] else "idle",
+                  [[r["sequence"], rpc(r), period(r),
+                    "while ingesting" if "ingest" in r["mode"] else "idle",
                     f"{r['calls']:.0f}", f"{r['due_p50_ms']:.3f}", f"{r['due_p99_ms']:.1f}",
                     f"{r.get('due_max_ms', float('nan')):.1f}",
                     f"{100 * r.get('due_over_20ms', float('nan')):.1f} %",
