@@ -274,20 +274,22 @@ Status FlyingWorld::Finish() {
 
 }  // namespace
 
+Eigen::AlignedBox3d FlyingPlanBox(const PlanRequest& request) {
+  if (request.bounds_m) return *request.bounds_m;
+  Eigen::AlignedBox3d box;
+  box.extend(request.start_m);
+  box.extend(request.goal_m);
+  box.min().array() -= request.margin_m;
+  box.max().array() += request.margin_m;
+  return box;
+}
+
 StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const SemanticMap& map,
                                                                    const PlanRequest& req,
                                                                    ClassRules rules) {
   const double res = map.resolution();
   const double inv = 1.0 / res;
-  Eigen::AlignedBox3d box;
-  if (req.bounds_m) {
-    box = *req.bounds_m;
-  } else {
-    box.extend(req.start_m);
-    box.extend(req.goal_m);
-    box.min().array() -= req.margin_m;
-    box.max().array() += req.margin_m;
-  }
+  const Eigen::AlignedBox3d box = FlyingPlanBox(req);
   const GlobalKey lo{CoordToIndex(box.min().x(), inv), CoordToIndex(box.min().y(), inv),
                      CoordToIndex(box.min().z(), inv)};
   const GlobalKey hi{CoordToIndex(box.max().x(), inv), CoordToIndex(box.max().y(), inv),

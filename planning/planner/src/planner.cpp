@@ -314,14 +314,7 @@ StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const Plan
   Eigen::AlignedBox3d box;
   double grow_m = map.resolution();  // a flying robot reads its box's voxels (and those below)
   if (request.mode == RobotMode::kFlying) {
-    if (request.bounds_m) {
-      box = *request.bounds_m;
-    } else {
-      box.extend(request.start_m);
-      box.extend(request.goal_m);
-      box.min().array() -= request.margin_m;
-      box.max().array() += request.margin_m;
-    }
+    box = internal::FlyingPlanBox(request);
   } else {
     const TraversableRequest tr = GroundTraversableRequest(request, map.schema());
     box = *tr.box_m;

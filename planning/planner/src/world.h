@@ -82,6 +82,9 @@ class PlanningSnapshot::World {
 
 namespace internal {
 
+/// The flying robot's planning box: `request.bounds_m`, else start and goal grown by margin_m.
+Eigen::AlignedBox3d FlyingPlanBox(const PlanRequest& request);
+
 /// The flying robot's world: a dense grid over the planning box with, per voxel, whether a
 /// sphere centred there is clear of obstacles and forbidden classes, and the class below it.
 StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeFlyingWorld(const SemanticMap& map,
