@@ -249,6 +249,8 @@ TEST(ViewerBrowserTest, DemoMapShowsClassColoursTogglesClassesAndAClickShowsTheL
               r["voxelRequestsBefore"].get<int>(), after.size(), r["tileEdgeM"].get<double>());
   std::printf("viewer: first picture %.0f ms, loaded and idle %d ms, %d voxels drawn\n",
               r["firstPictureMs"].get<double>(), r["loadedMs"].get<int>(), r["shown"].get<int>());
+  std::printf("viewer: %d screenshots taken again for want of the drawn frame\n",
+              r.value("retakes", 0));
 }
 
 }  // namespace

@@ -62,6 +62,21 @@ async function viewShot(page) {
   return view.screenshot({ encoding: 'base64' });
 }
 
+// The view's class colours counted (countColours). Under load a headless screenshot of an idle
+// page has come back without the drawn frame (every class 0 but a few pixels, once in a full
+// test run beside the other tests): such a shot is taken again, two frames later, at most 4
+// more times, and the retakes are reported (out.retakes). A view that never shows the colours
+// still fails the C++ half's checks.
+async function classCounts(page) {
+  for (let shot = 0; ; ++shot) {
+    const counts = await countColours(page, await viewShot(page), args.classes, 6);
+    if (Object.values(counts).reduce((a, b) => a + b, 0) >= 1000 || shot === 4) return counts;
+    out.retakes = (out.retakes || 0) + 1;
+    await page.evaluate(() => new Promise((ok) => requestAnimationFrame(() =>
+        requestAnimationFrame(ok))));
+  }
+}
+
 const browser = await puppeteer.launch({
   executablePath: args.chromium,
   headless: true,
@@ -106,8 +121,7 @@ try {
   step('loaded');
 
   // The overview: every class's colour counted, then the screenshot kept for the docs.
-  const overview = await viewShot(page);
-  out.before = await countColours(page, overview, args.classes, 6);
+  out.before = await classCounts(page);
   if (args.screenshot) {
     writeFileSync(args.screenshot, Buffer.from(await page.screenshot({ encoding: 'base64' }),
                                                'base64'));
@@ -117,12 +131,12 @@ try {
   out.toggled = Number(top);
   await page.click(`#legend li[data-class-id="${top}"]`);
   await waitIdle(page);
-  out.after = await countColours(page, await viewShot(page), args.classes, 6);
+  out.after = await classCounts(page);
   out.legendHidden = await page.$eval(`#legend li[data-class-id="${top}"]`,
                                       (li) => li.classList.contains('hidden'));
   await page.click(`#legend li[data-class-id="${top}"]`);
   await waitIdle(page);
-  out.restored = await countColours(page, await viewShot(page), args.classes, 6);
+  out.restored = await classCounts(page);
   step('toggled');
 
   // A click on a known voxel: the view moves close above it; a candidate counts when a click at
