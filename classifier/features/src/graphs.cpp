@@ -161,37 +161,56 @@ struct SplitLeaf {
   double size;
 };
 
+// Whether the cell of the points idx[0, m) is cut, with `levels` splits left.
+bool SplitsCell(const std::vector<Eigen::Vector3f>& points, const int* idx, int m, int levels,
+                const VoxelGraphConfig& config) {
+  return levels > 0 && m >= config.split_min_points &&
+         SurfaceVariation(points, idx, m) > config.split_variation;
+}
+
+void SplitCell(const std::vector<Eigen::Vector3f>& points, const Eigen::Vector3f& lo, int* idx,
+               int m, const Eigen::Vector3d& origin, double size, int levels,
+               const VoxelGraphConfig& config, std::vector<SplitLeaf>* leaves,
+               std::vector<int>* leaf_of_point);
+
 // Cuts the cell at `origin` (relative to lo) of side `size` holding the points idx[0, m) into its
-// 8 children while it is not homogeneous and levels remain; appends the leaf cells to `leaves`
-// and writes each point's leaf. `idx` is reordered.
+// 8 children, each cut again by SplitCell's rule with levels - 1 left; appends the leaf cells to
+// `leaves` and writes each point's leaf. `idx` is reordered.
+void CutCell(const std::vector<Eigen::Vector3f>& points, const Eigen::Vector3f& lo, int* idx, int m,
+             const Eigen::Vector3d& origin, double size, int levels, const VoxelGraphConfig& config,
+             std::vector<SplitLeaf>* leaves, std::vector<int>* leaf_of_point) {
+  const double half = 0.5 * size;
+  std::vector<int> child(m);
+  std::array<int, 9> first{};
+  for (int i = 0; i < m; ++i) {
+    const Eigen::Vector3d q = (points[idx[i]] - lo).cast<double>() - origin;
+    child[i] = int(q.x() >= half) | (int(q.y() >= half) << 1) | (int(q.z() >= half) << 2);
+    ++first[child[i] + 1];
+  }
+  for (int c = 0; c < 8; ++c) first[c + 1] += first[c];
+  std::vector<int> sorted(m);
+  std::array<int, 8> next{};
+  for (int c = 0; c < 8; ++c) next[c] = first[c];
+  for (int i = 0; i < m; ++i) sorted[next[child[i]]++] = idx[i];
+  std::copy(sorted.begin(), sorted.end(), idx);
+  for (int c = 0; c < 8; ++c) {
+    if (first[c + 1] == first[c]) continue;
+    const Eigen::Vector3d o = origin + half * Eigen::Vector3d(c & 1, (c >> 1) & 1, (c >> 2) & 1);
+    SplitCell(points, lo, idx + first[c], first[c + 1] - first[c], o, half, levels - 1, config,
+              leaves, leaf_of_point);
+  }
+}
+
+// The cell (as CutCell's) cut while it is not homogeneous and levels remain, else one leaf.
 void SplitCell(const std::vector<Eigen::Vector3f>& points, const Eigen::Vector3f& lo, int* idx,
                int m, const Eigen::Vector3d& origin, double size, int levels,
                const VoxelGraphConfig& config, std::vector<SplitLeaf>* leaves,
                std::vector<int>* leaf_of_point) {
-  const double half = 0.5 * size;
-  if (levels > 0 && m >= config.split_min_points &&
-      SurfaceVariation(points, idx, m) > config.split_variation) {
-    std::vector<int> child(m);
-    std::array<int, 9> first{};
-    for (int i = 0; i < m; ++i) {
-      const Eigen::Vector3d q = (points[idx[i]] - lo).cast<double>() - origin;
-      child[i] = int(q.x() >= half) | (int(q.y() >= half) << 1) | (int(q.z() >= half) << 2);
-      ++first[child[i] + 1];
-    }
-    for (int c = 0; c < 8; ++c) first[c + 1] += first[c];
-    std::vector<int> sorted(m);
-    std::array<int, 8> next{};
-    for (int c = 0; c < 8; ++c) next[c] = first[c];
-    for (int i = 0; i < m; ++i) sorted[next[child[i]]++] = idx[i];
-    std::copy(sorted.begin(), sorted.end(), idx);
-    for (int c = 0; c < 8; ++c) {
-      if (first[c + 1] == first[c]) continue;
-      const Eigen::Vector3d o = origin + half * Eigen::Vector3d(c & 1, (c >> 1) & 1, (c >> 2) & 1);
-      SplitCell(points, lo, idx + first[c], first[c + 1] - first[c], o, half, levels - 1, config,
-                leaves, leaf_of_point);
-    }
+  if (SplitsCell(points, idx, m, levels, config)) {
+    CutCell(points, lo, idx, m, origin, size, levels, config, leaves, leaf_of_point);
     return;
   }
+  const double half = 0.5 * size;
   const int leaf = static_cast<int>(leaves->size());
   leaves->push_back({origin + Eigen::Vector3d::Constant(half), size});
   for (int i = 0; i < m; ++i) (*leaf_of_point)[idx[i]] = leaf;
@@ -346,13 +365,11 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
       const size_t b = j;
       while (j < n && voxel_of_point[idx[j]] == v) ++j;
       const int m = static_cast<int>(j - b);
-      if (m < config.split_min_points ||
-          SurfaceVariation(cloud.points, idx.data() + b, m) <= config.split_variation)
-        continue;
+      if (!SplitsCell(cloud.points, idx.data() + b, m, config.split_levels, config)) continue;
       split[v] = true;
-      SplitCell(cloud.points, lo, idx.data() + b, m,
-                coords(voxel_key[v]).cast<double>() * config.voxel_size_m, config.voxel_size_m,
-                config.split_levels, config, &leaves, &leaf_of_point);
+      CutCell(cloud.points, lo, idx.data() + b, m,
+              coords(voxel_key[v]).cast<double>() * config.voxel_size_m, config.voxel_size_m,
+              config.split_levels, config, &leaves, &leaf_of_point);
     }
     leaf_begin[nv] = static_cast<int>(leaves.size());
   }
