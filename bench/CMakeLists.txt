@@ -82,6 +82,11 @@ target_link_libraries(classifier_pipeline_bench PRIVATE semmap_classifier semmap
 target_compile_definitions(classifier_pipeline_bench PRIVATE SEMMAP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(classifier_pipeline_bench PRIVATE ${SEMMAP_WARNINGS})
 
+# Where each class's points go at graph nodes (node purity; issue 19, section 1).
+add_executable(classifier_node_purity classifier_node_purity.cpp)
+target_link_libraries(classifier_node_purity PRIVATE semmap_classifier semmap_mapstore)
+target_compile_options(classifier_node_purity PRIVATE ${SEMMAP_WARNINGS})
+
 # The generated scenes (semmap_sim) for the benchmarks that measure on them (bench_data.cpp).
 foreach(t integration_bench server_bench load_gen classifier_features_bench planner_bench
           classifier_pipeline_bench)
