@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <random>
 #include <string>
 #include <vector>
 
@@ -152,6 +153,103 @@ TEST_F(NodePipeline, DenseCrfOnVoxelNodesGivesEveryPointALabelAndADistribution) 
   const Scored v = TrainAndScore(OnVoxels(Small(*config)), schema_, *train_, *test_);
   ExpectCompleteOutputs(v.result, test_->size(), static_cast<int>(schema_.size()));
   EXPECT_GT(v.metrics.overall_accuracy, 0.6);
+}
+
+// A generated street: a 16 x 16 m floor (class 0), bushes (1: noisy balls), many trunks (2:
+// vertical cylinders of 8-12 cm radius) and a few thin poles (3: 3 cm radius), all 2 m tall, 5 cm
+// spacing along the stems. At 0.5 m voxel nodes the poles keep nodes of their own (the split
+// graph keeps thin stems apart from the floor), but they are a few dozen nodes beside hundreds of
+// trunk nodes that look alike: the case of a KITTI frame's poles (docs/results.md, "Why unary.rf
+// loses KITTI poles at nodes").
+Scan Street(uint32_t seed, int poles) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(0.0f, 1.0f);
+  std::normal_distribution<float> noise(0.0f, 0.01f);
+  Scan s;
+  auto add = [&](float x, float y, float z, uint16_t label) {
+    s.points.emplace_back(x + noise(rng), y + noise(rng), z + noise(rng));
+    s.labels.push_back(label);
+  };
+  for (int i = 0; i < 160; ++i)
+    for (int j = 0; j < 160; ++j) add(0.1f * i, 0.1f * j, 0.0f, 0);
+  auto stem = [&](float x, float y, float radius, uint16_t label) {
+    for (int k = 1; k <= 40; ++k)
+      for (int a = 0; a < 8; ++a) {
+        const float t = 0.785398f * a + 0.3f * k;
+        add(x + radius * std::cos(t), y + radius * std::sin(t), 0.05f * k, label);
+      }
+  };
+  for (int b = 0; b < 40; ++b) {
+    const float cx = 1 + 14 * u(rng), cy = 1 + 14 * u(rng), cz = 0.3f + 1.5f * u(rng);
+    for (int k = 0; k < 300; ++k) {
+      const float th = 6.2831853f * u(rng), ph = std::acos(2 * u(rng) - 1), r = 0.5f * u(rng);
+      add(cx + r * std::sin(ph) * std::cos(th), cy + r * std::sin(ph) * std::sin(th),
+          cz + r * std::cos(ph), 1);
+    }
+  }
+  for (int t = 0; t < 60; ++t) stem(1 + 14 * u(rng), 1 + 14 * u(rng), 0.03f + 0.07f * u(rng), 2);
+  for (int p = 0; p < poles; ++p) stem(1 + 14 * u(rng), 1 + 14 * u(rng), 0.03f, 3);
+  return s;
+}
+
+TEST(NodePipelineGenerated, ClassWeightedVotesKeepThinPolesAtSplitVoxelNodes) {
+  std::vector<LabelClass> classes(4);
+  const char* names[] = {"ground", "vegetation", "trunk", "pole"};
+  for (uint16_t c = 0; c < 4; ++c) {
+    classes[c].id = c;
+    classes[c].name = names[c];
+  }
+  auto schema = LabelSchema::Create("street", classes);
+  ASSERT_TRUE(schema.ok()) << schema.status().ToString();
+  auto config = DefaultClassifierConfig("unary.rf");
+  ASSERT_TRUE(config.ok());
+  config->graph.kind = GraphKind::kVoxel;
+  config->graph.voxel.voxel_size_m = 0.5f;
+  config->graph.voxel.split_levels = 1;
+  ASSERT_TRUE(config->options.Set("forest_trees", "20").ok());
+  const Scan train = Street(1, 2), test = Street(2, 6);
+  const Scored plain = TrainAndScore(*config, *schema, train, test);
+  ClassifierConfig weighted = *config;
+  ASSERT_TRUE(weighted.options.Set("forest_class_weight_power", "0.5").ok());
+  const Scored kept = TrainAndScore(weighted, *schema, train, test);
+  ASSERT_EQ(plain.metrics.per_class.size(), 4u);
+  ASSERT_EQ(kept.metrics.per_class.size(), 4u);
+  const ClassMetrics& p = plain.metrics.per_class[3];
+  const ClassMetrics& w = kept.metrics.per_class[3];
+  std::printf("pole recall (F1): unweighted %.3f (%.3f), class-weighted %.3f (%.3f)\n", p.recall,
+              p.f1, w.recall, w.f1);
+  // Measured: recall 0.000 (F1 0) unweighted, 0.748 (0.609) with (1/f)^0.5 weights; other seeds
+  // of the two scenes gave 0.26 -> 0.45 and 0.01 -> 0.38 (the forest is seeded: deterministic).
+  EXPECT_LT(p.recall, 0.2)
+      << "the poles were not lost without the weights: the scene tests nothing";
+  EXPECT_GT(w.recall, 0.5);
+  EXPECT_GT(w.f1, p.f1 + 0.3);
+  // The rest of the scene stays a real model with the weights.
+  EXPECT_GT(kept.metrics.overall_accuracy, 0.9);
+
+  // The weights are part of the model file: a round trip keeps the option and the labels.
+  auto clf = Classifier::Create(weighted, *schema);
+  ASSERT_TRUE(clf.ok());
+  ASSERT_TRUE(clf->Train({train}).ok());
+  auto bytes = clf->SaveToBytes();
+  ASSERT_TRUE(bytes.ok()) << bytes.status().ToString();
+  auto loaded = Classifier::LoadFromBytes(*bytes);
+  ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+  auto power = loaded->config().options.Get("forest_class_weight_power");
+  ASSERT_TRUE(power.ok());
+  EXPECT_EQ(*power, "0.5");
+  EXPECT_EQ(loaded->config().graph.voxel.split_levels, 1);
+  auto a = clf->Classify(test);
+  auto b = loaded->Classify(test);
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a->labels, b->labels);
+
+  // Bad settings are refused: a negative or too large power, a power that is not a number.
+  for (const char* bad : {"-0.5", "5", "x"}) {
+    ClassifierConfig c = *config;
+    const Status set = c.options.Set("forest_class_weight_power", bad);
+    EXPECT_TRUE(!set.ok() || !ValidateClassifierConfig(c).ok()) << bad;
+  }
 }
 
 }  // namespace
