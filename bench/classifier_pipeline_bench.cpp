@@ -25,7 +25,8 @@
 // features at the voxel centroids, labels mapped back to the points); "voxelS" uses voxels of
 // S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size; "voxelSsplitL"
 // and "voxelSsplitLtV" add the adaptive split of non-homogeneous voxels (graph.voxel.split_levels
-// L, split_variation V, e.g. voxel0.5split1t0.03). "default" is
+// L, split_variation V, e.g. voxel0.5split1t0.03), and a "cwP" suffix the forest's class-weighted
+// votes (options.forest_class_weight_power P, e.g. voxel0.5split1t0.03cw0.5). "default" is
 // DefaultClassifierConfig (kd-tree neighbourhoods); "range" is the same with
 // features.neighbourhood "auto": range-image windows on the KITTI frame (recognised from its
 // point order), the kd-tree on Oakland. The range-image detection is part of "cloud".
@@ -189,8 +190,16 @@ int Run(int argc, char** argv) {
               config->graph.voxel.split_levels = static_cast<int>(std::strtol(rest + 5, &rest, 10));
               if (*rest == 't') config->graph.voxel.split_variation = std::strtof(rest + 1, &rest);
             }
+            // ...cwP: the forest's class-weighted votes, options.forest_class_weight_power P.
+            if (!bad && std::strncmp(rest, "cw", 2) == 0) {
+              const std::string power = rest + 2;
+              rest += std::strlen(rest);
+              bad =
+                  power.empty() || (config->options.Has("forest_class_weight_power") &&
+                                    !config->options.Set("forest_class_weight_power", power).ok());
+            }
             if (bad || *rest != '\0') {
-              std::fprintf(stderr, "bad variant %s (voxelS[splitL[tV]], S in metres)\n",
+              std::fprintf(stderr, "bad variant %s (voxelS[splitL[tV]][cwP], S in metres)\n",
                            variant.c_str());
               return 2;
             }
