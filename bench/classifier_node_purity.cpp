@@ -69,7 +69,8 @@ int Run(int argc, char** argv) {
   }
   auto schema = LabelSchema::FromNameOrFile(labels);
   if (!schema.ok() || files.empty()) {
-    std::fprintf(stderr, "usage: classifier_node_purity --labels SCHEMA [--variants V,...] FILES\n");
+    std::fprintf(stderr,
+                 "usage: classifier_node_purity --labels SCHEMA [--variants V,...] FILES\n");
     return 2;
   }
   const int nc = static_cast<int>(schema->size());
@@ -147,8 +148,9 @@ int Run(int argc, char** argv) {
                       static_cast<double>(lost_to[c][o]) / lost);
         rest += buf;
       }
-      std::printf("  %-14s %8ld %7ld %6.3f %9d  %s\n", schema->at(static_cast<uint16_t>(c)).name.c_str(), points[c],
-                  nodes[c], static_cast<double>(kept[c]) / points[c], median, rest.c_str());
+      std::printf("  %-14s %8ld %7ld %6.3f %9d  %s\n",
+                  schema->at(static_cast<uint16_t>(c)).name.c_str(), points[c], nodes[c],
+                  static_cast<double>(kept[c]) / points[c], median, rest.c_str());
     }
     std::fflush(stdout);
   }

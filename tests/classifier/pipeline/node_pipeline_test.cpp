@@ -155,12 +155,11 @@ TEST_F(NodePipeline, DenseCrfOnVoxelNodesGivesEveryPointALabelAndADistribution) 
   EXPECT_GT(v.metrics.overall_accuracy, 0.6);
 }
 
-// A generated street: a 16 x 16 m floor (class 0), bushes (1: noisy balls), many trunks (2:
-// vertical cylinders of 8-12 cm radius) and a few thin poles (3: 3 cm radius), all 2 m tall, 5 cm
-// spacing along the stems. At 0.5 m voxel nodes the poles keep nodes of their own (the split
-// graph keeps thin stems apart from the floor), but they are a few dozen nodes beside hundreds of
-// trunk nodes that look alike: the case of a KITTI frame's poles (docs/results.md, "Why unary.rf
-// loses KITTI poles at nodes").
+// A generated street: a 16 x 16 m floor (class 0), 40 bushes (1: noisy balls of 0.5 m radius), 60
+// trunks (2: vertical cylinders of 3-10 cm radius) and a few poles (3: 3 cm radius), stems 2 m tall
+// with rings every 5 cm. At 0.5 m voxel nodes a pole is a handful of nodes beside hundreds of trunk
+// nodes, some of them as thin as the pole: the case of a KITTI frame's poles against its trunks
+// (docs/results.md, "Why unary.rf loses KITTI poles at nodes").
 Scan Street(uint32_t seed, int poles) {
   std::mt19937 rng(seed);
   std::uniform_real_distribution<float> u(0.0f, 1.0f);
