@@ -18,10 +18,16 @@
 //                              map's bytes on disk (semmap: its tiles' TileData, what .smap files
 //                              and checkpoints hold; OctoMap: its .ot stream), and
 //                              occupied_leaves. Run once each.
+//   --rss_trim                 the rss_ rows' children return the heap's free memory to the
+//                              system (malloc_trim(0)) right before the first reading, for every
+//                              engine: what the build adds is then not hidden by memory that
+//                              loading the scans freed and the allocator kept (counter
+//                              heap_trimmed = 1).
 // bench/run_integration_bench runs it with repetitions and prints medians and ratios.
 #include <benchmark/benchmark.h>
 #include <octomap/OcTree.h>
 
+#include <malloc.h>
 #include <unistd.h>
 
 #include <cstdio>
@@ -62,8 +68,9 @@ size_t ResidentBytes() {
 }
 
 // --rss_child=<engine>/<seq>/<res>: builds one map from the sequence and prints the resident
-// bytes the build added and the map's own accounting. Returns the exit status.
-int RssChild(const std::string& spec) {
+// bytes the build added and the map's own accounting; with `trim`, the heap is trimmed right
+// before the first reading. Returns the exit status.
+int RssChild(const std::string& spec, bool trim) {
   std::string engine, name, res_text;
   std::istringstream in(spec);
   std::getline(in, engine, '/');
@@ -76,6 +83,7 @@ int RssChild(const std::string& spec) {
   }
   const double res = std::stod(res_text);
   size_t memory = 0;
+  if (trim) malloc_trim(0);
   const size_t before = ResidentBytes();
   if (engine == "octomap") {
     auto tree = std::make_unique<octomap::OcTree>(res);
@@ -132,7 +140,7 @@ int RssChild(const std::string& spec) {
   return 0;
 }
 
-void BM_Rss(benchmark::State& state, const std::string& spec) {
+void BM_Rss(benchmark::State& state, const std::string& spec, bool trim) {
   char exe[4096];
   const ssize_t len = readlink("/proc/self/exe", exe, sizeof(exe) - 1);
   if (len <= 0) {
@@ -142,7 +150,8 @@ void BM_Rss(benchmark::State& state, const std::string& spec) {
   exe[len] = 0;
   double rss = 0, memory = 0, file = 0, occupied = 0;
   for (auto _ : state) {
-    const std::string cmd = std::string("'") + exe + "' --rss_child=" + spec;
+    const std::string cmd =
+        std::string("'") + exe + "' --rss_child=" + spec + (trim ? " --rss_trim" : "");
     FILE* child = popen(cmd.c_str(), "r");
     if (child == nullptr ||
         std::fscanf(child, "%lf %lf %lf %lf", &rss, &memory, &file, &occupied) != 4) {
@@ -159,6 +168,7 @@ void BM_Rss(benchmark::State& state, const std::string& spec) {
   state.counters["memory_bytes"] = memory;
   state.counters["file_bytes"] = file;
   state.counters["occupied_leaves"] = occupied;
+  state.counters["heap_trimmed"] = trim ? 1 : 0;
 }
 
 void BM_OctoMap(benchmark::State& state, const BenchSequence* seq, double res) {
@@ -224,10 +234,22 @@ void BM_Semmap(benchmark::State& state, const BenchSequence* seq, double res, bo
 
 int main(int argc, char** argv) {
   using namespace semmap::bench;
+  bool rss_trim = false;
+  std::string rss_child;
+  int kept = 1;
   for (int i = 1; i < argc; ++i) {
     const std::string arg = argv[i];
-    if (arg.rfind("--rss_child=", 0) == 0) return RssChild(arg.substr(12));
+    if (arg == "--rss_trim") {
+      rss_trim = true;
+    } else if (arg.rfind("--rss_child=", 0) == 0) {
+      rss_child = arg.substr(12);
+    } else {
+      argv[kept++] = argv[i];
+    }
   }
+  argc = kept;
+  argv[argc] = nullptr;
+  if (!rss_child.empty()) return RssChild(rss_child, rss_trim);
   benchmark::Initialize(&argc, argv);
   static std::vector<std::unique_ptr<BenchSequence>> sequences;
   for (const char* name : {"kitti", "3dtk", "generated"}) {
@@ -268,7 +290,7 @@ int main(int argc, char** argv) {
       for (const char* engine : {"rss_octomap", "rss_semmap", "rss_semmap_full"}) {
         // "rss_semmap" runs the child "semmap".
         const std::string spec = std::string(engine + 4) + suffix;
-        benchmark::RegisterBenchmark((engine + suffix).c_str(), BM_Rss, spec)
+        benchmark::RegisterBenchmark((engine + suffix).c_str(), BM_Rss, spec, rss_trim)
             ->Unit(benchmark::kMillisecond)
             ->Iterations(1)
             ->Repetitions(1)
