@@ -261,13 +261,10 @@ template <typename Real>
   }
 }
 
-// The value of ScanScratch::Buffers::valid for a point: not used (non-finite), used, or used and
-// its voxel occupied. The ray casting marks the endpoints, and the endpoints' keys are computed
-// again from the points when they are sorted: an endpoint costs no scratch until then.
-enum PointUse : uint8_t { kDropped = 0, kValid = 1, kEndpoint = 2 };
-
 // An endpoint with its tile's rank among the scan's tiles in TileKey order, so that (rank, Morton)
-// orders like (TileKey, Morton).
+// orders like (TileKey, Morton). The ray casting writes it with `rank` the index of its tile's run
+// in the worker's tile list (the ranks are known only once every tile is); SortEndpoints replaces
+// it by the rank. One 16-byte record a point is the whole per-endpoint scratch.
 struct SortedEndpoint {
   uint64_t morton;
   uint32_t rank;
@@ -299,16 +296,18 @@ GlobalKey KeyOf(const Eigen::Vector3d& p, double inv_res) {
 }  // namespace
 
 struct ScanScratch::Buffers {
-  std::vector<uint8_t> valid;                      // PointUse, per point
+  std::vector<uint8_t> valid;
   std::vector<BlockSet> free_sets;                 // per ray worker
-  std::vector<std::vector<TileKey>> worker_tiles;  // per ray worker: its endpoints' tiles
+  std::vector<std::vector<TileKey>> worker_tiles;  // per ray worker: its endpoints' runs of tiles
+  std::vector<uint32_t> run_ranks;                 // of one worker's runs
   std::vector<TileKey> tiles;
   std::vector<SortedEndpoint> sorted;
   std::vector<BlockRef> refs;
 
   size_t CapacityBytes() const {
     size_t bytes = internal::CapacityBytes(valid) + internal::CapacityBytes(tiles) +
-                   internal::CapacityBytes(sorted) + internal::CapacityBytes(refs);
+                   internal::CapacityBytes(sorted) + internal::CapacityBytes(refs) +
+                   internal::CapacityBytes(run_ranks);
     for (const BlockSet& s : free_sets) bytes += s.CapacityBytes();
     for (const auto& t : worker_tiles) bytes += internal::CapacityBytes(t);
     return bytes;
@@ -427,11 +426,11 @@ Status CheckOrigin(const std::optional<Eigen::Vector3d>& origin, double inv_res,
   return Status::Ok();
 }
 
-// Step 3: buf->valid[i] = kValid for the finite points (the rest are counted as dropped).
-// OUT_OF_RANGE for a point whose world coordinates are beyond the extent, before anything is
-// integrated. The world points are not kept: the ray casting computes them again (Scan::WorldPoint,
-// the same numbers), one transform more a point for 24 bytes a point less of scratch, which stays
-// resident between scans (ScanScratch).
+// Step 3: buf->valid[i] = 1 for the finite points (the rest are counted as dropped). OUT_OF_RANGE
+// for a point whose world coordinates are beyond the extent, before anything is integrated. The
+// world points are not kept: the ray casting computes them again (Scan::WorldPoint, the same
+// numbers), one transform more a point for 24 bytes a point less of scratch, which stays resident
+// between scans (ScanScratch).
 Status ToWorld(const Scan& scan, double inv_res, double bound_m, ScanScratch::Buffers* buf,
                IntegrationStats* stats) {
   const size_t n = scan.points.size();
@@ -449,7 +448,7 @@ Status ToWorld(const Scan& scan, double inv_res, double bound_m, ScanScratch::Bu
                                 ") is beyond the supported extent of +-" + std::to_string(bound_m) +
                                 " m per axis at this resolution");
     }
-    valid[i] = kValid;
+    valid[i] = 1;
   }
   return Status::Ok();
 }
@@ -461,7 +460,7 @@ void CountUnmappedRawLabels(const LabelSchema& schema, const Scan& scan,
                             const std::vector<uint8_t>& valid, IntegrationStats* stats) {
   for (size_t i = 0; i < scan.raw_labels.size(); ++i) {
     const int32_t code = scan.raw_labels[i];
-    if (valid[i] != kDropped && code != kNoRawLabel && !schema.IgnoresRawCode(code) &&
+    if (valid[i] && code != kNoRawLabel && !schema.IgnoresRawCode(code) &&
         !schema.MapRawCode(code)) {
       ++stats->unmapped_labels;
     }
@@ -481,30 +480,27 @@ struct RayCasting {
     return std::fabs(p.x()) < octomap_half_extent && std::fabs(p.y()) < octomap_half_extent &&
            std::fabs(p.z()) < octomap_half_extent;
   }
-
-  /// The voxel of an endpoint: inside OctoMap's key range from the float coordinate, as OctoMap's.
-  GlobalKey EndpointKey(const Eigen::Vector3d& p) const {
-    return InOctoMapRange(p) ? KeyOf(RoundToFloat(p), inv_res) : KeyOf(p, inv_res);
-  }
 };
 
 // What one ray worker found besides its free voxels.
 struct SliceResult {
+  size_t begin = 0;             // its first point, where its endpoints were written
+  size_t endpoints = 0;         // how many
   uint64_t max_range_rays = 0;  // rays cut at the maximum range
-  size_t endpoints = 0;         // points marked kEndpoint
 };
 
-// Step 5, one worker's share: the rays of the valid points [begin, end) into `free_set`; the
-// points whose voxel is occupied are marked kEndpoint in `valid`, and their tiles noted in `tiles`
-// (each run of one tile once).
-SliceResult CastSlice(const RayCasting& rc, const Scan& scan, size_t begin, size_t end,
-                      std::vector<uint8_t>* valid, BlockSet* free_set,
-                      std::vector<TileKey>* tiles) {
+// Step 5, one worker's share: the rays of the valid points [begin, end) into `free_set`, their
+// endpoint voxels to out[0, 1, ...] in point order (rank: the index of the tile's run in `tiles`,
+// where each run of endpoints in one tile adds its tile).
+SliceResult CastSlice(const RayCasting& rc, const Scan& scan, const std::vector<uint8_t>& valid,
+                      size_t begin, size_t end, BlockSet* free_set, std::vector<TileKey>* tiles,
+                      SortedEndpoint* out) {
   const std::optional<Eigen::Vector3d>& origin = rc.origin;
   SliceResult result;
+  result.begin = begin;
   uint64_t& max_range_rays = result.max_range_rays;
   for (size_t i = begin; i < end; ++i) {
-    if ((*valid)[i] == kDropped) continue;
+    if (!valid[i]) continue;
     const Eigen::Vector3d p = scan.WorldPoint(i);
     bool endpoint = true;
     Eigen::Vector3d ray_end = p;
@@ -538,50 +534,58 @@ SliceResult CastSlice(const RayCasting& rc, const Scan& scan, size_t begin, size
       ++max_range_rays;
     }
     if (endpoint) {
-      const TileKey t = TileOf(rc.EndpointKey(p));
+      // Inside OctoMap's key range the key comes from the float coordinate, as OctoMap's does.
+      const GlobalKey g =
+          rc.InOctoMapRange(p) ? KeyOf(RoundToFloat(p), rc.inv_res) : KeyOf(p, rc.inv_res);
+      const TileKey t = TileOf(g);
       if (tiles->empty() || tiles->back() != t) tiles->push_back(t);
-      (*valid)[i] = kEndpoint;
-      ++result.endpoints;
+      out[result.endpoints++] =
+          SortedEndpoint{Morton(LocalOf(g, t)), static_cast<uint32_t>(tiles->size() - 1),
+                         static_cast<uint32_t>(i)};
     }
   }
   return result;
 }
 
-// The number of ray workers for a scan of n points.
-size_t RayWorkers(size_t threads, size_t n) {
-  return std::max<size_t>(1, std::min<size_t>(threads, n / 4096 + 1));
-}
-
-// Step 5: every ray, cast by RayWorkers(threads, n) workers, each over its own slice of the points
-// into its own block set; the sets are merged (OR) afterwards, so the result does not depend on
-// the number of threads. Leaves the free voxels in buf->free_sets[0], the endpoints marked in
-// buf->valid and their tiles in buf->worker_tiles; returns each worker's number of endpoints.
-std::vector<size_t> CastRays(const RayCasting& rc, const Scan& scan, size_t workers,
-                             ScanScratch::Buffers* buf, IntegrationStats* stats) {
+// Step 5: every ray, cast by up to `threads` workers, each over its own slice of the points into
+// its own block set; the sets are merged (OR) afterwards, so the result does not depend on the
+// number of threads. Worker w writes its endpoints to buf->sorted from its slice's first point on
+// (buf->sorted holds a record per point until SortEndpoints packs them) and their tiles' runs to
+// buf->worker_tiles[w]. Leaves the free voxels in buf->free_sets[0]; returns the workers' results.
+std::vector<SliceResult> CastRays(const RayCasting& rc, const Scan& scan, size_t threads,
+                                  ScanScratch::Buffers* buf, IntegrationStats* stats) {
   const size_t n = scan.points.size();
+  const size_t workers = std::max<size_t>(1, std::min<size_t>(threads, n / 4096 + 1));
   std::vector<BlockSet>& free_sets = buf->free_sets;
   std::vector<std::vector<TileKey>>& worker_tiles = buf->worker_tiles;
   if (free_sets.size() < workers) free_sets.resize(workers);
   if (worker_tiles.size() < workers) worker_tiles.resize(workers);
+  std::vector<SortedEndpoint>& sorted = buf->sorted;
+  if (sorted.capacity() < n) {
+    // Not resize's doubling: a scan slightly larger than the last would double the largest
+    // per-point buffer, which stays resident between scans. A 1/16 margin absorbs small changes.
+    sorted.clear();
+    sorted.reserve(n + n / 16);
+  }
+  sorted.resize(n);
   std::vector<SliceResult> results(workers);
   // Worker w casts the points [n * w / workers, n * (w + 1) / workers).
   ParallelFor(n, static_cast<int>(workers), [&](size_t begin, size_t end, int w) {
     BlockSet& free_set = free_sets[w];
     free_set.Clear();
     worker_tiles[w].clear();
-    results[w] = CastSlice(rc, scan, begin, end, &buf->valid, &free_set, &worker_tiles[w]);
+    results[w] = CastSlice(rc, scan, buf->valid, begin, end, &free_set, &worker_tiles[w],
+                           sorted.data() + begin);
   });
   BlockSet& free_set = free_sets[0];
   for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
-  std::vector<size_t> counts(workers, 0);
   uint64_t used = 0;
-  for (size_t w = 0; w < workers; ++w) {
-    stats->max_range_rays += results[w].max_range_rays;
-    counts[w] = results[w].endpoints;
-    used += counts[w];
+  for (const SliceResult& r : results) {
+    stats->max_range_rays += r.max_range_rays;
+    used += r.endpoints;
   }
   stats->points_used = used;
-  return counts;
+  return results;
 }
 
 // Step 6: the scan's tiles in TileKey order, so that (rank, Morton) orders like (TileKey, Morton).
@@ -619,36 +623,31 @@ class TileRanks {
   size_t last_ = 0;
 };
 
-// Step 7: the occupied voxels, the endpoints sorted by (tile rank, Morton). Each endpoint's key
-// is computed again from its world point (the same numbers as in CastSlice), by the ray workers'
-// slices, worker w writing its `counts[w]` endpoints after those of the workers before it: the
-// sort's input is the endpoints in point order whatever the number of threads. The points of one
-// voxel fuse their labels in the order this sort leaves them (float sums), so the sort must stay
-// std::sort over the points in scan order with this ordering.
-void SortEndpoints(const RayCasting& rc, const Scan& scan, const std::vector<uint8_t>& valid,
-                   const std::vector<size_t>& counts, const std::vector<TileKey>& tiles,
+// Step 7: the occupied voxels, the endpoints sorted by (tile rank, Morton). First the workers'
+// endpoints are packed to the front in worker order (so in point order, whatever the number of
+// threads) with their tile runs replaced by the tiles' ranks. The points of one voxel fuse their
+// labels in the order this sort leaves them (float sums), so the sort must stay std::sort over
+// the points in scan order with this ordering.
+void SortEndpoints(const std::vector<SliceResult>& results,
+                   const std::vector<std::vector<TileKey>>& worker_tiles,
+                   const std::vector<TileKey>& tiles, std::vector<uint32_t>* run_ranks,
                    std::vector<SortedEndpoint>* sorted) {
-  const size_t workers = counts.size();
-  std::vector<size_t> offsets(workers + 1, 0);
-  for (size_t w = 0; w < workers; ++w) offsets[w + 1] = offsets[w] + counts[w];
-  const size_t total = offsets[workers];
-  if (sorted->capacity() < total) {
-    // Not resize's doubling: a scan slightly larger than the last would double the largest
-    // per-point buffer, which stays resident between scans. A 1/16 margin absorbs small changes.
-    sorted->clear();
-    sorted->reserve(total + total / 16);
-  }
-  sorted->resize(total);
-  ParallelFor(scan.points.size(), static_cast<int>(workers), [&](size_t begin, size_t end, int w) {
+  size_t packed = 0;
+  for (size_t w = 0; w < results.size(); ++w) {
     TileRanks rank_of(tiles);
-    SortedEndpoint* out = sorted->data() + offsets[w];
-    for (size_t i = begin; i < end; ++i) {
-      if (valid[i] != kEndpoint) continue;
-      const GlobalKey g = rc.EndpointKey(scan.WorldPoint(i));
-      const TileKey t = TileOf(g);
-      *out++ = SortedEndpoint{Morton(LocalOf(g, t)), rank_of(t), static_cast<uint32_t>(i)};
+    run_ranks->clear();
+    for (const TileKey& t : worker_tiles[w]) run_ranks->push_back(rank_of(t));
+    // Forward: a worker's endpoints never move behind their slice's start.
+    const SortedEndpoint* from = sorted->data() + results[w].begin;
+    SortedEndpoint* to = sorted->data() + packed;
+    for (size_t k = 0; k < results[w].endpoints; ++k) {
+      SortedEndpoint e = from[k];
+      e.rank = (*run_ranks)[e.rank];
+      to[k] = e;
     }
-  });
+    packed += results[w].endpoints;
+  }
+  sorted->resize(packed);
   std::sort(sorted->begin(), sorted->end(), [](const SortedEndpoint& a, const SortedEndpoint& b) {
     return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
   });
@@ -824,11 +823,10 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   SEMMAP_RETURN_IF_ERROR(ToWorld(scan, inv_res, bound_m, &buf, stats));
   if (source == LabelSource::kRaw) CountUnmappedRawLabels(options.schema, scan, buf.valid, stats);
 
-  const size_t workers = RayWorkers(opts.threads, n);
-  const std::vector<size_t> counts = CastRays(rc, scan, workers, &buf, stats);
+  const std::vector<SliceResult> results = CastRays(rc, scan, opts.threads, &buf, stats);
   const std::vector<BlockSet::Block>& blocks = buf.free_sets[0].blocks();
-  SortTiles(buf.worker_tiles, workers, blocks, &buf.tiles);
-  SortEndpoints(rc, scan, buf.valid, counts, buf.tiles, &buf.sorted);
+  SortTiles(buf.worker_tiles, results.size(), blocks, &buf.tiles);
+  SortEndpoints(results, buf.worker_tiles, buf.tiles, &buf.run_ranks, &buf.sorted);
   SortFreeBlocks(blocks, buf.tiles, &buf.refs);
 
   ScanBatch* batch = &scratch->batch();
