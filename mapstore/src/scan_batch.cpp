@@ -637,7 +637,8 @@ void SortEndpoints(const std::vector<SliceResult>& results,
     TileRanks rank_of(tiles);
     run_ranks->clear();
     for (const TileKey& t : worker_tiles[w]) run_ranks->push_back(rank_of(t));
-    // Forward: a worker's endpoints never move behind their slice's start.
+    // In place, front to back: `packed` never exceeds the slice's first point, so no record is
+    // overwritten before it is read.
     const SortedEndpoint* from = sorted->data() + results[w].begin;
     SortedEndpoint* to = sorted->data() + packed;
     for (size_t k = 0; k < results[w].endpoints; ++k) {
