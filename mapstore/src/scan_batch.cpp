@@ -261,14 +261,10 @@ template <typename Real>
   }
 }
 
-struct Endpoint {
-  TileKey tile;
-  uint64_t morton;
-  uint32_t point;
-};
-
 // An endpoint with its tile's rank among the scan's tiles in TileKey order, so that (rank, Morton)
-// orders like (TileKey, Morton).
+// orders like (TileKey, Morton). The ray casting writes it with `rank` the index of its tile's run
+// in the worker's tile list (the ranks are known only once every tile is); SortEndpoints replaces
+// it by the rank. One 16-byte record a point is the whole per-endpoint scratch.
 struct SortedEndpoint {
   uint64_t morton;
   uint32_t rank;
@@ -301,17 +297,19 @@ GlobalKey KeyOf(const Eigen::Vector3d& p, double inv_res) {
 
 struct ScanScratch::Buffers {
   std::vector<uint8_t> valid;
-  std::vector<BlockSet> free_sets;                      // per ray worker
-  std::vector<std::vector<Endpoint>> worker_endpoints;  // per ray worker
+  std::vector<BlockSet> free_sets;                 // per ray worker
+  std::vector<std::vector<TileKey>> worker_tiles;  // per ray worker: its endpoints' runs of tiles
+  std::vector<uint32_t> run_ranks;                 // of one worker's runs
   std::vector<TileKey> tiles;
   std::vector<SortedEndpoint> sorted;
   std::vector<BlockRef> refs;
 
   size_t CapacityBytes() const {
     size_t bytes = internal::CapacityBytes(valid) + internal::CapacityBytes(tiles) +
-                   internal::CapacityBytes(sorted) + internal::CapacityBytes(refs);
+                   internal::CapacityBytes(sorted) + internal::CapacityBytes(refs) +
+                   internal::CapacityBytes(run_ranks);
     for (const BlockSet& s : free_sets) bytes += s.CapacityBytes();
-    for (const auto& e : worker_endpoints) bytes += internal::CapacityBytes(e);
+    for (const auto& t : worker_tiles) bytes += internal::CapacityBytes(t);
     return bytes;
   }
 };
@@ -484,12 +482,23 @@ struct RayCasting {
   }
 };
 
+// What one ray worker found besides its free voxels.
+struct SliceResult {
+  size_t begin = 0;             // its first point, where its endpoints were written
+  size_t endpoints = 0;         // how many
+  uint64_t max_range_rays = 0;  // rays cut at the maximum range
+};
+
 // Step 5, one worker's share: the rays of the valid points [begin, end) into `free_set`, their
-// endpoint voxels into `endpoints`; returns the rays cut at the maximum range.
-uint64_t CastSlice(const RayCasting& rc, const Scan& scan, const std::vector<uint8_t>& valid,
-                   size_t begin, size_t end, BlockSet* free_set, std::vector<Endpoint>* endpoints) {
+// endpoint voxels to out[0, 1, ...] in point order (rank: the index of the tile's run in `tiles`,
+// where each run of endpoints in one tile adds its tile).
+SliceResult CastSlice(const RayCasting& rc, const Scan& scan, const std::vector<uint8_t>& valid,
+                      size_t begin, size_t end, BlockSet* free_set, std::vector<TileKey>* tiles,
+                      SortedEndpoint* out) {
   const std::optional<Eigen::Vector3d>& origin = rc.origin;
-  uint64_t max_range_rays = 0;
+  SliceResult result;
+  result.begin = begin;
+  uint64_t& max_range_rays = result.max_range_rays;
   for (size_t i = begin; i < end; ++i) {
     if (!valid[i]) continue;
     const Eigen::Vector3d p = scan.WorldPoint(i);
@@ -529,47 +538,59 @@ uint64_t CastSlice(const RayCasting& rc, const Scan& scan, const std::vector<uin
       const GlobalKey g =
           rc.InOctoMapRange(p) ? KeyOf(RoundToFloat(p), rc.inv_res) : KeyOf(p, rc.inv_res);
       const TileKey t = TileOf(g);
-      endpoints->push_back(Endpoint{t, Morton(LocalOf(g, t)), static_cast<uint32_t>(i)});
+      if (tiles->empty() || tiles->back() != t) tiles->push_back(t);
+      out[result.endpoints++] =
+          SortedEndpoint{Morton(LocalOf(g, t)), static_cast<uint32_t>(tiles->size() - 1),
+                         static_cast<uint32_t>(i)};
     }
   }
-  return max_range_rays;
+  return result;
 }
 
 // Step 5: every ray, cast by up to `threads` workers, each over its own slice of the points into
-// its own block set; the sets are merged (OR) afterwards and the endpoints concatenated in point
-// order, so the result does not depend on the number of threads. Leaves the free voxels in
-// buf->free_sets[0] and the endpoints in buf->worker_endpoints[0].
-void CastRays(const RayCasting& rc, const Scan& scan, size_t threads, ScanScratch::Buffers* buf,
-              IntegrationStats* stats) {
+// its own block set; the sets are merged (OR) afterwards, so the result does not depend on the
+// number of threads. Worker w writes its endpoints to buf->sorted from its slice's first point on
+// (buf->sorted holds a record per point until SortEndpoints packs them) and their tiles' runs to
+// buf->worker_tiles[w]. Leaves the free voxels in buf->free_sets[0]; returns the workers' results.
+std::vector<SliceResult> CastRays(const RayCasting& rc, const Scan& scan, size_t threads,
+                                  ScanScratch::Buffers* buf, IntegrationStats* stats) {
   const size_t n = scan.points.size();
   const size_t workers = std::max<size_t>(1, std::min<size_t>(threads, n / 4096 + 1));
   std::vector<BlockSet>& free_sets = buf->free_sets;
-  std::vector<std::vector<Endpoint>>& worker_endpoints = buf->worker_endpoints;
+  std::vector<std::vector<TileKey>>& worker_tiles = buf->worker_tiles;
   if (free_sets.size() < workers) free_sets.resize(workers);
-  if (worker_endpoints.size() < workers) worker_endpoints.resize(workers);
-  std::vector<uint64_t> worker_max_range(workers, 0);
+  if (worker_tiles.size() < workers) worker_tiles.resize(workers);
+  std::vector<SortedEndpoint>& sorted = buf->sorted;
+  if (sorted.capacity() < n) {
+    // Not resize's doubling: a scan slightly larger than the last would double the largest
+    // per-point buffer, which stays resident between scans. A 1/16 margin absorbs small changes.
+    sorted.clear();
+    sorted.reserve(n + n / 16);
+  }
+  sorted.resize(n);
+  std::vector<SliceResult> results(workers);
   // Worker w casts the points [n * w / workers, n * (w + 1) / workers).
   ParallelFor(n, static_cast<int>(workers), [&](size_t begin, size_t end, int w) {
     BlockSet& free_set = free_sets[w];
-    std::vector<Endpoint>& endpoints = worker_endpoints[w];
     free_set.Clear();
-    endpoints.clear();
-    endpoints.reserve(n / workers + 1);
-    worker_max_range[w] = CastSlice(rc, scan, buf->valid, begin, end, &free_set, &endpoints);
+    worker_tiles[w].clear();
+    results[w] = CastSlice(rc, scan, buf->valid, begin, end, &free_set, &worker_tiles[w],
+                           sorted.data() + begin);
   });
   BlockSet& free_set = free_sets[0];
   for (size_t w = 1; w < workers; ++w) free_set.Merge(free_sets[w]);
-  std::vector<Endpoint>& endpoints = worker_endpoints[0];
-  for (size_t w = 1; w < workers; ++w) {
-    endpoints.insert(endpoints.end(), worker_endpoints[w].begin(), worker_endpoints[w].end());
+  uint64_t used = 0;
+  for (const SliceResult& r : results) {
+    stats->max_range_rays += r.max_range_rays;
+    used += r.endpoints;
   }
-  for (uint64_t m : worker_max_range) stats->max_range_rays += m;
-  stats->points_used = endpoints.size();
+  stats->points_used = used;
+  return results;
 }
 
 // Step 6: the scan's tiles in TileKey order, so that (rank, Morton) orders like (TileKey, Morton).
-void SortTiles(const std::vector<Endpoint>& endpoints, const std::vector<BlockSet::Block>& blocks,
-               std::vector<TileKey>* tiles) {
+void SortTiles(const std::vector<std::vector<TileKey>>& worker_tiles, size_t workers,
+               const std::vector<BlockSet::Block>& blocks, std::vector<TileKey>* tiles) {
   tiles->clear();
   std::unordered_map<TileKey, uint32_t, TileKeyHash> seen;
   auto note = [&](const TileKey& t) {
@@ -577,7 +598,9 @@ void SortTiles(const std::vector<Endpoint>& endpoints, const std::vector<BlockSe
       if (seen.emplace(t, 0).second) tiles->push_back(t);
     }
   };
-  for (const Endpoint& e : endpoints) note(e.tile);
+  for (size_t w = 0; w < workers; ++w) {
+    for (const TileKey& t : worker_tiles[w]) note(t);
+  }
   for (const auto& b : blocks) {
     note(TileOf(GlobalKey{int64_t{b.bx} * 8, int64_t{b.by} * 8, int64_t{b.bz} * 8}));
   }
@@ -600,17 +623,32 @@ class TileRanks {
   size_t last_ = 0;
 };
 
-// Step 7: the occupied voxels, the endpoints sorted by (tile rank, Morton). The points of one
-// voxel fuse their labels in the order this sort leaves them (float sums), so the sort must stay
-// std::sort over the points in scan order with this ordering.
-void SortEndpoints(const std::vector<Endpoint>& endpoints, const std::vector<TileKey>& tiles,
+// Step 7: the occupied voxels, the endpoints sorted by (tile rank, Morton). First the workers'
+// endpoints are packed to the front in worker order (so in point order, whatever the number of
+// threads) with their tile runs replaced by the tiles' ranks. The points of one voxel fuse their
+// labels in the order this sort leaves them (float sums), so the sort must stay std::sort over
+// the points in scan order with this ordering.
+void SortEndpoints(const std::vector<SliceResult>& results,
+                   const std::vector<std::vector<TileKey>>& worker_tiles,
+                   const std::vector<TileKey>& tiles, std::vector<uint32_t>* run_ranks,
                    std::vector<SortedEndpoint>* sorted) {
-  TileRanks rank_of(tiles);
-  sorted->resize(endpoints.size());
-  for (size_t i = 0; i < endpoints.size(); ++i) {
-    (*sorted)[i] =
-        SortedEndpoint{endpoints[i].morton, rank_of(endpoints[i].tile), endpoints[i].point};
+  size_t packed = 0;
+  for (size_t w = 0; w < results.size(); ++w) {
+    TileRanks rank_of(tiles);
+    run_ranks->clear();
+    for (const TileKey& t : worker_tiles[w]) run_ranks->push_back(rank_of(t));
+    // In place, front to back: `packed` never exceeds the slice's first point, so no record is
+    // overwritten before it is read.
+    const SortedEndpoint* from = sorted->data() + results[w].begin;
+    SortedEndpoint* to = sorted->data() + packed;
+    for (size_t k = 0; k < results[w].endpoints; ++k) {
+      SortedEndpoint e = from[k];
+      e.rank = (*run_ranks)[e.rank];
+      to[k] = e;
+    }
+    packed += results[w].endpoints;
   }
+  sorted->resize(packed);
   std::sort(sorted->begin(), sorted->end(), [](const SortedEndpoint& a, const SortedEndpoint& b) {
     return a.rank != b.rank ? a.rank < b.rank : a.morton < b.morton;
   });
@@ -786,11 +824,10 @@ Status BuildScanBatch(const MapOptions& options, const LabelCodec& codec, const 
   SEMMAP_RETURN_IF_ERROR(ToWorld(scan, inv_res, bound_m, &buf, stats));
   if (source == LabelSource::kRaw) CountUnmappedRawLabels(options.schema, scan, buf.valid, stats);
 
-  CastRays(rc, scan, opts.threads, &buf, stats);
-  const std::vector<Endpoint>& endpoints = buf.worker_endpoints[0];
+  const std::vector<SliceResult> results = CastRays(rc, scan, opts.threads, &buf, stats);
   const std::vector<BlockSet::Block>& blocks = buf.free_sets[0].blocks();
-  SortTiles(endpoints, blocks, &buf.tiles);
-  SortEndpoints(endpoints, buf.tiles, &buf.sorted);
+  SortTiles(buf.worker_tiles, results.size(), blocks, &buf.tiles);
+  SortEndpoints(results, buf.worker_tiles, buf.tiles, &buf.run_ranks, &buf.sorted);
   SortFreeBlocks(blocks, buf.tiles, &buf.refs);
 
   ScanBatch* batch = &scratch->batch();
