@@ -13,6 +13,7 @@
 #include "label_codec.h"
 #include "scan_batch.h"
 #include "semantic_octree.h"
+#include "semmap/mapstore/block_views.h"
 #include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
@@ -137,6 +138,19 @@ void SortByCode(std::vector<Coded>* items) {
   }
 }
 
+// The reads of the tile being applied in runs of blocks (block_views.h): what ViewOfPoints and
+// ViewOfBoxByBlocks ask the map, which SemanticMap's interface does not name.
+class BlockViews {
+ public:
+  virtual ScanView ViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const = 0;
+  virtual ScanView ViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
+                                     int depth) const = 0;
+  virtual BlockViewCounts Counts() const = 0;
+
+ protected:
+  ~BlockViews() = default;
+};
+
 // The map for one payload layout.
 //
 // Tiles (tiles_) are cubes of 2^tile_depth voxels; each is a SemanticTile, a depth-16 OctoMap
@@ -146,7 +160,7 @@ void SortByCode(std::vector<Coded>* items) {
 // OctoMap tree applies (SummarizeChildren, and pruning of 8 equal leaves), so every view through
 // Ref (queries, traversal, exports) sees one OctoMap tree per super-tile.
 template <class P>
-class MapImpl final : public SemanticMap {
+class MapImpl final : public SemanticMap, public BlockViews {
  public:
   using Tile = SemanticTile<P>;
   using Node = typename Tile::Node;
@@ -227,6 +241,8 @@ class MapImpl final : public SemanticMap {
         meta.last_used.store(now, std::memory_order_relaxed);
         if (in_steps && ++done < total_steps) {
           scan_tiles_[tb.tile] = s + 1 < tile_steps ? TileStep::kApplying : TileStep::kApplied;
+          // The tile's blocks before the next run's first are applied, those from it on pending.
+          if (e < tb.end) applying_edge_ = batch.blocks[e].morton;
           last_run_tile_ = tb.tile;
           partly_applied_ = true;
           between_tiles();
@@ -275,6 +291,162 @@ class MapImpl final : public SemanticMap {
       if (InRange(k, lo, hi)) tiles.push_back(k);
     }
     return DoViewOf(tiles, depth);
+  }
+
+  // ViewOf by blocks (block_views.h). Which state a read of a scan's tile sees, or of the
+  // voxels of a box in the tile being applied; kEither for a tile the scan does not touch.
+  enum class Side : uint8_t { kEither, kBefore, kAfter, kMixed };
+  static Side Join(Side a, Side b) {
+    if (a == Side::kEither) return b;
+    if (b == Side::kEither || a == b) return a;
+    return Side::kMixed;
+  }
+  static ScanView ViewOfSide(Side s) {
+    return s == Side::kMixed ? ScanView::kMixed
+                             : (s == Side::kAfter ? ScanView::kAfter : ScanView::kBefore);
+  }
+
+  // A tile as DoViewOf reads it, but the tile being applied (kApplying: the caller reads it by
+  // blocks).
+  Side TileSide(const TileKey& k) const {
+    if (cube_depth_ > 0) {
+      if (const Tile* tile = FindTile(k)) {
+        if (!Tile::HasChildren(CubeRoot(*tile))) return Side::kMixed;
+      } else if (const TileMeta* meta = Evicted(k)) {
+        if (!meta->summary_has_children) return Side::kMixed;
+      }
+    }
+    auto it = scan_tiles_.find(k);
+    if (it == scan_tiles_.end()) return Side::kEither;
+    if (it->second == TileStep::kApplying) return Side::kMixed;
+    return it->second == TileStep::kApplied ? Side::kAfter : Side::kBefore;
+  }
+
+  bool IsApplying(const TileKey& k) const {
+    auto it = scan_tiles_.find(k);
+    return it != scan_tiles_.end() && it->second == TileStep::kApplying;
+  }
+
+  // The voxels [a, b] (within tile `tk`, the tile being applied) read at `depth`. Its runs
+  // apply its blocks in ascending Morton order, so a block before applying_edge_ holds the
+  // scan's updates and one from it on does not; and a Morton code grows with each coordinate,
+  // so the box's blocks are all before the edge when its last corner's is, all from it on when
+  // its first corner's is. What a read answers from (a node at `depth`, a leaf above it, an
+  // absent node: unknown) equals the map after or before the scan when that node lies within
+  // one block whose node has children: that block node is the scan's previous one, untouched
+  // (pending), or its final one (applied: a later run cannot prune above it while it has
+  // children), and so is the path to it. A leaf at or above block level may be a copy made
+  // when a run expanded a node pruned above it, or be pruned with nodes of the other side by a
+  // later run, and a node above block level summarizes blocks of both: those wait.
+  Side ApplyingSide(const TileKey& tk, const GlobalKey& a, const GlobalKey& b, int depth) const {
+    if (depth < kBlockDepth || cube_depth_ > kBlockDepth) {
+      coarse_refusals_.fetch_add(1, std::memory_order_relaxed);
+      return Side::kMixed;
+    }
+    const TileKey super = TileOf(a);
+    const uint64_t first = Morton(LocalOf(a, super)) & ~uint64_t{511};
+    const uint64_t last = Morton(LocalOf(b, super)) & ~uint64_t{511};
+    Side side = Side::kMixed;
+    if (last < applying_edge_) {
+      side = Side::kAfter;
+    } else if (first >= applying_edge_) {
+      side = Side::kBefore;
+    } else {
+      straddle_refusals_.fetch_add(1, std::memory_order_relaxed);
+      return Side::kMixed;
+    }
+    const Tile* tile = FindTile(tk);
+    if (tile != nullptr && !BlocksApart(TileRef(*tile, tk), a, b)) {
+      coarse_refusals_.fetch_add(1, std::memory_order_relaxed);
+      return Side::kMixed;
+    }
+    block_reads_.fetch_add(1, std::memory_order_relaxed);
+    return side;
+  }
+
+  // False when a node the walk of [a, b] from `r` meets down to block level is a leaf at or
+  // above block level (ApplyingSide).
+  bool BlocksApart(const Ref& r, const GlobalKey& a, const GlobalKey& b) const {
+    const int64_t span = int64_t{1} << (kTreeDepth - r.depth);
+    const GlobalKey& g = r.corner;
+    if (g.x > b.x || g.x + span - 1 < a.x || g.y > b.y || g.y + span - 1 < a.y || g.z > b.z ||
+        g.z + span - 1 < a.z) {
+      return true;
+    }
+    if (!r.has_children) return false;
+    if (r.depth >= kBlockDepth) return true;
+    Ref c;
+    for (unsigned i = 0; i < 8; ++i) {
+      if (Child(r, i, &c) && !BlocksApart(c, a, b)) return false;
+    }
+    return true;
+  }
+
+  // The box [gmin, gmax] clipped to tile `tk`'s cube.
+  void ClipToTile(const TileKey& tk, GlobalKey* a, GlobalKey* b) const {
+    const GlobalKey lo = NodeMinCorner(tk, cube_depth_);
+    const int64_t top = (int64_t{1} << tile_depth()) - 1;
+    a->x = std::max(a->x, lo.x), a->y = std::max(a->y, lo.y), a->z = std::max(a->z, lo.z);
+    b->x = std::min(b->x, lo.x + top), b->y = std::min(b->y, lo.y + top);
+    b->z = std::min(b->z, lo.z + top);
+  }
+
+  ScanView ViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const override {
+    if (!partly_applied_) return ScanView::kBefore;
+    if (depth < cube_depth_) return ScanView::kMixed;  // see DoViewOf
+    Side side = Side::kEither;
+    TileKey seen{};
+    Side seen_side = Side::kEither;
+    bool have_seen = false;
+    for (const GlobalKey& key : keys) {
+      const TileKey t = TileOf(key, tile_depth());
+      if (IsApplying(t)) {
+        side = Join(side, CubeIsLeaf(t) ? Side::kMixed : ApplyingSide(t, key, key, depth));
+      } else {
+        if (!have_seen || t != seen) seen = t, seen_side = TileSide(t), have_seen = true;
+        side = Join(side, seen_side);
+      }
+      if (side == Side::kMixed) return ScanView::kMixed;
+    }
+    return ViewOfSide(side);
+  }
+
+  // A tile whose cube is one leaf answers from above tile level (DoViewOf refuses it).
+  bool CubeIsLeaf(const TileKey& t) const {
+    if (cube_depth_ == 0) return false;
+    const Tile* tile = FindTile(t);
+    return tile != nullptr && !Tile::HasChildren(CubeRoot(*tile));
+  }
+
+  ScanView ViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
+                             int depth) const override {
+    if (!partly_applied_) return ScanView::kBefore;
+    if (depth < cube_depth_) return ScanView::kMixed;  // see DoViewOf
+    std::vector<TileKey> tiles = TilesInRange(gmin, gmax);
+    const TileKey lo = TileOf(gmin, tile_depth()), hi = TileOf(gmax, tile_depth());
+    for (const auto& [k, step] : scan_tiles_) {
+      if (InRange(k, lo, hi)) tiles.push_back(k);
+    }
+    Side side = Side::kEither;
+    for (const TileKey& t : tiles) {
+      if (IsApplying(t)) {
+        GlobalKey a = gmin, b = gmax;
+        ClipToTile(t, &a, &b);
+        side = Join(side, CubeIsLeaf(t) ? Side::kMixed : ApplyingSide(t, a, b, depth));
+      } else {
+        side = Join(side, TileSide(t));
+      }
+      if (side == Side::kMixed) return ScanView::kMixed;
+    }
+    return ViewOfSide(side);
+  }
+
+  BlockViewCounts Counts() const override {
+    BlockViewCounts c;
+    c.read = block_reads_.load(std::memory_order_relaxed);
+    c.refused_straddling = straddle_refusals_.load(std::memory_order_relaxed);
+    c.refused_coarse = coarse_refusals_.load(std::memory_order_relaxed);
+    return c;
   }
 
   static bool InRange(const TileKey& t, const TileKey& lo, const TileKey& hi) {
@@ -903,7 +1075,7 @@ class MapImpl final : public SemanticMap {
   // the same voxels in the same order.
   Status VisitBoxByTile(const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
                         const std::function<bool(const VoxelInfo&)>& fn) const {
-    if (DoViewOfBox(gmin, gmax, q.depth) == ScanView::kMixed) {
+    if (ViewOfBoxByBlocks(gmin, gmax, q.depth) == ScanView::kMixed) {
       return Status::FailedPrecondition(
           "the box reads tiles of a scan partly applied, or nodes above tile level: read it once "
           "the scan is applied");
@@ -1257,6 +1429,11 @@ class MapImpl final : public SemanticMap {
   bool partly_applied_ = false;
   std::unordered_map<TileKey, TileStep, TileKeyHash> scan_tiles_;
   TileKey last_run_tile_{};  // the tile of the run before between_tiles
+  // The Morton code (in its super-tile) of the first pending block of the tile being applied.
+  uint64_t applying_edge_ = 0;
+  // Reads of the tile being applied (ViewOf by blocks): let in, refused for straddling
+  // applying_edge_, refused for a node at or above block level (or a coarse depth).
+  mutable std::atomic<uint64_t> block_reads_{0}, straddle_refusals_{0}, coarse_refusals_{0};
 };
 
 }  // namespace
@@ -1350,18 +1527,20 @@ ScanView SemanticMap::ViewOf(const std::vector<TileKey>& tiles, int depth) const
 
 ScanView SemanticMap::ViewOfPoints(const double* xyz, size_t n, int depth) const {
   if (!DoPartlyApplied()) return ScanView::kBefore;
-  std::vector<TileKey> tiles;
+  std::vector<GlobalKey> keys;
+  keys.reserve(n);
   GlobalKey key;
   for (size_t i = 0; i < n; ++i) {
     if (!KeyOfQueryPoint(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], resolution(), &key).ok()) {
       continue;
     }
-    const TileKey t = TileOf(key, tile_depth());
-    if (tiles.empty() || tiles.back() != t) tiles.push_back(t);
+    keys.push_back(key);
   }
-  std::sort(tiles.begin(), tiles.end());
-  tiles.erase(std::unique(tiles.begin(), tiles.end()), tiles.end());
-  return DoViewOf(tiles, depth);
+  // By tile, so that each tile's state is looked up once per run of its points.
+  std::sort(keys.begin(), keys.end(), [d = tile_depth()](const GlobalKey& a, const GlobalKey& b) {
+    return TileOf(a, d) < TileOf(b, d);
+  });
+  return dynamic_cast<const internal::BlockViews&>(*this).ViewOfKeysByBlocks(keys, depth);
 }
 
 StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {
@@ -1434,6 +1613,17 @@ ScanView SemanticMap::ViewOfBox(const BoxQuery& q) const {
   GlobalKey gmin, gmax;
   if (!CheckBoxQuery(*this, q, &gmin, &gmax).ok()) return ScanView::kBefore;
   return DoViewOfBox(gmin, gmax, q.depth);
+}
+
+ScanView ViewOfBoxByBlocks(const SemanticMap& map, const BoxQuery& q) {
+  if (!map.PartlyApplied()) return ScanView::kBefore;
+  GlobalKey gmin, gmax;
+  if (!CheckBoxQuery(map, q, &gmin, &gmax).ok()) return ScanView::kBefore;
+  return dynamic_cast<const internal::BlockViews&>(map).ViewOfBoxByBlocks(gmin, gmax, q.depth);
+}
+
+BlockViewCounts BlockViewCountsOf(const SemanticMap& map) {
+  return dynamic_cast<const internal::BlockViews&>(map).Counts();
 }
 
 std::vector<TileKey> SemanticMap::Tiles() const { return DoTiles(); }

@@ -6,11 +6,14 @@
 
 #include <algorithm>
 #include <cstring>
+#include <iostream>
 #include <iterator>
 #include <limits>
 #include <map>
 #include <random>
 #include <stdexcept>
+
+#include "semmap/mapstore/block_views.h"
 
 namespace semmap {
 namespace {
@@ -416,7 +419,7 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
 
 // Box reads between runs: a box whose tiles are all applied or all pending is read tile by tile
 // and gives, voxel for voxel and in the same order, the map before or after the scan as
-// ViewOfBox says; a box mixing them (or read above tile level) is refused.
+// ViewOfBoxByBlocks says; a box mixing them (or read above tile level) is refused.
 TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheScan) {
   const MapOptions o = LayoutOptions();
   const int cube_depth = kTreeDepth - o.tile_depth;
@@ -498,7 +501,8 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
           // Reads at some of the runs only (the small tiles' runs are many).
           if (calls++ % (step == 0 ? every : 8 * every) != 0) return;
           for (size_t b = 0; b < boxes.size(); ++b) {
-            const ScanView view = stepped->ViewOfBox(boxes[b]);
+            // ForEachVoxel reads the tile being applied by blocks (block_views.h).
+            const ScanView view = ViewOfBoxByBlocks(*stepped, boxes[b]);
             const Status s = read(*stepped, boxes[b], &got);
             if (view == ScanView::kMixed) {
               EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition) << "box " << b;
@@ -522,6 +526,144 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
       EXPECT_GT(read_after, 0u) << "runs of " << step;
       EXPECT_GT(read_before, 0u) << "runs of " << step;
       EXPECT_GT(refused, 0u) << "runs of " << step;
+    }
+  }
+}
+
+// Reads of the tile being applied, between two of its runs: a point, or a box, whose blocks are
+// all before the run's edge reads as after the scan, all after it as before, each answer equal
+// (state, log-odds, depth, labels; a box's voxels in order) to that map's; a box across the
+// edge, a read at a depth above block level, or one meeting a leaf at or above block level is
+// refused (ViewOfPoints, ViewOfBoxByBlocks, ForEachVoxel). BlockViewCountsOf counts them.
+TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBeforeOrAfterTheScan) {
+  const MapOptions o = LayoutOptions();
+  auto before = NewMap(o);
+  auto after = NewMap(o);
+  // The first scan five times, with a solid cube of 16 voxels a side (every voxel hit, one
+  // class): the cube is clamped and pruned into one leaf above block level, which the second
+  // scan's rays expand again in the runs that cross it (copies, leaves at block level): reads
+  // there must not trust those leaves.
+  Scan first = RandomScan(70, Eigen::Vector3d(0, 0, 0), 3000);
+  for (int x = 0; x < 16; ++x) {
+    for (int y = 0; y < 16; ++y) {
+      for (int z = 0; z < 16; ++z) {
+        first.points.emplace_back(1.65 + 0.1 * x, 1.65 + 0.1 * y, 1.65 + 0.1 * z);
+        first.labels.push_back(0);
+      }
+    }
+  }
+  const Scan second = RandomScan(71, Eigen::Vector3d(0.6, 0.3, -0.2), 3000);
+  constexpr int kFirstTimes = 5;
+  for (SemanticMap* m : {before.get(), after.get()}) {
+    for (int i = 0; i < kFirstTimes; ++i) ASSERT_TRUE(m->Integrate(first).ok());
+  }
+  ASSERT_TRUE(after->Integrate(second).ok());
+  // Probes: the second scan's endpoints, some of the first's (most of them in tiles the second
+  // one touches) and points within 2 m of the origins, at the finest depth and one level above.
+  std::vector<Eigen::Vector3d> probes;
+  for (size_t i = 0; i < second.points.size(); i += 3) probes.push_back(second.points[i]);
+  for (size_t i = 0; i < first.points.size(); i += 9) probes.push_back(first.points[i]);
+  std::mt19937_64 rng(72);
+  std::uniform_real_distribution<double> near(-2.0, 2.0);
+  for (int i = 0; i < 300; ++i) probes.emplace_back(near(rng), near(rng), near(rng));
+  std::uniform_real_distribution<double> in_cube(1.6, 3.2);
+  for (int i = 0; i < 300; ++i) probes.emplace_back(in_cube(rng), in_cube(rng), in_cube(rng));
+  struct Voxel {
+    Eigen::Vector3d center;
+    int depth;
+    float log_odds;
+    std::vector<float> probs;
+    bool operator==(const Voxel& v) const {
+      return center == v.center && depth == v.depth && log_odds == v.log_odds && probs == v.probs;
+    }
+  };
+  auto read = [](const SemanticMap& m, const BoxQuery& q, std::vector<Voxel>* out) {
+    out->clear();
+    return m.ForEachVoxel(q, [out](const VoxelInfo& v) {
+      out->push_back({v.center_m, v.depth, v.log_odds, v.probs});
+      return true;
+    });
+  };
+  auto same = [](const VoxelInfo& a, const VoxelInfo& b) {
+    return a.state == b.state && a.log_odds == b.log_odds && a.depth == b.depth &&
+           a.probs == b.probs && a.center_m == b.center_m;
+  };
+  const double inv = 1.0 / o.resolution_m;
+  auto tile_of = [&](const Eigen::Vector3d& p) {
+    return TileOf(
+        GlobalKey{CoordToIndex(p.x(), inv), CoordToIndex(p.y(), inv), CoordToIndex(p.z(), inv)},
+        o.tile_depth);
+  };
+  for (const size_t step : {size_t{4}, size_t{64}}) {
+    auto stepped = NewMap(o);
+    for (int i = 0; i < kFirstTimes; ++i) ASSERT_TRUE(stepped->Integrate(first).ok());
+    auto prepared = stepped->Prepare(second);
+    ASSERT_TRUE(prepared.ok());
+    size_t calls = 0, points_after = 0, points_before = 0, points_refused = 0;
+    size_t boxes_after = 0, boxes_before = 0, boxes_refused = 0, wrong = 0;
+    std::vector<Voxel> got, want;
+    auto applied = stepped->Apply(
+        std::move(*prepared),
+        [&] {
+          if (calls++ % (step == 4 ? 7 : 1) != 0) return;  // the runs of 4 blocks are many
+          const TileKey t = stepped->LastRunTile();
+          if (stepped->ViewOf({t}, kTreeDepth) != ScanView::kMixed) return;  // not mid-tile
+          for (size_t i = 0; i < probes.size(); ++i) {
+            const Eigen::Vector3d& p = probes[i];
+            if (tile_of(p) != t) continue;
+            for (const int depth : {kTreeDepth, kTreeDepth - 1}) {
+              const ScanView view = stepped->ViewOfPoints(p.data(), 1, depth);
+              if (view == ScanView::kMixed) {
+                ++points_refused;
+                continue;
+              }
+              const SemanticMap& truth = view == ScanView::kAfter ? *after : *before;
+              auto g = stepped->Query(p, depth);
+              auto w = truth.Query(p, depth);
+              ASSERT_TRUE(g.ok() && w.ok());
+              wrong += !same(*g, *w);
+              ++(view == ScanView::kAfter ? points_after : points_before);
+            }
+            if (i % 5 != 0) continue;
+            // Boxes around the probe: 3 voxels a side (often within one block) and 9.
+            for (const double half : {0.1, 0.4}) {
+              BoxQuery q;
+              q.min_m = p - Eigen::Vector3d::Constant(half);
+              q.max_m = p + Eigen::Vector3d::Constant(half);
+              const ScanView view = ViewOfBoxByBlocks(*stepped, q);
+              const Status s = read(*stepped, q, &got);
+              if (view == ScanView::kMixed) {
+                EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
+                EXPECT_TRUE(got.empty());
+                ++boxes_refused;
+                continue;
+              }
+              ASSERT_TRUE(s.ok()) << s.ToString();
+              ASSERT_TRUE(read(view == ScanView::kAfter ? *after : *before, q, &want).ok());
+              wrong += got != want;
+              ++(view == ScanView::kAfter ? boxes_after : boxes_before);
+            }
+          }
+        },
+        step);
+    ASSERT_TRUE(applied.ok()) << applied.status().ToString();
+    EXPECT_EQ(wrong, 0u) << "runs of " << step;
+    EXPECT_TRUE(stepped->SameContent(*after));
+    const BlockViewCounts counts = BlockViewCountsOf(*stepped);
+    EXPECT_GE(counts.read, points_after + points_before);
+    std::cout << "runs of " << step << ": points read as after " << points_after << ", before "
+              << points_before << ", refused " << points_refused << "; boxes after " << boxes_after
+              << ", before " << boxes_before << ", refused " << boxes_refused
+              << "; map's counts: read " << counts.read << ", refused straddling "
+              << counts.refused_straddling << ", at a leaf at or above block level (or coarse) "
+              << counts.refused_coarse << std::endl;
+    if (o.tile_depth == 8) {  // tiles of 25.6 m: each side of the edge was read, and refused
+      EXPECT_GT(points_after, 0u) << "runs of " << step;
+      EXPECT_GT(points_before, 0u) << "runs of " << step;
+      EXPECT_GT(boxes_after, 0u) << "runs of " << step;
+      EXPECT_GT(boxes_before, 0u) << "runs of " << step;
+      EXPECT_GT(counts.refused_straddling, 0u) << "runs of " << step;
+      EXPECT_GT(counts.refused_coarse, 0u) << "runs of " << step;
     }
   }
 }
