@@ -1080,9 +1080,9 @@ TEST_F(ServerTest, SinglePointQueriesDuringIngestInRunsOfFewBlocksSeeWholeScansO
   CheckQueriesDuringIngestSeeWholeScans(1);
 }
 
-// Two clients query boxes (one within a tile, one across two) while 24 scans stream in: every
-// answer must equal, voxel for voxel and in order, the offline map's after exactly
-// integrated_seq scans.
+// Two clients query boxes (within a tile, across two, and small ones within a block or two)
+// while 24 scans stream in: every answer must equal, voxel for voxel and in order, the offline
+// map's after exactly integrated_seq scans.
 void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
   constexpr int kScans = 24;
   ASSERT_TRUE(CreateMap("layers", 0.1, "demo").ok());
@@ -1091,11 +1091,19 @@ void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
   // Boxes of y < 0, whose tiles are applied before those of y >= 0 (ascending keys), so that they
   // are also read as after a scan partly applied: the layers and the rays through them (within
   // one tile), and a part of the wall across z = 0 (across two tiles).
-  std::vector<BoxQuery> boxes(2);
+  // And small boxes in the layers' tile, read by blocks while it is applied in runs (the tile
+  // holds the wall too: many runs): one within one 8x8x8-voxel block (voxels x 32..35, y -6..-3,
+  // z 0..6), and one across blocks in x and z (x 31..34, z 5..9), read as before or after the
+  // scan when the run's edge is not among its blocks.
+  std::vector<BoxQuery> boxes(4);
   boxes[0].min_m = Eigen::Vector3d(2.9, -1.0, 0.0);
   boxes[0].max_m = Eigen::Vector3d(4.1, -0.01, 5.0);
   boxes[1].min_m = Eigen::Vector3d(11.5, -1.0, -1.0);
   boxes[1].max_m = Eigen::Vector3d(12.5, -0.01, 1.0);
+  boxes[2].min_m = Eigen::Vector3d(3.25, -0.55, 0.0);
+  boxes[2].max_m = Eigen::Vector3d(3.55, -0.25, 0.65);
+  boxes[3].min_m = Eigen::Vector3d(3.15, -0.55, 0.55);
+  boxes[3].max_m = Eigen::Vector3d(3.45, -0.25, 0.95);
   struct Voxel {
     float x, y, z, occupancy;
     int state, argmax;
@@ -1131,8 +1139,9 @@ void ServerTest::CheckRegionQueriesDuringIngestSeeWholeScans() {
   std::atomic<int> queries{0}, inconsistent{0};
   std::set<uint64_t> seen;
   std::mutex seen_mu;
-  auto reader = [&](size_t b) {
-    while (!done) {
+  auto reader = [&](size_t first) {
+    for (size_t n = first; !done; n += 2) {
+      const size_t b = n % boxes.size();
       v1::QueryRegionRequest req;
       req.set_map("layers");
       req.mutable_min()->set_x(boxes[b].min_m.x());
