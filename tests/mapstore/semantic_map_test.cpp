@@ -566,6 +566,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
   std::mt19937_64 rng(72);
   std::uniform_real_distribution<double> near(-2.0, 2.0);
   for (int i = 0; i < 300; ++i) probes.emplace_back(near(rng), near(rng), near(rng));
+  const size_t cube_probes = probes.size();  // from here on: in the cube
   std::uniform_real_distribution<double> in_cube(1.6, 3.2);
   for (int i = 0; i < 300; ++i) probes.emplace_back(in_cube(rng), in_cube(rng), in_cube(rng));
   struct Voxel {
@@ -605,10 +606,12 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
     auto applied = stepped->Apply(
         std::move(*prepared),
         [&] {
-          if (calls++ % (step == 4 ? 7 : 1) != 0) return;  // the runs of 4 blocks are many
+          // Every probe at some runs (the runs of 4 blocks are many), the cube's at every run
+          // (the runs that expand it are few).
+          const bool all = calls++ % (step == 4 ? 7 : 1) == 0;
           const TileKey t = stepped->LastRunTile();
           if (stepped->ViewOf({t}, kTreeDepth) != ScanView::kMixed) return;  // not mid-tile
-          for (size_t i = 0; i < probes.size(); ++i) {
+          for (size_t i = all ? 0 : cube_probes; i < probes.size(); ++i) {
             const Eigen::Vector3d& p = probes[i];
             if (tile_of(p) != t) continue;
             for (const int depth : {kTreeDepth, kTreeDepth - 1}) {
