@@ -237,8 +237,8 @@ class SemanticMap {
   /// after each run but the last (never for a scan of one run), and the nodes above tile level
   /// are refreshed with the last. While `between_tiles` runs the map is partly applied: it may
   /// give up exclusive access (the server's worker unlocks and locks again) and let in readers
-  /// that ViewOf allows (never of a tile with some of its runs applied); anything else, a change
-  /// above all, must wait until Apply returns. The result, and the map, are those of Apply. An
+  /// that ViewOf allows (the tile being applied only by blocks: block_views.h); anything else
+  /// (a change above all) must wait until Apply returns. The result, and the map, are Apply's. An
   /// exception out of a tile (bad_alloc) leaves the map half-updated (rebuild it) but no longer
   /// partly applied.
   StatusOr<IntegrationStats> Apply(PreparedScan prepared,
@@ -261,8 +261,8 @@ class SemanticMap {
   /// nodes (TraverseTile, the OctoMap views, TileData, exports) are never allowed mid-scan;
   /// ForEachVoxel is, when ViewOfBox allows it.
   ScanView ViewOf(const std::vector<TileKey>& tiles, int depth) const;
-  /// ViewOf the tiles of `n` points (x,y,z triples, world frame, metres: QueryBatch's `xyz`);
-  /// points QueryBatch would refuse are skipped.
+  /// ViewOf the tiles of `n` points (x,y,z triples, world frame, metres: QueryBatch's `xyz`), the
+  /// tile being applied read by blocks (block_views.h); points QueryBatch refuses are skipped.
   ScanView ViewOfPoints(const double* xyz, size_t n, int depth) const;
   /// ViewOf the tiles ForEachVoxel(query) reads: those whose cubes meet the box and hold data or
   /// are touched by the scan being applied (tiles it creates included), at query.depth. kBefore
@@ -289,7 +289,7 @@ class SemanticMap {
 
   /// Calls `fn` for every known voxel of the box that passes the filters, tile by tile; `fn`
   /// returns false to stop. INVALID_ARGUMENT for an inverted box or bad depth. While the map is
-  /// partly applied (Apply's `between_tiles`) it reads the box when ViewOfBox(query) is kBefore
+  /// partly applied (Apply's `between_tiles`) it reads the box when ViewOfBoxByBlocks is kBefore
   /// or kAfter, walking the box's tiles one by one from their cube roots (never through the
   /// nodes above tile level, which are the scan's previous state until its last tile): the
   /// voxels, and their order, are those of the map before or after the scan as a whole.
