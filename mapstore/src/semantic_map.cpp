@@ -13,7 +13,6 @@
 #include "label_codec.h"
 #include "scan_batch.h"
 #include "semantic_octree.h"
-#include "semmap/mapstore/block_views.h"
 #include "semmap/mapstore/byte_io.h"
 
 namespace semmap {
@@ -138,19 +137,6 @@ void SortByCode(std::vector<Coded>* items) {
   }
 }
 
-// The reads of the tile being applied in runs of blocks (block_views.h): what ViewOfPoints and
-// ViewOfBoxByBlocks ask the map, which SemanticMap's interface does not name.
-class BlockViews {
- public:
-  virtual ScanView ViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const = 0;
-  virtual ScanView ViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
-                                     int depth) const = 0;
-  virtual BlockViewCounts Counts() const = 0;
-
- protected:
-  ~BlockViews() = default;
-};
-
 // The map for one payload layout.
 //
 // Tiles (tiles_) are cubes of 2^tile_depth voxels; each is a SemanticTile, a depth-16 OctoMap
@@ -160,7 +146,7 @@ class BlockViews {
 // OctoMap tree applies (SummarizeChildren, and pruning of 8 equal leaves), so every view through
 // Ref (queries, traversal, exports) sees one OctoMap tree per super-tile.
 template <class P>
-class MapImpl final : public SemanticMap, public BlockViews {
+class MapImpl final : public SemanticMap {
  public:
   using Tile = SemanticTile<P>;
   using Node = typename Tile::Node;
@@ -293,7 +279,7 @@ class MapImpl final : public SemanticMap, public BlockViews {
     return DoViewOf(tiles, depth);
   }
 
-  // ViewOf by blocks (block_views.h). Which state a read of a scan's tile sees, or of the
+  // ViewOf by blocks (ViewOfBoxByBlocks). Which state a read of a scan's tile sees, or of the
   // voxels of a box in the tile being applied; kEither for a tile the scan does not touch.
   enum class Side : uint8_t { kEither, kBefore, kAfter, kMixed };
   static Side Join(Side a, Side b) {
@@ -391,7 +377,7 @@ class MapImpl final : public SemanticMap, public BlockViews {
     b->z = std::min(b->z, lo.z + top);
   }
 
-  ScanView ViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const override {
+  ScanView DoViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const override {
     if (!partly_applied_) return ScanView::kBefore;
     if (depth < cube_depth_) return ScanView::kMixed;  // see DoViewOf
     Side side = Side::kEither;
@@ -418,8 +404,8 @@ class MapImpl final : public SemanticMap, public BlockViews {
     return tile != nullptr && !Tile::HasChildren(CubeRoot(*tile));
   }
 
-  ScanView ViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
-                             int depth) const override {
+  ScanView DoViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
+                               int depth) const override {
     if (!partly_applied_) return ScanView::kBefore;
     if (depth < cube_depth_) return ScanView::kMixed;  // see DoViewOf
     std::vector<TileKey> tiles = TilesInRange(gmin, gmax);
@@ -441,7 +427,7 @@ class MapImpl final : public SemanticMap, public BlockViews {
     return ViewOfSide(side);
   }
 
-  BlockViewCounts Counts() const override {
+  BlockViewCounts DoBlockViews() const override {
     BlockViewCounts c;
     c.read = block_reads_.load(std::memory_order_relaxed);
     c.refused_straddling = straddle_refusals_.load(std::memory_order_relaxed);
@@ -1075,7 +1061,7 @@ class MapImpl final : public SemanticMap, public BlockViews {
   // the same voxels in the same order.
   Status VisitBoxByTile(const GlobalKey& gmin, const GlobalKey& gmax, const BoxQuery& q,
                         const std::function<bool(const VoxelInfo&)>& fn) const {
-    if (ViewOfBoxByBlocks(gmin, gmax, q.depth) == ScanView::kMixed) {
+    if (DoViewOfBoxByBlocks(gmin, gmax, q.depth) == ScanView::kMixed) {
       return Status::FailedPrecondition(
           "the box reads tiles of a scan partly applied, or nodes above tile level: read it once "
           "the scan is applied");
@@ -1540,7 +1526,7 @@ ScanView SemanticMap::ViewOfPoints(const double* xyz, size_t n, int depth) const
   std::sort(keys.begin(), keys.end(), [d = tile_depth()](const GlobalKey& a, const GlobalKey& b) {
     return TileOf(a, d) < TileOf(b, d);
   });
-  return dynamic_cast<const internal::BlockViews&>(*this).ViewOfKeysByBlocks(keys, depth);
+  return DoViewOfKeysByBlocks(keys, depth);
 }
 
 StatusOr<VoxelInfo> SemanticMap::Query(const Eigen::Vector3d& p, int depth) const {
@@ -1615,16 +1601,14 @@ ScanView SemanticMap::ViewOfBox(const BoxQuery& q) const {
   return DoViewOfBox(gmin, gmax, q.depth);
 }
 
-ScanView ViewOfBoxByBlocks(const SemanticMap& map, const BoxQuery& q) {
-  if (!map.PartlyApplied()) return ScanView::kBefore;
+ScanView SemanticMap::ViewOfBoxByBlocks(const BoxQuery& q) const {
+  if (!DoPartlyApplied()) return ScanView::kBefore;
   GlobalKey gmin, gmax;
-  if (!CheckBoxQuery(map, q, &gmin, &gmax).ok()) return ScanView::kBefore;
-  return dynamic_cast<const internal::BlockViews&>(map).ViewOfBoxByBlocks(gmin, gmax, q.depth);
+  if (!CheckBoxQuery(*this, q, &gmin, &gmax).ok()) return ScanView::kBefore;
+  return DoViewOfBoxByBlocks(gmin, gmax, q.depth);
 }
 
-BlockViewCounts BlockViewCountsOf(const SemanticMap& map) {
-  return dynamic_cast<const internal::BlockViews&>(map).Counts();
-}
+BlockViewCounts SemanticMap::BlockViews() const { return DoBlockViews(); }
 
 std::vector<TileKey> SemanticMap::Tiles() const { return DoTiles(); }
 size_t SemanticMap::NumTiles() const { return DoTiles().size(); }

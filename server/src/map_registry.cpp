@@ -8,7 +8,6 @@
 #include <utility>
 
 #include "labeling.h"
-#include "semmap/mapstore/block_views.h"
 
 namespace semmap::server {
 namespace {
@@ -1280,7 +1279,7 @@ std::shared_lock<MapMutex> LockToReadPoints(const MapEntry& e, const double* xyz
 std::shared_lock<MapMutex> LockToReadBox(const MapEntry& e, const BoxQuery& q, uint64_t* seq) {
   ScanView view = ScanView::kBefore;
   e.map_mu.lock_shared_if([&] {
-    view = ViewOfBoxByBlocks(*e.map, q);
+    view = e.map->ViewOfBoxByBlocks(q);
     return view != ScanView::kMixed;
   });
   *seq = view == ScanView::kAfter ? e.applying_seq : e.map_seq;

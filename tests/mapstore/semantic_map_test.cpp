@@ -13,8 +13,6 @@
 #include <random>
 #include <stdexcept>
 
-#include "semmap/mapstore/block_views.h"
-
 namespace semmap {
 namespace {
 
@@ -501,8 +499,8 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
           // Reads at some of the runs only (the small tiles' runs are many).
           if (calls++ % (step == 0 ? every : 8 * every) != 0) return;
           for (size_t b = 0; b < boxes.size(); ++b) {
-            // ForEachVoxel reads the tile being applied by blocks (block_views.h).
-            const ScanView view = ViewOfBoxByBlocks(*stepped, boxes[b]);
+            // ForEachVoxel reads the tile being applied by blocks (SemanticMap::ViewOfBoxByBlocks).
+            const ScanView view = stepped->ViewOfBoxByBlocks(boxes[b]);
             const Status s = read(*stepped, boxes[b], &got);
             if (view == ScanView::kMixed) {
               EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition) << "box " << b;
@@ -534,7 +532,7 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
 // all before the run's edge reads as after the scan, all after it as before, each answer equal
 // (state, log-odds, depth, labels; a box's voxels in order) to that map's; a box across the
 // edge, a read at a depth above block level, or one meeting a leaf at or above block level is
-// refused (ViewOfPoints, ViewOfBoxByBlocks, ForEachVoxel). BlockViewCountsOf counts them.
+// refused (ViewOfPoints, ViewOfBoxByBlocks, ForEachVoxel). BlockViews counts them.
 TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBeforeOrAfterTheScan) {
   const MapOptions o = LayoutOptions();
   auto before = NewMap(o);
@@ -633,7 +631,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
               BoxQuery q;
               q.min_m = p - Eigen::Vector3d::Constant(half);
               q.max_m = p + Eigen::Vector3d::Constant(half);
-              const ScanView view = ViewOfBoxByBlocks(*stepped, q);
+              const ScanView view = stepped->ViewOfBoxByBlocks(q);
               const Status s = read(*stepped, q, &got);
               if (view == ScanView::kMixed) {
                 EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
@@ -652,7 +650,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
     ASSERT_TRUE(applied.ok()) << applied.status().ToString();
     EXPECT_EQ(wrong, 0u) << "runs of " << step;
     EXPECT_TRUE(stepped->SameContent(*after));
-    const BlockViewCounts counts = BlockViewCountsOf(*stepped);
+    const BlockViewCounts counts = stepped->BlockViews();
     EXPECT_GE(counts.read, points_after + points_before);
     std::cout << "runs of " << step << ": points read as after " << points_after << ", before "
               << points_before << ", refused " << points_refused << "; boxes after " << boxes_after

@@ -196,6 +196,14 @@ enum class ScanView {
   kMixed,   ///< neither: the read must wait until the scan is applied
 };
 
+/// How often the tile being applied was read by blocks (SemanticMap::ViewOfPoints: per point in
+/// it; ViewOfBoxByBlocks and ForEachVoxel: per box), over the map's life.
+struct BlockViewCounts {
+  uint64_t read = 0;                ///< let in, as before or after the scan
+  uint64_t refused_straddling = 0;  ///< a box with blocks on both sides of the run's edge
+  uint64_t refused_coarse = 0;      ///< a leaf at or above block level met, or a coarse depth
+};
+
 /// The semantic octree map.
 ///
 /// Thread safety: const methods (Prepare included) may run concurrently with each other;
@@ -237,7 +245,7 @@ class SemanticMap {
   /// after each run but the last (never for a scan of one run), and the nodes above tile level
   /// are refreshed with the last. While `between_tiles` runs the map is partly applied: it may
   /// give up exclusive access (the server's worker unlocks and locks again) and let in readers
-  /// that ViewOf allows (the tile being applied only by blocks: block_views.h); anything else
+  /// that ViewOf allows (the tile being applied only by blocks: ViewOfBoxByBlocks); anything else
   /// (a change above all) must wait until Apply returns. The result, and the map, are Apply's. An
   /// exception out of a tile (bad_alloc) leaves the map half-updated (rebuild it) but no longer
   /// partly applied.
@@ -262,13 +270,29 @@ class SemanticMap {
   /// ForEachVoxel is, when ViewOfBox allows it.
   ScanView ViewOf(const std::vector<TileKey>& tiles, int depth) const;
   /// ViewOf the tiles of `n` points (x,y,z triples, world frame, metres: QueryBatch's `xyz`), the
-  /// tile being applied read by blocks (block_views.h); points QueryBatch refuses are skipped.
+  /// tile being applied read by blocks (ViewOfBoxByBlocks); points QueryBatch refuses are skipped.
   ScanView ViewOfPoints(const double* xyz, size_t n, int depth) const;
   /// ViewOf the tiles ForEachVoxel(query) reads: those whose cubes meet the box and hold data or
   /// are touched by the scan being applied (tiles it creates included), at query.depth. kBefore
   /// when the map is not partly applied, and for a query ForEachVoxel refuses (its error comes
   /// without reading anything).
   ScanView ViewOfBox(const BoxQuery& query) const;
+  /// ViewOfBox, but the tile being applied reads by blocks: a tile's runs apply its 8x8x8-voxel
+  /// blocks in ascending Morton order, so between two runs a block before the next run's first
+  /// holds the scan's updates (it reads as after the scan) and a block from it on does not (as
+  /// before the scan). A read of such a tile gets that state when every node it answers from lies
+  /// within one block whose node has children: the block node is then the previous scan's,
+  /// untouched, or its final one (a later run cannot prune above a node with children), and so is
+  /// the path down to it. A leaf at or above block level (a copy made when a run expanded a node
+  /// pruned above it, or one a later run may prune together with nodes of the other side), a read
+  /// at a depth coarser than block level (a summary of both sides), and a box with blocks on both
+  /// sides of the edge are kMixed: such reads wait for the worker's next run, as ViewOf makes
+  /// every read of that tile wait. ForEachVoxel reads the box when this is kBefore or kAfter, and
+  /// the voxels and their order are those of the map before or after the scan as a whole;
+  /// ViewOfPoints reads that tile by blocks too.
+  ScanView ViewOfBoxByBlocks(const BoxQuery& query) const;
+  /// The reads by blocks so far (ViewOfBoxByBlocks).
+  BlockViewCounts BlockViews() const;
 
   /// The voxel containing `p_world`, read at `depth` (16 = finest; coarser depths answer with
   /// the inner node's summary). OUT_OF_RANGE for a point beyond the supported extent,
@@ -391,6 +415,11 @@ class SemanticMap {
   virtual ScanView DoViewOf(const std::vector<TileKey>& tiles, int depth) const = 0;
   // The box's voxel keys are in the extent (ForEachVoxel's checks passed).
   virtual ScanView DoViewOfBox(const GlobalKey& gmin, const GlobalKey& gmax, int depth) const = 0;
+  // The keys sorted by tile (ViewOfPoints), and the box [gmin, gmax], read by blocks.
+  virtual ScanView DoViewOfKeysByBlocks(const std::vector<GlobalKey>& keys, int depth) const = 0;
+  virtual ScanView DoViewOfBoxByBlocks(const GlobalKey& gmin, const GlobalKey& gmax,
+                                       int depth) const = 0;
+  virtual BlockViewCounts DoBlockViews() const = 0;
   virtual StatusOr<VoxelInfo> DoQuery(const GlobalKey& key, int depth) const = 0;
   // `keys` are valid (Query's checks passed).
   virtual Status DoQueryBatch(const std::vector<GlobalKey>& keys, int depth,
