@@ -17,8 +17,14 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
     // while the planner works. Between two runs of a scan too, when the columns the snapshot
     // reads are all applied or all pending (LockToReadColumns).
     uint64_t seq = 0;
+    const int block_depth = entry.traversable_cache ? entry.traversable_cache->block_depth()
+                                                    : planning::kDefaultTraversableBlockDepth;
     const std::shared_lock lock = LockToReadColumns(
-        entry, [&req](const SemanticMap& m) { return planning::PlanReadColumns(m, *req); }, &seq);
+        entry,
+        [&req, block_depth](const SemanticMap& m) {
+          return planning::PlanReadColumns(m, *req, block_depth);
+        },
+        &seq);
     response->set_integrated_seq(seq);
     auto s = planning::PlanningSnapshot::Prepare(*entry.map, *req, entry.traversable_cache.get());
     if (!s.ok()) return ToGrpcStatus(s.status());

@@ -52,10 +52,14 @@ const ParamSet<ServerOptions>& ServerParams() {
              R::AtLeast(0))
         .Add("traversable_cache_bytes", &O::traversable_cache_bytes,
              "Traversable surface kept per map for ExtractTraversable and ground PlanPath, in "
-             "bytes (tile blocks per robot profile; least recently used go first)",
+             "bytes (column blocks per robot profile; least recently used go first)",
              R::AtLeast(0))
         .Add("traversable_cache_profiles", &O::traversable_cache_profiles,
              "Robot profiles whose traversable surface is kept per map", R::Between(1, 1024))
+        .Add("traversable_block_depth", &O::traversable_block_depth,
+             "Side of the traversable cache's blocks: 2^N columns (at most a tile's side); "
+             "smaller blocks make a small box recompute less after a scan",
+             R::Between(0, 16))
         .Add("memory_budget_bytes", &O::memory_budget_bytes,
              "Resident tiles' bytes over all maps; beyond it the least recently used tiles are "
              "evicted (written first if changed) and loaded back from the store when a call or "

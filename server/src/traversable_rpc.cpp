@@ -45,11 +45,13 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   {
     std::shared_lock<MapMutex> lock;
     if (request->box_m) {
+      const int block_depth = e.traversable_cache ? e.traversable_cache->block_depth()
+                                                  : planning::kDefaultTraversableBlockDepth;
       lock = LockToReadColumns(
           e,
-          [&request](const SemanticMap& m) -> StatusOr<Eigen::AlignedBox2d> {
+          [&request, block_depth](const SemanticMap& m) -> StatusOr<Eigen::AlignedBox2d> {
             SEMMAP_ASSIGN_OR_RETURN(const double reach,
-                                    planning::TraversableReadReachM(m, *request));
+                                    planning::TraversableReadReachM(m, *request, block_depth));
             return Eigen::AlignedBox2d(request->box_m->min().head<2>().array() - reach,
                                        request->box_m->max().head<2>().array() + reach);
           },

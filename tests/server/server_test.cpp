@@ -172,6 +172,7 @@ class ServerTest : public ::testing::Test {
   void StartServer() {
     ServerOptions o;
     o.apply_step_blocks_for_testing = apply_step_blocks_;
+    if (traversable_block_depth_ >= 0) o.traversable_block_depth = traversable_block_depth_;
     o.listen = "127.0.0.1:0";
     o.data_dir = dir_.File("data");
     o.store = store_;
@@ -249,8 +250,9 @@ class ServerTest : public ::testing::Test {
   void ExpectMapsToSurviveARestartWithTheJournalContinuing();
 
   testing_util::TempDir dir_{"semmapd"};
-  std::string store_;               // --store; empty: RocksDB in dir_
-  int64_t apply_step_blocks_ = -1;  // ServerOptions::apply_step_blocks_for_testing
+  std::string store_;                 // --store; empty: RocksDB in dir_
+  int64_t apply_step_blocks_ = -1;    // ServerOptions::apply_step_blocks_for_testing
+  int traversable_block_depth_ = -1;  // ServerOptions::traversable_block_depth (-1: default)
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;
@@ -1378,6 +1380,15 @@ TEST_F(ServerTest, SurfaceReadsDuringIngestInRunsOfFewBlocksSeeWholeScansOnly) {
   // Tiles applied in runs of 4 blocks: most extractions and plans come between two runs and are
   // let in (their columns all applied, or all pending) or made to wait.
   apply_step_blocks_ = 4;
+  RestartServer();
+  CheckSurfaceReadsDuringIngestSeeWholeScans();
+}
+
+TEST_F(ServerTest, SurfaceReadsDuringIngestWithCacheBlocksSmallerThanATileSeeWholeScansOnly) {
+  // The same with cache blocks of 16 columns in the 32-column tiles: a run's tile drops its
+  // blocks and those around it, and a reader's reach is a block's side, not a tile's.
+  apply_step_blocks_ = 4;
+  traversable_block_depth_ = 4;
   RestartServer();
   CheckSurfaceReadsDuringIngestSeeWholeScans();
 }

@@ -508,7 +508,8 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
   // A block's links depend on the grid within max(bridge, 1) + reach + 1 columns of it (links,
   // the linked cells' forbidden neighbours, the hole test): kept per block while that stays
   // within the neighbouring blocks.
-  const int64_t side = int64_t{1} << map.tile_depth();
+  const int64_t side =
+      layout.blocks.empty() ? 0 : static_cast<int64_t>(layout.blocks.front().row_begin.size()) - 1;
   if (cache != nullptr && !layout.blocks.empty() && std::max(bridge, 1) + reach + 2 <= side) {
     // Blocks whose surroundings every box holding them whole shares: their links come from the
     // cache (computed here once per block and kind), the other cells' links are found below.
@@ -529,9 +530,19 @@ StatusOr<std::unique_ptr<PlanningSnapshot::World>> MakeGroundWorld(const Semanti
       }
       const std::vector<uint32_t>& own = local_to_grid[b];
       for (const auto& [c, root] : links->local) uf.Unite(own[c], own[root]);
+      // The neighbours' grid indices, found once per block (not once per link: small blocks
+      // have many links across their borders).
+      std::array<const std::vector<uint32_t>*, 9> around{};
+      for (int slot = 0; slot < 9; ++slot) {
+        if (slot == 4) continue;
+        const GridBlock* nb = layout.Find(gb.bx + slot / 3 - 1, gb.by + slot % 3 - 1);
+        if (nb != nullptr) {
+          around[static_cast<size_t>(slot)] =
+              &local_to_grid[static_cast<size_t>(nb - layout.blocks.data())];
+        }
+      }
       for (const BlockLinks::Cross& e : links->cross) {
-        const GridBlock* nb = layout.Find(gb.bx + e.slot / 3 - 1, gb.by + e.slot % 3 - 1);
-        uf.Unite(own[e.from], local_to_grid[static_cast<size_t>(nb - layout.blocks.data())][e.to]);
+        uf.Unite(own[e.from], (*around[e.slot])[e.to]);
       }
       for (uint32_t c : own) done[c] = 1;
     }

@@ -309,7 +309,8 @@ StatusOr<std::unique_ptr<PlanningSnapshot>> PlanningSnapshot::Prepare(
   return std::unique_ptr<PlanningSnapshot>(new PlanningSnapshot(request, std::move(world), s));
 }
 
-StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const PlanRequest& request) {
+StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const PlanRequest& request,
+                                              int block_depth) {
   SEMMAP_RETURN_IF_ERROR(ValidatePlanRequest(request, map.schema()));
   Eigen::AlignedBox3d box;
   double grow_m = map.resolution();  // a flying robot reads its box's voxels (and those below)
@@ -318,7 +319,7 @@ StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const Plan
   } else {
     const TraversableRequest tr = GroundTraversableRequest(request, map.schema());
     box = *tr.box_m;
-    SEMMAP_ASSIGN_OR_RETURN(grow_m, TraversableReadReachM(map, tr));
+    SEMMAP_ASSIGN_OR_RETURN(grow_m, TraversableReadReachM(map, tr, block_depth));
   }
   return Eigen::AlignedBox2d(box.min().head<2>().array() - grow_m,
                              box.max().head<2>().array() + grow_m);

@@ -174,17 +174,21 @@ void TraversableCache::Clear() {
   bytes_ = 0;
 }
 
+int TraversableCache::ShiftFor(int tile_depth) const {
+  return std::max(0, std::min(options_.block_depth, tile_depth));
+}
+
 void TraversableCache::Invalidate(const std::vector<TileKey>& tiles, int tile_depth) {
   if (tiles.empty()) return;
   std::lock_guard<std::mutex> lock(mu_);
-  const int shift = tile_depth;
+  const int shift = ShiftFor(tile_depth);
   const int node_depth = kTreeDepth - tile_depth;
-  const int64_t side = int64_t{1} << shift;
+  const int64_t side = int64_t{1} << tile_depth;  // the tile's side
   for (Profile& p : profiles_) {
     if (p.blocks.empty()) continue;
     for (const TileKey& t : tiles) {
       // The tile's columns change the cells within margin_xy of them: every block whose columns
-      // come that close (blocks are the tiles' columns, so at least the tile's own).
+      // come that close (the blocks inside the tile and those within the margin around it).
       const GlobalKey lo = NodeMinCorner(t, node_depth);
       const int64_t bx0 = (lo.x - p.margin_xy + kTileKeyOffset) >> shift;
       const int64_t bx1 = (lo.x + side - 1 + p.margin_xy + kTileKeyOffset) >> shift;
@@ -298,11 +302,12 @@ void TraversableCache::SetDerived(const GridBlock& b, uint64_t kind,
   EvictForBudget();
 }
 
-StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request) {
+StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request,
+                                       int block_depth) {
   SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
-  // A block holds every column of a tile the box's cells meet (up to a side beyond the box), and
-  // its cells depend on margin_xy columns around it; one more column for the rounding.
-  const int64_t side = int64_t{1} << map.tile_depth();
+  // A block the box's cells meet reaches up to a block's side beyond the box, and its cells
+  // depend on margin_xy columns around it; one more column for the rounding.
+  const int64_t side = int64_t{1} << std::max(0, std::min(block_depth, map.tile_depth()));
   return static_cast<double>(side + box.margin_xy + 1) * map.resolution();
 }
 
@@ -325,22 +330,33 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
   }
   const ProfileKey key = KeyOf(request, map.schema());
   const uint64_t hash = HashOf(key);
-  const int shift = map.tile_depth();
+  const int shift = ShiftFor(map.tile_depth());
   const int node_depth = kTreeDepth - shift;
   const int64_t side = int64_t{1} << shift;
   auto block_of = [&](int64_t v) { return (v + kTileKeyOffset) >> shift; };
 
-  // The blocks under the box that hold data, in (bx, by) order; and (for the layout) every
-  // block of the map that holds data.
+  // The blocks under the box in the map's tiles (a tile's columns split into 2^split blocks a
+  // side), in (bx, by) order; and (for the layout) every block of the map's tiles.
   std::vector<std::pair<int64_t, int64_t>> wanted, with_data;
   {
     const int64_t bx0 = block_of(box.cells_min.x), bx1 = block_of(box.cells_max.x);
     const int64_t by0 = block_of(box.cells_min.y), by1 = block_of(box.cells_max.y);
+    const int split = map.tile_depth() - shift;
+    const int64_t per = int64_t{1} << split;
+    std::pair<int64_t, int64_t> last_tile{INT64_MIN, INT64_MIN};
     for (const TileKey& t : map.Tiles()) {
-      if (layout != nullptr) with_data.emplace_back(t.x, t.y);
-      if (t.x < bx0 || t.x > bx1 || t.y < by0 || t.y > by1) continue;
-      if (wanted.empty() || wanted.back() != std::pair<int64_t, int64_t>{t.x, t.y}) {
-        wanted.emplace_back(t.x, t.y);
+      if (last_tile == std::pair<int64_t, int64_t>{t.x, t.y}) continue;  // another height
+      last_tile = {t.x, t.y};
+      const int64_t tx0 = int64_t{t.x} * per, ty0 = int64_t{t.y} * per;
+      if (layout != nullptr) {
+        for (int64_t i = 0; i < per; ++i) {
+          for (int64_t j = 0; j < per; ++j) with_data.emplace_back(tx0 + i, ty0 + j);
+        }
+      }
+      const int64_t xa = std::max(tx0, bx0), xb = std::min(tx0 + per - 1, bx1);
+      const int64_t ya = std::max(ty0, by0), yb = std::min(ty0 + per - 1, by1);
+      for (int64_t x = xa; x <= xb; ++x) {
+        for (int64_t y = ya; y <= yb; ++y) wanted.emplace_back(x, y);
       }
     }
     std::sort(wanted.begin(), wanted.end());
@@ -492,7 +508,8 @@ StatusOr<TraversableGrid> TraversableCache::Extract(const SemanticMap& map,
 namespace {
 
 constexpr char kCacheMagic[8] = {'S', 'M', 'T', 'R', 'A', 'V', 'C', '\0'};
-constexpr uint32_t kCacheVersion = 1;
+// Version 2 added the block depth to the header (version 1's blocks were tiles).
+constexpr uint32_t kCacheVersion = 2;
 constexpr size_t kCellBytes = 3 * 8 + 8 + 4 + 2 + 4 + 4 + 1 + 8;
 
 class Writer {
@@ -591,6 +608,7 @@ Status TraversableCache::SaveProfile(const std::string& path, const SemanticMap&
   w.Put<uint64_t>(hash);
   w.Put<double>(map.resolution());
   w.Put<uint32_t>(static_cast<uint32_t>(map.tile_depth()));
+  w.Put<uint32_t>(static_cast<uint32_t>(ShiftFor(map.tile_depth())));
   {
     std::lock_guard<std::mutex> lock(mu_);
     const Profile* p = nullptr;
@@ -636,6 +654,7 @@ StatusOr<CacheFileState> TraversableCache::LoadProfile(const std::string& path,
                                                        const MapFileStamp& stamp, FileEnv* env) {
   if (!env->FileExists(path)) return CacheFileState::kAbsent;
   SEMMAP_ASSIGN_OR_RETURN(const std::string bytes, env->ReadFile(path));
+  // Version 1's header (version 2 adds the block depth, checked below).
   constexpr size_t kHeader = sizeof kCacheMagic + 4 + 8 + 8 + 8 + 8 + 4 + 4;
   if (bytes.size() < kHeader + 8) return Corrupt(path, bytes.size(), "file too short");
   if (std::memcmp(bytes.data(), kCacheMagic, sizeof kCacheMagic) != 0) {
@@ -655,29 +674,37 @@ StatusOr<CacheFileState> TraversableCache::LoadProfile(const std::string& path,
   Reader r(bytes, bytes.size() - 8);
   char magic[8];
   for (char& c : magic) r.Get(&c);
-  uint32_t version = 0, tile_depth = 0, num_blocks = 0;
+  uint32_t version = 0, tile_depth = 0, block_depth = 0, num_blocks = 0;
   uint64_t size_bytes = 0, hash = 0;
   int64_t mtime_ns = 0;
   double resolution = 0;
   r.Get(&version);
+  // A version 1 file (blocks of a tile) is well formed but of another block side: stale, made
+  // again from the map.
+  if (version == 1) return CacheFileState::kStale;
   if (version != kCacheVersion) {
     return Corrupt(
         path, sizeof kCacheMagic,
         "version " + std::to_string(version) + " (expected " + std::to_string(kCacheVersion) + ")");
+  }
+  if (r.left() < kHeader - sizeof kCacheMagic - 4 + 4) {
+    return Corrupt(path, r.pos(), "header too short");
   }
   r.Get(&size_bytes);
   r.Get(&mtime_ns);
   r.Get(&hash);
   r.Get(&resolution);
   r.Get(&tile_depth);
+  r.Get(&block_depth);
   r.Get(&num_blocks);
   const uint64_t want_hash = TraversableProfileHash(request, map.schema());
+  const int shift = ShiftFor(map.tile_depth());
   if (!(MapFileStamp{size_bytes, mtime_ns} == stamp) || hash != want_hash ||
-      resolution != map.resolution() || tile_depth != static_cast<uint32_t>(map.tile_depth())) {
+      resolution != map.resolution() || tile_depth != static_cast<uint32_t>(map.tile_depth()) ||
+      block_depth != static_cast<uint32_t>(shift)) {
     return CacheFileState::kStale;
   }
   SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
-  const int shift = map.tile_depth();
   const int64_t side = int64_t{1} << shift;
   std::vector<std::pair<uint64_t, std::shared_ptr<Block>>> loaded;
   for (uint32_t n = 0; n < num_blocks; ++n) {

@@ -4,12 +4,14 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <random>
 #include <string>
 #include <vector>
 
+#include "semmap/mapstore/file_env.h"
 #include "semmap/mapstore/semantic_map.h"
 #include "semmap/sim/demo_scene.h"
 
@@ -20,10 +22,10 @@ namespace dc = sim::demo_class;
 constexpr double kRes = 0.1;
 
 // Small tiles (16 voxels, 1.6 m) put many block borders in a small scene.
-std::unique_ptr<SemanticMap> EmptyMap() {
+std::unique_ptr<SemanticMap> EmptyMap(int tile_depth = 4) {
   MapOptions o;
   o.resolution_m = kRes;
-  o.tile_depth = 4;
+  o.tile_depth = tile_depth;
   o.schema = sim::DemoScene::Schema();
   return std::move(SemanticMap::Create(o)).value();
 }
@@ -370,6 +372,127 @@ TEST(TraversableCacheTest, ErrorsAreTheExtractionsErrors) {
   TraversableRequest any;
   EXPECT_EQ(cache.Extract(*map, any, [&] { return ++calls > 1; }).status().code(),
             StatusCode::kCancelled);
+}
+
+// The (x, y) of the map's tiles.
+size_t TileColumns(const SemanticMap& map) {
+  std::vector<std::pair<int32_t, int32_t>> xy;
+  for (const TileKey& t : map.Tiles()) xy.emplace_back(t.x, t.y);
+  std::sort(xy.begin(), xy.end());
+  return static_cast<size_t>(std::unique(xy.begin(), xy.end()) - xy.begin());
+}
+
+// Blocks smaller than a tile (a tile of 64 columns split into 2 x 2 up to 16 x 16 blocks, and a
+// block depth above the tile's, which is the tile): the same grid as the extraction, cell for
+// cell and component for component, for boxes that cut blocks and tiles, before and after a
+// scan over part of the scene; a tile's invalidation drops its blocks and those within the
+// margin around it, not the others.
+TEST(TraversableCacheTest, BlocksSmallerThanATileGiveTheExtractionsAnswer) {
+  constexpr int kTileDepth = 6;
+  constexpr int kN = 150;  // columns [0, 150): 3 x 3 tiles of 64, the last ones cut
+  for (int block_depth : {2, 4, 5, 9}) {
+    SCOPED_TRACE("block_depth " + std::to_string(block_depth));
+    auto map = EmptyMap(kTileDepth);
+    ASSERT_TRUE(map->Integrate(RandomTerrain(31, kN)).ok());
+    TraversableCacheOptions o;
+    o.block_depth = block_depth;
+    TraversableCache cache(o);
+    EXPECT_EQ(cache.block_depth(), block_depth);
+    const auto profiles = Profiles();
+    for (size_t p = 0; p < profiles.size(); ++p) {
+      ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 300 + p, kN, 10),
+                         "profile " + std::to_string(p));
+    }
+    // The whole-map box of each profile computed every block of every tile once.
+    const int split = kTileDepth - std::min(block_depth, kTileDepth);
+    const size_t per_tile = size_t{1} << (2 * split);
+    const TraversableCacheStats before = cache.stats();
+    EXPECT_EQ(before.block_misses, TileColumns(*map) * per_tile * profiles.size());
+    EXPECT_EQ(before.blocks, before.block_misses);
+    EXPECT_EQ(before.bypassed, 0u);
+
+    // A scan over the columns of x in [66, 96): in the middle column of tiles, 2 columns from
+    // its border with the first, whose cells next to the border change with it.
+    auto st = map->Integrate(RandomTerrain(32, 30, 66));
+    ASSERT_TRUE(st.ok());
+    ASSERT_FALSE(st->tiles_touched.empty());
+    cache.Invalidate(st->tiles_touched, map->tile_depth());
+    const TraversableCacheStats after = cache.stats();
+    EXPECT_GT(after.blocks_invalidated, 0u);
+    EXPECT_EQ(after.blocks + after.blocks_invalidated, before.blocks);
+    // At most the touched tiles' blocks and a ring of blocks around them (the margin is a few
+    // columns, less than the smallest block here), at least their own.
+    const size_t side_blocks = size_t{1} << split;
+    size_t touched_xy = 0;
+    {
+      std::vector<std::pair<int32_t, int32_t>> xy;
+      for (const TileKey& t : st->tiles_touched) xy.emplace_back(t.x, t.y);
+      std::sort(xy.begin(), xy.end());
+      touched_xy = static_cast<size_t>(std::unique(xy.begin(), xy.end()) - xy.begin());
+    }
+    EXPECT_GE(after.blocks_invalidated, touched_xy * per_tile * profiles.size());
+    EXPECT_LE(after.blocks_invalidated,
+              touched_xy * (side_blocks + 2) * (side_blocks + 2) * profiles.size());
+    for (size_t p = 0; p < profiles.size(); ++p) {
+      ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 400 + p, kN, 10),
+                         "after the scan, profile " + std::to_string(p));
+    }
+  }
+}
+
+// FNV-1a 64 over bytes, as the cache file's checksum (docs/formats.md).
+uint64_t FileSum(const std::string& s) {
+  uint64_t h = 1469598103934665603ull;
+  for (char c : s) {
+    h ^= static_cast<unsigned char>(c);
+    h *= 1099511628211ull;
+  }
+  return h;
+}
+
+// A file written with another block side is stale; a version 1 file (blocks of a tile, no block
+// depth in its header) is stale, not corrupt; one of the same side loads the same grid.
+TEST(TraversableCacheTest, CacheFileOfAnotherBlockSideOrVersionOneIsStale) {
+  auto map = EmptyMap(6);
+  constexpr int kN = 90;
+  ASSERT_TRUE(map->Integrate(RandomTerrain(41, kN)).ok());
+  MemFileEnv env;
+  const TraversableRequest r = Profiles()[0];
+  const MapFileStamp stamp{1, 2};
+  const std::string path =
+      TraversableCachePath("/maps/m.smap", TraversableProfileHash(r, map->schema()));
+  TraversableCacheOptions small;
+  small.block_depth = 3;
+  TraversableCache first(small);
+  auto want = first.Extract(*map, r);
+  ASSERT_TRUE(want.ok());
+  ASSERT_TRUE(first.SaveProfile(path, *map, r, stamp, &env).ok());
+
+  TraversableCache same(small);
+  EXPECT_EQ(*same.LoadProfile(path, *map, r, stamp, &env), CacheFileState::kLoaded);
+  auto got = same.Extract(*map, r);
+  ASSERT_TRUE(got.ok());
+  ExpectSameGrid(*want, *got, "loaded");
+  EXPECT_EQ(same.stats().block_misses, 0u);
+
+  TraversableCacheOptions other;
+  other.block_depth = 4;
+  TraversableCache wider(other);
+  EXPECT_EQ(*wider.LoadProfile(path, *map, r, stamp, &env), CacheFileState::kStale);
+  EXPECT_EQ(wider.stats().blocks, 0u);
+
+  // Version 1: the header without the block depth (after magic, version, stamp, hash,
+  // resolution and tile depth: 8 + 4 + 16 + 8 + 8 + 4 bytes), checksummed again.
+  std::string bytes = *env.ReadFile(path);
+  bytes.resize(bytes.size() - 8);
+  bytes.erase(48, 4);
+  bytes[8] = 1;
+  const uint64_t sum = FileSum(bytes);
+  for (int i = 0; i < 8; ++i) bytes.push_back(static_cast<char>((sum >> (8 * i)) & 0xFF));
+  ASSERT_TRUE(env.WriteFileAtomic(path, bytes).ok());
+  auto v1 = same.LoadProfile(path, *map, r, stamp, &env);
+  ASSERT_TRUE(v1.ok()) << v1.status().ToString();
+  EXPECT_EQ(*v1, CacheFileState::kStale);
 }
 
 TEST(TraversableCacheTest, SavedProfileLoadsBackTheSameGridAndAnotherStampIsStale) {

@@ -51,6 +51,9 @@ struct ServerOptions {
   int64_t max_queued_scan_bytes = int64_t{256} << 20;
   int64_t traversable_cache_bytes = int64_t{256} << 20;
   int traversable_cache_profiles = 8;
+  /// The traversable cache's blocks are 2^min(this, the map's tile_depth) columns square
+  /// (planning::kDefaultTraversableBlockDepth).
+  int traversable_block_depth = 6;
   /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
   int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;

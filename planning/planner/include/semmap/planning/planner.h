@@ -205,11 +205,12 @@ TraversableRequest GroundTraversableRequest(const PlanRequest& request, const La
 
 /// The columns (x, y in metres) whose voxels PlanningSnapshot::Prepare reads, at every height
 /// (a superset): a ground robot's surface box grown by what its extraction reads around it
-/// (TraversableReadReachM), a flying robot's box (and the ground below it). Errors: those of
-/// Prepare's checks of the request (ValidatePlanRequest, the map's extent, the traversable
-/// request). A reader that lets Prepare in while a scan is partly applied checks these columns'
-/// tiles (SemanticMap::ViewOfBox).
-StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const PlanRequest& request);
+/// (TraversableReadReachM with `block_depth`, the block depth of the cache Prepare is given), a
+/// flying robot's box (and the ground below it). Errors: those of Prepare's checks of the
+/// request (ValidatePlanRequest, the map's extent, the traversable request). A reader that lets
+/// Prepare in while a scan is partly applied checks these columns' tiles (SemanticMap::ViewOfBox).
+StatusOr<Eigen::AlignedBox2d> PlanReadColumns(const SemanticMap& map, const PlanRequest& request,
+                                              int block_depth = kDefaultTraversableBlockDepth);
 
 /// Prepare + Plan.
 StatusOr<PlanResult> PlanPath(const SemanticMap& map, const PlanRequest& request,

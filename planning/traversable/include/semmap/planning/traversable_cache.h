@@ -1,14 +1,14 @@
 // TraversableCache: the traversable surface of one map kept per column block and robot profile,
 // so that an extraction (and a ground robot's plan) reads only the blocks that changed.
 //
-// A block is the columns of one tile (2^tile_depth voxels square, aligned with the map's tiles)
-// at every height. Its cells are computed on first use for a profile (the request's parameters
-// that change the surface: the resolved classes, min_class_prob, the robot's sizes, slope, step,
-// unknown and slope_window_cells) and kept until an integration touches a tile within the
-// profile's margin (footprint radius, slope window, step neighbours) of the block's columns. A
-// box's grid is assembled from its blocks and is the same, cell for cell and component for
-// component, as ExtractTraversable's for the same map and box (docs/planning.md, "Cached
-// surface").
+// A block is 2^block_depth x 2^block_depth columns at every height (TraversableCacheOptions::
+// block_depth, at most the map's tile_depth: a tile's columns split evenly into blocks). Its
+// cells are computed on first use for a profile (the request's parameters that change the
+// surface: the resolved classes, min_class_prob, the robot's sizes, slope, step, unknown and
+// slope_window_cells) and kept until an integration touches a tile within the profile's margin
+// (footprint radius, slope window, step neighbours) of the block's columns. A box's grid is
+// assembled from its blocks and is the same, cell for cell and component for component, as
+// ExtractTraversable's for the same map and box (docs/planning.md, "Cached surface").
 #pragma once
 
 #include <cstddef>
@@ -31,7 +31,15 @@ namespace internal {
 struct BlockCells;
 }
 
+/// The default side of a cache block: 2^6 = 64 columns (6.4 m at 0.1 m). Smaller blocks make a
+/// small box recompute less after a scan, but a large box assemble more of them; the planner
+/// keeps its links per block only when a block is wider than what a link reads
+/// (docs/planning.md, "Cached surface"; figures in docs/benchmarks.md).
+inline constexpr int kDefaultTraversableBlockDepth = 6;
+
 struct TraversableCacheOptions {
+  /// A block's side is 2^min(block_depth, the map's tile_depth) columns.
+  int block_depth = kDefaultTraversableBlockDepth;
   /// The most robot profiles kept; the least recently used one goes first (with its blocks).
   size_t max_profiles = 8;
   /// The most bytes of cached cells over all profiles; past it the least recently used blocks go.
@@ -41,7 +49,8 @@ struct TraversableCacheOptions {
 /// One block of a grid TraversableCache::Extract put together (GridLayout), for callers that keep
 /// per block what they derive from the surface (TraversableCache::Derived).
 struct GridBlock {
-  int64_t bx = 0, by = 0;  ///< the block's tile x, y (TileKey at the map's tile_depth)
+  /// The block's x, y: (column + kTileKeyOffset) >> the block depth, as a TileKey's at that depth.
+  int64_t bx = 0, by = 0;
   int64_t x0 = 0, y0 = 0;  ///< its first column (local row r is column x = x0 + r)
   /// The cached cells the block came from: two blocks with owner-equal tokens hold the same cells.
   std::shared_ptr<const void> token;
@@ -87,11 +96,12 @@ uint64_t TraversableProfileHash(const TraversableRequest& request, const LabelSc
 
 /// How far, horizontally, TraversableCache::Extract(map, request) and ExtractTraversable read the
 /// map beyond request.box_m (metres, the same on every side; they read every height of those
-/// columns): the box's column blocks (a tile's side) and the margin that decides a cell's flags
-/// (traversable_block.h). Validates `request` as ExtractTraversable does (same statuses). A
-/// reader that lets the extraction in while a scan is partly applied checks these columns'
-/// tiles (SemanticMap::ViewOfBox).
-StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request);
+/// columns): the box's column blocks (a block's side, 2^min(block_depth, tile_depth) columns) and
+/// the margin that decides a cell's flags (traversable_block.h). Validates `request` as
+/// ExtractTraversable does (same statuses). A reader that lets the extraction in while a scan is
+/// partly applied checks these columns' tiles (SemanticMap::ViewOfBox).
+StatusOr<double> TraversableReadReachM(const SemanticMap& map, const TraversableRequest& request,
+                                       int block_depth = kDefaultTraversableBlockDepth);
 
 /// What a cache file was made from: the map file's size and modification time. A cache file
 /// whose stamp differs from the map file's now is stale.
@@ -109,7 +119,8 @@ std::string TraversableCachePath(const std::string& map_path, uint64_t profile_h
 /// What LoadProfile found.
 enum class CacheFileState {
   kAbsent,  ///< no such file
-  kStale,   ///< made from another map file (stamp), resolution, tile_depth or profile
+  kStale,   ///< made from another map file (stamp), resolution, block side or profile, or by an
+            ///< older version (blocks of a tile)
   kLoaded,  ///< its blocks are now in the cache
 };
 const char* CacheFileStateName(CacheFileState s);  // "absent", "stale", "loaded"
@@ -146,12 +157,15 @@ class TraversableCache {
                   uint64_t bytes);
 
   /// The voxels of `tiles` (keys of the map's `tile_depth`, e.g. IntegrationStats::tiles_touched)
-  /// changed: drops every block whose cells can depend on them, for each profile.
+  /// changed: drops every block whose cells can depend on them, for each profile (the blocks
+  /// inside the tiles and those within the profile's margin of them).
   void Invalidate(const std::vector<TileKey>& tiles, int tile_depth);
   /// The map changed in ways not told by tiles (rebuilt, replaced): drops everything.
   void Clear();
 
   TraversableCacheStats stats() const;
+  /// options().block_depth: a block of a map is 2^min(block_depth, tile_depth) columns square.
+  int block_depth() const { return options_.block_depth; }
 
   /// Writes the cached blocks of `request`'s profile for `map` to `path` (docs/formats.md,
   /// "Traversable cache file"), atomically through `env`, stamped with `stamp`.
@@ -159,7 +173,8 @@ class TraversableCache {
                      const TraversableRequest& request, const MapFileStamp& stamp,
                      FileEnv* env = DefaultFileEnv()) const;
   /// Reads what SaveProfile wrote into the cache, when `path` exists and was made with `stamp`
-  /// from a map of `map`'s resolution and tile_depth for `request`'s profile; else loads
+  /// from a map of `map`'s resolution, with this cache's block side, for `request`'s profile
+  /// (kStale otherwise, also for a file of version 1, whose blocks were tiles); else loads
   /// nothing. DATA_LOSS naming the offset for a corrupt file (bad magic, version, checksum or
   /// length).
   StatusOr<CacheFileState> LoadProfile(const std::string& path, const SemanticMap& map,
@@ -180,6 +195,9 @@ class TraversableCache {
   void EvictForBudget();
   // Drops one profile with its blocks. Needs mu_.
   void DropProfile(std::list<Profile>::iterator p, bool evicted);
+
+  // The block depth for `map`: min(options_.block_depth, map's tile_depth).
+  int ShiftFor(int tile_depth) const;
 
   const TraversableCacheOptions options_;
   mutable std::mutex mu_;
