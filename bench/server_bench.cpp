@@ -16,9 +16,10 @@
 //             keeps streaming scans into the same map, back to back and every 10 ms (then also
 //             how late each call is against when it was due): p50/p90/p99/max; the same for
 //             QueryRegion of a 1 m box around a hit point, ExtractTraversable of a 2 m x 2 m x 4 m
-//             box around one (paced every 50 ms) and ground PlanPath between two 15 to 40 m
-//             apart (paced every 200 ms; a tenth of the calls for the first, a thirtieth for
-//             plans).
+//             box around one (paced every 50 ms) and ground PlanPath between two traversable
+//             cells of one surface component, 15 to 40 m apart where it allows (paced every
+//             200 ms; a tenth of the calls for the first, a thirtieth for plans; the plans'
+//             statuses and the server's prepare_s percentiles are in their rows).
 //   drive     in-process, no server: a generated drive of --drive_scans scans (the simulator's
 //             default 32-beam LIDAR, about 28 k points each) over --drive_m metres, integrated
 //             into one map of --tile_depth; every --checkpoint_every scans the tiles the scans
@@ -58,7 +59,8 @@
 // --drive_scans=400, --checkpoint_every=16, --apply_step_blocks=N (the latency phase's runs of
 // blocks between two hand-overs of the map's lock; default the server's),
 // --surface_whole_scans=1 (the latency phase's ExtractTraversable and PlanPath wait for whole
-// scans, as before they read between runs),
+// scans, as before they read between runs), --block_depth=N (the latency phase's traversable
+// cache blocks: 2^N columns; default the server's),
 // --classify_backend=crf.dense, --classify_graph=NAME (the model's graph.kind, e.g. voxel for Lang
 // et al.'s voxel nodes; default the backend's),
 // --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
@@ -119,7 +121,8 @@ constexpr size_t kBlockPoints = 65536;
 constexpr double kRegionHalfM = 0.5;
 // The latency phase's ExtractTraversable box: +-1 m around a hit point horizontally, +-2 m
 // vertically (the cells under a robot standing there); its PlanPath: a ground plan between two
-// hit points 15 to 40 m apart (default robot, the schema's ground classes, 1 s limit).
+// traversable cells of one surface component 15 to 40 m apart (default robot, the schema's
+// ground classes, 1 s limit).
 constexpr double kSurfaceHalfM = 1.0;
 constexpr const char* kMapName = "bench";
 
@@ -144,6 +147,7 @@ struct Flags {
   int tile_depth = 0;
   int apply_step_blocks = -1;  // the latency phase's server: blocks per run of Apply (-1: default)
   bool surface_whole_scans = false;  // the latency phase's server: surface reads wait for scans
+  int block_depth = -1;              // the latency phase's traversable cache blocks (-1: default)
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
@@ -206,6 +210,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.apply_step_blocks = std::stoi(v);
       else if (k == "surface_whole_scans")
         f.surface_whole_scans = std::stoi(v) != 0;
+      else if (k == "block_depth")
+        f.block_depth = std::stoi(v);
       else if (k == "drive_m")
         f.drive_m = std::stod(v);
       else if (k == "drive_scans")
@@ -460,11 +466,12 @@ class Client {
 
   // One ExtractTraversable call of the box of +-half_m (x, y) and +-2 m (z) around `center`
   // (every surface cell's page read); the cells. `classes` gets the classes it used.
-  // With `traversable`: of the traversable cells only, their positions; the box +-half_z high.
+  // With `traversable`: of the traversable cells only, their positions (and in `components`,
+  // when not nullptr, their component ids); the box +-half_z high.
   StatusOr<size_t> Surface(const std::string& map, const Eigen::Vector3d& center, double half_m,
                            uint64_t* seq, std::vector<std::string>* classes = nullptr,
-                           std::vector<Eigen::Vector3d>* traversable = nullptr,
-                           double half_z = 2.0) {
+                           std::vector<Eigen::Vector3d>* traversable = nullptr, double half_z = 2.0,
+                           std::vector<int32_t>* components = nullptr) {
     v1::ExtractTraversableRequest req;
     req.set_map(map);
     SetVec(center - Eigen::Vector3d(half_m, half_m, half_z), req.mutable_min());
@@ -480,6 +487,9 @@ class Client {
       for (int i = 0; traversable != nullptr && i < page.flags_size(); ++i) {
         traversable->emplace_back(page.position(3 * i), page.position(3 * i + 1),
                                   page.position(3 * i + 2));
+        if (components != nullptr) {
+          components->push_back(i < page.component_size() ? page.component(i) : -1);
+        }
       }
       if (classes != nullptr && page.has_summary()) {
         classes->assign(page.summary().classes().begin(), page.summary().classes().end());
@@ -490,9 +500,10 @@ class Client {
   }
 
   // One ground PlanPath from `start` to `goal` over `classes` (RRTConnect, 1 s); its status.
+  // `prepare_s` gets the server's time before the solve (the snapshot, under the map's lock).
   StatusOr<int> Plan(const std::string& map, const Eigen::Vector3d& start,
                      const Eigen::Vector3d& goal, const std::vector<std::string>& classes,
-                     uint64_t* seq) {
+                     uint64_t* seq, double* prepare_s) {
     v1::PlanPathRequest req;
     req.set_map(map);
     SetVec(start, req.mutable_start());
@@ -503,6 +514,7 @@ class Client {
     grpc::ClientContext ctx;
     SEMMAP_RETURN_IF_ERROR(Check(stub_->PlanPath(&ctx, req, &resp), "PlanPath"));
     *seq = resp.integrated_seq();
+    *prepare_s = resp.prepare_s();
     return static_cast<int>(resp.status());
   }
 
@@ -641,6 +653,7 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
     o.metrics_listen = "127.0.0.1:0";
     o.apply_step_blocks_for_testing = f.apply_step_blocks;
     o.surface_reads_wait_for_whole_scans_for_testing = f.surface_whole_scans;
+    if (f.block_depth >= 0) o.traversable_block_depth = f.block_depth;
   }
   s.server = BenchValue(server::Server::Start(o), "Server::Start");
   s.client = std::make_unique<Client>(s.server->port());
@@ -1075,28 +1088,57 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   std::vector<double> due_lat;
   size_t region_voxels = 0;
   enum class Rpc { kPoints, kRegion, kSurface, kPlan };
-  // The surface's classes, and the plans' start and goal: traversable cells (of a 60 m box
-  // around the first hit point) 15 to 40 m apart, 0.5 m above them.
+  // The surface's classes, and the plans' start and goal: traversable cells of the same
+  // component of the surface (of a 60 m box around the first hit point), so that a path can
+  // exist, 15 to 40 m apart where the component allows (else the farthest cell found within
+  // 40 m), 0.5 m above them.
   std::vector<std::string> ground_classes;
   std::vector<Eigen::Vector3d> cells;
+  std::vector<int32_t> cell_components;
   {
     uint64_t seq = 0;
-    BenchValue(s.client->Surface(kMapName, pool[0], 30.0, &seq, &ground_classes, &cells, 10.0),
+    BenchValue(s.client->Surface(kMapName, pool[0], 30.0, &seq, &ground_classes, &cells, 10.0,
+                                 &cell_components),
                "ExtractTraversable");
   }
   std::vector<std::pair<Eigen::Vector3d, Eigen::Vector3d>> plan_pairs;
-  const Eigen::Vector3d up(0, 0, 0.5);
-  for (size_t i = 0, j = 1; i < cells.size() && plan_pairs.size() < 1000; i += 97) {
-    for (size_t tries = 0; tries < 200; ++tries, j = (j * 7 + 13) % cells.size()) {
-      const double dist = (cells[j] - cells[i]).head<2>().norm();
-      if (dist >= 15.0 && dist <= 40.0) {
-        plan_pairs.emplace_back(cells[i] + up, cells[j] + up);
-        break;
+  size_t pairs_15_40 = 0;
+  {
+    std::map<int32_t, std::vector<size_t>> by_component;
+    for (size_t i = 0; i < cells.size(); ++i) {
+      if (cell_components[i] >= 0) by_component[cell_components[i]].push_back(i);
+    }
+    const Eigen::Vector3d up(0, 0, 0.5);
+    for (size_t i = 0, j = 1; i < cells.size() && plan_pairs.size() < 1000; i += 97) {
+      if (cell_components[i] < 0) continue;
+      const std::vector<size_t>& same = by_component[cell_components[i]];
+      if (same.size() < 2) continue;
+      size_t best = i;
+      double best_dist = 0;
+      for (size_t tries = 0; tries < 200; ++tries, j = (j * 7 + 13) % same.size()) {
+        const size_t k = same[j % same.size()];
+        const double dist = (cells[k] - cells[i]).head<2>().norm();
+        if (dist >= 15.0 && dist <= 40.0) {
+          best = k;
+          best_dist = dist;
+          break;
+        }
+        if (dist <= 40.0 && dist > best_dist) {
+          best = k;
+          best_dist = dist;
+        }
       }
+      if (best == i || best_dist < 1.0) continue;
+      if (best_dist >= 15.0) ++pairs_15_40;
+      plan_pairs.emplace_back(cells[i] + up, cells[best] + up);
     }
   }
   if (plan_pairs.empty()) plan_pairs.emplace_back(pool[0], pool[pool.size() / 2]);
+  std::fprintf(stderr,
+               "latency: %zu plan pairs in one surface component each, %zu of them 15-40 m\n",
+               plan_pairs.size(), pairs_15_40);
   std::map<int, size_t> plan_statuses;
+  std::vector<double> plan_prepare_s;
   auto measure = [&](const std::atomic<bool>* stop_early, bool ingest, Rpc rpc, size_t calls,
                      double period_s, double max_s) {
     std::vector<double> lat;
@@ -1123,8 +1165,10 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
             "ExtractTraversable");
       } else if (rpc == Rpc::kPlan) {
         const auto& [a, b] = plan_pairs[c % plan_pairs.size()];
-        ++plan_statuses[BenchValue(s.client->Plan(kMapName, a, b, ground_classes, &seq),
+        double prepare_s = 0;
+        ++plan_statuses[BenchValue(s.client->Plan(kMapName, a, b, ground_classes, &seq, &prepare_s),
                                    "PlanPath")];
+        plan_prepare_s.push_back(prepare_s);
       } else {
         BENCH_CHECK(s.client->Query(kMapName, pool, c, 1, &resp));
         seq = resp.integrated_seq();
@@ -1161,6 +1205,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     const size_t calls = mode.period_s > 0 ? static_cast<size_t>(std::max(1, base_calls / 3))
                                            : static_cast<size_t>(base_calls);
     plan_statuses.clear();
+    plan_prepare_s.clear();
     const std::string load0 = LoadAvg();
     std::atomic<bool> stop{false}, failed{false};
     std::atomic<int> ingested{0}, retries{0};
@@ -1213,6 +1258,13 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     }
     if (mode.rpc == Rpc::kPlan) {
       // PlanPathResponse.Status: 1 exact, 2 approximate, 3 timeout, 4 infeasible.
+      j.Add("plan_pairs", static_cast<double>(plan_pairs.size()));
+      if (!plan_prepare_s.empty()) {  // the server's time before the solve, a plan's snapshot
+        j.Add("prepare_p50_ms", 1000 * Percentile(plan_prepare_s, 0.5));
+        j.Add("prepare_p99_ms", 1000 * Percentile(plan_prepare_s, 0.99));
+        j.Add("prepare_max_ms", 1000 * Percentile(plan_prepare_s, 1.0));
+      }
+      j.Add("plan_pairs_15_40m", static_cast<double>(pairs_15_40));
       for (const auto& [st, n] : plan_statuses) {
         j.Add("plans_status_" + std::to_string(st), static_cast<double>(n));
       }
@@ -1242,6 +1294,7 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       }
       j.Add("apply_step_blocks", f.apply_step_blocks);
       j.Add("surface_whole_scans", f.surface_whole_scans ? 1.0 : 0.0);
+      j.Add("block_depth", f.block_depth);
     }
     j.Add("wall_s", wall);
     j.Add("scans_integrated_during",

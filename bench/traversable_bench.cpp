@@ -209,6 +209,14 @@ const PlanCase* Case(bool whole_map) {
   return cases[whole_map ? 1 : 0].get();
 }
 
+// The caches' block depth (--block_depth, default the cache's).
+int block_depth = planning::kDefaultTraversableBlockDepth;
+planning::TraversableCacheOptions CacheOptions() {
+  planning::TraversableCacheOptions o;
+  o.block_depth = block_depth;
+  return o;
+}
+
 // range(0): 0 = 70 m plan, 1 = whole map; range(1): 0 = no cache, 1 = cold cache, 2 = warm cache,
 // 3 = warm cache and the surface alone (TraversableCache::Extract, without the planner's world).
 void BM_GroundPlanPrepare(benchmark::State& state) {
@@ -219,7 +227,7 @@ void BM_GroundPlanPrepare(benchmark::State& state) {
     return;
   }
   const int mode = static_cast<int>(state.range(1));
-  planning::TraversableCache warm;
+  planning::TraversableCache warm(CacheOptions());
   if (mode >= 2) {
     auto s = planning::PlanningSnapshot::Prepare(*d->map, c->request, &warm);
     if (!s.ok()) {
@@ -232,7 +240,7 @@ void BM_GroundPlanPrepare(benchmark::State& state) {
     std::unique_ptr<planning::TraversableCache> cold;
     planning::TraversableCache* cache = nullptr;
     if (mode == 1) {
-      cold = std::make_unique<planning::TraversableCache>();
+      cold = std::make_unique<planning::TraversableCache>(CacheOptions());
       cache = cold.get();
     } else if (mode >= 2) {
       cache = &warm;
@@ -274,7 +282,7 @@ void BM_CachePerScan(benchmark::State& state) {
   auto map = SemanticMap::Create(d->map->options());
   if (!map.ok()) return;
   for (const TileKey& t : d->map->Tiles()) (void)(*map)->SetTileData(t, *d->map->TileData(t));
-  planning::TraversableCache cache;
+  planning::TraversableCache cache(CacheOptions());
   (void)planning::PlanningSnapshot::Prepare(**map, c->request, &cache);
   size_t k = 0;
   double invalidate_s = 0, prepare_s = 0, invalidated = 0;
@@ -339,6 +347,7 @@ std::unique_ptr<LiveServer> StartOakland(const Data& d, int64_t cache_bytes, std
   o.listen = "127.0.0.1:0";
   o.data_dir = s->dir;
   o.traversable_cache_bytes = cache_bytes;
+  o.traversable_block_depth = block_depth;
   auto srv = server::Server::Start(o);
   if (!srv.ok()) {
     *err = srv.status().ToString();
@@ -438,6 +447,17 @@ BENCHMARK(BM_GroundPlanGrpc)
 
 int main(int argc, char** argv) {
   benchmark::Initialize(&argc, argv);
+  // --block_depth=N: the caches' (and the servers') blocks are 2^N columns square.
+  int kept = 1;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (a.rfind("--block_depth=", 0) == 0) {
+      semmap::bench::block_depth = std::stoi(a.substr(14));
+    } else {
+      argv[kept++] = argv[i];
+    }
+  }
+  argc = kept;
   if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();
