@@ -15,25 +15,16 @@
 #include <cstdlib>
 #include <cstring>
 #include <map>
-#include <sstream>
 #include <string>
 #include <vector>
 
+#include "bench_args.h"
 #include "semmap/classifier/pipeline.h"
 #include "semmap/mapstore/label_schema.h"
 #include "semmap/mapstore/readers.h"
 
 namespace semmap::classifier {
 namespace {
-
-std::vector<std::string> Split(const std::string& s) {
-  std::vector<std::string> out;
-  std::stringstream in(s);
-  std::string item;
-  while (std::getline(in, item, ','))
-    if (!item.empty()) out.push_back(item);
-  return out;
-}
 
 // voxelS[splitL[tV]] into `config`; false when the name is not one.
 bool ApplyVariant(const std::string& variant, ClassifierConfig* config) {
@@ -59,7 +50,7 @@ int Run(int argc, char** argv) {
     if (k == "--labels" && i + 1 < argc) {
       labels = argv[++i];
     } else if (k == "--variants" && i + 1 < argc) {
-      variants = Split(argv[++i]);
+      variants = bench::SplitCommas(argv[++i]);
     } else if (k.rfind("--", 0) == 0) {
       std::fprintf(stderr, "unknown flag %s\n", k.c_str());
       return 2;

@@ -37,10 +37,10 @@
 #include <ctime>
 #include <fstream>
 #include <map>
-#include <sstream>
 #include <string>
 #include <vector>
 
+#include "bench_args.h"
 #include "bench_data.h"
 #include "semmap/classifier/graphs.h"
 #include "semmap/classifier/metrics.h"
@@ -54,15 +54,6 @@ namespace {
 struct Dataset {
   std::string name, schema, train, test;
 };
-
-std::vector<std::string> Split(const std::string& s) {
-  std::vector<std::string> out;
-  std::stringstream in(s);
-  std::string item;
-  while (std::getline(in, item, ','))
-    if (!item.empty()) out.push_back(item);
-  return out;
-}
 
 std::string LoadAverage() {
   std::ifstream f("/proc/loadavg");
@@ -125,11 +116,11 @@ int Run(int argc, char** argv) {
     if (k == "--runs") {
       runs = std::max(1, std::atoi(v.c_str()));
     } else if (k == "--datasets") {
-      datasets = Split(v);
+      datasets = bench::SplitCommas(v);
     } else if (k == "--backends") {
-      backends = Split(v);
+      backends = bench::SplitCommas(v);
     } else if (k == "--variants") {
-      variants = Split(v);
+      variants = bench::SplitCommas(v);
     } else {
       std::fprintf(stderr, "unknown flag %s\n", k.c_str());
       return 2;

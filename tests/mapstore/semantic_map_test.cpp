@@ -418,6 +418,26 @@ TEST_P(SemanticMapLayoutTest, ApplyInRunsOfBlocksRefusesTheTileBeingAppliedAndGi
 // Box reads between runs: a box whose tiles are all applied or all pending is read tile by tile
 // and gives, voxel for voxel and in the same order, the map before or after the scan as
 // ViewOfBoxByBlocks says; a box mixing them (or read above tile level) is refused.
+// A voxel ForEachVoxel gave, as the region-read tests compare them.
+struct BoxVoxel {
+  Eigen::Vector3d center;
+  int depth;
+  float log_odds;
+  std::vector<float> probs;
+  bool operator==(const BoxVoxel& v) const {
+    return center == v.center && depth == v.depth && log_odds == v.log_odds && probs == v.probs;
+  }
+};
+
+// The voxels of box `q` of `m`, in ForEachVoxel's order.
+Status ReadBox(const SemanticMap& m, const BoxQuery& q, std::vector<BoxVoxel>* out) {
+  out->clear();
+  return m.ForEachVoxel(q, [out](const VoxelInfo& v) {
+    out->push_back({v.center_m, v.depth, v.log_odds, v.probs});
+    return true;
+  });
+}
+
 TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheScan) {
   const MapOptions o = LayoutOptions();
   const int cube_depth = kTreeDepth - o.tile_depth;
@@ -430,22 +450,6 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
   const Scan second = RandomScan(61, Eigen::Vector3d(22.0, 0.5, 0.3), 2000);
   for (SemanticMap* m : {before.get(), after.get()}) ASSERT_TRUE(m->Integrate(first).ok());
   ASSERT_TRUE(after->Integrate(second).ok());
-  struct Voxel {
-    Eigen::Vector3d center;
-    int depth;
-    float log_odds;
-    std::vector<float> probs;
-    bool operator==(const Voxel& v) const {
-      return center == v.center && depth == v.depth && log_odds == v.log_odds && probs == v.probs;
-    }
-  };
-  auto read = [](const SemanticMap& m, const BoxQuery& q, std::vector<Voxel>* out) {
-    out->clear();
-    return m.ForEachVoxel(q, [out](const VoxelInfo& v) {
-      out->push_back({v.center_m, v.depth, v.log_odds, v.probs});
-      return true;
-    });
-  };
   for (const size_t step : {size_t{0}, size_t{64}}) {
     auto stepped = NewMap(o);
     ASSERT_TRUE(stepped->Integrate(first).ok());
@@ -486,13 +490,13 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
     boxes.push_back(all);
     all.depth = std::max(0, cube_depth - 1);
     boxes.push_back(all);
-    std::vector<std::vector<Voxel>> want_before(boxes.size()), want_after(boxes.size());
+    std::vector<std::vector<BoxVoxel>> want_before(boxes.size()), want_after(boxes.size());
     for (size_t b = 0; b < boxes.size(); ++b) {
-      ASSERT_TRUE(read(*before, boxes[b], &want_before[b]).ok());
-      ASSERT_TRUE(read(*after, boxes[b], &want_after[b]).ok());
+      ASSERT_TRUE(ReadBox(*before, boxes[b], &want_before[b]).ok());
+      ASSERT_TRUE(ReadBox(*after, boxes[b], &want_after[b]).ok());
     }
     size_t calls = 0, read_before = 0, read_after = 0, refused = 0, wrong = 0;
-    std::vector<Voxel> got;
+    std::vector<BoxVoxel> got;
     auto applied = stepped->Apply(
         std::move(*prepared),
         [&] {
@@ -501,7 +505,7 @@ TEST_P(SemanticMapLayoutTest, RegionReadsBetweenRunsEqualTheMapBeforeOrAfterTheS
           for (size_t b = 0; b < boxes.size(); ++b) {
             // ForEachVoxel reads the tile being applied by blocks (SemanticMap::ViewOfBoxByBlocks).
             const ScanView view = stepped->ViewOfBoxByBlocks(boxes[b]);
-            const Status s = read(*stepped, boxes[b], &got);
+            const Status s = ReadBox(*stepped, boxes[b], &got);
             if (view == ScanView::kMixed) {
               EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition) << "box " << b;
               EXPECT_TRUE(got.empty());
@@ -567,22 +571,6 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
   const size_t cube_probes = probes.size();  // from here on: in the cube
   std::uniform_real_distribution<double> in_cube(1.6, 3.2);
   for (int i = 0; i < 300; ++i) probes.emplace_back(in_cube(rng), in_cube(rng), in_cube(rng));
-  struct Voxel {
-    Eigen::Vector3d center;
-    int depth;
-    float log_odds;
-    std::vector<float> probs;
-    bool operator==(const Voxel& v) const {
-      return center == v.center && depth == v.depth && log_odds == v.log_odds && probs == v.probs;
-    }
-  };
-  auto read = [](const SemanticMap& m, const BoxQuery& q, std::vector<Voxel>* out) {
-    out->clear();
-    return m.ForEachVoxel(q, [out](const VoxelInfo& v) {
-      out->push_back({v.center_m, v.depth, v.log_odds, v.probs});
-      return true;
-    });
-  };
   auto same = [](const VoxelInfo& a, const VoxelInfo& b) {
     return a.state == b.state && a.log_odds == b.log_odds && a.depth == b.depth &&
            a.probs == b.probs && a.center_m == b.center_m;
@@ -600,7 +588,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
     ASSERT_TRUE(prepared.ok());
     size_t calls = 0, points_after = 0, points_before = 0, points_refused = 0;
     size_t boxes_after = 0, boxes_before = 0, boxes_refused = 0, wrong = 0;
-    std::vector<Voxel> got, want;
+    std::vector<BoxVoxel> got, want;
     auto applied = stepped->Apply(
         std::move(*prepared),
         [&] {
@@ -632,7 +620,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
               q.min_m = p - Eigen::Vector3d::Constant(half);
               q.max_m = p + Eigen::Vector3d::Constant(half);
               const ScanView view = stepped->ViewOfBoxByBlocks(q);
-              const Status s = read(*stepped, q, &got);
+              const Status s = ReadBox(*stepped, q, &got);
               if (view == ScanView::kMixed) {
                 EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
                 EXPECT_TRUE(got.empty());
@@ -640,7 +628,7 @@ TEST_P(SemanticMapLayoutTest, ReadsOfTheTileBeingAppliedByBlocksEqualTheMapBefor
                 continue;
               }
               ASSERT_TRUE(s.ok()) << s.ToString();
-              ASSERT_TRUE(read(view == ScanView::kAfter ? *after : *before, q, &want).ok());
+              ASSERT_TRUE(ReadBox(view == ScanView::kAfter ? *after : *before, q, &want).ok());
               wrong += got != want;
               ++(view == ScanView::kAfter ? boxes_after : boxes_before);
             }
