@@ -1,4 +1,4 @@
-// Command-line helpers shared by the benchmark programs.
+// Command-line parsing shared by the benchmark programs.
 #pragma once
 
 #include <sstream>
