@@ -249,34 +249,29 @@ class MapImpl final : public SemanticMap {
     // from them (a coarse depth, a tile whose cube root is a leaf, resident or evicted) could
     // disagree with the tiles already applied.
     if (depth < cube_depth_) return ScanView::kMixed;
-    bool pending = false, applied = false;
+    Side side = Side::kEither;
     for (const TileKey& k : tiles) {
-      if (cube_depth_ > 0) {
-        if (const Tile* tile = FindTile(k)) {
-          if (!Tile::HasChildren(CubeRoot(*tile))) return ScanView::kMixed;
-        } else if (const TileMeta* meta = Evicted(k)) {
-          if (!meta->summary_has_children) return ScanView::kMixed;
-        }
-      }
-      auto it = scan_tiles_.find(k);
-      if (it == scan_tiles_.end()) continue;                           // the same before and after
-      if (it->second == TileStep::kApplying) return ScanView::kMixed;  // some of its blocks
-      (it->second == TileStep::kApplied ? applied : pending) = true;
+      side = Join(side, TileSide(k));
+      if (side == Side::kMixed) return ScanView::kMixed;
     }
-    if (applied && pending) return ScanView::kMixed;
-    return applied ? ScanView::kAfter : ScanView::kBefore;
+    return ViewOfSide(side);
   }
 
   ScanView DoViewOfBox(const GlobalKey& gmin, const GlobalKey& gmax, int depth) const override {
     if (!partly_applied_) return ScanView::kBefore;
-    // The tiles holding data and those the scan touches: a tile it creates holds no data while
-    // pending, and reading the box as after the scan needs it applied all the same.
+    return DoViewOf(BoxTiles(gmin, gmax), depth);
+  }
+
+  // The tiles a read of the box [gmin, gmax] between two runs depends on: those holding data and
+  // those the scan touches (a tile it creates holds no data while pending, and reading the box as
+  // after the scan needs it applied all the same).
+  std::vector<TileKey> BoxTiles(const GlobalKey& gmin, const GlobalKey& gmax) const {
     std::vector<TileKey> tiles = TilesInRange(gmin, gmax);
     const TileKey lo = TileOf(gmin, tile_depth()), hi = TileOf(gmax, tile_depth());
     for (const auto& [k, step] : scan_tiles_) {
       if (InRange(k, lo, hi)) tiles.push_back(k);
     }
-    return DoViewOf(tiles, depth);
+    return tiles;
   }
 
   // ViewOf by blocks (ViewOfBoxByBlocks). Which state a read of a scan's tile sees, or of the
@@ -325,6 +320,7 @@ class MapImpl final : public SemanticMap {
   // when a run expanded a node pruned above it, or be pruned with nodes of the other side by a
   // later run, and a node above block level summarizes blocks of both: those wait.
   Side ApplyingSide(const TileKey& tk, const GlobalKey& a, const GlobalKey& b, int depth) const {
+    if (CubeIsLeaf(tk)) return Side::kMixed;  // not counted: ViewOf refuses it too
     if (depth < kBlockDepth || cube_depth_ > kBlockDepth) {
       coarse_refusals_.fetch_add(1, std::memory_order_relaxed);
       return Side::kMixed;
@@ -387,7 +383,7 @@ class MapImpl final : public SemanticMap {
     for (const GlobalKey& key : keys) {
       const TileKey t = TileOf(key, tile_depth());
       if (IsApplying(t)) {
-        side = Join(side, CubeIsLeaf(t) ? Side::kMixed : ApplyingSide(t, key, key, depth));
+        side = Join(side, ApplyingSide(t, key, key, depth));
       } else {
         if (!have_seen || t != seen) seen = t, seen_side = TileSide(t), have_seen = true;
         side = Join(side, seen_side);
@@ -408,17 +404,12 @@ class MapImpl final : public SemanticMap {
                                int depth) const override {
     if (!partly_applied_) return ScanView::kBefore;
     if (depth < cube_depth_) return ScanView::kMixed;  // see DoViewOf
-    std::vector<TileKey> tiles = TilesInRange(gmin, gmax);
-    const TileKey lo = TileOf(gmin, tile_depth()), hi = TileOf(gmax, tile_depth());
-    for (const auto& [k, step] : scan_tiles_) {
-      if (InRange(k, lo, hi)) tiles.push_back(k);
-    }
     Side side = Side::kEither;
-    for (const TileKey& t : tiles) {
+    for (const TileKey& t : BoxTiles(gmin, gmax)) {
       if (IsApplying(t)) {
         GlobalKey a = gmin, b = gmax;
         ClipToTile(t, &a, &b);
-        side = Join(side, CubeIsLeaf(t) ? Side::kMixed : ApplyingSide(t, a, b, depth));
+        side = Join(side, ApplyingSide(t, a, b, depth));
       } else {
         side = Join(side, TileSide(t));
       }
