@@ -73,7 +73,7 @@ struct MapEntry {
   // the map's immutable options) holding no lock while the worker applies earlier scans, and
   // tell afterwards whether it is still the map (MapEntry::LabelledAhead::prepared_for).
   std::shared_ptr<SemanticMap> map;
-  // The traversable surface of `map` per tile block and robot profile: read under `map_mu`
+  // The traversable surface of `map` per column block and robot profile: read under `map_mu`
   // shared (ExtractTraversable, PlanPath), told of changes under `map_mu` exclusive
   // (MapRegistry::NoteMapChanged). Never null.
   std::unique_ptr<planning::TraversableCache> traversable_cache =

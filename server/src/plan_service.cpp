@@ -17,8 +17,7 @@ grpc::Status PlanOnMap(const MapEntry& entry, const v1::PlanPathRequest& request
     // while the planner works. Between two runs of a scan too, when the columns the snapshot
     // reads are all applied or all pending (LockToReadColumns).
     uint64_t seq = 0;
-    const int block_depth = entry.traversable_cache ? entry.traversable_cache->block_depth()
-                                                    : planning::kDefaultTraversableBlockDepth;
+    const int block_depth = entry.traversable_cache->block_depth();  // never null
     const std::shared_lock lock = LockToReadColumns(
         entry,
         [&req, block_depth](const SemanticMap& m) {

@@ -45,8 +45,7 @@ grpc::Status ServeExtractTraversable(MapRegistry* registry, int max_page,
   {
     std::shared_lock<MapMutex> lock;
     if (request->box_m) {
-      const int block_depth = e.traversable_cache ? e.traversable_cache->block_depth()
-                                                  : planning::kDefaultTraversableBlockDepth;
+      const int block_depth = e.traversable_cache->block_depth();  // never null
       lock = LockToReadColumns(
           e,
           [&request, block_depth](const SemanticMap& m) -> StatusOr<Eigen::AlignedBox2d> {

@@ -174,8 +174,15 @@ void TraversableCache::Clear() {
   bytes_ = 0;
 }
 
+namespace {
+// A block's depth: its side is 2^this columns, at most a tile's.
+int BlockShift(int block_depth, int tile_depth) {
+  return std::max(0, std::min(block_depth, tile_depth));
+}
+}  // namespace
+
 int TraversableCache::ShiftFor(int tile_depth) const {
-  return std::max(0, std::min(options_.block_depth, tile_depth));
+  return BlockShift(options_.block_depth, tile_depth);
 }
 
 void TraversableCache::Invalidate(const std::vector<TileKey>& tiles, int tile_depth) {
@@ -307,7 +314,7 @@ StatusOr<double> TraversableReadReachM(const SemanticMap& map, const Traversable
   SEMMAP_ASSIGN_OR_RETURN(const internal::BoxColumns box, internal::PlanBoxColumns(map, request));
   // A block the box's cells meet reaches up to a block's side beyond the box, and its cells
   // depend on margin_xy columns around it; one more column for the rounding.
-  const int64_t side = int64_t{1} << std::max(0, std::min(block_depth, map.tile_depth()));
+  const int64_t side = int64_t{1} << BlockShift(block_depth, map.tile_depth());
   return static_cast<double>(side + box.margin_xy + 1) * map.resolution();
 }
 
