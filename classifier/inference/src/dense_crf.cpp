@@ -997,7 +997,11 @@ const ParamSet<DenseCrfOptions>& DenseCrfParamSet() {
         .Add("dense_forest_stride", &O::dense_forest_stride,
              "Every k-th labelled node trains the forest (1: every node)", ParamRange::AtLeast(1))
         .Add("dense_normals", &O::dense_normals,
-             "Smoothness kernel over position and normal (false: position only)");
+             "Smoothness kernel over position and normal (false: position only)")
+        .Add("dense_theta_smooth_m", &O::dense_theta_smooth_m,
+             "Position range of the smoothness kernel, metres", ParamRange::Between(0.01, 100))
+        .Add("dense_theta_app_m", &O::dense_theta_app_m,
+             "Position range of the appearance kernel, metres", ParamRange::Between(0.01, 100));
     DeclareLearnClassWeightParam(p);
     DeclareForestParams(p);
     return p;
@@ -1012,6 +1016,8 @@ DenseCrfParams ToDenseCrfParams(const DenseCrfOptions& o) {
   p.learn = o.dense_learn;
   p.forest_stride = o.dense_forest_stride;
   p.smoothness_normals = o.dense_normals;
+  p.model.theta_p_smooth_m = static_cast<float>(o.dense_theta_smooth_m);
+  p.model.theta_p_app_m = static_cast<float>(o.dense_theta_app_m);
   p.class_weight_power = static_cast<float>(o.learn_class_weight_power);
   return p;
 }

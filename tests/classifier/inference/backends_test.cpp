@@ -141,8 +141,26 @@ TEST(Registry, DeclaredNamesAreTheConfigKeysOfEarlierVersions) {
                                       "crf_pairwise_scale",
                                       "lbp_mode",
                                       "mrf_neighbourhood_weight",
-                                      "dense_normals"};
+                                      "dense_normals",
+                                      "dense_theta_smooth_m",
+                                      "dense_theta_app_m"};
   EXPECT_EQ(names, keys);
+}
+
+TEST(Registry, DenseKernelRangesReachTheModelAndBadOnesAreRefused) {
+  auto params = BuiltinBackends().Params("crf.dense");
+  ASSERT_TRUE(params.ok()) << params.status().ToString();
+  ASSERT_TRUE(params->Set("dense_theta_smooth_m", "0.8").ok());
+  ASSERT_TRUE(params->Set("dense-theta-app-m", "2.5").ok());
+  const DenseCrfParams p = ToDenseCrfParams(*params->As<DenseCrfOptions>());
+  EXPECT_FLOAT_EQ(p.model.theta_p_smooth_m, 0.8f);
+  EXPECT_FLOAT_EQ(p.model.theta_p_app_m, 2.5f);
+  EXPECT_FLOAT_EQ(ToDenseCrfParams(DenseCrfOptions{}).model.theta_p_smooth_m,
+                  DenseCrfModel{}.theta_p_smooth_m);  // unset: the model's defaults
+  Status s = params->Set("dense_theta_smooth_m", "0");
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("dense_theta_smooth_m must be in [0.01, 100]"), std::string::npos)
+      << s.message();
 }
 
 TEST(Registry, MakeTakesTheBackendsDeclaredParameters) {

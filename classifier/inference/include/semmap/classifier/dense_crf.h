@@ -80,10 +80,14 @@ struct DenseCrfOptions : ForestOptions {
   bool dense_learn = DenseCrfParams{}.learn;
   int dense_forest_stride = DenseCrfParams{}.forest_stride;
   bool dense_normals = DenseCrfParams{}.smoothness_normals;
+  /// The kernels' position ranges theta_{p,s} and theta_{p,l}, metres (Wolf et al. eq. 6-7).
+  double dense_theta_smooth_m = DenseCrfModel{}.theta_p_smooth_m;
+  double dense_theta_app_m = DenseCrfModel{}.theta_p_app_m;
   double learn_class_weight_power = DenseCrfParams{}.class_weight_power;
 };
 /// DeclareForestParams, DeclareLearnClassWeightParam and mean_field_iterations in [0, 100],
-/// dense_learn, dense_forest_stride >= 1, dense_normals.
+/// dense_learn, dense_forest_stride >= 1, dense_normals, dense_theta_smooth_m and
+/// dense_theta_app_m in [0.01, 100].
 const ParamSet<DenseCrfOptions>& DenseCrfParamSet();
 /// DenseCrfParams{} with the fields of `options`.
 DenseCrfParams ToDenseCrfParams(const DenseCrfOptions& options);
