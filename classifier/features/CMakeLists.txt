@@ -6,6 +6,7 @@ add_library(semmap_features
   src/cloud_from_scan.cpp
   src/geometry.cpp
   src/features.cpp
+  src/hor.cpp
   src/range_image.cpp
   src/segment_features.cpp
   src/pcl_features.cpp

@@ -11,6 +11,7 @@
 #include <thread>
 
 #include "geometry.h"
+#include "hor.h"
 #include "kdtree.h"
 #include "pcl_features.h"
 #include "semmap/classifier/range_image.h"
@@ -41,39 +42,6 @@ constexpr struct {
                            {Neighbourhood::kRangeImage, "range_image"},
                            {Neighbourhood::kAuto, "auto"}};
 
-/// The 3 x bins plane normals of HOR: rotation of e_x about z, e_y about x and e_z about y by
-/// angles i * pi / bins.
-std::vector<Eigen::Vector3f> HorNormals(int bins) {
-  std::vector<Eigen::Vector3f> n;
-  n.reserve(3 * bins);
-  for (int axis = 0; axis < 3; ++axis) {
-    for (int i = 0; i < bins; ++i) {
-      const double t = i * kPi / bins;
-      const float c = static_cast<float>(std::cos(t)), s = static_cast<float>(std::sin(t));
-      if (axis == 0)
-        n.emplace_back(c, s, 0.0f);  // R_z e_x
-      else if (axis == 1)
-        n.emplace_back(0.0f, c, s);  // R_x e_y
-      else
-        n.emplace_back(s, 0.0f, c);  // R_y e_z
-    }
-  }
-  return n;
-}
-
-/// The HOR plane normals as three coordinate arrays (one packet-friendly row per coordinate).
-struct HorBasis {
-  explicit HorBasis(const std::vector<Eigen::Vector3f>& normals)
-      : x(normals.size()), y(normals.size()), z(normals.size()) {
-    for (size_t b = 0; b < normals.size(); ++b) {
-      x[b] = normals[b].x();
-      y[b] = normals[b].y();
-      z[b] = normals[b].z();
-    }
-  }
-  Eigen::ArrayXf x, y, z;
-};
-
 /// Sums |<s - p, n_b>| over the HOR support points `ball` (unsorted, from the tree) into `sum`
 /// and returns how many points entered. With more than `max_neighbors` (> 0) points an even
 /// stride through the ball sorted by point index is taken, so that the subsample does not depend
@@ -82,44 +50,40 @@ struct HorBasis {
 /// all zero: a ball's indices span a small part of the support (the support is in voxel-key
 /// order), so walking that part of the bitmap costs less than sorting the ball (profiled on a
 /// KITTI frame's voxel nodes, the sort was a quarter of the HOR samples). The same points enter in
-/// the same order as with a sort, so the sums are the same floats.
+/// the same order as with a sort, so the sums are the same floats. `picked` and `scratch` are
+/// work space.
 size_t AccumulateHor(const std::vector<Eigen::Vector3f>& support, const Eigen::Vector3f& p,
-                     int max_neighbors, const HorBasis& basis,
+                     int max_neighbors, const internal::HorKernel& kernel,
                      std::vector<std::pair<uint32_t, float>>* ball, std::vector<uint64_t>* bits,
-                     Eigen::ArrayXd* sum) {
-  sum->setZero();
+                     std::vector<uint32_t>* picked, internal::HorKernel::Scratch* scratch,
+                     double* sum) {
   const size_t n = ball->size();
   const size_t cap = max_neighbors > 0 ? static_cast<size_t>(max_neighbors) : n;
-  auto add = [&](uint32_t j) {
-    const Eigen::Vector3f d = support[j] - p;
-    *sum += ((d.x() * basis.x + d.y() * basis.y) + d.z() * basis.z).abs().cast<double>();
-  };
+  picked->clear();
   if (n <= cap) {
-    for (const auto& e : *ball) add(e.first);
-    return n;
-  }
-  bits->resize((support.size() + 63) / 64, 0);
-  uint32_t lo = UINT32_MAX, hi = 0;
-  for (const auto& e : *ball) {
-    (*bits)[e.first >> 6] |= uint64_t{1} << (e.first & 63);
-    lo = std::min(lo, e.first);
-    hi = std::max(hi, e.first);
-  }
-  const size_t step = (n + cap - 1) / cap;
-  size_t used = 0, rank = 0;
-  for (size_t w = lo >> 6; w <= (hi >> 6); ++w) {
-    uint64_t word = (*bits)[w];
-    (*bits)[w] = 0;
-    while (word) {
-      const int b = __builtin_ctzll(word);
-      word &= word - 1;
-      if (rank++ % step == 0) {
-        add(static_cast<uint32_t>(w * 64 + static_cast<size_t>(b)));
-        ++used;
+    for (const auto& e : *ball) picked->push_back(e.first);
+  } else {
+    bits->resize((support.size() + 63) / 64, 0);
+    uint32_t lo = UINT32_MAX, hi = 0;
+    for (const auto& e : *ball) {
+      (*bits)[e.first >> 6] |= uint64_t{1} << (e.first & 63);
+      lo = std::min(lo, e.first);
+      hi = std::max(hi, e.first);
+    }
+    const size_t step = (n + cap - 1) / cap;
+    size_t rank = 0;
+    for (size_t w = lo >> 6; w <= (hi >> 6); ++w) {
+      uint64_t word = (*bits)[w];
+      (*bits)[w] = 0;
+      while (word) {
+        const int b = __builtin_ctzll(word);
+        word &= word - 1;
+        if (rank++ % step == 0) picked->push_back(static_cast<uint32_t>(w * 64 + size_t(b)));
       }
     }
   }
-  return used;
+  kernel.Accumulate(support, picked->data(), picked->size(), p, scratch, sum);
+  return picked->size();
 }
 
 /// The HOR support of point `i` from its range image (see ComputeFeatures): every row and the
@@ -486,7 +450,7 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
   const internal::KdTree* tree = tree_ptr.get();
   const std::vector<Eigen::Vector3f>& knn_points = knn_tree ? knn_support : cloud.points;
   const internal::KdTree* knn_search = knn_tree ? knn_tree.get() : tree;
-  const HorBasis hor_basis(HorNormals(config.hor_bins));
+  const internal::HorKernel hor_kernel(internal::HorNormals(config.hor_bins));
   const std::vector<Eigen::Vector3f>& hor_points = hor_tree ? hor_support : cloud.points;
   const internal::KdTree* hor_search = hor_tree ? hor_tree.get() : tree;
   // Normals of the smallest scale at the queries, for FPFH (also written as columns).
@@ -499,8 +463,10 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
         std::vector<uint32_t> idx(std::max(kmax, 1));
         std::vector<float> d2(std::max(kmax, 1));
         std::vector<std::pair<uint32_t, float>> ball;
-        Eigen::ArrayXd hor_sum(3 * bins);
+        std::vector<double> hor_sum(3 * bins);
         std::vector<uint64_t> ball_bits;
+        std::vector<uint32_t> hor_picked;
+        internal::HorKernel::Scratch hor_scratch;
         std::vector<std::pair<float, uint32_t>> window;
         RangeWindow range_window;
         range_window.half_rows = config.range_half_rows;
@@ -606,8 +572,9 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
             } else {
               hor_search->Radius(p, r, &ball, /*sorted=*/false);
             }
-            const size_t used = AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_basis,
-                                              &ball, &ball_bits, &hor_sum);
+            const size_t used =
+                AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_kernel, &ball,
+                              &ball_bits, &hor_picked, &hor_scratch, hor_sum.data());
             float* h = row + layout.hor;
             if (used > 0) {
               for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));

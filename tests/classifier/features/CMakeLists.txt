@@ -3,9 +3,12 @@ semmap_add_test(classifier_features_test
   SOURCES
     features_test.cpp
     graphs_test.cpp
+    hor_test.cpp
     range_image_test.cpp
   LIBS semmap_features)
-target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+# hor_test.cpp tests an internal kernel (classifier/features/src/hor.h).
+target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}
+                                                    ${PROJECT_SOURCE_DIR}/classifier/features/src)
 
 # Real Oakland data: seconds in Release, far more under the sanitizers.
 semmap_add_test(classifier_features_real_data_test
