@@ -70,7 +70,7 @@ std::vector<Eigen::Vector3f> VoxelCentroids(const std::vector<Eigen::Vector3f>& 
     const uint64_t x = cell(c.x()), y = cell(c.y()), z = cell(c.z());
     keyed[i] = {(x << 42) | (y << 21) | z, static_cast<uint32_t>(i)};
   }
-  std::sort(keyed.begin(), keyed.end());
+  SortByKey(&keyed);
   Eigen::Vector3d sum = Eigen::Vector3d::Zero();
   int n = 0;
   for (size_t j = 0; j < keyed.size(); ++j) {

@@ -326,7 +326,7 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     keyed[i] = {(uint64_t(c.x()) << 42) | (uint64_t(c.y()) << 21) | uint64_t(c.z()),
                 static_cast<int>(i)};
   }
-  std::sort(keyed.begin(), keyed.end());
+  internal::SortByKey(&keyed);
   std::vector<uint64_t> voxel_key;
   std::vector<int> voxel_of_point(n);
   for (size_t j = 0; j < n; ++j) {

@@ -4,9 +4,10 @@ semmap_add_test(classifier_features_test
     features_test.cpp
     graphs_test.cpp
     hor_test.cpp
+    sort_by_key_test.cpp
     range_image_test.cpp
   LIBS semmap_features)
-# hor_test.cpp tests an internal kernel (classifier/features/src/hor.h).
+# hor_test.cpp and sort_by_key_test.cpp test internals (classifier/features/src).
 target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}
                                                     ${PROJECT_SOURCE_DIR}/classifier/features/src)
 

@@ -37,7 +37,8 @@ TEST(HorKernelTest, SumsEqualThePerPointExpressionBitForBit) {
   std::vector<Eigen::Vector3f> support(2000);
   // Far from the origin, as in a map frame: the float differences round.
   for (auto& s : support)
-    s = Eigen::Vector3f(testing::Uniform(rng, 310.0f, 314.0f), testing::Uniform(rng, -4120.0f, -4116.0f),
+    s = Eigen::Vector3f(testing::Uniform(rng, 310.0f, 314.0f),
+                        testing::Uniform(rng, -4120.0f, -4116.0f),
                         testing::Uniform(rng, -2.0f, 3.0f));
   // 15 bins per axis (Lang et al., 45 sums: not a multiple of the kernel's 4), 1 and 4.
   for (int bins : {15, 1, 4}) {
