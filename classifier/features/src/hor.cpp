@@ -6,6 +6,10 @@
 #if defined(__SSE2__)
 #include <emmintrin.h>
 #endif
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#define SEMMAP_HOR_AVX 1
+#endif
 
 namespace semmap::classifier::internal {
 
@@ -28,9 +32,37 @@ std::vector<Eigen::Vector3f> HorNormals(int bins) {
   return n;
 }
 
-HorKernel::HorKernel(const std::vector<Eigen::Vector3f>& normals)
+namespace {
+
+#ifdef SEMMAP_HOR_AVX
+// Eight bins at a time; the same float operations as the SSE2 loop (AVX only: no FMA).
+__attribute__((target("avx"))) void AccumulateAvx(const float* x, const float* y, const float* z,
+                                                  int padded, const float* dx, const float* dy,
+                                                  const float* dz, size_t n, double* acc) {
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  for (int b = 0; b < padded; b += 8) {
+    const __m256 bx = _mm256_loadu_ps(x + b), by = _mm256_loadu_ps(y + b),
+                 bz = _mm256_loadu_ps(z + b);
+    __m256d lo = _mm256_setzero_pd(), hi = _mm256_setzero_pd();
+    for (size_t j = 0; j < n; ++j) {
+      const __m256 v = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_set1_ps(dx[j]), bx),
+                                                   _mm256_mul_ps(_mm256_set1_ps(dy[j]), by)),
+                                     _mm256_mul_ps(_mm256_set1_ps(dz[j]), bz));
+      const __m256 a = _mm256_andnot_ps(sign, v);  // |v|
+      lo = _mm256_add_pd(lo, _mm256_cvtps_pd(_mm256_castps256_ps128(a)));
+      hi = _mm256_add_pd(hi, _mm256_cvtps_pd(_mm256_extractf128_ps(a, 1)));
+    }
+    _mm256_storeu_pd(acc + b, lo);
+    _mm256_storeu_pd(acc + b + 4, hi);
+  }
+}
+#endif
+
+}  // namespace
+
+HorKernel::HorKernel(const std::vector<Eigen::Vector3f>& normals, bool allow_avx)
     : bins_(static_cast<int>(normals.size())),
-      padded_((static_cast<int>(normals.size()) + 3) / 4 * 4),
+      padded_((static_cast<int>(normals.size()) + 7) / 8 * 8),
       x_(padded_, 0.0f),
       y_(padded_, 0.0f),
       z_(padded_, 0.0f) {
@@ -39,6 +71,9 @@ HorKernel::HorKernel(const std::vector<Eigen::Vector3f>& normals)
     y_[b] = normals[b].y();
     z_[b] = normals[b].z();
   }
+#ifdef SEMMAP_HOR_AVX
+  avx_ = allow_avx && __builtin_cpu_supports("avx");
+#endif
 }
 
 void HorKernel::Accumulate(const std::vector<Eigen::Vector3f>& support, const uint32_t* idx,
@@ -58,6 +93,13 @@ void HorKernel::Accumulate(const std::vector<Eigen::Vector3f>& support, const ui
   }
   scratch->sum.assign(padded_, 0.0);
   double* acc = scratch->sum.data();
+#ifdef SEMMAP_HOR_AVX
+  if (avx_) {
+    AccumulateAvx(x_.data(), y_.data(), z_.data(), padded_, dx, dy, dz, n, acc);
+    std::copy(acc, acc + bins_, sum);
+    return;
+  }
+#endif
 #if defined(__SSE2__)
   const __m128 sign = _mm_set1_ps(-0.0f);
   for (int b = 0; b < padded_; b += 4) {

@@ -20,13 +20,17 @@ std::vector<Eigen::Vector3f> HorNormals(int bins);
 /// Every residual is the float (d_x n_x + d_y n_y) + d_z n_z of the float difference d = s - p,
 /// widened to double and added to its bin in the order the points come, exactly as the former
 /// per-point Eigen expression did: the sums are the same doubles. The speed comes from the loop
-/// order: four bins at a time over all the points (their double sums stay in registers) instead
-/// of all the bins point by point (every sum loaded and stored once per point).
+/// order: four bins (SSE2) or eight (AVX, where the CPU has it; no FMA, whose fused rounding
+/// would change the residuals) at a time over all the points, their double sums kept in
+/// registers, instead of all the bins point by point (every sum loaded and stored per point).
 class HorKernel {
  public:
-  explicit HorKernel(const std::vector<Eigen::Vector3f>& normals);
+  /// `allow_avx` false keeps the SSE2 loop on a CPU with AVX (for the tests of both).
+  explicit HorKernel(const std::vector<Eigen::Vector3f>& normals, bool allow_avx = true);
 
   int bins() const { return bins_; }
+  /// Whether Accumulate runs the AVX loop.
+  bool uses_avx() const { return avx_; }
 
   /// Per-call work space, reused between calls to avoid allocations.
   struct Scratch {
@@ -41,7 +45,8 @@ class HorKernel {
 
  private:
   int bins_ = 0;
-  int padded_ = 0;  // bins_ rounded up to a multiple of 4; the extra normals are zero
+  int padded_ = 0;  // bins_ rounded up to a multiple of 8; the extra normals are zero
+  bool avx_ = false;
   std::vector<float> x_, y_, z_;
 };
 

@@ -40,21 +40,28 @@ TEST(HorKernelTest, SumsEqualThePerPointExpressionBitForBit) {
     s = Eigen::Vector3f(testing::Uniform(rng, 310.0f, 314.0f),
                         testing::Uniform(rng, -4120.0f, -4116.0f),
                         testing::Uniform(rng, -2.0f, 3.0f));
-  // 15 bins per axis (Lang et al., 45 sums: not a multiple of the kernel's 4), 1 and 4.
+  // 15 bins per axis (Lang et al., 45 sums: not a multiple of the kernel's 4 or 8), 1 and 4;
+  // the AVX loop where the CPU has it and the SSE2 loop.
   for (int bins : {15, 1, 4}) {
-    const std::vector<Eigen::Vector3f> normals = internal::HorNormals(bins);
-    const internal::HorKernel kernel(normals);
-    ASSERT_EQ(kernel.bins(), 3 * bins);
-    internal::HorKernel::Scratch scratch;
-    for (size_t n : {size_t{0}, size_t{1}, size_t{7}, size_t{256}, size_t{2000}}) {
-      std::vector<uint32_t> idx(n);
-      for (auto& i : idx) i = static_cast<uint32_t>(rng() % support.size());
-      const Eigen::Vector3f p = support[rng() % support.size()];
-      std::vector<double> sum(kernel.bins(), -1.0);
-      kernel.Accumulate(support, idx.data(), idx.size(), p, &scratch, sum.data());
-      const Eigen::ArrayXd expected = PerPointSums(support, idx, p, normals);
-      for (int b = 0; b < kernel.bins(); ++b)
-        EXPECT_EQ(sum[b], expected[b]) << "bins " << bins << " n " << n << " bin " << b;
+    for (bool avx : {true, false}) {
+      const std::vector<Eigen::Vector3f> normals = internal::HorNormals(bins);
+      const internal::HorKernel kernel(normals, avx);
+      ASSERT_EQ(kernel.bins(), 3 * bins);
+      if (!avx) {
+        EXPECT_FALSE(kernel.uses_avx());
+      }
+      internal::HorKernel::Scratch scratch;
+      for (size_t n : {size_t{0}, size_t{1}, size_t{7}, size_t{256}, size_t{2000}}) {
+        std::vector<uint32_t> idx(n);
+        for (auto& i : idx) i = static_cast<uint32_t>(rng() % support.size());
+        const Eigen::Vector3f p = support[rng() % support.size()];
+        std::vector<double> sum(kernel.bins(), -1.0);
+        kernel.Accumulate(support, idx.data(), idx.size(), p, &scratch, sum.data());
+        const Eigen::ArrayXd expected = PerPointSums(support, idx, p, normals);
+        for (int b = 0; b < kernel.bins(); ++b)
+          EXPECT_EQ(sum[b], expected[b])
+              << "bins " << bins << " avx " << kernel.uses_avx() << " n " << n << " bin " << b;
+      }
     }
   }
 }
@@ -66,16 +73,19 @@ TEST(HorKernelTest, SumsEqualThePerPointExpressionOnAKittiFrame) {
   const std::vector<Eigen::Vector3f> points = CloudFromScan(*scan).points;
   ASSERT_GT(points.size(), 100000u);
   const std::vector<Eigen::Vector3f> normals = internal::HorNormals(15);
-  const internal::HorKernel kernel(normals);
-  internal::HorKernel::Scratch scratch;
-  std::vector<double> sum(kernel.bins());
-  // Each query with the 256 points that follow it in scan order (neighbours along the ring).
-  for (size_t q = 0; q + 256 < points.size(); q += 997) {
-    std::vector<uint32_t> idx(256);
-    for (size_t j = 0; j < idx.size(); ++j) idx[j] = static_cast<uint32_t>(q + 1 + j);
-    kernel.Accumulate(points, idx.data(), idx.size(), points[q], &scratch, sum.data());
-    const Eigen::ArrayXd expected = PerPointSums(points, idx, points[q], normals);
-    for (int b = 0; b < kernel.bins(); ++b) ASSERT_EQ(sum[b], expected[b]) << "query " << q;
+  for (bool avx : {true, false}) {
+    const internal::HorKernel kernel(normals, avx);
+    internal::HorKernel::Scratch scratch;
+    std::vector<double> sum(kernel.bins());
+    // Each query with the 256 points that follow it in scan order (neighbours along the ring).
+    for (size_t q = 0; q + 256 < points.size(); q += 997) {
+      std::vector<uint32_t> idx(256);
+      for (size_t j = 0; j < idx.size(); ++j) idx[j] = static_cast<uint32_t>(q + 1 + j);
+      kernel.Accumulate(points, idx.data(), idx.size(), points[q], &scratch, sum.data());
+      const Eigen::ArrayXd expected = PerPointSums(points, idx, points[q], normals);
+      for (int b = 0; b < kernel.bins(); ++b)
+        ASSERT_EQ(sum[b], expected[b]) << "avx " << kernel.uses_avx() << " query " << q;
+    }
   }
 }
 

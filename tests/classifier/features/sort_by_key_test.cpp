@@ -33,8 +33,7 @@ TEST(SortByKeyTest, SameOrderAsStdSort) {
   // Voxel keys of a scan: 21 bits an axis, a few hundred cells along x and y, fewer along z,
   // many points a cell.
   std::vector<uint64_t> voxels(50000);
-  for (auto& k : voxels)
-    k = ((rng() % 700) << 42) | ((rng() % 500) << 21) | (rng() % 60);
+  for (auto& k : voxels) k = ((rng() % 700) << 42) | ((rng() % 500) << 21) | (rng() % 60);
   ExpectSortedAsStdSort(Keyed<uint32_t>(voxels));
   ExpectSortedAsStdSort(Keyed<int>(voxels));
   // Keys over all 64 bits, keys differing only in the top bits, one key, no key.
