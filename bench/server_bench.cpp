@@ -19,7 +19,11 @@
 //             box around one (paced every 50 ms) and ground PlanPath between two traversable
 //             cells of one surface component, 15 to 40 m apart where it allows (paced every
 //             200 ms; a tenth of the calls for the first, a thirtieth for plans; the plans'
-//             statuses and the server's prepare_s percentiles are in their rows).
+//             statuses and the server's prepare_s percentiles are in their rows). Rows during
+//             ingest also give the server's exclusive holds, its reads of the tile being
+//             applied (semmap_map_block_reads_total: let in, refused by reason) and, from Linux's
+//             schedstat, the CPU time and the time waiting for a core of the process's threads
+//             other than the ingest's (per call) and of the ingest's (semmap-* threads).
 //   drive     in-process, no server: a generated drive of --drive_scans scans (the simulator's
 //             default 32-beam LIDAR, about 28 k points each) over --drive_m metres, integrated
 //             into one map of --tile_depth; every --checkpoint_every scans the tiles the scans
@@ -60,7 +64,8 @@
 // blocks between two hand-overs of the map's lock; default the server's),
 // --surface_whole_scans=1 (the latency phase's ExtractTraversable and PlanPath wait for whole
 // scans, as before they read between runs), --block_depth=N (the latency phase's traversable
-// cache blocks: 2^N columns; default the server's),
+// cache blocks: 2^N columns; default the server's), --ingest_nice=N (the ingest and latency
+// phases' servers' ingest threads' added nice value; default the server's),
 // --classify_backend=crf.dense, --classify_graph=NAME (the model's graph.kind, e.g. voxel for Lang
 // et al.'s voxel nodes; default the backend's),
 // --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
@@ -148,6 +153,7 @@ struct Flags {
   int apply_step_blocks = -1;  // the latency phase's server: blocks per run of Apply (-1: default)
   bool surface_whole_scans = false;  // the latency phase's server: surface reads wait for scans
   int block_depth = -1;              // the latency phase's traversable cache blocks (-1: default)
+  int ingest_nice = -1;  // the ingest and latency phases' servers' ingest_nice (-1: default)
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
@@ -212,6 +218,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.surface_whole_scans = std::stoi(v) != 0;
       else if (k == "block_depth")
         f.block_depth = std::stoi(v);
+      else if (k == "ingest_nice")
+        f.ingest_nice = std::stoi(v);
       else if (k == "drive_m")
         f.drive_m = std::stod(v);
       else if (k == "drive_scans")
@@ -655,6 +663,7 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
     o.surface_reads_wait_for_whole_scans_for_testing = f.surface_whole_scans;
     if (f.block_depth >= 0) o.traversable_block_depth = f.block_depth;
   }
+  if (f.ingest_nice >= 0) o.ingest_nice = f.ingest_nice;
   s.server = BenchValue(server::Server::Start(o), "Server::Start");
   s.client = std::make_unique<Client>(s.server->port());
   BENCH_CHECK(s.client->CreateMap(kMapName, d, f.resolution));
@@ -790,6 +799,7 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
       for (int r = 0; r < f.replicas; ++r) {
         ServerOptions o = BaseServerOptions(dir.str());
         o.store = f.store;
+        if (f.ingest_nice >= 0) o.ingest_nice = f.ingest_nice;
         servers.push_back(BenchValue(server::Server::Start(o), "Start"));
         clients.push_back(std::make_unique<Client>(servers.back()->port()));
       }
@@ -862,6 +872,7 @@ void IngestPhase(const Flags& f, const Data& d, Output* out) {
   j.Add("map_memory_bytes", Median(memory));
   j.Add("process_rss_bytes", Median(rss));
   j.Add("grpc_nodes", static_cast<double>(grpc_nodes));
+  j.Add("ingest_nice", f.ingest_nice);
   j.Add("inprocess_nodes", static_cast<double>(local_nodes));
   j.Add("load_before", load0).Add("load_after", LoadAvg());
   out->Row(j.Str());
@@ -1063,6 +1074,46 @@ double BucketCount(const std::string& text, const std::string& name, const std::
   return at == std::string::npos ? 0 : std::stod(text.substr(at + key.size()));
 }
 
+// Linux's schedstat of this process's threads, by thread id: CPU time and time spent runnable
+// waiting for a core, seconds; `ingest` for the threads the server names semmap-* (its
+// integration workers, its classify stage and the ray threads they start, which inherit the
+// name). Threads that end between two snapshots drop out (ThreadWaits only compares the ones
+// in both).
+struct ThreadSched {
+  double run_s = 0, wait_s = 0;
+  bool ingest = false;
+};
+std::map<int, ThreadSched> ThreadScheds() {
+  std::map<int, ThreadSched> out;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator("/proc/self/task", ec)) {
+    std::ifstream comm(e.path() / "comm"), sched(e.path() / "schedstat");
+    std::string name;
+    double run_ns = 0, wait_ns = 0;
+    if (!std::getline(comm, name) || !(sched >> run_ns >> wait_ns)) continue;
+    ThreadSched t;
+    t.run_s = 1e-9 * run_ns;
+    t.wait_s = 1e-9 * wait_ns;
+    t.ingest = name.rfind("semmap-", 0) == 0;
+    out[std::stoi(e.path().filename().string())] = t;
+  }
+  return out;
+}
+// Over the threads alive at both snapshots: the other threads' (RPC handlers, client, gRPC's
+// own) CPU seconds and seconds waiting for a core, then the ingest threads'.
+std::vector<double> ThreadWaits(const std::map<int, ThreadSched>& a,
+                                const std::map<int, ThreadSched>& b) {
+  std::vector<double> w(4, 0.0);
+  for (const auto& [tid, t1] : b) {
+    const auto t0 = a.find(tid);
+    if (t0 == a.end()) continue;
+    const size_t k = t1.ingest ? 2 : 0;
+    w[k] += t1.run_s - t0->second.run_s;
+    w[k + 1] += t1.wait_s - t0->second.wait_s;
+  }
+  return w;
+}
+
 void LatencyPhase(const Flags& f, const Data& d, Output* out) {
   LiveServer s = StartWithMap(f, d, "latency", f.scans, /*latency=*/true);
   // The worker's exclusive holds of the map's lock in each mode (docs/server.md, "Metrics").
@@ -1077,6 +1128,15 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
       c.push_back(BucketCount(text, kHolds, "other", le) + BucketCount(text, kHolds, "last", le));
     }
     for (const std::string& le : kHoldLe) c.push_back(BucketCount(text, kHolds, "last", le));
+    // Then the reads of the tile being applied: let in by blocks, refused straddling the run's
+    // edge, refused at a coarse node (semmap_map_block_reads_total; absent: 0).
+    for (const char* labels : {"result=\"read\"}", "result=\"refused\",reason=\"straddling\"}",
+                               "result=\"refused\",reason=\"coarse\"}"}) {
+      const std::string key =
+          std::string("semmap_map_block_reads_total{map=\"") + kMapName + "\"," + labels + " ";
+      const size_t at = text.find(key);
+      c.push_back(at == std::string::npos ? 0 : std::stod(text.substr(at + key.size())));
+    }
     return c;
   };
   const std::vector<Eigen::Vector3d> pool = QueryPool(d, f.scans, 100'000);
@@ -1237,9 +1297,11 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
     }
     const auto before = BenchValue(s.client->GetMap(kMapName), "GetMap");
     const std::vector<double> holds0 = hold_counts();
+    const std::map<int, ThreadSched> sched0 = ThreadScheds();
     const auto t0 = Clock::now();
     std::vector<double> lat = measure(&failed, ingest, mode.rpc, calls, mode.period_s, 180.0);
     const double wall = Seconds(t0, Clock::now());
+    const std::vector<double> waits = ThreadWaits(sched0, ThreadScheds());
     const auto after = BenchValue(s.client->GetMap(kMapName), "GetMap");
     // Holds of the scans integrated while measuring (and of the one under way at either end).
     std::vector<double> holds = hold_counts();
@@ -1292,11 +1354,21 @@ void LatencyPhase(const Flags& f, const Data& d, Output* out) {
         j.Add("holds_over_" + kHoldLe[i] + "s", holds[n - 1] - holds[i]);
         j.Add("last_holds_over_" + kHoldLe[i] + "s", holds[2 * n - 1] - holds[n + i]);
       }
+      j.Add("block_reads", holds[2 * n]);
+      j.Add("block_refused_straddling", holds[2 * n + 1]);
+      j.Add("block_refused_coarse", holds[2 * n + 2]);
+      j.Add("ingest_nice", f.ingest_nice);
       j.Add("apply_step_blocks", f.apply_step_blocks);
       j.Add("surface_whole_scans", f.surface_whole_scans ? 1.0 : 0.0);
       j.Add("block_depth", f.block_depth);
     }
     j.Add("wall_s", wall);
+    // Per call: what the threads other than the ingest's ran and waited for a core (a call's
+    // share of the handlers', the client's and gRPC's), and the ingest threads' CPU seconds.
+    const double ncalls = static_cast<double>(std::max<size_t>(1, lat.size()));
+    j.Add("other_threads_cpu_ms_per_call", 1000 * waits[0] / ncalls);
+    j.Add("other_threads_core_wait_ms_per_call", 1000 * waits[1] / ncalls);
+    j.Add("ingest_threads_cpu_s", waits[2]).Add("ingest_threads_core_wait_s", waits[3]);
     j.Add("scans_integrated_during",
           static_cast<double>(after.scans_integrated() - before.scans_integrated()));
     j.Add("queue_full_retries", retries.load());

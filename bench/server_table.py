@@ -79,6 +79,23 @@ def main(paths):
                     f"{100 * r.get('due_over_20ms', float('nan')):.1f} %",
                     f"{100 * r['due_over_50ms']:.1f} %"]
                    for r in paced])
+        during = [r for r in by("latency") if "block_reads" in r]
+        if during:
+            print("During ingest: the reads of the tile being applied (let in / refused straddling /"
+                  " refused coarse), and per call the CPU and the wait for a core of the threads"
+                  " other than the ingest's (handlers, client, gRPC's), the ingest threads' CPU s:")
+            print()
+            table(["sequence", "call", "when", "ingest nice", "block reads", "refused straddling",
+                   "refused coarse", "other threads CPU ms/call", "other threads core wait ms/call",
+                   "ingest threads CPU s (core wait s)"],
+                  [[r["sequence"], rpc(r), mode(r), f"{r.get('ingest_nice', -1):.0f}",
+                    f"{r['block_reads']:.0f}", f"{r['block_refused_straddling']:.0f}",
+                    f"{r['block_refused_coarse']:.0f}",
+                    f"{r.get('other_threads_cpu_ms_per_call', float('nan')):.3f}",
+                    f"{r.get('other_threads_core_wait_ms_per_call', float('nan')):.3f}",
+                    f"{r.get('ingest_threads_cpu_s', float('nan')):.1f}"
+                    f" ({r.get('ingest_threads_core_wait_s', float('nan')):.1f})"]
+                   for r in during])
     if by("restart"):
         table(["sequence", "restart", "scans (replayed)", "tiles", "map MiB", "data dir MiB",
                "Start s", "first query s", "caught up s", "store open s", "read index ms",

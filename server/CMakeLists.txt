@@ -18,6 +18,7 @@ add_library(semmap_server
   src/call_tracker.cpp
   src/logging.cpp
   src/metrics.cpp
+  src/thread_priority.cpp
   src/http_service.cpp
   src/static_assets.cpp
 )

@@ -1,6 +1,7 @@
 #include "map_registry.h"
 
 #include <malloc.h>
+#include <pthread.h>
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -8,6 +9,7 @@
 #include <utility>
 
 #include "labeling.h"
+#include "thread_priority.h"
 
 namespace semmap::server {
 namespace {
@@ -120,14 +122,23 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
     // and on a shared store the maps' work spreads over the replicas instead.
     spdlog::info("replica '{}' on a shared store: integration lease {} s", r->options_.replica_id,
                  r->options_.replica_lease_s);
-    r->workers_.emplace_back([raw = r.get()] { raw->ReplicaLoop(); });
+    r->workers_.emplace_back([raw = r.get()] {
+      raw->LowerIngestPriority("semmap-ingest");
+      raw->ReplicaLoop();
+    });
     return r;
   }
   for (int i = 0; i < std::max(1, o.workers); ++i) {
-    r->workers_.emplace_back([raw = r.get()] { raw->WorkerLoop(); });
+    r->workers_.emplace_back([raw = r.get()] {
+      raw->LowerIngestPriority("semmap-ingest");
+      raw->WorkerLoop();
+    });
   }
   for (int i = 0; i < o.classify_workers; ++i) {
-    r->classifiers_.emplace_back([raw = r.get()] { raw->ClassifyLoop(); });
+    r->classifiers_.emplace_back([raw = r.get()] {
+      raw->LowerIngestPriority("semmap-classify");
+      raw->ClassifyLoop();
+    });
   }
   return r;
 }
@@ -488,6 +499,13 @@ StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& en
     if (seq > entry->integrated_seq) return ScanState{};
   }
   return state;
+}
+
+void MapRegistry::LowerIngestPriority(const char* name) const {
+  // The name shows in top -H and /proc/PID/task/TID/comm, and the ray threads inherit it.
+  pthread_setname_np(pthread_self(), name);
+  const Status s = LowerThisThreadsPriority(options_.ingest_nice);
+  if (!s.ok()) spdlog::warn("ingest thread keeps its CPU priority: {}", s.ToString());
 }
 
 void MapRegistry::WorkerLoop() {

@@ -246,6 +246,9 @@ struct RegistryOptions {
   /// updates).
   int classify_workers = 1;
   int classify_ahead_scans = 4;
+  /// Added to the nice value of the integration workers and the classify stage's threads (and
+  /// so of the ray threads they start) when they start (ServerOptions::ingest_nice; 0: none).
+  int ingest_nice = 0;
   /// Each map's traversable cache (ServerOptions::traversable_cache_bytes, _profiles).
   planning::TraversableCacheOptions traversable_cache;
   /// The resident tiles' bytes over all maps (ServerOptions::memory_budget_bytes); past it the
@@ -385,6 +388,9 @@ class MapRegistry {
   bool NeedsPins(const MapEntry& entry) const {
     return options_.memory_budget_bytes > 0 || entry.lazy_tiles.load() > 0;
   }
+  // Names the calling ingest thread `name` (at most 15 characters) and raises its nice value by
+  // RegistryOptions::ingest_nice (a warning when the kernel refuses).
+  void LowerIngestPriority(const char* name) const;
   void WorkerLoop();
   // Gives back a map a worker (or EnforceBudget) held (`busy`): ready again when scans were
   // queued meanwhile; `scan_done`: one queued scan was integrated or failed.

@@ -134,6 +134,25 @@ class SourceCollectable final : public prometheus::Collectable {
       MetricFamily loads =
           Family("semmap_tile_loads_total", "Evicted tiles loaded back from the store, per map",
                  MetricType::Counter);
+      // Reads of the tile a scan is being applied to, between two runs of its blocks
+      // (SemanticMap::ViewOfBoxByBlocks): let in, or refused (the read waits for the worker's
+      // next run) with the reason.
+      MetricFamily block_reads = Family(
+          "semmap_map_block_reads_total",
+          "Reads of the tile being applied between two runs of a scan, per map: result=\"read\" "
+          "let in by blocks, result=\"refused\" waiting for the next run, reason=\"straddling\" "
+          "(blocks on both sides of the run's edge) or \"coarse\" (a leaf at or above block "
+          "level, or a depth coarser than a block)",
+          MetricType::Counter);
+      auto add_block_reads = [&](const std::string& map, const char* result, const char* reason,
+                                 uint64_t value) {
+        ClientMetric m;
+        m.label.push_back({"map", map});
+        m.label.push_back({"result", result});
+        if (reason != nullptr) m.label.push_back({"reason", reason});
+        m.counter.value = static_cast<double>(value);
+        block_reads.metric.push_back(std::move(m));
+      };
       for (const MapMetricsSample& s : source_.maps()) {
         const planning::TraversableCacheStats& t = s.traversable_cache;
         AddSample(&t_hits, s.map, static_cast<double>(t.block_hits));
@@ -155,11 +174,14 @@ class SourceCollectable final : public prometheus::Collectable {
           AddSample(&resident, s.map, static_cast<double>(s.resident_bytes));
           AddSample(&evictions, s.map, static_cast<double>(s.tile_evictions));
           AddSample(&loads, s.map, static_cast<double>(s.tile_loads));
+          add_block_reads(s.map, "read", nullptr, s.block_views.read);
+          add_block_reads(s.map, "refused", "straddling", s.block_views.refused_straddling);
+          add_block_reads(s.map, "refused", "coarse", s.block_views.refused_coarse);
         }
       }
       for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions,
                       &loads, &t_hits, &t_misses, &t_inval, &t_evicted, &t_bypassed, &t_links_hits,
-                      &t_links_sets, &t_blocks, &t_bytes}) {
+                      &t_links_sets, &t_blocks, &t_bytes, &block_reads}) {
         out.push_back(std::move(*f));
       }
     }

@@ -36,6 +36,7 @@ struct MapMetricsSample {
   uint64_t resident_bytes = 0;  // of the resident tiles, what the memory budget counts
   uint64_t tile_loads = 0;      // evicted tiles loaded back from the store
   uint64_t tile_evictions = 0;  // tiles evicted under the memory budget
+  BlockViewCounts block_views;  // reads of the tile being applied (SemanticMap::BlockViews)
 };
 
 /// What a scrape reads besides the counters: every map's sample, and the store's bytes on disk

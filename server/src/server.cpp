@@ -186,6 +186,7 @@ class ServerImpl final : public Server {
     ro.workers = o.workers;
     ro.classify_workers = o.classify_workers;
     ro.classify_ahead_scans = o.classify_ahead_scans;
+    ro.ingest_nice = o.ingest_nice;
     ro.queue_capacity = o.queue_capacity;
     ro.checkpoint_every_scans = o.checkpoint_every_scans;
     ro.checkpoint_interval_s = o.checkpoint_interval_s;
@@ -430,6 +431,7 @@ class ServerImpl final : public Server {
           s.resident_bytes = c.resident_bytes;
           s.tile_loads = e->tile_loads;
           s.tile_evictions = e->tile_evictions;
+          s.block_views = e->map->BlockViews();
         }
         out.push_back(std::move(s));
       }

@@ -38,6 +38,10 @@ const ParamSet<ServerOptions>& ServerParams() {
              "Scans the classify stage holds labelled and cast (or being so) at once, over all "
              "maps",
              R::Between(1, 1024))
+        .Add("ingest_nice", &O::ingest_nice,
+             "Added to the nice value of the ingest threads (integration, classification, ray "
+             "casting), so that queries get a core first while scans integrate (0: off)",
+             R::Between(0, 19))
         .Add("queue_capacity", &O::queue_capacity,
              "Scans acknowledged and not integrated, over all maps; when full IngestScan answers "
              "RESOURCE_EXHAUSTED with a retry hint",

@@ -9,7 +9,11 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <atomic>
+#include <chrono>
 #include <map>
+#include <memory>
+#include <mutex>
 #include <nlohmann/json.hpp>
 #include <regex>
 #include <sstream>
@@ -392,6 +396,74 @@ TEST_F(ObservabilityTest, TileEvictionsAndLoadsUnderAMemoryBudgetAreCounted) {
   EXPECT_EQ(Sample(queried, "semmap_tile_loads_total", {"map=\"street\""}), loads + 1);
   EXPECT_EQ(Sample(queried, "semmap_tile_evictions_total", {"map=\"street\""}), evicted + 1);
   EXPECT_EQ(Sample(queried, "semmap_tile_load_seconds_count"), loads + 1);
+}
+
+// The reads of the tile a scan is being applied to, between two runs of its blocks: single-point
+// QueryPoints calls made while the worker waits between runs, some of them on that tile, are
+// counted as let in or refused (semmap_map_block_reads_total, by result and reason).
+TEST_F(ObservabilityTest, ReadsOfTheTileBeingAppliedAreCountedByResultAndReason) {
+  const std::vector<Scan> scans = DemoScans(1);
+  const Scan& scan = scans[0];
+  // Endpoints within max_range_m, some of them in the tile applied first (the scan's tiles are
+  // applied in ascending keys, and the endpoints cover all of them).
+  std::vector<Eigen::Vector3d> points;
+  for (size_t i = 0; i < scan.size(); i += 23) {
+    if (scan.points[i].norm() < 15.0) points.push_back(scan.WorldPoint(i));
+  }
+  ASSERT_GT(points.size(), 20u);
+  struct Seen {
+    std::mutex mu;
+    int hooks = 0, answered = 0, timed_out = 0;
+  };
+  auto seen = std::make_shared<Seen>();
+  // Read through an atomic: the stub is made after the server started.
+  auto stub_for_hook = std::make_shared<std::atomic<v1::MapService::Stub*>>(nullptr);
+  server_.options.metrics_listen = "127.0.0.1:0";
+  server_.options.workers = 1;
+  server_.options.apply_step_blocks_for_testing = 4;  // many runs per tile
+  server_.options.between_tiles_for_testing = [stub_for_hook, seen, points] {
+    v1::MapService::Stub* const stub = stub_for_hook->load();
+    std::lock_guard<std::mutex> lock(seen->mu);
+    if (stub == nullptr || seen->hooks++ >= 3) return;
+    for (const Eigen::Vector3d& p : points) {
+      v1::QueryPointsRequest q;
+      q.set_map("street");
+      q.add_xyz(p.x());
+      q.add_xyz(p.y());
+      q.add_xyz(p.z());
+      v1::QueryPointsResponse answer;
+      grpc::ClientContext ctx;
+      // A refused read waits for the worker's next run, which waits for this hook: the
+      // deadline ends the call (the refusal is counted when the read is refused).
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(300));
+      const grpc::Status st = stub->QueryPoints(&ctx, q, &answer);
+      (st.ok() ? seen->answered : seen->timed_out)++;
+    }
+  };
+  server_.Start();
+  stub_for_hook->store(server_.stub());
+  ASSERT_TRUE(server_.CreateMap("street", 0.2, "demo").ok());
+  const auto before = Scrape();
+  EXPECT_EQ(Sample(before, "semmap_map_block_reads_total", {"map=\"street\"", "result=\"read\""}),
+            0);
+  v1::IngestScanResponse resp;
+  ASSERT_TRUE(SendScan(server_.stub(), "street", "scan-0", scan, &resp).ok());
+  server_.server()->WaitIdle();
+  {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    ASSERT_GT(seen->hooks, 0) << "the scan was applied in one run";
+    EXPECT_GT(seen->answered, 0);
+  }
+  const auto after = Scrape();
+  const double read =
+      Sample(after, "semmap_map_block_reads_total", {"map=\"street\"", "result=\"read\""});
+  const double straddling =
+      Sample(after, "semmap_map_block_reads_total", {"map=\"street\"", "reason=\"straddling\""});
+  const double coarse =
+      Sample(after, "semmap_map_block_reads_total", {"map=\"street\"", "reason=\"coarse\""});
+  EXPECT_GT(read, 0) << "single points of the tile being applied are read by blocks";
+  EXPECT_EQ(straddling, 0) << "a single point lies in one block";
+  EXPECT_GE(coarse, 0);
 }
 
 }  // namespace

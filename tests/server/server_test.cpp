@@ -33,7 +33,9 @@
 #include "semmap/planning/traversable.h"
 #include "semmap/server/retry_after.h"
 #include "semmap/server/server.h"
+#include "server/server_fixture.h"
 #include "server_testing.h"
+#include "thread_priority.h"
 #include "writer_first_mutex.h"
 
 namespace semmap::server {
@@ -1617,6 +1619,79 @@ TEST(RetryAfterTest, ReadsTheHintAndRejectsWhatIsNotAWholeNonNegativeNumber) {
   EXPECT_EQ(RetryAfterMs(trailing), -1);
   trailing.emplace(kRetryAfterMsKey, "250");
   EXPECT_EQ(RetryAfterMs(trailing), 250);
+}
+
+// --ingest-nice: the threads that classify, cast and fuse scans run at the nice value the option
+// adds, and the thread priority is per thread: the caller's (and so the RPC handlers', started
+// by gRPC) stays as it was.
+TEST(ThreadPriorityTest, LoweringAThreadsPriorityLeavesTheOtherThreadsAlone) {
+  const int mine = ThisThreadsNice();
+  int lowered = -100, after_max = -100;
+  Status too_much, negative;
+  std::thread t([&] {
+    too_much = LowerThisThreadsPriority(20);
+    negative = LowerThisThreadsPriority(-1);
+    ASSERT_TRUE(LowerThisThreadsPriority(3).ok());
+    lowered = ThisThreadsNice();
+    ASSERT_TRUE(LowerThisThreadsPriority(19).ok());  // capped at 19
+    after_max = ThisThreadsNice();
+  });
+  t.join();
+  EXPECT_EQ(too_much.code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(negative.code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(lowered, std::min(19, mine + 3));
+  EXPECT_EQ(after_max, 19);
+  EXPECT_EQ(ThisThreadsNice(), mine);
+}
+
+void CheckIngestThreadsNice(int ingest_nice, int classify_workers) {
+  const int mine = ThisThreadsNice();
+  struct Seen {
+    std::mutex mu;
+    std::set<int> prepare, between, integrate;
+  };
+  auto seen = std::make_shared<Seen>();
+  test_client::InProcessServer srv;
+  srv.options.ingest_nice = ingest_nice;
+  srv.options.classify_workers = classify_workers;
+  srv.options.apply_step_blocks_for_testing = 4;  // runs, so that between_tiles is called
+  // The classify stage casts the scans when it has threads, else the integration worker does.
+  srv.options.after_prepare_for_testing = [seen](const Scan&) {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    seen->prepare.insert(ThisThreadsNice());
+  };
+  srv.options.between_tiles_for_testing = [seen] {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    seen->between.insert(ThisThreadsNice());
+  };
+  srv.options.after_integrate_for_testing = [seen](const Scan&) {
+    std::lock_guard<std::mutex> lock(seen->mu);
+    seen->integrate.insert(ThisThreadsNice());
+  };
+  srv.Start();
+  ASSERT_TRUE(srv.CreateMap("m", 0.2, "demo").ok());
+  const std::vector<Scan> scans = test_client::DemoScans(2);
+  for (size_t i = 0; i < scans.size(); ++i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(
+        test_client::SendScan(srv.stub(), "m", "s" + std::to_string(i), scans[i], &resp).ok());
+  }
+  srv.server()->WaitIdle();
+  const int want = std::min(19, mine + ingest_nice);
+  std::lock_guard<std::mutex> lock(seen->mu);
+  EXPECT_EQ(seen->prepare, std::set<int>{want});
+  EXPECT_EQ(seen->between, std::set<int>{want});
+  EXPECT_EQ(seen->integrate, std::set<int>{want});
+  EXPECT_EQ(ThisThreadsNice(), mine);
+}
+
+TEST(ThreadPriorityTest, IngestThreadsRunAtTheNiceValueTheOptionAdds) {
+  CheckIngestThreadsNice(7, /*classify_workers=*/2);
+  CheckIngestThreadsNice(7, /*classify_workers=*/0);
+}
+
+TEST(ThreadPriorityTest, IngestNiceZeroLeavesTheIngestThreadsAtTheProcesssPriority) {
+  CheckIngestThreadsNice(0, /*classify_workers=*/2);
 }
 
 }  // namespace

@@ -45,6 +45,10 @@ struct ServerOptions {
   /// integration took before, so the gain at sensor rate needs two (docs/benchmarks.md).
   int classify_workers = 2;
   int classify_ahead_scans = 4;
+  /// Added to the nice value of the ingest threads (integration workers, the classify stage and
+  /// the ray threads they start), so that the RPC handlers get a core first while scans
+  /// integrate (docs/server.md, "Concurrency"); 0: the same priority as the handlers.
+  int ingest_nice = 10;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
