@@ -2,6 +2,7 @@
 #include "semmap/planning/traversable_cache.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cstdio>
 #include <cstring>
 #include <limits>
@@ -107,6 +108,11 @@ struct TraversableCache::Profile {
     uint64_t last_use = 0;
   };
   std::unordered_map<uint64_t, Slot> blocks;  // by PackBlock(bx, by)
+  // Blocks an integration dropped after they were computed, waiting for Refresh (at most
+  // options_.max_refresh_blocks, the most recently used ones), with their last use; and when an
+  // extraction last used the profile.
+  std::unordered_map<uint64_t, uint64_t> refresh;
+  std::chrono::steady_clock::time_point used{};
 };
 
 TraversableCache::TraversableCache(TraversableCacheOptions options) : options_(options) {}
@@ -137,6 +143,8 @@ std::shared_ptr<TraversableCache::Block> TraversableCache::MakeBlock(internal::B
 TraversableCache::~TraversableCache() = default;
 
 void TraversableCache::DropProfile(std::list<Profile>::iterator p, bool evicted) {
+  refresh_waiting_ -= p->refresh.size();
+  counters_.blocks_dropped_unrefreshed += p->refresh.size();
   for (const auto& [k, slot] : p->blocks) {
     bytes_ -= slot.block->bytes;
     if (evicted) ++counters_.blocks_evicted;
@@ -170,6 +178,8 @@ void TraversableCache::EvictForBudget() {
 void TraversableCache::Clear() {
   std::lock_guard<std::mutex> lock(mu_);
   for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
+  counters_.blocks_dropped_unrefreshed += refresh_waiting_;
+  refresh_waiting_ = 0;
   profiles_.clear();
   bytes_ = 0;
 }
@@ -205,9 +215,26 @@ void TraversableCache::Invalidate(const std::vector<TileKey>& tiles, int tile_de
         for (int64_t by = by0; by <= by1; ++by) {
           auto it = p.blocks.find(PackBlock(bx, by));
           if (it == p.blocks.end()) continue;
+          const uint64_t last_use = it->second.last_use;
           bytes_ -= it->second.block->bytes;
           p.blocks.erase(it);
           ++counters_.blocks_invalidated;
+          // Computed before, so likely read again: it waits for Refresh; past the bound the
+          // least recently used waiting block is dropped unrefreshed.
+          if (options_.max_refresh_blocks == 0) {
+            ++counters_.blocks_dropped_unrefreshed;
+            continue;
+          }
+          if (p.refresh.size() >= options_.max_refresh_blocks) {
+            auto oldest =
+                std::min_element(p.refresh.begin(), p.refresh.end(),
+                                 [](const auto& a, const auto& b) { return a.second < b.second; });
+            ++counters_.blocks_dropped_unrefreshed;
+            if (oldest->second > last_use) continue;
+            p.refresh.erase(oldest);
+            --refresh_waiting_;
+          }
+          if (p.refresh.emplace(PackBlock(bx, by), last_use).second) ++refresh_waiting_;
         }
       }
     }
@@ -229,6 +256,8 @@ TraversableCache::Profile& TraversableCache::UseProfile(const SemanticMap& map,
                                                         int margin_xy) {
   if (map_ != &map) {
     for (const Profile& p : profiles_) counters_.blocks_invalidated += p.blocks.size();
+    counters_.blocks_dropped_unrefreshed += refresh_waiting_;
+    refresh_waiting_ = 0;
     profiles_.clear();
     bytes_ = 0;
     map_ = &map;
@@ -253,7 +282,87 @@ TraversableCache::Profile& TraversableCache::UseProfile(const SemanticMap& map,
   } else if (p != profiles_.begin()) {
     profiles_.splice(profiles_.begin(), profiles_, p);
   }
+  profiles_.front().used = std::chrono::steady_clock::now();
   return profiles_.front();
+}
+
+bool TraversableCache::RefreshPending() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return refresh_waiting_ > 0;
+}
+
+StatusOr<bool> TraversableCache::Refresh(const SemanticMap& map, double recent_s) {
+  const auto now = std::chrono::steady_clock::now();
+  uint64_t packed = 0;
+  ProfileKey key;
+  uint64_t hash = 0;
+  TraversableRequest request;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (refresh_waiting_ == 0) return false;
+    if (map_ != &map) {  // the blocks were of another map: nothing of them is read again
+      for (Profile& p : profiles_) p.refresh.clear();
+      counters_.blocks_dropped_unrefreshed += refresh_waiting_;
+      refresh_waiting_ = 0;
+      return false;
+    }
+    bool found = false;
+    for (Profile& p : profiles_) {  // most recently used first
+      if (p.refresh.empty()) continue;
+      if (std::chrono::duration<double>(now - p.used).count() > recent_s) {
+        counters_.blocks_dropped_unrefreshed += p.refresh.size();
+        refresh_waiting_ -= p.refresh.size();
+        p.refresh.clear();
+        continue;
+      }
+      while (!found && !p.refresh.empty()) {  // the most recently used block first
+        auto newest =
+            std::max_element(p.refresh.begin(), p.refresh.end(),
+                             [](const auto& a, const auto& b) { return a.second < b.second; });
+        packed = newest->first;
+        p.refresh.erase(newest);
+        --refresh_waiting_;
+        found = p.blocks.count(packed) == 0;  // else an extraction computed it meanwhile
+      }
+      if (found) {
+        key = p.key;
+        hash = p.hash;
+        request = p.request;
+        break;
+      }
+    }
+    if (!found) return false;
+  }
+  const auto t0 = std::chrono::steady_clock::now();
+  const int shift = ShiftFor(map.tile_depth());
+  const int64_t side = int64_t{1} << shift;
+  const GlobalKey lo =
+      NodeMinCorner(TileKey{static_cast<int32_t>(static_cast<uint32_t>(packed >> 32)),
+                            static_cast<int32_t>(static_cast<uint32_t>(packed)), 0},
+                    kTreeDepth - shift);
+  StatusOr<internal::BlockCells> cells =
+      internal::ExtractBlock(map, request, lo.x, lo.y, lo.x + side - 1, lo.y + side - 1, {});
+  std::shared_ptr<Block> b;
+  if (cells.ok()) b = MakeBlock(std::move(*cells), lo.x, side);
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  std::lock_guard<std::mutex> lock(mu_);
+  counters_.refresh_seconds += seconds;
+  auto p = std::find_if(profiles_.begin(), profiles_.end(),
+                        [&](const Profile& q) { return q.hash == hash && q.key == key; });
+  // An error (the block's voxel limit) leaves it to the extraction, which reports it.
+  if (b == nullptr || p == profiles_.end() || map_ != &map) {
+    ++counters_.blocks_dropped_unrefreshed;
+    return true;
+  }
+  Profile::Slot& slot = p->blocks[packed];
+  if (slot.block) bytes_ -= slot.block->bytes;  // computed by an extraction meanwhile
+  slot.block = std::move(b);
+  slot.last_use = ++clock_;
+  bytes_ += slot.block->bytes;
+  ++counters_.blocks_refreshed;
+  EvictForBudget();
+  return true;
 }
 
 const GridBlock* GridLayout::Find(int64_t bx, int64_t by) const {

@@ -250,6 +250,67 @@ TEST(TraversableCacheTest, AfterMoreScansTheTouchedBlocksAreRecomputed) {
   }
 }
 
+TEST(TraversableCacheTest, RefreshComputesTheDroppedBlocksAgainWithTheExtractionsAnswer) {
+  auto map = EmptyMap();
+  constexpr int kN = 70;
+  ASSERT_TRUE(map->Integrate(RandomTerrain(11, kN)).ok());
+  TraversableCache cache;
+  const auto profiles = Profiles();
+  for (const auto& p : profiles) ExpectCacheMatches(*map, &cache, RandomBoxes(p, 5, kN, 4), "");
+  EXPECT_FALSE(cache.RefreshPending());
+  auto st = map->Integrate(RandomTerrain(12, 25, 20));
+  ASSERT_TRUE(st.ok());
+  cache.Invalidate(st->tiles_touched, map->tile_depth());
+  const TraversableCacheStats dropped = cache.stats();
+  ASSERT_GT(dropped.blocks_invalidated, 0u);
+  EXPECT_TRUE(cache.RefreshPending());
+  size_t refreshed = 0;
+  for (;;) {
+    auto r = cache.Refresh(*map, 60.0);
+    ASSERT_TRUE(r.ok()) << r.status().ToString();
+    if (!*r) break;
+    ++refreshed;
+  }
+  const TraversableCacheStats after = cache.stats();
+  EXPECT_FALSE(cache.RefreshPending());
+  EXPECT_EQ(refreshed, after.blocks_refreshed + after.blocks_dropped_unrefreshed);
+  // Every dropped block waited (the bound is not reached) and was computed again.
+  EXPECT_EQ(after.blocks_refreshed, after.blocks_invalidated);
+  EXPECT_EQ(after.blocks_dropped_unrefreshed, 0u);
+  EXPECT_GT(after.refresh_seconds, 0.0);
+  EXPECT_EQ(after.blocks, dropped.blocks + after.blocks_refreshed);
+  // The refreshed blocks answer as a fresh extraction does, and are found cached.
+  for (size_t p = 0; p < profiles.size(); ++p) {
+    ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 200 + p, kN, 25),
+                       "after profile " + std::to_string(p));
+  }
+  EXPECT_EQ(cache.stats().block_misses, after.block_misses) << "nothing left to compute";
+}
+
+TEST(TraversableCacheTest, RefreshKeepsItsBoundAndSkipsProfilesNotUsedRecently) {
+  auto map = EmptyMap();
+  constexpr int kN = 70;
+  ASSERT_TRUE(map->Integrate(RandomTerrain(11, kN)).ok());
+  TraversableCacheOptions o;
+  o.max_refresh_blocks = 2;
+  TraversableCache cache(o);
+  TraversableRequest whole = Profiles()[0];
+  ASSERT_TRUE(cache.Extract(*map, whole).ok());
+  auto st = map->Integrate(RandomTerrain(12, 25, 20));
+  ASSERT_TRUE(st.ok());
+  cache.Invalidate(st->tiles_touched, map->tile_depth());
+  const TraversableCacheStats s = cache.stats();
+  ASSERT_GT(s.blocks_invalidated, 2u);
+  EXPECT_EQ(s.blocks_dropped_unrefreshed, s.blocks_invalidated - 2);
+  // Used longer ago than `recent_s`: its waiting blocks are dropped, none computed.
+  auto r = cache.Refresh(*map, -1.0);
+  ASSERT_TRUE(r.ok());
+  EXPECT_FALSE(*r);
+  EXPECT_EQ(cache.stats().blocks_refreshed, 0u);
+  EXPECT_EQ(cache.stats().blocks_dropped_unrefreshed, s.blocks_invalidated);
+  EXPECT_FALSE(cache.RefreshPending());
+}
+
 TEST(TraversableCacheTest, ObstacleAcrossATileBorderReachesTheNeighbouringBlock) {
   // Ground over two blocks (x in [0, 32): blocks of x [0, 16) and [16, 32)), observed free above.
   auto map = EmptyMap();

@@ -44,6 +44,10 @@ struct TraversableCacheOptions {
   size_t max_profiles = 8;
   /// The most bytes of cached cells over all profiles; past it the least recently used blocks go.
   uint64_t max_bytes = uint64_t{256} << 20;
+  /// The most blocks of each profile waiting for a refresh (Refresh), the most recently used
+  /// ones: past it the least recently used are dropped unrefreshed
+  /// (TraversableCacheStats::blocks_dropped_unrefreshed). 0: none waits.
+  size_t max_refresh_blocks = 64;
 };
 
 /// One block of a grid TraversableCache::Extract put together (GridLayout), for callers that keep
@@ -84,6 +88,11 @@ struct TraversableCacheStats {
   uint64_t bypassed = 0;            ///< extractions the cache cannot answer exactly, run uncached
   uint64_t derived_hits = 0;        ///< Derived calls that found data
   uint64_t derived_sets = 0;        ///< SetDerived calls that kept data
+  uint64_t blocks_refreshed = 0;    ///< invalidated blocks Refresh computed again
+  /// Invalidated blocks that were not refreshed: past max_refresh_blocks, of a profile not used
+  /// recently, or dropped by Clear while waiting.
+  uint64_t blocks_dropped_unrefreshed = 0;
+  double refresh_seconds = 0;  ///< spent in Refresh computing blocks
   size_t blocks = 0;
   uint64_t bytes = 0;
   size_t profiles = 0;
@@ -163,6 +172,18 @@ class TraversableCache {
   /// The map changed in ways not told by tiles (rebuilt, replaced): drops everything.
   void Clear();
 
+  /// Computes again one block that Invalidate dropped after an extraction had computed it (the
+  /// most recently used one of the profile used most recently among those used within
+  /// `recent_s` seconds; the waiting blocks of the others are dropped), so that the next
+  /// extraction there finds it cached. Returns true also when the block could not be computed
+  /// (counted as dropped unrefreshed; the extraction that needs it reports why).
+  /// Returns false when no block waits. Runs like Extract: while `map` is unchanged and holds
+  /// whole scans only (the server: under the map's shared lock, never between two runs of a
+  /// scan), so that the block is the one an extraction would compute.
+  StatusOr<bool> Refresh(const SemanticMap& map, double recent_s);
+  /// Whether a block waits for Refresh (of any profile).
+  bool RefreshPending() const;
+
   TraversableCacheStats stats() const;
   /// options().block_depth: a block of a map is 2^min(block_depth, tile_depth) columns square.
   int block_depth() const { return options_.block_depth; }
@@ -201,6 +222,7 @@ class TraversableCache {
 
   const TraversableCacheOptions options_;
   mutable std::mutex mu_;
+  size_t refresh_waiting_ = 0;        // blocks waiting for Refresh over all profiles (needs mu_)
   const SemanticMap* map_ = nullptr;  // the map the blocks came from; identity only
   std::list<Profile> profiles_;       // most recently used first
   uint64_t bytes_ = 0;
