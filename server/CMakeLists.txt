@@ -3,6 +3,7 @@ add_library(semmap_server
   src/auth.cpp
   src/grpc_status.cpp
   src/map_registry.cpp
+  src/thread_priority.cpp
   src/map_service.cpp
   src/scan_assembler.cpp
   src/server.cpp

@@ -1,5 +1,7 @@
 #include "map_registry.h"
 
+#include "thread_priority.h"
+
 #include <malloc.h>
 #include <spdlog/spdlog.h>
 
@@ -129,6 +131,7 @@ StatusOr<std::unique_ptr<MapRegistry>> MapRegistry::Open(MapStore* store, ModelS
   for (int i = 0; i < o.classify_workers; ++i) {
     r->classifiers_.emplace_back([raw = r.get()] { raw->ClassifyLoop(); });
   }
+  if (o.traversable_refresh) r->refresher_ = std::thread([raw = r.get()] { raw->RefreshLoop(); });
   return r;
 }
 
@@ -881,6 +884,44 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
   }
   pin = TilePin();
   EnforceBudget(entry.get());
+  if (map_touched && !failed && options_.traversable_refresh) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      refresh_wanted_ = true;
+    }
+    refresh_cv_.notify_one();
+  }
+}
+
+void MapRegistry::RefreshLoop() {
+  LowerThisThreadPriority();
+  std::unique_lock<std::mutex> lock(mu_);
+  for (;;) {
+    refresh_cv_.wait(lock, [&] { return stopping_ || refresh_wanted_; });
+    if (stopping_) return;
+    refresh_wanted_ = false;
+    std::vector<std::shared_ptr<MapEntry>> entries;
+    for (const auto& [name, e] : maps_) entries.push_back(e);
+    lock.unlock();
+    for (const auto& entry : entries) {
+      if (NeedsPins(*entry) || !entry->unavailable.ok()) continue;
+      for (;;) {
+        {
+          std::lock_guard<std::mutex> s(mu_);
+          if (stopping_) break;
+        }
+        if (!entry->traversable_cache->RefreshPending()) break;
+        // One block per hold, whole scans only (lock_shared waits while a scan is partly
+        // applied): a worker that wants the map waits for one block at most (writer first).
+        std::shared_lock<MapMutex> shared(entry->map_mu);
+        if (entry->map == nullptr) break;
+        StatusOr<bool> r =
+            entry->traversable_cache->Refresh(*entry->map, options_.traversable_refresh_recent_s);
+        if (!r.ok() || !*r) break;
+      }
+    }
+    lock.lock();
+  }
 }
 
 Status MapRegistry::RebuildMap(MapEntry& entry) {
@@ -1209,6 +1250,8 @@ void MapRegistry::Stop() {
   work_cv_.notify_all();
   idle_cv_.notify_all();
   classify_cv_.notify_all();
+  refresh_cv_.notify_all();
+  if (refresher_.joinable()) refresher_.join();
   const bool joined = !workers_.empty();
   for (auto& t : workers_) t.join();
   workers_.clear();

@@ -265,6 +265,14 @@ struct RegistryOptions {
   /// The runs of a tile's 8x8x8-voxel blocks the worker applies between two hand-overs of the
   /// map's lock (SemanticMap::Apply's step_blocks; 0: a whole tile at a time).
   size_t apply_step_blocks = kApplyStepBlocks;
+  /// The traversable refresh (ServerOptions::traversable_refresh): a thread, at a lower CPU
+  /// priority (LowerThisThreadPriority), that computes again after each scan the traversable
+  /// blocks the scan dropped (TraversableCache::Refresh) for the profiles an extraction or a
+  /// plan used within `traversable_refresh_recent_s`, one block per hold of the map's shared
+  /// lock and only while no scan is partly applied, so that the next reader finds them cached.
+  /// Not under a memory budget (the blocks' tiles would have to be pinned).
+  bool traversable_refresh = true;
+  double traversable_refresh_recent_s = 60;
   /// Benchmarks only: LockToReadColumns waits for whole scans (the behaviour before it read
   /// between runs). Copied into each MapEntry.
   bool surface_reads_wait_for_whole_scans = false;
@@ -386,6 +394,8 @@ class MapRegistry {
     return options_.memory_budget_bytes > 0 || entry.lazy_tiles.load() > 0;
   }
   void WorkerLoop();
+  // The traversable refresh's thread (RegistryOptions::traversable_refresh), until Stop.
+  void RefreshLoop();
   // Gives back a map a worker (or EnforceBudget) held (`busy`): ready again when scans were
   // queued meanwhile; `scan_done`: one queued scan was integrated or failed.
   void ReleaseHeld(const std::shared_ptr<MapEntry>& entry, bool scan_done);
@@ -453,6 +463,9 @@ class MapRegistry {
   bool stopping_ = false;
   std::vector<std::thread> workers_;
   std::vector<std::thread> classifiers_;  // the classify stage's threads
+  std::thread refresher_;                 // RefreshLoop, when enabled
+  std::condition_variable refresh_cv_;    // a scan changed a map (needs mu_)
+  bool refresh_wanted_ = false;           // needs mu_
   std::condition_variable classify_cv_;   // a scan queued, or room in the stage
   int labelled_ahead_ = 0;                // slots in every map's labelled_ahead (needs mu_)
   std::string classify_cursor_;           // the map the stage took a scan of last (needs mu_)

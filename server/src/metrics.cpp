@@ -120,6 +120,17 @@ class SourceCollectable final : public prometheus::Collectable {
           "semmap_traversable_cache_link_sets_total",
           "Blocks whose ground-planner component links a PlanPath computed and kept, per map",
           MetricType::Counter);
+      MetricFamily t_refreshed =
+          Family("semmap_traversable_cache_blocks_refreshed_total",
+                 "Blocks a scan dropped that the background refresh computed again, per map",
+                 MetricType::Counter);
+      MetricFamily t_unrefreshed =
+          Family("semmap_traversable_cache_blocks_dropped_unrefreshed_total",
+                 "Blocks a scan dropped that the background refresh did not compute again, per map",
+                 MetricType::Counter);
+      MetricFamily t_refresh_s =
+          Family("semmap_traversable_cache_refresh_seconds_total",
+                 "Seconds the background refresh computed blocks, per map", MetricType::Counter);
       MetricFamily t_blocks = Family("semmap_traversable_cache_blocks",
                                      "Blocks in the traversable cache, per map", MetricType::Gauge);
       MetricFamily t_bytes = Family("semmap_traversable_cache_bytes",
@@ -143,6 +154,9 @@ class SourceCollectable final : public prometheus::Collectable {
         AddSample(&t_bypassed, s.map, static_cast<double>(t.bypassed));
         AddSample(&t_links_hits, s.map, static_cast<double>(t.derived_hits));
         AddSample(&t_links_sets, s.map, static_cast<double>(t.derived_sets));
+        AddSample(&t_refreshed, s.map, static_cast<double>(t.blocks_refreshed));
+        AddSample(&t_unrefreshed, s.map, static_cast<double>(t.blocks_dropped_unrefreshed));
+        AddSample(&t_refresh_s, s.map, t.refresh_seconds);
         AddSample(&t_blocks, s.map, static_cast<double>(t.blocks));
         AddSample(&t_bytes, s.map, static_cast<double>(t.bytes));
         AddSample(&acked, s.map, static_cast<double>(s.scans_acknowledged));
@@ -157,9 +171,11 @@ class SourceCollectable final : public prometheus::Collectable {
           AddSample(&loads, s.map, static_cast<double>(s.tile_loads));
         }
       }
-      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions,
-                      &loads, &t_hits, &t_misses, &t_inval, &t_evicted, &t_bypassed, &t_links_hits,
-                      &t_links_sets, &t_blocks, &t_bytes}) {
+      for (auto* f :
+           {&acked,       &integrated, &failed,       &queue,        &voxels,      &memory,
+            &resident,    &evictions,  &loads,        &t_hits,       &t_misses,    &t_inval,
+            &t_evicted,   &t_bypassed, &t_links_hits, &t_links_sets, &t_refreshed, &t_unrefreshed,
+            &t_refresh_s, &t_blocks,   &t_bytes}) {
         out.push_back(std::move(*f));
       }
     }

@@ -193,6 +193,7 @@ class ServerImpl final : public Server {
     ro.traversable_cache.max_bytes = static_cast<uint64_t>(o.traversable_cache_bytes);
     ro.traversable_cache.max_profiles = static_cast<size_t>(o.traversable_cache_profiles);
     ro.traversable_cache.block_depth = o.traversable_block_depth;
+    ro.traversable_refresh = o.traversable_refresh && o.memory_budget_bytes == 0;
     ro.memory_budget_bytes = static_cast<uint64_t>(o.memory_budget_bytes);
     ro.after_integrate_for_testing = o.after_integrate_for_testing;
     ro.after_prepare_for_testing = o.after_prepare_for_testing;

@@ -9,11 +9,15 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <chrono>
 #include <map>
 #include <nlohmann/json.hpp>
 #include <regex>
 #include <sstream>
 #include <string>
+#include <thread>
+#include <tuple>
+#include <vector>
 
 #include "logging.h"
 #include "server/server_fixture.h"
@@ -118,6 +122,81 @@ class ObservabilityTest : public ::testing::Test {
 
   InProcessServer server_;
 };
+
+TEST_F(ObservabilityTest, TraversableRefreshComputesWhatScansDropAndAnswersAsAFreshExtraction) {
+  server_.options.metrics_listen = "127.0.0.1:0";
+  server_.Start();
+  ASSERT_TRUE(server_.CreateMap("street", 0.2, "demo").ok());
+  const std::vector<Scan> scans = DemoScans(4, 4.0, 2.0);  // 2 m apart: each overlaps the last
+  auto send = [&](size_t i) {
+    v1::IngestScanResponse resp;
+    ASSERT_TRUE(
+        SendScan(server_.stub(), "street", "scan-" + std::to_string(i), scans[i], &resp).ok());
+  };
+  // The whole map's cells (key, class, flags), and the integrated_seq they read.
+  using Cells = std::vector<std::tuple<int64_t, int64_t, int64_t, int32_t, uint32_t>>;
+  auto extract = [&](uint64_t* seq) {
+    v1::ExtractTraversableRequest tr;
+    tr.set_map("street");
+    tr.set_unknown(v1::UNKNOWN_SPACE_FREE);
+    grpc::ClientContext ctx;
+    auto reader = server_.stub()->ExtractTraversable(&ctx, tr);
+    v1::TraversablePage page;
+    Cells cells;
+    while (reader->Read(&page)) {
+      *seq = page.integrated_seq();
+      for (int i = 0; i < page.class_id_size(); ++i) {
+        cells.emplace_back(page.key(3 * i), page.key(3 * i + 1), page.key(3 * i + 2),
+                           page.class_id(i), page.flags(i));
+      }
+    }
+    EXPECT_TRUE(reader->Finish().ok());
+    return cells;
+  };
+  auto counter = [&](const std::map<std::string, double>& m, const std::string& name) {
+    return Sample(m, "semmap_traversable_cache_" + name, {"map=\"street\""});
+  };
+  send(0);
+  send(1);
+  server_.server()->WaitIdle();
+  uint64_t seq = 0;
+  ASSERT_FALSE(extract(&seq).empty());  // the profile is used: its blocks are computed
+  const auto first = Scrape();
+  EXPECT_EQ(counter(first, "blocks_refreshed_total"), 0);
+  send(2);
+  send(3);
+  server_.server()->WaitIdle();
+  // Every block the scans dropped is refreshed (the bound is not reached), in the background.
+  std::map<std::string, double> settled;
+  for (int i = 0; i < 500; ++i) {
+    settled = Scrape();
+    if (counter(settled, "blocks_invalidated_total") > 0 &&
+        counter(settled, "blocks_invalidated_total") ==
+            counter(settled, "blocks_refreshed_total") +
+                counter(settled, "blocks_dropped_unrefreshed_total")) {
+      break;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  EXPECT_GT(counter(settled, "blocks_invalidated_total"), 0);
+  EXPECT_EQ(counter(settled, "blocks_refreshed_total"),
+            counter(settled, "blocks_invalidated_total"));
+  EXPECT_EQ(counter(settled, "blocks_dropped_unrefreshed_total"), 0);
+  EXPECT_GT(counter(settled, "refresh_seconds_total"), 0);
+  // The next extraction finds every block cached ...
+  const Cells refreshed = extract(&seq);
+  EXPECT_EQ(seq, 4u);
+  const auto after = Scrape();
+  EXPECT_EQ(counter(after, "block_misses_total"), counter(settled, "block_misses_total"));
+  EXPECT_GT(counter(after, "block_hits_total"), counter(settled, "block_hits_total"));
+  // ... and answers, cell for cell, as an extraction from an empty cache (after a restart).
+  server_.Restart();
+  const Cells fresh = extract(&seq);
+  EXPECT_EQ(seq, 4u);
+  ASSERT_FALSE(fresh.empty());
+  EXPECT_TRUE(refreshed == fresh) << refreshed.size() << " cells refreshed, " << fresh.size()
+                                  << " fresh";
+}
 
 TEST_F(ObservabilityTest, ScrapedCountersHistogramsAndGaugesFollowAnIngest) {
   server_.options.metrics_listen = "127.0.0.1:0";

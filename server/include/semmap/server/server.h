@@ -54,6 +54,10 @@ struct ServerOptions {
   /// The traversable cache's blocks are 2^min(this, the map's tile_depth) columns square
   /// (planning::kDefaultTraversableBlockDepth).
   int traversable_block_depth = 6;
+  /// After each scan, a background thread (at a lower CPU priority) computes again the
+  /// traversable blocks the scan dropped, for the robot profiles used within the last minute
+  /// (docs/server.md, "Concurrency"). Off under a memory budget.
+  bool traversable_refresh = true;
   /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
   int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;
