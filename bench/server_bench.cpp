@@ -60,7 +60,8 @@
 // blocks between two hand-overs of the map's lock; default the server's),
 // --surface_whole_scans=1 (the latency phase's ExtractTraversable and PlanPath wait for whole
 // scans, as before they read between runs), --block_depth=N (the latency phase's traversable
-// cache blocks: 2^N columns; default the server's),
+// cache blocks: 2^N columns; default the server's), --refresh=0|1 (the latency phase's
+// traversable refresh after each scan; default the server's),
 // --classify_backend=crf.dense, --classify_graph=NAME (the model's graph.kind, e.g. voxel for Lang
 // et al.'s voxel nodes; default the backend's),
 // --classify_scans=12, --memory_budget_mib=256, --budget_server=child|inprocess.
@@ -148,6 +149,7 @@ struct Flags {
   int apply_step_blocks = -1;  // the latency phase's server: blocks per run of Apply (-1: default)
   bool surface_whole_scans = false;  // the latency phase's server: surface reads wait for scans
   int block_depth = -1;              // the latency phase's traversable cache blocks (-1: default)
+  int refresh = -1;  // the latency phase's traversable refresh (-1: the server's default)
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;
@@ -212,6 +214,8 @@ StatusOr<Flags> ParseFlags(int argc, char** argv) {
         f.surface_whole_scans = std::stoi(v) != 0;
       else if (k == "block_depth")
         f.block_depth = std::stoi(v);
+      else if (k == "refresh")
+        f.refresh = std::stoi(v);
       else if (k == "drive_m")
         f.drive_m = std::stod(v);
       else if (k == "drive_scans")
@@ -654,6 +658,7 @@ LiveServer StartWithMap(const Flags& f, const Data& d, const std::string& tag, i
     o.apply_step_blocks_for_testing = f.apply_step_blocks;
     o.surface_reads_wait_for_whole_scans_for_testing = f.surface_whole_scans;
     if (f.block_depth >= 0) o.traversable_block_depth = f.block_depth;
+    if (f.refresh >= 0) o.traversable_refresh = f.refresh != 0;
   }
   s.server = BenchValue(server::Server::Start(o), "Server::Start");
   s.client = std::make_unique<Client>(s.server->port());
