@@ -682,9 +682,24 @@ StatusOr<PlanResult> Plan(const PlanningSnapshot& snapshot, const CancelFn& canc
   }
   planner->setup();
   std::atomic<bool> was_cancelled{false};
+  // OMPL asks the condition at every iteration of the solve; the server's `cancelled` polls
+  // gRPC's completion queue (ServerContext::IsCancelled, system calls), which took 85 % of a
+  // solve's CPU samples during ingest (docs/benchmarks.md, "PlanPath's prepare during ingest"):
+  // it is asked at most every kCancelCheckInterval, so a cancelled solve stops that much later.
+  constexpr auto kCancelCheckInterval = std::chrono::milliseconds(5);
+  std::atomic<int64_t> next_check_ns{0};
   ob::PlannerTerminationCondition ptc = ob::plannerOrTerminationCondition(
       ob::timedPlannerTerminationCondition(req.time_limit_s), ob::PlannerTerminationCondition([&] {
-        if (cancelled && cancelled()) {
+        if (!cancelled) return false;
+        const int64_t now = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                std::chrono::steady_clock::now().time_since_epoch())
+                                .count();
+        if (now < next_check_ns.load(std::memory_order_relaxed)) return was_cancelled.load();
+        next_check_ns.store(
+            now +
+                std::chrono::duration_cast<std::chrono::nanoseconds>(kCancelCheckInterval).count(),
+            std::memory_order_relaxed);
+        if (cancelled()) {
           was_cancelled = true;
           return true;
         }
