@@ -271,7 +271,7 @@ struct RegistryOptions {
   /// plan used within `traversable_refresh_recent_s`, one block per hold of the map's shared
   /// lock and only while no scan is partly applied, so that the next reader finds them cached.
   /// Not under a memory budget (the blocks' tiles would have to be pinned).
-  bool traversable_refresh = true;
+  bool traversable_refresh = false;
   double traversable_refresh_recent_s = 60;
   /// Benchmarks only: LockToReadColumns waits for whole scans (the behaviour before it read
   /// between runs). Copied into each MapEntry.

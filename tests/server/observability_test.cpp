@@ -125,6 +125,7 @@ class ObservabilityTest : public ::testing::Test {
 
 TEST_F(ObservabilityTest, TraversableRefreshComputesWhatScansDropAndAnswersAsAFreshExtraction) {
   server_.options.metrics_listen = "127.0.0.1:0";
+  server_.options.traversable_refresh = true;
   server_.Start();
   ASSERT_TRUE(server_.CreateMap("street", 0.2, "demo").ok());
   const std::vector<Scan> scans = DemoScans(4, 4.0, 2.0);  // 2 m apart: each overlaps the last

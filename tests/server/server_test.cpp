@@ -172,6 +172,7 @@ class ServerTest : public ::testing::Test {
   void StartServer() {
     ServerOptions o;
     o.apply_step_blocks_for_testing = apply_step_blocks_;
+    o.traversable_refresh = traversable_refresh_;
     if (traversable_block_depth_ >= 0) o.traversable_block_depth = traversable_block_depth_;
     o.listen = "127.0.0.1:0";
     o.data_dir = dir_.File("data");
@@ -253,6 +254,9 @@ class ServerTest : public ::testing::Test {
   std::string store_;                 // --store; empty: RocksDB in dir_
   int64_t apply_step_blocks_ = -1;    // ServerOptions::apply_step_blocks_for_testing
   int traversable_block_depth_ = -1;  // ServerOptions::traversable_block_depth (-1: default)
+  // ServerOptions::traversable_refresh, off by default in the server: on in every ServerTest, so
+  // that the surface reads during ingest (SurfaceReadsDuringIngest*) also check the refresh.
+  bool traversable_refresh_ = true;
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::MapService::Stub> stub_;

@@ -56,8 +56,9 @@ struct ServerOptions {
   int traversable_block_depth = 6;
   /// After each scan, a background thread (at a lower CPU priority) computes again the
   /// traversable blocks the scan dropped, for the robot profiles used within the last minute
-  /// (docs/server.md, "Concurrency"). Off under a memory budget.
-  bool traversable_refresh = true;
+  /// (docs/server.md, "Concurrency model"). Off by default until measured to help
+  /// (docs/benchmarks.md, "PlanPath's prepare during ingest"); off under a memory budget.
+  bool traversable_refresh = false;
   /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
   int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;
