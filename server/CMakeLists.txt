@@ -3,6 +3,7 @@ add_library(semmap_server
   src/auth.cpp
   src/grpc_status.cpp
   src/map_registry.cpp
+  src/thread_priority.cpp
   src/map_service.cpp
   src/scan_assembler.cpp
   src/server.cpp
@@ -18,7 +19,6 @@ add_library(semmap_server
   src/call_tracker.cpp
   src/logging.cpp
   src/metrics.cpp
-  src/thread_priority.cpp
   src/http_service.cpp
   src/static_assets.cpp
 )
