@@ -155,7 +155,7 @@ struct Flags {
   bool surface_whole_scans = false;  // the latency phase's server: surface reads wait for scans
   int block_depth = -1;              // the latency phase's traversable cache blocks (-1: default)
   int ingest_nice = -1;  // the ingest and latency phases' servers' ingest_nice (-1: default)
-  int refresh = -1;  // the latency phase's traversable refresh (-1: the server's default)
+  int refresh = -1;      // the latency phase's traversable refresh (-1: the server's default)
   double drive_m = 2000;
   int drive_scans = 400;
   int checkpoint_every = 16;

@@ -1,7 +1,5 @@
 #include "map_registry.h"
 
-#include "thread_priority.h"
-
 #include <malloc.h>
 #include <pthread.h>
 #include <spdlog/spdlog.h>

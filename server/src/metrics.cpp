@@ -193,10 +193,11 @@ class SourceCollectable final : public prometheus::Collectable {
           add_block_reads(s.map, "refused", "coarse", s.block_views.refused_coarse);
         }
       }
-      for (auto* f : {&acked, &integrated, &failed, &queue, &voxels, &memory, &resident, &evictions,
-                      &loads, &t_hits, &t_misses, &t_inval, &t_evicted, &t_bypassed, &t_links_hits,
-                      &t_links_sets, &t_refreshed, &t_unrefreshed, &t_refresh_s, &t_blocks, &t_bytes,
-                      &block_reads}) {
+      for (auto* f :
+           {&acked,       &integrated, &failed,       &queue,        &voxels,      &memory,
+            &resident,    &evictions,  &loads,        &t_hits,       &t_misses,    &t_inval,
+            &t_evicted,   &t_bypassed, &t_links_hits, &t_links_sets, &t_refreshed, &t_unrefreshed,
+            &t_refresh_s, &t_blocks,   &t_bytes,      &block_reads}) {
         out.push_back(std::move(*f));
       }
     }

@@ -66,8 +66,8 @@ const ParamSet<ServerOptions>& ServerParams() {
              R::Between(0, 16))
         .Add("traversable_refresh", &O::traversable_refresh,
              "After each scan, compute again in the background (at a lower CPU priority) the "
-             "traversable blocks it dropped, for the profiles used in the last minute (off by "
-             "default)")
+             "traversable blocks it dropped, for the profiles used in the last minute (off under "
+             "a memory budget)")
         .Add("memory_budget_bytes", &O::memory_budget_bytes,
              "Resident tiles' bytes over all maps; beyond it the least recently used tiles are "
              "evicted (written first if changed) and loaded back from the store when a call or "

@@ -256,8 +256,8 @@ class ServerTest : public ::testing::Test {
   std::string store_;                 // --store; empty: RocksDB in dir_
   int64_t apply_step_blocks_ = -1;    // ServerOptions::apply_step_blocks_for_testing
   int traversable_block_depth_ = -1;  // ServerOptions::traversable_block_depth (-1: default)
-  // ServerOptions::traversable_refresh, off by default in the server: on in every ServerTest, so
-  // that the surface reads during ingest (SurfaceReadsDuringIngest*) also check the refresh.
+  // ServerOptions::traversable_refresh (the server's default): on in every ServerTest, so that
+  // the surface reads during ingest (SurfaceReadsDuringIngest*) also check the refresh.
   bool traversable_refresh_ = true;
   std::unique_ptr<Server> server_;
   std::shared_ptr<grpc::Channel> channel_;

@@ -47,8 +47,10 @@ struct ServerOptions {
   int classify_ahead_scans = 4;
   /// Added to the nice value of the ingest threads (integration workers, the classify stage and
   /// the ray threads they start), so that the RPC handlers get a core first while scans
-  /// integrate (docs/server.md, "Concurrency"); 0: the same priority as the handlers.
-  int ingest_nice = 10;
+  /// integrate (docs/server.md, "Concurrency"); 0: the same priority as the handlers (the
+  /// default: a niced worker holding the map's exclusive lock is preempted by CPU-heavy RPCs such
+  /// as plan solves, and every reader then waits longer).
+  int ingest_nice = 0;
   int queue_capacity = 32;
   int checkpoint_every_scans = 16;
   double checkpoint_interval_s = 5.0;
@@ -60,9 +62,9 @@ struct ServerOptions {
   int traversable_block_depth = 6;
   /// After each scan, a background thread (at a lower CPU priority) computes again the
   /// traversable blocks the scan dropped, for the robot profiles used within the last minute
-  /// (docs/server.md, "Concurrency model"). Off by default until measured to help
-  /// (docs/benchmarks.md, "PlanPath's prepare during ingest"); off under a memory budget.
-  bool traversable_refresh = false;
+  /// (docs/server.md, "Concurrency model"; measured in docs/benchmarks.md, "Quiet re-measure of
+  /// the priority and the refresh"). Off under a memory budget and on replicas.
+  bool traversable_refresh = true;
   /// The resident tiles' bytes over all maps (docs/server.md, "Memory budget"); 0: no limit.
   int64_t memory_budget_bytes = 0;
   double shutdown_grace_s = 5.0;
