@@ -65,6 +65,8 @@ PARTS = {
     "server/src/labeling.h": "server/src[registry]",
     "server/src/labeling.cpp": "server/src[registry]",
     "server/src/writer_first_mutex.h": "server/src[registry]",
+    "server/src/thread_priority.h": "server/src[registry]",
+    "server/src/thread_priority.cpp": "server/src[registry]",
     "clients/sim/include/": "semmap_sim",
     "clients/sim/src/": "clients/sim/src",
     "clients/": "clients",
@@ -77,6 +79,8 @@ PARTS = {
     "tests/server/": "tests/server",
     "tests/fuzz/": "tests/fuzz",
     "tests/classifier/inference/": "tests/classifier/inference",
+    # The HOR kernel and the voxel-key sort against the expressions they replace.
+    "tests/classifier/features/": "tests/classifier/features",
     # The ground planner's world against its cached block links.
     "tests/planning/planner/ground_world_cache_test.cpp": "tests/planning/planner[world]",
     "bench/": "bench",
@@ -138,7 +142,7 @@ SIM = _closure("semmap_sim", MAPSTORE)
 CONVERT = _closure("semmap_convert", PROTO, MAPSTORE, PLANNER, TRAVERSABLE)
 EVERY_PUBLIC = _closure(PARAMS_CLI, CLASSIFIER, PLANNER, SERVER, SERVER_FLAGS, PROTO, SIM, CONVERT)
 TESTS = _closure("tests", "tests/mapstore", "tests/server", "tests/fuzz",
-                 "tests/classifier/inference")
+                 "tests/classifier/inference", "tests/classifier/features")
 SERVER_PRIVATE = _closure("server/src", "server/src[registry]")
 
 # Who may include what: for each part of the including file, the parts it may include.
@@ -181,6 +185,7 @@ RULES = {
     "tests/mapstore": _closure(EVERY_PUBLIC, TESTS, "mapstore/src"),
     "tests/fuzz": _closure(EVERY_PUBLIC, TESTS, SERVER_PRIVATE, "mapstore/src"),
     "tests/classifier/inference": _closure(EVERY_PUBLIC, TESTS, "classifier/inference/src"),
+    "tests/classifier/features": _closure(EVERY_PUBLIC, TESTS, "classifier/features/src"),
     "tests/planning/planner[world]": _closure(EVERY_PUBLIC, TESTS, "planning/planner/src"),
     # The k-d tree and the lattice measured against their peers (bench/CMakeLists.txt).
     "bench": _closure(EVERY_PUBLIC, "bench", "classifier/features/src", "classifier/inference/src"),
