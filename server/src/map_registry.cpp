@@ -502,11 +502,20 @@ StatusOr<ScanState> MapRegistry::ScanStateOf(const std::shared_ptr<MapEntry>& en
   return state;
 }
 
-void MapRegistry::LowerIngestPriority(const char* name) const {
-  // The name shows in top -H and /proc/PID/task/TID/comm, and the ray threads inherit it.
+namespace {
+
+// Names the calling thread (shown in top -H and /proc/PID/task/TID/comm; threads it starts
+// inherit the name) and adds `nice` to its nice value, with a warning when the kernel refuses.
+void NameAndLowerThisThread(const char* name, int nice) {
   pthread_setname_np(pthread_self(), name);
-  const Status s = LowerThisThreadsPriority(options_.ingest_nice);
-  if (!s.ok()) spdlog::warn("ingest thread keeps its CPU priority: {}", s.ToString());
+  const Status s = LowerThisThreadsPriority(nice);
+  if (!s.ok()) spdlog::warn("thread {} keeps its CPU priority: {}", name, s.ToString());
+}
+
+}  // namespace
+
+void MapRegistry::LowerIngestPriority(const char* name) const {
+  NameAndLowerThisThread(name, options_.ingest_nice);
 }
 
 void MapRegistry::WorkerLoop() {
@@ -911,10 +920,8 @@ void MapRegistry::IntegrateOne(const std::shared_ptr<MapEntry>& entry, MapEntry:
 
 void MapRegistry::RefreshLoop() {
   // Background work: below the RPC handlers and the ingest (at its default nice value).
-  pthread_setname_np(pthread_self(), "semmap-refresh");
   constexpr int kRefreshNice = 10;
-  const Status niced = LowerThisThreadsPriority(kRefreshNice);
-  if (!niced.ok()) spdlog::warn("traversable refresh keeps its CPU priority: {}", niced.ToString());
+  NameAndLowerThisThread("semmap-refresh", kRefreshNice);
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
     refresh_cv_.wait(lock, [&] { return stopping_ || refresh_wanted_; });
