@@ -115,6 +115,16 @@ double Sample(const std::map<std::string, double>& samples, const std::string& n
   return found;
 }
 
+// A QueryPoints request for the one point `p` of `map`.
+v1::QueryPointsRequest PointQuery(const std::string& map, const Eigen::Vector3d& p) {
+  v1::QueryPointsRequest q;
+  q.set_map(map);
+  q.add_xyz(p.x());
+  q.add_xyz(p.y());
+  q.add_xyz(p.z());
+  return q;
+}
+
 class ObservabilityTest : public ::testing::Test {
  protected:
   std::map<std::string, double> Scrape() {
@@ -459,11 +469,7 @@ TEST_F(ObservabilityTest, TileEvictionsAndLoadsUnderAMemoryBudgetAreCounted) {
   size_t near = 0;
   while (scans[0].points[near].norm() > 15.0) ++near;  // within max_range_m
   const Eigen::Vector3d p = scans[0].WorldPoint(near);
-  v1::QueryPointsRequest q;
-  q.set_map("street");
-  q.add_xyz(p.x());
-  q.add_xyz(p.y());
-  q.add_xyz(p.z());
+  const v1::QueryPointsRequest q = PointQuery("street", p);
   v1::QueryPointsResponse answer;
   {
     grpc::ClientContext ctx;
@@ -505,11 +511,7 @@ TEST_F(ObservabilityTest, ReadsOfTheTileBeingAppliedAreCountedByResultAndReason)
     std::lock_guard<std::mutex> lock(seen->mu);
     if (stub == nullptr || seen->hooks++ >= 3) return;
     for (const Eigen::Vector3d& p : points) {
-      v1::QueryPointsRequest q;
-      q.set_map("street");
-      q.add_xyz(p.x());
-      q.add_xyz(p.y());
-      q.add_xyz(p.z());
+      const v1::QueryPointsRequest q = PointQuery("street", p);
       v1::QueryPointsResponse answer;
       grpc::ClientContext ctx;
       // A refused read waits for the worker's next run, which waits for this hook: the

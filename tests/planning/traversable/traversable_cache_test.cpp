@@ -163,16 +163,24 @@ void ExpectCacheMatches(const SemanticMap& map, TraversableCache* cache,
   }
 }
 
+// ExpectCacheMatches on `count` random boxes of every profile, profile p's drawn with seed + p.
+void ExpectEveryProfileMatches(const SemanticMap& map, TraversableCache* cache, uint32_t seed,
+                               int n, int count, const std::string& what) {
+  const auto profiles = Profiles();
+  for (size_t p = 0; p < profiles.size(); ++p) {
+    ExpectCacheMatches(map, cache,
+                       RandomBoxes(profiles[p], seed + static_cast<uint32_t>(p), n, count),
+                       what + "profile " + std::to_string(p));
+  }
+}
+
 TEST(TraversableCacheTest, RandomBoxesAndProfilesGiveTheExtractionsAnswer) {
   auto map = EmptyMap();
   constexpr int kN = 70;
   ASSERT_TRUE(map->Integrate(RandomTerrain(7, kN)).ok());
   TraversableCache cache;
   const auto profiles = Profiles();
-  for (size_t p = 0; p < profiles.size(); ++p) {
-    ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 100 + p, kN, 25),
-                       "profile " + std::to_string(p));
-  }
+  ExpectEveryProfileMatches(*map, &cache, 100, kN, 25, "");
   const TraversableCacheStats s = cache.stats();
   EXPECT_EQ(s.profiles, profiles.size());
   // 70 columns at 16 per block: 5 x 5 blocks per profile, each computed once.
@@ -244,10 +252,7 @@ TEST(TraversableCacheTest, AfterMoreScansTheTouchedBlocksAreRecomputed) {
   const TraversableCacheStats after = cache.stats();
   EXPECT_GT(after.blocks_invalidated, 0u);
   EXPECT_LT(after.blocks, 25 * profiles.size());  // blocks away from the change are kept
-  for (size_t p = 0; p < profiles.size(); ++p) {
-    ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 200 + p, kN, 25),
-                       "after profile " + std::to_string(p));
-  }
+  ExpectEveryProfileMatches(*map, &cache, 200, kN, 25, "after ");
 }
 
 TEST(TraversableCacheTest, RefreshComputesTheDroppedBlocksAgainWithTheExtractionsAnswer) {
@@ -280,10 +285,7 @@ TEST(TraversableCacheTest, RefreshComputesTheDroppedBlocksAgainWithTheExtraction
   EXPECT_GT(after.refresh_seconds, 0.0);
   EXPECT_EQ(after.blocks, dropped.blocks + after.blocks_refreshed);
   // The refreshed blocks answer as a fresh extraction does, and are found cached.
-  for (size_t p = 0; p < profiles.size(); ++p) {
-    ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 200 + p, kN, 25),
-                       "after profile " + std::to_string(p));
-  }
+  ExpectEveryProfileMatches(*map, &cache, 200, kN, 25, "after ");
   EXPECT_EQ(cache.stats().block_misses, after.block_misses) << "nothing left to compute";
 }
 
@@ -460,10 +462,7 @@ TEST(TraversableCacheTest, BlocksSmallerThanATileGiveTheExtractionsAnswer) {
     TraversableCache cache(o);
     EXPECT_EQ(cache.block_depth(), block_depth);
     const auto profiles = Profiles();
-    for (size_t p = 0; p < profiles.size(); ++p) {
-      ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 300 + p, kN, 10),
-                         "profile " + std::to_string(p));
-    }
+    ExpectEveryProfileMatches(*map, &cache, 300, kN, 10, "");
     // The whole-map box of each profile computed every block of every tile once.
     const int split = kTileDepth - std::min(block_depth, kTileDepth);
     const size_t per_tile = size_t{1} << (2 * split);
@@ -494,10 +493,7 @@ TEST(TraversableCacheTest, BlocksSmallerThanATileGiveTheExtractionsAnswer) {
     EXPECT_GE(after.blocks_invalidated, touched_xy * per_tile * profiles.size());
     EXPECT_LE(after.blocks_invalidated,
               touched_xy * (side_blocks + 2) * (side_blocks + 2) * profiles.size());
-    for (size_t p = 0; p < profiles.size(); ++p) {
-      ExpectCacheMatches(*map, &cache, RandomBoxes(profiles[p], 400 + p, kN, 10),
-                         "after the scan, profile " + std::to_string(p));
-    }
+    ExpectEveryProfileMatches(*map, &cache, 400, kN, 10, "after the scan, ");
   }
 }
 
