@@ -1082,8 +1082,8 @@ double BucketCount(const std::string& text, const std::string& name, const std::
 // Linux's schedstat of this process's threads, by thread id: CPU time and time spent runnable
 // waiting for a core, seconds; `ingest` for the threads the server names semmap-* (its
 // integration workers, its classify stage and the ray threads they start, which inherit the
-// name; also the traversable refresh's thread, semmap-refresh). Threads that end between two snapshots drop out (ThreadWaits only compares the ones
-// in both).
+// name; also the traversable refresh's thread, semmap-refresh). Threads that end between two
+// snapshots drop out (ThreadWaits only compares the ones in both).
 struct ThreadSched {
   double run_s = 0, wait_s = 0;
   bool ingest = false;
