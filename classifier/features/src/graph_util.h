@@ -1,8 +1,11 @@
 // Internal helpers shared by the graph builders.
 #pragma once
 
+#include <cstdint>
 #include <utility>
 #include <vector>
+
+#include <Eigen/Core>
 
 #include "kdtree.h"
 #include "semmap/classifier/graphs.h"
@@ -11,6 +14,25 @@ namespace semmap::classifier::internal {
 
 /// Orders each pair (first < second), drops self-loops and duplicates, sorts.
 void FinalizeEdges(std::vector<std::pair<int, int>>* edges);
+
+/// A pair of voxels the merge step of BuildVoxelGraph may join: a < b, and the distance of
+/// their centres of mass divided by that of their geometric centres.
+struct MergeCandidate {
+  double ratio;
+  int a, b;
+};
+
+/// The merge step's candidates, unsorted: every pair of the 26-connected voxels a < b, neither
+/// split, whose ratio is below merge_ratio. `voxel_key` holds the voxels' keys (x << 42 |
+/// y << 21 | z) in ascending order; `sum` and `count` the sums (relative to the grid's corner)
+/// and numbers of their points. A voxel's 13 neighbours of larger key lie in 5 runs of
+/// consecutive keys whose starts only grow with the voxel, so one cursor per run finds them in
+/// a merge of the sorted keys with themselves, without a hash map.
+std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& voxel_key,
+                                                 const std::vector<Eigen::Vector3d>& sum,
+                                                 const std::vector<int>& count,
+                                                 const std::vector<bool>& split, float voxel_size_m,
+                                                 float merge_ratio);
 
 /// Per-node geometry from a NodeMap. point_nodes: nodes are the points themselves (normals from
 /// the kNN of each point); otherwise centroids, member PCA normals (kNN for nodes of < 3 points).

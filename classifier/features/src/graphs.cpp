@@ -8,7 +8,6 @@
 #include <memory>
 #include <numeric>
 #include <thread>
-#include <unordered_map>
 
 #include <Eigen/Eigenvalues>
 
@@ -27,8 +26,94 @@ void FinalizeEdges(std::vector<std::pair<int, int>>* edges) {
   edges->erase(std::remove_if(edges->begin(), edges->end(),
                               [](const auto& e) { return e.first == e.second; }),
                edges->end());
-  std::sort(edges->begin(), edges->end());
-  edges->erase(std::unique(edges->begin(), edges->end()), edges->end());
+  const bool non_negative =
+      std::all_of(edges->begin(), edges->end(), [](const auto& e) { return e.first >= 0; });
+  if (!non_negative) {
+    std::sort(edges->begin(), edges->end());
+    edges->erase(std::unique(edges->begin(), edges->end()), edges->end());
+    return;
+  }
+  // Node ids are >= 0, so first << 32 | second orders the pairs as std::sort does; the radix
+  // sort skips the high bits no id reaches.
+  std::vector<std::pair<uint64_t, uint8_t>> keyed(edges->size());
+  for (size_t i = 0; i < edges->size(); ++i) {
+    const auto& [a, b] = (*edges)[i];
+    keyed[i] = {(uint64_t(uint32_t(a)) << 32) | uint32_t(b), 0};
+  }
+  SortByKey(&keyed);
+  edges->clear();
+  for (size_t i = 0; i < keyed.size(); ++i) {
+    if (i > 0 && keyed[i].first == keyed[i - 1].first) continue;
+    edges->emplace_back(static_cast<int>(keyed[i].first >> 32),
+                        static_cast<int>(keyed[i].first & 0xffffffffu));
+  }
+}
+
+std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& voxel_key,
+                                                 const std::vector<Eigen::Vector3d>& sum,
+                                                 const std::vector<int>& count,
+                                                 const std::vector<bool>& split, float voxel_size_m,
+                                                 float merge_ratio) {
+  constexpr int kMaxCoord = (1 << 21) - 1;
+  const int nv = static_cast<int>(voxel_key.size());
+  auto coords = [](uint64_t key) {
+    return Eigen::Vector3i(int((key >> 42) & 0x1fffff), int((key >> 21) & 0x1fffff),
+                           int(key & 0x1fffff));
+  };
+  auto key_of = [](const Eigen::Vector3i& o) {
+    return (uint64_t(o.x()) << 42) | (uint64_t(o.y()) << 21) | uint64_t(o.z());
+  };
+  auto centre = [&](int v) {  // geometric voxel centre, relative to the grid's corner
+    return Eigen::Vector3d((coords(voxel_key[v]).cast<double>().array() + 0.5) * voxel_size_m);
+  };
+  std::vector<MergeCandidate> cand;
+  auto consider = [&](int v, int w) {
+    if (split[v] || split[w]) return;
+    const double dm = (sum[v] / count[v] - sum[w] / count[w]).norm();
+    const double dg = (centre(v) - centre(w)).norm();
+    const double ratio = dm / dg;
+    if (ratio < merge_ratio) cand.push_back({ratio, v, w});
+  };
+  // The 4 runs (dx, dy) of 3 keys (dz = -1, 0, 1) after the voxel's own column, in key order;
+  // the fifth run is (0, 0, +1), the next key.
+  constexpr int kRuns[4][2] = {{0, 1}, {1, -1}, {1, 0}, {1, 1}};
+  std::array<int, 4> cursor{};
+  for (int v = 0; v < nv; ++v) {
+    if (split[v]) continue;
+    const Eigen::Vector3i c = coords(voxel_key[v]);
+    if (c.maxCoeff() >= kMaxCoord) {
+      // A neighbour's key would overflow into the next axis: look every one up as its key says
+      // (the keys of a cloud spanning 2^21 voxels along an axis; BuildVoxelGraph rejects more).
+      for (int dx = -1; dx <= 1; ++dx) {
+        for (int dy = -1; dy <= 1; ++dy) {
+          for (int dz = -1; dz <= 1; ++dz) {
+            const Eigen::Vector3i o = c + Eigen::Vector3i(dx, dy, dz);
+            if ((o.array() < 0).any() || (dx == 0 && dy == 0 && dz == 0)) continue;
+            const uint64_t key = key_of(o);
+            const auto it = std::lower_bound(voxel_key.begin(), voxel_key.end(), key);
+            if (it == voxel_key.end() || *it != key) continue;
+            const int w = static_cast<int>(it - voxel_key.begin());
+            if (w < v) continue;  // each pair once
+            consider(v, w);
+          }
+        }
+      }
+      continue;
+    }
+    if (v + 1 < nv && voxel_key[v + 1] == voxel_key[v] + 1) consider(v, v + 1);
+    for (int r = 0; r < 4; ++r) {
+      const int ox = c.x() + kRuns[r][0], oy = c.y() + kRuns[r][1];
+      if (oy < 0) continue;
+      const uint64_t first = key_of({ox, oy, std::max(0, c.z() - 1)});
+      int& j = cursor[r];
+      while (j < nv && voxel_key[j] < first) ++j;
+      for (int k = j; k < nv && voxel_key[k] <= first + 2; ++k) {
+        const int oz = static_cast<int>(voxel_key[k] & 0x1fffff);
+        if (oz >= c.z() - 1 && oz <= c.z() + 1) consider(v, k);
+      }
+    }
+  }
+  return cand;
 }
 
 NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree& tree,
@@ -379,42 +464,14 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
   std::vector<int> group(nv);
   std::iota(group.begin(), group.end(), 0);
   if (config.merge) {
-    std::unordered_map<uint64_t, int> index;
-    index.reserve(nv * 2);
-    for (int v = 0; v < nv; ++v) index.emplace(voxel_key[v], v);
-    struct Candidate {
-      double ratio;
-      int a, b;
-    };
-    std::vector<Candidate> cand;
-    for (int v = 0; v < nv; ++v) {
-      if (split[v]) continue;
-      const Eigen::Vector3i c = coords(voxel_key[v]);
-      const Eigen::Vector3d ma = sum[v] / count[v];
-      for (int dx = -1; dx <= 1; ++dx) {
-        for (int dy = -1; dy <= 1; ++dy) {
-          for (int dz = -1; dz <= 1; ++dz) {
-            const Eigen::Vector3i o = c + Eigen::Vector3i(dx, dy, dz);
-            if ((o.array() < 0).any() || (dx == 0 && dy == 0 && dz == 0)) continue;
-            const uint64_t key =
-                (uint64_t(o.x()) << 42) | (uint64_t(o.y()) << 21) | uint64_t(o.z());
-            auto it = index.find(key);
-            if (it == index.end() || it->second < v) continue;  // each pair once
-            const int w = it->second;
-            if (split[v] || split[w]) continue;
-            const double dm = (ma - sum[w] / count[w]).norm();
-            const double dg = (centre(v) - centre(w)).norm();
-            const double ratio = dm / dg;
-            if (ratio < config.merge_ratio) cand.push_back({ratio, v, w});
-          }
-        }
-      }
-    }
-    std::sort(cand.begin(), cand.end(), [](const Candidate& x, const Candidate& y) {
+    using internal::MergeCandidate;
+    std::vector<MergeCandidate> cand = internal::VoxelMergeCandidates(
+        voxel_key, sum, count, split, config.voxel_size_m, config.merge_ratio);
+    std::sort(cand.begin(), cand.end(), [](const MergeCandidate& x, const MergeCandidate& y) {
       return std::tie(x.ratio, x.a, x.b) < std::tie(y.ratio, y.a, y.b);
     });
     std::vector<bool> merged(nv, false);
-    for (const Candidate& c : cand) {
+    for (const MergeCandidate& c : cand) {
       if (merged[c.a] || merged[c.b]) continue;
       merged[c.a] = merged[c.b] = true;
       group[c.b] = c.a;

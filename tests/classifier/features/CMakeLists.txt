@@ -6,8 +6,9 @@ semmap_add_test(classifier_features_test
     hor_test.cpp
     sort_by_key_test.cpp
     range_image_test.cpp
+    voxel_merge_test.cpp
   LIBS semmap_features)
-# hor_test.cpp and sort_by_key_test.cpp test internals (classifier/features/src).
+# hor_test.cpp, sort_by_key_test.cpp and voxel_merge_test.cpp test internals (classifier/features/src).
 target_include_directories(classifier_features_test PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}
                                                     ${PROJECT_SOURCE_DIR}/classifier/features/src)
 
@@ -16,3 +17,7 @@ semmap_add_test(classifier_features_real_data_test
   SOURCES real_data_test.cpp
   LIBS semmap_features semmap_mapstore
   LABELS slow)
+# It compares internals (classifier/features/src) with their references on the real frames.
+target_include_directories(classifier_features_real_data_test
+                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}
+                                   ${PROJECT_SOURCE_DIR}/classifier/features/src)

@@ -3,12 +3,18 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
 
+#include "graph_util.h"
+#include "kdtree.h"
 #include "semmap/classifier/cloud_from_scan.h"
 #include "semmap/classifier/features.h"
 #include "semmap/classifier/graphs.h"
 #include "semmap/mapstore/readers.h"
 #include "test_data.h"
+#include "voxel_merge_reference.h"
 
 namespace semmap::classifier {
 namespace {
@@ -72,6 +78,68 @@ TEST(GraphsRealDataTest, OaklandGraphsAndNodeFeatures) {
   ASSERT_TRUE(rg.ok());
   EXPECT_EQ(rg->nodes.node_of_point.size(), cloud.size());
   EXPECT_GT(rg->nodes.num_nodes, 10);
+}
+
+// The voxel merge's candidates and the kNN edges' finalisation on the real frames against the
+// implementations they replaced (voxel_merge_reference.h), at 0.5 m voxels as BuildVoxelGraph
+// keys them, every fifth voxel taken as split.
+void ExpectMergeAndEdgesMatchReference(const Cloud& cloud) {
+  constexpr float kVoxel = 0.5f;
+  Eigen::Vector3f lo = cloud.points.front();
+  for (const auto& p : cloud.points) lo = lo.cwiseMin(p);
+  std::vector<uint64_t> keys;
+  for (const auto& p : cloud.points) {
+    const Eigen::Vector3d c = ((p - lo).cast<double>() * (1.0 / kVoxel)).array().floor();
+    keys.push_back((uint64_t(c.x()) << 42) | (uint64_t(c.y()) << 21) | uint64_t(c.z()));
+  }
+  std::vector<uint64_t> voxel_key = keys;
+  std::sort(voxel_key.begin(), voxel_key.end());
+  voxel_key.erase(std::unique(voxel_key.begin(), voxel_key.end()), voxel_key.end());
+  std::vector<Eigen::Vector3d> sum(voxel_key.size(), Eigen::Vector3d::Zero());
+  std::vector<int> count(voxel_key.size(), 0);
+  std::vector<bool> split(voxel_key.size());
+  for (size_t v = 0; v < split.size(); ++v) split[v] = v % 5 == 4;
+  for (size_t i = 0; i < keys.size(); ++i) {
+    const size_t v =
+        std::lower_bound(voxel_key.begin(), voxel_key.end(), keys[i]) - voxel_key.begin();
+    sum[v] += (cloud.points[i] - lo).cast<double>();
+    ++count[v];
+  }
+  const auto want = testing::Sorted(
+      testing::ReferenceMergeCandidates(voxel_key, sum, count, split, kVoxel, 0.9f));
+  ASSERT_GT(want.size(), 1000u);
+  EXPECT_EQ(
+      testing::Sorted(internal::VoxelMergeCandidates(voxel_key, sum, count, split, kVoxel, 0.9f)),
+      want);
+
+  auto graph = BuildVoxelGraph(cloud, VoxelGraphConfig{});
+  ASSERT_TRUE(graph.ok()) << graph.status().ToString();
+  const internal::KdTree tree(graph->geometry.positions);
+  std::vector<std::pair<int, int>> raw;  // KnnEdges' pairs before FinalizeEdges
+  std::vector<uint32_t> idx(7);
+  std::vector<float> d2(7);
+  for (size_t i = 0; i < graph->geometry.positions.size(); ++i) {
+    const size_t found = tree.Knn(graph->geometry.positions[i], 7, idx.data(), d2.data());
+    for (size_t j = 0; j < found; ++j) raw.emplace_back(static_cast<int>(i), int(idx[j]));
+  }
+  auto edges = raw;
+  testing::ReferenceFinalizeEdges(&raw);
+  internal::FinalizeEdges(&edges);
+  EXPECT_EQ(edges, raw);
+}
+
+TEST(GraphsRealDataTest, OaklandVoxelMergeAndEdgesMatchTheirReferences) {
+  SEMMAP_REQUIRE_DATA("oakland3d/oakland_part3_ap.xyz_label_conf");
+  auto scan = ReadScan(testing_util::DataPath("oakland3d/oakland_part3_ap.xyz_label_conf"));
+  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
+  ExpectMergeAndEdgesMatchReference(CloudFromScan(*scan));
+}
+
+TEST(GraphsRealDataTest, KittiVoxelMergeAndEdgesMatchTheirReferences) {
+  SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
+  auto scan = ReadScan(testing_util::DataPath("semantickitti-seq00-near-gt/000020.bin"));
+  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
+  ExpectMergeAndEdgesMatchReference(CloudFromScan(*scan));
 }
 
 }  // namespace
