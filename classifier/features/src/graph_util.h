@@ -39,6 +39,14 @@ std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& vo
 NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree& tree,
                           int normal_k, int threads, bool point_nodes);
 
+/// MakeGeometry's non-point nodes in two steps: everything but the normals of the nodes of < 3
+/// points, which MakeMemberGeometry leaves +z and lists in `sparse_ids`, and those normals
+/// (the kNN of the cloud in `tree`). BuildVoxelGraph runs the first while its tree is built.
+NodeGeometry MakeMemberGeometry(const Cloud& cloud, const NodeMap& nodes,
+                                std::vector<int>* sparse_ids);
+void AddSparseNormals(const Cloud& cloud, const KdTree& tree, int normal_k, int threads,
+                      const std::vector<int>& sparse_ids, NodeGeometry* g);
+
 /// Symmetric kNN edges among `pts` (tree built over `pts`).
 std::vector<std::pair<int, int>> KnnEdges(const std::vector<Eigen::Vector3f>& pts,
                                           const KdTree& tree, int k, int threads);

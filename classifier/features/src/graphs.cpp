@@ -132,6 +132,21 @@ NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree
     if (cloud.has_colors()) g.colors = cloud.colors;
     return g;
   }
+  std::vector<int> sparse_ids;
+  g = MakeMemberGeometry(cloud, nodes, &sparse_ids);
+  AddSparseNormals(cloud, tree, normal_k, threads, sparse_ids, &g);
+  return g;
+}
+
+NodeGeometry MakeMemberGeometry(const Cloud& cloud, const NodeMap& nodes,
+                                std::vector<int>* sparse_ids) {
+  NodeGeometry g;
+  const int n = nodes.num_nodes;
+  g.positions.assign(n, Eigen::Vector3f::Zero());
+  g.normals.assign(n, Eigen::Vector3f::UnitZ());
+  g.point_counts.assign(n, 0);
+  g.extents_m.assign(n, 0.0f);
+  sparse_ids->clear();
   std::vector<Moments> m(n);
   std::vector<Eigen::Vector3d> color_sum(cloud.has_colors() ? n : 0, Eigen::Vector3d::Zero());
   std::vector<bool> seeded(n, false);
@@ -144,8 +159,6 @@ NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree
     m[node].Add(cloud.points[i]);
     if (!color_sum.empty()) color_sum[node] += cloud.colors[i].cast<double>();
   }
-  std::vector<Eigen::Vector3f> sparse;  // nodes with < 3 points: normal from the kNN of the cloud
-  std::vector<int> sparse_ids;
   for (int i = 0; i < n; ++i) {
     g.point_counts[i] = m[i].n;
     g.positions[i] = m[i].Mean().cast<float>();
@@ -153,14 +166,8 @@ NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree
       const Pca pca = ComputePca(m[i].Covariance());
       g.normals[i] = OrientNormal(pca.normal, g.positions[i], cloud.sensor_origin);
     } else {
-      sparse.push_back(g.positions[i]);
-      sparse_ids.push_back(i);
+      sparse_ids->push_back(i);
     }
-  }
-  if (!sparse.empty()) {
-    const auto nn =
-        EstimateNormals(cloud.points, tree, sparse, normal_k, cloud.sensor_origin, threads);
-    for (size_t j = 0; j < sparse.size(); ++j) g.normals[sparse_ids[j]] = nn[j];
   }
   if (!color_sum.empty()) {
     g.colors.resize(n);
@@ -169,6 +176,17 @@ NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree
     }
   }
   return g;
+}
+
+void AddSparseNormals(const Cloud& cloud, const KdTree& tree, int normal_k, int threads,
+                      const std::vector<int>& sparse_ids, NodeGeometry* g) {
+  if (sparse_ids.empty()) return;
+  std::vector<Eigen::Vector3f> sparse;
+  sparse.reserve(sparse_ids.size());
+  for (int i : sparse_ids) sparse.push_back(g->positions[i]);
+  const auto nn =
+      EstimateNormals(cloud.points, tree, sparse, normal_k, cloud.sensor_origin, threads);
+  for (size_t j = 0; j < sparse.size(); ++j) g->normals[sparse_ids[j]] = nn[j];
 }
 
 std::vector<std::pair<int, int>> KnnEdges(const std::vector<Eigen::Vector3f>& pts,
@@ -500,13 +518,11 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     const int v = voxel_of_point[i];
     g.nodes.node_of_point[i] = split[v] ? node_of_leaf[leaf_of_point[i]] : node_of_voxel[v];
   }
-  if (tree_thread.joinable()) {
-    tree_thread.join();
-  } else {
-    tree = std::make_unique<internal::KdTree>(cloud.points);
-  }
-  g.geometry =
-      internal::MakeGeometry(cloud, g.nodes, *tree, config.normal_k, config.threads, false);
+  // The nodes' positions, counts and member normals need no tree: they are computed while the
+  // tree's thread still runs (on a KITTI frame its build took longer than steps 1-3); only the
+  // normals of nodes of < 3 points wait for it.
+  std::vector<int> sparse_ids;
+  g.geometry = internal::MakeMemberGeometry(cloud, g.nodes, &sparse_ids);
   // Extent: the ball around the node's centre of mass that encloses its voxel(s).
   const double half_diag = 0.5 * std::sqrt(3.0) * config.voxel_size_m;
   for (int v = 0; v < nv; ++v) {
@@ -523,6 +539,13 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
                      0.5 * std::sqrt(3.0) * leaves[l].size;
     g.geometry.extents_m[node] = static_cast<float>(r);
   }
+  if (tree_thread.joinable()) {
+    tree_thread.join();
+  } else {
+    tree = std::make_unique<internal::KdTree>(cloud.points);
+  }
+  internal::AddSparseNormals(cloud, *tree, config.normal_k, config.threads, sparse_ids,
+                             &g.geometry);
   // 4. Each node connected to its k nearest nodes.
   g.graph.num_nodes = nodes;
   const internal::KdTree node_tree(g.geometry.positions);

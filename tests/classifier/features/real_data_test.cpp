@@ -80,9 +80,9 @@ TEST(GraphsRealDataTest, OaklandGraphsAndNodeFeatures) {
   EXPECT_GT(rg->nodes.num_nodes, 10);
 }
 
-// The voxel merge's candidates and the kNN edges' finalisation on the real frames against the
-// implementations they replaced (voxel_merge_reference.h), at 0.5 m voxels as BuildVoxelGraph
-// keys them, every fifth voxel taken as split.
+// The voxel merge's candidates, the kNN edges' finalisation and the geometry on the real frames
+// against the implementations they replaced (voxel_merge_reference.h), at 0.5 m voxels as
+// BuildVoxelGraph keys them, every fifth voxel taken as split.
 void ExpectMergeAndEdgesMatchReference(const Cloud& cloud) {
   constexpr float kVoxel = 0.5f;
   Eigen::Vector3f lo = cloud.points.front();
@@ -126,16 +126,21 @@ void ExpectMergeAndEdgesMatchReference(const Cloud& cloud) {
   testing::ReferenceFinalizeEdges(&raw);
   internal::FinalizeEdges(&edges);
   EXPECT_EQ(edges, raw);
+
+  VoxelGraphConfig split_nodes;  // the split 0.5 m voxel nodes
+  split_nodes.split_levels = 1;
+  split_nodes.split_variation = 0.03f;
+  testing::ExpectGeometryAsMakeGeometry(cloud, split_nodes);
 }
 
-TEST(GraphsRealDataTest, OaklandVoxelMergeAndEdgesMatchTheirReferences) {
+TEST(GraphsRealDataTest, OaklandVoxelGraphStepsMatchTheirReferences) {
   SEMMAP_REQUIRE_DATA("oakland3d/oakland_part3_ap.xyz_label_conf");
   auto scan = ReadScan(testing_util::DataPath("oakland3d/oakland_part3_ap.xyz_label_conf"));
   ASSERT_TRUE(scan.ok()) << scan.status().ToString();
   ExpectMergeAndEdgesMatchReference(CloudFromScan(*scan));
 }
 
-TEST(GraphsRealDataTest, KittiVoxelMergeAndEdgesMatchTheirReferences) {
+TEST(GraphsRealDataTest, KittiVoxelGraphStepsMatchTheirReferences) {
   SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
   auto scan = ReadScan(testing_util::DataPath("semantickitti-seq00-near-gt/000020.bin"));
   ASSERT_TRUE(scan.ok()) << scan.status().ToString();

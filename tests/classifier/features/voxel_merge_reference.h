@@ -1,6 +1,7 @@
-// The merge step's candidate search and the edge finalisation of BuildVoxelGraph as they were
-// before VoxelMergeCandidates and the radix FinalizeEdges (a hash map of the voxel keys looked
-// up at all 26 offsets; std::sort), kept as the references those must match exactly.
+// The merge step's candidate search, the edge finalisation and the geometry of BuildVoxelGraph
+// as they were before VoxelMergeCandidates, the radix FinalizeEdges and the members' geometry
+// ahead of the tree (a hash map of the voxel keys looked up at all 26 offsets; std::sort;
+// MakeGeometry), kept as the references those must match exactly.
 #pragma once
 
 #include <algorithm>
@@ -10,9 +11,12 @@
 #include <utility>
 #include <vector>
 
+#include <gtest/gtest.h>
 #include <Eigen/Core>
 
 #include "graph_util.h"
+#include "kdtree.h"
+#include "semmap/classifier/graphs.h"
 
 namespace semmap::classifier::testing {
 
@@ -64,6 +68,22 @@ inline std::vector<std::tuple<double, int, int>> Sorted(
   for (const auto& c : cand) out.emplace_back(c.ratio, c.a, c.b);
   std::sort(out.begin(), out.end());
   return out;
+}
+
+/// BuildVoxelGraph's geometry against MakeGeometry over the whole-cloud tree, as it was computed
+/// before the members' part moved ahead of the tree: the same floats.
+inline void ExpectGeometryAsMakeGeometry(const Cloud& cloud, const VoxelGraphConfig& config) {
+  auto g = BuildVoxelGraph(cloud, config);
+  ASSERT_TRUE(g.ok()) << g.status().ToString();
+  const internal::KdTree tree(cloud.points);
+  const NodeGeometry want =
+      internal::MakeGeometry(cloud, g->nodes, tree, config.normal_k, config.threads, false);
+  int sparse = 0;
+  for (int c : want.point_counts) sparse += c < 3;
+  EXPECT_GT(sparse, 0) << "no node of < 3 points: the tree's normals are not compared";
+  EXPECT_EQ(g->geometry.positions, want.positions);
+  EXPECT_EQ(g->geometry.normals, want.normals);
+  EXPECT_EQ(g->geometry.point_counts, want.point_counts);
 }
 
 inline void ReferenceFinalizeEdges(std::vector<std::pair<int, int>>* edges) {

@@ -1,5 +1,5 @@
-// VoxelMergeCandidates and FinalizeEdges against the implementations they replaced
-// (voxel_merge_reference.h): the same candidates and edges, bit for bit.
+// VoxelMergeCandidates, FinalizeEdges and BuildVoxelGraph's geometry against the
+// implementations they replaced (voxel_merge_reference.h): the same values, bit for bit.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "graph_util.h"
+#include "synthetic.h"
 #include "voxel_merge_reference.h"
 
 namespace semmap::classifier {
@@ -47,8 +48,8 @@ Voxels MakeVoxels(const std::vector<Eigen::Vector3i>& at, float size, int split_
 }
 
 void ExpectSameCandidates(const Voxels& v, float size, float ratio) {
-  const auto got = testing::Sorted(
-      internal::VoxelMergeCandidates(v.key, v.sum, v.count, v.split, size, ratio));
+  const auto got =
+      testing::Sorted(internal::VoxelMergeCandidates(v.key, v.sum, v.count, v.split, size, ratio));
   const auto want = testing::Sorted(
       testing::ReferenceMergeCandidates(v.key, v.sum, v.count, v.split, size, ratio));
   ASSERT_FALSE(want.empty()) << "the scene has no candidates to compare";
@@ -60,8 +61,7 @@ TEST(VoxelMergeCandidatesTest, MatchesTheHashMapSearchOnRandomVoxels) {
   for (int trial = 0; trial < 20; ++trial) {
     const int side = 3 + trial;  // from a dense cube to a sparse one
     std::vector<Eigen::Vector3i> at;
-    for (int i = 0; i < 400; ++i)
-      at.emplace_back(rng() % side, rng() % side, rng() % side);
+    for (int i = 0; i < 400; ++i) at.emplace_back(rng() % side, rng() % side, rng() % side);
     const Voxels v = MakeVoxels(at, 0.5f, trial % 4 == 0 ? 0 : 3 + trial % 5, trial);
     ExpectSameCandidates(v, 0.5f, 0.9f);
   }
@@ -103,6 +103,21 @@ TEST(FinalizeEdgesTest, MatchesStdSortWithDuplicatesAndSelfLoops) {
   internal::FinalizeEdges(&edges);
   EXPECT_EQ(edges, want);
   ASSERT_EQ(edges.size(), 2u);
+}
+
+TEST(VoxelGraphGeometryTest, MatchesMakeGeometryOnAGeneratedScene) {
+  // A ground plane, a sparse box of scattered points (nodes of 1-2 points) and a split level.
+  const Cloud cloud =
+      testing::Concat(testing::Plane({0, 0, 0}, {1, 0, 0}, {0, 1, 0}, 60, 60, 0.1f, 0.02f),
+                      testing::RandomBox(300, 8.0f));
+  VoxelGraphConfig c;
+  c.voxel_size_m = 0.5f;
+  c.split_levels = 1;
+  c.split_variation = 0.03f;
+  for (int threads : {1, 2}) {
+    c.threads = threads;
+    testing::ExpectGeometryAsMakeGeometry(cloud, c);
+  }
 }
 
 }  // namespace
