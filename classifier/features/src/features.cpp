@@ -3,6 +3,7 @@
 #include "semmap/classifier/features.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -457,131 +458,142 @@ StatusOr<Matrix> FeaturesImpl(const Cloud& cloud, const std::vector<Eigen::Vecto
   std::vector<Eigen::Vector3f> query_normals(config.fpfh ? queries.size() : 0);
   const int bins = config.hor_bins;
 
-  ParallelFor(
-      queries.size(), config.threads, internal::kMinParallelQueries,
-      [&](size_t begin, size_t end, int) {
-        std::vector<uint32_t> idx(std::max(kmax, 1));
-        std::vector<float> d2(std::max(kmax, 1));
-        std::vector<std::pair<uint32_t, float>> ball;
-        std::vector<double> hor_sum(3 * bins);
-        std::vector<uint64_t> ball_bits;
-        std::vector<uint32_t> hor_picked;
-        internal::HorKernel::Scratch hor_scratch;
-        std::vector<std::pair<float, uint32_t>> window;
-        RangeWindow range_window;
-        range_window.half_rows = config.range_half_rows;
-        range_window.half_cols = config.range_half_cols;
-        range_window.max_distance_m = config.range_max_distance_m;
-        for (size_t q = begin; q < end; ++q) {
-          const Eigen::Vector3f& p = queries[q];
-          float* row = out.row(static_cast<Eigen::Index>(q)).data();
-          if (need_knn) {
-            size_t found = 0;
-            if (range) {
-              // Adjacent window columns about knn_support_voxel_m apart at this range
-              // (the role of the kd-tree's voxel-centroid support).
-              const double spacing =
-                  static_cast<double>(range->range_of_point[q]) * range->col_angle_rad;
-              range_window.col_stride =
-                  spacing > 0.0
-                      ? std::clamp(static_cast<int>(config.knn_support_voxel_m / spacing + 0.5), 1,
-                                   16)
-                      : 1;
-              found = RangeImageKnn(*range, cloud.points, static_cast<uint32_t>(q), range_window,
-                                    config.knn_scales, &window, idx.data(), d2.data());
-            } else {
-              found = knn_search->Knn(p, kmax, idx.data(), d2.data());
-            }
-            internal::Moments m;
-            m.ref = p.cast<double>();
-            float zmin = p.z(), zmax = p.z();
-            size_t next = 0;
-            for (size_t s = 0; s < config.knn_scales.size(); ++s) {
-              const size_t k = std::min<size_t>(config.knn_scales[s], found);
-              for (; next < k; ++next) {
-                const Eigen::Vector3f& x = knn_points[idx[next]];
-                m.Add(x);
-                zmin = std::min(zmin, x.z());
-                zmax = std::max(zmax, x.z());
-              }
-              if (layout.height >= 0) {
-                row[layout.height + kHeightColumns * s] = p.z() - zmin;
-                row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
-              }
-              if (layout.eigen < 0 && layout.principal < 0 && layout.extent < 0 &&
-                  !(s == 0 && (layout.normals >= 0 || config.fpfh)))
-                continue;
-              const internal::Pca pca = internal::ComputePca(m.Covariance());
-              if (layout.principal >= 0) row[layout.principal + s] = std::abs(pca.direction.z());
-              if (layout.extent >= 0 && k > 0) {
-                float* x = row + layout.extent + kExtentColumns * s;
-                x[0] = static_cast<float>(std::sqrt(std::max(0.0, pca.values[2])));
-                x[1] = std::sqrt(d2[k - 1]);
-              }
-              if (s == 0) {
-                const Eigen::Vector3f n =
-                    internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
-                if (layout.normals >= 0) {
-                  row[layout.normals] = n.x();
-                  row[layout.normals + 1] = n.y();
-                  row[layout.normals + 2] = n.z();
-                }
-                if (config.fpfh) query_normals[q] = n;
-              }
-              if (layout.eigen < 0) continue;
-              float* e = row + layout.eigen + kEigenColumns * s;
-              const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
-              const double sum = l0 + l1 + l2;
-              if (l2 <= 1e-12 || sum <= 0.0) continue;  // all neighbours coincide: zeros
-              const double e0 = l0 / sum, e1 = l1 / sum, e2 = l2 / sum;
-              auto xlogx = [](double v) { return v > 0.0 ? v * std::log(v) : 0.0; };
-              e[0] = static_cast<float>((l2 - l1) / l2);
-              e[1] = static_cast<float>((l1 - l0) / l2);
-              e[2] = static_cast<float>(l0 / l2);
-              e[3] = static_cast<float>(std::cbrt(e0 * e1 * e2));
-              e[4] = static_cast<float>((l2 - l0) / l2);
-              e[5] = static_cast<float>(-(xlogx(e0) + xlogx(e1) + xlogx(e2)));
-              e[6] = static_cast<float>(e0);
-              e[7] = 1.0f - std::abs(pca.normal.z());
-            }
-            if (layout.color >= 0) {
-              // Over the raw points: with a voxel support, idx holds support indices.
-              const size_t k = knn_tree
-                                   ? tree->Knn(p, config.knn_scales.front(), idx.data(), d2.data())
-                                   : std::min<size_t>(config.knn_scales.front(), found);
-              Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
-              for (size_t j = 0; j < k; ++j) {
-                const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
-                const Eigen::Vector3d lab = RgbToLab(cloud.colors[idx[j]]).cast<double>();
-                hs1 += hsv;
-                hs2 += hsv.cwiseProduct(hsv);
-                ls1 += lab;
-                ls2 += lab.cwiseProduct(lab);
-              }
-              const int n = static_cast<int>(std::max<size_t>(k, 1));
-              AddMeanStd(hs1, hs2, n, row + layout.color, row + layout.color + 3);
-              AddMeanStd(ls1, ls2, n, row + layout.color + 6, row + layout.color + 9);
-            }
+  // Chunks of kQueryChunk queries go to whichever thread is free, in order: the cost of a query
+  // varies over the scene (its HOR ball, the density around it), and on a KITTI frame's split
+  // voxel nodes the fixed halves of ParallelFor differed by a fifth in CPU, the first thread
+  // finishing last. Each query's row is still computed by exactly one call, with no state from
+  // the queries before it, so the output does not depend on the schedule.
+  constexpr size_t kQueryChunk = 32;
+  std::atomic<size_t> next_query{0};
+  const int parts =
+      queries.size() < internal::kMinParallelQueries ? 1 : std::max(config.threads, 1);
+  ParallelFor(static_cast<size_t>(parts), parts, [&](size_t, size_t, int) {
+    std::vector<uint32_t> idx(std::max(kmax, 1));
+    std::vector<float> d2(std::max(kmax, 1));
+    std::vector<std::pair<uint32_t, float>> ball;
+    std::vector<double> hor_sum(3 * bins);
+    std::vector<uint64_t> ball_bits;
+    std::vector<uint32_t> hor_picked;
+    internal::HorKernel::Scratch hor_scratch;
+    std::vector<std::pair<float, uint32_t>> window;
+    RangeWindow range_window;
+    range_window.half_rows = config.range_half_rows;
+    range_window.half_cols = config.range_half_cols;
+    range_window.max_distance_m = config.range_max_distance_m;
+    for (;;) {
+      const size_t begin = next_query.fetch_add(kQueryChunk);
+      if (begin >= queries.size()) break;
+      const size_t end = std::min(begin + kQueryChunk, queries.size());
+      for (size_t q = begin; q < end; ++q) {
+        const Eigen::Vector3f& p = queries[q];
+        float* row = out.row(static_cast<Eigen::Index>(q)).data();
+        if (need_knn) {
+          size_t found = 0;
+          if (range) {
+            // Adjacent window columns about knn_support_voxel_m apart at this range
+            // (the role of the kd-tree's voxel-centroid support).
+            const double spacing =
+                static_cast<double>(range->range_of_point[q]) * range->col_angle_rad;
+            range_window.col_stride =
+                spacing > 0.0
+                    ? std::clamp(static_cast<int>(config.knn_support_voxel_m / spacing + 0.5), 1,
+                                 16)
+                    : 1;
+            found = RangeImageKnn(*range, cloud.points, static_cast<uint32_t>(q), range_window,
+                                  config.knn_scales, &window, idx.data(), d2.data());
+          } else {
+            found = knn_search->Knn(p, kmax, idx.data(), d2.data());
           }
-          if (layout.above_sensor >= 0) row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
-          if (layout.hor >= 0) {
-            const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
-            if (range) {
-              RangeHorBall(*range, cloud.points, static_cast<uint32_t>(q), r,
-                           config.hor_support_voxel_m, config.hor_max_neighbors, &ball);
-            } else {
-              hor_search->Radius(p, r, &ball, /*sorted=*/false);
+          internal::Moments m;
+          m.ref = p.cast<double>();
+          float zmin = p.z(), zmax = p.z();
+          size_t next = 0;
+          for (size_t s = 0; s < config.knn_scales.size(); ++s) {
+            const size_t k = std::min<size_t>(config.knn_scales[s], found);
+            for (; next < k; ++next) {
+              const Eigen::Vector3f& x = knn_points[idx[next]];
+              m.Add(x);
+              zmin = std::min(zmin, x.z());
+              zmax = std::max(zmax, x.z());
             }
-            const size_t used =
-                AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_kernel, &ball,
-                              &ball_bits, &hor_picked, &hor_scratch, hor_sum.data());
-            float* h = row + layout.hor;
-            if (used > 0) {
-              for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));
+            if (layout.height >= 0) {
+              row[layout.height + kHeightColumns * s] = p.z() - zmin;
+              row[layout.height + kHeightColumns * s + 1] = zmax - p.z();
             }
+            if (layout.eigen < 0 && layout.principal < 0 && layout.extent < 0 &&
+                !(s == 0 && (layout.normals >= 0 || config.fpfh)))
+              continue;
+            const internal::Pca pca = internal::ComputePca(m.Covariance());
+            if (layout.principal >= 0) row[layout.principal + s] = std::abs(pca.direction.z());
+            if (layout.extent >= 0 && k > 0) {
+              float* x = row + layout.extent + kExtentColumns * s;
+              x[0] = static_cast<float>(std::sqrt(std::max(0.0, pca.values[2])));
+              x[1] = std::sqrt(d2[k - 1]);
+            }
+            if (s == 0) {
+              const Eigen::Vector3f n = internal::OrientNormal(pca.normal, p, cloud.sensor_origin);
+              if (layout.normals >= 0) {
+                row[layout.normals] = n.x();
+                row[layout.normals + 1] = n.y();
+                row[layout.normals + 2] = n.z();
+              }
+              if (config.fpfh) query_normals[q] = n;
+            }
+            if (layout.eigen < 0) continue;
+            float* e = row + layout.eigen + kEigenColumns * s;
+            const double l0 = pca.values[0], l1 = pca.values[1], l2 = pca.values[2];
+            const double sum = l0 + l1 + l2;
+            if (l2 <= 1e-12 || sum <= 0.0) continue;  // all neighbours coincide: zeros
+            const double e0 = l0 / sum, e1 = l1 / sum, e2 = l2 / sum;
+            auto xlogx = [](double v) { return v > 0.0 ? v * std::log(v) : 0.0; };
+            e[0] = static_cast<float>((l2 - l1) / l2);
+            e[1] = static_cast<float>((l1 - l0) / l2);
+            e[2] = static_cast<float>(l0 / l2);
+            e[3] = static_cast<float>(std::cbrt(e0 * e1 * e2));
+            e[4] = static_cast<float>((l2 - l0) / l2);
+            e[5] = static_cast<float>(-(xlogx(e0) + xlogx(e1) + xlogx(e2)));
+            e[6] = static_cast<float>(e0);
+            e[7] = 1.0f - std::abs(pca.normal.z());
+          }
+          if (layout.color >= 0) {
+            // Over the raw points: with a voxel support, idx holds support indices.
+            const size_t k = knn_tree
+                                 ? tree->Knn(p, config.knn_scales.front(), idx.data(), d2.data())
+                                 : std::min<size_t>(config.knn_scales.front(), found);
+            Eigen::Vector3d hs1 = Eigen::Vector3d::Zero(), hs2 = hs1, ls1 = hs1, ls2 = hs1;
+            for (size_t j = 0; j < k; ++j) {
+              const Eigen::Vector3d hsv = RgbToHsv(cloud.colors[idx[j]]).cast<double>();
+              const Eigen::Vector3d lab = RgbToLab(cloud.colors[idx[j]]).cast<double>();
+              hs1 += hsv;
+              hs2 += hsv.cwiseProduct(hsv);
+              ls1 += lab;
+              ls2 += lab.cwiseProduct(lab);
+            }
+            const int n = static_cast<int>(std::max<size_t>(k, 1));
+            AddMeanStd(hs1, hs2, n, row + layout.color, row + layout.color + 3);
+            AddMeanStd(ls1, ls2, n, row + layout.color + 6, row + layout.color + 9);
           }
         }
-      });
+        if (layout.above_sensor >= 0) row[layout.above_sensor] = p.z() - cloud.sensor_origin->z();
+        if (layout.hor >= 0) {
+          const float r = hor_radii_m.empty() ? config.hor_radius_m : hor_radii_m[q];
+          if (range) {
+            RangeHorBall(*range, cloud.points, static_cast<uint32_t>(q), r,
+                         config.hor_support_voxel_m, config.hor_max_neighbors, &ball);
+          } else {
+            hor_search->Radius(p, r, &ball, /*sorted=*/false);
+          }
+          const size_t used =
+              AccumulateHor(hor_points, p, config.hor_max_neighbors, hor_kernel, &ball, &ball_bits,
+                            &hor_picked, &hor_scratch, hor_sum.data());
+          float* h = row + layout.hor;
+          if (used > 0) {
+            for (int b = 0; b < 3 * bins; ++b) h[b] = static_cast<float>(hor_sum[b] / (used * r));
+          }
+        }
+      }
+    }
+  });
 
   if (config.fpfh) {
     Matrix fpfh;

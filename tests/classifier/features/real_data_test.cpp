@@ -128,6 +128,7 @@ void ExpectMergeAndEdgesMatchReference(const Cloud& cloud) {
   EXPECT_EQ(edges, raw);
 
   VoxelGraphConfig split_nodes;  // the split 0.5 m voxel nodes
+  split_nodes.voxel_size_m = 0.5f;
   split_nodes.split_levels = 1;
   split_nodes.split_variation = 0.03f;
   testing::ExpectGeometryAsMakeGeometry(cloud, split_nodes);
@@ -145,6 +146,38 @@ TEST(GraphsRealDataTest, KittiVoxelGraphStepsMatchTheirReferences) {
   auto scan = ReadScan(testing_util::DataPath("semantickitti-seq00-near-gt/000020.bin"));
   ASSERT_TRUE(scan.ok()) << scan.status().ToString();
   ExpectMergeAndEdgesMatchReference(CloudFromScan(*scan));
+}
+
+// The node features at the KITTI frame's split voxel nodes (the pipeline's settings) on 1, 2 and
+// 3 threads, which take the queries in chunks as they come free: the same floats. One thread is
+// the queries in order, as every split computes each.
+TEST(FeaturesRealDataTest, KittiVoxelNodeFeaturesDoNotDependOnThreads) {
+  SEMMAP_REQUIRE_DATA("semantickitti-seq00-near-gt/000020.bin");
+  auto scan = ReadScan(testing_util::DataPath("semantickitti-seq00-near-gt/000020.bin"));
+  ASSERT_TRUE(scan.ok()) << scan.status().ToString();
+  const Cloud cloud = CloudFromScan(*scan);
+  VoxelGraphConfig vc;
+  vc.voxel_size_m = 0.5f;
+  vc.split_levels = 1;
+  vc.split_variation = 0.03f;
+  auto g = BuildVoxelGraph(cloud, vc);
+  ASSERT_TRUE(g.ok()) << g.status().ToString();
+  FeatureConfig fc;
+  fc.hor = true;
+  fc.principal_verticality = true;
+  fc.knn_support_voxel_m = 0.1f;
+  std::vector<float> radii;
+  for (float e : g->geometry.extents_m) radii.push_back(std::max(fc.hor_radius_m, e));
+  fc.threads = 1;
+  auto one = ComputeFeaturesAt(cloud, g->geometry.positions, fc, radii);
+  ASSERT_TRUE(one.ok()) << one.status().ToString();
+  ASSERT_GT(one->rows(), 8000);
+  for (int threads : {2, 3}) {
+    fc.threads = threads;
+    auto m = ComputeFeaturesAt(cloud, g->geometry.positions, fc, radii);
+    ASSERT_TRUE(m.ok()) << m.status().ToString();
+    EXPECT_TRUE(one->cwiseEqual(*m).all()) << threads << " threads";
+  }
 }
 
 }  // namespace
