@@ -9,6 +9,7 @@ find_path(SEMMAP_LBFGSPP_INCLUDE LBFGS.h REQUIRED)
 add_library(semmap_inference
   src/backend.cpp
   src/unary.cpp
+  src/flat_forest.cpp
   src/unary_backend.cpp
   src/lbp.cpp
   src/pairwise_crf.cpp

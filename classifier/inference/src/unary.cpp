@@ -9,6 +9,7 @@
 #include <opencv2/ml.hpp>
 
 #include "bytes.h"
+#include "flat_forest.h"
 #include "parallel.h"
 #include "semmap/classifier/backend.h"
 
@@ -141,119 +142,78 @@ Status CheckForestTrees(const cv::ml::RTrees& model, int d, int num_labels) {
   return Status::Ok();
 }
 
-// A trained OpenCV forest as flat arrays, walked per row without OpenCV's per-sample overhead
-// (getVotes builds a matrix header and dispatches per sample and tree). The walk is OpenCV's
-// for ordered variables (left when x <= c; `inversed` only matters for categorical splits, which
-// the header check rejects); inputs are finite (CheckPredictInput), so the surrogate splits that
-// OpenCV takes only for missing values are never needed. CheckAgainst() compares the votes with
-// OpenCV's own on sample rows whenever a forest is trained or loaded.
-struct FlatForest {
-  struct Node {
-    int32_t feature;  ///< -1: a leaf
-    float threshold;  ///< go left when x[feature] <= threshold
-    int32_t left;     ///< leaf: the class id voted for (-1: outside the model's classes)
-    int32_t right;
-  };
-  std::vector<Node> nodes;
-  std::vector<int32_t> roots;
+// A trained OpenCV forest as flat arrays (flat_forest.h), walked per row without OpenCV's
+// per-sample overhead (getVotes builds a matrix header and dispatches per sample and tree). The
+// walk is OpenCV's for ordered variables (left when x <= c; `inversed` only matters for
+// categorical splits, which the header check rejects); inputs are finite (CheckPredictInput), so
+// the surrogate splits that OpenCV takes only for missing values are never needed.
+// CheckAgainst() compares the votes with OpenCV's own on sample rows whenever a forest is trained
+// or loaded.
+using internal::CompactForest;
+using internal::FlatForest;
 
-  /// `class_of_index`: the class id of each of OpenCV's class indices (its vote columns).
-  static FlatForest From(const cv::ml::RTrees& model, const std::vector<int>& class_of_index) {
-    FlatForest f;
-    const std::vector<cv::ml::DTrees::Node>& nodes = model.getNodes();
-    const std::vector<cv::ml::DTrees::Split>& splits = model.getSplits();
-    f.nodes.resize(nodes.size());
-    for (size_t i = 0; i < nodes.size(); ++i) {
-      const cv::ml::DTrees::Node& n = nodes[i];
-      Node& out = f.nodes[i];
-      if (n.split < 0) {
-        out = {-1, 0.0f, -1, -1};
-        if (n.classIdx >= 0 && n.classIdx < static_cast<int>(class_of_index.size()))
-          out.left = class_of_index[n.classIdx];
-        continue;
-      }
-      const cv::ml::DTrees::Split& s = splits[n.split];
-      out = {s.varIdx, s.c, n.left, n.right};
+/// `class_of_index`: the class id of each of OpenCV's class indices (its vote columns).
+FlatForest FlatForestOf(const cv::ml::RTrees& model, const std::vector<int>& class_of_index) {
+  FlatForest f;
+  const std::vector<cv::ml::DTrees::Node>& nodes = model.getNodes();
+  const std::vector<cv::ml::DTrees::Split>& splits = model.getSplits();
+  f.nodes.resize(nodes.size());
+  for (size_t i = 0; i < nodes.size(); ++i) {
+    const cv::ml::DTrees::Node& n = nodes[i];
+    FlatForest::Node& out = f.nodes[i];
+    if (n.split < 0) {
+      out = {-1, 0.0f, -1, -1};
+      if (n.classIdx >= 0 && n.classIdx < static_cast<int>(class_of_index.size()))
+        out.left = class_of_index[n.classIdx];
+      continue;
     }
-    f.roots = model.getRoots();
-    return f;
+    const cv::ml::DTrees::Split& s = splits[n.split];
+    out = {s.varIdx, s.c, n.left, n.right};
   }
+  f.roots = model.getRoots();
+  return f;
+}
 
-  /// The class id of each of OpenCV's vote columns (the header row of getVotes).
-  static std::vector<int> ClassOfIndex(const cv::ml::RTrees& model, int num_features) {
-    const cv::Mat probe = cv::Mat::zeros(1, num_features, CV_32F);
+/// The class id of each of OpenCV's vote columns (the header row of getVotes).
+std::vector<int> ClassOfIndex(const cv::ml::RTrees& model, int num_features) {
+  const cv::Mat probe = cv::Mat::zeros(1, num_features, CV_32F);
+  cv::Mat votes;
+  model.getVotes(probe, votes, 0);
+  std::vector<int> out(votes.cols);
+  for (int k = 0; k < votes.cols; ++k) out[k] = votes.at<int>(0, k);
+  return out;
+}
+
+/// INTERNAL unless `forest`'s votes equal OpenCV's getVotes on up to 64 rows of `features`
+/// spread evenly through it.
+Status CheckAgainst(const CompactForest& forest, const cv::ml::RTrees& model,
+                    const Matrix& features, int classes) {
+  const int n = static_cast<int>(features.rows()), d = static_cast<int>(features.cols());
+  const int step = std::max(1, n / 64);
+  // The rows checked are voted for together, as Predict votes.
+  std::vector<int> rows;
+  for (int r = 0; r < n; r += step) rows.push_back(r);
+  Matrix picked(static_cast<Eigen::Index>(rows.size()), d);
+  for (size_t i = 0; i < rows.size(); ++i) picked.row(i) = features.row(rows[i]);
+  Matrix block_votes = Matrix::Zero(picked.rows(), classes);
+  forest.Vote(picked.data(), picked.rows(), d, classes, block_votes.data(), classes);
+  for (size_t i = 0; i < rows.size(); ++i) {
+    const int r = rows[i];
+    const cv::Mat row(1, d, CV_32F, const_cast<float*>(features.row(r).data()));
     cv::Mat votes;
-    model.getVotes(probe, votes, 0);
-    std::vector<int> out(votes.cols);
-    for (int k = 0; k < votes.cols; ++k) out[k] = votes.at<int>(0, k);
-    return out;
-  }
-
-  /// INTERNAL unless the votes equal OpenCV's getVotes on up to 64 rows of `features` spread
-  /// evenly through it.
-  Status CheckAgainst(const cv::ml::RTrees& model, const Matrix& features, int classes) const {
-    const int n = static_cast<int>(features.rows()), d = static_cast<int>(features.cols());
-    const int step = std::max(1, n / 64);
-    // The rows checked are voted for in blocks, as Predict votes.
-    std::vector<int> rows;
-    for (int r = 0; r < n; r += step) rows.push_back(r);
-    std::vector<float> block_votes(rows.size() * static_cast<size_t>(classes), 0.0f);
-    for (size_t b = 0; b < rows.size(); b += kBlock) {
-      const int m = static_cast<int>(std::min<size_t>(kBlock, rows.size() - b));
-      const float* x[kBlock];
-      float* v[kBlock];
-      for (int j = 0; j < m; ++j) {
-        x[j] = features.row(rows[b + j]).data();
-        v[j] = block_votes.data() + (b + j) * classes;
-      }
-      VoteBlock(x, m, classes, v);
+    model.getVotes(row, votes, 0);
+    std::vector<float> theirs(classes, 0.0f);
+    for (int k = 0; k < votes.cols; ++k) {
+      const int c = votes.at<int>(0, k);
+      if (c >= 0 && c < classes) theirs[c] += static_cast<float>(votes.at<int>(1, k));
     }
-    for (size_t i = 0; i < rows.size(); ++i) {
-      const int r = rows[i];
-      const cv::Mat row(1, d, CV_32F, const_cast<float*>(features.row(r).data()));
-      cv::Mat votes;
-      model.getVotes(row, votes, 0);
-      const std::vector<float> mine(block_votes.begin() + i * classes,
-                                    block_votes.begin() + (i + 1) * classes);
-      std::vector<float> theirs(classes, 0.0f);
-      for (int k = 0; k < votes.cols; ++k) {
-        const int c = votes.at<int>(0, k);
-        if (c >= 0 && c < classes) theirs[c] += static_cast<float>(votes.at<int>(1, k));
-      }
-      if (mine != theirs)
+    for (int c = 0; c < classes; ++c)
+      if (block_votes(i, c) != theirs[c])
         return Status::Internal("unary.rf: the flat forest's votes differ from OpenCV's at row " +
                                 std::to_string(r));
-    }
-    return Status::Ok();
   }
-
-  /// Adds one vote per tree for each of the `m` (<= kBlock) rows `x[0..m)` into `votes[j]` (per
-  /// class id in [0, classes)). Every tree walks the rows side by side,
-  /// so the node loads of different rows overlap instead of each waiting for the last (a tree
-  /// walk is a chain of dependent loads). The votes are whole numbers, so they are the same
-  /// floats as walking one row at a time (measured: 0.83-0.91x the CPU time of row by row on
-  /// bench/classifier_inference_bench's 125 k x 60 prediction, five alternating pairs of runs).
-  static constexpr int kBlock = 8;
-  void VoteBlock(const float* const* x, int m, int classes, float* const* votes) const {
-    for (const int32_t root : roots) {
-      int32_t at[kBlock];
-      for (int j = 0; j < m; ++j) at[j] = root;
-      for (bool moved = true; moved;) {
-        moved = false;
-        for (int j = 0; j < m; ++j) {
-          const Node& n = nodes[at[j]];
-          if (n.feature < 0) continue;
-          at[j] = x[j][n.feature] <= n.threshold ? n.left : n.right;
-          moved = true;
-        }
-      }
-      for (int j = 0; j < m; ++j) {
-        const int32_t c = nodes[at[j]].left;
-        if (c >= 0 && c < classes) votes[j][c] += 1.0f;
-      }
-    }
-  }
-};
+  return Status::Ok();
+}
 
 // Rows to compare a loaded forest's flat votes with OpenCV's: each feature drawn (a fixed LCG)
 // between the smallest and largest threshold the forest splits it at, so that both sides of the
@@ -404,8 +364,9 @@ class RandomForest : public UnaryModel {
     vote_weights_.assign(num_classes, 1.0f);
     if (p_.class_weighted)
       vote_weights_ = InverseFrequencyWeights(row_labels, num_classes, p_.class_weight_power);
-    flat_ = FlatForest::From(*model, FlatForest::ClassOfIndex(*model, d));
-    SEMMAP_RETURN_IF_ERROR(flat_.CheckAgainst(*model, features, num_classes));
+    flat_ = FlatForestOf(*model, ClassOfIndex(*model, d));
+    compact_ = CompactForest::From(flat_);
+    SEMMAP_RETURN_IF_ERROR(CheckAgainst(compact_, *model, features, num_classes));
     model_ = model;
     num_classes_ = num_classes;
     num_features_ = d;
@@ -418,20 +379,12 @@ class RandomForest : public UnaryModel {
     Matrix out = Matrix::Zero(n, num_classes_);
     const float floor = std::max(0.0f, p_.probability_floor);
     // Every tree votes once per row (votes for classes outside the model count in the total).
-    const float total = static_cast<float>(flat_.roots.size());
-    // The rows are contiguous (row-major Matrix): each is walked through every tree in turn.
+    const float total = static_cast<float>(compact_.roots.size());
+    // Each thread's rows walk the forest tree by tree, a chunk of rows at a time (flat_forest.h).
     ParallelFor(n, kThreads, 4096, [&](long long begin, long long end, int) {
       {
-        for (long long r0 = begin; r0 < end; r0 += FlatForest::kBlock) {
-          const int m = static_cast<int>(std::min<long long>(FlatForest::kBlock, end - r0));
-          const float* x[FlatForest::kBlock];
-          float* v[FlatForest::kBlock];
-          for (int j = 0; j < m; ++j) {
-            x[j] = features.row(r0 + j).data();
-            v[j] = out.row(r0 + j).data();
-          }
-          flat_.VoteBlock(x, m, num_classes_, v);
-        }
+        compact_.Vote(features.data() + begin * num_features_, end - begin, num_features_,
+                      num_classes_, out.data() + begin * num_classes_, num_classes_);
         for (long long r = begin; r < end; ++r) {
           float* row = out.row(r).data();
           float sum = 0;
@@ -503,8 +456,9 @@ class RandomForest : public UnaryModel {
     if (!model->isTrained() || model->getVarCount() != d)
       return Status::DataLoss("unary.rf: the stored forest is empty or has the wrong width");
     SEMMAP_RETURN_IF_ERROR(CheckForestTrees(*model, d, num_labels));
-    flat_ = FlatForest::From(*model, FlatForest::ClassOfIndex(*model, d));
-    SEMMAP_RETURN_IF_ERROR(flat_.CheckAgainst(*model, ProbeRows(*model, d), c));
+    flat_ = FlatForestOf(*model, ClassOfIndex(*model, d));
+    compact_ = CompactForest::From(flat_);
+    SEMMAP_RETURN_IF_ERROR(CheckAgainst(compact_, *model, ProbeRows(*model, d), c));
     model_ = model;
     num_classes_ = c;
     num_features_ = d;
@@ -515,11 +469,13 @@ class RandomForest : public UnaryModel {
 
   int num_classes() const override { return num_classes_; }
   int num_features() const override { return num_features_; }
+  const FlatForest& flat_forest() const { return flat_; }
 
  private:
   RandomForestParams p_;
   cv::Ptr<cv::ml::RTrees> model_;
-  FlatForest flat_;                  // model_ for Predict
+  FlatForest flat_;                  // model_'s trees with its indices
+  CompactForest compact_;            // flat_ as Predict walks it
   std::vector<float> vote_weights_;  // per class; absent classes 0
   int num_classes_ = 0;
   int num_features_ = 0;
@@ -683,6 +639,15 @@ class Logistic : public UnaryModel {
 };
 
 }  // namespace
+
+namespace internal {
+StatusOr<FlatForest> TrainedFlatForest(const RandomForestParams& params, const Matrix& features,
+                                       const std::vector<int>& labels, int num_classes) {
+  RandomForest model(params);
+  SEMMAP_RETURN_IF_ERROR(model.Train(features, labels, num_classes));
+  return model.flat_forest();
+}
+}  // namespace internal
 
 std::unique_ptr<UnaryModel> MakeRandomForest(const RandomForestParams& params) {
   return std::make_unique<RandomForest>(params);

@@ -21,3 +21,12 @@ semmap_add_test(classifier_bytes_test
   LIBS semmap_inference)
 target_include_directories(classifier_bytes_test PRIVATE
   ${PROJECT_SOURCE_DIR}/classifier/inference/src)
+
+# Predict's forest walk against the walk it replaced; the KITTI case skips without the shared
+# data.
+semmap_add_test(classifier_forest_walk_test
+  SOURCES forest_walk_test.cpp
+  LIBS semmap_inference semmap_features semmap_mapstore
+  LABELS slow)
+target_include_directories(classifier_forest_walk_test PRIVATE
+  ${PROJECT_SOURCE_DIR}/classifier/inference/src)
