@@ -6,8 +6,7 @@
 
 namespace semmap::classifier::internal {
 
-void FlatForest::VoteBlock(const float* const* x, int m, int classes,
-                           float* const* votes) const {
+void FlatForest::VoteBlock(const float* const* x, int m, int classes, float* const* votes) const {
   for (const int32_t root : roots) {
     int32_t at[kBlock];
     for (int j = 0; j < m; ++j) at[j] = root;

@@ -71,9 +71,9 @@ TEST(ForestWalkTest, CompactWalkVotesAsTheFlatWalkOnTrainedForests) {
   struct Case {
     int trees, depth, min_samples, rows;
   };
-  // Row counts off the block (8) and chunk (256) sizes, so the tails are walked too.
-  for (const Case& k : {Case{50, 16, 5, 3001}, Case{7, 3, 1, 1003}, Case{1, 1, 5, 9},
-                        Case{20, 64, 1, 2000}}) {
+  // Row counts off the block (8) and chunk (512) sizes, so the tails are walked too.
+  for (const Case& k :
+       {Case{50, 16, 5, 3001}, Case{7, 3, 1, 1003}, Case{1, 1, 5, 9}, Case{20, 64, 1, 2000}}) {
     SCOPED_TRACE("trees " + std::to_string(k.trees) + " depth " + std::to_string(k.depth));
     Matrix x;
     std::vector<int> y;
@@ -107,7 +107,7 @@ TEST(ForestWalkTest, LeavesOfClassesOutsideTheModelDoNotVoteAndOneLeafTreesDo) {
   // OpenCV's indices may be; tree 1: one leaf of class 1; tree 2: one leaf of class 7 (>= 3).
   FlatForest f;
   f.nodes = {{-1, 0, 0, -1}, {0, 0.0f, 3, 0}, {-1, 0, -1, -1}, {1, 1.0f, 4, 2},
-             {-1, 0, 2, -1}, {-1, 0, 1, -1}, {-1, 0, 7, -1}};
+             {-1, 0, 2, -1}, {-1, 0, 1, -1},  {-1, 0, 7, -1}};
   f.roots = {1, 5, 6};
   const CompactForest c = CompactForest::From(f);
   EXPECT_EQ(c.depth, (std::vector<int32_t>{2, 0, 0}));
