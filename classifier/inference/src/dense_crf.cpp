@@ -125,6 +125,20 @@ class Kernel {
 
 struct Kernels {
   std::unique_ptr<Kernel> smooth, app;
+
+  // smooth K in and app K in into n x c row-major floats each: two fast lattices with one point
+  // order splat `in` once for both (PermutohedralLattice::FilterWith), the same sums as the two
+  // Apply calls.
+  void ApplyBoth(const Matrix& in, float* smooth_out, float* app_out) const {
+    const internal::PermutohedralLattice* ls = smooth->lattice();
+    const internal::PermutohedralLattice* la = app->lattice();
+    if (ls && la && ls->order() == la->order()) {
+      ls->FilterWith(*la, in, smooth_out, app_out);
+      return;
+    }
+    smooth->Apply(in, smooth_out);
+    app->Apply(in, app_out);
+  }
 };
 
 Matrix Concat(const Matrix& a, float sa, const Matrix& b, float sb) {
@@ -485,8 +499,7 @@ class FastLoop {
     if (params.enforce_descent)
       for (LargeArray* b : {&am_, &bm_, &bmmu_}) b->Reset(size);
     m_.resize(n_, c_);
-    k_.smooth->Apply(q, a_.data());
-    k_.app->Apply(q, b_.data());
+    k_.ApplyBoth(q, a_.data(), b_.data());
     Product(b_, &bmu_);
     const bool track = params.enforce_descent || params.record_free_energy;
     double f = track ? Energy(0.0f, q, q, Map(a_), Map(a_), Map(bmu_), Map(bmu_)) : 0.0;
@@ -497,8 +510,7 @@ class FastLoop {
       if (!params.enforce_descent) {
         q.swap(m_);
         if (!last || params.record_free_energy) {
-          k_.smooth->Apply(q, a_.data());
-          k_.app->Apply(q, b_.data());
+          k_.ApplyBoth(q, a_.data(), b_.data());
           Product(b_, &bmu_);
         }
         if (params.record_free_energy) {
@@ -510,8 +522,7 @@ class FastLoop {
       }
       // Damped step Q + s (M - Q): the kernels are linear, so K of the step is the same mix of
       // K Q and K M and only M needs filtering.
-      k_.smooth->Apply(m_, am_.data());
-      k_.app->Apply(m_, bm_.data());
+      k_.ApplyBoth(m_, am_.data(), bm_.data());
       Product(bm_, &bmmu_);
       bool accepted = false;
       for (float s = 1.0f; s >= 1.0f / 16; s *= 0.5f) {

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <memory>
 #include <stdexcept>
 #include <thread>
 
@@ -1328,6 +1329,24 @@ void PermutohedralLattice::SliceRange(long long begin, long long end, bool scatt
 void PermutohedralLattice::SliceRows(long long begin, long long end, float* out,
                                      int out_stride) const {
   SliceRange(begin, end, false, out, out_stride);
+}
+
+void PermutohedralLattice::FilterWith(const PermutohedralLattice& other, const Matrix& in,
+                                      float* out, float* other_out) const {
+  if (other.n_ != n_ || other.order_ != order_)
+    throw std::invalid_argument("PermutohedralLattice::FilterWith: the point orders differ");
+  const int c = static_cast<int>(in.cols());
+  if (n_ == 0 || c == 0) return;
+  // The values in lattice order, as SplatBlurWith reads them (a copy of n x c floats, on the
+  // calling thread: less than a thread start at the dense CRF's node counts).
+  const std::unique_ptr<float[]> sorted(new float[static_cast<size_t>(n_) * c]);
+  for (int p = 0; p < n_; ++p)
+    std::copy_n(in.row(order_[p]).data(), c, sorted.get() + static_cast<size_t>(p) * c);
+  SplatBlurWith(other, sorted.get(), c, c);
+  ParallelFor(n_, kThreads, 4096, [&](long long begin, long long end, int) {
+    SliceRange(begin, end, true, out, c);
+    other.SliceRange(begin, end, true, other_out, c);
+  });
 }
 
 void PermutohedralLattice::Filter(const Matrix& in, Matrix* out) const {

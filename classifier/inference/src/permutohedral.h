@@ -66,6 +66,12 @@ class PermutohedralLattice {
   void SplatBlurWith(const PermutohedralLattice& other, const float* in, int in_stride,
                      int channels) const;
   void SliceRows(long long begin, long long end, float* out, int out_stride) const;
+  /// Filter(in, out) on this lattice and Filter(in, other_out) on `other` (the same points in
+  /// the same order, as SplatBlurWith; otherwise std::invalid_argument), with the points' values
+  /// splatted into both lattices in one pass (SplatBlurWith) and both sliced by the same two
+  /// threads. The same sums as the two Filter calls.
+  void FilterWith(const PermutohedralLattice& other, const Matrix& in, float* out,
+                  float* other_out) const;
 
   /// Lattice position -> point.
   const std::vector<int>& order() const { return order_; }

@@ -227,6 +227,36 @@ TEST_P(PermutohedralFast, SplatBlurWithEqualsTwoSplatBlurs) {
   EXPECT_THROW(a.SplatBlurWith(fewer, in.data(), 16, 13), std::invalid_argument);
 }
 
+TEST_P(PermutohedralFast, FilterWithEqualsTwoFiltersBitForBit) {
+  const int n = 6000;
+  const Matrix fa = ClusteredFeatures(n, 6, 83), fb = ClusteredFeatures(n, 6, 84) * 0.3f;
+  const std::vector<int> order = MortonOrder(fa);
+  PermutohedralLattice a(fa, order), b(fb, order);
+  std::vector<float> sa(n), sb(n);
+  for (int i = 0; i < n; ++i) {
+    sa[i] = 0.5f + 0.001f * (i % 997);
+    sb[i] = 1.5f - 0.002f * (i % 331);
+  }
+  a.SetPointScale(sa);
+  b.SetPointScale(sb);
+  // 13 to 16 channels take SplatBlurWith's one pass for both lattices, the others its two
+  // SplatBlur calls.
+  for (int c : {1, 3, 5, 13, 16}) {
+    const Matrix in = testing::RandomMatrix(n, c, 1.0f, 95 + c);
+    Matrix got_a(n, c), got_b(n, c), want_a, want_b;
+    a.FilterWith(b, in, got_a.data(), got_b.data());
+    a.Filter(in, &want_a);
+    b.Filter(in, &want_b);
+    EXPECT_EQ(got_a, want_a) << c << " channels";
+    EXPECT_EQ(got_b, want_b) << c << " channels";
+    EXPECT_GT(got_a.cwiseAbs().sum(), 0.0f);
+  }
+  PermutohedralLattice own_order(fb);
+  Matrix in = Matrix::Ones(n, 13), out_a(n, 13), out_b(n, 13);
+  ASSERT_NE(own_order.order(), order);
+  EXPECT_THROW(a.FilterWith(own_order, in, out_a.data(), out_b.data()), std::invalid_argument);
+}
+
 TEST_P(PermutohedralFast, PointScaleEqualsScaledReference) {
   const int n = 3000, d = 6, c = 13;
   const Matrix f = ClusteredFeatures(n, d, 5);
