@@ -18,9 +18,10 @@ semmap_add_test(classifier_range_pipeline_test
   LIBS semmap_classifier nlohmann_json::nlohmann_json
   LABELS slow)
 
-# Voxel nodes against the per-point pipeline, trained and scored on quarter-density real KITTI
-# frames (skips without the shared data): about 3 s of CPU in Release (per-point features and a
-# forest over 31 k points), far slower under the sanitizers.
+# Voxel nodes against the per-point pipeline, and every CRF/MRF backend on voxel nodes, trained
+# and scored on eighth-density real KITTI frames (skips without the shared data): about 11 s of
+# CPU in Release (per-point features, forests and the backends over 16 k points), far slower
+# under the sanitizers.
 semmap_add_test(classifier_node_pipeline_test
   SOURCES node_pipeline_test.cpp
   LIBS semmap_classifier

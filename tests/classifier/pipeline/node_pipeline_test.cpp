@@ -64,23 +64,33 @@ Scored TrainAndScore(const ClassifierConfig& config, const LabelSchema& schema, 
 }
 
 // Every point has a label in [0, C), a distribution over the C classes that sums to 1 and the
-// confidence of its label.
-void ExpectCompleteOutputs(const PointClassification& out, size_t points, int classes) {
+// confidence of its label, and its label is the distribution's argmax for all but a fraction
+// `max_not_argmax` of the points (mrf.greedy: its labels are where the greedy search stopped, its
+// distribution the local conditional given the neighbours' final labels, and the search ends at
+// its pop limit with a few nodes not at their conditional's maximum).
+void ExpectCompleteOutputs(const PointClassification& out, size_t points, int classes,
+                           double max_not_argmax = 0.0) {
   ASSERT_EQ(out.labels.size(), points);
   ASSERT_EQ(out.confidence.size(), points);
   ASSERT_EQ(static_cast<size_t>(out.probabilities.rows()), points);
   ASSERT_EQ(out.probabilities.cols(), classes);
-  size_t bad = 0;
+  size_t bad = 0, not_argmax = 0;
   for (size_t i = 0; i < points; ++i) {
     const auto row = out.probabilities.row(static_cast<Eigen::Index>(i));
     const int label = out.labels[i];
     const bool ok = label >= 0 && label < classes && row.minCoeff() >= 0.0f &&
                     std::abs(row.sum() - 1.0f) <= 1e-4f &&
-                    std::abs(out.confidence[i] - row(label)) <= 1e-6f &&
-                    row(label) >= row.maxCoeff();
-    if (!ok) ++bad;
+                    std::abs(out.confidence[i] - row(label)) <= 1e-6f;
+    if (!ok) {
+      ++bad;
+    } else if (row(label) < row.maxCoeff()) {
+      ++not_argmax;
+    }
   }
   EXPECT_EQ(bad, 0u) << "points without a label, a normalised distribution or its confidence";
+  EXPECT_LE(static_cast<double>(not_argmax), max_not_argmax * static_cast<double>(points))
+      << not_argmax << " of " << points
+      << " points labelled other than their distribution's argmax";
 }
 
 // The two frames, read once for the suite (reading a frame costs more than classifying it).
@@ -153,6 +163,51 @@ TEST_F(NodePipeline, DenseCrfOnVoxelNodesGivesEveryPointALabelAndADistribution) 
   const Scored v = TrainAndScore(OnVoxels(Small(*config)), schema_, *train_, *test_);
   ExpectCompleteOutputs(v.result, test_->size(), static_cast<int>(schema_.size()));
   EXPECT_GT(v.metrics.overall_accuracy, 0.6);
+}
+
+// crf.lbp and mrf.greedy on the split 0.5 m voxel nodes with the settings the folds chose for
+// them (docs/results.md, "Split voxel nodes for every backend"): both run on the voxel graph's
+// nodes and edges, give every point a label and a distribution, stay a real model, and a saved
+// model gives the same labels.
+TEST_F(NodePipeline, LbpAndGreedyOnSplitVoxelNodesGiveEveryPointALabelAndADistribution) {
+  // Measured on these frames: mrf.greedy labels 111 of the 15 517 test points other than its
+  // distribution's argmax (56 at its default weight 0.25; at its defaults 15 per point and 4 on
+  // unsplit 0.5 m voxels); crf.lbp none.
+  const struct {
+    const char* backend;
+    const char* power;
+    double max_not_argmax;
+  } cases[] = {{"crf.lbp", "0.5", 0.0}, {"mrf.greedy", "0.25", 0.02}};
+  for (const auto& c : cases) {
+    SCOPED_TRACE(c.backend);
+    auto config = DefaultClassifierConfig(c.backend);
+    ASSERT_TRUE(config.ok());
+    ClassifierConfig split = OnVoxels(Small(*config));
+    split.graph.voxel.split_levels = 1;
+    ASSERT_TRUE(split.options.Set("forest_class_weight_power", c.power).ok());
+    if (std::string(c.backend) == "mrf.greedy") {
+      ASSERT_TRUE(split.options.Set("mrf_neighbourhood_weight", "0.5").ok());
+    }
+    ASSERT_TRUE(ValidateClassifierConfig(split).ok());
+    const Scored v = TrainAndScore(split, schema_, *train_, *test_);
+    ExpectCompleteOutputs(v.result, test_->size(), static_cast<int>(schema_.size()),
+                          c.max_not_argmax);
+    EXPECT_GT(v.metrics.overall_accuracy, 0.6);
+
+    auto clf = Classifier::Create(split, schema_);
+    ASSERT_TRUE(clf.ok());
+    ASSERT_TRUE(clf->Train({*train_}).ok());
+    auto bytes = clf->SaveToBytes();
+    ASSERT_TRUE(bytes.ok()) << bytes.status().ToString();
+    auto loaded = Classifier::LoadFromBytes(*bytes);
+    ASSERT_TRUE(loaded.ok()) << loaded.status().ToString();
+    EXPECT_EQ(loaded->config().graph.kind, GraphKind::kVoxel);
+    EXPECT_EQ(loaded->config().graph.voxel.split_levels, 1);
+    auto a = clf->Classify(*test_);
+    auto b = loaded->Classify(*test_);
+    ASSERT_TRUE(a.ok() && b.ok());
+    EXPECT_EQ(a->labels, b->labels);
+  }
 }
 
 // A generated street: a 16 x 16 m floor (class 0), 40 bushes (1: noisy balls of 0.5 m radius), 60
