@@ -431,6 +431,7 @@ struct TrainArgs {
   cls::CalibrationOptions calibration;
   std::vector<std::string> calibration_files;
   bool json = false;
+  bool per_point = false;  // start from PerPointClassifierConfig
 };
 
 // The flags that say how a model is trained (everything of `train` but --out, --validate,
@@ -444,6 +445,9 @@ void AddTrainFlags(CLI::App* t, TrainArgs* a) {
   t->add_option("--graph", a->graph,
                 "Override the graph: none, knn, radius, voxel, "
                 "supervoxel, segments");
+  t->add_flag("--per-point", a->per_point,
+              "Start from the per-point defaults (the nodes are the points, or the backend's "
+              "point graph) instead of the split 0.5 m voxel nodes");
   t->add_option("--config", a->config_file, "ClassifierConfig JSON (see docs/classifier.md)");
   t->add_option("--voxel", a->voxel, "Voxel size of the voxel graph, metres");
   t->add_option("--voxel-split", a->voxel_split,
@@ -478,6 +482,8 @@ void AddTrainFlags(CLI::App* t, TrainArgs* a) {
 // --set, the backend parameter flags, --voxel, --voxel-split and --threads in that order.
 StatusOr<cls::ClassifierConfig> TrainConfig(const TrainArgs& a) {
   StatusOr<cls::ClassifierConfig> config = Status::Internal("unset");
+  if (!a.config_file.empty() && a.per_point)
+    return Status::InvalidArgument("--per-point: the config file --config names is the start");
   if (!a.config_file.empty()) {
     std::ifstream in(a.config_file);
     if (!in) return Status::NotFound("--config: cannot open " + a.config_file);
@@ -491,7 +497,8 @@ StatusOr<cls::ClassifierConfig> TrainConfig(const TrainArgs& a) {
   } else {
     if (a.backend.empty())
       return Status::InvalidArgument("--backend is required (or --config FILE)");
-    config = cls::DefaultClassifierConfig(a.backend);
+    config = a.per_point ? cls::PerPointClassifierConfig(a.backend)
+                         : cls::DefaultClassifierConfig(a.backend);
     if (!config.ok()) return config.status().WithContext("--backend");
   }
   if (!a.graph.empty()) {

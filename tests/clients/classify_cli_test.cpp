@@ -314,12 +314,24 @@ TEST_F(ClassifyCliTest, ClassifyWritesEveryPointWithClassAndProbability) {
 }
 
 TEST_F(ClassifyCliTest, GraphBackendThroughTheCli) {
-  const json t = RunJson({"train", "--backend", "mrf.greedy", "--labels", "demo", "--trees", "8",
-                          "--out", "mrf.smdl", "--json", "train.xyz"});
-  EXPECT_EQ(t.value("graph", ""), "radius");
-  const json e = RunJson({"eval", "--model", "mrf.smdl", "--labels", "demo", "--json", "test.xyz"});
-  EXPECT_EQ(e.value("backend", ""), "mrf.greedy");
-  EXPECT_GT(e["overall_accuracy"].get<double>(), 0.7);
+  // The default: split voxel nodes; --per-point: the backend's radius graph over the points.
+  for (const bool per_point : {false, true}) {
+    std::vector<std::string> args = {"train",    "--backend", "mrf.greedy", "--labels",
+                                     "demo",     "--trees",   "8",          "--out",
+                                     "mrf.smdl", "--json",    "train.xyz"};
+    if (per_point) args.push_back("--per-point");
+    const json t = RunJson(args);
+    EXPECT_EQ(t.value("graph", ""), per_point ? "radius" : "voxel");
+    const json e =
+        RunJson({"eval", "--model", "mrf.smdl", "--labels", "demo", "--json", "test.xyz"});
+    EXPECT_EQ(e.value("backend", ""), "mrf.greedy");
+    EXPECT_GT(e["overall_accuracy"].get<double>(), 0.7) << "per point: " << per_point;
+  }
+  // --per-point starts from the built-in defaults, so it cannot be given with a config file.
+  const RunResult both = Run({"train", "--backend", "mrf.greedy", "--labels", "demo", "--config",
+                              "c.json", "--per-point", "--out", "x.smdl", "train.xyz"});
+  EXPECT_EQ(both.exit_code, 2);
+  EXPECT_NE(both.err.find("--per-point"), std::string::npos) << both.err;
 }
 
 TEST_F(ClassifyCliTest, VoxelSplitIsATrainFlagAndEvalClassifiesAsTrained) {

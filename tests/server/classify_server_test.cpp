@@ -235,7 +235,7 @@ TEST_F(ClassifyServerTest, UploadedModelsAreListedAndSurviveARestart) {
   ASSERT_TRUE(up.ok()) << up.error_message();
   EXPECT_EQ(info.name(), "street-rf");
   EXPECT_EQ(info.backend(), "unary.rf");
-  EXPECT_EQ(info.graph(), "none");
+  EXPECT_EQ(info.graph(), "voxel");  // the default's split voxel nodes
   EXPECT_EQ(info.size_bytes(), ModelBytes().size());
   EXPECT_EQ(info.schema().name(), "demo");
   ASSERT_EQ(info.schema().classes_size(), 9);

@@ -241,7 +241,7 @@ StatusOr<BackendParams> PipelineBackendOptions(const std::string& backend) {
   return p;
 }
 
-StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
+StatusOr<ClassifierConfig> PerPointClassifierConfig(const std::string& backend) {
   ClassifierConfig c;
   c.backend = backend;
   // The name must be a registered backend.
@@ -304,6 +304,31 @@ StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
   // forest's out-of-fold outputs on blocks of the training street are not what it gives on
   // another street (docs/results.md, "Round 5").
   c.threads = 2;
+  return c;
+}
+
+StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend) {
+  SEMMAP_ASSIGN_OR_RETURN(ClassifierConfig c, PerPointClassifierConfig(backend));
+  if (backend == "unary.logistic") return c;  // not cross-validated at nodes: on the points
+  // Lang et al.'s 0.5 m voxel nodes, a voxel whose surface variation exceeds 0.03 cut once into
+  // its eight 0.25 m children, the features at the nodes and the labels mapped back to the
+  // points: a KITTI frame's 125 k points are 9 k nodes. Every value below was chosen by
+  // cross-validation on the training data only and then scored once on the test files: at or
+  // above the per-point pipeline's OA and macro F1 for every backend on Oakland and for unary.rf
+  // and crf.dense on KITTI (docs/results.md, "Split voxel nodes", "Class weights per backend and
+  // the smoothness range at nodes", "Split voxel nodes for every backend").
+  c.graph.kind = GraphKind::kVoxel;
+  c.graph.voxel.voxel_size_m = 0.5f;
+  c.graph.voxel.split_levels = 1;
+  c.graph.voxel.split_variation = 0.03f;
+  BackendParams& o = c.options;
+  // The forests' votes weighted by (1 / class frequency)^power: thin classes (poles, wires) are
+  // few nodes.
+  const char* power = backend == "unary.rf" || backend == "mrf.greedy" ? "0.25" : "0.5";
+  SEMMAP_RETURN_IF_ERROR(o.Set("forest_class_weight_power", power));
+  // Nodes 0.25-0.5 m apart: Wolf et al.'s 0.3 m smoothness range joins few of them.
+  if (backend == "crf.dense") SEMMAP_RETURN_IF_ERROR(o.Set("dense_theta_smooth_m", "0.8"));
+  if (backend == "mrf.greedy") SEMMAP_RETURN_IF_ERROR(o.Set("mrf_neighbourhood_weight", "0.5"));
   return c;
 }
 

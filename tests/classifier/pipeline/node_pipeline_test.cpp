@@ -137,7 +137,7 @@ Scan* NodePipeline::train_ = nullptr;
 Scan* NodePipeline::test_ = nullptr;
 
 TEST_F(NodePipeline, VoxelNodesScoreWithinMarginOfPerPointOnARealFrame) {
-  auto per_point = DefaultClassifierConfig("unary.rf");
+  auto per_point = PerPointClassifierConfig("unary.rf");
   ASSERT_TRUE(per_point.ok());
   const Scored p = TrainAndScore(Small(*per_point), schema_, *train_, *test_);
   const Scored v = TrainAndScore(OnVoxels(Small(*per_point)), schema_, *train_, *test_);
@@ -148,7 +148,7 @@ TEST_F(NodePipeline, VoxelNodesScoreWithinMarginOfPerPointOnARealFrame) {
   // ...and the voxel nodes stay within kMargin overall accuracy of the per-point pipeline.
   // Measured: 0.744 against 0.782 per point here (0.748 / 0.791 with 50 trees, 0.741 / 0.803
   // on every 4th point); on the whole frames of docs/results.md ("Voxel nodes against the
-  // per-point pipeline") the voxel nodes are below too, which is why they are not the default.
+  // per-point pipeline") unsplit voxel nodes are below too; the default is the split nodes.
   constexpr double kMargin = 0.07;
   EXPECT_NEAR(v.metrics.overall_accuracy, p.metrics.overall_accuracy, kMargin)
       << "per point " << p.metrics.overall_accuracy << ", voxel nodes "
@@ -255,7 +255,7 @@ TEST(NodePipelineGenerated, ClassWeightedVotesKeepThinPolesAtSplitVoxelNodes) {
   }
   auto schema = LabelSchema::Create("street", classes);
   ASSERT_TRUE(schema.ok()) << schema.status().ToString();
-  auto config = DefaultClassifierConfig("unary.rf");
+  auto config = PerPointClassifierConfig("unary.rf");  // unweighted votes
   ASSERT_TRUE(config.ok());
   config->graph.kind = GraphKind::kVoxel;
   config->graph.voxel.voxel_size_m = 0.5f;

@@ -42,8 +42,9 @@ const Scan& TestScan() {
   return *s;
 }
 
+// The per-point pipeline (the split voxel nodes of the defaults: node_pipeline_test).
 ClassifierConfig SmallConfig(const std::string& backend) {
-  auto c = DefaultClassifierConfig(backend);
+  auto c = PerPointClassifierConfig(backend);
   EXPECT_TRUE(c.ok()) << c.status().ToString();
   c->features.knn_scales = {10, 20};
   c->features.hor = false;
@@ -84,8 +85,8 @@ Classifier TrainedRf() {
   return std::move(c).value();
 }
 
-TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
-  auto lbp = DefaultClassifierConfig("crf.lbp");
+TEST(ClassifierConfigTest, PerPointDefaultsFollowThePapers) {
+  auto lbp = PerPointClassifierConfig("crf.lbp");
   ASSERT_TRUE(lbp.ok());
   EXPECT_EQ(lbp->graph.kind, GraphKind::kKnn);
   EXPECT_EQ(lbp->graph.knn_k, 6);
@@ -95,15 +96,15 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   EXPECT_EQ(lbp->options.Get("crf_unary").value(), "forest_fixed");
   EXPECT_EQ(lbp->options.Get("crf_form").value(), "potts");
   EXPECT_EQ(lbp->options.Number("crf_pairwise_scale"), 1.0);
-  auto mrf = DefaultClassifierConfig("mrf.greedy");
+  auto mrf = PerPointClassifierConfig("mrf.greedy");
   ASSERT_TRUE(mrf.ok());
   EXPECT_EQ(mrf->graph.kind, GraphKind::kRadius);
   EXPECT_GT(mrf->options.Number("forest_samples_per_class").value(), 0);
   EXPECT_LT(mrf->options.Number("mrf_neighbourhood_weight").value(), 1.0);
-  auto dense = DefaultClassifierConfig("crf.dense");
+  auto dense = PerPointClassifierConfig("crf.dense");
   ASSERT_TRUE(dense.ok());
   EXPECT_EQ(dense->options.Get("dense_normals").value(), "true");  // position and normal
-  auto rf = DefaultClassifierConfig("unary.rf");
+  auto rf = PerPointClassifierConfig("unary.rf");
   ASSERT_TRUE(rf.ok());
   EXPECT_EQ(rf->graph.kind, GraphKind::kNone);
   // Off by default (docs/results.md, "Round 5"); a config that does not name the radii (one
@@ -114,10 +115,47 @@ TEST(ClassifierConfigTest, DefaultsFollowThePapers) {
   auto read = ClassifierConfigFromJson(old.dump());
   ASSERT_TRUE(read.ok());
   EXPECT_TRUE(read->context_radii_m.empty());
-  auto bad = DefaultClassifierConfig("crf.nope");
+  auto bad = PerPointClassifierConfig("crf.nope");
   ASSERT_FALSE(bad.ok());
   EXPECT_EQ(bad.status().code(), StatusCode::kNotFound);
   EXPECT_NE(bad.status().message().find("crf.lbp"), std::string::npos);
+}
+
+// What `semmap train` builds: split 0.5 m voxel nodes with the settings the folds chose at nodes
+// (docs/results.md), the per-point configuration otherwise; unary.logistic stays on the points.
+TEST(ClassifierConfigTest, DefaultsAreTheSplitVoxelNodesCrossValidationChose) {
+  struct Want {
+    const char* backend;
+    double power;
+  };
+  for (const Want& w : {Want{"unary.rf", 0.25}, Want{"crf.dense", 0.5}, Want{"crf.lbp", 0.5},
+                        Want{"mrf.greedy", 0.25}}) {
+    SCOPED_TRACE(w.backend);
+    auto c = DefaultClassifierConfig(w.backend);
+    auto per_point = PerPointClassifierConfig(w.backend);
+    ASSERT_TRUE(c.ok() && per_point.ok());
+    EXPECT_TRUE(ValidateClassifierConfig(*c).ok());
+    EXPECT_EQ(c->graph.kind, GraphKind::kVoxel);
+    EXPECT_FLOAT_EQ(c->graph.voxel.voxel_size_m, 0.5f);
+    EXPECT_EQ(c->graph.voxel.split_levels, 1);
+    EXPECT_FLOAT_EQ(c->graph.voxel.split_variation, 0.03f);
+    EXPECT_EQ(c->options.Number("forest_class_weight_power"), w.power);
+    EXPECT_EQ(per_point->options.Number("forest_class_weight_power"), 0.0);
+    // The features are the per-point pipeline's, computed at the nodes.
+    EXPECT_EQ(c->features.knn_scales, per_point->features.knn_scales);
+    EXPECT_EQ(c->features.hor, per_point->features.hor);
+  }
+  EXPECT_EQ(DefaultClassifierConfig("crf.dense")->options.Number("dense_theta_smooth_m"), 0.8);
+  EXPECT_EQ(DefaultClassifierConfig("mrf.greedy")->options.Number("mrf_neighbourhood_weight"), 0.5);
+  EXPECT_EQ(DefaultClassifierConfig("crf.lbp")->options.Get("crf_form").value(), "potts");
+  auto logistic = DefaultClassifierConfig("unary.logistic");
+  ASSERT_TRUE(logistic.ok());
+  EXPECT_EQ(logistic->graph.kind, GraphKind::kNone);
+  // A config file naming only its backend reads as the defaults.
+  auto read = ClassifierConfigFromJson(R"({"backend": "crf.dense"})");
+  ASSERT_TRUE(read.ok()) << read.status().ToString();
+  EXPECT_EQ(ClassifierConfigToJson(*read),
+            ClassifierConfigToJson(DefaultClassifierConfig("crf.dense").value()));
 }
 
 TEST(ClassifierConfigTest, JsonRoundTripForEveryBackend) {

@@ -65,9 +65,9 @@ std::vector<Scan> Sweeps(int count, bool ring_by_ring) {
   return *scans;
 }
 
-// The default config of `backend` with a smaller forest and neighbourhood "auto".
+// The per-point config of `backend` with a smaller forest and neighbourhood "auto".
 ClassifierConfig AutoSmall(const std::string& backend) {
-  auto c = DefaultClassifierConfig(backend);
+  auto c = PerPointClassifierConfig(backend);
   EXPECT_TRUE(c.ok()) << c.status().ToString();
   EXPECT_EQ(c->features.neighbourhood, Neighbourhood::kKdTree);  // the default
   c->features.neighbourhood = Neighbourhood::kAuto;

@@ -101,10 +101,16 @@ struct ClassifierConfig {
 /// that omits one reads as it always has. NOT_FOUND for an unknown backend name.
 StatusOr<BackendParams> PipelineBackendOptions(const std::string& backend);
 
-/// Per-backend defaults (see docs/classifier.md): unary.* and crf.dense on points with the
-/// multi-scale features plus HOR; crf.lbp on Lang et al.'s kNN-6 graph; mrf.greedy on a radius
-/// graph (Support Surfaces). NOT_FOUND for an unknown backend name.
+/// Per-backend defaults (see docs/classifier.md), what `semmap train` builds: every backend but
+/// unary.logistic on Lang et al.'s 0.5 m voxel nodes split once where their surface varies (the
+/// PerPointClassifierConfig below otherwise), with the forest's class-weighted votes and the
+/// settings cross-validation chose at nodes. NOT_FOUND for an unknown backend name.
 StatusOr<ClassifierConfig> DefaultClassifierConfig(const std::string& backend);
+
+/// The per-point defaults (the defaults until 2026-12-25): unary.* and crf.dense on points with
+/// the multi-scale features plus HOR; crf.lbp on Lang et al.'s kNN-6 graph; mrf.greedy on a
+/// radius graph (Support Surfaces). NOT_FOUND for an unknown backend name.
+StatusOr<ClassifierConfig> PerPointClassifierConfig(const std::string& backend);
 
 /// Range checks of every field (the message names the field); those of `options` come from the
 /// backend's declaration ("options.forest_trees must be in [1, 1000] (got 0)").
