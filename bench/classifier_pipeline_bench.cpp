@@ -26,9 +26,11 @@
 // S metres (e.g. voxel0.3), for the accuracy / time trade-off of the node size; "voxelSsplitL"
 // and "voxelSsplitLtV" add the adaptive split of non-homogeneous voxels (graph.voxel.split_levels
 // L, split_variation V, e.g. voxel0.5split1t0.03), and a "cwP" suffix the forest's class-weighted
-// votes (options.forest_class_weight_power P, e.g. voxel0.5split1t0.03cw0.5). "default" is
-// DefaultClassifierConfig (kd-tree neighbourhoods); "range" is the same with
-// features.neighbourhood "auto": range-image windows on the KITTI frame (recognised from its
+// votes (options.forest_class_weight_power P, e.g. voxel0.5split1t0.03cw0.5), each on top of
+// PerPointClassifierConfig (the defaults until 2026-12-25). "default" is DefaultClassifierConfig,
+// what `semmap train` builds (split 0.5 m voxel nodes with the settings cross-validation chose
+// per backend); "points" is PerPointClassifierConfig (kd-tree neighbourhoods); "range" is that
+// with features.neighbourhood "auto": range-image windows on the KITTI frame (recognised from its
 // point order), the kd-tree on Oakland. The range-image detection is part of "cloud".
 #include <algorithm>
 #include <cstdio>
@@ -163,12 +165,18 @@ int Run(int argc, char** argv) {
     std::map<std::string, Classifier> unary_models;  // trained unary.rf per variant
     for (const std::string& variant : variants) {
       for (const std::string& backend : backends) {
-        auto config = DefaultClassifierConfig(backend);
+        // "default" is what `semmap train` builds; every other variant names its changes to the
+        // per-point configuration (the defaults until 2026-12-25), so that a variant's name keeps
+        // its meaning.
+        auto config = variant == "default" ? DefaultClassifierConfig(backend)
+                                           : PerPointClassifierConfig(backend);
         if (!config.ok()) {
           std::fprintf(stderr, "%s\n", config.status().ToString().c_str());
           return 1;
         }
-        if (variant == "range") {
+        if (variant == "default" || variant == "points") {
+          // as they are
+        } else if (variant == "range") {
           config->features.neighbourhood = Neighbourhood::kAuto;
         } else if (variant.rfind("voxel", 0) == 0) {
           config->graph.kind = GraphKind::kVoxel;
@@ -196,6 +204,10 @@ int Run(int argc, char** argv) {
             }
             config->graph.voxel.voxel_size_m = size;
           }
+        } else {
+          std::fprintf(stderr, "bad variant %s (default, points, range or voxel...)\n",
+                       variant.c_str());
+          return 2;
         }
         const std::string label = backend + (variant == "default" ? "" : "@" + variant);
         auto clf = Classifier::Create(*config, *schema);
