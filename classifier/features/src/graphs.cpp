@@ -118,22 +118,18 @@ std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& vo
 
 NodeGeometry MakeGeometry(const Cloud& cloud, const NodeMap& nodes, const KdTree& tree,
                           int normal_k, int threads, bool point_nodes) {
-  NodeGeometry g;
-  const int n = nodes.num_nodes;
-  g.positions.assign(n, Eigen::Vector3f::Zero());
-  g.normals.assign(n, Eigen::Vector3f::UnitZ());
-  g.point_counts.assign(n, 0);
-  g.extents_m.assign(n, 0.0f);
   if (point_nodes) {
+    NodeGeometry g;
     g.positions = cloud.points;
-    std::fill(g.point_counts.begin(), g.point_counts.end(), 1);
+    g.point_counts.assign(nodes.num_nodes, 1);
+    g.extents_m.assign(nodes.num_nodes, 0.0f);
     g.normals =
         EstimateNormals(cloud.points, tree, cloud.points, normal_k, cloud.sensor_origin, threads);
     if (cloud.has_colors()) g.colors = cloud.colors;
     return g;
   }
   std::vector<int> sparse_ids;
-  g = MakeMemberGeometry(cloud, nodes, &sparse_ids);
+  NodeGeometry g = MakeMemberGeometry(cloud, nodes, &sparse_ids);
   AddSparseNormals(cloud, tree, normal_k, threads, sparse_ids, &g);
   return g;
 }
