@@ -189,21 +189,36 @@ TEST_P(PermutohedralFast, VectorizedBuildEqualsTheBaselineBitForBit) {
   }
 }
 
+// Two lattices of n clustered points (6 and `dims_b` dimensions, the second's features scaled by
+// 0.3) in the first's Morton order, with different per-point scales.
+struct ScaledPair {
+  ScaledPair(int n, int dims_b, unsigned seed_a, unsigned seed_b)
+      : fa(ClusteredFeatures(n, 6, seed_a)),
+        fb(ClusteredFeatures(n, dims_b, seed_b) * 0.3f),
+        order(MortonOrder(fa)),
+        a(fa, order),
+        b(fb, order) {
+    std::vector<float> sa(n), sb(n);
+    for (int i = 0; i < n; ++i) {
+      sa[i] = 0.5f + 0.001f * (i % 997);
+      sb[i] = 1.5f - 0.002f * (i % 331);
+    }
+    a.SetPointScale(sa);
+    b.SetPointScale(sb);
+  }
+  Matrix fa, fb;
+  std::vector<int> order;
+  PermutohedralLattice a, b;
+};
+
 // Two lattices in one point order splatted and blurred together equal each splatted and blurred
 // alone, bit for bit (the pair's one pass over the points for 13 to 16 channels, else two
 // SplatBlur calls); another point count is refused.
 TEST_P(PermutohedralFast, SplatBlurWithEqualsTwoSplatBlurs) {
   const int n = 6000;
-  const Matrix fa = ClusteredFeatures(n, 6, 81), fb = ClusteredFeatures(n, 4, 82) * 0.3f;
-  const std::vector<int> order = MortonOrder(fa);
-  PermutohedralLattice a(fa, order), b(fb, order);
-  std::vector<float> sa(n), sb(n);
-  for (int i = 0; i < n; ++i) {
-    sa[i] = 0.5f + 0.001f * (i % 997);
-    sb[i] = 1.5f - 0.002f * (i % 331);
-  }
-  a.SetPointScale(sa);
-  b.SetPointScale(sb);
+  ScaledPair pair(n, 4, 81, 82);
+  const Matrix& fa = pair.fa;
+  PermutohedralLattice &a = pair.a, &b = pair.b;
   for (int c : {5, 13, 16}) {
     const int stride = 16;
     std::vector<float> in(static_cast<size_t>(n) * stride, 0.0f);
@@ -229,16 +244,10 @@ TEST_P(PermutohedralFast, SplatBlurWithEqualsTwoSplatBlurs) {
 
 TEST_P(PermutohedralFast, FilterWithEqualsTwoFiltersBitForBit) {
   const int n = 6000;
-  const Matrix fa = ClusteredFeatures(n, 6, 83), fb = ClusteredFeatures(n, 6, 84) * 0.3f;
-  const std::vector<int> order = MortonOrder(fa);
-  PermutohedralLattice a(fa, order), b(fb, order);
-  std::vector<float> sa(n), sb(n);
-  for (int i = 0; i < n; ++i) {
-    sa[i] = 0.5f + 0.001f * (i % 997);
-    sb[i] = 1.5f - 0.002f * (i % 331);
-  }
-  a.SetPointScale(sa);
-  b.SetPointScale(sb);
+  ScaledPair pair(n, 6, 83, 84);
+  const Matrix& fb = pair.fb;
+  const std::vector<int>& order = pair.order;
+  PermutohedralLattice &a = pair.a, &b = pair.b;
   // 13 to 16 channels take SplatBlurWith's one pass for both lattices, the others its two
   // SplatBlur calls.
   for (int c : {1, 3, 5, 13, 16}) {
