@@ -15,6 +15,18 @@ namespace semmap::classifier::internal {
 /// Orders each pair (first < second), drops self-loops and duplicates, sorts.
 void FinalizeEdges(std::vector<std::pair<int, int>>* edges);
 
+/// The voxel grid's keys: x << 42 | y << 21 | z of a voxel's non-negative grid coordinates (21
+/// bits each), so that the keys sort as (x, y, z).
+inline uint64_t VoxelKey(uint64_t x, uint64_t y, uint64_t z) { return (x << 42) | (y << 21) | z; }
+inline Eigen::Vector3i VoxelCoords(uint64_t key) {
+  return Eigen::Vector3i(int((key >> 42) & 0x1fffff), int((key >> 21) & 0x1fffff),
+                         int(key & 0x1fffff));
+}
+/// A voxel's geometric centre, relative to the grid's corner.
+inline Eigen::Vector3d VoxelCentre(uint64_t key, double voxel_size_m) {
+  return Eigen::Vector3d((VoxelCoords(key).cast<double>().array() + 0.5) * voxel_size_m);
+}
+
 /// A pair of voxels the merge step of BuildVoxelGraph may join: a < b, and the distance of
 /// their centres of mass divided by that of their geometric centres.
 struct MergeCandidate {

@@ -56,16 +56,8 @@ std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& vo
                                                  float merge_ratio) {
   constexpr int kMaxCoord = (1 << 21) - 1;
   const int nv = static_cast<int>(voxel_key.size());
-  auto coords = [](uint64_t key) {
-    return Eigen::Vector3i(int((key >> 42) & 0x1fffff), int((key >> 21) & 0x1fffff),
-                           int(key & 0x1fffff));
-  };
-  auto key_of = [](const Eigen::Vector3i& o) {
-    return (uint64_t(o.x()) << 42) | (uint64_t(o.y()) << 21) | uint64_t(o.z());
-  };
-  auto centre = [&](int v) {  // geometric voxel centre, relative to the grid's corner
-    return Eigen::Vector3d((coords(voxel_key[v]).cast<double>().array() + 0.5) * voxel_size_m);
-  };
+  auto key_of = [](const Eigen::Vector3i& o) { return VoxelKey(o.x(), o.y(), o.z()); };
+  auto centre = [&](int v) { return VoxelCentre(voxel_key[v], voxel_size_m); };
   std::vector<MergeCandidate> cand;
   auto consider = [&](int v, int w) {
     if (split[v] || split[w]) return;
@@ -80,7 +72,7 @@ std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& vo
   std::array<int, 4> cursor{};
   for (int v = 0; v < nv; ++v) {
     if (split[v]) continue;
-    const Eigen::Vector3i c = coords(voxel_key[v]);
+    const Eigen::Vector3i c = VoxelCoords(voxel_key[v]);
     if (c.maxCoeff() >= kMaxCoord) {
       // A neighbour's key would overflow into the next axis: look every one up as its key says
       // (the keys of a cloud spanning 2^21 voxels along an axis; BuildVoxelGraph rejects more).
@@ -108,7 +100,7 @@ std::vector<MergeCandidate> VoxelMergeCandidates(const std::vector<uint64_t>& vo
       int& j = cursor[r];
       while (j < nv && voxel_key[j] < first) ++j;
       for (int k = j; k < nv && voxel_key[k] <= first + 2; ++k) {
-        const int oz = static_cast<int>(voxel_key[k] & 0x1fffff);
+        const int oz = VoxelCoords(voxel_key[k]).z();
         if (oz >= c.z() - 1 && oz <= c.z() + 1) consider(v, k);
       }
     }
@@ -422,7 +414,7 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
                                      std::to_string(config.voxel_size_m) +
                                      " gives more than 2^21 voxels along an axis");
     }
-    keyed[i] = {(uint64_t(c.x()) << 42) | (uint64_t(c.y()) << 21) | uint64_t(c.z()),
+    keyed[i] = {internal::VoxelKey(uint64_t(c.x()), uint64_t(c.y()), uint64_t(c.z())),
                 static_cast<int>(i)};
   }
   internal::SortByKey(&keyed);
@@ -439,13 +431,8 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
     sum[voxel_of_point[i]] += (cloud.points[i] - lo).cast<double>();
     ++count[voxel_of_point[i]];
   }
-  auto coords = [](uint64_t key) {
-    return Eigen::Vector3i(int((key >> 42) & 0x1fffff), int((key >> 21) & 0x1fffff),
-                           int(key & 0x1fffff));
-  };
-  auto centre = [&](int v) {  // geometric voxel centre, relative to lo
-    return Eigen::Vector3d((coords(voxel_key[v]).cast<double>().array() + 0.5) *
-                           config.voxel_size_m);
+  auto centre = [&](int v) {  // relative to lo
+    return internal::VoxelCentre(voxel_key[v], config.voxel_size_m);
   };
 
   // 1b. Adaptive split: a voxel whose points are not homogeneous becomes the non-empty leaves
@@ -467,8 +454,8 @@ StatusOr<NodeGraph> BuildVoxelGraph(const Cloud& cloud, const VoxelGraphConfig& 
       if (!SplitsCell(cloud.points, idx.data() + b, m, config.split_levels, config)) continue;
       split[v] = true;
       CutCell(cloud.points, lo, idx.data() + b, m,
-              coords(voxel_key[v]).cast<double>() * config.voxel_size_m, config.voxel_size_m,
-              config.split_levels, config, &leaves, &leaf_of_point);
+              internal::VoxelCoords(voxel_key[v]).cast<double>() * config.voxel_size_m,
+              config.voxel_size_m, config.split_levels, config, &leaves, &leaf_of_point);
     }
     leaf_begin[nv] = static_cast<int>(leaves.size());
   }
