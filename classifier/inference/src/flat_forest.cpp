@@ -6,26 +6,6 @@
 
 namespace semmap::classifier::internal {
 
-void FlatForest::VoteBlock(const float* const* x, int m, int classes, float* const* votes) const {
-  for (const int32_t root : roots) {
-    int32_t at[kBlock];
-    for (int j = 0; j < m; ++j) at[j] = root;
-    for (bool moved = true; moved;) {
-      moved = false;
-      for (int j = 0; j < m; ++j) {
-        const Node& n = nodes[at[j]];
-        if (n.feature < 0) continue;
-        at[j] = x[j][n.feature] <= n.threshold ? n.left : n.right;
-        moved = true;
-      }
-    }
-    for (int j = 0; j < m; ++j) {
-      const int32_t c = nodes[at[j]].left;
-      if (c >= 0 && c < classes) votes[j][c] += 1.0f;
-    }
-  }
-}
-
 CompactForest CompactForest::From(const FlatForest& f) {
   CompactForest out;
   out.nodes.reserve(f.nodes.size());

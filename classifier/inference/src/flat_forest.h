@@ -1,15 +1,15 @@
 // The random forest of unary.rf as flat arrays, walked without OpenCV (internal to
 // semmap_inference; the tests include it to compare the two walks).
 //
-// FlatForest is OpenCV's node arrays with their indices (16-byte nodes), walked 8 rows at a time
-// through every tree in turn; Predict walked it until CompactForest replaced it, and the tests
-// keep it as the reference. Every block of 8 rows streamed the whole forest (several MB for 50
-// trees of depth 16) through the caches, and each level was a branch on the row's side of the
-// split, which is as good as random. CompactForest is what Predict walks: 12-byte nodes in
-// depth-first order (a split's left child is the next node), leaves that loop on themselves so
-// that every row takes exactly its tree's depth in steps, the child picked without a branch, and
-// tree-major order over chunks of rows, so one tree's nodes stay in L1/L2 while the chunk walks
-// it. The votes are whole numbers, so both give the same floats.
+// FlatForest is OpenCV's node arrays with their indices (16-byte nodes), which CompactForest is
+// built from. Predict walked it 8 rows at a time through every tree in turn until CompactForest
+// replaced it (the tests keep that walk as the reference): every block of 8 rows streamed the
+// whole forest (several MB for 50 trees of depth 16) through the caches, and each level was a
+// branch on the row's side of the split, which is as good as random. CompactForest is what Predict
+// walks: 12-byte nodes in depth-first order (a split's left child is the next node), leaves that
+// loop on themselves so that every row takes exactly its tree's depth in steps, the child picked
+// without a branch, and tree-major order over chunks of rows, so one tree's nodes stay in L1/L2
+// while the chunk walks it. The votes are whole numbers, so both give the same floats.
 #pragma once
 
 #include <cstdint>
@@ -34,13 +34,6 @@ struct FlatForest {
   };
   std::vector<Node> nodes;
   std::vector<int32_t> roots;
-
-  /// Adds one vote per tree for each of the `m` (<= kBlock) rows `x[0..m)` into `votes[j]` (per
-  /// class id in [0, classes)). Every tree walks the rows side by side, so the node loads of
-  /// different rows overlap instead of each waiting for the last (a tree walk is a chain of
-  /// dependent loads).
-  static constexpr int kBlock = 8;
-  void VoteBlock(const float* const* x, int m, int classes, float* const* votes) const;
 };
 
 /// The walk Predict uses (see the top of the file). Thread-safe for concurrent Vote calls.

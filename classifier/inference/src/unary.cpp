@@ -364,8 +364,7 @@ class RandomForest : public UnaryModel {
     vote_weights_.assign(num_classes, 1.0f);
     if (p_.class_weighted)
       vote_weights_ = InverseFrequencyWeights(row_labels, num_classes, p_.class_weight_power);
-    flat_ = FlatForestOf(*model, ClassOfIndex(*model, d));
-    compact_ = CompactForest::From(flat_);
+    compact_ = CompactForest::From(FlatForestOf(*model, ClassOfIndex(*model, d)));
     SEMMAP_RETURN_IF_ERROR(CheckAgainst(compact_, *model, features, num_classes));
     model_ = model;
     num_classes_ = num_classes;
@@ -456,8 +455,7 @@ class RandomForest : public UnaryModel {
     if (!model->isTrained() || model->getVarCount() != d)
       return Status::DataLoss("unary.rf: the stored forest is empty or has the wrong width");
     SEMMAP_RETURN_IF_ERROR(CheckForestTrees(*model, d, num_labels));
-    flat_ = FlatForestOf(*model, ClassOfIndex(*model, d));
-    compact_ = CompactForest::From(flat_);
+    compact_ = CompactForest::From(FlatForestOf(*model, ClassOfIndex(*model, d)));
     SEMMAP_RETURN_IF_ERROR(CheckAgainst(compact_, *model, ProbeRows(*model, d), c));
     model_ = model;
     num_classes_ = c;
@@ -469,13 +467,15 @@ class RandomForest : public UnaryModel {
 
   int num_classes() const override { return num_classes_; }
   int num_features() const override { return num_features_; }
-  const FlatForest& flat_forest() const { return flat_; }
+  /// The trained forest in OpenCV's layout, for the tests (built again from the model).
+  FlatForest flat_forest() const {
+    return FlatForestOf(*model_, ClassOfIndex(*model_, num_features_));
+  }
 
  private:
   RandomForestParams p_;
   cv::Ptr<cv::ml::RTrees> model_;
-  FlatForest flat_;                  // model_'s trees with its indices
-  CompactForest compact_;            // flat_ as Predict walks it
+  CompactForest compact_;            // model_'s trees as Predict walks them
   std::vector<float> vote_weights_;  // per class; absent classes 0
   int num_classes_ = 0;
   int num_features_ = 0;

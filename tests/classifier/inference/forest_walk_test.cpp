@@ -1,5 +1,5 @@
 // Predict's forest walk (CompactForest: depth-first nodes, tree-major over chunks of rows)
-// against the walk it replaced (FlatForest::VoteBlock over OpenCV's node indices): the same votes
+// against the walk it replaced (ReferenceVotes, over OpenCV's node indices): the same votes
 // on forests trained on generated data and, when the shared data is present, on a KITTI frame.
 #include <algorithm>
 #include <map>
@@ -24,18 +24,30 @@ namespace {
 using internal::CompactForest;
 using internal::FlatForest;
 
-// The votes of the walk Predict replaced, row by row in blocks of 8.
+// The votes of the walk Predict replaced: OpenCV's node indices, 8 rows side by side through
+// every tree in turn, until every row of the block is at a leaf.
 Matrix ReferenceVotes(const FlatForest& f, const Matrix& x, int classes) {
+  constexpr int kBlock = 8;
   Matrix votes = Matrix::Zero(x.rows(), classes);
-  for (Eigen::Index r0 = 0; r0 < x.rows(); r0 += FlatForest::kBlock) {
-    const int m = static_cast<int>(std::min<Eigen::Index>(FlatForest::kBlock, x.rows() - r0));
-    const float* rows[FlatForest::kBlock];
-    float* v[FlatForest::kBlock];
-    for (int j = 0; j < m; ++j) {
-      rows[j] = x.row(r0 + j).data();
-      v[j] = votes.row(r0 + j).data();
+  for (Eigen::Index r0 = 0; r0 < x.rows(); r0 += kBlock) {
+    const int m = static_cast<int>(std::min<Eigen::Index>(kBlock, x.rows() - r0));
+    for (const int32_t root : f.roots) {
+      int32_t at[kBlock];
+      for (int j = 0; j < m; ++j) at[j] = root;
+      for (bool moved = true; moved;) {
+        moved = false;
+        for (int j = 0; j < m; ++j) {
+          const FlatForest::Node& n = f.nodes[at[j]];
+          if (n.feature < 0) continue;
+          at[j] = x(r0 + j, n.feature) <= n.threshold ? n.left : n.right;
+          moved = true;
+        }
+      }
+      for (int j = 0; j < m; ++j) {
+        const int32_t c = f.nodes[at[j]].left;
+        if (c >= 0 && c < classes) votes(r0 + j, c) += 1.0f;
+      }
     }
-    f.VoteBlock(rows, m, classes, v);
   }
   return votes;
 }
